@@ -1,0 +1,432 @@
+"""Synthetic NIR images with ground truth, for tests, benchmarks and demos.
+
+Three scenes, all greyscale uint8 images of ``camera.image_size`` (default 2592×2048):
+
+* :func:`render_belt_frame` — the belt with coal and gangue lumps (irregular outlines,
+  60–200 mm equivalent diameter, lumps cut by the image edge), motion blur at belt speed,
+  optical blur, sensor noise and lens distortion. Ground truth: per lump the class, the outline
+  in the (distorted) image, its exact centroid and area, whether the image edge cuts it, and a
+  label image.
+* :func:`render_charuco_view` — a ChArUco board in a known pose; truth = projected corners.
+* :func:`render_round_targets` — dark round targets lying on the belt; truth = projected
+  centres and the centroids of the projected discs.
+
+Appearance model (an assumption of this renderer, not a measured fact): the belt is a light,
+matte grey in NIR (level ≈ 175), both materials are darker. Coal is darker on average and glossy
+(small bright glints on a fine-grained surface); gangue is lighter on average and matte with a
+coarser grain. The grey ranges overlap (coal 35–95, gangue 70–130), so brightness alone does
+not separate them. Lumps do not touch or overlap each other in the image (the detector does not
+split touching lumps).
+
+Geometry: points are given in belt coordinates (SPEC §1 frame C, mm); a lump is a flat outline
+at its silhouette height (0.35 × its size) above the belt. Image coordinates follow OpenCV:
+the centre of pixel (0, 0) is at (0, 0). Distortion is applied to the geometry exactly
+(outline vertices and board rays go through the lens model); textures are image-space.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from perception.camera import Camera, belt_to_camera_points, demo_camera, looking_down
+
+COAL, GANGUE = "coal", "gangue"
+
+
+@dataclass
+class Appearance:
+    """Grey levels (0–255), blur, noise and motion of a rendered belt frame."""
+
+    belt_level: float = 175.0
+    belt_mottle: float = 6.0          # amplitude of the belt's low-frequency shading
+    belt_grain: float = 3.0           # std of the belt's fine texture
+    coal_level: tuple[float, float] = (35.0, 95.0)     # per-lump mean grey, uniform range
+    gangue_level: tuple[float, float] = (70.0, 130.0)
+    lump_shading: float = 8.0         # low-frequency shading on a lump (std)
+    coal_grain: float = 4.0           # fine texture std on coal
+    coal_glint_density: tuple[float, float] = (0.004, 0.02)   # fraction of pixels that glint
+    coal_glint_amplitude: tuple[float, float] = (50.0, 110.0)
+    gangue_grain: tuple[float, float] = (5.0, 12.0)     # coarse grain std on gangue
+    optical_sigma_px: float = 0.8     # Gaussian point-spread function
+    noise_sigma: float = 2.0          # sensor noise (grey levels)
+    belt_speed_mm_s: float = 500.0    # SPEC §7
+    exposure_ms: float = 1.0          # motion blur = speed × exposure along +u
+
+
+@dataclass
+class LumpTruth:
+    """Ground truth of one lump. Pixel quantities refer to the distorted image."""
+
+    index: int
+    cls: str                          # "coal" or "gangue"
+    centre_belt_mm: tuple[float, float]
+    height_mm: float                  # height of the outline above the belt
+    diameter_mm: float                # equivalent diameter sqrt(4A/π) of the outline
+    polygon_px: np.ndarray            # (M, 2) outline in pixels
+    centroid_px: tuple[float, float]  # centroid of the whole outline (exact, polygon formula)
+    area_px: float                    # area of the whole outline, px²
+    cut: bool                         # True if the image edge cuts the lump
+    visible: bool                     # False if the lump lies wholly outside the image
+
+
+@dataclass
+class BeltFrame:
+    """A rendered belt image, ``labels`` (H, W) int16 = lump index + 1 (0 = belt)."""
+
+    image: np.ndarray
+    lumps: list[LumpTruth]
+    labels: np.ndarray
+    camera: Camera
+    camera_to_belt: np.ndarray
+    appearance: Appearance
+    motion_blur_px: float
+
+    @property
+    def complete_lumps(self) -> list[LumpTruth]:
+        return [t for t in self.lumps if t.visible and not t.cut]
+
+
+# ---------------------------------------------------------------------------- helpers
+
+def polygon_area_centroid(polygon: np.ndarray) -> tuple[float, float, float]:
+    """Area (px², positive) and centroid (u, v) of a simple polygon (M, 2)."""
+    x, y = polygon[:, 0], polygon[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cross = x * y1 - x1 * y
+    area = cross.sum() / 2.0
+    cu = ((x + x1) @ cross) / (6.0 * area)
+    cv = ((y + y1) @ cross) / (6.0 * area)
+    return abs(area), float(cu), float(cv)
+
+
+def smooth_noise(shape: tuple[int, int], scale_px: float, rng: np.random.Generator) -> np.ndarray:
+    """Zero-mean, roughly unit-std random field (float32, ``shape``) with features ≈ scale_px."""
+    import cv2
+    h, w = shape
+    gh, gw = max(2, int(np.ceil(h / scale_px)) + 1), max(2, int(np.ceil(w / scale_px)) + 1)
+    grid = rng.standard_normal((gh, gw)).astype(np.float32)
+    field_ = cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
+    std = float(field_.std()) or 1.0
+    return (field_ - field_.mean()) / std
+
+
+def white_noise(shape: tuple[int, int], sigma: float, rng: np.random.Generator) -> np.ndarray:
+    return (rng.standard_normal(shape, dtype=np.float32) * np.float32(sigma))
+
+
+def motion_kernel(length_px: float, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Separable kernels (kx, ky): box of ``length_px`` along u (centred, fractional ends)
+    convolved with a Gaussian PSF of ``sigma_px``; ky is the Gaussian alone."""
+    radius = max(1, int(np.ceil(3 * sigma_px)))
+    t = np.arange(-radius, radius + 1, dtype=float)
+    gauss = np.exp(-0.5 * (t / max(sigma_px, 1e-6)) ** 2)
+    gauss /= gauss.sum()
+    if length_px <= 1.0:
+        box = np.array([1.0])
+    else:
+        half = length_px / 2.0
+        n = int(np.ceil(half - 0.5))
+        box = np.ones(2 * n + 1)
+        box[0] = box[-1] = half - (n - 0.5)   # fractional end pixels
+        box /= box.sum()
+    kx = np.convolve(gauss, box)
+    return kx.astype(np.float32), gauss.astype(np.float32)
+
+
+def lump_outline_mm(diameter_mm: float, rng: np.random.Generator, n_vertices: int = 360
+                    ) -> np.ndarray:
+    """An irregular, star-shaped outline (n, 2) mm centred at its centroid, equivalent
+    diameter ``diameter_mm`` (random harmonics, elongation and rotation)."""
+    theta = np.linspace(0.0, 2 * np.pi, n_vertices, endpoint=False)
+    r = np.ones_like(theta)
+    for k in range(2, 9):
+        r += rng.uniform(0.0, 0.16 / k ** 0.8) * np.cos(k * theta + rng.uniform(0, 2 * np.pi))
+    xy = np.stack([r * np.cos(theta) * rng.uniform(1.0, 1.5), r * np.sin(theta)], axis=1)
+    a = rng.uniform(0, np.pi)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    xy = xy @ rot.T
+    area, cx, cy = polygon_area_centroid(xy)
+    xy -= [cx, cy]
+    return xy * (diameter_mm / 2.0) / np.sqrt(area / np.pi)
+
+
+def _fill_polygon(mask: np.ndarray, polygon_px: np.ndarray, offset=(0, 0), value: int = 1):
+    """Fill ``polygon_px`` (M, 2) into ``mask`` at 1/256 px vertex precision."""
+    import cv2
+    shift = 8
+    pts = np.round((polygon_px - np.asarray(offset, float)) * (1 << shift)).astype(np.int32)
+    cv2.fillPoly(mask, [pts], value, lineType=cv2.LINE_8, shift=shift)
+
+
+def _lump_texture(cls: str, shape: tuple[int, int], look: Appearance,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Grey levels (float32, ``shape``) of a lump's surface before blur and noise."""
+    import cv2
+    level = rng.uniform(*(look.coal_level if cls == COAL else look.gangue_level))
+    tex = np.full(shape, level, np.float32)
+    tex += look.lump_shading * smooth_noise(shape, 60.0, rng)
+    if cls == COAL:
+        tex += white_noise(shape, look.coal_grain, rng)
+        density = rng.uniform(*look.coal_glint_density)
+        glints = (rng.random(shape, dtype=np.float32) < density).astype(np.float32)
+        glints = cv2.GaussianBlur(glints, (0, 0), 0.7)
+        tex += glints * np.float32(rng.uniform(*look.coal_glint_amplitude) * 2 * np.pi * 0.49)
+    else:
+        grain = cv2.GaussianBlur(rng.standard_normal(shape, dtype=np.float32), (0, 0), 1.5)
+        grain /= float(grain.std()) or 1.0
+        tex += grain * np.float32(rng.uniform(*look.gangue_grain))
+    return tex
+
+
+def belt_background(shape: tuple[int, int], look: Appearance, rng: np.random.Generator
+                    ) -> np.ndarray:
+    """Belt surface grey levels (float32, ``shape``): level + mottling + fine grain."""
+    bg = np.full(shape, look.belt_level, np.float32)
+    bg += look.belt_mottle * smooth_noise(shape, 150.0, rng)
+    bg += white_noise(shape, look.belt_grain, rng)
+    return bg
+
+
+def _finish(img: np.ndarray, look: Appearance, motion_px: float, rng: np.random.Generator
+            ) -> np.ndarray:
+    """Blur (optics + motion), add sensor noise, quantise to uint8."""
+    import cv2
+    kx, ky = motion_kernel(motion_px, look.optical_sigma_px)
+    out = cv2.sepFilter2D(img, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REFLECT)
+    out += white_noise(out.shape, look.noise_sigma, rng)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
+def motion_blur_px(camera: Camera, camera_to_belt: np.ndarray, look: Appearance) -> float:
+    """Blur length in px: belt travel during the exposure at the belt-plane scale."""
+    distance = abs(camera_to_belt[2, 3])
+    return look.belt_speed_mm_s * look.exposure_ms * 1e-3 * camera.fx / distance
+
+
+# ---------------------------------------------------------------------------- belt frames
+
+def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
+                      camera: Camera | None = None, camera_to_belt: np.ndarray | None = None,
+                      appearance: Appearance | None = None, gangue_fraction: float = 0.5,
+                      size_range_mm: tuple[float, float] = (60.0, 200.0),
+                      belt_half_width_mm: float = 250.0, gap_px: float = 12.0) -> BeltFrame:
+    """Render one belt frame with up to ``n_lumps`` non-touching lumps.
+
+    Lump centres are drawn uniformly over the belt width (``|y| ≤ belt_half_width_mm − r``) and
+    along the belt over the field of view extended by 200 mm each way, so some lumps are cut by
+    the left and right image edges. Placement is by rejection: a lump whose projected outline
+    comes within ``gap_px`` of another is dropped, so fewer than ``n_lumps`` may appear.
+    """
+    import cv2
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    camera = camera or demo_camera()
+    camera_to_belt = looking_down() if camera_to_belt is None else np.asarray(camera_to_belt)
+    look = appearance or Appearance()
+    w, h = camera.image_size
+    distance = abs(camera_to_belt[2, 3])
+    half_fov_x = (w / 2) / camera.fx * distance
+
+    placed: list[tuple[np.ndarray, float, float, float]] = []   # polygon, cu, cv, radius
+    lumps: list[LumpTruth] = []
+    attempts = 0
+    while len(lumps) < n_lumps and attempts < 40 * n_lumps:
+        attempts += 1
+        d = rng.uniform(*size_range_mm)
+        outline = lump_outline_mm(d, rng)
+        r_max = float(np.hypot(outline[:, 0], outline[:, 1]).max())
+        x = rng.uniform(-half_fov_x - 200.0, half_fov_x + 200.0)
+        y_lim = max(0.0, belt_half_width_mm - r_max)
+        y = rng.uniform(-y_lim, y_lim)
+        height = 0.35 * d
+        pts_belt = np.column_stack([outline[:, 0] + x, outline[:, 1] + y,
+                                    np.full(len(outline), height)])
+        poly = camera.project(belt_to_camera_points(pts_belt, camera_to_belt))
+        area, cu, cv = polygon_area_centroid(poly)
+        radius = float(np.hypot(poly[:, 0] - cu, poly[:, 1] - cv).max())
+        if any(np.hypot(cu - pu, cv - pv) < radius + pr + gap_px for _, pu, pv, pr in placed):
+            continue
+        inside = ((poly[:, 0] >= -0.5) & (poly[:, 0] <= w - 0.5)
+                  & (poly[:, 1] >= -0.5) & (poly[:, 1] <= h - 0.5))
+        visible = bool(inside.any()) or (-0.5 <= cu <= w - 0.5 and -0.5 <= cv <= h - 0.5)
+        placed.append((poly, cu, cv, radius))
+        cls = GANGUE if rng.random() < gangue_fraction else COAL
+        lumps.append(LumpTruth(len(lumps), cls, (float(x), float(y)), float(height), float(d),
+                               poly, (cu, cv), area, cut=not bool(inside.all()),
+                               visible=visible))
+
+    img = belt_background((h, w), look, rng)
+    labels = np.zeros((h, w), np.int16)
+    for t in lumps:
+        if not t.visible:
+            continue
+        x0 = max(0, int(np.floor(t.polygon_px[:, 0].min())) - 1)
+        y0 = max(0, int(np.floor(t.polygon_px[:, 1].min())) - 1)
+        x1 = min(w, int(np.ceil(t.polygon_px[:, 0].max())) + 2)
+        y1 = min(h, int(np.ceil(t.polygon_px[:, 1].max())) + 2)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        _fill_polygon(mask, t.polygon_px, (x0, y0))
+        tex = _lump_texture(t.cls, mask.shape, look, rng)
+        roi = img[y0:y1, x0:x1]
+        np.copyto(roi, tex, where=mask.astype(bool))
+        labels[y0:y1, x0:x1][mask.astype(bool)] = t.index + 1
+    blur = motion_blur_px(camera, camera_to_belt, look)
+    image = _finish(img, look, blur, rng)
+    return BeltFrame(image, lumps, labels, camera, camera_to_belt, look, blur)
+
+
+# ---------------------------------------------------------------------------- round targets
+
+@dataclass
+class RoundTargetTruth:
+    target: str
+    belt_xyz_mm: tuple[float, float, float]
+    diameter_mm: float
+    centre_px: tuple[float, float]     # projection of the disc centre
+    centroid_px: tuple[float, float]   # centroid of the projected disc (differs by perspective)
+
+
+def render_round_targets(targets: list[tuple[str, float, float, float, float]], seed=0, *,
+                         camera: Camera | None = None, camera_to_belt: np.ndarray | None = None,
+                         appearance: Appearance | None = None, target_level: float = 25.0
+                         ) -> tuple[np.ndarray, list[RoundTargetTruth]]:
+    """Dark discs on the belt. ``targets`` = [(id, x_mm, y_mm, height_mm, diameter_mm)] in
+    belt coordinates (the disc lies parallel to the belt at ``height_mm``). The belt is still
+    while they are seen (no motion blur). Returns the image (H, W) uint8 and the truth."""
+    rng = np.random.default_rng(seed)
+    camera = camera or demo_camera()
+    camera_to_belt = looking_down() if camera_to_belt is None else np.asarray(camera_to_belt)
+    look = appearance or Appearance()
+    w, h = camera.image_size
+    img = belt_background((h, w), look, rng)
+    truth = []
+    theta = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    for tid, x, y, z, d in targets:
+        pts = np.column_stack([x + d / 2 * np.cos(theta), y + d / 2 * np.sin(theta),
+                               np.full(theta.size, z)])
+        poly = camera.project(belt_to_camera_points(pts, camera_to_belt))
+        centre = camera.project(belt_to_camera_points([[x, y, z]], camera_to_belt))[0]
+        _, cu, cv = polygon_area_centroid(poly)
+        mask = np.zeros((h, w), np.uint8)
+        _fill_polygon(mask, poly)
+        img[mask.astype(bool)] = target_level + white_noise((int(mask.sum()),), 2.0, rng)
+        truth.append(RoundTargetTruth(tid, (x, y, z), d, (float(centre[0]), float(centre[1])),
+                                      (cu, cv)))
+    return _finish(img, look, 0.0, rng), truth
+
+
+# ---------------------------------------------------------------------------- ChArUco views
+
+@lru_cache(maxsize=4)
+def _normalised_rays(K_bytes: bytes, dist_bytes: bytes, size: tuple[int, int]):
+    """Undistorted normalised coordinates (x, y) of every pixel centre, float64 (H, W) each."""
+    import cv2
+    K = np.frombuffer(K_bytes).reshape(3, 3)
+    dist = np.frombuffer(dist_bytes)
+    w, h = size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pts = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+    n = cv2.undistortPoints(pts, K, dist, criteria=crit).reshape(h, w, 2)
+    return np.ascontiguousarray(n[..., 0]), np.ascontiguousarray(n[..., 1])
+
+
+def normalised_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Cached per camera; ≈ 1 s for a 2592×2048 image the first time."""
+    return _normalised_rays(camera.K.tobytes(), camera.dist.tobytes(), camera.image_size)
+
+
+@dataclass
+class CharucoTruth:
+    rvec: np.ndarray          # (3,) board → camera rotation (Rodrigues)
+    tvec: np.ndarray          # (3,) mm
+    corner_ids: np.ndarray    # (N,) ids of chessboard corners inside the image
+    corners_px: np.ndarray    # (N, 2) their projections (distorted image)
+
+
+def render_charuco_view(board, camera: Camera, rvec, tvec, seed=0, *, px_per_mm: float = 8.0,
+                        background: float = 150.0, appearance: Appearance | None = None
+                        ) -> tuple[np.ndarray, CharucoTruth]:
+    """A flat ChArUco board (``perception.charuco.BoardSpec``) seen in pose (rvec, tvec).
+
+    The board's printed image (``generateImage`` at ``px_per_mm``) is prefiltered with the
+    optical PSF scaled to the board, then sampled through the exact lens model: for every
+    image pixel the undistorted ray meets the board plane at board (x, y) mm, which maps to
+    print pixel (x·px_per_mm − 0.5, y·px_per_mm − 0.5) (print pixel centres are at integer
+    coordinates). Sensor noise is added; no motion blur (the board is still).
+    """
+    import cv2
+    rng = np.random.default_rng(seed)
+    look = appearance or Appearance()
+    cv_board = board.make()
+    w_mm, h_mm = board.size_mm
+    print_size = (int(round(w_mm * px_per_mm)), int(round(h_mm * px_per_mm)))
+    printed = cv_board.generateImage(print_size, marginSize=0, borderBits=1).astype(np.float32)
+    # print black/white → NIR grey levels of ink and paper
+    printed = 20.0 + printed * (220.0 / 255.0)
+    rvec = np.asarray(rvec, float).ravel()
+    tvec = np.asarray(tvec, float).ravel()
+    R, _ = cv2.Rodrigues(rvec)
+    distance = float(np.linalg.norm(tvec))
+    sigma_print = look.optical_sigma_px * distance / camera.fx * px_per_mm
+    printed = cv2.GaussianBlur(printed, (0, 0), sigma_print)
+
+    xn, yn = normalised_rays(camera)
+    Hinv = np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], tvec]))   # normalised → board mm
+    den = Hinv[2, 0] * xn + Hinv[2, 1] * yn + Hinv[2, 2]
+    bx = (Hinv[0, 0] * xn + Hinv[0, 1] * yn + Hinv[0, 2]) / den
+    by = (Hinv[1, 0] * xn + Hinv[1, 1] * yn + Hinv[1, 2]) / den
+    # rays that meet the plane behind the camera see background
+    behind = (R[:, 2] @ tvec) * den <= 0
+    map_x = (bx * px_per_mm - 0.5).astype(np.float32)
+    map_y = (by * px_per_mm - 0.5).astype(np.float32)
+    map_x[behind] = -10.0
+    img = cv2.remap(printed, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=background)
+    img += white_noise(img.shape, look.noise_sigma, rng)
+    image = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    corners3d = np.asarray(cv_board.getChessboardCorners(), float).reshape(-1, 3)
+    uv, _ = cv2.projectPoints(corners3d, rvec, tvec, camera.K, camera.dist)
+    uv = uv.reshape(-1, 2)
+    w, h = camera.image_size
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+    ids = np.flatnonzero(ok)
+    return image, CharucoTruth(rvec, tvec, ids, uv[ok])
+
+
+def random_board_poses(n: int, board, camera: Camera, seed=0, *,
+                       distance_mm: float = 900.0, max_tilt_deg: float = 35.0,
+                       ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` poses (rvec, tvec) that keep the whole board inside the image: tilts up to
+    ``max_tilt_deg`` about random in-plane axes, any in-plane rotation, distance ± 10 %,
+    position spread over the field of view (rejection sampling)."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    w_mm, h_mm = board.size_mm
+    corners = np.array([[0, 0, 0], [w_mm, 0, 0], [w_mm, h_mm, 0], [0, h_mm, 0]], float)
+    centre = np.array([w_mm / 2, h_mm / 2, 0.0])
+    w, h = camera.image_size
+    poses = []
+    while len(poses) < n:
+        tilt = np.deg2rad(rng.uniform(10.0, max_tilt_deg))
+        axis_angle = rng.uniform(0, 2 * np.pi)
+        spin = rng.uniform(-np.pi, np.pi)
+        R_spin, _ = cv2.Rodrigues(np.array([0.0, 0.0, spin]))
+        R_tilt, _ = cv2.Rodrigues(tilt * np.array([np.cos(axis_angle), np.sin(axis_angle), 0]))
+        R = R_tilt @ R_spin
+        z = distance_mm * rng.uniform(0.9, 1.1)
+        u, v = rng.uniform(0.3 * w, 0.7 * w), rng.uniform(0.3 * h, 0.7 * h)
+        c_cam = np.array([(u - camera.K[0, 2]) / camera.fx, (v - camera.K[1, 2]) / camera.K[1, 1],
+                          1.0]) * z
+        tvec = c_cam - R @ centre
+        rvec, _ = cv2.Rodrigues(R)
+        uv, _ = cv2.projectPoints(corners, rvec, tvec, camera.K, camera.dist)
+        uv = uv.reshape(-1, 2)
+        if (uv[:, 0].min() > 20 and uv[:, 0].max() < w - 21 and uv[:, 1].min() > 20
+                and uv[:, 1].max() < h - 21):
+            poses.append((rvec.ravel(), tvec))
+    return poses
