@@ -1,0 +1,134 @@
+"""``sortcal check``, ``calibrate`` and ``predict`` (SPEC §5)."""
+from __future__ import annotations
+
+import sys
+
+from calib.errors import InputError
+
+METHOD_CHOICES = ("joint", "joint-rigid", "paper", "paper-lsq", "traditional")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("check", help="validate a session and print what it holds",
+                       description="Validate a sortcal-session/1 file or CSV directory; print "
+                                   "counts per observation type and the largest disagreement "
+                                   "between joints and pendant TCP under the nominal model.")
+    p.add_argument("session", help="session JSON file or directory (session.json + CSV files)")
+    p.set_defaults(func=run_check)
+
+    p = sub.add_parser("calibrate", help="calibrate belt, camera, encoder (and robot) from a session",
+                       description="Calibrate from a session and write a sortcal-calibration/1 "
+                                   "file. 'joint' (default) fits belt, camera, encoder scale and "
+                                   "the Delta's geometric errors in one least-squares problem; "
+                                   "'joint-rigid' the same without the Delta errors; 'paper', "
+                                   "'paper-lsq' and 'traditional' are the paper's methods.")
+    p.add_argument("session")
+    p.add_argument("-o", "--output", required=True, help="calibration file to write")
+    p.add_argument("--method", choices=METHOD_CHOICES, default="joint")
+    p.add_argument("--loss", choices=("huber", "cauchy", "linear"), default="huber",
+                   help="robust loss of the joint fit (default huber)")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.set_defaults(func=run_calibrate)
+
+    p = sub.add_parser("predict", help="sightings → robot targets and commands",
+                       description="Predict robot-frame targets and nominal-controller commands "
+                                   "for sightings. Input columns: id, encoder_seen, encoder_now, "
+                                   "[height], and u, v or cam_x, cam_y, cam_z. Output columns: "
+                                   "id, x, y, z, cmd_x, cmd_y, cmd_z, reachable, u95_mm.")
+    p.add_argument("calibration")
+    p.add_argument("sightings", help="CSV of sightings")
+    p.add_argument("-o", "--output", help="CSV to write (default: standard output)")
+    p.set_defaults(func=run_predict)
+
+
+def run_check(args) -> int:
+    from calib.session import load_session
+
+    s = load_session(args.session)
+    counts = s.counts()
+    print(f"session {args.session}: valid sortcal-session/1")
+    print(f"  targets            {counts['targets']}")
+    print(f"  touch              {counts['touch']}")
+    print(f"  sight (pixel)      {counts['sight_pixel']}")
+    print(f"  sight (camera_xyz) {counts['sight_camera_xyz']}")
+    both = [i for i, o in enumerate(_observations(s)) if o.get("type") == "touch"
+            and "joints_deg" in o and "tcp" in o]
+    if both:
+        gap = s.touch_disagreement_mm()
+        print(f"  largest joints/tcp disagreement (nominal model): {gap.max():.4f} mm "
+              f"over {len(both)} touches with both")
+    else:
+        print("  no touch carries both joints_deg and tcp")
+    return 0
+
+
+def _observations(session):
+    return session.raw.get("observations", []) if isinstance(session.raw, dict) else []
+
+
+def run_calibrate(args) -> int:
+    import os
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from calib.session import load_session
+
+    session = load_session(args.session)
+    if args.method in ("paper", "paper-lsq", "traditional"):
+        from calib.paper import calibrate_paper
+        cal = calibrate_paper(session, args.method)
+    else:
+        from calib.joint import calibrate_joint
+        cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss)
+    cal.save(args.output)
+    if not args.quiet:
+        _print_summary(cal, args.output)
+    return 0
+
+
+def _print_summary(cal, path) -> None:
+    import numpy as np
+    from kinematics.se3 import rotation_angle_deg
+
+    H = cal.belt_to_robot
+    yaw = np.degrees(np.arctan2(H[1, 0], H[0, 0]))
+    tilt = np.degrees(np.arccos(np.clip(H[2, 2], -1, 1)))
+    print(f"wrote {path} (method {cal.method})")
+    print(f"  belt X_C yaw to robot x {yaw:+.4f} deg, belt normal tilt {tilt:.4f} deg, "
+          f"belt plane z at origin {H[2, 3]:.3f} mm")
+    print(f"  encoder scale {cal.encoder_scale_mm_per_count:.7f} mm/count")
+    if cal.camera_to_belt is not None:
+        C = cal.camera_to_belt
+        print(f"  camera centre in belt frame {np.round(C[:3, 3], 2).tolist()} mm, "
+              f"view axis tilt {rotation_angle_deg(_nearest_rotation(C[:3, :3]) @ np.diag([1, -1, -1])):.3f} deg")
+    res = cal.residuals or {}
+    for key in ("touch_rms_mm", "pixel_rms_px", "camera_xyz_rms_mm"):
+        if key in res and res[key] is not None:
+            print(f"  {key} {res[key]:.4f}")
+    flagged = res.get("outliers") or []
+    if flagged:
+        print(f"  outliers flagged and excluded: {len(flagged)} "
+              + ", ".join(f"obs {o['observation']} ({o['type']} {o['target']})" for o in flagged[:10]))
+
+
+def _nearest_rotation(M):
+    from kinematics.se3 import orthonormalize
+    return orthonormalize(M)
+
+
+def run_predict(args) -> int:
+    from calib.calfile import load_calibration
+    from calib.predict import format_predictions, predict, read_sightings_csv, write_predictions
+
+    cal = load_calibration(args.calibration)
+    rows = read_sightings_csv(args.sightings)
+    if cal.camera_to_belt is None:
+        raise InputError("calibration has no camera_to_belt: it cannot use sightings",
+                         source=args.calibration, field="camera_to_belt")
+    if rows.is_pixel.any() and cal.camera is None:
+        raise InputError("pixel sightings need camera intrinsics, which this calibration lacks",
+                         source=args.calibration, field="camera")
+    result = predict(cal, rows)
+    if args.output:
+        write_predictions(args.output, result)
+    else:
+        sys.stdout.write(format_predictions(result))
+    return 0

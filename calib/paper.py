@@ -1,0 +1,274 @@
+"""The paper's calibration (Shang et al. 2020, §3) on a general session — SPEC §6.
+
+``paper``       belt frame from three touches (Eq. 3–12), camera from Eq. 15 literally.
+``paper-lsq``   the same ideas fitted by least squares over every touch and sighting
+                (belt direction and encoder scale from all repeated touches, belt plane from all
+                touches, camera by a rigid fit or ``solvePnP``). Also the joint fit's start.
+``traditional`` belt assumed aligned with the robot: X_C = +x, Z_C = +z of R.
+
+None of them models the robot's own geometric errors: the calibrated robot is the nominal one.
+Deviations from the printed paper (SPEC §9): touches on gauge blocks are lowered by their
+height along the robot z axis before the belt frame is built (the paper touches the belt
+surface itself); Eq. 15 is refused when its four points are (nearly) coplanar, where the
+printed matrix inverse does not exist.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from calib.calfile import Calibration
+from calib.errors import InputError
+from calib.session import Session
+from kinematics.belt import belt_frame, encoder_delta, trans_xc
+
+COPLANAR_THICKNESS_MM = 5.0     # Eq. 15 needs four points that span 3-D space
+
+
+def _delta(session: Session, e2, e1):
+    return encoder_delta(e2, e1, session.encoder_bits, session.encoder_signed)
+
+
+def _touches_of(session: Session, k: int) -> np.ndarray:
+    return np.flatnonzero(session.touches.target == k)
+
+
+def _first_multi_touch_target(session: Session) -> int:
+    for k in range(len(session.target_ids)):
+        idx = _touches_of(session, k)
+        if len(idx) >= 2 and _delta(session, session.touches.encoder[idx[-1]],
+                                    session.touches.encoder[idx[0]]) != 0:
+            return k
+    raise InputError("the paper's method needs a target touched at two belt positions "
+                     "(W1); none found", source=session.source, field="observations")
+
+
+def _surface_points(session: Session, idx) -> np.ndarray:
+    """Pendant TCPs of touches, lowered by the gauge-block height (along robot z)."""
+    t = session.touches
+    p = t.tcp_mm[idx].copy()
+    p[..., 2] -= t.height_mm[idx]
+    return p
+
+
+# --- Eq. 3–12: belt frame and encoder scale -----------------------------------------------
+def paper_belt(session: Session, aligned: bool = False):
+    """Belt frame (4×4 belt_to_robot, SPEC §1 convention) and Factor_c (mm/count).
+
+    W1 = first target touched at two belt positions: P1 its first touch, P2 its last.
+    P3 = first touch of the other target whose first touch lies farthest from line P1P2.
+    ``aligned`` gives the traditional method (X_C = +x, Z_C = +z of R).
+    """
+    t = session.touches
+    w1 = _first_multi_touch_target(session)
+    idx = _touches_of(session, w1)
+    i1, i2 = idx[0], idx[-1]
+    P1, P2 = _surface_points(session, i1), _surface_points(session, i2)
+    dL_R = np.linalg.norm(t.tcp_mm[i2] - t.tcp_mm[i1])           # Eq. 3
+    dL_C = _delta(session, t.encoder[i2], t.encoder[i1])         # Eq. 4
+    factor_c = dL_R / dL_C                                       # Eq. 5
+    if factor_c <= 0:
+        raise InputError("the belt moved backwards between the two touches of W1 "
+                         f"({session.target_ids[w1]!r})", source=session.source, field="encoder")
+    line = (P2 - P1) / np.linalg.norm(P2 - P1)
+    best, best_dist = None, -1.0
+    for k in range(len(session.target_ids)):
+        others = _touches_of(session, k)
+        if k == w1 or len(others) == 0:
+            continue
+        q = _surface_points(session, others[0])
+        dist = np.linalg.norm(np.cross(q - P1, line))
+        if dist > best_dist:
+            best, best_dist = others[0], dist
+    if best is None or best_dist < 1.0:
+        raise InputError("the paper's method needs a second touched target away from the "
+                         "line of W1 (P3)", source=session.source, field="observations")
+    P3 = _surface_points(session, best)
+    # Eq. 7–8: O is the foot of the perpendicular from P3 onto line P1P2
+    O = P1 + ((P3 - P1) @ line) * line
+    if aligned:
+        X_C, Z_C = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
+    else:
+        # Eq. 9: X_C along P1→P2, Y_C along O→P3, Z_C = X_C × Y_C (flipped to point up)
+        X_C = line
+        Y_C = (P3 - O) - ((P3 - O) @ X_C) * X_C
+        Y_C /= np.linalg.norm(Y_C)
+        Z_C = np.cross(X_C, Y_C)
+        if Z_C[2] < 0:
+            Z_C, Y_C = -Z_C, -Y_C
+    # Eq. 10–12 put the frame's origin at O and let it move with the belt; SPEC §1 keeps the
+    # frame fixed in space with its origin at the plane point nearest R's origin.
+    return belt_frame(X_C, Z_C, O), float(factor_c), {"W1": session.target_ids[w1],
+                                                      "P3_target": session.target_ids[t.target[best]]}
+
+
+def lsq_belt(session: Session):
+    """Belt frame and encoder scale by least squares over all touches.
+
+    Direction and scale: each target's touches satisfy p = a_target + v·Δcounts, so v (the
+    belt velocity per count) is the slope of a pooled regression. Plane: n·p − height = d for
+    every touch, with n ⟂ v.
+    """
+    t = session.touches
+    dp, de = [], []
+    for k in range(len(session.target_ids)):
+        idx = _touches_of(session, k)
+        if len(idx) < 2:
+            continue
+        e = np.array([_delta(session, t.encoder[i], t.encoder[idx[0]]) for i in idx], float)
+        p = t.tcp_mm[idx]
+        dp.append(p - p.mean(axis=0))
+        de.append(e - e.mean())
+    if not dp:
+        raise InputError("least-squares belt calibration needs a target touched at two belt "
+                         "positions; none found", source=session.source, field="observations")
+    dp, de = np.concatenate(dp), np.concatenate(de)
+    if np.sum(de ** 2) == 0:
+        raise InputError("no belt travel between touches of the same target",
+                         source=session.source, field="encoder")
+    v = dp.T @ de / np.sum(de ** 2)
+    scale = float(np.linalg.norm(v))
+    X_C = v / scale
+    Z0 = np.array([0, 0, 1.0]) - X_C[2] * X_C
+    Z0 /= np.linalg.norm(Z0)
+    Y0 = np.cross(Z0, X_C)
+    A, B = t.tcp_mm @ Z0, t.tcp_mm @ Y0
+    M = np.column_stack([A, B, -np.ones(len(A))])
+    if len(A) >= 3 and np.ptp(B) > 1.0:
+        c, s, _ = np.linalg.lstsq(M, t.height_mm, rcond=None)[0]
+    else:   # all touches on one line across: roll is not observable, keep Z0
+        c, s = 1.0, 0.0
+    n = c * Z0 + s * Y0
+    n /= np.linalg.norm(n)
+    d = float(np.mean(t.tcp_mm @ n - t.height_mm))
+    return belt_frame(X_C, n, d * n), scale
+
+
+# --- camera ---------------------------------------------------------------------------------
+def _target_belt_points(session: Session, H_cr, scale, k, encoder_seen):
+    """Belt coordinates of target k at reading ``encoder_seen``, from its touches (pendant)."""
+    t = session.touches
+    idx = _touches_of(session, k)
+    H_rc = np.linalg.inv(H_cr)
+    pts = []
+    for i in idx:
+        p_c = H_rc[:3, :3] @ t.tcp_mm[i] + H_rc[:3, 3]
+        p_c[0] -= scale * _delta(session, t.encoder[i], encoder_seen)
+        pts.append(p_c)
+    return np.mean(pts, axis=0)
+
+
+def paper_camera(session: Session, H_cr, scale):
+    """Eq. 14–15 literally: H_V^C = (H_C^R)⁻¹ P^R (Trans)⁻¹ (P^V)⁻¹ over four targets.
+
+    Each column of P^R is the first touch of a target, each column of P^V its first
+    camera_xyz sighting; Trans moves the column by the belt travel between the two.
+    """
+    s, t = session.sightings, session.touches
+    cols_c, cols_v, used = [], [], []
+    for k in range(len(session.target_ids)):
+        si = np.flatnonzero((s.target == k) & ~s.is_pixel)
+        ti = _touches_of(session, k)
+        if len(si) == 0 or len(ti) == 0:
+            continue
+        P_R = np.r_[t.tcp_mm[ti[0]], 1.0]
+        dL = scale * _delta(session, t.encoder[ti[0]], s.encoder[si[0]])
+        cols_c.append(np.linalg.inv(trans_xc(dL)) @ np.linalg.inv(H_cr) @ P_R)
+        cols_v.append(np.r_[s.camera_xyz[si[0]], 1.0])
+        used.append(session.target_ids[k])
+        if len(used) == 4:
+            break
+    if len(used) < 4:
+        raise InputError(f"the paper's Eq. 15 needs four targets with both a camera_xyz "
+                         f"sighting and a touch; found {len(used)}", source=session.source,
+                         field="observations")
+    P_V = np.column_stack(cols_v)
+    centred = P_V[:3] - P_V[:3].mean(axis=1, keepdims=True)
+    thickness = np.linalg.svd(centred, compute_uv=False)[-1] / 2.0
+    if thickness < COPLANAR_THICKNESS_MM:
+        raise InputError(f"Eq. 15 cannot be used: its four points (targets {', '.join(used)}) "
+                         f"are coplanar to within {thickness:.2f} mm, so the 4x4 point matrix "
+                         "has no inverse; use --method paper-lsq or put targets on gauge "
+                         "blocks of different heights", source=session.source,
+                         field="observations")
+    H_vc = np.column_stack(cols_c) @ np.linalg.inv(P_V)
+    H_vc[3] = [0, 0, 0, 1]
+    return H_vc, used
+
+
+def _kabsch(src, dst):
+    """Rigid transform (4×4) minimising |R src + t − dst|² (points (N,3))."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    H = np.eye(4)
+    H[:3, :3], H[:3, 3] = R, cd - R @ cs
+    return H
+
+
+def lsq_camera(session: Session, H_cr, scale):
+    """camera_to_belt by least squares: solvePnP on pixel sightings (when there are at least
+    four targets with pixels and touches), else a rigid fit on camera_xyz sightings."""
+    s = session.sightings
+    pix_v, pix_c, xyz_v, xyz_c = [], [], [], []
+    touched = set(session.touches.target.tolist())
+    for j in range(len(s)):
+        k = int(s.target[j])
+        if k not in touched:
+            continue
+        p_c = _target_belt_points(session, H_cr, scale, k, s.encoder[j])
+        p_c[2] = session.target_height_mm[k]
+        if s.is_pixel[j]:
+            pix_v.append(s.pixel[j])
+            pix_c.append(p_c)
+        else:
+            xyz_v.append(s.camera_xyz[j])
+            xyz_c.append(p_c)
+    if len(pix_v) >= 4 and session.camera is not None:
+        import cv2
+        obj, img = np.array(pix_c, float), np.array(pix_v, float)
+        cam = session.camera
+        ok, rvec, tvec = cv2.solvePnP(obj, img, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
+        if not ok:
+            raise InputError("solvePnP found no camera pose for the pixel sightings",
+                             source=session.source, field="pixel")
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, cam.K, cam.dist, rvec, tvec)
+        H_cv = np.eye(4)
+        H_cv[:3, :3] = cv2.Rodrigues(rvec)[0]
+        H_cv[:3, 3] = tvec.ravel()
+        return np.linalg.inv(H_cv), "solvePnP"
+    if len(xyz_v) >= 3:
+        return _kabsch(np.array(xyz_v), np.array(xyz_c)), "rigid fit"
+    raise InputError("the camera calibration needs at least 4 targets that were both "
+                     "sighted and touched", source=session.source, field="observations")
+
+
+def calibrate_paper(session: Session, method: str = "paper") -> Calibration:
+    """Run ``paper``, ``paper-lsq`` or ``traditional`` on a session."""
+    notes = []
+    if method in ("paper", "traditional"):
+        H_cr, scale, info = paper_belt(session, aligned=(method == "traditional"))
+        notes.append(f"belt from W1={info['W1']} and P3 on {info['P3_target']}")
+    elif method == "paper-lsq":
+        H_cr, scale = lsq_belt(session)
+    else:
+        raise ValueError(f"unknown method {method!r}")
+    H_vc, camera = None, None
+    if len(session.sightings):
+        has_xyz = bool(np.any(~session.sightings.is_pixel))
+        if method == "paper-lsq" or not has_xyz:
+            # Eq. 15 needs 3-D camera points; with pixels only, the camera pose is a PnP problem
+            H_vc, how = lsq_camera(session, H_cr, scale)
+            notes.append(f"camera by {how}" + ("" if method == "paper-lsq" else
+                         " (pixel sightings only: Eq. 15 needs camera_xyz)"))
+        else:
+            H_vc, used = paper_camera(session, H_cr, scale)
+            notes.append(f"camera from Eq. 15 on targets {', '.join(used)}; Eq. 15 gives an "
+                         "affine, not rigid, camera_to_belt")
+        camera = session.camera
+    return Calibration(method=method, belt_to_robot=H_cr, encoder_scale_mm_per_count=scale,
+                       nominal=session.nominal, encoder_bits=session.encoder_bits,
+                       encoder_signed=session.encoder_signed, calibrated=None,
+                       camera_to_belt=H_vc, camera=camera,
+                       provenance={"session_sha256": session.sha256},
+                       extra={"notes": notes})

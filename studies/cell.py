@@ -1,0 +1,375 @@
+"""The virtual cell: a conveyor, a camera and a Delta robot whose true parameters are known.
+
+It produces sessions the way a commissioning engineer collects them (SPEC §7 defaults):
+a target is put on the belt in the camera's view and sighted, the belt carries it into the
+robot's workspace, and the engineer jogs the TCP onto it 1–3 times at different belt
+positions (some targets sit on gauge blocks of known height). The touch lands within
+``touch_noise_mm`` of the target, the controller reads the joint angles, and the pendant shows
+the TCP of the nominal model. Held-out validation targets are sighted by the camera only; their
+true positions at a later encoder reading are kept for scoring.
+
+Every figure is a field of :class:`CellConfig`; the random generator is seeded.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from calib.calfile import Calibration
+from kinematics.belt import belt_frame, encoder_delta
+from kinematics.camera import Camera
+from kinematics.delta import DeltaGeometry
+
+TRUTH_FORMAT = "sortcal-truth/1"
+
+
+@dataclass
+class CellConfig:
+    """Figures of a simulated cell (mm, deg, px). Defaults follow SPEC §7."""
+
+    seed: int = 0
+    # belt
+    belt_yaw_deg: float = 1.0            # X_C against robot x, about robot z
+    belt_pitch_deg: float = 0.25         # belt running slightly downhill/uphill
+    belt_roll_deg: float = 0.2           # belt surface tilted across its width
+    belt_z_mm: float = -890.0
+    belt_center_y_mm: float = 200.0
+    belt_width_mm: float = 500.0
+    target_margin_mm: float = 50.0       # keep targets this far from the belt edges
+    # encoder
+    encoder_scale_mm_per_count: float = 0.05
+    encoder_scale_spread: float = 0.01   # true scale = nominal × (1 ± spread), uniform
+    encoder_bits: int = 32
+    encoder_wrap: bool = False           # start just below 2^bits so the counter wraps
+    # camera
+    camera_upstream_mm: float = 1500.0
+    camera_height_mm: float = 900.0
+    camera_position_sigma_mm: float = 5.0
+    camera_rotation_sigma_deg: float = 1.0
+    focal_mm: float = 16.0
+    pixel_um: float = 4.8
+    image_size: tuple = (2592, 2048)
+    dist: tuple = (-0.03, 0.01, 0.0, 0.0, 0.0)
+    # robot
+    nominal: dict = field(default_factory=lambda: {
+        "base_radius": 200.0, "platform_radius": 50.0, "upper_arm": 400.0, "forearm": 950.0,
+        "azimuth_deg": [0.0, 120.0, 240.0], "tool": [0.0, 0.0, -50.0]})
+    delta_error_scale: float = 1.0       # multiplies every σ below (0 = nominal robot)
+    radius_sigma_mm: float = 1.0
+    upper_arm_sigma_mm: float = 0.5
+    forearm_sigma_mm: float = 1.0
+    azimuth_sigma_deg: float = 0.1       # legs 2 and 3; leg 1 defines the robot x axis
+    joint_offset_sigma_deg: float = 0.15
+    tool_sigma_mm: float = 1.0
+    joint_margin_deg: float = 5.0        # touches and validation targets stay inside by this
+    # session
+    n_targets: int = 25
+    n_touches: int = 55                  # each target is touched 1–3 times
+    touch_heights_mm: tuple = (0.0, 0.0, 50.0, 100.0, 150.0)   # gauge blocks, drawn uniformly
+    sighting: str = "pixel"              # "pixel", "camera_xyz" or "both"
+    sightings_per_target: int = 1
+    touch_noise_mm: float = 0.25         # σ per axis of where the TCP lands on the target
+    pixel_noise_px: float = 0.3
+    xyz_noise_lateral_mm: float = 0.1   # a target-board pose at ~0.9 m: lateral is good,
+    xyz_noise_depth_mm: float = 0.4     # depth along the ray is several times worse
+    joint_resolution_deg: float = 0.001
+    # held-out validation
+    n_validation: int = 200
+    validation_height_mm: tuple = (0.0, 150.0)
+
+
+def _rot(axis: int, angle_deg: float) -> np.ndarray:
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def _small_rotation(rng, sigma_deg) -> np.ndarray:
+    w = np.radians(rng.normal(0, sigma_deg, 3))
+    angle = np.linalg.norm(w)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = w / angle
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
+
+
+@dataclass
+class Cell:
+    """A simulated cell: the truth, a session (as a JSON-able dict) and held-out targets."""
+
+    config: CellConfig
+    nominal: DeltaGeometry
+    true_robot: DeltaGeometry
+    belt_to_robot: np.ndarray
+    camera_to_belt: np.ndarray
+    camera: Camera
+    encoder_scale_mm_per_count: float
+    encoder_ref: int                      # raw reading at which target belt x are given
+    session: dict
+    validation: dict                      # arrays: id, encoder_seen, encoder_now, height, pixel, camera_xyz, target_robot, belt_seen
+    targets_belt: np.ndarray              # (T,3) calibration targets at encoder_ref
+
+    def truth_calibration(self) -> Calibration:
+        """The true cell as a calibration (what a perfect calibration would give)."""
+        return Calibration(method="truth", belt_to_robot=self.belt_to_robot,
+                           encoder_scale_mm_per_count=self.encoder_scale_mm_per_count,
+                           nominal=self.nominal, encoder_bits=self.config.encoder_bits,
+                           calibrated=self.true_robot, camera_to_belt=self.camera_to_belt,
+                           camera=self.camera)
+
+    def sightings_rows(self, kind: str | None = None) -> list[dict]:
+        """Held-out rows in the ``sortcal predict`` input format (SPEC §5)."""
+        kind = kind or ("camera_xyz" if self.config.sighting == "camera_xyz" else "pixel")
+        v = self.validation
+        rows = []
+        for i in range(len(v["id"])):
+            row = {"id": v["id"][i], "encoder_seen": int(v["encoder_seen"][i]),
+                   "encoder_now": int(v["encoder_now"][i]), "height": float(v["height"][i])}
+            if kind == "pixel":
+                row["u"], row["v"] = (float(x) for x in v["pixel"][i])
+            else:
+                row["cam_x"], row["cam_y"], row["cam_z"] = (float(x) for x in v["camera_xyz"][i])
+            rows.append(row)
+        return rows
+
+    def truth_dict(self) -> dict:
+        v = self.validation
+        return {
+            "format": TRUTH_FORMAT,
+            "config": asdict(self.config),
+            "belt_to_robot": self.belt_to_robot.tolist(),
+            "camera_to_belt": self.camera_to_belt.tolist(),
+            "encoder_scale_mm_per_count": self.encoder_scale_mm_per_count,
+            "encoder": {"bits": self.config.encoder_bits, "signed": False},
+            "encoder_ref": int(self.encoder_ref),
+            "camera": self.camera.to_dict(),
+            "robot": {"nominal": self.nominal.to_dict(), "true": self.true_robot.to_dict()},
+            "targets": [{"id": tid, "belt_at_encoder_ref": p.tolist()} for tid, p in
+                        zip(self.session_target_ids(), self.targets_belt)],
+            "validation": [{"id": v["id"][i], "encoder_now": int(v["encoder_now"][i]),
+                            "target_robot": v["target_robot"][i].tolist()}
+                           for i in range(len(v["id"]))],
+        }
+
+    def session_target_ids(self) -> list[str]:
+        return [f"T{k:03d}" for k in range(len(self.targets_belt))]
+
+
+class _Simulator:
+    def __init__(self, cfg: CellConfig):
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        rng = self.rng
+        self.nominal = DeltaGeometry.from_dict(cfg.nominal)
+        self.true_robot = self._true_robot()
+        # belt: rotate robot axes by yaw (z), pitch (y) and roll (x)
+        R = _rot(2, cfg.belt_yaw_deg) @ _rot(1, -cfg.belt_pitch_deg) @ _rot(0, cfg.belt_roll_deg)
+        self.belt_to_robot = belt_frame(R[:, 0], R[:, 2], [0.0, cfg.belt_center_y_mm, cfg.belt_z_mm])
+        centre_robot = np.array([0.0, cfg.belt_center_y_mm, cfg.belt_z_mm])
+        self.center_belt = self._robot_to_belt(centre_robot)
+        self.center_belt[2] = 0.0
+        # camera: looking down, image u along the belt travel
+        f_px = cfg.focal_mm / (cfg.pixel_um * 1e-3)
+        w, h = cfg.image_size
+        self.camera = Camera([[f_px, 0, w / 2], [0, f_px, h / 2], [0, 0, 1]], list(cfg.dist), (w, h))
+        look_down = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]]).astype(float)
+        H_vc = np.eye(4)
+        H_vc[:3, :3] = look_down @ _small_rotation(rng, cfg.camera_rotation_sigma_deg)
+        H_vc[:3, 3] = (self.center_belt + [-cfg.camera_upstream_mm, 0, cfg.camera_height_mm]
+                       + rng.normal(0, cfg.camera_position_sigma_mm, 3))
+        self.camera_to_belt = H_vc
+        self.belt_to_camera = np.linalg.inv(H_vc)
+        # encoder
+        self.scale = cfg.encoder_scale_mm_per_count * (
+            1 + rng.uniform(-cfg.encoder_scale_spread, cfg.encoder_scale_spread))
+        self.modulus = 1 << cfg.encoder_bits
+        if cfg.encoder_wrap:
+            self.encoder = self.modulus - int(rng.integers(100_000, 400_000))
+        else:
+            self.encoder = int(rng.integers(0, self.modulus // 4))
+        self.encoder_ref = self.encoder   # unwrapped int; readings are taken modulo 2^bits
+
+    def _true_robot(self) -> DeltaGeometry:
+        cfg, rng, nom = self.cfg, self.rng, self.nominal
+        s = cfg.delta_error_scale
+        az = nom.azimuth_deg + np.r_[0.0, rng.normal(0, s * cfg.azimuth_sigma_deg, 2)]
+        return nom.replace(
+            base_radius=nom.base_radius + rng.normal(0, s * cfg.radius_sigma_mm, 3),
+            upper_arm=nom.upper_arm + rng.normal(0, s * cfg.upper_arm_sigma_mm, 3),
+            forearm=nom.forearm + rng.normal(0, s * cfg.forearm_sigma_mm, 3),
+            azimuth_deg=az,
+            joint_offset_deg=rng.normal(0, s * cfg.joint_offset_sigma_deg, 3),
+            tool=nom.tool + rng.normal(0, s * cfg.tool_sigma_mm, 3))
+
+    # --- geometry helpers -------------------------------------------------------------
+    def _robot_to_belt(self, p):
+        H = self.belt_to_robot
+        return (np.asarray(p, dtype=float) - H[:3, 3]) @ H[:3, :3]
+
+    def _belt_to_robot(self, p):
+        H = self.belt_to_robot
+        return np.asarray(p, dtype=float) @ H[:3, :3].T + H[:3, 3]
+
+    def reading(self, unwrapped: int) -> int:
+        return int(unwrapped % self.modulus)
+
+    def _reachable(self, p_robot) -> bool:
+        return bool(self.true_robot.reachable(p_robot, self.cfg.joint_margin_deg))
+
+    def _belt_y(self):
+        half = self.cfg.belt_width_mm / 2 - self.cfg.target_margin_mm
+        return self.center_belt[1] + self.rng.uniform(-half, half)
+
+    def _in_view_x(self, y, h):
+        """A belt x (at the current encoder) where a point at (y, h) is well inside the image."""
+        for _ in range(1000):
+            x = self.camera_to_belt[0, 3] + self.rng.uniform(-320, 320)
+            uv = self._project([x, y, h])
+            if self.camera.in_image(uv, margin_px=40)[0]:
+                return x
+        raise RuntimeError("camera sees no part of the belt: check the camera figures")
+
+    def _reachable_xs(self, y, h, n):
+        """n sorted belt x positions where a point at (y, h) is reachable by the true robot."""
+        xs = []
+        for _ in range(20000):
+            x = self.center_belt[0] + self.rng.uniform(-800, 800)
+            if self._reachable(self._belt_to_robot([x, y, h])):
+                xs.append(x)
+                if len(xs) == n:
+                    return np.sort(xs)
+        raise RuntimeError("the robot reaches no part of the belt: check the cell figures")
+
+    def _project(self, p_belt):
+        p_cam = self.belt_to_camera[:3, :3] @ np.asarray(p_belt) + self.belt_to_camera[:3, 3]
+        return self.camera.project(p_cam)[0]
+
+    def _sight(self, p_belt, kind):
+        p_cam = self.belt_to_camera[:3, :3] @ np.asarray(p_belt) + self.belt_to_camera[:3, 3]
+        if kind == "pixel":
+            uv = self.camera.project(p_cam)[0] + self.rng.normal(0, self.cfg.pixel_noise_px, 2)
+            return {"pixel": [round(float(uv[0]), 4), round(float(uv[1]), 4)]}
+        ray = p_cam / np.linalg.norm(p_cam)
+        lateral = self.rng.normal(0, self.cfg.xyz_noise_lateral_mm, 3)
+        lateral -= (lateral @ ray) * ray
+        noisy = p_cam + lateral + ray * self.rng.normal(0, self.cfg.xyz_noise_depth_mm)
+        return {"camera_xyz": [round(float(v), 4) for v in noisy]}
+
+    def _touch(self, p_belt):
+        target = self._belt_to_robot(p_belt)
+        for _ in range(100):
+            landed = target + self.rng.normal(0, self.cfg.touch_noise_mm, 3)
+            joints = self.true_robot.ik(landed)
+            res = self.cfg.joint_resolution_deg
+            if res > 0:
+                joints = np.round(joints / res) * res
+            if self.nominal.within_limits(joints) and np.all(np.isfinite(self.nominal.fk(joints))):
+                tcp = self.nominal.fk(joints)
+                return {"joints_deg": [round(float(q), 6) for q in joints],
+                        "tcp": [round(float(v), 4) for v in tcp]}
+        raise RuntimeError("could not place a touch inside the joint range")
+
+    def _sight_kinds(self):
+        return {"pixel": ["pixel"], "camera_xyz": ["camera_xyz"],
+                "both": ["pixel", "camera_xyz"]}[self.cfg.sighting]
+
+    # --- the session ------------------------------------------------------------------
+    def _touch_counts(self):
+        cfg = self.cfg
+        n_t, n_touch = cfg.n_targets, cfg.n_touches
+        if not n_t <= n_touch <= 3 * n_t:
+            raise ValueError(f"n_touches must lie in [n_targets, 3·n_targets], got {n_touch}")
+        counts = np.ones(n_t, dtype=int)
+        # the first target is touched twice at least (the paper's W1 needs two touches)
+        extra = n_touch - n_t
+        order = self.rng.permutation(n_t)
+        while extra > 0:
+            for k in order:
+                if extra and counts[k] < 3 and self.rng.random() < 0.6:
+                    counts[k] += 1
+                    extra -= 1
+        if counts[0] < 2:
+            k = int(np.argmax(counts))
+            counts[k] -= 1
+            counts[0] += 1
+        return counts
+
+    def session(self):
+        cfg = self.cfg
+        counts = self._touch_counts()
+        observations, targets_belt = [], []
+        for k, n_touch in enumerate(counts):
+            tid = f"T{k:03d}"
+            h = float(self.rng.choice(cfg.touch_heights_mm))
+            y = self._belt_y()
+            x_now = self._in_view_x(y, h)
+            # belt coordinates at encoder_ref, with the encoder unwrapped
+            x_ref = x_now - self.scale * (self.encoder - self.encoder_ref)
+            targets_belt.append([x_ref, y, h])
+            for _ in range(cfg.sightings_per_target):
+                p = [x_ref + self.scale * (self.encoder - self.encoder_ref), y, h]
+                for kind in self._sight_kinds():
+                    observations.append({"type": "sight", "target": tid, "height": h,
+                                         "encoder": self.reading(self.encoder), **self._sight(p, kind)})
+                self.encoder += int(self.rng.integers(200, 2000))   # a short jog between sightings
+            for x_touch in self._reachable_xs(y, h, int(n_touch)):
+                travel = x_touch - (x_ref + self.scale * (self.encoder - self.encoder_ref))
+                if travel > 0:
+                    self.encoder += int(round(travel / self.scale))
+                p = [x_ref + self.scale * (self.encoder - self.encoder_ref), y, h]
+                observations.append({"type": "touch", "target": tid, "height": h,
+                                     "encoder": self.reading(self.encoder), **self._touch(p)})
+        return observations, np.array(targets_belt)
+
+    def validation(self):
+        cfg = self.cfg
+        n = cfg.n_validation
+        out = {k: [] for k in ("id", "encoder_seen", "encoder_now", "height", "pixel",
+                               "camera_xyz", "target_robot", "belt_seen")}
+        base = self.encoder
+        for i in range(n):
+            h = float(self.rng.uniform(*cfg.validation_height_mm))
+            y = self._belt_y()
+            x_seen = self._in_view_x(y, h)
+            x_now = self._reachable_xs(y, h, 1)[0]
+            e_seen = base + int(self.rng.integers(0, 10_000_000))
+            e_now = e_seen + int(round((x_now - x_seen) / self.scale))
+            x_now = x_seen + self.scale * (e_now - e_seen)      # exact after rounding counts
+            p_seen = np.array([x_seen, y, h])
+            out["id"].append(f"V{i:04d}")
+            out["encoder_seen"].append(self.reading(e_seen))
+            out["encoder_now"].append(self.reading(e_now))
+            out["height"].append(h)
+            out["pixel"].append(self._sight(p_seen, "pixel")["pixel"])
+            out["camera_xyz"].append(self._sight(p_seen, "camera_xyz")["camera_xyz"])
+            out["target_robot"].append(self._belt_to_robot([x_now, y, h]))
+            out["belt_seen"].append(p_seen)
+        return {k: (np.array(v) if k != "id" else v) for k, v in out.items()}
+
+
+def make_cell(config: CellConfig | None = None, **overrides) -> Cell:
+    """Simulate a cell. ``make_cell(seed=3, n_targets=10)`` overrides single figures."""
+    cfg = config or CellConfig()
+    if overrides:
+        cfg = CellConfig(**{**asdict(cfg), **overrides})
+    sim = _Simulator(cfg)
+    observations, targets_belt = sim.session()
+    session = {
+        "format": "sortcal-session/1",
+        "units": {"length": "mm", "angle": "deg"},
+        "robot": {"model": "delta", "nominal": dict(cfg.nominal)},
+        "encoder": {"bits": cfg.encoder_bits, "signed": False},
+        "camera": sim.camera.to_dict(),
+        "observations": observations,
+        "simulated": {"seed": cfg.seed, "generator": "sortcal studies.cell"},
+    }
+    validation = sim.validation()
+    return Cell(cfg, sim.nominal, sim.true_robot, sim.belt_to_robot, sim.camera_to_belt,
+                sim.camera, sim.scale, sim.reading(sim.encoder_ref), session, validation,
+                targets_belt)
