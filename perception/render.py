@@ -12,9 +12,9 @@ Three scenes, all greyscale uint8 images of ``camera.image_size`` (default 2592�
   centres and the centroids of the projected discs.
 
 Appearance model (an assumption of this renderer, not a measured fact): the belt is a light,
-matte grey in NIR (level ≈ 175), both materials are darker. Coal is darker on average and glossy
+matte grey in NIR (level ≈ 180), both materials are darker. Coal is darker on average and glossy
 (small bright glints on a fine-grained surface); gangue is lighter on average and matte with a
-coarser grain. The grey ranges overlap (coal 35–95, gangue 70–130), so brightness alone does
+coarser grain. The grey ranges overlap (coal 35–95, gangue 70–125), so brightness alone does
 not separate them. Lumps do not touch or overlap each other in the image (the detector does not
 split touching lumps).
 
@@ -39,11 +39,11 @@ COAL, GANGUE = "coal", "gangue"
 class Appearance:
     """Grey levels (0–255), blur, noise and motion of a rendered belt frame."""
 
-    belt_level: float = 175.0
-    belt_mottle: float = 6.0          # amplitude of the belt's low-frequency shading
+    belt_level: float = 180.0
+    belt_mottle: float = 4.0          # std of the belt's low-frequency shading (flat-fielded light)
     belt_grain: float = 3.0           # std of the belt's fine texture
     coal_level: tuple[float, float] = (35.0, 95.0)     # per-lump mean grey, uniform range
-    gangue_level: tuple[float, float] = (70.0, 130.0)
+    gangue_level: tuple[float, float] = (70.0, 125.0)
     lump_shading: float = 8.0         # low-frequency shading on a lump (std)
     coal_grain: float = 4.0           # fine texture std on coal
     coal_glint_density: tuple[float, float] = (0.004, 0.02)   # fraction of pixels that glint
@@ -153,11 +153,25 @@ def lump_outline_mm(diameter_mm: float, rng: np.random.Generator, n_vertices: in
 
 
 def _fill_polygon(mask: np.ndarray, polygon_px: np.ndarray, offset=(0, 0), value: int = 1):
-    """Fill ``polygon_px`` (M, 2) into ``mask`` at 1/256 px vertex precision."""
+    """Fill ``polygon_px`` (M, 2) into ``mask`` at 1/256 px vertex precision (binary)."""
     import cv2
     shift = 8
     pts = np.round((polygon_px - np.asarray(offset, float)) * (1 << shift)).astype(np.int32)
     cv2.fillPoly(mask, [pts], value, lineType=cv2.LINE_8, shift=shift)
+
+
+def polygon_coverage(polygon_px: np.ndarray, shape: tuple[int, int], offset=(0, 0),
+                     supersample: int = 4) -> np.ndarray:
+    """Fraction of each pixel covered by the polygon, float32 ``shape``, by filling it at
+    ``supersample``× resolution and averaging. (A plain ``fillPoly`` includes every pixel the
+    edge touches, a ≈ 0.5 px dilation that moved centroids by a few 0.01 px.)"""
+    import cv2
+    f = supersample
+    h, w = shape
+    big = np.zeros((h * f, w * f), np.uint8)
+    # pixel centre u (image) ↔ sub-pixel centre (u + 0.5)·f − 0.5 (supersampled)
+    _fill_polygon(big, (polygon_px - np.asarray(offset, float) + 0.5) * f - 0.5, value=255)
+    return cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
 
 
 def _lump_texture(cls: str, shape: tuple[int, int], look: Appearance,
@@ -267,12 +281,11 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
         y1 = min(h, int(np.ceil(t.polygon_px[:, 1].max())) + 2)
         if x1 <= x0 or y1 <= y0:
             continue
-        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        _fill_polygon(mask, t.polygon_px, (x0, y0))
-        tex = _lump_texture(t.cls, mask.shape, look, rng)
+        cover = polygon_coverage(t.polygon_px, (y1 - y0, x1 - x0), (x0, y0))
+        tex = _lump_texture(t.cls, cover.shape, look, rng)
         roi = img[y0:y1, x0:x1]
-        np.copyto(roi, tex, where=mask.astype(bool))
-        labels[y0:y1, x0:x1][mask.astype(bool)] = t.index + 1
+        roi += cover * (tex - roi)
+        labels[y0:y1, x0:x1][cover > 0.5] = t.index + 1
     blur = motion_blur_px(camera, camera_to_belt, look)
     image = _finish(img, look, blur, rng)
     return BeltFrame(image, lumps, labels, camera, camera_to_belt, look, blur)
@@ -310,9 +323,12 @@ def render_round_targets(targets: list[tuple[str, float, float, float, float]], 
         poly = camera.project(belt_to_camera_points(pts, camera_to_belt))
         centre = camera.project(belt_to_camera_points([[x, y, z]], camera_to_belt))[0]
         _, cu, cv = polygon_area_centroid(poly)
-        mask = np.zeros((h, w), np.uint8)
-        _fill_polygon(mask, poly)
-        img[mask.astype(bool)] = target_level + white_noise((int(mask.sum()),), 2.0, rng)
+        x0, y0 = max(0, int(poly[:, 0].min()) - 2), max(0, int(poly[:, 1].min()) - 2)
+        x1, y1 = min(w, int(poly[:, 0].max()) + 3), min(h, int(poly[:, 1].max()) + 3)
+        if x1 > x0 and y1 > y0:
+            cover = polygon_coverage(poly, (y1 - y0, x1 - x0), (x0, y0))
+            roi = img[y0:y1, x0:x1]
+            roi += cover * (target_level + white_noise(cover.shape, 2.0, rng) - roi)
         truth.append(RoundTargetTruth(tid, (x, y, z), d, (float(centre[0]), float(centre[1])),
                                       (cu, cv)))
     return _finish(img, look, 0.0, rng), truth
