@@ -222,9 +222,11 @@ class _Simulator:
     def _reachable(self, p_robot) -> bool:
         return bool(self.true_robot.reachable(p_robot, self.cfg.joint_margin_deg))
 
-    def _belt_y(self):
+    def _belt_y(self, u=None):
+        """A belt y inside the margins; ``u`` in [0, 1) picks the place across (else random)."""
         half = self.cfg.belt_width_mm / 2 - self.cfg.target_margin_mm
-        return self.center_belt[1] + self.rng.uniform(-half, half)
+        u = self.rng.random() if u is None else u
+        return self.center_belt[1] - half + 2 * half * u
 
     def _in_view_x(self, y, h):
         """A belt x (at the current encoder) where a point at (y, h) is well inside the image."""
@@ -235,16 +237,33 @@ class _Simulator:
                 return x
         raise RuntimeError("camera sees no part of the belt: check the camera figures")
 
-    def _reachable_xs(self, y, h, n):
-        """n sorted belt x positions where a point at (y, h) is reachable by the true robot."""
+    def _reach_span(self, y, h):
+        """(lo, hi) belt x interval where a point at (y, h) is reachable by the true robot."""
+        xs = self.center_belt[0] + np.linspace(-1000, 1000, 401)
+        pts = np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, h)])
+        ok = self.true_robot.reachable(self._belt_to_robot(pts), self.cfg.joint_margin_deg)
+        if not np.any(ok):
+            raise RuntimeError("the robot reaches no part of the belt: check the cell figures")
+        return xs[ok].min(), xs[ok].max()
+
+    def _reachable_xs(self, y, h, n, strata=None):
+        """n sorted belt x positions where a point at (y, h) is reachable by the true robot.
+
+        ``strata`` (n fractions in [0, 1)) places each draw in its own slice of the reachable
+        span: a careful engineer spreads touches over the whole workspace.
+        """
+        lo, hi = self._reach_span(y, h)
         xs = []
-        for _ in range(20000):
-            x = self.center_belt[0] + self.rng.uniform(-800, 800)
-            if self._reachable(self._belt_to_robot([x, y, h])):
-                xs.append(x)
-                if len(xs) == n:
-                    return np.sort(xs)
-        raise RuntimeError("the robot reaches no part of the belt: check the cell figures")
+        for k in range(n):
+            for _ in range(1000):
+                u = self.rng.random() if strata is None else strata[k]
+                x = lo + (hi - lo) * u
+                if self._reachable(self._belt_to_robot([x, y, h])):
+                    xs.append(x)
+                    break
+            else:
+                raise RuntimeError("the robot reaches no part of the belt: check the cell figures")
+        return np.sort(xs)
 
     def _project(self, p_belt):
         p_cam = self.belt_to_camera[:3, :3] @ np.asarray(p_belt) + self.belt_to_camera[:3, 3]
@@ -303,11 +322,17 @@ class _Simulator:
     def session(self):
         cfg = self.cfg
         counts = self._touch_counts()
+        # one stratum of the reachable span per touch, shuffled over the session
+        total = int(counts.sum())
+        strata = (self.rng.permutation(total) + self.rng.random(total)) / total
+        used = 0
+        # targets spread across the belt width the same way
+        across = (self.rng.permutation(len(counts)) + self.rng.random(len(counts))) / len(counts)
         observations, targets_belt = [], []
         for k, n_touch in enumerate(counts):
             tid = f"T{k:03d}"
             h = float(self.rng.choice(cfg.touch_heights_mm))
-            y = self._belt_y()
+            y = self._belt_y(across[k])
             x_now = self._in_view_x(y, h)
             # belt coordinates at encoder_ref, with the encoder unwrapped
             x_ref = x_now - self.scale * (self.encoder - self.encoder_ref)
@@ -318,7 +343,9 @@ class _Simulator:
                     observations.append({"type": "sight", "target": tid, "height": h,
                                          "encoder": self.reading(self.encoder), **self._sight(p, kind)})
                 self.encoder += int(self.rng.integers(200, 2000))   # a short jog between sightings
-            for x_touch in self._reachable_xs(y, h, int(n_touch)):
+            mine = strata[used:used + int(n_touch)]
+            used += int(n_touch)
+            for x_touch in self._reachable_xs(y, h, int(n_touch), mine):
                 travel = x_touch - (x_ref + self.scale * (self.encoder - self.encoder_ref))
                 if travel > 0:
                     self.encoder += int(round(travel / self.scale))

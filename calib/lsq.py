@@ -1,0 +1,192 @@
+"""Levenberg–Marquardt for calibration problems with per-target nuisance parameters.
+
+Every observation touches the global parameters and the two belt coordinates of one target,
+so the normal equations have an arrow structure: a small dense global block and a 2×2 block
+per target. The targets are eliminated by the Schur complement; each iteration costs
+O(rows · globals²) + O(globals³), linear in the number of observations.
+
+Robust losses act on whole observations (the whitened residual norm of a touch, a pixel…),
+through iteratively re-weighted normal equations.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from scipy.stats import chi2
+
+
+@dataclass
+class Linearization:
+    """Whitened residuals and Jacobians at the current estimate.
+
+    r (M,), Jg (M, n) wrt the solved globals, Jt (M, 2) wrt the row's target, target (M,)
+    target index of each row, block (M,) observation of each row, dof (B,) rows per
+    observation; prior_r (P,), prior_J (P, n) Gaussian priors on the globals (whitened).
+    """
+
+    r: np.ndarray
+    Jg: np.ndarray
+    Jt: np.ndarray
+    target: np.ndarray
+    block: np.ndarray
+    block_dof: np.ndarray
+    prior_r: np.ndarray
+    prior_J: np.ndarray
+
+    def block_sq_norms(self) -> np.ndarray:
+        return np.bincount(self.block, weights=self.r ** 2, minlength=len(self.block_dof))
+
+
+class Loss:
+    """Robust loss on an observation's squared whitened norm s²; the threshold is the 99 %
+    point of χ² with the observation's degrees of freedom, so a clean observation is in the
+    quadratic part 99 % of the time."""
+
+    def __init__(self, kind: str = "huber", quantile: float = 0.99):
+        if kind not in ("huber", "cauchy", "linear"):
+            raise ValueError(f"unknown loss {kind!r}")
+        self.kind, self.quantile = kind, quantile
+
+    def _k2(self, dof):
+        return chi2.ppf(self.quantile, dof)
+
+    def rho(self, s2, dof):
+        if self.kind == "linear":
+            return s2
+        k2 = self._k2(dof)
+        if self.kind == "huber":
+            s = np.sqrt(s2)
+            k = np.sqrt(k2)
+            return np.where(s2 <= k2, s2, 2 * k * s - k2)
+        return k2 * np.log1p(s2 / k2)
+
+    def weight(self, s2, dof):
+        """ρ'(s²): the weight of the observation in the re-weighted normal equations."""
+        if self.kind == "linear":
+            return np.ones_like(s2)
+        k2 = self._k2(dof)
+        if self.kind == "huber":
+            return np.where(s2 <= k2, 1.0, np.sqrt(k2 / np.maximum(s2, 1e-300)))
+        return 1.0 / (1.0 + s2 / k2)
+
+
+@dataclass
+class SolveInfo:
+    iterations: int
+    cost: float
+    converged: bool
+    message: str
+
+
+class _Grouped:
+    """Row → target bookkeeping for the Schur complement (rows sorted by target once)."""
+
+    def __init__(self, target: np.ndarray, n_targets: int):
+        self.order = np.argsort(target, kind="stable")
+        sorted_t = target[self.order]
+        self.present = np.unique(sorted_t)
+        self.starts = np.searchsorted(sorted_t, self.present)
+        self.n_targets = n_targets
+
+    def sum(self, per_row):
+        """Sum a per-row array (M, ...) over each target's rows → (n_targets, ...)."""
+        out = np.zeros((self.n_targets,) + per_row.shape[1:])
+        out[self.present] = np.add.reduceat(per_row[self.order], self.starts, axis=0)
+        return out
+
+
+def normal_equations(lin: Linearization, weights_rows: np.ndarray, n_targets: int):
+    """A (n,n), b_g (n,), B (T,n,2), D (T,2,2), b_t (T,2) of the weighted data rows."""
+    w = weights_rows
+    Jg, Jt, r = lin.Jg, lin.Jt, lin.r
+    grouped = _Grouped(lin.target, n_targets)
+    A = (Jg * w[:, None]).T @ Jg
+    b_g = Jg.T @ (w * r)
+    B = grouped.sum((w[:, None, None] * Jg[:, :, None]) * Jt[:, None, :])
+    D = grouped.sum((w[:, None, None] * Jt[:, :, None]) * Jt[:, None, :])
+    b_t = grouped.sum((w * r)[:, None] * Jt)
+    return A, b_g, B, D, b_t
+
+
+def schur(A, B, D):
+    """A − Σ_j B_j D_j⁻¹ B_jᵀ and the D⁻¹ blocks (targets eliminated)."""
+    Dinv = np.linalg.inv(D + 1e-12 * np.eye(2))
+    return A - np.einsum("tik,tkl,tjl->ij", B, Dinv, B), Dinv
+
+
+def solve(linearize: Callable, retract: Callable, state, n_targets: int,
+          loss: Loss | None = None, max_iterations: int = 100, tol: float = 1e-10):
+    """Minimise Σ ρ(s²_obs) + |prior|² by Levenberg–Marquardt over (globals, targets).
+
+    linearize(state) → Linearization; retract(state, dg (n,), dt (T,2)) → new state.
+    Returns (state, Linearization at the solution, block weights, SolveInfo).
+    """
+    loss = loss or Loss("linear")
+    lin = linearize(state)
+
+    def cost_of(l):
+        s2 = l.block_sq_norms()
+        return float(np.sum(loss.rho(s2, l.block_dof)) + np.sum(l.prior_r ** 2))
+
+    cost = cost_of(lin)
+    lam = 1e-4
+    message, converged, it = "maximum iterations", False, 0
+    for it in range(1, max_iterations + 1):
+        s2 = lin.block_sq_norms()
+        wb = loss.weight(s2, lin.block_dof)
+        A, b_g, B, D, b_t = normal_equations(lin, wb[lin.block], n_targets)
+        A = A + lin.prior_J.T @ lin.prior_J
+        b_g = b_g + lin.prior_J.T @ lin.prior_r
+        improved = False
+        for _ in range(30):
+            Ad = A + lam * np.diag(np.maximum(np.diag(A), 1e-12))
+            Dd = D + lam * (D * np.eye(2)[None])
+            S, Dinv = schur(Ad, B, Dd)
+            rhs = b_g - np.einsum("tik,tkl,tl->i", B, Dinv, b_t)
+            try:
+                dg = -np.linalg.solve(S, rhs)
+            except np.linalg.LinAlgError:
+                dg = -np.linalg.lstsq(S, rhs, rcond=None)[0]
+            dt = -np.einsum("tkl,tl->tk", Dinv, b_t + np.einsum("tik,i->tk", B, dg))
+            candidate = retract(state, dg, dt)
+            new_lin = linearize(candidate)
+            new_cost = cost_of(new_lin)
+            if np.isfinite(new_cost) and new_cost <= cost:
+                improved = True
+                break
+            lam *= 10.0
+        if not improved:
+            message, converged = "no further decrease", True
+            break
+        rel = (cost - new_cost) / max(cost, 1e-300)
+        state, lin, cost = candidate, new_lin, new_cost
+        lam = max(lam / 10.0, 1e-12)
+        if rel < tol:
+            message, converged = "relative decrease below tolerance", True
+            break
+    wb = loss.weight(lin.block_sq_norms(), lin.block_dof)
+    return state, lin, wb, SolveInfo(it, cost, converged, message)
+
+
+def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None):
+    """Covariance of the globals at the solution, the targets marginalised.
+
+    Data rows are whitened with the assumed noise; their scale is corrected by
+    σ̂² = Σ r² / (m − p), m data rows, p free parameters (globals + 2 per target).
+    Returns (cov (n,n), sigma2_hat, dof, S_data (n,n) the data information with targets
+    eliminated, in assumed-noise units).
+    """
+    keep = np.ones(len(lin.r), bool) if keep_blocks is None else keep_blocks[lin.block]
+    sub = Linearization(lin.r[keep], lin.Jg[keep], lin.Jt[keep], lin.target[keep],
+                        lin.block[keep], lin.block_dof, lin.prior_r, lin.prior_J)
+    A, _, B, D, _ = normal_equations(sub, np.ones(int(keep.sum())), n_targets)
+    S_data, _ = schur(A, B, D)
+    n_free_targets = len(np.unique(sub.target))
+    dof = int(keep.sum()) - lin.Jg.shape[1] - 2 * n_free_targets
+    sigma2 = float(np.sum(sub.r ** 2) / dof) if dof > 0 else float("nan")
+    info = S_data / (sigma2 if np.isfinite(sigma2) and sigma2 > 0 else 1.0)
+    info = info + lin.prior_J.T @ lin.prior_J
+    cov = np.linalg.pinv(info, rcond=1e-15, hermitian=True)
+    return cov, sigma2, dof, S_data
