@@ -1,0 +1,228 @@
+"""The sorter's per-frame entry point: validate → sieve → transform → de-duplicate → queue.
+
+:class:`Sorter` never raises from :meth:`Sorter.frame`: bad input is dropped and counted in
+``Sorter.dropped`` by reason:
+
+``type`` (a column is not numeric / shapes differ), ``encoder`` (the frame's reading is not an
+integer: the whole frame is dropped), ``nonfinite`` (NaN/inf in u, v, radius or height),
+``out_of_image`` (centroid outside the image), ``radius`` (≤ 0 or larger than the image),
+``height`` (below 0 or above ``max_height_mm``), ``edge`` (cut by the image edge: the sieve),
+``projection`` (the ray misses the belt plane), ``internal`` (a bug: counted, not raised).
+
+Detections are pixel centroids (u, v) with ``radius_px`` (the blob's extent radius), the
+estimated top-surface height (mm) and a class code (int, −1 unknown), one frame at a time with
+the frame's encoder reading.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib.calfile import Calibration
+from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig, tracker_config_from_calibration
+from runtime.motion import MotionLimits
+from runtime.safety import SafetyGate, SafetyLimits
+from runtime.sieve import r_max_px_for, side_cut, sieve_bbox, sieve_paper
+from runtime.targeting import TargetQueue
+from runtime.transform import FrameTransform
+
+DROP_REASONS = ("type", "encoder", "nonfinite", "out_of_image", "radius", "height", "edge",
+                "projection", "internal")
+
+
+@dataclass
+class FrameResult:
+    """What one frame produced: track id per kept detection (−1 dropped), newly confirmed
+    track ids, lumps that left the field (:class:`runtime.dedup.Retired`), expired targets."""
+
+    det_track: np.ndarray
+    confirmed: list = field(default_factory=list)
+    retired: list = field(default_factory=list)
+    expired: list = field(default_factory=list)
+
+
+def _empty():
+    return FrameResult(np.empty(0, dtype=np.int64))
+
+
+class Sorter:
+    """Runtime state for one line: calibration, sieve, tracker (ours) or Eq. 18 (paper), queue.
+
+    sieve: "bbox" (default) or "paper" (centroid in [r, L − r] with ``r_max_mm``);
+    dedup: "track" (default) or "paper" (Eq. 18 with ``paper_delta_mm``; no fusion, a target per
+    accepted detection). ``pick_classes``: class codes to send to the robot (None = all);
+    ``with_queue=False`` skips targeting (replay of belt positions only).
+    """
+
+    def __init__(self, cal: Calibration, sieve: str = "bbox", dedup: str = "track",
+                 tracker_config: TrackerConfig | None = None, r_max_mm: float = 100.0,
+                 paper_delta_mm: float = 10.0, max_height_mm: float = 400.0,
+                 sieve_margin_px: float = 1.0, safety: SafetyLimits | None = None,
+                 motion: MotionLimits | None = None, pick_classes=None, with_queue: bool = True,
+                 record: bool = False, belt_speed_mm_s: float = 500.0):
+        if sieve not in ("bbox", "paper") or dedup not in ("track", "paper"):
+            raise ValueError("sieve must be 'bbox' or 'paper', dedup 'track' or 'paper'")
+        self.cal = cal
+        self.tf = FrameTransform(cal)
+        if not self.tf.has_camera:
+            raise ValueError("the calibration has no camera_to_belt/camera: it cannot use detections")
+        self.sieve, self.dedup = sieve, dedup
+        self.max_height_mm = float(max_height_mm)
+        self.sieve_margin_px = float(sieve_margin_px)
+        self.r_max_px = r_max_px_for(r_max_mm, self.tf)
+        self.w, self.h = self.tf.image_size
+        x_lo, x_hi, _, _ = self.tf.image_belt_extent(0.0)
+        cfg = tracker_config or tracker_config_from_calibration(cal)
+        self.tracker = BeltTracker(self.tf.f_mm_per_count, (x_lo, x_hi), cfg, cal.encoder_bits,
+                                   cal.encoder_signed, record=record)
+        self.paper = PaperDedup(self.tf.f_mm_per_count, paper_delta_mm, cal.encoder_bits,
+                                cal.encoder_signed) if dedup == "paper" else None
+        self.paper_targets: list = []      # (label, frame, encoder, x, y, h, r, cls)
+        self.record = record
+        self.paper_members: list = []     # per kept detection: (key, label) when record
+        self.gate = SafetyGate(cal, safety or SafetyLimits(max_height_mm=max_height_mm))
+        self.queue = TargetQueue(self.tf, self.gate, motion, pick_classes) if with_queue else None
+        self.dropped = {r: 0 for r in DROP_REASONS}
+        self.flagged = {"side_cut": 0}     # kept, but worth knowing
+        self.frames = 0
+        self.belt_speed_mm_s = float(belt_speed_mm_s)   # updated from encoder and time stamps
+        self._last_t = None
+        self._last_T = None
+
+    # --- input ------------------------------------------------------------------------
+    def _columns(self, u, v, radius_px, height_mm, cls):
+        try:
+            cols = [np.asarray(c, dtype=float).reshape(-1) for c in (u, v, radius_px, height_mm)]
+            c = np.asarray(cls).reshape(-1)
+            if c.dtype.kind not in "iu":
+                c = np.asarray(np.where(np.isfinite(c.astype(float)), c.astype(float), -1), dtype=np.int64)
+            else:
+                c = c.astype(np.int64)
+        except (TypeError, ValueError, OverflowError):
+            return None
+        n = len(cols[0])
+        if any(len(x) != n for x in cols[1:]) or len(c) != n:
+            return None
+        return cols, c
+
+    def frame(self, encoder, u, v, radius_px, height_mm, cls, frame=None, t_s=None, keys=None):
+        """Process one frame; returns :class:`FrameResult`. Never raises."""
+        try:
+            return self._frame(encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys)
+        except Exception:     # a bug must not stop the line: count it, drop the frame
+            self.dropped["internal"] += 1
+            return _empty()
+
+    def _frame(self, encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys):
+        self.frames += 1
+        frame = self.frames - 1 if frame is None else frame
+        if isinstance(encoder, bool) or not isinstance(encoder, (int, np.integer)):
+            if isinstance(encoder, float) and encoder.is_integer():
+                encoder = int(encoder)
+            else:
+                self.dropped["encoder"] += 1
+                return _empty()
+        encoder = int(encoder)
+        parsed = self._columns(u, v, radius_px, height_mm, cls)
+        if parsed is None:
+            try:
+                self.dropped["type"] += max(1, len(u))
+            except TypeError:
+                self.dropped["type"] += 1
+            (u, v, r, h), c = [np.empty(0)] * 4, np.empty(0, dtype=np.int64)
+        else:
+            (u, v, r, h), c = parsed
+        n_in = len(u)
+        idx = np.arange(n_in)
+        if n_in:
+            good = np.isfinite(u) & np.isfinite(v) & np.isfinite(r) & np.isfinite(h)
+            self.dropped["nonfinite"] += int(n_in - good.sum())
+            inimg = good & (u >= 0) & (u <= self.w - 1) & (v >= 0) & (v <= self.h - 1)
+            self.dropped["out_of_image"] += int(good.sum() - inimg.sum())
+            okr = inimg & (r > 0) & (r < max(self.w, self.h))
+            self.dropped["radius"] += int(inimg.sum() - okr.sum())
+            okh = okr & (h >= 0) & (h <= self.max_height_mm)
+            self.dropped["height"] += int(okr.sum() - okh.sum())
+            if self.sieve == "bbox":
+                oks = okh & sieve_bbox(u, v, r, (self.w, self.h), self.sieve_margin_px)
+                self.flagged["side_cut"] += int((oks & side_cut(u, v, r, (self.w, self.h),
+                                                                self.sieve_margin_px)).sum())
+            else:
+                oks = okh & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
+            self.dropped["edge"] += int(okh.sum() - oks.sum())
+            if not oks.all():
+                idx = np.nonzero(oks)[0]
+                u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
+        pts, depth = self.tf.pixels_to_belt(u, v, h)
+        okp = np.isfinite(depth)
+        if not okp.all():
+            self.dropped["projection"] += int((~okp).sum())
+            pts, depth, r, h, c, idx = pts[okp], depth[okp], r[okp], h[okp], c[okp], idx[okp]
+        r_mm = self.tf.radius_px_to_mm(r, depth)
+        sub_keys = None if keys is None else [keys[i] for i in idx]
+        self._speed(t_s)
+        if self.dedup == "paper":
+            return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
+        det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
+        det_track = np.full(n_in, -1, dtype=np.int64)
+        det_track[idx] = det
+        res = FrameResult(det_track, confirmed, retired)
+        if self.queue is not None:
+            self._queue(res)
+        return res
+
+    def _speed(self, t_s):
+        T = self.tracker.T if self.dedup == "track" else None
+        if t_s is None or T is None:
+            return
+        if self._last_t is not None and t_s > self._last_t:
+            v = (T - self._last_T) / (t_s - self._last_t)
+            if math.isfinite(v):
+                self.belt_speed_mm_s += 0.3 * (v - self.belt_speed_mm_s)   # smooth the latch jitter
+        self._last_t, self._last_T = t_s, T
+
+    def _queue(self, res: FrameResult):
+        q, tr = self.queue, self.tracker
+        if res.confirmed or q.size:
+            fused = tr.fused()
+            if res.confirmed:
+                sel = np.searchsorted(fused["id"], res.confirmed)
+                votes = tr.V[sel]
+                cls = np.where(votes.sum(1) > 0, votes.argmax(1), -1)
+                q.add(fused["id"][sel], fused["x_belt_mm"][sel] - tr.T, fused["y_belt_mm"][sel],
+                      fused["height_mm"][sel], cls)
+            if q.size and len(fused["id"]):
+                q.refresh(fused["id"], fused["x_belt_mm"] - tr.T, fused["y_belt_mm"], fused["height_mm"])
+        res.expired = q.expire(tr.T, self.belt_speed_mm_s)
+
+    def _paper(self, pts, h, r_mm, c, encoder, frame, idx, n_in, keys):
+        labels, is_new = self.paper.update(pts, encoder)
+        for j in np.nonzero(is_new)[0]:
+            self.paper_targets.append((int(labels[j]), frame, encoder, float(pts[j, 0]),
+                                       float(pts[j, 1]), float(h[j]), float(r_mm[j]), int(c[j])))
+        if self.record and keys is not None:
+            self.paper_members.extend(zip(keys, labels.tolist()))
+        det_track = np.full(n_in, -1, dtype=np.int64)
+        det_track[idx] = labels
+        return FrameResult(det_track, labels[is_new].tolist(), [])
+
+    # --- robot --------------------------------------------------------------------------
+    def plan(self, q_now_deg, encoder_now=None):
+        """Next pick (:class:`runtime.targeting.Pick`) from joints ``q_now_deg``, or None.
+        ``encoder_now``: the robot's own (newer) reading; default the last frame's."""
+        if self.queue is None:
+            return None
+        try:
+            T = self.tracker.T
+            if encoder_now is not None and self.tracker.last_encoder is not None:
+                T += float(self.tf.travel_mm(int(encoder_now), self.tracker.last_encoder))
+            return self.queue.plan(q_now_deg, T, self.belt_speed_mm_s)
+        except Exception:
+            self.dropped["internal"] += 1
+            return None
+
+    def finish(self):
+        """End of stream: every remaining confirmed lump as :class:`Retired` (track mode)."""
+        return self.tracker.flush() if self.dedup == "track" else []

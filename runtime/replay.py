@@ -1,0 +1,157 @@
+"""Reading STREAM files, replaying them through a :class:`runtime.pipeline.Sorter`, writing
+TARGETS files (formats: :mod:`runtime.cli`)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from calib.errors import InputError
+
+STREAM_COLUMNS = ("frame", "encoder", "u", "v", "radius_px", "height", "class")
+TARGET_COLUMNS = ("target", "frame", "encoder", "x_belt", "y_belt", "height", "sightings", "class")
+KNOWN_CLASSES = ("coal", "gangue")
+
+
+def _floats(values, rows, name, source):
+    try:
+        return np.array([float(x) if x != "" else np.nan for x in values])
+    except ValueError:
+        for x, row in zip(values, rows):
+            try:
+                float(x) if x != "" else None
+            except ValueError:
+                raise InputError(f"not a number: {x!r}", source=source, row=row, field=name) from None
+        raise
+
+
+def _ints(values, rows, name, source):
+    out = np.empty(len(values), dtype=np.int64)
+    for i, x in enumerate(values):
+        try:
+            out[i] = int(x)
+        except ValueError:
+            raise InputError(f"not an integer: {x!r}", source=source, row=rows[i], field=name) from None
+    return out
+
+
+def read_stream(path) -> dict:
+    """Parse a STREAM CSV. Returns dict with per-frame ``frame``, ``encoder`` (F,), ``starts``
+    (F+1,) row offsets into the detection columns ``u, v, radius_px, height`` (float),
+    ``cls`` (int codes, −1 empty), ``class_names``, and any ``truth_id`` column."""
+    source = str(path)
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror}", source=source) from None
+    except UnicodeDecodeError:
+        raise InputError("not a UTF-8 text file", source=source) from None
+    lines = text.splitlines()
+    if not lines:
+        raise InputError("empty file (a header is required)", source=source)
+    header = [h.strip() for h in lines[0].split(",")]
+    missing = [c for c in STREAM_COLUMNS if c not in header]
+    if missing:
+        raise InputError(f"missing column(s) {', '.join(missing)}", source=source,
+                         field=missing[0])
+    col = {name: header.index(name) for name in header}
+    ncol = len(header)
+    rows = []
+    for i, line in enumerate(lines[1:], start=1):
+        if not line.strip():
+            continue
+        parts = line.split(",")
+        if len(parts) != ncol:
+            raise InputError(f"expected {ncol} fields, got {len(parts)}", source=source, row=i)
+        rows.append((i, parts))
+    row_no = [r for r, _ in rows]
+    get = lambda name: [p[col[name]].strip() for _, p in rows]   # noqa: E731
+    frame = _ints(get("frame"), row_no, "frame", source)
+    encoder = _ints(get("encoder"), row_no, "encoder", source)
+    u = _floats(get("u"), row_no, "u", source)
+    v = _floats(get("v"), row_no, "v", source)
+    r = _floats(get("radius_px"), row_no, "radius_px", source)
+    h = _floats(get("height"), row_no, "height", source)
+    names = list(KNOWN_CLASSES)
+    codes = {n: i for i, n in enumerate(names)}
+    cls = np.empty(len(rows), dtype=np.int64)
+    for i, c in enumerate(get("class")):
+        if c == "":
+            cls[i] = -1
+            continue
+        if c not in codes:
+            codes[c] = len(names)
+            names.append(c)
+        cls[i] = codes[c]
+    if len(frame) > 1 and np.any(np.diff(frame) < 0):
+        bad = int(np.nonzero(np.diff(frame) < 0)[0][0]) + 1
+        raise InputError("frames must ascend (rows of a frame contiguous)", source=source,
+                         row=row_no[bad], field="frame")
+    # a frame's rows: one placeholder row with empty u, v when nothing was detected
+    change = np.nonzero(np.diff(frame))[0] + 1 if len(frame) else np.empty(0, dtype=np.int64)
+    first = np.concatenate([[0], change]).astype(np.int64) if len(frame) else np.empty(0, dtype=np.int64)
+    same_enc = encoder == np.repeat(encoder[first], np.diff(np.concatenate([first, [len(frame)]])))
+    if not same_enc.all():
+        bad = int(np.nonzero(~same_enc)[0][0])
+        raise InputError("encoder differs between rows of the same frame", source=source,
+                         row=row_no[bad], field="encoder")
+    placeholder = np.isnan(u) & np.isnan(v) & (np.array([p[col["u"]].strip() == "" for _, p in rows])
+                                               if rows else np.zeros(0, dtype=bool))
+    keep = ~placeholder
+    frame_of_row = frame
+    det_frame_index = np.cumsum(np.isin(np.arange(len(frame)), first)) - 1
+    F = len(first)
+    starts = np.searchsorted(det_frame_index[keep], np.arange(F + 1)) if F else np.zeros(1, dtype=np.int64)
+    out = {"frame": frame[first], "encoder": encoder[first], "starts": starts,
+           "u": u[keep], "v": v[keep], "radius_px": r[keep], "height": h[keep], "cls": cls[keep],
+           "class_names": names, "n_frames": F, "n_detections": int(keep.sum()),
+           "row": np.asarray(row_no, dtype=np.int64)[keep], "source": source}
+    if "truth_id" in col:
+        t = get("truth_id")
+        out["truth_id"] = np.array([int(x) if x not in ("",) else -1 for x in t], dtype=np.int64)[keep]
+    del frame_of_row
+    return out
+
+
+def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_mm: float = 10.0,
+           r_max_mm: float = 100.0, fps: float = 7.0, tracker_overrides=None, record: bool = False,
+           sorter=None):
+    """Run a parsed stream through a Sorter. Returns dict with ``targets`` (list of tuples in
+    TARGETS column order, class as code), ``dropped``, ``seconds``, ``sorter``."""
+    from runtime.dedup import tracker_config_from_calibration
+    from runtime.pipeline import Sorter
+
+    if sorter is None:
+        cfg = tracker_config_from_calibration(cal, **(tracker_overrides or {}))
+        sorter = Sorter(cal, sieve=sieve, dedup=dedup, tracker_config=cfg, r_max_mm=r_max_mm,
+                        paper_delta_mm=delta_mm, with_queue=False, record=record)
+    st = stream["starts"]
+    u, v, r, h, c = stream["u"], stream["v"], stream["radius_px"], stream["height"], stream["cls"]
+    keys = np.arange(len(u))
+    frames, encs = stream["frame"], stream["encoder"]
+    retired = []
+    t0 = time.perf_counter()
+    for k in range(len(frames)):
+        a, b = st[k], st[k + 1]
+        res = sorter.frame(int(encs[k]), u[a:b], v[a:b], r[a:b], h[a:b], c[a:b],
+                           frame=int(frames[k]), t_s=k / fps, keys=keys[a:b] if record else None)
+        retired.extend(res.retired)
+    retired.extend(sorter.finish())
+    seconds = time.perf_counter() - t0
+    if dedup == "track":
+        targets = sorted((t.id, t.frame, t.encoder, t.x_belt_mm, t.y_belt_mm, t.height_mm,
+                          t.sightings, t.cls) for t in retired)
+    else:
+        targets = [(lab, fr, enc, x, y, hh, 1, cc) for lab, fr, enc, x, y, hh, _r, cc in sorter.paper_targets]
+    return {"targets": targets, "dropped": dict(sorter.dropped), "seconds": seconds,
+            "sorter": sorter, "retired": retired}
+
+
+def write_targets(path, targets, class_names) -> None:
+    from calib.atomic import write_text_atomic
+    lines = [",".join(TARGET_COLUMNS)]
+    for tid, fr, enc, x, y, hh, n, cc in targets:
+        name = class_names[cc] if 0 <= cc < len(class_names) else ""
+        lines.append(f"{tid},{fr},{enc},{x:.3f},{y:.3f},{hh:.2f},{n},{name}")
+    write_text_atomic(path, "\n".join(lines) + "\n")

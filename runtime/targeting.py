@@ -1,0 +1,200 @@
+"""Grasp targeting: the target queue (the paper's "information database") and pick planning.
+
+A target is a confirmed lump of a class to pick, kept in *material* coordinates
+(ξ = x_belt − travel, y_belt, height; mm) so that its belt position at any later moment is
+``ξ + T`` with T the tracker's cumulative travel. The queue
+
+* refreshes positions from the tracker's fused estimates (more sightings, better position);
+* expires a target when the belt has carried it past the last point where the robot can still
+  meet it and follow it through the grasp (``exit_x`` below);
+* plans a pick: most urgent target first, intercept from the motion-time model, reachability,
+  joint limits and the configured box checked at the intercept *and* at the end of the grasp,
+  command from :class:`runtime.safety.SafetyGate` (the only source of commands);
+* removes a target on a successful grasp (``done``).
+
+``exit_x(y, h)``: the largest belt x (mm) at which the point (x, y, h) of the belt frame is still
+reachable, from a table computed once per calibration (bisection on the calibrated IK, on a grid
+of y and h; the table takes the smaller neighbour so it never overstates the workspace).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.motion import MotionLimits, ScalarIK, solve_intercept
+from runtime.safety import SafeCommand, SafetyGate
+
+Q_ID, Q_XI, Q_Y, Q_H, Q_CLS, Q_EXIT = range(6)
+
+
+@dataclass
+class Pick:
+    """A planned pick: target id, intercept time after now (s), the safe command at the
+    intercept, and the belt position (mm) the lump will have there."""
+
+    target: int
+    t_s: float
+    command: SafeCommand
+    x_belt_mm: float
+    y_belt_mm: float
+
+
+def workspace_exit_table(transform, gate: SafetyGate, y_mm, h_mm, x_range_mm=(-1500.0, 1500.0),
+                         margin_deg: float = 2.0, iters: int = 36):
+    """(len(y), len(h)) table of the largest belt x reachable at belt (y, h); NaN where none of
+    the line is reachable. Vectorised bisection between the best reachable point on a coarse
+    scan and the end of the range."""
+    robot = gate.cal.robot
+    Y, Hh = np.meshgrid(np.asarray(y_mm, float), np.asarray(h_mm, float), indexing="ij")
+    xs = np.linspace(x_range_mm[0], x_range_mm[1], 121)
+    pts = np.stack(np.broadcast_arrays(xs[None, None, :], Y[..., None], Hh[..., None]), -1)
+    ok = robot.reachable(transform.belt_to_robot(pts.reshape(-1, 3)), margin_deg).reshape(pts.shape[:3])
+    any_ok = ok.any(-1)
+    last = np.where(any_ok, ok.shape[-1] - 1 - np.argmax(ok[..., ::-1], -1), 0)
+    lo = xs[last]
+    hi = np.minimum(xs[np.minimum(last + 1, len(xs) - 1)], x_range_mm[1])
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        p = np.stack([mid.ravel(), Y.ravel(), Hh.ravel()], -1)
+        r = robot.reachable(transform.belt_to_robot(p), margin_deg).reshape(mid.shape)
+        lo = np.where(r, mid, lo)
+        hi = np.where(r, hi, mid)
+    return np.where(any_ok, lo, np.nan)
+
+
+class TargetQueue:
+    """The robot's target database. ``pick_classes``: class codes to pick (None = all)."""
+
+    def __init__(self, transform, gate: SafetyGate, motion: MotionLimits | None = None,
+                 pick_classes=None, dwell_s: float = 0.15, grasp_offset_mm: float = 0.0,
+                 y_grid_mm=None, h_grid_mm=None, max_tries: int = 4):
+        self.tf, self.gate = transform, gate
+        self.motion = motion or MotionLimits()
+        self.pick_classes = None if pick_classes is None else np.asarray(sorted(pick_classes))
+        self.dwell_s = float(dwell_s)
+        self.grasp_offset_mm = float(grasp_offset_mm)
+        self.max_tries = int(max_tries)
+        self.ik = ScalarIK(gate.cal.robot)
+        self.belt_dir = tuple(float(v) for v in transform.x_belt_in_robot)
+        self.y_grid = np.arange(-1000.0, 1000.1, 20.0) if y_grid_mm is None else np.asarray(y_grid_mm, float)
+        self.h_grid = np.arange(0.0, 401.0, 25.0) if h_grid_mm is None else np.asarray(h_grid_mm, float)
+        table = workspace_exit_table(transform, gate, self.y_grid, self.h_grid,
+                                     margin_deg=gate.limits.joint_margin_deg)
+        # conservative cell value: the smallest of the four corners (NaN = unreachable)
+        t = np.where(np.isnan(table), -np.inf, table)
+        self.exit_table = np.minimum(np.minimum(t[:-1, :-1], t[1:, :-1]), np.minimum(t[:-1, 1:], t[1:, 1:]))
+        self.Q = np.zeros((64, 6))
+        self.size = 0
+        self.stats = {"queued": 0, "picked": 0, "expired": 0, "not_a_pick_class": 0,
+                      "no_intercept": 0, "refused": 0}
+
+    def exit_x(self, y_mm, h_mm):
+        """Largest reachable belt x (mm) for belt y, height (arrays); −inf outside the table."""
+        iy = np.searchsorted(self.y_grid, y_mm, side="right") - 1
+        ih = np.searchsorted(self.h_grid, h_mm, side="right") - 1
+        inside = (iy >= 0) & (iy < len(self.y_grid) - 1) & (ih >= 0) & (ih < len(self.h_grid) - 1)
+        out = np.full(np.shape(y_mm), -np.inf)
+        out[inside] = self.exit_table[iy[inside], ih[inside]]
+        return out
+
+    # --- the database ------------------------------------------------------------------
+    def add(self, ids, xi_mm, y_mm, h_mm, cls):
+        """Queue confirmed lumps (arrays (N,)); lumps of other classes are counted and skipped."""
+        ids, xi, y, h, cls = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (ids, xi_mm, y_mm, h_mm, cls))
+        if self.pick_classes is not None:
+            keep = np.isin(cls, self.pick_classes)
+            self.stats["not_a_pick_class"] += int((~keep).sum())
+            ids, xi, y, h, cls = ids[keep], xi[keep], y[keep], h[keep], cls[keep]
+        k = len(ids)
+        if not k:
+            return
+        while self.size + k > len(self.Q):
+            self.Q = np.vstack([self.Q, np.zeros_like(self.Q)])
+        s = slice(self.size, self.size + k)
+        self.Q[s, Q_ID], self.Q[s, Q_XI], self.Q[s, Q_Y], self.Q[s, Q_H], self.Q[s, Q_CLS] = ids, xi, y, h, cls
+        self.Q[s, Q_EXIT] = self.exit_x(y, h + self.grasp_offset_mm)
+        self.size += k
+        self.stats["queued"] += k
+
+    def refresh(self, ids, xi_mm, y_mm, h_mm):
+        """Replace the positions of queued targets by newer fused estimates (ids sorted)."""
+        n = self.size
+        if not n or not len(ids):
+            return
+        qid = self.Q[:n, Q_ID]
+        pos = np.searchsorted(ids, qid)
+        pos = np.minimum(pos, len(ids) - 1)
+        hit = ids[pos] == qid
+        if hit.any():
+            p = pos[hit]
+            self.Q[:n, Q_XI][hit] = xi_mm[p]
+            self.Q[:n, Q_Y][hit] = y_mm[p]
+            self.Q[:n, Q_H][hit] = h_mm[p]
+            self.Q[:n, Q_EXIT][hit] = self.exit_x(y_mm[p], h_mm[p] + self.grasp_offset_mm)
+
+    def expire(self, T_mm, belt_speed_mm_s: float = 0.0):
+        """Drop targets whose belt x at travel ``T_mm`` is past their exit less the belt travel
+        during a grasp; returns the expired ids."""
+        n = self.size
+        if not n:
+            return []
+        Q = self.Q[:n]
+        gone = Q[:, Q_XI] + T_mm > Q[:, Q_EXIT] - abs(belt_speed_mm_s) * self.dwell_s
+        if not gone.any():
+            return []
+        ids = Q[gone, Q_ID].astype(np.int64).tolist()
+        self._remove(gone)
+        self.stats["expired"] += len(ids)
+        return ids
+
+    def _remove(self, mask):
+        n = self.size
+        keep = ~mask
+        k = int(keep.sum())
+        self.Q[:k] = self.Q[:n][keep]
+        self.size = k
+
+    def done(self, target_id: int, success: bool = True):
+        """A grasp finished: on success the target leaves the database."""
+        if success:
+            n = self.size
+            m = self.Q[:n, Q_ID] == target_id
+            if m.any():
+                self._remove(m)
+                self.stats["picked"] += 1
+
+    def ids(self):
+        return self.Q[:self.size, Q_ID].astype(np.int64)
+
+    # --- planning ---------------------------------------------------------------------
+    def plan(self, q_now_deg, T_mm: float, belt_speed_mm_s: float):
+        """The next pick from joints ``q_now_deg`` at travel ``T_mm``: the most urgent target
+        with a safe intercept (tries ``max_tries`` targets). None when nothing is pickable."""
+        n = self.size
+        if not n:
+            return None
+        Q = self.Q[:n]
+        slack = Q[:, Q_EXIT] - (Q[:, Q_XI] + T_mm)      # belt mm left before the target expires
+        order = np.argsort(slack)[: self.max_tries]
+        tf, ik, limits = self.tf, self.ik, self.motion
+        R, t = tf.R_cr, tf.t_cr
+        for j in order:
+            xb = Q[j, Q_XI] + T_mm
+            yb, hb = Q[j, Q_Y], Q[j, Q_H] + self.grasp_offset_mm
+            p = R[:, 0] * xb + R[:, 1] * yb + R[:, 2] * hb + t
+            sol = solve_intercept(ik, q_now_deg, (float(p[0]), float(p[1]), float(p[2])),
+                                  self.belt_dir, belt_speed_mm_s, limits,
+                                  margin_deg=self.gate.limits.joint_margin_deg)
+            if sol is None:
+                self.stats["no_intercept"] += 1
+                continue
+            # the robot follows the lump during the grasp: the end point must be safe too
+            end = [sol.point_mm[i] + belt_speed_mm_s * self.dwell_s * self.belt_dir[i] for i in range(3)]
+            cmd_end, _ = self.gate.command(end)
+            cmd, reason = self.gate.command(sol.point_mm)
+            if cmd is None or cmd_end is None:
+                self.stats["refused"] += 1
+                continue
+            return Pick(int(Q[j, Q_ID]), sol.t_s, cmd, float(xb + belt_speed_mm_s * sol.t_s), float(yb))
+        return None

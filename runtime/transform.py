@@ -1,0 +1,140 @@
+"""Detection → belt → robot → command, precomputed for the sorter's loop (SPEC §1, §2).
+
+The chain is the one of :class:`calib.calfile.Calibration` (and must agree with it; the tests
+check this), rewritten with the constant parts of the calibration precomputed so that a frame
+of detections costs a handful of numpy calls:
+
+* pixel (u, v) → undistorted normalised ray (x_n, y_n, 1) in the camera frame V;
+* ray → belt frame C on the plane z_C = height (parallax correction: the lump's top surface);
+* belt point at the frame's encoder reading → carried along X_C by ``f·Δ(E_now, E_seen)``;
+* belt → robot frame R (``belt_to_robot``) → nominal-controller command (in :mod:`runtime.safety`).
+
+Units: mm, pixels, encoder counts. Shapes: ``(N,)`` per-detection columns, ``(N,3)`` points.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from calib.calfile import Calibration
+from kinematics.belt import encoder_delta
+
+
+class FrameTransform:
+    """Precomputed transform chain of one calibration.
+
+    ``camera_to_belt`` may be any invertible 4×4 (the paper's Eq. 15 gives an affine one): only
+    the camera centre and ray directions in belt coordinates are used.
+    """
+
+    def __init__(self, cal: Calibration, undistort_tol: float = 1e-12, undistort_max_iter: int = 30):
+        self.cal = cal
+        self.f_mm_per_count = float(cal.encoder_scale_mm_per_count)
+        self.bits = int(cal.encoder_bits)
+        self.signed = bool(cal.encoder_signed)
+        H_cr = np.asarray(cal.belt_to_robot, dtype=float)
+        self.R_cr, self.t_cr = H_cr[:3, :3].copy(), H_cr[:3, 3].copy()
+        self.x_belt_in_robot = self.R_cr[:, 0].copy()      # belt travel direction in R
+        self.has_camera = cal.camera_to_belt is not None and cal.camera is not None
+        if cal.camera_to_belt is not None:
+            H_vc = np.asarray(cal.camera_to_belt, dtype=float)
+            self.A_vc = H_vc[:3, :3].copy()                  # ray directions V → C
+            self.c_vc = H_vc[:3, 3].copy()                   # camera centre in C
+        if cal.camera is not None:
+            K = cal.camera.K
+            self.fx, self.fy, self.cx, self.cy, self.skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+            self.dist = cal.camera.dist.copy()
+            self.has_distortion = bool(np.any(self.dist != 0))
+            self.image_size = cal.camera.image_size
+            self.f_mean_px = 0.5 * (self.fx + self.fy)
+        self.undistort_tol = undistort_tol
+        self.undistort_max_iter = undistort_max_iter
+
+    # --- encoder ------------------------------------------------------------------------
+    def travel_mm(self, encoder_now, encoder_seen):
+        """Belt travel (mm) along X_C from ``encoder_seen`` to ``encoder_now`` (wrap handled)."""
+        return self.f_mm_per_count * np.asarray(
+            encoder_delta(encoder_now, encoder_seen, self.bits, self.signed), dtype=float)
+
+    # --- camera → belt ----------------------------------------------------------------
+    def normalized(self, u, v):
+        """Undistorted normalised coordinates (x_n, y_n), each (N,), of pixels u, v (N,).
+
+        Same fixed-point inversion as ``Camera.normalized_rays`` (OpenCV's undistortPoints),
+        stopped when it has converged instead of after a fixed count.
+        """
+        yd = (np.asarray(v, dtype=float) - self.cy) / self.fy
+        xd = (np.asarray(u, dtype=float) - self.cx - self.skew * yd) / self.fx
+        if not self.has_distortion:
+            return xd, yd
+        k1, k2, p1, p2, k3 = self.dist
+        x, y = xd, yd
+        for _ in range(self.undistort_max_iter):
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xy2 = 2.0 * x * y
+            xn = (xd - (p1 * xy2 + p2 * (r2 + 2.0 * x * x))) / radial
+            yn = (yd - (p1 * (r2 + 2.0 * y * y) + p2 * xy2)) / radial
+            step = np.max(np.abs(xn - x) + np.abs(yn - y)) if xn.size else 0.0
+            x, y = xn, yn
+            if not step > self.undistort_tol:   # also stops on NaN (the row is dropped later)
+                break
+        return x, y
+
+    def rays_to_belt(self, rx, ry, rz, height_mm):
+        """Belt points (N,3) where camera rays (rx, ry, rz) meet the plane z_C = height, and the
+        ray parameter ``s`` (N,) (the camera-frame depth for a ray with rz = 1).
+
+        Rays parallel to the plane or pointing away from it give NaN rows.
+        """
+        A, c = self.A_vc, self.c_vc
+        dx = A[0, 0] * rx + A[0, 1] * ry + A[0, 2] * rz
+        dy = A[1, 0] * rx + A[1, 1] * ry + A[1, 2] * rz
+        dz = A[2, 0] * rx + A[2, 1] * ry + A[2, 2] * rz
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (height_mm - c[2]) / dz
+        s = np.where(s > 0, s, np.nan)        # NaN compares False: stays NaN
+        out = np.empty((np.size(s), 3))
+        out[:, 0] = c[0] + s * dx
+        out[:, 1] = c[1] + s * dy
+        out[:, 2] = c[2] + s * dz
+        return out, s
+
+    def pixels_to_belt(self, u, v, height_mm):
+        """Belt points (N,3) of pixels on the plane at ``height_mm`` (scalar or (N,)), and the
+        camera depth (N,) mm used to convert pixel radii to mm."""
+        x, y = self.normalized(u, v)
+        return self.rays_to_belt(x, y, 1.0, height_mm)
+
+    def camera_xyz_to_belt(self, xyz, height_mm=None):
+        """Belt points (N,3) of camera-frame points (N,3); with a height, moved along the camera
+        ray onto that plane (SPEC §5). Returns (points, depth) with depth = camera z (mm)."""
+        p = np.atleast_2d(np.asarray(xyz, dtype=float))
+        if height_mm is None:
+            return p @ self.A_vc.T + self.c_vc, p[:, 2].copy()
+        pts, s = self.rays_to_belt(p[:, 0], p[:, 1], p[:, 2], height_mm)
+        return pts, s * p[:, 2]
+
+    def radius_px_to_mm(self, radius_px, depth_mm):
+        """Lump radius (mm) from its image radius (px) at camera depth ``depth_mm``."""
+        return np.asarray(radius_px, dtype=float) * depth_mm / self.f_mean_px
+
+    # --- belt → robot ------------------------------------------------------------------
+    def belt_to_robot(self, p_belt, travel_mm=0.0):
+        """Robot-frame points (N,3) of belt points (N,3) after the belt moved ``travel_mm``."""
+        p = np.array(np.atleast_2d(p_belt), dtype=float)
+        p[:, 0] += travel_mm
+        return p @ self.R_cr.T + self.t_cr
+
+    def robot_to_belt(self, p_robot):
+        """Belt-frame points (N,3) of robot-frame points (N,3) (inverse of ``belt_to_robot``)."""
+        p = np.atleast_2d(np.asarray(p_robot, dtype=float))
+        return (p - self.t_cr) @ self.R_cr
+
+    def image_belt_extent(self, height_mm: float = 0.0):
+        """(x_min, x_max, y_min, y_max) mm of the image's footprint on the plane at a height."""
+        w, h = self.image_size
+        u = np.array([0.0, w - 1.0, w - 1.0, 0.0, 0.5 * (w - 1)])
+        v = np.array([0.0, 0.0, h - 1.0, h - 1.0, 0.5 * (h - 1)])
+        p, _ = self.pixels_to_belt(u, v, height_mm)
+        return (float(np.nanmin(p[:, 0])), float(np.nanmax(p[:, 0])),
+                float(np.nanmin(p[:, 1])), float(np.nanmax(p[:, 1])))

@@ -1,0 +1,322 @@
+"""A simulated detection stream from a virtual sorting cell, with ground truth.
+
+The cell (SPEC §7 defaults): belt yaw ≈ 1° to robot x, tilt 0.25°, surface at z ≈ −890 mm,
+centre line y ≈ 200 mm, width 500 mm; camera ≈ 900 mm above the belt, 1500 mm upstream of the
+robot, looking down, K fx = fy = 3333.3 px, (cx, cy) = (1296, 1024), image 2592×2048 (u along
+the belt, ≈ 0.7 m field); encoder 0.05 mm/count, 32 bits, starting near the wrap. The robot is
+the nominal Delta with mm-level deviations (``calibrated``), so commands differ from targets.
+
+Lumps: radius 30–100 mm (60–200 mm lumps), top height 0.6–1.2 × radius, class gangue (40 %) or
+coal, placed upstream one after another without overlap, side by side where they fit, touching
+with probability ``p_touch``, else separated by an exponential gap. Belt 0.5 m/s, 7 fps.
+
+A detection is the blob of a lump's silhouette: its centroid is the top-face centre pulled
+towards the camera's nadir by ``kappa`` × the side-face parallax (a lump is a solid, the camera
+sees a side face off-axis), plus pixel noise; ``radius_px`` is the blob's extent radius (largest
+distance from the centroid to the blob); lumps cut by the image edge give the visible segment's
+centroid and extent (which the bounding-box sieve must drop). The height column is the estimated
+top height: truth + a per-lump bias + per-frame noise. Missed detections, spurious blobs, class
+flips and encoder latch jitter are added. Optional belt stops and short reversals.
+
+Files (:func:`write_stream`): ``stream.csv`` (the STREAM format of ``sortcal replay`` plus a
+``truth_id`` column, ignored by replay, −1 for spurious blobs), ``truth.csv`` (``lump, encoder,
+x_belt, y_belt, radius_mm, height_mm, class``: the lump's true top centre at that reading) and
+``calibration.json`` (the truth calibration).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib.calfile import Calibration
+from kinematics.belt import belt_frame
+from kinematics.camera import Camera
+from kinematics.delta import DeltaGeometry
+
+CLASS_NAMES = ("coal", "gangue")
+
+
+@dataclass
+class StreamConfig:
+    lumps: int = 1000
+    seed: int = 0
+    belt_speed_mm_s: float = 500.0
+    fps: float = 7.0
+    r_min_mm: float = 30.0
+    r_max_mm: float = 100.0
+    p_gangue: float = 0.4
+    p_touch: float = 0.25
+    gap_mean_mm: float = 60.0
+    belt_width_mm: float = 500.0
+    pixel_sigma_px: float = 1.0
+    kappa: float = 0.4
+    height_bias_sigma_mm: float = 3.0
+    height_sigma_mm: float = 1.0
+    radius_rel_sigma: float = 0.02
+    p_miss: float = 0.03
+    spurious_per_frame: float = 0.1
+    p_class_flip: float = 0.02
+    jitter_counts: float = 10.0
+    encoder_start: int = 2**32 - 5_000_000
+    stop_every_s: float = 0.0
+    stop_s: float = 2.0
+    reverse_every_s: float = 0.0
+    reverse_mm: float = 100.0
+    k1: float = 0.0
+
+
+def truth_calibration(seed: int = 0, k1: float = 0.0) -> Calibration:
+    """The virtual cell's true calibration (SPEC §7 layout)."""
+    rng = np.random.default_rng(seed + 7919)
+    yaw, tilt = math.radians(1.0), math.radians(0.25)
+    H_cr = belt_frame([math.cos(yaw), math.sin(yaw), 0.0], [0.0, math.sin(tilt), math.cos(tilt)],
+                      [0.0, 200.0, -890.0])
+    nominal = DeltaGeometry.nominal()
+    real = nominal.replace(base_radius=nominal.base_radius + rng.normal(0, 1.0, 3),
+                           upper_arm=nominal.upper_arm + rng.normal(0, 0.8, 3),
+                           forearm=nominal.forearm + rng.normal(0, 1.0, 3),
+                           azimuth_deg=nominal.azimuth_deg + rng.normal(0, 0.2, 3),
+                           joint_offset_deg=rng.normal(0, 0.3, 3))
+    # belt coordinates of the robot origin's foot and of the centre line
+    Rcr, tcr = H_cr[:3, :3], H_cr[:3, 3]
+    centre = Rcr.T @ (np.array([0.0, 200.0, -890.0]) - tcr)
+    H_vc = np.eye(4)
+    H_vc[:3, :3] = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])   # columns: x_V, y_V, z_V in C
+    H_vc[:3, 3] = [-1500.0, centre[1], 900.0]
+    camera = Camera(np.array([[3333.3, 0, 1296.0], [0, 3333.3, 1024.0], [0, 0, 1]]),
+                    np.array([k1, 0, 0, 0, 0]), (2592, 2048))
+    return Calibration(method="truth", belt_to_robot=H_cr, encoder_scale_mm_per_count=0.05,
+                       nominal=nominal, calibrated=real, camera_to_belt=H_vc, camera=camera,
+                       provenance={"source": "studies.stream virtual cell"})
+
+
+def place_lumps(cfg: StreamConfig, y_centre_mm: float, x_start_mm: float, rng):
+    """Material x (belt x at travel 0), y, radius (mm) of lumps placed upstream of x_start."""
+    n = cfg.lumps
+    r = rng.uniform(cfg.r_min_mm, cfg.r_max_mm, n)
+    half = 0.5 * cfg.belt_width_mm
+    y = y_centre_mm + rng.uniform(-1, 1, n) * (half - r)
+    touch = rng.random(n) < cfg.p_touch
+    gaps = np.where(touch, 0.0, rng.exponential(cfg.gap_mean_mm, n))
+    x = np.empty(n)
+    for i in range(n):
+        lim = x[i - 1] if i else x_start_mm     # centres in order along the belt
+        for j in range(max(0, i - 40), i):
+            dy = y[i] - y[j]
+            rr = r[i] + r[j]
+            if abs(dy) < rr:
+                lim = min(lim, x[j] - math.sqrt(rr * rr - dy * dy))
+        x[i] = lim - gaps[i]
+    return x, y, r
+
+
+def _segment(c, R, edge_lo, edge_hi):
+    """Visible part of discs (centre c, radius R) between two image edges along one axis:
+    (new centre, new extent radius, visible area fraction)."""
+    c2, R2, frac = c.copy(), R.copy(), np.ones_like(c)
+    for side in (-1.0, 1.0):
+        # distance from the centre to the edge, positive inside
+        d = (c - edge_lo) if side < 0 else (edge_hi - c)
+        cut = d < R
+        if not cut.any():
+            continue
+        h = np.clip(-d[cut] / R[cut], -1.0, 1.0)      # segment {x' ≥ h R} in the inward direction
+        Rc = R[cut]
+        area = Rc ** 2 * (np.arccos(h) - h * np.sqrt(1 - h * h))
+        full = math.pi * Rc ** 2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            xbar = (2.0 / 3.0) * (Rc ** 2 * (1 - h * h)) ** 1.5 / area   # centroid along inward axis
+        xbar = np.nan_to_num(xbar)
+        inward = -side
+        c2[cut] = c[cut] + inward * xbar
+        R2[cut] = np.sqrt(Rc ** 2 + xbar ** 2 - 2 * xbar * h * Rc)
+        frac[cut] = area / full
+    return c2, R2, frac
+
+
+def belt_travel_profile(cfg: StreamConfig, n_frames: int):
+    """True belt travel (mm) at each frame, with optional stops and short reversals."""
+    t = np.arange(n_frames) / cfg.fps
+    v = np.full(n_frames, cfg.belt_speed_mm_s)
+    if cfg.stop_every_s > 0:
+        phase = np.mod(t, cfg.stop_every_s)
+        v[(phase > cfg.stop_every_s - cfg.stop_s)] = 0.0
+    if cfg.reverse_every_s > 0:
+        rev_s = cfg.reverse_mm / cfg.belt_speed_mm_s
+        phase = np.mod(t + 0.5 * cfg.reverse_every_s, cfg.reverse_every_s)
+        v[phase < rev_s] = -cfg.belt_speed_mm_s
+    s = np.concatenate([[0.0], np.cumsum(v[:-1] / cfg.fps)])
+    return s
+
+
+def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
+    """Simulate. Returns dict with ``cal``, ``frames`` (frame, encoder), ``det`` (columns
+    frame, u, v, radius_px, height, cls, truth_id) and ``truth`` (columns)."""
+    rng = np.random.default_rng(cfg.seed)
+    cal = cal or truth_calibration(cfg.seed, cfg.k1)
+    cam, H_vc = cal.camera, cal.camera_to_belt
+    H_cv = np.linalg.inv(H_vc)
+    f = cal.encoder_scale_mm_per_count
+    W, Hh = cam.image_size
+    # field footprint on the belt (height 0)
+    from runtime.transform import FrameTransform
+    tf = FrameTransform(cal)
+    x_lo, x_hi, _, _ = tf.image_belt_extent(0.0)
+    nadir = H_vc[:3, 3]
+    y_centre = nadir[1]
+    x, y, r = place_lumps(cfg, y_centre, x_lo - cfg.r_max_mm - 50.0, rng)
+    h_true = r * rng.uniform(0.6, 1.2, len(r))
+    cls = (rng.random(len(r)) < cfg.p_gangue).astype(np.int64)
+    bias = rng.normal(0, cfg.height_bias_sigma_mm, len(r))
+    # frames until the last lump has left the field
+    length = (x_hi + cfg.r_max_mm) - (x.min() - cfg.r_max_mm)
+    n_frames = int(math.ceil(length / cfg.belt_speed_mm_s * cfg.fps * 1.02)) + 2
+    s = belt_travel_profile(cfg, n_frames)
+    while s[-1] < length:                 # stops/reversals: extend until the belt got there
+        n_frames = int(n_frames * 1.2) + 10
+        s = belt_travel_profile(cfg, n_frames)
+    last = np.searchsorted(s, length) + 2
+    n_frames = min(n_frames, last)
+    s = s[:n_frames]
+    counts = s / f
+    modulus = 1 << cal.encoder_bits
+    jitter = rng.normal(0, cfg.jitter_counts, n_frames)
+    enc = np.mod(np.round(counts + jitter).astype(np.int64) + cfg.encoder_start, modulus)
+    # (frame, lump) pairs whose disc may touch the image: lumps sorted by x descending
+    order = np.argsort(-x)
+    xs = -x[order]
+    pair_f, pair_l = [], []
+    for k in range(n_frames):
+        # lump belt x = x + s_k inside [x_lo − R, x_hi + R]
+        a = np.searchsorted(xs, -(x_hi + cfg.r_max_mm * 1.6 - s[k]))
+        b = np.searchsorted(xs, -(x_lo - cfg.r_max_mm * 1.6 - s[k]))
+        if b > a:
+            pair_f.append(np.full(b - a, k))
+            pair_l.append(order[a:b])
+    pf = np.concatenate(pair_f) if pair_f else np.empty(0, dtype=np.int64)
+    pl = np.concatenate(pair_l) if pair_l else np.empty(0, dtype=np.int64)
+    # silhouette centroid on the top plane
+    cx_true = x[pl] + s[pf]
+    cy_true = y[pl]
+    hh = h_true[pl]
+    Hc = nadir[2]
+    full_shift_x = -(cx_true - nadir[0]) * hh / Hc
+    full_shift_y = -(cy_true - nadir[1]) * hh / Hc
+    cxs = cx_true + cfg.kappa * full_shift_x
+    cys = cy_true + cfg.kappa * full_shift_y
+    P = np.stack([cxs, cys, hh, np.ones_like(hh)], -1) @ H_cv.T
+    uv = cam.project(P[:, :3])
+    depth = P[:, 2]
+    s_full = np.hypot(full_shift_x, full_shift_y)
+    ext_mm = np.maximum(r[pl] + cfg.kappa * s_full,
+                        (1 - cfg.kappa) * s_full + r[pl] * (Hc - hh) / Hc)
+    R_px = ext_mm * cam.K[0, 0] / depth * (1 + rng.normal(0, cfg.radius_rel_sigma, len(pl)))
+    u = uv[:, 0] + rng.normal(0, cfg.pixel_sigma_px, len(pl))
+    v = uv[:, 1] + rng.normal(0, cfg.pixel_sigma_px, len(pl))
+    u, R1, fu = _segment(u, R_px, 0.0, W - 1.0)
+    v, R2, fv = _segment(v, R1, 0.0, Hh - 1.0)
+    visible = (fu * fv > 0.05) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= Hh - 1)
+    detected = visible & (rng.random(len(pl)) >= cfg.p_miss)
+    h_est = np.maximum(0.0, hh + bias[pl] + rng.normal(0, cfg.height_sigma_mm, len(pl)))
+    c_det = np.where(rng.random(len(pl)) < cfg.p_class_flip, 1 - cls[pl], cls[pl])
+    det = {"frame": pf[detected], "u": u[detected], "v": v[detected], "radius_px": R2[detected],
+           "height": h_est[detected], "cls": c_det[detected], "truth_id": pl[detected]}
+    # spurious blobs
+    n_sp = rng.poisson(cfg.spurious_per_frame, n_frames)
+    sf = np.repeat(np.arange(n_frames), n_sp)
+    m = len(sf)
+    sp = {"frame": sf, "u": rng.uniform(0, W - 1, m), "v": rng.uniform(0, Hh - 1, m),
+          "radius_px": rng.uniform(20, 150, m), "height": rng.uniform(10, 100, m),
+          "cls": rng.integers(0, 2, m), "truth_id": np.full(m, -1)}
+    det = {k: np.concatenate([det[k], sp[k]]) for k in det}
+    o = np.lexsort((det["u"], det["frame"]))
+    det = {k: val[o] for k, val in det.items()}
+    # truth: top centre at the reading when the lump passes the nadir
+    ref_counts = np.round((nadir[0] - x) / f)
+    ref_enc = np.mod(ref_counts.astype(np.int64) + cfg.encoder_start, modulus)
+    truth = {"lump": np.arange(len(x)), "encoder": ref_enc, "x_belt": x + ref_counts * f,
+             "y_belt": y, "radius_mm": r, "height_mm": h_true, "class": cls}
+    return {"cal": cal, "frames": {"frame": np.arange(n_frames), "encoder": enc}, "det": det,
+            "truth": truth, "config": cfg, "seen": np.unique(pl[detected])}
+
+
+def stream_rows(sim):
+    """STREAM CSV text (header + rows; frames without detections get one row with empty u, v)."""
+    enc = sim["frames"]["encoder"]
+    d = sim["det"]
+    lines = ["frame,encoder,u,v,radius_px,height,class,truth_id"]
+    nf = len(enc)
+    starts = np.searchsorted(d["frame"], np.arange(nf + 1))
+    for k in range(nf):
+        a, b = starts[k], starts[k + 1]
+        if a == b:
+            lines.append(f"{k},{enc[k]},,,,,,")
+            continue
+        for j in range(a, b):
+            lines.append(f"{k},{enc[k]},{d['u'][j]:.3f},{d['v'][j]:.3f},{d['radius_px'][j]:.3f},"
+                         f"{d['height'][j]:.2f},{CLASS_NAMES[d['cls'][j]]},{d['truth_id'][j]}")
+    return "\n".join(lines) + "\n"
+
+
+def truth_rows(sim):
+    t = sim["truth"]
+    lines = ["lump,encoder,x_belt,y_belt,radius_mm,height_mm,class"]
+    for i in range(len(t["lump"])):
+        lines.append(f"{t['lump'][i]},{t['encoder'][i]},{t['x_belt'][i]:.4f},{t['y_belt'][i]:.4f},"
+                     f"{t['radius_mm'][i]:.3f},{t['height_mm'][i]:.3f},{CLASS_NAMES[t['class'][i]]}")
+    return "\n".join(lines) + "\n"
+
+
+def write_stream(sim, out_dir) -> dict:
+    """Write stream.csv, truth.csv and calibration.json atomically into ``out_dir``."""
+    from pathlib import Path
+    from calib.atomic import write_text_atomic
+    out = Path(out_dir)
+    write_text_atomic(out / "stream.csv", stream_rows(sim))
+    write_text_atomic(out / "truth.csv", truth_rows(sim))
+    sim["cal"].save(out / "calibration.json")
+    return {"stream": str(out / "stream.csv"), "truth": str(out / "truth.csv"),
+            "calibration": str(out / "calibration.json"), "frames": int(len(sim["frames"]["frame"])),
+            "detections": int(len(sim["det"]["frame"])), "lumps": int(len(sim["truth"]["lump"]))}
+
+
+# ------------------------------------------------------------------------------------------
+# evaluation against truth
+# ------------------------------------------------------------------------------------------
+def evaluate_members(members, n_lumps: int, seen=None):
+    """Duplicate / merge / miss / spurious counts from target memberships.
+
+    members: dict target → list of truth ids of the detections attributed to it (−1 spurious).
+    A target belongs to the lump most of its detections came from. duplicates = targets beyond
+    the first per lump; merges = targets holding detections of ≥ 2 different lumps; misses =
+    lumps (of ``seen``, default all) with no target; spurious = targets of spurious blobs only.
+    """
+    owner_count = np.zeros(n_lumps, dtype=np.int64)
+    merges = spurious = 0
+    for tid, ids in members.items():
+        ids = np.asarray(ids)
+        real = ids[ids >= 0]
+        if not len(real):
+            spurious += 1
+            continue
+        vals, cnt = np.unique(real, return_counts=True)
+        owner_count[vals[np.argmax(cnt)]] += 1
+        if len(vals) > 1:
+            merges += 1
+    pool = np.arange(n_lumps) if seen is None else np.asarray(seen)
+    dup = int(np.maximum(owner_count - 1, 0).sum())
+    miss = int((owner_count[pool] == 0).sum())
+    return {"lumps": int(len(pool)), "targets": int(len(members)), "duplicates": dup,
+            "merges": int(merges), "misses": miss, "spurious_targets": int(spurious),
+            "duplicate_rate": dup / len(pool), "merge_rate": merges / len(pool),
+            "miss_rate": miss / len(pool)}
+
+
+def truth_at(sim, lump_ids, encoder, f, bits=32):
+    """True (x, y) belt positions (mm) of lumps at raw readings ``encoder`` (arrays)."""
+    from kinematics.belt import encoder_delta
+    t = sim["truth"]
+    d = encoder_delta(np.asarray(encoder, dtype=np.int64), t["encoder"][lump_ids], bits)
+    return t["x_belt"][lump_ids] + f * d, t["y_belt"][lump_ids]

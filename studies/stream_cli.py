@@ -1,0 +1,54 @@
+"""``sortcal simulate-stream -o DIR [--lumps N] [--seed S] ...``: a detection stream from the
+virtual cell (:mod:`studies.stream`) with ground truth.
+
+Writes ``DIR/stream.csv`` (the STREAM format of ``sortcal replay`` plus a ``truth_id`` column:
+the lump each detection came from, −1 for a spurious blob), ``DIR/truth.csv`` (``lump, encoder,
+x_belt, y_belt, radius_mm, height_mm, class``: the lump's true top centre in belt coordinates at
+that reading) and ``DIR/calibration.json`` (the cell's true calibration), so that
+``sortcal replay DIR/calibration.json DIR/stream.csv -o targets.csv`` works end to end.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("simulate-stream", help="simulate a detection stream with truth",
+                              description=__doc__.split("\n\n")[0] + "\n\n" + __doc__.split("\n\n")[1],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--lumps", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--belt-speed-mm-s", type=float, default=500.0)
+    p.add_argument("--fps", type=float, default=7.0)
+    p.add_argument("--p-miss", type=float, default=0.03, help="probability a detection is missed")
+    p.add_argument("--spurious-per-frame", type=float, default=0.1, help="mean spurious blobs per frame")
+    p.add_argument("--pixel-sigma-px", type=float, default=1.0)
+    p.add_argument("--jitter-counts", type=float, default=10.0, help="encoder latch jitter σ")
+    p.add_argument("--p-touch", type=float, default=0.25, help="probability a lump touches the previous one")
+    p.add_argument("--gap-mean-mm", type=float, default=60.0)
+    p.add_argument("--stop-every-s", type=float, default=0.0, help="belt stops every … s (0: never)")
+    p.add_argument("--reverse-every-s", type=float, default=0.0, help="short reversal every … s")
+    p.add_argument("--reverse-mm", type=float, default=100.0)
+    p.add_argument("--k1", type=float, default=0.0, help="radial distortion of the camera")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from calib.errors import InputError
+    from studies.stream import StreamConfig, simulate_stream, write_stream
+
+    if args.lumps < 1:
+        raise InputError("must be >= 1", field="--lumps")
+    if args.fps <= 0 or args.belt_speed_mm_s <= 0:
+        raise InputError("must be > 0", field="--fps/--belt-speed-mm-s")
+    cfg = StreamConfig(lumps=args.lumps, seed=args.seed, belt_speed_mm_s=args.belt_speed_mm_s,
+                       fps=args.fps, p_miss=args.p_miss, spurious_per_frame=args.spurious_per_frame,
+                       pixel_sigma_px=args.pixel_sigma_px, jitter_counts=args.jitter_counts,
+                       p_touch=args.p_touch, gap_mean_mm=args.gap_mean_mm,
+                       stop_every_s=args.stop_every_s, reverse_every_s=args.reverse_every_s,
+                       reverse_mm=args.reverse_mm, k1=args.k1)
+    info = write_stream(simulate_stream(cfg), args.output)
+    print(json.dumps(info))
+    return 0

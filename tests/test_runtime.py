@@ -1,0 +1,303 @@
+"""Tests for ``runtime``: transform chain, sieve, frame-rate planning, de-duplication, motion,
+targeting, CLI. Safety and belt-motion properties are in ``test_runtime_props.py``."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from calib.cli import main as sortcal_main
+from kinematics.delta import DeltaGeometry
+from runtime import framerate
+from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig
+from runtime.motion import MotionLimits, ScalarIK, move_time_s, solve_intercept
+from runtime.pipeline import Sorter
+from runtime.replay import read_stream, replay
+from runtime.safety import ScalarFK, SafetyGate
+from runtime.sieve import sieve_bbox, sieve_paper
+from runtime.targeting import TargetQueue
+from runtime.transform import FrameTransform
+from studies.stream import (StreamConfig, _segment, evaluate_members, simulate_stream,
+                            truth_at, truth_calibration, write_stream)
+
+
+@pytest.fixture(scope="module")
+def cal():
+    return truth_calibration(0)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return simulate_stream(StreamConfig(lumps=600, seed=11))
+
+
+def run_sim(sim, dedup="track", **kw):
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    nf = len(enc)
+    st = np.searchsorted(d["frame"], np.arange(nf + 1))
+    s = Sorter(sim["cal"], dedup=dedup, record=True, **kw)
+    keys = np.arange(len(d["frame"]))
+    retired = []
+    for k in range(nf):
+        a, b = st[k], st[k + 1]
+        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b],
+                      d["height"][a:b], d["cls"][a:b], frame=k, t_s=k / 7.0, keys=keys[a:b])
+        retired += res.retired
+    retired += s.finish()
+    if dedup == "track":
+        members = {t.id: [d["truth_id"][j] for j in s.tracker.members[t.id]] for t in retired}
+    else:
+        members = {}
+        for key, lab in s.paper_members:
+            members.setdefault(lab, []).append(d["truth_id"][key])
+    return s, retired, members
+
+
+# --- imports ------------------------------------------------------------------------------
+def test_runtime_import_is_light():
+    code = ("import sys, runtime, runtime.pipeline, runtime.cli, runtime.replay, runtime.framerate\n"
+            "heavy = [m for m in ('casadi', 'pinocchio', 'cv2', 'matplotlib', 'scipy', 'pandas', 'dask')"
+            " if m in sys.modules]\n"
+            "print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+
+
+# --- transform -------------------------------------------------------------------------
+@pytest.mark.parametrize("k1", [0.0, -0.08])
+def test_transform_agrees_with_calibration(k1):
+    c = truth_calibration(1, k1=k1)
+    tf = FrameTransform(c)
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 2591, 200), rng.uniform(0, 2047, 200)
+    h = rng.uniform(0, 150, 200)
+    ours, _ = tf.pixels_to_belt(u, v, h)
+    ref = c.sightings_to_belt(h, pixels=np.column_stack([u, v]))
+    assert np.allclose(ours, ref, atol=1e-6)
+    assert np.allclose(ours[:, 2], h)
+    # robot frame at a later reading, with the counter wrapping in between
+    e_seen, e_now = 2**32 - 1000, 3000
+    travel = tf.travel_mm(e_now, e_seen)
+    assert travel == pytest.approx(4000 * c.encoder_scale_mm_per_count)
+    assert np.allclose(tf.belt_to_robot(ours, travel), c.belt_to_robot_points(ref, travel))
+
+
+def test_parallax_projection_round_trip(cal):
+    """A belt point at a height, projected to a pixel, comes back on the plane at that height."""
+    tf = FrameTransform(cal)
+    p = np.array([[-1500.0, 250.0, 120.0], [-1300.0, 50.0, 30.0]])
+    P = np.c_[p, np.ones(2)] @ np.linalg.inv(cal.camera_to_belt).T
+    uv = cal.camera.project(P[:, :3])
+    back, depth = tf.pixels_to_belt(uv[:, 0], uv[:, 1], p[:, 2])
+    assert np.allclose(back, p, atol=1e-6)
+    assert np.allclose(depth, P[:, 2])
+    # the wrong height moves the point along the ray: parallax matters
+    wrong, _ = tf.pixels_to_belt(uv[:, 0], uv[:, 1], 0.0)
+    assert np.linalg.norm(wrong[1, :2] - p[1, :2]) > 5.0
+
+
+def test_scalar_kinematics_match_numpy(cal):
+    g = cal.robot
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-20, 60, (50, 3))
+    P = g.fk(q)
+    fk, ik = ScalarFK(g), ScalarIK(g)
+    for i in range(50):
+        assert np.allclose(fk(q[i]), P[i], atol=1e-9)
+        assert np.allclose(ik(*P[i]), g.ik(P[i]), atol=1e-9)
+    assert ik(0.0, 0.0, -3000.0) is None
+
+
+# --- sieve -------------------------------------------------------------------------------
+def test_cut_blob_is_sieved_and_paper_rule_window(cal):
+    tf = FrameTransform(cal)
+    W, H = tf.image_size
+    # a disc cut by the left edge: visible segment's centroid and extent radius
+    c, R, frac = _segment(np.array([50.0]), np.array([200.0]), 0.0, W - 1.0)
+    assert 0 < frac[0] < 1 and c[0] > 50.0
+    assert not sieve_bbox(c, np.array([1000.0]), R, (W, H))[0]
+    assert sieve_bbox(np.array([1296.0]), np.array([1024.0]), np.array([200.0]), (W, H))[0]
+    # paper rule keeps centroids in [r, L - r] only
+    keep = sieve_paper(np.array([100.0, 400.0, 2500.0]), np.array([1000.0] * 3), 370.0, (W, H))
+    assert keep.tolist() == [False, True, False]
+
+
+# --- frame rate ---------------------------------------------------------------------------
+def test_paper_eq17_inconsistency():
+    assert framerate.paper_fps(500, 700, 100) == pytest.approx(2.0)
+    r = framerate.paper_r_for_printed_value()
+    assert r == pytest.approx(207.1, abs=0.1)
+    assert framerate.paper_fps(500, 700, r) == pytest.approx(3.5)
+    assert "2.00 fps" in framerate.paper_inconsistency_note()
+
+
+def test_frame_rate_planner():
+    plan = framerate.plan_frame_rate(500, 700, 100, sightings=2)
+    assert plan["fps"] == 2 and plan["sightings_at_fps"] >= 2
+    # blur and margins shrink the window and raise the rate; 7 fps gives 6+ sightings
+    plan = framerate.plan_frame_rate(500, 700, 100, sightings=6, exposure_s=0.002, margin_mm=10,
+                                     mm_per_px=0.27, processing_s=0.02)
+    assert plan["window_mm"] == pytest.approx(700 - 200 - 1 - 20)
+    assert plan["fps"] == 7 and plan["feasible"]
+    assert any("blur" in n for n in plan["notes"])
+    # brute force: no phase of a lump gets fewer sightings than promised
+    fps, v, w = plan["fps"], 500.0, plan["window_mm"]
+    for phase in np.linspace(0, v / fps, 50, endpoint=False):
+        x = phase + np.arange(0, 40) * v / fps
+        assert ((x >= 0) & (x <= w)).sum() >= plan["sightings_at_fps"]
+    assert not framerate.plan_frame_rate(500, 700, 100, sightings=7, processing_s=0.5)["feasible"]
+
+
+# --- de-duplication ------------------------------------------------------------------------
+def test_tracker_one_target_per_lump(sim):
+    s, retired, members = run_sim(sim)
+    ev = evaluate_members(members, len(sim["truth"]["lump"]), sim["seen"])
+    assert ev["duplicates"] == 0 and ev["misses"] == 0 and ev["merges"] == 0
+    assert ev["spurious_targets"] == 0
+    assert s.dropped["edge"] > 0
+
+
+def test_paper_rule_merges_and_duplicates(sim):
+    _, _, members = run_sim(sim, dedup="paper")
+    ev = evaluate_members(members, len(sim["truth"]["lump"]), sim["seen"])
+    assert ev["duplicates"] > 0 and ev["merges"] > 0
+
+
+def test_paper_rule_compares_distances_only():
+    d = PaperDedup(f_mm_per_count=0.05, delta_mm=5.0)
+    d.update(np.array([[0.0, 0.0, 50.0]]), 0)
+    # belt moved 70 mm; a *different* lump 70 mm away sideways passes as the same
+    labels, new = d.update(np.array([[0.0, 70.0, 50.0]]), 1400)
+    assert not new[0] and labels[0] == 0
+
+
+def test_fused_positions_beat_single_sightings(sim):
+    s, retired, members = run_sim(sim)
+    f = sim["cal"].encoder_scale_mm_per_count
+    d = sim["det"]
+    tf = FrameTransform(sim["cal"])
+    fused_err, single_err = [], []
+    enc_of_frame = sim["frames"]["encoder"]
+    for t in retired:
+        ids = np.asarray(members[t.id])
+        lump = np.bincount(ids[ids >= 0]).argmax()
+        tx, ty = truth_at(sim, np.array([lump]), np.array([t.encoder]), f)
+        fused_err.append(math.hypot(t.x_belt_mm - tx[0], t.y_belt_mm - ty[0]))
+        j = s.tracker.members[t.id][0]        # the first sighting, carried to the same reading
+        p, _ = tf.pixels_to_belt(d["u"][j:j + 1], d["v"][j:j + 1], d["height"][j:j + 1])
+        p = p[0, 0] + float(tf.travel_mm(t.encoder, enc_of_frame[d["frame"][j]])), p[0, 1]
+        single_err.append(math.hypot(p[0] - tx[0], p[1] - ty[0]))
+    ratio = np.sqrt(np.mean(np.square(fused_err)) / np.mean(np.square(single_err)))
+    assert ratio < 0.8
+
+
+def test_tracker_handles_ambiguity_with_assignment():
+    """Two lumps close together (touching 60 mm lumps) swap nothing and stay two targets."""
+    tr = BeltTracker(0.05, (-1000.0, 1000.0), TrackerConfig())
+    for k in range(6):
+        e = k * 1400
+        xy = np.array([[-300.0 + 70 * k, 0.0], [-300.0 + 70 * k + 60.0, 1.0]])
+        det, conf, _ = tr.update(xy, np.array([20.0, 20.0]), np.array([30.0, 30.0]),
+                                 np.array([1, 0]), e, k)
+        assert len(set(det.tolist())) == 2
+    assert tr.size == 2
+
+
+# --- motion and targeting ------------------------------------------------------------------
+def test_intercept_is_a_fixed_point(cal):
+    ik, lim = ScalarIK(cal.robot), MotionLimits()
+    q0 = ik(0.0, 0.0, -800.0)
+    p = cal.belt_to_robot_points([[-300.0, 150.0, 60.0]])[0]
+    bd = cal.belt_to_robot[:3, 0]
+    sol = solve_intercept(ik, q0, tuple(p), tuple(bd), 500.0, lim)
+    assert sol is not None
+    t_check = move_time_s(q0, ik(*sol.point_mm), lim) + lim.latency_s
+    assert t_check == pytest.approx(sol.t_s, abs=2e-4)
+    assert np.allclose(sol.point_mm, p + 500.0 * sol.t_s * bd)
+    # trapezoid: a long move is limited by v_max, a short one by a_max
+    assert move_time_s([0, 0, 0], [90, 0, 0], lim) == pytest.approx(90 / 300 + 300 / 3000 + lim.settle_s)
+    assert move_time_s([0, 0, 0], [3, 0, 0], lim) == pytest.approx(2 * math.sqrt(3 / 3000) + lim.settle_s)
+
+
+def test_queue_picks_expires_and_removes(cal):
+    tf = FrameTransform(cal)
+    gate = SafetyGate(cal)
+    q = TargetQueue(tf, gate, pick_classes=[1])
+    q.add([0, 1, 2], [-400.0, -200.0, 0.0], [150.0, 200.0, 250.0], [50.0, 60.0, 40.0], [1, 1, 0])
+    assert q.size == 2 and q.stats["not_a_pick_class"] == 1
+    q0 = ScalarIK(cal.robot)(0.0, 200.0, -800.0)
+    pick = q.plan(q0, 0.0, 500.0)
+    assert pick is not None and pick.target == 1   # the most downstream lump is the most urgent
+    assert gate.command(pick.command.target_mm)[0] is not None
+    q.done(pick.target, success=True)
+    assert q.ids().tolist() == [0]
+    # the belt carries the rest out of the workspace: it expires
+    assert q.expire(5000.0, 500.0) == [0] and q.size == 0
+
+
+def test_sorter_plans_safe_picks_on_a_stream(sim):
+    """A simulated pick loop: every planned command passes the gate and is reachable."""
+    s = Sorter(sim["cal"], pick_classes=[1])
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
+    q = ScalarIK(sim["cal"].robot)(0.0, 200.0, -750.0)
+    busy_until, picks = 0.0, 0
+    for k in range(len(enc)):
+        a, b = st[k], st[k + 1]
+        s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
+                d["cls"][a:b], frame=k, t_s=k / 7.0)
+        if k / 7.0 >= busy_until:
+            p = s.plan(q)
+            if p is not None:
+                assert sim["cal"].robot.reachable(np.array(p.command.target_mm), 2.0)
+                s.queue.done(p.target, True)
+                q = list(p.command.joints_deg)
+                busy_until = k / 7.0 + p.t_s + 0.3
+                picks += 1
+    assert picks > 50
+    assert s.queue.stats["picked"] == picks
+
+
+# --- CLI ------------------------------------------------------------------------------------
+def test_cli_end_to_end(tmp_path):
+    out = tmp_path / "sim"
+    assert sortcal_main(["simulate-stream", "-o", str(out), "--lumps", "150", "--seed", "4"]) == 0
+    for name in ("stream.csv", "truth.csv", "calibration.json"):
+        assert (out / name).exists()
+    tgt = tmp_path / "targets.csv"
+    assert sortcal_main(["replay", str(out / "calibration.json"), str(out / "stream.csv"),
+                         "-o", str(tgt)]) == 0
+    lines = tgt.read_text().splitlines()
+    assert lines[0] == "target,frame,encoder,x_belt,y_belt,height,sightings,class"
+    assert len(lines) - 1 == 150
+    assert sortcal_main(["replay", str(out / "calibration.json"), str(out / "stream.csv"),
+                         "-o", str(tmp_path / "p.csv"), "--dedup", "paper"]) == 0
+    stream = read_stream(out / "stream.csv")
+    assert stream["n_detections"] == len(stream["truth_id"])
+
+
+def test_cli_bad_input_names_row_and_field(tmp_path, capsys):
+    sim_dir = tmp_path / "sim"
+    sortcal_main(["simulate-stream", "-o", str(sim_dir), "--lumps", "5"])
+    bad = tmp_path / "bad.csv"
+    bad.write_text("frame,encoder,u,v,radius_px,height,class\n0,100,10,10,5,20,coal\n1,abc,,,,,\n")
+    assert sortcal_main(["replay", str(sim_dir / "calibration.json"), str(bad), "-o",
+                         str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "row 2" in err and "encoder" in err
+    bad.write_text("frame,encoder,u,v,radius_px,class\n")
+    assert sortcal_main(["replay", str(sim_dir / "calibration.json"), str(bad), "-o",
+                         str(tmp_path / "o.csv")]) == 2
+    assert "height" in capsys.readouterr().err
+    # unusable numbers are dropped and counted, not fatal
+    bad.write_text("frame,encoder,u,v,radius_px,height,class\n0,100,nan,10,5,20,coal\n"
+                   "1,200,99999,10,5,20,\n")
+    assert sortcal_main(["replay", str(sim_dir / "calibration.json"), str(bad), "-o",
+                         str(tmp_path / "o.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "nonfinite" in err and "out_of_image" in err
+    assert not (tmp_path / "o.csv").read_text().splitlines()[1:]
