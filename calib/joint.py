@@ -73,7 +73,7 @@ class ObservationBlocks:
     obs_index: np.ndarray    # (N,) index in the session
     target: np.ndarray       # (N,)
     data: np.ndarray         # (N, model.DATA_SIZE[kind])
-    whiten: np.ndarray       # (N, m, m) square-root information (assumed noise)
+    whiten: object           # square-root information: a scalar, or (N, m, m) matrices
 
 
 @dataclass
@@ -139,14 +139,14 @@ class JointProblem:
         if len(t):
             data = np.column_stack([np.radians(t.joints_deg), self._counts(t.encoder, t.target),
                                     t.height_mm])
-            W = np.repeat(np.eye(3)[None] / nz.touch_mm, len(t), axis=0)
+            W = 1.0 / nz.touch_mm
             blocks.append(ObservationBlocks("touch", t.obs_index, t.target, data, W))
         sg = s.sightings
         px = sg.is_pixel
         if np.any(px):
             data = np.column_stack([sg.pixel[px], self._counts(sg.encoder[px], sg.target[px]),
                                     sg.height_mm[px]])
-            W = np.repeat(np.eye(2)[None] / nz.pixel_px, int(px.sum()), axis=0)
+            W = 1.0 / nz.pixel_px
             blocks.append(ObservationBlocks("pixel", sg.obs_index[px], sg.target[px], data, W))
         if np.any(~px):
             xyz = sg.camera_xyz[~px]
@@ -210,9 +210,7 @@ class JointProblem:
         offset = 0
         for b in self.blocks:
             r, Jg, Jt = model.evaluate(b.kind, base, state.targets[b.target], b.data)
-            r = np.einsum("nij,nj->ni", b.whiten, r)
-            Jg = np.einsum("nij,njk->nik", b.whiten, Jg[:, :, cols])
-            Jt = np.einsum("nij,njk->nik", b.whiten, Jt)
+            r, Jg, Jt = _whiten(b.whiten, r, Jg[:, :, cols], Jt)
             n, m = r.shape
             block_ids = offset + np.arange(n)
             keep = self.keep[block_ids]
@@ -287,7 +285,7 @@ class JointProblem:
         offset = 0
         for b in self.blocks:
             r, _, _ = model.evaluate(b.kind, base, state.targets[b.target], b.data)
-            w = np.linalg.norm(np.einsum("nij,nj->ni", b.whiten, r), axis=1)
+            w = np.linalg.norm(_whiten(b.whiten, r), axis=1)
             flag = outliers[offset:offset + len(r)]
             by_kind[b.kind] = r[~flag]
             for k in range(len(r)):
@@ -329,6 +327,15 @@ class JointProblem:
                    "covariance_convention": "local perturbations at the stored estimate, mm "
                    "and rad (see calib.params): belt R·Exp(w) and plane offset; camera R·Exp(w) "
                    "and translation in the belt frame; encoder f·(1+s); Delta additive"})
+
+
+def _whiten(W, r, *jacobians):
+    """Apply square-root information: a scalar (isotropic noise) or (N,m,m) matrices."""
+    if np.isscalar(W):
+        out = [r * W] + [J * W for J in jacobians]
+    else:
+        out = [np.matmul(W, r[:, :, None])[:, :, 0]] + [np.matmul(W, J) for J in jacobians]
+    return out[0] if not jacobians else tuple(out)
 
 
 def calibrate_joint(session: Session, with_delta: bool = True, loss: str = "huber",

@@ -50,7 +50,9 @@ class Loss:
         self.kind, self.quantile = kind, quantile
 
     def _k2(self, dof):
-        return chi2.ppf(self.quantile, dof)
+        dof = np.asarray(dof)
+        values = np.unique(dof)   # a handful of distinct dofs: one ppf each
+        return np.asarray(chi2.ppf(self.quantile, values))[np.searchsorted(values, dof)]
 
     def rho(self, s2, dof):
         if self.kind == "linear":
@@ -80,40 +82,53 @@ class SolveInfo:
     message: str
 
 
-class _Grouped:
-    """Row → target bookkeeping for the Schur complement (rows sorted by target once)."""
+def _target_matrix(lin: Linearization, n_targets: int):
+    """Jt as a sparse (M, 2T) matrix: row i holds its two target derivatives in the
+    columns of its own target."""
+    from scipy.sparse import csr_matrix
 
-    def __init__(self, target: np.ndarray, n_targets: int):
-        self.order = np.argsort(target, kind="stable")
-        sorted_t = target[self.order]
-        self.present = np.unique(sorted_t)
-        self.starts = np.searchsorted(sorted_t, self.present)
-        self.n_targets = n_targets
-
-    def sum(self, per_row):
-        """Sum a per-row array (M, ...) over each target's rows → (n_targets, ...)."""
-        out = np.zeros((self.n_targets,) + per_row.shape[1:])
-        out[self.present] = np.add.reduceat(per_row[self.order], self.starts, axis=0)
-        return out
+    m = len(lin.r)
+    cols = np.stack([2 * lin.target, 2 * lin.target + 1], axis=1).ravel()
+    rows = np.repeat(np.arange(m), 2)
+    return csr_matrix((lin.Jt.ravel(), (rows, cols)), shape=(m, 2 * n_targets))
 
 
 def normal_equations(lin: Linearization, weights_rows: np.ndarray, n_targets: int):
     """A (n,n), b_g (n,), B (T,n,2), D (T,2,2), b_t (T,2) of the weighted data rows."""
     w = weights_rows
-    Jg, Jt, r = lin.Jg, lin.Jt, lin.r
-    grouped = _Grouped(lin.target, n_targets)
-    A = (Jg * w[:, None]).T @ Jg
-    b_g = Jg.T @ (w * r)
-    B = grouped.sum((w[:, None, None] * Jg[:, :, None]) * Jt[:, None, :])
-    D = grouped.sum((w[:, None, None] * Jt[:, :, None]) * Jt[:, None, :])
-    b_t = grouped.sum((w * r)[:, None] * Jt)
+    Jg, r = lin.Jg, lin.r
+    Jt = _target_matrix(lin, n_targets)
+    wJg = Jg * w[:, None]
+    A = wJg.T @ Jg
+    b_g = wJg.T @ r
+    B = np.asarray((Jt.T @ wJg)).reshape(n_targets, 2, -1).transpose(0, 2, 1)
+    wr = w * r
+    b_t = np.asarray(Jt.T @ wr).reshape(n_targets, 2)
+    wJt = lin.Jt * w[:, None]
+    D = np.zeros((n_targets, 2, 2))
+    for a in range(2):
+        for b in range(2):
+            D[:, a, b] = np.bincount(lin.target, weights=wJt[:, a] * lin.Jt[:, b],
+                                     minlength=n_targets)
     return A, b_g, B, D, b_t
+
+
+def _inv2(D):
+    """Inverses of 2×2 blocks (T,2,2), regularised so that empty targets stay finite."""
+    a, b, c, d = D[:, 0, 0] + 1e-12, D[:, 0, 1], D[:, 1, 0], D[:, 1, 1] + 1e-12
+    det = a * d - b * c
+    out = np.empty_like(D)
+    out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = d / det, -b / det, -c / det, a / det
+    return out
 
 
 def schur(A, B, D):
     """A − Σ_j B_j D_j⁻¹ B_jᵀ and the D⁻¹ blocks (targets eliminated)."""
-    Dinv = np.linalg.inv(D + 1e-12 * np.eye(2))
-    return A - np.einsum("tik,tkl,tjl->ij", B, Dinv, B), Dinv
+    Dinv = _inv2(D)
+    BD = np.matmul(B, Dinv)                       # (T, n, 2)
+    n = A.shape[0]
+    S = A - BD.transpose(1, 0, 2).reshape(n, -1) @ B.transpose(1, 0, 2).reshape(n, -1).T
+    return S, Dinv
 
 
 def solve(linearize: Callable, retract: Callable, state, n_targets: int,
@@ -144,7 +159,8 @@ def solve(linearize: Callable, retract: Callable, state, n_targets: int,
             Ad = A + lam * np.diag(np.maximum(np.diag(A), 1e-12))
             Dd = D + lam * (D * np.eye(2)[None])
             S, Dinv = schur(Ad, B, Dd)
-            rhs = b_g - np.einsum("tik,tkl,tl->i", B, Dinv, b_t)
+            Db = np.einsum("tkl,tl->tk", Dinv, b_t)
+            rhs = b_g - np.einsum("tik,tk->i", B, Db)
             try:
                 dg = -np.linalg.solve(S, rhs)
             except np.linalg.LinAlgError:

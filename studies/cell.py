@@ -75,6 +75,8 @@ class CellConfig:
     xyz_noise_lateral_mm: float = 0.1   # a target-board pose at ~0.9 m: lateral is good,
     xyz_noise_depth_mm: float = 0.4     # depth along the ray is several times worse
     joint_resolution_deg: float = 0.001
+    misplaced_touches: int = 0           # touches placed this far off their target (gross errors)
+    misplace_mm: float = 20.0
     # held-out validation
     n_validation: int = 200
     validation_height_mm: tuple = (0.0, 150.0)
@@ -114,6 +116,7 @@ class Cell:
     session: dict
     validation: dict                      # arrays: id, encoder_seen, encoder_now, height, pixel, camera_xyz, target_robot, belt_seen
     targets_belt: np.ndarray              # (T,3) calibration targets at encoder_ref
+    misplaced: list = field(default_factory=list)   # observation indices of gross touch errors
 
     def truth_calibration(self) -> Calibration:
         """The true cell as a calibration (what a perfect calibration would give)."""
@@ -152,6 +155,7 @@ class Cell:
             "robot": {"nominal": self.nominal.to_dict(), "true": self.true_robot.to_dict()},
             "targets": [{"id": tid, "belt_at_encoder_ref": p.tolist()} for tid, p in
                         zip(self.session_target_ids(), self.targets_belt)],
+            "misplaced_observations": list(self.misplaced),
             "validation": [{"id": v["id"][i], "encoder_now": int(v["encoder_now"][i]),
                             "target_robot": v["target_robot"][i].tolist()}
                            for i in range(len(v["id"]))],
@@ -194,6 +198,7 @@ class _Simulator:
         else:
             self.encoder = int(rng.integers(0, self.modulus // 4))
         self.encoder_ref = self.encoder   # unwrapped int; readings are taken modulo 2^bits
+        self.misplaced: list[int] = []     # observation indices of gross touch errors
 
     def _true_robot(self) -> DeltaGeometry:
         cfg, rng, nom = self.cfg, self.rng, self.nominal
@@ -280,8 +285,12 @@ class _Simulator:
         noisy = p_cam + lateral + ray * self.rng.normal(0, self.cfg.xyz_noise_depth_mm)
         return {"camera_xyz": [round(float(v), 4) for v in noisy]}
 
-    def _touch(self, p_belt):
+    def _touch(self, p_belt, misplaced=False):
         target = self._belt_to_robot(p_belt)
+        if misplaced:   # a gross error: the engineer touched the wrong spot, in the belt plane
+            a = self.rng.uniform(0, 2 * math.pi)
+            target = target + self.cfg.misplace_mm * (math.cos(a) * self.belt_to_robot[:3, 0]
+                                                      + math.sin(a) * self.belt_to_robot[:3, 1])
         for _ in range(100):
             landed = target + self.rng.normal(0, self.cfg.touch_noise_mm, 3)
             joints = self.true_robot.ik(landed)
@@ -326,6 +335,8 @@ class _Simulator:
         total = int(counts.sum())
         strata = (self.rng.permutation(total) + self.rng.random(total)) / total
         used = 0
+        misplaced = set(self.rng.choice(total, size=min(cfg.misplaced_touches, total),
+                                        replace=False).tolist()) if cfg.misplaced_touches else set()
         # targets spread across the belt width the same way
         across = (self.rng.permutation(len(counts)) + self.rng.random(len(counts))) / len(counts)
         observations, targets_belt = [], []
@@ -344,14 +355,19 @@ class _Simulator:
                                          "encoder": self.reading(self.encoder), **self._sight(p, kind)})
                 self.encoder += int(self.rng.integers(200, 2000))   # a short jog between sightings
             mine = strata[used:used + int(n_touch)]
+            first_touch = used
             used += int(n_touch)
-            for x_touch in self._reachable_xs(y, h, int(n_touch), mine):
+            for j, x_touch in enumerate(self._reachable_xs(y, h, int(n_touch), mine)):
                 travel = x_touch - (x_ref + self.scale * (self.encoder - self.encoder_ref))
                 if travel > 0:
                     self.encoder += int(round(travel / self.scale))
                 p = [x_ref + self.scale * (self.encoder - self.encoder_ref), y, h]
+                bad = (first_touch + j) in misplaced
                 observations.append({"type": "touch", "target": tid, "height": h,
-                                     "encoder": self.reading(self.encoder), **self._touch(p)})
+                                     "encoder": self.reading(self.encoder),
+                                     **self._touch(p, misplaced=bad)})
+                if bad:
+                    self.misplaced.append(len(observations) - 1)
         return observations, np.array(targets_belt)
 
     def validation(self):
@@ -399,4 +415,4 @@ def make_cell(config: CellConfig | None = None, **overrides) -> Cell:
     validation = sim.validation()
     return Cell(cfg, sim.nominal, sim.true_robot, sim.belt_to_robot, sim.camera_to_belt,
                 sim.camera, sim.scale, sim.reading(sim.encoder_ref), session, validation,
-                targets_belt)
+                targets_belt, sim.misplaced)
