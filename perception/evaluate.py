@@ -57,3 +57,25 @@ def precision_recall(true_labels: list[str], predicted: list[str], positive: str
     precision = tp / p.sum() if p.sum() else float("nan")
     recall = tp / t.sum() if t.sum() else float("nan")
     return precision, recall
+
+
+def labelled_features(seeds, n_lumps: int = 12, settings=None, **render_kw
+                      ) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """Render one frame per seed, detect lumps and label them from the ground truth.
+
+    Returns features (N, F), true classes (N,) and border flags (N,) of every detection that
+    matched a lump (false positives are left out).
+    """
+    from perception.lumps import detect_lumps
+    from perception.render import render_belt_frame
+    feats, labels, border = [], [], []
+    for seed in seeds:
+        frame = render_belt_frame(seed, n_lumps, **render_kw)
+        matches, _ = match_lumps(frame, detect_lumps(frame.image, settings))
+        for m in matches:
+            if m.truth is not None:
+                feats.append(m.lump.features)
+                labels.append(m.truth.cls)
+                border.append(m.lump.border)
+    n_features = len(feats[0]) if feats else 0
+    return (np.array(feats).reshape(-1, n_features), labels, np.array(border, bool))

@@ -29,7 +29,7 @@ FEATURE_NAMES = (
     "grey_std",      # std of grey inside the lump (grey levels)
     "fine_texture",  # mean |I(v+1, u) − I(v, u)| inside the lump: vertical neighbours, i.e.
                      # across the direction of motion blur (grey levels)
-    "bright_fraction",  # fraction of interior pixels brighter than mean + 3·fine_texture
+    "bright_fraction",  # fraction of interior pixels brighter than mean + 3·grey_std (glints)
 )
 
 
@@ -195,7 +195,7 @@ def region_features(roi: np.ndarray, interior: np.ndarray, belt_level: float) ->
     # vertical neighbour differences on every other row pair (half the pairs, half the cost)
     diff = cv2.absdiff(roi[1::2][: h // 2], roi[0::2][: h // 2])
     fine = float(cv2.mean(diff, mask=interior[0::2][: h // 2])[0])
-    bright = cv2.compare(roi, mean + 3.0 * max(fine, 1.0), cv2.CMP_GT)
+    bright = cv2.compare(roi, mean + 3.0 * max(std, 1.0), cv2.CMP_GT)
     bright_fraction = cv2.countNonZero(cv2.bitwise_and(bright, interior)) / n
     return np.array([belt_level - mean, std, fine, bright_fraction])
 

@@ -163,8 +163,9 @@ def _fill_polygon(mask: np.ndarray, polygon_px: np.ndarray, offset=(0, 0), value
 def polygon_coverage(polygon_px: np.ndarray, shape: tuple[int, int], offset=(0, 0),
                      supersample: int = 4) -> np.ndarray:
     """Fraction of each pixel covered by the polygon, float32 ``shape``, by filling it at
-    ``supersample``× resolution and averaging. (A plain ``fillPoly`` includes every pixel the
-    edge touches, a ≈ 0.5 px dilation that moved centroids by a few 0.01 px.)"""
+    ``supersample``× resolution and averaging. ``fillPoly`` includes every pixel an edge
+    touches: at 1× that is a ≈ 0.5 px dilation (it moved centroids by a few 0.01 px), at 4×
+    ≈ 0.125 px."""
     import cv2
     f = supersample
     h, w = shape

@@ -1,0 +1,200 @@
+"""Benchmarks of the perception goals, measured on rendered images against their ground truth.
+
+    python -m perception.bench all            # fps, centroid, classifier, charuco
+    python -m perception.bench fps [--frames 20 --repeats 5]
+    python -m perception.bench centroid [--frames 60]
+    python -m perception.bench classifier [--frames 60]
+    python -m perception.bench charuco [--views 15 --runs 5]
+    python -m perception.bench train-classifier   # writes perception/models/lump_classifier.json
+
+Timing runs on one core: the process is pinned to one CPU, OpenCV runs single-threaded and
+OPENBLAS_NUM_THREADS=1. Seeds: test frames use seeds 0…, training frames 1000…, so the
+classifier is never scored on the frames it was fitted on.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+TRAIN_SEED0 = 1000
+LUMPS_PER_FRAME = 12
+
+
+def single_core() -> str:
+    import cv2
+    cv2.setNumThreads(1)
+    try:
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+        return f"pinned to CPU {cpu}, cv2 threads 1"
+    except (AttributeError, OSError):
+        return "cv2 threads 1 (no CPU pinning on this OS)"
+
+
+def bench_fps(frames: int = 20, repeats: int = 5) -> dict:
+    """Per-frame time of detect_lumps + classification on full-size 2592×2048 frames."""
+    from perception.classify import default_classifier
+    from perception.lumps import detect_lumps
+    from perception.render import render_belt_frame
+    note = single_core()
+    clf = default_classifier()
+    images = [render_belt_frame(seed, LUMPS_PER_FRAME).image for seed in range(frames)]
+    detect_lumps(images[0], classifier=clf)          # warm-up
+    times, counts = [], []
+    for _ in range(repeats):
+        for img in images:
+            t0 = time.perf_counter()
+            lumps = detect_lumps(img, classifier=clf)
+            times.append((time.perf_counter() - t0) * 1e3)
+            counts.append(len(lumps))
+    t = np.array(times)
+    return {"benchmark": "fps", "image_size": list(images[0].shape[::-1]), "frames": frames,
+            "repeats": repeats, "lumps_per_frame_mean": float(np.mean(counts)),
+            "median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
+            "max_ms": float(t.max()), "fps_at_median": float(1e3 / np.median(t)),
+            "goal_ms": 44.0, "goal_met": bool(np.median(t) <= 44.0), "threads": note}
+
+
+def bench_centroid(frames: int = 60) -> dict:
+    """Centroid error of complete lumps; border flags of cut lumps."""
+    from perception.evaluate import match_lumps
+    from perception.lumps import detect_lumps
+    from perception.render import render_belt_frame
+    errors, cut_as_complete, complete_as_border, false_pos, missed_complete = [], 0, 0, 0, 0
+    n_cut = 0
+    for seed in range(frames):
+        frame = render_belt_frame(seed, LUMPS_PER_FRAME)
+        matches, missed = match_lumps(frame, detect_lumps(frame.image))
+        missed_complete += sum(1 for t in missed if not t.cut)
+        for m in matches:
+            if m.truth is None:
+                false_pos += 1
+            elif m.truth.cut:
+                n_cut += 1
+                cut_as_complete += int(not m.lump.border)
+            else:
+                errors.append(m.centroid_error_px)
+                complete_as_border += int(m.lump.border)
+    e = np.array(errors)
+    return {"benchmark": "centroid", "frames": frames, "complete_lumps": int(e.size),
+            "error_px_mean": float(e.mean()), "error_px_median": float(np.median(e)),
+            "error_px_p95": float(np.percentile(e, 95)), "error_px_max": float(e.max()),
+            "goal_px": 0.3, "goal_met": bool(e.max() <= 0.3 and cut_as_complete == 0),
+            "cut_lumps_detected": n_cut, "cut_reported_complete": cut_as_complete,
+            "complete_flagged_border": complete_as_border, "false_positives": false_pos,
+            "complete_lumps_missed": missed_complete}
+
+
+def bench_classifier(frames: int = 60) -> dict:
+    """Precision/recall of the default classifier on test frames (not the training seeds)."""
+    from perception.classify import default_classifier
+    from perception.evaluate import labelled_features, precision_recall
+    X, y, border = labelled_features(range(frames), LUMPS_PER_FRAME)
+    labels, _ = default_classifier().classify(X)
+    out = {"benchmark": "classifier", "frames": frames, "lumps": len(y),
+           "accuracy": float(np.mean(np.array(labels) == np.array(y)))}
+    for subset, sel in (("all", np.ones(len(y), bool)), ("complete", ~border),
+                        ("border", border)):
+        yt = [v for v, s in zip(y, sel) if s]
+        yp = [v for v, s in zip(labels, sel) if s]
+        for cls in ("coal", "gangue"):
+            p, r = precision_recall(yt, yp, cls)
+            out[f"{subset}_{cls}_precision"] = p
+            out[f"{subset}_{cls}_recall"] = r
+        out[f"{subset}_n"] = len(yt)
+    return out
+
+
+def train_classifier(frames: int = 80, path=None) -> dict:
+    from perception.classify import DEFAULT_MODEL_PATH, GaussianClassifier
+    from perception.evaluate import labelled_features
+    X, y, _ = labelled_features(range(TRAIN_SEED0, TRAIN_SEED0 + frames), LUMPS_PER_FRAME)
+    clf = GaussianClassifier.fit(X, y)
+    target = path or DEFAULT_MODEL_PATH
+    clf.save(target)
+    return {"benchmark": "train-classifier", "frames": frames, "lumps": len(y),
+            "seeds": [TRAIN_SEED0, TRAIN_SEED0 + frames - 1], "written": str(target)}
+
+
+def charuco_run(n_views: int, seed: int, camera=None, px_per_mm: float = 8.0, fix_k3=True):
+    """Render ``n_views`` ChArUco views, detect, calibrate; returns (result, truth camera)."""
+    from perception.camera import demo_camera
+    from perception.charuco import BoardSpec, calibrate_intrinsics, detect_charuco, make_detector
+    from perception.render import random_board_poses, render_charuco_view
+    board = BoardSpec()
+    camera = camera or demo_camera()
+    detector = make_detector(board)
+    poses = random_board_poses(n_views, board, camera, seed=seed)
+    detections = [detect_charuco(render_charuco_view(board, camera, r, t, seed=seed * 100 + i,
+                                                     px_per_mm=px_per_mm)[0], board, detector)
+                  for i, (r, t) in enumerate(poses)]
+    return calibrate_intrinsics(detections, board, camera.image_size, fix_k3=fix_k3), camera
+
+
+def bench_charuco(views: int = 15, runs: int = 5) -> dict:
+    """Focal-length recovery from ``views`` rendered views, repeated over ``runs`` pose sets."""
+    rows = []
+    for run in range(runs):
+        res, cam = charuco_run(views, seed=run)
+        K, K0 = res.camera.K, cam.K
+        rows.append({"run": run, "views_used": res.n_views, "corners": res.n_corners,
+                     "rms_px": res.rms_px,
+                     "fx_error_pct": 100 * (K[0, 0] / K0[0, 0] - 1),
+                     "fy_error_pct": 100 * (K[1, 1] / K0[1, 1] - 1),
+                     "cx_error_px": K[0, 2] - K0[0, 2], "cy_error_px": K[1, 2] - K0[1, 2],
+                     "k1_error": res.camera.dist[0] - cam.dist[0],
+                     "fx_std_pct": 100 * res.std["fx"] / K0[0, 0]})
+    worst = max(max(abs(r["fx_error_pct"]), abs(r["fy_error_pct"])) for r in rows)
+    return {"benchmark": "charuco", "views": views, "runs": rows,
+            "worst_focal_error_pct": worst, "goal_pct": 0.2, "goal_met": bool(worst <= 0.2),
+            "camera": "SPEC §7 camera with distortion " + str(list(cam.dist))}
+
+
+def _print(result: dict) -> None:
+    name = result["benchmark"]
+    print(f"== {name}")
+    for k, v in result.items():
+        if k == "runs":
+            for r in v:
+                print("   " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}"
+                                        for a, b in r.items()))
+        elif k != "benchmark":
+            print(f"   {k}: {v:.4g}" if isinstance(v, float) else f"   {k}: {v}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m perception.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("which", choices=["all", "fps", "centroid", "classifier", "charuco",
+                                     "train-classifier"])
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--views", type=int, default=15)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
+    a = p.parse_args(argv)
+    jobs = {"fps": lambda: bench_fps(a.frames or 20, a.repeats),
+            "centroid": lambda: bench_centroid(a.frames or 60),
+            "classifier": lambda: bench_classifier(a.frames or 60),
+            "charuco": lambda: bench_charuco(a.views, a.runs),
+            "train-classifier": lambda: train_classifier(a.frames or 80)}
+    order = ["centroid", "classifier", "charuco", "fps"] if a.which == "all" else [a.which]
+    for name in order:
+        t0 = time.perf_counter()
+        result = jobs[name]()
+        result["wall_s"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(result)) if a.json else _print(result)
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

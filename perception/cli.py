@@ -1,0 +1,125 @@
+"""``sortcal detect IMAGE... [--json]``: lumps in belt images.
+
+One JSON object per image (one per line with ``--json``)::
+
+    {"image": PATH, "ms": 12.3,
+     "detections": [{"u", "v", "area_px", "radius_px", "border", "class", "score"}, ...]}
+
+``u, v`` are the sub-pixel centroid in pixels (centre of the top-left pixel at (0, 0)),
+``area_px`` px², ``radius_px`` the equivalent radius sqrt(area/π), ``border`` true when the
+image edge cuts the lump (its centroid is then that of the visible part), ``class`` "coal" or
+"gangue", ``score`` the classifier's posterior probability of that class. ``ms`` is the time
+to detect and classify, without reading the file.
+"""
+from __future__ import annotations
+
+import argparse
+
+from calib.errors import InputError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "detect", help="detect and classify coal/gangue lumps in belt images",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("images", nargs="+", metavar="IMAGE",
+                   help="greyscale belt images (PNG, TIFF, ...; colour images are converted)")
+    p.add_argument("--json", action="store_true", help="print one JSON object per image")
+    p.add_argument("-o", "--output", metavar="FILE",
+                   help="also write the JSON lines to FILE (written atomically)")
+    p.add_argument("--classifier", metavar="MODEL.json|module:attr",
+                   help="classifier to use instead of the built-in model")
+    p.add_argument("--no-classify", action="store_true", help="skip classification")
+    p.add_argument("--contrast", type=float, default=None,
+                   help="grey levels from the belt level that count as material (default 20)")
+    p.add_argument("--min-area", type=float, default=None, metavar="PX",
+                   help="smallest region reported, px² (default 8000)")
+    p.add_argument("--belt-level", type=float, default=None, metavar="GREY",
+                   help="belt grey level (default: estimated per image)")
+    p.set_defaults(func=run)
+
+
+def _settings(args):
+    from perception.lumps import DetectorSettings
+    s = DetectorSettings()
+    if args.contrast is not None:
+        if not 0 < args.contrast < 255:
+            raise InputError(f"--contrast must be in (0, 255), got {args.contrast}")
+        s.contrast = args.contrast
+    if args.min_area is not None:
+        if args.min_area < 1:
+            raise InputError(f"--min-area must be ≥ 1 px², got {args.min_area}")
+        s.min_area_px = args.min_area
+    if args.belt_level is not None:
+        if not 0 <= args.belt_level <= 255:
+            raise InputError(f"--belt-level must be in [0, 255], got {args.belt_level}")
+        s.belt_level = args.belt_level
+    return s
+
+
+def _classifier(args):
+    from perception.classify import default_classifier, load_classifier
+    if args.no_classify:
+        return None
+    if args.classifier:
+        try:
+            return load_classifier(args.classifier)
+        except ValueError as exc:
+            raise InputError(str(exc), source=args.classifier) from exc
+    return default_classifier()
+
+
+def read_grey(path: str):
+    """Read an image file as greyscale uint8 (H, W); InputError if unreadable."""
+    import cv2
+    import numpy as np
+    from pathlib import Path
+    if not Path(path).is_file():
+        raise InputError("no such image file", source=path)
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError("cannot read as an image", source=path)
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        img = cv2.cvtColor(img, code)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise InputError(f"unsupported pixel format {img.dtype} {img.shape}", source=path)
+    return img
+
+
+def format_table(record: dict) -> str:
+    lines = [f"{record['image']}: {len(record['detections'])} lumps, {record['ms']:.1f} ms"]
+    if record["detections"]:
+        lines.append(f"  {'u':>9} {'v':>9} {'area_px':>9} {'r_px':>7} {'border':>6} "
+                     f"{'class':>7} {'score':>6}")
+        for d in record["detections"]:
+            score = "" if d["score"] is None else f"{d['score']:.3f}"
+            lines.append(f"  {d['u']:9.2f} {d['v']:9.2f} {d['area_px']:9.0f} "
+                         f"{d['radius_px']:7.1f} {'yes' if d['border'] else 'no':>6} "
+                         f"{d['class']:>7} {score:>6}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    import json
+    import os
+    import time
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from perception.lumps import detect_lumps
+    settings = _settings(args)
+    classifier = _classifier(args)
+    images = [(path, read_grey(path)) for path in args.images]   # fail before any output
+    lines = []
+    for path, img in images:
+        t0 = time.perf_counter()
+        lumps = detect_lumps(img, settings, classifier)
+        ms = (time.perf_counter() - t0) * 1e3
+        record = {"image": path, "ms": round(ms, 2), "detections": [l.as_dict() for l in lumps]}
+        lines.append(json.dumps(record))
+        print(lines[-1] if args.json else format_table(record), flush=True)
+    if args.output:
+        from calib.atomic import write_text_atomic
+        write_text_atomic(args.output, "\n".join(lines) + "\n")
+    return 0
