@@ -25,7 +25,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 TRAIN_SEED0 = 1000
-LUMPS_PER_FRAME = 12
+LUMPS_PER_FRAME = 12      # lumps attempted per frame (≈ 8 land in view)
 
 
 def single_core() -> str:
@@ -39,14 +39,15 @@ def single_core() -> str:
         return "cv2 threads 1 (no CPU pinning on this OS)"
 
 
-def bench_fps(frames: int = 20, repeats: int = 5) -> dict:
-    """Per-frame time of detect_lumps + classification on full-size 2592×2048 frames."""
+def bench_fps(frames: int = 20, repeats: int = 5, lumps: int = LUMPS_PER_FRAME) -> dict:
+    """Per-frame time of detect_lumps + classification on full-size 2592×2048 frames
+    (already in memory, as from the camera driver: no file decoding)."""
     from perception.classify import default_classifier
     from perception.lumps import detect_lumps
     from perception.render import render_belt_frame
     note = single_core()
     clf = default_classifier()
-    images = [render_belt_frame(seed, LUMPS_PER_FRAME).image for seed in range(frames)]
+    images = [render_belt_frame(seed, lumps).image for seed in range(frames)]
     detect_lumps(images[0], classifier=clf)          # warm-up
     times, counts = [], []
     for _ in range(repeats):
@@ -63,15 +64,17 @@ def bench_fps(frames: int = 20, repeats: int = 5) -> dict:
             "goal_ms": 44.0, "goal_met": bool(np.median(t) <= 44.0), "threads": note}
 
 
-def bench_centroid(frames: int = 60) -> dict:
+def bench_centroid(frames: int = 60, exposure_ms: float = 1.0, noise: float = 2.0) -> dict:
     """Centroid error of complete lumps; border flags of cut lumps."""
+    from perception.render import Appearance
+    look = Appearance(exposure_ms=exposure_ms, noise_sigma=noise)
     from perception.evaluate import match_lumps
     from perception.lumps import detect_lumps
     from perception.render import render_belt_frame
     errors, cut_as_complete, complete_as_border, false_pos, missed_complete = [], 0, 0, 0, 0
     n_cut = 0
     for seed in range(frames):
-        frame = render_belt_frame(seed, LUMPS_PER_FRAME)
+        frame = render_belt_frame(seed, LUMPS_PER_FRAME, appearance=look)
         matches, missed = match_lumps(frame, detect_lumps(frame.image))
         missed_complete += sum(1 for t in missed if not t.cut)
         for m in matches:
@@ -84,7 +87,9 @@ def bench_centroid(frames: int = 60) -> dict:
                 errors.append(m.centroid_error_px)
                 complete_as_border += int(m.lump.border)
     e = np.array(errors)
-    return {"benchmark": "centroid", "frames": frames, "complete_lumps": int(e.size),
+    return {"benchmark": "centroid", "frames": frames, "exposure_ms": exposure_ms,
+            "motion_blur_px": round(frame.motion_blur_px, 2), "noise_sigma": noise,
+            "complete_lumps": int(e.size),
             "error_px_mean": float(e.mean()), "error_px_median": float(np.median(e)),
             "error_px_p95": float(np.percentile(e, 95)), "error_px_max": float(e.max()),
             "goal_px": 0.3, "goal_met": bool(e.max() <= 0.3 and cut_as_complete == 0),
@@ -155,7 +160,7 @@ def bench_charuco(views: int = 15, runs: int = 5) -> dict:
     worst = max(max(abs(r["fx_error_pct"]), abs(r["fy_error_pct"])) for r in rows)
     return {"benchmark": "charuco", "views": views, "runs": rows,
             "worst_focal_error_pct": worst, "goal_pct": 0.2, "goal_met": bool(worst <= 0.2),
-            "camera": "SPEC §7 camera with distortion " + str(list(cam.dist))}
+            "camera": "SPEC §7 camera with distortion " + str([float(d) for d in cam.dist])}
 
 
 def _print(result: dict) -> None:
@@ -179,10 +184,13 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--views", type=int, default=15)
     p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--lumps", type=int, default=LUMPS_PER_FRAME, help="fps: lumps per frame")
+    p.add_argument("--exposure-ms", type=float, default=1.0, help="centroid: exposure")
+    p.add_argument("--noise", type=float, default=2.0, help="centroid: sensor noise σ")
     p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
     a = p.parse_args(argv)
-    jobs = {"fps": lambda: bench_fps(a.frames or 20, a.repeats),
-            "centroid": lambda: bench_centroid(a.frames or 60),
+    jobs = {"fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
+            "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
             "classifier": lambda: bench_classifier(a.frames or 60),
             "charuco": lambda: bench_charuco(a.views, a.runs),
             "train-classifier": lambda: train_classifier(a.frames or 80)}
