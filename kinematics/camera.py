@@ -60,7 +60,7 @@ class Camera:
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
         K = self.K
         yd = (uv[:, 1] - K[1, 2]) / K[1, 1]
-        xd = (uv[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        xd = (uv[:, 0] - K[0, 2]) / K[0, 0]
         k1, k2, p1, p2, k3 = self.dist
         x, y = xd.copy(), yd.copy()
         for _ in range(iterations):
@@ -81,14 +81,17 @@ class Camera:
 
 
 def project_generic(p, K, dist, ops=None):
-    """(u, v) of camera-frame point components p = (x, y, z), OpenCV model; numpy or casadi."""
+    """(u, v) of camera-frame point components p = (x, y, z), OpenCV model; numpy or casadi.
+
+    As ``cv2.projectPoints``, only fx, fy, cx, cy of K are used (a skew entry is ignored).
+    """
     x, y = p[0] / p[2], p[1] / p[2]
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
     r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return K[0][0] * xd + K[0][1] * yd + K[0][2], K[1][1] * yd + K[1][2]
+    return K[0][0] * xd + K[0][2], K[1][1] * yd + K[1][2]
 
 
 def rays_to_height(camera_to_belt, rays_cam, height_mm) -> np.ndarray:

@@ -161,6 +161,33 @@ class Cell:
                            for i in range(len(v["id"]))],
         }
 
+    def joint_state(self, problem):
+        """The truth as a :class:`calib.joint.State` of ``problem`` (built on this cell's session).
+
+        The joint fit keeps the tool at nominal (a gauge: the platform only translates), so the
+        truth is expressed in that gauge: the tool error is moved into the belt plane offset,
+        the camera position and the targets. Gauge-invariant quantities (commands, errors)
+        are unchanged by this.
+        """
+        from calib.joint import State
+        from calib.params import delta_vector
+
+        H = self.belt_to_robot
+        R_b = H[:3, :3].copy()
+        tool_error = self.true_robot.tool - self.nominal.tool
+        shift = R_b.T @ tool_error                       # the tool error in belt axes
+        d = float(H[:3, 3] @ R_b[:, 2]) - shift[2]
+        t_c = self.camera_to_belt[:3, 3] - np.r_[shift[0], shift[1], 0.0]
+        delta = delta_vector(self.true_robot)
+        delta[15:] = self.nominal.tool
+        bits = self.config.encoder_bits
+        travel = self.encoder_scale_mm_per_count * encoder_delta(
+            np.asarray(problem.target_ref, dtype=np.int64), self.encoder_ref, bits)
+        targets = self.targets_belt[:, :2] - shift[:2]
+        targets = targets + np.column_stack([travel, np.zeros_like(travel)])
+        return State(R_b, d, self.camera_to_belt[:3, :3].copy(), t_c,
+                     self.encoder_scale_mm_per_count, delta, targets)
+
     def session_target_ids(self) -> list[str]:
         return [f"T{k:03d}" for k in range(len(self.targets_belt))]
 
@@ -169,6 +196,9 @@ class _Simulator:
     def __init__(self, cfg: CellConfig):
         self.cfg = cfg
         self.rng = np.random.default_rng(cfg.seed)
+        # gross errors draw from their own stream: a session with a mis-placed touch is the
+        # clean session with that one touch moved, every other draw the same
+        self.rng_gross = np.random.default_rng([cfg.seed, 20])
         rng = self.rng
         self.nominal = DeltaGeometry.from_dict(cfg.nominal)
         self.true_robot = self._true_robot()
@@ -288,7 +318,7 @@ class _Simulator:
     def _touch(self, p_belt, misplaced=False):
         target = self._belt_to_robot(p_belt)
         if misplaced:   # a gross error: the engineer touched the wrong spot, in the belt plane
-            a = self.rng.uniform(0, 2 * math.pi)
+            a = self.rng_gross.uniform(0, 2 * math.pi)
             target = target + self.cfg.misplace_mm * (math.cos(a) * self.belt_to_robot[:3, 0]
                                                       + math.sin(a) * self.belt_to_robot[:3, 1])
         for _ in range(100):
@@ -335,8 +365,8 @@ class _Simulator:
         total = int(counts.sum())
         strata = (self.rng.permutation(total) + self.rng.random(total)) / total
         used = 0
-        misplaced = set(self.rng.choice(total, size=min(cfg.misplaced_touches, total),
-                                        replace=False).tolist()) if cfg.misplaced_touches else set()
+        misplaced = set(self.rng_gross.choice(total, size=min(cfg.misplaced_touches, total),
+                                              replace=False).tolist()) if cfg.misplaced_touches else set()
         # targets spread across the belt width the same way
         across = (self.rng.permutation(len(counts)) + self.rng.random(len(counts))) / len(counts)
         observations, targets_belt = [], []
