@@ -7,8 +7,8 @@
     python -m perception.bench charuco [--views 15 --runs 5]
     python -m perception.bench train-classifier   # writes perception/models/lump_classifier.json
 
-Timing runs on one core: the process is pinned to one CPU, OpenCV runs single-threaded and
-OPENBLAS_NUM_THREADS=1. Seeds: test frames use seeds 0…, training frames 1000…, so the
+Timing runs on one core: OpenCV single-threaded and OPENBLAS_NUM_THREADS=1 (the load average
+is printed with the figures: other jobs on a shared machine slow it down). Seeds: test frames use seeds 0…, training frames 1000…, so the
 classifier is never scored on the frames it was fitted on.
 """
 from __future__ import annotations
@@ -29,14 +29,14 @@ LUMPS_PER_FRAME = 12      # lumps attempted per frame (≈ 8 land in view)
 
 
 def single_core() -> str:
+    """Run OpenCV single-threaded (with OPENBLAS_NUM_THREADS=1 the process then computes on
+    one core at a time). Not pinned to a CPU: on a shared machine, pinning to a busy CPU
+    measured the other job, not this one. Returns a note with the load average."""
     import cv2
     cv2.setNumThreads(1)
-    try:
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return f"pinned to CPU {cpu}, cv2 threads 1"
-    except (AttributeError, OSError):
-        return "cv2 threads 1 (no CPU pinning on this OS)"
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return (f"single thread (cv2.setNumThreads(1)), {os.cpu_count()} CPUs, "
+            f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at start")
 
 
 def bench_fps(frames: int = 20, repeats: int = 5, lumps: int = LUMPS_PER_FRAME) -> dict:
@@ -49,18 +49,20 @@ def bench_fps(frames: int = 20, repeats: int = 5, lumps: int = LUMPS_PER_FRAME) 
     clf = default_classifier()
     images = [render_belt_frame(seed, lumps).image for seed in range(frames)]
     detect_lumps(images[0], classifier=clf)          # warm-up
-    times, counts = [], []
+    times, cpu_times, counts = [], [], []
     for _ in range(repeats):
         for img in images:
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             lumps = detect_lumps(img, classifier=clf)
             times.append((time.perf_counter() - t0) * 1e3)
+            cpu_times.append((time.process_time() - c0) * 1e3)
             counts.append(len(lumps))
     t = np.array(times)
     return {"benchmark": "fps", "image_size": list(images[0].shape[::-1]), "frames": frames,
             "repeats": repeats, "lumps_per_frame_mean": float(np.mean(counts)),
             "median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
             "max_ms": float(t.max()), "fps_at_median": float(1e3 / np.median(t)),
+            "cpu_median_ms": float(np.median(cpu_times)),
             "goal_ms": 44.0, "goal_met": bool(np.median(t) <= 44.0), "threads": note}
 
 

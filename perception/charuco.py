@@ -91,6 +91,11 @@ class IntrinsicsResult:
                                     std={k: float(v) for k, v in self.std.items()},
                                     views=int(self.n_views), corners=int(self.n_corners))
 
+    def write_camera_block(self, path) -> None:
+        """Write ``{"camera": camera_block()}`` as JSON, atomically (a session fragment)."""
+        from calib.atomic import write_json_atomic
+        write_json_atomic(path, {"camera": self.camera_block()})
+
 
 def calibrate_intrinsics(detections: list[CharucoDetection], board: BoardSpec,
                          image_size: tuple[int, int], *, min_corners: int = 8,

@@ -41,7 +41,7 @@ def test_intrinsics_recover_focal_length(views):
     assert res.std["k3"] == 0.0                        # held fixed by default
 
 
-def test_camera_block_follows_spec(views):
+def test_camera_block_follows_spec(views, tmp_path):
     res = calibrate_intrinsics([d for d, _ in views], BOARD, CAMERA.image_size)
     block = res.camera_block()
     assert np.asarray(block["K"]).shape == (3, 3) and len(block["dist"]) == 5
@@ -50,6 +50,10 @@ def test_camera_block_follows_spec(views):
     assert set(block["std"]) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"}
     again = Camera.from_block(block)
     np.testing.assert_allclose(again.K, res.camera.K)
+    import json
+    res.write_camera_block(tmp_path / "cam.json")
+    written = json.loads((tmp_path / "cam.json").read_text())["camera"]
+    assert written["K"] == block["K"] and written["dist"] == block["dist"]
 
 
 def test_too_few_views_is_an_error(views):
