@@ -40,7 +40,8 @@ class DetectorSettings:
     contrast: float = 20.0           # grey levels from the belt level to count as material
     min_area_px: float = 8000.0      # ≈ 27 mm equivalent diameter at 0.27 mm/px
     border_margin_px: int = 2
-    feature_inset_px: int = 6
+    feature_inset_px: int = 6        # band inside the first outline: no features from it;
+                                     # deeper pixels always count as lump
     level_cell_px: int = 8           # grid of the local belt/lump level maps
     belt_level: float | None = None  # None: estimate per frame
 

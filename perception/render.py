@@ -25,7 +25,7 @@ the centre of pixel (0, 0) is at (0, 0). Distortion is applied to the geometry e
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
