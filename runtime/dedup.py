@@ -27,6 +27,7 @@ which they should have been seen, and ``max_tracks`` caps the table.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -129,13 +130,35 @@ def tracker_config_from_calibration(cal, **overrides) -> TrackerConfig:
     return cfg
 
 
+class RetiredBatch:
+    """Lumps that left the field in one frame, as arrays; iterating yields :class:`Retired`."""
+
+    __slots__ = ("ids", "frame", "encoder", "x", "y", "h", "r", "hits", "votes", "travel")
+
+    def __init__(self, ids, frame, encoder, x, y, h, r, hits, votes, travel):
+        self.ids, self.frame, self.encoder, self.x, self.y, self.h = ids, frame, encoder, x, y, h
+        self.r, self.hits, self.votes, self.travel = r, hits, votes, travel
+
+    def __len__(self):
+        return len(self.ids)
+
+    def __iter__(self):
+        if not len(self.ids):
+            return iter(())
+        votes = self.votes[:, :-1]                    # the last column counts unknown classes
+        cls = np.where(votes.any(1), votes.argmax(1), -1)
+        cols = (self.ids, self.frame, self.encoder, self.x, self.y, self.h, self.r, self.hits, cls)
+        return iter([Retired(*vals, True, t) for vals, t in
+                     zip(zip(*(c.tolist() for c in cols)), self.travel.tolist())])
+
+
 # float columns
-SX, SY, SH, SR, LX, LY, LT, LR = range(8)
+SX, SY, SH, SR, LX, LY, LH, LR, LT = range(9)
 # int columns
-ID, NHIT, MISS, CONF, LFRAME, LENC, FFRAME = range(7)
+ID, NHIT, CONF, FFRAME, MISS, LFRAME, LENC = range(7)
 
 
-@dataclass
+@dataclass(slots=True)
 class Retired:
     """A lump that left the field: fused belt position (mm) at ``encoder`` (its last sighting)."""
 
@@ -149,6 +172,7 @@ class Retired:
     sightings: int
     cls: int
     confirmed: bool
+    travel_mm: float = 0.0      # the tracker's cumulative travel at ``encoder``
 
 
 class BeltTracker:
@@ -164,21 +188,30 @@ class BeltTracker:
         self.f, self.bits, self.signed = float(f_mm_per_count), int(bits), bool(signed)
         self.x_lo, self.x_hi = (float(v) for v in field_x_mm)
         cap = 64
-        self.F = np.zeros((cap, 8))
+        self.F = np.zeros((cap, 9))
         self.I = np.zeros((cap, 7), dtype=np.int64)
-        self.V = np.zeros((cap, self.cfg.n_classes), dtype=np.int32)
+        self.V = np.zeros((cap, self.cfg.n_classes + 1), dtype=np.int32)   # last column: unknown
         self.size = 0
         self.next_id = 0
         self.T = 0.0                 # cumulative belt travel (mm) since the first frame
+        self._modulus = 1 << self.bits
+        self._half = self._modulus >> 1
         self.last_encoder = None
         self.record = record
+        self.last_retired = (np.empty(0),) * 4
         self.members: dict[int, list] = {}   # track id → detection keys (only with record)
+        c = self.cfg
+        self._sig2_const = 2 * c.sigma_det_mm ** 2 + 2 * c.jitter_mm ** 2
         self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0}
 
     # --- state ----------------------------------------------------------------------------
     def _advance(self, encoder) -> float:
+        """Add the belt travel since the previous frame (signed shortest difference modulo
+        2**bits, as :func:`kinematics.belt.encoder_delta`, in Python ints: one frame, one call)."""
+        encoder = int(encoder)
         if self.last_encoder is not None:
-            self.T += self.f * float(encoder_delta(encoder, self.last_encoder, self.bits, self.signed))
+            d = (encoder - self.last_encoder + self._half) % self._modulus - self._half
+            self.T += self.f * d
         self.last_encoder = encoder
         return self.T
 
@@ -201,6 +234,24 @@ class BeltTracker:
                 "radius_mm": F[:, SR] / hits, "hits": I[:, NHIT].copy(),
                 "confirmed": I[:, CONF].astype(bool)}
 
+    def fused_of(self, ids=None):
+        """(ids, ξ, y, height, class) of live tracks ``ids`` (sorted list; None = all live),
+        fused estimates in material coordinates (ξ = x_belt − T). Unknown ids are skipped."""
+        n = self.size
+        live = self.I[:n, ID]
+        if ids is None:
+            rows = slice(0, n)
+        else:
+            pos = np.searchsorted(live, ids)
+            pos = pos[pos < n]
+            rows = pos[live[pos] == np.asarray(ids)[:len(pos)]] if len(pos) else pos
+        F = self.F[rows]
+        hits = self.I[rows, NHIT]
+        votes = self.V[rows, :-1]
+        cls = np.where(votes.any(1), votes.argmax(1), -1)
+        return (self.I[rows, ID].astype(float), F[:, SX] / hits, F[:, SY] / hits,
+                F[:, SH] / hits, cls)
+
     # --- the frame -------------------------------------------------------------------------
     def update(self, xy_belt, height_mm, radius_mm, cls, encoder, frame: int = 0, keys=None):
         """Fold one frame's detections in.
@@ -208,112 +259,125 @@ class BeltTracker:
         xy_belt (N,2) mm at reading ``encoder``; height_mm, radius_mm (N,) mm; cls (N,) int
         (−1 unknown). ``keys`` (N,) optional labels kept per track when ``record``.
         Returns (det_track (N,) track id per detection or −1 if dropped, confirmed_ids list,
-        retired list of :class:`Retired`).
+        retired :class:`RetiredBatch`).
         """
         cfg = self.cfg
         T = self._advance(encoder)
         m = len(xy_belt)
         n = self.size
         det_track = np.full(m, -1, dtype=np.int64)
-        xi = xy_belt[:, 0] - T if m else np.empty(0)
-        yd = xy_belt[:, 1] if m else np.empty(0)
+        # detection block in track-column order: ξ, y, height, radius (material coordinates)
+        D = np.empty((m, 4))
+        D[:, 0] = xy_belt[:, 0] - T
+        D[:, 1] = xy_belt[:, 1]
+        D[:, 2] = height_mm
+        D[:, 3] = radius_mm
+        # class codes as vote columns: −1 and out-of-range codes → the "unknown" column
+        c_col = np.where((cls >= 0) & (cls < cfg.n_classes), cls, cfg.n_classes)
         F, I = self.F, self.I
-        ti = di = np.empty(0, dtype=np.int64)
-        assigned = np.zeros(m, dtype=bool)
+        ti = None
+        assigned = None
         if n and m:
-            dx = xi[None, :] - F[:n, LX][:, None]
-            dy = yd[None, :] - F[:n, LY][:, None]
-            d2 = dx * dx + dy * dy
-            r_t = F[:n, LR]
-            since = np.abs(T - F[:n, LT])
-            sig2 = 2 * cfg.sigma_det_mm ** 2 + 2 * cfg.jitter_mm ** 2 + (cfg.scale_rel_sigma * since) ** 2
-            gate = np.clip(cfg.k_sigma * np.sqrt(sig2), cfg.gate_min_mm, cfg.gate_max_mm)
-            g2 = (gate * gate)[:, None]
-            dr = np.abs(radius_mm[None, :] - r_t[:, None])
-            ok = (d2 <= g2) & (dr <= np.maximum(cfg.radius_abs_tol_mm, cfg.radius_rel_tol * r_t)[:, None])
-            if ok.any():
-                per_row = ok.sum(1)
-                per_col = ok.sum(0)
-                if per_row.max() <= 1 and per_col.max() <= 1:
-                    ti, di = np.nonzero(ok)
-                else:
-                    self.stats["ambiguous_frames"] += 1
-                    sig2n = (gate / cfg.k_sigma) ** 2
-                    ti, di = self._assign(ok, d2 / sig2n[:, None],
-                                          dr / np.maximum(cfg.radius_rel_tol * r_t, 1.0)[:, None],
-                                          cls, per_row, per_col)
+            Fn = F[:n]
+            # position gate first, on complex positions (one subtract + one abs per pair)
+            zt = Fn[:, LX] + 1j * Fn[:, LY]
+            dist = np.abs((D[:, 0] + 1j * D[:, 1]) - zt[:, None])      # (n, m) mm
+            gate = None
+            if cfg.scale_rel_sigma:
+                lt = Fn[:, LT]
+                since_max = max(T - lt.min(), lt.max() - T)
+                g_hi = cfg.k_sigma * math.sqrt(self._sig2_const + (cfg.scale_rel_sigma * since_max) ** 2)
+            else:
+                g_hi = cfg.k_sigma * math.sqrt(self._sig2_const)
+            if g_hi <= cfg.gate_min_mm:                          # the usual case: one gate for all
+                ti, di = np.nonzero(dist <= cfg.gate_min_mm)
+            else:
+                gate = np.clip(cfg.k_sigma * np.sqrt(self._sig2_const + (cfg.scale_rel_sigma * (T - Fn[:, LT])) ** 2),
+                               cfg.gate_min_mm, cfg.gate_max_mm)
+                ti, di = np.nonzero(dist <= gate[:, None])
             if len(ti):
-                assigned[di] = True
-                F[ti, SX] += xi[di]
-                F[ti, SY] += yd[di]
-                F[ti, SH] += height_mm[di]
-                F[ti, SR] += radius_mm[di]
-                F[ti, LX] = xi[di]
-                F[ti, LY] = yd[di]
+                # radius consistency on the gated pairs only
+                r_t = Fn[ti, LR]
+                dr = np.abs(D[di, 3] - r_t)
+                okr = dr <= np.maximum(cfg.radius_abs_tol_mm, cfg.radius_rel_tol * r_t)
+                if not okr.all():
+                    ti, di, dr, r_t = ti[okr], di[okr], dr[okr], r_t[okr]
+            if len(ti):
+                # nonzero gives ti sorted: a repeated track shows as equal neighbours
+                if (ti[1:] == ti[:-1]).any() or np.bincount(di).max() > 1:
+                    self.stats["ambiguous_frames"] += 1
+                    g = cfg.gate_min_mm if gate is None else gate[ti]
+                    cost = ((dist[ti, di] * cfg.k_sigma / g) ** 2
+                            + (dr / np.maximum(cfg.radius_rel_tol * r_t, 1.0)) ** 2)
+                    ti, di = self._assign_pairs(ti, di, cost, c_col)
+                Dd = D[di]
+                F[ti, :4] += Dd                # sums for the fused estimate
+                F[ti, 4:8] = Dd                # last sighting
                 F[ti, LT] = T
-                F[ti, LR] = radius_mm[di]
                 I[ti, NHIT] += 1
                 I[ti, MISS] = 0
                 I[ti, LFRAME] = frame
                 I[ti, LENC] = encoder
-                ok_cls = cls[di] >= 0
-                self.V[ti[ok_cls], np.minimum(cls[di][ok_cls], cfg.n_classes - 1)] += 1
+                self.V[ti, c_col[di]] += 1
                 det_track[di] = I[ti, ID]
-            # tracks not seen though they should have been
-            seen = np.zeros(n, dtype=bool)
-            seen[ti] = True
-        else:
-            seen = np.zeros(n, dtype=bool)
+                assigned = np.zeros(m, dtype=bool)
+                assigned[di] = True
+            else:
+                ti = None
         confirmed = []
         if n:
-            newly = (~I[:n, CONF].astype(bool)) & (I[:n, NHIT] >= cfg.min_hits)
-            if newly.any():
-                I[:n, CONF][newly] = 1
-                confirmed = I[:n, ID][newly].tolist()
-            if not seen.all():
-                r_t = F[:n, SR] / I[:n, NHIT]
-                px = F[:n, LX] + T
-                expected = ((px - r_t >= self.x_lo + cfg.edge_margin_mm)
-                            & (px + r_t <= self.x_hi - cfg.edge_margin_mm))
-                I[:n, MISS] += (~seen & expected)
+            In = I[:n]
+            tent = In[:, CONF] == 0
+            if tent.any():                    # tentatives not seen though they should have been
+                unseen = tent.copy()
+                if ti is not None:
+                    unseen[ti] = False
+                if unseen.any():
+                    px = F[:n, LX] + T
+                    r_t = F[:n, LR]
+                    unseen &= ((px - r_t >= self.x_lo + cfg.edge_margin_mm)
+                               & (px + r_t <= self.x_hi - cfg.edge_margin_mm))
+                    In[:, MISS] += unseen
+                if ti is not None:
+                    newly = tent[ti] & (In[ti, NHIT] >= cfg.min_hits)
+                    if newly.any():
+                        rows = ti[newly]
+                        In[rows, CONF] = 1
+                        confirmed = In[rows, ID].tolist()
         # new tracks from unassigned detections
-        if m and not assigned.all():
-            new = ~assigned
+        idx = np.arange(m) if assigned is None else np.nonzero(~assigned)[0]
+        if len(idx):
             if n:
-                conf = I[:n, CONF].astype(bool)
+                conf = I[:n, CONF] == 1
                 if conf.any():
-                    cx = F[:n, LX][conf][:, None]
-                    cy = F[:n, LY][conf][:, None]
-                    rr = (F[:n, SR] / I[:n, NHIT])[conf][:, None]
-                    lim = cfg.suppress_frac * np.maximum(rr, radius_mm[None, :])
-                    close = ((xi[None, :] - cx) ** 2 + (yd[None, :] - cy) ** 2 < lim * lim).any(0)
-                    supp = new & close
-                    if supp.any():
-                        self.stats["suppressed"] += int(supp.sum())
-                        new &= ~close
-            idx = np.nonzero(new)[0]
+                    # an unassigned detection inside a confirmed lump is that lump, not a new one
+                    Fc = F[:n][conf]
+                    Dn = D[idx]
+                    lim = cfg.suppress_frac * np.maximum(Fc[:, LR, None], Dn[:, 3])
+                    close = (np.abs((Dn[:, 0] + 1j * Dn[:, 1]) - (Fc[:, LX] + 1j * Fc[:, LY])[:, None])
+                             < lim).any(0)
+                    if close.any():
+                        self.stats["suppressed"] += int(close.sum())
+                        idx = idx[~close]
             k = len(idx)
             if k:
                 while self.size + k > len(self.F):
                     self._grow()
                 F, I = self.F, self.I
                 s = slice(self.size, self.size + k)
-                F[s, SX] = F[s, LX] = xi[idx]
-                F[s, SY] = F[s, LY] = yd[idx]
-                F[s, SH] = height_mm[idx]
-                F[s, SR] = F[s, LR] = radius_mm[idx]
+                Dk = D[idx]
+                F[s, :4] = Dk
+                F[s, 4:8] = Dk
                 F[s, LT] = T
                 ids = np.arange(self.next_id, self.next_id + k)
+                I[s] = 0
                 I[s, ID] = ids
                 I[s, NHIT] = 1
-                I[s, MISS] = 0
-                I[s, CONF] = 0
-                I[s, LFRAME] = I[s, FFRAME] = frame
+                I[s, LFRAME] = frame
+                I[s, FFRAME] = frame
                 I[s, LENC] = encoder
                 self.V[s] = 0
-                c = cls[idx]
-                okc = c >= 0
-                self.V[np.arange(self.size, self.size + k)[okc], np.minimum(c[okc], cfg.n_classes - 1)] = 1
+                self.V[np.arange(self.size, self.size + k), c_col[idx]] = 1
                 self.next_id += k
                 self.size += k
                 det_track[idx] = ids
@@ -325,32 +389,37 @@ class BeltTracker:
                 self.members.setdefault(int(det_track[j]), []).append(keys[j])
         return det_track, confirmed, self._retire(T)
 
-    def _assign(self, ok, d2n, drn, cls, per_row, per_col):
-        """One-to-one assignment on the ambiguous block; returns (track rows, detections)."""
-        rows = np.nonzero(per_row)[0]
-        cols = np.nonzero(per_col)[0]
-        sub_ok = ok[np.ix_(rows, cols)]
-        cost = d2n[np.ix_(rows, cols)] + drn[np.ix_(rows, cols)] ** 2
+    def _assign_pairs(self, ti, di, cost, cls):
+        """One-to-one assignment over gated pairs (track rows ``ti``, detections ``di``, cost in
+        σ² units); returns the kept (ti, di)."""
+        rows, r_inv = np.unique(ti, return_inverse=True)
+        cols, c_inv = np.unique(di, return_inverse=True)
         if self.cfg.class_penalty:
-            votes = self.V[rows]
-            t_cls = np.where(votes.sum(1) > 0, votes.argmax(1), -1)
-            d_cls = cls[cols]
-            mism = (t_cls[:, None] >= 0) & (d_cls[None, :] >= 0) & (t_cls[:, None] != d_cls[None, :])
-            cost = cost + self.cfg.class_penalty * mism
+            nc = self.cfg.n_classes
+            votes = self.V[ti, :nc]
+            t_cls = np.where(votes.any(1), votes.argmax(1), nc)
+            d_cls = cls[di]                  # vote columns; nc = unknown
+            cost = cost + self.cfg.class_penalty * ((t_cls < nc) & (d_cls < nc) & (t_cls != d_cls))
         # prefer a confirmed lump over a tentative track (often a spurious blob) at equal fit
-        cost = cost + self.cfg.tentative_penalty * (self.I[rows, CONF] == 0)[:, None]
-        cost = np.where(sub_ok, cost, 1e6)
-        r, c = _linear_assignment(cost)
-        keep = sub_ok[r, c]
+        cost = cost + self.cfg.tentative_penalty * (self.I[ti, CONF] == 0)
+        M = np.full((len(rows), len(cols)), 1e6)
+        M[r_inv, c_inv] = cost
+        r, c = _linear_assignment(M)
+        keep = M[r, c] < 1e6
         return rows[r[keep]], cols[c[keep]]
 
     def _retire(self, T):
         n = self.size
         if not n:
-            return []
+            return EMPTY_BATCH
         cfg = self.cfg
         F, I = self.F[:n], self.I[:n]
-        px = F[:, LX] + T
+        lx = F[:, LX]
+        if (lx.max() + T <= self.x_hi + cfg.retire_downstream_mm
+                and lx.min() + T >= self.x_lo - cfg.retire_upstream_mm
+                and I[:, MISS].max() <= cfg.tentative_max_misses and n <= cfg.max_tracks):
+            return EMPTY_BATCH                      # the common frame: nothing to retire
+        px = lx + T
         conf = I[:, CONF].astype(bool)
         gone = ((px > self.x_hi + cfg.retire_downstream_mm) | (px < self.x_lo - cfg.retire_upstream_mm))
         dead = ~conf & (I[:, MISS] > cfg.tentative_max_misses)
@@ -361,17 +430,9 @@ class BeltTracker:
             drop[over] = True
             self.stats["capped"] += len(over)
         if not drop.any():
-            return []
-        out = []
+            return EMPTY_BATCH
         self.stats["tentative_dropped"] += int((dead & ~gone).sum())
-        for j in np.nonzero(drop & conf)[0]:
-            hits = I[j, NHIT]
-            votes = self.V[j]
-            lt = F[j, LT]
-            out.append(Retired(int(I[j, ID]), int(I[j, LFRAME]), int(I[j, LENC]),
-                               float(F[j, SX] / hits + lt), float(F[j, SY] / hits),
-                               float(F[j, SH] / hits), float(F[j, SR] / hits), int(hits),
-                               int(votes.argmax()) if votes.sum() else -1, True))
+        out = self._retired_rows(np.nonzero(drop & conf)[0])
         keep = ~drop
         k = int(keep.sum())
         self.F[:k] = F[keep]
@@ -380,21 +441,28 @@ class BeltTracker:
         self.size = k
         return out
 
+    def _retired_rows(self, rows):
+        """:class:`RetiredBatch` of table rows (arrays; objects are made only when iterated)."""
+        if not len(rows):
+            return EMPTY_BATCH
+        F, I, V = self.F[rows], self.I[rows], self.V[rows]
+        hits = I[:, NHIT]
+        xi, y, h = F[:, SX] / hits, F[:, SY] / hits, F[:, SH] / hits
+        ids = I[:, ID]
+        # (ids, ξ, y, height) sorted by id, for the target queue's final refresh
+        self.last_retired = (ids.astype(float), xi, y, h)
+        return RetiredBatch(ids, I[:, LFRAME], I[:, LENC], xi + F[:, LT], y, h, F[:, SR] / hits,
+                            hits, V, F[:, LT])
+
     def flush(self):
         """Retire every confirmed live track (end of a stream); returns :class:`Retired` list."""
-        out = []
         n = self.size
-        F, I = self.F[:n], self.I[:n]
-        for j in range(n):
-            if I[j, CONF]:
-                hits = I[j, NHIT]
-                votes = self.V[j]
-                out.append(Retired(int(I[j, ID]), int(I[j, LFRAME]), int(I[j, LENC]),
-                                   float(F[j, SX] / hits + F[j, LT]), float(F[j, SY] / hits),
-                                   float(F[j, SH] / hits), float(F[j, SR] / hits), int(hits),
-                                   int(votes.argmax()) if votes.sum() else -1, True))
+        out = list(self._retired_rows(np.nonzero(self.I[:n, CONF] == 1)[0]))
         self.size = 0
         return out
+
+
+EMPTY_BATCH = RetiredBatch(*(np.empty(0),) * 8, np.empty((0, 1)), np.empty(0))
 
 
 def _linear_assignment(cost):

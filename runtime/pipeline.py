@@ -39,7 +39,7 @@ class FrameResult:
 
     det_track: np.ndarray
     confirmed: list = field(default_factory=list)
-    retired: list = field(default_factory=list)
+    retired: object = ()        # iterable of Retired (a RetiredBatch in track mode)
     expired: list = field(default_factory=list)
 
 
@@ -86,6 +86,10 @@ class Sorter:
         self.queue = TargetQueue(self.tf, self.gate, motion, pick_classes) if with_queue else None
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0}     # kept, but worth knowing
+        # validation box of (u, v, radius_px, height): NaN fails every comparison
+        self._lo = np.array([[0.0], [0.0], [1e-9], [0.0]])
+        self._hi = np.array([[self.w - 1.0], [self.h - 1.0], [float(max(self.w, self.h)) - 1e-9],
+                             [self.max_height_mm]])
         self.frames = 0
         self.belt_speed_mm_s = float(belt_speed_mm_s)   # updated from encoder and time stamps
         self._last_t = None
@@ -135,33 +139,37 @@ class Sorter:
         else:
             (u, v, r, h), c = parsed
         n_in = len(u)
-        idx = np.arange(n_in)
+        idx = None
         if n_in:
-            good = np.isfinite(u) & np.isfinite(v) & np.isfinite(r) & np.isfinite(h)
-            self.dropped["nonfinite"] += int(n_in - good.sum())
-            inimg = good & (u >= 0) & (u <= self.w - 1) & (v >= 0) & (v <= self.h - 1)
-            self.dropped["out_of_image"] += int(good.sum() - inimg.sum())
-            okr = inimg & (r > 0) & (r < max(self.w, self.h))
-            self.dropped["radius"] += int(inimg.sum() - okr.sum())
-            okh = okr & (h >= 0) & (h <= self.max_height_mm)
-            self.dropped["height"] += int(okr.sum() - okh.sum())
+            X = np.empty((4, n_in))
+            X[0], X[1], X[2], X[3] = u, v, r, h
+            ok = ((X >= self._lo) & (X <= self._hi)).all(0)     # NaN fails both
+            if not ok.all():
+                self._count_bad(X, ok)
             if self.sieve == "bbox":
-                oks = okh & sieve_bbox(u, v, r, (self.w, self.h), self.sieve_margin_px)
-                self.flagged["side_cut"] += int((oks & side_cut(u, v, r, (self.w, self.h),
-                                                                self.sieve_margin_px)).sum())
+                oks = ok & sieve_bbox(u, v, r, (self.w, self.h), self.sieve_margin_px)
+                cut = oks & side_cut(u, v, r, (self.w, self.h), self.sieve_margin_px)
+                if cut.any():
+                    self.flagged["side_cut"] += int(cut.sum())
             else:
-                oks = okh & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
-            self.dropped["edge"] += int(okh.sum() - oks.sum())
+                oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
             if not oks.all():
+                self.dropped["edge"] += int(ok.sum() - oks.sum())
                 idx = np.nonzero(oks)[0]
                 u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
         pts, depth = self.tf.pixels_to_belt(u, v, h)
-        okp = np.isfinite(depth)
+        okp = depth == depth                 # not NaN
         if not okp.all():
             self.dropped["projection"] += int((~okp).sum())
+            if idx is None:
+                idx = np.arange(n_in)
             pts, depth, r, h, c, idx = pts[okp], depth[okp], r[okp], h[okp], c[okp], idx[okp]
         r_mm = self.tf.radius_px_to_mm(r, depth)
-        sub_keys = None if keys is None else [keys[i] for i in idx]
+        if idx is None:
+            idx = slice(None)
+            sub_keys = keys
+        else:
+            sub_keys = None if keys is None else [keys[i] for i in idx]
         self._speed(t_s)
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
@@ -172,6 +180,19 @@ class Sorter:
         if self.queue is not None:
             self._queue(res)
         return res
+
+    def _count_bad(self, X, ok):
+        """Per-reason counts of the rows that failed validation (rare path)."""
+        bad = X[:, ~ok]
+        finite = np.isfinite(bad).all(0)
+        self.dropped["nonfinite"] += int((~finite).sum())
+        b = bad[:, finite]
+        inimg = (b[0] >= 0) & (b[0] <= self.w - 1) & (b[1] >= 0) & (b[1] <= self.h - 1)
+        self.dropped["out_of_image"] += int((~inimg).sum())
+        b = b[:, inimg]
+        okr = (b[2] >= self._lo[2, 0]) & (b[2] <= self._hi[2, 0])
+        self.dropped["radius"] += int((~okr).sum())
+        self.dropped["height"] += int(okr.sum())
 
     def _speed(self, t_s):
         T = self.tracker.T if self.dedup == "track" else None
@@ -185,16 +206,12 @@ class Sorter:
 
     def _queue(self, res: FrameResult):
         q, tr = self.queue, self.tracker
-        if res.confirmed or q.size:
-            fused = tr.fused()
-            if res.confirmed:
-                sel = np.searchsorted(fused["id"], res.confirmed)
-                votes = tr.V[sel]
-                cls = np.where(votes.sum(1) > 0, votes.argmax(1), -1)
-                q.add(fused["id"][sel], fused["x_belt_mm"][sel] - tr.T, fused["y_belt_mm"][sel],
-                      fused["height_mm"][sel], cls)
-            if q.size and len(fused["id"]):
-                q.refresh(fused["id"], fused["x_belt_mm"] - tr.T, fused["y_belt_mm"], fused["height_mm"])
+        if res.confirmed:
+            ids, xi, y, h, cls = tr.fused_of(res.confirmed)
+            q.add(ids, xi, y, h, cls)
+        if q.size and res.retired:                 # final estimates of lumps that left the field
+            q.refresh(*tr.last_retired)
+        # live targets get their newer fused estimates when a pick is planned (see plan)
         res.expired = q.expire(tr.T, self.belt_speed_mm_s)
 
     def _paper(self, pts, h, r_mm, c, encoder, frame, idx, n_in, keys):
@@ -218,7 +235,11 @@ class Sorter:
             T = self.tracker.T
             if encoder_now is not None and self.tracker.last_encoder is not None:
                 T += float(self.tf.travel_mm(int(encoder_now), self.tracker.last_encoder))
-            return self.queue.plan(q_now_deg, T, self.belt_speed_mm_s)
+            q = self.queue
+            if q.size and self.tracker.size:
+                ids, xi, y, h, _ = self.tracker.fused_of(np.sort(q.ids()))
+                q.refresh(ids, xi, y, h)
+            return q.plan(q_now_deg, T, self.belt_speed_mm_s)
         except Exception:
             self.dropped["internal"] += 1
             return None

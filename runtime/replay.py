@@ -136,8 +136,9 @@ def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_m
         a, b = st[k], st[k + 1]
         res = sorter.frame(int(encs[k]), u[a:b], v[a:b], r[a:b], h[a:b], c[a:b],
                            frame=int(frames[k]), t_s=k / fps, keys=keys[a:b] if record else None)
-        retired.extend(res.retired)
-    retired.extend(sorter.finish())
+        if len(res.retired):
+            retired.append(res.retired)
+    retired = [t for batch in retired for t in batch] + sorter.finish()
     seconds = time.perf_counter() - t0
     if dedup == "track":
         targets = sorted((t.id, t.frame, t.encoder, t.x_belt_mm, t.y_belt_mm, t.height_mm,

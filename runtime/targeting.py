@@ -84,36 +84,48 @@ class TargetQueue:
         # conservative cell value: the smallest of the four corners (NaN = unreachable)
         t = np.where(np.isnan(table), -np.inf, table)
         self.exit_table = np.minimum(np.minimum(t[:-1, :-1], t[1:, :-1]), np.minimum(t[:-1, 1:], t[1:, 1:]))
+        dy, dh = np.diff(self.y_grid), np.diff(self.h_grid)
+        if not (np.allclose(dy, dy[0]) and np.allclose(dh, dh[0])):
+            raise ValueError("y and h grids must be uniform")
+        self._y0, self._inv_dy, self._ny = self.y_grid[0], 1.0 / dy[0], len(self.y_grid) - 1
+        self._h0, self._inv_dh, self._nh = self.h_grid[0], 1.0 / dh[0], len(self.h_grid) - 1
         self.Q = np.zeros((64, 6))
         self.size = 0
         self.stats = {"queued": 0, "picked": 0, "expired": 0, "not_a_pick_class": 0,
                       "no_intercept": 0, "refused": 0}
 
     def exit_x(self, y_mm, h_mm):
-        """Largest reachable belt x (mm) for belt y, height (arrays); −inf outside the table."""
-        iy = np.searchsorted(self.y_grid, y_mm, side="right") - 1
-        ih = np.searchsorted(self.h_grid, h_mm, side="right") - 1
-        inside = (iy >= 0) & (iy < len(self.y_grid) - 1) & (ih >= 0) & (ih < len(self.h_grid) - 1)
-        out = np.full(np.shape(y_mm), -np.inf)
-        out[inside] = self.exit_table[iy[inside], ih[inside]]
+        """Largest reachable belt x (mm) for belt y, height (arrays (N,)); −inf outside the
+        table. Uniform grids: the cell index is arithmetic, not a search."""
+        fy = (np.asarray(y_mm, dtype=float) - self._y0) * self._inv_dy
+        fh = (np.asarray(h_mm, dtype=float) - self._h0) * self._inv_dh
+        inside = (fy >= 0) & (fy < self._ny) & (fh >= 0) & (fh < self._nh)   # NaN → outside
+        out = np.full(len(fy), -np.inf)
+        if inside.any():
+            out[inside] = self.exit_table[fy[inside].astype(np.int64), fh[inside].astype(np.int64)]
         return out
 
     # --- the database ------------------------------------------------------------------
     def add(self, ids, xi_mm, y_mm, h_mm, cls):
-        """Queue confirmed lumps (arrays (N,)); lumps of other classes are counted and skipped."""
-        ids, xi, y, h, cls = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (ids, xi_mm, y_mm, h_mm, cls))
+        """Queue confirmed lumps (float arrays (N,)); lumps of other classes are counted and
+        skipped."""
+        ids, xi, y, h, cls = (np.asarray(a, dtype=float).reshape(-1) for a in (ids, xi_mm, y_mm, h_mm, cls))
         if self.pick_classes is not None:
-            keep = np.isin(cls, self.pick_classes)
-            self.stats["not_a_pick_class"] += int((~keep).sum())
-            ids, xi, y, h, cls = ids[keep], xi[keep], y[keep], h[keep], cls[keep]
+            if len(self.pick_classes) == 1:
+                keep = cls == self.pick_classes[0]
+            else:
+                keep = (cls[:, None] == self.pick_classes[None, :]).any(1)
+            if not keep.all():
+                self.stats["not_a_pick_class"] += int(len(keep) - keep.sum())
+                ids, xi, y, h, cls = ids[keep], xi[keep], y[keep], h[keep], cls[keep]
         k = len(ids)
         if not k:
             return
         while self.size + k > len(self.Q):
             self.Q = np.vstack([self.Q, np.zeros_like(self.Q)])
-        s = slice(self.size, self.size + k)
-        self.Q[s, Q_ID], self.Q[s, Q_XI], self.Q[s, Q_Y], self.Q[s, Q_H], self.Q[s, Q_CLS] = ids, xi, y, h, cls
-        self.Q[s, Q_EXIT] = self.exit_x(y, h + self.grasp_offset_mm)
+        block = self.Q[self.size:self.size + k]
+        block[:, Q_ID], block[:, Q_XI], block[:, Q_Y], block[:, Q_H], block[:, Q_CLS] = ids, xi, y, h, cls
+        block[:, Q_EXIT] = self.exit_x(y, h + self.grasp_offset_mm)
         self.size += k
         self.stats["queued"] += k
 
@@ -127,11 +139,12 @@ class TargetQueue:
         pos = np.minimum(pos, len(ids) - 1)
         hit = ids[pos] == qid
         if hit.any():
+            # the exit stays the one computed when queued (y, h change by a few mm at most)
             p = pos[hit]
-            self.Q[:n, Q_XI][hit] = xi_mm[p]
-            self.Q[:n, Q_Y][hit] = y_mm[p]
-            self.Q[:n, Q_H][hit] = h_mm[p]
-            self.Q[:n, Q_EXIT][hit] = self.exit_x(y_mm[p], h_mm[p] + self.grasp_offset_mm)
+            rows = np.nonzero(hit)[0]
+            self.Q[rows, Q_XI] = xi_mm[p]
+            self.Q[rows, Q_Y] = y_mm[p]
+            self.Q[rows, Q_H] = h_mm[p]
 
     def expire(self, T_mm, belt_speed_mm_s: float = 0.0):
         """Drop targets whose belt x at travel ``T_mm`` is past their exit less the belt travel
@@ -176,7 +189,7 @@ class TargetQueue:
             return None
         Q = self.Q[:n]
         slack = Q[:, Q_EXIT] - (Q[:, Q_XI] + T_mm)      # belt mm left before the target expires
-        order = np.argsort(slack)[: self.max_tries]
+        order = np.argsort(slack)[: self.max_tries] if n > 1 else [0]
         tf, ik, limits = self.tf, self.ik, self.motion
         R, t = tf.R_cr, tf.t_cr
         for j in order:

@@ -86,18 +86,18 @@ class FrameTransform:
 
         Rays parallel to the plane or pointing away from it give NaN rows.
         """
-        A, c = self.A_vc, self.c_vc
-        dx = A[0, 0] * rx + A[0, 1] * ry + A[0, 2] * rz
-        dy = A[1, 0] * rx + A[1, 1] * ry + A[1, 2] * rz
-        dz = A[2, 0] * rx + A[2, 1] * ry + A[2, 2] * rz
+        n = np.size(rx) if np.ndim(rx) else np.size(ry)
+        rays = np.empty((n, 3))
+        rays[:, 0] = rx
+        rays[:, 1] = ry
+        rays[:, 2] = rz
+        d = rays @ self.A_vc.T
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = (height_mm - c[2]) / dz
-        s = np.where(s > 0, s, np.nan)        # NaN compares False: stays NaN
-        out = np.empty((np.size(s), 3))
-        out[:, 0] = c[0] + s * dx
-        out[:, 1] = c[1] + s * dy
-        out[:, 2] = c[2] + s * dz
-        return out, s
+            s = (height_mm - self.c_vc[2]) / d[:, 2]
+        s[~(s > 0)] = np.nan                  # behind the camera, parallel or NaN input
+        d *= s[:, None]
+        d += self.c_vc
+        return d, s
 
     def pixels_to_belt(self, u, v, height_mm):
         """Belt points (N,3) of pixels on the plane at ``height_mm`` (scalar or (N,)), and the

@@ -1,0 +1,250 @@
+"""Benchmarks of the runtime goals: ``python -m runtime.bench [--lumps N] [--quick]``.
+
+Prints (and with ``--json`` writes) the figures of docs/bench-runtime.md:
+
+1. de-duplication on simulated streams (≥ 10,000 lumps): duplicate / merge / miss rates of our
+   tracker and of the paper's Eq. 18 rule on the same streams, side by side (several Δ);
+2. fused-position error against single sightings (RMS ratio against truth);
+3. one frame of 50 detections through validate + sieve + transform + tracker + queue (+ one
+   pick plan), median ms;
+4. replay of an hour of 7 fps stream (25,200 frames) from the CSV file, seconds;
+5. soak: memory (tracemalloc peak and the tracker / queue tables) over a long run with belt stops
+   and spurious blobs.
+
+Set OPENBLAS_NUM_THREADS=1 (done here before numpy is imported).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+
+def run_arrays(sim, dedup="track", sieve="bbox", delta_mm=10.0, record=True, pick=False):
+    """Run a simulated stream (arrays) through a Sorter; returns (sorter, retired, members)."""
+    from runtime.pipeline import Sorter
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    nf = len(enc)
+    st = np.searchsorted(d["frame"], np.arange(nf + 1))
+    s = Sorter(sim["cal"], dedup=dedup, sieve=sieve, paper_delta_mm=delta_mm, record=record,
+               with_queue=pick, pick_classes=[1])
+    keys = np.arange(len(d["frame"]))
+    retired = []
+    for k in range(nf):
+        a, b = st[k], st[k + 1]
+        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
+                      d["cls"][a:b], frame=k, t_s=k / 7.0, keys=keys[a:b])
+        retired += res.retired
+    retired += s.finish()
+    members = {}
+    if dedup == "track":
+        members = {t.id: [d["truth_id"][j] for j in s.tracker.members[t.id]] for t in retired}
+    else:
+        for key, lab in s.paper_members:
+            members.setdefault(lab, []).append(d["truth_id"][key])
+    return s, retired, members
+
+
+def dedup_bench(n_lumps, seeds, deltas=(5.0, 10.0, 20.0, 40.0)):
+    from studies.stream import StreamConfig, evaluate_members, simulate_stream
+    rows = []
+    for seed in seeds:
+        sim = simulate_stream(StreamConfig(lumps=n_lumps, seed=seed))
+        n = len(sim["truth"]["lump"])
+        sorter, retired, members = run_arrays(sim)
+        ev = evaluate_members(members, n, sim["seen"])
+        rows.append({"seed": seed, "method": "track", **ev})
+        ratio = fused_ratio(sim, retired, members, sorter.tracker.members)
+        rows[-1].update(ratio)
+        for sieve in ("bbox", "paper"):
+            for delta in deltas:
+                _, _, m = run_arrays(sim, dedup="paper", sieve=sieve, delta_mm=delta)
+                rows.append({"seed": seed, "method": f"paper Δ={delta:g} sieve={sieve}",
+                             **evaluate_members(m, n, sim["seen"])})
+    return rows
+
+
+def fused_ratio(sim, retired, members, rows_of):
+    """RMS error (mm, belt xy vs truth) of fused targets and of single sightings (each target's
+    every sighting, carried to the target's reading)."""
+    from runtime.transform import FrameTransform
+    from studies.stream import truth_at
+    tf = FrameTransform(sim["cal"])
+    f = sim["cal"].encoder_scale_mm_per_count
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    p_all, _ = tf.pixels_to_belt(d["u"], d["v"], d["height"])
+    fe, se, fe_first = [], [], []
+    for t in retired:
+        ids = np.asarray(members[t.id])
+        lump = np.bincount(ids[ids >= 0]).argmax()
+        tx, ty = truth_at(sim, np.array([lump]), np.array([t.encoder]), f)
+        fe.append((t.x_belt_mm - tx[0]) ** 2 + (t.y_belt_mm - ty[0]) ** 2)
+        js = np.asarray(rows_of[t.id])
+        x = p_all[js, 0] + tf.travel_mm(t.encoder, enc[d["frame"][js]])
+        err = (x - tx[0]) ** 2 + (p_all[js, 1] - ty[0]) ** 2
+        se.extend(err.tolist())
+        fe_first.append(err[0])
+    rf, rs, r1 = math.sqrt(np.mean(fe)), math.sqrt(np.mean(se)), math.sqrt(np.mean(fe_first))
+    return {"fused_rms_mm": rf, "single_rms_mm": rs, "first_sighting_rms_mm": r1,
+            "fused_over_first": rf / r1,
+            "fused_over_single": rf / rs}
+
+
+def lattice_stream(cal, n_frames=400, rows=6, pitch_mm=66.0, r_mm=28.0, seed=0):
+    """A dense stream: lumps on a jittered lattice, ≈ 50 uncut detections per frame."""
+    from runtime.transform import FrameTransform
+    rng = np.random.default_rng(seed)
+    tf = FrameTransform(cal)
+    x_lo, x_hi, y_lo, y_hi = tf.image_belt_extent(0.0)
+    ys = np.linspace(y_lo + 60, y_hi - 60, rows * 2)
+    step = 500.0 / 7.0
+    frames = []
+    H_cv = np.linalg.inv(cal.camera_to_belt)
+    cols = int((x_hi - x_lo) / pitch_mm) + 2
+    for k in range(n_frames):
+        T = k * step
+        xs = x_lo - pitch_mm + (np.mod(np.arange(cols) * pitch_mm + T, cols * pitch_mm))
+        X, Y = np.meshgrid(xs, ys[::2] + (k % 2) * 0.0)
+        P = np.stack([X.ravel() + rng.normal(0, 3, X.size), Y.ravel() + rng.normal(0, 3, X.size),
+                      np.full(X.size, 25.0), np.ones(X.size)], -1) @ H_cv.T
+        uv = cal.camera.project(P[:, :3])
+        rp = r_mm * cal.camera.K[0, 0] / P[:, 2]
+        w, h = cal.camera.image_size
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
+        uv, rp = uv[inside], rp[inside]       # a detector only reports blobs in its image
+        frames.append((int(round(T / cal.encoder_scale_mm_per_count)), uv[:, 0], uv[:, 1], rp,
+                       np.full(len(rp), 25.0), rng.integers(0, 2, len(rp))))
+    return frames
+
+
+def frame_bench(cal, n_frames=600):
+    from runtime.motion import ScalarIK
+    from runtime.pipeline import Sorter
+    from runtime.sieve import sieve_bbox
+    frames = lattice_stream(cal, n_frames)
+    s = Sorter(cal, pick_classes=[1])
+    q = ScalarIK(cal.robot)(0.0, 200.0, -750.0)
+    t_frame, t_plan, n_det = [], [], []
+    for e, u, v, r, h, c in frames:
+        keep = sieve_bbox(u, v, r, cal.camera.image_size)
+        t0 = time.perf_counter()
+        s.frame(e, u, v, r, h, c)
+        t1 = time.perf_counter()
+        s.plan(q)
+        t2 = time.perf_counter()
+        t_frame.append(t1 - t0)
+        t_plan.append(t2 - t0)
+        n_det.append(int(keep.sum()))
+    warm = slice(50, None)   # skip start-up (empty tracker)
+    return {"detections_per_frame_median": float(np.median(n_det[warm])),
+            "detections_per_frame_in": int(len(frames[0][1])),
+            "frame_ms_median": 1e3 * float(np.median(t_frame[warm])),
+            "frame_ms_p99": 1e3 * float(np.percentile(t_frame[warm], 99)),
+            "frame_plus_plan_ms_median": 1e3 * float(np.median(t_plan[warm])),
+            "tracks_live": int(s.tracker.size), "dropped": {k: v for k, v in s.dropped.items() if v}}
+
+
+def hour_bench():
+    """Simulate ≈ 1 h at 7 fps, write the CSV, time ``sortcal replay`` (parse + run + write)."""
+    from calib.cli import main as sortcal_main
+    from studies.stream import StreamConfig, simulate_stream, write_stream
+    # 14,650 lumps ≈ 25,200 frames with the default spacing; trim to exactly 25,200 frames
+    sim = simulate_stream(StreamConfig(lumps=14700, seed=99))
+    nf = min(25200, len(sim["frames"]["frame"]))
+    keep = sim["det"]["frame"] < nf
+    sim["det"] = {k: v[keep] for k, v in sim["det"].items()}
+    sim["frames"] = {k: v[:nf] for k, v in sim["frames"].items()}
+    with tempfile.TemporaryDirectory() as tmp:
+        info = write_stream(sim, tmp)
+        t0 = time.perf_counter()
+        code = sortcal_main(["replay", info["calibration"], info["stream"], "-o", f"{tmp}/t.csv"])
+        sec = time.perf_counter() - t0
+        n_t = sum(1 for _ in open(f"{tmp}/t.csv")) - 1
+    return {"frames": nf, "detections": int(keep.sum()), "replay_s": sec, "exit": code,
+            "targets": n_t}
+
+
+def soak_bench(hours=2.0):
+    """Long run with belt stops, a short reversal each minute and spurious blobs; memory."""
+    from runtime.motion import ScalarIK
+    from runtime.pipeline import Sorter
+    from studies.stream import StreamConfig, simulate_stream
+    n_lumps = int(hours * 14600)
+    sim = simulate_stream(StreamConfig(lumps=n_lumps, seed=7, stop_every_s=120, stop_s=20,
+                                       reverse_every_s=60, reverse_mm=100, spurious_per_frame=0.5))
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
+    s = Sorter(sim["cal"], pick_classes=[1])
+    q = ScalarIK(sim["cal"].robot)(0.0, 200.0, -750.0)
+    tracemalloc.start()
+    samples = []
+    busy = 0.0
+    for k in range(len(enc)):
+        a, b = st[k], st[k + 1]
+        s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
+                d["cls"][a:b], frame=k, t_s=k / 7.0)
+        if k / 7.0 >= busy:
+            p = s.plan(q)
+            if p is not None:
+                s.queue.done(p.target, True)
+                busy = k / 7.0 + p.t_s + 0.35
+        if k % 2000 == 0:
+            cur, peak = tracemalloc.get_traced_memory()
+            samples.append((k, cur, s.tracker.size, s.queue.size))
+    cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    half = len(samples) // 2
+    return {"frames": int(len(enc)), "hours_of_stream": len(enc) / 7.0 / 3600,
+            "traced_bytes_first_half_max": int(max(c for _, c, _, _ in samples[:half])),
+            "traced_bytes_second_half_max": int(max(c for _, c, _, _ in samples[half:])),
+            "traced_peak_bytes": int(peak), "tracks_max": int(max(t for *_, t, _ in samples)),
+            "queue_max": int(max(qs for *_, qs in samples)),
+            "tracker_table_rows": int(len(s.tracker.F)), "queue_stats": s.queue.stats}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m runtime.bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--lumps", type=int, default=12000, help="lumps per dedup stream")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--soak-hours", type=float, default=2.0)
+    ap.add_argument("--only", nargs="+", choices=("dedup", "frame", "hour", "soak"),
+                    default=["dedup", "frame", "hour", "soak"])
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args(argv)
+    from studies.stream import truth_calibration
+    out = {}
+    if "dedup" in args.only:
+        out["dedup"] = dedup_bench(args.lumps, args.seeds)
+        for r in out["dedup"]:
+            extra = (f"  fused {r['fused_rms_mm']:.2f} mm / single {r['single_rms_mm']:.2f} mm "
+                     f"= {r['fused_over_single']:.3f}" if "fused_rms_mm" in r else "")
+            print(f"seed {r['seed']} {r['method']:<28} lumps {r['lumps']} targets {r['targets']} "
+                  f"dup {r['duplicates']} ({100 * r['duplicate_rate']:.2f} %) merge {r['merges']} "
+                  f"({100 * r['merge_rate']:.2f} %) miss {r['misses']} ({100 * r['miss_rate']:.2f} %) "
+                  f"spurious {r['spurious_targets']}{extra}", flush=True)
+    if "frame" in args.only:
+        out["frame"] = frame_bench(truth_calibration(0))
+        print("frame:", json.dumps(out["frame"]), flush=True)
+    if "hour" in args.only:
+        out["hour"] = hour_bench()
+        print("hour:", json.dumps(out["hour"]), flush=True)
+    if "soak" in args.only:
+        out["soak"] = soak_bench(args.soak_hours)
+        print("soak:", json.dumps(out["soak"]), flush=True)
+    if args.json:
+        from calib.atomic import write_json_atomic
+        write_json_atomic(args.json, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
