@@ -1,0 +1,141 @@
+"""``sortcal study montecarlo``, ``sortcal study figures`` and ``sortcal study crb``."""
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+
+def _seed_range(args):
+    if args.seeds < 1:
+        from calib.errors import InputError
+        raise InputError("--seeds must be >= 1", field="--seeds")
+    return range(args.seed_start, args.seed_start + args.seeds)
+
+
+def add_parser(sub) -> None:
+    from studies.montecarlo import ALL_METHODS, CONDITIONS
+
+    cond_help = "; ".join(f"{k} ({v[0]}: {', '.join(f'{a}={b}' for a, b in v[1].items()) or 'SPEC §7'})"
+                          for k, v in CONDITIONS.items())
+    p = sub.add_parser(
+        "montecarlo", help="every method over many simulated cells and conditions (dask)",
+        description="Monte Carlo study: simulate cells (condition × seed), calibrate each with "
+                    "every method, score the held-out command error against the truth. Runs on "
+                    "dask.distributed (a LocalCluster of --workers processes unless --scheduler "
+                    "is given); rows stream to the results file as cells finish, and a rerun "
+                    "with the same file skips every (condition, seed, method) already there. "
+                    f"Conditions: {cond_help}.")
+    p.add_argument("-o", "--output", required=True, metavar="RESULTS",
+                   help="results file: *.csv (appended row by row) or *.parquet (a directory "
+                        "of part files)")
+    p.add_argument("--conditions", default="default", metavar="NAME,...",
+                   help="comma-separated condition names, or 'all' (default: default)")
+    p.add_argument("--seeds", type=int, default=10, metavar="N", help="seeds per condition (10)")
+    p.add_argument("--seed-start", type=int, default=0, metavar="S", help="first seed (0)")
+    p.add_argument("--methods", default="all", metavar="M,...",
+                   help=f"comma-separated, or 'all' ({','.join(ALL_METHODS)})")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="LocalCluster worker processes (2); ignored with --scheduler")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="an existing dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers "
+                        "need sortcal installed and OPENBLAS_NUM_THREADS=1)")
+    p.add_argument("--no-crb", action="store_true",
+                   help="skip the per-cell Cramér–Rao prediction on joint rows")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_montecarlo)
+
+    p = sub.add_parser(
+        "figures", help="figures and tables from Monte Carlo results",
+        description="Figures (PNG) from a results file: error vs position along the belt, "
+                    "vs touches, vs noise, vs misalignment, vs the other conditions, u95 "
+                    "coverage, and the joint method against the Cramér–Rao bound; plus "
+                    "tables.md (headline and per-condition tables).")
+    p.add_argument("results", metavar="RESULTS", help="*.csv or *.parquet from `study montecarlo`")
+    p.add_argument("-o", "--output", required=True, metavar="DIR")
+    p.add_argument("--crb", metavar="CRB.json",
+                   help="also plot a fixed-truth bound study from `sortcal study crb`")
+    p.set_defaults(func=run_figures)
+
+    p = sub.add_parser(
+        "crb", help="the joint method against the Cramér–Rao bound on one cell",
+        description="Fix the truth of the default cell (or --cell-seed), draw only the "
+                    "measurement noise anew --draws times, fit the joint method each time and "
+                    "compare its held-out RMS command error with the bound propagated to "
+                    "the same held-out targets. Writes JSON.")
+    p.add_argument("-o", "--output", required=True, metavar="CRB.json")
+    p.add_argument("--draws", type=int, default=60, metavar="N", help="noise draws (60)")
+    p.add_argument("--cell-seed", type=int, default=0, metavar="S", help="seed of the truth (0)")
+    p.add_argument("--condition", default="default", help="condition of the cell (default)")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="LocalCluster workers; 0 runs in this process")
+    p.add_argument("--scheduler", metavar="ADDRESS")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run_crb)
+
+
+def run_montecarlo(args) -> int:
+    from studies.montecarlo import (format_headline, headline_table, parse_conditions,
+                                    parse_methods, read_results, run_study)
+
+    conditions = parse_conditions(args.conditions)
+    methods = parse_methods(args.methods)
+    if not args.scheduler and args.workers < 1:
+        from calib.errors import InputError
+        raise InputError("--workers must be >= 1", field="--workers")
+    summary = run_study(args.output, conditions, _seed_range(args), methods,
+                        workers=args.workers, scheduler=args.scheduler,
+                        progress=not args.no_progress, with_crb=not args.no_crb)
+    print(f"{summary['cells_run']} cells run, {summary['cells_skipped']} already done, "
+          f"{summary['rows_written']} rows written to {args.output} in {summary['seconds']:.1f} s")
+    for msg in summary["task_errors"]:
+        print(f"task error (not written; rerun to retry): {msg}")
+    df = read_results(args.output)
+    if "default" in conditions:
+        print(format_headline(headline_table(df, "default", methods)))
+    return 1 if summary["task_errors"] else 0
+
+
+def run_figures(args) -> int:
+    from pathlib import Path
+
+    from calib.errors import InputError
+    from studies.figures import make_figures
+
+    if not Path(args.results).exists():
+        raise InputError("no such results file", source=args.results)
+    written = make_figures(args.results, args.output, crb_json=args.crb)
+    for path in written:
+        print(path)
+    return 0
+
+
+def run_crb(args) -> int:
+    import json
+
+    from calib.atomic import write_json_atomic
+    from studies.crb import run_crb_study
+    from studies.montecarlo import cell_config, parse_conditions, start_client
+
+    cond = parse_conditions(args.condition)
+    if len(cond) != 1:
+        from calib.errors import InputError
+        raise InputError("give one condition", field="--condition")
+    cfg = cell_config(cond[0], args.cell_seed)
+    client = cluster = None
+    if args.scheduler or args.workers > 0:
+        client, cluster = start_client(args.workers, args.scheduler)
+    try:
+        result = run_crb_study(cfg, args.draws, client=client, progress=not args.no_progress)
+    finally:
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    result["condition"] = cond[0]
+    write_json_atomic(args.output, result)
+    keys = ("predicted_rms_mm", "empirical_rms_mm", "ratio", "ratio_ci95",
+            "calibration_part_ratio", "goal_met")
+    print(json.dumps({k: result[k] for k in keys}))
+    return 0
