@@ -89,3 +89,23 @@ def test_demo_runs_and_reports_every_method(capsys):
     out = capsys.readouterr().out
     for method in ("joint", "joint-rigid", "paper-lsq", "traditional", "(truth)"):
         assert method in out
+
+
+def test_score_predictions_against_truth(cell_dir, capsys):
+    cal, pred = cell_dir / "s-joint.json", cell_dir / "s-joint.csv"
+    assert main(["calibrate", str(cell_dir / "session.json"), "-o", str(cal), "--quiet"]) == 0
+    assert main(["predict", str(cal), str(cell_dir / "sightings.csv"), "-o", str(pred)]) == 0
+    capsys.readouterr()
+    assert main(["study", "score", str(cell_dir / "truth.json"), str(pred), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["n"] == 30 and s["p95_mm"] < 1.0 and s["u95_coverage"] is not None
+    # a wrong command is scored as wrong
+    rows = list(csv.DictReader(pred.open()))
+    rows[0]["cmd_x"] = str(float(rows[0]["cmd_x"]) + 5.0)
+    bad = cell_dir / "bad.csv"
+    with bad.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    assert main(["study", "score", str(cell_dir / "truth.json"), str(bad), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["max_mm"] > 4.0
