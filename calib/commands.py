@@ -27,6 +27,17 @@ def add_parser(sub) -> None:
     p.add_argument("--method", choices=METHOD_CHOICES, default="joint")
     p.add_argument("--loss", choices=("huber", "cauchy", "linear"), default="huber",
                    help="robust loss of the joint fit (default huber)")
+    p.add_argument("--touch-noise", type=float, default=0.25, metavar="MM",
+                   help="σ of a touch per axis (default 0.25 mm)")
+    p.add_argument("--pixel-noise", type=float, default=0.3, metavar="PX",
+                   help="σ of a pixel sighting (default 0.3 px)")
+    p.add_argument("--xyz-noise", type=float, nargs=2, default=(0.1, 0.4),
+                   metavar=("LATERAL_MM", "DEPTH_MM"),
+                   help="σ of a camera_xyz sighting across and along the view ray (0.1 0.4)")
+    p.add_argument("--prior-length", type=float, default=2.0, metavar="MM",
+                   help="manufacturing tolerance (1σ) of radii and arm lengths (default 2 mm)")
+    p.add_argument("--prior-angle", type=float, default=0.5, metavar="DEG",
+                   help="tolerance (1σ) of motor azimuths and joint zeros (default 0.5 deg)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run_calibrate)
 
@@ -76,8 +87,17 @@ def run_calibrate(args) -> int:
         from calib.paper import calibrate_paper
         cal = calibrate_paper(session, args.method)
     else:
-        from calib.joint import calibrate_joint
-        cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss)
+        from calib.joint import NoiseModel, calibrate_joint
+        from calib.params import Priors
+        for name in ("touch_noise", "pixel_noise", "prior_length", "prior_angle"):
+            if not getattr(args, name) > 0:
+                raise InputError("must be > 0", field="--" + name.replace("_", "-"))
+        if min(args.xyz_noise) <= 0:
+            raise InputError("must be > 0", field="--xyz-noise")
+        noise = NoiseModel(args.touch_noise, args.pixel_noise, *args.xyz_noise)
+        L, A = args.prior_length, args.prior_angle
+        cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss,
+                              noise=noise, priors=Priors(L, L, L, A, A))
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass, replace
 
 import numpy as np
+import pinocchio as pin
 
 from calib.calfile import Calibration
 from kinematics.delta import DeltaGeometry
@@ -81,12 +82,8 @@ class Priors:
 
 
 def exp_so3(w) -> np.ndarray:
-    w = np.asarray(w, dtype=float)
-    a = float(np.linalg.norm(w))
-    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    if a < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(a) / a * K + (1 - math.cos(a)) / a ** 2 * K @ K
+    """Rotation matrix of a rotation vector (rad), pinocchio's exponential map."""
+    return pin.exp3(np.asarray(w, dtype=float))
 
 
 def delta_vector(g: DeltaGeometry) -> np.ndarray:
