@@ -29,7 +29,7 @@ def _delta(session: Session, e2, e1):
 
 
 def _touches_of(session: Session, k: int) -> np.ndarray:
-    return np.flatnonzero(session.touches.target == k)
+    return session.touches_of(k)
 
 
 def _first_multi_touch_target(session: Session) -> int:

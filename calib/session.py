@@ -12,6 +12,7 @@ observation (index in file order, 0-based) and the field.
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import json
 import math
@@ -85,6 +86,17 @@ class Session:
         s = self.sightings
         return {"touch": len(self.touches), "sight_pixel": int(np.sum(s.is_pixel)),
                 "sight_camera_xyz": int(np.sum(~s.is_pixel)), "targets": len(self.target_ids)}
+
+    @functools.cached_property
+    def _touch_groups(self) -> list:
+        target = self.touches.target
+        order = np.argsort(target, kind="stable")
+        bounds = np.searchsorted(target[order], np.arange(len(self.target_ids) + 1))
+        return [order[bounds[j]:bounds[j + 1]] for j in range(len(self.target_ids))]
+
+    def touches_of(self, k: int) -> np.ndarray:
+        """Indices (file order) of the touches of target k."""
+        return self._touch_groups[k]
 
     def touch_disagreement_mm(self) -> np.ndarray:
         """|FK_nominal(joints) − tcp| (mm) per touch (0 where only one of them was given)."""
