@@ -23,26 +23,13 @@ from scipy.stats import chi2
 from calib import lsq
 from calib.calfile import Calibration
 from calib.errors import InputError
+from calib.noise import NoiseModel
 from calib.params import (DELTA, GAUGE_FIXED, INDEX, N_GLOBAL, NAMES, Priors, delta_vector,
                           exp_so3, geometry_from_vector)
 from calib.session import Session
 from kinematics.belt import encoder_delta
 
 OUTLIER_QUANTILE = 0.999
-
-
-@dataclass(frozen=True)
-class NoiseModel:
-    """Assumed 1σ noise of each observation kind (SPEC §7 defaults)."""
-
-    touch_mm: float = 0.25          # where the jogged TCP lands on the target, per axis
-    pixel_px: float = 0.3
-    xyz_lateral_mm: float = 0.1     # camera_xyz across the viewing ray
-    xyz_depth_mm: float = 0.4       # camera_xyz along the viewing ray (board pose depth)
-
-    def to_dict(self) -> dict:
-        return {"touch_mm": self.touch_mm, "pixel_px": self.pixel_px,
-                "xyz_lateral_mm": self.xyz_lateral_mm, "xyz_depth_mm": self.xyz_depth_mm}
 
 
 @dataclass
@@ -152,9 +139,7 @@ class JointProblem:
             xyz = sg.camera_xyz[~px]
             data = np.column_stack([xyz, self._counts(sg.encoder[~px], sg.target[~px]),
                                     sg.height_mm[~px]])
-            ray = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
-            along = ray[:, :, None] * ray[:, None, :]
-            W = (np.eye(3)[None] - along) / nz.xyz_lateral_mm + along / nz.xyz_depth_mm
+            W = nz.camera_xyz_sqrt_information(xyz)
             blocks.append(ObservationBlocks("camera_xyz", sg.obs_index[~px], sg.target[~px],
                                             data, W))
         return blocks, ref

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from calib.calfile import Calibration
+from calib.noise import NoiseModel
 from calib.params import INDEX, TYPICAL, perturb
 
 
@@ -51,38 +52,26 @@ def _sighting_covariance(cal: Calibration, rows) -> np.ndarray:
     """Covariance (N,3,3) of the robot-frame target caused by the sighting noise alone."""
     from calib.predict import targets_robot
 
-    noise = (cal.extra or {}).get("noise") or {}
+    noise = NoiseModel.from_dict((cal.extra or {}).get("noise"))
     scale2 = (cal.residuals or {}).get("sigma2_hat") or 1.0
-    n = len(rows.ids)
-    cov = np.zeros((n, 3, 3))
+    cov = np.zeros((len(rows.ids), 3, 3))
     px = rows.is_pixel
-    for idx, kind in ((np.flatnonzero(px), "pixel"), (np.flatnonzero(~px), "xyz")):
+    for idx, field in ((np.flatnonzero(px), "pixel"), (np.flatnonzero(~px), "camera_xyz")):
         if len(idx) == 0:
             continue
         sub = _subset(rows, idx)
         base = targets_robot(cal, sub)
-        if kind == "pixel":
-            sigma = float(noise.get("pixel_px", 0.3))
-            Jz = np.zeros((len(idx), 3, 2))
-            for j in range(2):
-                moved = _subset(rows, idx)
-                moved.pixel = moved.pixel.copy()
-                moved.pixel[:, j] += 1e-3
-                Jz[:, :, j] = (targets_robot(cal, moved) - base) / 1e-3
-            cz = np.repeat((sigma ** 2 * np.eye(2))[None], len(idx), axis=0)
+        measured = getattr(sub, field)
+        Jz = np.zeros((len(idx), 3, measured.shape[1]))
+        for j in range(measured.shape[1]):     # the chain's derivative wrt each measured value
+            moved = _subset(rows, idx)
+            setattr(moved, field, measured.copy())
+            getattr(moved, field)[:, j] += 1e-3
+            Jz[:, :, j] = (targets_robot(cal, moved) - base) / 1e-3
+        if field == "pixel":
+            cz = np.repeat((noise.pixel_px ** 2 * np.eye(2))[None], len(idx), axis=0)
         else:
-            lat = float(noise.get("xyz_lateral_mm", 0.1))
-            dep = float(noise.get("xyz_depth_mm", 0.4))
-            xyz = sub.camera_xyz
-            ray = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
-            along = ray[:, :, None] * ray[:, None, :]
-            cz = lat ** 2 * (np.eye(3)[None] - along) + dep ** 2 * along
-            Jz = np.zeros((len(idx), 3, 3))
-            for j in range(3):
-                moved = _subset(rows, idx)
-                moved.camera_xyz = moved.camera_xyz.copy()
-                moved.camera_xyz[:, j] += 1e-3
-                Jz[:, :, j] = (targets_robot(cal, moved) - base) / 1e-3
+            cz = noise.camera_xyz_covariance(measured)
         cov[idx] = scale2 * np.einsum("nij,njk,nlk->nil", Jz, cz, Jz)
     return cov
 
