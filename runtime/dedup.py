@@ -91,6 +91,7 @@ class TrackerConfig:
     tentative_penalty: float = 4.0     # cost (in σ²) of joining a tentative track
     min_hits: int = 2
     tentative_max_misses: int = 2
+    confirmed_max_misses: int = 14     # 2 s at 7 fps in view and not seen: the lump is gone
     suppress_frac: float = 0.9
     retire_downstream_mm: float = 300.0   # beyond the field's exit (covers short reversals)
     retire_upstream_mm: float = 3000.0
@@ -202,7 +203,7 @@ class BeltTracker:
         self.members: dict[int, list] = {}   # track id → detection keys (only with record)
         c = self.cfg
         self._sig2_const = 2 * c.sigma_det_mm ** 2 + 2 * c.jitter_mm ** 2
-        self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0}
+        self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0, "lost": 0}
 
     # --- state ----------------------------------------------------------------------------
     def _advance(self, encoder) -> float:
@@ -328,22 +329,21 @@ class BeltTracker:
         if n:
             In = I[:n]
             tent = In[:, CONF] == 0
-            if tent.any():                    # tentatives not seen though they should have been
-                unseen = tent.copy()
-                if ti is not None:
-                    unseen[ti] = False
-                if unseen.any():
-                    px = F[:n, LX] + T
-                    r_t = F[:n, LR]
-                    unseen &= ((px - r_t >= self.x_lo + cfg.edge_margin_mm)
-                               & (px + r_t <= self.x_hi - cfg.edge_margin_mm))
-                    In[:, MISS] += unseen
-                if ti is not None:
-                    newly = tent[ti] & (In[ti, NHIT] >= cfg.min_hits)
-                    if newly.any():
-                        rows = ti[newly]
-                        In[rows, CONF] = 1
-                        confirmed = In[rows, ID].tolist()
+            unseen = np.ones(n, dtype=bool)
+            if ti is not None:
+                unseen[ti] = False
+            if unseen.any():                  # tracks not seen though they should have been
+                px = F[:n, LX] + T
+                r_t = F[:n, LR]
+                unseen &= ((px - r_t >= self.x_lo + cfg.edge_margin_mm)
+                           & (px + r_t <= self.x_hi - cfg.edge_margin_mm))
+                In[:, MISS] += unseen
+            if ti is not None:
+                newly = tent[ti] & (In[ti, NHIT] >= cfg.min_hits)
+                if newly.any():
+                    rows = ti[newly]
+                    In[rows, CONF] = 1
+                    confirmed = In[rows, ID].tolist()
         # new tracks from unassigned detections
         idx = np.arange(m) if assigned is None else np.nonzero(~assigned)[0]
         if len(idx):
@@ -422,7 +422,9 @@ class BeltTracker:
         px = lx + T
         conf = I[:, CONF].astype(bool)
         gone = ((px > self.x_hi + cfg.retire_downstream_mm) | (px < self.x_lo - cfg.retire_upstream_mm))
-        dead = ~conf & (I[:, MISS] > cfg.tentative_max_misses)
+        # tentatives die quickly; a confirmed lump that should have been seen for
+        # ``confirmed_max_misses`` frames in a row is gone (removed, or a spurious pair)
+        dead = I[:, MISS] > np.where(conf, cfg.confirmed_max_misses, cfg.tentative_max_misses)
         drop = gone | dead
         if n > cfg.max_tracks:                  # table full: retire the oldest
             order = np.argsort(I[:, FFRAME], kind="stable")
@@ -431,7 +433,8 @@ class BeltTracker:
             self.stats["capped"] += len(over)
         if not drop.any():
             return EMPTY_BATCH
-        self.stats["tentative_dropped"] += int((dead & ~gone).sum())
+        self.stats["tentative_dropped"] += int((dead & ~gone & ~conf).sum())
+        self.stats["lost"] += int((dead & ~gone & conf).sum())
         out = self._retired_rows(np.nonzero(drop & conf)[0])
         keep = ~drop
         k = int(keep.sum())
