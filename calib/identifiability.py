@@ -12,7 +12,7 @@ import numpy as np
 from calib import lsq
 from calib.params import GAUGE_FIXED, LABELS, NAMES, TYPICAL
 
-UNIDENTIFIABLE_STD = 1e3   # posterior std (typical units) beyond which a direction is free
+UNIDENTIFIABLE_STD = 100.0  # posterior std (typical units: 100 mm or 100 mrad) = free
 WEAK_STD = 1.0             # ... beyond which it is weakly identified (> 1 mm or 1 mrad)
 
 

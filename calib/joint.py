@@ -214,11 +214,12 @@ class JointProblem:
                                  np.array(dof), prior_r, prior_J)
 
     def _priors(self, state: State, cols):
-        names = [NAMES[i] for i in cols]
+        """Whitened Gaussian priors (manufacturing tolerances) on the solved Delta entries."""
         sig = self.priors.sigma()
-        rows = [(j, NAMES[i]) for j, i in enumerate(cols) if NAMES[i] in sig and NAMES[i] in self.solved]
+        rows = [(j, NAMES[i]) for j, i in enumerate(cols)
+                if NAMES[i] in sig and NAMES[i] in self.solved]
         r = np.zeros(len(rows))
-        J = np.zeros((len(rows), len(names)))
+        J = np.zeros((len(rows), len(cols)))
         for k, (j, name) in enumerate(rows):
             di = INDEX[name] - INDEX[DELTA[0]]
             r[k] = (state.delta[di] - self.nominal_delta[di]) / sig[name]
