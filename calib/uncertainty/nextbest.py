@@ -1,0 +1,254 @@
+"""Next best observation: which touch most lowers the worst grasp-error bound of the map.
+
+A candidate is the commissioning routine for one more target: put a target at belt
+(y, height) under the camera (one pixel sighting at the camera's belt x, or a camera-frame
+point for sessions without intrinsics) and touch it once the belt has carried it to belt x.
+Its rows (sighting 2–3 + touch 3, whitened with the fit's noise model and σ̂²) bring a new
+target nuisance t (2), eliminated by a Schur complement::
+
+    ΔS = Jgᵀ P Jg / σ̂²,   P = I − Jt (Jtᵀ Jt)⁻¹ Jtᵀ      (rank ≤ 3 for pixel + touch)
+
+so ``ΔS = U Uᵀ`` with U (n, r) and the new covariance is a rank-r Woodbury update
+``Σ' = Σ − Σ U (I + Uᵀ Σ U)⁻¹ Uᵀ Σ``. Over the map (J_e (N,3,n), C_sight (N,3,3) from
+:mod:`calib.uncertainty.gridmap`) the new grasp covariances are
+``C' = C − G (I + UᵀΣU)⁻¹ Gᵀ`` with ``G = J_e Σ U`` (N,3,r): each candidate costs O(N n r).
+
+Greedy: choose the candidate with the lowest worst-case u95 (``criterion="worst"``), or the
+largest ``log det(I + UᵀΣU)`` (``"dopt"``: D-optimal), update Σ, repeat. Because information only
+lowers a bound, the worst-case search evaluates the points of highest current bound first and
+stops as soon as the rest cannot exceed it (exact, not a heuristic).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib import model
+from calib.propagate import radius95
+from calib.uncertainty.gridmap import ENCODER_SEEN, sighting_rows_for
+
+CANDIDATE_HEIGHTS_MM = (0.0, 50.0, 100.0, 150.0)   # gauge blocks
+
+
+@dataclass
+class Candidates:
+    """K candidate touches: ``belt_touch`` (K,3) belt point where touched, ``belt_seen`` (K,3)
+    where sighted, ``counts`` (K,) encoder counts between the two, ``joints_deg`` (K,3) touch
+    joints (calibrated IK), ``U`` (K, n, r) information factors (ΔS_k = U_k U_kᵀ)."""
+
+    belt_touch: np.ndarray
+    belt_seen: np.ndarray
+    counts: np.ndarray
+    joints_deg: np.ndarray
+    U: np.ndarray
+
+
+def candidate_grid(ctx, grid, step_mm: float = 50.0, heights_mm=CANDIDATE_HEIGHTS_MM,
+                   margin_deg: float = 5.0):
+    """Belt points (K,3) for touches: x along the reachable span, y across, at gauge heights."""
+    cal = ctx.calibration
+    xs = np.arange(grid.x_mm.min(), grid.x_mm.max() + 1e-9, step_mm)
+    ys = np.linspace(grid.y_mm.min(), grid.y_mm.max(),
+                     max(2, int(round(np.ptp(grid.y_mm) / step_mm)) + 1))
+    P = np.stack(np.meshgrid(xs, ys, np.asarray(heights_mm, float), indexing="ij"), -1).reshape(-1, 3)
+    ok = cal.robot.reachable(cal.belt_to_robot_points(P), margin_deg)
+    return P[ok]
+
+
+def candidate_information(ctx, belt_touch: np.ndarray) -> Candidates:
+    """Whitened Jacobians of each candidate's sighting + touch, targets eliminated → U (K,n,r)."""
+    cal, st, prob = ctx.calibration, ctx.state, ctx.problem
+    f = st.f
+    x_seen = float(np.asarray(cal.camera_to_belt)[0, 3])
+    counts = np.round((belt_touch[:, 0] - x_seen) / f).astype(np.int64)
+    belt_seen = belt_touch.copy()
+    belt_seen[:, 0] = belt_touch[:, 0] - counts * f
+    joints = cal.robot.ik(cal.belt_to_robot_points(belt_touch))
+    base = st.base(prob.camera)
+    cols = prob.solved_idx
+    nz = prob.noise
+    t = belt_seen[:, :2]
+    K = len(belt_touch)
+    data_touch = np.column_stack([np.radians(joints), counts.astype(float), belt_touch[:, 2]])
+    r, Jg_t, Jt_t = model.evaluate("touch", base, t, data_touch)
+    Jg = [Jg_t[:, :, cols] / nz.touch_mm]
+    Jt = [Jt_t / nz.touch_mm]
+    rows = sighting_rows_for(cal, belt_seen, np.zeros(K), use_pixels=prob.camera is not None)
+    if prob.camera is not None:
+        data_px = np.column_stack([rows.pixel, np.zeros(K), belt_seen[:, 2]])
+        _, Jg_p, Jt_p = model.evaluate("pixel", base, t, data_px)
+        Jg.append(Jg_p[:, :, cols] / nz.pixel_px)
+        Jt.append(Jt_p / nz.pixel_px)
+    else:
+        xyz = rows.camera_xyz
+        data_xyz = np.column_stack([xyz, np.zeros(K), belt_seen[:, 2]])
+        _, Jg_x, Jt_x = model.evaluate("camera_xyz", base, t, data_xyz)
+        ray = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
+        along = ray[:, :, None] * ray[:, None, :]
+        Wx = (np.eye(3)[None] - along) / nz.xyz_lateral_mm + along / nz.xyz_depth_mm
+        Jg.append(Wx @ Jg_x[:, :, cols])
+        Jt.append(Wx @ Jt_x)
+    Jg = np.concatenate(Jg, axis=1) / np.sqrt(ctx._scale2())     # (K, m, n)
+    Jt = np.concatenate(Jt, axis=1) / np.sqrt(ctx._scale2())     # (K, m, 2)
+    # orthonormal basis of the complement of range(Jt): the rows' information left after t
+    Qt, _ = np.linalg.qr(Jt, mode="complete")                    # (K, m, m)
+    Q = Qt[:, :, 2:]                                             # (K, m, m−2)
+    U = np.einsum("kmn,kmr->knr", Jg, Q)
+    return Candidates(belt_touch, belt_seen, counts, joints, U)
+
+
+_NU = np.linspace(1.0, 3.0, 4001)
+_Q95 = None
+
+
+def radius95_fast(C: np.ndarray) -> np.ndarray:
+    """:func:`calib.propagate.radius95` (N,) of covariances (N,3,3) without eigenvalues.
+
+    The same Patnaik match uses only Σλ = tr C and Σλ² = ‖C‖²_F (C symmetric positive
+    semi-definite), and χ²₀.₉₅(ν) for ν ∈ [1, 3] from a table (error < 1e-6 relative).
+    """
+    global _Q95
+    if _Q95 is None:
+        from scipy.stats import chi2
+        _Q95 = chi2.ppf(0.95, _NU)
+    s1 = np.einsum("...ii->...", C)
+    s2 = np.einsum("...ij,...ij->...", C, C)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nu = np.clip(s1 ** 2 / s2, 1.0, 3.0)
+        r = np.sqrt(s2 / s1 * np.interp(nu, _NU, _Q95))
+    return np.where(s1 > 0, r, 0.0)
+
+
+def _updated_u95(JS, U, Sigma, C0, idx=None):
+    """Worst-case machinery: u95 (N,) after adding ΔS = U Uᵀ; JS = J_e Σ (N,3,n)."""
+    if idx is not None:
+        JS, C0 = JS[idx], C0[idx]
+    M = np.eye(U.shape[1]) + U.T @ Sigma @ U
+    G = JS @ U                                                  # (N,3,r)
+    Minv = np.linalg.inv(M)
+    C = C0 - np.einsum("nia,ab,njb->nij", G, Minv, G)
+    return radius95(C)
+
+
+def _worst_case_scores(JS, Us, Minv, C, u_now, order, exclude, chunk: int = 256):
+    """Worst-case u95 over the map (K,) after each candidate, exact, by branch and bound.
+
+    Points are visited in order of their current bound; a candidate's running maximum is a
+    lower bound of its score, exact once it reaches the current bound of the next unvisited
+    point (later points can only be lower). Candidates whose lower bound exceeds the best exact
+    score are dropped.
+    """
+    K = len(Us)
+    lower = np.full(K, -np.inf)
+    open_ = np.ones(K, bool)
+    open_[list(exclude)] = False
+    exact = np.zeros(K, bool)
+    best_exact = np.inf
+    for lo in range(0, len(order), chunk):
+        idx = order[lo:lo + chunk]
+        nxt = u_now[order[lo + chunk]] if lo + chunk < len(order) else -np.inf
+        ks = np.flatnonzero(open_)
+        if len(ks) == 0:
+            break
+        P, n, r = len(idx), Us.shape[1], Us.shape[2]
+        G = (JS[idx].reshape(P * 3, n) @ Us[ks].transpose(1, 0, 2).reshape(n, -1))
+        G = G.reshape(P, 3, len(ks), r).transpose(2, 0, 1, 3)        # (k,P,3,r)
+        GM = np.matmul(G, Minv[ks][:, None])                           # (k,P,3,r)
+        Cn = C[idx][None] - np.matmul(GM, np.swapaxes(G, 2, 3))
+        u = radius95_fast(Cn)
+        lower[ks] = np.maximum(lower[ks], u.max(axis=1))
+        done = ks[lower[ks] >= nxt]
+        exact[done] = True
+        open_[done] = False
+        if np.any(exact):
+            best_exact = min(best_exact, float(lower[exact].min()))
+        open_ &= lower < best_exact        # cannot win any more
+    scores = np.where(exact, lower, np.inf)
+    scores[list(exclude)] = np.inf
+    return scores
+
+
+def next_best_touches(ctx, map_result, grid, n_touches: int = 5, criterion: str = "worst",
+                      candidates: Candidates | None = None, progress: bool = False) -> dict:
+    """Greedy choice of ``n_touches`` candidate touches; predicted worst u95 after each.
+
+    Returns {"criterion", "before": {...}, "touches": [{belt x/y/height, joints, counts,
+    worst_u95_mm_after, gain_mm, ...}], "after_worst_u95_mm"}. ``map_result`` is the Laplace
+    map (its ``J`` and ``C_sight``).
+    """
+    if candidates is None:
+        candidates = candidate_information(ctx, candidate_grid(ctx, grid))
+    J, Cs = map_result.J, map_result.C_sight
+    Sigma = ctx.cov_laplace.copy()
+    chosen, history = [], []
+    it = range(n_touches)
+    if progress:
+        from tqdm.auto import tqdm
+        it = tqdm(it, desc="next best touch", leave=False)
+    C = np.einsum("nik,kl,njl->nij", J, Sigma, J) + Cs
+    u_now = radius95(C)
+    worst_before = float(u_now.max())
+    for _ in it:
+        JS = J @ Sigma                                          # (N,3,n)
+        order = np.argsort(-u_now)
+        Us = candidates.U
+        M_all = np.eye(Us.shape[2])[None] + np.einsum("knr,nm,kms->krs", Us, Sigma, Us)
+        dopt = np.linalg.slogdet(M_all)[1]
+        if criterion == "worst":
+            scores = _worst_case_scores(JS, Us, np.linalg.inv(M_all), C, u_now, order, chosen)
+        if criterion == "dopt":
+            scores = -dopt
+            scores[chosen] = np.inf
+        k = int(np.argmin(scores))
+        Uk = candidates.U[k]
+        M = np.eye(Uk.shape[1]) + Uk.T @ Sigma @ Uk
+        SU = Sigma @ Uk
+        Sigma = Sigma - SU @ np.linalg.solve(M, SU.T)
+        Sigma = 0.5 * (Sigma + Sigma.T)
+        C = np.einsum("nik,kl,njl->nij", J, Sigma, J) + Cs
+        u_new = radius95(C)
+        history.append({
+            "belt_x_mm": float(candidates.belt_touch[k, 0]),
+            "belt_y_mm": float(candidates.belt_touch[k, 1]),
+            "height_mm": float(candidates.belt_touch[k, 2]),
+            "sight_at_belt_x_mm": float(candidates.belt_seen[k, 0]),
+            "counts_after_sighting": int(candidates.counts[k]),
+            "joints_deg": [float(v) for v in candidates.joints_deg[k]],
+            "tcp_robot_mm": [float(v) for v in ctx.calibration.belt_to_robot_points(
+                candidates.belt_touch[k:k + 1])[0]],
+            "worst_u95_mm_before": float(u_now.max()),
+            "worst_u95_mm_after": float(u_new.max()),
+            "gain_mm": float(u_now.max() - u_new.max()),
+            "p95_u95_mm_after": float(np.percentile(u_new, 95)),
+            "log_det_gain": float(dopt[k]),
+        })
+        chosen.append(k)
+        u_now = u_new
+    return {"criterion": criterion, "n_candidates": int(len(candidates.U)),
+            "candidate_heights_mm": sorted({float(h) for h in candidates.belt_touch[:, 2]}),
+            "worst_u95_mm_before": worst_before, "worst_u95_mm_after": float(u_now.max()),
+            "touches": history, "chosen_index": chosen, "covariance_after": Sigma}
+
+
+def predicted_curve(ctx, map_result, candidates: Candidates, picks) -> list:
+    """Predicted worst u95 (mm) over the map after 0, 1, … of the candidates ``picks``."""
+    Sigma = ctx.cov_laplace.copy()
+    J, Cs = map_result.J, map_result.C_sight
+
+    def worst(S):
+        return float(radius95_fast(np.einsum("nik,kl,njl->nij", J, S, J) + Cs).max())
+
+    out = [worst(Sigma)]
+    for k in picks:
+        Uk = candidates.U[k]
+        M = np.eye(Uk.shape[1]) + Uk.T @ Sigma @ Uk
+        SU = Sigma @ Uk
+        Sigma = Sigma - SU @ np.linalg.solve(M, SU.T)
+        out.append(worst(Sigma))
+    return out
+
+
+def predicted_after(ctx, map_result, candidates: Candidates, picks) -> float:
+    """Predicted worst u95 (mm) over the map after adding the candidates ``picks`` (indices)."""
+    return predicted_curve(ctx, map_result, candidates, picks)[-1]

@@ -1,0 +1,79 @@
+"""``sortcal uncertainty SESSION CAL.json --report DIR``: validated uncertainty of a calibration.
+
+Writes ``DIR/index.html`` (self-contained, plots inlined) and ``DIR/summary.json``; prints the
+verdict. See :mod:`calib.uncertainty`.
+"""
+from __future__ import annotations
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "uncertainty", help="how accurate is this calibration, and where to touch next",
+        description="Laplace and MCMC uncertainty of a joint calibration, grasp-error maps over "
+                    "the reachable belt area (heights 0/75/150 mm), the next best touches, and "
+                    "a comparison with the paper's methods; writes DIR/index.html and "
+                    "DIR/summary.json.")
+    p.add_argument("session", help="the session the calibration was made from")
+    p.add_argument("calibration", help="sortcal-calibration/1 file (method joint or joint-rigid)")
+    p.add_argument("--report", required=True, metavar="DIR", help="folder for index.html and "
+                   "summary.json")
+    p.add_argument("--tolerance-mm", type=float, default=2.0,
+                   help="go/no-go tolerance on the worst 95 %% grasp error (default 2 mm)")
+    p.add_argument("--touches", type=int, default=5, help="next touches to recommend (default 5)")
+    p.add_argument("--criterion", choices=("worst", "dopt"), default="worst",
+                   help="next-touch criterion: lowest worst-case bound or D-optimal")
+    p.add_argument("--no-mcmc", action="store_true", help="Laplace only")
+    p.add_argument("--max-mcmc-seconds", type=float, default=35.0,
+                   help="stop the sampler after this long (it then says it has not converged)")
+    p.add_argument("--heights", type=float, nargs="+", default=[0.0, 75.0, 150.0],
+                   metavar="MM", help="map heights above the belt (default 0 75 150)")
+    p.add_argument("--map-step-mm", type=float, default=25.0)
+    p.add_argument("--belt-y", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="belt y range of the map (default: the session's targets)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bars, print only the verdict")
+    p.set_defaults(func=run_uncertainty)
+
+
+def run_uncertainty(args) -> int:
+    import os
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from calib.calfile import load_calibration
+    from calib.errors import InputError
+    from calib.session import load_session
+    from calib.uncertainty.analysis import analyse
+    from calib.uncertainty.report import write_report
+
+    if args.tolerance_mm <= 0:
+        raise InputError("must be > 0", field="--tolerance-mm")
+    if args.touches < 0:
+        raise InputError("must be >= 0", field="--touches")
+    if any(h < 0 for h in args.heights):
+        raise InputError("heights must be >= 0 mm", field="--heights")
+    if args.map_step_mm <= 0:
+        raise InputError("must be > 0", field="--map-step-mm")
+    session = load_session(args.session)
+    cal = load_calibration(args.calibration)
+    if cal.camera_to_belt is None:
+        raise InputError("the calibration has no camera_to_belt: grasp errors need sightings",
+                         source=args.calibration, field="camera_to_belt")
+    res = analyse(session, cal, mcmc=not args.no_mcmc, n_touches=args.touches,
+                  tolerance_mm=args.tolerance_mm, heights_mm=tuple(args.heights),
+                  map_step_mm=args.map_step_mm, y_range_mm=args.belt_y,
+                  max_mcmc_seconds=args.max_mcmc_seconds, seed=args.seed,
+                  progress=not args.quiet, criterion=args.criterion)
+    paths = write_report(res, args.report)
+    s = res.summary
+    print(s["verdict"]["headline"])
+    print(s["verdict"]["decision"])
+    if s.get("mcmc_text"):
+        print(s["mcmc_text"])
+    if not args.quiet:
+        if s["flagged_parameters"]:
+            print(f"Laplace/MCMC flags on: {', '.join(s['flagged_parameters'])}")
+        for i, t in enumerate(s["next_best"]["touches"], 1):
+            print(f"  touch {i}: belt x {t['belt_x_mm']:.0f} y {t['belt_y_mm']:.0f} mm, height "
+                  f"{t['height_mm']:g} mm -> worst u95 {t['worst_u95_mm_after']:.3f} mm")
+        print(f"wrote {paths['html']} and {paths['summary']} "
+              f"({s['timings_s']['total_s']:.1f} s)")
+    return 0
