@@ -61,3 +61,14 @@ def test_help(capsys):
         main(["detect", "--help"])
     assert exc.value.code == 0
     assert "IMAGE" in capsys.readouterr().out
+
+
+def test_classifier_model_file_option(frame_file, capsys):
+    from perception.classify import DEFAULT_MODEL_PATH
+    _, path = frame_file
+    assert main(["detect", path, "--json", "--classifier", str(DEFAULT_MODEL_PATH)]) == 0
+    with_file = json.loads(capsys.readouterr().out)
+    assert main(["detect", path, "--json"]) == 0
+    default = json.loads(capsys.readouterr().out)
+    assert [d["class"] for d in with_file["detections"]] == \
+        [d["class"] for d in default["detections"]]
