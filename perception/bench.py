@@ -8,8 +8,9 @@
     python -m perception.bench train-classifier   # writes perception/models/lump_classifier.json
 
 Timing runs on one core: OpenCV single-threaded and OPENBLAS_NUM_THREADS=1 (the load average
-is printed with the figures: other jobs on a shared machine slow it down). Seeds: test frames use seeds 0…, training frames 1000…, so the
-classifier is never scored on the frames it was fitted on.
+is printed with the figures: other jobs on a shared machine slow it down).
+Seeds: test frames use seeds 0…, training frames 1000…, so the classifier is never scored
+on the frames it was fitted on.
 """
 from __future__ import annotations
 

@@ -20,7 +20,7 @@ DEMO_DIST = (-0.06, 0.10, 2e-4, -1e-4, 0.0)
 
 @dataclass(frozen=True)
 class Camera:
-    """Intrinsics: ``K`` (3, 3) in px, ``dist`` (5,) OpenCV coefficients, ``image_size`` (w, h) px."""
+    """Intrinsics: ``K`` (3, 3) px, ``dist`` (5,) OpenCV coefficients, ``image_size`` (w, h)."""
 
     K: np.ndarray
     dist: np.ndarray = field(default_factory=lambda: np.zeros(5))

@@ -1,9 +1,10 @@
 """Camera intrinsics from ChArUco images (OpenCV's ChArUco detector and ``calibrateCamera``).
 
-Pipeline: :func:`detect_charuco` per image (``CharucoDetector.detectBoard`` → corners (N, 2) px
-and ids (N,)) → :func:`calibrate_intrinsics` (``matchImagePoints`` → ``calibrateCameraExtended``)
-→ :class:`IntrinsicsResult` with the reprojection error and per-parameter standard deviations,
-and :meth:`IntrinsicsResult.camera_block` = the SPEC §3 ``camera`` block.
+Pipeline: :func:`detect_charuco` per image (``CharucoDetector.detectBoard`` → corners (N, 2)
+px and ids (N,)) → :func:`calibrate_intrinsics` (``matchImagePoints`` →
+``calibrateCameraExtended``) → :class:`IntrinsicsResult` with the reprojection error and
+per-parameter standard deviations; :meth:`IntrinsicsResult.camera_block` is the SPEC §3
+``camera`` block.
 """
 from __future__ import annotations
 

@@ -119,7 +119,10 @@ def level_maps(image: np.ndarray, mask: np.ndarray, grey_small: np.ndarray, cell
     small = (grey_small.shape[1], grey_small.shape[0])
     k = 2 * erode_px + 1
     interior = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
-    area = lambda a: cv2.resize(a, small, interpolation=cv2.INTER_AREA).astype(np.float32)  # noqa: E731
+
+    def area(a):
+        return cv2.resize(a, small, interpolation=cv2.INTER_AREA).astype(np.float32)
+
     grey_all = grey_small.astype(np.float32)
     grey_masked = area(cv2.bitwise_and(image, mask))
     frac_mask = area(mask) / 255.0

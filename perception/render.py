@@ -186,8 +186,8 @@ def _lump_texture(cls: str, shape: tuple[int, int], look: Appearance,
         tex += white_noise(shape, look.coal_grain, rng)
         density = rng.uniform(*look.coal_glint_density)
         glints = (rng.random(shape, dtype=np.float32) < density).astype(np.float32)
-        glints = cv2.GaussianBlur(glints, (0, 0), 0.7)
-        tex += glints * np.float32(rng.uniform(*look.coal_glint_amplitude) * 2 * np.pi * 0.49)
+        glints = cv2.GaussianBlur(glints, (0, 0), 0.7)      # peak of a blurred impulse: 1/(2πσ²)
+        tex += glints * np.float32(rng.uniform(*look.coal_glint_amplitude) * 2 * np.pi * 0.7 ** 2)
     else:
         grain = cv2.GaussianBlur(rng.standard_normal(shape, dtype=np.float32), (0, 0), 1.5)
         grain /= float(grain.std()) or 1.0
@@ -204,7 +204,7 @@ def belt_background(shape: tuple[int, int], look: Appearance, rng: np.random.Gen
     return bg
 
 
-def _finish(img: np.ndarray, look: Appearance, motion_px: float, rng: np.random.Generator
+def finish_image(img: np.ndarray, look: Appearance, motion_px: float, rng: np.random.Generator
             ) -> np.ndarray:
     """Blur (optics + motion), add sensor noise, quantise to uint8."""
     import cv2
@@ -234,7 +234,6 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
     the left and right image edges. Placement is by rejection: a lump whose projected outline
     comes within ``gap_px`` of another is dropped, so fewer than ``n_lumps`` may appear.
     """
-    import cv2
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     camera = camera or demo_camera()
     camera_to_belt = looking_down() if camera_to_belt is None else np.asarray(camera_to_belt)
@@ -288,7 +287,7 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
         roi += cover * (tex - roi)
         labels[y0:y1, x0:x1][cover > 0.5] = t.index + 1
     blur = motion_blur_px(camera, camera_to_belt, look)
-    image = _finish(img, look, blur, rng)
+    image = finish_image(img, look, blur, rng)
     return BeltFrame(image, lumps, labels, camera, camera_to_belt, look, blur)
 
 
@@ -332,7 +331,7 @@ def render_round_targets(targets: list[tuple[str, float, float, float, float]], 
             roi += cover * (target_level + white_noise(cover.shape, 2.0, rng) - roi)
         truth.append(RoundTargetTruth(tid, (x, y, z), d, (float(centre[0]), float(centre[1])),
                                       (cu, cv)))
-    return _finish(img, look, 0.0, rng), truth
+    return finish_image(img, look, 0.0, rng), truth
 
 
 # ---------------------------------------------------------------------------- ChArUco views

@@ -4,7 +4,7 @@ import pytest
 
 from perception.evaluate import match_lumps
 from perception.lumps import DetectorSettings, FEATURE_NAMES, detect_lumps
-from perception.render import Appearance, belt_background, render_belt_frame, _finish
+from perception.render import Appearance, belt_background, render_belt_frame, finish_image
 
 SEEDS = range(100, 106)   # not the benchmark's seeds (0…59) nor the training seeds (1000…)
 
@@ -64,7 +64,7 @@ def test_features_shape_and_record(scored):
 def test_empty_belt_gives_nothing():
     rng = np.random.default_rng(0)
     look = Appearance()
-    img = _finish(belt_background((2048, 2592), look, rng), look, 1.85, rng)
+    img = finish_image(belt_background((2048, 2592), look, rng), look, 1.85, rng)
     assert detect_lumps(img) == []
 
 
