@@ -271,11 +271,12 @@ def fig_crb(df, out, crb: dict | None):
         ax.axhline(1.2, color="k", linestyle="--", linewidth=1, label="goal: ≤ 1.2")
         ax.set_xticks(np.arange(len(conds)), conds, rotation=45, ha="right")
         ax.set_ylabel("joint RMS error / Cramér–Rao RMS (–)")
-        ax.set_xlabel("condition (each cell's bound at its own truth)")
+        ax.set_xlabel("condition (label: ratio and bound RMS; each cell's bound at its truth)")
         ax.set_title("Joint method efficiency, all conditions", fontsize=10)
         for i, (r, b) in enumerate(zip(ratios, bound)):
-            ax.text(i, r + 0.02, f"{r:.2f}\n({b:.2f} mm)", ha="center", va="bottom", fontsize=6)
-        ax.set_ylim(0, max(1.4, max(ratios) * 1.2))
+            ax.text(i, r + 0.02, f"{r:.2f} ({b:.2f} mm)", ha="center", va="bottom", fontsize=6,
+                    rotation=90)
+        ax.set_ylim(0, max(1.6, max(ratios) * 1.35))
         ax.legend(fontsize=8)
         ax.grid(True, axis="y", alpha=0.3)
     if crb is not None:

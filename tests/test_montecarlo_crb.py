@@ -84,3 +84,26 @@ def test_joint_efficiency_60_draws_on_a_2_worker_cluster():
         cluster.close()
     assert r["n_ok"] == 60
     assert 0.85 < r["ratio"] <= 1.2
+
+
+def test_cli_crb_and_figures_with_it(tmp_path, capsys):
+    import json
+
+    from calib.cli import main
+    from studies import montecarlo as mc
+
+    out = tmp_path / "crb.json"
+    assert main(["study", "crb", "-o", str(out), "--draws", "4", "--workers", "0",
+                 "--no-progress"]) == 0
+    r = json.loads(out.read_text())
+    assert r["n_ok"] == 4 and r["condition"] == "default" and len(r["per_draw_rms_mm"]) == 4
+    assert r["predicted_rms_mm"] > 0 and 0.5 < r["ratio"] < 2.0
+    # figures from a results file written without a cluster, plus the bound study
+    results = tmp_path / "r.csv"
+    store = mc.ResultStore(results)
+    store.append(mc.run_cell("default", 0, ["joint", "traditional"]))
+    store.close()
+    fig_dir = tmp_path / "figs"
+    assert main(["study", "figures", str(results), "-o", str(fig_dir), "--crb", str(out)]) == 0
+    assert (fig_dir / "joint_vs_cramer_rao.png").stat().st_size > 10_000
+    assert "Fixed-truth" in (fig_dir / "tables.md").read_text()
