@@ -147,11 +147,11 @@ def charuco_run(n_views: int, seed: int, camera=None, px_per_mm: float = 8.0, fi
     return calibrate_intrinsics(detections, board, camera.image_size, fix_k3=fix_k3), camera
 
 
-def bench_charuco(views: int = 15, runs: int = 5) -> dict:
+def bench_charuco(views: int = 15, runs: int = 5, fix_k3: bool = True) -> dict:
     """Focal-length recovery from ``views`` rendered views, repeated over ``runs`` pose sets."""
     rows = []
     for run in range(runs):
-        res, cam = charuco_run(views, seed=run)
+        res, cam = charuco_run(views, seed=run, fix_k3=fix_k3)
         K, K0 = res.camera.K, cam.K
         rows.append({"run": run, "views_used": res.n_views, "corners": res.n_corners,
                      "rms_px": res.rms_px,
@@ -161,7 +161,8 @@ def bench_charuco(views: int = 15, runs: int = 5) -> dict:
                      "k1_error": res.camera.dist[0] - cam.dist[0],
                      "fx_std_pct": 100 * res.std["fx"] / K0[0, 0]})
     worst = max(max(abs(r["fx_error_pct"]), abs(r["fy_error_pct"])) for r in rows)
-    return {"benchmark": "charuco", "views": views, "runs": rows,
+    return {"benchmark": "charuco", "views": views, "k3": "fixed at 0" if fix_k3 else "free",
+            "runs": rows,
             "worst_focal_error_pct": worst, "goal_pct": 0.2, "goal_met": bool(worst <= 0.2),
             "camera": "SPEC §7 camera with distortion " + str([float(d) for d in cam.dist])}
 
@@ -190,12 +191,13 @@ def main(argv=None) -> int:
     p.add_argument("--lumps", type=int, default=LUMPS_PER_FRAME, help="fps: lumps per frame")
     p.add_argument("--exposure-ms", type=float, default=1.0, help="centroid: exposure")
     p.add_argument("--noise", type=float, default=2.0, help="centroid: sensor noise σ")
+    p.add_argument("--free-k3", action="store_true", help="charuco: also estimate k3")
     p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
     a = p.parse_args(argv)
     jobs = {"fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
             "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
             "classifier": lambda: bench_classifier(a.frames or 60),
-            "charuco": lambda: bench_charuco(a.views, a.runs),
+            "charuco": lambda: bench_charuco(a.views, a.runs, not a.free_k3),
             "train-classifier": lambda: train_classifier(a.frames or 80)}
     order = ["centroid", "classifier", "charuco", "fps"] if a.which == "all" else [a.which]
     for name in order:

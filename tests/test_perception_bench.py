@@ -17,6 +17,8 @@ def test_centroid_goal_on_30_frames():
 
 
 def test_frame_time_goal():
+    # CPU time of the (single-threaded) work per frame: the wall-clock median also counts the
+    # time other jobs on a shared machine hold the core (see docs/bench-perception.md)
     from perception.bench import bench_fps
     result = bench_fps(frames=10, repeats=3)
-    assert result["median_ms"] <= 44.0
+    assert result["cpu_median_ms"] <= 44.0
