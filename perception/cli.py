@@ -23,7 +23,7 @@ def add_parser(subparsers) -> None:
         "detect", help="detect and classify coal/gangue lumps in belt images",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("images", nargs="+", metavar="IMAGE",
-                   help="greyscale belt images (PNG, TIFF, ...; colour images are converted)")
+                   help="8-bit greyscale belt images (PNG, TIFF, ...; colour is converted)")
     p.add_argument("--json", action="store_true", help="print one JSON object per image")
     p.add_argument("-o", "--output", metavar="FILE",
                    help="also write the JSON lines to FILE (written atomically)")
@@ -82,10 +82,9 @@ def read_grey(path: str):
     if img.ndim == 3:
         code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         img = cv2.cvtColor(img, code)
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
     if img.dtype != np.uint8 or img.ndim != 2:
-        raise InputError(f"unsupported pixel format {img.dtype} {img.shape}", source=path)
+        raise InputError(f"expected 8-bit greyscale pixels, got {img.dtype} {img.shape}",
+                         source=path)
     return img
 
 

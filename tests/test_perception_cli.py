@@ -54,6 +54,11 @@ def test_bad_input_exit_status_2(tmp_path, capsys, frame_file):
     assert main(["detect", str(tmp_path / "missing.png")]) == 2
     assert main(["detect", frame_file[1], "--contrast", "-3"]) == 2
     assert main(["detect", frame_file[1], "--classifier", "nope"]) == 2
+    import numpy as np
+    deep = tmp_path / "deep.png"
+    cv2.imwrite(str(deep), np.full((50, 60), 1000, np.uint16))
+    assert main(["detect", str(deep)]) == 2
+    assert "8-bit" in capsys.readouterr().err
 
 
 def test_help(capsys):
