@@ -57,9 +57,16 @@ class Lump:
     border: bool
     bbox: tuple[int, int, int, int]          # x, y, w, h
     features: np.ndarray                     # (len(FEATURE_NAMES),)
-    contour: np.ndarray = field(repr=False)  # (M, 2) int32 outline
+    contour: np.ndarray = field(repr=False)  # (M, 2) int32 outline (first, coarse cut)
     cls: str = "unknown"
     score: float = float("nan")
+
+    @property
+    def extent_px(self) -> float:
+        """Largest distance from the centroid to the outline, px (≥ ``radius_px``; the radius
+        a sieve needs to know whether a lump reaches the image edge)."""
+        d = self.contour.astype(float) - [self.u, self.v]
+        return float(np.sqrt((d ** 2).sum(axis=1).max())) if len(d) else 0.0
 
     def as_dict(self) -> dict:
         """The ``sortcal detect`` JSON record."""

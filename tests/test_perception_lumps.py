@@ -48,6 +48,8 @@ def test_area_and_radius_match_truth(scored):
     for _, _, matches, _ in scored:
         for m in matches:
             if not m.truth.cut:
+                poly = m.truth.polygon_px - m.truth.centroid_px
+                assert m.lump.extent_px == pytest.approx(np.hypot(*poly.T).max(), abs=2.0)
                 assert m.lump.area_px == pytest.approx(m.truth.area_px, rel=0.01)
                 assert m.lump.radius_px == pytest.approx(np.sqrt(m.truth.area_px / np.pi),
                                                          rel=0.005)
