@@ -68,6 +68,8 @@ def run_uncertainty(args) -> int:
     print(s["verdict"]["decision"])
     if s.get("mcmc_text"):
         print(s["mcmc_text"])
+    for w in s.get("warnings") or []:
+        print(f"warning: {w}")
     if not args.quiet:
         if s["flagged_parameters"]:
             print(f"Laplace/MCMC flags on: {', '.join(s['flagged_parameters'])}")

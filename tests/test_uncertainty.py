@@ -214,3 +214,21 @@ def test_worst_case_search_is_exact_and_beats_random(small):
             for _ in range(10)]
     assert nb5["worst_u95_mm_after"] < min(rand)
     assert nb5["worst_u95_mm_after"] < nb5["worst_u95_mm_before"]
+
+
+def test_interval_flags_fire_on_disagreement_and_not_on_agreement(small):
+    from calib.uncertainty.analysis import compare_intervals
+    ctx = small[3]
+    sd = ctx.laplace_std
+    z = np.random.default_rng(0).standard_normal((20000, len(sd)))
+    same = compare_intervals(ctx, z * sd, True)
+    assert not any(f for p in same for f in p["flags"] if "MCMC" in f)
+    z[:, 0] += 0.5          # shifted
+    z[:, 1] *= 1.5          # wider
+    moved = compare_intervals(ctx, z * sd, False)
+    assert any("shifted" in f for f in moved[0]["flags"])
+    assert any("× the Laplace width" in f for f in moved[1]["flags"])
+    assert abs(moved[1]["width_ratio"] - 1.5) < 0.05
+    assert all("not converged" in f for f in moved[0]["flags"] + moved[1]["flags"] if "MCMC" in f)
+    prior = [p for p in same if "prior_std" in p]
+    assert prior, "the Delta parameters carry priors"

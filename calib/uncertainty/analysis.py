@@ -153,7 +153,7 @@ def compare_paper(ctx: Context, grid: MapGrid, lap: MapResult, truth_cal=None) -
     for m in ("paper-lsq", "paper", "traditional"):
         try:
             methods[m] = calibrate_paper(ctx.session, m)
-        except (InputError, np.linalg.LinAlgError, ValueError) as exc:
+        except Exception as exc:      # the paper's Eq. 15 refuses some sessions: say so
             notes[m] = f"not computed: {exc}"
     out = {"methods": {}, "notes": notes}
     for m, c in methods.items():
@@ -279,11 +279,28 @@ def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolera
                                 "median_u95_mm": float(np.nanmedian(img)),
                                 "laplace_worst_u95_mm": float(np.nanmax(lap_img)),
                                 "n_points": int(np.isfinite(img).sum())}
+    from scipy.stats import chi2
+    p_fit = float(chi2.sf(ctx.sigma2_hat * ctx.dof, ctx.dof)) if ctx.dof > 0 else float("nan")
+    model_check = {"sigma2_hat": ctx.sigma2_hat, "dof": ctx.dof, "p_value": p_fit,
+                   "ok": bool(not (p_fit < 1e-3))}
+    warnings = []
+    if not model_check["ok"]:
+        warnings.append(
+            f"The residuals are larger than the noise model allows (σ̂² = {ctx.sigma2_hat:.2f} on "
+            f"{ctx.dof} dof, p = {p_fit:.1e}): the model is probably missing an effect (e.g. "
+            f"a joint-rigid calibration of a robot with geometric errors, or a wrong noise "
+            f"model). The bounds below assume the model is right and are then optimistic.")
     ok = worst <= tolerance_mm
     source = "MCMC posterior" if use_mc else "Laplace approximation"
     headline = (f"95 % of grasps within {worst:.2f} mm over the workspace "
                 f"(worst map point, {source}; median point {np.median(u):.2f} mm)")
-    if ok:
+    if ok and not model_check["ok"]:
+        ok = False
+        decision = (f"NO-GO until the model check passes: the bound is within the "
+                    f"{tolerance_mm:g} mm tolerance, but the residuals say the model misses "
+                    f"something (see the warning); recalibrate with --method joint or fix the "
+                    f"noise model.")
+    elif ok:
         decision = f"GO: within the {tolerance_mm:g} mm tolerance."
     else:
         t0 = nbt["touches"][0] if nbt["touches"] else None
@@ -303,8 +320,11 @@ def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolera
     flagged = [p["name"] for p in params if p["flags"]]
     outl = [r for r in residuals if r["outlier"]]
     ident = (ctx.calibration.extra or {}).get("identifiability") or {}
+    if run is not None and not run.converged:
+        warnings.append("MCMC has not converged: the verdict uses the Laplace approximation.")
     return {
         "format": "sortcal-uncertainty/1",
+        "warnings": warnings, "model_check": model_check,
         "verdict": {"headline": headline, "decision": decision, "go": bool(ok),
                     "worst_u95_mm": worst, "median_u95_mm": float(np.median(u)),
                     "p95_u95_mm": float(np.percentile(u, 95)), "tolerance_mm": tolerance_mm,

@@ -298,6 +298,8 @@ def render_html(res, images: dict) -> str:
            "<h1>sortcal uncertainty report</h1>",
            f"<div class='verdict {'go' if v['go'] else 'nogo'}' id='verdict'><b>{e(v['headline'])}"
            f"</b><br>{e(v['decision'])}</div>"]
+    for w in s.get("warnings") or []:
+        out.append(f"<p class='warn'><b>Warning:</b> {e(w)}</p>")
     if s.get("mcmc_text"):
         cls = "" if (s.get("mcmc") or {}).get("converged") else " class='warn'"
         out.append(f"<p{cls}>{e(s['mcmc_text'])}</p>")
