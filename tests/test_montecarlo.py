@@ -225,3 +225,18 @@ def test_cli_runs_a_study_in_a_subprocess(tmp_path):
     assert len(_read_csv(out)) == 4
     p2 = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert p2.returncode == 0 and "0 cells run, 2 already done" in p2.stdout
+
+
+def test_study_on_an_existing_scheduler_address(client, tmp_path):
+    """`--scheduler ADDRESS`: the same code against a running cluster (here the fixture's)."""
+    from calib.cli import main
+    address = client.scheduler.address
+    out = tmp_path / "r.csv"
+    assert main(["study", "montecarlo", "-o", str(out), "--scheduler", address,
+                 "--conditions", "touch0.5", "--seeds", "2", "--methods", "paper,joint",
+                 "--no-progress", "--no-crb"]) == 0
+    rows = _read_csv(out)
+    assert sorted((r["seed"], r["method"]) for r in rows) == [
+        ("0", "joint"), ("0", "paper"), ("1", "joint"), ("1", "paper")]
+    assert all(r["touch_noise_mm"] == "0.5" for r in rows)
+    assert len(client.scheduler_info()["workers"]) == 2     # the cluster is still up
