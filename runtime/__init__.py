@@ -1,1 +1,34 @@
-"""sortcal: runtime."""
+"""sortcal runtime: what the sorting program imports on the line.
+
+Light on purpose: numpy and the light sortcal modules only (``calib.calfile``,
+``kinematics.delta/camera/belt``); scipy's ``linear_sum_assignment`` is imported lazily, and
+only when a frame has an ambiguous association.
+
+Modules, one job each:
+
+- :mod:`runtime.transform` — detection (pixel or camera_xyz) → belt (parallax at the lump's
+  height) → robot frame at any later encoder reading;
+- :mod:`runtime.sieve` — drop lumps cut by the image edge (bounding-box rule, default; the
+  paper's centroid-in-[r, L − r] rule);
+- :mod:`runtime.framerate` — the paper's Eq. 17 as printed and a corrected planner;
+- :mod:`runtime.dedup` — the paper's Eq. 18 rule and our belt tracker (one target per lump);
+- :mod:`runtime.motion` — trapezoidal motion-time model of the Delta, intercept solver;
+- :mod:`runtime.targeting` — the target queue (the paper's information database), pick plans;
+- :mod:`runtime.safety` — the one gate every robot command passes through;
+- :mod:`runtime.pipeline` — :class:`~runtime.pipeline.Sorter`, the per-frame entry point;
+- :mod:`runtime.replay`, :mod:`runtime.cli` — ``sortcal replay``; :mod:`runtime.bench`.
+
+Typical use::
+
+    from calib.calfile import load_calibration
+    from runtime.pipeline import Sorter
+
+    sorter = Sorter(load_calibration("cal.json"), pick_classes=[1])   # 1 = gangue
+    for frame in camera:                      # u, v, radius_px, height_mm, class code arrays
+        sorter.frame(frame.encoder, frame.u, frame.v, frame.r, frame.h, frame.cls)
+        if robot.idle():
+            pick = sorter.plan(robot.joints_deg(), encoder_now=robot.encoder())
+            if pick is not None:
+                ok = robot.move_and_grasp(pick.command.cmd_mm, pick.t_s)
+                sorter.queue.done(pick.target, ok)
+"""

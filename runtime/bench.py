@@ -85,6 +85,8 @@ def fused_ratio(sim, retired, members, rows_of):
     fe, se, fe_first = [], [], []
     for t in retired:
         ids = np.asarray(members[t.id])
+        if not (ids >= 0).any():           # a target made of spurious blobs only: no truth
+            continue
         lump = np.bincount(ids[ids >= 0]).argmax()
         tx, ty = truth_at(sim, np.array([lump]), np.array([t.encoder]), f)
         fe.append((t.x_belt_mm - tx[0]) ** 2 + (t.y_belt_mm - ty[0]) ** 2)

@@ -50,7 +50,9 @@ import sys
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "replay", help="replay a detection stream: one target row per lump",
-        description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+        description=__doc__.split("\n\n")[1],
+        epilog=__doc__[__doc__.index("STREAM.csv (input)"):],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("calibration", metavar="CAL", help="sortcal-calibration/1 file")
     p.add_argument("stream", metavar="STREAM.csv", help="detections (see the format below)")
     p.add_argument("-o", "--output", required=True, metavar="TARGETS.csv")

@@ -87,11 +87,15 @@ class TrackerConfig:
     gate_max_mm: float = 28.0          # never gate wider than this (touching 60 mm lumps)
     radius_abs_tol_mm: float = 15.0
     radius_rel_tol: float = 0.3
+    height_abs_tol_mm: float = 15.0
+    height_rel_tol: float = 0.3
     class_penalty: float = 4.0         # cost (in σ²) of a class mismatch (soft: classifiers flip)
     tentative_penalty: float = 4.0     # cost (in σ²) of joining a tentative track
     min_hits: int = 2
     tentative_max_misses: int = 2
     confirmed_max_misses: int = 14     # 2 s at 7 fps in view and not seen: the lump is gone
+    weak_hits: int = 3                 # a lump with fewer hits than this and …
+    weak_misses: int = 2               # … at least this many frames in view unseen is retracted
     suppress_frac: float = 0.9
     retire_downstream_mm: float = 300.0   # beyond the field's exit (covers short reversals)
     retire_upstream_mm: float = 3000.0
@@ -104,8 +108,12 @@ def tracker_config_from_calibration(cal, **overrides) -> TrackerConfig:
     """A :class:`TrackerConfig` using what the calibration knows about its own uncertainty.
 
     Looked for: ``extra["runtime"]`` (keys of :class:`TrackerConfig`, e.g. ``sigma_det_mm``,
-    ``gate_min_mm``), and a covariance entry whose name contains ``encoder_scale`` (its σ,
-    relative to the scale, sets ``scale_rel_sigma``). Anything absent keeps the default.
+    ``gate_min_mm``), and the covariance entry of the encoder scale — ``encoder.scale`` of
+    :mod:`calib.params` (relative: f ← f·(1 + s)) or a name containing ``encoder_scale``
+    (absolute, mm/count) — whose σ, if larger, sets ``scale_rel_sigma`` (the prediction error
+    grows with the travel since the last sighting). Anything absent keeps the default. The
+    calibration's other uncertainties are common to all sightings of a lump and do not affect
+    frame-to-frame association.
     """
     cfg = TrackerConfig()
     runtime = cal.extra.get("runtime") if isinstance(getattr(cal, "extra", None), dict) else None
@@ -119,10 +127,12 @@ def tracker_config_from_calibration(cal, **overrides) -> TrackerConfig:
             names = list(cov["names"])
             M = np.asarray(cov["matrix"], dtype=float)
             for i, name in enumerate(names):
-                if "encoder_scale" in name and M[i, i] >= 0:
-                    sigma = float(np.sqrt(M[i, i]))
-                    if "log" not in name:      # absolute σ of f → relative
-                        sigma /= float(cal.encoder_scale_mm_per_count)
+                if M[i, i] < 0:
+                    continue
+                if name == "encoder.scale":     # calib.params: relative already
+                    cfg.scale_rel_sigma = max(cfg.scale_rel_sigma, float(np.sqrt(M[i, i])))
+                elif "encoder_scale" in name:   # absolute σ of f (mm/count) → relative
+                    sigma = float(np.sqrt(M[i, i])) / float(cal.encoder_scale_mm_per_count)
                     cfg.scale_rel_sigma = max(cfg.scale_rel_sigma, sigma)
         except (KeyError, TypeError, ValueError, IndexError):
             pass
@@ -203,7 +213,9 @@ class BeltTracker:
         self.members: dict[int, list] = {}   # track id → detection keys (only with record)
         c = self.cfg
         self._sig2_const = 2 * c.sigma_det_mm ** 2 + 2 * c.jitter_mm ** 2
-        self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0, "lost": 0}
+        self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0, "lost": 0,
+                      "retracted": 0}
+        self.last_retracted: list = []
 
     # --- state ----------------------------------------------------------------------------
     def _advance(self, encoder) -> float:
@@ -297,10 +309,13 @@ class BeltTracker:
                                cfg.gate_min_mm, cfg.gate_max_mm)
                 ti, di = np.nonzero(dist <= gate[:, None])
             if len(ti):
-                # radius consistency on the gated pairs only
+                # radius and height consistency on the gated pairs only (touching lumps of
+                # different sizes, spurious blobs)
                 r_t = Fn[ti, LR]
                 dr = np.abs(D[di, 3] - r_t)
-                okr = dr <= np.maximum(cfg.radius_abs_tol_mm, cfg.radius_rel_tol * r_t)
+                h_t = Fn[ti, LH]
+                okr = ((dr <= np.maximum(cfg.radius_abs_tol_mm, cfg.radius_rel_tol * r_t))
+                       & (np.abs(D[di, 2] - h_t) <= np.maximum(cfg.height_abs_tol_mm, cfg.height_rel_tol * h_t)))
                 if not okr.all():
                     ti, di, dr, r_t = ti[okr], di[okr], dr[okr], r_t[okr]
             if len(ti):
@@ -410,6 +425,8 @@ class BeltTracker:
 
     def _retire(self, T):
         n = self.size
+        if self.last_retracted:
+            self.last_retracted = []
         if not n:
             return EMPTY_BATCH
         cfg = self.cfg
@@ -434,8 +451,13 @@ class BeltTracker:
         if not drop.any():
             return EMPTY_BATCH
         self.stats["tentative_dropped"] += int((dead & ~gone & ~conf).sum())
-        self.stats["lost"] += int((dead & ~gone & conf).sum())
-        out = self._retired_rows(np.nonzero(drop & conf)[0])
+        # a "lump" confirmed by two sightings and then not seen again where it should have
+        # been is almost always a pair of spurious blobs that happened to line up: retract it
+        weak = drop & conf & (I[:, NHIT] < cfg.weak_hits) & (I[:, MISS] >= cfg.weak_misses)
+        self.last_retracted = I[weak, ID].tolist() if weak.any() else []
+        self.stats["retracted"] += len(self.last_retracted)
+        self.stats["lost"] += int((dead & ~gone & conf & ~weak).sum())
+        out = self._retired_rows(np.nonzero(drop & conf & ~weak)[0])
         keep = ~drop
         k = int(keep.sum())
         self.F[:k] = F[keep]

@@ -119,6 +119,29 @@ class Sorter:
             self.dropped["internal"] += 1
             return _empty()
 
+    def frame_xyz(self, encoder, camera_xyz, radius_mm, height_mm, cls, frame=None, t_s=None,
+                  keys=None):
+        """Like :meth:`frame` for camera-frame detections (N,3) mm with radii in mm.
+
+        Each point is projected to its pixel and handled as a pixel detection: back-projecting
+        that pixel onto the plane at ``height_mm`` is exactly SPEC §5's "moved along its camera
+        ray onto that height", and the sieve needs the pixel anyway. Never raises.
+        """
+        try:
+            p = np.asarray(camera_xyz, dtype=float).reshape(-1, 3)
+            r = np.asarray(radius_mm, dtype=float).reshape(-1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ok = p[:, 2] > 0                              # in front of the camera
+                uv = np.full((len(p), 2), np.nan)
+                if ok.any():
+                    uv[ok] = self.cal.camera.project(p[ok])
+                r_px = r * self.tf.f_mean_px / p[:, 2]
+        except (TypeError, ValueError):
+            self.frames += 1
+            self.dropped["type"] += 1
+            return _empty()
+        return self.frame(encoder, uv[:, 0], uv[:, 1], r_px, height_mm, cls, frame, t_s, keys)
+
     def _frame(self, encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys):
         self.frames += 1
         frame = self.frames - 1 if frame is None else frame
@@ -211,6 +234,8 @@ class Sorter:
             q.add(ids, xi, y, h, cls)
         if q.size and res.retired:                 # final estimates of lumps that left the field
             q.refresh(*tr.last_retired)
+        if q.size and tr.last_retracted:           # spurious pairs taken back
+            q.remove(tr.last_retracted)
         # live targets get their newer fused estimates when a pick is planned (see plan)
         res.expired = q.expire(tr.T, self.belt_speed_mm_s)
 

@@ -92,7 +92,7 @@ class TargetQueue:
         self.Q = np.zeros((64, 6))
         self.size = 0
         self.stats = {"queued": 0, "picked": 0, "expired": 0, "not_a_pick_class": 0,
-                      "no_intercept": 0, "refused": 0}
+                      "no_intercept": 0, "refused": 0, "retracted": 0}
 
     def exit_x(self, y_mm, h_mm):
         """Largest reachable belt x (mm) for belt y, height (arrays (N,)); −inf outside the
@@ -167,6 +167,14 @@ class TargetQueue:
         k = int(keep.sum())
         self.Q[:k] = self.Q[:n][keep]
         self.size = k
+
+    def remove(self, ids):
+        """Take targets out without a pick (e.g. retracted by the tracker)."""
+        n = self.size
+        m = np.isin(self.Q[:n, Q_ID], np.asarray(ids, dtype=float))
+        if m.any():
+            self._remove(m)
+            self.stats["retracted"] += int(m.sum())
 
     def done(self, target_id: int, success: bool = True):
         """A grasp finished: on success the target leaves the database."""

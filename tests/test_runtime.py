@@ -301,3 +301,32 @@ def test_cli_bad_input_names_row_and_field(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "nonfinite" in err and "out_of_image" in err
     assert not (tmp_path / "o.csv").read_text().splitlines()[1:]
+
+
+def test_camera_xyz_detections_match_pixels(cal):
+    """A camera-frame detection lands where its pixel does (same ray, same height plane);
+    belt stopped (same reading) so the same lumps are seen three times."""
+    p_belt = np.array([[-1500.0, 200.0, 60.0], [-1300.0, 90.0, 40.0]])
+    P = np.c_[p_belt, np.ones(2)] @ np.linalg.inv(cal.camera_to_belt).T
+    xyz = P[:, :3] * np.array([[1.1], [0.9]])          # anywhere along the ray
+    s1, s2 = Sorter(cal, with_queue=False), Sorter(cal, with_queue=False)
+    uv = cal.camera.project(P[:, :3])
+    rp = 50.0 * cal.camera.K[0, 0] / P[:, 2]
+    for k in range(3):
+        s1.frame(77, uv[:, 0], uv[:, 1], rp, p_belt[:, 2], [1, 0], frame=k)
+        s2.frame_xyz(77, xyz, np.full(2, 50.0) * np.array([1.1, 0.9]), p_belt[:, 2], [1, 0], frame=k)
+    a, b = s1.finish(), s2.finish()
+    assert len(a) == len(b) == 2
+    for ta, tb in zip(a, b):
+        assert ta.x_belt_mm == pytest.approx(tb.x_belt_mm, abs=1e-6)
+        assert ta.y_belt_mm == pytest.approx(tb.y_belt_mm, abs=1e-6)
+
+
+def test_tracker_config_reads_calibration_uncertainty(cal):
+    from runtime.dedup import tracker_config_from_calibration
+    import copy
+    c = copy.copy(cal)
+    c.covariance = {"names": ["encoder.scale", "tool.x"], "matrix": np.diag([0.01 ** 2, 1.0])}
+    c.extra = {"runtime": {"gate_min_mm": 12.0}}
+    cfg = tracker_config_from_calibration(c)
+    assert cfg.scale_rel_sigma == pytest.approx(0.01) and cfg.gate_min_mm == 12.0
