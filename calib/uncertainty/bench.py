@@ -38,7 +38,7 @@ def coverage_cell(seed: int, with_mcmc: bool) -> dict:
     from calib.predict import SightingRows
     from calib.session import session_from_dict
     from calib.uncertainty.context import build_context
-    from calib.uncertainty.gridmap import mcmc_u95
+    from calib.uncertainty.gridmap import laplace_map, map_grid, mcmc_map, mcmc_u95
     from calib.uncertainty.mcmc import MarginalPosterior, sample
     from studies.cell import make_cell
     from studies.evaluate import physical_errors_mm
@@ -52,18 +52,49 @@ def coverage_cell(seed: int, with_mcmc: bool) -> dict:
            "laplace_covered": int(np.sum(pe["error_mm"][ok] <= pe["u95_mm"][ok])),
            "max_error_mm": float(pe["error_mm"][ok].max()),
            "median_u95_mm": float(np.median(pe["u95_mm"][ok]))}
+    ctx = build_context(session, res.calibration)
+    grid = map_grid(ctx)
+    lap = laplace_map(ctx, grid)
+    rows = SightingRows.from_dicts(cell.sightings_rows())
+    where = _belt_points(res.calibration, rows)
+    u_map = map_lookup(grid, lap.u95_mm, where)
+    out["map_covered"] = int(np.sum(pe["error_mm"][ok] <= u_map[ok]))
     if with_mcmc:
-        ctx = build_context(session, res.calibration)
         post = MarginalPosterior(ctx)
         run = sample(post.log_prob, post.ndim, progress=False, seed=seed, max_seconds=60)
         dth = post.to_globals(run.samples)
         pick = np.random.default_rng(seed).choice(len(dth), min(400, len(dth)), replace=False)
-        rows = SightingRows.from_dicts(cell.sightings_rows())
         u = mcmc_u95(ctx, rows, dth[pick], seed=seed)
+        mc = mcmc_map(ctx, grid, dth[pick], lap.C_sight)
+        u_mc_map = map_lookup(grid, mc.u95_mm, where)
         out.update({"mcmc_covered": int(np.sum(pe["error_mm"][ok] <= u[ok])),
+                    "mcmc_map_covered": int(np.sum(pe["error_mm"][ok] <= u_mc_map[ok])),
                     "mcmc_converged": bool(run.converged), "mcmc_seconds": run.seconds,
                     "mcmc_tau_max": float(np.max(run.tau)), "mcmc_steps": run.n_steps})
     return out
+
+
+def _belt_points(cal, rows):
+    """Belt (x, y, height) (N,3) of sightings at their ``encoder_now`` (estimated chain)."""
+    from calib.predict import targets_robot
+    H = np.asarray(cal.belt_to_robot)
+    return (targets_robot(cal, rows) - H[:3, 3]) @ H[:3, :3]
+
+
+def map_lookup(grid, u95_mm, belt_pts):
+    """The map's u95 (N,) at belt points (N,3): linear interpolation over (height, y, x),
+    the nearest reachable grid point where a neighbour is unreachable."""
+    from scipy.interpolate import RegularGridInterpolator
+    img = grid.to_image(u95_mm)
+    q = belt_pts[:, [2, 1, 0]]
+    lin = RegularGridInterpolator((grid.heights_mm, grid.y_mm, grid.x_mm), img,
+                                  bounds_error=False, fill_value=np.nan)(q)
+    idx = np.argwhere(grid.mask)
+    pts = np.column_stack([grid.heights_mm[idx[:, 0]], grid.y_mm[idx[:, 1]],
+                           grid.x_mm[idx[:, 2]]])
+    from scipy.spatial import cKDTree
+    _, near = cKDTree(pts).query(q)
+    return np.where(np.isfinite(lin), lin, u95_mm[near])
 
 
 def _coverage_job(args):
@@ -79,6 +110,7 @@ def run_coverage(n_cells: int, n_mcmc: int, workers: int, first_seed: int = 0) -
     per_cell = np.array([r["laplace_covered"] / r["n"] for r in rows])
     mc_rows = [r for r in rows if "mcmc_covered" in r]
     out = {"cells": n_cells, "targets": n, "laplace_coverage": lap,
+           "laplace_map_coverage": sum(r["map_covered"] for r in rows) / n,
            "laplace_coverage_binomial_se": math.sqrt(lap * (1 - lap) / n),
            "laplace_per_cell": {"median": float(np.median(per_cell)),
                                 "p10": float(np.percentile(per_cell, 10)),
@@ -90,6 +122,7 @@ def run_coverage(n_cells: int, n_mcmc: int, workers: int, first_seed: int = 0) -
         out.update({
             "mcmc_cells": len(mc_rows),
             "mcmc_coverage": sum(r["mcmc_covered"] for r in mc_rows) / n_mc,
+            "mcmc_map_coverage": sum(r["mcmc_map_covered"] for r in mc_rows) / n_mc,
             "laplace_coverage_same_cells": sum(r["laplace_covered"] for r in mc_rows) / n_mc,
             "mcmc_converged_cells": sum(r["mcmc_converged"] for r in mc_rows),
             "mcmc_seconds_median": float(np.median([r["mcmc_seconds"] for r in mc_rows])),
@@ -278,8 +311,10 @@ def main(argv=None) -> int:
               f"(± {c['laplace_coverage_binomial_se']:.2%} binomial; per cell median "
               f"{c['laplace_per_cell']['median']:.2%}, p10 {c['laplace_per_cell']['p10']:.2%}, "
               f"min {c['laplace_per_cell']['min']:.2%})  goal 93–97 %")
+        print(f"  Laplace map (u95 interpolated at each target): {c['laplace_map_coverage']:.2%}")
         if "mcmc_coverage" in c:
             print(f"  MCMC on the first {c['mcmc_cells']} cells: {c['mcmc_coverage']:.2%} "
+                  f"(MCMC map {c['mcmc_map_coverage']:.2%}) "
                   f"(Laplace on the same cells {c['laplace_coverage_same_cells']:.2%}); "
                   f"converged {c['mcmc_converged_cells']}/{c['mcmc_cells']}, median "
                   f"{c['mcmc_seconds_median']:.1f} s, τ {c['mcmc_tau_max_median']:.1f} steps")

@@ -169,7 +169,7 @@ def plot_maps(res):
         maps.append(("MCMC", res.mcmc_map.u95_mm))
     vmax = max(float(np.nanmax(m)) for _, m in maps)
     H = len(g.heights_mm)
-    fig, axes = plt.subplots(H, len(maps), figsize=(6.2 * len(maps), 2.3 * H + 0.6),
+    fig, axes = plt.subplots(H, len(maps), figsize=(6.2 * len(maps), 2.8 * H + 0.6),
                              squeeze=False)
     touches = _touch_belt_points(res.ctx)
     nxt = res.next_best["touches"]
