@@ -112,6 +112,8 @@ def run_coverage(n_cells: int, n_mcmc: int, workers: int, first_seed: int = 0) -
     out = {"cells": n_cells, "targets": n, "laplace_coverage": lap,
            "laplace_map_coverage": sum(r["map_covered"] for r in rows) / n,
            "laplace_coverage_binomial_se": math.sqrt(lap * (1 - lap) / n),
+           "laplace_cluster_se": float(np.std(per_cell, ddof=1) / math.sqrt(len(per_cell)))
+           if len(per_cell) > 1 else float("nan"),
            "laplace_per_cell": {"median": float(np.median(per_cell)),
                                 "p10": float(np.percentile(per_cell, 10)),
                                 "p90": float(np.percentile(per_cell, 90)),
@@ -119,7 +121,10 @@ def run_coverage(n_cells: int, n_mcmc: int, workers: int, first_seed: int = 0) -
            "seconds": time.perf_counter() - t0, "per_cell_rows": rows}
     if mc_rows:
         n_mc = sum(r["n"] for r in mc_rows)
+        pc_mc = np.array([r["mcmc_covered"] / r["n"] for r in mc_rows])
         out.update({
+            "mcmc_cluster_se": float(np.std(pc_mc, ddof=1) / math.sqrt(len(pc_mc)))
+            if len(pc_mc) > 1 else float("nan"),
             "mcmc_cells": len(mc_rows),
             "mcmc_coverage": sum(r["mcmc_covered"] for r in mc_rows) / n_mc,
             "mcmc_map_coverage": sum(r["mcmc_map_covered"] for r in mc_rows) / n_mc,
@@ -308,12 +313,13 @@ def main(argv=None) -> int:
         results["coverage"] = c
         print(f"coverage over {c['cells']} cells, {c['targets']} held-out targets:")
         print(f"  Laplace (predict u95_mm): {c['laplace_coverage']:.2%} "
-              f"(± {c['laplace_coverage_binomial_se']:.2%} binomial; per cell median "
+              f"(± {c['laplace_cluster_se']:.2%} s.e. over cells; per cell median "
               f"{c['laplace_per_cell']['median']:.2%}, p10 {c['laplace_per_cell']['p10']:.2%}, "
               f"min {c['laplace_per_cell']['min']:.2%})  goal 93–97 %")
         print(f"  Laplace map (u95 interpolated at each target): {c['laplace_map_coverage']:.2%}")
         if "mcmc_coverage" in c:
             print(f"  MCMC on the first {c['mcmc_cells']} cells: {c['mcmc_coverage']:.2%} "
+                  f"(± {c['mcmc_cluster_se']:.2%}) "
                   f"(MCMC map {c['mcmc_map_coverage']:.2%}) "
                   f"(Laplace on the same cells {c['laplace_coverage_same_cells']:.2%}); "
                   f"converged {c['mcmc_converged_cells']}/{c['mcmc_cells']}, median "

@@ -11,7 +11,8 @@ the camera centre, encoder reading ``ENCODER_SEEN``) and carried by the belt to 
 the robot grasps it. Its pixel (or camera-frame point, for sessions without intrinsics) comes
 from the estimated chain, so it is a :class:`calib.predict.SightingRows` like any held-out
 sighting, and :mod:`calib.propagate` gives its grasp-error covariance. Only points the
-calibrated robot reaches with every joint ``margin_deg`` inside its range are kept.
+calibrated robot reaches with every joint ``margin_deg`` inside its range, and that the camera
+sees at their height, are kept.
 
 MCMC version: for posterior samples θ_s (local perturbations around the estimate θ̂), the
 command made with θ̂ lands at ``e_s = FK_θs(q̂) − target_θs`` from the lump; the sighting noise
@@ -76,6 +77,16 @@ def sighting_rows_for(cal, belt_seen: np.ndarray, counts: np.ndarray, ids=None,
                         np.asarray(belt_seen[:, 2], dtype=float), pixel, xyz)
 
 
+def in_view(cal, belt_pts: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
+    """True (N,) where belt points (N,3) project inside the image (estimated camera); True for
+    sessions without intrinsics (camera_xyz)."""
+    if cal.camera is None:
+        return np.ones(len(belt_pts), bool)
+    C = np.asarray(cal.camera_to_belt, dtype=float)
+    pc = (belt_pts - C[:3, 3]) @ np.linalg.inv(C[:3, :3]).T
+    return (pc[:, 2] > 0) & cal.camera.in_image(cal.camera.project(pc), margin_px)
+
+
 def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
              margin_deg: float = 5.0, x_half_span_mm: float = 1200.0) -> MapGrid:
     """The reachable belt area as a grid of sightings (see the module docstring).
@@ -98,6 +109,12 @@ def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
     P = np.stack(np.meshgrid(hs, ys, xs, indexing="ij"), axis=-1).reshape(-1, 3)[:, [2, 1, 0]]
     robot_pts = cal.belt_to_robot_points(P)
     mask = cal.robot.reachable(robot_pts, margin_deg).reshape(len(hs), len(ys), len(xs))
+    # only lumps the camera can see (at the camera's belt x, at their height)
+    x_seen = float(np.asarray(cal.camera_to_belt)[0, 3])
+    seen_yh = np.stack(np.meshgrid(hs, ys, indexing="ij"), -1).reshape(-1, 2)
+    visible = in_view(cal, np.column_stack([np.full(len(seen_yh), x_seen), seen_yh[:, 1],
+                                            seen_yh[:, 0]]))
+    mask &= visible.reshape(len(hs), len(ys), 1)
     keep = np.flatnonzero(mask.ravel())
     xs_keep = np.unique(P[keep, 0]) if len(keep) else xs
     # trim the x axis to the reachable span (plus one cell)
@@ -106,7 +123,6 @@ def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
     xs, mask = xs[lo:hi], mask[:, :, lo:hi]
     idx = np.argwhere(mask)
     belt_now = np.column_stack([xs[idx[:, 2]], ys[idx[:, 1]], hs[idx[:, 0]]])
-    x_seen = float(np.asarray(cal.camera_to_belt)[0, 3])
     counts = np.round((belt_now[:, 0] - x_seen) / cal.encoder_scale_mm_per_count).astype(np.int64)
     belt_seen = belt_now.copy()
     belt_seen[:, 0] = belt_now[:, 0] - counts * cal.encoder_scale_mm_per_count

@@ -26,7 +26,7 @@ import numpy as np
 
 from calib import model
 from calib.propagate import radius95
-from calib.uncertainty.gridmap import ENCODER_SEEN, sighting_rows_for
+from calib.uncertainty.gridmap import in_view, sighting_rows_for
 
 CANDIDATE_HEIGHTS_MM = (0.0, 50.0, 100.0, 150.0)   # gauge blocks
 
@@ -53,6 +53,9 @@ def candidate_grid(ctx, grid, step_mm: float = 50.0, heights_mm=CANDIDATE_HEIGHT
                      max(2, int(round(np.ptp(grid.y_mm) / step_mm)) + 1))
     P = np.stack(np.meshgrid(xs, ys, np.asarray(heights_mm, float), indexing="ij"), -1).reshape(-1, 3)
     ok = cal.robot.reachable(cal.belt_to_robot_points(P), margin_deg)
+    seen = P.copy()
+    seen[:, 0] = float(np.asarray(cal.camera_to_belt)[0, 3])
+    ok &= in_view(cal, seen, margin_px=40.0)      # the camera must see the new target
     return P[ok]
 
 
