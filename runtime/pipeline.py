@@ -24,7 +24,7 @@ from calib.calfile import Calibration
 from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig, tracker_config_from_calibration
 from runtime.motion import MotionLimits
 from runtime.safety import SafetyGate, SafetyLimits
-from runtime.sieve import r_max_px_for, side_cut, sieve_bbox, sieve_paper
+from runtime.sieve import r_max_px_for, sieve_paper
 from runtime.targeting import TargetQueue
 from runtime.transform import FrameTransform
 
@@ -90,6 +90,9 @@ class Sorter:
         self._lo = np.array([[0.0], [0.0], [1e-9], [0.0]])
         self._hi = np.array([[self.w - 1.0], [self.h - 1.0], [float(max(self.w, self.h)) - 1e-9],
                              [self.max_height_mm]])
+        m = self.sieve_margin_px            # + the bounding box along the belt (image u)
+        self._lo6 = np.vstack([self._lo, [[m], [-np.inf]]])
+        self._hi6 = np.vstack([self._hi, [[np.inf], [self.w - 1.0 - m]]])
         self.frames = 0
         self.belt_speed_mm_s = float(belt_speed_mm_s)   # updated from encoder and time stamps
         self._last_t = None
@@ -114,7 +117,9 @@ class Sorter:
     def frame(self, encoder, u, v, radius_px, height_mm, cls, frame=None, t_s=None, keys=None):
         """Process one frame; returns :class:`FrameResult`. Never raises."""
         try:
-            return self._frame(encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys)
+            # garbage input (inf − inf, …) must not warn, nor raise under np.seterr(all="raise")
+            with np.errstate(all="ignore"):
+                return self._frame(encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys)
         except Exception:     # a bug must not stop the line: count it, drop the frame
             self.dropped["internal"] += 1
             return _empty()
@@ -164,21 +169,34 @@ class Sorter:
         n_in = len(u)
         idx = None
         if n_in:
-            X = np.empty((4, n_in))
-            X[0], X[1], X[2], X[3] = u, v, r, h
-            ok = ((X >= self._lo) & (X <= self._hi)).all(0)     # NaN fails both
-            if not ok.all():
-                self._count_bad(X, ok)
             if self.sieve == "bbox":
-                oks = ok & sieve_bbox(u, v, r, (self.w, self.h), self.sieve_margin_px)
-                cut = oks & side_cut(u, v, r, (self.w, self.h), self.sieve_margin_px)
+                # validation box and the bounding-box sieve in one comparison: rows u, v, r, h,
+                # u − r, u + r (the belt runs along u); NaN fails every comparison
+                X = np.empty((6, n_in))
+                X[0], X[1], X[2], X[3] = u, v, r, h
+                np.subtract(u, r, out=X[4])
+                np.add(u, r, out=X[5])
+                oks = ((X >= self._lo6) & (X <= self._hi6)).all(0)
+                if not oks.all():
+                    ok = ((X[:4] >= self._lo) & (X[:4] <= self._hi)).all(0)
+                    n_ok = int(ok.sum())
+                    if n_ok < n_in:
+                        self._count_bad(X[:4], ok)
+                    self.dropped["edge"] += n_ok - int(oks.sum())
+                vr = X[1] - X[2]
+                cut = (vr < self.sieve_margin_px) | (vr + 2 * X[2] > self.h - 1 - self.sieve_margin_px)
                 if cut.any():
-                    self.flagged["side_cut"] += int(cut.sum())
+                    self.flagged["side_cut"] += int((cut & oks).sum())
             else:
+                X = np.empty((4, n_in))
+                X[0], X[1], X[2], X[3] = u, v, r, h
+                ok = ((X >= self._lo) & (X <= self._hi)).all(0)
+                if not ok.all():
+                    self._count_bad(X, ok)
                 oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
-            if not oks.all():
                 self.dropped["edge"] += int(ok.sum() - oks.sum())
-                idx = np.nonzero(oks)[0]
+            if not oks.all():
+                idx = oks.nonzero()[0]
                 u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
         pts, depth = self.tf.pixels_to_belt(u, v, h)
         okp = depth == depth                 # not NaN

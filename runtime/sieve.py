@@ -38,10 +38,10 @@ def sieve_bbox(u, v, radius_px, image_size, margin_px: float = 1.0, belt_axis: i
     w, h = image_size
     along, across = (u, v) if belt_axis == 0 else (v, u)
     length, width = (w, h) if belt_axis == 0 else (h, w)
-    with np.errstate(invalid="ignore"):
-        keep = (along - radius_px >= margin_px) & (along + radius_px <= length - 1 - margin_px)
-        if sides:
-            keep &= (across - radius_px >= margin_px) & (across + radius_px <= width - 1 - margin_px)
+    # comparisons with NaN are False and do not warn: NaN rows are dropped
+    keep = (along - radius_px >= margin_px) & (along + radius_px <= length - 1 - margin_px)
+    if sides:
+        keep &= (across - radius_px >= margin_px) & (across + radius_px <= width - 1 - margin_px)
     return keep
 
 
@@ -49,8 +49,7 @@ def side_cut(u, v, radius_px, image_size, margin_px: float = 1.0, belt_axis: int
     """Mask (N,) of blobs whose box touches the image's side edges (across the belt)."""
     w, h = image_size
     across, width = (v, h) if belt_axis == 0 else (u, w)
-    with np.errstate(invalid="ignore"):
-        return (across - radius_px < margin_px) | (across + radius_px > width - 1 - margin_px)
+    return (across - radius_px < margin_px) | (across + radius_px > width - 1 - margin_px)
 
 
 def sieve_paper(u, v, r_max_px: float, image_size, belt_axis: int = 0) -> np.ndarray:
@@ -60,9 +59,8 @@ def sieve_paper(u, v, r_max_px: float, image_size, belt_axis: int = 0) -> np.nda
     w, h = image_size
     along, across = (u, v) if belt_axis == 0 else (v, u)
     length, width = (w, h) if belt_axis == 0 else (h, w)
-    with np.errstate(invalid="ignore"):
-        return ((along >= r_max_px) & (along <= length - 1 - r_max_px)
-                & (across >= 0) & (across <= width - 1))
+    return ((along >= r_max_px) & (along <= length - 1 - r_max_px)
+            & (across >= 0) & (across <= width - 1))
 
 
 def r_max_px_for(r_max_mm: float, transform, height_mm: float = 0.0) -> float:

@@ -92,8 +92,12 @@ class FrameTransform:
         rays[:, 1] = ry
         rays[:, 2] = rz
         d = rays @ self.A_vc.T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (height_mm - self.c_vc[2]) / d[:, 2]
+        dz = d[:, 2]
+        if (dz == 0).any() or not np.isfinite(dz).all():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (height_mm - self.c_vc[2]) / dz
+        else:
+            s = (height_mm - self.c_vc[2]) / dz
         s[~(s > 0)] = np.nan                  # behind the camera, parallel or NaN input
         d *= s[:, None]
         d += self.c_vc

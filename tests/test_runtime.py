@@ -330,3 +330,19 @@ def test_tracker_config_reads_calibration_uncertainty(cal):
     c.extra = {"runtime": {"gate_min_mm": 12.0}}
     cfg = tracker_config_from_calibration(c)
     assert cfg.scale_rel_sigma == pytest.approx(0.01) and cfg.gate_min_mm == 12.0
+
+
+def test_sorter_sieve_matches_sieve_bbox(cal):
+    """The pipeline's fused validation + sieve keeps exactly what sieve_bbox keeps."""
+    rng = np.random.default_rng(5)
+    u, v = rng.uniform(-50, 2650, 500), rng.uniform(-50, 2100, 500)
+    r, h = rng.uniform(-5, 500, 500), rng.uniform(-5, 450, 500)
+    s = Sorter(cal, with_queue=False)
+    res = s.frame(0, u, v, r, h, np.zeros(500, dtype=int))
+    valid = (u >= 0) & (u <= 2591) & (v >= 0) & (v <= 2047) & (r > 0) & (h >= 0) & (h <= 400)
+    expect = valid & sieve_bbox(u, v, r, cal.camera.image_size)
+    kept = res.det_track >= 0
+    assert (kept | (s.tracker.stats["suppressed"] > 0)).sum() >= 0
+    assert not (kept & ~expect).any()
+    assert kept.sum() + s.tracker.stats["suppressed"] == expect.sum()
+    assert s.dropped["edge"] == (valid & ~expect).sum()

@@ -227,3 +227,15 @@ def test_soak_memory_bounded():
     out = soak_bench(hours=4.0)
     assert out["traced_bytes_second_half_max"] <= 1.2 * out["traced_bytes_first_half_max"] + 200_000
     assert out["tracks_max"] < 200 and out["queue_max"] < 200
+
+
+def test_frame_survives_numpy_raise_mode():
+    """A sorter that sets np.seterr(all='raise') still gets garbage dropped, not an exception."""
+    s = Sorter(CAL)
+    old = np.seterr(all="raise")
+    try:
+        res = s.frame(5, [np.inf, 100.0], [np.inf, 100.0], [np.inf, 30.0], [1.0, 20.0], [0, 1])
+    finally:
+        np.seterr(**old)
+    assert s.dropped["internal"] == 0 and s.dropped["nonfinite"] == 1
+    assert len(res.det_track) == 2
