@@ -30,6 +30,11 @@ from calib.session import Session
 from kinematics.belt import encoder_delta
 
 OUTLIER_QUANTILE = 0.999
+OUTLIER_ROUNDS = 3
+# variance components: re-estimate each kind's noise from its residuals (a few rounds)
+VCE_ROUNDS = 4
+VCE_TOLERANCE = 0.02
+VCE_MIN_REDUNDANCY = 10.0
 
 
 @dataclass
@@ -241,13 +246,33 @@ class JointProblem:
         state, lin, weights, info1 = lsq.solve(self.linearize, self.retract, self.initial_state,
                                                T, self.loss)
         outliers = self._flag_outliers(lin)
-        self.keep = ~outliers
-        state, lin, _, info2 = lsq.solve(self.linearize, self.retract, state, T, lsq.Loss("linear"))
+        assumed = self.noise
+        for _ in range(OUTLIER_ROUNDS):
+            # refit without the flagged observations, re-estimate each kind's noise, then
+            # test every observation again against the refined noise
+            self.keep = ~outliers
+            state, lin, _, info2 = lsq.solve(self.linearize, self.retract, state, T,
+                                             lsq.Loss("linear"))
+            for _ in range(VCE_ROUNDS):
+                factors = self._variance_factors(lin)
+                if all(abs(f - 1) < VCE_TOLERANCE for f in factors.values()):
+                    break
+                self._rescale_noise(factors)
+                state, lin, _, info2 = lsq.solve(self.linearize, self.retract, state, T,
+                                                 lsq.Loss("linear"))
+            s2, dof = self._block_sq_norms_all(state)
+            retested = s2 > chi2.ppf(OUTLIER_QUANTILE, dof)
+            if np.array_equal(retested, outliers):
+                break
+            outliers = retested
+        outliers = ~self.keep     # the observations the final fit excluded
         cov, sigma2, dof, _ = lsq.laplace_covariance(lin, T)
         elapsed = time.perf_counter() - t0
         from calib.identifiability import analyse
         ident = analyse(self, state)
         residuals = self._residual_report(state, outliers)
+        residuals["noise_assumed"] = assumed.to_dict()
+        residuals["noise_estimated"] = self.noise.to_dict()
         solve_info = {"robust_loss": self.loss.kind, "iterations_robust": info1.iterations,
                       "iterations_refit": info2.iterations, "converged": info2.converged,
                       "message": info2.message, "seconds": round(elapsed, 4),
@@ -255,6 +280,41 @@ class JointProblem:
         cal = self._calibration(state, cov, sigma2, dof, residuals, ident, solve_info)
         return JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,
                            solve_info, state)
+
+    def _variance_factors(self, lin: lsq.Linearization) -> dict:
+        """σ̂²/σ² per observation kind: residual sum of squares over the kind's redundancy
+        (variance-component estimation). Kinds with little redundancy keep their noise."""
+        h = lsq.leverages(lin, len(self.session.target_ids))
+        kinds = np.concatenate([[b.kind] * len(b.obs_index) for b in self.blocks])[lin.block]
+        out = {}
+        for kind in np.unique(kinds):
+            rows = kinds == kind
+            redundancy = float(np.sum(1 - h[rows]))
+            if redundancy >= VCE_MIN_REDUNDANCY:
+                out[str(kind)] = float(np.sum(lin.r[rows] ** 2) / redundancy)
+        return out
+
+    def _rescale_noise(self, factors: dict) -> None:
+        """Scale each kind's assumed σ by √factor and rebuild the whitened blocks."""
+        from dataclasses import replace
+        nz, k = self.noise, {kind: np.sqrt(f) for kind, f in factors.items()}
+        self.noise = replace(nz, touch_mm=nz.touch_mm * k.get("touch", 1.0),
+                             pixel_px=nz.pixel_px * k.get("pixel", 1.0),
+                             xyz_lateral_mm=nz.xyz_lateral_mm * k.get("camera_xyz", 1.0),
+                             xyz_depth_mm=nz.xyz_depth_mm * k.get("camera_xyz", 1.0))
+        self.blocks, _ = self._blocks()
+
+    def _block_sq_norms_all(self, state: State):
+        """Squared whitened norm and dof of every observation, flagged ones included."""
+        from calib import model
+        base = state.base(self.camera)
+        s2, dof = [], []
+        for b in self.blocks:
+            r, _, _ = model.evaluate(b.kind, base, state.targets[b.target], b.data)
+            w = _whiten(b.whiten, r)
+            s2.append(np.sum(w ** 2, axis=1))
+            dof.append(np.full(len(r), r.shape[1]))
+        return np.concatenate(s2), np.concatenate(dof)
 
     def _flag_outliers(self, lin: lsq.Linearization) -> np.ndarray:
         """Observations whose whitened norm is beyond the 99.9 % χ² point, with the noise scale

@@ -206,3 +206,21 @@ def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None):
     info = info + lin.prior_J.T @ lin.prior_J
     cov = np.linalg.pinv(info, rcond=1e-15, hermitian=True)
     return cov, sigma2, dof, S_data
+
+
+def leverages(lin: Linearization, n_targets: int) -> np.ndarray:
+    """Diagonal of the hat matrix (M,) for the whitened data rows, priors included.
+
+    With u_i = Jg_i − B_j D_j⁻¹ Jt_i (row i of target j): h_i = u_iᵀ S⁻¹ u_i + Jt_iᵀ D_j⁻¹ Jt_i.
+    Σ(1 − h_i) over a group of rows is that group's redundancy (its share of the degrees of
+    freedom), which variance-component estimation needs.
+    """
+    A, _, B, D, _ = normal_equations(lin, np.ones(len(lin.r)), n_targets)
+    A = A + lin.prior_J.T @ lin.prior_J
+    S, Dinv = schur(A, B, D)
+    S_inv = np.linalg.pinv(S, hermitian=True)
+    BD = np.matmul(B, Dinv)                                   # (T, n, 2)
+    u = lin.Jg - np.einsum("rnk,rk->rn", BD[lin.target], lin.Jt)
+    h = np.einsum("rn,nm,rm->r", u, S_inv, u)
+    h += np.einsum("rk,rkl,rl->r", lin.Jt, Dinv[lin.target], lin.Jt)
+    return h

@@ -131,13 +131,14 @@ def lsq_belt(session: Session):
     Z0 = np.array([0, 0, 1.0]) - X_C[2] * X_C
     Z0 /= np.linalg.norm(Z0)
     Y0 = np.cross(Z0, X_C)
+    # n = Z0 + s·Y0 (a small roll s about the belt direction): height = A + s·B − d
     A, B = t.tcp_mm @ Z0, t.tcp_mm @ Y0
-    M = np.column_stack([A, B, -np.ones(len(A))])
     if len(A) >= 3 and np.ptp(B) > 1.0:
-        c, s, _ = np.linalg.lstsq(M, t.height_mm, rcond=None)[0]
+        s, _ = np.linalg.lstsq(np.column_stack([B, -np.ones(len(A))]), t.height_mm - A,
+                               rcond=None)[0]
     else:   # all touches on one line across: roll is not observable, keep Z0
-        c, s = 1.0, 0.0
-    n = c * Z0 + s * Y0
+        s = 0.0
+    n = Z0 + s * Y0
     n /= np.linalg.norm(n)
     d = float(np.mean(t.tcp_mm @ n - t.height_mm))
     return belt_frame(X_C, n, d * n), scale

@@ -264,12 +264,19 @@ class _Simulator:
         return self.center_belt[1] - half + 2 * half * u
 
     def _in_view_x(self, y, h):
-        """A belt x (at the current encoder) where a point at (y, h) is well inside the image."""
-        for _ in range(1000):
-            x = self.camera_to_belt[0, 3] + self.rng.uniform(-320, 320)
-            uv = self._project([x, y, h])
-            if self.camera.in_image(uv, margin_px=40)[0]:
-                return x
+        """A belt x (at the current encoder) where a point at (y, h) is well inside the image.
+
+        Near the belt edges a raised target can fall outside the (narrower) view at its
+        height; then y is pulled towards the belt centre until the camera sees it.
+        Returns (x, y).
+        """
+        for _ in range(20):
+            for _ in range(100):
+                x = self.camera_to_belt[0, 3] + self.rng.uniform(-320, 320)
+                uv = self._project([x, y, h])
+                if self.camera.in_image(uv, margin_px=40)[0]:
+                    return x, y
+            y = self.center_belt[1] + 0.9 * (y - self.center_belt[1])
         raise RuntimeError("camera sees no part of the belt: check the camera figures")
 
     def _reach_span(self, y, h):
@@ -374,7 +381,7 @@ class _Simulator:
             tid = f"T{k:03d}"
             h = float(self.rng.choice(cfg.touch_heights_mm))
             y = self._belt_y(across[k])
-            x_now = self._in_view_x(y, h)
+            x_now, y = self._in_view_x(y, h)
             # belt coordinates at encoder_ref, with the encoder unwrapped
             x_ref = x_now - self.scale * (self.encoder - self.encoder_ref)
             targets_belt.append([x_ref, y, h])
@@ -409,7 +416,7 @@ class _Simulator:
         for i in range(n):
             h = float(self.rng.uniform(*cfg.validation_height_mm))
             y = self._belt_y()
-            x_seen = self._in_view_x(y, h)
+            x_seen, y = self._in_view_x(y, h)
             x_now = self._reachable_xs(y, h, 1)[0]
             e_seen = base + int(self.rng.integers(0, 10_000_000))
             e_now = e_seen + int(round((x_now - x_seen) / self.scale))

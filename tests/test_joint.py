@@ -144,3 +144,16 @@ def test_rigid_variant_leaves_the_robot_nominal(cell):
     r = solve_joint(session_from_dict(cell.session), with_delta=False)
     assert r.calibration.calibrated is None and r.calibration.method == "joint-rigid"
     assert not any(n.startswith("leg") for n in r.names)
+
+
+def test_noise_levels_are_re_estimated_when_the_assumed_ones_are_wrong():
+    """Touches really scattered σ = 0.5 mm while 0.25 mm is assumed: the fit says so, and
+    the covariance (hence u95) grows accordingly instead of being 2× too optimistic."""
+    cell = make_cell(seed=11, touch_noise_mm=0.5, n_validation=100)
+    r = solve_joint(session_from_dict(cell.session))
+    est = r.residuals["noise_estimated"]["touch_mm"]
+    assert r.residuals["noise_assumed"]["touch_mm"] == 0.25
+    assert 0.4 < est < 0.6
+    assert not r.residuals["outliers"]            # no clean touch thrown away for it
+    out = physical_errors_mm(r.calibration, cell)
+    assert np.mean(out["error_mm"] <= out["u95_mm"]) > 0.85

@@ -81,3 +81,13 @@ def test_huber_downweights_a_gross_outlier():
     s_cau, _, w_c, _ = lsq.solve(corrupted, retract, x0, 12, lsq.Loss("cauchy"))
     assert w[7] < 0.2 and w_c[7] < 0.05 and np.median(w) == 1.0
     assert np.linalg.norm(s_hub[0] - beta) < np.linalg.norm(s_lin[0] - beta)
+
+
+def test_leverages_match_the_dense_hat_matrix():
+    rng = np.random.default_rng(3)
+    lin_f, retract, x0, A, b, _ = linear_problem(rng)
+    state, lin, _, _ = lsq.solve(lin_f, retract, x0, 12)
+    h = lsq.leverages(lin, 12)
+    hat = A @ np.linalg.solve(A.T @ A, A.T)
+    assert np.allclose(h, np.diag(hat), atol=1e-10)
+    assert h.sum() == pytest.approx(A.shape[1])
