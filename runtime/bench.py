@@ -159,8 +159,8 @@ def hour_bench():
     """Simulate ≈ 1 h at 7 fps, write the CSV, time ``sortcal replay`` (parse + run + write)."""
     from calib.cli import main as sortcal_main
     from studies.stream import StreamConfig, simulate_stream, write_stream
-    # 14,650 lumps ≈ 25,200 frames with the default spacing; trim to exactly 25,200 frames
-    sim = simulate_stream(StreamConfig(lumps=14700, seed=99))
+    # 14,900 lumps give a little over 25,200 frames with the default spacing; trim to 25,200
+    sim = simulate_stream(StreamConfig(lumps=14900, seed=99))
     nf = min(25200, len(sim["frames"]["frame"]))
     keep = sim["det"]["frame"] < nf
     sim["det"] = {k: v[keep] for k, v in sim["det"].items()}

@@ -206,14 +206,24 @@ class BeltTracker:
         self.next_id = 0
         self.T = 0.0                 # cumulative belt travel (mm) since the first frame
         self._modulus = 1 << self.bits
-        self._half = self._modulus >> 1
+        self._enc_half = self._modulus >> 1
         self.last_encoder = None
         self.record = record
         self.last_retired = (np.empty(0),) * 4
+        self.last_confirmed = np.empty((0, 6))   # block of the last frame's confirmations
         self.members: dict[int, list] = {}   # track id → detection keys (only with record)
         c = self.cfg
         self._sig2_const = 2 * c.sigma_det_mm ** 2 + 2 * c.jitter_mm ** 2
-        self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0, "lost": 0,
+        # travel since a track's last sighting is bounded by the retirement window (it is
+        # travel, not time: a stopped belt does not grow it), so the gate may be constant
+        window = (self.x_hi + c.retire_downstream_mm) - (self.x_lo - c.retire_upstream_mm)
+        self._gate_const = (c.k_sigma * math.sqrt(self._sig2_const + (c.scale_rel_sigma * window) ** 2)
+                            <= c.gate_min_mm)
+        self._mid = 0.5 * (self.x_lo + self.x_hi)
+        self._half = 0.5 * (self.x_hi - self.x_lo) - c.edge_margin_mm
+        self._tol_abs = np.array([c.height_abs_tol_mm, c.radius_abs_tol_mm])
+        self._tol_rel = np.array([c.height_rel_tol, c.radius_rel_tol])
+        self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0,
                       "retracted": 0}
         self.last_retracted: list = []
 
@@ -223,7 +233,7 @@ class BeltTracker:
         2**bits, as :func:`kinematics.belt.encoder_delta`, in Python ints: one frame, one call)."""
         encoder = int(encoder)
         if self.last_encoder is not None:
-            d = (encoder - self.last_encoder + self._half) % self._modulus - self._half
+            d = (encoder - self.last_encoder + self._enc_half) % self._modulus - self._enc_half
             self.T += self.f * d
         self.last_encoder = encoder
         return self.T
@@ -247,6 +257,17 @@ class BeltTracker:
                 "radius_mm": F[:, SR] / hits, "hits": I[:, NHIT].copy(),
                 "confirmed": I[:, CONF].astype(bool)}
 
+    def _confirm_block(self, rows):
+        """(k, 6) block [id, ξ, y, height, class, 0] of newly confirmed rows, for the queue."""
+        hits = self.I[rows, NHIT]
+        B = np.empty((len(rows), 6))
+        B[:, 0] = self.I[rows, ID]
+        B[:, 1:4] = self.F[rows, :3] / hits[:, None]
+        votes = self.V[rows, :-1]
+        B[:, 4] = votes.argmax(1)
+        B[votes.max(1) == 0, 4] = -1.0
+        self.last_confirmed = B
+
     def fused_of(self, ids=None):
         """(ids, ξ, y, height, class) of live tracks ``ids`` (sorted list; None = all live),
         fused estimates in material coordinates (ξ = x_belt − T). Unknown ids are skipped."""
@@ -261,7 +282,7 @@ class BeltTracker:
         F = self.F[rows]
         hits = self.I[rows, NHIT]
         votes = self.V[rows, :-1]
-        cls = np.where(votes.any(1), votes.argmax(1), -1)
+        cls = np.where(votes.any(1), votes.argmax(1), -1).astype(float)
         return (self.I[rows, ID].astype(float), F[:, SX] / hits, F[:, SY] / hits,
                 F[:, SH] / hits, cls)
 
@@ -296,44 +317,35 @@ class BeltTracker:
             zt = Fn[:, LX] + 1j * Fn[:, LY]
             dist = np.abs((D[:, 0] + 1j * D[:, 1]) - zt[:, None])      # (n, m) mm
             gate = None
-            if cfg.scale_rel_sigma:
-                lt = Fn[:, LT]
-                since_max = max(T - lt.min(), lt.max() - T)
-                g_hi = cfg.k_sigma * math.sqrt(self._sig2_const + (cfg.scale_rel_sigma * since_max) ** 2)
-            else:
-                g_hi = cfg.k_sigma * math.sqrt(self._sig2_const)
-            if g_hi <= cfg.gate_min_mm:                          # the usual case: one gate for all
-                ti, di = np.nonzero(dist <= cfg.gate_min_mm)
+            if self._gate_const:                                  # the usual case
+                ti, di = (dist <= cfg.gate_min_mm).nonzero()
             else:
                 gate = np.clip(cfg.k_sigma * np.sqrt(self._sig2_const + (cfg.scale_rel_sigma * (T - Fn[:, LT])) ** 2),
                                cfg.gate_min_mm, cfg.gate_max_mm)
-                ti, di = np.nonzero(dist <= gate[:, None])
+                ti, di = (dist <= gate[:, None]).nonzero()
             if len(ti):
-                # radius and height consistency on the gated pairs only (touching lumps of
+                # height and radius consistency on the gated pairs only (touching lumps of
                 # different sizes, spurious blobs)
-                r_t = Fn[ti, LR]
-                dr = np.abs(D[di, 3] - r_t)
-                h_t = Fn[ti, LH]
-                okr = ((dr <= np.maximum(cfg.radius_abs_tol_mm, cfg.radius_rel_tol * r_t))
-                       & (np.abs(D[di, 2] - h_t) <= np.maximum(cfg.height_abs_tol_mm, cfg.height_rel_tol * h_t)))
+                Dd = D[di]
+                Ft = Fn[ti, LH:LR + 1]                            # last height, last radius
+                okr = (np.abs(Dd[:, 2:4] - Ft) <= np.maximum(self._tol_abs, self._tol_rel * Ft)).all(1)
                 if not okr.all():
-                    ti, di, dr, r_t = ti[okr], di[okr], dr[okr], r_t[okr]
+                    ti, di, Dd, Ft = ti[okr], di[okr], Dd[okr], Ft[okr]
             if len(ti):
                 # nonzero gives ti sorted: a repeated track shows as equal neighbours
                 if (ti[1:] == ti[:-1]).any() or np.bincount(di).max() > 1:
                     self.stats["ambiguous_frames"] += 1
                     g = cfg.gate_min_mm if gate is None else gate[ti]
+                    r_t = Ft[:, 1]
                     cost = ((dist[ti, di] * cfg.k_sigma / g) ** 2
-                            + (dr / np.maximum(cfg.radius_rel_tol * r_t, 1.0)) ** 2)
+                            + ((Dd[:, 3] - r_t) / np.maximum(cfg.radius_rel_tol * r_t, 1.0)) ** 2)
                     ti, di = self._assign_pairs(ti, di, cost, c_col)
-                Dd = D[di]
+                    Dd = D[di]
                 F[ti, :4] += Dd                # sums for the fused estimate
                 F[ti, 4:8] = Dd                # last sighting
                 F[ti, LT] = T
                 I[ti, NHIT] += 1
-                I[ti, MISS] = 0
-                I[ti, LFRAME] = frame
-                I[ti, LENC] = encoder
+                I[ti, MISS:] = (0, frame, encoder)   # MISS, LFRAME, LENC
                 self.V[ti, c_col[di]] += 1
                 det_track[di] = I[ti, ID]
                 assigned = np.zeros(m, dtype=bool)
@@ -348,10 +360,8 @@ class BeltTracker:
             if ti is not None:
                 unseen[ti] = False
             if unseen.any():                  # tracks not seen though they should have been
-                px = F[:n, LX] + T
-                r_t = F[:n, LR]
-                unseen &= ((px - r_t >= self.x_lo + cfg.edge_margin_mm)
-                           & (px + r_t <= self.x_hi - cfg.edge_margin_mm))
+                # expected = wholly inside the field: |x − mid| + r ≤ half-length
+                unseen &= np.abs(F[:n, LX] + (T - self._mid)) + F[:n, LR] <= self._half
                 In[:, MISS] += unseen
             if ti is not None:
                 newly = tent[ti] & (In[ti, NHIT] >= cfg.min_hits)
@@ -359,6 +369,7 @@ class BeltTracker:
                     rows = ti[newly]
                     In[rows, CONF] = 1
                     confirmed = In[rows, ID].tolist()
+                    self._confirm_block(rows)
         # new tracks from unassigned detections
         idx = np.arange(m) if assigned is None else np.nonzero(~assigned)[0]
         if len(idx):
@@ -399,6 +410,10 @@ class BeltTracker:
                 if cfg.min_hits <= 1:
                     I[s, CONF] = 1
                     confirmed.extend(ids.tolist())
+                    new_rows = np.arange(self.size - k, self.size)
+                    old = self.last_confirmed if len(confirmed) > k else np.empty((0, 6))
+                    self._confirm_block(new_rows)
+                    self.last_confirmed = np.vstack([old, self.last_confirmed])
         if self.record and keys is not None:
             for j in np.nonzero(det_track >= 0)[0]:
                 self.members.setdefault(int(det_track[j]), []).append(keys[j])
@@ -437,29 +452,34 @@ class BeltTracker:
                 and I[:, MISS].max() <= cfg.tentative_max_misses and n <= cfg.max_tracks):
             return EMPTY_BATCH                      # the common frame: nothing to retire
         px = lx + T
-        conf = I[:, CONF].astype(bool)
-        gone = ((px > self.x_hi + cfg.retire_downstream_mm) | (px < self.x_lo - cfg.retire_upstream_mm))
-        # tentatives die quickly; a confirmed lump that should have been seen for
-        # ``confirmed_max_misses`` frames in a row is gone (removed, or a spurious pair)
-        dead = I[:, MISS] > np.where(conf, cfg.confirmed_max_misses, cfg.tentative_max_misses)
-        drop = gone | dead
+        drop = (px > self.x_hi + cfg.retire_downstream_mm) | (px < self.x_lo - cfg.retire_upstream_mm)
+        miss = I[:, MISS]
+        if miss.max() > cfg.tentative_max_misses:
+            # tentatives die quickly; a confirmed lump that should have been seen for
+            # ``confirmed_max_misses`` frames in a row is gone (removed, or a spurious pair)
+            drop |= miss > np.where(I[:, CONF] == 1, cfg.confirmed_max_misses, cfg.tentative_max_misses)
         if n > cfg.max_tracks:                  # table full: retire the oldest
             order = np.argsort(I[:, FFRAME], kind="stable")
             over = order[: n - cfg.max_tracks]
             drop[over] = True
             self.stats["capped"] += len(over)
-        if not drop.any():
+        rows = drop.nonzero()[0]
+        if not len(rows):
             return EMPTY_BATCH
-        self.stats["tentative_dropped"] += int((dead & ~gone & ~conf).sum())
+        sub = I[rows]
+        conf = sub[:, CONF] == 1
         # a "lump" confirmed by two sightings and then not seen again where it should have
         # been is almost always a pair of spurious blobs that happened to line up: retract it
-        weak = drop & conf & (I[:, NHIT] < cfg.weak_hits) & (I[:, MISS] >= cfg.weak_misses)
-        self.last_retracted = I[weak, ID].tolist() if weak.any() else []
-        self.stats["retracted"] += len(self.last_retracted)
-        self.stats["lost"] += int((dead & ~gone & conf & ~weak).sum())
-        out = self._retired_rows(np.nonzero(drop & conf & ~weak)[0])
+        weak = conf & (sub[:, NHIT] < cfg.weak_hits) & (sub[:, MISS] >= cfg.weak_misses)
+        out_rows = rows[conf & ~weak]
+        if weak.any():
+            self.last_retracted = sub[weak, ID].tolist()
+            self.stats["retracted"] += len(self.last_retracted)
+        if not conf.all():
+            self.stats["tentative_dropped"] += int(len(conf) - conf.sum())
+        out = self._retired_rows(out_rows)
         keep = ~drop
-        k = int(keep.sum())
+        k = n - len(rows)
         self.F[:k] = F[keep]
         self.I[:k] = I[keep]
         self.V[:k] = self.V[:n][keep]

@@ -248,8 +248,7 @@ class Sorter:
     def _queue(self, res: FrameResult):
         q, tr = self.queue, self.tracker
         if res.confirmed:
-            ids, xi, y, h, cls = tr.fused_of(res.confirmed)
-            q.add(ids, xi, y, h, cls)
+            q.add_block(tr.last_confirmed)
         if q.size and res.retired:                 # final estimates of lumps that left the field
             q.refresh(*tr.last_retired)
         if q.size and tr.last_retracted:           # spurious pairs taken back

@@ -81,9 +81,14 @@ class TargetQueue:
         self.h_grid = np.arange(0.0, 401.0, 25.0) if h_grid_mm is None else np.asarray(h_grid_mm, float)
         table = workspace_exit_table(transform, gate, self.y_grid, self.h_grid,
                                      margin_deg=gate.limits.joint_margin_deg)
-        # conservative cell value: the smallest of the four corners (NaN = unreachable)
-        t = np.where(np.isnan(table), -np.inf, table)
-        self.exit_table = np.minimum(np.minimum(t[:-1, :-1], t[1:, :-1]), np.minimum(t[:-1, 1:], t[1:, 1:]))
+        # conservative node value: the smallest over the 3×3 neighbourhood (NaN = unreachable);
+        # the table's border is made unreachable so clipped indices stay conservative
+        t = np.pad(np.where(np.isnan(table), -np.inf, table), 1, constant_values=-np.inf)
+        nb = np.min([t[1 + a:t.shape[0] - 1 + a, 1 + b:t.shape[1] - 1 + b]
+                     for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)
+        nb[0, :] = nb[-1, :] = nb[:, 0] = nb[:, -1] = -np.inf
+        self.exit_table = nb
+        self._exit_flat = nb.ravel()
         dy, dh = np.diff(self.y_grid), np.diff(self.h_grid)
         if not (np.allclose(dy, dy[0]) and np.allclose(dh, dh[0])):
             raise ValueError("y and h grids must be uniform")
@@ -96,20 +101,24 @@ class TargetQueue:
 
     def exit_x(self, y_mm, h_mm):
         """Largest reachable belt x (mm) for belt y, height (arrays (N,)); −inf outside the
-        table. Uniform grids: the cell index is arithmetic, not a search."""
-        fy = (np.asarray(y_mm, dtype=float) - self._y0) * self._inv_dy
-        fh = (np.asarray(h_mm, dtype=float) - self._h0) * self._inv_dh
-        inside = (fy >= 0) & (fy < self._ny) & (fh >= 0) & (fh < self._nh)   # NaN → outside
-        out = np.full(len(fy), -np.inf)
-        if inside.any():
-            out[inside] = self.exit_table[fy[inside].astype(np.int64), fh[inside].astype(np.int64)]
-        return out
+        table. Nearest grid node, whose value is the smallest over its 3×3 neighbourhood (so
+        never more than the true exit anywhere within half a step); indices clipped to the
+        table, whose border is unreachable (−inf)."""
+        iy = ((np.asarray(y_mm, dtype=float) - self._y0) * self._inv_dy + 0.5).astype(np.int64)
+        ih = ((np.asarray(h_mm, dtype=float) - self._h0) * self._inv_dh + 0.5).astype(np.int64)
+        np.clip(iy, 0, self._ny, out=iy)
+        np.clip(ih, 0, self._nh, out=ih)
+        return self._exit_flat.take(iy * (self._nh + 1) + ih)
 
     # --- the database ------------------------------------------------------------------
     def add(self, ids, xi_mm, y_mm, h_mm, cls):
         """Queue confirmed lumps (float arrays (N,)); lumps of other classes are counted and
         skipped."""
-        ids, xi, y, h, cls = (np.asarray(a, dtype=float).reshape(-1) for a in (ids, xi_mm, y_mm, h_mm, cls))
+        if not all(type(a) is np.ndarray and a.dtype == float and a.ndim == 1
+                   for a in (ids, xi_mm, y_mm, h_mm, cls)):
+            ids, xi_mm, y_mm, h_mm, cls = (np.asarray(a, dtype=float).reshape(-1)
+                                           for a in (ids, xi_mm, y_mm, h_mm, cls))
+        ids, xi, y, h = ids, xi_mm, y_mm, h_mm
         if self.pick_classes is not None:
             if len(self.pick_classes) == 1:
                 keep = cls == self.pick_classes[0]
@@ -126,6 +135,27 @@ class TargetQueue:
         block = self.Q[self.size:self.size + k]
         block[:, Q_ID], block[:, Q_XI], block[:, Q_Y], block[:, Q_H], block[:, Q_CLS] = ids, xi, y, h, cls
         block[:, Q_EXIT] = self.exit_x(y, h + self.grasp_offset_mm)
+        self.size += k
+        self.stats["queued"] += k
+
+    def add_block(self, B):
+        """Queue a (k, 6) block [id, ξ, y, height, class, ·] (the tracker's confirmations)."""
+        if self.pick_classes is not None:
+            if len(self.pick_classes) == 1:
+                keep = B[:, Q_CLS] == self.pick_classes[0]
+            else:
+                keep = (B[:, Q_CLS, None] == self.pick_classes[None, :]).any(1)
+            if not keep.all():
+                self.stats["not_a_pick_class"] += int(len(keep) - keep.sum())
+                B = B[keep]
+        k = len(B)
+        if not k:
+            return
+        while self.size + k > len(self.Q):
+            self.Q = np.vstack([self.Q, np.zeros_like(self.Q)])
+        block = self.Q[self.size:self.size + k]
+        block[:] = B
+        block[:, Q_EXIT] = self.exit_x(B[:, Q_Y], B[:, Q_H] + self.grasp_offset_mm)
         self.size += k
         self.stats["queued"] += k
 

@@ -346,3 +346,19 @@ def test_sorter_sieve_matches_sieve_bbox(cal):
     assert not (kept & ~expect).any()
     assert kept.sum() + s.tracker.stats["suppressed"] == expect.sum()
     assert s.dropped["edge"] == (valid & ~expect).sum()
+
+
+@pytest.mark.parametrize("min_hits", [1, 2, 3])
+def test_queue_gets_every_confirmed_pick_class_lump(sim, min_hits):
+    s = Sorter(sim["cal"], pick_classes=[1], tracker_config=TrackerConfig(min_hits=min_hits))
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
+    n_conf = 0
+    for k in range(400):
+        a, b = st[k], st[k + 1]
+        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
+                      d["cls"][a:b], frame=k)
+        n_conf += len(res.confirmed)
+    qs = s.queue.stats
+    assert n_conf > 50
+    assert qs["queued"] + qs["not_a_pick_class"] == n_conf
