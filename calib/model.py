@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from kinematics.camera import project_generic
-from kinematics.delta import joints_from_tcp_generic, tcp_from_joints_generic
+from kinematics.delta import tcp_from_joints_generic
 from calib.params import N_GLOBAL
 
 CASADI_OPS = SimpleNamespace(cos=ca.cos, sin=ca.sin, sqrt=ca.sqrt, atan2=ca.atan2,

@@ -75,6 +75,7 @@ class CellConfig:
     xyz_noise_lateral_mm: float = 0.1   # a target-board pose at ~0.9 m: lateral is good,
     xyz_noise_depth_mm: float = 0.4     # depth along the ray is several times worse
     joint_resolution_deg: float = 0.001
+    noise_seed: int | None = None        # measurement noise from its own stream (fixed truth)
     misplaced_touches: int = 0           # touches placed this far off their target (gross errors)
     misplace_mm: float = 20.0
     # held-out validation
@@ -199,6 +200,10 @@ class _Simulator:
         # gross errors draw from their own stream: a session with a mis-placed touch is the
         # clean session with that one touch moved, every other draw the same
         self.rng_gross = np.random.default_rng([cfg.seed, 20])
+        # measurement noise (touch landing, pixel, camera point): with a noise_seed the truth
+        # and layout stay those of `seed` while only the noise is drawn anew
+        self.rng_noise = (self.rng if cfg.noise_seed is None
+                          else np.random.default_rng([cfg.noise_seed, 0x5EED]))
         rng = self.rng
         self.nominal = DeltaGeometry.from_dict(cfg.nominal)
         self.true_robot = self._true_robot()
@@ -314,12 +319,12 @@ class _Simulator:
     def _sight(self, p_belt, kind):
         p_cam = self.belt_to_camera[:3, :3] @ np.asarray(p_belt) + self.belt_to_camera[:3, 3]
         if kind == "pixel":
-            uv = self.camera.project(p_cam)[0] + self.rng.normal(0, self.cfg.pixel_noise_px, 2)
+            uv = self.camera.project(p_cam)[0] + self.rng_noise.normal(0, self.cfg.pixel_noise_px, 2)
             return {"pixel": [round(float(uv[0]), 4), round(float(uv[1]), 4)]}
         ray = p_cam / np.linalg.norm(p_cam)
-        lateral = self.rng.normal(0, self.cfg.xyz_noise_lateral_mm, 3)
+        lateral = self.rng_noise.normal(0, self.cfg.xyz_noise_lateral_mm, 3)
         lateral -= (lateral @ ray) * ray
-        noisy = p_cam + lateral + ray * self.rng.normal(0, self.cfg.xyz_noise_depth_mm)
+        noisy = p_cam + lateral + ray * self.rng_noise.normal(0, self.cfg.xyz_noise_depth_mm)
         return {"camera_xyz": [round(float(v), 4) for v in noisy]}
 
     def _touch(self, p_belt, misplaced=False):
@@ -329,7 +334,7 @@ class _Simulator:
             target = target + self.cfg.misplace_mm * (math.cos(a) * self.belt_to_robot[:3, 0]
                                                       + math.sin(a) * self.belt_to_robot[:3, 1])
         for _ in range(100):
-            landed = target + self.rng.normal(0, self.cfg.touch_noise_mm, 3)
+            landed = target + self.rng_noise.normal(0, self.cfg.touch_noise_mm, 3)
             joints = self.true_robot.ik(landed)
             res = self.cfg.joint_resolution_deg
             if res > 0:
@@ -447,7 +452,8 @@ def make_cell(config: CellConfig | None = None, **overrides) -> Cell:
         "encoder": {"bits": cfg.encoder_bits, "signed": False},
         "camera": sim.camera.to_dict(),
         "observations": observations,
-        "simulated": {"seed": cfg.seed, "generator": "sortcal studies.cell"},
+        "simulated": {"seed": cfg.seed, "noise_seed": cfg.noise_seed,
+                      "generator": "sortcal studies.cell"},
     }
     validation = sim.validation()
     return Cell(cfg, sim.nominal, sim.true_robot, sim.belt_to_robot, sim.camera_to_belt,

@@ -1,7 +1,6 @@
 """``sortcal simulate``, ``sortcal demo`` and the ``sortcal study ...`` group."""
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 from dataclasses import fields

@@ -13,16 +13,14 @@ error an unbiased estimator can reach there. With the priors included this is th
 Fixed truth, fresh noise: :func:`make_noise_cell` builds a cell whose truth *and* layout (robot,
 belt, camera, encoder scale, where each target sits and where it is touched, the held-out
 targets) come from ``config.seed`` while every measurement noise draw (touch landing, pixel,
-camera_xyz) comes from a second generator seeded by ``noise_seed``. ``studies.cell.make_cell``
-draws both from one generator, so this module subclasses its private simulator; a
-``noise_seed`` field in ``CellConfig`` would make that unnecessary (proposed, not done: cell.py
-is not this module's file).
+camera_xyz) comes from a second generator seeded by ``noise_seed``. ``CellConfig.noise_seed``
+gives the noise its own generator.
 """
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict
 
 import numpy as np
 
@@ -35,50 +33,10 @@ from kinematics.belt import encoder_delta
 # --- fixed truth, fresh measurement noise ------------------------------------------------------
 def make_noise_cell(config=None, noise_seed: int = 0, **overrides):
     """A :class:`studies.cell.Cell` whose truth and layout follow ``config.seed`` and whose
-    measurement noise follows ``noise_seed``."""
-    from studies import cell as cellmod
+    measurement noise follows ``noise_seed`` (``CellConfig.noise_seed``)."""
+    from studies.cell import make_cell
 
-    cfg = config or cellmod.CellConfig()
-    if overrides:
-        cfg = cellmod.CellConfig(**{**asdict(cfg), **overrides})
-
-    class _NoiseSimulator(cellmod._Simulator):
-        def __init__(self, cfg):
-            self.noise_rng = np.random.default_rng([int(noise_seed), 0x5EED])
-            super().__init__(cfg)
-
-        def _with_noise_rng(self, fn, *args, **kwargs):
-            truth_rng, self.rng = self.rng, self.noise_rng
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                self.rng = truth_rng
-
-        def _sight(self, *args, **kwargs):
-            return self._with_noise_rng(super()._sight, *args, **kwargs)
-
-        def _touch(self, *args, **kwargs):
-            return self._with_noise_rng(super()._touch, *args, **kwargs)
-
-    sim = _NoiseSimulator(cfg)
-    observations, targets_belt = sim.session()
-    session = {
-        "format": "sortcal-session/1",
-        "units": {"length": "mm", "angle": "deg"},
-        "robot": {"model": "delta", "nominal": dict(cfg.nominal)},
-        "encoder": {"bits": cfg.encoder_bits, "signed": False},
-        "camera": sim.camera.to_dict(),
-        "observations": observations,
-        "simulated": {"seed": cfg.seed, "noise_seed": int(noise_seed),
-                      "generator": "sortcal studies.crb (fixed truth, fresh noise)"},
-    }
-    validation = sim.validation()
-    extra = {}
-    if "misplaced" in {f.name for f in fields(cellmod.Cell)}:
-        extra["misplaced"] = list(getattr(sim, "misplaced", []))
-    return cellmod.Cell(cfg, sim.nominal, sim.true_robot, sim.belt_to_robot, sim.camera_to_belt,
-                        sim.camera, sim.scale, sim.reading(sim.encoder_ref), session, validation,
-                        targets_belt, **extra)
+    return make_cell(config, **{**overrides, "noise_seed": int(noise_seed)})
 
 
 # --- the bound -------------------------------------------------------------------------------

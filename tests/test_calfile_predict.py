@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from calib.calfile import Calibration, calibration_from_dict, load_calibration
+from calib.calfile import calibration_from_dict, load_calibration
 from calib.errors import InputError
 from calib.predict import SightingRows, predict, read_sightings_csv
 from tests.helpers import small_cell

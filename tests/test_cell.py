@@ -50,3 +50,14 @@ def test_held_out_targets_are_reachable_and_in_view():
     assert cell.true_robot.reachable(v["target_robot"]).all()
     assert cell.camera.in_image(v["pixel"]).all()
     assert v["height"].min() >= 0 and v["height"].max() <= 150
+
+
+def test_noise_seed_redraws_only_the_noise():
+    a = make_cell(seed=3, noise_seed=1, n_validation=5)
+    b = make_cell(seed=3, noise_seed=2, n_validation=5)
+    assert np.allclose(a.targets_belt, b.targets_belt)
+    assert np.allclose(a.validation["target_robot"], b.validation["target_robot"])
+    assert np.allclose(a.belt_to_robot, b.belt_to_robot)
+    assert a.session["observations"] != b.session["observations"]
+    assert [o["encoder"] for o in a.session["observations"]] == \
+        [o["encoder"] for o in b.session["observations"]]
