@@ -128,31 +128,53 @@ def lattice_stream(cal, n_frames=400, rows=6, pitch_mm=66.0, r_mm=28.0, seed=0):
     return frames
 
 
-def frame_bench(cal, n_frames=600):
+def _frame_pass(cal, frames, plan_every=1):
     from runtime.motion import ScalarIK
     from runtime.pipeline import Sorter
-    from runtime.sieve import sieve_bbox
-    frames = lattice_stream(cal, n_frames)
     s = Sorter(cal, pick_classes=[1])
     q = ScalarIK(cal.robot)(0.0, 200.0, -750.0)
-    t_frame, t_plan, n_det = [], [], []
-    for e, u, v, r, h, c in frames:
-        keep = sieve_bbox(u, v, r, cal.camera.image_size)
+    t_frame, t_plan = [], []
+    for k, (e, u, v, r, h, c) in enumerate(frames):
         t0 = time.perf_counter()
         s.frame(e, u, v, r, h, c)
         t1 = time.perf_counter()
-        s.plan(q)
-        t2 = time.perf_counter()
+        if k % plan_every == 0:
+            s.plan(q)
+            t_plan.append(time.perf_counter() - t1)
         t_frame.append(t1 - t0)
-        t_plan.append(t2 - t0)
-        n_det.append(int(keep.sum()))
-    warm = slice(50, None)   # skip start-up (empty tracker)
-    return {"detections_per_frame_median": float(np.median(n_det[warm])),
-            "detections_per_frame_in": int(len(frames[0][1])),
-            "frame_ms_median": 1e3 * float(np.median(t_frame[warm])),
-            "frame_ms_p99": 1e3 * float(np.percentile(t_frame[warm], 99)),
-            "frame_plus_plan_ms_median": 1e3 * float(np.median(t_plan[warm])),
-            "tracks_live": int(s.tracker.size), "dropped": {k: v for k, v in s.dropped.items() if v}}
+    return np.array(t_frame[50:]), np.array(t_plan[10:]), s
+
+
+def frame_bench(cal, n_frames=600, repeats=5):
+    """Per-frame cost: a dense lattice (≈ 55 uncut of 60 detections a frame) and the default
+    simulated stream (≈ 6); several passes, the median of each pass (best and median reported).
+    Includes validation, sieve, transform, tracker and queue; ``plan`` (intercept + safety gate
+    for up to 4 candidates) is timed separately, once per frame."""
+    from runtime.sieve import sieve_bbox
+    from studies.stream import StreamConfig, simulate_stream
+    dense = lattice_stream(cal, n_frames)
+    sim = simulate_stream(StreamConfig(lumps=400, seed=3))
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
+    real = [(int(enc[k]), d["u"][st[k]:st[k + 1]], d["v"][st[k]:st[k + 1]], d["radius_px"][st[k]:st[k + 1]],
+             d["height"][st[k]:st[k + 1]], d["cls"][st[k]:st[k + 1]]) for k in range(len(enc))]
+    out = {"load_average_1min": os.getloadavg()[0]}
+    for name, frames in (("dense", dense), ("stream", real)):
+        meds, plans, both = [], [], []
+        for _ in range(repeats):
+            tf, tp, s = _frame_pass(sim["cal"] if name == "stream" else cal, frames)
+            meds.append(np.median(tf))
+            plans.append(np.median(tp))
+            both.append(np.median(tf) + np.median(tp))
+        kept = [int(sieve_bbox(u, v, r, cal.camera.image_size).sum()) for _, u, v, r, _, _ in frames]
+        out[name] = {"detections_in_median": float(np.median([len(f[1]) for f in frames])),
+                     "detections_kept_median": float(np.median(kept)),
+                     "frame_ms_median_best": 1e3 * float(min(meds)),
+                     "frame_ms_median_of_passes": 1e3 * float(np.median(meds)),
+                     "plan_ms_median_best": 1e3 * float(min(plans)),
+                     "frame_plus_plan_ms_median_best": 1e3 * float(min(both)),
+                     "picks_possible": int(s.queue.stats["queued"])}
+    return out
 
 
 def hour_bench():

@@ -86,14 +86,14 @@ class FrameTransform:
 
         Rays parallel to the plane or pointing away from it give NaN rows.
         """
-        n = np.size(rx) if np.ndim(rx) else np.size(ry)
+        n = len(rx) if np.ndim(rx) else len(ry)
         rays = np.empty((n, 3))
         rays[:, 0] = rx
         rays[:, 1] = ry
         rays[:, 2] = rz
         d = rays @ self.A_vc.T
         dz = d[:, 2]
-        if (dz == 0).any() or not np.isfinite(dz).all():
+        if not (n and np.abs(dz).min() > 0):     # a zero, NaN or no ray: guard the division
             with np.errstate(divide="ignore", invalid="ignore"):
                 s = (height_mm - self.c_vc[2]) / dz
         else:
