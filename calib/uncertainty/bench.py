@@ -299,14 +299,18 @@ def _map(fn, jobs, workers, desc):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m calib.uncertainty.bench",
                                  description=__doc__.split("\n\n")[0])
-    ap.add_argument("sections", nargs="*", default=["coverage", "timing", "nextbest"],
-                    choices=["coverage", "timing", "nextbest"])
+    ap.add_argument("sections", nargs="*", metavar="SECTION",
+                    help="coverage, timing, nextbest (default: all)")
     ap.add_argument("--cells", type=int, default=100)
     ap.add_argument("--mcmc-cells", type=int, default=30)
     ap.add_argument("--nb-cells", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", help="write the figures to this file")
     a = ap.parse_args(argv)
+    a.sections = a.sections or ["coverage", "timing", "nextbest"]
+    bad = set(a.sections) - {"coverage", "timing", "nextbest"}
+    if bad:
+        ap.error(f"unknown section(s) {sorted(bad)}")
     results = {}
     if "coverage" in a.sections:
         c = run_coverage(a.cells, a.mcmc_cells, a.workers)
