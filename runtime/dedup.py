@@ -311,6 +311,7 @@ class BeltTracker:
         F, I = self.F, self.I
         ti = None
         assigned = None
+        dist = None
         if n and m:
             Fn = F[:n]
             # position gate first, on complex positions (one subtract + one abs per pair)
@@ -376,12 +377,12 @@ class BeltTracker:
             if n:
                 conf = I[:n, CONF] == 1
                 if conf.any():
-                    # an unassigned detection inside a confirmed lump is that lump, not a new one
-                    Fc = F[:n][conf]
-                    Dn = D[idx]
-                    lim = cfg.suppress_frac * np.maximum(Fc[:, LR, None], Dn[:, 3])
-                    close = (np.abs((Dn[:, 0] + 1j * Dn[:, 1]) - (Fc[:, LX] + 1j * Fc[:, LY])[:, None])
-                             < lim).any(0)
+                    # an unassigned detection inside a confirmed lump is that lump, not a new
+                    # one (distances to the tracks' last sightings are already in ``dist``)
+                    if dist is None:
+                        dist = np.abs((D[:, 0] + 1j * D[:, 1]) - (F[:n, LX] + 1j * F[:n, LY])[:, None])
+                    lim = cfg.suppress_frac * np.maximum(F[:n, LR, None], D[idx, 3])
+                    close = ((dist[:, idx] < lim) & conf[:, None]).any(0)
                     if close.any():
                         self.stats["suppressed"] += int(close.sum())
                         idx = idx[~close]

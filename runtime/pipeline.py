@@ -84,6 +84,7 @@ class Sorter:
         self.paper_members: list = []     # per kept detection: (key, label) when record
         self.gate = SafetyGate(cal, safety or SafetyLimits(max_height_mm=max_height_mm))
         self.queue = TargetQueue(self.tf, self.gate, motion, pick_classes) if with_queue else None
+        self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0}     # kept, but worth knowing
         # validation box of (u, v, radius_px, height): NaN fails every comparison
@@ -249,12 +250,21 @@ class Sorter:
         q, tr = self.queue, self.tracker
         if res.confirmed:
             q.add_block(tr.last_confirmed)
-        if q.size and res.retired:                 # final estimates of lumps that left the field
-            q.refresh(*tr.last_retired)
+        if q.size and res.retired:                 # final estimates of lumps that left the field:
+            self._pending.append(tr.last_retired)  # applied before planning (expiry does not
+            if len(self._pending) > 32:            # need the last mm), at most 32 frames late
+                self._apply_pending()
         if q.size and tr.last_retracted:           # spurious pairs taken back
             q.remove(tr.last_retracted)
         # live targets get their newer fused estimates when a pick is planned (see plan)
         res.expired = q.expire(tr.T, self.belt_speed_mm_s)
+
+    def _apply_pending(self):
+        if self._pending:
+            cols = [np.concatenate(c) for c in zip(*self._pending)]
+            self._pending.clear()
+            order = np.argsort(cols[0], kind="stable")     # refresh wants ascending ids
+            self.queue.refresh(*(c[order] for c in cols))
 
     def _paper(self, pts, h, r_mm, c, encoder, frame, idx, n_in, keys):
         labels, is_new = self.paper.update(pts, encoder)
@@ -278,6 +288,7 @@ class Sorter:
             if encoder_now is not None and self.tracker.last_encoder is not None:
                 T += float(self.tf.travel_mm(int(encoder_now), self.tracker.last_encoder))
             q = self.queue
+            self._apply_pending()
             if q.size and self.tracker.size:
                 ids, xi, y, h, _ = self.tracker.fused_of(np.sort(q.ids()))
                 q.refresh(ids, xi, y, h)

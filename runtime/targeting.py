@@ -160,7 +160,7 @@ class TargetQueue:
         self.stats["queued"] += k
 
     def refresh(self, ids, xi_mm, y_mm, h_mm):
-        """Replace the positions of queued targets by newer fused estimates (ids sorted)."""
+        """Replace the positions of queued targets by newer fused estimates (ids ascending)."""
         n = self.size
         if not n or not len(ids):
             return

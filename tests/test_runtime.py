@@ -362,3 +362,27 @@ def test_queue_gets_every_confirmed_pick_class_lump(sim, min_hits):
     qs = s.queue.stats
     assert n_conf > 50
     assert qs["queued"] + qs["not_a_pick_class"] == n_conf
+
+
+def test_queue_positions_track_the_fused_estimate(sim):
+    """Queued targets end with the tracker's final fused position (deferred refresh included)."""
+    s = Sorter(sim["cal"], pick_classes=[1])
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
+    final = {}
+    checked = 0
+    for k in range(600):
+        a, b = st[k], st[k + 1]
+        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
+                      d["cls"][a:b], frame=k)
+        for t in res.retired:
+            final[t.id] = t.x_belt_mm - t.travel_mm
+        if k % 10 == 0:
+            s._apply_pending()
+            q = s.queue
+            for row in q.Q[:q.size]:
+                tid = int(row[0])
+                if tid in final:
+                    assert row[1] == pytest.approx(final[tid], abs=1e-9)
+                    checked += 1
+    assert checked > 5
