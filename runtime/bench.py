@@ -65,7 +65,7 @@ def dedup_bench(n_lumps, seeds, deltas=(5.0, 10.0, 20.0, 40.0)):
         rows.append({"seed": seed, "method": "track", **ev})
         ratio = fused_ratio(sim, retired, members, sorter.tracker.members)
         rows[-1].update(ratio)
-        for sieve in ("bbox", "paper"):
+        for sieve in ("bbox", "paper") if deltas else ():
             for delta in deltas:
                 _, _, m = run_arrays(sim, dedup="paper", sieve=sieve, delta_mm=delta)
                 rows.append({"seed": seed, "method": f"paper Δ={delta:g} sieve={sieve}",

@@ -299,7 +299,8 @@ class BeltTracker:
         T = self._advance(encoder)
         m = len(xy_belt)
         n = self.size
-        det_track = np.full(m, -1, dtype=np.int64)
+        det_track = np.empty(m, dtype=np.int64)
+        det_track.fill(-1)
         # detection block in track-column order: ξ, y, height, radius (material coordinates)
         D = np.empty((m, 4))
         D[:, 0] = xy_belt[:, 0] - T
@@ -307,7 +308,10 @@ class BeltTracker:
         D[:, 2] = height_mm
         D[:, 3] = radius_mm
         # class codes as vote columns: −1 and out-of-range codes → the "unknown" column
-        c_col = np.where((cls >= 0) & (cls < cfg.n_classes), cls, cfg.n_classes)
+        if m and (cls.min() < 0 or cls.max() >= cfg.n_classes):
+            c_col = np.where((cls >= 0) & (cls < cfg.n_classes), cls, cfg.n_classes)
+        else:
+            c_col = cls
         F, I = self.F, self.I
         ti = None
         assigned = None
@@ -372,7 +376,7 @@ class BeltTracker:
                     confirmed = In[rows, ID].tolist()
                     self._confirm_block(rows)
         # new tracks from unassigned detections
-        idx = np.arange(m) if assigned is None else np.nonzero(~assigned)[0]
+        idx = np.arange(m) if assigned is None else (~assigned).nonzero()[0]
         if len(idx):
             if n:
                 conf = I[:n, CONF] == 1

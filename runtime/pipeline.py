@@ -105,9 +105,10 @@ class Sorter:
             cols = [np.asarray(c, dtype=float).reshape(-1) for c in (u, v, radius_px, height_mm)]
             c = np.asarray(cls).reshape(-1)
             if c.dtype.kind not in "iu":
-                c = np.asarray(np.where(np.isfinite(c.astype(float)), c.astype(float), -1), dtype=np.int64)
+                cf = c.astype(float)
+                c = np.where(np.isfinite(cf) & (np.abs(cf) < 2**62), cf, -1).astype(np.int64)
             else:
-                c = c.astype(np.int64)
+                c = c.astype(np.int64, copy=False)
         except (TypeError, ValueError, OverflowError):
             return None
         n = len(cols[0])
@@ -216,8 +217,12 @@ class Sorter:
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
-        det_track = np.full(n_in, -1, dtype=np.int64)
-        det_track[idx] = det
+        if isinstance(idx, slice):
+            det_track = det
+        else:
+            det_track = np.empty(n_in, dtype=np.int64)
+            det_track.fill(-1)
+            det_track[idx] = det
         res = FrameResult(det_track, confirmed, retired)
         if self.queue is not None:
             self._queue(res)

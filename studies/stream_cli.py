@@ -32,6 +32,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--reverse-every-s", type=float, default=0.0, help="short reversal every … s")
     p.add_argument("--reverse-mm", type=float, default=100.0)
     p.add_argument("--k1", type=float, default=0.0, help="radial distortion of the camera")
+    p.add_argument("--from-cell", action="store_true",
+                   help="take the true calibration from studies.cell (the virtual calibration "
+                        "cell, seeded with --seed) instead of this module's fixed layout")
     p.set_defaults(func=run)
 
 
@@ -49,6 +52,10 @@ def run(args) -> int:
                        p_touch=args.p_touch, gap_mean_mm=args.gap_mean_mm,
                        stop_every_s=args.stop_every_s, reverse_every_s=args.reverse_every_s,
                        reverse_mm=args.reverse_mm, k1=args.k1)
-    info = write_stream(simulate_stream(cfg), args.output)
+    cal = None
+    if args.from_cell:
+        from studies.cell import CellConfig, make_cell   # optional: another module's cell
+        cal = make_cell(CellConfig(seed=args.seed)).truth_calibration()
+    info = write_stream(simulate_stream(cfg, cal=cal), args.output)
     print(json.dumps(info))
     return 0

@@ -386,3 +386,13 @@ def test_queue_positions_track_the_fused_estimate(sim):
                     assert row[1] == pytest.approx(final[tid], abs=1e-9)
                     checked += 1
     assert checked > 5
+
+
+def test_simulate_stream_from_the_calibration_cell(tmp_path):
+    pytest.importorskip("studies.cell")
+    out = tmp_path / "cellsim"
+    assert sortcal_main(["simulate-stream", "-o", str(out), "--lumps", "80", "--seed", "2",
+                         "--from-cell"]) == 0
+    assert sortcal_main(["replay", str(out / "calibration.json"), str(out / "stream.csv"),
+                         "-o", str(tmp_path / "t.csv")]) == 0
+    assert len((tmp_path / "t.csv").read_text().splitlines()) - 1 == 80
