@@ -3,10 +3,12 @@
 One JSON object per image (one per line with ``--json``)::
 
     {"image": PATH, "ms": 12.3,
-     "detections": [{"u", "v", "area_px", "radius_px", "border", "class", "score"}, ...]}
+     "detections": [{"u", "v", "area_px", "radius_px", "extent_px", "border", "class", "score"}, ...]}
 
 ``u, v`` are the sub-pixel centroid in pixels (centre of the top-left pixel at (0, 0)),
-``area_px`` px², ``radius_px`` the equivalent radius sqrt(area/π), ``border`` true when the
+``area_px`` px², ``radius_px`` the equivalent radius sqrt(area/π), ``extent_px`` the largest
+centroid-to-outline distance (what `sortcal replay` expects in its STREAM ``radius_px`` column,
+so that its edge sieve sees the whole lump), ``border`` true when the
 image edge cuts the lump (its centroid is then that of the visible part), ``class`` "coal" or
 "gangue", ``score`` the classifier's posterior probability of that class. ``ms`` is the time
 to detect and classify, without reading the file.

@@ -72,7 +72,8 @@ class Lump:
         """The ``sortcal detect`` JSON record."""
         return {"u": round(float(self.u), 3), "v": round(float(self.v), 3),
                 "area_px": round(float(self.area_px), 1),
-                "radius_px": round(float(self.radius_px), 2), "border": bool(self.border),
+                "radius_px": round(float(self.radius_px), 2),
+                "extent_px": round(self.extent_px, 2), "border": bool(self.border),
                 "class": self.cls,
                 "score": None if np.isnan(self.score) else round(float(self.score), 4)}
 

@@ -31,7 +31,8 @@ def test_detect_json(frame_file, capsys, tmp_path):
     assert len(rec["detections"]) == len(lumps) > 0
     truth = {m.lump.u: m.truth for m in match_lumps(frame, lumps)[0]}
     for d, lump in zip(rec["detections"], lumps):
-        assert set(d) == {"u", "v", "area_px", "radius_px", "border", "class", "score"}
+        assert set(d) == {"u", "v", "area_px", "radius_px", "extent_px", "border", "class", "score"}
+        assert d["extent_px"] >= d["radius_px"] > 0
         assert d["u"] == pytest.approx(lump.u, abs=1e-3) and d["border"] == lump.border
         assert d["class"] in ("coal", "gangue") and 0.5 <= d["score"] <= 1.0
         assert d["border"] == truth[lump.u].cut
