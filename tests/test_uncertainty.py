@@ -118,11 +118,26 @@ def test_marginal_posterior_is_the_laplace_gaussian_near_the_estimate(small):
     assert np.all(np.abs(slope) < 0.15), slope
 
 
-def test_numpy_likelihood_matches_the_casadi_model(small):
+@pytest.fixture(scope="module")
+def small_xyz():
+    cell = make_cell(seed=4, n_targets=10, n_touches=22, n_validation=10, sighting="both")
+    session = session_from_dict(cell.session)
+    return build_context(session, solve_joint(session).calibration)
+
+
+@pytest.fixture(scope="module")
+def only_xyz():
+    cell = make_cell(seed=6, n_targets=10, n_touches=22, n_validation=10, sighting="camera_xyz")
+    session = session_from_dict(cell.session)
+    return build_context(session, solve_joint(session).calibration)
+
+
+@pytest.mark.parametrize("which", ["pixel", "pixel+camera_xyz", "camera_xyz"])
+def test_numpy_likelihood_matches_the_casadi_model(which, small, small_xyz, only_xyz):
     """χ² of the vectorised numpy model (targets profiled) equals the joint problem's own
     residuals (casadi) at the same perturbed globals with targets re-profiled."""
     from calib.uncertainty.context import profile_targets
-    ctx = small[3]
+    ctx = {"pixel": small[3], "pixel+camera_xyz": small_xyz, "camera_xyz": only_xyz}[which]
     post = MarginalPosterior(ctx)
     p = ctx.problem
     z = np.random.default_rng(5).normal(size=(3, post.ndim)) * 2.0

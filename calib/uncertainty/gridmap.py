@@ -77,6 +77,13 @@ def sighting_rows_for(cal, belt_seen: np.ndarray, counts: np.ndarray, ids=None,
                         np.asarray(belt_seen[:, 2], dtype=float), pixel, xyz)
 
 
+def uses_pixels(ctx) -> bool:
+    """Whether the session's sightings are pixels (else camera-frame points): the map and the
+    candidate touches are sighted the same way as the session."""
+    sg = ctx.session.sightings
+    return ctx.session.camera is not None and (len(sg) == 0 or bool(np.any(sg.is_pixel)))
+
+
 def in_view(cal, belt_pts: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
     """True (N,) where belt points (N,3) project inside the image (estimated camera); True for
     sessions without intrinsics (camera_xyz)."""
@@ -126,7 +133,7 @@ def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
     counts = np.round((belt_now[:, 0] - x_seen) / cal.encoder_scale_mm_per_count).astype(np.int64)
     belt_seen = belt_now.copy()
     belt_seen[:, 0] = belt_now[:, 0] - counts * cal.encoder_scale_mm_per_count
-    rows = sighting_rows_for(cal, belt_seen, counts, use_pixels=ctx.session.camera is not None)
+    rows = sighting_rows_for(cal, belt_seen, counts, use_pixels=uses_pixels(ctx))
     return MapGrid(xs, ys, hs, mask, rows, belt_now, x_seen)
 
 

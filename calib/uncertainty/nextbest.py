@@ -26,7 +26,7 @@ import numpy as np
 
 from calib import model
 from calib.propagate import radius95
-from calib.uncertainty.gridmap import in_view, sighting_rows_for
+from calib.uncertainty.gridmap import in_view, sighting_rows_for, uses_pixels
 
 CANDIDATE_HEIGHTS_MM = (0.0, 50.0, 100.0, 150.0)   # gauge blocks
 
@@ -77,8 +77,9 @@ def candidate_information(ctx, belt_touch: np.ndarray) -> Candidates:
     r, Jg_t, Jt_t = model.evaluate("touch", base, t, data_touch)
     Jg = [Jg_t[:, :, cols] / nz.touch_mm]
     Jt = [Jt_t / nz.touch_mm]
-    rows = sighting_rows_for(cal, belt_seen, np.zeros(K), use_pixels=prob.camera is not None)
-    if prob.camera is not None:
+    pixels = uses_pixels(ctx)
+    rows = sighting_rows_for(cal, belt_seen, np.zeros(K), use_pixels=pixels)
+    if pixels:
         data_px = np.column_stack([rows.pixel, np.zeros(K), belt_seen[:, 2]])
         _, Jg_p, Jt_p = model.evaluate("pixel", base, t, data_px)
         Jg.append(Jg_p[:, :, cols] / nz.pixel_px)
