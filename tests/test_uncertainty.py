@@ -247,3 +247,20 @@ def test_interval_flags_fire_on_disagreement_and_not_on_agreement(small):
     assert all("not converged" in f for f in moved[0]["flags"] + moved[1]["flags"] if "MCMC" in f)
     prior = [p for p in same if "prior_std" in p]
     assert prior, "the Delta parameters carry priors"
+
+
+def test_outliers_flagged_by_the_fit_are_left_out_of_the_posterior():
+    from calib.uncertainty.analysis import observation_residuals
+    cell = make_cell(seed=8, n_targets=12, n_touches=26, n_validation=10, misplaced_touches=2)
+    session = session_from_dict(cell.session)
+    result = solve_joint(session)
+    flagged = {o["observation"] for o in result.calibration.residuals["outliers"]}
+    assert flagged == set(cell.misplaced)
+    ctx = build_context(session, result.calibration)
+    assert int((~ctx.problem.keep).sum()) == 2
+    assert np.allclose(ctx.cov_laplace, result.covariance, rtol=1e-4,
+                       atol=1e-8 * np.max(np.abs(result.covariance)))
+    res = observation_residuals(ctx)
+    assert {r["observation"] for r in res if r["outlier"]} == flagged
+    post = MarginalPosterior(ctx)
+    assert sum(len(k.data) for k in post.kinds.values()) == len(res) - 2
