@@ -15,7 +15,7 @@ observation (nuisance, eliminated in the solver). Each target's z is its known h
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from scipy.stats import chi2
@@ -368,7 +368,8 @@ class JointProblem:
             encoder_signed=s.encoder_signed, calibrated=calibrated, camera_to_belt=C,
             camera=s.camera, covariance={"names": list(self.solved), "matrix": cov},
             residuals=residuals, provenance={"session_sha256": s.sha256},
-            extra={"noise": self.noise.to_dict(), "identifiability": ident,
+            extra={"noise": self.noise.to_dict(), "priors": asdict(self.priors),
+                   "identifiability": ident,
                    "solver": solve_info,
                    "covariance_convention": "local perturbations at the stored estimate, mm "
                    "and rad (see calib.params): belt R·Exp(w) and plane offset; camera R·Exp(w) "

@@ -32,7 +32,7 @@ def radius95(cov) -> np.ndarray:
     return np.where(s1 > 0, r, 0.0)
 
 
-def _error_jacobian(cal: Calibration, rows, targets_of) -> np.ndarray:
+def error_jacobian(cal: Calibration, rows, targets_of) -> np.ndarray:
     """∂e/∂θ (N,3,n) over the covariance's parameters, central differences."""
     names = cal.covariance["names"]
     t0 = targets_of(cal)
@@ -48,7 +48,7 @@ def _error_jacobian(cal: Calibration, rows, targets_of) -> np.ndarray:
     return J
 
 
-def _sighting_covariance(cal: Calibration, rows) -> np.ndarray:
+def sighting_covariance(cal: Calibration, rows) -> np.ndarray:
     """Covariance (N,3,3) of the robot-frame target caused by the sighting noise alone."""
     from calib.predict import targets_robot
 
@@ -87,8 +87,8 @@ def grasp_error_covariance(cal: Calibration, rows) -> np.ndarray:
     from calib.predict import targets_robot
 
     Sigma = np.asarray(cal.covariance["matrix"], dtype=float)
-    J = _error_jacobian(cal, rows, lambda c: targets_robot(c, rows))
-    return np.einsum("nik,kl,njl->nij", J, Sigma, J) + _sighting_covariance(cal, rows)
+    J = error_jacobian(cal, rows, lambda c: targets_robot(c, rows))
+    return np.einsum("nik,kl,njl->nij", J, Sigma, J) + sighting_covariance(cal, rows)
 
 
 def target_u95_mm(cal: Calibration, rows) -> np.ndarray:

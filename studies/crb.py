@@ -81,7 +81,7 @@ def crb_prediction(cell, session=None, priors: Priors | None = None,
     truth (``whitened_ms``, ≈ 1 when the noise model is the truth).
     """
     from calib.predict import SightingRows
-    from calib.propagate import _sighting_covariance, grasp_error_covariance
+    from calib.propagate import grasp_error_covariance, sighting_covariance
     from calib.session import session_from_dict
 
     if session is None:
@@ -98,7 +98,7 @@ def crb_prediction(cell, session=None, priors: Priors | None = None,
     truth.residuals = {"sigma2_hat": 1.0}
     rows = SightingRows.from_dicts(cell.sightings_rows())
     total = grasp_error_covariance(truth, rows)
-    sight = _sighting_covariance(truth, rows)
+    sight = sighting_covariance(truth, rows)
     mse = np.trace(total, axis1=1, axis2=2)
     mse_sight = np.trace(sight, axis1=1, axis2=2)
     return {"names": list(problem.solved), "cov": cov, "mse_mm2": mse,

@@ -92,3 +92,11 @@ def test_predict_csv_errors_name_row_and_column(tmp_path):
     with pytest.raises(InputError) as info:
         read_sightings_csv(p)
     assert info.value.row == 1
+
+
+def test_written_files_get_ordinary_permissions(tmp_path):
+    path = tmp_path / "cal.json"
+    truth_cal().save(path)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == (0o666 & ~umask)

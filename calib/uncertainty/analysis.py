@@ -348,7 +348,7 @@ def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolera
                 "sighting_belt_x_mm": grid.x_seen_mm,
                 "reachable_points": int(grid.mask.sum()), "joint_margin_deg": 5.0},
         "notes": list(ctx.notes) + [
-            "priors: calib.params.Priors defaults (the calibration file does not store them)",
+            "priors: as stored in the calibration file (calib.params.Priors defaults if absent)",
             "intervals are 95 % intervals of the local perturbation around the estimate "
             "(belt/camera rotations R·Exp(w) in deg, encoder scale in ppm)"],
     }

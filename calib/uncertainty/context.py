@@ -4,7 +4,7 @@
 ``joint`` or ``joint-rigid``) and rebuilds what the joint fit had at its solution:
 
 - the :class:`calib.joint.JointProblem` with the same noise model (``cal.extra["noise"]``),
-  priors (:class:`calib.params.Priors` defaults: the calibration file does not store them) and
+  priors (those stored in the calibration file, else :class:`calib.params.Priors` defaults) and
   the outliers the fit excluded (``cal.residuals["outliers"]`` → ``problem.keep``);
 - the :class:`calib.joint.State` at the stored estimate, the targets' belt (x, y) profiled at
   the stored globals (Gauss–Newton, targets only);
@@ -118,8 +118,16 @@ def build_context(session: Session, cal: Calibration, priors: Priors | None = No
                           encoder_scale_mm_per_count=cal.encoder_scale_mm_per_count,
                           nominal=session.nominal, camera_to_belt=cal.camera_to_belt,
                           camera=session.camera)
+    if priors is None:
+        stored_priors = (cal.extra or {}).get("priors")
+        if stored_priors:
+            priors = Priors(**{k: float(v) for k, v in stored_priors.items()
+                               if k in Priors.__dataclass_fields__})
+        else:
+            priors = Priors()
+            notes.append("the calibration stores no priors: calib.params.Priors defaults assumed")
     problem = JointProblem(session, initial, with_delta=(cal.method == "joint"), noise=noise,
-                           priors=priors or Priors(), loss="linear")
+                           priors=priors, loss="linear")
     flagged = {int(o["observation"]) for o in (cal.residuals or {}).get("outliers") or []}
     obs_order = np.concatenate([b.obs_index for b in problem.blocks])
     problem.keep = ~np.isin(obs_order, list(flagged))

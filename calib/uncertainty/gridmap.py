@@ -140,14 +140,14 @@ def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
 # --- propagation ----------------------------------------------------------------------
 def error_jacobian(cal, rows: SightingRows) -> np.ndarray:
     """∂e/∂θ (N,3,n) of the grasp error over ``cal.covariance["names"]`` (calib.propagate)."""
-    from calib.propagate import _error_jacobian
-    return _error_jacobian(cal, rows, lambda c: targets_robot(c, rows))
+    from calib.propagate import error_jacobian
+    return error_jacobian(cal, rows, lambda c: targets_robot(c, rows))
 
 
 def sighting_covariance(cal, rows: SightingRows) -> np.ndarray:
     """Covariance (N,3,3) mm² of the robot-frame target due to the sighting noise alone."""
-    from calib.propagate import _sighting_covariance
-    return _sighting_covariance(cal, rows)
+    from calib.propagate import sighting_covariance
+    return sighting_covariance(cal, rows)
 
 
 @dataclass
