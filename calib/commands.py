@@ -123,6 +123,19 @@ def _print_summary(cal, path) -> None:
     for key in ("touch_rms_mm", "pixel_rms_px", "camera_xyz_rms_mm"):
         if key in res and res[key] is not None:
             print(f"  {key} {res[key]:.4f}")
+    assumed, estimated = res.get("noise_assumed"), res.get("noise_estimated")
+    if assumed and estimated:
+        pairs = [("touch", "touch_mm", "mm"), ("pixel", "pixel_px", "px"),
+                 ("camera_xyz lateral", "xyz_lateral_mm", "mm")]
+        text = ", ".join(f"{label} {estimated[k]:.3f} {u} (assumed {assumed[k]:.3f})"
+                         for label, k, u in pairs if abs(estimated[k] - assumed[k]) > 1e-12)
+        if text:
+            print(f"  noise re-estimated from the residuals: {text}")
+        worst = max(estimated[k] / assumed[k] for _, k, _ in pairs)
+        if worst > 1.3:
+            print(f"  warning: residuals {worst:.1f}x larger than the assumed noise: either the "
+                  "noise settings are too small or the model does not fit (with "
+                  "--method joint-rigid, the robot's own errors are not modelled)")
     flagged = res.get("outliers") or []
     if flagged:
         print(f"  outliers flagged and excluded: {len(flagged)} "
