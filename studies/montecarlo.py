@@ -80,29 +80,26 @@ COLUMNS = (("condition", "group", "seed", "method", "ok", "reason")
            + BIN_COLUMNS + ("worker_pid",))
 
 
-def parse_conditions(text: str | None) -> list[str]:
-    """``"default,yaw3"`` → names; ``"all"`` or None → every condition."""
+def _parse_names(text: str | None, known, what: str, option: str) -> list[str]:
+    """``"a,b"`` → names checked against ``known``; ``"all"`` or None → all of them."""
     if not text or text.strip() == "all":
-        return list(CONDITIONS)
+        return list(known)
     names = [t.strip() for t in text.split(",") if t.strip()]
-    unknown = [n for n in names if n not in CONDITIONS]
+    unknown = [n for n in names if n not in known]
     if unknown:
         from calib.errors import InputError
-        raise InputError(f"unknown condition(s) {', '.join(unknown)}; known: "
-                         f"{', '.join(CONDITIONS)}", field="--conditions")
+        raise InputError(f"unknown {what}(s) {', '.join(unknown)}; known: {', '.join(known)}",
+                         field=option)
     return names
+
+
+def parse_conditions(text: str | None) -> list[str]:
+    """``"default,yaw3"`` → names; ``"all"`` or None → every condition."""
+    return _parse_names(text, list(CONDITIONS), "condition", "--conditions")
 
 
 def parse_methods(text: str | None) -> list[str]:
-    if not text or text.strip() == "all":
-        return list(ALL_METHODS)
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    unknown = [n for n in names if n not in ALL_METHODS]
-    if unknown:
-        from calib.errors import InputError
-        raise InputError(f"unknown method(s) {', '.join(unknown)}; known: "
-                         f"{', '.join(ALL_METHODS)}", field="--methods")
-    return names
+    return _parse_names(text, list(ALL_METHODS), "method", "--methods")
 
 
 def cell_config(condition: str, seed: int):
