@@ -59,7 +59,7 @@ def test_features_shape_and_record(scored):
     lump = scored[0][1][0]
     assert lump.features.shape == (len(FEATURE_NAMES),)
     d = lump.as_dict()
-    assert set(d) == {"u", "v", "area_px", "radius_px", "border", "class", "score"}
+    assert set(d) == {"u", "v", "area_px", "radius_px", "extent_px", "border", "class", "score"}
     assert d["class"] == "unknown" and d["score"] is None
 
 
