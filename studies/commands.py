@@ -68,7 +68,7 @@ def add_parser(sub) -> None:
     _config_arguments(p)
     p.set_defaults(func=run_demo)
 
-    p = sub.add_parser("study", help="studies: table1, montecarlo, figures",
+    p = sub.add_parser("study", help="studies: table1, score, montecarlo, figures, crb",
                        description="Comparison studies.")
     study_sub = p.add_subparsers(dest="study", metavar="STUDY")
     study_sub.required = True
