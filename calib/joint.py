@@ -1,10 +1,16 @@
 """Joint least-squares calibration: belt, camera, encoder scale and Delta geometry together.
 
-The pipeline is visible in :func:`calibrate_joint`::
+The pipeline is visible in :func:`solve_joint`::
 
     problem = JointProblem.from_session(session)      # observations, initial guesses (paper-lsq)
-    result = problem.optimize()                        # robust solve → flag outliers → re-solve
+    result = problem.optimize()                        # see below
     result.calibration                                 # sortcal-calibration/1 with covariance
+
+``optimize``: robust (Huber) solve from the data-only start → flag outliers → plain
+least-squares refit without them → re-estimate each observation kind's noise from its
+residuals and redundancy (variance components) and refit → test every observation again
+against the refined noise (repeat while the flags change) → Laplace covariance,
+identifiability, per-observation report.
 
 Unknowns: ``belt_to_robot`` (3 rotations + plane offset: the in-plane origin is fixed by the
 SPEC §1 convention), ``camera_to_belt`` (6), the encoder scale, the Delta's per-leg effective
