@@ -259,13 +259,13 @@ class BeltTracker:
 
     def _confirm_block(self, rows):
         """(k, 6) block [id, ξ, y, height, class, 0] of newly confirmed rows, for the queue."""
-        hits = self.I[rows, NHIT]
+        Ir = self.I[rows]                     # one gather for both columns
+        hits = Ir[:, NHIT]
         B = np.empty((len(rows), 6))
-        B[:, 0] = self.I[rows, ID]
+        B[:, 0] = Ir[:, ID]
         B[:, 1:4] = self.F[rows, :3] / hits[:, None]
         votes = self.V[rows, :-1]
-        B[:, 4] = votes.argmax(1)
-        B[votes.max(1) == 0, 4] = -1.0
+        B[:, 4] = np.where(votes.any(1), votes.argmax(1), -1)   # votes ≥ 0: none = unknown
         self.last_confirmed = B
 
     def fused_of(self, ids=None):
@@ -308,7 +308,11 @@ class BeltTracker:
         D[:, 2] = height_mm
         D[:, 3] = radius_mm
         # class codes as vote columns: −1 and out-of-range codes → the "unknown" column
-        if m and (cls.min() < 0 or cls.max() >= cfg.n_classes):
+        if cls.dtype == np.int64:               # one pass: negative codes are huge as uint64
+            bad_cls = m and cls.view(np.uint64).max() >= cfg.n_classes
+        else:
+            bad_cls = m and (cls.min() < 0 or cls.max() >= cfg.n_classes)
+        if bad_cls:
             c_col = np.where((cls >= 0) & (cls < cfg.n_classes), cls, cfg.n_classes)
         else:
             c_col = cls
@@ -319,8 +323,9 @@ class BeltTracker:
         if n and m:
             Fn = F[:n]
             # position gate first, on complex positions (one subtract + one abs per pair)
-            zt = Fn[:, LX] + 1j * Fn[:, LY]
-            dist = np.abs((D[:, 0] + 1j * D[:, 1]) - zt[:, None])      # (n, m) mm
+            # (LX, LY) and (ξ, y) are adjacent columns: complex views, no copies
+            zt = Fn[:, LX:LY + 1].view(np.complex128)[:, 0]
+            dist = np.abs(D[:, :2].view(np.complex128)[:, 0] - zt[:, None])      # (n, m) mm
             gate = None
             if self._gate_const:                                  # the usual case
                 ti, di = (dist <= cfg.gate_min_mm).nonzero()
@@ -384,7 +389,8 @@ class BeltTracker:
                     # an unassigned detection inside a confirmed lump is that lump, not a new
                     # one (distances to the tracks' last sightings are already in ``dist``)
                     if dist is None:
-                        dist = np.abs((D[:, 0] + 1j * D[:, 1]) - (F[:n, LX] + 1j * F[:n, LY])[:, None])
+                        dist = np.abs(D[:, :2].view(np.complex128)[:, 0]
+                                      - F[:n, LX:LY + 1].view(np.complex128)[:, 0][:, None])
                     lim = cfg.suppress_frac * np.maximum(F[:n, LR, None], D[idx, 3])
                     close = ((dist[:, idx] < lim) & conf[:, None]).any(0)
                     if close.any():
@@ -452,14 +458,25 @@ class BeltTracker:
         cfg = self.cfg
         F, I = self.F[:n], self.I[:n]
         lx = F[:, LX]
-        if (lx.max() + T <= self.x_hi + cfg.retire_downstream_mm
-                and lx.min() + T >= self.x_lo - cfg.retire_upstream_mm
-                and I[:, MISS].max() <= cfg.tentative_max_misses and n <= cfg.max_tracks):
-            return EMPTY_BATCH                      # the common frame: nothing to retire
-        px = lx + T
-        drop = (px > self.x_hi + cfg.retire_downstream_mm) | (px < self.x_lo - cfg.retire_upstream_mm)
+        x_hi = self.x_hi + cfg.retire_downstream_mm
+        x_lo = self.x_lo - cfg.retire_upstream_mm
         miss = I[:, MISS]
-        if miss.max() > cfg.tentative_max_misses:
+        down = lx.max() + T > x_hi               # rounding is monotonic: max + T ≤ x_hi ⇒ all are
+        up = lx.min() + T < x_lo
+        miss_max = miss.max()
+        if not down and not up and miss_max <= cfg.tentative_max_misses and n <= cfg.max_tracks:
+            return EMPTY_BATCH                      # the common frame: nothing to retire
+        if down or up:
+            px = lx + T
+            if not up:
+                drop = px > x_hi
+            elif not down:
+                drop = px < x_lo
+            else:
+                drop = (px > x_hi) | (px < x_lo)
+        else:
+            drop = np.zeros(n, dtype=bool)
+        if miss_max > cfg.tentative_max_misses:
             # tentatives die quickly; a confirmed lump that should have been seen for
             # ``confirmed_max_misses`` frames in a row is gone (removed, or a spurious pair)
             drop |= miss > np.where(I[:, CONF] == 1, cfg.confirmed_max_misses, cfg.tentative_max_misses)
@@ -483,11 +500,17 @@ class BeltTracker:
         if not conf.all():
             self.stats["tentative_dropped"] += int(len(conf) - conf.sum())
         out = self._retired_rows(out_rows)
-        keep = ~drop
         k = n - len(rows)
-        self.F[:k] = F[keep]
-        self.I[:k] = I[keep]
-        self.V[:k] = self.V[:n][keep]
+        if rows[-1] == len(rows) - 1:           # the oldest rows (the usual case): shift down
+            j = len(rows)
+            self.F[:k] = self.F[j:n]            # numpy copies overlapping ranges correctly
+            self.I[:k] = self.I[j:n]
+            self.V[:k] = self.V[j:n]
+        else:
+            keep = ~drop
+            self.F[:k] = F[keep]
+            self.I[:k] = I[keep]
+            self.V[:k] = self.V[:n][keep]
         self.size = k
         return out
 
@@ -497,11 +520,12 @@ class BeltTracker:
             return EMPTY_BATCH
         F, I, V = self.F[rows], self.I[rows], self.V[rows]
         hits = I[:, NHIT]
-        xi, y, h = F[:, SX] / hits, F[:, SY] / hits, F[:, SH] / hits
+        M = F[:, SX:SR + 1] / hits[:, None]          # fused ξ, y, height, radius in one division
+        xi, y, h = M[:, 0], M[:, 1], M[:, 2]
         ids = I[:, ID]
         # (ids, ξ, y, height) sorted by id, for the target queue's final refresh
         self.last_retired = (ids.astype(float), xi, y, h)
-        return RetiredBatch(ids, I[:, LFRAME], I[:, LENC], xi + F[:, LT], y, h, F[:, SR] / hits,
+        return RetiredBatch(ids, I[:, LFRAME], I[:, LENC], xi + F[:, LT], y, h, M[:, 3],
                             hits, V, F[:, LT])
 
     def flush(self):

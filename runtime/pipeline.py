@@ -112,7 +112,7 @@ class Sorter:
         except (TypeError, ValueError, OverflowError):
             return None
         n = len(cols[0])
-        if any(len(x) != n for x in cols[1:]) or len(c) != n:
+        if len(cols[1]) != n or len(cols[2]) != n or len(cols[3]) != n or len(c) != n:
             return None
         return cols, c
 
@@ -179,7 +179,8 @@ class Sorter:
                 np.subtract(u, r, out=X[4])
                 np.add(u, r, out=X[5])
                 oks = ((X >= self._lo6) & (X <= self._hi6)).all(0)
-                if not oks.all():
+                all_ok = bool(oks.all())
+                if not all_ok:
                     ok = ((X[:4] >= self._lo) & (X[:4] <= self._hi)).all(0)
                     n_ok = int(ok.sum())
                     if n_ok < n_in:
@@ -197,7 +198,8 @@ class Sorter:
                     self._count_bad(X, ok)
                 oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
                 self.dropped["edge"] += int(ok.sum() - oks.sum())
-            if not oks.all():
+                all_ok = bool(oks.all())
+            if not all_ok:
                 idx = oks.nonzero()[0]
                 u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
         pts, depth = self.tf.pixels_to_belt(u, v, h)

@@ -94,6 +94,10 @@ class TargetQueue:
             raise ValueError("y and h grids must be uniform")
         self._y0, self._inv_dy, self._ny = self.y_grid[0], 1.0 / dy[0], len(self.y_grid) - 1
         self._h0, self._inv_dh, self._nh = self.h_grid[0], 1.0 / dh[0], len(self.h_grid) - 1
+        self._yh0 = np.array([self._y0, self._h0])
+        self._inv_dyh = np.array([self._inv_dy, self._inv_dh])
+        self._nyh = np.array([self._ny, self._nh], dtype=np.int64)
+        self._stride_yh = np.array([self._nh + 1, 1], dtype=np.int64)
         self.Q = np.zeros((64, 6))
         self.size = 0
         self.stats = {"queued": 0, "picked": 0, "expired": 0, "not_a_pick_class": 0,
@@ -106,8 +110,11 @@ class TargetQueue:
         table, whose border is unreachable (−inf)."""
         iy = ((np.asarray(y_mm, dtype=float) - self._y0) * self._inv_dy + 0.5).astype(np.int64)
         ih = ((np.asarray(h_mm, dtype=float) - self._h0) * self._inv_dh + 0.5).astype(np.int64)
-        np.clip(iy, 0, self._ny, out=iy)
-        np.clip(ih, 0, self._nh, out=ih)
+        # np.maximum / np.minimum in place: the same as np.clip for ints, without its overhead
+        np.maximum(iy, 0, out=iy)
+        np.minimum(iy, self._ny, out=iy)
+        np.maximum(ih, 0, out=ih)
+        np.minimum(ih, self._nh, out=ih)
         return self._exit_flat.take(iy * (self._nh + 1) + ih)
 
     # --- the database ------------------------------------------------------------------
@@ -155,7 +162,16 @@ class TargetQueue:
             self.Q = np.vstack([self.Q, np.zeros_like(self.Q)])
         block = self.Q[self.size:self.size + k]
         block[:] = B
-        block[:, Q_EXIT] = self.exit_x(B[:, Q_Y], B[:, Q_H] + self.grasp_offset_mm)
+        # exit_x of (y, h + offset), both indices in one pass (same arithmetic per element)
+        yh = B[:, Q_Y:Q_H + 1].copy()
+        yh[:, 1] += self.grasp_offset_mm
+        yh -= self._yh0
+        yh *= self._inv_dyh
+        yh += 0.5
+        ij = yh.astype(np.int64)
+        np.maximum(ij, 0, out=ij)
+        np.minimum(ij, self._nyh, out=ij)
+        block[:, Q_EXIT] = self._exit_flat.take(ij @ self._stride_yh)
         self.size += k
         self.stats["queued"] += k
 
@@ -184,10 +200,13 @@ class TargetQueue:
             return []
         Q = self.Q[:n]
         gone = Q[:, Q_XI] + T_mm > Q[:, Q_EXIT] - abs(belt_speed_mm_s) * self.dwell_s
-        if not gone.any():
+        rows = gone.nonzero()[0]
+        if not len(rows):
             return []
-        ids = Q[gone, Q_ID].astype(np.int64).tolist()
-        self._remove(gone)
+        ids = Q[rows, Q_ID].astype(np.int64).tolist()
+        k = n - len(rows)
+        self.Q[:k] = Q[~gone]
+        self.size = k
         self.stats["expired"] += len(ids)
         return ids
 

@@ -98,7 +98,9 @@ class FrameTransform:
                 s = (height_mm - self.c_vc[2]) / dz
         else:
             s = (height_mm - self.c_vc[2]) / dz
-        s[~(s > 0)] = np.nan                  # behind the camera, parallel or NaN input
+        pos = s > 0
+        if not pos.all():
+            s[~pos] = np.nan                  # behind the camera, parallel or NaN input
         d *= s[:, None]
         d += self.c_vc
         return d, s
