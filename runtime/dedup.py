@@ -323,16 +323,28 @@ class BeltTracker:
         if n and m:
             Fn = F[:n]
             # position gate first, on complex positions (one subtract + one abs per pair)
-            # (LX, LY) and (ξ, y) are adjacent columns: complex views, no copies
-            zt = Fn[:, LX:LY + 1].view(np.complex128)[:, 0]
-            dist = np.abs(D[:, :2].view(np.complex128)[:, 0] - zt[:, None])      # (n, m) mm
+            # (LX, LY) and (ξ, y) are adjacent columns: complex views (the tracks' a copy: the
+            # suppression below wants the sightings from before this frame's assignment)
+            zt = Fn[:, LX:LY + 1].copy().view(np.complex128)[:, 0]
+            zd = D[:, :2].view(np.complex128)[:, 0]
             gate = None
             if self._gate_const:                                  # the usual case
-                ti, di = (dist <= cfg.gate_min_mm).nonzero()
+                # candidates by belt x first (|Δξ| ≤ |Δ|, with a 1 mm margin), the exact
+                # distance on those only; row-major flat indices give the pairs in the order
+                # of ``nonzero()`` on the full matrix (ti ascending, then di)
+                ax = np.subtract(D[:, 0], Fn[:, LX, None])
+                np.abs(ax, out=ax)
+                ti, di = np.divmod(np.flatnonzero(ax <= cfg.gate_min_mm + 1.0), m)
+                dpair = np.abs(zd[di] - zt[ti])
+                near = dpair <= cfg.gate_min_mm
+                if not near.all():
+                    ti, di, dpair = ti[near], di[near], dpair[near]
             else:
+                dist = np.abs(zd - zt[:, None])      # (n, m) mm
                 gate = np.clip(cfg.k_sigma * np.sqrt(self._sig2_const + (cfg.scale_rel_sigma * (T - Fn[:, LT])) ** 2),
                                cfg.gate_min_mm, cfg.gate_max_mm)
                 ti, di = (dist <= gate[:, None]).nonzero()
+                dpair = None
             if len(ti):
                 # height and radius consistency on the gated pairs only (touching lumps of
                 # different sizes, spurious blobs)
@@ -341,13 +353,15 @@ class BeltTracker:
                 okr = (np.abs(Dd[:, 2:4] - Ft) <= np.maximum(self._tol_abs, self._tol_rel * Ft)).all(1)
                 if not okr.all():
                     ti, di, Dd, Ft = ti[okr], di[okr], Dd[okr], Ft[okr]
+                    if dpair is not None:
+                        dpair = dpair[okr]
             if len(ti):
                 # nonzero gives ti sorted: a repeated track shows as equal neighbours
                 if (ti[1:] == ti[:-1]).any() or np.bincount(di).max() > 1:
                     self.stats["ambiguous_frames"] += 1
                     g = cfg.gate_min_mm if gate is None else gate[ti]
                     r_t = Ft[:, 1]
-                    cost = ((dist[ti, di] * cfg.k_sigma / g) ** 2
+                    cost = (((dist[ti, di] if dpair is None else dpair) * cfg.k_sigma / g) ** 2
                             + ((Dd[:, 3] - r_t) / np.maximum(cfg.radius_rel_tol * r_t, 1.0)) ** 2)
                     ti, di = self._assign_pairs(ti, di, cost, c_col)
                     Dd = D[di]
@@ -387,12 +401,11 @@ class BeltTracker:
                 conf = I[:n, CONF] == 1
                 if conf.any():
                     # an unassigned detection inside a confirmed lump is that lump, not a new
-                    # one (distances to the tracks' last sightings are already in ``dist``)
-                    if dist is None:
-                        dist = np.abs(D[:, :2].view(np.complex128)[:, 0]
-                                      - F[:n, LX:LY + 1].view(np.complex128)[:, 0][:, None])
+                    # one (distances to the tracks' last sightings, for these detections only)
+                    zd = D[idx, :2].view(np.complex128)[:, 0]   # a gathered (contiguous) copy
+                    dist = np.abs(zd - zt[:, None])
                     lim = cfg.suppress_frac * np.maximum(F[:n, LR, None], D[idx, 3])
-                    close = ((dist[:, idx] < lim) & conf[:, None]).any(0)
+                    close = ((dist < lim) & conf[:, None]).any(0)
                     if close.any():
                         self.stats["suppressed"] += int(close.sum())
                         idx = idx[~close]
@@ -492,12 +505,16 @@ class BeltTracker:
         conf = sub[:, CONF] == 1
         # a "lump" confirmed by two sightings and then not seen again where it should have
         # been is almost always a pair of spurious blobs that happened to line up: retract it
-        weak = conf & (sub[:, NHIT] < cfg.weak_hits) & (sub[:, MISS] >= cfg.weak_misses)
-        out_rows = rows[conf & ~weak]
-        if weak.any():
-            self.last_retracted = sub[weak, ID].tolist()
-            self.stats["retracted"] += len(self.last_retracted)
-        if not conf.all():
+        all_conf = bool(conf.all())
+        if all_conf and sub[:, NHIT].min() >= cfg.weak_hits:
+            out_rows = rows                     # the usual case: none weak, none tentative
+        else:
+            weak = conf & (sub[:, NHIT] < cfg.weak_hits) & (sub[:, MISS] >= cfg.weak_misses)
+            out_rows = rows[conf & ~weak]
+            if weak.any():
+                self.last_retracted = sub[weak, ID].tolist()
+                self.stats["retracted"] += len(self.last_retracted)
+        if not all_conf:
             self.stats["tentative_dropped"] += int(len(conf) - conf.sum())
         out = self._retired_rows(out_rows)
         k = n - len(rows)

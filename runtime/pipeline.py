@@ -178,14 +178,16 @@ class Sorter:
                 X[0], X[1], X[2], X[3] = u, v, r, h
                 np.subtract(u, r, out=X[4])
                 np.add(u, r, out=X[5])
-                oks = ((X >= self._lo6) & (X <= self._hi6)).all(0)
-                all_ok = bool(oks.all())
+                C = (X >= self._lo6) & (X <= self._hi6)
+                oks = C.all(0)
+                n_oks = int(np.count_nonzero(oks))
+                all_ok = n_oks == n_in
                 if not all_ok:
-                    ok = ((X[:4] >= self._lo) & (X[:4] <= self._hi)).all(0)
-                    n_ok = int(ok.sum())
+                    ok = C[:4].all(0)              # validation rows only (same comparisons)
+                    n_ok = int(np.count_nonzero(ok))
                     if n_ok < n_in:
                         self._count_bad(X[:4], ok)
-                    self.dropped["edge"] += n_ok - int(oks.sum())
+                    self.dropped["edge"] += n_ok - n_oks
                 vr = X[1] - X[2]
                 cut = (vr < self.sieve_margin_px) | (vr + 2 * X[2] > self.h - 1 - self.sieve_margin_px)
                 if cut.any():

@@ -97,7 +97,7 @@ class TargetQueue:
         self._yh0 = np.array([self._y0, self._h0])
         self._inv_dyh = np.array([self._inv_dy, self._inv_dh])
         self._nyh = np.array([self._ny, self._nh], dtype=np.int64)
-        self._stride_yh = np.array([self._nh + 1, 1], dtype=np.int64)
+        self._exit_2d = self._exit_flat.reshape(nb.shape)   # a view: (iy, ih) lookups
         self.Q = np.zeros((64, 6))
         self.size = 0
         self.stats = {"queued": 0, "picked": 0, "expired": 0, "not_a_pick_class": 0,
@@ -163,15 +163,18 @@ class TargetQueue:
         block = self.Q[self.size:self.size + k]
         block[:] = B
         # exit_x of (y, h + offset), both indices in one pass (same arithmetic per element)
-        yh = B[:, Q_Y:Q_H + 1].copy()
-        yh[:, 1] += self.grasp_offset_mm
-        yh -= self._yh0
+        if self.grasp_offset_mm:
+            yh = B[:, Q_Y:Q_H + 1].copy()
+            yh[:, 1] += self.grasp_offset_mm
+            yh -= self._yh0
+        else:                                   # h + 0.0 = h: skip the addition
+            yh = B[:, Q_Y:Q_H + 1] - self._yh0
         yh *= self._inv_dyh
         yh += 0.5
         ij = yh.astype(np.int64)
         np.maximum(ij, 0, out=ij)
         np.minimum(ij, self._nyh, out=ij)
-        block[:, Q_EXIT] = self._exit_flat.take(ij @ self._stride_yh)
+        block[:, Q_EXIT] = self._exit_2d[ij[:, 0], ij[:, 1]]
         self.size += k
         self.stats["queued"] += k
 
@@ -204,8 +207,12 @@ class TargetQueue:
         if not len(rows):
             return []
         ids = Q[rows, Q_ID].astype(np.int64).tolist()
-        k = n - len(rows)
-        self.Q[:k] = Q[~gone]
+        j = len(rows)
+        k = n - j
+        if rows[-1] == j - 1:                   # the oldest targets (the usual case): shift down
+            self.Q[:k] = self.Q[j:n]
+        else:
+            self.Q[:k] = Q[~gone]
         self.size = k
         self.stats["expired"] += len(ids)
         return ids
