@@ -266,6 +266,7 @@ class BeltTracker:
         B[:, 1:4] = self.F[rows, :3] / hits[:, None]
         votes = self.V[rows, :-1]
         B[:, 4] = np.where(votes.any(1), votes.argmax(1), -1)   # votes ≥ 0: none = unknown
+        B[:, 5] = 0.0                         # as documented (the queue fills it)
         self.last_confirmed = B
 
     def fused_of(self, ids=None):
