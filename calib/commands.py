@@ -106,7 +106,7 @@ def run_calibrate(args) -> int:
 
 def _print_summary(cal, path) -> None:
     import numpy as np
-    from kinematics.se3 import rotation_angle_deg
+    from kinematics.se3 import orthonormalize, rotation_angle_deg
 
     H = cal.belt_to_robot
     yaw = np.degrees(np.arctan2(H[1, 0], H[0, 0]))
@@ -118,7 +118,7 @@ def _print_summary(cal, path) -> None:
     if cal.camera_to_belt is not None:
         C = cal.camera_to_belt
         print(f"  camera centre in belt frame {np.round(C[:3, 3], 2).tolist()} mm, "
-              f"view axis tilt {rotation_angle_deg(_nearest_rotation(C[:3, :3]) @ np.diag([1, -1, -1])):.3f} deg")
+              f"view axis tilt {rotation_angle_deg(orthonormalize(C[:3, :3]) @ np.diag([1, -1, -1])):.3f} deg")
     res = cal.residuals or {}
     for key in ("touch_rms_mm", "pixel_rms_px", "camera_xyz_rms_mm"):
         if key in res and res[key] is not None:
@@ -140,11 +140,6 @@ def _print_summary(cal, path) -> None:
     if flagged:
         print(f"  outliers flagged and excluded: {len(flagged)} "
               + ", ".join(f"obs {o['observation']} ({o['type']} {o['target']})" for o in flagged[:10]))
-
-
-def _nearest_rotation(M):
-    from kinematics.se3 import orthonormalize
-    return orthonormalize(M)
 
 
 def run_predict(args) -> int:

@@ -33,7 +33,6 @@ def describe(vector, names) -> str:
 
 def analyse(problem, state) -> dict:
     """Summary dict: condition number, free and weak directions in words, gauge and priors."""
-    cols = np.arange(len(NAMES))
     active = [i for i, n in enumerate(NAMES) if n in problem.solved or n in GAUGE_FIXED]
     if not problem.with_delta:
         active = [i for i in active if NAMES[i] in problem.solved]

@@ -105,7 +105,6 @@ class JointProblem:
         self.nominal_delta = delta_vector(session.nominal)
         sig = priors.sigma()
         self.prior_names = [n for n in solved if n in sig]
-        self.prior_cols = np.array([solved.index(n) for n in self.prior_names], dtype=int)
         self.prior_sigma = np.array([sig[n] for n in self.prior_names])
         self.initial_state = self._initial_state(initial)
         self.keep = np.ones(self.n_blocks, bool)
@@ -249,7 +248,7 @@ class JointProblem:
     def optimize(self) -> JointResult:
         t0 = time.perf_counter()
         T = len(self.session.target_ids)
-        state, lin, weights, info1 = lsq.solve(self.linearize, self.retract, self.initial_state,
+        state, lin, _, info1 = lsq.solve(self.linearize, self.retract, self.initial_state,
                                                T, self.loss)
         outliers = self._flag_outliers(lin)
         assumed = self.noise
