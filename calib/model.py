@@ -20,10 +20,8 @@ system C compiler when one is available (NOTES-api); otherwise casadi's virtual 
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
 import shutil
-import subprocess
 import tempfile
 from types import SimpleNamespace
 
@@ -32,6 +30,7 @@ import numpy as np
 
 from kinematics.camera import project_generic
 from kinematics.delta import tcp_from_joints_generic
+from calib.native import build_shared, jit_disabled
 from calib.params import N_GLOBAL
 
 CASADI_OPS = SimpleNamespace(cos=ca.cos, sin=ca.sin, sqrt=ca.sqrt, atan2=ca.atan2,
@@ -107,11 +106,6 @@ RESIDUALS = {"touch": touch_residual, "pixel": pixel_residual, "camera_xyz": cam
 CHUNK = 2048   # observations per call of a compiled map; the last chunk is padded
 
 
-def _cache_dir() -> str:
-    return os.environ.get("SORTCAL_CACHE") or os.path.join(
-        os.path.expanduser("~"), ".cache", "sortcal")
-
-
 class CompiledMap:
     """A casadi-generated C function called through ctypes on numpy memory (no copies).
 
@@ -158,25 +152,18 @@ def _compiled_map(fn: ca.Function, n: int):
     forces the fallback.
     """
     mapped = fn.map(f"{fn.name()}_map{n}", "serial", n, [0, 1], [])
-    if os.environ.get("SORTCAL_NO_JIT") or shutil.which("gcc") is None:
+    if jit_disabled():
         return mapped
     try:
         tmp = tempfile.mkdtemp(prefix="sortcal-cg-")
         cg = ca.CodeGenerator(f"{mapped.name()}.c", {"with_header": False})
         cg.add(mapped)
         cg.generate(tmp + os.sep)
-        src = os.path.join(tmp, f"{mapped.name()}.c")
-        with open(src, "rb") as fh:
-            digest = hashlib.sha256(fh.read()).hexdigest()[:16]
-        os.makedirs(_cache_dir(), exist_ok=True)
-        lib = os.path.join(_cache_dir(), f"{mapped.name()}-{digest}.so")
-        if not os.path.exists(lib):
-            part = lib + f".{os.getpid()}.tmp"
-            subprocess.run(["gcc", "-O2", "-fPIC", "-shared", src, "-o", part], check=True,
-                           capture_output=True, timeout=120)
-            os.replace(part, lib)
+        with open(os.path.join(tmp, f"{mapped.name()}.c")) as fh:
+            source = fh.read()
         shutil.rmtree(tmp, ignore_errors=True)
-        return CompiledMap(lib, mapped.name(), mapped.n_in(), mapped.n_out())
+        lib = build_shared(source, mapped.name())
+        return mapped if lib is None else CompiledMap(lib, mapped.name(), mapped.n_in(), mapped.n_out())
     except Exception:   # a broken toolchain must not stop a calibration
         return mapped
 

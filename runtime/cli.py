@@ -72,13 +72,14 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from calib.calfile import load_calibration
     from calib.errors import InputError
-    from runtime.replay import read_stream, replay, write_targets
+    from runtime.replay import check_encoder_range, read_stream, replay, write_targets
 
     cal = load_calibration(args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
         raise InputError("the calibration has no camera_to_belt/camera: it cannot use pixel "
                          "detections", source=args.calibration, field="camera_to_belt")
     stream = read_stream(args.stream)
+    check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
     overrides = {}
     if args.gate_mm is not None:
         overrides["gate_min_mm"] = args.gate_mm

@@ -194,7 +194,10 @@ class BeltTracker:
     """
 
     def __init__(self, f_mm_per_count: float, field_x_mm, config: TrackerConfig | None = None,
-                 bits: int = 32, signed: bool = False, record: bool = False):
+                 bits: int = 32, signed: bool = False, record: bool = False,
+                 backend: str = "auto"):
+        if backend not in ("auto", "c", "numpy"):
+            raise ValueError("backend must be 'auto', 'c' or 'numpy'")
         self.cfg = config or TrackerConfig()
         self.f, self.bits, self.signed = float(f_mm_per_count), int(bits), bool(signed)
         self.x_lo, self.x_hi = (float(v) for v in field_x_mm)
@@ -226,6 +229,17 @@ class BeltTracker:
         self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0,
                       "retracted": 0}
         self.last_retracted: list = []
+        # the compiled kernel (runtime.native) when it can be built, else numpy; same results
+        self._kernel = None     # (the kernel copies the settings: change cfg before this)
+        if backend != "numpy":
+            from runtime import native
+            self._kernel = native.load()
+            if self._kernel is None and backend == "c":
+                raise RuntimeError("the tracker kernel could not be built (gcc missing or "
+                                   "SORTCAL_NO_JIT set)")
+            if self._kernel is not None:
+                self._native_init()
+        self.backend = "numpy" if self._kernel is None else "c"
 
     # --- state ----------------------------------------------------------------------------
     def _advance(self, encoder) -> float:
@@ -245,6 +259,8 @@ class BeltTracker:
             new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
             new[:len(old)] = old
             setattr(self, name, new)
+        if self._kernel is not None:
+            self._bind()                        # the kernel's pointers follow the tables
 
     def fused(self, rows=None):
         """Fused estimates of the live tracks: dict of arrays (id, x_belt now, y, height, radius,
@@ -296,8 +312,21 @@ class BeltTracker:
         Returns (det_track (N,) track id per detection or −1 if dropped, confirmed_ids list,
         retired :class:`RetiredBatch`).
         """
-        cfg = self.cfg
         T = self._advance(encoder)
+        if self._kernel is not None:
+            det_track, confirmed = self._update_native(xy_belt, height_mm, radius_mm, cls, T,
+                                                       int(encoder), int(frame))
+        else:
+            det_track, confirmed = self._update_numpy(xy_belt, height_mm, radius_mm, cls, T,
+                                                      encoder, frame)
+        if self.record and keys is not None:
+            for j in np.nonzero(det_track >= 0)[0]:
+                self.members.setdefault(int(det_track[j]), []).append(keys[j])
+        return det_track, confirmed, self._retire(T)
+
+    def _update_numpy(self, xy_belt, height_mm, radius_mm, cls, T, encoder, frame):
+        """The frame in numpy (the reference; :meth:`_update_native` does the same in C)."""
+        cfg = self.cfg
         m = len(xy_belt)
         n = self.size
         det_track = np.empty(m, dtype=np.int64)
@@ -359,12 +388,9 @@ class BeltTracker:
             if len(ti):
                 # nonzero gives ti sorted: a repeated track shows as equal neighbours
                 if (ti[1:] == ti[:-1]).any() or np.bincount(di).max() > 1:
-                    self.stats["ambiguous_frames"] += 1
                     g = cfg.gate_min_mm if gate is None else gate[ti]
-                    r_t = Ft[:, 1]
-                    cost = (((dist[ti, di] if dpair is None else dpair) * cfg.k_sigma / g) ** 2
-                            + ((Dd[:, 3] - r_t) / np.maximum(cfg.radius_rel_tol * r_t, 1.0)) ** 2)
-                    ti, di = self._assign_pairs(ti, di, cost, c_col)
+                    ti, di = self._resolve(ti, di, dist[ti, di] if dpair is None else dpair, g,
+                                           Ft[:, 1], Dd[:, 3], c_col)
                     Dd = D[di]
                 F[ti, :4] += Dd                # sums for the fused estimate
                 F[ti, 4:8] = Dd                # last sighting
@@ -439,10 +465,103 @@ class BeltTracker:
                     old = self.last_confirmed if len(confirmed) > k else np.empty((0, 6))
                     self._confirm_block(new_rows)
                     self.last_confirmed = np.vstack([old, self.last_confirmed])
-        if self.record and keys is not None:
-            for j in np.nonzero(det_track >= 0)[0]:
-                self.members.setdefault(int(det_track[j]), []).append(keys[j])
-        return det_track, confirmed, self._retire(T)
+        return det_track, confirmed
+
+    # --- the frame in C (runtime/tracker_kernel.c) ------------------------------------------
+    def _native_init(self):
+        from runtime import native as nv
+        c = self.cfg
+        self._P = np.zeros(nv.NP)
+        self._P[[nv.P_GMIN, nv.P_GMAX, nv.P_K, nv.P_SIG2, nv.P_SREL, nv.P_TOL_ABS_H,
+                 nv.P_TOL_ABS_R, nv.P_TOL_REL_H, nv.P_TOL_REL_R, nv.P_MID, nv.P_HALF,
+                 nv.P_SUPPRESS]] = (c.gate_min_mm, c.gate_max_mm, c.k_sigma, self._sig2_const,
+                                    c.scale_rel_sigma, c.height_abs_tol_mm, c.radius_abs_tol_mm,
+                                    c.height_rel_tol, c.radius_rel_tol, self._mid, self._half,
+                                    c.suppress_frac)
+        self._Q = np.zeros(nv.NQ, dtype=np.int64)
+        self._Q[nv.Q_MIN_HITS], self._Q[nv.Q_NC] = c.min_hits, c.n_classes
+        self._Q[nv.Q_GATE_CONST] = int(self._gate_const)
+        self._det_cap = self._pair_cap = 0
+        self._bind()
+
+    def _bind(self, m: int = 64, pairs: int = 256):
+        """(Re)allocate the kernel's buffers for ``m`` detections and ``pairs`` pairs, and
+        take the raw pointers of every table and buffer (again after a table grows)."""
+        if m > self._det_cap:
+            self._det_cap = max(m, 2 * self._det_cap)
+            k = self._det_cap
+            self._D, self._ccol = np.zeros((k, 4)), np.zeros(k, dtype=np.int64)
+            self._dcount, self._det = np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
+            self._assigned = np.zeros(k, dtype=np.uint8)
+        if pairs > self._pair_cap:
+            self._pair_cap = max(pairs, 2 * self._pair_cap)
+            k = self._pair_cap
+            self._ti, self._di = np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
+            self._dp, self._g = np.zeros(k), np.zeros(k)
+        cap = len(self.F)
+        if getattr(self, "_zt", None) is None or len(self._seen) < cap:
+            self._zt, self._seen = np.zeros(2 * cap), np.zeros(cap, dtype=np.uint8)
+            self._conf_ids, self._B = np.zeros(cap, dtype=np.int64), np.zeros((cap, 6))
+        ptr = lambda a: a.ctypes.data   # noqa: E731
+        self._pF, self._pI, self._pV = ptr(self.F), ptr(self.I), ptr(self.V)
+        self._pP, self._pQ, self._pD, self._pccol = ptr(self._P), ptr(self._Q), ptr(self._D), ptr(self._ccol)
+        self._pti, self._pdi, self._pdp, self._pg = ptr(self._ti), ptr(self._di), ptr(self._dp), ptr(self._g)
+        self._pdcount, self._pdet, self._passigned = ptr(self._dcount), ptr(self._det), ptr(self._assigned)
+        self._pzt, self._pseen = ptr(self._zt), ptr(self._seen)
+        self._pconf, self._pB = ptr(self._conf_ids), ptr(self._B)
+
+    def _update_native(self, xy_belt, height_mm, radius_mm, cls, T, encoder, frame):
+        from runtime import native as nv
+        xy = np.asarray(xy_belt, dtype=float)
+        m, n = len(xy), self.size
+        if not m:
+            xy = self._D                        # any valid pointer: nothing is read
+        elif xy.ndim != 2 or xy.shape[1] < 2 or xy.strides[1] != 8 or xy.strides[0] % 8:
+            xy = np.ascontiguousarray(xy.reshape(m, -1)[:, :2])
+        h = np.ascontiguousarray(np.broadcast_to(np.asarray(height_mm, dtype=float), (m,)))
+        r = np.ascontiguousarray(np.broadcast_to(np.asarray(radius_mm, dtype=float), (m,)))
+        cls = np.ascontiguousarray(cls, dtype=np.int64).reshape(m)
+        while self.size + m > len(self.F):      # room for every detection as a new track
+            self._grow()
+        if m > self._det_cap or n * m > self._pair_cap:
+            self._bind(m, n * m)
+        P, Q = self._P, self._Q
+        P[nv.P_T] = T
+        Q[nv.Q_N], Q[nv.Q_M], Q[nv.Q_FRAME], Q[nv.Q_ENCODER] = n, m, frame, encoder
+        Q[nv.Q_NEXT_ID], Q[nv.Q_XY_STRIDE] = self.next_id, xy.strides[0] // 8
+        k = self._kernel
+        k.gate(self._pF, xy.ctypes.data, h.ctypes.data, r.ctypes.data, cls.ctypes.data, self._pP,
+               self._pQ, self._pD, self._pccol, self._pti, self._pdi, self._pdp, self._pg,
+               self._pdcount)
+        if Q[nv.Q_AMBIGUOUS]:
+            npairs = int(Q[nv.Q_NPAIRS])
+            ti, di = self._ti[:npairs].copy(), self._di[:npairs].copy()
+            ti, di = self._resolve(ti, di, self._dp[:npairs], self._g[:npairs],
+                                   self.F[ti, LR], self._D[di, 3], self._ccol[:m])
+            self._ti[:len(ti)], self._di[:len(di)] = ti, di
+            Q[nv.Q_NPAIRS] = len(ti)
+        k.apply(self._pF, self._pI, self._pV, self._pD, self._pccol, self._pti, self._pdi,
+                self._pP, self._pQ, self._pdet, self._pconf, self._pB, self._pzt, self._pseen,
+                self._passigned)
+        _, _, _, _, _, _, _, _, _, _, _, new, nconf, suppressed = Q.tolist()
+        self.size += new
+        self.next_id += new
+        if suppressed:
+            self.stats["suppressed"] += suppressed
+        confirmed = []
+        if nconf:
+            confirmed = self._conf_ids[:nconf].tolist()
+            self.last_confirmed = self._B[:nconf].copy()
+        return self._det[:m].copy(), confirmed
+
+    def _resolve(self, ti, di, dpair, gate, r_track, r_det, c_col):
+        """An ambiguous frame: cost of each gated pair (position in gate units, radius in its
+        tolerance, σ²) and the one-to-one assignment; returns the kept (ti, di)."""
+        cfg = self.cfg
+        self.stats["ambiguous_frames"] += 1
+        cost = ((dpair * cfg.k_sigma / gate) ** 2
+                + ((r_det - r_track) / np.maximum(cfg.radius_rel_tol * r_track, 1.0)) ** 2)
+        return self._assign_pairs(ti, di, cost, c_col)
 
     def _assign_pairs(self, ti, di, cost, cls):
         """One-to-one assignment over gated pairs (track rows ``ti``, detections ``di``, cost in

@@ -4,7 +4,7 @@
 ``Sorter.dropped`` by reason:
 
 ``type`` (a column is not numeric / shapes differ), ``encoder`` (the frame's reading is not an
-integer: the whole frame is dropped), ``nonfinite`` (NaN/inf in u, v, radius or height),
+integer, or outside the counter's range: the whole frame is dropped), ``nonfinite`` (NaN/inf in u, v, radius or height),
 ``out_of_image`` (centroid outside the image), ``radius`` (≤ 0 or larger than the image),
 ``height`` (below 0 or above ``max_height_mm``), ``edge`` (cut by the image edge: the sieve),
 ``projection`` (the ray misses the belt plane), ``internal`` (a bug: counted, not raised).
@@ -53,7 +53,8 @@ class Sorter:
     sieve: "bbox" (default) or "paper" (centroid in [r, L − r] with ``r_max_mm``);
     dedup: "track" (default) or "paper" (Eq. 18 with ``paper_delta_mm``; no fusion, a target per
     accepted detection). ``pick_classes``: class codes to send to the robot (None = all);
-    ``with_queue=False`` skips targeting (replay of belt positions only).
+    ``with_queue=False`` skips targeting (replay of belt positions only). ``backend``: the
+    tracker's "c" kernel (built on first use), "numpy", or "auto" (C when it can be built).
     """
 
     def __init__(self, cal: Calibration, sieve: str = "bbox", dedup: str = "track",
@@ -61,7 +62,7 @@ class Sorter:
                  paper_delta_mm: float = 10.0, max_height_mm: float = 400.0,
                  sieve_margin_px: float = 1.0, safety: SafetyLimits | None = None,
                  motion: MotionLimits | None = None, pick_classes=None, with_queue: bool = True,
-                 record: bool = False, belt_speed_mm_s: float = 500.0):
+                 record: bool = False, belt_speed_mm_s: float = 500.0, backend: str = "auto"):
         if sieve not in ("bbox", "paper") or dedup not in ("track", "paper"):
             raise ValueError("sieve must be 'bbox' or 'paper', dedup 'track' or 'paper'")
         self.cal = cal
@@ -76,7 +77,7 @@ class Sorter:
         x_lo, x_hi, _, _ = self.tf.image_belt_extent(0.0)
         cfg = tracker_config or tracker_config_from_calibration(cal)
         self.tracker = BeltTracker(self.tf.f_mm_per_count, (x_lo, x_hi), cfg, cal.encoder_bits,
-                                   cal.encoder_signed, record=record)
+                                   cal.encoder_signed, record=record, backend=backend)
         self.paper = PaperDedup(self.tf.f_mm_per_count, paper_delta_mm, cal.encoder_bits,
                                 cal.encoder_signed) if dedup == "paper" else None
         self.paper_targets: list = []      # (label, frame, encoder, x, y, h, r, cls)
@@ -95,6 +96,8 @@ class Sorter:
         self._lo6 = np.vstack([self._lo, [[m], [-np.inf]]])
         self._hi6 = np.vstack([self._hi, [[np.inf], [self.w - 1.0 - m]]])
         self.frames = 0
+        bits = int(cal.encoder_bits)             # readings a counter of these bits can give
+        self._enc_lo, self._enc_hi = (-(1 << bits - 1), 1 << bits - 1) if cal.encoder_signed else (0, 1 << bits)
         self.belt_speed_mm_s = float(belt_speed_mm_s)   # updated from encoder and time stamps
         self._last_t = None
         self._last_T = None
@@ -159,6 +162,9 @@ class Sorter:
                 self.dropped["encoder"] += 1
                 return _empty()
         encoder = int(encoder)
+        if not self._enc_lo <= encoder < self._enc_hi:    # not a reading of this counter
+            self.dropped["encoder"] += 1
+            return _empty()
         parsed = self._columns(u, v, radius_px, height_mm, cls)
         if parsed is None:
             try:

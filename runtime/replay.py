@@ -32,7 +32,22 @@ def _ints(values, rows, name, source):
             out[i] = int(x)
         except ValueError:
             raise InputError(f"not an integer: {x!r}", source=source, row=rows[i], field=name) from None
+        except OverflowError:
+            raise InputError(f"integer out of range: {x!r}", source=source, row=rows[i],
+                             field=name) from None
     return out
+
+
+def check_encoder_range(stream: dict, bits: int, signed: bool) -> None:
+    """Every frame's reading must be one a ``bits``-bit counter can give (SPEC §1)."""
+    lo, hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
+    enc = stream["encoder"]
+    bad = np.nonzero((enc < lo) | (enc >= hi))[0]
+    if len(bad):
+        k = int(bad[0])
+        raise InputError(f"reading {int(enc[k])} outside the {bits}-bit "
+                         f"{'signed' if signed else 'unsigned'} counter's range [{lo}, {hi})",
+                         source=stream["source"], row=int(stream["frame_row"][k]), field="encoder")
 
 
 def read_stream(path) -> dict:
@@ -104,6 +119,7 @@ def read_stream(path) -> dict:
     F = len(first)
     starts = np.searchsorted(det_frame_index[keep], np.arange(F + 1)) if F else np.zeros(1, dtype=np.int64)
     out = {"frame": frame[first], "encoder": encoder[first], "starts": starts,
+           "frame_row": np.asarray(row_no, dtype=np.int64)[first],
            "u": u[keep], "v": v[keep], "radius_px": r[keep], "height": h[keep], "cls": cls[keep],
            "class_names": names, "n_frames": F, "n_detections": int(keep.sum()),
            "row": np.asarray(row_no, dtype=np.int64)[keep], "source": source}

@@ -293,6 +293,15 @@ def test_cli_bad_input_names_row_and_field(tmp_path, capsys):
     assert sortcal_main(["replay", str(sim_dir / "calibration.json"), str(bad), "-o",
                          str(tmp_path / "o.csv")]) == 2
     assert "height" in capsys.readouterr().err
+    # readings a 32-bit unsigned counter cannot give: named, nothing written
+    for reading in (2**32, -1, 2**70):
+        bad.write_text("frame,encoder,u,v,radius_px,height,class\n0,100,10,10,5,20,coal\n"
+                       f"1,{reading},,,,,\n")
+        assert sortcal_main(["replay", str(sim_dir / "calibration.json"), str(bad), "-o",
+                             str(tmp_path / "o.csv")]) == 2
+        err = capsys.readouterr().err
+        assert "row 2" in err and "encoder" in err and str(reading) in err
+        assert not (tmp_path / "o.csv").exists()
     # unusable numbers are dropped and counted, not fatal
     bad.write_text("frame,encoder,u,v,radius_px,height,class\n0,100,nan,10,5,20,coal\n"
                    "1,200,99999,10,5,20,\n")

@@ -229,6 +229,22 @@ def test_soak_memory_bounded():
     assert out["tracks_max"] < 200 and out["queue_max"] < 200
 
 
+@pytest.mark.parametrize("signed", [False, True])
+def test_readings_outside_the_counter_are_dropped(signed):
+    """A reading a 32-bit counter cannot give drops the frame (reason "encoder")."""
+    import dataclasses
+    cal = dataclasses.replace(CAL, encoder_signed=signed)
+    lo, hi = (-2**31, 2**31) if signed else (0, 2**32)
+    s = Sorter(cal, pick_classes=[1])
+    u, v, r = np.array([1000.0]), np.array([900.0]), np.array([40.0])
+    for e in (lo - 1, hi, 2**63, -2**70):
+        assert (s.frame(e, u, v, r, [20.0], [1]).det_track == -1).all()
+    assert s.dropped["encoder"] == 4 and s.dropped["internal"] == 0
+    for e in (lo, hi - 1):
+        assert (s.frame(e, u, v, r, [20.0], [1]).det_track >= 0).all()
+    assert s.dropped["encoder"] == 4
+
+
 def test_frame_survives_numpy_raise_mode():
     """A sorter that sets np.seterr(all='raise') still gets garbage dropped, not an exception."""
     s = Sorter(CAL)

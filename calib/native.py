@@ -1,0 +1,51 @@
+"""Build a C source to a shared library once per machine, cached (numpy and the standard
+library only: the runtime imports this on the line).
+
+Used by :mod:`calib.model` (casadi-generated residuals) and :mod:`runtime.native` (the belt
+tracker's kernel). The library is cached under ``$SORTCAL_CACHE`` (default
+``~/.cache/sortcal``) by a hash of the source and the compiler flags, so gcc runs once per
+machine (≈ 0.2 s); the file is written under a temporary name and renamed, so two processes
+building at once never load a half-written library. ``SORTCAL_NO_JIT`` (any non-empty value)
+turns compiled code off everywhere: callers fall back to their pure-Python/numpy path.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+
+CFLAGS = ("-O2", "-fPIC", "-shared")   # no -ffast-math: results must equal numpy's bit for bit
+
+
+def cache_dir() -> str:
+    return os.environ.get("SORTCAL_CACHE") or os.path.join(
+        os.path.expanduser("~"), ".cache", "sortcal")
+
+
+def jit_disabled() -> bool:
+    return bool(os.environ.get("SORTCAL_NO_JIT")) or shutil.which("gcc") is None
+
+
+def build_shared(source: str, name: str) -> str | None:
+    """Path of the shared library built from C ``source`` (text), or None when compiled code is
+    off (``SORTCAL_NO_JIT``), gcc is missing or the build fails (the caller falls back)."""
+    if jit_disabled():
+        return None
+    digest = hashlib.sha256((" ".join(CFLAGS) + "\n" + source).encode()).hexdigest()[:16]
+    lib = os.path.join(cache_dir(), f"{name}-{digest}.so")
+    if os.path.exists(lib):
+        return lib
+    try:
+        os.makedirs(cache_dir(), exist_ok=True)
+        src = lib[:-3] + f".{os.getpid()}.c"
+        part = lib + f".{os.getpid()}.tmp"
+        with open(src, "w") as fh:
+            fh.write(source)
+        subprocess.run(["gcc", *CFLAGS, src, "-o", part, "-lm"], check=True,
+                       capture_output=True, timeout=120)
+        os.replace(part, lib)
+        os.remove(src)
+        return lib
+    except (OSError, subprocess.SubprocessError):   # a broken toolchain must not stop the work
+        return None

@@ -1,0 +1,181 @@
+/* The belt tracker's per-frame work in C (runtime/native.py loads it through ctypes).
+ *
+ * It does exactly what runtime/dedup.py's numpy path does, in the same order and with the
+ * same floating-point operations, so both give the same tracks bit for bit (the tests run
+ * whole streams through both). Tables are the tracker's own numpy arrays, row-major:
+ *   F (cap, 9)  double  SX SY SH SR LX LY LH LR LT   (sums, last sighting, travel at it)
+ *   I (cap, 7)  int64   ID NHIT CONF FFRAME MISS LFRAME LENC
+ *   V (cap, nc + 1) int32 class votes, the last column counts unknown codes
+ * Detections D (m, 4): xi, y, height, radius (material coordinates, mm).
+ *
+ * trk_gate  builds D and the class columns, gates every track/detection pair by position
+ *           (constant or travel-dependent gate) and by height/radius, and says whether the
+ *           pairs are ambiguous (a track or a detection in two pairs);
+ * trk_apply folds the (now one-to-one) pairs in, counts misses, confirms, suppresses
+ *           unassigned detections inside confirmed lumps and appends the new tracks.
+ * Build: gcc -O2 (no -ffast-math: IEEE arithmetic as numpy's).
+ */
+#include <math.h>
+#include <stdint.h>
+
+enum { SX, SY, SH, SR, LX, LY, LH, LR, LT, NF };
+enum { ID, NHIT, CONF, FFRAME, MISS, LFRAME, LENC, NI };
+
+/* double parameters */
+enum { P_T, P_GMIN, P_GMAX, P_K, P_SIG2, P_SREL, P_TOL_ABS_H, P_TOL_ABS_R, P_TOL_REL_H,
+       P_TOL_REL_R, P_MID, P_HALF, P_SUPPRESS, NP };
+/* integer parameters (in), counts (out) */
+enum { Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, Q_XY_STRIDE,
+       Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ };
+
+/* Gate. xy: detections' belt x, y with row stride Q_XY_STRIDE (doubles); h, r, cls (m,).
+ * Out: D (m,4), ccol (m,), pairs ti, di, dp (distance), g (gate) up to n*m, Q_NPAIRS,
+ * Q_AMBIGUOUS; dcount (m,) scratch. */
+void trk_gate(const double *F, const double *xy, const double *h, const double *r,
+              const int64_t *cls, const double *P, int64_t *Q, double *D, int64_t *ccol,
+              int64_t *ti, int64_t *di, double *dp, double *g, int64_t *dcount)
+{
+    const int64_t n = Q[Q_N], m = Q[Q_M], nc = Q[Q_NC], st = Q[Q_XY_STRIDE];
+    const double T = P[P_T], gmin = P[P_GMIN];
+    for (int64_t j = 0; j < m; j++) {
+        D[4 * j + 0] = xy[st * j] - T;
+        D[4 * j + 1] = xy[st * j + 1];
+        D[4 * j + 2] = h[j];
+        D[4 * j + 3] = r[j];
+        ccol[j] = (cls[j] >= 0 && cls[j] < nc) ? cls[j] : nc;
+        dcount[j] = 0;
+    }
+    int64_t k = 0;
+    int ambiguous = 0;
+    for (int64_t t = 0; t < n; t++) {
+        const double *f = F + NF * t;
+        double gate = gmin, prefilter = gmin + 1.0;
+        if (!Q[Q_GATE_CONST]) {
+            double s = P[P_SREL] * (T - f[LT]);
+            gate = P[P_K] * sqrt(P[P_SIG2] + s * s);
+            if (gate < gmin) gate = gmin;         /* np.clip */
+            if (gate > P[P_GMAX]) gate = P[P_GMAX];
+            prefilter = INFINITY;                 /* the numpy path computes every distance */
+        }
+        const double tol_h = fmax(P[P_TOL_ABS_H], P[P_TOL_REL_H] * f[LH]);
+        const double tol_r = fmax(P[P_TOL_ABS_R], P[P_TOL_REL_R] * f[LR]);
+        int64_t first = k;
+        for (int64_t j = 0; j < m; j++) {
+            const double *d = D + 4 * j;
+            double dx = d[0] - f[LX];
+            if (!(fabs(dx) <= prefilter)) continue;
+            double dist = hypot(dx, d[1] - f[LY]);
+            if (!(dist <= gate)) continue;
+            if (!(fabs(d[2] - f[LH]) <= tol_h && fabs(d[3] - f[LR]) <= tol_r)) continue;
+            ti[k] = t; di[k] = j; dp[k] = dist; g[k] = gate;
+            if (k > first || ++dcount[j] > 1) ambiguous = 1;   /* short-circuit: count once */
+            k++;
+        }
+    }
+    Q[Q_NPAIRS] = k;
+    Q[Q_AMBIGUOUS] = ambiguous;
+}
+
+static void confirm_row(const double *F, const int64_t *I, const int32_t *V, int64_t nc,
+                        int64_t row, double *B)
+{
+    const double *f = F + NF * row;
+    const int64_t *it = I + NI * row;
+    const int32_t *v = V + (nc + 1) * row;
+    const double hits = (double)it[NHIT];
+    int64_t best = -1;
+    int32_t vmax = 0;
+    for (int64_t c = 0; c < nc; c++)              /* argmax: the first largest; none → -1 */
+        if (v[c] > vmax) { vmax = v[c]; best = c; }
+    B[0] = (double)it[ID];
+    B[1] = f[SX] / hits;
+    B[2] = f[SY] / hits;
+    B[3] = f[SH] / hits;
+    B[4] = (double)best;
+    B[5] = 0.0;
+}
+
+/* Apply. Pairs (ti, di) one-to-one, ti ascending; F, I, V have room for n + m rows.
+ * Out: det (m,) track id or -1, conf_ids and B (k, 6) of the tracks confirmed this frame,
+ * Q_NEW, Q_NCONF, Q_SUPPRESSED. Scratch: zt (2n) doubles, seen (n), assigned (m). */
+void trk_apply(double *F, int64_t *I, int32_t *V, const double *D, const int64_t *ccol,
+               const int64_t *ti, const int64_t *di, const double *P, int64_t *Q, int64_t *det,
+               int64_t *conf_ids, double *B, double *zt, uint8_t *seen, uint8_t *assigned)
+{
+    const int64_t n = Q[Q_N], m = Q[Q_M], nc = Q[Q_NC], np_ = Q[Q_NPAIRS];
+    const int64_t frame = Q[Q_FRAME], encoder = Q[Q_ENCODER], min_hits = Q[Q_MIN_HITS];
+    const double T = P[P_T];
+    int64_t nconf = 0;
+    for (int64_t t = 0; t < n; t++) {            /* last sightings before this frame */
+        zt[2 * t] = F[NF * t + LX];
+        zt[2 * t + 1] = F[NF * t + LY];
+        seen[t] = 0;
+    }
+    for (int64_t j = 0; j < m; j++) { det[j] = -1; assigned[j] = 0; }
+    for (int64_t p = 0; p < np_; p++) {          /* fuse */
+        double *f = F + NF * ti[p];
+        int64_t *it = I + NI * ti[p];
+        const double *d = D + 4 * di[p];
+        f[SX] += d[0]; f[SY] += d[1]; f[SH] += d[2]; f[SR] += d[3];
+        f[LX] = d[0]; f[LY] = d[1]; f[LH] = d[2]; f[LR] = d[3];
+        f[LT] = T;
+        it[NHIT] += 1;
+        it[MISS] = 0; it[LFRAME] = frame; it[LENC] = encoder;
+        V[(nc + 1) * ti[p] + ccol[di[p]]] += 1;
+        det[di[p]] = it[ID];
+        assigned[di[p]] = 1;
+        seen[ti[p]] = 1;
+    }
+    const double tm = T - P[P_MID];
+    for (int64_t t = 0; t < n; t++)              /* expected (wholly inside the field), unseen */
+        if (!seen[t] && fabs(F[NF * t + LX] + tm) + F[NF * t + LR] <= P[P_HALF])
+            I[NI * t + MISS] += 1;
+    for (int64_t p = 0; p < np_; p++) {          /* tentative tracks with enough sightings */
+        int64_t *it = I + NI * ti[p];
+        if (it[CONF] == 0 && it[NHIT] >= min_hits) {
+            it[CONF] = 1;
+            conf_ids[nconf] = it[ID];
+            confirm_row(F, I, V, nc, ti[p], B + 6 * nconf);
+            nconf++;
+        }
+    }
+    int any_conf = 0;
+    for (int64_t t = 0; t < n && !any_conf; t++) any_conf = I[NI * t + CONF] == 1;
+    int64_t size = n, next_id = Q[Q_NEXT_ID], suppressed = 0, k = 0;
+    for (int64_t j = 0; j < m; j++) {            /* new tracks from unassigned detections */
+        if (assigned[j]) continue;
+        const double *d = D + 4 * j;
+        if (any_conf) {                          /* inside a confirmed lump: that lump */
+            int close = 0;
+            for (int64_t t = 0; t < n && !close; t++) {
+                if (I[NI * t + CONF] != 1) continue;
+                double dist = hypot(d[0] - zt[2 * t], d[1] - zt[2 * t + 1]);
+                close = dist < P[P_SUPPRESS] * fmax(F[NF * t + LR], d[3]);
+            }
+            if (close) { suppressed++; continue; }
+        }
+        int64_t row = size + k;
+        double *f = F + NF * row;
+        int64_t *it = I + NI * row;
+        int32_t *v = V + (nc + 1) * row;
+        for (int c = 0; c < 4; c++) { f[c] = d[c]; f[4 + c] = d[c]; }
+        f[LT] = T;
+        for (int c = 0; c < NI; c++) it[c] = 0;
+        it[ID] = next_id + k; it[NHIT] = 1; it[LFRAME] = frame; it[FFRAME] = frame;
+        it[LENC] = encoder;
+        for (int64_t c = 0; c <= nc; c++) v[c] = 0;
+        v[ccol[j]] = 1;
+        det[j] = it[ID];
+        k++;
+    }
+    if (min_hits <= 1)                           /* every new track is a lump at once */
+        for (int64_t i = 0; i < k; i++) {
+            I[NI * (size + i) + CONF] = 1;
+            conf_ids[nconf] = I[NI * (size + i) + ID];
+            confirm_row(F, I, V, nc, size + i, B + 6 * nconf);
+            nconf++;
+        }
+    Q[Q_NEW] = k;
+    Q[Q_NCONF] = nconf;
+    Q[Q_SUPPRESSED] = suppressed;
+}
