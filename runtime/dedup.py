@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinematics.belt import encoder_delta
+from runtime import native as nv
 
 
 # ----------------------------------------------------------------------------------------
@@ -232,8 +233,7 @@ class BeltTracker:
         # the compiled kernel (runtime.native) when it can be built, else numpy; same results
         self._kernel = None     # (the kernel copies the settings: change cfg before this)
         if backend != "numpy":
-            from runtime import native
-            self._kernel = native.load()
+            self._kernel = nv.load()
             if self._kernel is None and backend == "c":
                 raise RuntimeError("the tracker kernel could not be built (gcc missing or "
                                    "SORTCAL_NO_JIT set)")
@@ -469,7 +469,6 @@ class BeltTracker:
 
     # --- the frame in C (runtime/tracker_kernel.c) ------------------------------------------
     def _native_init(self):
-        from runtime import native as nv
         c = self.cfg
         self._P = np.zeros(nv.NP)
         self._P[[nv.P_GMIN, nv.P_GMAX, nv.P_K, nv.P_SIG2, nv.P_SREL, nv.P_TOL_ABS_H,
@@ -485,12 +484,12 @@ class BeltTracker:
         self._bind()
 
     def _bind(self, m: int = 64, pairs: int = 256):
-        """(Re)allocate the kernel's buffers for ``m`` detections and ``pairs`` pairs, and
-        take the raw pointers of every table and buffer (again after a table grows)."""
+        """(Re)allocate the kernel's buffers for ``m`` detections and ``pairs`` pairs and
+        rebuild its pointer table (again after a table grows)."""
         if m > self._det_cap:
             self._det_cap = max(m, 2 * self._det_cap)
             k = self._det_cap
-            self._D, self._ccol = np.zeros((k, 4)), np.zeros(k, dtype=np.int64)
+            self._D, self._cls, self._ccol = np.zeros((k, 4)), np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
             self._dcount, self._det = np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
             self._assigned = np.zeros(k, dtype=np.uint8)
         if pairs > self._pair_cap:
@@ -502,48 +501,40 @@ class BeltTracker:
         if getattr(self, "_zt", None) is None or len(self._seen) < cap:
             self._zt, self._seen = np.zeros(2 * cap), np.zeros(cap, dtype=np.uint8)
             self._conf_ids, self._B = np.zeros(cap, dtype=np.int64), np.zeros((cap, 6))
-        ptr = lambda a: a.ctypes.data   # noqa: E731
-        self._pF, self._pI, self._pV = ptr(self.F), ptr(self.I), ptr(self.V)
-        self._pP, self._pQ, self._pD, self._pccol = ptr(self._P), ptr(self._Q), ptr(self._D), ptr(self._ccol)
-        self._pti, self._pdi, self._pdp, self._pg = ptr(self._ti), ptr(self._di), ptr(self._dp), ptr(self._g)
-        self._pdcount, self._pdet, self._passigned = ptr(self._dcount), ptr(self._det), ptr(self._assigned)
-        self._pzt, self._pseen = ptr(self._zt), ptr(self._seen)
-        self._pconf, self._pB = ptr(self._conf_ids), ptr(self._B)
+        self._table, self._ptr = self._kernel.pointer_table({
+            "F": self.F, "I": self.I, "V": self.V, "P": self._P, "Q": self._Q, "D": self._D,
+            "CLS": self._cls, "CCOL": self._ccol, "TI": self._ti, "DI": self._di,
+            "DP": self._dp, "G": self._g, "DCOUNT": self._dcount, "DET": self._det,
+            "CONF": self._conf_ids, "B": self._B, "ZT": self._zt, "SEEN": self._seen,
+            "ASSIGNED": self._assigned})
 
     def _update_native(self, xy_belt, height_mm, radius_mm, cls, T, encoder, frame):
-        from runtime import native as nv
-        xy = np.asarray(xy_belt, dtype=float)
-        m, n = len(xy), self.size
-        if not m:
-            xy = self._D                        # any valid pointer: nothing is read
-        elif xy.ndim != 2 or xy.shape[1] < 2 or xy.strides[1] != 8 or xy.strides[0] % 8:
-            xy = np.ascontiguousarray(xy.reshape(m, -1)[:, :2])
-        h = np.ascontiguousarray(np.broadcast_to(np.asarray(height_mm, dtype=float), (m,)))
-        r = np.ascontiguousarray(np.broadcast_to(np.asarray(radius_mm, dtype=float), (m,)))
-        cls = np.ascontiguousarray(cls, dtype=np.int64).reshape(m)
+        m, n = len(xy_belt), self.size
         while self.size + m > len(self.F):      # room for every detection as a new track
             self._grow()
         if m > self._det_cap or n * m > self._pair_cap:
             self._bind(m, n * m)
+        D = self._D[:m]
+        # copies into the kernel's buffers (any strides, scalars broadcast; the kernel turns
+        # belt x into ξ)
+        np.copyto(D[:, :2], xy_belt)
+        np.copyto(D[:, 2], height_mm)
+        np.copyto(D[:, 3], radius_mm)
+        np.copyto(self._cls[:m], cls)
         P, Q = self._P, self._Q
         P[nv.P_T] = T
         Q[nv.Q_N], Q[nv.Q_M], Q[nv.Q_FRAME], Q[nv.Q_ENCODER] = n, m, frame, encoder
-        Q[nv.Q_NEXT_ID], Q[nv.Q_XY_STRIDE] = self.next_id, xy.strides[0] // 8
-        k = self._kernel
-        k.gate(self._pF, xy.ctypes.data, h.ctypes.data, r.ctypes.data, cls.ctypes.data, self._pP,
-               self._pQ, self._pD, self._pccol, self._pti, self._pdi, self._pdp, self._pg,
-               self._pdcount)
+        Q[nv.Q_NEXT_ID] = self.next_id
+        self._kernel.gate(self._ptr)
         if Q[nv.Q_AMBIGUOUS]:
             npairs = int(Q[nv.Q_NPAIRS])
             ti, di = self._ti[:npairs].copy(), self._di[:npairs].copy()
             ti, di = self._resolve(ti, di, self._dp[:npairs], self._g[:npairs],
-                                   self.F[ti, LR], self._D[di, 3], self._ccol[:m])
+                                   self.F[ti, LR], D[di, 3], self._ccol[:m])
             self._ti[:len(ti)], self._di[:len(di)] = ti, di
             Q[nv.Q_NPAIRS] = len(ti)
-        k.apply(self._pF, self._pI, self._pV, self._pD, self._pccol, self._pti, self._pdi,
-                self._pP, self._pQ, self._pdet, self._pconf, self._pB, self._pzt, self._pseen,
-                self._passigned)
-        _, _, _, _, _, _, _, _, _, _, _, new, nconf, suppressed = Q.tolist()
+        self._kernel.apply(self._ptr)
+        new, nconf, suppressed = Q[nv.Q_NEW:].tolist()
         self.size += new
         self.next_id += new
         if suppressed:

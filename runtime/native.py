@@ -18,24 +18,31 @@ from calib.native import build_shared
 # index names shared with tracker_kernel.c (its enums)
 P_T, P_GMIN, P_GMAX, P_K, P_SIG2, P_SREL, P_TOL_ABS_H, P_TOL_ABS_R, P_TOL_REL_H, P_TOL_REL_R, \
     P_MID, P_HALF, P_SUPPRESS, NP = range(14)
-Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, Q_XY_STRIDE, \
-    Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ = range(15)
+Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, \
+    Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ = range(14)
+# the pointer table both entry points take, in slot order
+SLOTS = ("F", "I", "V", "P", "Q", "D", "CLS", "CCOL", "TI", "DI", "DP", "G", "DCOUNT", "DET",
+         "CONF", "B", "ZT", "SEEN", "ASSIGNED")
 
 _SOURCE = os.path.join(os.path.dirname(__file__), "tracker_kernel.c")
 
 
 class Kernel:
-    """The two entry points with their ctypes signatures (every argument a pointer)."""
+    """The two entry points; each takes one argument, a table of pointers (:data:`SLOTS`)."""
 
     def __init__(self, lib_path: str):
         self.lib = ctypes.CDLL(lib_path)
-        p = ctypes.c_void_p
-        self.gate = self.lib.trk_gate
-        self.gate.argtypes = [p] * 14
-        self.gate.restype = None
-        self.apply = self.lib.trk_apply
-        self.apply.argtypes = [p] * 15
-        self.apply.restype = None
+        self.gate, self.apply = self.lib.trk_gate, self.lib.trk_apply
+        for fn in (self.gate, self.apply):
+            fn.argtypes = [ctypes.c_void_p]
+            fn.restype = None
+
+    @staticmethod
+    def pointer_table(arrays: dict):
+        """A ctypes array of the arrays' data pointers in :data:`SLOTS` order (the arrays must
+        stay alive and unmoved while the table is used)."""
+        table = (ctypes.c_void_p * len(SLOTS))(*(arrays[k].ctypes.data for k in SLOTS))
+        return table, ctypes.addressof(table)
 
 
 @functools.lru_cache(maxsize=1)

@@ -8,7 +8,7 @@
  *   V (cap, nc + 1) int32 class votes, the last column counts unknown codes
  * Detections D (m, 4): xi, y, height, radius (material coordinates, mm).
  *
- * trk_gate  builds D and the class columns, gates every track/detection pair by position
+ * trk_gate  finishes D (xi = x - T) and the class columns, gates every track/detection pair by position
  *           (constant or travel-dependent gate) and by height/radius, and says whether the
  *           pairs are ambiguous (a track or a detection in two pairs);
  * trk_apply folds the (now one-to-one) pairs in, counts misses, confirms, suppresses
@@ -25,23 +25,25 @@ enum { ID, NHIT, CONF, FFRAME, MISS, LFRAME, LENC, NI };
 enum { P_T, P_GMIN, P_GMAX, P_K, P_SIG2, P_SREL, P_TOL_ABS_H, P_TOL_ABS_R, P_TOL_REL_H,
        P_TOL_REL_R, P_MID, P_HALF, P_SUPPRESS, NP };
 /* integer parameters (in), counts (out) */
-enum { Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, Q_XY_STRIDE,
+enum { Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID,
        Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ };
+/* slots of the pointer table both entry points take (one argument: a cheap call) */
+enum { A_F, A_I, A_V, A_P, A_Q, A_D, A_CLS, A_CCOL, A_TI, A_DI, A_DP, A_G, A_DCOUNT, A_DET,
+       A_CONF, A_B, A_ZT, A_SEEN, A_ASSIGNED, NA };
 
-/* Gate. xy: detections' belt x, y with row stride Q_XY_STRIDE (doubles); h, r, cls (m,).
- * Out: D (m,4), ccol (m,), pairs ti, di, dp (distance), g (gate) up to n*m, Q_NPAIRS,
- * Q_AMBIGUOUS; dcount (m,) scratch. */
-void trk_gate(const double *F, const double *xy, const double *h, const double *r,
-              const int64_t *cls, const double *P, int64_t *Q, double *D, int64_t *ccol,
-              int64_t *ti, int64_t *di, double *dp, double *g, int64_t *dcount)
+/* Gate. In: D (m,4) with the detections' belt x (not yet xi), y, height, radius; cls (m,).
+ * Out: D's first column as xi = x - T, ccol (m,), pairs ti, di, dp (distance), g (gate) up
+ * to n*m, Q_NPAIRS, Q_AMBIGUOUS; dcount (m,) scratch. */
+void trk_gate(void **a)
 {
-    const int64_t n = Q[Q_N], m = Q[Q_M], nc = Q[Q_NC], st = Q[Q_XY_STRIDE];
+    const double *F = a[A_F], *P = a[A_P];
+    int64_t *Q = a[A_Q], *ccol = a[A_CCOL], *ti = a[A_TI], *di = a[A_DI], *dcount = a[A_DCOUNT];
+    const int64_t *cls = a[A_CLS];
+    double *D = a[A_D], *dp = a[A_DP], *g = a[A_G];
+    const int64_t n = Q[Q_N], m = Q[Q_M], nc = Q[Q_NC];
     const double T = P[P_T], gmin = P[P_GMIN];
     for (int64_t j = 0; j < m; j++) {
-        D[4 * j + 0] = xy[st * j] - T;
-        D[4 * j + 1] = xy[st * j + 1];
-        D[4 * j + 2] = h[j];
-        D[4 * j + 3] = r[j];
+        D[4 * j] = D[4 * j] - T;
         ccol[j] = (cls[j] >= 0 && cls[j] < nc) ? cls[j] : nc;
         dcount[j] = 0;
     }
@@ -98,10 +100,14 @@ static void confirm_row(const double *F, const int64_t *I, const int32_t *V, int
 /* Apply. Pairs (ti, di) one-to-one, ti ascending; F, I, V have room for n + m rows.
  * Out: det (m,) track id or -1, conf_ids and B (k, 6) of the tracks confirmed this frame,
  * Q_NEW, Q_NCONF, Q_SUPPRESSED. Scratch: zt (2n) doubles, seen (n), assigned (m). */
-void trk_apply(double *F, int64_t *I, int32_t *V, const double *D, const int64_t *ccol,
-               const int64_t *ti, const int64_t *di, const double *P, int64_t *Q, int64_t *det,
-               int64_t *conf_ids, double *B, double *zt, uint8_t *seen, uint8_t *assigned)
+void trk_apply(void **a)
 {
+    double *F = a[A_F], *B = a[A_B], *zt = a[A_ZT];
+    int64_t *I = a[A_I], *Q = a[A_Q], *det = a[A_DET], *conf_ids = a[A_CONF];
+    int32_t *V = a[A_V];
+    const double *D = a[A_D], *P = a[A_P];
+    const int64_t *ccol = a[A_CCOL], *ti = a[A_TI], *di = a[A_DI];
+    uint8_t *seen = a[A_SEEN], *assigned = a[A_ASSIGNED];
     const int64_t n = Q[Q_N], m = Q[Q_M], nc = Q[Q_NC], np_ = Q[Q_NPAIRS];
     const int64_t frame = Q[Q_FRAME], encoder = Q[Q_ENCODER], min_hits = Q[Q_MIN_HITS];
     const double T = P[P_T];
