@@ -103,8 +103,9 @@ def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s
         return move_time_s(q_now_deg, q, limits) + limits.latency_s, q
 
     t = 0.0
+    g0 = g(0.0)
     for it in range(1, max_iter + 1):
-        t_new, q = g(t)
+        t_new, q = g0 if it == 1 else g(t)
         if t_new is None:
             break
         if abs(t_new - t) < tol_s:
@@ -115,7 +116,9 @@ def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s
         t = t_new
     # fallback: bisection of h(t) = T(t) − t on [0, t_max] (h(0) > 0 when the lump is reachable now)
     lo, hi = 0.0, t_max_s
-    h_lo, _ = g(lo)
+    h_lo, _ = g0
+    if h_lo is None:                   # not reachable now: no intercept from here
+        return None
     h_hi, _ = g(hi)
     if h_lo is None or h_hi is None or h_hi - hi > 0:
         return None

@@ -77,6 +77,8 @@ class TargetQueue:
         self.max_tries = int(max_tries)
         self.ik = ScalarIK(gate.cal.robot)
         self.belt_dir = tuple(float(v) for v in transform.x_belt_in_robot)
+        self._R_rows = transform.R_cr.tolist()
+        self._t = transform.t_cr.tolist()
         self.y_grid = np.arange(-1000.0, 1000.1, 20.0) if y_grid_mm is None else np.asarray(y_grid_mm, float)
         self.h_grid = np.arange(0.0, 401.0, 25.0) if h_grid_mm is None else np.asarray(h_grid_mm, float)
         table = workspace_exit_table(transform, gate, self.y_grid, self.h_grid,
@@ -254,14 +256,15 @@ class TargetQueue:
         Q = self.Q[:n]
         slack = Q[:, Q_EXIT] - (Q[:, Q_XI] + T_mm)      # belt mm left before the target expires
         order = np.argsort(slack)[: self.max_tries] if n > 1 else [0]
-        tf, ik, limits = self.tf, self.ik, self.motion
-        R, t = tf.R_cr, tf.t_cr
+        ik, limits = self.ik, self.motion
+        R, t = self._R_rows, self._t
         for j in order:
-            xb = Q[j, Q_XI] + T_mm
-            yb, hb = Q[j, Q_Y], Q[j, Q_H] + self.grasp_offset_mm
-            p = R[:, 0] * xb + R[:, 1] * yb + R[:, 2] * hb + t
-            sol = solve_intercept(ik, q_now_deg, (float(p[0]), float(p[1]), float(p[2])),
-                                  self.belt_dir, belt_speed_mm_s, limits,
+            _, xi, yb, hb, _, _ = Q[j].tolist()
+            xb = xi + T_mm
+            hb += self.grasp_offset_mm
+            # belt → robot in scalars (numpy on 3-vectors costs more than the arithmetic)
+            p = tuple(r[0] * xb + r[1] * yb + r[2] * hb + t[i] for i, r in enumerate(R))
+            sol = solve_intercept(ik, q_now_deg, p, self.belt_dir, belt_speed_mm_s, limits,
                                   margin_deg=self.gate.limits.joint_margin_deg)
             if sol is None:
                 self.stats["no_intercept"] += 1
