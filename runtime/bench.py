@@ -128,10 +128,10 @@ def lattice_stream(cal, n_frames=400, rows=6, pitch_mm=66.0, r_mm=28.0, seed=0):
     return frames
 
 
-def _frame_pass(cal, frames, plan_every=1):
+def _frame_pass(cal, frames, plan_every=1, backend="auto"):
     from runtime.motion import ScalarIK
     from runtime.pipeline import Sorter
-    s = Sorter(cal, pick_classes=[1])
+    s = Sorter(cal, pick_classes=[1], backend=backend)
     q = ScalarIK(cal.robot)(0.0, 200.0, -750.0)
     t_frame, t_plan = [], []
     for k, (e, u, v, r, h, c) in enumerate(frames):
@@ -149,7 +149,8 @@ def frame_bench(cal, n_frames=600, repeats=5):
     """Per-frame cost: a dense lattice (≈ 55 uncut of 60 detections a frame) and the default
     simulated stream (≈ 6); several passes, the median of each pass (best and median reported).
     Includes validation, sieve, transform, tracker and queue; ``plan`` (intercept + safety gate
-    for up to 4 candidates) is timed separately, once per frame."""
+    for up to 4 candidates) is timed separately, once per frame. With the tracker's C kernel
+    and, as ``dense_numpy`` / ``stream_numpy``, with its numpy fallback."""
     from runtime.sieve import sieve_bbox
     from studies.stream import StreamConfig, simulate_stream
     dense = lattice_stream(cal, n_frames)
@@ -158,16 +159,22 @@ def frame_bench(cal, n_frames=600, repeats=5):
     st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
     real = [(int(enc[k]), d["u"][st[k]:st[k + 1]], d["v"][st[k]:st[k + 1]], d["radius_px"][st[k]:st[k + 1]],
              d["height"][st[k]:st[k + 1]], d["cls"][st[k]:st[k + 1]]) for k in range(len(enc))]
+    from runtime import native
     out = {"load_average_1min": os.getloadavg()[0]}
-    for name, frames in (("dense", dense), ("stream", real)):
+    backends = ("c", "numpy") if native.load() is not None else ("numpy",)
+    for name, frames, backend in [(n, f, b) for b in backends
+                                  for n, f in (("dense", dense), ("stream", real))]:
         meds, plans, both = [], [], []
         for _ in range(repeats):
-            tf, tp, s = _frame_pass(sim["cal"] if name == "stream" else cal, frames)
+            tf, tp, s = _frame_pass(sim["cal"] if name == "stream" else cal, frames,
+                                    backend=backend)
             meds.append(np.median(tf))
             plans.append(np.median(tp))
             both.append(np.median(tf) + np.median(tp))
         kept = [int(sieve_bbox(u, v, r, cal.camera.image_size).sum()) for _, u, v, r, _, _ in frames]
-        out[name] = {"detections_in_median": float(np.median([len(f[1]) for f in frames])),
+        out[name if backend == backends[0] else f"{name}_{backend}"] = {
+                     "tracker_backend": s.tracker.backend,
+                     "detections_in_median": float(np.median([len(f[1]) for f in frames])),
                      "detections_kept_median": float(np.median(kept)),
                      "frame_ms_median_best": 1e3 * float(min(meds)),
                      "frame_ms_median_of_passes": 1e3 * float(np.median(meds)),
@@ -257,6 +264,13 @@ def main(argv=None):
                   f"spurious {r['spurious_targets']}{extra}", flush=True)
     if "frame" in args.only:
         out["frame"] = frame_bench(truth_calibration(0))
+        for name, r in out["frame"].items():
+            if isinstance(r, dict):
+                ok = "met" if r["frame_ms_median_best"] <= 0.2 else "MISSED"
+                print(f"frame {name:<13} [{r['tracker_backend']}] {r['detections_in_median']:.0f} in / "
+                      f"{r['detections_kept_median']:.0f} kept: {r['frame_ms_median_best']:.3f} ms "
+                      f"(median of passes {r['frame_ms_median_of_passes']:.3f}; goal 0.2 ms: {ok}); "
+                      f"+ plan {r['plan_ms_median_best']:.3f} ms", flush=True)
         print("frame:", json.dumps(out["frame"]), flush=True)
     if "hour" in args.only:
         out["hour"] = hour_bench()

@@ -497,6 +497,7 @@ class BeltTracker:
             k = self._pair_cap
             self._ti, self._di = np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
             self._dp, self._g = np.zeros(k), np.zeros(k)
+            self._Q[nv.Q_PAIR_CAP] = k
         cap = len(self.F)
         if getattr(self, "_zt", None) is None or len(self._seen) < cap:
             self._zt, self._seen = np.zeros(2 * cap), np.zeros(cap, dtype=np.uint8)
@@ -512,8 +513,8 @@ class BeltTracker:
         m, n = len(xy_belt), self.size
         while self.size + m > len(self.F):      # room for every detection as a new track
             self._grow()
-        if m > self._det_cap or n * m > self._pair_cap:
-            self._bind(m, n * m)
+        if m > self._det_cap:
+            self._bind(m)
         D = self._D[:m]
         # copies into the kernel's buffers (any strides, scalars broadcast; the kernel turns
         # belt x into ξ)
@@ -525,7 +526,11 @@ class BeltTracker:
         P[nv.P_T] = T
         Q[nv.Q_N], Q[nv.Q_M], Q[nv.Q_FRAME], Q[nv.Q_ENCODER] = n, m, frame, encoder
         Q[nv.Q_NEXT_ID] = self.next_id
+        Q[nv.Q_PREPARED] = 0
         self._kernel.gate(self._ptr)
+        if Q[nv.Q_NPAIRS] > self._pair_cap:    # more gated pairs than room: grow, gate again
+            self._bind(m, int(Q[nv.Q_NPAIRS]))
+            self._kernel.gate(self._ptr)
         if Q[nv.Q_AMBIGUOUS]:
             npairs = int(Q[nv.Q_NPAIRS])
             ti, di = self._ti[:npairs].copy(), self._di[:npairs].copy()

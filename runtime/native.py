@@ -18,8 +18,8 @@ from calib.native import build_shared
 # index names shared with tracker_kernel.c (its enums)
 P_T, P_GMIN, P_GMAX, P_K, P_SIG2, P_SREL, P_TOL_ABS_H, P_TOL_ABS_R, P_TOL_REL_H, P_TOL_REL_R, \
     P_MID, P_HALF, P_SUPPRESS, NP = range(14)
-Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, \
-    Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ = range(14)
+Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, Q_PAIR_CAP, \
+    Q_PREPARED, Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ = range(16)
 # the pointer table both entry points take, in slot order
 SLOTS = ("F", "I", "V", "P", "Q", "D", "CLS", "CCOL", "TI", "DI", "DP", "G", "DCOUNT", "DET",
          "CONF", "B", "ZT", "SEEN", "ASSIGNED")

@@ -25,28 +25,33 @@ enum { ID, NHIT, CONF, FFRAME, MISS, LFRAME, LENC, NI };
 enum { P_T, P_GMIN, P_GMAX, P_K, P_SIG2, P_SREL, P_TOL_ABS_H, P_TOL_ABS_R, P_TOL_REL_H,
        P_TOL_REL_R, P_MID, P_HALF, P_SUPPRESS, NP };
 /* integer parameters (in), counts (out) */
-enum { Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID,
-       Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ };
+enum { Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, Q_PAIR_CAP,
+       Q_PREPARED, Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ };
 /* slots of the pointer table both entry points take (one argument: a cheap call) */
 enum { A_F, A_I, A_V, A_P, A_Q, A_D, A_CLS, A_CCOL, A_TI, A_DI, A_DP, A_G, A_DCOUNT, A_DET,
        A_CONF, A_B, A_ZT, A_SEEN, A_ASSIGNED, NA };
 
 /* Gate. In: D (m,4) with the detections' belt x (not yet xi), y, height, radius; cls (m,).
- * Out: D's first column as xi = x - T, ccol (m,), pairs ti, di, dp (distance), g (gate) up
- * to n*m, Q_NPAIRS, Q_AMBIGUOUS; dcount (m,) scratch. */
+ * Out: D's first column as xi = x - T and ccol (m,), once per frame (Q_PREPARED); pairs ti,
+ * di, dp (distance), g (gate), at most Q_PAIR_CAP of them written; Q_NPAIRS = the number of
+ * pairs (when it exceeds the capacity the caller grows the buffers and calls again);
+ * Q_AMBIGUOUS; dcount (m,) scratch. */
 void trk_gate(void **a)
 {
     const double *F = a[A_F], *P = a[A_P];
     int64_t *Q = a[A_Q], *ccol = a[A_CCOL], *ti = a[A_TI], *di = a[A_DI], *dcount = a[A_DCOUNT];
     const int64_t *cls = a[A_CLS];
     double *D = a[A_D], *dp = a[A_DP], *g = a[A_G];
-    const int64_t n = Q[Q_N], m = Q[Q_M], nc = Q[Q_NC];
+    const int64_t n = Q[Q_N], m = Q[Q_M], nc = Q[Q_NC], cap = Q[Q_PAIR_CAP];
     const double T = P[P_T], gmin = P[P_GMIN];
-    for (int64_t j = 0; j < m; j++) {
-        D[4 * j] = D[4 * j] - T;
-        ccol[j] = (cls[j] >= 0 && cls[j] < nc) ? cls[j] : nc;
-        dcount[j] = 0;
+    if (!Q[Q_PREPARED]) {
+        for (int64_t j = 0; j < m; j++) {
+            D[4 * j] = D[4 * j] - T;
+            ccol[j] = (cls[j] >= 0 && cls[j] < nc) ? cls[j] : nc;
+        }
+        Q[Q_PREPARED] = 1;
     }
+    for (int64_t j = 0; j < m; j++) dcount[j] = 0;
     int64_t k = 0;
     int ambiguous = 0;
     for (int64_t t = 0; t < n; t++) {
@@ -69,7 +74,7 @@ void trk_gate(void **a)
             double dist = hypot(dx, d[1] - f[LY]);
             if (!(dist <= gate)) continue;
             if (!(fabs(d[2] - f[LH]) <= tol_h && fabs(d[3] - f[LR]) <= tol_r)) continue;
-            ti[k] = t; di[k] = j; dp[k] = dist; g[k] = gate;
+            if (k < cap) { ti[k] = t; di[k] = j; dp[k] = dist; g[k] = gate; }
             if (k > first || ++dcount[j] > 1) ambiguous = 1;   /* short-circuit: count once */
             k++;
         }

@@ -129,6 +129,21 @@ def test_strided_and_scalar_inputs():
     assert b.size == 4
 
 
+def test_many_pairs_in_one_gate():
+    """Forty detections on one spot for several frames (pile-up of garbage): more gated pairs
+    than the kernel's first buffers hold; it grows them and gives the numpy results."""
+    a = BeltTracker(0.05, (-800.0, 800.0), backend="numpy")
+    b = BeltTracker(0.05, (-800.0, 800.0), backend="c")
+    rng = np.random.default_rng(1)
+    start_cap = b._pair_cap
+    for k in range(5):
+        xy = rng.normal(0, 2, (40, 2))
+        h, r, c = np.full(40, 20.0), np.full(40, 30.0), rng.integers(0, 2, 40)
+        ra, rb = a.update(xy, h, r, c, 0, k), b.update(xy, h, r, c, 0, k)
+        assert ra[0].tolist() == rb[0].tolist() and ra[1] == rb[1] and tables(a) == tables(b)
+    assert b._pair_cap > start_cap and b.stats["ambiguous_frames"] >= 1
+
+
 def test_without_a_compiler_the_numpy_path_runs():
     """SORTCAL_NO_JIT: "auto" falls back to numpy; "c" says why it cannot run."""
     code = ("from runtime.dedup import BeltTracker\n"
