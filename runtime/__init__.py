@@ -1,7 +1,7 @@
 """sortcal runtime: what the sorting program imports on the line.
 
-Light on purpose: numpy and the light sortcal modules only (``calib.calfile``,
-``kinematics.delta/camera/belt``); scipy's ``linear_sum_assignment`` is imported lazily, and
+Light on purpose: numpy, ctypes and the light sortcal modules only (``calib.calfile``,
+``calib.native``, ``kinematics.delta/camera/belt``); scipy's ``linear_sum_assignment`` is imported lazily, and
 only when a frame has an ambiguous association.
 
 Modules, one job each:
@@ -12,6 +12,8 @@ Modules, one job each:
   paper's centroid-in-[r, L − r] rule);
 - :mod:`runtime.framerate` — the paper's Eq. 17 as printed and a corrected planner;
 - :mod:`runtime.dedup` — the paper's Eq. 18 rule and our belt tracker (one target per lump);
+- :mod:`runtime.native` — the tracker's per-frame C kernel (``tracker_kernel.c``, ctypes; built
+  once by gcc, cached; without it the tracker runs its numpy path, with identical results);
 - :mod:`runtime.motion` — trapezoidal motion-time model of the Delta, intercept solver;
 - :mod:`runtime.targeting` — the target queue (the paper's information database), pick plans;
 - :mod:`runtime.safety` — the one gate every robot command passes through;

@@ -94,5 +94,5 @@ def run(args) -> int:
     dropped = {k: v for k, v in result["dropped"].items() if v}
     print(f"sortcal replay: {stream['n_frames']} frames, {stream['n_detections']} detections, "
           f"{len(result['targets'])} targets; dropped {dropped or 'none'}; "
-          f"{result['seconds']:.2f} s", file=sys.stderr)
+          f"{result['seconds']:.2f} s (tracker: {result['sorter'].tracker.backend})", file=sys.stderr)
     return 0

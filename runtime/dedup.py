@@ -191,7 +191,10 @@ class BeltTracker:
     """One track per physical lump; ``update(...)`` once per frame (in encoder order or not).
 
     ``field_x_mm``: (x_lo, x_hi) of the image's footprint on the belt (mm, belt frame); a lump is
-    expected to be seen while ``x_lo + r ≤ x ≤ x_hi − r``.
+    expected to be seen while ``x_lo + r ≤ x ≤ x_hi − r``. ``backend``: "c" (the compiled
+    kernel of :mod:`runtime.native`; RuntimeError when it cannot be built), "numpy", or "auto"
+    (C when available); both give the same results bit for bit, C ≈ 2× faster per frame.
+    The kernel copies the settings of ``config`` at construction.
     """
 
     def __init__(self, f_mm_per_count: float, field_x_mm, config: TrackerConfig | None = None,

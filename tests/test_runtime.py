@@ -60,6 +60,7 @@ def run_sim(sim, dedup="track", **kw):
 # --- imports ------------------------------------------------------------------------------
 def test_runtime_import_is_light():
     code = ("import sys, runtime, runtime.pipeline, runtime.cli, runtime.replay, runtime.framerate\n"
+            "runtime.dedup.BeltTracker(0.05, (0.0, 1.0))   # loads (or builds) the C kernel\n"
             "heavy = [m for m in ('casadi', 'pinocchio', 'cv2', 'matplotlib', 'scipy', 'pandas', 'dask')"
             " if m in sys.modules]\n"
             "print(','.join(heavy))")
