@@ -521,7 +521,7 @@ class BeltTracker:
         D = self._D[:m]
         # copies into the kernel's buffers (any strides, scalars broadcast; the kernel turns
         # belt x into ξ)
-        np.copyto(D[:, :2], xy_belt)
+        np.copyto(D[:, :2], xy_belt[:, :2])
         np.copyto(D[:, 2], height_mm)
         np.copyto(D[:, 3], radius_mm)
         np.copyto(self._cls[:m], cls)

@@ -127,6 +127,11 @@ def test_strided_and_scalar_inputs():
         rb = b.update(xy, 20.0, np.full(4, 30.0), np.array([1, 0, 1, 0]), 1400 * k, k)
         assert ra[0].tolist() == rb[0].tolist() and tables(a) == tables(b)
     assert b.size == 4
+    # (N, 3) points are read as their first two columns, like the numpy path
+    xyz = np.c_[xy, np.full(4, 5.0)]
+    ra, rb = a.update(xyz, 20.0, np.full(4, 30.0), np.array([1, 0, 1, 0]), 5600, 4), \
+        b.update(xyz, 20.0, np.full(4, 30.0), np.array([1, 0, 1, 0]), 5600, 4)
+    assert ra[0].tolist() == rb[0].tolist() and tables(a) == tables(b)
 
 
 def test_many_pairs_in_one_gate():
