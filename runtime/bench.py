@@ -32,17 +32,14 @@ import numpy as np  # noqa: E402
 def run_arrays(sim, dedup="track", sieve="bbox", delta_mm=10.0, record=True, pick=False):
     """Run a simulated stream (arrays) through a Sorter; returns (sorter, retired, members)."""
     from runtime.pipeline import Sorter
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    nf = len(enc)
-    st = np.searchsorted(d["frame"], np.arange(nf + 1))
+    from studies.stream import frame_inputs
+    d = sim["det"]
     s = Sorter(sim["cal"], dedup=dedup, sieve=sieve, paper_delta_mm=delta_mm, record=record,
                with_queue=pick, pick_classes=[1])
     keys = np.arange(len(d["frame"]))
     retired = []
-    for k in range(nf):
-        a, b = st[k], st[k + 1]
-        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
-                      d["cls"][a:b], frame=k, t_s=k / 7.0, keys=keys[a:b])
+    for k, (args, rows) in enumerate(frame_inputs(sim)):
+        res = s.frame(*args, frame=k, t_s=k / 7.0, keys=keys[rows])
         retired += res.retired
     retired += s.finish()
     members = {}
@@ -152,13 +149,10 @@ def frame_bench(cal, n_frames=600, repeats=5):
     for up to 4 candidates) is timed separately, once per frame. With the tracker's C kernel
     and, as ``dense_numpy`` / ``stream_numpy``, with its numpy fallback."""
     from runtime.sieve import sieve_bbox
-    from studies.stream import StreamConfig, simulate_stream
+    from studies.stream import StreamConfig, frame_inputs, simulate_stream
     dense = lattice_stream(cal, n_frames)
     sim = simulate_stream(StreamConfig(lumps=400, seed=3))
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
-    real = [(int(enc[k]), d["u"][st[k]:st[k + 1]], d["v"][st[k]:st[k + 1]], d["radius_px"][st[k]:st[k + 1]],
-             d["height"][st[k]:st[k + 1]], d["cls"][st[k]:st[k + 1]]) for k in range(len(enc))]
+    real = [args for args, _ in frame_inputs(sim)]
     from runtime import native
     out = {"load_average_1min": os.getloadavg()[0]}
     backends = ("c", "numpy") if native.load() is not None else ("numpy",)
@@ -208,21 +202,18 @@ def soak_bench(hours=2.0):
     """Long run with belt stops, a short reversal each minute and spurious blobs; memory."""
     from runtime.motion import ScalarIK
     from runtime.pipeline import Sorter
-    from studies.stream import StreamConfig, simulate_stream
+    from studies.stream import StreamConfig, frame_inputs, simulate_stream
     n_lumps = int(hours * 14600)
     sim = simulate_stream(StreamConfig(lumps=n_lumps, seed=7, stop_every_s=120, stop_s=20,
                                        reverse_every_s=60, reverse_mm=100, spurious_per_frame=0.5))
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
+    frames = frame_inputs(sim)
     s = Sorter(sim["cal"], pick_classes=[1])
     q = ScalarIK(sim["cal"].robot)(0.0, 200.0, -750.0)
     tracemalloc.start()
     samples = []
     busy = 0.0
-    for k in range(len(enc)):
-        a, b = st[k], st[k + 1]
-        s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
-                d["cls"][a:b], frame=k, t_s=k / 7.0)
+    for k, (args, _) in enumerate(frames):
+        s.frame(*args, frame=k, t_s=k / 7.0)
         if k / 7.0 >= busy:
             p = s.plan(q)
             if p is not None:
@@ -234,7 +225,7 @@ def soak_bench(hours=2.0):
     cur, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     half = len(samples) // 2
-    return {"frames": int(len(enc)), "hours_of_stream": len(enc) / 7.0 / 3600,
+    return {"frames": len(frames), "hours_of_stream": len(frames) / 7.0 / 3600,
             "traced_bytes_first_half_max": int(max(c for _, c, _, _ in samples[:half])),
             "traced_bytes_second_half_max": int(max(c for _, c, _, _ in samples[half:])),
             "traced_peak_bytes": int(peak), "tracks_max": int(max(t for *_, t, _ in samples)),

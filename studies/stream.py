@@ -242,6 +242,20 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
             "truth": truth, "config": cfg, "seen": np.unique(pl[detected])}
 
 
+def frame_inputs(sim):
+    """Per frame of a simulated stream: the positional arguments of
+    :meth:`runtime.pipeline.Sorter.frame` — ``(encoder, u, v, radius_px, height, cls)``, views
+    into ``sim["det"]`` — and the frame's detection rows (a slice, e.g. for ``keys``)."""
+    d, enc = sim["det"], sim["frames"]["encoder"]
+    starts = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
+    out = []
+    for k in range(len(enc)):
+        rows = slice(int(starts[k]), int(starts[k + 1]))
+        out.append(((int(enc[k]), d["u"][rows], d["v"][rows], d["radius_px"][rows],
+                     d["height"][rows], d["cls"][rows]), rows))
+    return out
+
+
 def stream_rows(sim):
     """STREAM CSV text (header + rows; frames without detections get one row with empty u, v)."""
     enc = sim["frames"]["encoder"]

@@ -21,8 +21,8 @@ from runtime.safety import ScalarFK, SafetyGate
 from runtime.sieve import sieve_bbox, sieve_paper
 from runtime.targeting import TargetQueue
 from runtime.transform import FrameTransform
-from studies.stream import (StreamConfig, _segment, evaluate_members, simulate_stream,
-                            truth_at, truth_calibration, write_stream)
+from studies.stream import (StreamConfig, _segment, evaluate_members, frame_inputs,
+                            simulate_stream, truth_at, truth_calibration, write_stream)
 
 
 @pytest.fixture(scope="module")
@@ -36,16 +36,12 @@ def sim():
 
 
 def run_sim(sim, dedup="track", **kw):
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    nf = len(enc)
-    st = np.searchsorted(d["frame"], np.arange(nf + 1))
+    d = sim["det"]
     s = Sorter(sim["cal"], dedup=dedup, record=True, **kw)
     keys = np.arange(len(d["frame"]))
     retired = []
-    for k in range(nf):
-        a, b = st[k], st[k + 1]
-        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b],
-                      d["height"][a:b], d["cls"][a:b], frame=k, t_s=k / 7.0, keys=keys[a:b])
+    for k, (args, rows) in enumerate(frame_inputs(sim)):
+        res = s.frame(*args, frame=k, t_s=k / 7.0, keys=keys[rows])
         retired += res.retired
     retired += s.finish()
     if dedup == "track":
@@ -243,14 +239,10 @@ def test_queue_picks_expires_and_removes(cal):
 def test_sorter_plans_safe_picks_on_a_stream(sim):
     """A simulated pick loop: every planned command passes the gate and is reachable."""
     s = Sorter(sim["cal"], pick_classes=[1])
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
     q = ScalarIK(sim["cal"].robot)(0.0, 200.0, -750.0)
     busy_until, picks = 0.0, 0
-    for k in range(len(enc)):
-        a, b = st[k], st[k + 1]
-        s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
-                d["cls"][a:b], frame=k, t_s=k / 7.0)
+    for k, (args, _) in enumerate(frame_inputs(sim)):
+        s.frame(*args, frame=k, t_s=k / 7.0)
         if k / 7.0 >= busy_until:
             p = s.plan(q)
             if p is not None:
@@ -361,13 +353,9 @@ def test_sorter_sieve_matches_sieve_bbox(cal):
 @pytest.mark.parametrize("min_hits", [1, 2, 3])
 def test_queue_gets_every_confirmed_pick_class_lump(sim, min_hits):
     s = Sorter(sim["cal"], pick_classes=[1], tracker_config=TrackerConfig(min_hits=min_hits))
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
     n_conf = 0
-    for k in range(400):
-        a, b = st[k], st[k + 1]
-        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
-                      d["cls"][a:b], frame=k)
+    for k, (args, _) in enumerate(frame_inputs(sim)[:400]):
+        res = s.frame(*args, frame=k)
         n_conf += len(res.confirmed)
     qs = s.queue.stats
     assert n_conf > 50
@@ -377,14 +365,10 @@ def test_queue_gets_every_confirmed_pick_class_lump(sim, min_hits):
 def test_queue_positions_track_the_fused_estimate(sim):
     """Queued targets end with the tracker's final fused position (deferred refresh included)."""
     s = Sorter(sim["cal"], pick_classes=[1])
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    st = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
     final = {}
     checked = 0
-    for k in range(600):
-        a, b = st[k], st[k + 1]
-        res = s.frame(int(enc[k]), d["u"][a:b], d["v"][a:b], d["radius_px"][a:b], d["height"][a:b],
-                      d["cls"][a:b], frame=k)
+    for k, (args, _) in enumerate(frame_inputs(sim)[:600]):
+        res = s.frame(*args, frame=k)
         for t in res.retired:
             final[t.id] = t.x_belt_mm - t.travel_mm
         if k % 10 == 0:

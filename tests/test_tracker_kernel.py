@@ -17,17 +17,13 @@ from hypothesis import strategies as st
 from runtime import native
 from runtime.dedup import BeltTracker, TrackerConfig
 from runtime.pipeline import Sorter
-from studies.stream import StreamConfig, simulate_stream
+from studies.stream import StreamConfig, frame_inputs, simulate_stream
 
 pytestmark = pytest.mark.skipif(native.load() is None, reason="no C compiler: numpy path only")
 
 
 def frames_of(sim):
-    d, enc = sim["det"], sim["frames"]["encoder"]
-    st_ = np.searchsorted(d["frame"], np.arange(len(enc) + 1))
-    return [(int(enc[k]), d["u"][st_[k]:st_[k + 1]], d["v"][st_[k]:st_[k + 1]],
-             d["radius_px"][st_[k]:st_[k + 1]], d["height"][st_[k]:st_[k + 1]],
-             d["cls"][st_[k]:st_[k + 1]]) for k in range(len(enc))]
+    return [args for args, _ in frame_inputs(sim)]
 
 
 def tables(tr):
