@@ -29,13 +29,14 @@ import tracemalloc  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def run_arrays(sim, dedup="track", sieve="bbox", delta_mm=10.0, record=True, pick=False):
-    """Run a simulated stream (arrays) through a Sorter; returns (sorter, retired, members)."""
+def run_arrays(sim, dedup="track", **sorter_kw):
+    """Run a simulated stream (arrays) through a Sorter (recording members, no target queue
+    unless ``sorter_kw`` says otherwise); returns (sorter, retired, members: target → the
+    truth ids of its detections)."""
     from runtime.pipeline import Sorter
     from studies.stream import frame_inputs
     d = sim["det"]
-    s = Sorter(sim["cal"], dedup=dedup, sieve=sieve, paper_delta_mm=delta_mm, record=record,
-               with_queue=pick, pick_classes=[1])
+    s = Sorter(sim["cal"], dedup=dedup, **{"record": True, "with_queue": False, **sorter_kw})
     keys = np.arange(len(d["frame"]))
     retired = []
     for k, (args, rows) in enumerate(frame_inputs(sim)):
@@ -64,7 +65,7 @@ def dedup_bench(n_lumps, seeds, deltas=(5.0, 10.0, 20.0, 40.0)):
         rows[-1].update(ratio)
         for sieve in ("bbox", "paper") if deltas else ():
             for delta in deltas:
-                _, _, m = run_arrays(sim, dedup="paper", sieve=sieve, delta_mm=delta)
+                _, _, m = run_arrays(sim, dedup="paper", sieve=sieve, paper_delta_mm=delta)
                 rows.append({"seed": seed, "method": f"paper Δ={delta:g} sieve={sieve}",
                              **evaluate_members(m, n, sim["seen"])})
     return rows

@@ -13,6 +13,7 @@ import pytest
 from calib.cli import main as sortcal_main
 from kinematics.delta import DeltaGeometry
 from runtime import framerate
+from runtime.bench import run_arrays
 from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig
 from runtime.motion import MotionLimits, ScalarIK, move_time_s, solve_intercept
 from runtime.pipeline import Sorter
@@ -33,24 +34,6 @@ def cal():
 @pytest.fixture(scope="module")
 def sim():
     return simulate_stream(StreamConfig(lumps=600, seed=11))
-
-
-def run_sim(sim, dedup="track", **kw):
-    d = sim["det"]
-    s = Sorter(sim["cal"], dedup=dedup, record=True, **kw)
-    keys = np.arange(len(d["frame"]))
-    retired = []
-    for k, (args, rows) in enumerate(frame_inputs(sim)):
-        res = s.frame(*args, frame=k, t_s=k / 7.0, keys=keys[rows])
-        retired += res.retired
-    retired += s.finish()
-    if dedup == "track":
-        members = {t.id: [d["truth_id"][j] for j in s.tracker.members[t.id]] for t in retired}
-    else:
-        members = {}
-        for key, lab in s.paper_members:
-            members.setdefault(lab, []).append(d["truth_id"][key])
-    return s, retired, members
 
 
 # --- imports ------------------------------------------------------------------------------
@@ -151,7 +134,7 @@ def test_frame_rate_planner():
 
 # --- de-duplication ------------------------------------------------------------------------
 def test_tracker_one_target_per_lump(sim):
-    s, retired, members = run_sim(sim)
+    s, retired, members = run_arrays(sim)
     ev = evaluate_members(members, len(sim["truth"]["lump"]), sim["seen"])
     assert ev["duplicates"] == 0 and ev["misses"] == 0 and ev["merges"] == 0
     assert ev["spurious_targets"] == 0
@@ -159,7 +142,7 @@ def test_tracker_one_target_per_lump(sim):
 
 
 def test_paper_rule_merges_and_duplicates(sim):
-    _, _, members = run_sim(sim, dedup="paper")
+    _, _, members = run_arrays(sim, dedup="paper")
     ev = evaluate_members(members, len(sim["truth"]["lump"]), sim["seen"])
     assert ev["duplicates"] > 0 and ev["merges"] > 0
 
@@ -173,7 +156,7 @@ def test_paper_rule_compares_distances_only():
 
 
 def test_fused_positions_beat_single_sightings(sim):
-    s, retired, members = run_sim(sim)
+    s, retired, members = run_arrays(sim)
     f = sim["cal"].encoder_scale_mm_per_count
     d = sim["det"]
     tf = FrameTransform(sim["cal"])
