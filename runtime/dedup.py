@@ -492,8 +492,9 @@ class BeltTracker:
         if m > self._det_cap:
             self._det_cap = max(m, 2 * self._det_cap)
             k = self._det_cap
-            self._D, self._cls, self._ccol = np.zeros((k, 4)), np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
-            self._dcount, self._det = np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
+            self._D = np.zeros((k, 4))
+            self._cls, self._ccol, self._dcount, self._det = (np.zeros(k, dtype=np.int64)
+                                                              for _ in range(4))
             self._assigned = np.zeros(k, dtype=np.uint8)
         if pairs > self._pair_cap:
             self._pair_cap = max(pairs, 2 * self._pair_cap)
