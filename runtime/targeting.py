@@ -90,16 +90,13 @@ class TargetQueue:
                      for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0)
         nb[0, :] = nb[-1, :] = nb[:, 0] = nb[:, -1] = -np.inf
         self.exit_table = nb
-        self._exit_flat = nb.ravel()
         dy, dh = np.diff(self.y_grid), np.diff(self.h_grid)
         if not (np.allclose(dy, dy[0]) and np.allclose(dh, dh[0])):
             raise ValueError("y and h grids must be uniform")
-        self._y0, self._inv_dy, self._ny = self.y_grid[0], 1.0 / dy[0], len(self.y_grid) - 1
-        self._h0, self._inv_dh, self._nh = self.h_grid[0], 1.0 / dh[0], len(self.h_grid) - 1
-        self._yh0 = np.array([self._y0, self._h0])
-        self._inv_dyh = np.array([self._inv_dy, self._inv_dh])
-        self._nyh = np.array([self._ny, self._nh], dtype=np.int64)
-        self._exit_2d = self._exit_flat.reshape(nb.shape)   # a view: (iy, ih) lookups
+        # grid of (y, h): origin, inverse step, last index
+        self._yh0 = np.array([self.y_grid[0], self.h_grid[0]])
+        self._inv_dyh = np.array([1.0 / dy[0], 1.0 / dh[0]])
+        self._nyh = np.array([len(self.y_grid) - 1, len(self.h_grid) - 1], dtype=np.int64)
         self.Q = np.zeros((64, 6))
         self.size = 0
         self.stats = {"queued": 0, "picked": 0, "expired": 0, "not_a_pick_class": 0,
@@ -110,45 +107,28 @@ class TargetQueue:
         table. Nearest grid node, whose value is the smallest over its 3×3 neighbourhood (so
         never more than the true exit anywhere within half a step); indices clipped to the
         table, whose border is unreachable (−inf)."""
-        iy = ((np.asarray(y_mm, dtype=float) - self._y0) * self._inv_dy + 0.5).astype(np.int64)
-        ih = ((np.asarray(h_mm, dtype=float) - self._h0) * self._inv_dh + 0.5).astype(np.int64)
+        y, h = np.broadcast_arrays(np.asarray(y_mm, dtype=float).reshape(-1),
+                                   np.asarray(h_mm, dtype=float).reshape(-1))
+        return self._exit_of(np.column_stack([y, h]))
+
+    def _exit_of(self, yh):
+        """:meth:`exit_x` of a (k, 2) array of (y, h), both grid indices in one pass."""
+        ij = ((yh - self._yh0) * self._inv_dyh + 0.5).astype(np.int64)
         # np.maximum / np.minimum in place: the same as np.clip for ints, without its overhead
-        np.maximum(iy, 0, out=iy)
-        np.minimum(iy, self._ny, out=iy)
-        np.maximum(ih, 0, out=ih)
-        np.minimum(ih, self._nh, out=ih)
-        return self._exit_flat.take(iy * (self._nh + 1) + ih)
+        np.maximum(ij, 0, out=ij)
+        np.minimum(ij, self._nyh, out=ij)
+        return self.exit_table[ij[:, 0], ij[:, 1]]
 
     # --- the database ------------------------------------------------------------------
     def add(self, ids, xi_mm, y_mm, h_mm, cls):
-        """Queue confirmed lumps (float arrays (N,)); lumps of other classes are counted and
+        """Queue confirmed lumps (arrays (N,)); lumps of other classes are counted and
         skipped."""
-        if not all(type(a) is np.ndarray and a.dtype == float and a.ndim == 1
-                   for a in (ids, xi_mm, y_mm, h_mm, cls)):
-            ids, xi_mm, y_mm, h_mm, cls = (np.asarray(a, dtype=float).reshape(-1)
-                                           for a in (ids, xi_mm, y_mm, h_mm, cls))
-        ids, xi, y, h = ids, xi_mm, y_mm, h_mm
-        if self.pick_classes is not None:
-            if len(self.pick_classes) == 1:
-                keep = cls == self.pick_classes[0]
-            else:
-                keep = (cls[:, None] == self.pick_classes[None, :]).any(1)
-            if not keep.all():
-                self.stats["not_a_pick_class"] += int(len(keep) - keep.sum())
-                ids, xi, y, h, cls = ids[keep], xi[keep], y[keep], h[keep], cls[keep]
-        k = len(ids)
-        if not k:
-            return
-        while self.size + k > len(self.Q):
-            self.Q = np.vstack([self.Q, np.zeros_like(self.Q)])
-        block = self.Q[self.size:self.size + k]
-        block[:, Q_ID], block[:, Q_XI], block[:, Q_Y], block[:, Q_H], block[:, Q_CLS] = ids, xi, y, h, cls
-        block[:, Q_EXIT] = self.exit_x(y, h + self.grasp_offset_mm)
-        self.size += k
-        self.stats["queued"] += k
+        cols = [np.asarray(a, dtype=float).reshape(-1) for a in (ids, xi_mm, y_mm, h_mm, cls)]
+        self.add_block(np.column_stack(cols + [np.zeros(len(cols[0]))]))
 
     def add_block(self, B):
-        """Queue a (k, 6) block [id, ξ, y, height, class, ·] (the tracker's confirmations)."""
+        """Queue a (k, 6) block [id, ξ, y, height, class, ·] (the tracker's confirmations);
+        lumps of other classes are counted and skipped."""
         if self.pick_classes is not None:
             if len(self.pick_classes) == 1:
                 keep = B[:, Q_CLS] == self.pick_classes[0]
@@ -164,19 +144,11 @@ class TargetQueue:
             self.Q = np.vstack([self.Q, np.zeros_like(self.Q)])
         block = self.Q[self.size:self.size + k]
         block[:] = B
-        # exit_x of (y, h + offset), both indices in one pass (same arithmetic per element)
-        if self.grasp_offset_mm:
-            yh = B[:, Q_Y:Q_H + 1].copy()
+        yh = B[:, Q_Y:Q_H + 1]
+        if self.grasp_offset_mm:                # h + 0.0 = h: skip the addition otherwise
+            yh = yh.copy()
             yh[:, 1] += self.grasp_offset_mm
-            yh -= self._yh0
-        else:                                   # h + 0.0 = h: skip the addition
-            yh = B[:, Q_Y:Q_H + 1] - self._yh0
-        yh *= self._inv_dyh
-        yh += 0.5
-        ij = yh.astype(np.int64)
-        np.maximum(ij, 0, out=ij)
-        np.minimum(ij, self._nyh, out=ij)
-        block[:, Q_EXIT] = self._exit_2d[ij[:, 0], ij[:, 1]]
+        block[:, Q_EXIT] = self._exit_of(yh)
         self.size += k
         self.stats["queued"] += k
 
