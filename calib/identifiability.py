@@ -23,8 +23,8 @@ def describe(vector, names) -> str:
     if len(big) == 1:
         return f"{words[0]} alone"
     lead = np.sign(v[big[0]])
-    together = [w for i, w in zip(big, words) if np.sign(v[i]) == lead]
-    against = [w for i, w in zip(big, words) if np.sign(v[i]) != lead]
+    together = [w for i, w in zip(big, words, strict=False) if np.sign(v[i]) == lead]
+    against = [w for i, w in zip(big, words, strict=False) if np.sign(v[i]) != lead]
     text = " and ".join(together) + (" move together" if len(together) > 1 else "")
     if against:
         text += ("; " if len(together) > 1 else " ") + "against " + " and ".join(against)
@@ -47,7 +47,7 @@ def analyse(problem, state) -> dict:
     names = [NAMES[i] for i in cols]
     top = max(evals[-1], 1e-300)
     directions = []
-    for lam, vec in zip(evals, evecs.T):
+    for lam, vec in zip(evals, evecs.T, strict=False):
         std = 1 / np.sqrt(lam) if lam > 1e-12 * top else np.inf
         if std < WEAK_STD:
             continue
@@ -62,7 +62,7 @@ def analyse(problem, state) -> dict:
     prior_dominated = []
     if len(problem.prior_names):
         cov_data = np.linalg.pinv(S_solved, hermitian=True)
-        for name, sigma in zip(problem.prior_names, problem.prior_sigma):
+        for name, sigma in zip(problem.prior_names, problem.prior_sigma, strict=False):
             j = [names[i] for i in solved].index(name)
             data_std = float(np.sqrt(max(cov_data[j, j], 0)))
             if data_std > 0.5 * sigma:

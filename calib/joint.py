@@ -127,7 +127,7 @@ class JointProblem:
         first = np.full(T, np.iinfo(np.int64).max)
         for tgt, enc, idx in ((s.touches.target, s.touches.encoder, s.touches.obs_index),
                               (s.sightings.target, s.sightings.encoder, s.sightings.obs_index)):
-            for k, e, i in zip(tgt, enc, idx):
+            for k, e, i in zip(tgt, enc, idx, strict=False):
                 if i < first[k]:
                     first[k], ref[k] = i, e
         self.target_ref = ref

@@ -102,7 +102,7 @@ def geometry_from_vector(v, template: DeltaGeometry) -> DeltaGeometry:
 def perturb(cal: Calibration, names, delta) -> Calibration:
     """The calibration moved by ``delta`` along the named parameters (local perturbation)."""
     full = np.zeros(N_GLOBAL)
-    for n, d in zip(names, delta):
+    for n, d in zip(names, delta, strict=False):
         full[INDEX[n]] = d
     H = np.array(cal.belt_to_robot, dtype=float)
     R_b = H[:3, :3] @ exp_so3(full[0:3])

@@ -410,7 +410,7 @@ def _csv_observations(path: Path, kind: str):
                 vals = [num(c) for c in cols]
                 if all(v is None for v in vals):
                     return None
-                for c, v in zip(cols, vals):
+                for c, v in zip(cols, vals, strict=False):
                     if v is None:
                         raise where.error(c, "empty while the other columns of the group are set")
                 return vals

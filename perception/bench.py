@@ -111,8 +111,8 @@ def bench_classifier(frames: int = 60) -> dict:
            "accuracy": float(np.mean(np.array(labels) == np.array(y)))}
     for subset, sel in (("all", np.ones(len(y), bool)), ("complete", ~border),
                         ("border", border)):
-        yt = [v for v, s in zip(y, sel) if s]
-        yp = [v for v, s in zip(labels, sel) if s]
+        yt = [v for v, s in zip(y, sel, strict=False) if s]
+        yp = [v for v, s in zip(labels, sel, strict=False) if s]
         for cls in ("coal", "gangue"):
             p, r = precision_recall(yt, yp, cls)
             out[f"{subset}_{cls}_precision"] = p

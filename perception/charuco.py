@@ -58,7 +58,6 @@ class CharucoDetection:
 def detect_charuco(image: np.ndarray, board: BoardSpec, detector=None) -> CharucoDetection:
     """Detect ChArUco corners in a greyscale image (H, W) uint8. ``detector`` may be a reused
     ``cv2.aruco.CharucoDetector`` for ``board``. Returns empty arrays if nothing is found."""
-    import cv2
     if detector is None:
         detector = make_detector(board)
     corners, ids, _, _ = detector.detectBoard(image)
@@ -131,7 +130,7 @@ def calibrate_intrinsics(detections: list[CharucoDetection], board: BoardSpec,
         obj_pts, img_pts, (w, h), K0, np.zeros(5), flags=flags, criteria=crit)
     std_in = np.asarray(std_in, float).ravel()
     names = ("fx", "fy", "cx", "cy") + DIST_NAMES
-    std = {n: float(s) for n, s in zip(names, std_in)}
+    std = {n: float(s) for n, s in zip(names, std_in, strict=False)}
     return IntrinsicsResult(Camera(K, np.asarray(dist, float).ravel()[:5], (w, h)), float(rms),
                             np.asarray(per_view, float).ravel(), std,
                             [r.ravel() for r in rvecs], [t.ravel() for t in tvecs],

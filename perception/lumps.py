@@ -249,6 +249,6 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     lumps.sort(key=lambda l: (l.v, l.u))
     if classifier is not None and lumps:
         labels, scores = classifier.classify(np.stack([l.features for l in lumps]))
-        for lump, label, score in zip(lumps, labels, scores):
+        for lump, label, score in zip(lumps, labels, scores, strict=False):
             lump.cls, lump.score = str(label), float(score)
     return lumps

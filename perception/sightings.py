@@ -93,7 +93,7 @@ def board_sightings(pose: BoardPose, targets: Mapping[str, tuple[float, float, f
     ids = list(targets)
     xyz = pose.to_camera([targets[i] for i in ids])
     heights = height if isinstance(height, Mapping) else {i: height for i in ids}
-    return [sight(i, encoder, camera_xyz=p, height=heights[i]) for i, p in zip(ids, xyz)]
+    return [sight(i, encoder, camera_xyz=p, height=heights[i]) for i, p in zip(ids, xyz, strict=False)]
 
 
 @dataclass

@@ -161,7 +161,7 @@ class RetiredBatch:
         cls = np.where(votes.any(1), votes.argmax(1), -1)
         cols = (self.ids, self.frame, self.encoder, self.x, self.y, self.h, self.r, self.hits, cls)
         return iter([Retired(*vals, True, t) for vals, t in
-                     zip(zip(*(c.tolist() for c in cols)), self.travel.tolist())])
+                     zip(zip(*(c.tolist() for c in cols), strict=False), self.travel.tolist(), strict=False)])
 
 
 # float columns

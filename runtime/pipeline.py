@@ -276,7 +276,7 @@ class Sorter:
 
     def _apply_pending(self):
         if self._pending:
-            cols = [np.concatenate(c) for c in zip(*self._pending)]
+            cols = [np.concatenate(c) for c in zip(*self._pending, strict=False)]
             self._pending.clear()
             order = np.argsort(cols[0], kind="stable")     # refresh wants ascending ids
             self.queue.refresh(*(c[order] for c in cols))
@@ -287,7 +287,7 @@ class Sorter:
             self.paper_targets.append((int(labels[j]), frame, encoder, float(pts[j, 0]),
                                        float(pts[j, 1]), float(h[j]), float(r_mm[j]), int(c[j])))
         if self.record and keys is not None:
-            self.paper_members.extend(zip(keys, labels.tolist()))
+            self.paper_members.extend(zip(keys, labels.tolist(), strict=False))
         det_track = np.full(n_in, -1, dtype=np.int64)
         det_track[idx] = labels
         return FrameResult(det_track, labels[is_new].tolist(), [])

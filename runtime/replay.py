@@ -17,7 +17,7 @@ def _floats(values, rows, name, source):
     try:
         return np.array([float(x) if x != "" else np.nan for x in values])
     except ValueError:
-        for x, row in zip(values, rows):
+        for x, row in zip(values, rows, strict=False):
             try:
                 float(x) if x != "" else None
             except ValueError:

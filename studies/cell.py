@@ -155,7 +155,7 @@ class Cell:
             "camera": self.camera.to_dict(),
             "robot": {"nominal": self.nominal.to_dict(), "true": self.true_robot.to_dict()},
             "targets": [{"id": tid, "belt_at_encoder_ref": p.tolist()} for tid, p in
-                        zip(self.session_target_ids(), self.targets_belt)],
+                        zip(self.session_target_ids(), self.targets_belt, strict=False)],
             "misplaced_observations": list(self.misplaced),
             "validation": [{"id": v["id"][i], "encoder_now": int(v["encoder_now"][i]),
                             "target_robot": v["target_robot"][i].tolist()}

@@ -145,7 +145,7 @@ def _two_panel(df, out, name, panels, methods, suptitle):
     plt = _plt()
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 4.6), squeeze=False)
     any_data = False
-    for ax, panel in zip(axes[0], panels):
+    for ax, panel in zip(axes[0], panels, strict=False):
         series, xlabel, title = panel[:3]
         ticks = panel[3] if len(panel) > 3 else None
         any_data |= _sweep(ax, df, series, xlabel, title, methods, ticklabels=ticks)
@@ -273,7 +273,7 @@ def fig_crb(df, out, crb: dict | None):
         ax.set_ylabel("joint RMS error / Cramér–Rao RMS (–)")
         ax.set_xlabel("condition (label: ratio and bound RMS; each cell's bound at its truth)")
         ax.set_title("Joint method efficiency, all conditions", fontsize=10)
-        for i, (r, b) in enumerate(zip(ratios, bound)):
+        for i, (r, b) in enumerate(zip(ratios, bound, strict=False)):
             ax.text(i, r + 0.02, f"{r:.2f} ({b:.2f} mm)", ha="center", va="bottom", fontsize=6,
                     rotation=90)
         ax.set_ylim(0, max(1.6, max(ratios) * 1.35))

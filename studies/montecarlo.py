@@ -26,7 +26,6 @@ import sys
 import time
 import uuid
 import warnings
-from dataclasses import asdict
 from pathlib import Path
 
 # Before numpy is imported anywhere in this process (NOTES-api: 2 BLAS threads on a busy 2-core

@@ -309,7 +309,7 @@ def evaluate_members(members, n_lumps: int, seen=None):
     """
     owner_count = np.zeros(n_lumps, dtype=np.int64)
     merges = spurious = 0
-    for tid, ids in members.items():
+    for _tid, ids in members.items():
         ids = np.asarray(ids)
         real = ids[ids >= 0]
         if not len(real):

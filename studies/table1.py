@@ -164,13 +164,13 @@ def format_table1(result: dict) -> str:
              ""]
     header = ("serial", "comp. recomputed", "comp. printed", "trad. recomputed", "trad. printed")
     widths = [max(len(h), 8) for h in header]
-    lines.append("  ".join(h.rjust(w) for h, w in zip(header, widths)))
+    lines.append("  ".join(h.rjust(w) for h, w in zip(header, widths, strict=False)))
     lines.append("  ".join("-" * w for w in widths))
     for row in result["rows"]:
         cells = [str(row["serial"]),
                  f"{row['comprehensive_error_mm']:.4f}", str(row["printed_comprehensive_error_mm"]),
                  f"{row['traditional_error_mm']:.4f}", str(row["printed_traditional_error_mm"])]
-        lines.append("  ".join(c.rjust(w) for c, w in zip(cells, widths)))
+        lines.append("  ".join(c.rjust(w) for c, w in zip(cells, widths, strict=False)))
     lines += ["", "Notes:"]
     lines += [f"  - {n}" for n in result["notes"]]
     fit = result.get("lsq_fit")
@@ -188,7 +188,7 @@ def format_table1(result: dict) -> str:
                   "  " + "serial".rjust(6) + "  " + "in-sample error".rjust(15) + "  "
                   + "leave-one-out error".rjust(19)]
         for i, (e_in, e_loo) in enumerate(zip(fit["in_sample_error_mm"],
-                                              fit["leave_one_out_error_mm"])):
+                                              fit["leave_one_out_error_mm"], strict=False)):
             lines.append("  " + str(i + 1).rjust(6) + "  " + f"{e_in:.3f}".rjust(15) + "  "
                          + f"{e_loo:.3f}".rjust(19))
         lines.append("  " + "max".rjust(6) + "  " + f"{fit['in_sample_max_error_mm']:.3f}".rjust(15)

@@ -62,7 +62,7 @@ def test_sigma_hat_is_unbiased_and_covariance_is_honest():
     s2s = np.array(s2s)
     # σ̂² ~ 4 χ²_dof / dof: standard error of the mean is 4·sqrt(2/dof)/sqrt(300)
     assert abs(s2s.mean() - 4.0) < 3 * 4.0 * np.sqrt(2 / dof) / np.sqrt(300)
-    z2 = [e @ np.linalg.solve(c, e) for e, c in zip(errs, covs)]
+    z2 = [e @ np.linalg.solve(c, e) for e, c in zip(errs, covs, strict=False)]
     assert 2.6 < np.mean(z2) < 3.5        # E[χ²₃] = 3 (slightly more: σ̂ is estimated)
 
 

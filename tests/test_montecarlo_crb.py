@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from calib.joint import NoiseModel
-from calib.session import session_from_dict
 from studies import crb
 from studies.cell import make_cell
 

@@ -23,7 +23,7 @@ def views():
 def test_detected_corners_match_projected_truth(views):
     for det, truth in views:
         assert len(det.ids) >= 60
-        projected = dict(zip(truth.corner_ids.tolist(), truth.corners_px))
+        projected = dict(zip(truth.corner_ids.tolist(), truth.corners_px, strict=False))
         err = np.array([det.corners_px[k] - projected[i] for k, i in enumerate(det.ids)])
         assert np.sqrt(np.mean(np.sum(err ** 2, axis=1))) < 0.1
 

@@ -30,7 +30,7 @@ def test_detect_json(frame_file, capsys, tmp_path):
     lumps = detect_lumps(frame.image)
     assert len(rec["detections"]) == len(lumps) > 0
     truth = {m.lump.u: m.truth for m in match_lumps(frame, lumps)[0]}
-    for d, lump in zip(rec["detections"], lumps):
+    for d, lump in zip(rec["detections"], lumps, strict=False):
         assert set(d) == {"u", "v", "area_px", "radius_px", "extent_px", "border", "class", "score"}
         assert d["extent_px"] >= d["radius_px"] > 0
         assert d["u"] == pytest.approx(lump.u, abs=1e-3) and d["border"] == lump.border

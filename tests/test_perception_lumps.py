@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from perception.evaluate import match_lumps
-from perception.lumps import DetectorSettings, FEATURE_NAMES, detect_lumps
+from perception.lumps import FEATURE_NAMES, detect_lumps
 from perception.render import Appearance, belt_background, render_belt_frame, finish_image
 
 SEEDS = range(100, 106)   # not the benchmark's seeds (0…59) nor the training seeds (1000…)
@@ -38,7 +38,7 @@ def test_no_cut_lump_reported_complete(scored):
 
 
 def test_every_complete_lump_found_once_and_no_false_positives(scored):
-    for frame, lumps, matches, missed in scored:
+    for _frame, _lumps, matches, missed in scored:
         assert all(m.truth is not None for m in matches)
         assert not [t for t in missed if not t.cut]
         assert len({m.truth.index for m in matches}) == len(matches)

@@ -94,7 +94,7 @@ def test_motion_blur_smears_along_u_only():
 def test_distortion_moves_outlines():
     a = render_belt_frame(5, 8, camera=default_camera())
     b = render_belt_frame(5, 8, camera=demo_camera())
-    far = [(ta, tb) for ta, tb in zip(a.lumps, b.lumps)
+    far = [(ta, tb) for ta, tb in zip(a.lumps, b.lumps, strict=False)
            if abs(ta.centroid_px[0] - 1296) > 700 and ta.visible]
     assert far, "expected a lump far from the image centre"
     for ta, tb in far:

@@ -30,7 +30,7 @@ def test_round_target_pixels():
     heights = {t[0]: t[3] for t in TARGETS}
     obs = round_target_sightings(found, expected, 4242, height=heights)
     assert [o["target"] for o in obs] == ["T1", "T2", "T3", "T4"]
-    for o, t in zip(obs, truth):
+    for o, t in zip(obs, truth, strict=False):
         assert o["type"] == "sight" and o["encoder"] == 4242 and o["height"] == t.belt_xyz_mm[2]
         assert np.hypot(*(np.array(o["pixel"]) - t.centroid_px)) < 0.1
         # the image centroid and the image of the disc centre differ by < 0.05 px here

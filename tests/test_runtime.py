@@ -2,7 +2,6 @@
 targeting, CLI. Safety and belt-motion properties are in ``test_runtime_props.py``."""
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import sys
@@ -11,19 +10,18 @@ import numpy as np
 import pytest
 
 from calib.cli import main as sortcal_main
-from kinematics.delta import DeltaGeometry
 from runtime import framerate
 from runtime.bench import run_arrays
 from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig
 from runtime.motion import MotionLimits, ScalarIK, move_time_s, solve_intercept
 from runtime.pipeline import Sorter
-from runtime.replay import read_stream, replay
+from runtime.replay import read_stream
 from runtime.safety import ScalarFK, SafetyGate
 from runtime.sieve import sieve_bbox, sieve_paper
 from runtime.targeting import TargetQueue
 from runtime.transform import FrameTransform
 from studies.stream import (StreamConfig, _segment, evaluate_members, frame_inputs,
-                            simulate_stream, truth_at, truth_calibration, write_stream)
+                            simulate_stream, truth_at, truth_calibration)
 
 
 @pytest.fixture(scope="module")
@@ -302,7 +300,7 @@ def test_camera_xyz_detections_match_pixels(cal):
         s2.frame_xyz(77, xyz, np.full(2, 50.0) * np.array([1.1, 0.9]), p_belt[:, 2], [1, 0], frame=k)
     a, b = s1.finish(), s2.finish()
     assert len(a) == len(b) == 2
-    for ta, tb in zip(a, b):
+    for ta, tb in zip(a, b, strict=False):
         assert ta.x_belt_mm == pytest.approx(tb.x_belt_mm, abs=1e-6)
         assert ta.y_belt_mm == pytest.approx(tb.y_belt_mm, abs=1e-6)
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import tracemalloc
 
 import numpy as np
 import pytest
@@ -98,7 +97,7 @@ def test_gate_accepts_exactly_the_safe_points(cal, xyz):
     gate = SafetyGate(cal, lim)
     pts = cal.belt_to_robot_points(np.array(xyz))
     lo, hi = np.array(lim.box_min_mm), np.array(lim.box_max_mm)
-    for p, (_, _, h) in zip(pts, xyz):
+    for p, (_, _, h) in zip(pts, xyz, strict=False):
         cmd, _ = gate.command(p)
         q = cal.robot.ik(p)
         safe = (np.all(p >= lo) and np.all(p <= hi) and lim.belt_clearance_mm <= h <= lim.max_height_mm
@@ -210,7 +209,7 @@ def test_stopped_belt_with_spurious_blobs_stays_bounded():
     rng = np.random.default_rng(3)
     s = Sorter(CAL, pick_classes=[1])
     sizes = []
-    for k in range(3000):
+    for _k in range(3000):
         m = rng.poisson(2.0)
         u, v = rng.uniform(100, 2400, m), rng.uniform(100, 1900, m)
         s.frame(12345, u, v, rng.uniform(20, 90, m), rng.uniform(0, 100, m), rng.integers(0, 2, m))

@@ -41,7 +41,7 @@ def test_summary_json_has_the_verdict_and_every_section(report):
         assert "NOT converged" in s["mcmc_text"]
     assert len(s["next_best"]["touches"]) == 5
     after = [t["worst_u95_mm_after"] for t in s["next_best"]["touches"]]
-    assert all(a <= b + 1e-12 for a, b in zip(after[1:], after[:-1]))
+    assert all(a <= b + 1e-12 for a, b in zip(after[1:], after[:-1], strict=False))
     assert {"joint", "paper-lsq"} <= set(s["paper_comparison"]["methods"])
 
 

@@ -63,7 +63,7 @@ def compare_intervals(ctx: Context, dtheta: np.ndarray | None, converged: bool) 
     """Per parameter: estimate, Laplace and MCMC 95 % intervals (display units), flags."""
     from calib.params import INDEX, DELTA
     sd = ctx.laplace_std
-    prior_sigma = dict(zip(ctx.problem.prior_names, ctx.problem.prior_sigma))
+    prior_sigma = dict(zip(ctx.problem.prior_names, ctx.problem.prior_sigma, strict=False))
     out = []
     for j, name in enumerate(ctx.names):
         unit, k = display_unit(name)

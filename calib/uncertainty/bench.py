@@ -144,7 +144,7 @@ def run_timing(repeats: int = 2) -> dict:
         subprocess.run([sys.executable, "-m", "calib.cli", "calibrate", f"{d}/session.json", "-o",
                         f"{d}/cal.json", "--quiet"], check=True, capture_output=True)
         n_targets = len({o["target"] for o in json.load(open(f"{d}/session.json"))["observations"]})
-        for k in range(repeats):
+        for _k in range(repeats):
             t0 = time.perf_counter()
             p = subprocess.run([sys.executable, "-m", "calib.cli", "uncertainty",
                                 f"{d}/session.json", f"{d}/cal.json", "--report", f"{d}/rep",
@@ -174,7 +174,7 @@ def simulate_touches(cell, session_doc: dict, belt_touch: np.ndarray, counts: np
     H = cell.belt_to_robot
     Hinv = np.linalg.inv(cell.camera_to_belt)
     skipped = 0
-    for k, (p, c) in enumerate(zip(belt_touch, counts)):
+    for k, (p, c) in enumerate(zip(belt_touch, counts, strict=False)):
         enc += 5000
         seen = np.array([x_seen_mm, p[1], p[2]])
         pc = Hinv[:3, :3] @ seen + Hinv[:3, 3]

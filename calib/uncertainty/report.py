@@ -84,7 +84,7 @@ def plot_residuals(res):
     ax.set_ylabel("whitened norm")
     ax.legend(fontsize=7, ncol=4)
     ax.set_title("Residual per observation (dotted: 99.9 % outlier threshold)")
-    for ax, k in zip(axes[1:], kinds):
+    for ax, k in zip(axes[1:], kinds, strict=False):
         rr = [r for r in R if r["type"] == k]
         x = np.array([r["observation"] for r in rr])
         comp = np.array([r["residual"] for r in rr])
