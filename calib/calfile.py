@@ -1,10 +1,10 @@
-"""The calibration file ``sortcal-calibration/1`` (SPEC §4) and the transform chain it defines.
+"""The calibration file ``sortcal-calibration/1`` (docs/spec.md §4) and the transform chain it defines.
 
 Light on purpose (numpy only): the sorter's runtime loads calibrations through this module.
 
-Chain for a sighting (SPEC §1): camera frame V → belt frame C (``camera_to_belt``, onto the
+Chain for a sighting (docs/spec.md §1): camera frame V → belt frame C (``camera_to_belt``, onto the
 plane at the target's height) → carried by the belt over ``f·Δ(E_now, E_seen)`` along X_C →
-robot frame R (``belt_to_robot``) → command for the nominal-model controller (SPEC §2).
+robot frame R (``belt_to_robot``) → command for the nominal-model controller (docs/spec.md §2).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``sortcal check``, ``calibrate`` and ``predict`` (SPEC §5)."""
+"""``sortcal check``, ``calibrate`` and ``predict`` (docs/spec.md §5)."""
 from __future__ import annotations
 
 import sys

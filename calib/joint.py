@@ -13,7 +13,7 @@ against the refined noise (repeat while the flags change) → Laplace covariance
 identifiability, per-observation report.
 
 Unknowns: ``belt_to_robot`` (3 rotations + plane offset: the in-plane origin is fixed by the
-SPEC §1 convention), ``camera_to_belt`` (6), the encoder scale, the Delta's per-leg effective
+docs/spec.md §1 convention), ``camera_to_belt`` (6), the encoder scale, the Delta's per-leg effective
 radius, upper arm, forearm, azimuth and joint zero (the gauge: leg 1's azimuth defines robot x,
 the tool offset cannot be told from a belt shift), and each target's belt (x, y) at its first
 observation (nuisance, eliminated in the solver). Each target's z is its known height.

@@ -1,4 +1,4 @@
-"""Assumed measurement noise of each observation kind (SPEC §7 defaults)."""
+"""Assumed measurement noise of each observation kind (docs/spec.md §7 defaults)."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass

@@ -1,4 +1,4 @@
-"""The paper's calibration (Shang et al. 2020, §3) on a general session — SPEC §6.
+"""The paper's calibration (Shang et al. 2020, §3) on a general session — docs/spec.md §6.
 
 ``paper``       belt frame from three touches (Eq. 3–12), camera from Eq. 15 literally.
 ``paper-lsq``   the same ideas fitted by least squares over every touch and sighting
@@ -7,7 +7,7 @@
 ``traditional`` belt assumed aligned with the robot: X_C = +x, Z_C = +z of R.
 
 None of them models the robot's own geometric errors: the calibrated robot is the nominal one.
-Deviations from the printed paper (SPEC §9): touches on gauge blocks are lowered by their
+Deviations from the printed paper (docs/spec.md §9): touches on gauge blocks are lowered by their
 height along the robot z axis before the belt frame is built (the paper touches the belt
 surface itself); Eq. 15 is refused when its four points are (nearly) coplanar, where the
 printed matrix inverse does not exist.
@@ -52,7 +52,7 @@ def _surface_points(session: Session, idx) -> np.ndarray:
 
 # --- Eq. 3–12: belt frame and encoder scale -----------------------------------------------
 def paper_belt(session: Session, aligned: bool = False):
-    """Belt frame (4×4 belt_to_robot, SPEC §1 convention) and Factor_c (mm/count).
+    """Belt frame (4×4 belt_to_robot, docs/spec.md §1 convention) and Factor_c (mm/count).
 
     W1 = first target touched at two belt positions: P1 its first touch, P2 its last.
     P3 = first touch of the other target whose first touch lies farthest from line P1P2.
@@ -95,7 +95,7 @@ def paper_belt(session: Session, aligned: bool = False):
         Z_C = np.cross(X_C, Y_C)
         if Z_C[2] < 0:
             Z_C, Y_C = -Z_C, -Y_C
-    # Eq. 10–12 put the frame's origin at O and let it move with the belt; SPEC §1 keeps the
+    # Eq. 10–12 put the frame's origin at O and let it move with the belt; docs/spec.md §1 keeps the
     # frame fixed in space with its origin at the plane point nearest R's origin.
     return belt_frame(X_C, Z_C, O), float(factor_c), {"W1": session.target_ids[w1],
                                                       "P3_target": session.target_ids[t.target[best]]}

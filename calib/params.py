@@ -4,7 +4,7 @@ vector changes a :class:`Calibration`.
 All perturbations are local around the current estimate ("right" perturbations):
 
 - ``belt``: ``R_b ← R_b · Exp(w)``, plane offset ``d ← d + δd`` (belt origin = d · Z_C);
-  in-plane translations of the belt frame are fixed by the SPEC §1 convention;
+  in-plane translations of the belt frame are fixed by the docs/spec.md §1 convention;
 - ``camera``: ``R_c ← R_c · Exp(w)``, ``t_c ← t_c + δt`` (camera_to_belt, belt frame mm);
 - ``encoder``: ``f ← f · (1 + s)``;
 - ``delta``: per-leg effective radius, upper arm, forearm (mm), azimuth, joint zero offset

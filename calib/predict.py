@@ -1,4 +1,4 @@
-"""``sortcal predict``: held-out sightings → targets in the robot frame and commands (SPEC §5).
+"""``sortcal predict``: held-out sightings → targets in the robot frame and commands (docs/spec.md §5).
 
 Input CSV columns: ``id, encoder_seen, encoder_now``, optional ``height`` (mm, default 0), and
 either ``u, v`` (pixels) or ``cam_x, cam_y, cam_z`` (camera frame, mm) on each row.

@@ -1,4 +1,4 @@
-"""Read and validate a ``sortcal-session/1`` session (SPEC §3): JSON file or CSV directory.
+"""Read and validate a ``sortcal-session/1`` session (docs/spec.md §3): JSON file or CSV directory.
 
 A :class:`Session` holds the observations as arrays, one block per kind:
 

@@ -1,4 +1,4 @@
-"""Belt motion and encoder arithmetic (SPEC §1).
+"""Belt motion and encoder arithmetic (docs/spec.md §1).
 
 A point with belt coordinates ``p`` at encoder reading ``E1`` has belt coordinates
 ``p + f·Δ(E2, E1)·[1, 0, 0]`` at reading ``E2`` — the paper's ``Trans(X_C, ΔL)``.
@@ -47,7 +47,7 @@ def carry(points_belt, travel_mm) -> np.ndarray:
 
 
 def belt_frame(x_dir, z_dir, point_on_plane) -> np.ndarray:
-    """``belt_to_robot`` 4×4 in the SPEC §1 convention from robot-frame data.
+    """``belt_to_robot`` 4×4 in the docs/spec.md §1 convention from robot-frame data.
 
     x_dir: direction of belt travel; z_dir: approximate belt normal (made orthogonal to x and
     pointing up, +z of R); point_on_plane: any point of the belt surface (mm). The origin is the

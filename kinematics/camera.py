@@ -1,4 +1,4 @@
-"""Pinhole camera with OpenCV distortion [k1, k2, p1, p2, k3] (SPEC §1), numpy only.
+"""Pinhole camera with OpenCV distortion [k1, k2, p1, p2, k3] (docs/spec.md §1), numpy only.
 
 Camera frame V: x right, y down, z along the optical axis. Pixels (u, v) as in
 ``cv2.projectPoints``. The projection is written once (:func:`project_generic`) for numpy and
@@ -118,7 +118,7 @@ def pixels_to_belt(camera: Camera, camera_to_belt, pixels, height_mm) -> np.ndar
 
 def camera_xyz_to_belt(camera_to_belt, points_cam, height_mm=None) -> np.ndarray:
     """Belt coordinates (N,3) of camera-frame points; with a height, moved along the camera
-    ray onto the plane at that height (SPEC §5)."""
+    ray onto the plane at that height (docs/spec.md §5)."""
     p = np.atleast_2d(np.asarray(points_cam, dtype=float))
     if height_mm is None:
         H = np.asarray(camera_to_belt, dtype=float)

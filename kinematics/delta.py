@@ -1,4 +1,4 @@
-"""The Delta robot of SPEC §2: geometry, forward and inverse kinematics, reachability.
+"""The Delta robot of docs/spec.md §2: geometry, forward and inverse kinematics, reachability.
 
 Frames and units: robot frame R (origin at the centre of the motor circle, z up, x towards
 motor 1), millimetres, joint angles in degrees at the API (radians inside).
@@ -70,7 +70,7 @@ class DeltaGeometry:
     def nominal(cls, base_radius=200.0, platform_radius=50.0, upper_arm=400.0, forearm=950.0,
                 azimuth_deg=(0.0, 120.0, 240.0), tool=(0.0, 0.0, -50.0),
                 joint_limits_deg=DEFAULT_JOINT_LIMITS_DEG) -> "DeltaGeometry":
-        """The SPEC §2 reference robot unless told otherwise."""
+        """The docs/spec.md §2 reference robot unless told otherwise."""
         return cls(base_radius, platform_radius, upper_arm, forearm, azimuth_deg,
                    np.zeros(3), tool, joint_limits_deg)
 
@@ -202,7 +202,7 @@ def wrap_deg(angle_deg):
 
 
 def compensated_command(target_mm, calibrated: DeltaGeometry, nominal: DeltaGeometry):
-    """SPEC §2 command: ``FK_nominal(IK_calibrated(target))`` (N,3) mm.
+    """docs/spec.md §2 command: ``FK_nominal(IK_calibrated(target))`` (N,3) mm.
 
     The point to send to a controller that runs the nominal model so that the real TCP reaches
     ``target``. NaN rows where the calibrated robot cannot reach the target.

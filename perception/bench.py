@@ -164,7 +164,7 @@ def bench_charuco(views: int = 15, runs: int = 5, fix_k3: bool = True) -> dict:
     return {"benchmark": "charuco", "views": views, "k3": "fixed at 0" if fix_k3 else "free",
             "runs": rows,
             "worst_focal_error_pct": worst, "goal_pct": 0.2, "goal_met": bool(worst <= 0.2),
-            "camera": "SPEC §7 camera with distortion " + str([float(d) for d in cam.dist])}
+            "camera": "docs/spec.md §7 camera with distortion " + str([float(d) for d in cam.dist])}
 
 
 def _print(result: dict) -> None:

@@ -1,6 +1,6 @@
-"""The pinhole-plus-distortion camera model and its SPEC ``camera`` block.
+"""The pinhole-plus-distortion camera model and its docs/spec.md §3 ``camera`` block.
 
-Conventions (SPEC §1): OpenCV camera frame V (x right, y down, z along the optical axis),
+Conventions (docs/spec.md §1): OpenCV camera frame V (x right, y down, z along the optical axis),
 pixel coordinates with the centre of pixel (0, 0) at (0, 0), distortion ``[k1, k2, p1, p2, k3]``
 as in ``cv2.projectPoints``. Lengths in mm.
 """
@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# SPEC §7: 16 mm lens, 4.8 µm pixels, 2592×2048 sensor
+# docs/spec.md §7: 16 mm lens, 4.8 µm pixels, 2592×2048 sensor
 DEFAULT_IMAGE_SIZE = (2592, 2048)
 DEFAULT_FOCAL_PX = 16.0 / 0.0048          # 3333.33 px
 DEFAULT_CAMERA_HEIGHT_MM = 900.0
@@ -65,7 +65,7 @@ class Camera:
         return Camera(K, self.dist.copy(), size)
 
     def to_block(self, **extra) -> dict:
-        """The SPEC §3/§4 ``camera`` block; ``extra`` keys (e.g. uncertainties) are added."""
+        """The docs/spec.md §3/§4 ``camera`` block; ``extra`` keys (e.g. uncertainties) are added."""
         block = {"K": [[float(x) for x in row] for row in self.K],
                  "dist": [float(x) for x in self.dist],
                  "image_size": [self.width, self.height]}
@@ -79,14 +79,14 @@ class Camera:
 
 
 def default_camera(dist=(0.0, 0.0, 0.0, 0.0, 0.0)) -> Camera:
-    """SPEC §7 camera: fx = fy = 3333.3 px, principal point at the image centre."""
+    """docs/spec.md §7 camera: fx = fy = 3333.3 px, principal point at the image centre."""
     w, h = DEFAULT_IMAGE_SIZE
     K = np.array([[DEFAULT_FOCAL_PX, 0.0, w / 2], [0.0, DEFAULT_FOCAL_PX, h / 2], [0, 0, 1.0]])
     return Camera(K, np.asarray(dist, float), DEFAULT_IMAGE_SIZE)
 
 
 def demo_camera() -> Camera:
-    """The SPEC §7 camera with :data:`DEMO_DIST` lens distortion (renderer default)."""
+    """The docs/spec.md §7 camera with :data:`DEMO_DIST` lens distortion (renderer default)."""
     return default_camera(DEMO_DIST)
 
 

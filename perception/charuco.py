@@ -3,7 +3,7 @@
 Pipeline: :func:`detect_charuco` per image (``CharucoDetector.detectBoard`` → corners (N, 2)
 px and ids (N,)) → :func:`calibrate_intrinsics` (``matchImagePoints`` →
 ``calibrateCameraExtended``) → :class:`IntrinsicsResult` with the reprojection error and
-per-parameter standard deviations; :meth:`IntrinsicsResult.camera_block` is the SPEC §3
+per-parameter standard deviations; :meth:`IntrinsicsResult.camera_block` is the docs/spec.md §3
 ``camera`` block.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
 class BoardSpec:
     """A ChArUco board: ``squares`` (columns, rows), square and marker side in mm.
 
-    The default (11×8 squares of 35 mm, 385×280 mm) fills about half of the SPEC §7 camera's
+    The default (11×8 squares of 35 mm, 385×280 mm) fills about half of the docs/spec.md §7 camera's
     field at 900 mm. Board frame: origin at the board's top-left outer corner, x along the
     columns, y along the rows, z into the board (OpenCV's ``CharucoBoard`` convention).
     """
@@ -85,8 +85,8 @@ class IntrinsicsResult:
     n_corners: int
 
     def camera_block(self) -> dict:
-        """SPEC ``camera`` block, plus ``reprojection_rms_px``, ``std`` and ``views`` keys
-        (extra keys are kept and ignored by readers, SPEC §3)."""
+        """docs/spec.md §3 ``camera`` block, plus ``reprojection_rms_px``, ``std`` and ``views`` keys
+        (extra keys are kept and ignored by readers, docs/spec.md §3)."""
         return self.camera.to_block(reprojection_rms_px=float(self.rms_px),
                                     std={k: float(v) for k, v in self.std.items()},
                                     views=int(self.n_views), corners=int(self.n_corners))

@@ -18,7 +18,7 @@ coarser grain. The grey ranges overlap (coal 35–95, gangue 70–125), so brigh
 not separate them. Lumps do not touch or overlap each other in the image (the detector does not
 split touching lumps).
 
-Geometry: points are given in belt coordinates (SPEC §1 frame C, mm); a lump is a flat outline
+Geometry: points are given in belt coordinates (docs/spec.md §1 frame C, mm); a lump is a flat outline
 at its silhouette height (0.35 × its size) above the belt. Image coordinates follow OpenCV:
 the centre of pixel (0, 0) is at (0, 0). Distortion is applied to the geometry exactly
 (outline vertices and board rays go through the lens model); textures are image-space.
@@ -51,7 +51,7 @@ class Appearance:
     gangue_grain: tuple[float, float] = (5.0, 12.0)     # coarse grain std on gangue
     optical_sigma_px: float = 0.8     # Gaussian point-spread function
     noise_sigma: float = 2.0          # sensor noise (grey levels)
-    belt_speed_mm_s: float = 500.0    # SPEC §7
+    belt_speed_mm_s: float = 500.0    # docs/spec.md §7
     exposure_ms: float = 1.0          # motion blur = speed × exposure along +u
 
 

@@ -1,6 +1,6 @@
 """Target sightings: what the camera reports about calibration targets, as session observations.
 
-Two kinds of sighting (SPEC §3 ``"type": "sight"``):
+Two kinds of sighting (docs/spec.md §3 ``"type": "sight"``):
 
 * ``camera_xyz`` — a board (ChArUco) pose from one image gives the camera-frame position (mm)
   of any point fixed on the board, e.g. the touch marks the robot is jogged to
@@ -24,7 +24,7 @@ from perception.charuco import BoardSpec, CharucoDetection
 
 def sight(target: str, encoder: int, *, pixel=None, camera_xyz=None, height: float = 0.0,
           **extra) -> dict:
-    """One SPEC §3 sight observation. Exactly one of ``pixel`` [u, v] (px) and
+    """One docs/spec.md §3 sight observation. Exactly one of ``pixel`` [u, v] (px) and
     ``camera_xyz`` [x, y, z] (mm, camera frame) is given; ``height`` mm above the belt."""
     if (pixel is None) == (camera_xyz is None):
         raise ValueError("give exactly one of pixel and camera_xyz")

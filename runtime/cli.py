@@ -35,7 +35,7 @@ sorted by ``target``:
 ``class``             majority class of the sightings
 ====================  ====================================================================
 
-A lump's belt position at a later reading E is ``x_belt + f·Δ(E, encoder)`` (SPEC §1).
+A lump's belt position at a later reading E is ``x_belt + f·Δ(E, encoder)`` (docs/spec.md §1).
 Numeric values that parse but are unusable (NaN, outside the image, radius ≤ 0, negative
 height) are dropped and counted on stderr; text that does not parse, missing columns, frames
 out of order or an encoder that changes within a frame are errors naming the row and field

@@ -7,7 +7,7 @@ at the frame's encoder reading.
 for some detection (xi, yi, zi) of the *previous picture* taken at Ei,
 ``| ‖(xi, yi, zi) − (x0, y0, z0)‖ − |(Ei − E0)·Factor_c| | < Δ``. (The extracted text lost the
 minus sign between the two magnitudes; this is the reading that makes sense.) It compares only
-distances (SPEC §9): any lump lying at about one belt step from a lump of the previous frame —
+distances (docs/spec.md §9): any lump lying at about one belt step from a lump of the previous frame —
 in any direction, e.g. a touching neighbour — passes as the same lump (a *merge*, the second lump
 is never sent), and a lump missed in one frame comes back as a new one (a *duplicate*).
 

@@ -1,6 +1,6 @@
 """Frame-rate planning (paper §4.1, Eq. 17) and a corrected planner.
 
-Paper, Eq. 17 as printed (SPEC §9): ``FPS = V_C / (FOV − 2r) × 2 = 3.5`` frames/s with
+Paper, Eq. 17 as printed (docs/spec.md §9): ``FPS = V_C / (FOV − 2r) × 2 = 3.5`` frames/s with
 V_C = 0.5 m/s and FOV = 0.7 m. That value needs r ≈ 207 mm; with the paper's own lumps
 (60–200 mm, r ≤ 100 mm) the formula gives 2.0 fps. The text then sets 7 fps (twice 3.5), so the
 printed number, the formula and the chosen rate disagree. :func:`paper_fps` reproduces the
@@ -99,7 +99,7 @@ def plan_frame_rate(belt_speed_mm_s: float, fov_mm: float, r_max_mm: float,
 
 def paper_inconsistency_note(belt_speed_mm_s: float = 500.0, fov_mm: float = 700.0,
                              r_mm: float = 100.0) -> str:
-    """One paragraph stating the Eq. 17 inconsistency with numbers (SPEC §9)."""
+    """One paragraph stating the Eq. 17 inconsistency with numbers (docs/spec.md §9)."""
     return (f"Eq. 17 as printed, V_C/(FOV - 2r) x 2 with V_C = {belt_speed_mm_s / 1e3:g} m/s, "
             f"FOV = {fov_mm / 1e3:g} m and the paper's largest lump r = {r_mm:g} mm, gives "
             f"{paper_fps(belt_speed_mm_s, fov_mm, r_mm):.2f} fps, not the printed 3.5; 3.5 needs "

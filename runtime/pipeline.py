@@ -134,7 +134,7 @@ class Sorter:
         """Like :meth:`frame` for camera-frame detections (N,3) mm with radii in mm.
 
         Each point is projected to its pixel and handled as a pixel detection: back-projecting
-        that pixel onto the plane at ``height_mm`` is exactly SPEC §5's "moved along its camera
+        that pixel onto the plane at ``height_mm`` is exactly docs/spec.md §5's "moved along its camera
         ray onto that height", and the sieve needs the pixel anyway. Never raises.
         """
         try:

@@ -39,7 +39,7 @@ def _ints(values, rows, name, source):
 
 
 def check_encoder_range(stream: dict, bits: int, signed: bool) -> None:
-    """Every frame's reading must be one a ``bits``-bit counter can give (SPEC §1)."""
+    """Every frame's reading must be one a ``bits``-bit counter can give (docs/spec.md §1)."""
     lo, hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
     enc = stream["encoder"]
     bad = np.nonzero((enc < lo) | (enc >= hi))[0]

@@ -1,7 +1,7 @@
 """The one gate every robot command passes through.
 
 :meth:`SafetyGate.command` turns a target (robot frame, mm: where the real TCP must go) into
-the command for the nominal-model controller (SPEC §2, ``FK_nominal(IK_calibrated(target))``)
+the command for the nominal-model controller (docs/spec.md §2, ``FK_nominal(IK_calibrated(target))``)
 and refuses — returning None with a reason, never raising — anything that is
 
 * not three finite numbers;

@@ -13,7 +13,7 @@ Two rules, both vectorised over a frame's detections (pixel columns ``u, v, radi
   format), so ``centroid ± radius_px`` contains the blob and a blob touching the border always
   fails. A blob touching the image's *side* edges (across the belt) is kept and flagged
   (:func:`side_cut`): it stays cut for its whole pass, so dropping it would lose the lump (in the
-  SPEC §7 cell the image covers 553 mm of a 500 mm belt at the belt surface but less at the top
+  docs/spec.md §7 cell the image covers 553 mm of a 500 mm belt at the belt surface but less at the top
   of a tall lump near the belt edge); its centroid is biased inwards and is the best there is.
 
 Why the bounding-box rule is the default: (1) it tests the lump's own extent, so a small lump is

@@ -1,4 +1,4 @@
-"""Detection → belt → robot → command, precomputed for the sorter's loop (SPEC §1, §2).
+"""Detection → belt → robot → command, precomputed for the sorter's loop (docs/spec.md §1, §2).
 
 The chain is the one of :class:`calib.calfile.Calibration` (and must agree with it; the tests
 check this), rewritten with the constant parts of the calibration precomputed so that a frame
@@ -113,7 +113,7 @@ class FrameTransform:
 
     def camera_xyz_to_belt(self, xyz, height_mm=None):
         """Belt points (N,3) of camera-frame points (N,3); with a height, moved along the camera
-        ray onto that plane (SPEC §5). Returns (points, depth) with depth = camera z (mm)."""
+        ray onto that plane (docs/spec.md §5). Returns (points, depth) with depth = camera z (mm)."""
         p = np.atleast_2d(np.asarray(xyz, dtype=float))
         if height_mm is None:
             return p @ self.A_vc.T + self.c_vc, p[:, 2].copy()

@@ -1,6 +1,6 @@
 """The virtual cell: a conveyor, a camera and a Delta robot whose true parameters are known.
 
-It produces sessions the way a commissioning engineer collects them (SPEC §7 defaults):
+It produces sessions the way a commissioning engineer collects them (docs/spec.md §7 defaults):
 a target is put on the belt in the camera's view and sighted, the belt carries it into the
 robot's workspace, and the engineer jogs the TCP onto it 1–3 times at different belt
 positions (some targets sit on gauge blocks of known height). The touch lands within
@@ -27,7 +27,7 @@ TRUTH_FORMAT = "sortcal-truth/1"
 
 @dataclass
 class CellConfig:
-    """Figures of a simulated cell (mm, deg, px). Defaults follow SPEC §7."""
+    """Figures of a simulated cell (mm, deg, px). Defaults follow docs/spec.md §7."""
 
     seed: int = 0
     # belt
@@ -128,7 +128,7 @@ class Cell:
                            camera=self.camera)
 
     def sightings_rows(self, kind: str | None = None) -> list[dict]:
-        """Held-out rows in the ``sortcal predict`` input format (SPEC §5)."""
+        """Held-out rows in the ``sortcal predict`` input format (docs/spec.md §5)."""
         kind = kind or ("camera_xyz" if self.config.sighting == "camera_xyz" else "pixel")
         v = self.validation
         rows = []

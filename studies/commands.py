@@ -52,7 +52,7 @@ def cell_config_from_args(args):
 
 def add_parser(sub) -> None:
     p = sub.add_parser("simulate", help="simulate a cell: session, held-out sightings, truth",
-                       description="Simulate a calibration cell with known truth (SPEC §7). "
+                       description="Simulate a calibration cell with known truth (docs/spec.md §7). "
                                    "Writes DIR/session.json (sortcal-session/1), "
                                    "DIR/sightings.csv (held-out targets, `sortcal predict` "
                                    "input) and DIR/truth.json.")

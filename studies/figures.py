@@ -337,7 +337,7 @@ def make_figures(results, out_dir, crb_json=None) -> list[Path]:
     written = [p for p in written if p is not None]
     text = ["# Monte Carlo tables", ""]
     if "default" in set(df["condition"]):
-        text += ["## Default condition (SPEC §7 cell)", "",
+        text += ["## Default condition (docs/spec.md §7 cell)", "",
                  format_headline(headline_table(df, "default", methods)), ""]
     text += ["## Mean held-out command error (mm) by condition", "",
              condition_table(df, methods), ""]

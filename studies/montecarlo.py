@@ -39,11 +39,11 @@ import numpy as np  # noqa: E402
 ALL_METHODS = ("paper", "paper-lsq", "traditional", "joint-rigid", "joint")
 
 # --- conditions ------------------------------------------------------------------------------
-# name → (what it varies, CellConfig overrides). The default cell is SPEC §7: yaw 1°, pitch
+# name → (what it varies, CellConfig overrides). The default cell is docs/spec.md §7: yaw 1°, pitch
 # 0.25°, roll 0.2°, touch σ 0.25 mm, pixel σ 0.3 px, 25 targets / 55 touches on gauge blocks
 # 0–150 mm, mm-level Delta errors, encoder scale within ±1 % of nominal.
 CONDITIONS: dict[str, tuple[str, dict]] = {
-    "default": ("SPEC §7 cell", {}),
+    "default": ("docs/spec.md §7 cell", {}),
     "yaw0": ("belt yaw", {"belt_yaw_deg": 0.0}),
     "yaw3": ("belt yaw", {"belt_yaw_deg": 3.0}),
     "tilt0": ("belt tilt", {"belt_pitch_deg": 0.0, "belt_roll_deg": 0.0}),

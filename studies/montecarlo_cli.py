@@ -17,8 +17,9 @@ def _seed_range(args):
 def add_parser(sub) -> None:
     from studies.montecarlo import ALL_METHODS, CONDITIONS
 
-    cond_help = "; ".join(f"{k} ({v[0]}: {', '.join(f'{a}={b}' for a, b in v[1].items()) or 'SPEC §7'})"
-                          for k, v in CONDITIONS.items())
+    cond_help = "; ".join(
+        f"{k} ({v[0]}: {', '.join(f'{a}={b}' for a, b in v[1].items()) or 'docs/spec.md §7'})"
+        for k, v in CONDITIONS.items())
     p = sub.add_parser(
         "montecarlo", help="every method over many simulated cells and conditions (dask)",
         description="Monte Carlo study: simulate cells (condition × seed), calibrate each with "

@@ -1,6 +1,6 @@
 """A simulated detection stream from a virtual sorting cell, with ground truth.
 
-The cell (SPEC §7 defaults): belt yaw ≈ 1° to robot x, tilt 0.25°, surface at z ≈ −890 mm,
+The cell (docs/spec.md §7 defaults): belt yaw ≈ 1° to robot x, tilt 0.25°, surface at z ≈ −890 mm,
 centre line y ≈ 200 mm, width 500 mm; camera ≈ 900 mm above the belt, 1500 mm upstream of the
 robot, looking down, K fx = fy = 3333.3 px, (cx, cy) = (1296, 1024), image 2592×2048 (u along
 the belt, ≈ 0.7 m field); encoder 0.05 mm/count, 32 bits, starting near the wrap. The robot is
@@ -68,7 +68,7 @@ class StreamConfig:
 
 
 def truth_calibration(seed: int = 0, k1: float = 0.0) -> Calibration:
-    """The virtual cell's true calibration (SPEC §7 layout)."""
+    """The virtual cell's true calibration (docs/spec.md §7 layout)."""
     rng = np.random.default_rng(seed + 7919)
     yaw, tilt = math.radians(1.0), math.radians(0.25)
     H_cr = belt_frame([math.cos(yaw), math.sin(yaw), 0.0], [0.0, math.sin(tilt), math.cos(tilt)],

@@ -12,7 +12,7 @@ between actual and predicted position. This module
   to the five actual positions by least squares, and reports in-sample and leave-one-out errors.
 
 The printed table, with the restored minus sign, is stored in ``studies/data/table1.json``.
-SPEC §8 and §9 describe the expected figures and the known defects of the extracted text.
+docs/spec.md §8 and §9 describe the expected figures and the known defects of the extracted text.
 """
 from __future__ import annotations
 

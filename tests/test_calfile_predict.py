@@ -1,4 +1,4 @@
-"""Calibration files (SPEC §4) and `predict` (SPEC §5)."""
+"""Calibration files (docs/spec.md §4) and `predict` (docs/spec.md §5)."""
 import json
 import os
 

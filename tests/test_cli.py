@@ -1,4 +1,4 @@
-"""The `sortcal` command line end to end (SPEC §5), and exit status 2 on bad input."""
+"""The `sortcal` command line end to end (docs/spec.md §5), and exit status 2 on bad input."""
 import csv
 import json
 import subprocess

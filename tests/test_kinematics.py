@@ -1,4 +1,4 @@
-"""Delta kinematics (SPEC §2), its casadi twin, the pinocchio cross-check, SE(3), belt, camera."""
+"""Delta kinematics (docs/spec.md §2), its casadi twin, the pinocchio cross-check, SE(3), belt, camera."""
 import math
 
 import casadi as ca

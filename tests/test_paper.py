@@ -1,4 +1,4 @@
-"""The paper's methods on simulated sessions (SPEC §6) and their known defects (SPEC §9)."""
+"""The paper's methods on simulated sessions (docs/spec.md §6) and their known defects (docs/spec.md §9)."""
 import numpy as np
 import pytest
 

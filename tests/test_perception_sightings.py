@@ -1,4 +1,4 @@
-"""Target sightings as SPEC §3 observations."""
+"""Target sightings as docs/spec.md §3 observations."""
 import numpy as np
 import pytest
 

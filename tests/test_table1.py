@@ -1,4 +1,4 @@
-"""Tests for ``studies.table1`` (Table 1 of Shang et al. 2020, SPEC §8/§9)."""
+"""Tests for ``studies.table1`` (Table 1 of Shang et al. 2020, docs/spec.md §8/§9)."""
 from __future__ import annotations
 
 import argparse
@@ -9,7 +9,7 @@ import pytest
 
 from studies import table1
 
-# SPEC §8: recomputed from the printed coordinates (mm)
+# docs/spec.md §8: recomputed from the printed coordinates (mm)
 SPEC_COMPREHENSIVE_MM = [0.0, 1.757, 3.122, 3.338, 3.839]
 SPEC_TRADITIONAL_LAST_MM = 13.211
 PRINTED_TRADITIONAL_LAST_MM = 13.841

@@ -113,7 +113,7 @@ def build_context(session: Session, cal: Calibration, priors: Priors | None = No
     noise = NoiseModel(**{k: float(v) for k, v in noise_doc.items()
                           if k in NoiseModel.__dataclass_fields__})
     if not noise_doc:
-        notes.append("the calibration stores no noise model: SPEC §7 defaults assumed")
+        notes.append("the calibration stores no noise model: docs/spec.md §7 defaults assumed")
     initial = Calibration(method="initial", belt_to_robot=cal.belt_to_robot,
                           encoder_scale_mm_per_count=cal.encoder_scale_mm_per_count,
                           nominal=session.nominal, camera_to_belt=cal.camera_to_belt,

@@ -19,7 +19,7 @@ command made with θ̂ lands at ``e_s = FK_θs(q̂) − target_θs`` from the lu
 (Gaussian, the same as the Laplace version) is added by simulation, and ``u95_mm`` is the 95 %
 quantile of ``|e_s + n_s|`` — so a bias of the estimate under the posterior counts too.
 
-Units: mm; belt coordinates of SPEC §1 (x along the travel, y across, z = height).
+Units: mm; belt coordinates of docs/spec.md §1 (x along the travel, y across, z = height).
 """
 from __future__ import annotations
 
