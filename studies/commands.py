@@ -8,7 +8,7 @@ from dataclasses import fields
 from calib.errors import InputError
 
 # study subcommands living in their own modules, each with add_parser(study_subparsers)
-STUDY_MODULES = ["studies.table1", "studies.score", "studies.montecarlo_cli"]
+STUDY_MODULES = ["studies.cli"]
 
 
 def _config_arguments(p) -> None:

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from studies.montecarlo import (ALL_METHODS, CONDITIONS, N_BINS, X_BIN_EDGES_MM,
-                                condition_table, format_headline, headline_table, read_results)
+from studies.montecarlo.conditions import ALL_METHODS, CONDITIONS, N_BINS, X_BIN_EDGES_MM
+from studies.montecarlo.store import read_results
+from studies.montecarlo.tables import condition_table, format_headline, headline_table
 
 STYLE = {
     "paper": dict(color="tab:orange", marker="s"),

@@ -1,4 +1,4 @@
-"""``sortcal study score TRUTH.json PREDICTIONS.csv``: score `predict` output against the truth.
+"""Score `predict` output against the truth (``sortcal study score TRUTH.json PREDICTIONS.csv``).
 
 For each held-out id the real robot, driven by a nominal-model controller to ``cmd``, reaches
 ``FK_true(IK_nominal(cmd))``; the error is its distance to the target's true position
@@ -52,24 +52,3 @@ def score(truth_path, predictions_path) -> dict:
     known = np.isfinite(u95) & np.isfinite(err)
     out["u95_coverage"] = float(np.mean(err[known] <= u95[known])) if known.any() else None
     return out
-
-
-def add_parser(study_sub) -> None:
-    p = study_sub.add_parser("score", help="score predictions against a simulated cell's truth",
-                             description=__doc__.split("\n\n")[1])
-    p.add_argument("truth", help="truth.json of `sortcal simulate`")
-    p.add_argument("predictions", help="output CSV of `sortcal predict`")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=run)
-
-
-def run(args) -> int:
-    s = score(args.truth, args.predictions)
-    if args.json:
-        print(json.dumps(s))
-        return 0
-    cov = "" if s["u95_coverage"] is None else f", u95 covers {100 * s['u95_coverage']:.1f} %"
-    print(f"held-out physical command error over {s['n']} targets ({s['n_missing']} without a "
-          f"command): mean {s['mean_mm']:.3f} mm, p95 {s['p95_mm']:.3f} mm, "
-          f"max {s['max_mm']:.3f} mm{cov}")
-    return 0

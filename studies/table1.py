@@ -195,22 +195,3 @@ def format_table1(result: dict) -> str:
                      + "  " + f"{fit['leave_one_out_max_error_mm']:.3f}".rjust(19))
         lines += [f"  - {n}" for n in fit.get("notes", [])]
     return "\n".join(lines)
-
-
-def run(args) -> int:
-    """Print Table 1 (JSON with ``--json``, readable text otherwise); exit status 0."""
-    result = compute_table1()
-    if getattr(args, "json", False):
-        print(json.dumps(result, indent=2))
-    else:
-        print(format_table1(result))
-    return 0
-
-
-def add_parser(study_subparsers) -> None:
-    """Register ``table1`` under the ``sortcal study`` subcommand group."""
-    p = study_subparsers.add_parser(
-        "table1", help="recompute the paper's Table 1 errors and an lsq belt-line fit",
-        description=__doc__.split("\n\n")[0])
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.set_defaults(func=run)

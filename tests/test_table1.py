@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from studies import cli as study_cli
 from studies import table1
 
 # docs/spec.md §8: recomputed from the printed coordinates (mm)
@@ -56,7 +57,7 @@ def test_notes_mention_restored_sign_and_text_conflict(result):
 
 
 def test_json_keys_exact(result, capsys):
-    assert table1.run(argparse.Namespace(json=True)) == 0
+    assert study_cli.run_table1(argparse.Namespace(json=True)) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out) == {"rows", "notes", "lsq_fit"}
     assert len(out["rows"]) == 5
@@ -98,7 +99,7 @@ def test_fit_recovers_exact_line():
 def test_cli_hook_and_text(capsys):
     parser = argparse.ArgumentParser(prog="sortcal")
     study = parser.add_subparsers(dest="study").add_parser("study").add_subparsers(dest="name")
-    table1.add_parser(study)
+    study_cli.add_parser(study)
     args = parser.parse_args(["study", "table1"])
     assert args.func(args) == 0
     text = capsys.readouterr().out

@@ -1,10 +1,87 @@
-"""``sortcal study montecarlo``, ``sortcal study figures`` and ``sortcal study crb``."""
+"""The ``sortcal study ...`` subcommands: table1, score, montecarlo, figures, crb.
+
+A command module in the sense of :mod:`calib.cli`: argument definitions and ``run_*`` functions
+only, each importing the work it does when it runs, so that building ``sortcal --help`` loads
+neither numpy nor the studies themselves.
+"""
 from __future__ import annotations
 
+import logging
 import os
+import sys
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+log = logging.getLogger(__name__)
+
+# before numpy is loaded (NOTES-api: two BLAS threads on a busy 2-core machine make small fits up
+# to 18x slower); set by the commands that need it, never at import: importing this module must
+# not change how every other ``sortcal`` command runs
+SINGLE_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_threaded_blas() -> None:
+    """Ask for one BLAS thread in this process (and the processes it starts), unless the user
+    set the variables; logged when numpy is already loaded, where it is too late for this one."""
+    for var in SINGLE_THREAD_ENV:
+        os.environ.setdefault(var, "1")
+    if "numpy" in sys.modules:
+        log.debug("numpy already loaded: BLAS thread count of this process unchanged")
+
+
+def add_parser(study_sub) -> None:
+    """Register every ``sortcal study`` subcommand under the ``study`` group's subparsers."""
+    _add_table1_parser(study_sub)
+    _add_score_parser(study_sub)
+    _add_montecarlo_parsers(study_sub)
+
+
+def _add_table1_parser(study_sub) -> None:
+    p = study_sub.add_parser(
+        "table1", help="recompute the paper's Table 1 errors and an lsq belt-line fit",
+        description="``sortcal study table1``: recompute Table 1 of Shang et al. (2020) from "
+                    "its printed coordinates.")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=run_table1)
+
+
+def run_table1(args) -> int:
+    """Print Table 1 (JSON with ``--json``, readable text otherwise); exit status 0."""
+    import json
+
+    from studies.table1 import compute_table1, format_table1
+    result = compute_table1()
+    if getattr(args, "json", False):
+        print(json.dumps(result, indent=2))
+    else:
+        print(format_table1(result))
+    return 0
+
+
+def _add_score_parser(study_sub) -> None:
+    p = study_sub.add_parser(
+        "score", help="score predictions against a simulated cell's truth",
+        description="For each held-out id the real robot, driven by a nominal-model controller "
+                    "to ``cmd``, reaches ``FK_true(IK_nominal(cmd))``; the error is its "
+                    "distance to the target's true position (``truth.json`` of ``sortcal "
+                    "simulate``). Rows without a command count as misses.")
+    p.add_argument("truth", help="truth.json of `sortcal simulate`")
+    p.add_argument("predictions", help="output CSV of `sortcal predict`")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=run_score)
+
+
+def run_score(args) -> int:
+    import json
+
+    from studies.score import score
+    s = score(args.truth, args.predictions)
+    if args.json:
+        print(json.dumps(s))
+        return 0
+    cov = "" if s["u95_coverage"] is None else f", u95 covers {100 * s['u95_coverage']:.1f} %"
+    print(f"held-out physical command error over {s['n']} targets ({s['n_missing']} without a "
+          f"command): mean {s['mean_mm']:.3f} mm, p95 {s['p95_mm']:.3f} mm, "
+          f"max {s['max_mm']:.3f} mm{cov}")
+    return 0
 
 
 def _seed_range(args):
@@ -14,8 +91,8 @@ def _seed_range(args):
     return range(args.seed_start, args.seed_start + args.seeds)
 
 
-def add_parser(sub) -> None:
-    from studies.montecarlo import ALL_METHODS, CONDITIONS
+def _add_montecarlo_parsers(sub) -> None:
+    from studies.montecarlo.conditions import ALL_METHODS, CONDITIONS
 
     cond_help = "; ".join(
         f"{k} ({v[0]}: {', '.join(f'{a}={b}' for a, b in v[1].items()) or 'docs/spec.md §7'})"
@@ -77,8 +154,11 @@ def add_parser(sub) -> None:
 
 
 def run_montecarlo(args) -> int:
-    from studies.montecarlo import (format_headline, headline_table, parse_conditions,
-                                    parse_methods, read_results, run_study)
+    single_threaded_blas()
+    from studies.montecarlo.conditions import parse_conditions, parse_methods
+    from studies.montecarlo.runner import run_study
+    from studies.montecarlo.store import read_results
+    from studies.montecarlo.tables import format_headline, headline_table
 
     conditions = parse_conditions(args.conditions)
     methods = parse_methods(args.methods)
@@ -88,8 +168,11 @@ def run_montecarlo(args) -> int:
     summary = run_study(args.output, conditions, _seed_range(args), methods,
                         workers=args.workers, scheduler=args.scheduler,
                         progress=not args.no_progress, with_crb=not args.no_crb)
-    print(f"{summary['cells_run']} cells run, {summary['cells_skipped']} already done, "
-          f"{summary['rows_written']} rows written to {args.output} in {summary['seconds']:.1f} s")
+    cells = summary["cells_run"]
+    print(f"{cells} cells run, {summary['cells_skipped']} already done, "
+          f"{summary['rows_written']} rows written to {args.output} in {summary['seconds']:.1f} s"
+          + (f" ({summary['seconds'] / cells:.3f} s/cell wall, {summary['workers']} workers)"
+             if cells else ""))
     for msg in summary["task_errors"]:
         print(f"task error (not written; rerun to retry): {msg}")
     df = read_results(args.output)
@@ -113,11 +196,13 @@ def run_figures(args) -> int:
 
 
 def run_crb(args) -> int:
+    single_threaded_blas()
     import json
 
     from calib.atomic import write_json_atomic
     from studies.crb import run_crb_study
-    from studies.montecarlo import cell_config, parse_conditions, start_client
+    from studies.montecarlo.conditions import cell_config, parse_conditions
+    from studies.montecarlo.runner import start_client
 
     cond = parse_conditions(args.condition)
     if len(cond) != 1:
