@@ -195,12 +195,6 @@ def joints_from_tcp_generic(tcp, legs, tool, ops):
     return out
 
 
-def wrap_deg(angle_deg):
-    """Angles to (−180, 180]."""
-    a = np.asarray(angle_deg, dtype=float)
-    return 180.0 - np.mod(180.0 - a, 360.0)
-
-
 def compensated_command(target_mm, calibrated: DeltaGeometry, nominal: DeltaGeometry):
     """docs/spec.md §2 command: ``FK_nominal(IK_calibrated(target))`` (N,3) mm.
 
@@ -210,16 +204,20 @@ def compensated_command(target_mm, calibrated: DeltaGeometry, nominal: DeltaGeom
     return nominal.fk(calibrated.ik(target_mm))
 
 
+WORKSPACE_SEARCH_RADIUS_MM = 2000.0   # no Delta of this family reaches farther from its axis
+WORKSPACE_BISECTIONS = 40              # 2000 mm / 2^40: far below any length that matters
+
+
 def workspace_radius_at(geometry: DeltaGeometry, z_mm: float, margin_deg: float = 0.0,
                         n_azimuth: int = 72) -> float:
     """Radius (mm) of the largest disc centred on the z axis at TCP height ``z_mm`` that is
     reachable, found by bisection along ``n_azimuth`` rays (a conservative inscribed radius)."""
+    if not geometry.reachable([0.0, 0.0, z_mm], margin_deg):
+        return 0.0
     radii = []
     for a in np.linspace(0, 2 * math.pi, n_azimuth, endpoint=False):
-        lo, hi = 0.0, 2000.0
-        if not geometry.reachable([0.0, 0.0, z_mm], margin_deg):
-            return 0.0
-        for _ in range(40):
+        lo, hi = 0.0, WORKSPACE_SEARCH_RADIUS_MM
+        for _ in range(WORKSPACE_BISECTIONS):
             mid = 0.5 * (lo + hi)
             if geometry.reachable([mid * math.cos(a), mid * math.sin(a), z_mm], margin_deg):
                 lo = mid

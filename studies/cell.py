@@ -24,6 +24,18 @@ from kinematics.delta import DeltaGeometry
 
 TRUTH_FORMAT = "sortcal-truth/1"
 
+# how the simulated engineer works (figures of the procedure, not of the cell)
+VIEW_SEARCH_HALF_MM = 320.0      # a new target is put down within ± this of the camera's x
+VIEW_MARGIN_PX = 40.0            # ... and only where it lands this far inside the image
+VIEW_PULL_TO_CENTRE = 0.9        # else its y is pulled this way towards the belt centre
+REACH_SEARCH_HALF_MM = 1000.0    # reachable belt x searched within ± this of the belt centre
+REACH_SEARCH_SAMPLES = 401
+P_EXTRA_TOUCH = 0.6              # chance per pass that a target gets one more touch (≤ 3)
+JOG_COUNTS = (200, 2000)         # encoder counts the belt moves between two sightings
+WRAP_START_COUNTS = (100_000, 400_000)   # with encoder_wrap: start this far below 2^bits
+VALIDATION_SPREAD_COUNTS = 10_000_000    # held-out sightings spread over this many counts
+MAX_TRIES = 100                  # draws before a placement is given up as impossible
+
 
 @dataclass
 class CellConfig:
@@ -115,7 +127,9 @@ class Cell:
     encoder_scale_mm_per_count: float
     encoder_ref: int                      # raw reading at which target belt x are given
     session: dict
-    validation: dict                      # arrays: id, encoder_seen, encoder_now, height, pixel, camera_xyz, target_robot, belt_seen
+    # held-out arrays: id, encoder_seen, encoder_now, height, pixel, camera_xyz, target_robot,
+    # belt_seen
+    validation: dict
     targets_belt: np.ndarray              # (T,3) calibration targets at encoder_ref
     misplaced: list = field(default_factory=list)   # observation indices of gross touch errors
 
@@ -229,7 +243,7 @@ class _Simulator:
             1 + rng.uniform(-cfg.encoder_scale_spread, cfg.encoder_scale_spread))
         self.modulus = 1 << cfg.encoder_bits
         if cfg.encoder_wrap:
-            self.encoder = self.modulus - int(rng.integers(100_000, 400_000))
+            self.encoder = self.modulus - int(rng.integers(*WRAP_START_COUNTS))
         else:
             self.encoder = int(rng.integers(0, self.modulus // 4))
         self.encoder_ref = self.encoder   # unwrapped int; readings are taken modulo 2^bits
@@ -276,17 +290,19 @@ class _Simulator:
         Returns (x, y).
         """
         for _ in range(20):
-            for _ in range(100):
-                x = self.camera_to_belt[0, 3] + self.rng.uniform(-320, 320)
+            for _ in range(MAX_TRIES):
+                x = self.camera_to_belt[0, 3] + self.rng.uniform(-VIEW_SEARCH_HALF_MM,
+                                                                  VIEW_SEARCH_HALF_MM)
                 uv = self._project([x, y, h])
-                if self.camera.in_image(uv, margin_px=40)[0]:
+                if self.camera.in_image(uv, margin_px=VIEW_MARGIN_PX)[0]:
                     return x, y
-            y = self.center_belt[1] + 0.9 * (y - self.center_belt[1])
+            y = self.center_belt[1] + VIEW_PULL_TO_CENTRE * (y - self.center_belt[1])
         raise RuntimeError("camera sees no part of the belt: check the camera figures")
 
     def _reach_span(self, y, h):
         """(lo, hi) belt x interval where a point at (y, h) is reachable by the true robot."""
-        xs = self.center_belt[0] + np.linspace(-1000, 1000, 401)
+        xs = self.center_belt[0] + np.linspace(-REACH_SEARCH_HALF_MM, REACH_SEARCH_HALF_MM,
+                                               REACH_SEARCH_SAMPLES)
         pts = np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, h)])
         ok = self.true_robot.reachable(self._belt_to_robot(pts), self.cfg.joint_margin_deg)
         if not np.any(ok):
@@ -302,7 +318,7 @@ class _Simulator:
         lo, hi = self._reach_span(y, h)
         xs = []
         for k in range(n):
-            for _ in range(1000):
+            for _ in range(10 * MAX_TRIES):
                 u = self.rng.random() if strata is None else strata[k]
                 x = lo + (hi - lo) * u
                 if self._reachable(self._belt_to_robot([x, y, h])):
@@ -333,7 +349,7 @@ class _Simulator:
             a = self.rng_gross.uniform(0, 2 * math.pi)
             target = target + self.cfg.misplace_mm * (math.cos(a) * self.belt_to_robot[:3, 0]
                                                       + math.sin(a) * self.belt_to_robot[:3, 1])
-        for _ in range(100):
+        for _ in range(MAX_TRIES):
             landed = target + self.rng_noise.normal(0, self.cfg.touch_noise_mm, 3)
             joints = self.true_robot.ik(landed)
             res = self.cfg.joint_resolution_deg
@@ -361,7 +377,7 @@ class _Simulator:
         order = self.rng.permutation(n_t)
         while extra > 0:
             for k in order:
-                if extra and counts[k] < 3 and self.rng.random() < 0.6:
+                if extra and counts[k] < 3 and self.rng.random() < P_EXTRA_TOUCH:
                     counts[k] += 1
                     extra -= 1
         if counts[0] < 2:
@@ -395,7 +411,7 @@ class _Simulator:
                 for kind in self._sight_kinds():
                     observations.append({"type": "sight", "target": tid, "height": h,
                                          "encoder": self.reading(self.encoder), **self._sight(p, kind)})
-                self.encoder += int(self.rng.integers(200, 2000))   # a short jog between sightings
+                self.encoder += int(self.rng.integers(*JOG_COUNTS))
             mine = strata[used:used + int(n_touch)]
             first_touch = used
             used += int(n_touch)
@@ -423,7 +439,7 @@ class _Simulator:
             y = self._belt_y()
             x_seen, y = self._in_view_x(y, h)
             x_now = self._reachable_xs(y, h, 1)[0]
-            e_seen = base + int(self.rng.integers(0, 10_000_000))
+            e_seen = base + int(self.rng.integers(0, VALIDATION_SPREAD_COUNTS))
             e_now = e_seen + int(round((x_now - x_seen) / self.scale))
             x_now = x_seen + self.scale * (e_now - e_seen)      # exact after rounding counts
             p_seen = np.array([x_seen, y, h])

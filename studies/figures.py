@@ -71,7 +71,7 @@ def _sweep(ax, df, series, xlabel, title, methods, log=True, ticklabels=None):
         ax.plot(xs, mean, label=f"{m} mean", linestyle="-", **st)
         ax.plot(xs, p95, linestyle="--", alpha=0.6, color=st.get("color"),
                 marker=st.get("marker"), markerfacecolor="none")
-        for x, c in series:   # a method that failed on a condition is listed, not hidden
+        for _, c in series:   # a method that failed on a condition is listed, not hidden
             d = df[(df["condition"] == c) & (df["method"] == m)]
             nf = int((~d["ok"]).sum())
             if nf:
