@@ -83,22 +83,22 @@ def paper_belt(session: Session, aligned: bool = False):
         raise InputError("the paper's method needs a second touched target away from the "
                          "line of W1 (P3)", source=session.source, field="observations")
     P3 = _surface_points(session, best)
-    # Eq. 7–8: O is the foot of the perpendicular from P3 onto line P1P2
-    O = P1 + ((P3 - P1) @ line) * line
+    # Eq. 7–8: O (O_foot) is the foot of the perpendicular from P3 onto line P1P2
+    O_foot = P1 + ((P3 - P1) @ line) * line
     if aligned:
         X_C, Z_C = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
     else:
         # Eq. 9: X_C along P1→P2, Y_C along O→P3, Z_C = X_C × Y_C (flipped to point up)
         X_C = line
-        Y_C = (P3 - O) - ((P3 - O) @ X_C) * X_C
+        Y_C = (P3 - O_foot) - ((P3 - O_foot) @ X_C) * X_C
         Y_C /= np.linalg.norm(Y_C)
         Z_C = np.cross(X_C, Y_C)
         if Z_C[2] < 0:
             Z_C, Y_C = -Z_C, -Y_C
     # Eq. 10–12 put the frame's origin at O and let it move with the belt; docs/spec.md §1 keeps the
     # frame fixed in space with its origin at the plane point nearest R's origin.
-    return belt_frame(X_C, Z_C, O), float(factor_c), {"W1": session.target_ids[w1],
-                                                      "P3_target": session.target_ids[t.target[best]]}
+    return belt_frame(X_C, Z_C, O_foot), float(factor_c), {
+        "W1": session.target_ids[w1], "P3_target": session.target_ids[t.target[best]]}
 
 
 def lsq_belt(session: Session):
