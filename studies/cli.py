@@ -27,6 +27,13 @@ def single_threaded_blas() -> None:
         log.debug("numpy already loaded: BLAS thread count of this process unchanged")
 
 
+def _command(sub, name: str, func, **texts):
+    """A subcommand parser that runs ``func(args) -> exit status``."""
+    p = sub.add_parser(name, **texts)
+    p.set_defaults(func=func)
+    return p
+
+
 def add_parser(study_sub) -> None:
     """Register every ``sortcal study`` subcommand under the ``study`` group's subparsers."""
     _add_table1_parser(study_sub)
@@ -35,12 +42,11 @@ def add_parser(study_sub) -> None:
 
 
 def _add_table1_parser(study_sub) -> None:
-    p = study_sub.add_parser(
-        "table1", help="recompute the paper's Table 1 errors and an lsq belt-line fit",
+    p = _command(study_sub, "table1", run_table1,
+        help="recompute the paper's Table 1 errors and an lsq belt-line fit",
         description="``sortcal study table1``: recompute Table 1 of Shang et al. (2020) from "
                     "its printed coordinates.")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.set_defaults(func=run_table1)
 
 
 def run_table1(args) -> int:
@@ -57,16 +63,14 @@ def run_table1(args) -> int:
 
 
 def _add_score_parser(study_sub) -> None:
-    p = study_sub.add_parser(
-        "score", help="score predictions against a simulated cell's truth",
-        description="For each held-out id the real robot, driven by a nominal-model controller "
-                    "to ``cmd``, reaches ``FK_true(IK_nominal(cmd))``; the error is its "
-                    "distance to the target's true position (``truth.json`` of ``sortcal "
-                    "simulate``). Rows without a command count as misses.")
+    p = _command(study_sub, "score", run_score,
+        help="score predictions against a simulated cell's truth",
+        description="Held-out command error of `sortcal predict` output against the truth.json "
+                    "of `sortcal simulate`: |FK_true(IK_nominal(cmd)) − true target| per id; "
+                    "rows without a command count as misses.")
     p.add_argument("truth", help="truth.json of `sortcal simulate`")
     p.add_argument("predictions", help="output CSV of `sortcal predict`")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=run_score)
 
 
 def run_score(args) -> int:
@@ -97,8 +101,8 @@ def _add_montecarlo_parsers(sub) -> None:
     cond_help = "; ".join(
         f"{k} ({v[0]}: {', '.join(f'{a}={b}' for a, b in v[1].items()) or 'docs/spec.md §7'})"
         for k, v in CONDITIONS.items())
-    p = sub.add_parser(
-        "montecarlo", help="every method over many simulated cells and conditions (dask)",
+    p = _command(sub, "montecarlo", run_montecarlo,
+        help="every method over many simulated cells and conditions (dask)",
         description="Monte Carlo study: simulate cells (condition × seed), calibrate each with "
                     "every method, score the held-out command error against the truth. Runs on "
                     "dask.distributed (a LocalCluster of --workers processes unless --scheduler "
@@ -122,10 +126,9 @@ def _add_montecarlo_parsers(sub) -> None:
     p.add_argument("--no-crb", action="store_true",
                    help="skip the per-cell Cramér–Rao prediction on joint rows")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run_montecarlo)
 
-    p = sub.add_parser(
-        "figures", help="figures and tables from Monte Carlo results",
+    p = _command(sub, "figures", run_figures,
+        help="figures and tables from Monte Carlo results",
         description="Figures (PNG) from a results file: error vs position along the belt, "
                     "vs touches, vs noise, vs misalignment, vs the other conditions, u95 "
                     "coverage, and the joint method against the Cramér–Rao bound; plus "
@@ -134,10 +137,9 @@ def _add_montecarlo_parsers(sub) -> None:
     p.add_argument("-o", "--output", required=True, metavar="DIR")
     p.add_argument("--crb", metavar="CRB.json",
                    help="also plot a fixed-truth bound study from `sortcal study crb`")
-    p.set_defaults(func=run_figures)
 
-    p = sub.add_parser(
-        "crb", help="the joint method against the Cramér–Rao bound on one cell",
+    p = _command(sub, "crb", run_crb,
+        help="the joint method against the Cramér–Rao bound on one cell",
         description="Fix the truth of the default cell (or --cell-seed), draw only the "
                     "measurement noise anew --draws times, fit the joint method each time and "
                     "compare its held-out RMS command error with the bound propagated to "
@@ -150,7 +152,6 @@ def _add_montecarlo_parsers(sub) -> None:
                    help="LocalCluster workers; 0 runs in this process")
     p.add_argument("--scheduler", metavar="ADDRESS")
     p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=run_crb)
 
 
 def run_montecarlo(args) -> int:

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -24,6 +26,7 @@ STYLE = {
     "joint": dict(color="tab:blue", marker="o"),
 }
 ERROR_LABEL = "held-out command error (mm)"
+DPI = 120
 
 
 def _plt():
@@ -91,6 +94,16 @@ def _sweep(ax, df, series, xlabel, title, methods, log=True, ticklabels=None):
     return True
 
 
+def _save(fig, out: Path, name: str, **layout) -> Path:
+    """tight layout, PNG at :data:`DPI`, figure closed; the path written."""
+    import matplotlib.pyplot as plt
+    fig.tight_layout(**layout)
+    path = out / name
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
 def _legend_note(fig):
     fig.text(0.01, 0.005, "solid: mean over all held-out targets of all cells; dashed: median "
              "over cells of the cell's 95th percentile", fontsize=7)
@@ -135,11 +148,7 @@ def fig_position(df, out: Path, methods, condition="default") -> Path | None:
     ax.legend(fontsize=8)
     fig.text(0.01, 0.005, "line: mean over targets in the 200 mm bin, all cells; band: 10–90 % "
              "of the per-cell bin means", fontsize=7)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    path = out / "error_vs_belt_position.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, out, "error_vs_belt_position.png", rect=(0, 0.03, 1, 1))
 
 
 def _two_panel(df, out, name, panels, methods, suptitle):
@@ -156,11 +165,7 @@ def _two_panel(df, out, name, panels, methods, suptitle):
     axes[0][0].legend(fontsize=7)
     fig.suptitle(suptitle, fontsize=10)
     _legend_note(fig)
-    fig.tight_layout(rect=(0, 0.03, 1, 0.96))
-    path = out / name
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, out, name, rect=(0, 0.03, 1, 0.96))
 
 
 def _cfg_value(condition, field):
@@ -169,51 +174,64 @@ def _cfg_value(condition, field):
     return overrides.get(field, getattr(CellConfig(), field))
 
 
-def _series(conditions, field, transform=None):
-    out = []
-    for c in conditions:
-        v = _cfg_value(c, field)
-        out.append((transform(v) if transform else v, c))
-    return out
+def _figure(field, scale=None):
+    """x of a condition: one of its CellConfig figures (times ``scale``)."""
+    if scale is None:
+        return lambda c: _cfg_value(c, field)
+    return lambda c: scale * _cfg_value(c, field)
 
 
-def fig_touches(df, out, methods):
-    return _two_panel(df, out, "error_vs_touches.png", [
-        (_series(["touches30", "default", "touches75"], "n_touches"),
-         "touches in the session (targets ≈ touches / 2.2)", "Number of touches")],
-        methods, "Error vs number of touches")
+def _tilt_deg(c):
+    return math.hypot(_cfg_value(c, "belt_pitch_deg"), _cfg_value(c, "belt_roll_deg"))
 
 
-def fig_noise(df, out, methods):
-    return _two_panel(df, out, "error_vs_noise.png", [
-        (_series(["touch0.1", "default", "touch0.5"], "touch_noise_mm"),
-         "pendant touch noise σ per axis (mm)", "Pendant (touch) noise"),
-        (_series(["pixel0.1", "default", "pixel1.0"], "pixel_noise_px"),
-         "camera pixel noise σ (px)", "Camera noise")],
-        methods, "Error vs measurement noise (the joint fit assumes σ = 0.25 mm, 0.3 px)")
+@dataclass(frozen=True)
+class Panel:
+    """One sweep: conditions along x (``x(condition)``), plotted for every method."""
+
+    conditions: tuple
+    x: Callable
+    xlabel: str
+    title: str
+    ticklabels: dict | None = None
+
+    def series(self):
+        return [(self.x(c), c) for c in self.conditions]
 
 
-def fig_misalignment(df, out, methods):
-    def tilt(c):
-        return math.hypot(_cfg_value(c, "belt_pitch_deg"), _cfg_value(c, "belt_roll_deg"))
-    return _two_panel(df, out, "error_vs_misalignment.png", [
-        (_series(["yaw0", "default", "yaw3"], "belt_yaw_deg"),
-         "belt yaw against robot x (deg)", "Belt yaw"),
-        ([(tilt(c), c) for c in ("tilt0", "default", "tilt1")],
-         "belt tilt √(pitch² + roll²) (deg)", "Belt tilt")],
-        methods, "Error vs belt misalignment")
+# file name → (figure title, panels)
+SWEEP_FIGURES = {
+    "error_vs_touches.png": ("Error vs number of touches", (
+        Panel(("touches30", "default", "touches75"), _figure("n_touches"),
+              "touches in the session (targets ≈ touches / 2.2)", "Number of touches"),)),
+    "error_vs_noise.png": (
+        "Error vs measurement noise (the joint fit assumes σ = 0.25 mm, 0.3 px)", (
+            Panel(("touch0.1", "default", "touch0.5"), _figure("touch_noise_mm"),
+                  "pendant touch noise σ per axis (mm)", "Pendant (touch) noise"),
+            Panel(("pixel0.1", "default", "pixel1.0"), _figure("pixel_noise_px"),
+                  "camera pixel noise σ (px)", "Camera noise"))),
+    "error_vs_misalignment.png": ("Error vs belt misalignment", (
+        Panel(("yaw0", "default", "yaw3"), _figure("belt_yaw_deg"),
+              "belt yaw against robot x (deg)", "Belt yaw"),
+        Panel(("tilt0", "default", "tilt1"), _tilt_deg,
+              "belt tilt √(pitch² + roll²) (deg)", "Belt tilt"))),
+    "error_vs_robot_encoder_heights.png": (
+        "Error vs Delta errors, encoder scale error and target heights", (
+            Panel(("delta0", "default", "delta2"), _figure("delta_error_scale"),
+                  "Delta manufacturing error (× the mm-level default)", "Delta errors"),
+            Panel(("encoder0", "default", "encoder5"), _figure("encoder_scale_spread", 100),
+                  "encoder scale: true within ± this of nominal (%)", "Encoder scale error"),
+            Panel(("heights0", "default"), {"heights0": 0, "default": 1}.get,
+                  "heights of the calibration targets (mm)", "Heights used",
+                  {0: "all 0 (on the belt)", 1: "0–150 (gauge blocks)"}))),
+}
 
 
-def fig_other(df, out, methods):
-    return _two_panel(df, out, "error_vs_robot_encoder_heights.png", [
-        (_series(["delta0", "default", "delta2"], "delta_error_scale"),
-         "Delta manufacturing error (× the mm-level default)", "Delta errors"),
-        (_series(["encoder0", "default", "encoder5"], "encoder_scale_spread",
-                 lambda v: 100 * v),
-         "encoder scale: true within ± this of nominal (%)", "Encoder scale error"),
-        ([(0, "heights0"), (1, "default")], "heights of the calibration targets (mm)",
-         "Heights used", {0: "all 0 (on the belt)", 1: "0–150 (gauge blocks)"})],
-        methods, "Error vs Delta errors, encoder scale error and target heights")
+def fig_sweeps(df, out, methods) -> list[Path | None]:
+    """Every figure of :data:`SWEEP_FIGURES` (None where the results have none of its data)."""
+    return [_two_panel(df, out, name, [(p.series(), p.xlabel, p.title, p.ticklabels)
+                                       for p in panels], methods, title)
+            for name, (title, panels) in SWEEP_FIGURES.items()]
 
 
 def fig_coverage(df, out, methods):
@@ -239,11 +257,7 @@ def fig_coverage(df, out, methods):
     ax.set_title("u95 coverage (mean over cells)")
     ax.legend(fontsize=8, loc="lower left")
     ax.grid(True, axis="y", alpha=0.3)
-    fig.tight_layout()
-    path = out / "u95_coverage.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, out, "u95_coverage.png")
 
 
 def fig_crb(df, out, crb: dict | None):
@@ -296,11 +310,7 @@ def fig_crb(df, out, crb: dict | None):
                      f"[{crb['ratio_ci95'][0]:.3f}, {crb['ratio_ci95'][1]:.3f}]", fontsize=9)
         ax.legend(fontsize=8)
         ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    path = out / "joint_vs_cramer_rao.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, out, "joint_vs_cramer_rao.png")
 
 
 def fig_fit_time(df, out, methods):
@@ -317,11 +327,7 @@ def fig_fit_time(df, out, methods):
     ax.set_xlabel("method")
     ax.set_title("Calibration time (all conditions; whiskers 5–95 %)")
     ax.grid(True, axis="y", which="both", alpha=0.3)
-    fig.tight_layout()
-    path = out / "fit_time.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, out, "fit_time.png")
 
 
 def make_figures(results, out_dir, crb_json=None) -> list[Path]:
@@ -331,10 +337,9 @@ def make_figures(results, out_dir, crb_json=None) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     methods = _methods(df)
     crb = json.loads(Path(crb_json).read_text()) if crb_json else None
-    written = [fig_position(df, out, methods), fig_touches(df, out, methods),
-               fig_noise(df, out, methods), fig_misalignment(df, out, methods),
-               fig_other(df, out, methods), fig_coverage(df, out, methods),
-               fig_crb(df, out, crb), fig_fit_time(df, out, methods)]
+    written = [fig_position(df, out, methods), *fig_sweeps(df, out, methods),
+               fig_coverage(df, out, methods), fig_crb(df, out, crb),
+               fig_fit_time(df, out, methods)]
     written = [p for p in written if p is not None]
     text = ["# Monte Carlo tables", ""]
     if "default" in set(df["condition"]):
