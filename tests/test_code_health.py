@@ -217,3 +217,19 @@ def test_known_offender_lists_name_existing_files():
     entries = ({k.split(":")[0] for k in KNOWN_LONG_FUNCTIONS} | KNOWN_STUDIES_IMPORTS
                | KNOWN_LINT_OFFENDERS)
     assert sorted(e for e in entries if not (ROOT / e).is_file()) == []
+
+
+# --- the contracts the code cites -----------------------------------------------------------
+def test_every_cited_spec_section_exists():
+    """``docs/spec.md §n`` in code and tests names a section of docs/spec.md (heading or the
+    marker its owner writes below)."""
+    import re
+    spec = (ROOT / "docs" / "spec.md").read_text(encoding="utf-8")
+    sections = set(re.findall(r"^(?:## |<!-- )§(\d+)\b", spec, flags=re.M))
+    assert {str(n) for n in range(1, 15)} <= sections
+    cited = {}
+    for path in [*_sources(), *sorted((ROOT / "tests").glob("*.py"))]:
+        for n in re.findall(r"docs/spec\.md §(\d+)", path.read_text(encoding="utf-8")):
+            cited.setdefault(n, _rel(path))
+    assert len(cited) >= 5
+    assert {n: where for n, where in cited.items() if n not in sections} == {}
