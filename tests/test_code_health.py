@@ -233,3 +233,12 @@ def test_every_cited_spec_section_exists():
             cited.setdefault(n, _rel(path))
     assert len(cited) >= 5
     assert {n: where for n, where in cited.items() if n not in sections} == {}
+
+
+def test_code_cites_docs_spec_not_the_shared_spec():
+    """The contracts live in docs/spec.md; "SPEC §n" pointed at a file outside the repository.
+    Fix: grep -rl "SPEC §" --include=*.py . | xargs sed -i 's/SPEC §/docs\\/spec.md §/g'"""
+    stale = [f"{_rel(p)}:{i}" for p in [*_sources(), *sorted((ROOT / "tests").glob("*.py"))]
+             for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), start=1)
+             if "SPEC §" in line and p != Path(__file__).resolve()]
+    assert stale == []
