@@ -8,7 +8,7 @@ from calib.joint import JointProblem, solve_joint
 from calib.paper import calibrate_paper
 from calib.params import NAMES
 from calib.session import session_from_dict
-from studies.bench_joint import wrapped_session
+from studies.bench.joint import wrapped_session
 from studies.cell import make_cell
 from studies.evaluate import physical_errors_mm, summarize
 

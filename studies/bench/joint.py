@@ -1,8 +1,8 @@
 """Benchmarks of the joint calibration (issue: joint least-squares calibration).
 
-    python -m studies.bench_joint accuracy --seeds 10     # methods side by side, held-out error
-    python -m studies.bench_joint robustness --seeds 10   # a 20 mm mis-placed touch; encoder wrap
-    python -m studies.bench_joint speed                   # solve time from 100 to 10,000 observations
+    python -m studies.bench.joint accuracy --seeds 10     # methods side by side, held-out error
+    python -m studies.bench.joint robustness --seeds 10   # a 20 mm mis-placed touch; encoder wrap
+    python -m studies.bench.joint speed                   # solve time from 100 to 10,000 observations
 
 Accuracy is the physical error of the command on held-out targets against the cell's truth,
 ``|FK_true(IK_nominal(cmd)) − truth|``, never a residual.
@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+if __name__ == "__main__":   # the benchmark's own process: one BLAS thread, before numpy loads
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
 import json
@@ -148,7 +149,7 @@ def speed(sizes=(100, 300, 1000, 3000, 10000), repeats: int = 3) -> list[dict]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m studies.bench_joint")
+    p = argparse.ArgumentParser(prog="python -m studies.bench.joint")
     p.add_argument("what", choices=("accuracy", "robustness", "speed", "all"))
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--json", metavar="FILE", help="also write the figures here")
