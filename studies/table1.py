@@ -61,13 +61,14 @@ def predict_mm(fit: dict, step: float) -> np.ndarray:
     return fit["start_mm"] + step * fit["step_mm"] * fit["direction"]
 
 
-def lsq_fit(actual_mm, text_o5_x_mm: float | None = None) -> dict:
+def lsq_fit(actual_mm, text_o5_x_mm: float | None = None,
+            nominal_step_mm: float = 150.0) -> dict:
     """Our least-squares line fit to the five actual positions (mm), with leave-one-out errors.
 
     Row ``i`` (serial ``i + 1``) is taken to be after ``k = i`` belt moves: serial 1 is the
     starting point (both methods reproduce it exactly). If ``text_o5_x_mm`` is given, a note
     says what the fitted step (mm) would be with the section-3.3 text's O5 x instead of the
-    table's.
+    table's. ``nominal_step_mm`` is the step the paper states (section 3.3: 150 mm).
     """
     actual_mm = np.asarray(actual_mm, float)
     steps = np.arange(len(actual_mm))
@@ -82,7 +83,8 @@ def lsq_fit(actual_mm, text_o5_x_mm: float | None = None) -> dict:
     x_spacing_mm = np.diff(actual_mm[:, 0])
     notes = [f"The actual x spacing is {', '.join(f'{c:.3f}' for c in x_spacing_mm)} mm: "
              f"the last move is {x_spacing_mm[-1] - np.mean(x_spacing_mm[:-1]):.3f} mm longer "
-             f"than the mean of the others ({np.mean(x_spacing_mm[:-1]):.3f} mm); none is 150 mm."]
+             f"than the mean of the others ({np.mean(x_spacing_mm[:-1]):.3f} mm); "
+             f"none is {nominal_step_mm:g} mm."]
     if text_o5_x_mm is not None:
         alt = actual_mm.copy()
         alt[-1, 0] = text_o5_x_mm
@@ -98,8 +100,8 @@ def lsq_fit(actual_mm, text_o5_x_mm: float | None = None) -> dict:
         "azimuth_in_xy_deg": math.degrees(math.atan2(d[1], d[0])),
         "tilt_out_of_xy_deg": math.degrees(math.asin(max(-1.0, min(1.0, d[2])))),
         "step_mm": fit["step_mm"],
-        "nominal_step_mm": 150.0,
-        "step_minus_nominal_mm": fit["step_mm"] - 150.0,
+        "nominal_step_mm": float(nominal_step_mm),
+        "step_minus_nominal_mm": fit["step_mm"] - nominal_step_mm,
         "start_mm": [float(c) for c in fit["start_mm"]],
         "actual_x_spacing_mm": [float(c) for c in x_spacing_mm],
         "in_sample_error_mm": in_sample_error_mm,
@@ -151,7 +153,8 @@ def compute_table1(path: Path = DATA_PATH) -> dict:
     actual = [r["actual_mm"] for r in table["rows"]]
     text_o5 = table.get("text_mentions", {}).get("O5_x_mm")
     text_o5_x_mm = float(text_o5.replace("\u2212", "-")) if text_o5 else None
-    return {"rows": rows, "notes": notes, "lsq_fit": lsq_fit(actual, text_o5_x_mm)}
+    return {"rows": rows, "notes": notes,
+            "lsq_fit": lsq_fit(actual, text_o5_x_mm, float(nominal_mm))}
 
 
 def _fmt_vec(v, decimals=3) -> str:
