@@ -14,7 +14,9 @@ from __future__ import annotations
 import csv
 import functools
 import hashlib
+import io
 import json
+import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,11 +24,18 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from kinematics.belt import encoder_delta
 from kinematics.camera import Camera
 from kinematics.delta import DeltaGeometry
 
+log = logging.getLogger(__name__)
+
 SESSION_FORMAT = "sortcal-session/1"
 TOUCH_TCP_TOLERANCE_MM = 0.05
+MAX_ABS_NUMBER = 1e9            # no length, angle or pixel in a sortcal file is larger
+PLAUSIBLE_ARM_MM = (10.0, 10000.0)   # a Delta's arms and radii, in millimetres
+MIN_SIGHTING_RANGE_MM = 10.0    # a camera_xyz point nearer the lens than this is not a sighting
+SAME_TARGET_TOLERANCE_MM = 60.0   # touches of one id off its belt line by more: not one mark
 NOMINAL_FIELDS = ("base_radius", "platform_radius", "upper_arm", "forearm", "azimuth_deg", "tool")
 
 
@@ -40,9 +49,17 @@ class Touches:
     height_mm: np.ndarray      # (N,)
     joints_deg: np.ndarray     # (N,3) controller readings
     tcp_mm: np.ndarray         # (N,3) pendant TCP (nominal model)
+    given: np.ndarray | None = None   # (N,2) bool: joints_deg given, tcp given
 
     def __len__(self):
         return len(self.obs_index)
+
+    @property
+    def with_both(self) -> np.ndarray:
+        """True for the touches that carried both joints_deg and tcp in the file."""
+        if self.given is None:
+            return np.ones(len(self), dtype=bool)
+        return self.given[:, 0] & self.given[:, 1]
 
 
 @dataclass
@@ -77,6 +94,7 @@ class Session:
     sightings: Sightings
     sha256: str = ""
     raw: dict = field(default_factory=dict, repr=False)
+    duplicates: list[str] = field(default_factory=list)   # "observation 7 repeats observation 2"
 
     @property
     def n_observations(self) -> int:
@@ -85,7 +103,8 @@ class Session:
     def counts(self) -> dict:
         s = self.sightings
         return {"touch": len(self.touches), "sight_pixel": int(np.sum(s.is_pixel)),
-                "sight_camera_xyz": int(np.sum(~s.is_pixel)), "targets": len(self.target_ids)}
+                "sight_camera_xyz": int(np.sum(~s.is_pixel)), "targets": len(self.target_ids),
+                "duplicates": len(self.duplicates)}
 
     @functools.cached_property
     def _touch_groups(self) -> list:
@@ -104,33 +123,57 @@ class Session:
 
 
 # --- small validators ---------------------------------------------------------------------
+def short_repr(value, limit: int = 60) -> str:
+    """A bounded description of a bad value for an error message (never raises)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10 ** 30:
+        return f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
+    try:
+        text = repr(value)
+    except (ValueError, RecursionError):   # int-str conversion limit, deep nesting
+        text = f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[:limit] + "…"
+
+
 class _Where:
     """Carries the file and observation into every error."""
 
     def __init__(self, source, index=None, row=None):
         self.source, self.index, self.row = source, index, row
+        self.no_height = False      # a CSV file without a 'height' column (0 mm assumed)
 
     def error(self, field_name, message):
         return InputError(message, source=self.source, index=self.index, field=field_name,
                           row=self.row)
 
+    def label(self) -> str:
+        if self.row is not None:
+            return f"{Path(self.source).name} row {self.row}"
+        return f"observation {self.index}"
+
     def number(self, value, field_name):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.error(field_name, f"expected a number, got {type(value).__name__} {value!r}")
-        if not math.isfinite(value):
+            raise self.error(field_name, f"expected a number, got {type(value).__name__} "
+                                         f"{short_repr(value)}")
+        if isinstance(value, float) and not math.isfinite(value):
             raise self.error(field_name, f"expected a finite number, got {value!r}")
+        if abs(value) > MAX_ABS_NUMBER:
+            raise self.error(field_name, f"{short_repr(value)} is out of range "
+                                         f"(|value| <= {MAX_ABS_NUMBER:g})")
         return float(value)
 
     def vector(self, value, n, field_name):
         if not isinstance(value, (list, tuple)) or len(value) != n:
-            raise self.error(field_name, f"expected a list of {n} numbers, got {value!r}")
+            raise self.error(field_name, f"expected a list of {n} numbers, got {short_repr(value)}")
         return np.array([self.number(v, f"{field_name}[{i}]") for i, v in enumerate(value)])
 
     def integer(self, value, field_name):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.error(field_name, f"expected an integer, got {type(value).__name__} {value!r}")
+            raise self.error(field_name, f"expected an integer, got {type(value).__name__} "
+                                         f"{short_repr(value)}")
         if isinstance(value, float) and not (math.isfinite(value) and value.is_integer()):
             raise self.error(field_name, f"expected an integer, got {value!r}")
+        if abs(value) >= 1 << 63:
+            raise self.error(field_name, f"{short_repr(value)} does not fit in 64 bits")
         return int(value)
 
 
@@ -141,7 +184,45 @@ def _check_units(doc, where):
     for key, want in (("length", "mm"), ("angle", "deg")):
         got = units.get(key, want)
         if got != want:
-            raise where.error(f"units.{key}", f"unsupported unit {got!r}: sortcal files use {want!r}")
+            raise where.error(f"units.{key}", f"unsupported unit {short_repr(got)}: sortcal files "
+                                              f"use {want!r}")
+
+
+# plausible range per geometry field (mm or deg); lengths outside say "wrong units"
+GEOMETRY_RANGES = {"base_radius": PLAUSIBLE_ARM_MM, "platform_radius": (0.0, PLAUSIBLE_ARM_MM[1]),
+                   "upper_arm": PLAUSIBLE_ARM_MM, "forearm": PLAUSIBLE_ARM_MM,
+                   "azimuth_deg": (-720.0, 720.0), "joint_offset_deg": (-90.0, 90.0),
+                   "tool": (-PLAUSIBLE_ARM_MM[1], PLAUSIBLE_ARM_MM[1])}
+
+
+def parse_geometry(block, where, prefix, joint_limits_deg=None) -> DeltaGeometry:
+    """A ``robot.nominal`` or ``robot.calibrated`` block, every number checked for type,
+    length and plausibility (a 0.4 mm upper arm is a file in metres)."""
+    if not isinstance(block, dict):
+        raise where.error(prefix, "missing or not an object")
+    values = {}
+    for name in (*NOMINAL_FIELDS, "joint_offset_deg"):
+        if name not in block:
+            if name in ("joint_offset_deg", "tool") and prefix.endswith("calibrated"):
+                continue
+            if name == "joint_offset_deg":
+                continue
+            raise where.error(f"{prefix}.{name}", "missing")
+        v, key = block[name], f"{prefix}.{name}"
+        per_leg = name in ("azimuth_deg", "tool") or isinstance(v, (list, tuple))
+        values[name] = where.vector(v, 3, key) if per_leg else where.number(v, key)
+        lo, hi = GEOMETRY_RANGES[name]
+        arr = np.atleast_1d(values[name])
+        if np.any(arr < lo) or np.any(arr > hi):
+            unit = "deg" if name.endswith("_deg") else "mm"
+            hint = " (is the file in metres? sortcal files use millimetres)" if (
+                unit == "mm" and np.any(np.abs(arr) < lo)) else ""
+            raise where.error(key, f"{arr.tolist()} {unit} is not a plausible Delta value "
+                                   f"(expected {lo:g}..{hi:g} {unit}){hint}")
+    try:
+        return DeltaGeometry.from_dict(values, joint_limits_deg=joint_limits_deg)
+    except ValueError as exc:
+        raise where.error(prefix, str(exc)) from None
 
 
 def parse_robot(doc, where) -> DeltaGeometry:
@@ -149,29 +230,14 @@ def parse_robot(doc, where) -> DeltaGeometry:
     if not isinstance(robot, dict):
         raise where.error("robot", "missing or not an object")
     if robot.get("model", "delta") != "delta":
-        raise where.error("robot.model", f"unsupported robot model {robot.get('model')!r}")
-    nominal = robot.get("nominal")
-    if not isinstance(nominal, dict):
-        raise where.error("robot.nominal", "missing or not an object")
-    values = {}
-    for name in NOMINAL_FIELDS:
-        if name not in nominal:
-            raise where.error(f"robot.nominal.{name}", "missing")
-        v = nominal[name]
-        n = 3 if name in ("azimuth_deg", "tool") or isinstance(v, (list, tuple)) else None
-        values[name] = (where.vector(v, 3, f"robot.nominal.{name}") if n
-                        else where.number(v, f"robot.nominal.{name}"))
-    for name in ("upper_arm", "forearm"):
-        if np.any(np.asarray(values[name]) <= 0):
-            raise where.error(f"robot.nominal.{name}", "lengths must be positive")
+        raise where.error("robot.model", f"unsupported robot model {short_repr(robot.get('model'))}")
     limits = robot.get("joint_limits_deg")
     if limits is not None:
         limits = where.vector(limits, 2, "robot.joint_limits_deg")
         if not limits[0] < limits[1]:
             raise where.error("robot.joint_limits_deg", "expected [min, max] with min < max")
-    if "joint_offset_deg" in nominal:
-        values["joint_offset_deg"] = nominal["joint_offset_deg"]
-    return DeltaGeometry.from_dict(values, joint_limits_deg=None if limits is None else tuple(limits))
+        limits = tuple(limits)
+    return parse_geometry(robot.get("nominal"), where, "robot.nominal", limits)
 
 
 def parse_encoder(doc, where) -> tuple[int, bool]:
@@ -183,8 +249,13 @@ def parse_encoder(doc, where) -> tuple[int, bool]:
         raise where.error("encoder.bits", f"expected 1..62, got {bits}")
     signed = enc.get("signed", False)
     if not isinstance(signed, bool):
-        raise where.error("encoder.signed", f"expected true or false, got {signed!r}")
+        raise where.error("encoder.signed", f"expected true or false, got {short_repr(signed)}")
     return bits, signed
+
+
+def encoder_range(bits: int, signed: bool) -> tuple[int, int]:
+    """[lo, hi) of the readings a ``bits``-bit counter can give (SPEC §1)."""
+    return (-(1 << (bits - 1)), 1 << (bits - 1)) if signed else (0, 1 << bits)
 
 
 def parse_camera(doc, where) -> Camera | None:
@@ -209,40 +280,70 @@ def parse_camera(doc, where) -> Camera | None:
     if not isinstance(size, list) or len(size) != 2:
         raise where.error("camera.image_size", "expected [width, height] in pixels")
     size = [where.integer(v, f"camera.image_size[{i}]") for i, v in enumerate(size)]
+    if not all(1 <= v <= 100_000 for v in size):
+        raise where.error("camera.image_size", f"expected 1..100000 pixels, got {size}")
     try:
-        return Camera(K, dist, tuple(size))
+        camera = Camera(K, dist, tuple(size))
     except ValueError as exc:
         raise where.error("camera", str(exc)) from None
+    _check_distortion(camera, where)
+    return camera
+
+
+def _check_distortion(camera: Camera, where, tolerance_px: float = 0.5) -> None:
+    """The distortion must be invertible over the whole image: every pixel of a grid
+    undistorted and projected again lands within ``tolerance_px`` of itself."""
+    w, h = camera.image_size
+    u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 9))
+    px = np.column_stack([u.ravel(), v.ravel()])
+    with np.errstate(all="ignore"):
+        xy = camera.normalized_rays(px)
+        back = camera.project(np.column_stack([xy, np.ones(len(xy))]))
+        err = np.linalg.norm(back - px, axis=1)
+    bad = ~(err <= tolerance_px)
+    if np.any(bad):
+        k = int(np.argmax(np.where(np.isfinite(err), err, np.inf)))
+        raise where.error("camera.dist", f"the distortion cannot be inverted over the image "
+                                         f"(pixel {px[k].round(1).tolist()} comes back "
+                                         f"{err[k]:.3g} px away): implausible coefficients")
 
 
 # --- observations ---------------------------------------------------------------------------
 class _Builder:
-    """Collects validated observations; targets get indices in order of first appearance."""
+    """Collects validated observations; targets get indices in order of first appearance.
+
+    Per-observation checks (types, ranges, heights) run as each observation is added; the
+    kinematic checks (joint range, nominal FK/IK, joints/TCP agreement, one mark per target id)
+    run over all touches at once in :meth:`build`.
+    """
 
     def __init__(self, source, nominal, bits, signed, camera):
         self.source, self.nominal, self.bits, self.signed, self.camera = (
             source, nominal, bits, signed, camera)
+        self.encoder_lo, self.encoder_hi = encoder_range(bits, signed)
         self.seq = -1
         self.target_ids: list[str] = []
         self.target_of: dict[str, int] = {}
         self.heights: list[float] = []
-        self.height_first: list[tuple] = []
-        self.t = {k: [] for k in ("obs_index", "target", "encoder", "height", "joints", "tcp")}
-        self.s = {k: [] for k in ("obs_index", "target", "encoder", "height", "pixel", "xyz")}
+        self.height_first: list[str] = []
+        self.seen: dict[tuple, str] = {}
+        self.duplicates: list[str] = []
+        self.t = {k: [] for k in ("where", "obs_index", "target", "encoder", "height", "joints",
+                                  "tcp")}
+        self.s = {k: [] for k in ("where", "obs_index", "target", "encoder", "height", "pixel",
+                                  "xyz")}
 
     def _common(self, obs, where):
         if "target" not in obs:
             raise where.error("target", "missing")
         target = obs["target"]
         if isinstance(target, bool) or not isinstance(target, (str, int)):
-            raise where.error("target", f"expected an id string, got {target!r}")
-        target = str(target)
+            raise where.error("target", f"expected an id string, got {short_repr(target)}")
+        target = target if isinstance(target, str) else str(where.integer(target, "target"))
         if "encoder" not in obs:
             raise where.error("encoder", "missing")
         encoder = where.integer(obs["encoder"], "encoder")
-        lo, hi = ((-(1 << (self.bits - 1)), 1 << (self.bits - 1)) if self.signed
-                  else (0, 1 << self.bits))
-        if not lo <= encoder < hi:
+        if not self.encoder_lo <= encoder < self.encoder_hi:
             raise where.error("encoder", f"reading {encoder} outside the {self.bits}-bit "
                                          f"{'signed' if self.signed else 'unsigned'} range")
         height = where.number(obs.get("height", 0.0), "height")
@@ -252,13 +353,13 @@ class _Builder:
             self.target_of[target] = len(self.target_ids)
             self.target_ids.append(target)
             self.heights.append(height)
-            self.height_first.append((where.index, where.row))
+            self.height_first.append(where.label())
         k = self.target_of[target]
         if abs(self.heights[k] - height) > 1e-6:
-            first = self.height_first[k]
-            first = f"observation {first[0]}" if first[0] is not None else f"row {first[1]}"
+            hint = (f" ({Path(where.source).name} has no 'height' column, so 0 mm is assumed)"
+                    if where.no_height else "")
             raise where.error("height", f"target {target!r} has height {height} mm here but "
-                                        f"{self.heights[k]} mm at {first}")
+                                        f"{self.heights[k]} mm at {self.height_first[k]}{hint}")
         return k, encoder, height
 
     def add(self, obs, where):
@@ -266,46 +367,31 @@ class _Builder:
             raise where.error("type", "observation must be an object")
         kind = obs.get("type")
         if kind not in ("touch", "sight"):
-            raise where.error("type", f"expected 'touch' or 'sight', got {kind!r}")
+            raise where.error("type", f"expected 'touch' or 'sight', got {short_repr(kind)}")
         k, encoder, height = self._common(obs, where)
         self.seq += 1   # observation number across all the session's files
-        if kind == "touch":
-            self._touch(obs, where, k, encoder, height)
-        else:
-            self._sight(obs, where, k, encoder, height)
+        values = self._touch(obs, where) if kind == "touch" else self._sight(obs, where)
+        key = (kind, k, encoder, height, *(None if v is None else tuple(v) for v in values))
+        if key in self.seen:
+            self.duplicates.append(f"{where.label()} repeats {self.seen[key]}")
+            return
+        self.seen[key] = where.label()
+        block = self.t if kind == "touch" else self.s
+        names, sizes = (("joints", "tcp"), (3, 3)) if kind == "touch" else (("pixel", "xyz"), (2, 3))
+        filled = [np.full(n, np.nan) if v is None else v for v, n in zip(values, sizes, strict=True)]
+        for name, value in zip(("where", "obs_index", "target", "encoder", "height", *names),
+                               (where, self.seq, k, encoder, height, *filled), strict=True):
+            block[name].append(value)
 
-    def _touch(self, obs, where, k, encoder, height):
-        joints = obs.get("joints_deg")
-        tcp = obs.get("tcp")
+    def _touch(self, obs, where):
+        joints, tcp = obs.get("joints_deg"), obs.get("tcp")
         if joints is None and tcp is None:
             raise where.error("joints_deg", "a touch needs joints_deg [3] and/or tcp [3]")
-        if joints is not None:
-            joints = where.vector(joints, 3, "joints_deg")
-            if not self.nominal.within_limits(joints):
-                lo, hi = self.nominal.joint_limits_deg
-                raise where.error("joints_deg", f"{joints.tolist()} outside the joint range "
-                                                f"[{lo}, {hi}] deg")
-        if tcp is not None:
-            tcp = where.vector(tcp, 3, "tcp")
-            ik = self.nominal.ik(tcp)
-            if not self.nominal.within_limits(ik):
-                raise where.error("tcp", f"{tcp.tolist()} mm is not reachable by the nominal robot")
-        if joints is None:
-            joints = self.nominal.ik(tcp)
-        fk = self.nominal.fk(joints)
-        if not np.all(np.isfinite(fk)):
-            raise where.error("joints_deg", f"{joints.tolist()} gives no assembly of the nominal robot")
-        if tcp is None:
-            tcp = fk
-        gap = float(np.linalg.norm(fk - tcp))
-        if gap > TOUCH_TCP_TOLERANCE_MM:
-            raise where.error("tcp", f"joints_deg and tcp disagree by {gap:.3f} mm under the "
-                                     f"nominal model (tolerance {TOUCH_TCP_TOLERANCE_MM} mm)")
-        for key, value in (("obs_index", self.seq), ("target", k), ("encoder", encoder),
-                           ("height", height), ("joints", joints), ("tcp", tcp)):
-            self.t[key].append(value)
+        joints = None if joints is None else where.vector(joints, 3, "joints_deg")
+        tcp = None if tcp is None else where.vector(tcp, 3, "tcp")
+        return joints, tcp
 
-    def _sight(self, obs, where, k, encoder, height):
+    def _sight(self, obs, where):
         pixel, xyz = obs.get("pixel"), obs.get("camera_xyz")
         if (pixel is None) == (xyz is None):
             raise where.error("pixel", "a sighting needs exactly one of pixel [u, v] or camera_xyz [3]")
@@ -317,30 +403,113 @@ class _Builder:
             if not self.camera.in_image(pixel)[0]:
                 raise where.error("pixel", f"{pixel.tolist()} lies outside the image "
                                            f"{list(self.camera.image_size)}")
-            xyz = np.full(3, np.nan)
-        else:
-            xyz = where.vector(xyz, 3, "camera_xyz")
-            if xyz[2] <= 0:
-                raise where.error("camera_xyz", "the point must lie in front of the camera (z > 0)")
-            pixel = np.full(2, np.nan)
-        for key, value in (("obs_index", self.seq), ("target", k), ("encoder", encoder),
-                           ("height", height), ("pixel", pixel), ("xyz", xyz)):
-            self.s[key].append(value)
+            return pixel, None
+        xyz = where.vector(xyz, 3, "camera_xyz")
+        if xyz[2] <= 0:
+            raise where.error("camera_xyz", "the point must lie in front of the camera (z > 0)")
+        if np.linalg.norm(xyz) < MIN_SIGHTING_RANGE_MM:
+            raise where.error("camera_xyz", f"{xyz.tolist()} lies {np.linalg.norm(xyz):.3g} mm from "
+                                            "the camera: not a sighting (is the file in metres? "
+                                            "sortcal files use millimetres)")
+        return None, xyz
 
     def build(self, raw, sha) -> Session:
         def arr(values, shape, dtype=float):
             return np.array(values, dtype=dtype).reshape(shape)
 
         t, s = self.t, self.s
+        joints, tcp = arr(t["joints"], (-1, 3)), arr(t["tcp"], (-1, 3))
+        given = np.column_stack([np.isfinite(joints[:, 0]), np.isfinite(tcp[:, 0])])
+        joints, tcp = _TouchCheck(self.nominal, t["where"], joints, tcp, given).run()
         touches = Touches(arr(t["obs_index"], (-1,), int), arr(t["target"], (-1,), int),
                           arr(t["encoder"], (-1,), np.int64), arr(t["height"], (-1,)),
-                          arr(t["joints"], (-1, 3)), arr(t["tcp"], (-1, 3)))
+                          joints, tcp, given.reshape(-1, 2))
+        _check_one_mark_per_target(touches, t["where"], self.target_ids, self.bits, self.signed)
         sightings = Sightings(arr(s["obs_index"], (-1,), int), arr(s["target"], (-1,), int),
                               arr(s["encoder"], (-1,), np.int64), arr(s["height"], (-1,)),
                               arr(s["pixel"], (-1, 2)), arr(s["xyz"], (-1, 3)))
+        if self.duplicates:
+            log.warning("%s: %d exact duplicate observation(s) counted once: %s%s", self.source,
+                        len(self.duplicates), "; ".join(self.duplicates[:5]),
+                        " …" if len(self.duplicates) > 5 else "")
         return Session(self.source, self.nominal, self.bits, self.signed, self.camera,
                        list(self.target_ids), np.array(self.heights, dtype=float),
-                       touches, sightings, sha, raw)
+                       touches, sightings, sha, raw, list(self.duplicates))
+
+
+class _TouchCheck:
+    """The kinematic checks of all touches at once (numpy FK/IK over the nominal model)."""
+
+    def __init__(self, nominal, wheres, joints, tcp, given):
+        self.nominal, self.wheres = nominal, wheres
+        self.joints, self.tcp, self.given = joints, tcp, given.reshape(-1, 2)
+
+    def fail(self, bad, field_name, message):
+        """Raise for the first True of ``bad`` (file order); ``message(i)`` words it."""
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise self.wheres[i].error(field_name, message(i))
+
+    def run(self):
+        nom, joints, tcp = self.nominal, self.joints, self.tcp
+        has_j, has_p = self.given[:, 0], self.given[:, 1]
+        lo, hi = nom.joint_limits_deg
+        self.fail(has_j & ~nom.within_limits(joints), "joints_deg",
+                  lambda i: f"{joints[i].tolist()} outside the joint range [{lo}, {hi}] deg")
+        self._radians(joints, has_j)
+        ik = nom.ik(tcp) if len(tcp) else np.zeros((0, 3))
+        reach = nom.within_limits(ik)
+        size = float(np.max(nom.upper_arm + nom.forearm))
+        self.fail(has_p & ~reach, "tcp", lambda i: f"{tcp[i].tolist()} mm is not reachable by the "
+                  "nominal robot" + (" (is the file in metres? sortcal files use millimetres)"
+                                     if np.linalg.norm(tcp[i]) < 0.05 * size else ""))
+        joints = np.where(has_j[:, None], joints, ik)
+        fk = nom.fk(joints) if len(joints) else np.zeros((0, 3))
+        self.fail(~np.all(np.isfinite(fk), axis=1), "joints_deg",
+                  lambda i: f"{joints[i].tolist()} gives no assembly of the nominal robot")
+        tcp = np.where(has_p[:, None], tcp, fk)
+        gap = np.linalg.norm(fk - tcp, axis=1)
+        self.fail(gap > TOUCH_TCP_TOLERANCE_MM, "tcp",
+                  lambda i: f"joints_deg and tcp disagree by {gap[i]:.3f} mm under the nominal "
+                            f"model (tolerance {TOUCH_TCP_TOLERANCE_MM} mm)")
+        return joints, tcp
+
+    def _radians(self, joints, has_j):
+        """Joint readings in radians under a "deg" label: every joint of 3 or more touches
+        within ±2π degrees is a session whose robot never moved more than 6°."""
+        if np.sum(has_j) >= 3 and np.max(np.abs(joints[has_j])) <= 2 * math.pi + 1e-9:
+            self.fail(has_j, "joints_deg", lambda i: (
+                f"every joint reading of the {int(np.sum(has_j))} touches lies within ±2π "
+                f"(this one {joints[i].tolist()}): these look like radians; sortcal files use "
+                "degrees"))
+
+
+def _check_one_mark_per_target(touches: Touches, wheres, target_ids, bits, signed) -> None:
+    """The touches of one target id are one mark carried by the belt: P_i = P_0 + Δ_i·v with
+    v (mm/count, robot frame) the same for every target. Touches far off that line mean
+    several physical marks share the id (the fit would fail or be silently wrong)."""
+    n = len(touches)
+    if n < 2:
+        return
+    k = touches.target
+    first = np.full(len(target_ids), -1)
+    first[k[::-1]] = np.arange(n)[::-1]          # first touch (file order) of each target
+    f0 = first[k]
+    dn = np.asarray(encoder_delta(touches.encoder, touches.encoder[f0], bits, signed), dtype=float)
+    dp = touches.tcp_mm - touches.tcp_mm[f0]
+    use = (np.linalg.norm(dp, axis=1) > 20.0) & (dn != 0)
+    if len(np.unique(k[use])) >= 2:
+        v = np.median(dp[use] / dn[use, None], axis=0)
+    else:
+        v = np.zeros(3)                          # no belt travel to learn from
+    off = np.linalg.norm(dp - dn[:, None] * v, axis=1)
+    bad = off > SAME_TARGET_TOLERANCE_MM + 0.03 * np.abs(dn) * np.linalg.norm(v)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise wheres[i].error("target", (
+            f"this touch of target {target_ids[k[i]]!r} lies {off[i]:.1f} mm off the belt line "
+            f"through its first touch ({wheres[f0[i]].label()}): one target id must name one "
+            "physical mark"))
 
 
 def _header(doc, source) -> _Builder:
@@ -348,7 +517,7 @@ def _header(doc, source) -> _Builder:
     if not isinstance(doc, dict):
         raise where.error("format", "a session must be a JSON object")
     if doc.get("format") != SESSION_FORMAT:
-        raise where.error("format", f"expected {SESSION_FORMAT!r}, got {doc.get('format')!r}")
+        raise where.error("format", f"expected {SESSION_FORMAT!r}, got {short_repr(doc.get('format'))}")
     _check_units(doc, where)
     nominal = parse_robot(doc, where)
     bits, signed = parse_encoder(doc, where)
@@ -356,15 +525,29 @@ def _header(doc, source) -> _Builder:
     return _Builder(source, nominal, bits, signed, camera)
 
 
-def _read_json(path: Path):
+def read_bytes(path: Path) -> bytes:
     try:
-        text = path.read_bytes()
+        return path.read_bytes()
+    except IsADirectoryError:
+        raise InputError("is a directory, expected a file", source=str(path)) from None
     except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
+        raise InputError(f"cannot read: {exc.strerror or exc}", source=str(path)) from None
+
+
+def parse_json_bytes(data: bytes, source: str):
+    """json.loads with every failure as an InputError: bad syntax or encoding, integers past
+    Python's digit limit, nesting deeper than the parser's recursion limit."""
     try:
-        return json.loads(text), hashlib.sha256(text).hexdigest()
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not valid JSON: {exc}", source=str(path)) from None
+        return json.loads(data)
+    except RecursionError:
+        raise InputError("not valid JSON: nested too deeply", source=source) from None
+    except ValueError as exc:       # JSONDecodeError, UnicodeDecodeError, int digit limit
+        raise InputError(f"not valid JSON: {short_repr(str(exc), 200)}", source=source) from None
+
+
+def _read_json(path: Path):
+    data = read_bytes(path)
+    return parse_json_bytes(data, str(path)), hashlib.sha256(data).hexdigest()
 
 
 def session_from_dict(doc: dict, source: str = "<session>", sha256: str = "") -> Session:
@@ -381,62 +564,75 @@ TOUCH_COLUMNS = ("target", "encoder", "height", "j1", "j2", "j3", "x", "y", "z")
 SIGHT_COLUMNS = ("target", "encoder", "height", "u", "v", "cam_x", "cam_y", "cam_z")
 
 
-def _csv_observations(path: Path, kind: str):
-    """Yield (row number, observation dict) from touches.csv or sightings.csv."""
-    if not path.exists():
-        return
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if not reader.fieldnames or "target" not in reader.fieldnames or "encoder" not in reader.fieldnames:
-            raise InputError("header must name at least 'target' and 'encoder'", source=str(path))
-        for row_number, row in enumerate(reader, start=1):
-            where = _Where(str(path), row=row_number)
+def decode_csv(data: bytes, source: str) -> list[list[str]]:
+    """Rows of a UTF-8 CSV file (header first); bad bytes, NUL and over-long fields refused."""
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"not a UTF-8 text file (byte {exc.start})", source=source) from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        return list(reader)
+    except csv.Error as exc:
+        raise InputError(f"malformed CSV: {exc}", source=source, row=max(reader.line_num - 1, 0)
+                         or None) from None
 
-            def num(col, cast=float):
-                text = (row.get(col) or "").strip()
-                if text == "":
-                    return None
-                try:
-                    value = float(text)
-                except ValueError:
-                    raise where.error(col, f"expected a number, got {text!r}") from None
-                if cast is int:
-                    if not value.is_integer():
-                        raise where.error(col, f"expected an integer, got {text!r}")
-                    return int(text) if text.lstrip("+-").isdigit() else int(value)
-                return value
 
-            def vec(cols):
-                vals = [num(c) for c in cols]
-                if all(v is None for v in vals):
-                    return None
-                for c, v in zip(cols, vals, strict=False):
-                    if v is None:
-                        raise where.error(c, "empty while the other columns of the group are set")
-                return vals
+def _csv_number(text, where, col, integer=False):
+    if text == "":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise where.error(col, f"expected a number, got {short_repr(text)}") from None
+    if not integer:
+        return value
+    if not value.is_integer():
+        raise where.error(col, f"expected an integer, got {short_repr(text)}")
+    digits = text.strip().lstrip("+-")
+    if digits.isascii() and digits.isdigit():
+        if len(digits) > 30:
+            raise where.error(col, f"{short_repr(text)} does not fit in 64 bits")
+        return int(text)
+    return int(value)
 
-            obs = {"type": kind, "target": (row.get("target") or "").strip(),
-                   "encoder": num("encoder", int)}
-            if obs["target"] == "":
-                raise where.error("target", "empty")
-            if obs["encoder"] is None:
-                raise where.error("encoder", "empty")
-            h = num("height")
-            if h is not None:
-                obs["height"] = h
-            if kind == "touch":
-                j, p = vec(("j1", "j2", "j3")), vec(("x", "y", "z"))
-                if j is not None:
-                    obs["joints_deg"] = j
-                if p is not None:
-                    obs["tcp"] = p
-            else:
-                px, xyz = vec(("u", "v")), vec(("cam_x", "cam_y", "cam_z"))
-                if px is not None:
-                    obs["pixel"] = px
-                if xyz is not None:
-                    obs["camera_xyz"] = xyz
-            yield where, obs
+
+def _csv_observations(path: Path, kind: str, data: bytes):
+    """Yield (where, observation dict) from touches.csv or sightings.csv."""
+    rows = decode_csv(data, str(path))
+    header = [h.strip() for h in rows[0]] if rows else []
+    if "target" not in header or "encoder" not in header:
+        raise InputError("header must name at least 'target' and 'encoder'", source=str(path))
+    col = {name: i for i, name in reversed(list(enumerate(header)))}
+    groups = ((("j1", "j2", "j3"), "joints_deg"), (("x", "y", "z"), "tcp")) if kind == "touch" \
+        else ((("u", "v"), "pixel"), (("cam_x", "cam_y", "cam_z"), "camera_xyz"))
+    for row_number, fields in enumerate(rows[1:], start=1):
+        if not any(f.strip() for f in fields):
+            continue                             # blank line
+        where = _Where(str(path), row=row_number)
+        where.no_height = "height" not in col
+
+        def cell(name, fields=fields):
+            i = col.get(name)
+            return fields[i].strip() if i is not None and i < len(fields) else ""
+
+        obs = {"type": kind, "target": cell("target"),
+               "encoder": _csv_number(cell("encoder"), where, "encoder", integer=True)}
+        for name in ("target", "encoder"):
+            if obs[name] in ("", None):
+                raise where.error(name, "empty")
+        h = _csv_number(cell("height"), where, "height")
+        if h is not None:
+            obs["height"] = h
+        for cols, key in groups:
+            vals = [_csv_number(cell(c), where, c) for c in cols]
+            if all(v is None for v in vals):
+                continue
+            for c, v in zip(cols, vals, strict=True):
+                if v is None:
+                    raise where.error(c, "empty while the other columns of the group are set")
+            obs[key] = vals
+        yield where, obs
 
 
 def load_session(path) -> Session:
@@ -456,9 +652,11 @@ def load_session(path) -> Session:
         digest = hashlib.sha256(sha.encode())
         for name, kind in (("touches.csv", "touch"), ("sightings.csv", "sight")):
             csv_path = path / name
-            if csv_path.exists():
-                digest.update(csv_path.read_bytes())
-            for where, obs in _csv_observations(csv_path, kind):
+            if not csv_path.exists():
+                continue
+            data = read_bytes(csv_path)
+            digest.update(data)
+            for where, obs in _csv_observations(csv_path, kind, data):
                 builder.add(obs, where)
         return builder.build(doc, digest.hexdigest())
     doc, sha = _read_json(path)
