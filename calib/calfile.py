@@ -8,7 +8,6 @@ robot frame R (``belt_to_robot``) → command for the nominal-model controller (
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -18,12 +17,19 @@ import numpy as np
 from calib import __version__
 from calib.atomic import write_json_atomic
 from calib.errors import InputError
+from calib.session import (_check_units, _Where, parse_camera, parse_encoder, parse_geometry,
+                           parse_json_bytes, parse_robot, read_bytes, short_repr)
 from kinematics.belt import belt_travel_mm
 from kinematics.camera import Camera, camera_xyz_to_belt, pixels_to_belt
 from kinematics.delta import DeltaGeometry
 
 CALIBRATION_FORMAT = "sortcal-calibration/1"
 METHODS = ("joint", "joint-rigid", "paper", "paper-lsq", "traditional")
+ROTATION_TOLERANCE = 1e-6
+AFFINE_CAMERA_METHODS = ("paper",)     # Eq. 15 gives camera_to_belt as a general affine map
+# runtime.dedup.TrackerConfig fields that count frames, hits or tracks (integers >= 1)
+RUNTIME_COUNTS = ("min_hits", "tentative_max_misses", "confirmed_max_misses", "weak_hits",
+                  "weak_misses", "max_tracks", "n_classes")
 
 
 @dataclass
@@ -148,97 +154,169 @@ def _jsonable(obj):
     return obj
 
 
-def _matrix(doc, key, source, required=True, rigid_rotation=False):
+def _numbers(value, where, key, shape):
+    """A nested list of real JSON numbers (not strings, not booleans) of the given shape."""
+    if len(shape) == 0:
+        return where.number(value, key)
+    if not isinstance(value, list) or len(value) != shape[0]:
+        raise where.error(key, f"expected a {'x'.join(map(str, shape))} list of numbers")
+    return np.array([_numbers(v, where, f"{key}[{i}]", shape[1:]) for i, v in enumerate(value)])
+
+
+def _matrix(doc, key, where, required=True, rigid_rotation=True):
+    """A 4×4 homogeneous transform; its 3×3 part a proper rotation (orthonormal, det +1,
+    within 1e-6) unless ``rigid_rotation`` is False (the paper's Eq. 15 camera is affine)."""
     if key not in doc:
         if required:
-            raise InputError("missing", source=source, field=key)
+            raise where.error(key, "missing")
         return None
-    try:
-        H = np.array(doc[key], dtype=float)
-    except (TypeError, ValueError):
-        raise InputError("expected a 4x4 list of numbers", source=source, field=key) from None
-    if H.shape != (4, 4) or not np.all(np.isfinite(H)):
-        raise InputError("expected a finite 4x4 matrix", source=source, field=key)
+    H = _numbers(doc[key], where, key, (4, 4))
     if not np.allclose(H[3], [0, 0, 0, 1], atol=1e-9):
-        raise InputError("last row must be [0, 0, 0, 1]", source=source, field=key)
-    if abs(np.linalg.det(H[:3, :3])) < 1e-9:
-        raise InputError("the 3x3 part is singular", source=source, field=key)
+        raise where.error(key, "last row must be [0, 0, 0, 1]")
+    R = H[:3, :3]
+    if abs(np.linalg.det(R)) < 1e-9:
+        raise where.error(key, "the 3x3 part is singular")
     if rigid_rotation:
-        R = H[:3, :3]
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-            raise InputError("the rotation part is not a proper rotation", source=source, field=key)
+        off = float(np.max(np.abs(R.T @ R - np.eye(3))))
+        if off > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+            raise where.error(key, f"the 3x3 part is not a proper rotation (|RᵀR − I| = {off:.2g}, "
+                                   f"det {np.linalg.det(R):+.6f}; tolerance {ROTATION_TOLERANCE:g})")
     return H
+
+
+def _covariance(doc, where):
+    """``covariance``: unique names, a finite symmetric positive semi-definite matrix."""
+    cov = doc.get("covariance")
+    if cov is None:
+        return None
+    if not isinstance(cov, dict) or not isinstance(cov.get("names"), list):
+        raise where.error("covariance", "expected {names: [...], matrix: [[...]]}")
+    names = cov["names"]
+    for i, n in enumerate(names):
+        if not isinstance(n, str):
+            raise where.error(f"covariance.names[{i}]", f"expected a parameter name, got {short_repr(n)}")
+        if n in names[:i]:
+            raise where.error(f"covariance.names[{i}]", f"{n!r} appears twice")
+    matrix = _numbers(cov.get("matrix"), where, "covariance.matrix", (len(names), len(names)))
+    matrix = matrix.reshape(len(names), len(names))
+    scale = max(float(np.max(np.abs(matrix))), 1e-300) if matrix.size else 1.0
+    if not np.allclose(matrix, matrix.T, rtol=1e-6, atol=1e-9 * scale):
+        raise where.error("covariance.matrix", "not symmetric")
+    if matrix.size:
+        lowest = float(np.linalg.eigvalsh(matrix).min())
+        if lowest < -1e-9 * scale:
+            raise where.error("covariance.matrix", f"not positive semi-definite (eigenvalue "
+                                                   f"{lowest:.3g})")
+    return {"names": list(names), "matrix": matrix}
+
+
+def _residuals(doc, where) -> dict:
+    """``residuals`` is an object; the figures readers use are numbers (or null)."""
+    res = doc.get("residuals")
+    if res is None:
+        return {}
+    if not isinstance(res, dict):
+        raise where.error("residuals", f"expected an object, got {type(res).__name__}")
+    for key in ("sigma2_hat", "touch_rms_mm", "pixel_rms_px", "camera_xyz_rms_mm", "dof"):
+        if res.get(key) is not None:
+            value = where.number(res[key], f"residuals.{key}")
+            if value < 0 or (key == "sigma2_hat" and value == 0):
+                raise where.error(f"residuals.{key}", f"must be {'> 0' if key == 'sigma2_hat' else '>= 0'}")
+    for key in ("noise_assumed", "noise_estimated"):
+        if res.get(key) is not None:
+            _positive_numbers(res[key], where, f"residuals.{key}")
+    if res.get("outliers") is not None and not isinstance(res["outliers"], list):
+        raise where.error("residuals.outliers", "expected a list")
+    return res
+
+
+def _positive_numbers(block, where, key) -> None:
+    if not isinstance(block, dict):
+        raise where.error(key, f"expected an object, got {type(block).__name__}")
+    for k, v in block.items():
+        if where.number(v, f"{key}.{k}") <= 0:
+            raise where.error(f"{key}.{k}", f"must be > 0, got {v}")
+
+
+def _runtime_block(doc, where) -> None:
+    """``runtime``: tracker settings (runtime.dedup.TrackerConfig keys), real numbers; counts
+    are integers >= 1 and sizes > 0."""
+    block = doc.get("runtime")
+    if block is None:
+        return
+    if not isinstance(block, dict):
+        raise where.error("runtime", f"expected an object, got {type(block).__name__}")
+    for k, v in block.items():
+        key = f"runtime.{k}"
+        value = where.number(v, key)
+        if k in RUNTIME_COUNTS:
+            if where.integer(v, key) < 1:
+                raise where.error(key, f"must be an integer >= 1, got {v}")
+        elif value < 0 or (value == 0 and not k.endswith("_penalty")):
+            raise where.error(key, f"must be {'>= 0' if k.endswith('_penalty') else '> 0'}, got {v}")
+
+
+def _calibrated(doc, where, nominal):
+    """``robot.calibrated``: a plausible Delta near the nominal one (within 20 % per length)."""
+    block = doc["robot"].get("calibrated")
+    if block is None:
+        return None
+    cal = parse_geometry(block, where, "robot.calibrated", nominal.joint_limits_deg)
+    for name in ("upper_arm", "forearm"):
+        got, want = getattr(cal, name), getattr(nominal, name)
+        if np.any(np.abs(got - want) > 0.2 * want):
+            raise where.error(f"robot.calibrated.{name}", f"{got.tolist()} mm is more than 20 % "
+                                                           f"from the nominal {want.tolist()} mm")
+    return cal
 
 
 def calibration_from_dict(doc: dict, source: str = "<calibration>") -> Calibration:
     """Validate and read a calibration document (files by other tools included)."""
-    from calib.session import _Where, parse_camera, parse_encoder, parse_robot  # no cycle at import
-
     where = _Where(source)
     if not isinstance(doc, dict):
         raise InputError("a calibration must be a JSON object", source=source)
     if doc.get("format") != CALIBRATION_FORMAT:
-        raise InputError(f"expected {CALIBRATION_FORMAT!r}, got {doc.get('format')!r}",
-                         source=source, field="format")
-    units = doc.get("units", {"length": "mm", "angle": "deg"})
-    if not isinstance(units, dict) or units.get("length", "mm") != "mm" or units.get("angle", "deg") != "deg":
-        raise InputError(f"unsupported units {units!r}: sortcal files use mm and deg",
-                         source=source, field="units")
-    H_cr = _matrix(doc, "belt_to_robot", source, rigid_rotation=True)
+        raise where.error("format", f"expected {CALIBRATION_FORMAT!r}, got "
+                                    f"{short_repr(doc.get('format'))}")
+    _check_units(doc, where)
+    method = doc.get("method", "unknown")
+    if not isinstance(method, str):
+        raise where.error("method", f"expected a name, got {short_repr(method)}")
+    H_cr = _matrix(doc, "belt_to_robot", where)
     if "encoder_scale_mm_per_count" not in doc:
-        raise InputError("missing", source=source, field="encoder_scale_mm_per_count")
+        raise where.error("encoder_scale_mm_per_count", "missing")
     f = where.number(doc["encoder_scale_mm_per_count"], "encoder_scale_mm_per_count")
-    if f <= 0:
-        raise InputError(f"must be > 0 (X_C points where the belt moves), got {f}",
-                         source=source, field="encoder_scale_mm_per_count")
+    if not 0 < f <= 1000:
+        raise where.error("encoder_scale_mm_per_count",
+                          f"must be > 0 (X_C points where the belt moves) and at most 1000 mm "
+                          f"per count, got {f}")
     if "encoder" not in doc:
-        raise InputError("missing", source=source, field="encoder")
+        raise where.error("encoder", "missing")
     bits, signed = parse_encoder(doc, where)
     nominal = parse_robot(doc, where)
-    calibrated = None
-    cal = doc["robot"].get("calibrated")
-    if cal is not None:
-        if not isinstance(cal, dict):
-            raise InputError("expected an object", source=source, field="robot.calibrated")
-        try:
-            calibrated = DeltaGeometry.from_dict(cal, joint_limits_deg=nominal.joint_limits_deg)
-        except (KeyError, ValueError, TypeError) as exc:
-            raise InputError(f"malformed: {exc}", source=source, field="robot.calibrated") from None
-        if not all(np.all(np.isfinite(getattr(calibrated, n))) for n in
-                   ("base_radius", "platform_radius", "upper_arm", "forearm", "azimuth_deg",
-                    "joint_offset_deg", "tool")):
-            raise InputError("non-finite values", source=source, field="robot.calibrated")
-    H_vc = _matrix(doc, "camera_to_belt", source, required=False)
+    calibrated = _calibrated(doc, where, nominal)
+    H_vc = _matrix(doc, "camera_to_belt", where, required=False,
+                   rigid_rotation=(method not in AFFINE_CAMERA_METHODS))
     camera = parse_camera(doc, where)
-    covariance = doc.get("covariance")
-    if covariance is not None:
-        try:
-            names = [str(n) for n in covariance["names"]]
-            matrix = np.array(covariance["matrix"], dtype=float)
-        except (KeyError, TypeError, ValueError):
-            raise InputError("expected {names: [...], matrix: [[...]]}", source=source,
-                             field="covariance") from None
-        if matrix.shape != (len(names), len(names)) or not np.all(np.isfinite(matrix)):
-            raise InputError("matrix must be square, finite and match names", source=source,
-                             field="covariance")
-        covariance = {"names": names, "matrix": matrix}
+    covariance = _covariance(doc, where)
+    residuals = _residuals(doc, where)
+    if doc.get("noise") is not None:
+        _positive_numbers(doc["noise"], where, "noise")
+    _runtime_block(doc, where)
+    provenance = doc.get("provenance") or {}
+    if not isinstance(provenance, dict):
+        raise where.error("provenance", "expected an object")
     known = {"format", "method", "units", "belt_to_robot", "encoder_scale_mm_per_count",
              "encoder", "robot", "camera_to_belt", "camera", "covariance", "residuals",
              "provenance"}
     return Calibration(
-        method=str(doc.get("method", "unknown")), belt_to_robot=H_cr,
+        method=method, belt_to_robot=H_cr,
         encoder_scale_mm_per_count=f, nominal=nominal, encoder_bits=bits, encoder_signed=signed,
         calibrated=calibrated, camera_to_belt=H_vc, camera=camera, covariance=covariance,
-        residuals=doc.get("residuals") or {}, provenance=doc.get("provenance") or {},
+        residuals=residuals, provenance=provenance,
         extra={k: v for k, v in doc.items() if k not in known})
 
 
 def load_calibration(path) -> Calibration:
     path = Path(path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not valid JSON: {exc}", source=str(path)) from None
-    return calibration_from_dict(doc, str(path))
+    return calibration_from_dict(parse_json_bytes(read_bytes(path), str(path)), str(path))

@@ -144,10 +144,14 @@ def _print_summary(cal, path) -> None:
 
 def run_predict(args) -> int:
     from calib.calfile import load_calibration
-    from calib.predict import format_predictions, predict, read_sightings_csv, write_predictions
+    from calib.predict import (check_covariance_names, check_rows, format_predictions, predict,
+                               read_sightings_csv, write_predictions)
 
     cal = load_calibration(args.calibration)
+    if cal.covariance is not None:
+        check_covariance_names(cal, args.calibration)
     rows = read_sightings_csv(args.sightings)
+    check_rows(cal, rows)
     if cal.camera_to_belt is None:
         raise InputError("calibration has no camera_to_belt: it cannot use sightings",
                          source=args.calibration, field="camera_to_belt")

@@ -20,6 +20,7 @@ import numpy as np
 from calib.atomic import write_text_atomic
 from calib.calfile import Calibration
 from calib.errors import InputError
+from calib.session import decode_csv, encoder_range, read_bytes, short_repr
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
 
@@ -34,13 +35,15 @@ class SightingRows:
     height_mm: np.ndarray      # (N,)
     pixel: np.ndarray          # (N,2)
     camera_xyz: np.ndarray     # (N,3)
+    source: str = "<sightings>"
+    row: np.ndarray | None = None   # (N,) CSV data row (1-based) of each entry
 
     @property
     def is_pixel(self):
         return np.isfinite(self.pixel[:, 0])
 
     @classmethod
-    def from_dicts(cls, rows: list[dict]) -> "SightingRows":
+    def from_dicts(cls, rows: list[dict], source: str = "<sightings>") -> "SightingRows":
         n = len(rows)
         pixel, xyz = np.full((n, 2), np.nan), np.full((n, 3), np.nan)
         for i, r in enumerate(rows):
@@ -51,18 +54,74 @@ class SightingRows:
         return cls([r["id"] for r in rows],
                     np.array([r["encoder_seen"] for r in rows], dtype=np.int64),
                     np.array([r["encoder_now"] for r in rows], dtype=np.int64),
-                    np.array([r.get("height", 0.0) for r in rows], dtype=float), pixel, xyz)
+                    np.array([r.get("height", 0.0) for r in rows], dtype=float), pixel, xyz,
+                    source, np.array([r.get("row", i + 1) for i, r in enumerate(rows)], dtype=int))
+
+    def subset(self, idx) -> "SightingRows":
+        idx = np.asarray(idx)
+        return SightingRows([self.ids[i] for i in idx], self.encoder_seen[idx], self.encoder_now[idx],
+                            self.height_mm[idx], self.pixel[idx], self.camera_xyz[idx], self.source,
+                            None if self.row is None else self.row[idx])
+
+
+class _Row:
+    """One data row of the predict input; every value checked with file, row and column."""
+
+    def __init__(self, source, number, row):
+        self.source, self.number, self.row = source, number, row
+
+    def error(self, col, message):
+        return InputError(message, source=self.source, row=self.number, field=col)
+
+    def value(self, col, integer=False):
+        txt = self.row.get(col, "")
+        if txt == "":
+            return None
+        try:
+            v = float(txt)
+        except ValueError:
+            v = None
+        if v is None or not math.isfinite(v) or (integer and not v.is_integer()):
+            kind = "an integer" if integer else "a finite number"
+            raise self.error(col, f"expected {kind}, got {short_repr(txt)}")
+        if not integer:
+            return v
+        digits = txt.lstrip("+-")
+        exact = int(txt) if digits.isascii() and digits.isdigit() and len(digits) < 30 else int(v)
+        if abs(exact) >= 1 << 63:
+            raise self.error(col, f"{short_repr(txt)} does not fit in 64 bits")
+        return exact
+
+    def parse(self, header, has_px, has_xyz) -> dict:
+        out = {"id": self.row.get("id", ""), "row": self.number}
+        if out["id"] == "":
+            raise self.error("id", "empty")
+        for col in ("encoder_seen", "encoder_now"):
+            out[col] = self.value(col, integer=True)
+            if out[col] is None:
+                raise self.error(col, "empty")
+        h = self.value("height") if "height" in header else None
+        out["height"] = 0.0 if h is None else h
+        if out["height"] < 0:
+            raise self.error("height", "height must be >= 0 mm")
+        px = [self.value(c) for c in ("u", "v")] if has_px else [None, None]
+        xyz = [self.value(c) for c in ("cam_x", "cam_y", "cam_z")] if has_xyz else [None] * 3
+        if all(v is not None for v in px):
+            out["u"], out["v"] = px
+        elif all(v is not None for v in xyz):
+            out["cam_x"], out["cam_y"], out["cam_z"] = xyz
+            if xyz[2] <= 0:
+                raise self.error("cam_z", "point must be in front of the camera (cam_z > 0)")
+        else:
+            raise self.error("u" if has_px else "cam_x", "row needs u, v or cam_x, cam_y, cam_z")
+        return out
 
 
 def read_sightings_csv(path) -> SightingRows:
     """Read and validate a predict input file; errors name the file, row and column."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
-    reader = csv.DictReader(io.StringIO(text))
-    header = [h.strip() for h in (reader.fieldnames or [])]
+    table = decode_csv(read_bytes(path), str(path))
+    header = [h.strip() for h in table[0]] if table else []
     for col in ("id", "encoder_seen", "encoder_now"):
         if col not in header:
             raise InputError("missing column", source=str(path), field=col)
@@ -71,49 +130,45 @@ def read_sightings_csv(path) -> SightingRows:
     if not (has_px or has_xyz):
         raise InputError("needs columns u, v or cam_x, cam_y, cam_z", source=str(path), field="u")
     rows = []
-    for number, raw in enumerate(reader, start=1):
-        row = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
+    for number, fields in enumerate(table[1:], start=1):
+        if not any(f.strip() for f in fields):
+            continue
+        row = dict(zip(header, (f.strip() for f in fields), strict=False))
+        rows.append(_Row(str(path), number, row).parse(header, has_px, has_xyz))
+    return SightingRows.from_dicts(rows, str(path))
 
-        def value(col, integer=False):
-            txt = row.get(col, "")
-            if txt == "":
-                return None
-            try:
-                v = int(txt) if integer else float(txt)
-            except ValueError:
-                raise InputError(f"expected {'an integer' if integer else 'a number'}, got {txt!r}",
-                                 source=str(path), row=number, field=col) from None
-            if not integer and not math.isfinite(v):
-                raise InputError(f"expected a finite number, got {txt!r}", source=str(path),
-                                 row=number, field=col)
-            return v
 
-        out = {"id": row.get("id", "")}
-        if out["id"] == "":
-            raise InputError("empty", source=str(path), row=number, field="id")
-        for col in ("encoder_seen", "encoder_now"):
-            out[col] = value(col, integer=True)
-            if out[col] is None:
-                raise InputError("empty", source=str(path), row=number, field=col)
-        h = value("height") if "height" in header else None
-        out["height"] = 0.0 if h is None else h
-        if out["height"] < 0:
-            raise InputError("height must be >= 0 mm", source=str(path), row=number, field="height")
-        px = [value(c) for c in ("u", "v")] if has_px else [None, None]
-        xyz = [value(c) for c in ("cam_x", "cam_y", "cam_z")] if has_xyz else [None] * 3
-        if all(v is not None for v in px):
-            out["u"], out["v"] = px
-        elif all(v is not None for v in xyz):
-            out["cam_x"], out["cam_y"], out["cam_z"] = xyz
-            if xyz[2] <= 0:
-                raise InputError("point must be in front of the camera (cam_z > 0)",
-                                 source=str(path), row=number, field="cam_z")
-        else:
-            missing = "u" if has_px else "cam_x"
-            raise InputError("row needs u, v or cam_x, cam_y, cam_z", source=str(path),
-                             row=number, field=missing)
-        rows.append(out)
-    return SightingRows.from_dicts(rows)
+def check_rows(cal: Calibration, rows: SightingRows) -> None:
+    """Refuse what the calibration's sensors cannot give: encoder readings outside the
+    counter's range (SPEC §1), pixels outside the image. Errors name the file, row, column."""
+    lo, hi = encoder_range(cal.encoder_bits, cal.encoder_signed)
+    where = "signed" if cal.encoder_signed else "unsigned"
+    for col in ("encoder_seen", "encoder_now"):
+        e = getattr(rows, col)
+        bad = (e < lo) | (e >= hi)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise InputError(f"reading {int(e[i])} outside the calibration's {cal.encoder_bits}-bit "
+                             f"{where} counter range [{lo}, {hi})", source=rows.source,
+                             row=int(rows.row[i]), field=col)
+    px = rows.is_pixel
+    if np.any(px) and cal.camera is not None:
+        bad = px & ~cal.camera.in_image(np.where(px[:, None], rows.pixel, 0.0))
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise InputError(f"{rows.pixel[i].tolist()} lies outside the image "
+                             f"{list(cal.camera.image_size)}", source=rows.source,
+                             row=int(rows.row[i]), field="u")
+
+
+def check_covariance_names(cal: Calibration, source: str) -> None:
+    """Every covariance name must be a parameter of :mod:`calib.params`."""
+    from calib.params import INDEX
+
+    for i, name in enumerate(cal.covariance["names"]):
+        if name not in INDEX:
+            raise InputError(f"unknown parameter {short_repr(name)} (known: see calib/params.py)",
+                             source=source, field=f"covariance.names[{i}]")
 
 
 def targets_robot(cal: Calibration, rows: SightingRows) -> np.ndarray:
@@ -136,9 +191,11 @@ def predict(cal: Calibration, rows: SightingRows) -> dict:
     cmd = cal.command(target)
     cmd[~reachable] = np.nan
     u95 = None
-    if cal.covariance is not None:
+    if cal.covariance is not None:       # only where the robot can go (a lump still upstream is not)
         from calib.propagate import target_u95_mm
-        u95 = target_u95_mm(cal, rows)
+        u95 = np.full(len(rows.ids), np.nan)
+        if np.any(reachable):
+            u95[reachable] = target_u95_mm(cal, rows.subset(np.flatnonzero(reachable)))
     return {"id": rows.ids, "target": target, "cmd": cmd, "reachable": reachable, "u95_mm": u95}
 
 
