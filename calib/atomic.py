@@ -1,17 +1,46 @@
-"""Atomic file writes: a reader never sees a half-written file."""
+"""Atomic file writes: a reader never sees a half-written file or a half-written directory.
+
+Output paths are never invented: a command that writes a directory (``-o DIR``) creates DIR
+itself, never its parents; anything deeper missing is an :class:`InputError`, not a silent
+``mkdir -p``. :func:`directory_atomic` builds a directory as one unit.
+"""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
+
+from calib.errors import InputError
+
+
+def check_writable_parent(path: str | os.PathLike, option: str = "-o") -> None:
+    """Refuse an output whose folder does not exist or cannot be written."""
+    parent = Path(path).parent
+    if parent.exists() and not parent.is_dir():
+        raise InputError(f"{str(parent)!r} is not a directory", source=str(path), field=option)
+    if not parent.is_dir():
+        raise InputError(f"directory {str(parent)!r} does not exist (create it first)",
+                         source=str(path), field=option)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"directory {str(parent)!r} is not writable", source=str(path),
+                         field=option)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if not path.parent.exists() and path.parent.parent.is_dir():
+        path.parent.mkdir(exist_ok=True)     # a command's own -o DIR, never its parents
+    check_writable_parent(path)
+    if path.is_dir():
+        raise InputError("is a directory, expected a file name", source=str(path), field="-o")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror or exc}", source=str(path)) from None
     try:
         umask = os.umask(0)
         os.umask(umask)
@@ -22,12 +51,50 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
 
 
 def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
     write_text_atomic(path, json.dumps(obj, indent=indent, allow_nan=False) + "\n")
+
+
+@contextlib.contextmanager
+def directory_atomic(path: str | os.PathLike, own_files=()):
+    """Build a directory as one unit: yields a temporary folder next to ``path``; when the
+    block ends without error it becomes ``path``; on error it is removed.
+
+    ``path`` may be missing (it is created; its parent must exist), empty, or hold only
+    ``own_files`` (a previous run's: replaced as a whole, never mixed with the new run).
+    Anything else in it is refused, so nothing of the user's is overwritten.
+    """
+    path = Path(path)
+    check_writable_parent(path)
+    if path.exists():
+        if not path.is_dir():
+            raise InputError("exists and is not a directory", source=str(path), field="-o")
+        foreign = sorted(p.name for p in path.iterdir() if p.name not in set(own_files))
+        if foreign:
+            raise InputError(f"exists and holds other files ({', '.join(foreign[:3])}): choose a "
+                             "new or empty directory", source=str(path), field="-o")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            os.replace(path, old / "previous")     # the old run, whole, out of the way
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

@@ -5,14 +5,22 @@ A command module exposes ``add_parser(subparsers)`` which registers one subcomma
 ``func`` to a callable ``func(args) -> int`` (the exit status). Heavy imports happen inside
 ``func`` so that ``sortcal --help`` stays fast.
 
-Errors in the user's input are raised as :class:`calib.errors.InputError` and turned into a
-message on stderr with exit status 2.
+Exit status: 0 the result is usable; 2 bad input (an :class:`calib.errors.InputError`, printed
+on stderr naming the file, observation or row, and field; also argparse's usage errors);
+3 the result cannot be trusted (the command says why). Output options (``-o``, ``--report``,
+``--picks``, ``--json FILE``) are checked before any work: their folder must exist and be
+writable (``-o DIR`` commands create DIR itself, never its parents). A reader that closes
+standard output early (``sortcal … | head -1``) ends the command quietly (status 1, as
+Python's documentation recommends for SIGPIPE).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
+from pathlib import Path
 
 from calib.errors import InputError
 
@@ -25,6 +33,7 @@ COMMAND_MODULES = [
     "studies.stream_cli",    # simulate-stream
     "perception.cli",        # detect
 ]
+OUTPUT_OPTIONS = ("output", "report", "picks", "json")   # argparse dests that name a file/DIR
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,14 +55,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _chosen_actions(parser: argparse.ArgumentParser, args) -> list:
+    """The argparse actions of the subcommand that runs (nested groups like ``study`` too)."""
+    actions = parser._actions
+    while True:
+        sub = next((a for a in actions if isinstance(a, argparse._SubParsersAction)), None)
+        chosen = getattr(args, sub.dest, None) if sub is not None else None
+        if chosen not in (sub.choices if sub is not None else {}):
+            return actions
+        actions = sub.choices[chosen]._actions
+
+
+def check_outputs(parser: argparse.ArgumentParser, args) -> None:
+    """Refuse, before any work, output paths whose folder is missing or not writable."""
+    from calib.atomic import check_writable_parent
+
+    for action in _chosen_actions(parser, args):
+        value = getattr(args, action.dest, None)
+        if action.dest not in OUTPUT_OPTIONS or not isinstance(value, str) or value in ("", "-"):
+            continue
+        option = action.option_strings[0] if action.option_strings else action.dest
+        check_writable_parent(value, option)
+        if action.metavar != "DIR" and Path(value).is_dir():
+            raise InputError("is a directory, expected a file name", source=value, field=option)
+
+
+def _quiet_broken_pipe() -> int:
+    """stdout's reader went away: point stdout at devnull so the exit flush cannot fail."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):   # stdout without a file descriptor
+        pass
+    return 1
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.WARNING, format="sortcal: %(levelname)s: %(message)s")
     try:
-        return int(args.func(args) or 0)
+        check_outputs(parser, args)
+        status = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return status
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
 
 
 if __name__ == "__main__":

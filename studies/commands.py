@@ -28,6 +28,27 @@ def _config_arguments(p) -> None:
                         "e.g. --set belt_yaw_deg=2.5")
 
 
+TOUCHES_PER_TARGET = 55 / 25        # the default cell's ratio (CellConfig: 25 targets, 55 touches)
+
+
+def _touch_counts(values: dict) -> None:
+    """--targets alone → touches in the default ratio; --touches alone → enough targets;
+    both → they must satisfy targets <= touches <= 3·targets (1–3 touches per target)."""
+    n_t, n_touch = values.get("n_targets"), values.get("n_touches")
+    if n_t is not None and n_t < 2:
+        raise InputError(f"at least 2 calibration targets are needed, got {n_t}", field="--targets")
+    if n_touch is not None and n_touch < 2:
+        raise InputError(f"at least 2 touches are needed, got {n_touch}", field="--touches")
+    if n_t is not None and n_touch is None:
+        values["n_touches"] = max(n_t, min(3 * n_t, round(TOUCHES_PER_TARGET * n_t)))
+    elif n_touch is not None and n_t is None:
+        values["n_targets"] = max(2, -(-n_touch // 3), round(n_touch / TOUCHES_PER_TARGET))
+        values["n_targets"] = min(values["n_targets"], n_touch)
+    elif n_t is not None and not n_t <= n_touch <= 3 * n_t:
+        raise InputError(f"{n_touch} touches for {n_t} targets: each target is touched 1–3 times, "
+                         f"so --touches must lie in [{n_t}, {3 * n_t}]", field="--touches")
+
+
 def cell_config_from_args(args):
     from studies.cell import CellConfig
 
@@ -45,9 +66,24 @@ def cell_config_from_args(args):
             raise InputError(f"unknown cell figure {name!r}", field="--set")
         try:
             values[name] = json.loads(text)
-        except json.JSONDecodeError:
-            raise InputError(f"value for {name!r} is not JSON: {text!r}", field="--set") from None
+        except (ValueError, RecursionError):
+            raise InputError(f"value for {name!r} is not JSON: {text[:60]!r}", field="--set") from None
+    _touch_counts(values)
+    if values.get("n_validation") is not None and values["n_validation"] < 1:
+        raise InputError("at least 1 held-out target is needed", field="--validation")
     return CellConfig(**values)
+
+
+def simulated_cell(args):
+    """The cell the arguments describe; figures it cannot be built with are bad input."""
+    from studies.cell import make_cell
+
+    config = cell_config_from_args(args)
+    try:
+        return make_cell(config)
+    except (ValueError, TypeError, KeyError, IndexError, RuntimeError, OverflowError) as exc:
+        raise InputError(f"the simulated cell cannot be built with these figures: {exc}",
+                         field="--set" if args.set else None) from None
 
 
 def add_parser(sub) -> None:
@@ -82,8 +118,11 @@ def add_parser(sub) -> None:
         module.add_parser(study_sub)
 
 
+CELL_FILES = ("session.json", "sightings.csv", "truth.json")
+
+
 def write_cell(cell, out_dir) -> None:
-    """session.json, sightings.csv and truth.json, each written atomically."""
+    """session.json, sightings.csv and truth.json into ``out_dir`` (each file atomically)."""
     import csv
     import io
     from pathlib import Path
@@ -102,10 +141,13 @@ def write_cell(cell, out_dir) -> None:
 
 
 def run_simulate(args) -> int:
-    from studies.cell import make_cell
+    """The run's files appear together: built in a temporary folder next to DIR, then renamed
+    (calib.atomic.directory_atomic: DIR missing, empty, or holding a previous run's files)."""
+    from calib.atomic import directory_atomic
 
-    cell = make_cell(cell_config_from_args(args))
-    write_cell(cell, args.output)
+    cell = simulated_cell(args)
+    with directory_atomic(args.output, CELL_FILES) as tmp:
+        write_cell(cell, tmp)
     n = len(cell.session["observations"])
     print(f"wrote {args.output}/session.json ({n} observations), sightings.csv "
           f"({len(cell.validation['id'])} held-out targets), truth.json")
@@ -113,22 +155,35 @@ def run_simulate(args) -> int:
 
 
 def run_demo(args) -> int:
+    """Simulate, calibrate every way, print held-out errors; with -o DIR the cell and the
+    calibrations appear together in DIR when the demo ends (one unit, as simulate)."""
+    import contextlib
     import os
-    import time
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from calib.atomic import directory_atomic
     from calib.session import session_from_dict
-    from studies.cell import make_cell
+    from studies.methods import METHODS
+
+    cell = simulated_cell(args)
+    own = CELL_FILES + tuple(f"calibration-{m}.json" for m in METHODS)
+    with (directory_atomic(args.output, own) if args.output else contextlib.nullcontext()) as out:
+        if out is not None:
+            write_cell(cell, out)
+        session = session_from_dict(cell.session, "<simulated session>")
+        c = session.counts()
+        print(f"simulated cell seed {cell.config.seed}: {c['targets']} targets, {c['touch']} "
+              f"touches, {c['sight_pixel'] + c['sight_camera_xyz']} sightings; "
+              f"{len(cell.validation['id'])} held-out targets at heights 0-150 mm")
+        _demo_table(cell, session, out)
+    return 0
+
+
+def _demo_table(cell, session, out) -> None:
+    import time
+
     from studies.evaluate import physical_errors_mm, summarize
     from studies.methods import calibrate_method, METHODS
 
-    cell = make_cell(cell_config_from_args(args))
-    if args.output:
-        write_cell(cell, args.output)
-    session = session_from_dict(cell.session, "<simulated session>")
-    c = session.counts()
-    print(f"simulated cell seed {cell.config.seed}: {c['targets']} targets, {c['touch']} touches, "
-          f"{c['sight_pixel'] + c['sight_camera_xyz']} sightings; "
-          f"{len(cell.validation['id'])} held-out targets at heights 0-150 mm")
     print("held-out physical command error |FK_true(IK_nominal(cmd)) - truth| (mm):")
     print(f"  {'method':<12} {'mean':>7} {'p95':>7} {'max':>7} {'fit s':>7}")
     for method in METHODS:
@@ -139,11 +194,10 @@ def run_demo(args) -> int:
             print(f"  {method:<12} not applicable: {exc.reason}")
             continue
         dt = time.perf_counter() - t0
-        if args.output:
-            cal.save(os.path.join(args.output, f"calibration-{method}.json"))
+        if out is not None:
+            cal.save(out / f"calibration-{method}.json")
         s = summarize(physical_errors_mm(cal, cell)["error_mm"])
         print(f"  {method:<12} {s['mean_mm']:7.3f} {s['p95_mm']:7.3f} {s['max_mm']:7.3f} {dt:7.2f}")
     s = summarize(physical_errors_mm(cell.truth_calibration(), cell)["error_mm"])
     print(f"  {'(truth)':<12} {s['mean_mm']:7.3f} {s['p95_mm']:7.3f} {s['max_mm']:7.3f}"
           "   <- floor set by the held-out sightings' own noise")
-    return 0
