@@ -8,6 +8,7 @@ robot frame R (``belt_to_robot``) → command for the nominal-model controller (
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -26,6 +27,7 @@ from kinematics.delta import DeltaGeometry
 CALIBRATION_FORMAT = "sortcal-calibration/1"
 METHODS = ("joint", "joint-rigid", "paper", "paper-lsq", "traditional")
 ROTATION_TOLERANCE = 1e-6
+COMPACT_KEYS = ("per_observation", "outliers")   # long per-observation lists: one line per item
 AFFINE_CAMERA_METHODS = ("paper",)     # Eq. 15 gives camera_to_belt as a general affine map
 # runtime.dedup.TrackerConfig fields that count frames, hits or tracks (integers >= 1)
 RUNTIME_COUNTS = ("min_hits", "tentative_max_misses", "confirmed_max_misses", "weak_hits",
@@ -128,7 +130,7 @@ class Calibration:
 
     def save(self, path) -> None:
         """Write the file atomically (a reader never sees half of it)."""
-        write_json_atomic(path, _jsonable(self.to_dict()))
+        write_json_atomic(path, _jsonable(self.to_dict()), compact_keys=COMPACT_KEYS)
 
 
 def _geometry_dict(g: DeltaGeometry) -> dict:
@@ -138,6 +140,11 @@ def _geometry_dict(g: DeltaGeometry) -> dict:
 
 
 def _jsonable(obj):
+    kind = type(obj)
+    if kind is str or kind is int or kind is bool or obj is None:   # the common case, fast
+        return obj
+    if kind is float:
+        return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
