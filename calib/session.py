@@ -134,6 +134,9 @@ def short_repr(value, limit: int = 60) -> str:
     return text if len(text) <= limit else text[:limit] + "…"
 
 
+_PLAIN_NUMBERS = (int, float)       # exact types: bool is not a number here
+
+
 class _Where:
     """Carries the file and observation into every error."""
 
@@ -161,10 +164,12 @@ class _Where:
                                          f"(|value| <= {MAX_ABS_NUMBER:g})")
         return float(value)
 
-    def vector(self, value, n, field_name):
+    def vector(self, value, n, field_name) -> list[float]:
         if not isinstance(value, (list, tuple)) or len(value) != n:
             raise self.error(field_name, f"expected a list of {n} numbers, got {short_repr(value)}")
-        return np.array([self.number(v, f"{field_name}[{i}]") for i, v in enumerate(value)])
+        if all(type(v) in _PLAIN_NUMBERS and -MAX_ABS_NUMBER <= v <= MAX_ABS_NUMBER for v in value):
+            return [float(v) for v in value]          # the common case, fast (NaN fails <=)
+        return [self.number(v, f"{field_name}[{i}]") for i, v in enumerate(value)]
 
     def integer(self, value, field_name):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -378,7 +383,7 @@ class _Builder:
         self.seen[key] = where.label()
         block = self.t if kind == "touch" else self.s
         names, sizes = (("joints", "tcp"), (3, 3)) if kind == "touch" else (("pixel", "xyz"), (2, 3))
-        filled = [np.full(n, np.nan) if v is None else v for v, n in zip(values, sizes, strict=True)]
+        filled = [[math.nan] * n if v is None else v for v, n in zip(values, sizes, strict=True)]
         for name, value in zip(("where", "obs_index", "target", "encoder", "height", *names),
                                (where, self.seq, k, encoder, height, *filled), strict=True):
             block[name].append(value)
@@ -400,15 +405,12 @@ class _Builder:
             if self.camera is None:
                 raise where.error("pixel", "a pixel sighting needs the session's camera "
                                            "intrinsics (top-level 'camera' block)")
-            if not self.camera.in_image(pixel)[0]:
-                raise where.error("pixel", f"{pixel.tolist()} lies outside the image "
-                                           f"{list(self.camera.image_size)}")
-            return pixel, None
+            return pixel, None              # inside the image: checked in build()
         xyz = where.vector(xyz, 3, "camera_xyz")
         if xyz[2] <= 0:
             raise where.error("camera_xyz", "the point must lie in front of the camera (z > 0)")
-        if np.linalg.norm(xyz) < MIN_SIGHTING_RANGE_MM:
-            raise where.error("camera_xyz", f"{xyz.tolist()} lies {np.linalg.norm(xyz):.3g} mm from "
+        if math.hypot(*xyz) < MIN_SIGHTING_RANGE_MM:
+            raise where.error("camera_xyz", f"{xyz} lies {math.hypot(*xyz):.3g} mm from "
                                             "the camera: not a sighting (is the file in metres? "
                                             "sortcal files use millimetres)")
         return None, xyz
@@ -428,6 +430,7 @@ class _Builder:
         sightings = Sightings(arr(s["obs_index"], (-1,), int), arr(s["target"], (-1,), int),
                               arr(s["encoder"], (-1,), np.int64), arr(s["height"], (-1,)),
                               arr(s["pixel"], (-1, 2)), arr(s["xyz"], (-1, 3)))
+        self._check_pixels(sightings, s["where"])
         if self.duplicates:
             log.warning("%s: %d exact duplicate observation(s) counted once: %s%s", self.source,
                         len(self.duplicates), "; ".join(self.duplicates[:5]),
@@ -435,6 +438,18 @@ class _Builder:
         return Session(self.source, self.nominal, self.bits, self.signed, self.camera,
                        list(self.target_ids), np.array(self.heights, dtype=float),
                        touches, sightings, sha, raw, list(self.duplicates))
+
+
+    def _check_pixels(self, sightings, wheres) -> None:
+        px = sightings.is_pixel
+        if not np.any(px):
+            return
+        inside = self.camera.in_image(np.where(px[:, None], sightings.pixel, 0.0))
+        bad = px & ~inside
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise wheres[i].error("pixel", f"{sightings.pixel[i].tolist()} lies outside the image "
+                                           f"{list(self.camera.image_size)}")
 
 
 class _TouchCheck:
