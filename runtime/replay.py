@@ -38,6 +38,19 @@ def _ints(values, rows, name, source):
     return out
 
 
+def _ignorable_ints(values) -> np.ndarray:
+    """An optional column (``truth_id``): what does not parse as a 64-bit integer is −1."""
+    out = np.full(len(values), -1, dtype=np.int64)
+    for i, x in enumerate(values):
+        try:
+            v = int(x)
+        except ValueError:          # text, a float, too many digits
+            continue
+        if -(1 << 63) <= v < (1 << 63):
+            out[i] = v
+    return out
+
+
 def check_encoder_range(stream: dict, bits: int, signed: bool) -> None:
     """Every frame's reading must be one a ``bits``-bit counter can give (SPEC §1)."""
     lo, hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
@@ -125,7 +138,7 @@ def read_stream(path) -> dict:
            "row": np.asarray(row_no, dtype=np.int64)[keep], "source": source}
     if "truth_id" in col:
         t = get("truth_id")
-        out["truth_id"] = np.array([int(x) if x not in ("",) else -1 for x in t], dtype=np.int64)[keep]
+        out["truth_id"] = _ignorable_ints(t)[keep]
     del frame_of_row
     return out
 
