@@ -62,19 +62,17 @@ def run_check(args) -> int:
     print(f"  touch              {counts['touch']}")
     print(f"  sight (pixel)      {counts['sight_pixel']}")
     print(f"  sight (camera_xyz) {counts['sight_camera_xyz']}")
-    both = [i for i, o in enumerate(_observations(s)) if o.get("type") == "touch"
-            and "joints_deg" in o and "tcp" in o]
-    if both:
-        gap = s.touch_disagreement_mm()
+    both = s.touches.with_both
+    if both.any():
+        gap = s.touch_disagreement_mm()[both]
         print(f"  largest joints/tcp disagreement (nominal model): {gap.max():.4f} mm "
-              f"over {len(both)} touches with both")
+              f"over {int(both.sum())} touches with both")
     else:
         print("  no touch carries both joints_deg and tcp")
+    if s.duplicates:
+        print(f"  exact duplicates    {len(s.duplicates)} (counted once): "
+              + "; ".join(s.duplicates[:3]) + (" …" if len(s.duplicates) > 3 else ""))
     return 0
-
-
-def _observations(session):
-    return session.raw.get("observations", []) if isinstance(session.raw, dict) else []
 
 
 def run_calibrate(args) -> int:

@@ -229,11 +229,15 @@ def lsq_camera(session: Session, H_cr, scale):
         import cv2
         obj, img = np.array(pix_c, float), np.array(pix_v, float)
         cam = session.camera
-        ok, rvec, tvec = cv2.solvePnP(obj, img, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
-        if not ok:
-            raise InputError("solvePnP found no camera pose for the pixel sightings",
-                             source=session.source, field="pixel")
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, cam.K, cam.dist, rvec, tvec)
+        try:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, cam.K, cam.dist, flags=cv2.SOLVEPNP_SQPNP)
+            if ok:
+                rvec, tvec = cv2.solvePnPRefineLM(obj, img, cam.K, cam.dist, rvec, tvec)
+        except cv2.error:           # e.g. a distortion OpenCV cannot undo
+            ok = False
+        if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+            raise InputError("solvePnP found no camera pose for the pixel sightings (check the "
+                             "camera block's K and dist)", source=session.source, field="pixel")
         H_cv = np.eye(4)
         H_cv[:3, :3] = cv2.Rodrigues(rvec)[0]
         H_cv[:3, 3] = tvec.ravel()
