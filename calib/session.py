@@ -513,12 +513,12 @@ def _check_one_mark_per_target(touches: Touches, wheres, target_ids, bits, signe
     dn = np.asarray(encoder_delta(touches.encoder, touches.encoder[f0], bits, signed), dtype=float)
     dp = touches.tcp_mm - touches.tcp_mm[f0]
     use = (np.linalg.norm(dp, axis=1) > 20.0) & (dn != 0)
-    if len(np.unique(k[use])) >= 2:
-        v = np.median(dp[use] / dn[use, None], axis=0)
-    else:
-        v = np.zeros(3)                          # no belt travel to learn from
+    known = len(np.unique(k[use])) >= 2          # else the belt's motion cannot be learnt:
+    v = np.median(dp[use] / dn[use, None], axis=0) if known else np.zeros(3)
     off = np.linalg.norm(dp - dn[:, None] * v, axis=1)
     bad = off > SAME_TARGET_TOLERANCE_MM + 0.03 * np.abs(dn) * np.linalg.norm(v)
+    if not known:
+        bad &= dn == 0                           # only "same reading, another place" is sure
     if np.any(bad):
         i = int(np.argmax(bad))
         raise wheres[i].error("target", (

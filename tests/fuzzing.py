@@ -167,9 +167,17 @@ def _slots(node, out, depth=0):
 def _mutate_value(rng: random.Random, value):
     if isinstance(value, (int, float)) and not isinstance(value, bool) and rng.random() < 0.5:
         return value * rng.choice([1e-3, 1e3, -1, 0, 1 + 1e-7, 2, 1e12])
-    if isinstance(value, list) and value and rng.random() < 0.4:
+    if isinstance(value, list) and value and rng.random() < 0.5:
         v = list(value)
-        rng.choice([lambda: v.pop(), lambda: v.append(copy.deepcopy(v[0])), lambda: rng.shuffle(v)])()
+        how = rng.randrange(4)
+        if how == 0:
+            v.pop()
+        elif how == 1:
+            v.append(copy.deepcopy(v[0]))
+        elif how == 2:
+            rng.shuffle(v)
+        else:                                   # a random subset, order kept (still valid)
+            v = [x for x in v if rng.random() < 0.5]
         return v
     return copy.deepcopy(rng.choice(NASTY_VALUES))
 

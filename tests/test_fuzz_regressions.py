@@ -375,3 +375,16 @@ def test_exact_duplicates_are_counted_once(tmp_path, caplog):
     assert "duplicate" in caplog.text
     status, _ = cli("check", tmp_path / "s.json")
     assert status == 0
+
+
+def test_honest_sessions_pass_the_one_mark_check():
+    from calib.session import session_from_dict
+    from studies.cell import make_cell
+
+    for kw in ({"misplaced_touches": 2}, {"delta_error_scale": 3.0}, {"encoder_wrap": True}):
+        cell = make_cell(seed=3, n_targets=10, n_touches=26, n_validation=5, **kw)
+        session_from_dict(cell.session)                 # a 20 mm mis-touch is the fit's to flag
+    doc = session_doc()
+    first = doc["observations"][0]["target"]
+    doc["observations"] = [o for o in doc["observations"] if o["target"] == first]
+    assert len(session_from_dict(doc).touches) >= 2     # one target: belt motion unknown, no verdict
