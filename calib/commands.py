@@ -87,11 +87,7 @@ def run_calibrate(args) -> int:
     else:
         from calib.joint import NoiseModel, calibrate_joint
         from calib.params import Priors
-        for name in ("touch_noise", "pixel_noise", "prior_length", "prior_angle"):
-            if not getattr(args, name) > 0:
-                raise InputError("must be > 0", field="--" + name.replace("_", "-"))
-        if min(args.xyz_noise) <= 0:
-            raise InputError("must be > 0", field="--xyz-noise")
+        _check_fit_settings(args)
         noise = NoiseModel(args.touch_noise, args.pixel_noise, *args.xyz_noise)
         L, A = args.prior_length, args.prior_angle
         cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss,
@@ -100,6 +96,22 @@ def run_calibrate(args) -> int:
     if not args.quiet:
         _print_summary(cal, args.output)
     return 0
+
+
+# plausible ranges of the joint fit's settings (σ of a measurement, 1σ tolerances)
+FIT_SETTING_RANGES = {"touch_noise": (1e-4, 100.0), "pixel_noise": (1e-4, 100.0),
+                      "xyz_noise": (1e-4, 100.0), "prior_length": (1e-4, 1000.0),
+                      "prior_angle": (1e-4, 90.0)}
+
+
+def _check_fit_settings(args) -> None:
+    """Every noise and prior setting a finite number inside its plausible range."""
+    for name, (lo, hi) in FIT_SETTING_RANGES.items():
+        values = getattr(args, name)
+        for v in values if isinstance(values, (list, tuple)) else [values]:
+            if not lo <= v <= hi:        # also refuses NaN
+                raise InputError(f"{v} outside the plausible range [{lo:g}, {hi:g}]",
+                                 field="--" + name.replace("_", "-"))
 
 
 def _print_summary(cal, path) -> None:

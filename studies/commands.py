@@ -28,6 +28,14 @@ def _config_arguments(p) -> None:
                         "e.g. --set belt_yaw_deg=2.5")
 
 
+# what a simulated cell can be asked for (larger cells take minutes; 2,500 targets and 7,500
+# touches make the 10,000-observation benchmark session)
+SIMULATE_RANGES = {"n_targets": (2, 20_000), "n_touches": (2, 60_000), "n_validation": (1, 100_000),
+                   "touch_noise_mm": (0, 100), "pixel_noise_px": (0, 100), "delta_error_scale": (0, 100),
+                   "seed": (0, 2 ** 32 - 1)}
+OPTION_NAMES = {"n_targets": "targets", "n_touches": "touches", "n_validation": "validation",
+                "touch_noise_mm": "touch-noise", "pixel_noise_px": "pixel-noise",
+                "delta_error_scale": "delta-error-scale", "seed": "seed"}
 TOUCHES_PER_TARGET = 55 / 25        # the default cell's ratio (CellConfig: 25 targets, 55 touches)
 
 
@@ -35,6 +43,8 @@ def _touch_counts(values: dict) -> None:
     """--targets alone → touches in the default ratio; --touches alone → enough targets;
     both → they must satisfy targets <= touches <= 3·targets (1–3 touches per target)."""
     n_t, n_touch = values.get("n_targets"), values.get("n_touches")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (n_t, n_touch) if v is not None):
+        raise InputError("targets and touches are whole numbers", field="--set")
     if n_t is not None and n_t < 2:
         raise InputError(f"at least 2 calibration targets are needed, got {n_t}", field="--targets")
     if n_touch is not None and n_touch < 2:
@@ -69,8 +79,10 @@ def cell_config_from_args(args):
         except (ValueError, RecursionError):
             raise InputError(f"value for {name!r} is not JSON: {text[:60]!r}", field="--set") from None
     _touch_counts(values)
-    if values.get("n_validation") is not None and values["n_validation"] < 1:
-        raise InputError("at least 1 held-out target is needed", field="--validation")
+    for name, (lo, hi) in SIMULATE_RANGES.items():
+        v = values.get(name)
+        if v is not None and not (isinstance(v, (int, float)) and lo <= v <= hi):
+            raise InputError(f"{v!r} outside [{lo:g}, {hi:g}]", field="--" + OPTION_NAMES[name])
     return CellConfig(**values)
 
 

@@ -359,7 +359,7 @@ class Fuzzer:
 
 
 CLI_VALUES = ["0", "-1", "1", "2", "3", "10", "25", "1e9", "nan", "inf", "-inf", "abc", "", "0.5",
-              "1e-12", "-0"]
+              "1e-12", "-0", "1e300", "1e-300", "0.25"]
 
 
 def cli_argv(rng: random.Random, seeds: dict, out: Path):
@@ -387,7 +387,10 @@ def cli_argv(rng: random.Random, seeds: dict, out: Path):
     if command == "nonsense":
         return [rng.choice(["", "--", "-o", "--version", "--help", "frobnicate"])], None, None
     n_pos, options = grammar[command]
-    argv = [command] + [rng.choice(paths) for _ in range(n_pos)]
+    usual = {"check": [cell / "session.json"], "calibrate": [cell / "session.json"],
+             "predict": [cell / "cal-joint.json", cell / "sightings.csv"],
+             "replay": [stream / "calibration.json", stream / "stream.csv"]}.get(command, [])
+    argv = [command] + (usual if rng.random() < 0.6 else [rng.choice(paths) for _ in range(n_pos)])
     for opt in rng.sample(options, k=rng.randint(0, min(4, len(options)))):
         argv.append(opt)
         if opt in ("--quiet", "--wrap"):
