@@ -388,3 +388,20 @@ def test_honest_sessions_pass_the_one_mark_check():
     first = doc["observations"][0]["target"]
     doc["observations"] = [o for o in doc["observations"] if o["target"] == first]
     assert len(session_from_dict(doc).touches) >= 2     # one target: belt motion unknown, no verdict
+
+
+@pytest.mark.parametrize("option", [["--touch-noise", "inf"], ["--pixel-noise", "1e300"],
+                                    ["--prior-angle", "1e-300"], ["--xyz-noise", "inf", "1"],
+                                    ["--touch-noise", "nan"]])
+def test_calibrate_settings_outside_plausible_ranges(cell, tmp_path, option):
+    status, err = cli("calibrate", cell / "cell" / "session.json", "-o", tmp_path / "c.json", *option)
+    assert status == 2 and not (tmp_path / "c.json").exists()
+    refused(err, f"field '{option[0]}'")
+
+
+@pytest.mark.parametrize("option", [["--targets", "100000"], ["--seed", "-1"],
+                                    ["--set", 'n_targets="x"'], ["--pixel-noise", "1e300"]])
+def test_simulate_figures_outside_what_a_cell_can_be(tmp_path, option):
+    status, err = cli("simulate", "-o", tmp_path / "c", *option)
+    assert status == 2 and not (tmp_path / "c").exists()
+    refused(err, "field '--")
