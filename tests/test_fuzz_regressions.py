@@ -44,20 +44,29 @@ def write_json(path, doc):
     return path
 
 
+def predict_rows_with(cell, tmp_path, edit):
+    """The cell's held-out rows, edited, written to a predict input file."""
+    rows = list(csv.DictReader((cell / "cell" / "sightings.csv").open()))
+    edit(rows)
+    path = tmp_path / "rows.csv"
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
 def touch_index(doc, k=0):
     return [i for i, o in enumerate(doc["observations"]) if o["type"] == "touch"][k]
 
 
 # --- tracebacks seen -----------------------------------------------------------------------
 def test_predict_unreachable_rows_come_out_unreachable(cell, tmp_path):
-    rows = list(csv.DictReader((cell / "cell" / "sightings.csv").open()))
-    for r in rows[:4]:
-        r["encoder_now"] = r["encoder_seen"]          # still under the camera: out of reach
-    path = tmp_path / "rows.csv"
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    def under_the_camera(rows):                       # not carried yet: out of reach
+        for r in rows[:4]:
+            r["encoder_now"] = r["encoder_seen"]
+
+    path = predict_rows_with(cell, tmp_path, under_the_camera)
     status, _ = cli("predict", cell / "cal.json", path, "-o", tmp_path / "out.csv")
     assert status == 0
     out = list(csv.DictReader((tmp_path / "out.csv").open()))
@@ -157,13 +166,7 @@ def test_replay_ignores_a_garbled_truth_id(tmp_path):
     ("encoder_seen", "-5", "unsigned"), ("u", "99999", "outside the image"),
     ("v", "-3", "outside the image")])
 def test_predict_input_refused_like_the_session_reader(cell, tmp_path, column, value, words):
-    rows = list(csv.DictReader((cell / "cell" / "sightings.csv").open()))
-    rows[2][column] = value
-    path = tmp_path / "rows.csv"
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    path = predict_rows_with(cell, tmp_path, lambda rows: rows[2].__setitem__(column, value))
     status, err = cli("predict", cell / "cal.json", path, "-o", tmp_path / "o.csv")
     assert status == 2
     refused(err, str(path), "row 3", words)
@@ -172,21 +175,6 @@ def test_predict_input_refused_like_the_session_reader(cell, tmp_path, column, v
 
 def _cal_doc(cell):
     return json.loads((cell / "cal.json").read_text())
-
-
-@pytest.mark.parametrize("edit, field", [
-    (lambda d: d["covariance"]["names"].__setitem__(0, "belt.nonsense"), "covariance.names[0]"),
-    (lambda d: d["covariance"]["names"].__setitem__(1, d["covariance"]["names"][0]),
-     "covariance.names[1]"),
-    (lambda d: d.__setitem__("residuals", [1, 2, 3]), "residuals"),
-])
-def test_calibration_names_and_residuals(cell, tmp_path, edit, field):
-    doc = _cal_doc(cell)
-    edit(doc)
-    path = write_json(tmp_path / "cal.json", doc)
-    status, err = cli("predict", path, cell / "cell" / "sightings.csv")
-    assert status == 2
-    refused(err, str(path), f"field '{field}'")
 
 
 def test_output_folder_missing_or_unwritable(cell, tmp_path):
@@ -296,8 +284,14 @@ def test_tcp_in_metres_with_a_millimetre_robot(tmp_path):
     (lambda d: d["belt_to_robot"][0].__setitem__(3, "0"), "belt_to_robot[0][3]"),
     (lambda d: d.__setitem__("runtime", {"min_hits": 0}), "runtime.min_hits"),
     (lambda d: d.__setitem__("runtime", {"sigma_det_mm": "2"}), "runtime.sigma_det_mm"),
+    (lambda d: d["covariance"]["names"].__setitem__(0, "belt.nonsense"), "covariance.names[0]"),
+    (lambda d: d["covariance"]["names"].__setitem__(1, d["covariance"]["names"][0]),
+     "covariance.names[1]"),
+    (lambda d: d.__setitem__("residuals", [1, 2, 3]), "residuals"),
 ])
 def test_calibration_files_that_cannot_be_right(cell, tmp_path, edit, field):
+    """Sheared rotations, negative arms, non-PSD covariance, strings for numbers, a bad
+    runtime block; unknown or duplicate covariance names and list-valued residuals (tracebacks)."""
     doc = _cal_doc(cell)
     edit(doc)
     path = write_json(tmp_path / "cal.json", doc)
