@@ -37,8 +37,10 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     check_writable_parent(path)
     if path.is_dir():
         raise InputError("is a directory, expected a file name", source=str(path), field="-o")
+    _remove_orphans(path.parent, f".{path.name}.", ".tmp")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
+                                   dir=path.parent)
     except OSError as exc:
         raise InputError(f"cannot write: {exc.strerror or exc}", source=str(path)) from None
     try:
@@ -115,12 +117,15 @@ def directory_atomic(path: str | os.PathLike, own_files=()):
         if foreign:
             raise InputError(f"exists and holds other files ({', '.join(foreign[:3])}): choose a "
                              "new or empty directory", source=str(path), field="-o")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    _remove_orphans(path.parent, f".{path.name}.", ".tmp")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
+                                dir=path.parent))
     try:
         yield tmp
         os.chmod(tmp, 0o777 & ~_umask())
         if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".old",
+                                        dir=path.parent))
             os.replace(path, old / "previous")     # the old run, whole, out of the way
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)
@@ -129,6 +134,35 @@ def directory_atomic(path: str | os.PathLike, own_files=()):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _remove_orphans(folder: Path, prefix: str, suffix: str) -> None:
+    """Remove temporary files/folders a killed writer left behind: their name carries the
+    writer's process id, and that process no longer exists."""
+    try:
+        names = [p for p in folder.iterdir() if p.name.startswith(prefix)
+                 and p.name.endswith((suffix, ".old"))]
+    except OSError:
+        return
+    for p in names:
+        pid = p.name[len(prefix):].split(".", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid() or _alive(int(pid)):
+            continue
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:             # exists, owned by someone else
+        return True
+    return True
 
 
 def _umask() -> int:

@@ -6,6 +6,7 @@ rows and duplicates, exit 0 with the right output).
 """
 import csv
 import json
+import os
 import subprocess
 import sys
 
@@ -399,3 +400,15 @@ def test_simulate_figures_outside_what_a_cell_can_be(tmp_path, option):
     status, err = cli("simulate", "-o", tmp_path / "c", *option)
     assert status == 2 and not (tmp_path / "c").exists()
     refused(err, "field '--")
+
+
+def test_a_killed_writer_leaves_no_debris(tmp_path):
+    """A writer killed mid-write leaves .NAME.PID.*.tmp; the next write removes it."""
+    from calib.atomic import write_text_atomic
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True).stdout.strip()
+    (tmp_path / f".t.csv.{dead}.abc.tmp").write_text("half")
+    (tmp_path / f".t.csv.{os.getppid()}.abc.tmp").write_text("a live writer's")
+    write_text_atomic(tmp_path / "t.csv", "a,b\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f".t.csv.{os.getppid()}.abc.tmp", "t.csv"]
