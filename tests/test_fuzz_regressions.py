@@ -191,11 +191,13 @@ def test_output_folder_missing_or_unwritable(cell, tmp_path):
 
 
 def test_broken_pipe_is_quiet(cell):
+    """The reader of stdout is gone before the output is written (``… | head -1`` on a long
+    output, here ``| true``): no traceback, status 1."""
     r = subprocess.run(f"{sys.executable} -m calib.cli predict {cell / 'cal.json'} "
-                       f"{cell / 'cell' / 'sightings.csv'} | head -c 10 > /dev/null; "
-                       f"{sys.executable} -m calib.cli study table1 --json | head -c 1 >/dev/null",
-                       shell=True, capture_output=True, text=True, timeout=120)
+                       f"{cell / 'cell' / 'sightings.csv'} | true; echo status ${{PIPESTATUS[0]}} >&2",
+                       shell=True, executable="/bin/bash", capture_output=True, text=True, timeout=120)
     assert "Traceback" not in r.stderr and "BrokenPipe" not in r.stderr, r.stderr
+    assert "status 1" in r.stderr, r.stderr
 
 
 def test_broken_pipe_in_process(monkeypatch, capsys):
