@@ -166,7 +166,7 @@ def _slots(node, out, depth=0):
 
 def _mutate_value(rng: random.Random, value):
     if isinstance(value, (int, float)) and not isinstance(value, bool) and rng.random() < 0.5:
-        return value * rng.choice([1e-3, 1e3, -1, 0, 1 + 1e-7, 2, 1e12])
+        return value * rng.choice([1e-3, 1e3, -1, 0, 1 + 1e-7, 1 + 1e-3, 1 - 1e-2, 2, 1e12])
     if isinstance(value, list) and value and rng.random() < 0.5:
         v = list(value)
         how = rng.randrange(4)
