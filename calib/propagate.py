@@ -10,7 +10,6 @@ construction. ``u95_mm`` is the radius holding 95 % of that 3-D Gaussian.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
 
 from calib.calfile import Calibration
 from calib.noise import NoiseModel
@@ -23,10 +22,13 @@ def radius95(cov) -> np.ndarray:
     |e|² is a weighted sum of χ²₁ variables; it is matched in mean and variance by c·χ²_ν
     (Patnaik), accurate to about 1 % at the 95 % point.
     """
+    from scipy.stats import chi2
+
     cov = np.asarray(cov, dtype=float)
-    finite = np.all(np.isfinite(cov), axis=(1, 2))   # NaN where the chain has no answer
-    lam = np.zeros((len(cov), 3))
-    lam[finite] = np.clip(np.linalg.eigvalsh(cov[finite]), 0, None)
+    finite = np.all(np.isfinite(cov), axis=(1, 2))
+    lam = np.zeros(cov.shape[:2])
+    if np.any(finite):   # rows that cannot be reached carry NaN: their radius is NaN
+        lam[finite] = np.clip(np.linalg.eigvalsh(cov[finite]), 0, None)
     s1, s2 = lam.sum(axis=1), (lam ** 2).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         c = s2 / s1
