@@ -127,8 +127,9 @@ def _print_summary(cal, path) -> None:
     print(f"  encoder scale {cal.encoder_scale_mm_per_count:.7f} mm/count")
     if cal.camera_to_belt is not None:
         C = cal.camera_to_belt
+        tilt_deg = rotation_angle_deg(orthonormalize(C[:3, :3]) @ np.diag([1, -1, -1]))
         print(f"  camera centre in belt frame {np.round(C[:3, 3], 2).tolist()} mm, "
-              f"view axis tilt {rotation_angle_deg(orthonormalize(C[:3, :3]) @ np.diag([1, -1, -1])):.3f} deg")
+              f"view axis tilt {tilt_deg:.3f} deg")
     res = cal.residuals or {}
     for key in ("touch_rms_mm", "pixel_rms_px", "camera_xyz_rms_mm"):
         if key in res and res[key] is not None:
