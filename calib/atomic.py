@@ -108,8 +108,11 @@ def directory_atomic(path: str | os.PathLike, own_files=()):
     ``own_files`` (a previous run's: replaced as a whole, never mixed with the new run).
     Anything else in it is refused, so nothing of the user's is overwritten.
     """
-    path = Path(path)
+    shown, path = str(path), Path(path).resolve()
     check_writable_parent(path)
+    if Path.cwd().resolve().is_relative_to(path):
+        raise InputError("is the current directory (or holds it): choose a new directory, e.g. "
+                         "-o cell", source=shown, field="-o")
     if path.exists():
         if not path.is_dir():
             raise InputError("exists and is not a directory", source=str(path), field="-o")
@@ -123,17 +126,32 @@ def directory_atomic(path: str | os.PathLike, own_files=()):
     try:
         yield tmp
         os.chmod(tmp, 0o777 & ~_umask())
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".old",
-                                        dir=path.parent))
-            os.replace(path, old / "previous")     # the old run, whole, out of the way
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        _swap_in(tmp, path, shown)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _swap_in(tmp: Path, path: Path, shown: str) -> None:
+    """Rename ``tmp`` to ``path``; a previous ``path`` is moved aside whole, then removed."""
+    if not path.exists():
+        os.replace(tmp, path)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".old",
+                                dir=path.parent))
+    try:
+        os.replace(path, old / "previous")         # the old run, whole, out of the way
+    except OSError as exc:
+        shutil.rmtree(old, ignore_errors=True)
+        raise InputError(f"cannot replace the directory: {exc.strerror or exc}", source=shown,
+                         field="-o") from None
+    try:
+        os.replace(tmp, path)
+    except OSError:
+        os.replace(old / "previous", path)         # put the old run back
+        raise
+    finally:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def _remove_orphans(folder: Path, prefix: str, suffix: str) -> None:

@@ -414,3 +414,10 @@ def test_a_killed_writer_leaves_no_debris(tmp_path):
     (tmp_path / f".t.csv.{os.getppid()}.abc.tmp").write_text("a live writer's")
     write_text_atomic(tmp_path / "t.csv", "a,b\n")
     assert sorted(p.name for p in tmp_path.iterdir()) == [f".t.csv.{os.getppid()}.abc.tmp", "t.csv"]
+
+
+def test_simulate_into_the_current_directory_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    status, err = cli("simulate", "-o", ".", "--targets", "6")
+    assert status == 2 and list(tmp_path.iterdir()) == []
+    refused(err, "current directory")
