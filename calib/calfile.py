@@ -18,7 +18,7 @@ import numpy as np
 from calib import __version__
 from calib.atomic import write_json_atomic
 from calib.errors import InputError
-from calib.session import (_check_units, _Where, parse_camera, parse_encoder, parse_geometry,
+from calib.session import (_check_units, _Where, check_camera, parse_camera, parse_encoder, parse_geometry,
                            parse_json_bytes, parse_robot, read_bytes, short_repr)
 from kinematics.belt import belt_travel_mm
 from kinematics.camera import Camera, camera_xyz_to_belt, pixels_to_belt
@@ -304,7 +304,7 @@ def calibration_from_dict(doc: dict, source: str = "<calibration>") -> Calibrati
     calibrated = _calibrated(doc, where, nominal)
     H_vc = _matrix(doc, "camera_to_belt", where, required=False,
                    rigid_rotation=(method not in AFFINE_CAMERA_METHODS))
-    camera = parse_camera(doc, where)
+    camera = check_camera(parse_camera(doc, where), where)
     covariance = _covariance(doc, where)
     residuals = _residuals(doc, where)
     if doc.get("noise") is not None:

@@ -263,6 +263,30 @@ def encoder_range(bits: int, signed: bool) -> tuple[int, int]:
     return (-(1 << (bits - 1)), 1 << (bits - 1)) if signed else (0, 1 << bits)
 
 
+def check_camera(camera: Camera | None, where, tolerance_px: float = 0.5) -> Camera | None:
+    """A plausible image size, and a distortion invertible over the whole image: every pixel
+    of a 9×9 grid undistorted and projected again lands within ``tolerance_px`` of itself
+    (what OpenCV's solvePnP would otherwise fail on)."""
+    if camera is None:
+        return None
+    w, h = camera.image_size
+    if not (w <= 100_000 and h <= 100_000):
+        raise where.error("camera.image_size", f"expected 1..100000 pixels, got {[w, h]}")
+    u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 9))
+    px = np.column_stack([u.ravel(), v.ravel()])
+    with np.errstate(all="ignore"):
+        xy = camera.normalized_rays(px)
+        back = camera.project(np.column_stack([xy, np.ones(len(xy))]))
+        err = np.linalg.norm(back - px, axis=1)
+    bad = ~(err <= tolerance_px)
+    if np.any(bad):
+        k = int(np.argmax(np.where(np.isfinite(err), err, np.inf)))
+        raise where.error("camera.dist", f"the distortion cannot be inverted over the image "
+                                         f"(pixel {px[k].round(1).tolist()} comes back "
+                                         f"{err[k]:.3g} px away): implausible coefficients")
+    return camera
+
+
 def parse_camera(doc, where) -> Camera | None:
     cam = doc.get("camera")
     if cam is None:
@@ -285,32 +309,10 @@ def parse_camera(doc, where) -> Camera | None:
     if not isinstance(size, list) or len(size) != 2:
         raise where.error("camera.image_size", "expected [width, height] in pixels")
     size = [where.integer(v, f"camera.image_size[{i}]") for i, v in enumerate(size)]
-    if not all(1 <= v <= 100_000 for v in size):
-        raise where.error("camera.image_size", f"expected 1..100000 pixels, got {size}")
     try:
-        camera = Camera(K, dist, tuple(size))
+        return Camera(K, dist, tuple(size))
     except ValueError as exc:
         raise where.error("camera", str(exc)) from None
-    _check_distortion(camera, where)
-    return camera
-
-
-def _check_distortion(camera: Camera, where, tolerance_px: float = 0.5) -> None:
-    """The distortion must be invertible over the whole image: every pixel of a grid
-    undistorted and projected again lands within ``tolerance_px`` of itself."""
-    w, h = camera.image_size
-    u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 9))
-    px = np.column_stack([u.ravel(), v.ravel()])
-    with np.errstate(all="ignore"):
-        xy = camera.normalized_rays(px)
-        back = camera.project(np.column_stack([xy, np.ones(len(xy))]))
-        err = np.linalg.norm(back - px, axis=1)
-    bad = ~(err <= tolerance_px)
-    if np.any(bad):
-        k = int(np.argmax(np.where(np.isfinite(err), err, np.inf)))
-        raise where.error("camera.dist", f"the distortion cannot be inverted over the image "
-                                         f"(pixel {px[k].round(1).tolist()} comes back "
-                                         f"{err[k]:.3g} px away): implausible coefficients")
 
 
 # --- observations ---------------------------------------------------------------------------
@@ -536,7 +538,7 @@ def _header(doc, source) -> _Builder:
     _check_units(doc, where)
     nominal = parse_robot(doc, where)
     bits, signed = parse_encoder(doc, where)
-    camera = parse_camera(doc, where)
+    camera = check_camera(parse_camera(doc, where), where)
     return _Builder(source, nominal, bits, signed, camera)
 
 
