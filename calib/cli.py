@@ -24,6 +24,8 @@ from pathlib import Path
 
 from calib.errors import InputError
 
+OUTPUT_OPTIONS = ("output", "report", "picks", "json")   # argparse dests that name a file/DIR
+
 # module paths that provide ``add_parser``; order = order in ``--help``
 COMMAND_MODULES = [
     "calib.commands",        # check, calibrate, predict
@@ -33,26 +35,6 @@ COMMAND_MODULES = [
     "studies.stream_cli",    # simulate-stream
     "perception.cli",        # detect
 ]
-OUTPUT_OPTIONS = ("output", "report", "picks", "json")   # argparse dests that name a file/DIR
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="sortcal",
-        description="Calibrate and run vision-guided conveyor-tracking Delta robots.")
-    from calib import __version__
-    parser.add_argument("--version", action="version", version=f"sortcal {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # a package still being built is simply absent
-            if exc.name == name:
-                continue
-            raise
-        module.add_parser(sub)
-    return parser
 
 
 def _chosen_actions(parser: argparse.ArgumentParser, args) -> list:
@@ -90,6 +72,25 @@ def _quiet_broken_pipe() -> int:
     return 1
 
 
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sortcal",
+        description="Calibrate and run vision-guided conveyor-tracking Delta robots.")
+    from calib import __version__
+    parser.add_argument("--version", action="version", version=f"sortcal {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:  # a package still being built is simply absent
+            if exc.name == name:
+                continue
+            raise
+        module.add_parser(sub)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -100,11 +101,11 @@ def main(argv: list[str] | None = None) -> int:
         status = int(args.func(args) or 0)
         sys.stdout.flush()
         return status
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except BrokenPipeError:
-        return _quiet_broken_pipe()
 
 
 if __name__ == "__main__":
