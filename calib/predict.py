@@ -192,11 +192,23 @@ def predict(cal: Calibration, rows: SightingRows) -> dict:
     cmd[~reachable] = np.nan
     u95 = None
     if cal.covariance is not None:       # only where the robot can go (a lump still upstream is not)
-        from calib.propagate import target_u95_mm
         u95 = np.full(len(rows.ids), np.nan)
         if np.any(reachable):
-            u95[reachable] = target_u95_mm(cal, rows.subset(np.flatnonzero(reachable)))
+            u95[reachable] = _u95_mm(cal, rows.subset(np.flatnonzero(reachable)))
     return {"id": rows.ids, "target": target, "cmd": cmd, "reachable": reachable, "u95_mm": u95}
+
+
+def _u95_mm(cal: Calibration, rows: SightingRows) -> np.ndarray:
+    """u95 per row; NaN (written empty) where the chain has no answer for a perturbed
+    calibration (a target at the very edge of the reach)."""
+    from calib.propagate import grasp_error_covariance, radius95
+
+    cov = grasp_error_covariance(cal, rows)
+    finite = np.all(np.isfinite(cov), axis=(1, 2))
+    out = np.full(len(cov), np.nan)
+    if np.any(finite):
+        out[finite] = radius95(cov[finite])
+    return out
 
 
 def format_predictions(result: dict) -> str:
