@@ -91,7 +91,8 @@ class JointProblem:
     """Observations and initial guesses of one joint calibration (industrial_calibration style)."""
 
     def __init__(self, session: Session, initial: Calibration, with_delta: bool = True,
-                 noise: NoiseModel = NoiseModel(), priors: Priors = Priors(), loss: str = "huber"):
+                 noise: NoiseModel = NoiseModel(), priors: Priors = Priors(), loss: str = "huber",
+                 exclude=(), screen=None):
         self.session, self.with_delta, self.noise, self.priors = session, with_delta, noise, priors
         self.loss = lsq.Loss(loss)
         self.camera = session.camera
@@ -106,13 +107,19 @@ class JointProblem:
         sig = priors.sigma()
         self.prior_names = [n for n in solved if n in sig]
         self.prior_sigma = np.array([sig[n] for n in self.prior_names])
+        obs_order = np.concatenate([b.obs_index for b in self.blocks])
+        self.keep = ~np.isin(obs_order, np.asarray(list(exclude), dtype=int))
+        self.screen = screen
         self.initial_state = self._initial_state(initial)
-        self.keep = np.ones(self.n_blocks, bool)
 
     @classmethod
     def from_session(cls, session: Session, **options) -> "JointProblem":
         from calib.paper import calibrate_paper
-        return cls(session, calibrate_paper(session, "paper-lsq"), **options)
+        from calib.screen import screen_encoder, without
+        screen = screen_encoder(session)
+        start = without(session, screen.flagged) if screen.flagged else session
+        return cls(session, calibrate_paper(start, "paper-lsq"), exclude=screen.flagged,
+                   screen=screen, **options)
 
     # --- observations ------------------------------------------------------------------
     def _counts(self, encoder, target):
@@ -172,13 +179,16 @@ class JointProblem:
         T = len(s.target_ids)
         sums, n = np.zeros((T, 2)), np.zeros(T)
         t = s.touches
+        kept = set(np.concatenate([b.obs_index for b in self.blocks])[self.keep].tolist())
         if len(t):
             p_belt = (t.tcp_mm - H[:3, 3]) @ H[:3, :3]
             p_belt[:, 0] -= f * self._counts(t.encoder, t.target)
-            np.add.at(sums, t.target, p_belt[:, :2])
-            np.add.at(n, t.target, 1)
+            use = np.isin(t.obs_index, list(kept))
+            np.add.at(sums, t.target[use], p_belt[use, :2])
+            np.add.at(n, t.target[use], 1)
         sg = s.sightings
-        alone = np.flatnonzero(n[sg.target] == 0) if len(sg) else []
+        alone = (np.flatnonzero((n[sg.target] == 0) & np.isin(sg.obs_index, list(kept)))
+                 if len(sg) else [])
         if len(alone) and cal.camera_to_belt is not None:
             k = sg.target[alone]
             px = sg.is_pixel[alone]
@@ -250,7 +260,7 @@ class JointProblem:
         T = len(self.session.target_ids)
         state, lin, _, info1 = lsq.solve(self.linearize, self.retract, self.initial_state,
                                                T, self.loss)
-        outliers = self._flag_outliers(lin)
+        outliers = self._flag_outliers(lin) | ~self.keep
         assumed = self.noise
         for _ in range(OUTLIER_ROUNDS):
             # refit without the flagged observations, re-estimate each kind's noise, then
@@ -278,6 +288,11 @@ class JointProblem:
         residuals = self._residual_report(state, outliers)
         residuals["noise_assumed"] = assumed.to_dict()
         residuals["noise_estimated"] = self.noise.to_dict()
+        if self.screen is not None and self.screen.flagged:
+            residuals["encoder_screen"] = [{"observation": o, "reason": self.screen.reasons[o],
+                                            "excluded": bool(o in residuals["outlier_index"])}
+                                           for o in self.screen.flagged]
+        residuals.pop("outlier_index")
         solve_info = {"robust_loss": self.loss.kind, "iterations_robust": info1.iterations,
                       "iterations_refit": info2.iterations, "converged": info2.converged,
                       "message": info2.message, "seconds": round(elapsed, 4),
@@ -355,6 +370,7 @@ class JointProblem:
         return {"touch_rms_mm": rms("touch"), "pixel_rms_px": rms("pixel"),
                 "camera_xyz_rms_mm": rms("camera_xyz"),
                 "outliers": [o for o in per_obs if o["outlier"]],
+                "outlier_index": {o["observation"] for o in per_obs if o["outlier"]},
                 "per_observation": per_obs}
 
     def _calibration(self, state, cov, sigma2, dof, residuals, ident, solve_info) -> Calibration:

@@ -10,8 +10,6 @@ construction. ``u95_mm`` is the radius holding 95 % of that 3-D Gaussian.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
-
 from calib.calfile import Calibration
 from calib.noise import NoiseModel
 from calib.params import INDEX, TYPICAL, perturb
@@ -23,13 +21,19 @@ def radius95(cov) -> np.ndarray:
     |e|² is a weighted sum of χ²₁ variables; it is matched in mean and variance by c·χ²_ν
     (Patnaik), accurate to about 1 % at the 95 % point.
     """
-    lam = np.clip(np.linalg.eigvalsh(cov), 0, None)
+    from scipy.stats import chi2
+
+    cov = np.asarray(cov, dtype=float)
+    finite = np.all(np.isfinite(cov), axis=(1, 2))
+    lam = np.zeros(cov.shape[:2])
+    if np.any(finite):   # rows that cannot be reached carry NaN: their radius is NaN
+        lam[finite] = np.clip(np.linalg.eigvalsh(cov[finite]), 0, None)
     s1, s2 = lam.sum(axis=1), (lam ** 2).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         c = s2 / s1
         nu = s1 ** 2 / s2
         r = np.sqrt(c * chi2.ppf(0.95, nu))
-    return np.where(s1 > 0, r, 0.0)
+    return np.where(finite, np.where(s1 > 0, r, 0.0), np.nan)
 
 
 def error_jacobian(cal: Calibration, rows, targets_of) -> np.ndarray:

@@ -1,0 +1,195 @@
+"""Gross encoder errors, found before the joint fit trusts any reading.
+
+One corrupted reading (1000 instead of 2.9e8) has enough leverage on the encoder scale to
+drag a least-squares start, and a Huber fit after it, anywhere: the robust loss bounds an
+observation's residual weight, not its leverage. So the start does not trust every reading:
+
+1. the belt's velocity per count ``v`` (robot frame, mm/count) is the component-wise
+   **median** of ``(p_j − p_i) / (c_j − c_i)`` over pairs of touches of the same target;
+2. every pair of observations of a target is tested against it: two touches agree when
+   ``p_j − p_i ≈ v (c_j − c_i)``; a sighting and a touch agree when the touch, carried by the
+   belt to the sighting's reading, projects onto the sighting under a camera pose fitted by
+   RANSAC (``solvePnPRansac`` for pixels, a RANSAC rigid fit for camera points), both within
+   :data:`PAIR_TOLERANCE_MM`;
+3. an observation that agrees with no other observation of its target while disagreeing
+   with at least one is flagged. When a target has only two observations and they disagree,
+   the one whose reading lies far outside the session's readings is the suspect; if neither
+   does, both are flagged (one of them is wrong, the data cannot say which).
+
+Errors smaller than the tolerance have little leverage; the fit's per-observation χ² test
+catches them like a mis-placed touch. Units: mm, counts, px.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from calib.session import Session, Sightings, Touches
+from kinematics.belt import encoder_delta
+
+log = logging.getLogger(__name__)
+
+PAIR_TOLERANCE_MM = 30.0     # a pair disagreeing by more is not explained by noise or the robot
+OUTSIDE_SPREAD = 20.0        # a reading this many robust spreads from the session's median
+RANSAC_SEED = 0
+
+
+@dataclass
+class EncoderScreen:
+    """Observations (session indices) whose encoder reading disagrees with their target's."""
+
+    flagged: list = field(default_factory=list)
+    reasons: dict = field(default_factory=dict)      # observation index → words
+    velocity_mm_per_count: np.ndarray | None = None
+    note: str = ""
+
+
+def _relative_readings(session: Session, readings) -> np.ndarray:
+    """Readings as counts from the session's median reading (wrap-aware), float."""
+    ref = int(np.median(readings))
+    return encoder_delta(np.asarray(readings, dtype=np.int64), ref, session.encoder_bits,
+                         session.encoder_signed).astype(float)
+
+
+def _touch_pairs(session: Session, c_touch):
+    """(i, j) pairs of touches of one target with belt travel between them."""
+    pairs = []
+    for k in range(len(session.target_ids)):
+        idx = session.touches_of(k)
+        pairs += [(i, j) for a, i in enumerate(idx) for j in idx[a + 1:] if c_touch[j] != c_touch[i]]
+    return pairs
+
+
+def _kabsch(src, dst):
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def _rigid_ransac(cam, robot, tol, rng, rounds=200):
+    """Robot → camera rigid transform from 3-point samples; the largest consensus refitted."""
+    best = np.zeros(len(cam), bool)
+    for _ in range(rounds if len(cam) > 3 else 1):
+        pick = rng.choice(len(cam), 3, replace=False)
+        R, t = _kabsch(robot[pick], cam[pick])
+        inl = np.linalg.norm(robot @ R.T + t - cam, axis=1) < tol
+        if inl.sum() > best.sum():
+            best = inl
+    if best.sum() < 3:
+        return None
+    return _kabsch(robot[best], cam[best])
+
+
+def _camera_errors_mm(session: Session, s_idx, robot_pts, rng):
+    """Per (sighting, touch) pair: how far (mm, at the point's depth) the touch carried to
+    the sighting's reading is from the sighting, under a RANSAC camera pose; None if no pose."""
+    sg = session.sightings
+    px = sg.is_pixel[s_idx]
+    err = np.full(len(s_idx), np.nan)
+    if np.any(~px) and np.sum(~px) >= 3:
+        cam = sg.camera_xyz[s_idx[~px]]
+        pose = _rigid_ransac(cam, robot_pts[~px], PAIR_TOLERANCE_MM, rng)
+        if pose is not None:
+            R, t = pose
+            err[~px] = np.linalg.norm(robot_pts[~px] @ R.T + t - cam, axis=1)
+    if np.any(px) and np.sum(px) >= 6 and session.camera is not None:
+        import cv2
+        K, dist = session.camera.K, session.camera.dist
+        obj = np.ascontiguousarray(robot_pts[px], dtype=float)
+        img = np.ascontiguousarray(sg.pixel[s_idx[px]], dtype=float)
+        tol_px = K[0, 0] * PAIR_TOLERANCE_MM / 1000.0      # at about 1 m: refined below
+        cv2.setRNGSeed(RANSAC_SEED)
+        ok, rvec, tvec, _ = cv2.solvePnPRansac(obj, img, K, dist, reprojectionError=tol_px,
+                                               iterationsCount=500, flags=cv2.SOLVEPNP_SQPNP)
+        if ok:
+            proj = cv2.projectPoints(obj, rvec, tvec, K, dist)[0][:, 0]
+            depth = (obj @ cv2.Rodrigues(rvec)[0].T + tvec.ravel())[:, 2]
+            err[px] = np.linalg.norm(proj - img, axis=1) * np.abs(depth) / K[0, 0]
+    return err
+
+
+def _pair_table(session: Session):
+    """Every tested pair: (observation a, observation b, disagreement mm) and the velocity."""
+    t, sg = session.touches, session.sightings
+    c_t = _relative_readings(session, np.r_[t.encoder, sg.encoder])
+    c_t, c_s = c_t[:len(t)], c_t[len(t):]
+    pairs = _touch_pairs(session, c_t)
+    if not pairs:
+        return [], None
+    i, j = np.array(pairs).T
+    v = np.median((t.tcp_mm[j] - t.tcp_mm[i]) / (c_t[j] - c_t[i])[:, None], axis=0)
+    gap = np.linalg.norm(t.tcp_mm[j] - t.tcp_mm[i] - np.outer(c_t[j] - c_t[i], v), axis=1)
+    table = [(int(t.obs_index[a]), int(t.obs_index[b]), float(g)) for a, b, g in zip(i, j, gap)]
+    s_idx, t_idx = [], []
+    for s in range(len(sg)):
+        for k in session.touches_of(int(sg.target[s])):
+            s_idx.append(s)
+            t_idx.append(k)
+    if s_idx:
+        s_idx, t_idx = np.array(s_idx), np.array(t_idx)
+        robot_pts = t.tcp_mm[t_idx] + np.outer(c_s[s_idx] - c_t[t_idx], v)
+        err = _camera_errors_mm(session, s_idx, robot_pts, np.random.default_rng(RANSAC_SEED))
+        table += [(int(sg.obs_index[a]), int(t.obs_index[b]), float(e))
+                  for a, b, e in zip(s_idx, t_idx, err) if np.isfinite(e)]
+    return table, v
+
+
+def _decide(table, session: Session) -> dict:
+    """Observation → reason, from the pair table (rule 3 of the module docstring)."""
+    good, bad = {}, {}
+    for a, b, gap in table:
+        book = good if gap <= PAIR_TOLERANCE_MM else bad
+        book.setdefault(a, []).append((b, gap))
+        book.setdefault(b, []).append((a, gap))
+    suspects = [o for o in bad if o not in good]
+    reading = _reading_of(session)
+    rel = _relative_readings(session, list(reading.values()))
+    offset = dict(zip(reading, np.abs(rel), strict=True))
+    spread = max(float(np.median(np.abs(rel))), 1.0)
+    out = {}
+    for o in suspects:
+        partners = [p for p, _ in bad[o]]
+        gap = max(g for _, g in bad[o])
+        if all(p in suspects for p in partners) and len(partners) == 1:
+            p = partners[0]      # two observations, one of them wrong: which reading is odd?
+            if offset[p] > OUTSIDE_SPREAD * spread and offset[o] <= OUTSIDE_SPREAD * spread:
+                continue
+            if not (offset[o] > OUTSIDE_SPREAD * spread and offset[p] <= OUTSIDE_SPREAD * spread):
+                out[o] = (f"its encoder reading disagrees with observation {p} of the same "
+                          f"target ({gap:.3g} mm apart); one of the two is wrong")
+                continue
+        out[o] = (f"its encoder reading disagrees with every other observation of its target "
+                  f"(by up to {gap:.3g} mm)")
+    return out
+
+
+def _reading_of(session: Session) -> dict:
+    t, sg = session.touches, session.sightings
+    return dict(zip(np.r_[t.obs_index, sg.obs_index].tolist(),
+                    np.r_[t.encoder, sg.encoder].tolist(), strict=True))
+
+
+def screen_encoder(session: Session) -> EncoderScreen:
+    """Flag observations whose encoder reading is grossly wrong (see the module docstring)."""
+    table, v = _pair_table(session)
+    if v is None:
+        return EncoderScreen(note="no target touched twice at different readings: the encoder "
+                                  "readings could not be screened")
+    reasons = _decide(table, session)
+    for o, why in sorted(reasons.items()):
+        log.warning("observation %d: %s", o, why)
+    return EncoderScreen(sorted(reasons), reasons, v)
+
+
+def without(session: Session, observations) -> Session:
+    """The session without the given observations (session indices); targets unchanged."""
+    drop = np.asarray(sorted(observations), dtype=int)
+    t, sg = session.touches, session.sightings
+    kt, ks = ~np.isin(t.obs_index, drop), ~np.isin(sg.obs_index, drop)
+    touches = Touches(*(getattr(t, f)[kt] for f in Touches.__dataclass_fields__))
+    sightings = Sightings(*(getattr(sg, f)[ks] for f in Sightings.__dataclass_fields__))
+    return replace(session, touches=touches, sightings=sightings)
