@@ -98,6 +98,9 @@ def run_calibrate(args) -> int:
         L, A = args.prior_length, args.prior_angle
         cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss,
                               noise=noise, priors=Priors(L, L, L, A, A))
+    from calib.verdict import report     # exit 3, nothing written, when it cannot be trusted
+    if status := report(cal, quiet=args.quiet):
+        return status
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)

@@ -31,6 +31,25 @@ def describe(vector, names) -> str:
     return text
 
 
+def unidentified(information, names, scale) -> list:
+    """Directions of the *solved* parameters (gauge held fixed) that neither the data nor the
+    priors pin down: posterior std beyond :data:`UNIDENTIFIABLE_STD` typical units. Each is
+    {"words", "std_typical_units" (None: no information at all), "components"}."""
+    S_typ = information * scale[:, None] * scale[None, :]
+    evals, evecs = np.linalg.eigh(S_typ)
+    top = max(evals[-1], 1e-300) if len(evals) else 1.0
+    out = []
+    for lam, vec in zip(evals, evecs.T, strict=True):
+        std = 1 / np.sqrt(lam) if lam > 1e-12 * top else np.inf
+        if std <= UNIDENTIFIABLE_STD:
+            continue
+        out.append({"words": describe(vec, names),
+                    "std_typical_units": None if not np.isfinite(std) else float(std),
+                    "components": {names[i]: round(float(vec[i]), 3)
+                                   for i in np.argsort(-np.abs(vec))[:4]}})
+    return out
+
+
 def analyse(problem, state) -> dict:
     """Summary dict: condition number, free and weak directions in words, gauge and priors."""
     active = [i for i, n in enumerate(NAMES) if n in problem.solved or n in GAUGE_FIXED]
@@ -68,6 +87,8 @@ def analyse(problem, state) -> dict:
             if data_std > 0.5 * sigma:
                 prior_dominated.append({"name": name, "data_std": data_std, "prior_std": float(sigma)})
     return {
+        "unidentified": unidentified(S_solved + lin.prior_J[:, solved].T @ lin.prior_J[:, solved],
+                                     [names[i] for i in solved], scale[solved]),
         "solved": len(problem.solved),
         "condition_number": float(sv[-1] / sv[0]) if sv[0] > 0 else float("inf"),
         "gauge_fixed": {n: ("leg 1 defines the robot x axis" if n == "leg1.azimuth" else

@@ -295,7 +295,7 @@ class JointProblem:
         residuals.pop("outlier_index")
         solve_info = {"robust_loss": self.loss.kind, "iterations_robust": info1.iterations,
                       "iterations_refit": info2.iterations, "converged": info2.converged,
-                      "message": info2.message, "seconds": round(elapsed, 4),
+                      "status": info2.status, "message": info2.message, "seconds": round(elapsed, 4),
                       "cost": info2.cost}
         cal = self._calibration(state, cov, sigma2, dof, residuals, ident, solve_info)
         return JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,

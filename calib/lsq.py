@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.stats import chi2
 
 
 @dataclass
@@ -51,6 +50,8 @@ class Loss:
 
     def _k2(self, dof):
         dof = np.asarray(dof)
+        from scipy.stats import chi2      # scipy.stats costs 0.7–1.9 s to import: only here
+
         values = np.unique(dof)   # a handful of distinct dofs: one ppf each
         return np.asarray(chi2.ppf(self.quantile, values))[np.searchsorted(values, dof)]
 
@@ -74,12 +75,32 @@ class Loss:
         return 1.0 / (1.0 + s2 / k2)
 
 
+# Why a solve stopped (scipy.optimize.least_squares' status table is the model): > 0 is success.
+MESSAGES = {
+    -1: "the step search gave up: no step decreases the cost, yet the gradient is not small",
+    0: "the maximum number of iterations was reached",
+    1: "the relative decrease of the cost fell below ftol",
+    2: "no step decreases the cost any more, and the gradient is below gtol (a minimum)",
+}
+
+
 @dataclass
 class SolveInfo:
+    """How a solve ended: ``status`` (a key of :data:`MESSAGES`), its message, the iterations,
+    the final cost and the scaled gradient ``optimality`` (max |g_i|/√A_ii, whitened units)."""
+
     iterations: int
     cost: float
-    converged: bool
-    message: str
+    status: int
+    optimality: float = float("nan")
+
+    @property
+    def converged(self) -> bool:
+        return self.status > 0
+
+    @property
+    def message(self) -> str:
+        return MESSAGES[self.status]
 
 
 def _target_matrix(lin: Linearization, n_targets: int):
@@ -131,12 +152,61 @@ def schur(A, B, D):
     return S, Dinv
 
 
+def _optimality(A, b_g, D, b_t) -> float:
+    """Largest scaled gradient component |g_i| / √A_ii over globals and targets: the size of
+    the best one-parameter Gauss–Newton step's effect, in whitened residual units."""
+    d_g = np.sqrt(np.maximum(np.diag(A), 1e-300))
+    d_t = np.sqrt(np.maximum(np.stack([D[:, 0, 0], D[:, 1, 1]], axis=1), 1e-300))
+    parts = [np.abs(b_g) / d_g, (np.abs(b_t) / d_t).ravel()]
+    return float(max((np.max(p) for p in parts if p.size), default=0.0))
+
+
+def _lm_step(lin, loss, n_targets):
+    """Re-weighted normal equations at ``lin`` (priors added)."""
+    wb = loss.weight(lin.block_sq_norms(), lin.block_dof)
+    A, b_g, B, D, b_t = normal_equations(lin, wb[lin.block], n_targets)
+    return A + lin.prior_J.T @ lin.prior_J, b_g + lin.prior_J.T @ lin.prior_r, B, D, b_t
+
+
+def _damped_solve(A, b_g, B, D, b_t, lam):
+    """The LM step (dg, dt) for damping λ (Marquardt's diagonal scaling), targets eliminated."""
+    Ad = A + lam * np.diag(np.maximum(np.diag(A), 1e-12))
+    Dd = D + lam * (D * np.eye(2)[None])
+    S, Dinv = schur(Ad, B, Dd)
+    Db = np.einsum("tkl,tl->tk", Dinv, b_t)
+    rhs = b_g - np.einsum("tik,tk->i", B, Db)
+    try:
+        dg = -np.linalg.solve(S, rhs)
+    except np.linalg.LinAlgError:
+        dg = -np.linalg.lstsq(S, rhs, rcond=None)[0]
+    dt = -np.einsum("tkl,tl->tk", Dinv, b_t + np.einsum("tik,i->tk", B, dg))
+    return dg, dt
+
+
 def solve(linearize: Callable, retract: Callable, state, n_targets: int,
-          loss: Loss | None = None, max_iterations: int = 100, tol: float = 1e-10):
+          loss: Loss | None = None, *, max_iterations: int = 100, ftol: float = 1e-10,
+          gtol: float = 1e-6, lambda_initial: float = 1e-4, lambda_factor: float = 10.0,
+          lambda_min: float = 1e-12, max_step_tries: int = 30):
     """Minimise Σ ρ(s²_obs) + |prior|² by Levenberg–Marquardt over (globals, targets).
 
     linearize(state) → Linearization; retract(state, dg (n,), dt (T,2)) → new state.
-    Returns (state, Linearization at the solution, block weights, SolveInfo).
+    Returns (state, Linearization at the solution, block weights, :class:`SolveInfo`).
+
+    The constants, and why:
+
+    - ``max_iterations=100``: a calibration from the paper-lsq start converges in 5–30
+      iterations; 100 leaves room for a poor start and bounds a hopeless one.
+    - ``ftol=1e-10``: stop when one step lowers the cost by less than this fraction; far below
+      any change that would move a command by a micrometre.
+    - ``gtol=1e-6``: when no step lowers the cost, the point is a minimum only if no single
+      parameter could still lower it: the scaled gradient (whitened units, see
+      :func:`_optimality`) must be below ``gtol · max(1, √cost)``; otherwise status −1.
+    - ``lambda_initial=1e-4``: the start is a least-squares solution, close to the minimum, so
+      begin near Gauss–Newton.
+    - ``lambda_factor=10``: Marquardt's factor, up after a rejected step, down after a taken one.
+    - ``lambda_min=1e-12``: keeps the damped normal matrix well defined after many good steps.
+    - ``max_step_tries=30``: λ may grow by 10³⁰ within one iteration, by when the step is a
+      vanishing gradient step; if even that does not lower the cost, the search gives up.
     """
     loss = loss or Loss("linear")
     lin = linearize(state)
@@ -146,44 +216,32 @@ def solve(linearize: Callable, retract: Callable, state, n_targets: int,
         return float(np.sum(loss.rho(s2, l.block_dof)) + np.sum(l.prior_r ** 2))
 
     cost = cost_of(lin)
-    lam = 1e-4
-    message, converged, it = "maximum iterations", False, 0
+    lam = lambda_initial
+    status, it, optimality = 0, 0, float("nan")
     for it in range(1, max_iterations + 1):
-        s2 = lin.block_sq_norms()
-        wb = loss.weight(s2, lin.block_dof)
-        A, b_g, B, D, b_t = normal_equations(lin, wb[lin.block], n_targets)
-        A = A + lin.prior_J.T @ lin.prior_J
-        b_g = b_g + lin.prior_J.T @ lin.prior_r
+        A, b_g, B, D, b_t = _lm_step(lin, loss, n_targets)
         improved = False
-        for _ in range(30):
-            Ad = A + lam * np.diag(np.maximum(np.diag(A), 1e-12))
-            Dd = D + lam * (D * np.eye(2)[None])
-            S, Dinv = schur(Ad, B, Dd)
-            Db = np.einsum("tkl,tl->tk", Dinv, b_t)
-            rhs = b_g - np.einsum("tik,tk->i", B, Db)
-            try:
-                dg = -np.linalg.solve(S, rhs)
-            except np.linalg.LinAlgError:
-                dg = -np.linalg.lstsq(S, rhs, rcond=None)[0]
-            dt = -np.einsum("tkl,tl->tk", Dinv, b_t + np.einsum("tik,i->tk", B, dg))
+        for _ in range(max_step_tries):
+            dg, dt = _damped_solve(A, b_g, B, D, b_t, lam)
             candidate = retract(state, dg, dt)
             new_lin = linearize(candidate)
             new_cost = cost_of(new_lin)
-            if np.isfinite(new_cost) and new_cost <= cost:
+            if np.isfinite(new_cost) and new_cost < cost:   # a null step is no progress
                 improved = True
                 break
-            lam *= 10.0
+            lam *= lambda_factor
         if not improved:
-            message, converged = "no further decrease", True
+            optimality = _optimality(A, b_g, D, b_t)
+            status = 2 if optimality <= gtol * max(1.0, np.sqrt(cost)) else -1
             break
         rel = (cost - new_cost) / max(cost, 1e-300)
         state, lin, cost = candidate, new_lin, new_cost
-        lam = max(lam / 10.0, 1e-12)
-        if rel < tol:
-            message, converged = "relative decrease below tolerance", True
+        lam = max(lam / lambda_factor, lambda_min)
+        if rel < ftol:
+            status = 1
             break
     wb = loss.weight(lin.block_sq_norms(), lin.block_dof)
-    return state, lin, wb, SolveInfo(it, cost, converged, message)
+    return state, lin, wb, SolveInfo(it, cost, status, optimality)
 
 
 def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None):

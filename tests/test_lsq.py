@@ -91,3 +91,21 @@ def test_leverages_match_the_dense_hat_matrix():
     hat = A @ np.linalg.solve(A.T @ A, A.T)
     assert np.allclose(h, np.diag(hat), atol=1e-10)
     assert h.sum() == pytest.approx(A.shape[1])
+
+
+def test_a_step_search_that_gives_up_is_not_convergence():
+    """A Jacobian of the wrong sign: every step goes uphill, the search gives up far from the
+    minimum, and the solver must say so (status −1), not report convergence."""
+    rng = np.random.default_rng(4)
+    lin_f, retract, x0, *_ = linear_problem(rng)
+
+    def wrong(state):
+        lin = lin_f(state)
+        lin.Jg, lin.Jt = -lin.Jg, -lin.Jt
+        return lin
+
+    _, _, _, info = lsq.solve(wrong, retract, x0, 12)
+    assert info.status == -1 and not info.converged
+    assert "gave up" in info.message
+    _, _, _, good = lsq.solve(lin_f, retract, x0, 12)
+    assert good.converged and good.status in lsq.MESSAGES

@@ -46,3 +46,55 @@ def test_clean_sessions_are_not_screened():
         cell = make_cell(seed=seed, n_validation=10)
         r = solve_joint(session_from_dict(cell.session))
         assert "encoder_screen" not in r.residuals
+
+
+# --- exit 3: not converged, impossible, not identified ------------------------------------------
+def _run(argv, capsys):
+    from calib.cli import main
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_collinear_targets_exit_3_and_name_the_free_directions(tmp_path, capsys):
+    import json
+    cell = make_cell(seed=1, belt_width_mm=101.0, target_margin_mm=50.0, touch_heights_mm=(0.0,))
+    path = tmp_path / "session.json"
+    path.write_text(json.dumps(cell.session))
+    out = tmp_path / "cal.json"
+    code, _, err = _run(["calibrate", str(path), "-o", str(out)], capsys)
+    assert code == 3
+    assert "belt roll" in err and "not identified" in err
+    assert not out.exists()
+    # and the same session's result is really wrong (the check has teeth)
+    r = solve_joint(session_from_dict(cell.session))
+    assert np.nanmax(physical_errors_mm(r.calibration, cell)["error_mm"]) > 1.5
+
+
+def test_impossible_geometry_is_named():
+    from dataclasses import replace
+
+    from calib.verdict import assess
+    cell = make_cell(seed=0, n_validation=5)
+    cal = solve_joint(session_from_dict(cell.session)).calibration
+    assert assess(cal).trusted
+    C = cal.camera_to_belt.copy()
+    C[2, 3] = -100.0                                   # camera below the belt
+    C[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ C[:3, :3]  # and looking up
+    bad = replace(cal, camera_to_belt=C, encoder_scale_mm_per_count=-2e-7,
+                  calibrated=cal.calibrated.replace(upper_arm=np.array([400.0, -1.0, 400.0])))
+    words = " ".join(assess(bad).problems)
+    for w in ("below", "looks away", "encoder scale", "upper arm of leg(s) 2"):
+        assert w in words, w
+
+
+def test_not_converged_is_a_problem():
+    from dataclasses import replace
+
+    from calib.verdict import assess
+    cell = make_cell(seed=0, n_validation=5)
+    cal = solve_joint(session_from_dict(cell.session)).calibration
+    extra = dict(cal.extra, solver=dict(cal.extra["solver"], converged=False,
+                                        message="the maximum number of iterations was reached"))
+    v = assess(replace(cal, extra=extra))
+    assert not v.trusted and "did not converge" in v.problems[0]

@@ -1,0 +1,104 @@
+"""Can this calibration be used? The checks behind ``sortcal calibrate``'s exit status 3.
+
+:func:`assess` reads a :class:`~calib.calfile.Calibration` as written by any method and
+returns a :class:`Verdict`:
+
+- **problems** (the result cannot be trusted, exit 3): the solver did not converge (its
+  status and message, :data:`calib.lsq.MESSAGES`); a geometrically impossible result — a
+  non-positive or non-finite encoder scale, a belt plane whose normal points down or that lies
+  above the robot's base, a camera below the belt or looking away from it, a non-positive arm
+  length or effective radius, a number that is not finite; parameter directions that neither
+  the data nor the priors pin down (:func:`calib.identifiability.unidentified`), in words;
+- **warnings** (worth saying, the result is still usable): gross encoder readings the
+  screen excluded (:mod:`calib.screen`). Parameters the priors decide more than the data are
+  normal for a Delta (radius and forearm trade off) and stay in the file's identifiability
+  block, not on the terminal.
+
+``sortcal calibrate`` writes nothing to ``-o`` when the verdict is not trusted: a file that
+exists is a file someone will load.
+"""
+from __future__ import annotations
+
+import logging
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+EXIT_UNTRUSTED = 3
+
+
+@dataclass
+class Verdict:
+    problems: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+
+    @property
+    def trusted(self) -> bool:
+        return not self.problems
+
+
+def _geometry_problems(cal) -> list:
+    out = []
+    f = cal.encoder_scale_mm_per_count
+    if not (np.isfinite(f) and f > 0):
+        out.append(f"the encoder scale is {f:g} mm/count: it must be positive")
+    H = np.asarray(cal.belt_to_robot, dtype=float)
+    if not np.all(np.isfinite(H)):
+        return out + ["belt_to_robot holds numbers that are not finite"]
+    if H[2, 2] <= 0:
+        out.append(f"the belt's normal points down in the robot frame (z component "
+                   f"{H[2, 2]:+.3f}): the belt frame is upside down")
+    if H[2, 3] >= 0:
+        out.append(f"the belt plane lies at robot z {H[2, 3]:+.1f} mm, above the robot's base")
+    if cal.camera_to_belt is not None:
+        C = np.asarray(cal.camera_to_belt, dtype=float)
+        if not np.all(np.isfinite(C)):
+            return out + ["camera_to_belt holds numbers that are not finite"]
+        if C[2, 3] <= 0:
+            out.append(f"the camera centre is {C[2, 3]:.1f} mm above the belt: below it")
+        if C[2, 2] >= 0:
+            tilt = float(np.degrees(np.arccos(np.clip(-C[2, 2], -1, 1))))
+            out.append(f"the camera looks away from the belt (view axis {tilt:.0f} deg from "
+                       "straight down)")
+    robot = cal.calibrated
+    if robot is not None:
+        for name, values in (("upper arm", robot.upper_arm), ("forearm", robot.forearm),
+                             ("effective radius", robot.base_radius - robot.platform_radius)):
+            bad = [i + 1 for i, v in enumerate(np.atleast_1d(values)) if not v > 0]
+            if bad:
+                out.append(f"the {name} of leg(s) {', '.join(map(str, bad))} is not positive")
+    return out
+
+
+def assess(cal) -> Verdict:
+    """Problems and warnings of a calibration (see the module docstring)."""
+    v = Verdict(problems=_geometry_problems(cal))
+    extra = cal.extra or {}
+    solver = extra.get("solver") or {}
+    if solver and not solver.get("converged", True):
+        v.problems.append(f"the solver did not converge: {solver.get('message', 'no message')}")
+    ident = extra.get("identifiability") or {}
+    for d in ident.get("unidentified") or []:
+        v.problems.append(f"not identified by the data or the priors: {d['words']}")
+    for s in (cal.residuals or {}).get("encoder_screen") or []:
+        v.warnings.append(f"observation {s['observation']} excluded: {s['reason']}")
+    return v
+
+
+def report(cal, quiet: bool = False, stream=None) -> int:
+    """Print the verdict's problems and warnings (stderr); 0 if trusted, else 3."""
+    stream = stream or sys.stderr
+    v = assess(cal)
+    if not quiet or not v.trusted:
+        for w in v.warnings:
+            print(f"warning: {w}", file=stream)
+    for p in v.problems:
+        print(f"untrusted: {p}", file=stream)
+    if not v.trusted:
+        log.warning("calibration not trusted: %s", "; ".join(v.problems))
+        print("the calibration cannot be trusted: nothing written (exit 3)", file=stream)
+        return EXIT_UNTRUSTED
+    return 0
