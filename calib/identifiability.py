@@ -50,13 +50,15 @@ def unidentified(information, names, scale) -> list:
     return out
 
 
-def analyse(problem, state) -> dict:
-    """Summary dict: condition number, free and weak directions in words, gauge and priors."""
+def analyse(problem, state, blocks=None, keep=None) -> dict:
+    """Summary dict: condition number, free and weak directions in words (gauge included),
+    the ``unidentified`` directions of the solved parameters, gauge and priors. ``blocks`` and
+    ``keep``: the fit's (re-estimated noise, outliers excluded), default the problem's."""
     active = [i for i, n in enumerate(NAMES) if n in problem.solved or n in GAUGE_FIXED]
     if not problem.with_delta:
         active = [i for i in active if NAMES[i] in problem.solved]
     cols = np.array(active)
-    lin = problem.linearize(state, columns=cols)
+    lin = problem.linearize(state, columns=cols, blocks=blocks, keep=keep)
     T = len(problem.session.target_ids)
     A, _, B, D, _ = lsq.normal_equations(lin, np.ones(len(lin.r)), T)
     S, _ = lsq.schur(A, B, D)

@@ -20,20 +20,24 @@ observation (nuisance, eliminated in the solver). Each target's z is its known h
 """
 from __future__ import annotations
 
+import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
-from scipy.stats import chi2
 
 from calib import lsq
 from calib.calfile import Calibration
 from calib.errors import InputError
 from calib.noise import NoiseModel
-from calib.params import (DELTA, GAUGE_FIXED, INDEX, N_GLOBAL, NAMES, Priors, delta_vector,
-                          exp_so3, geometry_from_vector)
+from calib.params import DELTA, GAUGE_FIXED, INDEX, N_GLOBAL, NAMES, Priors, State, delta_vector
 from calib.session import Session
 from kinematics.belt import encoder_delta
+
+__all__ = ["JointProblem", "JointResult", "NoiseModel", "State", "calibrate_joint",
+           "solve_joint"]
+
+log = logging.getLogger(__name__)
 
 OUTLIER_QUANTILE = 0.999
 OUTLIER_ROUNDS = 3
@@ -41,29 +45,13 @@ OUTLIER_ROUNDS = 3
 VCE_ROUNDS = 4
 VCE_TOLERANCE = 0.02
 VCE_MIN_REDUNDANCY = 10.0
+# ... never below a tenth of the assumed σ: a kind whose residuals vanish (duplicated
+# observations, a model with as many unknowns as data) must not collapse the covariance
+VCE_FLOOR = 0.1
+LINEAR = lsq.Loss("linear")
 
 
-@dataclass
-class State:
-    """Current estimate: belt rotation and plane offset, camera pose, scale, Delta, targets."""
-
-    R_b: np.ndarray
-    d: float
-    R_c: np.ndarray
-    t_c: np.ndarray
-    f: float
-    delta: np.ndarray      # (18,) calib.params.delta_vector layout
-    targets: np.ndarray    # (T,2) belt x, y at each target's reference reading
-
-    def base(self, camera) -> np.ndarray:
-        K = camera.K if camera is not None else np.eye(3)
-        dist = camera.dist if camera is not None else np.zeros(5)
-        return np.concatenate([self.R_b.ravel(order="F"), [self.d], self.R_c.ravel(order="F"),
-                               self.t_c, [self.f], self.delta,
-                               [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]], dist])
-
-
-@dataclass
+@dataclass(frozen=True)
 class ObservationBlocks:
     """The session's observations as model inputs, one array set per kind."""
 
@@ -72,10 +60,27 @@ class ObservationBlocks:
     target: np.ndarray       # (N,)
     data: np.ndarray         # (N, model.DATA_SIZE[kind])
     whiten: object           # square-root information: a scalar, or (N, m, m) matrices
+    multiplicity: np.ndarray  # (N,) copies of the same observation (exact duplicates), ≥ 1
+
+
+@dataclass
+class Fit:
+    """What one :meth:`JointProblem.optimize` call changes as it goes (the problem does not):
+    the noise re-estimate, the blocks whitened with it, the kept observations, the estimate."""
+
+    noise: NoiseModel
+    blocks: list
+    keep: np.ndarray
+    state: State
+    lin: lsq.Linearization | None = None
+    info: lsq.SolveInfo | None = None
 
 
 @dataclass
 class JointResult:
+    """The outcome of :meth:`JointProblem.optimize`: the calibration, how the solver ended
+    (``status``/``message``, :data:`calib.lsq.MESSAGES`), and the final fit's workspace."""
+
     calibration: Calibration
     names: list
     covariance: np.ndarray
@@ -85,10 +90,28 @@ class JointResult:
     identifiability: dict
     solve_info: dict
     state: State = field(repr=False, default=None)
+    fit: Fit | None = field(repr=False, default=None)
+
+    @property
+    def status(self) -> int:
+        return int(self.solve_info["status"])
+
+    @property
+    def message(self) -> str:
+        return self.solve_info["message"]
+
+    @property
+    def success(self) -> bool:
+        return self.status > 0
 
 
 class JointProblem:
-    """Observations and initial guesses of one joint calibration (industrial_calibration style)."""
+    """Observations, priors and start of one joint calibration; not changed after it is built.
+
+    ``exclude``: observations (session indices) left out from the start — the encoder
+    screen's flags, or the outliers of a stored fit; :meth:`optimize` tests them again with
+    every other observation. ``keep`` is the resulting mask over the blocks' observations.
+    """
 
     def __init__(self, session: Session, initial: Calibration, with_delta: bool = True,
                  noise: NoiseModel = NoiseModel(), priors: Priors = Priors(), loss: str = "huber",
@@ -96,24 +119,28 @@ class JointProblem:
         self.session, self.with_delta, self.noise, self.priors = session, with_delta, noise, priors
         self.loss = lsq.Loss(loss)
         self.camera = session.camera
-        self.blocks, self.target_ref = self._blocks()
+        self.target_ref = self._target_refs()
+        self.blocks = self.blocks_for(noise)
         has_sightings = len(session.sightings) > 0
-        solved = [n for n in NAMES if not (
+        self.solved = [n for n in NAMES if not (
             n in GAUGE_FIXED or (n.startswith("camera.") and not has_sightings)
             or (not with_delta and n in DELTA))]
-        self.solved = solved
-        self.solved_idx = np.array([INDEX[n] for n in solved])
+        self.solved_idx = np.array([INDEX[n] for n in self.solved])
         self.nominal_delta = delta_vector(session.nominal)
         sig = priors.sigma()
-        self.prior_names = [n for n in solved if n in sig]
+        self.prior_names = [n for n in self.solved if n in sig]
         self.prior_sigma = np.array([sig[n] for n in self.prior_names])
-        obs_order = np.concatenate([b.obs_index for b in self.blocks])
-        self.keep = ~np.isin(obs_order, np.asarray(list(exclude), dtype=int))
+        self.obs_order = np.concatenate([b.obs_index for b in self.blocks])
+        keep = ~np.isin(self.obs_order, np.asarray(list(exclude), dtype=int))
+        keep.setflags(write=False)
+        self.keep = keep
         self.screen = screen
         self.initial_state = self._initial_state(initial)
 
     @classmethod
     def from_session(cls, session: Session, **options) -> "JointProblem":
+        """The problem with the paper-lsq start, computed without the readings the encoder
+        screen (:mod:`calib.screen`) does not trust."""
         from calib.paper import calibrate_paper
         from calib.screen import screen_encoder, without
         screen = screen_encoder(session)
@@ -121,73 +148,80 @@ class JointProblem:
         return cls(session, calibrate_paper(start, "paper-lsq"), exclude=screen.flagged,
                    screen=screen, **options)
 
+    @property
+    def n_targets(self) -> int:
+        return len(self.session.target_ids)
+
     # --- observations ------------------------------------------------------------------
     def _counts(self, encoder, target):
         s = self.session
         return encoder_delta(encoder, self.target_ref[target], s.encoder_bits,
                              s.encoder_signed).astype(float)
 
-    def _blocks(self):
-        s, nz = self.session, self.noise
-        T = len(s.target_ids)
-        ref = np.zeros(T, dtype=np.int64)
-        first = np.full(T, np.iinfo(np.int64).max)
+    def _target_refs(self) -> np.ndarray:
+        """Each target's reference reading: its first observation's (T,) int64."""
+        s = self.session
+        ref = np.zeros(len(s.target_ids), dtype=np.int64)
+        first = np.full(len(s.target_ids), np.iinfo(np.int64).max)
         for tgt, enc, idx in ((s.touches.target, s.touches.encoder, s.touches.obs_index),
                               (s.sightings.target, s.sightings.encoder, s.sightings.obs_index)):
             for k, e, i in zip(tgt, enc, idx, strict=False):
                 if i < first[k]:
                     first[k], ref[k] = i, e
-        self.target_ref = ref
+        return ref
+
+    def blocks_for(self, nz: NoiseModel) -> list:
+        """The observations per kind, whitened with the noise model ``nz``. Exact duplicates
+        (same kind, target and data) are counted once: each copy weighs 1/k."""
+        s = self.session
         blocks = []
         t = s.touches
         if len(t):
             data = np.column_stack([np.radians(t.joints_deg), self._counts(t.encoder, t.target),
                                     t.height_mm])
-            W = 1.0 / nz.touch_mm
-            blocks.append(ObservationBlocks("touch", t.obs_index, t.target, data, W))
+            blocks.append(_block("touch", t.obs_index, t.target, data, 1.0 / nz.touch_mm))
         sg = s.sightings
         px = sg.is_pixel
         if np.any(px):
             data = np.column_stack([sg.pixel[px], self._counts(sg.encoder[px], sg.target[px]),
                                     sg.height_mm[px]])
-            W = 1.0 / nz.pixel_px
-            blocks.append(ObservationBlocks("pixel", sg.obs_index[px], sg.target[px], data, W))
+            blocks.append(_block("pixel", sg.obs_index[px], sg.target[px], data,
+                                 1.0 / nz.pixel_px))
         if np.any(~px):
             xyz = sg.camera_xyz[~px]
             data = np.column_stack([xyz, self._counts(sg.encoder[~px], sg.target[~px]),
                                     sg.height_mm[~px]])
-            W = nz.camera_xyz_sqrt_information(xyz)
-            blocks.append(ObservationBlocks("camera_xyz", sg.obs_index[~px], sg.target[~px],
-                                            data, W))
-        return blocks, ref
+            blocks.append(_block("camera_xyz", sg.obs_index[~px], sg.target[~px], data,
+                                 nz.camera_xyz_sqrt_information(xyz)))
+        return blocks
 
     @property
     def n_blocks(self) -> int:
         return sum(len(b.obs_index) for b in self.blocks)
 
+    def redundant_rows(self, keep=None) -> int:
+        """Residual rows that exact duplicates add without adding information (kept ones)."""
+        keep = self.keep if keep is None else keep
+        extra = np.concatenate([(1 - 1 / b.multiplicity) * _ROWS[b.kind] for b in self.blocks])
+        return int(round(float(np.sum(extra[keep]))))
+
     # --- initial guess -----------------------------------------------------------------
     def _initial_state(self, cal: Calibration) -> State:
         s = self.session
-        H = cal.belt_to_robot
-        R_b, d = H[:3, :3].copy(), float(H[:3, 3] @ H[:3, 2])
-        if cal.camera_to_belt is not None:
-            from kinematics.se3 import orthonormalize
-            R_c, t_c = orthonormalize(cal.camera_to_belt[:3, :3]), cal.camera_to_belt[:3, 3].copy()
-        else:
-            R_c, t_c = np.diag([1.0, -1.0, -1.0]), np.zeros(3)
-        f = cal.encoder_scale_mm_per_count
+        state = State.from_calibration(cal)
+        H, f = cal.belt_to_robot, state.f
         T = len(s.target_ids)
         sums, n = np.zeros((T, 2)), np.zeros(T)
+        kept = self.obs_order[self.keep]
         t = s.touches
-        kept = set(np.concatenate([b.obs_index for b in self.blocks])[self.keep].tolist())
         if len(t):
             p_belt = (t.tcp_mm - H[:3, 3]) @ H[:3, :3]
             p_belt[:, 0] -= f * self._counts(t.encoder, t.target)
-            use = np.isin(t.obs_index, list(kept))
+            use = np.isin(t.obs_index, kept)
             np.add.at(sums, t.target[use], p_belt[use, :2])
             np.add.at(n, t.target[use], 1)
         sg = s.sightings
-        alone = (np.flatnonzero((n[sg.target] == 0) & np.isin(sg.obs_index, list(kept)))
+        alone = (np.flatnonzero((n[sg.target] == 0) & np.isin(sg.obs_index, kept))
                  if len(sg) else [])
         if len(alone) and cal.camera_to_belt is not None:
             k = sg.target[alone]
@@ -201,26 +235,29 @@ class JointProblem:
             p[:, 0] -= f * self._counts(sg.encoder[alone], k)
             np.add.at(sums, k, p[:, :2])
             np.add.at(n, k, 1)
-        targets = sums / np.maximum(n, 1)[:, None]
-        return State(R_b, d, R_c, t_c, f, delta_vector(s.nominal), targets)
+        return replace(state, delta=delta_vector(s.nominal),
+                       targets=sums / np.maximum(n, 1)[:, None])
 
     # --- linearisation and update ------------------------------------------------------
-    def linearize(self, state: State, columns=None) -> lsq.Linearization:
+    def linearize(self, state: State, columns=None, blocks=None, keep=None) -> lsq.Linearization:
+        """Whitened residuals and Jacobians of the kept observations at ``state``; ``blocks``
+        and ``keep`` default to the problem's (assumed noise, its exclusions)."""
         from calib import model
 
         cols = self.solved_idx if columns is None else columns
+        blocks = self.blocks if blocks is None else blocks
+        keep_all = self.keep if keep is None else keep
         base = state.base(self.camera)
         r_all, Jg_all, Jt_all, tgt_all, blk_all = [], [], [], [], []
         dof = []
         offset = 0
-        for b in self.blocks:
+        for b in blocks:
             r, Jg, Jt = model.evaluate(b.kind, base, state.targets[b.target], b.data)
             r, Jg, Jt = _whiten(b.whiten, r, Jg[:, :, cols], Jt)
             n, m = r.shape
             block_ids = offset + np.arange(n)
-            keep = self.keep[block_ids]
             rows_block = np.repeat(block_ids, m)
-            rows_keep = np.repeat(keep, m)
+            rows_keep = np.repeat(keep_all[block_ids], m)
             r_all.append(r.reshape(-1)[rows_keep])
             Jg_all.append(Jg.reshape(n * m, -1)[rows_keep])
             Jt_all.append(Jt.reshape(n * m, 2)[rows_keep])
@@ -249,87 +286,117 @@ class JointProblem:
     def retract(self, state: State, dg: np.ndarray, dt: np.ndarray) -> State:
         g = np.zeros(N_GLOBAL)
         g[self.solved_idx] = dg
-        return State(R_b=state.R_b @ exp_so3(g[0:3]), d=state.d + g[3],
-                     R_c=state.R_c @ exp_so3(g[4:7]), t_c=state.t_c + g[7:10],
-                     f=state.f * (1 + g[10]), delta=state.delta + g[11:29],
-                     targets=state.targets + dt)
+        return state.retract(g, dt)
 
     # --- the pipeline ------------------------------------------------------------------
-    def optimize(self) -> JointResult:
+    def optimize(self, **lm) -> JointResult:
+        """The pipeline of the module docstring; ``lm``: keyword arguments of
+        :func:`calib.lsq.solve` (its Levenberg–Marquardt constants). Calling it twice gives
+        the same result: everything it changes lives in a :class:`Fit`."""
         t0 = time.perf_counter()
-        T = len(self.session.target_ids)
-        state, lin, _, info1 = lsq.solve(self.linearize, self.retract, self.initial_state,
-                                               T, self.loss)
-        outliers = self._flag_outliers(lin) | ~self.keep
-        assumed = self.noise
+        fit = Fit(self.noise, self.blocks, self.keep.copy(), self.initial_state)
+        robust = self._solve(fit, self.loss, lm)
+        outliers = self._flag_outliers(fit.lin) | ~self.keep
         for _ in range(OUTLIER_ROUNDS):
             # refit without the flagged observations, re-estimate each kind's noise, then
             # test every observation again against the refined noise
-            self.keep = ~outliers
-            state, lin, _, info2 = lsq.solve(self.linearize, self.retract, state, T,
-                                             lsq.Loss("linear"))
-            for _ in range(VCE_ROUNDS):
-                factors = self._variance_factors(lin)
-                if all(abs(f - 1) < VCE_TOLERANCE for f in factors.values()):
-                    break
-                self._rescale_noise(factors)
-                state, lin, _, info2 = lsq.solve(self.linearize, self.retract, state, T,
-                                                 lsq.Loss("linear"))
-            s2, dof = self._block_sq_norms_all(state)
-            retested = s2 > chi2.ppf(OUTLIER_QUANTILE, dof)
+            fit.keep = ~outliers
+            self._solve(fit, LINEAR, lm)
+            self._estimate_noise(fit, lm)
+            retested = self._retest(fit)
             if np.array_equal(retested, outliers):
                 break
             outliers = retested
-        outliers = ~self.keep     # the observations the final fit excluded
-        cov, sigma2, dof, _ = lsq.laplace_covariance(lin, T)
-        elapsed = time.perf_counter() - t0
+        return self._result(fit, robust, time.perf_counter() - t0)
+
+    def _solve(self, fit: Fit, loss: lsq.Loss, lm: dict) -> lsq.SolveInfo:
+        fit.state, fit.lin, _, fit.info = lsq.solve(
+            lambda st: self.linearize(st, blocks=fit.blocks, keep=fit.keep), self.retract,
+            fit.state, self.n_targets, loss, **lm)
+        return fit.info
+
+    def _estimate_noise(self, fit: Fit, lm: dict) -> None:
+        for _ in range(VCE_ROUNDS):
+            factors = self._variance_factors(fit)
+            if all(abs(f - 1) < VCE_TOLERANCE for f in factors.values()):
+                break
+            fit.noise = self._rescaled(fit.noise, factors)
+            fit.blocks = self.blocks_for(fit.noise)
+            self._solve(fit, LINEAR, lm)
+
+    def _retest(self, fit: Fit) -> np.ndarray:
+        from scipy.stats import chi2      # imported where used: scipy.stats is slow to load
+
+        s2, dof = self._block_sq_norms_all(fit.state, fit.blocks)
+        return s2 > chi2.ppf(OUTLIER_QUANTILE, dof)
+
+    def _result(self, fit: Fit, robust: lsq.SolveInfo, elapsed: float) -> JointResult:
         from calib.identifiability import analyse
-        ident = analyse(self, state)
-        residuals = self._residual_report(state, outliers)
-        residuals["noise_assumed"] = assumed.to_dict()
-        residuals["noise_estimated"] = self.noise.to_dict()
+
+        final = fit.info
+        outliers = ~fit.keep     # the observations the final fit excluded
+        cov, sigma2, dof, _ = lsq.laplace_covariance(fit.lin, self.n_targets,
+                                                     redundant_rows=self.redundant_rows(fit.keep))
+        ident = analyse(self, fit.state, blocks=fit.blocks, keep=fit.keep)
+        residuals = self._residual_report(fit.state, outliers, fit.blocks)
+        residuals["noise_assumed"] = self.noise.to_dict()
+        residuals["noise_estimated"] = fit.noise.to_dict()
+        flagged = {o["observation"] for o in residuals["outliers"]}
         if self.screen is not None and self.screen.flagged:
             residuals["encoder_screen"] = [{"observation": o, "reason": self.screen.reasons[o],
-                                            "excluded": bool(o in residuals["outlier_index"])}
+                                            "excluded": o in flagged}
                                            for o in self.screen.flagged]
-        residuals.pop("outlier_index")
-        solve_info = {"robust_loss": self.loss.kind, "iterations_robust": info1.iterations,
-                      "iterations_refit": info2.iterations, "converged": info2.converged,
-                      "status": info2.status, "message": info2.message, "seconds": round(elapsed, 4),
-                      "cost": info2.cost}
-        cal = self._calibration(state, cov, sigma2, dof, residuals, ident, solve_info)
+        solve_info = {"robust_loss": self.loss.kind, "iterations_robust": robust.iterations,
+                      "iterations_refit": final.iterations, "converged": final.converged,
+                      "status": final.status, "message": final.message,
+                      "seconds": round(elapsed, 4), "cost": final.cost}
+        if not final.converged:
+            log.warning("joint fit did not converge: %s", final.message)
+        cal = self._calibration(fit, cov, sigma2, dof, residuals, ident, solve_info)
         return JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,
-                           solve_info, state)
+                           solve_info, fit.state, fit)
 
-    def _variance_factors(self, lin: lsq.Linearization) -> dict:
+    def _variance_factors(self, fit: Fit) -> dict:
         """σ̂²/σ² per observation kind: residual sum of squares over the kind's redundancy
-        (variance-component estimation). Kinds with little redundancy keep their noise."""
-        h = lsq.leverages(lin, len(self.session.target_ids))
-        kinds = np.concatenate([[b.kind] * len(b.obs_index) for b in self.blocks])[lin.block]
+        (variance-component estimation). Kinds with little redundancy keep their noise;
+        duplicated observations add no redundancy."""
+        lin = fit.lin
+        h = lsq.leverages(lin, self.n_targets)
+        kinds = np.concatenate([[b.kind] * len(b.obs_index) for b in fit.blocks])[lin.block]
+        copies = np.concatenate([1 - 1 / b.multiplicity for b in fit.blocks])[lin.block]
         out = {}
         for kind in np.unique(kinds):
             rows = kinds == kind
-            redundancy = float(np.sum(1 - h[rows]))
+            redundancy = float(np.sum(1 - h[rows])) - float(np.sum(copies[rows]))
             if redundancy >= VCE_MIN_REDUNDANCY:
                 out[str(kind)] = float(np.sum(lin.r[rows] ** 2) / redundancy)
         return out
 
-    def _rescale_noise(self, factors: dict) -> None:
-        """Scale each kind's assumed σ by √factor and rebuild the whitened blocks."""
-        from dataclasses import replace
-        nz, k = self.noise, {kind: np.sqrt(f) for kind, f in factors.items()}
-        self.noise = replace(nz, touch_mm=nz.touch_mm * k.get("touch", 1.0),
-                             pixel_px=nz.pixel_px * k.get("pixel", 1.0),
-                             xyz_lateral_mm=nz.xyz_lateral_mm * k.get("camera_xyz", 1.0),
-                             xyz_depth_mm=nz.xyz_depth_mm * k.get("camera_xyz", 1.0))
-        self.blocks, _ = self._blocks()
+    def _rescaled(self, nz: NoiseModel, factors: dict) -> NoiseModel:
+        """Each kind's σ scaled by √factor, never below :data:`VCE_FLOOR` of the assumed σ."""
+        k = {kind: np.sqrt(f) for kind, f in factors.items()}
+        a = self.noise
 
-    def _block_sq_norms_all(self, state: State):
+        def scaled(value, assumed, kind):
+            new = value * k.get(kind, 1.0)
+            if new < VCE_FLOOR * assumed:
+                log.warning("the %s noise re-estimate (%.3g) is held at %g of the assumed %g: "
+                            "its residuals are too small to be believed", kind, new, VCE_FLOOR,
+                            assumed)
+                return VCE_FLOOR * assumed
+            return new
+
+        return replace(nz, touch_mm=scaled(nz.touch_mm, a.touch_mm, "touch"),
+                       pixel_px=scaled(nz.pixel_px, a.pixel_px, "pixel"),
+                       xyz_lateral_mm=scaled(nz.xyz_lateral_mm, a.xyz_lateral_mm, "camera_xyz"),
+                       xyz_depth_mm=scaled(nz.xyz_depth_mm, a.xyz_depth_mm, "camera_xyz"))
+
+    def _block_sq_norms_all(self, state: State, blocks):
         """Squared whitened norm and dof of every observation, flagged ones included."""
         from calib import model
         base = state.base(self.camera)
         s2, dof = [], []
-        for b in self.blocks:
+        for b in blocks:
             r, _, _ = model.evaluate(b.kind, base, state.targets[b.target], b.data)
             w = _whiten(b.whiten, r)
             s2.append(np.sum(w ** 2, axis=1))
@@ -339,17 +406,19 @@ class JointProblem:
     def _flag_outliers(self, lin: lsq.Linearization) -> np.ndarray:
         """Observations whose whitened norm is beyond the 99.9 % χ² point, with the noise scale
         estimated robustly (median) and never taken below the assumed noise."""
+        from scipy.stats import chi2
+
         s2 = lin.block_sq_norms()
         dof = lin.block_dof
         scale2 = float(np.median(s2 / chi2.ppf(0.5, dof)))
         return s2 > chi2.ppf(OUTLIER_QUANTILE, dof) * max(scale2, 1.0)
 
-    def _residual_report(self, state: State, outliers: np.ndarray) -> dict:
+    def _residual_report(self, state: State, outliers: np.ndarray, blocks) -> dict:
         from calib import model
         base = state.base(self.camera)
         per_obs, by_kind = [], {}
         offset = 0
-        for b in self.blocks:
+        for b in blocks:
             r, _, _ = model.evaluate(b.kind, base, state.targets[b.target], b.data)
             w = np.linalg.norm(_whiten(b.whiten, r), axis=1)
             flag = outliers[offset:offset + len(r)]
@@ -370,31 +439,42 @@ class JointProblem:
         return {"touch_rms_mm": rms("touch"), "pixel_rms_px": rms("pixel"),
                 "camera_xyz_rms_mm": rms("camera_xyz"),
                 "outliers": [o for o in per_obs if o["outlier"]],
-                "outlier_index": {o["observation"] for o in per_obs if o["outlier"]},
                 "per_observation": per_obs}
 
-    def _calibration(self, state, cov, sigma2, dof, residuals, ident, solve_info) -> Calibration:
+    def _calibration(self, fit: Fit, cov, sigma2, dof, residuals, ident, solve_info) -> Calibration:
         s = self.session
-        H = np.eye(4)
-        H[:3, :3], H[:3, 3] = state.R_b, state.d * state.R_b[:, 2]
-        C = None
-        if len(s.sightings):
-            C = np.eye(4)
-            C[:3, :3], C[:3, 3] = state.R_c, state.t_c
-        calibrated = geometry_from_vector(state.delta, s.nominal) if self.with_delta else None
-        residuals = dict(residuals, sigma2_hat=sigma2, dof=dof)
-        return Calibration(
-            method="joint" if self.with_delta else "joint-rigid", belt_to_robot=H,
-            encoder_scale_mm_per_count=state.f, nominal=s.nominal, encoder_bits=s.encoder_bits,
-            encoder_signed=s.encoder_signed, calibrated=calibrated, camera_to_belt=C,
-            camera=s.camera, covariance={"names": list(self.solved), "matrix": cov},
-            residuals=residuals, provenance={"session_sha256": s.sha256},
-            extra={"noise": self.noise.to_dict(), "priors": asdict(self.priors),
+        template = Calibration(
+            method="joint" if self.with_delta else "joint-rigid", belt_to_robot=np.eye(4),
+            encoder_scale_mm_per_count=fit.state.f, nominal=s.nominal,
+            encoder_bits=s.encoder_bits, encoder_signed=s.encoder_signed, camera=s.camera,
+            covariance={"names": list(self.solved), "matrix": cov},
+            residuals=dict(residuals, sigma2_hat=sigma2, dof=dof),
+            provenance={"session_sha256": s.sha256},
+            extra={"noise": fit.noise.to_dict(), "priors": asdict(self.priors),
                    "identifiability": ident,
                    "solver": solve_info,
                    "covariance_convention": "local perturbations at the stored estimate, mm "
                    "and rad (see calib.params): belt R·Exp(w) and plane offset; camera R·Exp(w) "
                    "and translation in the belt frame; encoder f·(1+s); Delta additive"})
+        return fit.state.to_calibration(template, with_camera=len(s.sightings) > 0,
+                                        with_delta=self.with_delta)
+
+
+_ROWS = {"touch": 3, "pixel": 2, "camera_xyz": 3}
+
+
+def _block(kind, obs_index, target, data, W) -> ObservationBlocks:
+    """One kind's block; exact duplicates (same target and data) weigh 1/k each."""
+    _, inverse, counts = np.unique(np.column_stack([target, data]), axis=0,
+                                   return_inverse=True, return_counts=True)
+    mult = counts[inverse.ravel()].astype(float)
+    if np.any(mult > 1):
+        m = _ROWS[kind]
+        W = np.asarray(W, dtype=float)
+        if W.ndim == 0:
+            W = np.repeat((float(W) * np.eye(m))[None], len(mult), axis=0)
+        W = W / np.sqrt(mult)[:, None, None]
+    return ObservationBlocks(kind, obs_index, target, data, W, mult)
 
 
 def _whiten(W, r, *jacobians):

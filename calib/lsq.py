@@ -244,11 +244,14 @@ def solve(linearize: Callable, retract: Callable, state, n_targets: int,
     return state, lin, wb, SolveInfo(it, cost, status, optimality)
 
 
-def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None):
+def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None,
+                       redundant_rows: int = 0):
     """Covariance of the globals at the solution, the targets marginalised.
 
     Data rows are whitened with the assumed noise; their scale is corrected by
     σ̂² = Σ r² / (m − p), m data rows, p free parameters (globals + 2 per target).
+    ``redundant_rows``: rows that carry no information of their own (exact duplicates, already
+    down-weighted by the caller), taken off the degrees of freedom.
     Returns (cov (n,n), sigma2_hat, dof, S_data (n,n) the data information with targets
     eliminated, in assumed-noise units).
     """
@@ -258,7 +261,7 @@ def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None):
     A, _, B, D, _ = normal_equations(sub, np.ones(int(keep.sum())), n_targets)
     S_data, _ = schur(A, B, D)
     n_free_targets = len(np.unique(sub.target))
-    dof = int(keep.sum()) - lin.Jg.shape[1] - 2 * n_free_targets
+    dof = int(keep.sum()) - lin.Jg.shape[1] - 2 * n_free_targets - int(redundant_rows)
     sigma2 = float(np.sum(sub.r ** 2) / dof) if dof > 0 else float("nan")
     info = S_data / (sigma2 if np.isfinite(sigma2) and sigma2 > 0 else 1.0)
     info = info + lin.prior_J.T @ lin.prior_J

@@ -31,13 +31,15 @@ import numpy as np
 from kinematics.camera import project_generic
 from kinematics.delta import tcp_from_joints_generic
 from calib.native import build_shared, jit_disabled
-from calib.params import N_GLOBAL
+from calib.params import (BASE, BELT_OFFSET, BELT_ROTATION, CAMERA_ROTATION,
+                          CAMERA_TRANSLATION, DELTA_GROUP, DELTA_GROUPS, DELTA_SPAN, ENCODER_SCALE,
+                          N_BASE, N_GLOBAL)
 
 CASADI_OPS = SimpleNamespace(cos=ca.cos, sin=ca.sin, sqrt=ca.sqrt, atan2=ca.atan2,
                              arccos=ca.acos, sign=ca.sign)
 
-# base layout: R_b (9, column-major), d, R_c (9), t_c (3), f, delta (18), K (fx, fy, cx, cy, skew), dist (5)
-N_BASE = 9 + 1 + 9 + 3 + 1 + 18 + 5 + 5
+# base layout (calib.params.BASE): R_b (9, column-major), d, R_c (9), t_c (3), f, delta (18),
+# K (fx, fy, cx, cy, skew), dist (5)
 DATA_SIZE = {"touch": 5, "pixel": 4, "camera_xyz": 5}   # see the functions below
 
 
@@ -49,21 +51,23 @@ def _skew_apply(R, w):
 
 
 def _unpack(base, g):
-    R_b = _skew_apply(ca.reshape(base[0:9], 3, 3), g[0:3])
-    d = base[9] + g[3]
-    R_c = _skew_apply(ca.reshape(base[10:19], 3, 3), g[4:7])
-    t_c = base[19:22] + g[7:10]
-    f = base[22] * (1 + g[10])
-    dv = base[23:41] + g[11:29]
-    K = base[41:46]
-    dist = base[46:51]
-    return SimpleNamespace(R_b=R_b, d=d, R_c=R_c, t_c=t_c, f=f, delta=dv, K=K, dist=dist)
+    """The estimate ``base`` moved by the perturbation ``g`` (calib.params layouts)."""
+    B = BASE
+    R_b = _skew_apply(ca.reshape(base[B["R_b"]], 3, 3), g[BELT_ROTATION])
+    d = base[B["d"].start] + g[BELT_OFFSET]
+    R_c = _skew_apply(ca.reshape(base[B["R_c"]], 3, 3), g[CAMERA_ROTATION])
+    t_c = base[B["t_c"]] + g[CAMERA_TRANSLATION]
+    f = base[B["f"].start] * (1 + g[ENCODER_SCALE])
+    dv = base[B["delta"]] + g[DELTA_SPAN]
+    return SimpleNamespace(R_b=R_b, d=d, R_c=R_c, t_c=t_c, f=f, delta=dv, K=base[B["K"]],
+                           dist=base[B["dist"]])
 
 
 def delta_legs(dv):
-    """(rho, La, Lb, phi, dtheta) and tool from the 18 Delta entries."""
-    legs = tuple([dv[3 * k + i] for i in range(3)] for k in range(5))
-    return legs, [dv[15], dv[16], dv[17]]
+    """(rho, La, Lb, phi, dtheta) and tool from the 18 Delta entries (per-leg groups)."""
+    groups = [DELTA_GROUP[g] for g in DELTA_GROUPS]
+    legs = tuple([dv[s.start + i] for i in range(3)] for s in groups[:5])
+    return legs, [dv[groups[5].start + i] for i in range(3)]
 
 
 def _belt_point(p, t, travel_counts, height):

@@ -28,12 +28,39 @@ LEGS = (1, 2, 3)
 BELT = ["belt.rot_x", "belt.rot_y", "belt.rot_z", "belt.offset"]
 CAMERA = ["camera.rot_x", "camera.rot_y", "camera.rot_z", "camera.x", "camera.y", "camera.z"]
 ENCODER = ["encoder.scale"]
-DELTA = ([f"leg{i}.radius" for i in LEGS] + [f"leg{i}.upper_arm" for i in LEGS]
-         + [f"leg{i}.forearm" for i in LEGS] + [f"leg{i}.azimuth" for i in LEGS]
-         + [f"leg{i}.joint_offset" for i in LEGS] + ["tool.x", "tool.y", "tool.z"])
+# the 18 Delta entries: five per-leg groups of three, then the tool offset
+DELTA_GROUPS = ("radius", "upper_arm", "forearm", "azimuth", "joint_offset", "tool")
+DELTA = [f"leg{i}.{g}" for g in DELTA_GROUPS[:5] for i in LEGS] + ["tool.x", "tool.y", "tool.z"]
 NAMES = BELT + CAMERA + ENCODER + DELTA
 INDEX = {n: i for i, n in enumerate(NAMES)}
 N_GLOBAL = len(NAMES)
+
+
+def _span(names) -> slice:
+    return slice(INDEX[names[0]], INDEX[names[-1]] + 1)
+
+
+# Named slices of a global perturbation vector (N_GLOBAL,): the layout, written once.
+BELT_ROTATION = _span(BELT[:3])
+BELT_OFFSET = INDEX["belt.offset"]
+CAMERA_ROTATION = _span(CAMERA[:3])
+CAMERA_TRANSLATION = _span(CAMERA[3:])
+ENCODER_SCALE = INDEX["encoder.scale"]
+DELTA_SPAN = _span(DELTA)
+# ... and of the 18 Delta entries (delta_vector): radius, upper arm, forearm, azimuth (rad),
+# joint zero (rad), one entry per leg, and the tool offset (x, y, z)
+DELTA_GROUP = {g: slice(3 * k, 3 * k + 3) for k, g in enumerate(DELTA_GROUPS)}
+
+# The linearisation point handed to calib.model ("base"): the estimate as constants, then the
+# camera intrinsics. Rotations column-major.
+BASE_FIELDS = (("R_b", 9), ("d", 1), ("R_c", 9), ("t_c", 3), ("f", 1), ("delta", 18),
+               ("K", 5), ("dist", 5))
+BASE = {}
+_at = 0
+for _name, _size in BASE_FIELDS:
+    BASE[_name] = slice(_at, _at + _size)
+    _at += _size
+N_BASE = _at
 
 # Gauge: the robot frame's x axis is defined by motor 1, and a tool offset cannot be told from
 # a shift of the belt (the platform only translates: NOTES-api), so these stay at nominal.
@@ -55,9 +82,10 @@ for _i in LEGS:
                    f"leg{_i}.azimuth": f"leg {_i} azimuth",
                    f"leg{_i}.joint_offset": f"leg {_i} joint zero"})
 
-# Typical sizes, so that directions mixing mm and rad can be compared (mm, rad, 1).
-TYPICAL = np.array([1e-3] * 3 + [1.0] + [1e-3] * 3 + [1.0] * 3 + [1e-3] + [1.0] * 9
-                   + [1e-3] * 6 + [1.0] * 3)
+# Typical sizes, so that directions mixing mm and rad can be compared: 1 mrad for angles,
+# 1e-3 for the relative encoder scale, 1 mm for lengths.
+_ANGLES = ("rot_x", "rot_y", "rot_z", "azimuth", "joint_offset", "encoder.scale")
+TYPICAL = np.array([1e-3 if n.endswith(_ANGLES) else 1.0 for n in NAMES])
 
 
 @dataclass(frozen=True)
@@ -93,33 +121,91 @@ def delta_vector(g: DeltaGeometry) -> np.ndarray:
 
 
 def geometry_from_vector(v, template: DeltaGeometry) -> DeltaGeometry:
-    v = np.asarray(v, dtype=float)
-    return template.replace(base_radius=v[0:3] + template.platform_radius, upper_arm=v[3:6],
-                            forearm=v[6:9], azimuth_deg=np.degrees(v[9:12]),
-                            joint_offset_deg=np.degrees(v[12:15]), tool=v[15:18])
+    v, G = np.asarray(v, dtype=float), DELTA_GROUP
+    return template.replace(base_radius=v[G["radius"]] + template.platform_radius,
+                            upper_arm=v[G["upper_arm"]], forearm=v[G["forearm"]],
+                            azimuth_deg=np.degrees(v[G["azimuth"]]),
+                            joint_offset_deg=np.degrees(v[G["joint_offset"]]), tool=v[G["tool"]])
+
+
+@dataclass
+class State:
+    """An estimate in the joint problem's own terms: belt rotation and plane offset, camera
+    pose, encoder scale, the 18 Delta entries, and each target's belt (x, y) at its reference
+    reading (T,2). The one translation between calibrations and the solver's coordinates."""
+
+    R_b: np.ndarray
+    d: float
+    R_c: np.ndarray
+    t_c: np.ndarray
+    f: float
+    delta: np.ndarray      # (18,) delta_vector layout
+    targets: np.ndarray    # (T,2)
+
+    @classmethod
+    def from_calibration(cls, cal: Calibration, targets=None) -> "State":
+        """The calibration's globals (camera: identity-down at the origin when it has none)."""
+        H = np.asarray(cal.belt_to_robot, dtype=float)
+        if cal.camera_to_belt is not None:
+            from kinematics.se3 import orthonormalize
+            C = np.asarray(cal.camera_to_belt, dtype=float)
+            R_c, t_c = orthonormalize(C[:3, :3]), C[:3, 3].copy()
+        else:
+            R_c, t_c = np.diag([1.0, -1.0, -1.0]), np.zeros(3)
+        return cls(H[:3, :3].copy(), float(H[:3, 3] @ H[:3, 2]), R_c, t_c,
+                   float(cal.encoder_scale_mm_per_count), delta_vector(cal.robot),
+                   np.zeros((0, 2)) if targets is None else np.asarray(targets, dtype=float))
+
+    def to_calibration(self, template: Calibration, with_camera: bool, with_delta: bool,
+                       **fields) -> Calibration:
+        """``template`` with this state's belt, camera, encoder scale and (``with_delta``)
+        calibrated robot; ``fields`` replace any other field."""
+        H = np.eye(4)
+        H[:3, :3], H[:3, 3] = self.R_b, self.d * self.R_b[:, 2]
+        C = None
+        if with_camera:
+            C = np.eye(4)
+            C[:3, :3], C[:3, 3] = self.R_c, self.t_c
+        fields.setdefault("calibrated", geometry_from_vector(self.delta, template.robot)
+                          if with_delta else None)
+        return replace(template, belt_to_robot=H, camera_to_belt=C,
+                       encoder_scale_mm_per_count=self.f, **fields)
+
+    def retract(self, g: np.ndarray, dt=None) -> "State":
+        """The state moved by a full global perturbation ``g`` (N_GLOBAL,) and targets ``dt``."""
+        return State(R_b=self.R_b @ exp_so3(g[BELT_ROTATION]), d=self.d + g[BELT_OFFSET],
+                     R_c=self.R_c @ exp_so3(g[CAMERA_ROTATION]),
+                     t_c=self.t_c + g[CAMERA_TRANSLATION], f=self.f * (1 + g[ENCODER_SCALE]),
+                     delta=self.delta + g[DELTA_SPAN],
+                     targets=self.targets if dt is None else self.targets + dt)
+
+    def base(self, camera) -> np.ndarray:
+        """The model's linearisation point (N_BASE,), :data:`BASE` layout."""
+        K = camera.K if camera is not None else np.eye(3)
+        dist = camera.dist if camera is not None else np.zeros(5)
+        out = np.empty(N_BASE)
+        for name, value in (("R_b", self.R_b.ravel(order="F")), ("d", [self.d]),
+                            ("R_c", self.R_c.ravel(order="F")), ("t_c", self.t_c),
+                            ("f", [self.f]), ("delta", self.delta),
+                            ("K", [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]),
+                            ("dist", dist)):
+            out[BASE[name]] = value
+        return out
+
+
+def full_vector(names, values) -> np.ndarray:
+    """A global perturbation (N_GLOBAL,) from values along the named parameters."""
+    full = np.zeros(N_GLOBAL)
+    for n, v in zip(names, values, strict=True):
+        full[INDEX[n]] = v
+    return full
 
 
 def perturb(cal: Calibration, names, delta) -> Calibration:
     """The calibration moved by ``delta`` along the named parameters (local perturbation)."""
-    full = np.zeros(N_GLOBAL)
-    for n, d in zip(names, delta, strict=False):
-        full[INDEX[n]] = d
-    H = np.array(cal.belt_to_robot, dtype=float)
-    R_b = H[:3, :3] @ exp_so3(full[0:3])
-    d = float(H[:3, 3] @ H[:3, 2]) + full[3]
-    H_new = np.eye(4)
-    H_new[:3, :3], H_new[:3, 3] = R_b, d * R_b[:, 2]
-    C = cal.camera_to_belt
-    if C is not None:
-        C = np.array(C, dtype=float)
-        C_new = np.eye(4)
-        C_new[:3, :3] = C[:3, :3] @ exp_so3(full[4:7])
-        C_new[:3, 3] = C[:3, 3] + full[7:10]
-    else:
-        C_new = None
-    robot = cal.calibrated if cal.calibrated is not None else cal.nominal
-    calibrated = cal.calibrated
-    if np.any(full[11:] != 0):
-        calibrated = geometry_from_vector(delta_vector(robot) + full[11:], robot)
-    return replace(cal, belt_to_robot=H_new, camera_to_belt=C_new, calibrated=calibrated,
-                   encoder_scale_mm_per_count=cal.encoder_scale_mm_per_count * (1 + full[10]))
+    full = full_vector(names, delta)
+    moved = State.from_calibration(cal).retract(full)
+    if not np.any(full[DELTA_SPAN] != 0):     # the robot unchanged: keep it as it is
+        return moved.to_calibration(cal, with_camera=cal.camera_to_belt is not None,
+                                    with_delta=False, calibrated=cal.calibrated)
+    return moved.to_calibration(cal, with_camera=cal.camera_to_belt is not None, with_delta=True)

@@ -26,7 +26,7 @@ import numpy as np
 
 from calib import lsq
 from calib.joint import JointProblem, NoiseModel, State
-from calib.params import Priors, delta_vector
+from calib.params import Priors
 from kinematics.belt import encoder_delta
 
 
@@ -48,7 +48,6 @@ def true_noise(cell) -> NoiseModel:
 
 def true_state(cell, problem: JointProblem) -> State:
     """The joint problem's state at the cell's truth (targets at their reference readings)."""
-    H, C = cell.belt_to_robot, cell.camera_to_belt
     s = problem.session
     f = cell.encoder_scale_mm_per_count
     index = {tid: k for k, tid in enumerate(cell.session_target_ids())}
@@ -58,8 +57,7 @@ def true_state(cell, problem: JointProblem) -> State:
         counts = encoder_delta(int(problem.target_ref[j]), int(cell.encoder_ref),
                                s.encoder_bits, s.encoder_signed)
         targets[j] = x + f * float(counts), y
-    return State(R_b=H[:3, :3].copy(), d=float(H[:3, 3] @ H[:3, 2]), R_c=C[:3, :3].copy(),
-                 t_c=C[:3, 3].copy(), f=f, delta=delta_vector(cell.true_robot), targets=targets)
+    return State.from_calibration(cell.truth_calibration(), targets)
 
 
 def information(problem: JointProblem, state: State) -> tuple[np.ndarray, lsq.Linearization]:

@@ -5,7 +5,7 @@
 
 - the :class:`calib.joint.JointProblem` with the same noise model (``cal.extra["noise"]``),
   priors (those stored in the calibration file, else :class:`calib.params.Priors` defaults) and
-  the outliers the fit excluded (``cal.residuals["outliers"]`` → ``problem.keep``);
+  the outliers the fit excluded (``cal.residuals["outliers"]`` → the problem's ``exclude``);
 - the :class:`calib.joint.State` at the stored estimate, the targets' belt (x, y) profiled at
   the stored globals (Gauss–Newton, targets only);
 - the Laplace covariance of the solved globals (σ̂²-scaled, targets marginalised), exactly as
@@ -23,7 +23,7 @@ from calib import lsq
 from calib.calfile import Calibration
 from calib.errors import InputError
 from calib.joint import JointProblem, NoiseModel, State
-from calib.params import Priors, delta_vector
+from calib.params import Priors
 from calib.session import Session
 
 
@@ -72,16 +72,7 @@ class Context:
 
 def state_from_calibration(cal: Calibration, n_targets: int) -> State:
     """The joint fit's :class:`State` at the calibration's globals (targets zero, profile them)."""
-    H = np.asarray(cal.belt_to_robot, dtype=float)
-    R_b, d = H[:3, :3].copy(), float(H[:3, 3] @ H[:3, 2])
-    if cal.camera_to_belt is not None:
-        from kinematics.se3 import orthonormalize
-        C = np.asarray(cal.camera_to_belt, dtype=float)
-        R_c, t_c = orthonormalize(C[:3, :3]), C[:3, 3].copy()
-    else:
-        R_c, t_c = np.diag([1.0, -1.0, -1.0]), np.zeros(3)
-    return State(R_b, d, R_c, t_c, float(cal.encoder_scale_mm_per_count), delta_vector(cal.robot),
-                 np.zeros((n_targets, 2)))
+    return State.from_calibration(cal, np.zeros((n_targets, 2)))
 
 
 def profile_targets(problem: JointProblem, state: State, iterations: int = 6) -> State:
@@ -126,15 +117,14 @@ def build_context(session: Session, cal: Calibration, priors: Priors | None = No
         else:
             priors = Priors()
             notes.append("the calibration stores no priors: calib.params.Priors defaults assumed")
+    flagged = sorted({int(o["observation"]) for o in (cal.residuals or {}).get("outliers") or []})
     problem = JointProblem(session, initial, with_delta=(cal.method == "joint"), noise=noise,
-                           priors=priors, loss="linear")
-    flagged = {int(o["observation"]) for o in (cal.residuals or {}).get("outliers") or []}
-    obs_order = np.concatenate([b.obs_index for b in problem.blocks])
-    problem.keep = ~np.isin(obs_order, list(flagged))
+                           priors=priors, loss="linear", exclude=flagged)
     state = state_from_calibration(cal, len(session.target_ids))
     state = profile_targets(problem, state)
     lin = problem.linearize(state)
-    cov, sigma2, dof, S_data = lsq.laplace_covariance(lin, len(session.target_ids))
+    cov, sigma2, dof, S_data = lsq.laplace_covariance(lin, len(session.target_ids),
+                                                      redundant_rows=problem.redundant_rows())
     stored = cal.covariance
     if stored is not None and list(stored["names"]) == list(problem.solved):
         M = np.asarray(stored["matrix"], dtype=float)

@@ -41,7 +41,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from calib.params import N_GLOBAL
+from calib.params import (BELT_OFFSET, BELT_ROTATION, CAMERA_ROTATION, CAMERA_TRANSLATION,
+                          DELTA_GROUP, DELTA_GROUPS, DELTA_SPAN, ENCODER_SCALE, N_GLOBAL)
 from kinematics.camera import project_generic
 from kinematics.delta import tcp_from_joints_generic
 
@@ -122,17 +123,19 @@ class MarginalPosterior:
         g[:, self.solved_idx] = self.to_globals(z)
         st = self.st
         return SimpleNamespace(
-            R_b=st.R_b[None] @ exp_so3_batch(g[:, 0:3]), d=st.d + g[:, 3],
-            R_c=st.R_c[None] @ exp_so3_batch(g[:, 4:7]), t_c=st.t_c[None] + g[:, 7:10],
-            f=st.f * (1 + g[:, 10]), delta=st.delta[None] + g[:, 11:29], W=W)
+            R_b=st.R_b[None] @ exp_so3_batch(g[:, BELT_ROTATION]), d=st.d + g[:, BELT_OFFSET],
+            R_c=st.R_c[None] @ exp_so3_batch(g[:, CAMERA_ROTATION]),
+            t_c=st.t_c[None] + g[:, CAMERA_TRANSLATION], f=st.f * (1 + g[:, ENCODER_SCALE]),
+            delta=st.delta[None] + g[:, DELTA_SPAN], W=W)
 
     # --- the model, walkers × observations ---------------------------------------------
     def _touch_linear(self, p):
         """Touch residuals as r = a − A t: a (W,N,3) whitened, A (W,N,3,2) whitened."""
         k = self.kinds["touch"]
         dv = p.delta
-        legs = tuple([dv[:, 3 * j + i][:, None] for i in range(3)] for j in range(5))
-        tool = [dv[:, 15][:, None], dv[:, 16][:, None], dv[:, 17][:, None]]
+        starts = [DELTA_GROUP[g].start for g in DELTA_GROUPS]
+        legs = tuple([dv[:, s + i][:, None] for i in range(3)] for s in starts[:5])
+        tool = [dv[:, starts[5] + i][:, None] for i in range(3)]
         theta = [k.data[:, i][None, :] for i in range(3)]
         with np.errstate(invalid="ignore"):
             x, y, zz = tcp_from_joints_generic(theta, legs, tool, NP_OPS)
