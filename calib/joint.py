@@ -45,9 +45,10 @@ OUTLIER_ROUNDS = 3
 VCE_ROUNDS = 4
 VCE_TOLERANCE = 0.02
 VCE_MIN_REDUNDANCY = 10.0
-# ... never below a tenth of the assumed σ: a kind whose residuals vanish (duplicated
-# observations, a model with as many unknowns as data) must not collapse the covariance
-VCE_FLOOR = 0.1
+# ... never below half the assumed σ: a kind whose residuals vanish (near-duplicated
+# observations, as many unknowns as data) must not collapse the covariance and u95 with it;
+# a σ assumed more than twice too large gives a cautious u95, never an optimistic one
+VCE_FLOOR = 0.5
 LINEAR = lsq.Loss("linear")
 
 
@@ -341,6 +342,13 @@ class JointProblem:
         residuals = self._residual_report(fit.state, outliers, fit.blocks)
         residuals["noise_assumed"] = self.noise.to_dict()
         residuals["noise_estimated"] = fit.noise.to_dict()
+        floored = [k for k, v in fit.noise.to_dict().items()
+                   if v <= VCE_FLOOR * self.noise.to_dict()[k] * (1 + 1e-12)]
+        if floored:
+            residuals["noise_floor"] = floored
+            log.warning("noise re-estimate held at %g of the assumed value for %s: the residuals "
+                        "are too small to be believed (duplicated observations?)", VCE_FLOOR,
+                        ", ".join(floored))
         flagged = {o["observation"] for o in residuals["outliers"]}
         if self.screen is not None and self.screen.flagged:
             residuals["encoder_screen"] = [{"observation": o, "reason": self.screen.reasons[o],
@@ -378,13 +386,7 @@ class JointProblem:
         a = self.noise
 
         def scaled(value, assumed, kind):
-            new = value * k.get(kind, 1.0)
-            if new < VCE_FLOOR * assumed:
-                log.warning("the %s noise re-estimate (%.3g) is held at %g of the assumed %g: "
-                            "its residuals are too small to be believed", kind, new, VCE_FLOOR,
-                            assumed)
-                return VCE_FLOOR * assumed
-            return new
+            return max(value * k.get(kind, 1.0), VCE_FLOOR * assumed)
 
         return replace(nz, touch_mm=scaled(nz.touch_mm, a.touch_mm, "touch"),
                        pixel_px=scaled(nz.pixel_px, a.pixel_px, "pixel"),

@@ -83,6 +83,11 @@ def assess(cal) -> Verdict:
     ident = extra.get("identifiability") or {}
     for d in ident.get("unidentified") or []:
         v.problems.append(f"not identified by the data or the priors: {d['words']}")
+    floored = (cal.residuals or {}).get("noise_floor")
+    if floored:
+        v.warnings.append(f"the residuals of {', '.join(floored)} are too small to be believed "
+                          "(duplicated observations?): their noise is held at half the assumed "
+                          "value")
     for s in (cal.residuals or {}).get("encoder_screen") or []:
         v.warnings.append(f"observation {s['observation']} excluded: {s['reason']}")
     return v

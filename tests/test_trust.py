@@ -98,3 +98,41 @@ def test_not_converged_is_a_problem():
                                         message="the maximum number of iterations was reached"))
     v = assess(replace(cal, extra=extra))
     assert not v.trusted and "did not converge" in v.problems[0]
+
+
+# --- duplicated observations ---------------------------------------------------------------------
+def _coverage(result, cell):
+    out = physical_errors_mm(result.calibration, cell)
+    return float(np.mean(out["error_mm"] <= out["u95_mm"]))
+
+
+def test_duplicated_sightings_are_counted_once():
+    """Every sighting twice collapsed the pixel noise to 1e-10 px and u95 coverage to 49–70 %:
+    exact duplicates now weigh 1/k each, so the fit is the clean one."""
+    cell = make_cell(seed=1, n_validation=200)
+    clean = solve_joint(session_from_dict(cell.session))
+    doc = copy.deepcopy(cell.session)
+    doc["observations"] += [o for o in doc["observations"] if o["type"] == "sight"]
+    dup = solve_joint(session_from_dict(doc))
+    assert dup.residuals["noise_estimated"]["pixel_px"] == pytest.approx(0.3)
+    assert _coverage(dup, cell) == pytest.approx(_coverage(clean, cell), abs=0.01)
+    assert _coverage(dup, cell) >= 0.9
+    # the same covariance, to the solver's tolerance (the iterations take another path)
+    assert np.allclose(dup.covariance, clean.covariance, rtol=1e-5, atol=1e-14)
+
+
+def test_near_duplicates_cannot_collapse_the_noise():
+    cell = make_cell(seed=1, n_validation=10)
+    doc = copy.deepcopy(cell.session)
+    near = []
+    for o in doc["observations"]:
+        if o["type"] == "sight":
+            c = copy.deepcopy(o)
+            c["pixel"] = [c["pixel"][0] + 1e-6, c["pixel"][1]]
+            near.append(c)
+    doc["observations"] += near
+    r = solve_joint(session_from_dict(doc))
+    assert r.residuals["noise_estimated"]["pixel_px"] >= 0.5 * 0.3 - 1e-12
+    assert r.residuals["noise_floor"] == ["pixel_px"]
+    from calib.verdict import assess
+    assert any("too small to be believed" in w for w in assess(r.calibration).warnings)
