@@ -78,4 +78,9 @@ def run_uncertainty(args) -> int:
                   f"{t['height_mm']:g} mm -> worst u95 {t['worst_u95_mm_after']:.3f} mm")
         print(f"wrote {paths['html']} and {paths['summary']} "
               f"({s['timings_s']['total_s']:.1f} s)")
+    if not s["verdict"]["valid"]:   # the report is written (it says why); the status says so
+        import sys
+        print("the uncertainty of this calibration is not valid (exit 3): "
+              + "; ".join(s["verdict"]["not_valid_because"]), file=sys.stderr)
+        return 3
     return 0

@@ -137,3 +137,27 @@ def test_near_duplicates_cannot_collapse_the_noise():
     assert r.residuals["noise_floor"] == ["pixel_px"]
     from calib.verdict import assess
     assert any("too small to be believed" in w for w in assess(r.calibration).warnings)
+
+
+# --- uncertainty of a model that cannot bound the error ------------------------------------------
+def test_uncertainty_of_a_rigid_calibration_is_not_a_go(tmp_path, capsys):
+    """joint-rigid printed "95 % within 0.48 mm … GO" while its u95 covered 16 % of the true
+    errors: the verdict now says the bound is not valid, never GO, and exits 3."""
+    import json
+    cell = make_cell(seed=11, n_targets=12, n_touches=26, n_validation=80)
+    (tmp_path / "session.json").write_text(json.dumps(cell.session))
+    code, _, _ = _run(["calibrate", str(tmp_path / "session.json"), "-o",
+                       str(tmp_path / "rigid.json"), "--method", "joint-rigid", "--quiet"], capsys)
+    assert code == 0
+    code, out, err = _run(["uncertainty", str(tmp_path / "session.json"),
+                           str(tmp_path / "rigid.json"), "--report", str(tmp_path / "rep"),
+                           "--quiet", "--no-mcmc", "--touches", "1", "--map-step-mm", "60"],
+                          capsys)
+    assert code == 3
+    assert "GO:" not in out and "NOT VALID" in out and "joint-rigid" in err
+    summary = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    assert summary["verdict"]["go"] is False and summary["verdict"]["valid"] is False
+    # the check has teeth: the rigid u95 really does not cover the true errors
+    from calib.calfile import load_calibration
+    out = physical_errors_mm(load_calibration(tmp_path / "rigid.json"), cell)
+    assert np.mean(out["error_mm"] <= out["u95_mm"]) < 0.8

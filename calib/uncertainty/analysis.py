@@ -265,41 +265,42 @@ def analyse(session, cal, *, mcmc: bool = True, n_touches: int = 5, tolerance_mm
     return res
 
 
-def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolerance_mm,
-                  criterion) -> dict:
-    use_mc = mc is not None and run is not None and run.converged
-    chosen = mc if use_mc else lap
-    u = chosen.u95_mm
-    worst = float(np.max(u))
-    per_height = {}
-    for ih, h in enumerate(grid.heights_mm):
-        img = grid.to_image(u)[ih]
-        lap_img = grid.to_image(lap.u95_mm)[ih]
-        per_height[f"{h:g}"] = {"worst_u95_mm": float(np.nanmax(img)),
-                                "median_u95_mm": float(np.nanmedian(img)),
-                                "laplace_worst_u95_mm": float(np.nanmax(lap_img)),
-                                "n_points": int(np.isfinite(img).sum())}
+# Why a bound cannot be used for a go/no-go, whatever its size.
+RIGID_NOT_VALID = ("a joint-rigid calibration takes the nominal robot for the real one: its "
+                   "covariance knows nothing of the robot's geometric errors, so its u95 does not "
+                   "bound the grasp error (it covered 16–27 % of the true errors in the studies); "
+                   "recalibrate with --method joint")
+
+
+def _model_check(ctx) -> dict:
     from scipy.stats import chi2
     p_fit = float(chi2.sf(ctx.sigma2_hat * ctx.dof, ctx.dof)) if ctx.dof > 0 else float("nan")
-    model_check = {"sigma2_hat": ctx.sigma2_hat, "dof": ctx.dof, "p_value": p_fit,
-                   "ok": bool(not (p_fit < 1e-3))}
-    warnings = []
+    return {"sigma2_hat": ctx.sigma2_hat, "dof": ctx.dof, "p_value": p_fit,
+            "ok": bool(not (p_fit < 1e-3))}
+
+
+def not_valid_because(ctx, model_check) -> list:
+    """Reasons the calibration's uncertainty is not valid for its model (empty: valid)."""
+    from calib.verdict import assess
+    out = [] if ctx.calibration.method == "joint" else [RIGID_NOT_VALID]
+    out += assess(ctx.calibration).problems
     if not model_check["ok"]:
-        warnings.append(
-            f"The residuals are larger than the noise model allows (σ̂² = {ctx.sigma2_hat:.2f} on "
-            f"{ctx.dof} dof, p = {p_fit:.1e}): the model is probably missing an effect (e.g. "
-            f"a joint-rigid calibration of a robot with geometric errors, or a wrong noise "
-            f"model). The bounds below assume the model is right and are then optimistic.")
-    ok = worst <= tolerance_mm
-    source = "MCMC posterior" if use_mc else "Laplace approximation"
+        out.append("the residuals are larger than the noise model allows (see the warning): "
+                   "the model misses something; recalibrate with --method joint or fix the "
+                   "noise model")
+    return out
+
+
+def _verdict(ctx, u, tolerance_mm, model_check, nbt, source) -> dict:
+    """Headline, decision and go of the report: GO only for a valid bound within tolerance."""
+    worst = float(np.max(u))
     headline = (f"95 % of grasps within {worst:.2f} mm over the workspace "
                 f"(worst map point, {source}; median point {np.median(u):.2f} mm)")
-    if ok and not model_check["ok"]:
-        ok = False
-        decision = (f"NO-GO until the model check passes: the bound is within the "
-                    f"{tolerance_mm:g} mm tolerance, but the residuals say the model misses "
-                    f"something (see the warning); recalibrate with --method joint or fix the "
-                    f"noise model.")
+    reasons = not_valid_because(ctx, model_check)
+    ok = worst <= tolerance_mm and not reasons
+    if reasons:
+        headline = "NOT VALID: " + headline
+        decision = "NO-GO, the bound is not valid: " + "; ".join(reasons) + "."
     elif ok:
         decision = f"GO: within the {tolerance_mm:g} mm tolerance."
     else:
@@ -308,6 +309,36 @@ def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolera
                     (f" Touch next at belt x {t0['belt_x_mm']:.0f} mm, y {t0['belt_y_mm']:.0f} mm,"
                      f" height {t0['height_mm']:g} mm (worst bound → {t0['worst_u95_mm_after']:.2f}"
                      f" mm)." if t0 else ""))
+    return {"headline": headline, "decision": decision, "go": bool(ok), "valid": not reasons,
+            "not_valid_because": reasons, "worst_u95_mm": worst,
+            "median_u95_mm": float(np.median(u)), "p95_u95_mm": float(np.percentile(u, 95)),
+            "tolerance_mm": tolerance_mm, "source": source}
+
+
+def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolerance_mm,
+                  criterion) -> dict:
+    use_mc = mc is not None and run is not None and run.converged
+    chosen = mc if use_mc else lap
+    u = chosen.u95_mm
+    per_height = {}
+    for ih, h in enumerate(grid.heights_mm):
+        img = grid.to_image(u)[ih]
+        lap_img = grid.to_image(lap.u95_mm)[ih]
+        per_height[f"{h:g}"] = {"worst_u95_mm": float(np.nanmax(img)),
+                                "median_u95_mm": float(np.nanmedian(img)),
+                                "laplace_worst_u95_mm": float(np.nanmax(lap_img)),
+                                "n_points": int(np.isfinite(img).sum())}
+    model_check = _model_check(ctx)
+    warnings = []
+    if not model_check["ok"]:
+        warnings.append(
+            f"The residuals are larger than the noise model allows (σ̂² = {ctx.sigma2_hat:.2f} on "
+            f"{ctx.dof} dof, p = {model_check['p_value']:.1e}): the model is probably missing an "
+            f"effect (e.g. a joint-rigid calibration of a robot with geometric errors, or a wrong "
+            f"noise model). The bounds below assume the model is right and are then optimistic.")
+    source = "MCMC posterior" if use_mc else "Laplace approximation"
+    verdict = _verdict(ctx, u, tolerance_mm, model_check, nbt, source)
+    verdict["per_height_mm"] = per_height
     mcmc_diag = run.diagnostics() if run is not None else None
     mcmc_text = None
     if run is not None:
@@ -325,10 +356,7 @@ def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolera
     return {
         "format": "sortcal-uncertainty/1",
         "warnings": warnings, "model_check": model_check,
-        "verdict": {"headline": headline, "decision": decision, "go": bool(ok),
-                    "worst_u95_mm": worst, "median_u95_mm": float(np.median(u)),
-                    "p95_u95_mm": float(np.percentile(u, 95)), "tolerance_mm": tolerance_mm,
-                    "source": source, "per_height_mm": per_height},
+        "verdict": verdict,
         "laplace_map": lap.summary(), "mcmc_map": mc.summary() if mc is not None else None,
         "mcmc": mcmc_diag, "mcmc_text": mcmc_text,
         "parameters": params, "flagged_parameters": flagged,
