@@ -7,10 +7,14 @@ named by its largest components, e.g. "tool z and belt height (plane offset) mov
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from calib import lsq
 from calib.params import GAUGE_FIXED, LABELS, NAMES, TYPICAL
+
+log = logging.getLogger(__name__)
 
 UNIDENTIFIABLE_STD = 100.0  # posterior std (typical units: 100 mm or 100 mrad) = free
 WEAK_STD = 1.0             # ... beyond which it is weakly identified (> 1 mm or 1 mrad)

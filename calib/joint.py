@@ -115,20 +115,21 @@ class JointProblem:
     """
 
     def __init__(self, session: Session, initial: Calibration, with_delta: bool = True,
-                 noise: NoiseModel = NoiseModel(), priors: Priors = Priors(), loss: str = "huber",
-                 exclude=(), screen=None):
-        self.session, self.with_delta, self.noise, self.priors = session, with_delta, noise, priors
+                 noise: NoiseModel | None = None, priors: Priors | None = None,
+                 loss: str = "huber", exclude=(), screen=None):
+        self.session, self.with_delta = session, with_delta
+        self.noise, self.priors = noise or NoiseModel(), priors or Priors()
         self.loss = lsq.Loss(loss)
         self.camera = session.camera
         self.target_ref = self._target_refs()
-        self.blocks = self.blocks_for(noise)
+        self.blocks = self.blocks_for(self.noise)
         has_sightings = len(session.sightings) > 0
         self.solved = [n for n in NAMES if not (
             n in GAUGE_FIXED or (n.startswith("camera.") and not has_sightings)
             or (not with_delta and n in DELTA))]
         self.solved_idx = np.array([INDEX[n] for n in self.solved])
         self.nominal_delta = delta_vector(session.nominal)
-        sig = priors.sigma()
+        sig = self.priors.sigma()
         self.prior_names = [n for n in self.solved if n in sig]
         self.prior_sigma = np.array([sig[n] for n in self.prior_names])
         self.obs_order = np.concatenate([b.obs_index for b in self.blocks])

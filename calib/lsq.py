@@ -10,10 +10,13 @@ through iteratively re-weighted normal equations.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -211,14 +214,14 @@ def solve(linearize: Callable, retract: Callable, state, n_targets: int,
     loss = loss or Loss("linear")
     lin = linearize(state)
 
-    def cost_of(l):
-        s2 = l.block_sq_norms()
-        return float(np.sum(loss.rho(s2, l.block_dof)) + np.sum(l.prior_r ** 2))
+    def cost_of(at):
+        s2 = at.block_sq_norms()
+        return float(np.sum(loss.rho(s2, at.block_dof)) + np.sum(at.prior_r ** 2))
 
     cost = cost_of(lin)
     lam = lambda_initial
-    status, it, optimality = 0, 0, float("nan")
-    for it in range(1, max_iterations + 1):
+    status, iterations, optimality = 0, 0, float("nan")
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 (the count is reported)
         A, b_g, B, D, b_t = _lm_step(lin, loss, n_targets)
         improved = False
         for _ in range(max_step_tries):
@@ -241,7 +244,7 @@ def solve(linearize: Callable, retract: Callable, state, n_targets: int,
             status = 1
             break
     wb = loss.weight(lin.block_sq_norms(), lin.block_dof)
-    return state, lin, wb, SolveInfo(it, cost, status, optimality)
+    return state, lin, wb, SolveInfo(iterations, cost, status, optimality)
 
 
 def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None,

@@ -19,6 +19,7 @@ system C compiler when one is available (NOTES-api); otherwise casadi's virtual 
 """
 from __future__ import annotations
 
+import logging
 import functools
 import os
 import shutil
@@ -34,6 +35,8 @@ from calib.native import build_shared, jit_disabled
 from calib.params import (BASE, BELT_OFFSET, BELT_ROTATION, CAMERA_ROTATION,
                           CAMERA_TRANSLATION, DELTA_GROUP, DELTA_GROUPS, DELTA_SPAN, ENCODER_SCALE,
                           N_BASE, N_GLOBAL)
+
+log = logging.getLogger(__name__)
 
 CASADI_OPS = SimpleNamespace(cos=ca.cos, sin=ca.sin, sqrt=ca.sqrt, atan2=ca.atan2,
                              arccos=ca.acos, sign=ca.sign)
@@ -168,7 +171,9 @@ def _compiled_map(fn: ca.Function, n: int):
         shutil.rmtree(tmp, ignore_errors=True)
         lib = build_shared(source, mapped.name())
         return mapped if lib is None else CompiledMap(lib, mapped.name(), mapped.n_in(), mapped.n_out())
-    except Exception:   # a broken toolchain must not stop a calibration
+    except Exception as exc:   # a broken toolchain must not stop a calibration
+        log.warning("compiling %s failed (%s): casadi's virtual machine runs it instead",
+                    mapped.name(), exc)
         return mapped
 
 

@@ -1,9 +1,12 @@
 """Assumed measurement noise of each observation kind (SPEC §7 defaults)."""
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ in these units, at the stored estimate.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, replace
 
@@ -23,6 +24,8 @@ import pinocchio as pin
 
 from calib.calfile import Calibration
 from kinematics.delta import DeltaGeometry
+
+log = logging.getLogger(__name__)
 
 LEGS = (1, 2, 3)
 BELT = ["belt.rot_x", "belt.rot_y", "belt.rot_z", "belt.offset"]

@@ -9,10 +9,14 @@ construction. ``u95_mm`` is the radius holding 95 % of that 3-D Gaussian.
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from calib.calfile import Calibration
 from calib.noise import NoiseModel
 from calib.params import INDEX, TYPICAL, perturb
+
+log = logging.getLogger(__name__)
 
 
 def radius95(cov) -> np.ndarray:

@@ -123,7 +123,7 @@ def _pair_table(session: Session):
     i, j = np.array(pairs).T
     v = np.median((t.tcp_mm[j] - t.tcp_mm[i]) / (c_t[j] - c_t[i])[:, None], axis=0)
     gap = np.linalg.norm(t.tcp_mm[j] - t.tcp_mm[i] - np.outer(c_t[j] - c_t[i], v), axis=1)
-    table = [(int(t.obs_index[a]), int(t.obs_index[b]), float(g)) for a, b, g in zip(i, j, gap)]
+    table = [(int(t.obs_index[a]), int(t.obs_index[b]), float(g)) for a, b, g in zip(i, j, gap, strict=True)]
     s_idx, t_idx = [], []
     for s in range(len(sg)):
         for k in session.touches_of(int(sg.target[s])):
@@ -134,7 +134,7 @@ def _pair_table(session: Session):
         robot_pts = t.tcp_mm[t_idx] + np.outer(c_s[s_idx] - c_t[t_idx], v)
         err = _camera_errors_mm(session, s_idx, robot_pts, np.random.default_rng(RANSAC_SEED))
         table += [(int(sg.obs_index[a]), int(t.obs_index[b]), float(e))
-                  for a, b, e in zip(s_idx, t_idx, err) if np.isfinite(e)]
+                  for a, b, e in zip(s_idx, t_idx, err, strict=True) if np.isfinite(e)]
     return table, v
 
 

@@ -5,6 +5,10 @@ verdict. See :mod:`calib.uncertainty`.
 """
 from __future__ import annotations
 
+import logging
+
+log = logging.getLogger(__name__)
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(

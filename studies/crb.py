@@ -18,6 +18,7 @@ gives the noise its own generator.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import asdict
@@ -28,6 +29,8 @@ from calib import lsq
 from calib.joint import JointProblem, NoiseModel, State
 from calib.params import Priors
 from kinematics.belt import encoder_delta
+
+log = logging.getLogger(__name__)
 
 
 # --- fixed truth, fresh measurement noise ------------------------------------------------------

@@ -14,6 +14,7 @@ into ``index.html`` + ``summary.json``.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -27,6 +28,8 @@ from calib.uncertainty.gridmap import (HEIGHTS_MM, MapGrid, MapResult, laplace_m
 from calib.uncertainty.mcmc import MarginalPosterior, MCMCRun, sample
 from calib.uncertainty.nextbest import (candidate_grid, candidate_information,
                                      next_best_touches, predicted_curve)
+
+log = logging.getLogger(__name__)
 
 Z95 = 1.959963984540054
 SHIFT_FLAG = 0.25       # MCMC interval centre off the estimate by > 0.25 Laplace σ
@@ -365,7 +368,8 @@ def build_summary(ctx, params, grid, lap, mc, run, nbt, paper, residuals, tolera
                       "outliers": [{k: o[k] for k in ("observation", "type", "target",
                                                        "whitened_norm")} for o in outl]},
         "identifiability": {k: ident.get(k) for k in ("condition_number", "directions",
-                                                       "prior_dominated", "gauge_fixed")},
+                                                       "unidentified", "prior_dominated",
+                                                       "gauge_fixed")},
         "next_best": {k: v for k, v in nbt.items() if k not in ("covariance_after",
                                                                  "chosen_index")},
         "paper_comparison": paper,

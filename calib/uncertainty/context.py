@@ -15,6 +15,7 @@ Units: mm and rad inside, the local perturbation coordinates of :mod:`calib.para
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,8 @@ from calib.errors import InputError
 from calib.joint import JointProblem, NoiseModel, State
 from calib.params import Priors
 from calib.session import Session
+
+log = logging.getLogger(__name__)
 
 
 @dataclass

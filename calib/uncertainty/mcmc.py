@@ -34,6 +34,7 @@ step) broadcast over walkers × observations.
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -45,6 +46,8 @@ from calib.params import (BELT_OFFSET, BELT_ROTATION, CAMERA_ROTATION, CAMERA_TR
                           DELTA_GROUP, DELTA_GROUPS, DELTA_SPAN, ENCODER_SCALE, N_GLOBAL)
 from kinematics.camera import project_generic
 from kinematics.delta import tcp_from_joints_generic
+
+log = logging.getLogger(__name__)
 
 GN_STEPS = 3                 # Gauss–Newton steps of the pixel targets' profile
 CX_STEP = 1e-20              # complex step (exact first derivatives)

@@ -9,6 +9,7 @@ recommended next touches, and the MCMC diagnostics.
 """
 from __future__ import annotations
 
+import logging
 import base64
 import html
 import io
@@ -18,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.atomic import write_json_atomic, write_text_atomic
+
+log = logging.getLogger(__name__)
 
 PLOTS = ("intervals", "residuals", "corner", "maps", "next_touches", "paper", "mcmc_trace")
 
@@ -289,15 +292,10 @@ def _f(v, nd=3):
     return f"{v:.{nd}f}"
 
 
-def render_html(res, images: dict) -> str:
-    s = res.summary
-    v = s["verdict"]
-    e = html.escape
-    out = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>sortcal uncertainty"
-           f"</title><style>{CSS}</style></head><body>",
-           "<h1>sortcal uncertainty report</h1>",
-           f"<div class='verdict {'go' if v['go'] else 'nogo'}' id='verdict'><b>{e(v['headline'])}"
-           f"</b><br>{e(v['decision'])}</div>"]
+def _verdict_section(s) -> list:
+    """Warnings, MCMC state, worst and median u95 per height, notes."""
+    e, v = html.escape, s["verdict"]
+    out = []
     for w in s.get("warnings") or []:
         out.append(f"<p class='warn'><b>Warning:</b> {e(w)}</p>")
     if s.get("mcmc_text"):
@@ -312,6 +310,13 @@ def render_html(res, images: dict) -> str:
     out.append("</table>")
     out.append("<ul>" + "".join(f"<li>{e(n)}</li>" for n in s["notes"]) + "</ul>")
 
+    return out
+
+
+def _parameter_table(s) -> list:
+    """The parameters section: estimate, Laplace and MCMC intervals, flags."""
+    e = html.escape
+    out = []
     out.append("<h2 id='parameters'>Parameters with 95 % intervals</h2>")
     out.append(f"<p>σ̂² = {_f(s['sigma2_hat'])} on {s['dof']} degrees of freedom. Intervals are "
                f"perturbations around the estimate. Flagged: {len(s['flagged_parameters'])} of "
@@ -328,6 +333,13 @@ def render_html(res, images: dict) -> str:
                    f"<td>{_f(p.get('width_ratio'), 2)}</td><td>{_f(p.get('prior_std'), 3)}</td>"
                    f"<td class='l flag'>{e('; '.join(p['flags']))}</td></tr>")
     out.append("</table>")
+    return out
+
+
+def _plots_section(s, images) -> list:
+    """The plots with their captions."""
+    e = html.escape
+    out = []
     for key, title in (("intervals", "Laplace vs MCMC intervals"),
                        ("residuals", "Residuals per observation"),
                        ("corner", "Corner plot of the key parameters"),
@@ -352,7 +364,13 @@ def render_html(res, images: dict) -> str:
                        f"{m['joint_margin_deg']:g}° inside their range). u95 = radius holding "
                        f"95 % of grasp errors, sighting noise included.</p>")
         out.append(f"<img id='plot-{key}' alt='{key}' src='data:image/png;base64,{images[key]}'>")
+    return out
 
+
+def _identifiability_section(s) -> list:
+    """Condition number, loose directions, priors that carry, gauge."""
+    e = html.escape
+    out = []
     out.append("<h2 id='identifiability'>Identifiability</h2>")
     ident = s["identifiability"] or {}
     out.append(f"<p>Condition number (typical units): {_f(ident.get('condition_number'), 1)}.</p>")
@@ -365,6 +383,9 @@ def render_html(res, images: dict) -> str:
                        f"{_f(d.get('std_typical_units'), 2)}</td><td class='l'>{e(d['words'])}"
                        f"</td></tr>")
         out.append("</table>")
+    for d in ident.get("unidentified") or []:
+        out.append(f"<p class='warn'>Not identified by the data or the priors: {e(d['words'])}"
+                   "</p>")
     pd = ident.get("prior_dominated") or []
     if pd:
         out.append("<p>Priors carry (data σ > ½ prior σ): " + ", ".join(
@@ -372,7 +393,13 @@ def render_html(res, images: dict) -> str:
             for x in pd) + ".</p>")
     for n, why in (ident.get("gauge_fixed") or {}).items():
         out.append(f"<p>Gauge: {e(n)} fixed — {e(why)}.</p>")
+    return out
 
+
+def _paper_section(res, images) -> list:
+    """The paper's methods on the same data."""
+    e = html.escape
+    out = []
     out.append("<h2 id='paper'>The paper's methods on the same data</h2>")
     out.append("<table><tr><th class='l'>method</th><th>sighting→touch RMS (mm)</th>"
                "<th>cmd diff to joint, median / p95 / max (mm)</th>"
@@ -392,7 +419,13 @@ def render_html(res, images: dict) -> str:
     for m, n in res.paper.get("notes", {}).items():
         out.append(f"<p>{e(m)}: {e(n)}</p>")
     out.append(f"<img id='plot-paper' alt='paper' src='data:image/png;base64,{images['paper']}'>")
+    return out
 
+
+def _next_section(s, images) -> list:
+    """The recommended next touches."""
+    e = html.escape
+    out = []
     nb = s["next_best"]
     out.append("<h2 id='next'>Recommended next touches</h2>")
     out.append(f"<p>For each: put a target at the belt y and height below, let the camera see it "
@@ -412,7 +445,12 @@ def render_html(res, images: dict) -> str:
     out.append("</table>")
     out.append(f"<img id='plot-next_touches' alt='next touches' "
                f"src='data:image/png;base64,{images['next_touches']}'>")
+    return out
 
+
+def _mcmc_section(s, images) -> list:
+    """Sampler diagnostics and timings."""
+    out = []
     out.append("<h2 id='mcmc'>MCMC diagnostics</h2>")
     d = s.get("mcmc")
     if d:
@@ -427,6 +465,25 @@ def render_html(res, images: dict) -> str:
     t = s.get("timings_s") or {}
     out.append("<p style='color:#888'>timings (s): " + ", ".join(f"{k} {v}" for k, v in t.items())
                + "</p></body></html>")
+    return out
+
+
+def render_html(res, images: dict) -> str:
+    s = res.summary
+    v = s["verdict"]
+    e = html.escape
+    out = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>sortcal uncertainty"
+           f"</title><style>{CSS}</style></head><body>",
+           "<h1>sortcal uncertainty report</h1>",
+           f"<div class='verdict {'go' if v['go'] else 'nogo'}' id='verdict'><b>{e(v['headline'])}"
+           f"</b><br>{e(v['decision'])}</div>"]
+    out += _verdict_section(s)
+    out += _parameter_table(s)
+    out += _plots_section(s, images)
+    out += _identifiability_section(s)
+    out += _paper_section(res, images)
+    out += _next_section(s, images)
+    out += _mcmc_section(s, images)
     return "\n".join(out)
 
 
