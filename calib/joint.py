@@ -347,7 +347,7 @@ class JointProblem:
                    if v <= VCE_FLOOR * self.noise.to_dict()[k] * (1 + 1e-12)]
         if floored:
             residuals["noise_floor"] = floored
-            log.warning("noise re-estimate held at %g of the assumed value for %s: the residuals "
+            log.info("noise re-estimate held at %g of the assumed value for %s: the residuals "
                         "are too small to be believed (duplicated observations?)", VCE_FLOOR,
                         ", ".join(floored))
         flagged = {o["observation"] for o in residuals["outliers"]}
@@ -360,7 +360,7 @@ class JointProblem:
                       "status": final.status, "message": final.message,
                       "seconds": round(elapsed, 4), "cost": final.cost}
         if not final.converged:
-            log.warning("joint fit did not converge: %s", final.message)
+            log.info("joint fit did not converge: %s", final.message)
         cal = self._calibration(fit, cov, sigma2, dof, residuals, ident, solve_info)
         return JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,
                            solve_info, fit.state, fit)

@@ -53,13 +53,18 @@ def _relative_readings(session: Session, readings) -> np.ndarray:
                          session.encoder_signed).astype(float)
 
 
-def _touch_pairs(session: Session, c_touch):
-    """(i, j) pairs of touches of one target with belt travel between them."""
-    pairs = []
-    for k in range(len(session.target_ids)):
-        idx = session.touches_of(k)
-        pairs += [(i, j) for a, i in enumerate(idx) for j in idx[a + 1:] if c_touch[j] != c_touch[i]]
-    return pairs
+def _pairs_within(groups_a, groups_b, same: bool):
+    """Index pairs (i, j) with groups_a[i] == groups_b[j] (and i < j when ``same``),
+    vectorised: members of a group are adjacent once sorted."""
+    order = np.argsort(groups_b, kind="stable")
+    sorted_b = groups_b[order]
+    start = np.searchsorted(sorted_b, groups_a, side="left")
+    count = np.searchsorted(sorted_b, groups_a, side="right") - start
+    i = np.repeat(np.arange(len(groups_a)), count)
+    offset = np.arange(len(i)) - np.repeat(np.cumsum(count) - count, count)
+    j = order[np.repeat(start, count) + offset]
+    keep = i < j if same else np.ones(len(i), bool)
+    return i[keep], j[keep]
 
 
 def _kabsch(src, dst):
@@ -113,57 +118,61 @@ def _camera_errors_mm(session: Session, s_idx, robot_pts, rng):
 
 
 def _pair_table(session: Session):
-    """Every tested pair: (observation a, observation b, disagreement mm) and the velocity."""
+    """Every tested pair as arrays (observation a, observation b, disagreement mm), and the
+    belt velocity per count (robot frame), or None when no target was touched twice."""
     t, sg = session.touches, session.sightings
-    c_t = _relative_readings(session, np.r_[t.encoder, sg.encoder])
-    c_t, c_s = c_t[:len(t)], c_t[len(t):]
-    pairs = _touch_pairs(session, c_t)
-    if not pairs:
-        return [], None
-    i, j = np.array(pairs).T
+    c_all = _relative_readings(session, np.r_[t.encoder, sg.encoder])
+    c_t, c_s = c_all[:len(t)], c_all[len(t):]
+    i, j = _pairs_within(t.target, t.target, same=True)
+    moved = c_t[j] != c_t[i]
+    i, j = i[moved], j[moved]
+    if len(i) == 0:
+        return None, None
     v = np.median((t.tcp_mm[j] - t.tcp_mm[i]) / (c_t[j] - c_t[i])[:, None], axis=0)
     gap = np.linalg.norm(t.tcp_mm[j] - t.tcp_mm[i] - np.outer(c_t[j] - c_t[i], v), axis=1)
-    table = [(int(t.obs_index[a]), int(t.obs_index[b]), float(g)) for a, b, g in zip(i, j, gap, strict=True)]
-    s_idx, t_idx = [], []
-    for s in range(len(sg)):
-        for k in session.touches_of(int(sg.target[s])):
-            s_idx.append(s)
-            t_idx.append(k)
-    if s_idx:
-        s_idx, t_idx = np.array(s_idx), np.array(t_idx)
+    a, b = [t.obs_index[i]], [t.obs_index[j]]
+    gaps = [gap]
+    s_idx, t_idx = _pairs_within(sg.target, t.target, same=False)
+    if len(s_idx):
         robot_pts = t.tcp_mm[t_idx] + np.outer(c_s[s_idx] - c_t[t_idx], v)
         err = _camera_errors_mm(session, s_idx, robot_pts, np.random.default_rng(RANSAC_SEED))
-        table += [(int(sg.obs_index[a]), int(t.obs_index[b]), float(e))
-                  for a, b, e in zip(s_idx, t_idx, err, strict=True) if np.isfinite(e)]
-    return table, v
+        ok = np.isfinite(err)
+        a.append(sg.obs_index[s_idx[ok]])
+        b.append(t.obs_index[t_idx[ok]])
+        gaps.append(err[ok])
+    return (np.concatenate(a), np.concatenate(b), np.concatenate(gaps)), v
 
 
 def _decide(table, session: Session) -> dict:
     """Observation → reason, from the pair table (rule 3 of the module docstring)."""
-    good, bad = {}, {}
-    for a, b, gap in table:
-        book = good if gap <= PAIR_TOLERANCE_MM else bad
-        book.setdefault(a, []).append((b, gap))
-        book.setdefault(b, []).append((a, gap))
-    suspects = [o for o in bad if o not in good]
+    a, b, gap = table
+    bad = gap > PAIR_TOLERANCE_MM
+    n = int(max(a.max(), b.max())) + 1
+    n_good = np.bincount(a[~bad], minlength=n) + np.bincount(b[~bad], minlength=n)
+    n_bad = np.bincount(a[bad], minlength=n) + np.bincount(b[bad], minlength=n)
+    suspects = set(np.flatnonzero((n_bad > 0) & (n_good == 0)).tolist())
+    if not suspects:
+        return {}
     reading = _reading_of(session)
-    rel = _relative_readings(session, list(reading.values()))
-    offset = dict(zip(reading, np.abs(rel), strict=True))
-    spread = max(float(np.median(np.abs(rel))), 1.0)
+    offset = dict(zip(reading, np.abs(_relative_readings(session, list(reading.values()))),
+                      strict=True))
+    spread = max(float(np.median(list(offset.values()))), 1.0)
+    odd = {o for o in reading if offset[o] > OUTSIDE_SPREAD * spread}
     out = {}
-    for o in suspects:
-        partners = [p for p, _ in bad[o]]
-        gap = max(g for _, g in bad[o])
-        if all(p in suspects for p in partners) and len(partners) == 1:
+    for o in sorted(suspects):
+        mine = bad & ((a == o) | (b == o))
+        partners = np.where(a[mine] == o, b[mine], a[mine]).tolist()
+        worst = float(gap[mine].max())
+        if len(partners) == 1 and partners[0] in suspects:
             p = partners[0]      # two observations, one of them wrong: which reading is odd?
-            if offset[p] > OUTSIDE_SPREAD * spread and offset[o] <= OUTSIDE_SPREAD * spread:
+            if p in odd and o not in odd:
                 continue
-            if not (offset[o] > OUTSIDE_SPREAD * spread and offset[p] <= OUTSIDE_SPREAD * spread):
+            if not (o in odd and p not in odd):
                 out[o] = (f"its encoder reading disagrees with observation {p} of the same "
-                          f"target ({gap:.3g} mm apart); one of the two is wrong")
+                          f"target ({worst:.3g} mm apart); one of the two is wrong")
                 continue
         out[o] = (f"its encoder reading disagrees with every other observation of its target "
-                  f"(by up to {gap:.3g} mm)")
+                  f"(by up to {worst:.3g} mm)")
     return out
 
 
@@ -176,12 +185,12 @@ def _reading_of(session: Session) -> dict:
 def screen_encoder(session: Session) -> EncoderScreen:
     """Flag observations whose encoder reading is grossly wrong (see the module docstring)."""
     table, v = _pair_table(session)
-    if v is None:
+    if table is None:
         return EncoderScreen(note="no target touched twice at different readings: the encoder "
                                   "readings could not be screened")
     reasons = _decide(table, session)
     for o, why in sorted(reasons.items()):
-        log.warning("observation %d: %s", o, why)
+        log.info("observation %d: %s", o, why)
     return EncoderScreen(sorted(reasons), reasons, v)
 
 

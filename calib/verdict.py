@@ -103,7 +103,7 @@ def report(cal, quiet: bool = False, stream=None) -> int:
     for p in v.problems:
         print(f"untrusted: {p}", file=stream)
     if not v.trusted:
-        log.warning("calibration not trusted: %s", "; ".join(v.problems))
+        log.info("calibration not trusted: %s", "; ".join(v.problems))
         print("the calibration cannot be trusted: nothing written (exit 3)", file=stream)
         return EXIT_UNTRUSTED
     return 0
