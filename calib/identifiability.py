@@ -36,9 +36,10 @@ def describe(vector, names) -> str:
 
 
 def unidentified(information, names, scale) -> list:
-    """Directions of the *solved* parameters (gauge held fixed) that neither the data nor the
-    priors pin down: posterior std beyond :data:`UNIDENTIFIABLE_STD` typical units. Each is
-    {"words", "std_typical_units" (None: no information at all), "components"}."""
+    """Directions of the *solved* parameters (gauge held fixed) that ``information`` (data
+    alone, or data and priors) does not pin down: std beyond :data:`UNIDENTIFIABLE_STD`
+    typical units. Each is {"words", "std_typical_units" (None: no information at all),
+    "components"}."""
     S_typ = information * scale[:, None] * scale[None, :]
     evals, evecs = np.linalg.eigh(S_typ)
     top = max(evals[-1], 1e-300) if len(evals) else 1.0
@@ -95,6 +96,8 @@ def analyse(problem, state, blocks=None, keep=None) -> dict:
     return {
         "unidentified": unidentified(S_solved + lin.prior_J[:, solved].T @ lin.prior_J[:, solved],
                                      [names[i] for i in solved], scale[solved]),
+        "unidentified_by_data": unidentified(S_solved, [names[i] for i in solved],
+                                             scale[solved]),
         "solved": len(problem.solved),
         "condition_number": float(sv[-1] / sv[0]) if sv[0] > 0 else float("inf"),
         "gauge_fixed": {n: ("leg 1 defines the robot x axis" if n == "leg1.azimuth" else

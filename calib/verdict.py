@@ -7,8 +7,10 @@ returns a :class:`Verdict`:
   status and message, :data:`calib.lsq.MESSAGES`); a geometrically impossible result — a
   non-positive or non-finite encoder scale, a belt plane whose normal points down or that lies
   above the robot's base, a camera below the belt or looking away from it, a non-positive arm
-  length or effective radius, a number that is not finite; parameter directions that neither
-  the data nor the priors pin down (:func:`calib.identifiability.unidentified`), in words;
+  length or effective radius, a number that is not finite; directions of the solved
+  parameters that the data do not pin down, in words (``unidentified_by_data`` of
+  :func:`calib.identifiability.analyse`: a fit that only its priors hold is not a calibration —
+  two touched targets gave 5–11 mm held-out errors that way);
 - **warnings** (worth saying, the result is still usable): gross encoder readings the
   screen excluded (:mod:`calib.screen`). Parameters the priors decide more than the data are
   normal for a Delta (radius and forearm trade off) and stay in the file's identifiability
@@ -81,8 +83,9 @@ def assess(cal) -> Verdict:
     if solver and not solver.get("converged", True):
         v.problems.append(f"the solver did not converge: {solver.get('message', 'no message')}")
     ident = extra.get("identifiability") or {}
-    for d in ident.get("unidentified") or []:
-        v.problems.append(f"not identified by the data or the priors: {d['words']}")
+    by_data = ident.get("unidentified_by_data")
+    for d in (ident.get("unidentified") or []) if by_data is None else by_data:
+        v.problems.append(f"not identified by the data: {d['words']}")
     floored = (cal.residuals or {}).get("noise_floor")
     if floored:
         v.warnings.append(f"the residuals of {', '.join(floored)} are too small to be believed "

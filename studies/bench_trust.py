@@ -85,14 +85,17 @@ def run_case(cell, doc) -> dict:
         return {"exit": 2, "said": str(exc)}
     code, said = _status(result.calibration)
     row = {"exit": code, "said": said}
-    if result.calibration.camera_to_belt is None:
-        return row
+    cal = result.calibration
+    if cal.camera_to_belt is None:   # a touch-only fit: score it through the true camera
+        from dataclasses import replace
+        cal = replace(cal, camera_to_belt=cell.camera_to_belt, camera=cell.camera, covariance=None)
+        row["scored_with_true_camera"] = True
     try:
-        out = physical_errors_mm(result.calibration, cell)
+        out = physical_errors_mm(cal, cell)
     except Exception as exc:      # the old code could not even score some results
         return dict(row, error=f"{type(exc).__name__}: {exc}")
     err = out["error_mm"]
-    u95 = np.asarray(out["u95_mm"], dtype=float)
+    u95 = np.asarray([np.nan] * len(err) if out["u95_mm"] is None else out["u95_mm"], dtype=float)
     row.update(mean_mm=float(np.nanmean(err)), max_mm=float(np.nanmax(err)),
                coverage=float(np.nanmean(err <= u95)))
     return row

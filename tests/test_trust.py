@@ -64,7 +64,7 @@ def test_collinear_targets_exit_3_and_name_the_free_directions(tmp_path, capsys)
     out = tmp_path / "cal.json"
     code, _, err = _run(["calibrate", str(path), "-o", str(out)], capsys)
     assert code == 3
-    assert "belt roll" in err and "not identified" in err
+    assert "belt roll" in err and "not identified by the data" in err
     assert not out.exists()
     # and the same session's result is really wrong (the check has teeth)
     r = solve_joint(session_from_dict(cell.session))
@@ -161,3 +161,25 @@ def test_uncertainty_of_a_rigid_calibration_is_not_a_go(tmp_path, capsys):
     from calib.calfile import load_calibration
     out = physical_errors_mm(load_calibration(tmp_path / "rigid.json"), cell)
     assert np.mean(out["error_mm"] <= out["u95_mm"]) < 0.8
+
+
+def test_two_touched_targets_exit_3_with_the_directions_in_words(tmp_path, capsys):
+    """Only two targets touched: the Delta and the belt are held by the priors alone; the
+    held-out error is 5–11 mm, so the fit must say which directions the data leave free."""
+    import json
+    cell = make_cell(seed=0, n_validation=20)
+    doc = copy.deepcopy(cell.session)
+    doc["observations"] = [o for o in doc["observations"]
+                           if o["type"] == "touch" and o["target"] in ("T000", "T001")]
+    path = tmp_path / "two.json"
+    path.write_text(json.dumps(doc))
+    code, _, err = _run(["calibrate", str(path), "-o", str(tmp_path / "cal.json")], capsys)
+    assert code == 3 and not (tmp_path / "cal.json").exists()
+    lines = [x for x in err.splitlines() if x.startswith("untrusted: not identified by the data")]
+    assert len(lines) >= 5 and any("joint zero" in x for x in lines)
+    # a touch-only session over every target is identified: exit 0
+    doc["observations"] = [o for o in cell.session["observations"] if o["type"] == "touch"]
+    path.write_text(json.dumps(doc))
+    code, _, _ = _run(["calibrate", str(path), "-o", str(tmp_path / "cal.json"), "--quiet"],
+                      capsys)
+    assert code == 0 and (tmp_path / "cal.json").exists()
