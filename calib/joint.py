@@ -2,15 +2,17 @@
 
 The pipeline is visible in :func:`solve_joint`::
 
-    problem = JointProblem.from_session(session)      # observations, initial guesses (paper-lsq)
-    result = problem.optimize()                        # see below
+    problem = JointProblem.from_session(session)      # observations, priors, start (paper-lsq)
+    result = problem.optimize()                        # see below; the problem is not changed
+    result.status, result.message                      # how the solver ended (calib.lsq.MESSAGES)
     result.calibration                                 # sortcal-calibration/1 with covariance
 
-``optimize``: robust (Huber) solve from the data-only start → flag outliers → plain
-least-squares refit without them → re-estimate each observation kind's noise from its
-residuals and redundancy (variance components) and refit → test every observation again
-against the refined noise (repeat while the flags change) → Laplace covariance,
-identifiability, per-observation report.
+The start does not trust every encoder reading: :mod:`calib.screen` finds gross ones first,
+and they start excluded. ``optimize``: robust (Huber) solve from the data-only start → flag
+outliers → plain least-squares refit without them → re-estimate each observation kind's noise
+from its residuals and redundancy (variance components; exact duplicates counted once, never
+below half the assumed σ) and refit → test every observation again against the refined noise
+(repeat while the flags change) → Laplace covariance, identifiability, per-observation report.
 
 Unknowns: ``belt_to_robot`` (3 rotations + plane offset: the in-plane origin is fixed by the
 SPEC §1 convention), ``camera_to_belt`` (6), the encoder scale, the Delta's per-leg effective
@@ -196,10 +198,6 @@ class JointProblem:
             blocks.append(_block("camera_xyz", sg.obs_index[~px], sg.target[~px], data,
                                  nz.camera_xyz_sqrt_information(xyz)))
         return blocks
-
-    @property
-    def n_blocks(self) -> int:
-        return sum(len(b.obs_index) for b in self.blocks)
 
     def redundant_rows(self, keep=None) -> int:
         """Residual rows that exact duplicates add without adding information (kept ones)."""

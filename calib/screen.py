@@ -68,11 +68,10 @@ def _pairs_within(groups_a, groups_b, same: bool):
 
 
 def _kabsch(src, dst):
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cd - R @ cs
+    """(R, t) minimising |R src + t − dst|² (points (N,3)): calib.paper's rigid fit."""
+    from calib.paper import _kabsch as rigid_fit
+    H = rigid_fit(src, dst)
+    return H[:3, :3], H[:3, 3]
 
 
 def _rigid_ransac(cam, robot, tol, rng, rounds=200):

@@ -104,8 +104,7 @@ def build_context(session: Session, cal: Calibration, priors: Priors | None = No
         raise InputError("the calibration was made from another session (session_sha256 differs)",
                          field="provenance.session_sha256")
     noise_doc = (cal.extra or {}).get("noise") or {}
-    noise = NoiseModel(**{k: float(v) for k, v in noise_doc.items()
-                          if k in NoiseModel.__dataclass_fields__})
+    noise = NoiseModel.from_dict(noise_doc)
     if not noise_doc:
         notes.append("the calibration stores no noise model: SPEC §7 defaults assumed")
     initial = Calibration(method="initial", belt_to_robot=cal.belt_to_robot,

@@ -117,9 +117,6 @@ class MarginalPosterior:
         """Local perturbations δθ (S, n) (mm, rad, relative scale) of sampler points z (S, n)."""
         return np.atleast_2d(z) @ self.L.T
 
-    def to_z(self, dtheta: np.ndarray) -> np.ndarray:
-        return np.linalg.solve(self.L, np.atleast_2d(dtheta).T).T
-
     def _unpack(self, z):
         W = len(z)
         g = np.zeros((W, N_GLOBAL))
