@@ -97,7 +97,7 @@ def run_case(cell, doc) -> dict:
     err = out["error_mm"]
     u95 = np.asarray([np.nan] * len(err) if out["u95_mm"] is None else out["u95_mm"], dtype=float)
     row.update(mean_mm=float(np.nanmean(err)), max_mm=float(np.nanmax(err)),
-               coverage=float(np.nanmean(err <= u95)))
+               coverage=float(np.mean(err <= u95)) if np.any(np.isfinite(u95)) else None)
     return row
 
 
@@ -114,7 +114,8 @@ def main(argv=None) -> int:
         r["silent"] = bool(r["exit"] == 0 and not r["said"] and r.get("max_mm", 0) > SILENT_MM)
         rows.append(r)
         print(f"{name:<38} seed {seed}  exit {r['exit']}  "
-              + (f"mean {r['mean_mm']:8.3f}  max {r['max_mm']:9.3f}  u95 cover {r['coverage']:.2f}"
+              + (f"mean {r['mean_mm']:8.3f}  max {r['max_mm']:9.3f}  u95 cover "
+                 + ("  – " if r["coverage"] is None else f"{r['coverage']:.2f}")
                  if "mean_mm" in r else f"{r.get('error', 'no held-out score'):<40}")
               + ("  SILENT" if r["silent"] else "")
               + (f"  | {r['said'].splitlines()[0][:90]}" if r["said"] else ""))

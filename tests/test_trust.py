@@ -183,3 +183,30 @@ def test_two_touched_targets_exit_3_with_the_directions_in_words(tmp_path, capsy
     code, _, _ = _run(["calibrate", str(path), "-o", str(tmp_path / "cal.json"), "--quiet"],
                       capsys)
     assert code == 0 and (tmp_path / "cal.json").exists()
+
+
+# --- the problem is not changed by solving it (issue 12) ---------------------------------------
+def test_optimize_twice_gives_the_same_answer_and_leaves_the_problem_alone():
+    from calib.joint import JointProblem
+    cell = make_cell(seed=7, n_targets=15, n_touches=34, n_validation=5, misplaced_touches=1,
+                     touch_noise_mm=0.4)                      # outliers and a noise re-estimate
+    problem = JointProblem.from_session(session_from_dict(cell.session))
+    keep, noise, blocks = problem.keep.copy(), problem.noise, problem.blocks
+    first, second = problem.optimize(), problem.optimize()
+    assert first.residuals["outliers"] and first.residuals["noise_estimated"] != noise.to_dict()
+    assert np.array_equal(first.covariance, second.covariance)
+    assert first.residuals["outliers"] == second.residuals["outliers"]
+    assert np.array_equal(problem.keep, keep) and problem.noise == noise
+    assert problem.blocks is blocks and not problem.keep.flags.writeable
+    assert first.success and first.status == 1 and "ftol" in first.message
+    assert not np.array_equal(first.fit.keep, problem.keep)    # the outlier lives in the fit
+
+
+def test_the_solver_modules_do_not_import_scipy_stats():
+    """scipy.stats costs 0.7–1.9 s to import on the command line: only where a χ² is used."""
+    import subprocess
+    import sys
+    code = ("import sys, calib.joint, calib.lsq, calib.propagate, calib.verdict, calib.screen, "
+            "calib.identifiability; print('scipy.stats' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
