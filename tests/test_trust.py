@@ -210,3 +210,13 @@ def test_the_solver_modules_do_not_import_scipy_stats():
             "calib.identifiability; print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_radius95_gives_nan_for_rows_without_a_covariance():
+    """An unreachable row carries a NaN covariance; its radius is NaN, the others unchanged
+    (it raised LinAlgError for the whole call)."""
+    from calib.propagate import radius95
+    cov = np.stack([np.eye(3), np.full((3, 3), np.nan), 4 * np.eye(3)])
+    r = radius95(cov)
+    assert np.isnan(r[1]) and np.isfinite(r[[0, 2]]).all()
+    assert r[2] == pytest.approx(2 * r[0]) and r[0] == pytest.approx(np.sqrt(7.8147), rel=0.02)
