@@ -325,7 +325,7 @@ class JointProblem:
             self._solve(fit, LINEAR, lm)
 
     def _retest(self, fit: Fit) -> np.ndarray:
-        from scipy.stats import chi2      # imported where used: scipy.stats is slow to load
+        from calib import chi2            # not scipy.stats: 0.7–1.9 s to import
 
         s2, dof = self._block_sq_norms_all(fit.state, fit.blocks)
         return s2 > chi2.ppf(OUTLIER_QUANTILE, dof)
@@ -407,7 +407,7 @@ class JointProblem:
     def _flag_outliers(self, lin: lsq.Linearization) -> np.ndarray:
         """Observations whose whitened norm is beyond the 99.9 % χ² point, with the noise scale
         estimated robustly (median) and never taken below the assumed noise."""
-        from scipy.stats import chi2
+        from calib import chi2
 
         s2 = lin.block_sq_norms()
         dof = lin.block_dof

@@ -53,7 +53,7 @@ class Loss:
 
     def _k2(self, dof):
         dof = np.asarray(dof)
-        from scipy.stats import chi2      # scipy.stats costs 0.7–1.9 s to import: only here
+        from calib import chi2            # not scipy.stats: 0.7–1.9 s to import
 
         values = np.unique(dof)   # a handful of distinct dofs: one ppf each
         return np.asarray(chi2.ppf(self.quantile, values))[np.searchsorted(values, dof)]

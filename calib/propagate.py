@@ -25,7 +25,7 @@ def radius95(cov) -> np.ndarray:
     |e|² is a weighted sum of χ²₁ variables; it is matched in mean and variance by c·χ²_ν
     (Patnaik), accurate to about 1 % at the 95 % point.
     """
-    from scipy.stats import chi2
+    from calib import chi2
 
     cov = np.asarray(cov, dtype=float)
     finite = np.all(np.isfinite(cov), axis=(1, 2))

@@ -202,12 +202,17 @@ def test_optimize_twice_gives_the_same_answer_and_leaves_the_problem_alone():
     assert not np.array_equal(first.fit.keep, problem.keep)    # the outlier lives in the fit
 
 
-def test_the_solver_modules_do_not_import_scipy_stats():
-    """scipy.stats costs 0.7–1.9 s to import on the command line: only where a χ² is used."""
+def test_a_joint_calibration_does_not_import_scipy_stats():
+    """scipy.stats costs 0.7–1.9 s to import on the command line; a whole joint fit and its
+    verdict run without it (calib.chi2)."""
     import subprocess
     import sys
-    code = ("import sys, calib.joint, calib.lsq, calib.propagate, calib.verdict, calib.screen, "
-            "calib.identifiability; print('scipy.stats' in sys.modules)")
+    code = ("import sys, calib.joint, calib.session, calib.paper\n"
+            "from studies.cell import make_cell\n"
+            "s = calib.session.session_from_dict(make_cell(seed=0, n_validation=5).session)\n"
+            "r = calib.joint.solve_joint(s)\n"
+            "from calib.verdict import assess; assess(r.calibration)\n"
+            "print('scipy.stats' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -220,3 +225,14 @@ def test_radius95_gives_nan_for_rows_without_a_covariance():
     r = radius95(cov)
     assert np.isnan(r[1]) and np.isfinite(r[[0, 2]]).all()
     assert r[2] == pytest.approx(2 * r[0]) and r[0] == pytest.approx(np.sqrt(7.8147), rel=0.02)
+
+
+def test_chi2_without_scipy_stats_is_bit_identical():
+    from scipy.stats import chi2 as reference
+
+    from calib import chi2
+    dof = np.array([1, 2, 3, 3, 5, 12, 7.5])
+    for q in (0.5, 0.95, 0.99, 0.999):
+        assert np.array_equal(chi2.ppf(q, dof), reference.ppf(q, dof))
+    x = np.array([0.1, 3.0, 40.0, 400.0])
+    assert np.array_equal(chi2.sf(x, 12), reference.sf(x, 12))

@@ -276,7 +276,7 @@ RIGID_NOT_VALID = ("a joint-rigid calibration takes the nominal robot for the re
 
 
 def _model_check(ctx) -> dict:
-    from scipy.stats import chi2
+    from calib import chi2
     p_fit = float(chi2.sf(ctx.sigma2_hat * ctx.dof, ctx.dof)) if ctx.dof > 0 else float("nan")
     return {"sigma2_hat": ctx.sigma2_hat, "dof": ctx.dof, "p_value": p_fit,
             "ok": bool(not (p_fit < 1e-3))}
