@@ -65,7 +65,7 @@ def plot_intervals(res):
 
 
 def plot_residuals(res):
-    from scipy.stats import chi2
+    from calib import chi2
     plt = _plt()
     R = res.residuals
     kinds = [k for k in ("touch", "pixel", "camera_xyz") if any(r["type"] == k for r in R)]
