@@ -51,6 +51,7 @@ VCE_MIN_REDUNDANCY = 10.0
 # observations, as many unknowns as data) must not collapse the covariance and u95 with it;
 # a σ assumed more than twice too large gives a cautious u95, never an optimistic one
 VCE_FLOOR = 0.5
+DUPLICATE_RTOL = 1e-6     # observations equal to this (relative, +1) are copies of one
 LINEAR = lsq.Loss("linear")
 
 
@@ -464,11 +465,23 @@ class JointProblem:
 _ROWS = {"touch": 3, "pixel": 2, "camera_xyz": 3}
 
 
+def _multiplicity(target, data) -> np.ndarray:
+    """(N,) how many copies of each observation the block holds: same target, and data equal
+    to :data:`DUPLICATE_RTOL` (a re-export that rounded differently is still a copy; two real
+    measurements never agree that closely, readings included)."""
+    keys = np.column_stack([target, data]).astype(float)
+    order = np.lexsort(keys.T[::-1])
+    s = keys[order]
+    same = np.all(np.abs(np.diff(s, axis=0)) <= DUPLICATE_RTOL * (1 + np.abs(s[1:])), axis=1)
+    group = np.concatenate([[0], np.cumsum(~same)])
+    mult = np.empty(len(order))
+    mult[order] = np.bincount(group)[group]
+    return mult
+
+
 def _block(kind, obs_index, target, data, W) -> ObservationBlocks:
-    """One kind's block; exact duplicates (same target and data) weigh 1/k each."""
-    _, inverse, counts = np.unique(np.column_stack([target, data]), axis=0,
-                                   return_inverse=True, return_counts=True)
-    mult = counts[inverse.ravel()].astype(float)
+    """One kind's block; copies of one observation (:func:`_multiplicity`) weigh 1/k each."""
+    mult = _multiplicity(target, data) if len(target) else np.ones(0)
     if np.any(mult > 1):
         m = _ROWS[kind]
         W = np.asarray(W, dtype=float)

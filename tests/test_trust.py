@@ -122,18 +122,32 @@ def test_duplicated_sightings_are_counted_once():
     assert np.max(np.abs(sd_dup / sd_clean - 1)) < 1e-4
 
 
-def test_near_duplicates_cannot_collapse_the_noise():
-    cell = make_cell(seed=1, n_validation=10)
-    doc = copy.deepcopy(cell.session)
-    near = []
+def _with_shifted_copies(doc, du):
+    doc = copy.deepcopy(doc)
+    copies = []
     for o in doc["observations"]:
         if o["type"] == "sight":
             c = copy.deepcopy(o)
-            c["pixel"] = [c["pixel"][0] + 1e-6, c["pixel"][1]]
-            near.append(c)
-    doc["observations"] += near
-    r = solve_joint(session_from_dict(doc))
-    assert r.residuals["noise_estimated"]["pixel_px"] >= 0.5 * 0.3 - 1e-12
+            c["pixel"] = [c["pixel"][0] + du, c["pixel"][1]]
+            copies.append(c)
+    doc["observations"] += copies
+    return doc
+
+
+def test_copies_that_were_rounded_differently_are_counted_once():
+    cell = make_cell(seed=1, n_validation=200)
+    clean = solve_joint(session_from_dict(cell.session))
+    r = solve_joint(session_from_dict(_with_shifted_copies(cell.session, 1e-6)))
+    assert r.residuals["noise_estimated"]["pixel_px"] == pytest.approx(0.3)
+    assert _coverage(r, cell) == pytest.approx(_coverage(clean, cell), abs=0.01)
+
+
+def test_vanishing_residuals_cannot_collapse_the_noise():
+    """Sightings repeated 0.01 px apart are not copies, yet explain each other: the pixel
+    noise re-estimate fell to 1e-10 px; it is now held at half the assumed σ, and said."""
+    cell = make_cell(seed=1, n_validation=10)
+    r = solve_joint(session_from_dict(_with_shifted_copies(cell.session, 0.01)))
+    assert r.residuals["noise_estimated"]["pixel_px"] == pytest.approx(0.5 * 0.3)
     assert r.residuals["noise_floor"] == ["pixel_px"]
     from calib.verdict import assess
     assert any("too small to be believed" in w for w in assess(r.calibration).warnings)
