@@ -10,7 +10,7 @@ The pipeline is visible in :func:`solve_joint`::
 The start does not trust every encoder reading: :mod:`calib.screen` finds gross ones first,
 and they start excluded. ``optimize``: robust (Huber) solve from the data-only start → flag
 outliers → plain least-squares refit without them → re-estimate each observation kind's noise
-from its residuals and redundancy (variance components; exact duplicates counted once, never
+from its residuals and redundancy (variance components; copies counted once, never
 below half the assumed σ) and refit → test every observation again against the refined noise
 (repeat while the flags change) → Laplace covariance, identifiability, per-observation report.
 
@@ -64,7 +64,7 @@ class ObservationBlocks:
     target: np.ndarray       # (N,)
     data: np.ndarray         # (N, model.DATA_SIZE[kind])
     whiten: object           # square-root information: a scalar, or (N, m, m) matrices
-    multiplicity: np.ndarray  # (N,) copies of the same observation (exact duplicates), ≥ 1
+    multiplicity: np.ndarray  # (N,) copies of the same observation (_multiplicity), ≥ 1
 
 
 @dataclass
@@ -176,8 +176,8 @@ class JointProblem:
         return ref
 
     def blocks_for(self, nz: NoiseModel) -> list:
-        """The observations per kind, whitened with the noise model ``nz``. Exact duplicates
-        (same kind, target and data) are counted once: each copy weighs 1/k."""
+        """The observations per kind, whitened with the noise model ``nz``. Copies of one
+        observation (:func:`_multiplicity`) are counted once: each of k copies weighs 1/k."""
         s = self.session
         blocks = []
         t = s.touches
@@ -201,7 +201,7 @@ class JointProblem:
         return blocks
 
     def redundant_rows(self, keep=None) -> int:
-        """Residual rows that exact duplicates add without adding information (kept ones)."""
+        """Residual rows that copies add without adding information (kept ones)."""
         keep = self.keep if keep is None else keep
         extra = np.concatenate([(1 - 1 / b.multiplicity) * _ROWS[b.kind] for b in self.blocks])
         return int(round(float(np.sum(extra[keep]))))

@@ -253,7 +253,7 @@ def laplace_covariance(lin: Linearization, n_targets: int, keep_blocks=None,
 
     Data rows are whitened with the assumed noise; their scale is corrected by
     σ̂² = Σ r² / (m − p), m data rows, p free parameters (globals + 2 per target).
-    ``redundant_rows``: rows that carry no information of their own (exact duplicates, already
+    ``redundant_rows``: rows that carry no information of their own (copies of one observation, already
     down-weighted by the caller), taken off the degrees of freedom.
     Returns (cov (n,n), sigma2_hat, dof, S_data (n,n) the data information with targets
     eliminated, in assumed-noise units).
