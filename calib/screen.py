@@ -47,10 +47,13 @@ class EncoderScreen:
 
 
 def _relative_readings(session: Session, readings) -> np.ndarray:
-    """Readings as counts from the session's median reading (wrap-aware), float."""
-    ref = int(np.median(readings))
-    return encoder_delta(np.asarray(readings, dtype=np.int64), ref, session.encoder_bits,
-                         session.encoder_signed).astype(float)
+    """Readings as counts from the session's median reading, float. Differences are taken
+    wrap-aware from one actual reading first (a median of raw readings on both sides of a
+    wrap would lie half a counter away from all of them)."""
+    readings = np.asarray(readings, dtype=np.int64)
+    rel = encoder_delta(readings, int(readings[0]), session.encoder_bits,
+                        session.encoder_signed).astype(float)
+    return rel - np.median(rel)
 
 
 def _pairs_within(groups_a, groups_b, same: bool):

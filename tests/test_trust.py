@@ -250,3 +250,15 @@ def test_chi2_without_scipy_stats_is_bit_identical():
         assert np.array_equal(chi2.ppf(q, dof), reference.ppf(q, dof))
     x = np.array([0.1, 3.0, 40.0, 400.0])
     assert np.array_equal(chi2.sf(x, 12), reference.sf(x, 12))
+
+
+def test_the_screen_is_not_fooled_by_a_counter_that_wraps_mid_session():
+    from calib.screen import screen_encoder
+    from studies.bench_joint import wrapped_session
+    cell = make_cell(seed=3, n_validation=5)
+    doc = wrapped_session(cell.session)
+    assert not screen_encoder(session_from_dict(doc)).flagged
+    i = [k for k, o in enumerate(doc["observations"]) if o["type"] == "touch"][4]
+    doc["observations"][i]["encoder"] = 1000 if doc["observations"][i]["encoder"] > 2 ** 31 \
+        else 2 ** 32 - 1000
+    assert screen_encoder(session_from_dict(doc)).flagged == [i]
