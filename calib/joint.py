@@ -124,7 +124,7 @@ class JointProblem:
         self.noise, self.priors = noise or NoiseModel(), priors or Priors()
         self.loss = lsq.Loss(loss)
         self.camera = session.camera
-        self.target_ref = self._target_refs()
+        self.target_ref = self._target_refs(set(int(o) for o in exclude))
         self.blocks = self.blocks_for(self.noise)
         has_sightings = len(session.sightings) > 0
         self.solved = [n for n in NAMES if not (
@@ -163,16 +163,18 @@ class JointProblem:
         return encoder_delta(encoder, self.target_ref[target], s.encoder_bits,
                              s.encoder_signed).astype(float)
 
-    def _target_refs(self) -> np.ndarray:
-        """Each target's reference reading: its first observation's (T,) int64."""
+    def _target_refs(self, exclude: set) -> np.ndarray:
+        """Each target's reference reading (T,) int64: its first observation's, the excluded
+        ones (a corrupted reading) passed over while the target has others."""
         s = self.session
         ref = np.zeros(len(s.target_ids), dtype=np.int64)
-        first = np.full(len(s.target_ids), np.iinfo(np.int64).max)
+        first = np.full((len(s.target_ids), 2), np.iinfo(np.int64).max)   # (excluded, index)
         for tgt, enc, idx in ((s.touches.target, s.touches.encoder, s.touches.obs_index),
                               (s.sightings.target, s.sightings.encoder, s.sightings.obs_index)):
             for k, e, i in zip(tgt, enc, idx, strict=False):
-                if i < first[k]:
-                    first[k], ref[k] = i, e
+                rank = (int(i) in exclude, int(i))
+                if rank < tuple(first[k]):
+                    first[k], ref[k] = rank, e
         return ref
 
     def blocks_for(self, nz: NoiseModel) -> list:
