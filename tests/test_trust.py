@@ -221,14 +221,18 @@ def test_a_joint_calibration_does_not_import_scipy_stats():
     verdict run without it (calib.chi2)."""
     import subprocess
     import sys
-    code = ("import sys, calib.joint, calib.session, calib.paper\n"
-            "from studies.cell import make_cell\n"
-            "s = calib.session.session_from_dict(make_cell(seed=0, n_validation=5).session)\n"
-            "r = calib.joint.solve_joint(s)\n"
-            "from calib.verdict import assess; assess(r.calibration)\n"
-            "print('scipy.stats' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    script = """
+import sys
+from calib.joint import solve_joint
+from calib.session import session_from_dict
+from calib.verdict import assess
+from studies.cell import make_cell
+assess(solve_joint(session_from_dict(make_cell(seed=0, n_validation=5).session)).calibration)
+print(sorted(m for m in sys.modules if m.startswith("scipy.stats")))
+"""
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"
 
 
 def test_radius95_gives_nan_for_rows_without_a_covariance():
