@@ -7,10 +7,14 @@ named by its largest components, e.g. "tool z and belt height (plane offset) mov
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from calib import lsq
 from calib.params import GAUGE_FIXED, LABELS, NAMES, TYPICAL
+
+log = logging.getLogger(__name__)
 
 UNIDENTIFIABLE_STD = 100.0  # posterior std (typical units: 100 mm or 100 mrad) = free
 WEAK_STD = 1.0             # ... beyond which it is weakly identified (> 1 mm or 1 mrad)
@@ -31,13 +35,35 @@ def describe(vector, names) -> str:
     return text
 
 
-def analyse(problem, state) -> dict:
-    """Summary dict: condition number, free and weak directions in words, gauge and priors."""
+def unidentified(information, names, scale) -> list:
+    """Directions of the *solved* parameters (gauge held fixed) that ``information`` (data
+    alone, or data and priors) does not pin down: std beyond :data:`UNIDENTIFIABLE_STD`
+    typical units. Each is {"words", "std_typical_units" (None: no information at all),
+    "components"}."""
+    S_typ = information * scale[:, None] * scale[None, :]
+    evals, evecs = np.linalg.eigh(S_typ)
+    top = max(evals[-1], 1e-300) if len(evals) else 1.0
+    out = []
+    for lam, vec in zip(evals, evecs.T, strict=True):
+        std = 1 / np.sqrt(lam) if lam > 1e-12 * top else np.inf
+        if std <= UNIDENTIFIABLE_STD:
+            continue
+        out.append({"words": describe(vec, names),
+                    "std_typical_units": None if not np.isfinite(std) else float(std),
+                    "components": {names[i]: round(float(vec[i]), 3)
+                                   for i in np.argsort(-np.abs(vec))[:4]}})
+    return out
+
+
+def analyse(problem, state, blocks=None, keep=None) -> dict:
+    """Summary dict: condition number, free and weak directions in words (gauge included),
+    the ``unidentified`` directions of the solved parameters, gauge and priors. ``blocks`` and
+    ``keep``: the fit's (re-estimated noise, outliers excluded), default the problem's."""
     active = [i for i, n in enumerate(NAMES) if n in problem.solved or n in GAUGE_FIXED]
     if not problem.with_delta:
         active = [i for i in active if NAMES[i] in problem.solved]
     cols = np.array(active)
-    lin = problem.linearize(state, columns=cols)
+    lin = problem.linearize(state, columns=cols, blocks=blocks, keep=keep)
     T = len(problem.session.target_ids)
     A, _, B, D, _ = lsq.normal_equations(lin, np.ones(len(lin.r)), T)
     S, _ = lsq.schur(A, B, D)
@@ -68,6 +94,10 @@ def analyse(problem, state) -> dict:
             if data_std > 0.5 * sigma:
                 prior_dominated.append({"name": name, "data_std": data_std, "prior_std": float(sigma)})
     return {
+        "unidentified": unidentified(S_solved + lin.prior_J[:, solved].T @ lin.prior_J[:, solved],
+                                     [names[i] for i in solved], scale[solved]),
+        "unidentified_by_data": unidentified(S_solved, [names[i] for i in solved],
+                                             scale[solved]),
         "solved": len(problem.solved),
         "condition_number": float(sv[-1] / sv[0]) if sv[0] > 0 else float("inf"),
         "gauge_fixed": {n: ("leg 1 defines the robot x axis" if n == "leg1.azimuth" else
