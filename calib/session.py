@@ -36,6 +36,7 @@ MAX_ABS_NUMBER = 1e9            # no length, angle or pixel in a sortcal file is
 PLAUSIBLE_ARM_MM = (10.0, 10000.0)   # a Delta's arms and radii, in millimetres
 MIN_SIGHTING_RANGE_MM = 10.0    # a camera_xyz point nearer the lens than this is not a sighting
 SAME_TARGET_TOLERANCE_MM = 60.0   # touches of one id off its belt line by more: not one mark
+MAX_REFERENCE_TOUCHES = 50       # candidate reference touches per target id (cost n × 50)
 NOMINAL_FIELDS = ("base_radius", "platform_radius", "upper_arm", "forearm", "azimuth_deg", "tool")
 
 
@@ -501,32 +502,68 @@ class _TouchCheck:
                 "degrees"))
 
 
+def _pairs_with_references(target, n_targets, limit=MAX_REFERENCE_TOUCHES):
+    """(touch, reference) index pairs within each target: every touch against each of the
+    first ``limit`` touches (file order) of its target, itself included."""
+    order = np.argsort(target, kind="stable")
+    counts = np.bincount(target, minlength=n_targets)
+    starts = np.cumsum(counts) - counts
+    slot = np.arange(min(limit, int(counts.max())))
+    ok = slot[None, :] < counts[target][:, None]
+    ref = order[np.minimum(starts[target][:, None] + slot[None, :], len(target) - 1)]
+    touch = np.broadcast_to(np.arange(len(target))[:, None], ok.shape)
+    return touch[ok], ref[ok]
+
+
+def _best_references(target, ref, agree, n):
+    """Per target, the reference touch most other touches agree with (ties: file order)."""
+    support = np.full(n, -1.0)
+    support[np.unique(ref)] = 0.0
+    np.add.at(support, ref, agree)
+    best = np.full(int(target.max()) + 1, -1)
+    ranked = np.lexsort((np.arange(n), -support, target))   # by target, most support first
+    first_of_target = np.r_[True, np.diff(target[ranked]) != 0]
+    best[target[ranked[first_of_target]]] = ranked[first_of_target]
+    return best
+
+
 def _check_one_mark_per_target(touches: Touches, wheres, target_ids, bits, signed) -> None:
-    """The touches of one target id are one mark carried by the belt: P_i = P_0 + Δ_i·v with
-    v (mm/count, robot frame) the same for every target. Touches far off that line mean
-    several physical marks share the id (the fit would fail or be silently wrong)."""
+    """The touches of one target id are one mark carried by the belt: P_i = P_j + Δ_ij·v with
+    v (mm/count, robot frame) the same for every target. Per target, the touch most others
+    agree with is the reference (not the first: a corrupted reading may be first). One touch
+    off it is a gross observation (a corrupted encoder reading, a mis-placed touch) for the
+    fit's outlier test to flag; two or more mean several physical marks share the id."""
     n = len(touches)
     if n < 2:
         return
     k = touches.target
-    first = np.full(len(target_ids), -1)
-    first[k[::-1]] = np.arange(n)[::-1]          # first touch (file order) of each target
-    f0 = first[k]
-    dn = np.asarray(encoder_delta(touches.encoder, touches.encoder[f0], bits, signed), dtype=float)
-    dp = touches.tcp_mm - touches.tcp_mm[f0]
+    touch, ref = _pairs_with_references(k, len(target_ids))
+    dn = np.asarray(encoder_delta(touches.encoder[touch], touches.encoder[ref], bits, signed),
+                    dtype=float)
+    dp = touches.tcp_mm[touch] - touches.tcp_mm[ref]
     use = (np.linalg.norm(dp, axis=1) > 20.0) & (dn != 0)
-    known = len(np.unique(k[use])) >= 2          # else the belt's motion cannot be learnt:
+    known = len(np.unique(k[touch[use]])) >= 2   # else the belt's motion cannot be learnt:
     v = np.median(dp[use] / dn[use, None], axis=0) if known else np.zeros(3)
     off = np.linalg.norm(dp - dn[:, None] * v, axis=1)
-    bad = off > SAME_TARGET_TOLERANCE_MM + 0.03 * np.abs(dn) * np.linalg.norm(v)
+    disagree = off > SAME_TARGET_TOLERANCE_MM + 0.03 * np.abs(dn) * np.linalg.norm(v)
     if not known:
-        bad &= dn == 0                           # only "same reading, another place" is sure
+        disagree &= dn == 0                      # only "same reading, another place" is sure
+    best = _best_references(k, ref, ~disagree, n)
+    mine = ref == best[k[touch]]                 # each touch against its target's reference
+    bad = np.zeros(n, bool)
+    bad[touch[mine]] = disagree[mine]
+    off_best = np.zeros(n)
+    off_best[touch[mine]] = off[mine]
+    n_bad = np.bincount(k[bad], minlength=len(target_ids))
+    bad &= n_bad[k] >= 2
     if np.any(bad):
         i = int(np.argmax(bad))
         raise wheres[i].error("target", (
-            f"this touch of target {target_ids[k[i]]!r} lies {off[i]:.1f} mm off the belt line "
-            f"through its first touch ({wheres[f0[i]].label()}): one target id must name one "
-            "physical mark"))
+            f"this touch of target {target_ids[k[i]]!r} lies {off_best[i]:.1f} mm off the belt "
+            f"line through {wheres[best[k[i]]].label()} (the touch most of the id's "
+            f"{int(np.sum(k == k[i]))} touches agree with), and {n_bad[k[i]] - 1} more touch(es) "
+            "of the id do too: one target id must name one physical mark (a single touch off "
+            "the line is left to the fit as a gross error)"))
 
 
 def _header(doc, source) -> _Builder:

@@ -140,6 +140,61 @@ def test_three_marks_sharing_one_target_id(tmp_path):
         assert not (tmp_path / "c.json").exists()
 
 
+def _touches_by_target(doc):
+    out = {}
+    for i, o in enumerate(doc["observations"]):
+        if o["type"] == "touch":
+            out.setdefault(o["target"], []).append(i)
+    return out
+
+
+def _merge_into(doc, target, others, to_front=()):
+    """Relabel the touches of ``others`` as ``target`` (its height); move ``to_front`` first."""
+    height = next(o["height"] for o in doc["observations"] if o["target"] == target)
+    for o in doc["observations"]:
+        if o["target"] in others:
+            o["target"], o["height"] = target, height
+    obs = doc["observations"]
+    doc["observations"] = [obs[i] for i in to_front] + [o for i, o in enumerate(obs)
+                                                         if i not in to_front]
+
+
+def test_several_marks_under_one_id_with_the_first_touch_the_odd_one_out(tmp_path):
+    doc = session_doc()
+    by_target = _touches_by_target(doc)
+    main = next(t for t, ix in by_target.items() if len(ix) >= 3)
+    singles = [t for t, ix in by_target.items() if len(ix) == 1][:2]
+    _merge_into(doc, main, singles, to_front=by_target[singles[0]])
+    status, err = cli("check", write_json(tmp_path / "s.json", doc))
+    assert status == 2
+    refused(err, "observation 0, field 'target'", repr(main), "one physical mark",
+            "1 more touch(es)")
+
+
+@pytest.mark.parametrize("which", [0, 1, -1])            # first, middle, last touch of a target
+@pytest.mark.parametrize("corrupt", [lambda e: 1000, lambda e: 2 ** 32 - 5, lambda e: 2 ** 32 - e],
+                         ids=["small int", "large int", "sign flip"])
+def test_one_corrupted_encoder_reading_passes_the_reader(which, corrupt):
+    """The fit flags and excludes it (tests/test_trust.py); the reader must let it through."""
+    from calib.session import session_from_dict
+
+    doc = session_doc()
+    touches = next(ix for ix in _touches_by_target(doc).values() if len(ix) >= 3)
+    i = touches[which]
+    doc["observations"][i]["encoder"] = corrupt(doc["observations"][i]["encoder"])
+    assert i in session_from_dict(doc).touches.obs_index.tolist()
+
+
+def test_two_gross_touches_of_one_target_are_refused(tmp_path):
+    doc = session_doc()
+    target, touches = next((t, ix) for t, ix in _touches_by_target(doc).items() if len(ix) >= 3)
+    for i in touches[1:]:
+        doc["observations"][i]["encoder"] = 1000 + 10 ** 6 * i
+    status, err = cli("check", write_json(tmp_path / "s.json", doc))
+    assert status == 2
+    refused(err, "field 'target'", repr(target), "one physical mark")
+
+
 def test_huge_distortion_is_refused_before_opencv(tmp_path):
     doc = session_doc()
     doc["camera"]["dist"] = [1e6, 0, 0, 0, 0]
@@ -378,9 +433,10 @@ def test_honest_sessions_pass_the_one_mark_check():
     from calib.session import session_from_dict
     from studies.cell import make_cell
 
-    for kw in ({"misplaced_touches": 2}, {"delta_error_scale": 3.0}, {"encoder_wrap": True}):
+    for kw in ({"misplaced_touches": 2}, {"delta_error_scale": 3.0}, {"encoder_wrap": True},
+               {"misplaced_touches": 1, "misplace_mm": 200.0}):
         cell = make_cell(seed=3, n_targets=10, n_touches=26, n_validation=5, **kw)
-        session_from_dict(cell.session)                 # a 20 mm mis-touch is the fit's to flag
+        session_from_dict(cell.session)                 # a mis-touch (even 200 mm) is the fit's
     doc = session_doc()
     first = doc["observations"][0]["target"]
     doc["observations"] = [o for o in doc["observations"] if o["target"] == first]
