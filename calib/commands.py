@@ -62,19 +62,17 @@ def run_check(args) -> int:
     print(f"  touch              {counts['touch']}")
     print(f"  sight (pixel)      {counts['sight_pixel']}")
     print(f"  sight (camera_xyz) {counts['sight_camera_xyz']}")
-    both = [i for i, o in enumerate(_observations(s)) if o.get("type") == "touch"
-            and "joints_deg" in o and "tcp" in o]
-    if both:
-        gap = s.touch_disagreement_mm()
+    both = s.touches.with_both
+    if both.any():
+        gap = s.touch_disagreement_mm()[both]
         print(f"  largest joints/tcp disagreement (nominal model): {gap.max():.4f} mm "
-              f"over {len(both)} touches with both")
+              f"over {int(both.sum())} touches with both")
     else:
         print("  no touch carries both joints_deg and tcp")
+    if s.duplicates:
+        print(f"  exact duplicates    {len(s.duplicates)} (counted once): "
+              + "; ".join(s.duplicates[:3]) + (" …" if len(s.duplicates) > 3 else ""))
     return 0
-
-
-def _observations(session):
-    return session.raw.get("observations", []) if isinstance(session.raw, dict) else []
 
 
 def run_calibrate(args) -> int:
@@ -89,19 +87,34 @@ def run_calibrate(args) -> int:
     else:
         from calib.joint import NoiseModel, calibrate_joint
         from calib.params import Priors
-        for name in ("touch_noise", "pixel_noise", "prior_length", "prior_angle"):
-            if not getattr(args, name) > 0:
-                raise InputError("must be > 0", field="--" + name.replace("_", "-"))
-        if min(args.xyz_noise) <= 0:
-            raise InputError("must be > 0", field="--xyz-noise")
+        _check_fit_settings(args)
         noise = NoiseModel(args.touch_noise, args.pixel_noise, *args.xyz_noise)
         L, A = args.prior_length, args.prior_angle
         cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss,
                               noise=noise, priors=Priors(L, L, L, A, A))
+    from calib.verdict import report     # exit 3, nothing written, when it cannot be trusted
+    if status := report(cal, quiet=args.quiet):
+        return status
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)
     return 0
+
+
+# plausible ranges of the joint fit's settings (σ of a measurement, 1σ tolerances)
+FIT_SETTING_RANGES = {"touch_noise": (1e-4, 100.0), "pixel_noise": (1e-4, 100.0),
+                      "xyz_noise": (1e-4, 100.0), "prior_length": (1e-4, 1000.0),
+                      "prior_angle": (1e-4, 90.0)}
+
+
+def _check_fit_settings(args) -> None:
+    """Every noise and prior setting a finite number inside its plausible range."""
+    for name, (lo, hi) in FIT_SETTING_RANGES.items():
+        values = getattr(args, name)
+        for v in values if isinstance(values, (list, tuple)) else [values]:
+            if not lo <= v <= hi:        # also refuses NaN
+                raise InputError(f"{v} outside the plausible range [{lo:g}, {hi:g}]",
+                                 field="--" + name.replace("_", "-"))
 
 
 def _print_summary(cal, path) -> None:
@@ -117,8 +130,9 @@ def _print_summary(cal, path) -> None:
     print(f"  encoder scale {cal.encoder_scale_mm_per_count:.7f} mm/count")
     if cal.camera_to_belt is not None:
         C = cal.camera_to_belt
+        tilt_deg = rotation_angle_deg(orthonormalize(C[:3, :3]) @ np.diag([1, -1, -1]))
         print(f"  camera centre in belt frame {np.round(C[:3, 3], 2).tolist()} mm, "
-              f"view axis tilt {rotation_angle_deg(orthonormalize(C[:3, :3]) @ np.diag([1, -1, -1])):.3f} deg")
+              f"view axis tilt {tilt_deg:.3f} deg")
     res = cal.residuals or {}
     for key in ("touch_rms_mm", "pixel_rms_px", "camera_xyz_rms_mm"):
         if key in res and res[key] is not None:
@@ -144,10 +158,14 @@ def _print_summary(cal, path) -> None:
 
 def run_predict(args) -> int:
     from calib.calfile import load_calibration
-    from calib.predict import format_predictions, predict, read_sightings_csv, write_predictions
+    from calib.predict import (check_covariance_names, check_rows, format_predictions, predict,
+                               read_sightings_csv, write_predictions)
 
     cal = load_calibration(args.calibration)
+    if cal.covariance is not None:
+        check_covariance_names(cal, args.calibration)
     rows = read_sightings_csv(args.sightings)
+    check_rows(cal, rows)
     if cal.camera_to_belt is None:
         raise InputError("calibration has no camera_to_belt: it cannot use sightings",
                          source=args.calibration, field="camera_to_belt")
