@@ -1,75 +1,227 @@
-"""Pinhole camera with OpenCV distortion [k1, k2, p1, p2, k3] (SPEC §1), numpy only.
+"""The one camera model of sortcal (docs/spec.md §1): pinhole with skew and OpenCV distortion.
 
-Camera frame V: x right, y down, z along the optical axis. Pixels (u, v) as in
-``cv2.projectPoints``. The projection is written once (:func:`project_generic`) for numpy and
-casadi. ``camera_to_belt`` may be any invertible 4×4 (the paper's Eq. 15 gives an affine one):
-back-projection only needs the camera centre and a ray direction in belt coordinates.
+Camera frame V: x right, y down, z along the optical axis. Pixels (u, v) with the centre of pixel
+(0, 0) at (0, 0), as in ``cv2.projectPoints``. Distortion coefficients in OpenCV's order
+``[k1, k2, p1, p2, k3]``, optionally ``+ [k4, k5, k6]`` (rational) and ``+ [s1, s2, s3, s4]``
+(thin prism), so 4, 5, 8 or 12 numbers.
+
+Projection of a camera-frame point (x, y, z): x' = x/z, y' = y/z, r² = x'² + y'²,
+
+    radial = (1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶)
+    x'' = x' radial + 2 p1 x'y' + p2 (r² + 2x'²) + s1 r² + s2 r⁴
+    y'' = y' radial + p1 (r² + 2y'²) + 2 p2 x'y' + s3 r² + s4 r⁴
+    u = fx x'' + skew y'' + cx,   v = fy y'' + cy
+
+with ``skew = K[0, 1]``. This is OpenCV's model except that OpenCV's ``projectPoints`` ignores
+``K[0, 1]``; here the full K is used everywhere (calibration residual, ``predict``, runtime).
+
+Every function below is written once over plain arithmetic, so it runs on numpy arrays (float or
+complex, for complex-step derivatives) and on casadi symbols alike — like the Delta model in
+:mod:`kinematics.delta`. The few places that need more than arithmetic (the stopping test of
+the undistortion, NaN guards) pick their operations from the argument type; casadi is imported
+only when a casadi argument is given, so this module needs numpy only.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
-from kinematics.delta import NUMPY_OPS
+log = logging.getLogger(__name__)
+
+# the docs/spec.md §7 reference camera: 16 mm lens, 4.8 µm pixels, 2592×2048 sensor
+DEFAULT_IMAGE_SIZE = (2592, 2048)
+DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
+DIST_SIZES = (4, 5, 8, 12)
+UNDISTORT_TOL = 1e-12       # fixed-point step (normalised units) at which the inversion stops
+UNDISTORT_MAX_ITER = 50     # enough for |r²·k| ≲ 0.5 at the image corner; casadi runs all of them
+
+
+def is_symbolic(x) -> bool:
+    """True for casadi symbols/matrices (or a list/tuple holding one), False for numbers/numpy."""
+    if isinstance(x, (list, tuple)):
+        return any(is_symbolic(v) for v in x)
+    return type(x).__module__.split(".")[0] == "casadi"
+
+
+def _coefficients(dist):
+    """(k1..k6, p1, p2, s1..s4) from 4, 5, 8 or 12 numbers (missing ones are 0)."""
+    n = len(dist)
+    d = [dist[i] for i in range(n)] + [0.0] * (12 - n)
+    return _Coefficients(*d)
+
+
+@dataclass(frozen=True)
+class _Coefficients:
+    k1: object
+    k2: object
+    p1: object
+    p2: object
+    k3: object = 0.0
+    k4: object = 0.0
+    k5: object = 0.0
+    k6: object = 0.0
+    s1: object = 0.0
+    s2: object = 0.0
+    s3: object = 0.0
+    s4: object = 0.0
+
+    @property
+    def rational(self) -> bool:
+        return not all(isinstance(v, (int, float)) and v == 0 for v in (self.k4, self.k5, self.k6))
+
+
+def _radial_and_shift(x, y, c: _Coefficients):
+    """radial factor and the additive (tangential + thin prism) shift at normalised (x, y)."""
+    r2 = x * x + y * y
+    radial = 1 + r2 * (c.k1 + r2 * (c.k2 + r2 * c.k3))
+    if c.rational:
+        radial = radial / (1 + r2 * (c.k4 + r2 * (c.k5 + r2 * c.k6)))
+    dx = 2 * c.p1 * x * y + c.p2 * (r2 + 2 * x * x) + r2 * (c.s1 + r2 * c.s2)
+    dy = c.p1 * (r2 + 2 * y * y) + 2 * c.p2 * x * y + r2 * (c.s3 + r2 * c.s4)
+    return radial, dx, dy
+
+
+def distort(x, y, dist):
+    """Distorted normalised coordinates (x'', y'') of undistorted (x', y')."""
+    radial, dx, dy = _radial_and_shift(x, y, _coefficients(dist))
+    return x * radial + dx, y * radial + dy
+
+
+def undistort(xd, yd, dist, tol: float = UNDISTORT_TOL, max_iter: int = UNDISTORT_MAX_ITER):
+    """Undistorted normalised (x', y') of distorted (x'', y''): OpenCV's fixed-point inversion.
+
+    numpy: stops when the step is below ``tol`` (a NaN row stops it too; it stays NaN);
+    casadi: ``max_iter`` iterations unrolled.
+    """
+    c = _coefficients(dist)
+    x, y = xd, yd
+    symbolic = is_symbolic(xd) or is_symbolic(yd) or is_symbolic(dist)
+    for _ in range(max_iter):
+        radial, dx, dy = _radial_and_shift(x, y, c)
+        xn, yn = (xd - dx) / radial, (yd - dy) / radial
+        if not symbolic:
+            step = np.max(np.abs(xn - x) + np.abs(yn - y)) if np.size(xn) else 0.0
+            x, y = xn, yn
+            if not step > tol:
+                break
+        else:
+            x, y = xn, yn
+    return x, y
+
+
+def project_generic(p, K, dist, ops=None):
+    """(u, v) of camera-frame point components ``p = (x, y, z)``; numpy, complex or casadi.
+
+    ``K`` is indexable as ``K[row][col]`` (a 3×3 array, or the first two rows as lists);
+    ``K[0][1]`` is the skew. ``ops`` is accepted for symmetry with :mod:`kinematics.delta` and
+    not needed (projection is plain arithmetic).
+    """
+    xd, yd = distort(p[0] / p[2], p[1] / p[2], dist)
+    return K[0][0] * xd + K[0][1] * yd + K[0][2], K[1][1] * yd + K[1][2]
+
+
+def pixels_to_normalized(u, v, K, dist, tol: float = UNDISTORT_TOL,
+                         max_iter: int = UNDISTORT_MAX_ITER):
+    """Undistorted normalised coordinates (x', y') of pixels (u, v): the inverse of the
+    projection up to depth (K with skew inverted exactly, then :func:`undistort`)."""
+    yd = (v - K[1][2]) / K[1][1]
+    xd = (u - K[0][2] - K[0][1] * yd) / K[0][0]
+    if not is_symbolic(dist) and not np.any(np.asarray(dist, dtype=float)):
+        return xd, yd
+    return undistort(xd, yd, dist, tol, max_iter)
+
+
+def rays_to_plane(A, centre, rays, height_mm):
+    """Points (N,3) where rays meet the plane z = height, and the ray parameter s (N,).
+
+    ``A`` (3,3) turns camera-frame ray directions ``rays`` (N,3) into the target frame, whose
+    origin the camera centre is at ``centre`` (3,). ``height_mm`` scalar or (N,). numpy only:
+    a ray parallel to the plane, pointing away from it, or NaN gives a NaN row and s.
+    """
+    d = np.atleast_2d(np.asarray(rays, dtype=float)) @ np.asarray(A, dtype=float).T
+    centre = np.asarray(centre, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (np.asarray(height_mm, dtype=float) - centre[2]) / d[:, 2]
+    s = np.where(s > 0, s, np.nan)        # NaN compares False
+    return centre + s[:, None] * d, s
+
+
+def rays_to_height(camera_to_belt, rays_cam, height_mm) -> np.ndarray:
+    """Belt points (N,3) where camera rays (N,3) meet the plane z_C = height (NaN if none)."""
+    H = np.asarray(camera_to_belt, dtype=float)
+    return rays_to_plane(H[:3, :3], H[:3, 3], rays_cam, height_mm)[0]
 
 
 @dataclass(frozen=True)
 class Camera:
-    """Intrinsics: K (3,3) px, dist (5,) OpenCV order, image_size (width, height) px."""
+    """Intrinsics: K (3,3) px (K[0,1] = skew), dist (5, 8 or 12) OpenCV order, image_size (w, h).
+
+    Four distortion numbers are read as ``[k1, k2, p1, p2]`` and stored with k3 = 0.
+    """
 
     K: np.ndarray
-    dist: np.ndarray
-    image_size: tuple[int, int]
+    dist: np.ndarray = (0.0, 0.0, 0.0, 0.0, 0.0)
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
 
     def __post_init__(self):
         K = np.asarray(self.K, dtype=float)
-        d = np.zeros(5)
         dist = np.asarray(self.dist, dtype=float).ravel()
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError("K must be a finite 3x3 matrix with positive focal lengths")
-        if dist.size not in (4, 5) or not np.all(np.isfinite(dist)):
-            raise ValueError("dist must hold 4 or 5 finite numbers [k1, k2, p1, p2, k3]")
-        d[:dist.size] = dist
+        if dist.size not in DIST_SIZES or not np.all(np.isfinite(dist)):
+            raise ValueError("dist must hold 4, 5, 8 or 12 finite numbers [k1, k2, p1, p2, k3, ...]")
+        if dist.size == 4:
+            dist = np.append(dist, 0.0)
         w, h = (int(v) for v in self.image_size)
         if w <= 0 or h <= 0:
             raise ValueError("image_size must be two positive integers [width, height]")
         object.__setattr__(self, "K", K)
-        object.__setattr__(self, "dist", d)
+        object.__setattr__(self, "dist", dist)
         object.__setattr__(self, "image_size", (w, h))
 
+    # --- files --------------------------------------------------------------------------
     @classmethod
     def from_dict(cls, d: dict) -> "Camera":
-        return cls(d["K"], d.get("dist", [0, 0, 0, 0, 0]), tuple(d["image_size"]))
+        """From a ``camera`` block (K, dist, image_size; other keys ignored)."""
+        return cls(d["K"], d.get("dist", [0, 0, 0, 0, 0]), tuple(d.get("image_size", DEFAULT_IMAGE_SIZE)))
 
-    def to_dict(self) -> dict:
-        return {"K": self.K.tolist(), "dist": self.dist.tolist(),
-                "image_size": list(self.image_size)}
+    from_block = from_dict
 
+    def to_dict(self, **extra) -> dict:
+        """The ``camera`` block; ``extra`` keys (e.g. uncertainties) are added."""
+        block = {"K": self.K.tolist(), "dist": self.dist.tolist(), "image_size": list(self.image_size)}
+        block.update(extra)
+        return block
+
+    to_block = to_dict
+
+    # --- properties ---------------------------------------------------------------------
+    @property
+    def width(self) -> int:
+        return self.image_size[0]
+
+    @property
+    def height(self) -> int:
+        return self.image_size[1]
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    # --- the model ----------------------------------------------------------------------
     def project(self, points_cam) -> np.ndarray:
         """Pixels (N,2) of camera-frame points (N,3) mm."""
-        p = np.atleast_2d(np.asarray(points_cam, dtype=float))
-        u, v = project_generic(p.T, self.K, self.dist, NUMPY_OPS)
+        p = np.atleast_2d(np.asarray(points_cam))
+        u, v = project_generic(p.T, self.K, self.dist)
         return np.stack([u, v], axis=-1)
 
-    def normalized_rays(self, pixels, iterations: int = 20) -> np.ndarray:
-        """Undistorted normalised coordinates (N,2) (x/z, y/z) of pixels (N,2).
-
-        Fixed-point inversion of the distortion as in OpenCV's ``undistortPoints``.
-        """
+    def normalized_rays(self, pixels, tol: float = UNDISTORT_TOL,
+                        max_iter: int = UNDISTORT_MAX_ITER) -> np.ndarray:
+        """Undistorted normalised coordinates (N,2) (x/z, y/z) of pixels (N,2)."""
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
-        K = self.K
-        yd = (uv[:, 1] - K[1, 2]) / K[1, 1]
-        xd = (uv[:, 0] - K[0, 2]) / K[0, 0]
-        k1, k2, p1, p2, k3 = self.dist
-        x, y = xd.copy(), yd.copy()
-        for _ in range(iterations):
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            x = (xd - dx) / radial
-            y = (yd - dy) / radial
+        x, y = pixels_to_normalized(uv[:, 0], uv[:, 1], self.K, self.dist, tol, max_iter)
         return np.stack([x, y], axis=-1)
 
     def in_image(self, pixels, margin_px: float = 0.0) -> np.ndarray:
@@ -79,34 +231,18 @@ class Camera:
             return ((uv[:, 0] >= margin_px) & (uv[:, 0] <= w - 1 - margin_px)
                     & (uv[:, 1] >= margin_px) & (uv[:, 1] <= h - 1 - margin_px))
 
+    def scaled(self, factor: float) -> "Camera":
+        """The same lens on a sensor binned by ``factor`` (e.g. 0.5 → half-size images).
 
-def project_generic(p, K, dist, ops=None):
-    """(u, v) of camera-frame point components p = (x, y, z), OpenCV model; numpy or casadi.
-
-    As ``cv2.projectPoints``, only fx, fy, cx, cy of K are used (a skew entry is ignored).
-    """
-    x, y = p[0] / p[2], p[1] / p[2]
-    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return K[0][0] * xd + K[0][2], K[1][1] * yd + K[1][2]
-
-
-def rays_to_height(camera_to_belt, rays_cam, height_mm) -> np.ndarray:
-    """Belt points (N,3) where camera rays meet the plane z_C = height.
-
-    rays_cam: (N,3) ray directions in the camera frame (e.g. [x_n, y_n, 1] or a camera_xyz
-    point); height_mm: scalar or (N,). Rays parallel to the plane give NaN.
-    """
-    H = np.asarray(camera_to_belt, dtype=float)
-    d = np.atleast_2d(np.asarray(rays_cam, dtype=float)) @ H[:3, :3].T
-    centre = H[:3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = (np.asarray(height_mm, dtype=float) - centre[2]) / d[:, 2]
-    s = np.where(np.isfinite(s) & (s > 0), s, np.nan)
-    return centre + s[:, None] * d
+        Pixel-centre convention kept: a pixel centre at u in the full image is at
+        (u + 0.5)·factor − 0.5 in the scaled image.
+        """
+        K = self.K.copy()
+        K[0, :2] *= factor
+        K[1, 1] *= factor
+        K[0, 2] = (K[0, 2] + 0.5) * factor - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * factor - 0.5
+        return Camera(K, self.dist.copy(), (round(self.width * factor), round(self.height * factor)))
 
 
 def pixels_to_belt(camera: Camera, camera_to_belt, pixels, height_mm) -> np.ndarray:
@@ -118,7 +254,7 @@ def pixels_to_belt(camera: Camera, camera_to_belt, pixels, height_mm) -> np.ndar
 
 def camera_xyz_to_belt(camera_to_belt, points_cam, height_mm=None) -> np.ndarray:
     """Belt coordinates (N,3) of camera-frame points; with a height, moved along the camera
-    ray onto the plane at that height (SPEC §5)."""
+    ray onto the plane at that height (docs/spec.md §5)."""
     p = np.atleast_2d(np.asarray(points_cam, dtype=float))
     if height_mm is None:
         H = np.asarray(camera_to_belt, dtype=float)

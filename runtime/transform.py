@@ -1,10 +1,11 @@
-"""Detection → belt → robot → command, precomputed for the sorter's loop (SPEC §1, §2).
+"""Detection → belt → robot → command, precomputed for the sorter's loop (docs/spec.md §1, §2).
 
 The chain is the one of :class:`calib.calfile.Calibration` (and must agree with it; the tests
 check this), rewritten with the constant parts of the calibration precomputed so that a frame
 of detections costs a handful of numpy calls:
 
-* pixel (u, v) → undistorted normalised ray (x_n, y_n, 1) in the camera frame V;
+* pixel (u, v) → undistorted normalised ray (x_n, y_n, 1) in the camera frame V (the one camera
+  model, :mod:`kinematics.camera`);
 * ray → belt frame C on the plane z_C = height (parallax correction: the lump's top surface);
 * belt point at the frame's encoder reading → carried along X_C by ``f·Δ(E_now, E_seen)``;
 * belt → robot frame R (``belt_to_robot``) → nominal-controller command (in :mod:`runtime.safety`).
@@ -17,6 +18,7 @@ import numpy as np
 
 from calib.calfile import Calibration
 from kinematics.belt import encoder_delta
+from kinematics.camera import UNDISTORT_MAX_ITER, UNDISTORT_TOL, pixels_to_normalized, rays_to_plane
 
 
 class FrameTransform:
@@ -26,7 +28,8 @@ class FrameTransform:
     the camera centre and ray directions in belt coordinates are used.
     """
 
-    def __init__(self, cal: Calibration, undistort_tol: float = 1e-12, undistort_max_iter: int = 30):
+    def __init__(self, cal: Calibration, undistort_tol: float = UNDISTORT_TOL,
+                 undistort_max_iter: int = UNDISTORT_MAX_ITER):
         self.cal = cal
         self.f_mm_per_count = float(cal.encoder_scale_mm_per_count)
         self.bits = int(cal.encoder_bits)
@@ -40,12 +43,10 @@ class FrameTransform:
             self.A_vc = H_vc[:3, :3].copy()                  # ray directions V → C
             self.c_vc = H_vc[:3, 3].copy()                   # camera centre in C
         if cal.camera is not None:
-            K = cal.camera.K
-            self.fx, self.fy, self.cx, self.cy, self.skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+            self.K = cal.camera.K.copy()
             self.dist = cal.camera.dist.copy()
-            self.has_distortion = bool(np.any(self.dist != 0))
             self.image_size = cal.camera.image_size
-            self.f_mean_px = 0.5 * (self.fx + self.fy)
+            self.f_mean_px = 0.5 * (self.K[0, 0] + self.K[1, 1])
         self.undistort_tol = undistort_tol
         self.undistort_max_iter = undistort_max_iter
 
@@ -57,28 +58,11 @@ class FrameTransform:
 
     # --- camera → belt ----------------------------------------------------------------
     def normalized(self, u, v):
-        """Undistorted normalised coordinates (x_n, y_n), each (N,), of pixels u, v (N,).
-
-        Same fixed-point inversion as ``Camera.normalized_rays`` (OpenCV's undistortPoints),
-        stopped when it has converged instead of after a fixed count.
-        """
-        yd = (np.asarray(v, dtype=float) - self.cy) / self.fy
-        xd = (np.asarray(u, dtype=float) - self.cx - self.skew * yd) / self.fx
-        if not self.has_distortion:
-            return xd, yd
-        k1, k2, p1, p2, k3 = self.dist
-        x, y = xd, yd
-        for _ in range(self.undistort_max_iter):
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            xy2 = 2.0 * x * y
-            xn = (xd - (p1 * xy2 + p2 * (r2 + 2.0 * x * x))) / radial
-            yn = (yd - (p1 * (r2 + 2.0 * y * y) + p2 * xy2)) / radial
-            step = np.max(np.abs(xn - x) + np.abs(yn - y)) if xn.size else 0.0
-            x, y = xn, yn
-            if not step > self.undistort_tol:   # also stops on NaN (the row is dropped later)
-                break
-        return x, y
+        """Undistorted normalised coordinates (x_n, y_n), each (N,), of pixels u, v (N,):
+        :func:`kinematics.camera.pixels_to_normalized` (skew and distortion inverted), stopped
+        when the fixed point has converged."""
+        return pixels_to_normalized(np.asarray(u, dtype=float), np.asarray(v, dtype=float),
+                                    self.K, self.dist, self.undistort_tol, self.undistort_max_iter)
 
     def rays_to_belt(self, rx, ry, rz, height_mm):
         """Belt points (N,3) where camera rays (rx, ry, rz) meet the plane z_C = height, and the
@@ -91,19 +75,7 @@ class FrameTransform:
         rays[:, 0] = rx
         rays[:, 1] = ry
         rays[:, 2] = rz
-        d = rays @ self.A_vc.T
-        dz = d[:, 2]
-        if not (n and np.abs(dz).min() > 0):     # a zero, NaN or no ray: guard the division
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = (height_mm - self.c_vc[2]) / dz
-        else:
-            s = (height_mm - self.c_vc[2]) / dz
-        pos = s > 0
-        if not pos.all():
-            s[~pos] = np.nan                  # behind the camera, parallel or NaN input
-        d *= s[:, None]
-        d += self.c_vc
-        return d, s
+        return rays_to_plane(self.A_vc, self.c_vc, rays, height_mm)
 
     def pixels_to_belt(self, u, v, height_mm):
         """Belt points (N,3) of pixels on the plane at ``height_mm`` (scalar or (N,)), and the
@@ -113,7 +85,7 @@ class FrameTransform:
 
     def camera_xyz_to_belt(self, xyz, height_mm=None):
         """Belt points (N,3) of camera-frame points (N,3); with a height, moved along the camera
-        ray onto that plane (SPEC §5). Returns (points, depth) with depth = camera z (mm)."""
+        ray onto that plane (docs/spec.md §5). Returns (points, depth) with depth = camera z (mm)."""
         p = np.atleast_2d(np.asarray(xyz, dtype=float))
         if height_mm is None:
             return p @ self.A_vc.T + self.c_vc, p[:, 2].copy()

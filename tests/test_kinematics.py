@@ -1,4 +1,4 @@
-"""Delta kinematics (SPEC §2), its casadi twin, the pinocchio cross-check, SE(3), belt, camera."""
+"""Delta kinematics (docs/spec.md §2), its casadi twin, the pinocchio cross-check, SE(3), belt, camera."""
 import math
 
 import casadi as ca
@@ -154,7 +154,10 @@ def test_camera_projection_matches_opencv_and_inverts():
     P = rng.uniform([-300, -250, 850], [300, 250, 950], (30, 3))
     uv = cam.project(P)
     ref, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), cam.K, cam.dist)
-    assert np.abs(uv - ref[:, 0]).max() < 1e-8
+    ref = ref[:, 0]
+    # OpenCV ignores K[0, 1]; our model applies it: u = fx x'' + skew y'' + cx
+    ref[:, 0] += cam.K[0, 1] * (ref[:, 1] - cam.K[1, 2]) / cam.K[1, 1]
+    assert np.abs(uv - ref).max() < 1e-8
     xy = cam.normalized_rays(uv)
     assert np.abs(xy - P[:, :2] / P[:, 2:]).max() < 1e-10
 
