@@ -39,6 +39,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--belt-level", type=float, default=None, metavar="GREY",
                    help="belt grey level (default: estimated per image)")
     p.set_defaults(func=run)
+    from perception.intrinsics_cli import add_parser as add_intrinsics_parser
+    add_intrinsics_parser(subparsers)
 
 
 def _settings(args):

@@ -1,0 +1,200 @@
+"""Calibration boards: ChArUco, chessboard, symmetric and asymmetric circle grids (docs/spec.md §13).
+
+A :class:`Board` knows its points in the board frame (mm; x along the columns, y along the rows,
+z = 0 on the board) and detects them in a greyscale image with OpenCV's detectors:
+
+* ``charuco``: ``CharucoDetector.detectBoard`` (sub-pixel corners from the detector itself);
+  ``squares`` = (columns, rows) of squares; ``marker_mm`` and ``dictionary`` needed;
+* ``chessboard``: ``findChessboardCornersSB`` (sub-pixel by its own fit); ``squares`` =
+  (columns, rows) of squares, so (columns − 1) × (rows − 1) inner corners;
+* ``circles``: ``findCirclesGrid`` symmetric; ``squares`` = circles per row and rows,
+  ``square_mm`` = centre spacing;
+* ``acircles``: ``findCirclesGrid`` asymmetric; ``squares`` = circles per row and rows,
+  ``square_mm`` = the spacing between neighbouring rows and between a circle and the next one in
+  the same row divided by 2 (OpenCV's sample convention: x = (2j + i mod 2)·s, y = i·s).
+
+:func:`render_view` draws a board as a camera with known intrinsics sees it (for tests and
+benchmarks with exact truth).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+KINDS = ("charuco", "chessboard", "circles", "acircles")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Points found in one image: pixels (N,2) and their board-frame coordinates (N,3) mm."""
+
+    pixels: np.ndarray
+    board_mm: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.pixels)
+
+
+@dataclass(frozen=True)
+class Board:
+    kind: str
+    squares: tuple[int, int]
+    square_mm: float
+    marker_mm: float | None = None
+    dictionary: str = "DICT_6X6_250"
+    legacy_pattern: bool = False
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"board must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        c, r = (int(v) for v in self.squares)
+        if c < 2 or r < 2:
+            raise ValueError(f"a board needs at least 2 × 2 squares or circles, got {c} × {r}")
+        if not self.square_mm > 0:
+            raise ValueError(f"square size must be > 0 mm, got {self.square_mm}")
+        if self.kind == "charuco" and not (self.marker_mm and 0 < self.marker_mm < self.square_mm):
+            raise ValueError("a ChArUco board needs --marker-mm between 0 and the square size")
+        object.__setattr__(self, "squares", (c, r))
+
+    # --- geometry ---------------------------------------------------------------------------
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        """OpenCV's pattern size (points per row, rows) for the grid detectors."""
+        c, r = self.squares
+        return (c - 1, r - 1) if self.kind == "chessboard" else (c, r)
+
+    def points_mm(self) -> np.ndarray:
+        """All board points (N,3) mm in the detector's order."""
+        if self.kind == "charuco":
+            return np.asarray(self.charuco().getChessboardCorners(), float).reshape(-1, 3)
+        n, m = self.pattern_size
+        j, i = np.meshgrid(np.arange(n), np.arange(m))
+        s = self.square_mm
+        if self.kind == "chessboard":
+            x, y = (j + 1) * s, (i + 1) * s      # inner corners, origin at the outer corner
+        elif self.kind == "circles":
+            x, y = (j + 1) * s, (i + 1) * s      # a margin of one spacing
+        else:
+            x, y = (2 * j + i % 2 + 1) * s, (i + 1) * s
+        return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+    def size_mm(self) -> tuple[float, float]:
+        """Printed extent (width, height) mm, margins included."""
+        if self.kind in ("charuco", "chessboard"):
+            return self.squares[0] * self.square_mm, self.squares[1] * self.square_mm
+        p = self.points_mm()
+        return float(p[:, 0].max() + self.square_mm), float(p[:, 1].max() + self.square_mm)
+
+    def circle_radius_mm(self) -> float:
+        return 0.3 * self.square_mm if self.kind == "circles" else 0.4 * self.square_mm
+
+    def charuco(self):
+        import cv2
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        board = cv2.aruco.CharucoBoard(self.squares, self.square_mm, self.marker_mm, d)
+        board.setLegacyPattern(self.legacy_pattern)
+        return board
+
+    # --- detection ----------------------------------------------------------------------------
+    def detect(self, image: np.ndarray) -> Detection:
+        """Board points in a greyscale uint8 image; an empty Detection when the board is not found."""
+        import cv2
+        empty = Detection(np.zeros((0, 2)), np.zeros((0, 3)))
+        if self.kind == "charuco":
+            return self._detect_charuco(image) or empty
+        if self.kind == "chessboard":
+            flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
+            ok, pts = cv2.findChessboardCornersSB(image, self.pattern_size, flags=flags)
+        else:
+            flags = cv2.CALIB_CB_SYMMETRIC_GRID if self.kind == "circles" else cv2.CALIB_CB_ASYMMETRIC_GRID
+            ok, pts = cv2.findCirclesGrid(image, self.pattern_size, flags=flags,
+                                          blobDetector=_blob_detector(image.shape))
+        if not ok or pts is None:
+            return empty
+        return Detection(np.asarray(pts, float).reshape(-1, 2), self.points_mm())
+
+    def _detect_charuco(self, image):
+        import cv2
+        detector = cv2.aruco.CharucoDetector(self.charuco())
+        corners, ids, _, _ = detector.detectBoard(image)
+        if corners is None or ids is None or len(ids) == 0:
+            return None
+        ids = np.asarray(ids, int).ravel()
+        return Detection(np.asarray(corners, float).reshape(-1, 2), self.points_mm()[ids])
+
+    # --- drawing ------------------------------------------------------------------------------
+    def draw(self, px_per_mm: float) -> np.ndarray:
+        """The printed board as a uint8 image at ``px_per_mm`` (pixel centres at (i + 0.5)/px_per_mm)."""
+        import cv2
+        w_mm, h_mm = self.size_mm()
+        W, H = int(round(w_mm * px_per_mm)), int(round(h_mm * px_per_mm))
+        if self.kind == "charuco":
+            return self.charuco().generateImage((W, H), marginSize=0, borderBits=1)
+        if self.kind == "chessboard":
+            yy, xx = np.mgrid[0:H, 0:W]
+            sq = self.square_mm * px_per_mm
+            return np.where(((xx + 0.5) // sq + (yy + 0.5) // sq) % 2 == 0, 0, 255).astype(np.uint8)
+        img = np.full((H, W), 255, np.uint8)
+        shift = 4
+        for x, y, _ in self.points_mm():
+            c = (int(round(x * px_per_mm * 16 - 8)), int(round(y * px_per_mm * 16 - 8)))
+            r = int(round(self.circle_radius_mm() * px_per_mm * 16))
+            cv2.circle(img, c, r, 0, -1, lineType=cv2.LINE_AA, shift=shift)
+        return img
+
+
+def _blob_detector(shape):
+    """A blob detector for circle grids whose dots may be large in the image."""
+    import cv2
+    p = cv2.SimpleBlobDetector_Params()
+    p.minArea = 10
+    p.maxArea = float(shape[0] * shape[1]) / 20
+    p.filterByConvexity = False
+    p.minCircularity = 0.5
+    return cv2.SimpleBlobDetector_create(p)
+
+
+_RAYS: dict = {}
+
+
+def _ray_grid(camera, k: int) -> np.ndarray:
+    """Camera-frame rays (N,3) of k×k sample points per pixel, row-major (cached per camera)."""
+    from kinematics.camera import pixels_to_normalized
+    key = (camera.K.tobytes(), camera.dist.tobytes(), camera.image_size, k)
+    if key not in _RAYS:
+        w, h = camera.image_size
+        offsets = (np.arange(k) + 0.5) / k - 0.5
+        uu, vv = np.meshgrid(np.arange(w * k) // k + np.tile(offsets, w),
+                             np.arange(h * k) // k + np.tile(offsets, h))
+        x, y = pixels_to_normalized(uu.ravel(), vv.ravel(), camera.K, camera.dist)
+        _RAYS.clear()
+        _RAYS[key] = np.column_stack([x, y, np.ones_like(x)])
+    return _RAYS[key]
+
+
+def render_view(board: Board, camera, rvec, tvec, px_per_mm: float = 8.0,
+                background: int = 128, supersample: int = 3) -> np.ndarray:
+    """What ``camera`` (kinematics.camera.Camera, any distortion) sees of ``board`` at pose
+    (rvec, tvec) (board → camera, OpenCV convention): the rays of ``supersample``² points per
+    image pixel are intersected with the board plane, the printed board is sampled there
+    (bilinear) and the samples averaged, so the truth is exact up to the print's resolution."""
+    import cv2
+    w, h = camera.image_size
+    k = int(supersample)
+    R, _ = cv2.Rodrigues(np.asarray(rvec, float))
+    t = np.asarray(tvec, float).ravel()
+    rays = _ray_grid(camera, k) @ R                               # ray directions in the board frame
+    origin = -R.T @ t                                             # camera centre in the board frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = -origin[2] / rays[:, 2]
+    pb = origin + s[:, None] * rays
+    map_x = (pb[:, 0] * px_per_mm - 0.5).reshape(h * k, w * k).astype(np.float32)
+    map_y = (pb[:, 1] * px_per_mm - 0.5).reshape(h * k, w * k).astype(np.float32)
+    map_x[~(s > 0).reshape(h * k, w * k)] = -1e6
+    fine = cv2.remap(board.draw(px_per_mm), map_x, map_y, cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=background)
+    return cv2.resize(fine, (w, h), interpolation=cv2.INTER_AREA)

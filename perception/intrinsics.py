@@ -1,0 +1,342 @@
+"""Camera intrinsics from board images with model selection and trust checks (docs/spec.md §13).
+
+Steps (``sortcal intrinsics``):
+
+1. detect the board in every image (:mod:`perception.boards`; the detectors refine to sub-pixel
+   themselves: ChArUco corners, ``findChessboardCornersSB``, circle-grid blob centres);
+2. fit each candidate distortion model with ``cv2.calibrateCamera`` — ``k1k2`` (k3 fixed at 0),
+   ``k3`` (OpenCV's default five), ``rational`` (+k4..k6), ``prism`` (+ thin prism s1..s4);
+3. leave one view out: fit on the others, find the held-out view's pose with those intrinsics,
+   measure its reprojection RMS. The paired per-view differences give each model's
+   leave-one-view-out (LOVO) error and its standard error;
+4. choose: the models within 2 standard errors of the best LOVO error are indistinguishable;
+   among them the reference ``k3`` when it is one of them, else the simplest;
+5. uncertainty: OpenCV-style covariance from the Jacobian (residual variance scaled), then
+   inflated by the leave-one-view-out jackknife when the views disagree more than it says
+   (OpenCV's σ assumes independent pixel errors and is optimistic across views);
+6. trust checks (exit 3 when any fails): ≥ :data:`MIN_VIEWS` views, image coverage, σ(f)/f,
+   the chosen model's LOVO error vs its fit RMS, a forced model against the selection.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MODEL_NAMES = ("k1k2", "k3", "rational", "prism")
+REFERENCE_MODEL = "k3"
+N_DIST = {"k1k2": 5, "k3": 5, "rational": 8, "prism": 12}
+MIN_VIEWS_USABLE = 3          # fewer: refused (exit 2)
+MIN_VIEWS = 8                 # fewer: warned (exit 3)
+MIN_POINTS_PER_VIEW = 6
+MAX_REL_SIGMA_F = 0.005       # σ(f)/f above this: warned
+MIN_COVERED_FRACTION = 0.5    # of the 8×6 cells of the image holding a board point
+COVERAGE_GRID = (8, 6)
+CORNER_GRID = 4               # an image corner is covered if its 1/4 × 1/4 cell holds a point
+SAME_LOVO_SE = 2.0            # LOVO differences within this many standard errors are ties
+MAX_LOVO_OVER_FIT = 1.5       # LOVO RMS above this × fit RMS: the model does not generalise
+MODEL_DISAGREEMENT_SIGMA = 3.0
+
+
+def _flags(model: str) -> int:
+    import cv2
+    return {"k1k2": cv2.CALIB_FIX_K3, "k3": 0, "rational": cv2.CALIB_RATIONAL_MODEL,
+            "prism": cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL}[model]
+
+
+def free_dist(model: str) -> list[int]:
+    """Indices of the fitted distortion coefficients (k1k2 holds k3 = dist[4] at 0)."""
+    return [0, 1, 2, 3] if model == "k1k2" else list(range(N_DIST[model]))
+
+
+def param_names(model: str) -> list[str]:
+    """Names of the fitted parameters, the order of the covariance."""
+    from kinematics.camera import DIST_NAMES
+    return ["fx", "fy", "cx", "cy"] + [DIST_NAMES[i] for i in free_dist(model)]
+
+
+@dataclass
+class Views:
+    """Detected points per view: pixels (N_i,2) and board points (N_i,3); names; image size."""
+
+    pixels: list
+    board_mm: list
+    names: list
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.pixels)
+
+    def subset(self, keep) -> "Views":
+        return Views([self.pixels[i] for i in keep], [self.board_mm[i] for i in keep],
+                     [self.names[i] for i in keep], self.image_size)
+
+    @property
+    def n_points(self) -> int:
+        return int(sum(len(p) for p in self.pixels))
+
+
+@dataclass
+class Fit:
+    model: str
+    K: np.ndarray
+    dist: np.ndarray
+    rms_px: float
+    rvecs: list
+    tvecs: list
+    cov: np.ndarray | None = None           # over param_names(model)
+    lovo_px: np.ndarray | None = None       # per held-out view RMS
+    jackknife: np.ndarray | None = None     # (n_views, 4) fx, fy, cx, cy of the LOVO fits
+    sigma_scale: float = 1.0
+
+    @property
+    def f_sigma(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov)[:2])
+
+    @property
+    def lovo_rms_px(self) -> float:
+        return float(np.sqrt(np.mean(self.lovo_px ** 2)))
+
+
+def fit_model(views: Views, model: str) -> Fit:
+    import cv2
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    obj = [b.astype(np.float32) for b in views.board_mm]
+    img = [p.astype(np.float32) for p in views.pixels]
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(obj, img, views.image_size, None, None,
+                                                     flags=_flags(model), criteria=crit)
+    dist = np.asarray(dist, float).ravel()[:N_DIST[model]]
+    return Fit(model, np.asarray(K, float), dist, float(rms),
+               [np.asarray(r, float).ravel() for r in rvecs], [np.asarray(t, float).ravel() for t in tvecs])
+
+
+def view_rms(K, dist, board_mm, pixels) -> float:
+    """Reprojection RMS (px) of one view whose pose is fitted with fixed intrinsics."""
+    import cv2
+    obj, img = board_mm.astype(np.float64), pixels.astype(np.float64)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist)
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+
+
+def covariance(fit: Fit, views: Views) -> np.ndarray:
+    """Covariance of param_names(fit.model) from the Jacobian of all views (poses included)."""
+    import cv2
+    cols = [6, 7, 8, 9] + [10 + i for i in free_dist(fit.model)]   # f (2), c (2), dist
+    n_int = len(cols)
+    n_v = len(views)
+    blocks, res = [], []
+    for i in range(n_v):
+        proj, J = cv2.projectPoints(views.board_mm[i].astype(np.float64), fit.rvecs[i], fit.tvecs[i],
+                                    fit.K, _dist14(fit.dist))
+        res.append((proj.reshape(-1, 2) - views.pixels[i]).ravel())
+        blocks.append(J)
+    m = sum(len(r) for r in res)
+    A = np.zeros((m, n_int + 6 * n_v))
+    row = 0
+    for i, J in enumerate(blocks):
+        k = J.shape[0]
+        A[row:row + k, :n_int] = J[:, cols]
+        A[row:row + k, n_int + 6 * i:n_int + 6 * i + 6] = J[:, :6]   # rvec, tvec
+        row += k
+    r = np.concatenate(res)
+    dof = max(m - A.shape[1], 1)
+    sigma2 = float(r @ r) / dof
+    full = np.linalg.pinv(A.T @ A) * sigma2
+    return full[:n_int, :n_int]
+
+
+def _dist14(dist):
+    d = np.zeros(14)
+    d[:len(dist)] = dist
+    return d
+
+
+def leave_one_view_out(views: Views, fit: Fit) -> None:
+    """Fill ``fit.lovo_px`` and ``fit.jackknife`` (one fit per held-out view)."""
+    n = len(views)
+    lovo, jk = np.zeros(n), np.zeros((n, 4))
+    for i in range(n):
+        sub = fit_model(views.subset([j for j in range(n) if j != i]), fit.model)
+        lovo[i] = view_rms(sub.K, sub.dist, views.board_mm[i], views.pixels[i])
+        jk[i] = sub.K[0, 0], sub.K[1, 1], sub.K[0, 2], sub.K[1, 2]
+    fit.lovo_px, fit.jackknife = lovo, jk
+
+
+def jackknife_scale(fit: Fit) -> float:
+    """How much the LOVO jackknife σ of fx, fy, cx, cy exceeds the Jacobian σ (≥ 1)."""
+    n = len(fit.jackknife)
+    jk = np.sqrt((n - 1) / n * np.sum((fit.jackknife - fit.jackknife.mean(0)) ** 2, axis=0))
+    sig = np.sqrt(np.diag(fit.cov)[:4])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(sig > 0, jk / sig, np.inf)
+    return float(max(1.0, np.nanmax(ratio)))
+
+
+def select_model(fits: dict) -> tuple[str, str]:
+    """(model, reason) by the LOVO rule of the module docstring."""
+    names = [m for m in MODEL_NAMES if m in fits]
+    best = min(names, key=lambda m: fits[m].lovo_rms_px)
+    tied = []
+    for m in names:
+        d = fits[m].lovo_px ** 2 - fits[best].lovo_px ** 2
+        se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
+        if m == best or np.mean(d) <= SAME_LOVO_SE * se:
+            tied.append(m)
+    lovo = ", ".join(f"{m} {fits[m].lovo_rms_px:.3f}" for m in names)
+    if len(tied) == 1:
+        return best, f"lowest leave-one-view-out RMS, significantly ({lovo} px)"
+    chosen = REFERENCE_MODEL if REFERENCE_MODEL in tied else tied[0]
+    why = "the reference five-coefficient model" if chosen == REFERENCE_MODEL else "the simplest"
+    return chosen, (f"leave-one-view-out RMS ({lovo} px): {', '.join(tied)} within "
+                    f"{SAME_LOVO_SE:g} standard errors of the best; {chosen} is {why} among them")
+
+
+def coverage(views: Views) -> dict:
+    """Fraction of the image's 8×6 cells holding a board point and which corners are covered."""
+    w, h = views.image_size
+    gx, gy = COVERAGE_GRID
+    pts = np.concatenate(views.pixels)
+    cx = np.clip((pts[:, 0] / w * gx).astype(int), 0, gx - 1)
+    cy = np.clip((pts[:, 1] / h * gy).astype(int), 0, gy - 1)
+    cells = np.zeros((gy, gx), bool)
+    cells[cy, cx] = True
+    qx = np.clip((pts[:, 0] / w * CORNER_GRID).astype(int), 0, CORNER_GRID - 1)
+    qy = np.clip((pts[:, 1] / h * CORNER_GRID).astype(int), 0, CORNER_GRID - 1)
+    last = CORNER_GRID - 1
+    corners = {name: bool(np.any((qx == ix) & (qy == iy))) for name, ix, iy in
+               (("top_left", 0, 0), ("top_right", last, 0), ("bottom_left", 0, last),
+                ("bottom_right", last, last))}
+    return {"fraction": float(cells.mean()), "corners": corners, "cells": cells.tolist()}
+
+
+def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: str) -> list[str]:
+    """Reasons not to trust the result (empty when it is usable)."""
+    out = []
+    if len(views) < MIN_VIEWS:
+        out.append(f"too few views: {len(views)} < {MIN_VIEWS}")
+    if cover["fraction"] < MIN_COVERED_FRACTION:
+        out.append(f"poor coverage: board points in {cover['fraction']:.0%} of the image cells "
+                   f"(want ≥ {MIN_COVERED_FRACTION:.0%})")
+    missing = [k for k, v in cover["corners"].items() if not v]
+    if missing:
+        out.append(f"image corners without board points: {', '.join(missing)}")
+    rel = fit.f_sigma / np.array([fit.K[0, 0], fit.K[1, 1]])
+    if np.max(rel) > MAX_REL_SIGMA_F:
+        out.append(f"focal length uncertain: σ(fx)/fx = {rel[0]:.2%}, σ(fy)/fy = {rel[1]:.2%} "
+                   f"(> {MAX_REL_SIGMA_F:.1%}; σ includes the jackknife scale {fit.sigma_scale:.2f})")
+    if fit.lovo_rms_px > MAX_LOVO_OVER_FIT * fit.rms_px:
+        out.append(f"unstable across views: leave-one-view-out RMS {fit.lovo_rms_px:.3f} px > "
+                   f"{MAX_LOVO_OVER_FIT:g} × fit RMS {fit.rms_px:.3f} px")
+    if selected != fit.model:
+        ref = fits[selected]
+        dz = abs(fit.K[0, 0] - ref.K[0, 0]) / np.hypot(fit.f_sigma[0], ref.f_sigma[0])
+        out.append(f"forced model {fit.model} is not the one the views select ({selected}); "
+                   f"fx {fit.K[0, 0]:.1f} vs {ref.K[0, 0]:.1f} px ({dz:.1f} σ apart)")
+    return out
+
+
+@dataclass
+class IntrinsicsReport:
+    fit: Fit
+    fits: dict
+    selected: str
+    reason: str
+    coverage: dict
+    warnings: list = field(default_factory=list)
+    views: Views | None = None
+
+    def camera_block(self) -> dict:
+        from kinematics.camera import Camera
+        f = self.fit
+        names = param_names(f.model)
+        cam = Camera(f.K, f.dist, self.views.image_size)
+        return cam.to_dict(
+            covariance={"names": names, "matrix": f.cov.tolist(),
+                        "sigma_scale": f.sigma_scale,
+                        "method": "Jacobian (residual variance) × leave-one-view-out jackknife scale"},
+            std={n: float(s) for n, s in zip(names, np.sqrt(np.diag(f.cov)), strict=True)},
+            model=f.model, reprojection_rms_px=f.rms_px, lovo_rms_px=f.lovo_rms_px,
+            views=len(self.views), corners=self.views.n_points,
+            coverage={"fraction": self.coverage["fraction"], "corners": self.coverage["corners"]},
+            selection={"chosen": self.selected, "reason": self.reason,
+                       "candidates": [_candidate(m) for m in self.fits.values()]},
+            warnings=list(self.warnings), images=list(self.views.names))
+
+
+def _candidate(f: Fit) -> dict:
+    return {"model": f.model, "rms_px": f.rms_px, "lovo_rms_px": f.lovo_rms_px,
+            "fx": float(f.K[0, 0]), "fy": float(f.K[1, 1]), "cx": float(f.K[0, 2]),
+            "cy": float(f.K[1, 2]), "sigma_fx": float(f.f_sigma[0])}
+
+
+def calibrate_views(views: Views, model: str | None = None,
+                    candidates=MODEL_NAMES) -> IntrinsicsReport:
+    """Fit the candidates, select (or use the forced ``model``), scale σ, run the trust checks."""
+    fits = {}
+    for m in candidates:
+        f = fit_model(views, m)
+        f.cov = covariance(f, views)
+        leave_one_view_out(views, f)
+        f.sigma_scale = jackknife_scale(f)
+        f.cov = f.cov * f.sigma_scale ** 2
+        fits[m] = f
+    selected, reason = select_model(fits)
+    chosen = fits[model] if model else fits[selected]
+    cover = coverage(views)
+    warns = trust_warnings(chosen, views, cover, fits, selected)
+    for w in warns:
+        log.warning("intrinsics: %s", w)
+    return IntrinsicsReport(chosen, fits, selected, reason, cover, warns, views)
+
+
+def detect_views(board, images: list) -> Views:
+    """Views from (name, greyscale image) pairs; images without a usable board are skipped."""
+    pixels, board_mm, names, size = [], [], [], None
+    for name, img in images:
+        h, w = img.shape[:2]
+        if size is None:
+            size = (w, h)
+        elif size != (w, h):
+            from calib.errors import InputError
+            raise InputError(f"image size {w}×{h} differs from the first image's {size[0]}×{size[1]}",
+                             source=name)
+        det = board.detect(img)
+        if len(det) < MIN_POINTS_PER_VIEW:
+            log.info("%s: board not found (%d points)", name, len(det))
+            continue
+        pixels.append(det.pixels)
+        board_mm.append(det.board_mm)
+        names.append(name)
+    return Views(pixels, board_mm, names, size)
+
+
+def coverage_plot(report: IntrinsicsReport, path) -> None:
+    """PNG: covered cells shaded, every view's points, corners and fraction in the title."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    v = report.views
+    w, h = v.image_size
+    fig, ax = plt.subplots(figsize=(6.4, 6.4 * h / w + 0.6))
+    ax.imshow(np.asarray(report.coverage["cells"], float), extent=(0, w, h, 0), cmap="Greens",
+              vmin=0, vmax=2.5, alpha=0.8)
+    for name, p in zip(v.names, v.pixels, strict=True):
+        ax.plot(p[:, 0], p[:, 1], ".", ms=3, label=str(name)[-24:])
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    missing = [k for k, ok in report.coverage["corners"].items() if not ok]
+    ax.set_title(f"{report.fit.model}: {len(v)} views, {v.n_points} points, "
+                 f"{report.coverage['fraction']:.0%} of cells covered"
+                 + (f"\nuncovered corners: {', '.join(missing)}" if missing else ""), fontsize=9)
+    if len(v) <= 12:
+        ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
