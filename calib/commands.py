@@ -96,8 +96,12 @@ def run_calibrate(args) -> int:
             raise InputError("must be > 0", field="--xyz-noise")
         noise = NoiseModel(args.touch_noise, args.pixel_noise, *args.xyz_noise)
         L, A = args.prior_length, args.prior_angle
-        cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss,
-                              noise=noise, priors=Priors(L, L, L, A, A))
+        def fit(s):
+            return calibrate_joint(s, with_delta=(args.method == "joint"), loss=args.loss,
+                                   noise=noise, priors=Priors(L, L, L, A, A))
+        cal = fit(session)
+        from calib.intrinsic_uncertainty import add_intrinsic_refits
+        add_intrinsic_refits(cal, session, fit)      # u95 with the camera's covariance, if any
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)

@@ -86,9 +86,12 @@ def grasp_error_covariance(cal: Calibration, rows) -> np.ndarray:
     """Covariance (N,3,3) of the physical grasp error for each sighting row (mm²)."""
     from calib.predict import targets_robot
 
+    from calib.intrinsic_uncertainty import intrinsic_covariance
+
     Sigma = np.asarray(cal.covariance["matrix"], dtype=float)
     J = error_jacobian(cal, rows, lambda c: targets_robot(c, rows))
-    return np.einsum("nik,kl,njl->nij", J, Sigma, J) + sighting_covariance(cal, rows)
+    return (np.einsum("nik,kl,njl->nij", J, Sigma, J) + sighting_covariance(cal, rows)
+            + intrinsic_covariance(cal, rows))
 
 
 def target_u95_mm(cal: Calibration, rows) -> np.ndarray:

@@ -209,10 +209,23 @@ def parse_camera(doc, where) -> Camera | None:
     if not isinstance(size, list) or len(size) != 2:
         raise where.error("camera.image_size", "expected [width, height] in pixels")
     size = [where.integer(v, f"camera.image_size[{i}]") for i, v in enumerate(size)]
+    covariance = parse_camera_covariance(cam, where)
     try:
-        return Camera(K, dist, tuple(size))
+        return Camera(K, dist, tuple(size), covariance)
     except ValueError as exc:
         raise where.error("camera", str(exc)) from None
+
+
+def parse_camera_covariance(cam: dict, where) -> dict | None:
+    """The optional ``camera.covariance`` block (``sortcal intrinsics`` writes it): names + matrix."""
+    cov = cam.get("covariance")
+    if cov is None:
+        return None
+    from kinematics.camera import check_covariance
+    try:
+        return check_covariance(cov)
+    except (ValueError, TypeError) as exc:
+        raise where.error("camera.covariance", str(exc)) from None
 
 
 # --- observations ---------------------------------------------------------------------------

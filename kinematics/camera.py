@@ -24,7 +24,7 @@ only when a casadi argument is given, so this module needs numpy only.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 DEFAULT_IMAGE_SIZE = (2592, 2048)
 DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 DIST_SIZES = (4, 5, 8, 12)
+K_ENTRIES = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2), "skew": (0, 1)}
+PARAM_NAMES = tuple(K_ENTRIES) + DIST_NAMES
 UNDISTORT_TOL = 1e-12       # fixed-point step (normalised units) at which the inversion stops
 UNDISTORT_MAX_ITER = 50     # enough for |r²·k| ≲ 0.5 at the image corner; casadi runs all of them
 
@@ -159,11 +161,14 @@ class Camera:
     """Intrinsics: K (3,3) px (K[0,1] = skew), dist (5, 8 or 12) OpenCV order, image_size (w, h).
 
     Four distortion numbers are read as ``[k1, k2, p1, p2]`` and stored with k3 = 0.
+    ``covariance`` (optional): ``{"names": [...], "matrix": n×n}`` over :data:`PARAM_NAMES`
+    entries, the intrinsics' uncertainty (``sortcal intrinsics`` writes it).
     """
 
     K: np.ndarray
     dist: np.ndarray = (0.0, 0.0, 0.0, 0.0, 0.0)
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
+    covariance: dict | None = field(default=None, compare=False)
 
     def __post_init__(self):
         K = np.asarray(self.K, dtype=float)
@@ -180,18 +185,24 @@ class Camera:
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", dist)
         object.__setattr__(self, "image_size", (w, h))
+        if self.covariance is not None:
+            object.__setattr__(self, "covariance", check_covariance(self.covariance))
 
     # --- files --------------------------------------------------------------------------
     @classmethod
     def from_dict(cls, d: dict) -> "Camera":
         """From a ``camera`` block (K, dist, image_size; other keys ignored)."""
-        return cls(d["K"], d.get("dist", [0, 0, 0, 0, 0]), tuple(d.get("image_size", DEFAULT_IMAGE_SIZE)))
+        return cls(d["K"], d.get("dist", [0, 0, 0, 0, 0]), tuple(d.get("image_size", DEFAULT_IMAGE_SIZE)),
+                   d.get("covariance"))
 
     from_block = from_dict
 
     def to_dict(self, **extra) -> dict:
         """The ``camera`` block; ``extra`` keys (e.g. uncertainties) are added."""
         block = {"K": self.K.tolist(), "dist": self.dist.tolist(), "image_size": list(self.image_size)}
+        if self.covariance is not None:
+            block["covariance"] = {"names": list(self.covariance["names"]),
+                                   "matrix": np.asarray(self.covariance["matrix"]).tolist()}
         block.update(extra)
         return block
 
@@ -243,6 +254,37 @@ class Camera:
         K[0, 2] = (K[0, 2] + 0.5) * factor - 0.5
         K[1, 2] = (K[1, 2] + 0.5) * factor - 0.5
         return Camera(K, self.dist.copy(), (round(self.width * factor), round(self.height * factor)))
+
+    def moved(self, names, delta) -> "Camera":
+        """The camera with named parameters (:data:`PARAM_NAMES`) changed by ``delta``."""
+        K, dist = self.K.copy(), self.dist.copy()
+        for name, d in zip(names, delta, strict=True):
+            if name in K_ENTRIES:
+                K[K_ENTRIES[name]] += d
+            else:
+                i = DIST_NAMES.index(name)
+                if i >= dist.size:
+                    dist = np.append(dist, np.zeros(min(s for s in DIST_SIZES if s > i) - dist.size))
+                dist[i] += d
+        return Camera(K, dist, self.image_size, self.covariance)
+
+
+def check_covariance(cov) -> dict:
+    """``{"names", "matrix"}`` validated: known distinct names, a symmetric PSD n×n matrix."""
+    if not isinstance(cov, dict) or "names" not in cov or "matrix" not in cov:
+        raise ValueError("covariance must be an object with 'names' and 'matrix'")
+    names = list(cov["names"])
+    if len(set(names)) != len(names) or any(n not in PARAM_NAMES for n in names):
+        raise ValueError(f"covariance names must be distinct entries of {', '.join(PARAM_NAMES)}")
+    M = np.asarray(cov["matrix"], dtype=float)
+    n = len(names)
+    if M.shape != (n, n) or not np.all(np.isfinite(M)):
+        raise ValueError(f"covariance matrix must be a finite {n}x{n} matrix")
+    if not np.allclose(M, M.T, rtol=1e-6, atol=1e-12 * max(1.0, np.abs(M).max())):
+        raise ValueError("covariance matrix must be symmetric")
+    if n and np.linalg.eigvalsh(0.5 * (M + M.T)).min() < -1e-9 * max(1e-300, np.abs(M).max()):
+        raise ValueError("covariance matrix must be positive semi-definite")
+    return {"names": names, "matrix": 0.5 * (M + M.T)}
 
 
 def pixels_to_belt(camera: Camera, camera_to_belt, pixels, height_mm) -> np.ndarray:

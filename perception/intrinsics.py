@@ -149,7 +149,8 @@ def covariance(fit: Fit, views: Views) -> np.ndarray:
     dof = max(m - A.shape[1], 1)
     sigma2 = float(r @ r) / dof
     full = np.linalg.pinv(A.T @ A) * sigma2
-    return full[:n_int, :n_int]
+    C = full[:n_int, :n_int]
+    return 0.5 * (C + C.T)
 
 
 def _dist14(dist):

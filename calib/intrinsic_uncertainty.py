@@ -1,0 +1,87 @@
+"""The camera intrinsics' uncertainty in ``u95_mm`` (issue 13; docs/spec.md §13).
+
+The joint fit treats K and distortion as known. When the session's camera carries a covariance
+Σ_K (``camera.covariance``, from ``sortcal intrinsics``), a wrong K moves every sighting and
+the fit absorbs part of it into the camera pose, the belt and the encoder scale. Both effects
+are captured by refitting: for each column l_i of a factor Σ_K = L Lᵀ the session is fitted
+again with the camera moved by ±l_i (the same fit, warm from the same data). At prediction
+time the grasp error under each refit is
+
+    e_i± = FK_{θ_i±}(q̂) − target_{θ_i±, K ± l_i}(sighting),     q̂ = IK_θ̂(target_θ̂),
+
+and the intrinsics' contribution to the grasp-error covariance is Σ_i d_i d_iᵀ with
+d_i = (e_i+ − e_i−)/2 — the linearised J Σ_K Jᵀ through the whole fit, to first order.
+
+The refits are stored in the calibration file under ``intrinsics_refits`` (a list of
+``{"plus": calibration, "minus": calibration}`` without covariances) so ``predict`` needs no
+session.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+EXTRA_KEY = "intrinsics_refits"
+
+
+def camera_directions(camera) -> list[np.ndarray]:
+    """Columns l_i (in ``camera.covariance`` names) of a factor of Σ_K (eigen, rank-revealing)."""
+    M = np.asarray(camera.covariance["matrix"], dtype=float)
+    lam, V = np.linalg.eigh(M)
+    keep = lam > 1e-12 * max(lam.max(), 0.0)
+    return [V[:, i] * np.sqrt(lam[i]) for i in np.flatnonzero(keep)]
+
+
+def add_intrinsic_refits(cal, session, fit) -> None:
+    """Refit ``session`` with the camera moved along each direction of its covariance and keep
+    the refits in ``cal.extra``. ``fit(session) -> Calibration`` is the fit that made ``cal``."""
+    camera = session.camera
+    if camera is None or camera.covariance is None:
+        return
+    names = camera.covariance["names"]
+    pairs = []
+    for l in camera_directions(camera):
+        pair = {}
+        for sign, key in ((1.0, "plus"), (-1.0, "minus")):
+            moved = dataclasses.replace(session, camera=camera.moved(names, sign * l))
+            c = fit(moved)
+            pair[key] = _compact(c)
+        pairs.append(pair)
+    cal.extra[EXTRA_KEY] = pairs
+    log.info("intrinsics: %d refits along the camera covariance kept for u95", 2 * len(pairs))
+
+
+def _compact(cal) -> dict:
+    doc = cal.to_dict()
+    for key in ("covariance", "residuals", "provenance"):
+        doc.pop(key, None)
+    doc.get("camera", {}).pop("covariance", None)
+    return doc
+
+
+def refits(cal) -> list:
+    """The stored (plus, minus) calibrations, parsed (empty when there are none)."""
+    from calib.calfile import calibration_from_dict
+    stored = (cal.extra or {}).get(EXTRA_KEY) or []
+    return [(calibration_from_dict(p["plus"], "<intrinsics refit>"),
+             calibration_from_dict(p["minus"], "<intrinsics refit>")) for p in stored]
+
+
+def intrinsic_covariance(cal, rows) -> np.ndarray:
+    """Covariance (N,3,3) mm² of the grasp error caused by the intrinsics' uncertainty."""
+    from calib.predict import targets_robot
+    pairs = refits(cal)
+    n = len(rows.ids)
+    cov = np.zeros((n, 3, 3))
+    if not pairs:
+        return cov
+    q = cal.robot.ik(targets_robot(cal, rows))
+    for plus, minus in pairs:
+        e = [c.robot.fk(q) - targets_robot(c, rows) for c in (plus, minus)]
+        d = 0.5 * (e[0] - e[1])
+        cov += d[:, :, None] * d[:, None, :]
+    return cov

@@ -1,0 +1,90 @@
+"""u95 coverage on simulated cells whose camera intrinsics are wrong by a realistic amount
+(issue 13; docs/bench-perception.md, "Intrinsic uncertainty downstream").
+
+    python -m studies.bench.intrinsic_u95 [--cells 30] [--level measured|limit]
+
+Σ_K: the covariance ``sortcal intrinsics`` reports for 12 rendered chessboard views through an
+800 × 600 camera (:mod:`studies.bench.intrinsics`), carried to the cell's 3333 px camera at the
+same relative precision (K entries × f_cell/f_board, distortion unchanged). ``limit`` scales it
+to σ(f)/f = 0.5 %, the largest the intrinsics command accepts. Per cell: the session's camera is
+the truth moved by δ ~ N(0, Σ_K) and carries Σ_K; the joint fit is scored on the 200 held-out
+targets, u95 with and without the intrinsics term, and with the true camera for reference.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def realistic_covariance(f_px: float, n_views: int = 12, seed: int = 0) -> dict:
+    """Σ_K over fx, fy, cx, cy, k1, k2, p1, p2, k3 for a camera of focal length ``f_px``."""
+    from perception.intrinsics import calibrate_views, param_names
+    from studies.bench.intrinsics import BOARDS, MILD, synthetic_views
+    views, _ = synthetic_views(BOARDS["chessboard"], MILD, n_views, seed)
+    rep = calibrate_views(views, model="k3", candidates=("k3",))
+    s = f_px / MILD.K[0, 0]
+    scale = np.r_[np.full(4, s), np.ones(len(rep.fit.dist))]
+    return {"names": param_names("k3"), "matrix": rep.fit.cov * np.outer(scale, scale)}
+
+
+def run_cell(seed: int, cov: dict, rng) -> dict:
+    from calib.intrinsic_uncertainty import add_intrinsic_refits
+    from calib.joint import calibrate_joint
+    from calib.session import session_from_dict
+    from kinematics.camera import Camera
+    from studies.cell import make_cell
+    from studies.evaluate import physical_errors_mm
+    cell = make_cell(seed=seed)
+    delta = rng.multivariate_normal(np.zeros(len(cov["names"])), cov["matrix"])
+    wrong = cell.camera.moved(cov["names"], delta)
+    wrong = Camera(wrong.K, wrong.dist, wrong.image_size, cov)
+    out = {"delta_fx_px": float(delta[0])}
+    exact = calibrate_joint(session_from_dict(cell.session))
+    session = session_from_dict({**cell.session, "camera": wrong.to_dict()})
+    cal = calibrate_joint(session)
+    for label, c in (("exact", exact), ("without", cal)):
+        r = physical_errors_mm(c, cell)
+        out[label] = (r["error_mm"], r["u95_mm"])
+    add_intrinsic_refits(cal, session, calibrate_joint)
+    r = physical_errors_mm(cal, cell)
+    out["with"] = (r["error_mm"], r["u95_mm"])
+    return out
+
+
+def main(argv=None) -> int:
+    from tqdm import tqdm
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--cells", type=int, default=30)
+    ap.add_argument("--level", choices=("measured", "limit"), default="measured")
+    args = ap.parse_args(argv)
+    t0 = time.time()
+    cov = realistic_covariance(16.0 / 0.0048)
+    M = np.asarray(cov["matrix"])
+    rel = np.sqrt(M[0, 0]) / (16.0 / 0.0048)
+    if args.level == "limit":
+        M = M * (0.005 / rel) ** 2
+        cov = {"names": cov["names"], "matrix": M}
+    sig = np.sqrt(np.diag(M))
+    print(f"Σ_K ({args.level}): σ " + ", ".join(f"{n} {s:.3g}" for n, s in zip(cov["names"], sig, strict=True))
+          + f"; σ(f)/f = {sig[0] / (16.0 / 0.0048):.3%}")
+    rng = np.random.default_rng(2026)
+    rows = [run_cell(seed, cov, rng) for seed in tqdm(range(args.cells), desc="cells")]
+    for label in ("exact", "without", "with"):
+        err = np.concatenate([r[label][0] for r in rows])
+        u95 = np.concatenate([r[label][1] for r in rows])
+        ok = np.isfinite(err) & np.isfinite(u95)
+        per_cell = [np.mean(r[label][0] <= r[label][1]) for r in rows]
+        print(f"{label:8s}: coverage {np.mean(err[ok] <= u95[ok]):.3f} over {ok.sum()} targets "
+              f"(cells: min {min(per_cell):.2f}, median {np.median(per_cell):.2f}); "
+              f"mean error {err[ok].mean():.3f} mm, mean u95 {u95[ok].mean():.3f} mm")
+    print(f"({time.time() - t0:.0f} s, {args.cells} cells)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
