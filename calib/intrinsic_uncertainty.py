@@ -44,10 +44,10 @@ def add_intrinsic_refits(cal, session, fit) -> None:
         return
     names = camera.covariance["names"]
     pairs = []
-    for l in camera_directions(camera):
+    for step in camera_directions(camera):
         pair = {}
         for sign, key in ((1.0, "plus"), (-1.0, "minus")):
-            moved = dataclasses.replace(session, camera=camera.moved(names, sign * l))
+            moved = dataclasses.replace(session, camera=camera.moved(names, sign * step))
             c = fit(moved)
             pair[key] = _compact(c)
         pairs.append(pair)

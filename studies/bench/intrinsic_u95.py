@@ -70,8 +70,8 @@ def main(argv=None) -> int:
         M = M * (0.005 / rel) ** 2
         cov = {"names": cov["names"], "matrix": M}
     sig = np.sqrt(np.diag(M))
-    print(f"Σ_K ({args.level}): σ " + ", ".join(f"{n} {s:.3g}" for n, s in zip(cov["names"], sig, strict=True))
-          + f"; σ(f)/f = {sig[0] / (16.0 / 0.0048):.3%}")
+    text = ", ".join(f"{n} {s:.3g}" for n, s in zip(cov["names"], sig, strict=True))
+    print(f"Σ_K ({args.level}): σ {text}; σ(f)/f = {sig[0] / (16.0 / 0.0048):.3%}")
     rng = np.random.default_rng(2026)
     rows = [run_cell(seed, cov, rng) for seed in tqdm(range(args.cells), desc="cells")]
     for label in ("exact", "without", "with"):
