@@ -5,11 +5,12 @@ Two kinds of sighting (SPEC §3 ``"type": "sight"``):
 * ``camera_xyz`` — a board (ChArUco) pose from one image gives the camera-frame position (mm)
   of any point fixed on the board, e.g. the touch marks the robot is jogged to
   (:func:`estimate_board_pose`, :func:`board_sightings`).
-* ``pixel`` — the sub-pixel centroid of a round target (:func:`find_round_targets`,
-  :func:`round_target_sightings`). The centroid of a disc's image is not exactly the image
+* ``pixel`` — the sub-pixel centre of a round target (:func:`find_round_targets`,
+  :func:`round_target_sightings`), found against the local background so that gradients and
+  vignetting do not matter. The centroid of a disc's image is not exactly the image
   of its centre under perspective and lens distortion: for 30–40 mm discs seen from 900 mm
   through the demo lens it is a few hundredths of a pixel (measured on rendered images), and
-  it grows with tilt, disc size and distortion.
+  it grows with tilt, disc size and distortion; :func:`perspective_centre` removes it.
 """
 from __future__ import annotations
 
@@ -98,66 +99,141 @@ def board_sightings(pose: BoardPose, targets: Mapping[str, tuple[float, float, f
 
 @dataclass
 class RoundTarget:
-    u: float              # centroid, px
+    u: float              # sub-pixel centre (centroid of the half-depth region), px
     v: float
-    area_px: float
+    area_px: float        # area of that region, px²
     circularity: float    # 4π·area / perimeter² of the outline (1 for a disc)
+    axes_px: tuple[float, float] = (0.0, 0.0)   # fitted ellipse, full axes (major, minor)
+    contrast: float = 0.0  # darkness of the core relative to the local background (0..1)
 
 
-def find_round_targets(image: np.ndarray, *, dark: bool = True, contrast: float = 40.0,
-                       min_area_px: float = 200.0, max_area_px: float = 200_000.0,
-                       min_circularity: float = 0.8) -> list[RoundTarget]:
-    """Round targets in a greyscale image (H, W) uint8, sorted by v then u.
+def local_background(image: np.ndarray, diameter_px: float, dark: bool = True) -> np.ndarray:
+    """Background grey (H, W) float32 with targets up to ``diameter_px`` removed: a grey closing
+    (dark targets) or opening (bright) with a disc larger than the targets, at reduced
+    resolution, smoothed and brought back to full size. Follows gradients and vignetting."""
+    import cv2
+    H, W = image.shape
+    f = max(1, int(diameter_px // 16))
+    small = cv2.resize(image, (max(1, W // f), max(1, H // f)), interpolation=cv2.INTER_AREA)
+    k = 2 * int(0.7 * diameter_px / f + 1) + 1
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    bg = cv2.morphologyEx(small, cv2.MORPH_CLOSE if dark else cv2.MORPH_OPEN, disc)
+    bg = cv2.GaussianBlur(bg.astype(np.float32), (0, 0), k / 3.0)
+    return cv2.resize(bg, (W, H), interpolation=cv2.INTER_LINEAR)
 
-    Blobs at least ``contrast`` grey levels darker (``dark``) or brighter than the median grey
-    are candidates; each edge is re-cut at half height between the grey around the blob and
-    the blob's own grey, and the centroid is the pixel moment of the filled result (the same
-    sub-pixel rule as lumps). Circularity is measured on the first outline.
+
+def find_round_targets(image: np.ndarray, *, dark: bool = True, contrast: float = 12.0,
+                       rel_contrast: float = 0.25, min_area_px: float = 200.0,
+                       max_area_px: float = 200_000.0, min_aspect: float = 0.3,
+                       min_solidity: float = 0.9, max_ellipse_misfit: float = 0.08
+                       ) -> list[RoundTarget]:
+    """Round targets (discs, seen as ellipses) in a greyscale image (H, W) uint8, by v then u.
+
+    Robust to uneven light: each pixel is compared with its *local* background
+    (:func:`local_background`); a candidate is at least ``contrast`` grey levels and
+    ``rel_contrast`` of the background darker (``dark``) or brighter. Quality tests on each
+    outline: area, convexity (``min_solidity``), a fitted ellipse (``min_aspect`` minor/major;
+    area within ``max_ellipse_misfit`` of the ellipse's). The centre is the darkness-weighted
+    centroid (background-normalised grey, so partly covered edge pixels count partly), i.e. the
+    image of the disc's area centroid; :func:`perspective_centre` moves it to the image of the
+    disc's centre where perspective makes the two differ.
     """
     import cv2
-    from perception.lumps import median_grey
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
-    background = median_grey(image)
-    level = background - contrast if dark else background + contrast
-    _, mask = cv2.threshold(image, level, 255, cv2.THRESH_BINARY_INV if dark
-                            else cv2.THRESH_BINARY)
+    bg = local_background(image, 2.0 * np.sqrt(max_area_px / np.pi), dark)
+    img = image.astype(np.float32)
+    diff = bg - img if dark else img - bg
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = diff / np.maximum(bg if dark else 255.0 - bg, 1.0)
+    mask = ((diff >= contrast) & (rel >= rel_contrast)).astype(np.uint8) * 255
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    H, W = image.shape
     found = []
     for c in contours:
-        area = cv2.contourArea(c)
-        if not min_area_px <= area <= max_area_px:
-            continue
-        perimeter = cv2.arcLength(c, True)
-        circularity = 4 * np.pi * area / perimeter ** 2 if perimeter > 0 else 0.0
-        if circularity < min_circularity:
-            continue
-        x, y, w, h = cv2.boundingRect(c)
-        pad = 4
-        x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(W, x + w + pad), min(H, y + h + pad)
-        roi = image[y0:y1, x0:x1]
-        local = [(c - [x0, y0]).astype(np.int32)]
-        inside = np.zeros(roi.shape, np.uint8)
-        cv2.drawContours(inside, local, 0, 255, thickness=-1)
-        core = inside.copy()
-        cv2.drawContours(core, local, 0, 0, thickness=5)
-        grown = inside.copy()
-        cv2.drawContours(grown, local, 0, 255, thickness=3)
-        ring = cv2.bitwise_not(cv2.bitwise_or(grown, mask[y0:y1, x0:x1]))
-        if cv2.countNonZero(core) == 0 or cv2.countNonZero(ring) == 0:
-            continue
-        cut = 0.5 * (cv2.mean(roi, mask=ring)[0] + cv2.mean(roi, mask=core)[0])
-        _, edge = cv2.threshold(roi, cut, 255, cv2.THRESH_BINARY_INV if dark
-                                else cv2.THRESH_BINARY)
-        region = cv2.bitwise_or(cv2.bitwise_and(edge, grown), core)
-        mom = cv2.moments(region, binaryImage=True)
-        if mom["m00"] <= 0:
-            continue
-        found.append(RoundTarget(mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0,
-                                 float(mom["m00"]), float(circularity)))
+        t = _round_target(c, rel, mask, min_area_px, max_area_px, min_aspect, min_solidity,
+                          max_ellipse_misfit)
+        if t is not None:
+            found.append(t)
     found.sort(key=lambda t: (t.v, t.u))
     return found
+
+
+def _round_target(c, rel, mask, min_area, max_area, min_aspect, min_solidity, max_misfit):
+    """A RoundTarget from one outline, or None when it fails a quality test."""
+    import cv2
+    area = cv2.contourArea(c)
+    if not min_area <= area <= max_area or len(c) < 5:
+        return None
+    hull = cv2.contourArea(cv2.convexHull(c))
+    (_, _), (a1, a2), _ = cv2.fitEllipse(c)
+    major, minor = max(a1, a2), min(a1, a2)
+    if hull <= 0 or area / hull < min_solidity or major <= 0 or minor / major < min_aspect:
+        return None
+    if abs(area / (np.pi / 4 * major * minor) - 1) > max_misfit:
+        return None
+    perimeter = cv2.arcLength(c, True)
+    H, W = mask.shape
+    x, y, w, h = cv2.boundingRect(c)
+    pad = 3
+    x0, y0, x1, y1 = max(0, x - pad), max(0, y - pad), min(W, x + w + pad), min(H, y + h + pad)
+    local = [(c - [x0, y0]).astype(np.int32)]
+    inside = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.drawContours(inside, local, 0, 255, thickness=-1)
+    core = inside.copy()
+    cv2.drawContours(core, local, 0, 0, thickness=5)
+    grown = inside.copy()
+    cv2.drawContours(grown, local, 0, 255, thickness=3)
+    r = rel[y0:y1, x0:x1]
+    if not core.any():
+        return None
+    depth = float(np.median(r[core > 0]))              # the target's own darkness
+    region = ((core > 0) | ((grown > 0) & (r >= 0.5 * depth))).astype(np.uint8)   # half-depth cut
+    mom = cv2.moments(region, binaryImage=True)
+    return RoundTarget(mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0, float(mom["m00"]),
+                       float(4 * np.pi * area / perimeter ** 2) if perimeter > 0 else 0.0,
+                       (float(major), float(minor)), depth)
+
+
+def perspective_centre(target: RoundTarget, diameter_mm: float, camera, plane_to_camera,
+                       iterations: int = 2) -> tuple[float, float]:
+    """Image of the centre of a disc lying in a known plane, from its measured area centroid.
+
+    ``plane_to_camera`` (4, 4): the plane is z = 0 of that frame (for the belt at a height:
+    :func:`belt_plane_to_camera`). The disc is placed where the centroid's ray meets the plane,
+    projected (with distortion) as a polygon, and the offset of the polygon's area centroid
+    from the projected centre is taken off the measurement; ``iterations`` times.
+    """
+    from kinematics.camera import pixels_to_normalized
+    T = np.asarray(plane_to_camera, float)
+    R, t = T[:3, :3], T[:3, 3]
+    theta = np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
+    ring = 0.5 * diameter_mm * np.column_stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)])
+    measured = np.array([target.u, target.v])
+    centre_px = measured.copy()
+    for _ in range(iterations):
+        x, y = pixels_to_normalized(centre_px[0], centre_px[1], camera.K, camera.dist)
+        ray = np.array([x, y, 1.0])
+        point = ray * (R[:, 2] @ t) / (R[:, 2] @ ray)          # the ray meets the plane
+        local = R.T @ (point - t)
+        uv = camera.project(np.vstack([local, local + ring]) @ R.T + t)
+        centre_px = measured - (_area_centroid(uv[1:]) - uv[0])
+    return float(centre_px[0]), float(centre_px[1])
+
+
+def belt_plane_to_camera(camera_to_belt, height_mm: float = 0.0) -> np.ndarray:
+    """``plane_to_camera`` of the belt-parallel plane at ``height_mm`` (belt axes, origin raised)."""
+    lift = np.eye(4)
+    lift[2, 3] = height_mm
+    return np.linalg.inv(np.asarray(camera_to_belt, float)) @ lift
+
+
+def _area_centroid(poly: np.ndarray) -> np.ndarray:
+    """Area centroid (2,) of a closed polygon (N,2) (shoelace)."""
+    x, y = poly[:, 0], poly[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    a = 0.5 * cross.sum()
+    return np.array([((x + xn) * cross).sum(), ((y + yn) * cross).sum()]) / (6.0 * a)
 
 
 def round_target_sightings(found: list[RoundTarget], expected: Mapping[str, tuple[float, float]],
@@ -173,7 +249,7 @@ def round_target_sightings(found: list[RoundTarget], expected: Mapping[str, tupl
             if d <= max_distance_px:
                 pairs.append((d, tid, k))
     used_ids, used_found, out = set(), set(), {}
-    for d, tid, k in sorted(pairs):
+    for _, tid, k in sorted(pairs):
         if tid in used_ids or k in used_found:
             continue
         used_ids.add(tid)

@@ -64,3 +64,28 @@ def test_board_pose_gives_camera_xyz_of_board_points():
 def test_belt_to_camera_looking_down():
     p = belt_to_camera_points([[10.0, 20.0, 0.0]], looking_down(900.0))
     np.testing.assert_allclose(p, [[10.0, -20.0, 900.0]])
+
+
+def test_perspective_centre_on_the_belt_plane():
+    """Discs on the belt seen straight down: the correction is small and lands on the centre."""
+    from perception.sightings import belt_plane_to_camera, perspective_centre
+    cam, H = demo_camera(), looking_down()
+    image, truth = render_round_targets(TARGETS, seed=2)
+    found = find_round_targets(image)
+    for f, t in zip(found, sorted(truth, key=lambda t: (t.centroid_px[1], t.centroid_px[0])),
+                    strict=True):
+        u, v = perspective_centre(f, t.diameter_mm, cam, belt_plane_to_camera(H, t.belt_xyz_mm[2]))
+        assert np.hypot(u - t.centre_px[0], v - t.centre_px[1]) < 0.1
+        assert np.hypot(u - f.u, v - f.v) < 0.05
+
+
+def test_round_targets_under_gradient_and_vignetting():
+    """A 44-dot circle grid lit from one side with vignetting: all dots found (the previous
+    global-threshold rule misses many), centres within 0.2 px, perspective correction helps."""
+    from studies.bench.round_targets import run
+    rows = run(n_views=2, seed=1)
+    found_err = np.concatenate([e for e, *_ in rows["local"]])
+    assert sum(m for _, m, *_ in rows["local"]) == 0 and sum(f for _, _, f, _ in rows["local"]) == 0
+    assert sum(m for _, m, *_ in rows["global"]) >= 10
+    assert found_err.max() < 0.25 and found_err.mean() < 0.12
+    assert np.concatenate(rows["corrected"]).mean() < found_err.mean()
