@@ -5,6 +5,11 @@ px and ids (N,)) → :func:`calibrate_intrinsics` (``matchImagePoints`` →
 ``calibrateCameraExtended``) → :class:`IntrinsicsResult` with the reprojection error and
 per-parameter standard deviations; :meth:`IntrinsicsResult.camera_block` is the SPEC §3
 ``camera`` block.
+
+This is the fixed-model path used by the rendered-view benchmark. For real cameras use
+``sortcal intrinsics`` (:mod:`perception.intrinsics`): it chooses the distortion model from the
+views, scales the uncertainty and refuses or warns — with ``fix_k3=True`` a strongly distorting
+lens gives a focal length 22 % low at the same RMS (issue 13).
 """
 from __future__ import annotations
 

@@ -62,3 +62,13 @@ def test_calibrate_and_predict_carry_the_intrinsics_into_u95(tmp_path):
             u95[label] = np.array([float(r["u95_mm"]) for r in csv.DictReader(fh)])
     assert np.all(u95["small"] >= u95["none"] - 1e-4)
     assert np.mean(u95["large"]) > np.mean(u95["small"]) > np.mean(u95["none"])
+
+
+@pytest.mark.slow
+def test_u95_coverage_with_intrinsics_at_the_accepted_limit():
+    """σ(f)/f = 0.5 % (the largest `sortcal intrinsics` accepts): without the intrinsics term u95
+    under-covers; with it coverage is back near 95 % (30-cell figures: 0.868 → 0.948)."""
+    from studies.bench.intrinsic_u95 import coverage_table
+    cov = coverage_table(n_cells=12, level="limit")
+    assert cov["with"] >= 0.92 and cov["with"] <= 0.985
+    assert cov["without"] < cov["with"] - 0.03

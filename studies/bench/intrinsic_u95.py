@@ -56,32 +56,47 @@ def run_cell(seed: int, cov: dict, rng) -> dict:
     return out
 
 
-def main(argv=None) -> int:
+def level_covariance(level: str) -> dict:
+    """Σ_K at ``measured`` precision, or scaled to σ(f)/f = 0.5 % (``limit``)."""
+    f_px = 16.0 / 0.0048
+    cov = realistic_covariance(f_px)
+    M = np.asarray(cov["matrix"])
+    if level == "limit":
+        M = M * (0.005 / (np.sqrt(M[0, 0]) / f_px)) ** 2
+    return {"names": cov["names"], "matrix": M}
+
+
+def coverage_table(n_cells: int, level: str, show=None) -> dict:
+    """Pooled u95 coverage per variant (exact camera, wrong camera without / with the term)."""
     from tqdm import tqdm
+    cov = level_covariance(level)
+    if show:
+        sig = np.sqrt(np.diag(cov["matrix"]))
+        text = ", ".join(f"{n} {s:.3g}" for n, s in zip(cov["names"], sig, strict=True))
+        show(f"Σ_K ({level}): σ {text}; σ(f)/f = {sig[0] / (16.0 / 0.0048):.3%}")
+    rng = np.random.default_rng(2026)
+    rows = [run_cell(seed, cov, rng) for seed in tqdm(range(n_cells), desc="cells", disable=not show)]
+    out = {}
+    for label in ("exact", "without", "with"):
+        err = np.concatenate([r[label][0] for r in rows])
+        u95 = np.concatenate([r[label][1] for r in rows])
+        ok = np.isfinite(err) & np.isfinite(u95)
+        out[label] = float(np.mean(err[ok] <= u95[ok]))
+        if show:
+            per_cell = [np.mean(r[label][0] <= r[label][1]) for r in rows]
+            show(f"{label:8s}: coverage {out[label]:.3f} over {ok.sum()} targets "
+                 f"(cells: min {min(per_cell):.2f}, median {np.median(per_cell):.2f}); "
+                 f"mean error {err[ok].mean():.3f} mm, mean u95 {u95[ok].mean():.3f} mm")
+    return out
+
+
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--cells", type=int, default=30)
     ap.add_argument("--level", choices=("measured", "limit"), default="measured")
     args = ap.parse_args(argv)
     t0 = time.time()
-    cov = realistic_covariance(16.0 / 0.0048)
-    M = np.asarray(cov["matrix"])
-    rel = np.sqrt(M[0, 0]) / (16.0 / 0.0048)
-    if args.level == "limit":
-        M = M * (0.005 / rel) ** 2
-        cov = {"names": cov["names"], "matrix": M}
-    sig = np.sqrt(np.diag(M))
-    text = ", ".join(f"{n} {s:.3g}" for n, s in zip(cov["names"], sig, strict=True))
-    print(f"Σ_K ({args.level}): σ {text}; σ(f)/f = {sig[0] / (16.0 / 0.0048):.3%}")
-    rng = np.random.default_rng(2026)
-    rows = [run_cell(seed, cov, rng) for seed in tqdm(range(args.cells), desc="cells")]
-    for label in ("exact", "without", "with"):
-        err = np.concatenate([r[label][0] for r in rows])
-        u95 = np.concatenate([r[label][1] for r in rows])
-        ok = np.isfinite(err) & np.isfinite(u95)
-        per_cell = [np.mean(r[label][0] <= r[label][1]) for r in rows]
-        print(f"{label:8s}: coverage {np.mean(err[ok] <= u95[ok]):.3f} over {ok.sum()} targets "
-              f"(cells: min {min(per_cell):.2f}, median {np.median(per_cell):.2f}); "
-              f"mean error {err[ok].mean():.3f} mm, mean u95 {u95[ok].mean():.3f} mm")
+    coverage_table(args.cells, args.level, show=print)
     print(f"({time.time() - t0:.0f} s, {args.cells} cells)")
     return 0
 
