@@ -66,13 +66,14 @@ class Views:
     board_mm: list
     names: list
     image_size: tuple[int, int]
+    dot_mm: float | None = None     # circle grids: dot diameter, for the perspective correction
 
     def __len__(self) -> int:
         return len(self.pixels)
 
     def subset(self, keep) -> "Views":
         return Views([self.pixels[i] for i in keep], [self.board_mm[i] for i in keep],
-                     [self.names[i] for i in keep], self.image_size)
+                     [self.names[i] for i in keep], self.image_size, self.dot_mm)
 
     @property
     def n_points(self) -> int:
@@ -277,9 +278,32 @@ def _candidate(f: Fit) -> dict:
             "cy": float(f.K[1, 2]), "sigma_fx": float(f.f_sigma[0])}
 
 
+def perspective_corrected(views: Views) -> Views:
+    """Circle grids: dot centroids moved to the images of the dot centres.
+
+    A dot's image centroid is not the image of its centre under perspective (here ~0.07 px for
+    tilted views, enough to bias f by several σ). One reference fit (k3) gives each view's
+    pose; :func:`perception.sightings.perspective_centre` computes each dot's offset from it.
+    """
+    import cv2
+    from kinematics.camera import Camera
+    from perception.sightings import RoundTarget, perspective_centre
+    ref = fit_model(views, REFERENCE_MODEL)
+    camera = Camera(ref.K, ref.dist, views.image_size)
+    moved = []
+    for pix, rvec, tvec in zip(views.pixels, ref.rvecs, ref.tvecs, strict=True):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec
+        moved.append(np.array([perspective_centre(RoundTarget(u, v, 0.0, 0.0), views.dot_mm, camera, T,
+                                                  iterations=1) for u, v in pix]))
+    return Views(moved, views.board_mm, views.names, views.image_size, views.dot_mm)
+
+
 def calibrate_views(views: Views, model: str | None = None,
                     candidates=MODEL_NAMES) -> IntrinsicsReport:
     """Fit the candidates, select (or use the forced ``model``), scale σ, run the trust checks."""
+    if views.dot_mm:
+        views = perspective_corrected(views)
     fits = {}
     for m in candidates:
         f = fit_model(views, m)
@@ -297,8 +321,9 @@ def calibrate_views(views: Views, model: str | None = None,
     return IntrinsicsReport(chosen, fits, selected, reason, cover, warns, views)
 
 
-def detect_views(board, images: list) -> Views:
-    """Views from (name, greyscale image) pairs; images without a usable board are skipped."""
+def detect_views(board, images: list, dot_mm: float | None = None) -> Views:
+    """Views from (name, greyscale image) pairs; images without a usable board are skipped.
+    ``dot_mm``: circle grids' dot diameter (enables the perspective correction)."""
     pixels, board_mm, names, size = [], [], [], None
     for name, img in images:
         h, w = img.shape[:2]
@@ -315,7 +340,7 @@ def detect_views(board, images: list) -> Views:
         pixels.append(det.pixels)
         board_mm.append(det.board_mm)
         names.append(name)
-    return Views(pixels, board_mm, names, size)
+    return Views(pixels, board_mm, names, size, dot_mm if board.kind in ("circles", "acircles") else None)
 
 
 def coverage_plot(report: IntrinsicsReport, path) -> None:

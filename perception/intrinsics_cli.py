@@ -32,6 +32,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--dictionary", default="DICT_6X6_250", help="ChArUco dictionary name")
     p.add_argument("--legacy-pattern", action="store_true",
                    help="ChArUco board from OpenCV < 4.6 or calib.io with an even number of rows")
+    p.add_argument("--dot-mm", type=float, metavar="D",
+                   help="circle grids: dot diameter, mm; the dot centroids are then corrected to "
+                        "the images of the dot centres (perspective)")
     p.add_argument("--model", choices=("k1k2", "k3", "rational", "prism"),
                    help="force a distortion model (default: chosen by leave-one-view-out error)")
     p.add_argument("-o", "--output", required=True, metavar="CAMERA.json")
@@ -75,7 +78,10 @@ def run(args) -> int:
     from perception.intrinsics import MIN_VIEWS_USABLE, calibrate_views, coverage_plot, detect_views
     board = _board(args)
     images = [(path, read_grey(path)) for path in args.images]
-    views = detect_views(board, images)
+    if args.dot_mm is not None and not 0 < args.dot_mm < args.square_mm * 2:
+        raise InputError(f"--dot-mm must be > 0 and smaller than the spacing, got {args.dot_mm}",
+                         field="--dot-mm")
+    views = detect_views(board, images, args.dot_mm)
     if len(views) < MIN_VIEWS_USABLE:
         raise InputError(f"the {args.board} board ({args.squares[0]}×{args.squares[1]}) was found "
                          f"in {len(views)} of {len(images)} images; at least {MIN_VIEWS_USABLE} "

@@ -76,7 +76,8 @@ def synthetic_views(board: Board, camera: Camera, n_views: int = 10, seed: int =
         pix.append(det.pixels)
         bm.append(det.board_mm)
         names.append(f"view{i}")
-    return Views(pix, bm, names, camera.image_size), errors
+    dot = 2 * board.circle_radius_mm() if board.kind in ("circles", "acircles") else None
+    return Views(pix, bm, names, camera.image_size, dot), errors
 
 
 def k_errors(report, camera: Camera) -> dict:
