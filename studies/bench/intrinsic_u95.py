@@ -91,13 +91,14 @@ def coverage_table(n_cells: int, level: str, show=None) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--cells", type=int, default=30)
-    ap.add_argument("--level", choices=("measured", "limit"), default="measured")
-    args = ap.parse_args(argv)
-    t0 = time.time()
-    coverage_table(args.cells, args.level, show=print)
-    print(f"({time.time() - t0:.0f} s, {args.cells} cells)")
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--level", choices=("measured", "limit"), default="measured",
+                        help="Σ_K as measured, or scaled to σ(f)/f = 0.5 %%")
+    parser.add_argument("--cells", type=int, default=30, help="simulated cells (200 targets each)")
+    opts = parser.parse_args(argv)
+    started = time.time()
+    coverage_table(opts.cells, opts.level, show=print)
+    print(f"({time.time() - started:.0f} s, {opts.cells} cells)")
     return 0
 
 
