@@ -63,7 +63,7 @@ def test_no_board_is_refused(tmp_path, capsys):
     assert code == 2
 
 
-@pytest.mark.parametrize("kind", sorted(BOARDS))
+@pytest.mark.parametrize("kind", ["chessboard", "circles"])   # acircles: the command test below
 def test_rendered_boards_recover_known_intrinsics(kind):
     views, errors = synthetic_views(BOARDS[kind], MILD, n_views=9, seed=3)
     assert len(views) == 9
@@ -87,6 +87,25 @@ def test_strong_lens_k3_fixed_is_biased_and_flagged():
     forced = calibrate_views(views, model="k1k2", candidates=("k1k2", "k3"))
     assert forced.fit.K[0, 0] < 0.95 * STRONG.K[0, 0]
     assert any("forced model k1k2" in w for w in forced.warnings)
+
+
+def test_command_on_rendered_circle_grid(tmp_path):
+    """`sortcal intrinsics --board acircles` on image files: usable result (exit 0), truth within σ."""
+    import cv2
+    images = []
+    synthetic_views(BOARDS["acircles"], MILD, n_views=9, seed=6, images=images)
+    paths = []
+    for i, img in enumerate(images):
+        paths.append(str(tmp_path / f"v{i}.png"))
+        cv2.imwrite(paths[-1], img)
+    out = tmp_path / "cam.json"
+    code = sortcal_main(["intrinsics", *paths, "--board", "acircles", "--squares", "5", "9",
+                         "--square-mm", "10", "--dot-mm", "8", "-o", str(out), "--json"])
+    cam = json.loads(out.read_text())["camera"]
+    assert code == 0, cam["warnings"]
+    K, std = np.array(cam["K"]), cam["std"]
+    assert abs(K[0, 0] - MILD.K[0, 0]) < 4 * std["fx"] and abs(K[0, 2] - MILD.K[0, 2]) < 4 * std["cx"]
+    assert cam["views"] == 9 and cam["corners"] == 9 * 45
 
 
 def test_board_points_layout():

@@ -55,14 +55,17 @@ def board_poses(board: Board, camera: Camera, n: int, rng, depth_mm=(380.0, 460.
 
 
 def synthetic_views(board: Board, camera: Camera, n_views: int = 10, seed: int = 0,
-                    noise_grey: float = 2.0, **pose_kw) -> tuple[Views, list]:
-    """Detected views of rendered images and the per-view detection errors (px) vs truth."""
+                    noise_grey: float = 2.0, images: list | None = None, **pose_kw) -> tuple[Views, list]:
+    """Detected views of rendered images and the per-view detection errors (px) vs truth;
+    the rendered images are appended to ``images`` when a list is given."""
     import cv2
     rng = np.random.default_rng(seed)
     pix, bm, names, errors = [], [], [], []
     for i, (rvec, tvec) in enumerate(board_poses(board, camera, n_views, rng, **pose_kw)):
         img = render_view(board, camera, rvec, tvec, supersample=2)
         img = np.clip(img + rng.normal(0, noise_grey, img.shape), 0, 255).astype(np.uint8)
+        if images is not None:
+            images.append(img)
         det = board.detect(img)
         if not len(det):
             log.info("view %d: board not found", i)
