@@ -41,6 +41,10 @@ MAX_LOVO_OVER_FIT = 1.5       # LOVO RMS above this × fit RMS: the model does n
 MODEL_DISAGREEMENT_SIGMA = 3.0
 
 
+class CalibrationFailed(RuntimeError):
+    """No candidate model could be fitted (exit status 3 on the command line)."""
+
+
 def _flags(model: str) -> int:
     import cv2
     return {"k1k2": cv2.CALIB_FIX_K3, "k3": 0, "rational": cv2.CALIB_RATIONAL_MODEL,
@@ -162,19 +166,26 @@ def _dist14(dist):
 
 def leave_one_view_out(views: Views, fit: Fit) -> None:
     """Fill ``fit.lovo_px`` and ``fit.jackknife`` (one fit per held-out view)."""
+    import cv2
     n = len(views)
-    lovo, jk = np.zeros(n), np.zeros((n, 4))
+    lovo, jk = np.full(n, np.inf), np.full((n, 4), np.nan)
     for i in range(n):
-        sub = fit_model(views.subset([j for j in range(n) if j != i]), fit.model)
-        lovo[i] = view_rms(sub.K, sub.dist, views.board_mm[i], views.pixels[i])
-        jk[i] = sub.K[0, 0], sub.K[1, 1], sub.K[0, 2], sub.K[1, 2]
+        try:
+            sub = fit_model(views.subset([j for j in range(n) if j != i]), fit.model)
+            lovo[i] = view_rms(sub.K, sub.dist, views.board_mm[i], views.pixels[i])
+            jk[i] = sub.K[0, 0], sub.K[1, 1], sub.K[0, 2], sub.K[1, 2]
+        except cv2.error as exc:       # too few views for this model: it cannot generalise
+            log.info("%s without view %d: %s", fit.model, i, exc.err)
     fit.lovo_px, fit.jackknife = lovo, jk
 
 
 def jackknife_scale(fit: Fit) -> float:
     """How much the LOVO jackknife σ of fx, fy, cx, cy exceeds the Jacobian σ (≥ 1)."""
-    n = len(fit.jackknife)
-    jk = np.sqrt((n - 1) / n * np.sum((fit.jackknife - fit.jackknife.mean(0)) ** 2, axis=0))
+    J = fit.jackknife[np.all(np.isfinite(fit.jackknife), axis=1)]
+    n = len(J)
+    if n < 2:
+        return 1.0          # nothing to scale by; the failed refits make the LOVO error infinite
+    jk = np.sqrt((n - 1) / n * np.sum((J - J.mean(0)) ** 2, axis=0))
     sig = np.sqrt(np.diag(fit.cov)[:4])
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(sig > 0, jk / sig, np.inf)
@@ -187,8 +198,9 @@ def select_model(fits: dict) -> tuple[str, str]:
     best = min(names, key=lambda m: fits[m].lovo_rms_px)
     tied = []
     for m in names:
-        d = fits[m].lovo_px ** 2 - fits[best].lovo_px ** 2
-        se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
+        with np.errstate(invalid="ignore"):       # an unmeasurable (inf) LOVO error ties with nothing
+            d = fits[m].lovo_px ** 2 - fits[best].lovo_px ** 2
+            se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
         if m == best or np.mean(d) <= SAME_LOVO_SE * se:
             tied.append(m)
     lovo = ", ".join(f"{m} {fits[m].lovo_rms_px:.3f}" for m in names)
@@ -264,7 +276,7 @@ class IntrinsicsReport:
                         "sigma_scale": f.sigma_scale,
                         "method": "Jacobian (residual variance) × leave-one-view-out jackknife scale"},
             std={n: float(s) for n, s in zip(names, np.sqrt(np.diag(f.cov)), strict=True)},
-            model=f.model, reprojection_rms_px=f.rms_px, lovo_rms_px=f.lovo_rms_px,
+            model=f.model, reprojection_rms_px=f.rms_px, lovo_rms_px=_finite(f.lovo_rms_px),
             views=len(self.views), corners=self.views.n_points,
             coverage={"fraction": self.coverage["fraction"], "corners": self.coverage["corners"]},
             selection={"chosen": self.selected, "reason": self.reason,
@@ -272,8 +284,13 @@ class IntrinsicsReport:
             warnings=list(self.warnings), images=list(self.views.names))
 
 
+def _finite(x: float) -> float | None:
+    """JSON has no infinity: a leave-one-view-out error that could not be measured is null."""
+    return float(x) if np.isfinite(x) else None
+
+
 def _candidate(f: Fit) -> dict:
-    return {"model": f.model, "rms_px": f.rms_px, "lovo_rms_px": f.lovo_rms_px,
+    return {"model": f.model, "rms_px": f.rms_px, "lovo_rms_px": _finite(f.lovo_rms_px),
             "fx": float(f.K[0, 0]), "fy": float(f.K[1, 1]), "cx": float(f.K[0, 2]),
             "cy": float(f.K[1, 2]), "sigma_fx": float(f.f_sigma[0])}
 
@@ -304,14 +321,22 @@ def calibrate_views(views: Views, model: str | None = None,
     """Fit the candidates, select (or use the forced ``model``), scale σ, run the trust checks."""
     if views.dot_mm:
         views = perspective_corrected(views)
+    import cv2
     fits = {}
     for m in candidates:
-        f = fit_model(views, m)
+        try:
+            f = fit_model(views, m)
+        except cv2.error as exc:
+            log.warning("intrinsics: model %s could not be fitted: %s", m, exc.err)
+            continue
         f.cov = covariance(f, views)
         leave_one_view_out(views, f)
         f.sigma_scale = jackknife_scale(f)
         f.cov = f.cov * f.sigma_scale ** 2
         fits[m] = f
+    if not fits or (model and model not in fits):
+        raise CalibrationFailed(f"OpenCV could not fit {model or 'any model'} to these "
+                                f"{len(views)} views")
     selected, reason = select_model(fits)
     chosen = fits[model] if model else fits[selected]
     cover = coverage(views)

@@ -62,7 +62,7 @@ def summary(block: dict) -> str:
              f"cx {K[0][2]:.2f} ± {std['cx']:.2f}  cy {K[1][2]:.2f} ± {std['cy']:.2f} px",
              "dist " + " ".join(f"{d:.5g}" for d in block["dist"]),
              f"{block['views']} views, {block['corners']} points, RMS {block['reprojection_rms_px']:.3f} px,"
-             f" leave-one-view-out {block['lovo_rms_px']:.3f} px, coverage "
+             f" leave-one-view-out {block['lovo_rms_px'] or float('inf'):.3f} px, coverage "
              f"{block['coverage']['fraction']:.0%}"]
     lines += [f"WARNING: {w}" for w in block["warnings"]]
     return "\n".join(lines)
@@ -71,11 +71,13 @@ def summary(block: dict) -> str:
 def run(args) -> int:
     import json
     import os
+    import sys
     from pathlib import Path
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from calib.atomic import write_json_atomic
     from perception.cli import read_grey
-    from perception.intrinsics import MIN_VIEWS_USABLE, calibrate_views, coverage_plot, detect_views
+    from perception.intrinsics import (MIN_VIEWS_USABLE, CalibrationFailed, calibrate_views,
+                                       coverage_plot, detect_views)
     board = _board(args)
     images = [(path, read_grey(path)) for path in args.images]
     if args.dot_mm is not None and not 0 < args.dot_mm < args.square_mm * 2:
@@ -87,7 +89,12 @@ def run(args) -> int:
                          f"in {len(views)} of {len(images)} images; at least {MIN_VIEWS_USABLE} "
                          "views are needed", source=args.images[0] if len(images) == 1 else None,
                          field="--board")
-    report = calibrate_views(views, model=args.model)
+    try:
+        report = calibrate_views(views, model=args.model)
+    except CalibrationFailed as exc:
+        log.error("intrinsics: %s", exc)
+        print(f"sortcal intrinsics: not converged: {exc}", file=sys.stderr)
+        return 3
     block = report.camera_block()
     out = Path(args.output)
     plot = out.with_suffix(".coverage.png")
