@@ -370,6 +370,8 @@ def detect_views(board, images: list, dot_mm: float | None = None) -> Views:
 
 def coverage_plot(report: IntrinsicsReport, path) -> None:
     """PNG: covered cells shaded, every view's points, corners and fraction in the title."""
+    from pathlib import Path
+
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -379,7 +381,7 @@ def coverage_plot(report: IntrinsicsReport, path) -> None:
     ax.imshow(np.asarray(report.coverage["cells"], float), extent=(0, w, h, 0), cmap="Greens",
               vmin=0, vmax=2.5, alpha=0.8)
     for name, p in zip(v.names, v.pixels, strict=True):
-        ax.plot(p[:, 0], p[:, 1], ".", ms=3, label=str(name)[-24:])
+        ax.plot(p[:, 0], p[:, 1], ".", ms=3, label=Path(str(name)).name[-24:])
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     missing = [k for k, ok in report.coverage["corners"].items() if not ok]
