@@ -138,7 +138,7 @@ def test_predict_and_runtime_sorter_agree(tmp_path):
     pairs = zip(sorter.paper_targets, rows, strict=True)
     runtime = np.array([tf.belt_to_robot([[x, y, h]], tf.travel_mm(now, enc))[0]
                         for (_, _, enc, x, y, h, _, _), (*_, now) in pairs])
-    assert np.abs(runtime - exact["target"]).max() < 1e-6      # issue 12 goal, mm
+    assert np.abs(runtime - exact["target"]).max() < 1e-9      # mm; the issue-12 goal is 1e-6
     assert np.abs(runtime - printed).max() <= 0.5e-4 + 1e-9    # the CSV's 4 decimals
     # the test can fail: a model without the skew (the old calib/predict path) is far off
     K0 = cal.camera.K.copy()
