@@ -90,11 +90,16 @@ def run_calibrate(args) -> int:
         _check_fit_settings(args)
         noise = NoiseModel(args.touch_noise, args.pixel_noise, *args.xyz_noise)
         L, A = args.prior_length, args.prior_angle
-        cal = calibrate_joint(session, with_delta=(args.method == "joint"), loss=args.loss,
-                              noise=noise, priors=Priors(L, L, L, A, A))
+        def fit(s):
+            return calibrate_joint(s, with_delta=(args.method == "joint"), loss=args.loss,
+                                   noise=noise, priors=Priors(L, L, L, A, A))
+        cal = fit(session)
     from calib.verdict import report     # exit 3, nothing written, when it cannot be trusted
     if status := report(cal, quiet=args.quiet):
         return status
+    if args.method in ("joint", "joint-rigid"):
+        from calib.intrinsic_uncertainty import add_intrinsic_refits
+        add_intrinsic_refits(cal, session, fit)      # u95 with the camera's covariance, if any
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)
