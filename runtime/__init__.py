@@ -1,8 +1,8 @@
 """sortcal runtime: what the sorting program imports on the line.
 
 Light on purpose: numpy, ctypes and the light sortcal modules only (``calib.calfile``,
-``calib.native``, ``kinematics.delta/camera/belt``); scipy's ``linear_sum_assignment`` is imported lazily, and
-only when a frame has an ambiguous association.
+``calib.native``, ``kinematics.delta/camera/belt``); scipy's ``linear_sum_assignment`` is
+imported when a tracker is built (not inside a frame), with a greedy fallback without scipy.
 
 Modules, one job each:
 
@@ -11,14 +11,18 @@ Modules, one job each:
 - :mod:`runtime.sieve` — drop lumps cut by the image edge (bounding-box rule, default; the
   paper's centroid-in-[r, L − r] rule);
 - :mod:`runtime.framerate` — the paper's Eq. 17 as printed and a corrected planner;
-- :mod:`runtime.dedup` — the paper's Eq. 18 rule and our belt tracker (one target per lump);
-- :mod:`runtime.native` — the tracker's per-frame C kernel (``tracker_kernel.c``, ctypes; built
-  once by gcc, cached; without it the tracker runs its numpy path, with identical results);
+- :mod:`runtime.paper_rule` — the paper's Eq. 18 de-duplication rule;
+- :mod:`runtime.tracker` — our belt tracker (one target per lump), with its settings
+  (:mod:`runtime.tracker_config`) and track table (:mod:`runtime.tracks`);
+- :mod:`runtime.native` — the C binding of the tracker's per-frame kernel (``tracker_kernel.c``,
+  ctypes; built once by gcc, cached; without it the tracker runs its numpy path, with identical
+  results); :mod:`runtime.dedup` re-exports the old names;
 - :mod:`runtime.motion` — trapezoidal motion-time model of the Delta, intercept solver;
 - :mod:`runtime.targeting` — the target queue (the paper's information database), pick plans;
 - :mod:`runtime.safety` — the one gate every robot command passes through;
 - :mod:`runtime.pipeline` — :class:`~runtime.pipeline.Sorter`, the per-frame entry point;
-- :mod:`runtime.replay`, :mod:`runtime.cli` — ``sortcal replay``; :mod:`runtime.bench`.
+- :mod:`runtime.replay`, :mod:`runtime.cli` — ``sortcal replay``. Benchmarks live in
+  ``studies/bench/runtime.py`` (``python -m studies.bench.runtime``).
 
 Typical use::
 

@@ -73,6 +73,7 @@ def run(args) -> int:
     from calib.calfile import load_calibration
     from calib.errors import InputError
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
+    from runtime.tracker_config import GATE_MAX_MM
 
     cal = load_calibration(args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
@@ -83,7 +84,7 @@ def run(args) -> int:
     overrides = {}
     if args.gate_mm is not None:
         overrides["gate_min_mm"] = args.gate_mm
-        overrides["gate_max_mm"] = max(args.gate_mm, 28.0)
+        overrides["gate_max_mm"] = max(args.gate_mm, GATE_MAX_MM)
     if args.min_hits is not None:
         if args.min_hits < 1:
             raise InputError("must be >= 1", field="--min-hits")

@@ -122,7 +122,8 @@ def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s
     h_hi, _ = g(hi)
     if h_lo is None or h_hi is None or h_hi - hi > 0:
         return None
-    for it in range(60):
+    it = 0
+    for it in range(60):  # noqa: B007 (the count is reported)
         mid = 0.5 * (lo + hi)
         tm, _ = g(mid)
         if tm is None:

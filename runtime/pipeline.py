@@ -4,7 +4,8 @@
 ``Sorter.dropped`` by reason:
 
 ``type`` (a column is not numeric / shapes differ), ``encoder`` (the frame's reading is not an
-integer, or outside the counter's range: the whole frame is dropped), ``nonfinite`` (NaN/inf in u, v, radius or height),
+integer, or outside the counter's range: the whole frame is dropped), ``nonfinite`` (NaN/inf
+in u, v, radius or height),
 ``out_of_image`` (centroid outside the image), ``radius`` (≤ 0 or larger than the image),
 ``height`` (below 0 or above ``max_height_mm``), ``edge`` (cut by the image edge: the sieve),
 ``projection`` (the ray misses the belt plane), ``internal`` (a bug: counted, not raised).
@@ -15,18 +16,26 @@ the frame's encoder reading.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from calib.calfile import Calibration
-from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig, tracker_config_from_calibration
+from runtime.paper_rule import PaperDedup
+from runtime.tracker import BeltTracker
+from runtime.tracker_config import TrackerConfig, tracker_config_from_calibration
 from runtime.motion import MotionLimits
 from runtime.safety import SafetyGate, SafetyLimits
 from runtime.sieve import r_max_px_for, sieve_paper
 from runtime.targeting import TargetQueue
 from runtime.transform import FrameTransform
+
+log = logging.getLogger(__name__)
+
+SPEED_SMOOTHING = 0.3       # weight of a new frame's speed (encoder latch jitter averages out)
+MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at most this late
 
 DROP_REASONS = ("type", "encoder", "nonfinite", "out_of_image", "radius", "height", "edge",
                 "projection", "internal")
@@ -35,7 +44,7 @@ DROP_REASONS = ("type", "encoder", "nonfinite", "out_of_image", "radius", "heigh
 @dataclass
 class FrameResult:
     """What one frame produced: track id per kept detection (−1 dropped), newly confirmed
-    track ids, lumps that left the field (:class:`runtime.dedup.Retired`), expired targets."""
+    track ids, lumps that left the field (:class:`runtime.tracks.Retired`), expired targets."""
 
     det_track: np.ndarray
     confirmed: list = field(default_factory=list)
@@ -97,10 +106,12 @@ class Sorter:
         self._hi6 = np.vstack([self._hi, [[np.inf], [self.w - 1.0 - m]]])
         self.frames = 0
         bits = int(cal.encoder_bits)             # readings a counter of these bits can give
-        self._enc_lo, self._enc_hi = (-(1 << bits - 1), 1 << bits - 1) if cal.encoder_signed else (0, 1 << bits)
+        signed = cal.encoder_signed
+        self._enc_lo, self._enc_hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
         self.belt_speed_mm_s = float(belt_speed_mm_s)   # updated from encoder and time stamps
         self._last_t = None
         self._last_T = None
+        self._logged: set = set()          # places whose internal error was logged already
 
     # --- input ------------------------------------------------------------------------
     def _columns(self, u, v, radius_px, height_mm, cls):
@@ -125,9 +136,17 @@ class Sorter:
             # garbage input (inf − inf, …) must not warn, nor raise under np.seterr(all="raise")
             with np.errstate(all="ignore"):
                 return self._frame(encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys)
-        except Exception:     # a bug must not stop the line: count it, drop the frame
-            self.dropped["internal"] += 1
+        except Exception as exc:   # a bug must not stop the line: count it, log it, drop the frame
+            self._internal_error("frame", exc)
             return _empty()
+
+    def _internal_error(self, where: str, exc: Exception) -> None:
+        """Count a bug; log it with its traceback the first time per place (never raised)."""
+        self.dropped["internal"] += 1
+        if where not in self._logged:
+            self._logged.add(where)
+            log.error("internal error in Sorter.%s (counted in dropped['internal'], further "
+                      "ones not logged): %r", where, exc, exc_info=exc)
 
     def frame_xyz(self, encoder, camera_xyz, radius_mm, height_mm, cls, frame=None, t_s=None,
                   keys=None):
@@ -153,63 +172,18 @@ class Sorter:
         return self.frame(encoder, uv[:, 0], uv[:, 1], r_px, height_mm, cls, frame, t_s, keys)
 
     def _frame(self, encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys):
+        """The stages: reading → columns → validation and sieve → belt → tracker → queue."""
         self.frames += 1
         frame = self.frames - 1 if frame is None else frame
-        if isinstance(encoder, bool) or not isinstance(encoder, (int, np.integer)):
-            if isinstance(encoder, float) and encoder.is_integer():
-                encoder = int(encoder)
-            else:
-                self.dropped["encoder"] += 1
-                return _empty()
-        encoder = int(encoder)
-        if not self._enc_lo <= encoder < self._enc_hi:    # not a reading of this counter
+        encoder = self._reading(encoder)
+        if encoder is None:
             self.dropped["encoder"] += 1
             return _empty()
-        parsed = self._columns(u, v, radius_px, height_mm, cls)
-        if parsed is None:
-            try:
-                self.dropped["type"] += max(1, len(u))
-            except TypeError:
-                self.dropped["type"] += 1
-            (u, v, r, h), c = [np.empty(0)] * 4, np.empty(0, dtype=np.int64)
-        else:
-            (u, v, r, h), c = parsed
+        (u, v, r, h), c = self._parse_or_count(u, v, radius_px, height_mm, cls)
         n_in = len(u)
-        idx = None
-        if n_in:
-            if self.sieve == "bbox":
-                # validation box and the bounding-box sieve in one comparison: rows u, v, r, h,
-                # u − r, u + r (the belt runs along u); NaN fails every comparison
-                X = np.empty((6, n_in))
-                X[0], X[1], X[2], X[3] = u, v, r, h
-                np.subtract(u, r, out=X[4])
-                np.add(u, r, out=X[5])
-                C = (X >= self._lo6) & (X <= self._hi6)
-                oks = C.all(0)
-                n_oks = int(np.count_nonzero(oks))
-                all_ok = n_oks == n_in
-                if not all_ok:
-                    ok = C[:4].all(0)              # validation rows only (same comparisons)
-                    n_ok = int(np.count_nonzero(ok))
-                    if n_ok < n_in:
-                        self._count_bad(X[:4], ok)
-                    self.dropped["edge"] += n_ok - n_oks
-                vr = X[1] - X[2]
-                cut = (vr < self.sieve_margin_px) | (vr + 2 * X[2] > self.h - 1 - self.sieve_margin_px)
-                if cut.any():
-                    self.flagged["side_cut"] += int((cut & oks).sum())
-            else:
-                X = np.empty((4, n_in))
-                X[0], X[1], X[2], X[3] = u, v, r, h
-                ok = ((X >= self._lo) & (X <= self._hi)).all(0)
-                if not ok.all():
-                    self._count_bad(X, ok)
-                oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
-                self.dropped["edge"] += int(ok.sum() - oks.sum())
-                all_ok = bool(oks.all())
-            if not all_ok:
-                idx = oks.nonzero()[0]
-                u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
+        idx = self._kept(u, v, r, h) if n_in else None
+        if idx is not None:
+            u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
         pts, depth = self.tf.pixels_to_belt(u, v, h)
         okp = depth == depth                 # not NaN
         if not okp.all():
@@ -223,7 +197,7 @@ class Sorter:
             sub_keys = keys
         else:
             sub_keys = None if keys is None else [keys[i] for i in idx]
-        self._speed(t_s)
+        self._motion(encoder, t_s)
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
@@ -238,6 +212,60 @@ class Sorter:
             self._queue(res)
         return res
 
+    def _reading(self, encoder):
+        """The frame's reading as an int of this counter's range, or None."""
+        if isinstance(encoder, bool) or not isinstance(encoder, (int, np.integer)):
+            if not (isinstance(encoder, float) and encoder.is_integer()):
+                return None
+        encoder = int(encoder)
+        return encoder if self._enc_lo <= encoder < self._enc_hi else None
+
+    def _parse_or_count(self, u, v, radius_px, height_mm, cls):
+        """Numeric columns; a frame whose columns do not parse counts as ``type`` and is empty."""
+        parsed = self._columns(u, v, radius_px, height_mm, cls)
+        if parsed is not None:
+            return parsed
+        try:
+            self.dropped["type"] += max(1, len(u))
+        except TypeError:
+            self.dropped["type"] += 1
+        return [np.empty(0)] * 4, np.empty(0, dtype=np.int64)
+
+    def _kept(self, u, v, r, h):
+        """Indices of the detections that pass validation and the sieve (None: all pass);
+        the others are counted by reason."""
+        n_in = len(u)
+        if self.sieve == "paper":
+            X = np.empty((4, n_in))
+            X[0], X[1], X[2], X[3] = u, v, r, h
+            ok = ((X >= self._lo) & (X <= self._hi)).all(0)
+            if not ok.all():
+                self._count_bad(X, ok)
+            oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
+            self.dropped["edge"] += int(ok.sum() - oks.sum())
+            return None if oks.all() else oks.nonzero()[0]
+        # validation box and the bounding-box sieve in one comparison: rows u, v, r, h,
+        # u − r, u + r (the belt runs along u); NaN fails every comparison
+        X = np.empty((6, n_in))
+        X[0], X[1], X[2], X[3] = u, v, r, h
+        np.subtract(u, r, out=X[4])
+        np.add(u, r, out=X[5])
+        C = (X >= self._lo6) & (X <= self._hi6)
+        oks = C.all(0)
+        n_oks = int(np.count_nonzero(oks))
+        all_ok = n_oks == n_in
+        if not all_ok:
+            ok = C[:4].all(0)              # validation rows only (same comparisons)
+            n_ok = int(np.count_nonzero(ok))
+            if n_ok < n_in:
+                self._count_bad(X[:4], ok)
+            self.dropped["edge"] += n_ok - n_oks
+        vr = X[1] - X[2]
+        cut = (vr < self.sieve_margin_px) | (vr + 2 * X[2] > self.h - 1 - self.sieve_margin_px)
+        if cut.any():
+            self.flagged["side_cut"] += int((cut & oks).sum())
+        return None if all_ok else oks.nonzero()[0]
+
     def _count_bad(self, X, ok):
         """Per-reason counts of the rows that failed validation (rare path)."""
         bad = X[:, ~ok]
@@ -251,6 +279,9 @@ class Sorter:
         self.dropped["radius"] += int((~okr).sum())
         self.dropped["height"] += int(okr.sum())
 
+    def _motion(self, encoder, t_s):
+        self._speed(t_s)
+
     def _speed(self, t_s):
         T = self.tracker.T if self.dedup == "track" else None
         if t_s is None or T is None:
@@ -258,7 +289,7 @@ class Sorter:
         if self._last_t is not None and t_s > self._last_t:
             v = (T - self._last_T) / (t_s - self._last_t)
             if math.isfinite(v):
-                self.belt_speed_mm_s += 0.3 * (v - self.belt_speed_mm_s)   # smooth the latch jitter
+                self.belt_speed_mm_s += SPEED_SMOOTHING * (v - self.belt_speed_mm_s)
         self._last_t, self._last_T = t_s, T
 
     def _queue(self, res: FrameResult):
@@ -267,7 +298,7 @@ class Sorter:
             q.add_block(tr.last_confirmed)
         if q.size and res.retired:                 # final estimates of lumps that left the field:
             self._pending.append(tr.last_retired)  # applied before planning (expiry does not
-            if len(self._pending) > 32:            # need the last mm), at most 32 frames late
+            if len(self._pending) > MAX_PENDING_FRAMES:   # need the last mm)
                 self._apply_pending()
         if q.size and tr.last_retracted:           # spurious pairs taken back
             q.remove(tr.last_retracted)
@@ -308,8 +339,8 @@ class Sorter:
                 ids, xi, y, h, _ = self.tracker.fused_of(np.sort(q.ids()))
                 q.refresh(ids, xi, y, h)
             return q.plan(q_now_deg, T, self.belt_speed_mm_s)
-        except Exception:
-            self.dropped["internal"] += 1
+        except Exception as exc:
+            self._internal_error("plan", exc)
             return None
 
     def finish(self):

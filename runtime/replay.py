@@ -135,7 +135,7 @@ def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_m
            sorter=None):
     """Run a parsed stream through a Sorter. Returns dict with ``targets`` (list of tuples in
     TARGETS column order, class as code), ``dropped``, ``seconds``, ``sorter``."""
-    from runtime.dedup import tracker_config_from_calibration
+    from runtime.tracker_config import tracker_config_from_calibration
     from runtime.pipeline import Sorter
 
     if sorter is None:
@@ -154,7 +154,7 @@ def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_m
                            frame=int(frames[k]), t_s=k / fps, keys=keys[a:b] if record else None)
         if len(res.retired):
             retired.append(res.retired)
-    retired = [t for batch in retired for t in batch] + sorter.finish()
+    retired = latest_per_id([t for batch in retired for t in batch] + sorter.finish())
     seconds = time.perf_counter() - t0
     if dedup == "track":
         targets = sorted((t.id, t.frame, t.encoder, t.x_belt_mm, t.y_belt_mm, t.height_mm,
@@ -163,6 +163,12 @@ def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_m
         targets = [(lab, fr, enc, x, y, hh, 1, cc) for lab, fr, enc, x, y, hh, _r, cc in sorter.paper_targets]
     return {"targets": targets, "dropped": dict(sorter.dropped), "seconds": seconds,
             "sorter": sorter, "retired": retired}
+
+
+def latest_per_id(retired):
+    """One :class:`runtime.tracks.Retired` per target id, the last (a lump that a belt
+    reversal brought back under the camera is retired again when it leaves)."""
+    return list({t.id: t for t in retired}.values())
 
 
 def write_targets(path, targets, class_names) -> None:

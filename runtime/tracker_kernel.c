@@ -1,6 +1,6 @@
 /* The belt tracker's per-frame work in C (runtime/native.py loads it through ctypes).
  *
- * It does exactly what runtime/dedup.py's numpy path does, in the same order and with the
+ * It does exactly what runtime/tracker.py's numpy path does, in the same order and with the
  * same floating-point operations, so both give the same tracks bit for bit (the tests run
  * whole streams through both). Tables are the tracker's own numpy arrays, row-major:
  *   F (cap, 9)  double  SX SY SH SR LX LY LH LR LT   (sums, last sighting, travel at it)

@@ -11,8 +11,10 @@ import pytest
 
 from calib.cli import main as sortcal_main
 from runtime import framerate
-from runtime.bench import run_arrays
-from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig
+from studies.bench.runtime import run_arrays
+from runtime.paper_rule import PaperDedup
+from runtime.tracker import BeltTracker
+from runtime.tracker_config import TrackerConfig
 from runtime.motion import MotionLimits, ScalarIK, move_time_s, solve_intercept
 from runtime.pipeline import Sorter
 from runtime.replay import read_stream
@@ -36,13 +38,17 @@ def sim():
 
 # --- imports ------------------------------------------------------------------------------
 def test_runtime_import_is_light():
-    code = ("import sys, runtime, runtime.pipeline, runtime.cli, runtime.replay, runtime.framerate\n"
-            "runtime.dedup.BeltTracker(0.05, (0.0, 1.0))   # loads (or builds) the C kernel\n"
-            "heavy = [m for m in ('casadi', 'pinocchio', 'cv2', 'matplotlib', 'scipy', 'pandas', 'dask')"
-            " if m in sys.modules]\n"
-            "print(','.join(heavy))")
+    """Importing the runtime needs numpy only; building a tracker imports scipy's assignment
+    (once, there, not inside the first ambiguous frame) and nothing else heavy."""
+    code = ("import sys, runtime, runtime.tracker, runtime.pipeline, runtime.cli, runtime.replay, "
+            "runtime.framerate, runtime.picks, runtime.belt_motion, runtime.scheduler\n"
+            "heavy = ('casadi', 'pinocchio', 'cv2', 'matplotlib', 'scipy', 'pandas', 'dask')\n"
+            "print(','.join(m for m in heavy if m in sys.modules))\n"
+            "runtime.tracker.BeltTracker(0.05, (0.0, 1.0))   # loads (or builds) the C kernel\n"
+            "print(','.join(m for m in heavy if m in sys.modules and m != 'scipy'), "
+            "'scipy.optimize' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == ""
+    assert out.stdout.split("\n")[:2] == ["", " True"]
 
 
 # --- transform -------------------------------------------------------------------------
@@ -306,7 +312,7 @@ def test_camera_xyz_detections_match_pixels(cal):
 
 
 def test_tracker_config_reads_calibration_uncertainty(cal):
-    from runtime.dedup import tracker_config_from_calibration
+    from runtime.tracker_config import tracker_config_from_calibration
     import copy
     c = copy.copy(cal)
     c.covariance = {"names": ["encoder.scale", "tool.x"], "matrix": np.diag([0.01 ** 2, 1.0])}

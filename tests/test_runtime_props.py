@@ -116,7 +116,8 @@ def test_gate_accepts_exactly_the_safe_points(cal, xyz):
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(encoder=anything, cols=st.lists(st.one_of(anything, st.lists(anything, max_size=5),
-                                                 st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=3, max_size=3)),
+                                                 st.lists(st.floats(allow_nan=True, allow_infinity=True),
+                                                          min_size=3, max_size=3)),
                                        min_size=5, max_size=5))
 def test_garbage_detections_never_raise(encoder, cols):
     s = Sorter(CAL, pick_classes=[1])
@@ -188,6 +189,8 @@ def test_wrap_stop_and_reversal_keep_one_target_per_lump(start, seed, steps):
         assert (res.det_track[whole] >= 0).all()     # every whole lump is tracked
         retired += list(res.retired)
     retired += sorter.finish()
+    # a lump that a reversal brings back is retired again under its id: the last one counts
+    retired = list({t.id: t for t in retired}.values())
     for t in retired:
         lumps = set(sorter.tracker.members[t.id])
         assert len(lumps) == 1                    # never two lumps in one target
@@ -216,13 +219,13 @@ def test_stopped_belt_with_spurious_blobs_stays_bounded():
         sizes.append(s.tracker.size)
     assert max(sizes[1000:]) <= max(sizes[:1000]) + 5
     assert max(sizes) < 60
-    assert len(s.tracker.F) <= 256
+    assert s.tracker.tracks.capacity <= 256
 
 
 @pytest.mark.slow
 def test_soak_memory_bounded():
     """Four hours of stream (stops, reversals, spurious blobs): traced memory does not grow."""
-    from runtime.bench import soak_bench
+    from studies.bench.runtime import soak_bench
     out = soak_bench(hours=4.0)
     assert out["traced_bytes_second_half_max"] <= 1.2 * out["traced_bytes_first_half_max"] + 200_000
     assert out["tracks_max"] < 200 and out["queue_max"] < 200

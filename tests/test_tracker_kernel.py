@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from runtime import native
-from runtime.dedup import BeltTracker, TrackerConfig
+from runtime.tracker import BeltTracker
+from runtime.tracker_config import TrackerConfig
 from runtime.pipeline import Sorter
 from studies.stream import StreamConfig, frame_inputs, simulate_stream
 
@@ -28,7 +29,8 @@ def frames_of(sim):
 
 def tables(tr):
     n = tr.size
-    return tr.F[:n].tobytes(), tr.I[:n].tobytes(), tr.V[:n].tobytes(), tr.next_id, dict(tr.stats)
+    tb = tr.tracks
+    return tb.floats[:n].tobytes(), tb.ints[:n].tobytes(), tb.votes[:n].tobytes(), tr.next_id, dict(tr.stats)
 
 
 def assert_same_run(cal, frames, **kw):
@@ -136,18 +138,18 @@ def test_many_pairs_in_one_gate():
     a = BeltTracker(0.05, (-800.0, 800.0), backend="numpy")
     b = BeltTracker(0.05, (-800.0, 800.0), backend="c")
     rng = np.random.default_rng(1)
-    start_cap = b._pair_cap
+    start_cap = b.kernel._pair_cap
     for k in range(5):
         xy = rng.normal(0, 2, (40, 2))
         h, r, c = np.full(40, 20.0), np.full(40, 30.0), rng.integers(0, 2, 40)
         ra, rb = a.update(xy, h, r, c, 0, k), b.update(xy, h, r, c, 0, k)
         assert ra[0].tolist() == rb[0].tolist() and ra[1] == rb[1] and tables(a) == tables(b)
-    assert b._pair_cap > start_cap and b.stats["ambiguous_frames"] >= 1
+    assert b.kernel._pair_cap > start_cap and b.stats["ambiguous_frames"] >= 1
 
 
 def test_without_a_compiler_the_numpy_path_runs():
     """SORTCAL_NO_JIT: "auto" falls back to numpy; "c" says why it cannot run."""
-    code = ("from runtime.dedup import BeltTracker\n"
+    code = ("from runtime.tracker import BeltTracker\n"
             "print(BeltTracker(0.05, (0.0, 1.0)).backend)\n"
             "try:\n    BeltTracker(0.05, (0.0, 1.0), backend='c')\n"
             "except RuntimeError as e:\n    print('refused:', e)\n")

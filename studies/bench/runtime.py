@@ -1,4 +1,4 @@
-"""Benchmarks of the runtime goals: ``python -m runtime.bench [--lumps N] [--quick]``.
+"""Benchmarks of the runtime goals: ``python -m studies.bench.runtime [--lumps N] [--quick]``.
 
 Prints (and with ``--json`` writes) the figures of docs/bench-runtime.md:
 
@@ -43,6 +43,8 @@ def run_arrays(sim, dedup="track", **sorter_kw):
         res = s.frame(*args, frame=k, t_s=k / 7.0, keys=keys[rows])
         retired += res.retired
     retired += s.finish()
+    from runtime.replay import latest_per_id
+    retired = latest_per_id(retired)
     members = {}
     if dedup == "track":
         members = {t.id: [d["truth_id"][j] for j in s.tracker.members[t.id]] for t in retired}
@@ -231,11 +233,11 @@ def soak_bench(hours=2.0):
             "traced_bytes_second_half_max": int(max(c for _, c, _, _ in samples[half:])),
             "traced_peak_bytes": int(peak), "tracks_max": int(max(t for *_, t, _ in samples)),
             "queue_max": int(max(qs for *_, qs in samples)),
-            "tracker_table_rows": int(len(s.tracker.F)), "queue_stats": s.queue.stats}
+            "tracker_table_rows": int(s.tracker.tracks.capacity), "queue_stats": s.queue.stats}
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m runtime.bench", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m studies.bench.runtime", description=__doc__.split("\n\n")[0])
     ap.add_argument("--lumps", type=int, default=12000, help="lumps per dedup stream")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--soak-hours", type=float, default=2.0)
