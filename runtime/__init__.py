@@ -24,17 +24,25 @@ Modules, one job each:
 - :mod:`runtime.replay`, :mod:`runtime.cli` — ``sortcal replay``. Benchmarks live in
   ``studies/bench/runtime.py`` (``python -m studies.bench.runtime``).
 
-Typical use::
+Typical use (time stamps are required to plan picks: belt speed comes from the encoder and
+the clock only)::
 
     from calib.calfile import load_calibration
     from runtime.pipeline import Sorter
 
     sorter = Sorter(load_calibration("cal.json"), pick_classes=[1])   # 1 = gangue
     for frame in camera:                      # u, v, radius_px, height_mm, class code arrays
-        sorter.frame(frame.encoder, frame.u, frame.v, frame.r, frame.h, frame.cls)
+        sorter.frame(frame.encoder, frame.u, frame.v, frame.r, frame.h, frame.cls, t_s=frame.t_s)
         if robot.idle():
-            pick = sorter.plan(robot.joints_deg(), encoder_now=robot.encoder())
-            if pick is not None:
-                ok = robot.move_and_grasp(pick.command.cmd_mm, pick.t_s)
-                sorter.queue.done(pick.target, ok)
+            enc, t = robot.encoder(), robot.clock()
+            pick = sorter.plan(robot.joints_deg(), encoder_now=enc, t_s=t)   # target stays queued
+            pick = sorter.dispatch(pick, robot.joints_deg(), robot.encoder(), robot.clock())
+            if pick is not None:              # re-checked with the latest reading; dequeued
+                # form A (conveyor-tracking controller): pick.belt_mm at pick.encoder_grasp
+                # form B (point-to-point controller): pick.command.cmd_mm at pick.t_grasp_s
+                ok = robot.move_and_grasp(pick)
+                sorter.report(pick, ok, robot.encoder())   # a miss is re-queued if reachable
+
+:mod:`runtime.picks` documents the pick and writes the picks file (docs/spec.md §10);
+:mod:`runtime.belt_motion` measures the belt; :mod:`runtime.scheduler` orders the picks.
 """

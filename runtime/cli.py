@@ -19,6 +19,10 @@ columns ignored (e.g. ``truth_id`` of ``sortcal simulate-stream``):
 ``height``            estimated height of the lump's top surface above the belt, mm (the
                       pixel is back-projected onto the plane at this height)
 ``class``             class label (e.g. ``coal``, ``gangue``); may be empty
+``t_s``               optional: the frame's capture time, seconds on a monotonic clock (the
+                      same on every row of a frame, never decreasing). Belt speed is measured
+                      from encoder readings and these times only: without them belt positions
+                      are exact but no pick intercept can be planned
 ====================  ====================================================================
 
 TARGETS.csv (output), one row per lump (``--dedup track``: per confirmed track, i.e. seen at
@@ -40,6 +44,10 @@ Numeric values that parse but are unusable (NaN, outside the image, radius ≤ 0
 height) are dropped and counted on stderr; text that does not parse, missing columns, frames
 out of order or an encoder that changes within a frame are errors naming the row and field
 (exit status 2). The output is written atomically.
+
+With ``--picks PICKS.csv`` the stream also runs through the line simulator (``studies.line``:
+virtual Deltas, grippers judged against the stream's truth) and the picks are written (format
+in docs/spec.md §10); see ``--robots``, ``--spacing-mm``, ``--controller``, ``--scheduler``.
 """
 from __future__ import annotations
 
@@ -65,7 +73,6 @@ def add_parser(subparsers) -> None:
     p.add_argument("--r-max-mm", type=float, default=100.0, help="largest lump radius (paper sieve)")
     p.add_argument("--gate-mm", type=float, default=None, help="smallest association gate (track)")
     p.add_argument("--min-hits", type=int, default=None, help="sightings to confirm a lump (track)")
-    p.add_argument("--fps", type=float, default=7.0, help="frame rate, for belt speed estimates")
     p.set_defaults(func=run)
 
 
@@ -90,7 +97,7 @@ def run(args) -> int:
             raise InputError("must be >= 1", field="--min-hits")
         overrides["min_hits"] = args.min_hits
     result = replay(cal, stream, dedup=args.dedup, sieve=args.sieve, delta_mm=args.delta_mm,
-                    r_max_mm=args.r_max_mm, fps=args.fps, tracker_overrides=overrides)
+                    r_max_mm=args.r_max_mm, tracker_overrides=overrides)
     write_targets(args.output, result["targets"], stream["class_names"])
     dropped = {k: v for k, v in result["dropped"].items() if v}
     print(f"sortcal replay: {stream['n_frames']} frames, {stream['n_detections']} detections, "

@@ -88,16 +88,24 @@ class Intercept:
 
 def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s: float,
                     limits: MotionLimits, t_max_s: float = 5.0, tol_s: float = 1e-4,
-                    max_iter: int = 30, margin_deg: float = 0.0):
+                    max_iter: int = 30, margin_deg: float = 0.0, travel=None):
     """Intercept of a lump now at robot point ``p_now_mm`` moving at ``belt_speed_mm_s`` along
-    the unit vector ``belt_dir`` (robot frame). Returns :class:`Intercept` or None when there is
-    none within ``t_max_s`` inside the joint limits."""
+    the unit vector ``belt_dir`` (robot frame); ``travel(t)`` (mm after t s), when given,
+    replaces the constant speed (e.g. a ramping belt). Returns :class:`Intercept` or None when
+    there is none within ``t_max_s`` inside the joint limits."""
     px, py, pz = p_now_mm
     bx, by, bz = belt_dir
     vb = belt_speed_mm_s
+    if travel is None:
+        def travel(t):
+            return vb * t
+
+    def at(t):
+        s = travel(t)
+        return (px + s * bx, py + s * by, pz + s * bz)
 
     def g(t):
-        q = ik(px + vb * t * bx, py + vb * t * by, pz + vb * t * bz)
+        q = ik(*at(t))
         if not ik.within_limits(q, margin_deg):
             return None, None
         return move_time_s(q_now_deg, q, limits) + limits.latency_s, q
@@ -111,16 +119,19 @@ def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s
         if abs(t_new - t) < tol_s:
             if t_new > t_max_s:
                 return None
-            return Intercept(t_new, (px + vb * t_new * bx, py + vb * t_new * by,
-                                     pz + vb * t_new * bz), q, it)
+            return Intercept(t_new, at(t_new), q, it)
         t = t_new
-    # fallback: bisection of h(t) = T(t) − t on [0, t_max] (h(0) > 0 when the lump is reachable now)
-    lo, hi = 0.0, t_max_s
-    h_lo, _ = g0
-    if h_lo is None:                   # not reachable now: no intercept from here
+    if g0[0] is None:                  # not reachable now: no intercept from here
         return None
+    return _bisect_intercept(g, at, t_max_s, tol_s, max_iter)
+
+
+def _bisect_intercept(g, at, t_max_s, tol_s, max_iter):
+    """Fallback: bisection of h(t) = T(t) − t on [0, t_max] (h(0) > 0 when the lump is
+    reachable now)."""
+    lo, hi = 0.0, t_max_s
     h_hi, _ = g(hi)
-    if h_lo is None or h_hi is None or h_hi - hi > 0:
+    if h_hi is None or h_hi - hi > 0:
         return None
     it = 0
     for it in range(60):  # noqa: B007 (the count is reported)
@@ -137,4 +148,4 @@ def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s
     t_new, q = g(hi)
     if t_new is None:
         return None
-    return Intercept(hi, (px + vb * hi * bx, py + vb * hi * by, pz + vb * hi * bz), q, max_iter + it)
+    return Intercept(hi, at(hi), q, max_iter + it)

@@ -4,7 +4,9 @@
 ``Sorter.dropped`` by reason:
 
 ``type`` (a column is not numeric / shapes differ), ``encoder`` (the frame's reading is not an
-integer, or outside the counter's range: the whole frame is dropped), ``nonfinite`` (NaN/inf
+integer, or outside the counter's range: the whole frame is dropped), ``glitch`` (the reading
+implies an impossible belt acceleration, :mod:`runtime.belt_motion`: the whole frame is
+dropped), ``nonfinite`` (NaN/inf
 in u, v, radius or height),
 ``out_of_image`` (centroid outside the image), ``radius`` (≤ 0 or larger than the image),
 ``height`` (below 0 or above ``max_height_mm``), ``edge`` (cut by the image edge: the sieve),
@@ -17,13 +19,15 @@ the frame's encoder reading.
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from calib.calfile import Calibration
+from runtime import framerate
+from runtime.belt_motion import BeltMotion, BeltMotionLimits
 from runtime.paper_rule import PaperDedup
+from runtime.picks import Pick
 from runtime.tracker import BeltTracker
 from runtime.tracker_config import TrackerConfig, tracker_config_from_calibration
 from runtime.motion import MotionLimits
@@ -34,11 +38,11 @@ from runtime.transform import FrameTransform
 
 log = logging.getLogger(__name__)
 
-SPEED_SMOOTHING = 0.3       # weight of a new frame's speed (encoder latch jitter averages out)
 MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at most this late
+STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of this many frames
 
-DROP_REASONS = ("type", "encoder", "nonfinite", "out_of_image", "radius", "height", "edge",
-                "projection", "internal")
+DROP_REASONS = ("type", "encoder", "glitch", "nonfinite", "out_of_image", "radius", "height",
+                "edge", "projection", "internal")
 
 
 @dataclass
@@ -64,6 +68,10 @@ class Sorter:
     accepted detection). ``pick_classes``: class codes to send to the robot (None = all);
     ``with_queue=False`` skips targeting (replay of belt positions only). ``backend``: the
     tracker's "c" kernel (built on first use), "numpy", or "auto" (C when it can be built).
+    ``robots``: calibrations of further robots downstream on the same belt and camera (robot
+    1, 2, …; robot 0 is ``cal``), each with its own target queue; a lump goes to one robot only.
+    ``belt_motion``: limits of :class:`runtime.belt_motion.BeltMotion`. Belt speed comes only from
+    encoder readings with time stamps (``t_s``): without them no intercept is planned.
     """
 
     def __init__(self, cal: Calibration, sieve: str = "bbox", dedup: str = "track",
@@ -71,7 +79,8 @@ class Sorter:
                  paper_delta_mm: float = 10.0, max_height_mm: float = 400.0,
                  sieve_margin_px: float = 1.0, safety: SafetyLimits | None = None,
                  motion: MotionLimits | None = None, pick_classes=None, with_queue: bool = True,
-                 record: bool = False, belt_speed_mm_s: float = 500.0, backend: str = "auto"):
+                 record: bool = False, backend: str = "auto", robots=(),
+                 belt_motion: BeltMotionLimits | None = None):
         if sieve not in ("bbox", "paper") or dedup not in ("track", "paper"):
             raise ValueError("sieve must be 'bbox' or 'paper', dedup 'track' or 'paper'")
         self.cal = cal
@@ -93,7 +102,11 @@ class Sorter:
         self.record = record
         self.paper_members: list = []     # per kept detection: (key, label) when record
         self.gate = SafetyGate(cal, safety or SafetyLimits(max_height_mm=max_height_mm))
-        self.queue = TargetQueue(self.tf, self.gate, motion, pick_classes) if with_queue else None
+        self.queues = [TargetQueue(self.tf, self.gate, motion, pick_classes)] if with_queue else []
+        for rc in robots if with_queue else ():
+            self.queues.append(_queue_for(rc, cal, motion, pick_classes, safety, max_height_mm))
+        self.queue = self.queues[0] if self.queues else None
+        self.r_max_mm = float(r_max_mm)
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0}     # kept, but worth knowing
@@ -108,10 +121,14 @@ class Sorter:
         bits = int(cal.encoder_bits)             # readings a counter of these bits can give
         signed = cal.encoder_signed
         self._enc_lo, self._enc_hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
-        self.belt_speed_mm_s = float(belt_speed_mm_s)   # updated from encoder and time stamps
-        self._last_t = None
-        self._last_T = None
-        self._logged: set = set()          # places whose internal error was logged already
+        self.motion = BeltMotion(belt_motion)
+        self._motion_x = 0.0               # travel (mm) at the last accepted reading
+        self._motion_enc = None            # that reading
+        self._steps: list = []             # belt travel of the last frames (mm)
+        self._min_hits = cfg.min_hits      # the configured confirmation
+        self.fast = {"frames": 0, "fps_needed": None}   # frames on a belt too fast for it
+        self._logged: set = set()          # places whose warning/error was logged already
+        self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
 
     # --- input ------------------------------------------------------------------------
     def _columns(self, u, v, radius_px, height_mm, cls):
@@ -179,6 +196,9 @@ class Sorter:
         if encoder is None:
             self.dropped["encoder"] += 1
             return _empty()
+        if not self._reading_ok(encoder, t_s):
+            self.dropped["glitch"] += 1
+            return _empty()
         (u, v, r, h), c = self._parse_or_count(u, v, radius_px, height_mm, cls)
         n_in = len(u)
         idx = self._kept(u, v, r, h) if n_in else None
@@ -197,10 +217,11 @@ class Sorter:
             sub_keys = keys
         else:
             sub_keys = None if keys is None else [keys[i] for i in idx]
-        self._motion(encoder, t_s)
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
+        T_before = self.tracker.T
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
+        self._frame_rate_check(self.tracker.T - T_before)
         if isinstance(idx, slice):
             det_track = det
         else:
@@ -279,18 +300,54 @@ class Sorter:
         self.dropped["radius"] += int((~okr).sum())
         self.dropped["height"] += int(okr.sum())
 
-    def _motion(self, encoder, t_s):
-        self._speed(t_s)
+    @property
+    def belt_speed_mm_s(self):
+        """Measured belt speed (mm/s), None while unknown (no time stamps yet)."""
+        return self.motion.speed_mm_s()
 
-    def _speed(self, t_s):
-        T = self.tracker.T if self.dedup == "track" else None
-        if t_s is None or T is None:
-            return
-        if self._last_t is not None and t_s > self._last_t:
-            v = (T - self._last_T) / (t_s - self._last_t)
-            if math.isfinite(v):
-                self.belt_speed_mm_s += SPEED_SMOOTHING * (v - self.belt_speed_mm_s)
-        self._last_t, self._last_T = t_s, T
+    def _once(self, key: str, message: str, *args) -> None:
+        if key not in self._logged:
+            self._logged.add(key)
+            log.warning(message, *args)
+
+    def _reading_ok(self, encoder: int, t_s) -> bool:
+        """Feed a reading to the belt motion; False when it is a glitch (not to be used)."""
+        if self._motion_enc is None:
+            x = 0.0
+        else:
+            x = self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
+        if t_s is None:
+            self._once("no_clock", "readings without time stamps (t_s): belt speed unknown, no "
+                       "intercepts are planned (belt positions stay valid)")
+        elif not self.motion.observe(float(t_s), x):
+            return False
+        self._motion_x, self._motion_enc = x, encoder
+        return True
+
+    def _frame_rate_check(self, step_mm: float) -> None:
+        """Live Eq. 17 check: a belt moving so far per frame that a lump is seen fewer than
+        ``min_hits`` times in the field gets confirmations on fewer sightings (counted in
+        ``fast``, logged once with the frame rate needed) instead of losing lumps."""
+        self._steps.append(abs(step_mm))
+        if len(self._steps) > STEP_FRAMES:
+            del self._steps[0]
+        step = max(self._steps)
+        tr = self.tracker
+        window = (tr.x_hi - tr.x_lo) - 2.0 * self.r_max_mm - 2.0 * tr.cfg.edge_margin_mm
+        seen = int(window // step) if step > 0 else self._min_hits
+        want = max(1, min(self._min_hits, seen))
+        if want < self._min_hits:
+            self.fast["frames"] += 1
+            v = self.belt_speed_mm_s
+            if v:
+                self.fast["fps_needed"] = framerate.plan_frame_rate(
+                    abs(v), window + 2.0 * self.r_max_mm, self.r_max_mm, self._min_hits)["fps"]
+            self._once("fast", "belt too fast for the frame rate: %.0f mm per frame, a lump is "
+                       "seen %d time(s) but confirmation wants %d; confirming on %d (frame rate "
+                       "needed: %s fps)", step, seen, self._min_hits, want,
+                       self.fast["fps_needed"] or "unknown (no time stamps)")
+        if want != tr.cfg.min_hits:
+            tr.set_min_hits(want)
 
     def _queue(self, res: FrameResult):
         q, tr = self.queue, self.tracker
@@ -303,14 +360,22 @@ class Sorter:
         if q.size and tr.last_retracted:           # spurious pairs taken back
             q.remove(tr.last_retracted)
         # live targets get their newer fused estimates when a pick is planned (see plan)
-        res.expired = q.expire(tr.T, self.belt_speed_mm_s)
+        v = abs(self.belt_speed_mm_s or 0.0)
+        res.expired = q.expire(tr.T, v)
+        for other in self.queues[1:]:
+            if res.confirmed:
+                other.add_block(tr.last_confirmed)
+            if other.size and tr.last_retracted:
+                other.remove(tr.last_retracted)
+            res.expired += other.expire(tr.T, v)
 
     def _apply_pending(self):
         if self._pending:
             cols = [np.concatenate(c) for c in zip(*self._pending, strict=False)]
             self._pending.clear()
             order = np.argsort(cols[0], kind="stable")     # refresh wants ascending ids
-            self.queue.refresh(*(c[order] for c in cols))
+            for q in self.queues:
+                q.refresh(*(c[order] for c in cols))
 
     def _paper(self, pts, h, r_mm, c, encoder, frame, idx, n_in, keys):
         labels, is_new = self.paper.update(pts, encoder)
@@ -324,25 +389,130 @@ class Sorter:
         return FrameResult(det_track, labels[is_new].tolist(), [])
 
     # --- robot --------------------------------------------------------------------------
-    def plan(self, q_now_deg, encoder_now=None):
-        """Next pick (:class:`runtime.targeting.Pick`) from joints ``q_now_deg``, or None.
-        ``encoder_now``: the robot's own (newer) reading; default the last frame's."""
-        if self.queue is None:
+    def _now(self, encoder_now, t_s):
+        """(travel T at a plan or dispatch call's reading, accepted). A reading with ``t_s``
+        feeds the belt motion (and may be a glitch); without, it only moves the belt."""
+        tr = self.tracker
+        if encoder_now is None or tr.last_encoder is None:
+            return tr.T, True
+        enc = self._reading(encoder_now)
+        if enc is None or (t_s is not None and not self._reading_ok(enc, t_s)):
+            return tr.T, False
+        return tr.T + float(self.tf.travel_mm(enc, tr.last_encoder)), True
+
+    def _prediction(self, t_s):
+        """travel(τ) from the reading at ``t_s`` (belt motion with acceleration)."""
+        mo = self.motion
+        t0 = mo.t_last if t_s is None else max(float(t_s), mo.t_last)
+        base = mo.predict_travel(t0)
+        return lambda tau: mo.predict_travel(t0 + tau) - base
+
+    def _refresh(self):
+        self._apply_pending()
+        tr = self.tracker
+        for q in self.queues:
+            if q.size and tr.size:
+                ids, xi, y, h, _ = tr.fused_of(np.sort(q.ids()))
+                q.refresh(ids, xi, y, h)
+
+    def plan(self, q_now_deg, encoder_now=None, t_s=None, robot: int = 0, order=None):
+        """The next pick for ``robot`` from its joints ``q_now_deg`` (:class:`runtime.picks.Pick`),
+        or None. ``encoder_now``, ``t_s``: the robot's own (newer) reading and its time (default:
+        the last frame's). The target stays queued: send it with :meth:`dispatch`. Refuses (None)
+        while the belt speed is unknown (no time stamps). ``order``: queue rows to try, e.g. from
+        :mod:`runtime.scheduler` (default most urgent first). Never raises."""
+        if not self.queues:
             return None
         try:
-            T = self.tracker.T
-            if encoder_now is not None and self.tracker.last_encoder is not None:
-                T += float(self.tf.travel_mm(int(encoder_now), self.tracker.last_encoder))
-            q = self.queue
-            self._apply_pending()
-            if q.size and self.tracker.size:
-                ids, xi, y, h, _ = self.tracker.fused_of(np.sort(q.ids()))
-                q.refresh(ids, xi, y, h)
-            return q.plan(q_now_deg, T, self.belt_speed_mm_s)
+            T, ok = self._now(encoder_now, t_s)
+            v = self.belt_speed_mm_s
+            if not ok or v is None:
+                self.plan_stats["glitch" if not ok else "no_speed"] += 1
+                if v is None and "no_clock" not in self._logged:
+                    log.debug("belt speed not known yet (fewer than two time-stamped readings)")
+                return None
+            self._refresh()
+            t_now = self.motion.t_last if t_s is None else float(t_s)
+            planned = self.queues[robot].plan(q_now_deg, T, v, order, self._prediction(t_now))
+            return None if planned is None else self._pick(planned, robot, t_now, encoder_now)
         except Exception as exc:
             self._internal_error("plan", exc)
             return None
 
+    def _pick(self, planned, robot, t_now, encoder_now) -> Pick:
+        tr = self.tracker
+        enc0 = tr.last_encoder if encoder_now is None else int(encoder_now)
+        counts = int(round(planned.travel_mm / self.tf.f_mm_per_count))
+        enc = self._wrap(enc0 + counts)
+        # the belt position refers to the predicted reading exactly (form A's latch)
+        x = planned.belt_mm[0] - planned.travel_mm + counts * self.tf.f_mm_per_count
+        return Pick(planned.target, robot, t_now, t_now + planned.t_s, enc,
+                    (x, planned.belt_mm[1], planned.belt_mm[2]), planned.command, planned.cls,
+                    tuple(planned.intercept.joints_deg))
+
+    def _wrap(self, counts: int) -> int:
+        m = self._enc_hi - self._enc_lo
+        return (counts - self._enc_lo) % m + self._enc_lo
+
+    def dispatch(self, pick, q_now_deg, encoder_now=None, t_s=None):
+        """Send ``pick``: re-planned with the latest reading (its target may have moved, the
+        belt changed speed); cancelled (None, ``plan_stats['cancelled']``) when the lump is no
+        longer queued or would leave the workspace before the intercept. The returned pick's
+        target leaves every robot's queue (one pick per lump). Never raises."""
+        if pick is None or not self.queues:
+            return None
+        try:
+            q = self.queues[pick.robot]
+            T, ok = self._now(encoder_now, t_s)
+            v = self.belt_speed_mm_s
+            row = q.rows_of([pick.target])
+            planned = None
+            if ok and v is not None and len(row):
+                t_now = self.motion.t_last if t_s is None else float(t_s)
+                planned = q.plan_row(int(row[0]), q_now_deg, T, v, self._prediction(t_now))
+            if planned is None:
+                self.plan_stats["cancelled"] += 1
+                return None
+            final = self._pick(planned, pick.robot, t_now, encoder_now)
+            q.take(pick.target)
+            for other in self.queues:
+                if other is not q:
+                    other.take_elsewhere(pick.target)
+            return final
+        except Exception as exc:
+            self._internal_error("dispatch", exc)
+            return None
+
+    def next_pick(self, q_now_deg, encoder_now=None, t_s=None, robot: int = 0):
+        """:meth:`plan` and :meth:`dispatch` in one call (the usual loop of one robot)."""
+        return self.dispatch(self.plan(q_now_deg, encoder_now, t_s, robot), q_now_deg,
+                             encoder_now, t_s)
+
+    def report(self, pick, success: bool, encoder_now=None) -> bool:
+        """The outcome of a dispatched pick: a success ends its target; a miss puts it back in
+        its robot's queue when the lump is still reachable (True when restored)."""
+        try:
+            T, _ = self._now(encoder_now, None) if encoder_now is not None else (self.tracker.T, True)
+            restored = self.queues[pick.robot].report(pick.target, success, T,
+                                                      abs(self.belt_speed_mm_s or 0.0))
+            return restored
+        except Exception as exc:
+            self._internal_error("report", exc)
+            return False
+
     def finish(self):
         """End of stream: every remaining confirmed lump as :class:`Retired` (track mode)."""
         return self.tracker.flush() if self.dedup == "track" else []
+
+
+def _queue_for(robot_cal, cal0, motion, pick_classes, safety, max_height_mm):
+    """A target queue for a further robot: its own calibration, expressed on robot 0's belt
+    coordinates (the tracker's) through the shared camera: belt_k ← camera ← belt_0."""
+    import copy
+    c = copy.copy(robot_cal)
+    H_k0 = np.asarray(robot_cal.camera_to_belt, float) @ np.linalg.inv(np.asarray(cal0.camera_to_belt, float))
+    c.belt_to_robot = np.asarray(robot_cal.belt_to_robot, float) @ H_k0
+    c.camera_to_belt = np.asarray(cal0.camera_to_belt, float)
+    tf = FrameTransform(c)
+    gate = SafetyGate(c, safety or SafetyLimits(max_height_mm=max_height_mm))
+    return TargetQueue(tf, gate, motion, pick_classes)

@@ -1,7 +1,8 @@
 """Reading STREAM files, replaying them through a :class:`runtime.pipeline.Sorter`, writing
-TARGETS files (formats: :mod:`runtime.cli`)."""
+TARGETS files (formats: :mod:`runtime.cli`, docs/spec.md §10)."""
 from __future__ import annotations
 
+import logging
 import time
 
 import numpy as np
@@ -11,6 +12,8 @@ from calib.errors import InputError
 STREAM_COLUMNS = ("frame", "encoder", "u", "v", "radius_px", "height", "class")
 TARGET_COLUMNS = ("target", "frame", "encoder", "x_belt", "y_belt", "height", "sightings", "class")
 KNOWN_CLASSES = ("coal", "gangue")
+
+log = logging.getLogger(__name__)
 
 
 def _floats(values, rows, name, source):
@@ -123,18 +126,53 @@ def read_stream(path) -> dict:
            "u": u[keep], "v": v[keep], "radius_px": r[keep], "height": h[keep], "cls": cls[keep],
            "class_names": names, "n_frames": F, "n_detections": int(keep.sum()),
            "row": np.asarray(row_no, dtype=np.int64)[keep], "source": source}
-    if "truth_id" in col:
-        t = get("truth_id")
-        out["truth_id"] = np.array([int(x) if x not in ("",) else -1 for x in t], dtype=np.int64)[keep]
+    if "truth_id" in col:         # the simulator's label: optional, never an error
+        out["truth_id"] = _labels(get("truth_id"))[keep]
+    if "t_s" in col:
+        out["t_s"] = _frame_times(_floats(get("t_s"), row_no, "t_s", source), first, row_no, source)
     del frame_of_row
     return out
 
 
+def _labels(values):
+    """Integer labels; anything that is not an integer (empty, text, huge) becomes −1."""
+    out = np.full(len(values), -1, dtype=np.int64)
+    for i, x in enumerate(values):
+        try:
+            k = int(x)
+        except (ValueError, OverflowError):
+            continue
+        if -2**63 <= k < 2**63:
+            out[i] = k
+    return out
+
+
+def _frame_times(t, first, row_no, source):
+    """Per-frame ``t_s`` (F,): finite, the same on every row of a frame, non-decreasing."""
+    bad = np.nonzero(~np.isfinite(t))[0]
+    if len(bad):
+        raise InputError("t_s must be a finite number (seconds)", source=source,
+                         row=row_no[int(bad[0])], field="t_s")
+    per_frame = t[first]
+    counts = np.diff(np.concatenate([first, [len(t)]]))
+    same = t == np.repeat(per_frame, counts)
+    if not same.all():
+        raise InputError("t_s differs between rows of the same frame", source=source,
+                         row=row_no[int(np.nonzero(~same)[0][0])], field="t_s")
+    back = np.nonzero(np.diff(per_frame) < 0)[0]
+    if len(back):
+        raise InputError("t_s must not decrease (a monotonic clock)", source=source,
+                         row=row_no[int(first[back[0] + 1])], field="t_s")
+    return per_frame
+
+
 def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_mm: float = 10.0,
-           r_max_mm: float = 100.0, fps: float = 7.0, tracker_overrides=None, record: bool = False,
-           sorter=None):
-    """Run a parsed stream through a Sorter. Returns dict with ``targets`` (list of tuples in
-    TARGETS column order, class as code), ``dropped``, ``seconds``, ``sorter``."""
+           r_max_mm: float = 100.0, tracker_overrides=None, record: bool = False,
+           sorter=None, on_frame=None):
+    """Run a parsed stream through a Sorter. Frames carry the stream's ``t_s`` when it has
+    one (else no time: belt positions only). ``on_frame(k, t_s, encoder)`` is called after
+    each frame (the line simulator plans picks there). Returns dict with ``targets`` (list of
+    tuples in TARGETS column order, class as code), ``dropped``, ``seconds``, ``sorter``."""
     from runtime.tracker_config import tracker_config_from_calibration
     from runtime.pipeline import Sorter
 
@@ -146,14 +184,18 @@ def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_m
     u, v, r, h, c = stream["u"], stream["v"], stream["radius_px"], stream["height"], stream["cls"]
     keys = np.arange(len(u))
     frames, encs = stream["frame"], stream["encoder"]
+    times = stream.get("t_s")
     retired = []
     t0 = time.perf_counter()
     for k in range(len(frames)):
         a, b = st[k], st[k + 1]
+        t_s = None if times is None else float(times[k])
         res = sorter.frame(int(encs[k]), u[a:b], v[a:b], r[a:b], h[a:b], c[a:b],
-                           frame=int(frames[k]), t_s=k / fps, keys=keys[a:b] if record else None)
+                           frame=int(frames[k]), t_s=t_s, keys=keys[a:b] if record else None)
         if len(res.retired):
             retired.append(res.retired)
+        if on_frame is not None:
+            on_frame(k, t_s, int(encs[k]))
     retired = latest_per_id([t for batch in retired for t in batch] + sorter.finish())
     seconds = time.perf_counter() - t0
     if dedup == "track":

@@ -10,7 +10,10 @@ A target is a confirmed lump of a class to pick, kept in *material* coordinates
 * plans a pick: most urgent target first, intercept from the motion-time model, reachability,
   joint limits and the configured box checked at the intercept *and* at the end of the grasp,
   command from :class:`runtime.safety.SafetyGate` (the only source of commands);
-* removes a target on a successful grasp (``done``).
+* holds every target at most once, as a hard property: :meth:`TargetQueue.take` removes a
+  target when its pick is dispatched (it is then *in flight*), :meth:`TargetQueue.report` ends it
+  on a success and puts it back only on a reported miss while the lump is still reachable;
+  an id once dispatched is never queued again by a later confirmation or refresh.
 
 ``exit_x(y, h)``: the largest belt x (mm) at which the point (x, y, h) of the belt frame is still
 reachable, from a table computed once per calibration (bisection on the calibrated IK, on a grid
@@ -18,26 +21,34 @@ of y and h; the table takes the smaller neighbour so it never overstates the wor
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.motion import MotionLimits, ScalarIK, solve_intercept
+from runtime.motion import Intercept, MotionLimits, ScalarIK, solve_intercept
 from runtime.safety import SafeCommand, SafetyGate
+
+log = logging.getLogger(__name__)
 
 Q_ID, Q_XI, Q_Y, Q_H, Q_CLS, Q_EXIT = range(6)
 
 
 @dataclass
-class Pick:
-    """A planned pick: target id, intercept time after now (s), the safe command at the
-    intercept, and the belt position (mm) the lump will have there."""
+class PlannedPick:
+    """A pick the queue planned (not yet dispatched): target id, the intercept (``t_s`` after
+    now), the safe command there, and the lump's belt position (mm) at the intercept."""
 
     target: int
-    t_s: float
+    intercept: Intercept
     command: SafeCommand
-    x_belt_mm: float
-    y_belt_mm: float
+    belt_mm: tuple
+    cls: int
+    travel_mm: float          # belt travel from now to the intercept
+
+    @property
+    def t_s(self) -> float:
+        return self.intercept.t_s
 
 
 def workspace_exit_table(transform, gate: SafetyGate, y_mm, h_mm, x_range_mm=(-1500.0, 1500.0),
@@ -100,7 +111,10 @@ class TargetQueue:
         self.Q = np.zeros((64, 6))
         self.size = 0
         self.stats = {"queued": 0, "picked": 0, "expired": 0, "not_a_pick_class": 0,
-                      "no_intercept": 0, "refused": 0, "retracted": 0}
+                      "no_intercept": 0, "refused": 0, "retracted": 0, "dispatched": 0,
+                      "missed": 0, "restored": 0, "not_requeued": 0}
+        self.in_flight: dict = {}      # target id → its queue row, while its pick is out
+        self._dispatched: set = set()  # ids taken and not put back: never queued again
 
     def exit_x(self, y_mm, h_mm):
         """Largest reachable belt x (mm) for belt y, height (arrays (N,)); −inf outside the
@@ -137,6 +151,11 @@ class TargetQueue:
             if not keep.all():
                 self.stats["not_a_pick_class"] += int(len(keep) - keep.sum())
                 B = B[keep]
+        if self._dispatched and len(B):
+            again = np.isin(B[:, Q_ID], np.fromiter(self._dispatched, float))
+            if again.any():                     # one pick per lump: never queued twice
+                self.stats["not_requeued"] += int(again.sum())
+                B = B[~again]
         k = len(B)
         if not k:
             return
@@ -206,47 +225,118 @@ class TargetQueue:
             self._remove(m)
             self.stats["retracted"] += int(m.sum())
 
+    def take(self, target_id: int) -> bool:
+        """Dispatch: the target leaves the queue and is in flight until :meth:`report`.
+        False when it is not queued (already taken, expired or retracted)."""
+        n = self.size
+        m = self.Q[:n, Q_ID] == target_id
+        if not m.any():
+            return False
+        self.in_flight[int(target_id)] = self.Q[:n][m][0].copy()
+        self._dispatched.add(int(target_id))
+        self._remove(m)
+        self.stats["dispatched"] += 1
+        return True
+
+    def report(self, target_id: int, success: bool, T_mm: float | None = None,
+               belt_speed_mm_s: float = 0.0) -> bool:
+        """The outcome of a dispatched pick. A success ends the target; a miss puts it back
+        when, at travel ``T_mm``, the lump is still before its exit (True when restored)."""
+        row = self.in_flight.pop(int(target_id), None)
+        if row is None:
+            return False
+        if success:
+            self.stats["picked"] += 1
+            return False
+        self.stats["missed"] += 1
+        if T_mm is None or row[Q_XI] + T_mm > row[Q_EXIT] - abs(belt_speed_mm_s) * self.dwell_s:
+            return False
+        while self.size + 1 > len(self.Q):
+            self.Q = np.vstack([self.Q, np.zeros_like(self.Q)])
+        self.Q[self.size] = row
+        self.size += 1
+        self._dispatched.discard(int(target_id))
+        self.stats["restored"] += 1
+        return True
+
     def done(self, target_id: int, success: bool = True):
-        """A grasp finished: on success the target leaves the database."""
+        """A grasp finished (the pick was planned and sent without :meth:`take`): on success
+        the target leaves the database."""
+        if int(target_id) in self.in_flight:
+            self.report(target_id, success)
+            return
         if success:
             n = self.size
             m = self.Q[:n, Q_ID] == target_id
             if m.any():
                 self._remove(m)
+                self._dispatched.add(int(target_id))
                 self.stats["picked"] += 1
+
+    def take_elsewhere(self, target_id: int) -> None:
+        """Another robot took the target: out of this queue for good."""
+        n = self.size
+        m = self.Q[:n, Q_ID] == target_id
+        self._dispatched.add(int(target_id))
+        if m.any():
+            self._remove(m)
+
+    def rows_of(self, ids):
+        """Queue rows holding ``ids`` (in queue order)."""
+        return np.nonzero(np.isin(self.Q[:self.size, Q_ID], np.asarray(ids, dtype=float)))[0]
+
+    def row(self, target_id: int):
+        """The queue row [id, ξ, y, h, class, exit] of a queued target, or None."""
+        n = self.size
+        m = np.nonzero(self.Q[:n, Q_ID] == target_id)[0]
+        return self.Q[m[0]].copy() if len(m) else None
 
     def ids(self):
         return self.Q[:self.size, Q_ID].astype(np.int64)
 
     # --- planning ---------------------------------------------------------------------
-    def plan(self, q_now_deg, T_mm: float, belt_speed_mm_s: float):
-        """The next pick from joints ``q_now_deg`` at travel ``T_mm``: the most urgent target
-        with a safe intercept (tries ``max_tries`` targets). None when nothing is pickable."""
+    def urgency_order(self, T_mm: float):
+        """Queue rows, most urgent first (least belt left before the exit)."""
+        n = self.size
+        slack = self.Q[:n, Q_EXIT] - (self.Q[:n, Q_XI] + T_mm)
+        return np.argsort(slack, kind="stable")
+
+    def plan(self, q_now_deg, T_mm: float, belt_speed_mm_s: float, order=None, travel=None):
+        """The next pick from joints ``q_now_deg`` at travel ``T_mm``: the first target of
+        ``order`` (queue rows; default most urgent first) with a safe intercept (tries
+        ``max_tries``). ``travel(t)``: belt travel (mm) ``t`` s from now (default constant
+        speed). Returns :class:`PlannedPick` or None when nothing is pickable."""
         n = self.size
         if not n:
             return None
-        Q = self.Q[:n]
-        slack = Q[:, Q_EXIT] - (Q[:, Q_XI] + T_mm)      # belt mm left before the target expires
-        order = np.argsort(slack)[: self.max_tries] if n > 1 else [0]
-        ik, limits = self.ik, self.motion
-        R, t = self._R_rows, self._t
-        for j in order:
-            _, xi, yb, hb, _, _ = Q[j].tolist()
-            xb = xi + T_mm
-            hb += self.grasp_offset_mm
-            # belt → robot in scalars (numpy on 3-vectors costs more than the arithmetic)
-            p = tuple(r[0] * xb + r[1] * yb + r[2] * hb + t[i] for i, r in enumerate(R))
-            sol = solve_intercept(ik, q_now_deg, p, self.belt_dir, belt_speed_mm_s, limits,
-                                  margin_deg=self.gate.limits.joint_margin_deg)
-            if sol is None:
-                self.stats["no_intercept"] += 1
-                continue
-            # the robot follows the lump during the grasp: the end point must be safe too
-            end = [sol.point_mm[i] + belt_speed_mm_s * self.dwell_s * self.belt_dir[i] for i in range(3)]
-            cmd_end, _ = self.gate.command(end)
-            cmd, reason = self.gate.command(sol.point_mm)
-            if cmd is None or cmd_end is None:
-                self.stats["refused"] += 1
-                continue
-            return Pick(int(Q[j, Q_ID]), sol.t_s, cmd, float(xb + belt_speed_mm_s * sol.t_s), float(yb))
+        if order is None:
+            order = self.urgency_order(T_mm) if n > 1 else [0]
+        for j in list(order)[: self.max_tries]:
+            planned = self.plan_row(int(j), q_now_deg, T_mm, belt_speed_mm_s, travel)
+            if planned is not None:
+                return planned
         return None
+
+    def plan_row(self, j: int, q_now_deg, T_mm: float, belt_speed_mm_s: float, travel=None):
+        """Intercept and safe command for queue row ``j`` (None when there is none)."""
+        _, xi, yb, hb, cls, _ = self.Q[j].tolist()
+        xb = xi + T_mm
+        hb += self.grasp_offset_mm
+        # belt → robot in scalars (numpy on 3-vectors costs more than the arithmetic)
+        R, t = self._R_rows, self._t
+        p = tuple(r[0] * xb + r[1] * yb + r[2] * hb + t[i] for i, r in enumerate(R))
+        sol = solve_intercept(self.ik, q_now_deg, p, self.belt_dir, belt_speed_mm_s, self.motion,
+                              margin_deg=self.gate.limits.joint_margin_deg, travel=travel)
+        if sol is None:
+            self.stats["no_intercept"] += 1
+            return None
+        # the robot follows the lump during the grasp: the end point must be safe too
+        end = [sol.point_mm[i] + belt_speed_mm_s * self.dwell_s * self.belt_dir[i] for i in range(3)]
+        cmd_end, _ = self.gate.command(end)
+        cmd, _reason = self.gate.command(sol.point_mm)
+        if cmd is None or cmd_end is None:
+            self.stats["refused"] += 1
+            return None
+        moved = belt_speed_mm_s * sol.t_s if travel is None else travel(sol.t_s)
+        return PlannedPick(int(self.Q[j, Q_ID]), sol, cmd, (float(xb + moved), float(yb), float(hb)),
+                           int(cls), float(moved))

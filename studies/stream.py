@@ -18,9 +18,15 @@ centroid and extent (which the bounding-box sieve must drop). The height column 
 top height: truth + a per-lump bias + per-frame noise. Missed detections, spurious blobs, class
 flips and encoder latch jitter are added. Optional belt stops and short reversals.
 
-Files (:func:`write_stream`): ``stream.csv`` (the STREAM format of ``sortcal replay`` plus a
-``truth_id`` column, ignored by replay, −1 for spurious blobs), ``truth.csv`` (``lump, encoder,
-x_belt, y_belt, radius_mm, height_mm, class``: the lump's true top centre at that reading) and
+Belt profiles (:func:`target_speed`): steady, ramps (a triangle wave between two speeds), stops
+and reversals of any length, each followed within an acceleration limit when one is set
+(:func:`belt_motion_truth`); encoder glitches (a frame's latch replaced by a random reading).
+Frames are taken at ``t_s = k / fps``.
+
+Files (:func:`write_stream`): ``stream.csv`` (the STREAM format of ``sortcal replay`` with
+``t_s``, plus a ``truth_id`` column, ignored by replay, −1 for spurious blobs), ``truth.csv``
+(``lump, encoder, x_belt, y_belt, radius_mm, height_mm, class``: the lump's true top centre at
+that reading), ``belt.csv`` (``t_s, travel_mm, encoder``: the true belt at each frame time) and
 ``calibration.json`` (the truth calibration).
 """
 from __future__ import annotations
@@ -65,6 +71,10 @@ class StreamConfig:
     reverse_every_s: float = 0.0
     reverse_mm: float = 100.0
     k1: float = 0.0
+    accel_mm_s2: float = 0.0           # belt acceleration limit (0: speed changes at once)
+    ramp_to_mm_s: float = 0.0          # > 0: the speed ramps between belt_speed and this …
+    ramp_period_s: float = 20.0        # … and back, over this period (a triangle wave)
+    p_glitch: float = 0.0              # probability a frame's encoder latch is garbage
 
 
 def truth_calibration(seed: int = 0, k1: float = 0.0) -> Calibration:
@@ -136,19 +146,55 @@ def _segment(c, R, edge_lo, edge_hi):
     return c2, R2, frac
 
 
-def belt_travel_profile(cfg: StreamConfig, n_frames: int):
-    """True belt travel (mm) at each frame, with optional stops and short reversals."""
-    t = np.arange(n_frames) / cfg.fps
-    v = np.full(n_frames, cfg.belt_speed_mm_s)
+def target_speed(cfg: StreamConfig, t):
+    """The belt's commanded speed (mm/s) at times ``t`` (s): steady, ramps, stops, reversals."""
+    t = np.asarray(t, dtype=float)
+    v = np.full(t.shape, cfg.belt_speed_mm_s)
+    if cfg.ramp_to_mm_s > 0:
+        phase = np.mod(t, cfg.ramp_period_s) / cfg.ramp_period_s      # 0 … 1
+        tri = 1.0 - np.abs(2.0 * phase - 1.0)                          # 0 → 1 → 0
+        v = cfg.belt_speed_mm_s + (cfg.ramp_to_mm_s - cfg.belt_speed_mm_s) * tri
     if cfg.stop_every_s > 0:
         phase = np.mod(t, cfg.stop_every_s)
-        v[(phase > cfg.stop_every_s - cfg.stop_s)] = 0.0
+        v = np.where(phase > cfg.stop_every_s - cfg.stop_s, 0.0, v)
     if cfg.reverse_every_s > 0:
         rev_s = cfg.reverse_mm / cfg.belt_speed_mm_s
         phase = np.mod(t + 0.5 * cfg.reverse_every_s, cfg.reverse_every_s)
-        v[phase < rev_s] = -cfg.belt_speed_mm_s
-    s = np.concatenate([[0.0], np.cumsum(v[:-1] / cfg.fps)])
-    return s
+        v = np.where(phase < rev_s, -cfg.belt_speed_mm_s, v)
+    return v
+
+
+def belt_motion_truth(cfg: StreamConfig, t_end_s: float):
+    """(t, travel mm) of the true belt on a fine grid up to ``t_end_s``: the commanded speed,
+    followed within the acceleration limit ``accel_mm_s2`` (0: at once)."""
+    dt = min(0.005, 0.05 / cfg.fps)
+    t = np.arange(0.0, t_end_s + dt, dt)
+    v = target_speed(cfg, t)
+    if cfg.accel_mm_s2 > 0:
+        dv = cfg.accel_mm_s2 * dt
+        out = np.empty_like(v)
+        cur = float(v[0])
+        for i, vt in enumerate(v.tolist()):
+            cur += min(dv, max(-dv, vt - cur))
+            out[i] = cur
+        v = out
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+    return t, s
+
+
+def belt_travel_profile(cfg: StreamConfig, n_frames: int, fine: bool = False):
+    """True belt travel (mm) at each frame time k/fps, with optional ramps, stops and
+    reversals. Without an acceleration limit or ramp the speed is taken per frame (as it always
+    was: travel is then linear between frames). ``fine``: also return the (t, travel) grid the
+    frames were sampled from."""
+    t = np.arange(n_frames) / cfg.fps
+    if cfg.accel_mm_s2 <= 0 and cfg.ramp_to_mm_s <= 0:
+        v = target_speed(cfg, t)
+        s = np.concatenate([[0.0], np.cumsum(v[:-1] / cfg.fps)])
+        return (s, t, s) if fine else s
+    t_fine, s_fine = belt_motion_truth(cfg, (n_frames - 1) / cfg.fps)
+    s = np.interp(t, t_fine, s_fine)
+    return (s, t_fine, s_fine) if fine else s
 
 
 def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
@@ -172,18 +218,26 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
     bias = rng.normal(0, cfg.height_bias_sigma_mm, len(r))
     # frames until the last lump has left the field
     length = (x_hi + cfg.r_max_mm) - (x.min() - cfg.r_max_mm)
-    n_frames = int(math.ceil(length / cfg.belt_speed_mm_s * cfg.fps * 1.02)) + 2
-    s = belt_travel_profile(cfg, n_frames)
+    v_mean = cfg.belt_speed_mm_s if cfg.ramp_to_mm_s <= 0 else 0.5 * (cfg.belt_speed_mm_s + cfg.ramp_to_mm_s)
+    n_frames = int(math.ceil(length / v_mean * cfg.fps * 1.02)) + 2
+    s, t_fine, s_fine = belt_travel_profile(cfg, n_frames, fine=True)
     while s[-1] < length:                 # stops/reversals: extend until the belt got there
-        n_frames = int(n_frames * 1.2) + 10
-        s = belt_travel_profile(cfg, n_frames)
-    last = np.searchsorted(s, length) + 2
+        n_frames = int(n_frames * 1.3) + 10
+        s, t_fine, s_fine = belt_travel_profile(cfg, n_frames, fine=True)
+    last = int(np.argmax(s >= length)) + 2
     n_frames = min(n_frames, last)
     s = s[:n_frames]
+    keep_fine = t_fine <= (n_frames - 1) / cfg.fps + 1e-9
+    t_fine, s_fine = t_fine[keep_fine], s_fine[keep_fine]
     counts = s / f
     modulus = 1 << cal.encoder_bits
     jitter = rng.normal(0, cfg.jitter_counts, n_frames)
     enc = np.mod(np.round(counts + jitter).astype(np.int64) + cfg.encoder_start, modulus)
+    glitch = np.zeros(n_frames, dtype=bool)
+    if cfg.p_glitch > 0:                  # (drawn only then: other streams stay as they were)
+        glitch = rng.random(n_frames) < cfg.p_glitch
+    if glitch.any():                      # a garbage latch: a random reading of the counter
+        enc[glitch] = rng.integers(0, modulus, int(glitch.sum()))
     # (frame, lump) pairs whose disc may touch the image: lumps sorted by x descending
     order = np.argsort(-x)
     xs = -x[order]
@@ -238,8 +292,11 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
     ref_enc = np.mod(ref_counts.astype(np.int64) + cfg.encoder_start, modulus)
     truth = {"lump": np.arange(len(x)), "encoder": ref_enc, "x_belt": x + ref_counts * f,
              "y_belt": y, "radius_mm": r, "height_mm": h_true, "class": cls}
-    return {"cal": cal, "frames": {"frame": np.arange(n_frames), "encoder": enc}, "det": det,
-            "truth": truth, "config": cfg, "seen": np.unique(pl[detected])}
+    t_frames = np.arange(n_frames) / cfg.fps
+    return {"cal": cal, "frames": {"frame": np.arange(n_frames), "encoder": enc, "t_s": t_frames,
+                                   "glitch": glitch},
+            "det": det, "truth": truth, "config": cfg, "seen": np.unique(pl[detected]),
+            "belt": {"t_s": t_fine, "travel_mm": s_fine, "encoder_start": cfg.encoder_start}}
 
 
 def frame_inputs(sim):
@@ -260,16 +317,18 @@ def stream_rows(sim):
     """STREAM CSV text (header + rows; frames without detections get one row with empty u, v)."""
     enc = sim["frames"]["encoder"]
     d = sim["det"]
-    lines = ["frame,encoder,u,v,radius_px,height,class,truth_id"]
+    t_s = sim["frames"]["t_s"]
+    lines = ["frame,t_s,encoder,u,v,radius_px,height,class,truth_id"]
     nf = len(enc)
     starts = np.searchsorted(d["frame"], np.arange(nf + 1))
     for k in range(nf):
         a, b = starts[k], starts[k + 1]
+        head = f"{k},{t_s[k]:.6f},{enc[k]}"
         if a == b:
-            lines.append(f"{k},{enc[k]},,,,,,")
+            lines.append(f"{head},,,,,,")
             continue
         for j in range(a, b):
-            lines.append(f"{k},{enc[k]},{d['u'][j]:.3f},{d['v'][j]:.3f},{d['radius_px'][j]:.3f},"
+            lines.append(f"{head},{d['u'][j]:.3f},{d['v'][j]:.3f},{d['radius_px'][j]:.3f},"
                          f"{d['height'][j]:.2f},{CLASS_NAMES[d['cls'][j]]},{d['truth_id'][j]}")
     return "\n".join(lines) + "\n"
 
@@ -283,6 +342,19 @@ def truth_rows(sim):
     return "\n".join(lines) + "\n"
 
 
+def belt_rows(sim):
+    """belt.csv: the true belt — ``t_s, travel_mm, encoder`` (the raw reading without latch
+    jitter or glitches) at every frame time, or on a finer grid when the belt accelerates."""
+    b, cal = sim["belt"], sim["cal"]
+    modulus = 1 << cal.encoder_bits
+    counts = np.round(b["travel_mm"] / cal.encoder_scale_mm_per_count).astype(np.int64)
+    enc = np.mod(counts + b["encoder_start"], modulus)
+    lines = ["t_s,travel_mm,encoder"]
+    lines += [f"{t:.6f},{x:.4f},{e}" for t, x, e in zip(b["t_s"].tolist(), b["travel_mm"].tolist(),
+                                                        enc.tolist(), strict=True)]
+    return "\n".join(lines) + "\n"
+
+
 def write_stream(sim, out_dir) -> dict:
     """Write stream.csv, truth.csv and calibration.json atomically into ``out_dir``."""
     from pathlib import Path
@@ -290,8 +362,10 @@ def write_stream(sim, out_dir) -> dict:
     out = Path(out_dir)
     write_text_atomic(out / "stream.csv", stream_rows(sim))
     write_text_atomic(out / "truth.csv", truth_rows(sim))
+    write_text_atomic(out / "belt.csv", belt_rows(sim))
     sim["cal"].save(out / "calibration.json")
     return {"stream": str(out / "stream.csv"), "truth": str(out / "truth.csv"),
+            "belt": str(out / "belt.csv"),
             "calibration": str(out / "calibration.json"), "frames": int(len(sim["frames"]["frame"])),
             "detections": int(len(sim["det"]["frame"])), "lumps": int(len(sim["truth"]["lump"]))}
 

@@ -1,0 +1,313 @@
+"""The sorting line simulated: a replayed stream, the runtime, N virtual Deltas and their grippers.
+
+Each robot k sits ``spacing_mm``·k downstream of robot 0 on the same belt, under the same camera,
+with its own Delta (mm-level deviations of its own, seed k) and its own calibration (here the
+truth, so what is measured is the runtime, not the calibration). The runtime
+(:class:`runtime.pipeline.Sorter` with one target queue per robot) plans and dispatches picks;
+a robot is busy from the dispatch until it has grasped, carried the lump to its bin beside the
+belt and released it (times from the motion-time model, :mod:`runtime.motion`).
+
+**The gripper** succeeds when the TCP at the grasp instant is within ``tolerance_mm`` (default
+15 mm) of the lump's *true* top centre (docs/spec.md §10), and the lump is still on the belt.
+Where the TCP is depends on the controller (docs/spec.md §10, the two pick forms):
+
+* ``tracking`` (form A): the controller follows the belt with its own encoder: at the grasp
+  instant it goes to the pick's belt position carried by the *true* encoder travel since the
+  pick's latch, through its calibrated model;
+* ``ptp`` (form B): the controller goes to the pick's command; the real TCP is the true Delta's
+  FK of the nominal IK of that command, at the planned grasp instant.
+
+Truth comes from the stream's simulator: the lumps' true top centres (``truth.csv``) and the
+belt's true travel against time (``belt.csv``). Encoder readings the robots take have the
+stream's latch jitter.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kinematics.belt import encoder_delta
+from runtime.motion import move_time_s
+
+BIN_ROBOT_MM = (0.0, -300.0, -800.0)     # each robot's bin: beside the belt, robot frame
+
+
+@dataclass
+class LineConfig:
+    robots: int = 1
+    spacing_mm: float = 1200.0
+    tolerance_mm: float = 15.0
+    controller: str = "tracking"        # "tracking" (form A) or "ptp" (form B)
+    scheduler: str = "urgent"           # "urgent" (most urgent first) or "horizon"
+    pick_classes: tuple = (1,)          # class codes to pick (1 = gangue)
+    release_s: float = 0.05
+    jitter_counts: float = 10.0
+    seed: int = 0
+
+
+@dataclass
+class Truth:
+    """The simulator's truth: lumps at reference readings, and the belt against time."""
+
+    x_ref: np.ndarray
+    y: np.ndarray
+    h: np.ndarray
+    cls: np.ndarray
+    enc_ref: np.ndarray
+    t_s: np.ndarray
+    travel_mm: np.ndarray
+    enc0: int                       # raw reading at travel 0
+    f: float
+    bits: int = 32
+
+    def encoder_at(self, t: float) -> int:
+        """True raw reading at time ``t`` (linear in the belt's fine travel grid)."""
+        s = float(np.interp(t, self.t_s, self.travel_mm))
+        return (self.enc0 + int(round(s / self.f))) % (1 << self.bits)
+
+    def lump_belt(self, lump: int, encoder: int):
+        """True top centre (x, y, h) of ``lump`` in robot 0's belt frame at reading ``encoder``."""
+        d = encoder_delta(int(encoder), int(self.enc_ref[lump]), self.bits)
+        return (float(self.x_ref[lump]) + self.f * float(d), float(self.y[lump]), float(self.h[lump]))
+
+
+def truth_of(sim) -> Truth:
+    t, b, cal = sim["truth"], sim["belt"], sim["cal"]
+    return Truth(t["x_belt"], t["y_belt"], t["height_mm"], t["class"], t["encoder"], b["t_s"],
+                 b["travel_mm"], int(b["encoder_start"]), float(cal.encoder_scale_mm_per_count),
+                 int(cal.encoder_bits))
+
+
+def read_truth(truth_csv, belt_csv, cal) -> Truth:
+    """:class:`Truth` from ``truth.csv`` and ``belt.csv`` of ``sortcal simulate-stream``."""
+    T = np.genfromtxt(truth_csv, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    B = np.genfromtxt(belt_csv, delimiter=",", names=True)
+    cls = np.array([1 if c == "gangue" else 0 for c in np.atleast_1d(T["class"])])
+    f = float(cal.encoder_scale_mm_per_count)
+    enc0 = (int(B["encoder"][0]) - int(round(B["travel_mm"][0] / f))) % (1 << cal.encoder_bits)
+    return Truth(np.atleast_1d(T["x_belt"]).astype(float), np.atleast_1d(T["y_belt"]).astype(float),
+                 np.atleast_1d(T["height_mm"]).astype(float), cls,
+                 np.atleast_1d(T["encoder"]).astype(np.int64), np.atleast_1d(B["t_s"]),
+                 np.atleast_1d(B["travel_mm"]), enc0, f, int(cal.encoder_bits))
+
+
+def robot_calibration(cal0, k: int, spacing_mm: float, seed: int = 0):
+    """Robot k's true calibration: robot 0's cell moved ``k·spacing_mm`` downstream along the
+    belt (its belt frame's origin moves with it), with a Delta of its own (k = 0: ``cal0``)."""
+    if k == 0:
+        return cal0
+    from studies.stream import truth_calibration
+    c = copy.copy(cal0)
+    shift = np.eye(4)
+    shift[0, 3] = -k * spacing_mm              # P_Ck = P_C0 − (kD, 0, 0)
+    c.camera_to_belt = shift @ np.asarray(cal0.camera_to_belt, float)
+    c.calibrated = truth_calibration(seed + 1000 * k).calibrated
+    return c
+
+
+@dataclass
+class RobotState:
+    index: int
+    cal: object
+    gate: object
+    ik: object
+    fk: object
+    shift_mm: float
+    q_deg: list
+    t_free: float = 0.0
+    picks: int = 0
+
+
+@dataclass
+class LineResult:
+    picks: list = field(default_factory=list)         # (Pick, outcome) in dispatch order
+    lump_of_pick: list = field(default_factory=list)  # the true lump each pick went for (−1)
+    already_picked: int = 0
+    outside_workspace: int = 0
+    errors_mm: list = field(default_factory=list)
+    duration_s: float = 0.0
+    sorter: object = None
+    replay: dict = field(default_factory=dict)
+    plan_ms: list = field(default_factory=list)
+
+    def outcomes(self) -> dict:
+        out = {"success": 0, "miss": 0, "cancelled": 0}
+        for _, o in self.picks:
+            out[o] += 1
+        return out
+
+
+class Line:
+    """Drives the robots between frames (``on_frame`` of :func:`runtime.replay.replay`)."""
+
+    def __init__(self, cal, truth: Truth, cfg: LineConfig, lump_of_target):
+        from runtime.pipeline import Sorter
+        from runtime.safety import ScalarFK, SafetyGate
+        from runtime.motion import ScalarIK
+        self.cfg, self.truth = cfg, truth
+        self.rng = np.random.default_rng(cfg.seed + 17)
+        cals = [robot_calibration(cal, k, cfg.spacing_mm, cfg.seed) for k in range(cfg.robots)]
+        self.sorter = Sorter(cal, pick_classes=list(cfg.pick_classes), record=True, robots=cals[1:])
+        self.robots = []
+        for k, c in enumerate(cals):
+            ik = ScalarIK(c.robot)
+            bin_q = ik(*BIN_ROBOT_MM)
+            self.robots.append(RobotState(k, c, SafetyGate(c), ik, ScalarFK(c.robot),
+                                          k * cfg.spacing_mm, list(bin_q)))
+        self.nominal_ik = [ScalarIK(c.nominal) for c in cals]
+        self.lump_of_target = lump_of_target
+        self.picked_lumps: set = set()
+        self.result = LineResult(sorter=self.sorter)
+        if cfg.scheduler not in ("urgent", "horizon"):
+            raise ValueError("scheduler must be 'urgent' or 'horizon'")
+        self.scheduler = None
+        if cfg.scheduler == "horizon":
+            from runtime.scheduler import HorizonScheduler
+            self.scheduler = HorizonScheduler()
+
+    def reading(self, t: float) -> int:
+        e = self.truth.encoder_at(t) + int(round(self.rng.normal(0, self.cfg.jitter_counts)))
+        return e % (1 << self.truth.bits)
+
+    def on_frame(self, k, t_s, encoder, t_next):
+        if t_s is None:
+            return
+        for robot in self.robots:
+            t = max(robot.t_free, t_s)
+            while t < t_next:
+                if not self._cycle(robot, t):
+                    break
+                t = robot.t_free
+
+    def _cycle(self, robot: RobotState, t: float) -> bool:
+        """One pick of ``robot`` starting at ``t``; False when there was nothing to pick."""
+        import time
+        enc = self.reading(t)
+        t0 = time.perf_counter()
+        order = None
+        if self.scheduler is not None:
+            order = self.scheduler.order(self.sorter, robot.index, robot.q_deg, enc, t)
+        pick = self.sorter.plan(robot.q_deg, enc, t, robot=robot.index, order=order)
+        self.result.plan_ms.append((time.perf_counter() - t0) * 1e3)
+        if pick is None:
+            return False
+        sent = self.sorter.dispatch(pick, robot.q_deg, self.reading(t), t)
+        if sent is None:
+            self.result.picks.append((pick, "cancelled"))
+            self.result.lump_of_pick.append(self.lump_of_target(pick.target))
+            return True
+        self._execute(robot, sent)
+        return True
+
+    def _execute(self, robot: RobotState, pick) -> None:
+        lump = self.lump_of_target(pick.target)
+        t_g = pick.t_grasp_s
+        enc_g = self.truth.encoder_at(t_g)
+        tcp, joints = self._tcp_at_grasp(robot, pick, enc_g)
+        ok = False
+        if lump >= 0:
+            if lump in self.picked_lumps:
+                self.result.already_picked += 1
+            xb, yb, hb = self.truth.lump_belt(lump, enc_g)
+            true_r = robot.cal.belt_to_robot @ np.array([xb - robot.shift_mm, yb, hb, 1.0])
+            if not bool(robot.cal.robot.reachable(true_r[None, :3])[0]):
+                self.result.outside_workspace += 1
+            if tcp is not None:
+                err = float(np.linalg.norm(np.asarray(tcp) - true_r[:3]))
+                self.result.errors_mm.append(err)
+                ok = err <= self.cfg.tolerance_mm and lump not in self.picked_lumps
+        if ok:
+            self.picked_lumps.add(lump)
+        self.result.picks.append((pick, "success" if ok else "miss"))
+        self.result.lump_of_pick.append(lump)
+        # grasp (follow the lump), carry to the bin, release
+        q_grasp = joints if joints is not None else list(pick.joints_deg)
+        q_bin = robot.ik(*BIN_ROBOT_MM)
+        limits = self.sorter.queues[robot.index].motion
+        t_end = t_g + self.sorter.queues[robot.index].dwell_s + move_time_s(q_grasp, q_bin, limits) \
+            + self.cfg.release_s
+        robot.q_deg, robot.t_free = list(q_bin), t_end
+        robot.picks += 1
+        self.sorter.report(pick, ok, self.reading(t_end))
+
+    def _tcp_at_grasp(self, robot: RobotState, pick, enc_g):
+        """(TCP of the real robot at the grasp instant, its calibrated joints) or (None, None)
+        when the controller cannot go there."""
+        if self.cfg.controller == "ptp":
+            cmd = pick.command.cmd_mm
+        else:
+            f = self.truth.f
+            d = encoder_delta(int(enc_g), int(pick.encoder_grasp), self.truth.bits)
+            x, y, h = pick.belt_mm
+            p = robot.cal.belt_to_robot @ np.array([x + f * float(d) - robot.shift_mm, y, h, 1.0])
+            sc, _ = robot.gate.command(p[:3])
+            if sc is None:
+                return None, None
+            cmd = sc.cmd_mm
+        q = self.nominal_ik[robot.index](*cmd)
+        if q is None:
+            return None, None
+        return robot.fk(q), robot.ik(*robot.fk(q))
+
+
+def run_line(cal, stream: dict, truth: Truth, cfg: LineConfig | None = None) -> LineResult:
+    """Replay ``stream`` (a parsed STREAM with ``t_s`` and ``truth_id``) through the runtime and
+    the line of ``cfg.robots`` virtual Deltas; returns the picks and their judgement."""
+    from runtime.replay import replay
+    cfg = cfg or LineConfig()
+    tid = stream.get("truth_id")
+    line_ref = {}
+
+    def lump_of_target(target: int) -> int:
+        keys = line_ref["line"].sorter.tracker.members.get(int(target), [])
+        if tid is None or not keys:
+            return -1
+        vals, cnt = np.unique(tid[np.asarray(keys)], return_counts=True)
+        return int(vals[np.argmax(cnt)])
+
+    line = Line(cal, truth, cfg, lump_of_target)
+    line_ref["line"] = line
+    times = stream["t_s"]
+    dt = float(np.median(np.diff(times))) if len(times) > 1 else 0.0
+
+    def on_frame(k, t_s, encoder):
+        t_next = times[k + 1] if k + 1 < len(times) else t_s + dt
+        line.on_frame(k, t_s, encoder, t_next)
+
+    rep = replay(cal, stream, sorter=line.sorter, record=True, on_frame=on_frame)
+    line.result.replay = rep
+    line.result.duration_s = float(times[-1] - times[0]) if len(times) else 0.0
+    return line.result
+
+
+def summary(result: LineResult, truth: Truth, stream: dict, pick_classes=(1,)) -> dict:
+    """The figures of docs/bench-runtime.md for one line run."""
+    from studies.stream import evaluate_members
+    s = result.sorter
+    tid = stream.get("truth_id")
+    members = {t: [int(tid[j]) for j in keys] for t, keys in s.tracker.members.items()
+               if t in {r[0] for r in result.replay["targets"]}}
+    seen = np.unique(tid[tid >= 0]) if tid is not None else None
+    ev = evaluate_members(members, len(truth.x_ref), seen)
+    out = result.outcomes()
+    dispatched = out["success"] + out["miss"]
+    gangue_seen = [i for i in (seen if seen is not None else []) if truth.cls[i] in pick_classes]
+    picked = {lump for (p, o), lump in zip(result.picks, result.lump_of_pick, strict=True)
+              if o == "success"}
+    err = np.asarray(result.errors_mm) if result.errors_mm else np.zeros(1)
+    hours = result.duration_s / 3600.0
+    return {"lumps_seen": ev["lumps"], "targets": ev["targets"], "duplicate_targets": ev["duplicates"],
+            "lost_lumps": ev["misses"], "dispatched": dispatched, "success": out["success"],
+            "miss": out["miss"], "cancelled": out["cancelled"],
+            "success_rate": out["success"] / dispatched if dispatched else math.nan,
+            "already_picked": result.already_picked, "outside_workspace": result.outside_workspace,
+            "pick_class_lumps_seen": len(gangue_seen), "picked_lumps": len(picked),
+            "picked_per_hour": len(picked) / hours if hours else math.nan,
+            "err_p50_mm": float(np.median(err)), "err_p99_mm": float(np.percentile(err, 99)),
+            "plan_ms_p50": float(np.median(result.plan_ms)) if result.plan_ms else math.nan,
+            "plan_ms_p99": float(np.percentile(result.plan_ms, 99)) if result.plan_ms else math.nan,
+            "fast_frames": s.fast["frames"], "fps_needed": s.fast["fps_needed"],
+            "glitches": s.dropped.get("glitch", 0), "duration_s": result.duration_s}

@@ -1,0 +1,76 @@
+"""``sortcal replay … --picks PICKS.csv [--robots N --spacing-mm D]``: the replay command with
+the line simulator (:mod:`studies.line`).
+
+The ``replay`` command itself lives in :mod:`runtime.cli` (the product package, which imports
+nothing from ``studies``); :func:`extend_replay` adds the line options to its parser and runs
+the simulator when ``--picks`` is given. Truth for the grippers: ``truth.csv`` and ``belt.csv``
+beside STREAM.csv (as ``sortcal simulate-stream`` writes them) or ``--truth DIR``.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+
+def extend_replay(subparsers) -> None:
+    """Add the line simulator's options to ``sortcal replay`` (registered before)."""
+    p = subparsers.choices.get("replay")
+    if p is None:
+        return
+    g = p.add_argument_group("line simulation (with --picks)")
+    g.add_argument("--picks", metavar="PICKS.csv", help="run the line simulator, write its picks")
+    g.add_argument("--robots", type=int, default=1, help="robots along the belt (default 1)")
+    g.add_argument("--spacing-mm", type=float, default=1200.0,
+                   help="distance between neighbouring robots along the belt (mm)")
+    g.add_argument("--controller", choices=("tracking", "ptp"), default="tracking",
+                   help="tracking: follows the belt (pick form A, default); ptp: goes to the "
+                        "command at the planned intercept (form B)")
+    g.add_argument("--scheduler", choices=("horizon", "urgent"), default="urgent",
+                   help="horizon: best sequence over the next picks (default); urgent: most "
+                        "urgent first")
+    g.add_argument("--tolerance-mm", type=float, default=15.0, help="gripper tolerance")
+    g.add_argument("--truth", metavar="DIR", help="directory with truth.csv and belt.csv "
+                   "(default: STREAM.csv's directory)")
+    plain = p.get_default("func")
+    p.set_defaults(func=lambda args: run(args, plain))
+
+
+def run(args, plain) -> int:
+    if not args.picks:
+        return plain(args)
+    from calib.calfile import load_calibration
+    from calib.errors import InputError
+    from runtime.picks import write_picks
+    from runtime.replay import check_encoder_range, read_stream, write_targets
+    from studies.line import LineConfig, read_truth, run_line, summary
+
+    if args.robots < 1:
+        raise InputError("must be >= 1", field="--robots")
+    if not args.spacing_mm > 0 or not args.tolerance_mm > 0:
+        raise InputError("must be > 0", field="--spacing-mm/--tolerance-mm")
+    cal = load_calibration(args.calibration)
+    stream = read_stream(args.stream)
+    check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
+    if "t_s" not in stream:
+        raise InputError("picks need time stamps: the stream has no t_s column",
+                         source=args.stream, field="t_s")
+    if "truth_id" not in stream:
+        raise InputError("the line simulator judges picks against truth: no truth_id column",
+                         source=args.stream, field="truth_id")
+    d = Path(args.truth) if args.truth else Path(args.stream).parent
+    for name in ("truth.csv", "belt.csv"):
+        if not (d / name).is_file():
+            raise InputError(f"{name} not found (the simulator's truth; see --truth)",
+                             source=str(d / name))
+    truth = read_truth(d / "truth.csv", d / "belt.csv", cal)
+    cfg = LineConfig(robots=args.robots, spacing_mm=args.spacing_mm, tolerance_mm=args.tolerance_mm,
+                     controller=args.controller, scheduler=args.scheduler)
+    res = run_line(cal, stream, truth, cfg)
+    write_targets(args.output, res.replay["targets"], stream["class_names"])
+    write_picks(args.picks, res.picks, stream["class_names"])
+    s = summary(res, truth, stream)
+    print(f"sortcal replay: {stream['n_frames']} frames, {len(res.replay['targets'])} targets; "
+          f"{s['dispatched']} picks: {s['success']} success, {s['miss']} miss, "
+          f"{s['cancelled']} cancelled; {s['already_picked']} of an already-picked lump, "
+          f"{s['outside_workspace']} outside the workspace", file=sys.stderr)
+    return 0
