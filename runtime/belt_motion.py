@@ -26,8 +26,6 @@ import logging
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 log = logging.getLogger(__name__)
 
 
@@ -40,7 +38,7 @@ class BeltMotionLimits:
     jitter_mm: float = 4.0             # latch jitter allowance (8σ of 10 counts at 0.05 mm/count)
     stop_speed_mm_s: float = 8.0       # below this (and within the jitter) the belt is stopped
     window_s: float = 0.45             # readings used by the fit
-    accel_deadband_mm_s2: float = 150.0   # fitted accelerations below this are noise: 0
+    accel_deadband_mm_s2: float = 20.0    # fitted accelerations below this are noise: 0
     resync_after: int = 3              # consecutive rejected readings that agree → accept
 
 
@@ -154,21 +152,20 @@ class BeltMotion:
 
     def _fit(self):
         lim = self.limits
-        t = np.asarray(self._t) - self._t[-1]
-        x = np.asarray(self._x)
+        t_last = self._t[-1]
+        t = [ti - t_last for ti in self._t]
+        x = self._x
         if len(t) < 2 or t[0] == t[-1]:
             return
+        a = 0.0
         if len(t) >= 4 and -t[0] >= 0.5 * lim.window_s:
-            c2, c1, _ = np.polyfit(t, x, 2)
-            a = 2.0 * c2
+            c1, a = _quadratic_slope(t, x)
             if abs(a) < lim.accel_deadband_mm_s2:
-                c1, _ = np.polyfit(t, x, 1)
-                a = 0.0
+                c1, a = _line_slope(t, x), 0.0
         else:
             c1 = (x[-1] - x[0]) / (t[-1] - t[0])
-            a = 0.0
-        self.a = float(np.clip(a, -lim.max_accel_mm_s2, lim.max_accel_mm_s2))
-        self.v = float(np.clip(c1, -lim.max_speed_mm_s, lim.max_speed_mm_s))
+        self.a = min(max(a, -lim.max_accel_mm_s2), lim.max_accel_mm_s2)
+        self.v = min(max(c1, -lim.max_speed_mm_s), lim.max_speed_mm_s)
 
     def _stops_and_starts(self):
         lim = self.limits
@@ -192,3 +189,35 @@ class BeltMotion:
     def _restart_window(self, keep: int = 1):
         """The fit restarts at a stop or a start (it must not span the kink)."""
         self._t, self._x = self._t[-keep:], self._x[-keep:]
+
+
+def _line_slope(t, x) -> float:
+    """Least-squares slope of x against t (plain Python: a handful of samples)."""
+    n = len(t)
+    mt, mx = sum(t) / n, sum(x) / n
+    stt = sum((ti - mt) ** 2 for ti in t)
+    return sum((ti - mt) * (xi - mx) for ti, xi in zip(t, x, strict=True)) / stt
+
+
+def _quadratic_slope(t, x):
+    """Least-squares x = c0 + c1·t + c2·t²: (c1, 2·c2), i.e. speed and acceleration at t = 0
+    (the newest sample), by the normal equations (3×3, Cramer's rule)."""
+    s = [sum(ti ** k for ti in t) for k in range(5)]
+    b = [sum(xi * ti ** k for ti, xi in zip(t, x, strict=True)) for k in range(3)]
+    A = [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]]
+
+    def det(M):
+        return (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1])
+                - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
+                + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]))
+
+    d = det(A)
+    if d == 0:
+        return _line_slope(t, x), 0.0
+    c = []
+    for k in (1, 2):
+        M = [row[:] for row in A]
+        for r in range(3):
+            M[r][k] = b[r]
+        c.append(det(M) / d)
+    return c[0], 2.0 * c[1]

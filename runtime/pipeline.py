@@ -72,6 +72,8 @@ class Sorter:
     1, 2, …; robot 0 is ``cal``), each with its own target queue; a lump goes to one robot only.
     ``belt_motion``: limits of :class:`runtime.belt_motion.BeltMotion`. Belt speed comes only from
     encoder readings with time stamps (``t_s``): without them no intercept is planned.
+    ``scheduler``: e.g. :class:`runtime.scheduler.HorizonScheduler` (default None: most urgent
+    first).
     """
 
     def __init__(self, cal: Calibration, sieve: str = "bbox", dedup: str = "track",
@@ -80,7 +82,7 @@ class Sorter:
                  sieve_margin_px: float = 1.0, safety: SafetyLimits | None = None,
                  motion: MotionLimits | None = None, pick_classes=None, with_queue: bool = True,
                  record: bool = False, backend: str = "auto", robots=(),
-                 belt_motion: BeltMotionLimits | None = None):
+                 belt_motion: BeltMotionLimits | None = None, scheduler=None):
         if sieve not in ("bbox", "paper") or dedup not in ("track", "paper"):
             raise ValueError("sieve must be 'bbox' or 'paper', dedup 'track' or 'paper'")
         self.cal = cal
@@ -107,6 +109,10 @@ class Sorter:
             self.queues.append(_queue_for(rc, cal, motion, pick_classes, safety, max_height_mm))
         self.queue = self.queues[0] if self.queues else None
         self.r_max_mm = float(r_max_mm)
+        self.scheduler = scheduler
+        if scheduler is not None:
+            for q in self.queues:
+                scheduler.prepare(q)          # its tables now, not in the first decision
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0}     # kept, but worth knowing
@@ -126,6 +132,9 @@ class Sorter:
         self._motion_enc = None            # that reading
         self._steps: list = []             # belt travel of the last frames (mm)
         self._min_hits = cfg.min_hits      # the configured confirmation
+        # where the largest lump (as tall as it is wide) is wholly in view, along the belt
+        lo_h, hi_h, _, _ = self.tf.image_belt_extent(self.r_max_mm)
+        self._window_mm = (hi_h - lo_h) - 2.0 * self.r_max_mm - 2.0 * cfg.edge_margin_mm
         self.fast = {"frames": 0, "fps_needed": None}   # frames on a belt too fast for it
         self._logged: set = set()          # places whose warning/error was logged already
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
@@ -333,19 +342,20 @@ class Sorter:
             del self._steps[0]
         step = max(self._steps)
         tr = self.tracker
-        window = (tr.x_hi - tr.x_lo) - 2.0 * self.r_max_mm - 2.0 * tr.cfg.edge_margin_mm
-        seen = int(window // step) if step > 0 else self._min_hits
-        want = max(1, min(self._min_hits, seen))
+        window = self._window_mm
+        seen = int(window // step) if step > 0 else self._min_hits + 1
+        # one sighting of margin: a detection missed in one frame must not lose the lump
+        want = max(1, min(self._min_hits, seen - 1))
         if want < self._min_hits:
             self.fast["frames"] += 1
             v = self.belt_speed_mm_s
             if v:
                 self.fast["fps_needed"] = framerate.plan_frame_rate(
-                    abs(v), window + 2.0 * self.r_max_mm, self.r_max_mm, self._min_hits)["fps"]
-            self._once("fast", "belt too fast for the frame rate: %.0f mm per frame, a lump is "
-                       "seen %d time(s) but confirmation wants %d; confirming on %d (frame rate "
-                       "needed: %s fps)", step, seen, self._min_hits, want,
-                       self.fast["fps_needed"] or "unknown (no time stamps)")
+                    abs(v), window + 2.0 * self.r_max_mm, self.r_max_mm, self._min_hits + 1)["fps"]
+            self._once("fast", "belt too fast for the frame rate: %.0f mm per frame, the largest "
+                       "lump is seen %d time(s) but confirmation wants %d and one spare; "
+                       "confirming on %d (frame rate needed: %s fps)", step, seen,
+                       self._min_hits, want, self.fast["fps_needed"] or "unknown (no time stamps)")
         if want != tr.cfg.min_hits:
             tr.set_min_hits(want)
 
@@ -433,7 +443,10 @@ class Sorter:
                 return None
             self._refresh()
             t_now = self.motion.t_last if t_s is None else float(t_s)
-            planned = self.queues[robot].plan(q_now_deg, T, v, order, self._prediction(t_now))
+            q = self.queues[robot]
+            if order is None and self.scheduler is not None:
+                order = self.scheduler.order(q, T, v)
+            planned = q.plan(q_now_deg, T, v, order, self._prediction(t_now))
             return None if planned is None else self._pick(planned, robot, t_now, encoder_now)
         except Exception as exc:
             self._internal_error("plan", exc)

@@ -151,11 +151,16 @@ class TargetQueue:
             if not keep.all():
                 self.stats["not_a_pick_class"] += int(len(keep) - keep.sum())
                 B = B[keep]
-        if self._dispatched and len(B):
-            again = np.isin(B[:, Q_ID], np.fromiter(self._dispatched, float))
-            if again.any():                     # one pick per lump: never queued twice
+        if len(B) and (self._dispatched or self.size):
+            # one pick per lump: an id queued, in flight or taken is never queued again
+            known = np.concatenate([self.Q[:self.size, Q_ID],
+                                    np.fromiter(self._dispatched, float, len(self._dispatched))])
+            again = np.isin(B[:, Q_ID], known)
+            if again.any():
                 self.stats["not_requeued"] += int(again.sum())
                 B = B[~again]
+            if len(B) > 1:
+                B = B[np.unique(B[:, Q_ID], return_index=True)[1]]
         k = len(B)
         if not k:
             return

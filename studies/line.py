@@ -42,6 +42,7 @@ class LineConfig:
     tolerance_mm: float = 15.0
     controller: str = "tracking"        # "tracking" (form A) or "ptp" (form B)
     scheduler: str = "urgent"           # "urgent" (most urgent first) or "horizon"
+    horizon: int = 6                    # targets the horizon scheduler optimises over
     pick_classes: tuple = (1,)          # class codes to pick (1 = gangue)
     release_s: float = 0.05
     jitter_counts: float = 10.0
@@ -126,7 +127,8 @@ class LineResult:
     picks: list = field(default_factory=list)         # (Pick, outcome) in dispatch order
     lump_of_pick: list = field(default_factory=list)  # the true lump each pick went for (−1)
     already_picked: int = 0
-    outside_workspace: int = 0
+    outside_workspace: int = 0      # planned intercept outside the real robot's workspace
+    lump_left_workspace: int = 0    # the lump was elsewhere at the grasp (belt changed course)
     errors_mm: list = field(default_factory=list)
     duration_s: float = 0.0
     sorter: object = None
@@ -150,7 +152,14 @@ class Line:
         self.cfg, self.truth = cfg, truth
         self.rng = np.random.default_rng(cfg.seed + 17)
         cals = [robot_calibration(cal, k, cfg.spacing_mm, cfg.seed) for k in range(cfg.robots)]
-        self.sorter = Sorter(cal, pick_classes=list(cfg.pick_classes), record=True, robots=cals[1:])
+        if cfg.scheduler not in ("urgent", "horizon"):
+            raise ValueError("scheduler must be 'urgent' or 'horizon'")
+        scheduler = None
+        if cfg.scheduler == "horizon":
+            from runtime.scheduler import HorizonScheduler
+            scheduler = HorizonScheduler(BIN_ROBOT_MM, cfg.release_s, cfg.horizon)
+        self.sorter = Sorter(cal, pick_classes=list(cfg.pick_classes), record=True, robots=cals[1:],
+                             scheduler=scheduler)
         self.robots = []
         for k, c in enumerate(cals):
             ik = ScalarIK(c.robot)
@@ -161,12 +170,6 @@ class Line:
         self.lump_of_target = lump_of_target
         self.picked_lumps: set = set()
         self.result = LineResult(sorter=self.sorter)
-        if cfg.scheduler not in ("urgent", "horizon"):
-            raise ValueError("scheduler must be 'urgent' or 'horizon'")
-        self.scheduler = None
-        if cfg.scheduler == "horizon":
-            from runtime.scheduler import HorizonScheduler
-            self.scheduler = HorizonScheduler()
 
     def reading(self, t: float) -> int:
         e = self.truth.encoder_at(t) + int(round(self.rng.normal(0, self.cfg.jitter_counts)))
@@ -187,10 +190,7 @@ class Line:
         import time
         enc = self.reading(t)
         t0 = time.perf_counter()
-        order = None
-        if self.scheduler is not None:
-            order = self.scheduler.order(self.sorter, robot.index, robot.q_deg, enc, t)
-        pick = self.sorter.plan(robot.q_deg, enc, t, robot=robot.index, order=order)
+        pick = self.sorter.plan(robot.q_deg, enc, t, robot=robot.index)
         self.result.plan_ms.append((time.perf_counter() - t0) * 1e3)
         if pick is None:
             return False
@@ -214,11 +214,13 @@ class Line:
             xb, yb, hb = self.truth.lump_belt(lump, enc_g)
             true_r = robot.cal.belt_to_robot @ np.array([xb - robot.shift_mm, yb, hb, 1.0])
             if not bool(robot.cal.robot.reachable(true_r[None, :3])[0]):
-                self.result.outside_workspace += 1
+                self.result.lump_left_workspace += 1
             if tcp is not None:
                 err = float(np.linalg.norm(np.asarray(tcp) - true_r[:3]))
                 self.result.errors_mm.append(err)
                 ok = err <= self.cfg.tolerance_mm and lump not in self.picked_lumps
+        if not bool(robot.cal.robot.reachable(np.asarray(pick.command.target_mm)[None, :])[0]):
+            self.result.outside_workspace += 1
         if ok:
             self.picked_lumps.add(lump)
         self.result.picks.append((pick, "success" if ok else "miss"))
@@ -304,6 +306,7 @@ def summary(result: LineResult, truth: Truth, stream: dict, pick_classes=(1,)) -
             "miss": out["miss"], "cancelled": out["cancelled"],
             "success_rate": out["success"] / dispatched if dispatched else math.nan,
             "already_picked": result.already_picked, "outside_workspace": result.outside_workspace,
+            "lump_left_workspace": result.lump_left_workspace,
             "pick_class_lumps_seen": len(gangue_seen), "picked_lumps": len(picked),
             "picked_per_hour": len(picked) / hours if hours else math.nan,
             "err_p50_mm": float(np.median(err)), "err_p99_mm": float(np.percentile(err, 99)),

@@ -25,7 +25,7 @@ def extend_replay(subparsers) -> None:
     g.add_argument("--controller", choices=("tracking", "ptp"), default="tracking",
                    help="tracking: follows the belt (pick form A, default); ptp: goes to the "
                         "command at the planned intercept (form B)")
-    g.add_argument("--scheduler", choices=("horizon", "urgent"), default="urgent",
+    g.add_argument("--scheduler", choices=("horizon", "urgent"), default="horizon",
                    help="horizon: best sequence over the next picks (default); urgent: most "
                         "urgent first")
     g.add_argument("--tolerance-mm", type=float, default=15.0, help="gripper tolerance")

@@ -226,9 +226,9 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
         s, t_fine, s_fine = belt_travel_profile(cfg, n_frames, fine=True)
     last = int(np.argmax(s >= length)) + 2
     n_frames = min(n_frames, last)
+    # the true belt goes on a few seconds after the last frame (picks still under way)
+    _, t_fine, s_fine = belt_travel_profile(cfg, n_frames + int(math.ceil(5 * cfg.fps)), fine=True)
     s = s[:n_frames]
-    keep_fine = t_fine <= (n_frames - 1) / cfg.fps + 1e-9
-    t_fine, s_fine = t_fine[keep_fine], s_fine[keep_fine]
     counts = s / f
     modulus = 1 << cal.encoder_bits
     jitter = rng.normal(0, cfg.jitter_counts, n_frames)

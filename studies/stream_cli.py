@@ -1,11 +1,14 @@
 """``sortcal simulate-stream -o DIR [--lumps N] [--seed S] ...``: a detection stream from the
 virtual cell (:mod:`studies.stream`) with ground truth.
 
-Writes ``DIR/stream.csv`` (the STREAM format of ``sortcal replay`` plus a ``truth_id`` column:
-the lump each detection came from, −1 for a spurious blob), ``DIR/truth.csv`` (``lump, encoder,
-x_belt, y_belt, radius_mm, height_mm, class``: the lump's true top centre in belt coordinates at
-that reading) and ``DIR/calibration.json`` (the cell's true calibration), so that
-``sortcal replay DIR/calibration.json DIR/stream.csv -o targets.csv`` works end to end.
+Writes ``DIR/stream.csv`` (the STREAM format of ``sortcal replay`` with ``t_s``, plus a
+``truth_id`` column: the lump each detection came from, −1 for a spurious blob),
+``DIR/truth.csv`` (``lump, encoder, x_belt, y_belt, radius_mm, height_mm, class``: the lump's
+true top centre in belt coordinates at that reading), ``DIR/belt.csv`` (``t_s, travel_mm,
+encoder``: the true belt against time) and ``DIR/calibration.json`` (the cell's true
+calibration), so that ``sortcal replay DIR/calibration.json DIR/stream.csv -o targets.csv
+--picks picks.csv`` works end to end. Belt profiles: steady, ramps, stops, reversals of any
+length (with an acceleration limit), encoder glitches.
 """
 from __future__ import annotations
 
@@ -30,7 +33,15 @@ def add_parser(subparsers) -> None:
     p.add_argument("--gap-mean-mm", type=float, default=60.0)
     p.add_argument("--stop-every-s", type=float, default=0.0, help="belt stops every … s (0: never)")
     p.add_argument("--reverse-every-s", type=float, default=0.0, help="short reversal every … s")
-    p.add_argument("--reverse-mm", type=float, default=100.0)
+    p.add_argument("--reverse-mm", type=float, default=100.0, help="length of each reversal (mm)")
+    p.add_argument("--stop-s", type=float, default=2.0, help="length of each stop (s)")
+    p.add_argument("--accel-mm-s2", type=float, default=0.0,
+                   help="belt acceleration limit for stops, starts, reversals (0: at once)")
+    p.add_argument("--ramp-to-mm-s", type=float, default=0.0,
+                   help="> 0: the speed ramps between --belt-speed-mm-s and this, and back")
+    p.add_argument("--ramp-period-s", type=float, default=20.0, help="period of the ramp (s)")
+    p.add_argument("--p-glitch", type=float, default=0.0,
+                   help="probability a frame's encoder latch is garbage (a random reading)")
     p.add_argument("--k1", type=float, default=0.0, help="radial distortion of the camera")
     p.add_argument("--from-cell", action="store_true",
                    help="take the true calibration from studies.cell (the virtual calibration "
@@ -48,12 +59,17 @@ def run(args) -> int:
         raise InputError("must be >= 1", field="--lumps")
     if args.fps <= 0 or args.belt_speed_mm_s <= 0:
         raise InputError("must be > 0", field="--fps/--belt-speed-mm-s")
+    if not (0 <= args.p_glitch <= 1 and args.accel_mm_s2 >= 0 and args.ramp_to_mm_s >= 0
+            and args.ramp_period_s > 0 and args.stop_s >= 0 and args.reverse_mm >= 0):
+        raise InputError("out of range", field="--p-glitch/--accel-mm-s2/--ramp-*/--stop-s/--reverse-mm")
     cfg = StreamConfig(lumps=args.lumps, seed=args.seed, belt_speed_mm_s=args.belt_speed_mm_s,
                        fps=args.fps, p_miss=args.p_miss, spurious_per_frame=args.spurious_per_frame,
                        pixel_sigma_px=args.pixel_sigma_px, jitter_counts=args.jitter_counts,
                        p_touch=args.p_touch, gap_mean_mm=args.gap_mean_mm,
                        stop_every_s=args.stop_every_s, reverse_every_s=args.reverse_every_s,
-                       reverse_mm=args.reverse_mm, k1=args.k1)
+                       reverse_mm=args.reverse_mm, k1=args.k1, stop_s=args.stop_s,
+                       accel_mm_s2=args.accel_mm_s2, ramp_to_mm_s=args.ramp_to_mm_s,
+                       ramp_period_s=args.ramp_period_s, p_glitch=args.p_glitch)
     cal = None
     if args.from_cell:
         from studies.cell import CellConfig, make_cell   # optional: another module's cell
