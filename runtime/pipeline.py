@@ -131,6 +131,8 @@ class Sorter:
         self._motion_x = 0.0               # travel (mm) at the last accepted reading
         self._motion_enc = None            # that reading
         self._steps: list = []             # belt travel of the last frames (mm)
+        self._resyncs = 0
+        self._tracked_frames = 0           # frame count at the last frame the tracker took
         self._min_hits = cfg.min_hits      # the configured confirmation
         # where the largest lump (as tall as it is wide) is wholly in view, along the belt
         lo_h, hi_h, _, _ = self.tf.image_belt_extent(self.r_max_mm)
@@ -230,7 +232,12 @@ class Sorter:
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
         T_before = self.tracker.T
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
-        self._frame_rate_check(self.tracker.T - T_before)
+        frames = self.frames - self._tracked_frames   # > 1 after dropped frames
+        self._tracked_frames = self.frames
+        if self.motion.stats["resyncs"] == self._resyncs:
+            self._frame_rate_check((self.tracker.T - T_before) / frames)
+        else:                               # the estimate restarted: that jump is not a step
+            self._resyncs = self.motion.stats["resyncs"]
         if isinstance(idx, slice):
             det_track = det
         else:
@@ -334,27 +341,27 @@ class Sorter:
         return True
 
     def _frame_rate_check(self, step_mm: float) -> None:
-        """Live Eq. 17 check: a belt moving so far per frame that a lump is seen fewer than
-        ``min_hits`` times in the field gets confirmations on fewer sightings (counted in
-        ``fast``, logged once with the frame rate needed) instead of losing lumps."""
+        """Live Eq. 17 check: when the belt moves so far per frame that the largest lump is
+        seen fewer than ``min_hits`` + 1 times in full view (no spare for a missed detection),
+        say so (``fast``; logged once with the frame rate needed); when fewer than ``min_hits``
+        times, confirm on what it gets instead of losing lumps."""
         self._steps.append(abs(step_mm))
         if len(self._steps) > STEP_FRAMES:
             del self._steps[0]
         step = max(self._steps)
         tr = self.tracker
-        window = self._window_mm
-        seen = int(window // step) if step > 0 else self._min_hits + 1
-        # one sighting of margin: a detection missed in one frame must not lose the lump
-        want = max(1, min(self._min_hits, seen - 1))
-        if want < self._min_hits:
+        seen = int(self._window_mm // step) if step > 0 else self._min_hits + 1
+        want = max(1, min(self._min_hits, seen))
+        if seen < self._min_hits + 1:
             self.fast["frames"] += 1
             v = self.belt_speed_mm_s
             if v:
                 self.fast["fps_needed"] = framerate.plan_frame_rate(
-                    abs(v), window + 2.0 * self.r_max_mm, self.r_max_mm, self._min_hits + 1)["fps"]
+                    abs(v), self._window_mm + 2.0 * self.r_max_mm, self.r_max_mm,
+                    self._min_hits + 1)["fps"]
             self._once("fast", "belt too fast for the frame rate: %.0f mm per frame, the largest "
-                       "lump is seen %d time(s) but confirmation wants %d and one spare; "
-                       "confirming on %d (frame rate needed: %s fps)", step, seen,
+                       "lump is seen %d time(s) in full view; confirmation wants %d and one "
+                       "spare; confirming on %d (frame rate needed: %s fps)", step, seen,
                        self._min_hits, want, self.fast["fps_needed"] or "unknown (no time stamps)")
         if want != tr.cfg.min_hits:
             tr.set_min_hits(want)

@@ -41,6 +41,19 @@ def _ints(values, rows, name, source):
     return out
 
 
+def _ignorable_ints(values) -> np.ndarray:
+    """An optional column (``truth_id``): what does not parse as a 64-bit integer is −1."""
+    out = np.full(len(values), -1, dtype=np.int64)
+    for i, x in enumerate(values):
+        try:
+            v = int(x)
+        except ValueError:          # text, a float, too many digits
+            continue
+        if -(1 << 63) <= v < (1 << 63):
+            out[i] = v
+    return out
+
+
 def check_encoder_range(stream: dict, bits: int, signed: bool) -> None:
     """Every frame's reading must be one a ``bits``-bit counter can give (SPEC §1)."""
     lo, hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
@@ -126,24 +139,12 @@ def read_stream(path) -> dict:
            "u": u[keep], "v": v[keep], "radius_px": r[keep], "height": h[keep], "cls": cls[keep],
            "class_names": names, "n_frames": F, "n_detections": int(keep.sum()),
            "row": np.asarray(row_no, dtype=np.int64)[keep], "source": source}
-    if "truth_id" in col:         # the simulator's label: optional, never an error
-        out["truth_id"] = _labels(get("truth_id"))[keep]
-    if "t_s" in col:
-        out["t_s"] = _frame_times(_floats(get("t_s"), row_no, "t_s", source), first, row_no, source)
+    if "truth_id" in col:
+        t = get("truth_id")
+        out["truth_id"] = _ignorable_ints(t)[keep]
     del frame_of_row
-    return out
-
-
-def _labels(values):
-    """Integer labels; anything that is not an integer (empty, text, huge) becomes −1."""
-    out = np.full(len(values), -1, dtype=np.int64)
-    for i, x in enumerate(values):
-        try:
-            k = int(x)
-        except (ValueError, OverflowError):
-            continue
-        if -2**63 <= k < 2**63:
-            out[i] = k
+    if "t_s" in col:              # docs/spec.md §10: the frame's time on a monotonic clock
+        out["t_s"] = _frame_times(_floats(get("t_s"), row_no, "t_s", source), first, row_no, source)
     return out
 
 

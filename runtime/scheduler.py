@@ -108,6 +108,15 @@ class CycleModel:
         # waiting allowed: the best finish from any later start
         self.grid = np.minimum.accumulate(fin[:, ::-1], axis=1)[:, ::-1]
 
+    def subset(self, rows, t0_s: float = 0.0) -> CycleModel:
+        """The model of targets ``rows`` with the clock started ``t0_s`` later (finish times
+        then count from ``t0_s``)."""
+        sub = object.__new__(CycleModel)
+        k = min(int(np.ceil(t0_s / self.step - 1e-9)), self.grid.shape[1] - 1)
+        sub.x, sub.exit, sub.step = self.x[rows], self.exit[rows], self.step
+        sub.grid = self.grid[rows, k:] - k * self.step
+        return sub
+
     def finish(self, j, start):
         """Earliest finish (s from now) of the cycles of targets ``j`` started at ``start``
         (arrays of equal shape; the start rounded up to the grid); inf when impossible."""

@@ -20,19 +20,11 @@ from runtime.safety import SafetyGate
 from runtime.scheduler import CycleModel, CycleTable, best_sequence, greedy_sequence, HorizonScheduler
 from runtime.targeting import TargetQueue
 from runtime.transform import FrameTransform
+from studies.bench.runtime_line import stream_of
 from studies.line import LineConfig, run_line, summary, truth_of
 from studies.stream import StreamConfig, frame_inputs, simulate_stream, truth_calibration
 
 CAL = truth_calibration(0)
-
-
-def stream_of(sim):
-    """The in-memory equivalent of :func:`runtime.replay.read_stream` for a simulation."""
-    d, fr = sim["det"], sim["frames"]
-    starts = np.searchsorted(d["frame"], np.arange(len(fr["encoder"]) + 1))
-    return {"frame": fr["frame"], "encoder": fr["encoder"], "starts": starts, "u": d["u"],
-            "v": d["v"], "radius_px": d["radius_px"], "height": d["height"], "cls": d["cls"],
-            "truth_id": d["truth_id"], "t_s": fr["t_s"], "class_names": ["coal", "gangue"]}
 
 
 # --- belt motion ------------------------------------------------------------------------------

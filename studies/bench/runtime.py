@@ -9,7 +9,11 @@ Prints (and with ``--json`` writes) the figures of docs/bench-runtime.md:
    pick plan), median ms;
 4. replay of an hour of 7 fps stream (25,200 frames) from the CSV file, seconds;
 5. soak: memory (tracemalloc peak and the tracker / queue tables) over a long run with belt stops
-   and spurious blobs.
+   and spurious blobs;
+6. ``line``: the line simulator on the audit's belt scenarios (issue 14), both controllers;
+7. ``sched``: the horizon scheduler against most-urgent-first on a saturated belt (1 and 2
+   robots), against the exact optimum on small instances, and its decision time
+   (:mod:`studies.bench.runtime_line`).
 
 Set OPENBLAS_NUM_THREADS=1 (done here before numpy is imported).
 """
@@ -136,10 +140,10 @@ def _frame_pass(cal, frames, plan_every=1, backend="auto"):
     t_frame, t_plan = [], []
     for k, (e, u, v, r, h, c) in enumerate(frames):
         t0 = time.perf_counter()
-        s.frame(e, u, v, r, h, c)
+        s.frame(e, u, v, r, h, c, t_s=k / 7.0)
         t1 = time.perf_counter()
         if k % plan_every == 0:
-            s.plan(q)
+            s.plan(q, e, k / 7.0)
             t_plan.append(time.perf_counter() - t1)
         t_frame.append(t1 - t0)
     return np.array(t_frame[50:]), np.array(t_plan[10:]), s
@@ -241,8 +245,10 @@ def main(argv=None):
     ap.add_argument("--lumps", type=int, default=12000, help="lumps per dedup stream")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--soak-hours", type=float, default=2.0)
-    ap.add_argument("--only", nargs="+", choices=("dedup", "frame", "hour", "soak"),
-                    default=["dedup", "frame", "hour", "soak"])
+    ap.add_argument("--only", nargs="+", choices=("dedup", "frame", "hour", "soak", "line", "sched"),
+                    default=["dedup", "frame", "hour", "soak", "line", "sched"])
+    ap.add_argument("--line-lumps", type=int, default=2000, help="lumps per line scenario")
+    ap.add_argument("--scenarios", nargs="+", default=None, help="line scenarios (default all)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args(argv)
     from studies.stream import truth_calibration
@@ -272,6 +278,12 @@ def main(argv=None):
     if "soak" in args.only:
         out["soak"] = soak_bench(args.soak_hours)
         print("soak:", json.dumps(out["soak"]), flush=True)
+    if "line" in args.only or "sched" in args.only:
+        from studies.bench import runtime_line
+        if "line" in args.only:
+            out["line"] = runtime_line.line_bench(args.line_lumps, args.scenarios)
+        if "sched" in args.only:
+            out["sched"] = runtime_line.scheduler_bench(args.line_lumps)
     if args.json:
         from calib.atomic import write_json_atomic
         write_json_atomic(args.json, out)
