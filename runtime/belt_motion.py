@@ -34,7 +34,7 @@ class BeltMotionLimits:
     """What a belt can physically do, and the encoder latch's noise."""
 
     max_speed_mm_s: float = 6000.0     # a reading implying more is not a belt moving
-    max_accel_mm_s2: float = 6000.0    # nor is a speed change faster than this
+    max_accel_mm_s2: float = 20000.0   # nor a speed change faster than this (≈ 2 g)
     jitter_mm: float = 4.0             # latch jitter allowance (8σ of 10 counts at 0.05 mm/count)
     stop_speed_mm_s: float = 8.0       # below this (and within the jitter) the belt is stopped
     window_s: float = 0.45             # readings used by the fit
@@ -201,23 +201,24 @@ def _line_slope(t, x) -> float:
 
 def _quadratic_slope(t, x):
     """Least-squares x = c0 + c1·t + c2·t²: (c1, 2·c2), i.e. speed and acceleration at t = 0
-    (the newest sample), by the normal equations (3×3, Cramer's rule)."""
-    s = [sum(ti ** k for ti in t) for k in range(5)]
-    b = [sum(xi * ti ** k for ti, xi in zip(t, x, strict=True)) for k in range(3)]
-    A = [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]]
-
-    def det(M):
-        return (M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1])
-                - M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0])
-                + M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]))
-
-    d = det(A)
+    (the newest sample), by the normal equations (3×3, Cramer's rule, plain Python)."""
+    s0 = len(t)
+    s1 = s2 = s3 = s4 = b0 = b1 = b2 = 0.0
+    for ti, xi in zip(t, x, strict=True):
+        t2 = ti * ti
+        s1 += ti
+        s2 += t2
+        s3 += t2 * ti
+        s4 += t2 * t2
+        b0 += xi
+        b1 += xi * ti
+        b2 += xi * t2
+    m00 = s2 * s4 - s3 * s3            # cofactors of the symmetric matrix [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]]
+    m01 = s1 * s4 - s3 * s2
+    m02 = s1 * s3 - s2 * s2
+    d = s0 * m00 - s1 * m01 + s2 * m02
     if d == 0:
         return _line_slope(t, x), 0.0
-    c = []
-    for k in (1, 2):
-        M = [row[:] for row in A]
-        for r in range(3):
-            M[r][k] = b[r]
-        c.append(det(M) / d)
-    return c[0], 2.0 * c[1]
+    c1 = (s0 * (b1 * s4 - s3 * b2) - b0 * (s1 * s4 - s3 * s2) + s2 * (s1 * b2 - b1 * s2)) / d
+    c2 = (s0 * (s2 * b2 - b1 * s3) - s1 * (s1 * b2 - b1 * s2) + b0 * (s1 * s3 - s2 * s2)) / d
+    return c1, 2.0 * c2

@@ -114,7 +114,8 @@ class TargetQueue:
                       "no_intercept": 0, "refused": 0, "retracted": 0, "dispatched": 0,
                       "missed": 0, "restored": 0, "not_requeued": 0}
         self.in_flight: dict = {}      # target id → its queue row, while its pick is out
-        self._dispatched: set = set()  # ids taken and not put back: never queued again
+        self._dispatched: set = set()  # ids taken and not put back
+        self._ever: set = set()        # ids ever queued: add_block never queues them again
 
     def exit_x(self, y_mm, h_mm):
         """Largest reachable belt x (mm) for belt y, height (arrays (N,)); −inf outside the
@@ -151,16 +152,21 @@ class TargetQueue:
             if not keep.all():
                 self.stats["not_a_pick_class"] += int(len(keep) - keep.sum())
                 B = B[keep]
-        if len(B) and (self._dispatched or self.size):
-            # one pick per lump: an id queued, in flight or taken is never queued again
-            known = np.concatenate([self.Q[:self.size, Q_ID],
-                                    np.fromiter(self._dispatched, float, len(self._dispatched))])
-            again = np.isin(B[:, Q_ID], known)
-            if again.any():
-                self.stats["not_requeued"] += int(again.sum())
-                B = B[~again]
-            if len(B) > 1:
-                B = B[np.unique(B[:, Q_ID], return_index=True)[1]]
+        if len(B):
+            # one pick per lump: an id once queued is never queued again (it comes back only
+            # through report() after a miss)
+            ids = B[:, Q_ID].tolist()
+            ever = self._ever
+            if len(ids) != len(set(ids)) or any(i in ever for i in ids):
+                keep, seen = [], set()
+                for j, i in enumerate(ids):
+                    if i not in ever and i not in seen:
+                        keep.append(j)
+                        seen.add(i)
+                self.stats["not_requeued"] += len(ids) - len(keep)
+                B = B[keep]
+                ids = B[:, Q_ID].tolist()
+            ever.update(ids)
         k = len(B)
         if not k:
             return

@@ -38,6 +38,8 @@ from runtime.tracks import (CONFIRMED, EMPTY_BATCH, FIRST_FRAME, HITS, ID, LAST_
 
 log = logging.getLogger(__name__)
 
+PARK_BATCH_MM = 500.0      # parked tracks are forgotten in batches of this much belt travel
+
 
 class BeltTracker:
     """One track per physical lump; ``update(...)`` once per frame (in encoder order or not).
@@ -398,15 +400,16 @@ class BeltTracker:
             return EMPTY_BATCH
         out_rows = self._retract_weak(rows)
         out = self._retired_rows(out_rows)
-        if down_rows is not None and self.cfg.park_mm > 0:
-            park = np.intersect1d(out_rows, down_rows, assume_unique=True)
+        if down_rows is not None and self.cfg.park_mm > 0 and len(out_rows):
+            park = out_rows[down_rows[out_rows]]
             if len(park):
                 self._park(park)
         tb.keep(drop)
         return out
 
     def _retire_mask(self, T):
-        """(drop (n,) or None when nothing retires, rows retired downstream or None)."""
+        """(drop (n,) or None when nothing retires, mask of the rows past the downstream end
+        or None)."""
         cfg, tb = self.cfg, self.tracks
         n = tb.size
         lx = tb.floats[:n, LAST_XI]
@@ -428,7 +431,7 @@ class BeltTracker:
             else:
                 drop = (px > x_hi) | (px < x_lo)
             if down:
-                down_rows = (px > x_hi).nonzero()[0]
+                down_rows = px > x_hi               # (n,) mask
         else:
             drop = np.zeros(n, dtype=bool)
         if miss_max > cfg.tentative_max_misses:
@@ -481,31 +484,43 @@ class BeltTracker:
 
     # --- reversals: parked tracks ------------------------------------------------------------
     def _park(self, rows):
-        """Keep confirmed tracks that left downstream, in case the belt brings them back."""
-        F, Iv, V = self.tracks.take(rows)
-        if self._parked is not None:
-            F0, I0, V0 = self._parked
-            F, Iv, V = np.concatenate([F0, F]), np.concatenate([I0, Iv]), np.concatenate([V0, V])
-        self._parked = (F, Iv, V)
+        """Keep confirmed tracks that left downstream, in case the belt brings them back
+        (chunks, joined only when one may come back or be forgotten)."""
+        chunk = self.tracks.take(rows)
+        xi = chunk[0][:, LAST_XI]
+        if self._parked is None:
+            self._parked, self._park_lo, self._park_hi = [], math.inf, -math.inf
+        self._parked.append(chunk)
+        self._park_lo = min(self._park_lo, float(xi.min()))
+        self._park_hi = max(self._park_hi, float(xi.max()))
         self.stats["parked"] += len(rows)
 
     def _unpark(self, T):
         """Bring parked tracks back into the table once the belt carried them back inside the
         retention window (less a hysteresis); forget those carried ``park_mm`` beyond it."""
         cfg = self.cfg
-        F, Iv, V = self._parked
-        x = F[:, LAST_XI] + T
         limit = self.x_hi + cfg.retire_downstream_mm
+        if self.last_returned:
+            self.last_returned = []
+        # the usual frame: nothing comes back, nothing to forget yet (forgetting is batched:
+        # parked tracks may linger up to PARK_BATCH_MM beyond ``park_mm``)
+        if (self._park_lo + T >= limit - cfg.park_hysteresis_mm
+                and self._park_hi + T <= limit + cfg.park_mm + PARK_BATCH_MM):
+            return
+        F, Iv, V = (np.concatenate(c) for c in zip(*self._parked, strict=True))
+        x = F[:, LAST_XI] + T
         back = x < limit - cfg.park_hysteresis_mm
         gone = x > limit + cfg.park_mm
-        self.last_returned = []
         if back.any():
             if self.tracks.insert(F[back], Iv[back], V[back]) and self.kernel is not None:
                 self.kernel.bind()
             self.last_returned = Iv[back, ID].tolist()
             self.stats["returned"] += int(back.sum())
         stay = ~(back | gone)
-        self._parked = (F[stay], Iv[stay], V[stay]) if stay.any() else None
+        self._parked = None
+        if stay.any():
+            self._parked = [(F[stay], Iv[stay], V[stay])]
+            self._park_lo, self._park_hi = float(x[stay].min() - T), float(x[stay].max() - T)
 
     def flush(self):
         """Retire every confirmed live track (end of a stream); returns :class:`Retired` list."""
