@@ -352,12 +352,12 @@ class Sorter:
         tr = self.tracker
         seen = int(self._window_mm // step) if step > 0 else self._min_hits + 1
         want = max(1, min(self._min_hits, seen))
-        if seen < self._min_hits + 1:
+        if seen < self._min_hits + 1:          # (5 % speed margin in the rate named)
             self.fast["frames"] += 1
             v = self.belt_speed_mm_s
             if v:
                 self.fast["fps_needed"] = framerate.plan_frame_rate(
-                    abs(v), self._window_mm + 2.0 * self.r_max_mm, self.r_max_mm,
+                    1.05 * abs(v), self._window_mm + 2.0 * self.r_max_mm, self.r_max_mm,
                     self._min_hits + 1)["fps"]
             self._once("fast", "belt too fast for the frame rate: %.0f mm per frame, the largest "
                        "lump is seen %d time(s) in full view; confirmation wants %d and one "
