@@ -197,60 +197,58 @@ def belt_travel_profile(cfg: StreamConfig, n_frames: int, fine: bool = False):
     return (s, t_fine, s_fine) if fine else s
 
 
-def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
-    """Simulate. Returns dict with ``cal``, ``frames`` (frame, encoder), ``det`` (columns
-    frame, u, v, radius_px, height, cls, truth_id) and ``truth`` (columns)."""
-    rng = np.random.default_rng(cfg.seed)
-    cal = cal or truth_calibration(cfg.seed, cfg.k1)
-    cam, H_vc = cal.camera, cal.camera_to_belt
-    H_cv = np.linalg.inv(H_vc)
-    f = cal.encoder_scale_mm_per_count
-    W, Hh = cam.image_size
-    # field footprint on the belt (height 0)
-    from runtime.transform import FrameTransform
-    tf = FrameTransform(cal)
-    x_lo, x_hi, _, _ = tf.image_belt_extent(0.0)
-    nadir = H_vc[:3, 3]
-    y_centre = nadir[1]
-    x, y, r = place_lumps(cfg, y_centre, x_lo - cfg.r_max_mm - 50.0, rng)
-    h_true = r * rng.uniform(0.6, 1.2, len(r))
-    cls = (rng.random(len(r)) < cfg.p_gangue).astype(np.int64)
-    bias = rng.normal(0, cfg.height_bias_sigma_mm, len(r))
-    # frames until the last lump has left the field
-    length = (x_hi + cfg.r_max_mm) - (x.min() - cfg.r_max_mm)
+def _frame_travel(cfg: StreamConfig, length_mm: float):
+    """(travel at each frame until the belt carried ``length_mm``, fine (t, travel) grid of the
+    true belt going on 5 s after the last frame)."""
     v_mean = cfg.belt_speed_mm_s if cfg.ramp_to_mm_s <= 0 else 0.5 * (cfg.belt_speed_mm_s + cfg.ramp_to_mm_s)
-    n_frames = int(math.ceil(length / v_mean * cfg.fps * 1.02)) + 2
-    s, t_fine, s_fine = belt_travel_profile(cfg, n_frames, fine=True)
-    while s[-1] < length:                 # stops/reversals: extend until the belt got there
+    n_frames = int(math.ceil(length_mm / v_mean * cfg.fps * 1.02)) + 2
+    s = belt_travel_profile(cfg, n_frames)
+    while s[-1] < length_mm:              # stops/reversals: extend until the belt got there
         n_frames = int(n_frames * 1.3) + 10
-        s, t_fine, s_fine = belt_travel_profile(cfg, n_frames, fine=True)
-    last = int(np.argmax(s >= length)) + 2
-    n_frames = min(n_frames, last)
+        s = belt_travel_profile(cfg, n_frames)
+    n_frames = min(n_frames, int(np.argmax(s >= length_mm)) + 2)
     # the true belt goes on a few seconds after the last frame (picks still under way)
     _, t_fine, s_fine = belt_travel_profile(cfg, n_frames + int(math.ceil(5 * cfg.fps)), fine=True)
-    s = s[:n_frames]
-    counts = s / f
-    modulus = 1 << cal.encoder_bits
+    return s[:n_frames], t_fine, s_fine
+
+
+def _latches(cfg: StreamConfig, s, f, modulus, rng):
+    """Raw encoder latches at the frames (jitter; garbage where a glitch is drawn)."""
+    n_frames = len(s)
     jitter = rng.normal(0, cfg.jitter_counts, n_frames)
-    enc = np.mod(np.round(counts + jitter).astype(np.int64) + cfg.encoder_start, modulus)
+    enc = np.mod(np.round(s / f + jitter).astype(np.int64) + cfg.encoder_start, modulus)
     glitch = np.zeros(n_frames, dtype=bool)
     if cfg.p_glitch > 0:                  # (drawn only then: other streams stay as they were)
         glitch = rng.random(n_frames) < cfg.p_glitch
     if glitch.any():                      # a garbage latch: a random reading of the counter
         enc[glitch] = rng.integers(0, modulus, int(glitch.sum()))
-    # (frame, lump) pairs whose disc may touch the image: lumps sorted by x descending
+    return enc, glitch
+
+
+def _pairs_in_view(x, s, x_lo, x_hi, margin):
+    """(frame, lump) pairs whose disc may touch the image: lumps sorted by x descending."""
     order = np.argsort(-x)
     xs = -x[order]
     pair_f, pair_l = [], []
-    for k in range(n_frames):
+    for k in range(len(s)):
         # lump belt x = x + s_k inside [x_lo − R, x_hi + R]
-        a = np.searchsorted(xs, -(x_hi + cfg.r_max_mm * 1.6 - s[k]))
-        b = np.searchsorted(xs, -(x_lo - cfg.r_max_mm * 1.6 - s[k]))
+        a = np.searchsorted(xs, -(x_hi + margin - s[k]))
+        b = np.searchsorted(xs, -(x_lo - margin - s[k]))
         if b > a:
             pair_f.append(np.full(b - a, k))
             pair_l.append(order[a:b])
     pf = np.concatenate(pair_f) if pair_f else np.empty(0, dtype=np.int64)
     pl = np.concatenate(pair_l) if pair_l else np.empty(0, dtype=np.int64)
+    return pf, pl
+
+
+def _blobs(cfg, cal, lumps, pf, pl, s, rng):
+    """Detections of the (frame, lump) pairs: silhouette centroid, extent, noise, cuts, misses."""
+    x, y, r, h_true, cls, bias = lumps
+    cam, H_vc = cal.camera, cal.camera_to_belt
+    H_cv = np.linalg.inv(H_vc)
+    nadir = H_vc[:3, 3]
+    W, Hh = cam.image_size
     # silhouette centroid on the top plane
     cx_true = x[pl] + s[pf]
     cy_true = y[pl]
@@ -275,15 +273,44 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
     detected = visible & (rng.random(len(pl)) >= cfg.p_miss)
     h_est = np.maximum(0.0, hh + bias[pl] + rng.normal(0, cfg.height_sigma_mm, len(pl)))
     c_det = np.where(rng.random(len(pl)) < cfg.p_class_flip, 1 - cls[pl], cls[pl])
-    det = {"frame": pf[detected], "u": u[detected], "v": v[detected], "radius_px": R2[detected],
-           "height": h_est[detected], "cls": c_det[detected], "truth_id": pl[detected]}
-    # spurious blobs
+    return {"frame": pf[detected], "u": u[detected], "v": v[detected], "radius_px": R2[detected],
+            "height": h_est[detected], "cls": c_det[detected], "truth_id": pl[detected]}
+
+
+def _spurious(cfg, n_frames, image_size, rng):
+    W, Hh = image_size
     n_sp = rng.poisson(cfg.spurious_per_frame, n_frames)
     sf = np.repeat(np.arange(n_frames), n_sp)
     m = len(sf)
-    sp = {"frame": sf, "u": rng.uniform(0, W - 1, m), "v": rng.uniform(0, Hh - 1, m),
-          "radius_px": rng.uniform(20, 150, m), "height": rng.uniform(10, 100, m),
-          "cls": rng.integers(0, 2, m), "truth_id": np.full(m, -1)}
+    return {"frame": sf, "u": rng.uniform(0, W - 1, m), "v": rng.uniform(0, Hh - 1, m),
+            "radius_px": rng.uniform(20, 150, m), "height": rng.uniform(10, 100, m),
+            "cls": rng.integers(0, 2, m), "truth_id": np.full(m, -1)}
+
+
+def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
+    """Simulate. Returns dict with ``cal``, ``frames`` (frame, encoder, t_s, glitch), ``det``
+    (columns frame, u, v, radius_px, height, cls, truth_id), ``truth`` (columns) and ``belt``
+    (the true travel against time)."""
+    rng = np.random.default_rng(cfg.seed)
+    cal = cal or truth_calibration(cfg.seed, cfg.k1)
+    f = cal.encoder_scale_mm_per_count
+    # field footprint on the belt (height 0)
+    from runtime.transform import FrameTransform
+    x_lo, x_hi, _, _ = FrameTransform(cal).image_belt_extent(0.0)
+    nadir = cal.camera_to_belt[:3, 3]
+    x, y, r = place_lumps(cfg, nadir[1], x_lo - cfg.r_max_mm - 50.0, rng)
+    h_true = r * rng.uniform(0.6, 1.2, len(r))
+    cls = (rng.random(len(r)) < cfg.p_gangue).astype(np.int64)
+    bias = rng.normal(0, cfg.height_bias_sigma_mm, len(r))
+    # frames until the last lump has left the field
+    s, t_fine, s_fine = _frame_travel(cfg, (x_hi + cfg.r_max_mm) - (x.min() - cfg.r_max_mm))
+    n_frames = len(s)
+    modulus = 1 << cal.encoder_bits
+    enc, glitch = _latches(cfg, s, f, modulus, rng)
+    pf, pl = _pairs_in_view(x, s, x_lo, x_hi, cfg.r_max_mm * 1.6)
+    det = _blobs(cfg, cal, (x, y, r, h_true, cls, bias), pf, pl, s, rng)
+    seen = np.unique(det["truth_id"])
+    sp = _spurious(cfg, n_frames, cal.camera.image_size, rng)
     det = {k: np.concatenate([det[k], sp[k]]) for k in det}
     o = np.lexsort((det["u"], det["frame"]))
     det = {k: val[o] for k, val in det.items()}
@@ -295,7 +322,7 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
     t_frames = np.arange(n_frames) / cfg.fps
     return {"cal": cal, "frames": {"frame": np.arange(n_frames), "encoder": enc, "t_s": t_frames,
                                    "glitch": glitch},
-            "det": det, "truth": truth, "config": cfg, "seen": np.unique(pl[detected]),
+            "det": det, "truth": truth, "config": cfg, "seen": seen,
             "belt": {"t_s": t_fine, "travel_mm": s_fine, "encoder_start": cfg.encoder_start}}
 
 
