@@ -36,7 +36,7 @@ class TrackerConfig:
     suppress_frac: float = 0.9
     retire_downstream_mm: float = 300.0   # beyond the field's exit (covers short reversals)
     retire_upstream_mm: float = 3000.0
-    park_mm: float = 2500.0            # confirmed tracks gone downstream are kept this much
+    park_mm: float = 3000.0            # confirmed tracks gone downstream are kept this much
     park_hysteresis_mm: float = 50.0   # longer: a reversal brings them back (0: never)
     edge_margin_mm: float = 5.0
     max_tracks: int = 4096
