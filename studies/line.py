@@ -33,6 +33,7 @@ from kinematics.belt import encoder_delta
 from runtime.motion import move_time_s
 
 BIN_ROBOT_MM = (0.0, -300.0, -800.0)     # each robot's bin: beside the belt, robot frame
+RETRY_S = 0.02                           # after a cancelled dispatch the robot tries again
 
 
 @dataclass
@@ -83,16 +84,39 @@ def truth_of(sim) -> Truth:
 
 
 def read_truth(truth_csv, belt_csv, cal) -> Truth:
-    """:class:`Truth` from ``truth.csv`` and ``belt.csv`` of ``sortcal simulate-stream``."""
-    T = np.genfromtxt(truth_csv, delimiter=",", names=True, dtype=None, encoding="utf-8")
-    B = np.genfromtxt(belt_csv, delimiter=",", names=True)
-    cls = np.array([1 if c == "gangue" else 0 for c in np.atleast_1d(T["class"])])
+    """:class:`Truth` from ``truth.csv`` and ``belt.csv`` of ``sortcal simulate-stream``;
+    :class:`calib.errors.InputError` naming the file when one cannot be used."""
+    from calib.errors import InputError
+    cols = {truth_csv: ("lump", "encoder", "x_belt", "y_belt", "height_mm", "class"),
+            belt_csv: ("t_s", "travel_mm", "encoder")}
+    tables = {}
+    for path, need in cols.items():
+        try:
+            tab = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
+        except (OSError, ValueError) as exc:
+            raise InputError(f"not a readable CSV table ({exc})", source=str(path)) from None
+        names = tab.dtype.names or ()
+        missing = [c for c in need if c not in names]
+        if missing or tab.size == 0:
+            raise InputError(f"missing column(s) {', '.join(missing) or 'rows'}", source=str(path),
+                             field=(missing or ["rows"])[0])
+        tables[path] = np.atleast_1d(tab)
+    T, B = tables[truth_csv], tables[belt_csv]
+    try:
+        x, y, h = (T[c].astype(float) for c in ("x_belt", "y_belt", "height_mm"))
+        enc_ref = T["encoder"].astype(np.int64)
+        t_s, travel = B["t_s"].astype(float), B["travel_mm"].astype(float)
+        belt_enc0 = int(B["encoder"][0])
+    except (ValueError, TypeError, OverflowError):
+        raise InputError("non-numeric values", source=f"{truth_csv} / {belt_csv}") from None
+    if not (np.isfinite(x).all() and np.isfinite(t_s).all() and np.isfinite(travel).all()):
+        raise InputError("non-finite values", source=f"{truth_csv} / {belt_csv}")
+    if len(t_s) > 1 and np.any(np.diff(t_s) < 0):
+        raise InputError("t_s must not decrease", source=str(belt_csv), field="t_s")
+    cls = np.array([1 if c == "gangue" else 0 for c in T["class"]])
     f = float(cal.encoder_scale_mm_per_count)
-    enc0 = (int(B["encoder"][0]) - int(round(B["travel_mm"][0] / f))) % (1 << cal.encoder_bits)
-    return Truth(np.atleast_1d(T["x_belt"]).astype(float), np.atleast_1d(T["y_belt"]).astype(float),
-                 np.atleast_1d(T["height_mm"]).astype(float), cls,
-                 np.atleast_1d(T["encoder"]).astype(np.int64), np.atleast_1d(B["t_s"]),
-                 np.atleast_1d(B["travel_mm"]), enc0, f, int(cal.encoder_bits))
+    enc0 = (belt_enc0 - int(round(travel[0] / f))) % (1 << cal.encoder_bits)
+    return Truth(x, y, h, cls, enc_ref, t_s, travel, enc0, f, int(cal.encoder_bits))
 
 
 def robot_calibration(cal0, k: int, spacing_mm: float, seed: int = 0):
@@ -198,6 +222,7 @@ class Line:
         if sent is None:
             self.result.picks.append((pick, "cancelled"))
             self.result.lump_of_pick.append(self.lump_of_target(pick.target))
+            robot.t_free = t + RETRY_S         # try again a little later, not in a loop
             return True
         self._execute(robot, sent)
         return True
@@ -268,7 +293,8 @@ def run_line(cal, stream: dict, truth: Truth, cfg: LineConfig | None = None) -> 
         if tid is None or not keys:
             return -1
         vals, cnt = np.unique(tid[np.asarray(keys)], return_counts=True)
-        return int(vals[np.argmax(cnt)])
+        lump = int(vals[np.argmax(cnt)])
+        return lump if 0 <= lump < len(truth.x_ref) else -1   # a label the truth does not know
 
     line = Line(cal, truth, cfg, lump_of_target)
     line_ref["line"] = line
@@ -281,7 +307,7 @@ def run_line(cal, stream: dict, truth: Truth, cfg: LineConfig | None = None) -> 
 
     rep = replay(cal, stream, sorter=line.sorter, record=True, on_frame=on_frame)
     line.result.replay = rep
-    line.result.duration_s = float(times[-1] - times[0]) if len(times) else 0.0
+    line.result.duration_s = float(times[-1] - times[0]) if len(times) > 1 else 0.0
     return line.result
 
 
@@ -290,6 +316,8 @@ def summary(result: LineResult, truth: Truth, stream: dict, pick_classes=(1,)) -
     from studies.stream import evaluate_members
     s = result.sorter
     tid = stream.get("truth_id")
+    if tid is not None:                  # labels the truth does not know count as spurious
+        tid = np.where((tid >= 0) & (tid < len(truth.x_ref)), tid, -1)
     members = {t: [int(tid[j]) for j in keys] for t, keys in s.tracker.members.items()
                if t in {r[0] for r in result.replay["targets"]}}
     seen = np.unique(tid[tid >= 0]) if tid is not None else None

@@ -425,8 +425,8 @@ def evaluate_members(members, n_lumps: int, seen=None):
     miss = int((owner_count[pool] == 0).sum())
     return {"lumps": int(len(pool)), "targets": int(len(members)), "duplicates": dup,
             "merges": int(merges), "misses": miss, "spurious_targets": int(spurious),
-            "duplicate_rate": dup / len(pool), "merge_rate": merges / len(pool),
-            "miss_rate": miss / len(pool)}
+            "duplicate_rate": dup / max(1, len(pool)), "merge_rate": merges / max(1, len(pool)),
+            "miss_rate": miss / max(1, len(pool))}
 
 
 def truth_at(sim, lump_ids, encoder, f, bits=32):

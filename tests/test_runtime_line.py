@@ -251,3 +251,16 @@ def test_scheduler_decision_is_fast():
         sch.order(q, 0.0, 500.0)
         times.append(time.perf_counter() - t0)
     assert np.median(times) < 0.01          # the goal (2 ms) is measured by the benchmark
+
+
+def test_replay_picks_bad_truth_files_exit_2(tmp_path, capsys):
+    out = tmp_path / "s"
+    sortcal_main(["simulate-stream", "-o", str(out), "--lumps", "20"])
+    (out / "belt.csv").write_text("t_s,travel_mm\n0,0\n")
+    rc = sortcal_main(["replay", str(out / "calibration.json"), str(out / "stream.csv"), "-o",
+                       str(tmp_path / "t.csv"), "--picks", str(tmp_path / "p.csv")])
+    assert rc == 2 and "belt.csv" in capsys.readouterr().err
+    (out / "belt.csv").write_text("garbage\x00,\n1,2,3\n")
+    rc = sortcal_main(["replay", str(out / "calibration.json"), str(out / "stream.csv"), "-o",
+                       str(tmp_path / "t.csv"), "--picks", str(tmp_path / "p.csv")])
+    assert rc == 2 and not (tmp_path / "p.csv").exists()
