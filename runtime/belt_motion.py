@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
 
+MAX_SAMPLES = 12          # at most this many readings in the fit (frames plus plan calls)
+
 
 @dataclass(frozen=True)
 class BeltMotionLimits:
@@ -94,7 +96,10 @@ class BeltMotion:
             return False
         if verdict == "glitch":
             return self._glitch(t_s, travel_mm)
-        self._rejected.clear()
+        if self._rejected:
+            self._rejected.clear()
+        if self._t and t_s == self._t[-1]:
+            return True                 # the same instant again (e.g. a plan call): nothing new
         self._accept(t_s, travel_mm)
         return True
 
@@ -145,7 +150,8 @@ class BeltMotion:
         self.stats["accepted"] += 1
         self._t.append(float(t_s))
         self._x.append(float(x))
-        while len(self._t) > 2 and self._t[-1] - self._t[0] > self.limits.window_s:
+        while len(self._t) > 2 and (self._t[-1] - self._t[0] > self.limits.window_s
+                                    or len(self._t) > MAX_SAMPLES):
             del self._t[0], self._x[0]
         self._fit()
         self._stops_and_starts()
