@@ -11,5 +11,5 @@ Modules (one job each):
 * :mod:`perception.classify` — coal/gangue classifier (QDA) and the plug-in interface.
 * :mod:`perception.evaluate` — scoring detections against rendered ground truth.
 * :mod:`perception.cli` — ``sortcal detect``.
-* :mod:`perception.bench` — benchmarks of the issue's goals (``python -m perception.bench``).
+Benchmarks of the perception goals live outside the package: ``python -m studies.bench.perception``.
 """

@@ -8,7 +8,7 @@ with ``--classifier module:attribute`` (an object, or a callable returning one) 
 ``--classifier model.json`` (a saved :class:`GaussianClassifier`).
 
 The default model, :func:`default_classifier`, is a :class:`GaussianClassifier` trained on
-rendered frames by ``python -m perception.bench train-classifier`` and stored in
+rendered frames by ``python -m studies.bench.perception train-classifier`` and stored in
 ``perception/models/lump_classifier.json``. It knows only what the renderer draws: retrain it
 on labelled images from the real belt before trusting it there.
 """
@@ -118,7 +118,7 @@ def default_classifier() -> GaussianClassifier:
     """The model trained on rendered frames (see the module docstring)."""
     if not DEFAULT_MODEL_PATH.exists():
         raise FileNotFoundError(f"{DEFAULT_MODEL_PATH} missing: run "
-                                "`python -m perception.bench train-classifier`")
+                                "`python -m studies.bench.perception train-classifier`")
     return GaussianClassifier.load(DEFAULT_MODEL_PATH)
 
 

@@ -1,11 +1,11 @@
 """Benchmarks of the perception goals, measured on rendered images against their ground truth.
 
-    python -m perception.bench all            # fps, centroid, classifier, charuco
-    python -m perception.bench fps [--frames 20 --repeats 5]
-    python -m perception.bench centroid [--frames 60]
-    python -m perception.bench classifier [--frames 60]
-    python -m perception.bench charuco [--views 15 --runs 5]
-    python -m perception.bench train-classifier   # writes perception/models/lump_classifier.json
+    python -m studies.bench.perception all            # fps, centroid, classifier, charuco
+    python -m studies.bench.perception fps [--frames 20 --repeats 5]
+    python -m studies.bench.perception centroid [--frames 60]
+    python -m studies.bench.perception classifier [--frames 60]
+    python -m studies.bench.perception charuco [--views 15 --runs 5]
+    python -m studies.bench.perception train-classifier   # writes perception/models/lump_classifier.json
 
 Timing runs on one core: OpenCV single-threaded and OPENBLAS_NUM_THREADS=1 (the load average
 is printed with the figures: other jobs on a shared machine slow it down).
@@ -180,7 +180,7 @@ def _print(result: dict) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m perception.bench", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m studies.bench.perception", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("which", choices=["all", "fps", "centroid", "classifier", "charuco",
                                      "train-classifier"])
