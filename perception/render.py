@@ -15,8 +15,17 @@ Appearance model (an assumption of this renderer, not a measured fact): the belt
 matte grey in NIR (level ≈ 180), both materials are darker. Coal is darker on average and glossy
 (small bright glints on a fine-grained surface); gangue is lighter on average and matte with a
 coarser grain. The grey ranges overlap (coal 35–95, gangue 70–125), so brightness alone does
-not separate them. Lumps do not touch or overlap each other in the image (the detector does not
-split touching lumps).
+not separate them.
+
+Conditions met on real belts (all off in the default :class:`Appearance`; :func:`conditions`
+gives named sets): uneven light — a linear illumination gradient and vignetting, one fixed
+multiplicative field of the camera and lamps (it multiplies belt and lumps alike, so a
+background model learned from belt frames can remove it); a dark belt with dark coal near its
+grey and gangue lighter than it (both polarities in one frame); specular glints on the belt
+(small, saturated) and on coal; textured lumps (bright veins that come close to the belt's grey,
+so one lump may fall apart into fragments); touching lumps (``touching_fraction`` of
+:func:`render_belt_frame`: pairs whose outlines come within 0–1 px of each other, never
+overlapping, so every lump's outline, centroid and mask stay exact).
 
 Geometry: points are given in belt coordinates (SPEC §1 frame C, mm); a lump is a flat outline
 at its silhouette height (0.35 × its size) above the belt. Image coordinates follow OpenCV:
@@ -53,6 +62,13 @@ class Appearance:
     noise_sigma: float = 2.0          # sensor noise (grey levels)
     belt_speed_mm_s: float = 500.0    # SPEC §7
     exposure_ms: float = 1.0          # motion blur = speed × exposure along +u
+    # conditions of real belts (0 = off)
+    illumination_gradient: float = 0.0    # light changes by this fraction across the image
+    illumination_direction_deg: float = 0.0   # direction of increasing light (0 = +u)
+    vignetting: float = 0.0           # fraction of light lost in the image corners (r² law)
+    belt_glints: float = 0.0          # mean number of specular glints on the belt per frame
+    textured_fraction: float = 0.0    # fraction of lumps with bright veins
+    vein_depth: tuple[float, float] = (0.6, 0.9)   # veins go this fraction of the way to the belt
 
 
 @dataclass
@@ -69,6 +85,8 @@ class LumpTruth:
     area_px: float                    # area of the whole outline, px²
     cut: bool                         # True if the image edge cuts the lump
     visible: bool                     # False if the lump lies wholly outside the image
+    touching: int | None = None       # index of the lump it touches (touching pairs)
+    textured: bool = False            # drawn with bright veins
 
 
 @dataclass
@@ -176,8 +194,10 @@ def polygon_coverage(polygon_px: np.ndarray, shape: tuple[int, int], offset=(0, 
 
 
 def _lump_texture(cls: str, shape: tuple[int, int], look: Appearance,
-                  rng: np.random.Generator) -> np.ndarray:
-    """Grey levels (float32, ``shape``) of a lump's surface before blur and noise."""
+                  rng: np.random.Generator, textured: bool = False) -> np.ndarray:
+    """Grey levels (float32, ``shape``) of a lump's surface before blur and noise. A
+    ``textured`` lump gets bright veins (thresholded smooth noise, ≈ 15 % of its surface) that
+    go ``look.vein_depth`` of the way from its level to the belt's."""
     import cv2
     level = rng.uniform(*(look.coal_level if cls == COAL else look.gangue_level))
     tex = np.full(shape, level, np.float32)
@@ -192,7 +212,77 @@ def _lump_texture(cls: str, shape: tuple[int, int], look: Appearance,
         grain = cv2.GaussianBlur(rng.standard_normal(shape, dtype=np.float32), (0, 0), 1.5)
         grain /= float(grain.std()) or 1.0
         tex += grain * np.float32(rng.uniform(*look.gangue_grain))
+    if textured:
+        veins = np.abs(smooth_noise(shape, 25.0, rng)) < 0.19      # ≈ 15 % of the surface
+        depth = rng.uniform(*look.vein_depth) * (look.belt_level - level)
+        tex += veins.astype(np.float32) * np.float32(depth)
     return tex
+
+
+def illumination_field(shape: tuple[int, int], look: Appearance) -> np.ndarray | None:
+    """Relative light (float32, ``shape``, ≈ 1 at the image centre) of the lamps and lens:
+    a linear gradient along ``illumination_direction_deg`` (± half of
+    ``illumination_gradient`` at the image edges) times vignetting (1 − ``vignetting`` ·
+    (r / r_corner)²). None when both are off. Fixed for a camera: it does not move with the
+    belt. Cached: do not modify the result."""
+    if not look.illumination_gradient and not look.vignetting:
+        return None
+    return _illumination(tuple(shape), look.illumination_gradient,
+                         look.illumination_direction_deg, look.vignetting)
+
+
+@lru_cache(maxsize=4)
+def _illumination(shape: tuple[int, int], gradient: float, direction_deg: float,
+                  vignetting: float) -> np.ndarray:
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    x, y = (u - (w - 1) / 2) / w, (v - (h - 1) / 2) / h
+    a = np.deg2rad(direction_deg)
+    field_ = 1.0 + gradient * (np.cos(a) * x + np.sin(a) * y)
+    field_ *= 1.0 - vignetting * (x ** 2 + y ** 2) / 0.5
+    return field_.astype(np.float32)
+
+
+def add_belt_glints(img: np.ndarray, labels: np.ndarray, look: Appearance,
+                    rng: np.random.Generator) -> None:
+    """Specular glints on the belt (not on lumps): Poisson(``belt_glints``) small saturated
+    spots, 2–6 px across, some smeared to 30 px (wet streaks). In place, after the light."""
+    import cv2
+    h, w = img.shape
+    for _ in range(rng.poisson(look.belt_glints)):
+        u, v = int(rng.integers(0, w)), int(rng.integers(0, h))
+        if labels[v, u]:
+            continue
+        axes = (int(rng.uniform(1, 15)), int(rng.uniform(1, 3)))
+        spot = np.zeros((41, 41), np.float32)
+        cv2.ellipse(spot, (20, 20), axes, rng.uniform(0, 180), 0, 360, 1.0, -1)
+        x0, y0 = u - 20, v - 20
+        sx0, sy0 = max(0, -x0), max(0, -y0)
+        x0, y0 = max(0, x0), max(0, y0)
+        x1, y1 = min(w, u + 21), min(h, v + 21)
+        roi = img[y0:y1, x0:x1]
+        roi += spot[sy0:sy0 + y1 - y0, sx0:sx0 + x1 - x0] * (255.0 - roi) * np.float32(0.9)
+
+
+def conditions(name: str) -> Appearance:
+    """Named sets of conditions: ``"default"`` (the issue-6 renderer), ``"uneven"`` (light
+    belt, 35 % light gradient, 30 % vignetting, belt glints, a third of the lumps veined) and
+    ``"dark"`` (the same light on a dark belt, grey 75: coal 35–57 just below it, gangue
+    100–150 above it)."""
+    uneven = dict(illumination_gradient=0.35, illumination_direction_deg=30.0, vignetting=0.3,
+                  belt_glints=6.0, textured_fraction=0.33)
+    if name == "default":
+        return Appearance()
+    if name == "uneven":
+        return Appearance(**uneven)
+    if name == "dark":
+        return Appearance(belt_level=75.0, belt_mottle=1.7, belt_grain=1.5,
+                          coal_level=(35.0, 57.0), gangue_level=(100.0, 150.0),
+                          coal_glint_amplitude=(60.0, 140.0), **uneven)
+    raise ValueError(f"unknown conditions {name!r}: default, uneven or dark")
+
+
+CONDITIONS = ("default", "uneven", "dark")
 
 
 def belt_background(shape: tuple[int, int], look: Appearance, rng: np.random.Generator
@@ -222,54 +312,171 @@ def motion_blur_px(camera: Camera, camera_to_belt: np.ndarray, look: Appearance)
 
 # ---------------------------------------------------------------------------- belt frames
 
-def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
-                      camera: Camera | None = None, camera_to_belt: np.ndarray | None = None,
-                      appearance: Appearance | None = None, gangue_fraction: float = 0.5,
-                      size_range_mm: tuple[float, float] = (60.0, 200.0),
-                      belt_half_width_mm: float = 250.0, gap_px: float = 12.0) -> BeltFrame:
-    """Render one belt frame with up to ``n_lumps`` non-touching lumps.
+def _segment_distances(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Distance (N,) from each of ``points`` (N, 2) to the closed polygon (M, 2)'s outline."""
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    ab = b - a
+    t = ((points[:, None, :] - a) * ab).sum(-1) / np.maximum((ab ** 2).sum(-1), 1e-12)
+    closest = a + np.clip(t, 0.0, 1.0)[..., None] * ab
+    return np.sqrt(((points[:, None, :] - closest) ** 2).sum(-1)).min(axis=1)
 
-    Lump centres are drawn uniformly over the belt width (``|y| ≤ belt_half_width_mm − r``) and
-    along the belt over the field of view extended by 200 mm each way, so some lumps are cut by
-    the left and right image edges. Placement is by rejection: a lump whose projected outline
-    comes within ``gap_px`` of another is dropped, so fewer than ``n_lumps`` may appear.
-    """
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    camera = camera or demo_camera()
-    camera_to_belt = looking_down() if camera_to_belt is None else np.asarray(camera_to_belt)
-    look = appearance or Appearance()
-    w, h = camera.image_size
-    distance = abs(camera_to_belt[2, 3])
-    half_fov_x = (w / 2) / camera.fx * distance
 
-    placed: list[tuple[np.ndarray, float, float, float]] = []   # polygon, cu, cv, radius
+def _inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Crossing-number test: which of ``points`` (N, 2) lie inside ``polygon`` (M, 2)."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    x0, y0 = polygon[:, 0], polygon[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    crosses = (y0 > y) != (y1 > y)
+    xc = x0 + (y - y0) * (x1 - x0) / np.where(y1 == y0, 1e-12, y1 - y0)
+    return (crosses & (x < xc)).sum(axis=1) % 2 == 1
+
+
+def polygon_gap_px(p: np.ndarray, q: np.ndarray) -> float:
+    """Smallest distance between two polygon outlines (M, 2), px; −1 if they overlap."""
+    lo = np.maximum(p.min(axis=0), q.min(axis=0)) - 50.0
+    hi = np.minimum(p.max(axis=0), q.max(axis=0)) + 50.0
+    near_p, near_q = [x[((x >= lo) & (x <= hi)).all(axis=1)] for x in (p, q)]
+    if not len(near_p) or not len(near_q):
+        return 50.0                              # far apart: the exact figure does not matter
+    if _inside(near_p, q).any() or _inside(near_q, p).any():
+        return -1.0
+    return float(min(_segment_distances(near_p, q).min(), _segment_distances(near_q, p).min()))
+
+
+@dataclass
+class _Scene:
+    """What :func:`render_belt_frame` needs to project a lump outline."""
+
+    camera: Camera
+    camera_to_belt: np.ndarray
+
+    def project(self, outline_mm: np.ndarray, x: float, y: float, height: float) -> np.ndarray:
+        pts = np.column_stack([outline_mm[:, 0] + x, outline_mm[:, 1] + y,
+                               np.full(len(outline_mm), height)])
+        return self.camera.project(belt_to_camera_points(pts, self.camera_to_belt))
+
+
+def place_touching(scene: _Scene, outline_mm: np.ndarray, height: float,
+                   partner: "LumpTruth", rng: np.random.Generator,
+                   contact_px: tuple[float, float] = (0.0, 1.0)) -> tuple[float, float] | None:
+    """Belt position (x, y) mm that puts ``outline_mm`` next to ``partner`` with its outline
+    ``contact_px`` from the partner's (bisection along a random direction), or None."""
+    target = rng.uniform(*contact_px)
+    a = rng.uniform(0, 2 * np.pi)
+    d = np.array([np.cos(a), np.sin(a)])
+    cx, cy = partner.centre_belt_mm
+    r = float(np.hypot(outline_mm[:, 0], outline_mm[:, 1]).max())
+    lo, hi = 0.0, r + partner.diameter_mm * 1.5
+    gap = None
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        poly = scene.project(outline_mm, cx + mid * d[0], cy + mid * d[1], height)
+        gap = polygon_gap_px(poly, partner.polygon_px)
+        if gap < target:
+            lo = mid
+        else:
+            hi = mid
+        if gap >= 0 and abs(gap - target) < 0.05:
+            break
+    if gap is None or gap < 0:
+        return None
+    return float(cx + hi * d[0]), float(cy + hi * d[1])
+
+
+def _lump_truth(scene: _Scene, index: int, cls: str, outline: np.ndarray, x: float, y: float,
+                d: float, size: tuple[int, int]) -> LumpTruth:
+    w, h = size
+    height = 0.35 * d
+    poly = scene.project(outline, x, y, height)
+    area, cu, cv = polygon_area_centroid(poly)
+    inside = ((poly[:, 0] >= -0.5) & (poly[:, 0] <= w - 0.5)
+              & (poly[:, 1] >= -0.5) & (poly[:, 1] <= h - 0.5))
+    visible = bool(inside.any()) or (-0.5 <= cu <= w - 0.5 and -0.5 <= cv <= h - 0.5)
+    return LumpTruth(index, cls, (float(x), float(y)), float(height), float(d), poly, (cu, cv),
+                     area, cut=not bool(inside.all()), visible=visible)
+
+
+def _clear_of(t: LumpTruth, others: list[LumpTruth], gap_px: float, skip: int | None = None
+              ) -> bool:
+    """True if ``t``'s bounding circle keeps ``gap_px`` from every other lump's."""
+    r = float(np.hypot(*(t.polygon_px - t.centroid_px).T).max())
+    for o in others:
+        if o.index == skip:
+            continue
+        ro = float(np.hypot(*(o.polygon_px - o.centroid_px).T).max())
+        if np.hypot(t.centroid_px[0] - o.centroid_px[0],
+                    t.centroid_px[1] - o.centroid_px[1]) < r + ro + gap_px:
+            return False
+    return True
+
+
+def place_lumps(scene: _Scene, n_lumps: int, rng: np.random.Generator, *,
+                gangue_fraction: float, size_range_mm: tuple[float, float],
+                belt_half_width_mm: float, gap_px: float, touching_fraction: float,
+                textured_fraction: float) -> list[LumpTruth]:
+    """Lump outlines and positions of one frame (see :func:`render_belt_frame`)."""
+    w, h = scene.camera.image_size
+    half_fov_x = (w / 2) / scene.camera.fx * abs(scene.camera_to_belt[2, 3])
     lumps: list[LumpTruth] = []
     attempts = 0
     while len(lumps) < n_lumps and attempts < 40 * n_lumps:
         attempts += 1
         d = rng.uniform(*size_range_mm)
         outline = lump_outline_mm(d, rng)
-        r_max = float(np.hypot(outline[:, 0], outline[:, 1]).max())
-        x = rng.uniform(-half_fov_x - 200.0, half_fov_x + 200.0)
-        y_lim = max(0.0, belt_half_width_mm - r_max)
-        y = rng.uniform(-y_lim, y_lim)
-        height = 0.35 * d
-        pts_belt = np.column_stack([outline[:, 0] + x, outline[:, 1] + y,
-                                    np.full(len(outline), height)])
-        poly = camera.project(belt_to_camera_points(pts_belt, camera_to_belt))
-        area, cu, cv = polygon_area_centroid(poly)
-        radius = float(np.hypot(poly[:, 0] - cu, poly[:, 1] - cv).max())
-        if any(np.hypot(cu - pu, cv - pv) < radius + pr + gap_px for _, pu, pv, pr in placed):
-            continue
-        inside = ((poly[:, 0] >= -0.5) & (poly[:, 0] <= w - 0.5)
-                  & (poly[:, 1] >= -0.5) & (poly[:, 1] <= h - 0.5))
-        visible = bool(inside.any()) or (-0.5 <= cu <= w - 0.5 and -0.5 <= cv <= h - 0.5)
-        placed.append((poly, cu, cv, radius))
         cls = GANGUE if rng.random() < gangue_fraction else COAL
-        lumps.append(LumpTruth(len(lumps), cls, (float(x), float(y)), float(height), float(d),
-                               poly, (cu, cv), area, cut=not bool(inside.all()),
-                               visible=visible))
+        singles = [t for t in lumps if t.touching is None and t.visible and not t.cut]
+        partner = None
+        if singles and rng.random() < touching_fraction:
+            partner = singles[int(rng.integers(len(singles)))]
+            xy = place_touching(scene, outline, 0.35 * d, partner, rng)
+            if xy is None:
+                continue
+            x, y = xy
+        else:
+            r_max = float(np.hypot(outline[:, 0], outline[:, 1]).max())
+            x = rng.uniform(-half_fov_x - 200.0, half_fov_x + 200.0)
+            y_lim = max(0.0, belt_half_width_mm - r_max)
+            y = rng.uniform(-y_lim, y_lim)
+        t = _lump_truth(scene, len(lumps), cls, outline, x, y, d, (w, h))
+        if abs(y) + float(np.hypot(*outline.T).max()) > belt_half_width_mm + 1e-9 and partner:
+            continue
+        if not _clear_of(t, lumps, gap_px, skip=None if partner is None else partner.index):
+            continue
+        if partner is not None:
+            if t.cut or not t.visible:
+                continue
+            t.touching, partner.touching = partner.index, t.index
+        t.textured = bool(rng.random() < textured_fraction)
+        lumps.append(t)
+    return lumps
 
+
+def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
+                      camera: Camera | None = None, camera_to_belt: np.ndarray | None = None,
+                      appearance: Appearance | None = None, gangue_fraction: float = 0.5,
+                      size_range_mm: tuple[float, float] = (60.0, 200.0),
+                      belt_half_width_mm: float = 250.0, gap_px: float = 12.0,
+                      touching_fraction: float = 0.0) -> BeltFrame:
+    """Render one belt frame with up to ``n_lumps`` lumps.
+
+    Lump centres are drawn uniformly over the belt width (``|y| ≤ belt_half_width_mm − r``) and
+    along the belt over the field of view extended by 200 mm each way, so some lumps are cut by
+    the left and right image edges. Placement is by rejection: a lump whose projected outline
+    comes within ``gap_px`` of another is dropped, so fewer than ``n_lumps`` may appear. With
+    ``touching_fraction`` > 0 that share of the lumps is instead placed touching a complete
+    lump that has no partner yet (outlines 0–1 px apart, see :func:`place_touching`); the
+    pair keeps ``gap_px`` from every other lump.
+    """
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    camera = camera or demo_camera()
+    camera_to_belt = looking_down() if camera_to_belt is None else np.asarray(camera_to_belt)
+    look = appearance or Appearance()
+    w, h = camera.image_size
+    lumps = place_lumps(_Scene(camera, camera_to_belt), n_lumps, rng,
+                        gangue_fraction=gangue_fraction, size_range_mm=size_range_mm,
+                        belt_half_width_mm=belt_half_width_mm, gap_px=gap_px,
+                        touching_fraction=touching_fraction,
+                        textured_fraction=look.textured_fraction)
     img = belt_background((h, w), look, rng)
     labels = np.zeros((h, w), np.int16)
     for t in lumps:
@@ -282,13 +489,24 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
         if x1 <= x0 or y1 <= y0:
             continue
         cover = polygon_coverage(t.polygon_px, (y1 - y0, x1 - x0), (x0, y0))
-        tex = _lump_texture(t.cls, cover.shape, look, rng)
+        tex = _lump_texture(t.cls, cover.shape, look, rng, t.textured)
         roi = img[y0:y1, x0:x1]
         roi += cover * (tex - roi)
         labels[y0:y1, x0:x1][cover > 0.5] = t.index + 1
+    light = illumination_field((h, w), look)
+    if light is not None:
+        img *= light
+    if look.belt_glints:
+        add_belt_glints(img, labels, look, rng)
     blur = motion_blur_px(camera, camera_to_belt, look)
     image = finish_image(img, look, blur, rng)
     return BeltFrame(image, lumps, labels, camera, camera_to_belt, look, blur)
+
+
+def render_empty_belt(seed: int | np.random.Generator = 0, *, camera: Camera | None = None,
+                      appearance: Appearance | None = None) -> np.ndarray:
+    """A frame of the empty belt (same light, glints, blur and noise as belt frames)."""
+    return render_belt_frame(seed, 0, camera=camera, appearance=appearance).image
 
 
 # ---------------------------------------------------------------------------- round targets

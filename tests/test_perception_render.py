@@ -100,3 +100,34 @@ def test_distortion_moves_outlines():
     for ta, tb in far:
         # barrel distortion (k1 < 0) pulls points towards the centre
         assert abs(tb.centroid_px[0] - 1296) < abs(ta.centroid_px[0] - 1296)
+
+
+def test_touching_pairs_touch_without_overlap_and_truth_stays_exact():
+    from perception.render import conditions, polygon_gap_px
+    frame = render_belt_frame(5, 12, appearance=conditions("uneven"), touching_fraction=0.4)
+    pairs = {tuple(sorted((t.index, t.touching))) for t in frame.lumps if t.touching is not None}
+    assert pairs
+    for a, b in pairs:
+        ta, tb = frame.lumps[a], frame.lumps[b]
+        assert ta.touching == b and tb.touching == a
+        assert 0.0 <= polygon_gap_px(ta.polygon_px, tb.polygon_px) <= 1.05
+        for t in (ta, tb):       # the label image holds each lump's whole outline
+            area, cu, cv = polygon_area_centroid(t.polygon_px)
+            v, u = np.nonzero(frame.labels == t.index + 1)
+            assert abs(len(u) - area) < 0.01 * area
+            assert np.hypot(u.mean() - cu, v.mean() - cv) < 0.3
+
+
+def test_conditions_light_field_and_dark_belt():
+    from perception.render import conditions, illumination_field, render_empty_belt
+    look = conditions("uneven")
+    light = illumination_field((2048, 2592), look)
+    assert light[1024, 1296] == pytest.approx(1.0, abs=0.01)
+    assert light.min() < 0.65 and light.max() < 1.2
+    empty = render_empty_belt(1, appearance=look).astype(float)
+    centre, corner = empty[924:1124, 1196:1396].mean(), empty[:200, :200].mean()
+    assert corner < 0.85 * centre                  # vignetting and gradient darken a corner
+    dark = conditions("dark")
+    assert dark.coal_level[1] < dark.belt_level < dark.gangue_level[0]
+    with pytest.raises(ValueError):
+        conditions("sunny")
