@@ -1,35 +1,50 @@
-"""Lump detection on belt images: segmentation, sub-pixel centroid, size, border flag, features.
+"""Lump detection on belt images: segmentation, splitting, sub-pixel centroid, size, features.
 
-Pipeline for one greyscale frame (H, W) uint8:
+Pipeline for one greyscale frame (H, W) uint8, built for real belts (uneven light, dark
+material near the belt's grey, glints, touching and veined lumps):
 
-1. Belt level = median grey of a 1/8-size copy (the belt covers most of the frame).
-2. Foreground = pixels differing from the belt level by more than ``contrast`` grey levels
-   (one lookup table, so dark and bright material both segment; no smoothing: measured on
-   rendered frames, a box filter before a fixed-level cut made centroids worse).
-3. Outer contours (``findContours``, RETR_EXTERNAL, so glints inside a lump do not matter);
-   regions smaller than ``min_area_px`` are dropped.
-4. Local belt and lump levels on a coarse grid (:func:`level_maps`); per region
-   (:func:`measure_region`) the edge is re-cut at half height between them; area and centroid
-   are the pixel moments of the result; equivalent radius sqrt(area/π); ``border`` if the
-   first region comes within ``border_margin_px`` of the image edge (then its centroid is
-   that of the visible part only).
-5. Features for classification from the region's interior (a band of ``feature_inset_px`` next
-   to the outline is left out because it mixes belt and lump), see :data:`FEATURE_NAMES`.
-
-Assumes lumps do not touch each other (touching lumps come out as one region).
+1. The frame is area-averaged onto a grid ``scale`` (4) times coarser, where all segmentation
+   happens. The belt's grey there comes from a :class:`perception.background.BeltBackground`:
+   learned from belt frames and updated slowly (the flat field of light and lens, with the
+   belt's own spread per cell), or estimated from the frame alone.
+2. Material = cells whose grey differs from the belt's by more than the larger of
+   ``contrast`` × the belt's grey (a ratio, so it holds under any light) and ``k_sigma`` ×
+   the belt's spread; dark and bright material both count. A closing (``close_cells``) joins
+   fragments of one lump torn apart by its veins; outer contours fill the holes glints and
+   veins leave.
+3. Touching lumps (:func:`split_region`): peaks of the region's distance transform, merged
+   when the ridge between them stays above ``split_saddle`` × the lower peak (one lump with
+   an irregular outline), else watershed between them.
+4. Each part is refined at full resolution (:func:`measure_region`): its edge re-cut at half
+   height between the local belt grey (the model) and the local lump grey; area and centroid
+   are the pixel moments of the result; equivalent radius sqrt(area/π); ``border`` if it comes
+   within ``border_margin_px`` of the image edge (its centroid is then that of the visible
+   part only). Parts of one touching group are re-split at full resolution (watershed of the
+   refined group's distance transform, seeded by the coarse parts).
+5. Features for classification from the part's interior (away from the blurred edge) with the
+   light taken out (grey divided by the belt model and times its median), see
+   :data:`FEATURE_NAMES`.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from perception.background import BeltBackground, reduce
+
+log = logging.getLogger(__name__)
+
 FEATURE_NAMES = (
-    "contrast",      # belt level − mean grey of the lump (grey levels; > 0 = darker than belt)
-    "grey_std",      # std of grey inside the lump (grey levels)
+    "grey",          # mean grey inside the lump, light taken out (grey levels at the belt's
+                     # median light)
+    "contrast",      # |belt − lump| / belt: relative difference to the belt around it
+    "grey_std",      # std of grey inside the lump (same scale as "grey")
     "fine_texture",  # mean |I(v+1, u) − I(v, u)| inside the lump: vertical neighbours, i.e.
-                     # across the direction of motion blur (grey levels)
+                     # across the direction of motion blur (same scale as "grey")
     "bright_fraction",  # fraction of interior pixels brighter than mean + 3·grey_std (glints)
+    "dark_fraction",    # fraction of interior pixels darker than mean − 3·grey_std
 )
 
 
@@ -37,13 +52,18 @@ FEATURE_NAMES = (
 class DetectorSettings:
     """Settings of :func:`detect_lumps`. Pixel sizes refer to the full-resolution image."""
 
-    contrast: float = 20.0           # grey levels from the belt level to count as material
+    contrast: float = 0.12           # |grey − belt| / belt that counts as material
+    k_sigma: float = 4.0             # ... and at least this many belt spreads (learned model)
     min_area_px: float = 8000.0      # ≈ 27 mm equivalent diameter at 0.27 mm/px
     border_margin_px: int = 2
-    feature_inset_px: int = 6        # band inside the first outline: no features from it;
-                                     # deeper pixels always count as lump
-    level_cell_px: int = 8           # grid of the local belt/lump level maps
-    belt_level: float | None = None  # None: estimate per frame
+    scale: int = 4                   # segmentation grid: one cell = scale × scale pixels
+    close_cells: int = 1             # closing radius (cells) that joins fragments of a lump
+    weak: float = 0.6                # a lump's edge cells reach down to weak × the cut ...
+    weak_reach_cells: int = 2        # ... within this many cells of the strong cut
+    split_saddle: float = 0.5        # ridge / lower peak of the distance map below this: split
+    close_px: int = 5                # full-resolution closing of the refined outline
+    feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
+    belt_level: float | None = None  # a fixed belt grey instead of the background model
 
 
 @dataclass
@@ -86,119 +106,234 @@ def median_grey(image: np.ndarray) -> float:
     return float(np.searchsorted(cdf, cdf[-1] / 2.0))
 
 
-def segment(image: np.ndarray, belt_level: float, contrast: float) -> np.ndarray:
-    """Foreground mask (H, W) uint8 ∈ {0, 255}: |grey − belt_level| > contrast."""
+@dataclass
+class Coarse:
+    """One frame on the segmentation grid: ``small`` reduced grey, ``belt`` its belt grey
+    (model), ``lump`` the local grey of nearby lump interiors (belt grey where none) and
+    ``near`` how much interior is near (0–1), all (h, w) float32; ``mask`` (h, w) uint8 material (weak cut, kept where it
+    holds a strong cell) and ``strong`` the strong cut, after the closing."""
+
+    small: np.ndarray
+    belt: np.ndarray
+    lump: np.ndarray
+    near: np.ndarray
+    mask: np.ndarray
+    strong: np.ndarray
+    scale: int
+
+
+def lump_level(small: np.ndarray, mask: np.ndarray, belt: np.ndarray, sigma_cells: float = 3.0,
+               erode_cells: int = 2) -> np.ndarray:
+    """Local grey of lump interiors (mask eroded by ``erode_cells``, away from blurred
+    edges), Gaussian-averaged over ``sigma_cells`` cells; the belt grey where no lump is near.
+    Returns (level, weight of the interior near each cell)."""
     import cv2
-    levels = np.arange(256, dtype=float)
-    lut = np.where(np.abs(levels - belt_level) > contrast, 255, 0).astype(np.uint8)
-    return cv2.LUT(image, lut)
+    k = 2 * erode_cells + 1
+    interior = cv2.erode(mask, np.ones((k, k), np.uint8)).astype(np.float32) / 255.0
+    num = cv2.GaussianBlur(small * interior, (0, 0), sigma_cells)
+    den = cv2.GaussianBlur(interior, (0, 0), sigma_cells)
+    return (np.where(den > 1e-2, num / np.maximum(den, 1e-6), belt).astype(np.float32),
+            den.astype(np.float32))
+
+
+def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
+    """Plateaus of local maxima of ``dist`` higher than ``min_cells``: (height, row, col)."""
+    import cv2
+    is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= min_cells)
+    n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
+    out = []
+    for k in range(1, n):
+        rows, cols = np.nonzero(lab == k)
+        out.append((float(dist[rows[0], cols[0]]), int(rows[0]), int(cols[0])))
+    return sorted(out, reverse=True)
+
+
+def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0) -> np.ndarray:
+    """Labels (h, w) int32 of the lumps in one region (h, w) uint8 ∈ {0, 255} of the coarse
+    mask: 1 for a single lump, 1…n for touching ones, 0 outside.
+
+    Peaks of the distance transform are grouped: two peaks are one lump if the ridge joining
+    them stays above ``saddle`` × the lower peak (they lie in one component of dist above that
+    level). Touching lumps meet at a neck far narrower than either lump, so their ridge dips;
+    an irregular single lump's does not. The groups are the markers of a watershed of −dist.
+    """
+    import cv2
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    peaks = _peaks(dist, min_cells)
+    if len(peaks) < 2:
+        return (region > 0).astype(np.int32)
+    group = list(range(len(peaks)))
+
+    def root(i):
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    for i in range(len(peaks)):
+        for j in range(i + 1, len(peaks)):
+            if root(i) == root(j):
+                continue
+            level = saddle * min(peaks[i][0], peaks[j][0])
+            _, comp = cv2.connectedComponents((dist > level).astype(np.uint8), connectivity=8)
+            if comp[peaks[i][1], peaks[i][2]] == comp[peaks[j][1], peaks[j][2]]:
+                group[root(j)] = root(i)
+    roots = sorted({root(i) for i in range(len(peaks))})
+    if len(roots) < 2:
+        return (region > 0).astype(np.int32)
+    markers = np.zeros(region.shape, np.int32)
+    markers[region == 0] = len(roots) + 1
+    for label, r in enumerate(roots, start=1):
+        members = [peaks[i] for i in range(len(peaks)) if root(i) == r]
+        top = max(members)
+        _, comp = cv2.connectedComponents((dist > saddle * top[0]).astype(np.uint8))
+        markers[comp == comp[top[1], top[2]]] = label
+    return _watershed(dist, markers, region > 0)
+
+
+def _watershed(dist: np.ndarray, markers: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """Watershed of −``dist`` from ``markers``; the dividing line goes to its neighbours."""
+    import cv2
+    relief = np.clip(255.0 - dist * (255.0 / max(float(dist.max()), 1e-6)), 0, 255)
+    relief = cv2.cvtColor(relief.astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    labels = cv2.watershed(relief, markers.copy())
+    lines = labels == -1
+    if lines.any():
+        grown = cv2.dilate(np.where(labels > 0, labels, 0).astype(np.float32), np.ones((3, 3)))
+        labels[lines] = grown[lines].astype(np.int32)
+    outside = markers.max()
+    labels[(labels == outside) | ~inside] = 0
+    return labels
+
+
+def segment_coarse(image: np.ndarray, s: DetectorSettings,
+                   background: BeltBackground | None) -> tuple[Coarse, BeltBackground]:
+    """Reduce the frame, get the belt model, cut material, close. Returns the coarse frame and
+    the model used (estimated from this frame when ``background`` is None)."""
+    import cv2
+    small = reduce(image, s.scale)
+    if s.belt_level is not None:
+        h, w = small.shape
+        background = BeltBackground(s.scale, np.full((h, w), s.belt_level, np.float32),
+                                    np.ones((h, w), np.float32), np.ones((h, w), np.float32))
+    elif background is None:
+        background = BeltBackground.estimate(small, s.scale, s.contrast)
+    elif background.mean.shape != small.shape or background.scale != s.scale:
+        raise ValueError(f"belt background {background.mean.shape} at 1/{background.scale} "
+                         f"does not fit a {image.shape} frame at 1/{s.scale}")
+    strong = background.foreground(small, s.contrast, s.k_sigma)
+    weak = background.foreground(small, s.weak * s.contrast, s.weak * s.k_sigma)
+    mask = hysteresis(weak, strong, s.weak_reach_cells)
+    if s.close_cells:
+        k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
+        strong = cv2.morphologyEx(strong, cv2.MORPH_CLOSE, k)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+    lump, near = lump_level(small, strong, background.mean)
+    return Coarse(small, background.mean, lump, near, mask, strong, s.scale), background
+
+
+def hysteresis(weak: np.ndarray, strong: np.ndarray, reach_cells: int) -> np.ndarray:
+    """``strong`` plus the cells of ``weak`` within ``reach_cells`` of it (uint8 masks): a
+    lump's faint edge joins it, faint belt patches further away (mottle) do not, and cannot
+    bridge two lumps."""
+    import cv2
+    k = np.ones((2 * reach_cells + 1,) * 2, np.uint8)
+    return cv2.bitwise_or(strong, cv2.bitwise_and(weak, cv2.dilate(strong, k)))
+
+
+def _up(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
+    """Cells → pixels (nearest), cropped to ``shape`` (the image edge may cut the last cell)."""
+    import cv2
+    h, w = cells.shape
+    big = cv2.resize(cells, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+    return big[:shape[0], :shape[1]]
 
 
 @dataclass
-class LevelMaps:
-    """Local grey levels on a coarse grid: ``belt`` and ``lump`` (h, w) float32, one cell =
-    ``cell_px`` × ``cell_px`` image pixels; ``cut`` (H, W) uint8 = their mean at full size."""
+class Group:
+    """A region of the coarse mask at full resolution: ``roi`` (the image under it), ``origin``
+    (x0, y0) px, ``refined`` (the half-height cut), ``core`` (the interior used for features)
+    and ``parts`` (int32 labels, one per lump) — all the ROI's shape."""
 
-    belt: np.ndarray
-    lump: np.ndarray
-    cut: np.ndarray
-    cell_px: int
-
-    def at(self, u: float, v: float) -> tuple[float, float]:
-        """(belt, lump) levels at image point (u, v)."""
-        h, w = self.belt.shape
-        i = min(h - 1, max(0, int(v // self.cell_px)))
-        j = min(w - 1, max(0, int(u // self.cell_px)))
-        return float(self.belt[i, j]), float(self.lump[i, j])
+    roi: np.ndarray
+    origin: tuple[int, int]
+    refined: np.ndarray
+    core: np.ndarray
+    parts: np.ndarray
+    n_parts: int
 
 
-def level_maps(image: np.ndarray, mask: np.ndarray, grey_small: np.ndarray, cell_px: int,
-               sigma_cells: float = 2.0, erode_px: int = 4) -> LevelMaps:
-    """Local belt and lump grey levels, and the half-height cut level at every pixel.
+def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
+                 s: DetectorSettings) -> Group | None:
+    """Re-cut one coarse region at full resolution and split it into its lumps.
 
-    Normalised convolution on a 1/``cell_px`` grid: the mean grey of the belt pixels
-    (``mask`` == 0) and of the lump interiors (``mask`` eroded by ``erode_px``, away from the
-    blurred edge), each smoothed with a Gaussian of ``sigma_cells`` cells and divided by the
-    smoothed pixel fraction. Where no lump is near, the lump level is the belt level.
-    ``grey_small`` is ``image`` area-averaged to the grid ((H // cell_px, W // cell_px) uint8).
+    The edge is cut at half height between the local belt and lump greys: a level cut of a
+    blurred edge lies on the true outline only at half height (a cut nearer the belt dilates
+    the region by an amount that depends on blur and contrast, and dilating an irregular
+    outline moves its centroid). The cut is taken inside the coarse region grown by a cell;
+    pixels ``feature_inset_px`` inside it count as lump whatever their grey (glints, veins).
     """
     import cv2
-    h, w = image.shape
-    small = (grey_small.shape[1], grey_small.shape[0])
-    k = 2 * erode_px + 1
-    interior = cv2.erode(mask, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
-
-    def area(a):
-        return cv2.resize(a, small, interpolation=cv2.INTER_AREA).astype(np.float32)
-
-    grey_all = grey_small.astype(np.float32)
-    grey_masked = area(cv2.bitwise_and(image, mask))
-    frac_mask = area(mask) / 255.0
-    grey_interior = area(cv2.bitwise_and(image, interior))
-    frac_interior = area(interior) / 255.0
-
-    def normalised(num, den):
-        num = cv2.GaussianBlur(num, (0, 0), sigma_cells)
-        den = cv2.GaussianBlur(den, (0, 0), sigma_cells)
-        return num / np.maximum(den, 1e-3), den
-
-    belt, belt_w = normalised(grey_all - grey_masked, 1.0 - frac_mask)
-    lump, lump_w = normalised(grey_interior, frac_interior)
-    fallback = float(np.median(belt[belt_w > 0.5])) if (belt_w > 0.5).any() else 128.0
-    belt = np.where(belt_w > 1e-2, belt, fallback).astype(np.float32)
-    lump = np.where(lump_w > 1e-2, lump, belt).astype(np.float32)
-    cut_small = np.clip(np.rint(0.5 * (belt + lump)), 0, 255).astype(np.uint8)
-    cut = cv2.resize(cut_small, (w, h), interpolation=cv2.INTER_LINEAR)
-    return LevelMaps(belt, lump, cut, cell_px)
-
-
-def measure_region(image: np.ndarray, contour: np.ndarray, levels: LevelMaps, belt_level: float,
-                   inset_px: int) -> tuple[float, float, float, np.ndarray] | None:
-    """Sub-pixel centroid, area and features of one region found at the coarse cut.
-
-    The first region (``contour`` (M, 2), cut at a fixed offset from the belt level) lies a
-    little outside the lump's true outline. A level cut of a blurred edge lies on the true
-    outline only at half height: a cut nearer the belt dilates the region by an amount that
-    depends on blur and contrast, and dilating an irregular outline moves its centroid
-    (≈ 0.1 × the dilation, measured); a single level for a lump that is lighter on one side
-    shrinks it on that side. So the edge is re-cut at ``levels.cut`` (local belt + local lump
-    level) / 2, inside the first region grown by 1 px; the part more than ``inset_px`` inside
-    the first outline is kept whole (glints inside coal are not belt). Centroid and area are
-    the pixel moments of the result (unbiased for any edge orientation, unlike the moments of
-    a contour polygon through boundary pixel centres). Features (:data:`FEATURE_NAMES`) come
-    from that inner part, away from the blurred edge.
-
-    Returns (u, v, area_px, features (4,)) or None if nothing is left.
-    """
-    import cv2
+    sc = s.scale
     H, W = image.shape
-    x, y, w, h = cv2.boundingRect(contour.reshape(-1, 1, 2))
-    x0, y0 = max(0, x - 1), max(0, y - 1)
-    x1, y1 = min(W, x + w + 1), min(H, y + h + 1)
-    roi, cut = image[y0:y1, x0:x1], levels.cut[y0:y1, x0:x1]
-    local = [(contour - [x0, y0]).reshape(-1, 1, 2).astype(np.int32)]
-    first = np.zeros(roi.shape, np.uint8)
-    cv2.drawContours(first, local, 0, 255, thickness=-1)
-    core = first.copy()
-    cv2.drawContours(core, local, 0, 0, thickness=2 * inset_px + 1)
-    grown = first
-    cv2.drawContours(grown, local, 0, 255, thickness=3)
-    darker = bool(np.mean(image[contour[:, 1], contour[:, 0]] < belt_level) > 0.5)
+    hs, ws = coarse.mask.shape
+    x, y, w, h = cv2.boundingRect(contour)
+    x0, y0, x1, y1 = max(0, x - 2), max(0, y - 2), min(ws, x + w + 2), min(hs, y + h + 2)
+    region = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.drawContours(region, [contour - [x0, y0]], 0, 255, thickness=-1)
+    X0, Y0 = x0 * sc, y0 * sc
+    X1, Y1 = W if x1 == ws else x1 * sc, H if y1 == hs else y1 * sc
+    roi = image[Y0:Y1, X0:X1]
+    shape = roi.shape
+    belt_c, lump_c = coarse.belt[y0:y1, x0:x1], coarse.lump[y0:y1, x0:x1]
+    inside = region > 0
+    strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
+    small_c = coarse.small[y0:y1, x0:x1]
+    level = float(np.mean(small_c[strong > 0])) if strong.any() else float(np.mean(small_c[inside]))
+    lump_c = np.where(coarse.near[y0:y1, x0:x1] > 0.05, lump_c, level)   # far from an interior
+    darker = float(np.mean(lump_c[inside] - belt_c[inside])) < 0
+    cut_c = np.clip(np.rint(0.5 * (belt_c + lump_c)), 0, 255).astype(np.uint8)
+    cut = cv2.resize(cut_c, (region.shape[1] * sc, region.shape[0] * sc),
+                     interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+    grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
+    k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
+    core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
     edge = cv2.compare(roi, cut, cv2.CMP_LT if darker else cv2.CMP_GT)
     refined = cv2.bitwise_or(cv2.bitwise_and(edge, grown), core)
-    mom = cv2.moments(refined, binaryImage=True)
-    if mom["m00"] <= 0:
+    if s.close_px:      # veins cut into the edge band: close them (the outline is smooth)
+        kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
+        refined = cv2.bitwise_and(cv2.morphologyEx(refined, cv2.MORPH_CLOSE, kc), grown)
+    refined = fill_holes(refined)
+    parts_c = split_region(region, s.split_saddle)
+    n = int(parts_c.max())
+    if n == 0:
         return None
-    u, v = mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0
-    if cv2.countNonZero(core) < 16:
-        core = refined
-    features = region_features(roi, core, levels.at(u, v)[0])
-    return u, v, float(mom["m00"]), features
+    if n == 1:
+        parts = (refined > 0).astype(np.int32)
+    else:
+        seeds = np.zeros(parts_c.shape, np.int32)
+        for p in range(1, n + 1):
+            seeds[cv2.erode((parts_c == p).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0] = p
+        markers = _up(seeds, sc, shape)
+        markers[refined == 0] = n + 1
+        dist = cv2.distanceTransform(refined, cv2.DIST_L2, 3)
+        parts = _watershed(dist, markers, refined > 0)
+    return Group(roi, (X0, Y0), refined, core, parts, n)
 
 
-def region_features(roi: np.ndarray, interior: np.ndarray, belt_level: float) -> np.ndarray:
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` (uint8) with every hole inside its outer outlines filled."""
+    import cv2
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = np.zeros_like(mask)
+    cv2.drawContours(out, contours, -1, 255, thickness=-1)
+    return out
+
+
+def region_features(roi: np.ndarray, interior: np.ndarray, belt: float, light: float
+                    ) -> np.ndarray:
     """:data:`FEATURE_NAMES` of the pixels of ``roi`` (h, w) uint8 where ``interior`` (h, w)
-    uint8 is non-zero, relative to ``belt_level``; float64 (4,)."""
+    uint8 is non-zero; ``belt`` = the belt's grey there, ``light`` = factor that takes the
+    light out (median belt grey / ``belt``). float64 (6,)."""
     import cv2
     h = roi.shape[0]
     n = max(cv2.countNonZero(interior), 1)
@@ -207,15 +342,54 @@ def region_features(roi: np.ndarray, interior: np.ndarray, belt_level: float) ->
     # vertical neighbour differences on every other row pair (half the pairs, half the cost)
     diff = cv2.absdiff(roi[1::2][: h // 2], roi[0::2][: h // 2])
     fine = float(cv2.mean(diff, mask=interior[0::2][: h // 2])[0])
-    bright = cv2.compare(roi, mean + 3.0 * max(std, 1.0), cv2.CMP_GT)
-    bright_fraction = cv2.countNonZero(cv2.bitwise_and(bright, interior)) / n
-    return np.array([belt_level - mean, std, fine, bright_fraction])
+    spread = 3.0 * max(std, 1.0)
+    bright = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean + spread, cv2.CMP_GT),
+                                              interior)) / n
+    dark = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean - spread, cv2.CMP_LT),
+                                            interior)) / n
+    return np.array([mean * light, abs(belt - mean) / max(belt, 1.0), std * light, fine * light,
+                     bright, dark])
+
+
+def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape,
+                  belt_median: float) -> list[Lump]:
+    """Centroid, area, border flag, outline and features of each lump of a refined group."""
+    import cv2
+    H, W = image_shape
+    X0, Y0 = group.origin
+    m = s.border_margin_px
+    out = []
+    for p in range(1, group.n_parts + 1):
+        part = (group.parts == p).astype(np.uint8) * 255 if group.n_parts > 1 else group.refined
+        mom = cv2.moments(part, binaryImage=True)
+        if mom["m00"] < s.min_area_px:
+            continue
+        u, v = mom["m10"] / mom["m00"] + X0, mom["m01"] / mom["m00"] + Y0
+        contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
+        x, y, w, h = cv2.boundingRect(part)
+        x, y = x + X0, y + Y0
+        border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
+        interior = cv2.bitwise_and(group.core, part)
+        if cv2.countNonZero(interior) < 16:
+            interior = part
+        i = min(coarse.belt.shape[0] - 1, int(v // s.scale))
+        j = min(coarse.belt.shape[1] - 1, int(u // s.scale))
+        belt = float(coarse.belt[i, j])
+        feats = region_features(group.roi, interior, belt, belt_median / max(belt, 1.0))
+        out.append(Lump(u, v, float(mom["m00"]), float(np.sqrt(mom["m00"] / np.pi)), bool(border),
+                        (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
+    return out
 
 
 def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
-                 classifier=None) -> list[Lump]:
+                 classifier=None, background: BeltBackground | None = None,
+                 learn: bool = True) -> list[Lump]:
     """Detect lumps in a greyscale frame (H, W) uint8; classify them if ``classifier`` is given.
 
+    ``background``: the belt model (:class:`perception.background.BeltBackground`, e.g.
+    ``BeltBackground.learn(belt_frames)``); with ``learn`` it is updated from this frame's belt
+    cells afterwards. Without one, the belt is estimated from the frame itself.
     ``classifier`` is anything with ``classify(features (N, F)) -> (labels list[str],
     scores (N,))`` (see :mod:`perception.classify`). Lumps come sorted by ``v`` then ``u``.
     """
@@ -223,32 +397,22 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
     s = settings or DetectorSettings()
-    H, W = image.shape
-    cell = s.level_cell_px
-    grey_small = cv2.resize(image, (max(1, W // cell), max(1, H // cell)),
-                            interpolation=cv2.INTER_AREA)
-    belt = median_grey(grey_small) if s.belt_level is None else float(s.belt_level)
-    mask = segment(image, belt, s.contrast)
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    contours = [c for c in contours if len(c) >= 8 and cv2.contourArea(c) >= s.min_area_px]
+    coarse, model = segment_coarse(image, s, background)
+    contours, _ = cv2.findContours(coarse.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    min_cells = s.min_area_px / s.scale ** 2
+    belt_median = float(np.median(coarse.belt[::4, ::4]))
     lumps: list[Lump] = []
-    if not contours:
-        return lumps
-    levels = level_maps(image, mask, grey_small, cell)
-    m = s.border_margin_px
     for c in contours:
-        pts = c.reshape(-1, 2)
-        measured = measure_region(image, pts, levels, belt, s.feature_inset_px)
-        if measured is None or measured[2] < s.min_area_px:
+        if cv2.contourArea(c) < 0.5 * min_cells:
             continue
-        u, v, area, feats = measured
-        x, y, w, h = cv2.boundingRect(c)
-        border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
-        lumps.append(Lump(u, v, area, float(np.sqrt(area / np.pi)), bool(border), (x, y, w, h),
-                          feats, pts))
-    lumps.sort(key=lambda l: (l.v, l.u))
+        group = refine_group(image, coarse, c, s)
+        if group is not None:
+            lumps.extend(measure_parts(group, coarse, s, image.shape, belt_median))
+    if background is not None and learn and s.belt_level is None:
+        model.update(coarse.small, coarse.mask)
+    lumps.sort(key=lambda d: (d.v, d.u))
     if classifier is not None and lumps:
-        labels, scores = classifier.classify(np.stack([l.features for l in lumps]))
+        labels, scores = classifier.classify(np.stack([d.features for d in lumps]))
         for lump, label, score in zip(lumps, labels, scores, strict=False):
             lump.cls, lump.score = str(label), float(score)
     return lumps

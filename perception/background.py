@@ -1,0 +1,153 @@
+"""The belt's background: per-pixel grey and spread of the belt, on a reduced grid.
+
+A camera over a belt sees the same lamps and lens in every frame: illumination gradients and
+vignetting stay put in the image while the belt and its load move through. So the belt's grey
+at each pixel, learned over frames of the empty or moving belt, is the flat field; its spread
+says how far the belt itself strays from it (its texture, sensor noise). :func:`perception.lumps
+.detect_lumps` cuts lumps against this model and updates it slowly from the pixels it found to
+be belt, so slow drifts of the light are followed and lumps never enter it.
+
+The model lives on a grid ``scale`` times coarser than the image (one cell = ``scale`` ×
+``scale`` pixels, area-averaged), which is where the detector segments.
+Without a learned model, :meth:`BeltBackground.estimate` builds one from a single frame: a
+wide, masked smoothing of the frame with the lumps left out (no per-pixel spread then: one
+robust figure for the whole frame).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def reduce(image: np.ndarray, scale: int) -> np.ndarray:
+    """Area-average (H, W) uint8 to (H // scale, W // scale) float32 (the model's grid)."""
+    import cv2
+    h, w = image.shape
+    small = cv2.resize(image, (max(1, w // scale), max(1, h // scale)),
+                       interpolation=cv2.INTER_AREA)
+    return small.astype(np.float32)
+
+
+def _poly_basis(h: int, w: int, degree: int) -> np.ndarray:
+    """Monomials u^i v^j (i + j ≤ degree) of cell centres scaled to [−1, 1], (h·w, n)."""
+    v, u = np.mgrid[0:h, 0:w]
+    u = (u.ravel() + 0.5) / w * 2 - 1
+    v = (v.ravel() + 0.5) / h * 2 - 1
+    return np.stack([u ** i * v ** j for i in range(degree + 1) for j in range(degree + 1 - i)],
+                    axis=1)
+
+
+def _poly_surface(coef: np.ndarray, shape: tuple[int, int], degree: int) -> np.ndarray:
+    """The polynomial with ``coef`` (ordered as :func:`_poly_basis`) on an (h, w) grid, as
+    V · C · Uᵀ (separable: no (h·w, n) basis)."""
+    h, w = shape
+    u = (np.arange(w) + 0.5) / w * 2 - 1
+    v = (np.arange(h) + 0.5) / h * 2 - 1
+    C = np.zeros((degree + 1, degree + 1))
+    terms = [(i, j) for i in range(degree + 1) for j in range(degree + 1 - i)]
+    for (i, j), c in zip(terms, coef, strict=True):
+        C[j, i] = c
+    V = v[:, None] ** np.arange(degree + 1)
+    U = u[:, None] ** np.arange(degree + 1)
+    return (V @ C @ U.T).astype(np.float32)
+
+
+@dataclass
+class BeltBackground:
+    """Belt grey ``mean`` and ``var`` (h, w) float32 on the 1/``scale`` grid; ``weight`` (h, w)
+    = how many frames have seen the belt at each cell (capped; the update rate is
+    max(``rate``, 1/weight)); ``frames`` counts updates."""
+
+    scale: int
+    mean: np.ndarray
+    var: np.ndarray
+    weight: np.ndarray
+    rate: float = 0.02
+    frames: int = 0
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.var)
+
+    @classmethod
+    def estimate(cls, small: np.ndarray, scale: int, contrast: float, *, degree: int = 4,
+                 rounds: int = 3) -> "BeltBackground":
+        """A model from one reduced frame ``small`` (h, w) float32: a smooth surface (2-D
+        polynomial of ``degree`` in u, v: light gradients and vignetting are smooth) fitted by
+        least squares to the belt cells, ``rounds`` times, each leaving out the cells that differ
+        from the previous fit by more than ``contrast`` × its grey (dilated by two cells). A
+        polynomial has no edge bias where the light falls off fastest, in the corners (a wide
+        smoothing there leans on the brighter inside). The spread is one robust figure
+        (1.4826 × MAD) of the belt cells."""
+        import cv2
+        h, w = small.shape
+        f = max(1, min(h, w) // 64)                        # fit on a ≈ 64-cell grid
+        tiny = cv2.resize(small, (max(1, w // f), max(1, h // f)), interpolation=cv2.INTER_AREA)
+        th, tw = tiny.shape
+        basis = _poly_basis(th, tw, degree)                # (th·tw, n_terms)
+        values = tiny.ravel().astype(np.float64)
+        belt = np.full(tiny.shape, float(np.median(tiny)), np.float32)
+        coef = np.zeros(basis.shape[1])
+        coef[0] = float(belt[0, 0])
+        kernel = np.ones((3, 3), np.uint8)
+        for _ in range(rounds):
+            off = (np.abs(tiny - belt) > contrast * belt).astype(np.uint8)
+            use = cv2.dilate(off, kernel, iterations=2).ravel() == 0
+            if use.sum() < 4 * basis.shape[1]:
+                break
+            coef, *_ = np.linalg.lstsq(basis[use], values[use], rcond=None)
+            belt = (basis @ coef).reshape(th, tw).astype(np.float32)
+        mean = _poly_surface(coef, (h, w), degree)
+        resid = small - mean
+        on_belt = np.abs(resid) <= contrast * mean
+        mad = float(np.median(np.abs(resid[on_belt]))) if on_belt.any() else 1.0
+        var = np.full_like(mean, (1.4826 * max(mad, 0.25)) ** 2)
+        return cls(scale, mean, var, np.ones_like(mean))
+
+    @classmethod
+    def learn(cls, frames, scale: int = 4, contrast: float = 0.08, k_sigma: float = 4.0,
+              rate: float = 0.02) -> "BeltBackground":
+        """Learn from frames (H, W) uint8 of the empty or moving belt: start from the first
+        frame's :meth:`estimate`, then average every frame's belt cells in (per cell, equal
+        weight until 1/``rate`` frames, then exponential forgetting)."""
+        model = None
+        for image in frames:
+            small = reduce(image, scale)
+            if model is None:
+                model = cls.estimate(small, scale, contrast)
+                model.rate = rate
+                model.weight[:] = 0.0
+            model.update(small, model.foreground(small, contrast, k_sigma))
+        if model is None:
+            raise ValueError("no belt frames to learn the background from")
+        log.info("belt background learned from %d frames", model.frames)
+        return model
+
+    def threshold(self, contrast: float, k_sigma: float) -> np.ndarray:
+        """Grey difference from the belt that counts as material, per cell: the larger of
+        ``contrast`` × belt grey (relative: unchanged by the light) and ``k_sigma`` × spread."""
+        return np.maximum(contrast * self.mean, k_sigma * self.std)
+
+    def foreground(self, small: np.ndarray, contrast: float, k_sigma: float) -> np.ndarray:
+        """Cells (h, w) uint8 ∈ {0, 255} that are not belt."""
+        off = np.abs(small - self.mean) > self.threshold(contrast, k_sigma)
+        return off.astype(np.uint8) * 255
+
+    def update(self, small: np.ndarray, foreground: np.ndarray, guard_cells: int = 2) -> None:
+        """Blend the belt cells of a reduced frame in (cells within ``guard_cells`` of the
+        foreground are left out: a lump's blurred edge is not belt)."""
+        import cv2
+        k = 2 * guard_cells + 1
+        busy = cv2.dilate(foreground, np.ones((k, k), np.uint8)) > 0
+        self.weight = np.where(busy, self.weight, np.minimum(self.weight + 1.0, 1.0 / self.rate))
+        a = np.where(busy, 0.0, 1.0 / np.maximum(self.weight, 1.0)).astype(np.float32)
+        d = small - self.mean
+        self.mean += a * d
+        fresh = self.weight <= 1.0                     # first sight: no spread to blend with
+        self.var = np.where(fresh & ~busy, np.maximum(self.var, d * d),
+                            self.var + a * (d * d - self.var)).astype(np.float32)
+        self.frames += 1
