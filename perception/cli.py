@@ -117,7 +117,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         lumps = detect_lumps(img, settings, classifier)
         ms = (time.perf_counter() - t0) * 1e3
-        record = {"image": path, "ms": round(ms, 2), "detections": [l.as_dict() for l in lumps]}
+        record = {"image": path, "ms": round(ms, 2), "detections": [d.as_dict() for d in lumps]}
         lines.append(json.dumps(record))
         print(lines[-1] if args.json else format_table(record), flush=True)
     if args.output:

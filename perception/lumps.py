@@ -19,8 +19,8 @@ material near the belt's grey, glints, touching and veined lumps):
    height between the local belt grey (the model) and the local lump grey; area and centroid
    are the pixel moments of the result; equivalent radius sqrt(area/π); ``border`` if it comes
    within ``border_margin_px`` of the image edge (its centroid is then that of the visible
-   part only). Parts of one touching group are re-split at full resolution (watershed of the
-   refined group's distance transform, seeded by the coarse parts).
+   part only). Touching lumps share the refined pixels by their coarse split (so the line
+   between them is placed to a cell, ``scale`` px).
 5. Features for classification from the part's interior (away from the blurred edge) with the
    light taken out (grey divided by the belt model and times its median), see
    :data:`FEATURE_NAMES`.
@@ -60,8 +60,10 @@ class DetectorSettings:
     close_cells: int = 1             # closing radius (cells) that joins fragments of a lump
     weak: float = 0.6                # a lump's edge cells reach down to weak × the cut ...
     weak_reach_cells: int = 2        # ... within this many cells of the strong cut
-    split_saddle: float = 0.5        # ridge / lower peak of the distance map below this: split
-    close_px: int = 5                # full-resolution closing of the refined outline
+    split_saddle: float = 0.75       # ridge / lower peak of the distance map below this: split
+    close_px: int = 3                # full-resolution closing of the refined outline
+    vein_level: float = 0.12          # pixels past this fraction from belt to lump grey ...
+    vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     belt_level: float | None = None  # a fixed belt grey instead of the background model
 
@@ -110,8 +112,9 @@ def median_grey(image: np.ndarray) -> float:
 class Coarse:
     """One frame on the segmentation grid: ``small`` reduced grey, ``belt`` its belt grey
     (model), ``lump`` the local grey of nearby lump interiors (belt grey where none) and
-    ``near`` how much interior is near (0–1), all (h, w) float32; ``mask`` (h, w) uint8 material (weak cut, kept where it
-    holds a strong cell) and ``strong`` the strong cut, after the closing."""
+    ``near`` how much interior is near (0–1), all (h, w) float32; ``mask`` (h, w) uint8
+    material (strong cut plus the weak cells next to it) and ``strong`` the strong cut, both
+    after the closing."""
 
     small: np.ndarray
     belt: np.ndarray
@@ -148,61 +151,57 @@ def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
     return sorted(out, reverse=True)
 
 
-def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0) -> np.ndarray:
-    """Labels (h, w) int32 of the lumps in one region (h, w) uint8 ∈ {0, 255} of the coarse
-    mask: 1 for a single lump, 1…n for touching ones, 0 outside.
+def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0
+                 ) -> tuple[np.ndarray, int]:
+    """Split one region (h, w) uint8 ∈ {0, 255} of the coarse mask into its lumps.
 
-    Peaks of the distance transform are grouped: two peaks are one lump if the ridge joining
-    them stays above ``saddle`` × the lower peak (they lie in one component of dist above that
-    level). Touching lumps meet at a neck far narrower than either lump, so their ridge dips;
-    an irregular single lump's does not. The groups are the markers of a watershed of −dist.
+    Peaks of the distance transform, highest first: a peak that a higher one reaches over a
+    ridge that stays above ``saddle`` × its own height (one component of dist above that
+    level) belongs to that lump; otherwise it starts a lump of its own. Touching lumps meet
+    at a neck narrower than either lump, so the ridge between them dips; an irregular single
+    lump's does not. Every cell of the ROI then goes to the lump whose marker it reaches over
+    the highest ridge of dist (:func:`flood`).
+    Returns (labels (h, w) int32 ∈ 1…n over the whole ROI, n); n = 1: labels all 1.
     """
     import cv2
     dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
     peaks = _peaks(dist, min_cells)
+    single = (np.ones(region.shape, np.int32), 1)
     if len(peaks) < 2:
-        return (region > 0).astype(np.int32)
-    group = list(range(len(peaks)))
-
-    def root(i):
-        while group[i] != i:
-            i = group[i]
-        return i
-
-    for i in range(len(peaks)):
-        for j in range(i + 1, len(peaks)):
-            if root(i) == root(j):
-                continue
-            level = saddle * min(peaks[i][0], peaks[j][0])
-            _, comp = cv2.connectedComponents((dist > level).astype(np.uint8), connectivity=8)
-            if comp[peaks[i][1], peaks[i][2]] == comp[peaks[j][1], peaks[j][2]]:
-                group[root(j)] = root(i)
-    roots = sorted({root(i) for i in range(len(peaks))})
-    if len(roots) < 2:
-        return (region > 0).astype(np.int32)
+        return single
+    tops = [peaks[0]]          # one per lump: a peak that no higher peak reaches over a ridge
+    for q in peaks[1:]:        # ≥ saddle × its own height (highest first)
+        _, comp = cv2.connectedComponents((dist > saddle * q[0]).astype(np.uint8),
+                                          connectivity=8)
+        if not any(comp[q[1], q[2]] == comp[t[1], t[2]] for t in tops):
+            tops.append(q)
+    if len(tops) < 2:
+        return single
     markers = np.zeros(region.shape, np.int32)
-    markers[region == 0] = len(roots) + 1
-    for label, r in enumerate(roots, start=1):
-        members = [peaks[i] for i in range(len(peaks)) if root(i) == r]
-        top = max(members)
+    for label, top in enumerate(tops, start=1):
         _, comp = cv2.connectedComponents((dist > saddle * top[0]).astype(np.uint8))
         markers[comp == comp[top[1], top[2]]] = label
-    return _watershed(dist, markers, region > 0)
+    return flood(dist, markers), len(tops)
 
 
-def _watershed(dist: np.ndarray, markers: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """Watershed of −``dist`` from ``markers``; the dividing line goes to its neighbours."""
+def flood(dist: np.ndarray, markers: np.ndarray, levels: int = 24) -> np.ndarray:
+    """Watershed of −``dist`` (h, w) float32 from ``markers`` (h, w) int32 (0 = unlabelled):
+    labels grow by geodesic dilation into ``dist`` > t for t falling in ``levels`` steps to
+    −1, so each cell goes to the marker it reaches over the highest ridge (a neck between two
+    lumps is the last to fill). Cells where two labels meet take the larger. (h, w) int32."""
     import cv2
-    relief = np.clip(255.0 - dist * (255.0 / max(float(dist.max()), 1e-6)), 0, 255)
-    relief = cv2.cvtColor(relief.astype(np.uint8), cv2.COLOR_GRAY2BGR)
-    labels = cv2.watershed(relief, markers.copy())
-    lines = labels == -1
-    if lines.any():
-        grown = cv2.dilate(np.where(labels > 0, labels, 0).astype(np.float32), np.ones((3, 3)))
-        labels[lines] = grown[lines].astype(np.int32)
-    outside = markers.max()
-    labels[(labels == outside) | ~inside] = 0
-    return labels
+    labels = markers.astype(np.float32)
+    kernel = np.ones((3, 3), np.uint8)
+    for t in np.linspace(float(dist.max()), -1.0, levels):
+        allowed = (dist > t) & (labels == 0)
+        while True:
+            grown = cv2.dilate(labels, kernel)
+            new = allowed & (grown > 0)
+            if not new.any():
+                break
+            labels[new] = grown[new]
+            allowed &= ~new
+    return labels.astype(np.int32)
 
 
 def segment_coarse(image: np.ndarray, s: DetectorSettings,
@@ -297,26 +296,25 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
-    edge = cv2.compare(roi, cut, cv2.CMP_LT if darker else cv2.CMP_GT)
-    refined = cv2.bitwise_or(cv2.bitwise_and(edge, grown), core)
-    if s.close_px:      # veins cut into the edge band: close them (the outline is smooth)
+    op = cv2.CMP_LT if darker else cv2.CMP_GT
+    edge = cv2.bitwise_and(cv2.compare(roi, cut, op), grown)
+    refined = cv2.bitwise_or(edge, core)
+    if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
+        faint_c = belt_c + s.vein_level * (lump_c - belt_c)
+        faint_c = np.clip(np.rint(faint_c), 0, 255).astype(np.uint8)
+        faint = cv2.resize(faint_c, (region.shape[1] * sc, region.shape[0] * sc),
+                           interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+        kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
+        veins = cv2.erode(cv2.bitwise_and(cv2.compare(roi, faint, op), grown), kv)
+        refined = cv2.bitwise_or(refined, veins)
+    if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
         refined = cv2.bitwise_and(cv2.morphologyEx(refined, cv2.MORPH_CLOSE, kc), grown)
     refined = fill_holes(refined)
-    parts_c = split_region(region, s.split_saddle)
-    n = int(parts_c.max())
-    if n == 0:
-        return None
-    if n == 1:
-        parts = (refined > 0).astype(np.int32)
-    else:
-        seeds = np.zeros(parts_c.shape, np.int32)
-        for p in range(1, n + 1):
-            seeds[cv2.erode((parts_c == p).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0] = p
-        markers = _up(seeds, sc, shape)
-        markers[refined == 0] = n + 1
-        dist = cv2.distanceTransform(refined, cv2.DIST_L2, 3)
-        parts = _watershed(dist, markers, refined > 0)
+    labels_c, n = split_region(region, s.split_saddle)
+    parts = (refined > 0).astype(np.int32)
+    if n > 1:
+        parts *= _up(labels_c, sc, shape)
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
 

@@ -267,8 +267,8 @@ def add_belt_glints(img: np.ndarray, labels: np.ndarray, look: Appearance,
 def conditions(name: str) -> Appearance:
     """Named sets of conditions: ``"default"`` (the issue-6 renderer), ``"uneven"`` (light
     belt, 35 % light gradient, 30 % vignetting, belt glints, a third of the lumps veined) and
-    ``"dark"`` (the same light on a dark belt, grey 75: coal 35–57 just below it, gangue
-    100–150 above it; belt mottle, grain and lump shading scaled down with the grey, as
+    ``"dark"`` (the same light on a dark belt, grey 80: coal 35–55 below it, gangue
+    105–150 above it; belt mottle, grain and lump shading scaled down with the grey, as
     reflectance variations are)."""
     uneven = dict(illumination_gradient=0.35, illumination_direction_deg=30.0, vignetting=0.3,
                   belt_glints=6.0, textured_fraction=0.33)
@@ -277,8 +277,8 @@ def conditions(name: str) -> Appearance:
     if name == "uneven":
         return Appearance(**uneven)
     if name == "dark":
-        return Appearance(belt_level=75.0, belt_mottle=1.7, belt_grain=1.5, lump_shading=5.0,
-                          coal_level=(35.0, 57.0), gangue_level=(100.0, 150.0),
+        return Appearance(belt_level=80.0, belt_mottle=1.8, belt_grain=1.6, lump_shading=5.0,
+                          coal_level=(35.0, 55.0), gangue_level=(105.0, 150.0),
                           coal_glint_amplitude=(60.0, 140.0), **uneven)
     raise ValueError(f"unknown conditions {name!r}: default, uneven or dark")
 
