@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -32,6 +33,7 @@ def reduce(image: np.ndarray, scale: int) -> np.ndarray:
     return small.astype(np.float32)
 
 
+@lru_cache(maxsize=8)
 def _poly_basis(h: int, w: int, degree: int) -> np.ndarray:
     """Monomials u^i v^j (i + j ≤ degree) of cell centres scaled to [−1, 1], (h·w, n)."""
     v, u = np.mgrid[0:h, 0:w]
@@ -69,10 +71,6 @@ class BeltBackground:
     rate: float = 0.02
     frames: int = 0
 
-    @property
-    def std(self) -> np.ndarray:
-        return np.sqrt(self.var)
-
     @classmethod
     def estimate(cls, small: np.ndarray, scale: int, contrast: float, *, degree: int = 4,
                  rounds: int = 3) -> "BeltBackground":
@@ -102,8 +100,8 @@ class BeltBackground:
             coef, *_ = np.linalg.lstsq(basis[use], values[use], rcond=None)
             belt = (basis @ coef).reshape(th, tw).astype(np.float32)
         mean = _poly_surface(coef, (h, w), degree)
-        resid = small - mean
-        on_belt = np.abs(resid) <= contrast * mean
+        resid = (small - mean)[::4, ::4]                  # a sample is enough for one figure
+        on_belt = np.abs(resid) <= contrast * mean[::4, ::4]
         mad = float(np.median(np.abs(resid[on_belt]))) if on_belt.any() else 1.0
         var = np.full_like(mean, (1.4826 * max(mad, 0.25)) ** 2)
         return cls(scale, mean, var, np.ones_like(mean))
@@ -130,24 +128,34 @@ class BeltBackground:
     def threshold(self, contrast: float, k_sigma: float) -> np.ndarray:
         """Grey difference from the belt that counts as material, per cell: the larger of
         ``contrast`` × belt grey (relative: unchanged by the light) and ``k_sigma`` × spread."""
-        return np.maximum(contrast * self.mean, k_sigma * self.std)
+        return np.sqrt(self._threshold_sq(contrast, k_sigma))
+
+    def _threshold_sq(self, contrast: float, k_sigma: float) -> np.ndarray:
+        import cv2
+        rel = cv2.multiply(self.mean, self.mean, scale=contrast * contrast)
+        return cv2.max(rel, cv2.multiply(self.var, k_sigma * k_sigma))
 
     def foreground(self, small: np.ndarray, contrast: float, k_sigma: float) -> np.ndarray:
         """Cells (h, w) uint8 ∈ {0, 255} that are not belt."""
-        off = np.abs(small - self.mean) > self.threshold(contrast, k_sigma)
-        return off.astype(np.uint8) * 255
+        import cv2
+        d = cv2.subtract(small, self.mean)
+        return cv2.compare(cv2.multiply(d, d), self._threshold_sq(contrast, k_sigma),
+                           cv2.CMP_GT)
 
     def update(self, small: np.ndarray, foreground: np.ndarray, guard_cells: int = 2) -> None:
         """Blend the belt cells of a reduced frame in (cells within ``guard_cells`` of the
         foreground are left out: a lump's blurred edge is not belt)."""
         import cv2
         k = 2 * guard_cells + 1
-        busy = cv2.dilate(foreground, np.ones((k, k), np.uint8)) > 0
-        self.weight = np.where(busy, self.weight, np.minimum(self.weight + 1.0, 1.0 / self.rate))
-        a = np.where(busy, 0.0, 1.0 / np.maximum(self.weight, 1.0)).astype(np.float32)
-        d = small - self.mean
-        self.mean += a * d
-        fresh = self.weight <= 1.0                     # first sight: no spread to blend with
-        self.var = np.where(fresh & ~busy, np.maximum(self.var, d * d),
-                            self.var + a * (d * d - self.var)).astype(np.float32)
+        belt = cv2.dilate(foreground, np.ones((k, k), np.uint8)) == 0
+        cap = 1.0 / self.rate
+        self.weight[belt] = np.minimum(self.weight[belt] + 1.0, cap)
+        a = np.zeros_like(self.mean)
+        a[belt] = 1.0 / self.weight[belt]
+        d = cv2.subtract(small, self.mean)
+        d2 = cv2.multiply(d, d)
+        self.mean += cv2.multiply(a, d)
+        first = belt & (self.weight <= 1.0)            # first sight: no spread to blend with
+        self.var += cv2.multiply(a, cv2.subtract(d2, self.var))
+        self.var[first] = np.maximum(self.var[first], d2[first])
         self.frames += 1

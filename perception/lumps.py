@@ -159,8 +159,8 @@ def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0
     ridge that stays above ``saddle`` × its own height (one component of dist above that
     level) belongs to that lump; otherwise it starts a lump of its own. Touching lumps meet
     at a neck narrower than either lump, so the ridge between them dips; an irregular single
-    lump's does not. Every cell of the ROI then goes to the lump whose marker it reaches over
-    the highest ridge of dist (:func:`flood`).
+    lump's does not. Every cell of the ROI then goes to the nearest lump marker
+    (:func:`nearest_marker`).
     Returns (labels (h, w) int32 ∈ 1…n over the whole ROI, n); n = 1: labels all 1.
     """
     import cv2
@@ -177,31 +177,34 @@ def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0
             tops.append(q)
     if len(tops) < 2:
         return single
-    markers = np.zeros(region.shape, np.int32)
-    for label, top in enumerate(tops, start=1):
-        _, comp = cv2.connectedComponents((dist > saddle * top[0]).astype(np.uint8))
-        markers[comp == comp[top[1], top[2]]] = label
-    return flood(dist, markers), len(tops)
+    return nearest_marker(dist, tops, saddle), len(tops)
 
 
-def flood(dist: np.ndarray, markers: np.ndarray, levels: int = 24) -> np.ndarray:
-    """Watershed of −``dist`` (h, w) float32 from ``markers`` (h, w) int32 (0 = unlabelled):
-    labels grow by geodesic dilation into ``dist`` > t for t falling in ``levels`` steps to
-    −1, so each cell goes to the marker it reaches over the highest ridge (a neck between two
-    lumps is the last to fill). Cells where two labels meet take the larger. (h, w) int32."""
+def nearest_marker(dist: np.ndarray, tops: list[tuple[float, int, int]], saddle: float
+                   ) -> np.ndarray:
+    """Labels 1…n (h, w) int32: each cell goes to the nearest of the lumps' markers. The
+    markers are the components of dist above one common level (``saddle`` × the lowest top)
+    holding each top, so every marker's edge lies equally far inside its lump's outline and
+    the fronts meet at the neck between them. If that level joins two tops, each top's own
+    level (``saddle`` × its height) is used instead."""
     import cv2
-    labels = markers.astype(np.float32)
-    kernel = np.ones((3, 3), np.uint8)
-    for t in np.linspace(float(dist.max()), -1.0, levels):
-        allowed = (dist > t) & (labels == 0)
-        while True:
-            grown = cv2.dilate(labels, kernel)
-            new = allowed & (grown > 0)
-            if not new.any():
-                break
-            labels[new] = grown[new]
-            allowed &= ~new
-    return labels.astype(np.int32)
+    level = saddle * min(t[0] for t in tops)
+    _, comp = cv2.connectedComponents((dist > level).astype(np.uint8), connectivity=8)
+    ids = [comp[t[1], t[2]] for t in tops]
+    markers = np.zeros(dist.shape, np.int32)
+    if len(set(ids)) == len(ids):
+        for label, cid in enumerate(ids, start=1):
+            markers[comp == cid] = label
+    else:
+        for label, t in enumerate(tops, start=1):
+            _, own = cv2.connectedComponents((dist > saddle * t[0]).astype(np.uint8))
+            markers[own == own[t[1], t[2]]] = label
+    src = np.where(markers > 0, 0, 255).astype(np.uint8)
+    _, nearest = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.zeros(int(nearest.max()) + 1, np.int32)
+    lut[nearest[markers > 0]] = markers[markers > 0]
+    return lut[nearest]
 
 
 def segment_coarse(image: np.ndarray, s: DetectorSettings,
@@ -251,13 +254,14 @@ def _up(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
 class Group:
     """A region of the coarse mask at full resolution: ``roi`` (the image under it), ``origin``
     (x0, y0) px, ``refined`` (the half-height cut), ``core`` (the interior used for features)
-    and ``parts`` (int32 labels, one per lump) — all the ROI's shape."""
+    and ``parts`` (uint8 labels 1…n_parts, one per lump; None for one lump) — all the ROI's
+    shape."""
 
     roi: np.ndarray
     origin: tuple[int, int]
     refined: np.ndarray
     core: np.ndarray
-    parts: np.ndarray
+    parts: np.ndarray | None
     n_parts: int
 
 
@@ -312,10 +316,54 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = cv2.bitwise_and(cv2.morphologyEx(refined, cv2.MORPH_CLOSE, kc), grown)
     refined = fill_holes(refined)
     labels_c, n = split_region(region, s.split_saddle)
-    parts = (refined > 0).astype(np.int32)
+    parts = None
     if n > 1:
-        parts *= _up(labels_c, sc, shape)
+        parts = _up(labels_c.astype(np.uint8), sc, shape)
+        parts[refined == 0] = 0
+        if n == 2:
+            parts = cut_at_neck(refined, parts, 6 * sc)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float) -> np.ndarray:
+    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split along the
+    straight line between the two deepest notches of their joint outline that lie within
+    ``near_px`` of the coarse dividing line: where two outlines meet, the joint outline turns
+    inwards on both sides of the contact. Unchanged if two such notches are not found."""
+    import cv2
+    contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    outline = max(contours, key=len)
+    hull = cv2.convexHull(outline, returnPoints=False)
+    try:
+        defects = cv2.convexityDefects(outline, hull)
+    except cv2.error:
+        return parts
+    if defects is None or len(defects) < 2:
+        return parts
+    k3 = np.ones((3, 3), np.uint8)
+    divide = (parts == 1) & (cv2.dilate((parts == 2).astype(np.uint8), k3) > 0)
+    line_dist = cv2.distanceTransform(np.where(divide, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
+    pts = outline.reshape(-1, 2)
+    notches = []
+    for _s, _e, far, depth in defects.reshape(-1, 4):
+        x, y = pts[far]
+        if line_dist[y, x] <= near_px:
+            notches.append((depth, int(x), int(y)))
+    if len(notches) < 2:
+        return parts
+    notches.sort(reverse=True)
+    (_, xa, ya), (_, xb, yb) = notches[:2]
+    cut = refined.copy()
+    cv2.line(cut, (xa, ya), (xb, yb), 0, thickness=2)
+    n, comp = cv2.connectedComponents(cut, connectivity=4)
+    out = np.zeros_like(parts)
+    for k in range(1, n):
+        sel = comp == k
+        votes = np.bincount(parts[sel], minlength=3)[1:]
+        out[sel] = 1 + int(np.argmax(votes))
+    line = (refined > 0) & (out == 0)
+    out[line] = parts[line]
+    return out
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
@@ -358,7 +406,7 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
     m = s.border_margin_px
     out = []
     for p in range(1, group.n_parts + 1):
-        part = (group.parts == p).astype(np.uint8) * 255 if group.n_parts > 1 else group.refined
+        part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
         mom = cv2.moments(part, binaryImage=True)
         if mom["m00"] < s.min_area_px:
             continue

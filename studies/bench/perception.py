@@ -1,6 +1,7 @@
 """Benchmarks of the perception goals, measured on rendered images against their ground truth.
 
-    python -m studies.bench.perception all            # fps, centroid, classifier, charuco
+    python -m studies.bench.perception all            # belt, fps, centroid, classifier, charuco
+    python -m studies.bench.perception belt [--frames 40 --touching 0.1 --background learned]
     python -m studies.bench.perception fps [--frames 20 --repeats 5]
     python -m studies.bench.perception centroid [--frames 60]
     python -m studies.bench.perception classifier [--frames 60]
@@ -24,6 +25,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 TRAIN_SEED0 = 1000
 LUMPS_PER_FRAME = 12      # lumps attempted per frame (≈ 8 land in view)
@@ -101,6 +103,96 @@ def bench_centroid(frames: int = 60, exposure_ms: float = 1.0, noise: float = 2.
             "complete_lumps_missed": missed_complete}
 
 
+BELT_SEED0 = 5000         # empty-belt frames the background model learns from
+TOUCHING_FRACTION = 0.1
+
+
+def belt_model(conditions: str, frames: int = 10):
+    """A background model learned from ``frames`` empty-belt frames under ``conditions``."""
+    from perception.background import BeltBackground
+    from perception.render import conditions as named, render_empty_belt
+    look = named(conditions)
+    return BeltBackground.learn(render_empty_belt(BELT_SEED0 + i, appearance=look)
+                                for i in range(frames))
+
+
+class BeltScore:
+    """Running tallies of :func:`bench_belt` for one set of conditions."""
+
+    def __init__(self):
+        self.errors = {"plain": [], "veined": [], "touching": []}
+        self.found = self.reportable = self.false = 0
+        self.pairs = self.pairs_split = 0
+        self.wall_ms, self.cpu_ms = [], []
+
+    def add(self, frame, lumps, min_area_px: float) -> None:
+        from perception.evaluate import match_lumps
+        matches, _ = match_lumps(frame, lumps)
+        visible_area = np.bincount(frame.labels.ravel(), minlength=len(frame.lumps) + 1)[1:]
+        hit = {m.truth.index for m in matches if m.truth is not None}
+        self.false += sum(m.truth is None for m in matches)
+        for t in frame.lumps:
+            if t.visible and visible_area[t.index] >= min_area_px:
+                self.reportable += 1
+                self.found += t.index in hit
+        for m in matches:
+            if m.truth is not None and not m.truth.cut:
+                kind = ("touching" if m.truth.touching is not None
+                        else "veined" if m.truth.textured else "plain")
+                self.errors[kind].append(m.centroid_error_px)
+        for t in frame.lumps:
+            if t.touching is not None and t.index < t.touching:
+                self.pairs += 1
+                self.pairs_split += t.index in hit and t.touching in hit
+
+    def summary(self) -> dict:
+        out = {}
+        every = [e for v in self.errors.values() for e in v]
+        for kind, errs in [("complete", every), *self.errors.items()]:
+            e = np.asarray(errs)
+            out[f"{kind}_n"] = int(e.size)
+            if e.size:
+                out[f"{kind}_p95_px"] = float(np.percentile(e, 95))
+                out[f"{kind}_max_px"] = float(e.max())
+        out.update(found=self.found, reportable=self.reportable,
+                   found_fraction=self.found / max(self.reportable, 1),
+                   false_lumps=self.false, touching_pairs=self.pairs,
+                   pairs_split=self.pairs_split,
+                   split_fraction=self.pairs_split / max(self.pairs, 1),
+                   median_ms=float(np.median(self.wall_ms)),
+                   cpu_median_ms=float(np.median(self.cpu_ms)))
+        return out
+
+
+def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
+               touching: float = TOUCHING_FRACTION, background: str = "learned") -> dict:
+    """The real-belt goals on rendered frames under each set of ``conditions``: centroid
+    errors of complete lumps (plain, veined, touching), lumps found (of those with at least
+    ``min_area_px`` in view), false lumps, touching pairs split, time per frame (detection +
+    background update, one thread). ``background``: "learned" (10 empty-belt frames, then
+    updated by every frame) or "frame" (estimated from each frame alone)."""
+    from perception.lumps import DetectorSettings, detect_lumps
+    from perception.render import conditions as named, render_belt_frame
+    note = single_core()
+    settings = DetectorSettings()
+    out = {"benchmark": "belt", "frames_per_condition": frames, "touching_fraction": touching,
+           "background": background, "threads": note}
+    for name in tqdm(conditions, desc="conditions"):
+        look = named(name)
+        model = belt_model(name) if background == "learned" else None
+        score = BeltScore()
+        for seed in range(frames):
+            frame = render_belt_frame(seed, LUMPS_PER_FRAME, appearance=look,
+                                      touching_fraction=touching)
+            c0, t0 = time.process_time(), time.perf_counter()
+            lumps = detect_lumps(frame.image, settings, background=model)
+            score.wall_ms.append((time.perf_counter() - t0) * 1e3)
+            score.cpu_ms.append((time.process_time() - c0) * 1e3)
+            score.add(frame, lumps, settings.min_area_px)
+        out[name] = score.summary()
+    return out
+
+
 def bench_classifier(frames: int = 60) -> dict:
     """Precision/recall of the default classifier on test frames (not the training seeds)."""
     from perception.classify import default_classifier
@@ -175,6 +267,9 @@ def _print(result: dict) -> None:
             for r in v:
                 print("   " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}"
                                         for a, b in r.items()))
+        elif isinstance(v, dict):
+            print(f"   {k}: " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}"
+                                         for a, b in v.items()))
         elif k != "benchmark":
             print(f"   {k}: {v:.4g}" if isinstance(v, float) else f"   {k}: {v}")
 
@@ -182,7 +277,7 @@ def _print(result: dict) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m studies.bench.perception", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("which", choices=["all", "fps", "centroid", "classifier", "charuco",
+    p.add_argument("which", choices=["all", "belt", "fps", "centroid", "classifier", "charuco",
                                      "train-classifier"])
     p.add_argument("--frames", type=int, default=None)
     p.add_argument("--repeats", type=int, default=5)
@@ -192,14 +287,23 @@ def main(argv=None) -> int:
     p.add_argument("--exposure-ms", type=float, default=1.0, help="centroid: exposure")
     p.add_argument("--noise", type=float, default=2.0, help="centroid: sensor noise σ")
     p.add_argument("--free-k3", action="store_true", help="charuco: also estimate k3")
+    p.add_argument("--touching", type=float, default=TOUCHING_FRACTION,
+                   help="belt: share of lumps placed touching another")
+    p.add_argument("--background", choices=["learned", "frame"], default="learned",
+                   help="belt: background model learned from belt frames, or per frame")
+    p.add_argument("--conditions", default="default,uneven,dark",
+                   help="belt: comma-separated named conditions (perception.render.conditions)")
     p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
     a = p.parse_args(argv)
-    jobs = {"fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
+    jobs = {"belt": lambda: bench_belt(a.frames or 40, tuple(a.conditions.split(",")),
+                                       a.touching, a.background),
+            "fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
             "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
             "classifier": lambda: bench_classifier(a.frames or 60),
             "charuco": lambda: bench_charuco(a.views, a.runs, not a.free_k3),
             "train-classifier": lambda: train_classifier(a.frames or 80)}
-    order = ["centroid", "classifier", "charuco", "fps"] if a.which == "all" else [a.which]
+    order = (["belt", "centroid", "classifier", "charuco", "fps"] if a.which == "all"
+             else [a.which])
     for name in order:
         t0 = time.perf_counter()
         result = jobs[name]()
