@@ -310,6 +310,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
                            interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
         veins = cv2.erode(cv2.bitwise_and(cv2.compare(roi, faint, op), grown), kv)
+        veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
         refined = cv2.bitwise_or(refined, veins)
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
