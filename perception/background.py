@@ -73,14 +73,15 @@ class BeltBackground:
 
     @classmethod
     def estimate(cls, small: np.ndarray, scale: int, contrast: float, *, degree: int = 4,
-                 rounds: int = 3) -> "BeltBackground":
+                 rounds: int = 3, exclude: np.ndarray | None = None) -> "BeltBackground":
         """A model from one reduced frame ``small`` (h, w) float32: a smooth surface (2-D
         polynomial of ``degree`` in u, v: light gradients and vignetting are smooth) fitted by
         least squares to the belt cells, ``rounds`` times, each leaving out the cells that differ
         from the previous fit by more than ``contrast`` × its grey (dilated by two cells). A
         polynomial has no edge bias where the light falls off fastest, in the corners (a wide
         smoothing there leans on the brighter inside). The spread is one robust figure
-        (1.4826 × MAD) of the belt cells."""
+        (1.4826 × MAD) of the belt cells. ``exclude`` (h, w) bool: cells known not to be belt
+        (e.g. labelled lumps)."""
         import cv2
         h, w = small.shape
         f = max(1, min(h, w) // 64)                        # fit on a ≈ 64-cell grid
@@ -88,12 +89,16 @@ class BeltBackground:
         th, tw = tiny.shape
         basis = _poly_basis(th, tw, degree)                # (th·tw, n_terms)
         values = tiny.ravel().astype(np.float64)
+        known = np.zeros(tiny.shape, np.uint8)
+        if exclude is not None:
+            share = cv2.resize(exclude.astype(np.float32), (tw, th), interpolation=cv2.INTER_AREA)
+            known = (share > 0).astype(np.uint8)
         belt = np.full(tiny.shape, float(np.median(tiny)), np.float32)
         coef = np.zeros(basis.shape[1])
         coef[0] = float(belt[0, 0])
         kernel = np.ones((3, 3), np.uint8)
         for _ in range(rounds):
-            off = (np.abs(tiny - belt) > contrast * belt).astype(np.uint8)
+            off = (np.abs(tiny - belt) > contrast * belt).astype(np.uint8) | known
             use = cv2.dilate(off, kernel, iterations=2).ravel() == 0
             if use.sum() < 4 * basis.shape[1]:
                 break

@@ -1,22 +1,33 @@
-"""Coal/gangue classification of detected lumps from grey-level and texture features.
+"""Classification of detected lumps from grey-level and texture features, with an
+out-of-distribution test.
 
 A classifier is any object with ``classify(features) -> (labels, scores)``: ``features`` is
 (N, F) float with columns :data:`perception.lumps.FEATURE_NAMES`, ``labels`` a list of N class
-names, ``scores`` (N,) floats (here: the posterior probability of the label given). Plug in
-another one by passing it to :func:`perception.lumps.detect_lumps`, or on the command line
-with ``--classifier module:attribute`` (an object, or a callable returning one) or
-``--classifier model.json`` (a saved :class:`GaussianClassifier`).
+names, ``scores`` (N,) floats. Plug in another one by passing it to
+:func:`perception.lumps.detect_lumps`, or on the command line with ``--classifier
+module:attribute`` (an object, or a callable returning one) or ``--classifier model.json``
+(a saved :class:`GaussianClassifier`, e.g. from ``sortcal train-classifier``).
 
-The default model, :func:`default_classifier`, is a :class:`GaussianClassifier` trained on
-rendered frames by ``python -m studies.bench.perception train-classifier`` and stored in
-``perception/models/lump_classifier.json``. It knows only what the renderer draws: retrain it
-on labelled images from the real belt before trusting it there.
+:class:`GaussianClassifier` is quadratic discriminant analysis (one multivariate normal per
+class) plus a test of whether a region looks like anything it was trained on: the squared
+Mahalanobis distance of its features to each class's normal. A region further from every
+class than ``ood_quantile`` (99.5 %) of that class's own training lumps gets the label
+``unknown`` (its score is then the share of the nearest class's training lumps that lie even
+further: ≈ 0), instead of a confident label; otherwise the label is the most probable class and
+the score its posterior probability.
+
+The default model, :func:`default_classifier`, is trained on rendered frames of every named
+condition of :func:`perception.render.conditions` by ``python -m studies.bench.perception
+train-classifier`` and stored in ``perception/models/lump_classifier.json``. It knows only what
+the renderer draws: train one on labelled images from the real belt (``sortcal
+train-classifier``) before trusting it there.
 """
 from __future__ import annotations
 
 import importlib
 import json
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, Sequence
 
@@ -24,8 +35,11 @@ import numpy as np
 
 from perception.lumps import FEATURE_NAMES
 
+log = logging.getLogger(__name__)
+
 DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "lump_classifier.json"
-MODEL_FORMAT = "sortcal-lump-classifier/1"
+MODEL_FORMAT = "sortcal-lump-classifier/2"
+UNKNOWN = "unknown"
 
 
 class LumpClassifier(Protocol):
@@ -35,75 +49,125 @@ class LumpClassifier(Protocol):
 
 @dataclass
 class GaussianClassifier:
-    """Quadratic discriminant analysis: one multivariate normal per class.
+    """Quadratic discriminant analysis with an out-of-distribution test (module docstring).
 
-    ``means`` (C, F), ``covariances`` (C, F, F), ``priors`` (C,); features are used as they
-    come (QDA does not depend on their scale).
+    ``means`` (C, F), ``covariances`` (C, F, F), ``priors`` (C,); ``d2_quantiles`` (C, 101):
+    percentiles 0…100 of each class's training lumps' squared Mahalanobis distance to their own
+    class; ``ood_threshold`` (C,) the ``ood_quantile`` one. Features are used as they come (QDA
+    does not depend on their scale). ``training``: what the model was trained on (free form).
     """
 
     classes: tuple[str, ...]
     means: np.ndarray
     covariances: np.ndarray
     priors: np.ndarray
+    d2_quantiles: np.ndarray
+    ood_threshold: np.ndarray
+    ood_quantile: float = 0.995
     feature_names: tuple[str, ...] = FEATURE_NAMES
+    training: dict = field(default_factory=dict)
 
     @classmethod
     def fit(cls, features: np.ndarray, labels: Sequence[str], *, equal_priors: bool = True,
-            ridge: float = 1e-6) -> "GaussianClassifier":
-        """Fit on (N, F) features and N labels. ``ridge`` × the mean feature variance is
-        added to each covariance diagonal to keep it invertible."""
+            ridge: float = 1e-6, ood_quantile: float = 0.995) -> "GaussianClassifier":
+        """Fit on (N, F) features and N labels. ``ridge`` × each feature's variance is added to
+        each covariance diagonal to keep it invertible."""
         X = np.asarray(features, float)
         y = np.asarray(labels)
         classes = tuple(sorted(set(y.tolist())))
         if len(classes) < 2:
             raise ValueError("need examples of at least two classes")
-        scale = ridge * float(np.mean(np.var(X, axis=0)) or 1.0)
+        if UNKNOWN in classes:
+            raise ValueError(f"{UNKNOWN!r} is reserved for regions unlike every class")
+        ridge_diag = np.diag(ridge * np.maximum(np.var(X, axis=0), 1e-12))
         means, covs, counts = [], [], []
         for c in classes:
             Xc = X[y == c]
-            if len(Xc) <= X.shape[1]:
-                raise ValueError(f"class {c!r}: {len(Xc)} examples for {X.shape[1]} features")
+            if len(Xc) <= X.shape[1] + 1:
+                raise ValueError(f"class {c!r}: {len(Xc)} examples for {X.shape[1]} features "
+                                 f"(need at least {X.shape[1] + 2})")
             means.append(Xc.mean(axis=0))
-            covs.append(np.cov(Xc, rowvar=False) + scale * np.eye(X.shape[1]))
+            covs.append(np.cov(Xc, rowvar=False) + ridge_diag)
             counts.append(len(Xc))
         priors = (np.full(len(classes), 1.0 / len(classes)) if equal_priors
                   else np.asarray(counts, float) / sum(counts))
-        return cls(classes, np.array(means), np.array(covs), priors)
+        model = cls(classes, np.array(means), np.array(covs), priors,
+                    np.zeros((len(classes), 101)), np.zeros(len(classes)), ood_quantile)
+        d2 = model.mahalanobis2(X)
+        for k, c in enumerate(classes):
+            own = d2[y == c, k]
+            model.d2_quantiles[k] = np.percentile(own, np.arange(101))
+            model.ood_threshold[k] = np.quantile(own, ood_quantile)
+        return model
 
-    def log_posteriors(self, features: np.ndarray) -> np.ndarray:
-        """(N, C) log posterior probabilities."""
+    def mahalanobis2(self, features: np.ndarray) -> np.ndarray:
+        """(N, C) squared Mahalanobis distance of each row to each class."""
         X = np.atleast_2d(np.asarray(features, float))
         out = np.empty((X.shape[0], len(self.classes)))
         for k in range(len(self.classes)):
             d = X - self.means[k]
-            cov = self.covariances[k]
-            sol = np.linalg.solve(cov, d.T).T
-            _, logdet = np.linalg.slogdet(cov)
-            out[:, k] = np.log(self.priors[k]) - 0.5 * (np.sum(d * sol, axis=1) + logdet)
+            out[:, k] = np.sum(d * np.linalg.solve(self.covariances[k], d.T).T, axis=1)
+        return out
+
+    def log_posteriors(self, features: np.ndarray, d2: np.ndarray | None = None) -> np.ndarray:
+        """(N, C) log posterior probabilities."""
+        d2 = self.mahalanobis2(features) if d2 is None else d2
+        logdet = np.array([np.linalg.slogdet(c)[1] for c in self.covariances])
+        out = np.log(self.priors) - 0.5 * (d2 + logdet)
         out -= out.max(axis=1, keepdims=True)
         out -= np.log(np.exp(out).sum(axis=1, keepdims=True))
         return out
 
+    def typicality(self, d2: np.ndarray) -> np.ndarray:
+        """(N, C) share of each class's training lumps further from it than these distances."""
+        out = np.empty_like(d2)
+        for k in range(len(self.classes)):
+            out[:, k] = 1.0 - np.interp(d2[:, k], self.d2_quantiles[k], np.arange(101)) / 100.0
+        return out
+
     def classify(self, features: np.ndarray) -> tuple[list[str], np.ndarray]:
-        logp = self.log_posteriors(features)
+        """Labels (a class, or ``unknown``) and scores (posterior, or typicality) per row."""
+        d2 = self.mahalanobis2(features)
+        logp = self.log_posteriors(features, d2)
         best = logp.argmax(axis=1)
-        return [self.classes[k] for k in best], np.exp(logp[np.arange(len(best)), best])
+        rows = np.arange(len(best))
+        outside = np.all(d2 > self.ood_threshold, axis=1)
+        nearest = np.argmin(d2 / self.ood_threshold, axis=1)
+        labels = [UNKNOWN if o else self.classes[k] for o, k in zip(outside, best, strict=True)]
+        scores = np.where(outside, self.typicality(d2)[rows, nearest], np.exp(logp[rows, best]))
+        return labels, scores
 
     def to_dict(self) -> dict:
         return {"format": MODEL_FORMAT, "kind": "gaussian-qda",
                 "classes": list(self.classes), "feature_names": list(self.feature_names),
                 "means": self.means.tolist(), "covariances": self.covariances.tolist(),
-                "priors": self.priors.tolist()}
+                "priors": self.priors.tolist(),
+                "ood": {"quantile": self.ood_quantile,
+                        "threshold_d2": self.ood_threshold.tolist(),
+                        "d2_percentiles": self.d2_quantiles.tolist()},
+                "training": self.training}
 
     @classmethod
     def from_dict(cls, d: dict) -> "GaussianClassifier":
         if d.get("format") != MODEL_FORMAT:
-            raise ValueError(f"not a {MODEL_FORMAT} model (format={d.get('format')!r})")
+            raise ValueError(f"not a {MODEL_FORMAT} model (format={d.get('format')!r}); "
+                             "retrain it with `sortcal train-classifier`")
         names = tuple(d["feature_names"])
         if names != FEATURE_NAMES:
             raise ValueError(f"model features {names} differ from the detector's {FEATURE_NAMES}")
-        return cls(tuple(d["classes"]), np.asarray(d["means"], float),
-                   np.asarray(d["covariances"], float), np.asarray(d["priors"], float), names)
+        classes = tuple(d["classes"])
+        C, F = len(classes), len(names)
+        model = cls(classes, np.asarray(d["means"], float),
+                    np.asarray(d["covariances"], float), np.asarray(d["priors"], float),
+                    np.asarray(d["ood"]["d2_percentiles"], float),
+                    np.asarray(d["ood"]["threshold_d2"], float), float(d["ood"]["quantile"]),
+                    names, dict(d.get("training") or {}))
+        shapes = [(model.means.shape, (C, F)), (model.covariances.shape, (C, F, F)),
+                  (model.priors.shape, (C,)), (model.d2_quantiles.shape, (C, 101)),
+                  (model.ood_threshold.shape, (C,))]
+        if any(a != b for a, b in shapes) or not np.all(np.isfinite(model.covariances)):
+            raise ValueError("model arrays do not match its classes and features")
+        return model
 
     def save(self, path) -> None:
         from calib.atomic import write_json_atomic
@@ -128,7 +192,7 @@ def load_classifier(spec: str) -> LumpClassifier:
     if spec.endswith(".json") or Path(spec).is_file():
         try:
             return GaussianClassifier.load(spec)
-        except (OSError, KeyError, json.JSONDecodeError) as exc:
+        except (OSError, KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
             raise ValueError(f"cannot read classifier model {spec}: {exc}") from exc
     module_name, sep, attr = spec.partition(":")
     if not sep or not attr:

@@ -1,4 +1,4 @@
-"""``sortcal detect IMAGE... [--json]``: lumps in belt images.
+"""``sortcal detect IMAGE... [--json]``: lumps in belt images; ``sortcal train-classifier``.
 
 One JSON object per image (one per line with ``--json``)::
 
@@ -9,9 +9,15 @@ One JSON object per image (one per line with ``--json``)::
 ``area_px`` px², ``radius_px`` the equivalent radius sqrt(area/π), ``extent_px`` the largest
 centroid-to-outline distance (what `sortcal replay` expects in its STREAM ``radius_px`` column,
 so that its edge sieve sees the whole lump), ``border`` true when the
-image edge cuts the lump (its centroid is then that of the visible part), ``class`` "coal" or
-"gangue", ``score`` the classifier's posterior probability of that class. ``ms`` is the time
-to detect and classify, without reading the file.
+image edge cuts the lump (its centroid is then that of the visible part), ``class`` a class
+of the classifier ("coal", "gangue" for the built-in one) or "unknown" when the lump looks like
+nothing the classifier was trained on, ``score`` the posterior probability of that class (for
+"unknown": the share of the nearest class's training lumps that were even less typical).
+``ms`` is the time to detect and classify, without reading the file.
+
+With ``--belt-image`` the belt's background (light, vignetting, the belt's own spread) is
+learned from those frames of the empty or moving belt first, then updated slowly from every
+image detected; without it, each image's belt is estimated from that image alone.
 """
 from __future__ import annotations
 
@@ -32,21 +38,31 @@ def add_parser(subparsers) -> None:
     p.add_argument("--classifier", metavar="MODEL.json|module:attr",
                    help="classifier to use instead of the built-in model")
     p.add_argument("--no-classify", action="store_true", help="skip classification")
+    p.add_argument("--belt-image", action="append", default=[], metavar="FILE",
+                   help="a frame of the empty or moving belt to learn the background from "
+                        "(repeat the option for more frames)")
     p.add_argument("--contrast", type=float, default=None,
-                   help="grey levels from the belt level that count as material (default 20)")
+                   help="difference from the belt's grey, as a fraction of it, that counts as "
+                        "material (default 0.12)")
     p.add_argument("--min-area", type=float, default=None, metavar="PX",
                    help="smallest region reported, px² (default 8000)")
     p.add_argument("--belt-level", type=float, default=None, metavar="GREY",
                    help="belt grey level (default: estimated per image)")
     p.set_defaults(func=run)
+    add_train_parser(subparsers)
+
+
+def add_train_parser(subparsers) -> None:
+    from perception import train_cli
+    train_cli.add_parser(subparsers)
 
 
 def _settings(args):
     from perception.lumps import DetectorSettings
     s = DetectorSettings()
     if args.contrast is not None:
-        if not 0 < args.contrast < 255:
-            raise InputError(f"--contrast must be in (0, 255), got {args.contrast}")
+        if not 0 < args.contrast < 1:
+            raise InputError(f"--contrast must be in (0, 1), got {args.contrast}")
         s.contrast = args.contrast
     if args.min_area is not None:
         if args.min_area < 1:
@@ -69,6 +85,25 @@ def _classifier(args):
         except ValueError as exc:
             raise InputError(str(exc), source=args.classifier) from exc
     return default_classifier()
+
+
+def _grid(shape, settings) -> tuple[int, int]:
+    return (max(1, shape[0] // settings.scale), max(1, shape[1] // settings.scale))
+
+
+def _background(args, settings, shape):
+    """The belt model learned from ``--belt-image`` frames (all of the images' size), or None."""
+    if not args.belt_image:
+        return None
+    from perception.background import BeltBackground
+    frames = []
+    for path in args.belt_image:
+        img = read_grey(path)
+        if img.shape != shape:
+            raise InputError(f"belt image is {img.shape[1]}×{img.shape[0]} px, the images "
+                             f"{shape[1]}×{shape[0]} px", source=path)
+        frames.append(img)
+    return BeltBackground.learn(frames, settings.scale, settings.contrast, settings.k_sigma)
 
 
 def read_grey(path: str):
@@ -112,10 +147,14 @@ def run(args) -> int:
     settings = _settings(args)
     classifier = _classifier(args)
     images = [(path, read_grey(path)) for path in args.images]   # fail before any output
+    background = _background(args, settings, images[0][1].shape)
     lines = []
     for path, img in images:
+        if background is not None and background.mean.shape != _grid(img.shape, settings):
+            raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px, the belt images "
+                             "another size", source=path)
         t0 = time.perf_counter()
-        lumps = detect_lumps(img, settings, classifier)
+        lumps = detect_lumps(img, settings, classifier, background=background)
         ms = (time.perf_counter() - t0) * 1e3
         record = {"image": path, "ms": round(ms, 2), "detections": [d.as_dict() for d in lumps]}
         lines.append(json.dumps(record))

@@ -39,7 +39,8 @@ log = logging.getLogger(__name__)
 FEATURE_NAMES = (
     "grey",          # mean grey inside the lump, light taken out (grey levels at the belt's
                      # median light)
-    "contrast",      # |belt − lump| / belt: relative difference to the belt around it
+    "log_contrast",  # ln(|belt − lump| / belt), the relative difference to the belt around
+                     # it (floored at 1e-3); a log, so that belt-like regions (≈ 0) lie far out
     "grey_std",      # std of grey inside the lump (same scale as "grey")
     "fine_texture",  # mean |I(v+1, u) − I(v, u)| inside the lump: vertical neighbours, i.e.
                      # across the direction of motion blur (same scale as "grey")
@@ -394,8 +395,8 @@ def region_features(roi: np.ndarray, interior: np.ndarray, belt: float, light: f
                                               interior)) / n
     dark = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean - spread, cv2.CMP_LT),
                                             interior)) / n
-    return np.array([mean * light, abs(belt - mean) / max(belt, 1.0), std * light, fine * light,
-                     bright, dark])
+    contrast = max(abs(belt - mean) / max(belt, 1.0), 1e-3)
+    return np.array([mean * light, np.log(contrast), std * light, fine * light, bright, dark])
 
 
 def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape,
@@ -463,3 +464,33 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
         for lump, label, score in zip(lumps, labels, scores, strict=False):
             lump.cls, lump.score = str(label), float(score)
     return lumps
+
+
+def region_measure(image: np.ndarray, region: np.ndarray, origin: tuple[int, int],
+                   background: BeltBackground, s: DetectorSettings | None = None
+                   ) -> tuple[float, float, float, np.ndarray] | None:
+    """Centroid, area and :data:`FEATURE_NAMES` of a region given as a mask (labelled training
+    data, or any region offered to a classifier): ``region`` (h, w) uint8 is non-zero on the
+    region, its top-left pixel at ``origin`` (x0, y0) of ``image``; ``background`` the belt
+    model of the image. The same features as :func:`detect_lumps` gives (interior
+    ``feature_inset_px`` inside the outline; the whole region if that leaves < 16 pixels).
+    Returns (u, v, area_px, features) or None for an empty region."""
+    import cv2
+    s = s or DetectorSettings()
+    x0, y0 = origin
+    h, w = region.shape
+    roi = image[y0:y0 + h, x0:x0 + w]
+    mom = cv2.moments(region, binaryImage=True)
+    if mom["m00"] <= 0:
+        return None
+    u, v = mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0
+    k = 2 * s.feature_inset_px + 1
+    interior = cv2.erode(region, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    if cv2.countNonZero(interior) < 16:
+        interior = region
+    i = min(background.mean.shape[0] - 1, int(v // background.scale))
+    j = min(background.mean.shape[1] - 1, int(u // background.scale))
+    belt = float(background.mean[i, j])
+    belt_median = float(np.median(background.mean[::4, ::4]))
+    feats = region_features(roi, interior, belt, belt_median / max(belt, 1.0))
+    return u, v, float(mom["m00"]), feats

@@ -193,31 +193,50 @@ def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
     return out
 
 
-def bench_classifier(frames: int = 60) -> dict:
-    """Precision/recall of the default classifier on test frames (not the training seeds)."""
-    from perception.classify import default_classifier
-    from perception.evaluate import labelled_features, precision_recall
-    X, y, border = labelled_features(range(frames), LUMPS_PER_FRAME)
-    labels, _ = default_classifier().classify(X)
-    out = {"benchmark": "classifier", "frames": frames, "lumps": len(y),
-           "accuracy": float(np.mean(np.array(labels) == np.array(y)))}
-    for subset, sel in (("all", np.ones(len(y), bool)), ("complete", ~border),
-                        ("border", border)):
-        yt = [v for v, s in zip(y, sel, strict=False) if s]
-        yp = [v for v, s in zip(labels, sel, strict=False) if s]
-        for cls in ("coal", "gangue"):
-            p, r = precision_recall(yt, yp, cls)
-            out[f"{subset}_{cls}_precision"] = p
-            out[f"{subset}_{cls}_recall"] = r
-        out[f"{subset}_n"] = len(yt)
+CLASSIFIER_CONDITIONS = ("default", "uneven", "dark")
+
+
+def bench_classifier(frames: int = 30, folds: int = 5) -> dict:
+    """The classifier goals on rendered frames of every named condition (10 % touching):
+    k-fold accuracy of a model trained on detected lumps (whole frames held out); the shipped
+    model on the same frames (it was trained on seeds 1000…); and the share of belt regions
+    (:func:`perception.evaluate.background_features`) the shipped model calls ``unknown``."""
+    from perception.classify import UNKNOWN, default_classifier
+    from perception.evaluate import background_features, labelled_features
+    from perception.training import Labelled, confusion_report, cross_validate
+    X, y, border, frame = labelled_features(range(frames), LUMPS_PER_FRAME,
+                                            conditions=CLASSIFIER_CONDITIONS,
+                                            touching=TOUCHING_FRACTION)
+    data = Labelled(X, y, frame, [str(i) for i in range(int(frame.max()) + 1)])
+    out = {"benchmark": "classifier", "frames": frames * len(CLASSIFIER_CONDITIONS),
+           "conditions": list(CLASSIFIER_CONDITIONS), "lumps": len(y),
+           "kfold": cross_validate(data, folds)}
+    clf = default_classifier()
+    labels, _ = clf.classify(X)
+    out["shipped_model"] = confusion_report(y, labels, list(clf.classes))
+    out["shipped_model_complete"] = confusion_report(
+        [v for v, b in zip(y, border, strict=True) if not b],
+        [v for v, b in zip(labels, border, strict=True) if not b], list(clf.classes))
+    B = background_features(range(frames), CLASSIFIER_CONDITIONS)
+    belt_labels, _ = clf.classify(B)
+    out["belt_regions"] = len(B)
+    out["belt_regions_unknown"] = float(np.mean(np.array(belt_labels) == UNKNOWN))
+    out["goal_accuracy"], out["goal_unknown"] = 0.90, 0.95
     return out
 
 
-def train_classifier(frames: int = 80, path=None) -> dict:
+def train_classifier(frames: int = 60, path=None) -> dict:
+    """Fit the shipped model on detected lumps of seeds 1000… under every named condition."""
     from perception.classify import DEFAULT_MODEL_PATH, GaussianClassifier
     from perception.evaluate import labelled_features
-    X, y, _ = labelled_features(range(TRAIN_SEED0, TRAIN_SEED0 + frames), LUMPS_PER_FRAME)
+    seeds = range(TRAIN_SEED0, TRAIN_SEED0 + frames)
+    X, y, _, _ = labelled_features(seeds, LUMPS_PER_FRAME, conditions=CLASSIFIER_CONDITIONS,
+                                   touching=TOUCHING_FRACTION)
     clf = GaussianClassifier.fit(X, y)
+    clf.training = {"source": "rendered frames (python -m studies.bench.perception "
+                              "train-classifier)",
+                    "conditions": list(CLASSIFIER_CONDITIONS), "lumps": len(y),
+                    "seeds": [TRAIN_SEED0, TRAIN_SEED0 + frames - 1]}
     target = path or DEFAULT_MODEL_PATH
     clf.save(target)
     return {"benchmark": "train-classifier", "frames": frames, "lumps": len(y),
@@ -299,9 +318,9 @@ def main(argv=None) -> int:
                                        a.touching, a.background),
             "fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
             "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
-            "classifier": lambda: bench_classifier(a.frames or 60),
+            "classifier": lambda: bench_classifier(a.frames or 30),
             "charuco": lambda: bench_charuco(a.views, a.runs, not a.free_k3),
-            "train-classifier": lambda: train_classifier(a.frames or 80)}
+            "train-classifier": lambda: train_classifier(a.frames or 60)}
     order = (["belt", "centroid", "classifier", "charuco", "fps"] if a.which == "all"
              else [a.which])
     for name in order:

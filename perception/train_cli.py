@@ -1,0 +1,80 @@
+"""``sortcal train-classifier --images DIR --masks DIR --classes CLASSES.json -o MODEL.json``.
+
+Trains the lump classifier (:class:`perception.classify.GaussianClassifier`) on labelled
+images (:mod:`perception.training`): masks are PNGs named like their images, CLASSES.json maps
+a class name to its mask colour as RGB (``{"coal": [128, 0, 0], "gangue": [0, 128, 0]}``), each
+connected region of a class colour is one lump. Prints a k-fold report (whole images held
+out): accuracy, per-class precision/recall, confusion matrix, the share of held-out lumps the
+out-of-distribution test called ``unknown``; then fits on everything and writes MODEL.json
+(with the report in its ``training`` block) for ``sortcal detect --classifier MODEL.json``.
+"""
+from __future__ import annotations
+
+import argparse
+
+from calib.errors import InputError
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train-classifier", help="train the lump classifier on labelled images (masks)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--images", required=True, metavar="DIR", help="belt images")
+    p.add_argument("--masks", required=True, metavar="DIR",
+                   help="label masks: <image name>.png, same size, lumps painted in class colours")
+    p.add_argument("--classes", required=True, metavar="CLASSES.json",
+                   help='class name → mask colour RGB, e.g. {"coal": [128, 0, 0], ...}')
+    p.add_argument("-o", "--output", required=True, metavar="MODEL.json")
+    p.add_argument("--folds", type=int, default=5, help="k of the k-fold report (default 5)")
+    p.add_argument("--min-region-px", type=int, default=64, metavar="PX",
+                   help="ignore painted regions smaller than this (default 64 px²)")
+    p.add_argument("--ood-quantile", type=float, default=0.995,
+                   help="share of each class's training lumps inside its typical range; "
+                        "regions outside it for every class are 'unknown' (default 0.995)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=run)
+
+
+def format_report(report: dict) -> str:
+    lines = [f"k-fold ({report['folds']} folds, whole images held out): {report['n']} lumps, "
+             f"accuracy {report['accuracy']:.3f}, unknown {report['unknown_fraction']:.3f}"]
+    lines.append(f"  {'class':>10} {'n':>6} {'precision':>9} {'recall':>7}")
+    for c, r in report["per_class"].items():
+        p = "–" if r["precision"] is None else f"{r['precision']:.3f}"
+        q = "–" if r["recall"] is None else f"{r['recall']:.3f}"
+        lines.append(f"  {c:>10} {r['n']:>6} {p:>9} {q:>7}")
+    conf = report["confusion"]
+    lines.append("  confusion (rows true, columns predicted): " + " ".join(conf["columns"]))
+    for name, row in zip(conf["rows"], conf["matrix"], strict=True):
+        lines.append(f"  {name:>10} " + " ".join(f"{v:>7}" for v in row))
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    import json
+    import os
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from perception.classify import GaussianClassifier
+    from perception.training import cross_validate, load_labelled, read_classes
+    if not 0.5 < args.ood_quantile < 1:
+        raise InputError(f"--ood-quantile must be in (0.5, 1), got {args.ood_quantile}")
+    if args.min_region_px < 1:
+        raise InputError(f"--min-region-px must be ≥ 1, got {args.min_region_px}")
+    classes = read_classes(args.classes)
+    data = load_labelled(args.images, args.masks, classes, min_region_px=args.min_region_px,
+                         progress=not args.json)
+    missing = [c for c in classes if c not in data.labels]
+    if missing:
+        raise InputError(f"no labelled region of class {', '.join(missing)} in the masks",
+                         source=args.masks)
+    fit_kw = {"ood_quantile": args.ood_quantile}
+    try:
+        report = cross_validate(data, args.folds, **fit_kw)
+        model = GaussianClassifier.fit(data.features, data.labels, **fit_kw)
+    except ValueError as exc:
+        raise InputError(str(exc), source=args.images) from exc
+    model.training = {"images": len(data.images), "lumps": len(data.labels),
+                      "colours": {c: list(v) for c, v in classes.items()}, "kfold": report}
+    model.save(args.output)
+    print(json.dumps(report) if args.json else format_report(report), flush=True)
+    return 0

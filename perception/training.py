@@ -1,0 +1,197 @@
+"""Training a lump classifier from labelled images (``sortcal train-classifier``).
+
+A data set is a directory of images and a directory of masks: each mask is a PNG with the
+image's name (``frame_001.png`` for ``frame_001.jpg``) and its size, where a class's lumps are
+painted in that class's colour (CLASSES.json: ``{"coal": [128, 0, 0], "gangue": [0, 128, 0]}``,
+RGB); every other colour is background. Each connected region (8-neighbour) of a class colour
+is one labelled lump; regions smaller than ``min_region_px`` are ignored (stray paint).
+
+Features are those the detector computes (:func:`perception.lumps.region_measure`), from the
+labelled region and a belt model estimated from the rest of the image, so a model trained here
+sees what ``sortcal detect`` will give it. Colour images are converted to grey (the features
+are grey-level and texture).
+
+:func:`cross_validate` reports k-fold figures with whole images held out (lumps of one image
+share light and camera settings: holding out lumps one by one would flatter the model).
+"""
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calib.errors import InputError
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+
+
+@dataclass
+class Labelled:
+    """Labelled lumps: features (N, F), class names (N,), index of their image (N,)."""
+
+    features: np.ndarray
+    labels: list[str]
+    image_index: np.ndarray
+    images: list[str]
+
+
+def read_classes(path: str) -> dict[str, tuple[int, int, int]]:
+    """CLASSES.json → {name: (r, g, b)}; InputError naming the file and the class."""
+    try:
+        raw = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", source=path) from exc
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not JSON: {exc}", source=path) from exc
+    if not isinstance(raw, dict) or len(raw) < 2:
+        raise InputError("expected an object mapping at least two class names to RGB colours",
+                         source=path)
+    out = {}
+    for name, rgb in raw.items():
+        ok = (isinstance(rgb, list) and len(rgb) == 3
+              and all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 255
+                      for c in rgb))
+        if not ok:
+            raise InputError(f"class {name!r}: colour must be [r, g, b] integers 0–255, got "
+                             f"{rgb!r}", source=path)
+        if name == "unknown" or not name:
+            raise InputError(f"class name {name!r} is reserved or empty", source=path)
+        out[name] = tuple(rgb)
+    if len(set(out.values())) < len(out):
+        raise InputError("two classes share a colour", source=path)
+    return out
+
+
+def pair_files(images_dir: str, masks_dir: str) -> list[tuple[Path, Path]]:
+    """(image, mask) pairs: every image in ``images_dir`` with its ``<stem>.png`` mask."""
+    idir, mdir = Path(images_dir), Path(masks_dir)
+    for d, what in ((idir, "--images"), (mdir, "--masks")):
+        if not d.is_dir():
+            raise InputError(f"{what}: not a directory", source=str(d))
+    images = sorted(p for p in idir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not images:
+        raise InputError("no images (png, jpg, tif, bmp)", source=str(idir))
+    pairs = []
+    for img in images:
+        mask = mdir / (img.stem + ".png")
+        if not mask.is_file():
+            raise InputError(f"no mask for image {img.name} (expected {mask.name})",
+                             source=str(mdir))
+        pairs.append((img, mask))
+    return pairs
+
+
+def _read(path: Path, colour: bool) -> np.ndarray:
+    import cv2
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputError("cannot read as an image", source=str(path))
+    if img.dtype != np.uint8:
+        raise InputError(f"expected 8-bit pixels, got {img.dtype}", source=str(path))
+    return img
+
+
+def image_regions(grey: np.ndarray, mask_bgr: np.ndarray, classes: dict, settings,
+                  min_region_px: int) -> list[tuple[str, np.ndarray]]:
+    """(class, features) of every labelled region of one image."""
+    import cv2
+
+    from perception.background import BeltBackground, reduce
+    from perception.lumps import region_measure
+    painted = {name: np.all(mask_bgr == (b, g, r), axis=2).astype(np.uint8)
+               for name, (r, g, b) in classes.items()}
+    anything = np.zeros(grey.shape, np.uint8)
+    for m in painted.values():
+        anything |= m
+    sc = settings.scale
+    small = reduce(grey, sc)
+    h, w = small.shape
+    exclude = cv2.resize(anything.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0
+    model = BeltBackground.estimate(small, sc, settings.contrast, exclude=exclude)
+    out = []
+    for name, m in painted.items():
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        for k in range(1, n):
+            x, y, bw, bh, area = stats[k]
+            if area < min_region_px:
+                continue
+            region = (labels[y:y + bh, x:x + bw] == k).astype(np.uint8) * 255
+            measured = region_measure(grey, region, (int(x), int(y)), model, settings)
+            if measured is not None:
+                out.append((name, measured[3]))
+    return out
+
+
+def load_labelled(images_dir: str, masks_dir: str, classes: dict, settings=None,
+                  min_region_px: int = 64, progress: bool = False) -> Labelled:
+    """Features and labels of every labelled region of the data set."""
+    from perception.lumps import FEATURE_NAMES, DetectorSettings
+    settings = settings or DetectorSettings()
+    pairs = pair_files(images_dir, masks_dir)
+    feats, labels, index = [], [], []
+    iterator = pairs
+    if progress:
+        from tqdm import tqdm
+        iterator = tqdm(pairs, desc="images", unit="image")
+    for i, (img_path, mask_path) in enumerate(iterator):
+        grey, mask = _read(img_path, False), _read(mask_path, True)
+        if mask.shape[:2] != grey.shape:
+            raise InputError(f"mask is {mask.shape[1]}×{mask.shape[0]} px, its image "
+                             f"{img_path.name} {grey.shape[1]}×{grey.shape[0]} px",
+                             source=str(mask_path))
+        for name, f in image_regions(grey, mask, classes, settings, min_region_px):
+            feats.append(f)
+            labels.append(name)
+            index.append(i)
+    return Labelled(np.array(feats, float).reshape(-1, len(FEATURE_NAMES)), labels,
+                    np.array(index, int), [str(p[0]) for p in pairs])
+
+
+def confusion_report(true: list[str], predicted: list[str], classes: list[str]) -> dict:
+    """Accuracy, per-class precision/recall, confusion matrix (rows true, columns predicted,
+    with ``unknown`` as a last column), and the share labelled ``unknown``."""
+    from perception.classify import UNKNOWN
+    cols = list(classes) + [UNKNOWN]
+    t, p = np.asarray(true), np.asarray(predicted)
+    matrix = [[int(np.sum((t == a) & (p == b))) for b in cols] for a in classes]
+    per_class = {}
+    for c in classes:
+        tp = float(np.sum((t == c) & (p == c)))
+        per_class[c] = {"n": int(np.sum(t == c)),
+                        "precision": tp / np.sum(p == c) if np.sum(p == c) else None,
+                        "recall": tp / np.sum(t == c) if np.sum(t == c) else None}
+    return {"n": int(t.size), "accuracy": float(np.mean(t == p)) if t.size else None,
+            "unknown_fraction": float(np.mean(p == UNKNOWN)) if t.size else None,
+            "per_class": per_class, "confusion": {"rows": list(classes), "columns": cols,
+                                                  "matrix": matrix}}
+
+
+def cross_validate(data: Labelled, folds: int, seed: int = 0, **fit_kw) -> dict:
+    """k-fold figures with whole images held out: every lump is predicted by a model that did
+    not see its image. Needs at least ``folds`` images."""
+    from perception.classify import GaussianClassifier
+    n_images = len(data.images)
+    if folds < 2 or folds > n_images:
+        raise ValueError(f"--folds {folds}: need 2 ≤ folds ≤ the number of images "
+                         f"({n_images})")
+    order = np.random.default_rng(seed).permutation(n_images)
+    fold_of_image = np.empty(n_images, int)
+    fold_of_image[order] = np.arange(n_images) % folds
+    fold = fold_of_image[data.image_index]
+    y = np.asarray(data.labels)
+    predicted = np.empty(len(y), dtype=object)
+    for k in range(folds):
+        test = fold == k
+        if not test.any():
+            continue
+        model = GaussianClassifier.fit(data.features[~test], y[~test], **fit_kw)
+        predicted[test] = model.classify(data.features[test])[0]
+    classes = sorted(set(data.labels))
+    report = confusion_report(list(y), list(predicted), classes)
+    report["folds"] = folds
+    return report
