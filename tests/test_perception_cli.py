@@ -34,9 +34,9 @@ def test_detect_json(frame_file, capsys, tmp_path):
         assert set(d) == {"u", "v", "area_px", "radius_px", "extent_px", "border", "class", "score"}
         assert d["extent_px"] >= d["radius_px"] > 0
         assert d["u"] == pytest.approx(lump.u, abs=1e-3) and d["border"] == lump.border
-        assert d["class"] in ("coal", "gangue") and 0.5 <= d["score"] <= 1.0
+        assert d["class"] in ("coal", "gangue", "unknown") and 0.0 <= d["score"] <= 1.0
         assert d["border"] == truth[lump.u].cut
-    assert [json.loads(l) for l in out.read_text().splitlines()][1]["image"] == path
+    assert [json.loads(x) for x in out.read_text().splitlines()][1]["image"] == path
 
 
 def test_detect_table(frame_file, capsys):
@@ -54,6 +54,8 @@ def test_bad_input_exit_status_2(tmp_path, capsys, frame_file):
     assert "not-an-image.png" in err and "cannot read" in err
     assert main(["detect", str(tmp_path / "missing.png")]) == 2
     assert main(["detect", frame_file[1], "--contrast", "-3"]) == 2
+    assert main(["detect", frame_file[1], "--contrast", "20"]) == 2      # a fraction now
+    assert main(["detect", frame_file[1], "--belt-image", str(tmp_path / "none.png")]) == 2
     assert main(["detect", frame_file[1], "--classifier", "nope"]) == 2
     import numpy as np
     deep = tmp_path / "deep.png"

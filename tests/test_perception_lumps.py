@@ -91,4 +91,74 @@ def test_plugged_in_classifier_is_used():
 
     frame = render_belt_frame(3, 6)
     lumps = detect_lumps(frame.image, classifier=Constant())
-    assert lumps and all(l.cls == "gangue" and l.score == 0.5 for l in lumps)
+    assert lumps and all(d.cls == "gangue" and d.score == 0.5 for d in lumps)
+
+
+# ---------------------------------------------------------------- real-belt conditions
+
+def _learned(look):
+    from perception.background import BeltBackground
+    from perception.render import render_empty_belt
+    return BeltBackground.learn(render_empty_belt(900 + i, appearance=look) for i in range(6))
+
+
+@pytest.mark.parametrize("name", ["uneven", "dark"])
+def test_uneven_light_and_dark_belt_with_a_learned_background(name):
+    from perception.render import conditions
+    look = conditions(name)
+    model = _learned(look)
+    plain = []
+    for seed in range(110, 113):
+        frame = render_belt_frame(seed, 12, appearance=look)
+        matches, missed = match_lumps(frame, detect_lumps(frame.image, background=model))
+        assert all(m.truth is not None for m in matches), "no false lumps"
+        assert not [t for t in missed if not t.cut], "every complete lump found"
+        plain += [m.centroid_error_px for m in matches
+                  if not m.truth.cut and not m.truth.textured]
+    assert len(plain) >= 8
+    assert max(plain) <= 0.3
+    assert model.frames == 6 + 3                   # learned, then updated by every frame
+
+
+def test_touching_pairs_are_split():
+    from perception.render import conditions
+    look = conditions("uneven")
+    pairs = split = 0
+    for seed in (120, 121):
+        frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.3)
+        matches, _ = match_lumps(frame, detect_lumps(frame.image))
+        hit = {m.truth.index for m in matches if m.truth is not None}
+        for t in frame.lumps:
+            if t.touching is not None and t.index < t.touching:
+                pairs += 1
+                split += t.index in hit and t.touching in hit
+    assert pairs >= 3 and split == pairs
+
+
+def test_split_region_two_discs_versus_one_irregular_lump():
+    from perception.lumps import split_region
+    v, u = np.mgrid[0:120, 0:200]
+    pair = (((u - 60) ** 2 + (v - 60) ** 2 < 45 ** 2)
+            | ((u - 128) ** 2 + (v - 60) ** 2 < 24 ** 2)).astype(np.uint8) * 255
+    labels, n = split_region(pair, 0.75)
+    assert n == 2
+    assert {labels[60, 60], labels[60, 135]} == {1, 2}
+    theta = np.arctan2(v - 60, u - 100)
+    r = 50 * (1 + 0.1 * np.cos(3 * theta) + 0.05 * np.sin(5 * theta))
+    blob = (np.hypot((u - 100) / 1.5, v - 60) < r).astype(np.uint8) * 255
+    assert split_region(blob, 0.75)[1] == 1
+
+
+def test_background_model_learns_the_light_and_follows_it():
+    from perception.background import reduce
+    from perception.render import conditions, illumination_field, render_empty_belt
+    look = conditions("uneven")
+    model = _learned(look)
+    light = reduce((illumination_field((2048, 2592), look) * 100).astype(np.uint8), 4) / 100
+    ratio = model.mean / (look.belt_level * light)
+    assert np.percentile(np.abs(ratio - 1), 95) < 0.03      # the flat field, to 3 %
+    brighter = np.clip(render_empty_belt(950, appearance=look).astype(float) * 1.1, 0, 255)
+    before = float(model.mean.mean())
+    for _ in range(20):
+        model.update(reduce(brighter.astype(np.uint8), 4), np.zeros(model.mean.shape, np.uint8))
+    assert model.mean.mean() > before * 1.05                 # slow, but it follows
