@@ -140,12 +140,18 @@ class BeltBackground:
         rel = cv2.multiply(self.mean, self.mean, scale=contrast * contrast)
         return cv2.max(rel, cv2.multiply(self.var, k_sigma * k_sigma))
 
-    def foreground(self, small: np.ndarray, contrast: float, k_sigma: float) -> np.ndarray:
-        """Cells (h, w) uint8 ∈ {0, 255} that are not belt."""
+    def foreground(self, small: np.ndarray, contrast: float, k_sigma: float,
+                   also: float | None = None):
+        """Cells (h, w) uint8 ∈ {0, 255} that are not belt; with ``also`` = f, also those
+        for the threshold scaled by f (a pair of masks: same differences, one pass)."""
         import cv2
         d = cv2.subtract(small, self.mean)
-        return cv2.compare(cv2.multiply(d, d), self._threshold_sq(contrast, k_sigma),
-                           cv2.CMP_GT)
+        d2 = cv2.multiply(d, d)
+        t2 = self._threshold_sq(contrast, k_sigma)
+        mask = cv2.compare(d2, t2, cv2.CMP_GT)
+        if also is None:
+            return mask
+        return mask, cv2.compare(d2, cv2.multiply(t2, also * also), cv2.CMP_GT)
 
     def update(self, small: np.ndarray, foreground: np.ndarray, guard_cells: int = 2) -> None:
         """Blend the belt cells of a reduced frame in (cells within ``guard_cells`` of the

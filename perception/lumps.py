@@ -223,8 +223,7 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     elif background.mean.shape != small.shape or background.scale != s.scale:
         raise ValueError(f"belt background {background.mean.shape} at 1/{background.scale} "
                          f"does not fit a {image.shape} frame at 1/{s.scale}")
-    strong = background.foreground(small, s.contrast, s.k_sigma)
-    weak = background.foreground(small, s.weak * s.contrast, s.weak * s.k_sigma)
+    strong, weak = background.foreground(small, s.contrast, s.k_sigma, also=s.weak)
     mask = hysteresis(weak, strong, s.weak_reach_cells)
     if s.close_cells:
         k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
