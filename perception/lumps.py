@@ -114,8 +114,8 @@ class Coarse:
     """One frame on the segmentation grid: ``small`` reduced grey, ``belt`` its belt grey
     (model), ``lump`` the local grey of nearby lump interiors (belt grey where none) and
     ``near`` how much interior is near (0–1), all (h, w) float32; ``mask`` (h, w) uint8
-    material (strong cut plus the weak cells next to it, closed) and ``strong`` the strong cut
-    (not closed)."""
+    material (strong cut plus the weak cells next to it) and ``strong`` the strong cut, both
+    after the closing."""
 
     small: np.ndarray
     belt: np.ndarray
@@ -227,6 +227,7 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     mask = hysteresis(weak, strong, s.weak_reach_cells)
     if s.close_cells:
         k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
+        strong = cv2.morphologyEx(strong, cv2.MORPH_CLOSE, k)
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
     lump, near = lump_level(small, strong, background.mean)
     return Coarse(small, background.mean, lump, near, mask, strong, s.scale), background
@@ -296,31 +297,32 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     cut_c = np.clip(np.rint(0.5 * (belt_c + lump_c)), 0, 255).astype(np.uint8)
     cut = cv2.resize(cut_c, (region.shape[1] * sc, region.shape[0] * sc),
                      interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
-    faint_c = np.clip(np.rint(belt_c + s.vein_level * (lump_c - belt_c)), 0, 255)
-    faint = cv2.resize(faint_c.astype(np.uint8), (region.shape[1] * sc, region.shape[0] * sc),
-                       interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+    grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
-    # the core comes from the strong cut as it is (closed, it would bridge the wedge of belt
-    # between two touching lumps); veins may use the closed one (they are never belt-grey)
-    closed = cv2.morphologyEx(strong, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    masks = (roi, cut, faint, _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape),
-             core, _up(closed, sc, shape))
-    brighter = lump_c > belt_c
-    if 0.05 < float(np.mean(brighter[inside])) < 0.95:     # a dark and a light lump touch
-        light = _up(brighter.astype(np.uint8) * 255, sc, shape)
-        refined = cv2.bitwise_or(cv2.bitwise_and(recut(*masks, cv2.CMP_GT, s), light),
-                                 cv2.bitwise_and(recut(*masks, cv2.CMP_LT, s),
-                                                 cv2.bitwise_not(light)))
-    else:
-        refined = recut(*masks, cv2.CMP_LT if darker else cv2.CMP_GT, s)
+    op = cv2.CMP_LT if darker else cv2.CMP_GT
+    edge = cv2.bitwise_and(cv2.compare(roi, cut, op), grown)
+    refined = cv2.bitwise_or(edge, core)
+    if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
+        faint_c = belt_c + s.vein_level * (lump_c - belt_c)
+        faint_c = np.clip(np.rint(faint_c), 0, 255).astype(np.uint8)
+        faint = cv2.resize(faint_c, (region.shape[1] * sc, region.shape[0] * sc),
+                           interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+        kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
+        veins = cv2.erode(cv2.bitwise_and(cv2.compare(roi, faint, op), grown), kv)
+        veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
+        refined = cv2.bitwise_or(refined, veins)
+    if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
+        kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
+        refined = cv2.bitwise_and(cv2.morphologyEx(refined, cv2.MORPH_CLOSE, kc), grown)
+    refined = fill_holes(refined)
     labels_c, n = split_region(region, s.split_saddle)
     parts = None
     if n > 1:
         parts = _up(labels_c.astype(np.uint8), sc, shape)
         parts[refined == 0] = 0
         if n == 2:
-            parts = settle_by_grey(roi, refined, cut_at_neck(refined, parts, 6 * sc))
+            parts = cut_at_neck(refined, parts, 6 * sc)
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
 
@@ -363,56 +365,6 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float) -> np.nd
     line = (refined > 0) & (out == 0)
     out[line] = parts[line]
     return out
-
-
-def settle_by_grey(roi: np.ndarray, refined: np.ndarray, parts: np.ndarray,
-                   band_px: int = 12, min_step: float = 12.0) -> np.ndarray:
-    """Move the line between two touching lumps (``parts`` ∈ {0, 1, 2}) to where the grey
-    changes, when their greys differ by more than ``min_step``: pixels within ``band_px`` of
-    the line go to the lump whose grey (median of a strip beyond the band) is nearer that of
-    the smoothed image. Lumps of one grey keep the geometric line."""
-    import cv2
-    edge = cv2.morphologyEx((parts == 1).astype(np.uint8), cv2.MORPH_GRADIENT,
-                            np.ones((3, 3), np.uint8)) > 0
-    edge &= cv2.dilate((parts == 2).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    if not edge.any():
-        return parts
-    dist = cv2.distanceTransform(np.where(edge, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
-    strip = (dist > band_px) & (dist <= 2.5 * band_px)
-    levels = []
-    for p in (1, 2):
-        sel = strip & (parts == p)
-        if sel.sum() < 50:
-            return parts
-        levels.append(float(np.median(roi[sel])))
-    if abs(levels[0] - levels[1]) < min_step:
-        return parts
-    smooth = cv2.GaussianBlur(roi, (0, 0), 1.5).astype(np.float32)
-    band = (dist <= band_px) & (refined > 0)
-    nearer_1 = np.abs(smooth - levels[0]) <= np.abs(smooth - levels[1])
-    out = parts.copy()
-    out[band] = np.where(nearer_1[band], 1, 2)
-    return out
-
-
-def recut(roi: np.ndarray, cut: np.ndarray, faint: np.ndarray, grown: np.ndarray,
-          core: np.ndarray, strong: np.ndarray, op: int, s: DetectorSettings) -> np.ndarray:
-    """The lump's pixels in its ROI (uint8 masks of the ROI's shape; ``op`` = CMP_LT for a lump
-    darker than the belt): the edge cut at half height (``cut``) inside ``grown``, plus the
-    ``core`` (glints and veins there stay lump), plus veins (past ``faint``,
-    ``vein_margin_px`` from anything that is not, inside the ``strong`` cut); notches closed,
-    holes filled."""
-    import cv2
-    refined = cv2.bitwise_or(cv2.bitwise_and(cv2.compare(roi, cut, op), grown), core)
-    beyond_faint = cv2.bitwise_and(cv2.compare(roi, faint, op), grown)
-    if s.vein_margin_px:
-        kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
-        veins = cv2.bitwise_and(cv2.erode(beyond_faint, kv), strong)
-        refined = cv2.bitwise_or(refined, veins)
-    if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
-        kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
-        refined = cv2.bitwise_and(cv2.morphologyEx(refined, cv2.MORPH_CLOSE, kc), grown)
-    return fill_holes(refined)
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
