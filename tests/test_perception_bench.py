@@ -22,3 +22,23 @@ def test_frame_time_goal():
     from studies.bench.perception import bench_fps
     result = bench_fps(frames=10, repeats=3)
     assert result["cpu_median_ms"] <= 44.0
+
+
+def test_belt_goals_that_are_met():
+    # issue 13: lumps found, false lumps, touching pairs split, plain lumps' centroids. The
+    # centroid goal over *all* complete lumps (veined and touching ones too) is missed: see
+    # docs/bench-perception.md; it is not asserted here.
+    from studies.bench.perception import bench_belt
+    result = bench_belt(frames=10)
+    for name in ("default", "uneven", "dark"):
+        r = result[name]
+        assert r["found_fraction"] >= 0.99 and r["false_lumps"] == 0
+        assert r["split_fraction"] >= 0.95
+        assert r["plain_p95_px"] <= 0.3
+
+
+def test_classifier_goals():
+    from studies.bench.perception import bench_classifier
+    result = bench_classifier(frames=10, folds=5)
+    assert result["kfold"]["accuracy"] >= 0.90
+    assert result["belt_regions_unknown"] >= 0.95
