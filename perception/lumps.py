@@ -326,11 +326,13 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
 
-def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float) -> np.ndarray:
+def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, band: float = 3.0
+                ) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split along the
     straight line between the two deepest notches of their joint outline that lie within
-    ``near_px`` of the coarse dividing line: where two outlines meet, the joint outline turns
-    inwards on both sides of the contact. Unchanged if two such notches are not found."""
+    ``near_px`` of the coarse dividing line (where two outlines meet, the joint outline turns
+    inwards on both sides of the contact): pixels within ``band`` × ``near_px`` of that
+    segment go to the lump on their side of it. Unchanged if two such notches are not found."""
     import cv2
     contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     outline = max(contours, key=len)
@@ -343,27 +345,39 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float) -> np.nd
         return parts
     k3 = np.ones((3, 3), np.uint8)
     divide = (parts == 1) & (cv2.dilate((parts == 2).astype(np.uint8), k3) > 0)
-    line_dist = cv2.distanceTransform(np.where(divide, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
+    dv, du = np.nonzero(divide)
+    if not len(du):
+        return parts
     pts = outline.reshape(-1, 2)
     notches = []
     for _s, _e, far, depth in defects.reshape(-1, 4):
         x, y = pts[far]
-        if line_dist[y, x] <= near_px:
+        if np.min((du - x) ** 2 + (dv - y) ** 2) <= near_px ** 2:
             notches.append((depth, int(x), int(y)))
     if len(notches) < 2:
         return parts
     notches.sort(reverse=True)
     (_, xa, ya), (_, xb, yb) = notches[:2]
-    cut = refined.copy()
-    cv2.line(cut, (xa, ya), (xb, yb), 0, thickness=2)
-    n, comp = cv2.connectedComponents(cut, connectivity=4)
-    out = np.zeros_like(parts)
-    for k in range(1, n):
-        sel = comp == k
-        votes = np.bincount(parts[sel], minlength=3)[1:]
-        out[sel] = 1 + int(np.argmax(votes))
-    line = (refined > 0) & (out == 0)
-    out[line] = parts[line]
+    # pixels near the segment between the notches go to the side of its line
+    # they lie on; each side is the lump most of its pixels already belong to
+    h, w = parts.shape
+    reach = band * near_px
+    x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
+    y0, y1 = max(0, min(ya, yb) - int(reach)), min(h, max(ya, yb) + int(reach) + 1)
+    v, u = np.mgrid[y0:y1, x0:x1]
+    dx, dy = float(xb - xa), float(yb - ya)
+    length2 = max(dx * dx + dy * dy, 1.0)
+    t = np.clip(((u - xa) * dx + (v - ya) * dy) / length2, 0.0, 1.0)
+    near = (u - xa - t * dx) ** 2 + (v - ya - t * dy) ** 2 <= reach ** 2
+    window = parts[y0:y1, x0:x1]
+    near &= window > 0
+    side = (dx * (v - ya) - dy * (u - xa)) > 0
+    out = parts.copy()
+    for s_ in (True, False):
+        sel = near & (side == s_)
+        if sel.any():
+            votes = np.bincount(window[sel], minlength=3)[1:]
+            out[y0:y1, x0:x1][sel] = 1 + int(np.argmax(votes))
     return out
 
 
