@@ -1,0 +1,336 @@
+"""Benchmarks of the perception goals, measured on rendered images against their ground truth.
+
+    python -m studies.bench.perception all            # belt, fps, centroid, classifier, charuco
+    python -m studies.bench.perception belt [--frames 40 --touching 0.1 --background learned]
+    python -m studies.bench.perception fps [--frames 20 --repeats 5]
+    python -m studies.bench.perception centroid [--frames 60]
+    python -m studies.bench.perception classifier [--frames 60]
+    python -m studies.bench.perception charuco [--views 15 --runs 5]
+    python -m studies.bench.perception train-classifier   # writes perception/models/lump_classifier.json
+
+Timing runs on one core: OpenCV single-threaded and OPENBLAS_NUM_THREADS=1 (the load average
+is printed with the figures: other jobs on a shared machine slow it down).
+Seeds: test frames use seeds 0…, training frames 1000…, so the classifier is never scored
+on the frames it was fitted on.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+TRAIN_SEED0 = 1000
+LUMPS_PER_FRAME = 12      # lumps attempted per frame (≈ 8 land in view)
+
+
+def single_core() -> str:
+    """Run OpenCV single-threaded (with OPENBLAS_NUM_THREADS=1 the process then computes on
+    one core at a time). Not pinned to a CPU: on a shared machine, pinning to a busy CPU
+    measured the other job, not this one. Returns a note with the load average."""
+    import cv2
+    cv2.setNumThreads(1)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return (f"single thread (cv2.setNumThreads(1)), {os.cpu_count()} CPUs, "
+            f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at start")
+
+
+def bench_fps(frames: int = 20, repeats: int = 5, lumps: int = LUMPS_PER_FRAME) -> dict:
+    """Per-frame time of detect_lumps + classification on full-size 2592×2048 frames
+    (already in memory, as from the camera driver: no file decoding)."""
+    from perception.classify import default_classifier
+    from perception.lumps import detect_lumps
+    from perception.render import render_belt_frame
+    note = single_core()
+    clf = default_classifier()
+    images = [render_belt_frame(seed, lumps).image for seed in range(frames)]
+    detect_lumps(images[0], classifier=clf)          # warm-up
+    times, cpu_times, counts = [], [], []
+    for _ in range(repeats):
+        for img in images:
+            c0, t0 = time.process_time(), time.perf_counter()
+            lumps = detect_lumps(img, classifier=clf)
+            times.append((time.perf_counter() - t0) * 1e3)
+            cpu_times.append((time.process_time() - c0) * 1e3)
+            counts.append(len(lumps))
+    t = np.array(times)
+    return {"benchmark": "fps", "image_size": list(images[0].shape[::-1]), "frames": frames,
+            "repeats": repeats, "lumps_per_frame_mean": float(np.mean(counts)),
+            "median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
+            "max_ms": float(t.max()), "fps_at_median": float(1e3 / np.median(t)),
+            "cpu_median_ms": float(np.median(cpu_times)),
+            "goal_ms": 44.0, "goal_met": bool(np.median(t) <= 44.0), "threads": note}
+
+
+def bench_centroid(frames: int = 60, exposure_ms: float = 1.0, noise: float = 2.0) -> dict:
+    """Centroid error of complete lumps; border flags of cut lumps."""
+    from perception.render import Appearance
+    look = Appearance(exposure_ms=exposure_ms, noise_sigma=noise)
+    from perception.evaluate import match_lumps
+    from perception.lumps import detect_lumps
+    from perception.render import render_belt_frame
+    errors, cut_as_complete, complete_as_border, false_pos, missed_complete = [], 0, 0, 0, 0
+    n_cut = 0
+    for seed in range(frames):
+        frame = render_belt_frame(seed, LUMPS_PER_FRAME, appearance=look)
+        matches, missed = match_lumps(frame, detect_lumps(frame.image))
+        missed_complete += sum(1 for t in missed if not t.cut)
+        for m in matches:
+            if m.truth is None:
+                false_pos += 1
+            elif m.truth.cut:
+                n_cut += 1
+                cut_as_complete += int(not m.lump.border)
+            else:
+                errors.append(m.centroid_error_px)
+                complete_as_border += int(m.lump.border)
+    e = np.array(errors)
+    return {"benchmark": "centroid", "frames": frames, "exposure_ms": exposure_ms,
+            "motion_blur_px": round(frame.motion_blur_px, 2), "noise_sigma": noise,
+            "complete_lumps": int(e.size),
+            "error_px_mean": float(e.mean()), "error_px_median": float(np.median(e)),
+            "error_px_p95": float(np.percentile(e, 95)), "error_px_max": float(e.max()),
+            "goal_px": 0.3, "goal_met": bool(e.max() <= 0.3 and cut_as_complete == 0),
+            "cut_lumps_detected": n_cut, "cut_reported_complete": cut_as_complete,
+            "complete_flagged_border": complete_as_border, "false_positives": false_pos,
+            "complete_lumps_missed": missed_complete}
+
+
+BELT_SEED0 = 5000         # empty-belt frames the background model learns from
+TOUCHING_FRACTION = 0.1
+
+
+def belt_model(conditions: str, frames: int = 10):
+    """A background model learned from ``frames`` empty-belt frames under ``conditions``."""
+    from perception.background import BeltBackground
+    from perception.render import conditions as named, render_empty_belt
+    look = named(conditions)
+    return BeltBackground.learn(render_empty_belt(BELT_SEED0 + i, appearance=look)
+                                for i in range(frames))
+
+
+class BeltScore:
+    """Running tallies of :func:`bench_belt` for one set of conditions."""
+
+    def __init__(self):
+        self.errors = {"plain": [], "veined": [], "touching": []}
+        self.found = self.reportable = self.false = 0
+        self.pairs = self.pairs_split = 0
+        self.wall_ms, self.cpu_ms = [], []
+
+    def add(self, frame, lumps, min_area_px: float) -> None:
+        from perception.evaluate import match_lumps
+        matches, _ = match_lumps(frame, lumps)
+        visible_area = np.bincount(frame.labels.ravel(), minlength=len(frame.lumps) + 1)[1:]
+        hit = {m.truth.index for m in matches if m.truth is not None}
+        self.false += sum(m.truth is None for m in matches)
+        for t in frame.lumps:
+            if t.visible and visible_area[t.index] >= min_area_px:
+                self.reportable += 1
+                self.found += t.index in hit
+        for m in matches:
+            if m.truth is not None and not m.truth.cut:
+                kind = ("touching" if m.truth.touching is not None
+                        else "veined" if m.truth.textured else "plain")
+                self.errors[kind].append(m.centroid_error_px)
+        for t in frame.lumps:
+            if t.touching is not None and t.index < t.touching:
+                self.pairs += 1
+                self.pairs_split += t.index in hit and t.touching in hit
+
+    def summary(self) -> dict:
+        out = {}
+        every = [e for v in self.errors.values() for e in v]
+        for kind, errs in [("complete", every), *self.errors.items()]:
+            e = np.asarray(errs)
+            out[f"{kind}_n"] = int(e.size)
+            if e.size:
+                out[f"{kind}_p95_px"] = float(np.percentile(e, 95))
+                out[f"{kind}_max_px"] = float(e.max())
+        out.update(found=self.found, reportable=self.reportable,
+                   found_fraction=self.found / max(self.reportable, 1),
+                   false_lumps=self.false, touching_pairs=self.pairs,
+                   pairs_split=self.pairs_split,
+                   split_fraction=self.pairs_split / max(self.pairs, 1),
+                   median_ms=float(np.median(self.wall_ms)),
+                   cpu_median_ms=float(np.median(self.cpu_ms)))
+        return out
+
+
+def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
+               touching: float = TOUCHING_FRACTION, background: str = "learned") -> dict:
+    """The real-belt goals on rendered frames under each set of ``conditions``: centroid
+    errors of complete lumps (plain, veined, touching), lumps found (of those with at least
+    ``min_area_px`` in view), false lumps, touching pairs split, time per frame (detection +
+    background update, one thread). ``background``: "learned" (10 empty-belt frames, then
+    updated by every frame) or "frame" (estimated from each frame alone)."""
+    from perception.lumps import DetectorSettings, detect_lumps
+    from perception.render import conditions as named, render_belt_frame
+    note = single_core()
+    settings = DetectorSettings()
+    out = {"benchmark": "belt", "frames_per_condition": frames, "touching_fraction": touching,
+           "background": background, "threads": note}
+    for name in tqdm(conditions, desc="conditions"):
+        look = named(name)
+        model = belt_model(name) if background == "learned" else None
+        score = BeltScore()
+        for seed in range(frames):
+            frame = render_belt_frame(seed, LUMPS_PER_FRAME, appearance=look,
+                                      touching_fraction=touching)
+            c0, t0 = time.process_time(), time.perf_counter()
+            lumps = detect_lumps(frame.image, settings, background=model)
+            score.wall_ms.append((time.perf_counter() - t0) * 1e3)
+            score.cpu_ms.append((time.process_time() - c0) * 1e3)
+            score.add(frame, lumps, settings.min_area_px)
+        out[name] = score.summary()
+    return out
+
+
+CLASSIFIER_CONDITIONS = ("default", "uneven", "dark")
+
+
+def bench_classifier(frames: int = 30, folds: int = 5) -> dict:
+    """The classifier goals on rendered frames of every named condition (10 % touching):
+    k-fold accuracy of a model trained on detected lumps (whole frames held out); the shipped
+    model on the same frames (it was trained on seeds 1000…); and the share of belt regions
+    (:func:`perception.evaluate.background_features`) the shipped model calls ``unknown``."""
+    from perception.classify import UNKNOWN, default_classifier
+    from perception.evaluate import background_features, labelled_features
+    from perception.training import Labelled, confusion_report, cross_validate
+    X, y, border, frame = labelled_features(range(frames), LUMPS_PER_FRAME,
+                                            conditions=CLASSIFIER_CONDITIONS,
+                                            touching=TOUCHING_FRACTION)
+    data = Labelled(X, y, frame, [str(i) for i in range(int(frame.max()) + 1)])
+    out = {"benchmark": "classifier", "frames": frames * len(CLASSIFIER_CONDITIONS),
+           "conditions": list(CLASSIFIER_CONDITIONS), "lumps": len(y),
+           "kfold": cross_validate(data, folds)}
+    clf = default_classifier()
+    labels, _ = clf.classify(X)
+    out["shipped_model"] = confusion_report(y, labels, list(clf.classes))
+    out["shipped_model_complete"] = confusion_report(
+        [v for v, b in zip(y, border, strict=True) if not b],
+        [v for v, b in zip(labels, border, strict=True) if not b], list(clf.classes))
+    B = background_features(range(frames), CLASSIFIER_CONDITIONS)
+    belt_labels, _ = clf.classify(B)
+    out["belt_regions"] = len(B)
+    out["belt_regions_unknown"] = float(np.mean(np.array(belt_labels) == UNKNOWN))
+    out["goal_accuracy"], out["goal_unknown"] = 0.90, 0.95
+    return out
+
+
+def train_classifier(frames: int = 60, path=None) -> dict:
+    """Fit the shipped model on detected lumps of seeds 1000… under every named condition."""
+    from perception.classify import DEFAULT_MODEL_PATH, GaussianClassifier
+    from perception.evaluate import labelled_features
+    seeds = range(TRAIN_SEED0, TRAIN_SEED0 + frames)
+    X, y, _, _ = labelled_features(seeds, LUMPS_PER_FRAME, conditions=CLASSIFIER_CONDITIONS,
+                                   touching=TOUCHING_FRACTION)
+    clf = GaussianClassifier.fit(X, y)
+    clf.training = {"source": "rendered frames (python -m studies.bench.perception "
+                              "train-classifier)",
+                    "conditions": list(CLASSIFIER_CONDITIONS), "lumps": len(y),
+                    "seeds": [TRAIN_SEED0, TRAIN_SEED0 + frames - 1]}
+    target = path or DEFAULT_MODEL_PATH
+    clf.save(target)
+    return {"benchmark": "train-classifier", "frames": frames, "lumps": len(y),
+            "seeds": [TRAIN_SEED0, TRAIN_SEED0 + frames - 1], "written": str(target)}
+
+
+def charuco_run(n_views: int, seed: int, camera=None, px_per_mm: float = 8.0, fix_k3=True):
+    """Render ``n_views`` ChArUco views, detect, calibrate; returns (result, truth camera)."""
+    from perception.camera import demo_camera
+    from perception.charuco import BoardSpec, calibrate_intrinsics, detect_charuco, make_detector
+    from perception.render import random_board_poses, render_charuco_view
+    board = BoardSpec()
+    camera = camera or demo_camera()
+    detector = make_detector(board)
+    poses = random_board_poses(n_views, board, camera, seed=seed)
+    detections = [detect_charuco(render_charuco_view(board, camera, r, t, seed=seed * 100 + i,
+                                                     px_per_mm=px_per_mm)[0], board, detector)
+                  for i, (r, t) in enumerate(poses)]
+    return calibrate_intrinsics(detections, board, camera.image_size, fix_k3=fix_k3), camera
+
+
+def bench_charuco(views: int = 15, runs: int = 5, fix_k3: bool = True) -> dict:
+    """Focal-length recovery from ``views`` rendered views, repeated over ``runs`` pose sets."""
+    rows = []
+    for run in range(runs):
+        res, cam = charuco_run(views, seed=run, fix_k3=fix_k3)
+        K, K0 = res.camera.K, cam.K
+        rows.append({"run": run, "views_used": res.n_views, "corners": res.n_corners,
+                     "rms_px": res.rms_px,
+                     "fx_error_pct": 100 * (K[0, 0] / K0[0, 0] - 1),
+                     "fy_error_pct": 100 * (K[1, 1] / K0[1, 1] - 1),
+                     "cx_error_px": K[0, 2] - K0[0, 2], "cy_error_px": K[1, 2] - K0[1, 2],
+                     "k1_error": res.camera.dist[0] - cam.dist[0],
+                     "fx_std_pct": 100 * res.std["fx"] / K0[0, 0]})
+    worst = max(max(abs(r["fx_error_pct"]), abs(r["fy_error_pct"])) for r in rows)
+    return {"benchmark": "charuco", "views": views, "k3": "fixed at 0" if fix_k3 else "free",
+            "runs": rows,
+            "worst_focal_error_pct": worst, "goal_pct": 0.2, "goal_met": bool(worst <= 0.2),
+            "camera": "docs/spec.md §7 camera with distortion " + str([float(d) for d in cam.dist])}
+
+
+def _print(result: dict) -> None:
+    name = result["benchmark"]
+    print(f"== {name}")
+    for k, v in result.items():
+        if k == "runs":
+            for r in v:
+                print("   " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}"
+                                        for a, b in r.items()))
+        elif isinstance(v, dict):
+            print(f"   {k}: " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}"
+                                         for a, b in v.items()))
+        elif k != "benchmark":
+            print(f"   {k}: {v:.4g}" if isinstance(v, float) else f"   {k}: {v}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m studies.bench.perception", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("which", choices=["all", "belt", "fps", "centroid", "classifier", "charuco",
+                                     "train-classifier"])
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--views", type=int, default=15)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--lumps", type=int, default=LUMPS_PER_FRAME, help="fps: lumps per frame")
+    p.add_argument("--exposure-ms", type=float, default=1.0, help="centroid: exposure")
+    p.add_argument("--noise", type=float, default=2.0, help="centroid: sensor noise σ")
+    p.add_argument("--free-k3", action="store_true", help="charuco: also estimate k3")
+    p.add_argument("--touching", type=float, default=TOUCHING_FRACTION,
+                   help="belt: share of lumps placed touching another")
+    p.add_argument("--background", choices=["learned", "frame"], default="learned",
+                   help="belt: background model learned from belt frames, or per frame")
+    p.add_argument("--conditions", default="default,uneven,dark",
+                   help="belt: comma-separated named conditions (perception.render.conditions)")
+    p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
+    a = p.parse_args(argv)
+    jobs = {"belt": lambda: bench_belt(a.frames or 40, tuple(a.conditions.split(",")),
+                                       a.touching, a.background),
+            "fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
+            "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
+            "classifier": lambda: bench_classifier(a.frames or 30),
+            "charuco": lambda: bench_charuco(a.views, a.runs, not a.free_k3),
+            "train-classifier": lambda: train_classifier(a.frames or 60)}
+    order = (["belt", "centroid", "classifier", "charuco", "fps"] if a.which == "all"
+             else [a.which])
+    for name in order:
+        t0 = time.perf_counter()
+        result = jobs[name]()
+        result["wall_s"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(result)) if a.json else _print(result)
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
