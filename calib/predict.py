@@ -140,7 +140,7 @@ def read_sightings_csv(path) -> SightingRows:
 
 def check_rows(cal: Calibration, rows: SightingRows) -> None:
     """Refuse what the calibration's sensors cannot give: encoder readings outside the
-    counter's range (SPEC §1), pixels outside the image. Errors name the file, row, column."""
+    counter's range (docs/spec.md §1), pixels outside the image. Errors name the file, row, column."""
     lo, hi = encoder_range(cal.encoder_bits, cal.encoder_signed)
     where = "signed" if cal.encoder_signed else "unsigned"
     for col in ("encoder_seen", "encoder_now"):

@@ -260,7 +260,7 @@ def parse_encoder(doc, where) -> tuple[int, bool]:
 
 
 def encoder_range(bits: int, signed: bool) -> tuple[int, int]:
-    """[lo, hi) of the readings a ``bits``-bit counter can give (SPEC §1)."""
+    """[lo, hi) of the readings a ``bits``-bit counter can give (docs/spec.md §1)."""
     return (-(1 << (bits - 1)), 1 << (bits - 1)) if signed else (0, 1 << bits)
 
 

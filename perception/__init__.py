@@ -2,7 +2,8 @@
 
 Modules (one job each):
 
-* :mod:`perception.camera` — pinhole + distortion model, the docs/spec.md §3 ``camera`` block.
+* :mod:`perception.camera` — the reference cameras; the model is :class:`kinematics.camera.Camera`.
+* :mod:`perception.boards`, :mod:`perception.intrinsics` — calibration boards and ``sortcal intrinsics``.
 * :mod:`perception.render` — synthetic belt frames (coal/gangue lumps), round targets and
   ChArUco views, each with ground truth.
 * :mod:`perception.charuco` — ChArUco detection and intrinsic calibration.
@@ -10,6 +11,9 @@ Modules (one job each):
 * :mod:`perception.lumps` — lump segmentation, sub-pixel centroid, size, border flag, features.
 * :mod:`perception.classify` — coal/gangue classifier (QDA) and the plug-in interface.
 * :mod:`perception.evaluate` — scoring detections against rendered ground truth.
-* :mod:`perception.cli` — ``sortcal detect``.
+* :mod:`perception.cli` — ``sortcal detect``, ``train-classifier`` (and ``intrinsics``).
 Benchmarks of the perception goals live outside the package: ``python -m studies.bench.perception``.
 """
+
+# the calibration boards sortcal intrinsics reads (here, so that the command line needs no numpy)
+BOARD_KINDS = ("charuco", "chessboard", "circles", "acircles")

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-log = logging.getLogger(__name__)
+from perception import BOARD_KINDS as KINDS
 
-KINDS = ("charuco", "chessboard", "circles", "acircles")
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)

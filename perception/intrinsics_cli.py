@@ -18,12 +18,12 @@ log = logging.getLogger(__name__)
 
 
 def add_parser(subparsers) -> None:
-    from perception.boards import KINDS
+    from perception import BOARD_KINDS
     p = subparsers.add_parser(
         "intrinsics", help="camera intrinsics from calibration-board images",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("images", nargs="+", metavar="IMAGE")
-    p.add_argument("--board", choices=KINDS, required=True)
+    p.add_argument("--board", choices=BOARD_KINDS, required=True)
     p.add_argument("--squares", nargs=2, type=int, required=True, metavar=("C", "R"),
                    help="squares (charuco, chessboard) or circles (circles, acircles) per row, rows")
     p.add_argument("--square-mm", type=float, required=True, metavar="S",

@@ -33,28 +33,13 @@ HEAVY_MODULES = ("casadi", "cv2", "pinocchio", "emcee", "dask", "distributed", "
 RUNTIME_NOT_ON_LINE = {"runtime.bench"}   # owner: runtime (issue 12: runtime/bench.py → studies/bench/)
 
 # "file:function" longer than MAX_FUNCTION_LINES
-KNOWN_LONG_FUNCTIONS = {
-    "calib/uncertainty/analysis.py:build_summary",   # owner: solver
-    "calib/uncertainty/report.py:render_html",       # owner: solver
-    "runtime/dedup.py:_update_numpy",                # owner: runtime (named stages, issue 12)
-    "runtime/pipeline.py:_frame",                    # owner: runtime (named stages, issue 12)
-    "studies/stream.py:simulate_stream",             # owner: runtime
-}
+KNOWN_LONG_FUNCTIONS: set[str] = set()
 # product-package files that import studies (benchmarks still to move to studies/bench/)
 KNOWN_STUDIES_IMPORTS = {
     "calib/uncertainty/bench.py",   # owner: commission
-    "runtime/bench.py",             # owner: runtime
 }
 # files with ruff findings
-KNOWN_LINT_OFFENDERS = {
-    "calib/commands.py", "calib/predict.py", "calib/session.py",     # owner: hardening
-    "calib/joint.py", "calib/lsq.py", "calib/uncertainty/report.py",  # owner: solver
-    "perception/sightings.py",                                        # owner: intrinsics
-    "perception/cli.py", "perception/lumps.py",                       # owner: lumps
-    "tests/test_perception_cli.py", "tests/test_perception_lumps.py",  # owner: lumps
-    "runtime/dedup.py", "runtime/motion.py", "runtime/pipeline.py",   # owner: runtime
-    "tests/test_runtime_props.py",                                    # owner: runtime
-}
+KNOWN_LINT_OFFENDERS: set[str] = set()
 
 
 def _sources(packages=PACKAGES):

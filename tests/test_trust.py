@@ -258,7 +258,7 @@ def test_chi2_without_scipy_stats_is_bit_identical():
 
 def test_the_screen_is_not_fooled_by_a_counter_that_wraps_mid_session():
     from calib.screen import screen_encoder
-    from studies.bench_joint import wrapped_session
+    from studies.bench.joint import wrapped_session
     cell = make_cell(seed=3, n_validation=5)
     doc = wrapped_session(cell.session)
     assert not screen_encoder(session_from_dict(doc)).flagged

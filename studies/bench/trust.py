@@ -1,6 +1,6 @@
 """Can an exit 0 be trusted? The silently-wrong cases of issue 11, measured against the truth.
 
-    python -m studies.bench_trust [--seeds 3] [--json FILE]
+    python -m studies.bench.trust [--seeds 3] [--json FILE]
 
 Each case is a session from the virtual cell (studies/cell.py) with one defect: a corrupted
 encoder reading, collinear targets at one height, few touched targets, duplicated sightings.
@@ -103,7 +103,7 @@ def run_case(cell, doc) -> dict:
 
 def main(argv=None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    p = argparse.ArgumentParser(prog="python -m studies.bench_trust")
+    p = argparse.ArgumentParser(prog="python -m studies.bench.trust")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--json", metavar="FILE")
     a = p.parse_args(argv)
