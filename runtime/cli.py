@@ -67,6 +67,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--min-hits", type=int, default=None, help="sightings to confirm a lump (track)")
     p.add_argument("--fps", type=float, default=7.0, help="frame rate, for belt speed estimates")
     p.set_defaults(func=run)
+    from runtime.run_cli import add_parser as add_run   # sortcal run (spec §12)
+    add_run(subparsers)
 
 
 def run(args) -> int:

@@ -1,0 +1,67 @@
+"""runtime.link — the sorter's link to the robot controller (spec §12).
+
+One interface, :class:`Link`, and two transports, chosen by the URL:
+
+- ``tcp://HOST:PORT`` — :class:`runtime.link.tcp.TcpLink`: the paper's way, the sorter connects
+  to the controller's "target information database"; newline-delimited JSON
+  (:mod:`runtime.link.messages`).
+- ``opc.tcp://HOST:PORT`` — :class:`runtime.link.opcua.OpcuaLink`: the controller is an OPC UA
+  server (asyncua, extra ``link``; imported only here), SignAndEncrypt with certificates.
+
+Delivery (both transports, :mod:`runtime.link.delivery`): unique target ids, resent after a
+reconnect until acknowledged (and after a controller restart until an outcome arrives), the
+controller de-duplicates by id, bounded queues that drop expired targets first and count them,
+heartbeats that find a dead peer within ``dead_after_s`` (1 s).
+
+Importing this package needs the standard library only.
+"""
+from __future__ import annotations
+
+from urllib.parse import urlparse
+
+
+class Link:
+    """What the sorter needs from a controller link. Times are the line clock (seconds)."""
+
+    def send_target(self, msg: dict, now_t: float) -> None:
+        """Queue a target message (:mod:`runtime.link.messages`) and send it when connected."""
+        raise NotImplementedError
+
+    def cancel(self, target_id: int) -> None:
+        raise NotImplementedError
+
+    def heartbeat(self, t_s: float, encoder: int) -> None:
+        """Tell the controller the line clock and encoder (and that the sorter is alive)."""
+        raise NotImplementedError
+
+    def outcomes(self) -> list[dict]:
+        """Outcome messages received since the last call (each target's once)."""
+        raise NotImplementedError
+
+    def status(self) -> dict:
+        """Counters and health: connected, connects, dead peers, queue sizes, outbox counts."""
+        raise NotImplementedError
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+def parse_url(url: str):
+    """(scheme, host, port) of ``tcp://HOST:PORT`` or ``opc.tcp://HOST:PORT``; ValueError else."""
+    u = urlparse(url)
+    if u.scheme not in ("tcp", "opc.tcp") or not u.hostname or u.port is None:
+        raise ValueError(f"controller URL must be tcp://HOST:PORT or opc.tcp://HOST:PORT, got {url!r}")
+    return u.scheme, u.hostname, u.port
+
+
+def connect(url: str, **options) -> Link:
+    """A :class:`Link` to the controller at ``url`` (starts connecting in the background)."""
+    scheme, host, port = parse_url(url)
+    if scheme == "tcp":
+        from runtime.link.tcp import TcpLink
+        return TcpLink(host, port, **options)
+    from runtime.link.opcua import OpcuaLink
+    return OpcuaLink(url, **options)

@@ -1,0 +1,104 @@
+"""The sorter's end of the link, shared by both transports: outbox, outcome sequence numbers,
+the controller's boot id, heartbeat contents and counters. A transport subclass moves the
+messages; this class decides what they mean."""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+
+from runtime.link import Link, messages
+from runtime.link.delivery import Outbox
+
+log = logging.getLogger(__name__)
+
+
+class SorterEnd(Link):
+    """Transport-independent state. ``conveyor``: what the controller needs to track the belt
+    (``mm_per_count``, ``bits``, ``signed``, ``belt_dir`` in robot axes); sent in the hello."""
+
+    def __init__(self, conveyor: dict | None = None, outbox_limit: int = 1024,
+                 dead_after_s: float = 1.0, heartbeat_every_s: float = 0.2):
+        self.conveyor = dict(conveyor or {})
+        self.outbox = Outbox(outbox_limit)
+        self.dead_after_s = float(dead_after_s)
+        self.heartbeat_every_s = float(heartbeat_every_s)
+        self._in: deque = deque()
+        self._outcome_seq = 0           # highest outcome seq received from the current boot
+        self._boot = None
+        self._hb_seq = 0
+        self._clock = (None, None)      # last (t_s, encoder) of the line
+        self._connected = threading.Event()
+        self._closed = threading.Event()
+        self.health = {"connects": 0, "disconnects": 0, "dead_peer": 0, "controller_restarts": 0,
+                       "bad_messages": 0, "refused_connects": 0}
+        self.last_rx_wall = 0.0
+
+    # --- what the runtime calls -----------------------------------------------------
+    def send_target(self, msg, now_t):
+        self.outbox.add(messages.check(msg), now_t)
+        if self._transmit(msg):
+            self.outbox.mark_sent(msg["id"], self.health["connects"])
+
+    def cancel(self, target_id):
+        if self.outbox.remove(target_id):
+            self._transmit(messages.cancel(target_id))
+
+    def heartbeat(self, t_s, encoder):
+        self._clock = (float(t_s), int(encoder))
+        self.outbox.expire_unsent(float(t_s))
+        self._transmit(self._heartbeat_msg())
+
+    def outcomes(self):
+        out = []
+        while self._in:
+            out.append(self._in.popleft())
+        return out
+
+    def status(self):
+        return {"connected": self._connected.is_set(), "boot": self._boot,
+                "outbox": len(self.outbox), **self.health, **self.outbox.counts}
+
+    def wait_connected(self, timeout_s):
+        return self._connected.wait(timeout_s)
+
+    # --- what the transport calls ---------------------------------------------------
+    def _heartbeat_msg(self):
+        self._hb_seq += 1
+        t, e = self._clock
+        extra = {"outcome_seq": self._outcome_seq}
+        if t is not None:
+            extra.update(t_s=t, encoder=e)
+        return messages.heartbeat(self._hb_seq, **extra)
+
+    def _hello_msg(self):
+        return messages.hello("sorter", conveyor=self.conveyor)
+
+    def _on_controller_hello(self, msg) -> list[dict]:
+        """The controller's hello: returns what to (re)send, oldest first."""
+        boot = msg.get("boot")
+        new_boot = self._boot is not None and boot != self._boot
+        if new_boot:
+            self.health["controller_restarts"] += 1
+            log.warning("controller restarted (boot %s → %s): resending targets without outcome",
+                        self._boot, boot)
+        if boot != self._boot:
+            self._outcome_seq = 0
+        self._boot = boot
+        return self.outbox.resend_list(new_boot)
+
+    def _on_message(self, msg):
+        self.last_rx_wall = time.monotonic()
+        kind = msg["type"]
+        if kind == "ack":
+            self.outbox.on_ack(msg["id"])
+        elif kind == "outcome":
+            if msg["seq"] > self._outcome_seq:
+                self._outcome_seq = msg["seq"]
+            if self.outbox.on_outcome(msg):
+                self._in.append(msg)
+
+    def _transmit(self, msg) -> bool:
+        """Send now if connected; True if it went out."""
+        raise NotImplementedError

@@ -1,0 +1,93 @@
+"""The link's messages (spec §12): newline-delimited JSON objects, one per line, UTF-8.
+
+Every message is a JSON object with ``type``. The same dictionaries travel over TCP (one per
+line) and over OPC UA (as the string arguments and results of the controller's methods), so
+this module is the one place that builds and checks them.
+
+Sorter → controller: ``hello``, ``target``, ``cancel``, ``heartbeat`` (carries the line clock
+and the outcome sequence number received so far, which acknowledges outcomes).
+Controller → sorter: ``hello`` (with its ``boot`` id), ``ack`` (of a target or cancel, by id),
+``outcome`` (numbered ``seq``), ``heartbeat``.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+PROTOCOL = "sortcal-link/1"
+OUTCOMES = ("success", "miss", "expired", "cancelled", "refused")
+MAX_LINE_BYTES = 64 * 1024
+
+# required fields and their types per message type
+_FIELDS = {
+    "hello": {"proto": str},
+    "target": {"id": int, "encoder_latch": int, "x_belt": float, "y_belt": float, "height": float,
+               "class": str, "encoder_grasp": int, "t_grasp_s": float, "cmd": list,
+               "encoder_deadline": int, "t_deadline_s": float},
+    "cancel": {"id": int},
+    "heartbeat": {"seq": int},
+    "ack": {"id": int},
+    "outcome": {"id": int, "seq": int, "result": str},
+}
+
+
+class MessageError(ValueError):
+    """A line that is not a valid link message (the peer logs it and drops the line)."""
+
+
+def encode(msg: dict) -> bytes:
+    """One message as a line (bytes, ending in ``\\n``)."""
+    return (json.dumps(msg, separators=(",", ":"), allow_nan=False) + "\n").encode()
+
+
+def _typed(value, kind) -> bool:
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return isinstance(value, kind)
+
+
+def check(msg) -> dict:
+    """The message if it is a valid link message, else :class:`MessageError` naming the field."""
+    if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
+        raise MessageError("not a JSON object with a 'type'")
+    fields = _FIELDS.get(msg["type"])
+    if fields is None:
+        raise MessageError(f"unknown message type {msg['type']!r}")
+    for name, kind in fields.items():
+        if name not in msg or not _typed(msg[name], kind):
+            raise MessageError(f"{msg['type']}: field {name!r} missing or not {kind.__name__}")
+    if msg["type"] == "target":
+        cmd = msg["cmd"]
+        if len(cmd) != 3 or not all(_typed(c, float) for c in cmd):
+            raise MessageError("target: field 'cmd' must be three finite numbers (mm)")
+    if msg["type"] == "outcome" and msg["result"] not in OUTCOMES:
+        raise MessageError(f"outcome: result {msg['result']!r} not one of {', '.join(OUTCOMES)}")
+    return msg
+
+
+def decode(line: bytes | str) -> dict:
+    """Parse and check one line; :class:`MessageError` if it is not a valid message."""
+    if len(line) > MAX_LINE_BYTES:
+        raise MessageError("line too long")
+    try:
+        return check(json.loads(line))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise MessageError(f"not JSON: {exc}") from None
+
+
+def hello(role: str, **extra) -> dict:
+    return {"type": "hello", "proto": PROTOCOL, "role": role, **extra}
+
+
+def heartbeat(seq: int, **extra) -> dict:
+    return {"type": "heartbeat", "seq": int(seq), **extra}
+
+
+def ack(target_id: int, duplicate: bool = False, **extra) -> dict:
+    return {"type": "ack", "id": int(target_id), "duplicate": bool(duplicate), **extra}
+
+
+def cancel(target_id: int) -> dict:
+    return {"type": "cancel", "id": int(target_id)}

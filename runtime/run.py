@@ -1,0 +1,248 @@
+"""``sortcal run``: the sorter as a long-running process (spec §12).
+
+Frames (detections + the encoder reading latched with the frame) come from a
+:class:`FrameSource`; each frame goes through :class:`runtime.pipeline.Sorter`; picks are
+planned for the controller's robot as the sorter models it (free at ``t_free`` with joints
+``q_free``) and sent over :mod:`runtime.link` as target messages — one pick per lump — with the
+belt position at the frame's encoder latch, the class, the compensated nominal command at the
+planned grasp, and the deadline (the last instant the robot can still meet the lump). Outcomes
+come back over the link; the drift watch (:mod:`runtime.drift`) reads the tracks and outcomes.
+
+Clock: the frame's ``t_s`` (spec §10; ``frame / fps`` when the stream has none). With
+``realtime`` the process paces frames on the wall clock; without it, it runs as fast as it can
+and the controller follows the stream's clock (heartbeats carry ``t_s`` and the encoder).
+
+Stop: at the end of the source, or on SIGTERM/SIGINT, it stops taking frames, keeps planning
+and sending the lumps already queued while they are still reachable, waits until every target
+sent has an outcome or has expired, writes its log and returns the summary.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class JsonLog:
+    """JSON-lines event log (one object per line, flushed); a no-op without a path."""
+
+    def __init__(self, path=None):
+        self.fh = open(path, "a", encoding="utf-8") if path else None
+
+    def write(self, event: str, **fields):
+        if self.fh is not None:
+            self.fh.write(json.dumps({"event": event, "wall": round(time.time(), 4), **fields}) + "\n")
+            self.fh.flush()
+
+    def close(self):
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+
+
+class StreamSource:
+    """Frames of a parsed STREAM file (:func:`runtime.replay.read_stream`)."""
+
+    def __init__(self, stream: dict, fps: float = 7.0):
+        self.s, self.fps = stream, float(fps)
+        self.class_names = stream["class_names"]
+
+    def __iter__(self):
+        s = self.s
+        st, t_col = s["starts"], s.get("t_s")
+        for k in range(s["n_frames"]):
+            a, b = st[k], st[k + 1]
+            t = float(t_col[k]) if t_col is not None else k / self.fps
+            yield (t, int(s["encoder"][k]), s["u"][a:b], s["v"][a:b], s["radius_px"][a:b],
+                   s["height"][a:b], s["cls"][a:b], int(s["frame"][k]))
+
+
+class LineProcess:
+    """The sorter on the line: frames in, target messages out, outcomes in."""
+
+    def __init__(self, cal, link, class_names, pick_class: str = "gangue", realtime: bool = False,
+                 lookahead_s: float = 0.3, dwell_s: float = 0.15, log_path=None, drift=None,
+                 status_every_s: float = 5.0, status_out=None):
+        from runtime.pipeline import Sorter
+        codes = [i for i, n in enumerate(class_names) if n == pick_class]
+        self.sorter = Sorter(cal, pick_classes=codes or [-99])
+        self.tf, self.link, self.class_names = self.sorter.tf, link, list(class_names)
+        self.realtime, self.lookahead_s, self.dwell_s = bool(realtime), float(lookahead_s), float(dwell_s)
+        self.q_free = self.sorter.queue.ik(0.0, 0.0, -800.0) or [30.0, 30.0, 30.0]
+        self.t_free = -math.inf
+        self.t = self.enc = None
+        self.stop = threading.Event()
+        self.log = JsonLog(log_path)
+        self.drift = drift
+        self.status_every_s, self.status_out = float(status_every_s), status_out
+        self._last_status = time.monotonic()
+        self.latency_s: list[float] = []
+        self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
+                       "expired": 0, "cancelled": 0, "refused": 0}
+        self.sent: dict[int, dict] = {}
+
+    # --- one frame ----------------------------------------------------------------------
+    def frame(self, t, enc, u, v, r, h, c, frame_no=None):
+        wall0 = time.perf_counter()
+        res = self.sorter.frame(enc, u, v, r, h, c, frame=frame_no, t_s=t)
+        self.t, self.enc = float(t), int(enc)
+        self.counts["frames"] += 1
+        if res.expired:
+            self.counts["expired_in_queue"] += len(res.expired)
+        self._dispatch(wall0)
+        self.link.heartbeat(self.t, self.enc)
+        self._collect()
+        if self.drift is not None:
+            self.drift.frame(self.sorter, res, self.t)
+        self._status()
+
+    def _encoder_at(self, t):
+        """Raw reading predicted at line time ``t`` from the last frame and the belt speed."""
+        counts = (t - self.t) * self.sorter.belt_speed_mm_s / self.tf.f_mm_per_count
+        return self._wrap(self.enc + int(round(counts)))
+
+    def _wrap(self, raw):
+        bits = self.tf.bits
+        r = raw % (1 << bits)
+        if self.tf.signed and r >= 1 << (bits - 1):
+            r -= 1 << bits
+        return r
+
+    def _dispatch(self, wall0=None):
+        """Plan and send picks while the modelled robot is free within the look-ahead."""
+        while True:
+            t_start = max(self.t_free, self.t)
+            if t_start > self.t + self.lookahead_s:
+                return
+            q = self.sorter.queue
+            pick = self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start))
+            if pick is None:
+                return
+            row = q.Q[:q.size][q.ids() == pick.target][0]
+            msg = self._target_msg(pick, row, t_start)
+            q.done(pick.target, True)
+            self.link.send_target(msg, self.t)
+            if wall0 is not None:
+                self.latency_s.append(time.perf_counter() - wall0)
+            self.sent[pick.target] = msg
+            self.counts["targets"] += 1
+            self.log.write("target", **{k: msg[k] for k in ("id", "t_grasp_s", "encoder_grasp", "class")})
+            self._robot_after(pick, msg)
+
+    def _target_msg(self, pick, row, t_start):
+        v = self.sorter.belt_speed_mm_s
+        t_g = t_start + pick.t_s
+        enc_g = self._encoder_at(t_g)
+        x_latch = pick.x_belt_mm - float(self.tf.travel_mm(enc_g, self.enc))
+        h = float(row[3])
+        exit_x = float(self.sorter.queue.exit_x([pick.y_belt_mm], [h])[0]) - abs(v) * self.dwell_s
+        t_dead = t_g + max(0.0, (exit_x - pick.x_belt_mm) / v) if v > 1e-6 else t_g + 60.0
+        cls = int(row[4])
+        return {"type": "target", "id": int(pick.target), "encoder_latch": self.enc,
+                "x_belt": round(x_latch, 3), "y_belt": round(pick.y_belt_mm, 3), "height": round(h, 3),
+                "class": self.class_names[cls] if 0 <= cls < len(self.class_names) else "",
+                "encoder_grasp": enc_g, "t_grasp_s": round(t_g, 5),
+                "cmd": [round(c, 4) for c in pick.command.cmd_mm],
+                "encoder_deadline": self._encoder_at(t_dead), "t_deadline_s": round(t_dead, 5),
+                "robot": 0}
+
+    def _robot_after(self, pick, msg):
+        """The modelled robot after the pick: it follows the lump through the dwell."""
+        v, bd = self.sorter.belt_speed_mm_s, self.tf.x_belt_in_robot
+        end = [pick.command.target_mm[i] + v * self.dwell_s * bd[i] for i in range(3)]
+        self.q_free = self.sorter.queue.ik(*end) or list(pick.command.joints_deg)
+        self.t_free = msg["t_grasp_s"] + self.dwell_s
+
+    # --- outcomes, status ---------------------------------------------------------------
+    def _collect(self):
+        for out in self.link.outcomes():
+            res = out["result"]
+            self.counts[res] = self.counts.get(res, 0) + 1
+            self.log.write("outcome", **{k: out[k] for k in out if k != "type"})
+            if self.drift is not None:
+                self.drift.outcome(out, self.sent.get(out["id"]))
+
+    def status(self) -> dict:
+        lat = np.asarray(self.latency_s) * 1e3
+        st = {"t_s": self.t, **self.counts, "queue": self.sorter.queue.size,
+              "dropped": {k: n for k, n in self.sorter.dropped.items() if n},
+              "link": self.link.status(),
+              "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
+              "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None}
+        if self.drift is not None:
+            st["drift"] = self.drift.summary()
+        return st
+
+    def _status(self, force=False):
+        now = time.monotonic()
+        if not force and now - self._last_status < self.status_every_s:
+            return
+        self._last_status = now
+        st = self.status()
+        self.log.write("status", **st)
+        if self.status_out is not None:
+            lk = st["link"]
+            self.status_out.write(
+                f"t={st['t_s']:.1f}s frames={st['frames']} targets={st['targets']} "
+                f"success={st['success']} miss={st['miss']} expired={st['expired']} "
+                f"queue={st['queue']} outbox={lk['outbox']} link={'up' if lk['connected'] else 'DOWN'}\n")
+            self.status_out.flush()
+
+    # --- the process --------------------------------------------------------------------
+    def run(self, source, fps: float = 7.0, drain_timeout_s: float = 10.0) -> dict:
+        wall0 = t0 = None
+        for fr in source:
+            if self.stop.is_set():
+                break
+            if self.realtime:
+                if wall0 is None:
+                    wall0, t0 = time.monotonic(), fr[0]
+                delay = (fr[0] - t0) - (time.monotonic() - wall0)
+                if delay > 0 and self.stop.wait(delay):
+                    break
+            self.frame(*fr)
+        self.log.write("stopping", reason="signal" if self.stop.is_set() else "end of source")
+        self._drain(fps, drain_timeout_s)
+        st = self.status()
+        self.log.write("summary", **st)
+        self._status(force=True)
+        self.log.close()
+        return st
+
+    def _drain(self, fps, timeout_s):
+        """After the last frame: the line keeps moving (clock extrapolated at the belt speed);
+        keep dispatching queued lumps while reachable, wait for every outcome."""
+        if self.t is None:
+            return
+        dt = 1.0 / fps
+        wall_end = None
+        while True:
+            t_next = self.t + dt
+            self.enc = self._encoder_at(t_next)
+            self.t = t_next
+            tr = self.sorter.tracker
+            if tr.last_encoder is not None:
+                T_now = tr.T + float(self.tf.travel_mm(self.enc, tr.last_encoder))
+                gone = self.sorter.queue.expire(T_now, self.sorter.belt_speed_mm_s)
+                self.counts["expired_in_queue"] += len(gone)
+            self._dispatch()
+            self.link.heartbeat(self.t, self.enc)
+            self._collect()
+            last = self.link.outbox.latest_deadline()
+            if last is None and self.sorter.queue.size == 0:
+                return
+            if last is None or self.t > last + 1.0:
+                wall_end = wall_end or time.monotonic() + timeout_s
+                if time.monotonic() > wall_end:
+                    log.warning("drain: %d targets without outcome after %.0f s", len(self.link.outbox),
+                                timeout_s)
+                    return
+            if self.realtime or (last is not None and self.t > last + 1.0):
+                time.sleep(dt if self.realtime else 0.01)
+

@@ -1,0 +1,105 @@
+"""Frame sources of ``sortcal run``: each yields ``(t_s, encoder, u, v, radius_px, height,
+cls, frame)`` per frame and has ``class_names``.
+
+- STREAM.csv — :class:`runtime.run.StreamSource` (tested);
+- a directory of images with ``frames.csv`` (``image, encoder[, t_s]``) — lumps found by
+  :mod:`perception` (OpenCV, extra ``perception``);
+- a video file or ``camera:N`` — OpenCV ``VideoCapture``; the encoder reading of each frame from
+  ``--encoder-csv`` (``frame, encoder[, t_s]``), since a camera alone has no encoder.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+from calib.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def open_source(spec: str, cal, fps: float = 7.0, encoder_csv=None):
+    if spec.startswith("camera:") or (os.path.isfile(spec) and not spec.lower().endswith(".csv")):
+        return VideoSource(spec, cal, fps, encoder_csv)
+    if os.path.isdir(spec):
+        return ImageDirSource(spec, cal, fps)
+    from runtime.replay import check_encoder_range, read_stream
+    from runtime.run import StreamSource
+    stream = read_stream(spec)
+    check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
+    return StreamSource(stream, fps)
+
+
+def _read_frames_csv(path):
+    import csv
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
+    out = []
+    for i, row in enumerate(rows, start=1):
+        try:
+            out.append((row.get("image") or row.get("frame"), int(row["encoder"]),
+                        float(row["t_s"]) if row.get("t_s") not in (None, "") else None))
+        except (KeyError, TypeError, ValueError):
+            raise InputError("needs image (or frame), encoder and optional t_s", source=str(path),
+                             row=i, field="encoder") from None
+    return out
+
+
+class _Detecting:
+    """Shared by the image sources: detections of one image as Sorter.frame columns."""
+
+    class_names = ("coal", "gangue")
+
+    def _detect(self, image):
+        import numpy as np
+        from perception.lumps import detect_lumps
+        dets = detect_lumps(image)
+        cls = [self.class_names.index(d.cls) if getattr(d, "cls", None) in self.class_names else -1
+               for d in dets]
+        col = lambda name: np.array([getattr(d, name) for d in dets], dtype=float)  # noqa: E731
+        h = np.full(len(dets), self.height_mm)
+        return col("u"), col("v"), col("extent_px"), h, np.array(cls, dtype=np.int64)
+
+
+class ImageDirSource(_Detecting):
+    def __init__(self, directory, cal, fps, height_mm: float = 50.0):
+        self.dir, self.fps, self.height_mm = directory, float(fps), float(height_mm)
+        self.frames = _read_frames_csv(os.path.join(directory, "frames.csv"))
+
+    def __iter__(self):
+        import cv2
+        for k, (name, enc, t) in enumerate(self.frames):
+            img = cv2.imread(os.path.join(self.dir, name), cv2.IMREAD_COLOR)
+            if img is None:
+                log.warning("cannot read image %s: frame skipped", name)
+                continue
+            yield (t if t is not None else k / self.fps, enc, *self._detect(img), k)
+
+
+class VideoSource(_Detecting):
+    """Untested against a real camera (no camera on the build machine)."""
+
+    def __init__(self, spec, cal, fps, encoder_csv, height_mm: float = 50.0):
+        if encoder_csv is None:
+            raise InputError("a camera or video needs --encoder-csv (frame, encoder[, t_s])",
+                             field="--encoder-csv")
+        self.spec, self.fps, self.height_mm = spec, float(fps), float(height_mm)
+        self.encoders = _read_frames_csv(encoder_csv)
+
+    def __iter__(self):
+        import cv2
+        src = int(self.spec.split(":", 1)[1]) if self.spec.startswith("camera:") else self.spec
+        cap = cv2.VideoCapture(src)
+        t0 = time.monotonic()
+        try:
+            for k, (_, enc, t) in enumerate(self.encoders):
+                ok, img = cap.read()
+                if not ok:
+                    return
+                t = t if t is not None else (time.monotonic() - t0 if isinstance(src, int) else k / self.fps)
+                yield (t, enc, *self._detect(img), k)
+        finally:
+            cap.release()

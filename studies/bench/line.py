@@ -1,0 +1,111 @@
+"""The line on one machine, in one process: ``sortcal run``'s :class:`runtime.run.LineProcess`
+against :mod:`studies.controller_sim` over a real loopback link (TCP or OPC UA), for tests
+and ``docs/bench-line.md``.
+
+``python -m studies.bench.line --minutes 60 --transport tcp --fault drop`` prints one JSON
+object: counts of both ends, lost reachable targets, duplicate picks, latency percentiles,
+speed (stream seconds per wall second).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+
+FAULTS = {"none": {}, "drop": {"drop_at_s": 20.0, "drop_for_s": 2.0}, "restart": {"restart_at_s": 20.0},
+          "ack-delay": {"ack_delay_s": 0.2}, "duplicate": {"duplicate_p": 0.2}}
+
+
+def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=None):
+    """A controller-sim serving on a free loopback port in a thread: (controller, url, stop,
+    thread)."""
+    from studies.controller_sim import Controller, Faults, serve
+    ctl = Controller(cell, Faults(**(faults or {})))
+    stop, ready = threading.Event(), {}
+    scheme = "tcp" if transport == "tcp" else "opc.tcp"
+    th = threading.Thread(target=serve, args=(ctl, f"{scheme}://127.0.0.1:0"), daemon=True,
+                          kwargs={"pki_dir": pki_dir, "stop": stop,
+                                  "on_listening": lambda url: ready.setdefault("url", url)})
+    th.start()
+    t_end = time.monotonic() + 20
+    while "url" not in ready and time.monotonic() < t_end:
+        time.sleep(0.01)
+    return ctl, ready["url"], stop, th
+
+
+def run_line(cal, stream, transport="tcp", faults=None, pki_dir=None, realtime=False,
+             link_options=None, fps=7.0):
+    """Run a parsed stream through the sorter and a controller-sim; returns the figures."""
+    from runtime.link import connect
+    from runtime.run import LineProcess, StreamSource
+
+    ctl, url, stop, th = start_controller(cal, transport, faults, pki_dir)
+    conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
+                "signed": bool(cal.encoder_signed), "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
+    opts = {"conveyor": conveyor, **(link_options or {})}
+    if pki_dir is not None:
+        opts["pki_dir"] = pki_dir
+    link = connect(url, **opts)
+    link.wait_connected(10.0)
+    source = StreamSource(stream, fps)
+    proc = LineProcess(cal, link, source.class_names, realtime=realtime, status_every_s=1e9)
+    w0 = time.perf_counter()
+    st = proc.run(source, fps=fps)
+    wall = time.perf_counter() - w0
+    link.close()
+    stop.set()
+    th.join(10)
+    return figures(proc, st, ctl.summary(), wall)
+
+
+def figures(proc, st, csum, wall):
+    lk = st["link"]
+    open_ids = proc.link.outbox.open_ids()
+    return {"stream_s": st["t_s"], "wall_s": wall, "speed_x": st["t_s"] / wall if wall else None,
+            "targets_sent": st["targets"], "success": st["success"], "miss": st["miss"],
+            "expired": st["expired"], "expired_unsent": lk["expired_unsent"],
+            "expired_in_queue": st["expired_in_queue"],
+            "lost_reachable": len(open_ids) + lk["dropped_overflow"], "lost_ids": open_ids[:20],
+            "duplicate_picks": csum["duplicate_picks"], "controller": csum, "link": lk,
+            "latency_ms_p50": st["latency_ms_p50"], "latency_ms_p99": st["latency_ms_p99"]}
+
+
+def hour_stream(minutes: float, seed: int = 99):
+    """A simulated stream of about ``minutes`` of production (14,900 lumps ≈ 1 h) as a parsed
+    STREAM dict, with its true calibration."""
+    import os
+    import tempfile
+
+    from runtime.replay import read_stream
+    from studies.stream import StreamConfig, simulate_stream, write_stream
+    sim = simulate_stream(StreamConfig(lumps=max(20, int(14900 * minutes / 60.0)), seed=seed))
+    with tempfile.TemporaryDirectory() as d:
+        paths = write_stream(sim, d)
+        stream = read_stream(paths["stream"])
+        os.remove(paths["stream"])
+    return sim["cal"], stream
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--transport", choices=("tcp", "opcua"), default="tcp")
+    ap.add_argument("--fault", choices=sorted(FAULTS), default="none")
+    ap.add_argument("--pki", help="OPC UA certificates (default: generated in a temporary dir)")
+    args = ap.parse_args(argv)
+    cal, stream = hour_stream(args.minutes)
+    pki = args.pki
+    if args.transport == "opcua" and pki is None:
+        import tempfile
+
+        from runtime.link.certs import make_test_pki
+        pki = tempfile.mkdtemp(prefix="sortcal-pki-")
+        make_test_pki(pki)
+    out = run_line(cal, stream, args.transport, FAULTS[args.fault], pki_dir=pki)
+    out.update(transport=args.transport, fault=args.fault, minutes=args.minutes)
+    print(json.dumps(out, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,73 @@
+"""``sortcal controller-sim --listen URL --cell CAL_OR_TRUTH.json [--picks PICKS.csv] [faults]``.
+
+A virtual robot controller (spec §12, :mod:`studies.controller_sim`): serves the link until
+SIGTERM/SIGINT, then finishes the pick under way, writes its files and exits 0. Prints
+``listening on URL`` (the real port when PORT is 0) and, at the end, one JSON summary line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "controller-sim", help="a virtual robot controller on the link (TCP or OPC UA)",
+        description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--listen", required=True, metavar="URL",
+                   help="tcp://127.0.0.1:PORT or opc.tcp://127.0.0.1:PORT (PORT 0: any free port)")
+    p.add_argument("--cell", required=True, metavar="CAL_OR_TRUTH.json",
+                   help="the true cell: truth.json (sortcal simulate) or a calibration file")
+    p.add_argument("--picks", metavar="PICKS.csv", help="write every executed pick (spec §10)")
+    p.add_argument("--drop-at", type=float, metavar="S", help="drop every connection at S s")
+    p.add_argument("--drop-for", type=float, default=2.0, metavar="S",
+                   help="refuse new connections for S s after --drop-at (2)")
+    p.add_argument("--restart-at", type=float, metavar="S", help="restart (state lost) at S s")
+    p.add_argument("--ack-delay-ms", type=float, default=0.0, metavar="MS", help="delay each ack")
+    p.add_argument("--duplicate", type=float, default=0.0, metavar="P",
+                   help="send each message twice with probability P")
+    p.add_argument("--tolerance-mm", type=float, default=15.0, help="gripper tolerance (15)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --duplicate draws")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow a listen address other than 127.0.0.1 (OPC UA only: it authenticates)")
+    p.add_argument("--pki", metavar="DIR", help="OPC UA: certificates (server.pem/.key, trusted/)")
+    p.set_defaults(func=run)
+
+
+def _faults(args):
+    from calib.errors import InputError
+    from studies.controller_sim import Faults
+    for name in ("drop_at", "drop_for", "restart_at", "ack_delay_ms"):
+        v = getattr(args, name)
+        if v is not None and not v >= 0:
+            raise InputError("must be a number >= 0", field="--" + name.replace("_", "-"))
+    if not 0.0 <= args.duplicate <= 1.0:
+        raise InputError("must be a probability in [0, 1]", field="--duplicate")
+    return Faults(drop_at_s=args.drop_at, drop_for_s=args.drop_for, restart_at_s=args.restart_at,
+                  ack_delay_s=args.ack_delay_ms / 1000.0, duplicate_p=args.duplicate, seed=args.seed)
+
+
+def run(args) -> int:
+    from calib.errors import InputError
+    from runtime.link import parse_url
+    from studies.controller_sim import Controller, load_cell, serve
+
+    try:
+        scheme, host, _port = parse_url(args.listen)
+    except ValueError as exc:
+        raise InputError(str(exc), field="--listen") from None
+    if host not in ("127.0.0.1", "localhost", "::1") and not (args.allow_remote and scheme == "opc.tcp"):
+        raise InputError("listens on 127.0.0.1 only (an OPC UA server may listen further with "
+                         "--allow-remote: it authenticates)", field="--listen")
+    controller = Controller(load_cell(args.cell), _faults(args), tolerance_mm=args.tolerance_mm)
+    summary = serve(controller, args.listen, pki_dir=args.pki,
+                    on_listening=lambda url: print(f"listening on {url}", flush=True))
+    if args.picks:
+        from studies.controller_sim import write_picks
+        write_picks(args.picks, controller.picks)
+    print(json.dumps(summary), flush=True)
+    print(f"sortcal controller-sim: {summary['picks']} picks ({summary['picked']} success, "
+          f"{summary['missed']} miss), {summary['expired']} expired, "
+          f"{summary['duplicate_picks']} duplicate picks", file=sys.stderr)
+    return 0
