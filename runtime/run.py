@@ -10,7 +10,8 @@ come back over the link; the drift watch (:mod:`runtime.drift`) reads the tracks
 
 Clock: the frame's ``t_s`` (spec §10; ``frame / fps`` when the stream has none). With
 ``realtime`` the process paces frames on the wall clock; without it, it runs as fast as it can
-and the controller follows the stream's clock (heartbeats carry ``t_s`` and the encoder).
+and the controller follows the stream's clock (heartbeats carry ``t_s`` and the encoder) —
+except while the link is down: then both ends let the line run in real time.
 
 Stop: at the end of the source, or on SIGTERM/SIGINT, it stops taking frames, keeps planning
 and sending the lumps already queued while they are still reachable, waits until every target
@@ -82,7 +83,6 @@ class LineProcess:
         self.drift = drift
         self.status_every_s, self.status_out = float(status_every_s), status_out
         self._last_status = time.monotonic()
-        self.latency_s: list[float] = []
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
                        "expired": 0, "cancelled": 0, "refused": 0}
         self.sent: dict[int, dict] = {}
@@ -127,9 +127,7 @@ class LineProcess:
             row = q.Q[:q.size][q.ids() == pick.target][0]
             msg = self._target_msg(pick, row, t_start)
             q.done(pick.target, True)
-            self.link.send_target(msg, self.t)
-            if wall0 is not None:
-                self.latency_s.append(time.perf_counter() - wall0)
+            self.link.send_target(msg, self.t, t_frame_wall=wall0)
             self.sent[pick.target] = msg
             self.counts["targets"] += 1
             self.log.write("target", **{k: msg[k] for k in ("id", "t_grasp_s", "encoder_grasp", "class")})
@@ -169,7 +167,7 @@ class LineProcess:
                 self.drift.outcome(out, self.sent.get(out["id"]))
 
     def status(self) -> dict:
-        lat = np.asarray(self.latency_s) * 1e3
+        lat = np.asarray(getattr(self.link, "wire_latency_s", [])) * 1e3
         st = {"t_s": self.t, **self.counts, "queue": self.sorter.queue.size,
               "dropped": {k: n for k, n in self.sorter.dropped.items() if n},
               "link": self.link.status(),
@@ -205,6 +203,11 @@ class LineProcess:
                     wall0, t0 = time.monotonic(), fr[0]
                 delay = (fr[0] - t0) - (time.monotonic() - wall0)
                 if delay > 0 and self.stop.wait(delay):
+                    break
+            elif self.t is not None and not self.link.connected:
+                # simulated clock with the link down: the line runs in real time meanwhile, as
+                # the controller's does, so a fault lasts as long on both ends
+                if self.stop.wait(max(0.0, fr[0] - self.t)):
                     break
             self.frame(*fr)
         self.log.write("stopping", reason="signal" if self.stop.is_set() else "end of source")

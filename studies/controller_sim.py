@@ -20,8 +20,8 @@ target with a Delta in a *true* cell:
 
 The controller's clock and encoder are the line's: the sorter's heartbeats carry the stream's
 ``t_s`` and encoder reading (the controller-sim follows the stream's clock, so an hour of stream
-can run as fast as the sorter goes); between heartbeats, and while no sorter is connected, the
-clock is extrapolated at the rate observed (stream seconds per wall second).
+can run as fast as the sorter goes); while no sorter is connected the line runs on in real time
+(and so does the sorter's simulated clock while its link is down).
 
 Fault injection (``--drop-at/--drop-for``, ``--restart-at``, ``--ack-delay-ms``,
 ``--duplicate``) follows spec §12; a restart loses the target database, the ids seen, the
@@ -97,10 +97,13 @@ class LineClock:
         self.samples.append((float(t_s), U, wall))
 
     def now(self, wall: float, connected: bool) -> float | None:
+        """Line time: the last heartbeat's while a sorter is connected; without one the line
+        runs on in real time (the sorter, when it runs faster than real time, slows to real
+        time while its link is down, so that both ends agree on how long a fault lasts)."""
         if not self.samples:
             return None
         t, _, w = self.samples[-1]
-        return t if connected else t + self.rate * max(0.0, wall - w)
+        return t if connected else t + max(0.0, wall - w)
 
     def counts_at(self, t_s: float) -> float:
         """Unwrapped counts at line time ``t_s`` (linear between samples, extrapolated after)."""

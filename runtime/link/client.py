@@ -34,10 +34,16 @@ class SorterEnd(Link):
         self.health = {"connects": 0, "disconnects": 0, "dead_peer": 0, "controller_restarts": 0,
                        "bad_messages": 0, "refused_connects": 0}
         self.last_rx_wall = 0.0
+        self._t_frame: dict[int, float] = {}
+        self.wire_latency_s: list[float] = []   # frame arrived → target written to the transport
 
     # --- what the runtime calls -----------------------------------------------------
-    def send_target(self, msg, now_t):
+    def send_target(self, msg, now_t, t_frame_wall=None):
+        """``t_frame_wall``: ``time.perf_counter()`` when the frame arrived, for the
+        frame → wire latency (:attr:`wire_latency_s`)."""
         self.outbox.add(messages.check(msg), now_t)
+        if t_frame_wall is not None:
+            self._t_frame[msg["id"]] = t_frame_wall
         if self._transmit(msg):
             self.outbox.mark_sent(msg["id"], self.health["connects"])
 
@@ -56,6 +62,10 @@ class SorterEnd(Link):
             out.append(self._in.popleft())
         return out
 
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
     def status(self):
         return {"connected": self._connected.is_set(), "boot": self._boot,
                 "outbox": len(self.outbox), **self.health, **self.outbox.counts}
@@ -64,6 +74,12 @@ class SorterEnd(Link):
         return self._connected.wait(timeout_s)
 
     # --- what the transport calls ---------------------------------------------------
+    def _on_wire(self, msg):
+        """A message was just written to the connection."""
+        t0 = self._t_frame.pop(msg.get("id"), None) if msg["type"] == "target" else None
+        if t0 is not None:
+            self.wire_latency_s.append(time.perf_counter() - t0)
+
     def _heartbeat_msg(self):
         self._hb_seq += 1
         t, e = self._clock

@@ -92,6 +92,8 @@ class Outbox:
     def on_ack(self, tid: int) -> bool:
         with self._lock:
             e = self._entries.get(tid)
+            if e is None and tid in self.results:     # the outcome came first: fine
+                return False
             if e is None or e["acked"]:
                 self.counts["duplicate_acks"] += 1
                 return False

@@ -67,6 +67,7 @@ class TcpLink(SorterEnd):
         try:
             self._sock.sendall(messages.encode(msg))
             self._last_tx = time.monotonic()
+            self._on_wire(msg)
             return True
         except OSError:
             self._drop("send failed")
@@ -88,16 +89,14 @@ class TcpLink(SorterEnd):
         sock.settimeout(0.05)
         sock.sendall(messages.encode(self._hello_msg()))
         reader, t_end = LineReader(), time.monotonic() + self.dead_after_s
-        early = []
         while time.monotonic() < t_end:
             lines = _recv_lines(sock, reader)
             if lines is None:
                 return None, None, None
-            for ln in lines:
+            for k, ln in enumerate(lines):
                 msg = messages.decode(ln)
-                if msg["type"] == "hello":
-                    return self._on_controller_hello(msg), reader, early
-                early.append(msg)
+                if msg["type"] == "hello":     # what followed it in the same read comes next
+                    return self._on_controller_hello(msg), reader, [messages.decode(x) for x in lines[k + 1:]]
         return None, None, None
 
     def _connect_once(self):

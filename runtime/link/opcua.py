@@ -1,0 +1,346 @@
+"""OPC UA transport (asyncua; extra ``link``). The controller is the server, as KEBA, Beckhoff
+and B&R controllers are; the sorter is a client. Security: SignAndEncrypt with
+Basic256Sha256 only (no unsecured endpoint); the server accepts only clients whose certificate
+is in its trust list, the client pins the server's certificate (:mod:`runtime.link.certs`).
+
+Node layout (namespace ``urn:sortcal:controller``), under ``Objects/Controller``:
+
+==================  ==========================================================================
+``Hello(String) → String``         the sorter's hello (JSON) → the controller's, with ``boot``
+                                   and the ``session`` number the other calls carry
+``AddTarget(String) → String``     a target message → ``"queued"`` (its ack follows as a reply)
+``Cancel(String) → String``        a cancel message → ``"queued"``
+``Heartbeat(String) → String``     a heartbeat (line clock, outcome_seq) → the controller's,
+                                   with ``replies`` = replies waiting
+``TakeReplies(String) → String``   → JSON list of the replies waiting: acks and outcomes (the
+                                   outcome queue; an outcome is acknowledged by the
+                                   ``outcome_seq`` of later heartbeats, and sent again after a
+                                   reconnect until then)
+``Boot`` (String)                  the controller's boot id (changes on restart)
+``Status`` (String)                JSON counters of the controller, updated every 0.2 s
+``Picked``, ``Missed``, ``Queue``  Int64 counters
+==================  ==========================================================================
+
+The message contents are those of :mod:`runtime.link.messages`, as JSON strings, so that both
+transports share one delivery logic. Calls have a timeout of ``dead_after_s`` (1 s): a
+controller that does not answer is a dead peer; the controller closes a session silent for 1 s.
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import threading
+import time
+
+from runtime.link import messages
+from runtime.link.certs import CLIENT_URI, SERVER_URI
+from runtime.link.client import SorterEnd
+
+log = logging.getLogger(__name__)
+NAMESPACE = SERVER_URI
+METHODS = ("Hello", "AddTarget", "Cancel", "Heartbeat", "TakeReplies")
+
+
+class _Session:
+    """One logical sorter session on the controller: replies wait on futures."""
+
+    def __init__(self, number, loop):
+        self.number, self.loop = number, loop
+        self.open = True
+        self.waiting: dict = {}        # (type, id) → future
+        self.replies: list = []
+        self.last_rx = time.monotonic()
+
+    def send(self, msg) -> bool:        # called from the controller's thread
+        if not self.open:
+            return False
+        self.loop.call_soon_threadsafe(self._deliver, msg)
+        return True
+
+    def _deliver(self, msg):
+        kind = msg["type"]
+        if kind in ("outcome", "ack"):
+            self.replies.append(msg)
+            return
+        fut = self.waiting.pop((kind, msg.get("id")), None)
+        if fut is not None and not fut.done():
+            fut.set_result(msg)
+
+    def close(self):
+        self.open = False
+
+
+class OpcuaServer:
+    """The controller's OPC UA server in its own thread. ``handler``: ``on_message(conn, msg)``,
+    ``on_disconnect(conn)``, as for :class:`runtime.link.tcp.TcpServer`."""
+
+    def __init__(self, host, port, handler, pki_dir, dead_after_s: float = 1.0):
+        if pki_dir is None:
+            raise ValueError("an OPC UA controller needs --pki DIR (server.pem, server-key.pem, trusted/)")
+        self.host, self.port, self.handler, self.pki = host, int(port), handler, pki_dir
+        self.dead_after_s = float(dead_after_s)
+        self.refusing = False
+        self.heartbeat_msg = None
+        self.session = None
+        self._n = 0
+        self._ready, self._stop = threading.Event(), None
+        self._error = None
+        self._thread = threading.Thread(target=self._thread_main, name="controller-opcua", daemon=True)
+        self._thread.start()
+        self._ready.wait(30)
+        if self._error is not None:
+            raise self._error
+
+    def _thread_main(self):
+        try:
+            asyncio.run(self._main())
+        except Exception as exc:      # reported to the constructor, or logged once
+            self._error = exc
+            log.error("OPC UA server stopped: %s", exc)
+            self._ready.set()
+
+    async def _setup(self):
+        from asyncua import Server, ua
+        from asyncua.crypto.truststore import TrustStore
+        from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions as O
+        from pathlib import Path
+
+        server = Server()
+        await server.init()
+        server.set_endpoint(f"opc.tcp://{self.host}:{self.port}/sortcal/")
+        server.set_server_name("sortcal controller")
+        await server.set_application_uri(SERVER_URI)
+        server.set_security_policy([ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt])
+        await server.load_certificate(os.path.join(self.pki, "server.pem"))
+        await server.load_private_key(os.path.join(self.pki, "server-key.pem"))
+        trust = TrustStore([Path(self.pki) / "trusted"], [])
+        await trust.load()
+        server.set_certificate_validator(CertificateValidator(O.TRUSTED_VALIDATION | O.PEER_CLIENT, trust))
+        idx = await server.register_namespace(NAMESPACE)
+        obj = await server.nodes.objects.add_object(idx, "Controller")
+        S = ua.VariantType.String
+        for name in METHODS:
+            await obj.add_method(idx, name, self._method(name), [S], [S])
+        self.vars = {}
+        for name, value, vt in (("Boot", "", S), ("Status", "{}", S), ("Picked", 0, ua.VariantType.Int64),
+                                ("Missed", 0, ua.VariantType.Int64), ("Queue", 0, ua.VariantType.Int64)):
+            self.vars[name] = await obj.add_variable(idx, name, ua.Variant(value, vt))
+        return server
+
+    def _method(self, name):
+        from asyncua import uamethod
+
+        @uamethod
+        async def call(parent, text):
+            return await self._call(name, text)
+        return call
+
+    async def _call(self, name, text):
+        from asyncua import ua
+        if self.refusing:
+            raise ua.UaStatusCodeError(ua.StatusCodes.BadServerHalted)
+        try:
+            msg = messages.check(json.loads(text))
+        except (ValueError, messages.MessageError) as exc:
+            raise ua.UaStatusCodeError(ua.StatusCodes.BadInvalidArgument) from exc
+        loop = asyncio.get_running_loop()
+        if name == "Hello":
+            return json.dumps(await self._hello(msg, loop))
+        sess = self.session
+        if sess is None or not sess.open or msg.get("session") != sess.number:
+            raise ua.UaStatusCodeError(ua.StatusCodes.BadSessionClosed)
+        sess.last_rx = time.monotonic()
+        if name == "TakeReplies":
+            out, sess.replies = sess.replies, []
+            return json.dumps(out)
+        self.handler.on_message(sess, msg)
+        if name == "Heartbeat":
+            hb = self.heartbeat_msg() if self.heartbeat_msg else messages.heartbeat(0)
+            return json.dumps({**hb, "replies": len(sess.replies)})
+        return json.dumps("queued")
+
+    async def _hello(self, msg, loop):
+        if self.session is not None:
+            self._end_session()
+        self._n += 1
+        sess = _Session(self._n, loop)
+        self.session = sess
+        fut = loop.create_future()
+        sess.waiting[("hello", None)] = fut
+        self.handler.on_message(sess, msg)
+        reply = await asyncio.wait_for(fut, 5.0)
+        return {**reply, "session": sess.number}
+
+    def _end_session(self):
+        sess, self.session = self.session, None
+        if sess is not None and sess.open:
+            sess.close()
+            self.handler.on_disconnect(sess)
+
+    async def _watch(self, server):
+        """Dead sessions, refusals and the status variables, every 20 ms."""
+        from asyncua import ua
+        n = 0
+        while not self._stop.is_set():
+            await asyncio.sleep(0.02)
+            sess = self.session
+            if sess is not None and time.monotonic() - sess.last_rx > self.dead_after_s:
+                log.warning("sorter session silent for %.1f s: closed", self.dead_after_s)
+                self._end_session()
+            if self.refusing:
+                for tr in list(server.iserver.asyncio_transports):
+                    tr.close()
+            n += 1
+            if n % 10 == 0 and hasattr(self.handler, "summary"):
+                try:
+                    s = self.handler.summary()
+                except RuntimeError:        # the controller changed a dict meanwhile: next time
+                    continue
+                await self.vars["Boot"].write_value(ua.Variant(s["boot"], ua.VariantType.String))
+                await self.vars["Status"].write_value(ua.Variant(json.dumps(s), ua.VariantType.String))
+                for name, key in (("Picked", "picked"), ("Missed", "missed")):
+                    await self.vars[name].write_value(ua.Variant(int(s[key]), ua.VariantType.Int64))
+                await self.vars["Queue"].write_value(ua.Variant(len(getattr(self.handler, "db", ())),
+                                                                ua.VariantType.Int64))
+
+    async def _main(self):
+        self._stop = asyncio.Event()
+        self._loop = asyncio.get_running_loop()
+        server = await self._setup()
+        async with server:
+            self.port = server.bserver.port
+            self._ready.set()
+            await self._watch(server)
+
+    def drop_all(self):
+        """Drop the session and every connection now (fault injection)."""
+        loop = getattr(self, "_loop", None)
+        if loop is not None:
+            loop.call_soon_threadsafe(self._drop_now)
+
+    def _drop_now(self):
+        self._end_session()
+
+    def close(self):
+        loop = getattr(self, "_loop", None)
+        if loop is not None and self._stop is not None:
+            loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10)
+
+
+class OpcuaLink(SorterEnd):
+    """The sorter as an OPC UA client (asyncio in a background thread)."""
+
+    def __init__(self, url, pki_dir=None, retry_s: float = 0.1, certificate=None, private_key=None,
+                 server_certificate=None, **options):
+        super().__init__(**options)
+        if pki_dir is None and certificate is None:
+            raise ValueError("an OPC UA link needs --pki DIR (client.pem, client-key.pem, server.pem)")
+        self.url = url.rstrip("/") + ("" if url.rstrip("/").endswith("/sortcal") else "/sortcal/")
+        self.cert = certificate or os.path.join(pki_dir, "client.pem")
+        self.key = private_key or os.path.join(pki_dir, "client-key.pem")
+        self.server_cert = server_certificate or os.path.join(pki_dir, "server.pem")
+        self.retry_s = float(retry_s)
+        self._q = None
+        self._session = None
+        self.last_error = None
+        self._loop_ready = threading.Event()
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), name="sortcal-link-opcua",
+                                        daemon=True)
+        self._thread.start()
+        self._loop_ready.wait(10)
+
+    def _transmit(self, msg):
+        if not self._connected.is_set():
+            return False
+        self._loop.call_soon_threadsafe(self._q.put_nowait, msg)
+        return True
+
+    async def _main(self):
+        self._loop = asyncio.get_running_loop()
+        self._q = asyncio.Queue()
+        self._loop_ready.set()
+        while not self._closed.is_set():
+            try:
+                await self._session_once()
+            except Exception as exc:          # any failure of the session: reconnect
+                self.last_error = f"{type(exc).__name__}: {exc}"
+                if self._connected.is_set():
+                    log.warning("controller link lost: %s", self.last_error)
+                    self.health["disconnects"] += 1
+                else:
+                    self.health["refused_connects"] += 1
+            self._connected.clear()
+            await asyncio.sleep(self.retry_s)
+
+    async def _open(self):
+        from asyncua import Client
+        from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+        from asyncua import ua
+        client = Client(self.url, timeout=max(self.dead_after_s, 1.0))
+        client.application_uri = CLIENT_URI
+        await client.set_security(SecurityPolicyBasic256Sha256, self.cert, self.key,
+                                  server_certificate=self.server_cert,
+                                  mode=ua.MessageSecurityMode.SignAndEncrypt)
+        await asyncio.wait_for(client.connect(), 5.0)
+        return client
+
+    async def _call(self, node, name, msg):
+        arg = json.dumps({**msg, "session": self._session})
+        res = await asyncio.wait_for(node.call_method(self._methods[name], arg), self.dead_after_s)
+        return json.loads(res)
+
+    async def _session_once(self):
+        client = await self._open()
+        try:
+            obj = await client.nodes.objects.get_child(f"{await self._ns(client)}:Controller")
+            self._methods = {n: (await obj.get_child(f"{self._idx}:{n}")).nodeid for n in METHODS}
+            self._session = None
+            reply = await self._call(obj, "Hello", self._hello_msg())
+            self._session = reply["session"]
+            resend = self._on_controller_hello(reply)
+            while not self._q.empty():          # what was queued before: in the resend list
+                self._q.get_nowait()
+            self.health["connects"] += 1
+            self._connected.set()
+            self.last_rx_wall = time.monotonic()
+            for msg in resend:
+                self.outbox.mark_sent(msg["id"], self.health["connects"])
+                self._q.put_nowait(msg)
+            await self._pump(obj)
+        finally:
+            self._connected.clear()
+            try:
+                await asyncio.wait_for(client.disconnect(), 1.0)
+            except Exception:                   # the connection is gone anyway
+                pass
+
+    async def _ns(self, client):
+        self._idx = await client.get_namespace_index(NAMESPACE)
+        return self._idx
+
+    async def _pump(self, obj):
+        """Send queued targets and cancels in order, then one heartbeat with the latest clock
+        (so the controller's clock never passes a target still in the queue), take replies;
+        a heartbeat at least every ``heartbeat_every_s``."""
+        while not self._closed.is_set():
+            try:
+                msg = await asyncio.wait_for(self._q.get(), self.heartbeat_every_s)
+            except asyncio.TimeoutError:
+                msg = None
+            while msg is not None:
+                if msg["type"] != "heartbeat":
+                    await self._call(obj, "AddTarget" if msg["type"] == "target" else "Cancel", msg)
+                    self._on_wire(msg)
+                msg = self._q.get_nowait() if not self._q.empty() else None
+            hb = await self._call(obj, "Heartbeat", self._heartbeat_msg())
+            self.last_rx_wall = time.monotonic()
+            if hb.get("replies"):
+                for out in await self._call(obj, "TakeReplies", {"type": "heartbeat", "seq": 0}):
+                    self._on_message(messages.check(out))
+
+    def close(self):
+        self._closed.set()
+        self._thread.join(5)
