@@ -212,9 +212,9 @@ class LineProcess:
             self.frame(*fr)
         self.log.write("stopping", reason="signal" if self.stop.is_set() else "end of source")
         self._drain(fps, drain_timeout_s)
+        self._status(force=True)
         st = self.status()
         self.log.write("summary", **st)
-        self._status(force=True)
         self.log.close()
         return st
 

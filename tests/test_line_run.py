@@ -1,0 +1,160 @@
+"""The sorter against the virtual controller over both transports, every fault flag; the
+command line end to end; a long run with a controller restart in the middle (slow)."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from studies.bench.line import FAULTS, hour_stream, run_line
+
+TRANSPORTS = ["tcp", "opcua"]
+
+
+@pytest.fixture(scope="module")
+def stream():
+    return hour_stream(0.7, seed=5)           # ≈ 40 s of production (about 70 targets)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    pytest.importorskip("asyncua")
+    from runtime.link.certs import make_test_pki
+    d = tmp_path_factory.mktemp("pki")
+    make_test_pki(str(d), stranger=False)
+    return str(d)
+
+
+def faults_for(name):
+    f = dict(FAULTS[name])
+    if "drop_at_s" in f:
+        f["drop_at_s"] = 10.0
+    if "restart_at_s" in f:
+        f["restart_at_s"] = 10.0
+    return f
+
+
+@pytest.mark.parametrize("transport", TRANSPORTS)
+@pytest.mark.parametrize("fault", ["none", "drop", "restart", "ack-delay", "duplicate"])
+def test_line_under_faults(stream, pki, transport, fault):
+    cal, s = stream
+    out = run_line(cal, s, transport, faults_for(fault), pki_dir=pki if transport == "opcua" else None)
+    c, lk = out["controller"], out["link"]
+    assert out["targets_sent"] > 40
+    assert out["duplicate_picks"] == 0
+    assert out["lost_reachable"] == 0, out["lost_ids"]
+    assert out["miss"] == 0                      # same calibration on both ends: no gripper misses
+    # every target the sorter sent has exactly one outcome, or never left before its deadline
+    assert out["success"] + out["expired"] + lk["expired_unsent"] == out["targets_sent"]
+    if fault == "none":
+        assert out["success"] == out["targets_sent"] and c["connections"] == 1
+    if fault == "drop":
+        assert c["drops"] == 1 and lk["connects"] == 2 and lk["resent"] >= 0
+    if fault == "restart":
+        assert c["restarts"] == 1 and lk["controller_restarts"] == 1
+    if fault == "duplicate":
+        assert c["sent_twice"] > 0 and (lk["duplicate_outcomes"] + lk["duplicate_acks"]) > 0
+    if fault in ("ack-delay", "duplicate"):
+        assert out["success"] == out["targets_sent"]
+
+
+def test_a_wrong_calibration_misses(stream):
+    """The controller judges the real TCP against the lump: a sorter whose belt frame is 25 mm
+    off across the belt (beyond the 15 mm gripper tolerance) misses."""
+    import numpy as np
+    cal, s = stream
+    from dataclasses import replace
+    H = np.array(cal.belt_to_robot, float)
+    H[1, 3] += 25.0
+    wrong = replace(cal, belt_to_robot=H)
+    from studies.bench.line import start_controller
+    from runtime.link import connect
+    from runtime.run import LineProcess, StreamSource
+    ctl, url, stop, th = start_controller(cal, "tcp")       # the true cell
+    link = connect(url, conveyor={"mm_per_count": 0.05, "belt_dir": [1.0, 0.0, 0.0]})
+    try:
+        link.wait_connected(5)
+        proc = LineProcess(wrong, link, s["class_names"], status_every_s=1e9)
+        st = proc.run(StreamSource(s))
+    finally:
+        link.close()
+        stop.set()
+        th.join(5)
+    assert st["miss"] == st["targets"] > 20 and st["success"] == 0
+
+
+def _start_controller_cli(args, tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "calib.cli", "controller-sim", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    line = p.stdout.readline()
+    assert line.startswith("listening on "), p.stderr.read()
+    return p, line.split()[-1]
+
+
+def test_command_line_end_to_end(tmp_path):
+    from studies.stream import StreamConfig, simulate_stream, write_stream
+    sim = simulate_stream(StreamConfig(lumps=150, seed=3))
+    paths = write_stream(sim, tmp_path)
+    ctl, url = _start_controller_cli(["--listen", "tcp://127.0.0.1:0", "--cell", paths["calibration"],
+                                      "--picks", "picks.csv", "--duplicate", "0.3"], tmp_path)
+    try:
+        run = subprocess.run([sys.executable, "-m", "calib.cli", "run", "--calibration", paths["calibration"],
+                              "--source", paths["stream"], "--controller", url, "--log", "run.jsonl"],
+                             capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        assert run.returncode == 0, run.stderr
+        summary = json.loads(run.stdout.strip().splitlines()[-1])
+        assert "success=" in run.stderr                       # the status line
+    finally:
+        ctl.send_signal(signal.SIGTERM)
+        out, err = ctl.communicate(timeout=30)
+    assert ctl.returncode == 0, err
+    csum = json.loads(out.strip().splitlines()[-1])
+    assert summary["success"] == summary["targets"] == csum["picked"] > 10
+    assert csum["duplicate_picks"] == 0
+    rows = (tmp_path / "picks.csv").read_text().splitlines()
+    assert rows[0].startswith("pick,robot,target,t_dispatch_s,t_grasp_s,encoder_grasp")
+    assert len(rows) - 1 == csum["picks"]
+    assert len({r.split(",")[2] for r in rows[1:]}) == len(rows) - 1   # one pick per target id
+    events = [json.loads(x)["event"] for x in (tmp_path / "run.jsonl").read_text().splitlines()]
+    assert events.count("target") == summary["targets"] and events[-1] == "summary"
+
+
+def test_sigterm_stops_gracefully_without_losing_reachable_targets(tmp_path):
+    from studies.stream import StreamConfig, simulate_stream, write_stream
+    sim = simulate_stream(StreamConfig(lumps=150, seed=4))
+    paths = write_stream(sim, tmp_path)
+    ctl, url = _start_controller_cli(["--listen", "tcp://127.0.0.1:0", "--cell", paths["calibration"]],
+                                     tmp_path)
+    try:
+        run = subprocess.Popen([sys.executable, "-m", "calib.cli", "run", "--calibration",
+                                paths["calibration"], "--source", paths["stream"], "--controller", url,
+                                "--realtime", "--log", "run.jsonl"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+        time.sleep(6.0)                                    # a few targets on their way
+        run.send_signal(signal.SIGTERM)
+        out, err = run.communicate(timeout=60)
+    finally:
+        ctl.send_signal(signal.SIGTERM)
+        ctl.communicate(timeout=30)
+    assert run.returncode == 0, err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["targets"] > 0 and summary["frames"] < 300
+    # every target sent got its outcome before the process left
+    assert summary["success"] + summary["miss"] + summary["expired"] == summary["targets"]
+    assert summary["link"]["outbox"] == 0
+    log = [json.loads(x) for x in (tmp_path / "run.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "stopping" and e["reason"] == "signal" for e in log)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_long_run_with_a_controller_restart_in_the_middle(pki, transport):
+    cal, s = hour_stream(20.0, seed=11)
+    out = run_line(cal, s, transport, {"restart_at_s": 600.0}, pki_dir=pki if transport == "opcua" else None)
+    assert out["controller"]["restarts"] == 1
+    assert out["duplicate_picks"] == 0 and out["lost_reachable"] == 0
+    assert out["success"] + out["expired"] + out["link"]["expired_unsent"] == out["targets_sent"] > 1500
+    assert os.environ.get("NEVER") is None
