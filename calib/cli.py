@@ -47,6 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# heavy modules → the extra of pyproject.toml that installs them
+EXTRA_OF_MODULE = {"casadi": "calib", "pinocchio": "calib", "emcee": "calib", "matplotlib": "calib",
+                   "tqdm": "calib", "cv2": "perception", "dask": "studies", "distributed": "studies",
+                   "pandas": "studies", "pyarrow": "studies", "asyncua": "link",
+                   "cryptography": "link", "flask": "web", "scipy": "core (reinstall sortcal)"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -54,6 +61,13 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:     # a light install without the command's extra
+        extra = EXTRA_OF_MODULE.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"sortcal {args.command}: error: needs the '{extra}' extra (module {exc.name} is "
+              f"missing): pip install 'sortcal[{extra}]'", file=sys.stderr)
         return 2
 
 

@@ -50,9 +50,12 @@ def run(args) -> int:
     from runtime.sources import open_source
 
     try:
-        linkmod.parse_url(args.controller)
+        scheme, _, _ = linkmod.parse_url(args.controller)
     except ValueError as exc:
         raise InputError(str(exc), field="--controller") from None
+    if scheme == "opc.tcp" and not args.pki:
+        raise InputError("an OPC UA controller needs --pki DIR (client.pem, client-key.pem, "
+                         "server.pem)", field="--pki")
     if not args.fps > 0:
         raise InputError("must be > 0", field="--fps")
     cal = load_calibration(args.calibration)
@@ -64,7 +67,7 @@ def run(args) -> int:
                 "signed": bool(cal.encoder_signed),
                 "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
     options = {"conveyor": conveyor}
-    if args.controller.startswith("opc.tcp") and args.pki:
+    if scheme == "opc.tcp":
         options["pki_dir"] = args.pki
     drift = None
     if args.drift:

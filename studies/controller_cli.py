@@ -60,6 +60,9 @@ def run(args) -> int:
     if host not in ("127.0.0.1", "localhost", "::1") and not (args.allow_remote and scheme == "opc.tcp"):
         raise InputError("listens on 127.0.0.1 only (an OPC UA server may listen further with "
                          "--allow-remote: it authenticates)", field="--listen")
+    if scheme == "opc.tcp" and not args.pki:
+        raise InputError("an OPC UA controller needs --pki DIR (server.pem, server-key.pem, "
+                         "trusted/)", field="--pki")
     controller = Controller(load_cell(args.cell), _faults(args), tolerance_mm=args.tolerance_mm)
     summary = serve(controller, args.listen, pki_dir=args.pki,
                     on_listening=lambda url: print(f"listening on {url}", flush=True))

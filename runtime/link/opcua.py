@@ -235,6 +235,7 @@ class OpcuaLink(SorterEnd):
 
     def __init__(self, url, pki_dir=None, retry_s: float = 0.1, certificate=None, private_key=None,
                  server_certificate=None, **options):
+        import asyncua  # noqa: F401 — fail here, in the caller's thread, without the extra
         super().__init__(**options)
         if pki_dir is None and certificate is None:
             raise ValueError("an OPC UA link needs --pki DIR (client.pem, client-key.pem, server.pem)")
