@@ -99,7 +99,7 @@ class LineProcess:
         self.link.heartbeat(self.t, self.enc)
         self._collect()
         if self.drift is not None:
-            self.drift.frame(self.sorter, res, self.t)
+            self.drift.frame(enc, u, v, h, res.det_track, res.retired, self.t)
         self._status()
 
     def _encoder_at(self, t):
