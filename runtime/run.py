@@ -86,6 +86,7 @@ class LineProcess:
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
                        "expired": 0, "cancelled": 0, "refused": 0}
         self.sent: dict[int, dict] = {}
+        self._wall_start = None
 
     # --- one frame ----------------------------------------------------------------------
     def frame(self, t, enc, u, v, r, h, c, frame_no=None):
@@ -172,7 +173,9 @@ class LineProcess:
               "dropped": {k: n for k, n in self.sorter.dropped.items() if n},
               "link": self.link.status(),
               "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
-              "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None}
+              "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
+              "latency_ms_max": float(lat.max()) if len(lat) else None,
+              "wall_s": time.perf_counter() - self._wall_start if self._wall_start else None}
         if self.drift is not None:
             st["drift"] = self.drift.summary()
         return st
@@ -194,6 +197,7 @@ class LineProcess:
 
     # --- the process --------------------------------------------------------------------
     def run(self, source, fps: float = 7.0, drain_timeout_s: float = 10.0) -> dict:
+        self._wall_start = time.perf_counter()
         wall0 = t0 = None
         for fr in source:
             if self.stop.is_set():

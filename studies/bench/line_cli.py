@@ -1,0 +1,76 @@
+"""The line goals through the command line: ``sortcal run`` → ``sortcal controller-sim`` as two
+processes over loopback, for each transport and fault (``docs/bench-line.md``).
+
+``python -m studies.bench.line_cli --minutes 60 [--transports tcp opcua] [--faults ...]``
+prints one JSON line per run: the sorter's and the controller's summaries and the goal figures
+(lost reachable targets, duplicate picks, frame → wire latency, speed).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+FAULT_FLAGS = {"none": [], "drop": ["--drop-at", "1800", "--drop-for", "2"], "restart": ["--restart-at", "1800"],
+               "ack-delay": ["--ack-delay-ms", "200"], "duplicate": ["--duplicate", "0.2"]}
+
+
+def sortcal(*args):
+    return [sys.executable, "-m", "calib.cli", *args]
+
+
+def one_run(work, transport, fault, pki):
+    scheme = "tcp" if transport == "tcp" else "opc.tcp"
+    extra = ["--pki", pki] if transport == "opcua" else []
+    flags = list(FAULT_FLAGS[fault])
+    ctl = subprocess.Popen(sortcal("controller-sim", "--listen", f"{scheme}://127.0.0.1:0", "--cell",
+                                   os.path.join(work, "calibration.json"), "--picks",
+                                   os.path.join(work, f"picks-{transport}-{fault}.csv"), *flags, *extra),
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    url = ctl.stdout.readline().split()[-1]
+    t0 = time.perf_counter()
+    run = subprocess.run(sortcal("run", "--calibration", os.path.join(work, "calibration.json"), "--source",
+                                 os.path.join(work, "stream.csv"), "--controller", url, "--status-every-s",
+                                 "60", *extra), capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    ctl.send_signal(signal.SIGTERM)
+    out, _ = ctl.communicate(timeout=60)
+    s = json.loads(run.stdout.strip().splitlines()[-1])
+    c = json.loads(out.strip().splitlines()[-1])
+    lk = s["link"]
+    return {"transport": transport, "fault": fault, "stream_s": s["t_s"], "process_wall_s": wall,
+            "run_wall_s": s["wall_s"], "speed_x": s["t_s"] / s["wall_s"], "targets": s["targets"],
+            "success": s["success"], "miss": s["miss"], "expired": s["expired"],
+            "expired_unsent": lk["expired_unsent"], "lost_reachable": lk["outbox"] + lk["dropped_overflow"],
+            "duplicate_picks": c["duplicate_picks"], "controller_picks": c["picks"],
+            "latency_ms_p50": s["latency_ms_p50"], "latency_ms_p99": s["latency_ms_p99"],
+            "latency_ms_max": s["latency_ms_max"], "link": lk, "controller": c, "rc": run.returncode}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--minutes", type=float, default=60.0)
+    ap.add_argument("--transports", nargs="+", default=["tcp", "opcua"])
+    ap.add_argument("--faults", nargs="+", default=list(FAULT_FLAGS))
+    ap.add_argument("--work", help="directory for the stream and picks (default: temporary)")
+    args = ap.parse_args(argv)
+    work = args.work or tempfile.mkdtemp(prefix="sortcal-line-")
+    if not os.path.exists(os.path.join(work, "stream.csv")):
+        from studies.stream import StreamConfig, simulate_stream, write_stream
+        write_stream(simulate_stream(StreamConfig(lumps=int(14900 * args.minutes / 60), seed=99)), work)
+    pki = os.path.join(work, "pki")
+    if "opcua" in args.transports and not os.path.exists(pki):
+        from runtime.link.certs import make_test_pki
+        make_test_pki(pki, stranger=False)
+    for transport in args.transports:
+        for fault in args.faults:
+            print(json.dumps(one_run(work, transport, fault, pki)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
