@@ -53,10 +53,18 @@ class _Detecting:
 
     class_names = ("coal", "gangue")
 
+    _classifier = None
+
     def _detect(self, image):
         import numpy as np
+        from perception.classify import default_classifier
         from perception.lumps import detect_lumps
-        dets = detect_lumps(image)
+        if image.ndim == 3:
+            import cv2
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        if self._classifier is None:
+            self._classifier = default_classifier()
+        dets = detect_lumps(image, classifier=self._classifier)
         cls = [self.class_names.index(d.cls) if getattr(d, "cls", None) in self.class_names else -1
                for d in dets]
         col = lambda name: np.array([getattr(d, name) for d in dets], dtype=float)  # noqa: E731
@@ -72,7 +80,7 @@ class ImageDirSource(_Detecting):
     def __iter__(self):
         import cv2
         for k, (name, enc, t) in enumerate(self.frames):
-            img = cv2.imread(os.path.join(self.dir, name), cv2.IMREAD_COLOR)
+            img = cv2.imread(os.path.join(self.dir, name), cv2.IMREAD_GRAYSCALE)
             if img is None:
                 log.warning("cannot read image %s: frame skipped", name)
                 continue

@@ -217,6 +217,7 @@ class Controller:
         self.delayed: list = []           # heap of (wall due, n, conn, msg)
         self.conveyor = {}
         self.hb_seq = 0
+        self.live = set()                 # connections whose hello this boot has seen
 
     # --- transport side --------------------------------------------------------------
     def on_message(self, conn, msg):
@@ -242,8 +243,11 @@ class Controller:
         if msg is None:
             if conn is self.conn:
                 self.conn = None
+            self.live.discard(conn)
             return
         kind = msg["type"]
+        if kind != "hello" and conn not in self.live:
+            return          # sent before a restart: this controller never received it
         if kind == "hello":
             self._on_hello(conn, msg)
         elif kind == "heartbeat":
@@ -258,6 +262,7 @@ class Controller:
 
     def _on_hello(self, conn, msg):
         self.conn = conn
+        self.live.add(conn)
         self.counts["connections"] += 1
         self.conveyor = dict(msg.get("conveyor") or {})
         conn.send(messages.hello("controller", boot=self.boot))
@@ -266,7 +271,7 @@ class Controller:
 
     def _on_heartbeat(self, msg, wall):
         seq = int(msg.get("outcome_seq", 0))
-        if seq:
+        if seq and msg.get("boot", self.boot) == self.boot:
             self.outcomes = [o for o in self.outcomes if o["seq"] > seq]
         if "t_s" in msg and "encoder" in msg:
             self.clock.add(float(msg["t_s"]), int(msg["encoder"]), wall)

@@ -56,3 +56,24 @@ def test_drift_watch_finds_camera_moves(kind, channel, size):
     assert r["alarms_before_onset"] == 0 and r["detected_after_s"] < 600
     first = watch.alarms[0]
     assert first["channel"] == channel and abs(first["change"] - size) < 0.3 * abs(size)
+
+
+def test_image_directory_source_detects_rendered_lumps(tmp_path):
+    """``sortcal run --source IMAGE_DIR``: frames.csv + images → detections through perception
+    (the camera and video sources share this code; no camera here: they are untested)."""
+    cv2 = pytest.importorskip("cv2")
+    from perception.render import render_belt_frame
+    from runtime.sources import open_source
+    rows = ["image,encoder,t_s"]
+    truth = []
+    for k in range(3):
+        fr = render_belt_frame(seed=k, n_lumps=5)
+        cv2.imwrite(str(tmp_path / f"f{k}.png"), fr.image)
+        rows.append(f"f{k}.png,{1000 + 2000 * k},{k / 7:.4f}")
+        truth.append(len(fr.complete_lumps))
+    (tmp_path / "frames.csv").write_text("\n".join(rows) + "\n")
+    frames = list(open_source(str(tmp_path), cal=None))
+    assert [f[1] for f in frames] == [1000, 3000, 5000]
+    for frame, n in zip(frames, truth, strict=True):
+        u, r, c = frame[2], frame[4], frame[6]
+        assert len(u) >= n and (r > 0).all() and set(c.tolist()) <= {-1, 0, 1}

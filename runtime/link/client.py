@@ -83,7 +83,7 @@ class SorterEnd(Link):
     def _heartbeat_msg(self):
         self._hb_seq += 1
         t, e = self._clock
-        extra = {"outcome_seq": self._outcome_seq}
+        extra = {"outcome_seq": self._outcome_seq, "boot": self._boot}
         if t is not None:
             extra.update(t_s=t, encoder=e)
         return messages.heartbeat(self._hb_seq, **extra)

@@ -16,8 +16,9 @@ import sys
 import tempfile
 import time
 
-FAULT_FLAGS = {"none": [], "drop": ["--drop-at", "1800", "--drop-for", "2"], "restart": ["--restart-at", "1800"],
-               "ack-delay": ["--ack-delay-ms", "200"], "duplicate": ["--duplicate", "0.2"]}
+FAULT_FLAGS = {"none": [], "drop": ["--drop-at", "1800", "--drop-for", "2"],
+               "restart": ["--restart-at", "1800"], "ack-delay": ["--ack-delay-ms", "200"],
+               "duplicate": ["--duplicate", "0.2"]}
 
 
 def sortcal(*args):
