@@ -213,6 +213,8 @@ class LineProcess:
                 # the controller's does, so a fault lasts as long on both ends
                 if self.stop.wait(max(0.0, fr[0] - self.t)):
                     break
+            else:
+                self._wait_for_link()
             self.frame(*fr)
         self.log.write("stopping", reason="signal" if self.stop.is_set() else "end of source")
         self._drain(fps, drain_timeout_s)
@@ -221,6 +223,13 @@ class LineProcess:
         self.log.write("summary", **st)
         self.log.close()
         return st
+
+    def _wait_for_link(self, limit: int = 2, timeout_s: float = 5.0):
+        """Simulated clock: do not outrun the link (a transport that queues, as OPC UA's, gets
+        the frame's messages out before the next frame is read)."""
+        t_end = time.monotonic() + timeout_s
+        while self.link.backlog() > limit and self.link.connected and time.monotonic() < t_end:
+            time.sleep(0.0002)
 
     def _drain(self, fps, timeout_s):
         """After the last frame: the line keeps moving (clock extrapolated at the belt speed);

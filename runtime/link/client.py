@@ -62,6 +62,11 @@ class SorterEnd(Link):
             out.append(self._in.popleft())
         return out
 
+    def backlog(self) -> int:
+        """Messages accepted but not yet handed to the connection (0 where sends are
+        synchronous, as on TCP)."""
+        return 0
+
     @property
     def connected(self) -> bool:
         return self._connected.is_set()

@@ -245,6 +245,7 @@ class OpcuaLink(SorterEnd):
         self.server_cert = server_certificate or os.path.join(pki_dir, "server.pem")
         self.retry_s = float(retry_s)
         self._q = None
+        self._wire_clock = (None, None)
         self._session = None
         self.last_error = None
         self._loop_ready = threading.Event()
@@ -323,24 +324,42 @@ class OpcuaLink(SorterEnd):
         return self._idx
 
     async def _pump(self, obj):
-        """Send queued targets and cancels in order, then one heartbeat with the latest clock
-        (so the controller's clock never passes a target still in the queue), take replies;
-        a heartbeat at least every ``heartbeat_every_s``."""
+        """Send queued messages in their order: targets and cancels as calls; a queued heartbeat
+        only moves the clock that the next Heartbeat call carries, so the controller's clock
+        never passes a target still waiting here. A Heartbeat call (and TakeReplies when replies
+        wait) after at most 16 messages, and at least every ``heartbeat_every_s``."""
         while not self._closed.is_set():
             try:
                 msg = await asyncio.wait_for(self._q.get(), self.heartbeat_every_s)
             except asyncio.TimeoutError:
                 msg = None
+            n = 0
             while msg is not None:
-                if msg["type"] != "heartbeat":
-                    await self._call(obj, "AddTarget" if msg["type"] == "target" else "Cancel", msg)
+                if msg["type"] == "heartbeat":
+                    self._wire_clock = (msg.get("t_s"), msg.get("encoder"))
+                else:
+                    name = "AddTarget" if msg["type"] == "target" else "Cancel"
+                    task = asyncio.create_task(self._call(obj, name, msg))
+                    await asyncio.sleep(0)          # the request is encrypted and written
                     self._on_wire(msg)
-                msg = self._q.get_nowait() if not self._q.empty() else None
-            hb = await self._call(obj, "Heartbeat", self._heartbeat_msg())
+                    await task
+                n += 1
+                msg = self._q.get_nowait() if n < 16 and not self._q.empty() else None
+            hb = self._heartbeat_msg()
+            t, e = self._wire_clock
+            hb.pop("t_s", None), hb.pop("encoder", None)
+            if t is not None:
+                hb.update(t_s=t, encoder=e)
+            reply = await self._call(obj, "Heartbeat", hb)
             self.last_rx_wall = time.monotonic()
-            if hb.get("replies"):
+            if reply.get("replies"):
                 for out in await self._call(obj, "TakeReplies", {"type": "heartbeat", "seq": 0}):
                     self._on_message(messages.check(out))
+
+    def backlog(self) -> int:
+        """Messages queued here, not yet sent."""
+        q = self._q
+        return q.qsize() if q is not None else 0
 
     def close(self):
         self._closed.set()
