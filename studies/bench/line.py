@@ -71,6 +71,34 @@ def figures(proc, st, csum, wall):
             "latency_ms_p50": st["latency_ms_p50"], "latency_ms_p99": st["latency_ms_p99"]}
 
 
+def frame_to_send_cpu_ms(cal, stream, fps=7.0):
+    """CPU time (this thread) from a frame's arrival to its target message being handed to the
+    link, per target, with a link that writes nothing: the sorter's own cost, free of the
+    scheduling delays of a shared machine. Returns the array (ms)."""
+    import numpy as np
+
+    from runtime.link.client import SorterEnd
+    from runtime.run import LineProcess, StreamSource
+
+    class NullLink(SorterEnd):
+        def _transmit(self, msg):
+            if msg["type"] == "target":
+                self.cpu_ms.append((time.thread_time() - self.c0) * 1e3)
+            return True
+
+        def close(self):
+            pass
+
+    link = NullLink()
+    link.cpu_ms, link.c0 = [], 0.0
+    link._connected.set()
+    proc = LineProcess(cal, link, stream["class_names"], status_every_s=1e9)
+    for fr in StreamSource(stream, fps):
+        link.c0 = time.thread_time()
+        proc.frame(*fr)
+    return np.asarray(link.cpu_ms)
+
+
 def hour_stream(minutes: float, seed: int = 99):
     """A simulated stream of about ``minutes`` of production (14,900 lumps ≈ 1 h) as a parsed
     STREAM dict, with its true calibration."""
@@ -93,8 +121,16 @@ def main(argv=None):
     ap.add_argument("--transport", choices=("tcp", "opcua"), default="tcp")
     ap.add_argument("--fault", choices=sorted(FAULTS), default="none")
     ap.add_argument("--pki", help="OPC UA certificates (default: generated in a temporary dir)")
+    ap.add_argument("--cpu-latency", action="store_true",
+                    help="only the sorter's CPU time frame → target handed to the link")
     args = ap.parse_args(argv)
     cal, stream = hour_stream(args.minutes)
+    if args.cpu_latency:
+        import numpy as np
+        ms = frame_to_send_cpu_ms(cal, stream)
+        print(json.dumps({"targets": len(ms), **{f"cpu_ms_p{q}": float(np.percentile(ms, q))
+                                                  for q in (50, 90, 99)}, "cpu_ms_max": float(ms.max())}))
+        return
     pki = args.pki
     if args.transport == "opcua" and pki is None:
         import tempfile

@@ -25,7 +25,7 @@ def sortcal(*args):
     return [sys.executable, "-m", "calib.cli", *args]
 
 
-def one_run(work, transport, fault, pki):
+def one_run(work, transport, fault, pki, realtime=False):
     scheme = "tcp" if transport == "tcp" else "opc.tcp"
     extra = ["--pki", pki] if transport == "opcua" else []
     flags = list(FAULT_FLAGS[fault])
@@ -37,7 +37,8 @@ def one_run(work, transport, fault, pki):
     t0 = time.perf_counter()
     run = subprocess.run(sortcal("run", "--calibration", os.path.join(work, "calibration.json"), "--source",
                                  os.path.join(work, "stream.csv"), "--controller", url, "--status-every-s",
-                                 "60", *extra), capture_output=True, text=True)
+                                 "60", *extra, *(["--realtime"] if realtime else [])),
+                         capture_output=True, text=True)
     wall = time.perf_counter() - t0
     ctl.send_signal(signal.SIGTERM)
     out, _ = ctl.communicate(timeout=60)
@@ -59,6 +60,7 @@ def main(argv=None):
     ap.add_argument("--transports", nargs="+", default=["tcp", "opcua"])
     ap.add_argument("--faults", nargs="+", default=list(FAULT_FLAGS))
     ap.add_argument("--work", help="directory for the stream and picks (default: temporary)")
+    ap.add_argument("--realtime", action="store_true", help="pace the sorter on the wall clock")
     args = ap.parse_args(argv)
     work = args.work or tempfile.mkdtemp(prefix="sortcal-line-")
     if not os.path.exists(os.path.join(work, "stream.csv")):
@@ -70,7 +72,7 @@ def main(argv=None):
         make_test_pki(pki, stranger=False)
     for transport in args.transports:
         for fault in args.faults:
-            print(json.dumps(one_run(work, transport, fault, pki)), flush=True)
+            print(json.dumps(one_run(work, transport, fault, pki, args.realtime)), flush=True)
 
 
 if __name__ == "__main__":
