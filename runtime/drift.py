@@ -22,7 +22,8 @@ first ``reference_s`` of production (after a calibration) sets each channel's re
 then on a two-sided CUSUM with allowance ``k = D/2`` and threshold ``h = 2k`` (``D`` = the drift
 to detect, in the channel's unit: 0.3 %, 0.1°, 1 mm, +5 % misses) runs on the batch means. An
 alarm names the channel, the estimated change since the reference (mean of the batches since
-the CUSUM last left zero) with its 95 % interval, and the line time. With batches known to k/4
+the CUSUM last left zero, but the first, which may straddle the onset) with its 95 % interval,
+and the line time. With batches known to k/4
 a false alarm needs a batch mean 4 standard errors out *and* another after it; a drift D adds
 k per batch and alarms within three batches.
 """
@@ -138,8 +139,9 @@ class Channel:
         else:
             self.since = []
         if self.alarm is None and max(self.s_hi, self.s_lo) > 2 * self.k:
-            ms = np.array([x for x, _ in self.since])
-            ses = np.array([s for _, s in self.since])
+            used = self.since[1:] if len(self.since) > 1 else self.since   # the first batch
+            ms = np.array([x for x, _ in used])                          # may straddle the onset
+            ses = np.array([s for _, s in used])
             est, est_se = float(ms.mean()), float(math.sqrt(np.sum(ses ** 2)) / len(ses))
             self.alarm = {"channel": self.name, "t_s": t, "change": est, "ci95": 1.96 * est_se,
                           "unit": self.unit, "batches": len(ms)}

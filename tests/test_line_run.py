@@ -158,3 +158,17 @@ def test_long_run_with_a_controller_restart_in_the_middle(pki, transport):
     assert out["duplicate_picks"] == 0 and out["lost_reachable"] == 0
     assert out["success"] + out["expired"] + out["link"]["expired_unsent"] == out["targets_sent"] > 1500
     assert os.environ.get("NEVER") is None
+
+
+def test_controller_cell_from_truth_json(tmp_path):
+    """``--cell truth.json`` (sortcal simulate) gives the true Delta and belt."""
+    import numpy as np
+
+    from studies.cell import CellConfig, make_cell
+    from studies.controller_sim import load_cell
+    cell = make_cell(CellConfig(seed=2))
+    (tmp_path / "truth.json").write_text(json.dumps(cell.truth_dict()))
+    c = load_cell(tmp_path / "truth.json")
+    assert np.allclose(c.belt_to_robot, cell.belt_to_robot)
+    assert np.allclose(c.robot.upper_arm, cell.true_robot.upper_arm)
+    assert c.encoder_scale_mm_per_count == cell.encoder_scale_mm_per_count
