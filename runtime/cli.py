@@ -19,6 +19,10 @@ columns ignored (e.g. ``truth_id`` of ``sortcal simulate-stream``):
 ``height``            estimated height of the lump's top surface above the belt, mm (the
                       pixel is back-projected onto the plane at this height)
 ``class``             class label (e.g. ``coal``, ``gangue``); may be empty
+``t_s``               optional: the frame's capture time, seconds on a monotonic clock (the
+                      same on every row of a frame, never decreasing). Belt speed is measured
+                      from encoder readings and these times only: without them belt positions
+                      are exact but no pick intercept can be planned
 ====================  ====================================================================
 
 TARGETS.csv (output), one row per lump (``--dedup track``: per confirmed track, i.e. seen at
@@ -40,6 +44,10 @@ Numeric values that parse but are unusable (NaN, outside the image, radius ≤ 0
 height) are dropped and counted on stderr; text that does not parse, missing columns, frames
 out of order or an encoder that changes within a frame are errors naming the row and field
 (exit status 2). The output is written atomically.
+
+With ``--picks PICKS.csv`` the stream also runs through the line simulator (``studies.line``:
+virtual Deltas, grippers judged against the stream's truth) and the picks are written (format
+in docs/spec.md §10); see ``--robots``, ``--spacing-mm``, ``--controller``, ``--scheduler``.
 """
 from __future__ import annotations
 
@@ -65,7 +73,6 @@ def add_parser(subparsers) -> None:
     p.add_argument("--r-max-mm", type=float, default=100.0, help="largest lump radius (paper sieve)")
     p.add_argument("--gate-mm", type=float, default=None, help="smallest association gate (track)")
     p.add_argument("--min-hits", type=int, default=None, help="sightings to confirm a lump (track)")
-    p.add_argument("--fps", type=float, default=7.0, help="frame rate, for belt speed estimates")
     p.set_defaults(func=run)
     from runtime.run_cli import add_parser as add_run   # sortcal run (spec §12)
     add_run(subparsers)
@@ -75,6 +82,7 @@ def run(args) -> int:
     from calib.calfile import load_calibration
     from calib.errors import InputError
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
+    from runtime.tracker_config import GATE_MAX_MM
 
     cal = load_calibration(args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
@@ -85,13 +93,13 @@ def run(args) -> int:
     overrides = {}
     if args.gate_mm is not None:
         overrides["gate_min_mm"] = args.gate_mm
-        overrides["gate_max_mm"] = max(args.gate_mm, 28.0)
+        overrides["gate_max_mm"] = max(args.gate_mm, GATE_MAX_MM)
     if args.min_hits is not None:
         if args.min_hits < 1:
             raise InputError("must be >= 1", field="--min-hits")
         overrides["min_hits"] = args.min_hits
     result = replay(cal, stream, dedup=args.dedup, sieve=args.sieve, delta_mm=args.delta_mm,
-                    r_max_mm=args.r_max_mm, fps=args.fps, tracker_overrides=overrides)
+                    r_max_mm=args.r_max_mm, tracker_overrides=overrides)
     write_targets(args.output, result["targets"], stream["class_names"])
     dropped = {k: v for k, v in result["dropped"].items() if v}
     print(f"sortcal replay: {stream['n_frames']} frames, {stream['n_detections']} detections, "

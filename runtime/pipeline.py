@@ -4,7 +4,10 @@
 ``Sorter.dropped`` by reason:
 
 ``type`` (a column is not numeric / shapes differ), ``encoder`` (the frame's reading is not an
-integer, or outside the counter's range: the whole frame is dropped), ``nonfinite`` (NaN/inf in u, v, radius or height),
+integer, or outside the counter's range: the whole frame is dropped), ``glitch`` (the reading
+implies an impossible belt acceleration, :mod:`runtime.belt_motion`: the whole frame is
+dropped), ``nonfinite`` (NaN/inf
+in u, v, radius or height),
 ``out_of_image`` (centroid outside the image), ``radius`` (≤ 0 or larger than the image),
 ``height`` (below 0 or above ``max_height_mm``), ``edge`` (cut by the image edge: the sieve),
 ``projection`` (the ray misses the belt plane), ``internal`` (a bug: counted, not raised).
@@ -15,27 +18,37 @@ the frame's encoder reading.
 """
 from __future__ import annotations
 
-import math
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from calib.calfile import Calibration
-from runtime.dedup import BeltTracker, PaperDedup, TrackerConfig, tracker_config_from_calibration
+from runtime import framerate
+from runtime.belt_motion import BeltMotion, BeltMotionLimits
+from runtime.paper_rule import PaperDedup
+from runtime.picks import Pick
+from runtime.tracker import BeltTracker
+from runtime.tracker_config import TrackerConfig, tracker_config_from_calibration
 from runtime.motion import MotionLimits
 from runtime.safety import SafetyGate, SafetyLimits
 from runtime.sieve import r_max_px_for, sieve_paper
 from runtime.targeting import TargetQueue
 from runtime.transform import FrameTransform
 
-DROP_REASONS = ("type", "encoder", "nonfinite", "out_of_image", "radius", "height", "edge",
-                "projection", "internal")
+log = logging.getLogger(__name__)
+
+MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at most this late
+STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of this many frames
+
+DROP_REASONS = ("type", "encoder", "glitch", "nonfinite", "out_of_image", "radius", "height",
+                "edge", "projection", "internal")
 
 
 @dataclass
 class FrameResult:
     """What one frame produced: track id per kept detection (−1 dropped), newly confirmed
-    track ids, lumps that left the field (:class:`runtime.dedup.Retired`), expired targets."""
+    track ids, lumps that left the field (:class:`runtime.tracks.Retired`), expired targets."""
 
     det_track: np.ndarray
     confirmed: list = field(default_factory=list)
@@ -55,6 +68,12 @@ class Sorter:
     accepted detection). ``pick_classes``: class codes to send to the robot (None = all);
     ``with_queue=False`` skips targeting (replay of belt positions only). ``backend``: the
     tracker's "c" kernel (built on first use), "numpy", or "auto" (C when it can be built).
+    ``robots``: calibrations of further robots downstream on the same belt and camera (robot
+    1, 2, …; robot 0 is ``cal``), each with its own target queue; a lump goes to one robot only.
+    ``belt_motion``: limits of :class:`runtime.belt_motion.BeltMotion`. Belt speed comes only from
+    encoder readings with time stamps (``t_s``): without them no intercept is planned.
+    ``scheduler``: e.g. :class:`runtime.scheduler.HorizonScheduler` (default None: most urgent
+    first).
     """
 
     def __init__(self, cal: Calibration, sieve: str = "bbox", dedup: str = "track",
@@ -62,7 +81,8 @@ class Sorter:
                  paper_delta_mm: float = 10.0, max_height_mm: float = 400.0,
                  sieve_margin_px: float = 1.0, safety: SafetyLimits | None = None,
                  motion: MotionLimits | None = None, pick_classes=None, with_queue: bool = True,
-                 record: bool = False, belt_speed_mm_s: float = 500.0, backend: str = "auto"):
+                 record: bool = False, backend: str = "auto", robots=(),
+                 belt_motion: BeltMotionLimits | None = None, scheduler=None):
         if sieve not in ("bbox", "paper") or dedup not in ("track", "paper"):
             raise ValueError("sieve must be 'bbox' or 'paper', dedup 'track' or 'paper'")
         self.cal = cal
@@ -84,7 +104,15 @@ class Sorter:
         self.record = record
         self.paper_members: list = []     # per kept detection: (key, label) when record
         self.gate = SafetyGate(cal, safety or SafetyLimits(max_height_mm=max_height_mm))
-        self.queue = TargetQueue(self.tf, self.gate, motion, pick_classes) if with_queue else None
+        self.queues = [TargetQueue(self.tf, self.gate, motion, pick_classes)] if with_queue else []
+        for rc in robots if with_queue else ():
+            self.queues.append(_queue_for(rc, cal, motion, pick_classes, safety, max_height_mm))
+        self.queue = self.queues[0] if self.queues else None
+        self.r_max_mm = float(r_max_mm)
+        self.scheduler = scheduler
+        if scheduler is not None:
+            for q in self.queues:
+                scheduler.prepare(q)          # its tables now, not in the first decision
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0}     # kept, but worth knowing
@@ -97,10 +125,21 @@ class Sorter:
         self._hi6 = np.vstack([self._hi, [[np.inf], [self.w - 1.0 - m]]])
         self.frames = 0
         bits = int(cal.encoder_bits)             # readings a counter of these bits can give
-        self._enc_lo, self._enc_hi = (-(1 << bits - 1), 1 << bits - 1) if cal.encoder_signed else (0, 1 << bits)
-        self.belt_speed_mm_s = float(belt_speed_mm_s)   # updated from encoder and time stamps
-        self._last_t = None
-        self._last_T = None
+        signed = cal.encoder_signed
+        self._enc_lo, self._enc_hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
+        self.motion = BeltMotion(belt_motion)
+        self._motion_x = 0.0               # travel (mm) at the last accepted reading
+        self._motion_enc = None            # that reading
+        self._steps: list = []             # belt travel of the last frames (mm)
+        self._resyncs = 0
+        self._tracked_frames = 0           # frame count at the last frame the tracker took
+        self._min_hits = cfg.min_hits      # the configured confirmation
+        # where the largest lump (as tall as it is wide) is wholly in view, along the belt
+        lo_h, hi_h, _, _ = self.tf.image_belt_extent(self.r_max_mm)
+        self._window_mm = (hi_h - lo_h) - 2.0 * self.r_max_mm - 2.0 * cfg.edge_margin_mm
+        self.fast = {"frames": 0, "fps_needed": None}   # frames on a belt too fast for it
+        self._logged: set = set()          # places whose warning/error was logged already
+        self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
 
     # --- input ------------------------------------------------------------------------
     def _columns(self, u, v, radius_px, height_mm, cls):
@@ -125,9 +164,17 @@ class Sorter:
             # garbage input (inf − inf, …) must not warn, nor raise under np.seterr(all="raise")
             with np.errstate(all="ignore"):
                 return self._frame(encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys)
-        except Exception:     # a bug must not stop the line: count it, drop the frame
-            self.dropped["internal"] += 1
+        except Exception as exc:   # a bug must not stop the line: count it, log it, drop the frame
+            self._internal_error("frame", exc)
             return _empty()
+
+    def _internal_error(self, where: str, exc: Exception) -> None:
+        """Count a bug; log it with its traceback the first time per place (never raised)."""
+        self.dropped["internal"] += 1
+        if where not in self._logged:
+            self._logged.add(where)
+            log.error("internal error in Sorter.%s (counted in dropped['internal'], further "
+                      "ones not logged): %r", where, exc, exc_info=exc)
 
     def frame_xyz(self, encoder, camera_xyz, radius_mm, height_mm, cls, frame=None, t_s=None,
                   keys=None):
@@ -153,63 +200,21 @@ class Sorter:
         return self.frame(encoder, uv[:, 0], uv[:, 1], r_px, height_mm, cls, frame, t_s, keys)
 
     def _frame(self, encoder, u, v, radius_px, height_mm, cls, frame, t_s, keys):
+        """The stages: reading → columns → validation and sieve → belt → tracker → queue."""
         self.frames += 1
         frame = self.frames - 1 if frame is None else frame
-        if isinstance(encoder, bool) or not isinstance(encoder, (int, np.integer)):
-            if isinstance(encoder, float) and encoder.is_integer():
-                encoder = int(encoder)
-            else:
-                self.dropped["encoder"] += 1
-                return _empty()
-        encoder = int(encoder)
-        if not self._enc_lo <= encoder < self._enc_hi:    # not a reading of this counter
+        encoder = self._reading(encoder)
+        if encoder is None:
             self.dropped["encoder"] += 1
             return _empty()
-        parsed = self._columns(u, v, radius_px, height_mm, cls)
-        if parsed is None:
-            try:
-                self.dropped["type"] += max(1, len(u))
-            except TypeError:
-                self.dropped["type"] += 1
-            (u, v, r, h), c = [np.empty(0)] * 4, np.empty(0, dtype=np.int64)
-        else:
-            (u, v, r, h), c = parsed
+        if not self._reading_ok(encoder, t_s):
+            self.dropped["glitch"] += 1
+            return _empty()
+        (u, v, r, h), c = self._parse_or_count(u, v, radius_px, height_mm, cls)
         n_in = len(u)
-        idx = None
-        if n_in:
-            if self.sieve == "bbox":
-                # validation box and the bounding-box sieve in one comparison: rows u, v, r, h,
-                # u − r, u + r (the belt runs along u); NaN fails every comparison
-                X = np.empty((6, n_in))
-                X[0], X[1], X[2], X[3] = u, v, r, h
-                np.subtract(u, r, out=X[4])
-                np.add(u, r, out=X[5])
-                C = (X >= self._lo6) & (X <= self._hi6)
-                oks = C.all(0)
-                n_oks = int(np.count_nonzero(oks))
-                all_ok = n_oks == n_in
-                if not all_ok:
-                    ok = C[:4].all(0)              # validation rows only (same comparisons)
-                    n_ok = int(np.count_nonzero(ok))
-                    if n_ok < n_in:
-                        self._count_bad(X[:4], ok)
-                    self.dropped["edge"] += n_ok - n_oks
-                vr = X[1] - X[2]
-                cut = (vr < self.sieve_margin_px) | (vr + 2 * X[2] > self.h - 1 - self.sieve_margin_px)
-                if cut.any():
-                    self.flagged["side_cut"] += int((cut & oks).sum())
-            else:
-                X = np.empty((4, n_in))
-                X[0], X[1], X[2], X[3] = u, v, r, h
-                ok = ((X >= self._lo) & (X <= self._hi)).all(0)
-                if not ok.all():
-                    self._count_bad(X, ok)
-                oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
-                self.dropped["edge"] += int(ok.sum() - oks.sum())
-                all_ok = bool(oks.all())
-            if not all_ok:
-                idx = oks.nonzero()[0]
-                u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
+        idx = self._kept(u, v, r, h) if n_in else None
+        if idx is not None:
+            u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
         pts, depth = self.tf.pixels_to_belt(u, v, h)
         okp = depth == depth                 # not NaN
         if not okp.all():
@@ -223,10 +228,16 @@ class Sorter:
             sub_keys = keys
         else:
             sub_keys = None if keys is None else [keys[i] for i in idx]
-        self._speed(t_s)
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
+        T_before = self.tracker.T
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
+        frames = self.frames - self._tracked_frames   # > 1 after dropped frames
+        self._tracked_frames = self.frames
+        if self.motion.stats["resyncs"] == self._resyncs:
+            self._frame_rate_check((self.tracker.T - T_before) / frames)
+        else:                               # the estimate restarted: that jump is not a step
+            self._resyncs = self.motion.stats["resyncs"]
         if isinstance(idx, slice):
             det_track = det
         else:
@@ -237,6 +248,60 @@ class Sorter:
         if self.queue is not None:
             self._queue(res)
         return res
+
+    def _reading(self, encoder):
+        """The frame's reading as an int of this counter's range, or None."""
+        if isinstance(encoder, bool) or not isinstance(encoder, (int, np.integer)):
+            if not (isinstance(encoder, float) and encoder.is_integer()):
+                return None
+        encoder = int(encoder)
+        return encoder if self._enc_lo <= encoder < self._enc_hi else None
+
+    def _parse_or_count(self, u, v, radius_px, height_mm, cls):
+        """Numeric columns; a frame whose columns do not parse counts as ``type`` and is empty."""
+        parsed = self._columns(u, v, radius_px, height_mm, cls)
+        if parsed is not None:
+            return parsed
+        try:
+            self.dropped["type"] += max(1, len(u))
+        except TypeError:
+            self.dropped["type"] += 1
+        return [np.empty(0)] * 4, np.empty(0, dtype=np.int64)
+
+    def _kept(self, u, v, r, h):
+        """Indices of the detections that pass validation and the sieve (None: all pass);
+        the others are counted by reason."""
+        n_in = len(u)
+        if self.sieve == "paper":
+            X = np.empty((4, n_in))
+            X[0], X[1], X[2], X[3] = u, v, r, h
+            ok = ((X >= self._lo) & (X <= self._hi)).all(0)
+            if not ok.all():
+                self._count_bad(X, ok)
+            oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
+            self.dropped["edge"] += int(ok.sum() - oks.sum())
+            return None if oks.all() else oks.nonzero()[0]
+        # validation box and the bounding-box sieve in one comparison: rows u, v, r, h,
+        # u − r, u + r (the belt runs along u); NaN fails every comparison
+        X = np.empty((6, n_in))
+        X[0], X[1], X[2], X[3] = u, v, r, h
+        np.subtract(u, r, out=X[4])
+        np.add(u, r, out=X[5])
+        C = (X >= self._lo6) & (X <= self._hi6)
+        oks = C.all(0)
+        n_oks = int(np.count_nonzero(oks))
+        all_ok = n_oks == n_in
+        if not all_ok:
+            ok = C[:4].all(0)              # validation rows only (same comparisons)
+            n_ok = int(np.count_nonzero(ok))
+            if n_ok < n_in:
+                self._count_bad(X[:4], ok)
+            self.dropped["edge"] += n_ok - n_oks
+        vr = X[1] - X[2]
+        cut = (vr < self.sieve_margin_px) | (vr + 2 * X[2] > self.h - 1 - self.sieve_margin_px)
+        if cut.any():
+            self.flagged["side_cut"] += int((cut & oks).sum())
+        return None if all_ok else oks.nonzero()[0]
 
     def _count_bad(self, X, ok):
         """Per-reason counts of the rows that failed validation (rare path)."""
@@ -251,15 +316,55 @@ class Sorter:
         self.dropped["radius"] += int((~okr).sum())
         self.dropped["height"] += int(okr.sum())
 
-    def _speed(self, t_s):
-        T = self.tracker.T if self.dedup == "track" else None
-        if t_s is None or T is None:
-            return
-        if self._last_t is not None and t_s > self._last_t:
-            v = (T - self._last_T) / (t_s - self._last_t)
-            if math.isfinite(v):
-                self.belt_speed_mm_s += 0.3 * (v - self.belt_speed_mm_s)   # smooth the latch jitter
-        self._last_t, self._last_T = t_s, T
+    @property
+    def belt_speed_mm_s(self):
+        """Measured belt speed (mm/s), None while unknown (no time stamps yet)."""
+        return self.motion.speed_mm_s()
+
+    def _once(self, key: str, message: str, *args) -> None:
+        if key not in self._logged:
+            self._logged.add(key)
+            log.warning(message, *args)
+
+    def _reading_ok(self, encoder: int, t_s) -> bool:
+        """Feed a reading to the belt motion; False when it is a glitch (not to be used)."""
+        if self._motion_enc is None:
+            x = 0.0
+        else:
+            x = self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
+        if t_s is None:
+            self._once("no_clock", "readings without time stamps (t_s): belt speed unknown, no "
+                       "intercepts are planned (belt positions stay valid)")
+        elif not self.motion.observe(float(t_s), x):
+            return False
+        self._motion_x, self._motion_enc = x, encoder
+        return True
+
+    def _frame_rate_check(self, step_mm: float) -> None:
+        """Live Eq. 17 check: when the belt moves so far per frame that the largest lump is
+        seen fewer than ``min_hits`` + 1 times in full view (no spare for a missed detection),
+        say so (``fast``; logged once with the frame rate needed); when fewer than ``min_hits``
+        times, confirm on what it gets instead of losing lumps."""
+        self._steps.append(abs(step_mm))
+        if len(self._steps) > STEP_FRAMES:
+            del self._steps[0]
+        step = max(self._steps)
+        tr = self.tracker
+        seen = int(self._window_mm // step) if step > 0 else self._min_hits + 1
+        want = max(1, min(self._min_hits, seen))
+        if seen < self._min_hits + 1:
+            self.fast["frames"] += 1
+            v = self.belt_speed_mm_s
+            if v:
+                self.fast["fps_needed"] = framerate.plan_frame_rate(
+                    abs(v), self._window_mm + 2.0 * self.r_max_mm, self.r_max_mm,
+                    self._min_hits + 1)["fps"]
+            self._once("fast", "belt too fast for the frame rate: %.0f mm per frame, the largest "
+                       "lump is seen %d time(s) in full view; confirmation wants %d and one "
+                       "spare; confirming on %d (frame rate needed: %s fps)", step, seen,
+                       self._min_hits, want, self.fast["fps_needed"] or "unknown (no time stamps)")
+        if want != tr.cfg.min_hits:
+            tr.set_min_hits(want)
 
     def _queue(self, res: FrameResult):
         q, tr = self.queue, self.tracker
@@ -267,19 +372,27 @@ class Sorter:
             q.add_block(tr.last_confirmed)
         if q.size and res.retired:                 # final estimates of lumps that left the field:
             self._pending.append(tr.last_retired)  # applied before planning (expiry does not
-            if len(self._pending) > 32:            # need the last mm), at most 32 frames late
+            if len(self._pending) > MAX_PENDING_FRAMES:   # need the last mm)
                 self._apply_pending()
         if q.size and tr.last_retracted:           # spurious pairs taken back
             q.remove(tr.last_retracted)
         # live targets get their newer fused estimates when a pick is planned (see plan)
-        res.expired = q.expire(tr.T, self.belt_speed_mm_s)
+        v = abs(self.belt_speed_mm_s or 0.0)
+        res.expired = q.expire(tr.T, v)
+        for other in self.queues[1:]:
+            if res.confirmed:
+                other.add_block(tr.last_confirmed)
+            if other.size and tr.last_retracted:
+                other.remove(tr.last_retracted)
+            res.expired += other.expire(tr.T, v)
 
     def _apply_pending(self):
         if self._pending:
             cols = [np.concatenate(c) for c in zip(*self._pending, strict=False)]
             self._pending.clear()
             order = np.argsort(cols[0], kind="stable")     # refresh wants ascending ids
-            self.queue.refresh(*(c[order] for c in cols))
+            for q in self.queues:
+                q.refresh(*(c[order] for c in cols))
 
     def _paper(self, pts, h, r_mm, c, encoder, frame, idx, n_in, keys):
         labels, is_new = self.paper.update(pts, encoder)
@@ -293,25 +406,133 @@ class Sorter:
         return FrameResult(det_track, labels[is_new].tolist(), [])
 
     # --- robot --------------------------------------------------------------------------
-    def plan(self, q_now_deg, encoder_now=None):
-        """Next pick (:class:`runtime.targeting.Pick`) from joints ``q_now_deg``, or None.
-        ``encoder_now``: the robot's own (newer) reading; default the last frame's."""
-        if self.queue is None:
+    def _now(self, encoder_now, t_s):
+        """(travel T at a plan or dispatch call's reading, accepted). A reading with ``t_s``
+        feeds the belt motion (and may be a glitch); without, it only moves the belt."""
+        tr = self.tracker
+        if encoder_now is None or tr.last_encoder is None:
+            return tr.T, True
+        enc = self._reading(encoder_now)
+        if enc is None or (t_s is not None and not self._reading_ok(enc, t_s)):
+            return tr.T, False
+        return tr.T + float(self.tf.travel_mm(enc, tr.last_encoder)), True
+
+    def _prediction(self, t_s):
+        """travel(τ) from the reading at ``t_s`` (belt motion with acceleration)."""
+        mo = self.motion
+        t0 = mo.t_last if t_s is None else max(float(t_s), mo.t_last)
+        base = mo.predict_travel(t0)
+        return lambda tau: mo.predict_travel(t0 + tau) - base
+
+    def _refresh(self):
+        self._apply_pending()
+        tr = self.tracker
+        for q in self.queues:
+            if q.size and tr.size:
+                ids, xi, y, h, _ = tr.fused_of(np.sort(q.ids()))
+                q.refresh(ids, xi, y, h)
+
+    def plan(self, q_now_deg, encoder_now=None, t_s=None, robot: int = 0, order=None):
+        """The next pick for ``robot`` from its joints ``q_now_deg`` (:class:`runtime.picks.Pick`),
+        or None. ``encoder_now``, ``t_s``: the robot's own (newer) reading and its time (default:
+        the last frame's). The target stays queued: send it with :meth:`dispatch`. Refuses (None)
+        while the belt speed is unknown (no time stamps). ``order``: queue rows to try, e.g. from
+        :mod:`runtime.scheduler` (default most urgent first). Never raises."""
+        if not self.queues:
             return None
         try:
-            T = self.tracker.T
-            if encoder_now is not None and self.tracker.last_encoder is not None:
-                T += float(self.tf.travel_mm(int(encoder_now), self.tracker.last_encoder))
-            q = self.queue
-            self._apply_pending()
-            if q.size and self.tracker.size:
-                ids, xi, y, h, _ = self.tracker.fused_of(np.sort(q.ids()))
-                q.refresh(ids, xi, y, h)
-            return q.plan(q_now_deg, T, self.belt_speed_mm_s)
-        except Exception:
-            self.dropped["internal"] += 1
+            T, ok = self._now(encoder_now, t_s)
+            v = self.belt_speed_mm_s
+            if not ok or v is None:
+                self.plan_stats["glitch" if not ok else "no_speed"] += 1
+                if v is None and "no_clock" not in self._logged:
+                    log.debug("belt speed not known yet (fewer than two time-stamped readings)")
+                return None
+            self._refresh()
+            t_now = self.motion.t_last if t_s is None else float(t_s)
+            q = self.queues[robot]
+            if order is None and self.scheduler is not None:
+                order = self.scheduler.order(q, T, v)
+            planned = q.plan(q_now_deg, T, v, order, self._prediction(t_now))
+            return None if planned is None else self._pick(planned, robot, t_now, encoder_now)
+        except Exception as exc:
+            self._internal_error("plan", exc)
             return None
+
+    def _pick(self, planned, robot, t_now, encoder_now) -> Pick:
+        tr = self.tracker
+        enc0 = tr.last_encoder if encoder_now is None else int(encoder_now)
+        counts = int(round(planned.travel_mm / self.tf.f_mm_per_count))
+        enc = self._wrap(enc0 + counts)
+        # the belt position refers to the predicted reading exactly (form A's latch)
+        x = planned.belt_mm[0] - planned.travel_mm + counts * self.tf.f_mm_per_count
+        return Pick(planned.target, robot, t_now, t_now + planned.t_s, enc,
+                    (x, planned.belt_mm[1], planned.belt_mm[2]), planned.command, planned.cls,
+                    tuple(planned.intercept.joints_deg))
+
+    def _wrap(self, counts: int) -> int:
+        m = self._enc_hi - self._enc_lo
+        return (counts - self._enc_lo) % m + self._enc_lo
+
+    def dispatch(self, pick, q_now_deg, encoder_now=None, t_s=None):
+        """Send ``pick``: re-planned with the latest reading (its target may have moved, the
+        belt changed speed); cancelled (None, ``plan_stats['cancelled']``) when the lump is no
+        longer queued or would leave the workspace before the intercept. The returned pick's
+        target leaves every robot's queue (one pick per lump). Never raises."""
+        if pick is None or not self.queues:
+            return None
+        try:
+            q = self.queues[pick.robot]
+            T, ok = self._now(encoder_now, t_s)
+            v = self.belt_speed_mm_s
+            row = q.rows_of([pick.target])
+            planned = None
+            if ok and v is not None and len(row):
+                t_now = self.motion.t_last if t_s is None else float(t_s)
+                planned = q.plan_row(int(row[0]), q_now_deg, T, v, self._prediction(t_now))
+            if planned is None:
+                self.plan_stats["cancelled"] += 1
+                return None
+            final = self._pick(planned, pick.robot, t_now, encoder_now)
+            q.take(pick.target)
+            for other in self.queues:
+                if other is not q:
+                    other.take_elsewhere(pick.target)
+            return final
+        except Exception as exc:
+            self._internal_error("dispatch", exc)
+            return None
+
+    def next_pick(self, q_now_deg, encoder_now=None, t_s=None, robot: int = 0):
+        """:meth:`plan` and :meth:`dispatch` in one call (the usual loop of one robot)."""
+        return self.dispatch(self.plan(q_now_deg, encoder_now, t_s, robot), q_now_deg,
+                             encoder_now, t_s)
+
+    def report(self, pick, success: bool, encoder_now=None) -> bool:
+        """The outcome of a dispatched pick: a success ends its target; a miss puts it back in
+        its robot's queue when the lump is still reachable (True when restored)."""
+        try:
+            T, _ = self._now(encoder_now, None) if encoder_now is not None else (self.tracker.T, True)
+            restored = self.queues[pick.robot].report(pick.target, success, T,
+                                                      abs(self.belt_speed_mm_s or 0.0))
+            return restored
+        except Exception as exc:
+            self._internal_error("report", exc)
+            return False
 
     def finish(self):
         """End of stream: every remaining confirmed lump as :class:`Retired` (track mode)."""
         return self.tracker.flush() if self.dedup == "track" else []
+
+
+def _queue_for(robot_cal, cal0, motion, pick_classes, safety, max_height_mm):
+    """A target queue for a further robot: its own calibration, expressed on robot 0's belt
+    coordinates (the tracker's) through the shared camera: belt_k ← camera ← belt_0."""
+    import copy
+    c = copy.copy(robot_cal)
+    H_k0 = np.asarray(robot_cal.camera_to_belt, float) @ np.linalg.inv(np.asarray(cal0.camera_to_belt, float))
+    c.belt_to_robot = np.asarray(robot_cal.belt_to_robot, float) @ H_k0
+    c.camera_to_belt = np.asarray(cal0.camera_to_belt, float)
+    tf = FrameTransform(c)
+    gate = SafetyGate(c, safety or SafetyLimits(max_height_mm=max_height_mm))
+    return TargetQueue(tf, gate, motion, pick_classes)
