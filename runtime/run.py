@@ -27,7 +27,10 @@ import time
 
 import numpy as np
 
+from runtime.motion import move_time_s
+
 log = logging.getLogger(__name__)
+BIN_MM = (0.0, -300.0, -800.0)     # where the robot drops a lump (robot frame), as studies.line
 
 
 class JsonLog:
@@ -68,15 +71,23 @@ class LineProcess:
     """The sorter on the line: frames in, target messages out, outcomes in."""
 
     def __init__(self, cal, link, class_names, pick_class: str = "gangue", realtime: bool = False,
-                 lookahead_s: float = 0.3, dwell_s: float = 0.15, log_path=None, drift=None,
-                 status_every_s: float = 5.0, status_out=None):
+                 lookahead_s: float = 1.0 / 7.0, dwell_s: float = 0.15, log_path=None, drift=None,
+                 status_every_s: float = 5.0, status_out=None, bin_mm=BIN_MM, release_s: float = 0.05):
         from runtime.pipeline import Sorter
         codes = [i for i, n in enumerate(class_names) if n == pick_class]
         self.sorter = Sorter(cal, pick_classes=codes or [-99])
         self.tf, self.link, self.class_names = self.sorter.tf, link, list(class_names)
         self.realtime, self.lookahead_s, self.dwell_s = bool(realtime), float(lookahead_s), float(dwell_s)
-        self.q_free = self.sorter.queue.ik(0.0, 0.0, -800.0) or [30.0, 30.0, 30.0]
+        self.release_s = float(release_s)
+        # margin per pick cycle: the controller's own timing differs from this model by a few
+        # ms (its encoder, its rounding); without it the differences add up pick after pick
+        self.slack_s = 0.003
+        from runtime.motion import ScalarIK       # the bin is a nominal command to the controller
+        self.q_bin = ScalarIK(cal.nominal)(*bin_mm) or [30.0, 30.0, 30.0]
+        self.q_free = list(self.q_bin)            # the robot starts at its bin
         self.t_free = -math.inf
+        self.picks: dict[int, object] = {}        # message id → the runtime's Pick
+        self._next_id = 0
         self.t = self.enc = None
         self.stop = threading.Event()
         self.log = JsonLog(log_path)
@@ -105,7 +116,7 @@ class LineProcess:
 
     def _encoder_at(self, t):
         """Raw reading predicted at line time ``t`` from the last frame and the belt speed."""
-        counts = (t - self.t) * self.sorter.belt_speed_mm_s / self.tf.f_mm_per_count
+        counts = (t - self.t) * (self.sorter.belt_speed_mm_s or 0.0) / self.tf.f_mm_per_count
         return self._wrap(self.enc + int(round(counts)))
 
     def _wrap(self, raw):
@@ -116,47 +127,53 @@ class LineProcess:
         return r
 
     def _dispatch(self, wall0=None):
-        """Plan and send picks while the modelled robot is free within the look-ahead."""
-        while True:
+        """Plan and send picks while the modelled robot is free before the next frame (as
+        the line simulator dispatches): one target message per pick, each with a new id."""
+        while self.sorter.belt_speed_mm_s:
             t_start = max(self.t_free, self.t)
-            if t_start > self.t + self.lookahead_s:
+            if t_start >= self.t + self.lookahead_s:
                 return
-            q = self.sorter.queue
-            pick = self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start))
+            enc = self._encoder_at(t_start)
+            pick = self.sorter.plan(self.q_free, encoder_now=enc)
+            pick = self.sorter.dispatch(pick, self.q_free, encoder_now=enc) if pick is not None else None
             if pick is None:
                 return
-            row = q.Q[:q.size][q.ids() == pick.target][0]
-            msg = self._target_msg(pick, row, t_start)
-            q.done(pick.target, True)
+            msg = self._target_msg(pick, t_start)
             self.link.send_target(msg, self.t, t_frame_wall=wall0)
-            self.sent[pick.target] = msg
+            self.sent[msg["id"]] = msg
+            self.picks[msg["id"]] = pick
             self.counts["targets"] += 1
-            self.log.write("target", **{k: msg[k] for k in ("id", "t_grasp_s", "encoder_grasp", "class")})
+            self.log.write("target", **{k: msg[k] for k in ("id", "lump", "t_grasp_s", "encoder_grasp",
+                                                            "class")})
             self._robot_after(pick, msg)
 
-    def _target_msg(self, pick, row, t_start):
+    def _target_msg(self, pick, t_start):
         v = self.sorter.belt_speed_mm_s
         t_g = t_start + pick.t_s
-        enc_g = self._encoder_at(t_g)
-        x_latch = pick.x_belt_mm - float(self.tf.travel_mm(enc_g, self.enc))
-        h = float(row[3])
-        exit_x = float(self.sorter.queue.exit_x([pick.y_belt_mm], [h])[0]) - abs(v) * self.dwell_s
-        t_dead = t_g + max(0.0, (exit_x - pick.x_belt_mm) / v) if v > 1e-6 else t_g + 60.0
-        cls = int(row[4])
-        return {"type": "target", "id": int(pick.target), "encoder_latch": self.enc,
-                "x_belt": round(x_latch, 3), "y_belt": round(pick.y_belt_mm, 3), "height": round(h, 3),
+        x, y, h = pick.belt_mm
+        exit_x = float(self.sorter.queues[pick.robot].exit_x([y], [h])[0]) - abs(v) * self.dwell_s
+        t_dead = t_g + max(0.0, (exit_x - x) / v) if v > 1e-6 else t_g
+        cls = int(pick.cls)
+        self._next_id += 1
+        return {"type": "target", "id": self._next_id, "lump": int(pick.target),
+                "encoder_latch": int(pick.encoder_grasp), "x_belt": round(x, 3), "y_belt": round(y, 3),
+                "height": round(h, 3),
                 "class": self.class_names[cls] if 0 <= cls < len(self.class_names) else "",
-                "encoder_grasp": enc_g, "t_grasp_s": round(t_g, 5),
+                "encoder_grasp": int(pick.encoder_grasp), "t_grasp_s": round(t_g, 5),
                 "cmd": [round(c, 4) for c in pick.command.cmd_mm],
                 "encoder_deadline": self._encoder_at(t_dead), "t_deadline_s": round(t_dead, 5),
-                "robot": 0}
+                "robot": int(pick.robot)}
 
     def _robot_after(self, pick, msg):
-        """The modelled robot after the pick: it follows the lump through the dwell."""
+        """The modelled robot after the pick, as the line simulator's: it follows the lump
+        through the dwell, carries it to the bin and releases it."""
+        q = self.sorter.queues[pick.robot]
         v, bd = self.sorter.belt_speed_mm_s, self.tf.x_belt_in_robot
         end = [pick.command.target_mm[i] + v * self.dwell_s * bd[i] for i in range(3)]
-        self.q_free = self.sorter.queue.ik(*end) or list(pick.command.joints_deg)
-        self.t_free = msg["t_grasp_s"] + self.dwell_s
+        q_end = q.ik(*end) or list(pick.joints_deg)
+        self.q_free = list(self.q_bin)
+        self.t_free = msg["t_grasp_s"] + self.dwell_s + move_time_s(q_end, self.q_bin, q.motion) \
+            + self.release_s + self.slack_s
 
     # --- outcomes, status ---------------------------------------------------------------
     def _collect(self):
@@ -166,6 +183,9 @@ class LineProcess:
             self.log.write("outcome", **{k: out[k] for k in out if k != "type"})
             if self.drift is not None:
                 self.drift.outcome(out, self.sent.get(out["id"]))
+            pick = self.picks.pop(out["id"], None)
+            if pick is not None and res in ("success", "miss"):
+                self.sorter.report(pick, res == "success")
 
     def status(self) -> dict:
         lat = np.asarray(getattr(self.link, "wire_latency_s", [])) * 1e3
@@ -245,7 +265,7 @@ class LineProcess:
             tr = self.sorter.tracker
             if tr.last_encoder is not None:
                 T_now = tr.T + float(self.tf.travel_mm(self.enc, tr.last_encoder))
-                gone = self.sorter.queue.expire(T_now, self.sorter.belt_speed_mm_s)
+                gone = self.sorter.queue.expire(T_now, self.sorter.belt_speed_mm_s or 0.0)
                 self.counts["expired_in_queue"] += len(gone)
             self._dispatch()
             self.link.heartbeat(self.t, self.enc)

@@ -8,10 +8,13 @@ target with a Delta in a *true* cell:
   command ``cmd`` puts the joints at ``IK_nominal(cmd)`` and the real TCP at
   ``FK_true(IK_nominal(cmd))``;
 * moves take the time of :mod:`runtime.motion` (trapezoidal joints, settle, latency) from where
-  the robot is; the gripper closes at the target's ``encoder_grasp`` if the robot is there in
-  time, else the controller's conveyor tracking follows the lump along the belt direction it
-  was given (``belt_dir``, ``mm_per_count`` in the sorter's hello) and grasps on arrival, as long
-  as that is before the target's deadline (else the outcome is ``expired``);
+  the robot is; the gripper closes at the planned ``t_grasp_s`` if the robot is there in time,
+  else on arrival, as long as that is before the target's deadline (else the outcome is
+  ``expired``); its conveyor tracking puts the TCP where the lump is by its own encoder at that
+  instant: the command moved along the belt direction it was given (``belt_dir``,
+  ``mm_per_count`` in the sorter's hello) by the travel since ``encoder_grasp``; then the robot
+  follows the lump through the dwell, carries it to its bin and releases it (as the line
+  simulator, :mod:`studies.line`);
 * a grasp succeeds when the real TCP is within the gripper tolerance (15 mm, as the line
   simulator) of the lump. The lump is where the sorter said (``x_belt, y_belt, height`` at
   ``encoder_latch``), carried by the *true* encoder scale and mapped by the *true*
@@ -50,6 +53,7 @@ from runtime.link import messages
 from runtime.link.delivery import SeenIds
 from runtime.motion import MotionLimits, ScalarIK, move_time_s
 from runtime.safety import ScalarFK
+from studies.line import BIN_ROBOT_MM
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +144,7 @@ class VirtualRobot:
     """The true Delta of the cell under a nominal controller."""
 
     def __init__(self, cell, limits: MotionLimits | None = None, tolerance_mm: float = 15.0,
-                 dwell_s: float = 0.15):
+                 dwell_s: float = 0.15, release_s: float = 0.05):
         self.cell = cell
         self.ik_nominal = ScalarIK(cell.nominal)
         self.fk_true = ScalarFK(cell.robot)
@@ -149,7 +153,12 @@ class VirtualRobot:
         H = np.asarray(cell.belt_to_robot, float)
         self.R, self.t = H[:3, :3], H[:3, 3]
         self.f_true = float(cell.encoder_scale_mm_per_count)
-        self.q = self.ik_nominal(0.0, 0.0, -800.0) or [30.0, 30.0, 30.0]
+        self.release_s = float(release_s)
+        # a move that the motion-time model puts within 2 ms of the planned grasp meets it (the
+        # sorter's intercept converges to 0.1 ms; a controller stretches its profile that much)
+        self.on_time_s = 2e-3
+        self.q_bin = self.ik_nominal(*BIN_ROBOT_MM) or [30.0, 30.0, 30.0]
+        self.q = list(self.q_bin)
         self.t_free = -math.inf
 
     def lump_robot(self, target: dict, counts_grasp: float, counts_latch: float):
@@ -170,7 +179,7 @@ class VirtualRobot:
             if q is None:
                 return None
             arrive = t_start + move_time_s(self.q, q, self.limits) + self.limits.latency_s
-            if arrive <= t_g + 1e-9:
+            if arrive <= t_g + self.on_time_s:
                 return t_g, c, q
             t_g = arrive
             shift = speed * (t_g - float(target["t_grasp_s"]))
@@ -357,20 +366,30 @@ class Controller:
             self._grasp(tgt, start, t_g, cmd, q)
 
     def _grasp(self, tgt, start, t_g, cmd, q):
+        """Conveyor tracking: the command goes where the lump is by the controller's own
+        encoder at the grasp (the planned command moved by the travel since ``encoder_grasp``)."""
         c_g = self.clock.counts_at(t_g)
+        f = float(self.conveyor.get("mm_per_count", self.robot.f_true))
+        shift = f * (c_g - self._counts_of(tgt["encoder_grasp"]))
+        bd0 = self._belt_dir()
+        cmd = [float(tgt["cmd"][i]) + shift * bd0[i] for i in range(3)]
+        q = self.robot.ik_nominal(*cmd) or q
         lump = self.robot.lump_robot(tgt, c_g, self._counts_of(tgt["encoder_latch"]))
         ok, tcp = self.robot.grasp(cmd, q, lump)
         rb = self.robot
         v, bd = self._speed(), self._belt_dir()
         end = [cmd[i] + v * rb.dwell_s * bd[i] for i in range(3)]
-        rb.q = rb.ik_nominal(*end) or q
-        rb.t_free = t_g + rb.dwell_s
+        q_end = rb.ik_nominal(*end) or q          # follows the lump, carries it to the bin
+        rb.q = list(rb.q_bin)
+        rb.t_free = t_g + rb.dwell_s + move_time_s(q_end, rb.q_bin, rb.limits) + rb.release_s
         tid = int(tgt["id"])
         self.executed_ids[tid] = self.executed_ids.get(tid, 0) + 1
+        lump = int(tgt.get("lump", tid))
         self.counts["picked" if ok else "missed"] += 1
         x_b = float(tgt["x_belt"]) + rb.f_true * (c_g - self._counts_of(tgt["encoder_latch"]))
         enc_g = self.clock.raw_of(c_g)
-        self.picks.append({"pick": len(self.picks), "robot": 0, "target": tid, "t_dispatch_s": start,
+        self.picks.append({"pick": len(self.picks), "robot": int(tgt.get("robot", 0)), "target": lump,
+                           "t_dispatch_s": start,
                            "t_grasp_s": t_g, "encoder_grasp": enc_g, "x_belt": x_b,
                            "y_belt": float(tgt["y_belt"]), "height": float(tgt["height"]),
                            "cmd_x": cmd[0], "cmd_y": cmd[1], "cmd_z": cmd[2],

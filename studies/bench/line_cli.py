@@ -54,6 +54,19 @@ def one_run(work, transport, fault, pki, realtime=False):
             "latency_ms_max": s["latency_ms_max"], "link": lk, "controller": c, "rc": run.returncode}
 
 
+def line_simulator(work):
+    """What the line simulator (:mod:`studies.line`, one robot, tracking controller) picks on
+    the same stream: the reference for "every pick the line simulator would make is made"."""
+    from calib.calfile import load_calibration
+    from runtime.replay import read_stream
+    from studies.line import read_truth, run_line
+    cal = load_calibration(os.path.join(work, "calibration.json"))
+    stream = read_stream(os.path.join(work, "stream.csv"))
+    truth = read_truth(os.path.join(work, "truth.csv"), os.path.join(work, "belt.csv"), cal)
+    res = run_line(cal, stream, truth)
+    return {**res.outcomes(), "picks": len(res.picks)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=60.0)
@@ -61,6 +74,8 @@ def main(argv=None):
     ap.add_argument("--faults", nargs="+", default=list(FAULT_FLAGS))
     ap.add_argument("--work", help="directory for the stream and picks (default: temporary)")
     ap.add_argument("--realtime", action="store_true", help="pace the sorter on the wall clock")
+    ap.add_argument("--line-sim", action="store_true",
+                    help="also the line simulator's picks on the same stream (studies.line)")
     args = ap.parse_args(argv)
     work = args.work or tempfile.mkdtemp(prefix="sortcal-line-")
     if not os.path.exists(os.path.join(work, "stream.csv")):
@@ -70,6 +85,8 @@ def main(argv=None):
     if "opcua" in args.transports and not os.path.exists(pki):
         from runtime.link.certs import make_test_pki
         make_test_pki(pki, stranger=False)
+    if args.line_sim:
+        print(json.dumps({"line_simulator": line_simulator(work)}), flush=True)
     for transport in args.transports:
         for fault in args.faults:
             print(json.dumps(one_run(work, transport, fault, pki, args.realtime)), flush=True)
