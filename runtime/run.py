@@ -165,15 +165,12 @@ class LineProcess:
                 "robot": int(pick.robot)}
 
     def _robot_after(self, pick, msg):
-        """The modelled robot after the pick, as the line simulator's: it follows the lump
-        through the dwell, carries it to the bin and releases it."""
+        """The modelled robot after the pick, as the line simulator's (:mod:`studies.line`):
+        the dwell at the grasp, the move from the grasp joints to the bin, the release."""
         q = self.sorter.queues[pick.robot]
-        v, bd = self.sorter.belt_speed_mm_s, self.tf.x_belt_in_robot
-        end = [pick.command.target_mm[i] + v * self.dwell_s * bd[i] for i in range(3)]
-        q_end = q.ik(*end) or list(pick.joints_deg)
         self.q_free = list(self.q_bin)
-        self.t_free = msg["t_grasp_s"] + self.dwell_s + move_time_s(q_end, self.q_bin, q.motion) \
-            + self.release_s + self.slack_s
+        self.t_free = msg["t_grasp_s"] + self.dwell_s + move_time_s(list(pick.joints_deg), self.q_bin,
+                                                                   q.motion) + self.release_s + self.slack_s
 
     # --- outcomes, status ---------------------------------------------------------------
     def _collect(self):

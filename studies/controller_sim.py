@@ -377,11 +377,10 @@ class Controller:
         lump = self.robot.lump_robot(tgt, c_g, self._counts_of(tgt["encoder_latch"]))
         ok, tcp = self.robot.grasp(cmd, q, lump)
         rb = self.robot
-        v, bd = self._speed(), self._belt_dir()
-        end = [cmd[i] + v * rb.dwell_s * bd[i] for i in range(3)]
-        q_end = rb.ik_nominal(*end) or q          # follows the lump, carries it to the bin
+        # the dwell, then from the grasp joints to the bin and the release (the line simulator's
+        # cycle, so that both count the same picks)
         rb.q = list(rb.q_bin)
-        rb.t_free = t_g + rb.dwell_s + move_time_s(q_end, rb.q_bin, rb.limits) + rb.release_s
+        rb.t_free = t_g + rb.dwell_s + move_time_s(q, rb.q_bin, rb.limits) + rb.release_s
         tid = int(tgt["id"])
         self.executed_ids[tid] = self.executed_ids.get(tid, 0) + 1
         lump = int(tgt.get("lump", tid))
