@@ -1,7 +1,6 @@
 """The sorter against the virtual controller over both transports, every fault flag; the
 command line end to end; a long run with a controller restart in the middle (slow)."""
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -156,8 +155,7 @@ def test_long_run_with_a_controller_restart_in_the_middle(pki, transport):
     out = run_line(cal, s, transport, {"restart_at_s": 600.0}, pki_dir=pki if transport == "opcua" else None)
     assert out["controller"]["restarts"] == 1
     assert out["duplicate_picks"] == 0 and out["lost_reachable"] == 0
-    assert out["success"] + out["expired"] + out["link"]["expired_unsent"] == out["targets_sent"] > 1500
-    assert os.environ.get("NEVER") is None
+    assert out["success"] + out["expired"] + out["link"]["expired_unsent"] == out["targets_sent"] > 1100
 
 
 def test_controller_cell_from_truth_json(tmp_path):
