@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 from dataclasses import replace
 
@@ -28,6 +29,8 @@ import numpy as np
 from runtime.drift import DriftWatch
 from runtime.pipeline import Sorter
 from studies.stream import StreamConfig, frame_inputs, simulate_stream, truth_calibration
+
+log = logging.getLogger(__name__)
 
 LUMPS_PER_MIN = 14900 / 60.0
 

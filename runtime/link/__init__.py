@@ -17,7 +17,10 @@ Importing this package needs the standard library only.
 """
 from __future__ import annotations
 
+import logging
 from urllib.parse import urlparse
+
+log = logging.getLogger(__name__)
 
 
 class Link:

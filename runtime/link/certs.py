@@ -14,8 +14,11 @@ fresh self-signed certificates (tests, demos; a plant uses its own CA).
 from __future__ import annotations
 
 import ipaddress
+import logging
 import os
 import socket
+
+log = logging.getLogger(__name__)
 
 SERVER_URI = "urn:sortcal:controller"
 CLIENT_URI = "urn:sortcal:sorter"

@@ -12,7 +12,10 @@ Controller → sorter: ``hello`` (with its ``boot`` id), ``ack`` (of a target or
 from __future__ import annotations
 
 import json
+import logging
 import math
+
+log = logging.getLogger(__name__)
 
 PROTOCOL = "sortcal-link/1"
 OUTCOMES = ("success", "miss", "expired", "cancelled", "refused")

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import threading
 import time
+
+log = logging.getLogger(__name__)
 
 FAULTS = {"none": {}, "drop": {"drop_at_s": 20.0, "drop_for_s": 2.0}, "restart": {"restart_at_s": 20.0},
           "ack-delay": {"ack_delay_s": 0.2}, "duplicate": {"duplicate_p": 0.2}}

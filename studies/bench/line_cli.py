@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import signal
 import subprocess
 import sys
 import tempfile
 import time
+
+log = logging.getLogger(__name__)
 
 FAULT_FLAGS = {"none": [], "drop": ["--drop-at", "1800", "--drop-for", "2"],
                "restart": ["--restart-at", "1800"], "ack-delay": ["--ack-delay-ms", "200"],
