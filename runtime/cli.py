@@ -74,6 +74,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--gate-mm", type=float, default=None, help="smallest association gate (track)")
     p.add_argument("--min-hits", type=int, default=None, help="sightings to confirm a lump (track)")
     p.set_defaults(func=run)
+    from runtime.run_cli import add_parser as add_run   # sortcal run (spec §12)
+    add_run(subparsers)
 
 
 def run(args) -> int:
