@@ -98,14 +98,14 @@ def test_help_exits_cleanly():
 # --- the long benchmarks -----------------------------------------------------------------
 @pytest.mark.slow
 def test_coverage_over_100_cells_is_calibrated():
-    from calib.uncertainty.bench import run_coverage
+    from studies.bench.uncertainty import run_coverage
     c = run_coverage(100, 0, workers=2)
     assert 0.93 <= c["laplace_coverage"] <= 0.97, c["laplace_coverage"]
 
 
 @pytest.mark.slow
 def test_mcmc_coverage_on_a_subset():
-    from calib.uncertainty.bench import run_coverage
+    from studies.bench.uncertainty import run_coverage
     c = run_coverage(20, 20, workers=2)
     assert c["mcmc_converged_cells"] == 20
     assert 0.93 <= c["mcmc_coverage"] <= 0.97, c["mcmc_coverage"]
@@ -113,13 +113,13 @@ def test_mcmc_coverage_on_a_subset():
 
 @pytest.mark.slow
 def test_full_uncertainty_within_60_s():
-    from calib.uncertainty.bench import run_timing
+    from studies.bench.uncertainty import run_timing
     t = run_timing(repeats=1)
     assert t["all_converged"] and t["max_wall_s"] <= 60, t
 
 
 @pytest.mark.slow
 def test_next_best_beats_random():
-    from calib.uncertainty.bench import run_nextbest
+    from studies.bench.uncertainty import run_nextbest
     n = run_nextbest(10, workers=2)
     assert n["worst_u95_mm"]["nextbest"] < n["worst_u95_mm"]["random"]

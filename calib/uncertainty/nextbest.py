@@ -124,17 +124,6 @@ def radius95_fast(C: np.ndarray) -> np.ndarray:
     return np.where(s1 > 0, r, 0.0)
 
 
-def _updated_u95(JS, U, Sigma, C0, idx=None):
-    """Worst-case machinery: u95 (N,) after adding ΔS = U Uᵀ; JS = J_e Σ (N,3,n)."""
-    if idx is not None:
-        JS, C0 = JS[idx], C0[idx]
-    M = np.eye(U.shape[1]) + U.T @ Sigma @ U
-    G = JS @ U                                                  # (N,3,r)
-    Minv = np.linalg.inv(M)
-    C = C0 - np.einsum("nia,ab,njb->nij", G, Minv, G)
-    return radius95(C)
-
-
 def _worst_case_scores(JS, Us, Minv, C, u_now, order, exclude, chunk: int = 256):
     """Worst-case u95 over the map (K,) after each candidate, exact, by branch and bound.
 

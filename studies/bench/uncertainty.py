@@ -1,4 +1,4 @@
-"""Benchmarks of the uncertainty analysis: ``python -m calib.uncertainty.bench [section ...]``.
+"""Benchmarks of the uncertainty analysis: ``python -m studies.bench.uncertainty [section ...]``.
 
 Sections (all by default):
 
@@ -297,7 +297,7 @@ def _map(fn, jobs, workers, desc):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m calib.uncertainty.bench",
+    ap = argparse.ArgumentParser(prog="python -m studies.bench.uncertainty",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("sections", nargs="*", metavar="SECTION",
                     help="coverage, timing, nextbest (default: all)")
