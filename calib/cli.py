@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "runtime.cli",           # replay
     "studies.stream_cli",    # simulate-stream
     "perception.cli",        # detect
+    "calib.commission.cli",  # commission next, commission serve
 ]
 
 

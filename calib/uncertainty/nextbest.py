@@ -59,47 +59,63 @@ def candidate_grid(ctx, grid, step_mm: float = 50.0, heights_mm=CANDIDATE_HEIGHT
     return P[ok]
 
 
-def candidate_information(ctx, belt_touch: np.ndarray) -> Candidates:
-    """Whitened Jacobians of each candidate's sighting + touch, targets eliminated → U (K,n,r)."""
-    cal, st, prob = ctx.calibration, ctx.state, ctx.problem
-    f = st.f
-    x_seen = float(np.asarray(cal.camera_to_belt)[0, 3])
-    counts = np.round((belt_touch[:, 0] - x_seen) / f).astype(np.int64)
-    belt_seen = belt_touch.copy()
-    belt_seen[:, 0] = belt_touch[:, 0] - counts * f
-    joints = cal.robot.ik(cal.belt_to_robot_points(belt_touch))
-    base = st.base(prob.camera)
-    cols = prob.solved_idx
-    nz = prob.noise
+def observation_jacobians(cal, state, camera, cols, noise, scale2: float, pixels: bool,
+                          belt_seen: np.ndarray, touches: np.ndarray, counts: np.ndarray):
+    """Whitened Jacobians of new observations at ``state`` (globals ``cols``, target (x, y)).
+
+    ``belt_seen`` (K,3) where K new targets are sighted (their reference point); ``touches``
+    (K,3) belt points where each is touched ``counts`` (K,) encoder counts later. Returns
+    ``(Jg_touch (K,3,n), Jt_touch (K,3,2), Jg_sight (K,m,n), Jt_sight (K,m,2))``, m = 2 for
+    pixels (else 3), each divided by its noise and by sqrt(``scale2``).
+    """
+    base = state.base(camera)
+    K = len(touches)
     t = belt_seen[:, :2]
-    K = len(belt_touch)
-    data_touch = np.column_stack([np.radians(joints), counts.astype(float), belt_touch[:, 2]])
-    r, Jg_t, Jt_t = model.evaluate("touch", base, t, data_touch)
-    Jg = [Jg_t[:, :, cols] / nz.touch_mm]
-    Jt = [Jt_t / nz.touch_mm]
-    pixels = uses_pixels(ctx)
+    w = 1.0 / np.sqrt(scale2)
+    joints = cal.robot.ik(cal.belt_to_robot_points(touches))
+    data_touch = np.column_stack([np.radians(joints), np.asarray(counts, float), touches[:, 2]])
+    _, Jg_t, Jt_t = model.evaluate("touch", base, t, data_touch)
+    touch = (Jg_t[:, :, cols] * (w / noise.touch_mm), Jt_t * (w / noise.touch_mm))
     rows = sighting_rows_for(cal, belt_seen, np.zeros(K), use_pixels=pixels)
     if pixels:
         data_px = np.column_stack([rows.pixel, np.zeros(K), belt_seen[:, 2]])
         _, Jg_p, Jt_p = model.evaluate("pixel", base, t, data_px)
-        Jg.append(Jg_p[:, :, cols] / nz.pixel_px)
-        Jt.append(Jt_p / nz.pixel_px)
-    else:
-        xyz = rows.camera_xyz
-        data_xyz = np.column_stack([xyz, np.zeros(K), belt_seen[:, 2]])
-        _, Jg_x, Jt_x = model.evaluate("camera_xyz", base, t, data_xyz)
-        ray = xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
-        along = ray[:, :, None] * ray[:, None, :]
-        Wx = (np.eye(3)[None] - along) / nz.xyz_lateral_mm + along / nz.xyz_depth_mm
-        Jg.append(Wx @ Jg_x[:, :, cols])
-        Jt.append(Wx @ Jt_x)
-    Jg = np.concatenate(Jg, axis=1) / np.sqrt(ctx._scale2())     # (K, m, n)
-    Jt = np.concatenate(Jt, axis=1) / np.sqrt(ctx._scale2())     # (K, m, 2)
-    # orthonormal basis of the complement of range(Jt): the rows' information left after t
+        return touch + (Jg_p[:, :, cols] * (w / noise.pixel_px), Jt_p * (w / noise.pixel_px))
+    xyz = rows.camera_xyz
+    data_xyz = np.column_stack([xyz, np.zeros(K), belt_seen[:, 2]])
+    _, Jg_x, Jt_x = model.evaluate("camera_xyz", base, t, data_xyz)
+    Wx = noise.camera_xyz_sqrt_information(xyz) * w
+    return touch + (Wx @ Jg_x[:, :, cols], Wx @ Jt_x)
+
+
+def eliminate_target(Jg: np.ndarray, Jt: np.ndarray) -> np.ndarray:
+    """Information factors U (K,n,m−2) of row groups (K,m,·) with their target eliminated:
+    ``Uᵀ`` spans the rows' information left once the target's (x, y) is solved for."""
     Qt, _ = np.linalg.qr(Jt, mode="complete")                    # (K, m, m)
-    Q = Qt[:, :, 2:]                                             # (K, m, m−2)
-    U = np.einsum("kmn,kmr->knr", Jg, Q)
+    return np.einsum("kmn,kmr->knr", Jg, Qt[:, :, 2:])
+
+
+def candidate_information(ctx, belt_touch: np.ndarray) -> Candidates:
+    """Whitened Jacobians of each candidate's sighting + touch, targets eliminated → U (K,n,r)."""
+    cal, st, prob = ctx.calibration, ctx.state, ctx.problem
+    x_seen = float(np.asarray(cal.camera_to_belt)[0, 3])
+    counts = np.round((belt_touch[:, 0] - x_seen) / st.f).astype(np.int64)
+    belt_seen = belt_touch.copy()
+    belt_seen[:, 0] = belt_touch[:, 0] - counts * st.f
+    Jg_t, Jt_t, Jg_s, Jt_s = observation_jacobians(
+        cal, st, prob.camera, prob.solved_idx, prob.noise, ctx._scale2(), uses_pixels(ctx),
+        belt_seen, belt_touch, counts)
+    U = eliminate_target(np.concatenate([Jg_t, Jg_s], axis=1), np.concatenate([Jt_t, Jt_s], axis=1))
+    joints = cal.robot.ik(cal.belt_to_robot_points(belt_touch))
     return Candidates(belt_touch, belt_seen, counts, joints, U)
+
+
+def rank_update(Sigma: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Covariance (n,n) after adding the information ``U Uᵀ`` (U (n,r)) to ``Sigma⁻¹``."""
+    M = np.eye(U.shape[1]) + U.T @ Sigma @ U
+    SU = Sigma @ U
+    out = Sigma - SU @ np.linalg.solve(M, SU.T)
+    return 0.5 * (out + out.T)
 
 
 _NU = np.linspace(1.0, 3.0, 4001)
@@ -194,11 +210,7 @@ def next_best_touches(ctx, map_result, grid, n_touches: int = 5, criterion: str 
             scores = -dopt
             scores[chosen] = np.inf
         k = int(np.argmin(scores))
-        Uk = candidates.U[k]
-        M = np.eye(Uk.shape[1]) + Uk.T @ Sigma @ Uk
-        SU = Sigma @ Uk
-        Sigma = Sigma - SU @ np.linalg.solve(M, SU.T)
-        Sigma = 0.5 * (Sigma + Sigma.T)
+        Sigma = rank_update(Sigma, candidates.U[k])
         C = np.einsum("nik,kl,njl->nij", J, Sigma, J) + Cs
         u_new = radius95(C)
         history.append({
@@ -234,10 +246,7 @@ def predicted_curve(ctx, map_result, candidates: Candidates, picks) -> list:
 
     out = [worst(Sigma)]
     for k in picks:
-        Uk = candidates.U[k]
-        M = np.eye(Uk.shape[1]) + Uk.T @ Sigma @ Uk
-        SU = Sigma @ Uk
-        Sigma = Sigma - SU @ np.linalg.solve(M, SU.T)
+        Sigma = rank_update(Sigma, candidates.U[k])
         out.append(worst(Sigma))
     return out
 

@@ -1,0 +1,106 @@
+"""``sortcal commission next`` and ``sortcal commission serve`` (SPEC §11)."""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+
+from calib.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+def parse_heights(text: str) -> tuple:
+    """Gauge heights (mm) from ``"0,50,100,150"``: finite, ≥ 0, at least one."""
+    out = []
+    for part in str(text).split(","):
+        try:
+            v = float(part)
+        except ValueError:
+            raise InputError(f"not a number: {part.strip()!r}", field="--heights") from None
+        if not math.isfinite(v) or v < 0:
+            raise InputError(f"a gauge height must be a finite number ≥ 0 mm, got {part.strip()}",
+                             field="--heights")
+        out.append(v)
+    return tuple(sorted(set(out)))
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "commission", help="guided commissioning: where to place and touch next, a live page",
+        description="Guided commissioning (SPEC §11): the next step to a tolerance, from an "
+                    "empty session on.")
+    sub = p.add_subparsers(dest="commission_command", metavar="SUBCOMMAND")
+    sub.required = True
+    n = sub.add_parser("next", help="print the next step (sortcal-advice/1 with --json)",
+                       description="Where to place the next target and touch it; done when the "
+                                   "worst 95 % grasp-error bound is within the tolerance.")
+    _common(n)
+    n.add_argument("--json", action="store_true", help="print the sortcal-advice/1 object")
+    n.set_defaults(func=run_next)
+    s = sub.add_parser("serve", help="a local web page that guides the commissioning",
+                       description="A web page: the next step on a belt diagram, the grasp-error "
+                                   "maps, the bound against touches, forms to enter touches and "
+                                   "sightings (saved to SESSION atomically), the calibration to "
+                                   "download when done.")
+    _common(s)
+    s.add_argument("--port", type=int, required=True, help="TCP port (0: any free port)")
+    s.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; any other needs a token)")
+    s.add_argument("--token", help="access token, required off loopback (or SORTCAL_TOKEN)")
+    s.set_defaults(func=run_serve)
+
+
+def _common(p) -> None:
+    p.add_argument("session", metavar="SESSION", help="session file (sortcal-session/1)")
+    p.add_argument("--tolerance", type=float, default=0.6, metavar="MM",
+                   help="done when the worst 95 %% grasp-error bound is within this (default 0.6)")
+    p.add_argument("--heights", default="0,50,100,150", metavar="LIST",
+                   help="gauge blocks available, mm, comma-separated (default 0,50,100,150)")
+
+
+def format_advice(doc: dict) -> str:
+    worst = doc["worst_u95_mm"]
+    now = "not known yet (the session cannot be fitted)" if worst is None else f"{worst:.3f} mm"
+    lines = [f"worst 95 % grasp-error bound over the workspace: {now} "
+             f"(tolerance {doc['tolerance_mm']} mm)"]
+    if doc["status"] == "done":
+        lines.append("done: the cell is calibrated within the tolerance "
+                     "(run 'sortcal calibrate' for the calibration file)")
+    else:
+        pl = doc["place"]
+        xs = ", ".join(f"{x:.0f}" for x in doc["touch_x_belt_mm"])
+        lines += [f"next: place a target at belt y {pl['y_belt_mm']:.0f} mm on the "
+                  f"{pl['height_mm']:.0f} mm gauge block, upstream of the camera",
+                  f"      let the camera sight it, then stop the belt at belt x {xs} mm "
+                  f"(±20 mm) and touch it each time",
+                  f"expected worst bound after this step: {doc['expected_worst_u95_mm']:.3f} mm"]
+    lines.append(f"why: {doc['why']}")
+    return "\n".join(lines)
+
+
+def run_next(args) -> int:
+    from calib.commission.advice import advise
+    from calib.commission.design import GeometryError
+    from calib.session import load_session
+
+    heights = parse_heights(args.heights)
+    session = load_session(args.session)
+    try:
+        advice = advise(session, args.tolerance, heights)
+    except GeometryError as exc:
+        print(f"sortcal commission next: {args.session}: {exc}", file=sys.stderr)
+        return 3
+    doc = advice.document()
+    print(json.dumps(doc) if args.json else format_advice(doc))
+    return 0
+
+
+def run_serve(args) -> int:
+    from calib.commission.server import serve
+    parse_heights(args.heights)
+    return serve(args)
+
+
+

@@ -1,0 +1,326 @@
+"""Candidate steps and the minimax choice of the next one.
+
+A **step** puts one new target on the belt at belt y and on a gauge block of height h,
+upstream of the camera; the belt carries it through the view (one sighting at the camera's
+belt x) and into the workspace, where the belt is stopped at 1–3 belt x positions
+(increasing: the belt only carries it downstream) and the target touched each time.
+
+A step's information about the globals is ``U Uᵀ`` with ``U`` the whitened Jacobian of its
+sighting and touches with the new target's (x, y) eliminated (:mod:`calib.uncertainty.nextbest`).
+With Σ the current covariance, the covariance after the step is the rank update
+``Σ − Σ U (I + Uᵀ Σ U)⁻¹ Uᵀ Σ``, and the worst 95 % grasp-error bound over the workspace map
+after it follows exactly by the branch-and-bound search of ``nextbest`` (minimax over the
+map, not a D-optimal surrogate). Steps with more touches lower the bound more; they are
+compared by the bound's log-reduction per touch, so that the cell is good enough with the
+fewest touches.
+
+**Bases.** Before the session can be fitted, designs are computed on the *nominal* model:
+the robot nominal, the belt and camera where the :class:`Layout` says (SPEC §7 defaults, or
+the session's optional ``layout`` block), and a covariance from priors: the Delta's
+manufacturing tolerances (:class:`calib.params.Priors`) and a tape-measure knowledge of the
+belt, the camera and the encoder (:data:`LAYOUT_SIGMA`). Afterwards, the basis is the joint fit
+and its Laplace covariance.
+
+Units: mm, rad inside; belt coordinates of SPEC §1.
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib.calfile import Calibration
+from calib.errors import InputError
+from calib.noise import NoiseModel
+from calib.params import GAUGE_FIXED, INDEX, NAMES, Priors
+from calib.propagate import radius95
+from calib.uncertainty.gridmap import (HEIGHTS_MM, MapGrid, error_jacobian, in_view, map_grid,
+                                       sighting_covariance, sighting_rows_for, uses_pixels)
+from calib.uncertainty.nextbest import (_worst_case_scores, eliminate_target,
+                                        observation_jacobians, rank_update)
+from kinematics.belt import belt_frame
+
+log = logging.getLogger(__name__)
+
+GAUGE_BLOCKS_MM = (0.0, 50.0, 100.0, 150.0)
+MARGIN_DEG = 5.0          # touches and map points stay this far inside the joint range
+VIEW_MARGIN_PX = 40.0     # a new target must be seen this far inside the image
+# 1σ of what a tape measure and the drawings tell before any fit (mm, rad, relative)
+LAYOUT_SIGMA = {"belt.rot_x": math.radians(1.0), "belt.rot_y": math.radians(1.0),
+                "belt.rot_z": math.radians(1.0), "belt.offset": 20.0,
+                "camera.rot_x": math.radians(2.0), "camera.rot_y": math.radians(2.0),
+                "camera.rot_z": math.radians(2.0), "camera.x": 30.0, "camera.y": 30.0,
+                "camera.z": 30.0, "encoder.scale": 0.02}
+
+
+class GeometryError(ValueError):
+    """The cell as given has no workspace the camera and the robot share (exit status 3)."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The cell as assumed before a fit, and the area the map must cover (mm, belt frame)."""
+
+    belt_z_mm: float = -890.0
+    belt_center_y_mm: float = 200.0
+    belt_width_mm: float = 500.0
+    edge_margin_mm: float = 50.0
+    camera_upstream_mm: float = 1500.0
+    camera_height_mm: float = 900.0
+    encoder_mm_per_count: float = 0.05
+
+    @classmethod
+    def from_session(cls, session) -> "Layout":
+        """Defaults, overridden by the session's optional ``layout`` object (same names)."""
+        doc = (session.raw or {}).get("layout")
+        if doc is None:
+            return cls()
+        if not isinstance(doc, dict):
+            raise InputError("expected an object", source=session.source, field="layout")
+        values = {}
+        for key, value in doc.items():
+            if key not in cls.__dataclass_fields__:
+                continue          # unknown keys are kept and ignored, like the session's
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value):
+                raise InputError(f"expected a number, got {value!r}", source=session.source,
+                                 field=f"layout.{key}")
+            values[key] = float(value)
+        out = cls(**values)
+        if out.belt_width_mm <= 2 * out.edge_margin_mm or out.encoder_mm_per_count <= 0:
+            raise InputError("belt_width_mm must exceed twice edge_margin_mm and "
+                             "encoder_mm_per_count be > 0", source=session.source, field="layout")
+        return out
+
+    def y_range(self) -> tuple:
+        half = self.belt_width_mm / 2 - self.edge_margin_mm
+        return (self.belt_center_y_mm - half, self.belt_center_y_mm + half)
+
+
+@dataclass
+class Basis:
+    """What a design stands on: the estimate (``calibration``, ``state``), the covariance
+    ``Sigma`` over ``names`` (columns ``cols`` of the joint model), the noise and its scale."""
+
+    session: object
+    calibration: Calibration
+    state: object
+    names: list
+    cols: np.ndarray
+    Sigma: np.ndarray
+    noise: NoiseModel
+    scale2: float
+    fitted: bool
+    fit: object = field(default=None, repr=False)    # the calib.joint.JointResult, if fitted
+
+
+def nominal_calibration(session, layout: Layout, covariance=None) -> Calibration:
+    """The cell as the layout says: nominal robot, belt under the robot, camera upstream."""
+    H = belt_frame([1.0, 0.0, 0.0], [0.0, 0.0, 1.0],
+                   [0.0, layout.belt_center_y_mm, layout.belt_z_mm])
+    C = np.eye(4)
+    C[:3, :3] = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]])   # looking down
+    C[:3, 3] = [-layout.camera_upstream_mm, layout.belt_center_y_mm, layout.camera_height_mm]
+    return Calibration(method="nominal", belt_to_robot=H,
+                       encoder_scale_mm_per_count=layout.encoder_mm_per_count,
+                       nominal=session.nominal, encoder_bits=session.encoder_bits,
+                       encoder_signed=session.encoder_signed, calibrated=session.nominal,
+                       camera_to_belt=C, camera=session.camera, covariance=covariance,
+                       extra={"noise": NoiseModel().to_dict()})
+
+
+def nominal_basis(session, layout: Layout, priors: Priors | None = None) -> Basis:
+    """The basis before any fit: the layout's cell and the prior covariance."""
+    from calib.uncertainty.context import state_from_calibration
+    names = [n for n in NAMES if n not in GAUGE_FIXED]
+    sigma = {**LAYOUT_SIGMA, **(priors or Priors()).sigma()}
+    Sigma = np.diag([sigma[n] ** 2 for n in names])
+    cal = nominal_calibration(session, layout, {"names": names, "matrix": Sigma})
+    return Basis(session, cal, state_from_calibration(cal, 0), names,
+                 np.array([INDEX[n] for n in names]), Sigma, NoiseModel(), 1.0, fitted=False)
+
+
+def context_basis(ctx, fit=None) -> Basis:
+    """The basis of a fitted session (:class:`calib.uncertainty.context.Context`)."""
+    return Basis(ctx.session, ctx.calibration_with(ctx.cov_laplace), ctx.state, list(ctx.names),
+                 ctx.problem.solved_idx, ctx.cov_laplace, ctx.problem.noise, ctx._scale2(),
+                 fitted=True, fit=fit)
+
+
+# --- the workspace map -------------------------------------------------------------------
+@dataclass
+class WorkspaceMap:
+    """The map's grid and its lumps: each grid point (x, y, height where grasped) is sighted at
+    several belt x across the view (``SIGHT_OFFSETS_MM``); ``point`` (M,) the grid point of each
+    such sighting row, ``J`` (M,3,n) its error Jacobian, ``Cs`` (M,3,3) its sighting
+    covariance; ``u95_mm`` (N,) the 95 % bound per grid point (the worst of its rows)."""
+
+    grid: MapGrid
+    point: np.ndarray
+    J: np.ndarray
+    Cs: np.ndarray
+    u95_mm: np.ndarray
+
+    def row_bound(self, Sigma: np.ndarray) -> np.ndarray:
+        return radius95(np.einsum("nik,kl,njl->nij", self.J, Sigma, self.J) + self.Cs)
+
+    def bound(self, Sigma: np.ndarray) -> np.ndarray:
+        """u95 (N,) per grid point under ``Sigma``."""
+        out = np.zeros(len(self.grid.belt_now))
+        np.maximum.at(out, self.point, self.row_bound(Sigma))
+        return out
+
+    def worst_point(self) -> dict:
+        k = int(np.argmax(self.u95_mm))
+        x, y, h = self.grid.belt_now[k]
+        return {"x_belt_mm": float(x), "y_belt_mm": float(y), "height_mm": float(h),
+                "u95_mm": float(self.u95_mm[k])}
+
+
+SIGHT_OFFSETS_MM = (-280.0, 0.0, 280.0)   # where in the view a lump is seen (along the belt)
+
+
+def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: float = 75.0,
+                  sight_offsets_mm=SIGHT_OFFSETS_MM) -> WorkspaceMap:
+    """The bound over the belt area the camera sees and the robot reaches, across the belt
+    between the layout's edge margins, at ``heights_mm``; lumps seen anywhere in the view."""
+    grid = map_grid(basis, heights_mm, step_mm, y_range_mm=layout.y_range(),
+                    margin_deg=MARGIN_DEG)
+    if not grid.mask.any():
+        raise GeometryError("no part of the belt is both seen by the camera and reached by the "
+                            "robot: check the layout and the robot's joint limits")
+    cal = basis.calibration
+    f = cal.encoder_scale_mm_per_count
+    points, rows = [], []
+    for off in sight_offsets_mm:
+        seen = grid.belt_now.copy()
+        seen[:, 0] = grid.x_seen_mm + off
+        ok = np.flatnonzero(in_view(cal, seen, VIEW_MARGIN_PX))
+        counts = np.round((grid.belt_now[ok, 0] - seen[ok, 0]) / f)
+        seen = seen[ok]
+        seen[:, 0] = grid.belt_now[ok, 0] - counts * f
+        points.append(ok)
+        rows.append(sighting_rows_for(cal, seen, counts.astype(np.int64),
+                                      use_pixels=uses_pixels(basis)))
+    point = np.concatenate(points)
+    J = np.concatenate([error_jacobian(cal, r) for r in rows])
+    Cs = np.concatenate([sighting_covariance(cal, r) for r in rows])
+    wmap = WorkspaceMap(grid, point, J, Cs, np.zeros(len(grid.belt_now)))
+    wmap.u95_mm = wmap.bound(basis.Sigma)
+    return wmap
+
+
+# --- candidate steps ---------------------------------------------------------------------
+@dataclass
+class Steps:
+    """K candidate steps: place at ``y_mm``, ``height_mm`` (K,), touch at ``touch_x_mm``
+    (K, s_max; NaN padded, increasing), ``n_touches`` (K,); information factors ``U`` (K,n,r)."""
+
+    y_mm: np.ndarray
+    height_mm: np.ndarray
+    touch_x_mm: np.ndarray
+    n_touches: np.ndarray
+    U: np.ndarray
+    x_seen_mm: float
+
+
+def _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm):
+    """Belt points (P,3) where a new target could be touched, with its place (y, h) index."""
+    cal = basis.calibration
+    x_seen = float(np.asarray(cal.camera_to_belt)[0, 3])
+    ys = np.linspace(*layout.y_range(), n_y)
+    yh = np.array([(y, h) for h in heights_mm for y in ys])
+    seen = np.column_stack([np.full(len(yh), x_seen), yh])
+    yh = yh[in_view(cal, seen, VIEW_MARGIN_PX)]
+    gx = wmap.grid.x_mm
+    n_x = max(2, int(round((gx.max() - gx.min()) / x_step_mm)) + 1)
+    xs = np.linspace(gx.min(), gx.max(), n_x)
+    place = np.repeat(np.arange(len(yh)), len(xs))
+    P = np.column_stack([np.tile(xs, len(yh)), yh[place]])
+    ok = cal.robot.reachable(cal.belt_to_robot_points(P), MARGIN_DEG) & (P[:, 0] > x_seen)
+    return yh, P[ok], place[ok], x_seen
+
+
+def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
+                    heights_mm=GAUGE_BLOCKS_MM, touches=(1, 2), n_y: int = 5,
+                    x_step_mm: float = 150.0) -> Steps:
+    """Every place (``n_y`` across the belt × gauge heights) with every set of ``touches``
+    positions from a belt-x grid of ``x_step_mm`` over the reachable span."""
+    yh, P, place, x_seen = _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm)
+    if len(P) == 0:
+        raise GeometryError("no place on the belt where a new target can be both seen and "
+                            "touched: check the layout and the gauge heights")
+    f = basis.state.f
+    counts = np.round((P[:, 0] - x_seen) / f)
+    seen = P.copy()
+    seen[:, 0] = P[:, 0] - counts * f
+    Jg_t, Jt_t, Jg_s, Jt_s = observation_jacobians(
+        basis.calibration, basis.state, basis.session.camera, basis.cols, basis.noise,
+        basis.scale2, uses_pixels(basis), seen, P, counts)
+    s_max = max(touches)
+    parts = []
+    for s in touches:
+        combos = [c for j in range(len(yh))
+                  for c in itertools.combinations(np.flatnonzero(place == j), s)]
+        if not combos:
+            continue
+        c = np.array(combos)                                  # (K_s, s) row indices
+        first = c[:, 0]
+        Jg = np.concatenate([Jg_s[first], Jg_t[c].reshape(len(c), 3 * s, -1)], axis=1)
+        Jt = np.concatenate([Jt_s[first], Jt_t[c].reshape(len(c), 3 * s, 2)], axis=1)
+        U = eliminate_target(Jg, Jt)
+        xs = np.full((len(c), s_max), np.nan)
+        xs[:, :s] = P[c, 0]
+        parts.append((yh[place[first]], xs, np.full(len(c), s), U))
+    r = max(p[3].shape[2] for p in parts)
+    U = np.concatenate([np.pad(p[3], ((0, 0), (0, 0), (0, r - p[3].shape[2]))) for p in parts])
+    where = np.concatenate([p[0] for p in parts])
+    return Steps(where[:, 0], where[:, 1], np.concatenate([p[1] for p in parts]),
+                 np.concatenate([p[2] for p in parts]), U, x_seen)
+
+
+def choose_step(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray) -> tuple[int, float]:
+    """The step (index) with the largest log-reduction per touch of the worst bound over the
+    map, and that worst bound after it (mm). Exact within each touch count (branch and
+    bound), then compared across touch counts."""
+    C = np.einsum("nik,kl,njl->nij", wmap.J, Sigma, wmap.J) + wmap.Cs
+    u_now = radius95(C)
+    worst = float(u_now.max())
+    JS = wmap.J @ Sigma
+    order = np.argsort(-u_now)
+    U = steps.U
+    M = np.eye(U.shape[2])[None] + np.einsum("knr,nm,kms->krs", U, Sigma, U)
+    Minv = np.linalg.inv(M)
+    best, best_gain, best_after = 0, -np.inf, worst
+    for s in np.unique(steps.n_touches):
+        others = np.flatnonzero(steps.n_touches != s)
+        scores = _worst_case_scores(JS, U, Minv, C, u_now, order, others)
+        k = int(np.argmin(scores))
+        if not np.isfinite(scores[k]):
+            continue
+        gain = math.log(worst / scores[k]) / float(s)
+        if gain > best_gain:
+            best, best_gain, best_after = k, gain, float(scores[k])
+    return best, best_after
+
+
+def plan(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray, n_steps: int,
+         several_touches_at=()) -> list:
+    """Greedy sequence of ``n_steps`` steps [(index, worst bound after)] from ``Sigma``; the
+    steps numbered in ``several_touches_at`` touch their target at least twice."""
+    out = []
+    several = np.flatnonzero(steps.n_touches >= 2)
+    for i in range(n_steps):
+        if i in several_touches_at and len(several):
+            sub = Steps(steps.y_mm[several], steps.height_mm[several], steps.touch_x_mm[several],
+                        steps.n_touches[several], steps.U[several], steps.x_seen_mm)
+            j, after = choose_step(wmap, sub, Sigma)
+            k = int(several[j])
+        else:
+            k, after = choose_step(wmap, steps, Sigma)
+        Sigma = rank_update(Sigma, steps.U[k])
+        out.append((k, after))
+    return out
