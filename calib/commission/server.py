@@ -1,0 +1,239 @@
+"""``sortcal commission serve``: the commissioning page (Flask, no frontend build).
+
+:class:`CommissionState` owns the session file: every entry (a touch or a sighting) is
+appended to a copy of the document, validated by the session reader
+(:func:`calib.session.session_from_dict`, the same messages: file, observation index, field),
+and only then written atomically (:mod:`calib.atomic`); a rejected entry changes nothing. The
+session also keeps, under the key ``commission`` (unknown keys are kept and ignored by every
+reader), the worst bound after each entry and the step each target was placed for, so a
+restarted server resumes where it stopped.
+
+Endpoints (JSON unless noted):
+
+- ``GET /`` the page; ``GET /api/state`` advice (``sortcal-advice/1``), counts, history, the
+  step in progress;
+- ``POST /api/touch``, ``POST /api/sight``: one observation (SPEC §3 fields); 200 with the new
+  state, 400 ``{"error": ...}`` if rejected;
+- ``GET /plot/belt.svg``, ``/plot/map.png``, ``/plot/history.svg``: the figures;
+- ``GET /download/calibration.json``, ``/download/report.html`` (409 until the session can be
+  fitted).
+
+Off loopback a token is required (``--token`` or ``SORTCAL_TOKEN``): header
+``X-Sortcal-Token`` or query ``token=``; anything else is refused with 401.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import hmac
+import ipaddress
+import json
+import logging
+import os
+import sys
+import threading
+from pathlib import Path
+
+from calib.errors import InputError
+
+log = logging.getLogger(__name__)
+
+TOKEN_ENV = "SORTCAL_TOKEN"
+LOOPBACK_NAMES = ("localhost",)
+
+
+def is_loopback(host: str) -> bool:
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class CommissionState:
+    """The session on disk, its advice, and the entries made through the page."""
+
+    def __init__(self, path, tolerance_mm: float = 0.6, heights_mm=(0.0, 50.0, 100.0, 150.0)):
+        from calib.session import _read_json
+        self.path = Path(path)
+        if self.path.is_dir():
+            raise InputError("the page edits a session JSON file, not a CSV directory",
+                             source=str(self.path))
+        self.tolerance_mm, self.heights_mm = float(tolerance_mm), tuple(heights_mm)
+        self.lock = threading.Lock()
+        doc, _ = _read_json(self.path)
+        self._check(doc)
+        self.doc = doc
+        self.refresh()
+
+    def _check(self, doc):
+        from calib.session import session_from_dict
+        return session_from_dict(doc, source=str(self.path))
+
+    @property
+    def meta(self) -> dict:
+        return self.doc.setdefault("commission", {"history": [], "steps": {}})
+
+    def refresh(self) -> None:
+        """Advice on the current session; the history gets the current worst bound."""
+        from calib.commission.advice import advise
+        self.session = self._check(self.doc)
+        self.advice = advise(self.session, self.tolerance_mm, self.heights_mm)
+        n = len(self.session.touches)
+        hist = [h for h in self.meta.get("history", []) if h.get("touches") != n]
+        hist.append({"touches": n, "worst_u95_mm": self.advice.worst_u95_mm})
+        self.meta["history"] = sorted(hist, key=lambda h: h["touches"])
+
+    def add(self, kind: str, obs) -> None:
+        """Validate and store one observation; InputError (nothing changed) if it is refused."""
+        from calib.atomic import write_json_atomic
+        if not isinstance(obs, dict):
+            raise InputError("the entry must be a JSON object", source=str(self.path))
+        with self.lock:
+            new = copy.deepcopy(self.doc)
+            new.setdefault("observations", []).append({**obs, "type": kind})
+            self._check(new)          # the session reader's messages, before anything changes
+            target = str(obs.get("target"))
+            steps = new.setdefault("commission", {"history": [], "steps": {}}).setdefault("steps", {})
+            if kind == "sight" and target not in steps and self.advice.place is not None \
+                    and target not in self.session.target_ids:
+                steps[target] = self.advice.document()
+            old = self.doc
+            self.doc = new
+            try:
+                self.refresh()
+            except Exception:
+                self.doc = old            # the advice failed: keep what was on disk
+                raise
+            write_json_atomic(self.path, self.doc)
+            log.info("stored a %s of target %s (%d observations)", kind, target,
+                     len(self.doc["observations"]))
+
+    def in_progress(self) -> dict | None:
+        """The step of the newest target placed through the page, with touches still to do."""
+        steps = self.meta.get("steps", {})
+        for target in reversed(self.session.target_ids):
+            if target in steps:
+                k = self.session.target_ids.index(target)
+                done = len(self.session.touches_of(k))
+                todo = steps[target].get("touch_x_belt_mm", [])[done:]
+                return {"target": target, "touches_done": done, "touch_x_belt_mm": todo} \
+                    if todo else None
+        return None
+
+    def state(self) -> dict:
+        s = self.session
+        return {"advice": self.advice.document(), "touches": len(s.touches),
+                "sightings": len(s.sightings), "targets": len(s.target_ids),
+                "observations": s.n_observations, "fitted": bool(self.advice.basis.fitted),
+                "history": self.meta.get("history", []), "in_progress": self.in_progress(),
+                "next_target": f"C{len(s.target_ids) + 1:03d}", "session": str(self.path)}
+
+    def calibration_doc(self) -> dict | None:
+        if not self.advice.basis.fitted:
+            return None
+        from calib.calfile import _jsonable
+        cal = self.advice.basis.calibration
+        doc = cal.to_dict()
+        sha = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        doc["provenance"] = {**doc.get("provenance", {}), "session_sha256": sha}
+        return _jsonable(doc)
+
+
+def create_app(state: CommissionState, token: str | None = None):
+    """The Flask application over ``state``; ``token`` (if any) is required on every request."""
+    from flask import Flask, Response, jsonify, request
+
+    from calib.commission import plots
+    from calib.commission.page import PAGE_HTML, report_html
+
+    app = Flask("sortcal-commission")
+
+    @app.before_request
+    def _auth():
+        if token is None:
+            return None
+        given = request.headers.get("X-Sortcal-Token") or request.args.get("token") or ""
+        if not hmac.compare_digest(given.encode(), token.encode()):
+            return jsonify({"error": "a valid token is required"}), 401
+        return None
+
+    @app.get("/")
+    def page():
+        return Response(PAGE_HTML, mimetype="text/html")
+
+    @app.get("/api/state")
+    def api_state():
+        return jsonify(state.state())
+
+    def _entry(kind):
+        obs = request.get_json(silent=True)
+        try:
+            state.add(kind, obs)
+        except InputError as exc:
+            return jsonify({"error": str(exc)}), 400
+        return jsonify(state.state())
+
+    app.post("/api/touch")(lambda: _entry("touch"))
+    app.add_url_rule("/api/sight", "sight", lambda: _entry("sight"), methods=["POST"])
+
+    @app.get("/plot/belt.svg")
+    def plot_belt():
+        from calib.commission.design import Layout
+        svg = plots.belt_diagram(state.advice, Layout.from_session(state.session))
+        return Response(svg, mimetype="image/svg+xml")
+
+    @app.get("/plot/map.png")
+    def plot_map():
+        return Response(plots.error_maps(state.advice), mimetype="image/png")
+
+    @app.get("/plot/history.svg")
+    def plot_history():
+        return Response(plots.bound_history(state.meta.get("history", []), state.tolerance_mm),
+                        mimetype="image/svg+xml")
+
+    @app.get("/download/calibration.json")
+    def download_cal():
+        doc = state.calibration_doc()
+        if doc is None:
+            return jsonify({"error": "the session cannot be fitted yet"}), 409
+        return Response(json.dumps(doc, indent=2), mimetype="application/json",
+                        headers={"Content-Disposition": "attachment; filename=calibration.json"})
+
+    @app.get("/download/report.html")
+    def download_report():
+        if not state.advice.basis.fitted:
+            return jsonify({"error": "the session cannot be fitted yet"}), 409
+        return Response(report_html(state, plots), mimetype="text/html")
+
+    return app
+
+
+def make_server(state: CommissionState, host: str, port: int, token: str | None):
+    """A werkzeug server (not started); refuses a non-loopback host without a token."""
+    from werkzeug.serving import make_server as _make
+    if not is_loopback(host) and not token:
+        raise InputError(f"listening on {host} (not loopback) needs a token: --token or "
+                         f"{TOKEN_ENV}", field="--host")
+    return _make(host, port, create_app(state, token), threaded=True)
+
+
+def serve(args) -> int:
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    from calib.commission.cli import parse_heights
+    if not is_loopback(args.host) and not token:
+        raise InputError(f"listening on {args.host} (not loopback) needs a token: --token or "
+                         f"{TOKEN_ENV}", field="--host")
+    state = CommissionState(args.session, args.tolerance, parse_heights(args.heights))
+    server = make_server(state, args.host, args.port, token)
+    url = f"http://{args.host}:{server.server_port}/"
+    print(f"sortcal commission: serving {args.session} on {url}"
+          + (" (token required)" if token else ""), file=sys.stderr, flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0

@@ -1,0 +1,118 @@
+"""Guided commissioning: the advice (SPEC §11), the design, the operator loop, the CLI."""
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from calib.session import session_from_dict
+
+SPEC_KEYS = {"format", "status", "worst_u95_mm", "expected_worst_u95_mm", "tolerance_mm",
+             "place", "touch_x_belt_mm", "why"}
+
+
+@pytest.fixture(scope="module")
+def cell():
+    from studies.cell import make_cell
+    return make_cell(seed=5)
+
+
+def _empty(cell) -> dict:
+    doc = copy.deepcopy(cell.session)
+    doc["observations"] = []
+    return doc
+
+
+def test_advice_from_an_empty_session_follows_spec_11(cell, tmp_path):
+    path = tmp_path / "empty.json"
+    path.write_text(json.dumps(_empty(cell)))
+    p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", str(path),
+                        "--json", "--heights", "0,150"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stdout)
+    assert set(doc) == SPEC_KEYS
+    assert doc["format"] == "sortcal-advice/1" and doc["status"] == "continue"
+    assert doc["worst_u95_mm"] is None                     # nothing to fit yet
+    assert doc["place"]["height_mm"] in (0.0, 150.0)       # only the blocks given
+    assert 0.0 <= doc["place"]["y_belt_mm"] <= 400.0       # across the belt, inside the margins
+    xs = doc["touch_x_belt_mm"]
+    assert len(xs) >= 2 and xs == sorted(xs)               # the first step touches twice
+    x_camera = -1500.0                                      # SPEC §7 layout: camera upstream
+    assert min(xs) > x_camera + 500
+
+
+def test_cli_refuses_bad_input_with_exit_2(cell, tmp_path):
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(_empty(cell)))
+    for args in (["--heights", "0,abc"], ["--heights", "-5"], ["--tolerance", "0"]):
+        p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", str(path),
+                            *args], capture_output=True, text=True)
+        assert p.returncode == 2, (args, p.stderr)
+        assert "Traceback" not in p.stderr and "error" in p.stderr
+    bad = _empty(cell)
+    bad["layout"] = {"belt_z_mm": "low"}
+    path.write_text(json.dumps(bad))
+    p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", str(path)],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "layout.belt_z_mm" in p.stderr
+
+
+def test_fitted_session_done_at_a_loose_tolerance_and_continues_at_a_tight_one(cell):
+    from calib.commission.advice import advise
+    s = session_from_dict(cell.session)
+    tight = advise(s, tolerance_mm=0.05)
+    assert tight.status == "continue" and tight.basis.fitted
+    assert tight.expected_worst_u95_mm < tight.worst_u95_mm
+    loose = advise(s, tolerance_mm=tight.worst_u95_mm + 0.01)
+    doc = loose.document()
+    assert doc["status"] == "done" and "place" not in doc and "touch_x_belt_mm" not in doc
+    assert doc["worst_u95_mm"] == pytest.approx(tight.worst_u95_mm, abs=1e-3)
+
+
+def test_expected_bound_is_the_rank_updated_map(cell):
+    """The expected worst bound is the map under the covariance after the step's information."""
+    from calib.commission.advice import fit_basis
+    from calib.commission.design import Layout, candidate_steps, choose_step, workspace_map
+    from calib.uncertainty.nextbest import rank_update
+    basis = fit_basis(session_from_dict(cell.session))
+    wmap = workspace_map(basis, Layout())
+    steps = candidate_steps(basis, wmap, Layout())
+    k, after = choose_step(wmap, steps, basis.Sigma)
+    assert after == pytest.approx(wmap.bound(rank_update(basis.Sigma, steps.U[k])).max(), rel=2e-3)
+    # minimax: no step of the same touch count gives a lower worst bound
+    same = np.flatnonzero(steps.n_touches == steps.n_touches[k])
+    rng = np.random.default_rng(0)
+    for j in rng.choice(same, 25, replace=False):
+        assert wmap.bound(rank_update(basis.Sigma, steps.U[j])).max() >= after * (1 - 2e-3)
+    assert np.all(np.diff(steps.touch_x_mm[k][np.isfinite(steps.touch_x_mm[k])]) > 0)
+    assert np.nanmin(steps.touch_x_mm) > steps.x_seen_mm      # downstream of the sighting
+
+
+def test_operator_loop_from_an_empty_session_end_to_end():
+    """A few steps of the simulated operator following the advice on a virtual cell: the
+    session becomes fittable, the bound falls, and the held-out error (truth) is within it."""
+    from studies.bench.commission import run_advice
+    history = run_advice(11, max_touches=13, tolerances=[0.3], heights=[0, 50, 100, 150])
+    assert history[0]["touches"] == 0 and history[0]["worst_u95_mm"] is None
+    fitted = [r for r in history if r["worst_u95_mm"] is not None]
+    assert fitted, "the session never became fittable"
+    last = history[-1]
+    assert last["touches"] >= 13
+    assert fitted[-1]["worst_u95_mm"] < fitted[0]["worst_u95_mm"]
+    assert last["heldout_p95_mm"] < 1.0
+    assert last["heldout_max_mm"] <= 1.25 * last["worst_u95_mm"]
+
+
+@pytest.mark.slow
+def test_commissioning_benchmark_goals(tmp_path):
+    """Issue 16 goals on 25 default cells (long: ~10 min on 2 cores)."""
+    from studies.bench.commission import main
+    out = tmp_path / "bench.json"
+    assert main(["--seeds", "25", "--workers", "2", "--json", str(out)]) == 0
+    s = json.loads(out.read_text())["summary"]
+    assert s["advice"]["touches_to_goal_median"] <= 20
+    assert s["advice"]["done"]["0.6"]["share_heldout_max_within"] >= 0.9
