@@ -26,6 +26,13 @@ def parse_heights(text: str) -> tuple:
     return tuple(sorted(set(out)))
 
 
+NEXT_DESCRIPTION = ("Where to place the next target and touch it; done when the worst 95 % "
+                    "grasp-error bound is within the tolerance.")
+SERVE_DESCRIPTION = ("A web page: the next step on a belt diagram, the grasp-error maps, the bound "
+                     "against touches, forms to enter touches and sightings (saved to SESSION "
+                     "atomically), the calibration to download when done.")
+
+
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "commission", help="guided commissioning: where to place and touch next, a live page",
@@ -34,16 +41,12 @@ def add_parser(subparsers) -> None:
     sub = p.add_subparsers(dest="commission_command", metavar="SUBCOMMAND")
     sub.required = True
     n = sub.add_parser("next", help="print the next step (sortcal-advice/1 with --json)",
-                       description="Where to place the next target and touch it; done when the "
-                                   "worst 95 % grasp-error bound is within the tolerance.")
+                       description=NEXT_DESCRIPTION)
     _common(n)
     n.add_argument("--json", action="store_true", help="print the sortcal-advice/1 object")
     n.set_defaults(func=run_next)
     s = sub.add_parser("serve", help="a local web page that guides the commissioning",
-                       description="A web page: the next step on a belt diagram, the grasp-error "
-                                   "maps, the bound against touches, forms to enter touches and "
-                                   "sightings (saved to SESSION atomically), the calibration to "
-                                   "download when done.")
+                       description=SERVE_DESCRIPTION)
     _common(s)
     s.add_argument("--port", type=int, required=True, help="TCP port (0: any free port)")
     s.add_argument("--host", default="127.0.0.1",

@@ -4,6 +4,9 @@ from __future__ import annotations
 import base64
 import html
 import json
+import logging
+
+log = logging.getLogger(__name__)
 
 PAGE_HTML = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>sortcal commissioning</title>
