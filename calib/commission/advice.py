@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calib.commission.design import (GAUGE_BLOCKS_MM, Basis, Layout, Steps, WorkspaceMap,
+from calib.commission.design import (GAUGE_BLOCKS_MM, Basis, GeometryError, Layout, Steps, WorkspaceMap,
                                      candidate_steps, choose_step, context_basis,
                                      nominal_basis, plan, workspace_map)
 from calib.errors import InputError
@@ -133,11 +133,17 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
         raise InputError(f"the tolerance must be > 0 mm, got {tolerance_mm}", field="tolerance")
     layout = layout or Layout.from_session(session)
     n_touch = len(session.touches)
-    basis = fit_basis(session)
+    basis, wmap = fit_basis(session), None
+    if basis is not None:
+        try:
+            wmap = workspace_map(basis, layout)
+        except GeometryError as exc:     # a fit that sees no workspace is not to be trusted
+            log.info("the fit is not usable (%s): design on the nominal model", exc)
+            basis = None
     fitted = basis is not None
     if not fitted:
         basis = nominal_basis(session, layout)
-    wmap = workspace_map(basis, layout)
+        wmap = workspace_map(basis, layout)
     worst = float(wmap.u95_mm.max()) if fitted else None
     if fitted and worst <= tolerance_mm:
         return Advice("done", worst, worst, tolerance_mm, None, None,

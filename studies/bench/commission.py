@@ -132,11 +132,20 @@ def run_paper(seed) -> dict:
 
 
 def run_cell(job) -> dict:
+    """All three strategies on one cell; a strategy that fails is recorded with its error."""
     seed, opts = job
-    return {"seed": seed,
-            "advice": run_advice(seed, opts["max_touches"], opts["tolerances"], opts["heights"]),
-            "random": run_random(seed, opts["random_touches"], opts["heights"]),
-            "paper": run_paper(seed)}
+    runs = {"advice": lambda: run_advice(seed, opts["max_touches"], opts["tolerances"],
+                                         opts["heights"]),
+            "random": lambda: run_random(seed, opts["random_touches"], opts["heights"]),
+            "paper": lambda: run_paper(seed)}
+    out = {"seed": seed, "errors": {}}
+    for name, run in runs.items():
+        try:
+            out[name] = run()
+        except Exception as exc:                      # noqa: BLE001 — counted in the summary
+            log.error("seed %d, %s: %s", seed, name, exc)
+            out["errors"][name] = f"{type(exc).__name__}: {exc}"
+    return out
 
 
 # --- figures -----------------------------------------------------------------------------
@@ -154,10 +163,12 @@ def _median(values):
     return float(np.median(v)) if len(v) else None
 
 
-def summarize(rows, tolerances) -> dict:
+def summarize(all_rows, tolerances) -> dict:
+    rows = [r for r in all_rows if not r["errors"]]
     adv = [r["advice"] for r in rows]
     rnd = [r["random"] for r in rows]
-    out = {"cells": len(rows)}
+    out = {"cells": len(rows), "cells_failed": {str(r["seed"]): r["errors"] for r in all_rows
+                                                if r["errors"]}}
     for name, hs in (("advice", adv), ("random", rnd)):
         t = _touches_to_goal(hs)
         out[name] = {"touches_to_goal_median": _median(t),
@@ -239,6 +250,8 @@ def print_summary(s: dict) -> None:
               f"{d['share_heldout_max_within']} of them (goal ≥ 0.9), median touches "
               f"{d['touches_median']}")
     print(f"slowest advice step in the loop: {a['advise_s_max']:.2f} s")
+    for seed, err in s["cells_failed"].items():
+        print(f"seed {seed} left out: {err}")
 
 
 def main(argv=None) -> int:
