@@ -45,20 +45,28 @@ def test_advice_from_an_empty_session_follows_spec_11(cell, tmp_path):
     assert min(xs) > x_camera + 500
 
 
-def test_cli_refuses_bad_input_with_exit_2(cell, tmp_path):
+def _cli(args, capsys):
+    from calib.cli import main
+    code = main(args)
+    return code, capsys.readouterr().err
+
+
+def test_cli_refuses_bad_input_with_exit_2_and_bad_geometry_with_3(cell, tmp_path, capsys):
     path = tmp_path / "s.json"
     path.write_text(json.dumps(_empty(cell)))
     for args in (["--heights", "0,abc"], ["--heights", "-5"], ["--tolerance", "0"]):
-        p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", str(path),
-                            *args], capture_output=True, text=True)
-        assert p.returncode == 2, (args, p.stderr)
-        assert "Traceback" not in p.stderr and "error" in p.stderr
+        code, err = _cli(["commission", "next", str(path), *args], capsys)
+        assert code == 2 and "error" in err, (args, err)
     bad = _empty(cell)
     bad["layout"] = {"belt_z_mm": "low"}
     path.write_text(json.dumps(bad))
-    p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", str(path)],
-                       capture_output=True, text=True)
-    assert p.returncode == 2 and "layout.belt_z_mm" in p.stderr
+    code, err = _cli(["commission", "next", str(path)], capsys)
+    assert code == 2 and "layout.belt_z_mm" in err
+    far = _empty(cell)
+    far["layout"] = {"belt_z_mm": -3000}                   # the robot reaches no part of it
+    path.write_text(json.dumps(far))
+    code, err = _cli(["commission", "next", str(path)], capsys)
+    assert code == 3 and "no part of the belt" in err
 
 
 def test_fitted_session_done_at_a_loose_tolerance_and_continues_at_a_tight_one(cell):

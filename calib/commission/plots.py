@@ -9,12 +9,23 @@ Each returns the figure's bytes (SVG or PNG). Units: mm, belt coordinates (SPEC 
 """
 from __future__ import annotations
 
+import functools
 import io
 import logging
+import threading
 
 import numpy as np
 
 log = logging.getLogger(__name__)
+_PYPLOT = threading.Lock()     # pyplot keeps global state: one figure at a time per process
+
+
+def _one_at_a_time(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with _PYPLOT:
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 def _figure(w, h):
@@ -32,6 +43,7 @@ def _save(fig, fmt: str) -> bytes:
     return buf.getvalue()
 
 
+@_one_at_a_time
 def belt_diagram(advice, layout) -> bytes:
     """SVG: belt band, camera view, workspace at height 0, the next place and touches."""
     from matplotlib.patches import Rectangle
@@ -69,6 +81,7 @@ def belt_diagram(advice, layout) -> bytes:
     return _save(fig, "svg")
 
 
+@_one_at_a_time
 def error_maps(advice) -> bytes:
     """PNG: the worst-case 95 % grasp-error bound over belt (x, y), one panel per height."""
     import matplotlib.pyplot as plt
@@ -90,6 +103,7 @@ def error_maps(advice) -> bytes:
     return _save(fig, "png")
 
 
+@_one_at_a_time
 def bound_history(history: list, tolerance_mm: float) -> bytes:
     """SVG: worst bound (mm) against touches; ``history`` [{"touches", "worst_u95_mm"}]."""
     fig, ax = _figure(5, 3)

@@ -145,8 +145,7 @@ def create_app(state: CommissionState, token: str | None = None):
     """The Flask application over ``state``; ``token`` (if any) is required on every request."""
     from flask import Flask, Response, jsonify, request
 
-    from calib.commission import plots
-    from calib.commission.page import PAGE_HTML, report_html
+    from calib.commission.page import PAGE_HTML
 
     app = Flask("sortcal-commission")
 
@@ -168,15 +167,28 @@ def create_app(state: CommissionState, token: str | None = None):
         return jsonify(state.state())
 
     def _entry(kind):
+        from calib.commission.design import GeometryError
         obs = request.get_json(silent=True)
         try:
             state.add(kind, obs)
         except InputError as exc:
             return jsonify({"error": str(exc)}), 400
+        except GeometryError as exc:     # the entry would leave a fit without a workspace
+            return jsonify({"error": f"not stored: {exc}"}), 422
         return jsonify(state.state())
 
     app.post("/api/touch")(lambda: _entry("touch"))
     app.add_url_rule("/api/sight", "sight", lambda: _entry("sight"), methods=["POST"])
+
+    _add_figures(app, state)
+    _add_downloads(app, state)
+    return app
+
+
+def _add_figures(app, state: CommissionState) -> None:
+    from flask import Response
+
+    from calib.commission import plots
 
     @app.get("/plot/belt.svg")
     def plot_belt():
@@ -193,6 +205,13 @@ def create_app(state: CommissionState, token: str | None = None):
         return Response(plots.bound_history(state.meta.get("history", []), state.tolerance_mm),
                         mimetype="image/svg+xml")
 
+
+def _add_downloads(app, state: CommissionState) -> None:
+    from flask import Response, jsonify
+
+    from calib.commission import plots
+    from calib.commission.page import report_html
+
     @app.get("/download/calibration.json")
     def download_cal():
         doc = state.calibration_doc()
@@ -206,8 +225,6 @@ def create_app(state: CommissionState, token: str | None = None):
         if not state.advice.basis.fitted:
             return jsonify({"error": "the session cannot be fitted yet"}), 409
         return Response(report_html(state, plots), mimetype="text/html")
-
-    return app
 
 
 def make_server(state: CommissionState, host: str, port: int, token: str | None):
@@ -225,7 +242,12 @@ def serve(args) -> int:
     if not is_loopback(args.host) and not token:
         raise InputError(f"listening on {args.host} (not loopback) needs a token: --token or "
                          f"{TOKEN_ENV}", field="--host")
-    state = CommissionState(args.session, args.tolerance, parse_heights(args.heights))
+    from calib.commission.design import GeometryError
+    try:
+        state = CommissionState(args.session, args.tolerance, parse_heights(args.heights))
+    except GeometryError as exc:
+        print(f"sortcal commission serve: {args.session}: {exc}", file=sys.stderr)
+        return 3
     server = make_server(state, args.host, args.port, token)
     url = f"http://{args.host}:{server.server_port}/"
     print(f"sortcal commission: serving {args.session} on {url}"
