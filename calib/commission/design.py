@@ -208,6 +208,12 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
     point = np.concatenate(points)
     J = np.concatenate([error_jacobian(cal, r) for r in rows])
     Cs = np.concatenate([sighting_covariance(cal, r) for r in rows])
+    finite = np.isfinite(J).all(axis=(1, 2)) & np.isfinite(Cs).all(axis=(1, 2))
+    if not finite.all():          # the estimate's chain fails there (IK off the workspace)
+        log.info("%d map rows left out: not finite under the estimate", int((~finite).sum()))
+        point, J, Cs = point[finite], J[finite], Cs[finite]
+    if len(point) == 0:
+        raise GeometryError("the estimate gives no finite grasp error anywhere on the map")
     wmap = WorkspaceMap(grid, point, J, Cs, np.zeros(len(grid.belt_now)))
     wmap.u95_mm = wmap.bound(basis.Sigma)
     return wmap
@@ -280,6 +286,22 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
     where = np.concatenate([p[0] for p in parts])
     return Steps(where[:, 0], where[:, 1], np.concatenate([p[1] for p in parts]),
                  np.concatenate([p[2] for p in parts]), U, x_seen)
+
+
+def blended_scores(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray, chunk: int = 64):
+    """(worst bound, mean bound) over the map rows (K,) after each step, every row evaluated."""
+    from calib.uncertainty.nextbest import radius95_fast
+    C = np.einsum("nik,kl,njl->nij", wmap.J, Sigma, wmap.J) + wmap.Cs
+    JS = wmap.J @ Sigma
+    U = steps.U
+    Minv = np.linalg.inv(np.eye(U.shape[2])[None] + np.einsum("knr,nm,kms->krs", U, Sigma, U))
+    worst, mean = np.empty(len(U)), np.empty(len(U))
+    for lo in range(0, len(U), chunk):
+        G = np.einsum("pin,knr->kpir", JS, U[lo:lo + chunk])
+        Cn = C[None] - np.matmul(np.matmul(G, Minv[lo:lo + chunk, None]), np.swapaxes(G, 2, 3))
+        u = radius95_fast(Cn)
+        worst[lo:lo + chunk], mean[lo:lo + chunk] = u.max(axis=1), u.mean(axis=1)
+    return worst, mean
 
 
 def choose_step(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray) -> tuple[int, float]:
