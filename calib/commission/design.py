@@ -288,22 +288,6 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
                  np.concatenate([p[2] for p in parts]), U, x_seen)
 
 
-def blended_scores(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray, chunk: int = 64):
-    """(worst bound, mean bound) over the map rows (K,) after each step, every row evaluated."""
-    from calib.uncertainty.nextbest import radius95_fast
-    C = np.einsum("nik,kl,njl->nij", wmap.J, Sigma, wmap.J) + wmap.Cs
-    JS = wmap.J @ Sigma
-    U = steps.U
-    Minv = np.linalg.inv(np.eye(U.shape[2])[None] + np.einsum("knr,nm,kms->krs", U, Sigma, U))
-    worst, mean = np.empty(len(U)), np.empty(len(U))
-    for lo in range(0, len(U), chunk):
-        G = np.einsum("pin,knr->kpir", JS, U[lo:lo + chunk])
-        Cn = C[None] - np.matmul(np.matmul(G, Minv[lo:lo + chunk, None]), np.swapaxes(G, 2, 3))
-        u = radius95_fast(Cn)
-        worst[lo:lo + chunk], mean[lo:lo + chunk] = u.max(axis=1), u.mean(axis=1)
-    return worst, mean
-
-
 def choose_step(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray) -> tuple[int, float]:
     """The step (index) with the largest log-reduction per touch of the worst bound over the
     map, and that worst bound after it (mm). Exact within each touch count (branch and
