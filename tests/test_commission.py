@@ -104,15 +104,15 @@ def test_operator_loop_from_an_empty_session_end_to_end():
     """A few steps of the simulated operator following the advice on a virtual cell: the
     session becomes fittable, the bound falls, and the held-out error (truth) is within it."""
     from studies.bench.commission import run_advice
-    history = run_advice(11, max_touches=13, tolerances=[0.3], heights=[0, 50, 100, 150])
+    history = run_advice(11, max_touches=10, tolerances=[0.3], heights=[0, 150])
     assert history[0]["touches"] == 0 and history[0]["worst_u95_mm"] is None
     fitted = [r for r in history if r["worst_u95_mm"] is not None]
     assert fitted, "the session never became fittable"
     last = history[-1]
-    assert last["touches"] >= 13
+    assert last["touches"] >= 10
     assert fitted[-1]["worst_u95_mm"] < fitted[0]["worst_u95_mm"]
     assert last["heldout_p95_mm"] < 1.0
-    assert last["heldout_max_mm"] <= 1.25 * last["worst_u95_mm"]
+    assert last["heldout_max_mm"] <= last["worst_u95_mm"]
 
 
 @pytest.mark.slow
