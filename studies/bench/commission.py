@@ -38,8 +38,13 @@ GOAL_P95_MM, GOAL_MAX_MM = 0.4, 0.6
 
 
 def heldout(cal, cell) -> dict:
+    """Held-out p95 and max (mm) of the physical command error against the cell's truth. The
+    covariance is dropped: only the estimate matters here (and ``predict``'s u95 fails on a
+    held-out target outside the estimate's reach)."""
+    from dataclasses import replace
+
     from studies.evaluate import physical_errors_mm
-    pe = physical_errors_mm(cal, cell)
+    pe = physical_errors_mm(replace(cal, covariance=None), cell)
     e = pe["error_mm"][pe["reachable"] & np.isfinite(pe["error_mm"])]
     if len(e) == 0:
         return {"heldout_p95_mm": None, "heldout_max_mm": None}
@@ -165,6 +170,8 @@ def _median(values):
 
 def summarize(all_rows, tolerances) -> dict:
     rows = [r for r in all_rows if not r["errors"]]
+    if not rows:
+        raise RuntimeError(f"every cell failed: {[r['errors'] for r in all_rows]}")
     adv = [r["advice"] for r in rows]
     rnd = [r["random"] for r in rows]
     out = {"cells": len(rows), "cells_failed": {str(r["seed"]): r["errors"] for r in all_rows
