@@ -134,7 +134,7 @@ def test_benchmark_done_is_honest_and_advice_beats_random(benchmark):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="goal missed: median 26 touches on 24 cells "
+@pytest.mark.xfail(reason="goal missed: median 26 touches on 25 cells "
                           "(docs/bench-commissioning.md)", strict=False)
 def test_benchmark_median_touches_to_goal_at_most_20(benchmark):
     assert benchmark["advice"]["touches_to_goal_median"] <= 20
