@@ -35,6 +35,7 @@ COMMAND_MODULES = [
     "studies.stream_cli",    # simulate-stream
     "perception.cli",        # detect
     "studies.controller_cli",  # controller-sim
+    "calib.commission.cli",  # commission next, commission serve
 ]
 
 
