@@ -75,7 +75,7 @@ class Faults:
 class LineClock:
     """The line's clock and encoder as the controller sees them: samples (t, unwrapped counts)
     from heartbeats, interpolated and extrapolated. Unwrapped counts are relative to the last
-    raw reading, so counters that wrap are harmless (SPEC §1)."""
+    raw reading, so counters that wrap are harmless (docs/spec.md §1)."""
 
     def __init__(self, bits: int = 32, signed: bool = False):
         self.bits, self.signed = bits, signed

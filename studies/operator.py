@@ -1,6 +1,6 @@
 """A simulated commissioning engineer on a virtual cell (:mod:`studies.cell`).
 
-The operator carries out a step (SPEC §11): puts a target on the belt at the advised belt y
+The operator carries out a step (docs/spec.md §11): puts a target on the belt at the advised belt y
 (within ±``place_tolerance_mm``) on the advised gauge block, upstream of the camera; the belt
 carries it through the view, where the camera sights it once (pixel noise of the cell); the
 operator stops the belt when the target is at each advised belt x (within
@@ -18,7 +18,7 @@ Three ways to choose the steps, for the benchmark (:mod:`studies.bench.commissio
   its line touched once, two more targets sighted and touched once for the camera.
 
 The belt coordinates of an advice are the estimated belt frame's; the operator uses them as
-true coordinates (the frames differ by a few mm, less than the ±20 mm SPEC §11 allows).
+true coordinates (the frames differ by a few mm, less than the ±20 mm docs/spec.md §11 allows).
 """
 from __future__ import annotations
 

@@ -35,9 +35,7 @@ RUNTIME_NOT_ON_LINE = {"runtime.bench"}   # owner: runtime (issue 12: runtime/be
 # "file:function" longer than MAX_FUNCTION_LINES
 KNOWN_LONG_FUNCTIONS: set[str] = set()
 # product-package files that import studies (benchmarks still to move to studies/bench/)
-KNOWN_STUDIES_IMPORTS = {
-    "calib/uncertainty/bench.py",   # owner: commission
-}
+KNOWN_STUDIES_IMPORTS: set[str] = set()
 # files with ruff findings
 KNOWN_LINT_OFFENDERS: set[str] = set()
 

@@ -1,4 +1,4 @@
-"""Guided commissioning: the advice (SPEC §11), the design, the operator loop, the CLI."""
+"""Guided commissioning: the advice (docs/spec.md §11), the design, the operator loop, the CLI."""
 from __future__ import annotations
 
 import copy
@@ -41,7 +41,7 @@ def test_advice_from_an_empty_session_follows_spec_11(cell, tmp_path):
     assert 0.0 <= doc["place"]["y_belt_mm"] <= 400.0       # across the belt, inside the margins
     xs = doc["touch_x_belt_mm"]
     assert len(xs) >= 2 and xs == sorted(xs)               # the first step touches twice
-    x_camera = -1500.0                                      # SPEC §7 layout: camera upstream
+    x_camera = -1500.0                                      # docs/spec.md §7 layout: camera upstream
     assert min(xs) > x_camera + 500
 
 

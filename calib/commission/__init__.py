@@ -1,5 +1,5 @@
 """Guided commissioning: where to place the next target and touch it, until the cell is good
-enough (``sortcal commission next``, ``sortcal commission serve``; SPEC §11).
+enough (``sortcal commission next``, ``sortcal commission serve``; docs/spec.md §11).
 
 The pipeline, visible in :func:`calib.commission.advice.advise`::
 

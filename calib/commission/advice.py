@@ -1,4 +1,4 @@
-"""The next commissioning step as a ``sortcal-advice/1`` object (SPEC §11).
+"""The next commissioning step as a ``sortcal-advice/1`` object (docs/spec.md §11).
 
 :func:`advise` reads a session and answers: the current worst 95 % grasp-error bound over the
 workspace (null while the session cannot be fitted), the step that lowers it most per touch,
@@ -35,7 +35,7 @@ MIN_REDUNDANCY = 8        # degrees of freedom of the fit before its noise estim
 
 @dataclass
 class Advice:
-    """One answer of :func:`advise`; :meth:`document` is the SPEC §11 object."""
+    """One answer of :func:`advise`; :meth:`document` is the docs/spec.md §11 object."""
 
     status: str
     worst_u95_mm: float | None
@@ -93,7 +93,7 @@ def fit_basis(session) -> Basis | None:
         return None
     basis = context_basis(ctx, res)
     if not (np.isfinite(res.sigma2_hat) and res.dof >= MIN_REDUNDANCY):
-        # too little redundancy to estimate the noise: the assumed noise (SPEC §7) is used
+        # too little redundancy to estimate the noise: the assumed noise (docs/spec.md §7) is used
         log.info("the fit has %d degrees of freedom (< %d): assumed noise", res.dof, MIN_REDUNDANCY)
         basis = assumed_noise_basis(ctx, basis)
     return basis

@@ -1,4 +1,4 @@
-"""``sortcal commission next`` and ``sortcal commission serve`` (SPEC §11)."""
+"""``sortcal commission next`` and ``sortcal commission serve`` (docs/spec.md §11)."""
 from __future__ import annotations
 
 import json
@@ -36,7 +36,7 @@ SERVE_DESCRIPTION = ("A web page: the next step on a belt diagram, the grasp-err
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "commission", help="guided commissioning: where to place and touch next, a live page",
-        description="Guided commissioning (SPEC §11): the next step to a tolerance, from an "
+        description="Guided commissioning (docs/spec.md §11): the next step to a tolerance, from an "
                     "empty session on.")
     sub = p.add_subparsers(dest="commission_command", metavar="SUBCOMMAND")
     sub.required = True

@@ -15,13 +15,13 @@ compared by the bound's log-reduction per touch, so that the cell is good enough
 fewest touches.
 
 **Bases.** Before the session can be fitted, designs are computed on the *nominal* model:
-the robot nominal, the belt and camera where the :class:`Layout` says (SPEC §7 defaults, or
+the robot nominal, the belt and camera where the :class:`Layout` says (docs/spec.md §7 defaults, or
 the session's optional ``layout`` block), and a covariance from priors: the Delta's
 manufacturing tolerances (:class:`calib.params.Priors`) and a tape-measure knowledge of the
 belt, the camera and the encoder (:data:`LAYOUT_SIGMA`). Afterwards, the basis is the joint fit
 and its Laplace covariance.
 
-Units: mm, rad inside; belt coordinates of SPEC §1.
+Units: mm, rad inside; belt coordinates of docs/spec.md §1.
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@
 - :func:`error_maps`: the 95 % grasp-error bound over the workspace, one panel per height;
 - :func:`bound_history`: the worst bound against the number of touches.
 
-Each returns the figure's bytes (SVG or PNG). Units: mm, belt coordinates (SPEC §1).
+Each returns the figure's bytes (SVG or PNG). Units: mm, belt coordinates (docs/spec.md §1).
 """
 from __future__ import annotations
 

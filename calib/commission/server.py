@@ -12,7 +12,7 @@ Endpoints (JSON unless noted):
 
 - ``GET /`` the page; ``GET /api/state`` advice (``sortcal-advice/1``), counts, history, the
   step in progress;
-- ``POST /api/touch``, ``POST /api/sight``: one observation (SPEC §3 fields); 200 with the new
+- ``POST /api/touch``, ``POST /api/sight``: one observation (docs/spec.md §3 fields); 200 with the new
   state, 400 ``{"error": ...}`` if rejected;
 - ``GET /plot/belt.svg``, ``/plot/map.png``, ``/plot/history.svg``: the figures;
 - ``GET /download/calibration.json``, ``/download/report.html`` (409 until the session can be
