@@ -61,7 +61,9 @@ def sighting_covariance(cal: Calibration, rows) -> np.ndarray:
     from calib.predict import targets_robot
 
     noise = NoiseModel.from_dict((cal.extra or {}).get("noise"))
-    scale2 = (cal.residuals or {}).get("sigma2_hat") or 1.0
+    scale2 = (cal.residuals or {}).get("sigma2_hat")
+    if not (isinstance(scale2, (int, float)) and np.isfinite(scale2) and scale2 > 0):
+        scale2 = 1.0    # no re-estimate (too few degrees of freedom): the assumed noise
     cov = np.zeros((len(rows.ids), 3, 3))
     px = rows.is_pixel
     for idx, field in ((np.flatnonzero(px), "pixel"), (np.flatnonzero(~px), "camera_xyz")):

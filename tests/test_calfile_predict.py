@@ -100,3 +100,23 @@ def test_written_files_get_ordinary_permissions(tmp_path):
     umask = os.umask(0)
     os.umask(umask)
     assert (path.stat().st_mode & 0o777) == (0o666 & ~umask)
+
+
+def test_u95_falls_back_to_the_assumed_noise_without_a_noise_estimate():
+    """A fit with too few degrees of freedom stores no usable σ̂² (NaN, null): ``u95_mm`` then
+    uses the assumed noise instead of turning NaN (it used to raise in the eigen-solver)."""
+    from calib.joint import calibrate_joint
+    from calib.session import session_from_dict
+    from tests.helpers import session_doc
+
+    cal = calibrate_joint(session_from_dict(session_doc()))
+    rows = SightingRows.from_dicts(small_cell().sightings_rows())
+    reference = predict(cal, rows)["u95_mm"]
+    cal.residuals = dict(cal.residuals, sigma2_hat=1.0)
+    assumed = predict(cal, rows)["u95_mm"]
+    for bad in (float("nan"), None, -1.0):
+        cal.residuals = dict(cal.residuals, sigma2_hat=bad)
+        u95 = predict(cal, rows)["u95_mm"]
+        ok = np.isfinite(assumed)
+        assert ok.any() and np.allclose(u95[ok], assumed[ok])
+    assert np.isfinite(reference).any()
