@@ -116,7 +116,7 @@ def test_operator_loop_from_an_empty_session_end_to_end():
 
 
 @pytest.fixture(scope="module")
-def benchmark(tmp_path_factory):
+def commission_benchmark(tmp_path_factory):
     """Issue 16's benchmark on 25 default cells (long: 10–30 min on 2 cores)."""
     from studies.bench.commission import main
     out = tmp_path_factory.mktemp("bench") / "bench.json"
@@ -125,8 +125,8 @@ def benchmark(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_benchmark_done_is_honest_and_advice_beats_random(benchmark):
-    s = benchmark
+def test_benchmark_done_is_honest_and_advice_beats_random(commission_benchmark):
+    s = commission_benchmark
     assert s["advice"]["done"]["0.6"]["share_heldout_max_within"] >= 0.9
     assert s["advice"]["touches_to_goal_median"] < s["random"]["touches_to_goal_median"]
     assert s["advice"]["at_40_touches"]["cells_max_over_goal"] <= \
@@ -136,5 +136,5 @@ def test_benchmark_done_is_honest_and_advice_beats_random(benchmark):
 @pytest.mark.slow
 @pytest.mark.xfail(reason="goal missed: median 26 touches on 25 cells "
                           "(docs/bench-commissioning.md)", strict=False)
-def test_benchmark_median_touches_to_goal_at_most_20(benchmark):
-    assert benchmark["advice"]["touches_to_goal_median"] <= 20
+def test_benchmark_median_touches_to_goal_at_most_20(commission_benchmark):
+    assert commission_benchmark["advice"]["touches_to_goal_median"] <= 20
