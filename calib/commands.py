@@ -114,12 +114,8 @@ FIT_SETTING_RANGES = {"touch_noise": (1e-4, 100.0), "pixel_noise": (1e-4, 100.0)
 
 def _check_fit_settings(args) -> None:
     """Every noise and prior setting a finite number inside its plausible range."""
-    for name, (lo, hi) in FIT_SETTING_RANGES.items():
-        values = getattr(args, name)
-        for v in values if isinstance(values, (list, tuple)) else [values]:
-            if not lo <= v <= hi:        # also refuses NaN
-                raise InputError(f"{v} outside the plausible range [{lo:g}, {hi:g}]",
-                                 field="--" + name.replace("_", "-"))
+    from calib.errors import check_option_ranges
+    check_option_ranges(args, FIT_SETTING_RANGES)
 
 
 def _print_summary(cal, path) -> None:

@@ -78,9 +78,14 @@ def add_parser(subparsers) -> None:
     add_run(subparsers)
 
 
+# plausible ranges of replay's settings, both ends included
+SETTING_RANGES = {"delta_mm": (1e-3, 1000.0), "r_max_mm": (1.0, 5000.0),
+                  "gate_mm": (1e-3, 5000.0), "min_hits": (1, 1000)}
+
+
 def run(args) -> int:
     from calib.calfile import load_calibration
-    from calib.errors import InputError
+    from calib.errors import InputError, check_option_ranges
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
     from runtime.tracker_config import GATE_MAX_MM
 
@@ -90,13 +95,12 @@ def run(args) -> int:
                          "detections", source=args.calibration, field="camera_to_belt")
     stream = read_stream(args.stream)
     check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
+    check_option_ranges(args, SETTING_RANGES)
     overrides = {}
     if args.gate_mm is not None:
         overrides["gate_min_mm"] = args.gate_mm
         overrides["gate_max_mm"] = max(args.gate_mm, GATE_MAX_MM)
     if args.min_hits is not None:
-        if args.min_hits < 1:
-            raise InputError("must be >= 1", field="--min-hits")
         overrides["min_hits"] = args.min_hits
     result = replay(cal, stream, dedup=args.dedup, sieve=args.sieve, delta_mm=args.delta_mm,
                     r_max_mm=args.r_max_mm, tracker_overrides=overrides)

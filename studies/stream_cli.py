@@ -51,17 +51,21 @@ def add_parser(subparsers) -> None:
     extend_replay(subparsers)
 
 
+# plausible ranges of the simulation's settings, both ends included
+SETTING_RANGES = {"lumps": (1, 10_000_000), "belt_speed_mm_s": (1.0, 10_000.0), "fps": (0.1, 1000.0),
+                  "p_miss": (0.0, 1.0), "spurious_per_frame": (0.0, 100.0),
+                  "pixel_sigma_px": (0.0, 100.0), "jitter_counts": (0.0, 1e6), "p_touch": (0.0, 1.0),
+                  "gap_mean_mm": (0.0, 1e5), "stop_every_s": (0.0, 1e6), "reverse_every_s": (0.0, 1e6),
+                  "reverse_mm": (0.0, 1e5), "stop_s": (0.0, 1e4), "accel_mm_s2": (0.0, 1e6),
+                  "ramp_to_mm_s": (0.0, 1e4), "ramp_period_s": (1e-3, 1e6), "p_glitch": (0.0, 1.0),
+                  "k1": (-1.0, 1.0)}
+
+
 def run(args) -> int:
-    from calib.errors import InputError
+    from calib.errors import check_option_ranges
     from studies.stream import StreamConfig, simulate_stream, write_stream
 
-    if args.lumps < 1:
-        raise InputError("must be >= 1", field="--lumps")
-    if args.fps <= 0 or args.belt_speed_mm_s <= 0:
-        raise InputError("must be > 0", field="--fps/--belt-speed-mm-s")
-    if not (0 <= args.p_glitch <= 1 and args.accel_mm_s2 >= 0 and args.ramp_to_mm_s >= 0
-            and args.ramp_period_s > 0 and args.stop_s >= 0 and args.reverse_mm >= 0):
-        raise InputError("out of range", field="--p-glitch/--accel-mm-s2/--ramp-*/--stop-s/--reverse-mm")
+    check_option_ranges(args, SETTING_RANGES)
     cfg = StreamConfig(lumps=args.lumps, seed=args.seed, belt_speed_mm_s=args.belt_speed_mm_s,
                        fps=args.fps, p_miss=args.p_miss, spurious_per_frame=args.spurious_per_frame,
                        pixel_sigma_px=args.pixel_sigma_px, jitter_counts=args.jitter_counts,

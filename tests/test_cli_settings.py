@@ -1,0 +1,31 @@
+"""Numeric command-line settings outside their plausible range: exit 2 naming the option."""
+import pytest
+
+from calib.cli import main
+
+
+@pytest.fixture(scope="module")
+def stream_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("stream") / "s"
+    assert main(["simulate-stream", "-o", str(d), "--lumps", "20"]) == 0
+    return d
+
+
+@pytest.mark.parametrize("option, value", [("--min-hits", "99999999999999999999"),
+                                           ("--min-hits", "0"), ("--r-max-mm", "nan"),
+                                           ("--gate-mm", "-1"), ("--delta-mm", "inf")])
+def test_replay_settings(stream_dir, tmp_path, capsys, option, value):
+    out = tmp_path / "t.csv"
+    code = main(["replay", str(stream_dir / "calibration.json"), str(stream_dir / "stream.csv"),
+                 "-o", str(out), option, value])
+    assert code == 2 and f"field '{option}'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("option, value", [("--fps", "nan"), ("--fps", "inf"),
+                                           ("--belt-speed-mm-s", "nan"), ("--p-miss", "2"),
+                                           ("--lumps", "-1")])
+def test_simulate_stream_settings(tmp_path, capsys, option, value):
+    code = main(["simulate-stream", "-o", str(tmp_path / "s"), "--lumps", "20", option, value])
+    assert code == 2 and f"field '{option}'" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
