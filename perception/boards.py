@@ -27,6 +27,8 @@ from perception import BOARD_KINDS as KINDS
 
 log = logging.getLogger(__name__)
 
+MAX_SQUARES = 100     # per side: larger boards are no real board (and take minutes to build)
+
 
 @dataclass(frozen=True)
 class Detection:
@@ -52,8 +54,9 @@ class Board:
         if self.kind not in KINDS:
             raise ValueError(f"board must be one of {', '.join(KINDS)}, got {self.kind!r}")
         c, r = (int(v) for v in self.squares)
-        if c < 2 or r < 2:
-            raise ValueError(f"a board needs at least 2 × 2 squares or circles, got {c} × {r}")
+        if not (2 <= c <= MAX_SQUARES and 2 <= r <= MAX_SQUARES):
+            raise ValueError(f"a board has 2 to {MAX_SQUARES} squares or circles per side, "
+                             f"got {c} × {r}")
         if not self.square_mm > 0:
             raise ValueError(f"square size must be > 0 mm, got {self.square_mm}")
         if self.kind == "charuco" and not (self.marker_mm and 0 < self.marker_mm < self.square_mm):

@@ -52,7 +52,8 @@ def add_parser(subparsers) -> None:
 
 
 # plausible ranges of the simulation's settings, both ends included
-SETTING_RANGES = {"lumps": (1, 10_000_000), "belt_speed_mm_s": (1.0, 10_000.0), "fps": (0.1, 1000.0),
+SETTING_RANGES = {"lumps": (1, 10_000_000), "seed": (0, 2**63 - 1),
+                  "belt_speed_mm_s": (1.0, 10_000.0), "fps": (0.1, 1000.0),
                   "p_miss": (0.0, 1.0), "spurious_per_frame": (0.0, 100.0),
                   "pixel_sigma_px": (0.0, 100.0), "jitter_counts": (0.0, 1e6), "p_touch": (0.0, 1.0),
                   "gap_mean_mm": (0.0, 1e5), "stop_every_s": (0.0, 1e6), "reverse_every_s": (0.0, 1e6),

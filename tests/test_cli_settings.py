@@ -24,8 +24,19 @@ def test_replay_settings(stream_dir, tmp_path, capsys, option, value):
 
 @pytest.mark.parametrize("option, value", [("--fps", "nan"), ("--fps", "inf"),
                                            ("--belt-speed-mm-s", "nan"), ("--p-miss", "2"),
-                                           ("--lumps", "-1")])
+                                           ("--lumps", "-1"), ("--seed", "-1")])
 def test_simulate_stream_settings(tmp_path, capsys, option, value):
     code = main(["simulate-stream", "-o", str(tmp_path / "s"), "--lumps", "20", option, value])
     assert code == 2 and f"field '{option}'" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+
+
+def test_intrinsics_refuses_a_board_no_one_owns(tmp_path, capsys):
+    """99999 × 2 squares used to build the board for minutes; now refused at once."""
+    from pathlib import Path
+    images = sorted(str(p) for p in (Path(__file__).parent / "data" / "charuco").glob("img_0*.jpg"))
+    code = main(["intrinsics", *images, "--board", "charuco", "--squares", "99999", "2",
+                 "--square-mm", "40", "--marker-mm", "20", "--dictionary", "DICT_6X6_250",
+                 "-o", str(tmp_path / "cam.json")])
+    assert code == 2 and "2 to 100 squares" in capsys.readouterr().err
+    assert not (tmp_path / "cam.json").exists()
