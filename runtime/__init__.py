@@ -21,7 +21,7 @@ Modules, one job each:
 - :mod:`runtime.targeting` — the target queue (the paper's information database), pick plans;
 - :mod:`runtime.safety` — the one gate every robot command passes through;
 - :mod:`runtime.pipeline` — :class:`~runtime.pipeline.Sorter`, the per-frame entry point;
-- :mod:`runtime.replay`, :mod:`runtime.cli` — ``sortcal replay``. Benchmarks live in
+- :mod:`runtime.replay`, :mod:`runtime.cli` — ``sortcal replay`` and ``sortcal run``. Benchmarks live in
   ``studies/bench/runtime.py`` (``python -m studies.bench.runtime``).
 
 Typical use (time stamps are required to plan picks: belt speed comes from the encoder and

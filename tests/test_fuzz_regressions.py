@@ -389,7 +389,7 @@ def test_missing_height_column_blames_the_file_without_it(tmp_path):
 
 
 def test_simulate_writes_its_directory_as_one_unit(tmp_path, monkeypatch):
-    import studies.commands as sc
+    import studies.cli.simulate as sc
 
     out = tmp_path / "cell"
     assert cli("simulate", "-o", out, "--targets", "6", "--seed", "1")[0] == 0

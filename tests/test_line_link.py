@@ -62,7 +62,7 @@ def test_outbox_ids_resend_and_bounds():
 
 def test_import_runtime_and_link_stay_light():
     code = ("import sys, runtime, runtime.link, runtime.link.tcp, runtime.link.delivery, runtime.run, "
-            "runtime.run_cli, runtime.pipeline; "
+            "runtime.cli, runtime.pipeline; "
             "bad = [m for m in ('asyncua', 'cryptography', 'cv2', 'casadi', 'pinocchio', 'emcee', "
             "'dask', 'matplotlib', 'flask') if m in sys.modules]; print(bad)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from studies import cli as study_cli
+from studies.cli import study as study_cli
 from studies import table1
 
 # docs/spec.md §8: recomputed from the printed coordinates (mm)

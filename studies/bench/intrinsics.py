@@ -121,7 +121,7 @@ def sigma_validation(trials: int, n_views: int) -> str:
 
 
 def real_table() -> list[str]:
-    from perception.cli import read_grey
+    from perception.cli.detect import read_grey
     from perception.intrinsics import detect_views
     board = Board("charuco", (5, 7), 40.0, 20.0, "DICT_6X6_250")
     rows = ["| images | model | fx (Δ %) | fy (Δ %) | cx (Δ px) | cy (Δ px) | σ(fx)/fx | warnings |",

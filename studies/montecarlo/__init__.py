@@ -21,7 +21,7 @@ The study in five modules, one job each:
   existing scheduler), resuming, progress;
 - :mod:`~studies.montecarlo.tables` — headline and per-condition tables.
 
-``sortcal study montecarlo`` (:mod:`studies.cli`) is the command and the benchmark.
+``sortcal study montecarlo`` (:mod:`studies.cli.study`) is the command and the benchmark.
 The names below stay importable from the package (``from studies import montecarlo as mc;
 mc.run_cell(...)``); each is loaded from its module on first use, so importing the package
 itself costs nothing.

@@ -2,7 +2,7 @@
 
 Workers start with single-threaded BLAS (:data:`WORKER_ENV`; NOTES-api: 2 BLAS threads on a busy
 2-core machine are up to 18× slower); this process does not set it for itself — the command
-(:mod:`studies.cli`) does, before numpy is loaded.
+(:mod:`studies.cli.study`) does, before numpy is loaded.
 """
 from __future__ import annotations
 

@@ -27,8 +27,6 @@ from calib.errors import InputError
 
 
 def add_parser(subparsers) -> None:
-    from perception.train_cli import add_parser as add_train_parser
-    add_train_parser(subparsers)                 # sortcal train-classifier
     p = subparsers.add_parser(
         "detect", help="detect and classify coal/gangue lumps in belt images",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -51,8 +49,6 @@ def add_parser(subparsers) -> None:
     p.add_argument("--belt-level", type=float, default=None, metavar="GREY",
                    help="belt grey level (default: estimated per image)")
     p.set_defaults(func=run)
-    from perception.intrinsics_cli import add_parser as add_intrinsics_parser
-    add_intrinsics_parser(subparsers)
 
 
 def _settings(args):

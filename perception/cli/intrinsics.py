@@ -75,7 +75,7 @@ def run(args) -> int:
     from pathlib import Path
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from calib.atomic import write_json_atomic
-    from perception.cli import read_grey
+    from perception.cli.detect import read_grey
     from perception.intrinsics import (MIN_VIEWS_USABLE, CalibrationFailed, calibrate_views,
                                        coverage_plot, detect_views)
     board = _board(args)

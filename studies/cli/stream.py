@@ -47,7 +47,7 @@ def add_parser(subparsers) -> None:
                    help="take the true calibration from studies.cell (the virtual calibration "
                         "cell, seeded with --seed) instead of this module's fixed layout")
     p.set_defaults(func=run)
-    from studies.line_cli import extend_replay     # `sortcal replay --picks` (the line simulator)
+    from studies.cli.line import extend_replay     # `sortcal replay --picks` (the line simulator)
     extend_replay(subparsers)
 
 

@@ -1,6 +1,8 @@
 """The ``sortcal`` command line.
 
-Each subcommand lives with the package that does the work; this module only wires them up.
+Each subcommand lives with the package that does the work, in that package's one
+``<package>.cli`` (``calib.cli`` itself is a subpackage: this entry point,
+:mod:`calib.cli.calibrate` and :mod:`calib.cli.uncertainty`); this module only wires them up.
 A command module exposes ``add_parser(subparsers)`` which registers one subcommand and sets
 ``func`` to a callable ``func(args) -> int`` (the exit status). Heavy imports happen inside
 ``func`` so that ``sortcal --help`` stays fast.
@@ -26,16 +28,18 @@ from calib.errors import InputError
 
 OUTPUT_OPTIONS = ("output", "report", "picks", "json")   # argparse dests that name a file/DIR
 
-# module paths that provide ``add_parser``; order = order in ``--help``
+# module paths that provide ``add_parser``; order = order in ``--help``. Each package's commands
+# live in its one ``<package>.cli`` (a module, or a subpackage with one module per command group;
+# the studies groups are listed one by one because their commands sit between others in --help)
 COMMAND_MODULES = [
-    "calib.commands",        # check, calibrate, predict
-    "studies.commands",      # simulate, study ...
-    "calib.uncertainty_cli",  # uncertainty
-    "runtime.cli",           # replay
-    "studies.stream_cli",    # simulate-stream
-    "perception.cli",        # detect
-    "studies.controller_cli",  # controller-sim
-    "calib.commission.cli",  # commission next, commission serve
+    "calib.cli.calibrate",     # check, calibrate, predict
+    "studies.cli.simulate",    # simulate, demo, study ...
+    "calib.cli.uncertainty",   # uncertainty
+    "runtime.cli",             # replay, run
+    "studies.cli.stream",      # simulate-stream (+ replay's line-simulator options)
+    "perception.cli",          # train-classifier, detect, intrinsics
+    "studies.cli.controller",  # controller-sim
+    "calib.commission.cli",    # commission next, commission serve
 ]
 
 
@@ -122,7 +126,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sortcal {args.command}: error: needs the '{extra}' extra (module {exc.name} is "
               f"missing): pip install 'sortcal[{extra}]'", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

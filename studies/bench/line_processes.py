@@ -1,7 +1,7 @@
 """The line goals through the command line: ``sortcal run`` → ``sortcal controller-sim`` as two
 processes over loopback, for each transport and fault (``docs/bench-line.md``).
 
-``python -m studies.bench.line_cli --minutes 60 [--transports tcp opcua] [--faults ...]``
+``python -m studies.bench.line_processes --minutes 60 [--transports tcp opcua] [--faults ...]``
 prints one JSON line per run: the sorter's and the controller's summaries and the goal figures
 (lost reachable targets, duplicate picks, frame → wire latency, speed).
 """

@@ -1,14 +1,10 @@
 """``sortcal simulate``, ``sortcal demo`` and the ``sortcal study ...`` group."""
 from __future__ import annotations
 
-import importlib
 import json
 from dataclasses import fields
 
 from calib.errors import InputError
-
-# study subcommands living in their own modules, each with add_parser(study_subparsers)
-STUDY_MODULES = ["studies.cli"]
 
 
 def _config_arguments(p) -> None:
@@ -120,14 +116,8 @@ def add_parser(sub) -> None:
                        description="Comparison studies.")
     study_sub = p.add_subparsers(dest="study", metavar="STUDY")
     study_sub.required = True
-    for name in STUDY_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue
-            raise
-        module.add_parser(study_sub)
+    from studies.cli import study        # light: argument definitions only
+    study.add_parser(study_sub)
 
 
 CELL_FILES = ("session.json", "sightings.csv", "truth.json")
