@@ -29,8 +29,8 @@ MAX_FUNCTION_LINES = 80
 HELP_SECONDS = 0.3
 HEAVY_MODULES = ("casadi", "cv2", "pinocchio", "emcee", "dask", "distributed", "matplotlib",
                  "scipy.stats")
-# runtime modules that are not on the sorter's path: the benchmark harness moves to studies/bench
-RUNTIME_NOT_ON_LINE = {"runtime.bench"}   # owner: runtime (issue 12: runtime/bench.py → studies/bench/)
+# runtime modules that are not on the sorter's path (none: the benchmark harness is in studies/bench)
+RUNTIME_NOT_ON_LINE: set[str] = set()   # every runtime module is on the sorter's path
 
 # "file:function" longer than MAX_FUNCTION_LINES
 KNOWN_LONG_FUNCTIONS: set[str] = set()
