@@ -88,7 +88,9 @@ class ImageDirSource(_Detecting):
 
 
 class VideoSource(_Detecting):
-    """Untested against a real camera (no camera on the build machine)."""
+    """A video file or ``camera:N`` through OpenCV; opened (and checked) on construction, so a
+    missing camera or an unreadable video is an input error before the line starts. Tested with
+    an MJPG video; untested against a real camera (none on the build machine)."""
 
     def __init__(self, spec, cal, fps, encoder_csv, height_mm: float = 50.0):
         if encoder_csv is None:
@@ -96,18 +98,34 @@ class VideoSource(_Detecting):
                              field="--encoder-csv")
         self.spec, self.fps, self.height_mm = spec, float(fps), float(height_mm)
         self.encoders = _read_frames_csv(encoder_csv)
+        self.live = spec.startswith("camera:")
+        self._cap = _open_capture(spec, self.live)
 
     def __iter__(self):
-        import cv2
-        src = int(self.spec.split(":", 1)[1]) if self.spec.startswith("camera:") else self.spec
-        cap = cv2.VideoCapture(src)
-        t0 = time.monotonic()
+        cap, t0 = self._cap, time.monotonic()
         try:
             for k, (_, enc, t) in enumerate(self.encoders):
                 ok, img = cap.read()
                 if not ok:
+                    log.info("%s: no more frames after %d", self.spec, k)
                     return
-                t = t if t is not None else (time.monotonic() - t0 if isinstance(src, int) else k / self.fps)
+                t = t if t is not None else (time.monotonic() - t0 if self.live else k / self.fps)
                 yield (t, enc, *self._detect(img), k)
         finally:
             cap.release()
+
+
+def _open_capture(spec, live):
+    import cv2
+    if live:
+        index = spec.split(":", 1)[1]
+        if not index.isdigit():
+            raise InputError(f"camera index must be a number, got {index!r}", field="--source")
+        cap = cv2.VideoCapture(int(index))
+    else:
+        cap = cv2.VideoCapture(spec)
+    if not cap.isOpened():
+        cap.release()
+        what = "no camera at that index" if live else "OpenCV cannot open it as a video"
+        raise InputError(what, source=spec, field="--source")
+    return cap

@@ -1,0 +1,102 @@
+"""The video and camera sources of ``sortcal run`` (OpenCV VideoCapture + ``--encoder-csv``)."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+N_FRAMES = 3
+CODEC_TOLERANCE_PX = 1.5       # MJPG is lossy: centres move by a fraction of a pixel
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    """Three rendered belt frames as an MJPG .avi, their encoder CSV and the lumps' truth."""
+    from perception.render import render_belt_frame
+    d = tmp_path_factory.mktemp("video")
+    frames = [render_belt_frame(seed=200 + k, n_lumps=5) for k in range(N_FRAMES)]
+    h, w = frames[0].image.shape
+    path = str(d / "belt.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 7.0, (w, h), isColor=False)
+    assert writer.isOpened()
+    for fr in frames:
+        writer.write(fr.image)
+    writer.release()
+    rows = ["frame,encoder,t_s"] + [f"{k},{5000 + 1400 * k},{0.5 + k / 7:.4f}" for k in range(N_FRAMES)]
+    (d / "encoder.csv").write_text("\n".join(rows) + "\n")
+    return path, str(d / "encoder.csv"), frames
+
+
+def test_video_source_yields_encoder_time_and_lumps_per_frame(video):
+    from runtime.sources import VideoSource, open_source
+    path, enc_csv, truth = video
+    src = open_source(path, cal=None, encoder_csv=enc_csv)
+    assert isinstance(src, VideoSource)
+    got = list(src)
+    assert len(got) == N_FRAMES
+    for k, (frame, fr) in enumerate(zip(got, truth, strict=True)):
+        t_s, enc, u, v, radius, height, cls, index = frame
+        assert (enc, index) == (5000 + 1400 * k, k)
+        assert t_s == pytest.approx(0.5 + k / 7, abs=1e-4)
+        complete = fr.complete_lumps
+        assert len(complete) >= 2
+        centres = np.column_stack([u, v])
+        for lump in complete:                   # every complete lump found near its true centre
+            dist = np.hypot(*(centres - np.asarray(lump.centroid_px)).T)
+            assert dist.min() <= CODEC_TOLERANCE_PX, (k, lump.index, dist.min())
+        assert (radius > 0).all() and (height == 50.0).all()
+        assert set(cls.tolist()) <= {-1, 0, 1}
+
+
+def test_video_stops_at_the_shorter_of_video_and_encoder_csv(video, tmp_path):
+    from runtime.sources import open_source
+    path, _, _ = video
+    long_csv = tmp_path / "enc.csv"
+    long_csv.write_text("frame,encoder\n" + "".join(f"{k},{100 * k}\n" for k in range(10)))
+    got = list(open_source(path, cal=None, fps=10.0, encoder_csv=str(long_csv)))
+    assert [f[1] for f in got] == [0, 100, 200]
+    assert [f[0] for f in got] == pytest.approx([0.0, 0.1, 0.2])     # no t_s: k / fps
+
+
+@pytest.mark.parametrize("spec, words", [("camera:7", "no camera"), ("camera:x", "must be a number")])
+def test_a_missing_camera_is_an_input_error(tmp_path, spec, words):
+    from calib.errors import InputError
+    from runtime.sources import open_source
+    enc = tmp_path / "enc.csv"
+    enc.write_text("frame,encoder\n0,0\n")
+    with pytest.raises(InputError, match=words):
+        open_source(spec, cal=None, encoder_csv=str(enc))
+
+
+def test_an_unreadable_video_is_an_input_error(tmp_path):
+    from calib.errors import InputError
+    from runtime.sources import open_source
+    bad = tmp_path / "bad.avi"
+    bad.write_bytes(b"not a video at all" * 10)
+    enc = tmp_path / "enc.csv"
+    enc.write_text("frame,encoder\n0,0\n")
+    with pytest.raises(InputError, match="cannot open it as a video"):
+        open_source(str(bad), cal=None, encoder_csv=str(enc))
+
+
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory):
+    from studies.stream import StreamConfig, simulate_stream, write_stream
+    d = tmp_path_factory.mktemp("cal")
+    return write_stream(simulate_stream(StreamConfig(lumps=20, seed=3)), d)["calibration"]
+
+
+def test_sortcal_run_without_a_camera_exits_2_quickly(calibration, tmp_path):
+    """No camera on this machine: exit 2 naming the source, no traceback, no wait for the
+    controller (nothing listens on the URL)."""
+    enc = tmp_path / "enc.csv"
+    enc.write_text("frame,encoder\n0,0\n")
+    run = subprocess.run([sys.executable, "-m", "calib.cli", "run", "--calibration", calibration,
+                          "--source", "camera:7", "--encoder-csv", str(enc),
+                          "--controller", "tcp://127.0.0.1:9"],
+                         capture_output=True, text=True, timeout=30, cwd=tmp_path)
+    assert run.returncode == 2, run.stderr
+    assert "camera:7" in run.stderr and "no camera" in run.stderr
+    assert "Traceback" not in run.stderr
