@@ -224,3 +224,33 @@ def test_opcua_offers_no_unsecured_endpoint(pki):
     assert modes == {"SignAndEncrypt"}
     assert err is not None
     json.dumps(modes, default=str)
+
+
+def test_opcua_dead_peer_found_within_a_second(pki):
+    """A controller that freezes (its event loop blocked: the connection stays open, nothing
+    answers) is a dead peer within ~1 s; the link comes back when it answers again; a controller
+    that stops is noticed too."""
+    from runtime.link.opcua import OpcuaServer
+    rec = Recorder()
+    srv = OpcuaServer("127.0.0.1", 0, rec, pki_dir=pki)
+    link = connect(f"opc.tcp://127.0.0.1:{srv.port}", pki_dir=pki)
+    try:
+        assert link.wait_connected(10.0)
+        time.sleep(0.3)                                   # a heartbeat or two answered
+        assert link.status()["dead_peer"] == 0
+        t0 = time.monotonic()
+        srv._loop.call_soon_threadsafe(time.sleep, 2.5)   # the controller hangs for 2.5 s
+        assert wait_for(lambda: link.status()["dead_peer"] == 1, 3.0)
+        found_s = time.monotonic() - t0
+        assert not link.connected
+        assert found_s <= 1.4, found_s                    # 1 s call timeout + ≤ 0.2 s heartbeat wait
+        assert wait_for(lambda: link.status()["connects"] == 2, 10.0)   # back after the hang
+        link.send_target(target(21), 0.0)
+        assert wait_for(lambda: link.status()["acked"] == 1, 5.0) and rec.queued == [21]
+        srv.close()
+        t0 = time.monotonic()
+        assert wait_for(lambda: not link.connected, 3.0)
+        assert time.monotonic() - t0 <= 1.4
+    finally:
+        link.close()
+        srv.close()

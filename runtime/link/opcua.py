@@ -225,7 +225,7 @@ class OpcuaServer:
 
     def close(self):
         loop = getattr(self, "_loop", None)
-        if loop is not None and self._stop is not None:
+        if loop is not None and self._stop is not None and not loop.is_closed():   # idempotent
             loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(10)
 
@@ -291,7 +291,14 @@ class OpcuaLink(SorterEnd):
 
     async def _call(self, node, name, msg):
         arg = json.dumps({**msg, "session": self._session})
-        res = await asyncio.wait_for(node.call_method(self._methods[name], arg), self.dead_after_s)
+        try:
+            res = await asyncio.wait_for(node.call_method(self._methods[name], arg), self.dead_after_s)
+        except asyncio.TimeoutError:
+            if self._connected.is_set():        # a controller that stopped answering
+                self.health["dead_peer"] += 1
+                self._connected.clear()
+                log.warning("controller silent for %.1f s (%s): dead peer", self.dead_after_s, name)
+            raise
         return json.loads(res)
 
     async def _session_once(self):
