@@ -100,3 +100,65 @@ def test_sortcal_run_without_a_camera_exits_2_quickly(calibration, tmp_path):
     assert run.returncode == 2, run.stderr
     assert "camera:7" in run.stderr and "no camera" in run.stderr
     assert "Traceback" not in run.stderr
+
+
+STEP_MM = 60.0                  # belt travel between frames
+
+
+@pytest.fixture(scope="module")
+def moving_belt(tmp_path_factory, calibration):
+    """Ten frames of one belt scene moving STEP_MM per frame (the camera carried back along the
+    belt, same lumps), as PNGs + frames.csv and as an MJPG video + encoder CSV."""
+    import json
+
+    from perception.render import looking_down, render_belt_frame
+    d = tmp_path_factory.mktemp("belt")
+    scale = json.loads(open(calibration).read())["encoder_scale_mm_per_count"]
+    counts = round(STEP_MM / scale)
+    (d / "images").mkdir()
+    rows, lumps, writer = ["image,encoder,t_s"], set(), None
+    for k in range(10):
+        H = looking_down()
+        H[0, 3] = -STEP_MM * k
+        fr = render_belt_frame(seed=7, n_lumps=8, camera_to_belt=H)
+        lumps |= {t.index for t in fr.lumps if t.visible}
+        cv2.imwrite(str(d / "images" / f"f{k}.png"), fr.image)
+        rows.append(f"f{k}.png,{10000 + counts * k},{k / 7:.4f}")
+        if writer is None:
+            h, w = fr.image.shape
+            writer = cv2.VideoWriter(str(d / "belt.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 7.0, (w, h),
+                                     isColor=False)
+        writer.write(fr.image)
+    writer.release()
+    (d / "images" / "frames.csv").write_text("\n".join(rows) + "\n")
+    (d / "encoder.csv").write_text("\n".join(rows).replace("image,", "frame,") + "\n")
+    return {"images": str(d / "images"), "video": str(d / "belt.avi"), "encoder": str(d / "encoder.csv"),
+            "lumps": len(lumps)}
+
+
+@pytest.mark.parametrize("kind", ["images", "video"])
+def test_sortcal_run_from_images_or_video_to_the_controller(moving_belt, calibration, tmp_path, kind):
+    """``sortcal run --source IMAGE_DIR | VIDEO`` → controller-sim over TCP: the gangue lumps
+    found in the frames become targets, each picked once. (The classifier's texture features
+    see the MJPG blocks: fewer lumps are called gangue in the video than in the PNGs.)"""
+    import json
+
+    from tests.test_line_run import _start_controller_cli
+    ctl, url = _start_controller_cli(["--listen", "tcp://127.0.0.1:0", "--cell", calibration], tmp_path)
+    source = ["--source", moving_belt[kind]]
+    if kind == "video":
+        source += ["--encoder-csv", moving_belt["encoder"]]
+    try:
+        run = subprocess.run([sys.executable, "-m", "calib.cli", "run", "--calibration", calibration,
+                              *source, "--controller", url], capture_output=True, text=True, timeout=60,
+                             cwd=tmp_path)
+    finally:
+        ctl.send_signal(2)
+        out, err = ctl.communicate(timeout=30)
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["frames"] == 10
+    assert {"images": 4, "video": 2}[kind] <= summary["targets"] <= moving_belt["lumps"]
+    assert summary["success"] == summary["targets"]
+    csum = json.loads(out.strip().splitlines()[-1])
+    assert csum["picked"] == summary["targets"] and csum["duplicate_picks"] == 0
