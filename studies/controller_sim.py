@@ -29,9 +29,10 @@ can run as fast as the sorter goes); while no sorter is connected the line runs 
 Fault injection (``--drop-at/--drop-for``, ``--restart-at``, ``--ack-delay-ms``,
 ``--duplicate``) follows spec §12; a restart loses the target database, the ids seen, the
 unsent outcomes and acks, and the connection. After a restart the controller refuses every
-target whose planned grasp lies before its boot (``encoder_grasp`` before the first encoder
-reading after boot): such a target may already have been picked before the restart, so picking
-it again could be a duplicate — the one rule that keeps restarts free of duplicate picks.
+target whose planned grasp lies before its boot (``encoder_grasp`` before the belt's reading at
+the restart plus ``EARLY_PICK_S`` of travel, from its own conveyor tracking): such a target may
+already have been picked before the restart, so picking it again could be a duplicate — the one
+rule that keeps restarts free of duplicate picks.
 """
 from __future__ import annotations
 
@@ -56,6 +57,11 @@ from runtime.safety import ScalarFK
 from studies.line import BIN_ROBOT_MM
 
 log = logging.getLogger(__name__)
+
+# the most a pick may run ahead of the grasp instant the sorter planned for it (the controller
+# plans its own intercept from its own clock): after a restart, a target planned to be grasped
+# before the restart instant plus this may already have been picked, and is refused
+EARLY_PICK_S = 1.0
 
 PICK_COLUMNS = ("pick", "robot", "target", "t_dispatch_s", "t_grasp_s", "encoder_grasp", "x_belt",
                 "y_belt", "height", "cmd_x", "cmd_y", "cmd_z", "class", "outcome")
@@ -218,7 +224,7 @@ class Controller:
 
     def _boot_state(self):
         self.boot = uuid.uuid4().hex[:12]
-        self.boot_counts = None          # first encoder reading after (re)boot
+        self.boot_counts = None          # the belt at (re)boot, in unwrapped counts
         self.seen = SeenIds()
         self.db: dict[int, dict] = {}
         self.outcomes: list[dict] = []    # sent, not yet acknowledged by the sorter
@@ -413,6 +419,9 @@ class Controller:
             log.warning("fault: controller restart (state lost)")
             self._refuse(now_t + f.restart_down_s)
             self._boot_state()
+            # the conveyor tracking survives (the encoder is the controller's own hardware): the
+            # boot reading is the belt at the restart, not the sorter's next (lagging) heartbeat
+            self.boot_counts = self.clock.counts_at(now_t + EARLY_PICK_S)
         if self.refuse_until is not None and now_t >= self.refuse_until:
             self.refuse_until = None
             if self.server is not None:
