@@ -17,6 +17,10 @@ from dataclasses import dataclass
 
 from kinematics.delta import DeltaGeometry
 
+# where a robot drops a picked lump: beside the belt, robot frame (mm); the sorter, the line
+# simulator and the virtual controller all plan the carry to this point
+BIN_ROBOT_MM = (0.0, -300.0, -800.0)
+
 
 @dataclass(frozen=True)
 class MotionLimits:

@@ -30,7 +30,6 @@ import numpy as np
 from runtime.motion import move_time_s
 
 log = logging.getLogger(__name__)
-BIN_MM = (0.0, -300.0, -800.0)     # where the robot drops a lump (robot frame), as studies.line
 
 
 class JsonLog:
@@ -72,7 +71,7 @@ class LineProcess:
 
     def __init__(self, cal, link, class_names, pick_class: str = "gangue", realtime: bool = False,
                  lookahead_s: float = 1.0 / 7.0, dwell_s: float = 0.15, log_path=None, drift=None,
-                 status_every_s: float = 5.0, status_out=None, bin_mm=BIN_MM, release_s: float = 0.05):
+                 status_every_s: float = 5.0, status_out=None, bin_mm=None, release_s: float = 0.05):
         from runtime.pipeline import Sorter
         codes = [i for i, n in enumerate(class_names) if n == pick_class]
         self.sorter = Sorter(cal, pick_classes=codes or [-99])
@@ -82,8 +81,8 @@ class LineProcess:
         # margin per pick cycle: the controller's own timing differs from this model by a few
         # ms (its encoder, its rounding); without it the differences add up pick after pick
         self.slack_s = 0.003
-        from runtime.motion import ScalarIK       # the bin is a nominal command to the controller
-        self.q_bin = ScalarIK(cal.nominal)(*bin_mm) or [30.0, 30.0, 30.0]
+        from runtime.motion import BIN_ROBOT_MM, ScalarIK   # the bin: a nominal command
+        self.q_bin = ScalarIK(cal.nominal)(*(bin_mm or BIN_ROBOT_MM)) or [30.0, 30.0, 30.0]
         self.q_free = list(self.q_bin)            # the robot starts at its bin
         self.t_free = -math.inf
         self.picks: dict[int, object] = {}        # message id → the runtime's Pick

@@ -54,7 +54,7 @@ from runtime.link import messages
 from runtime.link.delivery import SeenIds
 from runtime.motion import MotionLimits, ScalarIK, move_time_s
 from runtime.safety import ScalarFK
-from studies.line import BIN_ROBOT_MM
+from runtime.motion import BIN_ROBOT_MM
 
 log = logging.getLogger(__name__)
 

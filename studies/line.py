@@ -30,9 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kinematics.belt import encoder_delta
-from runtime.motion import move_time_s
+from runtime.motion import BIN_ROBOT_MM, move_time_s
 
-BIN_ROBOT_MM = (0.0, -300.0, -800.0)     # each robot's bin: beside the belt, robot frame
 RETRY_S = 0.02                           # after a cancelled dispatch the robot tries again
 
 
