@@ -29,7 +29,7 @@ from types import SimpleNamespace
 import casadi as ca
 import numpy as np
 
-from kinematics.camera import project_generic
+from kinematics.camera import N_DIST_MAX, project_generic
 from kinematics.delta import tcp_from_joints_generic
 from calib.native import build_shared, jit_disabled
 from calib.params import (BASE, BELT_OFFSET, BELT_ROTATION, CAMERA_ROTATION,
@@ -42,7 +42,7 @@ CASADI_OPS = SimpleNamespace(cos=ca.cos, sin=ca.sin, sqrt=ca.sqrt, atan2=ca.atan
                              arccos=ca.acos, sign=ca.sign)
 
 # base layout (calib.params.BASE): R_b (9, column-major), d, R_c (9), t_c (3), f, delta (18),
-# K (fx, fy, cx, cy, skew), dist (5)
+# K (fx, fy, cx, cy, skew), dist (12: OpenCV's order, a shorter camera vector padded with zeros)
 DATA_SIZE = {"touch": 5, "pixel": 4, "camera_xyz": 5}   # see the functions below
 
 
@@ -96,7 +96,8 @@ def pixel_residual(base, g, t, data):
     p = _unpack(base, g)
     pc = _belt_to_camera(p, _belt_point(p, t, data[2], data[3]))
     K = [[p.K[0], p.K[4], p.K[2]], [0, p.K[1], p.K[3]]]
-    u, v = project_generic([pc[0], pc[1], pc[2]], K, [p.dist[i] for i in range(5)], CASADI_OPS)
+    u, v = project_generic([pc[0], pc[1], pc[2]], K, [p.dist[i] for i in range(N_DIST_MAX)],
+                           CASADI_OPS)
     return ca.vertcat(u - data[0], v - data[1])
 
 

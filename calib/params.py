@@ -23,6 +23,7 @@ import numpy as np
 import pinocchio as pin
 
 from calib.calfile import Calibration
+from kinematics.camera import N_DIST_MAX, padded_dist
 from kinematics.delta import DeltaGeometry
 
 log = logging.getLogger(__name__)
@@ -57,7 +58,7 @@ DELTA_GROUP = {g: slice(3 * k, 3 * k + 3) for k, g in enumerate(DELTA_GROUPS)}
 # The linearisation point handed to calib.model ("base"): the estimate as constants, then the
 # camera intrinsics. Rotations column-major.
 BASE_FIELDS = (("R_b", 9), ("d", 1), ("R_c", 9), ("t_c", 3), ("f", 1), ("delta", 18),
-               ("K", 5), ("dist", 5))
+               ("K", 5), ("dist", N_DIST_MAX))
 BASE = {}
 _at = 0
 for _name, _size in BASE_FIELDS:
@@ -185,7 +186,7 @@ class State:
     def base(self, camera) -> np.ndarray:
         """The model's linearisation point (N_BASE,), :data:`BASE` layout."""
         K = camera.K if camera is not None else np.eye(3)
-        dist = camera.dist if camera is not None else np.zeros(5)
+        dist = padded_dist(camera.dist) if camera is not None else np.zeros(N_DIST_MAX)
         out = np.empty(N_BASE)
         for name, value in (("R_b", self.R_b.ravel(order="F")), ("d", [self.d]),
                             ("R_c", self.R_c.ravel(order="F")), ("t_c", self.t_c),

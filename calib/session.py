@@ -301,8 +301,12 @@ def parse_camera(doc, where) -> Camera | None:
         raise where.error("camera.K", "expected a 3x3 list of numbers")
     K = np.array([where.vector(row, 3, f"camera.K[{i}]") for i, row in enumerate(K)])
     dist = cam.get("dist", [0, 0, 0, 0, 0])
-    if not isinstance(dist, list) or len(dist) not in (4, 5):
-        raise where.error("camera.dist", "expected [k1, k2, p1, p2, k3]")
+    if not isinstance(dist, list):
+        raise where.error("camera.dist", "expected a list [k1, k2, p1, p2, k3, ...] (OpenCV's order)")
+    from kinematics.camera import dist_size_problem
+    problem = dist_size_problem(len(dist))
+    if problem:
+        raise where.error("camera.dist", problem)
     dist = where.vector(dist, len(dist), "camera.dist")
     if "image_size" not in cam:
         raise where.error("camera.image_size", "missing")

@@ -34,10 +34,29 @@ log = logging.getLogger(__name__)
 DEFAULT_IMAGE_SIZE = (2592, 2048)
 DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 DIST_SIZES = (4, 5, 8, 12)
+N_DIST_MAX = 12             # the longest vector: rational + thin prism
+TILTED_SIZE = 14            # OpenCV's tilted-sensor model (+ τx, τy): refused, see dist_size_problem
 K_ENTRIES = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2), "skew": (0, 1)}
 PARAM_NAMES = tuple(K_ENTRIES) + DIST_NAMES
 UNDISTORT_TOL = 1e-12       # fixed-point step (normalised units) at which the inversion stops
 UNDISTORT_MAX_ITER = 50     # enough for |r²·k| ≲ 0.5 at the image corner; casadi runs all of them
+
+
+def dist_size_problem(n: int) -> str | None:
+    """Why ``n`` distortion numbers cannot be used (None when they can): the one length rule of
+    the camera block, shared by :class:`Camera` and the file readers."""
+    if n in DIST_SIZES:
+        return None
+    if n == TILTED_SIZE:
+        return ("14 coefficients (OpenCV's tilted-sensor model, + tau_x, tau_y) are not supported; "
+                "calibrate without CALIB_TILTED_MODEL (4, 5, 8 or 12 numbers)")
+    return (f"expected 4, 5, 8 or 12 numbers in OpenCV's order [k1, k2, p1, p2, k3, k4, k5, k6, "
+            f"s1, s2, s3, s4] (k1k2, +k3, rational, + thin prism), got {n}")
+
+
+def padded_dist(dist, n: int = N_DIST_MAX) -> list:
+    """The coefficients with zeros appended up to ``n`` (the same lens: missing terms are 0)."""
+    return [dist[i] for i in range(len(dist))] + [0.0] * (n - len(dist))
 
 
 def is_symbolic(x) -> bool:
@@ -49,9 +68,7 @@ def is_symbolic(x) -> bool:
 
 def _coefficients(dist):
     """(k1..k6, p1, p2, s1..s4) from 4, 5, 8 or 12 numbers (missing ones are 0)."""
-    n = len(dist)
-    d = [dist[i] for i in range(n)] + [0.0] * (12 - n)
-    return _Coefficients(*d)
+    return _Coefficients(*padded_dist(dist))
 
 
 @dataclass(frozen=True)
@@ -160,6 +177,10 @@ def rays_to_height(camera_to_belt, rays_cam, height_mm) -> np.ndarray:
 class Camera:
     """Intrinsics: K (3,3) px (K[0,1] = skew), dist (5, 8 or 12) OpenCV order, image_size (w, h).
 
+    Eight numbers are the rational model (k1..k3, p1, p2, k4..k6), twelve add the thin prism
+    (s1..s4), as ``cv2.calibrateCamera`` returns them with CALIB_RATIONAL_MODEL /
+    CALIB_THIN_PRISM_MODEL.
+
     Four distortion numbers are read as ``[k1, k2, p1, p2]`` and stored with k3 = 0.
     ``covariance`` (optional): ``{"names": [...], "matrix": n×n}`` over :data:`PARAM_NAMES`
     entries, the intrinsics' uncertainty (``sortcal intrinsics`` writes it).
@@ -175,8 +196,11 @@ class Camera:
         dist = np.asarray(self.dist, dtype=float).ravel()
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise ValueError("K must be a finite 3x3 matrix with positive focal lengths")
-        if dist.size not in DIST_SIZES or not np.all(np.isfinite(dist)):
-            raise ValueError("dist must hold 4, 5, 8 or 12 finite numbers [k1, k2, p1, p2, k3, ...]")
+        problem = dist_size_problem(dist.size)
+        if problem:
+            raise ValueError(f"dist: {problem}")
+        if not np.all(np.isfinite(dist)):
+            raise ValueError("dist must hold finite numbers")
         if dist.size == 4:
             dist = np.append(dist, 0.0)
         w, h = (int(v) for v in self.image_size)
