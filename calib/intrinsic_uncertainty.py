@@ -13,8 +13,16 @@ and the intrinsics' contribution to the grasp-error covariance is Σ_i d_i d_i�
 d_i = (e_i+ − e_i−)/2 — the linearised J Σ_K Jᵀ through the whole fit, to first order.
 
 The refits are stored in the calibration file under ``intrinsics_refits`` (a list of
-``{"plus": calibration, "minus": calibration}`` without covariances) so ``predict`` needs no
-session.
+``{"plus": calibration, "minus": calibration, "step": ε}`` without covariances) so ``predict``
+needs no session.
+
+Step: a camera moved by a whole ±l_i is not always a lens. The rational and thin-prism models
+have strongly correlated, loosely determined coefficients; one σ along a principal direction can
+make the distortion non-invertible in image regions the board never covered, and such a camera
+would be refused by every reader. The refits then use ±ε·l_i with the largest ε of 1, ½, ¼, …
+(≥ 1/64) for which every moved camera passes the readers' invertibility check, and
+d_i = (e_i+ − e_i−)/(2ε): the same first-order term, as a smaller central difference. Files
+without ``step`` (written before) mean ε = 1.
 """
 from __future__ import annotations
 
@@ -43,16 +51,38 @@ def add_intrinsic_refits(cal, session, fit) -> None:
     if camera is None or camera.covariance is None:
         return
     names = camera.covariance["names"]
+    directions = camera_directions(camera)
+    eps = refit_step(camera, directions)
     pairs = []
-    for step in camera_directions(camera):
-        pair = {}
+    for step in directions:
+        pair = {"step": eps}
         for sign, key in ((1.0, "plus"), (-1.0, "minus")):
-            moved = dataclasses.replace(session, camera=camera.moved(names, sign * step))
+            moved = dataclasses.replace(session, camera=camera.moved(names, sign * eps * step))
             c = fit(moved)
             pair[key] = _compact(c)
         pairs.append(pair)
     cal.extra[EXTRA_KEY] = pairs
-    log.info("intrinsics: %d refits along the camera covariance kept for u95", 2 * len(pairs))
+    log.info("intrinsics: %d refits along the camera covariance (step %g σ) kept for u95",
+             2 * len(pairs), eps)
+
+
+def refit_step(camera, directions) -> float:
+    """The largest ε of 1, ½, …, 1/64 for which every camera moved by ±ε·l_i is invertible."""
+    from calib.errors import InputError
+    from calib.session import _Where, check_camera
+    names = camera.covariance["names"]
+    eps = 1.0
+    while eps >= 1 / 64:
+        try:
+            for step in directions:
+                for sign in (1.0, -1.0):
+                    check_camera(camera.moved(names, sign * eps * step), _Where("<refit>"))
+            return eps
+        except (InputError, ValueError):
+            eps /= 2
+    raise InputError("the camera covariance is so large that the camera moved by 1/64 σ along "
+                     "it is no longer an invertible lens: recalibrate the intrinsics with more views",
+                     field="camera.covariance")
 
 
 def _compact(cal) -> dict:
@@ -64,11 +94,21 @@ def _compact(cal) -> dict:
 
 
 def refits(cal) -> list:
-    """The stored (plus, minus) calibrations, parsed (empty when there are none)."""
+    """The stored (plus, minus, step) refits, parsed (empty when there are none)."""
     from calib.calfile import calibration_from_dict
+    from calib.errors import InputError
     stored = (cal.extra or {}).get(EXTRA_KEY) or []
-    return [(calibration_from_dict(p["plus"], "<intrinsics refit>"),
-             calibration_from_dict(p["minus"], "<intrinsics refit>")) for p in stored]
+    out = []
+    for i, p in enumerate(stored if isinstance(stored, list) else [stored]):
+        where = f"{EXTRA_KEY}[{i}]"
+        step = p.get("step", 1.0) if isinstance(p, dict) else None
+        if not (isinstance(p, dict) and "plus" in p and "minus" in p
+                and isinstance(step, (int, float)) and not isinstance(step, bool) and 0 < step <= 1):
+            raise InputError("expected {\"plus\": calibration, \"minus\": calibration, \"step\": 0..1}",
+                             field=where)
+        out.append((calibration_from_dict(p["plus"], f"<{where}.plus>"),
+                    calibration_from_dict(p["minus"], f"<{where}.minus>"), float(step)))
+    return out
 
 
 def intrinsic_covariance(cal, rows) -> np.ndarray:
@@ -80,8 +120,8 @@ def intrinsic_covariance(cal, rows) -> np.ndarray:
     if not pairs:
         return cov
     q = cal.robot.ik(targets_robot(cal, rows))
-    for plus, minus in pairs:
+    for plus, minus, eps in pairs:
         e = [c.robot.fk(q) - targets_robot(c, rows) for c in (plus, minus)]
-        d = 0.5 * (e[0] - e[1])
+        d = 0.5 * (e[0] - e[1]) / eps
         cov += d[:, :, None] * d[:, None, :]
     return cov

@@ -15,7 +15,8 @@ Steps (``sortcal intrinsics``):
    inflated by the leave-one-view-out jackknife when the views disagree more than it says
    (OpenCV's σ assumes independent pixel errors and is optimistic across views);
 6. trust checks (exit 3 when any fails): ≥ :data:`MIN_VIEWS` views, image coverage, σ(f)/f,
-   the chosen model's LOVO error vs its fit RMS, a forced model against the selection.
+   the chosen model's LOVO error vs its fit RMS, a distortion the session reader cannot invert
+   over the whole image, a forced model against the selection.
 """
 from __future__ import annotations
 
@@ -248,12 +249,30 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     if fit.lovo_rms_px > MAX_LOVO_OVER_FIT * fit.rms_px:
         out.append(f"unstable across views: leave-one-view-out RMS {fit.lovo_rms_px:.3f} px > "
                    f"{MAX_LOVO_OVER_FIT:g} × fit RMS {fit.rms_px:.3f} px")
+    not_invertible = invertibility_problem(fit.K, fit.dist, views.image_size)
+    if not_invertible:
+        out.append(not_invertible)
     if selected != fit.model:
         ref = fits[selected]
         dz = abs(fit.K[0, 0] - ref.K[0, 0]) / np.hypot(fit.f_sigma[0], ref.f_sigma[0])
         out.append(f"forced model {fit.model} is not the one the views select ({selected}); "
                    f"fx {fit.K[0, 0]:.1f} vs {ref.K[0, 0]:.1f} px ({dz:.1f} σ apart)")
     return out
+
+
+def invertibility_problem(K, dist, image_size) -> str | None:
+    """Why the session reader would refuse this lens (None if it accepts it): the distortion must
+    be invertible over the whole image (:func:`calib.session.check_camera`). A model fitted to
+    views that miss the image corners can fold there."""
+    from calib.errors import InputError
+    from calib.session import _Where, check_camera
+    from kinematics.camera import Camera
+    try:
+        check_camera(Camera(K, dist, image_size), _Where("<intrinsics>"))
+    except InputError as exc:
+        return (f"not usable downstream: {exc.reason} — the readers of calibrate and predict "
+                f"refuse it; add views that reach the image corners")
+    return None
 
 
 @dataclass
