@@ -72,7 +72,19 @@ def test_rational_lens_through_intrinsics_calibrate_and_predict(tmp_path):
                  "-o", str(tmp_path / "p.csv")]) == 0
     with open(tmp_path / "p.csv") as fh:
         u95 = np.array([float(r["u95_mm"]) for r in csv.DictReader(fh)])
-    assert np.all(np.isfinite(u95)) and np.all(u95 >= err["truth"]["u95_mm"] - 1e-3)
+    # the rational covariance reaches u95 through the refits (one pair per direction)
+    from calib.intrinsic_uncertainty import EXTRA_KEY, camera_directions
+    from calib.predict import SightingRows, predict
+    cal = load_calibration(tmp_path / "rational_intrinsics_cal.json")
+    assert len(cal.extra[EXTRA_KEY]) == len(camera_directions(cal.camera)) >= 8
+    cal.extra.pop(EXTRA_KEY)
+    without = predict(cal, SightingRows.from_dicts(rows))["u95_mm"]
+    assert np.all(np.isfinite(u95)) and np.all(u95 >= without - 1e-4) and np.mean(u95) > np.mean(without)
+    inside = np.mean(err["intrinsics"]["error_mm"] <= u95)
+    print(f"held-out p95/max mm: rational lens {rational['p95_mm']:.3f}/{rational['max_mm']:.3f} "
+          f"(true lens given: {truth['p95_mm']:.3f}/{truth['max_mm']:.3f}); five-coefficient lens "
+          f"{five['p95_mm']:.3f}/{five['max_mm']:.3f}; mean u95 {np.mean(u95):.3f} mm "
+          f"({np.mean(without):.3f} without the intrinsics term); error ≤ u95 for {inside:.0%}")
 
 
 def test_a_lens_that_folds_inside_the_image_is_flagged():
