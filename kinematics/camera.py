@@ -2,14 +2,15 @@
 
 Camera frame V: x right, y down, z along the optical axis. Pixels (u, v) with the centre of pixel
 (0, 0) at (0, 0), as in ``cv2.projectPoints``. Distortion coefficients in OpenCV's order
-``[k1, k2, p1, p2, k3]``, optionally ``+ [k4, k5, k6]`` (rational) and ``+ [s1, s2, s3, s4]``
-(thin prism), so 4, 5, 8 or 12 numbers.
+``[k1, k2, p1, p2, k3]``, optionally ``+ [k4, k5, k6]`` (rational), ``+ [s1, s2, s3, s4]``
+(thin prism) and ``+ [τx, τy]`` (tilted sensor), so 4, 5, 8, 12 or 14 numbers.
 
 Projection of a camera-frame point (x, y, z): x' = x/z, y' = y/z, r² = x'² + y'²,
 
     radial = (1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶)
     x'' = x' radial + 2 p1 x'y' + p2 (r² + 2x'²) + s1 r² + s2 r⁴
     y'' = y' radial + p1 (r² + 2y'²) + 2 p2 x'y' + s3 r² + s4 r⁴
+    (x'', y'') ← tilt(x'', y'')   (14 numbers: OpenCV's tilted-sensor projection, τx, τy in rad)
     u = fx x'' + skew y'' + cx,   v = fy y'' + cy
 
 with ``skew = K[0, 1]``. This is OpenCV's model except that OpenCV's ``projectPoints`` ignores
@@ -32,10 +33,9 @@ log = logging.getLogger(__name__)
 
 # the docs/spec.md §7 reference camera: 16 mm lens, 4.8 µm pixels, 2592×2048 sensor
 DEFAULT_IMAGE_SIZE = (2592, 2048)
-DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
-DIST_SIZES = (4, 5, 8, 12)
-N_DIST_MAX = 12             # the longest vector: rational + thin prism
-TILTED_SIZE = 14            # OpenCV's tilted-sensor model (+ τx, τy): refused, see dist_size_problem
+DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tau_x", "tau_y")
+DIST_SIZES = (4, 5, 8, 12, 14)
+N_DIST_MAX = 14             # the longest vector: rational + thin prism + tilted sensor
 K_ENTRIES = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2), "skew": (0, 1)}
 PARAM_NAMES = tuple(K_ENTRIES) + DIST_NAMES
 UNDISTORT_TOL = 1e-12       # fixed-point step (normalised units) at which the inversion stops
@@ -47,11 +47,9 @@ def dist_size_problem(n: int) -> str | None:
     the camera block, shared by :class:`Camera` and the file readers."""
     if n in DIST_SIZES:
         return None
-    if n == TILTED_SIZE:
-        return ("14 coefficients (OpenCV's tilted-sensor model, + tau_x, tau_y) are not supported; "
-                "calibrate without CALIB_TILTED_MODEL (4, 5, 8 or 12 numbers)")
-    return (f"expected 4, 5, 8 or 12 numbers in OpenCV's order [k1, k2, p1, p2, k3, k4, k5, k6, "
-            f"s1, s2, s3, s4] (k1k2, +k3, rational, + thin prism), got {n}")
+    return (f"expected 4, 5, 8, 12 or 14 numbers in OpenCV's order [k1, k2, p1, p2, k3, k4, k5, k6, "
+            f"s1, s2, s3, s4, tau_x, tau_y] (k1k2, +k3, rational, + thin prism, + tilted sensor), "
+            f"got {n}")
 
 
 def padded_dist(dist, n: int = N_DIST_MAX) -> list:
@@ -67,7 +65,7 @@ def is_symbolic(x) -> bool:
 
 
 def _coefficients(dist):
-    """(k1..k6, p1, p2, s1..s4) from 4, 5, 8 or 12 numbers (missing ones are 0)."""
+    """(k1..k6, p1, p2, s1..s4, τx, τy) from 4, 5, 8, 12 or 14 numbers (missing ones are 0)."""
     return _Coefficients(*padded_dist(dist))
 
 
@@ -85,10 +83,48 @@ class _Coefficients:
     s2: object = 0.0
     s3: object = 0.0
     s4: object = 0.0
+    tau_x: object = 0.0
+    tau_y: object = 0.0
 
     @property
     def rational(self) -> bool:
-        return not all(isinstance(v, (int, float)) and v == 0 for v in (self.k4, self.k5, self.k6))
+        return not _all_zero(self.k4, self.k5, self.k6)
+
+    @property
+    def tilted(self) -> bool:
+        return not _all_zero(self.tau_x, self.tau_y)
+
+
+def _all_zero(*values) -> bool:
+    """True when every value is a plain zero number (a symbol is never known to be zero)."""
+    return all(isinstance(v, (int, float, np.floating, np.integer)) and v == 0 for v in values)
+
+
+def _tilt_rotation(c: _Coefficients):
+    """R = R_y(τy) · R_x(τx) of OpenCV's tilted-sensor model (computeTiltProjectionMatrix)."""
+    if is_symbolic([c.tau_x, c.tau_y]):
+        import casadi
+        cos, sin = casadi.cos, casadi.sin
+    else:
+        cos, sin = np.cos, np.sin
+    cx, sx, cy, sy = cos(c.tau_x), sin(c.tau_x), cos(c.tau_y), sin(c.tau_y)
+    return [[cy, sy * sx, -sy * cx], [0.0, cx, sx], [sy, -cy * sx, cy * cx]]
+
+
+def _tilt(x, y, c: _Coefficients):
+    """The distorted point seen on the tilted sensor: P_z · R · (x, y, 1), then divided by its
+    third component (P_z = [[R22, 0, −R02], [0, R22, −R12], [0, 0, 1]])."""
+    R = _tilt_rotation(c)
+    w = [R[i][0] * x + R[i][1] * y + R[i][2] for i in range(3)]
+    return (R[2][2] * w[0] - R[0][2] * w[2]) / w[2], (R[2][2] * w[1] - R[1][2] * w[2]) / w[2]
+
+
+def _untilt(x, y, c: _Coefficients):
+    """The inverse of :func:`_tilt`: Rᵀ · P_z⁻¹ · (x, y, 1), divided by its third component."""
+    R = _tilt_rotation(c)
+    q = [(x + R[0][2]) / R[2][2], (y + R[1][2]) / R[2][2], 1.0]
+    w = [R[0][i] * q[0] + R[1][i] * q[1] + R[2][i] * q[2] for i in range(3)]
+    return w[0] / w[2], w[1] / w[2]
 
 
 def _radial_and_shift(x, y, c: _Coefficients):
@@ -103,9 +139,11 @@ def _radial_and_shift(x, y, c: _Coefficients):
 
 
 def distort(x, y, dist):
-    """Distorted normalised coordinates (x'', y'') of undistorted (x', y')."""
-    radial, dx, dy = _radial_and_shift(x, y, _coefficients(dist))
-    return x * radial + dx, y * radial + dy
+    """Distorted normalised coordinates (x'', y'') of undistorted (x', y') (tilt included)."""
+    c = _coefficients(dist)
+    radial, dx, dy = _radial_and_shift(x, y, c)
+    xd, yd = x * radial + dx, y * radial + dy
+    return _tilt(xd, yd, c) if c.tilted else (xd, yd)
 
 
 def undistort(xd, yd, dist, tol: float = UNDISTORT_TOL, max_iter: int = UNDISTORT_MAX_ITER):
@@ -115,6 +153,8 @@ def undistort(xd, yd, dist, tol: float = UNDISTORT_TOL, max_iter: int = UNDISTOR
     casadi: ``max_iter`` iterations unrolled.
     """
     c = _coefficients(dist)
+    if c.tilted:                     # the sensor's tilt is undone exactly first, as in OpenCV
+        xd, yd = _untilt(xd, yd, c)
     x, y = xd, yd
     symbolic = is_symbolic(xd) or is_symbolic(yd) or is_symbolic(dist)
     for _ in range(max_iter):
@@ -175,11 +215,11 @@ def rays_to_height(camera_to_belt, rays_cam, height_mm) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Camera:
-    """Intrinsics: K (3,3) px (K[0,1] = skew), dist (5, 8 or 12) OpenCV order, image_size (w, h).
+    """Intrinsics: K (3,3) px (K[0,1] = skew), dist (5, 8, 12 or 14) OpenCV order, image_size (w, h).
 
     Eight numbers are the rational model (k1..k3, p1, p2, k4..k6), twelve add the thin prism
-    (s1..s4), as ``cv2.calibrateCamera`` returns them with CALIB_RATIONAL_MODEL /
-    CALIB_THIN_PRISM_MODEL.
+    (s1..s4), fourteen the tilted sensor (τx, τy, rad), as ``cv2.calibrateCamera`` returns them
+    with CALIB_RATIONAL_MODEL / CALIB_THIN_PRISM_MODEL / CALIB_TILTED_MODEL.
 
     Four distortion numbers are read as ``[k1, k2, p1, p2]`` and stored with k3 = 0.
     ``covariance`` (optional): ``{"names": [...], "matrix": n×n}`` over :data:`PARAM_NAMES`

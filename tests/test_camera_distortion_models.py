@@ -1,6 +1,7 @@
-"""OpenCV's distortion models downstream (issue 13): 4, 5, 8 (rational) and 12 (+ thin prism)
-coefficients in the camera model (numpy and the joint fit's casadi projection), the session and
-calibration readers, the runtime and ``predict``; other lengths are refused with exit 2."""
+"""OpenCV's distortion models downstream (issue 13): 4, 5, 8 (rational), 12 (+ thin prism) and
+14 (+ tilted sensor) coefficients in the camera model (numpy and the joint fit's casadi
+projection), the session and calibration readers, the runtime and ``predict``; other lengths
+are refused with exit 2."""
 from __future__ import annotations
 
 import copy
@@ -13,7 +14,7 @@ import pytest
 
 from calib.cli import main as sortcal_main
 from calib.predict import predict, read_sightings_csv
-from kinematics.camera import Camera, project_generic
+from kinematics.camera import N_DIST_MAX, Camera, project_generic
 from runtime.transform import FrameTransform
 from tests.helpers import session_doc
 
@@ -23,6 +24,8 @@ MODELS = {   # a wide lens, coefficients of the size cv2.calibrateCamera returns
     "5": [-0.21, 0.06, 7e-4, -4e-4, -0.01],
     "8": [0.35, -0.12, 7e-4, -4e-4, 0.02, 0.55, -0.08, 0.03],
     "12": [0.35, -0.12, 7e-4, -4e-4, 0.02, 0.55, -0.08, 0.03, 1.5e-3, -4e-4, -9e-4, 3e-4],
+    "14": [0.35, -0.12, 7e-4, -4e-4, 0.02, 0.55, -0.08, 0.03, 1.5e-3, -4e-4, -9e-4, 3e-4,
+           0.02, -0.015],      # τx, τy (rad): a sensor tilted by about 1°
 }
 SIZE = (1280, 960)
 
@@ -53,10 +56,10 @@ def test_projection_equals_cv2_numpy_and_casadi(model):
     d = np.array(MODELS[model], float)
     sym = np.array(casadi_projection(len(d)).map(len(P))(P.T, [1200.0, 1190.0, 640.5, 478.0, 0.0], d)).T
     assert np.abs(sym - ref).max() < 1e-9
-    # the joint fit's projection pads to 12 numbers: same pixels
-    sym12 = np.array(casadi_projection(12).map(len(P))(P.T, [1200.0, 1190.0, 640.5, 478.0, 0.0],
-                                                       np.r_[d, np.zeros(12 - len(d))])).T
-    assert np.abs(sym12 - ref).max() < 1e-9
+    # the joint fit's projection pads to N_DIST_MAX numbers: same pixels
+    padded = np.array(casadi_projection(N_DIST_MAX).map(len(P))(
+        P.T, [1200.0, 1190.0, 640.5, 478.0, 0.0], np.r_[d, np.zeros(N_DIST_MAX - len(d))])).T
+    assert np.abs(padded - ref).max() < 1e-9
     # the higher terms matter: dropping them moves pixels by far more than the tolerance
     if len(d) > 5:
         assert np.abs(Camera(K_PLAIN, d[:5], SIZE).project(P) - ref).max() > 1.0
@@ -77,14 +80,14 @@ def test_undistortion_round_trip_and_cv2(model):
     assert np.abs(ref - xy).max() < 1e-7
 
 
-def test_joint_fit_residual_with_twelve_coefficients():
-    """calib.model's casadi pixel residual is 0 at the truth for a thin-prism camera."""
+def test_joint_fit_residual_with_fourteen_coefficients():
+    """calib.model's casadi pixel residual is 0 at the truth for a tilted thin-prism camera."""
     from calib.joint import State
     from calib.model import N_BASE, pixel_residual
     from calib.params import N_GLOBAL
     from studies.stream import truth_calibration
     cal = truth_calibration(1)
-    cal.camera = Camera(cal.camera.K, MODELS["12"], cal.camera.image_size)
+    cal.camera = Camera(cal.camera.K, MODELS["14"], cal.camera.image_size)
     args = [ca.SX.sym(n, m) for n, m in (("b", N_BASE), ("g", N_GLOBAL), ("t", 2), ("d", 4))]
     f = ca.Function("r", args, [pixel_residual(*args)])
     H = cal.camera_to_belt
@@ -97,12 +100,12 @@ def test_joint_fit_residual_with_twelve_coefficients():
                    [uv[0], uv[1], 0.0, belt[2]])).ravel()
     assert np.abs(r).max() < 1e-9
     # the same pixel with the 5-coefficient part only is off: the extra terms are used
-    r5 = np.array(f(state.base(Camera(cal.camera.K, MODELS["12"][:5], cal.camera.image_size)),
+    r5 = np.array(f(state.base(Camera(cal.camera.K, MODELS["14"][:5], cal.camera.image_size)),
                     np.zeros(N_GLOBAL), belt[:2], [uv[0], uv[1], 0.0, belt[2]])).ravel()
     assert np.abs(r5).max() > 0.1
 
 
-@pytest.mark.parametrize("model", ["8", "12"])
+@pytest.mark.parametrize("model", ["8", "12", "14"])
 def test_runtime_and_predict_agree(model, tmp_path):
     from studies.stream import truth_calibration
     from tests.test_camera_model import _sightings
@@ -132,7 +135,7 @@ def test_runtime_and_predict_agree(model, tmp_path):
     assert np.abs(printed - exact).max() <= 0.5e-4 + 1e-9
 
 
-@pytest.mark.parametrize("n", [3, 6, 13, 14])
+@pytest.mark.parametrize("n", [3, 6, 13, 15])
 def test_bad_lengths_are_refused_naming_file_and_field(n, tmp_path, capsys):
     doc = session_doc()
     doc["camera"]["dist"] = [0.0] * n
@@ -142,7 +145,7 @@ def test_bad_lengths_are_refused_naming_file_and_field(n, tmp_path, capsys):
     assert sortcal_main(["calibrate", str(path), "-o", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "session.json" in err and "camera.dist" in err and "Traceback" not in err
-    assert ("tilted" in err) if n == 14 else ("4, 5, 8 or 12" in err)
+    assert "4, 5, 8, 12 or 14" in err
     assert not out.exists()
 
 
@@ -152,7 +155,7 @@ def test_calibration_file_reader_checks_lengths_and_invertibility(tmp_path, caps
     cal.save(tmp_path / "cal.json")
     doc = json.loads((tmp_path / "cal.json").read_text())
     (tmp_path / "s.csv").write_text("id,encoder_seen,encoder_now,height,u,v\n0,0,10,0,1296,1024\n")
-    bad_docs = {"length": (13, [0.0] * 13, "4, 5, 8 or 12"),
+    bad_docs = {"length": (13, [0.0] * 13, "4, 5, 8, 12 or 14"),
                 # a rational denominator that reaches zero inside the image: not invertible
                 "pole": (8, [0.0, 0, 0, 0, 0, -8.0, 0, 0], "cannot be inverted")}
     for name, (_, dist, words) in bad_docs.items():
@@ -164,3 +167,11 @@ def test_calibration_file_reader_checks_lengths_and_invertibility(tmp_path, caps
         err = capsys.readouterr().err
         assert f"{name}.json" in err and "camera.dist" in err and words in err
         assert not (tmp_path / "p.csv").exists()
+
+
+@pytest.mark.parametrize("model", ["8", "12", "14"])
+def test_session_reader_keeps_every_coefficient(model):
+    from calib.session import session_from_dict
+    doc = session_doc()
+    doc["camera"]["dist"] = MODELS[model]
+    assert np.array_equal(session_from_dict(doc).camera.dist, MODELS[model])
