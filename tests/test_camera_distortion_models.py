@@ -5,7 +5,6 @@ are refused with exit 2."""
 from __future__ import annotations
 
 import copy
-import csv
 import json
 
 import casadi as ca
@@ -108,18 +107,10 @@ def test_joint_fit_residual_with_fourteen_coefficients():
 @pytest.mark.parametrize("model", ["8", "12", "14"])
 def test_runtime_and_predict_agree(model, tmp_path):
     from studies.stream import truth_calibration
-    from tests.test_camera_model import _sightings
+    from tests.test_camera_model import predict_through_the_command
     cal = truth_calibration(1)
     cal.camera = Camera(cal.camera.K, MODELS[model], cal.camera.image_size)
-    cal.save(tmp_path / "cal.json")
-    rows = _sightings(cal)
-    with open(tmp_path / "s.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["id", "encoder_seen", "encoder_now", "height", "u", "v"])
-        for i, (u, v, h, seen, now) in enumerate(rows):
-            w.writerow([i, seen, now, repr(float(h)), repr(float(u)), repr(float(v))])
-    assert sortcal_main(["predict", str(tmp_path / "cal.json"), str(tmp_path / "s.csv"),
-                         "-o", str(tmp_path / "p.csv")]) == 0
+    rows, printed = predict_through_the_command(cal, tmp_path)
     from calib.calfile import load_calibration
     loaded = load_calibration(tmp_path / "cal.json")
     assert len(loaded.camera.dist) == int(model)
@@ -130,8 +121,6 @@ def test_runtime_and_predict_agree(model, tmp_path):
     runtime = np.array([tf.belt_to_robot([b], tf.travel_mm(int(n), int(s)))[0]
                         for b, n, s in zip(belt, now, seen, strict=True)])
     assert np.abs(runtime - exact).max() < 1e-9
-    with open(tmp_path / "p.csv") as fh:
-        printed = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in csv.DictReader(fh)])
     assert np.abs(printed - exact).max() <= 0.5e-4 + 1e-9
 
 

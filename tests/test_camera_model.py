@@ -114,9 +114,9 @@ def _sightings(cal, n=40, seed=5):
     return rows
 
 
-def test_predict_and_runtime_sorter_agree(tmp_path):
-    """`sortcal predict` and the runtime Sorter on the same sightings: same robot targets."""
-    cal = skewed_calibration()
+def predict_through_the_command(cal, tmp_path):
+    """cal.json and s.csv (:func:`_sightings`) written to tmp_path, `sortcal predict` run on
+    them: (the sighting rows, the printed targets (N,3))."""
     cal.save(tmp_path / "cal.json")
     rows = _sightings(cal)
     with open(tmp_path / "s.csv", "w", newline="") as fh:
@@ -128,6 +128,13 @@ def test_predict_and_runtime_sorter_agree(tmp_path):
                          "-o", str(tmp_path / "p.csv")]) == 0
     with open(tmp_path / "p.csv") as fh:
         printed = np.array([[float(r["x"]), float(r["y"]), float(r["z"])] for r in csv.DictReader(fh)])
+    return rows, printed
+
+
+def test_predict_and_runtime_sorter_agree(tmp_path):
+    """`sortcal predict` and the runtime Sorter on the same sightings: same robot targets."""
+    cal = skewed_calibration()
+    rows, printed = predict_through_the_command(cal, tmp_path)
     # what the command computes before it prints 4 decimals: same file readers, same predict()
     exact = predict(load_calibration(tmp_path / "cal.json"), read_sightings_csv(tmp_path / "s.csv"))
     sorter = Sorter(cal, dedup="paper", with_queue=False)
