@@ -52,7 +52,7 @@ def add_intrinsic_refits(cal, session, fit) -> None:
         return
     names = camera.covariance["names"]
     directions = camera_directions(camera)
-    eps = refit_step(camera, directions)
+    eps = refit_step(camera, directions, getattr(session, "source", None))
     pairs = []
     for step in directions:
         pair = {"step": eps}
@@ -66,7 +66,7 @@ def add_intrinsic_refits(cal, session, fit) -> None:
              2 * len(pairs), eps)
 
 
-def refit_step(camera, directions) -> float:
+def refit_step(camera, directions, source: str | None = None) -> float:
     """The largest ε of 1, ½, …, 1/64 for which every camera moved by ±ε·l_i is invertible."""
     from calib.errors import InputError
     from calib.session import _Where, check_camera
@@ -82,7 +82,7 @@ def refit_step(camera, directions) -> float:
             eps /= 2
     raise InputError("the camera covariance is so large that the camera moved by 1/64 σ along "
                      "it is no longer an invertible lens: recalibrate the intrinsics with more views",
-                     field="camera.covariance")
+                     source=source, field="camera.covariance")
 
 
 def _compact(cal) -> dict:

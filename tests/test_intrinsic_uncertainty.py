@@ -72,3 +72,42 @@ def test_u95_coverage_with_intrinsics_at_the_accepted_limit():
     cov = coverage_table(n_cells=12, level="limit")
     assert cov["with"] >= 0.92 and cov["with"] <= 0.985
     assert cov["without"] < cov["with"] - 0.03
+
+
+def test_refit_step_keeps_every_moved_lens_invertible():
+    """A rational covariance whose whole σ folds the lens: the refits use a smaller step ε and
+    the u95 term divides by it; a bad stored step is exit-2 material naming the entry."""
+    from types import SimpleNamespace
+
+    from calib.intrinsic_uncertainty import EXTRA_KEY, camera_directions, refit_step, refits
+    from calib.session import _Where, check_camera
+    from kinematics.camera import Camera
+    K = [[556.0, 0, 431.5], [0, 556.0, 341.0], [0, 0, 1]]
+    dist = [5.0, 2.0, 3e-4, -2e-4, 0.1, 5.4, 3.0, 0.5]
+    names = ["fx", "k1", "k4"]
+    cov = {"names": names, "matrix": np.diag([1.0, 400.0, 400.0]).tolist()}   # σ(k1) = σ(k4) = 20
+    cam = Camera(K, dist, (864, 683), cov)
+    dirs = camera_directions(cam)
+    eps = refit_step(cam, dirs)
+    assert eps < 1
+    for d in dirs:
+        for sign in (1, -1):
+            check_camera(cam.moved(names, sign * eps * d), _Where("x"))     # raises if folded
+    with pytest.raises(InputError):                                          # a whole σ folds it
+        for d in dirs:
+            for sign in (1, -1):
+                check_camera(cam.moved(names, sign * d), _Where("x"))
+    for bad in ({"plus": {}, "minus": {}, "step": 0}, {"plus": {}, "minus": {}, "step": "1"}, [1]):
+        with pytest.raises(InputError) as exc:
+            refits(SimpleNamespace(extra={EXTRA_KEY: [bad]}))
+        assert exc.value.field == f"{EXTRA_KEY}[0]"
+
+
+def test_a_covariance_that_folds_the_lens_at_any_step_is_refused(tmp_path, capsys):
+    doc = session_doc()
+    doc["camera"]["covariance"] = {"names": ["k1"], "matrix": [[1e8]]}       # σ(k1) = 10⁴
+    (tmp_path / "s.json").write_text(json.dumps(doc))
+    assert main(["calibrate", str(tmp_path / "s.json"), "-o", str(tmp_path / "c.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "s.json" in err and "camera.covariance" in err and "Traceback" not in err
+    assert not (tmp_path / "c.json").exists()
