@@ -18,6 +18,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from calib.calfile import Calibration
+from calib.layout import DEFAULT_LAYOUT as _LAYOUT
+from calib.layout import GAUGE_BLOCKS_MM
 from kinematics.belt import belt_frame, encoder_delta
 from kinematics.camera import Camera
 from kinematics.delta import DeltaGeometry
@@ -39,25 +41,26 @@ MAX_TRIES = 100                  # draws before a placement is given up as impos
 
 @dataclass
 class CellConfig:
-    """Figures of a simulated cell (mm, deg, px). Defaults follow docs/spec.md §7."""
+    """Figures of a simulated cell (mm, deg, px). Defaults follow docs/spec.md §7; the layout
+    figures (belt, camera, encoder, gauge blocks) come from :mod:`calib.layout`."""
 
     seed: int = 0
     # belt
     belt_yaw_deg: float = 1.0            # X_C against robot x, about robot z
     belt_pitch_deg: float = 0.25         # belt running slightly downhill/uphill
     belt_roll_deg: float = 0.2           # belt surface tilted across its width
-    belt_z_mm: float = -890.0
-    belt_center_y_mm: float = 200.0
-    belt_width_mm: float = 500.0
-    target_margin_mm: float = 50.0       # keep targets this far from the belt edges
+    belt_z_mm: float = _LAYOUT.belt_z_mm
+    belt_center_y_mm: float = _LAYOUT.belt_center_y_mm
+    belt_width_mm: float = _LAYOUT.belt_width_mm
+    target_margin_mm: float = _LAYOUT.edge_margin_mm   # keep targets this far from the belt edges
     # encoder
-    encoder_scale_mm_per_count: float = 0.05
+    encoder_scale_mm_per_count: float = _LAYOUT.encoder_mm_per_count
     encoder_scale_spread: float = 0.01   # true scale = nominal × (1 ± spread), uniform
     encoder_bits: int = 32
     encoder_wrap: bool = False           # start just below 2^bits so the counter wraps
     # camera
-    camera_upstream_mm: float = 1500.0
-    camera_height_mm: float = 900.0
+    camera_upstream_mm: float = _LAYOUT.camera_upstream_mm
+    camera_height_mm: float = _LAYOUT.camera_height_mm
     camera_position_sigma_mm: float = 5.0
     camera_rotation_sigma_deg: float = 1.0
     focal_mm: float = 16.0
@@ -79,7 +82,7 @@ class CellConfig:
     # session
     n_targets: int = 25
     n_touches: int = 55                  # each target is touched 1–3 times
-    touch_heights_mm: tuple = (0.0, 0.0, 50.0, 100.0, 150.0)   # gauge blocks, drawn uniformly
+    touch_heights_mm: tuple = GAUGE_BLOCKS_MM[:1] + GAUGE_BLOCKS_MM   # drawn uniformly: the belt twice
     sighting: str = "pixel"              # "pixel", "camera_xyz" or "both"
     sightings_per_target: int = 1
     touch_noise_mm: float = 0.25         # σ per axis of where the TCP lands on the target

@@ -138,3 +138,27 @@ def test_benchmark_done_is_honest_and_advice_beats_random(commission_benchmark):
                           "(docs/bench-commissioning.md)", strict=False)
 def test_benchmark_median_touches_to_goal_at_most_20(commission_benchmark):
     assert commission_benchmark["advice"]["touches_to_goal_median"] <= 20
+
+
+def test_layout_and_virtual_cell_agree():
+    """The SPEC §7 layout lives in calib.layout; the virtual cell takes its defaults from there,
+    and a cell without errors is exactly the nominal cell the design assumes."""
+    from dataclasses import fields
+
+    from calib.commission.design import nominal_calibration
+    from calib.layout import GAUGE_BLOCKS_MM, Layout
+    from studies.cell import CellConfig, make_cell
+    lay, cfg = Layout(), CellConfig()
+    same = {"edge_margin_mm": "target_margin_mm",
+            "encoder_mm_per_count": "encoder_scale_mm_per_count"}
+    for f in fields(Layout):
+        assert getattr(cfg, same.get(f.name, f.name)) == getattr(lay, f.name), f.name
+    assert set(cfg.touch_heights_mm) == set(GAUGE_BLOCKS_MM)
+    exact = make_cell(seed=1, belt_yaw_deg=0, belt_pitch_deg=0, belt_roll_deg=0,
+                      camera_position_sigma_mm=0, camera_rotation_sigma_deg=0,
+                      delta_error_scale=0, encoder_scale_spread=0, n_targets=4, n_touches=6,
+                      n_validation=5)
+    cal = nominal_calibration(session_from_dict(exact.session), lay)
+    np.testing.assert_allclose(cal.belt_to_robot, exact.belt_to_robot, atol=1e-9)
+    np.testing.assert_allclose(cal.camera_to_belt, exact.camera_to_belt, atol=1e-9)
+    assert cal.encoder_scale_mm_per_count == exact.encoder_scale_mm_per_count

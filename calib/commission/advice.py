@@ -127,10 +127,12 @@ def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list) -> str:
 
 
 def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM,
-           layout: Layout | None = None, touches=(1, 2)) -> Advice:
+           layout: Layout | None = None, touches=None) -> Advice:
     """The next step for ``session`` (see the module docstring)."""
     if not tolerance_mm > 0:
         raise InputError(f"the tolerance must be > 0 mm, got {tolerance_mm}", field="tolerance")
+    import os
+    touches = touches or tuple(int(v) for v in os.environ.get("COMM3_TOUCHES", "1,2").split(","))
     layout = layout or Layout.from_session(session)
     n_touch = len(session.touches)
     basis, wmap = fit_basis(session), None

@@ -33,19 +33,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.calfile import Calibration
-from calib.errors import InputError
+from calib.layout import GAUGE_BLOCKS_MM, Layout  # noqa: F401  (re-exported)
 from calib.noise import NoiseModel
 from calib.params import GAUGE_FIXED, INDEX, NAMES, Priors
 from calib.propagate import radius95
 from calib.uncertainty.gridmap import (HEIGHTS_MM, MapGrid, error_jacobian, in_view, map_grid,
                                        sighting_covariance, sighting_rows_for, uses_pixels)
-from calib.uncertainty.nextbest import (_worst_case_scores, eliminate_target,
-                                        observation_jacobians, rank_update)
+from calib.uncertainty.nextbest import (eliminate_target, observation_jacobians, radius95_fast,
+                                        rank_update)
 from kinematics.belt import belt_frame
 
 log = logging.getLogger(__name__)
 
-GAUGE_BLOCKS_MM = (0.0, 50.0, 100.0, 150.0)
 MARGIN_DEG = 5.0          # touches and map points stay this far inside the joint range
 VIEW_MARGIN_PX = 40.0     # a new target must be seen this far inside the image
 # 1σ of what a tape measure and the drawings tell before any fit (mm, rad, relative)
@@ -58,46 +57,6 @@ LAYOUT_SIGMA = {"belt.rot_x": math.radians(1.0), "belt.rot_y": math.radians(1.0)
 
 class GeometryError(ValueError):
     """The cell as given has no workspace the camera and the robot share (exit status 3)."""
-
-
-@dataclass(frozen=True)
-class Layout:
-    """The cell as assumed before a fit, and the area the map must cover (mm, belt frame)."""
-
-    belt_z_mm: float = -890.0
-    belt_center_y_mm: float = 200.0
-    belt_width_mm: float = 500.0
-    edge_margin_mm: float = 50.0
-    camera_upstream_mm: float = 1500.0
-    camera_height_mm: float = 900.0
-    encoder_mm_per_count: float = 0.05
-
-    @classmethod
-    def from_session(cls, session) -> "Layout":
-        """Defaults, overridden by the session's optional ``layout`` object (same names)."""
-        doc = (session.raw or {}).get("layout")
-        if doc is None:
-            return cls()
-        if not isinstance(doc, dict):
-            raise InputError("expected an object", source=session.source, field="layout")
-        values = {}
-        for key, value in doc.items():
-            if key not in cls.__dataclass_fields__:
-                continue          # unknown keys are kept and ignored, like the session's
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value):
-                raise InputError(f"expected a number, got {value!r}", source=session.source,
-                                 field=f"layout.{key}")
-            values[key] = float(value)
-        out = cls(**values)
-        if out.belt_width_mm <= 2 * out.edge_margin_mm or out.encoder_mm_per_count <= 0:
-            raise InputError("belt_width_mm must exceed twice edge_margin_mm and "
-                             "encoder_mm_per_count be > 0", source=session.source, field="layout")
-        return out
-
-    def y_range(self) -> tuple:
-        half = self.belt_width_mm / 2 - self.edge_margin_mm
-        return (self.belt_center_y_mm - half, self.belt_center_y_mm + half)
 
 
 @dataclass
@@ -250,22 +209,46 @@ def _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm):
     return yh, P[ok], place[ok], x_seen
 
 
+# A new target is sighted somewhere along the view, not only at its centre (the operator puts
+# it down where it lands; the map assumes the same of lumps, SIGHT_OFFSETS_MM): a step's
+# information is its expectation over a sighting uniform on ±SIGHT_OFFSETS_MM's span, by
+# 3-point Gauss–Legendre (nodes ±√(3/5) of the half span, weights 5/18, 8/18, 5/18).
+_GL_NODES, _GL_WEIGHTS = np.array([-math.sqrt(0.6), 0.0, math.sqrt(0.6)]), np.array([5, 8, 5]) / 18
+
+
+def _jacobians_seen_at(basis, P, x_seen, off):
+    """Whitened Jacobians of touches at belt points ``P`` of targets sighted at camera x +
+    ``off``, and whether that sighting is in view (P,)."""
+    f = basis.state.f
+    counts = np.round((P[:, 0] - x_seen - off) / f)
+    seen = P.copy()
+    seen[:, 0] = P[:, 0] - counts * f
+    jac = observation_jacobians(basis.calibration, basis.state, basis.session.camera, basis.cols,
+                                basis.noise, basis.scale2, uses_pixels(basis), seen, P, counts)
+    return jac, in_view(basis.calibration, seen, VIEW_MARGIN_PX)
+
+
+def _expected_factor(Us, ws, extra: int = 2):
+    """A factor U (K,n,r) of the expected information Σ_o w_o U_o U_oᵀ (weights ``ws`` (O,K)),
+    kept to its ``r = r_o + extra`` largest components."""
+    info = sum(w[:, None, None] * (U @ np.swapaxes(U, 1, 2)) for U, w in zip(Us, ws, strict=True))
+    lam, V = np.linalg.eigh(info)
+    r = min(info.shape[1], Us[0].shape[2] + extra)
+    return V[:, :, -r:] * np.sqrt(np.clip(lam[:, -r:], 0.0, None))[:, None, :]
+
+
 def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
                     heights_mm=GAUGE_BLOCKS_MM, touches=(1, 2), n_y: int = 5,
                     x_step_mm: float = 150.0) -> Steps:
     """Every place (``n_y`` across the belt × gauge heights) with every set of ``touches``
-    positions from a belt-x grid of ``x_step_mm`` over the reachable span."""
+    positions from a belt-x grid of ``x_step_mm`` over the reachable span; each step's
+    information expected over where along the view its target is sighted."""
     yh, P, place, x_seen = _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm)
     if len(P) == 0:
         raise GeometryError("no place on the belt where a new target can be both seen and "
                             "touched: check the layout and the gauge heights")
-    f = basis.state.f
-    counts = np.round((P[:, 0] - x_seen) / f)
-    seen = P.copy()
-    seen[:, 0] = P[:, 0] - counts * f
-    Jg_t, Jt_t, Jg_s, Jt_s = observation_jacobians(
-        basis.calibration, basis.state, basis.session.camera, basis.cols, basis.noise,
-        basis.scale2, uses_pixels(basis), seen, P, counts)
+    half = 0.5 * (max(SIGHT_OFFSETS_MM) - min(SIGHT_OFFSETS_MM))
+    seen_at = [_jacobians_seen_at(basis, P, x_seen, half * node) for node in _GL_NODES]
     s_max = max(touches)
     parts = []
     for s in touches:
@@ -275,12 +258,16 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
             continue
         c = np.array(combos)                                  # (K_s, s) row indices
         first = c[:, 0]
-        Jg = np.concatenate([Jg_s[first], Jg_t[c].reshape(len(c), 3 * s, -1)], axis=1)
-        Jt = np.concatenate([Jt_s[first], Jt_t[c].reshape(len(c), 3 * s, 2)], axis=1)
-        U = eliminate_target(Jg, Jt)
+        Us, ws = [], []
+        for ((Jg_t, Jt_t, Jg_s, Jt_s), ok), w in zip(seen_at, _GL_WEIGHTS, strict=True):
+            Jg = np.concatenate([Jg_s[first], Jg_t[c].reshape(len(c), 3 * s, -1)], axis=1)
+            Jt = np.concatenate([Jt_s[first], Jt_t[c].reshape(len(c), 3 * s, 2)], axis=1)
+            Us.append(eliminate_target(Jg, Jt))
+            ws.append(w * ok[first])
+        ws = np.array(ws) / np.maximum(np.sum(ws, axis=0), 1e-12)
         xs = np.full((len(c), s_max), np.nan)
         xs[:, :s] = P[c, 0]
-        parts.append((yh[place[first]], xs, np.full(len(c), s), U))
+        parts.append((yh[place[first]], xs, np.full(len(c), s), _expected_factor(Us, ws)))
     r = max(p[3].shape[2] for p in parts)
     U = np.concatenate([np.pad(p[3], ((0, 0), (0, 0), (0, r - p[3].shape[2]))) for p in parts])
     where = np.concatenate([p[0] for p in parts])
@@ -288,29 +275,57 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
                  np.concatenate([p[2] for p in parts]), U, x_seen)
 
 
-def choose_step(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray) -> tuple[int, float]:
-    """The step (index) with the largest log-reduction per touch of the worst bound over the
-    map, and that worst bound after it (mm). Exact within each touch count (branch and
-    bound), then compared across touch counts."""
+def _bounds_after(JS, U, Minv, C, chunk: int = 64):
+    """u95 (K, M) over the map's M rows after each of K candidate steps (every one evaluated:
+    ``C − J Σ U (I + Uᵀ Σ U)⁻¹ Uᵀ Σ Jᵀ`` per row)."""
+    K, n, r = U.shape
+    P = len(C)
+    out = np.empty((K, P))
+    for lo in range(0, K, chunk):
+        ks = slice(lo, min(K, lo + chunk))
+        k = ks.stop - ks.start
+        G = (JS.reshape(P * 3, n) @ U[ks].transpose(1, 0, 2).reshape(n, -1))
+        G = G.reshape(P, 3, k, r).transpose(2, 0, 1, 3)
+        GM = np.matmul(G, Minv[ks][:, None])
+        out[ks] = radius95_fast(C[None] - np.matmul(GM, np.swapaxes(G, 2, 3)))
+    return out
+
+
+def _score(u, how):
+    import os
+    how = os.environ.get("COMM3_SCORE", how)
+    w = u.max(axis=-1)
+    if how == "worst":
+        return w
+    if how == "wm":
+        return w + u.mean(axis=-1)
+    q = np.percentile(u, 95, axis=-1)
+    if how == "wp95":
+        return w + q
+    if how == "goal":
+        return np.maximum(w / 0.6, q / 0.4)
+    if how == "goalsum":
+        return w / 0.6 + q / 0.4
+    if how == "p95":
+        return q
+    if how == "mean":
+        return u.mean(axis=-1)
+    raise ValueError(how)
+
+
+def choose_step(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray,
+                score: str = "wm") -> tuple[int, float]:
+    """The step (index) with the largest log-reduction per touch of the map score, and the
+    worst bound after it (mm)."""
     C = np.einsum("nik,kl,njl->nij", wmap.J, Sigma, wmap.J) + wmap.Cs
     u_now = radius95(C)
-    worst = float(u_now.max())
-    JS = wmap.J @ Sigma
-    order = np.argsort(-u_now)
+    now = float(_score(u_now, score))
     U = steps.U
     M = np.eye(U.shape[2])[None] + np.einsum("knr,nm,kms->krs", U, Sigma, U)
-    Minv = np.linalg.inv(M)
-    best, best_gain, best_after = 0, -np.inf, worst
-    for s in np.unique(steps.n_touches):
-        others = np.flatnonzero(steps.n_touches != s)
-        scores = _worst_case_scores(JS, U, Minv, C, u_now, order, others)
-        k = int(np.argmin(scores))
-        if not np.isfinite(scores[k]):
-            continue
-        gain = math.log(worst / scores[k]) / float(s)
-        if gain > best_gain:
-            best, best_gain, best_after = k, gain, float(scores[k])
-    return best, best_after
+    u = _bounds_after(wmap.J @ Sigma, U, np.linalg.inv(M), C)
+    gain = np.log(now / _score(u, score)) / steps.n_touches
+    k = int(np.argmax(gain))
+    return k, float(u[k].max())
 
 
 def plan(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray, n_steps: int,

@@ -25,10 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib import model
+from calib.layout import GAUGE_BLOCKS_MM
 from calib.propagate import radius95
 from calib.uncertainty.gridmap import in_view, sighting_rows_for, uses_pixels
 
-CANDIDATE_HEIGHTS_MM = (0.0, 50.0, 100.0, 150.0)   # gauge blocks
+CANDIDATE_HEIGHTS_MM = GAUGE_BLOCKS_MM
 
 
 @dataclass

@@ -1,0 +1,64 @@
+"""The default cell layout (docs/spec.md §7), in one place for the product and the studies.
+
+:class:`Layout` is the cell as assumed before any fit: where the belt surface lies under the
+robot, how wide it is, where the camera hangs, the encoder's nominal scale, and the gauge
+blocks targets are put on. The commissioning design (:mod:`calib.commission.design`) starts
+from it; the virtual cell (``studies.cell.CellConfig``) takes its defaults from it, so the two
+cannot drift apart. A session may override any figure with an optional ``layout`` object.
+
+Units: mm; robot frame for ``belt_z_mm`` and ``belt_center_y_mm``, belt frame otherwise.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+from calib.errors import InputError
+
+log = logging.getLogger(__name__)
+
+GAUGE_BLOCKS_MM = (0.0, 50.0, 100.0, 150.0)     # heights of the gauge blocks a target sits on
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The cell as assumed before a fit, and the area the map must cover (docs/spec.md §7)."""
+
+    belt_z_mm: float = -890.0
+    belt_center_y_mm: float = 200.0
+    belt_width_mm: float = 500.0
+    edge_margin_mm: float = 50.0
+    camera_upstream_mm: float = 1500.0
+    camera_height_mm: float = 900.0
+    encoder_mm_per_count: float = 0.05
+
+    @classmethod
+    def from_session(cls, session) -> "Layout":
+        """Defaults, overridden by the session's optional ``layout`` object (same names)."""
+        doc = (session.raw or {}).get("layout")
+        if doc is None:
+            return cls()
+        if not isinstance(doc, dict):
+            raise InputError("expected an object", source=session.source, field="layout")
+        values = {}
+        for key, value in doc.items():
+            if key not in cls.__dataclass_fields__:
+                continue          # unknown keys are kept and ignored, like the session's
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not math.isfinite(value):
+                raise InputError(f"expected a number, got {value!r}", source=session.source,
+                                 field=f"layout.{key}")
+            values[key] = float(value)
+        out = cls(**values)
+        if out.belt_width_mm <= 2 * out.edge_margin_mm or out.encoder_mm_per_count <= 0:
+            raise InputError("belt_width_mm must exceed twice edge_margin_mm and "
+                             "encoder_mm_per_count be > 0", source=session.source, field="layout")
+        return out
+
+    def y_range(self) -> tuple:
+        half = self.belt_width_mm / 2 - self.edge_margin_mm
+        return (self.belt_center_y_mm - half, self.belt_center_y_mm + half)
+
+
+DEFAULT_LAYOUT = Layout()
