@@ -91,9 +91,18 @@ def test_expected_bound_is_the_rank_updated_map(cell):
     steps = candidate_steps(basis, wmap, Layout())
     k, after = choose_step(wmap, steps, basis.Sigma)
     assert after == pytest.approx(wmap.bound(rank_update(basis.Sigma, steps.U[k])).max(), rel=2e-3)
-    # minimax: no step of the same touch count gives a lower worst bound
+    # the score: no step of the same touch count gives a lower worst + mean over the map
+    def score(j):
+        u = wmap.row_bound(rank_update(basis.Sigma, steps.U[j]))
+        return u.max() + u.mean()
+    best = score(k)
     same = np.flatnonzero(steps.n_touches == steps.n_touches[k])
     rng = np.random.default_rng(0)
+    for j in rng.choice(same, 25, replace=False):
+        assert score(j) >= best * (1 - 2e-3)
+    # minimax on request: no step of the same touch count gives a lower worst bound
+    k, after = choose_step(wmap, steps, basis.Sigma, score="worst")
+    same = np.flatnonzero(steps.n_touches == steps.n_touches[k])
     for j in rng.choice(same, 25, replace=False):
         assert wmap.bound(rank_update(basis.Sigma, steps.U[j])).max() >= after * (1 - 2e-3)
     assert np.all(np.diff(steps.touch_x_mm[k][np.isfinite(steps.touch_x_mm[k])]) > 0)

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calib.commission.design import (GAUGE_BLOCKS_MM, Basis, GeometryError, Layout, Steps, WorkspaceMap,
-                                     candidate_steps, choose_step, context_basis,
+from calib.commission.design import (GAUGE_BLOCKS_MM, SIGHTING, STEP_SCORE, Basis, GeometryError, Layout,
+                                     Steps, WorkspaceMap, candidate_steps, choose_step, context_basis,
                                      nominal_basis, plan, workspace_map)
 from calib.errors import InputError
 
@@ -127,12 +127,11 @@ def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list) -> str:
 
 
 def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM,
-           layout: Layout | None = None, touches=None) -> Advice:
+           layout: Layout | None = None, touches=(1, 2), score: str = STEP_SCORE,
+           sighting: str = SIGHTING) -> Advice:
     """The next step for ``session`` (see the module docstring)."""
     if not tolerance_mm > 0:
         raise InputError(f"the tolerance must be > 0 mm, got {tolerance_mm}", field="tolerance")
-    import os
-    touches = touches or tuple(int(v) for v in os.environ.get("COMM3_TOUCHES", "1,2").split(","))
     layout = layout or Layout.from_session(session)
     n_touch = len(session.touches)
     basis, wmap = fit_basis(session), None
@@ -151,15 +150,15 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
         return Advice("done", worst, worst, tolerance_mm, None, None,
                       f"the worst 95 % grasp-error bound over the workspace, {worst:.3f} mm, "
                       f"is within the tolerance {tolerance_mm} mm", basis, wmap, n_touch)
-    steps = candidate_steps(basis, wmap, layout, heights_mm, touches)
+    steps = candidate_steps(basis, wmap, layout, heights_mm, touches, sighting=sighting)
     if fitted:
-        k, after = choose_step(wmap, steps, basis.Sigma)
+        k, after = choose_step(wmap, steps, basis.Sigma, score)
     else:
         n_done = len(completed_targets(session))
         twice = any(len(session.touches_of(k)) >= 2 for k in range(len(session.target_ids)))
         # a fit needs a target touched twice: the design's first step is one
         k, after = plan(wmap, steps, basis.Sigma, n_done + 1,
-                        several_touches_at={0} if twice else {0, n_done})[-1]
+                        several_touches_at={0} if twice else {0, n_done}, score=score)[-1]
     place, xs = _step_fields(steps, k)
     return Advice("continue", worst, after, tolerance_mm, place, xs,
                   _describe(wmap, basis, place, xs), basis, wmap, n_touch)

@@ -214,6 +214,7 @@ def _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm):
 # information is its expectation over a sighting uniform on ±SIGHT_OFFSETS_MM's span, by
 # 3-point Gauss–Legendre (nodes ±√(3/5) of the half span, weights 5/18, 8/18, 5/18).
 _GL_NODES, _GL_WEIGHTS = np.array([-math.sqrt(0.6), 0.0, math.sqrt(0.6)]), np.array([5, 8, 5]) / 18
+SIGHTING = "centre"
 
 
 def _jacobians_seen_at(basis, P, x_seen, off):
@@ -239,16 +240,18 @@ def _expected_factor(Us, ws, extra: int = 2):
 
 def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
                     heights_mm=GAUGE_BLOCKS_MM, touches=(1, 2), n_y: int = 5,
-                    x_step_mm: float = 150.0) -> Steps:
+                    x_step_mm: float = 150.0, sighting: str = SIGHTING) -> Steps:
     """Every place (``n_y`` across the belt × gauge heights) with every set of ``touches``
-    positions from a belt-x grid of ``x_step_mm`` over the reachable span; each step's
-    information expected over where along the view its target is sighted."""
+    positions from a belt-x grid of ``x_step_mm`` over the reachable span. Each step's target
+    is sighted at the view's centre (``sighting="centre"``) or, in expectation, anywhere
+    along the view (``"view"``)."""
     yh, P, place, x_seen = _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm)
     if len(P) == 0:
         raise GeometryError("no place on the belt where a new target can be both seen and "
                             "touched: check the layout and the gauge heights")
     half = 0.5 * (max(SIGHT_OFFSETS_MM) - min(SIGHT_OFFSETS_MM))
-    seen_at = [_jacobians_seen_at(basis, P, x_seen, half * node) for node in _GL_NODES]
+    nodes, weights = (_GL_NODES, _GL_WEIGHTS) if sighting == "view" else ([0.0], [1.0])
+    seen_at = [_jacobians_seen_at(basis, P, x_seen, half * node) for node in nodes]
     s_max = max(touches)
     parts = []
     for s in touches:
@@ -259,7 +262,7 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
         c = np.array(combos)                                  # (K_s, s) row indices
         first = c[:, 0]
         Us, ws = [], []
-        for ((Jg_t, Jt_t, Jg_s, Jt_s), ok), w in zip(seen_at, _GL_WEIGHTS, strict=True):
+        for ((Jg_t, Jt_t, Jg_s, Jt_s), ok), w in zip(seen_at, weights, strict=True):
             Jg = np.concatenate([Jg_s[first], Jg_t[c].reshape(len(c), 3 * s, -1)], axis=1)
             Jt = np.concatenate([Jt_s[first], Jt_t[c].reshape(len(c), 3 * s, 2)], axis=1)
             Us.append(eliminate_target(Jg, Jt))
@@ -267,7 +270,8 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
         ws = np.array(ws) / np.maximum(np.sum(ws, axis=0), 1e-12)
         xs = np.full((len(c), s_max), np.nan)
         xs[:, :s] = P[c, 0]
-        parts.append((yh[place[first]], xs, np.full(len(c), s), _expected_factor(Us, ws)))
+        U = _expected_factor(Us, ws) if len(Us) > 1 else Us[0]
+        parts.append((yh[place[first]], xs, np.full(len(c), s), U))
     r = max(p[3].shape[2] for p in parts)
     U = np.concatenate([np.pad(p[3], ((0, 0), (0, 0), (0, r - p[3].shape[2]))) for p in parts])
     where = np.concatenate([p[0] for p in parts])
@@ -291,45 +295,31 @@ def _bounds_after(JS, U, Minv, C, chunk: int = 64):
     return out
 
 
-def _score(u, how):
-    import os
-    how = os.environ.get("COMM3_SCORE", how)
-    w = u.max(axis=-1)
-    if how == "worst":
-        return w
-    if how == "wm":
-        return w + u.mean(axis=-1)
-    q = np.percentile(u, 95, axis=-1)
-    if how == "wp95":
-        return w + q
-    if how == "goal":
-        return np.maximum(w / 0.6, q / 0.4)
-    if how == "goalsum":
-        return w / 0.6 + q / 0.4
-    if how == "p95":
-        return q
-    if how == "mean":
-        return u.mean(axis=-1)
-    raise ValueError(how)
+STEP_SCORES = {
+    "worst": lambda u: u.max(axis=-1),                         # minimax over the map
+    "worst+mean": lambda u: u.max(axis=-1) + u.mean(axis=-1),  # the worst and the bulk
+    "worst+p95": lambda u: u.max(axis=-1) + np.percentile(u, 95, axis=-1),
+}
+STEP_SCORE = "worst+mean"
 
 
 def choose_step(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray,
-                score: str = "wm") -> tuple[int, float]:
-    """The step (index) with the largest log-reduction per touch of the map score, and the
-    worst bound after it (mm)."""
+                score: str = STEP_SCORE) -> tuple[int, float]:
+    """The step (index) with the largest log-reduction per touch of ``score`` (one of
+    :data:`STEP_SCORES`, over the map's rows), and the worst bound after it (mm)."""
+    rate = STEP_SCORES[score]
     C = np.einsum("nik,kl,njl->nij", wmap.J, Sigma, wmap.J) + wmap.Cs
-    u_now = radius95(C)
-    now = float(_score(u_now, score))
+    now = float(rate(radius95(C)))
     U = steps.U
     M = np.eye(U.shape[2])[None] + np.einsum("knr,nm,kms->krs", U, Sigma, U)
     u = _bounds_after(wmap.J @ Sigma, U, np.linalg.inv(M), C)
-    gain = np.log(now / _score(u, score)) / steps.n_touches
+    gain = np.log(now / rate(u)) / steps.n_touches
     k = int(np.argmax(gain))
     return k, float(u[k].max())
 
 
 def plan(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray, n_steps: int,
-         several_touches_at=()) -> list:
+         several_touches_at=(), score: str = STEP_SCORE) -> list:
     """Greedy sequence of ``n_steps`` steps [(index, worst bound after)] from ``Sigma``; the
     steps numbered in ``several_touches_at`` touch their target at least twice."""
     out = []
@@ -338,10 +328,10 @@ def plan(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray, n_steps: int,
         if i in several_touches_at and len(several):
             sub = Steps(steps.y_mm[several], steps.height_mm[several], steps.touch_x_mm[several],
                         steps.n_touches[several], steps.U[several], steps.x_seen_mm)
-            j, after = choose_step(wmap, sub, Sigma)
+            j, after = choose_step(wmap, sub, Sigma, score)
             k = int(several[j])
         else:
-            k, after = choose_step(wmap, steps, Sigma)
+            k, after = choose_step(wmap, steps, Sigma, score)
         Sigma = rank_update(Sigma, steps.U[k])
         out.append((k, after))
     return out

@@ -76,7 +76,9 @@ def goal_met(rec, p95=GOAL_P95_MM, mx=GOAL_MAX_MM) -> bool:
             and rec["heldout_max_mm"] <= mx)
 
 
-def run_advice(seed, max_touches, tolerances, heights) -> list:
+def run_advice(seed, max_touches, tolerances, heights, design=None) -> list:
+    """The operator following the advice on cell ``seed``; ``design`` (dict) is passed to
+    :func:`calib.commission.advice.advise` (``score``, ``sighting``, ``touches``)."""
     from calib.commission.advice import advise
     from calib.session import session_from_dict
     from studies.cell import make_cell
@@ -87,14 +89,16 @@ def run_advice(seed, max_touches, tolerances, heights) -> list:
     history = []
     for _ in range(3 * max_touches):                  # steps (a step can fail to touch)
         t0 = time.perf_counter()
-        a = advise(session_from_dict(op.doc), tolerance_mm=min(tolerances), heights_mm=heights)
+        a = advise(session_from_dict(op.doc), tolerance_mm=min(tolerances), heights_mm=heights,
+                   **(design or {}))
         rec = _state_record(op, cell, a)
         rec["advise_s"] = time.perf_counter() - t0
         history.append(rec)
         if op.n_touches >= max_touches or (a.status == "done" and any(map(goal_met, history))):
             break
         if a.status == "done":     # the tool is done; go on only to find the held-out goal
-            a = advise(session_from_dict(op.doc), tolerance_mm=1e-3, heights_mm=heights)
+            a = advise(session_from_dict(op.doc), tolerance_mm=1e-3, heights_mm=heights,
+                       **(design or {}))
         rec["step"] = {**a.place, "touch_x_belt_mm": a.touch_x_belt_mm}
         op.step(a.place["y_belt_mm"], a.place["height_mm"], a.touch_x_belt_mm)
     return history
@@ -140,7 +144,7 @@ def run_cell(job) -> dict:
     """All three strategies on one cell; a strategy that fails is recorded with its error."""
     seed, opts = job
     runs = {"advice": lambda: run_advice(seed, opts["max_touches"], opts["tolerances"],
-                                         opts["heights"]),
+                                         opts["heights"], opts.get("design")),
             "random": lambda: run_random(seed, opts["random_touches"], opts["heights"]),
             "paper": lambda: run_paper(seed)}
     out = {"seed": seed, "errors": {}}
@@ -271,17 +275,22 @@ def main(argv=None) -> int:
     ap.add_argument("--tolerances", default="0.6,0.8")
     ap.add_argument("--heights", default="0,50,100,150")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--score", default=None, help="step score of the advice (default: the tool's)")
+    ap.add_argument("--sighting", default=None, help="'centre' or 'view' (default: the tool's)")
     ap.add_argument("--timing", action="store_true", help="also time `commission next` at 40 touches")
     ap.add_argument("--json", help="write the figures and histories to this file")
     a = ap.parse_args(argv)
     from studies.bench.uncertainty import _map
     opts = {"max_touches": a.max_touches, "random_touches": a.random_touches,
             "tolerances": [float(v) for v in a.tolerances.split(",")],
-            "heights": [float(v) for v in a.heights.split(",")]}
+            "heights": [float(v) for v in a.heights.split(",")],
+            "design": {k: v for k, v in (("score", a.score), ("sighting", a.sighting)) if v}}
     t0 = time.perf_counter()
     jobs = [(s, opts) for s in range(a.first_seed, a.first_seed + a.seeds)]
     rows = _map(run_cell, jobs, a.workers, "commissioning cells")
     summary = summarize(rows, opts["tolerances"])
+    from calib.commission.design import SIGHTING, STEP_SCORE
+    summary["design"] = {"score": STEP_SCORE, "sighting": SIGHTING, **opts["design"]}
     summary["seconds"] = time.perf_counter() - t0
     summary["load_average"] = os.getloadavg()[0]
     if a.timing:
