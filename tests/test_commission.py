@@ -171,3 +171,15 @@ def test_layout_and_virtual_cell_agree():
     np.testing.assert_allclose(cal.belt_to_robot, exact.belt_to_robot, atol=1e-9)
     np.testing.assert_allclose(cal.camera_to_belt, exact.camera_to_belt, atol=1e-9)
     assert cal.encoder_scale_mm_per_count == exact.encoder_scale_mm_per_count
+
+
+def test_expected_information_over_the_view_is_exact_when_its_rank_allows():
+    """sighting="view": a step's information averaged over three sighting places, factored
+    back to U (K,n,r); exact when the average's rank fits in r."""
+    from calib.commission.design import _expected_factor
+    rng = np.random.default_rng(1)
+    Us = [rng.normal(size=(4, 6, 1)) for _ in range(3)]          # rank 1 each → rank 3 ≤ 1 + 2
+    ws = rng.uniform(0.1, 1.0, size=(3, 4))
+    U = _expected_factor(Us, ws)
+    want = sum(w[:, None, None] * (u @ np.swapaxes(u, 1, 2)) for u, w in zip(Us, ws, strict=True))
+    np.testing.assert_allclose(U @ np.swapaxes(U, 1, 2), want, atol=1e-10)

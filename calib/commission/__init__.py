@@ -6,6 +6,6 @@ The pipeline, visible in :func:`calib.commission.advice.advise`::
     basis = fitted_basis(session) or nominal_basis(session)   # estimate + covariance
     wmap = workspace_map(basis, layout)                        # worst 95 % grasp error now
     steps = candidate_steps(basis, wmap, layout, heights)     # place (y, height) + touch xs
-    k, after = choose_step(basis, wmap, steps)                 # minimax over the map
+    k, after = choose_step(wmap, steps, basis.Sigma)           # worst + mean of the map
     advice_document(...)                                       # sortcal-advice/1
 """

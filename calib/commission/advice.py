@@ -11,7 +11,8 @@ the bound expected after it, and ``done`` once the bound is within the tolerance
   touched. The design's first step touches its target twice (the belt direction and the
   encoder scale need it).
 - **Fitted**: the joint fit (:func:`calib.joint.solve_joint`), its Laplace covariance
-  (:func:`calib.uncertainty.context.build_context`), the minimax choice on that basis.
+  (:func:`calib.uncertainty.context.build_context`), the step of best score on that basis
+  (:data:`calib.commission.design.STEP_SCORE`).
 """
 from __future__ import annotations
 

@@ -1,18 +1,22 @@
-"""Candidate steps and the minimax choice of the next one.
+"""Candidate steps and the choice of the next one.
 
 A **step** puts one new target on the belt at belt y and on a gauge block of height h,
-upstream of the camera; the belt carries it through the view (one sighting at the camera's
-belt x) and into the workspace, where the belt is stopped at 1–3 belt x positions
-(increasing: the belt only carries it downstream) and the target touched each time.
+upstream of the camera; the belt carries it through the view (one sighting) and into the
+workspace, where the belt is stopped at 1–3 belt x positions (increasing: the belt only
+carries it downstream) and the target touched each time.
 
 A step's information about the globals is ``U Uᵀ`` with ``U`` the whitened Jacobian of its
 sighting and touches with the new target's (x, y) eliminated (:mod:`calib.uncertainty.nextbest`).
 With Σ the current covariance, the covariance after the step is the rank update
-``Σ − Σ U (I + Uᵀ Σ U)⁻¹ Uᵀ Σ``, and the worst 95 % grasp-error bound over the workspace map
-after it follows exactly by the branch-and-bound search of ``nextbest`` (minimax over the
-map, not a D-optimal surrogate). Steps with more touches lower the bound more; they are
-compared by the bound's log-reduction per touch, so that the cell is good enough with the
-fewest touches.
+``Σ − Σ U (I + Uᵀ Σ U)⁻¹ Uᵀ Σ``, and the 95 % grasp-error bound on every row of the workspace
+map after it is computed exactly for every candidate (not a D-optimal surrogate). A step is
+scored by :data:`STEP_SCORE` of the map after it: its worst bound plus its mean bound (the
+worst alone, minimax, spends touches on the map's corners while the bulk, which sets the
+held-out p95, stays high). Steps with more touches lower the score more; they are compared
+by the score's log-reduction per touch, so that the cell is good enough with the fewest
+touches. The target is assumed sighted at the view's centre (``sighting="centre"``); the
+alternative, its information expected over a sighting anywhere along the view
+(``"view"``), was measured worse on the default cells (docs/bench-commissioning.md).
 
 **Bases.** Before the session can be fitted, designs are computed on the *nominal* model:
 the robot nominal, the belt and camera where the :class:`Layout` says (docs/spec.md §7 defaults, or
