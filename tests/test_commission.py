@@ -143,7 +143,7 @@ def test_benchmark_done_is_honest_and_advice_beats_random(commission_benchmark):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="goal missed: median 26 touches on 25 cells "
+@pytest.mark.xfail(reason="goal missed: median 24 touches on 25 cells "
                           "(docs/bench-commissioning.md)", strict=False)
 def test_benchmark_median_touches_to_goal_at_most_20(commission_benchmark):
     assert commission_benchmark["advice"]["touches_to_goal_median"] <= 20
