@@ -150,7 +150,7 @@ def test_benchmark_median_touches_to_goal_at_most_20(commission_benchmark):
 
 
 def test_layout_and_virtual_cell_agree():
-    """The SPEC §7 layout lives in calib.layout; the virtual cell takes its defaults from there,
+    """The docs/spec.md §7 layout lives in calib.layout; the virtual cell takes its defaults from there,
     and a cell without errors is exactly the nominal cell the design assumes."""
     from dataclasses import fields
 
