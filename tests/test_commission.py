@@ -91,9 +91,18 @@ def test_expected_bound_is_the_rank_updated_map(cell):
     steps = candidate_steps(basis, wmap, Layout())
     k, after = choose_step(wmap, steps, basis.Sigma)
     assert after == pytest.approx(wmap.bound(rank_update(basis.Sigma, steps.U[k])).max(), rel=2e-3)
-    # minimax: no step of the same touch count gives a lower worst bound
+    # the score: no step of the same touch count gives a lower worst + mean over the map
+    def score(j):
+        u = wmap.row_bound(rank_update(basis.Sigma, steps.U[j]))
+        return u.max() + u.mean()
+    best = score(k)
     same = np.flatnonzero(steps.n_touches == steps.n_touches[k])
     rng = np.random.default_rng(0)
+    for j in rng.choice(same, 25, replace=False):
+        assert score(j) >= best * (1 - 2e-3)
+    # minimax on request: no step of the same touch count gives a lower worst bound
+    k, after = choose_step(wmap, steps, basis.Sigma, score="worst")
+    same = np.flatnonzero(steps.n_touches == steps.n_touches[k])
     for j in rng.choice(same, 25, replace=False):
         assert wmap.bound(rank_update(basis.Sigma, steps.U[j])).max() >= after * (1 - 2e-3)
     assert np.all(np.diff(steps.touch_x_mm[k][np.isfinite(steps.touch_x_mm[k])]) > 0)
@@ -134,7 +143,43 @@ def test_benchmark_done_is_honest_and_advice_beats_random(commission_benchmark):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="goal missed: median 26 touches on 25 cells "
+@pytest.mark.xfail(reason="goal missed: median 24 touches on 25 cells "
                           "(docs/bench-commissioning.md)", strict=False)
 def test_benchmark_median_touches_to_goal_at_most_20(commission_benchmark):
     assert commission_benchmark["advice"]["touches_to_goal_median"] <= 20
+
+
+def test_layout_and_virtual_cell_agree():
+    """The docs/spec.md §7 layout lives in calib.layout; the virtual cell takes its defaults from there,
+    and a cell without errors is exactly the nominal cell the design assumes."""
+    from dataclasses import fields
+
+    from calib.commission.design import nominal_calibration
+    from calib.layout import GAUGE_BLOCKS_MM, Layout
+    from studies.cell import CellConfig, make_cell
+    lay, cfg = Layout(), CellConfig()
+    same = {"edge_margin_mm": "target_margin_mm",
+            "encoder_mm_per_count": "encoder_scale_mm_per_count"}
+    for f in fields(Layout):
+        assert getattr(cfg, same.get(f.name, f.name)) == getattr(lay, f.name), f.name
+    assert set(cfg.touch_heights_mm) == set(GAUGE_BLOCKS_MM)
+    exact = make_cell(seed=1, belt_yaw_deg=0, belt_pitch_deg=0, belt_roll_deg=0,
+                      camera_position_sigma_mm=0, camera_rotation_sigma_deg=0,
+                      delta_error_scale=0, encoder_scale_spread=0, n_targets=4, n_touches=6,
+                      n_validation=5)
+    cal = nominal_calibration(session_from_dict(exact.session), lay)
+    np.testing.assert_allclose(cal.belt_to_robot, exact.belt_to_robot, atol=1e-9)
+    np.testing.assert_allclose(cal.camera_to_belt, exact.camera_to_belt, atol=1e-9)
+    assert cal.encoder_scale_mm_per_count == exact.encoder_scale_mm_per_count
+
+
+def test_expected_information_over_the_view_is_exact_when_its_rank_allows():
+    """sighting="view": a step's information averaged over three sighting places, factored
+    back to U (K,n,r); exact when the average's rank fits in r."""
+    from calib.commission.design import _expected_factor
+    rng = np.random.default_rng(1)
+    Us = [rng.normal(size=(4, 6, 1)) for _ in range(3)]          # rank 1 each → rank 3 ≤ 1 + 2
+    ws = rng.uniform(0.1, 1.0, size=(3, 4))
+    U = _expected_factor(Us, ws)
+    want = sum(w[:, None, None] * (u @ np.swapaxes(u, 1, 2)) for u, w in zip(Us, ws, strict=True))
+    np.testing.assert_allclose(U @ np.swapaxes(U, 1, 2), want, atol=1e-10)
