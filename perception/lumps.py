@@ -65,6 +65,7 @@ class DetectorSettings:
     close_px: int = 3                # full-resolution closing of the refined outline
     vein_level: float = 0.12          # pixels past this fraction from belt to lump grey ...
     vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
+    band_px: int = 0                 # fractional membership within this of the outline (0: off)
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     belt_level: float | None = None  # a fixed belt grey instead of the background model
 
@@ -212,7 +213,6 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
                    background: BeltBackground | None) -> tuple[Coarse, BeltBackground]:
     """Reduce the frame, get the belt model, cut material, close. Returns the coarse frame and
     the model used (estimated from this frame when ``background`` is None)."""
-    import cv2
     small = reduce(image, s.scale)
     if s.belt_level is not None:
         h, w = small.shape
@@ -227,10 +227,21 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     mask = hysteresis(weak, strong, s.weak_reach_cells)
     if s.close_cells:
         k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
-        strong = cv2.morphologyEx(strong, cv2.MORPH_CLOSE, k)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+        strong, mask = close_within(strong, k), close_within(mask, k)
     lump, near = lump_level(small, strong, background.mean)
     return Coarse(small, background.mean, lump, near, mask, strong, s.scale), background
+
+
+def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """Morphological closing of ``mask`` (uint8) that treats the outside of the image as
+    background, plus ``mask`` itself: it bridges gaps inside the image but never grows a
+    region towards the image edge (OpenCV's default border takes the outside as material for
+    the erosion, so a closing there fills the belt between a lump and the edge and makes a
+    complete lump look cut). Regions that reach the edge keep their edge pixels."""
+    import cv2
+    closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+    return cv2.bitwise_or(closed, mask)
 
 
 def hysteresis(weak: np.ndarray, strong: np.ndarray, reach_cells: int) -> np.ndarray:
@@ -253,16 +264,46 @@ def _up(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
 @dataclass
 class Group:
     """A region of the coarse mask at full resolution: ``roi`` (the image under it), ``origin``
-    (x0, y0) px, ``refined`` (the half-height cut), ``core`` (the interior used for features)
-    and ``parts`` (uint8 labels 1…n_parts, one per lump; None for one lump) — all the ROI's
+    (x0, y0) px, ``refined`` (the half-height cut with veins and holes filled), ``edge`` (the
+    pixels the half-height cut itself took), ``core`` (the interior used for features),
+    ``belt`` and ``lump`` (float32: the local belt grey and lump grey at each pixel) and
+    ``parts`` (uint8 labels 1…n_parts, one per lump; None for one lump) — all the ROI's
     shape."""
 
     roi: np.ndarray
     origin: tuple[int, int]
     refined: np.ndarray
+    edge: np.ndarray
     core: np.ndarray
+    belt: np.ndarray
+    lump: np.ndarray
     parts: np.ndarray | None
     n_parts: int
+
+
+def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
+               sigma_cells: float = 4.0) -> np.ndarray:
+    """The belt model ``belt`` (cells) corrected by this frame's belt around a region: the
+    difference frame − model on the belt cells (``material`` (uint8) dilated by a cell left
+    out: blurred edges are not belt), averaged over ``sigma_cells`` and spread under the
+    region. A learned model holds the mean over many frames of a moving belt; the belt under
+    the camera now has its own shading (mottle, wear, wet patches) of a few grey levels, which
+    a fractional edge measurement would otherwise read as lump."""
+    import cv2
+    free = (cv2.dilate(material, np.ones((3, 3), np.uint8)) == 0).astype(np.float32)
+    if free.sum() < 8:
+        return belt
+    num = cv2.GaussianBlur((small - belt) * free, (0, 0), sigma_cells)
+    den = cv2.GaussianBlur(free, (0, 0), sigma_cells)
+    return belt + np.where(den > 1e-3, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+
+
+def _upsample(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
+    """Cells (float32) → pixels, bilinear between cell centres, cropped to ``shape``."""
+    import cv2
+    h, w = cells.shape
+    return cv2.resize(cells, (w * scale, h * scale),
+                      interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
 
 
 def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
@@ -287,16 +328,16 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     X1, Y1 = W if x1 == ws else x1 * sc, H if y1 == hs else y1 * sc
     roi = image[Y0:Y1, X0:X1]
     shape = roi.shape
-    belt_c, lump_c = coarse.belt[y0:y1, x0:x1], coarse.lump[y0:y1, x0:x1]
+    small_c = coarse.small[y0:y1, x0:x1]
+    belt_c = local_belt(small_c, coarse.belt[y0:y1, x0:x1], coarse.mask[y0:y1, x0:x1])
+    lump_c = coarse.lump[y0:y1, x0:x1]
     inside = region > 0
     strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
-    small_c = coarse.small[y0:y1, x0:x1]
     level = float(np.mean(small_c[strong > 0])) if strong.any() else float(np.mean(small_c[inside]))
     lump_c = np.where(coarse.near[y0:y1, x0:x1] > 0.05, lump_c, level)   # far from an interior
     darker = float(np.mean(lump_c[inside] - belt_c[inside])) < 0
-    cut_c = np.clip(np.rint(0.5 * (belt_c + lump_c)), 0, 255).astype(np.uint8)
-    cut = cv2.resize(cut_c, (region.shape[1] * sc, region.shape[0] * sc),
-                     interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+    belt_f, lump_f = _upsample(belt_c, sc, shape), _upsample(lump_c.astype(np.float32), sc, shape)
+    cut = np.clip(np.rint(0.5 * (belt_f + lump_f)), 0, 255).astype(np.uint8)
     grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
@@ -304,17 +345,14 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     edge = cv2.bitwise_and(cv2.compare(roi, cut, op), grown)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
-        faint_c = belt_c + s.vein_level * (lump_c - belt_c)
-        faint_c = np.clip(np.rint(faint_c), 0, 255).astype(np.uint8)
-        faint = cv2.resize(faint_c, (region.shape[1] * sc, region.shape[0] * sc),
-                           interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+        faint = np.clip(np.rint(belt_f + s.vein_level * (lump_f - belt_f)), 0, 255).astype(np.uint8)
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
         veins = cv2.erode(cv2.bitwise_and(cv2.compare(roi, faint, op), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
         refined = cv2.bitwise_or(refined, veins)
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
-        refined = cv2.bitwise_and(cv2.morphologyEx(refined, cv2.MORPH_CLOSE, kc), grown)
+        refined = cv2.bitwise_and(close_within(refined, kc), grown)
     refined = fill_holes(refined)
     labels_c, n = split_region(region, s.split_saddle)
     parts = None
@@ -322,17 +360,67 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         parts = _up(labels_c.astype(np.uint8), sc, shape)
         parts[refined == 0] = 0
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc)
-    return Group(roi, (X0, Y0), refined, core, parts, n)
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, edge)
+    return Group(roi, (X0, Y0), refined, edge, core, belt_f, lump_f, parts, n)
 
 
-def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, band: float = 3.0
-                ) -> np.ndarray:
-    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split along the
-    straight line between the two deepest notches of their joint outline that lie within
-    ``near_px`` of the coarse dividing line (where two outlines meet, the joint outline turns
-    inwards on both sides of the contact): pixels within ``band`` × ``near_px`` of that
-    segment go to the lump on their side of it. Unchanged if two such notches are not found."""
+def vein_mouths(added: np.ndarray, min_px: int = 30) -> np.ndarray:
+    """Of the pixels near the outline that the half-height cut left out but the lump's outline
+    takes in (``added``, uint8), those in patches of at least ``min_px`` (bool): where a vein
+    reaches the outline. Single pixels and short strings are the noise of the blurred edge
+    near half height, which count by their grey like the rest of the edge."""
+    import cv2
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(added, connectivity=8)
+    if n <= 1:
+        return np.zeros(added.shape, bool)
+    big = stats[:, cv2.CC_STAT_AREA] >= min_px
+    big[0] = False
+    return big[lab]
+
+
+def membership(group: Group, part: np.ndarray, band_px: int) -> np.ndarray:
+    """How much of each pixel of the ROI belongs to the lump ``part`` (uint8 mask, the lump's
+    pixels at the half-height cut with veins and holes filled), float32.
+
+    A pixel that the lump covers by a fraction f has the grey belt + f·(lump − belt) (the
+    image is linear in the light and blur spreads grey, it does not make or lose it), so
+    f = (I − belt) / (lump − belt) with the local belt and lump greys. Where the blurred edge
+    lies — from ``band_px`` − 1 px inside the half-height cut to ``band_px`` px outside it —
+    each pixel counts by f; deeper inside the lump counts 1, further out 0. Pixels the cut left
+    out but the lump's outline takes in where a vein reaches it (:func:`vein_mouths`) count 1.
+    Pixels next to another lump (touching) count by the split alone. f is bounded to
+    [−0.5, 1] outside (belt noise averages out, a glint does not count) and to 2 inside (a
+    lump's texture averages out); inside, a pixel beyond the belt's grey (f < 0: a glint on
+    the lump at its edge) cannot be a mix of belt and lump and counts 1.
+    """
+    import cv2
+    m = (part > 0).astype(np.float32)
+    f = cv2.divide(cv2.subtract(group.roi, group.belt, dtype=cv2.CV_32F),
+                   cv2.subtract(group.lump, group.belt))
+    ko = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band_px + 1,) * 2)
+    ki = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band_px - 1,) * 2)
+    outer = cv2.dilate(part, ko)
+    inner = cv2.subtract(part, cv2.erode(part, ki, borderType=cv2.BORDER_REPLICATE))
+    others = cv2.subtract(group.refined, part)
+    if cv2.countNonZero(others):
+        near_other = cv2.dilate(others, ko)
+        inner = cv2.subtract(inner, near_other)
+        outer = cv2.subtract(outer, near_other)
+    band_in = inner > 0
+    band_in[vein_mouths(cv2.bitwise_and(inner, cv2.subtract(part, group.edge)))] = False
+    band_out = cv2.subtract(outer, group.refined) > 0
+    fi = f[band_in]
+    m[band_in] = np.where(fi < 0.0, 1.0, np.minimum(fi, 2.0))
+    m[band_out] = np.clip(f[band_out], -0.5, 1.0)
+    return m
+
+
+def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
+                 ) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """The two deepest notches (x, y) of the joint outline of two touching lumps (``parts``
+    uint8 ∈ {0, 1, 2}, split to a cell) that lie within ``near_px`` of their dividing line:
+    where two outlines meet, the joint outline turns inwards on both sides of the contact.
+    None if two such notches are not found."""
     import cv2
     contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     outline = max(contours, key=len)
@@ -340,14 +428,14 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, band: fl
     try:
         defects = cv2.convexityDefects(outline, hull)
     except cv2.error:
-        return parts
+        return None
     if defects is None or len(defects) < 2:
-        return parts
+        return None
     k3 = np.ones((3, 3), np.uint8)
     divide = (parts == 1) & (cv2.dilate((parts == 2).astype(np.uint8), k3) > 0)
     dv, du = np.nonzero(divide)
     if not len(du):
-        return parts
+        return None
     pts = outline.reshape(-1, 2)
     notches = []
     for _s, _e, far, depth in defects.reshape(-1, 4):
@@ -355,29 +443,102 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, band: fl
         if np.min((du - x) ** 2 + (dv - y) ** 2) <= near_px ** 2:
             notches.append((depth, int(x), int(y)))
     if len(notches) < 2:
-        return parts
+        return None
     notches.sort(reverse=True)
-    (_, xa, ya), (_, xb, yb) = notches[:2]
-    # pixels near the segment between the notches go to the side of its line
-    # they lie on; each side is the lump most of its pixels already belong to
+    return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
+
+
+def contact_path(roi: np.ndarray, a, b, half_px: float = 12.0, step: float = 0.5,
+                 level_px: float = 6.0) -> np.ndarray:
+    """Where the boundary between two touching lumps runs, as offsets (px) from the segment
+    a → b (the two neck notches), one per px along it: the smooth path between the notches
+    along which the grey is furthest from both lumps' greys — the belt showing through a gap
+    (a valley between two lumps on the same side of the belt) or the middle of the step from
+    one lump's grey to the other's — by dynamic programming (slope ≤ 1, a weak pull towards
+    the straight line where the image says nothing: two lumps of one grey in full contact).
+    The lumps' greys are the medians of the samples ≥ ``level_px`` either side of the line."""
+    import cv2
+    (xa, ya), (xb, yb) = a, b
+    d = np.array([xb - xa, yb - ya], float)
+    length = float(np.hypot(*d))
+    if length < 2:
+        return np.zeros(max(1, int(length) + 1))
+    d /= length
+    nrm = np.array([-d[1], d[0]])
+    t = np.arange(0.0, length + 1e-9, 1.0)
+    n = np.arange(-half_px, half_px + 1e-9, step)
+    map_x = (xa + t[:, None] * d[0] + n[None, :] * nrm[0]).astype(np.float32)
+    map_y = (ya + t[:, None] * d[1] + n[None, :] * nrm[1]).astype(np.float32)
+    smooth = cv2.GaussianBlur(roi, (0, 0), 1.0).astype(np.float32)
+    grey = cv2.remap(smooth, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
+    level_lo, level_hi = float(np.median(lo)), float(np.median(hi))
+    score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
+    scale = max(float(np.percentile(score, 95)), 1.0)
+    cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
+    k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
+    acc = cost[0].copy()
+    acc[np.abs(n) > 2.0] = np.inf               # the path starts and ends at the notches
+    back = np.zeros(cost.shape, np.int32)
+    idx = np.arange(n.size)
+    for i in range(1, t.size):
+        best, arg = acc.copy(), idx.copy()
+        for sh in range(1, k + 1):
+            for cand, src in ((np.r_[acc[sh:], [np.inf] * sh], idx + sh),
+                              (np.r_[[np.inf] * sh, acc[:-sh]], idx - sh)):
+                better = cand < best
+                best[better], arg[better] = cand[better], src[better]
+        acc, back[i] = best + cost[i], arg
+    acc[np.abs(n) > 2.0] = np.inf
+    j = int(np.argmin(acc))
+    path = np.empty(t.size)
+    for i in range(t.size - 1, -1, -1):
+        path[i] = n[j]
+        j = back[i, j]
+    return path
+
+
+def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
+                edge=None, band: float = 3.0, wedge_px: float = 6.0) -> np.ndarray:
+    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
+    the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
+    finds in ``roi`` (the image), or along the straight line between the notches without
+    one. Pixels within ``band`` × ``near_px`` of the segment between the notches go to the
+    lump on their side of it; each side is the lump most of its pixels already belong to.
+    Within ``wedge_px`` of the boundary, pixels outside the half-height cut ``edge`` (uint8)
+    are belt: the wedges of belt either side of the contact, which the closing and the coarse
+    interior take in (a notch between two lumps is belt; a notch in one lump is a vein).
+    Unchanged if two notches are not found."""
+    notches = neck_notches(refined, parts, near_px)
+    if notches is None:
+        return parts
+    (xa, ya), (xb, yb) = notches
+    path = np.zeros(2) if roi is None else contact_path(roi, (xa, ya), (xb, yb))
     h, w = parts.shape
     reach = band * near_px
     x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
     y0, y1 = max(0, min(ya, yb) - int(reach)), min(h, max(ya, yb) + int(reach) + 1)
     v, u = np.mgrid[y0:y1, x0:x1]
     dx, dy = float(xb - xa), float(yb - ya)
-    length2 = max(dx * dx + dy * dy, 1.0)
-    t = np.clip(((u - xa) * dx + (v - ya) * dy) / length2, 0.0, 1.0)
+    length = max(float(np.hypot(dx, dy)), 1.0)
+    along = ((u - xa) * dx + (v - ya) * dy) / length
+    t = np.clip(along / length, 0.0, 1.0)
     near = (u - xa - t * dx) ** 2 + (v - ya - t * dy) ** 2 <= reach ** 2
     window = parts[y0:y1, x0:x1]
     near &= window > 0
-    side = (dx * (v - ya) - dy * (u - xa)) > 0
+    offset = (dx * (v - ya) - dy * (u - xa)) / length          # + to the left of a → b
+    boundary = np.interp(along, np.arange(path.size, dtype=float), path)
+    side = offset > boundary
     out = parts.copy()
     for s_ in (True, False):
         sel = near & (side == s_)
         if sel.any():
             votes = np.bincount(window[sel], minlength=3)[1:]
             out[y0:y1, x0:x1][sel] = 1 + int(np.argmax(votes))
+    if edge is not None:        # the belt wedges: next to the boundary, outside the cut
+        wedge = near & (np.abs(offset - boundary) <= wedge_px) & (along >= -wedge_px)
+        wedge &= (along <= length + wedge_px) & (edge[y0:y1, x0:x1] == 0)
+        out[y0:y1, x0:x1][wedge] = 0
     return out
 
 
@@ -425,6 +586,8 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         mom = cv2.moments(part, binaryImage=True)
         if mom["m00"] < s.min_area_px:
             continue
+        if s.band_px:
+            mom = cv2.moments(membership(group, part, s.band_px))
         u, v = mom["m10"] / mom["m00"] + X0, mom["m01"] / mom["m00"] + Y0
         contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
