@@ -306,6 +306,46 @@ def _upsample(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarr
                       interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
 
 
+def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
+                labels: np.ndarray, n: int, belt: np.ndarray, sigma_cells: float = 3.0,
+                erode_cells: int = 2) -> np.ndarray:
+    """Local grey of each lump's interior over a region's cells (float32): per lump (coarse
+    ``labels`` 1…n), the Gaussian average (``sigma_cells``) of its interior cells
+    (``strong`` eroded by ``erode_cells``), its mean where no interior is near. Per lump, so
+    that a dark and a light lump touching each keep their own grey up to the split."""
+    import cv2
+    kk = 2 * erode_cells + 1
+    interior = cv2.erode(strong, np.ones((kk, kk), np.uint8)) > 0
+    out = belt.copy()
+    for p in range(1, n + 1):
+        own = labels == p
+        cells = interior & own
+        if not cells.any():
+            cells = (strong > 0) & own if ((strong > 0) & own).any() else own & (region > 0)
+        if not cells.any():
+            continue
+        w = cells.astype(np.float32)
+        num = cv2.GaussianBlur(small * w, (0, 0), sigma_cells)
+        den = cv2.GaussianBlur(w, (0, 0), sigma_cells)
+        mean = float(small[cells].mean())
+        out[own] = np.where(den > 0.05, num / np.maximum(den, 1e-6), mean)[own]
+    return out.astype(np.float32)
+
+
+def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
+    """Pixels (uint8 mask) past ``level`` (uint8) towards the lump: darker than it where the
+    lump is darker than the belt (``darker`` uint8 mask), lighter elsewhere."""
+    import cv2
+    n_dark = cv2.countNonZero(darker)
+    if n_dark == darker.size:
+        return cv2.compare(roi, level, cv2.CMP_LT)
+    if n_dark == 0:
+        return cv2.compare(roi, level, cv2.CMP_GT)
+    lt = cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_LT), darker)
+    return cv2.bitwise_or(lt, cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_GT),
+                                              cv2.bitwise_not(darker)))
+
+
 def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
                  s: DetectorSettings) -> Group | None:
     """Re-cut one coarse region at full resolution and split it into its lumps.
@@ -330,37 +370,33 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     shape = roi.shape
     small_c = coarse.small[y0:y1, x0:x1]
     belt_c = local_belt(small_c, coarse.belt[y0:y1, x0:x1], coarse.mask[y0:y1, x0:x1])
-    lump_c = coarse.lump[y0:y1, x0:x1]
-    inside = region > 0
     strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
-    level = float(np.mean(small_c[strong > 0])) if strong.any() else float(np.mean(small_c[inside]))
-    lump_c = np.where(coarse.near[y0:y1, x0:x1] > 0.05, lump_c, level)   # far from an interior
-    darker = float(np.mean(lump_c[inside] - belt_c[inside])) < 0
-    belt_f, lump_f = _upsample(belt_c, sc, shape), _upsample(lump_c.astype(np.float32), sc, shape)
+    labels_c, n = split_region(region, s.split_saddle)
+    lump_c = part_levels(small_c, strong, region, labels_c, n, belt_c)
+    belt_f, lump_f = _upsample(belt_c, sc, shape), _upsample(lump_c, sc, shape)
+    darker = cv2.compare(lump_f, belt_f, cv2.CMP_LT)           # per pixel: both polarities
     cut = np.clip(np.rint(0.5 * (belt_f + lump_f)), 0, 255).astype(np.uint8)
     grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
-    op = cv2.CMP_LT if darker else cv2.CMP_GT
-    edge = cv2.bitwise_and(cv2.compare(roi, cut, op), grown)
+    edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
         faint = np.clip(np.rint(belt_f + s.vein_level * (lump_f - belt_f)), 0, 255).astype(np.uint8)
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
-        veins = cv2.erode(cv2.bitwise_and(cv2.compare(roi, faint, op), grown), kv)
+        veins = cv2.erode(cv2.bitwise_and(beyond(roi, faint, darker), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
         refined = cv2.bitwise_or(refined, veins)
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
         refined = cv2.bitwise_and(close_within(refined, kc), grown)
     refined = fill_holes(refined)
-    labels_c, n = split_region(region, s.split_saddle)
     parts = None
     if n > 1:
         parts = _up(labels_c.astype(np.uint8), sc, shape)
         parts[refined == 0] = 0
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc, roi, edge)
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_f)
     return Group(roi, (X0, Y0), refined, edge, core, belt_f, lump_f, parts, n)
 
 
@@ -448,32 +484,39 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
     return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
 
 
-def contact_path(roi: np.ndarray, a, b, half_px: float = 12.0, step: float = 0.5,
-                 level_px: float = 6.0) -> np.ndarray:
+def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
+                 step: float = 0.5, level_px: float = 6.0, bend: float = 0.3):
     """Where the boundary between two touching lumps runs, as offsets (px) from the segment
     a → b (the two neck notches), one per px along it: the smooth path between the notches
     along which the grey is furthest from both lumps' greys — the belt showing through a gap
     (a valley between two lumps on the same side of the belt) or the middle of the step from
-    one lump's grey to the other's — by dynamic programming (slope ≤ 1, a weak pull towards
-    the straight line where the image says nothing: two lumps of one grey in full contact).
-    The lumps' greys are the medians of the samples ≥ ``level_px`` either side of the line."""
+    one lump's grey to the other's — by dynamic programming (slope ≤ 1, each ``step`` of
+    sideways shift costs ``bend`` (in units of a strong boundary sample), so texture next to
+    the boundary does not pull the path off it; a weak pull towards the straight line where
+    the image says nothing: two lumps of one grey in full contact).
+    The lumps' greys are the medians of the samples ≥ ``level_px`` either side of the line;
+    samples (median-filtered) beyond both them and ``belt_grey`` are no boundary (glints).
+    Returns (offsets, (grey on the right, grey on the left))."""
     import cv2
     (xa, ya), (xb, yb) = a, b
     d = np.array([xb - xa, yb - ya], float)
     length = float(np.hypot(*d))
     if length < 2:
-        return np.zeros(max(1, int(length) + 1))
+        return np.zeros(max(1, int(length) + 1)), None
     d /= length
     nrm = np.array([-d[1], d[0]])
     t = np.arange(0.0, length + 1e-9, 1.0)
     n = np.arange(-half_px, half_px + 1e-9, step)
     map_x = (xa + t[:, None] * d[0] + n[None, :] * nrm[0]).astype(np.float32)
     map_y = (ya + t[:, None] * d[1] + n[None, :] * nrm[1]).astype(np.float32)
-    smooth = cv2.GaussianBlur(roi, (0, 0), 1.0).astype(np.float32)
-    grey = cv2.remap(smooth, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    grey = cv2.medianBlur(strip, 5).astype(np.float32)   # glints and grain out, a gap stays
     lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
     level_lo, level_hi = float(np.median(lo)), float(np.median(hi))
     score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
+    ends = sorted((level_lo, level_hi, belt_grey)) if belt_grey is not None else None
+    if ends is not None:        # a boundary pixel mixes belt and lumps: not beyond them
+        score[(grey < ends[0]) | (grey > ends[2])] = 0.0
     scale = max(float(np.percentile(score, 95)), 1.0)
     cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
     k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
@@ -484,8 +527,9 @@ def contact_path(roi: np.ndarray, a, b, half_px: float = 12.0, step: float = 0.5
     for i in range(1, t.size):
         best, arg = acc.copy(), idx.copy()
         for sh in range(1, k + 1):
-            for cand, src in ((np.r_[acc[sh:], [np.inf] * sh], idx + sh),
-                              (np.r_[[np.inf] * sh, acc[:-sh]], idx - sh)):
+            pen = bend * sh
+            for cand, src in ((np.r_[acc[sh:] + pen, [np.inf] * sh], idx + sh),
+                              (np.r_[[np.inf] * sh, acc[:-sh] + pen], idx - sh)):
                 better = cand < best
                 best[better], arg[better] = cand[better], src[better]
         acc, back[i] = best + cost[i], arg
@@ -495,25 +539,27 @@ def contact_path(roi: np.ndarray, a, b, half_px: float = 12.0, step: float = 0.5
     for i in range(t.size - 1, -1, -1):
         path[i] = n[j]
         j = back[i, j]
-    return path
+    return path, (level_lo, level_hi)
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
-                edge=None, band: float = 3.0, wedge_px: float = 6.0) -> np.ndarray:
+                belt=None, band: float = 3.0) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
     the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
     finds in ``roi`` (the image), or along the straight line between the notches without
     one. Pixels within ``band`` × ``near_px`` of the segment between the notches go to the
     lump on their side of it; each side is the lump most of its pixels already belong to.
-    Within ``wedge_px`` of the boundary, pixels outside the half-height cut ``edge`` (uint8)
-    are belt: the wedges of belt either side of the contact, which the closing and the coarse
-    interior take in (a notch between two lumps is belt; a notch in one lump is a vein).
-    Unchanged if two notches are not found."""
+    There, the wedges of belt either side of the contact (:func:`wedges`; pixels nearer the
+    belt's grey ``belt`` (float32) than half way to either lump's), which the closing and the
+    coarse interior take in, are left out. Unchanged if two notches are not found."""
     notches = neck_notches(refined, parts, near_px)
     if notches is None:
         return parts
     (xa, ya), (xb, yb) = notches
-    path = np.zeros(2) if roi is None else contact_path(roi, (xa, ya), (xb, yb))
+    path, levels = np.zeros(2), None
+    if roi is not None:
+        mid = belt[(ya + yb) // 2, (xa + xb) // 2] if belt is not None else None
+        path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
     h, w = parts.shape
     reach = band * near_px
     x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
@@ -535,11 +581,32 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
         if sel.any():
             votes = np.bincount(window[sel], minlength=3)[1:]
             out[y0:y1, x0:x1][sel] = 1 + int(np.argmax(votes))
-    if edge is not None:        # the belt wedges: next to the boundary, outside the cut
-        wedge = near & (np.abs(offset - boundary) <= wedge_px) & (along >= -wedge_px)
-        wedge &= (along <= length + wedge_px) & (edge[y0:y1, x0:x1] == 0)
-        out[y0:y1, x0:x1][wedge] = 0
+    if belt is not None and levels is not None:     # the belt wedges next to the boundary
+        b = belt[y0:y1, x0:x1]
+        half = 0.5 * np.minimum(np.abs(levels[0] - b), np.abs(levels[1] - b))
+        belt_like = near & (np.abs(roi[y0:y1, x0:x1].astype(np.float32) - b) < half)
+        out[y0:y1, x0:x1][wedges(belt_like, out[y0:y1, x0:x1], refined[y0:y1, x0:x1])] = 0
     return out
+
+
+def wedges(belt_like: np.ndarray, parts: np.ndarray, refined: np.ndarray) -> np.ndarray:
+    """Of the belt-grey pixels ``belt_like`` (bool) inside two touching lumps' joint outline
+    (``refined`` uint8, ``parts`` ∈ {0, 1, 2}), the patches that border both lumps and the
+    belt outside (bool): a notch between two lumps is belt; a notch in one lump, which borders
+    that lump only, is a vein."""
+    import cv2
+    n, lab = cv2.connectedComponents(belt_like.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(belt_like.shape, bool)
+    k = np.ones((3, 3), np.uint8)
+    ok = np.ones(n, bool)
+    ok[0] = False
+    for region in ((parts == 1) & ~belt_like, (parts == 2) & ~belt_like, refined == 0):
+        grown = cv2.dilate(region.astype(np.uint8), k) > 0
+        touches = np.zeros(n, bool)
+        touches[np.unique(lab[grown])] = True
+        ok &= touches
+    return ok[lab]
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
