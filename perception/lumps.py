@@ -66,6 +66,8 @@ class DetectorSettings:
     vein_level: float = 0.12          # pixels past this fraction from belt to lump grey ...
     vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
     band_px: int = 0                 # fractional membership within this of the outline (0: off)
+    vein_close_px: float = 16.0      # veins reaching the outline: notches narrower than this
+    vein_z: float = 5.0              # ... whose grey is this many standard errors off the belt
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     belt_level: float | None = None  # a fixed belt grey instead of the background model
 
@@ -390,6 +392,9 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
         refined = cv2.bitwise_and(close_within(refined, kc), grown)
+    if s.vein_close_px:
+        refined = cv2.bitwise_or(refined, vein_patches(roi, refined, grown, belt_f, lump_f,
+                                                        s.vein_close_px, s.vein_z))
     refined = fill_holes(refined)
     parts = None
     if n > 1:
@@ -398,6 +403,56 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         if n == 2:
             parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_f)
     return Group(roi, (X0, Y0), refined, edge, core, belt_f, lump_f, parts, n)
+
+
+def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
+                 lump: np.ndarray, radius_px: float, z: float, min_share: float = 0.04,
+                 enclosed: float = 0.75) -> np.ndarray:
+    """Veins that reach a lump's outline (uint8 mask): patches a closing of the outline with
+    a disc of ``radius_px`` takes in (a notch whose mouth is narrower than the disc: a lump's
+    outline is smooth at that scale), the cut left out, at least a few pixels thick, and whose
+    mean grey is not the belt's: off it (either way: a vein on a shaded part of a lump can be
+    lighter than the belt) by more than ``z`` standard errors of the belt's own noise
+    (measured on the belt around the lump) and by ``min_share`` of the contrast. Belt in a
+    concave bay of the outline, or in the wedge between two touching lumps, has the belt's
+    grey and stays out; a vein near the belt's grey is told from it by averaging over its
+    many pixels. A patch whose rim lies on the lump for more than ``enclosed`` of its length
+    (a deep notch with a narrow mouth) is lump whatever its grey."""
+    import cv2
+    outside = cv2.compare(refined, 0, cv2.CMP_EQ)
+    d_out = cv2.distanceTransform(outside, cv2.DIST_L2, 3)
+    dilated = cv2.compare(d_out, radius_px, cv2.CMP_LE)
+    padded = cv2.copyMakeBorder(dilated, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)  # the ROI
+    closed = cv2.compare(cv2.distanceTransform(padded, cv2.DIST_L2, 3)[1:-1, 1:-1],  # ends:
+                         radius_px, cv2.CMP_GT)                                       # belt
+    cand = cv2.bitwise_and(cv2.bitwise_and(closed, outside), grown)
+    # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
+    cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+    n, lab = cv2.connectedComponents(cand, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(refined)
+    diff = cv2.subtract(roi, belt, dtype=cv2.CV_32F)
+    ring = cv2.bitwise_and(outside, cv2.compare(d_out, 2 * radius_px, cv2.CMP_GT))
+    ring &= cv2.compare(d_out, 4 * radius_px, cv2.CMP_LE)
+    if cv2.countNonZero(ring) < 50:
+        return np.zeros_like(refined)
+    _, sigma = cv2.meanStdDev(diff, mask=ring)
+    flat = lab.ravel()
+    count = np.bincount(flat, minlength=n).astype(float)
+    toward = np.bincount(flat, diff.ravel(), minlength=n) / np.maximum(count, 1)
+    contrast = np.bincount(flat, np.abs(lump - belt).ravel(), minlength=n) / np.maximum(count, 1)
+    # neighbouring pixels share the blur: ≈ 4 pixels per independent sample
+    stderr = float(sigma[0, 0]) / np.sqrt(np.maximum(count / 4.0, 1.0))
+    off = np.abs(toward)
+    vein = (off > z * stderr) & (off > min_share * contrast)
+    # a patch the lump surrounds (a vein's deep narrow mouth) is lump whatever its grey
+    rim_lab = cv2.dilate(lab.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
+    rim = (rim_lab > 0) & (lab == 0)
+    on_lump = np.bincount(rim_lab[rim], (refined[rim] > 0).astype(float), minlength=n)
+    rim_n = np.bincount(rim_lab[rim], minlength=n)
+    vein |= on_lump > enclosed * np.maximum(rim_n, 1)
+    vein[0] = False
+    return (vein[lab] * 255).astype(np.uint8)
 
 
 def vein_mouths(added: np.ndarray, min_px: int = 30) -> np.ndarray:
