@@ -392,9 +392,12 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
         refined = cv2.bitwise_and(close_within(refined, kc), grown)
+    veins = None
     if s.vein_close_px:
-        refined = cv2.bitwise_or(refined, vein_patches(roi, refined, grown, belt_f, lump_f,
-                                                        s.vein_close_px, s.vein_z))
+        def veins(mask):
+            return vein_patches(roi, mask, grown, belt_f, lump_f, s.vein_close_px, s.vein_z)
+    if veins is not None and n == 1:
+        refined = cv2.bitwise_or(refined, veins(refined))
     refined = fill_holes(refined)
     parts = None
     if n > 1:
@@ -402,6 +405,10 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         parts[refined == 0] = 0
         if n == 2:
             parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_f)
+        if veins is not None:      # per lump: the wedge between two lumps is no vein of one
+            for p in range(1, n + 1):
+                parts[(veins(cv2.compare(parts, p, cv2.CMP_EQ)) > 0) & (parts == 0)] = p
+            refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, edge, core, belt_f, lump_f, parts, n)
 
 
@@ -641,6 +648,36 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
         half = 0.5 * np.minimum(np.abs(levels[0] - b), np.abs(levels[1] - b))
         belt_like = near & (np.abs(roi[y0:y1, x0:x1].astype(np.float32) - b) < half)
         out[y0:y1, x0:x1][wedges(belt_like, out[y0:y1, x0:x1], refined[y0:y1, x0:x1])] = 0
+        ts = np.arange(path.size, dtype=float)
+        line = np.stack([xa + ts * dx / length - path * dy / length,
+                         ya + ts * dy / length + path * dx / length], axis=1)
+        out = pieces_by_cut(out, line)
+    return out
+
+
+def pieces_by_cut(parts: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}) relabelled as the two pieces their
+    boundary ``line`` ((M, 2) px, between the neck notches) cuts their joint outline into,
+    once the belt wedges are out: beyond the notches a straight split goes astray (along the
+    wedge a lump's edge may lie on the other's side of the line), connectivity does not. Each
+    piece becomes the lump most of its pixels belong to; the line's own pixels keep their
+    labels. Unchanged unless the cut leaves exactly two large pieces."""
+    import cv2
+    cut = np.zeros(parts.shape, np.uint8)
+    cv2.polylines(cut, [np.rint(line).astype(np.int32).reshape(-1, 1, 2)], False, 1, 1)
+    body = ((parts > 0) & (cut == 0)).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(body, connectivity=4)
+    if n < 3:
+        return parts
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
+    if stats[order[1], cv2.CC_STAT_AREA] < 0.1 * stats[order[0], cv2.CC_STAT_AREA]:
+        return parts
+    out = parts.copy()
+    for comp in order[:2]:
+        sel = lab == comp
+        out[sel] = 1 + int(np.argmax(np.bincount(parts[sel], minlength=3)[1:]))
+    if len(set(out[lab == c].flat[0] for c in order[:2])) < 2:
+        return parts
     return out
 
 
