@@ -127,6 +127,7 @@ class Coarse:
     mask: np.ndarray
     strong: np.ndarray
     scale: int
+    pixel_noise: float = 2.0
 
 
 def lump_level(small: np.ndarray, mask: np.ndarray, belt: np.ndarray, sigma_cells: float = 3.0,
@@ -231,7 +232,25 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
         k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
         strong, mask = close_within(strong, k), close_within(mask, k)
     lump, near = lump_level(small, strong, background.mean)
-    return Coarse(small, background.mean, lump, near, mask, strong, s.scale), background
+    noise = pixel_noise(image, mask, s.scale)
+    return Coarse(small, background.mean, lump, near, mask, strong, s.scale, noise), background
+
+
+def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 32) -> float:
+    """The belt's grey noise per pixel (std, grey levels): from the differences of pixels two
+    apart along every ``every``-th row (every third pair), on belt cells away from material (``mask`` on the
+    ``scale`` grid): sensor noise and the belt's fine grain, without its slow shading."""
+    import cv2
+    rows = image[::every].astype(np.int16)
+    d = rows[:, 2::3] - rows[:, :-2:3]
+    free = cv2.dilate(mask, np.ones((5, 5), np.uint8)) == 0
+    cell_rows = np.minimum(np.arange(0, image.shape[0], every) // scale, mask.shape[0] - 1)
+    cols = np.minimum(np.arange(d.shape[1]) * 3 // scale, mask.shape[1] - 1)
+    use = free[cell_rows][:, cols]
+    if use.sum() < 100:
+        return 2.0
+    dd = d[use].astype(np.float32)
+    return float(1.4826 * np.median(np.abs(dd - np.median(dd))) / np.sqrt(2.0))
 
 
 def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
@@ -268,7 +287,8 @@ class Group:
     """A region of the coarse mask at full resolution: ``roi`` (the image under it), ``origin``
     (x0, y0) px, ``refined`` (the half-height cut with veins and holes filled), ``edge`` (the
     pixels the half-height cut itself took), ``core`` (the interior used for features),
-    ``belt`` and ``lump`` (float32: the local belt grey and lump grey at each pixel) and
+    ``belt_cells`` and ``lump_cells`` (float32: the local belt and lump greys on the grid,
+    ``belt`` and ``lump`` at each pixel) and
     ``parts`` (uint8 labels 1…n_parts, one per lump; None for one lump) — all the ROI's
     shape."""
 
@@ -277,10 +297,19 @@ class Group:
     refined: np.ndarray
     edge: np.ndarray
     core: np.ndarray
-    belt: np.ndarray
-    lump: np.ndarray
+    belt_cells: np.ndarray
+    lump_cells: np.ndarray
+    scale: int
     parts: np.ndarray | None
     n_parts: int
+
+    @property
+    def belt(self) -> np.ndarray:
+        return _upsample(self.belt_cells, self.scale, self.roi.shape)
+
+    @property
+    def lump(self) -> np.ndarray:
+        return _upsample(self.lump_cells, self.scale, self.roi.shape)
 
 
 def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
@@ -336,13 +365,11 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
 
 def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
     """Pixels (uint8 mask) past ``level`` (uint8) towards the lump: darker than it where the
-    lump is darker than the belt (``darker`` uint8 mask), lighter elsewhere."""
+    lump is darker than the belt (``darker``: uint8 mask, or True / False for all), lighter
+    elsewhere."""
     import cv2
-    n_dark = cv2.countNonZero(darker)
-    if n_dark == darker.size:
-        return cv2.compare(roi, level, cv2.CMP_LT)
-    if n_dark == 0:
-        return cv2.compare(roi, level, cv2.CMP_GT)
+    if darker is True or darker is False:
+        return cv2.compare(roi, level, cv2.CMP_LT if darker else cv2.CMP_GT)
     lt = cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_LT), darker)
     return cv2.bitwise_or(lt, cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_GT),
                                               cv2.bitwise_not(darker)))
@@ -375,16 +402,18 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
     labels_c, n = split_region(region, s.split_saddle)
     lump_c = part_levels(small_c, strong, region, labels_c, n, belt_c)
-    belt_f, lump_f = _upsample(belt_c, sc, shape), _upsample(lump_c, sc, shape)
-    darker = cv2.compare(lump_f, belt_f, cv2.CMP_LT)           # per pixel: both polarities
-    cut = np.clip(np.rint(0.5 * (belt_f + lump_f)), 0, 255).astype(np.uint8)
+    darker_c = cv2.compare(lump_c, belt_c, cv2.CMP_LT)         # per cell: both polarities
+    n_dark = cv2.countNonZero(darker_c)
+    darker = (True if n_dark == darker_c.size else False if n_dark == 0
+              else _up(darker_c, sc, shape))
+    cut = _resize_u8(0.5 * (belt_c + lump_c), sc, shape)
     grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
     edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
-        faint = np.clip(np.rint(belt_f + s.vein_level * (lump_f - belt_f)), 0, 255).astype(np.uint8)
+        faint = _resize_u8(belt_c + s.vein_level * (lump_c - belt_c), sc, shape)
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
         veins = cv2.erode(cv2.bitwise_and(beyond(roi, faint, darker), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
@@ -395,7 +424,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     veins = None
     if s.vein_close_px:
         def veins(mask):
-            return vein_patches(roi, mask, grown, belt_f, lump_f, s.vein_close_px, s.vein_z)
+            return vein_patches(roi, mask, grown, belt_c, lump_c, sc, coarse.pixel_noise,
+                                s.vein_close_px, s.vein_z)
     if veins is not None and n == 1:
         refined = cv2.bitwise_or(refined, veins(refined))
     refined = fill_holes(refined)
@@ -404,54 +434,79 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         parts = _up(labels_c.astype(np.uint8), sc, shape)
         parts[refined == 0] = 0
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_f)
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, _upsample(belt_c, sc, shape))
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
             for p in range(1, n + 1):
                 parts[(veins(cv2.compare(parts, p, cv2.CMP_EQ)) > 0) & (parts == 0)] = p
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
-    return Group(roi, (X0, Y0), refined, edge, core, belt_f, lump_f, parts, n)
+    return Group(roi, (X0, Y0), refined, edge, core, belt_c, lump_c, sc, parts, n)
+
+
+def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
+    """Cells (float) → uint8 pixels, bilinear between cell centres, cropped to ``shape``."""
+    import cv2
+    c = np.clip(np.rint(cells), 0, 255).astype(np.uint8)
+    h, w = c.shape
+    return cv2.resize(c, (w * scale, h * scale), interpolation=cv2.INTER_LINEAR)[:shape[0],
+                                                                                 :shape[1]]
 
 
 def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
-                 lump: np.ndarray, radius_px: float, z: float, min_share: float = 0.04,
-                 enclosed: float = 0.75) -> np.ndarray:
+                 lump: np.ndarray, scale: int, noise: float, radius_px: float, z: float,
+                 min_share: float = 0.04, enclosed: float = 0.75) -> np.ndarray:
     """Veins that reach a lump's outline (uint8 mask): patches a closing of the outline with
     a disc of ``radius_px`` takes in (a notch whose mouth is narrower than the disc: a lump's
-    outline is smooth at that scale), the cut left out, at least a few pixels thick, and whose
-    mean grey is not the belt's: off it (either way: a vein on a shaded part of a lump can be
-    lighter than the belt) by more than ``z`` standard errors of the belt's own noise
-    (measured on the belt around the lump) and by ``min_share`` of the contrast. Belt in a
-    concave bay of the outline, or in the wedge between two touching lumps, has the belt's
-    grey and stays out; a vein near the belt's grey is told from it by averaging over its
-    many pixels. A patch whose rim lies on the lump for more than ``enclosed`` of its length
-    (a deep notch with a narrow mouth) is lump whatever its grey."""
+    outline is smooth at that scale; the closing is done on the ``scale`` grid), the cut left
+    out, at least a few pixels thick, and whose mean grey is not the belt's: off it (either
+    way: a vein on a shaded part of a lump can be lighter than the belt) by more than ``z``
+    standard errors of the belt's pixel ``noise`` and by ``min_share`` of the contrast
+    (``belt``, ``lump``: greys on the grid). Belt in a concave bay of the outline, or in the
+    wedge between two touching lumps, has the belt's grey and stays out; a vein near the
+    belt's grey is told from it by averaging over its many pixels. A patch whose rim lies on
+    the lump for more than ``enclosed`` of its length (a deep notch with a narrow mouth) is
+    lump whatever its grey."""
     import cv2
+    hc, wc = belt.shape
+    cells = cv2.resize(refined, (wc, hc), interpolation=cv2.INTER_AREA)
+    cells = cv2.compare(cells, 127, cv2.CMP_GT)
+    r = max(1, int(round(radius_px / scale)))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+    closed = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, disc, borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0)
     outside = cv2.compare(refined, 0, cv2.CMP_EQ)
-    d_out = cv2.distanceTransform(outside, cv2.DIST_L2, 3)
-    dilated = cv2.compare(d_out, radius_px, cv2.CMP_LE)
-    padded = cv2.copyMakeBorder(dilated, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)  # the ROI
-    closed = cv2.compare(cv2.distanceTransform(padded, cv2.DIST_L2, 3)[1:-1, 1:-1],  # ends:
-                         radius_px, cv2.CMP_GT)                                       # belt
-    cand = cv2.bitwise_and(cv2.bitwise_and(closed, outside), grown)
+    cand = cv2.bitwise_and(cv2.bitwise_and(_up(closed, scale, roi.shape), outside), grown)
     # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
     cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    n, lab = cv2.connectedComponents(cand, connectivity=8)
+    out = np.zeros_like(refined)
+    if not cv2.countNonZero(cand):
+        return out
+    x0, y0, w, h = cv2.boundingRect(cand)          # the patches' box (a few small patches)
+    x0, y0 = max(0, x0 - 1), max(0, y0 - 1)
+    x1, y1 = min(roi.shape[1], x0 + w + 2), min(roi.shape[0], y0 + h + 2)
+    box = np.s_[y0:y1, x0:x1]
+    out[box] = _vein_test(roi[box], refined[box], cand[box], (x0, y0), belt, lump, scale,
+                          noise, z, min_share, enclosed)
+    return out
+
+
+def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_share, enclosed):
+    """The tests of :func:`vein_patches` on its candidate patches ``cand`` (uint8) in a box
+    of the ROI at ``origin``; the accepted patches as uint8."""
+    import cv2
+    hc, wc = belt.shape
+    n, lab, stats, centres = cv2.connectedComponentsWithStats(cand, connectivity=8)
     if n <= 1:
         return np.zeros_like(refined)
-    diff = cv2.subtract(roi, belt, dtype=cv2.CV_32F)
-    ring = cv2.bitwise_and(outside, cv2.compare(d_out, 2 * radius_px, cv2.CMP_GT))
-    ring &= cv2.compare(d_out, 4 * radius_px, cv2.CMP_LE)
-    if cv2.countNonZero(ring) < 50:
-        return np.zeros_like(refined)
-    _, sigma = cv2.meanStdDev(diff, mask=ring)
+    centres = centres + origin
     flat = lab.ravel()
-    count = np.bincount(flat, minlength=n).astype(float)
-    toward = np.bincount(flat, diff.ravel(), minlength=n) / np.maximum(count, 1)
-    contrast = np.bincount(flat, np.abs(lump - belt).ravel(), minlength=n) / np.maximum(count, 1)
+    count = np.maximum(stats[:, cv2.CC_STAT_AREA].astype(float), 1.0)
+    mean = np.bincount(flat, roi.ravel().astype(float), minlength=n) / count
+    i = np.clip((centres[:, 1] // scale).astype(int), 0, hc - 1)
+    j = np.clip((centres[:, 0] // scale).astype(int), 0, wc - 1)
+    off = np.abs(mean - belt[i, j])
     # neighbouring pixels share the blur: ≈ 4 pixels per independent sample
-    stderr = float(sigma[0, 0]) / np.sqrt(np.maximum(count / 4.0, 1.0))
-    off = np.abs(toward)
-    vein = (off > z * stderr) & (off > min_share * contrast)
+    stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
+    vein = (off > z * stderr) & (off > min_share * np.abs(lump[i, j] - belt[i, j]))
     # a patch the lump surrounds (a vein's deep narrow mouth) is lump whatever its grey
     rim_lab = cv2.dilate(lab.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
     rim = (rim_lab > 0) & (lab == 0)
@@ -582,20 +637,21 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     scale = max(float(np.percentile(score, 95)), 1.0)
     cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
     k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
-    acc = cost[0].copy()
-    acc[np.abs(n) > 2.0] = np.inf               # the path starts and ends at the notches
+    m = n.size
+    start = np.abs(n) <= 2.0                    # the path starts and ends at the notches
+    acc = np.where(start, cost[0], np.inf)
     back = np.zeros(cost.shape, np.int32)
-    idx = np.arange(n.size)
+    pad = np.full(m + 2 * k, np.inf)
+    shifts = np.arange(-k, k + 1)
+    pen = (bend * np.abs(shifts))[:, None]
+    take = np.arange(m)[None, :] + shifts[:, None] + k       # (2k+1, m) into pad
     for i in range(1, t.size):
-        best, arg = acc.copy(), idx.copy()
-        for sh in range(1, k + 1):
-            pen = bend * sh
-            for cand, src in ((np.r_[acc[sh:] + pen, [np.inf] * sh], idx + sh),
-                              (np.r_[[np.inf] * sh, acc[:-sh] + pen], idx - sh)):
-                better = cand < best
-                best[better], arg[better] = cand[better], src[better]
-        acc, back[i] = best + cost[i], arg
-    acc[np.abs(n) > 2.0] = np.inf
+        pad[k:k + m] = acc
+        cand = pad[take] + pen
+        arg = np.argmin(cand, axis=0)
+        acc = cand[arg, np.arange(m)] + cost[i]
+        back[i] = np.arange(m) + shifts[arg]
+    acc[~start] = np.inf
     j = int(np.argmin(acc))
     path = np.empty(t.size)
     for i in range(t.size - 1, -1, -1):
@@ -605,7 +661,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
-                belt=None, band: float = 3.0) -> np.ndarray:
+                belt=None, band: float = 2.0) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
     the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
     finds in ``roi`` (the image), or along the straight line between the notches without
@@ -651,7 +707,7 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
         ts = np.arange(path.size, dtype=float)
         line = np.stack([xa + ts * dx / length - path * dy / length,
                          ya + ts * dy / length + path * dx / length], axis=1)
-        out = pieces_by_cut(out, line)
+        out[y0:y1, x0:x1] = pieces_by_cut(out[y0:y1, x0:x1], line - [x0, y0])
     return out
 
 
