@@ -114,34 +114,17 @@ def median_grey(image: np.ndarray) -> float:
 
 @dataclass
 class Coarse:
-    """One frame on the segmentation grid: ``small`` reduced grey, ``belt`` its belt grey
-    (model), ``lump`` the local grey of nearby lump interiors (belt grey where none) and
-    ``near`` how much interior is near (0–1), all (h, w) float32; ``mask`` (h, w) uint8
-    material (strong cut plus the weak cells next to it) and ``strong`` the strong cut, both
-    after the closing."""
+    """One frame on the segmentation grid: ``small`` reduced grey and ``belt`` its belt grey
+    (model), both (h, w) float32; ``mask`` (h, w) uint8 material (strong cut plus the weak
+    cells next to it) and ``strong`` the strong cut, both after the closing;
+    ``pixel_noise`` the belt's grey noise per full-resolution pixel."""
 
     small: np.ndarray
     belt: np.ndarray
-    lump: np.ndarray
-    near: np.ndarray
     mask: np.ndarray
     strong: np.ndarray
     scale: int
     pixel_noise: float = 2.0
-
-
-def lump_level(small: np.ndarray, mask: np.ndarray, belt: np.ndarray, sigma_cells: float = 3.0,
-               erode_cells: int = 2) -> np.ndarray:
-    """Local grey of lump interiors (mask eroded by ``erode_cells``, away from blurred
-    edges), Gaussian-averaged over ``sigma_cells`` cells; the belt grey where no lump is near.
-    Returns (level, weight of the interior near each cell)."""
-    import cv2
-    k = 2 * erode_cells + 1
-    interior = cv2.erode(mask, np.ones((k, k), np.uint8)).astype(np.float32) / 255.0
-    num = cv2.GaussianBlur(small * interior, (0, 0), sigma_cells)
-    den = cv2.GaussianBlur(interior, (0, 0), sigma_cells)
-    return (np.where(den > 1e-2, num / np.maximum(den, 1e-6), belt).astype(np.float32),
-            den.astype(np.float32))
 
 
 def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
@@ -231,9 +214,8 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     if s.close_cells:
         k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
         strong, mask = close_within(strong, k), close_within(mask, k)
-    lump, near = lump_level(small, strong, background.mean)
     noise = pixel_noise(image, mask, s.scale)
-    return Coarse(small, background.mean, lump, near, mask, strong, s.scale, noise), background
+    return Coarse(small, background.mean, mask, strong, s.scale, noise), background
 
 
 def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 32) -> float:
@@ -473,18 +455,22 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
     closed = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, disc, borderType=cv2.BORDER_CONSTANT,
                               borderValue=0)
-    outside = cv2.compare(refined, 0, cv2.CMP_EQ)
-    cand = cv2.bitwise_and(cv2.bitwise_and(_up(closed, scale, roi.shape), outside), grown)
+    out = np.zeros_like(refined)
+    new_cells = cv2.dilate(cv2.subtract(closed, cells), np.ones((3, 3), np.uint8))
+    if not cv2.countNonZero(new_cells):            # nothing the closing adds: no vein mouth
+        return out
+    bx, by, bw, bh = cv2.boundingRect(new_cells)   # work in the box of what it adds
+    X0, Y0 = bx * scale, by * scale
+    X1, Y1 = min(roi.shape[1], (bx + bw) * scale), min(roi.shape[0], (by + bh) * scale)
+    box = np.s_[Y0:Y1, X0:X1]
+    outside = cv2.compare(refined[box], 0, cv2.CMP_EQ)
+    up = _up(closed, scale, roi.shape)[box]
+    cand = cv2.bitwise_and(cv2.bitwise_and(up, outside), grown[box])
     # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
     cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    out = np.zeros_like(refined)
     if not cv2.countNonZero(cand):
         return out
-    x0, y0, w, h = cv2.boundingRect(cand)          # the patches' box (a few small patches)
-    x0, y0 = max(0, x0 - 1), max(0, y0 - 1)
-    x1, y1 = min(roi.shape[1], x0 + w + 2), min(roi.shape[0], y0 + h + 2)
-    box = np.s_[y0:y1, x0:x1]
-    out[box] = _vein_test(roi[box], refined[box], cand[box], (x0, y0), belt, lump, scale,
+    out[box] = _vein_test(roi[box], refined[box], cand, (X0, Y0), belt, lump, scale,
                           noise, z, min_share, enclosed)
     return out
 
