@@ -218,7 +218,7 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     return Coarse(small, background.mean, mask, strong, s.scale, noise), background
 
 
-def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 32) -> float:
+def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 64) -> float:
     """The belt's grey noise per pixel (std, grey levels): from the differences of pixels two
     apart along every ``every``-th row (every third pair), on belt cells away from material (``mask`` on the
     ``scale`` grid): sensor noise and the belt's fine grain, without its slow shading."""
@@ -298,7 +298,7 @@ def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
                sigma_cells: float = 4.0) -> np.ndarray:
     """The belt model ``belt`` (cells) corrected by this frame's belt around a region: the
     difference frame − model on the belt cells (``material`` (uint8) dilated by a cell left
-    out: blurred edges are not belt), averaged over ``sigma_cells`` and spread under the
+    out: blurred edges are not belt), averaged over a box ± ``sigma_cells`` and spread under the
     region. A learned model holds the mean over many frames of a moving belt; the belt under
     the camera now has its own shading (mottle, wear, wet patches) of a few grey levels, which
     a fractional edge measurement would otherwise read as lump."""
@@ -306,8 +306,9 @@ def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
     free = (cv2.dilate(material, np.ones((3, 3), np.uint8)) == 0).astype(np.float32)
     if free.sum() < 8:
         return belt
-    num = cv2.GaussianBlur((small - belt) * free, (0, 0), sigma_cells)
-    den = cv2.GaussianBlur(free, (0, 0), sigma_cells)
+    k = (2 * int(round(sigma_cells)) + 1,) * 2      # a box ≈ the Gaussian's width, cheaper
+    num = cv2.blur((small - belt) * free, k)
+    den = cv2.blur(free, k)
     return belt + np.where(den > 1e-3, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
 
 
@@ -323,12 +324,13 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
                 labels: np.ndarray, n: int, belt: np.ndarray, sigma_cells: float = 3.0,
                 erode_cells: int = 2) -> np.ndarray:
     """Local grey of each lump's interior over a region's cells (float32): per lump (coarse
-    ``labels`` 1…n), the Gaussian average (``sigma_cells``) of its interior cells
+    ``labels`` 1…n), the box average (± ``sigma_cells``) of its interior cells
     (``strong`` eroded by ``erode_cells``), its mean where no interior is near. Per lump, so
     that a dark and a light lump touching each keep their own grey up to the split."""
     import cv2
     kk = 2 * erode_cells + 1
     interior = cv2.erode(strong, np.ones((kk, kk), np.uint8)) > 0
+    box = (2 * int(round(sigma_cells)) + 1,) * 2
     out = belt.copy()
     for p in range(1, n + 1):
         own = labels == p
@@ -338,8 +340,8 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
         if not cells.any():
             continue
         w = cells.astype(np.float32)
-        num = cv2.GaussianBlur(small * w, (0, 0), sigma_cells)
-        den = cv2.GaussianBlur(w, (0, 0), sigma_cells)
+        num = cv2.blur(small * w, box)
+        den = cv2.blur(w, box)
         mean = float(small[cells].mean())
         out[own] = np.where(den > 0.05, num / np.maximum(den, 1e-6), mean)[own]
     return out.astype(np.float32)
