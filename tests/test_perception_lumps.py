@@ -123,16 +123,65 @@ def test_uneven_light_and_dark_belt_with_a_learned_background(name):
 def test_touching_pairs_are_split():
     from perception.render import conditions
     look = conditions("uneven")
+    model = _learned(look)
     pairs = split = 0
+    errors = []
     for seed in (120, 121):
         frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.3)
-        matches, _ = match_lumps(frame, detect_lumps(frame.image))
+        matches, _ = match_lumps(frame, detect_lumps(frame.image, background=model))
         hit = {m.truth.index for m in matches if m.truth is not None}
         for t in frame.lumps:
             if t.touching is not None and t.index < t.touching:
                 pairs += 1
                 split += t.index in hit and t.touching in hit
+        errors += [m.centroid_error_px for m in matches if m.truth is not None
+                   and not m.truth.cut and m.truth.touching is not None]
     assert pairs >= 3 and split == pairs
+    # the split follows the grey boundary between the two lumps (the straight line between
+    # the neck notches was off by up to 3 px)
+    assert len(errors) >= 6 and max(errors) <= 0.3
+
+
+def test_veins_reaching_the_outline_stay_lump():
+    import dataclasses
+
+    from perception.render import conditions
+    look = dataclasses.replace(conditions("uneven"), textured_fraction=1.0)
+    model = _learned(look)
+    errors = []
+    for seed in (120, 121):
+        frame = render_belt_frame(seed, 12, appearance=look)
+        matches, _ = match_lumps(frame, detect_lumps(frame.image, background=model))
+        errors += [m.centroid_error_px for m in matches if m.truth is not None
+                   and not m.truth.cut and m.truth.textured]
+    # veins close to the belt's grey that reach the outline cut notches out of a lump
+    # (errors up to 1.5 px before); the benchmark's p95 over veined lumps is in
+    # docs/bench-perception.md
+    assert len(errors) >= 8
+    assert np.median(errors) <= 0.2 and max(errors) <= 0.5
+
+
+def test_complete_lump_near_the_image_edge_is_not_flagged_border():
+    # issue-6 benchmark frame 17: a complete lump whose outline ends 5.6 px from the right
+    # edge. A closing that took the outside of the image as material filled the belt between
+    # it and the edge: flagged border, centroid 0.38 px off.
+    frame = render_belt_frame(17, 12)
+    matches, _ = match_lumps(frame, detect_lumps(frame.image))
+    m = next(m for m in matches if m.truth is not None and m.truth.index == 8)
+    assert not m.truth.cut and not m.lump.border
+    assert m.centroid_error_px <= 0.1
+
+
+def test_closing_does_not_grow_towards_the_image_edge():
+    from perception.lumps import close_within
+    mask = np.zeros((20, 20), np.uint8)
+    mask[5:15, 5:17] = 255                   # 3 px from the right edge
+    mask[5:15, 0:3] = 255                    # reaches the left edge
+    mask[9:11, 8:12] = 0                     # a hole
+    out = close_within(mask, np.ones((7, 7), np.uint8))
+    assert not out[:, 17:].any()             # not bridged to the right edge
+    assert out[5:15, 0].all()                # the region at the left edge keeps its pixels
+    assert out[9:11, 8:12].all()             # the hole is closed
 
 
 def test_split_region_two_discs_versus_one_irregular_lump():
