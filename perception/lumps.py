@@ -240,11 +240,20 @@ def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     background, plus ``mask`` itself: it bridges gaps inside the image but never grows a
     region towards the image edge (OpenCV's default border takes the outside as material for
     the erosion, so a closing there fills the belt between a lump and the edge and makes a
-    complete lump look cut). Regions that reach the edge keep their edge pixels."""
+    complete lump look cut). Near where a region already reaches the edge it is closed as if
+    it went on beyond it."""
     import cv2
     closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT,
                               borderValue=0)
-    return cv2.bitwise_or(closed, mask)
+    out = cv2.bitwise_or(closed, mask)
+    rim = mask.copy()
+    rim[1:-1, 1:-1] = 0
+    if cv2.countNonZero(rim):   # where a region already reaches the edge (a cut lump), the
+        # lump goes on beyond it: there the outside counts as the region, as it continues
+        near = cv2.dilate(rim, kernel, iterations=2)
+        out = cv2.bitwise_or(out, cv2.bitwise_and(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel),
+                                                  near))
+    return out
 
 
 def hysteresis(weak: np.ndarray, strong: np.ndarray, reach_cells: int) -> np.ndarray:
@@ -559,8 +568,9 @@ def membership(group: Group, part: np.ndarray, band_px: int) -> np.ndarray:
 def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
                  ) -> tuple[tuple[int, int], tuple[int, int]] | None:
     """The two deepest notches (x, y) of the joint outline of two touching lumps (``parts``
-    uint8 ∈ {0, 1, 2}, split to a cell) that lie within ``near_px`` of their dividing line:
-    where two outlines meet, the joint outline turns inwards on both sides of the contact.
+    uint8 ∈ {0, 1, 2}, split to a cell) that lie within ``near_px`` of their dividing line
+    (within 4 × ``near_px`` if fewer than two are that near): where two outlines meet, the
+    joint outline turns inwards on both sides of the contact.
     None if two such notches are not found."""
     import cv2
     contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -578,11 +588,16 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
     if not len(du):
         return None
     pts = outline.reshape(-1, 2)
-    notches = []
+    notches, wide = [], []
     for _s, _e, far, depth in defects.reshape(-1, 4):
         x, y = pts[far]
-        if np.min((du - x) ** 2 + (dv - y) ** 2) <= near_px ** 2:
+        d2 = np.min((du - x) ** 2 + (dv - y) ** 2)
+        if d2 <= near_px ** 2:
             notches.append((depth, int(x), int(y)))
+        elif d2 <= (4 * near_px) ** 2:
+            wide.append((depth, int(x), int(y)))
+    if len(notches) < 2:        # a long curved contact: the coarse split may lie far off it
+        notches += wide
     if len(notches) < 2:
         return None
     notches.sort(reverse=True)

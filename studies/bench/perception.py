@@ -66,6 +66,7 @@ def bench_fps(frames: int = 20, repeats: int = 5, lumps: int = LUMPS_PER_FRAME) 
             "median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
             "max_ms": float(t.max()), "fps_at_median": float(1e3 / np.median(t)),
             "cpu_median_ms": float(np.median(cpu_times)),
+            "cpu_p90_ms": float(np.percentile(cpu_times, 90)),
             "goal_ms": 44.0, "goal_met": bool(np.median(t) <= 44.0), "threads": note}
 
 
@@ -160,7 +161,9 @@ class BeltScore:
                    pairs_split=self.pairs_split,
                    split_fraction=self.pairs_split / max(self.pairs, 1),
                    median_ms=float(np.median(self.wall_ms)),
-                   cpu_median_ms=float(np.median(self.cpu_ms)))
+                   p90_ms=float(np.percentile(self.wall_ms, 90)),
+                   cpu_median_ms=float(np.median(self.cpu_ms)),
+                   cpu_p90_ms=float(np.percentile(self.cpu_ms, 90)))
         return out
 
 
