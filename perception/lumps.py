@@ -9,18 +9,24 @@ material near the belt's grey, glints, touching and veined lumps):
    belt's own spread per cell), or estimated from the frame alone.
 2. Material = cells whose grey differs from the belt's by more than the larger of
    ``contrast`` × the belt's grey (a ratio, so it holds under any light) and ``k_sigma`` ×
-   the belt's spread; dark and bright material both count. A closing (``close_cells``) joins
-   fragments of one lump torn apart by its veins; outer contours fill the holes glints and
-   veins leave.
+   the belt's spread; dark and bright material both count. A closing (``close_cells``,
+   :func:`close_within`: the outside of the image is belt, except next to a region that
+   already reaches the edge) joins fragments of one lump torn apart by its veins; outer
+   contours fill the holes glints and veins leave.
 3. Touching lumps (:func:`split_region`): peaks of the region's distance transform, merged
    when the ridge between them stays above ``split_saddle`` × the lower peak (one lump with
-   an irregular outline), else watershed between them.
-4. Each part is refined at full resolution (:func:`measure_region`): its edge re-cut at half
-   height between the local belt grey (the model) and the local lump grey; area and centroid
-   are the pixel moments of the result; equivalent radius sqrt(area/π); ``border`` if it comes
-   within ``border_margin_px`` of the image edge (its centroid is then that of the visible
-   part only). Touching lumps share the refined pixels by their coarse split (so the line
-   between them is placed to a cell, ``scale`` px).
+   an irregular outline), else split to the nearest marker.
+4. Each region is refined at full resolution (:func:`refine_group`): its edge re-cut at half
+   height between the local belt grey (the model corrected by this frame's belt around it,
+   :func:`local_belt`) and each lump's own grey (:func:`part_levels`, per pixel polarity);
+   veins that reach the outline are kept (:func:`vein_patches`: notches a 16 px closing
+   takes in whose grey is off the belt's by more than its noise allows, or which the lump
+   surrounds). A touching pair is re-split (:func:`cut_at_neck`) along the grey boundary
+   between the two neck notches (:func:`contact_path`), the belt wedges either side of the
+   contact left out (:func:`wedges`), each lump the piece the boundary cuts off
+   (:func:`pieces_by_cut`). Area and centroid are the pixel moments of the result;
+   equivalent radius sqrt(area/π); ``border`` if it comes within ``border_margin_px`` of the
+   image edge (its centroid is then that of the visible part only).
 5. Features for classification from the part's interior (away from the blurred edge) with the
    light taken out (grey divided by the belt model and times its median), see
    :data:`FEATURE_NAMES`.
@@ -65,7 +71,6 @@ class DetectorSettings:
     close_px: int = 3                # full-resolution closing of the refined outline
     vein_level: float = 0.12          # pixels past this fraction from belt to lump grey ...
     vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
-    band_px: int = 0                 # fractional membership within this of the outline (0: off)
     vein_close_px: float = 16.0      # veins reaching the outline: notches narrower than this
     vein_z: float = 5.0              # ... whose grey is this many standard errors off the belt
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
@@ -276,31 +281,16 @@ def _up(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
 @dataclass
 class Group:
     """A region of the coarse mask at full resolution: ``roi`` (the image under it), ``origin``
-    (x0, y0) px, ``refined`` (the half-height cut with veins and holes filled), ``edge`` (the
-    pixels the half-height cut itself took), ``core`` (the interior used for features),
-    ``belt_cells`` and ``lump_cells`` (float32: the local belt and lump greys on the grid,
-    ``belt`` and ``lump`` at each pixel) and
-    ``parts`` (uint8 labels 1…n_parts, one per lump; None for one lump) — all the ROI's
-    shape."""
+    (x0, y0) px, ``refined`` (the half-height cut with veins and holes filled), ``core`` (the
+    interior used for features) and ``parts`` (uint8 labels 1…n_parts, one per lump; None for
+    one lump) — all the ROI's shape."""
 
     roi: np.ndarray
     origin: tuple[int, int]
     refined: np.ndarray
-    edge: np.ndarray
     core: np.ndarray
-    belt_cells: np.ndarray
-    lump_cells: np.ndarray
-    scale: int
     parts: np.ndarray | None
     n_parts: int
-
-    @property
-    def belt(self) -> np.ndarray:
-        return _upsample(self.belt_cells, self.scale, self.roi.shape)
-
-    @property
-    def lump(self) -> np.ndarray:
-        return _upsample(self.lump_cells, self.scale, self.roi.shape)
 
 
 def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
@@ -432,7 +422,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
             for p in range(1, n + 1):
                 parts[(veins(cv2.compare(parts, p, cv2.CMP_EQ)) > 0) & (parts == 0)] = p
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
-    return Group(roi, (X0, Y0), refined, edge, core, belt_c, lump_c, sc, parts, n)
+    return Group(roi, (X0, Y0), refined, core, parts, n)
 
 
 def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
@@ -512,57 +502,6 @@ def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_shar
     vein |= on_lump > enclosed * np.maximum(rim_n, 1)
     vein[0] = False
     return (vein[lab] * 255).astype(np.uint8)
-
-
-def vein_mouths(added: np.ndarray, min_px: int = 30) -> np.ndarray:
-    """Of the pixels near the outline that the half-height cut left out but the lump's outline
-    takes in (``added``, uint8), those in patches of at least ``min_px`` (bool): where a vein
-    reaches the outline. Single pixels and short strings are the noise of the blurred edge
-    near half height, which count by their grey like the rest of the edge."""
-    import cv2
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(added, connectivity=8)
-    if n <= 1:
-        return np.zeros(added.shape, bool)
-    big = stats[:, cv2.CC_STAT_AREA] >= min_px
-    big[0] = False
-    return big[lab]
-
-
-def membership(group: Group, part: np.ndarray, band_px: int) -> np.ndarray:
-    """How much of each pixel of the ROI belongs to the lump ``part`` (uint8 mask, the lump's
-    pixels at the half-height cut with veins and holes filled), float32.
-
-    A pixel that the lump covers by a fraction f has the grey belt + f·(lump − belt) (the
-    image is linear in the light and blur spreads grey, it does not make or lose it), so
-    f = (I − belt) / (lump − belt) with the local belt and lump greys. Where the blurred edge
-    lies — from ``band_px`` − 1 px inside the half-height cut to ``band_px`` px outside it —
-    each pixel counts by f; deeper inside the lump counts 1, further out 0. Pixels the cut left
-    out but the lump's outline takes in where a vein reaches it (:func:`vein_mouths`) count 1.
-    Pixels next to another lump (touching) count by the split alone. f is bounded to
-    [−0.5, 1] outside (belt noise averages out, a glint does not count) and to 2 inside (a
-    lump's texture averages out); inside, a pixel beyond the belt's grey (f < 0: a glint on
-    the lump at its edge) cannot be a mix of belt and lump and counts 1.
-    """
-    import cv2
-    m = (part > 0).astype(np.float32)
-    f = cv2.divide(cv2.subtract(group.roi, group.belt, dtype=cv2.CV_32F),
-                   cv2.subtract(group.lump, group.belt))
-    ko = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band_px + 1,) * 2)
-    ki = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band_px - 1,) * 2)
-    outer = cv2.dilate(part, ko)
-    inner = cv2.subtract(part, cv2.erode(part, ki, borderType=cv2.BORDER_REPLICATE))
-    others = cv2.subtract(group.refined, part)
-    if cv2.countNonZero(others):
-        near_other = cv2.dilate(others, ko)
-        inner = cv2.subtract(inner, near_other)
-        outer = cv2.subtract(outer, near_other)
-    band_in = inner > 0
-    band_in[vein_mouths(cv2.bitwise_and(inner, cv2.subtract(part, group.edge)))] = False
-    band_out = cv2.subtract(outer, group.refined) > 0
-    fi = f[band_in]
-    m[band_in] = np.where(fi < 0.0, 1.0, np.minimum(fi, 2.0))
-    m[band_out] = np.clip(f[band_out], -0.5, 1.0)
-    return m
 
 
 def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
@@ -804,8 +743,6 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         mom = cv2.moments(part, binaryImage=True)
         if mom["m00"] < s.min_area_px:
             continue
-        if s.band_px:
-            mom = cv2.moments(membership(group, part, s.band_px))
         u, v = mom["m10"] / mom["m00"] + X0, mom["m01"] / mom["m00"] + Y0
         contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
