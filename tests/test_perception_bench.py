@@ -25,9 +25,10 @@ def test_frame_time_goal():
 
 
 def test_belt_goals_that_are_met():
-    # issue 13: lumps found, false lumps, touching pairs split, plain lumps' centroids. The
-    # centroid goal over *all* complete lumps (veined and touching ones too) is missed: see
-    # docs/bench-perception.md; it is not asserted here.
+    # issue 13: lumps found, false lumps, touching pairs split, plain lumps' centroids, and
+    # the centroid p95 over all complete lumps on the default and uneven belts. On the dark
+    # belt the centroid goal is missed for veined and touching lumps (docs/bench-perception.md):
+    # not asserted here; the frame-time goal with touching pairs is missed too.
     from studies.bench.perception import bench_belt
     result = bench_belt(frames=10)
     for name in ("default", "uneven", "dark"):
@@ -35,6 +36,8 @@ def test_belt_goals_that_are_met():
         assert r["found_fraction"] >= 0.99 and r["false_lumps"] == 0
         assert r["split_fraction"] >= 0.95
         assert r["plain_p95_px"] <= 0.3
+    for name in ("default", "uneven"):
+        assert result[name]["complete_p95_px"] <= 0.3
 
 
 def test_classifier_goals():
