@@ -457,22 +457,26 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     closed = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, disc, borderType=cv2.BORDER_CONSTANT,
                               borderValue=0)
     out = np.zeros_like(refined)
-    new_cells = cv2.dilate(cv2.subtract(closed, cells), np.ones((3, 3), np.uint8))
-    if not cv2.countNonZero(new_cells):            # nothing the closing adds: no vein mouth
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cv2.subtract(closed, cells),
+                                                        connectivity=8)
+    patches = [c for c in range(1, n) if stats[c, cv2.CC_STAT_AREA] >= 2]
+    if not patches:             # single cells the closing adds: the outline's pixel steps
         return out
-    bx, by, bw, bh = cv2.boundingRect(new_cells)   # work in the box of what it adds
-    X0, Y0 = bx * scale, by * scale
-    X1, Y1 = min(roi.shape[1], (bx + bw) * scale), min(roi.shape[0], (by + bh) * scale)
-    box = np.s_[Y0:Y1, X0:X1]
-    outside = cv2.compare(refined[box], 0, cv2.CMP_EQ)
-    up = _up(closed, scale, roi.shape)[box]
-    cand = cv2.bitwise_and(cv2.bitwise_and(up, outside), grown[box])
-    # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
-    cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    if not cv2.countNonZero(cand):
-        return out
-    out[box] = _vein_test(roi[box], refined[box], cand, (X0, Y0), belt, lump, scale,
-                          noise, z, min_share, enclosed)
+    up_all = _up(closed, scale, roi.shape)
+    for c in patches:           # each patch of cells the closing adds, in its own box
+        bx, by, bw, bh = stats[c, :4]
+        X0, Y0 = max(0, (bx - 1) * scale), max(0, (by - 1) * scale)
+        X1 = min(roi.shape[1], (bx + bw + 1) * scale)
+        Y1 = min(roi.shape[0], (by + bh + 1) * scale)
+        box = np.s_[Y0:Y1, X0:X1]
+        outside = cv2.compare(refined[box], 0, cv2.CMP_EQ)
+        cand = cv2.bitwise_and(cv2.bitwise_and(up_all[box], outside), grown[box])
+        # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
+        cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+        if cv2.countNonZero(cand):
+            found = _vein_test(roi[box], refined[box], cand, (X0, Y0), belt, lump, scale,
+                               noise, z, min_share, enclosed)
+            out[box] = cv2.bitwise_or(out[box], found)
     return out
 
 
