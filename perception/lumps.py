@@ -9,18 +9,24 @@ material near the belt's grey, glints, touching and veined lumps):
    belt's own spread per cell), or estimated from the frame alone.
 2. Material = cells whose grey differs from the belt's by more than the larger of
    ``contrast`` × the belt's grey (a ratio, so it holds under any light) and ``k_sigma`` ×
-   the belt's spread; dark and bright material both count. A closing (``close_cells``) joins
-   fragments of one lump torn apart by its veins; outer contours fill the holes glints and
-   veins leave.
+   the belt's spread; dark and bright material both count. A closing (``close_cells``,
+   :func:`close_within`: the outside of the image is belt, except next to a region that
+   already reaches the edge) joins fragments of one lump torn apart by its veins; outer
+   contours fill the holes glints and veins leave.
 3. Touching lumps (:func:`split_region`): peaks of the region's distance transform, merged
    when the ridge between them stays above ``split_saddle`` × the lower peak (one lump with
-   an irregular outline), else watershed between them.
-4. Each part is refined at full resolution (:func:`measure_region`): its edge re-cut at half
-   height between the local belt grey (the model) and the local lump grey; area and centroid
-   are the pixel moments of the result; equivalent radius sqrt(area/π); ``border`` if it comes
-   within ``border_margin_px`` of the image edge (its centroid is then that of the visible
-   part only). Touching lumps share the refined pixels by their coarse split (so the line
-   between them is placed to a cell, ``scale`` px).
+   an irregular outline), else split to the nearest marker.
+4. Each region is refined at full resolution (:func:`refine_group`): its edge re-cut at half
+   height between the local belt grey (the model corrected by this frame's belt around it,
+   :func:`local_belt`) and each lump's own grey (:func:`part_levels`, per pixel polarity);
+   veins that reach the outline are kept (:func:`vein_patches`: notches a 16 px closing
+   takes in whose grey is off the belt's by more than its noise allows, or which the lump
+   surrounds). A touching pair is re-split (:func:`cut_at_neck`) along the grey boundary
+   between the two neck notches (:func:`contact_path`), the belt wedges either side of the
+   contact left out (:func:`wedges`), each lump the piece the boundary cuts off
+   (:func:`pieces_by_cut`). Area and centroid are the pixel moments of the result;
+   equivalent radius sqrt(area/π); ``border`` if it comes within ``border_margin_px`` of the
+   image edge (its centroid is then that of the visible part only).
 5. Features for classification from the part's interior (away from the blurred edge) with the
    light taken out (grey divided by the belt model and times its median), see
    :data:`FEATURE_NAMES`.
@@ -65,6 +71,8 @@ class DetectorSettings:
     close_px: int = 3                # full-resolution closing of the refined outline
     vein_level: float = 0.12          # pixels past this fraction from belt to lump grey ...
     vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
+    vein_close_px: float = 16.0      # veins reaching the outline: notches narrower than this
+    vein_z: float = 5.0              # ... whose grey is this many standard errors off the belt
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     belt_level: float | None = None  # a fixed belt grey instead of the background model
 
@@ -111,33 +119,17 @@ def median_grey(image: np.ndarray) -> float:
 
 @dataclass
 class Coarse:
-    """One frame on the segmentation grid: ``small`` reduced grey, ``belt`` its belt grey
-    (model), ``lump`` the local grey of nearby lump interiors (belt grey where none) and
-    ``near`` how much interior is near (0–1), all (h, w) float32; ``mask`` (h, w) uint8
-    material (strong cut plus the weak cells next to it) and ``strong`` the strong cut, both
-    after the closing."""
+    """One frame on the segmentation grid: ``small`` reduced grey and ``belt`` its belt grey
+    (model), both (h, w) float32; ``mask`` (h, w) uint8 material (strong cut plus the weak
+    cells next to it) and ``strong`` the strong cut, both after the closing;
+    ``pixel_noise`` the belt's grey noise per full-resolution pixel."""
 
     small: np.ndarray
     belt: np.ndarray
-    lump: np.ndarray
-    near: np.ndarray
     mask: np.ndarray
     strong: np.ndarray
     scale: int
-
-
-def lump_level(small: np.ndarray, mask: np.ndarray, belt: np.ndarray, sigma_cells: float = 3.0,
-               erode_cells: int = 2) -> np.ndarray:
-    """Local grey of lump interiors (mask eroded by ``erode_cells``, away from blurred
-    edges), Gaussian-averaged over ``sigma_cells`` cells; the belt grey where no lump is near.
-    Returns (level, weight of the interior near each cell)."""
-    import cv2
-    k = 2 * erode_cells + 1
-    interior = cv2.erode(mask, np.ones((k, k), np.uint8)).astype(np.float32) / 255.0
-    num = cv2.GaussianBlur(small * interior, (0, 0), sigma_cells)
-    den = cv2.GaussianBlur(interior, (0, 0), sigma_cells)
-    return (np.where(den > 1e-2, num / np.maximum(den, 1e-6), belt).astype(np.float32),
-            den.astype(np.float32))
+    pixel_noise: float = 2.0
 
 
 def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
@@ -212,7 +204,6 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
                    background: BeltBackground | None) -> tuple[Coarse, BeltBackground]:
     """Reduce the frame, get the belt model, cut material, close. Returns the coarse frame and
     the model used (estimated from this frame when ``background`` is None)."""
-    import cv2
     small = reduce(image, s.scale)
     if s.belt_level is not None:
         h, w = small.shape
@@ -227,10 +218,47 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     mask = hysteresis(weak, strong, s.weak_reach_cells)
     if s.close_cells:
         k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
-        strong = cv2.morphologyEx(strong, cv2.MORPH_CLOSE, k)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
-    lump, near = lump_level(small, strong, background.mean)
-    return Coarse(small, background.mean, lump, near, mask, strong, s.scale), background
+        strong, mask = close_within(strong, k), close_within(mask, k)
+    noise = pixel_noise(image, mask, s.scale)
+    return Coarse(small, background.mean, mask, strong, s.scale, noise), background
+
+
+def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 64) -> float:
+    """The belt's grey noise per pixel (std, grey levels): from the differences of pixels two
+    apart along every ``every``-th row (every third pair), on belt cells away from material (``mask`` on the
+    ``scale`` grid): sensor noise and the belt's fine grain, without its slow shading."""
+    import cv2
+    rows = image[::every].astype(np.int16)
+    d = rows[:, 2::3] - rows[:, :-2:3]
+    free = cv2.dilate(mask, np.ones((5, 5), np.uint8)) == 0
+    cell_rows = np.minimum(np.arange(0, image.shape[0], every) // scale, mask.shape[0] - 1)
+    cols = np.minimum(np.arange(d.shape[1]) * 3 // scale, mask.shape[1] - 1)
+    use = free[cell_rows][:, cols]
+    if use.sum() < 100:
+        return 2.0
+    dd = d[use].astype(np.float32)
+    return float(1.4826 * np.median(np.abs(dd - np.median(dd))) / np.sqrt(2.0))
+
+
+def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """Morphological closing of ``mask`` (uint8) that treats the outside of the image as
+    background, plus ``mask`` itself: it bridges gaps inside the image but never grows a
+    region towards the image edge (OpenCV's default border takes the outside as material for
+    the erosion, so a closing there fills the belt between a lump and the edge and makes a
+    complete lump look cut). Near where a region already reaches the edge it is closed as if
+    it went on beyond it."""
+    import cv2
+    closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+    out = cv2.bitwise_or(closed, mask)
+    rim = mask.copy()
+    rim[1:-1, 1:-1] = 0
+    if cv2.countNonZero(rim):   # where a region already reaches the edge (a cut lump), the
+        # lump goes on beyond it: there the outside counts as the region, as it continues
+        near = cv2.dilate(rim, kernel, iterations=2)
+        out = cv2.bitwise_or(out, cv2.bitwise_and(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel),
+                                                  near))
+    return out
 
 
 def hysteresis(weak: np.ndarray, strong: np.ndarray, reach_cells: int) -> np.ndarray:
@@ -253,9 +281,9 @@ def _up(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
 @dataclass
 class Group:
     """A region of the coarse mask at full resolution: ``roi`` (the image under it), ``origin``
-    (x0, y0) px, ``refined`` (the half-height cut), ``core`` (the interior used for features)
-    and ``parts`` (uint8 labels 1…n_parts, one per lump; None for one lump) — all the ROI's
-    shape."""
+    (x0, y0) px, ``refined`` (the half-height cut with veins and holes filled), ``core`` (the
+    interior used for features) and ``parts`` (uint8 labels 1…n_parts, one per lump; None for
+    one lump) — all the ROI's shape."""
 
     roi: np.ndarray
     origin: tuple[int, int]
@@ -263,6 +291,71 @@ class Group:
     core: np.ndarray
     parts: np.ndarray | None
     n_parts: int
+
+
+def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
+               sigma_cells: float = 4.0) -> np.ndarray:
+    """The belt model ``belt`` (cells) corrected by this frame's belt around a region: the
+    difference frame − model on the belt cells (``material`` (uint8) dilated by a cell left
+    out: blurred edges are not belt), averaged over a box ± ``sigma_cells`` and spread under the
+    region. A learned model holds the mean over many frames of a moving belt; the belt under
+    the camera now has its own shading (mottle, wear, wet patches) of a few grey levels, which
+    a fractional edge measurement would otherwise read as lump."""
+    import cv2
+    free = (cv2.dilate(material, np.ones((3, 3), np.uint8)) == 0).astype(np.float32)
+    if free.sum() < 8:
+        return belt
+    k = (2 * int(round(sigma_cells)) + 1,) * 2      # a box ≈ the Gaussian's width, cheaper
+    num = cv2.blur((small - belt) * free, k)
+    den = cv2.blur(free, k)
+    return belt + np.where(den > 1e-3, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+
+
+def _upsample(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
+    """Cells (float32) → pixels, bilinear between cell centres, cropped to ``shape``."""
+    import cv2
+    h, w = cells.shape
+    return cv2.resize(cells, (w * scale, h * scale),
+                      interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+
+
+def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
+                labels: np.ndarray, n: int, belt: np.ndarray, sigma_cells: float = 3.0,
+                erode_cells: int = 2) -> np.ndarray:
+    """Local grey of each lump's interior over a region's cells (float32): per lump (coarse
+    ``labels`` 1…n), the box average (± ``sigma_cells``) of its interior cells
+    (``strong`` eroded by ``erode_cells``), its mean where no interior is near. Per lump, so
+    that a dark and a light lump touching each keep their own grey up to the split."""
+    import cv2
+    kk = 2 * erode_cells + 1
+    interior = cv2.erode(strong, np.ones((kk, kk), np.uint8)) > 0
+    box = (2 * int(round(sigma_cells)) + 1,) * 2
+    out = belt.copy()
+    for p in range(1, n + 1):
+        own = labels == p
+        cells = interior & own
+        if not cells.any():
+            cells = (strong > 0) & own if ((strong > 0) & own).any() else own & (region > 0)
+        if not cells.any():
+            continue
+        w = cells.astype(np.float32)
+        num = cv2.blur(small * w, box)
+        den = cv2.blur(w, box)
+        mean = float(small[cells].mean())
+        out[own] = np.where(den > 0.05, num / np.maximum(den, 1e-6), mean)[own]
+    return out.astype(np.float32)
+
+
+def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
+    """Pixels (uint8 mask) past ``level`` (uint8) towards the lump: darker than it where the
+    lump is darker than the belt (``darker``: uint8 mask, or True / False for all), lighter
+    elsewhere."""
+    import cv2
+    if darker is True or darker is False:
+        return cv2.compare(roi, level, cv2.CMP_LT if darker else cv2.CMP_GT)
+    lt = cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_LT), darker)
+    return cv2.bitwise_or(lt, cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_GT),
+                                              cv2.bitwise_not(darker)))
 
 
 def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
@@ -287,52 +380,141 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     X1, Y1 = W if x1 == ws else x1 * sc, H if y1 == hs else y1 * sc
     roi = image[Y0:Y1, X0:X1]
     shape = roi.shape
-    belt_c, lump_c = coarse.belt[y0:y1, x0:x1], coarse.lump[y0:y1, x0:x1]
-    inside = region > 0
-    strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
     small_c = coarse.small[y0:y1, x0:x1]
-    level = float(np.mean(small_c[strong > 0])) if strong.any() else float(np.mean(small_c[inside]))
-    lump_c = np.where(coarse.near[y0:y1, x0:x1] > 0.05, lump_c, level)   # far from an interior
-    darker = float(np.mean(lump_c[inside] - belt_c[inside])) < 0
-    cut_c = np.clip(np.rint(0.5 * (belt_c + lump_c)), 0, 255).astype(np.uint8)
-    cut = cv2.resize(cut_c, (region.shape[1] * sc, region.shape[0] * sc),
-                     interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+    belt_c = local_belt(small_c, coarse.belt[y0:y1, x0:x1], coarse.mask[y0:y1, x0:x1])
+    strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
+    labels_c, n = split_region(region, s.split_saddle)
+    lump_c = part_levels(small_c, strong, region, labels_c, n, belt_c)
+    darker_c = cv2.compare(lump_c, belt_c, cv2.CMP_LT)         # per cell: both polarities
+    n_dark = cv2.countNonZero(darker_c)
+    darker = (True if n_dark == darker_c.size else False if n_dark == 0
+              else _up(darker_c, sc, shape))
+    cut = _resize_u8(0.5 * (belt_c + lump_c), sc, shape)
     grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
-    op = cv2.CMP_LT if darker else cv2.CMP_GT
-    edge = cv2.bitwise_and(cv2.compare(roi, cut, op), grown)
+    edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
-        faint_c = belt_c + s.vein_level * (lump_c - belt_c)
-        faint_c = np.clip(np.rint(faint_c), 0, 255).astype(np.uint8)
-        faint = cv2.resize(faint_c, (region.shape[1] * sc, region.shape[0] * sc),
-                           interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+        faint = _resize_u8(belt_c + s.vein_level * (lump_c - belt_c), sc, shape)
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
-        veins = cv2.erode(cv2.bitwise_and(cv2.compare(roi, faint, op), grown), kv)
+        veins = cv2.erode(cv2.bitwise_and(beyond(roi, faint, darker), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
         refined = cv2.bitwise_or(refined, veins)
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
-        refined = cv2.bitwise_and(cv2.morphologyEx(refined, cv2.MORPH_CLOSE, kc), grown)
+        refined = cv2.bitwise_and(close_within(refined, kc), grown)
+    veins = None
+    if s.vein_close_px:
+        def veins(mask):
+            return vein_patches(roi, mask, grown, belt_c, lump_c, sc, coarse.pixel_noise,
+                                s.vein_close_px, s.vein_z)
+    if veins is not None and n == 1:
+        refined = cv2.bitwise_or(refined, veins(refined))
     refined = fill_holes(refined)
-    labels_c, n = split_region(region, s.split_saddle)
     parts = None
     if n > 1:
         parts = _up(labels_c.astype(np.uint8), sc, shape)
         parts[refined == 0] = 0
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc)
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, _upsample(belt_c, sc, shape))
+        if veins is not None:      # per lump: the wedge between two lumps is no vein of one
+            for p in range(1, n + 1):
+                parts[(veins(cv2.compare(parts, p, cv2.CMP_EQ)) > 0) & (parts == 0)] = p
+            refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
 
-def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, band: float = 3.0
-                ) -> np.ndarray:
-    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split along the
-    straight line between the two deepest notches of their joint outline that lie within
-    ``near_px`` of the coarse dividing line (where two outlines meet, the joint outline turns
-    inwards on both sides of the contact): pixels within ``band`` × ``near_px`` of that
-    segment go to the lump on their side of it. Unchanged if two such notches are not found."""
+def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
+    """Cells (float) → uint8 pixels, bilinear between cell centres, cropped to ``shape``."""
+    import cv2
+    c = np.clip(np.rint(cells), 0, 255).astype(np.uint8)
+    h, w = c.shape
+    return cv2.resize(c, (w * scale, h * scale), interpolation=cv2.INTER_LINEAR)[:shape[0],
+                                                                                 :shape[1]]
+
+
+def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
+                 lump: np.ndarray, scale: int, noise: float, radius_px: float, z: float,
+                 min_share: float = 0.04, enclosed: float = 0.75) -> np.ndarray:
+    """Veins that reach a lump's outline (uint8 mask): patches a closing of the outline with
+    a disc of ``radius_px`` takes in (a notch whose mouth is narrower than the disc: a lump's
+    outline is smooth at that scale; the closing is done on the ``scale`` grid), the cut left
+    out, at least a few pixels thick, and whose mean grey is not the belt's: off it (either
+    way: a vein on a shaded part of a lump can be lighter than the belt) by more than ``z``
+    standard errors of the belt's pixel ``noise`` and by ``min_share`` of the contrast
+    (``belt``, ``lump``: greys on the grid). Belt in a concave bay of the outline, or in the
+    wedge between two touching lumps, has the belt's grey and stays out; a vein near the
+    belt's grey is told from it by averaging over its many pixels. A patch whose rim lies on
+    the lump for more than ``enclosed`` of its length (a deep notch with a narrow mouth) is
+    lump whatever its grey."""
+    import cv2
+    hc, wc = belt.shape
+    cells = cv2.resize(refined, (wc, hc), interpolation=cv2.INTER_AREA)
+    cells = cv2.compare(cells, 127, cv2.CMP_GT)
+    r = max(1, int(round(radius_px / scale)))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+    closed = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, disc, borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+    out = np.zeros_like(refined)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cv2.subtract(closed, cells),
+                                                        connectivity=8)
+    patches = [c for c in range(1, n) if stats[c, cv2.CC_STAT_AREA] >= 2]
+    if not patches:             # single cells the closing adds: the outline's pixel steps
+        return out
+    up_all = _up(closed, scale, roi.shape)
+    for c in patches:           # each patch of cells the closing adds, in its own box
+        bx, by, bw, bh = stats[c, :4]
+        X0, Y0 = max(0, (bx - 1) * scale), max(0, (by - 1) * scale)
+        X1 = min(roi.shape[1], (bx + bw + 1) * scale)
+        Y1 = min(roi.shape[0], (by + bh + 1) * scale)
+        box = np.s_[Y0:Y1, X0:X1]
+        outside = cv2.compare(refined[box], 0, cv2.CMP_EQ)
+        cand = cv2.bitwise_and(cv2.bitwise_and(up_all[box], outside), grown[box])
+        # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
+        cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+        if cv2.countNonZero(cand):
+            found = _vein_test(roi[box], refined[box], cand, (X0, Y0), belt, lump, scale,
+                               noise, z, min_share, enclosed)
+            out[box] = cv2.bitwise_or(out[box], found)
+    return out
+
+
+def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_share, enclosed):
+    """The tests of :func:`vein_patches` on its candidate patches ``cand`` (uint8) in a box
+    of the ROI at ``origin``; the accepted patches as uint8."""
+    import cv2
+    hc, wc = belt.shape
+    n, lab, stats, centres = cv2.connectedComponentsWithStats(cand, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(refined)
+    centres = centres + origin
+    flat = lab.ravel()
+    count = np.maximum(stats[:, cv2.CC_STAT_AREA].astype(float), 1.0)
+    mean = np.bincount(flat, roi.ravel().astype(float), minlength=n) / count
+    i = np.clip((centres[:, 1] // scale).astype(int), 0, hc - 1)
+    j = np.clip((centres[:, 0] // scale).astype(int), 0, wc - 1)
+    off = np.abs(mean - belt[i, j])
+    # neighbouring pixels share the blur: ≈ 4 pixels per independent sample
+    stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
+    vein = (off > z * stderr) & (off > min_share * np.abs(lump[i, j] - belt[i, j]))
+    # a patch the lump surrounds (a vein's deep narrow mouth) is lump whatever its grey
+    rim_lab = cv2.dilate(lab.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
+    rim = (rim_lab > 0) & (lab == 0)
+    on_lump = np.bincount(rim_lab[rim], (refined[rim] > 0).astype(float), minlength=n)
+    rim_n = np.bincount(rim_lab[rim], minlength=n)
+    vein |= on_lump > enclosed * np.maximum(rim_n, 1)
+    vein[0] = False
+    return (vein[lab] * 255).astype(np.uint8)
+
+
+def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
+                 ) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """The two deepest notches (x, y) of the joint outline of two touching lumps (``parts``
+    uint8 ∈ {0, 1, 2}, split to a cell) that lie within ``near_px`` of their dividing line
+    (within 4 × ``near_px`` if fewer than two are that near): where two outlines meet, the
+    joint outline turns inwards on both sides of the contact.
+    None if two such notches are not found."""
     import cv2
     contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     outline = max(contours, key=len)
@@ -340,45 +522,185 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, band: fl
     try:
         defects = cv2.convexityDefects(outline, hull)
     except cv2.error:
-        return parts
+        return None
     if defects is None or len(defects) < 2:
-        return parts
+        return None
     k3 = np.ones((3, 3), np.uint8)
     divide = (parts == 1) & (cv2.dilate((parts == 2).astype(np.uint8), k3) > 0)
     dv, du = np.nonzero(divide)
     if not len(du):
-        return parts
+        return None
     pts = outline.reshape(-1, 2)
-    notches = []
+    notches, wide = [], []
     for _s, _e, far, depth in defects.reshape(-1, 4):
         x, y = pts[far]
-        if np.min((du - x) ** 2 + (dv - y) ** 2) <= near_px ** 2:
+        d2 = np.min((du - x) ** 2 + (dv - y) ** 2)
+        if d2 <= near_px ** 2:
             notches.append((depth, int(x), int(y)))
+        elif d2 <= (4 * near_px) ** 2:
+            wide.append((depth, int(x), int(y)))
+    if len(notches) < 2:        # a long curved contact: the coarse split may lie far off it
+        notches += wide
     if len(notches) < 2:
-        return parts
+        return None
     notches.sort(reverse=True)
-    (_, xa, ya), (_, xb, yb) = notches[:2]
-    # pixels near the segment between the notches go to the side of its line
-    # they lie on; each side is the lump most of its pixels already belong to
+    return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
+
+
+def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
+                 step: float = 0.5, level_px: float = 6.0, bend: float = 0.3):
+    """Where the boundary between two touching lumps runs, as offsets (px) from the segment
+    a → b (the two neck notches), one per px along it: the smooth path between the notches
+    along which the grey is furthest from both lumps' greys — the belt showing through a gap
+    (a valley between two lumps on the same side of the belt) or the middle of the step from
+    one lump's grey to the other's — by dynamic programming (slope ≤ 1, each ``step`` of
+    sideways shift costs ``bend`` (in units of a strong boundary sample), so texture next to
+    the boundary does not pull the path off it; a weak pull towards the straight line where
+    the image says nothing: two lumps of one grey in full contact).
+    The lumps' greys are the medians of the samples ≥ ``level_px`` either side of the line;
+    samples (median-filtered) beyond both them and ``belt_grey`` are no boundary (glints).
+    Returns (offsets, (grey on the right, grey on the left))."""
+    import cv2
+    (xa, ya), (xb, yb) = a, b
+    d = np.array([xb - xa, yb - ya], float)
+    length = float(np.hypot(*d))
+    if length < 2:
+        return np.zeros(max(1, int(length) + 1)), None
+    d /= length
+    nrm = np.array([-d[1], d[0]])
+    t = np.arange(0.0, length + 1e-9, 1.0)
+    n = np.arange(-half_px, half_px + 1e-9, step)
+    map_x = (xa + t[:, None] * d[0] + n[None, :] * nrm[0]).astype(np.float32)
+    map_y = (ya + t[:, None] * d[1] + n[None, :] * nrm[1]).astype(np.float32)
+    strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    grey = cv2.medianBlur(strip, 5).astype(np.float32)   # glints and grain out, a gap stays
+    lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
+    level_lo, level_hi = float(np.median(lo)), float(np.median(hi))
+    score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
+    ends = sorted((level_lo, level_hi, belt_grey)) if belt_grey is not None else None
+    if ends is not None:        # a boundary pixel mixes belt and lumps: not beyond them
+        score[(grey < ends[0]) | (grey > ends[2])] = 0.0
+    scale = max(float(np.percentile(score, 95)), 1.0)
+    cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
+    k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
+    m = n.size
+    start = np.abs(n) <= 2.0                    # the path starts and ends at the notches
+    acc = np.where(start, cost[0], np.inf)
+    back = np.zeros(cost.shape, np.int32)
+    pad = np.full(m + 2 * k, np.inf)
+    shifts = np.arange(-k, k + 1)
+    pen = (bend * np.abs(shifts))[:, None]
+    take = np.arange(m)[None, :] + shifts[:, None] + k       # (2k+1, m) into pad
+    for i in range(1, t.size):
+        pad[k:k + m] = acc
+        cand = pad[take] + pen
+        arg = np.argmin(cand, axis=0)
+        acc = cand[arg, np.arange(m)] + cost[i]
+        back[i] = np.arange(m) + shifts[arg]
+    acc[~start] = np.inf
+    j = int(np.argmin(acc))
+    path = np.empty(t.size)
+    for i in range(t.size - 1, -1, -1):
+        path[i] = n[j]
+        j = back[i, j]
+    return path, (level_lo, level_hi)
+
+
+def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
+                belt=None, band: float = 2.0) -> np.ndarray:
+    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
+    the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
+    finds in ``roi`` (the image), or along the straight line between the notches without
+    one. Pixels within ``band`` × ``near_px`` of the segment between the notches go to the
+    lump on their side of it; each side is the lump most of its pixels already belong to.
+    There, the wedges of belt either side of the contact (:func:`wedges`; pixels nearer the
+    belt's grey ``belt`` (float32) than half way to either lump's), which the closing and the
+    coarse interior take in, are left out. Unchanged if two notches are not found."""
+    notches = neck_notches(refined, parts, near_px)
+    if notches is None:
+        return parts
+    (xa, ya), (xb, yb) = notches
+    path, levels = np.zeros(2), None
+    if roi is not None:
+        mid = belt[(ya + yb) // 2, (xa + xb) // 2] if belt is not None else None
+        path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
     h, w = parts.shape
     reach = band * near_px
     x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
     y0, y1 = max(0, min(ya, yb) - int(reach)), min(h, max(ya, yb) + int(reach) + 1)
     v, u = np.mgrid[y0:y1, x0:x1]
     dx, dy = float(xb - xa), float(yb - ya)
-    length2 = max(dx * dx + dy * dy, 1.0)
-    t = np.clip(((u - xa) * dx + (v - ya) * dy) / length2, 0.0, 1.0)
+    length = max(float(np.hypot(dx, dy)), 1.0)
+    along = ((u - xa) * dx + (v - ya) * dy) / length
+    t = np.clip(along / length, 0.0, 1.0)
     near = (u - xa - t * dx) ** 2 + (v - ya - t * dy) ** 2 <= reach ** 2
     window = parts[y0:y1, x0:x1]
     near &= window > 0
-    side = (dx * (v - ya) - dy * (u - xa)) > 0
+    offset = (dx * (v - ya) - dy * (u - xa)) / length          # + to the left of a → b
+    boundary = np.interp(along, np.arange(path.size, dtype=float), path)
+    side = offset > boundary
     out = parts.copy()
     for s_ in (True, False):
         sel = near & (side == s_)
         if sel.any():
             votes = np.bincount(window[sel], minlength=3)[1:]
             out[y0:y1, x0:x1][sel] = 1 + int(np.argmax(votes))
+    if belt is not None and levels is not None:     # the belt wedges next to the boundary
+        b = belt[y0:y1, x0:x1]
+        half = 0.5 * np.minimum(np.abs(levels[0] - b), np.abs(levels[1] - b))
+        belt_like = near & (np.abs(roi[y0:y1, x0:x1].astype(np.float32) - b) < half)
+        out[y0:y1, x0:x1][wedges(belt_like, out[y0:y1, x0:x1], refined[y0:y1, x0:x1])] = 0
+        ts = np.arange(path.size, dtype=float)
+        line = np.stack([xa + ts * dx / length - path * dy / length,
+                         ya + ts * dy / length + path * dx / length], axis=1)
+        out[y0:y1, x0:x1] = pieces_by_cut(out[y0:y1, x0:x1], line - [x0, y0])
     return out
+
+
+def pieces_by_cut(parts: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}) relabelled as the two pieces their
+    boundary ``line`` ((M, 2) px, between the neck notches) cuts their joint outline into,
+    once the belt wedges are out: beyond the notches a straight split goes astray (along the
+    wedge a lump's edge may lie on the other's side of the line), connectivity does not. Each
+    piece becomes the lump most of its pixels belong to; the line's own pixels keep their
+    labels. Unchanged unless the cut leaves exactly two large pieces."""
+    import cv2
+    cut = np.zeros(parts.shape, np.uint8)
+    cv2.polylines(cut, [np.rint(line).astype(np.int32).reshape(-1, 1, 2)], False, 1, 1)
+    body = ((parts > 0) & (cut == 0)).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(body, connectivity=4)
+    if n < 3:
+        return parts
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
+    if stats[order[1], cv2.CC_STAT_AREA] < 0.1 * stats[order[0], cv2.CC_STAT_AREA]:
+        return parts
+    out = parts.copy()
+    for comp in order[:2]:
+        sel = lab == comp
+        out[sel] = 1 + int(np.argmax(np.bincount(parts[sel], minlength=3)[1:]))
+    if len(set(out[lab == c].flat[0] for c in order[:2])) < 2:
+        return parts
+    return out
+
+
+def wedges(belt_like: np.ndarray, parts: np.ndarray, refined: np.ndarray) -> np.ndarray:
+    """Of the belt-grey pixels ``belt_like`` (bool) inside two touching lumps' joint outline
+    (``refined`` uint8, ``parts`` ∈ {0, 1, 2}), the patches that border both lumps and the
+    belt outside (bool): a notch between two lumps is belt; a notch in one lump, which borders
+    that lump only, is a vein."""
+    import cv2
+    n, lab = cv2.connectedComponents(belt_like.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(belt_like.shape, bool)
+    k = np.ones((3, 3), np.uint8)
+    ok = np.ones(n, bool)
+    ok[0] = False
+    for region in ((parts == 1) & ~belt_like, (parts == 2) & ~belt_like, refined == 0):
+        grown = cv2.dilate(region.astype(np.uint8), k) > 0
+        touches = np.zeros(n, bool)
+        touches[np.unique(lab[grown])] = True
+        ok &= touches
+    return ok[lab]
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
