@@ -1,5 +1,5 @@
-"""Classification of detected lumps from grey-level and texture features, with an
-out-of-distribution test.
+"""Classification of detected lumps from grey-level and texture features (and colour features
+where the camera sees colour), with an out-of-distribution test.
 
 A classifier is any object with ``classify(features) -> (labels, scores)``: ``features`` is
 (N, F) float with columns :data:`perception.lumps.FEATURE_NAMES`, ``labels`` a list of N class
@@ -15,6 +15,13 @@ class than ``ood_quantile`` (99.5 %) of that class's own training lumps gets the
 ``unknown`` (its score is then the share of the nearest class's training lumps that lie even
 further: ≈ 0), instead of a confident label; otherwise the label is the most probable class and
 the score its posterior probability.
+
+A model records the features it uses (``feature_names``): the detector's grey-level and
+texture features :data:`perception.lumps.FEATURE_NAMES`, optionally followed by the colour
+features :data:`perception.colour.COLOUR_FEATURE_NAMES` (computed from the colour image around
+each detected lump, :func:`classify_lumps`). A colour model cannot classify a grey image
+(:class:`FeatureMismatch`); a grey model given a colour image uses its grey (the features it
+was trained on) and says so in the log.
 
 The default model, :func:`default_classifier`, is trained on rendered frames of every named
 condition of :func:`perception.render.conditions` by ``python -m studies.bench.perception
@@ -33,9 +40,13 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from perception.colour import COLOUR_FEATURE_NAMES
 from perception.lumps import FEATURE_NAMES
 
 log = logging.getLogger(__name__)
+
+GREY_FEATURES = FEATURE_NAMES
+COLOUR_FEATURES = FEATURE_NAMES + COLOUR_FEATURE_NAMES
 
 DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "lump_classifier.json"
 MODEL_FORMAT = "sortcal-lump-classifier/2"
@@ -69,9 +80,11 @@ class GaussianClassifier:
 
     @classmethod
     def fit(cls, features: np.ndarray, labels: Sequence[str], *, equal_priors: bool = True,
-            ridge: float = 1e-6, ood_quantile: float = 0.995) -> "GaussianClassifier":
+            ridge: float = 1e-6, ood_quantile: float = 0.995,
+            feature_names: tuple[str, ...] | None = None) -> "GaussianClassifier":
         """Fit on (N, F) features and N labels. ``ridge`` × each feature's variance is added to
-        each covariance diagonal to keep it invertible."""
+        each covariance diagonal to keep it invertible. ``feature_names``: the grey features
+        (6 columns) or the grey and colour features (10), by default told by F."""
         X = np.asarray(features, float)
         y = np.asarray(labels)
         classes = tuple(sorted(set(y.tolist())))
@@ -91,8 +104,13 @@ class GaussianClassifier:
             counts.append(len(Xc))
         priors = (np.full(len(classes), 1.0 / len(classes)) if equal_priors
                   else np.asarray(counts, float) / sum(counts))
+        names = feature_names or (COLOUR_FEATURES if X.shape[1] == len(COLOUR_FEATURES)
+                                  else GREY_FEATURES)
+        if len(names) != X.shape[1]:
+            raise ValueError(f"{X.shape[1]} feature columns for {len(names)} feature names")
         model = cls(classes, np.array(means), np.array(covs), priors,
-                    np.zeros((len(classes), 101)), np.zeros(len(classes)), ood_quantile)
+                    np.zeros((len(classes), 101)), np.zeros(len(classes)), ood_quantile,
+                    tuple(names))
         d2 = model.mahalanobis2(X)
         for k, c in enumerate(classes):
             own = d2[y == c, k]
@@ -137,6 +155,10 @@ class GaussianClassifier:
         scores = np.where(outside, self.typicality(d2)[rows, nearest], np.exp(logp[rows, best]))
         return labels, scores
 
+    @property
+    def uses_colour(self) -> bool:
+        return uses_colour(self)
+
     def to_dict(self) -> dict:
         return {"format": MODEL_FORMAT, "kind": "gaussian-qda",
                 "classes": list(self.classes), "feature_names": list(self.feature_names),
@@ -153,8 +175,11 @@ class GaussianClassifier:
             raise ValueError(f"not a {MODEL_FORMAT} model (format={d.get('format')!r}); "
                              "retrain it with `sortcal train-classifier`")
         names = tuple(d["feature_names"])
-        if names != FEATURE_NAMES:
-            raise ValueError(f"model features {names} differ from the detector's {FEATURE_NAMES}")
+        if names not in (GREY_FEATURES, COLOUR_FEATURES):
+            raise ValueError(f"model features {names} are neither the detector's grey features "
+                             f"{GREY_FEATURES} nor those followed by the colour features "
+                             f"{COLOUR_FEATURE_NAMES}; retrain it with `sortcal "
+                             "train-classifier`")
         classes = tuple(d["classes"])
         C, F = len(classes), len(names)
         model = cls(classes, np.asarray(d["means"], float),
@@ -176,6 +201,44 @@ class GaussianClassifier:
     @classmethod
     def load(cls, path) -> "GaussianClassifier":
         return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+
+
+class FeatureMismatch(ValueError):
+    """The image does not carry what the model's features need (a colour model, a grey image)."""
+
+
+def uses_colour(classifier) -> bool:
+    """True if ``classifier`` (anything with ``classify``) was trained with colour features."""
+    return tuple(getattr(classifier, "feature_names", GREY_FEATURES)) == COLOUR_FEATURES
+
+
+def lump_features(image: np.ndarray, lumps, colour: bool) -> np.ndarray:
+    """(N, F) features of lumps detected in ``image``: the detector's own (grey), followed by
+    :data:`perception.colour.COLOUR_FEATURE_NAMES` when ``colour`` (``image`` must then be
+    BGR (H, W, 3); :class:`FeatureMismatch` otherwise)."""
+    grey = np.array([d.features for d in lumps], float).reshape(-1, len(GREY_FEATURES))
+    if not colour:
+        return grey
+    from perception.colour import detected_colour_features, is_colour
+    if not is_colour(image):
+        raise FeatureMismatch("the model uses colour features and the image is grey: use a "
+                              "model trained on grey images (or the built-in one), or colour "
+                              "images")
+    return np.hstack([grey, detected_colour_features(image, lumps)])
+
+
+def classify_lumps(image: np.ndarray, lumps, classifier) -> None:
+    """Set ``cls`` and ``score`` of each of ``lumps`` (detected on the grey of ``image``, grey
+    (H, W) or BGR (H, W, 3)) with the features ``classifier`` was trained on. A grey model on
+    a colour image uses the grey features only (logged once per call)."""
+    if not lumps:
+        return
+    colour = uses_colour(classifier)
+    if not colour and image.ndim == 3:
+        log.info("classifier uses grey features only: the image's colour is not used")
+    labels, scores = classifier.classify(lump_features(image, lumps, colour))
+    for lump, label, score in zip(lumps, labels, scores, strict=False):
+        lump.cls, lump.score = str(label), float(score)
 
 
 def default_classifier() -> GaussianClassifier:

@@ -100,6 +100,7 @@ class BeltFrame:
     camera_to_belt: np.ndarray
     appearance: Appearance
     motion_blur_px: float
+    colour: np.ndarray | None = None   # (H, W, 3) uint8 BGR when rendered with ``colour=``
 
     @property
     def complete_lumps(self) -> list[LumpTruth]:
@@ -457,7 +458,8 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
                       appearance: Appearance | None = None, gangue_fraction: float = 0.5,
                       size_range_mm: tuple[float, float] = (60.0, 200.0),
                       belt_half_width_mm: float = 250.0, gap_px: float = 12.0,
-                      touching_fraction: float = 0.0) -> BeltFrame:
+                      touching_fraction: float = 0.0, colour: "ColourLook | None" = None
+                      ) -> BeltFrame:
     """Render one belt frame with up to ``n_lumps`` lumps.
 
     Lump centres are drawn uniformly over the belt width (``|y| ≤ belt_half_width_mm − r``) and
@@ -467,6 +469,10 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
     ``touching_fraction`` > 0 that share of the lumps is instead placed touching a complete
     lump that has no partner yet (outlines 0–1 px apart, see :func:`place_touching`); the
     pair keeps ``gap_px`` from every other lump.
+
+    With ``colour`` (a :class:`ColourLook`) the frame also gets ``colour``, a BGR image of
+    the same scene (:func:`colourise`); ``image`` stays exactly the grey frame rendered
+    without it (the colour draws come after every grey one).
     """
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     camera = camera or demo_camera()
@@ -480,6 +486,7 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
                         textured_fraction=look.textured_fraction)
     img = belt_background((h, w), look, rng)
     labels = np.zeros((h, w), np.int16)
+    covers: list[tuple[LumpTruth, int, int, np.ndarray]] = []
     for t in lumps:
         if not t.visible:
             continue
@@ -494,6 +501,8 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
         roi = img[y0:y1, x0:x1]
         roi += cover * (tex - roi)
         labels[y0:y1, x0:x1][cover > 0.5] = t.index + 1
+        if colour is not None:
+            covers.append((t, x0, y0, cover))
     light = illumination_field((h, w), look)
     if light is not None:
         img *= light
@@ -501,13 +510,96 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
         add_belt_glints(img, labels, look, rng)
     blur = motion_blur_px(camera, camera_to_belt, look)
     image = finish_image(img, look, blur, rng)
-    return BeltFrame(image, lumps, labels, camera, camera_to_belt, look, blur)
+    bgr = None if colour is None else colourise(image, covers, colour, look, blur, rng)
+    return BeltFrame(image, lumps, labels, camera, camera_to_belt, look, blur, bgr)
 
 
 def render_empty_belt(seed: int | np.random.Generator = 0, *, camera: Camera | None = None,
-                      appearance: Appearance | None = None) -> np.ndarray:
-    """A frame of the empty belt (same light, glints, blur and noise as belt frames)."""
-    return render_belt_frame(seed, 0, camera=camera, appearance=appearance).image
+                      appearance: Appearance | None = None, colour: "ColourLook | None" = None
+                      ) -> np.ndarray:
+    """A frame of the empty belt (same light, glints, blur and noise as belt frames); BGR
+    (H, W, 3) with ``colour``, else grey."""
+    frame = render_belt_frame(seed, 0, camera=camera, appearance=appearance, colour=colour)
+    return frame.image if colour is None else frame.colour
+
+
+# ---------------------------------------------------------------------------- colour
+
+LUMA_RGB = np.array([0.299, 0.587, 0.114])    # ITU-R BT.601, what cv2 BGR2GRAY uses
+
+
+@dataclass
+class ColourLook:
+    """Colour of a rendered belt frame (an assumption of this renderer, like the grey levels).
+
+    Colours are chromaticities (R, G, B): a pixel's channel = its grey level × that factor,
+    scaled so that the BT.601 luma of the factors is 1 (the grey of the scene is unchanged).
+    Coal is near neutral and slightly cool; gangue (sandstone, iron-stained shale) is brown,
+    with a wider spread from lump to lump; the belt is blue-grey. Every frame has its own
+    white balance (camera auto white balance, lamp colour drifting): R and B gains uniform in
+    1 ± ``white_balance``.
+    """
+
+    belt: tuple[float, float, float] = (0.88, 1.03, 1.12)
+    coal: tuple[float, float, float] = (0.97, 1.0, 1.06)
+    coal_spread: float = 0.03         # per-lump std of each channel factor
+    gangue: tuple[float, float, float] = (1.16, 0.98, 0.80)
+    gangue_spread: float = 0.06
+    mottle: float = 0.02              # within-lump variation of each factor (std, smooth)
+    white_balance: float = 0.12
+    chroma_noise: float = 1.5         # independent sensor noise per channel (grey levels)
+
+
+def chromaticity(rgb) -> np.ndarray:
+    """``rgb`` factors scaled to luma 1 (float32 (3,), R, G, B)."""
+    rgb = np.maximum(np.asarray(rgb, float), 0.05)
+    return (rgb / float(LUMA_RGB @ rgb)).astype(np.float32)
+
+
+def colourise(grey: np.ndarray, covers, clook: ColourLook, look: Appearance, motion_px: float,
+              rng: np.random.Generator) -> np.ndarray:
+    """The BGR (H, W, 3) uint8 image of a rendered grey frame: a field of chromaticities (the
+    belt's, each lump's over its coverage ``covers`` = [(truth, x0, y0, coverage)]) blurred
+    like the scene, times ``grey``, times the frame's white balance, plus channel noise."""
+    import cv2
+    h, w = grey.shape
+    field_ = np.empty((h, w, 3), np.float32)
+    field_[:] = chromaticity(clook.belt)
+    for t, x0, y0, cover in covers:
+        mean, spread = ((clook.coal, clook.coal_spread) if t.cls == COAL
+                        else (clook.gangue, clook.gangue_spread))
+        c = chromaticity(np.asarray(mean) + spread * rng.standard_normal(3))
+        tex = np.empty(cover.shape + (3,), np.float32)
+        for k in range(3):
+            tex[..., k] = c[k] + clook.mottle * smooth_noise(cover.shape, 40.0, rng)
+        roi = field_[y0:y0 + cover.shape[0], x0:x0 + cover.shape[1]]
+        roi += cover[..., None] * (tex - roi)
+    kx, ky = motion_kernel(motion_px, look.optical_sigma_px)
+    field_ = cv2.sepFilter2D(field_, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REFLECT)
+    gains = np.array([1.0, 1.0, 1.0], np.float32)
+    gains[[0, 2]] += rng.uniform(-clook.white_balance, clook.white_balance, 2)
+    out = grey.astype(np.float32)[..., None] * field_ * gains
+    out += white_noise(out.shape, clook.chroma_noise, rng)
+    return np.clip(np.rint(out[..., ::-1]), 0, 255).astype(np.uint8)     # RGB → BGR
+
+
+def colour_scene(name: str) -> tuple[Appearance, ColourLook]:
+    """Named colour scenes: ``"colour"`` (the ``"uneven"`` light and lumps in colour) and
+    ``"overlap"`` (coal and gangue of the same grey, 50–95, and alike in texture — dull
+    coal with few glints, fine-grained gangue — so only their colour tells them apart, as
+    with some shales and sandstones)."""
+    if name == "colour":
+        return conditions("uneven"), ColourLook()
+    if name == "overlap":
+        look = Appearance(coal_level=(50.0, 95.0), gangue_level=(50.0, 95.0),
+                          coal_glint_density=(0.0, 0.004), gangue_grain=(4.0, 7.0),
+                          illumination_gradient=0.35, illumination_direction_deg=30.0,
+                          vignetting=0.3)
+        return look, ColourLook()
+    raise ValueError(f"unknown colour scene {name!r}: colour or overlap")
+
+
+COLOUR_SCENES = ("colour", "overlap")
 
 
 # ---------------------------------------------------------------------------- round targets
