@@ -8,8 +8,13 @@ is one labelled lump; regions smaller than ``min_region_px`` are ignored (stray 
 
 Features are those the detector computes (:func:`perception.lumps.region_measure`), from the
 labelled region and a belt model estimated from the rest of the image, so a model trained here
-sees what ``sortcal detect`` will give it. Colour images are converted to grey (the features
-are grey-level and texture).
+sees what ``sortcal detect`` will give it. With colour images (``features="auto"`` when every
+image is colour, or ``"colour"``) the colour features of :mod:`perception.colour` follow them
+(the grey ones come from the image's luma, as the detector's do); ``"grey"`` uses the luma only.
+
+``augment_jpeg``: every image is also used after JPEG compression at these qualities (same
+masks, same image: k-fold holds the copies out with their original), so that the model learns
+what compression does to texture (MJPG cameras, compressed recordings).
 
 :func:`cross_validate` reports k-fold figures with whole images held out (lumps of one image
 share light and camera settings: holding out lumps one by one would flatter the model).
@@ -38,6 +43,20 @@ class Labelled:
     labels: list[str]
     image_index: np.ndarray
     images: list[str]
+    augmented: np.ndarray | None = None     # (N,) bool: from a JPEG-compressed copy
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return _feature_names(self.features.shape[1] == len(_feature_names(True)))
+
+    def originals(self) -> "Labelled":
+        """The lumps of the images as given (without the augmented copies)."""
+        if self.augmented is None or not self.augmented.any():
+            return self
+        keep = ~self.augmented
+        return Labelled(self.features[keep], [v for v, k in zip(self.labels, keep, strict=True)
+                                              if k], self.image_index[keep], self.images,
+                        self.augmented[keep])
 
 
 def read_classes(path: str) -> dict[str, tuple[int, int, int]]:
@@ -86,9 +105,10 @@ def pair_files(images_dir: str, masks_dir: str) -> list[tuple[Path, Path]]:
     return pairs
 
 
-def _read(path: Path, colour: bool) -> np.ndarray:
+def _read(path: Path) -> np.ndarray:
+    """BGR uint8 (H, W, 3) (a grey file gives three equal channels)."""
     import cv2
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR if colour else cv2.IMREAD_GRAYSCALE)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError("cannot read as an image", source=str(path))
     if img.dtype != np.uint8:
@@ -96,12 +116,38 @@ def _read(path: Path, colour: bool) -> np.ndarray:
     return img
 
 
+FEATURE_SETS = ("auto", "grey", "colour")
+
+
+def check_colour(image: np.ndarray, path: Path, features: str, first: tuple[Path, bool] | None
+                 ) -> bool:
+    """Whether ``image`` gives colour features: never for ``"grey"``; for ``"colour"`` it
+    must be a colour image; for ``"auto"`` it is whatever it is, but like the ``first``
+    image (path, colour) of the data set (a mix of colour and grey images is refused)."""
+    from perception.colour import is_colour
+    if features not in FEATURE_SETS:
+        raise InputError(f"features must be one of {', '.join(FEATURE_SETS)}, got {features!r}")
+    if features == "grey":
+        return False
+    colour = is_colour(image)
+    if features == "colour" and not colour:
+        raise InputError("--features colour: this image is grey", source=str(path))
+    if first is not None and colour != first[1]:
+        raise InputError(f"mixed colour and grey images ({first[0].name} is "
+                         f"{'colour' if first[1] else 'grey'}, this one not): choose "
+                         "--features grey or colour", source=str(path))
+    return colour
+
+
 def image_regions(grey: np.ndarray, mask_bgr: np.ndarray, classes: dict, settings,
-                  min_region_px: int) -> list[tuple[str, np.ndarray]]:
-    """(class, features) of every labelled region of one image."""
+                  min_region_px: int, bgr: np.ndarray | None = None
+                  ) -> list[tuple[str, np.ndarray]]:
+    """(class, features) of every labelled region of one image; with ``bgr`` (the colour
+    image) the colour features follow the grey ones."""
     import cv2
 
     from perception.background import BeltBackground, reduce
+    from perception.colour import colour_features
     from perception.lumps import region_measure
     painted = {name: np.all(mask_bgr == (b, g, r), axis=2).astype(np.uint8)
                for name, (r, g, b) in classes.items()}
@@ -122,34 +168,55 @@ def image_regions(grey: np.ndarray, mask_bgr: np.ndarray, classes: dict, setting
                 continue
             region = (labels[y:y + bh, x:x + bw] == k).astype(np.uint8) * 255
             measured = region_measure(grey, region, (int(x), int(y)), model, settings)
-            if measured is not None:
-                out.append((name, measured[3]))
+            if measured is None:
+                continue
+            f = measured[3]
+            if bgr is not None:
+                f = np.concatenate([f, colour_features(bgr, region, (int(x), int(y)), anything,
+                                                       settings.feature_inset_px)])
+            out.append((name, f))
     return out
 
 
 def load_labelled(images_dir: str, masks_dir: str, classes: dict, settings=None,
-                  min_region_px: int = 64, progress: bool = False) -> Labelled:
-    """Features and labels of every labelled region of the data set."""
-    from perception.lumps import FEATURE_NAMES, DetectorSettings
+                  min_region_px: int = 64, progress: bool = False, features: str = "auto",
+                  augment_jpeg: tuple[int, ...] = ()) -> Labelled:
+    """Features and labels of every labelled region of the data set (module docstring)."""
+    from perception.colour import to_grey
+    from perception.evaluate_colour import jpeg
+    from perception.lumps import DetectorSettings
     settings = settings or DetectorSettings()
     pairs = pair_files(images_dir, masks_dir)
-    feats, labels, index = [], [], []
-    iterator = pairs
+    feats, labels, index, augmented = [], [], [], []
+    first: tuple[Path, bool] | None = None
+    iterator = enumerate(pairs)
     if progress:
         from tqdm import tqdm
-        iterator = tqdm(pairs, desc="images", unit="image")
-    for i, (img_path, mask_path) in enumerate(iterator):
-        grey, mask = _read(img_path, False), _read(mask_path, True)
-        if mask.shape[:2] != grey.shape:
+        iterator = tqdm(iterator, total=len(pairs), desc="images", unit="image")
+    for i, (img_path, mask_path) in iterator:
+        image, mask = _read(img_path), _read(mask_path)
+        colour = check_colour(image, img_path, features, first)
+        first = first or (img_path, colour)
+        if mask.shape[:2] != image.shape[:2]:
             raise InputError(f"mask is {mask.shape[1]}×{mask.shape[0]} px, its image "
-                             f"{img_path.name} {grey.shape[1]}×{grey.shape[0]} px",
+                             f"{img_path.name} {image.shape[1]}×{image.shape[0]} px",
                              source=str(mask_path))
-        for name, f in image_regions(grey, mask, classes, settings, min_region_px):
-            feats.append(f)
-            labels.append(name)
-            index.append(i)
-    return Labelled(np.array(feats, float).reshape(-1, len(FEATURE_NAMES)), labels,
-                    np.array(index, int), [str(p[0]) for p in pairs])
+        for q in (None, *augment_jpeg):
+            bgr = image if q is None else jpeg(image, q)
+            for name, f in image_regions(to_grey(bgr), mask, classes, settings, min_region_px,
+                                         bgr if colour else None):
+                feats.append(f)
+                labels.append(name)
+                index.append(i)
+                augmented.append(q is not None)
+    names = _feature_names(first is not None and first[1])
+    return Labelled(np.array(feats, float).reshape(-1, len(names)), labels,
+                    np.array(index, int), [str(p[0]) for p in pairs], np.array(augmented, bool))
+
+
+def _feature_names(colour: bool) -> tuple[str, ...]:
+    from perception.classify import COLOUR_FEATURES, GREY_FEATURES
+    return COLOUR_FEATURES if colour else GREY_FEATURES
 
 
 def confusion_report(true: list[str], predicted: list[str], classes: list[str]) -> dict:
@@ -171,9 +238,13 @@ def confusion_report(true: list[str], predicted: list[str], classes: list[str]) 
                                                   "matrix": matrix}}
 
 
-def cross_validate(data: Labelled, folds: int, seed: int = 0, **fit_kw) -> dict:
+def cross_validate(data: Labelled, folds: int, seed: int = 0, test: Labelled | None = None,
+                   **fit_kw) -> dict:
     """k-fold figures with whole images held out: every lump is predicted by a model that did
-    not see its image. Needs at least ``folds`` images."""
+    not see its image. Needs at least ``folds`` images. Models are fitted on ``data``'s
+    training folds (augmented copies included) and scored on ``test``'s held-out images
+    (default: ``data`` as given, without augmented copies; e.g. the same frames after JPEG
+    compression, lump for lump or not, with the same image indices)."""
     from perception.classify import GaussianClassifier
     n_images = len(data.images)
     if folds < 2 or folds > n_images:
@@ -182,16 +253,20 @@ def cross_validate(data: Labelled, folds: int, seed: int = 0, **fit_kw) -> dict:
     order = np.random.default_rng(seed).permutation(n_images)
     fold_of_image = np.empty(n_images, int)
     fold_of_image[order] = np.arange(n_images) % folds
-    fold = fold_of_image[data.image_index]
+    test = data.originals() if test is None else test
+    train_fold = fold_of_image[data.image_index]
+    test_fold = fold_of_image[test.image_index]
     y = np.asarray(data.labels)
-    predicted = np.empty(len(y), dtype=object)
+    y_test = np.asarray(test.labels)
+    predicted = np.empty(len(y_test), dtype=object)
     for k in range(folds):
-        test = fold == k
-        if not test.any():
+        held_out = test_fold == k
+        if not held_out.any():
             continue
-        model = GaussianClassifier.fit(data.features[~test], y[~test], **fit_kw)
-        predicted[test] = model.classify(data.features[test])[0]
+        model = GaussianClassifier.fit(data.features[train_fold != k], y[train_fold != k],
+                                       **fit_kw)
+        predicted[held_out] = model.classify(test.features[held_out])[0]
     classes = sorted(set(data.labels))
-    report = confusion_report(list(y), list(predicted), classes)
+    report = confusion_report(list(y_test), list(predicted), classes)
     report["folds"] = folds
     return report

@@ -15,6 +15,11 @@ nothing the classifier was trained on, ``score`` the posterior probability of th
 "unknown": the share of the nearest class's training lumps that were even less typical).
 ``ms`` is the time to detect and classify, without reading the file.
 
+Colour images: lumps are detected on their grey (BT.601 luma); a classifier trained on colour
+images (``sortcal train-classifier`` with colour images) adds colour features from the colour
+image, and refuses grey images (exit 2, naming the image and the model). A grey classifier
+(such as the built-in one) uses the grey of colour images and ignores their colour.
+
 With ``--belt-image`` the belt's background (light, vignetting, the belt's own spread) is
 learned from those frames of the empty or moving belt first, then updated slowly from every
 image detected; without it, each image's belt is estimated from that image alone.
@@ -31,7 +36,7 @@ def add_parser(subparsers) -> None:
         "detect", help="detect and classify coal/gangue lumps in belt images",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("images", nargs="+", metavar="IMAGE",
-                   help="8-bit greyscale belt images (PNG, TIFF, ...; colour is converted)")
+                   help="8-bit belt images (PNG, TIFF, JPEG, ...), grey or colour")
     p.add_argument("--json", action="store_true", help="print one JSON object per image")
     p.add_argument("-o", "--output", metavar="FILE",
                    help="also write the JSON lines to FILE (written atomically)")
@@ -102,21 +107,45 @@ def _background(args, settings, shape):
 
 def read_grey(path: str):
     """Read an image file as greyscale uint8 (H, W); InputError if unreadable."""
+    return read_image(path)[1]
+
+
+def read_image(path: str):
+    """(colour, grey): the image file as BGR uint8 (H, W, 3) — None for a grey image or one
+    whose three channels are equal — and its grey (H, W) uint8; InputError if unreadable."""
     import cv2
     import numpy as np
     from pathlib import Path
+
+    from perception.colour import is_colour
     if not Path(path).is_file():
         raise InputError("no such image file", source=path)
     img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError("cannot read as an image", source=path)
+    colour = None
+    if img.ndim == 3 and img.dtype == np.uint8 and img.shape[2] in (3, 4):
+        bgr = img[..., :3] if img.shape[2] == 4 else img
+        colour = np.ascontiguousarray(bgr) if is_colour(bgr) else None
     if img.ndim == 3:
         code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         img = cv2.cvtColor(img, code)
     if img.dtype != np.uint8 or img.ndim != 2:
         raise InputError(f"expected 8-bit greyscale pixels, got {img.dtype} {img.shape}",
                          source=path)
-    return img
+    return colour, img
+
+
+def _check_kind(classifier, images, model: str | None) -> None:
+    """A colour model needs colour images: InputError naming the first grey one."""
+    from perception.classify import uses_colour
+    if classifier is None or not uses_colour(classifier):
+        return
+    for path, (colour, _) in images:
+        if colour is None:
+            raise InputError(f"grey image, but the classifier {model or 'model'} uses colour "
+                             "features (trained on colour images): give colour images or a "
+                             "classifier trained on grey ones", source=path)
 
 
 def format_table(record: dict) -> str:
@@ -137,18 +166,22 @@ def run(args) -> int:
     import os
     import time
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from perception.classify import classify_lumps
     from perception.lumps import detect_lumps
     settings = _settings(args)
     classifier = _classifier(args)
-    images = [(path, read_grey(path)) for path in args.images]   # fail before any output
-    background = _background(args, settings, images[0][1].shape)
+    images = [(path, read_image(path)) for path in args.images]   # fail before any output
+    _check_kind(classifier, images, args.classifier)
+    background = _background(args, settings, images[0][1][1].shape)
     lines = []
-    for path, img in images:
+    for path, (colour, img) in images:
         if background is not None and background.mean.shape != _grid(img.shape, settings):
             raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px, the belt images "
                              "another size", source=path)
         t0 = time.perf_counter()
-        lumps = detect_lumps(img, settings, classifier, background=background)
+        lumps = detect_lumps(img, settings, None, background=background)
+        if classifier is not None:
+            classify_lumps(img if colour is None else colour, lumps, classifier)
         ms = (time.perf_counter() - t0) * 1e3
         record = {"image": path, "ms": round(ms, 2), "detections": [d.as_dict() for d in lumps]}
         lines.append(json.dumps(record))

@@ -3,7 +3,11 @@
 Trains the lump classifier (:class:`perception.classify.GaussianClassifier`) on labelled
 images (:mod:`perception.training`): masks are PNGs named like their images, CLASSES.json maps
 a class name to its mask colour as RGB (``{"coal": [128, 0, 0], "gangue": [0, 128, 0]}``), each
-connected region of a class colour is one lump. Prints a k-fold report (whole images held
+connected region of a class colour is one lump. Colour images give colour features too
+(``--features auto``, the default: colour when every image is colour; ``grey`` or ``colour``
+to choose); the model records which, and ``sortcal detect`` then needs images of the same kind.
+``--augment-jpeg Q`` also trains on every image JPEG-compressed at quality Q (for MJPG cameras
+and compressed recordings). Prints a k-fold report (whole images held
 out): accuracy, per-class precision/recall, confusion matrix, the share of held-out lumps the
 out-of-distribution test called ``unknown``; then fits on everything and writes MODEL.json
 (with the report in its ``training`` block) for ``sortcal detect --classifier MODEL.json``.
@@ -31,6 +35,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--ood-quantile", type=float, default=0.995,
                    help="share of each class's training lumps inside its typical range; "
                         "regions outside it for every class are 'unknown' (default 0.995)")
+    p.add_argument("--features", choices=["auto", "grey", "colour"], default="auto",
+                   help="grey-level and texture features, plus colour features for colour "
+                        "images (auto: colour if every image is colour)")
+    p.add_argument("--augment-jpeg", type=int, action="append", default=[], metavar="Q",
+                   help="also train on each image JPEG-compressed at quality Q (1–100; "
+                        "repeat for more qualities)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run)
 
@@ -54,15 +64,21 @@ def run(args) -> int:
     import json
     import os
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import numpy as np
+
     from perception.classify import GaussianClassifier
     from perception.training import cross_validate, load_labelled, read_classes
     if not 0.5 < args.ood_quantile < 1:
         raise InputError(f"--ood-quantile must be in (0.5, 1), got {args.ood_quantile}")
     if args.min_region_px < 1:
         raise InputError(f"--min-region-px must be ≥ 1, got {args.min_region_px}")
+    bad_q = [q for q in args.augment_jpeg if not 1 <= q <= 100]
+    if bad_q:
+        raise InputError(f"--augment-jpeg must be in 1–100, got {bad_q[0]}")
     classes = read_classes(args.classes)
     data = load_labelled(args.images, args.masks, classes, min_region_px=args.min_region_px,
-                         progress=not args.json)
+                         progress=not args.json, features=args.features,
+                         augment_jpeg=tuple(args.augment_jpeg))
     missing = [c for c in classes if c not in data.labels]
     if missing:
         raise InputError(f"no labelled region of class {', '.join(missing)} in the masks",
@@ -70,11 +86,14 @@ def run(args) -> int:
     fit_kw = {"ood_quantile": args.ood_quantile}
     try:
         report = cross_validate(data, args.folds, **fit_kw)
-        model = GaussianClassifier.fit(data.features, data.labels, **fit_kw)
+        model = GaussianClassifier.fit(data.features, data.labels, **fit_kw,
+                                       feature_names=data.feature_names)
     except ValueError as exc:
         raise InputError(str(exc), source=args.images) from exc
-    model.training = {"images": len(data.images), "lumps": len(data.labels),
-                      "colours": {c: list(v) for c, v in classes.items()}, "kfold": report}
+    model.training = {"images": len(data.images), "lumps": int(np.sum(~data.augmented)),
+                      "colours": {c: list(v) for c, v in classes.items()},
+                      "features": "colour" if model.uses_colour else "grey",
+                      "augment_jpeg": list(args.augment_jpeg), "kfold": report}
     model.save(args.output)
     print(json.dumps(report) if args.json else format_report(report), flush=True)
     return 0
