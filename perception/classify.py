@@ -11,7 +11,8 @@ module:attribute`` (an object, or a callable returning one) or ``--classifier mo
 :class:`GaussianClassifier` is quadratic discriminant analysis (one multivariate normal per
 class) plus a test of whether a region looks like anything it was trained on: the squared
 Mahalanobis distance of its features to each class's normal. A region further from every
-class than ``ood_quantile`` (99.5 %) of that class's own training lumps gets the label
+class than ``ood_quantile`` (99.5 %) of that class's own training lumps (each measured to the
+normal fitted without it: :func:`leave_one_out_d2`) gets the label
 ``unknown`` (its score is then the share of the nearest class's training lumps that lie even
 further: ≈ 0), instead of a confident label; otherwise the label is the most probable class and
 the score its posterior probability.
@@ -81,10 +82,16 @@ class GaussianClassifier:
     @classmethod
     def fit(cls, features: np.ndarray, labels: Sequence[str], *, equal_priors: bool = True,
             ridge: float = 1e-6, ood_quantile: float = 0.995,
-            feature_names: tuple[str, ...] | None = None) -> "GaussianClassifier":
+            feature_names: tuple[str, ...] | None = None, groups=None
+            ) -> "GaussianClassifier":
         """Fit on (N, F) features and N labels. ``ridge`` × each feature's variance is added to
         each covariance diagonal to keep it invertible. ``feature_names``: the grey features
-        (6 columns) or the grey and colour features (10), by default told by F."""
+        (6 columns) or the grey and colour features (10), by default told by F.
+
+        ``groups`` (N,): which image each lump comes from (lumps of one image, and JPEG copies
+        of one lump, are alike). With it the out-of-distribution quantiles come from distances
+        of each image's lumps to normals fitted without that image (5 folds of images,
+        :func:`held_out_d2`); without it from leave-one-out distances."""
         X = np.asarray(features, float)
         y = np.asarray(labels)
         classes = tuple(sorted(set(y.tolist())))
@@ -112,8 +119,10 @@ class GaussianClassifier:
                     np.zeros((len(classes), 101)), np.zeros(len(classes)), ood_quantile,
                     tuple(names))
         d2 = model.mahalanobis2(X)
+        held = None if groups is None else held_out_d2(X, y, classes, np.asarray(groups),
+                                                       ridge_diag)
         for k, c in enumerate(classes):
-            own = d2[y == c, k]
+            own = held[k] if held is not None else leave_one_out_d2(d2[y == c, k], counts[k])
             model.d2_quantiles[k] = np.percentile(own, np.arange(101))
             model.ood_threshold[k] = np.quantile(own, ood_quantile)
         return model
@@ -201,6 +210,40 @@ class GaussianClassifier:
     @classmethod
     def load(cls, path) -> "GaussianClassifier":
         return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+
+
+def leave_one_out_d2(d2: np.ndarray, n: int) -> np.ndarray:
+    """Squared Mahalanobis distances of a class's ``n`` training lumps to the normal fitted
+    *without* each of them (exact, Sherman–Morrison), from their distances ``d2`` to the normal
+    fitted with them. The out-of-distribution quantiles come from these: distances of lumps
+    to a normal they helped fit are too small (with 10 features and 100 lumps, a held-out
+    lump is ≈ 20 % further), so in-sample quantiles called too many new lumps ``unknown``."""
+    d2 = np.asarray(d2, float)
+    m = n - 1.0
+    return (n / m) ** 2 * (n - 2.0) / m * d2 / np.maximum(1.0 - n * d2 / m ** 2, 1e-12)
+
+
+def held_out_d2(X: np.ndarray, y: np.ndarray, classes, groups: np.ndarray,
+                ridge_diag: np.ndarray, folds: int = 5) -> list[np.ndarray] | None:
+    """Per class, the squared Mahalanobis distances of its lumps to its normal fitted on the
+    other groups' lumps (groups split into ``folds`` folds, fixed seed); None when there are
+    fewer than 3 groups or a fold leaves a class too few lumps to fit."""
+    unique = np.unique(groups)
+    if len(unique) < 3:
+        return None
+    order = np.random.default_rng(0).permutation(len(unique))
+    fold = (order % folds)[np.searchsorted(unique, groups)]
+    out: list[list[np.ndarray]] = [[] for _ in classes]
+    for f in range(min(folds, len(unique))):
+        test = fold == f
+        for k, c in enumerate(classes):
+            train, held = ~test & (y == c), test & (y == c)
+            if train.sum() <= X.shape[1] + 1:
+                return None
+            d = X[held] - X[train].mean(axis=0)
+            cov = np.cov(X[train], rowvar=False) + ridge_diag
+            out[k].append(np.sum(d * np.linalg.solve(cov, d.T).T, axis=1))
+    return [np.concatenate(o) for o in out]
 
 
 class FeatureMismatch(ValueError):

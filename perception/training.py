@@ -263,8 +263,9 @@ def cross_validate(data: Labelled, folds: int, seed: int = 0, test: Labelled | N
         held_out = test_fold == k
         if not held_out.any():
             continue
-        model = GaussianClassifier.fit(data.features[train_fold != k], y[train_fold != k],
-                                       **fit_kw)
+        train = train_fold != k
+        model = GaussianClassifier.fit(data.features[train], y[train],
+                                       groups=data.image_index[train], **fit_kw)
         predicted[held_out] = model.classify(test.features[held_out])[0]
     classes = sorted(set(data.labels))
     report = confusion_report(list(y_test), list(predicted), classes)

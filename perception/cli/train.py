@@ -87,7 +87,8 @@ def run(args) -> int:
     try:
         report = cross_validate(data, args.folds, **fit_kw)
         model = GaussianClassifier.fit(data.features, data.labels, **fit_kw,
-                                       feature_names=data.feature_names)
+                                       feature_names=data.feature_names,
+                                       groups=data.image_index)
     except ValueError as exc:
         raise InputError(str(exc), source=args.images) from exc
     model.training = {"images": len(data.images), "lumps": int(np.sum(~data.augmented)),

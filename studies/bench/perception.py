@@ -7,6 +7,7 @@
     python -m studies.bench.perception classifier [--frames 60]
     python -m studies.bench.perception charuco [--views 15 --runs 5]
     python -m studies.bench.perception train-classifier   # writes perception/models/lump_classifier.json
+    python -m studies.bench.perception colour [--frames 30 --quality 75]   # colour and JPEG
 
 Timing runs on one core: OpenCV single-threaded and OPENBLAS_NUM_THREADS=1 (the load average
 is printed with the figures: other jobs on a shared machine slow it down).
@@ -242,6 +243,81 @@ def train_classifier(frames: int = 60, path=None) -> dict:
     return {"benchmark": "train-classifier", "frames": frames, "lumps": len(y),
             "seeds": [TRAIN_SEED0, TRAIN_SEED0 + frames - 1], "written": str(target)}
 
+# ---------------------------------------------------------------------------- colour, JPEG
+
+JPEG_QUALITY = 75             # the compressed frames scored (a typical MJPG setting)
+AUGMENT_QUALITIES = (50, 90)  # training copies of the "after" models (not the scored quality)
+
+
+def _score(train, test, belt, colour: bool, folds: int) -> dict:
+    """k-fold (whole frames held out) of models fitted on ``train``'s folds, scored on
+    ``test``'s held-out frames; belt regions called unknown by a model fitted on all of
+    ``train``."""
+    from perception.classify import UNKNOWN, GaussianClassifier
+    from perception.evaluate_colour import to_labelled
+    data, held_out = to_labelled(train, colour), to_labelled([test], colour)
+    report = cross_validate_report(data, held_out, folds)
+    model = GaussianClassifier.fit(data.features, data.labels, groups=data.image_index)
+    labels, _ = model.classify(belt.features(colour))
+    report["belt_regions"] = len(labels)
+    report["belt_unknown"] = float(np.mean(np.array(labels) == UNKNOWN))
+    return report
+
+
+def cross_validate_report(data, test, folds: int) -> dict:
+    from perception.training import cross_validate
+    r = cross_validate(data, folds, test=test)
+    return {"n": r["n"], "accuracy": r["accuracy"], "unknown_fraction": r["unknown_fraction"],
+            "per_class": {c: {"precision": v["precision"], "recall": v["recall"]}
+                          for c, v in r["per_class"].items()},
+            "confusion": r["confusion"]["matrix"]}
+
+
+def bench_colour(frames: int = 30, folds: int = 5, quality: int = JPEG_QUALITY) -> dict:
+    """Classifier on (a) grey frames of the three grey conditions, (b) colour frames
+    (``colour`` scene), (c) the ``overlap`` scene (coal and gangue of the same grey) with grey
+    features only and with colour features, (d) the grey and colour frames after JPEG at
+    ``quality``: models trained on uncompressed frames ("before") and on uncompressed plus
+    JPEG copies at :data:`AUGMENT_QUALITIES` ("after"). Belt regions → unknown for each."""
+    from perception.evaluate_colour import belt_regions, scene_features
+    from perception.render import COLOUR_SCENES
+    qualities = (None, quality, *AUGMENT_QUALITIES)
+    out = {"benchmark": "colour", "frames_per_scene": frames, "folds": folds,
+           "jpeg_quality": quality, "augment_qualities": list(AUGMENT_QUALITIES)}
+    groups = {"grey": CLASSIFIER_CONDITIONS, **{c: (c,) for c in COLOUR_SCENES}}
+    for name, scenes in tqdm(groups.items(), desc="scenes", unit="group"):
+        lumps = scene_features(scenes, range(frames), LUMPS_PER_FRAME, TOUCHING_FRACTION,
+                               qualities)
+        belt = belt_regions(scenes, range(frames), qualities=(None, quality))
+        kinds = (False,) if name == "grey" else (False, True)
+        for colour in kinds:
+            key = f"{name}/{'colour' if colour else 'grey'}-features"
+            out[key] = _score([lumps[None]], lumps[None], belt[None], colour, folds)
+            if name == "overlap":
+                continue
+            augmented = [lumps[None]] + [lumps[q] for q in AUGMENT_QUALITIES]
+            out[f"{key}/jpeg{quality}-before"] = _score([lumps[None]], lumps[quality],
+                                                        belt[quality], colour, folds)
+            out[f"{key}/jpeg{quality}-after"] = _score(augmented, lumps[quality],
+                                                       belt[quality], colour, folds)
+            out[f"{key}/clean-after"] = _score(augmented, lumps[None], belt[None], colour,
+                                               folds)
+    return out
+
+
+def _print_colour(result: dict) -> None:
+    print(f"== colour ({result['frames_per_scene']} frames per scene, {result['folds']}-fold "
+          "by frame)")
+    print(f"   {'case':<48} {'n':>5} {'acc':>6} {'unk':>6} {'coal P/R':>12} "
+          f"{'gangue P/R':>12} {'belt→unk':>9}")
+    for key, r in result.items():
+        if not isinstance(r, dict):
+            continue
+        pr = ["/".join("–" if v is None else f"{v:.3f}" for v in (p["precision"], p["recall"]))
+              for p in r["per_class"].values()]
+        print(f"   {key:<48} {r['n']:>5} {r['accuracy']:>6.3f} {r['unknown_fraction']:>6.3f} "
+              f"{pr[0]:>12} {pr[1]:>12} {r['belt_unknown']:>9.3f}")
+
 
 def charuco_run(n_views: int, seed: int, camera=None, px_per_mm: float = 8.0, fix_k3=True):
     """Render ``n_views`` ChArUco views, detect, calibrate; returns (result, truth camera)."""
@@ -297,7 +373,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m studies.bench.perception", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("which", choices=["all", "belt", "fps", "centroid", "classifier", "charuco",
-                                     "train-classifier"])
+                                     "train-classifier", "colour"])
     p.add_argument("--frames", type=int, default=None)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--views", type=int, default=15)
@@ -312,6 +388,8 @@ def main(argv=None) -> int:
                    help="belt: background model learned from belt frames, or per frame")
     p.add_argument("--conditions", default="default,uneven,dark",
                    help="belt: comma-separated named conditions (perception.render.conditions)")
+    p.add_argument("--quality", type=int, default=JPEG_QUALITY,
+                   help="colour: JPEG quality of the compressed frames scored")
     p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
     a = p.parse_args(argv)
     jobs = {"belt": lambda: bench_belt(a.frames or 40, tuple(a.conditions.split(",")),
@@ -320,14 +398,16 @@ def main(argv=None) -> int:
             "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
             "classifier": lambda: bench_classifier(a.frames or 30),
             "charuco": lambda: bench_charuco(a.views, a.runs, not a.free_k3),
-            "train-classifier": lambda: train_classifier(a.frames or 60)}
+            "train-classifier": lambda: train_classifier(a.frames or 60),
+            "colour": lambda: bench_colour(a.frames or 30, quality=a.quality)}
     order = (["belt", "centroid", "classifier", "charuco", "fps"] if a.which == "all"
              else [a.which])
     for name in order:
         t0 = time.perf_counter()
         result = jobs[name]()
         result["wall_s"] = round(time.perf_counter() - t0, 1)
-        print(json.dumps(result)) if a.json else _print(result)
+        print(json.dumps(result)) if a.json else (_print_colour if name == "colour"
+                                                   else _print)(result)
         sys.stdout.flush()
     return 0
 
