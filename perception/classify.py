@@ -227,7 +227,9 @@ def held_out_d2(X: np.ndarray, y: np.ndarray, classes, groups: np.ndarray,
                 ridge_diag: np.ndarray, folds: int = 5) -> list[np.ndarray] | None:
     """Per class, the squared Mahalanobis distances of its lumps to its normal fitted on the
     other groups' lumps (groups split into ``folds`` folds, fixed seed); None when there are
-    fewer than 3 groups or a fold leaves a class too few lumps to fit."""
+    fewer than 3 groups or a fold leaves a class fewer than 3 × (F + 1) lumps (a covariance
+    fitted on fewer is so unsure that its held-out distances say more about it than about
+    the data; leave-one-out distances are used then)."""
     unique = np.unique(groups)
     if len(unique) < 3:
         return None
@@ -238,7 +240,7 @@ def held_out_d2(X: np.ndarray, y: np.ndarray, classes, groups: np.ndarray,
         test = fold == f
         for k, c in enumerate(classes):
             train, held = ~test & (y == c), test & (y == c)
-            if train.sum() <= X.shape[1] + 1:
+            if train.sum() < 3 * (X.shape[1] + 1):
                 return None
             d = X[held] - X[train].mean(axis=0)
             cov = np.cov(X[train], rowvar=False) + ridge_diag
