@@ -165,3 +165,20 @@ def test_jpeg_round_trip_keeps_shape():
         assert out.shape == img.shape and out.dtype == np.uint8
         assert 0 < np.mean(np.abs(out.astype(int) - img)) < 5
     assert COAL == "coal"
+
+
+@pytest.mark.slow
+def test_colour_benchmark_goals():
+    """The figures of docs/bench-perception.md (colour subsection) on 15 frames per scene."""
+    from studies.bench.perception import bench_colour
+    r = bench_colour(15, folds=5)
+    assert r["grey/grey-features"]["accuracy"] >= 0.90
+    assert r["colour/colour-features"]["accuracy"] >= r["colour/grey-features"]["accuracy"]
+    assert (r["overlap/colour-features"]["accuracy"]
+            >= r["overlap/grey-features"]["accuracy"] + 0.1)
+    for key in ("grey/grey-features", "colour/colour-features"):
+        assert (r[f"{key}/jpeg75-after"]["accuracy"]
+                >= r[f"{key}/jpeg75-before"]["accuracy"])
+    for key, row in r.items():
+        if isinstance(row, dict):
+            assert row["belt_unknown"] >= 0.95, key

@@ -227,20 +227,24 @@ def bench_classifier(frames: int = 30, folds: int = 5) -> dict:
 
 
 def train_classifier(frames: int = 60, path=None) -> dict:
-    """Fit the shipped model on detected lumps of seeds 1000… under every named condition."""
+    """Fit the shipped model on detected lumps of seeds 1000… under every named condition, as
+    rendered and after JPEG at :data:`AUGMENT_QUALITIES` (for MJPG cameras and recordings)."""
     from perception.classify import DEFAULT_MODEL_PATH, GaussianClassifier
-    from perception.evaluate import labelled_features
+    from perception.evaluate_colour import scene_features, to_labelled
     seeds = range(TRAIN_SEED0, TRAIN_SEED0 + frames)
-    X, y, _, _ = labelled_features(seeds, LUMPS_PER_FRAME, conditions=CLASSIFIER_CONDITIONS,
-                                   touching=TOUCHING_FRACTION)
-    clf = GaussianClassifier.fit(X, y)
+    sets = scene_features(CLASSIFIER_CONDITIONS, seeds, LUMPS_PER_FRAME, TOUCHING_FRACTION,
+                          (None, *AUGMENT_QUALITIES))
+    data = to_labelled(list(sets.values()), colour=False)
+    clf = GaussianClassifier.fit(data.features, data.labels, groups=data.image_index)
     clf.training = {"source": "rendered frames (python -m studies.bench.perception "
                               "train-classifier)",
-                    "conditions": list(CLASSIFIER_CONDITIONS), "lumps": len(y),
+                    "conditions": list(CLASSIFIER_CONDITIONS), "lumps": len(sets[None].labels),
+                    "augment_jpeg": list(AUGMENT_QUALITIES),
                     "seeds": [TRAIN_SEED0, TRAIN_SEED0 + frames - 1]}
     target = path or DEFAULT_MODEL_PATH
     clf.save(target)
-    return {"benchmark": "train-classifier", "frames": frames, "lumps": len(y),
+    return {"benchmark": "train-classifier", "frames": frames, "lumps": len(sets[None].labels),
+            "with_jpeg_copies": len(data.labels),
             "seeds": [TRAIN_SEED0, TRAIN_SEED0 + frames - 1], "written": str(target)}
 
 # ---------------------------------------------------------------------------- colour, JPEG
@@ -302,6 +306,25 @@ def bench_colour(frames: int = 30, folds: int = 5, quality: int = JPEG_QUALITY) 
                                                        belt[quality], colour, folds)
             out[f"{key}/clean-after"] = _score(augmented, lumps[None], belt[None], colour,
                                                folds)
+        if name == "grey":
+            out.update(_shipped(lumps[None], lumps[quality], belt, quality))
+    return out
+
+
+def _shipped(clean, compressed, belt, quality: int) -> dict:
+    """The shipped model (trained on seeds 1000…) on these frames, uncompressed and JPEG."""
+    from perception.classify import UNKNOWN, default_classifier
+    from perception.training import confusion_report
+    clf = default_classifier()
+    out = {}
+    for tag, lumps, regions in (("", clean, belt[None]),
+                                (f"/jpeg{quality}", compressed, belt[quality])):
+        r = confusion_report(lumps.labels, clf.classify(lumps.grey)[0], list(clf.classes))
+        r["per_class"] = {c: {"precision": v["precision"], "recall": v["recall"]}
+                          for c, v in r["per_class"].items()}
+        r["belt_regions"] = len(regions.labels)
+        r["belt_unknown"] = float(np.mean(np.array(clf.classify(regions.grey)[0]) == UNKNOWN))
+        out[f"grey/shipped-model{tag}"] = r
     return out
 
 
