@@ -3,7 +3,8 @@
 For each region (a detected lump, or a painted one in training):
 
 1. The **local belt colour**: per-channel median of a ring of belt around the region
-   (``gap_px`` … ``gap_px + ring_px`` outside its outline, other lumps left out).
+   (``gap_px`` … ``gap_px + ring_px`` outside its outline, other lumps left out). Colour
+   varies slowly, so every :data:`STEP_PX`-th pixel (in each direction) is used.
 2. Every interior pixel (``inset_px`` inside the outline, away from the blurred edge and the
    chroma subsampling of JPEG) is divided channel by channel by that belt colour and
    multiplied by the belt's luma: the belt becomes neutral grey of its own brightness. A white
@@ -50,44 +51,59 @@ def _disc(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
-def belt_colour(bgr: np.ndarray, region: np.ndarray, origin: tuple[int, int],
-                occupied: np.ndarray | None, gap_px: int = 6, ring_px: int = 24) -> np.ndarray:
-    """Median BGR (3,) of the belt in a ring around ``region`` (h, w uint8 at ``origin`` of
-    ``bgr``), leaving out ``occupied`` pixels (H, W, non-zero = some lump); the whole
-    surrounding window if the ring holds fewer than 50 belt pixels."""
-    import cv2
+STEP_PX = 4     # colour is smooth: features from every STEP_PX-th pixel in each direction
+
+
+def _window(bgr: np.ndarray, region: np.ndarray, origin: tuple[int, int], margin: int):
+    """(window of ``bgr``, the region placed in it, window origin), both every
+    :data:`STEP_PX`-th pixel, the window ``margin`` px larger than the region on each side
+    (clipped to the image)."""
     H, W = bgr.shape[:2]
     x0, y0 = origin
     h, w = region.shape
-    m = gap_px + ring_px
-    X0, Y0, X1, Y1 = max(0, x0 - m), max(0, y0 - m), min(W, x0 + w + m), min(H, y0 + h + m)
+    X0 = max(0, x0 - margin) + (x0 - max(0, x0 - margin)) % STEP_PX
+    Y0 = max(0, y0 - margin) + (y0 - max(0, y0 - margin)) % STEP_PX
+    X1, Y1 = min(W, x0 + w + margin), min(H, y0 + h + margin)
     big = np.zeros((Y1 - Y0, X1 - X0), np.uint8)
     big[y0 - Y0:y0 - Y0 + h, x0 - X0:x0 - X0 + w] = region
-    outer = cv2.dilate(big, _disc(m))
-    ring = cv2.subtract(outer, cv2.dilate(big, _disc(gap_px)))
+    return bgr[Y0:Y1:STEP_PX, X0:X1:STEP_PX], big[::STEP_PX, ::STEP_PX], (X0, Y0)
+
+
+def belt_colour(window: np.ndarray, region: np.ndarray, occupied: np.ndarray | None,
+                gap_px: int = 6, ring_px: int = 24) -> np.ndarray:
+    """Median BGR (3,) of the belt in a ring ``gap_px`` … ``gap_px + ring_px`` around
+    ``region`` in ``window`` (both at :data:`STEP_PX`), leaving out ``occupied`` pixels
+    (non-zero = some lump, same grid); the whole window outside the region if the ring holds
+    fewer than 20 belt pixels."""
+    import cv2
+    outer = cv2.dilate(region, _disc((gap_px + ring_px) // STEP_PX))
+    ring = cv2.subtract(outer, cv2.dilate(region, _disc(gap_px // STEP_PX)))
     if occupied is not None:
-        ring[occupied[Y0:Y1, X0:X1] > 0] = 0
-    window = bgr[Y0:Y1, X0:X1]
+        ring[occupied > 0] = 0
     pixels = window[ring > 0]
-    if len(pixels) < 50:
-        pixels = window[big == 0] if np.any(big == 0) else window.reshape(-1, 3)
+    if len(pixels) < 20:
+        pixels = window[region == 0] if np.any(region == 0) else window.reshape(-1, 3)
     return np.median(pixels.reshape(-1, 3), axis=0).astype(float)
 
 
 def colour_features(bgr: np.ndarray, region: np.ndarray, origin: tuple[int, int],
                     occupied: np.ndarray | None = None, inset_px: int = 8) -> np.ndarray:
     """:data:`COLOUR_FEATURE_NAMES` (4,) of ``region`` (h, w uint8, non-zero on it, top-left
-    at ``origin`` of the BGR image ``bgr``); module docstring."""
+    at ``origin`` of the BGR image ``bgr``); ``occupied`` (H, W) marks every lump of the
+    image (kept out of the belt ring). Module docstring."""
     import cv2
-    x0, y0 = origin
-    h, w = region.shape
-    interior = cv2.erode(region, _disc(inset_px))
+    window, small, (X0, Y0) = _window(bgr, region, origin, 30)
+    occ = None
+    if occupied is not None:
+        occ = occupied[Y0:Y0 + window.shape[0] * STEP_PX:STEP_PX,
+                       X0:X0 + window.shape[1] * STEP_PX:STEP_PX]
+    interior = cv2.erode(small, _disc(max(1, inset_px // STEP_PX)))
     if cv2.countNonZero(interior) < 16:
-        interior = region
-    pixels = bgr[y0:y0 + h, x0:x0 + w][interior > 0].astype(np.float32)
+        interior = small
+    pixels = window[interior > 0].astype(np.float32)
     if not len(pixels):
         return np.zeros(len(COLOUR_FEATURE_NAMES))
-    belt = np.maximum(belt_colour(bgr, region, origin, occupied), 1.0)
+    belt = np.maximum(belt_colour(window, small, occ), 1.0)
     neutral = pixels * (float(LUMA_BGR @ belt) / belt).astype(np.float32) / np.float32(255.0)
     lab = cv2.cvtColor(neutral.reshape(-1, 1, 3), cv2.COLOR_BGR2Lab).reshape(-1, 3)
     a, b = lab[:, 1].astype(float), lab[:, 2].astype(float)
