@@ -24,8 +24,9 @@ each detected lump, :func:`classify_lumps`). A colour model cannot classify a gr
 (:class:`FeatureMismatch`); a grey model given a colour image uses its grey (the features it
 was trained on) and says so in the log.
 
-The default model, :func:`default_classifier`, is trained on rendered frames of every named
-condition of :func:`perception.render.conditions` by ``python -m studies.bench.perception
+The default model, :func:`default_classifier`, is a grey model trained on rendered frames of
+every named condition of :func:`perception.render.conditions`, as rendered and after JPEG at
+quality 50 and 90 (MJPG cameras), by ``python -m studies.bench.perception
 train-classifier`` and stored in ``perception/models/lump_classifier.json``. It knows only what
 the renderer draws: train one on labelled images from the real belt (``sortcal
 train-classifier``) before trusting it there.
