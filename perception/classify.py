@@ -11,8 +11,9 @@ module:attribute`` (an object, or a callable returning one) or ``--classifier mo
 :class:`GaussianClassifier` is quadratic discriminant analysis (one multivariate normal per
 class) plus a test of whether a region looks like anything it was trained on: the squared
 Mahalanobis distance of its features to each class's normal. A region further from every
-class than ``ood_quantile`` (99.5 %) of that class's own training lumps (each measured to the
-normal fitted without it: :func:`leave_one_out_d2`) gets the label
+class than ``ood_quantile`` (99.5 %) of that class's own training lumps (their distances scaled
+by the median ratio of held-out to in-sample distances, :func:`held_out_d2`,
+:func:`leave_one_out_d2`) gets the label
 ``unknown`` (its score is then the share of the nearest class's training lumps that lie even
 further: ≈ 0), instead of a confident label; otherwise the label is the most probable class and
 the score its posterior probability.
@@ -90,9 +91,10 @@ class GaussianClassifier:
         (6 columns) or the grey and colour features (10), by default told by F.
 
         ``groups`` (N,): which image each lump comes from (lumps of one image, and JPEG copies
-        of one lump, are alike). With it the out-of-distribution quantiles come from distances
-        of each image's lumps to normals fitted without that image (5 folds of images,
-        :func:`held_out_d2`); without it from leave-one-out distances."""
+        of one lump, are alike). The out-of-distribution quantiles are those of the training
+        lumps' distances times the median ratio of held-out to in-sample distances (lumps lie
+        further from a normal fitted without them): held out by image with ``groups`` (5
+        folds, :func:`held_out_d2`), else leave-one-out."""
         X = np.asarray(features, float)
         y = np.asarray(labels)
         classes = tuple(sorted(set(y.tolist())))
@@ -123,9 +125,14 @@ class GaussianClassifier:
         held = None if groups is None else held_out_d2(X, y, classes, np.asarray(groups),
                                                        ridge_diag)
         for k, c in enumerate(classes):
-            own = held[k] if held is not None else leave_one_out_d2(d2[y == c, k], counts[k])
-            model.d2_quantiles[k] = np.percentile(own, np.arange(101))
-            model.ood_threshold[k] = np.quantile(own, ood_quantile)
+            own = d2[y == c, k]
+            out = held[k] if held is not None else leave_one_out_d2(own, counts[k])
+            # in-sample distances scaled by how much further lumps lie from a normal fitted
+            # without them (medians: one held-out lump off a near-constant feature must not
+            # set the 99.5 % quantile, as it would with few lumps)
+            inflation = max(1.0, float(np.median(out)) / max(float(np.median(own)), 1e-12))
+            model.d2_quantiles[k] = inflation * np.percentile(own, np.arange(101))
+            model.ood_threshold[k] = inflation * np.quantile(own, ood_quantile)
         return model
 
     def mahalanobis2(self, features: np.ndarray) -> np.ndarray:
