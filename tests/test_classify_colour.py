@@ -126,7 +126,7 @@ def test_colour_model_records_its_features_and_refuses_grey_images(tmp_path):
 
 @pytest.mark.slow
 def test_colour_features_tell_same_grey_coal_and_gangue_apart():
-    """The overlap scene: coal and gangue of the same grey. Trained on 16 frames, scored on 8
+    """The overlap scene: coal and gangue of the same grey. Trained on 40 frames, scored on 8
     others: grey features near chance, colour features ≥ 90 %; belt regions → unknown."""
     from perception.evaluate_colour import belt_regions, scene_features
     kw = dict(n_lumps=10, touching=0.0)
@@ -141,7 +141,7 @@ def test_colour_features_tell_same_grey_coal_and_gangue_apart():
 
     ev.render_scene = small
     try:
-        train = scene_features(["overlap"], range(100, 116), **kw)[None]
+        train = scene_features(["overlap"], range(100, 140), **kw)[None]
         test = scene_features(["overlap"], range(200, 208), **kw)[None]
         belt = belt_regions(["overlap"], range(3), per_frame=4)[None]
     finally:
