@@ -1,5 +1,5 @@
-"""Classification of detected lumps from grey-level and texture features, with an
-out-of-distribution test.
+"""Classification of detected lumps from grey-level and texture features (and colour features
+where the camera sees colour), with an out-of-distribution test.
 
 A classifier is any object with ``classify(features) -> (labels, scores)``: ``features`` is
 (N, F) float with columns :data:`perception.lumps.FEATURE_NAMES`, ``labels`` a list of N class
@@ -11,13 +11,23 @@ module:attribute`` (an object, or a callable returning one) or ``--classifier mo
 :class:`GaussianClassifier` is quadratic discriminant analysis (one multivariate normal per
 class) plus a test of whether a region looks like anything it was trained on: the squared
 Mahalanobis distance of its features to each class's normal. A region further from every
-class than ``ood_quantile`` (99.5 %) of that class's own training lumps gets the label
+class than ``ood_quantile`` (99.5 %) of that class's own training lumps (their distances scaled
+by the median ratio of held-out to in-sample distances, :func:`held_out_d2`,
+:func:`leave_one_out_d2`) gets the label
 ``unknown`` (its score is then the share of the nearest class's training lumps that lie even
 further: ≈ 0), instead of a confident label; otherwise the label is the most probable class and
 the score its posterior probability.
 
-The default model, :func:`default_classifier`, is trained on rendered frames of every named
-condition of :func:`perception.render.conditions` by ``python -m studies.bench.perception
+A model records the features it uses (``feature_names``): the detector's grey-level and
+texture features :data:`perception.lumps.FEATURE_NAMES`, optionally followed by the colour
+features :data:`perception.colour.COLOUR_FEATURE_NAMES` (computed from the colour image around
+each detected lump, :func:`classify_lumps`). A colour model cannot classify a grey image
+(:class:`FeatureMismatch`); a grey model given a colour image uses its grey (the features it
+was trained on) and says so in the log.
+
+The default model, :func:`default_classifier`, is a grey model trained on rendered frames of
+every named condition of :func:`perception.render.conditions`, as rendered and after JPEG at
+quality 50 and 90 (MJPG cameras), by ``python -m studies.bench.perception
 train-classifier`` and stored in ``perception/models/lump_classifier.json``. It knows only what
 the renderer draws: train one on labelled images from the real belt (``sortcal
 train-classifier``) before trusting it there.
@@ -33,9 +43,13 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from perception.colour import COLOUR_FEATURE_NAMES
 from perception.lumps import FEATURE_NAMES
 
 log = logging.getLogger(__name__)
+
+GREY_FEATURES = FEATURE_NAMES
+COLOUR_FEATURES = FEATURE_NAMES + COLOUR_FEATURE_NAMES
 
 DEFAULT_MODEL_PATH = Path(__file__).with_name("models") / "lump_classifier.json"
 MODEL_FORMAT = "sortcal-lump-classifier/2"
@@ -69,9 +83,18 @@ class GaussianClassifier:
 
     @classmethod
     def fit(cls, features: np.ndarray, labels: Sequence[str], *, equal_priors: bool = True,
-            ridge: float = 1e-6, ood_quantile: float = 0.995) -> "GaussianClassifier":
+            ridge: float = 1e-6, ood_quantile: float = 0.995,
+            feature_names: tuple[str, ...] | None = None, groups=None
+            ) -> "GaussianClassifier":
         """Fit on (N, F) features and N labels. ``ridge`` × each feature's variance is added to
-        each covariance diagonal to keep it invertible."""
+        each covariance diagonal to keep it invertible. ``feature_names``: the grey features
+        (6 columns) or the grey and colour features (10), by default told by F.
+
+        ``groups`` (N,): which image each lump comes from (lumps of one image, and JPEG copies
+        of one lump, are alike). The out-of-distribution quantiles are those of the training
+        lumps' distances times the median ratio of held-out to in-sample distances (lumps lie
+        further from a normal fitted without them): held out by image with ``groups`` (5
+        folds, :func:`held_out_d2`), else leave-one-out."""
         X = np.asarray(features, float)
         y = np.asarray(labels)
         classes = tuple(sorted(set(y.tolist())))
@@ -91,13 +114,25 @@ class GaussianClassifier:
             counts.append(len(Xc))
         priors = (np.full(len(classes), 1.0 / len(classes)) if equal_priors
                   else np.asarray(counts, float) / sum(counts))
+        names = feature_names or (COLOUR_FEATURES if X.shape[1] == len(COLOUR_FEATURES)
+                                  else GREY_FEATURES)
+        if len(names) != X.shape[1]:
+            raise ValueError(f"{X.shape[1]} feature columns for {len(names)} feature names")
         model = cls(classes, np.array(means), np.array(covs), priors,
-                    np.zeros((len(classes), 101)), np.zeros(len(classes)), ood_quantile)
+                    np.zeros((len(classes), 101)), np.zeros(len(classes)), ood_quantile,
+                    tuple(names))
         d2 = model.mahalanobis2(X)
+        held = None if groups is None else held_out_d2(X, y, classes, np.asarray(groups),
+                                                       ridge_diag)
         for k, c in enumerate(classes):
             own = d2[y == c, k]
-            model.d2_quantiles[k] = np.percentile(own, np.arange(101))
-            model.ood_threshold[k] = np.quantile(own, ood_quantile)
+            out = held[k] if held is not None else leave_one_out_d2(own, counts[k])
+            # in-sample distances scaled by how much further lumps lie from a normal fitted
+            # without them (medians: one held-out lump off a near-constant feature must not
+            # set the 99.5 % quantile, as it would with few lumps)
+            inflation = max(1.0, float(np.median(out)) / max(float(np.median(own)), 1e-12))
+            model.d2_quantiles[k] = inflation * np.percentile(own, np.arange(101))
+            model.ood_threshold[k] = inflation * np.quantile(own, ood_quantile)
         return model
 
     def mahalanobis2(self, features: np.ndarray) -> np.ndarray:
@@ -137,6 +172,10 @@ class GaussianClassifier:
         scores = np.where(outside, self.typicality(d2)[rows, nearest], np.exp(logp[rows, best]))
         return labels, scores
 
+    @property
+    def uses_colour(self) -> bool:
+        return uses_colour(self)
+
     def to_dict(self) -> dict:
         return {"format": MODEL_FORMAT, "kind": "gaussian-qda",
                 "classes": list(self.classes), "feature_names": list(self.feature_names),
@@ -153,8 +192,11 @@ class GaussianClassifier:
             raise ValueError(f"not a {MODEL_FORMAT} model (format={d.get('format')!r}); "
                              "retrain it with `sortcal train-classifier`")
         names = tuple(d["feature_names"])
-        if names != FEATURE_NAMES:
-            raise ValueError(f"model features {names} differ from the detector's {FEATURE_NAMES}")
+        if names not in (GREY_FEATURES, COLOUR_FEATURES):
+            raise ValueError(f"model features {names} are neither the detector's grey features "
+                             f"{GREY_FEATURES} nor those followed by the colour features "
+                             f"{COLOUR_FEATURE_NAMES}; retrain it with `sortcal "
+                             "train-classifier`")
         classes = tuple(d["classes"])
         C, F = len(classes), len(names)
         model = cls(classes, np.asarray(d["means"], float),
@@ -176,6 +218,80 @@ class GaussianClassifier:
     @classmethod
     def load(cls, path) -> "GaussianClassifier":
         return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+
+
+def leave_one_out_d2(d2: np.ndarray, n: int) -> np.ndarray:
+    """Squared Mahalanobis distances of a class's ``n`` training lumps to the normal fitted
+    *without* each of them (exact, Sherman–Morrison), from their distances ``d2`` to the normal
+    fitted with them. The out-of-distribution quantiles come from these: distances of lumps
+    to a normal they helped fit are too small (with 10 features and 100 lumps, a held-out
+    lump is ≈ 20 % further), so in-sample quantiles called too many new lumps ``unknown``."""
+    d2 = np.asarray(d2, float)
+    m = n - 1.0
+    return (n / m) ** 2 * (n - 2.0) / m * d2 / np.maximum(1.0 - n * d2 / m ** 2, 1e-12)
+
+
+def held_out_d2(X: np.ndarray, y: np.ndarray, classes, groups: np.ndarray,
+                ridge_diag: np.ndarray, folds: int = 5) -> list[np.ndarray] | None:
+    """Per class, the squared Mahalanobis distances of its lumps to its normal fitted on the
+    other groups' lumps (groups split into ``folds`` folds, fixed seed); None when there are
+    fewer than 3 groups or a fold leaves a class fewer than 3 × (F + 1) lumps (a covariance
+    fitted on fewer is so unsure that its held-out distances say more about it than about
+    the data; leave-one-out distances are used then)."""
+    unique = np.unique(groups)
+    if len(unique) < 3:
+        return None
+    order = np.random.default_rng(0).permutation(len(unique))
+    fold = (order % folds)[np.searchsorted(unique, groups)]
+    out: list[list[np.ndarray]] = [[] for _ in classes]
+    for f in range(min(folds, len(unique))):
+        test = fold == f
+        for k, c in enumerate(classes):
+            train, held = ~test & (y == c), test & (y == c)
+            if train.sum() < 3 * (X.shape[1] + 1):
+                return None
+            d = X[held] - X[train].mean(axis=0)
+            cov = np.cov(X[train], rowvar=False) + ridge_diag
+            out[k].append(np.sum(d * np.linalg.solve(cov, d.T).T, axis=1))
+    return [np.concatenate(o) for o in out]
+
+
+class FeatureMismatch(ValueError):
+    """The image does not carry what the model's features need (a colour model, a grey image)."""
+
+
+def uses_colour(classifier) -> bool:
+    """True if ``classifier`` (anything with ``classify``) was trained with colour features."""
+    return tuple(getattr(classifier, "feature_names", GREY_FEATURES)) == COLOUR_FEATURES
+
+
+def lump_features(image: np.ndarray, lumps, colour: bool) -> np.ndarray:
+    """(N, F) features of lumps detected in ``image``: the detector's own (grey), followed by
+    :data:`perception.colour.COLOUR_FEATURE_NAMES` when ``colour`` (``image`` must then be
+    BGR (H, W, 3); :class:`FeatureMismatch` otherwise)."""
+    grey = np.array([d.features for d in lumps], float).reshape(-1, len(GREY_FEATURES))
+    if not colour:
+        return grey
+    from perception.colour import detected_colour_features, is_colour
+    if not is_colour(image):
+        raise FeatureMismatch("the model uses colour features and the image is grey: use a "
+                              "model trained on grey images (or the built-in one), or colour "
+                              "images")
+    return np.hstack([grey, detected_colour_features(image, lumps)])
+
+
+def classify_lumps(image: np.ndarray, lumps, classifier) -> None:
+    """Set ``cls`` and ``score`` of each of ``lumps`` (detected on the grey of ``image``, grey
+    (H, W) or BGR (H, W, 3)) with the features ``classifier`` was trained on. A grey model on
+    a colour image uses the grey features only (logged once per call)."""
+    if not lumps:
+        return
+    colour = uses_colour(classifier)
+    if not colour and image.ndim == 3:
+        log.info("classifier uses grey features only: the image's colour is not used")
+    labels, scores = classifier.classify(lump_features(image, lumps, colour))
+    for lump, label, score in zip(lumps, labels, scores, strict=False):
+        lump.cls, lump.score = str(label), float(score)
 
 
 def default_classifier() -> GaussianClassifier:
