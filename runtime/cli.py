@@ -149,6 +149,10 @@ def add_run_parser(subparsers) -> None:
                    "server certificate server.pem")
     p.add_argument("--drift", action="store_true", help="run the drift watch")
     p.add_argument("--encoder-csv", metavar="CSV", help="camera/video: encoder readings per frame")
+    p.add_argument("--encoder", choices=("stream", "controller"), default="stream",
+                   help="the robot's encoder reading when a pick is planned: predicted from the last "
+                        "frame's (stream, default) or read from the controller over the link with its "
+                        "time stamp and the robot's state (controller)")
     p.set_defaults(func=run_line)
 
 
@@ -188,7 +192,7 @@ def run_line(args) -> int:
     link = linkmod.connect(args.controller, **options)
     proc = LineProcess(cal, link, source.class_names, pick_class=args.pick_class,
                        realtime=args.realtime, log_path=args.log, drift=drift,
-                       status_every_s=args.status_every_s, status_out=sys.stderr)
+                       status_every_s=args.status_every_s, status_out=sys.stderr, encoder=args.encoder)
     http = None
     if args.status_http:
         from runtime.status_http import StatusServer

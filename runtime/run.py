@@ -31,6 +31,10 @@ from runtime.motion import move_time_s
 
 log = logging.getLogger(__name__)
 
+# per pick cycle, the time the modelled robot is kept busy beyond the motion-time model, by
+# where the encoder reading comes from (spec §12.5, docs/bench-line.md: measured)
+SLACK_S = {"stream": 0.003, "controller": 0.0}
+
 
 class JsonLog:
     """JSON-lines event log (one object per line, flushed); a no-op without a path."""
@@ -71,16 +75,26 @@ class LineProcess:
 
     def __init__(self, cal, link, class_names, pick_class: str = "gangue", realtime: bool = False,
                  lookahead_s: float = 1.0 / 7.0, dwell_s: float = 0.15, log_path=None, drift=None,
-                 status_every_s: float = 5.0, status_out=None, bin_mm=None, release_s: float = 0.05):
+                 status_every_s: float = 5.0, status_out=None, bin_mm=None, release_s: float = 0.05,
+                 encoder: str = "stream", slack_s: float | None = None):
         from runtime.pipeline import Sorter
         codes = [i for i, n in enumerate(class_names) if n == pick_class]
         self.sorter = Sorter(cal, pick_classes=codes or [-99])
         self.tf, self.link, self.class_names = self.sorter.tf, link, list(class_names)
         self.realtime, self.lookahead_s, self.dwell_s = bool(realtime), float(lookahead_s), float(dwell_s)
         self.release_s = float(release_s)
-        # margin per pick cycle: the controller's own timing differs from this model by a few
-        # ms (its encoder, its rounding); without it the differences add up pick after pick
-        self.slack_s = 0.003
+        if encoder not in ("stream", "controller"):
+            raise ValueError("encoder must be 'stream' or 'controller'")
+        # margin per pick cycle (spec §12.5): the robot is modelled from the planned grasp; the
+        # controller tracks the lump with its own encoder, so where it really grasps, and hence
+        # its move to the bin, differs by the error of the reading the pick was planned from
+        self.slack_s = (SLACK_S[encoder]) if slack_s is None else float(slack_s)
+        self.reader = None
+        if encoder == "controller":
+            from runtime.link.readings import ControllerEncoder
+            self.reader = ControllerEncoder(link, self._line_now, self.tf.f_mm_per_count, self._wrap)
+        self._t_plan = None                       # simulated clock: the instant being planned
+        self._rt = None                           # real time: (monotonic, line time) at start
         from runtime.motion import BIN_ROBOT_MM, ScalarIK   # the bin: a nominal command
         self.q_bin = ScalarIK(cal.nominal)(*(bin_mm or BIN_ROBOT_MM)) or [30.0, 30.0, 30.0]
         self.q_free = list(self.q_bin)            # the robot starts at its bin
@@ -94,7 +108,7 @@ class LineProcess:
         self.status_every_s, self.status_out = float(status_every_s), status_out
         self._last_status = time.monotonic()
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
-                       "expired": 0, "cancelled": 0, "refused": 0}
+                       "expired": 0, "cancelled": 0, "refused": 0, "robot_busy": 0}
         self.sent: dict[int, dict] = {}
         self._wall_start = None
 
@@ -118,6 +132,22 @@ class LineProcess:
         counts = (t - self.t) * (self.sorter.belt_speed_mm_s or 0.0) / self.tf.f_mm_per_count
         return self._wrap(self.enc + int(round(counts)))
 
+    def _line_now(self):
+        """The line clock now: the wall clock in real time; else the instant being planned."""
+        if self._rt is not None:
+            return self._rt[1] + (time.monotonic() - self._rt[0])
+        return self._t_plan if self._t_plan is not None else self.t
+
+    def _reading_at(self, t_start):
+        """The robot's encoder reading at ``t_start``: predicted from the frame, or read from
+        the controller (None: no usable reading, counted; nothing is planned then)."""
+        if self.reader is None:
+            return self._encoder_at(t_start)
+        if self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start)) is None:
+            return None                       # nothing reachable by the prediction: no need to ask
+        self._t_plan = t_start
+        return self.reader.at(t_start, self.sorter.belt_speed_mm_s or 0.0)
+
     def _wrap(self, raw):
         bits = self.tf.bits
         r = raw % (1 << bits)
@@ -132,9 +162,22 @@ class LineProcess:
             t_start = max(self.t_free, self.t)
             if t_start >= self.t + self.lookahead_s:
                 return
-            enc = self._encoder_at(t_start)
-            pick = self.sorter.plan(self.q_free, encoder_now=enc)
-            pick = self.sorter.dispatch(pick, self.q_free, encoder_now=enc) if pick is not None else None
+            enc = self._reading_at(t_start)
+            if enc is None:
+                return
+            busy = self.reader.free_at() if self.reader is not None else None
+            if busy is not None and busy > t_start + 1e-4:
+                # the controller's robot is still busy: plan from when it is free, with a
+                # reading taken then
+                self.t_free = busy
+                self.counts["robot_busy"] += 1
+                continue
+            # a reading of the controller's is a measurement of the belt (it feeds the belt
+            # motion, with its time); a predicted one is not
+            t_read = t_start if self.reader is not None else None
+            pick = self.sorter.plan(self.q_free, encoder_now=enc, t_s=t_read)
+            if pick is not None:
+                pick = self.sorter.dispatch(pick, self.q_free, encoder_now=enc, t_s=t_read)
             if pick is None:
                 return
             msg = self._target_msg(pick, t_start)
@@ -192,6 +235,8 @@ class LineProcess:
               "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
               "latency_ms_max": float(lat.max()) if len(lat) else None,
               "wall_s": time.perf_counter() - self._wall_start if self._wall_start else None}
+        if self.reader is not None:
+            st["encoder_readings"] = dict(self.reader.counts, offset_s=self.reader.offset_s())
         if self.drift is not None:
             st["drift"] = self.drift.summary()
         return st
@@ -221,6 +266,7 @@ class LineProcess:
             if self.realtime:
                 if wall0 is None:
                     wall0, t0 = time.monotonic(), fr[0]
+                    self._rt = (wall0, t0)
                 delay = (fr[0] - t0) - (time.monotonic() - wall0)
                 if delay > 0 and self.stop.wait(delay):
                     break

@@ -58,6 +58,9 @@ from runtime.motion import BIN_ROBOT_MM
 
 log = logging.getLogger(__name__)
 
+# the controller's clock counts from its boot; the first boot was this long before line time 0
+POWER_ON_S = 3600.0
+
 # the most a pick may run ahead of the grasp instant the sorter planned for it (the controller
 # plans its own intercept from its own clock): after a restart, a target planned to be grasped
 # before the restart instant plus this may already have been picked, and is refused
@@ -88,6 +91,7 @@ class LineClock:
         self.samples: deque = deque(maxlen=256)     # (t_s, unwrapped counts, wall)
         self.raw_last, self.U_last = None, 0
         self.rate = 1.0                              # stream s per wall s
+        self.t_ahead = -math.inf                     # a read's line time beyond the samples
 
     def unwrap(self, raw: int) -> int:
         if self.raw_last is None:
@@ -113,7 +117,7 @@ class LineClock:
         if not self.samples:
             return None
         t, _, w = self.samples[-1]
-        return t if connected else t + max(0.0, wall - w)
+        return max(t, self.t_ahead) if connected else t + max(0.0, wall - w)
 
     def counts_at(self, t_s: float) -> float:
         """Unwrapped counts at line time ``t_s`` (linear between samples, extrapolated after)."""
@@ -146,6 +150,62 @@ class LineClock:
         return r
 
 
+class BeltEncoder:
+    """The controller's own encoder on the true belt (``belt.csv`` of ``sortcal simulate-stream``:
+    ``t_s, travel_mm, encoder``), read at the line time of ``clock``; the same interface as
+    :class:`LineClock` (unwrapped counts), so the conveyor tracking and the readings use it
+    in place of the sorter's heartbeats."""
+
+    def __init__(self, t_s, raw, clock: LineClock):
+        self.bits, self.signed, self.clock = clock.bits, clock.signed, clock
+        self.t = np.asarray(t_s, float)
+        raw = np.asarray(raw, np.int64)
+        steps = [int(encoder_delta(int(b), int(a), self.bits, self.signed))
+                 for a, b in zip(raw[:-1], raw[1:], strict=True)]
+        self.U = np.concatenate([[0], np.cumsum(steps)]).astype(float)
+        self.raw0 = int(raw[0])
+        if len(self.t) < 2 or np.any(np.diff(self.t) <= 0):
+            raise ValueError("the belt needs two or more samples with increasing t_s")
+
+    @property
+    def samples(self):
+        return self.clock.samples
+
+    def counts_at(self, t_s: float) -> float:
+        t, U = self.t, self.U
+        if t_s <= t[-1]:
+            return float(np.interp(t_s, t, U))
+        return float(U[-1] + (U[-1] - U[-2]) / (t[-1] - t[-2]) * (t_s - t[-1]))
+
+    def counts_per_s(self) -> float:
+        now = self.clock.samples[-1][0] if self.clock.samples else float(self.t[0])
+        return self.counts_at(now) - self.counts_at(now - 1.0)
+
+    def raw_of(self, counts: float) -> int:
+        r = (self.raw0 + int(round(counts))) % (1 << self.bits)
+        if self.signed and r >= 1 << (self.bits - 1):
+            r -= 1 << self.bits
+        return r
+
+    def unwrap(self, raw: int) -> int:
+        now = self.clock.samples[-1][0] if self.clock.samples else float(self.t[0])
+        u_now = int(round(self.counts_at(now)))
+        return u_now + int(encoder_delta(int(raw), self.raw_of(u_now), self.bits, self.signed))
+
+
+def read_belt(path):
+    """(t_s, raw encoder) arrays of ``belt.csv`` (the controller's own encoder, see
+    :class:`BeltEncoder`); :class:`calib.errors.InputError` naming the file."""
+    from calib.errors import InputError
+    try:
+        tab = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8"))
+        belt = tab["t_s"].astype(float), tab["encoder"].astype(np.int64)
+        BeltEncoder(*belt, LineClock())
+    except (OSError, ValueError, TypeError, IndexError) as exc:
+        raise InputError(f"not a belt table with columns t_s, encoder ({exc})", source=str(path)) from None
+    return belt
+
+
 class VirtualRobot:
     """The true Delta of the cell under a nominal controller."""
 
@@ -154,6 +214,7 @@ class VirtualRobot:
         self.cell = cell
         self.ik_nominal = ScalarIK(cell.nominal)
         self.fk_true = ScalarFK(cell.robot)
+        self.fk_nominal = ScalarFK(cell.nominal)
         self.limits = limits or MotionLimits()
         self.tolerance_mm, self.dwell_s = float(tolerance_mm), float(dwell_s)
         H = np.asarray(cell.belt_to_robot, float)
@@ -202,7 +263,7 @@ class Controller:
     on one thread (:meth:`step`); transports call :meth:`on_message` from theirs (queued)."""
 
     def __init__(self, cell, faults: Faults | None = None, tolerance_mm: float = 15.0,
-                 queue_limit: int = 4096, motion: MotionLimits | None = None):
+                 queue_limit: int = 4096, motion: MotionLimits | None = None, belt=None):
         self.cell = cell
         self.faults = faults or Faults()
         self.robot = VirtualRobot(cell, motion, tolerance_mm)
@@ -210,6 +271,12 @@ class Controller:
         self.inbox: queue.Queue = queue.Queue()
         self.rng = random.Random(self.faults.seed)
         self.clock = LineClock(int(cell.encoder_bits), bool(cell.encoder_signed))
+        # the controller's encoder: its own on the true belt (``belt``: (t_s, raw) arrays of
+        # belt.csv), else the one the sorter's heartbeats report (a shared encoder signal)
+        self.encoder = BeltEncoder(*belt, self.clock) if belt is not None else self.clock
+        self.held_encoder = 0            # the reading while no line clock runs (a stopped belt)
+        self.t_boot_line = -POWER_ON_S   # line time of the boot (the controller's clock's zero)
+        self.reads = 0
         self.picks: list[dict] = []
         self.counts = {"targets": 0, "duplicate_targets": 0, "picked": 0, "missed": 0,
                        "expired": 0, "refused_before_boot": 0, "cancelled": 0, "queue_dropped": 0,
@@ -269,6 +336,10 @@ class Controller:
             self._on_heartbeat(msg, wall)
         elif kind == "target":
             self._on_target(conn, msg, wall)
+        elif kind == "read":
+            self._on_read(conn, msg, wall)
+        elif kind == "jog":
+            self._on_jog(msg)
         elif kind == "cancel":
             if self.db.pop(msg["id"], None) is not None:
                 self.counts["cancelled"] += 1
@@ -291,9 +362,46 @@ class Controller:
         if "t_s" in msg and "encoder" in msg:
             self.clock.add(float(msg["t_s"]), int(msg["encoder"]), wall)
             if self.boot_counts is None:
-                self.boot_counts = self.clock.samples[-1][1]
+                self.boot_counts = self.encoder.counts_at(self.clock.samples[-1][0])
             if self.t_first is None and self.counts["targets"]:
                 self.t_first = float(msg["t_s"])
+
+    def _on_read(self, conn, msg, wall):
+        """The controller's readings: its encoder latched as it handles the request, with the
+        time of its own clock (seconds since its boot), the robot's joints and TCP (the
+        controller's nominal kinematics, as a pendant shows them) and when it is free
+        (``free_at``, its clock: the end of the pick it executes, or of the last one)."""
+        self.reads += 1
+        t = float(msg["t_s"])
+        if self.clock.samples:           # the sorter's clock (the line's, while connected)
+            self.clock.t_ahead = max(self.clock.t_ahead, t)
+            t_latch = self.clock.now(wall, True)          # latched as the request is handled
+            self._execute_due(t_latch)                    # the robot as it is at that instant
+            enc = self.encoder.raw_of(self.encoder.counts_at(t_latch))
+        else:                            # no line clock yet: the belt stands
+            t_latch, enc = t, self.held_encoder
+        rb = self.robot
+        extra = {"queued": len(self.db)}
+        if math.isfinite(rb.t_free):
+            extra["free_at"] = rb.t_free - self.t_boot_line
+        self._send(conn, messages.reading(msg["req"], enc, t_latch - self.t_boot_line, self.boot,
+                                          joints=[round(v, 4) for v in rb.q],
+                                          tcp=[round(v, 4) for v in rb.fk_nominal(rb.q)], **extra))
+
+    def _on_jog(self, msg):
+        """The pendant (simulated): put the robot at ``joints`` (deg) or at the TCP ``tcp``
+        (mm, nominal kinematics), and/or the stopped belt at the reading ``encoder``."""
+        rb = self.robot
+        if msg.get("joints") is not None:
+            rb.q = [float(v) for v in msg["joints"]]
+        elif msg.get("tcp") is not None:
+            q = rb.ik_nominal(*[float(v) for v in msg["tcp"]])
+            if q is None:
+                log.warning("jog: TCP %s out of reach, robot not moved", msg["tcp"])
+            else:
+                rb.q = list(q)
+        if isinstance(msg.get("encoder"), int):
+            self.held_encoder = int(msg["encoder"])
 
     def _on_target(self, conn, msg, wall):
         tid = msg["id"]
@@ -319,7 +427,7 @@ class Controller:
         return self._counts_of(msg["encoder_grasp"]) < self.boot_counts
 
     def _counts_of(self, raw):
-        return self.clock.unwrap(int(raw))
+        return self.encoder.unwrap(int(raw))
 
     def _make_room(self):
         now = self.clock.samples[-1][0] if self.clock.samples else -math.inf
@@ -351,7 +459,7 @@ class Controller:
         """Belt speed (mm/s) from the controller's own encoder and the conveyor scale it was
         configured with (the sorter's hello)."""
         f = float(self.conveyor.get("mm_per_count", self.robot.f_true))
-        return f * self.clock.counts_per_s()
+        return f * self.encoder.counts_per_s()
 
     def _execute_due(self, now_t):
         """Execute every queued target whose grasp instant has come (earliest first)."""
@@ -374,7 +482,7 @@ class Controller:
     def _grasp(self, tgt, start, t_g, cmd, q):
         """Conveyor tracking: the command goes where the lump is by the controller's own
         encoder at the grasp (the planned command moved by the travel since ``encoder_grasp``)."""
-        c_g = self.clock.counts_at(t_g)
+        c_g = self.encoder.counts_at(t_g)
         f = float(self.conveyor.get("mm_per_count", self.robot.f_true))
         shift = f * (c_g - self._counts_of(tgt["encoder_grasp"]))
         bd0 = self._belt_dir()
@@ -392,7 +500,7 @@ class Controller:
         lump = int(tgt.get("lump", tid))
         self.counts["picked" if ok else "missed"] += 1
         x_b = float(tgt["x_belt"]) + rb.f_true * (c_g - self._counts_of(tgt["encoder_latch"]))
-        enc_g = self.clock.raw_of(c_g)
+        enc_g = self.encoder.raw_of(c_g)
         self.picks.append({"pick": len(self.picks), "robot": int(tgt.get("robot", 0)), "target": lump,
                            "t_dispatch_s": start,
                            "t_grasp_s": t_g, "encoder_grasp": enc_g, "x_belt": x_b,
@@ -421,7 +529,8 @@ class Controller:
             self._boot_state()
             # the conveyor tracking survives (the encoder is the controller's own hardware): the
             # boot reading is the belt at the restart, not the sorter's next (lagging) heartbeat
-            self.boot_counts = self.clock.counts_at(now_t + EARLY_PICK_S)
+            self.boot_counts = self.encoder.counts_at(now_t + EARLY_PICK_S)
+            self.t_boot_line = now_t
         if self.refuse_until is not None and now_t >= self.refuse_until:
             self.refuse_until = None
             if self.server is not None:

@@ -37,6 +37,11 @@ class Link:
         """Tell the controller the line clock and encoder (and that the sorter is alive)."""
         raise NotImplementedError
 
+    def read(self, t_s: float, timeout_s: float = 0.25) -> dict | None:
+        """The controller's readings (its encoder count with its own time stamp, the robot's
+        joints and TCP), asked at line time ``t_s``; None if none came (spec §12.1, ``read``)."""
+        raise NotImplementedError
+
     def outcomes(self) -> list[dict]:
         """Outcome messages received since the last call (each target's once)."""
         raise NotImplementedError

@@ -35,6 +35,9 @@ class SorterEnd(Link):
                        "bad_messages": 0, "refused_connects": 0}
         self.last_rx_wall = 0.0
         self._t_frame: dict[int, float] = {}
+        self._read_seq = 0
+        self._reads: dict[int, list] = {}       # req → [Event, reading or None] (waiting)
+        self._reads_lock = threading.Lock()
         self.wire_latency_s: list[float] = []   # frame arrived → target written to the transport
 
     # --- what the runtime calls -----------------------------------------------------
@@ -55,6 +58,30 @@ class SorterEnd(Link):
         self._clock = (float(t_s), int(encoder))
         self.outbox.expire_unsent(float(t_s))
         self._transmit(self._heartbeat_msg())
+
+    def read(self, t_s, timeout_s=0.25):
+        """The controller's readings (a ``reading`` message: ``encoder``, ``t_ctl``, ``boot``,
+        maybe ``joints``/``tcp``) asked for at the sorter's line time ``t_s``; None when the link
+        is down or no answer came within ``timeout_s`` (wall seconds)."""
+        if not self._connected.is_set():
+            return None
+        with self._reads_lock:
+            self._read_seq += 1
+            req = self._read_seq
+            slot = self._reads[req] = [threading.Event(), None]
+        try:
+            if not self._transmit(messages.read(req, t_s)):
+                return None
+            slot[0].wait(timeout_s)
+            return slot[1]
+        finally:
+            with self._reads_lock:
+                self._reads.pop(req, None)
+
+    def send(self, msg) -> bool:
+        """Send a message that needs no delivery bookkeeping (e.g. controller-sim's ``jog``)
+        now; True if it went out (False while the link is down)."""
+        return self._transmit(messages.check(msg))
 
     def outcomes(self):
         out = []
@@ -114,6 +141,12 @@ class SorterEnd(Link):
         kind = msg["type"]
         if kind == "ack":
             self.outbox.on_ack(msg["id"])
+        elif kind == "reading":
+            with self._reads_lock:
+                slot = self._reads.get(msg["req"])
+            if slot is not None and slot[1] is None:
+                slot[1] = msg
+                slot[0].set()
         elif kind == "outcome":
             if msg["seq"] > self._outcome_seq:
                 self._outcome_seq = msg["seq"]

@@ -5,9 +5,12 @@ line) and over OPC UA (as the string arguments and results of the controller's m
 this module is the one place that builds and checks them.
 
 Sorter → controller: ``hello``, ``target``, ``cancel``, ``heartbeat`` (carries the line clock
-and the outcome sequence number received so far, which acknowledges outcomes).
+and the outcome sequence number received so far, which acknowledges outcomes), ``read`` (a
+request for the controller's readings, numbered ``req``, with the sorter's line clock ``t_s``).
 Controller → sorter: ``hello`` (with its ``boot`` id), ``ack`` (of a target or cancel, by id),
-``outcome`` (numbered ``seq``), ``heartbeat``.
+``outcome`` (numbered ``seq``), ``heartbeat``, ``reading`` (the answer to a ``read``: the
+encoder count the controller latched and the time of its own clock ``t_ctl`` it latched it at;
+the robot's joints and TCP when it has them).
 """
 from __future__ import annotations
 
@@ -31,6 +34,9 @@ _FIELDS = {
     "heartbeat": {"seq": int},
     "ack": {"id": int},
     "outcome": {"id": int, "seq": int, "result": str},
+    "read": {"req": int, "t_s": float},
+    "reading": {"req": int, "encoder": int, "t_ctl": float, "boot": str},
+    "jog": {},          # the simulated pendant (controller-sim only): joints | tcp, encoder
 }
 
 
@@ -65,6 +71,11 @@ def check(msg) -> dict:
         cmd = msg["cmd"]
         if len(cmd) != 3 or not all(_typed(c, float) for c in cmd):
             raise MessageError("target: field 'cmd' must be three finite numbers (mm)")
+    if msg["type"] in ("reading", "jog"):
+        for name in ("joints", "tcp"):
+            v = msg.get(name)
+            if v is not None and not (isinstance(v, list) and len(v) == 3 and all(_typed(c, float) for c in v)):
+                raise MessageError(f"{msg['type']}: field {name!r} must be three finite numbers")
     if msg["type"] == "outcome" and msg["result"] not in OUTCOMES:
         raise MessageError(f"outcome: result {msg['result']!r} not one of {', '.join(OUTCOMES)}")
     return msg
@@ -94,3 +105,12 @@ def ack(target_id: int, duplicate: bool = False, **extra) -> dict:
 
 def cancel(target_id: int) -> dict:
     return {"type": "cancel", "id": int(target_id)}
+
+
+def read(req: int, t_s: float) -> dict:
+    return {"type": "read", "req": int(req), "t_s": float(t_s)}
+
+
+def reading(req: int, encoder: int, t_ctl: float, boot: str, **extra) -> dict:
+    return {"type": "reading", "req": int(req), "encoder": int(encoder), "t_ctl": float(t_ctl),
+            "boot": str(boot), **extra}

@@ -12,6 +12,11 @@ Node layout (namespace ``urn:sortcal:controller``), under ``Objects/Controller``
 ``Cancel(String) → String``        a cancel message → ``"queued"``
 ``Heartbeat(String) → String``     a heartbeat (line clock, outcome_seq) → the controller's,
                                    with ``replies`` = replies waiting
+``Read(String) → String``          a ``read`` message → the ``reading`` (the controller's
+                                   encoder count with its own time stamp, the robot's
+                                   joints and TCP), answered in the call
+``Jog(String) → String``           a ``jog`` message (controller-sim only: the simulated
+                                   pendant) → ``"queued"``
 ``TakeReplies(String) → String``   → JSON list of the replies waiting: acks and outcomes (the
                                    outcome queue; an outcome is acknowledged by the
                                    ``outcome_seq`` of later heartbeats, and sent again after a
@@ -40,7 +45,8 @@ from runtime.link.client import SorterEnd
 
 log = logging.getLogger(__name__)
 NAMESPACE = SERVER_URI
-METHODS = ("Hello", "AddTarget", "Cancel", "Heartbeat", "TakeReplies")
+METHODS = ("Hello", "AddTarget", "Cancel", "Heartbeat", "TakeReplies", "Read", "Jog")
+CALL_OF = {"target": "AddTarget", "cancel": "Cancel", "jog": "Jog"}   # queued message → method
 
 
 class _Session:
@@ -64,7 +70,7 @@ class _Session:
         if kind in ("outcome", "ack"):
             self.replies.append(msg)
             return
-        fut = self.waiting.pop((kind, msg.get("id")), None)
+        fut = self.waiting.pop((kind, msg.get("req" if kind == "reading" else "id")), None)
         if fut is not None and not fut.done():
             fut.set_result(msg)
 
@@ -155,6 +161,14 @@ class OpcuaServer:
         if name == "TakeReplies":
             out, sess.replies = sess.replies, []
             return json.dumps(out)
+        if name == "Read":
+            fut = loop.create_future()
+            sess.waiting[("reading", msg["req"])] = fut
+            self.handler.on_message(sess, msg)
+            try:
+                return json.dumps(await asyncio.wait_for(fut, self.dead_after_s))
+            finally:
+                sess.waiting.pop(("reading", msg["req"]), None)
         self.handler.on_message(sess, msg)
         if name == "Heartbeat":
             hb = self.heartbeat_msg() if self.heartbeat_msg else messages.heartbeat(0)
@@ -245,7 +259,7 @@ class OpcuaLink(SorterEnd):
         self.server_cert = server_certificate or os.path.join(pki_dir, "server.pem")
         self.retry_s = float(retry_s)
         self._q = None
-        self._wire_clock = (None, None)
+        self._wire_clock = self._clock_sent = (None, None)
         self._session = None
         self.last_error = None
         self._loop_ready = threading.Event()
@@ -344,24 +358,32 @@ class OpcuaLink(SorterEnd):
             while msg is not None:
                 if msg["type"] == "heartbeat":
                     self._wire_clock = (msg.get("t_s"), msg.get("encoder"))
+                elif msg["type"] == "read":
+                    if self._wire_clock != self._clock_sent:   # the line clock reaches it first
+                        await self._heartbeat_call(obj)
+                    self._on_message(messages.check(await self._call(obj, "Read", msg)))
                 else:
-                    name = "AddTarget" if msg["type"] == "target" else "Cancel"
+                    name = CALL_OF[msg["type"]]
                     task = asyncio.create_task(self._call(obj, name, msg))
                     await asyncio.sleep(0)          # the request is encrypted and written
                     self._on_wire(msg)
                     await task
                 n += 1
                 msg = self._q.get_nowait() if n < 16 and not self._q.empty() else None
-            hb = self._heartbeat_msg()
-            t, e = self._wire_clock
-            hb.pop("t_s", None), hb.pop("encoder", None)
-            if t is not None:
-                hb.update(t_s=t, encoder=e)
-            reply = await self._call(obj, "Heartbeat", hb)
-            self.last_rx_wall = time.monotonic()
-            if reply.get("replies"):
-                for out in await self._call(obj, "TakeReplies", {"type": "heartbeat", "seq": 0}):
-                    self._on_message(messages.check(out))
+            await self._heartbeat_call(obj)
+
+    async def _heartbeat_call(self, obj):
+        """The Heartbeat call with the line clock queued so far; TakeReplies if replies wait."""
+        hb = self._heartbeat_msg()
+        t, e = self._clock_sent = self._wire_clock
+        hb.pop("t_s", None), hb.pop("encoder", None)
+        if t is not None:
+            hb.update(t_s=t, encoder=e)
+        reply = await self._call(obj, "Heartbeat", hb)
+        self.last_rx_wall = time.monotonic()
+        if reply.get("replies"):
+            for out in await self._call(obj, "TakeReplies", {"type": "heartbeat", "seq": 0}):
+                self._on_message(messages.check(out))
 
     def backlog(self) -> int:
         """Messages queued here, not yet sent."""

@@ -20,11 +20,11 @@ FAULTS = {"none": {}, "drop": {"drop_at_s": 20.0, "drop_for_s": 2.0}, "restart":
           "ack-delay": {"ack_delay_s": 0.2}, "duplicate": {"duplicate_p": 0.2}}
 
 
-def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=None):
+def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=None, belt=None):
     """A controller-sim serving on a free loopback port in a thread: (controller, url, stop,
-    thread)."""
+    thread). ``belt``: (t_s, raw encoder) of the true belt, the controller's own encoder."""
     from studies.controller_sim import Controller, Faults, serve
-    ctl = Controller(cell, Faults(**(faults or {})))
+    ctl = Controller(cell, Faults(**(faults or {})), belt=belt)
     stop, ready = threading.Event(), {}
     scheme = "tcp" if transport == "tcp" else "opc.tcp"
     th = threading.Thread(target=serve, args=(ctl, f"{scheme}://127.0.0.1:0"), daemon=True,
@@ -38,12 +38,14 @@ def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=N
 
 
 def run_line(cal, stream, transport="tcp", faults=None, pki_dir=None, realtime=False,
-             link_options=None, fps=7.0):
-    """Run a parsed stream through the sorter and a controller-sim; returns the figures."""
+             link_options=None, fps=7.0, belt=None, encoder="stream"):
+    """Run a parsed stream through the sorter and a controller-sim; returns the figures.
+    ``belt``: the controller's own encoder (see :func:`start_controller`); ``encoder``: where
+    the sorter takes the robot's readings from (``stream`` or ``controller``)."""
     from runtime.link import connect
     from runtime.run import LineProcess, StreamSource
 
-    ctl, url, stop, th = start_controller(cal, transport, faults, pki_dir)
+    ctl, url, stop, th = start_controller(cal, transport, faults, pki_dir, belt)
     conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
                 "signed": bool(cal.encoder_signed), "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
     opts = {"conveyor": conveyor, **(link_options or {})}
@@ -52,7 +54,8 @@ def run_line(cal, stream, transport="tcp", faults=None, pki_dir=None, realtime=F
     link = connect(url, **opts)
     link.wait_connected(10.0)
     source = StreamSource(stream, fps)
-    proc = LineProcess(cal, link, source.class_names, realtime=realtime, status_every_s=1e9)
+    proc = LineProcess(cal, link, source.class_names, realtime=realtime, status_every_s=1e9,
+                       encoder=encoder)
     w0 = time.perf_counter()
     st = proc.run(source, fps=fps)
     wall = time.perf_counter() - w0
@@ -71,7 +74,8 @@ def figures(proc, st, csum, wall):
             "expired_in_queue": st["expired_in_queue"],
             "lost_reachable": len(open_ids) + lk["dropped_overflow"], "lost_ids": open_ids[:20],
             "duplicate_picks": csum["duplicate_picks"], "controller": csum, "link": lk,
-            "latency_ms_p50": st["latency_ms_p50"], "latency_ms_p99": st["latency_ms_p99"]}
+            "latency_ms_p50": st["latency_ms_p50"], "latency_ms_p99": st["latency_ms_p99"],
+            "encoder_readings": st.get("encoder_readings")}
 
 
 def frame_to_send_cpu_ms(cal, stream, fps=7.0):
@@ -102,9 +106,10 @@ def frame_to_send_cpu_ms(cal, stream, fps=7.0):
     return np.asarray(link.cpu_ms)
 
 
-def hour_stream(minutes: float, seed: int = 99):
+def hour_stream(minutes: float, seed: int = 99, with_belt: bool = False):
     """A simulated stream of about ``minutes`` of production (14,900 lumps ≈ 1 h) as a parsed
-    STREAM dict, with its true calibration."""
+    STREAM dict, with its true calibration (and, ``with_belt``, the true belt as (t_s, raw
+    encoder) arrays, the controller's own encoder)."""
     import os
     import tempfile
 
@@ -115,6 +120,10 @@ def hour_stream(minutes: float, seed: int = 99):
         paths = write_stream(sim, d)
         stream = read_stream(paths["stream"])
         os.remove(paths["stream"])
+        if with_belt:
+            import numpy as np
+            tab = np.genfromtxt(paths["belt"], delimiter=",", names=True)
+            return sim["cal"], stream, (tab["t_s"], tab["encoder"].astype(np.int64))
     return sim["cal"], stream
 
 
@@ -124,10 +133,12 @@ def main(argv=None):
     ap.add_argument("--transport", choices=("tcp", "opcua"), default="tcp")
     ap.add_argument("--fault", choices=sorted(FAULTS), default="none")
     ap.add_argument("--pki", help="OPC UA certificates (default: generated in a temporary dir)")
+    ap.add_argument("--encoder", choices=("stream", "controller"), default="stream",
+                    help="the robot's readings: predicted from the stream, or read from the controller")
     ap.add_argument("--cpu-latency", action="store_true",
                     help="only the sorter's CPU time frame → target handed to the link")
     args = ap.parse_args(argv)
-    cal, stream = hour_stream(args.minutes)
+    cal, stream, belt = hour_stream(args.minutes, with_belt=True)
     if args.cpu_latency:
         import numpy as np
         ms = frame_to_send_cpu_ms(cal, stream)
@@ -141,8 +152,9 @@ def main(argv=None):
         from runtime.link.certs import make_test_pki
         pki = tempfile.mkdtemp(prefix="sortcal-pki-")
         make_test_pki(pki)
-    out = run_line(cal, stream, args.transport, FAULTS[args.fault], pki_dir=pki)
-    out.update(transport=args.transport, fault=args.fault, minutes=args.minutes)
+    out = run_line(cal, stream, args.transport, FAULTS[args.fault], pki_dir=pki, belt=belt,
+                   encoder=args.encoder)
+    out.update(transport=args.transport, fault=args.fault, minutes=args.minutes, encoder=args.encoder)
     print(json.dumps(out, default=str))
 
 

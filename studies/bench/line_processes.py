@@ -28,19 +28,20 @@ def sortcal(*args):
     return [sys.executable, "-m", "calib.cli", *args]
 
 
-def one_run(work, transport, fault, pki, realtime=False):
+def one_run(work, transport, fault, pki, realtime=False, encoder="stream"):
     scheme = "tcp" if transport == "tcp" else "opc.tcp"
     extra = ["--pki", pki] if transport == "opcua" else []
     flags = list(FAULT_FLAGS[fault])
     ctl = subprocess.Popen(sortcal("controller-sim", "--listen", f"{scheme}://127.0.0.1:0", "--cell",
                                    os.path.join(work, "calibration.json"), "--picks",
-                                   os.path.join(work, f"picks-{transport}-{fault}.csv"), *flags, *extra),
+                                   os.path.join(work, f"picks-{transport}-{fault}-{encoder}.csv"),
+                                   "--belt", os.path.join(work, "belt.csv"), *flags, *extra),
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     url = ctl.stdout.readline().split()[-1]
     t0 = time.perf_counter()
     run = subprocess.run(sortcal("run", "--calibration", os.path.join(work, "calibration.json"), "--source",
                                  os.path.join(work, "stream.csv"), "--controller", url, "--status-every-s",
-                                 "60", *extra, *(["--realtime"] if realtime else [])),
+                                 "60", "--encoder", encoder, *extra, *(["--realtime"] if realtime else [])),
                          capture_output=True, text=True)
     wall = time.perf_counter() - t0
     ctl.send_signal(signal.SIGTERM)
@@ -48,7 +49,8 @@ def one_run(work, transport, fault, pki, realtime=False):
     s = json.loads(run.stdout.strip().splitlines()[-1])
     c = json.loads(out.strip().splitlines()[-1])
     lk = s["link"]
-    return {"transport": transport, "fault": fault, "stream_s": s["t_s"], "process_wall_s": wall,
+    return {"transport": transport, "fault": fault, "encoder": encoder, "stream_s": s["t_s"],
+            "process_wall_s": wall, "encoder_readings": s.get("encoder_readings"),
             "run_wall_s": s["wall_s"], "speed_x": s["t_s"] / s["wall_s"], "targets": s["targets"],
             "success": s["success"], "miss": s["miss"], "expired": s["expired"],
             "expired_unsent": lk["expired_unsent"], "lost_reachable": lk["outbox"] + lk["dropped_overflow"],
@@ -57,17 +59,18 @@ def one_run(work, transport, fault, pki, realtime=False):
             "latency_ms_max": s["latency_ms_max"], "link": lk, "controller": c, "rc": run.returncode}
 
 
-def line_simulator(work):
+def line_simulator(work, seed=0, jitter_counts=10.0):
     """What the line simulator (:mod:`studies.line`, one robot, tracking controller) picks on
-    the same stream: the reference for "every pick the line simulator would make is made"."""
+    the same stream: the reference for "every pick the line simulator would make is made".
+    ``seed``, ``jitter_counts``: of the robot's encoder readings (its count varies with them)."""
     from calib.calfile import load_calibration
     from runtime.replay import read_stream
-    from studies.line import read_truth, run_line
+    from studies.line import LineConfig, read_truth, run_line
     cal = load_calibration(os.path.join(work, "calibration.json"))
     stream = read_stream(os.path.join(work, "stream.csv"))
     truth = read_truth(os.path.join(work, "truth.csv"), os.path.join(work, "belt.csv"), cal)
-    res = run_line(cal, stream, truth)
-    return {**res.outcomes(), "picks": len(res.picks)}
+    res = run_line(cal, stream, truth, LineConfig(seed=seed, jitter_counts=jitter_counts))
+    return {**res.outcomes(), "picks": len(res.picks), "seed": seed, "jitter_counts": jitter_counts}
 
 
 def main(argv=None):
@@ -79,6 +82,11 @@ def main(argv=None):
     ap.add_argument("--realtime", action="store_true", help="pace the sorter on the wall clock")
     ap.add_argument("--line-sim", action="store_true",
                     help="also the line simulator's picks on the same stream (studies.line)")
+    ap.add_argument("--line-sim-seeds", type=int, default=1,
+                    help="line simulator: seeds of its readings' jitter (0..N-1), and once without jitter")
+    ap.add_argument("--encoders", nargs="+", default=["stream", "controller"],
+                    choices=("stream", "controller"),
+                    help="where sortcal run takes the robot's readings from (--encoder)")
     args = ap.parse_args(argv)
     work = args.work or tempfile.mkdtemp(prefix="sortcal-line-")
     if not os.path.exists(os.path.join(work, "stream.csv")):
@@ -89,10 +97,13 @@ def main(argv=None):
         from runtime.link.certs import make_test_pki
         make_test_pki(pki, stranger=False)
     if args.line_sim:
-        print(json.dumps({"line_simulator": line_simulator(work)}), flush=True)
-    for transport in args.transports:
-        for fault in args.faults:
-            print(json.dumps(one_run(work, transport, fault, pki, args.realtime)), flush=True)
+        for seed in range(args.line_sim_seeds):
+            print(json.dumps({"line_simulator": line_simulator(work, seed)}), flush=True)
+        print(json.dumps({"line_simulator": line_simulator(work, 0, 0.0)}), flush=True)
+    for encoder in args.encoders:
+        for transport in args.transports:
+            for fault in args.faults:
+                print(json.dumps(one_run(work, transport, fault, pki, args.realtime, encoder)), flush=True)
 
 
 if __name__ == "__main__":

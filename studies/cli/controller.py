@@ -23,6 +23,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--cell", required=True, metavar="CAL_OR_TRUTH.json",
                    help="the true cell: truth.json (sortcal simulate) or a calibration file")
     p.add_argument("--picks", metavar="PICKS.csv", help="write every executed pick (spec §10)")
+    p.add_argument("--belt", metavar="BELT.csv",
+                   help="the true belt (belt.csv of simulate-stream): the controller's own encoder, for its "
+                        "conveyor tracking and its readings (default: the encoder the sorter reports)")
     p.add_argument("--drop-at", type=float, metavar="S", help="drop every connection at S s")
     p.add_argument("--drop-for", type=float, default=2.0, metavar="S",
                    help="refuse new connections for S s after --drop-at (2)")
@@ -66,7 +69,12 @@ def run(args) -> int:
     if scheme == "opc.tcp" and not args.pki:
         raise InputError("an OPC UA controller needs --pki DIR (server.pem, server-key.pem, "
                          "trusted/)", field="--pki")
-    controller = Controller(load_cell(args.cell), _faults(args), tolerance_mm=args.tolerance_mm)
+    cell = load_cell(args.cell)
+    belt = None
+    if args.belt:
+        from studies.controller_sim import read_belt
+        belt = read_belt(args.belt)
+    controller = Controller(cell, _faults(args), tolerance_mm=args.tolerance_mm, belt=belt)
     summary = serve(controller, args.listen, pki_dir=args.pki,
                     on_listening=lambda url: print(f"listening on {url}", flush=True))
     if args.picks:

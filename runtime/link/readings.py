@@ -1,0 +1,93 @@
+"""Encoder readings from the controller (``sortcal run --encoder controller``, spec §12.5).
+
+:class:`ControllerEncoder` asks the controller for its encoder count (a ``read`` → ``reading``
+round trip over the link) when the sorter plans a pick, and turns it into the reading at the
+sorter's line time:
+
+* **clock offset** — the controller stamps a reading with its own clock (``t_ctl``, seconds of
+  its own epoch). Each round trip gives the offset ``t_ctl − (t_sent + t_back) / 2`` with an
+  error of at most half the round trip; the estimate is the one with the shortest round trip
+  of the last ``window`` readings, and it starts afresh when the controller's ``boot`` changes
+  (a restarted controller's clock starts again);
+* **extrapolation** — from the reading's line time to the planning instant at the belt speed
+  (the span is the round trip, or up to one frame in real time);
+* **stale or missing** — no answer within ``timeout_s``, a link that is down, or a reading older
+  than ``max_age_s`` is not used: it is counted (``missing``, ``stale``), logged once per
+  episode, and :meth:`at` returns None (the sorter then plans nothing until a reading comes;
+  there is no silent fallback to a predicted reading).
+
+Importing it needs the standard library only.
+"""
+from __future__ import annotations
+
+import logging
+from collections import deque
+
+log = logging.getLogger(__name__)
+
+
+class ControllerEncoder:
+    """Readings of the controller's encoder at the sorter's line time. ``now``: callable →
+    the sorter's line clock now (s); ``mm_per_count``, ``wrap``: the encoder's scale and the
+    raw counter's wrap (callable)."""
+
+    def __init__(self, link, now, mm_per_count: float, wrap, max_age_s: float = 0.05,
+                 timeout_s: float = 0.25, window: int = 32):
+        self.link, self.now, self.f, self.wrap = link, now, float(mm_per_count), wrap
+        self.max_age_s, self.timeout_s = float(max_age_s), float(timeout_s)
+        self._pairs: deque = deque(maxlen=int(window))   # (half round trip, offset)
+        self._boot = None
+        self.last = None                                  # the last reading used
+        self.counts = {"reads": 0, "used": 0, "missing": 0, "stale": 0, "clock_resets": 0}
+        self._bad = None                                  # the episode being logged
+
+    def offset_s(self):
+        """Controller clock − sorter line clock (s), or None before the first reading."""
+        return min(self._pairs, key=lambda p: p[0])[1] if self._pairs else None
+
+    def line_time(self, t_ctl: float) -> float:
+        """A time of the controller's clock on the sorter's line clock."""
+        return float(t_ctl) - self.offset_s()
+
+    def free_at(self):
+        """When the robot is free by the last reading used (line clock), or None (not known,
+        or the controller still has targets queued)."""
+        r = self.last
+        if r is None or "free_at" not in r or r.get("queued"):
+            return None
+        return self.line_time(r["free_at"])
+
+    def at(self, t_s: float, speed_mm_s: float):
+        """The raw reading at the sorter's line time ``t_s`` (int), or None (counted)."""
+        self.counts["reads"] += 1
+        t_sent = self.now()
+        r = self.link.read(t_sent, self.timeout_s)
+        if r is None:
+            return self._fail("missing", "no encoder reading from the controller (link down or no answer "
+                                         f"within {self.timeout_s:.2f} s)")
+        t_back = self.now()
+        if r["boot"] != self._boot:
+            if self._boot is not None:
+                self.counts["clock_resets"] += 1
+                log.info("controller clock restarted (boot %s): offset estimated afresh", r["boot"])
+            self._boot = r["boot"]
+            self._pairs.clear()
+        self._pairs.append((0.5 * (t_back - t_sent), float(r["t_ctl"]) - 0.5 * (t_sent + t_back)))
+        t_reading = self.line_time(r["t_ctl"])
+        age = t_s - t_reading
+        if age > self.max_age_s or age < -self.max_age_s:
+            return self._fail("stale", f"controller's encoder reading is {age * 1e3:.0f} ms from the "
+                                       f"planning instant (more than {self.max_age_s * 1e3:.0f} ms)")
+        if self._bad is not None:
+            log.info("encoder readings from the controller again (after %s)", self._bad)
+            self._bad = None
+        self.counts["used"] += 1
+        self.last = r
+        return self.wrap(int(r["encoder"]) + int(round(age * speed_mm_s / self.f)))
+
+    def _fail(self, kind, why):
+        self.counts[kind] += 1
+        if self._bad != kind:
+            log.warning("%s: not planning until a reading comes", why)
+            self._bad = kind
+        return None
