@@ -74,7 +74,8 @@ def check(msg) -> dict:
     if msg["type"] in ("reading", "jog"):
         for name in ("joints", "tcp"):
             v = msg.get(name)
-            if v is not None and not (isinstance(v, list) and len(v) == 3 and all(_typed(c, float) for c in v)):
+            ok = isinstance(v, list) and len(v) == 3 and all(_typed(c, float) for c in v)
+            if v is not None and not ok:
                 raise MessageError(f"{msg['type']}: field {name!r} must be three finite numbers")
     if msg["type"] == "outcome" and msg["result"] not in OUTCOMES:
         raise MessageError(f"outcome: result {msg['result']!r} not one of {', '.join(OUTCOMES)}")
