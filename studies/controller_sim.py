@@ -581,7 +581,8 @@ class Controller:
 
     def summary(self) -> dict:
         dup = sum(n - 1 for n in self.executed_ids.values() if n > 1)
-        return {**self.counts, "duplicate_picks": dup, "picks": len(self.picks), "boot": self.boot}
+        return {**self.counts, "duplicate_picks": dup, "picks": len(self.picks), "boot": self.boot,
+                "reads": self.reads}
 
 
 def load_cell(path):

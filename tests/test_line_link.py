@@ -1,6 +1,5 @@
 """runtime.link: messages, delivery bookkeeping, the TCP and OPC UA transports, dead peers,
 and that importing the light packages does not import asyncua."""
-import json
 import socket
 import subprocess
 import sys
@@ -171,13 +170,39 @@ def pki(tmp_path_factory):
     return str(d)
 
 
-def test_opcua_refuses_an_untrusted_client_and_serves_a_trusted_one(pki):
+def _unsecured_probe(port):
+    """(security modes the server offers, the error of a client without any security)."""
+    import asyncio
+
+    from asyncua import Client
+
+    async def probe():
+        c = Client(f"opc.tcp://127.0.0.1:{port}/sortcal/", timeout=3)
+        eps = await c.connect_and_get_server_endpoints()
+        modes = {e.SecurityMode.name for e in eps}
+        try:
+            await asyncio.wait_for(c.connect(), 5)       # no security at all
+        except Exception as exc:
+            return modes, type(exc).__name__
+        await c.disconnect()
+        return modes, None
+    return asyncio.run(probe())
+
+
+def test_opcua_refuses_an_unsecured_or_untrusted_client_and_serves_a_trusted_one(pki):
     import os
 
     from runtime.link.opcua import OpcuaServer
     rec = Recorder()
     srv = OpcuaServer("127.0.0.1", 0, rec, pki_dir=pki)
     url = f"opc.tcp://127.0.0.1:{srv.port}"
+    try:
+        modes, err = _unsecured_probe(srv.port)
+    except BaseException:
+        srv.close()
+        raise
+    assert modes == {"SignAndEncrypt"}               # no unsecured endpoint offered
+    assert err is not None                           # and a client without security is refused
     stranger = connect(url, certificate=os.path.join(pki, "stranger.pem"),
                        private_key=os.path.join(pki, "stranger-key.pem"),
                        server_certificate=os.path.join(pki, "server.pem"))
@@ -196,34 +221,6 @@ def test_opcua_refuses_an_untrusted_client_and_serves_a_trusted_one(pki):
     finally:
         link.close()
         srv.close()
-
-
-def test_opcua_offers_no_unsecured_endpoint(pki):
-    import asyncio
-
-    from asyncua import Client
-
-    from runtime.link.opcua import OpcuaServer
-    srv = OpcuaServer("127.0.0.1", 0, Recorder(), pki_dir=pki)
-
-    async def probe():
-        c = Client(f"opc.tcp://127.0.0.1:{srv.port}/sortcal/", timeout=3)
-        eps = await c.connect_and_get_server_endpoints()
-        modes = {e.SecurityMode.name for e in eps}
-        try:
-            await asyncio.wait_for(c.connect(), 5)       # no security at all
-        except Exception as exc:
-            return modes, type(exc).__name__
-        await c.disconnect()
-        return modes, None
-
-    try:
-        modes, err = asyncio.run(probe())
-    finally:
-        srv.close()
-    assert modes == {"SignAndEncrypt"}
-    assert err is not None
-    json.dumps(modes, default=str)
 
 
 def test_opcua_dead_peer_found_within_a_second(pki):

@@ -1,6 +1,7 @@
 """Readings from the controller over the link (spec §12.5): the ``read``/``reading`` messages,
 the sorter's clock offset and stale/missing readings, the controller-sim's own encoder, its
-robot pose and the simulated pendant's jog, over TCP and OPC UA."""
+robot pose and the simulated pendant's jog, over TCP (OPC UA: slow; its Read is in the default
+run through test_line_under_faults[restart-opcua-controller])."""
 import logging
 import time
 
@@ -82,7 +83,7 @@ def pki(tmp_path_factory):
     return str(d)
 
 
-@pytest.mark.parametrize("transport", ["tcp", "opcua"])
+@pytest.mark.parametrize("transport", ["tcp", pytest.param("opcua", marks=pytest.mark.slow)])
 def test_controller_sim_answers_with_its_own_encoder_and_robot_pose(transport, pki):
     from studies.bench.line import start_controller
     from studies.stream import truth_calibration

@@ -15,7 +15,18 @@ TRANSPORTS = ["tcp", "opcua"]
 
 @pytest.fixture(scope="module")
 def stream():
-    return hour_stream(0.7, seed=5)           # ≈ 40 s of production (about 70 targets)
+    cal, s, belt = hour_stream(0.7, seed=5, with_belt=True)   # ≈ 40 s of production (≈ 70 targets)
+    return cal, s, belt
+
+
+FAULT_NAMES = ["none", "drop", "restart", "ack-delay", "duplicate"]
+# the default run: every fault on TCP (both encoders among them), OPC UA under a restart with
+# the controller's readings; the rest of the fault × transport × encoder matrix is slow
+DEFAULT = {("none", "tcp", "controller"), ("none", "tcp", "stream"), ("drop", "tcp", "controller"),
+           ("restart", "tcp", "stream"), ("ack-delay", "tcp", "controller"), ("duplicate", "tcp", "stream"),
+           ("restart", "opcua", "controller")}
+MATRIX = [pytest.param(f, t, e, id=f"{f}-{t}-{e}", marks=() if (f, t, e) in DEFAULT else pytest.mark.slow)
+          for t in TRANSPORTS for f in FAULT_NAMES for e in ("stream", "controller")]
 
 
 @pytest.fixture(scope="module")
@@ -36,11 +47,11 @@ def faults_for(name):
     return f
 
 
-@pytest.mark.parametrize("transport", TRANSPORTS)
-@pytest.mark.parametrize("fault", ["none", "drop", "restart", "ack-delay", "duplicate"])
-def test_line_under_faults(stream, pki, transport, fault):
-    cal, s = stream
-    out = run_line(cal, s, transport, faults_for(fault), pki_dir=pki if transport == "opcua" else None)
+@pytest.mark.parametrize("fault, transport, encoder", MATRIX)
+def test_line_under_faults(stream, pki, transport, fault, encoder):
+    cal, s, belt = stream
+    out = run_line(cal, s, transport, faults_for(fault), pki_dir=pki if transport == "opcua" else None,
+                   belt=belt, encoder=encoder)
     c, lk = out["controller"], out["link"]
     assert out["targets_sent"] > 40
     assert out["duplicate_picks"] == 0
@@ -58,13 +69,19 @@ def test_line_under_faults(stream, pki, transport, fault):
         assert c["sent_twice"] > 0 and (lk["duplicate_outcomes"] + lk["duplicate_acks"]) > 0
     if fault in ("ack-delay", "duplicate"):
         assert out["success"] == out["targets_sent"]
+    if encoder == "controller":
+        r = out["encoder_readings"]
+        assert r["used"] >= out["targets_sent"] and r["stale"] == 0
+        assert r["missing"] == 0 if fault in ("none", "ack-delay", "duplicate") else r["missing"] >= 0
+        assert r["clock_resets"] == (1 if fault == "restart" else 0)
+        assert r["offset_s"] is not None
 
 
 def test_a_wrong_calibration_misses(stream):
     """The controller judges the real TCP against the lump: a sorter whose belt frame is 25 mm
     off across the belt (beyond the 15 mm gripper tolerance) misses."""
     import numpy as np
-    cal, s = stream
+    cal, s, _ = stream
     from dataclasses import replace
     H = np.array(cal.belt_to_robot, float)
     H[1, 3] += 25.0
@@ -98,10 +115,12 @@ def test_command_line_end_to_end(tmp_path):
     sim = simulate_stream(StreamConfig(lumps=150, seed=3))
     paths = write_stream(sim, tmp_path)
     ctl, url = _start_controller_cli(["--listen", "tcp://127.0.0.1:0", "--cell", paths["calibration"],
-                                      "--picks", "picks.csv", "--duplicate", "0.3"], tmp_path)
+                                      "--picks", "picks.csv", "--duplicate", "0.3", "--belt", paths["belt"]],
+                                     tmp_path)
     try:
         run = subprocess.run([sys.executable, "-m", "calib.cli", "run", "--calibration", paths["calibration"],
-                              "--source", paths["stream"], "--controller", url, "--log", "run.jsonl"],
+                              "--source", paths["stream"], "--controller", url, "--log", "run.jsonl",
+                              "--encoder", "controller"],
                              capture_output=True, text=True, timeout=120, cwd=tmp_path)
         assert run.returncode == 0, run.stderr
         summary = json.loads(run.stdout.strip().splitlines()[-1])
@@ -113,6 +132,7 @@ def test_command_line_end_to_end(tmp_path):
     csum = json.loads(out.strip().splitlines()[-1])
     assert summary["success"] == summary["targets"] == csum["picked"] > 10
     assert csum["duplicate_picks"] == 0
+    assert summary["encoder_readings"]["used"] >= summary["targets"] and csum["reads"] > 0
     rows = (tmp_path / "picks.csv").read_text().splitlines()
     assert rows[0].startswith("pick,robot,target,t_dispatch_s,t_grasp_s,encoder_grasp")
     assert len(rows) - 1 == csum["picks"]
@@ -132,7 +152,10 @@ def test_sigterm_stops_gracefully_without_losing_reachable_targets(tmp_path):
                                 paths["calibration"], "--source", paths["stream"], "--controller", url,
                                 "--realtime", "--log", "run.jsonl"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-        time.sleep(6.0)                                    # a few targets on their way
+        log_path, t_end = tmp_path / "run.jsonl", time.monotonic() + 60
+        while time.monotonic() < t_end and not (log_path.exists() and '"target"' in log_path.read_text()):
+            time.sleep(0.1)                                # until the first target is on its way
+        time.sleep(0.3)
         run.send_signal(signal.SIGTERM)
         out, err = run.communicate(timeout=60)
     finally:
