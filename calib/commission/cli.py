@@ -52,6 +52,9 @@ def add_parser(subparsers) -> None:
     s.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1; any other needs a token)")
     s.add_argument("--token", help="access token, required off loopback (or SORTCAL_TOKEN)")
+    s.add_argument("--controller", metavar="URL", help="read the robot's joints/TCP and the encoder "
+                   "from the controller over the link (tcp://HOST:PORT or opc.tcp://HOST:PORT)")
+    s.add_argument("--pki", metavar="DIR", help="OPC UA controller: client.pem, client-key.pem, server.pem")
     s.set_defaults(func=run_serve)
 
 

@@ -29,6 +29,7 @@ PAGE_HTML = """<!doctype html>
  joints deg <label><input name="j1"></label><label><input name="j2"></label>
  <label><input name="j3"></label><br>
  or TCP mm <label><input name="x"></label><label><input name="y"></label><label><input name="z"></label><br>
+ <button type="button" id="read_ctl" hidden>read from controller</button>
  <button type="submit">add touch</button></form>
 <form id="sight" class="box"><b>Sighting</b><br>
  <label>target <input name="target"></label><label>encoder <input name="encoder"></label>
@@ -83,6 +84,7 @@ function show(s) {
   const figs = [["belt", "/plot/belt.svg"], ["map", "/plot/map.png"], ["history", "/plot/history.svg"]];
   for (const [id, path] of figs)
     document.getElementById(id).src = q(path + "?v=" + s.observations + "." + version);
+  document.getElementById("read_ctl").hidden = !s.controller;
   document.getElementById("downloads").hidden = !s.fitted;
   document.getElementById("dl_cal").href = q("/download/calibration.json");
   document.getElementById("dl_rep").href = q("/download/report.html");
@@ -111,6 +113,18 @@ document.getElementById("touch").addEventListener("submit", async (e) => {
   if (j) o.joints_deg = j; if (x) o.tcp = x;
   if (await post("touch", o))
     for (const n of ["j1", "j2", "j3", "x", "y", "z", "encoder"]) f.elements[n].value = "";
+});
+document.getElementById("read_ctl").addEventListener("click", async () => {
+  // the robot's joints and TCP and the encoder, from the controller: the form is filled, the
+  // engineer checks it and adds the touch (validated like a typed one)
+  const err = document.getElementById("error"); const f = document.getElementById("touch");
+  err.textContent = "reading the controller…";
+  const r = await fetch(q("/api/controller/reading"), {headers: hdr}); const body = await r.json();
+  if (!r.ok) { err.textContent = "no reading: " + body.error; return; }
+  const g = body.reading;
+  ["j1", "j2", "j3"].forEach((n, i) => f.elements[n].value = g.joints_deg[i]);
+  ["x", "y", "z"].forEach((n, i) => f.elements[n].value = g.tcp ? g.tcp[i] : "");
+  f.elements.encoder.value = g.encoder; err.textContent = "";
 });
 document.getElementById("sight").addEventListener("submit", async (e) => {
   e.preventDefault(); const f = e.target; const o = common(f);

@@ -16,7 +16,10 @@ Endpoints (JSON unless noted):
   state, 400 ``{"error": ...}`` if rejected;
 - ``GET /plot/belt.svg``, ``/plot/map.png``, ``/plot/history.svg``: the figures;
 - ``GET /download/calibration.json``, ``/download/report.html`` (409 until the session can be
-  fitted).
+  fitted);
+- ``GET /api/controller/reading`` (with ``--controller URL``): the robot's joints and TCP and the
+  encoder count read from the controller over the link, to fill the touch form
+  (:mod:`calib.commission.controller`); 404 without a controller, 503 when none could be read.
 
 Off loopback a token is required (``--token`` or ``SORTCAL_TOKEN``): header
 ``X-Sortcal-Token`` or query ``token=``; anything else is refused with 401.
@@ -141,8 +144,9 @@ class CommissionState:
         return _jsonable(doc)
 
 
-def create_app(state: CommissionState, token: str | None = None):
-    """The Flask application over ``state``; ``token`` (if any) is required on every request."""
+def create_app(state: CommissionState, token: str | None = None, controller=None):
+    """The Flask application over ``state``; ``token`` (if any) is required on every request;
+    ``controller``: a :class:`calib.commission.controller.ControllerReadings` (or None)."""
     from flask import Flask, Response, jsonify, request
 
     from calib.commission.page import PAGE_HTML
@@ -164,7 +168,17 @@ def create_app(state: CommissionState, token: str | None = None):
 
     @app.get("/api/state")
     def api_state():
-        return jsonify(state.state())
+        return jsonify({**state.state(), "controller": controller.url if controller else None})
+
+    @app.get("/api/controller/reading")
+    def api_reading():
+        from calib.commission.controller import ControllerUnavailable
+        if controller is None:
+            return jsonify({"error": "no controller: start the page with --controller URL"}), 404
+        try:
+            return jsonify({"reading": controller.read()})
+        except ControllerUnavailable as exc:
+            return jsonify({"error": str(exc)}), 503
 
     def _entry(kind):
         from calib.commission.design import GeometryError
@@ -227,13 +241,13 @@ def _add_downloads(app, state: CommissionState) -> None:
         return Response(report_html(state, plots), mimetype="text/html")
 
 
-def make_server(state: CommissionState, host: str, port: int, token: str | None):
+def make_server(state: CommissionState, host: str, port: int, token: str | None, controller=None):
     """A werkzeug server (not started); refuses a non-loopback host without a token."""
     from werkzeug.serving import make_server as _make
     if not is_loopback(host) and not token:
         raise InputError(f"listening on {host} (not loopback) needs a token: --token or "
                          f"{TOKEN_ENV}", field="--host")
-    return _make(host, port, create_app(state, token), threaded=True)
+    return _make(host, port, create_app(state, token, controller), threaded=True)
 
 
 def serve(args) -> int:
@@ -248,7 +262,11 @@ def serve(args) -> int:
     except GeometryError as exc:
         print(f"sortcal commission serve: {args.session}: {exc}", file=sys.stderr)
         return 3
-    server = make_server(state, args.host, args.port, token)
+    controller = None
+    if getattr(args, "controller", None):
+        from calib.commission.controller import ControllerReadings
+        controller = ControllerReadings(args.controller, getattr(args, "pki", None))
+    server = make_server(state, args.host, args.port, token, controller)
     url = f"http://{args.host}:{server.server_port}/"
     print(f"sortcal commission: serving {args.session} on {url}"
           + (" (token required)" if token else ""), file=sys.stderr, flush=True)
@@ -258,4 +276,6 @@ def serve(args) -> int:
         pass
     finally:
         server.server_close()
+        if controller is not None:
+            controller.close()
     return 0
