@@ -61,7 +61,7 @@ def test_clock_offset_staleness_and_missing_readings(caplog):
     clock[0] += 0.2
     assert [enc.at(clock[0], 500.0) for _ in range(3)] == [None] * 3
     assert enc.counts["stale"] == 3
-    assert sum("stale" in r.getMessage() or "ms from" in r.getMessage() for r in caplog.records) == 1
+    assert sum("ms old when it arrives" in r.getMessage() for r in caplog.records) == 1
     # no answer at all: missing, counted, logged once
     link.down = True
     assert enc.at(clock[0], 500.0) is None and enc.at(clock[0], 500.0) is None

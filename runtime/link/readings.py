@@ -12,7 +12,7 @@ sorter's line time:
 * **extrapolation** — from the reading's line time to the planning instant at the belt speed
   (the span is the round trip, or up to one frame in real time);
 * **stale or missing** — no answer within ``timeout_s``, a link that is down, or a reading older
-  than ``max_age_s`` is not used: it is counted (``missing``, ``stale``), logged once per
+  than ``max_age_s`` when it arrives is not used: it is counted (``missing``, ``stale``), logged once per
   episode, and :meth:`at` returns None (the sorter then plans nothing until a reading comes;
   there is no silent fallback to a predicted reading).
 
@@ -74,16 +74,16 @@ class ControllerEncoder:
             self._pairs.clear()
         self._pairs.append((0.5 * (t_back - t_sent), float(r["t_ctl"]) - 0.5 * (t_sent + t_back)))
         t_reading = self.line_time(r["t_ctl"])
-        age = t_s - t_reading
-        if age > self.max_age_s or age < -self.max_age_s:
-            return self._fail("stale", f"controller's encoder reading is {age * 1e3:.0f} ms from the "
-                                       f"planning instant (more than {self.max_age_s * 1e3:.0f} ms)")
+        age = t_back - t_reading
+        if abs(age) > self.max_age_s:
+            return self._fail("stale", f"controller's encoder reading is {age * 1e3:.0f} ms old when it "
+                                       f"arrives (more than {self.max_age_s * 1e3:.0f} ms)")
         if self._bad is not None:
             log.info("encoder readings from the controller again (after %s)", self._bad)
             self._bad = None
         self.counts["used"] += 1
         self.last = r
-        return self.wrap(int(r["encoder"]) + int(round(age * speed_mm_s / self.f)))
+        return self.wrap(int(r["encoder"]) + int(round((t_s - t_reading) * speed_mm_s / self.f)))
 
     def _fail(self, kind, why):
         self.counts[kind] += 1
