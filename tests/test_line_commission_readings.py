@@ -75,6 +75,33 @@ def test_reading_endpoint_fills_from_the_controller_and_says_why_not(session_pat
         readings.close()
 
 
+BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+def _read_and_accept_a_touch(page, port, touch):
+    """In the page: the target typed, *read from controller* fills the form, *add touch*."""
+    page.goto(f"http://127.0.0.1:{port}/")
+    page.wait_for_selector("#status", timeout=60_000)
+    worst_before, counts_before = page.inner_text("#worst"), page.inner_text("#counts")
+    form = page.locator("#touch")
+    form.locator("input[name=target]").fill(touch["target"])
+    form.locator("input[name=height]").fill(str(touch["height"]))
+    page.locator("#read_ctl").click()
+    page.wait_for_function("document.querySelector('#touch input[name=encoder]').value !== ''",
+                           timeout=30_000)
+    assert int(form.locator("input[name=encoder]").input_value()) == touch["encoder"]
+    j2 = float(form.locator("input[name=j2]").input_value())
+    assert j2 == pytest.approx(touch["joints_deg"][1], abs=1e-3)
+    assert form.locator("input[name=z]").input_value() != ""
+    form.locator("button[type=submit]").click()
+    page.wait_for_function(f"document.getElementById('counts').textContent !== {json.dumps(counts_before)}",
+                           timeout=60_000)
+    assert "14 touches" in page.inner_text("#counts")
+    assert page.inner_text("#worst") != worst_before            # the advice changed
+    assert page.inner_text("#error") == ""
+
+
 @pytest.mark.skipif(not os.path.exists(CHROMIUM) or shutil.which(CHROMIUM) is None,
                     reason="Debian's chromium is not installed at /usr/bin/chromium")
 def test_page_reads_the_controller_in_a_real_browser(session_path, controller):  # noqa: F811
@@ -92,31 +119,9 @@ def test_page_reads_the_controller_in_a_real_browser(session_path, controller): 
     thread.start()
     try:
         with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "--no-first-run"])
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
             try:
-                page = browser.new_page()
-                page.goto(f"http://127.0.0.1:{server.server_port}/")
-                page.wait_for_selector("#status", timeout=60_000)
-                worst_before, counts_before = page.inner_text("#worst"), page.inner_text("#counts")
-                form = page.locator("#touch")
-                form.locator("input[name=target]").fill(touch["target"])
-                form.locator("input[name=height]").fill(str(touch["height"]))
-                page.locator("#read_ctl").click()
-                page.wait_for_function("document.querySelector('#touch input[name=encoder]').value !== ''",
-                                       timeout=30_000)
-                assert int(form.locator("input[name=encoder]").input_value()) == touch["encoder"]
-                assert float(form.locator("input[name=j2]").input_value()) == pytest.approx(
-                    touch["joints_deg"][1], abs=1e-3)
-                assert form.locator("input[name=z]").input_value() != ""
-                form.locator("button[type=submit]").click()
-                page.wait_for_function(
-                    f"document.getElementById('counts').textContent !== {json.dumps(counts_before)}",
-                    timeout=60_000)
-                assert "14 touches" in page.inner_text("#counts")
-                assert page.inner_text("#worst") != worst_before
-                assert page.inner_text("#error") == ""
+                _read_and_accept_a_touch(browser.new_page(), server.server_port, touch)
             finally:
                 browser.close()
     finally:

@@ -10,6 +10,7 @@ import pytest
 
 from runtime.link import connect, messages
 from runtime.link.readings import ControllerEncoder
+from tests.test_line_run import pki  # noqa: F401  (the fixture)
 
 BOOT = "b1"
 
@@ -74,17 +75,8 @@ def belt_of(speed_counts_s=10000.0, start=4_294_960_000):
     return t, (np.round(t * speed_counts_s).astype(np.int64) + start) % (1 << 32)
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    pytest.importorskip("asyncua")
-    from runtime.link.certs import make_test_pki
-    d = tmp_path_factory.mktemp("pki")
-    make_test_pki(str(d), stranger=False)
-    return str(d)
-
-
 @pytest.mark.parametrize("transport", ["tcp", pytest.param("opcua", marks=pytest.mark.slow)])
-def test_controller_sim_answers_with_its_own_encoder_and_robot_pose(transport, pki):
+def test_controller_sim_answers_with_its_own_encoder_and_robot_pose(transport, pki):  # noqa: F811
     from studies.bench.line import start_controller
     from studies.stream import truth_calibration
     from studies.controller_sim import POWER_ON_S
