@@ -359,8 +359,9 @@ class OpcuaLink(SorterEnd):
                 if msg["type"] == "heartbeat":
                     self._wire_clock = (msg.get("t_s"), msg.get("encoder"))
                 elif msg["type"] == "read":
-                    if self._wire_clock != self._clock_sent:   # the line clock reaches it first
-                        await self._heartbeat_call(obj)
+                    if self._clock_sent[0] is None and self._wire_clock[0] is not None:
+                        await self._heartbeat_call(obj)      # the line clock reaches it first
+                        # (later reads carry their own t_s, which moves the controller's clock)
                     self._on_message(messages.check(await self._call(obj, "Read", msg)))
                 else:
                     name = CALL_OF[msg["type"]]
