@@ -22,6 +22,8 @@ PAGE_HTML = """<!doctype html>
 <div id="progress" class="box" hidden></div>
 <img id="belt" alt="belt diagram">
 <div class="row"><img id="map" alt="grasp-error map"><img id="history" alt="worst bound"></div>
+<div id="controller" class="box" hidden><button type="button" id="read_ctl">read from controller</button>
+ fills the touch form with the robot's joints and TCP and the encoder (check it, then add the touch)</div>
 <div class="row">
 <form id="touch" class="box"><b>Touch</b><br>
  <label>target <input name="target"></label><label>encoder <input name="encoder"></label>
@@ -29,7 +31,6 @@ PAGE_HTML = """<!doctype html>
  joints deg <label><input name="j1"></label><label><input name="j2"></label>
  <label><input name="j3"></label><br>
  or TCP mm <label><input name="x"></label><label><input name="y"></label><label><input name="z"></label><br>
- <button type="button" id="read_ctl" hidden>read from controller</button>
  <button type="submit">add touch</button></form>
 <form id="sight" class="box"><b>Sighting</b><br>
  <label>target <input name="target"></label><label>encoder <input name="encoder"></label>
@@ -84,7 +85,7 @@ function show(s) {
   const figs = [["belt", "/plot/belt.svg"], ["map", "/plot/map.png"], ["history", "/plot/history.svg"]];
   for (const [id, path] of figs)
     document.getElementById(id).src = q(path + "?v=" + s.observations + "." + version);
-  document.getElementById("read_ctl").hidden = !s.controller;
+  document.getElementById("controller").hidden = !s.controller;
   document.getElementById("downloads").hidden = !s.fitted;
   document.getElementById("dl_cal").href = q("/download/calibration.json");
   document.getElementById("dl_rep").href = q("/download/report.html");
