@@ -260,6 +260,7 @@ class OpcuaLink(SorterEnd):
         self.retry_s = float(retry_s)
         self._q = None
         self._wire_clock = self._clock_sent = (None, None)
+        self._hb_call_wall = 0.0
         self._session = None
         self.last_error = None
         self._loop_ready = threading.Event()
@@ -348,14 +349,17 @@ class OpcuaLink(SorterEnd):
         """Send queued messages in their order: targets and cancels as calls; a queued heartbeat
         only moves the clock that the next Heartbeat call carries, so the controller's clock
         never passes a target still waiting here. A Heartbeat call (and TakeReplies when replies
-        wait) after at most 16 messages, and at least every ``heartbeat_every_s``."""
+        wait) after at most 16 messages, and at least every ``heartbeat_every_s`` — but not right
+        after a batch of reads only (within half that period of the last one): the target planned
+        from the reading follows at once."""
         while not self._closed.is_set():
             try:
                 msg = await asyncio.wait_for(self._q.get(), self.heartbeat_every_s)
             except asyncio.TimeoutError:
                 msg = None
-            n = 0
+            n, only_reads = 0, msg is not None
             while msg is not None:
+                only_reads = only_reads and msg["type"] == "read"
                 if msg["type"] == "heartbeat":
                     self._wire_clock = (msg.get("t_s"), msg.get("encoder"))
                 elif msg["type"] == "read":
@@ -371,10 +375,13 @@ class OpcuaLink(SorterEnd):
                     await task
                 n += 1
                 msg = self._q.get_nowait() if n < 16 and not self._q.empty() else None
+            if only_reads and time.monotonic() - self._hb_call_wall < 0.5 * self.heartbeat_every_s:
+                continue        # the target planned from this reading comes next: no call in between
             await self._heartbeat_call(obj)
 
     async def _heartbeat_call(self, obj):
         """The Heartbeat call with the line clock queued so far; TakeReplies if replies wait."""
+        self._hb_call_wall = time.monotonic()
         hb = self._heartbeat_msg()
         t, e = self._clock_sent = self._wire_clock
         hb.pop("t_s", None), hb.pop("encoder", None)
