@@ -22,6 +22,8 @@ PAGE_HTML = """<!doctype html>
 <div id="progress" class="box" hidden></div>
 <img id="belt" alt="belt diagram">
 <div class="row"><img id="map" alt="grasp-error map"><img id="history" alt="worst bound"></div>
+<div id="controller" class="box" hidden><button type="button" id="read_ctl">read from controller</button>
+ fills the touch form with the robot's joints and TCP and the encoder (check it, then add the touch)</div>
 <div class="row">
 <form id="touch" class="box"><b>Touch</b><br>
  <label>target <input name="target"></label><label>encoder <input name="encoder"></label>
@@ -83,6 +85,7 @@ function show(s) {
   const figs = [["belt", "/plot/belt.svg"], ["map", "/plot/map.png"], ["history", "/plot/history.svg"]];
   for (const [id, path] of figs)
     document.getElementById(id).src = q(path + "?v=" + s.observations + "." + version);
+  document.getElementById("controller").hidden = !s.controller;
   document.getElementById("downloads").hidden = !s.fitted;
   document.getElementById("dl_cal").href = q("/download/calibration.json");
   document.getElementById("dl_rep").href = q("/download/report.html");
@@ -111,6 +114,18 @@ document.getElementById("touch").addEventListener("submit", async (e) => {
   if (j) o.joints_deg = j; if (x) o.tcp = x;
   if (await post("touch", o))
     for (const n of ["j1", "j2", "j3", "x", "y", "z", "encoder"]) f.elements[n].value = "";
+});
+document.getElementById("read_ctl").addEventListener("click", async () => {
+  // the robot's joints and TCP and the encoder, from the controller: the form is filled, the
+  // engineer checks it and adds the touch (validated like a typed one)
+  const err = document.getElementById("error"); const f = document.getElementById("touch");
+  err.textContent = "reading the controller…";
+  const r = await fetch(q("/api/controller/reading"), {headers: hdr}); const body = await r.json();
+  if (!r.ok) { err.textContent = "no reading: " + body.error; return; }
+  const g = body.reading;
+  ["j1", "j2", "j3"].forEach((n, i) => f.elements[n].value = g.joints_deg[i]);
+  ["x", "y", "z"].forEach((n, i) => f.elements[n].value = g.tcp ? g.tcp[i] : "");
+  f.elements.encoder.value = g.encoder; err.textContent = "";
 });
 document.getElementById("sight").addEventListener("submit", async (e) => {
   e.preventDefault(); const f = e.target; const o = common(f);
