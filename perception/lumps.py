@@ -526,19 +526,21 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
     if defects is None or len(defects) < 2:
         return None
     k3 = np.ones((3, 3), np.uint8)
-    divide = (parts == 1) & (cv2.dilate((parts == 2).astype(np.uint8), k3) > 0)
-    dv, du = np.nonzero(divide)
-    if not len(du):
+    divide = cv2.bitwise_and(cv2.compare(parts, 1, cv2.CMP_EQ),
+                             cv2.dilate(cv2.compare(parts, 2, cv2.CMP_EQ), k3))
+    on_divide = cv2.findNonZero(divide)
+    if on_divide is None:
         return None
-    pts = outline.reshape(-1, 2)
+    du, dv = on_divide.reshape(-1, 2).T.astype(np.int64)
+    defects = defects.reshape(-1, 4)
+    far = outline.reshape(-1, 2)[defects[:, 2]].astype(np.int64)
+    d2 = ((far[:, :1] - du) ** 2 + (far[:, 1:] - dv) ** 2).min(axis=1)   # to the divide
     notches, wide = [], []
-    for _s, _e, far, depth in defects.reshape(-1, 4):
-        x, y = pts[far]
-        d2 = np.min((du - x) ** 2 + (dv - y) ** 2)
-        if d2 <= near_px ** 2:
-            notches.append((depth, int(x), int(y)))
-        elif d2 <= (4 * near_px) ** 2:
-            wide.append((depth, int(x), int(y)))
+    for (x, y), depth, dd in zip(far.tolist(), defects[:, 3].tolist(), d2.tolist(), strict=True):
+        if dd <= near_px ** 2:
+            notches.append((depth, x, y))
+        elif dd <= (4 * near_px) ** 2:
+            wide.append((depth, x, y))
     if len(notches) < 2:        # a long curved contact: the coarse split may lie far off it
         notches += wide
     if len(notches) < 2:
@@ -744,22 +746,29 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
     out = []
     for p in range(1, group.n_parts + 1):
         part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
+        contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            continue
+        x, y, w, h = cv2.boundingRect(np.concatenate(contours))   # = the part's pixels' box
+        # the rest in that box, from an even row of the ROI on (and one row below it), so
+        # that the row pairs of the features' fine texture stay those of the whole ROI
+        top = y - y % 2
+        box = np.s_[top:min(part.shape[0], y + h + 1), x:x + w]
+        part = part[box]
         mom = cv2.moments(part, binaryImage=True)
         if mom["m00"] < s.min_area_px:
             continue
-        u, v = mom["m10"] / mom["m00"] + X0, mom["m01"] / mom["m00"] + Y0
-        contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        u, v = mom["m10"] / mom["m00"] + X0 + x, mom["m01"] / mom["m00"] + Y0 + top
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
-        x, y, w, h = cv2.boundingRect(part)
         x, y = x + X0, y + Y0
         border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
-        interior = cv2.bitwise_and(group.core, part)
+        interior = cv2.bitwise_and(group.core[box], part)
         if cv2.countNonZero(interior) < 16:
             interior = part
         i = min(coarse.belt.shape[0] - 1, int(v // s.scale))
         j = min(coarse.belt.shape[1] - 1, int(u // s.scale))
         belt = float(coarse.belt[i, j])
-        feats = region_features(group.roi, interior, belt, belt_median / max(belt, 1.0))
+        feats = region_features(group.roi[box], interior, belt, belt_median / max(belt, 1.0))
         out.append(Lump(u, v, float(mom["m00"]), float(np.sqrt(mom["m00"] / np.pi)), bool(border),
                         (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
     return out
