@@ -251,10 +251,11 @@ def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT,
                               borderValue=0)
     out = cv2.bitwise_or(closed, mask)
-    rim = mask.copy()
-    rim[1:-1, 1:-1] = 0
-    if cv2.countNonZero(rim):   # where a region already reaches the edge (a cut lump), the
-        # lump goes on beyond it: there the outside counts as the region, as it continues
+    if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
+        # where a region already reaches the edge (a cut lump), the lump goes on beyond
+        # it: there the outside counts as the region, as it continues
+        rim = mask.copy()
+        rim[1:-1, 1:-1] = 0
         near = cv2.dilate(rim, kernel, iterations=2)
         out = cv2.bitwise_or(out, cv2.bitwise_and(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel),
                                                   near))
@@ -274,6 +275,11 @@ def _up(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
     """Cells → pixels (nearest), cropped to ``shape`` (the image edge may cut the last cell)."""
     import cv2
     h, w = cells.shape
+    if scale == 4 and cells.dtype == np.uint8:    # each byte 4× across (one uint32), rows 4×
+        wide = (cells.astype(np.uint32) * np.uint32(0x01010101)).view(np.uint8)
+        big = np.empty((h, 4, 4 * w), np.uint8)
+        big[:] = wide[:, None, :]                 # = INTER_NEAREST, ≈ 7× faster
+        return big.reshape(4 * h, 4 * w)[:shape[0], :shape[1]]
     big = cv2.resize(cells, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
     return big[:shape[0], :shape[1]]
 
@@ -462,15 +468,15 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     patches = [c for c in range(1, n) if stats[c, cv2.CC_STAT_AREA] >= 2]
     if not patches:             # single cells the closing adds: the outline's pixel steps
         return out
-    up_all = _up(closed, scale, roi.shape)
     for c in patches:           # each patch of cells the closing adds, in its own box
         bx, by, bw, bh = stats[c, :4]
         X0, Y0 = max(0, (bx - 1) * scale), max(0, (by - 1) * scale)
         X1 = min(roi.shape[1], (bx + bw + 1) * scale)
         Y1 = min(roi.shape[0], (by + bh + 1) * scale)
         box = np.s_[Y0:Y1, X0:X1]
+        up = _up(closed[Y0 // scale:by + bh + 1, X0 // scale:bx + bw + 1], scale, (Y1 - Y0, X1 - X0))
         outside = cv2.compare(refined[box], 0, cv2.CMP_EQ)
-        cand = cv2.bitwise_and(cv2.bitwise_and(up_all[box], outside), grown[box])
+        cand = cv2.bitwise_and(cv2.bitwise_and(up, outside), grown[box])
         # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
         cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         if cv2.countNonZero(cand):
@@ -755,8 +761,9 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         top = y - y % 2
         box = np.s_[top:min(part.shape[0], y + h + 1), x:x + w]
         part = part[box]
-        mom = cv2.moments(part, binaryImage=True)
-        if mom["m00"] < s.min_area_px:
+        mom = cv2.moments(part)      # of 0/255: 255 × the binary moments, ≈ 6× faster
+        area = mom["m00"] / 255.0
+        if area < s.min_area_px:
             continue
         u, v = mom["m10"] / mom["m00"] + X0 + x, mom["m01"] / mom["m00"] + Y0 + top
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
@@ -769,7 +776,7 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         j = min(coarse.belt.shape[1] - 1, int(u // s.scale))
         belt = float(coarse.belt[i, j])
         feats = region_features(group.roi[box], interior, belt, belt_median / max(belt, 1.0))
-        out.append(Lump(u, v, float(mom["m00"]), float(np.sqrt(mom["m00"] / np.pi)), bool(border),
+        out.append(Lump(u, v, float(area), float(np.sqrt(area / np.pi)), bool(border),
                         (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
     return out
 
