@@ -137,10 +137,11 @@ def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
     import cv2
     is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= min_cells)
     n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
-    out = []
-    for k in range(1, n):
-        rows, cols = np.nonzero(lab == k)
-        out.append((float(dist[rows[0], cols[0]]), int(rows[0]), int(cols[0])))
+    flat = lab.ravel()
+    on = np.flatnonzero(flat)
+    _, first = np.unique(flat[on], return_index=True)      # each plateau's first cell
+    rows, cols = np.divmod(on[first], lab.shape[1])
+    out = [(float(dist[r, c]), int(r), int(c)) for r, c in zip(rows, cols, strict=True)]
     return sorted(out, reverse=True)
 
 
@@ -420,13 +421,14 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     refined = fill_holes(refined)
     parts = None
     if n > 1:
-        parts = _up(labels_c.astype(np.uint8), sc, shape)
-        parts[refined == 0] = 0
+        parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
         if n == 2:
             parts = cut_at_neck(refined, parts, 6 * sc, roi, _upsample(belt_c, sc, shape))
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
-            for p in range(1, n + 1):
-                parts[(veins(cv2.compare(parts, p, cv2.CMP_EQ)) > 0) & (parts == 0)] = p
+            for p in range(1, n + 1):      # p where a vein of lump p lies on no lump
+                gain = cv2.bitwise_and(veins(cv2.compare(parts, p, cv2.CMP_EQ)),
+                                       cv2.compare(parts, 0, cv2.CMP_EQ))
+                cv2.bitwise_or(parts, p, dst=parts, mask=gain)
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
