@@ -1,0 +1,169 @@
+"""The detector's fast paths give what the plain computations give.
+
+Each fast step is checked against a slow, straightforward reference written here (whole-ROI
+binary moments, boolean-indexed background update, one defect at a time, cv2's nearest
+resize), on rendered belt frames with touching pairs and a learned background.
+"""
+import cv2
+import numpy as np
+import pytest
+
+import perception.lumps as lumps
+from perception.background import BeltBackground, reduce
+from perception.render import conditions, render_belt_frame, render_empty_belt
+
+
+def _reference_parts(group, coarse, s, image_shape, belt_median):
+    """measure_parts' figures computed on the whole ROI with binary moments."""
+    H, W = image_shape
+    X0, Y0 = group.origin
+    m = s.border_margin_px
+    out = []
+    for p in range(1, group.n_parts + 1):
+        part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
+        mom = cv2.moments(part, binaryImage=True)
+        if mom["m00"] < s.min_area_px:
+            continue
+        u, v = mom["m10"] / mom["m00"] + X0, mom["m01"] / mom["m00"] + Y0
+        x, y, w, h = cv2.boundingRect(part)
+        x, y = x + X0, y + Y0
+        border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
+        interior = cv2.bitwise_and(group.core, part)
+        if cv2.countNonZero(interior) < 16:
+            interior = part
+        i = min(coarse.belt.shape[0] - 1, int(v // s.scale))
+        j = min(coarse.belt.shape[1] - 1, int(u // s.scale))
+        belt = float(coarse.belt[i, j])
+        feats = lumps.region_features(group.roi, interior, belt, belt_median / max(belt, 1.0))
+        out.append((u, v, mom["m00"], (x, y, w, h), border, feats))
+    return out
+
+
+def _reference_notches(refined, parts, near_px):
+    """neck_notches with each defect's distance to the divide taken one at a time."""
+    contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    outline = max(contours, key=len)
+    hull = cv2.convexHull(outline, returnPoints=False)
+    defects = cv2.convexityDefects(outline, hull)
+    if defects is None or len(defects) < 2:
+        return None
+    divide = (parts == 1) & (cv2.dilate((parts == 2).astype(np.uint8), np.ones((3, 3))) > 0)
+    dv, du = np.nonzero(divide)
+    if not len(du):
+        return None
+    notches, wide = [], []
+    for _s, _e, far, depth in defects.reshape(-1, 4):
+        x, y = outline.reshape(-1, 2)[far]
+        d2 = np.min((du - x) ** 2 + (dv - y) ** 2)
+        if d2 <= near_px ** 2:
+            notches.append((depth, int(x), int(y)))
+        elif d2 <= (4 * near_px) ** 2:
+            wide.append((depth, int(x), int(y)))
+    if len(notches) < 2:
+        notches += wide
+    if len(notches) < 2:
+        return None
+    notches.sort(reverse=True)
+    return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
+
+
+@pytest.fixture(scope="module")
+def traced():
+    """Detections on touching-pair frames, with every measure_parts and neck_notches call's
+    inputs and outputs recorded (the learned model updated by each frame)."""
+    look = conditions("uneven")
+    model = BeltBackground.learn(render_empty_belt(950 + i, appearance=look) for i in range(3))
+    calls = {"parts": [], "notches": []}
+    real_parts, real_notches = lumps.measure_parts, lumps.neck_notches
+
+    def parts(group, coarse, s, shape, belt_median):
+        got = real_parts(group, coarse, s, shape, belt_median)
+        calls["parts"].append((got, _reference_parts(group, coarse, s, shape, belt_median)))
+        return got
+
+    def notches(refined, parts_, near_px):
+        got = real_notches(refined, parts_, near_px)
+        calls["notches"].append((got, _reference_notches(refined, parts_, near_px)))
+        return got
+
+    lumps.measure_parts, lumps.neck_notches = parts, notches
+    try:
+        for seed in (310, 311):
+            frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.4)
+            lumps.detect_lumps(frame.image, background=model)
+    finally:
+        lumps.measure_parts, lumps.neck_notches = real_parts, real_notches
+    return calls
+
+
+def test_lumps_measured_in_their_box_equal_the_whole_roi(traced):
+    n = 0
+    for got, ref in traced["parts"]:
+        assert len(got) == len(ref)
+        for lump, (u, v, area, bbox, border, feats) in zip(got, ref, strict=True):
+            assert abs(lump.u - u) < 1e-9 and abs(lump.v - v) < 1e-9
+            assert lump.area_px == area and lump.bbox == bbox and lump.border == border
+            np.testing.assert_allclose(lump.features, feats, rtol=1e-9, atol=1e-12)
+            n += 1
+    assert n >= 15
+
+
+def test_neck_notches_equal_the_one_defect_at_a_time_reference(traced):
+    assert len(traced["notches"]) >= 2          # the frames do hold touching pairs
+    for got, ref in traced["notches"]:
+        assert got == ref
+
+
+@pytest.mark.parametrize("scale", [4, 3])
+def test_upsampling_equals_nearest_resize(scale):
+    rng = np.random.default_rng(scale)
+    for h, w in [(1, 1), (7, 13), (40, 33)]:
+        cells = rng.integers(0, 256, (h, w), dtype=np.uint8)
+        for shape in [(h * scale, w * scale), (h * scale - 2, w * scale - 3)]:
+            ref = cv2.resize(cells, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+            np.testing.assert_array_equal(lumps._up(cells, scale, shape),
+                                          ref[:shape[0], :shape[1]])
+
+
+def test_distance_peaks_equal_a_per_plateau_scan():
+    region = np.zeros((60, 90), np.uint8)
+    for x, y, r in [(20, 30, 14), (48, 28, 11), (70, 35, 12), (80, 10, 5)]:
+        cv2.circle(region, (x, y), r, 255, -1)
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= 3.0)
+    n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
+    ref = []
+    for k in range(1, n):
+        rows, cols = np.nonzero(lab == k)
+        ref.append((float(dist[rows[0], cols[0]]), int(rows[0]), int(cols[0])))
+    assert len(ref) >= 3
+    assert lumps._peaks(dist, 3.0) == sorted(ref, reverse=True)
+
+
+def _reference_update(model, small, foreground, guard_cells=2):
+    """BeltBackground.update written with boolean indexing."""
+    k = 2 * guard_cells + 1
+    belt = cv2.dilate(foreground, np.ones((k, k), np.uint8)) == 0
+    model.weight[belt] = np.minimum(model.weight[belt] + 1.0, 1.0 / model.rate)
+    a = np.zeros_like(model.mean)
+    a[belt] = 1.0 / model.weight[belt]
+    d = cv2.subtract(small, model.mean)
+    d2 = cv2.multiply(d, d)
+    model.mean += cv2.multiply(a, d)
+    first = belt & (model.weight <= 1.0)
+    model.var += cv2.multiply(a, cv2.subtract(d2, model.var))
+    model.var[first] = np.maximum(model.var[first], d2[first])
+
+
+def test_background_update_equals_the_boolean_indexing_reference():
+    look = conditions("dark")
+    smalls = [reduce(render_belt_frame(s, 8, appearance=look).image, 4) for s in (320, 321)]
+    fast = BeltBackground.estimate(smalls[0], 4, 0.12)
+    fast.weight[:] = 0.0                          # first sight: the spread branch runs too
+    slow = BeltBackground(4, fast.mean.copy(), fast.var.copy(), fast.weight.copy())
+    for small in smalls * 2:
+        fg = fast.foreground(small, 0.12, 4.0)
+        fast.update(small, fg)
+        _reference_update(slow, small, fg)
+        for a, b in [(fast.mean, slow.mean), (fast.var, slow.var), (fast.weight, slow.weight)]:
+            np.testing.assert_array_equal(a, b)
