@@ -14,28 +14,27 @@ from perception.render import conditions, render_belt_frame, render_empty_belt
 
 
 def _reference_parts(group, coarse, s, image_shape, belt_median):
-    """measure_parts' figures computed on the whole ROI with binary moments."""
+    """measure_parts' figures from the whole ROI's pixel lists (numpy, no boxes)."""
     H, W = image_shape
-    X0, Y0 = group.origin
-    m = s.border_margin_px
     out = []
-    for p in range(1, group.n_parts + 1):
-        part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
-        mom = cv2.moments(part, binaryImage=True)
-        if mom["m00"] < s.min_area_px:
+    labels = (group.refined > 0).astype(np.uint8) if group.parts is None else group.parts
+    for label in range(1, group.n_parts + 1):
+        rows, cols = np.nonzero(labels == label)
+        if rows.size < s.min_area_px:
             continue
-        u, v = mom["m10"] / mom["m00"] + X0, mom["m01"] / mom["m00"] + Y0
-        x, y, w, h = cv2.boundingRect(part)
-        x, y = x + X0, y + Y0
-        border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
-        interior = cv2.bitwise_and(group.core, part)
-        if cv2.countNonZero(interior) < 16:
-            interior = part
-        i = min(coarse.belt.shape[0] - 1, int(v // s.scale))
-        j = min(coarse.belt.shape[1] - 1, int(u // s.scale))
-        belt = float(coarse.belt[i, j])
-        feats = lumps.region_features(group.roi, interior, belt, belt_median / max(belt, 1.0))
-        out.append((u, v, mom["m00"], (x, y, w, h), border, feats))
+        u, v = cols.mean() + group.origin[0], rows.mean() + group.origin[1]
+        left, top = cols.min() + group.origin[0], rows.min() + group.origin[1]
+        bbox = (left, top, cols.max() - cols.min() + 1, rows.max() - rows.min() + 1)
+        edge = s.border_margin_px
+        border = (min(left, top) <= edge or left + bbox[2] >= W - edge
+                  or top + bbox[3] >= H - edge)
+        part = (labels == label).astype(np.uint8) * 255
+        inside = cv2.bitwise_and(group.core, part)
+        belt = float(coarse.belt[min(coarse.belt.shape[0] - 1, int(v // s.scale)),
+                                 min(coarse.belt.shape[1] - 1, int(u // s.scale))])
+        feats = lumps.region_features(group.roi, inside if cv2.countNonZero(inside) >= 16
+                                      else part, belt, belt_median / max(belt, 1.0))
+        out.append((u, v, float(rows.size), bbox, border, feats))
     return out
 
 
@@ -101,7 +100,7 @@ def test_lumps_measured_in_their_box_equal_the_whole_roi(traced):
     for got, ref in traced["parts"]:
         assert len(got) == len(ref)
         for lump, (u, v, area, bbox, border, feats) in zip(got, ref, strict=True):
-            assert abs(lump.u - u) < 1e-9 and abs(lump.v - v) < 1e-9
+            assert abs(lump.u - u) < 1e-8 and abs(lump.v - v) < 1e-8
             assert lump.area_px == area and lump.bbox == bbox and lump.border == border
             np.testing.assert_allclose(lump.features, feats, rtol=1e-9, atol=1e-12)
             n += 1
