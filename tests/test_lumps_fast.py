@@ -96,7 +96,7 @@ def traced():
 
 
 def test_lumps_measured_in_their_box_equal_the_whole_roi(traced):
-    n = 0
+    n = borders = 0
     for got, ref in traced["parts"]:
         assert len(got) == len(ref)
         for lump, (u, v, area, bbox, border, feats) in zip(got, ref, strict=True):
@@ -104,7 +104,8 @@ def test_lumps_measured_in_their_box_equal_the_whole_roi(traced):
             assert lump.area_px == area and lump.bbox == bbox and lump.border == border
             np.testing.assert_allclose(lump.features, feats, rtol=1e-9, atol=1e-12)
             n += 1
-    assert n >= 15
+            borders += lump.border
+    assert n >= 15 and 0 < borders < n          # cut lumps at the image edge among them
 
 
 def test_neck_notches_equal_the_one_defect_at_a_time_reference(traced):
