@@ -326,6 +326,19 @@ def _upsample(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarr
                       interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
 
 
+def _upsample_window(cells: np.ndarray, scale: int, shape: tuple[int, int],
+                     window: tuple[int, int, int, int]) -> np.ndarray:
+    """``_upsample(cells, scale, shape)[y0:y1, x0:x1]`` for ``window`` (y0, y1, x0, x1),
+    from the cells under the window and one more on each side only (bilinear between cell
+    centres needs no further)."""
+    y0, y1, x0, x1 = window
+    h, w = cells.shape
+    r0, r1 = max(0, y0 // scale - 1), min(h, (y1 - 1) // scale + 2)
+    c0, c1 = max(0, x0 // scale - 1), min(w, (x1 - 1) // scale + 2)
+    big = _upsample(cells[r0:r1, c0:c1], scale, ((r1 - r0) * scale, (c1 - c0) * scale))
+    return big[y0 - r0 * scale:y1 - r0 * scale, x0 - c0 * scale:x1 - c0 * scale]
+
+
 def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
                 labels: np.ndarray, n: int, belt: np.ndarray, sigma_cells: float = 3.0,
                 erode_cells: int = 2) -> np.ndarray:
@@ -423,7 +436,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     if n > 1:
         parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc, roi, _upsample(belt_c, sc, shape))
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc)
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
             for p in range(1, n + 1):      # p where a vein of lump p lies on no lump
                 gain = cv2.bitwise_and(veins(cv2.compare(parts, p, cv2.CMP_EQ)),
@@ -617,27 +630,29 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
-                belt=None, band: float = 2.0) -> np.ndarray:
+                belt=None, scale: int = 4, band: float = 2.0) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
     the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
     finds in ``roi`` (the image), or along the straight line between the notches without
     one. Pixels within ``band`` × ``near_px`` of the segment between the notches go to the
     lump on their side of it; each side is the lump most of its pixels already belong to.
     There, the wedges of belt either side of the contact (:func:`wedges`; pixels nearer the
-    belt's grey ``belt`` (float32) than half way to either lump's), which the closing and the
-    coarse interior take in, are left out. Unchanged if two notches are not found."""
+    belt's grey than half way to either lump's; ``belt`` (float32) on the grid of ``scale``
+    px cells), which the closing and the coarse interior take in, are left out. Unchanged if
+    two notches are not found."""
     notches = neck_notches(refined, parts, near_px)
     if notches is None:
         return parts
     (xa, ya), (xb, yb) = notches
-    path, levels = np.zeros(2), None
-    if roi is not None:
-        mid = belt[(ya + yb) // 2, (xa + xb) // 2] if belt is not None else None
-        path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
     h, w = parts.shape
     reach = band * near_px
     x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
     y0, y1 = max(0, min(ya, yb) - int(reach)), min(h, max(ya, yb) + int(reach) + 1)
+    b = None if belt is None else _upsample_window(belt, scale, (h, w), (y0, y1, x0, x1))
+    path, levels = np.zeros(2), None
+    if roi is not None:
+        mid = b[(ya + yb) // 2 - y0, (xa + xb) // 2 - x0] if b is not None else None
+        path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
     v, u = np.mgrid[y0:y1, x0:x1]
     dx, dy = float(xb - xa), float(yb - ya)
     length = max(float(np.hypot(dx, dy)), 1.0)
@@ -655,8 +670,7 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
         if sel.any():
             votes = np.bincount(window[sel], minlength=3)[1:]
             out[y0:y1, x0:x1][sel] = 1 + int(np.argmax(votes))
-    if belt is not None and levels is not None:     # the belt wedges next to the boundary
-        b = belt[y0:y1, x0:x1]
+    if b is not None and levels is not None:        # the belt wedges next to the boundary
         half = 0.5 * np.minimum(np.abs(levels[0] - b), np.abs(levels[1] - b))
         belt_like = near & (np.abs(roi[y0:y1, x0:x1].astype(np.float32) - b) < half)
         out[y0:y1, x0:x1][wedges(belt_like, out[y0:y1, x0:x1], refined[y0:y1, x0:x1])] = 0

@@ -167,3 +167,15 @@ def test_background_update_equals_the_boolean_indexing_reference():
         _reference_update(slow, small, fg)
         for a, b in [(fast.mean, slow.mean), (fast.var, slow.var), (fast.weight, slow.weight)]:
             np.testing.assert_array_equal(a, b)
+
+
+def test_window_of_the_belt_upsampling_equals_a_crop_of_the_whole():
+    rng = np.random.default_rng(7)
+    for _ in range(100):
+        h, w = rng.integers(3, 40, 2)
+        cells = (rng.random((h, w)) * 200).astype(np.float32)
+        shape = (h * 4 - int(rng.integers(0, 4)), w * 4 - int(rng.integers(0, 4)))
+        y0, x0 = int(rng.integers(0, shape[0])), int(rng.integers(0, shape[1]))
+        y1, x1 = int(rng.integers(y0 + 1, shape[0] + 1)), int(rng.integers(x0 + 1, shape[1] + 1))
+        np.testing.assert_array_equal(lumps._upsample_window(cells, 4, shape, (y0, y1, x0, x1)),
+                                      lumps._upsample(cells, 4, shape)[y0:y1, x0:x1])
