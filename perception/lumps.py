@@ -137,10 +137,11 @@ def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
     import cv2
     is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= min_cells)
     n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
-    out = []
-    for k in range(1, n):
-        rows, cols = np.nonzero(lab == k)
-        out.append((float(dist[rows[0], cols[0]]), int(rows[0]), int(cols[0])))
+    flat = lab.ravel()
+    on = np.flatnonzero(flat)
+    _, first = np.unique(flat[on], return_index=True)      # each plateau's first cell
+    rows, cols = np.divmod(on[first], lab.shape[1])
+    out = [(float(dist[r, c]), int(r), int(c)) for r, c in zip(rows, cols, strict=True)]
     return sorted(out, reverse=True)
 
 
@@ -251,10 +252,11 @@ def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT,
                               borderValue=0)
     out = cv2.bitwise_or(closed, mask)
-    rim = mask.copy()
-    rim[1:-1, 1:-1] = 0
-    if cv2.countNonZero(rim):   # where a region already reaches the edge (a cut lump), the
-        # lump goes on beyond it: there the outside counts as the region, as it continues
+    if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
+        # where a region already reaches the edge (a cut lump), the lump goes on beyond
+        # it: there the outside counts as the region, as it continues
+        rim = mask.copy()
+        rim[1:-1, 1:-1] = 0
         near = cv2.dilate(rim, kernel, iterations=2)
         out = cv2.bitwise_or(out, cv2.bitwise_and(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel),
                                                   near))
@@ -274,6 +276,11 @@ def _up(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
     """Cells → pixels (nearest), cropped to ``shape`` (the image edge may cut the last cell)."""
     import cv2
     h, w = cells.shape
+    if scale == 4 and cells.dtype == np.uint8:    # each byte 4× across (one uint32), rows 4×
+        wide = (cells.astype(np.uint32) * np.uint32(0x01010101)).view(np.uint8)
+        big = np.empty((h, 4, 4 * w), np.uint8)
+        big[:] = wide[:, None, :]                 # = INTER_NEAREST, ≈ 7× faster
+        return big.reshape(4 * h, 4 * w)[:shape[0], :shape[1]]
     big = cv2.resize(cells, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
     return big[:shape[0], :shape[1]]
 
@@ -317,6 +324,19 @@ def _upsample(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarr
     h, w = cells.shape
     return cv2.resize(cells, (w * scale, h * scale),
                       interpolation=cv2.INTER_LINEAR)[:shape[0], :shape[1]]
+
+
+def _upsample_window(cells: np.ndarray, scale: int, shape: tuple[int, int],
+                     window: tuple[int, int, int, int]) -> np.ndarray:
+    """``_upsample(cells, scale, shape)[y0:y1, x0:x1]`` for ``window`` (y0, y1, x0, x1),
+    from the cells under the window and one more on each side only (bilinear between cell
+    centres needs no further)."""
+    y0, y1, x0, x1 = window
+    h, w = cells.shape
+    r0, r1 = max(0, y0 // scale - 1), min(h, (y1 - 1) // scale + 2)
+    c0, c1 = max(0, x0 // scale - 1), min(w, (x1 - 1) // scale + 2)
+    big = _upsample(cells[r0:r1, c0:c1], scale, ((r1 - r0) * scale, (c1 - c0) * scale))
+    return big[y0 - r0 * scale:y1 - r0 * scale, x0 - c0 * scale:x1 - c0 * scale]
 
 
 def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
@@ -414,13 +434,14 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     refined = fill_holes(refined)
     parts = None
     if n > 1:
-        parts = _up(labels_c.astype(np.uint8), sc, shape)
-        parts[refined == 0] = 0
+        parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc, roi, _upsample(belt_c, sc, shape))
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc)
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
-            for p in range(1, n + 1):
-                parts[(veins(cv2.compare(parts, p, cv2.CMP_EQ)) > 0) & (parts == 0)] = p
+            for p in range(1, n + 1):      # p where a vein of lump p lies on no lump
+                gain = cv2.bitwise_and(veins(cv2.compare(parts, p, cv2.CMP_EQ)),
+                                       cv2.compare(parts, 0, cv2.CMP_EQ))
+                cv2.bitwise_or(parts, p, dst=parts, mask=gain)
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
@@ -462,15 +483,15 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     patches = [c for c in range(1, n) if stats[c, cv2.CC_STAT_AREA] >= 2]
     if not patches:             # single cells the closing adds: the outline's pixel steps
         return out
-    up_all = _up(closed, scale, roi.shape)
     for c in patches:           # each patch of cells the closing adds, in its own box
         bx, by, bw, bh = stats[c, :4]
         X0, Y0 = max(0, (bx - 1) * scale), max(0, (by - 1) * scale)
         X1 = min(roi.shape[1], (bx + bw + 1) * scale)
         Y1 = min(roi.shape[0], (by + bh + 1) * scale)
         box = np.s_[Y0:Y1, X0:X1]
+        up = _up(closed[Y0 // scale:by + bh + 1, X0 // scale:bx + bw + 1], scale, (Y1 - Y0, X1 - X0))
         outside = cv2.compare(refined[box], 0, cv2.CMP_EQ)
-        cand = cv2.bitwise_and(cv2.bitwise_and(up_all[box], outside), grown[box])
+        cand = cv2.bitwise_and(cv2.bitwise_and(up, outside), grown[box])
         # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
         cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         if cv2.countNonZero(cand):
@@ -526,19 +547,21 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
     if defects is None or len(defects) < 2:
         return None
     k3 = np.ones((3, 3), np.uint8)
-    divide = (parts == 1) & (cv2.dilate((parts == 2).astype(np.uint8), k3) > 0)
-    dv, du = np.nonzero(divide)
-    if not len(du):
+    divide = cv2.bitwise_and(cv2.compare(parts, 1, cv2.CMP_EQ),
+                             cv2.dilate(cv2.compare(parts, 2, cv2.CMP_EQ), k3))
+    on_divide = cv2.findNonZero(divide)
+    if on_divide is None:
         return None
-    pts = outline.reshape(-1, 2)
+    du, dv = on_divide.reshape(-1, 2).T.astype(np.int64)
+    defects = defects.reshape(-1, 4)
+    far = outline.reshape(-1, 2)[defects[:, 2]].astype(np.int64)
+    d2 = ((far[:, :1] - du) ** 2 + (far[:, 1:] - dv) ** 2).min(axis=1)   # to the divide
     notches, wide = [], []
-    for _s, _e, far, depth in defects.reshape(-1, 4):
-        x, y = pts[far]
-        d2 = np.min((du - x) ** 2 + (dv - y) ** 2)
-        if d2 <= near_px ** 2:
-            notches.append((depth, int(x), int(y)))
-        elif d2 <= (4 * near_px) ** 2:
-            wide.append((depth, int(x), int(y)))
+    for (x, y), depth, dd in zip(far.tolist(), defects[:, 3].tolist(), d2.tolist(), strict=True):
+        if dd <= near_px ** 2:
+            notches.append((depth, x, y))
+        elif dd <= (4 * near_px) ** 2:
+            wide.append((depth, x, y))
     if len(notches) < 2:        # a long curved contact: the coarse split may lie far off it
         notches += wide
     if len(notches) < 2:
@@ -607,27 +630,29 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
-                belt=None, band: float = 2.0) -> np.ndarray:
+                belt=None, scale: int = 4, band: float = 2.0) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
     the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
     finds in ``roi`` (the image), or along the straight line between the notches without
     one. Pixels within ``band`` × ``near_px`` of the segment between the notches go to the
     lump on their side of it; each side is the lump most of its pixels already belong to.
     There, the wedges of belt either side of the contact (:func:`wedges`; pixels nearer the
-    belt's grey ``belt`` (float32) than half way to either lump's), which the closing and the
-    coarse interior take in, are left out. Unchanged if two notches are not found."""
+    belt's grey than half way to either lump's; ``belt`` (float32) on the grid of ``scale``
+    px cells), which the closing and the coarse interior take in, are left out. Unchanged if
+    two notches are not found."""
     notches = neck_notches(refined, parts, near_px)
     if notches is None:
         return parts
     (xa, ya), (xb, yb) = notches
-    path, levels = np.zeros(2), None
-    if roi is not None:
-        mid = belt[(ya + yb) // 2, (xa + xb) // 2] if belt is not None else None
-        path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
     h, w = parts.shape
     reach = band * near_px
     x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
     y0, y1 = max(0, min(ya, yb) - int(reach)), min(h, max(ya, yb) + int(reach) + 1)
+    b = None if belt is None else _upsample_window(belt, scale, (h, w), (y0, y1, x0, x1))
+    path, levels = np.zeros(2), None
+    if roi is not None:
+        mid = b[(ya + yb) // 2 - y0, (xa + xb) // 2 - x0] if b is not None else None
+        path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
     v, u = np.mgrid[y0:y1, x0:x1]
     dx, dy = float(xb - xa), float(yb - ya)
     length = max(float(np.hypot(dx, dy)), 1.0)
@@ -645,8 +670,7 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
         if sel.any():
             votes = np.bincount(window[sel], minlength=3)[1:]
             out[y0:y1, x0:x1][sel] = 1 + int(np.argmax(votes))
-    if belt is not None and levels is not None:     # the belt wedges next to the boundary
-        b = belt[y0:y1, x0:x1]
+    if b is not None and levels is not None:        # the belt wedges next to the boundary
         half = 0.5 * np.minimum(np.abs(levels[0] - b), np.abs(levels[1] - b))
         belt_like = near & (np.abs(roi[y0:y1, x0:x1].astype(np.float32) - b) < half)
         out[y0:y1, x0:x1][wedges(belt_like, out[y0:y1, x0:x1], refined[y0:y1, x0:x1])] = 0
@@ -744,23 +768,31 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
     out = []
     for p in range(1, group.n_parts + 1):
         part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
-        mom = cv2.moments(part, binaryImage=True)
-        if mom["m00"] < s.min_area_px:
-            continue
-        u, v = mom["m10"] / mom["m00"] + X0, mom["m01"] / mom["m00"] + Y0
         contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            continue
+        x, y, w, h = cv2.boundingRect(np.concatenate(contours))   # = the part's pixels' box
+        # the rest in that box, from an even row of the ROI on (and one row below it), so
+        # that the row pairs of the features' fine texture stay those of the whole ROI
+        top = y - y % 2
+        box = np.s_[top:min(part.shape[0], y + h + 1), x:x + w]
+        part = part[box]
+        mom = cv2.moments(part)      # of 0/255: 255 × the binary moments, ≈ 6× faster
+        area = mom["m00"] / 255.0
+        if area < s.min_area_px:
+            continue
+        u, v = mom["m10"] / mom["m00"] + X0 + x, mom["m01"] / mom["m00"] + Y0 + top
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
-        x, y, w, h = cv2.boundingRect(part)
         x, y = x + X0, y + Y0
         border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
-        interior = cv2.bitwise_and(group.core, part)
+        interior = cv2.bitwise_and(group.core[box], part)
         if cv2.countNonZero(interior) < 16:
             interior = part
         i = min(coarse.belt.shape[0] - 1, int(v // s.scale))
         j = min(coarse.belt.shape[1] - 1, int(u // s.scale))
         belt = float(coarse.belt[i, j])
-        feats = region_features(group.roi, interior, belt, belt_median / max(belt, 1.0))
-        out.append(Lump(u, v, float(mom["m00"]), float(np.sqrt(mom["m00"] / np.pi)), bool(border),
+        feats = region_features(group.roi[box], interior, belt, belt_median / max(belt, 1.0))
+        out.append(Lump(u, v, float(area), float(np.sqrt(area / np.pi)), bool(border),
                         (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
     return out
 
