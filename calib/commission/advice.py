@@ -25,11 +25,11 @@ from calib.commission.design import (GAUGE_BLOCKS_MM, SIGHTING, STEP_SCORE, Basi
                                      Steps, WorkspaceMap, candidate_steps, choose_step, context_basis,
                                      nominal_basis, plan, workspace_map)
 from calib.errors import InputError
+from calib.layout import DEFAULT_TOLERANCE_MM
 
 log = logging.getLogger(__name__)
 
 ADVICE_FORMAT = "sortcal-advice/1"
-DEFAULT_TOLERANCE_MM = 0.6
 MIN_TARGETS_TO_FIT = 4
 MIN_REDUNDANCY = 8        # degrees of freedom of the fit before its noise estimate is used
 

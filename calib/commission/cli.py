@@ -60,10 +60,11 @@ def add_parser(subparsers) -> None:
 
 def _common(p) -> None:
     p.add_argument("session", metavar="SESSION", help="session file (sortcal-session/1)")
-    p.add_argument("--tolerance", type=float, default=0.6, metavar="MM",
-                   help="done when the worst 95 %% grasp-error bound is within this (default 0.6)")
-    p.add_argument("--heights", default="0,50,100,150", metavar="LIST",
-                   help="gauge blocks available, mm, comma-separated (default 0,50,100,150)")
+    from calib.layout import DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
+    p.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE_MM, metavar="MM",
+                   help="done when the worst 95 %% grasp-error bound is within this (default %(default)s)")
+    p.add_argument("--heights", default=",".join(f"{h:g}" for h in GAUGE_BLOCKS_MM), metavar="LIST",
+                   help="gauge blocks available, mm, comma-separated (default %(default)s)")
 
 
 def format_advice(doc: dict) -> str:

@@ -38,6 +38,7 @@ import threading
 from pathlib import Path
 
 from calib.errors import InputError
+from calib.layout import DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +58,7 @@ def is_loopback(host: str) -> bool:
 class CommissionState:
     """The session on disk, its advice, and the entries made through the page."""
 
-    def __init__(self, path, tolerance_mm: float = 0.6, heights_mm=(0.0, 50.0, 100.0, 150.0)):
+    def __init__(self, path, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM):
         from calib.session import _read_json
         self.path = Path(path)
         if self.path.is_dir():
