@@ -3,10 +3,13 @@
 A :class:`Board` knows its points in the board frame (mm; x along the columns, y along the rows,
 z = 0 on the board) and detects them in a greyscale image with OpenCV's detectors:
 
-* ``charuco``: ``CharucoDetector.detectBoard`` (sub-pixel corners from the detector itself);
+* ``charuco``: ``CharucoDetector.detectBoard``, then each corner refined by point symmetry
+  (:func:`perception.corners.refine_symmetric`, a disc inside the margin between square and
+  marker; the detector's own ``cornerSubPix`` corners are 0.05–0.07 px off on rendered truth);
   ``squares`` = (columns, rows) of squares; ``marker_mm`` and ``dictionary`` needed;
-* ``chessboard``: ``findChessboardCornersSB`` (sub-pixel by its own fit); ``squares`` =
-  (columns, rows) of squares, so (columns − 1) × (rows − 1) inner corners;
+* ``chessboard``: ``findChessboardCornersSB``, then the same point-symmetry refinement (a disc
+  of half a square; ``findChessboardCornersSB``'s corners are 0.06–0.07 px off on rendered
+  truth); ``squares`` = (columns, rows) of squares, so (columns − 1) × (rows − 1) inner corners;
 * ``circles``: ``findCirclesGrid`` symmetric; ``squares`` = circles per row and rows,
   ``square_mm`` = centre spacing;
 * ``acircles``: ``findCirclesGrid`` asymmetric; ``squares`` = circles per row and rows,
@@ -103,12 +106,14 @@ class Board:
         return board
 
     # --- detection ----------------------------------------------------------------------------
-    def detect(self, image: np.ndarray) -> Detection:
-        """Board points in a greyscale uint8 image; an empty Detection when the board is not found."""
+    def detect(self, image: np.ndarray, refine: bool = True) -> Detection:
+        """Board points in a greyscale uint8 image; an empty Detection when the board is not found.
+        ``refine=False``: ChArUco and chessboard corners as OpenCV's detectors give them (for
+        comparisons)."""
         import cv2
         empty = Detection(np.zeros((0, 2)), np.zeros((0, 3)))
         if self.kind == "charuco":
-            return self._detect_charuco(image) or empty
+            return self._detect_charuco(image, refine) or empty
         if self.kind == "chessboard":
             flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
             ok, pts = cv2.findChessboardCornersSB(image, self.pattern_size, flags=flags)
@@ -118,16 +123,29 @@ class Board:
                                           blobDetector=_blob_detector(image.shape))
         if not ok or pts is None:
             return empty
-        return Detection(np.asarray(pts, float).reshape(-1, 2), self.points_mm())
+        pixels, board_mm = np.asarray(pts, float).reshape(-1, 2), self.points_mm()
+        if refine and self.kind == "chessboard":
+            from perception.corners import local_scale_px_per_mm, refine_symmetric
+            radius = 0.5 * self.square_mm * local_scale_px_per_mm(pixels, board_mm)
+            pixels, _ = refine_symmetric(image, pixels, radius)
+        return Detection(pixels, board_mm)
 
-    def _detect_charuco(self, image):
+    def _detect_charuco(self, image, refine: bool):
         import cv2
         detector = cv2.aruco.CharucoDetector(self.charuco())
         corners, ids, _, _ = detector.detectBoard(image)
         if corners is None or ids is None or len(ids) == 0:
             return None
         ids = np.asarray(ids, int).ravel()
-        return Detection(np.asarray(corners, float).reshape(-1, 2), self.points_mm()[ids])
+        pixels, board_mm = np.asarray(corners, float).reshape(-1, 2), self.points_mm()[ids]
+        if refine:
+            from perception.corners import charuco_radius_px, refine_symmetric
+            radius = charuco_radius_px(pixels, board_mm, self.square_mm, self.marker_mm)
+            pixels, refined = refine_symmetric(image, pixels, radius)
+            if not refined.all():
+                log.info("charuco: %d of %d corners kept the detector's position",
+                         int((~refined).sum()), len(refined))
+        return Detection(pixels, board_mm)
 
     # --- drawing ------------------------------------------------------------------------------
     def draw(self, px_per_mm: float) -> np.ndarray:

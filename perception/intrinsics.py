@@ -9,14 +9,21 @@ Steps (``sortcal intrinsics``):
 3. leave one view out: fit on the others, find the held-out view's pose with those intrinsics,
    measure its reprojection RMS. The paired per-view differences give each model's
    leave-one-view-out (LOVO) error and its standard error;
-4. choose: the models within 2 standard errors of the best LOVO error are indistinguishable;
-   among them the reference ``k3`` when it is one of them, else the simplest;
+4. choose: the models whose mean paired LOVO difference to the best is within the two-sided 95 %
+   Student-t quantile (n − 1 degrees of freedom for n views) times its standard error are
+   indistinguishable; among them the reference ``k3`` when it is one of them, else the simplest
+   (preferring among ties the models the session readers can invert was tried and rejected: on
+   the five real photos it picks ``k1k2``, fx −25 %);
 5. uncertainty: OpenCV-style covariance from the Jacobian (residual variance scaled), then
    inflated by the leave-one-view-out jackknife when the views disagree more than it says
    (OpenCV's σ assumes independent pixel errors and is optimistic across views);
-6. trust checks (exit 3 when any fails): ≥ :data:`MIN_VIEWS` views, image coverage, σ(f)/f,
-   the chosen model's LOVO error vs its fit RMS, a distortion the session reader cannot invert
-   over the whole image, a forced model against the selection.
+6. trust checks (exit 3 when any fails): ≥ :data:`MIN_VIEWS` views, image coverage, the spread
+   of board orientations, σ(f)/f, the chosen model's LOVO error vs its fit RMS, a distortion
+   the session reader cannot invert over the whole image (then the centred box where it does
+   invert is reported next to the box the views cover), a forced model against the selection.
+
+Repeated views (the same board points at the same pixels, within 0.05 px RMS) are dropped
+before the fit: they add no information but shrink every σ and the LOVO error.
 """
 from __future__ import annotations
 
@@ -37,9 +44,12 @@ MAX_REL_SIGMA_F = 0.005       # σ(f)/f above this: warned
 MIN_COVERED_FRACTION = 0.5    # of the 8×6 cells of the image holding a board point
 COVERAGE_GRID = (8, 6)
 CORNER_GRID = 4               # an image corner is covered if its 1/4 × 1/4 cell holds a point
-SAME_LOVO_SE = 2.0            # LOVO differences within this many standard errors are ties
+TIE_CONFIDENCE = 0.95         # LOVO differences inside this two-sided t interval are ties
 MAX_LOVO_OVER_FIT = 1.5       # LOVO RMS above this × fit RMS: the model does not generalise
 MODEL_DISAGREEMENT_SIGMA = 3.0
+MIN_TILT_SPREAD_DEG = 10.0    # board normals all within this angle of each other: f undetermined
+SAME_VIEW_RMS_PX = 0.05       # a view this close to an earlier one (same points) repeats it
+INVERT_TOL_PX = 0.5           # the session readers' round-trip tolerance (calib.session)
 
 
 class CalibrationFailed(RuntimeError):
@@ -187,30 +197,39 @@ def jackknife_scale(fit: Fit) -> float:
     if n < 2:
         return 1.0          # nothing to scale by; the failed refits make the LOVO error infinite
     jk = np.sqrt((n - 1) / n * np.sum((J - J.mean(0)) ** 2, axis=0))
-    sig = np.sqrt(np.diag(fit.cov)[:4])
+    sig = np.sqrt(np.clip(np.diag(fit.cov)[:4], 0.0, None))
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(sig > 0, jk / sig, np.inf)
     return float(max(1.0, np.nanmax(ratio)))
+
+
+def tie_quantile(n_views: int) -> float:
+    """Student-t quantile for the two-sided :data:`TIE_CONFIDENCE` interval of a mean of
+    ``n_views`` paired differences (their standard error is estimated from the same n)."""
+    from scipy.stats import t
+    return float(t.ppf(0.5 + TIE_CONFIDENCE / 2, max(n_views - 1, 1)))
 
 
 def select_model(fits: dict) -> tuple[str, str]:
     """(model, reason) by the LOVO rule of the module docstring."""
     names = [m for m in MODEL_NAMES if m in fits]
     best = min(names, key=lambda m: fits[m].lovo_rms_px)
+    q = tie_quantile(len(fits[best].lovo_px))
     tied = []
     for m in names:
         with np.errstate(invalid="ignore"):       # an unmeasurable (inf) LOVO error ties with nothing
             d = fits[m].lovo_px ** 2 - fits[best].lovo_px ** 2
             se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0.0
-        if m == best or np.mean(d) <= SAME_LOVO_SE * se:
+        if m == best or np.mean(d) <= q * se:
             tied.append(m)
     lovo = ", ".join(f"{m} {fits[m].lovo_rms_px:.3f}" for m in names)
     if len(tied) == 1:
         return best, f"lowest leave-one-view-out RMS, significantly ({lovo} px)"
     chosen = REFERENCE_MODEL if REFERENCE_MODEL in tied else tied[0]
     why = "the reference five-coefficient model" if chosen == REFERENCE_MODEL else "the simplest"
-    return chosen, (f"leave-one-view-out RMS ({lovo} px): {', '.join(tied)} within "
-                    f"{SAME_LOVO_SE:g} standard errors of the best; {chosen} is {why} among them")
+    return chosen, (f"leave-one-view-out RMS ({lovo} px): {', '.join(tied)} within the "
+                    f"{TIE_CONFIDENCE:.0%} t interval ({q:.2f} standard errors) of the best; "
+                    f"{chosen} is {why} among them")
 
 
 def coverage(views: Views) -> dict:
@@ -228,7 +247,8 @@ def coverage(views: Views) -> dict:
     corners = {name: bool(np.any((qx == ix) & (qy == iy))) for name, ix, iy in
                (("top_left", 0, 0), ("top_right", last, 0), ("bottom_left", 0, last),
                 ("bottom_right", last, last))}
-    return {"fraction": float(cells.mean()), "corners": corners, "cells": cells.tolist()}
+    box = [float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()), float(pts[:, 1].max())]
+    return {"fraction": float(cells.mean()), "corners": corners, "cells": cells.tolist(), "box_px": box}
 
 
 def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: str) -> list[str]:
@@ -242,6 +262,11 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     missing = [k for k, v in cover["corners"].items() if not v]
     if missing:
         out.append(f"image corners without board points: {', '.join(missing)}")
+    spread = tilt_spread_deg(fit)
+    if spread < MIN_TILT_SPREAD_DEG:
+        out.append(f"the board's orientation hardly varies: its normals lie within {spread:.1f}° "
+                   f"of each other (want ≥ {MIN_TILT_SPREAD_DEG:g}°); the focal length is then "
+                   "not determined — tilt the board differently between views")
     rel = fit.f_sigma / np.array([fit.K[0, 0], fit.K[1, 1]])
     if np.max(rel) > MAX_REL_SIGMA_F:
         out.append(f"focal length uncertain: σ(fx)/fx = {rel[0]:.2%}, σ(fy)/fy = {rel[1]:.2%} "
@@ -249,7 +274,7 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     if fit.lovo_rms_px > MAX_LOVO_OVER_FIT * fit.rms_px:
         out.append(f"unstable across views: leave-one-view-out RMS {fit.lovo_rms_px:.3f} px > "
                    f"{MAX_LOVO_OVER_FIT:g} × fit RMS {fit.rms_px:.3f} px")
-    not_invertible = invertibility_problem(fit.K, fit.dist, views.image_size)
+    not_invertible = invertibility_problem(fit.K, fit.dist, views.image_size, cover)
     if not_invertible:
         out.append(not_invertible)
     if selected != fit.model:
@@ -260,19 +285,93 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     return out
 
 
-def invertibility_problem(K, dist, image_size) -> str | None:
+def invertibility_problem(K, dist, image_size, cover: dict | None = None) -> str | None:
     """Why the session reader would refuse this lens (None if it accepts it): the distortion must
     be invertible over the whole image (:func:`calib.session.check_camera`). A model fitted to
-    views that miss the image corners can fold there."""
+    views that miss the image corners can fold there; the message then gives the centred box
+    where it does invert and (with ``cover``) the box the views cover."""
     from calib.errors import InputError
     from calib.session import _Where, check_camera
     from kinematics.camera import Camera
     try:
         check_camera(Camera(K, dist, image_size), _Where("<intrinsics>"))
     except InputError as exc:
-        return (f"not usable downstream: {exc.reason} — the readers of calibrate and predict "
-                f"refuse it; add views that reach the image corners")
+        box = invertible_box(K, dist, image_size)
+        where = ("nowhere near the image centre" if box is None else
+                 "only within x {0:.0f}–{2:.0f}, y {1:.0f}–{3:.0f} px".format(*box))
+        seen = "" if cover is None else \
+            "; the views cover x {0:.0f}–{2:.0f}, y {1:.0f}–{3:.0f} px".format(*cover["box_px"])
+        return (f"not usable downstream: {exc.reason}; it inverts {where}{seen} — the readers "
+                f"of calibrate and predict refuse it; add views that reach the image corners")
     return None
+
+
+def round_trip_px(K, dist, image_size, pixels) -> np.ndarray:
+    """How far each pixel comes back after undistortion and projection (inf if it does not)."""
+    from kinematics.camera import Camera
+    cam = Camera(K, dist, image_size)
+    px = np.asarray(pixels, float).reshape(-1, 2)
+    with np.errstate(all="ignore"):
+        xy = cam.normalized_rays(px)
+        back = cam.project(np.column_stack([xy, np.ones(len(xy))]))
+        err = np.linalg.norm(back - px, axis=1)
+    return np.where(np.isfinite(err), err, np.inf)
+
+
+def invertible_box(K, dist, image_size, steps: int = 40) -> list | None:
+    """[x0, y0, x1, y1] px: the largest box centred on the image centre, a fraction 1, 1 − 1/steps,
+    … of the image, over whose 9 × 9 grid (the readers' test) and border the lens inverts
+    within the readers' tolerance; None if not even the smallest one does."""
+    w, h = image_size
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    for k in range(steps, 0, -1):
+        s = k / steps
+        x0, x1, y0, y1 = cx - s * cx, cx + s * cx, cy - s * cy, cy + s * cy
+        u, v = np.meshgrid(np.linspace(x0, x1, 9), np.linspace(y0, y1, 9))
+        t = np.linspace(0, 1, 33)
+        along_x = [np.column_stack([x0 + t * (x1 - x0), np.full_like(t, y)]) for y in (y0, y1)]
+        along_y = [np.column_stack([np.full_like(t, x), y0 + t * (y1 - y0)]) for x in (x0, x1)]
+        border = np.concatenate(along_x + along_y)
+        px = np.concatenate([np.column_stack([u.ravel(), v.ravel()]), border])
+        if np.all(round_trip_px(K, dist, image_size, px) <= INVERT_TOL_PX):
+            return [float(x0), float(y0), float(x1), float(y1)]
+    return None
+
+
+def tilt_spread_deg(fit: Fit) -> float:
+    """Largest angle (deg) between the board normals of any two views (Zhang: parallel board
+    planes leave the focal length undetermined)."""
+    import cv2
+    normals = np.array([cv2.Rodrigues(np.asarray(r, float))[0][:, 2] for r in fit.rvecs])
+    if len(normals) < 2:
+        return 0.0
+    cos = np.clip(normals @ normals.T, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos.min())))
+
+
+def drop_repeated_views(views: Views) -> Views:
+    """Views without the ones that repeat an earlier view (same board points, pixels within
+    :data:`SAME_VIEW_RMS_PX` RMS): the same photo given twice, or a camera that did not move."""
+    keep = []
+    for i in range(len(views)):
+        key_i = {tuple(p): k for k, p in enumerate(np.round(views.board_mm[i], 6))}
+        repeat = None
+        for j in keep:
+            if len(views.board_mm[j]) != len(key_i):
+                continue
+            idx = [key_i.get(tuple(p)) for p in np.round(views.board_mm[j], 6)]
+            if None in idx:
+                continue
+            d = views.pixels[i][idx] - views.pixels[j]
+            if np.sqrt(np.mean(np.sum(d ** 2, axis=1))) <= SAME_VIEW_RMS_PX:
+                repeat = j
+                break
+        if repeat is None:
+            keep.append(i)
+        else:
+            log.warning("intrinsics: %s repeats %s (same board points within %g px): dropped",
+                        views.names[i], views.names[repeat], SAME_VIEW_RMS_PX)
+    return views if len(keep) == len(views) else views.subset(keep)
 
 
 @dataclass
@@ -284,6 +383,12 @@ class IntrinsicsReport:
     coverage: dict
     warnings: list = field(default_factory=list)
     views: Views | None = None
+
+    @property
+    def usable_downstream(self) -> bool:
+        """Whether the session and calibration readers accept this camera (its lens inverts
+        over the whole image); the other trust checks are in :attr:`warnings`."""
+        return invertibility_problem(self.fit.K, self.fit.dist, self.views.image_size) is None
 
     def camera_block(self) -> dict:
         from kinematics.camera import Camera
@@ -297,7 +402,10 @@ class IntrinsicsReport:
             std={n: float(s) for n, s in zip(names, np.sqrt(np.diag(f.cov)), strict=True)},
             model=f.model, reprojection_rms_px=f.rms_px, lovo_rms_px=_finite(f.lovo_rms_px),
             views=len(self.views), corners=self.views.n_points,
-            coverage={"fraction": self.coverage["fraction"], "corners": self.coverage["corners"]},
+            coverage={"fraction": self.coverage["fraction"], "corners": self.coverage["corners"],
+                      "box_px": self.coverage["box_px"]},
+            usable_downstream=self.usable_downstream,
+            invertible_box_px=invertible_box(f.K, f.dist, self.views.image_size),
             selection={"chosen": self.selected, "reason": self.reason,
                        "candidates": [_candidate(m) for m in self.fits.values()]},
             warnings=list(self.warnings), images=list(self.views.names))
@@ -338,6 +446,9 @@ def perspective_corrected(views: Views) -> Views:
 def calibrate_views(views: Views, model: str | None = None,
                     candidates=MODEL_NAMES) -> IntrinsicsReport:
     """Fit the candidates, select (or use the forced ``model``), scale σ, run the trust checks."""
+    views = drop_repeated_views(views)
+    if len(views) < MIN_VIEWS_USABLE:
+        raise CalibrationFailed(f"{len(views)} distinct views; at least {MIN_VIEWS_USABLE} are needed")
     if views.dot_mm:
         views = perspective_corrected(views)
     import cv2

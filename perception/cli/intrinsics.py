@@ -54,6 +54,60 @@ def _board(args):
         raise InputError(str(exc), field="--board") from None
 
 
+def read_board_image(path: str):
+    """An image file as greyscale uint8 for the board detectors: colour is converted to grey,
+    16-bit and floating-point images are scaled by their maximum (board points do not move
+    under a global intensity scale); InputError if unreadable or empty."""
+    import cv2
+    import numpy as np
+    from pathlib import Path
+    if not Path(path).is_file():
+        raise InputError("no such image file", source=path)
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None or img.size == 0:
+        raise InputError("cannot read as an image", source=path)
+    if img.ndim == 3:
+        if img.shape[2] not in (1, 3, 4):
+            raise InputError(f"expected 1, 3 or 4 channels, got {img.shape[2]}", source=path)
+        img = img[..., 0] if img.shape[2] == 1 else cv2.cvtColor(
+            img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        f = img.astype(np.float64)
+        top = float(np.nanmax(f)) if np.isfinite(f).any() else 0.0
+        if not top > 0 or not np.isfinite(f).all():
+            raise InputError(f"{img.dtype} pixels that are not finite and positive somewhere",
+                             source=path)
+        log.info("%s: %s pixels scaled by 255 / %g to 8 bits", path, img.dtype, top)
+        img = np.clip(np.round(f * (255.0 / top)), 0, 255).astype(np.uint8)
+    return img
+
+
+def _not_found_hint(board, images) -> str:
+    """What the images do show when the board was found in none of them (charuco: which
+    dictionary the markers come from)."""
+    import cv2
+    if board.kind != "charuco":
+        inner = " (inner corners are squares − 1 per side)" if board.kind == "chessboard" else ""
+        return (f"; check --board and --squares{inner}, and that the whole board is in the image")
+    name, img = images[0]
+    found = {}
+    for d in (n for n in dir(cv2.aruco) if n.startswith("DICT_") and "APRILTAG" not in n):
+        det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, d)))
+        _, ids, _ = det.detectMarkers(img)
+        if ids is not None and len(ids) >= 4:
+            found[d] = len(ids)
+    if board.dictionary in found:
+        return (f"; {found[board.dictionary]} {board.dictionary} markers are visible in {name}: "
+                f"check --squares C R (columns, rows; try {board.squares[1]} {board.squares[0]}) "
+                "and --legacy-pattern")
+    if found:
+        most = max(found.values())
+        names = [d for d, n in found.items() if n == most]
+        return (f"; no {board.dictionary} markers in {name}, but {most} of "
+                f"{' / '.join(names)}: give that --dictionary")
+    return f"; no ArUco markers of any predefined dictionary in {name}"
+
+
 def summary(block: dict) -> str:
     K = block["K"]
     std = block["std"]
@@ -64,6 +118,8 @@ def summary(block: dict) -> str:
              f"{block['views']} views, {block['corners']} points, RMS {block['reprojection_rms_px']:.3f} px,"
              f" leave-one-view-out {block['lovo_rms_px'] or float('inf'):.3f} px, coverage "
              f"{block['coverage']['fraction']:.0%}"]
+    lines.append("usable downstream: " + ("yes" if block["usable_downstream"] else
+                                          "NO (calibrate and predict refuse this lens)"))
     lines += [f"WARNING: {w}" for w in block["warnings"]]
     return "\n".join(lines)
 
@@ -75,20 +131,23 @@ def run(args) -> int:
     from pathlib import Path
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from calib.atomic import write_json_atomic
-    from perception.cli.detect import read_grey
     from perception.intrinsics import (MIN_VIEWS_USABLE, CalibrationFailed, calibrate_views,
-                                       coverage_plot, detect_views)
+                                       coverage_plot, detect_views, drop_repeated_views)
     board = _board(args)
-    images = [(path, read_grey(path)) for path in args.images]
+    images = [(path, read_board_image(path)) for path in args.images]
     if args.dot_mm is not None and not 0 < args.dot_mm < args.square_mm * 2:
         raise InputError(f"--dot-mm must be > 0 and smaller than the spacing, got {args.dot_mm}",
                          field="--dot-mm")
-    views = detect_views(board, images, args.dot_mm)
+    found = detect_views(board, images, args.dot_mm)
+    views = drop_repeated_views(found)
     if len(views) < MIN_VIEWS_USABLE:
+        repeats = (f" ({len(found) - len(views)} of them repeat another view: the same photo "
+                   "or a board that did not move)" if len(views) < len(found) else "")
+        hint = "" if len(found) else _not_found_hint(board, images)
         raise InputError(f"the {args.board} board ({args.squares[0]}×{args.squares[1]}) was found "
-                         f"in {len(views)} of {len(images)} images; at least {MIN_VIEWS_USABLE} "
-                         "views are needed", source=args.images[0] if len(images) == 1 else None,
-                         field="--board")
+                         f"in {len(found)} of {len(images)} images{repeats}; at least "
+                         f"{MIN_VIEWS_USABLE} distinct views are needed{hint}",
+                         source=args.images[0] if len(images) == 1 else None, field="--board")
     try:
         report = calibrate_views(views, model=args.model)
     except CalibrationFailed as exc:
