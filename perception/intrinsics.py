@@ -47,7 +47,7 @@ CORNER_GRID = 4               # an image corner is covered if its 1/4 × 1/4 cel
 TIE_CONFIDENCE = 0.95         # LOVO differences inside this two-sided t interval are ties
 MAX_LOVO_OVER_FIT = 1.5       # LOVO RMS above this × fit RMS: the model does not generalise
 MODEL_DISAGREEMENT_SIGMA = 3.0
-MIN_TILT_SPREAD_DEG = 10.0    # board normals all within this angle of each other: f undetermined
+MIN_TILT_SPREAD_DEG = 10.0    # board normals all within this angle: f weakly determined (Zhang)
 SAME_VIEW_RMS_PX = 0.05       # a view this close to an earlier one (same points) repeats it
 INVERT_TOL_PX = 0.5           # the session readers' round-trip tolerance (calib.session)
 
@@ -265,8 +265,10 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     spread = tilt_spread_deg(fit)
     if spread < MIN_TILT_SPREAD_DEG:
         out.append(f"the board's orientation hardly varies: its normals lie within {spread:.1f}° "
-                   f"of each other (want ≥ {MIN_TILT_SPREAD_DEG:g}°); the focal length is then "
-                   "not determined — tilt the board differently between views")
+                   f"of each other (want ≥ {MIN_TILT_SPREAD_DEG:g}°); parallel board planes leave "
+                   "the focal length nearly undetermined, so any unmodelled error (a board that "
+                   "is not flat, a lens the model does not fit) moves it — tilt the board "
+                   "differently between views")
     rel = fit.f_sigma / np.array([fit.K[0, 0], fit.K[1, 1]])
     if np.max(rel) > MAX_REL_SIGMA_F:
         out.append(f"focal length uncertain: σ(fx)/fx = {rel[0]:.2%}, σ(fy)/fy = {rel[1]:.2%} "

@@ -5,6 +5,9 @@ OpenCV's detector corners (``cornerSubPix``) against the point-symmetry refineme
 
     python -m studies.bench.intrinsics_corners [--seeds N] [--views N]
 
+First a replica of the real photos: their four board poses (from the fit on them) rendered
+through the published lens, with 3 × N noise seeds; then the conditions below.
+
 Conditions: pixel noise σ 2 grey (all), vignetting (50 % darker at the image corners), a light
 gradient (45 % → 100 % across the image), defocus (Gaussian σ 1.2 px), JPEG quality 75, all of
 these together with noise σ 3, a partial board (a random quarter to half of it hidden behind a
@@ -135,12 +138,68 @@ def table(seeds: int, n_views: int, lenses=("strong", "mild"), conditions=None) 
     return rows
 
 
+def real_poses():
+    """The board poses of the four real photos (img_00..03), from the default fit on them."""
+    from perception.cli.intrinsics import read_board_image
+    from perception.intrinsics import detect_views, fit_model
+    from studies.bench.intrinsics import REAL_DIR
+    files = sorted(REAL_DIR.glob("img_*.jpg"))
+    views = detect_views(BOARD, [(str(f), read_board_image(str(f))) for f in files])
+    fit = fit_model(views, "k3")
+    return list(zip(fit.rvecs, fit.tvecs, strict=True))
+
+
+def replica_table(seeds: int, conditions=("noise 2", "all + noise 3")) -> list[str]:
+    """The real photos' four poses rendered through the published lens (STRONG): how well can
+    any pipeline recover fx from views like these, before / after?"""
+    import cv2
+    poses = real_poses()
+    normals = np.array([cv2.Rodrigues(r)[0][:, 2] for r, _ in poses])
+    spread = np.degrees(np.arccos(np.clip(normals @ normals.T, -1, 1).min()))
+    rows = [f"the four photos' poses (board normals within {spread:.1f}°) through the published lens, "
+            f"{seeds} noise seeds:",
+            "| condition | corners | corner error mean px | fx error mean / RMS % | cy error RMS px | "
+            "σ(fx)/fx reported, median |", "|---" * 6 + "|"]
+    for cname in conditions:
+        acc = {k: ([], [], [], []) for k in ("before", "after")}
+        for seed in range(seeds):
+            rng = np.random.default_rng(1000 + seed)
+            imgs = [degrade(render_view(BOARD, STRONG, r, t, supersample=2), rng, **CONDITIONS[cname])
+                    for r, t in poses]
+            for key, refine in (("before", False), ("after", True)):
+                pix, bm, err = [], [], []
+                for (r, t), img in zip(poses, imgs, strict=True):
+                    det = BOARD.detect(img, refine=refine)
+                    truth = cv2.projectPoints(det.board_mm, r, t, STRONG.K, STRONG.dist)[0].reshape(-1, 2)
+                    pix.append(det.pixels)
+                    bm.append(det.board_mm)
+                    err.append(np.linalg.norm(det.pixels - truth, axis=1))
+                views = Views(pix, bm, [f"view{i}" for i in range(len(pix))], STRONG.image_size)
+                with mock.patch("perception.intrinsics.tie_quantile",
+                                (lambda n: 2.0) if key == "before" else
+                                __import__("perception.intrinsics", fromlist=["x"]).tie_quantile):
+                    rep = calibrate_views(views)
+                a = acc[key]
+                a[0].append(np.concatenate(err))
+                a[1].append(100 * (rep.fit.K[0, 0] / STRONG.K[0, 0] - 1))
+                a[2].append(rep.fit.K[1, 2] - STRONG.K[1, 2])
+                a[3].append(100 * rep.fit.f_sigma[0] / rep.fit.K[0, 0])
+        for key, (e, fx, cy, sig) in acc.items():
+            fx, cy = np.array(fx), np.array(cy)
+            rows.append(f"| {cname} | {key} | {np.concatenate(e).mean():.4f} | {fx.mean():+.2f} / "
+                        f"{np.sqrt(np.mean(fx ** 2)):.2f} | {np.sqrt(np.mean(cy ** 2)):.1f} | "
+                        f"{np.median(sig):.1f} % |")
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--views", type=int, default=8)
     args = ap.parse_args(argv)
     t0, c0 = time.time(), time.process_time()
+    print("\n".join(replica_table(3 * args.seeds)))
+    print()
     print("\n".join(table(args.seeds, args.views)))
     print(f"\n({time.time() - t0:.0f} s wall, {time.process_time() - c0:.0f} s CPU)")
     return 0
