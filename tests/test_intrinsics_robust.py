@@ -184,18 +184,20 @@ def test_wrong_chessboard_size_is_refused_with_a_hint(tmp_path, capsys):
 # --- image files -------------------------------------------------------------------------------
 
 def test_colour_and_16_bit_images_give_the_grey_result(tmp_path):
+    """Colour and 16-bit files read as the same 8-bit grey; the command on 16-bit files is usable."""
+    from perception.cli.intrinsics import read_board_image
     images = []
     synthetic_views(BOARDS["chessboard"], MILD, n_views=9, seed=7, images=images)
     grey = _write(tmp_path, images, "g")
     colour = _write(tmp_path, [cv2.cvtColor(i, cv2.COLOR_GRAY2BGR) for i in images], "c")
     deep = _write(tmp_path, [i.astype(np.uint16) * 257 for i in images], "d")
-    results = []
-    for paths in (grey, colour, deep):
-        code, cam, _ = _run(tmp_path, paths, CHESS_ARGS)
-        assert code == 0, cam["warnings"]
-        results.append(np.array(cam["K"]))
-    assert np.allclose(results[0], results[1]) and np.allclose(results[0], results[2])
-    assert abs(results[0][0, 0] / MILD.K[0, 0] - 1) < 0.005
+    for g, c, d in zip(grey, colour, deep, strict=True):
+        ref = read_board_image(str(g))
+        assert np.array_equal(read_board_image(str(c)), ref)
+        assert np.array_equal(read_board_image(str(d)), ref)
+    code, cam, _ = _run(tmp_path, deep, CHESS_ARGS)
+    assert code == 0, cam["warnings"]
+    assert abs(cam["K"][0][0] / MILD.K[0, 0] - 1) < 0.005
 
 
 def test_broken_image_files_exit_2_naming_the_file(tmp_path, capsys):

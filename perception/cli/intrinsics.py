@@ -3,9 +3,11 @@
 Camera intrinsics from board images: detection, candidate distortion models chosen by
 leave-one-view-out error, jackknife-scaled covariance, trust checks, coverage plot
 (CAMERA.coverage.png next to the output). The output file is a session fragment
-``{"camera": {...}}`` (docs/spec.md §13). Exit status: 0 usable; 2 unusable input (unreadable
-image, board not found in enough views); 3 written but not to be trusted (the reasons are
-printed and stored under ``camera.warnings``).
+``{"camera": {...}}`` (docs/spec.md §13). Images may be grey, colour, 16-bit or float; ChArUco
+and chessboard corners are refined by point symmetry. Exit status: 0 usable; 2 unusable input
+(unreadable image, board not found in 3 distinct views); 3 written but not to be trusted (the
+reasons are printed and stored under ``camera.warnings``; ``camera.usable_downstream`` says
+whether calibrate and predict accept the lens at all).
 """
 from __future__ import annotations
 
