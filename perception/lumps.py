@@ -69,6 +69,9 @@ class DetectorSettings:
     weak_reach_cells: int = 2        # ... within this many cells of the strong cut
     split_saddle: float = 0.75       # ridge / lower peak of the distance map below this: split
     close_px: int = 3                # full-resolution closing of the refined outline
+    edge_neighbours: int = 3         # where the cut lies within speck_sigma × the belt's pixel
+    speck_sigma: float = 3.0         # noise of its grey, a pixel past it needs this many of
+                                     # its 3 × 3 past it (itself included) (0: off)
     vein_level: float = 0.12          # pixels past this fraction from belt to lump grey ...
     vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
     vein_close_px: float = 16.0      # veins reaching the outline: notches narrower than this
@@ -414,6 +417,16 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
     edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
+    if s.edge_neighbours and s.speck_sigma:
+        # where the half-height cut lies within a few noise σ of the belt's grey, belt noise
+        # crosses it (isolated pixels, which the closing would bridge to the outline)
+        noisy = cv2.compare(cv2.absdiff(lump_c, belt_c), 2.0 * s.speck_sigma * coarse.pixel_noise,
+                            cv2.CMP_LT)
+        if cv2.countNonZero(cv2.bitwise_and(noisy, region)):
+            noisy = _up(cv2.bitwise_and(noisy, cv2.dilate(region, np.ones((3, 3), np.uint8))),
+                        sc, shape)
+            edge = cv2.bitwise_or(cv2.bitwise_and(edge, cv2.bitwise_not(noisy)),
+                                  cv2.bitwise_and(drop_specks(edge, s.edge_neighbours), noisy))
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
         faint = _resize_u8(belt_c + s.vein_level * (lump_c - belt_c), sc, shape)
@@ -444,6 +457,21 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
                 cv2.bitwise_or(parts, p, dst=parts, mask=gain)
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def drop_specks(mask: np.ndarray, neighbours: int) -> np.ndarray:
+    """``mask`` (uint8 ∈ {0, 255}) without the pixels that have fewer than ``neighbours`` set
+    pixels in their 3 × 3 (themselves included). The half-height cut of a blurred outline is
+    spatially coherent — a pixel on a straight edge has 5–6 such pixels, one on a line a
+    pixel wide 3 — while belt noise past a cut that lies within a few noise σ of the belt's
+    grey (a dark lump on a dark belt, in a dark corner of the light) comes as isolated pixels
+    or pairs; the closing of the outline would otherwise bridge them to it and grow a rim of
+    belt along the edge."""
+    import cv2
+    # the 3 × 3 mean of 0/255 is 255·k/9 rounded: k pixels set ⇔ mean > 255·(k − 1)/9 + 0.5
+    mean = cv2.boxFilter(mask, -1, (3, 3), normalize=True, borderType=cv2.BORDER_CONSTANT)
+    level = int(np.floor(255.0 * (neighbours - 1) / 9.0 + 0.5))
+    return cv2.bitwise_and(mask, cv2.compare(mean, level, cv2.CMP_GT))
 
 
 def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
