@@ -422,11 +422,18 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         # crosses it (isolated pixels, which the closing would bridge to the outline)
         noisy = cv2.compare(cv2.absdiff(lump_c, belt_c), 2.0 * s.speck_sigma * coarse.pixel_noise,
                             cv2.CMP_LT)
-        if cv2.countNonZero(cv2.bitwise_and(noisy, region)):
-            noisy = _up(cv2.bitwise_and(noisy, cv2.dilate(region, np.ones((3, 3), np.uint8))),
-                        sc, shape)
-            edge = cv2.bitwise_or(cv2.bitwise_and(edge, cv2.bitwise_not(noisy)),
-                                  cv2.bitwise_and(drop_specks(edge, s.edge_neighbours), noisy))
+        noisy = cv2.bitwise_and(noisy, cv2.dilate(region, np.ones((3, 3), np.uint8)))
+        if cv2.countNonZero(noisy):
+            bx, by, bw, bh = cv2.boundingRect(noisy)          # only there, in pixels
+            y0p, x0p = max(0, by * sc - 1), max(0, bx * sc - 1)
+            box = np.s_[y0p:min(shape[0], (by + bh) * sc + 1), x0p:min(shape[1], (bx + bw) * sc + 1)]
+            here = _up(noisy[by:by + bh, bx:bx + bw], sc, (bh * sc, bw * sc))
+            here = cv2.copyMakeBorder(here, by * sc - y0p, 1, bx * sc - x0p, 1,
+                                      cv2.BORDER_CONSTANT, value=0)
+            here = here[:box[0].stop - y0p, :box[1].stop - x0p]
+            sub = edge[box]
+            kept = cv2.bitwise_and(drop_specks(sub, s.edge_neighbours), here)
+            edge[box] = cv2.bitwise_or(cv2.bitwise_and(sub, cv2.bitwise_not(here)), kept)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
         faint = _resize_u8(belt_c + s.vein_level * (lump_c - belt_c), sc, shape)
