@@ -418,22 +418,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
     edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
     if s.edge_neighbours and s.speck_sigma:
-        # where the half-height cut lies within a few noise σ of the belt's grey, belt noise
-        # crosses it (isolated pixels, which the closing would bridge to the outline)
-        noisy = cv2.compare(cv2.absdiff(lump_c, belt_c), 2.0 * s.speck_sigma * coarse.pixel_noise,
-                            cv2.CMP_LT)
-        noisy = cv2.bitwise_and(noisy, cv2.dilate(region, np.ones((3, 3), np.uint8)))
-        if cv2.countNonZero(noisy):
-            bx, by, bw, bh = cv2.boundingRect(noisy)          # only there, in pixels
-            y0p, x0p = max(0, by * sc - 1), max(0, bx * sc - 1)
-            box = np.s_[y0p:min(shape[0], (by + bh) * sc + 1), x0p:min(shape[1], (bx + bw) * sc + 1)]
-            here = _up(noisy[by:by + bh, bx:bx + bw], sc, (bh * sc, bw * sc))
-            here = cv2.copyMakeBorder(here, by * sc - y0p, 1, bx * sc - x0p, 1,
-                                      cv2.BORDER_CONSTANT, value=0)
-            here = here[:box[0].stop - y0p, :box[1].stop - x0p]
-            sub = edge[box]
-            kept = cv2.bitwise_and(drop_specks(sub, s.edge_neighbours), here)
-            edge[box] = cv2.bitwise_or(cv2.bitwise_and(sub, cv2.bitwise_not(here)), kept)
+        edge = drop_noise_past_cut(edge, region, belt_c, lump_c, sc,
+                                   s.speck_sigma * coarse.pixel_noise, s.edge_neighbours)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
         faint = _resize_u8(belt_c + s.vein_level * (lump_c - belt_c), sc, shape)
@@ -464,6 +450,32 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
                 cv2.bitwise_or(parts, p, dst=parts, mask=gain)
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def drop_noise_past_cut(edge: np.ndarray, region: np.ndarray, belt: np.ndarray,
+                        lump: np.ndarray, scale: int, noise_px: float, neighbours: int
+                        ) -> np.ndarray:
+    """``edge`` (uint8, pixels past the half-height cut) with :func:`drop_specks` applied on
+    the cells (near the coarse ``region``) where the cut lies within ``noise_px`` grey levels
+    of the belt's grey (``belt``, ``lump``: greys on the grid; the cut is half way between):
+    there belt noise crosses the cut as isolated pixels, which the outline's closing would
+    bridge to it. Elsewhere unchanged. Done in the box of those cells only (in place)."""
+    import cv2
+    noisy = cv2.compare(cv2.absdiff(lump, belt), 2.0 * noise_px, cv2.CMP_LT)
+    noisy = cv2.bitwise_and(noisy, cv2.dilate(region, np.ones((3, 3), np.uint8)))
+    if not cv2.countNonZero(noisy):
+        return edge
+    sc, shape = scale, edge.shape
+    bx, by, bw, bh = cv2.boundingRect(noisy)
+    y0, x0 = max(0, by * sc - 1), max(0, bx * sc - 1)       # one pixel more for the 3 × 3
+    y1, x1 = min(shape[0], (by + bh) * sc + 1), min(shape[1], (bx + bw) * sc + 1)
+    here = _up(noisy[by:by + bh, bx:bx + bw], sc, (bh * sc, bw * sc))
+    here = cv2.copyMakeBorder(here, by * sc - y0, 1, bx * sc - x0, 1, cv2.BORDER_CONSTANT,
+                              value=0)[:y1 - y0, :x1 - x0]
+    sub = edge[y0:y1, x0:x1]
+    kept = cv2.bitwise_and(drop_specks(sub, neighbours), here)
+    edge[y0:y1, x0:x1] = cv2.bitwise_or(cv2.bitwise_and(sub, cv2.bitwise_not(here)), kept)
+    return edge
 
 
 def drop_specks(mask: np.ndarray, neighbours: int) -> np.ndarray:
