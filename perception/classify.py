@@ -35,7 +35,6 @@ train-classifier``) before trusting it there.
 from __future__ import annotations
 
 import importlib
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -188,28 +187,11 @@ class GaussianClassifier:
 
     @classmethod
     def from_dict(cls, d: dict) -> "GaussianClassifier":
-        if d.get("format") != MODEL_FORMAT:
-            raise ValueError(f"not a {MODEL_FORMAT} model (format={d.get('format')!r}); "
-                             "retrain it with `sortcal train-classifier`")
-        names = tuple(d["feature_names"])
-        if names not in (GREY_FEATURES, COLOUR_FEATURES):
-            raise ValueError(f"model features {names} are neither the detector's grey features "
-                             f"{GREY_FEATURES} nor those followed by the colour features "
-                             f"{COLOUR_FEATURE_NAMES}; retrain it with `sortcal "
-                             "train-classifier`")
-        classes = tuple(d["classes"])
-        C, F = len(classes), len(names)
-        model = cls(classes, np.asarray(d["means"], float),
-                    np.asarray(d["covariances"], float), np.asarray(d["priors"], float),
-                    np.asarray(d["ood"]["d2_percentiles"], float),
-                    np.asarray(d["ood"]["threshold_d2"], float), float(d["ood"]["quantile"]),
-                    names, dict(d.get("training") or {}))
-        shapes = [(model.means.shape, (C, F)), (model.covariances.shape, (C, F, F)),
-                  (model.priors.shape, (C,)), (model.d2_quantiles.shape, (C, 101)),
-                  (model.ood_threshold.shape, (C,))]
-        if any(a != b for a, b in shapes) or not np.all(np.isfinite(model.covariances)):
-            raise ValueError("model arrays do not match its classes and features")
-        return model
+        """A model from its JSON form (:meth:`to_dict`); ValueError naming the field for
+        anything a model cannot hold (:func:`checked_model_fields`)."""
+        f = checked_model_fields(d)
+        return cls(f["classes"], f["means"], f["covariances"], f["priors"], f["d2_percentiles"],
+                   f["threshold_d2"], f["quantile"], f["feature_names"], f["training"])
 
     def save(self, path) -> None:
         from calib.atomic import write_json_atomic
@@ -217,7 +199,103 @@ class GaussianClassifier:
 
     @classmethod
     def load(cls, path) -> "GaussianClassifier":
-        return cls.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
+        """Read MODEL.json (UTF-8, a BOM allowed); ValueError for a file that is not a model."""
+        from calib.session import parse_json_bytes, read_bytes
+        return cls.from_dict(parse_json_bytes(read_bytes(Path(path)), str(path)))
+
+
+def _strings(d: dict, key: str) -> tuple[str, ...]:
+    value = d.get(key)
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise ValueError(f"field {key!r}: expected a list of non-empty strings, got "
+                         f"{_short(value)}")
+    return tuple(value)
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _numbers(d: dict, key: str, shape: tuple[int, ...], label: str | None = None) -> np.ndarray:
+    """``d[key]`` as a finite float array of ``shape`` (JSON numbers only, no strings or
+    booleans); ValueError naming ``label`` (default ``key``) otherwise."""
+    label = label or key
+    if key not in d:
+        raise ValueError(f"field {label!r}: missing")
+    try:
+        raw = np.array(d[key], dtype=object)
+    except ValueError:                 # ragged nesting
+        raw = None
+    if raw is None or raw.shape != shape:
+        got = "ragged lists" if raw is None else f"shape {raw.shape}"
+        raise ValueError(f"field {label!r}: expected {'×'.join(map(str, shape))} numbers, "
+                         f"got {got}")
+    flat = raw.ravel()
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in flat):
+        bad = next(v for v in flat if not isinstance(v, (int, float)) or isinstance(v, bool))
+        raise ValueError(f"field {label!r}: expected numbers, got {_short(bad)}")
+    out = raw.astype(float)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"field {label!r}: not finite")
+    return out
+
+
+def checked_model_fields(d) -> dict:
+    """The fields of a saved :class:`GaussianClassifier`, checked: the format, features the
+    detector computes, two or more distinct class names (not ``unknown``), finite arrays of the
+    right shapes, symmetric positive-definite covariances, positive priors and thresholds,
+    non-decreasing distance percentiles, an out-of-distribution quantile in (0, 1) and
+    ``training`` an object if present. ValueError naming the field otherwise."""
+    if not isinstance(d, dict):
+        raise ValueError(f"expected a JSON object, got {type(d).__name__}")
+    if d.get("format") != MODEL_FORMAT:
+        raise ValueError(f"field 'format': not a {MODEL_FORMAT} model (format="
+                         f"{_short(d.get('format'))}); retrain it with `sortcal train-classifier`")
+    names = _strings(d, "feature_names")
+    if names not in (GREY_FEATURES, COLOUR_FEATURES):
+        raise ValueError(f"field 'feature_names': model features {names} are neither the "
+                         f"detector's grey features {GREY_FEATURES} nor those followed by the "
+                         f"colour features {COLOUR_FEATURE_NAMES}; retrain it with `sortcal "
+                         "train-classifier`")
+    classes = _strings(d, "classes")
+    if len(classes) < 2 or len(set(classes)) < len(classes) or UNKNOWN in classes:
+        raise ValueError(f"field 'classes': expected two or more distinct class names other "
+                         f"than {UNKNOWN!r}, got {_short(list(classes))}")
+    C, F = len(classes), len(names)
+    out = {"classes": classes, "feature_names": names,
+           "means": _numbers(d, "means", (C, F)),
+           "covariances": _numbers(d, "covariances", (C, F, F)),
+           "priors": _numbers(d, "priors", (C,))}
+    for k, cov in enumerate(out["covariances"]):
+        try:
+            ok = np.allclose(cov, cov.T, rtol=1e-6, atol=0) and bool(np.linalg.cholesky(cov).size)
+        except np.linalg.LinAlgError:
+            ok = False
+        if not ok:
+            raise ValueError(f"field 'covariances': the covariance of class {classes[k]!r} is "
+                             "not symmetric positive definite")
+    if not np.all(out["priors"] > 0):
+        raise ValueError("field 'priors': every prior must be > 0")
+    ood = d.get("ood")
+    if not isinstance(ood, dict):
+        raise ValueError(f"field 'ood': expected an object, got {_short(ood)}")
+    out["d2_percentiles"] = _numbers(ood, "d2_percentiles", (C, 101), "ood.d2_percentiles")
+    out["threshold_d2"] = _numbers(ood, "threshold_d2", (C,), "ood.threshold_d2")
+    q = ood.get("quantile")
+    if isinstance(q, bool) or not isinstance(q, (int, float)) or not 0 < q < 1:
+        raise ValueError(f"field 'ood.quantile': expected a number in (0, 1), got {_short(q)}")
+    out["quantile"] = float(q)
+    if np.any(np.diff(out["d2_percentiles"], axis=1) < 0) or np.any(out["d2_percentiles"] < 0):
+        raise ValueError("field 'ood.d2_percentiles': each class's percentiles must be ≥ 0 "
+                         "and non-decreasing")
+    if not np.all(out["threshold_d2"] > 0):
+        raise ValueError("field 'ood.threshold_d2': every threshold must be > 0")
+    training = d.get("training")
+    if training is not None and not isinstance(training, dict):
+        raise ValueError(f"field 'training': expected an object, got {_short(training)}")
+    out["training"] = dict(training or {})
+    return out
 
 
 def leave_one_out_d2(d2: np.ndarray, n: int) -> np.ndarray:
@@ -308,8 +386,9 @@ def load_classifier(spec: str) -> LumpClassifier:
     if spec.endswith(".json") or Path(spec).is_file():
         try:
             return GaussianClassifier.load(spec)
-        except (OSError, KeyError, TypeError, ValueError, json.JSONDecodeError) as exc:
-            raise ValueError(f"cannot read classifier model {spec}: {exc}") from exc
+        except ValueError as exc:             # InputError (unreadable, not JSON) included
+            reason = getattr(exc, "reason", None) or str(exc)
+            raise ValueError(f"not a usable classifier model: {reason}") from exc
     module_name, sep, attr = spec.partition(":")
     if not sep or not attr:
         raise ValueError(f"classifier {spec!r}: expected MODEL.json or module:attribute")

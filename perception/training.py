@@ -61,12 +61,15 @@ class Labelled:
 
 def read_classes(path: str) -> dict[str, tuple[int, int, int]]:
     """CLASSES.json → {name: (r, g, b)}; InputError naming the file and the class."""
-    try:
-        raw = json.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror or exc}", source=path) from exc
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not JSON: {exc}", source=path) from exc
+    from calib.session import parse_json_bytes, read_bytes
+    data = read_bytes(Path(path))
+    raw = parse_json_bytes(data, str(path))          # a BOM is fine; errors name the file
+    if isinstance(raw, dict):
+        names = [k for k, _ in json.loads(data, object_pairs_hook=lambda pairs: pairs)]
+        twice = sorted({k for k in names if names.count(k) > 1})
+        if twice:
+            raise InputError(f"class {twice[0]!r} appears twice (JSON keeps only the last "
+                             "colour)", source=path)
     if not isinstance(raw, dict) or len(raw) < 2:
         raise InputError("expected an object mapping at least two class names to RGB colours",
                          source=path)
@@ -106,14 +109,20 @@ def pair_files(images_dir: str, masks_dir: str) -> list[tuple[Path, Path]]:
 
 
 def _read(path: Path) -> np.ndarray:
-    """BGR uint8 (H, W, 3) (a grey file gives three equal channels)."""
+    """BGR uint8 (H, W, 3) (a grey file gives three equal channels); 8-bit files only, as
+    ``sortcal detect`` takes (OpenCV would otherwise scale a 16-bit file down silently)."""
     import cv2
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if img is None:
         raise InputError("cannot read as an image", source=str(path))
     if img.dtype != np.uint8:
         raise InputError(f"expected 8-bit pixels, got {img.dtype}", source=str(path))
-    return img
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise InputError(f"expected grey, BGR or BGRA pixels, got shape {img.shape}",
+                         source=str(path))
+    return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR) if img.shape[2] == 4 else img
 
 
 FEATURE_SETS = ("auto", "grey", "colour")
@@ -201,6 +210,7 @@ def load_labelled(images_dir: str, masks_dir: str, classes: dict, settings=None,
             raise InputError(f"mask is {mask.shape[1]}×{mask.shape[0]} px, its image "
                              f"{img_path.name} {image.shape[1]}×{image.shape[0]} px",
                              source=str(mask_path))
+        _warn_foreign_paint(mask, mask_path, classes)
         for q in (None, *augment_jpeg):
             bgr = image if q is None else jpeg(image, q)
             for name, f in image_regions(to_grey(bgr), mask, classes, settings, min_region_px,
@@ -212,6 +222,24 @@ def load_labelled(images_dir: str, masks_dir: str, classes: dict, settings=None,
     names = _feature_names(first is not None and first[1])
     return Labelled(np.array(feats, float).reshape(-1, len(names)), labels,
                     np.array(index, int), [str(p[0]) for p in pairs], np.array(augmented, bool))
+
+
+def _warn_foreign_paint(mask: np.ndarray, path: Path, classes: dict) -> None:
+    """Log a warning for a mask painted (not black) but in no class colour at all: usually
+    colours given as BGR instead of RGB, or a mask saved as grey."""
+    painted = np.any(mask != 0, axis=2)
+    if not painted.any():
+        return
+    known = np.zeros(painted.shape, bool)
+    for r, g, b in classes.values():
+        known |= np.all(mask == (b, g, r), axis=2)
+    if known.any():
+        return
+    colours, counts = np.unique(mask[painted], axis=0, return_counts=True)
+    top = [tuple(int(c) for c in colours[i][::-1]) for i in np.argsort(counts)[::-1][:3]]
+    log.warning("%s: painted, but in no class colour of CLASSES.json (most common RGB %s): its "
+                "lumps are not used — colours as RGB, not BGR? a mask saved as grey?", path,
+                ", ".join(map(str, top)))
 
 
 def _feature_names(colour: bool) -> tuple[str, ...]:

@@ -76,6 +76,16 @@ def run_check(args) -> int:
 
 
 def run_calibrate(args) -> int:
+    try:
+        return _calibrate(args)
+    except SolverFailure as exc:
+        from calib.verdict import EXIT_UNTRUSTED
+        print(f"untrusted: {exc}", file=sys.stderr)
+        print("the calibration cannot be trusted: nothing written (exit 3)", file=sys.stderr)
+        return EXIT_UNTRUSTED
+
+
+def _calibrate(args) -> int:
     import os
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from calib.session import load_session
@@ -93,17 +103,38 @@ def run_calibrate(args) -> int:
         def fit(s):
             return calibrate_joint(s, with_delta=(args.method == "joint"), loss=args.loss,
                                    noise=noise, priors=Priors(L, L, L, A, A))
-        cal = fit(session)
+        cal = _numerically(fit, session)
     from calib.verdict import report     # exit 3, nothing written, when it cannot be trusted
     if status := report(cal, quiet=args.quiet):
         return status
     if args.method in ("joint", "joint-rigid"):
         from calib.intrinsic_uncertainty import add_intrinsic_refits
-        add_intrinsic_refits(cal, session, fit)      # u95 with the camera's covariance, if any
+        # u95 with the camera's covariance, if any
+        _numerically(lambda s: add_intrinsic_refits(cal, s, fit), session)
+    if cal.camera_to_belt is None:
+        print("warning: the session has no sightings: the calibration has no camera_to_belt, "
+              "so predict, replay and run refuse it (touch-only use)", file=sys.stderr)
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)
     return 0
+
+
+class SolverFailure(Exception):
+    """The joint fit broke down numerically (exit 3, nothing written)."""
+
+
+def _numerically(step, session):
+    """``step(session)``; a numerical breakdown of the solver (a linear-algebra routine that
+    does not converge, on NaN or wildly inconsistent data) becomes the exit-3 verdict."""
+    import numpy as np
+    try:
+        return step(session)
+    except (np.linalg.LinAlgError, FloatingPointError) as exc:
+        raise SolverFailure(f"the solver broke down numerically ({type(exc).__name__}: {exc}): "
+                            "the observations do not describe one cell; check that touches and "
+                            "sightings read the same encoder (same counter, same counts per mm)"
+                            ) from None
 
 
 # plausible ranges of the joint fit's settings (σ of a measurement, 1σ tolerances)

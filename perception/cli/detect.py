@@ -64,7 +64,7 @@ def _settings(args):
             raise InputError(f"--contrast must be in (0, 1), got {args.contrast}")
         s.contrast = args.contrast
     if args.min_area is not None:
-        if args.min_area < 1:
+        if not 1 <= args.min_area < float("inf"):
             raise InputError(f"--min-area must be ≥ 1 px², got {args.min_area}")
         s.min_area_px = args.min_area
     if args.belt_level is not None:
@@ -98,11 +98,20 @@ def _background(args, settings, shape):
     frames = []
     for path in args.belt_image:
         img = read_grey(path)
+        _check_size(img, path, settings)
         if img.shape != shape:
             raise InputError(f"belt image is {img.shape[1]}×{img.shape[0]} px, the images "
                              f"{shape[1]}×{shape[0]} px", source=path)
         frames.append(img)
     return BeltBackground.learn(frames, settings.scale, settings.contrast, settings.k_sigma)
+
+
+def _check_size(img, path: str, settings) -> None:
+    """The belt model needs 2 × 2 cells of ``settings.scale`` px: refuse smaller images."""
+    least = 2 * settings.scale
+    if min(img.shape[:2]) < least:
+        raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px: too small for the "
+                         f"detector (at least {least} px each way)", source=path)
 
 
 def read_grey(path: str):
@@ -171,6 +180,8 @@ def run(args) -> int:
     settings = _settings(args)
     classifier = _classifier(args)
     images = [(path, read_image(path)) for path in args.images]   # fail before any output
+    for path, (_, grey) in images:
+        _check_size(grey, path, settings)
     _check_kind(classifier, images, args.classifier)
     background = _background(args, settings, images[0][1][1].shape)
     lines = []
