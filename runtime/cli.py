@@ -174,11 +174,16 @@ def run_line(args) -> int:
                          "server.pem)", field="--pki")
     if not args.fps > 0:
         raise InputError("must be > 0", field="--fps")
+    check_run_options(args, scheme)
     cal = load_calibration(args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
         raise InputError("the calibration has no camera_to_belt/camera", source=args.calibration,
                          field="camera_to_belt")
     source = open_source(args.source, cal, fps=args.fps, encoder_csv=args.encoder_csv)
+    names = tuple(getattr(source, "class_names", ()) or ())
+    if names and args.pick_class not in names:
+        log.warning("--pick-class %r: the source has no such class (%s): nothing will be picked",
+                    args.pick_class, ", ".join(names))
     conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
                 "signed": bool(cal.encoder_signed),
                 "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
@@ -209,4 +214,39 @@ def run_line(args) -> int:
         if http is not None:
             http.close()
     print(json.dumps(summary), flush=True)
+    return never_reached(summary, args.controller)
+
+
+def check_run_options(args, scheme: str) -> None:
+    """``sortcal run``'s options that the link or the source would otherwise trip over late
+    (a traceback, a hang) or ignore: exit 2 naming the option."""
+    import os
+
+    from calib.errors import InputError
+    from runtime.options import CLIENT_PKI, check_pki, check_port, check_positive
+    check_positive(args.fps, "--fps", 1000.0)
+    check_positive(args.status_every_s, "--status-every-s", 1e6)
+    if args.status_http:
+        check_port(args.status_http, "--status-http")
+    if args.pki and scheme != "opc.tcp":
+        raise InputError("certificates are for an opc.tcp:// controller; a tcp:// link has none",
+                         field="--pki")
+    if args.pki:
+        check_pki(args.pki, CLIENT_PKI)
+    video = args.source.startswith("camera:") or (os.path.isfile(args.source)
+                                                  and not args.source.lower().endswith(".csv"))
+    if args.encoder_csv and not video:
+        raise InputError("only for a camera or video source (a STREAM.csv or an image "
+                         "directory's frames.csv carries its own encoder readings)",
+                         field="--encoder-csv")
+
+
+def never_reached(summary: dict, url: str) -> int:
+    """3 (with the reason on stderr) when targets were made but the controller was never
+    connected: nothing reached the robot, which is not a usable run; else 0."""
+    link = summary.get("link") or {}
+    if summary.get("targets", 0) and not link.get("connects", 1):
+        print(f"sortcal run: the controller at {url} was never reached: "
+              f"{summary['targets']} targets not delivered (exit 3)", file=sys.stderr)
+        return 3
     return 0

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from calib.errors import InputError
 
-OUTPUT_OPTIONS = ("output", "report", "picks", "json")   # argparse dests that name a file/DIR
+OUTPUT_OPTIONS = ("output", "report", "picks", "json", "log")   # dests naming a file/DIR
 
 # module paths that provide ``add_parser``; order = order in ``--help``. Each package's commands
 # live in its one ``<package>.cli`` (a module, or a subpackage with one module per command group;

@@ -50,6 +50,11 @@ def _faults(args):
             raise InputError("must be a number >= 0", field="--" + name.replace("_", "-"))
     if not 0.0 <= args.duplicate <= 1.0:
         raise InputError("must be a probability in [0, 1]", field="--duplicate")
+    from runtime.options import check_positive
+    check_positive(args.ack_delay_ms or None, "--ack-delay-ms", 3.6e6)
+    check_positive(args.tolerance_mm, "--tolerance-mm", 1000.0)
+    for name in ("drop_at", "drop_for", "restart_at"):
+        check_positive(getattr(args, name) or None, "--" + name.replace("_", "-"), 1e9)
     return Faults(drop_at_s=args.drop_at, drop_for_s=args.drop_for, restart_at_s=args.restart_at,
                   ack_delay_s=args.ack_delay_ms / 1000.0, duplicate_p=args.duplicate, seed=args.seed)
 
@@ -69,12 +74,18 @@ def run(args) -> int:
     if scheme == "opc.tcp" and not args.pki:
         raise InputError("an OPC UA controller needs --pki DIR (server.pem, server-key.pem, "
                          "trusted/)", field="--pki")
+    if scheme == "opc.tcp":
+        from runtime.options import SERVER_PKI, check_pki
+        check_pki(args.pki, SERVER_PKI)
+    faults = _faults(args)
     cell = load_cell(args.cell)
     belt = None
     if args.belt:
+        from runtime.options import check_belt_csv
         from studies.controller_sim import read_belt
+        check_belt_csv(args.belt)
         belt = read_belt(args.belt)
-    controller = Controller(cell, _faults(args), tolerance_mm=args.tolerance_mm, belt=belt)
+    controller = Controller(cell, faults, tolerance_mm=args.tolerance_mm, belt=belt)
     summary = serve(controller, args.listen, pki_dir=args.pki,
                     on_listening=lambda url: print(f"listening on {url}", flush=True))
     if args.picks:

@@ -35,19 +35,27 @@ def extend_replay(subparsers) -> None:
     p.set_defaults(func=lambda args: run(args, plain))
 
 
+# plausible ranges of the line simulator's settings, both ends included
+LINE_SETTING_RANGES = {"robots": (1, 20), "spacing_mm": (1.0, 1e5), "tolerance_mm": (0.01, 1000.0)}
+LINE_DEFAULTS = {"robots": 1, "spacing_mm": 1200.0, "controller": "tracking", "scheduler": "horizon",
+                 "tolerance_mm": 15.0, "truth": None}
+
+
 def run(args, plain) -> int:
     if not args.picks:
+        from calib.errors import InputError
+        given = [k for k, v in LINE_DEFAULTS.items() if getattr(args, k) != v]
+        if given:
+            raise InputError("a line-simulator option: it needs --picks PICKS.csv",
+                             field="--" + given[0].replace("_", "-"))
         return plain(args)
     from calib.calfile import load_calibration
-    from calib.errors import InputError
+    from calib.errors import InputError, check_option_ranges
     from runtime.picks import write_picks
     from runtime.replay import check_encoder_range, read_stream, write_targets
     from studies.line import LineConfig, read_truth, run_line, summary
 
-    if args.robots < 1:
-        raise InputError("must be >= 1", field="--robots")
-    if not args.spacing_mm > 0 or not args.tolerance_mm > 0:
-        raise InputError("must be > 0", field="--spacing-mm/--tolerance-mm")
+    check_option_ranges(args, LINE_SETTING_RANGES)
     cal = load_calibration(args.calibration)
     stream = read_stream(args.stream)
     check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
