@@ -6,7 +6,6 @@ For each held-out id the real robot, driven by a nominal-model controller to ``c
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 from pathlib import Path
@@ -27,10 +26,10 @@ def score(truth_path, predictions_path) -> dict:
         targets = {v["id"]: np.array(v["target_robot"]) for v in truth["validation"]}
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(f"not a sortcal truth file: {exc}", source=str(truth_path)) from None
-    try:
-        rows = list(csv.DictReader(predictions_path.open(newline="")))
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(predictions_path)) from None
+    from calib.session import decode_csv, read_bytes    # UTF-8 (BOM allowed), errors named
+    table = decode_csv(read_bytes(predictions_path), str(predictions_path))
+    header = [h.strip() for h in table[0]] if table else []
+    rows = [dict(zip(header, r, strict=False)) for r in table[1:] if any(f.strip() for f in r)]
     ids, cmds, u95 = [], [], []
     for number, row in enumerate(rows, start=1):
         if row.get("id") not in targets:

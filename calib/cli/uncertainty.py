@@ -39,6 +39,12 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run_uncertainty)
 
 
+# plausible ranges of the settings, both ends included (NaN is refused)
+SETTING_RANGES = {"tolerance_mm": (1e-3, 1000.0), "touches": (0, 100), "heights": (0.0, 1000.0),
+                  "map_step_mm": (1.0, 1000.0), "belt_y": (-1e4, 1e4),
+                  "max_mcmc_seconds": (0.1, 1e5), "seed": (0, 2**32 - 1)}
+
+
 def run_uncertainty(args) -> int:
     import os
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -48,14 +54,11 @@ def run_uncertainty(args) -> int:
     from calib.uncertainty.analysis import analyse
     from calib.uncertainty.report import write_report
 
-    if args.tolerance_mm <= 0:
-        raise InputError("must be > 0", field="--tolerance-mm")
-    if args.touches < 0:
-        raise InputError("must be >= 0", field="--touches")
-    if any(h < 0 for h in args.heights):
-        raise InputError("heights must be >= 0 mm", field="--heights")
-    if args.map_step_mm <= 0:
-        raise InputError("must be > 0", field="--map-step-mm")
+    from calib.errors import check_option_ranges
+    check_option_ranges(args, SETTING_RANGES)
+    if args.belt_y is not None and not args.belt_y[0] < args.belt_y[1]:
+        raise InputError(f"MIN must be below MAX, got {args.belt_y[0]:g} {args.belt_y[1]:g}",
+                         field="--belt-y")
     session = load_session(args.session)
     cal = load_calibration(args.calibration)
     if cal.camera_to_belt is None:

@@ -190,6 +190,11 @@ def run_figures(args) -> int:
 
     if not Path(args.results).exists():
         raise InputError("no such results file", source=args.results)
+    from studies.montecarlo.store import read_results
+    try:
+        read_results(args.results)
+    except (ValueError, KeyError, OSError) as exc:   # not UTF-8, not CSV/Parquet, no 'ok' column
+        raise InputError(f"not a Monte Carlo results file: {exc}", source=args.results) from None
     written = make_figures(args.results, args.output, crb_json=args.crb)
     for path in written:
         print(path)
