@@ -1,0 +1,195 @@
+"""A new user's mistakes on the command line: every one is exit 2 naming the option (or the file,
+row and field) and writes nothing, or exit 3 when the result cannot be trusted — never a
+traceback, a hang or a silent run (field robustness, round 3)."""
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from calib.cli import main
+from tests.helpers import session_doc
+
+
+@pytest.fixture(scope="module")
+def stream_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("stream")
+    assert main(["simulate-stream", "-o", str(d / "s"), "--lumps", "5"]) == 0
+    return d / "s"
+
+
+def _refused(argv, capsys, *words):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in err, err
+    return err
+
+
+# --- calibrate: untrustworthy sessions --------------------------------------------------------
+
+def test_touches_read_from_another_counter_is_untrusted_not_a_traceback(tmp_path, capsys):
+    """Touch encoder readings 4× the sightings' (a quadrature ×4 counter on the pendant side):
+    the joint solver's linear algebra broke down with LinAlgError; now exit 3, nothing written."""
+    from studies.cell import make_cell
+    doc = make_cell(seed=0).session
+    base = min(o["encoder"] for o in doc["observations"])
+    for o in doc["observations"]:
+        if o["type"] == "touch":
+            o["encoder"] = base + (o["encoder"] - base) * 4
+    session, out = tmp_path / "s.json", tmp_path / "cal.json"
+    session.write_text(json.dumps(doc))
+    assert main(["calibrate", str(session), "-o", str(out), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert "untrusted:" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_solver_breakdown_is_exit_3(tmp_path, capsys, monkeypatch):
+    import calib.joint
+
+    def broken(*a, **k):
+        raise np.linalg.LinAlgError("SVD did not converge")
+    monkeypatch.setattr(calib.joint, "calibrate_joint", broken)
+    session = tmp_path / "s.json"
+    session.write_text(json.dumps(session_doc()))
+    assert main(["calibrate", str(session), "-o", str(tmp_path / "c.json")]) == 3
+    err = capsys.readouterr().err
+    assert "untrusted: the solver broke down numerically" in err
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_calibration_without_sightings_says_it_has_no_camera(tmp_path, capsys):
+    doc = session_doc()
+    doc["observations"] = [o for o in doc["observations"] if o["type"] == "touch"]
+    session = tmp_path / "s.json"
+    session.write_text(json.dumps(doc))
+    assert main(["calibrate", str(session), "-o", str(tmp_path / "c.json"), "--quiet",
+                 "--method", "paper-lsq"]) == 0
+    assert "no camera_to_belt" in capsys.readouterr().err
+
+
+# --- detect and train-classifier ------------------------------------------------------------
+
+def test_detect_refuses_tiny_images_and_nan_min_area(tmp_path, capsys):
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.full((3, 3), 100, np.uint8))
+    out = tmp_path / "d.jsonl"
+    _refused(["detect", str(tiny), "--belt-image", str(tiny), "-o", str(out)], capsys,
+             "tiny.png", "too small")
+    grey = tmp_path / "g.png"
+    cv2.imwrite(str(grey), np.full((64, 64), 100, np.uint8))
+    _refused(["detect", str(grey), "--min-area", "nan", "-o", str(out)], capsys, "--min-area")
+    assert not out.exists()
+
+
+def test_detect_names_the_field_of_a_broken_model(tmp_path, capsys):
+    from perception.classify import DEFAULT_MODEL_PATH
+    model = json.loads(DEFAULT_MODEL_PATH.read_text())
+    grey = tmp_path / "g.png"
+    cv2.imwrite(str(grey), np.full((64, 64), 100, np.uint8))
+    cases = {"list": ([1, 2], "expected a JSON object"),
+             "means": ({**model, "means": "0"}, "field 'means'"),
+             "cov": ({**model, "covariances": [[[0.0] * 6] * 6] * 2}, "field 'covariances'"),
+             "ood": ({**model, "ood": {**model["ood"], "quantile": 2}}, "field 'ood.quantile'")}
+    for name, (doc, words) in cases.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(doc))
+        _refused(["detect", str(grey), "--classifier", str(path)], capsys, f"{name}.json", words)
+    bom = tmp_path / "bom.json"
+    bom.write_bytes(b"\xef\xbb\xbf" + json.dumps(model).encode())
+    assert main(["detect", str(grey), "--classifier", str(bom)]) == 0
+
+
+def test_classes_file_with_a_class_twice_is_refused(tmp_path):
+    from calib.errors import InputError
+    from perception.training import read_classes
+    path = tmp_path / "classes.json"
+    path.write_text('{"coal": [128, 0, 0], "coal": [0, 128, 0], "gangue": [0, 0, 128]}')
+    with pytest.raises(InputError, match="'coal' appears twice"):
+        read_classes(str(path))
+    path.write_bytes(b"\xef\xbb\xbf" + b'{"coal": [128, 0, 0], "gangue": [0, 128, 0]}')
+    assert read_classes(str(path)) == {"coal": (128, 0, 0), "gangue": (0, 128, 0)}
+
+
+def test_training_refuses_16_bit_files_and_warns_on_foreign_paint(tmp_path, caplog):
+    from calib.errors import InputError
+    from perception.training import _read, _warn_foreign_paint
+    p = tmp_path / "i16.png"
+    cv2.imwrite(str(p), np.full((8, 8), 30000, np.uint16))
+    with pytest.raises(InputError, match="8-bit"):
+        _read(p)
+    mask = np.zeros((20, 20, 3), np.uint8)
+    mask[5:10, 5:10] = (128, 0, 0)          # BGR of RGB (0, 0, 128): colours given as BGR
+    _warn_foreign_paint(mask, p, {"coal": (128, 0, 0), "gangue": (0, 128, 0)})
+    assert "no class colour" in caplog.text and "(0, 0, 128)" in caplog.text
+
+
+# --- replay's line options, controller-sim, run ---------------------------------------------
+
+def test_replay_line_options(stream_dir, tmp_path, capsys):
+    cal, stream = str(stream_dir / "calibration.json"), str(stream_dir / "stream.csv")
+    out, picks = tmp_path / "t.csv", tmp_path / "p.csv"
+    _refused(["replay", cal, stream, "-o", str(out), "--picks", str(picks), "--robots", "1000"],
+             capsys, "--robots")
+    _refused(["replay", cal, stream, "-o", str(out), "--picks", str(picks), "--spacing-mm", "inf"],
+             capsys, "--spacing-mm")
+    _refused(["replay", cal, stream, "-o", str(out), "--robots", "2"], capsys, "--robots",
+             "needs --picks")
+    assert not out.exists() and not picks.exists()
+
+
+def test_controller_sim_options(stream_dir, tmp_path, capsys):
+    base = ["controller-sim", "--listen", "tcp://127.0.0.1:0", "--cell",
+            str(stream_dir / "calibration.json")]
+    _refused(base + ["--tolerance-mm", "nan"], capsys, "--tolerance-mm")
+    _refused(base + ["--ack-delay-ms", "inf"], capsys, "--ack-delay-ms")
+    belt = tmp_path / "belt.csv"
+    belt.write_text("t_s,travel_mm,encoder\n0,0,10\n0.1,abc,20\n")
+    _refused(base + ["--belt", str(belt)], capsys, "belt.csv, row 2, field 'travel_mm'")
+    belt.write_text("t_s,travel_mm,encoder\n1,0,10\n0.5,1,20\n")
+    _refused(base + ["--belt", str(belt)], capsys, "row 2, field 't_s'")
+    _refused(["controller-sim", "--listen", "opc.tcp://127.0.0.1:0", "--cell",
+              str(stream_dir / "calibration.json"), "--pki", str(tmp_path / "none")], capsys,
+             "--pki", "not a directory")
+
+
+def test_run_options(stream_dir, tmp_path, capsys):
+    base = ["run", "--calibration", str(stream_dir / "calibration.json"), "--source",
+            str(stream_dir / "stream.csv"), "--controller", "tcp://127.0.0.1:9"]
+    _refused(base + ["--fps", "inf"], capsys, "--fps")
+    _refused(base + ["--status-every-s", "0"], capsys, "--status-every-s")
+    _refused(base + ["--status-http", "127.0.0.1:99999"], capsys, "--status-http", "99999")
+    _refused(base + ["--log", str(tmp_path / "no" / "run.jsonl")], capsys, "--log")
+    _refused(base + ["--log", str(tmp_path)], capsys, "--log", "is a directory")
+    _refused(base + ["--pki", str(tmp_path)], capsys, "--pki", "opc.tcp")
+    _refused(base + ["--encoder-csv", str(tmp_path / "e.csv")], capsys, "--encoder-csv")
+
+
+def test_run_that_never_reached_the_controller_is_exit_3(capsys):
+    from runtime.cli import never_reached
+    assert never_reached({"targets": 7, "link": {"connects": 0}}, "tcp://127.0.0.1:9") == 3
+    assert "never reached" in capsys.readouterr().err
+    assert never_reached({"targets": 7, "link": {"connects": 1}}, "tcp://x:1") == 0
+    assert never_reached({"targets": 0, "link": {"connects": 0}}, "tcp://x:1") == 0
+
+
+# --- uncertainty and study ------------------------------------------------------------------
+
+@pytest.mark.parametrize("option", [["--touches", "100000"], ["--map-step-mm", "0.001"],
+                                    ["--heights", "nan"], ["--belt-y", "5", "5"]])
+def test_uncertainty_options(tmp_path, capsys, option):
+    session = tmp_path / "s.json"
+    session.write_text(json.dumps(session_doc()))
+    cal = tmp_path / "cal.json"
+    cal.write_text("{}")                      # never read: the options are checked first
+    _refused(["uncertainty", str(session), str(cal), "--report", str(tmp_path / "r")] + option,
+             capsys, option[0])
+    assert not (tmp_path / "r").exists()
+
+
+def test_study_score_and_figures_name_an_unreadable_file(tmp_path, capsys):
+    junk = tmp_path / "junk.csv"
+    junk.write_bytes(b"\x84\x00\xff garbage")
+    _refused(["study", "figures", str(junk), "-o", str(tmp_path / "f")], capsys, "junk.csv")

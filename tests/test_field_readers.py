@@ -1,0 +1,91 @@
+"""Property tests of the session reader's CSV directory form: any text in any cell of
+``touches.csv`` or ``sightings.csv`` is either read or refused with an InputError naming the
+file, the data row and the column — never another exception (field robustness, round 3)."""
+import csv
+import io
+import json
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from calib.errors import InputError
+from calib.session import SIGHT_COLUMNS, TOUCH_COLUMNS, load_session
+from tests.helpers import session_doc
+
+
+def _csv_tables() -> tuple[dict, list[list[str]], list[list[str]]]:
+    doc = session_doc()
+    head = {k: v for k, v in doc.items() if k != "observations"}
+    touches, sights = [list(TOUCH_COLUMNS)], [list(SIGHT_COLUMNS)]
+    for o in doc["observations"]:
+        cell = lambda v: "" if v is None else repr(v)   # noqa: E731
+        if o["type"] == "touch":
+            j = o.get("joints_deg") or [None] * 3
+            t = o.get("tcp") or [None] * 3
+            touches.append([o["target"], str(o["encoder"]), cell(o.get("height"))]
+                           + [cell(v) for v in j + t])
+        else:
+            px = o.get("pixel") or [None] * 2
+            xyz = o.get("camera_xyz") or [None] * 3
+            sights.append([o["target"], str(o["encoder"]), cell(o.get("height"))]
+                          + [cell(v) for v in px + xyz])
+    return head, touches, sights
+
+
+HEAD, TOUCHES, SIGHTS = _csv_tables()
+
+NASTY = st.one_of(
+    st.sampled_from(["", " ", "nan", "-inf", "1e999", "0x10", "1_0", "١٢", "9" * 40, "-0",
+                     "T000", "1e9", "1e10", "-1", "4294967296", '"', "\r", "a,b"]),
+    st.text(max_size=12),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(min_value=-2 ** 70, max_value=2 ** 70).map(str))
+
+
+def _write(d, name, rows):
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\r\n").writerows(rows)
+    (d / name).write_text(buf.getvalue(), encoding="utf-8")
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.sampled_from(["touches.csv", "sightings.csv"]), data=st.data(), value=NASTY)
+def test_any_cell_is_read_or_refused_naming_file_row_and_column(tmp_path_factory, which, data,
+                                                                 value):
+    d = tmp_path_factory.mktemp("csvdir")
+    (d / "session.json").write_text(json.dumps(HEAD))
+    tables = {"touches.csv": [r[:] for r in TOUCHES], "sightings.csv": [r[:] for r in SIGHTS]}
+    rows = tables[which]
+    r = data.draw(st.integers(1, len(rows) - 1), label="row")
+    c = data.draw(st.integers(0, len(rows[0]) - 1), label="column")
+    rows[r][c] = value
+    for name, t in tables.items():
+        _write(d, name, t)
+    try:
+        load_session(d)
+    except InputError as exc:
+        text = str(exc)
+        assert str(d) in text, text
+        assert exc.source and exc.source.endswith(".csv") or exc.index is not None, text
+        if exc.source and exc.source.endswith(which) and exc.row is not None:
+            assert exc.field, text          # a row error names its column
+            # the cell changed is the one named unless the session judges observations
+            # together (a target's height, belt line): then some row and column of it
+            assert 1 <= exc.row <= len(rows) - 1
+
+
+@settings(max_examples=40, deadline=None)
+@given(key=st.sampled_from(["format", "classes", "feature_names", "means", "covariances",
+                            "priors", "ood", "training"]),
+       value=st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5),
+                       st.lists(st.floats(), max_size=4), st.dictionaries(st.text(max_size=3),
+                                                                          st.integers(),
+                                                                          max_size=2)))
+def test_classifier_model_reader_names_the_field(key, value):
+    from perception.classify import DEFAULT_MODEL_PATH, GaussianClassifier
+    doc = json.loads(DEFAULT_MODEL_PATH.read_text())
+    doc[key] = value
+    try:
+        GaussianClassifier.from_dict(doc)
+    except ValueError as exc:
+        assert f"field '{key}" in str(exc), str(exc)
