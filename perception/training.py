@@ -200,8 +200,11 @@ def load_labelled(images_dir: str, masks_dir: str, classes: dict, settings=None,
     first: tuple[Path, bool] | None = None
     iterator = enumerate(pairs)
     if progress:
-        from tqdm import tqdm
-        iterator = tqdm(iterator, total=len(pairs), desc="images", unit="image")
+        try:                         # tqdm comes with the 'calib' extra, not 'perception'
+            from tqdm import tqdm
+            iterator = tqdm(iterator, total=len(pairs), desc="images", unit="image")
+        except ModuleNotFoundError:
+            log.info("no progress bar: tqdm is not installed")
     for i, (img_path, mask_path) in iterator:
         image, mask = _read(img_path), _read(mask_path)
         colour = check_colour(image, img_path, features, first)

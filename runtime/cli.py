@@ -235,6 +235,8 @@ def check_run_options(args, scheme: str) -> None:
         check_pki(args.pki, CLIENT_PKI)
     video = args.source.startswith("camera:") or (os.path.isfile(args.source)
                                                   and not args.source.lower().endswith(".csv"))
+    if video or os.path.isdir(args.source):
+        import cv2  # noqa: F401  (images are detected: the 'perception' extra, before connecting)
     if args.encoder_csv and not video:
         raise InputError("only for a camera or video source (a STREAM.csv or an image "
                          "directory's frames.csv carries its own encoder readings)",
