@@ -365,6 +365,8 @@ class _Builder:
         if isinstance(target, bool) or not isinstance(target, (str, int)):
             raise where.error("target", f"expected an id string, got {short_repr(target)}")
         target = target if isinstance(target, str) else str(where.integer(target, "target"))
+        if not target.strip():
+            raise where.error("target", "empty (a target id names the physical mark)")
         if "encoder" not in obs:
             raise where.error("encoder", "missing")
         encoder = where.integer(obs["encoder"], "encoder")

@@ -234,6 +234,13 @@ def analyse(session, cal, *, mcmc: bool = True, n_touches: int = 5, tolerance_mm
 
     t = time.perf_counter()
     grid = map_grid(ctx, heights_mm, map_step_mm, y_range_mm)
+    if not grid.mask.any():
+        from calib.errors import InputError
+        raise InputError("no point of the map is both seen by the camera and reachable at "
+                         f"heights {', '.join(f'{h:g}' for h in heights_mm)} mm"
+                         + ("" if y_range_mm is None else
+                            f", belt y {y_range_mm[0]:g}…{y_range_mm[1]:g} mm"),
+                         field="--heights/--belt-y")
     lap = laplace_map(ctx, grid)
     mc = None
     if dtheta is not None:

@@ -123,12 +123,7 @@ def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
                                             seen_yh[:, 0]]))
     mask &= visible.reshape(len(hs), len(ys), 1)
     keep = np.flatnonzero(mask.ravel())
-    if not len(keep):
-        from calib.errors import InputError
-        raise InputError(f"no point of the map is both seen by the camera and reachable at "
-                         f"heights {', '.join(f'{h:g}' for h in hs)} mm, belt y "
-                         f"{y_range_mm[0]:g}…{y_range_mm[1]:g} mm", field="--heights/--belt-y")
-    xs_keep = np.unique(P[keep, 0])
+    xs_keep = np.unique(P[keep, 0]) if len(keep) else xs
     # trim the x axis to the reachable span (plus one cell)
     lo = max(0, np.searchsorted(xs, xs_keep.min()) - 1)
     hi = min(len(xs), np.searchsorted(xs, xs_keep.max()) + 2)

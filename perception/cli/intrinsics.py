@@ -78,6 +78,7 @@ def run(args) -> int:
     from perception.cli.detect import read_grey
     from perception.intrinsics import (MIN_VIEWS_USABLE, CalibrationFailed, calibrate_views,
                                        coverage_plot, detect_views)
+    import matplotlib  # noqa: F401  (the coverage plot: a missing extra is named before any work)
     board = _board(args)
     images = [(path, read_grey(path)) for path in args.images]
     if args.dot_mm is not None and not 0 < args.dot_mm < args.square_mm * 2:
@@ -99,9 +100,9 @@ def run(args) -> int:
     out = Path(args.output)
     plot = out.with_suffix(".coverage.png")
     block["coverage_plot"] = plot.name
-    write_json_atomic(out, {"camera": block})
     tmp = plot.with_name(plot.name + ".tmp.png")
-    coverage_plot(report, tmp)
+    coverage_plot(report, tmp)      # before the camera file: a failure here leaves no CAMERA.json
     os.replace(tmp, plot)
+    write_json_atomic(out, {"camera": block})
     print(json.dumps(block) if args.json else summary(block), flush=True)
     return 3 if block["warnings"] else 0
