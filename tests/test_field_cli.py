@@ -193,3 +193,24 @@ def test_study_score_and_figures_name_an_unreadable_file(tmp_path, capsys):
     junk = tmp_path / "junk.csv"
     junk.write_bytes(b"\x84\x00\xff garbage")
     _refused(["study", "figures", str(junk), "-o", str(tmp_path / "f")], capsys, "junk.csv")
+
+
+def test_empty_target_id_is_refused_in_json_as_in_csv(tmp_path, capsys):
+    doc = session_doc()
+    doc["observations"][0]["target"] = "  "
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    _refused(["check", str(path)], capsys, "observation 0", "field 'target'")
+
+
+def test_intrinsics_without_matplotlib_writes_nothing(tmp_path, capsys, monkeypatch):
+    import sys
+    from pathlib import Path
+    monkeypatch.setitem(sys.modules, "matplotlib", None)     # import matplotlib → missing
+    images = sorted(str(p) for p in (Path(__file__).parent / "data" / "charuco").glob("img_0*.jpg"))
+    out = tmp_path / "camera.json"
+    assert main(["intrinsics", *images, "--board", "charuco", "--squares", "5", "7",
+                 "--square-mm", "40", "--marker-mm", "20", "--dictionary", "DICT_6X6_250",
+                 "-o", str(out)]) == 2
+    assert "extra" in capsys.readouterr().err
+    assert not out.exists()
