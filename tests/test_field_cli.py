@@ -214,3 +214,10 @@ def test_intrinsics_without_matplotlib_writes_nothing(tmp_path, capsys, monkeypa
                  "-o", str(out)]) == 2
     assert "extra" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["touch_heights_mm=0", "belt_yaw_deg=\"x\"", "encoder_wrap=1"])
+def test_simulate_set_needs_the_figures_kind(tmp_path, capsys, value):
+    _refused(["simulate", "-o", str(tmp_path / "sim"), "--set", value], capsys, "--set",
+             value.split("=")[0], "must be")
+    assert not (tmp_path / "sim").exists()

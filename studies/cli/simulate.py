@@ -55,6 +55,32 @@ def _touch_counts(values: dict) -> None:
                          f"so --touches must lie in [{n_t}, {3 * n_t}]", field="--touches")
 
 
+def _check_kind(name: str, value) -> None:
+    """A ``--set`` value of the kind the cell figure has (a list for a tuple, a number for a
+    number, ...): the cell's own errors for the wrong kind name numpy's internals, not it."""
+    import dataclasses
+
+    from studies.cell import CellConfig
+    f = next(f for f in fields(CellConfig) if f.name == name)
+    default = f.default if f.default is not dataclasses.MISSING else (
+        f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+    if default is None:
+        return
+    number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+    kinds = [(lambda d: isinstance(d, bool), lambda v: isinstance(v, bool), "true or false"),
+             (number, number, "a number"),
+             (lambda d: isinstance(d, (tuple, list)),
+              lambda v: isinstance(v, list) and len(v) > 0, "a non-empty JSON list"),
+             (lambda d: isinstance(d, str), lambda v: isinstance(v, str), "a string"),
+             (lambda d: isinstance(d, dict), lambda v: isinstance(v, dict), "a JSON object")]
+    for is_kind, ok, what in kinds:
+        if is_kind(default):
+            if not ok(value):
+                raise InputError(f"value for {name!r} must be {what} (default {default!r}), "
+                                 f"got {value!r}", field="--set")
+            return
+
+
 def cell_config_from_args(args):
     from studies.cell import CellConfig
 
@@ -74,6 +100,7 @@ def cell_config_from_args(args):
             values[name] = json.loads(text)
         except (ValueError, RecursionError):
             raise InputError(f"value for {name!r} is not JSON: {text[:60]!r}", field="--set") from None
+        _check_kind(name, values[name])
     _touch_counts(values)
     for name, (lo, hi) in SIMULATE_RANGES.items():
         v = values.get(name)
