@@ -11,6 +11,12 @@ returns a :class:`Verdict`:
   parameters that the data do not pin down, in words (``unidentified_by_data`` of
   :func:`calib.identifiability.analyse`: a fit that only its priors hold is not a calibration —
   two touched targets gave 5–11 mm held-out errors that way);
+- **too many observations excluded** (exit 3): when the encoder screen and the outlier test
+  together exclude more than :data:`MAX_EXCLUDED_SHARE` of the observations (and more than
+  :data:`MAX_EXCLUDED_ANY`), the session itself is inconsistent — a counter declared with the
+  wrong ``bits``/``signed``, readings from two counters, target ids reused for different marks —
+  and the fit rests on whichever part agreed: a 16-bit counter declared as 32-bit lost 15 of
+  80 observations that way and then left 90 of 200 held-out targets without a command;
 - **warnings** (worth saying, the result is still usable): gross encoder readings the
   screen excluded (:mod:`calib.screen`). Parameters the priors decide more than the data are
   normal for a Delta (radius and forearm trade off) and stay in the file's identifiability
@@ -30,6 +36,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 EXIT_UNTRUSTED = 3
+MAX_EXCLUDED_SHARE = 0.10   # more than a tenth of a session excluded is not a few bad entries
+MAX_EXCLUDED_ANY = 2        # ... and one or two mis-typed entries in a small session are not either
 
 
 @dataclass
@@ -93,7 +101,52 @@ def assess(cal) -> Verdict:
                           "value")
     for s in (cal.residuals or {}).get("encoder_screen") or []:
         v.warnings.append(f"observation {s['observation']} excluded: {s['reason']}")
+    short = _short_counter_problem(cal)
+    if short:
+        v.problems.append(short)
+    excluded = _excluded_problem(cal.residuals or {})
+    if excluded:
+        v.problems.append(excluded)
     return v
+
+
+def _short_counter_problem(cal) -> str | None:
+    """The words for a counter too short for the cell, or None: readings are differences modulo
+    2^bits, so a mark carried from the camera to the robot farther than half the counter's range
+    cannot be told from one carried the other way."""
+    f = cal.encoder_scale_mm_per_count
+    if cal.camera_to_belt is None or not (np.isfinite(f) and f > 0):
+        return None
+    H = np.asarray(cal.belt_to_robot, dtype=float)
+    C = np.asarray(cal.camera_to_belt, dtype=float)
+    if not (np.all(np.isfinite(H)) and np.all(np.isfinite(C))):
+        return None
+    robot_in_belt = np.linalg.solve(H, [0.0, 0.0, 0.0, 1.0])[:3]
+    travel = abs(float(robot_in_belt[0] - C[0, 3]))
+    half = 2.0 ** (int(cal.encoder_bits) - 1) * f
+    if travel <= 0.9 * half:
+        return None
+    return (f"the belt carries a mark {travel:.0f} mm from the camera to the robot, but a "
+            f"{cal.encoder_bits}-bit counter at {f:.5g} mm/count spans only ±{half:.0f} mm: "
+            "readings taken that far apart cannot be told apart modulo the counter — use a "
+            "wider counter or unwrap the readings before the session")
+
+
+def _excluded_problem(residuals: dict) -> str | None:
+    """The words for a session of which too much was excluded, or None."""
+    per_obs = residuals.get("per_observation") or []
+    excluded = {o["observation"] for o in residuals.get("outliers") or []}
+    excluded |= {s["observation"] for s in residuals.get("encoder_screen") or []
+                 if s.get("excluded", True)}
+    n = len(per_obs)
+    if not n or len(excluded) <= max(MAX_EXCLUDED_ANY, MAX_EXCLUDED_SHARE * n):
+        return None
+    return (f"{len(excluded)} of {n} observations were excluded as outliers or gross encoder "
+            f"readings (more than {MAX_EXCLUDED_SHARE:.0%}): the session is inconsistent, not "
+            "noisy — check the encoder's bits and signed (a counter that wraps sooner than "
+            "declared, or one too short for the travel from the camera to the robot: more "
+            "than half its range), that all readings come from one counter, and that a target "
+            "id names one mark")
 
 
 def report(cal, quiet: bool = False, stream=None) -> int:

@@ -266,3 +266,52 @@ def test_the_screen_is_not_fooled_by_a_counter_that_wraps_mid_session():
     doc["observations"][i]["encoder"] = 1000 if doc["observations"][i]["encoder"] > 2 ** 31 \
         else 2 ** 32 - 1000
     assert screen_encoder(session_from_dict(doc)).flagged == [i]
+
+
+# --- exit 3: a session of which too much is excluded -------------------------------------------
+def test_a_16_bit_counter_declared_32_bit_is_refused(tmp_path, capsys):
+    """Readings of a 16-bit counter that wraps, declared as 32-bit: the screen and the outlier
+    test exclude a fifth of the session, and the fit on the rest leaves held-out targets
+    without a command. The verdict refuses it and says where to look."""
+    import json
+    cell = make_cell(seed=0, encoder_bits=16, encoder_wrap=True)
+    session = copy.deepcopy(cell.session)
+    session["encoder"]["bits"] = 32
+    path = tmp_path / "session.json"
+    path.write_text(json.dumps(session))
+    out = tmp_path / "cal.json"
+    code, _, err = _run(["calibrate", str(path), "-o", str(out)], capsys)
+    assert code == 3 and not out.exists()
+    assert "observations were excluded" in err and "bits and signed" in err
+    # declared correctly, the counter is still too short for this cell (camera to robot
+    # 1.5-2.3 m, half the counter 1.64 m): refused as well, and the words name that case too
+    path.write_text(json.dumps(cell.session))
+    code, _, err = _run(["calibrate", str(path), "-o", str(out)], capsys)
+    assert code == 3 and not out.exists()
+    assert "too short for the travel" in err
+
+
+def test_a_counter_too_short_for_the_travel_is_named():
+    from calib.verdict import _short_counter_problem
+    cell = make_cell(seed=0)
+    r = solve_joint(session_from_dict(cell.session))
+    assert _short_counter_problem(r.calibration) is None        # 32 bits: plenty
+    import dataclasses
+    short = dataclasses.replace(r.calibration, encoder_bits=16)   # the same fit on 16 bits
+    words = _short_counter_problem(short)
+    assert words and "16-bit counter" in words
+
+
+def test_one_or_two_bad_entries_are_a_warning_not_a_refusal():
+    from calib.verdict import MAX_EXCLUDED_ANY, _excluded_problem
+    per_obs = [{"observation": i} for i in range(12)]
+    few = {"per_observation": per_obs,
+           "outliers": [{"observation": i} for i in range(MAX_EXCLUDED_ANY)]}
+    assert _excluded_problem(few) is None
+    many = {"per_observation": per_obs, "outliers": [{"observation": 0}],
+            "encoder_screen": [{"observation": i, "excluded": True} for i in (3, 4)]}
+    assert "3 of 12" in _excluded_problem(many)
+    # a screened reading the fit kept (re-tested and found fine) is not counted
+    kept = {"per_observation": per_obs, "outliers": [{"observation": 0}],
+            "encoder_screen": [{"observation": i, "excluded": False} for i in (3, 4)]}
+    assert _excluded_problem(kept) is None
