@@ -149,10 +149,14 @@ def add_run_parser(subparsers) -> None:
                    "server certificate server.pem")
     p.add_argument("--drift", action="store_true", help="run the drift watch")
     p.add_argument("--encoder-csv", metavar="CSV", help="camera/video: encoder readings per frame")
-    p.add_argument("--encoder", choices=("stream", "controller"), default="stream",
+    p.add_argument("--encoder", choices=("stream", "controller", "pushed"), default="stream",
                    help="the robot's encoder reading when a pick is planned: predicted from the last "
-                        "frame's (stream, default) or read from the controller over the link with its "
-                        "time stamp and the robot's state (controller)")
+                        "frame's (stream, default), read from the controller over the link with its "
+                        "time stamp and the robot's state (controller: a round trip per pick), or the "
+                        "latest of the readings the controller pushes (pushed: no round trip)")
+    p.add_argument("--push-period-ms", type=float, default=20.0,
+                   help="--encoder pushed: the period the controller pushes its readings at (20 ms; a "
+                        "reading older than 3 periods, at least 50 ms, is stale)")
     p.set_defaults(func=run_line)
 
 
@@ -182,7 +186,11 @@ def run_line(args) -> int:
     conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
                 "signed": bool(cal.encoder_signed),
                 "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
-    options = {"conveyor": conveyor}
+    if not args.push_period_ms > 0:
+        raise InputError("must be > 0", field="--push-period-ms")
+    options = {"conveyor": conveyor, "wall_clock": bool(args.realtime)}
+    if args.encoder == "pushed":
+        options["push_period_s"] = args.push_period_ms / 1e3
     if scheme == "opc.tcp":
         options["pki_dir"] = args.pki
     drift = None

@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 
 # per pick cycle, the time the modelled robot is kept busy beyond the motion-time model, by
 # where the encoder reading comes from (spec §12.5, docs/bench-line.md: measured)
-SLACK_S = {"stream": 0.003, "controller": 0.0}
+SLACK_S = {"stream": 0.003, "controller": 0.0, "pushed": 0.0}
+ENCODERS = tuple(SLACK_S)
 
 
 class JsonLog:
@@ -83,16 +84,23 @@ class LineProcess:
         self.tf, self.link, self.class_names = self.sorter.tf, link, list(class_names)
         self.realtime, self.lookahead_s, self.dwell_s = bool(realtime), float(lookahead_s), float(dwell_s)
         self.release_s = float(release_s)
-        if encoder not in ("stream", "controller"):
-            raise ValueError("encoder must be 'stream' or 'controller'")
+        if encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {', '.join(ENCODERS)}")
         # margin per pick cycle (spec §12.5): the robot is modelled from the planned grasp; the
         # controller tracks the lump with its own encoder, so where it really grasps, and hence
         # its move to the bin, differs by the error of the reading the pick was planned from
         self.slack_s = (SLACK_S[encoder]) if slack_s is None else float(slack_s)
-        self.reader = None
+        self.reader, self.encoder = None, encoder
         if encoder == "controller":
             from runtime.link.readings import ControllerEncoder
             self.reader = ControllerEncoder(link, self._line_now, self.tf.f_mm_per_count, self._wrap)
+        elif encoder == "pushed":
+            from runtime.link.readings import PushedEncoder
+            period = getattr(link, "push_period_s", None) or 0.02
+            self.reader = PushedEncoder(link, self._clock_now, self.tf.f_mm_per_count, self._wrap,
+                                        max_age_s=max(0.05, 3.0 * period),
+                                        sync=None if self.realtime else self._sync)
+        self._synced = (None, None)               # (line time, heartbeat seq) of the last sync
         self._t_plan = None                       # simulated clock: the instant being planned
         self._rt = None                           # real time: (monotonic, line time) at start
         from runtime.motion import BIN_ROBOT_MM, ScalarIK   # the bin: a nominal command
@@ -120,6 +128,7 @@ class LineProcess:
         self.counts["frames"] += 1
         if res.expired:
             self.counts["expired_in_queue"] += len(res.expired)
+            self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in res.expired])
         self._dispatch(wall0)
         self.link.heartbeat(self.t, self.enc)
         self._collect()
@@ -138,12 +147,27 @@ class LineProcess:
             return self._rt[1] + (time.monotonic() - self._rt[0])
         return self._t_plan if self._t_plan is not None else self.t
 
+    def _clock_now(self):
+        """The sorter's line clock now (None before the first frame): the wall clock in real
+        time; else the last frame's time (what the controller's clock follows)."""
+        if self._rt is not None:
+            return self._rt[1] + (time.monotonic() - self._rt[0])
+        return self.t
+
+    def _sync(self):
+        """Simulated clock, pushed readings: the seq of a heartbeat that carries the current
+        clock (sent now unless one was sent at this clock already)."""
+        if self._synced[0] != self.t:
+            self._synced = (self.t, self.link.heartbeat(self.t, self.enc))
+        return self._synced[1]
+
     def _reading_at(self, t_start):
         """The robot's encoder reading at ``t_start``: predicted from the frame, or read from
         the controller (None: no usable reading, counted; nothing is planned then)."""
         if self.reader is None:
             return self._encoder_at(t_start)
-        if self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start)) is None:
+        asks = self.encoder == "controller" or not self.realtime   # a round trip, or a sync wait
+        if asks and self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start)) is None:
             return None                       # nothing reachable by the prediction: no need to ask
         self._t_plan = t_start
         return self.reader.at(t_start, self.sorter.belt_speed_mm_s or 0.0)
@@ -159,7 +183,8 @@ class LineProcess:
         """Plan and send picks while the modelled robot is free before the next frame (as
         the line simulator dispatches): one target message per pick, each with a new id."""
         while self.sorter.belt_speed_mm_s:
-            t_start = max(self.t_free, self.t)
+            # in real time the robot cannot start before now (the frame's time stamp is past)
+            t_start = max(self.t_free, self.t if self._rt is None else max(self.t, self._clock_now()))
             if t_start >= self.t + self.lookahead_s:
                 return
             enc = self._reading_at(t_start)
@@ -309,6 +334,8 @@ class LineProcess:
                 T_now = tr.T + float(self.tf.travel_mm(self.enc, tr.last_encoder))
                 gone = self.sorter.queue.expire(T_now, self.sorter.belt_speed_mm_s or 0.0)
                 self.counts["expired_in_queue"] += len(gone)
+                if gone:
+                    self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in gone])
             self._dispatch()
             self.link.heartbeat(self.t, self.enc)
             self._collect()

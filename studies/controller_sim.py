@@ -92,6 +92,11 @@ class LineClock:
         self.raw_last, self.U_last = None, 0
         self.rate = 1.0                              # stream s per wall s
         self.t_ahead = -math.inf                     # a read's line time beyond the samples
+        # a sorter on the wall clock (its hello's ``clock``): the controller's clock runs on its
+        # own between heartbeats, line time = wall + offset, the offset the largest
+        # heartbeat t_s − arrival seen (the heartbeat that travelled fastest)
+        self.wall = False
+        self.wall_offset = -math.inf
 
     def unwrap(self, raw: int) -> int:
         if self.raw_last is None:
@@ -106,6 +111,8 @@ class LineClock:
             if wall > w0:
                 self.rate += 0.2 * ((t_s - t0) / (wall - w0) - self.rate)
                 self.rate = min(max(self.rate, 0.01), 1e4)
+        if self.wall:
+            self.wall_offset = max(self.wall_offset, float(t_s) - wall)
         U = self.unwrap(raw)
         self.raw_last, self.U_last = int(raw), U
         self.samples.append((float(t_s), U, wall))
@@ -117,6 +124,8 @@ class LineClock:
         if not self.samples:
             return None
         t, _, w = self.samples[-1]
+        if self.wall and math.isfinite(self.wall_offset):
+            return max(t, self.t_ahead, wall + self.wall_offset)
         return max(t, self.t_ahead) if connected else t + max(0.0, wall - w)
 
     def counts_at(self, t_s: float) -> float:
@@ -277,6 +286,10 @@ class Controller:
         self.held_encoder = 0            # the reading while no line clock runs (a stopped belt)
         self.t_boot_line = -POWER_ON_S   # line time of the boot (the controller's clock's zero)
         self.reads = 0
+        self.pushes = 0
+        self.push_period_s = None        # pushed readings: asked for in the sorter's hello
+        self._pushed = (-math.inf, None, None)   # (line time, hb, robot free at) of the last push
+        self.hb_rx = 0                   # seq of the last sorter heartbeat with a clock
         self.picks: list[dict] = []
         self.counts = {"targets": 0, "duplicate_targets": 0, "picked": 0, "missed": 0,
                        "expired": 0, "refused_before_boot": 0, "cancelled": 0, "queue_dropped": 0,
@@ -351,6 +364,9 @@ class Controller:
         self.live.add(conn)
         self.counts["connections"] += 1
         self.conveyor = dict(msg.get("conveyor") or {})
+        self.clock.wall = msg.get("clock") == "wall"
+        rd = msg.get("readings")
+        self.push_period_s = float(rd["period_s"]) if rd else None
         conn.send(messages.hello("controller", boot=self.boot))
         for out in self.outcomes:                 # unacknowledged outcomes, in order
             self._send(conn, out)
@@ -360,6 +376,7 @@ class Controller:
         if seq and msg.get("boot", self.boot) == self.boot:
             self.outcomes = [o for o in self.outcomes if o["seq"] > seq]
         if "t_s" in msg and "encoder" in msg:
+            self.hb_rx = max(self.hb_rx, int(msg["seq"]))
             self.clock.add(float(msg["t_s"]), int(msg["encoder"]), wall)
             if self.boot_counts is None:
                 self.boot_counts = self.encoder.counts_at(self.clock.samples[-1][0])
@@ -380,13 +397,30 @@ class Controller:
             enc = self.encoder.raw_of(self.encoder.counts_at(t_latch))
         else:                            # no line clock yet: the belt stands
             t_latch, enc = t, self.held_encoder
+        self._send(conn, self._reading(msg["req"], enc, t_latch))
+
+    def _reading(self, req, enc, t_latch, **extra):
         rb = self.robot
-        extra = {"queued": len(self.db)}
+        extra["queued"] = len(self.db)
         if math.isfinite(rb.t_free):
             extra["free_at"] = rb.t_free - self.t_boot_line
-        self._send(conn, messages.reading(msg["req"], enc, t_latch - self.t_boot_line, self.boot,
-                                          joints=[round(v, 4) for v in rb.q],
-                                          tcp=[round(v, 4) for v in rb.fk_nominal(rb.q)], **extra))
+        return messages.reading(req, enc, t_latch - self.t_boot_line, self.boot,
+                                joints=[round(v, 4) for v in rb.q],
+                                tcp=[round(v, 4) for v in rb.fk_nominal(rb.q)], **extra)
+
+    def _push(self, now_t):
+        """Pushed readings (spec §12.6): every ``push_period_s`` of the controller's clock, and at
+        once when a new sorter clock arrived or the robot's state changed (a pick executed),
+        each latched now, after the picks due by now were executed."""
+        last_t, last_hb, last_free = self._pushed
+        if self.push_period_s is None or self.conn is None or self.conn not in self.live:
+            return
+        if now_t - last_t < self.push_period_s and self.hb_rx == last_hb and self.robot.t_free == last_free:
+            return
+        enc = self.encoder.raw_of(self.encoder.counts_at(now_t))
+        self._pushed = (now_t, self.hb_rx, self.robot.t_free)
+        self.pushes += 1
+        self.conn.send(self._reading(messages.PUSHED, enc, now_t, hb=self.hb_rx))
 
     def _on_jog(self, msg):
         """The pendant (simulated): put the robot at ``joints`` (deg) or at the TCP ``tcp``
@@ -574,15 +608,16 @@ class Controller:
             return
         self._faults(now_t, wall)
         self._execute_due(now_t)
+        self._push(now_t)
 
     def run(self, stop: threading.Event):
         while not stop.is_set():
-            self.step()
+            self.step(min(0.01, self.push_period_s or 0.01))
 
     def summary(self) -> dict:
         dup = sum(n - 1 for n in self.executed_ids.values() if n > 1)
         return {**self.counts, "duplicate_picks": dup, "picks": len(self.picks), "boot": self.boot,
-                "reads": self.reads}
+                "reads": self.reads, "pushes": self.pushes}
 
 
 def load_cell(path):

@@ -20,13 +20,15 @@ def stream():
 
 
 FAULT_NAMES = ["none", "drop", "restart", "ack-delay", "duplicate"]
-# the default run: every fault on TCP (both encoders among them), OPC UA under a restart with
-# the controller's readings; the rest of the fault × transport × encoder matrix is slow
+# the default run: every fault on TCP (every encoder mode among them), OPC UA under a restart
+# with the controller's readings and with pushed ones; the rest of the fault × transport ×
+# encoder matrix is slow
 DEFAULT = {("none", "tcp", "controller"), ("none", "tcp", "stream"), ("drop", "tcp", "controller"),
            ("restart", "tcp", "stream"), ("ack-delay", "tcp", "controller"), ("duplicate", "tcp", "stream"),
-           ("restart", "opcua", "controller")}
+           ("restart", "opcua", "controller"), ("none", "tcp", "pushed"), ("drop", "tcp", "pushed"),
+           ("restart", "tcp", "pushed"), ("restart", "opcua", "pushed")}
 MATRIX = [pytest.param(f, t, e, id=f"{f}-{t}-{e}", marks=() if (f, t, e) in DEFAULT else pytest.mark.slow)
-          for t in TRANSPORTS for f in FAULT_NAMES for e in ("stream", "controller")]
+          for t in TRANSPORTS for f in FAULT_NAMES for e in ("stream", "controller", "pushed")]
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +77,15 @@ def test_line_under_faults(stream, pki, transport, fault, encoder):
         assert r["missing"] == 0 if fault in ("none", "ack-delay", "duplicate") else r["missing"] >= 0
         assert r["clock_resets"] == (1 if fault == "restart" else 0)
         assert r["offset_s"] is not None
+    if encoder == "pushed":
+        r = out["encoder_readings"]
+        assert r["used"] >= out["targets_sent"] and r["pushes"] > r["used"]
+        assert out["controller"]["pushes"] >= r["pushes"] and out["controller"]["reads"] == 0
+        if fault in ("none", "ack-delay", "duplicate"):
+            assert r["stale"] == r["missing"] == 0
+        assert r["clock_resets"] == (1 if fault == "restart" else 0)
+        # the controller's first boot is 3,600 s before line time 0 (one-way estimate: ≤ transit)
+        assert r["offset_s"] == pytest.approx(3600.0 if fault != "restart" else r["offset_s"], abs=0.01)
 
 
 def test_a_wrong_calibration_misses(stream):

@@ -16,11 +16,18 @@ log = logging.getLogger(__name__)
 
 class SorterEnd(Link):
     """Transport-independent state. ``conveyor``: what the controller needs to track the belt
-    (``mm_per_count``, ``bits``, ``signed``, ``belt_dir`` in robot axes); sent in the hello."""
+    (``mm_per_count``, ``bits``, ``signed``, ``belt_dir`` in robot axes); sent in the hello.
+    ``push_period_s``: ask the controller to push its readings at that period (spec §12.6;
+    they go to :attr:`on_push`); ``wall_clock``: the sorter's line clock is the wall clock
+    (``--realtime``), so the controller runs its own clock between heartbeats."""
 
     def __init__(self, conveyor: dict | None = None, outbox_limit: int = 1024,
-                 dead_after_s: float = 1.0, heartbeat_every_s: float = 0.2):
+                 dead_after_s: float = 1.0, heartbeat_every_s: float = 0.2,
+                 push_period_s: float | None = None, wall_clock: bool = False):
         self.conveyor = dict(conveyor or {})
+        self.push_period_s = None if push_period_s is None else float(push_period_s)
+        self.wall_clock = bool(wall_clock)
+        self.on_push = None             # callable(reading) for pushed readings (link thread)
         self.outbox = Outbox(outbox_limit)
         self.dead_after_s = float(dead_after_s)
         self.heartbeat_every_s = float(heartbeat_every_s)
@@ -54,10 +61,14 @@ class SorterEnd(Link):
         if self.outbox.remove(target_id):
             self._transmit(messages.cancel(target_id))
 
-    def heartbeat(self, t_s, encoder):
+    def heartbeat(self, t_s, encoder) -> int:
+        """Returns the heartbeat's ``seq`` (a pushed reading's ``hb`` at or above it was latched
+        after the controller had this clock)."""
         self._clock = (float(t_s), int(encoder))
         self.outbox.expire_unsent(float(t_s))
-        self._transmit(self._heartbeat_msg())
+        msg = self._heartbeat_msg()
+        self._transmit(msg)
+        return msg["seq"]
 
     def read(self, t_s, timeout_s=0.25):
         """The controller's readings (a ``reading`` message: ``encoder``, ``t_ctl``, ``boot``,
@@ -121,7 +132,10 @@ class SorterEnd(Link):
         return messages.heartbeat(self._hb_seq, **extra)
 
     def _hello_msg(self):
-        return messages.hello("sorter", conveyor=self.conveyor)
+        extra = {"clock": "wall" if self.wall_clock else "stream"}
+        if self.push_period_s is not None:
+            extra["readings"] = {"period_s": self.push_period_s}
+        return messages.hello("sorter", conveyor=self.conveyor, **extra)
 
     def _on_controller_hello(self, msg) -> list[dict]:
         """The controller's hello: returns what to (re)send, oldest first."""
@@ -141,6 +155,9 @@ class SorterEnd(Link):
         kind = msg["type"]
         if kind == "ack":
             self.outbox.on_ack(msg["id"])
+        elif kind == "reading" and msg["req"] == messages.PUSHED:
+            if self.on_push is not None:
+                self.on_push(msg)
         elif kind == "reading":
             with self._reads_lock:
                 slot = self._reads.get(msg["req"])

@@ -10,7 +10,10 @@ request for the controller's readings, numbered ``req``, with the sorter's line 
 Controller → sorter: ``hello`` (with its ``boot`` id), ``ack`` (of a target or cancel, by id),
 ``outcome`` (numbered ``seq``), ``heartbeat``, ``reading`` (the answer to a ``read``: the
 encoder count the controller latched and the time of its own clock ``t_ctl`` it latched it at;
-the robot's joints and TCP when it has them).
+the robot's joints and TCP when it has them). A ``reading`` with ``req`` 0 is **pushed**: the
+controller sends one every ``period_s`` of its clock (and when its robot's state changes) to a
+sorter that asked for it in its hello (``readings`` = {``period_s``}), with ``hb``, the ``seq``
+of the last sorter heartbeat it had received when it latched the reading (spec §12.6).
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ log = logging.getLogger(__name__)
 PROTOCOL = "sortcal-link/1"
 OUTCOMES = ("success", "miss", "expired", "cancelled", "refused")
 MAX_LINE_BYTES = 64 * 1024
+PUSHED = 0          # the ``req`` of a pushed reading (no request answered)
 
 # required fields and their types per message type
 _FIELDS = {
@@ -77,6 +81,12 @@ def check(msg) -> dict:
             ok = isinstance(v, list) and len(v) == 3 and all(_typed(c, float) for c in v)
             if v is not None and not ok:
                 raise MessageError(f"{msg['type']}: field {name!r} must be three finite numbers")
+    if msg["type"] == "reading" and msg["req"] == PUSHED and not _typed(msg.get("hb"), int):
+        raise MessageError("reading: a pushed reading (req 0) needs 'hb' (int)")
+    if msg["type"] == "hello" and msg.get("readings") is not None:
+        rd = msg["readings"]
+        if not isinstance(rd, dict) or not _typed(rd.get("period_s"), float) or not rd["period_s"] > 0:
+            raise MessageError("hello: field 'readings' must be {\"period_s\": > 0}")
     if msg["type"] == "outcome" and msg["result"] not in OUTCOMES:
         raise MessageError(f"outcome: result {msg['result']!r} not one of {', '.join(OUTCOMES)}")
     return msg

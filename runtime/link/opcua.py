@@ -21,6 +21,11 @@ Node layout (namespace ``urn:sortcal:controller``), under ``Objects/Controller``
                                    outcome queue; an outcome is acknowledged by the
                                    ``outcome_seq`` of later heartbeats, and sent again after a
                                    reconnect until then)
+``Reading`` (String)               the pushed reading (spec §12.6): the JSON of a ``reading``
+                                   with ``req`` 0, written every push period while a sorter
+                                   that asked for pushes (its hello's ``readings``) is
+                                   connected, with the latch instant as SourceTimestamp; the
+                                   sorter subscribes to its data changes
 ``Boot`` (String)                  the controller's boot id (changes on restart)
 ``Status`` (String)                JSON counters of the controller, updated every 0.2 s
 ``Picked``, ``Missed``, ``Queue``  Int64 counters
@@ -52,8 +57,8 @@ CALL_OF = {"target": "AddTarget", "cancel": "Cancel", "jog": "Jog"}   # queued m
 class _Session:
     """One logical sorter session on the controller: replies wait on futures."""
 
-    def __init__(self, number, loop):
-        self.number, self.loop = number, loop
+    def __init__(self, number, loop, on_push=None):
+        self.number, self.loop, self.on_push = number, loop, on_push
         self.open = True
         self.waiting: dict = {}        # (type, id) → future
         self.replies: list = []
@@ -69,6 +74,10 @@ class _Session:
         kind = msg["type"]
         if kind in ("outcome", "ack"):
             self.replies.append(msg)
+            return
+        if kind == "reading" and msg["req"] == messages.PUSHED:
+            if self.on_push is not None:
+                self.on_push(msg)
             return
         fut = self.waiting.pop((kind, msg.get("req" if kind == "reading" else "id")), None)
         if fut is not None and not fut.done():
@@ -130,7 +139,8 @@ class OpcuaServer:
         for name in METHODS:
             await obj.add_method(idx, name, self._method(name), [S], [S])
         self.vars = {}
-        for name, value, vt in (("Boot", "", S), ("Status", "{}", S), ("Picked", 0, ua.VariantType.Int64),
+        for name, value, vt in (("Reading", "{}", S), ("Boot", "", S), ("Status", "{}", S),
+                                ("Picked", 0, ua.VariantType.Int64),
                                 ("Missed", 0, ua.VariantType.Int64), ("Queue", 0, ua.VariantType.Int64)):
             self.vars[name] = await obj.add_variable(idx, name, ua.Variant(value, vt))
         return server
@@ -179,13 +189,24 @@ class OpcuaServer:
         if self.session is not None:
             self._end_session()
         self._n += 1
-        sess = _Session(self._n, loop)
+        sess = _Session(self._n, loop, self._push)
         self.session = sess
         fut = loop.create_future()
         sess.waiting[("hello", None)] = fut
         self.handler.on_message(sess, msg)
         reply = await asyncio.wait_for(fut, 5.0)
         return {**reply, "session": sess.number}
+
+    def _push(self, msg):
+        """A pushed reading (on the server's loop): the ``Reading`` variable's new value, with
+        the latch instant (the wall clock now: controller-sim latches as it pushes) as its
+        SourceTimestamp; the subscriptions publish it."""
+        from datetime import datetime, timezone
+
+        from asyncua import ua
+        dv = ua.DataValue(ua.Variant(json.dumps(msg), ua.VariantType.String),
+                          SourceTimestamp=datetime.now(timezone.utc))
+        asyncio.get_running_loop().create_task(self.vars["Reading"].write_value(dv))
 
     def _end_session(self):
         sess, self.session = self.session, None
@@ -262,6 +283,7 @@ class OpcuaLink(SorterEnd):
         self._wire_clock = self._clock_sent = (None, None)
         self._hb_call_wall = 0.0
         self._session = None
+        self.publishing_interval_ms = None
         self.last_error = None
         self._loop_ready = threading.Event()
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), name="sortcal-link-opcua",
@@ -333,6 +355,8 @@ class OpcuaLink(SorterEnd):
             for msg in resend:
                 self.outbox.mark_sent(msg["id"], self.health["connects"])
                 self._q.put_nowait(msg)
+            if self.push_period_s is not None:
+                await self._subscribe(client, obj)
             await self._pump(obj)
         finally:
             self._connected.clear()
@@ -340,6 +364,29 @@ class OpcuaLink(SorterEnd):
                 await asyncio.wait_for(client.disconnect(), 1.0)
             except Exception:                   # the connection is gone anyway
                 pass
+
+    async def _subscribe(self, client, obj):
+        """Pushed readings: a subscription to the ``Reading`` variable's data changes. Publishing
+        interval 0 asks for each change as it comes (asyncua's server grants it; a controller's
+        server revises it up to its minimum, logged here, and readings are then up to that old)."""
+        link = self
+
+        class Handler:
+            def datachange_notification(self, node, val, data):
+                try:
+                    msg = messages.check(json.loads(val))
+                except (ValueError, TypeError, messages.MessageError):
+                    return                          # the initial "{}" or a bad value
+                if msg["type"] == "reading":
+                    link._on_message(msg)
+
+        sub = await client.create_subscription(0, Handler())
+        self.publishing_interval_ms = float(sub.parameters.RequestedPublishingInterval)   # as revised
+        if self.publishing_interval_ms:
+            log.info("controller revised the readings' publishing interval to %.1f ms",
+                     self.publishing_interval_ms)
+        node = await obj.get_child(f"{self._idx}:Reading")
+        await sub.subscribe_data_change(node, queuesize=1, sampling_interval=0)
 
     async def _ns(self, client):
         self._idx = await client.get_namespace_index(NAMESPACE)

@@ -91,3 +91,109 @@ class ControllerEncoder:
             log.warning("%s: not planning until a reading comes", why)
             self._bad = kind
         return None
+
+
+class PushedEncoder:
+    """Readings the controller pushes (``sortcal run --encoder pushed``, spec §12.6), kept as
+    they arrive, and turned into the reading at a planning instant without asking:
+
+    * **clock offset** — one-way: each push gives ``t_ctl − t_rx`` (its time stamp minus the
+      sorter's line clock when it arrived), which is the offset minus the push's transit time;
+      the estimate is the largest of the last ``window`` (the push that travelled fastest), and
+      it starts afresh when ``boot`` changes (a restarted controller's clock starts again);
+    * **extrapolation** — from the latest push's line time to the planning instant at the belt
+      speed (a few ms in real time; up to one frame on a simulated clock);
+    * **stale or missing** — no push since the link came up or the controller booted
+      (``missing``), or the latest one older than ``max_age_s`` on the sorter's line clock
+      (``stale``: a dead peer, a link down, a controller whose clock stopped): not used, counted,
+      logged once per episode; :meth:`at` returns None and nothing is planned. A stopped belt
+      is not stale: the controller keeps pushing its (unchanged) count with new time stamps.
+
+    ``sync``: on a simulated clock (the controller follows the sorter's heartbeats), a callable
+    → the ``seq`` of a heartbeat carrying the sorter's current clock; :meth:`at` then waits
+    (≤ ``timeout_s``) for a push latched after the controller had it (``hb`` ≥ that seq). In
+    real time (``sync`` None) it never waits. Importing it needs the standard library only."""
+
+    def __init__(self, link, now, mm_per_count: float, wrap, max_age_s: float = 0.05,
+                 sync=None, timeout_s: float = 0.25, window: int = 64):
+        import threading
+        self.link, self.now, self.f, self.wrap = link, now, float(mm_per_count), wrap
+        self.max_age_s, self.timeout_s, self.sync = float(max_age_s), float(timeout_s), sync
+        self._pairs: deque = deque(maxlen=int(window))   # t_ctl − t_rx of the last pushes
+        self._boot = None
+        self._latest = None
+        self.last = None                                  # the last push used
+        self._cond = threading.Condition()
+        self.counts = {"reads": 0, "used": 0, "missing": 0, "stale": 0, "clock_resets": 0, "pushes": 0}
+        self._bad = None
+        link.on_push = self.on_push
+
+    def on_push(self, r):
+        """A pushed reading arrived (called from the link's thread)."""
+        t_rx = self.now()
+        with self._cond:
+            self.counts["pushes"] += 1
+            if r["boot"] != self._boot:
+                if self._boot is not None:
+                    self.counts["clock_resets"] += 1
+                    log.info("controller clock restarted (boot %s): offset estimated afresh", r["boot"])
+                self._boot = r["boot"]
+                self._pairs.clear()
+            elif self._latest is not None and r["t_ctl"] < self._latest["t_ctl"]:
+                return                                    # overtaken by a newer one
+            if t_rx is not None:
+                self._pairs.append(float(r["t_ctl"]) - t_rx)
+            self._latest = r
+            self._cond.notify_all()
+
+    def offset_s(self):
+        """Controller clock − sorter line clock (s), or None before the first push."""
+        with self._cond:
+            return max(self._pairs) if self._pairs else None
+
+    def line_time(self, t_ctl: float) -> float:
+        return float(t_ctl) - self.offset_s()
+
+    def free_at(self):
+        """When the robot is free by the push used last (line clock), or None (not known, or
+        the controller still has targets queued)."""
+        r = self.last
+        if r is None or "free_at" not in r or r.get("queued"):
+            return None
+        return self.line_time(r["free_at"])
+
+    def _wait_synced(self):
+        if self.sync is None or not self.link.connected:
+            return
+        seq = self.sync()
+        with self._cond:
+            self._cond.wait_for(lambda: self._latest is not None and self._latest["hb"] >= seq,
+                                self.timeout_s)
+
+    def at(self, t_s: float, speed_mm_s: float):
+        """The raw reading at the sorter's line time ``t_s`` (int), or None (counted)."""
+        self.counts["reads"] += 1
+        self._wait_synced()
+        with self._cond:
+            r = self._latest
+            offset = max(self._pairs) if self._pairs else None
+        if r is None or offset is None:
+            return self._fail("missing", "no encoder reading pushed by the controller yet")
+        t_reading = float(r["t_ctl"]) - offset
+        age = self.now() - t_reading
+        if age > self.max_age_s:
+            return self._fail("stale", f"the controller's latest pushed reading is {age * 1e3:.0f} ms old "
+                                       f"(more than {self.max_age_s * 1e3:.0f} ms)")
+        if self._bad is not None:
+            log.info("pushed encoder readings from the controller again (after %s)", self._bad)
+            self._bad = None
+        self.counts["used"] += 1
+        self.last = r
+        return self.wrap(int(r["encoder"]) + int(round((t_s - t_reading) * speed_mm_s / self.f)))
+
+    def _fail(self, kind, why):
+        self.counts[kind] += 1
+        if self._bad != kind:
+            log.warning("%s: not planning until a reading comes", why)
+            self._bad = kind
+        return None

@@ -16,6 +16,8 @@ import time
 
 log = logging.getLogger(__name__)
 
+PUSH_PERIOD_S = 0.02            # sortcal run's --push-period-ms default
+
 FAULTS = {"none": {}, "drop": {"drop_at_s": 20.0, "drop_for_s": 2.0}, "restart": {"restart_at_s": 20.0},
           "ack-delay": {"ack_delay_s": 0.2}, "duplicate": {"duplicate_p": 0.2}}
 
@@ -38,30 +40,36 @@ def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=N
 
 
 def run_line(cal, stream, transport="tcp", faults=None, pki_dir=None, realtime=False,
-             link_options=None, fps=7.0, belt=None, encoder="stream"):
+             link_options=None, fps=7.0, belt=None, encoder="stream", log_path=None, picks_out=None):
     """Run a parsed stream through the sorter and a controller-sim; returns the figures.
     ``belt``: the controller's own encoder (see :func:`start_controller`); ``encoder``: where
-    the sorter takes the robot's readings from (``stream`` or ``controller``)."""
+    the sorter takes the robot's readings from (``stream``, ``controller`` or ``pushed``);
+    ``log_path``: the sorter's JSON-lines log; ``picks_out``: a list that gets the
+    controller's picks (its ``--picks`` rows as dicts)."""
     from runtime.link import connect
     from runtime.run import LineProcess, StreamSource
 
     ctl, url, stop, th = start_controller(cal, transport, faults, pki_dir, belt)
     conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
                 "signed": bool(cal.encoder_signed), "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
-    opts = {"conveyor": conveyor, **(link_options or {})}
+    opts = {"conveyor": conveyor, "wall_clock": bool(realtime), **(link_options or {})}
+    if encoder == "pushed":
+        opts.setdefault("push_period_s", PUSH_PERIOD_S)
     if pki_dir is not None:
         opts["pki_dir"] = pki_dir
     link = connect(url, **opts)
     link.wait_connected(10.0)
     source = StreamSource(stream, fps)
     proc = LineProcess(cal, link, source.class_names, realtime=realtime, status_every_s=1e9,
-                       encoder=encoder)
+                       encoder=encoder, log_path=log_path)
     w0 = time.perf_counter()
     st = proc.run(source, fps=fps)
     wall = time.perf_counter() - w0
     link.close()
     stop.set()
     th.join(10)
+    if picks_out is not None:
+        picks_out.extend(ctl.picks)
     return figures(proc, st, ctl.summary(), wall)
 
 

@@ -28,20 +28,26 @@ def sortcal(*args):
     return [sys.executable, "-m", "calib.cli", *args]
 
 
-def one_run(work, transport, fault, pki, realtime=False, encoder="stream"):
+def one_run(work, transport, fault, pki, realtime=False, encoder="stream", reference=None):
+    """One ``sortcal run`` → ``controller-sim`` run; ``reference``: the line simulator's picks
+    (:func:`studies.line_compare.line_sim_picks`) to compare with target by target."""
     scheme = "tcp" if transport == "tcp" else "opc.tcp"
     extra = ["--pki", pki] if transport == "opcua" else []
     flags = list(FAULT_FLAGS[fault])
+    name = f"{transport}-{fault}-{encoder}"
+    picks, run_log = os.path.join(work, f"picks-{name}.csv"), os.path.join(work, f"run-{name}.jsonl")
+    if os.path.exists(run_log):
+        os.remove(run_log)
     ctl = subprocess.Popen(sortcal("controller-sim", "--listen", f"{scheme}://127.0.0.1:0", "--cell",
-                                   os.path.join(work, "calibration.json"), "--picks",
-                                   os.path.join(work, f"picks-{transport}-{fault}-{encoder}.csv"),
+                                   os.path.join(work, "calibration.json"), "--picks", picks,
                                    "--belt", os.path.join(work, "belt.csv"), *flags, *extra),
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     url = ctl.stdout.readline().split()[-1]
     t0 = time.perf_counter()
     run = subprocess.run(sortcal("run", "--calibration", os.path.join(work, "calibration.json"), "--source",
                                  os.path.join(work, "stream.csv"), "--controller", url, "--status-every-s",
-                                 "60", "--encoder", encoder, *extra, *(["--realtime"] if realtime else [])),
+                                 "60", "--encoder", encoder, "--log", run_log, *extra,
+                                 *(["--realtime"] if realtime else [])),
                          capture_output=True, text=True)
     wall = time.perf_counter() - t0
     ctl.send_signal(signal.SIGTERM)
@@ -49,6 +55,10 @@ def one_run(work, transport, fault, pki, realtime=False, encoder="stream"):
     s = json.loads(run.stdout.strip().splitlines()[-1])
     c = json.loads(out.strip().splitlines()[-1])
     lk = s["link"]
+    cmp = None
+    if reference is not None:
+        from studies.line_compare import compare, controller_picks, read_run_log
+        cmp = compare(reference, controller_picks(picks), read_run_log(run_log), t_end_s=t_last_frame(work))
     return {"transport": transport, "fault": fault, "encoder": encoder, "stream_s": s["t_s"],
             "process_wall_s": wall, "encoder_readings": s.get("encoder_readings"),
             "run_wall_s": s["wall_s"], "speed_x": s["t_s"] / s["wall_s"], "targets": s["targets"],
@@ -56,13 +66,21 @@ def one_run(work, transport, fault, pki, realtime=False, encoder="stream"):
             "expired_unsent": lk["expired_unsent"], "lost_reachable": lk["outbox"] + lk["dropped_overflow"],
             "duplicate_picks": c["duplicate_picks"], "controller_picks": c["picks"],
             "latency_ms_p50": s["latency_ms_p50"], "latency_ms_p99": s["latency_ms_p99"],
-            "latency_ms_max": s["latency_ms_max"], "link": lk, "controller": c, "rc": run.returncode}
+            "latency_ms_max": s["latency_ms_max"], "link": lk, "controller": c, "rc": run.returncode,
+            **({"compare": cmp} if cmp is not None else {})}
 
 
-def line_simulator(work, seed=0, jitter_counts=10.0):
+def t_last_frame(work) -> float:
+    """The stream's last frame time (the line simulator stops there)."""
+    from runtime.replay import read_stream
+    return float(read_stream(os.path.join(work, "stream.csv"))["t_s"][-1])
+
+
+def line_simulator(work, seed=0, jitter_counts=10.0, picks_out=None):
     """What the line simulator (:mod:`studies.line`, one robot, tracking controller) picks on
     the same stream: the reference for "every pick the line simulator would make is made".
-    ``seed``, ``jitter_counts``: of the robot's encoder readings (its count varies with them)."""
+    ``seed``, ``jitter_counts``: of the robot's encoder readings (its count varies with them);
+    ``picks_out``: a list that gets its picks in grasp order (for the per-target comparison)."""
     from calib.calfile import load_calibration
     from runtime.replay import read_stream
     from studies.line import LineConfig, read_truth, run_line
@@ -70,6 +88,9 @@ def line_simulator(work, seed=0, jitter_counts=10.0):
     stream = read_stream(os.path.join(work, "stream.csv"))
     truth = read_truth(os.path.join(work, "truth.csv"), os.path.join(work, "belt.csv"), cal)
     res = run_line(cal, stream, truth, LineConfig(seed=seed, jitter_counts=jitter_counts))
+    if picks_out is not None:
+        from studies.line_compare import line_sim_picks
+        picks_out.extend(line_sim_picks(res))
     return {**res.outcomes(), "picks": len(res.picks), "seed": seed, "jitter_counts": jitter_counts}
 
 
@@ -85,25 +106,39 @@ def main(argv=None):
     ap.add_argument("--line-sim-seeds", type=int, default=1,
                     help="line simulator: seeds of its readings' jitter (0..N-1), and once without jitter")
     ap.add_argument("--encoders", nargs="+", default=["stream", "controller"],
-                    choices=("stream", "controller"),
+                    choices=("stream", "controller", "pushed"),
                     help="where sortcal run takes the robot's readings from (--encoder)")
+    ap.add_argument("--compare", action="store_true",
+                    help="with --line-sim: compare each run with the line simulator (seed 0) target by "
+                         "target, and say why each target it picked was not picked (studies.line_compare)")
+    ap.add_argument("--gap-mean-mm", type=float, default=60.0,
+                    help="mean gap between lumps of the simulated stream (60; larger: a sparser belt, "
+                         "a robot that is not saturated)")
     args = ap.parse_args(argv)
     work = args.work or tempfile.mkdtemp(prefix="sortcal-line-")
     if not os.path.exists(os.path.join(work, "stream.csv")):
         from studies.stream import StreamConfig, simulate_stream, write_stream
-        write_stream(simulate_stream(StreamConfig(lumps=int(14900 * args.minutes / 60), seed=99)), work)
+        # 14,900 lumps ≈ 1 h at the default gap (a lump per ≈ 121 mm of belt); a sparser belt
+        # carries fewer (a quarter of the gaps are 0: touching lumps), so the stream lasts as long
+        lumps = int(14900 * args.minutes / 60 * 121.0 / (121.0 + 0.75 * (args.gap_mean_mm - 60.0)))
+        write_stream(simulate_stream(StreamConfig(lumps=lumps, seed=99, gap_mean_mm=args.gap_mean_mm)), work)
     pki = os.path.join(work, "pki")
     if "opcua" in args.transports and not os.path.exists(pki):
         from runtime.link.certs import make_test_pki
         make_test_pki(pki, stranger=False)
+    if args.compare and not args.line_sim:
+        ap.error("--compare needs --line-sim")
+    reference = [] if args.compare else None
     if args.line_sim:
         for seed in range(args.line_sim_seeds):
-            print(json.dumps({"line_simulator": line_simulator(work, seed)}), flush=True)
+            print(json.dumps({"line_simulator": line_simulator(work, seed, picks_out=reference if seed == 0
+                                                               else None)}), flush=True)
         print(json.dumps({"line_simulator": line_simulator(work, 0, 0.0)}), flush=True)
     for encoder in args.encoders:
         for transport in args.transports:
             for fault in args.faults:
-                print(json.dumps(one_run(work, transport, fault, pki, args.realtime, encoder)), flush=True)
+                print(json.dumps(one_run(work, transport, fault, pki, args.realtime, encoder, reference)),
+                      flush=True)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,152 @@
+"""Readings pushed by the controller (spec §12.6): the messages, the sorter's one-way clock
+offset, stale and missing pushes (a dead peer, a link down), a stopped belt, a restarted
+controller, the simulated clock's sync, and the controller-sim pushing over TCP at its period
+on its own clock (OPC UA's subscription: test_line_run's pushed cases)."""
+import logging
+import threading
+import time
+
+import pytest
+
+from runtime.link import messages
+from runtime.link.readings import PushedEncoder
+
+BOOT = "b1"
+
+
+def push(encoder, t_ctl, hb=0, boot=BOOT, **extra):
+    return messages.reading(messages.PUSHED, encoder, t_ctl, boot, hb=hb, **extra)
+
+
+def test_pushed_reading_and_subscription_are_checked():
+    r = push(100, 1.5, hb=3, free_at=1.2, queued=0)
+    assert messages.decode(messages.encode(r)) == r
+    h = messages.hello("sorter", readings={"period_s": 0.01}, clock="wall")
+    assert messages.decode(messages.encode(h))["readings"] == {"period_s": 0.01}
+    for bad in ({**r, "hb": None}, {**r, "hb": 1.5}, {**h, "readings": {"period_s": 0}},
+                {**h, "readings": {"period_s": "10ms"}}, {**h, "readings": 5}):
+        with pytest.raises(messages.MessageError):
+            messages.decode(messages.encode(bad))
+
+
+class FakeLink:
+    connected = True
+    on_push = None
+
+
+def make(clock, **kw):
+    link = FakeLink()
+    enc = PushedEncoder(link, lambda: clock[0], mm_per_count=0.05, wrap=lambda r: r, **kw)
+    return link, enc
+
+
+def test_offset_extrapolation_dead_peer_and_restart(caplog):
+    clock = [10.0]
+    offset, speed = 100.0, 500.0            # controller clock − line clock; mm/s
+    link, enc = make(clock)
+    assert enc.at(10.0, speed) is None and enc.counts["missing"] == 1      # nothing pushed yet
+    # pushes every 10 ms, each arriving after its own transit; the fastest one sets the offset
+    for k, transit in enumerate([0.003, 0.001, 0.002, 0.004]):
+        t_latch = 10.0 + 0.01 * k
+        clock[0] = t_latch + transit
+        link.on_push(push(int(round(t_latch * speed / 0.05)), t_latch + offset))
+    assert enc.offset_s() == pytest.approx(offset - 0.001)
+    t_plan = clock[0] + 0.02
+    raw = enc.at(t_plan, speed)
+    # the latest push carried to the planning instant; off by the fastest transit's travel
+    assert abs(raw - t_plan * speed / 0.05) <= 0.001 * speed / 0.05 + 1
+    # an older push overtaken by a newer one is not taken
+    link.on_push(push(0, 10.0 + offset))
+    assert enc.at(t_plan, speed) == raw
+    # a dead peer: no push for 0.2 s → stale, counted, logged once, nothing planned
+    caplog.set_level(logging.WARNING, logger="runtime.link.readings")
+    clock[0] += 0.2
+    assert [enc.at(clock[0], speed) for _ in range(3)] == [None] * 3
+    assert enc.counts["stale"] == 3
+    assert sum("pushed reading is" in r.getMessage() for r in caplog.records) == 1
+    # a restarted controller: its clock starts again; the offset is estimated afresh
+    link.on_push(push(777, 0.5, boot="b2"))
+    assert enc.counts["clock_resets"] == 1 and enc.offset_s() == pytest.approx(0.5 - clock[0])
+    assert enc.at(clock[0], speed) == 777
+
+
+def test_a_stopped_belt_is_not_stale():
+    """The controller keeps pushing the same count with new time stamps: readings stay fresh
+    and the extrapolation at speed 0 gives the count itself."""
+    clock = [0.0]
+    link, enc = make(clock)
+    for k in range(50):
+        clock[0] = 0.01 * k + 0.0005
+        link.on_push(push(4242, 0.01 * k + 7.0))
+        assert enc.at(clock[0], 0.0) == 4242
+    assert enc.counts["stale"] == enc.counts["missing"] == 0
+
+
+def test_free_at_and_queued():
+    clock = [1.0]
+    link, enc = make(clock)
+    link.on_push(push(1, 1.0, free_at=1.3, queued=0))
+    assert enc.at(1.0, 0.0) == 1 and enc.free_at() == pytest.approx(1.3)
+    link.on_push(push(1, 1.001, free_at=1.3, queued=2))       # targets still queued: unknown
+    assert enc.at(1.0, 0.0) == 1 and enc.free_at() is None
+
+
+def test_simulated_clock_waits_for_a_push_after_the_heartbeat():
+    """On a simulated clock the sorter sends its clock (heartbeat seq 7) and takes a reading
+    only once a push latched after the controller had it arrives (hb ≥ 7); none → stale."""
+    clock = [5.0]
+    sent = []
+    link = FakeLink()
+    enc = PushedEncoder(link, lambda: clock[0], 0.05, lambda r: r, sync=lambda: sent.append(7) or 7,
+                        timeout_s=1.0)
+    link.on_push(push(10, 4.9 + 3600.0, hb=6))       # the previous frame's (arrived at 5.0)
+    threading.Timer(0.05, lambda: link.on_push(push(20, 5.0 + 3600.0, hb=7))).start()
+    t0 = time.monotonic()
+    assert enc.at(5.0, 0.0) == 20 and sent == [7]
+    assert 0.03 < time.monotonic() - t0 < 0.9
+    enc.timeout_s = 0.05
+    clock[0] = 5.2                                     # the controller never catches up
+    assert enc.at(5.2, 0.0) is None and enc.counts["stale"] == 1
+
+
+def belt_of(speed_counts_s=10000.0, start=4_294_960_000):
+    import numpy as np
+    t = np.arange(0.0, 30.0, 1.0 / 7.0)
+    return t, (np.round(t * speed_counts_s).astype(np.int64) + start) % (1 << 32)
+
+
+def test_controller_sim_pushes_at_its_period_on_its_own_clock():
+    """A sorter on the wall clock asks for pushes every 10 ms: the controller-sim's clock runs
+    between heartbeats, and it pushes its own encoder on the true belt, stamped with its
+    clock, acknowledging the sorter's heartbeats in ``hb``."""
+    from runtime.link import connect
+    from studies.bench.line import hour_stream, start_controller
+    cal, _ = hour_stream(0.05)
+    ctl, url, stop, th = start_controller(cal, "tcp", belt=belt_of())
+    got = []
+    link = connect(url, conveyor={"mm_per_count": 0.05, "belt_dir": [1.0, 0.0, 0.0]},
+                   push_period_s=0.01, wall_clock=True)
+    link.on_push = got.append
+    try:
+        assert link.wait_connected(5)
+        t_line0, w0 = 2.0, time.monotonic()
+        seq = link.heartbeat(t_line0, 0)
+        time.sleep(0.5)
+        last_hb = link.heartbeat(t_line0 + time.monotonic() - w0, 0)
+        time.sleep(0.1)
+    finally:
+        link.close()
+        stop.set()
+        th.join(5)
+    assert 25 <= len(got) <= 75, len(got)               # ≈ 60 in 0.6 s (a loaded machine: fewer)
+    t = [r["t_ctl"] for r in got]
+    assert all(b > a for a, b in zip(t, t[1:], strict=False))
+    gaps = sorted(b - a for a, b in zip(t, t[1:], strict=False))
+    assert gaps[len(gaps) // 2] == pytest.approx(0.01, abs=0.004)      # the period, on its clock
+    # its clock ran between the two heartbeats (0.5 s apart) instead of standing at the first
+    assert t[-1] - t[0] > 0.45
+    # its own encoder at its clock's line time (first boot 3,600 s before line time 0)
+    r = got[-1]
+    line_t = r["t_ctl"] - 3600.0
+    assert r["encoder"] == pytest.approx((10000.0 * line_t + 4_294_960_000) % (1 << 32), abs=200)
+    assert got[0]["hb"] >= seq and got[-1]["hb"] >= last_hb
