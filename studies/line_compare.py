@@ -78,7 +78,8 @@ def compare(sim: list[dict], link: list[dict], run_log: dict, t_end_s: float | N
         if a["target"] != b["target"]:
             first = {"pick": k, "t_s": round(min(a["t_grasp_s"], b["t_grasp_s"]), 3),
                      "line_simulator": a["target"], "link": b["target"],
-                     "t_grasp_line_simulator": round(a["t_grasp_s"], 4), "t_grasp_link": round(b["t_grasp_s"], 4)}
+                     "t_grasp_line_simulator": round(a["t_grasp_s"], 4),
+                     "t_grasp_link": round(b["t_grasp_s"], 4)}
             break
     if first is None and len(sim) != len(link):
         k = min(len(sim), len(link))
@@ -99,11 +100,13 @@ def compare(sim: list[dict], link: list[dict], run_log: dict, t_end_s: float | N
                 why = "sent, missed"
             else:
                 r = got[-1]
-                why = f"sent, {r['result']} at the controller" + (f" ({r['reason']})" if r.get("reason") else "")
+                why = f"sent, {r['result']} at the controller"
+                if r.get("reason"):
+                    why += f" ({r['reason']})"
         elif tgt in run_log["expired_in_queue"]:
             j = bisect.bisect_right(starts, t) - 1
             busy = link[j]["target"] if j >= 0 else None
-            what = ("a lump both picked" if busy in sim_ok else "another lump") if busy is not None else "nothing"
+            what = "nothing" if busy is None else "a lump both picked" if busy in sim_ok else "another lump"
             why = f"never sent: passed out of reach in the sorter's queue (robot busy with {what})"
         else:
             why = "never sent, and did not expire in the sorter's queue"

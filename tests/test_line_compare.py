@@ -51,7 +51,8 @@ def test_reasons_are_read_from_the_log(tmp_path):
     differs."""
     events = [{"event": "target", "id": 1, "lump": 10}, {"event": "outcome", "id": 1, "result": "miss"},
               {"event": "target", "id": 2, "lump": 11},
-              {"event": "outcome", "id": 2, "result": "expired", "reason": "cannot reach it before its deadline"},
+              {"event": "outcome", "id": 2, "result": "expired",
+               "reason": "cannot reach it before its deadline"},
               {"event": "target", "id": 3, "lump": 12},
               {"event": "expired_in_queue", "t_s": 5.0, "lumps": [13, 14]}]
     log = tmp_path / "run.jsonl"
