@@ -121,7 +121,8 @@ def _start_controller_cli(args, tmp_path):
     return p, line.split()[-1]
 
 
-def test_command_line_end_to_end(tmp_path):
+@pytest.mark.parametrize("encoder", ["controller", "pushed"])
+def test_command_line_end_to_end(tmp_path, encoder):
     from studies.stream import StreamConfig, simulate_stream, write_stream
     sim = simulate_stream(StreamConfig(lumps=150, seed=3))
     paths = write_stream(sim, tmp_path)
@@ -131,7 +132,7 @@ def test_command_line_end_to_end(tmp_path):
     try:
         run = subprocess.run([sys.executable, "-m", "calib.cli", "run", "--calibration", paths["calibration"],
                               "--source", paths["stream"], "--controller", url, "--log", "run.jsonl",
-                              "--encoder", "controller"],
+                              "--encoder", encoder],
                              capture_output=True, text=True, timeout=120, cwd=tmp_path)
         assert run.returncode == 0, run.stderr
         summary = json.loads(run.stdout.strip().splitlines()[-1])
@@ -143,7 +144,9 @@ def test_command_line_end_to_end(tmp_path):
     csum = json.loads(out.strip().splitlines()[-1])
     assert summary["success"] == summary["targets"] == csum["picked"] > 10
     assert csum["duplicate_picks"] == 0
-    assert summary["encoder_readings"]["used"] >= summary["targets"] and csum["reads"] > 0
+    assert summary["encoder_readings"]["used"] >= summary["targets"]
+    pushes = summary["encoder_readings"].get("pushes")
+    assert csum["reads"] > 0 if encoder == "controller" else csum["pushes"] >= pushes > 0
     rows = (tmp_path / "picks.csv").read_text().splitlines()
     assert rows[0].startswith("pick,robot,target,t_dispatch_s,t_grasp_s,encoder_grasp")
     assert len(rows) - 1 == csum["picks"]
