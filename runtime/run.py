@@ -326,7 +326,9 @@ class LineProcess:
         dt = 1.0 / fps
         wall_end = None
         while True:
-            t_next = self.t + dt
+            # in real time the line clock is the wall's (a step ahead would run the controller's
+            # clock, which follows the wall from the heartbeats, ahead of the sorter's)
+            t_next = max(self.t, self._clock_now()) if self._rt is not None else self.t + dt
             self.enc = self._encoder_at(t_next)
             self.t = t_next
             tr = self.sorter.tracker
