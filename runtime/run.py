@@ -118,11 +118,13 @@ class LineProcess:
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
                        "expired": 0, "cancelled": 0, "refused": 0, "robot_busy": 0}
         self.sent: dict[int, dict] = {}
+        self.send_cpu_ms: list[float] = []
+        self._cpu0 = 0.0
         self._wall_start = None
 
     # --- one frame ----------------------------------------------------------------------
     def frame(self, t, enc, u, v, r, h, c, frame_no=None):
-        wall0 = time.perf_counter()
+        wall0, self._cpu0 = time.perf_counter(), time.thread_time()
         res = self.sorter.frame(enc, u, v, r, h, c, frame=frame_no, t_s=t)
         self.t, self.enc = float(t), int(enc)
         self.counts["frames"] += 1
@@ -207,6 +209,8 @@ class LineProcess:
                 return
             msg = self._target_msg(pick, t_start)
             self.link.send_target(msg, self.t, t_frame_wall=wall0)
+            if wall0 is not None:       # this thread's CPU time, frame arrived → target handed over
+                self.send_cpu_ms.append((time.thread_time() - self._cpu0) * 1e3)
             self.sent[msg["id"]] = msg
             self.picks[msg["id"]] = pick
             self.counts["targets"] += 1
@@ -259,6 +263,8 @@ class LineProcess:
               "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
               "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
               "latency_ms_max": float(lat.max()) if len(lat) else None,
+              "send_cpu_ms_p50": float(np.percentile(self.send_cpu_ms, 50)) if self.send_cpu_ms else None,
+              "send_cpu_ms_p99": float(np.percentile(self.send_cpu_ms, 99)) if self.send_cpu_ms else None,
               "wall_s": time.perf_counter() - self._wall_start if self._wall_start else None}
         if self.reader is not None:
             st["encoder_readings"] = dict(self.reader.counts, offset_s=self.reader.offset_s())

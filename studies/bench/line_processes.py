@@ -66,7 +66,8 @@ def one_run(work, transport, fault, pki, realtime=False, encoder="stream", refer
             "expired_unsent": lk["expired_unsent"], "lost_reachable": lk["outbox"] + lk["dropped_overflow"],
             "duplicate_picks": c["duplicate_picks"], "controller_picks": c["picks"],
             "latency_ms_p50": s["latency_ms_p50"], "latency_ms_p99": s["latency_ms_p99"],
-            "latency_ms_max": s["latency_ms_max"], "link": lk, "controller": c, "rc": run.returncode,
+            "latency_ms_max": s["latency_ms_max"], "send_cpu_ms_p50": s.get("send_cpu_ms_p50"),
+            "send_cpu_ms_p99": s.get("send_cpu_ms_p99"), "link": lk, "controller": c, "rc": run.returncode,
             **({"compare": cmp} if cmp is not None else {})}
 
 
