@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 
 # per pick cycle, the time the modelled robot is kept busy beyond the motion-time model, by
 # where the encoder reading comes from (spec §12.5, docs/bench-line.md: measured)
-SLACK_S = {"stream": 0.003, "controller": 0.0}
+SLACK_S = {"stream": 0.003, "controller": 0.0, "pushed": 0.0}
+ENCODERS = tuple(SLACK_S)
 
 
 class JsonLog:
@@ -83,16 +84,23 @@ class LineProcess:
         self.tf, self.link, self.class_names = self.sorter.tf, link, list(class_names)
         self.realtime, self.lookahead_s, self.dwell_s = bool(realtime), float(lookahead_s), float(dwell_s)
         self.release_s = float(release_s)
-        if encoder not in ("stream", "controller"):
-            raise ValueError("encoder must be 'stream' or 'controller'")
+        if encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {', '.join(ENCODERS)}")
         # margin per pick cycle (spec §12.5): the robot is modelled from the planned grasp; the
         # controller tracks the lump with its own encoder, so where it really grasps, and hence
         # its move to the bin, differs by the error of the reading the pick was planned from
         self.slack_s = (SLACK_S[encoder]) if slack_s is None else float(slack_s)
-        self.reader = None
+        self.reader, self.encoder = None, encoder
         if encoder == "controller":
             from runtime.link.readings import ControllerEncoder
             self.reader = ControllerEncoder(link, self._line_now, self.tf.f_mm_per_count, self._wrap)
+        elif encoder == "pushed":
+            from runtime.link.readings import PushedEncoder
+            period = getattr(link, "push_period_s", None) or 0.02
+            self.reader = PushedEncoder(link, self._clock_now, self.tf.f_mm_per_count, self._wrap,
+                                        max_age_s=max(0.05, 3.0 * period),
+                                        sync=None if self.realtime else self._sync)
+        self._synced = (None, None)               # (line time, heartbeat seq) of the last sync
         self._t_plan = None                       # simulated clock: the instant being planned
         self._rt = None                           # real time: (monotonic, line time) at start
         from runtime.motion import BIN_ROBOT_MM, ScalarIK   # the bin: a nominal command
@@ -110,16 +118,19 @@ class LineProcess:
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
                        "expired": 0, "cancelled": 0, "refused": 0, "robot_busy": 0}
         self.sent: dict[int, dict] = {}
+        self.send_cpu_ms: list[float] = []
+        self._cpu0 = 0.0
         self._wall_start = None
 
     # --- one frame ----------------------------------------------------------------------
     def frame(self, t, enc, u, v, r, h, c, frame_no=None):
-        wall0 = time.perf_counter()
+        wall0, self._cpu0 = time.perf_counter(), time.thread_time()
         res = self.sorter.frame(enc, u, v, r, h, c, frame=frame_no, t_s=t)
         self.t, self.enc = float(t), int(enc)
         self.counts["frames"] += 1
         if res.expired:
             self.counts["expired_in_queue"] += len(res.expired)
+            self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in res.expired])
         self._dispatch(wall0)
         self.link.heartbeat(self.t, self.enc)
         self._collect()
@@ -138,12 +149,27 @@ class LineProcess:
             return self._rt[1] + (time.monotonic() - self._rt[0])
         return self._t_plan if self._t_plan is not None else self.t
 
+    def _clock_now(self):
+        """The sorter's line clock now (None before the first frame): the wall clock in real
+        time; else the last frame's time (what the controller's clock follows)."""
+        if self._rt is not None:
+            return self._rt[1] + (time.monotonic() - self._rt[0])
+        return self.t
+
+    def _sync(self):
+        """Simulated clock, pushed readings: the seq of a heartbeat that carries the current
+        clock (sent now unless one was sent at this clock already)."""
+        if self._synced[0] != self.t:
+            self._synced = (self.t, self.link.heartbeat(self.t, self.enc))
+        return self._synced[1]
+
     def _reading_at(self, t_start):
         """The robot's encoder reading at ``t_start``: predicted from the frame, or read from
         the controller (None: no usable reading, counted; nothing is planned then)."""
         if self.reader is None:
             return self._encoder_at(t_start)
-        if self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start)) is None:
+        asks = self.encoder == "controller" or not self.realtime   # a round trip, or a sync wait
+        if asks and self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start)) is None:
             return None                       # nothing reachable by the prediction: no need to ask
         self._t_plan = t_start
         return self.reader.at(t_start, self.sorter.belt_speed_mm_s or 0.0)
@@ -159,7 +185,8 @@ class LineProcess:
         """Plan and send picks while the modelled robot is free before the next frame (as
         the line simulator dispatches): one target message per pick, each with a new id."""
         while self.sorter.belt_speed_mm_s:
-            t_start = max(self.t_free, self.t)
+            # in real time the robot cannot start before now (the frame's time stamp is past)
+            t_start = max(self.t_free, self.t if self._rt is None else max(self.t, self._clock_now()))
             if t_start >= self.t + self.lookahead_s:
                 return
             enc = self._reading_at(t_start)
@@ -182,6 +209,8 @@ class LineProcess:
                 return
             msg = self._target_msg(pick, t_start)
             self.link.send_target(msg, self.t, t_frame_wall=wall0)
+            if wall0 is not None:       # this thread's CPU time, frame arrived → target handed over
+                self.send_cpu_ms.append((time.thread_time() - self._cpu0) * 1e3)
             self.sent[msg["id"]] = msg
             self.picks[msg["id"]] = pick
             self.counts["targets"] += 1
@@ -234,6 +263,8 @@ class LineProcess:
               "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
               "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
               "latency_ms_max": float(lat.max()) if len(lat) else None,
+              "send_cpu_ms_p50": float(np.percentile(self.send_cpu_ms, 50)) if self.send_cpu_ms else None,
+              "send_cpu_ms_p99": float(np.percentile(self.send_cpu_ms, 99)) if self.send_cpu_ms else None,
               "wall_s": time.perf_counter() - self._wall_start if self._wall_start else None}
         if self.reader is not None:
             st["encoder_readings"] = dict(self.reader.counts, offset_s=self.reader.offset_s())
@@ -301,7 +332,9 @@ class LineProcess:
         dt = 1.0 / fps
         wall_end = None
         while True:
-            t_next = self.t + dt
+            # in real time the line clock is the wall's (a step ahead would run the controller's
+            # clock, which follows the wall from the heartbeats, ahead of the sorter's)
+            t_next = max(self.t, self._clock_now()) if self._rt is not None else self.t + dt
             self.enc = self._encoder_at(t_next)
             self.t = t_next
             tr = self.sorter.tracker
@@ -309,6 +342,8 @@ class LineProcess:
                 T_now = tr.T + float(self.tf.travel_mm(self.enc, tr.last_encoder))
                 gone = self.sorter.queue.expire(T_now, self.sorter.belt_speed_mm_s or 0.0)
                 self.counts["expired_in_queue"] += len(gone)
+                if gone:
+                    self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in gone])
             self._dispatch()
             self.link.heartbeat(self.t, self.enc)
             self._collect()
