@@ -37,6 +37,17 @@ SLACK_S = {"stream": 0.003, "controller": 0.0, "pushed": 0.0}
 ENCODERS = tuple(SLACK_S)
 
 
+def first_target_id(now_s: float | None = None) -> int:
+    """The first target id of a run: the start time in ms since 1970, times 1000.
+
+    A controller that stays up while the sorter restarts remembers the ids it has accepted and
+    drops a repeat as a duplicate (spec §12.2), so a second run that counted from 1 again had
+    its targets discarded. Ids that start at the run's start time stay unique across runs
+    (a run would need 1000 targets per millisecond to reach the next run's ids) and stay below
+    2^53, so any JSON reader keeps them exact."""
+    return int((time.time() if now_s is None else now_s) * 1000) * 1000
+
+
 class JsonLog:
     """JSON-lines event log (one object per line, flushed); a no-op without a path."""
 
@@ -108,7 +119,7 @@ class LineProcess:
         self.q_free = list(self.q_bin)            # the robot starts at its bin
         self.t_free = -math.inf
         self.picks: dict[int, object] = {}        # message id → the runtime's Pick
-        self._next_id = 0
+        self._next_id = first_target_id()
         self.t = self.enc = None
         self.stop = threading.Event()
         self.log = JsonLog(log_path)

@@ -207,3 +207,47 @@ def test_controller_cell_from_truth_json(tmp_path):
     assert np.allclose(c.belt_to_robot, cell.belt_to_robot)
     assert np.allclose(c.robot.upper_arm, cell.true_robot.upper_arm)
     assert c.encoder_scale_mm_per_count == cell.encoder_scale_mm_per_count
+
+
+def _frames(s, k0, k1):
+    """Frames [k0, k1) of a parsed stream, as a stream of their own."""
+    import numpy as np
+    st = np.asarray(s["starts"])
+    a, b = int(st[k0]), int(st[k1])
+    out = dict(s, n_frames=k1 - k0, starts=st[k0:k1 + 1] - a)
+    for key in ("encoder", "frame", "t_s"):
+        if s.get(key) is not None:
+            out[key] = s[key][k0:k1]
+    for key in ("u", "v", "radius_px", "height", "cls"):
+        out[key] = s[key][a:b]
+    return out
+
+
+def test_a_restarted_sorter_is_not_taken_for_a_duplicate(stream):
+    """The sorter restarts while the controller stays up: the second run's targets are new
+    (their ids must not repeat the first run's, which the controller remembers) and are
+    picked. Ids counted from 1 in every run had the second run's targets dropped as
+    duplicates (success 0, exit 0)."""
+    cal, s, _ = stream
+    from runtime.link import connect
+    from runtime.run import LineProcess, StreamSource
+    from studies.bench.line import start_controller
+    ctl, url, stop, th = start_controller(cal, "tcp")
+    half = s["n_frames"] // 2
+    runs = []
+    try:
+        for part in (_frames(s, 0, half), _frames(s, half, s["n_frames"])):
+            link = connect(url, conveyor={"mm_per_count": 0.05, "belt_dir": [1.0, 0.0, 0.0]})
+            try:
+                link.wait_connected(5)
+                proc = LineProcess(cal, link, s["class_names"], status_every_s=1e9)
+                runs.append(proc.run(StreamSource(part)))
+            finally:
+                link.close()
+    finally:
+        stop.set()
+        th.join(5)
+    first, second = runs
+    assert first["targets"] > 10 and second["targets"] > 10
+    assert second["success"] >= 0.9 * second["targets"], second
+    assert ctl.summary()["duplicate_picks"] == 0
