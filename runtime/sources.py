@@ -30,8 +30,15 @@ def open_source(spec: str, cal, fps: float = 7.0, encoder_csv=None):
     return StreamSource(stream, fps)
 
 
-def _read_frames_csv(path):
+def _read_frames_csv(path, cal=None):
+    """Rows (image or frame, encoder, t_s or None) of FRAMES.csv; a reading outside the
+    calibration's counter or a time that is not a finite number names its row."""
     import csv
+    import math
+    lo, hi = (None, None)
+    if cal is not None:
+        from calib.session import encoder_range
+        lo, hi = encoder_range(int(cal.encoder_bits), bool(cal.encoder_signed))
     try:
         with open(path, encoding="utf-8", newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -45,7 +52,28 @@ def _read_frames_csv(path):
         except (KeyError, TypeError, ValueError):
             raise InputError("needs image (or frame), encoder and optional t_s", source=str(path),
                              row=i, field="encoder") from None
+        enc, t = out[-1][1], out[-1][2]
+        if lo is not None and not lo <= enc < hi:
+            raise InputError(f"reading {enc} is outside the calibration's {cal.encoder_bits}-bit "
+                             f"counter [{lo}, {hi})", source=str(path), row=i, field="encoder")
+        if t is not None and not math.isfinite(t):
+            raise InputError(f"t_s must be a finite number, got {t}", source=str(path), row=i,
+                             field="t_s")
     return out
+
+
+def _expected_size(cal):
+    """(width, height) the calibration's camera was calibrated for, or None."""
+    camera = getattr(cal, "camera", None)
+    return tuple(int(v) for v in camera.image_size) if camera is not None else None
+
+
+def _check_size(size, cal, where: str):
+    want = _expected_size(cal)
+    if want is not None and tuple(size) != want:
+        raise InputError(f"the image is {size[0]}×{size[1]} px but the calibration's camera is "
+                         f"{want[0]}×{want[1]} px: positions would be wrong", source=where,
+                         field="image size")
 
 
 class _Detecting:
@@ -75,7 +103,18 @@ class _Detecting:
 class ImageDirSource(_Detecting):
     def __init__(self, directory, cal, fps, height_mm: float = 50.0):
         self.dir, self.fps, self.height_mm = directory, float(fps), float(height_mm)
-        self.frames = _read_frames_csv(os.path.join(directory, "frames.csv"))
+        self.cal = cal
+        self.frames = _read_frames_csv(os.path.join(directory, "frames.csv"), cal)
+        self._check_first_image()
+
+    def _check_first_image(self):
+        """The first readable image's size against the camera's, before the line starts."""
+        import cv2
+        for name, _, _ in self.frames:
+            img = cv2.imread(os.path.join(self.dir, name), cv2.IMREAD_GRAYSCALE)
+            if img is not None:
+                _check_size((img.shape[1], img.shape[0]), self.cal, os.path.join(self.dir, name))
+                return
 
     def __iter__(self):
         import cv2
@@ -83,6 +122,10 @@ class ImageDirSource(_Detecting):
             img = cv2.imread(os.path.join(self.dir, name), cv2.IMREAD_GRAYSCALE)
             if img is None:
                 log.warning("cannot read image %s: frame skipped", name)
+                continue
+            if (img.shape[1], img.shape[0]) != (_expected_size(self.cal) or (img.shape[1], img.shape[0])):
+                log.warning("image %s is %d×%d px, not the camera's: frame skipped", name,
+                            img.shape[1], img.shape[0])
                 continue
             yield (t if t is not None else k / self.fps, enc, *self._detect(img), k)
 
@@ -97,9 +140,18 @@ class VideoSource(_Detecting):
             raise InputError("a camera or video needs --encoder-csv (frame, encoder[, t_s])",
                              field="--encoder-csv")
         self.spec, self.fps, self.height_mm = spec, float(fps), float(height_mm)
-        self.encoders = _read_frames_csv(encoder_csv)
+        self.encoders = _read_frames_csv(encoder_csv, cal)
         self.live = spec.startswith("camera:")
         self._cap = _open_capture(spec, self.live)
+        self.cal = cal
+        import cv2
+        w, h = (int(self._cap.get(p)) for p in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT))
+        if w > 0 and h > 0:
+            try:
+                _check_size((w, h), cal, spec)
+            except InputError:
+                self._cap.release()
+                raise
 
     def __iter__(self):
         cap, t0 = self._cap, time.monotonic()

@@ -162,3 +162,35 @@ def test_sortcal_run_from_images_or_video_to_the_controller(moving_belt, calibra
     assert summary["success"] == summary["targets"]
     csum = json.loads(out.strip().splitlines()[-1])
     assert csum["picked"] == summary["targets"] and csum["duplicate_picks"] == 0
+
+
+def _run_source(calibration, tmp_path, *source):
+    """``sortcal run`` on a source with a controller URL nothing listens on: input errors must
+    come first, before any connection."""
+    return subprocess.run([sys.executable, "-m", "calib.cli", "run", "--calibration", calibration,
+                           *source, "--controller", "tcp://127.0.0.1:9"], capture_output=True,
+                          text=True, timeout=60, cwd=tmp_path)
+
+
+def test_images_of_another_size_than_the_camera_are_refused(calibration, tmp_path):
+    """Pixels of an image of another size than the calibrated camera's would land at wrong belt
+    positions without a word: refused before the line starts, naming the image."""
+    d = tmp_path / "small"
+    d.mkdir()
+    cv2.imwrite(str(d / "a.png"), np.full((480, 640), 90, np.uint8))
+    (d / "frames.csv").write_text("image,encoder,t_s\na.png,1000,0.0\n")
+    run = _run_source(calibration, tmp_path, "--source", str(d))
+    assert run.returncode == 2, run.stderr
+    assert "a.png" in run.stderr and "640×480" in run.stderr and "Traceback" not in run.stderr
+
+
+@pytest.mark.parametrize("row, field", [("a.png,1000,nan", "t_s"), ("a.png,-5,0.0", "encoder"),
+                                        ("a.png,99999999999999,0.0", "encoder")])
+def test_bad_frames_csv_rows_are_named(calibration, tmp_path, row, field):
+    d = tmp_path / "bad"
+    d.mkdir()
+    (d / "frames.csv").write_text(f"image,encoder,t_s\n{row}\n")
+    run = _run_source(calibration, tmp_path, "--source", str(d))
+    assert run.returncode == 2, run.stderr
+    assert "frames.csv" in run.stderr and "row 1" in run.stderr and field in run.stderr
+    assert "Traceback" not in run.stderr
