@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.background import BeltBackground, reduce
+from perception.heap import retain_freed_memory
 
 log = logging.getLogger(__name__)
 
@@ -439,11 +440,39 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
             parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc)
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
             for p in range(1, n + 1):      # p where a vein of lump p lies on no lump
-                gain = cv2.bitwise_and(veins(cv2.compare(parts, p, cv2.CMP_EQ)),
-                                       cv2.compare(parts, 0, cv2.CMP_EQ))
-                cv2.bitwise_or(parts, p, dst=parts, mask=gain)
+                own = cv2.compare(parts, p, cv2.CMP_EQ)
+                box = _vein_box(own, sc, s.vein_close_px)
+                if box is None:
+                    gain = cv2.bitwise_and(veins(own), cv2.compare(parts, 0, cv2.CMP_EQ))
+                    cv2.bitwise_or(parts, p, dst=parts, mask=gain)
+                    continue
+                (Y0b, Y1b, X0b, X1b), cells = box
+                found = vein_patches(roi[Y0b:Y1b, X0b:X1b], own[Y0b:Y1b, X0b:X1b],
+                                     grown[Y0b:Y1b, X0b:X1b], belt_c[cells], lump_c[cells], sc,
+                                     coarse.pixel_noise, s.vein_close_px, s.vein_z)
+                window = parts[Y0b:Y1b, X0b:X1b]
+                window[(found > 0) & (window == 0)] = p
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def _vein_box(mask: np.ndarray, scale: int, radius_px: float):
+    """The window of the ROI in which :func:`vein_patches` of ``mask`` (uint8, one lump of
+    a group) gives all it gives over the whole ROI: the lump's box grown by twice the closing
+    radius and two cells (the closing reaches one radius beyond the lump, its erosion one more;
+    each patch's box one cell), on whole cells. Returns ((y0, y1, x0, x1) px, cells slices)
+    or None (no pixels, or an ROI not made of whole cells: then the whole ROI is used)."""
+    import cv2
+    h, w = mask.shape
+    if h % scale or w % scale:
+        return None
+    x, y, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return None
+    reach = 2 * max(1, int(round(radius_px / scale))) + 2
+    r0, r1 = max(0, y // scale - reach), min(h // scale, (y + bh - 1) // scale + reach + 1)
+    c0, c1 = max(0, x // scale - reach), min(w // scale, (x + bw - 1) // scale + reach + 1)
+    return (r0 * scale, r1 * scale, c0 * scale, c1 * scale), np.s_[r0:r1, c0:c1]
 
 
 def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
@@ -546,28 +575,44 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
         return None
     if defects is None or len(defects) < 2:
         return None
-    k3 = np.ones((3, 3), np.uint8)
-    divide = cv2.bitwise_and(cv2.compare(parts, 1, cv2.CMP_EQ),
-                             cv2.dilate(cv2.compare(parts, 2, cv2.CMP_EQ), k3))
-    on_divide = cv2.findNonZero(divide)
+    on_divide = _divide(parts)
     if on_divide is None:
         return None
-    du, dv = on_divide.reshape(-1, 2).T.astype(np.int64)
+    du, dv = on_divide
     defects = defects.reshape(-1, 4)
     far = outline.reshape(-1, 2)[defects[:, 2]].astype(np.int64)
     d2 = ((far[:, :1] - du) ** 2 + (far[:, 1:] - dv) ** 2).min(axis=1)   # to the divide
-    notches, wide = [], []
-    for (x, y), depth, dd in zip(far.tolist(), defects[:, 3].tolist(), d2.tolist(), strict=True):
-        if dd <= near_px ** 2:
-            notches.append((depth, x, y))
-        elif dd <= (4 * near_px) ** 2:
-            wide.append((depth, x, y))
-    if len(notches) < 2:        # a long curved contact: the coarse split may lie far off it
-        notches += wide
-    if len(notches) < 2:
+    take = d2 <= near_px ** 2
+    if take.sum() < 2:          # a long curved contact: the coarse split may lie far off it
+        take |= d2 <= (4 * near_px) ** 2
+    if take.sum() < 2:
         return None
-    notches.sort(reverse=True)
-    return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
+    depth, x, y = defects[take, 3], far[take, 0], far[take, 1]
+    first, second = np.lexsort((-y, -x, -depth))[:2]      # deepest first (then x, y: largest)
+    return (int(x[first]), int(y[first])), (int(x[second]), int(y[second]))
+
+
+def _divide(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Pixels (u, v) int64 of lump 1 next to lump 2 (8-neighbours) in ``parts`` (uint8 ∈
+    {0, 1, 2}), taken only where both can be: in lump 1's box and lump 2's grown by a pixel.
+    None if there are none."""
+    import cv2
+    one, two = cv2.compare(parts, 1, cv2.CMP_EQ), cv2.compare(parts, 2, cv2.CMP_EQ)
+    x1, y1, w1, h1 = cv2.boundingRect(one)
+    x2, y2, w2, h2 = cv2.boundingRect(two)
+    x0, x3 = max(x1, x2 - 1), min(x1 + w1, x2 + w2 + 1)
+    y0, y3 = max(y1, y2 - 1), min(y1 + h1, y2 + h2 + 1)
+    if w1 == 0 or w2 == 0 or x0 >= x3 or y0 >= y3:
+        return None
+    h, w = parts.shape     # lump 2 one pixel beyond the window, so that its dilation is whole
+    a0, a1, b0, b1 = max(0, y0 - 1), min(h, y3 + 1), max(0, x0 - 1), min(w, x3 + 1)
+    grown = cv2.dilate(two[a0:a1, b0:b1], np.ones((3, 3), np.uint8))
+    divide = cv2.bitwise_and(one[y0:y3, x0:x3], grown[y0 - a0:y3 - a0, x0 - b0:x3 - b0])
+    on = cv2.findNonZero(divide)
+    if on is None:
+        return None
+    du, dv = on.reshape(-1, 2).T.astype(np.int64)
+    return du + x0, dv + y0
 
 
 def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
@@ -608,21 +653,22 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
     m = n.size
     start = np.abs(n) <= 2.0                    # the path starts and ends at the notches
-    acc = np.where(start, cost[0], np.inf)
-    back = np.zeros(cost.shape, np.int32)
-    pad = np.full(m + 2 * k, np.inf)
     shifts = np.arange(-k, k + 1)
     pen = (bend * np.abs(shifts))[:, None]
-    take = np.arange(m)[None, :] + shifts[:, None] + k       # (2k+1, m) into pad
+    pad = np.full(m + 2 * k, np.inf)              # acc, padded: row s of ``shifted`` is
+    shifted = np.lib.stride_tricks.sliding_window_view(pad, m)   # acc moved by shifts[s]
+    acc = pad[k:k + m]
+    acc[:] = np.where(start, cost[0], np.inf)
+    arg = np.zeros(cost.shape, np.intp)           # the best shift into each sample
+    cand = np.empty((2 * k + 1, m))
     for i in range(1, t.size):
-        pad[k:k + m] = acc
-        cand = pad[take] + pen
-        arg = np.argmin(cand, axis=0)
-        acc = cand[arg, np.arange(m)] + cost[i]
-        back[i] = np.arange(m) + shifts[arg]
+        np.add(shifted, pen, out=cand)
+        arg[i] = np.argmin(cand, axis=0)
+        np.add(cand.min(axis=0), cost[i], out=acc)
     acc[~start] = np.inf
     j = int(np.argmin(acc))
     path = np.empty(t.size)
+    back = np.arange(m) + shifts[arg]             # the sample each one came from
     for i in range(t.size - 1, -1, -1):
         path[i] = n[j]
         j = back[i, j]
@@ -811,6 +857,7 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     import cv2
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
+    retain_freed_memory()       # else a third of the frame's time refaults freed pages
     s = settings or DetectorSettings()
     coarse, model = segment_coarse(image, s, background)
     contours, _ = cv2.findContours(coarse.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
