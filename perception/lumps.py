@@ -655,23 +655,26 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     start = np.abs(n) <= 2.0                    # the path starts and ends at the notches
     shifts = np.arange(-k, k + 1)
     pen = (bend * np.abs(shifts))[:, None]
-    pad = np.full(m + 2 * k, np.inf)              # acc, padded: row s of ``shifted`` is
-    shifted = np.lib.stride_tricks.sliding_window_view(pad, m)   # acc moved by shifts[s]
-    acc = pad[k:k + m]
-    acc[:] = np.where(start, cost[0], np.inf)
-    arg = np.zeros(cost.shape, np.intp)           # the best shift into each sample
+    acc = np.full((t.size, m + 2 * k), np.inf)     # best cost up to each sample, padded
+    acc[0, k:k + m] = np.where(start, cost[0], np.inf)
+    # moved[i, s] = row i of acc shifted by shifts[s]: a view, so the loop is 3 ufunc calls
+    moved = np.lib.stride_tricks.sliding_window_view(acc, m, axis=1)
     cand = np.empty((2 * k + 1, m))
     for i in range(1, t.size):
-        np.add(shifted, pen, out=cand)
-        arg[i] = np.argmin(cand, axis=0)
-        np.add(cand.min(axis=0), cost[i], out=acc)
-    acc[~start] = np.inf
-    j = int(np.argmin(acc))
+        np.add(moved[i - 1], pen, out=cand)
+        row = acc[i, k:k + m]
+        np.minimum.reduce(cand, axis=0, out=row)
+        row += cost[i]
+    last = acc[-1, k:k + m]
+    last[~start] = np.inf
+    j = int(np.argmin(last))
+    # the best predecessor of every sample, from the same sums the loop took the minimum of
+    back = np.arange(m) + shifts[(moved[:-1] + pen).argmin(axis=1)]
     path = np.empty(t.size)
-    back = np.arange(m) + shifts[arg]             # the sample each one came from
-    for i in range(t.size - 1, -1, -1):
+    for i in range(t.size - 1, 0, -1):
         path[i] = n[j]
-        j = back[i, j]
+        j = back[i - 1, j]
+    path[0] = n[j]
     return path, (level_lo, level_hi)
 
 

@@ -4,6 +4,8 @@ Each fast step is checked against a slow, straightforward reference written here
 binary moments, boolean-indexed background update, one defect at a time, cv2's nearest
 resize), on rendered belt frames with touching pairs and a learned background.
 """
+import copy
+
 import cv2
 import numpy as np
 import pytest
@@ -66,14 +68,61 @@ def _reference_notches(refined, parts, near_px):
     return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
 
 
+def _reference_path(roi, a, b, belt_grey=None, half_px=12.0, step=0.5, level_px=6.0, bend=0.3):
+    """contact_path's dynamic programme written plainly: each sample's best predecessor
+    found by indexing every candidate shift (as the detector did before)."""
+    (xa, ya), (xb, yb) = a, b
+    d = np.array([xb - xa, yb - ya], float)
+    length = float(np.hypot(*d))
+    if length < 2:
+        return np.zeros(max(1, int(length) + 1)), None
+    d /= length
+    nrm = np.array([-d[1], d[0]])
+    t = np.arange(0.0, length + 1e-9, 1.0)
+    n = np.arange(-half_px, half_px + 1e-9, step)
+    map_x = (xa + t[:, None] * d[0] + n[None, :] * nrm[0]).astype(np.float32)
+    map_y = (ya + t[:, None] * d[1] + n[None, :] * nrm[1]).astype(np.float32)
+    strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    grey = cv2.medianBlur(strip, 5).astype(np.float32)
+    level_lo = float(np.median(grey[:, n <= -level_px]))
+    level_hi = float(np.median(grey[:, n >= level_px]))
+    score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
+    if belt_grey is not None:
+        ends = sorted((level_lo, level_hi, belt_grey))
+        score[(grey < ends[0]) | (grey > ends[2])] = 0.0
+    cost = -score / max(float(np.percentile(score, 95)), 1.0) + 0.05 * (n[None, :] / half_px) ** 2
+    k = max(1, int(round(1.0 / step)))
+    m = n.size
+    start = np.abs(n) <= 2.0
+    acc = np.where(start, cost[0], np.inf)
+    back = np.zeros(cost.shape, np.int32)
+    for i in range(1, t.size):
+        new = np.empty(m)
+        for j in range(m):
+            best, arg = np.inf, j
+            for s in range(-k, k + 1):          # first of equal candidates, as argmin
+                if 0 <= j + s < m and acc[j + s] + bend * abs(s) < best:
+                    best, arg = acc[j + s] + bend * abs(s), j + s
+            new[j], back[i, j] = best + cost[i, j], arg
+        acc = new
+    acc[~start] = np.inf
+    j = int(np.argmin(acc))
+    path = np.empty(t.size)
+    for i in range(t.size - 1, -1, -1):
+        path[i] = n[j]
+        j = back[i, j]
+    return path, (level_lo, level_hi)
+
+
 @pytest.fixture(scope="module")
 def traced():
     """Detections on touching-pair frames, with every measure_parts and neck_notches call's
     inputs and outputs recorded (the learned model updated by each frame)."""
     look = conditions("uneven")
     model = BeltBackground.learn(render_empty_belt(950 + i, appearance=look) for i in range(3))
-    calls = {"parts": [], "notches": []}
+    calls = {"parts": [], "notches": [], "paths": [], "frames": []}
     real_parts, real_notches = lumps.measure_parts, lumps.neck_notches
+    real_path = lumps.contact_path
 
     def parts(group, coarse, s, shape, belt_median):
         got = real_parts(group, coarse, s, shape, belt_median)
@@ -85,13 +134,21 @@ def traced():
         calls["notches"].append((got, _reference_notches(refined, parts_, near_px)))
         return got
 
-    lumps.measure_parts, lumps.neck_notches = parts, notches
+    def path(roi, a, b, belt_grey=None):
+        got = real_path(roi, a, b, belt_grey)
+        calls["paths"].append((got, _reference_path(roi, a, b, belt_grey)))
+        return got
+
+    lumps.measure_parts, lumps.neck_notches, lumps.contact_path = parts, notches, path
     try:
         for seed in (310, 311):
             frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.4)
-            lumps.detect_lumps(frame.image, background=model)
+            model_before = copy.deepcopy(model)
+            calls["frames"].append((frame.image, model_before,
+                                    lumps.detect_lumps(frame.image, background=model)))
     finally:
         lumps.measure_parts, lumps.neck_notches = real_parts, real_notches
+        lumps.contact_path = real_path
     return calls
 
 
@@ -179,3 +236,56 @@ def test_window_of_the_belt_upsampling_equals_a_crop_of_the_whole():
         y1, x1 = int(rng.integers(y0 + 1, shape[0] + 1)), int(rng.integers(x0 + 1, shape[1] + 1))
         np.testing.assert_array_equal(lumps._upsample_window(cells, 4, shape, (y0, y1, x0, x1)),
                                       lumps._upsample(cells, 4, shape)[y0:y1, x0:x1])
+
+
+def test_contact_path_equals_the_plain_dynamic_programme(traced):
+    assert len(traced["paths"]) >= 2
+    for (path, levels), (ref_path, ref_levels) in traced["paths"]:
+        np.testing.assert_array_equal(path, ref_path)
+        assert levels == ref_levels
+
+
+def test_contact_path_equals_the_plain_programme_on_noise():
+    rng = np.random.default_rng(11)
+    roi = cv2.GaussianBlur(rng.integers(0, 256, (90, 120), dtype=np.uint8), (0, 0), 2.0)
+    for a, b, belt in [((10, 20), (100, 70), 128.0), ((60, 5), (58, 85), None),
+                       ((30, 40), (31, 41), None)]:
+        path, levels = lumps.contact_path(roi, a, b, belt)
+        ref_path, ref_levels = _reference_path(roi, a, b, belt)
+        np.testing.assert_array_equal(path, ref_path)
+        assert levels == ref_levels
+
+
+def test_pair_veins_in_each_lumps_box_equal_the_whole_roi(traced, monkeypatch):
+    """Detections with every touching pair's per-lump veins searched over the whole ROI (no
+    box) equal those of the detector."""
+    monkeypatch.setattr(lumps, "_vein_box", lambda mask, scale, radius_px: None)
+    assert len(traced["notches"]) >= 2          # the frames do hold touching pairs
+    for image, model, got in traced["frames"]:
+        ref = lumps.detect_lumps(image, background=copy.deepcopy(model))
+        assert len(ref) == len(got)
+        for a, b in zip(got, ref, strict=True):
+            assert (a.u, a.v, a.area_px, a.bbox, a.border) == (b.u, b.v, b.area_px, b.bbox,
+                                                               b.border)
+            np.testing.assert_array_equal(a.contour, b.contour)
+            np.testing.assert_array_equal(a.features, b.features)
+
+
+def test_vein_box_holds_the_lump_with_the_closing_margin():
+    mask = np.zeros((200, 160), np.uint8)
+    mask[60:101, 50:91] = 255
+    (y0, y1, x0, x1), cells = lumps._vein_box(mask, 4, 16.0)
+    reach = (2 * 4 + 2) * 4                   # twice the 4-cell radius and two cells, px
+    assert (y0, x0) == (60 - reach, 48 - reach) and (y1, x1) == (104 + reach, 92 + reach)
+    assert cells == np.s_[y0 // 4:y1 // 4, x0 // 4:x1 // 4]
+    assert lumps._vein_box(mask[:, :-1], 4, 16.0) is None      # not whole cells
+    assert lumps._vein_box(np.zeros((40, 40), np.uint8), 4, 16.0) is None
+
+
+def test_freed_memory_is_kept_on_glibc():
+    import platform
+
+    from perception.heap import retain_freed_memory
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        pytest.skip("glibc only")
+    assert retain_freed_memory() is True and retain_freed_memory() is True
