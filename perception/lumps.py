@@ -702,15 +702,16 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
     if roi is not None:
         mid = b[(ya + yb) // 2 - y0, (xa + xb) // 2 - x0] if b is not None else None
         path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
-    v, u = np.mgrid[y0:y1, x0:x1]
+    du = np.arange(x0 - xa, x1 - xa)[None, :]      # u − xa along a row, v − ya down a column
+    dv = np.arange(y0 - ya, y1 - ya)[:, None]
     dx, dy = float(xb - xa), float(yb - ya)
     length = max(float(np.hypot(dx, dy)), 1.0)
-    along = ((u - xa) * dx + (v - ya) * dy) / length
+    along = (du * dx + dv * dy) / length
     t = np.clip(along / length, 0.0, 1.0)
-    near = (u - xa - t * dx) ** 2 + (v - ya - t * dy) ** 2 <= reach ** 2
+    near = (du - t * dx) ** 2 + (dv - t * dy) ** 2 <= reach ** 2
     window = parts[y0:y1, x0:x1]
     near &= window > 0
-    offset = (dx * (v - ya) - dy * (u - xa)) / length          # + to the left of a → b
+    offset = (dx * dv - dy * du) / length          # + to the left of a → b
     boundary = np.interp(along, np.arange(path.size, dtype=float), path)
     side = offset > boundary
     out = parts.copy()
@@ -770,9 +771,7 @@ def wedges(belt_like: np.ndarray, parts: np.ndarray, refined: np.ndarray) -> np.
     ok[0] = False
     for region in ((parts == 1) & ~belt_like, (parts == 2) & ~belt_like, refined == 0):
         grown = cv2.dilate(region.astype(np.uint8), k) > 0
-        touches = np.zeros(n, bool)
-        touches[np.unique(lab[grown])] = True
-        ok &= touches
+        ok &= np.bincount(lab[grown], minlength=n) > 0
     return ok[lab]
 
 
@@ -817,7 +816,7 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
     out = []
     for p in range(1, group.n_parts + 1):
         part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
-        contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contours = _outer_contours(part, group.parts is not None)
         if not contours:
             continue
         x, y, w, h = cv2.boundingRect(np.concatenate(contours))   # = the part's pixels' box
@@ -844,6 +843,21 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         out.append(Lump(u, v, float(area), float(np.sqrt(area / np.pi)), bool(border),
                         (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
     return out
+
+
+def _outer_contours(mask: np.ndarray, in_box: bool) -> tuple:
+    """``cv2.findContours(mask, RETR_EXTERNAL, CHAIN_APPROX_NONE)``'s contours; with
+    ``in_box``, traced in the mask's box grown by a pixel (one lump of a pair fills only part
+    of the pair's ROI; the trace does not depend on where the box lies)."""
+    import cv2
+    if not in_box:
+        return cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0:
+        return ()
+    x0, y0 = max(0, x - 1), max(0, y - 1)
+    box = mask[y0:min(mask.shape[0], y + h + 1), x0:min(mask.shape[1], x + w + 1)]
+    return cv2.findContours(box, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))[0]
 
 
 def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,

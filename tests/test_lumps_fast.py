@@ -31,12 +31,14 @@ def _reference_parts(group, coarse, s, image_shape, belt_median):
         border = (min(left, top) <= edge or left + bbox[2] >= W - edge
                   or top + bbox[3] >= H - edge)
         part = (labels == label).astype(np.uint8) * 255
+        contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        outline = max(contours, key=len).reshape(-1, 2) + group.origin
         inside = cv2.bitwise_and(group.core, part)
         belt = float(coarse.belt[min(coarse.belt.shape[0] - 1, int(v // s.scale)),
                                  min(coarse.belt.shape[1] - 1, int(u // s.scale))])
         feats = lumps.region_features(group.roi, inside if cv2.countNonZero(inside) >= 16
                                       else part, belt, belt_median / max(belt, 1.0))
-        out.append((u, v, float(rows.size), bbox, border, feats))
+        out.append((u, v, float(rows.size), bbox, border, feats, outline))
     return out
 
 
@@ -156,8 +158,9 @@ def test_lumps_measured_in_their_box_equal_the_whole_roi(traced):
     n = borders = 0
     for got, ref in traced["parts"]:
         assert len(got) == len(ref)
-        for lump, (u, v, area, bbox, border, feats) in zip(got, ref, strict=True):
+        for lump, (u, v, area, bbox, border, feats, outline) in zip(got, ref, strict=True):
             assert abs(lump.u - u) < 1e-8 and abs(lump.v - v) < 1e-8
+            np.testing.assert_array_equal(lump.contour, outline)   # traced in its box
             assert lump.area_px == area and lump.bbox == bbox and lump.border == border
             np.testing.assert_allclose(lump.features, feats, rtol=1e-9, atol=1e-12)
             n += 1
