@@ -643,7 +643,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     grey = cv2.medianBlur(strip, 5).astype(np.float32)   # glints and grain out, a gap stays
     lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
-    level_lo, level_hi = float(np.median(lo)), float(np.median(hi))
+    level_lo, level_hi = _median_of_whole_numbers(lo), _median_of_whole_numbers(hi)
     score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
     ends = sorted((level_lo, level_hi, belt_grey)) if belt_grey is not None else None
     if ends is not None:        # a boundary pixel mixes belt and lumps: not beyond them
@@ -676,6 +676,18 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
         j = back[i - 1, j]
     path[0] = n[j]
     return path, (level_lo, level_hi)
+
+
+def _median_of_whole_numbers(values: np.ndarray) -> float:
+    """``float(np.median(values))`` for whole-numbered values (greys as floats): the middle
+    one, or the two middle ones' mean (exact for whole numbers), from one partial sort and
+    without np.median's general machinery (a third of the contact path's time)."""
+    flat = values.ravel()
+    k = flat.size // 2
+    if flat.size % 2:
+        return float(np.partition(flat, k)[k])
+    part = np.partition(flat, (k - 1, k))
+    return (float(part[k - 1]) + float(part[k])) / 2.0
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,

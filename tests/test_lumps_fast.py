@@ -323,3 +323,11 @@ def test_masked_mean_and_std_equal_exact_sums_and_opencv():
             assert got[1] == std[0, 0]
         else:
             assert got[1] == pytest.approx(std[0, 0], rel=2e-14, abs=0)
+
+
+def test_median_of_whole_numbers_equals_numpy():
+    rng = np.random.default_rng(3)
+    for size in [1, 2, 3, 10, 11, 500, 1301]:
+        for dtype in (np.float32, np.float64):
+            values = rng.integers(0, 256, size).astype(dtype).reshape(-1, 1)
+            assert lumps._median_of_whole_numbers(values) == float(np.median(values))
