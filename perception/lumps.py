@@ -803,12 +803,12 @@ def region_features(roi: np.ndarray, interior: np.ndarray, belt: float, light: f
     light out (median belt grey / ``belt``). float64 (6,)."""
     import cv2
     h = roi.shape[0]
-    count = cv2.countNonZero(interior)
-    n = max(count, 1)
-    mean, std = _masked_mean_std(roi, interior, count)
+    n = max(cv2.countNonZero(interior), 1)
+    mean, std = cv2.meanStdDev(roi, mask=interior)
+    mean, std = float(mean[0, 0]), float(std[0, 0])
     # vertical neighbour differences on every other row pair (half the pairs, half the cost)
     diff = cv2.absdiff(roi[1::2][: h // 2], roi[0::2][: h // 2])
-    fine = _masked_mean_std(diff, interior[0::2][: h // 2])[0]
+    fine = float(cv2.mean(diff, mask=interior[0::2][: h // 2])[0])
     spread = 3.0 * max(std, 1.0)
     bright = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean + spread, cv2.CMP_GT),
                                               interior)) / n
@@ -816,25 +816,6 @@ def region_features(roi: np.ndarray, interior: np.ndarray, belt: float, light: f
                                             interior)) / n
     contrast = max(abs(belt - mean) / max(belt, 1.0), 1e-3)
     return np.array([mean * light, np.log(contrast), std * light, fine * light, bright, dark])
-
-
-def _masked_mean_std(image: np.ndarray, mask: np.ndarray, count: int | None = None
-                     ) -> tuple[float, float]:
-    """``cv2.meanStdDev(image, mask=mask)`` (uint8 image, mask non-zero where taken; 0, 0 for
-    an empty mask) to the last bit, in a quarter of the time: the same exact integer sums
-    and the same formula (mean = Σ·(1/n), std = sqrt(max(Σ²·(1/n) − mean², 0))), summed
-    by OpenCV's vectorised reductions instead of its masked loop. ``count``: the mask's
-    non-zero pixels, if known."""
-    import cv2
-    if count is None:
-        count = cv2.countNonZero(mask)
-    if count == 0:
-        return 0.0, 0.0
-    taken = cv2.bitwise_and(image, image, dst=np.zeros_like(image), mask=mask)
-    scale = 1.0 / count
-    mean = cv2.sumElems(taken)[0] * scale
-    squares = cv2.sumElems(cv2.multiply(taken, taken, dtype=cv2.CV_32S))[0]
-    return mean, float(np.sqrt(max(squares * scale - mean * mean, 0.0)))
 
 
 def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape,

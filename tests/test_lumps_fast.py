@@ -294,37 +294,6 @@ def test_freed_memory_is_kept_on_glibc():
     assert retain_freed_memory() is True and retain_freed_memory() is True
 
 
-def _exact_mean_std(image, mask):
-    """Mean and std of the masked pixels from exact float64 sums: Σ·(1/n), sqrt(Σ²·(1/n) − mean²)."""
-    v = image[mask > 0].astype(np.float64)
-    if not v.size:
-        return 0.0, 0.0
-    scale = 1.0 / v.size
-    mean = v.sum() * scale
-    return mean, float(np.sqrt(max((v * v).sum() * scale - mean * mean, 0.0)))
-
-
-def test_masked_mean_and_std_equal_exact_sums_and_opencv():
-    """The same figures as cv2.meanStdDev: to the last bit up to ~175,000 pixels; on larger
-    masks OpenCV's own std sums round differently (≤ 2e-14 relative), ours stay exact."""
-    rng = np.random.default_rng(5)
-    for i in range(300):
-        h, w = (int(x) for x in rng.integers(1, 260 if i % 10 else 900, 2))
-        image = rng.integers(0, 256, (h, w), dtype=np.uint8)
-        if i % 2:
-            image = cv2.GaussianBlur(image, (0, 0), float(rng.uniform(0.5, 4.0)))
-        on = rng.random((h, w)) < rng.uniform(0.0, 1.0)
-        mask = on.astype(np.uint8) * (255 if i % 3 else 1)     # any non-zero value counts
-        got = lumps._masked_mean_std(image, mask)
-        assert got == _exact_mean_std(image, mask)
-        mean, std = cv2.meanStdDev(image, mask=mask)
-        assert got[0] == mean[0, 0] == (cv2.mean(image, mask=mask)[0] if on.any() else 0.0)
-        if h * w <= 175_000:
-            assert got[1] == std[0, 0]
-        else:
-            assert got[1] == pytest.approx(std[0, 0], rel=2e-14, abs=0)
-
-
 def test_median_of_whole_numbers_equals_numpy():
     rng = np.random.default_rng(3)
     for size in [1, 2, 3, 10, 11, 500, 1301]:
