@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from perception.background import BeltBackground, reduce
+from perception.heap import retain_freed_memory
 
 log = logging.getLogger(__name__)
 
@@ -445,9 +446,18 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
             parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc)
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
             for p in range(1, n + 1):      # p where a vein of lump p lies on no lump
-                gain = cv2.bitwise_and(veins(cv2.compare(parts, p, cv2.CMP_EQ)),
-                                       cv2.compare(parts, 0, cv2.CMP_EQ))
-                cv2.bitwise_or(parts, p, dst=parts, mask=gain)
+                own = cv2.compare(parts, p, cv2.CMP_EQ)
+                box = _vein_box(own, sc, s.vein_close_px)
+                if box is None:
+                    gain = cv2.bitwise_and(veins(own), cv2.compare(parts, 0, cv2.CMP_EQ))
+                    cv2.bitwise_or(parts, p, dst=parts, mask=gain)
+                    continue
+                (Y0b, Y1b, X0b, X1b), cells = box
+                found = vein_patches(roi[Y0b:Y1b, X0b:X1b], own[Y0b:Y1b, X0b:X1b],
+                                     grown[Y0b:Y1b, X0b:X1b], belt_c[cells], lump_c[cells], sc,
+                                     coarse.pixel_noise, s.vein_close_px, s.vein_z)
+                window = parts[Y0b:Y1b, X0b:X1b]
+                window[(found > 0) & (window == 0)] = p
             refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
@@ -491,6 +501,25 @@ def drop_specks(mask: np.ndarray, neighbours: int) -> np.ndarray:
     mean = cv2.boxFilter(mask, -1, (3, 3), normalize=True, borderType=cv2.BORDER_CONSTANT)
     level = int(np.floor(255.0 * (neighbours - 1) / 9.0 + 0.5))
     return cv2.bitwise_and(mask, cv2.compare(mean, level, cv2.CMP_GT))
+
+
+def _vein_box(mask: np.ndarray, scale: int, radius_px: float):
+    """The window of the ROI in which :func:`vein_patches` of ``mask`` (uint8, one lump of
+    a group) gives all it gives over the whole ROI: the lump's box grown by twice the closing
+    radius and two cells (the closing reaches one radius beyond the lump, its erosion one more;
+    each patch's box one cell), on whole cells. Returns ((y0, y1, x0, x1) px, cells slices)
+    or None (no pixels, or an ROI not made of whole cells: then the whole ROI is used)."""
+    import cv2
+    h, w = mask.shape
+    if h % scale or w % scale:
+        return None
+    x, y, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return None
+    reach = 2 * max(1, int(round(radius_px / scale))) + 2
+    r0, r1 = max(0, y // scale - reach), min(h // scale, (y + bh - 1) // scale + reach + 1)
+    c0, c1 = max(0, x // scale - reach), min(w // scale, (x + bw - 1) // scale + reach + 1)
+    return (r0 * scale, r1 * scale, c0 * scale, c1 * scale), np.s_[r0:r1, c0:c1]
 
 
 def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
@@ -593,28 +622,44 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
         return None
     if defects is None or len(defects) < 2:
         return None
-    k3 = np.ones((3, 3), np.uint8)
-    divide = cv2.bitwise_and(cv2.compare(parts, 1, cv2.CMP_EQ),
-                             cv2.dilate(cv2.compare(parts, 2, cv2.CMP_EQ), k3))
-    on_divide = cv2.findNonZero(divide)
+    on_divide = _divide(parts)
     if on_divide is None:
         return None
-    du, dv = on_divide.reshape(-1, 2).T.astype(np.int64)
+    du, dv = on_divide
     defects = defects.reshape(-1, 4)
     far = outline.reshape(-1, 2)[defects[:, 2]].astype(np.int64)
     d2 = ((far[:, :1] - du) ** 2 + (far[:, 1:] - dv) ** 2).min(axis=1)   # to the divide
-    notches, wide = [], []
-    for (x, y), depth, dd in zip(far.tolist(), defects[:, 3].tolist(), d2.tolist(), strict=True):
-        if dd <= near_px ** 2:
-            notches.append((depth, x, y))
-        elif dd <= (4 * near_px) ** 2:
-            wide.append((depth, x, y))
-    if len(notches) < 2:        # a long curved contact: the coarse split may lie far off it
-        notches += wide
-    if len(notches) < 2:
+    take = d2 <= near_px ** 2
+    if take.sum() < 2:          # a long curved contact: the coarse split may lie far off it
+        take |= d2 <= (4 * near_px) ** 2
+    if take.sum() < 2:
         return None
-    notches.sort(reverse=True)
-    return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
+    depth, x, y = defects[take, 3], far[take, 0], far[take, 1]
+    first, second = np.lexsort((-y, -x, -depth))[:2]      # deepest first (then x, y: largest)
+    return (int(x[first]), int(y[first])), (int(x[second]), int(y[second]))
+
+
+def _divide(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Pixels (u, v) int64 of lump 1 next to lump 2 (8-neighbours) in ``parts`` (uint8 ∈
+    {0, 1, 2}), taken only where both can be: in lump 1's box and lump 2's grown by a pixel.
+    None if there are none."""
+    import cv2
+    one, two = cv2.compare(parts, 1, cv2.CMP_EQ), cv2.compare(parts, 2, cv2.CMP_EQ)
+    x1, y1, w1, h1 = cv2.boundingRect(one)
+    x2, y2, w2, h2 = cv2.boundingRect(two)
+    x0, x3 = max(x1, x2 - 1), min(x1 + w1, x2 + w2 + 1)
+    y0, y3 = max(y1, y2 - 1), min(y1 + h1, y2 + h2 + 1)
+    if w1 == 0 or w2 == 0 or x0 >= x3 or y0 >= y3:
+        return None
+    h, w = parts.shape     # lump 2 one pixel beyond the window, so that its dilation is whole
+    a0, a1, b0, b1 = max(0, y0 - 1), min(h, y3 + 1), max(0, x0 - 1), min(w, x3 + 1)
+    grown = cv2.dilate(two[a0:a1, b0:b1], np.ones((3, 3), np.uint8))
+    divide = cv2.bitwise_and(one[y0:y3, x0:x3], grown[y0 - a0:y3 - a0, x0 - b0:x3 - b0])
+    on = cv2.findNonZero(divide)
+    if on is None:
+        return None
+    du, dv = on.reshape(-1, 2).T.astype(np.int64)
+    return du + x0, dv + y0
 
 
 def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
@@ -645,7 +690,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     grey = cv2.medianBlur(strip, 5).astype(np.float32)   # glints and grain out, a gap stays
     lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
-    level_lo, level_hi = float(np.median(lo)), float(np.median(hi))
+    level_lo, level_hi = _median_of_whole_numbers(lo), _median_of_whole_numbers(hi)
     score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
     ends = sorted((level_lo, level_hi, belt_grey)) if belt_grey is not None else None
     if ends is not None:        # a boundary pixel mixes belt and lumps: not beyond them
@@ -655,25 +700,41 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
     m = n.size
     start = np.abs(n) <= 2.0                    # the path starts and ends at the notches
-    acc = np.where(start, cost[0], np.inf)
-    back = np.zeros(cost.shape, np.int32)
-    pad = np.full(m + 2 * k, np.inf)
     shifts = np.arange(-k, k + 1)
     pen = (bend * np.abs(shifts))[:, None]
-    take = np.arange(m)[None, :] + shifts[:, None] + k       # (2k+1, m) into pad
+    acc = np.full((t.size, m + 2 * k), np.inf)     # best cost up to each sample, padded
+    acc[0, k:k + m] = np.where(start, cost[0], np.inf)
+    # moved[i, s] = row i of acc shifted by shifts[s]: a view, so the loop is 3 ufunc calls
+    moved = np.lib.stride_tricks.sliding_window_view(acc, m, axis=1)
+    cand = np.empty((2 * k + 1, m))
     for i in range(1, t.size):
-        pad[k:k + m] = acc
-        cand = pad[take] + pen
-        arg = np.argmin(cand, axis=0)
-        acc = cand[arg, np.arange(m)] + cost[i]
-        back[i] = np.arange(m) + shifts[arg]
-    acc[~start] = np.inf
-    j = int(np.argmin(acc))
+        np.add(moved[i - 1], pen, out=cand)
+        row = acc[i, k:k + m]
+        np.minimum.reduce(cand, axis=0, out=row)
+        row += cost[i]
+    last = acc[-1, k:k + m]
+    last[~start] = np.inf
+    j = int(np.argmin(last))
+    # the best predecessor of every sample, from the same sums the loop took the minimum of
+    back = np.arange(m) + shifts[(moved[:-1] + pen).argmin(axis=1)]
     path = np.empty(t.size)
-    for i in range(t.size - 1, -1, -1):
+    for i in range(t.size - 1, 0, -1):
         path[i] = n[j]
-        j = back[i, j]
+        j = back[i - 1, j]
+    path[0] = n[j]
     return path, (level_lo, level_hi)
+
+
+def _median_of_whole_numbers(values: np.ndarray) -> float:
+    """``float(np.median(values))`` for whole-numbered values (greys as floats): the middle
+    one, or the two middle ones' mean (exact for whole numbers), from one partial sort and
+    without np.median's general machinery (a third of the contact path's time)."""
+    flat = values.ravel()
+    k = flat.size // 2
+    if flat.size % 2:
+        return float(np.partition(flat, k)[k])
+    part = np.partition(flat, (k - 1, k))
+    return (float(part[k - 1]) + float(part[k])) / 2.0
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
@@ -700,15 +761,16 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
     if roi is not None:
         mid = b[(ya + yb) // 2 - y0, (xa + xb) // 2 - x0] if b is not None else None
         path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
-    v, u = np.mgrid[y0:y1, x0:x1]
+    du = np.arange(x0 - xa, x1 - xa)[None, :]      # u − xa along a row, v − ya down a column
+    dv = np.arange(y0 - ya, y1 - ya)[:, None]
     dx, dy = float(xb - xa), float(yb - ya)
     length = max(float(np.hypot(dx, dy)), 1.0)
-    along = ((u - xa) * dx + (v - ya) * dy) / length
+    along = (du * dx + dv * dy) / length
     t = np.clip(along / length, 0.0, 1.0)
-    near = (u - xa - t * dx) ** 2 + (v - ya - t * dy) ** 2 <= reach ** 2
+    near = (du - t * dx) ** 2 + (dv - t * dy) ** 2 <= reach ** 2
     window = parts[y0:y1, x0:x1]
     near &= window > 0
-    offset = (dx * (v - ya) - dy * (u - xa)) / length          # + to the left of a → b
+    offset = (dx * dv - dy * du) / length          # + to the left of a → b
     boundary = np.interp(along, np.arange(path.size, dtype=float), path)
     side = offset > boundary
     out = parts.copy()
@@ -768,9 +830,7 @@ def wedges(belt_like: np.ndarray, parts: np.ndarray, refined: np.ndarray) -> np.
     ok[0] = False
     for region in ((parts == 1) & ~belt_like, (parts == 2) & ~belt_like, refined == 0):
         grown = cv2.dilate(region.astype(np.uint8), k) > 0
-        touches = np.zeros(n, bool)
-        touches[np.unique(lab[grown])] = True
-        ok &= touches
+        ok &= np.bincount(lab[grown], minlength=n) > 0
     return ok[lab]
 
 
@@ -815,7 +875,7 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
     out = []
     for p in range(1, group.n_parts + 1):
         part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
-        contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contours = _outer_contours(part, group.parts is not None)
         if not contours:
             continue
         x, y, w, h = cv2.boundingRect(np.concatenate(contours))   # = the part's pixels' box
@@ -844,6 +904,21 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
     return out
 
 
+def _outer_contours(mask: np.ndarray, in_box: bool) -> tuple:
+    """``cv2.findContours(mask, RETR_EXTERNAL, CHAIN_APPROX_NONE)``'s contours; with
+    ``in_box``, traced in the mask's box grown by a pixel (one lump of a pair fills only part
+    of the pair's ROI; the trace does not depend on where the box lies)."""
+    import cv2
+    if not in_box:
+        return cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0:
+        return ()
+    x0, y0 = max(0, x - 1), max(0, y - 1)
+    box = mask[y0:min(mask.shape[0], y + h + 1), x0:min(mask.shape[1], x + w + 1)]
+    return cv2.findContours(box, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))[0]
+
+
 def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
                  classifier=None, background: BeltBackground | None = None,
                  learn: bool = True) -> list[Lump]:
@@ -858,6 +933,7 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     import cv2
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
+    retain_freed_memory()       # else a third of the frame's time refaults freed pages
     s = settings or DetectorSettings()
     coarse, model = segment_coarse(image, s, background)
     contours, _ = cv2.findContours(coarse.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
