@@ -2,7 +2,10 @@
 
 The operator carries out a step (docs/spec.md §11): puts a target on the belt at the advised belt y
 (within ±``place_tolerance_mm``) on the advised gauge block, upstream of the camera; the belt
-carries it through the view, where the camera sights it once (pixel noise of the cell); the
+carries it through the view, where the camera sights it once somewhere in the view, or, when
+the advice gives ``sight_x_belt_mm``, once at each of those belt x (within
+``place_tolerance_mm``), with the pixel noise of the cell (``pixel_correlation`` ρ > 0 splits it
+into a part common to one target's sightings, variance ρσ², and an independent part); the
 operator stops the belt when the target is at each advised belt x (within
 ``place_tolerance_mm``; never upstream of where it already is: the belt only carries it
 downstream) and jogs the TCP onto it (pendant touch noise of the cell; the controller reads
@@ -38,16 +41,21 @@ SIGHT_SPREAD_MM = 320.0     # where in the view the sighting happens (as the cel
 class Operator:
     """Carries out steps on ``cell``; the session grows in :attr:`doc` (a session dict)."""
 
-    def __init__(self, cell: Cell, seed: int = 0, place_tolerance_mm: float = 20.0):
+    def __init__(self, cell: Cell, seed: int = 0, place_tolerance_mm: float = 20.0,
+                 pixel_correlation: float = 0.0):
+        if not 0.0 <= pixel_correlation < 1.0:
+            raise ValueError(f"pixel_correlation must lie in [0, 1), got {pixel_correlation}")
         self.cell = cell
         self.rng = np.random.default_rng([seed, 0x0BE])
         self.tol = place_tolerance_mm
+        self.rho = float(pixel_correlation)
         self.doc = copy.deepcopy(cell.session)
         self.doc["observations"] = []
         self.encoder = int(cell.encoder_ref)          # unwrapped; readings modulo 2^bits
         self.modulus = 1 << cell.config.encoder_bits
         self.n_targets = 0
         self.skipped = 0
+        self.skipped_sightings = 0
 
     @property
     def n_touches(self) -> int:
@@ -61,6 +69,12 @@ class Operator:
         Hinv = np.linalg.inv(self.cell.camera_to_belt)
         return self.cell.camera.project(Hinv[:3, :3] @ p_belt + Hinv[:3, 3])[0]
 
+    def _pixel_noise(self, n: int):
+        """(n, 2) pixel errors of one target's ``n`` sightings (see the module docstring)."""
+        sigma = self.cell.config.pixel_noise_px
+        common = self.rng.normal(0, sigma * np.sqrt(self.rho), 2) if self.rho else 0.0
+        return [common + self.rng.normal(0, sigma * np.sqrt(1.0 - self.rho), 2) for _ in range(n)]
+
     def _sight(self, y, h):
         """Belt x where the target is sighted (somewhere in the view), its noisy pixel."""
         x_cam = float(self.cell.camera_to_belt[0, 3])
@@ -68,8 +82,26 @@ class Operator:
             x = x_cam + self.rng.uniform(-SIGHT_SPREAD_MM, SIGHT_SPREAD_MM)
             uv = self._pixel(np.array([x, y, h]))
             if self.cell.camera.in_image(uv, VIEW_MARGIN_PX)[0]:
-                return x, uv + self.rng.normal(0, self.cell.config.pixel_noise_px, 2)
+                return x, uv + self._pixel_noise(1)[0]
         return None, None
+
+    def _sight_at(self, y, h, xs):
+        """[(counts after the first, noisy pixel)] of sightings at the belt x ``xs`` (each within
+        the place tolerance, never upstream of the one before), the first one's belt x; the
+        sightings the true camera cannot make are left out (None if none is left)."""
+        f = self.cell.encoder_scale_mm_per_count
+        x0 = float(xs[0]) + self.rng.uniform(-self.tol, self.tol)
+        counts, out = 0, []
+        noise = self._pixel_noise(len(xs))
+        for i, (x_goal, e) in enumerate(zip(xs, noise, strict=True)):
+            want = x0 if i == 0 else float(x_goal) + self.rng.uniform(-self.tol, self.tol)
+            counts = max(counts, int(round((want - x0) / f)))
+            uv = self._pixel(np.array([x0 + f * counts, y, h]))
+            if self.cell.camera.in_image(uv, VIEW_MARGIN_PX)[0]:
+                out.append((counts, uv + e))
+            else:
+                self.skipped_sightings += 1
+        return (out, x0) if out else (None, None)
 
     def _touch(self, p_belt):
         """A touch observation's joints and TCP, or None where the true robot cannot go."""
@@ -84,22 +116,31 @@ class Operator:
             return None
         return [float(q) for q in joints], [float(v) for v in tcp]
 
-    def step(self, y_belt_mm: float, height_mm: float, touch_x_belt_mm) -> int:
+    def step(self, y_belt_mm: float, height_mm: float, touch_x_belt_mm,
+             sight_x_belt_mm=None) -> int:
         """Carry out one step; returns the number of touches made."""
         f = self.cell.encoder_scale_mm_per_count
         y = float(y_belt_mm) + self.rng.uniform(-self.tol, self.tol)
         h = float(height_mm)
-        x, uv = self._sight(y, h)
-        if x is None:
+        if sight_x_belt_mm:
+            sights, x = self._sight_at(y, h, sorted(float(v) for v in sight_x_belt_mm))
+        else:
+            x, uv = self._sight(y, h)
+            sights = None if x is None else [(0, uv)]
+        if sights is None:
             self.skipped += len(touch_x_belt_mm)
             return 0
         tid = f"A{self.n_targets:03d}"
         self.n_targets += 1
         self.encoder += int(self.rng.integers(20_000, 200_000))       # the belt ran meanwhile
         obs = self.doc["observations"]
-        obs.append({"type": "sight", "target": tid, "height": h, "encoder": self.encoder % self.modulus,
-                    "pixel": [round(float(uv[0]), 4), round(float(uv[1]), 4)]})
-        seen_at, x_now, made = self.encoder, x, 0
+        seen_at = self.encoder
+        for counts, uv in sights:
+            self.encoder = seen_at + counts
+            obs.append({"type": "sight", "target": tid, "height": h,
+                        "encoder": self.encoder % self.modulus,
+                        "pixel": [round(float(uv[0]), 4), round(float(uv[1]), 4)]})
+        x_now, made = x + f * (self.encoder - seen_at), 0
         for x_goal in sorted(float(v) for v in touch_x_belt_mm):
             want = x_goal + self.rng.uniform(-self.tol, self.tol)
             counts = max(0, int(round((want - x_now) / f)))

@@ -25,7 +25,7 @@ from calib.commission.design import (GAUGE_BLOCKS_MM, SIGHTING, STEP_SCORE, Basi
                                      Steps, WorkspaceMap, candidate_steps, choose_step, context_basis,
                                      nominal_basis, plan, workspace_map)
 from calib.errors import InputError
-from calib.layout import DEFAULT_TOLERANCE_MM
+from calib.layout import DEFAULT_SIGHTINGS, DEFAULT_TOLERANCE_MM
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +48,7 @@ class Advice:
     basis: Basis = field(repr=False, default=None)
     wmap: WorkspaceMap = field(repr=False, default=None)
     n_touches: int = 0
+    sight_x_belt_mm: list | None = None
 
     def document(self) -> dict:
         doc = {"format": ADVICE_FORMAT, "status": self.status,
@@ -56,6 +57,8 @@ class Advice:
                "tolerance_mm": float(self.tolerance_mm)}
         if self.place is not None:
             doc["place"] = self.place
+            if self.sight_x_belt_mm is not None:
+                doc["sight_x_belt_mm"] = self.sight_x_belt_mm
             doc["touch_x_belt_mm"] = self.touch_x_belt_mm
         doc["why"] = self.why
         return doc
@@ -110,11 +113,13 @@ def assumed_noise_basis(ctx, basis: Basis) -> Basis:
     return replace(basis, calibration=cal, Sigma=Sigma, scale2=1.0)
 
 
-def _step_fields(steps: Steps, k: int) -> tuple[dict, list]:
+def _step_fields(steps: Steps, k: int) -> tuple[dict, list, list | None]:
     xs = steps.touch_x_mm[k]
     place = {"y_belt_mm": round(float(steps.y_mm[k]), 1),
              "height_mm": round(float(steps.height_mm[k]), 1)}
-    return place, [round(float(x), 1) for x in xs[np.isfinite(xs)]]
+    sights = (None if steps.sight_x_mm is None
+              else [round(float(x), 1) for x in steps.sight_x_mm[k]])
+    return place, [round(float(x), 1) for x in xs[np.isfinite(xs)]], sights
 
 
 def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list) -> str:
@@ -129,10 +134,14 @@ def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list) -> str:
 
 def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM,
            layout: Layout | None = None, touches=(1, 2), score: str = STEP_SCORE,
-           sighting: str = SIGHTING) -> Advice:
-    """The next step for ``session`` (see the module docstring)."""
+           sighting: str = SIGHTING, sightings: int = DEFAULT_SIGHTINGS) -> Advice:
+    """The next step for ``session`` (see the module docstring); ``sightings`` per new target
+    (> 1: spread over the view, ``sight_x_belt_mm`` of the advice)."""
     if not tolerance_mm > 0:
         raise InputError(f"the tolerance must be > 0 mm, got {tolerance_mm}", field="tolerance")
+    if isinstance(sightings, bool) or not isinstance(sightings, int) or not 1 <= sightings <= 9:
+        raise InputError(f"sightings per target must be an integer 1–9, got {sightings!r}",
+                         field="sightings")
     layout = layout or Layout.from_session(session)
     n_touch = len(session.touches)
     basis, wmap = fit_basis(session), None
@@ -151,7 +160,8 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
         return Advice("done", worst, worst, tolerance_mm, None, None,
                       f"the worst 95 % grasp-error bound over the workspace, {worst:.3f} mm, "
                       f"is within the tolerance {tolerance_mm} mm", basis, wmap, n_touch)
-    steps = candidate_steps(basis, wmap, layout, heights_mm, touches, sighting=sighting)
+    steps = candidate_steps(basis, wmap, layout, heights_mm, touches, sighting=sighting,
+                            sightings=sightings)
     if fitted:
         k, after = choose_step(wmap, steps, basis.Sigma, score)
     else:
@@ -160,6 +170,6 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
         # a fit needs a target touched twice: the design's first step is one
         k, after = plan(wmap, steps, basis.Sigma, n_done + 1,
                         several_touches_at={0} if twice else {0, n_done}, score=score)[-1]
-    place, xs = _step_fields(steps, k)
+    place, xs, sights = _step_fields(steps, k)
     return Advice("continue", worst, after, tolerance_mm, place, xs,
-                  _describe(wmap, basis, place, xs), basis, wmap, n_touch)
+                  _describe(wmap, basis, place, xs), basis, wmap, n_touch, sights)

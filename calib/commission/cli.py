@@ -60,11 +60,14 @@ def add_parser(subparsers) -> None:
 
 def _common(p) -> None:
     p.add_argument("session", metavar="SESSION", help="session file (sortcal-session/1)")
-    from calib.layout import DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
+    from calib.layout import DEFAULT_SIGHTINGS, DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
     p.add_argument("--tolerance", type=float, default=DEFAULT_TOLERANCE_MM, metavar="MM",
                    help="done when the worst 95 %% grasp-error bound is within this (default %(default)s)")
     p.add_argument("--heights", default=",".join(f"{h:g}" for h in GAUGE_BLOCKS_MM), metavar="LIST",
                    help="gauge blocks available, mm, comma-separated (default %(default)s)")
+    p.add_argument("--sightings", type=int, default=DEFAULT_SIGHTINGS, metavar="N",
+                   help="sightings per new target, spread over the camera's view (1–9; default "
+                        "%(default)s; 1: one sighting anywhere in the view, as SPEC §11)")
 
 
 def format_advice(doc: dict) -> str:
@@ -78,9 +81,13 @@ def format_advice(doc: dict) -> str:
     else:
         pl = doc["place"]
         xs = ", ".join(f"{x:.0f}" for x in doc["touch_x_belt_mm"])
+        sights = doc.get("sight_x_belt_mm")
+        seen = ("let the camera sight it" if not sights else
+                "record a sighting when it is at belt x "
+                + ", ".join(f"{x:.0f}" for x in sights) + " mm (±20 mm)")
         lines += [f"next: place a target at belt y {pl['y_belt_mm']:.0f} mm on the "
                   f"{pl['height_mm']:.0f} mm gauge block, upstream of the camera",
-                  f"      let the camera sight it, then stop the belt at belt x {xs} mm "
+                  f"      {seen}, then stop the belt at belt x {xs} mm "
                   f"(±20 mm) and touch it each time",
                   f"expected worst bound after this step: {doc['expected_worst_u95_mm']:.3f} mm"]
     lines.append(f"why: {doc['why']}")
@@ -95,7 +102,7 @@ def run_next(args) -> int:
     heights = parse_heights(args.heights)
     session = load_session(args.session)
     try:
-        advice = advise(session, args.tolerance, heights)
+        advice = advise(session, args.tolerance, heights, sightings=args.sightings)
     except GeometryError as exc:
         print(f"sortcal commission next: {args.session}: {exc}", file=sys.stderr)
         return 3
@@ -107,6 +114,9 @@ def run_next(args) -> int:
 def run_serve(args) -> int:
     from calib.commission.server import serve
     parse_heights(args.heights)
+    if not 1 <= args.sightings <= 9:
+        raise InputError(f"sightings per target must be 1–9, got {args.sightings}",
+                         field="--sightings")
     return serve(args)
 
 

@@ -186,7 +186,8 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
 @dataclass
 class Steps:
     """K candidate steps: place at ``y_mm``, ``height_mm`` (K,), touch at ``touch_x_mm``
-    (K, s_max; NaN padded, increasing), ``n_touches`` (K,); information factors ``U`` (K,n,r)."""
+    (K, s_max; NaN padded, increasing), ``n_touches`` (K,); information factors ``U`` (K,n,r);
+    ``sight_x_mm`` (K, k) belt x of the target's k sightings when several are advised, else None."""
 
     y_mm: np.ndarray
     height_mm: np.ndarray
@@ -194,6 +195,12 @@ class Steps:
     n_touches: np.ndarray
     U: np.ndarray
     x_seen_mm: float
+    sight_x_mm: np.ndarray | None = None
+
+    def subset(self, idx) -> "Steps":
+        return Steps(self.y_mm[idx], self.height_mm[idx], self.touch_x_mm[idx],
+                     self.n_touches[idx], self.U[idx], self.x_seen_mm,
+                     None if self.sight_x_mm is None else self.sight_x_mm[idx])
 
 
 def _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm):
@@ -242,20 +249,98 @@ def _expected_factor(Us, ws, extra: int = 2):
     return V[:, :, -r:] * np.sqrt(np.clip(lam[:, -r:], 0.0, None))[:, None, :]
 
 
+SIGHT_SLACK_MM = 30.0    # advised sightings stay this far inside the view (±20 mm to meet them)
+
+
+def sight_offsets_mm(basis: Basis, x_seen: float, yh: np.ndarray, n: int) -> np.ndarray:
+    """Where in the view (belt x from the view's centre ``x_seen``, mm) the ``n`` ≥ 2 sightings
+    of a target placed at each (y, height) of ``yh`` (Y,2) are taken: evenly spread over the
+    belt x the camera sees there (:data:`VIEW_MARGIN_PX` inside the image, less
+    :data:`SIGHT_SLACK_MM`); over the span the map assumes for lumps (:data:`SIGHT_OFFSETS_MM`)
+    without intrinsics. (Y, n), increasing."""
+    lo_max, hi_max = min(SIGHT_OFFSETS_MM), max(SIGHT_OFFSETS_MM)
+    if basis.calibration.camera is None:
+        lo, hi = np.full(len(yh), lo_max), np.full(len(yh), hi_max)
+    else:
+        offs = np.arange(-1.5 * hi_max, 1.5 * hi_max + 1e-9, 5.0)
+        pts = np.column_stack([np.repeat(x_seen + offs[None], len(yh), 0).ravel(),
+                               np.repeat(yh, len(offs), axis=0)])
+        seen = in_view(basis.calibration, pts, VIEW_MARGIN_PX).reshape(len(yh), len(offs))
+        lo = np.array([offs[r].min() if r.any() else 0.0 for r in seen]) + SIGHT_SLACK_MM
+        hi = np.array([offs[r].max() if r.any() else 0.0 for r in seen]) - SIGHT_SLACK_MM
+        hi = np.maximum(hi, lo)
+    return lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, n)[None]
+
+
+def _sighting_jacobians(basis, seen_ref: np.ndarray, counts: np.ndarray):
+    """Whitened Jacobians (globals (P,m,n), target (P,m,2)) of sightings of targets whose
+    reference point is ``seen_ref`` (P,3), taken ``counts`` (P,) encoder counts later."""
+    from calib import model
+    cal, st, nz = basis.calibration, basis.state, basis.noise
+    w = 1.0 / math.sqrt(basis.scale2)
+    seen = seen_ref.copy()
+    seen[:, 0] += counts * st.f
+    rows = sighting_rows_for(cal, seen, np.zeros(len(seen)), use_pixels=uses_pixels(basis))
+    base = st.base(basis.session.camera)
+    if uses_pixels(basis):
+        data = np.column_stack([rows.pixel, counts, seen[:, 2]])
+        _, Jg, Jt = model.evaluate("pixel", base, seen_ref[:, :2], data)
+        return Jg[:, :, basis.cols] * (w / nz.pixel_px), Jt * (w / nz.pixel_px)
+    data = np.column_stack([rows.camera_xyz, counts, seen[:, 2]])
+    _, Jg, Jt = model.evaluate("camera_xyz", base, seen_ref[:, :2], data)
+    W = nz.camera_xyz_sqrt_information(rows.camera_xyz) * w
+    return W @ Jg[:, :, basis.cols], W @ Jt
+
+
+def _correlated_whitening(k: int, m: int, rho: float) -> np.ndarray:
+    """(k·m, k·m) matrix turning rows whitened as independent into rows whitened for errors
+    correlated by ``rho`` between the ``k`` sightings of one target (per image axis)."""
+    R = (1.0 - rho) * np.eye(k) + rho * np.ones((k, k))
+    return np.kron(np.linalg.inv(np.linalg.cholesky(R)), np.eye(m))
+
+
 def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
                     heights_mm=GAUGE_BLOCKS_MM, touches=(1, 2), n_y: int = 5,
-                    x_step_mm: float = 150.0, sighting: str = SIGHTING) -> Steps:
+                    x_step_mm: float = 150.0, sighting: str = SIGHTING, sightings: int = 1,
+                    pixel_correlation: float = 0.0) -> Steps:
     """Every place (``n_y`` across the belt × gauge heights) with every set of ``touches``
-    positions from a belt-x grid of ``x_step_mm`` over the reachable span. Each step's target
-    is sighted at the view's centre (``sighting="centre"``) or, in expectation, anywhere
-    along the view (``"view"``)."""
+    positions from a belt-x grid of ``x_step_mm`` over the reachable span. With one sighting
+    per target (``sightings=1``) it is taken at the view's centre (``sighting="centre"``) or,
+    in expectation, anywhere along the view (``"view"``); with ``sightings`` > 1 they are
+    spread over the view where it is placed (:func:`sight_offsets_mm`), the first one the
+    target's reference.
+    ``pixel_correlation`` (studies only; the fit assumes 0) correlates the pixel errors of one
+    target's sightings."""
     yh, P, place, x_seen = _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm)
     if len(P) == 0:
         raise GeometryError("no place on the belt where a new target can be both seen and "
                             "touched: check the layout and the gauge heights")
     half = 0.5 * (max(SIGHT_OFFSETS_MM) - min(SIGHT_OFFSETS_MM))
-    nodes, weights = (_GL_NODES, _GL_WEIGHTS) if sighting == "view" else ([0.0], [1.0])
-    seen_at = [_jacobians_seen_at(basis, P, x_seen, half * node) for node in nodes]
+    sight_x = None
+    if sightings > 1:
+        offs = sight_offsets_mm(basis, x_seen, yh, sightings)[place]          # (P, k)
+        (Jg_t, Jt_t, Jg_s, Jt_s), ok = _jacobians_seen_at(basis, P, x_seen, offs[:, 0])
+        f = basis.state.f
+        seen_ref = P.copy()
+        seen_ref[:, 0] = P[:, 0] - np.round((P[:, 0] - x_seen - offs[:, 0]) / f) * f
+        rows_g, rows_t = [Jg_s], [Jt_s]
+        for j in range(1, sightings):
+            counts = np.round((offs[:, j] - offs[:, 0]) / f)
+            g, t = _sighting_jacobians(basis, seen_ref, counts)
+            rows_g.append(g)
+            rows_t.append(t)
+            later = seen_ref.copy()
+            later[:, 0] += counts * f
+            ok = ok & in_view(basis.calibration, later, VIEW_MARGIN_PX)
+        Jg_s, Jt_s = np.concatenate(rows_g, axis=1), np.concatenate(rows_t, axis=1)
+        if pixel_correlation and uses_pixels(basis):
+            W = _correlated_whitening(sightings, 2, pixel_correlation)
+            Jg_s, Jt_s = W @ Jg_s, W @ Jt_s
+        seen_at, weights = [((Jg_t, Jt_t, Jg_s, Jt_s), ok)], [1.0]
+        sight_x = x_seen + offs
+    else:
+        nodes, weights = (_GL_NODES, _GL_WEIGHTS) if sighting == "view" else ([0.0], [1.0])
+        seen_at = [_jacobians_seen_at(basis, P, x_seen, half * node) for node in nodes]
     s_max = max(touches)
     parts = []
     for s in touches:
@@ -274,13 +359,15 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
         ws = np.array(ws) / np.maximum(np.sum(ws, axis=0), 1e-12)
         xs = np.full((len(c), s_max), np.nan)
         xs[:, :s] = P[c, 0]
-        U = _expected_factor(Us, ws) if len(Us) > 1 else Us[0]
-        parts.append((yh[place[first]], xs, np.full(len(c), s), U))
+        U = _expected_factor(Us, ws) if len(Us) > 1 else Us[0] * np.sqrt(ws[0])[:, None, None]
+        parts.append((yh[place[first]], xs, np.full(len(c), s), U,
+                      None if sight_x is None else sight_x[first]))
     r = max(p[3].shape[2] for p in parts)
     U = np.concatenate([np.pad(p[3], ((0, 0), (0, 0), (0, r - p[3].shape[2]))) for p in parts])
     where = np.concatenate([p[0] for p in parts])
     return Steps(where[:, 0], where[:, 1], np.concatenate([p[1] for p in parts]),
-                 np.concatenate([p[2] for p in parts]), U, x_seen)
+                 np.concatenate([p[2] for p in parts]), U, x_seen,
+                 None if sight_x is None else np.concatenate([p[4] for p in parts]))
 
 
 def _bounds_after(JS, U, Minv, C, chunk: int = 64):
@@ -330,9 +417,7 @@ def plan(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray, n_steps: int,
     several = np.flatnonzero(steps.n_touches >= 2)
     for i in range(n_steps):
         if i in several_touches_at and len(several):
-            sub = Steps(steps.y_mm[several], steps.height_mm[several], steps.touch_x_mm[several],
-                        steps.n_touches[several], steps.U[several], steps.x_seen_mm)
-            j, after = choose_step(wmap, sub, Sigma, score)
+            j, after = choose_step(wmap, steps.subset(several), Sigma, score)
             k = int(several[j])
         else:
             k, after = choose_step(wmap, steps, Sigma, score)

@@ -69,7 +69,10 @@ function show(s) {
   } else {
     t += "<b id='status'>next</b>: place target <b>" + s.next_target + "</b> at belt y <b>"
       + a.place.y_belt_mm.toFixed(0) + " mm</b> on the <b>" + a.place.height_mm.toFixed(0)
-      + " mm</b> block, upstream of the camera; touch it at belt x <b id='touchx'>"
+      + " mm</b> block, upstream of the camera; "
+      + (a.sight_x_belt_mm ? "record a sighting (pixel and encoder) when it is at belt x <b id='sightx'>"
+         + a.sight_x_belt_mm.map(x => x.toFixed(0)).join(", ") + "</b> mm (±20 mm), then " : "")
+      + "touch it at belt x <b id='touchx'>"
       + a.touch_x_belt_mm.map(x => x.toFixed(0)).join(", ") + "</b> mm (±20 mm). Expected bound after: "
       + a.expected_worst_u95_mm.toFixed(3) + " mm.";
   }
@@ -79,8 +82,10 @@ function show(s) {
   const p = document.getElementById("progress");
   if (s.in_progress) {
     p.hidden = false;
-    p.textContent = "in progress: target " + s.in_progress.target + ", still to touch at belt x "
-      + s.in_progress.touch_x_belt_mm.map(x => x.toFixed(0)).join(", ") + " mm";
+    const g = s.in_progress, mm = (xs) => xs.map(x => x.toFixed(0)).join(", ") + " mm";
+    p.textContent = "in progress: target " + g.target
+      + (g.sight_x_belt_mm.length ? ", still to sight at belt x " + mm(g.sight_x_belt_mm) : "")
+      + ", still to touch at belt x " + mm(g.touch_x_belt_mm);
   } else { p.hidden = true; }
   const figs = [["belt", "/plot/belt.svg"], ["map", "/plot/map.png"], ["history", "/plot/history.svg"]];
   for (const [id, path] of figs)

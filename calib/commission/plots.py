@@ -45,7 +45,7 @@ def _save(fig, fmt: str) -> bytes:
 
 @_one_at_a_time
 def belt_diagram(advice, layout) -> bytes:
-    """SVG: belt band, camera view, workspace at height 0, the next place and touches."""
+    """SVG: belt band, camera view, workspace at height 0, the next place, sightings, touches."""
     from matplotlib.patches import Rectangle
     wmap, doc = advice.wmap, advice.document()
     grid = wmap.grid
@@ -68,6 +68,10 @@ def belt_diagram(advice, layout) -> bytes:
         y = doc["place"]["y_belt_mm"]
         ax.plot([x_cam - 550], [y], "s", ms=10, color="tab:orange", label="place the target")
         ax.text(x_cam - 550, y + 30, f"{doc['place']['height_mm']:.0f} mm block", fontsize=8)
+        sights = doc.get("sight_x_belt_mm") or []
+        if sights:
+            ax.plot(sights, [y] * len(sights), "o", ms=8, mfc="none", mew=2, color="tab:blue",
+                    label="sight here")
         xs = doc["touch_x_belt_mm"]
         ax.plot(xs, [y] * len(xs), "x", ms=12, mew=3, color="tab:red", label="touch here")
         for i, x in enumerate(xs, 1):

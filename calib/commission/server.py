@@ -33,12 +33,13 @@ import ipaddress
 import json
 import logging
 import os
+import signal
 import sys
 import threading
 from pathlib import Path
 
 from calib.errors import InputError
-from calib.layout import DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
+from calib.layout import DEFAULT_SIGHTINGS, DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
 
 log = logging.getLogger(__name__)
 
@@ -58,13 +59,15 @@ def is_loopback(host: str) -> bool:
 class CommissionState:
     """The session on disk, its advice, and the entries made through the page."""
 
-    def __init__(self, path, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM):
+    def __init__(self, path, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM,
+                 sightings: int = DEFAULT_SIGHTINGS):
         from calib.session import _read_json
         self.path = Path(path)
         if self.path.is_dir():
             raise InputError("the page edits a session JSON file, not a CSV directory",
                              source=str(self.path))
         self.tolerance_mm, self.heights_mm = float(tolerance_mm), tuple(heights_mm)
+        self.sightings = int(sightings)
         self.lock = threading.Lock()
         doc, _ = _read_json(self.path)
         self._check(doc)
@@ -83,7 +86,8 @@ class CommissionState:
         """Advice on the current session; the history gets the current worst bound."""
         from calib.commission.advice import advise
         self.session = self._check(self.doc)
-        self.advice = advise(self.session, self.tolerance_mm, self.heights_mm)
+        self.advice = advise(self.session, self.tolerance_mm, self.heights_mm,
+                             sightings=self.sightings)
         n = len(self.session.touches)
         hist = [h for h in self.meta.get("history", []) if h.get("touches") != n]
         hist.append({"touches": n, "worst_u95_mm": self.advice.worst_u95_mm})
@@ -115,15 +119,22 @@ class CommissionState:
                      len(self.doc["observations"]))
 
     def in_progress(self) -> dict | None:
-        """The step of the newest target placed through the page, with touches still to do."""
+        """The step of the newest target placed through the page, with sightings (when the
+        step asked for several) or touches still to do."""
         steps = self.meta.get("steps", {})
-        for target in reversed(self.session.target_ids):
+        s = self.session
+        for target in reversed(s.target_ids):
             if target in steps:
-                k = self.session.target_ids.index(target)
-                done = len(self.session.touches_of(k))
+                k = s.target_ids.index(target)
+                done = len(s.touches_of(k))
+                seen = int((s.sightings.target == k).sum())
+                sights = steps[target].get("sight_x_belt_mm") or []
+                todo_sight = sights[seen:] if done == 0 else []
                 todo = steps[target].get("touch_x_belt_mm", [])[done:]
-                return {"target": target, "touches_done": done, "touch_x_belt_mm": todo} \
-                    if todo else None
+                if not (todo or todo_sight):
+                    return None
+                return {"target": target, "sightings_done": seen, "sight_x_belt_mm": todo_sight,
+                        "touches_done": done, "touch_x_belt_mm": todo}
         return None
 
     def state(self) -> dict:
@@ -251,6 +262,10 @@ def make_server(state: CommissionState, host: str, port: int, token: str | None,
     return _make(host, port, create_app(state, token, controller), threaded=True)
 
 
+def _interrupt(*_):
+    raise KeyboardInterrupt
+
+
 def serve(args) -> int:
     token = args.token or os.environ.get(TOKEN_ENV) or None
     from calib.commission.cli import parse_heights
@@ -259,7 +274,8 @@ def serve(args) -> int:
                          f"{TOKEN_ENV}", field="--host")
     from calib.commission.design import GeometryError
     try:
-        state = CommissionState(args.session, args.tolerance, parse_heights(args.heights))
+        state = CommissionState(args.session, args.tolerance, parse_heights(args.heights),
+                                getattr(args, "sightings", DEFAULT_SIGHTINGS))
     except GeometryError as exc:
         print(f"sortcal commission serve: {args.session}: {exc}", file=sys.stderr)
         return 3
@@ -271,6 +287,8 @@ def serve(args) -> int:
     url = f"http://{args.host}:{server.server_port}/"
     print(f"sortcal commission: serving {args.session} on {url}"
           + (" (token required)" if token else ""), file=sys.stderr, flush=True)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)     # SIGTERM stops it like Ctrl-C: exit 0
     try:
         server.serve_forever()
     except KeyboardInterrupt:

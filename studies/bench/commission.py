@@ -76,16 +76,17 @@ def goal_met(rec, p95=GOAL_P95_MM, mx=GOAL_MAX_MM) -> bool:
             and rec["heldout_max_mm"] <= mx)
 
 
-def run_advice(seed, max_touches, tolerances, heights, design=None) -> list:
+def run_advice(seed, max_touches, tolerances, heights, design=None,
+               pixel_correlation: float = 0.0) -> list:
     """The operator following the advice on cell ``seed``; ``design`` (dict) is passed to
-    :func:`calib.commission.advice.advise` (``score``, ``sighting``, ``touches``)."""
+    :func:`calib.commission.advice.advise` (``score``, ``sighting``, ``sightings``)."""
     from calib.commission.advice import advise
     from calib.session import session_from_dict
     from studies.cell import make_cell
     from studies.operator import Operator
 
     cell = make_cell(seed=seed)
-    op = Operator(cell, seed)
+    op = Operator(cell, seed, pixel_correlation=pixel_correlation)
     history = []
     for _ in range(3 * max_touches):                  # steps (a step can fail to touch)
         t0 = time.perf_counter()
@@ -99,8 +100,9 @@ def run_advice(seed, max_touches, tolerances, heights, design=None) -> list:
         if a.status == "done":     # the tool is done; go on only to find the held-out goal
             a = advise(session_from_dict(op.doc), tolerance_mm=1e-3, heights_mm=heights,
                        **(design or {}))
-        rec["step"] = {**a.place, "touch_x_belt_mm": a.touch_x_belt_mm}
-        op.step(a.place["y_belt_mm"], a.place["height_mm"], a.touch_x_belt_mm)
+        rec["step"] = {**a.place, "sight_x_belt_mm": a.sight_x_belt_mm,
+                       "touch_x_belt_mm": a.touch_x_belt_mm}
+        op.step(a.place["y_belt_mm"], a.place["height_mm"], a.touch_x_belt_mm, a.sight_x_belt_mm)
     return history
 
 
@@ -144,11 +146,14 @@ def run_cell(job) -> dict:
     """All three strategies on one cell; a strategy that fails is recorded with its error."""
     seed, opts = job
     runs = {"advice": lambda: run_advice(seed, opts["max_touches"], opts["tolerances"],
-                                         opts["heights"], opts.get("design")),
+                                         opts["heights"], opts.get("design"),
+                                         opts.get("pixel_correlation", 0.0)),
             "random": lambda: run_random(seed, opts["random_touches"], opts["heights"]),
             "paper": lambda: run_paper(seed)}
     out = {"seed": seed, "errors": {}}
     for name, run in runs.items():
+        if name not in opts.get("strategies", runs):
+            continue
         try:
             out[name] = run()
         except Exception as exc:                      # noqa: BLE001 — counted in the summary
@@ -177,12 +182,16 @@ def summarize(all_rows, tolerances) -> dict:
     if not rows:
         raise RuntimeError(f"every cell failed: {[r['errors'] for r in all_rows]}")
     adv = [r["advice"] for r in rows]
-    rnd = [r["random"] for r in rows]
     out = {"cells": len(rows), "cells_failed": {str(r["seed"]): r["errors"] for r in all_rows
                                                 if r["errors"]}}
-    for name, hs in (("advice", adv), ("random", rnd)):
+    for name in ("advice", "random"):
+        if name not in rows[0]:
+            continue
+        hs = [r[name] for r in rows]
         t = _touches_to_goal(hs)
         out[name] = {"touches_to_goal_median": _median(t),
+                     "touches_to_goal_per_seed": {str(r["seed"]): (None if np.isinf(v) else int(v))
+                                                  for r, v in zip(rows, t, strict=True)},
                      "cells_reaching_goal": int(np.isfinite(t).sum()),
                      "touches_to_goal_p90": float(np.percentile(t, 90))}
         for n in (20, 40, 55):
@@ -208,6 +217,8 @@ def summarize(all_rows, tolerances) -> dict:
                           "heldout_max_median_mm": _median([r["heldout_max_mm"] for r in at])}
     out["advice"]["done"] = honest
     out["advice"]["advise_s_max"] = float(max(r["advise_s"] for h in adv for r in h))
+    if "paper" not in rows[0]:
+        return out
     pp = [r["paper"] for r in rows]
     ok = [p["paper"] for p in pp if "heldout_max_mm" in p["paper"]]
     out["paper"] = {"touches": _median([p["touches"] for p in pp]),
@@ -220,42 +231,54 @@ def summarize(all_rows, tolerances) -> dict:
     return out
 
 
-def timing(n_touches: int = 40, repeats: int = 3) -> dict:
-    """Wall time of ``sortcal commission next`` (a fresh process) on a 40-touch session."""
+def timing(n_touches: int = 40, repeats: int = 3, sightings: int | None = None) -> dict:
+    """Wall and CPU time of ``sortcal commission next [--sightings K]`` (a fresh process) on a
+    40-touch session whose targets were sighted K times."""
+    from calib.layout import DEFAULT_SIGHTINGS
     from studies.cell import make_cell
-    cell = make_cell(seed=7, n_targets=n_touches // 2, n_touches=n_touches)
-    walls = []
+    k = DEFAULT_SIGHTINGS if sightings is None else sightings
+    cell = make_cell(seed=7, n_targets=n_touches // 2, n_touches=n_touches, sightings_per_target=k)
+    walls, cpus = [], []
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "session.json")
         with open(path, "w") as fh:
             json.dump(cell.session, fh)
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), os.times()
             p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", path,
-                                "--json"], capture_output=True, text=True)
+                                "--json", "--sightings", str(k)], capture_output=True, text=True)
             walls.append(time.perf_counter() - t0)
+            c1 = os.times()
+            cpus.append((c1.children_user - c0.children_user) + (c1.children_system - c0.children_system))
             if p.returncode != 0:
                 raise RuntimeError(f"commission next failed: {p.stderr}")
-    return {"touches": n_touches, "wall_s": walls, "max_wall_s": max(walls),
-            "load_average": os.getloadavg()[0]}
+    return {"touches": n_touches, "sightings_per_target": k, "wall_s": walls,
+            "max_wall_s": max(walls), "cpu_s": cpus, "load_average": os.getloadavg()[0]}
 
 
 def print_summary(s: dict) -> None:
-    a, r, p = s["advice"], s["random"], s["paper"]
+    a, r, p = s["advice"], s.get("random"), s.get("paper")
     print(f"{s['cells']} cells, from an empty session; held-out goal p95 ≤ {GOAL_P95_MM} mm "
           f"and max ≤ {GOAL_MAX_MM} mm (heights 0–150 mm)")
     print(f"{'':8s} {'touches to goal (median)':>26s} {'cells reaching':>15s} "
           f"{'p95 @20':>8s} {'max @20':>8s} {'max @55':>8s}")
     for name, d in (("advice", a), ("random", r)):
+        if d is None:
+            continue
+
         def at(n, key, d=d):
             v = d.get(f"at_{n}_touches", {}).get(key)
             return f"{v:8.3f}" if v is not None else f"{'–':>8s}"
         print(f"{name:8s} {d['touches_to_goal_median']:>26} {d['cells_reaching_goal']:>15d} "
               f"{at(20, 'heldout_p95_median_mm')} {at(20, 'heldout_max_median_mm')} "
               f"{at(55, 'heldout_max_median_mm')}")
-    print(f"paper    {p['touches']} touches: paper method p95 {p['paper_heldout_p95_median_mm']}, "
-          f"max {p['paper_heldout_max_median_mm']} mm; joint on the same data p95 "
-          f"{p['joint_heldout_p95_median_mm']}, max {p['joint_heldout_max_median_mm']} mm")
+    if p is not None:
+        print(f"paper    {p['touches']} touches: paper method p95 {p['paper_heldout_p95_median_mm']}, "
+              f"max {p['paper_heldout_max_median_mm']} mm; joint on the same data p95 "
+              f"{p['joint_heldout_p95_median_mm']}, max {p['joint_heldout_max_median_mm']} mm")
+    per_seed = a["touches_to_goal_per_seed"]
+    print("advice touches to goal per seed: "
+          + " ".join("–" if v is None else str(v) for v in per_seed.values()))
     for T, d in a["done"].items():
         print(f"done at T = {T} mm: {d['cells_done']} cells, held-out max ≤ T on "
               f"{d['share_heldout_max_within']} of them (goal ≥ 0.9), median touches "
@@ -277,6 +300,13 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--score", default=None, help="step score of the advice (default: the tool's)")
     ap.add_argument("--sighting", default=None, help="'centre' or 'view' (default: the tool's)")
+    ap.add_argument("--sightings", type=int, default=None,
+                    help="sightings per target the advice asks for (default: the tool's)")
+    ap.add_argument("--pixel-correlation", type=float, default=0.0, metavar="RHO",
+                    help="the simulated camera's pixel errors correlated by RHO between one "
+                         "target's sightings (the fit assumes 0)")
+    ap.add_argument("--strategies", default="advice,random,paper",
+                    help="which of advice, random, paper to run (comma list)")
     ap.add_argument("--timing", action="store_true", help="also time `commission next` at 40 touches")
     ap.add_argument("--json", help="write the figures and histories to this file")
     a = ap.parse_args(argv)
@@ -284,21 +314,30 @@ def main(argv=None) -> int:
     opts = {"max_touches": a.max_touches, "random_touches": a.random_touches,
             "tolerances": [float(v) for v in a.tolerances.split(",")],
             "heights": [float(v) for v in a.heights.split(",")],
-            "design": {k: v for k, v in (("score", a.score), ("sighting", a.sighting)) if v}}
+            "design": {k: v for k, v in (("score", a.score), ("sighting", a.sighting),
+                                         ("sightings", a.sightings)) if v},
+            "pixel_correlation": a.pixel_correlation,
+            "strategies": [v for v in a.strategies.split(",") if v]}
+    if "advice" not in opts["strategies"]:
+        ap.error("--strategies must include advice")
     t0 = time.perf_counter()
     jobs = [(s, opts) for s in range(a.first_seed, a.first_seed + a.seeds)]
     rows = _map(run_cell, jobs, a.workers, "commissioning cells")
     summary = summarize(rows, opts["tolerances"])
     from calib.commission.design import SIGHTING, STEP_SCORE
-    summary["design"] = {"score": STEP_SCORE, "sighting": SIGHTING, **opts["design"]}
+    from calib.layout import DEFAULT_SIGHTINGS
+    summary["design"] = {"score": STEP_SCORE, "sighting": SIGHTING,
+                         "sightings": DEFAULT_SIGHTINGS, **opts["design"],
+                         "pixel_correlation": a.pixel_correlation}
     summary["seconds"] = time.perf_counter() - t0
     summary["load_average"] = os.getloadavg()[0]
     if a.timing:
-        summary["timing"] = timing()
+        summary["timing"] = timing(sightings=a.sightings)
     print_summary(summary)
     if "timing" in summary:
         t = summary["timing"]
-        print(f"commission next at {t['touches']} touches: max {t['max_wall_s']:.2f} s "
+        print(f"commission next at {t['touches']} touches ({t['sightings_per_target']} sightings "
+              f"per target): max {t['max_wall_s']:.2f} s wall, {max(t['cpu_s']):.2f} s CPU "
               f"(load {t['load_average']:.1f}); goal ≤ 5 s")
     if a.json:
         from calib.atomic import write_json_atomic

@@ -23,6 +23,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
+import functools
 import json
 import logging
 import sys
@@ -32,28 +33,51 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def cell_problem(seed: int, sighting: str) -> dict:
-    """Information factors of the candidate steps and the held-out Jacobians of cell ``seed``."""
+GROUPS = {"robot": "leg", "belt": "belt.", "camera": "camera.", "encoder": "encoder."}
+
+
+@functools.lru_cache(maxsize=4)
+def cell_basis(seed: int):
+    """The joint fit's basis of a large session on cell ``seed``, its map and held-out rows."""
     from calib.commission.advice import fit_basis
-    from calib.commission.design import Layout, candidate_steps, workspace_map
-    from calib.params import Priors
+    from calib.commission.design import Layout, workspace_map
     from calib.predict import SightingRows
     from calib.session import session_from_dict
-    from calib.uncertainty.gridmap import error_jacobian, sighting_covariance
     from studies.cell import make_cell
 
     cell = make_cell(seed=seed, n_targets=60, n_touches=150)
     basis = fit_basis(session_from_dict(cell.session))
-    wmap = workspace_map(basis, Layout())
-    steps = candidate_steps(basis, wmap, Layout(), sighting=sighting)
+    return basis, workspace_map(basis, Layout()), SightingRows.from_dicts(cell.sightings_rows())
+
+
+def cell_problem(seed: int, sighting: str = "view", sightings: int = 1, correlation: float = 0.0,
+                 touch_scale: float = 1.0, pixel_scale: float = 1.0, known: str = "") -> dict:
+    """Information factors of the candidate steps and the held-out Jacobians of cell ``seed``.
+
+    ``sightings`` per target spread over the view, their pixel errors correlated by
+    ``correlation``; pendant and pixel noise scaled by ``touch_scale``, ``pixel_scale`` (the
+    held-out sightings' too); ``known`` a parameter group (:data:`GROUPS`) taken as exact."""
+    from dataclasses import replace
+
+    from calib.commission.design import Layout, candidate_steps
+    from calib.params import Priors
+    from calib.uncertainty.gridmap import error_jacobian, sighting_covariance
+
+    basis, wmap, rows = cell_basis(seed)
+    noise = replace(basis.noise, touch_mm=basis.noise.touch_mm * touch_scale,
+                    pixel_px=basis.noise.pixel_px * pixel_scale)
+    steps = candidate_steps(replace(basis, noise=noise), wmap, Layout(), sighting=sighting,
+                            sightings=sightings, pixel_correlation=correlation)
     prior = Priors().sigma()
-    rows = SightingRows.from_dicts(cell.sightings_rows())
     J = error_jacobian(basis.calibration, rows)
-    Cs = sighting_covariance(basis.calibration, rows)
+    Cs = sighting_covariance(basis.calibration, rows) * pixel_scale ** 2
     ok = np.isfinite(J).all(axis=(1, 2))
+    P0 = np.diag([prior[n] ** -2 if n in prior else 1e-8 for n in basis.names])
+    if known:
+        exact = [i for i, n in enumerate(basis.names) if n.startswith(GROUPS[known])]
+        P0[exact, exact] = 1e12
     return {"U": steps.U * np.sqrt(basis.scale2), "s": steps.n_touches.astype(float),
-            "P0": np.diag([prior[n] ** -2 if n in prior else 1e-8 for n in basis.names]),
-            "J": J[ok], "Cs": Cs[ok]}
+            "P0": P0, "J": J[ok], "Cs": Cs[ok]}
 
 
 def best_covariance(p: dict, n_touches: float, iterations: int = 300) -> np.ndarray:
@@ -95,14 +119,35 @@ def main(argv=None) -> int:
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--touches", default="12,16,20,24,28")
-    ap.add_argument("--sighting", default="view", choices=("centre", "view"))
+    ap.add_argument("--sighting", default="view", choices=("centre", "view"),
+                    help="where the one sighting of a target is credited (with --sightings 1)")
+    ap.add_argument("--sightings", default="1",
+                    help="sightings per target, spread over the view (comma list)")
+    ap.add_argument("--correlation", default="0",
+                    help="correlation of one target's sightings' pixel errors (comma list)")
+    ap.add_argument("--known", default="", help="parameter groups taken as exact, one run each "
+                    f"(comma list of {', '.join(GROUPS)})")
+    ap.add_argument("--touch-scale", type=float, default=1.0, help="pendant noise × this")
+    ap.add_argument("--pixel-scale", type=float, default=1.0, help="pixel noise × this")
     a = ap.parse_args(argv)
+    known = [""] + [k for k in a.known.split(",") if k]
     for seed in (int(v) for v in a.seeds.split(",")):
-        p = cell_problem(seed, a.sighting)
-        for n in (float(v) for v in a.touches.split(",")):
-            out = goal_chance(p, best_covariance(p, n), seed=seed)
-            print(json.dumps({"seed": seed, "sighting": a.sighting, "touches": n,
-                              **{k: round(v, 4) for k, v in out.items()}}), flush=True)
+        for k_sight in (int(v) for v in a.sightings.split(",")):
+            for rho in (float(v) for v in a.correlation.split(",")):
+                if k_sight == 1 and rho:
+                    continue
+                for group in known:
+                    p = cell_problem(seed, a.sighting, k_sight, rho, a.touch_scale,
+                                     a.pixel_scale, group)
+                    for n in (float(v) for v in a.touches.split(",")):
+                        out = goal_chance(p, best_covariance(p, n), seed=seed)
+                        print(json.dumps({"seed": seed, "sighting": a.sighting if k_sight == 1
+                                          else "spread", "sightings": k_sight,
+                                          "correlation": rho, "known": group or None,
+                                          "touch_scale": a.touch_scale,
+                                          "pixel_scale": a.pixel_scale, "touches": n,
+                                          **{k: round(v, 4) for k, v in out.items()}}),
+                              flush=True)
     return 0
 
 
