@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 
 GAUGE_BLOCKS_MM = (0.0, 50.0, 100.0, 150.0)     # heights of the gauge blocks a target sits on
 DEFAULT_TOLERANCE_MM = 0.6     # commissioning is done when the worst 95 % bound is within this (§11)
-DEFAULT_SIGHTINGS = 1          # sightings per target the advice asks for, spread over the view (§11)
+DEFAULT_SIGHTINGS = 3          # sightings per target the advice asks for, spread over the view (§11)
 
 
 @dataclass(frozen=True)

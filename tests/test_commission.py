@@ -34,7 +34,8 @@ def test_advice_from_an_empty_session_follows_spec_11(cell, tmp_path):
                         "--json", "--heights", "0,150"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     doc = json.loads(p.stdout)
-    assert set(doc) == SPEC_KEYS
+    assert set(doc) == SPEC_KEYS | {"sight_x_belt_mm"}     # the default asks for 3 sightings
+    assert len(doc["sight_x_belt_mm"]) == 3
     assert doc["format"] == "sortcal-advice/1" and doc["status"] == "continue"
     assert doc["worst_u95_mm"] is None                     # nothing to fit yet
     assert doc["place"]["height_mm"] in (0.0, 150.0)       # only the blocks given
@@ -143,8 +144,6 @@ def test_benchmark_done_is_honest_and_advice_beats_random(commission_benchmark):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="goal missed: median 24 touches on 25 cells "
-                          "(docs/bench-commissioning.md)", strict=False)
 def test_benchmark_median_touches_to_goal_at_most_20(commission_benchmark):
     assert commission_benchmark["advice"]["touches_to_goal_median"] <= 20
 
@@ -183,3 +182,97 @@ def test_expected_information_over_the_view_is_exact_when_its_rank_allows():
     U = _expected_factor(Us, ws)
     want = sum(w[:, None, None] * (u @ np.swapaxes(u, 1, 2)) for u, w in zip(Us, ws, strict=True))
     np.testing.assert_allclose(U @ np.swapaxes(U, 1, 2), want, atol=1e-10)
+
+
+# --- several sightings per target (docs/spec.md §11 sight_x_belt_mm) ---------------------
+def test_advice_spreads_several_sightings_over_the_view_and_one_keeps_spec_11(cell, tmp_path):
+    from calib.commission.advice import advise
+    from calib.commission.design import Layout, nominal_calibration
+    from calib.errors import InputError
+    empty = session_from_dict(_empty(cell))
+    one = advise(empty, sightings=1).document()
+    assert set(one) == SPEC_KEYS                           # old readers see SPEC §11 only
+    doc = advise(empty, sightings=3).document()
+    assert set(doc) == SPEC_KEYS | {"sight_x_belt_mm"}
+    sx, tx = doc["sight_x_belt_mm"], doc["touch_x_belt_mm"]
+    assert len(sx) == 3 and sx == sorted(sx) and sx[-1] - sx[0] >= 400.0   # across the view
+    assert max(sx) < min(tx)                                # sighted before it is touched
+    cal = nominal_calibration(empty, Layout())             # the layout's camera sees them all
+    y, h = doc["place"]["y_belt_mm"], doc["place"]["height_mm"]
+    pts = np.array([[x, y, h] for x in sx])
+    C = np.asarray(cal.camera_to_belt)
+    uv = cal.camera.project((pts - C[:3, 3]) @ C[:3, :3])
+    assert np.all(cal.camera.in_image(uv, 40.0))
+    for bad in (0, 10, 2.5, True):
+        with pytest.raises(InputError, match="sightings"):
+            advise(empty, sightings=bad)
+    path = tmp_path / "empty.json"
+    path.write_text(json.dumps(_empty(cell)))
+    p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", str(path),
+                        "--sightings", "0"], capture_output=True, text=True)
+    assert p.returncode == 2 and "sightings" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", str(path),
+                        "--sightings", "3"], capture_output=True, text=True)
+    assert p.returncode == 0 and "record a sighting when it is at belt x" in p.stdout
+
+
+def test_more_sightings_only_add_information(cell):
+    """Three sightings spread over the view are the two at its ends plus one between: each
+    step's information with three is at least that with two (Loewner order), and more."""
+    from calib.commission.advice import fit_basis
+    from calib.commission.design import Layout, candidate_steps, workspace_map
+    basis = fit_basis(session_from_dict(cell.session))
+    wmap = workspace_map(basis, Layout())
+    one = candidate_steps(basis, wmap, Layout(), touches=(1,))
+    two = candidate_steps(basis, wmap, Layout(), touches=(1,), sightings=2)
+    three = candidate_steps(basis, wmap, Layout(), touches=(1,), sightings=3)
+    assert one.sight_x_mm is None and three.sight_x_mm.shape == (len(three.U), 3)
+    np.testing.assert_allclose(three.sight_x_mm[:, [0, 2]], two.sight_x_mm)
+    np.testing.assert_allclose(three.sight_x_mm[:, 1], three.x_seen_mm, atol=20.0)
+    np.testing.assert_array_equal(one.touch_x_mm, three.touch_x_mm)
+    info = [st.U @ np.swapaxes(st.U, 1, 2) for st in (two, three)]
+    lam = np.linalg.eigvalsh(info[1] - info[0])
+    scale = np.linalg.eigvalsh(info[0])[:, -1]
+    assert np.all(lam[:, 0] >= -1e-6 * scale)
+    assert np.all(lam[:, -1] > 1e-3 * scale)               # and the third adds some
+
+
+def test_correlated_whitening_whitens_the_correlated_errors():
+    from calib.commission.design import _correlated_whitening
+    W = _correlated_whitening(3, 2, 0.6)
+    R = np.kron(0.4 * np.eye(3) + 0.6 * np.ones((3, 3)), np.eye(2))
+    np.testing.assert_allclose(W @ R @ W.T, np.eye(6), atol=1e-12)
+
+
+def test_operator_records_the_advised_sightings_and_the_reader_takes_them(cell):
+    from studies.operator import Operator
+    op = Operator(cell, seed=2, pixel_correlation=0.5)
+    sx = [-1750.0, -1500.0, -1250.0]
+    assert op.step(200.0, 50.0, [0.0, 300.0], sx) == 2
+    obs = op.doc["observations"]
+    sights = [o for o in obs if o["type"] == "sight"]
+    assert [o["type"] for o in obs] == ["sight"] * 3 + ["touch"] * 2
+    enc = np.array([o["encoder"] for o in obs], np.int64)
+    f = cell.encoder_scale_mm_per_count
+    assert np.all(np.diff(enc) > 0)                        # the belt only moves downstream
+    assert np.all(np.abs(np.diff(enc[:3]) * f - 250.0) <= 40.0 + f)   # ±20 mm each
+    u = [o["pixel"][0] for o in sights]
+    assert u == sorted(u) and u[-1] - u[0] > 1500          # camera x along the belt
+    s = session_from_dict(op.doc)
+    assert len(s.sightings) == 3 and set(s.sightings.target.tolist()) == {0}
+    assert not s.duplicates
+    with pytest.raises(ValueError, match="pixel_correlation"):
+        Operator(cell, pixel_correlation=1.0)
+
+
+def test_operator_loop_with_three_sightings_per_target_end_to_end():
+    """The loop with the advice asking for three sightings per target: each target gets them,
+    the joint fit uses them, and the held-out error (truth) is within the bound."""
+    from studies.bench.commission import run_advice
+    history = run_advice(11, max_touches=8, tolerances=[0.3], heights=[0, 150],
+                         design={"sightings": 3})
+    steps = [r["step"] for r in history if "step" in r]
+    assert all(len(st["sight_x_belt_mm"]) == 3 for st in steps)
+    fitted = [r for r in history if r["worst_u95_mm"] is not None]
+    assert fitted and fitted[-1]["worst_u95_mm"] < fitted[0]["worst_u95_mm"]
+    assert history[-1]["heldout_max_mm"] <= history[-1]["worst_u95_mm"]

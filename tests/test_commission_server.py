@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import urllib.request
 
 import pytest
 
@@ -61,6 +62,30 @@ def test_a_bad_entry_changes_nothing_and_a_good_one_is_saved_and_resumed(session
     assert cal["format"] == "sortcal-calibration/1"
 
 
+def test_a_step_with_several_sightings_is_followed_on_the_page(session_path):
+    """--sightings 3: the advice says where to sight, the page keeps the sightings still to
+    take and then the touches, and the session reader takes the three sightings of one target."""
+    from calib.commission.server import CommissionState, create_app
+    path, _ = session_path
+    state = CommissionState(path, sightings=3)
+    client = create_app(state).test_client()
+    adv = client.get("/api/state").json["advice"]
+    sx, tx = adv["sight_x_belt_mm"], adv["touch_x_belt_mm"]
+    assert len(sx) == 3 and sx == sorted(sx)
+    camera = state.session.camera
+    for i, (u, enc) in enumerate(((300.0, 5000), (1300.0, 10000), (2300.0, 15000))):
+        r = client.post("/api/sight", json={"target": "C100", "encoder": enc, "height":
+                                            adv["place"]["height_mm"], "pixel": [u, 1000.0]})
+        assert r.status_code == 200, r.json
+        g = r.json["in_progress"]
+        assert g["target"] == "C100" and g["sightings_done"] == i + 1
+        assert g["sight_x_belt_mm"] == sx[i + 1:] and g["touch_x_belt_mm"] == tx
+    assert camera is not None and r.json["sightings"] == len(state.session.sightings)
+    assert int((state.session.sightings.target == state.session.target_ids.index("C100")).sum()) == 3
+    assert "sight_x_belt_mm" in json.loads(path.read_text())["commission"]["steps"]["C100"]
+    assert b"sight here" in client.get("/plot/belt.svg").data
+
+
 def test_token_is_required_off_loopback(session_path, tmp_path):
     from calib.commission.server import CommissionState, create_app, make_server
     from calib.errors import InputError
@@ -108,6 +133,9 @@ def test_page_in_a_real_browser(live_server):
             page = browser.new_page()
             page.goto(url)
             page.wait_for_selector("#status", timeout=60_000)
+            advice = json.loads(urllib.request.urlopen(url + "api/state", timeout=60).read())["advice"]
+            want = ", ".join(f"{x:.0f}" for x in advice["sight_x_belt_mm"])   # default: 3
+            assert page.inner_text("#sightx") == want
             worst_before = page.inner_text("#worst")
             map_before = page.get_attribute("#map", "src")
             counts_before = page.inner_text("#counts")

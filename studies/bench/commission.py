@@ -231,18 +231,37 @@ def summarize(all_rows, tolerances) -> dict:
     return out
 
 
-def timing(n_touches: int = 40, repeats: int = 3, sightings: int | None = None) -> dict:
-    """Wall and CPU time of ``sortcal commission next [--sightings K]`` (a fresh process) on a
-    40-touch session whose targets were sighted K times."""
-    from calib.layout import DEFAULT_SIGHTINGS
+def timing_session(n_touches: int = 40, sightings: int = 1, seed: int = 7) -> dict:
+    """A session of ``n_touches`` touches on cell ``seed``: the operator places targets at
+    random (1–3 touches each), each sighted ``sightings`` times spread over the view."""
+    from calib.commission.design import Layout
+    from calib.layout import GAUGE_BLOCKS_MM
     from studies.cell import make_cell
+    from studies.operator import Operator
+    cell = make_cell(seed=seed)
+    op = Operator(cell, seed)
+    x_cam = float(cell.camera_to_belt[0, 3])
+    sights = None if sightings == 1 else list(x_cam + np.linspace(-240.0, 240.0, sightings))
+    while op.n_touches < n_touches:
+        y = float(op.rng.uniform(*Layout().y_range()))
+        h = float(op.rng.choice(GAUGE_BLOCKS_MM))
+        lo, hi = op.reach_span(y, h)
+        n = min(int(op.rng.integers(1, 4)), n_touches - op.n_touches)
+        op.step(y, h, np.sort(op.rng.uniform(lo, hi, n)), sights)
+    return op.doc
+
+
+def timing(n_touches: int = 40, repeats: int = 3, sightings: int | None = None) -> dict:
+    """Wall and CPU time of ``sortcal commission next --sightings K`` (a fresh process) on a
+    40-touch session (:func:`timing_session`) whose targets were sighted K times."""
+    from calib.layout import DEFAULT_SIGHTINGS
     k = DEFAULT_SIGHTINGS if sightings is None else sightings
-    cell = make_cell(seed=7, n_targets=n_touches // 2, n_touches=n_touches, sightings_per_target=k)
+    doc = timing_session(n_touches, k)
     walls, cpus = [], []
     with tempfile.TemporaryDirectory() as d:
         path = os.path.join(d, "session.json")
         with open(path, "w") as fh:
-            json.dump(cell.session, fh)
+            json.dump(doc, fh)
         for _ in range(repeats):
             t0, c0 = time.perf_counter(), os.times()
             p = subprocess.run([sys.executable, "-m", "calib.cli", "commission", "next", path,
