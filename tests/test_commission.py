@@ -191,7 +191,7 @@ def test_advice_spreads_several_sightings_over_the_view_and_one_keeps_spec_11(ce
     from calib.errors import InputError
     empty = session_from_dict(_empty(cell))
     one = advise(empty, sightings=1).document()
-    assert set(one) == SPEC_KEYS                           # old readers see SPEC §11 only
+    assert set(one) == SPEC_KEYS                           # old readers see the shared keys only
     doc = advise(empty, sightings=3).document()
     assert set(doc) == SPEC_KEYS | {"sight_x_belt_mm"}
     sx, tx = doc["sight_x_belt_mm"], doc["touch_x_belt_mm"]

@@ -67,7 +67,8 @@ def _common(p) -> None:
                    help="gauge blocks available, mm, comma-separated (default %(default)s)")
     p.add_argument("--sightings", type=int, default=DEFAULT_SIGHTINGS, metavar="N",
                    help="sightings per new target, spread over the camera's view (1–9; default "
-                        "%(default)s; 1: one sighting anywhere in the view, as SPEC §11)")
+                        "%(default)s; 1: one anywhere in the view, no sight_x_belt_mm; "
+                        "docs/spec.md §11)")
 
 
 def format_advice(doc: dict) -> str:

@@ -12,6 +12,10 @@ mean of ``Jᵀ J`` over the cell's 200 held-out sightings. For that best covaria
 draws of the estimate's error and of the held-out sightings' pixel noise give the chance that
 one fit with N touches meets the goal. ``--sighting view`` credits each target with the
 information of a sighting anywhere along the view (the operator's), which is optimistic.
+``--sightings K`` (K ≥ 2) gives each target K sightings spread over the view as the advice
+asks for them, ``--correlation ρ`` makes a share ρ of their pixel error variance common to
+one target's sightings; ``--known GROUP`` takes a parameter group as exact and
+``--touch-scale`` / ``--pixel-scale`` scale the noise: what limits the bound.
 
 Output: one JSON line per cell and N: the mean-square error (mm²), ``P_goal`` and the median
 held-out p95 / max (mm) of the draws.
