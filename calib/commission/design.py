@@ -1,7 +1,8 @@
 """Candidate steps and the choice of the next one.
 
 A **step** puts one new target on the belt at belt y and on a gauge block of height h,
-upstream of the camera; the belt carries it through the view (one sighting) and into the
+upstream of the camera; the belt carries it through the view (one sighting, or K spread over
+the view: :func:`sight_offsets_mm`, docs/spec.md §11 ``sight_x_belt_mm``) and into the
 workspace, where the belt is stopped at 1–3 belt x positions (increasing: the belt only
 carries it downstream) and the target touched each time.
 
