@@ -26,7 +26,27 @@ from collections import deque
 log = logging.getLogger(__name__)
 
 
-class ControllerEncoder:
+class _Readings:
+    """What both reading modes share: using a reading (extrapolated from its instant to the
+    planning instant at the belt speed) and failing once per episode, counted and logged."""
+
+    def _use(self, r, t_s, t_reading, speed_mm_s, what):
+        if self._bad is not None:
+            log.info("%s again (after %s)", what, self._bad)
+            self._bad = None
+        self.counts["used"] += 1
+        self.last = r
+        return self.wrap(int(r["encoder"]) + int(round((t_s - t_reading) * speed_mm_s / self.f)))
+
+    def _fail(self, kind, why):
+        self.counts[kind] += 1
+        if self._bad != kind:
+            log.warning("%s: not planning until a reading comes", why)
+            self._bad = kind
+        return None
+
+
+class ControllerEncoder(_Readings):
     """Readings of the controller's encoder at the sorter's line time. ``now``: callable →
     the sorter's line clock now (s); ``mm_per_count``, ``wrap``: the encoder's scale and the
     raw counter's wrap (callable)."""
@@ -78,22 +98,10 @@ class ControllerEncoder:
         if abs(age) > self.max_age_s:
             return self._fail("stale", f"controller's encoder reading is {age * 1e3:.0f} ms old when it "
                                        f"arrives (more than {self.max_age_s * 1e3:.0f} ms)")
-        if self._bad is not None:
-            log.info("encoder readings from the controller again (after %s)", self._bad)
-            self._bad = None
-        self.counts["used"] += 1
-        self.last = r
-        return self.wrap(int(r["encoder"]) + int(round((t_s - t_reading) * speed_mm_s / self.f)))
-
-    def _fail(self, kind, why):
-        self.counts[kind] += 1
-        if self._bad != kind:
-            log.warning("%s: not planning until a reading comes", why)
-            self._bad = kind
-        return None
+        return self._use(r, t_s, t_reading, speed_mm_s, "encoder readings from the controller")
 
 
-class PushedEncoder:
+class PushedEncoder(_Readings):
     """Readings the controller pushes (``sortcal run --encoder pushed``, spec §12.6), kept as
     they arrive, and turned into the reading at a planning instant without asking:
 
@@ -184,16 +192,4 @@ class PushedEncoder:
         if age > self.max_age_s:
             return self._fail("stale", f"the controller's latest pushed reading is {age * 1e3:.0f} ms old "
                                        f"(more than {self.max_age_s * 1e3:.0f} ms)")
-        if self._bad is not None:
-            log.info("pushed encoder readings from the controller again (after %s)", self._bad)
-            self._bad = None
-        self.counts["used"] += 1
-        self.last = r
-        return self.wrap(int(r["encoder"]) + int(round((t_s - t_reading) * speed_mm_s / self.f)))
-
-    def _fail(self, kind, why):
-        self.counts[kind] += 1
-        if self._bad != kind:
-            log.warning("%s: not planning until a reading comes", why)
-            self._bad = kind
-        return None
+        return self._use(r, t_s, t_reading, speed_mm_s, "pushed encoder readings from the controller")
