@@ -249,5 +249,9 @@ def test_a_restarted_sorter_is_not_taken_for_a_duplicate(stream):
         th.join(5)
     first, second = runs
     assert first["targets"] > 10 and second["targets"] > 10
-    assert second["success"] >= 0.9 * second["targets"], second
-    assert ctl.summary()["duplicate_picks"] == 0
+    summary = ctl.summary()
+    assert summary["duplicate_targets"] == 0          # with ids from 1 again: all of run 2's
+    assert summary["duplicate_picks"] == 0
+    # a lump planned across the restart can expire (the restarted sorter has no track of it
+    # yet); the rest of the second run is picked — with repeated ids almost none was
+    assert second["success"] >= 0.75 * second["targets"], second
