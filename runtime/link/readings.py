@@ -38,6 +38,18 @@ class _Readings:
         self.last = r
         return self.wrap(int(r["encoder"]) + int(round((t_s - t_reading) * speed_mm_s / self.f)))
 
+    def _boot_changed(self, r) -> bool:
+        """True on a new boot id: the controller's clock restarted, so the clock offset is
+        estimated afresh (counted and logged, except for the first boot seen)."""
+        if r["boot"] == self._boot:
+            return False
+        if self._boot is not None:
+            self.counts["clock_resets"] += 1
+            log.info("controller clock restarted (boot %s): offset estimated afresh", r["boot"])
+        self._boot = r["boot"]
+        self._pairs.clear()
+        return True
+
     def _fail(self, kind, why):
         self.counts[kind] += 1
         if self._bad != kind:
@@ -86,12 +98,7 @@ class ControllerEncoder(_Readings):
             return self._fail("missing", "no encoder reading from the controller (link down or no answer "
                                          f"within {self.timeout_s:.2f} s)")
         t_back = self.now()
-        if r["boot"] != self._boot:
-            if self._boot is not None:
-                self.counts["clock_resets"] += 1
-                log.info("controller clock restarted (boot %s): offset estimated afresh", r["boot"])
-            self._boot = r["boot"]
-            self._pairs.clear()
+        self._boot_changed(r)
         self._pairs.append((0.5 * (t_back - t_sent), float(r["t_ctl"]) - 0.5 * (t_sent + t_back)))
         t_reading = self.line_time(r["t_ctl"])
         age = t_back - t_reading
@@ -141,13 +148,8 @@ class PushedEncoder(_Readings):
         t_rx = self.now()
         with self._cond:
             self.counts["pushes"] += 1
-            if r["boot"] != self._boot:
-                if self._boot is not None:
-                    self.counts["clock_resets"] += 1
-                    log.info("controller clock restarted (boot %s): offset estimated afresh", r["boot"])
-                self._boot = r["boot"]
-                self._pairs.clear()
-            elif self._latest is not None and r["t_ctl"] < self._latest["t_ctl"]:
+            if not self._boot_changed(r) and self._latest is not None \
+                    and r["t_ctl"] < self._latest["t_ctl"]:
                 return                                    # overtaken by a newer one
             if t_rx is not None:
                 self._pairs.append(float(r["t_ctl"]) - t_rx)
