@@ -110,7 +110,10 @@ def test_a_wrong_calibration_misses(stream):
         link.close()
         stop.set()
         th.join(5)
-    assert st["miss"] == st["targets"] > 20 and st["success"] == 0
+    # never a success; every target misses, or expires when the robot, busy with misses, can
+    # no longer meet it (seen 0–1 times in 43, more often on a loaded machine)
+    assert st["success"] == 0 and st["miss"] > 20
+    assert st["miss"] + st["expired"] == st["targets"] == st["link"]["outcomes"]
 
 
 def _start_controller_cli(args, tmp_path):
