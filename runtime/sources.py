@@ -105,6 +105,7 @@ class ImageDirSource(_Detecting):
         self.dir, self.fps, self.height_mm = directory, float(fps), float(height_mm)
         self.cal = cal
         self.frames = _read_frames_csv(os.path.join(directory, "frames.csv"), cal)
+        self.size = _expected_size(cal)
         self._check_first_image()
 
     def _check_first_image(self):
@@ -123,7 +124,7 @@ class ImageDirSource(_Detecting):
             if img is None:
                 log.warning("cannot read image %s: frame skipped", name)
                 continue
-            if (img.shape[1], img.shape[0]) != (_expected_size(self.cal) or (img.shape[1], img.shape[0])):
+            if self.size is not None and (img.shape[1], img.shape[0]) != self.size:
                 log.warning("image %s is %d×%d px, not the camera's: frame skipped", name,
                             img.shape[1], img.shape[0])
                 continue
