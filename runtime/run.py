@@ -156,9 +156,9 @@ class LineProcess:
 
     def _line_now(self):
         """The line clock now: the wall clock in real time; else the instant being planned."""
-        if self._rt is not None:
-            return self._rt[1] + (time.monotonic() - self._rt[0])
-        return self._t_plan if self._t_plan is not None else self.t
+        if self._rt is None and self._t_plan is not None:
+            return self._t_plan
+        return self._clock_now()
 
     def _clock_now(self):
         """The sorter's line clock now (None before the first frame): the wall clock in real
