@@ -158,15 +158,14 @@ class BeltBackground:
         foreground are left out: a lump's blurred edge is not belt)."""
         import cv2
         k = 2 * guard_cells + 1
-        belt = cv2.dilate(foreground, np.ones((k, k), np.uint8)) == 0
-        cap = 1.0 / self.rate
-        # masked ufuncs rather than boolean indexing: the same figures in a third of the time
-        np.copyto(self.weight, np.minimum(self.weight + 1.0, cap), where=belt)
-        a = np.divide(1.0, self.weight, out=np.zeros_like(self.mean), where=belt)
+        belt = cv2.compare(cv2.dilate(foreground, np.ones((k, k), np.uint8)), 0, cv2.CMP_EQ)
+        # OpenCV's masked copies rather than numpy's where=: the same figures, fewer passes
+        cv2.copyTo(cv2.min(cv2.add(self.weight, 1.0), 1.0 / self.rate), belt, self.weight)
+        a = cv2.copyTo(cv2.divide(1.0, self.weight), belt, np.zeros_like(self.mean))
         d = cv2.subtract(small, self.mean)
         d2 = cv2.multiply(d, d)
-        self.mean += cv2.multiply(a, d)
-        first = belt & (self.weight <= 1.0)            # first sight: no spread to blend with
-        self.var += cv2.multiply(a, cv2.subtract(d2, self.var))
-        np.maximum(self.var, d2, out=self.var, where=first)
+        cv2.add(self.mean, cv2.multiply(a, d), dst=self.mean)
+        first = cv2.bitwise_and(belt, cv2.compare(self.weight, 1.0, cv2.CMP_LE))
+        cv2.add(self.var, cv2.multiply(a, cv2.subtract(d2, self.var)), dst=self.var)
+        cv2.copyTo(cv2.max(self.var, d2), first, self.var)   # first sight: no spread yet
         self.frames += 1

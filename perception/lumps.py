@@ -241,8 +241,26 @@ def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 64
     use = free[cell_rows][:, cols]
     if use.sum() < 100:
         return 2.0
-    dd = d[use].astype(np.float32)
-    return float(1.4826 * np.median(np.abs(dd - np.median(dd))) / np.sqrt(2.0))
+    return float(1.4826 * _mad_of_whole_numbers(d[use]) / np.sqrt(2.0))
+
+
+def _mad_of_whole_numbers(values: np.ndarray) -> np.float32:
+    """``np.median(np.abs(x - np.median(x)))`` of ``x = values.astype(np.float32)`` for
+    whole numbers in −255…255 (grey differences), exactly, from two histograms instead of two
+    sorts: a median is the middle value or the mean of the two middle ones, so doubled it is
+    a whole number."""
+    v = values.astype(np.int32).ravel() + 255
+    middle = ((v.size - 1) // 2, v.size // 2)
+    lo, hi = _ranked(np.bincount(v, minlength=511), middle)
+    lo2, hi2 = _ranked(np.bincount(np.abs(2 * v - (lo + hi))), middle)  # 2 |x − median|
+    return np.float32((lo2 + hi2) / 4.0)
+
+
+def _ranked(counts: np.ndarray, ranks: tuple[int, int]) -> tuple[int, int]:
+    """The values of the given ranks (0 = smallest) of a sample given by its ``counts``
+    per whole value 0, 1, …"""
+    cum = np.cumsum(counts)
+    return tuple(int(np.searchsorted(cum, r, side="right")) for r in ranks)
 
 
 def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
@@ -256,15 +274,33 @@ def close_within(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT,
                               borderValue=0)
     out = cv2.bitwise_or(closed, mask)
-    if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
-        # where a region already reaches the edge (a cut lump), the lump goes on beyond
-        # it: there the outside counts as the region, as it continues
-        rim = mask.copy()
-        rim[1:-1, 1:-1] = 0
-        near = cv2.dilate(rim, kernel, iterations=2)
-        out = cv2.bitwise_or(out, cv2.bitwise_and(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel),
-                                                  near))
+    for side in _EDGES:     # where a region already reaches the edge (a cut lump), it goes
+        if side(mask)[0].any():     # on beyond it: the outside counts as the region there
+            _close_at_edge(side(mask), side(kernel), side(out))
     return out
+
+
+# each edge of an array as the first row of a view (flipped / transposed), so that one
+# function handles all four; applied to a kernel too, it gives the kernel of that view
+_EDGES = (lambda a: a, lambda a: a[::-1], lambda a: a.T, lambda a: a.T[::-1])
+
+
+def _close_at_edge(mask: np.ndarray, kernel: np.ndarray, out: np.ndarray) -> None:
+    """``out`` |= the closing of ``mask`` with the outside left out (OpenCV's default border)
+    where it lies within two ``kernel`` reaches (its dilation twice; odd kernel) of
+    ``mask``'s pixels on the first row, in place. Computed in a strip of four reaches along
+    that row: closing a pixel two reaches deep looks two reaches further, no more."""
+    import cv2
+    reach = 2 * (kernel.shape[0] // 2)
+    depth = min(mask.shape[0], 2 * reach + 1)
+    strip = np.ascontiguousarray(mask[:depth])
+    kernel = np.ascontiguousarray(kernel)
+    rim = np.zeros_like(strip)
+    rim[0] = strip[0]
+    near = cv2.dilate(rim, kernel, iterations=2)
+    extra = cv2.bitwise_and(cv2.morphologyEx(strip, cv2.MORPH_CLOSE, kernel), near)
+    band = min(depth, reach + 1)
+    out[:band] |= extra[:band]
 
 
 def hysteresis(weak: np.ndarray, strong: np.ndarray, reach_cells: int) -> np.ndarray:
