@@ -300,3 +300,62 @@ def test_median_of_whole_numbers_equals_numpy():
         for dtype in (np.float32, np.float64):
             values = rng.integers(0, 256, size).astype(dtype).reshape(-1, 1)
             assert lumps._median_of_whole_numbers(values) == float(np.median(values))
+
+
+def test_belt_noise_mad_equals_numpy_medians():
+    rng = np.random.default_rng(5)
+    for size in [1, 2, 3, 4, 101, 1000, 27001]:
+        for spread in (0.4, 3.0, 60.0):
+            d = np.clip(np.rint(rng.normal(rng.normal(0, 4), spread, size)), -255, 255)
+            d = d.astype(np.int16)
+            x = d.astype(np.float32)
+            ref = np.median(np.abs(x - np.median(x)))
+            got = lumps._mad_of_whole_numbers(d)
+            assert got == ref and got.dtype == ref.dtype
+
+
+def _reference_close_within(mask, kernel):
+    """close_within as first written: the closing at a cut edge over the whole array."""
+    closed = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel, borderType=cv2.BORDER_CONSTANT,
+                              borderValue=0)
+    out = cv2.bitwise_or(closed, mask)
+    if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
+        rim = mask.copy()
+        rim[1:-1, 1:-1] = 0
+        near = cv2.dilate(rim, kernel, iterations=2)
+        out = cv2.bitwise_or(out, cv2.bitwise_and(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel),
+                                                  near))
+    return out
+
+
+def test_closing_at_a_cut_edge_in_strips_equals_the_whole_array():
+    rng = np.random.default_rng(9)
+    kernels = [np.ones((3, 3), np.uint8), np.ones((5, 5), np.uint8),
+               cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)),
+               cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 9))]
+    at_edge = 0
+    for _ in range(300):
+        h, w = (int(v) for v in rng.integers(1, 90, 2))
+        noise = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0),
+                                 float(rng.choice([0.7, 1.5, 3.0])))
+        mask = (noise > rng.uniform(0.4, 0.6)).astype(np.uint8) * 255
+        at_edge += bool(mask[0].any() or mask[-1].any() or mask[:, 0].any()
+                        or mask[:, -1].any())
+        for kernel in kernels:
+            np.testing.assert_array_equal(lumps.close_within(mask, kernel),
+                                          _reference_close_within(mask, kernel))
+    assert at_edge > 200          # most masks reach an edge: the strips are exercised
+
+
+def test_the_ab_comparison_names_every_difference():
+    from studies.bench.lumps_ab import differences
+    one = lumps.Lump(10.0, 20.0, 9000.0, 53.5, False, (1, 2, 3, 4), np.arange(6.0),
+                     np.zeros((5, 2), np.int32))
+    assert differences([one], [copy.deepcopy(one)]) == ([], 0.0)
+    moved = copy.deepcopy(one)
+    moved.u += 1e-6
+    moved.features[2] += 1e-15
+    moved.contour[0, 0] = 1
+    found, worst = differences([one], [moved])
+    assert worst == pytest.approx(1e-6) and len(found) == 3
+    assert differences([one], [])[0] == ["1 lumps against 0"]
