@@ -36,21 +36,22 @@ CENTROID_TOLERANCE_PX = 1e-9
 
 def base_detector(rev: str):
     """(lumps module, background module) of revision ``rev``, imported as ``_base_lumps`` and
-    ``_base_background`` from a temporary directory."""
+    ``_base_background`` (from a temporary directory, removed once they are loaded)."""
     root = Path(__file__).resolve().parents[2]
-    folder = Path(tempfile.mkdtemp(prefix="lumps_ab_"))
     modules = []
-    for name in ("background", "lumps"):
-        text = subprocess.run(["git", "-C", str(root), "show", f"{rev}:perception/{name}.py"],
-                              check=True, capture_output=True, text=True).stdout
-        text = text.replace("from perception.background import", "from _base_background import")
-        path = folder / f"_base_{name}.py"
-        path.write_text(text, encoding="utf-8")
-        spec = importlib.util.spec_from_file_location(f"_base_{name}", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module
-        spec.loader.exec_module(module)
-        modules.append(module)
+    with tempfile.TemporaryDirectory(prefix="lumps_ab_") as folder:
+        for name in ("background", "lumps"):
+            text = subprocess.run(["git", "-C", str(root), "show", f"{rev}:perception/{name}.py"],
+                                  check=True, capture_output=True, text=True).stdout
+            text = text.replace("from perception.background import",
+                                "from _base_background import")
+            path = Path(folder) / f"_base_{name}.py"
+            path.write_text(text, encoding="utf-8")
+            spec = importlib.util.spec_from_file_location(f"_base_{name}", path)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[spec.name] = module
+            spec.loader.exec_module(module)
+            modules.append(module)
     return modules[1], modules[0]
 
 
