@@ -359,3 +359,18 @@ def test_the_ab_comparison_names_every_difference():
     found, worst = differences([one], [moved])
     assert worst == pytest.approx(1e-6) and len(found) == 3
     assert differences([one], [])[0] == ["1 lumps against 0"]
+
+
+def test_reduce_by_4_equals_opencvs_area_average():
+    rng = np.random.default_rng(13)
+    frames = [render_belt_frame(330, 8, appearance=conditions("dark")).image]
+    frames += [rng.integers(0, 256, (int(h), int(w)), dtype=np.uint8)
+               for h, w in rng.integers(1, 160, (200, 2))]
+    frames += [np.full((64, 96), 255, np.uint8), np.zeros((8, 4), np.uint8)]
+    for image in frames:             # H, W divisible by 4 take the fast path, others not
+        h, w = image.shape
+        ref = cv2.resize(image, (max(1, w // 4), max(1, h // 4)),
+                         interpolation=cv2.INTER_AREA).astype(np.float32)
+        got = reduce(image, 4)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, ref)
