@@ -118,6 +118,7 @@ class LineProcess:
         self.q_bin = ScalarIK(cal.nominal)(*(bin_mm or BIN_ROBOT_MM)) or [30.0, 30.0, 30.0]
         self.q_free = list(self.q_bin)            # the robot starts at its bin
         self.t_free = -math.inf
+        self._t_grasp_sent = -math.inf            # planned grasp of the last target sent
         self.picks: dict[int, object] = {}        # message id → the runtime's Pick
         self._next_id = first_target_id()
         self.t = self.enc = None
@@ -127,7 +128,8 @@ class LineProcess:
         self.status_every_s, self.status_out = float(status_every_s), status_out
         self._last_status = time.monotonic()
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
-                       "expired": 0, "cancelled": 0, "refused": 0, "robot_busy": 0}
+                       "expired": 0, "cancelled": 0, "refused": 0, "robot_busy": 0,
+                       "robot_free_early": 0}
         self.sent: dict[int, dict] = {}
         self.send_cpu_ms: list[float] = []
         self._cpu0 = 0.0
@@ -162,16 +164,22 @@ class LineProcess:
 
     def _clock_now(self):
         """The sorter's line clock now (None before the first frame): the wall clock in real
-        time; else the last frame's time (what the controller's clock follows)."""
+        time; else the last frame's time, or the later instant a pushed reading was asked
+        for (what the controller's clock follows)."""
         if self._rt is not None:
             return self._rt[1] + (time.monotonic() - self._rt[0])
-        return self.t
+        return self.t if self._t_plan is None else max(self.t, self._t_plan)
 
     def _sync(self):
-        """Simulated clock, pushed readings: the seq of a heartbeat that carries the current
-        clock (sent now unless one was sent at this clock already)."""
-        if self._synced[0] != self.t:
-            self._synced = (self.t, self.link.heartbeat(self.t, self.enc))
+        """Simulated clock, pushed readings: the seq of a heartbeat that carries the instant
+        being planned (sent now unless one was sent at this instant already), so that the
+        controller latches its push then, as a read does (``--encoder controller``) and as a
+        push a few ms old does in real time; the heartbeat's reading is the prediction at
+        that instant (the controller's own encoder is what it pushes)."""
+        t = self.t if self._t_plan is None else max(self.t, self._t_plan)
+        if self._synced[0] != t:
+            enc = self.enc if t == self.t else self._encoder_at(t)
+            self._synced = (t, self.link.heartbeat(t, enc))
         return self._synced[1]
 
     def _reading_at(self, t_start):
@@ -196,19 +204,18 @@ class LineProcess:
         """Plan and send picks while the modelled robot is free before the next frame (as
         the line simulator dispatches): one target message per pick, each with a new id."""
         while self.sorter.belt_speed_mm_s:
-            # in real time the robot cannot start before now (the frame's time stamp is past)
-            t_start = max(self.t_free, self.t if self._rt is None else max(self.t, self._clock_now()))
+            # the robot cannot start before now: in real time the frame's time stamp is past; on
+            # the simulated clock the controller's clock may be at an instant already asked for
+            t_floor = max(self.t, self._clock_now())
+            self._probe_free(t_floor)
+            self._adopt_free_at(t_floor)
+            t_start = max(self.t_free, t_floor)
             if t_start >= self.t + self.lookahead_s:
                 return
             enc = self._reading_at(t_start)
             if enc is None:
                 return
-            busy = self.reader.free_at() if self.reader is not None else None
-            if busy is not None and busy > t_start + 1e-4:
-                # the controller's robot is still busy: plan from when it is free, with a
-                # reading taken then
-                self.t_free = busy
-                self.counts["robot_busy"] += 1
+            if self._adopt_free_at(t_floor):      # a newer reading (real time) moved it
                 continue
             # a reading of the controller's is a measurement of the belt (it feeds the belt
             # motion, with its time); a predicted one is not
@@ -228,6 +235,41 @@ class LineProcess:
             self.log.write("target", **{k: msg[k] for k in ("id", "lump", "t_grasp_s", "encoder_grasp",
                                                             "class")})
             self._robot_after(pick, msg)
+
+    def _probe_free(self, t_floor):
+        """Simulated clock, readings from the controller: ask for a reading at the instant
+        the last pick's grasp is done, before the next pick is planned from the modelled end
+        of that pick; it tells when the controller's robot is really free. (The controller's
+        clock follows the instants the sorter asks for and never runs back, so the earlier
+        instant is asked for first.) In real time the readings come on their own."""
+        if self.reader is None or self._rt is not None or self._controller_free_at() is not None:
+            return
+        t_p = max(t_floor, self._t_grasp_sent)
+        if not math.isfinite(t_p) or t_p >= min(self.t_free, self.t + self.lookahead_s):
+            return
+        self._t_plan = t_p
+        self.reader.at(t_p, self.sorter.belt_speed_mm_s or 0.0)
+
+    def _adopt_free_at(self, t_floor) -> bool:
+        """Plan from when the controller says its robot is free, once it has said so for the
+        last pick sent (later than modelled: still busy; earlier: the pick took less than
+        modelled); True when that moved the start of the next pick."""
+        busy = self._controller_free_at()
+        t_start = max(self.t_free, t_floor)
+        if busy is None or abs(max(busy, t_floor) - t_start) <= 1e-4:
+            return False
+        self.counts["robot_busy" if busy > t_start else "robot_free_early"] += 1
+        self.t_free = busy
+        return True
+
+    def _controller_free_at(self):
+        """When the controller's robot is free (line clock) by its latest reading, once that
+        reading tells of the last pick sent (free only after that pick's grasp); else None and
+        the sorter's model of the robot holds (spec §12.5)."""
+        busy = self.reader.free_at() if self.reader is not None else None
+        if busy is None or busy <= self._t_grasp_sent:
+            return None
+        return busy
 
     def _target_msg(self, pick, t_start):
         v = self.sorter.belt_speed_mm_s
@@ -251,6 +293,7 @@ class LineProcess:
         the dwell at the grasp, the move from the grasp joints to the bin, the release."""
         q = self.sorter.queues[pick.robot]
         self.q_free = list(self.q_bin)
+        self._t_grasp_sent = msg["t_grasp_s"]
         self.t_free = msg["t_grasp_s"] + self.dwell_s + move_time_s(list(pick.joints_deg), self.q_bin,
                                                                    q.motion) + self.release_s + self.slack_s
 

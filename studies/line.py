@@ -184,12 +184,12 @@ class Line:
         self.sorter = Sorter(cal, pick_classes=list(cfg.pick_classes), record=True, robots=cals[1:],
                              scheduler=scheduler)
         self.robots = []
-        for k, c in enumerate(cals):
-            ik = ScalarIK(c.robot)
-            bin_q = ik(*BIN_ROBOT_MM)
-            self.robots.append(RobotState(k, c, SafetyGate(c), ik, ScalarFK(c.robot),
-                                          k * cfg.spacing_mm, list(bin_q)))
         self.nominal_ik = [ScalarIK(c.nominal) for c in cals]
+        for k, c in enumerate(cals):
+            # the bin is a command: the joints are the controller's (nominal) IK of it
+            bin_q = self.nominal_ik[k](*BIN_ROBOT_MM)
+            self.robots.append(RobotState(k, c, SafetyGate(c), ScalarIK(c.robot), ScalarFK(c.robot),
+                                          k * cfg.spacing_mm, list(bin_q)))
         self.lump_of_target = lump_of_target
         self.picked_lumps: set = set()
         self.result = LineResult(sorter=self.sorter)
@@ -251,7 +251,7 @@ class Line:
         self.result.lump_of_pick.append(lump)
         # grasp (follow the lump), carry to the bin, release
         q_grasp = joints if joints is not None else list(pick.joints_deg)
-        q_bin = robot.ik(*BIN_ROBOT_MM)
+        q_bin = self.nominal_ik[robot.index](*BIN_ROBOT_MM)
         limits = self.sorter.queues[robot.index].motion
         t_end = t_g + self.sorter.queues[robot.index].dwell_s + move_time_s(q_grasp, q_bin, limits) \
             + self.cfg.release_s
@@ -262,17 +262,15 @@ class Line:
     def _tcp_at_grasp(self, robot: RobotState, pick, enc_g):
         """(TCP of the real robot at the grasp instant, its calibrated joints) or (None, None)
         when the controller cannot go there."""
-        if self.cfg.controller == "ptp":
-            cmd = pick.command.cmd_mm
-        else:
-            f = self.truth.f
+        cmd = pick.command.cmd_mm
+        if self.cfg.controller != "ptp":
+            # the controller's conveyor tracking (docs/spec.md §12.3, as controller-sim's): the
+            # command moved along the belt direction it was given by the travel its own encoder
+            # counts since the planned grasp reading
+            f = float(robot.cal.encoder_scale_mm_per_count)
             d = encoder_delta(int(enc_g), int(pick.encoder_grasp), self.truth.bits)
-            x, y, h = pick.belt_mm
-            p = robot.cal.belt_to_robot @ np.array([x + f * float(d) - robot.shift_mm, y, h, 1.0])
-            sc, _ = robot.gate.command(p[:3])
-            if sc is None:
-                return None, None
-            cmd = sc.cmd_mm
+            belt_dir = np.asarray(robot.cal.belt_to_robot, float)[:3, 0]
+            cmd = [float(c) + f * float(d) * float(b) for c, b in zip(cmd, belt_dir, strict=True)]
         q = self.nominal_ik[robot.index](*cmd)
         if q is None:
             return None, None

@@ -105,13 +105,15 @@ def main(argv=None):
     ap.add_argument("--line-sim", action="store_true",
                     help="also the line simulator's picks on the same stream (studies.line)")
     ap.add_argument("--line-sim-seeds", type=int, default=1,
-                    help="line simulator: seeds of its readings' jitter (0..N-1), and once without jitter")
+                    help="line simulator: once with exact readings (the reference, as controller-sim's "
+                         "encoder), then with reading jitter of seeds 0..N-1 (its own spread)")
     ap.add_argument("--encoders", nargs="+", default=["stream", "controller"],
                     choices=("stream", "controller", "pushed"),
                     help="where sortcal run takes the robot's readings from (--encoder)")
     ap.add_argument("--compare", action="store_true",
-                    help="with --line-sim: compare each run with the line simulator (seed 0) target by "
-                         "target, and say why each target it picked was not picked (studies.line_compare)")
+                    help="with --line-sim: compare each run with the line simulator (exact readings) "
+                         "target by target, and say why each target it picked was not picked "
+                         "(studies.line_compare)")
     ap.add_argument("--gap-mean-mm", type=float, default=60.0,
                     help="mean gap between lumps of the simulated stream (60; larger: a sparser belt, "
                          "a robot that is not saturated)")
@@ -131,10 +133,11 @@ def main(argv=None):
         ap.error("--compare needs --line-sim")
     reference = [] if args.compare else None
     if args.line_sim:
+        # the reference reads the robot's encoder as controller-sim does (its own encoder, no
+        # latch jitter); the seeds with jitter give the line simulator's own spread
+        print(json.dumps({"line_simulator": line_simulator(work, 0, 0.0, picks_out=reference)}), flush=True)
         for seed in range(args.line_sim_seeds):
-            print(json.dumps({"line_simulator": line_simulator(work, seed, picks_out=reference if seed == 0
-                                                               else None)}), flush=True)
-        print(json.dumps({"line_simulator": line_simulator(work, 0, 0.0)}), flush=True)
+            print(json.dumps({"line_simulator": line_simulator(work, seed)}), flush=True)
     for encoder in args.encoders:
         for transport in args.transports:
             for fault in args.faults:
