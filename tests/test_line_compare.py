@@ -77,3 +77,53 @@ def test_reasons_are_read_from_the_log(tmp_path):
     # same lumps in the same order until the third pick (the link's miss of 10 is an attempt)
     assert cmp["first_divergence"] == {"pick": 2, "t_s": 2.0, "line_simulator": 11, "link": 20,
                                        "t_grasp_line_simulator": 2.0, "t_grasp_link": 3.8}
+
+
+@pytest.fixture(scope="module")
+def saturated(tmp_path_factory):
+    """≈ 30 s of the goal's belt (a lump per ≈ 121 mm): more gangue than the robot can pick,
+    so every pick starts when the last one ends, and a difference in one pick's timing carries
+    into all the later ones."""
+    import numpy as np
+
+    from calib.calfile import load_calibration
+    from runtime.replay import read_stream
+    from studies.line import LineConfig, read_truth, run_line
+    from studies.line_compare import line_sim_picks
+    from studies.stream import StreamConfig, simulate_stream, write_stream
+    d = tmp_path_factory.mktemp("saturated")
+    paths = write_stream(simulate_stream(StreamConfig(lumps=120, seed=99)), d)
+    cal = load_calibration(paths["calibration"])
+    stream = read_stream(paths["stream"])
+    truth = read_truth(paths["truth"], paths["belt"], cal)
+    # the reference reads the robot's encoder as controller-sim does: its own, without jitter
+    sim = line_sim_picks(run_line(cal, stream, truth, LineConfig(jitter_counts=0.0)))
+    tab = np.genfromtxt(paths["belt"], delimiter=",", names=True)
+    return cal, stream, (tab["t_s"], tab["encoder"].astype(np.int64)), sim
+
+
+FIRST_PICKS = 8
+BOUND_S = 0.5e-3
+
+
+@pytest.mark.parametrize("encoder", ["pushed", pytest.param("controller", marks=pytest.mark.slow)])
+def test_saturated_link_grasps_when_the_line_simulator_does(saturated, encoder):
+    """The reference models the controller the link drives (the bin joints it commands, its
+    conveyor tracking) and the sorter plans from when the controller says its robot is free:
+    the first picks are the same lumps, started and grasped at the same instants within
+    0.5 ms. (Before, the link fell behind by 1–2 ms a pick and compounded: 9.6 ms at the
+    eighth pick on this belt.) Later the two schedules part: a difference of a count in a
+    reading compounds too (studies/line_compare.py)."""
+    from studies.bench.line import run_line
+    cal, stream, belt, sim = saturated
+    picks = []
+    run_line(cal, stream, "tcp", belt=belt, encoder=encoder, picks_out=picks)
+    link = sorted(picks, key=lambda p: p["t_grasp_s"])
+    assert len(sim) > FIRST_PICKS and len(link) > FIRST_PICKS
+    got = [(a["target"], b["target"], round((b["t_dispatch_s"] - a["t_dispatch_s"]) * 1e3, 3),
+            round((b["t_grasp_s"] - a["t_grasp_s"]) * 1e3, 3)) for a, b in zip(sim, link, strict=False)]
+    first = got[:FIRST_PICKS]
+    assert all(a == b for a, b, _, _ in first), first
+    assert all(o == "success" for o in (p["outcome"] for p in link[:FIRST_PICKS])), first
+    worst = max(max(abs(ds), abs(dg)) for _, _, ds, dg in first)
+    assert worst <= BOUND_S * 1e3, first

@@ -85,8 +85,8 @@ class ControllerEncoder(_Readings):
         """When the robot is free by the last reading used (line clock), or None (not known,
         or the controller still has targets queued)."""
         r = self.last
-        if r is None or "free_at" not in r or r.get("queued"):
-            return None
+        if r is None or "free_at" not in r or r.get("queued") or r.get("boot") != self._boot:
+            return None          # (a reading of an earlier boot is on another clock)
         return self.line_time(r["free_at"])
 
     def at(self, t_s: float, speed_mm_s: float):
@@ -168,8 +168,8 @@ class PushedEncoder(_Readings):
         """When the robot is free by the push used last (line clock), or None (not known, or
         the controller still has targets queued)."""
         r = self.last
-        if r is None or "free_at" not in r or r.get("queued"):
-            return None
+        if r is None or "free_at" not in r or r.get("queued") or r.get("boot") != self._boot:
+            return None          # (a reading of an earlier boot is on another clock)
         return self.line_time(r["free_at"])
 
     def _wait_synced(self):
