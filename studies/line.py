@@ -11,15 +11,19 @@ belt and released it (times from the motion-time model, :mod:`runtime.motion`).
 15 mm) of the lump's *true* top centre (docs/spec.md §10), and the lump is still on the belt.
 Where the TCP is depends on the controller (docs/spec.md §10, the two pick forms):
 
-* ``tracking`` (form A): the controller follows the belt with its own encoder: at the grasp
-  instant it goes to the pick's belt position carried by the *true* encoder travel since the
-  pick's latch, through its calibrated model;
-* ``ptp`` (form B): the controller goes to the pick's command; the real TCP is the true Delta's
-  FK of the nominal IK of that command, at the planned grasp instant.
+* ``tracking`` (form A): the controller follows the belt with its own encoder, as controller-sim
+  does (docs/spec.md §12.3): at the grasp instant it goes to the pick's command moved along the
+  belt direction by the *true* encoder travel since the pick's ``encoder_grasp``;
+* ``ptp`` (form B): the controller goes to the pick's command.
+
+Either way the real TCP is the true Delta's FK of the nominal IK of the command (the joints the
+controller commands), and the robot waits at its bin with the nominal IK of the bin command —
+the robot the link's controller drives, so that the line simulator is its reference.
 
 Truth comes from the stream's simulator: the lumps' true top centres (``truth.csv``) and the
-belt's true travel against time (``belt.csv``). Encoder readings the robots take have the
-stream's latch jitter.
+belt's true travel against time (``belt.csv``). Encoder readings the robots take have
+``jitter_counts`` of latch jitter (default the stream's; 0 = a controller's own encoder, as
+controller-sim's: the reference of ``studies.bench.line_processes --compare``).
 """
 from __future__ import annotations
 
