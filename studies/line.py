@@ -140,7 +140,6 @@ def robot_calibration(cal0, k: int, spacing_mm: float, seed: int = 0):
 class RobotState:
     index: int
     cal: object
-    gate: object
     ik: object
     fk: object
     shift_mm: float
@@ -174,7 +173,7 @@ class Line:
 
     def __init__(self, cal, truth: Truth, cfg: LineConfig, lump_of_target):
         from runtime.pipeline import Sorter
-        from runtime.safety import ScalarFK, SafetyGate
+        from runtime.safety import ScalarFK
         from runtime.motion import ScalarIK
         self.cfg, self.truth = cfg, truth
         self.rng = np.random.default_rng(cfg.seed + 17)
@@ -192,7 +191,7 @@ class Line:
         for k, c in enumerate(cals):
             # the bin is a command: the joints are the controller's (nominal) IK of it
             bin_q = self.nominal_ik[k](*BIN_ROBOT_MM)
-            self.robots.append(RobotState(k, c, SafetyGate(c), ScalarIK(c.robot), ScalarFK(c.robot),
+            self.robots.append(RobotState(k, c, ScalarIK(c.robot), ScalarFK(c.robot),
                                           k * cfg.spacing_mm, list(bin_q)))
         self.lump_of_target = lump_of_target
         self.picked_lumps: set = set()
