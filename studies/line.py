@@ -11,15 +11,19 @@ belt and released it (times from the motion-time model, :mod:`runtime.motion`).
 15 mm) of the lump's *true* top centre (docs/spec.md §10), and the lump is still on the belt.
 Where the TCP is depends on the controller (docs/spec.md §10, the two pick forms):
 
-* ``tracking`` (form A): the controller follows the belt with its own encoder: at the grasp
-  instant it goes to the pick's belt position carried by the *true* encoder travel since the
-  pick's latch, through its calibrated model;
-* ``ptp`` (form B): the controller goes to the pick's command; the real TCP is the true Delta's
-  FK of the nominal IK of that command, at the planned grasp instant.
+* ``tracking`` (form A): the controller follows the belt with its own encoder, as controller-sim
+  does (docs/spec.md §12.3): at the grasp instant it goes to the pick's command moved along the
+  belt direction by the *true* encoder travel since the pick's ``encoder_grasp``;
+* ``ptp`` (form B): the controller goes to the pick's command.
+
+Either way the real TCP is the true Delta's FK of the nominal IK of the command (the joints the
+controller commands), and the robot waits at its bin with the nominal IK of the bin command —
+the robot the link's controller drives, so that the line simulator is its reference.
 
 Truth comes from the stream's simulator: the lumps' true top centres (``truth.csv``) and the
-belt's true travel against time (``belt.csv``). Encoder readings the robots take have the
-stream's latch jitter.
+belt's true travel against time (``belt.csv``). Encoder readings the robots take have
+``jitter_counts`` of latch jitter (default the stream's; 0 = a controller's own encoder, as
+controller-sim's: the reference of ``studies.bench.line_processes --compare``).
 """
 from __future__ import annotations
 
@@ -136,7 +140,6 @@ def robot_calibration(cal0, k: int, spacing_mm: float, seed: int = 0):
 class RobotState:
     index: int
     cal: object
-    gate: object
     ik: object
     fk: object
     shift_mm: float
@@ -170,7 +173,7 @@ class Line:
 
     def __init__(self, cal, truth: Truth, cfg: LineConfig, lump_of_target):
         from runtime.pipeline import Sorter
-        from runtime.safety import ScalarFK, SafetyGate
+        from runtime.safety import ScalarFK
         from runtime.motion import ScalarIK
         self.cfg, self.truth = cfg, truth
         self.rng = np.random.default_rng(cfg.seed + 17)
@@ -184,12 +187,12 @@ class Line:
         self.sorter = Sorter(cal, pick_classes=list(cfg.pick_classes), record=True, robots=cals[1:],
                              scheduler=scheduler)
         self.robots = []
-        for k, c in enumerate(cals):
-            ik = ScalarIK(c.robot)
-            bin_q = ik(*BIN_ROBOT_MM)
-            self.robots.append(RobotState(k, c, SafetyGate(c), ik, ScalarFK(c.robot),
-                                          k * cfg.spacing_mm, list(bin_q)))
         self.nominal_ik = [ScalarIK(c.nominal) for c in cals]
+        for k, c in enumerate(cals):
+            # the bin is a command: the joints are the controller's (nominal) IK of it
+            bin_q = self.nominal_ik[k](*BIN_ROBOT_MM)
+            self.robots.append(RobotState(k, c, ScalarIK(c.robot), ScalarFK(c.robot),
+                                          k * cfg.spacing_mm, list(bin_q)))
         self.lump_of_target = lump_of_target
         self.picked_lumps: set = set()
         self.result = LineResult(sorter=self.sorter)
@@ -251,7 +254,7 @@ class Line:
         self.result.lump_of_pick.append(lump)
         # grasp (follow the lump), carry to the bin, release
         q_grasp = joints if joints is not None else list(pick.joints_deg)
-        q_bin = robot.ik(*BIN_ROBOT_MM)
+        q_bin = self.nominal_ik[robot.index](*BIN_ROBOT_MM)
         limits = self.sorter.queues[robot.index].motion
         t_end = t_g + self.sorter.queues[robot.index].dwell_s + move_time_s(q_grasp, q_bin, limits) \
             + self.cfg.release_s
@@ -262,17 +265,15 @@ class Line:
     def _tcp_at_grasp(self, robot: RobotState, pick, enc_g):
         """(TCP of the real robot at the grasp instant, its calibrated joints) or (None, None)
         when the controller cannot go there."""
-        if self.cfg.controller == "ptp":
-            cmd = pick.command.cmd_mm
-        else:
-            f = self.truth.f
+        cmd = pick.command.cmd_mm
+        if self.cfg.controller != "ptp":
+            # the controller's conveyor tracking (docs/spec.md §12.3, as controller-sim's): the
+            # command moved along the belt direction it was given by the travel its own encoder
+            # counts since the planned grasp reading
+            f = float(robot.cal.encoder_scale_mm_per_count)
             d = encoder_delta(int(enc_g), int(pick.encoder_grasp), self.truth.bits)
-            x, y, h = pick.belt_mm
-            p = robot.cal.belt_to_robot @ np.array([x + f * float(d) - robot.shift_mm, y, h, 1.0])
-            sc, _ = robot.gate.command(p[:3])
-            if sc is None:
-                return None, None
-            cmd = sc.cmd_mm
+            belt_dir = np.asarray(robot.cal.belt_to_robot, float)[:3, 0]
+            cmd = [float(c) + f * float(d) * float(b) for c, b in zip(cmd, belt_dir, strict=True)]
         q = self.nominal_ik[robot.index](*cmd)
         if q is None:
             return None, None
