@@ -67,7 +67,8 @@ def add_intrinsic_refits(cal, session, fit) -> None:
 
 
 def refit_step(camera, directions, source: str | None = None) -> float:
-    """The largest ε of 1, ½, …, 1/64 for which every camera moved by ±ε·l_i is invertible."""
+    """The largest ε of 1, ½, …, 1/64 for which every camera moved by ±ε·l_i inverts over the
+    camera's valid region (the whole image when it has none)."""
     from calib.errors import InputError
     from calib.session import _Where, check_camera
     names = camera.covariance["names"]
@@ -76,7 +77,9 @@ def refit_step(camera, directions, source: str | None = None) -> float:
         try:
             for step in directions:
                 for sign in (1.0, -1.0):
-                    check_camera(camera.moved(names, sign * eps * step), _Where("<refit>"))
+                    moved = check_camera(camera.moved(names, sign * eps * step), _Where("<refit>"))
+                    if camera.valid_radius_px is None and moved.valid_radius_px is not None:
+                        raise ValueError("folds inside the image")
             return eps
         except (InputError, ValueError):
             eps /= 2

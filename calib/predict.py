@@ -20,7 +20,7 @@ import numpy as np
 from calib.atomic import write_text_atomic
 from calib.calfile import Calibration
 from calib.errors import InputError
-from calib.session import decode_csv, encoder_range, read_bytes, short_repr
+from calib.session import decode_csv, encoder_range, lens_region_text, read_bytes, short_repr
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
 
@@ -153,12 +153,11 @@ def check_rows(cal: Calibration, rows: SightingRows) -> None:
                              row=int(rows.row[i]), field=col)
     px = rows.is_pixel
     if np.any(px) and cal.camera is not None:
-        bad = px & ~cal.camera.in_image(np.where(px[:, None], rows.pixel, 0.0))
+        bad = px & ~cal.camera.in_valid_region(np.where(px[:, None], rows.pixel, 0.0))
         if np.any(bad):
             i = int(np.argmax(bad))
-            raise InputError(f"{rows.pixel[i].tolist()} lies outside the image "
-                             f"{list(cal.camera.image_size)}", source=rows.source,
-                             row=int(rows.row[i]), field="u")
+            raise InputError(f"{rows.pixel[i].tolist()} lies outside {lens_region_text(cal.camera)}",
+                             source=rows.source, row=int(rows.row[i]), field="u")
 
 
 def check_covariance_names(cal: Calibration, source: str) -> None:

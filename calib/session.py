@@ -12,6 +12,7 @@ observation (index in file order, 0-based) and the field.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import hashlib
 import io
@@ -25,7 +26,7 @@ import numpy as np
 
 from calib.errors import InputError
 from kinematics.belt import encoder_delta
-from kinematics.camera import Camera
+from kinematics.camera import Camera, monotone_radius_px
 from kinematics.delta import DeltaGeometry
 
 log = logging.getLogger(__name__)
@@ -264,28 +265,80 @@ def encoder_range(bits: int, signed: bool) -> tuple[int, int]:
     return (-(1 << (bits - 1)), 1 << (bits - 1)) if signed else (0, 1 << bits)
 
 
-def check_camera(camera: Camera | None, where, tolerance_px: float = 0.5) -> Camera | None:
-    """A plausible image size, and a distortion invertible over the whole image: every pixel
-    of a 9×9 grid undistorted and projected again lands within ``tolerance_px`` of itself
-    (what OpenCV's solvePnP would otherwise fail on)."""
+MIN_LENS_REGION = 0.5      # the valid region reaches at least this share of the farthest corner
+ROUND_TRIP_TOL_PX = 1e-3   # pixels of the valid region, undistorted and projected again
+
+
+def check_camera(camera: Camera | None, where) -> Camera | None:
+    """A plausible image size and a lens that inverts monotonically over its valid region
+    (docs/spec.md §13): the ``valid_radius_px`` the file gives, else the largest disc around the
+    principal point where it does (:func:`kinematics.camera.monotone_radius_px`). Returns the
+    camera with that region set (None: the whole image); pixels outside it are refused."""
     if camera is None:
         return None
     w, h = camera.image_size
     if not (w <= 100_000 and h <= 100_000):
         raise where.error("camera.image_size", f"expected 1..100000 pixels, got {[w, h]}")
+    fold = monotone_radius_px(camera.K, camera.dist, camera.image_size)
+    given = camera.valid_radius_px
+    if given is not None and fold is not None and fold < given:
+        raise where.error("camera.valid_radius_px", (
+            f"the distortion stops inverting monotonically {fold:.1f} px from the principal point, "
+            f"inside the valid radius {given:g} px the file gives"))
+    radius = given if given is not None else fold
+    reach = _corner_reach_px(camera)
+    if radius is not None and radius < MIN_LENS_REGION * reach:
+        raise where.error("camera.dist", (
+            f"the distortion cannot be inverted monotonically beyond {radius:.1f} px of the "
+            f"principal point, less than {MIN_LENS_REGION:.0%} of the way to the farthest image "
+            f"corner ({reach:.0f} px): implausible coefficients"))
+    if radius is not None and radius >= reach:
+        radius = None                            # the whole image
+    camera = dataclasses.replace(camera, valid_radius_px=radius)
+    _check_round_trip(camera, where)
+    if radius is not None and given is None:
+        log.info("%s: the camera's distortion inverts monotonically within %.1f px of the principal "
+                 "point; pixels beyond are refused", where.source, radius)
+    return camera
+
+
+def _corner_reach_px(camera: Camera) -> float:
+    """Distance (px) from the principal point to the farthest image corner."""
+    w, h = camera.image_size
+    cx, cy = camera.K[0, 2], camera.K[1, 2]
+    return float(max(np.hypot(u - cx, v - cy) for u in (0.0, w - 1.0) for v in (0.0, h - 1.0)))
+
+
+def _check_round_trip(camera: Camera, where) -> None:
+    """A 9×9 grid over the image and 64 pixels on the edge of the valid region (those of them in
+    it), undistorted and projected again, come back within :data:`ROUND_TRIP_TOL_PX`."""
+    w, h = camera.image_size
     u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 9))
     px = np.column_stack([u.ravel(), v.ravel()])
+    if camera.valid_radius_px is not None:
+        a = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+        edge = camera.K[:2, 2] + 0.999 * camera.valid_radius_px * np.column_stack([np.cos(a), np.sin(a)])
+        px = np.concatenate([px, edge])
+    px = px[camera.in_valid_region(px)]
     with np.errstate(all="ignore"):
         xy = camera.normalized_rays(px)
         back = camera.project(np.column_stack([xy, np.ones(len(xy))]))
         err = np.linalg.norm(back - px, axis=1)
-    bad = ~(err <= tolerance_px)
+    bad = ~(err <= ROUND_TRIP_TOL_PX)
     if np.any(bad):
         k = int(np.argmax(np.where(np.isfinite(err), err, np.inf)))
-        raise where.error("camera.dist", f"the distortion cannot be inverted over the image "
-                                         f"(pixel {px[k].round(1).tolist()} comes back "
-                                         f"{err[k]:.3g} px away): implausible coefficients")
-    return camera
+        raise where.error("camera.dist", f"the distortion cannot be inverted at pixel "
+                                         f"{px[k].round(1).tolist()} (it comes back {err[k]:.3g} px "
+                                         f"away): implausible coefficients")
+
+
+def lens_region_text(camera: Camera) -> str:
+    """Where a camera's pixels may lie, for messages."""
+    if camera.valid_radius_px is None:
+        return f"the image {list(camera.image_size)}"
+    return (f"the lens's valid region (within {camera.valid_radius_px:.1f} px of the principal "
+            f"point [{camera.K[0, 2]:.1f}, {camera.K[1, 2]:.1f}]; the distortion folds or is not "
+            f"given beyond) inside the image {list(camera.image_size)}")
 
 
 def parse_camera(doc, where) -> Camera | None:
@@ -315,8 +368,13 @@ def parse_camera(doc, where) -> Camera | None:
         raise where.error("camera.image_size", "expected [width, height] in pixels")
     size = [where.integer(v, f"camera.image_size[{i}]") for i, v in enumerate(size)]
     covariance = parse_camera_covariance(cam, where)
+    radius = cam.get("valid_radius_px")
+    if radius is not None:
+        radius = where.number(radius, "camera.valid_radius_px")
+        if radius <= 0:
+            raise where.error("camera.valid_radius_px", f"expected a distance > 0 px, got {radius:g}")
     try:
-        return Camera(K, dist, tuple(size), covariance)
+        return Camera(K, dist, tuple(size), covariance, radius)
     except ValueError as exc:
         raise where.error("camera", str(exc)) from None
 
@@ -466,12 +524,12 @@ class _Builder:
         px = sightings.is_pixel
         if not np.any(px):
             return
-        inside = self.camera.in_image(np.where(px[:, None], sightings.pixel, 0.0))
+        inside = self.camera.in_valid_region(np.where(px[:, None], sightings.pixel, 0.0))
         bad = px & ~inside
         if np.any(bad):
             i = int(np.argmax(bad))
-            raise wheres[i].error("pixel", f"{sightings.pixel[i].tolist()} lies outside the image "
-                                           f"{list(self.camera.image_size)}")
+            raise wheres[i].error("pixel", f"{sightings.pixel[i].tolist()} lies outside "
+                                           f"{lens_region_text(self.camera)}")
 
 
 class _TouchCheck:

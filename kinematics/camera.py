@@ -38,8 +38,8 @@ DIST_SIZES = (4, 5, 8, 12, 14)
 N_DIST_MAX = 14             # the longest vector: rational + thin prism + tilted sensor
 K_ENTRIES = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2), "skew": (0, 1)}
 PARAM_NAMES = tuple(K_ENTRIES) + DIST_NAMES
-UNDISTORT_TOL = 1e-12       # fixed-point step (normalised units) at which the inversion stops
-UNDISTORT_MAX_ITER = 50     # enough for |r²·k| ≲ 0.5 at the image corner; casadi runs all of them
+UNDISTORT_TOL = 1e-12       # Newton step (normalised units) at which the inversion stops
+UNDISTORT_MAX_ITER = 50     # Newton needs 3–6; casadi's fixed point runs all of them
 
 
 def dist_size_problem(n: int) -> str | None:
@@ -147,26 +147,82 @@ def distort(x, y, dist):
 
 
 def undistort(xd, yd, dist, tol: float = UNDISTORT_TOL, max_iter: int = UNDISTORT_MAX_ITER):
-    """Undistorted normalised (x', y') of distorted (x'', y''): OpenCV's fixed-point inversion.
+    """Undistorted normalised (x', y') of distorted (x'', y'').
 
-    numpy: stops when the step is below ``tol`` (a NaN row stops it too; it stays NaN);
-    casadi: ``max_iter`` iterations unrolled.
+    numpy: Newton's method on the distortion (:func:`_undistort_newton`), which converges
+    wherever the lens is monotone; a point it cannot invert (no preimage on the monotone branch,
+    not converged, NaN in) comes back NaN, never as a wrong ray. casadi: OpenCV's fixed-point
+    iteration, ``max_iter`` iterations unrolled.
     """
     c = _coefficients(dist)
     if c.tilted:                     # the sensor's tilt is undone exactly first, as in OpenCV
         xd, yd = _untilt(xd, yd, c)
+    if not (is_symbolic(xd) or is_symbolic(yd) or is_symbolic(dist)):
+        return _undistort_newton(np.asarray(xd, dtype=float), np.asarray(yd, dtype=float), c,
+                                 tol, max_iter)
     x, y = xd, yd
-    symbolic = is_symbolic(xd) or is_symbolic(yd) or is_symbolic(dist)
     for _ in range(max_iter):
         radial, dx, dy = _radial_and_shift(x, y, c)
-        xn, yn = (xd - dx) / radial, (yd - dy) / radial
-        if not symbolic:
-            step = np.max(np.abs(xn - x) + np.abs(yn - y)) if np.size(xn) else 0.0
-            x, y = xn, yn
-            if not step > tol:
+        x, y = (xd - dx) / radial, (yd - dy) / radial
+    return x, y
+
+
+def _distortion_and_jacobian(x, y, c: _Coefficients):
+    """The untilted distortion (x'', y'') at (x, y) and its Jacobian (j11, j12, j21, j22)."""
+    s = x * x + y * y
+    num = 1 + s * (c.k1 + s * (c.k2 + s * c.k3))
+    dnum = c.k1 + s * (2 * c.k2 + 3 * c.k3 * s)          # d num / d s
+    if c.rational:
+        den = 1 + s * (c.k4 + s * (c.k5 + s * c.k6))
+        dden = c.k4 + s * (2 * c.k5 + 3 * c.k6 * s)
+        radial, drad = num / den, (dnum * den - num * dden) / (den * den)
+    else:
+        radial, drad = num, dnum
+    px, py = c.s1 + 2 * c.s2 * s, c.s3 + 2 * c.s4 * s       # d(prism)/d s
+    fx = x * radial + 2 * c.p1 * x * y + c.p2 * (s + 2 * x * x) + s * (c.s1 + s * c.s2)
+    fy = y * radial + c.p1 * (s + 2 * y * y) + 2 * c.p2 * x * y + s * (c.s3 + s * c.s4)
+    gx, gy = 2 * x * drad, 2 * y * drad                    # d radial / dx, dy
+    j11 = radial + x * gx + 2 * c.p1 * y + 6 * c.p2 * x + 2 * x * px
+    j12 = x * gy + 2 * c.p1 * x + 2 * c.p2 * y + 2 * y * px
+    j21 = y * gx + 2 * c.p1 * x + 2 * c.p2 * y + 2 * x * py
+    j22 = radial + y * gy + 6 * c.p1 * y + 2 * c.p2 * x + 2 * y * py
+    return fx, fy, (j11, j12, j21, j22)
+
+
+NEWTON_HALVINGS = 12          # step halvings when a Newton step would raise the residual
+NEWTON_RESIDUAL = 1e-9        # normalised residual above which a point counts as not inverted
+
+
+def _undistort_newton(xd, yd, c: _Coefficients, tol: float, max_iter: int):
+    """Damped Newton on F(x, y) = (x'', y''), started at (x'', y''): a step that would raise
+    the residual is halved. Rows left with a residual above :data:`NEWTON_RESIDUAL`, or at a
+    point where the Jacobian's determinant is not positive (the folded branch), are NaN."""
+    x, y = xd.copy(), yd.copy()
+    fx, fy, J = _distortion_and_jacobian(x, y, c)
+    ex, ey = fx - xd, fy - yd
+    e2 = ex * ex + ey * ey
+    with np.errstate(all="ignore"):
+        for _ in range(max_iter):
+            j11, j12, j21, j22 = J
+            det = j11 * j22 - j12 * j21
+            sx, sy = (j22 * ex - j12 * ey) / det, (j11 * ey - j21 * ex) / det
+            if not np.any(np.abs(sx) + np.abs(sy) > tol):       # NaN rows do not hold it up
                 break
-        else:
-            x, y = xn, yn
+            t = 1.0
+            for _ in range(NEWTON_HALVINGS):
+                xn, yn = x - t * sx, y - t * sy
+                fx, fy, Jn = _distortion_and_jacobian(xn, yn, c)
+                exn, eyn = fx - xd, fy - yd
+                e2n = exn * exn + eyn * eyn
+                worse = ~(e2n <= e2) & (e2 == e2)
+                if not np.any(worse):
+                    break
+                t = np.where(worse, 0.5 * t, t)
+            x, y, J, ex, ey, e2 = xn, yn, Jn, exn, eyn, e2n
+        j11, j12, j21, j22 = J
+        bad = ~(e2 <= NEWTON_RESIDUAL ** 2) | ~(j11 * j22 - j12 * j21 > 0)
+    if np.any(bad):
+        x, y = np.where(bad, np.nan, x), np.where(bad, np.nan, y)
     return x, y
 
 
@@ -190,6 +246,52 @@ def pixels_to_normalized(u, v, K, dist, tol: float = UNDISTORT_TOL,
     if not is_symbolic(dist) and not np.any(np.asarray(dist, dtype=float)):
         return xd, yd
     return undistort(xd, yd, dist, tol, max_iter)
+
+
+LENS_SCALE_RANGE = (0.1, 10.0)   # local scale of the distortion (its Jacobian's singular values)
+REGION_RAYS = 180                # directions from the principal point searched for a fold
+REGION_SAMPLES = 600             # samples per direction (400 within twice the corner radius)
+
+
+def monotone_radius_px(K, dist, image_size) -> float | None:
+    """Distance (px) from the principal point to the nearest pixel where the lens stops inverting
+    monotonically; None when it inverts over the whole image.
+
+    Along each of :data:`REGION_RAYS` rays from the optical axis (undistorted plane), the lens
+    inverts monotonically while the distorted point moves outward (d|x''|/dr > 0), the Jacobian's
+    determinant is positive and its singular values stay within :data:`LENS_SCALE_RANGE` (a
+    fold's approach, or a scale no lens has, ends it). The region is the disc around the
+    principal point up to the nearest such end whose pixel is within reach of the image.
+    """
+    K = np.asarray(K, dtype=float)
+    c = _coefficients(np.asarray(dist, dtype=float))
+    w, h = image_size
+    corners = np.array([[0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0], [w - 1.0, h - 1.0]])
+    reach = float(np.max(np.hypot(corners[:, 0] - K[0, 2], corners[:, 1] - K[1, 2])))
+    r_c = reach / min(K[0, 0], K[1, 1])                   # the corner's pinhole radius
+    r = np.concatenate([np.linspace(0.0, 2 * r_c, 400, endpoint=False),
+                        np.linspace(2 * r_c, 10 * r_c, REGION_SAMPLES - 400)])[1:]
+    theta = np.linspace(0.0, 2 * np.pi, REGION_RAYS, endpoint=False)[:, None]
+    ct, st = np.cos(theta), np.sin(theta)
+    with np.errstate(all="ignore"):
+        fx, fy, (j11, j12, j21, j22) = _distortion_and_jacobian(r * ct, r * st, c)
+        outward = fx * (j11 * ct + j12 * st) + fy * (j21 * ct + j22 * st)
+        det = j11 * j22 - j12 * j21
+        frob = j11 ** 2 + j12 ** 2 + j21 ** 2 + j22 ** 2       # σ1² + σ2²
+        gap = np.sqrt(np.maximum(frob ** 2 - 4 * det ** 2, 0.0))
+        s_lo, s_hi = np.sqrt(0.5 * (frob - gap)), np.sqrt(0.5 * (frob + gap))
+        ok = (outward > 0) & (det > 0) & (s_lo >= LENS_SCALE_RANGE[0]) & (s_hi <= LENS_SCALE_RANGE[1])
+        if c.tilted:
+            fx, fy = _tilt(fx, fy, c)
+        dist_px = np.hypot(K[0, 0] * fx + K[0, 1] * fy, K[1, 1] * fy)
+    ok &= np.isfinite(dist_px)
+    inside = np.cumprod(~(dist_px > reach), axis=1, dtype=bool)   # until the ray leaves the image
+    bad = ~ok & inside
+    if not np.any(bad):
+        return None
+    first = np.argmax(bad, axis=1)
+    last_good = np.where(first > 0, dist_px[np.arange(len(first)), np.maximum(first - 1, 0)], 0.0)
+    return float(np.min(np.where(bad.any(axis=1), last_good, np.inf)))
 
 
 def rays_to_plane(A, centre, rays, height_mm):
@@ -224,12 +326,15 @@ class Camera:
     Four distortion numbers are read as ``[k1, k2, p1, p2]`` and stored with k3 = 0.
     ``covariance`` (optional): ``{"names": [...], "matrix": n×n}`` over :data:`PARAM_NAMES`
     entries, the intrinsics' uncertainty (``sortcal intrinsics`` writes it).
+    ``valid_radius_px`` (optional): the lens is used only within this distance of the principal
+    point (docs/spec.md §13): :meth:`normalized_rays` gives NaN beyond it. None: the whole image.
     """
 
     K: np.ndarray
     dist: np.ndarray = (0.0, 0.0, 0.0, 0.0, 0.0)
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE
     covariance: dict | None = field(default=None, compare=False)
+    valid_radius_px: float | None = field(default=None, compare=False)
 
     def __post_init__(self):
         K = np.asarray(self.K, dtype=float)
@@ -251,13 +356,18 @@ class Camera:
         object.__setattr__(self, "image_size", (w, h))
         if self.covariance is not None:
             object.__setattr__(self, "covariance", check_covariance(self.covariance))
+        if self.valid_radius_px is not None:
+            radius = float(self.valid_radius_px)
+            if not radius > 0 or not np.isfinite(radius):
+                raise ValueError("valid_radius_px must be a positive number of pixels")
+            object.__setattr__(self, "valid_radius_px", radius)
 
     # --- files --------------------------------------------------------------------------
     @classmethod
     def from_dict(cls, d: dict) -> "Camera":
         """From a ``camera`` block (K, dist, image_size; other keys ignored)."""
         return cls(d["K"], d.get("dist", [0, 0, 0, 0, 0]), tuple(d.get("image_size", DEFAULT_IMAGE_SIZE)),
-                   d.get("covariance"))
+                   d.get("covariance"), d.get("valid_radius_px"))
 
     from_block = from_dict
 
@@ -267,6 +377,8 @@ class Camera:
         if self.covariance is not None:
             block["covariance"] = {"names": list(self.covariance["names"]),
                                    "matrix": np.asarray(self.covariance["matrix"]).tolist()}
+        if self.valid_radius_px is not None:
+            block["valid_radius_px"] = self.valid_radius_px
         block.update(extra)
         return block
 
@@ -294,10 +406,27 @@ class Camera:
 
     def normalized_rays(self, pixels, tol: float = UNDISTORT_TOL,
                         max_iter: int = UNDISTORT_MAX_ITER) -> np.ndarray:
-        """Undistorted normalised coordinates (N,2) (x/z, y/z) of pixels (N,2)."""
+        """Undistorted normalised coordinates (N,2) (x/z, y/z) of pixels (N,2); NaN rows for
+        pixels outside the valid region (:meth:`in_valid_region`'s disc) or not invertible."""
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
         x, y = pixels_to_normalized(uv[:, 0], uv[:, 1], self.K, self.dist, tol, max_iter)
-        return np.stack([x, y], axis=-1)
+        xy = np.stack([x, y], axis=-1)
+        if self.valid_radius_px is not None:
+            xy[~self.in_lens_region(uv)] = np.nan
+        return xy
+
+    def in_lens_region(self, pixels) -> np.ndarray:
+        """True for pixels within ``valid_radius_px`` of the principal point (all without one)."""
+        uv = np.atleast_2d(np.asarray(pixels, dtype=float))
+        if self.valid_radius_px is None:
+            return np.ones(len(uv), dtype=bool)
+        with np.errstate(invalid="ignore"):
+            return (np.hypot(uv[:, 0] - self.K[0, 2], uv[:, 1] - self.K[1, 2])
+                    <= self.valid_radius_px)
+
+    def in_valid_region(self, pixels, margin_px: float = 0.0) -> np.ndarray:
+        """True for pixels inside the image and the lens's valid region."""
+        return self.in_image(pixels, margin_px) & self.in_lens_region(pixels)
 
     def in_image(self, pixels, margin_px: float = 0.0) -> np.ndarray:
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
@@ -317,7 +446,9 @@ class Camera:
         K[1, 1] *= factor
         K[0, 2] = (K[0, 2] + 0.5) * factor - 0.5
         K[1, 2] = (K[1, 2] + 0.5) * factor - 0.5
-        return Camera(K, self.dist.copy(), (round(self.width * factor), round(self.height * factor)))
+        radius = None if self.valid_radius_px is None else self.valid_radius_px * factor
+        return Camera(K, self.dist.copy(), (round(self.width * factor), round(self.height * factor)),
+                      valid_radius_px=radius)
 
     def moved(self, names, delta) -> "Camera":
         """The camera with named parameters (:data:`PARAM_NAMES`) changed by ``delta``."""
@@ -330,7 +461,7 @@ class Camera:
                 if i >= dist.size:
                     dist = np.append(dist, np.zeros(min(s for s in DIST_SIZES if s > i) - dist.size))
                 dist[i] += d
-        return Camera(K, dist, self.image_size, self.covariance)
+        return Camera(K, dist, self.image_size, self.covariance, self.valid_radius_px)
 
 
 def check_covariance(cov) -> dict:

@@ -18,9 +18,9 @@ Steps (``sortcal intrinsics``):
    inflated by the leave-one-view-out jackknife when the views disagree more than it says
    (OpenCV's σ assumes independent pixel errors and is optimistic across views);
 6. trust checks (exit 3 when any fails): ≥ :data:`MIN_VIEWS` views, image coverage, the spread
-   of board orientations, σ(f)/f, the chosen model's LOVO error vs its fit RMS, a distortion
-   the session reader cannot invert over the whole image (then the centred box where it does
-   invert is reported next to the box the views cover), a forced model against the selection.
+   of board orientations, σ(f)/f, the chosen model's LOVO error vs its fit RMS, a lens the
+   session reader refuses or whose valid region (where it inverts monotonically) leaves out
+   board points the fit used, a forced model against the selection.
 
 Repeated views (the same board points at the same pixels, within 0.05 px RMS) are dropped
 before the fit: they add no information but shrink every σ and the LOVO error.
@@ -49,7 +49,6 @@ MAX_LOVO_OVER_FIT = 1.5       # LOVO RMS above this × fit RMS: the model does n
 MODEL_DISAGREEMENT_SIGMA = 3.0
 MIN_TILT_SPREAD_DEG = 10.0    # board normals all within this angle: f weakly determined (Zhang)
 SAME_VIEW_RMS_PX = 0.05       # a view this close to an earlier one (same points) repeats it
-INVERT_TOL_PX = 0.5           # the session readers' round-trip tolerance (calib.session)
 
 
 class CalibrationFailed(RuntimeError):
@@ -276,7 +275,8 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     if fit.lovo_rms_px > MAX_LOVO_OVER_FIT * fit.rms_px:
         out.append(f"unstable across views: leave-one-view-out RMS {fit.lovo_rms_px:.3f} px > "
                    f"{MAX_LOVO_OVER_FIT:g} × fit RMS {fit.rms_px:.3f} px")
-    not_invertible = invertibility_problem(fit.K, fit.dist, views.image_size, cover)
+    not_invertible = invertibility_problem(fit.K, fit.dist, views.image_size, cover,
+                                           np.concatenate(views.pixels))
     if not_invertible:
         out.append(not_invertible)
     if selected != fit.model:
@@ -287,57 +287,36 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     return out
 
 
-def invertibility_problem(K, dist, image_size, cover: dict | None = None) -> str | None:
-    """Why the session reader would refuse this lens (None if it accepts it): the distortion must
-    be invertible over the whole image (:func:`calib.session.check_camera`). A model fitted to
-    views that miss the image corners can fold there; the message then gives the centred box
-    where it does invert and (with ``cover``) the box the views cover."""
-    from calib.errors import InputError
+def checked_camera(K, dist, image_size):
+    """The camera as the session and calibration readers take it (its ``valid_radius_px`` set
+    where the lens does not invert over the whole image), or the reader's refusal."""
     from calib.session import _Where, check_camera
     from kinematics.camera import Camera
+    return check_camera(Camera(K, dist, image_size), _Where("<intrinsics>"))
+
+
+def invertibility_problem(K, dist, image_size, cover: dict | None = None,
+                          points=None) -> str | None:
+    """Why this lens is not usable downstream (None if it is): the readers refuse it, or board
+    ``points`` (N,2) px used by the fit lie outside its valid region (the fit folds inside its
+    own data). With ``cover`` the message gives the box the views cover."""
+    from calib.errors import InputError
+    seen = "" if cover is None else \
+        "; the views cover x {0:.0f}–{2:.0f}, y {1:.0f}–{3:.0f} px".format(*cover["box_px"])
     try:
-        check_camera(Camera(K, dist, image_size), _Where("<intrinsics>"))
+        camera = checked_camera(K, dist, image_size)
     except InputError as exc:
-        box = invertible_box(K, dist, image_size)
-        where = ("nowhere near the image centre" if box is None else
-                 "only within x {0:.0f}–{2:.0f}, y {1:.0f}–{3:.0f} px".format(*box))
-        seen = "" if cover is None else \
-            "; the views cover x {0:.0f}–{2:.0f}, y {1:.0f}–{3:.0f} px".format(*cover["box_px"])
-        return (f"not usable downstream: {exc.reason}; it inverts {where}{seen} — the readers "
-                f"of calibrate and predict refuse it; add views that reach the image corners")
-    return None
-
-
-def round_trip_px(K, dist, image_size, pixels) -> np.ndarray:
-    """How far each pixel comes back after undistortion and projection (inf if it does not)."""
-    from kinematics.camera import Camera
-    cam = Camera(K, dist, image_size)
-    px = np.asarray(pixels, float).reshape(-1, 2)
-    with np.errstate(all="ignore"):
-        xy = cam.normalized_rays(px)
-        back = cam.project(np.column_stack([xy, np.ones(len(xy))]))
-        err = np.linalg.norm(back - px, axis=1)
-    return np.where(np.isfinite(err), err, np.inf)
-
-
-def invertible_box(K, dist, image_size, steps: int = 40) -> list | None:
-    """[x0, y0, x1, y1] px: the largest box centred on the image centre, a fraction 1, 1 − 1/steps,
-    … of the image, over whose 9 × 9 grid (the readers' test) and border the lens inverts
-    within the readers' tolerance; None if not even the smallest one does."""
-    w, h = image_size
-    cx, cy = (w - 1) / 2, (h - 1) / 2
-    for k in range(steps, 0, -1):
-        s = k / steps
-        x0, x1, y0, y1 = cx - s * cx, cx + s * cx, cy - s * cy, cy + s * cy
-        u, v = np.meshgrid(np.linspace(x0, x1, 9), np.linspace(y0, y1, 9))
-        t = np.linspace(0, 1, 33)
-        along_x = [np.column_stack([x0 + t * (x1 - x0), np.full_like(t, y)]) for y in (y0, y1)]
-        along_y = [np.column_stack([np.full_like(t, x), y0 + t * (y1 - y0)]) for x in (x0, x1)]
-        border = np.concatenate(along_x + along_y)
-        px = np.concatenate([np.column_stack([u.ravel(), v.ravel()]), border])
-        if np.all(round_trip_px(K, dist, image_size, px) <= INVERT_TOL_PX):
-            return [float(x0), float(y0), float(x1), float(y1)]
-    return None
+        return f"not usable downstream: {exc.reason}{seen} — the readers of calibrate and predict refuse it"
+    if points is None or camera.valid_radius_px is None:
+        return None
+    pts = np.asarray(points, float).reshape(-1, 2)
+    outside = ~camera.in_lens_region(pts)
+    if not np.any(outside):
+        return None
+    far = float(np.max(np.hypot(pts[:, 0] - camera.K[0, 2], pts[:, 1] - camera.K[1, 2])))
+    return (f"not usable downstream: the distortion inverts monotonically only within "
+            f"{camera.valid_radius_px:.0f} px of the principal point, and {int(outside.sum())} board "
+            f"point(s) lie beyond it (up to {far:.0f} px){seen}: the fit folds inside its own data")
 
 
 def tilt_spread_deg(fit: Fit) -> float:
@@ -388,15 +367,20 @@ class IntrinsicsReport:
 
     @property
     def usable_downstream(self) -> bool:
-        """Whether the session and calibration readers accept this camera (its lens inverts
-        over the whole image); the other trust checks are in :attr:`warnings`."""
-        return invertibility_problem(self.fit.K, self.fit.dist, self.views.image_size) is None
+        """Whether the session and calibration readers accept this camera and every board point
+        used lies in its valid region; the other trust checks are in :attr:`warnings`."""
+        return invertibility_problem(self.fit.K, self.fit.dist, self.views.image_size,
+                                     points=np.concatenate(self.views.pixels)) is None
 
     def camera_block(self) -> dict:
+        from calib.errors import InputError
         from kinematics.camera import Camera
         f = self.fit
         names = param_names(f.model)
-        cam = Camera(f.K, f.dist, self.views.image_size)
+        try:                        # with the valid region the readers find (when not the image)
+            cam = checked_camera(f.K, f.dist, self.views.image_size)
+        except InputError:
+            cam = Camera(f.K, f.dist, self.views.image_size)
         return cam.to_dict(
             covariance={"names": names, "matrix": f.cov.tolist(),
                         "sigma_scale": f.sigma_scale,
@@ -407,7 +391,6 @@ class IntrinsicsReport:
             coverage={"fraction": self.coverage["fraction"], "corners": self.coverage["corners"],
                       "box_px": self.coverage["box_px"]},
             usable_downstream=self.usable_downstream,
-            invertible_box_px=invertible_box(f.K, f.dist, self.views.image_size),
             selection={"chosen": self.selected, "reason": self.reason,
                        "candidates": [_candidate(m) for m in self.fits.values()]},
             warnings=list(self.warnings), images=list(self.views.names))

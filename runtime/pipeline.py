@@ -10,7 +10,8 @@ dropped), ``nonfinite`` (NaN/inf
 in u, v, radius or height),
 ``out_of_image`` (centroid outside the image), ``radius`` (≤ 0 or larger than the image),
 ``height`` (below 0 or above ``max_height_mm``), ``edge`` (cut by the image edge: the sieve),
-``projection`` (the ray misses the belt plane), ``internal`` (a bug: counted, not raised).
+``projection`` (the ray misses the belt plane), ``lens`` (the centroid lies outside the lens's
+valid region, docs/spec.md §13: never mapped), ``internal`` (a bug: counted, not raised).
 
 Detections are pixel centroids (u, v) with ``radius_px`` (the blob's extent radius), the
 estimated top-surface height (mm) and a class code (int, −1 unknown), one frame at a time with
@@ -42,7 +43,7 @@ MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at 
 STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of this many frames
 
 DROP_REASONS = ("type", "encoder", "glitch", "nonfinite", "out_of_image", "radius", "height",
-                "edge", "projection", "internal")
+                "edge", "projection", "lens", "internal")
 
 
 @dataclass
@@ -218,7 +219,12 @@ class Sorter:
         pts, depth = self.tf.pixels_to_belt(u, v, h)
         okp = depth == depth                 # not NaN
         if not okp.all():
-            self.dropped["projection"] += int((~okp).sum())
+            lens = int(self.tf.outside_lens(u, v).sum())
+            if lens:
+                self._once("lens", "detections outside the lens's valid region (%.1f px around the "
+                           "principal point) are dropped, not mapped", self.tf.valid_r2 ** 0.5)
+            self.dropped["lens"] += lens
+            self.dropped["projection"] += int((~okp).sum()) - lens
             if idx is None:
                 idx = np.arange(n_in)
             pts, depth, r, h, c, idx = pts[okp], depth[okp], r[okp], h[okp], c[okp], idx[okp]

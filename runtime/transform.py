@@ -42,11 +42,14 @@ class FrameTransform:
             H_vc = np.asarray(cal.camera_to_belt, dtype=float)
             self.A_vc = H_vc[:3, :3].copy()                  # ray directions V → C
             self.c_vc = H_vc[:3, 3].copy()                   # camera centre in C
+        self.valid_r2 = None
         if cal.camera is not None:
             self.K = cal.camera.K.copy()
             self.dist = cal.camera.dist.copy()
             self.image_size = cal.camera.image_size
             self.f_mean_px = 0.5 * (self.K[0, 0] + self.K[1, 1])
+            radius = cal.camera.valid_radius_px       # the lens's valid region (None: the image)
+            self.valid_r2 = None if radius is None else float(radius) ** 2
         self.undistort_tol = undistort_tol
         self.undistort_max_iter = undistort_max_iter
 
@@ -59,10 +62,24 @@ class FrameTransform:
     # --- camera → belt ----------------------------------------------------------------
     def normalized(self, u, v):
         """Undistorted normalised coordinates (x_n, y_n), each (N,), of pixels u, v (N,):
-        :func:`kinematics.camera.pixels_to_normalized` (skew and distortion inverted), stopped
-        when the fixed point has converged."""
-        return pixels_to_normalized(np.asarray(u, dtype=float), np.asarray(v, dtype=float),
-                                    self.K, self.dist, self.undistort_tol, self.undistort_max_iter)
+        :func:`kinematics.camera.pixels_to_normalized` (skew and distortion inverted); NaN for
+        pixels outside the lens's valid region (:meth:`outside_lens`) or not invertible."""
+        u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
+        x, y = pixels_to_normalized(u, v, self.K, self.dist, self.undistort_tol,
+                                    self.undistort_max_iter)
+        if self.valid_r2 is not None:
+            out = self.outside_lens(u, v)
+            if out.any():
+                x, y = np.where(out, np.nan, x), np.where(out, np.nan, y)
+        return x, y
+
+    def outside_lens(self, u, v) -> np.ndarray:
+        """True for pixels beyond the lens's valid radius around the principal point (all False
+        without one)."""
+        if self.valid_r2 is None:
+            return np.zeros(np.shape(u), dtype=bool)
+        du, dv = np.asarray(u) - self.K[0, 2], np.asarray(v) - self.K[1, 2]
+        return du * du + dv * dv > self.valid_r2
 
     def rays_to_belt(self, rx, ry, rz, height_mm):
         """Belt points (N,3) where camera rays (rx, ry, rz) meet the plane z_C = height, and the
@@ -109,10 +126,18 @@ class FrameTransform:
         return (p - self.t_cr) @ self.R_cr
 
     def image_belt_extent(self, height_mm: float = 0.0):
-        """(x_min, x_max, y_min, y_max) mm of the image's footprint on the plane at a height."""
+        """(x_min, x_max, y_min, y_max) mm of the image's footprint on the plane at a height
+        (of the part of the image inside the lens's valid region)."""
         w, h = self.image_size
         u = np.array([0.0, w - 1.0, w - 1.0, 0.0, 0.5 * (w - 1)])
         v = np.array([0.0, 0.0, h - 1.0, h - 1.0, 0.5 * (h - 1)])
+        if self.valid_r2 is not None:         # the border of the image, pulled into the disc
+            t = np.linspace(0.0, 1.0, 65)
+            u = np.concatenate([t * (w - 1), t * (w - 1), np.zeros(65), np.full(65, w - 1.0), u])
+            v = np.concatenate([np.zeros(65), np.full(65, h - 1.0), t * (h - 1), t * (h - 1), v])
+            du, dv = u - self.K[0, 2], v - self.K[1, 2]
+            shrink = np.minimum(1.0, 0.999 * np.sqrt(self.valid_r2) / np.maximum(np.hypot(du, dv), 1e-9))
+            u, v = self.K[0, 2] + du * shrink, self.K[1, 2] + dv * shrink
         p, _ = self.pixels_to_belt(u, v, height_mm)
         return (float(np.nanmin(p[:, 0])), float(np.nanmax(p[:, 0])),
                 float(np.nanmin(p[:, 1])), float(np.nanmax(p[:, 1])))
