@@ -337,8 +337,9 @@ def lens_region_text(camera: Camera) -> str:
     if camera.valid_radius_px is None:
         return f"the image {list(camera.image_size)}"
     return (f"the lens's valid region (within {camera.valid_radius_px:.1f} px of the principal "
-            f"point [{camera.K[0, 2]:.1f}, {camera.K[1, 2]:.1f}]; the distortion folds or is not "
-            f"given beyond) inside the image {list(camera.image_size)}")
+            f"point [{camera.K[0, 2]:.1f}, {camera.K[1, 2]:.1f}]: beyond it the distortion does not "
+            f"invert monotonically, or the camera block limits it there) inside the image "
+            f"{list(camera.image_size)}")
 
 
 def parse_camera(doc, where) -> Camera | None:

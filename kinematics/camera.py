@@ -194,10 +194,23 @@ NEWTON_RESIDUAL = 1e-9        # normalised residual above which a point counts a
 
 
 def _undistort_newton(xd, yd, c: _Coefficients, tol: float, max_iter: int):
-    """Damped Newton on F(x, y) = (x'', y''), started at (x'', y''): a step that would raise
-    the residual is halved. Rows left with a residual above :data:`NEWTON_RESIDUAL`, or at a
-    point where the Jacobian's determinant is not positive (the folded branch), are NaN."""
-    x, y = xd.copy(), yd.copy()
+    """Damped Newton on F(x, y) = (x'', y''), started at (x'', y''); points it leaves
+    uninverted start again from the radial part's inverse (:func:`_radial_start`: a start beyond
+    a rational pole never comes back). Points still uninverted are NaN."""
+    x, y, bad = _newton(xd, yd, xd.copy(), yd.copy(), c, tol, max_iter)
+    if np.any(bad):
+        x0, y0 = _radial_start(xd[bad], yd[bad], c)
+        xb, yb, still = _newton(xd[bad], yd[bad], x0, y0, c, tol, max_iter)
+        x, y = x.copy(), y.copy()
+        x[bad], y[bad] = np.where(still, np.nan, xb), np.where(still, np.nan, yb)
+    return x, y
+
+
+def _newton(xd, yd, x, y, c: _Coefficients, tol: float, max_iter: int):
+    """(x, y, not inverted): Newton steps from (x, y), a step that would raise the residual
+    halved; not inverted = a residual above :data:`NEWTON_RESIDUAL`, or a root off the monotone
+    branch: a Jacobian whose determinant is not positive, a root on the far side of the axis,
+    or one where |x''| falls outward."""
     fx, fy, J = _distortion_and_jacobian(x, y, c)
     ex, ey = fx - xd, fy - yd
     e2 = ex * ex + ey * ey
@@ -220,10 +233,25 @@ def _undistort_newton(xd, yd, c: _Coefficients, tol: float, max_iter: int):
                 t = np.where(worse, 0.5 * t, t)
             x, y, J, ex, ey, e2 = xn, yn, Jn, exn, eyn, e2n
         j11, j12, j21, j22 = J
-        bad = ~(e2 <= NEWTON_RESIDUAL ** 2) | ~(j11 * j22 - j12 * j21 > 0)
-    if np.any(bad):
-        x, y = np.where(bad, np.nan, x), np.where(bad, np.nan, y)
-    return x, y
+        bad = (~(e2 <= NEWTON_RESIDUAL ** 2) | ~(j11 * j22 - j12 * j21 > 0)
+               | ~(x * xd + y * yd >= 0)                                  # flipped through the axis
+               | ~((j11 * x + j12 * y) * xd + (j21 * x + j22 * y) * yd >= 0))   # |x''| falling
+    return x, y, bad
+
+
+def _radial_start(xd, yd, c: _Coefficients, n: int = 4097):
+    """(x, y) on the ray of (x'', y'') at the radius where r·radial(r) first reaches |(x'', y'')|
+    (tabulated up to 4 × the largest |(x'', y'')|, along its increasing part); NaN beyond."""
+    rd = np.hypot(xd, yd)
+    r = np.linspace(0.0, 4.0 * float(np.nanmax(rd, initial=0.0)), n)
+    with np.errstate(all="ignore"):
+        table = r * _radial_and_shift(r, np.zeros(n), _Coefficients(
+            c.k1, c.k2, 0.0, 0.0, c.k3, c.k4, c.k5, c.k6))[0]
+        rising = np.diff(table) > 0
+        m = n if rising.all() else int(np.argmin(rising)) + 1
+        rr = np.interp(rd, table[:m], r[:m], right=np.nan)
+        scale = np.where(rd > 0, rr / rd, 1.0)
+    return xd * scale, yd * scale
 
 
 def project_generic(p, K, dist, ops=None):

@@ -145,8 +145,8 @@ def test_calibration_file_reader_checks_lengths_and_invertibility(tmp_path, caps
     doc = json.loads((tmp_path / "cal.json").read_text())
     (tmp_path / "s.csv").write_text("id,encoder_seen,encoder_now,height,u,v\n0,0,10,0,1296,1024\n")
     bad_docs = {"length": (13, [0.0] * 13, "4, 5, 8, 12 or 14"),
-                # a rational denominator that reaches zero inside the image: not invertible
-                "pole": (8, [0.0, 0, 0, 0, 0, -8.0, 0, 0], "cannot be inverted")}
+                # r_d = r − 8r³ folds at r_d 0.136 (452 px), a quarter of the way to the corner
+                "fold": (5, [-8.0, 0, 0, 0, 0], "cannot be inverted monotonically beyond 45")}
     for name, (_, dist, words) in bad_docs.items():
         d = copy.deepcopy(doc)
         d["camera"]["dist"] = dist
@@ -156,6 +156,13 @@ def test_calibration_file_reader_checks_lengths_and_invertibility(tmp_path, caps
         err = capsys.readouterr().err
         assert f"{name}.json" in err and "camera.dist" in err and words in err
         assert not (tmp_path / "p.csv").exists()
+    # a rational denominator zero at r = 0.354 (19.5° off axis) lies outside the 14° field: the
+    # lens is monotone over the whole image (r_d = r / (1 − 8 r²)) and is read and used
+    d = copy.deepcopy(doc)
+    d["camera"]["dist"] = [0.0, 0, 0, 0, 0, -8.0, 0, 0]
+    (tmp_path / "pole.json").write_text(json.dumps(d))
+    assert sortcal_main(["predict", str(tmp_path / "pole.json"), str(tmp_path / "s.csv"),
+                         "-o", str(tmp_path / "p.csv")]) == 0
 
 
 @pytest.mark.parametrize("model", ["8", "12", "14"])

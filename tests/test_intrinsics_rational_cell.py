@@ -87,12 +87,28 @@ def test_rational_lens_through_intrinsics_calibrate_and_predict(tmp_path):
           f"({np.mean(without):.3f} without the intrinsics term); error ≤ u95 for {inside:.0%}")
 
 
-def test_a_lens_that_folds_inside_the_image_is_flagged():
+def test_a_lens_that_folds_inside_the_image_is_used_within_its_valid_region():
     """A k3 fit to views that miss the corners of a wide image (measured: k1 −0.203, k2 0.040,
-    k3 −0.010 for a true (−0.20, 0.03, 0) lens) cannot reach the image corners: `sortcal
-    intrinsics` says so (exit 3) instead of writing a camera that calibrate then refuses."""
+    k3 −0.010 for a true (−0.20, 0.03, 0) lens) folds before the image corners. The readers take
+    it with the disc where it inverts monotonically (the fold is at r_d = max of r·radial(r),
+    computed here independently) and refuse the corners; a fit whose own board points lie beyond
+    the fold is not usable downstream."""
+    from calib.session import _Where, check_camera
+    from kinematics.camera import Camera
     from perception.intrinsics import invertibility_problem
     K = np.array([[556.3, 0, 431.5], [0, 556.3, 341.0], [0, 0, 1]])
-    text = invertibility_problem(K, [-0.203, 0.04, 0, 0, -0.01], WIDE["image_size"])
-    assert text and "cannot be inverted" in text and "image corners" in text
-    assert invertibility_problem(K, [-0.20, 0.03, 0, 0, 0.0], WIDE["image_size"]) is None
+    dist = [-0.203, 0.04, 0, 0, -0.01]
+    cam = check_camera(Camera(K, dist, WIDE["image_size"]), _Where("x"))
+    r = np.linspace(0, 1.5, 150001)
+    r_d = r * (1 - 0.203 * r ** 2 + 0.04 * r ** 4 - 0.01 * r ** 6)
+    fold_px = 556.3 * r_d[np.argmax(np.diff(r_d) <= 0)]
+    assert fold_px - 5 < cam.valid_radius_px <= fold_px < np.hypot(431.5, 341.0)
+    assert np.isnan(cam.normalized_rays([[0.0, 0.0]])).all()              # the corner: refused
+    inside = [[431.5 + 0.99 * cam.valid_radius_px, 341.0]]
+    xy = cam.normalized_rays(inside)
+    assert np.abs(cam.project(np.column_stack([xy, [1.0]])) - inside).max() < 1e-9
+    assert invertibility_problem(K, dist, WIDE["image_size"], points=inside) is None
+    text = invertibility_problem(K, dist, WIDE["image_size"], points=[[5.0, 5.0], [431.5, 341.0]])
+    assert "not usable downstream" in text and "folds inside its own data" in text
+    assert check_camera(Camera(K, [-0.20, 0.03, 0, 0, 0.0], WIDE["image_size"]),
+                        _Where("x")).valid_radius_px is None

@@ -224,24 +224,19 @@ def test_occluded_real_photo_joins_the_others(tmp_path):
     assert isinstance(cam["usable_downstream"], bool)
 
 
-def test_real_default_says_it_is_not_usable_downstream(tmp_path, capsys):
-    """The k3 lens of the four photos folds outside the region they cover (as the published lens
-    does): written, exit 3, `usable_downstream` false, and the message gives the box where the
-    lens inverts and the box the views cover."""
+def test_real_default_is_usable_downstream(tmp_path, capsys):
+    """The k3 lens of the four photos inverts monotonically over the whole image (as the
+    published lens does): written, exit 3 for its other warnings, `usable_downstream` true, no
+    valid radius, and the session reader takes it (tests/test_camera_valid_region.py goes on)."""
     code, cam, _ = _run(tmp_path, sorted(REAL.glob("img_*.jpg")), CHARUCO_ARGS)
-    assert code == 3 and cam["usable_downstream"] is False
-    x0, y0, x1, y1 = cam["invertible_box_px"]
-    assert 0 < x0 < x1 < 639 and 0 < y0 < y1 < 479
-    cx0, cy0, cx1, cy1 = cam["coverage"]["box_px"]
-    assert x0 <= cx0 and x1 >= cx1 and y0 <= cy0 and y1 >= cy1      # it inverts where it was seen
+    assert code == 3 and cam["usable_downstream"] is True and "valid_radius_px" not in cam
     text = " ".join(cam["warnings"])
-    assert "inverts only within" in text and "the views cover" in text
+    assert "usable downstream" not in text
     assert "orientation hardly varies" in text                      # 4° between the board normals
-    assert "usable downstream: NO" in capsys.readouterr().out
-    from calib.errors import InputError
+    assert "usable downstream: yes" in capsys.readouterr().out
     from calib.session import _Where, check_camera, parse_camera
-    with pytest.raises(InputError):            # what calibrate's session reader does with it
-        check_camera(parse_camera({"camera": cam}, _Where("camera.json")), _Where("camera.json"))
+    assert check_camera(parse_camera({"camera": cam}, _Where("camera.json")),
+                        _Where("camera.json")).valid_radius_px is None
 
 
 def test_usable_downstream_on_a_good_rendered_set(tmp_path):
@@ -249,7 +244,7 @@ def test_usable_downstream_on_a_good_rendered_set(tmp_path):
     rep = calibrate_views(views, candidates=("k1k2", "k3"))
     block = rep.camera_block()
     assert block["usable_downstream"] is True and not block["warnings"]
-    assert block["invertible_box_px"] == pytest.approx([0, 0, 799, 599])
+    assert "valid_radius_px" not in block
 
 
 def test_views_object_with_fewer_than_three_distinct_views_fails_cleanly():
