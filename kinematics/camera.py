@@ -178,14 +178,18 @@ def _distortion_and_jacobian(x, y, c: _Coefficients):
         radial, drad = num / den, (dnum * den - num * dden) / (den * den)
     else:
         radial, drad = num, dnum
-    px, py = c.s1 + 2 * c.s2 * s, c.s3 + 2 * c.s4 * s       # d(prism)/d s
-    fx = x * radial + 2 * c.p1 * x * y + c.p2 * (s + 2 * x * x) + s * (c.s1 + s * c.s2)
-    fy = y * radial + c.p1 * (s + 2 * y * y) + 2 * c.p2 * x * y + s * (c.s3 + s * c.s4)
+    p1x, p1y, p2x, p2y = 2 * c.p1 * x, 2 * c.p1 * y, 2 * c.p2 * x, 2 * c.p2 * y
+    fx = x * (radial + p1y + p2x) + c.p2 * s
+    fy = y * (radial + p1y + p2x) + c.p1 * s
     gx, gy = 2 * x * drad, 2 * y * drad                    # d radial / dx, dy
-    j11 = radial + x * gx + 2 * c.p1 * y + 6 * c.p2 * x + 2 * x * px
-    j12 = x * gy + 2 * c.p1 * x + 2 * c.p2 * y + 2 * y * px
-    j21 = y * gx + 2 * c.p1 * x + 2 * c.p2 * y + 2 * x * py
-    j22 = radial + y * gy + 6 * c.p1 * y + 2 * c.p2 * x + 2 * y * py
+    cross = p1x + p2y + x * gy                             # x·gy = y·gx
+    j11, j12 = radial + x * gx + p1y + 3 * p2x, cross
+    j21, j22 = cross, radial + y * gy + 3 * p1y + p2x
+    if not _all_zero(c.s1, c.s2, c.s3, c.s4):              # thin prism
+        qx, qy = c.s1 + 2 * c.s2 * s, c.s3 + 2 * c.s4 * s   # d(prism)/d s
+        fx, fy = fx + s * (c.s1 + s * c.s2), fy + s * (c.s3 + s * c.s4)
+        j11, j12 = j11 + 2 * x * qx, j12 + 2 * y * qx
+        j21, j22 = j21 + 2 * x * qy, j22 + 2 * y * qy
     return fx, fy, (j11, j12, j21, j22)
 
 
