@@ -85,13 +85,13 @@ def uses_pixels(ctx) -> bool:
 
 
 def in_view(cal, belt_pts: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
-    """True (N,) where belt points (N,3) project inside the image (estimated camera); True for
-    sessions without intrinsics (camera_xyz)."""
+    """True (N,) where belt points (N,3) project inside the image and the lens's valid region
+    (estimated camera); True for sessions without intrinsics (camera_xyz)."""
     if cal.camera is None:
         return np.ones(len(belt_pts), bool)
     C = np.asarray(cal.camera_to_belt, dtype=float)
     pc = (belt_pts - C[:3, 3]) @ np.linalg.inv(C[:3, :3]).T
-    return (pc[:, 2] > 0) & cal.camera.in_image(cal.camera.project(pc), margin_px)
+    return (pc[:, 2] > 0) & cal.camera.in_valid_region(cal.camera.project(pc), margin_px)
 
 
 def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
