@@ -99,7 +99,7 @@ def views_for(lens_name: str, cond: dict, seed: int, n_views: int):
                 continue
             truth = cv2.projectPoints(det.board_mm, rvec, tvec, lens.K, lens.dist)[0].reshape(-1, 2)
             e = np.linalg.norm(det.pixels - truth, axis=1)
-            ok = e < 2.0       # the strong lens folds near the image corners: mismatches there
+            ok = e < 2.0       # a corner the detector mismatched
             out[key][0].append(det.pixels[ok])
             out[key][1].append(det.board_mm[ok])
             out[key][2].append(e[ok])

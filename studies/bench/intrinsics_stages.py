@@ -143,7 +143,7 @@ def rendered_refinement(lens_name: str, seeds: int, depth_mm) -> list[str]:
                 c = c.reshape(-1, 2).astype(float)
                 truth = cv2.projectPoints(allp[ids], rvec, tvec, lens.K, lens.dist)[0].reshape(-1, 2)
                 e = np.linalg.norm(c - truth, axis=1)
-                ok = e < 2.0      # the strong lens folds near the image corners: mismatches there
+                ok = e < 2.0      # a corner the detector mismatched
                 errs[(stop, win)].append(e[ok])
                 views[(stop, win)][0].append(allp[ids][ok])
                 views[(stop, win)][1].append(c[ok])
