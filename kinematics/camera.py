@@ -201,13 +201,15 @@ def _undistort_newton(xd, yd, c: _Coefficients, tol: float, max_iter: int):
     """Damped Newton on F(x, y) = (x'', y''), started at (x'', y''); points it leaves
     uninverted start again from the radial part's inverse (:func:`_radial_start`: a start beyond
     a rational pole never comes back). Points still uninverted are NaN."""
+    shape = np.broadcast_shapes(np.shape(xd), np.shape(yd))
+    xd, yd = (np.broadcast_to(a, shape).reshape(-1) for a in (xd, yd))
     x, y, bad = _newton(xd, yd, xd.copy(), yd.copy(), c, tol, max_iter)
     if np.any(bad):
         x0, y0 = _radial_start(xd[bad], yd[bad], c)
         xb, yb, still = _newton(xd[bad], yd[bad], x0, y0, c, tol, max_iter)
-        x, y = x.copy(), y.copy()
+        x, y = np.array(x), np.array(y)
         x[bad], y[bad] = np.where(still, np.nan, xb), np.where(still, np.nan, yb)
-    return x, y
+    return np.reshape(x, shape)[()], np.reshape(y, shape)[()]
 
 
 def _newton(xd, yd, x, y, c: _Coefficients, tol: float, max_iter: int):

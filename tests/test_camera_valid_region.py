@@ -254,3 +254,19 @@ def test_real_default_intrinsics_are_accepted_by_calibrate_and_predict(tmp_path)
     rows.write_text("id,encoder_seen,encoder_now,height,u,v\na,0,10,0,320,240\nb,0,10,0,1,1\n")
     assert sortcal_main(["predict", str(_calibration_with(block, tmp_path)), str(rows),
                          "-o", str(tmp_path / "p.csv")]) == 0
+
+
+def test_inverse_shapes_and_a_nan_row():
+    """Scalars give scalars, arrays keep their shape; a NaN row stays NaN and does not stop the
+    others (the fixed point stopped every row at the first step when one row was NaN)."""
+    from kinematics.camera import undistort
+    lens = [-0.03, 0.01, 0, 0, 0]
+    x, y = undistort(0.3, 0.2, lens)
+    assert np.ndim(x) == 0 and np.ndim(y) == 0
+    assert undistort(np.full((2, 3), 0.1), np.zeros((2, 3)), lens)[0].shape == (2, 3)
+    with_nan = undistort(np.array([0.3, np.nan, 0.4]), np.array([0.2, 0.0, 0.1]), lens)[0]
+    alone = undistort(np.array([0.3, 0.4]), np.array([0.2, 0.1]), lens)[0]
+    assert np.isnan(with_nan[1]) and np.array_equal(with_nan[[0, 2]], alone)
+    xd, _ = distort(alone, np.array([0.2, 0.1]) * 0 + undistort(np.array([0.3, 0.4]),
+                                                                  np.array([0.2, 0.1]), lens)[1], lens)
+    assert np.abs(xd - [0.3, 0.4]).max() < 1e-12
