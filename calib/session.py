@@ -265,7 +265,7 @@ def encoder_range(bits: int, signed: bool) -> tuple[int, int]:
     return (-(1 << (bits - 1)), 1 << (bits - 1)) if signed else (0, 1 << bits)
 
 
-MIN_LENS_REGION = 0.5      # the valid region reaches at least this share of the farthest corner
+MIN_LENS_REGION = 0.5      # a found valid region reaches at least this share of the farthest corner
 ROUND_TRIP_TOL_PX = 1e-3   # pixels of the valid region, undistorted and projected again
 
 
@@ -287,9 +287,9 @@ def check_camera(camera: Camera | None, where) -> Camera | None:
             f"inside the valid radius {given:g} px the file gives"))
     radius = given if given is not None else fold
     reach = _corner_reach_px(camera)
-    if radius is not None and radius < MIN_LENS_REGION * reach:
+    if given is None and fold is not None and fold < MIN_LENS_REGION * reach:
         raise where.error("camera.dist", (
-            f"the distortion cannot be inverted monotonically beyond {radius:.1f} px of the "
+            f"the distortion cannot be inverted monotonically beyond {fold:.1f} px of the "
             f"principal point, less than {MIN_LENS_REGION:.0%} of the way to the farthest image "
             f"corner ({reach:.0f} px): implausible coefficients"))
     if radius is not None and radius >= reach:

@@ -177,6 +177,9 @@ def test_a_given_radius_is_checked_and_enforced(tmp_path, capsys):
     narrow = check_camera(parse_camera({"camera": {**folding, "valid_radius_px": 300}}, _Where("x")),
                           _Where("x"))
     assert narrow.valid_radius_px == 300 and 500 < found < 550
+    tiny = check_camera(parse_camera({"camera": {**folding, "valid_radius_px": 50}}, _Where("x")),
+                        _Where("x"))                           # the user's choice: not refused
+    assert tiny.valid_radius_px == 50
     assert np.isnan(narrow.normalized_rays([[431.5 + 301, 341.0]])).all()
     assert np.isfinite(narrow.normalized_rays([[431.5 + 299, 341.0]])).all()
     for radius, words in ((found + 20, "inside the valid radius"), (-1, "expected a distance > 0"),
