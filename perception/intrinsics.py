@@ -458,7 +458,21 @@ def calibrate_views(views: Views, model: str | None = None,
     warns = trust_warnings(chosen, views, cover, fits, selected)
     for w in warns:
         log.warning("intrinsics: %s", w)
+    _say_valid_region(chosen, views.image_size)
     return IntrinsicsReport(chosen, fits, selected, reason, cover, warns, views)
+
+
+def _say_valid_region(fit: Fit, image_size) -> None:
+    """Log where downstream will use the lens when that is less than the whole image."""
+    from calib.errors import InputError
+    try:
+        radius = checked_camera(fit.K, fit.dist, image_size).valid_radius_px
+    except InputError:
+        return                              # a trust warning says so
+    if radius is not None:
+        log.warning("intrinsics: the lens inverts monotonically only within %.1f px of the "
+                    "principal point (valid_radius_px in the camera file): calibrate, predict and "
+                    "the runtime refuse pixels beyond", radius)
 
 
 def detect_views(board, images: list, dot_mm: float | None = None) -> Views:

@@ -85,9 +85,18 @@ def rational_camera(tmp_path_factory) -> dict:
     """`sortcal intrinsics --model rational` on the four real photos (k1 −104, k2 4452,
     k3 −11776, k4 −104, …: numerator and denominator nearly cancel; a pole lies at r ≈ 0.59)."""
     out = tmp_path_factory.mktemp("rational") / "camera.json"
-    code = sortcal_main(["intrinsics", *map(str, sorted(REAL.glob("img_*.jpg"))), *CHARUCO_ARGS,
-                         "--model", "rational", "-o", str(out)])
+    log = logging.getLogger("perception.intrinsics")
+    said = []
+    handler = logging.Handler()
+    handler.emit = lambda record: said.append(record.getMessage())
+    log.addHandler(handler)
+    try:
+        code = sortcal_main(["intrinsics", *map(str, sorted(REAL.glob("img_*.jpg"))),
+                             *CHARUCO_ARGS, "--model", "rational", "-o", str(out)])
+    finally:
+        log.removeHandler(handler)
     assert code == 3                                  # 4 views: flagged, but written
+    assert any("only within 293.8 px" in m and "refuse pixels beyond" in m for m in said)
     return json.loads(out.read_text())["camera"]
 
 
