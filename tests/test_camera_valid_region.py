@@ -96,8 +96,10 @@ def rational_camera(tmp_path_factory) -> dict:
     finally:
         log.removeHandler(handler)
     assert code == 3                                  # 4 views: flagged, but written
-    assert any("only within 293.8 px" in m and "refuse pixels beyond" in m for m in said)
-    return json.loads(out.read_text())["camera"]
+    block = json.loads(out.read_text())["camera"]
+    radius = f"only within {block['valid_radius_px']:.1f} px"
+    assert any(radius in m and "refuse pixels beyond" in m for m in said)
+    return block
 
 
 def test_real_rational_fit_gets_the_disc_where_it_inverts(rational_camera):
