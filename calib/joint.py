@@ -109,6 +109,17 @@ class JointResult:
         return self.status > 0
 
 
+def _screen_problem(session: Session, screen) -> list:
+    """The encoder screen's flags as a problem of the start when they are more than a few
+    (the share the verdict refuses, :data:`calib.verdict.MAX_EXCLUDED_SHARE`)."""
+    from calib.verdict import MAX_EXCLUDED_ANY, MAX_EXCLUDED_SHARE
+    n, k = session.n_observations, len(screen.flagged)
+    if k <= max(MAX_EXCLUDED_ANY, MAX_EXCLUDED_SHARE * n):
+        return []
+    return [f"the encoder screen found {k} of {n} readings that disagree with the other "
+            "observations of their target, before any fit"]
+
+
 class JointProblem:
     """Observations, priors and start of one joint calibration; not changed after it is built.
 
@@ -140,6 +151,7 @@ class JointProblem:
         keep.setflags(write=False)
         self.keep = keep
         self.screen = screen
+        self.start_problems = []      # what makes the start impossible (from_session's)
         self.initial_state = self._initial_state(initial)
 
     @classmethod
@@ -148,10 +160,15 @@ class JointProblem:
         screen (:mod:`calib.screen`) does not trust."""
         from calib.paper import calibrate_paper
         from calib.screen import screen_encoder, without
+        from calib.verdict import inconsistency_problems
         screen = screen_encoder(session)
         start = without(session, screen.flagged) if screen.flagged else session
-        return cls(session, calibrate_paper(start, "paper-lsq"), exclude=screen.flagged,
-                   screen=screen, **options)
+        initial = calibrate_paper(start, "paper-lsq")
+        problem = cls(session, initial, exclude=screen.flagged, screen=screen, **options)
+        # the start's own problems; else the screen's flags, if too many (a symptom of either)
+        problem.start_problems = (inconsistency_problems(initial)
+                                  or _screen_problem(session, screen))
+        return problem
 
     @property
     def n_targets(self) -> int:
@@ -360,6 +377,8 @@ class JointProblem:
                       "iterations_refit": final.iterations, "converged": final.converged,
                       "status": final.status, "message": final.message,
                       "seconds": round(elapsed, 4), "cost": final.cost}
+        if self.start_problems:
+            solve_info["start_problems"] = list(self.start_problems)
         if not final.converged:
             log.info("joint fit did not converge: %s", final.message)
         cal = self._calibration(fit, cov, sigma2, dof, residuals, ident, solve_info)
@@ -502,6 +521,42 @@ def _whiten(W, r, *jacobians):
     return out[0] if not jacobians else tuple(out)
 
 
+# what to check when the start is impossible, by the beginning of the problem's words
+START_HINTS = ((("the camera", "camera_to_belt"),
+                "check the sightings against the camera: a mirrored or flipped image (u or v "
+                "reversed), u and v swapped, camera_xyz in another frame than OpenCV's (x right, "
+                "y down, z along the view), or another camera's intrinsics"),
+               (("the belt's", "the belt plane", "belt_to_robot"),
+                "check the touches: TCP and joints in the robot frame, z up, the belt below the "
+                "robot's base"),
+               (("the encoder", "the belt carries"),
+                "check that touches and sightings read the same encoder, and its bits"))
+
+
+def start_reason(cal: Calibration) -> str | None:
+    """Why the joint fit's start (paper-lsq) cannot be right, with what to check, or
+    None; from the ``solver.start_problems`` a fit records (:meth:`JointProblem.from_session`).
+    A fit that ends untrusted from such a start says this first: its own problems follow
+    from it."""
+    return start_words(((cal.extra or {}).get("solver") or {}).get("start_problems"))
+
+
+def breakdown_words(exc) -> str:
+    """The words for a numerical breakdown of the solver (exit 3)."""
+    return (f"the solver broke down numerically ({type(exc).__name__}: {exc}): the observations "
+            "do not describe one cell; check that touches and sightings read the same encoder "
+            "(same counter, same counts per mm)")
+
+
+def start_words(problems) -> str | None:
+    """:func:`start_reason` for a list of the start's problems (or None)."""
+    if not problems:
+        return None
+    hints = [h for starts, h in START_HINTS if any(p.startswith(starts) for p in problems)]
+    return ("the joint fit started from a paper-lsq calibration that cannot be right: "
+            f"{'; '.join(problems)}" + (f" — {'; '.join(hints)}" if hints else ""))
+
+
 def calibrate_joint(session: Session, with_delta: bool = True, loss: str = "huber",
                     noise: NoiseModel | None = None, priors: Priors | None = None) -> Calibration:
     """Calibrate a session with the joint method; returns the calibration (with covariance)."""
@@ -515,4 +570,8 @@ def solve_joint(session: Session, with_delta: bool = True, loss: str = "huber",
                          field="observations")
     problem = JointProblem.from_session(session, with_delta=with_delta, loss=loss,
                                         noise=noise or NoiseModel(), priors=priors or Priors())
-    return problem.optimize()
+    try:
+        return problem.optimize()
+    except (np.linalg.LinAlgError, FloatingPointError) as exc:
+        exc.start_problems = problem.start_problems     # why it broke down, for the message
+        raise

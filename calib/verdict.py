@@ -107,7 +107,20 @@ def assess(cal) -> Verdict:
     excluded = _excluded_problem(cal.residuals or {})
     if excluded:
         v.problems.append(excluded)
+    if v.problems:
+        from calib.joint import start_reason   # an impossible start explains the rest: first
+        if why := start_reason(cal):
+            v.problems.insert(0, why)
     return v
+
+
+def inconsistency_problems(cal, excluded: bool = True) -> list:
+    """The problems of :func:`assess` that say the observations do not describe one cell (an
+    impossible geometry, a counter too short for the travel and, with ``excluded``, too much
+    excluded), as opposed to a fit that only needs more data (not converged, directions not
+    identified)."""
+    extra = [_excluded_problem(cal.residuals or {})] if excluded else []
+    return [p for p in (_geometry_problems(cal) + [_short_counter_problem(cal)] + extra) if p]
 
 
 def _short_counter_problem(cal) -> str | None:

@@ -29,21 +29,111 @@ def _refused(argv, capsys, *words):
 
 # --- calibrate: untrustworthy sessions --------------------------------------------------------
 
-def test_touches_read_from_another_counter_is_untrusted_not_a_traceback(tmp_path, capsys):
-    """Touch encoder readings 4× the sightings' (a quadrature ×4 counter on the pendant side):
-    the joint solver's linear algebra broke down with LinAlgError; now exit 3, nothing written."""
+@pytest.fixture(scope="module")
+def two_counters(tmp_path_factory):
+    """A default cell whose touch readings are 4× the sightings' (a quadrature ×4 counter on
+    the pendant side, the camera on the ×1 one)."""
     from studies.cell import make_cell
     doc = make_cell(seed=0).session
     base = min(o["encoder"] for o in doc["observations"])
     for o in doc["observations"]:
         if o["type"] == "touch":
             o["encoder"] = base + (o["encoder"] - base) * 4
+    session = tmp_path_factory.mktemp("two") / "s.json"
+    session.write_text(json.dumps(doc))
+    return session
+
+
+def test_touches_read_from_another_counter_is_untrusted_not_a_traceback(two_counters, tmp_path,
+                                                                         capsys):
+    """The joint solver's linear algebra broke down with LinAlgError; now exit 3, nothing
+    written, and the start's reason first: the encoder screen disagreed with 28 of 80."""
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", str(two_counters), "-o", str(out), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert "untrusted:" in err and "Traceback" not in err
+    assert "encoder screen found" in err.splitlines()[0] and "same encoder" in err
+    assert not out.exists()
+
+
+def test_commission_next_on_two_counters_says_why_and_exits_3(two_counters, capsys):
+    """Before: exit 0, "cannot be fitted yet" and the empty cell's first step (the fit's
+    LinAlgError swallowed); calibrate refused the same session. Now exit 3 with the reasons
+    and no advice on stdout (also with --json)."""
+    assert main(["commission", "next", str(two_counters), "--json"]) == 3
+    out, err = capsys.readouterr()
+    assert out == "" and "Traceback" not in err
+    assert "do not describe one cell" in err and "untrusted: the solver broke down" in err
+
+
+def test_commission_serve_on_two_counters_exits_3_before_serving(two_counters, capsys):
+    from calib.commission.advice import InconsistentSession
+    from calib.commission.server import CommissionState
+    with pytest.raises(InconsistentSession, match="same encoder"):
+        CommissionState(two_counters)
+    assert main(["commission", "serve", str(two_counters), "--port", "0"]) == 3
+    assert "untrusted:" in capsys.readouterr().err
+
+
+def test_an_impossible_start_gives_its_own_reason(tmp_path, capsys):
+    """Pixels of a mirrored image (u reversed): the paper-lsq start puts the camera under the
+    belt looking up, and the joint fit from it ends untrusted. Before: the fit's problems only
+    (and 9 screen warnings); now its start's reason first, with what to check."""
+    from studies.cell import make_cell
+    doc = make_cell(seed=0).session
+    width = doc["camera"]["image_size"][0]
+    for o in doc["observations"]:
+        if o["type"] == "sight":
+            o["pixel"] = [width - o["pixel"][0], o["pixel"][1]]
     session, out = tmp_path / "s.json", tmp_path / "cal.json"
     session.write_text(json.dumps(doc))
     assert main(["calibrate", str(session), "-o", str(out), "--quiet"]) == 3
-    err = capsys.readouterr().err
-    assert "untrusted:" in err and "Traceback" not in err
+    first = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("untrusted:")][0]
+    assert "paper-lsq" in first and "looks away" in first and "mirrored" in first
     assert not out.exists()
+    assert main(["commission", "next", str(session)]) == 3
+    assert "mirrored" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory):
+    """4 targets, 6 touches: fittable, but directions not pinned down by the data yet."""
+    from studies.cell import make_cell
+    path = tmp_path_factory.mktemp("small") / "s.json"
+    path.write_text(json.dumps(make_cell(seed=0, n_targets=4, n_touches=6).session))
+    return path
+
+
+def test_commission_is_not_done_while_calibrate_would_refuse(small_session, tmp_path, capsys):
+    """--tolerance 50 on a fit with unidentified directions: before, "done … run sortcal
+    calibrate", which then refused the session (exit 3). Now a next step, saying why."""
+    assert main(["commission", "next", str(small_session), "--tolerance", "50", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["status"] == "continue" and "would not trust the fit yet" in doc["why"]
+    assert main(["calibrate", str(small_session), "-o", str(tmp_path / "c.json"), "--quiet"]) == 3
+
+
+def test_the_page_does_not_offer_a_calibration_calibrate_would_refuse(small_session, tmp_path):
+    """Before: /download/calibration.json answered 200 with it; now 409 with the reasons."""
+    pytest.importorskip("flask")
+    import shutil
+
+    from calib.commission.server import CommissionState, create_app
+    path = tmp_path / "s.json"
+    shutil.copy(small_session, path)
+    client = create_app(CommissionState(path)).test_client()
+    r = client.get("/download/calibration.json")
+    assert r.status_code == 409 and "not identified by the data" in r.json["error"]
+
+
+def test_advice_before_a_fit_says_why_it_cannot_fit(tmp_path, capsys):
+    doc = session_doc()
+    doc["observations"] = []
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["commission", "next", str(path), "--json"]) == 0
+    why = json.loads(capsys.readouterr().out)["why"]
+    assert "0 target(s) both sighted and touched, the fit needs 4" in why
 
 
 def test_solver_breakdown_is_exit_3(tmp_path, capsys, monkeypatch):

@@ -80,7 +80,8 @@ def run_calibrate(args) -> int:
         return _calibrate(args)
     except SolverFailure as exc:
         from calib.verdict import EXIT_UNTRUSTED
-        print(f"untrusted: {exc}", file=sys.stderr)
+        for reason in exc.args:
+            print(f"untrusted: {reason}", file=sys.stderr)
         print("the calibration cannot be trusted: nothing written (exit 3)", file=sys.stderr)
         return EXIT_UNTRUSTED
 
@@ -121,7 +122,7 @@ def _calibrate(args) -> int:
 
 
 class SolverFailure(Exception):
-    """The joint fit broke down numerically (exit 3, nothing written)."""
+    """The joint fit broke down numerically (exit 3, nothing written); ``args``: the reasons."""
 
 
 def _numerically(step, session):
@@ -131,10 +132,9 @@ def _numerically(step, session):
     try:
         return step(session)
     except (np.linalg.LinAlgError, FloatingPointError) as exc:
-        raise SolverFailure(f"the solver broke down numerically ({type(exc).__name__}: {exc}): "
-                            "the observations do not describe one cell; check that touches and "
-                            "sightings read the same encoder (same counter, same counts per mm)"
-                            ) from None
+        from calib.joint import breakdown_words, start_words
+        start = start_words(getattr(exc, "start_problems", None))
+        raise SolverFailure(*([start] if start else []), breakdown_words(exc)) from None
 
 
 # plausible ranges of the joint fit's settings (σ of a measurement, 1σ tolerances)

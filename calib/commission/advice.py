@@ -5,11 +5,18 @@ workspace (null while the session cannot be fitted), the step that lowers it mos
 the bound expected after it, and ``done`` once the bound is within the tolerance.
 
 - **Not fittable yet** (fewer than :data:`MIN_TARGETS_TO_FIT` targets both sighted and
-  touched, no target touched twice, fewer than :data:`MIN_REDUNDANCY` degrees of freedom, or
-  the fit fails): the step is the next one of a greedy design on the nominal model
+  touched, no target touched twice, or the fit does not converge; ``why`` says which): the
+  step is the next one of a greedy design on the nominal model
   (:func:`calib.commission.design.nominal_basis`), one step per target already sighted and
   touched. The design's first step touches its target twice (the belt direction and the
   encoder scale need it).
+- **Inconsistent** (enough to be fitted, but the solver breaks down numerically or the fit's
+  verdict finds an impossible geometry or a counter too short for the travel:
+  :func:`calib.verdict.inconsistency_problems`, e.g. touches and sightings read from two
+  counters, pixels of a mirrored image): :class:`InconsistentSession`, exit status 3 — advice
+  would rest on a wrong cell.
+- A fit ``sortcal calibrate`` would refuse for other reasons (directions not identified yet,
+  too much excluded) is never ``done``; ``why`` begins with the first reason.
 - **Fitted**: the joint fit (:func:`calib.joint.solve_joint`), its Laplace covariance
   (:func:`calib.uncertainty.context.build_context`), the step of best score on that basis
   (:data:`calib.commission.design.STEP_SCORE`).
@@ -75,32 +82,82 @@ def completed_targets(session) -> list[int]:
     return sorted(touched & seen)
 
 
+class InconsistentSession(GeometryError):
+    """The session has enough to be fitted, but the fit says its observations do not describe
+    one cell (a numerical breakdown, an impossible geometry, too much excluded): advice on it
+    would rest on a wrong cell (exit status 3, like ``sortcal calibrate``); ``args``: the
+    reasons."""
+
+    def __str__(self) -> str:
+        return "; ".join(self.args)
+
+
 def fit_basis(session) -> Basis | None:
     """The joint fit's basis, or None while the session cannot be fitted (logged why)."""
+    return fit_or_reason(session)[0]
+
+
+def not_fittable_reason(session) -> str | None:
+    """Why the session is too small to be fitted yet, or None."""
+    done = completed_targets(session)
+    twice = any(len(session.touches_of(k)) >= 2 for k in range(len(session.target_ids)))
+    if len(done) < MIN_TARGETS_TO_FIT:
+        return (f"{len(done)} target(s) both sighted and touched, the fit needs "
+                f"{MIN_TARGETS_TO_FIT}")
+    if not twice:
+        return "no target touched twice yet (the belt direction and the encoder scale need one)"
+    return None
+
+
+def fit_or_reason(session) -> tuple[Basis | None, str | None]:
+    """(the joint fit's basis, None), or (None, why the session cannot be fitted yet).
+    Raises :class:`InconsistentSession` when it has enough to be fitted and the fit says
+    its observations do not describe one cell."""
     from calib.joint import solve_joint
     from calib.uncertainty.context import build_context
 
-    done = completed_targets(session)
-    twice = any(len(session.touches_of(k)) >= 2 for k in range(len(session.target_ids)))
-    if len(done) < MIN_TARGETS_TO_FIT or not twice:
-        return None
+    if why := not_fittable_reason(session):
+        return None, why
     try:
         res = solve_joint(session)
-        if not res.solve_info.get("converged", True):
-            log.info("the joint fit did not converge: design on the nominal model")
-            return None
+    except (np.linalg.LinAlgError, FloatingPointError) as exc:
+        from calib.joint import breakdown_words, start_words
+        raise InconsistentSession(*filter(None, [
+            start_words(getattr(exc, "start_problems", None)), breakdown_words(exc)])) from None
+    except (InputError, ValueError) as exc:
+        return _unfitted(f"the fit failed: {exc}")
+    _refuse_inconsistent(res.calibration)
+    if not res.solve_info.get("converged", True):
+        return _unfitted(f"the joint fit did not converge: {res.solve_info.get('message')}")
+    try:
         ctx = build_context(session, res.calibration)
     except (InputError, ValueError, np.linalg.LinAlgError) as exc:
-        log.info("the session cannot be fitted yet (%s): design on the nominal model", exc)
-        return None
+        return _unfitted(f"its covariance failed: {exc}")
     if not np.all(np.isfinite(ctx.cov_laplace)):
-        return None
+        return _unfitted("its covariance is not finite")
     basis = context_basis(ctx, res)
     if not (np.isfinite(res.sigma2_hat) and res.dof >= MIN_REDUNDANCY):
         # too little redundancy to estimate the noise: the assumed noise (docs/spec.md §7) is used
         log.info("the fit has %d degrees of freedom (< %d): assumed noise", res.dof, MIN_REDUNDANCY)
         basis = assumed_noise_basis(ctx, basis)
-    return basis
+    return basis, None
+
+
+def _unfitted(why: str) -> tuple[None, str]:
+    log.info("the session cannot be fitted yet (%s): design on the nominal model", why)
+    return None, why
+
+
+def _refuse_inconsistent(cal) -> None:
+    """InconsistentSession when the fit's verdict says the session is not one cell: an
+    impossible geometry or a counter too short. (Too much excluded is said in ``why`` and
+    keeps the cell from ``done``: on the page a few mistyped entries of one target would
+    otherwise block the entries that follow.)"""
+    from calib.joint import start_reason
+    from calib.verdict import inconsistency_problems
+    problems = inconsistency_problems(cal, excluded=False)
+    if problems:
+        raise InconsistentSession(*filter(None, [start_reason(cal), *problems]))
 
 
 def assumed_noise_basis(ctx, basis: Basis) -> Basis:
@@ -122,13 +179,14 @@ def _step_fields(steps: Steps, k: int) -> tuple[dict, list, list | None]:
     return place, [round(float(x), 1) for x in xs[np.isfinite(xs)]], sights
 
 
-def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list) -> str:
+def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list,
+              unfitted: str | None = None) -> str:
     w = wmap.worst_point()
     where = (f"the worst point of the map is at belt x {w['x_belt_mm']:.0f} mm, "
              f"y {w['y_belt_mm']:.0f} mm, height {w['height_mm']:.0f} mm")
     if not basis.fitted:
-        return (f"the session cannot be fitted yet: step of a design on the nominal model "
-                f"(layout priors); {where} under those priors")
+        return (f"the session cannot be fitted yet ({unfitted}): step of a design on the "
+                f"nominal model (layout priors); {where} under those priors")
     return f"{where}; touches at {', '.join(f'{x:.0f}' for x in xs)} mm inform it most"
 
 
@@ -144,22 +202,23 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
                          field="sightings")
     layout = layout or Layout.from_session(session)
     n_touch = len(session.touches)
-    basis, wmap = fit_basis(session), None
+    (basis, unfitted), wmap = fit_or_reason(session), None
     if basis is not None:
         try:
             wmap = workspace_map(basis, layout)
         except GeometryError as exc:     # a fit that sees no workspace is not to be trusted
-            log.info("the fit is not usable (%s): design on the nominal model", exc)
-            basis = None
+            basis, unfitted = _unfitted(f"the fit is not usable: {exc}")
     fitted = basis is not None
     if not fitted:
         basis = nominal_basis(session, layout)
         wmap = workspace_map(basis, layout)
     worst = float(wmap.u95_mm.max()) if fitted else None
+    not_yet = _not_trusted_yet(basis, worst, tolerance_mm) if fitted else None
     if fitted and worst <= tolerance_mm:
-        return Advice("done", worst, worst, tolerance_mm, None, None,
-                      f"the worst 95 % grasp-error bound over the workspace, {worst:.3f} mm, "
-                      f"is within the tolerance {tolerance_mm} mm", basis, wmap, n_touch)
+        if not not_yet:
+            return Advice("done", worst, worst, tolerance_mm, None, None,
+                          f"the worst 95 % grasp-error bound over the workspace, {worst:.3f} mm, "
+                          f"is within the tolerance {tolerance_mm} mm", basis, wmap, n_touch)
     steps = candidate_steps(basis, wmap, layout, heights_mm, touches, sighting=sighting,
                             sightings=sightings)
     if fitted:
@@ -171,5 +230,20 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
         k, after = plan(wmap, steps, basis.Sigma, n_done + 1,
                         several_touches_at={0} if twice else {0, n_done}, score=score)[-1]
     place, xs, sights = _step_fields(steps, k)
-    return Advice("continue", worst, after, tolerance_mm, place, xs,
-                  _describe(wmap, basis, place, xs), basis, wmap, n_touch, sights)
+    why = "; ".join(filter(None, [not_yet, _describe(wmap, basis, place, xs, unfitted)]))
+    return Advice("continue", worst, after, tolerance_mm, place, xs, why, basis, wmap, n_touch,
+                  sights)
+
+
+def _not_trusted_yet(basis: Basis, worst: float, tolerance_mm: float) -> str | None:
+    """Why the fit is not done even within the tolerance: 'sortcal calibrate' would refuse it
+    (:func:`calib.verdict.assess`, e.g. a direction the data do not pin down, too much of the
+    session excluded); or None."""
+    from calib.verdict import assess
+    problems = assess(basis.calibration).problems
+    if not problems:
+        return None
+    more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+    within = (f"the bound, {worst:.3f} mm, is within the tolerance, but "
+              if worst <= tolerance_mm else "")
+    return f"{within}'sortcal calibrate' would not trust the fit yet: {problems[0]}{more}"

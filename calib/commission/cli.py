@@ -105,11 +105,24 @@ def run_next(args) -> int:
     try:
         advice = advise(session, args.tolerance, heights, sightings=args.sightings)
     except GeometryError as exc:
-        print(f"sortcal commission next: {args.session}: {exc}", file=sys.stderr)
-        return 3
+        return say_untrusted("next", args.session, exc)
     doc = advice.document()
     print(json.dumps(doc) if args.json else format_advice(doc))
     return 0
+
+
+def say_untrusted(command: str, session: str, exc) -> int:
+    """Exit 3 for a session no advice can rest on: each reason on its line (stderr)."""
+    from calib.commission.advice import InconsistentSession
+    if isinstance(exc, InconsistentSession):
+        print(f"sortcal commission {command}: {session}: the session has enough observations "
+              "to be fitted, but they do not describe one cell:", file=sys.stderr)
+        for reason in exc.args:
+            print(f"untrusted: {reason}", file=sys.stderr)
+        print("no advice (exit 3)", file=sys.stderr)
+    else:
+        print(f"sortcal commission {command}: {session}: {exc}", file=sys.stderr)
+    return 3
 
 
 def run_serve(args) -> int:

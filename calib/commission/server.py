@@ -145,8 +145,18 @@ class CommissionState:
                 "history": self.meta.get("history", []), "in_progress": self.in_progress(),
                 "next_target": f"C{len(s.target_ids) + 1:03d}", "session": str(self.path)}
 
-    def calibration_doc(self) -> dict | None:
+    def refusal(self) -> str | None:
+        """Why the calibration cannot be downloaded yet, or None: not fitted yet, or a fit
+        that ``sortcal calibrate`` would refuse (:func:`calib.verdict.assess`, e.g. directions
+        the data do not pin down yet)."""
         if not self.advice.basis.fitted:
+            return "the session cannot be fitted yet"
+        from calib.verdict import assess
+        problems = assess(self.advice.basis.calibration).problems
+        return f"the calibration cannot be trusted yet: {'; '.join(problems)}" if problems else None
+
+    def calibration_doc(self) -> dict | None:
+        if self.refusal() is not None:
             return None
         from calib.calfile import _jsonable
         cal = self.advice.basis.calibration
@@ -199,8 +209,8 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
             state.add(kind, obs)
         except InputError as exc:
             return jsonify({"error": str(exc)}), 400
-        except GeometryError as exc:     # the entry would leave a fit without a workspace
-            return jsonify({"error": f"not stored: {exc}"}), 422
+        except GeometryError as exc:     # the entry would leave a fit without a workspace,
+            return jsonify({"error": str(exc)}), 422    # or one that is not of one cell
         return jsonify(state.state())
 
     app.post("/api/touch")(lambda: _entry("touch"))
@@ -242,7 +252,7 @@ def _add_downloads(app, state: CommissionState) -> None:
     def download_cal():
         doc = state.calibration_doc()
         if doc is None:
-            return jsonify({"error": "the session cannot be fitted yet"}), 409
+            return jsonify({"error": state.refusal()}), 409
         return Response(json.dumps(doc, indent=2), mimetype="application/json",
                         headers={"Content-Disposition": "attachment; filename=calibration.json"})
 
@@ -277,8 +287,8 @@ def serve(args) -> int:
         state = CommissionState(args.session, args.tolerance, parse_heights(args.heights),
                                 getattr(args, "sightings", DEFAULT_SIGHTINGS))
     except GeometryError as exc:
-        print(f"sortcal commission serve: {args.session}: {exc}", file=sys.stderr)
-        return 3
+        from calib.commission.cli import say_untrusted
+        return say_untrusted("serve", args.session, exc)
     controller = None
     if getattr(args, "controller", None):
         from calib.commission.controller import ControllerReadings
