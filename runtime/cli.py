@@ -127,6 +127,10 @@ def run_replay(args) -> int:
     return 0
 
 
+PUSH_PERIOD_MS_DEFAULT = 20.0
+PUSH_PERIOD_MS = (1.0, 1000.0)    # a controller pushing faster floods the link; slower is stale
+
+
 def add_run_parser(subparsers) -> None:
     p = subparsers.add_parser("run", help="the sorter on the line: frames in, targets to the controller",
                               description=RUN_DESCRIPTION,
@@ -154,9 +158,11 @@ def add_run_parser(subparsers) -> None:
                         "frame's (stream, default), read from the controller over the link with its "
                         "time stamp and the robot's state (controller: a round trip per pick), or the "
                         "latest of the readings the controller pushes (pushed: no round trip)")
-    p.add_argument("--push-period-ms", type=float, default=20.0,
-                   help="--encoder pushed: the period the controller pushes its readings at (20 ms; a "
-                        "reading older than 3 periods, at least 50 ms, is stale)")
+    p.add_argument("--push-period-ms", type=float, default=None, metavar="MS",
+                   help="--encoder pushed: the period the controller pushes its readings at "
+                        f"({PUSH_PERIOD_MS[0]:g}–{PUSH_PERIOD_MS[1]:g} ms, default "
+                        f"{PUSH_PERIOD_MS_DEFAULT:g}; a reading older than 3 periods, at least 50 "
+                        "ms, is stale)")
     p.set_defaults(func=run_line)
 
 
@@ -191,11 +197,9 @@ def run_line(args) -> int:
     conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
                 "signed": bool(cal.encoder_signed),
                 "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
-    if not args.push_period_ms > 0:
-        raise InputError("must be > 0", field="--push-period-ms")
     options = {"conveyor": conveyor, "wall_clock": bool(args.realtime)}
     if args.encoder == "pushed":
-        options["push_period_s"] = args.push_period_ms / 1e3
+        options["push_period_s"] = (args.push_period_ms or PUSH_PERIOD_MS_DEFAULT) / 1e3
     if scheme == "opc.tcp":
         options["pki_dir"] = args.pki
     drift = None
@@ -222,7 +226,7 @@ def run_line(args) -> int:
         if http is not None:
             http.close()
     print(json.dumps(summary), flush=True)
-    return never_reached(summary, args.controller)
+    return never_reached(summary, args.controller) or no_readings(summary, args.encoder)
 
 
 def check_run_options(args, scheme: str) -> None:
@@ -234,6 +238,7 @@ def check_run_options(args, scheme: str) -> None:
     from runtime.options import CLIENT_PKI, check_pki, check_port, check_positive
     check_positive(args.fps, "--fps", 1000.0)
     check_positive(args.status_every_s, "--status-every-s", 1e6)
+    _check_push_period(args)
     if args.status_http:
         check_port(args.status_http, "--status-http")
     if args.pki and scheme != "opc.tcp":
@@ -249,6 +254,35 @@ def check_run_options(args, scheme: str) -> None:
         raise InputError("only for a camera or video source (a STREAM.csv or an image "
                          "directory's frames.csv carries its own encoder readings)",
                          field="--encoder-csv")
+
+
+def _check_push_period(args) -> None:
+    """``--push-period-ms``: only with ``--encoder pushed``, a number in :data:`PUSH_PERIOD_MS`
+    (inf broke the link's hello in its thread, and the run then planned nothing, exit 0)."""
+    from calib.errors import InputError
+    value = args.push_period_ms
+    if value is None:
+        return
+    if args.encoder != "pushed":
+        raise InputError(f"only with --encoder pushed (this run's encoder is {args.encoder})",
+                         field="--push-period-ms")
+    lo, hi = PUSH_PERIOD_MS
+    if not lo <= value <= hi:
+        raise InputError(f"must be a number of ms in [{lo:g}, {hi:g}], got {value!r}",
+                         field="--push-period-ms")
+
+
+def no_readings(summary: dict, encoder: str) -> int:
+    """3 (with the reason on stderr) when ``--encoder controller|pushed`` never got a reading
+    to plan from: no pick was planned, which is not a usable run; else 0."""
+    counts = summary.get("encoder_readings") or {}
+    if encoder == "stream" or counts.get("used", 1) or not counts.get("missing"):
+        return 0
+    how = "pushed" if encoder == "pushed" else "answered"
+    print(f"sortcal run: the controller {how} no encoder reading the sorter could use "
+          f"({counts['missing']} picks not planned; --encoder {encoder}): nothing was "
+          "picked (exit 3)", file=sys.stderr)
+    return 3
 
 
 def never_reached(summary: dict, url: str) -> int:

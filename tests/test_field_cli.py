@@ -311,3 +311,56 @@ def test_simulate_set_needs_the_figures_kind(tmp_path, capsys, value):
     _refused(["simulate", "-o", str(tmp_path / "sim"), "--set", value], capsys, "--set",
              value.split("=")[0], "must be")
     assert not (tmp_path / "sim").exists()
+
+
+@pytest.mark.xfail(strict=True, reason="perception/background.py (fast5's): BeltBackground.learn "
+                   "on frames under 8 px wide raises numpy's 'could not broadcast' ValueError; "
+                   "sortcal detect refuses such images first (_check_size), the library does not")
+def test_belt_background_learn_names_a_too_small_frame():
+    from perception.background import BeltBackground
+    with pytest.raises(ValueError, match="small|at least"):
+        BeltBackground.learn([np.full((7, 7), 100, np.uint8)])
+
+
+@pytest.mark.parametrize("size", [(7, 7), (7, 200), (200, 7)])
+def test_detect_refuses_belt_frames_the_background_cannot_learn(tmp_path, capsys, size):
+    """The CLI guard in front of BeltBackground.learn: a 7 px side is refused, exit 2."""
+    img = tmp_path / "b.png"
+    cv2.imwrite(str(img), np.full(size, 100, np.uint8))
+    _refused(["detect", str(img), "--belt-image", str(img)], capsys, "b.png", "too small")
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--encoder", "pushed", "--push-period-ms", "inf"], "[1, 1000]"),
+    (["--encoder", "pushed", "--push-period-ms", "1e-6"], "[1, 1000]"),
+    (["--encoder", "pushed", "--push-period-ms", "1e9"], "[1, 1000]"),
+    (["--push-period-ms", "20"], "only with --encoder pushed"),
+    (["--encoder", "controller", "--push-period-ms", "20"], "only with --encoder pushed")])
+def test_run_push_period(stream_dir, capsys, argv, words):
+    """Before: inf passed the '> 0' check, the link's hello (allow_nan=False JSON) raised in its
+    thread, nothing was planned and the run ended exit 0; 1e-6 ms made the controller spin; and
+    --push-period-ms without --encoder pushed was silently ignored. Now exit 2 before connecting."""
+    base = ["run", "--calibration", str(stream_dir / "calibration.json"), "--source",
+            str(stream_dir / "stream.csv"), "--controller", "tcp://127.0.0.1:9"]
+    _refused(base + argv, capsys, "--push-period-ms", words)
+
+
+def test_run_without_a_usable_reading_is_exit_3(capsys):
+    """--encoder pushed against a controller that pushes nothing: 0 targets, exit 0 before."""
+    from runtime.cli import no_readings
+    counts = {"reads": 168, "used": 0, "missing": 168, "stale": 0, "pushes": 0}
+    assert no_readings({"targets": 0, "encoder_readings": counts}, "pushed") == 3
+    assert "pushed no encoder reading" in capsys.readouterr().err
+    assert no_readings({"encoder_readings": {**counts, "used": 3}}, "pushed") == 0
+    assert no_readings({"encoder_readings": {**counts, "missing": 0, "reads": 0}}, "pushed") == 0
+    assert no_readings({"targets": 5}, "stream") == 0
+
+
+@pytest.mark.xfail(strict=True, reason="runtime/link/client.py (push5's): SorterEnd takes any "
+                   "push_period_s; inf then raises in the link thread's hello (JSON without NaN/inf), "
+                   "the thread dies with a traceback and the sorter waits for a reading forever. "
+                   "sortcal run refuses it first (--push-period-ms 1–1000), the library does not")
+def test_the_link_refuses_a_push_period_that_is_not_a_finite_positive_number():
+    from runtime.link.client import SorterEnd
+    with pytest.raises(ValueError):
+        SorterEnd(push_period_s=float("inf"))
