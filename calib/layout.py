@@ -20,6 +20,8 @@ log = logging.getLogger(__name__)
 
 GAUGE_BLOCKS_MM = (0.0, 50.0, 100.0, 150.0)     # heights of the gauge blocks a target sits on
 DEFAULT_TOLERANCE_MM = 0.6     # commissioning is done when the worst 95 % bound is within this (§11)
+MAX_LAYOUT_MM = 1e5            # no cell is 100 m across
+MAX_MM_PER_COUNT = 100.0       # an encoder count of more than 10 cm measures nothing
 DEFAULT_SIGHTINGS = 3          # sightings per target the advice asks for, spread over the view (§11)
 
 
@@ -53,9 +55,25 @@ class Layout:
                                  field=f"layout.{key}")
             values[key] = float(value)
         out = cls(**values)
-        if out.belt_width_mm <= 2 * out.edge_margin_mm or out.encoder_mm_per_count <= 0:
-            raise InputError("belt_width_mm must exceed twice edge_margin_mm and "
-                             "encoder_mm_per_count be > 0", source=session.source, field="layout")
+        for key, bad in out.problems().items():
+            raise InputError(bad, source=session.source, field=f"layout.{key}")
+        return out
+
+    def problems(self) -> dict:
+        """{key: why} for figures no cell has (docs/spec.md §1: the belt below the robot's
+        base, the camera above the belt); empty when the layout is plausible."""
+        out = {k: f"must be within ±{MAX_LAYOUT_MM:g} mm"
+               for k in self.__dataclass_fields__ if abs(getattr(self, k)) > MAX_LAYOUT_MM}
+        checks = {"belt_z_mm": (self.belt_z_mm < 0, "the belt lies below the robot's base: "
+                                                    "must be < 0 mm (robot z is up)"),
+                  "camera_height_mm": (self.camera_height_mm > 0, "the camera hangs above the "
+                                                                  "belt: must be > 0 mm"),
+                  "edge_margin_mm": (self.edge_margin_mm >= 0, "must be ≥ 0 mm"),
+                  "belt_width_mm": (self.belt_width_mm > 2 * self.edge_margin_mm,
+                                    "must exceed twice edge_margin_mm"),
+                  "encoder_mm_per_count": (0 < self.encoder_mm_per_count <= MAX_MM_PER_COUNT,
+                                           f"must be in (0, {MAX_MM_PER_COUNT:g}] mm/count")}
+        out.update({k: why for k, (ok, why) in checks.items() if not ok and k not in out})
         return out
 
     def y_range(self) -> tuple:

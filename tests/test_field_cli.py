@@ -364,3 +364,58 @@ def test_the_link_refuses_a_push_period_that_is_not_a_finite_positive_number():
     from runtime.link.client import SorterEnd
     with pytest.raises(ValueError):
         SorterEnd(push_period_s=float("inf"))
+
+
+@pytest.mark.parametrize("command, option, words", [
+    ("next", ["--tolerance", "inf"], "(0, 1000]"), ("next", ["--tolerance", "1e300"], "(0, 1000]"),
+    ("next", ["--tolerance", "nan"], "(0, 1000]"), ("serve", ["--tolerance", "inf"], "(0, 1000]"),
+    ("next", ["--sightings", "0"], "1–9"), ("next", ["--sightings", "-1"], "1–9"),
+    ("next", ["--sightings", "99999999999999999999"], "1–9")])
+def test_commission_options_are_checked_before_the_session(tmp_path, capsys, option, words,
+                                                           command):
+    """Before: --tolerance inf was 'done' at once, and --json printed "tolerance_mm": Infinity
+    (not JSON); next named the field 'sightings' after reading the session. Now exit 2 naming
+    the option, before the (here missing) session is read."""
+    port = ["--port", "0"] if command == "serve" else []
+    _refused(["commission", command, str(tmp_path / "missing.json"), *port, *option], capsys,
+             f"field '{option[0]}'", words)
+
+
+def test_commission_heights_minus_zero_is_the_zero_block(tmp_path, capsys):
+    doc = session_doc()
+    doc["observations"] = []
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["commission", "next", str(path), "--heights", "-0", "--json"]) == 0
+    assert '"height_mm": -0.0' not in capsys.readouterr().out
+
+
+def _empty_session_with_layout(tmp_path, layout: dict):
+    doc = session_doc()
+    doc["observations"] = []
+    doc["layout"] = layout
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize("layout, field", [
+    ({"edge_margin_mm": -5000}, "layout.edge_margin_mm"),      # exit 0: y beyond the belt
+    ({"belt_z_mm": 20}, "layout.belt_z_mm"),                   # exit 3 "no part of the belt"
+    ({"camera_height_mm": -1e300}, "layout.camera_height_mm"),
+    ({"camera_upstream_mm": 1e300}, "layout.camera_upstream_mm"),
+    ({"encoder_mm_per_count": 1e9}, "layout.encoder_mm_per_count")])   # exit 0 before
+def test_commission_refuses_a_layout_no_cell_has(tmp_path, capsys, layout, field):
+    path = _empty_session_with_layout(tmp_path, layout)
+    _refused(["commission", "next", str(path)], capsys, "s.json", f"field '{field}'")
+
+
+def test_advised_sightings_come_before_the_touches(tmp_path, capsys):
+    """A camera hung over the robot (layout camera_upstream_mm ≈ 0): the advice said to sight
+    the target at belt x 290 mm and then touch it at 37.5 mm, upstream, where the belt had
+    already carried it past. Now every touch is downstream of the last sighting."""
+    path = _empty_session_with_layout(tmp_path, {"camera_upstream_mm": 1e-9})
+    assert main(["commission", "next", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert max(doc["sight_x_belt_mm"]) < min(doc["touch_x_belt_mm"])
+    assert "-0.0" not in json.dumps(doc)

@@ -172,11 +172,13 @@ def assumed_noise_basis(ctx, basis: Basis) -> Basis:
 
 def _step_fields(steps: Steps, k: int) -> tuple[dict, list, list | None]:
     xs = steps.touch_x_mm[k]
-    place = {"y_belt_mm": round(float(steps.y_mm[k]), 1),
-             "height_mm": round(float(steps.height_mm[k]), 1)}
-    sights = (None if steps.sight_x_mm is None
-              else [round(float(x), 1) for x in steps.sight_x_mm[k]])
-    return place, [round(float(x), 1) for x in xs[np.isfinite(xs)]], sights
+    place = {"y_belt_mm": _mm(steps.y_mm[k]), "height_mm": _mm(steps.height_mm[k])}
+    sights = None if steps.sight_x_mm is None else [_mm(x) for x in steps.sight_x_mm[k]]
+    return place, [_mm(x) for x in xs[np.isfinite(xs)]], sights
+
+
+def _mm(v) -> float:
+    return round(float(v), 1) + 0.0       # + 0.0: never -0.0 in the advice
 
 
 def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list,

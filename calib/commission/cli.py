@@ -22,8 +22,25 @@ def parse_heights(text: str) -> tuple:
         if not math.isfinite(v) or v < 0:
             raise InputError(f"a gauge height must be a finite number ≥ 0 mm, got {part.strip()}",
                              field="--heights")
-        out.append(v)
+        out.append(v + 0.0)                 # -0 is the 0 mm block
     return tuple(sorted(set(out)))
+
+
+MAX_TOLERANCE_MM = 1000.0      # no gripper tolerates a metre: beyond it is a mistyped option
+
+
+def check_options(args) -> tuple:
+    """The options of ``next`` and ``serve``, before the session is read: the gauge heights
+    (returned), the tolerance finite in (0, :data:`MAX_TOLERANCE_MM`] (inf was ``done`` at
+    once and ``--json`` printed ``Infinity``, which is not JSON), sightings 1–9."""
+    heights = parse_heights(args.heights)
+    if not 0 < args.tolerance <= MAX_TOLERANCE_MM:
+        raise InputError(f"must be a number of mm in (0, {MAX_TOLERANCE_MM:g}], got "
+                         f"{args.tolerance!r}", field="--tolerance")
+    if not 1 <= args.sightings <= 9:
+        raise InputError(f"sightings per target must be 1–9, got {args.sightings}",
+                         field="--sightings")
+    return heights
 
 
 NEXT_DESCRIPTION = ("Where to place the next target and touch it; done when the worst 95 % "
@@ -100,7 +117,7 @@ def run_next(args) -> int:
     from calib.commission.design import GeometryError
     from calib.session import load_session
 
-    heights = parse_heights(args.heights)
+    heights = check_options(args)
     session = load_session(args.session)
     try:
         advice = advise(session, args.tolerance, heights, sightings=args.sightings)
@@ -127,10 +144,7 @@ def say_untrusted(command: str, session: str, exc) -> int:
 
 def run_serve(args) -> int:
     from calib.commission.server import serve
-    parse_heights(args.heights)
-    if not 1 <= args.sightings <= 9:
-        raise InputError(f"sightings per target must be 1–9, got {args.sightings}",
-                         field="--sightings")
+    check_options(args)
     return serve(args)
 
 

@@ -333,6 +333,7 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
             later = seen_ref.copy()
             later[:, 0] += counts * f
             ok = ok & in_view(basis.calibration, later, VIEW_MARGIN_PX)
+        ok = ok & (P[:, 0] > x_seen + offs[:, -1])      # touched after its last sighting
         Jg_s, Jt_s = np.concatenate(rows_g, axis=1), np.concatenate(rows_t, axis=1)
         if pixel_correlation and uses_pixels(basis):
             W = _correlated_whitening(sightings, 2, pixel_correlation)
@@ -357,18 +358,30 @@ def candidate_steps(basis: Basis, wmap: WorkspaceMap, layout: Layout,
             Jt = np.concatenate([Jt_s[first], Jt_t[c].reshape(len(c), 3 * s, 2)], axis=1)
             Us.append(eliminate_target(Jg, Jt))
             ws.append(w * ok[first])
+        valid = np.sum(ws, axis=0) > 0              # its sightings can be taken
         ws = np.array(ws) / np.maximum(np.sum(ws, axis=0), 1e-12)
         xs = np.full((len(c), s_max), np.nan)
         xs[:, :s] = P[c, 0]
         U = _expected_factor(Us, ws) if len(Us) > 1 else Us[0] * np.sqrt(ws[0])[:, None, None]
         parts.append((yh[place[first]], xs, np.full(len(c), s), U,
-                      None if sight_x is None else sight_x[first]))
+                      None if sight_x is None else sight_x[first], valid))
+    return _valid_steps(parts, x_seen, sight_x is not None)
+
+
+def _valid_steps(parts, x_seen: float, several: bool) -> Steps:
+    """The candidates of ``parts`` whose sightings can be taken (in view, before the touches);
+    GeometryError when none can: a step that cannot be carried out is no advice."""
     r = max(p[3].shape[2] for p in parts)
     U = np.concatenate([np.pad(p[3], ((0, 0), (0, 0), (0, r - p[3].shape[2]))) for p in parts])
     where = np.concatenate([p[0] for p in parts])
-    return Steps(where[:, 0], where[:, 1], np.concatenate([p[1] for p in parts]),
-                 np.concatenate([p[2] for p in parts]), U, x_seen,
-                 None if sight_x is None else np.concatenate([p[4] for p in parts]))
+    steps = Steps(where[:, 0], where[:, 1], np.concatenate([p[1] for p in parts]),
+                  np.concatenate([p[2] for p in parts]), U, x_seen,
+                  np.concatenate([p[4] for p in parts]) if several else None)
+    valid = np.flatnonzero(np.concatenate([p[5] for p in parts]))
+    if len(valid) == 0:
+        raise GeometryError("no place on the belt where a new target can be sighted in the "
+                            "camera's view and then touched downstream: check the layout")
+    return steps.subset(valid)
 
 
 def _bounds_after(JS, U, Minv, C, chunk: int = 64):
