@@ -419,3 +419,20 @@ def test_advised_sightings_come_before_the_touches(tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert max(doc["sight_x_belt_mm"]) < min(doc["touch_x_belt_mm"])
     assert "-0.0" not in json.dumps(doc)
+
+
+def test_an_entry_that_breaks_the_fit_is_not_stored(tmp_path):
+    """A sighting at height 5e8 mm (the reader's limit is 1e9): the fit broke down, the
+    LinAlgError was swallowed and the page went on with the empty cell's design, the entry
+    stored. Now 422 naming the entry, and the session file unchanged."""
+    pytest.importorskip("flask")
+    from calib.commission.server import CommissionState, create_app
+    from studies.cell import make_cell
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(make_cell(seed=3, n_targets=8, n_touches=14).session))
+    before = path.read_bytes()
+    client = create_app(CommissionState(path)).test_client()
+    r = client.post("/api/sight", json={"target": "C100", "encoder": 5, "pixel": [100, 3],
+                                        "height": 5e8})
+    assert r.status_code == 422 and "with this entry" in r.json["error"]
+    assert path.read_bytes() == before

@@ -106,7 +106,8 @@ def format_advice(doc: dict) -> str:
         lines += [f"next: place a target at belt y {pl['y_belt_mm']:.0f} mm on the "
                   f"{pl['height_mm']:.0f} mm gauge block, upstream of the camera",
                   f"      {seen}, then stop the belt at belt x {xs} mm "
-                  f"(±20 mm) and touch it each time",
+                  f"(±20 mm) and touch it" + (" each time" if len(doc["touch_x_belt_mm"]) > 1
+                                             else ""),
                   f"expected worst bound after this step: {doc['expected_worst_u95_mm']:.3f} mm"]
     lines.append(f"why: {doc['why']}")
     return "\n".join(lines)

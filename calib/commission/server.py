@@ -210,7 +210,7 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
         except InputError as exc:
             return jsonify({"error": str(exc)}), 400
         except GeometryError as exc:     # the entry would leave a fit without a workspace,
-            return jsonify({"error": str(exc)}), 422    # or one that is not of one cell
+            return jsonify({"error": _entry_refusal(exc)}), 422   # or one not of one cell
         return jsonify(state.state())
 
     app.post("/api/touch")(lambda: _entry("touch"))
@@ -219,6 +219,15 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
     _add_figures(app, state)
     _add_downloads(app, state)
     return app
+
+
+def _entry_refusal(exc) -> str:
+    """The 422 words for an entry after which no advice could rest on the session."""
+    from calib.commission.advice import InconsistentSession
+    if isinstance(exc, InconsistentSession):
+        return ("with this entry the observations would not describe one cell (check it: "
+                f"its encoder reading, height, joints or pixel): {exc}")
+    return str(exc)
 
 
 def _add_figures(app, state: CommissionState) -> None:
