@@ -436,3 +436,17 @@ def test_an_entry_that_breaks_the_fit_is_not_stored(tmp_path):
                                         "height": 5e8})
     assert r.status_code == 422 and "with this entry" in r.json["error"]
     assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--seeds", "a"], "--seeds"), (["--known", "robots"], "unknown group 'robots'"),
+    (["--sightings", "3", "--correlation", "1"], "--correlation"),
+    (["--touch-scale", "0"], "--touch-scale"), (["--pixel-scale", "nan"], "--pixel-scale"),
+    (["--touches", "0"], "--touches"), (["--sightings", "0"], "--sightings")])
+def test_commission_bound_options_are_usage_errors(capsys, argv, words):
+    """Before: tracebacks (ValueError, KeyError after fitting a 150-touch cell, LinAlgError) or,
+    for --touches 0 and --sightings 0, figures of a design that does not exist. Now exit 2."""
+    from studies.bench.commission_bound import parse_args
+    with pytest.raises(SystemExit) as exc:
+        parse_args(argv)
+    assert exc.value.code == 2 and words in capsys.readouterr().err

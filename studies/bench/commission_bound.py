@@ -118,32 +118,76 @@ def goal_chance(p: dict, Sigma: np.ndarray, draws: int = 400, seed: int = 0,
             "p95_median_mm": float(np.median(p95)), "max_median_mm": float(np.median(mx))}
 
 
-def main(argv=None) -> int:
+def comma_list(kind, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
+    """An argparse type: a comma list of ``kind`` (int or float) within [lo, hi] (an end open
+    with ``lo_open``/``hi_open``); a bad entry is a usage error naming it (exit 2) before any
+    cell is fitted."""
+    def parse(text: str) -> list:
+        out = []
+        for part in text.split(","):
+            try:
+                v = kind(part)
+            except ValueError:
+                what = "an integer" if kind is int else "a number"
+                raise argparse.ArgumentTypeError(f"{part.strip()!r} is not {what}") from None
+            if not ((lo < v if lo_open else lo <= v) and (v < hi if hi_open else v <= hi)):
+                ends = f"{'(' if lo_open else '['}{lo:.12g}, {hi:.12g}{')' if hi_open else ']'}"
+                raise argparse.ArgumentTypeError(f"{part.strip()} outside {ends}")
+            out.append(v)
+        return out
+    return parse
+
+
+def groups(text: str) -> list:
+    """``--known``: a comma list of :data:`GROUPS` names (may be empty)."""
+    out = [k.strip() for k in text.split(",") if k.strip()]
+    bad = [k for k in out if k not in GROUPS]
+    if bad:
+        raise argparse.ArgumentTypeError(f"unknown group {bad[0]!r} (one of {', '.join(GROUPS)})")
+    return out
+
+
+def scale(text: str) -> float:
+    """A noise scale: one finite number in (0, 100]."""
+    values = comma_list(float, 0.0, 100.0, lo_open=True)(text)
+    if len(values) != 1:
+        raise argparse.ArgumentTypeError(f"one number, got {text!r}")
+    return values[0]
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m studies.bench.commission_bound",
                                  description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", default="0,1")
-    ap.add_argument("--touches", default="12,16,20,24,28")
+    ap.add_argument("--seeds", default="0,1", type=comma_list(int, 0, 2 ** 32 - 1),
+                    help="cells (comma list of integers ≥ 0)")
+    ap.add_argument("--touches", default="12,16,20,24,28", type=comma_list(float, 0, 10000, True),
+                    help="touches of the relaxed design (comma list, > 0)")
     ap.add_argument("--sighting", default="view", choices=("centre", "view"),
                     help="where the one sighting of a target is credited (with --sightings 1)")
-    ap.add_argument("--sightings", default="1",
-                    help="sightings per target, spread over the view (comma list)")
-    ap.add_argument("--correlation", default="0",
-                    help="correlation of one target's sightings' pixel errors (comma list)")
-    ap.add_argument("--known", default="", help="parameter groups taken as exact, one run each "
-                    f"(comma list of {', '.join(GROUPS)})")
-    ap.add_argument("--touch-scale", type=float, default=1.0, help="pendant noise × this")
-    ap.add_argument("--pixel-scale", type=float, default=1.0, help="pixel noise × this")
-    a = ap.parse_args(argv)
-    known = [""] + [k for k in a.known.split(",") if k]
-    for seed in (int(v) for v in a.seeds.split(",")):
-        for k_sight in (int(v) for v in a.sightings.split(",")):
-            for rho in (float(v) for v in a.correlation.split(",")):
+    ap.add_argument("--sightings", default="1", type=comma_list(int, 1, 9),
+                    help="sightings per target, spread over the view (comma list, 1–9)")
+    ap.add_argument("--correlation", default="0", type=comma_list(float, 0, 1, hi_open=True),
+                    help="correlation of one target's sightings' pixel errors (comma list, "
+                         "[0, 1))")
+    ap.add_argument("--known", default="", type=groups, help="parameter groups taken as exact, "
+                    f"one run each (comma list of {', '.join(GROUPS)})")
+    ap.add_argument("--touch-scale", type=scale, default=1.0, help="pendant noise × this (0–100]")
+    ap.add_argument("--pixel-scale", type=scale, default=1.0, help="pixel noise × this (0–100]")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    known = [""] + a.known
+    for seed in a.seeds:
+        for k_sight in a.sightings:
+            for rho in a.correlation:
                 if k_sight == 1 and rho:
                     continue
                 for group in known:
                     p = cell_problem(seed, a.sighting, k_sight, rho, a.touch_scale,
                                      a.pixel_scale, group)
-                    for n in (float(v) for v in a.touches.split(",")):
+                    for n in a.touches:
                         out = goal_chance(p, best_covariance(p, n), seed=seed)
                         print(json.dumps({"seed": seed, "sighting": a.sighting if k_sight == 1
                                           else "spread", "sightings": k_sight,
