@@ -439,7 +439,7 @@ def test_an_entry_that_breaks_the_fit_is_not_stored(tmp_path):
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["--seeds", "a"], "--seeds"), (["--known", "robots"], "unknown group 'robots'"),
+    (["--seeds", "a"], "--seeds"), (["--known", "robots"], "unknown 'robots'"),
     (["--sightings", "3", "--correlation", "1"], "--correlation"),
     (["--touch-scale", "0"], "--touch-scale"), (["--pixel-scale", "nan"], "--pixel-scale"),
     (["--touches", "0"], "--touches"), (["--sightings", "0"], "--sightings")])
@@ -450,3 +450,14 @@ def test_commission_bound_options_are_usage_errors(capsys, argv, words):
     with pytest.raises(SystemExit) as exc:
         parse_args(argv)
     assert exc.value.code == 2 and words in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["--seeds", "0"], ["--seeds", "0", "--sightings", "0"],
+                                  ["--seeds", "0", "--json", "/nonexistent-dir/x.json"]])
+def test_commission_bench_options_are_usage_errors(capsys, argv):
+    """Before: --seeds 0 ran no cell and ended in a RuntimeError traceback; --sightings 0 was
+    dropped for the tool's default (falsy), --json in a missing folder failed after the run."""
+    from studies.bench.commission import main as bench
+    with pytest.raises(SystemExit) as exc:
+        bench(argv)
+    assert exc.value.code == 2 and "Traceback" not in capsys.readouterr().err

@@ -310,40 +310,49 @@ def print_summary(s: dict) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m studies.bench.commission",
                                  description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, default=25)
-    ap.add_argument("--first-seed", type=int, default=0)
-    ap.add_argument("--max-touches", type=int, default=40)
-    ap.add_argument("--random-touches", type=int, default=55)
-    ap.add_argument("--tolerances", default="0.6,0.8")
-    ap.add_argument("--heights", default="0,50,100,150")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--score", default=None, help="step score of the advice (default: the tool's)")
-    ap.add_argument("--sighting", default=None, help="'centre' or 'view' (default: the tool's)")
-    ap.add_argument("--sightings", type=int, default=None,
+    from calib.commission.design import SIGHTING, STEP_SCORE, STEP_SCORES
+    from studies.bench.options import comma_list, names, one_of
+    ap.add_argument("--seeds", type=one_of(int, 1, 10000), default=25)
+    ap.add_argument("--first-seed", type=one_of(int, 0, 2 ** 32 - 1), default=0)
+    ap.add_argument("--max-touches", type=one_of(int, 1, 1000), default=40)
+    ap.add_argument("--random-touches", type=one_of(int, 1, 1000), default=55)
+    ap.add_argument("--tolerances", default="0.6,0.8", type=comma_list(float, 0, 1000, True))
+    ap.add_argument("--heights", default="0,50,100,150", type=comma_list(float, 0, 1000))
+    ap.add_argument("--workers", type=one_of(int, 1, 64), default=2)
+    ap.add_argument("--score", default=None, choices=tuple(STEP_SCORES),
+                    help="step score of the advice (default: the tool's)")
+    ap.add_argument("--sighting", default=None, choices=("centre", "view"),
+                    help="where one sighting is credited (default: the tool's)")
+    ap.add_argument("--sightings", type=one_of(int, 1, 9), default=None,
                     help="sightings per target the advice asks for (default: the tool's)")
-    ap.add_argument("--pixel-correlation", type=float, default=0.0, metavar="RHO",
-                    help="the simulated camera's pixel errors correlated by RHO between one "
-                         "target's sightings (the fit assumes 0)")
+    ap.add_argument("--pixel-correlation", type=one_of(float, 0, 1, hi_open=True), default=0.0,
+                    metavar="RHO", help="the simulated camera's pixel errors correlated by RHO "
+                    "between one target's sightings (the fit assumes 0)")
     ap.add_argument("--strategies", default="advice,random,paper",
+                    type=names(("advice", "random", "paper")),
                     help="which of advice, random, paper to run (comma list)")
     ap.add_argument("--timing", action="store_true", help="also time `commission next` at 40 touches")
     ap.add_argument("--json", help="write the figures and histories to this file")
     a = ap.parse_args(argv)
+    if a.json:
+        from calib.atomic import check_writable_parent
+        from calib.errors import InputError
+        try:
+            check_writable_parent(a.json, "--json")
+        except InputError as exc:
+            ap.error(str(exc))
     from studies.bench.uncertainty import _map
     opts = {"max_touches": a.max_touches, "random_touches": a.random_touches,
-            "tolerances": [float(v) for v in a.tolerances.split(",")],
-            "heights": [float(v) for v in a.heights.split(",")],
+            "tolerances": a.tolerances, "heights": a.heights,
             "design": {k: v for k, v in (("score", a.score), ("sighting", a.sighting),
-                                         ("sightings", a.sightings)) if v},
-            "pixel_correlation": a.pixel_correlation,
-            "strategies": [v for v in a.strategies.split(",") if v]}
+                                         ("sightings", a.sightings)) if v is not None},
+            "pixel_correlation": a.pixel_correlation, "strategies": a.strategies}
     if "advice" not in opts["strategies"]:
         ap.error("--strategies must include advice")
     t0 = time.perf_counter()
     jobs = [(s, opts) for s in range(a.first_seed, a.first_seed + a.seeds)]
     rows = _map(run_cell, jobs, a.workers, "commissioning cells")
     summary = summarize(rows, opts["tolerances"])
-    from calib.commission.design import SIGHTING, STEP_SCORE
     from calib.layout import DEFAULT_SIGHTINGS
     summary["design"] = {"score": STEP_SCORE, "sighting": SIGHTING,
                          "sightings": DEFAULT_SIGHTINGS, **opts["design"],

@@ -118,44 +118,8 @@ def goal_chance(p: dict, Sigma: np.ndarray, draws: int = 400, seed: int = 0,
             "p95_median_mm": float(np.median(p95)), "max_median_mm": float(np.median(mx))}
 
 
-def comma_list(kind, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
-    """An argparse type: a comma list of ``kind`` (int or float) within [lo, hi] (an end open
-    with ``lo_open``/``hi_open``); a bad entry is a usage error naming it (exit 2) before any
-    cell is fitted."""
-    def parse(text: str) -> list:
-        out = []
-        for part in text.split(","):
-            try:
-                v = kind(part)
-            except ValueError:
-                what = "an integer" if kind is int else "a number"
-                raise argparse.ArgumentTypeError(f"{part.strip()!r} is not {what}") from None
-            if not ((lo < v if lo_open else lo <= v) and (v < hi if hi_open else v <= hi)):
-                ends = f"{'(' if lo_open else '['}{lo:.12g}, {hi:.12g}{')' if hi_open else ']'}"
-                raise argparse.ArgumentTypeError(f"{part.strip()} outside {ends}")
-            out.append(v)
-        return out
-    return parse
-
-
-def groups(text: str) -> list:
-    """``--known``: a comma list of :data:`GROUPS` names (may be empty)."""
-    out = [k.strip() for k in text.split(",") if k.strip()]
-    bad = [k for k in out if k not in GROUPS]
-    if bad:
-        raise argparse.ArgumentTypeError(f"unknown group {bad[0]!r} (one of {', '.join(GROUPS)})")
-    return out
-
-
-def scale(text: str) -> float:
-    """A noise scale: one finite number in (0, 100]."""
-    values = comma_list(float, 0.0, 100.0, lo_open=True)(text)
-    if len(values) != 1:
-        raise argparse.ArgumentTypeError(f"one number, got {text!r}")
-    return values[0]
-
-
 def parse_args(argv=None) -> argparse.Namespace:
+    from studies.bench.options import comma_list, names, scale
     ap = argparse.ArgumentParser(prog="python -m studies.bench.commission_bound",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", default="0,1", type=comma_list(int, 0, 2 ** 32 - 1),
@@ -169,7 +133,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--correlation", default="0", type=comma_list(float, 0, 1, hi_open=True),
                     help="correlation of one target's sightings' pixel errors (comma list, "
                          "[0, 1))")
-    ap.add_argument("--known", default="", type=groups, help="parameter groups taken as exact, "
+    ap.add_argument("--known", default="", type=names(tuple(GROUPS)), help="parameter groups taken as exact, "
                     f"one run each (comma list of {', '.join(GROUPS)})")
     ap.add_argument("--touch-scale", type=scale, default=1.0, help="pendant noise × this (0–100]")
     ap.add_argument("--pixel-scale", type=scale, default=1.0, help="pixel noise × this (0–100]")
