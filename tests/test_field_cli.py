@@ -461,3 +461,17 @@ def test_commission_bench_options_are_usage_errors(capsys, argv):
     with pytest.raises(SystemExit) as exc:
         bench(argv)
     assert exc.value.code == 2 and "Traceback" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, field, words", [
+    (["--port", "99999"], "--port", "0–65535"),          # served on 99999 mod 65536 = 34463
+    (["--pki", "PKI"], "--pki", "only with --controller"),              # silently ignored
+    (["--controller", "tcp://127.0.0.1:1", "--pki", "PKI"], "--pki", "tcp:// link"),
+    (["--controller", "opc.tcp://127.0.0.1:1", "--pki", "MISSING"], "--pki", "not a directory")])
+def test_commission_serve_checks_port_and_controller_first(tmp_path, capsys, option, field,
+                                                           words):
+    """Before: each of these started serving (the page, after the session's advice)."""
+    (tmp_path / "PKI").mkdir()
+    option = [str(tmp_path / o) if o in ("PKI", "MISSING") else o for o in option]
+    _refused(["commission", "serve", str(tmp_path / "missing.json"), "--port", "0", *option],
+             capsys, f"field '{field}'", words)

@@ -143,9 +143,36 @@ def say_untrusted(command: str, session: str, exc) -> int:
     return 3
 
 
+def check_serve_options(args) -> None:
+    """``serve``'s port and controller options, before the session is read and advised on:
+    ``--pki`` only with an ``opc.tcp://`` controller (it was silently ignored), a folder with
+    the client's certificates."""
+    if not 0 <= args.port <= 65535:
+        raise InputError(f"must be 0–65535, got {args.port}", field="--port")
+    if not args.controller:
+        if args.pki:
+            raise InputError("only with --controller opc.tcp://HOST:PORT", field="--pki")
+        return
+    from runtime import link as linkmod
+    from runtime.options import CLIENT_PKI, check_pki
+    try:
+        scheme, _, _ = linkmod.parse_url(args.controller)
+    except ValueError as exc:
+        raise InputError(str(exc), field="--controller") from None
+    if scheme != "opc.tcp" and args.pki:
+        raise InputError("certificates are for an opc.tcp:// controller; a tcp:// link has none",
+                         field="--pki")
+    if scheme == "opc.tcp":
+        if not args.pki:
+            raise InputError("an OPC UA controller needs --pki DIR (client.pem, client-key.pem, "
+                             "server.pem)", field="--pki")
+        check_pki(args.pki, CLIENT_PKI)
+
+
 def run_serve(args) -> int:
     from calib.commission.server import serve
     check_options(args)
+    check_serve_options(args)
     return serve(args)
 
 
