@@ -89,3 +89,93 @@ def test_classifier_model_reader_names_the_field(key, value):
         GaussianClassifier.from_dict(doc)
     except ValueError as exc:
         assert f"field '{key}" in str(exc), str(exc)
+
+
+@settings(max_examples=200, deadline=None)
+@given(text=st.one_of(st.text(max_size=20), st.lists(NASTY, min_size=1, max_size=4).map(",".join)))
+def test_commission_heights_are_read_or_refused_naming_the_option(text):
+    """``--heights`` free text: a tuple of finite, non-negative, distinct, sorted heights (never
+    -0.0), or an InputError naming the option."""
+    import math
+
+    from calib.commission.cli import parse_heights
+    try:
+        heights = parse_heights(text)
+    except InputError as exc:
+        assert exc.field == "--heights", str(exc)
+        return
+    assert heights and list(heights) == sorted(set(heights))
+    assert all(math.isfinite(h) and h >= 0 and math.copysign(1, h) > 0 for h in heights)
+
+
+LAYOUT_KEYS = ["belt_z_mm", "belt_center_y_mm", "belt_width_mm", "edge_margin_mm",
+               "camera_upstream_mm", "camera_height_mm", "encoder_mm_per_count"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(layout=st.one_of(
+    st.dictionaries(st.sampled_from(LAYOUT_KEYS), st.one_of(
+        st.floats(allow_nan=True, allow_infinity=True), st.integers(-10 ** 12, 10 ** 12),
+        st.text(max_size=4), st.none(), st.booleans(), st.lists(st.integers(), max_size=2)),
+        max_size=4),
+    st.none(), st.integers(), st.text(max_size=4), st.lists(st.floats(), max_size=2)))
+def test_a_session_layout_is_read_or_refused_naming_the_key(layout):
+    """The session's optional ``layout`` object: a plausible layout, or an InputError naming
+    ``layout`` or ``layout.KEY`` — never another exception (the commissioning design starts
+    from it)."""
+    from types import SimpleNamespace
+
+    from calib.layout import MAX_LAYOUT_MM, Layout
+    session = SimpleNamespace(raw={"layout": layout}, source="s.json")
+    try:
+        out = Layout.from_session(session)
+    except InputError as exc:
+        assert exc.field == "layout" or exc.field.startswith("layout."), str(exc)
+        return
+    assert not out.problems()
+    assert all(abs(getattr(out, k)) <= MAX_LAYOUT_MM for k in LAYOUT_KEYS)
+
+
+_PAGE = {}
+
+
+def _page_state(tmp_path_factory):
+    """One commissioning page state over a small fittable session (built once)."""
+    if "state" not in _PAGE:
+        from calib.commission.server import CommissionState
+        from studies.cell import make_cell
+        path = tmp_path_factory.mktemp("page") / "s.json"
+        doc = make_cell(seed=3, n_targets=8, n_touches=14).session
+        _PAGE["touch"] = {k: v for k, v in doc["observations"].pop().items() if k != "type"}
+        path.write_text(json.dumps(doc))
+        _PAGE["state"] = CommissionState(path)
+    return _PAGE["state"], _PAGE["touch"]
+
+
+ENTRY_VALUE = st.one_of(NASTY, st.none(), st.booleans(), st.floats(allow_nan=True),
+                        st.integers(-2 ** 70, 2 ** 70), st.lists(NASTY, max_size=4),
+                        st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=4),
+                        st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["touch", "sight"]),
+       key=st.sampled_from(["target", "encoder", "height", "joints_deg", "tcp", "pixel",
+                            "camera_xyz", "type"]), value=ENTRY_VALUE)
+def test_a_page_entry_is_stored_or_refused_naming_the_field(tmp_path_factory, kind, key, value):
+    """Any value in any field of a page entry: stored, or refused (400: an InputError naming
+    the observation and field; 422: no advice could rest on it) with the file unchanged —
+    never another exception (a 500 on the page)."""
+    from calib.commission.design import GeometryError
+    state, touch = _page_state(tmp_path_factory)
+    entry = {**touch, key: value}
+    if kind == "sight":
+        entry = {"target": touch["target"], "encoder": touch["encoder"], key: value}
+    before = state.path.read_bytes()
+    try:
+        state.add(kind, entry)
+    except InputError as exc:
+        assert exc.field or "JSON object" in str(exc), str(exc)
+        assert state.path.read_bytes() == before
+    except GeometryError:
+        assert state.path.read_bytes() == before
