@@ -2,6 +2,7 @@
 row and field) and writes nothing, or exit 3 when the result cannot be trusted — never a
 traceback, a hang or a silent run (field robustness, round 3)."""
 import json
+import re
 
 import cv2
 import numpy as np
@@ -475,3 +476,26 @@ def test_commission_serve_checks_port_and_controller_first(tmp_path, capsys, opt
     option = [str(tmp_path / o) if o in ("PKI", "MISSING") else o for o in option]
     _refused(["commission", "serve", str(tmp_path / "missing.json"), "--port", "0", *option],
              capsys, f"field '{field}'", words)
+
+
+@pytest.mark.parametrize("notes, field", [
+    ("x", "commission"), ({"history": [1]}, "commission.history[0]"),
+    ({"history": [{"touches": "a", "worst_u95_mm": 1.0}]}, "commission.history[0]"),
+    ({"steps": {"T000": None}}, "commission.steps.T000"),
+    ({"steps": {"T000": {"touch_x_belt_mm": 5}}}, "commission.steps.T000")])
+def test_the_page_refuses_malformed_notes_of_its_own(small_session, tmp_path, capsys, notes,
+                                                     field):
+    """The session's ``commission`` block, hand-edited: before, serve started with an
+    AttributeError/TypeError traceback, or answered 500 on /api/state (after storing a touch).
+    Now exit 2 naming the field."""
+    pytest.importorskip("flask")
+    doc = json.loads(small_session.read_text())
+    doc["commission"] = notes
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    from calib.commission.server import CommissionState
+    from calib.errors import InputError
+    with pytest.raises(InputError, match=f"field '{re.escape(field)}'"):
+        CommissionState(path)
+    if notes == "x":
+        _refused(["commission", "serve", str(path), "--port", "0"], capsys, "s.json")

@@ -71,6 +71,7 @@ class CommissionState:
         self.lock = threading.Lock()
         doc, _ = _read_json(self.path)
         self._check(doc)
+        check_notes(doc.get("commission"), str(self.path))
         self.doc = doc
         self.refresh()
 
@@ -164,6 +165,41 @@ class CommissionState:
         sha = hashlib.sha256(self.path.read_bytes()).hexdigest()
         doc["provenance"] = {**doc.get("provenance", {}), "session_sha256": sha}
         return _jsonable(doc)
+
+
+def check_notes(notes, source: str) -> None:
+    """The page's own notes in the session (``commission``: ``history``, ``steps``), as the
+    page writes them; a hand-edited block that is not is refused naming the field (it made
+    the page start with a traceback, or answer 500 after storing an entry)."""
+    if notes is None:
+        return
+    def bad(field, why):
+        return InputError(why, source=source, field=f"commission{field}")
+    if not isinstance(notes, dict):
+        raise bad("", "expected an object with 'history' and 'steps'")
+    history, steps = notes.get("history", []), notes.get("steps", {})
+    if not isinstance(history, list):
+        raise bad(".history", "expected a list")
+    for i, h in enumerate(history):
+        if not (isinstance(h, dict) and _count(h.get("touches"))
+                and (h.get("worst_u95_mm") is None or _number(h.get("worst_u95_mm")))):
+            raise bad(f".history[{i}]", "expected {\"touches\": N, \"worst_u95_mm\": mm or null}")
+    if not isinstance(steps, dict):
+        raise bad(".steps", "expected an object: target id → the advice it was placed for")
+    for target, step in steps.items():
+        xs = [step.get(k) or [] for k in ("sight_x_belt_mm", "touch_x_belt_mm")] \
+            if isinstance(step, dict) else None
+        if xs is None or not all(isinstance(x, list) and all(map(_number, x)) for x in xs):
+            raise bad(f".steps.{target}", "expected an advice object (sortcal-advice/1)")
+
+
+def _number(v) -> bool:
+    import math
+    return type(v) in (int, float) and math.isfinite(v)
+
+
+def _count(v) -> bool:
+    return type(v) is int and v >= 0
 
 
 def create_app(state: CommissionState, token: str | None = None, controller=None):
