@@ -179,3 +179,40 @@ def test_a_page_entry_is_stored_or_refused_naming_the_field(tmp_path_factory, ki
         assert state.path.read_bytes() == before
     except GeometryError:
         assert state.path.read_bytes() == before
+
+
+CAMERA_KEYS = ["K", "dist", "image_size", "covariance", "std", "model", "usable_downstream",
+               "invertible_box_px", "coverage", "selection", "warnings", "views"]
+
+
+@settings(max_examples=120, deadline=None)
+@given(key=st.sampled_from(CAMERA_KEYS), value=ENTRY_VALUE,
+       where=st.sampled_from(["session", "calibration"]))
+def test_a_camera_file_pasted_into_a_session_is_read_or_refused_naming_the_field(key, value,
+                                                                                 where):
+    """The ``camera`` object of ``sortcal intrinsics`` (its ``usable_downstream``,
+    ``invertible_box_px``, ``coverage`` … kept and ignored by the readers) with any value in
+    any key, in a session or a calibration file: read, or an InputError naming the camera —
+    never another exception."""
+    from calib.calfile import calibration_from_dict
+    from calib.session import session_from_dict
+    doc = session_doc()
+    camera = {**doc["camera"], "usable_downstream": True, "model": "k3",
+              "invertible_box_px": [0, 0, 100, 100], "coverage": {"fraction": 0.5}}
+    camera[key] = value
+    try:
+        if where == "session":
+            session_from_dict({**doc, "camera": camera}, source="s.json")
+        else:
+            calibration_from_dict({**CALIBRATION, "camera": camera}, source="c.json")
+    except InputError as exc:
+        assert "camera" in str(exc), str(exc)
+
+
+def _calibration_doc() -> dict:
+    from calib.paper import calibrate_paper
+    from calib.session import session_from_dict
+    return calibrate_paper(session_from_dict(session_doc()), "paper-lsq").to_dict()
+
+
+CALIBRATION = _calibration_doc()
