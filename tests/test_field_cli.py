@@ -2,6 +2,7 @@
 row and field) and writes nothing, or exit 3 when the result cannot be trusted — never a
 traceback, a hang or a silent run (field robustness, round 3)."""
 import json
+import re
 
 import cv2
 import numpy as np
@@ -29,21 +30,111 @@ def _refused(argv, capsys, *words):
 
 # --- calibrate: untrustworthy sessions --------------------------------------------------------
 
-def test_touches_read_from_another_counter_is_untrusted_not_a_traceback(tmp_path, capsys):
-    """Touch encoder readings 4× the sightings' (a quadrature ×4 counter on the pendant side):
-    the joint solver's linear algebra broke down with LinAlgError; now exit 3, nothing written."""
+@pytest.fixture(scope="module")
+def two_counters(tmp_path_factory):
+    """A default cell whose touch readings are 4× the sightings' (a quadrature ×4 counter on
+    the pendant side, the camera on the ×1 one)."""
     from studies.cell import make_cell
     doc = make_cell(seed=0).session
     base = min(o["encoder"] for o in doc["observations"])
     for o in doc["observations"]:
         if o["type"] == "touch":
             o["encoder"] = base + (o["encoder"] - base) * 4
+    session = tmp_path_factory.mktemp("two") / "s.json"
+    session.write_text(json.dumps(doc))
+    return session
+
+
+def test_touches_read_from_another_counter_is_untrusted_not_a_traceback(two_counters, tmp_path,
+                                                                         capsys):
+    """The joint solver's linear algebra broke down with LinAlgError; now exit 3, nothing
+    written, and the start's reason first: the encoder screen disagreed with 28 of 80."""
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", str(two_counters), "-o", str(out), "--quiet"]) == 3
+    err = capsys.readouterr().err
+    assert "untrusted:" in err and "Traceback" not in err
+    assert "encoder screen found" in err.splitlines()[0] and "same encoder" in err
+    assert not out.exists()
+
+
+def test_commission_next_on_two_counters_says_why_and_exits_3(two_counters, capsys):
+    """Before: exit 0, "cannot be fitted yet" and the empty cell's first step (the fit's
+    LinAlgError swallowed); calibrate refused the same session. Now exit 3 with the reasons
+    and no advice on stdout (also with --json)."""
+    assert main(["commission", "next", str(two_counters), "--json"]) == 3
+    out, err = capsys.readouterr()
+    assert out == "" and "Traceback" not in err
+    assert "do not describe one cell" in err and "untrusted: the solver broke down" in err
+
+
+def test_commission_serve_on_two_counters_exits_3_before_serving(two_counters, capsys):
+    from calib.commission.advice import InconsistentSession
+    from calib.commission.server import CommissionState
+    with pytest.raises(InconsistentSession, match="same encoder"):
+        CommissionState(two_counters)
+    assert main(["commission", "serve", str(two_counters), "--port", "0"]) == 3
+    assert "untrusted:" in capsys.readouterr().err
+
+
+def test_an_impossible_start_gives_its_own_reason(tmp_path, capsys):
+    """Pixels of a mirrored image (u reversed): the paper-lsq start puts the camera under the
+    belt looking up, and the joint fit from it ends untrusted. Before: the fit's problems only
+    (and 9 screen warnings); now its start's reason first, with what to check."""
+    from studies.cell import make_cell
+    doc = make_cell(seed=0).session
+    width = doc["camera"]["image_size"][0]
+    for o in doc["observations"]:
+        if o["type"] == "sight":
+            o["pixel"] = [width - o["pixel"][0], o["pixel"][1]]
     session, out = tmp_path / "s.json", tmp_path / "cal.json"
     session.write_text(json.dumps(doc))
     assert main(["calibrate", str(session), "-o", str(out), "--quiet"]) == 3
-    err = capsys.readouterr().err
-    assert "untrusted:" in err and "Traceback" not in err
+    first = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("untrusted:")][0]
+    assert "paper-lsq" in first and "looks away" in first and "mirrored" in first
     assert not out.exists()
+    assert main(["commission", "next", str(session)]) == 3
+    assert "mirrored" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory):
+    """4 targets, 6 touches: fittable, but directions not pinned down by the data yet."""
+    from studies.cell import make_cell
+    path = tmp_path_factory.mktemp("small") / "s.json"
+    path.write_text(json.dumps(make_cell(seed=0, n_targets=4, n_touches=6).session))
+    return path
+
+
+def test_commission_is_not_done_while_calibrate_would_refuse(small_session, tmp_path, capsys):
+    """--tolerance 50 on a fit with unidentified directions: before, "done … run sortcal
+    calibrate", which then refused the session (exit 3). Now a next step, saying why."""
+    assert main(["commission", "next", str(small_session), "--tolerance", "50", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["status"] == "continue" and "would not trust the fit yet" in doc["why"]
+    assert main(["calibrate", str(small_session), "-o", str(tmp_path / "c.json"), "--quiet"]) == 3
+
+
+def test_the_page_does_not_offer_a_calibration_calibrate_would_refuse(small_session, tmp_path):
+    """Before: /download/calibration.json answered 200 with it; now 409 with the reasons."""
+    pytest.importorskip("flask")
+    import shutil
+
+    from calib.commission.server import CommissionState, create_app
+    path = tmp_path / "s.json"
+    shutil.copy(small_session, path)
+    client = create_app(CommissionState(path)).test_client()
+    r = client.get("/download/calibration.json")
+    assert r.status_code == 409 and "not identified by the data" in r.json["error"]
+
+
+def test_advice_before_a_fit_says_why_it_cannot_fit(tmp_path, capsys):
+    doc = session_doc()
+    doc["observations"] = []
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["commission", "next", str(path), "--json"]) == 0
+    why = json.loads(capsys.readouterr().out)["why"]
+    assert "0 target(s) both sighted and touched, the fit needs 4" in why
 
 
 def test_solver_breakdown_is_exit_3(tmp_path, capsys, monkeypatch):
@@ -221,3 +312,190 @@ def test_simulate_set_needs_the_figures_kind(tmp_path, capsys, value):
     _refused(["simulate", "-o", str(tmp_path / "sim"), "--set", value], capsys, "--set",
              value.split("=")[0], "must be")
     assert not (tmp_path / "sim").exists()
+
+
+@pytest.mark.xfail(strict=True, reason="perception/background.py (fast5's): BeltBackground.learn "
+                   "on frames under 8 px wide raises numpy's 'could not broadcast' ValueError; "
+                   "sortcal detect refuses such images first (_check_size), the library does not")
+def test_belt_background_learn_names_a_too_small_frame():
+    from perception.background import BeltBackground
+    with pytest.raises(ValueError, match="small|at least"):
+        BeltBackground.learn([np.full((7, 7), 100, np.uint8)])
+
+
+@pytest.mark.parametrize("size", [(7, 7), (7, 200), (200, 7)])
+def test_detect_refuses_belt_frames_the_background_cannot_learn(tmp_path, capsys, size):
+    """The CLI guard in front of BeltBackground.learn: a 7 px side is refused, exit 2."""
+    img = tmp_path / "b.png"
+    cv2.imwrite(str(img), np.full(size, 100, np.uint8))
+    _refused(["detect", str(img), "--belt-image", str(img)], capsys, "b.png", "too small")
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--encoder", "pushed", "--push-period-ms", "inf"], "[1, 1000]"),
+    (["--encoder", "pushed", "--push-period-ms", "1e-6"], "[1, 1000]"),
+    (["--encoder", "pushed", "--push-period-ms", "1e9"], "[1, 1000]"),
+    (["--push-period-ms", "20"], "only with --encoder pushed"),
+    (["--encoder", "controller", "--push-period-ms", "20"], "only with --encoder pushed")])
+def test_run_push_period(stream_dir, capsys, argv, words):
+    """Before: inf passed the '> 0' check, the link's hello (allow_nan=False JSON) raised in its
+    thread, nothing was planned and the run ended exit 0; 1e-6 ms made the controller spin; and
+    --push-period-ms without --encoder pushed was silently ignored. Now exit 2 before connecting."""
+    base = ["run", "--calibration", str(stream_dir / "calibration.json"), "--source",
+            str(stream_dir / "stream.csv"), "--controller", "tcp://127.0.0.1:9"]
+    _refused(base + argv, capsys, "--push-period-ms", words)
+
+
+def test_run_without_a_usable_reading_is_exit_3(capsys):
+    """--encoder pushed against a controller that pushes nothing: 0 targets, exit 0 before."""
+    from runtime.cli import no_readings
+    counts = {"reads": 168, "used": 0, "missing": 168, "stale": 0, "pushes": 0}
+    assert no_readings({"targets": 0, "encoder_readings": counts}, "pushed") == 3
+    assert "pushed no encoder reading" in capsys.readouterr().err
+    assert no_readings({"encoder_readings": {**counts, "used": 3}}, "pushed") == 0
+    assert no_readings({"encoder_readings": {**counts, "missing": 0, "reads": 0}}, "pushed") == 0
+    assert no_readings({"targets": 5}, "stream") == 0
+
+
+@pytest.mark.xfail(strict=True, reason="runtime/link/client.py (push5's): SorterEnd takes any "
+                   "push_period_s; inf then raises in the link thread's hello (JSON without NaN/inf), "
+                   "the thread dies with a traceback and the sorter waits for a reading forever. "
+                   "sortcal run refuses it first (--push-period-ms 1–1000), the library does not")
+def test_the_link_refuses_a_push_period_that_is_not_a_finite_positive_number():
+    from runtime.link.client import SorterEnd
+    with pytest.raises(ValueError):
+        SorterEnd(push_period_s=float("inf"))
+
+
+@pytest.mark.parametrize("command, option, words", [
+    ("next", ["--tolerance", "inf"], "(0, 1000]"), ("next", ["--tolerance", "1e300"], "(0, 1000]"),
+    ("next", ["--tolerance", "nan"], "(0, 1000]"), ("serve", ["--tolerance", "inf"], "(0, 1000]"),
+    ("next", ["--sightings", "0"], "1–9"), ("next", ["--sightings", "-1"], "1–9"),
+    ("next", ["--sightings", "99999999999999999999"], "1–9")])
+def test_commission_options_are_checked_before_the_session(tmp_path, capsys, option, words,
+                                                           command):
+    """Before: --tolerance inf was 'done' at once, and --json printed "tolerance_mm": Infinity
+    (not JSON); next named the field 'sightings' after reading the session. Now exit 2 naming
+    the option, before the (here missing) session is read."""
+    port = ["--port", "0"] if command == "serve" else []
+    _refused(["commission", command, str(tmp_path / "missing.json"), *port, *option], capsys,
+             f"field '{option[0]}'", words)
+
+
+def test_commission_heights_minus_zero_is_the_zero_block(tmp_path, capsys):
+    doc = session_doc()
+    doc["observations"] = []
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["commission", "next", str(path), "--heights", "-0", "--json"]) == 0
+    assert '"height_mm": -0.0' not in capsys.readouterr().out
+
+
+def _empty_session_with_layout(tmp_path, layout: dict):
+    doc = session_doc()
+    doc["observations"] = []
+    doc["layout"] = layout
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize("layout, field", [
+    ({"edge_margin_mm": -5000}, "layout.edge_margin_mm"),      # exit 0: y beyond the belt
+    ({"belt_z_mm": 20}, "layout.belt_z_mm"),                   # exit 3 "no part of the belt"
+    ({"camera_height_mm": -1e300}, "layout.camera_height_mm"),
+    ({"camera_upstream_mm": 1e300}, "layout.camera_upstream_mm"),
+    ({"encoder_mm_per_count": 1e9}, "layout.encoder_mm_per_count")])   # exit 0 before
+def test_commission_refuses_a_layout_no_cell_has(tmp_path, capsys, layout, field):
+    path = _empty_session_with_layout(tmp_path, layout)
+    _refused(["commission", "next", str(path)], capsys, "s.json", f"field '{field}'")
+
+
+def test_advised_sightings_come_before_the_touches(tmp_path, capsys):
+    """A camera hung over the robot (layout camera_upstream_mm ≈ 0): the advice said to sight
+    the target at belt x 290 mm and then touch it at 37.5 mm, upstream, where the belt had
+    already carried it past. Now every touch is downstream of the last sighting."""
+    path = _empty_session_with_layout(tmp_path, {"camera_upstream_mm": 1e-9})
+    assert main(["commission", "next", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert max(doc["sight_x_belt_mm"]) < min(doc["touch_x_belt_mm"])
+    assert "-0.0" not in json.dumps(doc)
+
+
+def test_an_entry_that_breaks_the_fit_is_not_stored(tmp_path):
+    """A sighting at height 5e8 mm (the reader's limit is 1e9): the fit broke down, the
+    LinAlgError was swallowed and the page went on with the empty cell's design, the entry
+    stored. Now 422 naming the entry, and the session file unchanged."""
+    pytest.importorskip("flask")
+    from calib.commission.server import CommissionState, create_app
+    from studies.cell import make_cell
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(make_cell(seed=3, n_targets=8, n_touches=14).session))
+    before = path.read_bytes()
+    client = create_app(CommissionState(path)).test_client()
+    r = client.post("/api/sight", json={"target": "C100", "encoder": 5, "pixel": [100, 3],
+                                        "height": 5e8})
+    assert r.status_code == 422 and "with this entry" in r.json["error"]
+    assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--seeds", "a"], "--seeds"), (["--known", "robots"], "unknown 'robots'"),
+    (["--sightings", "3", "--correlation", "1"], "--correlation"),
+    (["--touch-scale", "0"], "--touch-scale"), (["--pixel-scale", "nan"], "--pixel-scale"),
+    (["--touches", "0"], "--touches"), (["--sightings", "0"], "--sightings")])
+def test_commission_bound_options_are_usage_errors(capsys, argv, words):
+    """Before: tracebacks (ValueError, KeyError after fitting a 150-touch cell, LinAlgError) or,
+    for --touches 0 and --sightings 0, figures of a design that does not exist. Now exit 2."""
+    from studies.bench.commission_bound import parse_args
+    with pytest.raises(SystemExit) as exc:
+        parse_args(argv)
+    assert exc.value.code == 2 and words in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["--seeds", "0"], ["--seeds", "0", "--sightings", "0"],
+                                  ["--seeds", "0", "--json", "/nonexistent-dir/x.json"]])
+def test_commission_bench_options_are_usage_errors(capsys, argv):
+    """Before: --seeds 0 ran no cell and ended in a RuntimeError traceback; --sightings 0 was
+    dropped for the tool's default (falsy), --json in a missing folder failed after the run."""
+    from studies.bench.commission import main as bench
+    with pytest.raises(SystemExit) as exc:
+        bench(argv)
+    assert exc.value.code == 2 and "Traceback" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, field, words", [
+    (["--port", "99999"], "--port", "0–65535"),          # served on 99999 mod 65536 = 34463
+    (["--pki", "PKI"], "--pki", "only with --controller"),              # silently ignored
+    (["--controller", "tcp://127.0.0.1:1", "--pki", "PKI"], "--pki", "tcp:// link"),
+    (["--controller", "opc.tcp://127.0.0.1:1", "--pki", "MISSING"], "--pki", "not a directory")])
+def test_commission_serve_checks_port_and_controller_first(tmp_path, capsys, option, field,
+                                                           words):
+    """Before: each of these started serving (the page, after the session's advice)."""
+    (tmp_path / "PKI").mkdir()
+    option = [str(tmp_path / o) if o in ("PKI", "MISSING") else o for o in option]
+    _refused(["commission", "serve", str(tmp_path / "missing.json"), "--port", "0", *option],
+             capsys, f"field '{field}'", words)
+
+
+@pytest.mark.parametrize("notes, field", [
+    ("x", "commission"), ({"history": [1]}, "commission.history[0]"),
+    ({"history": [{"touches": "a", "worst_u95_mm": 1.0}]}, "commission.history[0]"),
+    ({"steps": {"T000": None}}, "commission.steps.T000"),
+    ({"steps": {"T000": {"touch_x_belt_mm": 5}}}, "commission.steps.T000")])
+def test_the_page_refuses_malformed_notes_of_its_own(small_session, tmp_path, capsys, notes,
+                                                     field):
+    """The session's ``commission`` block, hand-edited: before, serve started with an
+    AttributeError/TypeError traceback, or answered 500 on /api/state (after storing a touch).
+    Now exit 2 naming the field."""
+    pytest.importorskip("flask")
+    doc = json.loads(small_session.read_text())
+    doc["commission"] = notes
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    from calib.commission.server import CommissionState
+    from calib.errors import InputError
+    with pytest.raises(InputError, match=f"field '{re.escape(field)}'"):
+        CommissionState(path)
+    if notes == "x":
+        _refused(["commission", "serve", str(path), "--port", "0"], capsys, "s.json")

@@ -22,8 +22,25 @@ def parse_heights(text: str) -> tuple:
         if not math.isfinite(v) or v < 0:
             raise InputError(f"a gauge height must be a finite number ≥ 0 mm, got {part.strip()}",
                              field="--heights")
-        out.append(v)
+        out.append(v + 0.0)                 # -0 is the 0 mm block
     return tuple(sorted(set(out)))
+
+
+MAX_TOLERANCE_MM = 1000.0      # no gripper tolerates a metre: beyond it is a mistyped option
+
+
+def check_options(args) -> tuple:
+    """The options of ``next`` and ``serve``, before the session is read: the gauge heights
+    (returned), the tolerance finite in (0, :data:`MAX_TOLERANCE_MM`] (inf was ``done`` at
+    once and ``--json`` printed ``Infinity``, which is not JSON), sightings 1–9."""
+    heights = parse_heights(args.heights)
+    if not 0 < args.tolerance <= MAX_TOLERANCE_MM:
+        raise InputError(f"must be a number of mm in (0, {MAX_TOLERANCE_MM:g}], got "
+                         f"{args.tolerance!r}", field="--tolerance")
+    if not 1 <= args.sightings <= 9:
+        raise InputError(f"sightings per target must be 1–9, got {args.sightings}",
+                         field="--sightings")
+    return heights
 
 
 NEXT_DESCRIPTION = ("Where to place the next target and touch it; done when the worst 95 % "
@@ -89,7 +106,8 @@ def format_advice(doc: dict) -> str:
         lines += [f"next: place a target at belt y {pl['y_belt_mm']:.0f} mm on the "
                   f"{pl['height_mm']:.0f} mm gauge block, upstream of the camera",
                   f"      {seen}, then stop the belt at belt x {xs} mm "
-                  f"(±20 mm) and touch it each time",
+                  f"(±20 mm) and touch it" + (" each time" if len(doc["touch_x_belt_mm"]) > 1
+                                             else ""),
                   f"expected worst bound after this step: {doc['expected_worst_u95_mm']:.3f} mm"]
     lines.append(f"why: {doc['why']}")
     return "\n".join(lines)
@@ -100,24 +118,61 @@ def run_next(args) -> int:
     from calib.commission.design import GeometryError
     from calib.session import load_session
 
-    heights = parse_heights(args.heights)
+    heights = check_options(args)
     session = load_session(args.session)
     try:
         advice = advise(session, args.tolerance, heights, sightings=args.sightings)
     except GeometryError as exc:
-        print(f"sortcal commission next: {args.session}: {exc}", file=sys.stderr)
-        return 3
+        return say_untrusted("next", args.session, exc)
     doc = advice.document()
     print(json.dumps(doc) if args.json else format_advice(doc))
     return 0
 
 
+def say_untrusted(command: str, session: str, exc) -> int:
+    """Exit 3 for a session no advice can rest on: each reason on its line (stderr)."""
+    from calib.commission.advice import InconsistentSession
+    if isinstance(exc, InconsistentSession):
+        print(f"sortcal commission {command}: {session}: the session has enough observations "
+              "to be fitted, but they do not describe one cell:", file=sys.stderr)
+        for reason in exc.args:
+            print(f"untrusted: {reason}", file=sys.stderr)
+        print("no advice (exit 3)", file=sys.stderr)
+    else:
+        print(f"sortcal commission {command}: {session}: {exc}", file=sys.stderr)
+    return 3
+
+
+def check_serve_options(args) -> None:
+    """``serve``'s port and controller options, before the session is read and advised on:
+    ``--pki`` only with an ``opc.tcp://`` controller (it was silently ignored), a folder with
+    the client's certificates."""
+    if not 0 <= args.port <= 65535:
+        raise InputError(f"must be 0–65535, got {args.port}", field="--port")
+    if not args.controller:
+        if args.pki:
+            raise InputError("only with --controller opc.tcp://HOST:PORT", field="--pki")
+        return
+    from runtime import link as linkmod
+    from runtime.options import CLIENT_PKI, check_pki
+    try:
+        scheme, _, _ = linkmod.parse_url(args.controller)
+    except ValueError as exc:
+        raise InputError(str(exc), field="--controller") from None
+    if scheme != "opc.tcp" and args.pki:
+        raise InputError("certificates are for an opc.tcp:// controller; a tcp:// link has none",
+                         field="--pki")
+    if scheme == "opc.tcp":
+        if not args.pki:
+            raise InputError("an OPC UA controller needs --pki DIR (client.pem, client-key.pem, "
+                             "server.pem)", field="--pki")
+        check_pki(args.pki, CLIENT_PKI)
+
+
 def run_serve(args) -> int:
     from calib.commission.server import serve
-    parse_heights(args.heights)
-    if not 1 <= args.sightings <= 9:
-        raise InputError(f"sightings per target must be 1–9, got {args.sightings}",
-                         field="--sightings")
+    check_options(args)
+    check_serve_options(args)
     return serve(args)
 
 

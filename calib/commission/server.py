@@ -71,6 +71,7 @@ class CommissionState:
         self.lock = threading.Lock()
         doc, _ = _read_json(self.path)
         self._check(doc)
+        check_notes(doc.get("commission"), str(self.path))
         self.doc = doc
         self.refresh()
 
@@ -145,8 +146,18 @@ class CommissionState:
                 "history": self.meta.get("history", []), "in_progress": self.in_progress(),
                 "next_target": f"C{len(s.target_ids) + 1:03d}", "session": str(self.path)}
 
-    def calibration_doc(self) -> dict | None:
+    def refusal(self) -> str | None:
+        """Why the calibration cannot be downloaded yet, or None: not fitted yet, or a fit
+        that ``sortcal calibrate`` would refuse (:func:`calib.verdict.assess`, e.g. directions
+        the data do not pin down yet)."""
         if not self.advice.basis.fitted:
+            return "the session cannot be fitted yet"
+        from calib.verdict import assess
+        problems = assess(self.advice.basis.calibration).problems
+        return f"the calibration cannot be trusted yet: {'; '.join(problems)}" if problems else None
+
+    def calibration_doc(self) -> dict | None:
+        if self.refusal() is not None:
             return None
         from calib.calfile import _jsonable
         cal = self.advice.basis.calibration
@@ -154,6 +165,41 @@ class CommissionState:
         sha = hashlib.sha256(self.path.read_bytes()).hexdigest()
         doc["provenance"] = {**doc.get("provenance", {}), "session_sha256": sha}
         return _jsonable(doc)
+
+
+def check_notes(notes, source: str) -> None:
+    """The page's own notes in the session (``commission``: ``history``, ``steps``), as the
+    page writes them; a hand-edited block that is not is refused naming the field (it made
+    the page start with a traceback, or answer 500 after storing an entry)."""
+    if notes is None:
+        return
+    def bad(field, why):
+        return InputError(why, source=source, field=f"commission{field}")
+    if not isinstance(notes, dict):
+        raise bad("", "expected an object with 'history' and 'steps'")
+    history, steps = notes.get("history", []), notes.get("steps", {})
+    if not isinstance(history, list):
+        raise bad(".history", "expected a list")
+    for i, h in enumerate(history):
+        if not (isinstance(h, dict) and _count(h.get("touches"))
+                and (h.get("worst_u95_mm") is None or _number(h.get("worst_u95_mm")))):
+            raise bad(f".history[{i}]", "expected {\"touches\": N, \"worst_u95_mm\": mm or null}")
+    if not isinstance(steps, dict):
+        raise bad(".steps", "expected an object: target id → the advice it was placed for")
+    for target, step in steps.items():
+        xs = [step.get(k) or [] for k in ("sight_x_belt_mm", "touch_x_belt_mm")] \
+            if isinstance(step, dict) else None
+        if xs is None or not all(isinstance(x, list) and all(map(_number, x)) for x in xs):
+            raise bad(f".steps.{target}", "expected an advice object (sortcal-advice/1)")
+
+
+def _number(v) -> bool:
+    import math
+    return type(v) in (int, float) and math.isfinite(v)
+
+
+def _count(v) -> bool:
+    return type(v) is int and v >= 0
 
 
 def create_app(state: CommissionState, token: str | None = None, controller=None):
@@ -199,8 +245,8 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
             state.add(kind, obs)
         except InputError as exc:
             return jsonify({"error": str(exc)}), 400
-        except GeometryError as exc:     # the entry would leave a fit without a workspace
-            return jsonify({"error": f"not stored: {exc}"}), 422
+        except GeometryError as exc:     # the entry would leave a fit without a workspace,
+            return jsonify({"error": _entry_refusal(exc)}), 422   # or one not of one cell
         return jsonify(state.state())
 
     app.post("/api/touch")(lambda: _entry("touch"))
@@ -209,6 +255,15 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
     _add_figures(app, state)
     _add_downloads(app, state)
     return app
+
+
+def _entry_refusal(exc) -> str:
+    """The 422 words for an entry after which no advice could rest on the session."""
+    from calib.commission.advice import InconsistentSession
+    if isinstance(exc, InconsistentSession):
+        return ("with this entry the observations would not describe one cell (check it: "
+                f"its encoder reading, height, joints or pixel): {exc}")
+    return str(exc)
 
 
 def _add_figures(app, state: CommissionState) -> None:
@@ -242,7 +297,7 @@ def _add_downloads(app, state: CommissionState) -> None:
     def download_cal():
         doc = state.calibration_doc()
         if doc is None:
-            return jsonify({"error": "the session cannot be fitted yet"}), 409
+            return jsonify({"error": state.refusal()}), 409
         return Response(json.dumps(doc, indent=2), mimetype="application/json",
                         headers={"Content-Disposition": "attachment; filename=calibration.json"})
 
@@ -277,8 +332,8 @@ def serve(args) -> int:
         state = CommissionState(args.session, args.tolerance, parse_heights(args.heights),
                                 getattr(args, "sightings", DEFAULT_SIGHTINGS))
     except GeometryError as exc:
-        print(f"sortcal commission serve: {args.session}: {exc}", file=sys.stderr)
-        return 3
+        from calib.commission.cli import say_untrusted
+        return say_untrusted("serve", args.session, exc)
     controller = None
     if getattr(args, "controller", None):
         from calib.commission.controller import ControllerReadings

@@ -118,32 +118,40 @@ def goal_chance(p: dict, Sigma: np.ndarray, draws: int = 400, seed: int = 0,
             "p95_median_mm": float(np.median(p95)), "max_median_mm": float(np.median(mx))}
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None) -> argparse.Namespace:
+    from studies.bench.options import comma_list, names, scale
     ap = argparse.ArgumentParser(prog="python -m studies.bench.commission_bound",
                                  description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", default="0,1")
-    ap.add_argument("--touches", default="12,16,20,24,28")
+    ap.add_argument("--seeds", default="0,1", type=comma_list(int, 0, 2 ** 32 - 1),
+                    help="cells (comma list of integers ≥ 0)")
+    ap.add_argument("--touches", default="12,16,20,24,28", type=comma_list(float, 0, 10000, True),
+                    help="touches of the relaxed design (comma list, > 0)")
     ap.add_argument("--sighting", default="view", choices=("centre", "view"),
                     help="where the one sighting of a target is credited (with --sightings 1)")
-    ap.add_argument("--sightings", default="1",
-                    help="sightings per target, spread over the view (comma list)")
-    ap.add_argument("--correlation", default="0",
-                    help="correlation of one target's sightings' pixel errors (comma list)")
-    ap.add_argument("--known", default="", help="parameter groups taken as exact, one run each "
-                    f"(comma list of {', '.join(GROUPS)})")
-    ap.add_argument("--touch-scale", type=float, default=1.0, help="pendant noise × this")
-    ap.add_argument("--pixel-scale", type=float, default=1.0, help="pixel noise × this")
-    a = ap.parse_args(argv)
-    known = [""] + [k for k in a.known.split(",") if k]
-    for seed in (int(v) for v in a.seeds.split(",")):
-        for k_sight in (int(v) for v in a.sightings.split(",")):
-            for rho in (float(v) for v in a.correlation.split(",")):
+    ap.add_argument("--sightings", default="1", type=comma_list(int, 1, 9),
+                    help="sightings per target, spread over the view (comma list, 1–9)")
+    ap.add_argument("--correlation", default="0", type=comma_list(float, 0, 1, hi_open=True),
+                    help="correlation of one target's sightings' pixel errors (comma list, "
+                         "[0, 1))")
+    ap.add_argument("--known", default="", type=names(tuple(GROUPS)), help="parameter groups taken as exact, "
+                    f"one run each (comma list of {', '.join(GROUPS)})")
+    ap.add_argument("--touch-scale", type=scale, default=1.0, help="pendant noise × this (0–100]")
+    ap.add_argument("--pixel-scale", type=scale, default=1.0, help="pixel noise × this (0–100]")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    known = [""] + a.known
+    for seed in a.seeds:
+        for k_sight in a.sightings:
+            for rho in a.correlation:
                 if k_sight == 1 and rho:
                     continue
                 for group in known:
                     p = cell_problem(seed, a.sighting, k_sight, rho, a.touch_scale,
                                      a.pixel_scale, group)
-                    for n in (float(v) for v in a.touches.split(",")):
+                    for n in a.touches:
                         out = goal_chance(p, best_covariance(p, n), seed=seed)
                         print(json.dumps({"seed": seed, "sighting": a.sighting if k_sight == 1
                                           else "spread", "sightings": k_sight,
