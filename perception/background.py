@@ -77,6 +77,19 @@ def _poly_surface(coef: np.ndarray, shape: tuple[int, int], degree: int) -> np.n
     return (V @ C @ U.T).astype(np.float32)
 
 
+def least_frame_side(scale: int) -> int:
+    """The smallest image side the belt model takes: 2 × 2 cells of ``scale`` px."""
+    return 2 * scale
+
+
+def check_frame_size(shape: tuple, scale: int) -> None:
+    """Refuse (ValueError) a frame too small for 2 × 2 cells of ``scale`` px."""
+    least = least_frame_side(scale)
+    if min(shape[:2]) < least:
+        raise ValueError(f"frame of {shape[1]}×{shape[0]} px is too small for the belt model "
+                         f"(at least {least} px each way)")
+
+
 @dataclass
 class BeltBackground:
     """Belt grey ``mean`` and ``var`` (h, w) float32 on the 1/``scale`` grid; ``weight`` (h, w)
@@ -138,6 +151,7 @@ class BeltBackground:
         weight until 1/``rate`` frames, then exponential forgetting)."""
         model = None
         for image in frames:
+            check_frame_size(image.shape, scale)
             small = reduce(image, scale)
             if model is None:
                 model = cls.estimate(small, scale, contrast)

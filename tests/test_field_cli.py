@@ -314,9 +314,6 @@ def test_simulate_set_needs_the_figures_kind(tmp_path, capsys, value):
     assert not (tmp_path / "sim").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="perception/background.py (fast5's): BeltBackground.learn "
-                   "on frames under 8 px wide raises numpy's 'could not broadcast' ValueError; "
-                   "sortcal detect refuses such images first (_check_size), the library does not")
 def test_belt_background_learn_names_a_too_small_frame():
     from perception.background import BeltBackground
     with pytest.raises(ValueError, match="small|at least"):

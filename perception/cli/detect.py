@@ -108,7 +108,8 @@ def _background(args, settings, shape):
 
 def _check_size(img, path: str, settings) -> None:
     """The belt model needs 2 × 2 cells of ``settings.scale`` px: refuse smaller images."""
-    least = 2 * settings.scale
+    from perception.background import least_frame_side
+    least = least_frame_side(settings.scale)
     if min(img.shape[:2]) < least:
         raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px: too small for the "
                          f"detector (at least {least} px each way)", source=path)
