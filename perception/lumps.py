@@ -56,6 +56,9 @@ FEATURE_NAMES = (
 )
 
 
+VEIN_TEXTURE = 3.0   # a vein patch's grey variance over the belt's noise variance (0: off)
+
+
 @dataclass
 class DetectorSettings:
     """Settings of :func:`detect_lumps`. Pixel sizes refer to the full-resolution image."""
@@ -77,6 +80,8 @@ class DetectorSettings:
     vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
     vein_close_px: float = 16.0      # veins reaching the outline: notches narrower than this
     vein_z: float = 5.0              # ... whose grey is this many standard errors off the belt
+    vein_band_px: int = 7            # veined lumps: belt-grey bands up to this far outside the
+                                     # outline that are off the belt's grey (0: off)
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     belt_level: float | None = None  # a fixed belt grey instead of the background model
 
@@ -439,6 +444,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     if veins is not None and n == 1:
         refined = cv2.bitwise_or(refined, veins(refined))
     refined = fill_holes(refined)
+    if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
+        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
     parts = None
     if n > 1:
         parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
@@ -533,7 +540,8 @@ def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndar
 
 def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
                  lump: np.ndarray, scale: int, noise: float, radius_px: float, z: float,
-                 min_share: float = 0.04, enclosed: float = 0.75) -> np.ndarray:
+                 min_share: float = 0.04, enclosed: float = 0.75,
+                 texture: float = VEIN_TEXTURE) -> np.ndarray:
     """Veins that reach a lump's outline (uint8 mask): patches a closing of the outline with
     a disc of ``radius_px`` takes in (a notch whose mouth is narrower than the disc: a lump's
     outline is smooth at that scale; the closing is done on the ``scale`` grid), the cut left
@@ -544,7 +552,8 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     wedge between two touching lumps, has the belt's grey and stays out; a vein near the
     belt's grey is told from it by averaging over its many pixels. A patch whose rim lies on
     the lump for more than ``enclosed`` of its length (a deep notch with a narrow mouth) is
-    lump whatever its grey."""
+    lump whatever its grey; so is one whose grey varies more than ``texture`` × the belt's
+    noise variance away from the blurred edge (:func:`_textured`; 0: off)."""
     import cv2
     hc, wc = belt.shape
     cells = cv2.resize(refined, (wc, hc), interpolation=cv2.INTER_AREA)
@@ -572,12 +581,13 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
         cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         if cv2.countNonZero(cand):
             found = _vein_test(roi[box], refined[box], cand, (X0, Y0), belt, lump, scale,
-                               noise, z, min_share, enclosed)
+                               noise, z, min_share, enclosed, texture)
             out[box] = cv2.bitwise_or(out[box], found)
     return out
 
 
-def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_share, enclosed):
+def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_share, enclosed,
+               texture=0.0):
     """The tests of :func:`vein_patches` on its candidate patches ``cand`` (uint8) in a box
     of the ROI at ``origin``; the accepted patches as uint8."""
     import cv2
@@ -595,6 +605,8 @@ def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_shar
     # neighbouring pixels share the blur: ≈ 4 pixels per independent sample
     stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
     vein = (off > z * stderr) & (off > min_share * np.abs(lump[i, j] - belt[i, j]))
+    if texture:     # or whose grain is the lump's (a belt-grey vein of a textured lump)
+        vein |= _textured(roi, refined, lab, n, noise, texture)
     # a patch the lump surrounds (a vein's deep narrow mouth) is lump whatever its grey
     rim_lab = cv2.dilate(lab.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int32)
     rim = (rim_lab > 0) & (lab == 0)
@@ -603,6 +615,157 @@ def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_shar
     vein |= on_lump > enclosed * np.maximum(rim_n, 1)
     vein[0] = False
     return (vein[lab] * 255).astype(np.uint8)
+
+
+def _textured(roi: np.ndarray, refined: np.ndarray, lab: np.ndarray, n: int, noise: float,
+              ratio: float, min_px: int = 16) -> np.ndarray:
+    """Per patch of ``lab`` (int32 labels 1…n−1 in a box of the ROI): True where the grey's
+    variance over its pixels more than 2 px from the lump (``refined``; the blurred edge's
+    tail left out) exceeds ``ratio`` × the belt's pixel ``noise`` ², over at least ``min_px``
+    pixels. A belt-grey vein keeps its lump's grain (gangue) and glints (coal); the belt
+    beside a lump has its noise only. Sums over the patches' pixels only: cheap."""
+    import cv2
+    far = (cv2.dilate(refined, np.ones((5, 5), np.uint8)) == 0) & (lab > 0)
+    lf = lab[far]
+    x = roi[far].astype(np.float64)
+    count = np.bincount(lf, minlength=n).astype(float)
+    m1 = np.bincount(lf, x, minlength=n) / np.maximum(count, 1.0)
+    m2 = np.bincount(lf, x * x, minlength=n) / np.maximum(count, 1.0)
+    return (m2 - m1 ** 2 > ratio * noise ** 2) & (count >= min_px)
+
+
+def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
+                       edge: np.ndarray, grown: np.ndarray, belt: np.ndarray, lump: np.ndarray,
+                       coarse: Coarse, s: DetectorSettings) -> np.ndarray:
+    """``refined`` (uint8 ∈ {0, 255}, one lump in its ROI ``roi``) with its
+    :func:`outline_veins` (up to ``s.vein_band_px`` outside it) added, if its interior
+    ``core`` holds veins (:func:`has_veins`; ``edge``: the pixels past the half-height cut);
+    the same array otherwise. ``belt``, ``lump``: greys on the grid of ``coarse``. Works at
+    half resolution (a quarter of the pixels) on the ROI cropped to whole pixel pairs (it
+    starts on a cell, so half-resolution pixels tile the cells)."""
+    import cv2
+    scale, noise, reach_px = coarse.scale, coarse.pixel_noise, s.vein_band_px
+    H, W = refined.shape
+    h, w = H // 2, W // 2
+    if scale % 2 or h < 8 or w < 8:
+        return refined
+    crop = np.s_[:2 * h, :2 * w]
+    belt_side = _half(cv2.subtract(core[crop], edge[crop]), 255)
+    if not has_veins(belt_side):
+        return refined
+    halves = HalfRes(_half(refined[crop], 128), _half(core[crop], 255),
+                     _half(grown[crop], 128),
+                     _half(cv2.dilate(refined[crop], np.ones((3, 3), np.uint8)), 255),
+                     cv2.resize(roi[crop], (w, h), interpolation=cv2.INTER_AREA))
+    keep = outline_veins(halves, belt, lump, scale, noise, max(1, reach_px // 2))
+    if keep is None:
+        return refined
+    x, y, bw, bh = cv2.boundingRect(keep)           # only where bands were kept
+    box = np.s_[2 * y:2 * (y + bh), 2 * x:2 * (x + bw)]
+    add = cv2.bitwise_and(_up(keep[y:y + bh, x:x + bw], 2, (2 * bh, 2 * bw)), grown[box])
+    out = refined.copy()
+    out[box] = cv2.bitwise_or(out[box], add)
+    return out
+
+
+def _half(mask: np.ndarray, least: int) -> np.ndarray:
+    """A uint8 mask ∈ {0, 255} (even shape) at half resolution: 255 where the mean of its 4
+    pixels is at least ``least`` (255: all set, 128: most, 1: any)."""
+    import cv2
+    h, w = mask.shape
+    small = cv2.resize(mask, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    return cv2.compare(small, least, cv2.CMP_GE)
+
+
+def has_veins(belt_side: np.ndarray, share: float = 1e-4) -> bool:
+    """Whether a lump's interior holds patches ≥ 3 × 3 (half-resolution pixels, ``belt_side``:
+    interior pixels on the belt's side of the half-height cut) covering more than ``share``
+    of the ROI: veins (and large glints; a plain lump's glints and grain are smaller).
+    Cheap, so that plain lumps skip :func:`outline_veins`."""
+    import cv2
+    inner = cv2.erode(belt_side, np.ones((3, 3), np.uint8))
+    return cv2.countNonZero(inner) > share * belt_side.size
+
+
+@dataclass
+class HalfRes:
+    """One lump's ROI at half resolution: uint8 masks ∈ {0, 255} of the lump (``refined``,
+    most of 4 pixels), its interior (``core``, all 4), the coarse region grown by a cell
+    (``grown``) and the pixels within 1 px of the lump (``near``, all 4); ``grey`` the
+    image (uint8, area mean)."""
+
+    refined: np.ndarray
+    core: np.ndarray
+    grown: np.ndarray
+    near: np.ndarray
+    grey: np.ndarray
+
+
+def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: int,
+                  noise: float, reach: int = 3, half: float = 0.5, z: float = 3.0
+                  ) -> np.ndarray | None:
+    """Belt-grey veins of a veined lump that run along its outline as bands a few pixels
+    wide (too thin for :func:`vein_patches`' closing on the grid: a 1 px band along 100 px
+    of a 30,000 px² lump's outline moves its centroid by ≈ 0.3 px), on half-resolution
+    ``halves``. Measured against the lump's own veins: ``v`` is a low quantile (15 %) of the
+    fraction from belt to lump grey (``belt``, ``lump`` on the ``scale`` grid) of its
+    interior pixels that lie between the belt and half height. In the ring up to ``reach``
+    pixels outside the lump (within ``grown``), a pixel is vein where the mean fraction of
+    the ring's pixels around it (3 × 3) that lie 2 px or more from the outline (the blurred
+    edge left out) exceeds ``half`` × v; a connected band is kept if its mean is more than
+    ``z`` standard errors of the belt's pixel ``noise`` off the belt and above 0.3 v.
+    Returns the kept bands (uint8, half resolution) or None."""
+    import cv2
+    frac, contrast = _fraction_half(halves.grey, belt, lump, scale)
+    own = cv2.bitwise_and(halves.core, cv2.inRange(frac, 0.02, 0.5))
+    if cv2.countNonZero(own) < 20:
+        return None
+    values = frac[own > 0]
+    v = float(np.partition(values, values.size * 15 // 100)[values.size * 15 // 100])
+    if v < 0.05:
+        return None
+    ring = cv2.dilate(halves.refined, np.ones((2 * reach + 1,) * 2, np.uint8))
+    ring = cv2.bitwise_and(cv2.subtract(ring, halves.refined), halves.grown)
+    use = cv2.subtract(ring, halves.near)
+    k = (3, 3)
+    den = cv2.boxFilter(use, cv2.CV_32F, k, normalize=False)           # 255 × the count
+    num = cv2.boxFilter(cv2.multiply(frac, use, dtype=cv2.CV_32F), -1, k, normalize=False)
+    found = cv2.compare(cv2.scaleAdd(den, -half * v, num), 0, cv2.CMP_GT)
+    found = cv2.bitwise_and(found, cv2.bitwise_and(ring, cv2.compare(den, 2 * 255, cv2.CMP_GE)))
+    n, lab = cv2.connectedComponents(found, connectivity=8)
+    if n <= 1:
+        return None
+    at = np.flatnonzero(found)                     # sparse: the found pixels only
+    label = lab.ravel()[at]
+    outer = use.ravel()[at] > 0                    # their means over the ring's outer part
+    count = np.bincount(label[outer], minlength=n).astype(float)
+    mean = np.bincount(label[outer], frac.ravel()[at][outer], minlength=n) / np.maximum(count,
+                                                                                         1.0)
+    # a half-resolution pixel averages 4 pixels: ≈ one independent sample of the blur
+    stderr = noise / cv2.mean(contrast, mask=own)[0] / np.sqrt(np.maximum(count, 1.0))
+    keep = (mean > z * stderr) & (mean > 0.3 * v) & (count >= 2)
+    keep[0] = False
+    if not keep.any():
+        return None
+    out = np.zeros_like(found)
+    out.ravel()[at[keep[label]]] = 255
+    return out
+
+
+def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The fraction (grey − belt) / (lump − belt) of the way from the belt's grey to the
+    lump's of a half-resolution ROI ``grey`` (float32), and |lump − belt| (floored at 1)
+    there; ``belt``, ``lump`` on the grid of ``scale`` px cells, the ROI starting on one."""
+    import cv2
+    h, w = grey.shape
+    b = _upsample_window(belt, scale // 2, (h, w), (0, h, 0, w))
+    contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), (0, h, 0, w)), b)
+    size = cv2.absdiff(contrast, 0.0)
+    floor = cv2.compare(size, 1.0, cv2.CMP_LT)
+    contrast[floor > 0] = 1.0
+    size[floor > 0] = 1.0
+    return cv2.divide(cv2.subtract(grey.astype(np.float32), b), contrast), size
 
 
 def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
