@@ -541,7 +541,7 @@ def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndar
 def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
                  lump: np.ndarray, scale: int, noise: float, radius_px: float, z: float,
                  min_share: float = 0.04, enclosed: float = 0.75,
-                 texture: float = VEIN_TEXTURE) -> np.ndarray:
+                 texture: float | None = None) -> np.ndarray:
     """Veins that reach a lump's outline (uint8 mask): patches a closing of the outline with
     a disc of ``radius_px`` takes in (a notch whose mouth is narrower than the disc: a lump's
     outline is smooth at that scale; the closing is done on the ``scale`` grid), the cut left
@@ -553,8 +553,10 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     belt's grey is told from it by averaging over its many pixels. A patch whose rim lies on
     the lump for more than ``enclosed`` of its length (a deep notch with a narrow mouth) is
     lump whatever its grey; so is one whose grey varies more than ``texture`` × the belt's
-    noise variance away from the blurred edge (:func:`_textured`; 0: off)."""
+    noise variance away from the blurred edge (:func:`_textured`; None: :data:`VEIN_TEXTURE`,
+    0: off)."""
     import cv2
+    texture = VEIN_TEXTURE if texture is None else texture
     hc, wc = belt.shape
     cells = cv2.resize(refined, (wc, hc), interpolation=cv2.INTER_AREA)
     cells = cv2.compare(cells, 127, cv2.CMP_GT)
@@ -650,12 +652,11 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     if scale % 2 or h < 8 or w < 8:
         return refined
     crop = np.s_[:2 * h, :2 * w]
-    belt_side = _half(cv2.subtract(core[crop], edge[crop]), 255)
-    if not has_veins(belt_side):
+    core2 = _half(core[crop], 255)
+    if not has_veins(cv2.subtract(core2, _half(edge[crop], 1))):
         return refined
-    halves = HalfRes(_half(refined[crop], 128), _half(core[crop], 255),
-                     _half(grown[crop], 128),
-                     _half(cv2.dilate(refined[crop], np.ones((3, 3), np.uint8)), 255),
+    halves = HalfRes(_half(refined[crop], 128), core2, _half(grown[crop], 128),
+                     _half(refined[crop], 1),
                      cv2.resize(roi[crop], (w, h), interpolation=cv2.INTER_AREA))
     keep = outline_veins(halves, belt, lump, scale, noise, max(1, reach_px // 2))
     if keep is None:
@@ -663,9 +664,8 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     x, y, bw, bh = cv2.boundingRect(keep)           # only where bands were kept
     box = np.s_[2 * y:2 * (y + bh), 2 * x:2 * (x + bw)]
     add = cv2.bitwise_and(_up(keep[y:y + bh, x:x + bw], 2, (2 * bh, 2 * bw)), grown[box])
-    out = refined.copy()
-    out[box] = cv2.bitwise_or(out[box], add)
-    return out
+    refined[box] = cv2.bitwise_or(refined[box], add)      # in place: the caller's own array
+    return refined
 
 
 def _half(mask: np.ndarray, least: int) -> np.ndarray:
@@ -683,16 +683,18 @@ def has_veins(belt_side: np.ndarray, share: float = 1e-4) -> bool:
     of the ROI: veins (and large glints; a plain lump's glints and grain are smaller).
     Cheap, so that plain lumps skip :func:`outline_veins`."""
     import cv2
-    inner = cv2.erode(belt_side, np.ones((3, 3), np.uint8))
-    return cv2.countNonZero(inner) > share * belt_side.size
+    least = share * belt_side.size
+    if cv2.countNonZero(belt_side) <= least:
+        return False
+    return cv2.countNonZero(cv2.erode(belt_side, np.ones((3, 3), np.uint8))) > least
 
 
 @dataclass
 class HalfRes:
     """One lump's ROI at half resolution: uint8 masks ∈ {0, 255} of the lump (``refined``,
     most of 4 pixels), its interior (``core``, all 4), the coarse region grown by a cell
-    (``grown``) and the pixels within 1 px of the lump (``near``, all 4); ``grey`` the
-    image (uint8, area mean)."""
+    (``grown``), the pixels with any of the lump's (``near``: all 4 within 1 px of it);
+    ``grey`` the image (uint8, area mean)."""
 
     refined: np.ndarray
     core: np.ndarray
@@ -718,9 +720,9 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
     import cv2
     frac, contrast = _fraction_half(halves.grey, belt, lump, scale)
     own = cv2.bitwise_and(halves.core, cv2.inRange(frac, 0.02, 0.5))
-    if cv2.countNonZero(own) < 20:
+    if cv2.countNonZero(own) < 80:
         return None
-    values = frac[own > 0]
+    values = frac[::2, ::2][own[::2, ::2] > 0]         # a quarter of them is enough
     v = float(np.partition(values, values.size * 15 // 100)[values.size * 15 // 100])
     if v < 0.05:
         return None
@@ -735,14 +737,15 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
     n, lab = cv2.connectedComponents(found, connectivity=8)
     if n <= 1:
         return None
-    at = np.flatnonzero(found)                     # sparse: the found pixels only
+    xy = cv2.findNonZero(found).reshape(-1, 2)     # sparse: the found pixels only
+    at = xy[:, 1] * found.shape[1] + xy[:, 0]
     label = lab.ravel()[at]
     outer = use.ravel()[at] > 0                    # their means over the ring's outer part
     count = np.bincount(label[outer], minlength=n).astype(float)
     mean = np.bincount(label[outer], frac.ravel()[at][outer], minlength=n) / np.maximum(count,
                                                                                          1.0)
     # a half-resolution pixel averages 4 pixels: ≈ one independent sample of the blur
-    stderr = noise / cv2.mean(contrast, mask=own)[0] / np.sqrt(np.maximum(count, 1.0))
+    stderr = noise / contrast / np.sqrt(np.maximum(count, 1.0))
     keep = (mean > z * stderr) & (mean > 0.3 * v) & (count >= 2)
     keep[0] = False
     if not keep.any():
@@ -753,19 +756,21 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
 
 
 def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   ) -> tuple[np.ndarray, float]:
     """The fraction (grey − belt) / (lump − belt) of the way from the belt's grey to the
-    lump's of a half-resolution ROI ``grey`` (float32), and |lump − belt| (floored at 1)
-    there; ``belt``, ``lump`` on the grid of ``scale`` px cells, the ROI starting on one."""
+    lump's of a half-resolution ROI ``grey`` (float32), and the typical |lump − belt|
+    (median over the grid's cells where it is at least 1); ``belt``, ``lump`` on the grid
+    of ``scale`` px cells, the ROI starting on one."""
     import cv2
     h, w = grey.shape
     b = _upsample_window(belt, scale // 2, (h, w), (0, h, 0, w))
     contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), (0, h, 0, w)), b)
-    size = cv2.absdiff(contrast, 0.0)
-    floor = cv2.compare(size, 1.0, cv2.CMP_LT)
-    contrast[floor > 0] = 1.0
-    size[floor > 0] = 1.0
-    return cv2.divide(cv2.subtract(grey.astype(np.float32), b), contrast), size
+    # (grey − belt) · contrast / max(contrast², 1): the fraction, damped where they agree
+    square = cv2.max(cv2.multiply(contrast, contrast), 1.0)
+    frac = cv2.divide(cv2.multiply(cv2.subtract(grey.astype(np.float32), b), contrast), square)
+    typical = np.abs(lump - belt)
+    typical = typical[typical >= 1.0]
+    return frac, float(np.median(typical)) if typical.size else 1.0
 
 
 def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
