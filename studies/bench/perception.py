@@ -1,7 +1,8 @@
 """Benchmarks of the perception goals, measured on rendered images against their ground truth.
 
     python -m studies.bench.perception all            # belt, fps, centroid, classifier, charuco
-    python -m studies.bench.perception belt [--frames 40 --touching 0.1 --background learned]
+    python -m studies.bench.perception belt [--frames 40 --touching 0.1 --background learned
+                                             --seed0 0]
     python -m studies.bench.perception fps [--frames 20 --repeats 5]
     python -m studies.bench.perception centroid [--frames 60]
     python -m studies.bench.perception classifier [--frames 60]
@@ -169,8 +170,10 @@ class BeltScore:
 
 
 def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
-               touching: float = TOUCHING_FRACTION, background: str = "learned") -> dict:
-    """The real-belt goals on rendered frames under each set of ``conditions``: centroid
+               touching: float = TOUCHING_FRACTION, background: str = "learned",
+               seed0: int = 0) -> dict:
+    """The real-belt goals on rendered frames (seeds ``seed0`` … ``seed0 + frames − 1``)
+    under each set of ``conditions``: centroid
     errors of complete lumps (plain, veined, touching), lumps found (of those with at least
     ``min_area_px`` in view), false lumps, touching pairs split, time per frame (detection +
     background update, one thread). ``background``: "learned" (10 empty-belt frames, then
@@ -179,13 +182,13 @@ def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
     from perception.render import conditions as named, render_belt_frame
     note = single_core()
     settings = DetectorSettings()
-    out = {"benchmark": "belt", "frames_per_condition": frames, "touching_fraction": touching,
-           "background": background, "threads": note}
+    out = {"benchmark": "belt", "frames_per_condition": frames, "first_seed": seed0,
+           "touching_fraction": touching, "background": background, "threads": note}
     for name in tqdm(conditions, desc="conditions"):
         look = named(name)
         model = belt_model(name) if background == "learned" else None
         score = BeltScore()
-        for seed in range(frames):
+        for seed in range(seed0, seed0 + frames):
             frame = render_belt_frame(seed, LUMPS_PER_FRAME, appearance=look,
                                       touching_fraction=touching)
             c0, t0 = time.process_time(), time.perf_counter()
@@ -412,6 +415,9 @@ def main(argv=None) -> int:
                    help="belt: share of lumps placed touching another")
     p.add_argument("--background", choices=["learned", "frame"], default="learned",
                    help="belt: background model learned from belt frames, or per frame")
+    p.add_argument("--seed0", type=int, default=0,
+                   help="belt: first frame seed (other seeds than the benchmark's 0…: a check "
+                        "against tuning to them)")
     p.add_argument("--conditions", default="default,uneven,dark",
                    help="belt: comma-separated named conditions (perception.render.conditions)")
     p.add_argument("--quality", type=int, default=JPEG_QUALITY,
@@ -419,7 +425,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
     a = p.parse_args(argv)
     jobs = {"belt": lambda: bench_belt(a.frames or 40, tuple(a.conditions.split(",")),
-                                       a.touching, a.background),
+                                       a.touching, a.background, a.seed0),
             "fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
             "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
             "classifier": lambda: bench_classifier(a.frames or 30),
