@@ -211,3 +211,49 @@ def test_background_model_learns_the_light_and_follows_it():
     for _ in range(20):
         model.update(reduce(brighter.astype(np.uint8), 4), np.zeros(model.mean.shape, np.uint8))
     assert model.mean.mean() > before * 1.05                 # slow, but it follows
+
+
+@pytest.fixture(scope="module")
+def dark_belt():
+    from perception.render import conditions
+    look = conditions("dark")
+    return look, _learned(look)
+
+
+def _centroid_error(frame, model, index, settings):
+    import copy
+    lumps = detect_lumps(frame.image, settings, background=copy.deepcopy(model), learn=False)
+    matches, _ = match_lumps(frame, lumps)
+    return next(m.centroid_error_px for m in matches
+                if m.truth is not None and m.truth.index == index)
+
+
+@pytest.mark.parametrize("seed, index, bound_px", [(117, 9, 0.25), (100, 3, 0.35)])
+def test_belt_grey_veins_along_the_outline_stay_lump(dark_belt, seed, index, bound_px,
+                                                     monkeypatch):
+    # dark belt: a veined gangue (117/9) and coal (100/3) lump whose veins, a few grey
+    # levels off the belt, run along the outline as bands 1–6 px wide and reach it in wide
+    # notches (the 16 px closing on the grid does not see them; their mean grey is within
+    # the belt's noise of it). Kept now by the lump's own veins (outline_veins) and by
+    # their grain (the texture test): 0.62 / 0.55 px before, 0.15 / 0.28 px now.
+    import perception.lumps as lumps
+    look, model = dark_belt
+    frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.1)
+    assert frame.lumps[index].textured and not frame.lumps[index].cut
+    now = _centroid_error(frame, model, index, lumps.DetectorSettings())
+    monkeypatch.setattr(lumps, "VEIN_TEXTURE", 0.0)
+    before = _centroid_error(frame, model, index, lumps.DetectorSettings(vein_band_px=0))
+    assert before > 0.45            # what the bands cost without either test
+    assert now < bound_px
+
+
+def test_outline_veins_leave_plain_lumps_alone():
+    # has_veins keeps lumps without veins out of outline_veins: a default frame's lumps are
+    # the same to the last bit with and without it
+    from perception.lumps import DetectorSettings
+    frame = render_belt_frame(101, 12)
+    with_bands = detect_lumps(frame.image, DetectorSettings())
+    without = detect_lumps(frame.image, DetectorSettings(vein_band_px=0))
+    assert len(with_bands) == len(without) >= 5
+    for a, b in zip(with_bands, without, strict=True):
+        assert (a.u, a.v, a.area_px) == (b.u, b.v, b.area_px)
