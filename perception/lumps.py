@@ -20,8 +20,10 @@ material near the belt's grey, glints, touching and veined lumps):
    height between the local belt grey (the model corrected by this frame's belt around it,
    :func:`local_belt`) and each lump's own grey (:func:`part_levels`, per pixel polarity);
    veins that reach the outline are kept (:func:`vein_patches`: notches a 16 px closing
-   takes in whose grey is off the belt's by more than its noise allows, or which the lump
-   surrounds). A touching pair is re-split (:func:`cut_at_neck`) along the grey boundary
+   takes in whose grey is off the belt's by more than its noise allows, whose grain is the
+   lump's, or which the lump surrounds), and so are a veined lump's belt-grey bands along
+   its outline (:func:`outline_veins`: measured against the lump's own veins). A touching
+   pair is re-split (:func:`cut_at_neck`) along the grey boundary
    between the two neck notches (:func:`contact_path`), the belt wedges either side of the
    contact left out (:func:`wedges`), each lump the piece the boundary cuts off
    (:func:`pieces_by_cut`). Area and centroid are the pixel moments of the result;
