@@ -761,7 +761,7 @@ def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: 
                    ) -> tuple[np.ndarray, float]:
     """The fraction (grey − belt) / (lump − belt) of the way from the belt's grey to the
     lump's of a half-resolution ROI ``grey`` (float32), and the typical |lump − belt|
-    (median over the grid's cells where it is at least 1); ``belt``, ``lump`` on the grid
+    (mean over the grid's cells where it is at least 1); ``belt``, ``lump`` on the grid
     of ``scale`` px cells, the ROI starting on one."""
     import cv2
     h, w = grey.shape
@@ -770,9 +770,9 @@ def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: 
     # (grey − belt) · contrast / max(contrast², 1): the fraction, damped where they agree
     square = cv2.max(cv2.multiply(contrast, contrast), 1.0)
     frac = cv2.divide(cv2.multiply(cv2.subtract(grey.astype(np.float32), b), contrast), square)
-    typical = np.abs(lump - belt)
-    typical = typical[typical >= 1.0]
-    return frac, float(np.median(typical)) if typical.size else 1.0
+    typical = cv2.absdiff(lump, belt)
+    lump_cells = cv2.compare(typical, 1.0, cv2.CMP_GE)
+    return frac, max(cv2.mean(typical, mask=lump_cells)[0], 1.0)
 
 
 def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
