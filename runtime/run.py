@@ -136,14 +136,17 @@ class LineProcess:
     # --- one frame ----------------------------------------------------------------------
     def frame(self, t, enc, u, v, r, h, c, frame_no=None):
         wall0, self._cpu0 = time.perf_counter(), time.thread_time()
-        res = self.sorter.frame(enc, u, v, r, h, c, frame=frame_no, t_s=t)
         self.t, self.enc = float(t), int(enc)
+        if self._asks_early():
+            self._sync()            # the controller's reading comes back while the frame is worked on
+        res = self.sorter.frame(enc, u, v, r, h, c, frame=frame_no, t_s=t)
         self.counts["frames"] += 1
         if res.expired:
             self.counts["expired_in_queue"] += len(res.expired)
             self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in res.expired])
         self._dispatch(wall0)
-        self.link.heartbeat(self.t, self.enc)
+        if not self._asks_early():
+            self.link.heartbeat(self.t, self.enc)
         self._collect()
         if self.drift is not None:
             self.drift.frame(enc, u, v, h, res.det_track, res.retired, self.t)
@@ -167,11 +170,17 @@ class LineProcess:
             return self._rt[1] + (time.monotonic() - self._rt[0])
         return self.t
 
+    def _asks_early(self) -> bool:
+        """Pushed readings on the simulated clock: the frame's heartbeat goes out before the
+        frame is worked on (not after its targets) and asks for a reading in the reply."""
+        return self.encoder == "pushed" and not self.realtime
+
     def _sync(self):
         """Simulated clock, pushed readings: the seq of a heartbeat that carries the current
-        clock (sent now unless one was sent at this clock already)."""
+        clock and asks for a reading in the controller's reply (spec §12.6), sent now unless
+        one was sent at this clock already."""
         if self._synced[0] != self.t:
-            self._synced = (self.t, self.link.heartbeat(self.t, self.enc))
+            self._synced = (self.t, self.link.heartbeat(self.t, self.enc, ask_reading=True))
         return self._synced[1]
 
     def _reading_at(self, t_start):

@@ -271,6 +271,10 @@ class Controller:
     """Target database, conveyor tracking, execution, outcomes, faults. All state changes run
     on one thread (:meth:`step`); transports call :meth:`on_message` from theirs (queued)."""
 
+    # a heartbeat that asks for a reading (``ask_reading``, spec §12.6) is answered with one
+    # (an OPC UA Heartbeat call waits for that answer); a controller without it only pushes
+    answers_heartbeats = True
+
     def __init__(self, cell, faults: Faults | None = None, tolerance_mm: float = 15.0,
                  queue_limit: int = 4096, motion: MotionLimits | None = None, belt=None):
         self.cell = cell
@@ -286,7 +290,9 @@ class Controller:
         self.held_encoder = 0            # the reading while no line clock runs (a stopped belt)
         self.t_boot_line = -POWER_ON_S   # line time of the boot (the controller's clock's zero)
         self.reads = 0
-        self.pushes = 0
+        self.pushes = 0                  # readings sent unasked (pushes and heartbeat replies)
+        self.reading_replies = 0         # of them, in replies to ask_reading heartbeats
+        self._asked = None               # (conn, seq) of a heartbeat that asked for a reading
         self.push_period_s = None        # pushed readings: asked for in the sorter's hello
         self._pushed = (-math.inf, None, None)   # (line time, hb, robot free at) of the last push
         self.hb_rx = 0                   # seq of the last sorter heartbeat with a clock
@@ -346,7 +352,7 @@ class Controller:
         if kind == "hello":
             self._on_hello(conn, msg)
         elif kind == "heartbeat":
-            self._on_heartbeat(msg, wall)
+            self._on_heartbeat(conn, msg, wall)
         elif kind == "target":
             self._on_target(conn, msg, wall)
         elif kind == "read":
@@ -371,12 +377,14 @@ class Controller:
         for out in self.outcomes:                 # unacknowledged outcomes, in order
             self._send(conn, out)
 
-    def _on_heartbeat(self, msg, wall):
+    def _on_heartbeat(self, conn, msg, wall):
         seq = int(msg.get("outcome_seq", 0))
         if seq and msg.get("boot", self.boot) == self.boot:
             self.outcomes = [o for o in self.outcomes if o["seq"] > seq]
         if "t_s" in msg and "encoder" in msg:
             self.hb_rx = max(self.hb_rx, int(msg["seq"]))
+            if msg.get("ask_reading") and self.answers_heartbeats:
+                self._asked = (conn, int(msg["seq"]))
             self.clock.add(float(msg["t_s"]), int(msg["encoder"]), wall)
             if self.boot_counts is None:
                 self.boot_counts = self.encoder.counts_at(self.clock.samples[-1][0])
@@ -407,6 +415,23 @@ class Controller:
         return messages.reading(req, enc, t_latch - self.t_boot_line, self.boot,
                                 joints=[round(v, 4) for v in rb.q],
                                 tcp=[round(v, 4) for v in rb.fk_nominal(rb.q)], **extra)
+
+    def _answer_heartbeat(self, now_t):
+        """The reply to a heartbeat that asked for a reading (spec §12.6): a heartbeat with
+        ``ack`` (its seq) and ``reading``, latched now, after the picks due by then were
+        executed; it stands for the push of that clock."""
+        if self._asked is None:
+            return
+        conn, seq = self._asked
+        self._asked = None
+        if conn is not self.conn or conn not in self.live:
+            return
+        enc = self.encoder.raw_of(self.encoder.counts_at(now_t))
+        self._pushed = (now_t, self.hb_rx, self.robot.t_free)
+        self.pushes += 1
+        self.reading_replies += 1
+        reading = self._reading(messages.PUSHED, enc, now_t, hb=self.hb_rx)
+        self._send(conn, {**self.heartbeat_msg(), "ack": seq, "reading": reading})
 
     def _push(self, now_t):
         """Pushed readings (spec §12.6): every ``push_period_s`` of the controller's clock, and at
@@ -608,6 +633,7 @@ class Controller:
             return
         self._faults(now_t, wall)
         self._execute_due(now_t)
+        self._answer_heartbeat(now_t)
         self._push(now_t)
 
     def run(self, stop: threading.Event):
@@ -617,7 +643,7 @@ class Controller:
     def summary(self) -> dict:
         dup = sum(n - 1 for n in self.executed_ids.values() if n > 1)
         return {**self.counts, "duplicate_picks": dup, "picks": len(self.picks), "boot": self.boot,
-                "reads": self.reads, "pushes": self.pushes}
+                "reads": self.reads, "pushes": self.pushes, "reading_replies": self.reading_replies}
 
 
 def load_cell(path):

@@ -39,7 +39,7 @@ class SorterEnd(Link):
         self._connected = threading.Event()
         self._closed = threading.Event()
         self.health = {"connects": 0, "disconnects": 0, "dead_peer": 0, "controller_restarts": 0,
-                       "bad_messages": 0, "refused_connects": 0}
+                       "bad_messages": 0, "refused_connects": 0, "reading_replies": 0}
         self.last_rx_wall = 0.0
         self._t_frame: dict[int, float] = {}
         self._read_seq = 0
@@ -61,12 +61,14 @@ class SorterEnd(Link):
         if self.outbox.remove(target_id):
             self._transmit(messages.cancel(target_id))
 
-    def heartbeat(self, t_s, encoder) -> int:
+    def heartbeat(self, t_s, encoder, ask_reading: bool = False) -> int:
         """Returns the heartbeat's ``seq`` (a pushed reading's ``hb`` at or above it was latched
-        after the controller had this clock)."""
+        after the controller had this clock). ``ask_reading``: ask for a reading latched after
+        this heartbeat in the controller's reply (spec §12.6; it goes to :attr:`on_push` like a
+        push; a controller that ignores the request still pushes one)."""
         self._clock = (float(t_s), int(encoder))
         self.outbox.expire_unsent(float(t_s))
-        msg = self._heartbeat_msg()
+        msg = self._heartbeat_msg(ask_reading)
         self._transmit(msg)
         return msg["seq"]
 
@@ -123,10 +125,12 @@ class SorterEnd(Link):
         if t0 is not None:
             self.wire_latency_s.append(time.perf_counter() - t0)
 
-    def _heartbeat_msg(self):
+    def _heartbeat_msg(self, ask_reading: bool = False):
         self._hb_seq += 1
         t, e = self._clock
         extra = {"outcome_seq": self._outcome_seq, "boot": self._boot}
+        if ask_reading:
+            extra["ask_reading"] = True
         if t is not None:
             extra.update(t_s=t, encoder=e)
         return messages.heartbeat(self._hb_seq, **extra)
@@ -156,8 +160,10 @@ class SorterEnd(Link):
         if kind == "ack":
             self.outbox.on_ack(msg["id"])
         elif kind == "reading" and msg["req"] == messages.PUSHED:
-            if self.on_push is not None:
-                self.on_push(msg)
+            self._pushed(msg)
+        elif kind == "heartbeat" and msg.get("reading") is not None:
+            self.health["reading_replies"] += 1          # the reply to an ask_reading heartbeat
+            self._pushed(msg["reading"])
         elif kind == "reading":
             with self._reads_lock:
                 slot = self._reads.get(msg["req"])
@@ -169,6 +175,10 @@ class SorterEnd(Link):
                 self._outcome_seq = msg["seq"]
             if self.outbox.on_outcome(msg):
                 self._in.append(msg)
+
+    def _pushed(self, reading):
+        if self.on_push is not None:
+            self.on_push(reading)
 
     def _transmit(self, msg) -> bool:
         """Send now if connected; True if it went out."""

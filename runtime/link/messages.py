@@ -13,7 +13,10 @@ encoder count the controller latched and the time of its own clock ``t_ctl`` it 
 the robot's joints and TCP when it has them). A ``reading`` with ``req`` 0 is **pushed**: the
 controller sends one every ``period_s`` of its clock (and when its robot's state changes) to a
 sorter that asked for it in its hello (``readings`` = {``period_s``}), with ``hb``, the ``seq``
-of the last sorter heartbeat it had received when it latched the reading (spec §12.6).
+of the last sorter heartbeat it had received when it latched the reading (spec §12.6). A sorter
+heartbeat with ``ask_reading`` true asks for a reading latched after it, in the controller's
+reply: a ``heartbeat`` with ``ack`` (the sorter's ``seq``) and ``reading`` (a pushed reading
+with ``hb`` ≥ ``ack``); a controller that ignores ``ask_reading`` still pushes.
 """
 from __future__ import annotations
 
@@ -83,6 +86,8 @@ def check(msg) -> dict:
                 raise MessageError(f"{msg['type']}: field {name!r} must be three finite numbers")
     if msg["type"] == "reading" and msg["req"] == PUSHED and not _typed(msg.get("hb"), int):
         raise MessageError("reading: a pushed reading (req 0) needs 'hb' (int)")
+    if msg["type"] == "heartbeat":
+        _check_heartbeat(msg)
     if msg["type"] == "hello" and msg.get("readings") is not None:
         rd = msg["readings"]
         if not isinstance(rd, dict) or not _typed(rd.get("period_s"), float) or not rd["period_s"] > 0:
@@ -90,6 +95,23 @@ def check(msg) -> dict:
     if msg["type"] == "outcome" and msg["result"] not in OUTCOMES:
         raise MessageError(f"outcome: result {msg['result']!r} not one of {', '.join(OUTCOMES)}")
     return msg
+
+
+def _check_heartbeat(msg):
+    """A heartbeat's optional fields of spec §12.6: ``ask_reading`` (bool); in a controller's
+    reply ``ack`` (int) and ``reading`` (a pushed reading latched after that heartbeat)."""
+    if msg.get("ask_reading") is not None and not isinstance(msg["ask_reading"], bool):
+        raise MessageError("heartbeat: field 'ask_reading' must be true or false")
+    if msg.get("reading") is None:
+        return
+    if not _typed(msg.get("ack"), int):
+        raise MessageError("heartbeat: a reply with 'reading' needs 'ack' (int)")
+    r = msg["reading"]
+    if not isinstance(r, dict) or r.get("type") != "reading":
+        raise MessageError("heartbeat: field 'reading' must be a reading message")
+    check(r)
+    if r["req"] != PUSHED or r["hb"] < msg["ack"]:
+        raise MessageError("heartbeat: 'reading' must have req 0 and hb >= 'ack'")
 
 
 def decode(line: bytes | str) -> dict:

@@ -11,7 +11,9 @@ Node layout (namespace ``urn:sortcal:controller``), under ``Objects/Controller``
 ``AddTarget(String) → String``     a target message → ``"queued"`` (its ack follows as a reply)
 ``Cancel(String) → String``        a cancel message → ``"queued"``
 ``Heartbeat(String) → String``     a heartbeat (line clock, outcome_seq) → the controller's,
-                                   with ``replies`` = replies waiting
+                                   with ``replies`` = replies waiting; for a heartbeat with
+                                   ``ask_reading`` also ``ack`` and ``reading``: a reading
+                                   latched after that heartbeat (spec §12.6)
 ``Read(String) → String``          a ``read`` message → the ``reading`` (the controller's
                                    encoder count with its own time stamp, the robot's
                                    joints and TCP), answered in the call
@@ -52,6 +54,7 @@ log = logging.getLogger(__name__)
 NAMESPACE = SERVER_URI
 METHODS = ("Hello", "AddTarget", "Cancel", "Heartbeat", "TakeReplies", "Read", "Jog")
 CALL_OF = {"target": "AddTarget", "cancel": "Cancel", "jog": "Jog"}   # queued message → method
+REPLY_WAIT_S = 0.25     # the most a Heartbeat call waits for the reading it asked for
 
 
 class _Session:
@@ -76,12 +79,18 @@ class _Session:
             self.replies.append(msg)
             return
         if kind == "reading" and msg["req"] == messages.PUSHED:
-            if self.on_push is not None:
-                self.on_push(msg)
+            self._push(msg)
             return
-        fut = self.waiting.pop((kind, msg.get("req" if kind == "reading" else "id")), None)
+        key = {"reading": "req", "heartbeat": "ack"}.get(kind, "id")
+        fut = self.waiting.pop((kind, msg.get(key)), None)
         if fut is not None and not fut.done():
             fut.set_result(msg)
+        elif kind == "heartbeat" and msg.get("reading") is not None:
+            self._push(msg["reading"])      # its Heartbeat call gave up waiting: a push instead
+
+    def _push(self, reading):
+        if self.on_push is not None:
+            self.on_push(reading)
 
     def close(self):
         self.open = False
@@ -179,11 +188,33 @@ class OpcuaServer:
                 return json.dumps(await asyncio.wait_for(fut, self.dead_after_s))
             finally:
                 sess.waiting.pop(("reading", msg["req"]), None)
-        self.handler.on_message(sess, msg)
         if name == "Heartbeat":
-            hb = self.heartbeat_msg() if self.heartbeat_msg else messages.heartbeat(0)
-            return json.dumps({**hb, "replies": len(sess.replies)})
+            return json.dumps(await self._heartbeat(sess, msg, loop))
+        self.handler.on_message(sess, msg)
         return json.dumps("queued")
+
+    async def _heartbeat(self, sess, msg, loop):
+        """The controller's heartbeat with ``replies`` waiting. A heartbeat that asks for a
+        reading (``ask_reading``, spec §12.6) to a handler that answers it
+        (``handler.answers_heartbeats``) waits ≤ ``REPLY_WAIT_S`` for the handler's reply (a
+        heartbeat with ``ack`` and ``reading``, latched after this heartbeat); without one in
+        time the plain heartbeat goes back and the reading follows as a push."""
+        key, fut = ("heartbeat", msg["seq"]), None
+        if msg.get("ask_reading") and getattr(self.handler, "answers_heartbeats", False):
+            fut = sess.waiting[key] = loop.create_future()
+        self.handler.on_message(sess, msg)
+        hb = None
+        if fut is not None:
+            try:
+                hb = await asyncio.wait_for(fut, REPLY_WAIT_S)
+            except asyncio.TimeoutError:
+                log.info("no reading for heartbeat %d within %.2f s: it follows as a push", msg["seq"],
+                         REPLY_WAIT_S)
+            finally:
+                sess.waiting.pop(key, None)
+        if hb is None:
+            hb = self.heartbeat_msg() if self.heartbeat_msg else messages.heartbeat(0)
+        return {**hb, "replies": len(sess.replies)}
 
     async def _hello(self, msg, loop):
         if self.session is not None:
@@ -281,6 +312,7 @@ class OpcuaLink(SorterEnd):
         self.retry_s = float(retry_s)
         self._q = None
         self._wire_clock = self._clock_sent = (None, None)
+        self._wire_ask = False          # a queued heartbeat asked for a reading in the reply
         self._hb_call_wall = 0.0
         self._session = None
         self.publishing_interval_ms = None
@@ -409,6 +441,7 @@ class OpcuaLink(SorterEnd):
                 only_reads = only_reads and msg["type"] == "read"
                 if msg["type"] == "heartbeat":
                     self._wire_clock = (msg.get("t_s"), msg.get("encoder"))
+                    self._wire_ask = self._wire_ask or bool(msg.get("ask_reading"))
                 elif msg["type"] == "read":
                     if self._clock_sent[0] is None and self._wire_clock[0] is not None:
                         await self._heartbeat_call(obj)      # the line clock reaches it first
@@ -427,15 +460,19 @@ class OpcuaLink(SorterEnd):
             await self._heartbeat_call(obj)
 
     async def _heartbeat_call(self, obj):
-        """The Heartbeat call with the line clock queued so far; TakeReplies if replies wait."""
+        """The Heartbeat call with the line clock queued so far (asking for a reading in the
+        reply if a queued heartbeat did: spec §12.6); TakeReplies if replies wait."""
         self._hb_call_wall = time.monotonic()
-        hb = self._heartbeat_msg()
         t, e = self._clock_sent = self._wire_clock
+        hb = self._heartbeat_msg(self._wire_ask and t is not None)
+        self._wire_ask = False
         hb.pop("t_s", None), hb.pop("encoder", None)
         if t is not None:
             hb.update(t_s=t, encoder=e)
         reply = await self._call(obj, "Heartbeat", hb)
         self.last_rx_wall = time.monotonic()
+        if isinstance(reply, dict) and reply.get("reading") is not None:
+            self._on_message(messages.check(reply))
         if reply.get("replies"):
             for out in await self._call(obj, "TakeReplies", {"type": "heartbeat", "seq": 0}):
                 self._on_message(messages.check(out))
