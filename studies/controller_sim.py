@@ -431,7 +431,7 @@ class Controller:
         self.pushes += 1
         self.reading_replies += 1
         reading = self._reading(messages.PUSHED, enc, now_t, hb=self.hb_rx)
-        self._send(conn, {**self.heartbeat_msg(), "ack": seq, "reading": reading})
+        conn.send({**self.heartbeat_msg(), "ack": seq, "reading": reading})     # as pushes: not duplicated
 
     def _push(self, now_t):
         """Pushed readings (spec §12.6): every ``push_period_s`` of the controller's clock, and at
