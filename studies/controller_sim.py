@@ -445,7 +445,11 @@ class Controller:
         enc = self.encoder.raw_of(self.encoder.counts_at(now_t))
         self._pushed = (now_t, self.hb_rx, self.robot.t_free)
         self.pushes += 1
-        self.conn.send(self._reading(messages.PUSHED, enc, now_t, hb=self.hb_rx))
+        self._send_push(self.conn, self._reading(messages.PUSHED, enc, now_t, hb=self.hb_rx))
+
+    def _send_push(self, conn, msg):
+        """A push goes out at once (on OPC UA the subscription then publishes it)."""
+        conn.send(msg)
 
     def _on_jog(self, msg):
         """The pendant (simulated): put the robot at ``joints`` (deg) or at the TCP ``tcp``

@@ -2,6 +2,7 @@
 offset, stale and missing pushes (a dead peer, a link down), a stopped belt, a restarted
 controller, the simulated clock's sync, and the controller-sim pushing over TCP at its period
 on its own clock (OPC UA's subscription: test_line_run's pushed cases)."""
+import heapq
 import logging
 import threading
 import time
@@ -10,6 +11,7 @@ import pytest
 
 from runtime.link import messages
 from runtime.link.readings import PushedEncoder
+from studies.controller_sim import Controller
 
 BOOT = "b1"
 
@@ -150,3 +152,75 @@ def test_controller_sim_pushes_at_its_period_on_its_own_clock():
     line_t = r["t_ctl"] - 3600.0
     assert r["encoder"] == pytest.approx((10000.0 * line_t + 4_294_960_000) % (1 << 32), abs=200)
     assert got[0]["hb"] >= seq and got[-1]["hb"] >= last_hb
+
+
+# --- the reading in the heartbeat's reply (spec §12.6) -------------------------------------
+PUSH_DELAY_S = 0.1
+
+
+class OldController(Controller):
+    """A controller of before the replies: it ignores ``ask_reading`` and only pushes."""
+    answers_heartbeats = False
+
+
+class SlowPushes(Controller):
+    """Its pushes reach the sorter 0.1 s late (a server that publishes its subscription slowly,
+    or a busy network); it answers heartbeats at once."""
+
+    def _send_push(self, conn, msg):
+        heapq.heappush(self.delayed, (time.monotonic() + PUSH_DELAY_S, id(msg), conn, msg))
+
+
+class OldSlowPushes(SlowPushes):
+    answers_heartbeats = False
+
+
+@pytest.fixture(scope="module")
+def short_line():
+    from studies.bench.line import hour_stream
+    return hour_stream(0.35, seed=5, with_belt=True)          # ≈ 20 s of production
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    pytest.importorskip("asyncua")
+    from runtime.link.certs import make_test_pki
+    d = tmp_path_factory.mktemp("pki")
+    make_test_pki(str(d), stranger=False)
+    return str(d)
+
+
+def pushed_run(short_line, transport, pki, controller_class):
+    from studies.bench.line import run_line
+    cal, s, belt = short_line
+    out = run_line(cal, s, transport, pki_dir=pki if transport == "opcua" else None, belt=belt,
+                   encoder="pushed", controller_class=controller_class)
+    assert out["targets_sent"] > 15 and out["success"] == out["targets_sent"]
+    assert out["duplicate_picks"] == 0 and out["lost_reachable"] == 0
+    r = out["encoder_readings"]
+    assert r["stale"] == r["missing"] == 0 and r["used"] >= out["targets_sent"]
+    return out
+
+
+@pytest.mark.parametrize("transport", ["tcp", "opcua"])
+def test_a_controller_without_the_reading_in_its_reply_still_works(short_line, pki, transport):
+    """A controller that does not answer ``ask_reading`` (an older one, or a real controller
+    that only pushes): the sorter on the simulated clock waits for its pushes instead."""
+    out = pushed_run(short_line, transport, pki, OldController)
+    assert out["link"]["reading_replies"] == out["controller"]["reading_replies"] == 0
+    assert out["encoder_readings"]["pushes"] > out["targets_sent"]
+
+
+@pytest.mark.parametrize("transport", ["tcp", "opcua"])
+def test_the_reply_spares_the_wait_for_a_slow_push(short_line, pki, transport):
+    """Pushes 0.1 s late: a controller that answers the heartbeat with the reading runs the
+    line unpaced by them (each planned pick waited for a push before: ≥ 0.1 s each); one that
+    does not still makes every pick, paced by its pushes."""
+    new = pushed_run(short_line, transport, pki, SlowPushes)
+    old = pushed_run(short_line, transport, pki, OldSlowPushes)
+    # every planned pick's wait ended with a reply (a wait that ran out would leave a stale one)
+    assert new["link"]["reading_replies"] >= new["targets_sent"]
+    assert old["link"]["reading_replies"] == 0
+    assert old["wall_s"] >= old["targets_sent"] * PUSH_DELAY_S          # paced by the pushes
+    # 25 targets: at most 1.25 s (measured 0.2–0.3 s at load 5; the old way ≥ 2.5 s)
+    assert new["wall_s"] < 0.5 * new["targets_sent"] * PUSH_DELAY_S, (new["wall_s"], old["wall_s"])

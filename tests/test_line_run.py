@@ -79,8 +79,10 @@ def test_line_under_faults(stream, pki, transport, fault, encoder):
         assert r["offset_s"] is not None
     if encoder == "pushed":
         r = out["encoder_readings"]
-        assert r["used"] >= out["targets_sent"] and r["pushes"] > r["used"]
+        assert r["used"] >= out["targets_sent"] and r["pushes"] > 0
         assert out["controller"]["pushes"] >= r["pushes"] and out["controller"]["reads"] == 0
+        # on the simulated clock the readings come in the replies to the heartbeats (§12.6)
+        assert 0 < lk["reading_replies"] <= c["reading_replies"] <= c["pushes"]
         if fault in ("none", "ack-delay", "duplicate"):
             assert r["stale"] == r["missing"] == 0
         assert r["clock_resets"] == (1 if fault == "restart" else 0)

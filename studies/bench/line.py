@@ -22,11 +22,13 @@ FAULTS = {"none": {}, "drop": {"drop_at_s": 20.0, "drop_for_s": 2.0}, "restart":
           "ack-delay": {"ack_delay_s": 0.2}, "duplicate": {"duplicate_p": 0.2}}
 
 
-def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=None, belt=None):
+def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=None, belt=None,
+                     controller_class=None):
     """A controller-sim serving on a free loopback port in a thread: (controller, url, stop,
-    thread). ``belt``: (t_s, raw encoder) of the true belt, the controller's own encoder."""
+    thread). ``belt``: (t_s, raw encoder) of the true belt, the controller's own encoder;
+    ``controller_class``: a :class:`studies.controller_sim.Controller` subclass (a variant)."""
     from studies.controller_sim import Controller, Faults, serve
-    ctl = Controller(cell, Faults(**(faults or {})), belt=belt)
+    ctl = (controller_class or Controller)(cell, Faults(**(faults or {})), belt=belt)
     stop, ready = threading.Event(), {}
     scheme = "tcp" if transport == "tcp" else "opc.tcp"
     th = threading.Thread(target=serve, args=(ctl, f"{scheme}://127.0.0.1:0"), daemon=True,
@@ -40,16 +42,18 @@ def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=N
 
 
 def run_line(cal, stream, transport="tcp", faults=None, pki_dir=None, realtime=False,
-             link_options=None, fps=7.0, belt=None, encoder="stream", log_path=None, picks_out=None):
+             link_options=None, fps=7.0, belt=None, encoder="stream", log_path=None, picks_out=None,
+             controller_class=None):
     """Run a parsed stream through the sorter and a controller-sim; returns the figures.
     ``belt``: the controller's own encoder (see :func:`start_controller`); ``encoder``: where
     the sorter takes the robot's readings from (``stream``, ``controller`` or ``pushed``);
     ``log_path``: the sorter's JSON-lines log; ``picks_out``: a list that gets the
-    controller's picks (its ``--picks`` rows as dicts)."""
+    controller's picks (its ``--picks`` rows as dicts); ``controller_class``: see
+    :func:`start_controller`."""
     from runtime.link import connect
     from runtime.run import LineProcess, StreamSource
 
-    ctl, url, stop, th = start_controller(cal, transport, faults, pki_dir, belt)
+    ctl, url, stop, th = start_controller(cal, transport, faults, pki_dir, belt, controller_class)
     conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
                 "signed": bool(cal.encoder_signed), "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
     opts = {"conveyor": conveyor, "wall_clock": bool(realtime), **(link_options or {})}
