@@ -224,3 +224,19 @@ def test_the_reply_spares_the_wait_for_a_slow_push(short_line, pki, transport):
     assert old["wall_s"] >= old["targets_sent"] * PUSH_DELAY_S          # paced by the pushes
     # 25 targets: at most 1.25 s (measured 0.2–0.3 s at load 5; the old way ≥ 2.5 s)
     assert new["wall_s"] < 0.5 * new["targets_sent"] * PUSH_DELAY_S, (new["wall_s"], old["wall_s"])
+
+
+def test_heartbeat_answers_are_checked_and_the_spec_example_holds():
+    from pathlib import Path
+    spec = (Path(__file__).resolve().parent.parent / "docs" / "spec.md").read_text(encoding="utf-8")
+    part = spec[spec.index("**The reading in the heartbeat's answer.**"):]
+    block = part[part.index("```json") + 7:part.index("```", part.index("```json") + 7)]
+    ask, answer = [messages.decode(line) for line in block.strip().splitlines()]
+    assert ask["ask_reading"] is True and answer["ack"] == ask["seq"]
+    assert answer["reading"]["hb"] >= ask["seq"] and answer["reading"]["req"] == messages.PUSHED
+    r = answer["reading"]
+    for bad in ({**ask, "ask_reading": "yes"}, {k: v for k, v in answer.items() if k != "ack"},
+                {**answer, "reading": {**r, "hb": ask["seq"] - 1}}, {**answer, "reading": {**r, "req": 5}},
+                {**answer, "reading": {**r, "encoder": None}}, {**answer, "reading": [1, 2]}):
+        with pytest.raises(messages.MessageError):
+            messages.decode(messages.encode(bad))

@@ -125,9 +125,10 @@ class PushedEncoder(_Readings):
       is not stale: the controller keeps pushing its (unchanged) count with new time stamps.
 
     ``sync``: on a simulated clock (the controller follows the sorter's heartbeats), a callable
-    → the ``seq`` of a heartbeat carrying the sorter's current clock; :meth:`at` then waits
-    (≤ ``timeout_s``) for a push latched after the controller had it (``hb`` ≥ that seq). In
-    real time (``sync`` None) it never waits. Importing it needs the standard library only."""
+    → the ``seq`` of a heartbeat carrying the sorter's current clock (and asking for a reading
+    in the controller's answer); :meth:`at` then waits (≤ ``timeout_s``) for a reading latched
+    after the controller had it (``hb`` ≥ that seq): the answer's, or a push. In real time
+    (``sync`` None) it never waits. Importing it needs the standard library only."""
 
     def __init__(self, link, now, mm_per_count: float, wrap, max_age_s: float = 0.05,
                  sync=None, timeout_s: float = 0.25, window: int = 64):
