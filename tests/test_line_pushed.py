@@ -202,10 +202,22 @@ def pushed_run(short_line, transport, pki, controller_class):
     return out
 
 
+async def old_heartbeat(self, sess, msg, loop):
+    """OPC UA's Heartbeat method as it was: no reading, no replies in the result (only their
+    number: the sorter takes them with TakeReplies)."""
+    self.handler.on_message(sess, msg)
+    hb = self.heartbeat_msg() if self.heartbeat_msg else messages.heartbeat(0)
+    return {**hb, "replies": len(sess.replies)}
+
+
 @pytest.mark.parametrize("transport", ["tcp", "opcua"])
-def test_a_controller_without_the_reading_in_its_reply_still_works(short_line, pki, transport):
+def test_a_controller_without_the_reading_in_its_reply_still_works(short_line, pki, transport, monkeypatch):
     """A controller that does not answer ``ask_reading`` (an older one, or a real controller
-    that only pushes): the sorter on the simulated clock waits for its pushes instead."""
+    that only pushes; on OPC UA one whose Heartbeat also ignores ``take_replies``): the sorter
+    on the simulated clock waits for its pushes instead, and takes the replies by TakeReplies."""
+    if transport == "opcua":
+        from runtime.link.opcua import OpcuaServer
+        monkeypatch.setattr(OpcuaServer, "_heartbeat", old_heartbeat)
     out = pushed_run(short_line, transport, pki, OldController)
     assert out["link"]["reading_replies"] == out["controller"]["reading_replies"] == 0
     assert out["encoder_readings"]["pushes"] > out["targets_sent"]

@@ -98,10 +98,12 @@ def check(msg) -> dict:
 
 
 def _check_heartbeat(msg):
-    """A heartbeat's optional fields of spec §12.6: ``ask_reading`` (bool); in a controller's
-    reply ``ack`` (int) and ``reading`` (a pushed reading latched after that heartbeat)."""
-    if msg.get("ask_reading") is not None and not isinstance(msg["ask_reading"], bool):
-        raise MessageError("heartbeat: field 'ask_reading' must be true or false")
+    """A heartbeat's optional fields: ``ask_reading`` (bool, spec §12.6), ``take_replies``
+    (bool, OPC UA's Heartbeat call, §12.2); in a controller's reply ``ack`` (int) and
+    ``reading`` (a pushed reading latched after that heartbeat)."""
+    for name in ("ask_reading", "take_replies"):
+        if msg.get(name) is not None and not isinstance(msg[name], bool):
+            raise MessageError(f"heartbeat: field {name!r} must be true or false")
     if msg.get("reading") is None:
         return
     if not _typed(msg.get("ack"), int):

@@ -13,7 +13,9 @@ Node layout (namespace ``urn:sortcal:controller``), under ``Objects/Controller``
 ``Heartbeat(String) → String``     a heartbeat (line clock, outcome_seq) → the controller's,
                                    with ``replies`` = replies waiting; for a heartbeat with
                                    ``ask_reading`` also ``ack`` and ``reading``: a reading
-                                   latched after that heartbeat (spec §12.6)
+                                   latched after that heartbeat (spec §12.6); for one
+                                   with ``take_replies`` also ``taken``: the replies
+                                   waiting (as TakeReplies), then ``replies`` = 0
 ``Read(String) → String``          a ``read`` message → the ``reading`` (the controller's
                                    encoder count with its own time stamp, the robot's
                                    joints and TCP), answered in the call
@@ -214,6 +216,9 @@ class OpcuaServer:
                 sess.waiting.pop(key, None)
         if hb is None:
             hb = self.heartbeat_msg() if self.heartbeat_msg else messages.heartbeat(0)
+        if msg.get("take_replies"):         # the replies in the result: no TakeReplies call
+            taken, sess.replies = sess.replies, []
+            return {**hb, "replies": 0, "taken": taken}
         return {**hb, "replies": len(sess.replies)}
 
     async def _hello(self, msg, loop):
@@ -461,7 +466,9 @@ class OpcuaLink(SorterEnd):
 
     async def _heartbeat_call(self, obj):
         """The Heartbeat call with the line clock queued so far (asking for a reading in the
-        reply if a queued heartbeat did: spec §12.6); TakeReplies if replies wait."""
+        reply if a queued heartbeat did: spec §12.6), taking the replies waiting with it; a
+        TakeReplies call if the controller left them waiting (one that ignores
+        ``take_replies``)."""
         self._hb_call_wall = time.monotonic()
         t, e = self._clock_sent = self._wire_clock
         hb = self._heartbeat_msg(self._wire_ask and t is not None)
@@ -469,13 +476,15 @@ class OpcuaLink(SorterEnd):
         hb.pop("t_s", None), hb.pop("encoder", None)
         if t is not None:
             hb.update(t_s=t, encoder=e)
-        reply = await self._call(obj, "Heartbeat", hb)
+        reply = await self._call(obj, "Heartbeat", {**hb, "take_replies": True})
         self.last_rx_wall = time.monotonic()
-        if isinstance(reply, dict) and reply.get("reading") is not None:
+        taken = reply.get("taken")
+        if taken is None and reply.get("replies"):
+            taken = await self._call(obj, "TakeReplies", {"type": "heartbeat", "seq": 0})
+        for out in taken or ():
+            self._on_message(messages.check(out))
+        if reply.get("reading") is not None:
             self._on_message(messages.check(reply))
-        if reply.get("replies"):
-            for out in await self._call(obj, "TakeReplies", {"type": "heartbeat", "seq": 0}):
-                self._on_message(messages.check(out))
 
     def backlog(self) -> int:
         """Messages queued here, not yet sent."""
