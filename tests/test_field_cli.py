@@ -354,14 +354,12 @@ def test_run_without_a_usable_reading_is_exit_3(capsys):
     assert no_readings({"targets": 5}, "stream") == 0
 
 
-@pytest.mark.xfail(strict=True, reason="runtime/link/client.py (push5's): SorterEnd takes any "
-                   "push_period_s; inf then raises in the link thread's hello (JSON without NaN/inf), "
-                   "the thread dies with a traceback and the sorter waits for a reading forever. "
-                   "sortcal run refuses it first (--push-period-ms 1–1000), the library does not")
 def test_the_link_refuses_a_push_period_that_is_not_a_finite_positive_number():
     from runtime.link.client import SorterEnd
-    with pytest.raises(ValueError):
-        SorterEnd(push_period_s=float("inf"))
+    for bad in (float("inf"), float("nan"), 0.0, -0.02):
+        with pytest.raises(ValueError, match="push_period_s"):
+            SorterEnd(push_period_s=bad)
+    assert SorterEnd(push_period_s=0.02).push_period_s == 0.02
 
 
 @pytest.mark.parametrize("command, option, words", [

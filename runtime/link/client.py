@@ -4,6 +4,7 @@ messages; this class decides what they mean."""
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -12,6 +13,14 @@ from runtime.link import Link, messages
 from runtime.link.delivery import Outbox
 
 log = logging.getLogger(__name__)
+
+
+def _period_s(value) -> float:
+    """A push period in s, finite and positive (the hello carries it as JSON, which has no inf)."""
+    period = float(value)
+    if not math.isfinite(period) or period <= 0:
+        raise ValueError(f"push_period_s must be a finite number of seconds > 0, not {value!r}")
+    return period
 
 
 class SorterEnd(Link):
@@ -25,7 +34,7 @@ class SorterEnd(Link):
                  dead_after_s: float = 1.0, heartbeat_every_s: float = 0.2,
                  push_period_s: float | None = None, wall_clock: bool = False):
         self.conveyor = dict(conveyor or {})
-        self.push_period_s = None if push_period_s is None else float(push_period_s)
+        self.push_period_s = None if push_period_s is None else _period_s(push_period_s)
         self.wall_clock = bool(wall_clock)
         self.on_push = None             # callable(reading) for pushed readings (link thread)
         self.outbox = Outbox(outbox_limit)
