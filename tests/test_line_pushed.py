@@ -42,6 +42,21 @@ def make(clock, **kw):
     return link, enc
 
 
+def test_a_reading_delivered_twice_is_one_push():
+    """asyncua re-delivers a subscription's last value when it rebuilds a stale subscription:
+    the same reading again is a repeat, not a push (the sorter must never count more pushes
+    than the controller sent)."""
+    clock = [10.0]
+    link, enc = make(clock)
+    r = push(100, 110.0, hb=1)
+    link.on_push(r)
+    clock[0] = 10.4
+    link.on_push(dict(r))
+    assert enc.counts["pushes"] == 1 and enc.counts["repeats"] == 1
+    assert enc.offset_s() == pytest.approx(100.0)      # the late copy is no clock pair
+    link.on_push(push(110, 110.5, hb=2))
+    assert enc.counts["pushes"] == 2
+
 def test_offset_extrapolation_dead_peer_and_restart(caplog):
     clock = [10.0]
     offset, speed = 100.0, 500.0            # controller clock − line clock; mm/s

@@ -140,7 +140,8 @@ class PushedEncoder(_Readings):
         self._latest = None
         self.last = None                                  # the last push used
         self._cond = threading.Condition()
-        self.counts = {"reads": 0, "used": 0, "missing": 0, "stale": 0, "clock_resets": 0, "pushes": 0}
+        self.counts = {"reads": 0, "used": 0, "missing": 0, "stale": 0, "clock_resets": 0, "pushes": 0,
+                       "repeats": 0}
         self._bad = None
         link.on_push = self.on_push
 
@@ -148,9 +149,12 @@ class PushedEncoder(_Readings):
         """A pushed reading arrived (called from the link's thread)."""
         t_rx = self.now()
         with self._cond:
+            same_boot = not self._boot_changed(r) and self._latest is not None
+            if same_boot and r == self._latest:
+                self.counts["repeats"] += 1               # delivered again (OPC UA re-subscribing)
+                return
             self.counts["pushes"] += 1
-            if not self._boot_changed(r) and self._latest is not None \
-                    and r["t_ctl"] < self._latest["t_ctl"]:
+            if same_boot and r["t_ctl"] < self._latest["t_ctl"]:
                 return                                    # overtaken by a newer one
             if t_rx is not None:
                 self._pairs.append(float(r["t_ctl"]) - t_rx)
