@@ -104,7 +104,7 @@ class LineProcess:
         self.reader, self.encoder = None, encoder
         if encoder == "controller":
             from runtime.link.readings import ControllerEncoder
-            self.reader = ControllerEncoder(link, self._line_now, self.tf.f_mm_per_count, self._wrap)
+            self.reader = ControllerEncoder(link, self._clock_now, self.tf.f_mm_per_count, self._wrap)
         elif encoder == "pushed":
             from runtime.link.readings import PushedEncoder
             period = getattr(link, "push_period_s", None) or 0.02
@@ -158,12 +158,6 @@ class LineProcess:
         """Raw reading predicted at line time ``t`` from the last frame and the belt speed."""
         counts = (t - self.t) * (self.sorter.belt_speed_mm_s or 0.0) / self.tf.f_mm_per_count
         return self._wrap(self.enc + int(round(counts)))
-
-    def _line_now(self):
-        """The line clock now: the wall clock in real time; else the instant being planned."""
-        if self._rt is None and self._t_plan is not None:
-            return self._t_plan
-        return self._clock_now()
 
     def _clock_now(self):
         """The sorter's line clock now (None before the first frame): the wall clock in real

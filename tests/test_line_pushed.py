@@ -126,6 +126,53 @@ def test_simulated_clock_waits_for_a_push_after_the_heartbeat():
     assert enc.at(5.2, 0.0) is None and enc.counts["stale"] == 1
 
 
+
+def test_a_heartbeat_seq_never_carries_an_earlier_clock():
+    """``hb`` ≥ k must mean "latched after the controller had heartbeat k's clock": a later
+    seq never carries an earlier clock. On OPC UA a queued heartbeat only moves the clock the
+    next Heartbeat call carries; the call once took a new seq, and a heartbeat the runtime's
+    thread numbered meanwhile (a later clock, still queued) got a smaller one — its wait then
+    ended on the answer to the earlier clock (a reading ~300 ms old: stale)."""
+    import asyncio
+
+    from runtime.link.client import SorterEnd
+    from runtime.link.opcua import OpcuaLink
+
+    link = OpcuaLink.__new__(OpcuaLink)         # no connection: the pump with a fake call
+    SorterEnd.__init__(link)
+    link._wire_clock = link._clock_sent = (None, None)
+    link._wire_seq, link._wire_ask, link._hb_call_wall = 0, False, 0.0
+    sent, calls = {}, []
+    make = link._heartbeat_msg
+
+    def heartbeat_msg(*args, **kw):
+        if not calls and len(sent) == 1:        # the runtime's thread, between pop and call
+            sent["next"] = None
+            sent["next"] = link.heartbeat(2.0, 200, ask_reading=True)
+        return make(*args, **kw)
+
+    async def call(obj, name, msg):
+        calls.append(msg)
+        if len(calls) == 2:
+            link._closed.set()
+        return {"type": "heartbeat", "seq": 0, "taken": []}
+
+    async def main():
+        link._q = asyncio.Queue()
+        link._transmit = lambda m: (sent.setdefault(m["seq"], m.get("t_s")), link._q.put_nowait(m))
+        link._heartbeat_msg, link._call = heartbeat_msg, call
+        link.heartbeat(1.0, 100, ask_reading=True)
+        await link._pump(None)
+    asyncio.run(main())
+    assert [(c["t_s"], c.get("ask_reading")) for c in calls] == [(1.0, True), (2.0, True)]
+    for c in calls:
+        assert all(t <= c["t_s"] for k, t in sent.items() if k != "next" and k <= c["seq"]), (c, sent)
+    assert calls[1]["seq"] == sent["next"]
+    # the runtime's own clock does not run back either: an earlier instant keeps the clock
+    k = link.heartbeat(1.5, 150)
+    assert k > sent["next"] and link._clock == (2.0, 200)
+
+
 def belt_of(speed_counts_s=10000.0, start=4_294_960_000):
     import numpy as np
     t = np.arange(0.0, 30.0, 1.0 / 7.0)

@@ -45,6 +45,10 @@ class SorterEnd(Link):
         self._boot = None
         self._hb_seq = 0
         self._clock = (None, None)      # last (t_s, encoder) of the line
+        # a heartbeat's seq and the clock it carries are taken together (the runtime's thread
+        # and the link's keep-alive both make heartbeats): a seq names a clock, and a later
+        # seq never carries an earlier clock
+        self._hb_lock = threading.RLock()
         self._connected = threading.Event()
         self._closed = threading.Event()
         self.health = {"connects": 0, "disconnects": 0, "dead_peer": 0, "controller_restarts": 0,
@@ -75,9 +79,13 @@ class SorterEnd(Link):
         after the controller had this clock). ``ask_reading``: ask for a reading latched after
         this heartbeat in the controller's reply (spec §12.6; it goes to :attr:`on_push` like a
         push; a controller that ignores the request still pushes one)."""
-        self._clock = (float(t_s), int(encoder))
+        with self._hb_lock:
+            if self._clock[0] is None or float(t_s) >= self._clock[0]:
+                self._clock = (float(t_s), int(encoder))
+            # (else the clock stays: the line clock does not run back, as the controller's
+            # does not; a seq stands for "the line clock had reached this heartbeat's")
+            msg = self._heartbeat_msg(ask_reading)
         self.outbox.expire_unsent(float(t_s))
-        msg = self._heartbeat_msg(ask_reading)
         self._transmit(msg)
         return msg["seq"]
 
@@ -134,15 +142,21 @@ class SorterEnd(Link):
         if t0 is not None:
             self.wire_latency_s.append(time.perf_counter() - t0)
 
-    def _heartbeat_msg(self, ask_reading: bool = False):
-        self._hb_seq += 1
-        t, e = self._clock
+    def _heartbeat_msg(self, ask_reading: bool = False, seq=None, clock=None):
+        """A heartbeat with the line clock; a new ``seq`` with the clock now (atomically), or
+        ``seq`` and ``clock`` given (a transport that sends a queued heartbeat's clock later:
+        the seq it was given then, so the seq goes with that clock)."""
+        with self._hb_lock:
+            if seq is None:
+                self._hb_seq += 1
+                seq, clock = self._hb_seq, self._clock
+        t, e = clock
         extra = {"outcome_seq": self._outcome_seq, "boot": self._boot}
         if ask_reading:
             extra["ask_reading"] = True
         if t is not None:
             extra.update(t_s=t, encoder=e)
-        return messages.heartbeat(self._hb_seq, **extra)
+        return messages.heartbeat(seq, **extra)
 
     def _hello_msg(self):
         extra = {"clock": "wall" if self.wall_clock else "stream"}

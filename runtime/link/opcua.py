@@ -317,6 +317,7 @@ class OpcuaLink(SorterEnd):
         self.retry_s = float(retry_s)
         self._q = None
         self._wire_clock = self._clock_sent = (None, None)
+        self._wire_seq = 0              # seq of the queued heartbeat whose clock that is
         self._wire_ask = False          # a queued heartbeat asked for a reading in the reply
         self._hb_call_wall = 0.0
         self._session = None
@@ -446,6 +447,7 @@ class OpcuaLink(SorterEnd):
                 only_reads = only_reads and msg["type"] == "read"
                 if msg["type"] == "heartbeat":
                     self._wire_clock = (msg.get("t_s"), msg.get("encoder"))
+                    self._wire_seq = msg["seq"]
                     self._wire_ask = self._wire_ask or bool(msg.get("ask_reading"))
                 elif msg["type"] == "read":
                     if self._clock_sent[0] is None and self._wire_clock[0] is not None:
@@ -470,12 +472,14 @@ class OpcuaLink(SorterEnd):
         TakeReplies call if the controller left them waiting (one that ignores
         ``take_replies``)."""
         self._hb_call_wall = time.monotonic()
-        t, e = self._clock_sent = self._wire_clock
-        hb = self._heartbeat_msg(self._wire_ask and t is not None)
+        t, _ = self._clock_sent = self._wire_clock
+        # the seq of the queued heartbeat whose clock the call carries, not a new one: a new
+        # seq taken here could pass that of a heartbeat still queued with a later clock (the
+        # runtime's thread numbers them meanwhile), and the controller's readings answering
+        # this call (hb ≥ it) would count as latched after that later clock (spec §12.6)
+        hb = self._heartbeat_msg(self._wire_ask and t is not None, seq=self._wire_seq,
+                                 clock=self._wire_clock)
         self._wire_ask = False
-        hb.pop("t_s", None), hb.pop("encoder", None)
-        if t is not None:
-            hb.update(t_s=t, encoder=e)
         reply = await self._call(obj, "Heartbeat", {**hb, "take_replies": True})
         self.last_rx_wall = time.monotonic()
         taken = reply.get("taken")
