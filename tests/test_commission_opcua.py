@@ -34,15 +34,6 @@ START_S = 60.0          # a process must say where it listens within this
 
 
 @pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    """A test PKI: the controller's pair and trust list, the page's client pair, a stranger."""
-    from runtime.link.certs import make_test_pki
-    d = tmp_path_factory.mktemp("pki")
-    make_test_pki(str(d))
-    return str(d)
-
-
-@pytest.fixture(scope="module")
 def stranger_pki(pki, tmp_path_factory):
     """The same controller pinned, but a client certificate not in the controller's trust list."""
     d = tmp_path_factory.mktemp("stranger")

@@ -161,15 +161,6 @@ def test_tcp_dead_peer_found_within_a_second():
         srv.close()
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    pytest.importorskip("asyncua")
-    from runtime.link.certs import make_test_pki
-    d = tmp_path_factory.mktemp("pki")
-    make_test_pki(str(d))
-    return str(d)
-
-
 def _unsecured_probe(port):
     """(security modes the server offers, the error of a client without any security)."""
     import asyncio

@@ -243,15 +243,6 @@ def short_line():
     return hour_stream(0.35, seed=5, with_belt=True)          # ≈ 20 s of production
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    pytest.importorskip("asyncua")
-    from runtime.link.certs import make_test_pki
-    d = tmp_path_factory.mktemp("pki")
-    make_test_pki(str(d), stranger=False)
-    return str(d)
-
-
 def pushed_run(short_line, transport, pki, controller_class):
     from studies.bench.line import run_line
     cal, s, belt = short_line

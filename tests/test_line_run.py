@@ -31,15 +31,6 @@ MATRIX = [pytest.param(f, t, e, id=f"{f}-{t}-{e}", marks=() if (f, t, e) in DEFA
           for t in TRANSPORTS for f in FAULT_NAMES for e in ("stream", "controller", "pushed")]
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory):
-    pytest.importorskip("asyncua")
-    from runtime.link.certs import make_test_pki
-    d = tmp_path_factory.mktemp("pki")
-    make_test_pki(str(d), stranger=False)
-    return str(d)
-
-
 def faults_for(name):
     f = dict(FAULTS[name])
     if "drop_at_s" in f:
