@@ -10,7 +10,6 @@ import pytest
 
 from runtime.link import connect, messages
 from runtime.link.readings import ControllerEncoder
-from tests.test_line_run import pki  # noqa: F401  (the fixture)
 
 BOOT = "b1"
 
