@@ -98,8 +98,8 @@ def line_simulator(work, seed=0, jitter_counts=10.0, picks_out=None):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=60.0)
-    ap.add_argument("--transports", nargs="+", default=["tcp", "opcua"])
-    ap.add_argument("--faults", nargs="+", default=list(FAULT_FLAGS))
+    ap.add_argument("--transports", nargs="+", default=["tcp", "opcua"], choices=["tcp", "opcua"])
+    ap.add_argument("--faults", nargs="+", default=list(FAULT_FLAGS), choices=list(FAULT_FLAGS))
     ap.add_argument("--work", help="directory for the stream and picks (default: temporary)")
     ap.add_argument("--realtime", action="store_true", help="pace the sorter on the wall clock")
     ap.add_argument("--line-sim", action="store_true",
