@@ -441,7 +441,7 @@ class Camera:
     def normalized_rays(self, pixels, tol: float = UNDISTORT_TOL,
                         max_iter: int = UNDISTORT_MAX_ITER) -> np.ndarray:
         """Undistorted normalised coordinates (N,2) (x/z, y/z) of pixels (N,2); NaN rows for
-        pixels outside the valid region (:meth:`in_valid_region`'s disc) or not invertible."""
+        pixels outside the lens's valid region (:meth:`in_lens_region`) or not invertible."""
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
         x, y = pixels_to_normalized(uv[:, 0], uv[:, 1], self.K, self.dist, tol, max_iter)
         xy = np.stack([x, y], axis=-1)

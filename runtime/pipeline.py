@@ -222,7 +222,7 @@ class Sorter:
             lens = int(self.tf.outside_lens(u, v).sum())
             if lens:
                 self._once("lens", "detections outside the lens's valid region (%.1f px around the "
-                           "principal point) are dropped, not mapped", self.tf.valid_r2 ** 0.5)
+                           "principal point) are dropped, not mapped", self.tf.valid_radius_px)
             self.dropped["lens"] += lens
             self.dropped["projection"] += int((~okp).sum()) - lens
             if idx is None:

@@ -179,7 +179,7 @@ class LineProcess:
         reading then, as a read does (``--encoder controller``) and as a push a few ms old
         does in real time; the heartbeat's reading is the prediction at that instant (the
         controller's own encoder is what it pushes)."""
-        t = self.t if self._t_plan is None else max(self.t, self._t_plan)
+        t = self._clock_now()
         if self._synced[0] != t:
             enc = self.enc if t == self.t else self._encoder_at(t)
             self._synced = (t, self.link.heartbeat(t, enc, ask_reading=True))

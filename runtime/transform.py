@@ -42,14 +42,12 @@ class FrameTransform:
             H_vc = np.asarray(cal.camera_to_belt, dtype=float)
             self.A_vc = H_vc[:3, :3].copy()                  # ray directions V → C
             self.c_vc = H_vc[:3, 3].copy()                   # camera centre in C
-        self.valid_r2 = None
+        self.camera = cal.camera
         if cal.camera is not None:
             self.K = cal.camera.K.copy()
             self.dist = cal.camera.dist.copy()
             self.image_size = cal.camera.image_size
             self.f_mean_px = 0.5 * (self.K[0, 0] + self.K[1, 1])
-            radius = cal.camera.valid_radius_px       # the lens's valid region (None: the image)
-            self.valid_r2 = None if radius is None else float(radius) ** 2
         self.undistort_tol = undistort_tol
         self.undistort_max_iter = undistort_max_iter
 
@@ -67,19 +65,23 @@ class FrameTransform:
         u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
         x, y = pixels_to_normalized(u, v, self.K, self.dist, self.undistort_tol,
                                     self.undistort_max_iter)
-        if self.valid_r2 is not None:
+        if self.valid_radius_px is not None:
             out = self.outside_lens(u, v)
             if out.any():
                 x, y = np.where(out, np.nan, x), np.where(out, np.nan, y)
         return x, y
 
+    @property
+    def valid_radius_px(self):
+        """The lens's valid radius around the principal point (None: the whole image)."""
+        return None if self.camera is None else self.camera.valid_radius_px
+
     def outside_lens(self, u, v) -> np.ndarray:
         """True for pixels beyond the lens's valid radius around the principal point (all False
-        without one)."""
-        if self.valid_r2 is None:
+        without one): the camera's own rule (:meth:`kinematics.camera.Camera.in_lens_region`)."""
+        if self.valid_radius_px is None:
             return np.zeros(np.shape(u), dtype=bool)
-        du, dv = np.asarray(u) - self.K[0, 2], np.asarray(v) - self.K[1, 2]
-        return du * du + dv * dv > self.valid_r2
+        return ~self.camera.in_lens_region(np.column_stack([np.ravel(u), np.ravel(v)]))
 
     def rays_to_belt(self, rx, ry, rz, height_mm):
         """Belt points (N,3) where camera rays (rx, ry, rz) meet the plane z_C = height, and the
@@ -131,12 +133,12 @@ class FrameTransform:
         w, h = self.image_size
         u = np.array([0.0, w - 1.0, w - 1.0, 0.0, 0.5 * (w - 1)])
         v = np.array([0.0, 0.0, h - 1.0, h - 1.0, 0.5 * (h - 1)])
-        if self.valid_r2 is not None:         # the border of the image, pulled into the disc
+        if self.valid_radius_px is not None:  # the border of the image, pulled into the disc
             t = np.linspace(0.0, 1.0, 65)
             u = np.concatenate([t * (w - 1), t * (w - 1), np.zeros(65), np.full(65, w - 1.0), u])
             v = np.concatenate([np.zeros(65), np.full(65, h - 1.0), t * (h - 1), t * (h - 1), v])
             du, dv = u - self.K[0, 2], v - self.K[1, 2]
-            shrink = np.minimum(1.0, 0.999 * np.sqrt(self.valid_r2) / np.maximum(np.hypot(du, dv), 1e-9))
+            shrink = np.minimum(1.0, 0.999 * self.valid_radius_px / np.maximum(np.hypot(du, dv), 1e-9))
             u, v = self.K[0, 2] + du * shrink, self.K[1, 2] + dv * shrink
         p, _ = self.pixels_to_belt(u, v, height_mm)
         return (float(np.nanmin(p[:, 0])), float(np.nanmax(p[:, 0])),
