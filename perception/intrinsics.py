@@ -44,6 +44,7 @@ MAX_REL_SIGMA_F = 0.005       # σ(f)/f above this: warned
 MIN_COVERED_FRACTION = 0.5    # of the 8×6 cells of the image holding a board point
 COVERAGE_GRID = (8, 6)
 CORNER_GRID = 4               # an image corner is covered if its 1/4 × 1/4 cell holds a point
+MAX_BEYOND_FRACTION = 0.05    # of the image's pixels beyond the calibrated radius: warned
 TIE_CONFIDENCE = 0.95         # LOVO differences inside this two-sided t interval are ties
 MAX_LOVO_OVER_FIT = 1.5       # LOVO RMS above this × fit RMS: the model does not generalise
 MODEL_DISAGREEMENT_SIGMA = 3.0
@@ -258,9 +259,9 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
     if cover["fraction"] < MIN_COVERED_FRACTION:
         out.append(f"poor coverage: board points in {cover['fraction']:.0%} of the image cells "
                    f"(want ≥ {MIN_COVERED_FRACTION:.0%})")
-    missing = [k for k, v in cover["corners"].items() if not v]
-    if missing:
-        out.append(f"image corners without board points: {', '.join(missing)}")
+    beyond = beyond_calibrated_problem(fit, views)
+    if beyond:
+        out.append(beyond)
     spread = tilt_spread_deg(fit)
     if spread < MIN_TILT_SPREAD_DEG:
         out.append(f"the board's orientation hardly varies: its normals lie within {spread:.1f}° "
@@ -285,6 +286,66 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
         out.append(f"forced model {fit.model} is not the one the views select ({selected}); "
                    f"fx {fit.K[0, 0]:.1f} vs {ref.K[0, 0]:.1f} px ({dz:.1f} σ apart)")
     return out
+
+
+def calibrated_radius_px(fit: Fit, views: Views) -> float:
+    """How far (px) from the fitted principal point the board points reach: radial distortion
+    is a function of the distance from it, so the fit measured the lens out to this radius (in
+    every direction) and extrapolates beyond."""
+    pts = np.concatenate(views.pixels)
+    return float(np.max(np.hypot(pts[:, 0] - fit.K[0, 2], pts[:, 1] - fit.K[1, 2])))
+
+
+def share_beyond(radius: float, centre, image_size) -> float:
+    """Share of the image's pixels farther than ``radius`` from ``centre`` (on a grid of at most
+    about 512 × 512 pixel centres)."""
+    w, h = image_size
+    u = np.linspace(0, w - 1, min(w, 512))
+    v = np.linspace(0, h - 1, min(h, 512))
+    uu, vv = np.meshgrid(u - centre[0], v - centre[1])
+    return float(np.mean(np.hypot(uu, vv) > radius))
+
+
+def corners_beyond(radius: float, centre, image_size) -> list[str]:
+    """Names of the image corners farther than ``radius`` from ``centre``."""
+    w, h = image_size
+    named = (("top_left", 0, 0), ("top_right", w - 1, 0), ("bottom_left", 0, h - 1),
+             ("bottom_right", w - 1, h - 1))
+    return [n for n, u, v in named if np.hypot(u - centre[0], v - centre[1]) > radius]
+
+
+def beyond_calibrated_problem(fit: Fit, views: Views) -> str | None:
+    """Why the calibrated disc is too small (None: it leaves at most
+    :data:`MAX_BEYOND_FRACTION` of the image out)."""
+    radius, centre = calibrated_radius_px(fit, views), fit.K[:2, 2]
+    share = share_beyond(radius, centre, views.image_size)
+    if share <= MAX_BEYOND_FRACTION:
+        return None
+    names = corners_beyond(radius, centre, views.image_size)
+    return (f"the board points reach only {radius:.0f} px from the principal point: {share:.0%} of "
+            f"the image lies beyond (corners {', '.join(names)}; want ≤ {MAX_BEYOND_FRACTION:.0%}), "
+            "where the lens model would be extrapolated; the camera file limits the lens to that "
+            "disc (valid_radius_px) and calibrate, predict and the runtime refuse pixels beyond "
+            "— add views with the board near the image corners")
+
+
+def region_camera(fit: Fit, views: Views):
+    """The camera as written (None if the readers refuse the lens): its ``valid_radius_px`` the
+    calibrated disc (:func:`calibrated_radius_px`) or, when smaller, the disc where the lens
+    inverts monotonically; none when the disc holds the whole image."""
+    import dataclasses
+
+    from calib.errors import InputError
+    try:
+        cam = checked_camera(fit.K, fit.dist, views.image_size)
+    except InputError:
+        return None
+    radius = calibrated_radius_px(fit, views)
+    if not corners_beyond(radius, fit.K[:2, 2], views.image_size):
+        return cam
+    if cam.valid_radius_px is not None:
+        radius = min(radius, cam.valid_radius_px)
+    return dataclasses.replace(cam, valid_radius_px=radius)
 
 
 def checked_camera(K, dist, image_size):
@@ -373,14 +434,11 @@ class IntrinsicsReport:
                                      points=np.concatenate(self.views.pixels)) is None
 
     def camera_block(self) -> dict:
-        from calib.errors import InputError
         from kinematics.camera import Camera
         f = self.fit
         names = param_names(f.model)
-        try:                        # with the valid region the readers find (when not the image)
-            cam = checked_camera(f.K, f.dist, self.views.image_size)
-        except InputError:
-            cam = Camera(f.K, f.dist, self.views.image_size)
+        cam = region_camera(f, self.views) or Camera(f.K, f.dist, self.views.image_size)
+        radius = calibrated_radius_px(f, self.views)
         return cam.to_dict(
             covariance={"names": names, "matrix": f.cov.tolist(),
                         "sigma_scale": f.sigma_scale,
@@ -389,7 +447,8 @@ class IntrinsicsReport:
             model=f.model, reprojection_rms_px=f.rms_px, lovo_rms_px=_finite(f.lovo_rms_px),
             views=len(self.views), corners=self.views.n_points,
             coverage={"fraction": self.coverage["fraction"], "corners": self.coverage["corners"],
-                      "box_px": self.coverage["box_px"]},
+                      "box_px": self.coverage["box_px"], "radius_px": radius,
+                      "beyond_radius": share_beyond(radius, f.K[:2, 2], self.views.image_size)},
             usable_downstream=self.usable_downstream,
             selection={"chosen": self.selected, "reason": self.reason,
                        "candidates": [_candidate(m) for m in self.fits.values()]},
@@ -458,21 +517,21 @@ def calibrate_views(views: Views, model: str | None = None,
     warns = trust_warnings(chosen, views, cover, fits, selected)
     for w in warns:
         log.warning("intrinsics: %s", w)
-    _say_valid_region(chosen, views.image_size)
+    _say_valid_region(chosen, views)
     return IntrinsicsReport(chosen, fits, selected, reason, cover, warns, views)
 
 
-def _say_valid_region(fit: Fit, image_size) -> None:
+def _say_valid_region(fit: Fit, views: Views) -> None:
     """Log where downstream will use the lens when that is less than the whole image."""
-    from calib.errors import InputError
-    try:
-        radius = checked_camera(fit.K, fit.dist, image_size).valid_radius_px
-    except InputError:
-        return                              # a trust warning says so
-    if radius is not None:
-        log.warning("intrinsics: the lens inverts monotonically only within %.1f px of the "
-                    "principal point (valid_radius_px in the camera file): calibrate, predict and "
-                    "the runtime refuse pixels beyond", radius)
+    cam = region_camera(fit, views)
+    if cam is None or cam.valid_radius_px is None:
+        return                              # the whole image, or a trust warning says why not
+    folds = checked_camera(fit.K, fit.dist, views.image_size).valid_radius_px
+    why = ("the lens inverts monotonically" if folds is not None and folds <= cam.valid_radius_px
+           else "the board points reach")
+    log.warning("intrinsics: %s only within %.1f px of the principal point (valid_radius_px in "
+                "the camera file): calibrate, predict and the runtime refuse pixels beyond",
+                why, cam.valid_radius_px)
 
 
 def detect_views(board, images: list, dot_mm: float | None = None) -> Views:

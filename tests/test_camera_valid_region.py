@@ -103,17 +103,17 @@ def rational_camera(tmp_path_factory) -> dict:
 
 
 def test_real_rational_fit_gets_the_disc_where_it_inverts(rational_camera):
-    """Written with `valid_radius_px` below the corner distance and above the farthest board
-    point: usable downstream. Pixels inside map as OpenCV maps them (within 1e-6 px); beyond
+    """Written with `valid_radius_px` below the corner distance and at most the calibrated
+    radius (the farthest board point from the principal point): usable downstream. Pixels
+    inside map as OpenCV maps them (within 1e-6 px); beyond
     the radius, where the lens's local scale passes 10× on its way to the pole, no ray."""
     block = rational_camera
     cam = check_camera(parse_camera({"camera": block}, _Where("c.json")), _Where("c.json"))
     radius, (cx, cy) = cam.valid_radius_px, cam.K[:2, 2]
     pts = np.array([[cx + d * np.cos(a), cy + d * np.sin(a)] for a in np.linspace(0, 6.28, 90)
                     for d in np.linspace(0, radius * 0.999, 12)])
-    seen = block["coverage"]["box_px"]
-    far_seen = max(np.hypot(x - cx, y - cy) for x in seen[::2] for y in seen[1::2])
-    assert block["usable_downstream"] is True and far_seen < radius < np.hypot(cx, cy) - 50
+    assert block["usable_downstream"] is True and radius <= block["coverage"]["radius_px"] + 1e-9
+    assert radius < np.hypot(cx, cy) - 50
     back, vs_undistort = round_trip_opencv(cam, pts[cam.in_image(pts)])
     assert back.max() < 1e-6 and vs_undistort.max() < 1e-6
     assert np.isnan(cam.normalized_rays([[0.0, 0.0], [639.0, 479.0]])).all()
@@ -260,12 +260,15 @@ def test_real_default_intrinsics_are_accepted_by_calibrate_and_predict(tmp_path)
     assert sortcal_main(["intrinsics", *map(str, sorted(REAL.glob("img_*.jpg"))), *CHARUCO_ARGS,
                          "-o", str(out)]) == 3
     block = json.loads(out.read_text())["camera"]
-    assert block["usable_downstream"] is True and "valid_radius_px" not in block
+    assert block["usable_downstream"] is True
+    assert block["valid_radius_px"] == pytest.approx(block["coverage"]["radius_px"])   # 195 px
     path = tmp_path / "session.json"
-    path.write_text(json.dumps(_session_with(block, [5.0, 5.0])))      # the corner: inside now
+    path.write_text(json.dumps(_session_with(block, [330.0, 250.0])))
     assert sortcal_main(["check", str(path)]) == 0
+    path.write_text(json.dumps(_session_with(block, [5.0, 5.0])))      # the corner: extrapolated
+    assert sortcal_main(["check", str(path)]) == 2
     rows = tmp_path / "s.csv"
-    rows.write_text("id,encoder_seen,encoder_now,height,u,v\na,0,10,0,320,240\nb,0,10,0,1,1\n")
+    rows.write_text("id,encoder_seen,encoder_now,height,u,v\na,0,10,0,320,240\nb,0,10,0,400,300\n")
     assert sortcal_main(["predict", str(_calibration_with(block, tmp_path)), str(rows),
                          "-o", str(tmp_path / "p.csv")]) == 0
 

@@ -76,10 +76,13 @@ def test_no_board_is_refused(tmp_path, capsys):
     assert code == 2
 
 
-@pytest.mark.parametrize("kind", ["chessboard", "circles"])   # acircles: the command test below
-def test_rendered_boards_recover_known_intrinsics(kind):
-    views, errors = synthetic_views(BOARDS[kind], MILD, n_views=9, seed=3)
-    assert len(views) == 9
+@pytest.mark.parametrize("kind, corner_views", [("chessboard", 4), ("circles", 8)])
+def test_rendered_boards_recover_known_intrinsics(kind, corner_views):
+    """A 3 × 3 grid of views and views near the image corners (so the board points reach within
+    5 % of the image of its corners, docs/spec.md §13): usable, truth within σ. (acircles: the
+    command test below)"""
+    views, errors = synthetic_views(BOARDS[kind], MILD, n_views=9, seed=3, corner_views=corner_views)
+    assert len(views) == 9 + corner_views
     assert np.concatenate(errors).mean() < 0.15          # detector accuracy vs truth, px
     rep = calibrate_views(views, candidates=("k1k2", "k3"))
     e = k_errors(rep, MILD)
@@ -106,7 +109,7 @@ def test_command_on_rendered_circle_grid(tmp_path):
     """`sortcal intrinsics --board acircles` on image files: usable result (exit 0), truth within σ."""
     import cv2
     images = []
-    synthetic_views(BOARDS["acircles"], MILD, n_views=9, seed=6, images=images)
+    synthetic_views(BOARDS["acircles"], MILD, n_views=9, seed=6, images=images, corner_views=4)
     paths = []
     for i, img in enumerate(images):
         paths.append(str(tmp_path / f"v{i}.png"))
@@ -118,7 +121,7 @@ def test_command_on_rendered_circle_grid(tmp_path):
     assert code == 0, cam["warnings"]
     K, std = np.array(cam["K"]), cam["std"]
     assert abs(K[0, 0] - MILD.K[0, 0]) < 4 * std["fx"] and abs(K[0, 2] - MILD.K[0, 2]) < 4 * std["cx"]
-    assert cam["views"] == 9 and cam["corners"] == 9 * 45
+    assert cam["views"] == 13 and cam["corners"] == 13 * 45
 
 
 def test_board_points_layout():

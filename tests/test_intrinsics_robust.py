@@ -187,7 +187,7 @@ def test_colour_and_16_bit_images_give_the_grey_result(tmp_path):
     """Colour and 16-bit files read as the same 8-bit grey; the command on 16-bit files is usable."""
     from perception.cli.intrinsics import read_board_image
     images = []
-    synthetic_views(BOARDS["chessboard"], MILD, n_views=9, seed=7, images=images)
+    synthetic_views(BOARDS["chessboard"], MILD, n_views=9, seed=7, images=images, corner_views=4)
     grey = _write(tmp_path, images, "g")
     colour = _write(tmp_path, [cv2.cvtColor(i, cv2.COLOR_GRAY2BGR) for i in images], "c")
     deep = _write(tmp_path, [i.astype(np.uint16) * 257 for i in images], "d")
@@ -226,25 +226,32 @@ def test_occluded_real_photo_joins_the_others(tmp_path):
 
 def test_real_default_is_usable_downstream(tmp_path, capsys):
     """The k3 lens of the four photos inverts monotonically over the whole image (as the
-    published lens does): written, exit 3 for its other warnings, `usable_downstream` true, no
-    valid radius, and the session reader takes it (tests/test_camera_valid_region.py goes on)."""
+    published lens does), but their board points reach only 195 px from the principal point:
+    written, exit 3, `usable_downstream` true, the valid radius the calibrated disc, and the
+    session reader takes it (tests/test_camera_valid_region.py goes on)."""
     code, cam, _ = _run(tmp_path, sorted(REAL.glob("img_*.jpg")), CHARUCO_ARGS)
-    assert code == 3 and cam["usable_downstream"] is True and "valid_radius_px" not in cam
+    assert code == 3 and cam["usable_downstream"] is True
+    assert cam["valid_radius_px"] == pytest.approx(cam["coverage"]["radius_px"])
+    assert 190 < cam["valid_radius_px"] < 200 and cam["coverage"]["beyond_radius"] > 0.5
     text = " ".join(cam["warnings"])
     assert "usable downstream" not in text
     assert "orientation hardly varies" in text                      # 4° between the board normals
     assert "usable downstream: yes" in capsys.readouterr().out
     from calib.session import _Where, check_camera, parse_camera
+    assert "the board points reach only 195 px" in text
     assert check_camera(parse_camera({"camera": cam}, _Where("camera.json")),
-                        _Where("camera.json")).valid_radius_px is None
+                        _Where("camera.json")).valid_radius_px == cam["valid_radius_px"]
 
 
 def test_usable_downstream_on_a_good_rendered_set(tmp_path):
-    views, _ = synthetic_views(BOARDS["chessboard"], MILD, n_views=9, seed=3)
+    """Views near the image corners too: no warning; the disc the points reach (within 3 % of
+    the image of its corners) is written, and the readers keep it."""
+    views, _ = synthetic_views(BOARDS["chessboard"], MILD, n_views=9, seed=3, corner_views=4)
     rep = calibrate_views(views, candidates=("k1k2", "k3"))
     block = rep.camera_block()
     assert block["usable_downstream"] is True and not block["warnings"]
-    assert "valid_radius_px" not in block
+    assert block["valid_radius_px"] == pytest.approx(block["coverage"]["radius_px"])
+    assert 0 < block["coverage"]["beyond_radius"] < 0.03
 
 
 def test_views_object_with_fewer_than_three_distinct_views_fails_cleanly():

@@ -34,21 +34,30 @@ BOARDS = {"chessboard": Board("chessboard", (10, 7), 15.0),
           "acircles": Board("acircles", (5, 9), 10.0)}
 
 
+CORNER_TARGET = 0.14            # corner views: board centre this share of the image from its corner
+CORNER_DEPTH = 1.6              # … at this multiple of the depth (a smaller board that stays in view)
+
+
 def board_poses(board: Board, camera: Camera, n: int, rng, depth_mm=(380.0, 460.0),
-                tilt_rad: float = 0.45):
-    """n board poses (rvec, tvec) whose centres fall on a 3 × 3 grid of the image."""
+                tilt_rad: float = 0.45, corner_views: int = 0):
+    """n board poses (rvec, tvec) whose centres fall on a 3 × 3 grid of the image, then
+    ``corner_views`` poses near the image corners (in turn; farther, so the board stays in view)
+    that bring board points close to the corners (the calibrated radius, docs/spec.md §13)."""
     import cv2
     w, h = camera.image_size
     c = board.points_mm().mean(axis=0)
     targets = [(u, v) for v in (0.25 * h, 0.5 * h, 0.75 * h) for u in (0.24 * w, 0.5 * w, 0.76 * w)]
+    a, b = CORNER_TARGET, 1 - CORNER_TARGET
+    corners = [(a * w, a * h), (b * w, b * h), (b * w, a * h), (a * w, b * h)]
     K = camera.K
     out = []
-    for i in range(n):
-        u, v = targets[i % len(targets)]
+    for i in range(n + corner_views):
+        u, v = targets[i % len(targets)] if i < n else corners[(i - n) % 4]
+        scale = 1.0 if i < n else CORNER_DEPTH
         rvec = np.array([rng.uniform(-tilt_rad, tilt_rad), rng.uniform(-tilt_rad, tilt_rad),
                          rng.uniform(-0.3, 0.3)])
         R = cv2.Rodrigues(rvec)[0]
-        z = rng.uniform(*depth_mm)
+        z = rng.uniform(*depth_mm) * scale
         xn, yn = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
         out.append((rvec, -R @ c + np.array([xn * z, yn * z, z])))
     return out

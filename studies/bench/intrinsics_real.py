@@ -1,0 +1,148 @@
+"""Field evidence on the corner refiner: real photographs, our corners against OpenCV's
+(docs/benchmarks.md, issue 13 round 6).
+
+    python -m studies.bench.intrinsics_real [--subset 4]
+
+Sets: OpenCV's 13 chessboard photos (``tests/data/chessboard``, well conditioned) and the four
+ChArUco photos (``tests/data/charuco``, ill conditioned). Corner sets per view:
+
+* ``ours``: the default (the detector's corners refined by point symmetry);
+* ``sb``: ``findChessboardCornersSB`` as it returns them (chessboard) or ``CharucoDetector``'s
+  corners (ChArUco: its ``cornerSubPix``);
+* ``subpix``: chessboard only, ``findChessboardCorners`` + ``cornerSubPix`` (11 × 11 window),
+  the corners OpenCV's calibration sample (and so the published calibration) used.
+
+Per set and corner set, model k3: fit RMS, leave-one-view-out RMS (each view's reprojection
+with intrinsics fitted on the others: held-out, so better corners score lower), fx, fy, cx, cy
+against the published calibration. Then every ``--subset``-view subset of the chessboard views:
+how much f moves with the views (spread over subsets) against with the corners (the difference
+between corner sets on the same subset).
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+from pathlib import Path
+
+import numpy as np
+
+from perception.boards import Board
+from perception.intrinsics import Views, fit_model, leave_one_view_out
+
+DATA = Path(__file__).resolve().parents[2] / "tests" / "data"
+CHESS = Board("chessboard", (10, 7), 25.0)
+CHARUCO = Board("charuco", (5, 7), 40.0, 20.0, "DICT_6X6_250")
+
+
+def published(path: Path) -> np.ndarray:
+    import cv2
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    K = fs.getNode("camera_matrix").mat()
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+
+
+def subpix_corners(board: Board, image: np.ndarray):
+    import cv2
+    ok, pts = cv2.findChessboardCorners(image, board.pattern_size,
+                                        flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    pts = cv2.cornerSubPix(image, pts, (11, 11), (-1, -1), crit)
+    return np.asarray(pts, float).reshape(-1, 2), board.points_mm()
+
+
+def corner_sets(board: Board, files: list) -> dict:
+    import cv2
+    sets = {"ours": [], "sb": []} if board.kind == "charuco" else {"ours": [], "sb": [], "subpix": []}
+    names, size = [], None
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        size = img.shape[::-1]
+        found = {"ours": board.detect(img), "sb": board.detect(img, refine=False)}
+        found = {k: (d.pixels, d.board_mm) for k, d in found.items() if len(d)}
+        if "subpix" in sets:
+            sp = subpix_corners(board, img)
+            if sp is not None:
+                found["subpix"] = sp
+        if set(found) != set(sets):
+            print(f"  {f.name}: not found by {sorted(set(sets) - set(found))}; left out")
+            continue
+        names.append(f.name)
+        for k in sets:
+            sets[k].append(_same_order(found[k], found["ours"]))
+    return {k: Views([p for p, _ in v], [b for _, b in v], names, size) for k, v in sets.items()}
+
+
+def _same_order(det, ref):
+    """``det``'s points in ``ref``'s order (the grid detectors may start at either end)."""
+    pix, mm = det
+    if len(pix) == len(ref[0]) and np.linalg.norm(pix[0] - ref[0][0]) > np.linalg.norm(pix[-1] - ref[0][0]):
+        pix = pix[::-1]
+    return pix, ref[1]
+
+
+def row(name: str, views: Views, ref: np.ndarray) -> str:
+    f = fit_model(views, "k3")
+    leave_one_view_out(views, f)
+    got = np.array([f.K[0, 0], f.K[1, 1], f.K[0, 2], f.K[1, 2]])
+    rel = (got[:2] / ref[:2] - 1) * 100
+    return (f"| {name} | {f.rms_px:.3f} | {f.lovo_rms_px:.3f} | {got[0]:.2f} ({rel[0]:+.2f} %) | "
+            f"{got[1]:.2f} ({rel[1]:+.2f} %) | {got[2] - ref[2]:+.2f} | {got[3] - ref[3]:+.2f} |")
+
+
+def subsets(sets: dict, ref: np.ndarray, k: int) -> None:
+    import cv2
+    n = len(next(iter(sets.values())))
+    combos = list(itertools.combinations(range(n), k))
+    f = {m: np.full(len(combos), np.nan) for m in sets}
+    for i, c in enumerate(combos):
+        for m, v in sets.items():
+            try:
+                fit = fit_model(v.subset(c), "k3")
+                f[m][i] = 0.5 * (fit.K[0, 0] + fit.K[1, 1])
+            except cv2.error:
+                pass
+    f_ref = 0.5 * (ref[0] + ref[1])
+    print(f"\n{len(combos)} subsets of {k} of the {n} chessboard views, f = (fx + fy)/2, k3:")
+    print("| corners | median |f/f_pub − 1| | p90 | spread over subsets (sd) |")
+    print("|---|---|---|---|")
+    for m, v in f.items():
+        e = np.abs(v / f_ref - 1) * 100
+        print(f"| {m} | {np.nanmedian(e):.2f} % | {np.nanpercentile(e, 90):.2f} % | "
+              f"{np.nanstd(v / f_ref) * 100:.2f} % |")
+    for m in f:
+        if m != "ours":
+            d = (f["ours"] - f[m]) / f_ref * 100
+            print(f"ours − {m} on the same subset: sd {np.nanstd(d):.2f} %, median |·| "
+                  f"{np.nanmedian(np.abs(d)):.2f} %")
+    ours = np.abs(f["ours"] / f_ref - 1)
+    best = {m: np.nanmean(np.abs(f[m] / f_ref - 1) <= ours) for m in f if m != "ours"}
+    print("share of subsets where the OpenCV corners are at least as close as ours: "
+          + ", ".join(f"{m} {s:.0%}" for m, s in best.items()))
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--subset", type=int, default=4)
+    args = ap.parse_args(argv)
+    t0 = time.process_time()
+    header = ("| corners | fit RMS px | LOVO RMS px | fx (vs published) | fy | cx − pub px | cy − pub px |\n"
+              "|---|---|---|---|---|---|---|")
+    chess = corner_sets(CHESS, sorted((DATA / "chessboard").glob("left*.jpg")))
+    ref = published(DATA / "chessboard" / "left_intrinsics.yml")
+    print(f"chessboard, {len(chess['ours'])} views, published fx = fy {ref[0]:.2f}, k3 model\n{header}")
+    for m, v in chess.items():
+        print(row(m, v, ref))
+    charuco = corner_sets(CHARUCO, sorted((DATA / "charuco").glob("img_0*.jpg")))
+    ref_c = published(DATA / "charuco" / "tutorial_camera_charuco.yml")
+    print(f"\nChArUco, {len(charuco['ours'])} views, published fx {ref_c[0]:.2f}, k3 model\n{header}")
+    for m, v in charuco.items():
+        print(row(m, v, ref_c))
+    subsets(chess, ref, args.subset)
+    print(f"\nCPU {time.process_time() - t0:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
