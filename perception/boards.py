@@ -7,7 +7,8 @@ z = 0 on the board) and detects them in a greyscale image with OpenCV's detector
   (:func:`perception.corners.refine_symmetric`, a disc inside the margin between square and
   marker; the detector's own ``cornerSubPix`` corners are 0.05–0.07 px off on rendered truth);
   ``squares`` = (columns, rows) of squares; ``marker_mm`` and ``dictionary`` needed;
-* ``chessboard``: ``findChessboardCornersSB``, then the same point-symmetry refinement (a disc
+* ``chessboard``: ``findChessboardCornersSB`` (the classic ``findChessboardCorners`` when it
+  misses), then the same point-symmetry refinement (a disc
   of half a square; ``findChessboardCornersSB``'s corners are 0.06–0.07 px off on rendered
   truth); ``squares`` = (columns, rows) of squares, so (columns − 1) × (rows − 1) inner corners;
 * ``circles``: ``findCirclesGrid`` symmetric; ``squares`` = circles per row and rows,
@@ -115,8 +116,7 @@ class Board:
         if self.kind == "charuco":
             return self._detect_charuco(image, refine) or empty
         if self.kind == "chessboard":
-            flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
-            ok, pts = cv2.findChessboardCornersSB(image, self.pattern_size, flags=flags)
+            ok, pts = _find_chessboard(image, self.pattern_size)
         else:
             flags = cv2.CALIB_CB_SYMMETRIC_GRID if self.kind == "circles" else cv2.CALIB_CB_ASYMMETRIC_GRID
             ok, pts = cv2.findCirclesGrid(image, self.pattern_size, flags=flags,
@@ -166,6 +166,23 @@ class Board:
             r = int(round(self.circle_radius_mm() * px_per_mm * 16))
             cv2.circle(img, c, r, 0, -1, lineType=cv2.LINE_AA, shift=shift)
         return img
+
+
+def _find_chessboard(image: np.ndarray, pattern_size):
+    """(found, corners) of a chessboard: ``findChessboardCornersSB`` (with its image
+    normalisation), then the classic ``findChessboardCorners`` (adaptive threshold) when it
+    misses. On the real photos of tests/data/chessboard the first misses one saved again as JPEG
+    and some brightened ×2 or ×3 that the second finds; the corners are refined by point
+    symmetry afterwards whichever found them. (``findChessboardCornersSB`` without the
+    normalisation was tried as well: given the wrong --squares it returns points of no grid,
+    5–20 px off any homography, on 4 of those 13 photos.)"""
+    import cv2
+    flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
+    ok, pts = cv2.findChessboardCornersSB(image, pattern_size, flags=flags)
+    if ok and pts is not None:
+        return ok, pts
+    return cv2.findChessboardCorners(image, pattern_size,
+                                     flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
 
 
 def _blob_detector(shape):

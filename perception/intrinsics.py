@@ -17,13 +17,19 @@ Steps (``sortcal intrinsics``):
 5. uncertainty: OpenCV-style covariance from the Jacobian (residual variance scaled), then
    inflated by the leave-one-view-out jackknife when the views disagree more than it says
    (OpenCV's σ assumes independent pixel errors and is optimistic across views);
-6. trust checks (exit 3 when any fails): ≥ :data:`MIN_VIEWS` views, image coverage, the spread
+6. trust checks (exit 3 when any fails): ≥ :data:`MIN_VIEWS` views, image coverage (cells, and
+   at most :data:`MAX_BEYOND_FRACTION` of the image beyond the calibrated radius), the spread
    of board orientations, σ(f)/f, the chosen model's LOVO error vs its fit RMS, a lens the
    session reader refuses or whose valid region (where it inverts monotonically) leaves out
    board points the fit used, a forced model against the selection.
 
 Repeated views (the same board points at the same pixels, within 0.05 px RMS) are dropped
-before the fit: they add no information but shrink every σ and the LOVO error.
+before the fit: they add no information but shrink every σ and the LOVO error; so are views
+whose points disagree with the others' lens (:func:`refuse_outlier_views`).
+
+The camera file limits the lens to the calibrated disc (:func:`region_camera`): beyond the
+farthest board point from the principal point the lens model is extrapolated, and on the real
+chessboard photos the models the views cannot tell apart differ there by pixels.
 """
 from __future__ import annotations
 
@@ -50,6 +56,8 @@ MAX_LOVO_OVER_FIT = 1.5       # LOVO RMS above this × fit RMS: the model does n
 MODEL_DISAGREEMENT_SIGMA = 3.0
 MIN_TILT_SPREAD_DEG = 10.0    # board normals all within this angle: f weakly determined (Zhang)
 SAME_VIEW_RMS_PX = 0.05       # a view this close to an earlier one (same points) repeats it
+OUTLIER_FACTOR = 2.0          # a view's held-out RMS above this × the views' median and …
+OUTLIER_MADS = 5.0            # … this many (normal-scaled) MADs above it: refused (≥ MIN_VIEWS views)
 
 
 class CalibrationFailed(RuntimeError):
@@ -416,6 +424,35 @@ def drop_repeated_views(views: Views) -> Views:
     return views if len(keep) == len(views) else views.subset(keep)
 
 
+def refuse_outlier_views(views: Views) -> tuple[Views, list[dict]]:
+    """Views without those whose points disagree with the others' lens (with at least
+    :data:`MIN_VIEWS` views): each view's held-out RMS (its pose fitted with the reference model
+    fitted on the other views) above both :data:`OUTLIER_FACTOR` × the median and the median +
+    :data:`OUTLIER_MADS` MADs. Returns the kept views and ``{"image", "reason"}`` per refusal."""
+    import cv2
+    if len(views) < MIN_VIEWS:
+        return views, []
+    try:
+        ref = fit_model(views, REFERENCE_MODEL)
+    except cv2.error:
+        return views, []
+    leave_one_view_out(views, ref)
+    e = ref.lovo_px
+    med = float(np.median(e[np.isfinite(e)]))
+    mad = 1.4826 * float(np.median(np.abs(e[np.isfinite(e)] - med)))
+    limit = max(OUTLIER_FACTOR * med, med + OUTLIER_MADS * mad)
+    refused = [{"image": views.names[i], "reason": (
+        f"its points disagree with the lens of the other views: held-out RMS {e[i]:.2f} px > "
+        f"{limit:.2f} px (the views' median {med:.2f} px); an over-exposed, blurred or misread "
+        "view")} for i in range(len(views)) if not e[i] <= limit]
+    for r in refused:
+        log.warning("intrinsics: %s: %s: view not used", r["image"], r["reason"])
+    if not refused:
+        return views, []
+    gone = {r["image"] for r in refused}
+    return views.subset([i for i, n in enumerate(views.names) if n not in gone]), refused
+
+
 @dataclass
 class IntrinsicsReport:
     fit: Fit
@@ -425,6 +462,7 @@ class IntrinsicsReport:
     coverage: dict
     warnings: list = field(default_factory=list)
     views: Views | None = None
+    refused_views: list = field(default_factory=list)
 
     @property
     def usable_downstream(self) -> bool:
@@ -452,7 +490,8 @@ class IntrinsicsReport:
             usable_downstream=self.usable_downstream,
             selection={"chosen": self.selected, "reason": self.reason,
                        "candidates": [_candidate(m) for m in self.fits.values()]},
-            warnings=list(self.warnings), images=list(self.views.names))
+            warnings=list(self.warnings), images=list(self.views.names),
+            refused_views=list(self.refused_views))
 
 
 def _finite(x: float) -> float | None:
@@ -495,6 +534,7 @@ def calibrate_views(views: Views, model: str | None = None,
         raise CalibrationFailed(f"{len(views)} distinct views; at least {MIN_VIEWS_USABLE} are needed")
     if views.dot_mm:
         views = perspective_corrected(views)
+    views, refused = refuse_outlier_views(views)
     import cv2
     fits = {}
     for m in candidates:
@@ -518,7 +558,7 @@ def calibrate_views(views: Views, model: str | None = None,
     for w in warns:
         log.warning("intrinsics: %s", w)
     _say_valid_region(chosen, views)
-    return IntrinsicsReport(chosen, fits, selected, reason, cover, warns, views)
+    return IntrinsicsReport(chosen, fits, selected, reason, cover, warns, views, refused)
 
 
 def _say_valid_region(fit: Fit, views: Views) -> None:
@@ -548,12 +588,45 @@ def detect_views(board, images: list, dot_mm: float | None = None) -> Views:
                              source=name)
         det = board.detect(img)
         if len(det) < MIN_POINTS_PER_VIEW:
-            log.info("%s: board not found (%d points)", name, len(det))
+            log.warning("intrinsics: %s: board not found%s: view not used", name,
+                        _not_found_reason(board, img, len(det)))
             continue
         pixels.append(det.pixels)
         board_mm.append(det.board_mm)
         names.append(name)
     return Views(pixels, board_mm, names, size, dot_mm if board.kind in ("circles", "acircles") else None)
+
+
+SATURATED_SHARE = 0.25        # of a view's pixels at ≥ 250 (or ≤ 5) grey: said when no board is found
+BLURRED_EDGE_PX = 4.0         # a view whose sharpest edges are wider than this: said likewise
+
+
+def _not_found_reason(board, img, n_points: int) -> str:
+    """What may explain a view without a board: too few points, saturation, blur, and for grid
+    boards that every point must be in view."""
+    out = [f" ({n_points} of at least {MIN_POINTS_PER_VIEW} points)"] if n_points else []
+    g = img.astype(np.float32)
+    for share, what in ((np.mean(img >= 250), "over-exposed"), (np.mean(img <= 5), "under-exposed")):
+        if share > SATURATED_SHARE:
+            out.append(f"; {what}: {share:.0%} of its pixels are saturated")
+    width = edge_width_px(g)
+    if width > BLURRED_EDGE_PX:
+        out.append(f"; blurred: its sharpest edges are {width:.1f} px wide")
+    if board.kind != "charuco":
+        out.append(f"; a {board.kind} is found only with all its points in view and "
+                   f"--squares as printed ({board.squares[0]} {board.squares[1]})")
+    return "".join(out)
+
+
+def edge_width_px(img) -> float:
+    """Width (px) of the image's sharpest edges: the contrast (2nd–98th percentile of grey)
+    over the 99.5th percentile of the gradient (a step blurred by a Gaussian of σ gives ≈ 2.5 σ)."""
+    import cv2
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+    lo, hi = np.percentile(img, [2, 98])
+    steep = float(np.percentile(np.hypot(gx, gy), 99.5))
+    return float(hi - lo) / steep if steep > 0 else float("inf")
 
 
 def coverage_plot(report: IntrinsicsReport, path) -> None:
