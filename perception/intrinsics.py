@@ -643,12 +643,14 @@ def coverage_plot(report: IntrinsicsReport, path) -> None:
               vmin=0, vmax=2.5, alpha=0.8)
     for name, p in zip(v.names, v.pixels, strict=True):
         ax.plot(p[:, 0], p[:, 1], ".", ms=3, label=Path(str(name)).name[-24:])
+    radius = calibrated_radius_px(report.fit, v)
+    ax.add_patch(plt.Circle(tuple(report.fit.K[:2, 2]), radius, fill=False, ls="--", color="k"))
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
-    missing = [k for k, ok in report.coverage["corners"].items() if not ok]
+    share = share_beyond(radius, report.fit.K[:2, 2], v.image_size)
     ax.set_title(f"{report.fit.model}: {len(v)} views, {v.n_points} points, "
-                 f"{report.coverage['fraction']:.0%} of cells covered"
-                 + (f"\nuncovered corners: {', '.join(missing)}" if missing else ""), fontsize=9)
+                 f"{report.coverage['fraction']:.0%} of cells covered\ncalibrated radius "
+                 f"{radius:.0f} px (dashed): {share:.0%} of the image beyond", fontsize=9)
     if len(v) <= 12:
         ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
