@@ -28,7 +28,8 @@ LENSES = {"rational": (5.0, 2.0, 3e-4, -2e-4, 0.1, 5.4, 3.0, 0.5),      # typica
 def run_lens(tmp_path, name, seed=3):
     cell = make_cell(seed=seed, dist=LENSES[name], n_validation=120, **WIDE)
     images = []
-    synthetic_views(BOARDS["chessboard"], cell.camera, 12, seed=1, images=images, depth_mm=(200, 260))
+    synthetic_views(BOARDS["chessboard"], cell.camera, 12, seed=1, images=images, depth_mm=(200, 260),
+                    corner_views=4, corner_at=0.07)
     paths = []
     for i, img in enumerate(images):
         paths.append(str(tmp_path / f"{name}{i:02d}.png"))

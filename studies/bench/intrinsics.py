@@ -39,7 +39,7 @@ CORNER_DEPTH = 1.6              # … at this multiple of the depth (a smaller b
 
 
 def board_poses(board: Board, camera: Camera, n: int, rng, depth_mm=(380.0, 460.0),
-                tilt_rad: float = 0.45, corner_views: int = 0):
+                tilt_rad: float = 0.45, corner_views: int = 0, corner_at: float = CORNER_TARGET):
     """n board poses (rvec, tvec) whose centres fall on a 3 × 3 grid of the image, then
     ``corner_views`` poses near the image corners (in turn; farther, so the board stays in view)
     that bring board points close to the corners (the calibrated radius, docs/spec.md §13)."""
@@ -47,7 +47,7 @@ def board_poses(board: Board, camera: Camera, n: int, rng, depth_mm=(380.0, 460.
     w, h = camera.image_size
     c = board.points_mm().mean(axis=0)
     targets = [(u, v) for v in (0.25 * h, 0.5 * h, 0.75 * h) for u in (0.24 * w, 0.5 * w, 0.76 * w)]
-    a, b = CORNER_TARGET, 1 - CORNER_TARGET
+    a, b = corner_at, 1 - corner_at
     corners = [(a * w, a * h), (b * w, b * h), (b * w, a * h), (a * w, b * h)]
     K = camera.K
     out = []
