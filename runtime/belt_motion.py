@@ -1,23 +1,39 @@
 """Belt motion from encoder readings and their time stamps: speed, acceleration, stops, glitches.
 
 Every frame (and every plan call) brings a pair (encoder reading, ``t_s`` on a monotonic
-clock). :class:`BeltMotion` keeps the accepted pairs of the last ``window_s`` as travel (mm)
-against time and fits travel = a + b·t + c·t² over them (a straight line when there are too few),
-so a ramping belt is followed without the lag of a smoothed speed. It
+clock). :class:`BeltMotion` keeps the accepted pairs of the last ``history_s`` since the belt
+last changed course, as travel (mm) against time, and chooses its model by testing the fit
+residuals against the known latch jitter (σ ``jitter_sigma_mm``):
+
+* **a steady belt uses the whole history**: travel = a + b·t over up to ``history_s`` (3 s:
+  ~40 readings at 7 fps with plan calls) gives a speed a hundred times less noisy than a fit over
+  the last 0.45 s;
+* **acceleration only when significant**: the constant-acceleration fit travel = a + b·t + c·t²
+  over the same readings is used when its acceleration is more than ``significance`` standard
+  errors from 0 (a ramp is fitted over all of it, not over 0.45 s);
+* **a change of course restarts the history**: when the chosen fit fails the χ² test of its
+  residuals (Wilson–Hilferty quantile at ``significance`` σ) or its newest three residuals stand
+  off together by more than ``significance`` σ (the belt just changed: a ramp begins or ends, a
+  stop, a slip), only the readings of the last ``window_s`` are kept, fitted with acceleration,
+  and the history grows again from there. Within the shortest window the fit is the old
+  short-window one, so changes are followed without the lag of a long smoothing.
+
+It also
 
 * **rejects glitches**: a reading whose travel differs from the fit's prediction by more than
-  the latch jitter plus ``½·max_accel·dt²`` implies an impossible acceleration; it is flagged
-  (``stats["glitches"]``, logged once) and not used. ``resync_after`` rejected readings in a row
-  that agree with each other mean the belt really went there (e.g. a stall the encoder saw):
-  the estimator starts again from them;
+  the latch jitter allowance ``jitter_mm`` plus ``½·max_accel·dt²`` implies an impossible
+  acceleration; it is flagged (``stats["glitches"]``, logged once) and not used.
+  ``resync_after`` rejected readings in a row that agree with each other mean the belt really
+  went there (e.g. a stall the encoder saw): the estimator starts again from them;
 * **detects stops and starts**: the belt is *stopped* while the fitted speed is below
-  ``stop_speed_mm_s`` and the readings move less than the jitter; it *starts* when the travel
-  since the stop exceeds three jitters. At each change the window restarts at the change so the
-  fit never spans the kink;
+  ``stop_speed_mm_s`` and the readings of the last ``window_s`` move less than the jitter; it
+  *starts* when the travel since the stop exceeds three jitters. At each change the history
+  restarts at the change so the fit never spans the kink;
 * **limits acceleration**: the fitted acceleration is clipped to ``max_accel_mm_s2``, and a
   prediction never carries a decelerating belt through zero speed (it stops there).
 
-There is no default speed: until two readings with distinct times were accepted,
+The fits are least squares from running sums over the history (plain Python, a constant cost
+per reading). There is no default speed: until two readings with distinct times were accepted,
 :meth:`BeltMotion.speed_mm_s` is None and the runtime does not plan intercepts. Units: mm, s.
 """
 from __future__ import annotations
@@ -28,7 +44,8 @@ from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
 
-MAX_SAMPLES = 12          # at most this many readings in the fit (frames plus plan calls)
+MAX_SAMPLES = 64          # at most this many readings in the history (frames plus plan calls)
+END_SAMPLES = 3           # the newest residuals tested together for a change of course
 
 
 @dataclass(frozen=True)
@@ -38,9 +55,11 @@ class BeltMotionLimits:
     max_speed_mm_s: float = 6000.0     # a reading implying more is not a belt moving
     max_accel_mm_s2: float = 20000.0   # nor a speed change faster than this (≈ 2 g)
     jitter_mm: float = 4.0             # latch jitter allowance (8σ of 10 counts at 0.05 mm/count)
+    jitter_sigma_mm: float = 0.5       # latch jitter, 1σ (10 counts at 0.05 mm/count): the tests
     stop_speed_mm_s: float = 8.0       # below this (and within the jitter) the belt is stopped
-    window_s: float = 0.45             # readings used by the fit
-    accel_deadband_mm_s2: float = 20.0    # fitted accelerations below this are noise: 0
+    window_s: float = 0.45             # the shortest history: kept after a change of course
+    history_s: float = 3.0             # the longest history a steady belt's fit uses
+    significance: float = 3.0          # σ of the acceleration and residual tests
     resync_after: int = 3              # consecutive rejected readings that agree → accept
 
 
@@ -49,8 +68,9 @@ class BeltMotion:
 
     def __init__(self, limits: BeltMotionLimits | None = None):
         self.limits = limits or BeltMotionLimits()
-        self._t: list = []          # accepted times (s) in the window
+        self._t: list = []          # accepted times (s) in the history
         self._x: list = []          # accepted travel (mm) at those times
+        self._sums = _Sums()        # least-squares sums over the history
         self.stopped = False
         self._stop_x = None         # travel where the belt stopped
         self._rejected: list = []   # (t, x) of consecutive rejected readings
@@ -134,6 +154,7 @@ class BeltMotion:
             pts = self._rejected[-self.limits.resync_after:]
             self._rejected.clear()
             self._t, self._x, self.v, self.a, self.stopped = [], [], None, 0.0, False
+            self._sums.rebuild(self._t, self._x)
             for t, xx in pts:
                 self._accept(t, xx)
             return True
@@ -150,36 +171,79 @@ class BeltMotion:
         self.stats["accepted"] += 1
         self._t.append(float(t_s))
         self._x.append(float(x))
-        while len(self._t) > 2 and (self._t[-1] - self._t[0] > self.limits.window_s
+        if not self._sums.add(self._t[-1], self._x[-1]):
+            self._sums.rebuild(self._t, self._x)
+        while len(self._t) > 2 and (self._t[-1] - self._t[0] > self.limits.history_s
                                     or len(self._t) > MAX_SAMPLES):
-            del self._t[0], self._x[0]
+            self._sums.remove(self._t.pop(0), self._x.pop(0))
         self._fit()
         self._stops_and_starts()
 
     def _fit(self):
+        """Speed and acceleration from the history (see the module text: model by test)."""
         lim = self.limits
-        t_last = self._t[-1]
-        t = [ti - t_last for ti in self._t]
-        x = self._x
-        if len(t) < 2 or t[0] == t[-1]:
+        if len(self._t) < 2 or self._t[0] == self._t[-1]:
             return
-        a = 0.0
-        if len(t) >= 4 and -t[0] >= 0.5 * lim.window_s:
-            c1, a = _quadratic_slope(t, x)
-            if abs(a) < lim.accel_deadband_mm_s2:
-                c1, a = _line_slope(t, x), 0.0
-        else:
-            c1 = (x[-1] - x[0]) / (t[-1] - t[0])
+        fit = self._choose()
+        if fit is None:                 # a change of course: keep the newest window_s only
+            self._restart_window(keep=self._short_count())
+            fit = self._choose(after_change=True)
+        v, a = fit
         self.a = min(max(a, -lim.max_accel_mm_s2), lim.max_accel_mm_s2)
-        self.v = min(max(c1, -lim.max_speed_mm_s), lim.max_speed_mm_s)
+        self.v = min(max(v, -lim.max_speed_mm_s), lim.max_speed_mm_s)
+
+    def _choose(self, after_change: bool = False):
+        """(speed, acceleration) at the newest reading: the constant-acceleration fit when its
+        acceleration is significant, else the constant-speed one; None when the chosen fit fails
+        the residual tests over a history longer than ``window_s`` (the belt changed course).
+        ``after_change``: the history was just cut to ``window_s``; the fit with acceleration is
+        used unless its acceleration is insignificant and the line passes the tests."""
+        lim, sm = self.limits, self._sums
+        tau = self._t[-1] - sm.t0
+        sig2, k = lim.jitter_sigma_mm ** 2, lim.significance
+        line, quad = sm.line(), (sm.quadratic() if len(self._t) >= 4 else None)
+        if quad is not None and abs(quad[2]) > k * math.sqrt(sig2 * quad[4]):
+            chosen, dof = quad, len(self._t) - 3
+        else:
+            chosen, dof = line, len(self._t) - 2
+        ok = self._passes(chosen, dof)
+        if not ok and not after_change and self._t[-1] - self._t[0] > lim.window_s:
+            return None
+        if not ok and quad is not None:
+            chosen = quad
+        c = chosen[:3]
+        return c[1] + 2.0 * c[2] * tau, 2.0 * c[2]
+
+    def _passes(self, fit, dof) -> bool:
+        """χ² of the residuals and the newest residuals together, against the latch jitter."""
+        lim, sm = self.limits, self._sums
+        sig, k = lim.jitter_sigma_mm, lim.significance
+        if dof > 0 and fit[3] > sig * sig * _chi2_quantile(dof, k):
+            return False
+        m = min(END_SAMPLES, len(self._t) - 1)
+        c0, c1, c2 = fit[:3]
+        end = 0.0
+        for t, x in zip(self._t[-m:], self._x[-m:], strict=True):
+            tt = t - sm.t0
+            end += (x - sm.x0) - (c0 + c1 * tt + c2 * tt * tt)
+        return abs(end) <= k * sig * math.sqrt(m)
+
+    def _short_count(self) -> int:
+        t_new, n = self._t[-1], 0
+        for t in reversed(self._t):
+            if t_new - t > self.limits.window_s:
+                break
+            n += 1
+        return min(max(n, 2), len(self._t))
 
     def _stops_and_starts(self):
         lim = self.limits
         x = self._x[-1]
         if not self.stopped:
-            span = self._x[-1] - self._x[0]
+            n = self._short_count()
+            span = self._x[-1] - self._x[-n]
             if (self.v is not None and abs(self.v) < lim.stop_speed_mm_s
-                    and len(self._x) >= 3 and abs(span) <= lim.jitter_mm):
+                    and n >= 3 and abs(span) <= lim.jitter_mm):
                 self.stopped, self._stop_x = True, x
                 self.v, self.a = 0.0, 0.0
                 self.stats["stops"] += 1
@@ -193,38 +257,80 @@ class BeltMotion:
             self.v, self.a = 0.0, 0.0
 
     def _restart_window(self, keep: int = 1):
-        """The fit restarts at a stop or a start (it must not span the kink)."""
+        """The history restarts at a stop, a start or a change (the fit must not span the kink)."""
         self._t, self._x = self._t[-keep:], self._x[-keep:]
+        self._sums.rebuild(self._t, self._x)
 
 
-def _line_slope(t, x) -> float:
-    """Least-squares slope of x against t (plain Python: a handful of samples)."""
-    n = len(t)
-    mt, mx = sum(t) / n, sum(x) / n
-    stt = sum((ti - mt) ** 2 for ti in t)
-    return sum((ti - mt) * (xi - mx) for ti, xi in zip(t, x, strict=True)) / stt
+def _chi2_quantile(dof: int, k: float) -> float:
+    """The χ² quantile of ``dof`` degrees of freedom at k σ of a normal (Wilson–Hilferty)."""
+    c = 2.0 / (9.0 * dof)
+    return dof * (1.0 - c + k * math.sqrt(c)) ** 3
 
 
-def _quadratic_slope(t, x):
-    """Least-squares x = c0 + c1·t + c2·t²: (c1, 2·c2), i.e. speed and acceleration at t = 0
-    (the newest sample), by the normal equations (3×3, Cramer's rule, plain Python)."""
-    s0 = len(t)
-    s1 = s2 = s3 = s4 = b0 = b1 = b2 = 0.0
-    for ti, xi in zip(t, x, strict=True):
-        t2 = ti * ti
-        s1 += ti
-        s2 += t2
-        s3 += t2 * ti
-        s4 += t2 * t2
-        b0 += xi
-        b1 += xi * ti
-        b2 += xi * t2
-    m00 = s2 * s4 - s3 * s3            # cofactors of the symmetric matrix [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]]
-    m01 = s1 * s4 - s3 * s2
-    m02 = s1 * s3 - s2 * s2
-    d = s0 * m00 - s1 * m01 + s2 * m02
-    if d == 0:
-        return _line_slope(t, x), 0.0
-    c1 = (s0 * (b1 * s4 - s3 * b2) - b0 * (s1 * s4 - s3 * s2) + s2 * (s1 * b2 - b1 * s2)) / d
-    c2 = (s0 * (s2 * b2 - b1 * s3) - s1 * (s1 * b2 - b1 * s2) + b0 * (s1 * s3 - s2 * s2)) / d
-    return c1, 2.0 * c2
+class _Sums:
+    """Running least-squares sums of (t − t0, x − x0) over the history, origin at its start;
+    fits of travel = c0 + c1·t + c2·t² from them (3×3 normal equations, Cramer's rule)."""
+
+    REBASE_S = 10.0          # a new origin once the newest time is this far from it
+
+    def __init__(self):
+        self.t0 = self.x0 = 0.0
+        self.s = [0.0] * 9          # n, Σt, Σt², Σt³, Σt⁴, Σx, Σtx, Σt²x, Σx²
+
+    def rebuild(self, ts, xs):
+        self.t0, self.x0 = (ts[0], xs[0]) if ts else (0.0, 0.0)
+        self.s = [0.0] * 9
+        for t, x in zip(ts, xs, strict=True):
+            self._update(t, x, 1.0)
+
+    def add(self, t, x) -> bool:
+        """Add a reading; False when the origin is too old (the caller rebuilds)."""
+        if self.s[0] == 0.0:
+            self.t0, self.x0 = t, x
+        elif t - self.t0 > self.REBASE_S:
+            return False
+        self._update(t, x, 1.0)
+        return True
+
+    def remove(self, t, x):
+        self._update(t, x, -1.0)
+
+    def _update(self, t, x, w):
+        t, x = t - self.t0, x - self.x0
+        t2 = t * t
+        s = self.s
+        s[0] += w
+        s[1] += w * t
+        s[2] += w * t2
+        s[3] += w * t2 * t
+        s[4] += w * t2 * t2
+        s[5] += w * x
+        s[6] += w * t * x
+        s[7] += w * t2 * x
+        s[8] += w * x * x
+
+    def line(self):
+        """(c0, c1, 0, residual sum of squares, 0)."""
+        n, s1, s2, _, _, b0, b1, _, sxx = self.s
+        den = n * s2 - s1 * s1
+        if den <= 0:
+            return 0.0, 0.0, 0.0, 0.0, 0.0
+        c1 = (n * b1 - s1 * b0) / den
+        c0 = (b0 - c1 * s1) / n
+        return c0, c1, 0.0, max(0.0, sxx - c0 * b0 - c1 * b1), 0.0
+
+    def quadratic(self):
+        """(c0, c1, c2, residual sum of squares, var(c2)/σ²), or None when singular."""
+        s0, s1, s2, s3, s4, b0, b1, b2, sxx = self.s
+        m00 = s2 * s4 - s3 * s3        # cofactors of [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]]
+        m01 = s1 * s4 - s3 * s2
+        m02 = s1 * s3 - s2 * s2
+        d = s0 * m00 - s1 * m01 + s2 * m02
+        if d <= 0:
+            return None
+        c0 = (b0 * m00 - s1 * (b1 * s4 - s3 * b2) + s2 * (b1 * s3 - s2 * b2)) / d
+        c1 = (s0 * (b1 * s4 - s3 * b2) - b0 * m01 + s2 * (s1 * b2 - b1 * s2)) / d
+        c2 = (s0 * (s2 * b2 - b1 * s3) - s1 * (s1 * b2 - b1 * s2) + b0 * m02) / d
+        rss = max(0.0, sxx - c0 * b0 - c1 * b1 - c2 * b2)
+        return c0, c1, c2, rss, (s0 * s2 - s1 * s1) / d
