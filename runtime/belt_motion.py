@@ -14,9 +14,10 @@ residuals against the known latch jitter (σ ``jitter_sigma_mm``):
 * **a change of course restarts the history**: when the chosen fit fails the χ² test of its
   residuals (Wilson–Hilferty quantile at ``significance`` σ) or its newest three residuals stand
   off together by more than ``significance`` σ (the belt just changed: a ramp begins or ends, a
-  stop, a slip), only the readings of the last ``window_s`` are kept, fitted with acceleration,
-  and the history grows again from there. Within the shortest window the fit is the old
-  short-window one, so changes are followed without the lag of a long smoothing.
+  stop, a slip; counted in ``stats["changes"]``), only the readings of the last ``window_s`` are
+  kept and the history grows again from there. For ``window_s`` after a change (and after a
+  start or a resync) the fit is the short-window one with acceleration, without tests, as it
+  was before the long history: a change is followed without the lag of a long smoothing.
 
 It also
 
@@ -71,13 +72,14 @@ class BeltMotion:
         self._t: list = []          # accepted times (s) in the history
         self._x: list = []          # accepted travel (mm) at those times
         self._sums = _Sums()        # least-squares sums over the history
+        self._t_cut = -math.inf     # time of the last change of course (stop, start, test)
         self.stopped = False
         self._stop_x = None         # travel where the belt stopped
         self._rejected: list = []   # (t, x) of consecutive rejected readings
         self.v = None               # speed (mm/s) at the last accepted time, None = unknown
         self.a = 0.0                # acceleration (mm/s²)
         self.stats = {"accepted": 0, "glitches": 0, "stale_time": 0, "resyncs": 0, "stops": 0,
-                      "starts": 0}
+                      "starts": 0, "changes": 0}
         self._warned = False
 
     @property
@@ -169,6 +171,8 @@ class BeltMotion:
 
     def _accept(self, t_s, x):
         self.stats["accepted"] += 1
+        if not self._t:                 # a first reading (or a resync) starts like a change
+            self._t_cut = float(t_s)
         self._t.append(float(t_s))
         self._x.append(float(x))
         if not self._sums.add(self._t[-1], self._x[-1]):
@@ -184,35 +188,43 @@ class BeltMotion:
         lim = self.limits
         if len(self._t) < 2 or self._t[0] == self._t[-1]:
             return
-        fit = self._choose()
-        if fit is None:                 # a change of course: keep the newest window_s only
-            self._restart_window(keep=self._short_count())
-            fit = self._choose(after_change=True)
+        if self._t[-1] - self._t_cut < lim.window_s:     # just after a change: short window
+            while len(self._t) > 2 and self._t[-1] - self._t[0] > lim.window_s:
+                self._sums.remove(self._t.pop(0), self._x.pop(0))
+            fit = self._short_fit()
+        else:
+            fit = self._choose()
+            if fit is None:             # a change of course: keep the newest window_s only
+                self.stats["changes"] += 1
+                self._cut(self._short_count())
+                fit = self._short_fit()
         v, a = fit
         self.a = min(max(a, -lim.max_accel_mm_s2), lim.max_accel_mm_s2)
         self.v = min(max(v, -lim.max_speed_mm_s), lim.max_speed_mm_s)
 
-    def _choose(self, after_change: bool = False):
+    def _short_fit(self):
+        """Within ``window_s`` of a change: with acceleration once there are four readings over
+        half the window (the belt is changing: no test, no lag), else the line."""
+        quad = None
+        if len(self._t) >= 4 and self._t[-1] - self._t[0] >= 0.5 * self.limits.window_s:
+            quad = self._sums.quadratic()
+        return self._at_newest(quad or self._sums.line())
+
+    def _at_newest(self, fit):
+        tau = self._t[-1] - self._sums.t0
+        return fit[1] + 2.0 * fit[2] * tau, 2.0 * fit[2]
+
+    def _choose(self):
         """(speed, acceleration) at the newest reading: the constant-acceleration fit when its
         acceleration is significant, else the constant-speed one; None when the chosen fit fails
-        the residual tests over a history longer than ``window_s`` (the belt changed course).
-        ``after_change``: the history was just cut to ``window_s``; the fit with acceleration is
-        used unless its acceleration is insignificant and the line passes the tests."""
+        the residual tests (the belt changed course)."""
         lim, sm = self.limits, self._sums
-        tau = self._t[-1] - sm.t0
-        sig2, k = lim.jitter_sigma_mm ** 2, lim.significance
         line, quad = sm.line(), (sm.quadratic() if len(self._t) >= 4 else None)
-        if quad is not None and abs(quad[2]) > k * math.sqrt(sig2 * quad[4]):
+        if quad is not None and abs(quad[2]) > lim.significance * lim.jitter_sigma_mm * math.sqrt(quad[4]):
             chosen, dof = quad, len(self._t) - 3
         else:
             chosen, dof = line, len(self._t) - 2
-        ok = self._passes(chosen, dof)
-        if not ok and not after_change and self._t[-1] - self._t[0] > lim.window_s:
-            return None
-        if not ok and quad is not None:
-            chosen = quad
-        c = chosen[:3]
-        return c[1] + 2.0 * c[2] * tau, 2.0 * c[2]
+        return self._at_newest(chosen) if self._passes(chosen, dof) else None
 
     def _passes(self, fit, dof) -> bool:
         """χ² of the residuals and the newest residuals together, against the latch jitter."""
@@ -257,9 +269,14 @@ class BeltMotion:
             self.v, self.a = 0.0, 0.0
 
     def _restart_window(self, keep: int = 1):
-        """The history restarts at a stop, a start or a change (the fit must not span the kink)."""
+        """The history restarts at a stop or a start (the fit must not span the kink)."""
+        self._cut(keep)
+
+    def _cut(self, keep: int):
+        """Keep the newest ``keep`` readings; the next ``window_s`` is a change's (short fits)."""
         self._t, self._x = self._t[-keep:], self._x[-keep:]
         self._sums.rebuild(self._t, self._x)
+        self._t_cut = self._t[-1]
 
 
 def _chi2_quantile(dof: int, k: float) -> float:
