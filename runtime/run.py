@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 # per pick cycle, the time the modelled robot is kept busy beyond the motion-time model, by
 # where the encoder reading comes from (spec §12.5, docs/bench-line.md: measured)
-SLACK_S = {"stream": 0.003, "controller": 0.0, "pushed": 0.0}
+SLACK_S = {"stream": 0.0, "controller": 0.0, "pushed": 0.0}
 ENCODERS = tuple(SLACK_S)
 
 
