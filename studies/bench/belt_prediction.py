@@ -23,7 +23,7 @@ import tempfile
 import numpy as np
 
 HORIZONS_S = (0.1, 0.25, 0.5)
-F_MM = 0.05                       # mm per count (SPEC §7 cell)
+F_MM = 0.05                       # mm per count (docs/spec.md §7 cell)
 EXTRA = {"slip": {}}              # scenario name → StreamConfig settings (slip: see readings)
 SLIP_EVERY_S, SLIP_COUNTS = 10.0, 200     # slip: the counter loses 10 mm once every 10 s
 
