@@ -39,6 +39,7 @@ per reading). There is no default speed: until two readings with distinct times 
 """
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -252,10 +253,10 @@ class BeltMotion:
         lim = self.limits
         x = self._x[-1]
         if not self.stopped:
+            if self.v is None or abs(self.v) >= lim.stop_speed_mm_s:
+                return
             n = self._short_count()
-            span = self._x[-1] - self._x[-n]
-            if (self.v is not None and abs(self.v) < lim.stop_speed_mm_s
-                    and n >= 3 and abs(span) <= lim.jitter_mm):
+            if n >= 3 and abs(self._x[-1] - self._x[-n]) <= lim.jitter_mm:
                 self.stopped, self._stop_x = True, x
                 self.v, self.a = 0.0, 0.0
                 self.stats["stops"] += 1
@@ -279,6 +280,7 @@ class BeltMotion:
         self._t_cut = self._t[-1]
 
 
+@functools.lru_cache(maxsize=256)
 def _chi2_quantile(dof: int, k: float) -> float:
     """The χ² quantile of ``dof`` degrees of freedom at k σ of a normal (Wilson–Hilferty)."""
     c = 2.0 / (9.0 * dof)
