@@ -35,6 +35,10 @@ log = logging.getLogger(__name__)
 # where the encoder reading comes from (spec §12.5, docs/bench-line.md: measured)
 SLACK_S = {"stream": 0.0, "controller": 0.0, "pushed": 0.0}
 ENCODERS = tuple(SLACK_S)
+# in real time, added: the controller grasps a few ms later than planned early in a run (the
+# first four picks 3.5-4.6 ms: the target reaches it after the instant planned for), which the
+# stream encoder, without readings, cannot see (docs/bench-line.md, round 6: measured)
+REALTIME_SLACK_S = {"stream": 0.003}
 
 
 def first_target_id(now_s: float | None = None) -> int:
@@ -100,7 +104,9 @@ class LineProcess:
         # margin per pick cycle (spec §12.5): the robot is modelled from the planned grasp; the
         # controller tracks the lump with its own encoder, so where it really grasps, and hence
         # its move to the bin, differs by the error of the reading the pick was planned from
-        self.slack_s = (SLACK_S[encoder]) if slack_s is None else float(slack_s)
+        if slack_s is None:
+            slack_s = SLACK_S[encoder] + (REALTIME_SLACK_S.get(encoder, 0.0) if realtime else 0.0)
+        self.slack_s = float(slack_s)
         self.reader, self.encoder = None, encoder
         if encoder == "controller":
             from runtime.link.readings import ControllerEncoder
