@@ -126,3 +126,21 @@ def test_bench_scenarios_cover_issue_14_and_slip():
     assert {"steady_0.5", "ramps_0.2-1.5", "stops", "reversals_2000", "glitches_1%", "slip"} <= names
     t, x, truth = readings("slip", scenarios()["slip"], 25.0)
     assert abs((truth(10.5) - truth(9.5)) - (500.0 - 10.0)) < 1e-6     # 10 mm lost at 10 s
+
+
+def test_encoder_grasp_error_against_the_true_belt(tmp_path):
+    """The hour's helper: predicted encoder_grasp minus the true reading at t_grasp, across the
+    counter's wrap."""
+    import json
+
+    from studies.bench.line_processes import encoder_grasp_error
+    start = 2**32 - 50
+    (tmp_path / "belt.csv").write_text("t_s,travel_mm,encoder\n0.0,0.0,%d\n1.0,500.0,%d\n"
+                                       % (start, (start + 10000) % 2**32))
+    events = [{"event": "target", "t_grasp_s": 0.5, "encoder_grasp": (start + 5000 + 12) % 2**32},
+              {"event": "outcome", "t_grasp_s": 0.5, "encoder_grasp": 0},
+              {"event": "target", "t_grasp_s": 1.0, "encoder_grasp": (start + 10000 - 4) % 2**32}]
+    (tmp_path / "run.jsonl").write_text("".join(json.dumps(e) + "\n" for e in events))
+    err = encoder_grasp_error(tmp_path / "run.jsonl", tmp_path / "belt.csv", 0.05)
+    assert err["targets"] == 2 and err["max"] == 12.0 and abs(err["mean"] - 4.0) < 1e-9
+    assert abs(err["rms"] - ((144 + 16) / 2) ** 0.5) < 1e-9

@@ -68,7 +68,38 @@ def one_run(work, transport, fault, pki, realtime=False, encoder="stream", refer
             "latency_ms_p50": s["latency_ms_p50"], "latency_ms_p99": s["latency_ms_p99"],
             "latency_ms_max": s["latency_ms_max"], "send_cpu_ms_p50": s.get("send_cpu_ms_p50"),
             "send_cpu_ms_p99": s.get("send_cpu_ms_p99"), "link": lk, "controller": c, "rc": run.returncode,
+            "encoder_grasp_error": _grasp_error(work, run_log),
             **({"compare": cmp} if cmp is not None else {})}
+
+
+def _grasp_error(work, run_log) -> dict:
+    from calib.calfile import load_calibration
+    cal = load_calibration(os.path.join(work, "calibration.json"))
+    return encoder_grasp_error(run_log, os.path.join(work, "belt.csv"),
+                               float(cal.encoder_scale_mm_per_count), int(cal.encoder_bits))
+
+
+def encoder_grasp_error(run_log, belt_csv, mm_per_count: float = 0.05, bits: int = 32) -> dict:
+    """The sorter's predicted ``encoder_grasp`` of each target it sent (run log) minus the true
+    belt's reading at the target's ``t_grasp_s`` (belt.csv), in counts: mean, RMS, p99 and max
+    of |error| (the belt-motion estimate's error where it matters, issue 15)."""
+    import numpy as np
+    belt = np.genfromtxt(belt_csv, delimiter=",", names=True)
+    t_g, enc = [], []
+    with open(run_log, encoding="utf-8") as fh:
+        for line in fh:
+            ev = json.loads(line)
+            if ev.get("event") == "target":
+                t_g.append(ev["t_grasp_s"])
+                enc.append(ev["encoder_grasp"])
+    if not t_g:
+        return {"targets": 0}
+    true = float(belt["encoder"][0]) + np.interp(t_g, belt["t_s"], belt["travel_mm"]) / mm_per_count
+    half = float(1 << (bits - 1))
+    err = np.mod(np.asarray(enc, dtype=float) - true + half, 2.0 * half) - half
+    a = np.abs(err)
+    return {"targets": len(err), "mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err * err))),
+            "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
 def t_last_frame(work) -> float:
