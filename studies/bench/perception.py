@@ -127,10 +127,13 @@ class BeltScore:
         self.found = self.reportable = self.false = 0
         self.pairs = self.pairs_split = 0
         self.wall_ms, self.cpu_ms = [], []
+        self.rows: list[dict] = []       # one per complete lump (:func:`lump_row`)
 
-    def add(self, frame, lumps, min_area_px: float) -> None:
+    def add(self, frame, lumps, min_area_px: float, seed: int = -1) -> None:
         from perception.evaluate import match_lumps
         matches, _ = match_lumps(frame, lumps)
+        self.rows += [lump_row(frame, m, seed) for m in matches
+                      if m.truth is not None and not m.truth.cut]
         visible_area = np.bincount(frame.labels.ravel(), minlength=len(frame.lumps) + 1)[1:]
         hit = {m.truth.index for m in matches if m.truth is not None}
         self.false += sum(m.truth is None for m in matches)
@@ -147,6 +150,10 @@ class BeltScore:
             if t.touching is not None and t.index < t.touching:
                 self.pairs += 1
                 self.pairs_split += t.index in hit and t.touching in hit
+
+    def worst(self, k: int) -> list[dict]:
+        """The ``k`` complete lumps with the largest centroid error, worst first."""
+        return sorted(self.rows, key=lambda r: -r["error_px"])[:k]
 
     def summary(self) -> dict:
         out = {}
@@ -169,15 +176,53 @@ class BeltScore:
         return out
 
 
+def lump_row(frame, match, seed: int) -> dict:
+    """One complete lump of the per-lump error table: seed, lump index, kind (``touching``
+    / ``veined`` / ``plain``; ``veined`` also flags a veined lump of a pair), class, the error
+    vector (detected − true centroid, px) and what the detected mask (the filled outer outline
+    of the detection) got wrong against the truth mask (the renderer's labels): pixels
+    ``missed`` (``missed_deep``: more than 2.5 px inside the true outline), ``extra``
+    (``extra_far``: more than 2.5 px outside it; ``extra_other``: on another lump), and the
+    centroid shift (px) each alone causes."""
+    import cv2
+    t, lump = match.truth, match.lump
+    x, y, w, h = lump.bbox
+    H, W = frame.image.shape
+    x0, y0, x1, y1 = max(0, x - 4), max(0, y - 4), min(W, x + w + 4), min(H, y + h + 4)
+    det = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.drawContours(det, [(lump.contour - [x0, y0]).reshape(-1, 1, 2).astype(np.int32)], 0, 1,
+                     thickness=-1)
+    labels = frame.labels[y0:y1, x0:x1]
+    true = (labels == t.index + 1).astype(np.uint8)
+    missed, extra = (true == 1) & (det == 0), (true == 0) & (det == 1)
+    inside = cv2.distanceTransform(true, cv2.DIST_L2, 3)
+    outside = cv2.distanceTransform(1 - true, cv2.DIST_L2, 3)
+    vv, uu = np.mgrid[y0:y1, x0:x1]
+    area, (cu, cv) = float(true.sum()), t.centroid_px
+
+    def shift(sel, sign):
+        return [round(sign * float((uu[sel] - cu).sum()) / area, 3),
+                round(sign * float((vv[sel] - cv).sum()) / area, 3)]
+    kind = "touching" if t.touching is not None else "veined" if t.textured else "plain"
+    return {"seed": seed, "lump": t.index, "kind": kind, "veined": bool(t.textured),
+            "class": t.cls, "error_px": round(match.centroid_error_px, 3),
+            "error_uv": [round(lump.u - cu, 3), round(lump.v - cv, 3)],
+            "missed": int(missed.sum()), "missed_deep": int((inside[missed] > 2.5).sum()),
+            "extra": int(extra.sum()), "extra_far": int((outside[extra] > 2.5).sum()),
+            "extra_other": int((extra & (labels > 0)).sum()),
+            "shift_missed": shift(missed, -1.0), "shift_extra": shift(extra, 1.0)}
+
+
 def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
                touching: float = TOUCHING_FRACTION, background: str = "learned",
-               seed0: int = 0) -> dict:
+               seed0: int = 0, worst: int = 0) -> dict:
     """The real-belt goals on rendered frames (seeds ``seed0`` … ``seed0 + frames − 1``)
     under each set of ``conditions``: centroid
     errors of complete lumps (plain, veined, touching), lumps found (of those with at least
     ``min_area_px`` in view), false lumps, touching pairs split, time per frame (detection +
     background update, one thread). ``background``: "learned" (10 empty-belt frames, then
-    updated by every frame) or "frame" (estimated from each frame alone)."""
+    updated by every frame) or "frame" (estimated from each frame alone). ``worst`` > 0: also
+    the per-lump error table (:func:`lump_row`) of that many worst lumps per condition."""
     from perception.lumps import DetectorSettings, detect_lumps
     from perception.render import conditions as named, render_belt_frame
     note = single_core()
@@ -195,8 +240,10 @@ def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
             lumps = detect_lumps(frame.image, settings, background=model)
             score.wall_ms.append((time.perf_counter() - t0) * 1e3)
             score.cpu_ms.append((time.process_time() - c0) * 1e3)
-            score.add(frame, lumps, settings.min_area_px)
+            score.add(frame, lumps, settings.min_area_px, seed)
         out[name] = score.summary()
+        if worst:
+            out[f"{name}_worst"] = score.worst(worst)
     return out
 
 
@@ -387,10 +434,11 @@ def _print(result: dict) -> None:
     name = result["benchmark"]
     print(f"== {name}")
     for k, v in result.items():
-        if k == "runs":
+        if k == "runs" or k.endswith("_worst"):
             for r in v:
-                print("   " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}"
-                                        for a, b in r.items()))
+                head = "" if k == "runs" else k[:-len("_worst")] + ": "
+                print("   " + head + ", ".join(f"{a}={b:.4g}" if isinstance(b, float)
+                                               else f"{a}={b}" for a, b in r.items()))
         elif isinstance(v, dict):
             print(f"   {k}: " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}"
                                          for a, b in v.items()))
@@ -418,6 +466,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed0", type=int, default=0,
                    help="belt: first frame seed (other seeds than the benchmark's 0…: a check "
                         "against tuning to them)")
+    p.add_argument("--worst", type=int, default=0,
+                   help="belt: also print the per-lump error table of the N worst lumps per "
+                        "condition (error vector, pixels the mask missed or added vs the truth)")
     p.add_argument("--conditions", default="default,uneven,dark",
                    help="belt: comma-separated named conditions (perception.render.conditions)")
     p.add_argument("--quality", type=int, default=JPEG_QUALITY,
@@ -425,7 +476,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object per benchmark")
     a = p.parse_args(argv)
     jobs = {"belt": lambda: bench_belt(a.frames or 40, tuple(a.conditions.split(",")),
-                                       a.touching, a.background, a.seed0),
+                                       a.touching, a.background, a.seed0, a.worst),
             "fps": lambda: bench_fps(a.frames or 20, a.repeats, a.lumps),
             "centroid": lambda: bench_centroid(a.frames or 60, a.exposure_ms, a.noise),
             "classifier": lambda: bench_classifier(a.frames or 30),
