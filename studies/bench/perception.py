@@ -122,8 +122,9 @@ def belt_model(conditions: str, frames: int = 10):
 class BeltScore:
     """Running tallies of :func:`bench_belt` for one set of conditions."""
 
-    def __init__(self):
+    def __init__(self, table: bool = False):
         self.errors = {"plain": [], "veined": [], "touching": []}
+        self.table = table               # keep the per-lump rows (off: frame times untouched)
         self.found = self.reportable = self.false = 0
         self.pairs = self.pairs_split = 0
         self.wall_ms, self.cpu_ms = [], []
@@ -132,8 +133,9 @@ class BeltScore:
     def add(self, frame, lumps, min_area_px: float, seed: int = -1) -> None:
         from perception.evaluate import match_lumps
         matches, _ = match_lumps(frame, lumps)
-        self.rows += [lump_row(frame, m, seed) for m in matches
-                      if m.truth is not None and not m.truth.cut]
+        if self.table:
+            self.rows += [lump_row(frame, m, seed) for m in matches
+                          if m.truth is not None and not m.truth.cut]
         visible_area = np.bincount(frame.labels.ravel(), minlength=len(frame.lumps) + 1)[1:]
         hit = {m.truth.index for m in matches if m.truth is not None}
         self.false += sum(m.truth is None for m in matches)
@@ -232,7 +234,7 @@ def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
     for name in tqdm(conditions, desc="conditions"):
         look = named(name)
         model = belt_model(name) if background == "learned" else None
-        score = BeltScore()
+        score = BeltScore(table=worst > 0)
         for seed in range(seed0, seed0 + frames):
             frame = render_belt_frame(seed, LUMPS_PER_FRAME, appearance=look,
                                       touching_fraction=touching)
