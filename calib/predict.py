@@ -20,6 +20,7 @@ import numpy as np
 from calib.atomic import write_text_atomic
 from calib.calfile import Calibration
 from calib.errors import InputError
+from calib.number_text import parse_float, parse_int
 from calib.session import decode_csv, encoder_range, lens_region_text, read_bytes, short_repr
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
@@ -78,19 +79,17 @@ class _Row:
         if txt == "":
             return None
         try:
-            v = float(txt)
+            v = parse_int(txt) if integer else parse_float(txt)
+        except OverflowError:
+            raise self.error(col, f"{short_repr(txt)} does not fit in 64 bits") from None
         except ValueError:
             v = None
-        if v is None or not math.isfinite(v) or (integer and not v.is_integer()):
+        if v is None or not math.isfinite(v):
             kind = "an integer" if integer else "a finite number"
             raise self.error(col, f"expected {kind}, got {short_repr(txt)}")
-        if not integer:
-            return v
-        digits = txt.lstrip("+-")
-        exact = int(txt) if digits.isascii() and digits.isdigit() and len(digits) < 30 else int(v)
-        if abs(exact) >= 1 << 63:
+        if integer and abs(v) >= 1 << 63:
             raise self.error(col, f"{short_repr(txt)} does not fit in 64 bits")
-        return exact
+        return v
 
     def parse(self, header, has_px, has_xyz) -> dict:
         out = {"id": self.row.get("id", ""), "row": self.number}

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from calib.number_text import parse_float, parse_int
 from kinematics.belt import encoder_delta
 from kinematics.camera import Camera, monotone_radius_px
 from kinematics.delta import DeltaGeometry
@@ -714,19 +715,20 @@ def _csv_number(text, where, col, integer=False):
     if text == "":
         return None
     try:
-        value = float(text)
+        value = parse_float(text)
     except ValueError:
         raise where.error(col, f"expected a number, got {short_repr(text)}") from None
     if not integer:
         return value
-    if not value.is_integer():
-        raise where.error(col, f"expected an integer, got {short_repr(text)}")
-    digits = text.strip().lstrip("+-")
-    if digits.isascii() and digits.isdigit():
-        if len(digits) > 30:
-            raise where.error(col, f"{short_repr(text)} does not fit in 64 bits")
-        return int(text)
-    return int(value)
+    try:
+        exact = parse_int(text)
+    except OverflowError:
+        exact = 1 << 63
+    except ValueError:
+        raise where.error(col, f"expected an integer, got {short_repr(text)}") from None
+    if abs(exact) >= 1 << 63:
+        raise where.error(col, f"{short_repr(text)} does not fit in 64 bits")
+    return exact
 
 
 def _csv_observations(path: Path, kind: str, data: bytes):

@@ -8,12 +8,14 @@ the link, or a silent run on a value nothing can use.
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 from calib.errors import InputError
 
 CLIENT_PKI = ("client.pem", "client-key.pem", "server.pem")      # the sorter's side
 SERVER_PKI = ("server.pem", "server-key.pem", "trusted")          # the controller's side
+_INTEGER = re.compile(r"[+-]?[0-9]+")                             # ASCII digits only
 
 
 def check_pki(directory: str, needed: tuple[str, ...], option: str = "--pki") -> None:
@@ -46,6 +48,7 @@ def check_positive(value, option: str, highest: float = math.inf) -> None:
 def check_belt_csv(path: str) -> None:
     """``belt.csv`` of ``simulate-stream``: header with ``t_s`` and ``encoder``, two or more
     rows, ``t_s`` finite and increasing, ``encoder`` an integer reading."""
+    from calib.number_text import parse_float
     from calib.session import decode_csv, read_bytes
     rows = decode_csv(read_bytes(Path(path)), path)
     header = [h.strip() for h in rows[0]] if rows else []
@@ -59,7 +62,7 @@ def check_belt_csv(path: str) -> None:
     for row, fields in enumerate(data, start=1):
         cells = {n: fields[i].strip() if i < len(fields) else "" for n, i in col.items()}
         try:
-            t = float(cells["t_s"])
+            t = parse_float(cells["t_s"])
         except ValueError:
             raise InputError(f"expected a number, got {cells['t_s']!r}", source=path, row=row,
                              field="t_s") from None
@@ -71,13 +74,13 @@ def check_belt_csv(path: str) -> None:
             i = header.index("travel_mm")
             travel = fields[i].strip() if i < len(fields) else ""
             try:
-                ok = math.isfinite(float(travel))
+                ok = math.isfinite(parse_float(travel))
             except ValueError:
                 ok = False
             if not ok:
                 raise InputError(f"expected a finite number, got {travel!r}", source=path,
                                  row=row, field="travel_mm")
-        if not (cells["encoder"].lstrip("+-").isdigit() and len(cells["encoder"]) <= 20):
+        if not (_INTEGER.fullmatch(cells["encoder"]) and len(cells["encoder"]) <= 20):
             raise InputError(f"expected an integer reading, got {cells['encoder']!r}",
                              source=path, row=row, field="encoder")
     if len(data) < 2:

@@ -8,6 +8,7 @@ import time
 import numpy as np
 
 from calib.errors import InputError
+from calib.number_text import parse_float, parse_int
 
 STREAM_COLUMNS = ("frame", "encoder", "u", "v", "radius_px", "height", "class")
 TARGET_COLUMNS = ("target", "frame", "encoder", "x_belt", "y_belt", "height", "sightings", "class")
@@ -17,22 +18,20 @@ log = logging.getLogger(__name__)
 
 
 def _floats(values, rows, name, source):
-    try:
-        return np.array([float(x) if x != "" else np.nan for x in values])
-    except ValueError:
-        for x, row in zip(values, rows, strict=False):
-            try:
-                float(x) if x != "" else None
-            except ValueError:
-                raise InputError(f"not a number: {x!r}", source=source, row=row, field=name) from None
-        raise
+    out = np.empty(len(values))
+    for i, x in enumerate(values):
+        try:
+            out[i] = parse_float(x) if x != "" else np.nan
+        except ValueError:
+            raise InputError(f"not a number: {x!r}", source=source, row=rows[i], field=name) from None
+    return out
 
 
 def _ints(values, rows, name, source):
     out = np.empty(len(values), dtype=np.int64)
     for i, x in enumerate(values):
         try:
-            out[i] = int(x)
+            out[i] = parse_int(x)
         except ValueError:
             raise InputError(f"not an integer: {x!r}", source=source, row=rows[i], field=name) from None
         except OverflowError:

@@ -35,6 +35,8 @@ def _read_frames_csv(path, cal=None):
     calibration's counter or a time that is not a finite number names its row."""
     import csv
     import math
+
+    from calib.number_text import parse_float, parse_int
     lo, hi = (None, None)
     if cal is not None:
         from calib.session import encoder_range
@@ -47,9 +49,9 @@ def _read_frames_csv(path, cal=None):
     out = []
     for i, row in enumerate(rows, start=1):
         try:
-            out.append((row.get("image") or row.get("frame"), int(row["encoder"]),
-                        float(row["t_s"]) if row.get("t_s") not in (None, "") else None))
-        except (KeyError, TypeError, ValueError):
+            out.append((row.get("image") or row.get("frame"), parse_int(row["encoder"]),
+                        parse_float(row["t_s"]) if row.get("t_s") not in (None, "") else None))
+        except (KeyError, TypeError, ValueError, OverflowError):
             raise InputError("needs image (or frame), encoder and optional t_s", source=str(path),
                              row=i, field="encoder") from None
         enc, t = out[-1][1], out[-1][2]

@@ -13,10 +13,11 @@ log = logging.getLogger(__name__)
 
 def parse_heights(text: str) -> tuple:
     """Gauge heights (mm) from ``"0,50,100,150"``: finite, ≥ 0, at least one."""
+    from calib.number_text import parse_float
     out = []
     for part in str(text).split(","):
         try:
-            v = float(part)
+            v = parse_float(part)
         except ValueError:
             raise InputError(f"not a number: {part.strip()!r}", field="--heights") from None
         if not math.isfinite(v) or v < 0:

@@ -1,0 +1,41 @@
+"""The number grammar of sortcal's text fields: CSV cells and number lists on the command line
+(docs/spec.md §3, "Numbers in text").
+
+ASCII only: an optional sign, digits with an optional decimal point (``5``, ``5.``, ``.5``,
+``5.25``), an optional exponent (``1e-3``), or ``nan`` / ``inf`` / ``infinity`` in any case (the
+reader then says whether it takes them). Python's ``float`` accepts more, and each of its extras
+is a typo in a file: ``1_05`` would read as 105, ``١٠`` (Arabic-Indic digits) as 10, ``0x10`` is
+not a float anyway. Surrounding blanks are ignored.
+"""
+from __future__ import annotations
+
+import re
+
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_WORD = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
+_INTEGER = re.compile(r"[+-]?[0-9]+")
+_BLANKS = " \t\r\n"
+MAX_INTEGER_DIGITS = 30       # far past 64 bits, far below Python's 4,300-digit limit
+
+
+def parse_float(text: str) -> float:
+    """The float a text field holds; ValueError when it is not in the grammar."""
+    body = text.strip(_BLANKS)
+    if _DECIMAL.fullmatch(body) or _WORD.fullmatch(body):
+        return float(body)
+    raise ValueError(f"not a number: {text!r}")
+
+
+def parse_int(text: str) -> int:
+    """The integer a text field holds: digits (exactly; OverflowError past
+    :data:`MAX_INTEGER_DIGITS`), or a decimal of the grammar
+    whose value is a whole number (``1e3``, ``12.0``: other programs write counts so)."""
+    body = text.strip(_BLANKS)
+    if _INTEGER.fullmatch(body):
+        if len(body.lstrip("+-")) > MAX_INTEGER_DIGITS:
+            raise OverflowError(f"{len(body)} digits: beyond any counter")
+        return int(body)
+    value = parse_float(body)
+    if value != value or value in (float("inf"), float("-inf")) or not value.is_integer():
+        raise ValueError(f"not an integer: {text!r}")
+    return int(value)

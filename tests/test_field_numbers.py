@@ -1,0 +1,157 @@
+"""The number grammar of text fields (docs/spec.md §3, "Numbers in text"): every CSV reader and
+the number lists of the command line refuse what only Python reads as a number — "1_05" (read
+as 105), Unicode digits — naming the file, row and column; what other programs write (a sign,
+".5", "5.", an exponent, blanks, quotes, a BOM) is read (field robustness, round 6)."""
+import csv
+import io
+import json
+
+import pytest
+
+from calib.cli import main
+from calib.number_text import parse_float, parse_int
+from tests.helpers import session_doc
+
+TYPOS = ["1_0", "１０", "١٠", "٣", "1_000.5", "0x10", "1 0", "--1", "1e", "e3", "."]
+
+
+@pytest.mark.parametrize("text", TYPOS)
+def test_the_grammar_refuses_python_only_numbers(text):
+    with pytest.raises(ValueError):
+        parse_float(text)
+    with pytest.raises(ValueError):
+        parse_int(text)
+
+
+@pytest.mark.parametrize("text, value", [("+5", 5.0), (".5", 0.5), ("5.", 5.0), ("1e1", 10.0),
+                                         (" 5 ", 5.0), ("-0", 0.0), ("1E-3", 1e-3)])
+def test_the_grammar_reads_what_other_programs_write(text, value):
+    assert parse_float(text) == value
+
+
+def test_integers_are_exact_and_whole_decimals_are_read():
+    assert parse_int("804363852") == 804363852 and parse_int("12.0") == 12
+    assert parse_int(str(2 ** 62 + 1)) == 2 ** 62 + 1
+    with pytest.raises(ValueError):
+        parse_int("12.5")
+    with pytest.raises(OverflowError):
+        parse_int("9" * 40)
+
+
+def _csv_session(tmp_path, height_text):
+    """The small session as a CSV directory, target T000's height written as ``height_text``."""
+    doc = session_doc()
+    d = tmp_path / "csvs"
+    d.mkdir()
+    (d / "session.json").write_text(json.dumps({k: v for k, v in doc.items()
+                                                if k != "observations"}))
+    for kind, name, cols in (("touch", "touches.csv", "target,encoder,height,j1,j2,j3,x,y,z"),
+                             ("sight", "sightings.csv", "target,encoder,height,u,v")):
+        lines = [cols]
+        for o in doc["observations"]:
+            if o["type"] != kind:
+                continue
+            h = height_text if o["target"] == "T000" else repr(o.get("height", 0.0))
+            values = o["joints_deg"] + o["tcp"] if kind == "touch" else o["pixel"]
+            lines.append(",".join([o["target"], str(o["encoder"]), h, *map(repr, values)]))
+        (d / name).write_text("\n".join(lines) + "\n")
+    return d
+
+
+@pytest.mark.parametrize("text", ["1_0", "１０", "٣"])
+def test_session_csv_refuses_a_python_only_number(tmp_path, capsys, text):
+    """Before: "1_0" read as 10 mm, "١٠" as 10 mm, and `check` said valid."""
+    d = _csv_session(tmp_path, text)
+    assert main(["check", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert "touches.csv" in err and "row " in err and "field 'height'" in err
+
+
+@pytest.mark.parametrize("text", ["+50", "50.", "5e1", " 50 "])
+def test_session_csv_reads_other_programs_numbers(tmp_path, capsys, text):
+    assert main(["check", str(_csv_session(tmp_path, text))]) == 0
+
+
+def _predict_input(tmp_path, u_text):
+    from tests.helpers import small_cell
+    cell = small_cell()
+    cal = tmp_path / "cal.json"
+    s = tmp_path / "s.json"
+    s.write_text(json.dumps(cell.session))
+    assert main(["calibrate", str(s), "-o", str(cal), "--method", "paper-lsq", "--quiet"]) == 0
+    dicts = cell.sightings_rows("pixel")
+    rows = [list(dicts[0])] + [[str(r[c]) for c in dicts[0]] for r in dicts]
+    rows[1][rows[0].index("u")] = u_text
+    path = tmp_path / "in.csv"
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    return cal, path
+
+
+def test_predict_refuses_a_python_only_number(tmp_path, capsys):
+    cal, path = _predict_input(tmp_path, "1_000")
+    out = tmp_path / "out.csv"
+    assert main(["predict", str(cal), str(path), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "in.csv, row 1, field 'u'" in err and not out.exists()
+
+
+@pytest.fixture(scope="module")
+def line(tmp_path_factory):
+    d = tmp_path_factory.mktemp("line") / "line"
+    assert main(["simulate-stream", "-o", str(d), "--lumps", "8"]) == 0
+    return d
+
+
+def _stream_with(line, tmp_path, column, text):
+    rows = list(csv.reader(io.StringIO((line / "stream.csv").read_text())))
+    k = next(i for i, r in enumerate(rows[1:], start=1) if r[rows[0].index("u")] != "")
+    rows[k][rows[0].index(column)] = text
+    path = tmp_path / "bad.csv"
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    return path, k
+
+
+@pytest.mark.parametrize("column, text", [("u", "1_000"), ("height", "٣"), ("encoder", "１２"),
+                                          ("frame", "1_0")])
+def test_replay_refuses_a_python_only_number(line, tmp_path, capsys, column, text):
+    path, k = _stream_with(line, tmp_path, column, text)
+    out = tmp_path / "t.csv"
+    assert main(["replay", str(line / "calibration.json"), str(path), "-o", str(out)]) == 2
+    assert f"bad.csv, row {k}, field '{column}'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_commission_heights_refuse_a_python_only_number(tmp_path, capsys):
+    assert main(["commission", "next", str(tmp_path / "s.json"), "--heights", "0,1_50"]) == 2
+    assert "field '--heights'" in capsys.readouterr().err
+
+
+def test_belt_table_refuses_unicode_digits(line, tmp_path, capsys):
+    from calib.errors import InputError
+    from runtime.options import check_belt_csv
+    rows = (line / "belt.csv").read_text().splitlines()
+    head, first = rows[0].split(","), rows[1].split(",")
+    first[head.index("encoder")] = "١٢٣"
+    path = tmp_path / "belt.csv"
+    path.write_text("\n".join([rows[0], ",".join(first), *rows[2:]]) + "\n")
+    with pytest.raises(InputError, match="row 1, field 'encoder'"):
+        check_belt_csv(str(path))
+
+
+@pytest.mark.parametrize("form", ["bom", "quoted", "crlf"])
+def test_replay_reads_a_stream_other_programs_wrote(line, tmp_path, capsys, form):
+    """Before: a stream saved by Excel (BOM) or with every field quoted was 'missing
+    column(s) frame' (exit 2); now the same targets as the plain file."""
+    text = (line / "stream.csv").read_text()
+    rows = list(csv.reader(io.StringIO(text)))
+    path = tmp_path / f"{form}.csv"
+    if form == "bom":
+        path.write_text(text, encoding="utf-8-sig")
+    elif form == "quoted":
+        path.write_text("\n".join(",".join(f'"{c}"' for c in r) for r in rows) + "\n")
+    else:
+        path.write_bytes(text.replace("\n", "\r\n").encode())
+    cal = str(line / "calibration.json")
+    assert main(["replay", cal, str(line / "stream.csv"), "-o", str(tmp_path / "a.csv")]) == 0
+    assert main(["replay", cal, str(path), "-o", str(tmp_path / "b.csv")]) == 0
+    assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
