@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -69,18 +70,12 @@ def read_stream(path) -> dict:
     """Parse a STREAM CSV. Returns dict with per-frame ``frame``, ``encoder`` (F,), ``starts``
     (F+1,) row offsets into the detection columns ``u, v, radius_px, height`` (float),
     ``cls`` (int codes, −1 empty), ``class_names``, and any ``truth_id`` column."""
+    from calib.session import decode_csv, read_bytes
     source = str(path)
-    try:
-        with open(path, encoding="utf-8", newline="") as fh:
-            text = fh.read()
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=source) from None
-    except UnicodeDecodeError:
-        raise InputError("not a UTF-8 text file", source=source) from None
-    lines = text.splitlines()
-    if not lines:
+    table = decode_csv(read_bytes(Path(path)), source)     # BOM, quotes, CRLF as any CSV
+    if not table:
         raise InputError("empty file (a header is required)", source=source)
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip() for h in table[0]]
     missing = [c for c in STREAM_COLUMNS if c not in header]
     if missing:
         raise InputError(f"missing column(s) {', '.join(missing)}", source=source,
@@ -88,10 +83,9 @@ def read_stream(path) -> dict:
     col = {name: header.index(name) for name in header}
     ncol = len(header)
     rows = []
-    for i, line in enumerate(lines[1:], start=1):
-        if not line.strip():
+    for i, parts in enumerate(table[1:], start=1):
+        if not any(p.strip() for p in parts):
             continue
-        parts = line.split(",")
         if len(parts) != ncol:
             raise InputError(f"expected {ncol} fields, got {len(parts)}", source=source, row=i)
         rows.append((i, parts))
