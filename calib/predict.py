@@ -21,7 +21,8 @@ from calib.atomic import write_text_atomic
 from calib.calfile import Calibration
 from calib.errors import InputError
 from calib.number_text import parse_float, parse_int
-from calib.session import decode_csv, encoder_range, lens_region_text, read_bytes, short_repr
+from calib.session import (decode_csv, encoder_range, height_reason, lens_region_text,
+                           max_height_mm, read_bytes, short_repr)
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
 
@@ -150,6 +151,11 @@ def check_rows(cal: Calibration, rows: SightingRows) -> None:
             raise InputError(f"reading {int(e[i])} outside the calibration's {cal.encoder_bits}-bit "
                              f"{where} counter range [{lo}, {hi})", source=rows.source,
                              row=int(rows.row[i]), field=col)
+    tall = rows.height_mm > max_height_mm(cal.nominal)
+    if np.any(tall):
+        i = int(np.argmax(tall))
+        raise InputError(height_reason(float(rows.height_mm[i]), cal.nominal), source=rows.source,
+                         row=int(rows.row[i]), field="height")
     px = rows.is_pixel
     if np.any(px) and cal.camera is not None:
         bad = px & ~cal.camera.in_valid_region(np.where(px[:, None], rows.pixel, 0.0))

@@ -39,6 +39,25 @@ PLAUSIBLE_ARM_MM = (10.0, 10000.0)   # a Delta's arms and radii, in millimetres
 MIN_SIGHTING_RANGE_MM = 10.0    # a camera_xyz point nearer the lens than this is not a sighting
 SAME_TARGET_TOLERANCE_MM = 60.0   # touches of one id off its belt line by more: not one mark
 MAX_REFERENCE_TOUCHES = 50       # candidate reference touches per target id (cost n × 50)
+def max_height_mm(nominal: DeltaGeometry) -> float:
+    """The tallest height a target or lump can have: the nominal arms' reach (upper arm +
+    forearm). The belt lies within the robot's reach below its base, so a point higher above
+    the belt than the arms are long would stand above the base (a typo, or a file in µm)."""
+    return float(np.max(np.asarray(nominal.upper_arm) + np.asarray(nominal.forearm)))
+
+
+def height_reason(height: float, nominal: DeltaGeometry) -> str | None:
+    """Why ``height`` (mm) is not a height above a belt this robot works on; None if it is."""
+    if height < 0:
+        return f"height above the belt must be >= 0 mm, got {height}"
+    top = max_height_mm(nominal)
+    if height > top:
+        return (f"{height:g} mm is taller than the robot's arms reach (upper arm + forearm = "
+                f"{top:g} mm): no target or lump stands so high above the belt (a typo, or a "
+                "file not in millimetres?)")
+    return None
+
+
 NOMINAL_FIELDS = ("base_radius", "platform_radius", "upper_arm", "forearm", "azimuth_deg", "tool")
 
 
@@ -434,8 +453,9 @@ class _Builder:
             raise where.error("encoder", f"reading {encoder} outside the {self.bits}-bit "
                                          f"{'signed' if self.signed else 'unsigned'} range")
         height = where.number(obs.get("height", 0.0), "height")
-        if height < 0:
-            raise where.error("height", f"height above the belt must be >= 0 mm, got {height}")
+        reason = height_reason(height, self.nominal)
+        if reason:
+            raise where.error("height", reason)
         if target not in self.target_of:
             self.target_of[target] = len(self.target_ids)
             self.target_ids.append(target)

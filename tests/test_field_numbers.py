@@ -155,3 +155,41 @@ def test_replay_reads_a_stream_other_programs_wrote(line, tmp_path, capsys, form
     assert main(["replay", cal, str(line / "stream.csv"), "-o", str(tmp_path / "a.csv")]) == 0
     assert main(["replay", cal, str(path), "-o", str(tmp_path / "b.csv")]) == 0
     assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+
+
+# --- plausible heights (docs/spec.md §3) --------------------------------------------------------
+
+@pytest.mark.parametrize("height", [1e8, 1351.0, 5e3])
+def test_session_refuses_a_height_above_the_robots_reach(tmp_path, capsys, height):
+    """Before: a height of 1e8 mm was valid for `check`; `calibrate` then exited 3 with a
+    dozen reasons (camera looking away, outliers, 'check the encoder's bits')."""
+    doc = session_doc()
+    target = doc["observations"][0]["target"]
+    for o in doc["observations"]:
+        if o["target"] == target:
+            o["height"] = height
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "s.json, observation 0, field 'height'" in err and "1350 mm" in err
+
+
+def test_session_takes_a_tall_gauge_block_within_reach(tmp_path, capsys):
+    doc = session_doc()
+    sights = [o for o in doc["observations"] if o["type"] == "sight"]
+    sights[0]["target"], sights[0]["height"] = "TALL", 1300.0
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["check", str(path)]) == 0
+
+
+def test_predict_refuses_a_height_above_the_robots_reach(tmp_path, capsys):
+    """Before: a row at 1e7 mm came out as an unreachable target, exit 0."""
+    cal, path = _predict_input(tmp_path, "1000")
+    rows = [r.split(",") for r in path.read_text().splitlines()]
+    rows[1][rows[0].index("u")] = "1000"
+    rows[2][rows[0].index("height")] = "1e7"
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    assert main(["predict", str(cal), str(path)]) == 2
+    assert "in.csv, row 2, field 'height'" in capsys.readouterr().err
