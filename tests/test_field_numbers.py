@@ -193,3 +193,32 @@ def test_predict_refuses_a_height_above_the_robots_reach(tmp_path, capsys):
     path.write_text("\n".join(",".join(r) for r in rows) + "\n")
     assert main(["predict", str(cal), str(path)]) == 2
     assert "in.csv, row 2, field 'height'" in capsys.readouterr().err
+
+
+# --- a camera flagged by `sortcal intrinsics` -----------------------------------------------------
+
+def test_intrinsics_exit_3_file_says_it_is_not_trusted(tmp_path, capsys):
+    """Before: the file of an exit 3 looked like any other camera file (only a `warnings`
+    list nobody reads); now `trusted: false` and a line saying so on stderr."""
+    from pathlib import Path
+    photos = sorted(str(p) for p in (Path(__file__).parent / "data" / "charuco").glob("img_0*.jpg"))
+    out = tmp_path / "camera.json"
+    assert main(["intrinsics", *photos, "--board", "charuco", "--squares", "5", "7",
+                 "--square-mm", "40", "--marker-mm", "20", "--dictionary", "DICT_6X6_250",
+                 "-o", str(out)]) == 3
+    cam = json.loads(out.read_text())["camera"]
+    assert cam["trusted"] is False and cam["warnings"]
+    assert "trusted: false" in capsys.readouterr().err
+
+
+def test_check_and_calibrate_repeat_a_flagged_cameras_warnings(tmp_path, capsys):
+    """Before: a session holding that camera calibrated without a word about it."""
+    doc = session_doc()
+    doc["camera"].update(trusted=False, warnings=["too few views: 4 < 8"])
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["check", str(path)]) == 0
+    assert "flagged by sortcal intrinsics" in capsys.readouterr().err
+    assert main(["calibrate", str(path), "-o", str(tmp_path / "c.json"), "--quiet",
+                 "--method", "paper-lsq"]) == 0
+    assert "too few views: 4 < 8" in capsys.readouterr().err

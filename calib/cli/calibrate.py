@@ -52,10 +52,25 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run_predict)
 
 
+def warn_flagged_camera(session) -> None:
+    """A camera pasted from a ``sortcal intrinsics`` file that exited 3 (``trusted: false``,
+    ``warnings``) is used, but never silently: its reasons go to stderr (docs/spec.md §13)."""
+    camera = session.raw.get("camera") if isinstance(session.raw, dict) else None
+    if not isinstance(camera, dict):
+        return
+    reasons = camera.get("warnings")
+    reasons = [str(r) for r in reasons] if isinstance(reasons, list) else []
+    if camera.get("trusted") is False or reasons:
+        print("warning: the session's camera was flagged by sortcal intrinsics (exit 3): "
+              + ("; ".join(reasons) or "trusted: false")
+              + " — check the intrinsics before trusting what the camera sees", file=sys.stderr)
+
+
 def run_check(args) -> int:
     from calib.session import load_session
 
     s = load_session(args.session)
+    warn_flagged_camera(s)
     counts = s.counts()
     print(f"session {args.session}: valid sortcal-session/1")
     print(f"  targets            {counts['targets']}")
@@ -92,6 +107,7 @@ def _calibrate(args) -> int:
     from calib.session import load_session
 
     session = load_session(args.session)
+    warn_flagged_camera(session)
     if args.method in ("paper", "paper-lsq", "traditional"):
         from calib.paper import calibrate_paper
         cal = calibrate_paper(session, args.method)

@@ -6,8 +6,9 @@ leave-one-view-out error, jackknife-scaled covariance, trust checks, coverage pl
 ``{"camera": {...}}`` (docs/spec.md §13). Images may be grey, colour, 16-bit or float; ChArUco
 and chessboard corners are refined by point symmetry. Exit status: 0 usable; 2 unusable input
 (unreadable image, board not found in 3 distinct views); 3 written but not to be trusted (the
-reasons are printed and stored under ``camera.warnings``; ``camera.usable_downstream`` says
-whether calibrate and predict accept the lens at all).
+reasons are printed and stored under ``camera.warnings``, with ``camera.trusted`` false: `check`
+and `calibrate` repeat them as warnings for a session holding that camera;
+``camera.usable_downstream`` says whether calibrate and predict accept the lens at all).
 """
 from __future__ import annotations
 
@@ -158,6 +159,7 @@ def run(args) -> int:
         print(f"sortcal intrinsics: not converged: {exc}", file=sys.stderr)
         return 3
     block = report.camera_block()
+    block["trusted"] = not block["warnings"]     # what exit 3 says, in the file (spec §13)
     out = Path(args.output)
     plot = out.with_suffix(".coverage.png")
     block["coverage_plot"] = plot.name
@@ -166,4 +168,9 @@ def run(args) -> int:
     os.replace(tmp, plot)
     write_json_atomic(out, {"camera": block})
     print(json.dumps(block) if args.json else summary(block), flush=True)
-    return 3 if block["warnings"] else 0
+    if block["warnings"]:
+        print(f"sortcal intrinsics: not to be trusted: {out} is written flagged (trusted: false, "
+              "its warnings): check and calibrate repeat them for a session with this camera "
+              "(exit 3)", file=sys.stderr)
+        return 3
+    return 0
