@@ -27,6 +27,14 @@ def single_threaded_blas() -> None:
         log.debug("numpy already loaded: BLAS thread count of this process unchanged")
 
 
+def quiet_dask_logs() -> None:
+    """dask.distributed's INFO lines (scheduler and nanny start, every worker registered and
+    closed: ~30 per run) are not for a user, who sees the progress bar: its warnings and errors
+    only. Set after importing distributed, whose import sets its loggers' levels."""
+    import distributed  # noqa: F401
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+
+
 def _command(sub, name: str, func, **texts):
     """A subcommand parser that runs ``func(args) -> exit status``."""
     p = sub.add_parser(name, **texts)
@@ -161,6 +169,7 @@ def run_montecarlo(args) -> int:
     from studies.montecarlo.store import read_results
     from studies.montecarlo.tables import format_headline, headline_table
 
+    quiet_dask_logs()
     conditions = parse_conditions(args.conditions)
     methods = parse_methods(args.methods)
     if not args.scheduler and args.workers < 1:
@@ -217,6 +226,7 @@ def run_crb(args) -> int:
     cfg = cell_config(cond[0], args.cell_seed)
     client = cluster = None
     if args.scheduler or args.workers > 0:
+        quiet_dask_logs()
         client, cluster = start_client(args.workers, args.scheduler)
     try:
         result = run_crb_study(cfg, args.draws, client=client, progress=not args.no_progress)

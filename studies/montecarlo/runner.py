@@ -41,7 +41,8 @@ def start_client(workers: int = 2, scheduler: str | None = None):
         return client, None
     cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
                            env=dict(WORKER_ENV), dashboard_address=None,
-                           silence_logs=logging.ERROR)
+                           silence_logs=logging.ERROR,   # the scheduler's HTTP server: any free
+                           scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})   # port, not 8787
     return Client(cluster), cluster
 
 
