@@ -104,6 +104,9 @@ EXTRA_OF_MODULE = {"casadi": "calib", "pinocchio": "calib", "emcee": "calib", "m
                    "cryptography": "link", "flask": "web", "scipy": "core (reinstall sortcal)"}
 
 
+EXIT_INTERRUPTED = 130     # the shell's status for a command ended by SIGINT (128 + 2)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -116,6 +119,10 @@ def main(argv: list[str] | None = None) -> int:
         return status
     except BrokenPipeError:
         return _quiet_broken_pipe()
+    except KeyboardInterrupt:              # Ctrl-C: outputs are atomic, none is half-written
+        print(f"\nsortcal {args.command}: interrupted: no output file was changed by the "
+              "unfinished step (exit 130)", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
         return 2

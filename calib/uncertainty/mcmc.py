@@ -34,6 +34,7 @@ step) broadcast over walkers × observations.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -321,6 +322,25 @@ class MCMCRun:
                 "seconds": round(self.seconds, 2)}
 
 
+@contextlib.contextmanager
+def _interrupt_between_chunks():
+    """Ctrl-C during ``run_mcmc`` is raised after the chunk: raised inside the log-probability,
+    emcee prints its own traceback and the walkers' parameters before passing it on."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    hit = []
+    previous = signal.signal(signal.SIGINT, lambda *_: hit.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+    if hit:
+        raise KeyboardInterrupt
+
+
 def sample(log_prob, ndim: int, n_walkers: int | None = None, min_tau_multiple: float = 50.0,
            max_steps: int = 20000, max_seconds: float = 40.0, check_every: int = 200,
            seed: int = 0, progress: bool = True, start: np.ndarray | None = None,
@@ -363,7 +383,8 @@ def sample(log_prob, ndim: int, n_walkers: int | None = None, min_tau_multiple: 
     tau_prev, tau = None, np.full(ndim, np.inf)
     reasons, converged = [], False
     while True:
-        state = sampler.run_mcmc(state, check_every, progress=False)
+        with _interrupt_between_chunks():
+            state = sampler.run_mcmc(state, check_every, progress=False)
         n = sampler.iteration
         if bar is not None:
             bar.update(check_every)

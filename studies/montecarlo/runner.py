@@ -6,6 +6,7 @@ Workers start with single-threaded BLAS (:data:`WORKER_ENV`; NOTES-api: 2 BLAS t
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
@@ -39,11 +40,28 @@ def start_client(workers: int = 2, scheduler: str | None = None):
     if scheduler:
         client = Client(scheduler)
         return client, None
-    cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                           env=dict(WORKER_ENV), dashboard_address=None,
-                           silence_logs=logging.ERROR,   # the scheduler's HTTP server: any free
-                           scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})   # port, not 8787
+    with _workers_ignore_ctrl_c():
+        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                               env=dict(WORKER_ENV), dashboard_address=None,
+                               silence_logs=logging.ERROR,   # the scheduler's HTTP server: any
+                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})  # free port
     return Client(cluster), cluster
+
+
+@contextlib.contextmanager
+def _workers_ignore_ctrl_c():
+    """Worker processes started in here ignore SIGINT (inherited): Ctrl-C reaches the whole
+    process group, and each worker printed a traceback; the study closes them itself."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
 
 
 def warmup() -> float:
