@@ -45,43 +45,63 @@ def check_positive(value, option: str, highest: float = math.inf) -> None:
                          field=option)
 
 
-def check_belt_csv(path: str) -> None:
+def check_belt_csv(path: str, bits: int | None = None, signed: bool = False) -> tuple[list, list]:
     """``belt.csv`` of ``simulate-stream``: header with ``t_s`` and ``encoder``, two or more
-    rows, ``t_s`` finite and increasing, ``encoder`` an integer reading."""
-    from calib.number_text import parse_float
-    from calib.session import decode_csv, read_bytes
+    rows, ``t_s`` finite and increasing, ``encoder`` an integer reading (inside the ``bits``-bit
+    counter when given). Returns the (t_s, encoder) columns: what the controller then uses, so
+    that a file this check passes is the file it reads (BOM, quotes, extra columns)."""
+    from calib.session import decode_csv, encoder_range, read_bytes
     rows = decode_csv(read_bytes(Path(path)), path)
     header = [h.strip() for h in rows[0]] if rows else []
     for name in ("t_s", "encoder"):
         if name not in header:
             raise InputError(f"no {name!r} column (a belt table: t_s, travel_mm, encoder)",
                              source=path, field=name)
-    col = {n: header.index(n) for n in ("t_s", "encoder")}
-    last = -math.inf
-    data = [r for r in rows[1:] if any(f.strip() for f in r)]
-    for row, fields in enumerate(data, start=1):
+    col = {n: header.index(n) for n in ("t_s", "encoder", "travel_mm") if n in header}
+    lo, hi = encoder_range(bits, signed) if bits else (-(1 << 63), 1 << 63)
+    times, readings = [], []
+    for row, fields in enumerate(rows[1:], start=1):
+        if not any(f.strip() for f in fields):
+            continue
         cells = {n: fields[i].strip() if i < len(fields) else "" for n, i in col.items()}
-        try:
-            t = parse_float(cells["t_s"])
-        except ValueError:
-            raise InputError(f"expected a number, got {cells['t_s']!r}", source=path, row=row,
-                             field="t_s") from None
-        if not math.isfinite(t) or t <= last:
-            raise InputError(f"{cells['t_s']!r}: times must be finite and increasing",
-                             source=path, row=row, field="t_s")
-        last = t
-        if "travel_mm" in header:
-            i = header.index("travel_mm")
-            travel = fields[i].strip() if i < len(fields) else ""
-            try:
-                ok = math.isfinite(parse_float(travel))
-            except ValueError:
-                ok = False
-            if not ok:
-                raise InputError(f"expected a finite number, got {travel!r}", source=path,
-                                 row=row, field="travel_mm")
-        if not (_INTEGER.fullmatch(cells["encoder"]) and len(cells["encoder"]) <= 20):
-            raise InputError(f"expected an integer reading, got {cells['encoder']!r}",
-                             source=path, row=row, field="encoder")
-    if len(data) < 2:
+        times.append(_belt_time(cells["t_s"], times[-1] if times else -math.inf, path, row))
+        if "travel_mm" in cells:
+            _belt_travel(cells["travel_mm"], path, row)
+        readings.append(_belt_reading(cells["encoder"], lo, hi, path, row))
+    if len(times) < 2:
         raise InputError("the belt needs two or more rows", source=path)
+    return times, readings
+
+
+def _belt_time(text: str, last: float, path: str, row: int) -> float:
+    from calib.number_text import parse_float
+    try:
+        t = parse_float(text)
+    except ValueError:
+        raise InputError(f"expected a number, got {text!r}", source=path, row=row,
+                         field="t_s") from None
+    if not math.isfinite(t) or t <= last:
+        raise InputError(f"{text!r}: times must be finite and increasing", source=path, row=row,
+                         field="t_s")
+    return t
+
+
+def _belt_travel(text: str, path: str, row: int) -> None:
+    from calib.number_text import parse_float
+    try:
+        ok = math.isfinite(parse_float(text))
+    except ValueError:
+        ok = False
+    if not ok:
+        raise InputError(f"expected a finite number, got {text!r}", source=path, row=row,
+                         field="travel_mm")
+
+
+def _belt_reading(text: str, lo: int, hi: int, path: str, row: int) -> int:
+    if not (_INTEGER.fullmatch(text) and len(text) <= 20):
+        raise InputError(f"expected an integer reading, got {text!r}", source=path, row=row,
+                         field="encoder")
+    if not lo <= int(text) < hi:
+        raise InputError(f"reading {text} outside the counter's range [{lo}, {hi})", source=path,
+                         row=row, field="encoder")
+    return int(text)

@@ -222,3 +222,46 @@ def test_check_and_calibrate_repeat_a_flagged_cameras_warnings(tmp_path, capsys)
     assert main(["calibrate", str(path), "-o", str(tmp_path / "c.json"), "--quiet",
                  "--method", "paper-lsq"]) == 0
     assert "too few views: 4 < 8" in capsys.readouterr().err
+
+
+@pytest.fixture
+def belt_argv(line):
+    return ["controller-sim", "--listen", "tcp://127.0.0.1:0", "--cell",
+            str(line / "calibration.json"), "--belt"]
+
+
+def test_controller_sim_refuses_a_belt_reading_the_counter_cannot_give(line, tmp_path, capsys,
+                                                                      belt_argv, no_serving):
+    """Before: a 20-digit reading passed the check, genfromtxt made a float of it and the
+    controller served on a garbage encoder (exit 0)."""
+    rows = (line / "belt.csv").read_text().splitlines()
+    head, first = rows[0].split(","), rows[1].split(",")
+    first[head.index("encoder")] = "9" * 20
+    path = tmp_path / "belt.csv"
+    path.write_text("\n".join([rows[0], ",".join(first), *rows[2:]]) + "\n")
+    assert main([*belt_argv, str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "belt.csv, row 1, field 'encoder'" in err and "counter's range" in err
+
+
+@pytest.fixture
+def no_serving(monkeypatch):
+    """controller-sim builds its controller and returns at once (the controller in ``got``)."""
+    import studies.controller_sim as sim
+    got = {}
+    monkeypatch.setattr(sim, "serve", lambda controller, *a, **k: got.setdefault("c", controller)
+                        and {"picks": 0, "picked": 0, "missed": 0, "expired": 0,
+                             "duplicate_picks": 0})
+    return got
+
+
+def test_controller_sim_reads_the_belt_file_its_check_passed(line, tmp_path, belt_argv,
+                                                             no_serving):
+    """Before: a belt.csv with a BOM passed the check, then genfromtxt's reader refused it
+    ('no field of name t_s'); now the checked columns are the ones the controller uses."""
+    import studies.controller_sim as sim
+    got = no_serving
+    path = tmp_path / "belt.csv"
+    path.write_text((line / "belt.csv").read_text(), encoding="utf-8-sig")
+    assert main([*belt_argv, str(path)]) == 0
+    assert isinstance(got["c"].encoder, sim.BeltEncoder)

@@ -81,10 +81,11 @@ def run(args) -> int:
     cell = load_cell(args.cell)
     belt = None
     if args.belt:
+        import numpy as np
+
         from runtime.options import check_belt_csv
-        from studies.controller_sim import read_belt
-        check_belt_csv(args.belt)
-        belt = read_belt(args.belt)
+        t_s, raw = check_belt_csv(args.belt, int(cell.encoder_bits), bool(cell.encoder_signed))
+        belt = np.array(t_s, float), np.array(raw, np.int64)
     controller = Controller(cell, faults, tolerance_mm=args.tolerance_mm, belt=belt)
     summary = serve(controller, args.listen, pki_dir=args.pki,
                     on_listening=lambda url: print(f"listening on {url}", flush=True))
