@@ -235,7 +235,10 @@ def _numbers(d: dict, key: str, shape: tuple[int, ...], label: str | None = None
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in flat):
         bad = next(v for v in flat if not isinstance(v, (int, float)) or isinstance(v, bool))
         raise ValueError(f"field {label!r}: expected numbers, got {_short(bad)}")
-    out = raw.astype(float)
+    try:
+        out = raw.astype(float)
+    except OverflowError:              # an integer past the float range (10**400)
+        raise ValueError(f"field {label!r}: a number beyond the float range") from None
     if not np.all(np.isfinite(out)):
         raise ValueError(f"field {label!r}: not finite")
     return out
