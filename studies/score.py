@@ -6,26 +6,53 @@ For each held-out id the real robot, driven by a nominal-model controller to ``c
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from calib.errors import InputError
-from kinematics.delta import DeltaGeometry
 from studies.evaluate import summarize
+
+
+def read_truth(path: Path) -> tuple:
+    """(true robot, nominal robot, {id: target_robot (3,)}) of a ``sortcal-truth/1`` file; every
+    field checked as the session reader checks it (InputError naming the file and field)."""
+    from calib.session import _Where, parse_geometry, parse_json_bytes, read_bytes
+    doc = parse_json_bytes(read_bytes(path), str(path))
+    where = _Where(str(path))
+    if not isinstance(doc, dict) or not isinstance(doc.get("robot"), dict):
+        raise where.error("robot", "not a sortcal truth file (no robot block)")
+    true_robot = parse_geometry(doc["robot"].get("true"), where, "robot.true")
+    nominal = parse_geometry(doc["robot"].get("nominal"), where, "robot.nominal")
+    entries = doc.get("validation")
+    if not isinstance(entries, list):
+        raise where.error("validation", "missing or not a list")
+    targets = {}
+    for i, v in enumerate(entries):
+        key = f"validation[{i}]"
+        if not isinstance(v, dict) or not isinstance(v.get("id"), str):
+            raise where.error(f"{key}.id", "expected an object with an id string")
+        targets[v["id"]] = np.array(where.vector(v.get("target_robot"), 3, f"{key}.target_robot"))
+    return true_robot, nominal, targets
+
+
+def _cell(row: dict, col: str, path, number: int, optional: bool = False) -> float:
+    """A number of the predictions table (empty: NaN, a row without a command)."""
+    from calib.number_text import parse_float
+    if col not in row and not optional:
+        raise InputError("missing column", source=str(path), row=number, field=col)
+    text = (row.get(col) or "").strip()
+    try:
+        return parse_float(text) if text else math.nan
+    except ValueError:
+        raise InputError(f"expected a number, got {text[:40]!r}", source=str(path), row=number,
+                         field=col) from None
 
 
 def score(truth_path, predictions_path) -> dict:
     truth_path, predictions_path = Path(truth_path), Path(predictions_path)
-    try:
-        truth = json.loads(truth_path.read_text())
-        true_robot = DeltaGeometry.from_dict(truth["robot"]["true"])
-        nominal = DeltaGeometry.from_dict(truth["robot"]["nominal"])
-        targets = {v["id"]: np.array(v["target_robot"]) for v in truth["validation"]}
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"not a sortcal truth file: {exc}", source=str(truth_path)) from None
+    true_robot, nominal, targets = read_truth(truth_path)
     from calib.session import decode_csv, read_bytes    # UTF-8 (BOM allowed), errors named
     table = decode_csv(read_bytes(predictions_path), str(predictions_path))
     header = [h.strip() for h in table[0]] if table else []
@@ -35,11 +62,8 @@ def score(truth_path, predictions_path) -> dict:
         if row.get("id") not in targets:
             raise InputError(f"id {row.get('id')!r} is not a held-out target of the truth file",
                              source=str(predictions_path), row=number, field="id")
-        try:
-            cmd = [float(row[c]) if row[c] != "" else math.nan for c in ("cmd_x", "cmd_y", "cmd_z")]
-            u = float(row["u95_mm"]) if row.get("u95_mm") else math.nan
-        except (KeyError, ValueError) as exc:
-            raise InputError(f"bad value: {exc}", source=str(predictions_path), row=number) from None
+        cmd = [_cell(row, c, predictions_path, number) for c in ("cmd_x", "cmd_y", "cmd_z")]
+        u = _cell(row, "u95_mm", predictions_path, number, optional=True)
         ids.append(row["id"])
         cmds.append(cmd)
         u95.append(u)

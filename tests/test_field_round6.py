@@ -61,3 +61,72 @@ def test_study_workers_ignore_ctrl_c():
     with _workers_ignore_ctrl_c():
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+# --- study score: the truth file and the predictions (found by tests/test_fuzz_readers.py) ------
+
+@pytest.fixture(scope="module")
+def scored_cell(tmp_path_factory):
+    from calib.cli import main
+    d = tmp_path_factory.mktemp("score")
+    assert main(["simulate", "-o", str(d / "c"), "--targets", "8", "--validation", "10"]) == 0
+    assert main(["calibrate", str(d / "c" / "session.json"), "-o", str(d / "cal.json"),
+                 "--method", "paper-lsq", "--quiet"]) == 0
+    assert main(["predict", str(d / "cal.json"), str(d / "c" / "sightings.csv"), "-o",
+                 str(d / "p.csv")]) == 0
+    return d
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda t: t["validation"][0].update(target_robot=[1, "x", 3]),
+     "validation[0].target_robot[1]"),
+    (lambda t: t["validation"][1].update(target_robot=[1, 2]), "validation[1].target_robot"),
+    (lambda t: t["validation"].__setitem__(0, 7), "validation[0].id"),
+    (lambda t: t["robot"]["true"].update(upper_arm=[400, 400]), "robot.true.upper_arm"),
+    (lambda t: t["robot"].pop("nominal"), "robot.nominal"),
+    (lambda t: t.__setitem__("validation", {"a": 1}), "validation")])
+def test_study_score_names_the_field_of_a_broken_truth_file(scored_cell, tmp_path, capsys, edit,
+                                                            field):
+    """Before: tracebacks (TypeError, 'inhomogeneous shape', ufunc 'subtract' on a string)."""
+    import json
+
+    from calib.cli import main
+    truth = json.loads((scored_cell / "c" / "truth.json").read_text())
+    edit(truth)
+    path = tmp_path / "truth.json"
+    path.write_text(json.dumps(truth))
+    assert main(["study", "score", str(path), str(scored_cell / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert f"truth.json, field '{field}'" in err and "Traceback" not in err, err
+
+
+def test_study_score_names_the_column_of_a_bad_prediction(scored_cell, tmp_path, capsys):
+    from calib.cli import main
+    lines = (scored_cell / "p.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    row = lines[2].split(",")
+    row[head.index("cmd_y")] = "1_0"
+    path = tmp_path / "p.csv"
+    path.write_text("\n".join([lines[0], lines[1], ",".join(row)]) + "\n")
+    assert main(["study", "score", str(scored_cell / "c" / "truth.json"), str(path)]) == 2
+    assert "p.csv, row 2, field 'cmd_y'" in capsys.readouterr().err
+
+
+def test_detect_refuses_a_model_number_past_the_float_range(tmp_path, capsys):
+    """Before: OverflowError from numpy (a traceback) for an integer like 10**400."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from calib.cli import main
+    from perception.classify import DEFAULT_MODEL_PATH
+    model = json.loads(DEFAULT_MODEL_PATH.read_text())
+    model["means"][0][0] = 10 ** 400
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps(model))
+    image = tmp_path / "g.png"
+    cv2.imwrite(str(image), np.full((64, 64), 100, np.uint8))
+    assert main(["detect", str(image), "--classifier", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "m.json" in err and "field 'means'" in err, err
