@@ -33,28 +33,33 @@ def open_source(spec: str, cal, fps: float = 7.0, encoder_csv=None):
 def _read_frames_csv(path, cal=None):
     """Rows (image or frame, encoder, t_s or None) of FRAMES.csv; a reading outside the
     calibration's counter or a time that is not a finite number names its row."""
-    import csv
     import math
+    from pathlib import Path
 
     from calib.number_text import parse_float, parse_int
     lo, hi = (None, None)
     if cal is not None:
         from calib.session import encoder_range
         lo, hi = encoder_range(int(cal.encoder_bits), bool(cal.encoder_signed))
-    try:
-        with open(path, encoding="utf-8", newline="") as fh:
-            rows = list(csv.DictReader(fh))
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
+    from calib.session import decode_csv, read_bytes
+    table = decode_csv(read_bytes(Path(path)), str(path))    # UTF-8 (BOM), quotes, named errors
+    header = [h.strip() for h in table[0]] if table else []
     out = []
-    for i, row in enumerate(rows, start=1):
+    for i, fields in enumerate(table[1:], start=1):
+        if not any(f.strip() for f in fields):
+            continue
+        row = dict(zip(header, (f.strip() for f in fields), strict=False))
         try:
-            out.append((row.get("image") or row.get("frame"), parse_int(row["encoder"]),
-                        parse_float(row["t_s"]) if row.get("t_s") not in (None, "") else None))
-        except (KeyError, TypeError, ValueError, OverflowError):
-            raise InputError("needs image (or frame), encoder and optional t_s", source=str(path),
-                             row=i, field="encoder") from None
-        enc, t = out[-1][1], out[-1][2]
+            enc = parse_int(row["encoder"])
+        except (KeyError, ValueError, OverflowError):
+            raise InputError("needs image (or frame), an integer encoder and optional t_s",
+                             source=str(path), row=i, field="encoder") from None
+        try:
+            t = parse_float(row["t_s"]) if row.get("t_s") not in (None, "") else None
+        except ValueError:
+            raise InputError(f"expected a number of seconds, got {row['t_s']!r}",
+                             source=str(path), row=i, field="t_s") from None
+        out.append((row.get("image") or row.get("frame"), enc, t))
         if lo is not None and not lo <= enc < hi:
             raise InputError(f"reading {enc} is outside the calibration's {cal.encoder_bits}-bit "
                              f"counter [{lo}, {hi})", source=str(path), row=i, field="encoder")

@@ -130,3 +130,27 @@ def test_detect_refuses_a_model_number_past_the_float_range(tmp_path, capsys):
     assert main(["detect", str(image), "--classifier", str(path)]) == 2
     err = capsys.readouterr().err
     assert "m.json" in err and "field 'means'" in err, err
+
+
+@pytest.mark.parametrize("content, words", [
+    (b"image,encoder,t_s\na.png,100,0\nb.png,200,0.1\xff\n", "frames.csv: not a UTF-8 text file"),
+    (b"image,encoder,t_s\na.png,100,0\nb.png,200,1_0\n", "frames.csv, row 2, field 't_s'"),
+    (b"\xef\xbb\xbfimage,encoder,t_s\na.png,100,0\nb.png,1_00,0.1\n",
+     "frames.csv, row 2, field 'encoder'")])
+def test_run_reads_frames_csv_as_any_csv(tmp_path, capsys, content, words):
+    """Before: a frames.csv that is not UTF-8 was a UnicodeDecodeError traceback; a BOM made
+    the header '\\ufeffimage'; '1_0' read as 10 s."""
+    import cv2
+    import numpy as np
+
+    from calib.cli import main
+    assert main(["simulate-stream", "-o", str(tmp_path / "s"), "--lumps", "3"]) == 0
+    d = tmp_path / "imgs"
+    d.mkdir()
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(d / name), np.full((48, 64), 120, np.uint8))
+    (d / "frames.csv").write_bytes(content)
+    assert main(["run", "--calibration", str(tmp_path / "s" / "calibration.json"), "--source",
+                 str(d), "--controller", "tcp://127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err, err
