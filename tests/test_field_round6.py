@@ -154,3 +154,32 @@ def test_run_reads_frames_csv_as_any_csv(tmp_path, capsys, content, words):
                  str(d), "--controller", "tcp://127.0.0.1:9"]) == 2
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err, err
+
+
+# --- options that another option turns off -------------------------------------------------------
+
+@pytest.mark.parametrize("option, words", [
+    (["--stop-s", "3"], "unless --stop-every-s is > 0"),
+    (["--reverse-mm", "50"], "unless --reverse-every-s is > 0"),
+    (["--ramp-period-s", "5"], "unless --ramp-to-mm-s is > 0"),
+    (["--k1", "0.01", "--from-cell"], "with --from-cell")])
+def test_simulate_stream_refuses_an_option_that_would_be_ignored(tmp_path, capsys, option, words):
+    """Before: `--stop-s 3` without `--stop-every-s` simulated a belt that never stops, exit 0."""
+    from calib.cli import main
+    assert main(["simulate-stream", "-o", str(tmp_path / "s"), "--lumps", "3", *option]) == 2
+    err = capsys.readouterr().err
+    assert f"field '{option[0]}'" in err and words in err and not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("method, option", [("paper", ["--loss", "cauchy"]),
+                                            ("paper-lsq", ["--touch-noise", "1"]),
+                                            ("traditional", ["--prior-length", "5"]),
+                                            ("paper-lsq", ["--xyz-noise", "0.2", "0.8"])])
+def test_calibrate_refuses_joint_settings_for_the_papers_methods(tmp_path, capsys, method,
+                                                                 option):
+    """Before: ignored (the paper's methods have no loss, noise or priors), exit 0."""
+    from calib.cli import main
+    assert main(["calibrate", str(tmp_path / "missing.json"), "-o", str(tmp_path / "c.json"),
+                 "--method", method, *option]) == 2
+    err = capsys.readouterr().err
+    assert f"field '{option[0]}'" in err and "only the joint methods" in err, err

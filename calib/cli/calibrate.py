@@ -106,9 +106,12 @@ def _calibrate(args) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from calib.session import load_session
 
+    paper_family = args.method in ("paper", "paper-lsq", "traditional")
+    if paper_family:
+        _check_paper_settings(args)          # options first, before the session is read
     session = load_session(args.session)
     warn_flagged_camera(session)
-    if args.method in ("paper", "paper-lsq", "traditional"):
+    if paper_family:
         from calib.paper import calibrate_paper
         cal = calibrate_paper(session, args.method)
     else:
@@ -157,6 +160,19 @@ def _numerically(step, session):
 FIT_SETTING_RANGES = {"touch_noise": (1e-4, 100.0), "pixel_noise": (1e-4, 100.0),
                       "xyz_noise": (1e-4, 100.0), "prior_length": (1e-4, 1000.0),
                       "prior_angle": (1e-4, 90.0)}
+
+
+JOINT_ONLY = {"loss": "huber", "touch_noise": 0.25, "pixel_noise": 0.3, "xyz_noise": (0.1, 0.4),
+              "prior_length": 2.0, "prior_angle": 0.5}     # the joint fit's settings, defaults
+
+
+def _check_paper_settings(args) -> None:
+    """The paper's methods have no loss, noise or priors: such a setting, given, was ignored."""
+    for name, default in JOINT_ONLY.items():
+        value = getattr(args, name)
+        if (tuple(value) if isinstance(value, list) else value) != default:
+            raise InputError(f"only the joint methods use it (--method {args.method} has no "
+                             "loss, noise model or priors)", field="--" + name.replace("_", "-"))
 
 
 def _check_fit_settings(args) -> None:
