@@ -62,11 +62,32 @@ SETTING_RANGES = {"lumps": (1, 10_000_000), "seed": (0, 2**63 - 1),
                   "k1": (-1.0, 1.0)}
 
 
+# an option that shapes a profile only when another is > 0: (option, its default, that other);
+# given alone it was silently ignored
+DEPENDENT_OPTIONS = (("stop_s", 2.0, "stop_every_s"), ("reverse_mm", 100.0, "reverse_every_s"),
+                     ("ramp_period_s", 20.0, "ramp_to_mm_s"))
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def check_dependent_options(args) -> None:
+    from calib.errors import InputError
+    for name, default, needs in DEPENDENT_OPTIONS:
+        if getattr(args, name) != default and not getattr(args, needs) > 0:
+            raise InputError(f"has no effect unless {_flag(needs)} is > 0", field=_flag(name))
+    if args.from_cell and args.k1 != 0.0:
+        raise InputError("has no effect with --from-cell (the cell's own lens is used)",
+                         field="--k1")
+
+
 def run(args) -> int:
     from calib.errors import check_option_ranges
     from studies.stream import StreamConfig, simulate_stream, write_stream
 
     check_option_ranges(args, SETTING_RANGES)
+    check_dependent_options(args)
     cfg = StreamConfig(lumps=args.lumps, seed=args.seed, belt_speed_mm_s=args.belt_speed_mm_s,
                        fps=args.fps, p_miss=args.p_miss, spurious_per_frame=args.spurious_per_frame,
                        pixel_sigma_px=args.pixel_sigma_px, jitter_counts=args.jitter_counts,
