@@ -21,8 +21,8 @@ from calib.atomic import write_text_atomic
 from calib.calfile import Calibration
 from calib.errors import InputError
 from calib.number_text import parse_float, parse_int
-from calib.session import (decode_csv, encoder_range, height_reason, lens_region_text,
-                           max_height_mm, read_bytes, short_repr)
+from calib.session import (MIN_SIGHTING_RANGE_MM, decode_csv, encoder_range, height_reason,
+                           lens_region_text, max_height_mm, read_bytes, short_repr)
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
 
@@ -112,6 +112,10 @@ class _Row:
             out["cam_x"], out["cam_y"], out["cam_z"] = xyz
             if xyz[2] <= 0:
                 raise self.error("cam_z", "point must be in front of the camera (cam_z > 0)")
+            if math.hypot(*xyz) < MIN_SIGHTING_RANGE_MM:
+                raise self.error("cam_z", f"{xyz} lies {math.hypot(*xyz):.3g} mm from the camera: "
+                                          "not a sighting (is the file in metres? sortcal files "
+                                          "use millimetres)")
         else:
             raise self.error("u" if has_px else "cam_x", "row needs u, v or cam_x, cam_y, cam_z")
         return out

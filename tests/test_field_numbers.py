@@ -265,3 +265,24 @@ def test_controller_sim_reads_the_belt_file_its_check_passed(line, tmp_path, bel
     path.write_text((line / "belt.csv").read_text(), encoding="utf-8-sig")
     assert main([*belt_argv, str(path)]) == 0
     assert isinstance(got["c"].encoder, sim.BeltEncoder)
+
+
+def test_predict_refuses_camera_points_in_metres(tmp_path, capsys):
+    """Before: a cam_x, cam_y, cam_z file in metres gave the right positions (only the ray is
+    used) with a u95 of 233 mm instead of 0.3 mm, exit 0; the session reader refuses such a
+    point ('is the file in metres?'), predict now too."""
+    from tests.helpers import small_cell
+    cell = small_cell(sighting="camera_xyz")
+    s = tmp_path / "s.json"
+    s.write_text(json.dumps(cell.session))
+    cal = tmp_path / "cal.json"
+    assert main(["calibrate", str(s), "-o", str(cal), "--method", "paper-lsq", "--quiet"]) == 0
+    rows = cell.sightings_rows("camera_xyz")
+    head = list(rows[0])
+    lines = [",".join(head)] + [",".join(str(r[c] / 1000 if c.startswith("cam_") else r[c])
+                                         for c in head) for r in rows]
+    path = tmp_path / "in.csv"
+    path.write_text("\n".join(lines) + "\n")
+    assert main(["predict", str(cal), str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "in.csv, row 1, field 'cam_z'" in err and "metres" in err
