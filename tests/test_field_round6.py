@@ -183,3 +183,20 @@ def test_calibrate_refuses_joint_settings_for_the_papers_methods(tmp_path, capsy
                  "--method", method, *option]) == 2
     err = capsys.readouterr().err
     assert f"field '{option[0]}'" in err and "only the joint methods" in err, err
+
+
+@pytest.mark.parametrize("argv", [["detect", "{d}"], ["detect", "{img}", "--belt-image", "{d}"],
+                                  ["intrinsics", "{d}", "--board", "chessboard", "--squares", "9",
+                                   "6", "--square-mm", "25", "-o", "{d}/cam.json"]])
+def test_an_image_folder_given_as_an_image_says_so(tmp_path, capsys, argv):
+    """Before: 'no such image file' for a folder that exists."""
+    import cv2
+    import numpy as np
+
+    from calib.cli import main
+    d = tmp_path / "frames"
+    d.mkdir()
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((64, 64), 120, np.uint8))
+    args = [a.format(d=d, img=tmp_path / "a.png") for a in argv]
+    assert main(args) == 2
+    assert "is a directory, expected an image file" in capsys.readouterr().err

@@ -128,6 +128,9 @@ def read_image(path: str):
     from pathlib import Path
 
     from perception.colour import is_colour
+    if Path(path).is_dir():
+        raise InputError("is a directory, expected an image file (give the files: DIR/*.png)",
+                         source=path)
     if not Path(path).is_file():
         raise InputError("no such image file", source=path)
     img = cv2.imread(path, cv2.IMREAD_UNCHANGED)

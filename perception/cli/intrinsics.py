@@ -64,6 +64,9 @@ def read_board_image(path: str):
     import cv2
     import numpy as np
     from pathlib import Path
+    if Path(path).is_dir():
+        raise InputError("is a directory, expected an image file (give the files: DIR/*.png)",
+                         source=path)
     if not Path(path).is_file():
         raise InputError("no such image file", source=path)
     img = cv2.imread(path, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
