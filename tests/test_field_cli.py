@@ -418,9 +418,10 @@ def test_advised_sightings_come_before_the_touches(tmp_path, capsys):
 
 
 def test_an_entry_that_breaks_the_fit_is_not_stored(tmp_path):
-    """A sighting at height 5e8 mm (the reader's limit is 1e9): the fit broke down, the
-    LinAlgError was swallowed and the page went on with the empty cell's design, the entry
-    stored. Now 422 naming the entry, and the session file unchanged."""
+    """A sighting at height 1300 mm (within the arms' reach; round 5: 5e8 mm, which the reader
+    now refuses, see tests/test_field_numbers.py): the fit broke down, the LinAlgError was
+    swallowed and the page went on with the empty cell's design, the entry stored. Now 422
+    naming the entry, and the session file unchanged."""
     pytest.importorskip("flask")
     from calib.commission.server import CommissionState, create_app
     from studies.cell import make_cell
@@ -429,8 +430,12 @@ def test_an_entry_that_breaks_the_fit_is_not_stored(tmp_path):
     before = path.read_bytes()
     client = create_app(CommissionState(path)).test_client()
     r = client.post("/api/sight", json={"target": "C100", "encoder": 5, "pixel": [100, 3],
-                                        "height": 5e8})
+                                        "height": 1300.0})
     assert r.status_code == 422 and "with this entry" in r.json["error"]
+    assert path.read_bytes() == before
+    r = client.post("/api/sight", json={"target": "C100", "encoder": 5, "pixel": [100, 3],
+                                        "height": 5e8})
+    assert r.status_code == 400 and "field 'height'" in r.json["error"], r.json
     assert path.read_bytes() == before
 
 
