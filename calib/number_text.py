@@ -39,3 +39,19 @@ def parse_int(text: str) -> int:
     if value != value or value in (float("inf"), float("-inf")) or not value.is_integer():
         raise ValueError(f"not an integer: {text!r}")
     return int(value)
+
+
+def option_float(text: str) -> float:
+    """argparse ``type`` for a float option: the grammar above (argparse names the option)."""
+    return parse_float(text)
+
+
+def option_int(text: str) -> int:
+    """argparse ``type`` for an integer option: ASCII digits with an optional sign."""
+    body = text.strip(_BLANKS)
+    if not _INTEGER.fullmatch(body):
+        raise ValueError(f"not an integer: {text!r}")
+    return int(body)
+
+
+option_float.__name__, option_int.__name__ = "float", "int"    # argparse: "invalid float value"

@@ -34,6 +34,8 @@ def check_pki(directory: str, needed: tuple[str, ...], option: str = "--pki") ->
 def check_port(hostport: str, option: str) -> None:
     """``HOST:PORT`` with PORT an integer 0–65535 (other forms are left to the server)."""
     _, sep, port = hostport.rpartition(":")
+    if sep and port.isdigit() and not _INTEGER.fullmatch(port):    # Unicode digits: int() reads
+        raise InputError(f"port {port!r} is not ASCII digits", field=option)   # them
     if sep and port.isdigit() and int(port) > 65535:
         raise InputError(f"port {port} outside 0–65535", field=option)
 

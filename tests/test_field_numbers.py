@@ -286,3 +286,31 @@ def test_predict_refuses_camera_points_in_metres(tmp_path, capsys):
     assert main(["predict", str(cal), str(path)]) == 2
     err = capsys.readouterr().err
     assert "in.csv, row 1, field 'cam_z'" in err and "metres" in err
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["simulate", "-o", "x", "--seed", "1_0"], "--seed"),
+    (["simulate", "-o", "x", "--touch-noise", "0_5"], "--touch-noise"),
+    (["commission", "next", "s.json", "--tolerance", "١"], "--tolerance"),
+    (["commission", "serve", "s.json", "--port", "80_80"], "--port"),
+    (["study", "crb", "-o", "c.json", "--draws", "１２", "--workers", "-1"], "--draws")])
+def test_number_options_refuse_python_only_numbers(tmp_path, monkeypatch, capsys, argv, option):
+    """Before: argparse's float/int read '1_0' as 10 and Unicode digits as digits."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert f"argument {option}: invalid" in capsys.readouterr().err
+
+
+def test_number_options_still_read_what_people_type(tmp_path, capsys):
+    assert main(["simulate", "-o", str(tmp_path / "s"), "--seed", "+3", "--targets", "8",
+                 "--touch-noise", ".3", "--pixel-noise", "3e-1", "--validation", "5"]) == 0
+
+
+def test_status_http_port_in_unicode_digits_is_refused():
+    from calib.errors import InputError
+    from runtime.options import check_port
+    with pytest.raises(InputError, match="not ASCII digits"):
+        check_port("127.0.0.1:٨٠٨٠", "--status-http")
+    check_port("127.0.0.1:0", "--status-http")

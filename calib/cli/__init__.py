@@ -94,7 +94,23 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.add_parser(sub)
+    _strict_number_options(parser)
     return parser
+
+
+def _strict_number_options(parser: argparse.ArgumentParser) -> None:
+    """Every ``type=float`` / ``type=int`` option of every subcommand reads its value by the
+    number grammar of text fields (docs/spec.md §3): ``--port 80_80`` or ``--seed ١٢`` are
+    typos, not 8080 and 12."""
+    from calib.number_text import option_float, option_int
+    for action in parser._actions:
+        if action.type is float:
+            action.type = option_float
+        elif action.type is int:
+            action.type = option_int
+        for child in (action.choices or {}).values() if isinstance(
+                action, argparse._SubParsersAction) else ():
+            _strict_number_options(child)
 
 
 # heavy modules → the extra of pyproject.toml that installs them
