@@ -400,8 +400,7 @@ def test_simulate_writes_its_directory_as_one_unit(tmp_path, monkeypatch):
         raise KeyboardInterrupt          # a kill half-way through the run's files
 
     monkeypatch.setattr(sc, "write_cell", dies_after_one_file)
-    with pytest.raises(KeyboardInterrupt):
-        run_cli_raw(["simulate", "-o", out, "--targets", "6", "--seed", "2"])
+    assert run_cli_raw(["simulate", "-o", out, "--targets", "6", "--seed", "2"]) == 130  # Ctrl-C
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before     # the old run, whole
     assert [p.name for p in tmp_path.iterdir()] == ["cell"]               # no temporary debris
     (out / "mine.txt").write_text("keep")

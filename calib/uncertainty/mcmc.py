@@ -341,6 +341,11 @@ def _interrupt_between_chunks():
         raise KeyboardInterrupt
 
 
+def _run_chunk(sampler, state, steps: int):
+    with _interrupt_between_chunks():
+        return sampler.run_mcmc(state, steps, progress=False)
+
+
 def sample(log_prob, ndim: int, n_walkers: int | None = None, min_tau_multiple: float = 50.0,
            max_steps: int = 20000, max_seconds: float = 40.0, check_every: int = 200,
            seed: int = 0, progress: bool = True, start: np.ndarray | None = None,
@@ -383,8 +388,7 @@ def sample(log_prob, ndim: int, n_walkers: int | None = None, min_tau_multiple: 
     tau_prev, tau = None, np.full(ndim, np.inf)
     reasons, converged = [], False
     while True:
-        with _interrupt_between_chunks():
-            state = sampler.run_mcmc(state, check_every, progress=False)
+        state = _run_chunk(sampler, state, check_every)
         n = sampler.iteration
         if bar is not None:
             bar.update(check_every)
