@@ -200,3 +200,29 @@ def test_an_image_folder_given_as_an_image_says_so(tmp_path, capsys, argv):
     args = [a.format(d=d, img=tmp_path / "a.png") for a in argv]
     assert main(args) == 2
     assert "is a directory, expected an image file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("shift, scale", [(0.5, 1.0), (0.0, 1000.0), (1e9, 1.0)])
+def test_replay_picks_refuses_a_stream_whose_clock_is_not_its_truths(tmp_path, capsys, shift,
+                                                                     scale):
+    """Before: t_s shifted by 0.5 s, in ms, or on another clock than belt.csv: every reading
+    'an impossible acceleration', 0 picks, exit 0."""
+    import csv
+    import io
+
+    from calib.cli import main
+    d = tmp_path / "line"
+    assert main(["simulate-stream", "-o", str(d), "--lumps", "20"]) == 0
+    rows = list(csv.reader(io.StringIO((d / "stream.csv").read_text())))
+    i = rows[0].index("t_s")
+    for r in rows[1:]:
+        r[i] = repr(float(r[i]) * scale + shift)
+    bad = tmp_path / "stream.csv"
+    bad.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    picks = tmp_path / "picks.csv"
+    assert main(["replay", str(d / "calibration.json"), str(bad), "-o", str(tmp_path / "t.csv"),
+                 "--picks", str(picks), "--truth", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert "belt.csv, field 't_s'" in err and "not one run" in err and not picks.exists()
+    assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                 str(tmp_path / "t.csv"), "--picks", str(picks)]) == 0

@@ -41,6 +41,29 @@ LINE_DEFAULTS = {"robots": 1, "spacing_mm": 1200.0, "controller": "tracking", "s
                  "tolerance_mm": 15.0, "truth": None}
 
 
+MAX_CLOCK_DISAGREEMENT_MM = 50.0    # median |stream reading − truth's reading at its t_s|
+
+
+def check_one_run(stream: dict, truth, belt_csv) -> None:
+    """The stream and its truth must come from one run: at each frame's ``t_s`` the true belt
+    (``belt.csv``) reads what the frame latched, to the latch jitter (median over frames, so
+    that encoder glitches do not count). Another run's truth, or a stream whose clock was
+    shifted or rescaled (ms), gave 0 picks with exit 0."""
+    import numpy as np
+
+    from calib.errors import InputError
+    from kinematics.belt import encoder_delta
+    travel = np.interp(np.asarray(stream["t_s"], float), truth.t_s, truth.travel_mm)
+    expected = (truth.enc0 + np.round(travel / truth.f).astype(np.int64)) % (1 << truth.bits)
+    off = np.abs(encoder_delta(stream["encoder"], expected, truth.bits))
+    median_mm = float(np.median(off)) * truth.f if len(off) else 0.0
+    if median_mm > MAX_CLOCK_DISAGREEMENT_MM:
+        raise InputError(f"the stream's readings are {median_mm:.0f} mm (median) off this belt at "
+                         "their t_s: the stream and the truth are not one run (another run's "
+                         "truth, or t_s shifted or not in seconds?)", source=str(belt_csv),
+                         field="t_s")
+
+
 def run(args, plain) -> int:
     if not args.picks:
         from calib.errors import InputError
@@ -71,6 +94,7 @@ def run(args, plain) -> int:
             raise InputError(f"{name} not found (the simulator's truth; see --truth)",
                              source=str(d / name))
     truth = read_truth(d / "truth.csv", d / "belt.csv", cal)
+    check_one_run(stream, truth, d / "belt.csv")
     cfg = LineConfig(robots=args.robots, spacing_mm=args.spacing_mm, tolerance_mm=args.tolerance_mm,
                      controller=args.controller, scheduler=args.scheduler)
     res = run_line(cal, stream, truth, cfg)
