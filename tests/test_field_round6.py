@@ -226,3 +226,16 @@ def test_replay_picks_refuses_a_stream_whose_clock_is_not_its_truths(tmp_path, c
     assert "belt.csv, field 't_s'" in err and "not one run" in err and not picks.exists()
     assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
                  str(tmp_path / "t.csv"), "--picks", str(picks)]) == 0
+
+
+@pytest.mark.parametrize("argv", [["uncertainty", "{s}", "{cal}", "--report", "{s}"],
+                                  ["study", "figures", "{cal}", "-o", "{s}"]])
+def test_a_file_where_an_output_folder_belongs_is_refused_first(scored_cell, capsys, argv):
+    """Before: `uncertainty --report FILE` ran the whole analysis (MCMC), then FileExistsError
+    (a traceback); `study figures -o FILE` the same."""
+    from calib.cli import main
+    s = str(scored_cell / "c" / "session.json")
+    args = [a.format(s=s, cal=scored_cell / "cal.json") for a in argv]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "session.json" in err and "exists and is not a directory" in err, err

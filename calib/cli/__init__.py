@@ -66,6 +66,9 @@ def check_outputs(parser: argparse.ArgumentParser, args) -> None:
         check_writable_parent(value, option)
         if action.metavar != "DIR" and Path(value).is_dir():
             raise InputError("is a directory, expected a file name", source=value, field=option)
+        if action.metavar == "DIR" and Path(value).exists() and not Path(value).is_dir():
+            raise InputError("exists and is not a directory (a folder of output files goes "
+                             "here)", source=value, field=option)
 
 
 def _quiet_broken_pipe() -> int:
