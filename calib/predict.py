@@ -21,8 +21,9 @@ from calib.atomic import write_text_atomic
 from calib.calfile import Calibration
 from calib.errors import InputError
 from calib.number_text import parse_float, parse_int
-from calib.session import (MIN_SIGHTING_RANGE_MM, decode_csv, encoder_range, height_reason,
-                           lens_region_text, max_height_mm, read_bytes, short_repr)
+from calib.session import (MIN_SIGHTING_RANGE_MM, check_header, decode_csv, encoder_range,
+                           height_reason, lens_region_text, max_height_mm, read_bytes,
+                           short_repr)
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
 
@@ -64,6 +65,9 @@ class SightingRows:
         return SightingRows([self.ids[i] for i in idx], self.encoder_seen[idx], self.encoder_now[idx],
                             self.height_mm[idx], self.pixel[idx], self.camera_xyz[idx], self.source,
                             None if self.row is None else self.row[idx])
+
+
+PREDICT_COLUMNS = ("id", "encoder_seen", "encoder_now", "height", "u", "v", "cam_x", "cam_y", "cam_z")
 
 
 class _Row:
@@ -126,6 +130,7 @@ def read_sightings_csv(path) -> SightingRows:
     path = Path(path)
     table = decode_csv(read_bytes(path), str(path))
     header = [h.strip() for h in table[0]] if table else []
+    check_header(header, str(path), PREDICT_COLUMNS)
     for col in ("id", "encoder_seen", "encoder_now"):
         if col not in header:
             raise InputError("missing column", source=str(path), field=col)

@@ -731,6 +731,17 @@ def decode_csv(data: bytes, source: str) -> list[list[str]]:
                          or None) from None
 
 
+def check_header(header: list, source: str, known) -> None:
+    """A column the reader uses must appear once: named twice (robot x and camera x both 'x'),
+    which one holds the value is a guess."""
+    seen = set()
+    for name in header:
+        if name in known and name in seen:
+            raise InputError("column named twice in the header: which one holds the value?",
+                             source=source, field=name)
+        seen.add(name)
+
+
 def _csv_number(text, where, col, integer=False):
     if text == "":
         return None
@@ -757,6 +768,7 @@ def _csv_observations(path: Path, kind: str, data: bytes):
     header = [h.strip() for h in rows[0]] if rows else []
     if "target" not in header or "encoder" not in header:
         raise InputError("header must name at least 'target' and 'encoder'", source=str(path))
+    check_header(header, str(path), TOUCH_COLUMNS if kind == "touch" else SIGHT_COLUMNS)
     col = {name: i for i, name in reversed(list(enumerate(header)))}
     groups = ((("j1", "j2", "j3"), "joints_deg"), (("x", "y", "z"), "tcp")) if kind == "touch" \
         else ((("u", "v"), "pixel"), (("cam_x", "cam_y", "cam_z"), "camera_xyz"))

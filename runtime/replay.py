@@ -70,12 +70,13 @@ def read_stream(path) -> dict:
     """Parse a STREAM CSV. Returns dict with per-frame ``frame``, ``encoder`` (F,), ``starts``
     (F+1,) row offsets into the detection columns ``u, v, radius_px, height`` (float),
     ``cls`` (int codes, −1 empty), ``class_names``, and any ``truth_id`` column."""
-    from calib.session import decode_csv, read_bytes
+    from calib.session import check_header, decode_csv, read_bytes
     source = str(path)
     table = decode_csv(read_bytes(Path(path)), source)     # BOM, quotes, CRLF as any CSV
     if not table:
         raise InputError("empty file (a header is required)", source=source)
     header = [h.strip() for h in table[0]]
+    check_header(header, source, STREAM_COLUMNS + ("t_s", "truth_id"))
     missing = [c for c in STREAM_COLUMNS if c not in header]
     if missing:
         raise InputError(f"missing column(s) {', '.join(missing)}", source=source,

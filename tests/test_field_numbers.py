@@ -314,3 +314,19 @@ def test_status_http_port_in_unicode_digits_is_refused():
     with pytest.raises(InputError, match="not ASCII digits"):
         check_port("127.0.0.1:٨٠٨٠", "--status-http")
     check_port("127.0.0.1:0", "--status-http")
+
+
+def test_a_column_named_twice_is_refused_by_every_csv_reader(tmp_path, line, capsys):
+    """Before: the session and stream readers took the first of two 'x' (or 'u') columns, the
+    predict reader the last, silently."""
+    d = _csv_session(tmp_path, "50")
+    text = (d / "touches.csv").read_text().splitlines()
+    (d / "touches.csv").write_text("\n".join([text[0] + ",x"] + [r + ",0" for r in text[1:]]) + "\n")
+    assert main(["check", str(d)]) == 2
+    assert "touches.csv, field 'x': column named twice" in capsys.readouterr().err
+    rows = (line / "stream.csv").read_text().splitlines()
+    path = tmp_path / "s.csv"
+    path.write_text("\n".join([rows[0] + ",u"] + [r + ",1" for r in rows[1:]]) + "\n")
+    assert main(["replay", str(line / "calibration.json"), str(path), "-o",
+                 str(tmp_path / "t.csv")]) == 2
+    assert "s.csv, field 'u': column named twice" in capsys.readouterr().err
