@@ -239,3 +239,27 @@ def test_a_file_where_an_output_folder_belongs_is_refused_first(scored_cell, cap
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "session.json" in err and "exists and is not a directory" in err, err
+
+
+@pytest.mark.parametrize("option, field", [
+    (["--stop-every-s", ".5"], "--stop-s"),                       # default stops of 2 s
+    (["--reverse-every-s", "1e-12", "--from-cell"], "--reverse-mm"),
+    (["--stop-every-s", "3", "--stop-s", "2.9"], "--stop-s")])
+def test_simulate_stream_refuses_a_belt_that_never_gets_anywhere(tmp_path, capsys, option,
+                                                                 field):
+    """Before: the first two hung (the simulation extends the belt until it has carried the
+    lumps through the view; found by tests/test_fuzz_readers.py)."""
+    import signal
+
+    from calib.cli import main
+
+    def hung(*_):
+        raise TimeoutError("simulate-stream hung")
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(60)
+    try:
+        assert main(["simulate-stream", "-o", str(tmp_path / "s"), "--lumps", "3", *option]) == 2
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert f"field '{field}'" in capsys.readouterr().err

@@ -85,3 +85,33 @@ def test_belt_table_check_and_controller_agree(seeds, tmp_path):
             continue
         BeltEncoder(np.array(t_s, float), np.array(raw, np.int64), LineClock(32, False))
     assert 0 < refused < 150
+
+
+STREAM_OPTIONS = ["--seed", "--belt-speed-mm-s", "--fps", "--p-miss", "--spurious-per-frame",
+                  "--stop-every-s", "--reverse-every-s", "--reverse-mm", "--stop-s",
+                  "--accel-mm-s2", "--ramp-to-mm-s", "--ramp-period-s", "--p-glitch", "--k1"]
+VALUES = ["0", "-1", "1", "3", "0.5", "1e9", "nan", "inf", "abc", "", "1_0", "٣", "+2", ".5",
+          "1e-12", "-0", "100", "2000"]
+
+
+def test_simulate_stream_option_combinations(tmp_path):
+    """Random subsets of the belt-profile options with hostile values (and --from-cell):
+    exit 0 or 2, never a traceback; exit 0 leaves a stream replay reads."""
+    tally = Tally()
+    for i in range(40):
+        rng = random.Random(f"stream-options-{i}")
+        out = tmp_path / f"s{i}"
+        argv = ["simulate-stream", "-o", out, "--lumps", str(rng.choice([1, 3]))]
+        for opt in rng.sample(STREAM_OPTIONS, k=rng.randint(1, 4)):
+            argv += [opt, rng.choice(VALUES)]
+        if rng.random() < 0.2:
+            argv.append("--from-cell")
+        status, tb, hung, _ = run_cli(argv, timeout_s=60)
+        tally.add(Outcome("simulate-stream", [str(a) for a in argv], status, tb, hung))
+        if status == 0:
+            status, tb, hung, _ = run_cli(["replay", out / "calibration.json", out / "stream.csv",
+                                           "-o", out / "t.csv"], timeout_s=60)
+            tally.add(Outcome("replay", [str(out)], status, tb, hung))
+    assert not tally.failures, [(f.argv, f.status, (f.traceback or "")[-800:])
+                                for f in tally.failures[:2]]
+    assert tally.status[2] >= 5 and tally.status[0] >= 2, tally.summary()

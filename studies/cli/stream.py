@@ -82,6 +82,32 @@ def check_dependent_options(args) -> None:
                          field="--k1")
 
 
+PROFILE_CHECK_S = 600.0      # the belt profile is judged over its first ten minutes
+MIN_MEAN_SPEED = 0.05        # … and must carry the lumps at 5 % of --belt-speed-mm-s or more
+
+
+def check_belt_moves(cfg) -> None:
+    """Stops longer than their period, reversals that undo the travel between them, or an
+    acceleration limit the belt never gets going with: the simulation looped forever waiting
+    for the belt to carry the lumps through the view (a hang)."""
+    from calib.errors import InputError
+    from studies.stream import belt_motion_truth
+    if cfg.stop_every_s > 0 and cfg.stop_s >= cfg.stop_every_s:
+        raise InputError(f"stops of {cfg.stop_s:g} s every {cfg.stop_every_s:g} s: the belt never "
+                         "moves", field="--stop-s")
+    if cfg.reverse_every_s > 0 and 2 * cfg.reverse_mm >= cfg.belt_speed_mm_s * cfg.reverse_every_s:
+        raise InputError(f"reversals of {cfg.reverse_mm:g} mm every {cfg.reverse_every_s:g} s at "
+                         f"{cfg.belt_speed_mm_s:g} mm/s undo the travel between them",
+                         field="--reverse-mm")
+    t, travel = belt_motion_truth(cfg, PROFILE_CHECK_S)
+    mean = travel[-1] / t[-1]
+    if mean < MIN_MEAN_SPEED * cfg.belt_speed_mm_s:
+        raise InputError(f"with these settings the belt averages {mean:.3g} mm/s over its first "
+                         f"{PROFILE_CHECK_S:g} s (< {100 * MIN_MEAN_SPEED:g} % of "
+                         "--belt-speed-mm-s): it would carry the lumps nowhere",
+                         field="--accel-mm-s2" if cfg.accel_mm_s2 > 0 else "--stop-s")
+
+
 def run(args) -> int:
     from calib.errors import check_option_ranges
     from studies.stream import StreamConfig, simulate_stream, write_stream
@@ -96,6 +122,7 @@ def run(args) -> int:
                        reverse_mm=args.reverse_mm, k1=args.k1, stop_s=args.stop_s,
                        accel_mm_s2=args.accel_mm_s2, ramp_to_mm_s=args.ramp_to_mm_s,
                        ramp_period_s=args.ramp_period_s, p_glitch=args.p_glitch)
+    check_belt_moves(cfg)
     cal = None
     if args.from_cell:
         from studies.cell import CellConfig, make_cell   # optional: another module's cell
