@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass
 
 from calib.errors import InputError
+from calib.session import short_repr
 
 log = logging.getLogger(__name__)
 
@@ -23,6 +24,14 @@ DEFAULT_TOLERANCE_MM = 0.6     # commissioning is done when the worst 95 % bound
 MAX_LAYOUT_MM = 1e5            # no cell is 100 m across
 MAX_MM_PER_COUNT = 100.0       # an encoder count of more than 10 cm measures nothing
 DEFAULT_SIGHTINGS = 3          # sightings per target the advice asks for, spread over the view (§11)
+
+
+def _as_float(value) -> float:
+    """float(value), inf for an integer past the float range (10**400 is valid JSON)."""
+    try:
+        return float(value)
+    except (OverflowError, TypeError):
+        return math.inf
 
 
 @dataclass(frozen=True)
@@ -50,9 +59,9 @@ class Layout:
             if key not in cls.__dataclass_fields__:
                 continue          # unknown keys are kept and ignored, like the session's
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value):
-                raise InputError(f"expected a number, got {value!r}", source=session.source,
-                                 field=f"layout.{key}")
+                    or not math.isfinite(_as_float(value)):
+                raise InputError(f"expected a finite number, got {short_repr(value)}",
+                                 source=session.source, field=f"layout.{key}")
             values[key] = float(value)
         out = cls(**values)
         for key, bad in out.problems().items():

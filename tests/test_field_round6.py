@@ -263,3 +263,44 @@ def test_simulate_stream_refuses_a_belt_that_never_gets_anywhere(tmp_path, capsy
         signal.alarm(0)
         signal.signal(signal.SIGALRM, previous)
     assert f"field '{field}'" in capsys.readouterr().err
+
+
+# --- integers past the float range (10**400 is valid JSON) ----------------------------------------
+
+def _empty_session_text(extra: str) -> str:
+    import json
+
+    from tests.helpers import session_doc
+    doc = session_doc()
+    doc["observations"] = []
+    return json.dumps(doc)[:-1] + ", " + extra + "}"
+
+
+def test_commission_refuses_a_layout_integer_past_the_float_range(tmp_path, capsys):
+    """Before: math.isfinite(10**400) raised OverflowError: a traceback."""
+    from calib.cli import main
+    path = tmp_path / "s.json"
+    path.write_text(_empty_session_text('"layout": {"belt_z_mm": ' + "9" * 400 + "}"))
+    assert main(["commission", "next", str(path)]) == 2
+    assert "s.json, field 'layout.belt_z_mm'" in capsys.readouterr().err
+
+
+def test_the_page_refuses_notes_with_an_integer_past_the_float_range(tmp_path):
+    """Before: OverflowError from the page's notes check (serve started with a traceback)."""
+    pytest.importorskip("flask")
+    from calib.commission.server import CommissionState
+    from calib.errors import InputError
+    path = tmp_path / "s.json"
+    path.write_text(_empty_session_text(
+        '"commission": {"history": [{"touches": 1, "worst_u95_mm": ' + "9" * 400 + "}]}"))
+    with pytest.raises(InputError, match=r"commission\.history\[0\]"):
+        CommissionState(path)
+
+
+def test_a_link_message_with_an_integer_past_the_float_range_is_a_message_error():
+    """Before: OverflowError in the peer's reader (not the MessageError it logs and drops)."""
+    from runtime.link.messages import MessageError, check
+    for msg in ({"type": "read", "req": 1, "t_s": 10 ** 400}, {"type": "ack", "id": 10 ** 400},
+                {"type": "target", "id": 1, "cmd": [0, 0, -(10 ** 400)]}):
+        with pytest.raises(MessageError):
+            check(msg)

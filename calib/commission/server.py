@@ -195,7 +195,7 @@ def check_notes(notes, source: str) -> None:
 
 def _number(v) -> bool:
     import math
-    return type(v) in (int, float) and math.isfinite(v)
+    return (type(v) is int and abs(v) < 1e308) or (type(v) is float and math.isfinite(v))
 
 
 def _count(v) -> bool:

@@ -57,10 +57,14 @@ def encode(msg: dict) -> bytes:
 
 
 def _typed(value, kind) -> bool:
+    """``kind`` int: a 64-bit integer; float: a finite number (an integer past the float range,
+    10**400 is valid JSON, made math.isfinite raise OverflowError in the peer's reader)."""
     if kind is int:
-        return isinstance(value, int) and not isinstance(value, bool)
+        return isinstance(value, int) and not isinstance(value, bool) and -(1 << 63) <= value < 1 << 63
     if kind is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return abs(value) < 1e308
+        return isinstance(value, float) and math.isfinite(value)
     return isinstance(value, kind)
 
 
