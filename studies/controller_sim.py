@@ -652,35 +652,27 @@ class Controller:
 
 def load_cell(path):
     """The true cell: a ``sortcal-truth/1`` file (``sortcal simulate``) or a calibration file
-    (its ``calibrated`` robot is taken as the true one)."""
-    import json
+    (its ``calibrated`` robot is taken as the true one). Both are checked by the calibration
+    reader (a truth file as the calibration it is: its ``robot.true`` as ``calibrated``), so a
+    field that no cell has is an InputError naming it."""
+    from pathlib import Path
 
-    from calib.calfile import Calibration, load_calibration
+    from calib.calfile import calibration_from_dict, load_calibration
     from calib.errors import InputError
-    from kinematics.camera import Camera
-    from kinematics.delta import DeltaGeometry
+    from calib.session import parse_json_bytes, read_bytes
 
-    try:
-        with open(path, encoding="utf-8") as fh:
-            doc = json.load(fh)
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=str(path)) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not JSON: {exc}", source=str(path)) from None
+    doc = parse_json_bytes(read_bytes(Path(path)), str(path))
     if not isinstance(doc, dict) or doc.get("format") != "sortcal-truth/1":
         return load_calibration(path)
+    robot = doc.get("robot") if isinstance(doc.get("robot"), dict) else {}
+    as_cal = {**doc, "format": "sortcal-calibration/1", "method": "truth",
+              "robot": {**robot, "calibrated": robot.get("true")}}
+    as_cal["robot"].pop("true", None)
     try:
-        enc = doc.get("encoder", {})
-        return Calibration(method="truth", belt_to_robot=np.asarray(doc["belt_to_robot"], float),
-                           encoder_scale_mm_per_count=float(doc["encoder_scale_mm_per_count"]),
-                           nominal=DeltaGeometry.from_dict(doc["robot"]["nominal"]),
-                           calibrated=DeltaGeometry.from_dict(doc["robot"]["true"]),
-                           encoder_bits=int(enc.get("bits", 32)),
-                           encoder_signed=bool(enc.get("signed", False)),
-                           camera_to_belt=np.asarray(doc["camera_to_belt"], float),
-                           camera=Camera.from_dict(doc["camera"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"not a usable truth file: {exc}", source=str(path)) from None
+        return calibration_from_dict(as_cal, str(path))
+    except InputError as exc:      # the truth file's own name for the true robot
+        field = exc.field.replace("robot.calibrated", "robot.true") if exc.field else None
+        raise InputError(exc.reason, source=str(path), field=field) from None
 
 
 def write_picks(path, picks) -> None:

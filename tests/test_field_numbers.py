@@ -330,3 +330,37 @@ def test_a_column_named_twice_is_refused_by_every_csv_reader(tmp_path, line, cap
     assert main(["replay", str(line / "calibration.json"), str(path), "-o",
                  str(tmp_path / "t.csv")]) == 2
     assert "s.csv, field 'u': column named twice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda text: text.replace('"encoder_scale_mm_per_count": ',
+                               '"encoder_scale_mm_per_count": ' + "9" * 5000 + ", \"x\": "),
+     "not valid JSON"),
+    (lambda text: "[" * 100_000 + text, "nested too deeply"),
+    (lambda text: text.replace('"belt_to_robot": ', '"belt_to_robot": [[1, 0], [0, 1], [0, 0]], '
+                                                    '"x": ', 1), "field 'belt_to_robot'")])
+def test_controller_sim_checks_a_truth_file_like_a_calibration(tmp_path, capsys, no_serving,
+                                                               edit, words):
+    """Before: a truth file was read with json.load and no check (6000 digits: ValueError,
+    deep nesting: RecursionError, tracebacks; a 3×2 belt_to_robot served)."""
+    from tests.helpers import small_cell
+    text = json.dumps(small_cell().truth_dict())
+    path = tmp_path / "truth.json"
+    path.write_text(edit(text))
+    assert main(["controller-sim", "--listen", "tcp://127.0.0.1:0", "--cell", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "truth.json" in err and words in err, err
+
+
+def test_controller_sim_names_the_true_robot_field(tmp_path, capsys, no_serving):
+    from tests.helpers import small_cell
+    doc = small_cell().truth_dict()
+    doc["robot"]["true"]["forearm"] = -5
+    path = tmp_path / "truth.json"
+    path.write_text(json.dumps(doc))
+    assert main(["controller-sim", "--listen", "tcp://127.0.0.1:0", "--cell", str(path)]) == 2
+    assert "field 'robot.true.forearm'" in capsys.readouterr().err
+    doc["robot"]["true"]["forearm"] = doc["robot"]["nominal"]["forearm"]
+    path.write_text(json.dumps(doc))
+    assert main(["controller-sim", "--listen", "tcp://127.0.0.1:0", "--cell", str(path)]) == 0
+    assert no_serving["c"] is not None
