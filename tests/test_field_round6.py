@@ -304,3 +304,19 @@ def test_a_link_message_with_an_integer_past_the_float_range_is_a_message_error(
                 {"type": "target", "id": 1, "cmd": [0, 0, -(10 ** 400)]}):
         with pytest.raises(MessageError):
             check(msg)
+
+
+@pytest.mark.parametrize("content, words", [(None, "cannot read"), ("[", "not valid JSON"),
+                                            ('{"ratio": "x"}', "field 'predicted_rms_mm'")])
+def test_study_figures_checks_its_crb_file_first(tmp_path, capsys, content, words):
+    """Before: a missing --crb file, bad JSON or a missing key were tracebacks (after the
+    results were read)."""
+    from calib.cli import main
+    results = tmp_path / "r.csv"              # not there: the --crb file is checked first
+    crb = tmp_path / "crb.json"
+    if content is not None:
+        crb.write_text(content)
+    status = main(["study", "figures", str(results), "-o", str(tmp_path / "f"), "--crb", str(crb)])
+    err = capsys.readouterr().err
+    assert status == 2 and "Traceback" not in err, err
+    assert words in err, err

@@ -197,6 +197,8 @@ def run_figures(args) -> int:
     from calib.errors import InputError
     from studies.figures import make_figures
 
+    if args.crb:
+        check_crb_file(args.crb)          # the small file first: before the results are read
     if not Path(args.results).exists():
         raise InputError("no such results file", source=args.results)
     from studies.montecarlo.store import read_results
@@ -208,6 +210,34 @@ def run_figures(args) -> int:
     for path in written:
         print(path)
     return 0
+
+
+CRB_NUMBERS = ("predicted_rms_mm", "empirical_rms_mm", "ratio", "calibration_part_ratio")
+CRB_LISTS = ("per_target_predicted_rms_mm", "per_target_empirical_rms_mm")
+
+
+def check_crb_file(path: str) -> None:
+    """``--crb`` of ``study figures``: what ``study crb`` writes and the figures read (a missing
+    file, bad JSON or a missing key was a traceback after the results were read)."""
+    from pathlib import Path
+
+    from calib.session import _Where, parse_json_bytes, read_bytes
+    doc = parse_json_bytes(read_bytes(Path(path)), path)
+    where = _Where(path)
+    if not isinstance(doc, dict):
+        raise where.error("ratio", "not a `sortcal study crb` file (a JSON object)")
+    for key in CRB_NUMBERS:
+        where.number(doc.get(key), key)
+    where.vector(doc.get("ratio_ci95"), 2, "ratio_ci95")
+    where.integer(doc.get("n_ok"), "n_ok")
+    sizes = {len(doc[k]) if isinstance(doc.get(k), list) else -1 for k in CRB_LISTS}
+    n = max(sizes)
+    for key in CRB_LISTS:
+        where.vector(doc.get(key), n, key)
+    config = doc.get("config")
+    if not isinstance(config, dict):
+        raise where.error("config", "expected the cell's config object")
+    where.integer(config.get("seed"), "config.seed")
 
 
 def run_crb(args) -> int:
