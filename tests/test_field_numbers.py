@@ -7,6 +7,8 @@ import io
 import json
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from calib.cli import main
 from calib.number_text import parse_float, parse_int
@@ -364,3 +366,17 @@ def test_controller_sim_names_the_true_robot_field(tmp_path, capsys, no_serving)
     path.write_text(json.dumps(doc))
     assert main(["controller-sim", "--listen", "tcp://127.0.0.1:0", "--cell", str(path)]) == 0
     assert no_serving["c"] is not None
+
+
+@settings(max_examples=300, deadline=None)
+@given(text=st.one_of(st.text(max_size=12), st.floats().map(repr), st.integers().map(str),
+                      st.from_regex(r"[+-]?[0-9_٠-٩０-９.eE]{1,8}", fullmatch=True)))
+def test_what_the_grammar_reads_is_plain_ascii_and_what_python_reads(text):
+    """Any text: read only if it is ASCII without '_', and then as Python reads it; what it
+    refuses raises ValueError (never another exception)."""
+    try:
+        value = parse_float(text)
+    except ValueError:
+        return
+    assert text.isascii() and "_" not in text
+    assert value == float(text) or (value != value and float(text) != float(text))
