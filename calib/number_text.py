@@ -14,13 +14,12 @@ import re
 _DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 _WORD = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _INTEGER = re.compile(r"[+-]?[0-9]+")
-_BLANKS = " \t\r\n"
 MAX_INTEGER_DIGITS = 30       # far past 64 bits, far below Python's 4,300-digit limit
 
 
 def parse_float(text: str) -> float:
     """The float a text field holds; ValueError when it is not in the grammar."""
-    body = text.strip(_BLANKS)
+    body = text.strip()
     if _DECIMAL.fullmatch(body) or _WORD.fullmatch(body):
         return float(body)
     raise ValueError(f"not a number: {text!r}")
@@ -30,7 +29,7 @@ def parse_int(text: str) -> int:
     """The integer a text field holds: digits (exactly; OverflowError past
     :data:`MAX_INTEGER_DIGITS`), or a decimal of the grammar
     whose value is a whole number (``1e3``, ``12.0``: other programs write counts so)."""
-    body = text.strip(_BLANKS)
+    body = text.strip()
     if _INTEGER.fullmatch(body):
         if len(body.lstrip("+-")) > MAX_INTEGER_DIGITS:
             raise OverflowError(f"{len(body)} digits: beyond any counter")
@@ -48,7 +47,7 @@ def option_float(text: str) -> float:
 
 def option_int(text: str) -> int:
     """argparse ``type`` for an integer option: ASCII digits with an optional sign."""
-    body = text.strip(_BLANKS)
+    body = text.strip()
     if not _INTEGER.fullmatch(body):
         raise ValueError(f"not an integer: {text!r}")
     return int(body)

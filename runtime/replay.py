@@ -18,7 +18,19 @@ KNOWN_CLASSES = ("coal", "gangue")
 log = logging.getLogger(__name__)
 
 
+def _plain(values) -> bool:
+    """ASCII without '_': where Python's float/int read exactly the number grammar
+    (calib/number_text.py), so a column can take the fast path."""
+    joined = "".join(values)
+    return joined.isascii() and "_" not in joined
+
+
 def _floats(values, rows, name, source):
+    if _plain(values):
+        try:
+            return np.array([float(x) if x != "" else np.nan for x in values])
+        except ValueError:
+            pass                         # the loop below names the row
     out = np.empty(len(values))
     for i, x in enumerate(values):
         try:
@@ -29,6 +41,11 @@ def _floats(values, rows, name, source):
 
 
 def _ints(values, rows, name, source):
+    if _plain(values):
+        try:
+            return np.array([int(x) for x in values], dtype=np.int64)
+        except (ValueError, OverflowError):
+            pass                         # the loop below: '12.0', or names the row
     out = np.empty(len(values), dtype=np.int64)
     for i, x in enumerate(values):
         try:

@@ -370,13 +370,14 @@ def test_controller_sim_names_the_true_robot_field(tmp_path, capsys, no_serving)
 
 @settings(max_examples=300, deadline=None)
 @given(text=st.one_of(st.text(max_size=12), st.floats().map(repr), st.integers().map(str),
+                      st.text(" \t\xa0\u2003", max_size=2).map(lambda b: b + "5" + b),
                       st.from_regex(r"[+-]?[0-9_٠-٩０-９.eE]{1,8}", fullmatch=True)))
 def test_what_the_grammar_reads_is_plain_ascii_and_what_python_reads(text):
-    """Any text: read only if it is ASCII without '_', and then as Python reads it; what it
-    refuses raises ValueError (never another exception)."""
+    """Any text: read only if it is ASCII without '_' (blanks around it aside), and then as
+    Python reads it; what it refuses raises ValueError (never another exception)."""
     try:
         value = parse_float(text)
     except ValueError:
         return
-    assert text.isascii() and "_" not in text
+    assert text.strip().isascii() and "_" not in text        # blanks around: any whitespace
     assert value == float(text) or (value != value and float(text) != float(text))
