@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass
 
 from calib.errors import InputError
-from calib.session import short_repr
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +53,7 @@ class Layout:
             return cls()
         if not isinstance(doc, dict):
             raise InputError("expected an object", source=session.source, field="layout")
+        from calib.session import short_repr     # here: `sortcal --help` loads no numpy
         values = {}
         for key, value in doc.items():
             if key not in cls.__dataclass_fields__:
