@@ -320,3 +320,27 @@ def test_study_figures_checks_its_crb_file_first(tmp_path, capsys, content, word
     err = capsys.readouterr().err
     assert status == 2 and "Traceback" not in err, err
     assert words in err, err
+
+
+def test_the_page_refuses_an_entry_with_infinity_in_an_unknown_key(tmp_path):
+    """Before (found by tests/test_field_readers.py's page-entry property): a touch carrying
+    'camera_xyz': [-Infinity, …] (ignored by a touch) was taken, the session write failed
+    (ValueError: a 500) and every later entry failed the same way."""
+    pytest.importorskip("flask")
+    import json
+
+    from calib.commission.server import CommissionState, create_app
+    from studies.cell import make_cell
+    doc = make_cell(seed=3, n_targets=8, n_touches=14).session
+    touch = {k: v for k, v in doc["observations"].pop().items() if k != "type"}
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    before = path.read_bytes()
+    client = create_app(CommissionState(path)).test_client()
+    bad = json.dumps({**touch, "camera_xyz": [float("-inf"), 0.0]})
+    r = client.post("/api/touch", data=bad, content_type="application/json")
+    assert r.status_code == 400 and "field 'camera_xyz'" in r.json["error"], r.json
+    assert path.read_bytes() == before
+    r = client.post("/api/touch", json=touch)
+    assert r.status_code == 200 and len(json.loads(path.read_text())["observations"]) == \
+        len(doc["observations"]) + 1

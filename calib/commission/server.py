@@ -99,6 +99,7 @@ class CommissionState:
         from calib.atomic import write_json_atomic
         if not isinstance(obs, dict):
             raise InputError("the entry must be a JSON object", source=str(self.path))
+        _check_storable(obs, str(self.path), len(self.doc.get("observations", [])))
         with self.lock:
             new = copy.deepcopy(self.doc)
             new.setdefault("observations", []).append({**obs, "type": kind})
@@ -165,6 +166,19 @@ class CommissionState:
         sha = hashlib.sha256(self.path.read_bytes()).hexdigest()
         doc["provenance"] = {**doc.get("provenance", {}), "session_sha256": sha}
         return _jsonable(doc)
+
+
+def _check_storable(obs: dict, source: str, index: int) -> None:
+    """Every value of an entry must be one the session file can hold: an unknown key with
+    -Infinity (the request's JSON parser reads it) was kept, then the write failed after the
+    page had taken the entry (a 500, and every later entry failed the same way)."""
+    import json
+    for key, value in obs.items():
+        try:
+            json.dumps(value, allow_nan=False)
+        except (ValueError, TypeError):
+            raise InputError("not storable in a JSON file (NaN or Infinity)", source=source,
+                             index=index, field=str(key)) from None
 
 
 def check_notes(notes, source: str) -> None:
