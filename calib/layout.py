@@ -25,6 +25,14 @@ MAX_MM_PER_COUNT = 100.0       # an encoder count of more than 10 cm measures no
 DEFAULT_SIGHTINGS = 3          # sightings per target the advice asks for, spread over the view (§11)
 
 
+def _as_float(value) -> float:
+    """float(value), inf for an integer past the float range (10**400 is valid JSON)."""
+    try:
+        return float(value)
+    except (OverflowError, TypeError):
+        return math.inf
+
+
 @dataclass(frozen=True)
 class Layout:
     """The cell as assumed before a fit, and the area the map must cover (docs/spec.md §7)."""
@@ -45,14 +53,15 @@ class Layout:
             return cls()
         if not isinstance(doc, dict):
             raise InputError("expected an object", source=session.source, field="layout")
+        from calib.session import short_repr     # here: `sortcal --help` loads no numpy
         values = {}
         for key, value in doc.items():
             if key not in cls.__dataclass_fields__:
                 continue          # unknown keys are kept and ignored, like the session's
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value):
-                raise InputError(f"expected a number, got {value!r}", source=session.source,
-                                 field=f"layout.{key}")
+                    or not math.isfinite(_as_float(value)):
+                raise InputError(f"expected a finite number, got {short_repr(value)}",
+                                 source=session.source, field=f"layout.{key}")
             values[key] = float(value)
         out = cls(**values)
         for key, bad in out.problems().items():

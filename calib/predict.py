@@ -20,7 +20,10 @@ import numpy as np
 from calib.atomic import write_text_atomic
 from calib.calfile import Calibration
 from calib.errors import InputError
-from calib.session import decode_csv, encoder_range, lens_region_text, read_bytes, short_repr
+from calib.number_text import parse_float, parse_int
+from calib.session import (MIN_SIGHTING_RANGE_MM, check_header, decode_csv, encoder_range,
+                           height_reason, lens_region_text, max_height_mm, read_bytes,
+                           short_repr)
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
 
@@ -64,6 +67,9 @@ class SightingRows:
                             None if self.row is None else self.row[idx])
 
 
+PREDICT_COLUMNS = ("id", "encoder_seen", "encoder_now", "height", "u", "v", "cam_x", "cam_y", "cam_z")
+
+
 class _Row:
     """One data row of the predict input; every value checked with file, row and column."""
 
@@ -78,19 +84,17 @@ class _Row:
         if txt == "":
             return None
         try:
-            v = float(txt)
+            v = parse_int(txt) if integer else parse_float(txt)
+        except OverflowError:
+            raise self.error(col, f"{short_repr(txt)} does not fit in 64 bits") from None
         except ValueError:
             v = None
-        if v is None or not math.isfinite(v) or (integer and not v.is_integer()):
+        if v is None or not math.isfinite(v):
             kind = "an integer" if integer else "a finite number"
             raise self.error(col, f"expected {kind}, got {short_repr(txt)}")
-        if not integer:
-            return v
-        digits = txt.lstrip("+-")
-        exact = int(txt) if digits.isascii() and digits.isdigit() and len(digits) < 30 else int(v)
-        if abs(exact) >= 1 << 63:
+        if integer and abs(v) >= 1 << 63:
             raise self.error(col, f"{short_repr(txt)} does not fit in 64 bits")
-        return exact
+        return v
 
     def parse(self, header, has_px, has_xyz) -> dict:
         out = {"id": self.row.get("id", ""), "row": self.number}
@@ -112,6 +116,10 @@ class _Row:
             out["cam_x"], out["cam_y"], out["cam_z"] = xyz
             if xyz[2] <= 0:
                 raise self.error("cam_z", "point must be in front of the camera (cam_z > 0)")
+            if math.hypot(*xyz) < MIN_SIGHTING_RANGE_MM:
+                raise self.error("cam_z", f"{xyz} lies {math.hypot(*xyz):.3g} mm from the camera: "
+                                          "not a sighting (is the file in metres? sortcal files "
+                                          "use millimetres)")
         else:
             raise self.error("u" if has_px else "cam_x", "row needs u, v or cam_x, cam_y, cam_z")
         return out
@@ -122,6 +130,7 @@ def read_sightings_csv(path) -> SightingRows:
     path = Path(path)
     table = decode_csv(read_bytes(path), str(path))
     header = [h.strip() for h in table[0]] if table else []
+    check_header(header, str(path), PREDICT_COLUMNS)
     for col in ("id", "encoder_seen", "encoder_now"):
         if col not in header:
             raise InputError("missing column", source=str(path), field=col)
@@ -151,6 +160,11 @@ def check_rows(cal: Calibration, rows: SightingRows) -> None:
             raise InputError(f"reading {int(e[i])} outside the calibration's {cal.encoder_bits}-bit "
                              f"{where} counter range [{lo}, {hi})", source=rows.source,
                              row=int(rows.row[i]), field=col)
+    tall = rows.height_mm > max_height_mm(cal.nominal)
+    if np.any(tall):
+        i = int(np.argmax(tall))
+        raise InputError(height_reason(float(rows.height_mm[i]), cal.nominal), source=rows.source,
+                         row=int(rows.row[i]), field="height")
     px = rows.is_pixel
     if np.any(px) and cal.camera is not None:
         bad = px & ~cal.camera.in_valid_region(np.where(px[:, None], rows.pixel, 0.0))

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from calib.number_text import parse_float, parse_int
 from kinematics.belt import encoder_delta
 from kinematics.camera import Camera, monotone_radius_px
 from kinematics.delta import DeltaGeometry
@@ -38,6 +39,25 @@ PLAUSIBLE_ARM_MM = (10.0, 10000.0)   # a Delta's arms and radii, in millimetres
 MIN_SIGHTING_RANGE_MM = 10.0    # a camera_xyz point nearer the lens than this is not a sighting
 SAME_TARGET_TOLERANCE_MM = 60.0   # touches of one id off its belt line by more: not one mark
 MAX_REFERENCE_TOUCHES = 50       # candidate reference touches per target id (cost n × 50)
+def max_height_mm(nominal: DeltaGeometry) -> float:
+    """The tallest height a target or lump can have: the nominal arms' reach (upper arm +
+    forearm). The belt lies within the robot's reach below its base, so a point higher above
+    the belt than the arms are long would stand above the base (a typo, or a file in µm)."""
+    return float(np.max(np.asarray(nominal.upper_arm) + np.asarray(nominal.forearm)))
+
+
+def height_reason(height: float, nominal: DeltaGeometry) -> str | None:
+    """Why ``height`` (mm) is not a height above a belt this robot works on; None if it is."""
+    if height < 0:
+        return f"height above the belt must be >= 0 mm, got {height}"
+    top = max_height_mm(nominal)
+    if height > top:
+        return (f"{height:g} mm is taller than the robot's arms reach (upper arm + forearm = "
+                f"{top:g} mm): no target or lump stands so high above the belt (a typo, or a "
+                "file not in millimetres?)")
+    return None
+
+
 NOMINAL_FIELDS = ("base_radius", "platform_radius", "upper_arm", "forearm", "azimuth_deg", "tool")
 
 
@@ -433,8 +453,9 @@ class _Builder:
             raise where.error("encoder", f"reading {encoder} outside the {self.bits}-bit "
                                          f"{'signed' if self.signed else 'unsigned'} range")
         height = where.number(obs.get("height", 0.0), "height")
-        if height < 0:
-            raise where.error("height", f"height above the belt must be >= 0 mm, got {height}")
+        reason = height_reason(height, self.nominal)
+        if reason:
+            raise where.error("height", reason)
         if target not in self.target_of:
             self.target_of[target] = len(self.target_ids)
             self.target_ids.append(target)
@@ -710,23 +731,35 @@ def decode_csv(data: bytes, source: str) -> list[list[str]]:
                          or None) from None
 
 
+def check_header(header: list, source: str, known) -> None:
+    """A column the reader uses must appear once: named twice (robot x and camera x both 'x'),
+    which one holds the value is a guess."""
+    seen = set()
+    for name in header:
+        if name in known and name in seen:
+            raise InputError("column named twice in the header: which one holds the value?",
+                             source=source, field=name)
+        seen.add(name)
+
+
 def _csv_number(text, where, col, integer=False):
     if text == "":
         return None
     try:
-        value = float(text)
+        value = parse_float(text)
     except ValueError:
         raise where.error(col, f"expected a number, got {short_repr(text)}") from None
     if not integer:
         return value
-    if not value.is_integer():
-        raise where.error(col, f"expected an integer, got {short_repr(text)}")
-    digits = text.strip().lstrip("+-")
-    if digits.isascii() and digits.isdigit():
-        if len(digits) > 30:
-            raise where.error(col, f"{short_repr(text)} does not fit in 64 bits")
-        return int(text)
-    return int(value)
+    try:
+        exact = parse_int(text)
+    except OverflowError:
+        exact = 1 << 63
+    except ValueError:
+        raise where.error(col, f"expected an integer, got {short_repr(text)}") from None
+    if abs(exact) >= 1 << 63:
+        raise where.error(col, f"{short_repr(text)} does not fit in 64 bits")
+    return exact
 
 
 def _csv_observations(path: Path, kind: str, data: bytes):
@@ -735,6 +768,7 @@ def _csv_observations(path: Path, kind: str, data: bytes):
     header = [h.strip() for h in rows[0]] if rows else []
     if "target" not in header or "encoder" not in header:
         raise InputError("header must name at least 'target' and 'encoder'", source=str(path))
+    check_header(header, str(path), TOUCH_COLUMNS if kind == "touch" else SIGHT_COLUMNS)
     col = {name: i for i, name in reversed(list(enumerate(header)))}
     groups = ((("j1", "j2", "j3"), "joints_deg"), (("x", "y", "z"), "tcp")) if kind == "touch" \
         else ((("u", "v"), "pixel"), (("cam_x", "cam_y", "cam_z"), "camera_xyz"))

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 
 import numpy as np
 
 from calib.errors import InputError
+from calib.number_text import parse_float, parse_int
 
 STREAM_COLUMNS = ("frame", "encoder", "u", "v", "radius_px", "height", "class")
 TARGET_COLUMNS = ("target", "frame", "encoder", "x_belt", "y_belt", "height", "sightings", "class")
@@ -16,23 +18,38 @@ KNOWN_CLASSES = ("coal", "gangue")
 log = logging.getLogger(__name__)
 
 
+def _plain(values) -> bool:
+    """ASCII without '_': where Python's float/int read exactly the number grammar
+    (calib/number_text.py), so a column can take the fast path."""
+    joined = "".join(values)
+    return joined.isascii() and "_" not in joined
+
+
 def _floats(values, rows, name, source):
-    try:
-        return np.array([float(x) if x != "" else np.nan for x in values])
-    except ValueError:
-        for x, row in zip(values, rows, strict=False):
-            try:
-                float(x) if x != "" else None
-            except ValueError:
-                raise InputError(f"not a number: {x!r}", source=source, row=row, field=name) from None
-        raise
+    if _plain(values):
+        try:
+            return np.array([float(x) if x != "" else np.nan for x in values])
+        except ValueError:
+            pass                         # the loop below names the row
+    out = np.empty(len(values))
+    for i, x in enumerate(values):
+        try:
+            out[i] = parse_float(x) if x != "" else np.nan
+        except ValueError:
+            raise InputError(f"not a number: {x!r}", source=source, row=rows[i], field=name) from None
+    return out
 
 
 def _ints(values, rows, name, source):
+    if _plain(values):
+        try:
+            return np.array([int(x) for x in values], dtype=np.int64)
+        except (ValueError, OverflowError):
+            pass                         # the loop below: '12.0', or names the row
     out = np.empty(len(values), dtype=np.int64)
     for i, x in enumerate(values):
         try:
-            out[i] = int(x)
+            out[i] = parse_int(x)
         except ValueError:
             raise InputError(f"not an integer: {x!r}", source=source, row=rows[i], field=name) from None
         except OverflowError:
@@ -70,18 +87,13 @@ def read_stream(path) -> dict:
     """Parse a STREAM CSV. Returns dict with per-frame ``frame``, ``encoder`` (F,), ``starts``
     (F+1,) row offsets into the detection columns ``u, v, radius_px, height`` (float),
     ``cls`` (int codes, −1 empty), ``class_names``, and any ``truth_id`` column."""
+    from calib.session import check_header, decode_csv, read_bytes
     source = str(path)
-    try:
-        with open(path, encoding="utf-8", newline="") as fh:
-            text = fh.read()
-    except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", source=source) from None
-    except UnicodeDecodeError:
-        raise InputError("not a UTF-8 text file", source=source) from None
-    lines = text.splitlines()
-    if not lines:
+    table = decode_csv(read_bytes(Path(path)), source)     # BOM, quotes, CRLF as any CSV
+    if not table:
         raise InputError("empty file (a header is required)", source=source)
-    header = [h.strip() for h in lines[0].split(",")]
+    header = [h.strip() for h in table[0]]
+    check_header(header, source, STREAM_COLUMNS + ("t_s", "truth_id"))
     missing = [c for c in STREAM_COLUMNS if c not in header]
     if missing:
         raise InputError(f"missing column(s) {', '.join(missing)}", source=source,
@@ -89,10 +101,9 @@ def read_stream(path) -> dict:
     col = {name: header.index(name) for name in header}
     ncol = len(header)
     rows = []
-    for i, line in enumerate(lines[1:], start=1):
-        if not line.strip():
+    for i, parts in enumerate(table[1:], start=1):
+        if not any(p.strip() for p in parts):
             continue
-        parts = line.split(",")
         if len(parts) != ncol:
             raise InputError(f"expected {ncol} fields, got {len(parts)}", source=source, row=i)
         rows.append((i, parts))

@@ -66,6 +66,9 @@ def check_outputs(parser: argparse.ArgumentParser, args) -> None:
         check_writable_parent(value, option)
         if action.metavar != "DIR" and Path(value).is_dir():
             raise InputError("is a directory, expected a file name", source=value, field=option)
+        if action.metavar == "DIR" and Path(value).exists() and not Path(value).is_dir():
+            raise InputError("exists and is not a directory (a folder of output files goes "
+                             "here)", source=value, field=option)
 
 
 def _quiet_broken_pipe() -> int:
@@ -94,7 +97,23 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.add_parser(sub)
+    _strict_number_options(parser)
     return parser
+
+
+def _strict_number_options(parser: argparse.ArgumentParser) -> None:
+    """Every ``type=float`` / ``type=int`` option of every subcommand reads its value by the
+    number grammar of text fields (docs/spec.md §3): ``--port 80_80`` or ``--seed ١٢`` are
+    typos, not 8080 and 12."""
+    from calib.number_text import option_float, option_int
+    for action in parser._actions:
+        if action.type is float:
+            action.type = option_float
+        elif action.type is int:
+            action.type = option_int
+        for child in (action.choices or {}).values() if isinstance(
+                action, argparse._SubParsersAction) else ():
+            _strict_number_options(child)
 
 
 # heavy modules → the extra of pyproject.toml that installs them
@@ -102,6 +121,9 @@ EXTRA_OF_MODULE = {"casadi": "calib", "pinocchio": "calib", "emcee": "calib", "m
                    "tqdm": "calib", "cv2": "perception", "dask": "studies", "distributed": "studies",
                    "pandas": "studies", "pyarrow": "studies", "asyncua": "link",
                    "cryptography": "link", "flask": "web", "scipy": "core (reinstall sortcal)"}
+
+
+EXIT_INTERRUPTED = 130     # the shell's status for a command ended by SIGINT (128 + 2)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,6 +138,10 @@ def main(argv: list[str] | None = None) -> int:
         return status
     except BrokenPipeError:
         return _quiet_broken_pipe()
+    except KeyboardInterrupt:              # Ctrl-C: outputs are atomic, none is half-written
+        print(f"\nsortcal {args.command}: interrupted: no output file was changed by the "
+              "unfinished step (exit 130)", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -99,6 +99,7 @@ class CommissionState:
         from calib.atomic import write_json_atomic
         if not isinstance(obs, dict):
             raise InputError("the entry must be a JSON object", source=str(self.path))
+        _check_storable(obs, str(self.path), len(self.doc.get("observations", [])))
         with self.lock:
             new = copy.deepcopy(self.doc)
             new.setdefault("observations", []).append({**obs, "type": kind})
@@ -167,6 +168,19 @@ class CommissionState:
         return _jsonable(doc)
 
 
+def _check_storable(obs: dict, source: str, index: int) -> None:
+    """Every value of an entry must be one the session file can hold: an unknown key with
+    -Infinity (the request's JSON parser reads it) was kept, then the write failed after the
+    page had taken the entry (a 500, and every later entry failed the same way)."""
+    import json
+    for key, value in obs.items():
+        try:
+            json.dumps(value, allow_nan=False)
+        except (ValueError, TypeError):
+            raise InputError("not storable in a JSON file (NaN or Infinity)", source=source,
+                             index=index, field=str(key)) from None
+
+
 def check_notes(notes, source: str) -> None:
     """The page's own notes in the session (``commission``: ``history``, ``steps``), as the
     page writes them; a hand-edited block that is not is refused naming the field (it made
@@ -195,7 +209,7 @@ def check_notes(notes, source: str) -> None:
 
 def _number(v) -> bool:
     import math
-    return type(v) in (int, float) and math.isfinite(v)
+    return (type(v) is int and abs(v) < 1e308) or (type(v) is float and math.isfinite(v))
 
 
 def _count(v) -> bool:

@@ -6,8 +6,9 @@ leave-one-view-out error, jackknife-scaled covariance, trust checks, coverage pl
 ``{"camera": {...}}`` (docs/spec.md §13). Images may be grey, colour, 16-bit or float; ChArUco
 and chessboard corners are refined by point symmetry. Exit status: 0 usable; 2 unusable input
 (unreadable image, board not found in 3 distinct views); 3 written but not to be trusted (the
-reasons are printed and stored under ``camera.warnings``; ``camera.usable_downstream`` says
-whether calibrate and predict accept the lens at all).
+reasons are printed and stored under ``camera.warnings``, with ``camera.trusted`` false: `check`
+and `calibrate` repeat them as warnings for a session holding that camera;
+``camera.usable_downstream`` says whether calibrate and predict accept the lens at all).
 """
 from __future__ import annotations
 
@@ -63,6 +64,9 @@ def read_board_image(path: str):
     import cv2
     import numpy as np
     from pathlib import Path
+    if Path(path).is_dir():
+        raise InputError("is a directory, expected an image file (give the files: DIR/*.png)",
+                         source=path)
     if not Path(path).is_file():
         raise InputError("no such image file", source=path)
     img = cv2.imread(path, cv2.IMREAD_UNCHANGED | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -158,6 +162,7 @@ def run(args) -> int:
         print(f"sortcal intrinsics: not converged: {exc}", file=sys.stderr)
         return 3
     block = report.camera_block()
+    block["trusted"] = not block["warnings"]     # what exit 3 says, in the file (spec §13)
     out = Path(args.output)
     plot = out.with_suffix(".coverage.png")
     block["coverage_plot"] = plot.name
@@ -166,4 +171,9 @@ def run(args) -> int:
     os.replace(tmp, plot)
     write_json_atomic(out, {"camera": block})
     print(json.dumps(block) if args.json else summary(block), flush=True)
-    return 3 if block["warnings"] else 0
+    if block["warnings"]:
+        print(f"sortcal intrinsics: not to be trusted: {out} is written flagged (trusted: false, "
+              "its warnings): check and calibrate repeat them for a session with this camera "
+              "(exit 3)", file=sys.stderr)
+        return 3
+    return 0
