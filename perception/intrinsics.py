@@ -555,8 +555,8 @@ def calibrate_views(views: Views, model: str | None = None,
     chosen = fits[model] if model else fits[selected]
     cover = coverage(views)
     warns = trust_warnings(chosen, views, cover, fits, selected)
-    for w in warns:
-        log.warning("intrinsics: %s", w)
+    for w in warns:                 # the caller shows them (the CLI's summary, once)
+        log.debug("intrinsics: %s", w)
     _say_valid_region(chosen, views)
     return IntrinsicsReport(chosen, fits, selected, reason, cover, warns, views, refused)
 
@@ -569,9 +569,9 @@ def _say_valid_region(fit: Fit, views: Views) -> None:
     folds = checked_camera(fit.K, fit.dist, views.image_size).valid_radius_px
     why = ("the lens inverts monotonically" if folds is not None and folds <= cam.valid_radius_px
            else "the board points reach")
-    log.warning("intrinsics: %s only within %.1f px of the principal point (valid_radius_px in "
-                "the camera file): calibrate, predict and the runtime refuse pixels beyond",
-                why, cam.valid_radius_px)
+    log.warning("intrinsics: the lens is used only within %.1f px of the principal point (as far "
+                "as %s; valid_radius_px in the camera file): calibrate, predict and the runtime "
+                "refuse pixels beyond", cam.valid_radius_px, why)
 
 
 def detect_views(board, images: list, dot_mm: float | None = None) -> Views:

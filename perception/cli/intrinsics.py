@@ -124,10 +124,20 @@ def summary(block: dict) -> str:
              f"{block['views']} views, {block['corners']} points, RMS {block['reprojection_rms_px']:.3f} px,"
              f" leave-one-view-out {block['lovo_rms_px'] or float('inf'):.3f} px, coverage "
              f"{block['coverage']['fraction']:.0%}"]
-    lines.append("usable downstream: " + ("yes" if block["usable_downstream"] else
-                                          "NO (calibrate and predict refuse this lens)"))
+    lines.append("usable downstream: " + usable_text(block))
     lines += [f"WARNING: {w}" for w in block["warnings"]]
     return "\n".join(lines)
+
+
+def usable_text(block: dict) -> str:
+    """Whether calibrate and predict take the lens, and where (its ``valid_radius_px`` disc)."""
+    if not block["usable_downstream"]:
+        return "NO (calibrate and predict refuse this lens)"
+    radius = block.get("valid_radius_px")
+    if radius is None:
+        return "yes"
+    return (f"yes, within {radius:.1f} px of the principal point (valid_radius_px: pixels beyond "
+            "are refused)")
 
 
 def run(args) -> int:
