@@ -14,6 +14,9 @@ import numpy as np
 from calib.errors import InputError
 from studies.evaluate import summarize
 
+COMMAND = ("cmd_x", "cmd_y", "cmd_z")
+MAX_COMMAND_MM = 1.0e5      # 100 m: anything farther is not a Delta's command in mm
+
 
 def read_truth(path: Path) -> tuple:
     """(true robot, nominal robot, {id: target_robot (3,)}) of a ``sortcal-truth/1`` file; every
@@ -50,25 +53,38 @@ def _cell(row: dict, col: str, path, number: int, optional: bool = False) -> flo
                          field=col) from None
 
 
+def _command(row: dict, col: str, path, number: int) -> float:
+    """A command coordinate (mm): empty is no command; beyond :data:`MAX_COMMAND_MM` or not
+    finite it is not a position in millimetres (refused, not counted as a miss)."""
+    v = _cell(row, col, path, number)
+    if not math.isnan(v) and not abs(v) <= MAX_COMMAND_MM:
+        raise InputError(f"{v:g} mm is not a robot command (|value| ≤ {MAX_COMMAND_MM:g} mm; "
+                         "leave the cell empty for a target without a command)",
+                         source=str(path), row=number, field=col)
+    return v
+
+
 def score(truth_path, predictions_path) -> dict:
     truth_path, predictions_path = Path(truth_path), Path(predictions_path)
     true_robot, nominal, targets = read_truth(truth_path)
-    from calib.session import decode_csv, read_bytes    # UTF-8 (BOM allowed), errors named
+    from calib.session import check_header, decode_csv, read_bytes   # UTF-8 (BOM allowed)
     table = decode_csv(read_bytes(predictions_path), str(predictions_path))
     header = [h.strip() for h in table[0]] if table else []
+    check_header(header, str(predictions_path), ("id", *COMMAND, "u95_mm"))
     rows = [dict(zip(header, r, strict=False)) for r in table[1:] if any(f.strip() for f in r)]
     ids, cmds, u95 = [], [], []
     for number, row in enumerate(rows, start=1):
         if row.get("id") not in targets:
             raise InputError(f"id {row.get('id')!r} is not a held-out target of the truth file",
                              source=str(predictions_path), row=number, field="id")
-        cmd = [_cell(row, c, predictions_path, number) for c in ("cmd_x", "cmd_y", "cmd_z")]
+        cmd = [_command(row, c, predictions_path, number) for c in COMMAND]
         u = _cell(row, "u95_mm", predictions_path, number, optional=True)
         ids.append(row["id"])
         cmds.append(cmd)
         u95.append(u)
     cmds = np.array(cmds, dtype=float).reshape(-1, 3)
-    reached = true_robot.fk(nominal.ik(cmds))
+    with np.errstate(over="ignore", invalid="ignore"):     # out of reach: NaN, a miss
+        reached = true_robot.fk(nominal.ik(cmds))
     err = np.linalg.norm(reached - np.array([targets[i] for i in ids]), axis=1)
     u95 = np.array(u95)
     out = summarize(err)

@@ -112,6 +112,28 @@ def test_study_score_names_the_column_of_a_bad_prediction(scored_cell, tmp_path,
     assert "p.csv, row 2, field 'cmd_y'" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("cell, header_extra, words", [
+    ("1e308", "", "row 2, field 'cmd_z': 1e+308 mm is not a robot command"),
+    ("inf", "", "row 2, field 'cmd_z': inf mm is not a robot command"),
+    (None, ",id", "field 'id': column named twice"),
+])
+def test_study_score_refuses_a_command_that_is_no_position(scored_cell, tmp_path, capsys, cell,
+                                                          header_extra, words):
+    """Before: a command of 1e308 mm counted as 'without a command' (exit 0, numpy overflow
+    warnings on stderr), and a header naming 'id' twice was read (lead, round 6)."""
+    from calib.cli import main
+    lines = (scored_cell / "p.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    row = lines[2].split(",")
+    if cell is not None:
+        row[head.index("cmd_z")] = cell
+    path = tmp_path / "p.csv"
+    path.write_text("\n".join([lines[0] + header_extra, lines[1], ",".join(row)]) + "\n")
+    assert main(["study", "score", str(scored_cell / "c" / "truth.json"), str(path)]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "overflow" not in err, err
+
+
 def test_detect_refuses_a_model_number_past_the_float_range(tmp_path, capsys):
     """Before: OverflowError from numpy (a traceback) for an integer like 10**400."""
     import json
