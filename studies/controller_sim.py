@@ -202,19 +202,6 @@ class BeltEncoder:
         return u_now + int(encoder_delta(int(raw), self.raw_of(u_now), self.bits, self.signed))
 
 
-def read_belt(path):
-    """(t_s, raw encoder) arrays of ``belt.csv`` (the controller's own encoder, see
-    :class:`BeltEncoder`); :class:`calib.errors.InputError` naming the file."""
-    from calib.errors import InputError
-    try:
-        tab = np.atleast_1d(np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8"))
-        belt = tab["t_s"].astype(float), tab["encoder"].astype(np.int64)
-        BeltEncoder(*belt, LineClock())
-    except (OSError, ValueError, TypeError, IndexError) as exc:
-        raise InputError(f"not a belt table with columns t_s, encoder ({exc})", source=str(path)) from None
-    return belt
-
-
 class VirtualRobot:
     """The true Delta of the cell under a nominal controller."""
 
