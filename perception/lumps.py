@@ -35,6 +35,7 @@ material near the belt's grey, glints, touching and veined lumps):
 """
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 
@@ -490,21 +491,244 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         if n == 2:
             parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc)
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
-            for p in range(1, n + 1):      # p where a vein of lump p lies on no lump
-                own = cv2.compare(parts, p, cv2.CMP_EQ)
-                box = _vein_box(own, sc, s.vein_close_px)
-                if box is None:
-                    gain = cv2.bitwise_and(veins(own), cv2.compare(parts, 0, cv2.CMP_EQ))
-                    cv2.bitwise_or(parts, p, dst=parts, mask=gain)
-                    continue
-                (Y0b, Y1b, X0b, X1b), cells = box
-                found = vein_patches(roi[Y0b:Y1b, X0b:X1b], own[Y0b:Y1b, X0b:X1b],
-                                     grown[Y0b:Y1b, X0b:X1b], belt_c[cells], lump_c[cells], sc,
-                                     coarse.pixel_noise, s.vein_close_px, s.vein_z)
-                window = parts[Y0b:Y1b, X0b:X1b]
-                window[(found > 0) & (window == 0)] = p
-            refined = cv2.compare(parts, 0, cv2.CMP_GT)
+            part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise, s)
+        join_pieces(parts, n, grown)
+        if s.vein_band_px:         # per lump, never across the contact
+            with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s)
+        refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndarray,
+               belt: np.ndarray, lump: np.ndarray, noise: float, s: DetectorSettings) -> None:
+    """:func:`vein_patches` of each lump of a group (``parts`` uint8 labels 1…n, in place):
+    a vein of lump p that lies on no lump becomes p's (the wedge between two lumps is no vein
+    of either). ``veins``: vein_patches of a mask over the whole ROI, used where the lump's
+    box (:func:`_vein_box`) is not whole cells."""
+    import cv2
+    sc = s.scale
+    for p in range(1, n + 1):
+        own = cv2.compare(parts, p, cv2.CMP_EQ)
+        box = _vein_box(own, sc, s.vein_close_px)
+        if box is None:
+            gain = cv2.bitwise_and(veins(own), cv2.compare(parts, 0, cv2.CMP_EQ))
+            cv2.bitwise_or(parts, p, dst=parts, mask=gain)
+            continue
+        (Y0b, Y1b, X0b, X1b), cells = box
+        found = vein_patches(roi[Y0b:Y1b, X0b:X1b], own[Y0b:Y1b, X0b:X1b],
+                             grown[Y0b:Y1b, X0b:X1b], belt[cells], lump[cells], sc,
+                             noise, s.vein_close_px, s.vein_z)
+        window = parts[Y0b:Y1b, X0b:X1b]
+        window[(found > 0) & (window == 0)] = p
+
+
+def join_pieces(parts: np.ndarray, n: int, grown: np.ndarray, gap_px: int = 4,
+                least_px: int = 40) -> None:
+    """Each lump of a group (``parts`` uint8 labels 1…n, in place) whose mask falls apart in
+    pieces (one whose outline holds at least ``least_px`` cut off by a belt-grey vein that
+    runs round it to the outline: neither a hole nor a notch) joined again across the gap:
+    the pixels on no lump (within ``grown``) that a closing of the lump with a disc of radius
+    ``gap_px`` takes in, where they touch both its largest piece and another. Only the largest
+    piece is traced, so a piece left apart is lost from the outline."""
+    import cv2
+    for p in range(1, n + 1):
+        own = cv2.compare(parts, p, cv2.CMP_EQ)
+        outlines = cv2.findContours(own, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]
+        if len(outlines) < 2:       # (cheap: a labelling of the ROI costs ≈ 10 × more)
+            continue
+        areas = [cv2.contourArea(c) for c in outlines]
+        main = int(np.argmax(areas))
+        others = [outlines[i] for i in range(len(outlines))
+                  if i != main and areas[i] >= least_px]
+        if others:
+            _join_in_box(parts, p, outlines[main], others, grown, gap_px)
+
+
+def _join_in_box(parts, p, main, others, grown, gap_px):
+    """:func:`join_pieces` for lump ``p`` (outlines ``main`` and ``others`` of its pieces) in
+    the box of ``others`` grown by three closing radii (the closing is exact two radii in)."""
+    import cv2
+    H, W = parts.shape
+    x, y, w, h = cv2.boundingRect(np.concatenate(others))
+    x0, y0 = max(0, x - 3 * gap_px), max(0, y - 3 * gap_px)
+    x1, y1 = min(W, x + w + 3 * gap_px), min(H, y + h + 3 * gap_px)
+    box = np.s_[y0:y1, x0:x1]
+    own = cv2.compare(parts[box], p, cv2.CMP_EQ)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap_px + 1,) * 2)
+    free = cv2.bitwise_and(cv2.compare(parts[box], 0, cv2.CMP_EQ), grown[box])
+    gain = cv2.bitwise_and(cv2.morphologyEx(own, cv2.MORPH_CLOSE, disc), free)
+    g, glab = cv2.connectedComponents(gain, connectivity=8)
+    if g <= 1:
+        return
+    k3 = np.ones((3, 3), np.uint8)
+    near = []
+    for outlines in ([main], others):
+        drawn = np.zeros_like(own)
+        cv2.drawContours(drawn, outlines, -1, 255, -1, offset=(-x0, -y0))
+        near.append(cv2.dilate(drawn, k3) > 0)
+    both = np.intersect1d(np.unique(glab[near[0]]), np.unique(glab[near[1]]))
+    both = both[both > 0]
+    if both.size:
+        parts[box][np.isin(glab, both)] = p
+
+
+def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np.ndarray,
+                            edge: np.ndarray, grown: np.ndarray, belt: np.ndarray,
+                            lump: np.ndarray, coarse: Coarse, s: DetectorSettings,
+                            clear_px: int = 2) -> None:
+    """:func:`with_outline_veins` of each lump of a touching group (``parts`` uint8 labels
+    1…n, in place), in the lump's own box (:func:`_band_box`; the whole ROI where that is not
+    whole cells), then kept past the edge's blur (:func:`bands_past_blur`): searched only
+    where no other lump lies within ``clear_px`` (the other's pixels and its blurred edge
+    never become this lump's band), and added only where no lump is."""
+    import cv2
+    kk = np.ones((2 * clear_px + 1,) * 2, np.uint8)
+    for p in range(1, n + 1):
+        own = cv2.compare(parts, p, cv2.CMP_EQ)
+        box = _band_box(own, s.scale, s.vein_band_px)
+        if box is None and not cv2.countNonZero(own):
+            continue
+        if box is None:
+            win = cells = np.s_[:, :]
+        else:
+            (y0, y1, x0, x1), cells = box
+            win = np.s_[y0:y1, x0:x1]
+        mine, window = own[win], parts[win]
+        others = cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_GT), cv2.bitwise_not(mine))
+        free = cv2.bitwise_and(grown[win], cv2.bitwise_not(cv2.dilate(others, kk)))
+        band = with_outline_veins(mine.copy(), roi[win], cv2.bitwise_and(core[win], mine),
+                                  cv2.bitwise_and(edge[win], mine), free, belt[cells],
+                                  lump[cells], coarse, s)
+        added = cv2.bitwise_and(cv2.subtract(band, mine), cv2.compare(window, 0, cv2.CMP_EQ))
+        if cv2.countNonZero(added):
+            added = bands_past_blur(added, mine, cv2.bitwise_and(core[win], mine), free,
+                                    roi[win], belt[cells], lump[cells], s.scale,
+                                    coarse.pixel_noise)
+        window[added > 0] = p
+
+
+EDGE_SIGMAS_PX = (0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8, 2.2, 2.7, 3.3)
+
+
+@functools.lru_cache(maxsize=None)
+def _gauss_1d(sigma: float) -> np.ndarray:
+    r = max(1, int(np.ceil(3 * sigma)))
+    t = np.arange(-r, r + 1, dtype=np.float32)
+    g = np.exp(-0.5 * (t / sigma) ** 2)
+    return (g / g.sum()).astype(np.float32)
+
+
+def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool
+                ) -> float:
+    """The Gaussian σ (px, one of ``EDGE_SIGMAS_PX``) along u (``along_u``) or v of a lump's
+    edge blur: the one for which the lump unblurred ``level`` (float32, 0 outside it: see
+    :func:`lump_level_inside`) blurred along that axis gives, on the ``ring`` pixels (uint8
+    mask: just outside its outline across that axis, on clean outline segments), the median of
+    their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
+    import cv2
+    xy = cv2.findNonZero(ring).reshape(-1, 2)
+    kernels = _spread_kernels()
+    r = kernels.shape[0] // 2
+    pad = cv2.copyMakeBorder(level, r, r, r, r, cv2.BORDER_CONSTANT, value=0)
+    t = np.arange(-r, r + 1)
+    y, x = xy[:, 1:] + r, xy[:, :1] + r
+    rows = pad[y, x + t] if along_u else pad[y + t, x]
+    pred = np.median(rows @ kernels, axis=0)
+    seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
+    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
+
+
+@functools.lru_cache(maxsize=None)
+def _spread_kernels() -> np.ndarray:
+    """The Gaussians of ``EDGE_SIGMAS_PX`` as the columns of one matrix (centred, zero-padded
+    to the widest)."""
+    r = _gauss_1d(EDGE_SIGMAS_PX[-1]).size // 2
+    kernels = np.zeros((2 * r + 1, len(EDGE_SIGMAS_PX)), np.float32)
+    for i, sigma in enumerate(EDGE_SIGMAS_PX):
+        g = _gauss_1d(sigma)
+        kernels[r - g.size // 2:r + g.size // 2 + 1, i] = g
+    return kernels
+
+
+def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float):
+    """``level`` blurred (Gaussian σ ``su`` along u, ``sv`` along v) and the distance (px) to
+    its nonzero pixels, in the box of ``mask`` (uint8) only: (box slices, blurred, distance).
+    The box is grown by the kernel's radius, so both are exact in ``mask``'s box."""
+    import cv2
+    gu, gv = _gauss_1d(su), _gauss_1d(sv)
+    r = max(gu.size, gv.size) // 2 + 2
+    H, W = mask.shape
+    x, y, w, h = cv2.boundingRect(mask)
+    y0, x0 = max(0, y - r), max(0, x - r)
+    y1, x1 = min(H, y + h + r), min(W, x + w + r)
+    big = np.s_[y0:y1, x0:x1]
+    blurred = cv2.sepFilter2D(level[big], -1, gu, gv, borderType=cv2.BORDER_CONSTANT)
+    dist = cv2.distanceTransform(cv2.compare(level[big], 0, cv2.CMP_EQ), cv2.DIST_L2, 5)
+    inner = np.s_[y - y0:y - y0 + h, x - x0:x - x0 + w]
+    return np.s_[y:y + h, x:x + w], blurred[inner], dist[inner]
+
+
+def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int] = (2, 4),
+                      reach_px: int = 7) -> np.ndarray:
+    """The lump ``mine`` (uint8 mask) as it would be unblurred (float32: 0 outside, inside
+    the local level of its measured ``frac``): the mean over its pixels ``depth_px`` inside
+    the outline within ± ``reach_px`` (1 where none is near). The grid's lump grey is an
+    average over veins and surface; the edge's own blur starts from the grey next to it."""
+    import cv2
+    a, b = depth_px
+    inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
+                         cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
+    w = (inner > 0).astype(np.float32)
+    k = (2 * reach_px + 1,) * 2
+    den = cv2.boxFilter(w, -1, k, normalize=False)
+    num = cv2.boxFilter(frac * w, -1, k, normalize=False)
+    level = np.where(den > 0.5, num / np.maximum(den, 1e-6), 1.0).astype(np.float32)
+    return np.where(mine > 0, level, 0.0).astype(np.float32)
+
+
+def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
+                    roi: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
+                    noise: float, z: float = 3.0, away_px: float = 2.0, half: float = 0.5
+                    ) -> np.ndarray:
+    """Of a lump's outline bands ``added`` (uint8, full resolution, outside its mask ``mine``,
+    within ``free``), the connected ones that its own edge blur does not explain. At half
+    resolution 1–2 px of blurred edge look like a thin band; here the lump unblurred
+    (:func:`lump_level_inside`) blurred with the lump's own edge spread (:func:`edge_spread`
+    along u and v, measured on its outline pixels next to no band) predicts each pixel's
+    fraction from belt to lump grey, and a band is kept if, over its pixels ``away_px`` or
+    more outside the outline (where a half-pixel error in the outline's place no longer
+    counts), its measured fraction exceeds the prediction by more than ``z`` standard errors
+    of the pixel ``noise`` (a 2 × 2 block ≈ one independent sample of the blur) and by more
+    than ``half`` × v, the lump's vein level (a low quantile, 15 %, of its interior pixels
+    between belt and half height, as in :func:`outline_veins`). ``core``: the interior;
+    ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell."""
+    import cv2
+    frac, contrast = _fraction_half(roi, belt, lump, 2 * scale)
+    mine01 = lump_level_inside(frac, mine)
+    clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
+    du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
+    dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
+    ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
+    ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
+    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
+        return added
+    box, pred, dist = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
+                                    edge_spread(frac, mine01, ring_v, False))
+    n, lab = cv2.connectedComponents(added[box], connectivity=8)
+    at = added[box] > 0
+    label = lab[at]
+    away = dist[at] >= away_px
+    count = np.bincount(label[away], minlength=n).astype(float)
+    excess = np.bincount(label[away], (frac[box] - pred)[at][away], minlength=n) / np.maximum(
+        count, 1.0)
+    stderr = noise / contrast / np.sqrt(np.maximum(count / 4.0, 1.0))
+    own = (core > 0) & (frac > 0.02) & (frac < 0.5)
+    v = float(np.quantile(frac[own], 0.15)) if own.sum() >= 80 else 0.0
+    keep = (excess > z * stderr) & (excess > half * v) & (count >= 2)
+    keep[0] = False
+    out = np.zeros_like(added)
+    out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
+    return out
 
 
 def drop_noise_past_cut(edge: np.ndarray, region: np.ndarray, belt: np.ndarray,
@@ -554,6 +778,12 @@ def _vein_box(mask: np.ndarray, scale: int, radius_px: float):
     radius and two cells (the closing reaches one radius beyond the lump, its erosion one more;
     each patch's box one cell), on whole cells. Returns ((y0, y1, x0, x1) px, cells slices)
     or None (no pixels, or an ROI not made of whole cells: then the whole ROI is used)."""
+    return _cells_box(mask, scale, radius_px)
+
+
+def _cells_box(mask: np.ndarray, scale: int, radius_px: float):
+    """``mask``'s box grown by twice ``radius_px`` (in cells, at least 1) and two cells, on
+    whole cells: ((y0, y1, x0, x1) px, cells slices), or None (see :func:`_vein_box`)."""
     import cv2
     h, w = mask.shape
     if h % scale or w % scale:
@@ -565,6 +795,14 @@ def _vein_box(mask: np.ndarray, scale: int, radius_px: float):
     r0, r1 = max(0, y // scale - reach), min(h // scale, (y + bh - 1) // scale + reach + 1)
     c0, c1 = max(0, x // scale - reach), min(w // scale, (x + bw - 1) // scale + reach + 1)
     return (r0 * scale, r1 * scale, c0 * scale, c1 * scale), np.s_[r0:r1, c0:c1]
+
+
+def _band_box(mask: np.ndarray, scale: int, band_px: float):
+    """The box in which a lump of a pair (``mask``) gets its outline bands: that of
+    :func:`_vein_box` with ``band_px`` (the bands reach that far; the box adds the margin of
+    the closing's radius twice and two cells). Its own function: the bands are defined on
+    this box (the contrast they are measured against is its cells'), the veins are not."""
+    return _cells_box(mask, scale, band_px)
 
 
 def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
