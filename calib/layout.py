@@ -11,7 +11,6 @@ Units: mm; robot frame for ``belt_z_mm`` and ``belt_center_y_mm``, belt frame ot
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 from calib.errors import InputError
@@ -23,14 +22,6 @@ DEFAULT_TOLERANCE_MM = 0.6     # commissioning is done when the worst 95 % bound
 MAX_LAYOUT_MM = 1e5            # no cell is 100 m across
 MAX_MM_PER_COUNT = 100.0       # an encoder count of more than 10 cm measures nothing
 DEFAULT_SIGHTINGS = 3          # sightings per target the advice asks for, spread over the view (§11)
-
-
-def _as_float(value) -> float:
-    """float(value), inf for an integer past the float range (10**400 is valid JSON)."""
-    try:
-        return float(value)
-    except (OverflowError, TypeError):
-        return math.inf
 
 
 @dataclass(frozen=True)
@@ -53,13 +44,13 @@ class Layout:
             return cls()
         if not isinstance(doc, dict):
             raise InputError("expected an object", source=session.source, field="layout")
+        from calib.number_text import is_finite_json_number
         from calib.session import short_repr     # here: `sortcal --help` loads no numpy
         values = {}
         for key, value in doc.items():
             if key not in cls.__dataclass_fields__:
                 continue          # unknown keys are kept and ignored, like the session's
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(_as_float(value)):
+            if not is_finite_json_number(value):
                 raise InputError(f"expected a finite number, got {short_repr(value)}",
                                  source=session.source, field=f"layout.{key}")
             values[key] = float(value)

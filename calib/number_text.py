@@ -9,6 +9,7 @@ not a float anyway. Surrounding blanks are ignored.
 """
 from __future__ import annotations
 
+import math
 import re
 
 _DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
@@ -40,6 +41,21 @@ def parse_int(text: str) -> int:
     return int(value)
 
 
+def is_ascii_integer(text: str) -> bool:
+    """Whether ``text`` is ASCII digits with an optional sign (``int()`` also reads Unicode
+    digits and '_', which in a file or option are typos)."""
+    return _INTEGER.fullmatch(text) is not None
+
+
+def is_finite_json_number(value) -> bool:
+    """Whether a parsed JSON value is a number sortcal can use as a finite float: not a bool,
+    a float that is finite, or an integer inside the float range (``10**400`` is valid JSON and
+    makes ``math.isfinite`` raise OverflowError)."""
+    if type(value) is int:
+        return abs(value) < 1e308
+    return type(value) is float and math.isfinite(value)
+
+
 def option_float(text: str) -> float:
     """argparse ``type`` for a float option: the grammar above (argparse names the option)."""
     return parse_float(text)
@@ -48,7 +64,7 @@ def option_float(text: str) -> float:
 def option_int(text: str) -> int:
     """argparse ``type`` for an integer option: ASCII digits with an optional sign."""
     body = text.strip()
-    if not _INTEGER.fullmatch(body):
+    if not is_ascii_integer(body):
         raise ValueError(f"not an integer: {text!r}")
     return int(body)
 

@@ -39,6 +39,8 @@ PLAUSIBLE_ARM_MM = (10.0, 10000.0)   # a Delta's arms and radii, in millimetres
 MIN_SIGHTING_RANGE_MM = 10.0    # a camera_xyz point nearer the lens than this is not a sighting
 SAME_TARGET_TOLERANCE_MM = 60.0   # touches of one id off its belt line by more: not one mark
 MAX_REFERENCE_TOUCHES = 50       # candidate reference touches per target id (cost n × 50)
+
+
 def max_height_mm(nominal: DeltaGeometry) -> float:
     """The tallest height a target or lump can have: the nominal arms' reach (upper arm +
     forearm). The belt lies within the robot's reach below its base, so a point higher above

@@ -8,14 +8,13 @@ the link, or a silent run on a value nothing can use.
 from __future__ import annotations
 
 import math
-import re
 from pathlib import Path
 
 from calib.errors import InputError
+from calib.number_text import is_ascii_integer
 
 CLIENT_PKI = ("client.pem", "client-key.pem", "server.pem")      # the sorter's side
 SERVER_PKI = ("server.pem", "server-key.pem", "trusted")          # the controller's side
-_INTEGER = re.compile(r"[+-]?[0-9]+")                             # ASCII digits only
 
 
 def check_pki(directory: str, needed: tuple[str, ...], option: str = "--pki") -> None:
@@ -34,8 +33,8 @@ def check_pki(directory: str, needed: tuple[str, ...], option: str = "--pki") ->
 def check_port(hostport: str, option: str) -> None:
     """``HOST:PORT`` with PORT an integer 0–65535 (other forms are left to the server)."""
     _, sep, port = hostport.rpartition(":")
-    if sep and port.isdigit() and not _INTEGER.fullmatch(port):    # Unicode digits: int() reads
-        raise InputError(f"port {port!r} is not ASCII digits", field=option)   # them
+    if sep and port.isdigit() and not is_ascii_integer(port):   # Unicode digits: int() reads them
+        raise InputError(f"port {port!r} is not ASCII digits", field=option)
     if sep and port.isdigit() and int(port) > 65535:
         raise InputError(f"port {port} outside 0–65535", field=option)
 
@@ -100,7 +99,7 @@ def _belt_travel(text: str, path: str, row: int) -> None:
 
 
 def _belt_reading(text: str, lo: int, hi: int, path: str, row: int) -> int:
-    if not (_INTEGER.fullmatch(text) and len(text) <= 20):
+    if not (is_ascii_integer(text) and len(text) <= 20):
         raise InputError(f"expected an integer reading, got {text!r}", source=path, row=row,
                          field="encoder")
     if not lo <= int(text) < hi:

@@ -37,11 +37,10 @@ def _read_frames_csv(path, cal=None):
     from pathlib import Path
 
     from calib.number_text import parse_float, parse_int
+    from calib.session import decode_csv, encoder_range, read_bytes
     lo, hi = (None, None)
     if cal is not None:
-        from calib.session import encoder_range
         lo, hi = encoder_range(int(cal.encoder_bits), bool(cal.encoder_signed))
-    from calib.session import decode_csv, read_bytes
     table = decode_csv(read_bytes(Path(path)), str(path))    # UTF-8 (BOM), quotes, named errors
     header = [h.strip() for h in table[0]] if table else []
     out = []

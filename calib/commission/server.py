@@ -208,8 +208,8 @@ def check_notes(notes, source: str) -> None:
 
 
 def _number(v) -> bool:
-    import math
-    return (type(v) is int and abs(v) < 1e308) or (type(v) is float and math.isfinite(v))
+    from calib.number_text import is_finite_json_number
+    return is_finite_json_number(v)
 
 
 def _count(v) -> bool:

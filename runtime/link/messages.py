@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import json
 import logging
-import math
+
+from calib.number_text import is_finite_json_number
 
 log = logging.getLogger(__name__)
 
@@ -62,9 +63,7 @@ def _typed(value, kind) -> bool:
     if kind is int:
         return isinstance(value, int) and not isinstance(value, bool) and -(1 << 63) <= value < 1 << 63
     if kind is float:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return abs(value) < 1e308
-        return isinstance(value, float) and math.isfinite(value)
+        return is_finite_json_number(value)
     return isinstance(value, kind)
 
 
