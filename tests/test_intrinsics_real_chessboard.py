@@ -64,6 +64,67 @@ def test_real_chessboard_within_the_published_calibration_and_its_disc(tmp_path)
     assert np.isfinite(rays[:2]).all() and np.isnan(rays[2:]).all()
 
 
+RIGHT = sorted(DATA.glob("right*.jpg"))
+
+
+def _stereo_m2() -> dict:
+    fs = cv2.FileStorage(str(DATA / "stereo_intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    K = fs.getNode("M2").mat()
+    return {"f": K[0, 0], "cx": K[0, 2], "cy": K[1, 2]}
+
+
+def opencv_mono(files, half_window: int) -> np.ndarray:
+    """fx, fy, cx, cy of OpenCV's own single-camera pipeline (its calibration sample:
+    ``findChessboardCorners``, ``cornerSubPix`` with the given half window, ``calibrateCamera``
+    flags 0): a reference independent of our corners."""
+    obj = BOARD.points_mm().astype(np.float32)
+    found = []
+    for p in files:
+        g = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        ok, c = cv2.findChessboardCorners(g, BOARD.pattern_size,
+                                          flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        assert ok, p
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+        found.append(cv2.cornerSubPix(g, c, (half_window, half_window), (-1, -1), crit))
+    _, K, *_ = cv2.calibrateCamera([obj] * len(found), found, (640, 480), None, None)
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+
+
+def test_real_right_camera_against_every_reference(tmp_path):
+    """The right camera of the same rig (13 photos) has no single-camera calibration published.
+    Ours (fx 537.85, fy 537.30, cx 327.2, cy 249.2, σ(fx) 1.2 px, measured) against:
+    the stereo fit's shared f (M2, 534.80: +0.57 %); OpenCV's sample pipeline (cornerSubPix
+    11 × 11, 542.34: −0.83 %, whose 23 px window is wider than the far views' 20–27 px squares,
+    16 corners 0.5–5 px off); the same with a 7 × 7 window, which stays inside the squares
+    (537.52, 537.02, 327.3, 249.0: within 0.1 % and 0.2 px). M2's principal point (334.6,
+    242.1) is 7 px from all of them, as its left camera is from the left's published one: no
+    reference in c. Exit 3 for one reason: 8 % of the image beyond the calibrated disc."""
+    code, cam = _run(tmp_path, RIGHT)
+    K = cam["K"]
+    f, m2 = np.array([K[0][0], K[1][1]]), _stereo_m2()
+    assert cam["views"] == 13 and cam["corners"] == 13 * 54
+    assert np.all(np.abs(f / m2["f"] - 1) < 0.01), f
+    sample, inside = opencv_mono(RIGHT, 11), opencv_mono(RIGHT, 7)
+    assert np.all(np.abs(f / sample[:2] - 1) < 0.01), (f, sample)
+    assert np.all(np.abs(f / inside[:2] - 1) < 0.003), (f, inside)
+    assert np.all(np.abs(f - inside[:2]) < 2 * np.array([cam["std"]["fx"], cam["std"]["fy"]]))
+    c = np.array([K[0][2], K[1][2]])
+    assert np.all(np.abs(c - sample[2:]) < 3.0) and np.all(np.abs(c - inside[2:]) < 1.0), (c, inside)
+    assert code == 3 and len(cam["warnings"]) == 1, cam["warnings"]
+    assert "8% of the image" in cam["warnings"][0]
+
+
+def test_left_camera_against_opencv_corners_that_stay_inside_the_squares(grey_views):
+    """The published left calibration (535.92) came from the 11 × 11 window too: with a 7 × 7
+    window OpenCV's pipeline gives 533.00, 533.13 (measured); ours (533.77, fx 0.14 % above)
+    lies between, within 0.3 % of it — the −0.40 % against the published is mostly its corners."""
+    inside = opencv_mono(FILES, 7)
+    assert abs(inside[0] / PUBLISHED["f"] - 1) > 0.003          # the published f is off it
+    rep = calibrate_views(grey_views, candidates=("k3",))
+    ours = np.array([rep.fit.K[0, 0], rep.fit.K[1, 1], rep.fit.K[0, 2], rep.fit.K[1, 2]])
+    assert np.all(np.abs(ours[:2] / inside[:2] - 1) < 0.003) and np.all(np.abs(ours[2:] - inside[2:]) < 1.0)
+
+
 def _disagreement_px(a: Camera, b: Camera, radius: float) -> float:
     """Largest distance between a pixel at ``radius`` from a's principal point (in the image) and
     where b puts a's ray through it."""
