@@ -576,24 +576,29 @@ def _say_valid_region(fit: Fit, views: Views) -> None:
 
 def detect_views(board, images: list, dot_mm: float | None = None) -> Views:
     """Views from (name, greyscale image) pairs; images without a usable board are skipped.
+    The views must share one image size (that of the first view with a board: an image
+    without one, e.g. OpenCV's right.jpg among its right*.jpg, is skipped whatever its size).
     ``dot_mm``: circle grids' dot diameter (enables the perspective correction)."""
     pixels, board_mm, names, size = [], [], [], None
     for name, img in images:
         h, w = img.shape[:2]
-        if size is None:
-            size = (w, h)
-        elif size != (w, h):
-            from calib.errors import InputError
-            raise InputError(f"image size {w}×{h} differs from the first image's {size[0]}×{size[1]}",
-                             source=name)
         det = board.detect(img)
         if len(det) < MIN_POINTS_PER_VIEW:
             log.warning("intrinsics: %s: board not found%s: view not used", name,
                         _not_found_reason(board, img, len(det)))
             continue
+        if size is None:
+            size = (w, h)
+        elif size != (w, h):
+            from calib.errors import InputError
+            raise InputError(f"image size {w}×{h} differs from {size[0]}×{size[1]} of {names[0]}, "
+                             "the first view with a board: give the photos of one camera at one "
+                             "resolution", source=name)
         pixels.append(det.pixels)
         board_mm.append(det.board_mm)
         names.append(name)
+    if size is None and images:
+        size = tuple(images[0][1].shape[1::-1])
     return Views(pixels, board_mm, names, size, dot_mm if board.kind in ("circles", "acircles") else None)
 
 

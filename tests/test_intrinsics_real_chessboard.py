@@ -64,7 +64,7 @@ def test_real_chessboard_within_the_published_calibration_and_its_disc(tmp_path)
     assert np.isfinite(rays[:2]).all() and np.isnan(rays[2:]).all()
 
 
-RIGHT = sorted(DATA.glob("right*.jpg"))
+RIGHT = sorted(DATA.glob("right[0-9]*.jpg"))
 
 
 def _stereo_m2() -> dict:
@@ -283,3 +283,18 @@ def test_rendered_corners_extrapolated_wrongly_are_refused():
     written = Camera.from_dict(block)
     assert np.isnan(written.normalized_rays([[0.0, 0.0], [799.0, 599.0], [401 + 1.5 * radius, 298]])).all()
     assert np.isfinite(written.normalized_rays([[401 + 0.9 * radius, 298]])).all()
+
+
+def test_a_photo_without_the_board_of_another_size_is_skipped_not_fatal():
+    """OpenCV's right.jpg (612 × 459, no board) among right*.jpg: it is skipped as a view without
+    a board (the base code refused the whole set, blaming right01.jpg); a board photo of another
+    size is refused naming both files."""
+    from calib.errors import InputError
+    named = [(p.name, cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)) for p in RIGHT[:3]]
+    odd = ("right.jpg", cv2.imread(str(DATA / "right.jpg"), cv2.IMREAD_GRAYSCALE))
+    views = detect_views(BOARD, [odd, *named])
+    assert views.names == [n for n, _ in named] and views.image_size == (640, 480)
+    small = ("small.png", cv2.resize(named[1][1], (612, 459), interpolation=cv2.INTER_AREA))
+    with pytest.raises(InputError) as exc:
+        detect_views(BOARD, [*named[:1], small])
+    assert exc.value.source == "small.png" and "right01.jpg" in str(exc.value)
