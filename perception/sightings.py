@@ -122,6 +122,10 @@ def local_background(image: np.ndarray, diameter_px: float, dark: bool = True) -
     return cv2.resize(bg, (W, H), interpolation=cv2.INTER_LINEAR)
 
 
+BACKGROUND_OVER_TARGET = 1.5   # background scale (a "diameter") per diameter of the largest target
+RESCALE_OVER = 3.0             # background scale this many times the needed one: redo it locally
+
+
 def find_round_targets(image: np.ndarray, *, dark: bool = True, contrast: float = 12.0,
                        rel_contrast: float = 0.25, min_area_px: float = 200.0,
                        max_area_px: float = 200_000.0, min_aspect: float = 0.3,
@@ -137,23 +141,37 @@ def find_round_targets(image: np.ndarray, *, dark: bool = True, contrast: float 
     centroid (background-normalised grey, so partly covered edge pixels count partly), i.e. the
     image of the disc's area centroid; :func:`perspective_centre` moves it to the image of the
     disc's centre where perspective makes the two differ.
+
+    The background's scale follows the targets found: a first pass uses one as large as a
+    target of ``max_area_px``; when the largest target found is much smaller (the default on a
+    640 × 480 frame: a 700 px disc, i.e. the image-wide background), a second pass uses
+    :data:`BACKGROUND_OVER_TARGET` × its diameter. On ViSP's real circle-grid photo
+    grid36-01 the first pass alone joins a dot to the shadow below the paper (35 of 36 found).
     """
-    import cv2
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
-    bg = local_background(image, 2.0 * np.sqrt(max_area_px / np.pi), dark)
+    tests = (contrast, rel_contrast, min_area_px, max_area_px, min_aspect, min_solidity,
+             max_ellipse_misfit)
+    scale = 2.0 * np.sqrt(max_area_px / np.pi)
+    found = _targets_against(image, local_background(image, scale, dark), dark, tests)
+    if found:
+        needed = BACKGROUND_OVER_TARGET * max(t.axes_px[0] for t in found)
+        if scale > RESCALE_OVER * needed:
+            found = _targets_against(image, local_background(image, needed, dark), dark, tests)
+    return found
+
+
+def _targets_against(image, bg, dark: bool, tests) -> list[RoundTarget]:
+    """The round targets of ``image`` against the background ``bg`` (see find_round_targets)."""
+    import cv2
+    contrast, rel_contrast, *quality = tests
     img = image.astype(np.float32)
     diff = bg - img if dark else img - bg
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = diff / np.maximum(bg if dark else 255.0 - bg, 1.0)
     mask = ((diff >= contrast) & (rel >= rel_contrast)).astype(np.uint8) * 255
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    found = []
-    for c in contours:
-        t = _round_target(c, rel, mask, min_area_px, max_area_px, min_aspect, min_solidity,
-                          max_ellipse_misfit)
-        if t is not None:
-            found.append(t)
+    found = [t for t in (_round_target(c, rel, mask, *quality) for c in contours) if t is not None]
     found.sort(key=lambda t: (t.v, t.u))
     return found
 

@@ -1,0 +1,61 @@
+"""ViSP's four real photos of a 6 × 6 circle grid (tests/data/circles, GPL-2, no published
+calibration): `sortcal intrinsics --board circles` as a new user runs it, and
+find_round_targets with its defaults on the same photos."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from calib.cli import main as sortcal_main
+from perception.boards import Board
+from perception.sightings import find_round_targets
+
+DATA = Path(__file__).parent / "data" / "circles"
+FILES = sorted(DATA.glob("grid36-*.png"))
+ARGS = ["--board", "circles", "--squares", "6", "6", "--square-mm", "28.575"]
+GRID = Board("circles", (6, 6), 28.575)
+
+
+def _run(tmp_path, images, *extra):
+    out = tmp_path / "camera.json"
+    code = sortcal_main(["intrinsics", *map(str, images), *ARGS, "-o", str(out), *extra])
+    return code, (json.loads(out.read_text())["camera"] if out.exists() else None)
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: p.name)
+def test_round_targets_with_their_defaults_find_every_dot(path):
+    """All 36 dots, each within 0.5 px of findCirclesGrid's blob centre (measured: median
+    0.07 px, max 0.44). The base code's background was image-wide at the default max_area_px
+    (a 700 px disc) and joined a dot of grid36-01 to the shadow below the paper: 35 found."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    grid = GRID.detect(img).pixels
+    found = np.array([(t.u, t.v) for t in find_round_targets(img)])
+    assert len(grid) == 36 and len(found) == 36
+    d = np.linalg.norm(found[:, None] - grid[None], axis=2)
+    assert np.all(d.min(axis=0) < 0.5) and len(set(d.argmin(axis=0))) == 36
+
+
+def test_real_circle_grid_calibrates_flagged_and_rotates_as_it_must(tmp_path):
+    """Four views: exit 3 (too few views, f uncertain), all 144 dots used, fx 549.5, fy 541.9
+    ± 7.5 (measured). The same photos turned 90° clockwise give fx and fy swapped and the
+    principal point mapped (cx' = 479 − cy, cy' = cx) within 0.1 σ: the result is the
+    camera's, not the pixel grid's."""
+    code, cam = _run(tmp_path, FILES)
+    assert code == 3 and cam["views"] == 4 and cam["corners"] == 144
+    assert any("too few views" in w for w in cam["warnings"])
+    turned = []
+    for p in FILES:
+        turned.append(tmp_path / f"r_{p.name}")
+        cv2.imwrite(str(turned[-1]), cv2.rotate(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE),
+                                                cv2.ROTATE_90_CLOCKWISE))
+    code_r, rot = _run(tmp_path, turned)
+    (fx, _, cx), (_, fy, cy) = cam["K"][0], cam["K"][1]
+    want = np.array([fy, fx, 479 - cy, cx])
+    got = np.array([rot["K"][0][0], rot["K"][1][1], rot["K"][0][2], rot["K"][1][2]])
+    sigma = np.array([cam["std"][k] for k in ("fy", "fx", "cy", "cx")])
+    assert code_r == 3 and rot["image_size"] == [480, 640]
+    assert np.all(np.abs(got - want) < 0.1 * sigma), (got, want, sigma)
