@@ -32,6 +32,7 @@ from perception import BOARD_KINDS as KINDS
 log = logging.getLogger(__name__)
 
 MAX_SQUARES = 100     # per side: larger boards are no real board (and take minutes to build)
+SMALL_MARKER_PX = 20.0   # ChArUco markers seen smaller: detected again on an image enlarged ×2
 
 
 @dataclass(frozen=True)
@@ -131,13 +132,10 @@ class Board:
         return Detection(pixels, board_mm)
 
     def _detect_charuco(self, image, refine: bool):
-        import cv2
-        detector = cv2.aruco.CharucoDetector(self.charuco())
-        corners, ids, _, _ = detector.detectBoard(image)
-        if corners is None or ids is None or len(ids) == 0:
+        corners, ids = self._charuco_corners(image)
+        if corners is None:
             return None
-        ids = np.asarray(ids, int).ravel()
-        pixels, board_mm = np.asarray(corners, float).reshape(-1, 2), self.points_mm()[ids]
+        pixels, board_mm = corners, self.points_mm()[ids]
         if refine:
             from perception.corners import charuco_radius_px, refine_symmetric
             radius = charuco_radius_px(pixels, board_mm, self.square_mm, self.marker_mm)
@@ -146,6 +144,26 @@ class Board:
                 log.info("charuco: %d of %d corners kept the detector's position",
                          int((~refined).sum()), len(refined))
         return Detection(pixels, board_mm)
+
+    def _charuco_corners(self, image):
+        """(corners (N,2) px, ids (N,)) from ``CharucoDetector``, or (None, None). When it misses
+        corners and the markers it saw are small (median side under :data:`SMALL_MARKER_PX`, or
+        none), the detection is repeated on a copy enlarged ×2 and the one with more corners
+        kept: its 6 × 6 markers' cells are then 1.5 px, too few for the marker decoder
+        (OpenCV's ChArUco photos halved: 4–10 of 24 corners → 13–22)."""
+        import cv2
+        detector = cv2.aruco.CharucoDetector(self.charuco())
+        corners, ids, markers, _ = detector.detectBoard(image)
+        n = 0 if ids is None else len(ids)
+        total = (self.squares[0] - 1) * (self.squares[1] - 1)
+        if n < total and _median_side_px(markers) < SMALL_MARKER_PX:
+            big = cv2.resize(image, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
+            c2, i2, _, _ = detector.detectBoard(big)
+            if i2 is not None and len(i2) > n:
+                corners, ids, n = (np.asarray(c2, float) + 0.5) / 2 - 0.5, i2, len(i2)
+        if corners is None or n == 0:
+            return None, None
+        return np.asarray(corners, float).reshape(-1, 2), np.asarray(ids, int).ravel()
 
     # --- drawing ------------------------------------------------------------------------------
     def draw(self, px_per_mm: float) -> np.ndarray:
@@ -183,6 +201,14 @@ def _find_chessboard(image: np.ndarray, pattern_size):
         return ok, pts
     return cv2.findChessboardCorners(image, pattern_size,
                                      flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+
+
+def _median_side_px(markers) -> float:
+    """Median side (px) of the detected ArUco markers (0 when there are none)."""
+    if markers is None or len(markers) == 0:
+        return 0.0
+    quads = np.asarray(markers, float).reshape(-1, 4, 2)
+    return float(np.median(np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2)))
 
 
 def _blob_detector(shape):
