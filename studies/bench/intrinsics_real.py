@@ -3,14 +3,19 @@
 
     python -m studies.bench.intrinsics_real [--subset 4]
 
-Sets: OpenCV's 13 chessboard photos (``tests/data/chessboard``, well conditioned) and the four
-ChArUco photos (``tests/data/charuco``, ill conditioned). Corner sets per view:
+Sets: OpenCV's 13 chessboard photos of its stereo rig's left camera (``tests/data/chessboard``,
+well conditioned), the 13 of its right camera (no single-camera calibration published: against
+the stereo fit's M2, ``stereo_intrinsics.yml``) and the four ChArUco photos
+(``tests/data/charuco``, ill conditioned). Corner sets per view:
 
 * ``ours``: the default (the detector's corners refined by point symmetry);
 * ``sb``: ``findChessboardCornersSB`` as it returns them (chessboard) or ``CharucoDetector``'s
   corners (ChArUco: its ``cornerSubPix``);
 * ``subpix``: chessboard only, ``findChessboardCorners`` + ``cornerSubPix`` (11 × 11 window),
-  the corners OpenCV's calibration sample (and so the published calibration) used.
+  the corners OpenCV's calibration sample (and so the published calibration) used;
+* ``subpix7``: the same with a 7 × 7 window (15 px wide), which stays inside the squares of the
+  far views (20–27 px; the 23 px wide 11 × 11 window reaches the neighbouring edges there);
+* the largest distance of each set's corners from ours, and how many are > 0.5 px off.
 
 Per set and corner set, model k3: fit RMS, leave-one-view-out RMS (each view's reprojection
 with intrinsics fitted on the others: held-out, so better corners score lower), fx, fy, cx, cy
@@ -42,30 +47,38 @@ def published(path: Path) -> np.ndarray:
     return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
 
 
-def subpix_corners(board: Board, image: np.ndarray):
+def stereo_m2(path: Path) -> np.ndarray:
+    import cv2
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    K = fs.getNode("M2").mat()
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+
+
+def subpix_corners(board: Board, image: np.ndarray, half_window: int = 11):
     import cv2
     ok, pts = cv2.findChessboardCorners(image, board.pattern_size,
                                         flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
         return None
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-    pts = cv2.cornerSubPix(image, pts, (11, 11), (-1, -1), crit)
+    pts = cv2.cornerSubPix(image, pts, (half_window, half_window), (-1, -1), crit)
     return np.asarray(pts, float).reshape(-1, 2), board.points_mm()
 
 
 def corner_sets(board: Board, files: list) -> dict:
     import cv2
-    sets = {"ours": [], "sb": []} if board.kind == "charuco" else {"ours": [], "sb": [], "subpix": []}
+    sets = {"ours": [], "sb": []} if board.kind == "charuco" else \
+        {"ours": [], "sb": [], "subpix": [], "subpix7": []}
     names, size = [], None
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
         size = img.shape[::-1]
         found = {"ours": board.detect(img), "sb": board.detect(img, refine=False)}
         found = {k: (d.pixels, d.board_mm) for k, d in found.items() if len(d)}
-        if "subpix" in sets:
-            sp = subpix_corners(board, img)
+        for name, half in (("subpix", 11), ("subpix7", 7)):
+            sp = subpix_corners(board, img, half) if name in sets else None
             if sp is not None:
-                found["subpix"] = sp
+                found[name] = sp
         if set(found) != set(sets):
             print(f"  {f.name}: not found by {sorted(set(sets) - set(found))}; left out")
             continue
@@ -83,13 +96,15 @@ def _same_order(det, ref):
     return pix, ref[1]
 
 
-def row(name: str, views: Views, ref: np.ndarray) -> str:
+def row(name: str, views: Views, ref: np.ndarray, ours: Views) -> str:
     f = fit_model(views, "k3")
+    off = np.concatenate([np.hypot(*(p - q).T) for p, q in zip(views.pixels, ours.pixels, strict=True)])
     leave_one_view_out(views, f)
     got = np.array([f.K[0, 0], f.K[1, 1], f.K[0, 2], f.K[1, 2]])
     rel = (got[:2] / ref[:2] - 1) * 100
     return (f"| {name} | {f.rms_px:.3f} | {f.lovo_rms_px:.3f} | {got[0]:.2f} ({rel[0]:+.2f} %) | "
-            f"{got[1]:.2f} ({rel[1]:+.2f} %) | {got[2] - ref[2]:+.2f} | {got[3] - ref[3]:+.2f} |")
+            f"{got[1]:.2f} ({rel[1]:+.2f} %) | {got[2] - ref[2]:+.2f} | {got[3] - ref[3]:+.2f} | "
+            f"{off.max():.2f} ({int(np.sum(off > 0.5))}) |")
 
 
 def subsets(sets: dict, ref: np.ndarray, k: int) -> None:
@@ -128,18 +143,24 @@ def main(argv=None) -> None:
     ap.add_argument("--subset", type=int, default=4)
     args = ap.parse_args(argv)
     t0 = time.process_time()
-    header = ("| corners | fit RMS px | LOVO RMS px | fx (vs published) | fy | cx − pub px | cy − pub px |\n"
-              "|---|---|---|---|---|---|---|")
+    header = ("| corners | fit RMS px | LOVO RMS px | fx (vs published) | fy | cx − pub px | cy − pub px "
+              "| max px from ours (> 0.5 px) |\n|---|---|---|---|---|---|---|---|")
     chess = corner_sets(CHESS, sorted((DATA / "chessboard").glob("left*.jpg")))
     ref = published(DATA / "chessboard" / "left_intrinsics.yml")
     print(f"chessboard, {len(chess['ours'])} views, published fx = fy {ref[0]:.2f}, k3 model\n{header}")
     for m, v in chess.items():
-        print(row(m, v, ref))
+        print(row(m, v, ref, chess["ours"]))
+    right = corner_sets(CHESS, sorted((DATA / "chessboard").glob("right[0-9]*.jpg")))
+    ref_r = stereo_m2(DATA / "chessboard" / "stereo_intrinsics.yml")
+    print(f"\nright camera, {len(right['ours'])} views, against the stereo fit's M2 (f {ref_r[0]:.2f}, "
+          f"cx {ref_r[2]:.2f}, cy {ref_r[3]:.2f}), k3 model\n{header}")
+    for m, v in right.items():
+        print(row(m, v, ref_r, right["ours"]))
     charuco = corner_sets(CHARUCO, sorted((DATA / "charuco").glob("img_0*.jpg")))
     ref_c = published(DATA / "charuco" / "tutorial_camera_charuco.yml")
     print(f"\nChArUco, {len(charuco['ours'])} views, published fx {ref_c[0]:.2f}, k3 model\n{header}")
     for m, v in charuco.items():
-        print(row(m, v, ref_c))
+        print(row(m, v, ref_c, charuco["ours"]))
     subsets(chess, ref, args.subset)
     print(f"\nCPU {time.process_time() - t0:.1f} s")
 
