@@ -618,7 +618,9 @@ def _not_found_reason(board, img, n_points: int) -> str:
     if width > BLURRED_EDGE_PX:
         out.append(f"; blurred: its sharpest edges are {width:.1f} px wide")
     if board.kind != "charuco":
-        out.append(f"; a {board.kind} is found only with all its points in view and "
+        what = {"chessboard": "a chessboard", "circles": "a circle grid",
+                "acircles": "an asymmetric circle grid"}[board.kind]
+        out.append(f"; {what} is found only with all its points in view and "
                    f"--squares as printed ({board.squares[0]} {board.squares[1]})")
     return "".join(out)
 

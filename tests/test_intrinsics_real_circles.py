@@ -59,3 +59,16 @@ def test_real_circle_grid_calibrates_flagged_and_rotates_as_it_must(tmp_path):
     sigma = np.array([cam["std"][k] for k in ("fy", "fx", "cy", "cx")])
     assert code_r == 3 and rot["image_size"] == [480, 640]
     assert np.all(np.abs(got - want) < 0.1 * sigma), (got, want, sigma)
+
+
+def test_the_wrong_grid_kind_is_refused_naming_it(tmp_path, capsys, caplog):
+    """--board acircles on the symmetric grid: found in none (exit 2 naming --board), each
+    photo logged with what the detector needs, in words ("an asymmetric circle grid", not
+    the option's value)."""
+    out = tmp_path / "camera.json"
+    args = ["--board", "acircles", "--squares", "6", "6", "--square-mm", "28.575"]
+    code = sortcal_main(["intrinsics", *map(str, FILES), *args, "-o", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists() and "--board" in err and "found in 0 of 4" in err
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert said.count("an asymmetric circle grid is found only with all its points in view") == 4
