@@ -122,8 +122,8 @@ def local_background(image: np.ndarray, diameter_px: float, dark: bool = True) -
     return cv2.resize(bg, (W, H), interpolation=cv2.INTER_LINEAR)
 
 
-BACKGROUND_OVER_TARGET = 1.5   # background scale (a "diameter") per diameter of the largest target
-RESCALE_OVER = 3.0             # background scale this many times the needed one: redo it locally
+REL_LEVELS = (0.4, 0.55, 0.7, 0.85)   # relative contrasts tried above rel_contrast
+SMALL_DEPTH_PERCENTILE = 75.0  # a target too small for a core: its depth from its own pixels
 
 
 def find_round_targets(image: np.ndarray, *, dark: bool = True, contrast: float = 12.0,
@@ -142,38 +142,52 @@ def find_round_targets(image: np.ndarray, *, dark: bool = True, contrast: float 
     image of the disc's area centroid; :func:`perspective_centre` moves it to the image of the
     disc's centre where perspective makes the two differ.
 
-    The background's scale follows the targets found: a first pass uses one as large as a
-    target of ``max_area_px``; when the largest target found is much smaller (the default on a
-    640 × 480 frame: a 700 px disc, i.e. the image-wide background), a second pass uses
-    :data:`BACKGROUND_OVER_TARGET` × its diameter. On ViSP's real circle-grid photo
-    grid36-01 the first pass alone joins a dot to the shadow below the paper (35 of 36 found).
+    Real photos (round 7; ViSP's circle-grid photos and its 501-frame sequence of a plate with
+    light dots, tests/data/circles): a target is looked for at several relative contrasts
+    (:data:`REL_LEVELS`), since one joined to a larger region of lesser contrast at the lowest
+    (a dot touching the shadow below the paper; a dot on a plate a gradient brightens) comes
+    apart at a higher one; in every region's outline, also one inside another's hole (light
+    dots on a dark plate on a light box); targets too small for a core (under ~6 px across)
+    are kept when ``min_area_px`` allows them.
     """
     if image.ndim != 2 or image.dtype != np.uint8:
         raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
     tests = (contrast, rel_contrast, min_area_px, max_area_px, min_aspect, min_solidity,
              max_ellipse_misfit)
-    scale = 2.0 * np.sqrt(max_area_px / np.pi)
-    found = _targets_against(image, local_background(image, scale, dark), dark, tests)
-    if found:
-        needed = BACKGROUND_OVER_TARGET * max(t.axes_px[0] for t in found)
-        if scale > RESCALE_OVER * needed:
-            found = _targets_against(image, local_background(image, needed, dark), dark, tests)
-    return found
+    bg = local_background(image, 2.0 * np.sqrt(max_area_px / np.pi), dark)
+    return _targets_against(image, bg, dark, tests)
 
 
 def _targets_against(image, bg, dark: bool, tests) -> list[RoundTarget]:
-    """The round targets of ``image`` against the background ``bg`` (see find_round_targets)."""
-    import cv2
+    """The round targets of ``image`` against the background ``bg`` (see find_round_targets),
+    at each relative-contrast level of :data:`REL_LEVELS` from ``rel_contrast`` up: a target
+    joined at the lowest level to a larger region of lesser contrast (a light dot on a plate
+    that a gradient brightens) comes apart at a higher one. A target found at several levels
+    is kept from the lowest."""
     contrast, rel_contrast, *quality = tests
     img = image.astype(np.float32)
     diff = bg - img if dark else img - bg
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = diff / np.maximum(bg if dark else 255.0 - bg, 1.0)
-    mask = ((diff >= contrast) & (rel >= rel_contrast)).astype(np.uint8) * 255
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    found = [t for t in (_round_target(c, rel, mask, *quality) for c in contours) if t is not None]
+    found: list[RoundTarget] = []
+    for level in [rel_contrast] + [q for q in REL_LEVELS if q > rel_contrast]:
+        mask = ((diff >= contrast) & (rel >= level)).astype(np.uint8) * 255
+        found += [t for t in _outline_targets(mask, rel, quality) if not _within_any(t, found)]
     found.sort(key=lambda t: (t.v, t.u))
     return found
+
+
+def _outline_targets(mask, rel, quality) -> list[RoundTarget]:
+    import cv2
+    contours, hierarchy = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    outer = [c for c, h in zip(contours, hierarchy[0] if hierarchy is not None else [], strict=True)
+             if h[3] < 0]                  # every region's outline, also one inside another's hole
+    return [t for t in (_round_target(c, rel, mask, *quality) for c in outer) if t is not None]
+
+
+def _within_any(t: RoundTarget, found: list[RoundTarget]) -> bool:
+    """Whether ``t``'s centre lies within half the minor axis of a target already found."""
+    return any(np.hypot(t.u - f.u, t.v - f.v) < 0.5 * f.axes_px[1] for f in found)
 
 
 def _round_target(c, rel, mask, min_area, max_area, min_aspect, min_solidity, max_misfit):
@@ -202,9 +216,10 @@ def _round_target(c, rel, mask, min_area, max_area, min_aspect, min_solidity, ma
     grown = inside.copy()
     cv2.drawContours(grown, local, 0, 255, thickness=3)
     r = rel[y0:y1, x0:x1]
-    if not core.any():
-        return None
-    depth = float(np.median(r[core > 0]))              # the target's own darkness
+    if core.any():
+        depth = float(np.median(r[core > 0]))          # the target's own darkness
+    else:                                              # under ~6 px across: no core
+        depth = float(np.percentile(r[inside > 0], SMALL_DEPTH_PERCENTILE))
     region = ((core > 0) | ((grown > 0) & (r >= 0.5 * depth))).astype(np.uint8)   # half-depth cut
     mom = cv2.moments(region, binaryImage=True)
     return RoundTarget(mom["m10"] / mom["m00"] + x0, mom["m01"] / mom["m00"] + y0, float(mom["m00"]),

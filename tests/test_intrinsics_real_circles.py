@@ -29,8 +29,9 @@ def _run(tmp_path, images, *extra):
 @pytest.mark.parametrize("path", FILES, ids=lambda p: p.name)
 def test_round_targets_with_their_defaults_find_every_dot(path):
     """All 36 dots, each within 0.5 px of findCirclesGrid's blob centre (measured: median
-    0.07 px, max 0.44). The base code's background was image-wide at the default max_area_px
-    (a 700 px disc) and joined a dot of grid36-01 to the shadow below the paper: 35 found."""
+    0.05–0.08 px, max 0.45). The base code, one contrast level against an image-wide background
+    (the default max_area_px's 700 px disc on a 640 × 480 photo), joined a dot of grid36-01 to
+    the shadow below the paper: 35 found."""
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     grid = GRID.detect(img).pixels
     found = np.array([(t.u, t.v) for t in find_round_targets(img)])
@@ -72,3 +73,27 @@ def test_the_wrong_grid_kind_is_refused_naming_it(tmp_path, capsys, caplog):
     assert code == 2 and not out.exists() and "--board" in err and "found in 0 of 4" in err
     said = " ".join(r.getMessage() for r in caplog.records)
     assert said.count("an asymmetric circle grid is found only with all its points in view") == 4
+
+
+PLATE = sorted(DATA.glob("mire2-*.png"))
+
+
+@pytest.mark.parametrize("path", PLATE, ids=lambda p: p.name)
+def test_light_dots_on_a_dark_plate_in_clutter(path):
+    """ViSP's hand-held plate (four light dots, 6–12 px across, around a light ellipse) in
+    front of a cluttered scene, `dark=False, min_area_px=20`: the five targets and nothing
+    else. The base code found 3, 0 and 2 in these frames: the dots lie inside a hole of the
+    light box around the plate (only outermost outlines were taken), some joined the plate
+    where the light brightens it, and targets under ~6 px across had no core and were dropped
+    whatever min_area_px said. Over the 501 frames (measured): all five in 480 (base 292), and
+    a light blob of the clutter (a poster detail, a hubcap, a face) taken as a target in 76
+    (base 0)."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    found = find_round_targets(img, dark=False, min_area_px=20)
+    assert len(found) == 5, [(round(t.u), round(t.v), round(t.area_px)) for t in found]
+    big = max(found, key=lambda t: t.area_px)
+    dots = [t for t in found if t is not big]
+    assert all(big.area_px > 5 * t.area_px for t in dots)
+    hull = cv2.convexHull(np.array([(t.u, t.v) for t in dots], np.float32))
+    assert len(hull) == 4 and cv2.pointPolygonTest(hull, (big.u, big.v), True) > 0.5 * big.axes_px[1]
+    assert all(np.hypot(t.u - big.u, t.v - big.v) < 2.5 * big.axes_px[0] for t in dots)
