@@ -145,6 +145,16 @@ class Board:
                          int((~refined).sum()), len(refined))
         return Detection(pixels, board_mm)
 
+    def marker_sides_px(self, image: np.ndarray) -> np.ndarray:
+        """ChArUco: the side (px, mean of four) of each marker the ArUco detector reads."""
+        import cv2
+        detector = cv2.aruco.ArucoDetector(self.charuco().getDictionary())
+        markers, ids, _ = detector.detectMarkers(image)
+        if ids is None:
+            return np.zeros(0)
+        quads = np.asarray(markers, float).reshape(-1, 4, 2)
+        return np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean(axis=1)
+
     def _charuco_corners(self, image):
         """(corners (N,2) px, ids (N,)) from ``CharucoDetector``, or (None, None). When it misses
         corners and the markers it saw are small (median side under :data:`SMALL_MARKER_PX`, or

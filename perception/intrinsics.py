@@ -603,6 +603,7 @@ def detect_views(board, images: list, dot_mm: float | None = None) -> Views:
 
 
 SATURATED_SHARE = 0.25        # of a view's pixels at ≥ 250 (or ≤ 5) grey: said when no board is found
+READABLE_MARKER_PX = 12.0     # ChArUco markers smaller are not read (even enlarged ×2; measured)
 BLURRED_EDGE_PX = 4.0         # a view whose sharpest edges are wider than this: said likewise
 
 
@@ -617,12 +618,27 @@ def _not_found_reason(board, img, n_points: int) -> str:
     width = edge_width_px(g)
     if width > BLURRED_EDGE_PX:
         out.append(f"; blurred: its sharpest edges are {width:.1f} px wide")
-    if board.kind != "charuco":
+    if board.kind == "charuco":
+        out.append(_marker_reason(board, img))
+    else:
         what = {"chessboard": "a chessboard", "circles": "a circle grid",
                 "acircles": "an asymmetric circle grid"}[board.kind]
         out.append(f"; {what} is found only with all its points in view and "
                    f"--squares as printed ({board.squares[0]} {board.squares[1]})")
     return "".join(out)
+
+
+def _marker_reason(board, img) -> str:
+    """ChArUco: how many markers are read and how large they are, when that explains a miss."""
+    from perception.boards import SMALL_MARKER_PX
+    sides = board.marker_sides_px(img)
+    if len(sides) == 0:
+        return f"; no {board.dictionary} marker read"
+    side = float(np.median(sides))
+    if side >= SMALL_MARKER_PX:
+        return ""
+    return (f"; its markers are small: {side:.0f} px per side ({len(sides)} read), and markers "
+            f"under about {READABLE_MARKER_PX:g} px are not read: photograph the board larger")
 
 
 def edge_width_px(img) -> float:

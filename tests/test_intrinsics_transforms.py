@@ -100,3 +100,14 @@ def test_charuco_photos_at_half_size_are_found():
         err = [np.hypot(*(q - ref[m])) for m, q in zip(map(tuple, half.board_mm.tolist()), half.pixels,
                                                         strict=True)]
         assert np.median(err) < 0.1 and max(err) < 0.2, (p.name, err)
+
+
+def test_charuco_photos_too_small_say_so(caplog):
+    """At a third of the size (213 × 160) the markers are 7–8 px: the views the detector cannot
+    use are named with their marker size and what to do."""
+    from perception.intrinsics import detect_views
+    g = cv2.resize(_grey(DATA / "charuco" / "img_02.jpg"), (213, 160), interpolation=cv2.INTER_AREA)
+    views = detect_views(CHARUCO, [("third.png", g)])
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert len(views) == 0 and "third.png: board not found" in said
+    assert "its markers are small: 8 px per side" in said and "photograph the board larger" in said
