@@ -21,7 +21,8 @@ Per set and corner set, model k3: fit RMS, leave-one-view-out RMS (each view's r
 with intrinsics fitted on the others: held-out, so better corners score lower), fx, fy, cx, cy
 against the published calibration. Then every ``--subset``-view subset of the chessboard views:
 how much f moves with the views (spread over subsets) against with the corners (the difference
-between corner sets on the same subset).
+between corner sets on the same subset). Last, the stereo sample's joint fit replayed on the 13
+pairs with each corner set (:func:`stereo_replay`): what M2 is.
 """
 from __future__ import annotations
 
@@ -138,6 +139,35 @@ def subsets(sets: dict, ref: np.ndarray, k: int) -> None:
           + ", ".join(f"{m} {s:.0%}" for m, s in best.items()))
 
 
+def stereo_replay(left: dict, right: dict) -> None:
+    """``cv2.stereoCalibrate`` with ``samples/cpp/stereo_calib.cpp``'s flags (one focal length,
+    fixed aspect, no tangential terms, rational model with k3..k5 fixed; started from
+    ``initCameraMatrix2D``) on the pairs, per corner set, against M1 and M2."""
+    import cv2
+    flags = (cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST | cv2.CALIB_USE_INTRINSIC_GUESS
+             | cv2.CALIB_SAME_FOCAL_LENGTH | cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_FIX_K3
+             | cv2.CALIB_FIX_K4 | cv2.CALIB_FIX_K5)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-5)
+    print("\nthe stereo sample's fit replayed on the 13 pairs (published: f 534.80, M1 c 335.69 "
+          "240.66, M2 c 334.56 242.05)\n| corners | RMS px | f | M1 cx, cy | M2 cx, cy |\n"
+          "|---|---|---|---|---|")
+    for m in left:
+        if left[m].names != [n.replace("right", "left") for n in right[m].names]:
+            print(f"| {m} | views differ | | | |")
+            continue
+        obj = [b.astype(np.float32) for b in left[m].board_mm]
+        L = [p.astype(np.float32) for p in left[m].pixels]
+        R = [(r if np.dot(r[-1] - r[0], q[-1] - q[0]) > 0 else r[::-1]).astype(np.float32)
+             for q, r in zip(left[m].pixels, right[m].pixels, strict=True)]   # same board corner first
+        size = left[m].image_size
+        K1 = cv2.initCameraMatrix2D(obj, L, size, 1.0)
+        K2 = cv2.initCameraMatrix2D(obj, R, size, 1.0)
+        rms, A, _, B, *_ = cv2.stereoCalibrate(obj, L, R, K1, None, K2, None, size, flags=flags,
+                                               criteria=crit)
+        print(f"| {m} | {rms:.3f} | {A[0, 0]:.2f} | {A[0, 2]:.2f}, {A[1, 2]:.2f} | "
+              f"{B[0, 2]:.2f}, {B[1, 2]:.2f} |")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--subset", type=int, default=4)
@@ -162,6 +192,7 @@ def main(argv=None) -> None:
     for m, v in charuco.items():
         print(row(m, v, ref_c, charuco["ours"]))
     subsets(chess, ref, args.subset)
+    stereo_replay(chess, right)
     print(f"\nCPU {time.process_time() - t0:.1f} s")
 
 
