@@ -629,10 +629,12 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     xy = cv2.findNonZero(ring).reshape(-1, 2)
     kernels = _spread_kernels()
     r = kernels.shape[0] // 2
-    pad = cv2.copyMakeBorder(level, r, r, r, r, cv2.BORDER_CONSTANT, value=0)
     t = np.arange(-r, r + 1)
-    y, x = xy[:, 1:] + r, xy[:, :1] + r
-    rows = pad[y, x + t] if along_u else pad[y + t, x]
+    y, x = xy[:, 1:], xy[:, :1]
+    across = (x if along_u else y) + t
+    inside = np.clip(across, 0, level.shape[1 if along_u else 0] - 1)
+    rows = level[y, inside] if along_u else level[inside, x]
+    rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
     pred = np.median(rows @ kernels, axis=0)
     seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
     return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
@@ -676,14 +678,33 @@ def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, i
     average over veins and surface; the edge's own blur starts from the grey next to it."""
     import cv2
     a, b = depth_px
+    out = np.zeros(frac.shape, np.float32)
+    box = _grown_box(mine, max(b, reach_px))    # the rest is 0 (outside) or 1 (deep inside)
+    if box is None:
+        return out
+    frac, mine = frac[box], mine[box]
     inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
                          cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
-    w = (inner > 0).astype(np.float32)
+    w = cv2.min(inner, 1)
     k = (2 * reach_px + 1,) * 2
-    den = cv2.boxFilter(w, -1, k, normalize=False)
-    num = cv2.boxFilter(frac * w, -1, k, normalize=False)
-    level = np.where(den > 0.5, num / np.maximum(den, 1e-6), 1.0).astype(np.float32)
-    return np.where(mine > 0, level, 0.0).astype(np.float32)
+    den = cv2.boxFilter(w, cv2.CV_32F, k, normalize=False)     # whole counts: exact
+    num = cv2.boxFilter(cv2.multiply(frac, w, dtype=cv2.CV_32F), -1, k, normalize=False)
+    level = cv2.min(mine, 1).astype(np.float32)                 # 1 where no inner pixel is near
+    cv2.copyTo(cv2.divide(num, den), cv2.bitwise_and(mine, cv2.compare(den, 0.5, cv2.CMP_GT)),
+               level)
+    out[box] = level
+    return out
+
+
+def _grown_box(mask: np.ndarray, margin: int):
+    """Slices of ``mask``'s box (uint8) grown by ``margin`` px (within the array), or None
+    if it is empty."""
+    import cv2
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0:
+        return None
+    H, W = mask.shape
+    return np.s_[max(0, y - margin):min(H, y + h + margin), max(0, x - margin):min(W, x + w + margin)]
 
 
 def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
@@ -703,7 +724,10 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     between belt and half height, as in :func:`outline_veins`). ``core``: the interior;
     ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell."""
     import cv2
-    frac, contrast = _fraction_half(roi, belt, lump, 2 * scale)
+    full, crop = added, _bands_box(mine, added)     # all the figures below hold in it
+    added, mine, core, free = added[crop], mine[crop], core[crop], free[crop]
+    frac, contrast = _fraction_half(roi[crop], belt, lump, 2 * scale,
+                                    (crop[0].start, crop[1].start))
     mine01 = lump_level_inside(frac, mine)
     clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
     du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
@@ -711,7 +735,7 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
     ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
     if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
-        return added
+        return full
     box, pred, dist = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
                                     edge_spread(frac, mine01, ring_v, False))
     n, lab = cv2.connectedComponents(added[box], connectivity=8)
@@ -726,9 +750,24 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     v = float(np.quantile(frac[own], 0.15)) if own.sum() >= 80 else 0.0
     keep = (excess > z * stderr) & (excess > half * v) & (count >= 2)
     keep[0] = False
-    out = np.zeros_like(added)
-    out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
+    out = np.zeros_like(full)
+    out[crop][box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
     return out
+
+
+def _bands_box(mine: np.ndarray, added: np.ndarray):
+    """Slices of the box of :func:`bands_past_blur`'s figures: that of ``mine`` and ``added``
+    (uint8) grown by the reach of :func:`_blurred_near` (its box then lies as it would in
+    the whole array) and of :func:`lump_level_inside`'s average (7 px)."""
+    import cv2
+    xm, ym, wm, hm = cv2.boundingRect(mine)
+    xa, ya, wa, ha = cv2.boundingRect(added)
+    if wm == 0 or wa == 0:
+        return np.s_[:, :]
+    reach = max(_gauss_1d(EDGE_SIGMAS_PX[-1]).size // 2 + 2, 7)
+    H, W = mine.shape
+    return np.s_[max(0, min(ym, ya) - reach):min(H, max(ym + hm, ya + ha) + reach),
+                 max(0, min(xm, xa) - reach):min(W, max(xm + wm, xa + wa) + reach)]
 
 
 def drop_noise_past_cut(edge: np.ndarray, region: np.ndarray, belt: np.ndarray,
@@ -1031,16 +1070,18 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
     return out
 
 
-def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int
-                   ) -> tuple[np.ndarray, float]:
+def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
+                   at: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, float]:
     """The fraction (grey − belt) / (lump − belt) of the way from the belt's grey to the
     lump's of a half-resolution ROI ``grey`` (float32), and the typical |lump − belt|
     (mean over the grid's cells where it is at least 1); ``belt``, ``lump`` on the grid
-    of ``scale`` px cells, the ROI starting on one."""
+    of ``scale`` px cells, the ROI starting on one (``grey`` is the part of it from pixel
+    ``at`` (row, column) on)."""
     import cv2
     h, w = grey.shape
-    b = _upsample_window(belt, scale // 2, (h, w), (0, h, 0, w))
-    contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), (0, h, 0, w)), b)
+    window = (at[0], at[0] + h, at[1], at[1] + w)
+    b = _upsample_window(belt, scale // 2, (h, w), window)
+    contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), window), b)
     # (grey − belt) · contrast / max(contrast², 1): the fraction, damped where they agree
     square = cv2.max(cv2.multiply(contrast, contrast), 1.0)
     frac = cv2.divide(cv2.multiply(cv2.subtract(grey.astype(np.float32), b), contrast), square)
