@@ -652,10 +652,12 @@ def _spread_kernels() -> np.ndarray:
     return kernels
 
 
-def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float):
-    """``level`` blurred (Gaussian σ ``su`` along u, ``sv`` along v) and the distance (px) to
-    its nonzero pixels, in the box of ``mask`` (uint8) only: (box slices, blurred, distance).
-    The box is grown by the kernel's radius, so both are exact in ``mask``'s box."""
+def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float,
+                  away_px: float = 2.0):
+    """``level`` blurred (Gaussian σ ``su`` along u, ``sv`` along v) and where its nonzero
+    pixels are ``away_px`` or more away (:func:`_far_from`), in the box of ``mask`` (uint8)
+    only: (box slices, blurred, far (bool)). The box is grown by the kernel's radius, so both
+    are exact in ``mask``'s box."""
     import cv2
     gu, gv = _gauss_1d(su), _gauss_1d(sv)
     r = max(gu.size, gv.size) // 2 + 2
@@ -665,9 +667,21 @@ def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float):
     y1, x1 = min(H, y + h + r), min(W, x + w + r)
     big = np.s_[y0:y1, x0:x1]
     blurred = cv2.sepFilter2D(level[big], -1, gu, gv, borderType=cv2.BORDER_CONSTANT)
-    dist = cv2.distanceTransform(cv2.compare(level[big], 0, cv2.CMP_EQ), cv2.DIST_L2, 5)
+    far = _far_from(cv2.compare(level[big], 0, cv2.CMP_EQ), away_px)
     inner = np.s_[y - y0:y - y0 + h, x - x0:x - x0 + w]
-    return np.s_[y:y + h, x:x + w], blurred[inner], dist[inner]
+    return np.s_[y:y + h, x:x + w], blurred[inner], far[inner]
+
+
+def _far_from(empty: np.ndarray, away_px: float) -> np.ndarray:
+    """Where the distance to the nearest zero pixel of ``empty`` (uint8), OpenCV's L2
+    distance transform with the 5 × 5 mask, is at least ``away_px`` (bool). Its steps are 1,
+    1.4 and 2.1969 px, so for 1.4 < ``away_px`` ≤ 2 that is: no zero pixel in the 3 × 3
+    around (an erosion, several times cheaper than the transform)."""
+    import cv2
+    if 1.4 < away_px <= 2.0:
+        return cv2.erode(empty, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                         borderValue=255) > 0
+    return cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away_px
 
 
 def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int] = (2, 4),
@@ -736,12 +750,12 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
     if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
         return full
-    box, pred, dist = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
-                                    edge_spread(frac, mine01, ring_v, False))
+    box, pred, far = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
+                                   edge_spread(frac, mine01, ring_v, False), away_px)
     n, lab = cv2.connectedComponents(added[box], connectivity=8)
     at = added[box] > 0
     label = lab[at]
-    away = dist[at] >= away_px
+    away = far[at]
     count = np.bincount(label[away], minlength=n).astype(float)
     excess = np.bincount(label[away], (frac[box] - pred)[at][away], minlength=n) / np.maximum(
         count, 1.0)
