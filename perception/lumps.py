@@ -1187,7 +1187,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     map_x = (xa + t[:, None] * d[0] + n[None, :] * nrm[0]).astype(np.float32)
     map_y = (ya + t[:, None] * d[1] + n[None, :] * nrm[1]).astype(np.float32)
     strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    grey = cv2.medianBlur(strip, 5).astype(np.float32)   # glints and grain out, a gap stays
+    grey = median_5x5(strip).astype(np.float32)   # glints and grain out, a gap stays
     lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
     level_lo, level_hi = _median_of_whole_numbers(lo), _median_of_whole_numbers(hi)
     score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
@@ -1222,6 +1222,21 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
         j = back[i - 1, j]
     path[0] = n[j]
     return path, (level_lo, level_hi)
+
+
+def median_5x5(image: np.ndarray, least_width: int = 80) -> np.ndarray:
+    """``cv2.medianBlur(image, 5)`` of a uint8 image, with the longer side along the rows
+    and at least ``least_width`` columns (the border replicated): OpenCV's 5 × 5 median of
+    uint8 takes ≈ 20× longer per pixel on images less than about 70 px wide. The same
+    figures: the window is square and the filter replicates the border itself."""
+    import cv2
+    if image.shape[0] > image.shape[1]:
+        return median_5x5(np.ascontiguousarray(image.T), least_width).T
+    w = image.shape[1]
+    if w >= least_width:
+        return cv2.medianBlur(image, 5)
+    wide = cv2.copyMakeBorder(image, 0, 0, 0, least_width - w, cv2.BORDER_REPLICATE)
+    return cv2.medianBlur(wide, 5)[:, :w]
 
 
 def _median_of_whole_numbers(values: np.ndarray) -> float:
