@@ -518,8 +518,9 @@ def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndar
         found = vein_patches(roi[Y0b:Y1b, X0b:X1b], own[Y0b:Y1b, X0b:X1b],
                              grown[Y0b:Y1b, X0b:X1b], belt[cells], lump[cells], sc,
                              noise, s.vein_close_px, s.vein_z)
-        window = parts[Y0b:Y1b, X0b:X1b]
-        window[(found > 0) & (window == 0)] = p
+        if cv2.countNonZero(found):
+            window = parts[Y0b:Y1b, X0b:X1b]
+            window[(found > 0) & (window == 0)] = p
 
 
 def join_pieces(parts: np.ndarray, n: int, grown: np.ndarray, gap_px: int = 4,
@@ -594,17 +595,18 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
             (y0, y1, x0, x1), cells = box
             win = np.s_[y0:y1, x0:x1]
         mine, window = own[win], parts[win]
-        others = cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_GT), cv2.bitwise_not(mine))
-        free = cv2.bitwise_and(grown[win], cv2.bitwise_not(cv2.dilate(others, kk)))
-        band = with_outline_veins(mine.copy(), roi[win], cv2.bitwise_and(core[win], mine),
+        occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
+        others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
+        free = cv2.subtract(grown[win], cv2.dilate(others, kk))
+        core_mine = cv2.bitwise_and(core[win], mine)
+        band = with_outline_veins(mine.copy(), roi[win], core_mine,
                                   cv2.bitwise_and(edge[win], mine), free, belt[cells],
                                   lump[cells], coarse, s)
-        added = cv2.bitwise_and(cv2.subtract(band, mine), cv2.compare(window, 0, cv2.CMP_EQ))
+        added = cv2.subtract(band, occupied)                # on no lump
         if cv2.countNonZero(added):
-            added = bands_past_blur(added, mine, cv2.bitwise_and(core[win], mine), free,
-                                    roi[win], belt[cells], lump[cells], s.scale,
-                                    coarse.pixel_noise)
-        window[added > 0] = p
+            added = bands_past_blur(added, mine, core_mine, free, roi[win], belt[cells],
+                                    lump[cells], s.scale, coarse.pixel_noise)
+            window[added > 0] = p
 
 
 EDGE_SIGMAS_PX = (0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8, 2.2, 2.7, 3.3)
