@@ -150,7 +150,7 @@ def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
     is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= min_cells)
     n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
     flat = lab.ravel()
-    on = np.flatnonzero(flat)
+    on = np.flatnonzero(is_max)
     _, first = np.unique(flat[on], return_index=True)      # each plateau's first cell
     rows, cols = np.divmod(on[first], lab.shape[1])
     out = [(float(dist[r, c]), int(r), int(c)) for r, c in zip(rows, cols, strict=True)]
@@ -205,11 +205,12 @@ def nearest_marker(dist: np.ndarray, tops: list[tuple[float, int, int]], saddle:
         for label, t in enumerate(tops, start=1):
             _, own = cv2.connectedComponents((dist > saddle * t[0]).astype(np.uint8))
             markers[own == own[t[1], t[2]]] = label
-    src = np.where(markers > 0, 0, 255).astype(np.uint8)
+    src = cv2.compare(markers, 0, cv2.CMP_LE)
     _, nearest = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5,
                                                  labelType=cv2.DIST_LABEL_PIXEL)
     lut = np.zeros(int(nearest.max()) + 1, np.int32)
-    lut[nearest[markers > 0]] = markers[markers > 0]
+    on = src == 0
+    lut[nearest[on]] = markers[on]
     return lut[nearest]
 
 
@@ -357,13 +358,16 @@ def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
     the camera now has its own shading (mottle, wear, wet patches) of a few grey levels, which
     a fractional edge measurement would otherwise read as lump."""
     import cv2
-    free = (cv2.dilate(material, np.ones((3, 3), np.uint8)) == 0).astype(np.float32)
-    if free.sum() < 8:
+    free = cv2.compare(cv2.dilate(material, np.ones((3, 3), np.uint8)), 0, cv2.CMP_EQ)
+    if cv2.countNonZero(free) < 8:
         return belt
+    free = cv2.min(free, 1).astype(np.float32)
     k = (2 * int(round(sigma_cells)) + 1,) * 2      # a box ≈ the Gaussian's width, cheaper
-    num = cv2.blur((small - belt) * free, k)
+    num = cv2.blur(cv2.multiply(cv2.subtract(small, belt), free), k)
     den = cv2.blur(free, k)
-    return belt + np.where(den > 1e-3, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+    shift = np.zeros(den.shape, np.float32)         # 0 where no belt cell is near
+    cv2.copyTo(cv2.divide(num, den), cv2.compare(den, 1e-3, cv2.CMP_GT), shift)
+    return cv2.add(belt, shift)
 
 
 def _upsample(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
@@ -421,9 +425,9 @@ def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray
     import cv2
     if darker is True or darker is False:
         return cv2.compare(roi, level, cv2.CMP_LT if darker else cv2.CMP_GT)
-    lt = cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_LT), darker)
-    return cv2.bitwise_or(lt, cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_GT),
-                                              cv2.bitwise_not(darker)))
+    lighter = cv2.bitwise_not(darker)       # there 255 − x: a > b ⇔ 255 − a < 255 − b
+    return cv2.compare(cv2.bitwise_xor(roi, lighter), cv2.bitwise_xor(level, lighter),
+                       cv2.CMP_LT)
 
 
 def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
