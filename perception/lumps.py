@@ -707,7 +707,7 @@ def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, i
                          cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
     w = cv2.min(inner, 1)
     k = (2 * reach_px + 1,) * 2
-    den = cv2.boxFilter(w, cv2.CV_32F, k, normalize=False)     # whole counts: exact
+    den = cv2.boxFilter(w, cv2.CV_16U, k, normalize=False).astype(np.float32)  # counts
     num = cv2.boxFilter(cv2.multiply(frac, w, dtype=cv2.CV_32F), -1, k, normalize=False)
     level = cv2.min(mine, 1).astype(np.float32)                 # 1 where no inner pixel is near
     cv2.copyTo(cv2.divide(num, den), cv2.bitwise_and(mine, cv2.compare(den, 0.5, cv2.CMP_GT)),
