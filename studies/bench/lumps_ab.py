@@ -1,14 +1,14 @@
 """The lump detector of another revision (A) against this tree's (B), interleaved on the same
 frames in one process: identical results, and CPU time per frame under the same load.
 
-    python -m studies.bench.lumps_ab [--base main --frames 20 --runs 2 --conditions ...]
+    python -m studies.bench.lumps_ab [--base main --frames 20 --seed0 0 --runs 2 --conditions ...]
 
 A is ``perception/lumps.py`` and ``perception/background.py`` of ``--base`` (read with
 ``git show``, imported under other names), B is the tree's own. Frames and learned backgrounds
-are those of ``python -m studies.bench.perception belt`` (same seeds, 10 % touching); A and B
-each keep their own copy of the background, updated by every frame as in the benchmark. Per
-frame, A and B run ``--runs`` times each in alternating order (CPU time, one thread), so a
-change in the machine's load affects both alike.
+are those of ``python -m studies.bench.perception belt`` (the same seeds, ``--seed0`` on;
+10 % touching); A and B each keep their own copy of the background, updated by every frame
+as in the benchmark. Per frame, A and B run ``--runs`` times each in alternating order (CPU
+time, one thread), so a change in the machine's load affects both alike.
 
 Results must be identical: the same lumps with the same area, radius, border flag, box,
 outline and features, centroids within 1e-9 px, and the same background after every frame.
@@ -93,8 +93,9 @@ def timed(detect, image, model) -> tuple[float, list, object]:
     return (time.process_time() - c0) * 1e3, lumps, model
 
 
-def run_condition(name: str, frames: int, runs: int, base) -> dict:
-    """A/B on ``frames`` frames of one set of conditions: per-frame CPU times and checks."""
+def run_condition(name: str, frames: int, runs: int, base, seed0: int = 0) -> dict:
+    """A/B on ``frames`` frames (seeds ``seed0`` on) of one set of conditions: per-frame CPU
+    times and checks."""
     from perception.lumps import detect_lumps
     from perception.render import conditions, render_belt_frame
     from studies.bench.perception import LUMPS_PER_FRAME, TOUCHING_FRACTION, belt_model
@@ -105,7 +106,7 @@ def run_condition(name: str, frames: int, runs: int, base) -> dict:
     least = {"A": [], "B": []}
     problems, worst = [], 0.0
     look = conditions(name)
-    for seed in range(frames):
+    for seed in range(seed0, seed0 + frames):
         image = render_belt_frame(seed, LUMPS_PER_FRAME, appearance=look,
                                   touching_fraction=TOUCHING_FRACTION).image
         got = {}
@@ -136,6 +137,7 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--base", default="main", help="git revision of A (main)")
     p.add_argument("--frames", type=int, default=20, help="frames per set of conditions")
+    p.add_argument("--seed0", type=int, default=0, help="first frame's seed (0)")
     p.add_argument("--runs", type=int, default=2, help="runs of A and of B per frame")
     p.add_argument("--conditions", default="default,uneven,dark")
     a = p.parse_args(argv)
@@ -143,9 +145,10 @@ def main(argv=None) -> int:
     cv2.setNumThreads(1)
     base = base_detector(a.base)
     problems = []
-    print(f"A = {a.base}, B = this tree; load average {os.getloadavg()[0]:.2f} at start")
+    print(f"A = {a.base}, B = this tree, seeds {a.seed0}…{a.seed0 + a.frames - 1}; "
+          f"load average {os.getloadavg()[0]:.2f} at start")
     for name in a.conditions.split(","):
-        r = run_condition(name, a.frames, a.runs, base)
+        r = run_condition(name, a.frames, a.runs, base, a.seed0)
         problems += r["problems"]
         for side in ("A", "B"):
             print(f"{name} {side}: CPU ms, all runs {_figures(r['times'][side])}; "
