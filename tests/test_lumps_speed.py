@@ -1,0 +1,191 @@
+"""The lump detector's sped-up helpers against their simple reference forms (the code they
+replaced), on random and synthetic inputs: the same figures, bit for bit."""
+import numpy as np
+import pytest
+
+from perception import lumps
+
+cv2 = pytest.importorskip("cv2")
+
+
+def _masks(rng, h, w, share):
+    return ((rng.random((h, w)) < share) * 255).astype(np.uint8)
+
+
+def _blob(rng, h, w):
+    """A filled random blob (uint8 0/255) with ragged edges and a few holes."""
+    m = np.zeros((h, w), np.uint8)
+    cy, cx = h // 2 + rng.integers(-3, 4), w // 2 + rng.integers(-3, 4)
+    cv2.ellipse(m, (int(cx), int(cy)), (int(w * 0.35), int(h * 0.3)), float(rng.random() * 180),
+                0, 360, 255, -1)
+    m[_masks(rng, h, w, 0.03) > 0] = 0
+    return cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+
+
+def ref_lump_level_inside(frac, mine, depth_px=(2, 4), reach_px=7):
+    a, b = depth_px
+    inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
+                         cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
+    w = (inner > 0).astype(np.float32)
+    k = (2 * reach_px + 1,) * 2
+    den = cv2.boxFilter(w, -1, k, normalize=False)
+    num = cv2.boxFilter(frac * w, -1, k, normalize=False)
+    level = np.where(den > 0.5, num / np.maximum(den, 1e-6), 1.0).astype(np.float32)
+    return np.where(mine > 0, level, 0.0).astype(np.float32)
+
+
+def ref_edge_spread(frac, level, ring, along_u):
+    xy = cv2.findNonZero(ring).reshape(-1, 2)
+    kernels = lumps._spread_kernels()
+    r = kernels.shape[0] // 2
+    pad = cv2.copyMakeBorder(level, r, r, r, r, cv2.BORDER_CONSTANT, value=0)
+    t = np.arange(-r, r + 1)
+    y, x = xy[:, 1:] + r, xy[:, :1] + r
+    rows = pad[y, x + t] if along_u else pad[y + t, x]
+    pred = np.median(rows @ kernels, axis=0)
+    seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
+    return lumps.EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
+
+
+def ref_local_belt(small, belt, material, sigma_cells=4.0):
+    free = (cv2.dilate(material, np.ones((3, 3), np.uint8)) == 0).astype(np.float32)
+    if free.sum() < 8:
+        return belt
+    k = (2 * int(round(sigma_cells)) + 1,) * 2
+    num = cv2.blur((small - belt) * free, k)
+    den = cv2.blur(free, k)
+    return belt + np.where(den > 1e-3, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+
+
+def ref_beyond(roi, level, darker):
+    lt = cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_LT), darker)
+    return cv2.bitwise_or(lt, cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_GT),
+                                              cv2.bitwise_not(darker)))
+
+
+def test_lump_level_inside_is_the_reference():
+    rng = np.random.default_rng(1)
+    for _ in range(60):
+        h, w = (int(v) for v in rng.integers(12, 140, 2))
+        mine = _blob(rng, h, w)
+        if rng.random() < 0.3:                    # touching the array's edge
+            mine[: int(rng.integers(1, 6))] = 255
+        frac = (rng.normal(0.8, 0.4, (h, w))).astype(np.float32)
+        frac[rng.random((h, w)) < 0.05] = 0.0
+        np.testing.assert_array_equal(lumps.lump_level_inside(frac, mine),
+                                      ref_lump_level_inside(frac, mine))
+    empty = np.zeros((20, 20), np.uint8)
+    assert not lumps.lump_level_inside(np.ones((20, 20), np.float32), empty).any()
+
+
+def test_far_from_is_the_distance_transform():
+    rng = np.random.default_rng(2)
+    for i in range(400):
+        h, w = (int(v) for v in rng.integers(1, 40, 2))
+        empty = _masks(rng, h, w, rng.random())
+        for away in (1.0, 1.5, 2.0, 2.5, 3.0):
+            np.testing.assert_array_equal(
+                lumps._far_from(empty, away),
+                cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away)
+
+
+def test_median_5x5_is_opencvs_on_any_shape():
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        h, w = (int(v) for v in rng.integers(1, 150, 2))
+        img = rng.integers(0, 256, (h, w)).astype(np.uint8)
+        np.testing.assert_array_equal(lumps.median_5x5(img), cv2.medianBlur(img, 5))
+
+
+def test_edge_spread_is_the_reference_near_the_array_edge_too():
+    rng = np.random.default_rng(4)
+    for _ in range(40):
+        h, w = (int(v) for v in rng.integers(30, 120, 2))
+        mine = _blob(rng, h, w)
+        mine[:, : int(rng.integers(0, 4))] = 255 if rng.random() < 0.5 else 0
+        level = np.where(mine > 0, rng.random((h, w)), 0).astype(np.float32)
+        frac = rng.random((h, w)).astype(np.float32)
+        du, dv = (cv2.dilate(mine, np.ones(k, np.uint8)) for k in ((1, 3), (3, 1)))
+        for ring, along_u in ((cv2.subtract(du, dv), True), (cv2.subtract(dv, du), False)):
+            if cv2.countNonZero(ring):
+                assert (lumps.edge_spread(frac, level, ring, along_u)
+                        == ref_edge_spread(frac, level, ring, along_u))
+
+
+def test_local_belt_and_beyond_are_the_reference():
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(3, 60, 2))
+        small = (rng.random((h + 2, w + 2)) * 200).astype(np.float32)[1:-1, 1:-1]
+        belt = (rng.random((h, w)) * 200).astype(np.float32)
+        material = _masks(rng, h, w, rng.random())
+        np.testing.assert_array_equal(lumps.local_belt(small, belt, material),
+                                      ref_local_belt(small, belt, material))
+        roi = rng.integers(0, 256, (4 * h, 4 * w)).astype(np.uint8)
+        level = rng.integers(0, 256, (4 * h, 4 * w)).astype(np.uint8)
+        darker = _masks(rng, 4 * h, 4 * w, 0.5)
+        np.testing.assert_array_equal(lumps.beyond(roi, level, darker),
+                                      ref_beyond(roi, level, darker))
+
+
+def _reference_bands_past_blur(added, mine, core, free, roi, belt, lump, scale, noise,
+                               z=3.0, away_px=2.0, half=0.5):
+    """bands_past_blur as it was: every figure over the whole window."""
+    frac, contrast = lumps._fraction_half(roi, belt, lump, 2 * scale)
+    mine01 = ref_lump_level_inside(frac, mine)
+    clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
+    du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
+    dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
+    ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
+    ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
+    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
+        return added
+    gu = lumps._gauss_1d(ref_edge_spread(frac, mine01, ring_u, True))
+    gv = lumps._gauss_1d(ref_edge_spread(frac, mine01, ring_v, False))
+    r = max(gu.size, gv.size) // 2 + 2
+    H, W = added.shape
+    x, y, w, h = cv2.boundingRect(added)
+    y0, x0, y1, x1 = max(0, y - r), max(0, x - r), min(H, y + h + r), min(W, x + w + r)
+    blurred = cv2.sepFilter2D(mine01[y0:y1, x0:x1], -1, gu, gv, borderType=cv2.BORDER_CONSTANT)
+    dist = cv2.distanceTransform(cv2.compare(mine01[y0:y1, x0:x1], 0, cv2.CMP_EQ),
+                                 cv2.DIST_L2, 5)
+    inner = np.s_[y - y0:y - y0 + h, x - x0:x - x0 + w]
+    box, pred, dist = np.s_[y:y + h, x:x + w], blurred[inner], dist[inner]
+    n, lab = cv2.connectedComponents(added[box], connectivity=8)
+    at = added[box] > 0
+    label = lab[at]
+    away = dist[at] >= away_px
+    count = np.bincount(label[away], minlength=n).astype(float)
+    excess = np.bincount(label[away], (frac[box] - pred)[at][away], minlength=n) / np.maximum(
+        count, 1.0)
+    stderr = noise / contrast / np.sqrt(np.maximum(count / 4.0, 1.0))
+    own = (core > 0) & (frac > 0.02) & (frac < 0.5)
+    v = float(np.quantile(frac[own], 0.15)) if own.sum() >= 80 else 0.0
+    keep = (excess > z * stderr) & (excess > half * v) & (count >= 2)
+    keep[0] = False
+    out = np.zeros_like(added)
+    out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_bands_past_blur_in_its_box_is_the_whole_windows(seed):
+    rng = np.random.default_rng(seed)
+    H, W = 4 * int(rng.integers(30, 60)), 4 * int(rng.integers(30, 60))
+    truth = np.zeros((H, W), np.float32)
+    centre, axes = (W // 2 + int(rng.integers(-30, 30)), H // 2), (W // 3, H // 3)
+    cv2.ellipse(truth, centre, axes, 0, 0, 360, 1.0, -1)
+    cv2.ellipse(truth, centre, (axes[0] + 2, axes[1] + 2), 0, 200, 320, 0.35, 3)   # a band
+    img = cv2.GaussianBlur(140.0 - 80.0 * truth, (0, 0), sigmaX=1.3, sigmaY=0.8)
+    img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    mine = np.zeros((H, W), np.uint8)
+    cv2.ellipse(mine, centre, axes, 0, 0, 360, 255, -1)
+    ring = cv2.subtract(cv2.dilate(mine, np.ones((9, 9), np.uint8)), mine)
+    added = cv2.bitwise_and(ring, _masks(rng, H, W, 0.6))
+    core = cv2.erode(mine, np.ones((17, 17), np.uint8))
+    free = np.full((H, W), 255, np.uint8)
+    free[:, : int(rng.integers(0, W // 4))] = 0
+    belt = (140.0 + rng.normal(0, 2, (H // 4, W // 4))).astype(np.float32)
+    lump = (60.0 + rng.normal(0, 5, (H // 4, W // 4))).astype(np.float32)
+    args = (added, mine, core, free, img, belt, lump, 4, 2.0)
+    np.testing.assert_array_equal(lumps.bands_past_blur(*args), _reference_bands_past_blur(*args))
