@@ -80,7 +80,7 @@ def test_lump_level_inside_is_the_reference():
 
 def test_far_from_is_the_distance_transform():
     rng = np.random.default_rng(2)
-    for i in range(400):
+    for _ in range(400):
         h, w = (int(v) for v in rng.integers(1, 40, 2))
         empty = _masks(rng, h, w, rng.random())
         for away in (1.0, 1.5, 2.0, 2.5, 3.0):
@@ -168,8 +168,9 @@ def _reference_bands_past_blur(added, mine, core, free, roi, belt, lump, scale, 
     return out
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_bands_past_blur_in_its_box_is_the_whole_windows(seed):
+def _band_scene(seed):
+    """bands_past_blur's arguments for a blurred lump with a band along part of its outline
+    and candidate pixels there and along a part without one."""
     rng = np.random.default_rng(seed)
     H, W = 4 * int(rng.integers(30, 60)), 4 * int(rng.integers(30, 60))
     truth = np.zeros((H, W), np.float32)
@@ -181,11 +182,23 @@ def test_bands_past_blur_in_its_box_is_the_whole_windows(seed):
     mine = np.zeros((H, W), np.uint8)
     cv2.ellipse(mine, centre, axes, 0, 0, 360, 255, -1)
     ring = cv2.subtract(cv2.dilate(mine, np.ones((9, 9), np.uint8)), mine)
-    added = cv2.bitwise_and(ring, _masks(rng, H, W, 0.6))
+    sector = np.zeros((H, W), np.uint8)
+    cv2.ellipse(sector, centre, (axes[0] + 6, axes[1] + 6), 0, 190, 330, 255, -1)
+    cv2.ellipse(sector, centre, (axes[0] + 6, axes[1] + 6), 0, 30, 80, 255, -1)  # no band
+    added = cv2.bitwise_and(cv2.bitwise_and(ring, sector), _masks(rng, H, W, 0.8))
     core = cv2.erode(mine, np.ones((17, 17), np.uint8))
     free = np.full((H, W), 255, np.uint8)
     free[:, : int(rng.integers(0, W // 4))] = 0
     belt = (140.0 + rng.normal(0, 2, (H // 4, W // 4))).astype(np.float32)
     lump = (60.0 + rng.normal(0, 5, (H // 4, W // 4))).astype(np.float32)
-    args = (added, mine, core, free, img, belt, lump, 4, 2.0)
-    np.testing.assert_array_equal(lumps.bands_past_blur(*args), _reference_bands_past_blur(*args))
+    return added, mine, core, free, img, belt, lump, 4, 2.0
+
+
+def test_bands_past_blur_in_its_box_is_the_whole_windows():
+    reached = 0
+    for seed in range(10):
+        args = _band_scene(seed)
+        want = _reference_bands_past_blur(*args)
+        np.testing.assert_array_equal(lumps.bands_past_blur(*args), want)
+        reached += want is not args[0] and 0 < np.count_nonzero(want) < np.count_nonzero(args[0])
+    assert reached >= 5         # most scenes reach the band figures and keep only some bands
