@@ -461,7 +461,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     n_dark = cv2.countNonZero(darker_c)
     darker = (True if n_dark == darker_c.size else False if n_dark == 0
               else _up(darker_c, sc, shape))
-    cut = _resize_u8(0.5 * (belt_c + lump_c), sc, shape)
+    cut, faint = _resize_u8_pair(0.5 * (belt_c + lump_c), sc, shape,
+                                 belt_c + s.vein_level * (lump_c - belt_c) if s.vein_level else None)
     grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
@@ -471,7 +472,6 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
                                    s.speck_sigma * coarse.pixel_noise, s.edge_neighbours)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
-        faint = _resize_u8(belt_c + s.vein_level * (lump_c - belt_c), sc, shape)
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
         veins = cv2.erode(cv2.bitwise_and(beyond(roi, faint, darker), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
@@ -873,6 +873,20 @@ def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndar
                                                                                  :shape[1]]
 
 
+def _resize_u8_pair(cells: np.ndarray, scale: int, shape: tuple[int, int],
+                    more: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`_resize_u8` of ``cells`` and of ``more`` (or None), in one resize of the two
+    as channels of one image where there are two (the same figures, ≈ 30 % quicker)."""
+    import cv2
+    if more is None:
+        return _resize_u8(cells, scale, shape), None
+    both = cv2.merge([np.clip(np.rint(c), 0, 255).astype(np.uint8) for c in (cells, more)])
+    h, w = cells.shape
+    big = cv2.resize(both, (w * scale, h * scale), interpolation=cv2.INTER_LINEAR)
+    one, two = cv2.split(big[:shape[0], :shape[1]])
+    return one, two
+
+
 def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
                  lump: np.ndarray, scale: int, noise: float, radius_px: float, z: float,
                  min_share: float = 0.04, enclosed: float = 0.75,
@@ -893,8 +907,7 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     import cv2
     texture = VEIN_TEXTURE if texture is None else texture
     hc, wc = belt.shape
-    cells = cv2.resize(refined, (wc, hc), interpolation=cv2.INTER_AREA)
-    cells = cv2.compare(cells, 127, cv2.CMP_GT)
+    cells = mostly_set(refined, (hc, wc))
     r = max(1, int(round(radius_px / scale)))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
     closed = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, disc, borderType=cv2.BORDER_CONSTANT,
@@ -921,6 +934,22 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
                                noise, z, min_share, enclosed, texture)
             out[box] = cv2.bitwise_or(out[box], found)
     return out
+
+
+def mostly_set(mask: np.ndarray, cells: tuple[int, int]) -> np.ndarray:
+    """``cv2.compare(cv2.resize(mask, cells[::-1], interpolation=INTER_AREA), 127, CMP_GT)``
+    for a mask ∈ {0, 255}: 255 on the (h, w) ``cells`` at least half of whose pixels are
+    set. For cells of 4 × 4 pixels as two area halvings (OpenCV's fast path, ≈ 3× quicker):
+    a cell with k of its 16 pixels set sums to 255 k / 4 ± 1 after the first, so the second
+    gives more than 127 exactly when k ≥ 8, as one area reduction does."""
+    import cv2
+    hc, wc = cells
+    if mask.shape == (4 * hc, 4 * wc):
+        half = cv2.resize(mask, (2 * wc, 2 * hc), interpolation=cv2.INTER_AREA)
+        return cv2.compare(cv2.resize(half, (wc, hc), interpolation=cv2.INTER_AREA), 127,
+                           cv2.CMP_GT)
+    return cv2.compare(cv2.resize(mask, (wc, hc), interpolation=cv2.INTER_AREA), 127,
+                       cv2.CMP_GT)
 
 
 def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_share, enclosed,

@@ -202,3 +202,26 @@ def test_bands_past_blur_in_its_box_is_the_whole_windows():
         np.testing.assert_array_equal(lumps.bands_past_blur(*args), want)
         reached += want is not args[0] and 0 < np.count_nonzero(want) < np.count_nonzero(args[0])
     assert reached >= 5         # most scenes reach the band figures and keep only some bands
+
+
+def test_mostly_set_is_one_area_reduction():
+    rng = np.random.default_rng(7)
+    for i in range(300):
+        hc, wc = (int(v) for v in rng.integers(1, 40, 2))
+        extra = (0, 0) if i % 4 else (int(rng.integers(1, 4)), int(rng.integers(0, 4)))
+        mask = _masks(rng, 4 * hc + extra[0], 4 * wc + extra[1], rng.random())
+        want = cv2.compare(cv2.resize(mask, (wc, hc), interpolation=cv2.INTER_AREA), 127,
+                           cv2.CMP_GT)
+        np.testing.assert_array_equal(lumps.mostly_set(mask, (hc, wc)), want)
+
+
+def test_two_levels_resized_together_are_each_resized_alone():
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        h, w = (int(v) for v in rng.integers(1, 50, 2))
+        a, b = ((rng.random((h, w)) * 300 - 20).astype(np.float32) for _ in range(2))
+        shape = (4 * h - int(rng.integers(0, 4)), 4 * w - int(rng.integers(0, 4)))
+        one, two = lumps._resize_u8_pair(a, 4, shape, b)
+        np.testing.assert_array_equal(one, lumps._resize_u8(a, 4, shape))
+        np.testing.assert_array_equal(two, lumps._resize_u8(b, 4, shape))
+    assert lumps._resize_u8_pair(a, 4, shape, None)[1] is None
