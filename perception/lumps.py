@@ -400,22 +400,25 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
     that a dark and a light lump touching each keep their own grey up to the split."""
     import cv2
     kk = 2 * erode_cells + 1
-    interior = cv2.erode(strong, np.ones((kk, kk), np.uint8)) > 0
+    interior = cv2.erode(strong, np.ones((kk, kk), np.uint8))      # (masks 0/255)
     box = (2 * int(round(sigma_cells)) + 1,) * 2
     out = belt.copy()
     for p in range(1, n + 1):
-        own = labels == p
-        cells = interior & own
-        if not cells.any():
-            cells = (strong > 0) & own if ((strong > 0) & own).any() else own & (region > 0)
-        if not cells.any():
+        own = cv2.compare(labels, p, cv2.CMP_EQ)
+        cells = cv2.bitwise_and(interior, own)
+        if not cv2.countNonZero(cells):
+            cells = cv2.bitwise_and(strong, own)
+            if not cv2.countNonZero(cells):
+                cells = cv2.bitwise_and(own, region)
+        if not cv2.countNonZero(cells):
             continue
-        w = cells.astype(np.float32)
-        num = cv2.blur(small * w, box)
+        w = cv2.min(cells, 1).astype(np.float32)
+        num = cv2.blur(cv2.multiply(small, w), box)
         den = cv2.blur(w, box)
-        mean = float(small[cells].mean())
-        out[own] = np.where(den > 0.05, num / np.maximum(den, 1e-6), mean)[own]
-    return out.astype(np.float32)
+        level = np.full(den.shape, float(small[cells > 0].mean()), np.float32)  # none near
+        cv2.copyTo(cv2.divide(num, den), cv2.compare(den, 0.05, cv2.CMP_GT), level)
+        cv2.copyTo(level, own, out)
+    return out
 
 
 def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
@@ -1356,12 +1359,13 @@ def pieces_by_cut(parts: np.ndarray, line: np.ndarray) -> np.ndarray:
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
     if stats[order[1], cv2.CC_STAT_AREA] < 0.1 * stats[order[0], cv2.CC_STAT_AREA]:
         return parts
-    out = parts.copy()
-    for comp in order[:2]:
-        sel = lab == comp
-        out[sel] = 1 + int(np.argmax(np.bincount(parts[sel], minlength=3)[1:]))
-    if len(set(out[lab == c].flat[0] for c in order[:2])) < 2:
+    votes = np.bincount((lab * 3 + parts).ravel(), minlength=3 * n).reshape(n, 3)  # per piece
+    new = [1 + int(np.argmax(votes[comp, 1:])) for comp in order[:2]]
+    if new[0] == new[1]:
         return parts
+    out = parts.copy()
+    for comp, label in zip(order[:2], new, strict=True):
+        out[lab == comp] = label
     return out
 
 

@@ -225,3 +225,72 @@ def test_two_levels_resized_together_are_each_resized_alone():
         np.testing.assert_array_equal(one, lumps._resize_u8(a, 4, shape))
         np.testing.assert_array_equal(two, lumps._resize_u8(b, 4, shape))
     assert lumps._resize_u8_pair(a, 4, shape, None)[1] is None
+
+
+def ref_part_levels(small, strong, region, labels, n, belt, sigma_cells=3.0, erode_cells=2):
+    kk = 2 * erode_cells + 1
+    interior = cv2.erode(strong, np.ones((kk, kk), np.uint8)) > 0
+    box = (2 * int(round(sigma_cells)) + 1,) * 2
+    out = belt.copy()
+    for p in range(1, n + 1):
+        own = labels == p
+        cells = interior & own
+        if not cells.any():
+            cells = (strong > 0) & own if ((strong > 0) & own).any() else own & (region > 0)
+        if not cells.any():
+            continue
+        w = cells.astype(np.float32)
+        num = cv2.blur(small * w, box)
+        den = cv2.blur(w, box)
+        mean = float(small[cells].mean())
+        out[own] = np.where(den > 0.05, num / np.maximum(den, 1e-6), mean)[own]
+    return out.astype(np.float32)
+
+
+def test_part_levels_is_the_reference():
+    rng = np.random.default_rng(9)
+    for _ in range(300):
+        h, w = (int(v) for v in rng.integers(3, 50, 2))
+        region = _blob(rng, h, w) if rng.random() < 0.8 else np.full((h, w), 255, np.uint8)
+        strong = cv2.bitwise_and(region, _masks(rng, h, w, rng.random()))
+        n = int(rng.integers(1, 4))
+        labels = rng.integers(1, n + 1, (h, w)).astype(np.int32) if n > 1 else np.ones(
+            (h, w), np.int32)
+        small = (rng.random((h + 2, w + 2)) * 200).astype(np.float32)[1:-1, 1:-1]
+        belt = (rng.random((h, w)) * 200).astype(np.float32)
+        np.testing.assert_array_equal(lumps.part_levels(small, strong, region, labels, n, belt),
+                                      ref_part_levels(small, strong, region, labels, n, belt))
+
+
+def ref_pieces_by_cut(parts, line):
+    cut = np.zeros(parts.shape, np.uint8)
+    cv2.polylines(cut, [np.rint(line).astype(np.int32).reshape(-1, 1, 2)], False, 1, 1)
+    body = ((parts > 0) & (cut == 0)).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(body, connectivity=4)
+    if n < 3:
+        return parts
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
+    if stats[order[1], cv2.CC_STAT_AREA] < 0.1 * stats[order[0], cv2.CC_STAT_AREA]:
+        return parts
+    out = parts.copy()
+    for comp in order[:2]:
+        sel = lab == comp
+        out[sel] = 1 + int(np.argmax(np.bincount(parts[sel], minlength=3)[1:]))
+    if len(set(out[lab == c].flat[0] for c in order[:2])) < 2:
+        return parts
+    return out
+
+
+def test_pieces_by_cut_is_the_reference():
+    rng = np.random.default_rng(10)
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(20, 90, 2))
+        parts = (_blob(rng, h, w) > 0).astype(np.uint8)
+        split = int(rng.integers(w // 4, 3 * w // 4))
+        parts[:, split:] *= 2
+        noisy = rng.random((h, w)) < 0.1                 # labels mixed near the contact
+        parts[noisy & (parts > 0)] = rng.integers(1, 3, int((noisy & (parts > 0)).sum()))
+        x = split + rng.normal(0, 3, 2)
+        line = np.stack([np.linspace(x[0], x[1], h), np.arange(h, dtype=float)], axis=1)
+        np.testing.assert_array_equal(lumps.pieces_by_cut(parts, line),
+                                      ref_pieces_by_cut(parts, line))
