@@ -1437,11 +1437,11 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         top = y - y % 2
         box = np.s_[top:min(part.shape[0], y + h + 1), x:x + w]
         part = part[box]
-        mom = cv2.moments(part)      # of 0/255: 255 × the binary moments, ≈ 6× faster
-        area = mom["m00"] / 255.0
+        m00, m10, m01 = first_moments(part)   # of 0/255: 255 × the binary moments
+        area = m00 / 255.0
         if area < s.min_area_px:
             continue
-        u, v = mom["m10"] / mom["m00"] + X0 + x, mom["m01"] / mom["m00"] + Y0 + top
+        u, v = m10 / m00 + X0 + x, m01 / m00 + Y0 + top
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
         x, y = x + X0, y + Y0
         border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
@@ -1455,6 +1455,16 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         out.append(Lump(u, v, float(area), float(np.sqrt(area / np.pi)), bool(border),
                         (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
     return out
+
+
+def first_moments(image: np.ndarray) -> tuple[float, float, float]:
+    """``cv2.moments(image)``'s m00, m10, m01 of a uint8 image, from its column and row sums
+    (whole numbers, so the same figures; ≈ 3× quicker than all the moments)."""
+    import cv2
+    cols = cv2.reduce(image, 0, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel().astype(np.int64)
+    rows = cv2.reduce(image, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel().astype(np.int64)
+    return (float(cols.sum()), float(cols @ np.arange(cols.size)),
+            float(rows @ np.arange(rows.size)))
 
 
 def _outer_contours(mask: np.ndarray, in_box: bool) -> tuple:

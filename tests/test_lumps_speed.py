@@ -294,3 +294,13 @@ def test_pieces_by_cut_is_the_reference():
         line = np.stack([np.linspace(x[0], x[1], h), np.arange(h, dtype=float)], axis=1)
         np.testing.assert_array_equal(lumps.pieces_by_cut(parts, line),
                                       ref_pieces_by_cut(parts, line))
+
+
+def test_first_moments_are_opencvs():
+    rng = np.random.default_rng(11)
+    shapes = [(int(h), int(w)) for h, w in rng.integers(1, 300, (200, 2))] + [(1100, 1300)]
+    for i, (h, w) in enumerate(shapes):
+        image = (_masks(rng, h, w, rng.random()) if i % 4 else
+                 rng.integers(0, 256, (h, w)).astype(np.uint8))
+        m = cv2.moments(image)
+        assert lumps.first_moments(image) == (m["m00"], m["m10"], m["m01"])
