@@ -147,8 +147,9 @@ class Coarse:
 def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
     """Plateaus of local maxima of ``dist`` higher than ``min_cells``: (height, row, col)."""
     import cv2
-    is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= min_cells)
-    n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
+    is_max = cv2.bitwise_and(cv2.compare(dist, cv2.dilate(dist, np.ones((5, 5), np.uint8)),
+                                         cv2.CMP_GE), cv2.compare(dist, min_cells, cv2.CMP_GE))
+    n, lab = cv2.connectedComponents(is_max, connectivity=8)
     flat = lab.ravel()
     on = np.flatnonzero(is_max)
     _, first = np.unique(flat[on], return_index=True)      # each plateau's first cell
@@ -177,7 +178,7 @@ def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0
         return single
     tops = [peaks[0]]          # one per lump: a peak that no higher peak reaches over a ridge
     for q in peaks[1:]:        # ≥ saddle × its own height (highest first)
-        _, comp = cv2.connectedComponents((dist > saddle * q[0]).astype(np.uint8),
+        _, comp = cv2.connectedComponents(cv2.compare(dist, saddle * q[0], cv2.CMP_GT),
                                           connectivity=8)
         if not any(comp[q[1], q[2]] == comp[t[1], t[2]] for t in tops):
             tops.append(q)

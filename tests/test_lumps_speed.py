@@ -304,3 +304,67 @@ def test_first_moments_are_opencvs():
                  rng.integers(0, 256, (h, w)).astype(np.uint8))
         m = cv2.moments(image)
         assert lumps.first_moments(image) == (m["m00"], m["m10"], m["m01"])
+
+
+def ref_peaks(dist, min_cells):
+    is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= min_cells)
+    n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
+    flat = lab.ravel()
+    on = np.flatnonzero(flat)
+    _, first = np.unique(flat[on], return_index=True)
+    rows, cols = np.divmod(on[first], lab.shape[1])
+    return sorted([(float(dist[r, c]), int(r), int(c)) for r, c in zip(rows, cols, strict=True)],
+                  reverse=True)
+
+
+def test_peaks_and_splits_are_the_reference():
+    rng = np.random.default_rng(12)
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(8, 80, 2))
+        region = np.zeros((h, w), np.uint8)
+        for _k in range(int(rng.integers(1, 4))):      # overlapping discs: necks and ridges
+            c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+            cv2.circle(region, c, int(rng.integers(3, max(4, min(h, w) // 2))), 255, -1)
+        dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+        assert lumps._peaks(dist, 3.0) == ref_peaks(dist, 3.0)
+        labels, n = lumps.split_region(region, 0.75)
+        want, n_want = ref_split_region(region, 0.75)
+        assert n == n_want
+        np.testing.assert_array_equal(labels, want)
+
+
+def ref_nearest_marker(dist, tops, saddle):
+    level = saddle * min(t[0] for t in tops)
+    _, comp = cv2.connectedComponents((dist > level).astype(np.uint8), connectivity=8)
+    ids = [comp[t[1], t[2]] for t in tops]
+    markers = np.zeros(dist.shape, np.int32)
+    if len(set(ids)) == len(ids):
+        for label, cid in enumerate(ids, start=1):
+            markers[comp == cid] = label
+    else:
+        for label, t in enumerate(tops, start=1):
+            _, own = cv2.connectedComponents((dist > saddle * t[0]).astype(np.uint8))
+            markers[own == own[t[1], t[2]]] = label
+    src = np.where(markers > 0, 0, 255).astype(np.uint8)
+    _, nearest = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.zeros(int(nearest.max()) + 1, np.int32)
+    lut[nearest[markers > 0]] = markers[markers > 0]
+    return lut[nearest]
+
+
+def ref_split_region(region, saddle, min_cells=3.0):
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    peaks = ref_peaks(dist, min_cells)
+    single = (np.ones(region.shape, np.int32), 1)
+    if len(peaks) < 2:
+        return single
+    tops = [peaks[0]]
+    for q in peaks[1:]:
+        _, comp = cv2.connectedComponents((dist > saddle * q[0]).astype(np.uint8),
+                                          connectivity=8)
+        if not any(comp[q[1], q[2]] == comp[t[1], t[2]] for t in tops):
+            tops.append(q)
+    if len(tops) < 2:
+        return single
+    return ref_nearest_marker(dist, tops, saddle), len(tops)
