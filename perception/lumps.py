@@ -767,11 +767,12 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     label = lab[at]
     away = far[at]
     count = np.bincount(label[away], minlength=n).astype(float)
-    excess = np.bincount(label[away], (frac[box] - pred)[at][away], minlength=n) / np.maximum(
+    excess = np.bincount(label[away], (frac[box][at] - pred[at])[away], minlength=n) / np.maximum(
         count, 1.0)
     stderr = noise / contrast / np.sqrt(np.maximum(count / 4.0, 1.0))
-    own = (core > 0) & (frac > 0.02) & (frac < 0.5)
-    v = float(np.quantile(frac[own], 0.15)) if own.sum() >= 80 else 0.0
+    own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
+                                                 cv2.compare(frac, 0.5, cv2.CMP_LT)))
+    v = float(np.quantile(frac[own > 0], 0.15)) if cv2.countNonZero(own) >= 80 else 0.0
     keep = (excess > z * stderr) & (excess > half * v) & (count >= 2)
     keep[0] = False
     out = np.zeros_like(full)
