@@ -1234,7 +1234,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     ends = sorted((level_lo, level_hi, belt_grey)) if belt_grey is not None else None
     if ends is not None:        # a boundary pixel mixes belt and lumps: not beyond them
         score[(grey < ends[0]) | (grey > ends[2])] = 0.0
-    scale = max(float(np.percentile(score, 95)), 1.0)
+    scale = max(_percentile_linear(score, 95), 1.0)
     cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
     k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
     m = n.size
@@ -1277,6 +1277,19 @@ def median_5x5(image: np.ndarray, least_width: int = 80) -> np.ndarray:
         return cv2.medianBlur(image, 5)
     wide = cv2.copyMakeBorder(image, 0, 0, 0, least_width - w, cv2.BORDER_REPLICATE)
     return cv2.medianBlur(wide, 5)[:, :w]
+
+
+def _percentile_linear(values: np.ndarray, q: float) -> float:
+    """``float(np.percentile(values, q))`` (linear interpolation, float32 ``values``), the
+    same arithmetic from one partial sort without np.percentile's general machinery."""
+    flat = values.ravel()
+    at = (flat.size - 1) * (q / 100)
+    if at >= flat.size - 1:
+        return float(flat.max())
+    lo = int(np.floor(at))
+    part = np.partition(flat, (lo, lo + 1))
+    a, b, t = part[lo], part[lo + 1], float(at - lo)
+    return float(b - (b - a) * (1 - t)) if t >= 0.5 else float(a + (b - a) * t)
 
 
 def _median_of_whole_numbers(values: np.ndarray) -> float:

@@ -368,3 +368,14 @@ def ref_split_region(region, saddle, min_cells=3.0):
     if len(tops) < 2:
         return single
     return ref_nearest_marker(dist, tops, saddle), len(tops)
+
+
+def test_percentile_linear_is_numpys():
+    rng = np.random.default_rng(13)
+    for i in range(500):
+        n = int(rng.integers(1, 4000))
+        x = (rng.random(n) * rng.choice([1e-3, 1.0, 300.0])).astype(np.float32)
+        if i % 3 == 0:
+            x = np.round(x).astype(np.float32)              # ties
+        for q in (0, 15, 50, 95, 99.5, 100):
+            assert lumps._percentile_linear(x.reshape(1, -1), q) == float(np.percentile(x, q))
