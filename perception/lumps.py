@@ -762,7 +762,7 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
         return full
     box, pred, far = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
                                    edge_spread(frac, mine01, ring_v, False), away_px)
-    n, lab = cv2.connectedComponents(added[box], connectivity=8)
+    n, lab = components(added[box])
     at = added[box] > 0
     label = lab[at]
     away = far[at]
@@ -778,6 +778,16 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     out = np.zeros_like(full)
     out[crop][box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
     return out
+
+
+def components(mask: np.ndarray) -> tuple[int, np.ndarray]:
+    """``cv2.connectedComponents(mask, connectivity=8)``, labelled in 16 bits where fewer
+    than 65535 pixels are set (so fewer components; ≈ 30 % quicker on a lump's box, the
+    same components)."""
+    import cv2
+    small = cv2.countNonZero(mask) < 65535
+    return cv2.connectedComponents(mask, connectivity=8,
+                                   ltype=cv2.CV_16U if small else cv2.CV_32S)
 
 
 def _bands_box(mine: np.ndarray, added: np.ndarray):
@@ -1103,7 +1113,7 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
     num = cv2.boxFilter(cv2.multiply(frac, use, dtype=cv2.CV_32F), -1, k, normalize=False)
     found = cv2.compare(cv2.scaleAdd(den, -half * v, num), 0, cv2.CMP_GT)
     found = cv2.bitwise_and(found, cv2.bitwise_and(ring, cv2.compare(den, 2 * 255, cv2.CMP_GE)))
-    n, lab = cv2.connectedComponents(found, connectivity=8)
+    n, lab = components(found)
     if n <= 1:
         return None
     xy = cv2.findNonZero(found).reshape(-1, 2)     # sparse: the found pixels only

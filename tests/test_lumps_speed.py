@@ -379,3 +379,16 @@ def test_percentile_linear_is_numpys():
             x = np.round(x).astype(np.float32)              # ties
         for q in (0, 15, 50, 95, 99.5, 100):
             assert lumps._percentile_linear(x.reshape(1, -1), q) == float(np.percentile(x, q))
+
+
+def test_components_are_opencvs():
+    rng = np.random.default_rng(14)
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(1, 120, 2))
+        mask = _masks(rng, h, w, rng.random() * 0.6)
+        n, lab = lumps.components(mask)
+        n_ref, ref = cv2.connectedComponents(mask, connectivity=8)
+        assert n == n_ref
+        np.testing.assert_array_equal(lab.astype(np.int32), ref)
+    big = np.full((300, 300), 255, np.uint8)            # 90,000 pixels: 32-bit labels
+    assert lumps.components(big)[1].dtype == np.int32
