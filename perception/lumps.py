@@ -1148,7 +1148,7 @@ def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: 
     contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), window), b)
     # (grey − belt) · contrast / max(contrast², 1): the fraction, damped where they agree
     square = cv2.max(cv2.multiply(contrast, contrast), 1.0)
-    frac = cv2.divide(cv2.multiply(cv2.subtract(grey.astype(np.float32), b), contrast), square)
+    frac = cv2.divide(cv2.multiply(cv2.subtract(grey, b, dtype=cv2.CV_32F), contrast), square)
     typical = cv2.absdiff(lump, belt)
     lump_cells = cv2.compare(typical, 1.0, cv2.CMP_GE)
     return frac, max(cv2.mean(typical, mask=lump_cells)[0], 1.0)

@@ -128,10 +128,36 @@ def test_local_belt_and_beyond_are_the_reference():
                                       ref_beyond(roi, level, darker))
 
 
+def ref_fraction_half(grey, belt, lump, scale):
+    h, w = grey.shape
+    b = lumps._upsample_window(belt, scale // 2, (h, w), (0, h, 0, w))
+    contrast = cv2.subtract(lumps._upsample_window(lump, scale // 2, (h, w), (0, h, 0, w)), b)
+    square = cv2.max(cv2.multiply(contrast, contrast), 1.0)
+    frac = cv2.divide(cv2.multiply(cv2.subtract(grey.astype(np.float32), b), contrast), square)
+    typical = cv2.absdiff(lump, belt)
+    lump_cells = cv2.compare(typical, 1.0, cv2.CMP_GE)
+    return frac, max(cv2.mean(typical, mask=lump_cells)[0], 1.0)
+
+
+def test_fraction_half_of_a_part_is_that_part_of_the_whole():
+    rng = np.random.default_rng(15)
+    for _ in range(100):
+        hc, wc = (int(v) for v in rng.integers(2, 40, 2))
+        belt = (rng.random((hc, wc)) * 200).astype(np.float32)
+        lump = (rng.random((hc, wc)) * 200).astype(np.float32)
+        grey = rng.integers(0, 256, (4 * hc, 4 * wc)).astype(np.uint8)
+        whole, contrast = ref_fraction_half(grey, belt, lump, 8)
+        y0, x0 = int(rng.integers(0, 4 * hc - 1)), int(rng.integers(0, 4 * wc - 1))
+        y1, x1 = int(rng.integers(y0 + 1, 4 * hc + 1)), int(rng.integers(x0 + 1, 4 * wc + 1))
+        part, c = lumps._fraction_half(grey[y0:y1, x0:x1], belt, lump, 8, (y0, x0))
+        assert c == contrast
+        np.testing.assert_array_equal(part, whole[y0:y1, x0:x1])
+
+
 def _reference_bands_past_blur(added, mine, core, free, roi, belt, lump, scale, noise,
                                z=3.0, away_px=2.0, half=0.5):
     """bands_past_blur as it was: every figure over the whole window."""
-    frac, contrast = lumps._fraction_half(roi, belt, lump, 2 * scale)
+    frac, contrast = ref_fraction_half(roi, belt, lump, 2 * scale)
     mine01 = ref_lump_level_inside(frac, mine)
     clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
     du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
