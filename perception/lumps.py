@@ -147,10 +147,11 @@ class Coarse:
 def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
     """Plateaus of local maxima of ``dist`` higher than ``min_cells``: (height, row, col)."""
     import cv2
-    is_max = (dist >= cv2.dilate(dist, np.ones((5, 5), np.uint8))) & (dist >= min_cells)
-    n, lab = cv2.connectedComponents(is_max.astype(np.uint8), connectivity=8)
+    is_max = cv2.bitwise_and(cv2.compare(dist, cv2.dilate(dist, np.ones((5, 5), np.uint8)),
+                                         cv2.CMP_GE), cv2.compare(dist, min_cells, cv2.CMP_GE))
+    n, lab = cv2.connectedComponents(is_max, connectivity=8)
     flat = lab.ravel()
-    on = np.flatnonzero(flat)
+    on = np.flatnonzero(is_max)
     _, first = np.unique(flat[on], return_index=True)      # each plateau's first cell
     rows, cols = np.divmod(on[first], lab.shape[1])
     out = [(float(dist[r, c]), int(r), int(c)) for r, c in zip(rows, cols, strict=True)]
@@ -177,7 +178,7 @@ def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0
         return single
     tops = [peaks[0]]          # one per lump: a peak that no higher peak reaches over a ridge
     for q in peaks[1:]:        # ≥ saddle × its own height (highest first)
-        _, comp = cv2.connectedComponents((dist > saddle * q[0]).astype(np.uint8),
+        _, comp = cv2.connectedComponents(cv2.compare(dist, saddle * q[0], cv2.CMP_GT),
                                           connectivity=8)
         if not any(comp[q[1], q[2]] == comp[t[1], t[2]] for t in tops):
             tops.append(q)
@@ -205,11 +206,12 @@ def nearest_marker(dist: np.ndarray, tops: list[tuple[float, int, int]], saddle:
         for label, t in enumerate(tops, start=1):
             _, own = cv2.connectedComponents((dist > saddle * t[0]).astype(np.uint8))
             markers[own == own[t[1], t[2]]] = label
-    src = np.where(markers > 0, 0, 255).astype(np.uint8)
+    src = cv2.compare(markers, 0, cv2.CMP_LE)
     _, nearest = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5,
                                                  labelType=cv2.DIST_LABEL_PIXEL)
     lut = np.zeros(int(nearest.max()) + 1, np.int32)
-    lut[nearest[markers > 0]] = markers[markers > 0]
+    on = src == 0
+    lut[nearest[on]] = markers[on]
     return lut[nearest]
 
 
@@ -357,13 +359,16 @@ def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
     the camera now has its own shading (mottle, wear, wet patches) of a few grey levels, which
     a fractional edge measurement would otherwise read as lump."""
     import cv2
-    free = (cv2.dilate(material, np.ones((3, 3), np.uint8)) == 0).astype(np.float32)
-    if free.sum() < 8:
+    free = cv2.compare(cv2.dilate(material, np.ones((3, 3), np.uint8)), 0, cv2.CMP_EQ)
+    if cv2.countNonZero(free) < 8:
         return belt
+    free = cv2.min(free, 1).astype(np.float32)
     k = (2 * int(round(sigma_cells)) + 1,) * 2      # a box ≈ the Gaussian's width, cheaper
-    num = cv2.blur((small - belt) * free, k)
+    num = cv2.blur(cv2.multiply(cv2.subtract(small, belt), free), k)
     den = cv2.blur(free, k)
-    return belt + np.where(den > 1e-3, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
+    shift = np.zeros(den.shape, np.float32)         # 0 where no belt cell is near
+    cv2.copyTo(cv2.divide(num, den), cv2.compare(den, 1e-3, cv2.CMP_GT), shift)
+    return cv2.add(belt, shift)
 
 
 def _upsample(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
@@ -396,22 +401,25 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
     that a dark and a light lump touching each keep their own grey up to the split."""
     import cv2
     kk = 2 * erode_cells + 1
-    interior = cv2.erode(strong, np.ones((kk, kk), np.uint8)) > 0
+    interior = cv2.erode(strong, np.ones((kk, kk), np.uint8))      # (masks 0/255)
     box = (2 * int(round(sigma_cells)) + 1,) * 2
     out = belt.copy()
     for p in range(1, n + 1):
-        own = labels == p
-        cells = interior & own
-        if not cells.any():
-            cells = (strong > 0) & own if ((strong > 0) & own).any() else own & (region > 0)
-        if not cells.any():
+        own = cv2.compare(labels, p, cv2.CMP_EQ)
+        cells = cv2.bitwise_and(interior, own)
+        if not cv2.countNonZero(cells):
+            cells = cv2.bitwise_and(strong, own)
+            if not cv2.countNonZero(cells):
+                cells = cv2.bitwise_and(own, region)
+        if not cv2.countNonZero(cells):
             continue
-        w = cells.astype(np.float32)
-        num = cv2.blur(small * w, box)
+        w = cv2.min(cells, 1).astype(np.float32)
+        num = cv2.blur(cv2.multiply(small, w), box)
         den = cv2.blur(w, box)
-        mean = float(small[cells].mean())
-        out[own] = np.where(den > 0.05, num / np.maximum(den, 1e-6), mean)[own]
-    return out.astype(np.float32)
+        level = np.full(den.shape, float(small[cells > 0].mean()), np.float32)  # none near
+        cv2.copyTo(cv2.divide(num, den), cv2.compare(den, 0.05, cv2.CMP_GT), level)
+        cv2.copyTo(level, own, out)
+    return out
 
 
 def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
@@ -421,9 +429,9 @@ def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray
     import cv2
     if darker is True or darker is False:
         return cv2.compare(roi, level, cv2.CMP_LT if darker else cv2.CMP_GT)
-    lt = cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_LT), darker)
-    return cv2.bitwise_or(lt, cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_GT),
-                                              cv2.bitwise_not(darker)))
+    lighter = cv2.bitwise_not(darker)       # there 255 − x: a > b ⇔ 255 − a < 255 − b
+    return cv2.compare(cv2.bitwise_xor(roi, lighter), cv2.bitwise_xor(level, lighter),
+                       cv2.CMP_LT)
 
 
 def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
@@ -457,7 +465,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     n_dark = cv2.countNonZero(darker_c)
     darker = (True if n_dark == darker_c.size else False if n_dark == 0
               else _up(darker_c, sc, shape))
-    cut = _resize_u8(0.5 * (belt_c + lump_c), sc, shape)
+    cut, faint = _resize_u8_pair(0.5 * (belt_c + lump_c), sc, shape,
+                                 belt_c + s.vein_level * (lump_c - belt_c) if s.vein_level else None)
     grown = _up(cv2.dilate(region, np.ones((3, 3), np.uint8)), sc, shape)
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
@@ -467,7 +476,6 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
                                    s.speck_sigma * coarse.pixel_noise, s.edge_neighbours)
     refined = cv2.bitwise_or(edge, core)
     if s.vein_level:    # veins: lighter than half height, but not belt, and away from it
-        faint = _resize_u8(belt_c + s.vein_level * (lump_c - belt_c), sc, shape)
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
         veins = cv2.erode(cv2.bitwise_and(beyond(roi, faint, darker), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
@@ -518,8 +526,9 @@ def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndar
         found = vein_patches(roi[Y0b:Y1b, X0b:X1b], own[Y0b:Y1b, X0b:X1b],
                              grown[Y0b:Y1b, X0b:X1b], belt[cells], lump[cells], sc,
                              noise, s.vein_close_px, s.vein_z)
-        window = parts[Y0b:Y1b, X0b:X1b]
-        window[(found > 0) & (window == 0)] = p
+        if cv2.countNonZero(found):
+            window = parts[Y0b:Y1b, X0b:X1b]
+            window[(found > 0) & (window == 0)] = p
 
 
 def join_pieces(parts: np.ndarray, n: int, grown: np.ndarray, gap_px: int = 4,
@@ -594,17 +603,18 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
             (y0, y1, x0, x1), cells = box
             win = np.s_[y0:y1, x0:x1]
         mine, window = own[win], parts[win]
-        others = cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_GT), cv2.bitwise_not(mine))
-        free = cv2.bitwise_and(grown[win], cv2.bitwise_not(cv2.dilate(others, kk)))
-        band = with_outline_veins(mine.copy(), roi[win], cv2.bitwise_and(core[win], mine),
+        occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
+        others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
+        free = cv2.subtract(grown[win], cv2.dilate(others, kk))
+        core_mine = cv2.bitwise_and(core[win], mine)
+        band = with_outline_veins(mine.copy(), roi[win], core_mine,
                                   cv2.bitwise_and(edge[win], mine), free, belt[cells],
                                   lump[cells], coarse, s)
-        added = cv2.bitwise_and(cv2.subtract(band, mine), cv2.compare(window, 0, cv2.CMP_EQ))
+        added = cv2.subtract(band, occupied)                # on no lump
         if cv2.countNonZero(added):
-            added = bands_past_blur(added, mine, cv2.bitwise_and(core[win], mine), free,
-                                    roi[win], belt[cells], lump[cells], s.scale,
-                                    coarse.pixel_noise)
-        window[added > 0] = p
+            added = bands_past_blur(added, mine, core_mine, free, roi[win], belt[cells],
+                                    lump[cells], s.scale, coarse.pixel_noise)
+            window[added > 0] = p
 
 
 EDGE_SIGMAS_PX = (0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8, 2.2, 2.7, 3.3)
@@ -629,10 +639,12 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     xy = cv2.findNonZero(ring).reshape(-1, 2)
     kernels = _spread_kernels()
     r = kernels.shape[0] // 2
-    pad = cv2.copyMakeBorder(level, r, r, r, r, cv2.BORDER_CONSTANT, value=0)
     t = np.arange(-r, r + 1)
-    y, x = xy[:, 1:] + r, xy[:, :1] + r
-    rows = pad[y, x + t] if along_u else pad[y + t, x]
+    y, x = xy[:, 1:], xy[:, :1]
+    across = (x if along_u else y) + t
+    inside = np.clip(across, 0, level.shape[1 if along_u else 0] - 1)
+    rows = level[y, inside] if along_u else level[inside, x]
+    rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
     pred = np.median(rows @ kernels, axis=0)
     seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
     return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
@@ -650,10 +662,12 @@ def _spread_kernels() -> np.ndarray:
     return kernels
 
 
-def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float):
-    """``level`` blurred (Gaussian σ ``su`` along u, ``sv`` along v) and the distance (px) to
-    its nonzero pixels, in the box of ``mask`` (uint8) only: (box slices, blurred, distance).
-    The box is grown by the kernel's radius, so both are exact in ``mask``'s box."""
+def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float,
+                  away_px: float = 2.0):
+    """``level`` blurred (Gaussian σ ``su`` along u, ``sv`` along v) and where its nonzero
+    pixels are ``away_px`` or more away (:func:`_far_from`), in the box of ``mask`` (uint8)
+    only: (box slices, blurred, far (bool)). The box is grown by the kernel's radius, so both
+    are exact in ``mask``'s box."""
     import cv2
     gu, gv = _gauss_1d(su), _gauss_1d(sv)
     r = max(gu.size, gv.size) // 2 + 2
@@ -663,9 +677,21 @@ def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float):
     y1, x1 = min(H, y + h + r), min(W, x + w + r)
     big = np.s_[y0:y1, x0:x1]
     blurred = cv2.sepFilter2D(level[big], -1, gu, gv, borderType=cv2.BORDER_CONSTANT)
-    dist = cv2.distanceTransform(cv2.compare(level[big], 0, cv2.CMP_EQ), cv2.DIST_L2, 5)
+    far = _far_from(cv2.compare(level[big], 0, cv2.CMP_EQ), away_px)
     inner = np.s_[y - y0:y - y0 + h, x - x0:x - x0 + w]
-    return np.s_[y:y + h, x:x + w], blurred[inner], dist[inner]
+    return np.s_[y:y + h, x:x + w], blurred[inner], far[inner]
+
+
+def _far_from(empty: np.ndarray, away_px: float) -> np.ndarray:
+    """Where the distance to the nearest zero pixel of ``empty`` (uint8), OpenCV's L2
+    distance transform with the 5 × 5 mask, is at least ``away_px`` (bool). Its steps are 1,
+    1.4 and 2.1969 px, so for 1.4 < ``away_px`` ≤ 2 that is: no zero pixel in the 3 × 3
+    around (an erosion, several times cheaper than the transform)."""
+    import cv2
+    if 1.4 < away_px <= 2.0:
+        return cv2.erode(empty, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                         borderValue=255) > 0
+    return cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away_px
 
 
 def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int] = (2, 4),
@@ -676,14 +702,33 @@ def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, i
     average over veins and surface; the edge's own blur starts from the grey next to it."""
     import cv2
     a, b = depth_px
+    out = np.zeros(frac.shape, np.float32)
+    box = _grown_box(mine, max(b, reach_px))    # the rest is 0 (outside) or 1 (deep inside)
+    if box is None:
+        return out
+    frac, mine = frac[box], mine[box]
     inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
                          cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
-    w = (inner > 0).astype(np.float32)
+    w = cv2.min(inner, 1)
     k = (2 * reach_px + 1,) * 2
-    den = cv2.boxFilter(w, -1, k, normalize=False)
-    num = cv2.boxFilter(frac * w, -1, k, normalize=False)
-    level = np.where(den > 0.5, num / np.maximum(den, 1e-6), 1.0).astype(np.float32)
-    return np.where(mine > 0, level, 0.0).astype(np.float32)
+    den = cv2.boxFilter(w, cv2.CV_16U, k, normalize=False).astype(np.float32)  # counts
+    num = cv2.boxFilter(cv2.multiply(frac, w, dtype=cv2.CV_32F), -1, k, normalize=False)
+    level = cv2.min(mine, 1).astype(np.float32)                 # 1 where no inner pixel is near
+    cv2.copyTo(cv2.divide(num, den), cv2.bitwise_and(mine, cv2.compare(den, 0.5, cv2.CMP_GT)),
+               level)
+    out[box] = level
+    return out
+
+
+def _grown_box(mask: np.ndarray, margin: int):
+    """Slices of ``mask``'s box (uint8) grown by ``margin`` px (within the array), or None
+    if it is empty."""
+    import cv2
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0:
+        return None
+    H, W = mask.shape
+    return np.s_[max(0, y - margin):min(H, y + h + margin), max(0, x - margin):min(W, x + w + margin)]
 
 
 def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
@@ -703,7 +748,10 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     between belt and half height, as in :func:`outline_veins`). ``core``: the interior;
     ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell."""
     import cv2
-    frac, contrast = _fraction_half(roi, belt, lump, 2 * scale)
+    full, crop = added, _bands_box(mine, added)     # all the figures below hold in it
+    added, mine, core, free = added[crop], mine[crop], core[crop], free[crop]
+    frac, contrast = _fraction_half(roi[crop], belt, lump, 2 * scale,
+                                    (crop[0].start, crop[1].start))
     mine01 = lump_level_inside(frac, mine)
     clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
     du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
@@ -711,24 +759,50 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
     ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
     if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
-        return added
-    box, pred, dist = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
-                                    edge_spread(frac, mine01, ring_v, False))
-    n, lab = cv2.connectedComponents(added[box], connectivity=8)
+        return full
+    box, pred, far = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
+                                   edge_spread(frac, mine01, ring_v, False), away_px)
+    n, lab = components(added[box])
     at = added[box] > 0
     label = lab[at]
-    away = dist[at] >= away_px
+    away = far[at]
     count = np.bincount(label[away], minlength=n).astype(float)
-    excess = np.bincount(label[away], (frac[box] - pred)[at][away], minlength=n) / np.maximum(
+    excess = np.bincount(label[away], (frac[box][at] - pred[at])[away], minlength=n) / np.maximum(
         count, 1.0)
     stderr = noise / contrast / np.sqrt(np.maximum(count / 4.0, 1.0))
-    own = (core > 0) & (frac > 0.02) & (frac < 0.5)
-    v = float(np.quantile(frac[own], 0.15)) if own.sum() >= 80 else 0.0
+    own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
+                                                 cv2.compare(frac, 0.5, cv2.CMP_LT)))
+    v = float(np.quantile(frac[own > 0], 0.15)) if cv2.countNonZero(own) >= 80 else 0.0
     keep = (excess > z * stderr) & (excess > half * v) & (count >= 2)
     keep[0] = False
-    out = np.zeros_like(added)
-    out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
+    out = np.zeros_like(full)
+    out[crop][box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
     return out
+
+
+def components(mask: np.ndarray) -> tuple[int, np.ndarray]:
+    """``cv2.connectedComponents(mask, connectivity=8)``, labelled in 16 bits where fewer
+    than 65535 pixels are set (so fewer components; ≈ 30 % quicker on a lump's box, the
+    same components)."""
+    import cv2
+    small = cv2.countNonZero(mask) < 65535
+    return cv2.connectedComponents(mask, connectivity=8,
+                                   ltype=cv2.CV_16U if small else cv2.CV_32S)
+
+
+def _bands_box(mine: np.ndarray, added: np.ndarray):
+    """Slices of the box of :func:`bands_past_blur`'s figures: that of ``mine`` and ``added``
+    (uint8) grown by the reach of :func:`_blurred_near` (its box then lies as it would in
+    the whole array) and of :func:`lump_level_inside`'s average (7 px)."""
+    import cv2
+    xm, ym, wm, hm = cv2.boundingRect(mine)
+    xa, ya, wa, ha = cv2.boundingRect(added)
+    if wm == 0 or wa == 0:
+        return np.s_[:, :]
+    reach = max(_gauss_1d(EDGE_SIGMAS_PX[-1]).size // 2 + 2, 7)
+    H, W = mine.shape
+    return np.s_[max(0, min(ym, ya) - reach):min(H, max(ym + hm, ya + ha) + reach),
+                 max(0, min(xm, xa) - reach):min(W, max(xm + wm, xa + wa) + reach)]
 
 
 def drop_noise_past_cut(edge: np.ndarray, region: np.ndarray, belt: np.ndarray,
@@ -814,6 +888,20 @@ def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndar
                                                                                  :shape[1]]
 
 
+def _resize_u8_pair(cells: np.ndarray, scale: int, shape: tuple[int, int],
+                    more: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`_resize_u8` of ``cells`` and of ``more`` (or None), in one resize of the two
+    as channels of one image where there are two (the same figures, ≈ 30 % quicker)."""
+    import cv2
+    if more is None:
+        return _resize_u8(cells, scale, shape), None
+    both = cv2.merge([np.clip(np.rint(c), 0, 255).astype(np.uint8) for c in (cells, more)])
+    h, w = cells.shape
+    big = cv2.resize(both, (w * scale, h * scale), interpolation=cv2.INTER_LINEAR)
+    one, two = cv2.split(big[:shape[0], :shape[1]])
+    return one, two
+
+
 def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
                  lump: np.ndarray, scale: int, noise: float, radius_px: float, z: float,
                  min_share: float = 0.04, enclosed: float = 0.75,
@@ -834,8 +922,7 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     import cv2
     texture = VEIN_TEXTURE if texture is None else texture
     hc, wc = belt.shape
-    cells = cv2.resize(refined, (wc, hc), interpolation=cv2.INTER_AREA)
-    cells = cv2.compare(cells, 127, cv2.CMP_GT)
+    cells = mostly_set(refined, (hc, wc))
     r = max(1, int(round(radius_px / scale)))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
     closed = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, disc, borderType=cv2.BORDER_CONSTANT,
@@ -862,6 +949,22 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
                                noise, z, min_share, enclosed, texture)
             out[box] = cv2.bitwise_or(out[box], found)
     return out
+
+
+def mostly_set(mask: np.ndarray, cells: tuple[int, int]) -> np.ndarray:
+    """``cv2.compare(cv2.resize(mask, cells[::-1], interpolation=INTER_AREA), 127, CMP_GT)``
+    for a mask ∈ {0, 255}: 255 on the (h, w) ``cells`` at least half of whose pixels are
+    set. For cells of 4 × 4 pixels as two area halvings (OpenCV's fast path, ≈ 3× quicker):
+    a cell with k of its 16 pixels set sums to 255 k / 4 ± 1 after the first, so the second
+    gives more than 127 exactly when k ≥ 8, as one area reduction does."""
+    import cv2
+    hc, wc = cells
+    if mask.shape == (4 * hc, 4 * wc):
+        half = cv2.resize(mask, (2 * wc, 2 * hc), interpolation=cv2.INTER_AREA)
+        return cv2.compare(cv2.resize(half, (wc, hc), interpolation=cv2.INTER_AREA), 127,
+                           cv2.CMP_GT)
+    return cv2.compare(cv2.resize(mask, (wc, hc), interpolation=cv2.INTER_AREA), 127,
+                       cv2.CMP_GT)
 
 
 def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_share, enclosed,
@@ -1010,7 +1113,7 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
     num = cv2.boxFilter(cv2.multiply(frac, use, dtype=cv2.CV_32F), -1, k, normalize=False)
     found = cv2.compare(cv2.scaleAdd(den, -half * v, num), 0, cv2.CMP_GT)
     found = cv2.bitwise_and(found, cv2.bitwise_and(ring, cv2.compare(den, 2 * 255, cv2.CMP_GE)))
-    n, lab = cv2.connectedComponents(found, connectivity=8)
+    n, lab = components(found)
     if n <= 1:
         return None
     xy = cv2.findNonZero(found).reshape(-1, 2)     # sparse: the found pixels only
@@ -1031,19 +1134,21 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
     return out
 
 
-def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int
-                   ) -> tuple[np.ndarray, float]:
+def _fraction_half(grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
+                   at: tuple[int, int] = (0, 0)) -> tuple[np.ndarray, float]:
     """The fraction (grey − belt) / (lump − belt) of the way from the belt's grey to the
     lump's of a half-resolution ROI ``grey`` (float32), and the typical |lump − belt|
     (mean over the grid's cells where it is at least 1); ``belt``, ``lump`` on the grid
-    of ``scale`` px cells, the ROI starting on one."""
+    of ``scale`` px cells, the ROI starting on one (``grey`` is the part of it from pixel
+    ``at`` (row, column) on)."""
     import cv2
     h, w = grey.shape
-    b = _upsample_window(belt, scale // 2, (h, w), (0, h, 0, w))
-    contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), (0, h, 0, w)), b)
+    window = (at[0], at[0] + h, at[1], at[1] + w)
+    b = _upsample_window(belt, scale // 2, (h, w), window)
+    contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), window), b)
     # (grey − belt) · contrast / max(contrast², 1): the fraction, damped where they agree
     square = cv2.max(cv2.multiply(contrast, contrast), 1.0)
-    frac = cv2.divide(cv2.multiply(cv2.subtract(grey.astype(np.float32), b), contrast), square)
+    frac = cv2.divide(cv2.multiply(cv2.subtract(grey, b, dtype=cv2.CV_32F), contrast), square)
     typical = cv2.absdiff(lump, belt)
     lump_cells = cv2.compare(typical, 1.0, cv2.CMP_GE)
     return frac, max(cv2.mean(typical, mask=lump_cells)[0], 1.0)
@@ -1132,14 +1237,14 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     map_x = (xa + t[:, None] * d[0] + n[None, :] * nrm[0]).astype(np.float32)
     map_y = (ya + t[:, None] * d[1] + n[None, :] * nrm[1]).astype(np.float32)
     strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    grey = cv2.medianBlur(strip, 5).astype(np.float32)   # glints and grain out, a gap stays
+    grey = median_5x5(strip).astype(np.float32)   # glints and grain out, a gap stays
     lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
     level_lo, level_hi = _median_of_whole_numbers(lo), _median_of_whole_numbers(hi)
     score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
     ends = sorted((level_lo, level_hi, belt_grey)) if belt_grey is not None else None
     if ends is not None:        # a boundary pixel mixes belt and lumps: not beyond them
         score[(grey < ends[0]) | (grey > ends[2])] = 0.0
-    scale = max(float(np.percentile(score, 95)), 1.0)
+    scale = max(_percentile_linear(score, 95), 1.0)
     cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
     k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
     m = n.size
@@ -1167,6 +1272,34 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
         j = back[i - 1, j]
     path[0] = n[j]
     return path, (level_lo, level_hi)
+
+
+def median_5x5(image: np.ndarray, least_width: int = 80) -> np.ndarray:
+    """``cv2.medianBlur(image, 5)`` of a uint8 image, with the longer side along the rows
+    and at least ``least_width`` columns (the border replicated): OpenCV's 5 × 5 median of
+    uint8 takes ≈ 20× longer per pixel on images less than about 70 px wide. The same
+    figures: the window is square and the filter replicates the border itself."""
+    import cv2
+    if image.shape[0] > image.shape[1]:
+        return median_5x5(np.ascontiguousarray(image.T), least_width).T
+    w = image.shape[1]
+    if w >= least_width:
+        return cv2.medianBlur(image, 5)
+    wide = cv2.copyMakeBorder(image, 0, 0, 0, least_width - w, cv2.BORDER_REPLICATE)
+    return cv2.medianBlur(wide, 5)[:, :w]
+
+
+def _percentile_linear(values: np.ndarray, q: float) -> float:
+    """``float(np.percentile(values, q))`` (linear interpolation, float32 ``values``), the
+    same arithmetic from one partial sort without np.percentile's general machinery."""
+    flat = values.ravel()
+    at = (flat.size - 1) * (q / 100)
+    if at >= flat.size - 1:
+        return float(flat.max())
+    lo = int(np.floor(at))
+    part = np.partition(flat, (lo, lo + 1))
+    a, b, t = part[lo], part[lo + 1], float(at - lo)
+    return float(b - (b - a) * (1 - t)) if t >= 0.5 else float(a + (b - a) * t)
 
 
 def _median_of_whole_numbers(values: np.ndarray) -> float:
@@ -1251,12 +1384,13 @@ def pieces_by_cut(parts: np.ndarray, line: np.ndarray) -> np.ndarray:
     order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
     if stats[order[1], cv2.CC_STAT_AREA] < 0.1 * stats[order[0], cv2.CC_STAT_AREA]:
         return parts
-    out = parts.copy()
-    for comp in order[:2]:
-        sel = lab == comp
-        out[sel] = 1 + int(np.argmax(np.bincount(parts[sel], minlength=3)[1:]))
-    if len(set(out[lab == c].flat[0] for c in order[:2])) < 2:
+    votes = np.bincount((lab * 3 + parts).ravel(), minlength=3 * n).reshape(n, 3)  # per piece
+    new = [1 + int(np.argmax(votes[comp, 1:])) for comp in order[:2]]
+    if new[0] == new[1]:
         return parts
+    out = parts.copy()
+    for comp, label in zip(order[:2], new, strict=True):
+        out[lab == comp] = label
     return out
 
 
@@ -1328,11 +1462,11 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         top = y - y % 2
         box = np.s_[top:min(part.shape[0], y + h + 1), x:x + w]
         part = part[box]
-        mom = cv2.moments(part)      # of 0/255: 255 × the binary moments, ≈ 6× faster
-        area = mom["m00"] / 255.0
+        m00, m10, m01 = first_moments(part)   # of 0/255: 255 × the binary moments
+        area = m00 / 255.0
         if area < s.min_area_px:
             continue
-        u, v = mom["m10"] / mom["m00"] + X0 + x, mom["m01"] / mom["m00"] + Y0 + top
+        u, v = m10 / m00 + X0 + x, m01 / m00 + Y0 + top
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
         x, y = x + X0, y + Y0
         border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
@@ -1346,6 +1480,16 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         out.append(Lump(u, v, float(area), float(np.sqrt(area / np.pi)), bool(border),
                         (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
     return out
+
+
+def first_moments(image: np.ndarray) -> tuple[float, float, float]:
+    """``cv2.moments(image)``'s m00, m10, m01 of a uint8 image, from its column and row sums
+    (whole numbers, so the same figures; ≈ 3× quicker than all the moments)."""
+    import cv2
+    cols = cv2.reduce(image, 0, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel().astype(np.int64)
+    rows = cv2.reduce(image, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel().astype(np.int64)
+    return (float(cols.sum()), float(cols @ np.arange(cols.size)),
+            float(rows @ np.arange(rows.size)))
 
 
 def _outer_contours(mask: np.ndarray, in_box: bool) -> tuple:
