@@ -484,7 +484,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = cv2.bitwise_or(refined, veins(refined))
     refined = fill_holes(refined)
     if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
-        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
+        refined = with_single_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c,
+                                            coarse, s)
     parts = None
     if n > 1:
         parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
@@ -942,6 +943,24 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     add = cv2.bitwise_and(_up(keep[y:y + bh, x:x + bw], 2, (2 * bh, 2 * bw)), grown[box])
     refined[box] = cv2.bitwise_or(refined[box], add)      # in place: the caller's own array
     return refined
+
+
+def with_single_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
+                              edge: np.ndarray, grown: np.ndarray, belt: np.ndarray,
+                              lump: np.ndarray, coarse: Coarse, s: DetectorSettings
+                              ) -> np.ndarray:
+    """:func:`with_outline_veins` of a single lump, its bands kept only past its own edge
+    blur (:func:`bands_past_blur`, as for the lumps of a pair): at half resolution 1–2 px of
+    blurred edge, or the belt's own shading next to it, look like a thin band."""
+    import cv2
+    mine = refined.copy()
+    band = with_outline_veins(refined, roi, core, edge, grown, belt, lump, coarse, s)
+    added = cv2.subtract(band, mine)
+    if not cv2.countNonZero(added):
+        return band
+    added = bands_past_blur(added, mine, cv2.bitwise_and(core, mine), grown, roi, belt, lump,
+                            s.scale, coarse.pixel_noise)
+    return cv2.bitwise_or(mine, added)
 
 
 def _half(mask: np.ndarray, least: int) -> np.ndarray:
