@@ -414,6 +414,43 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
     return out.astype(np.float32)
 
 
+def one_polarity(lump: np.ndarray, small: np.ndarray, strong: np.ndarray, region: np.ndarray,
+                 labels: np.ndarray, n: int, belt: np.ndarray) -> np.ndarray:
+    """The lump greys ``lump`` (float32 cells, :func:`part_levels`) with each lump's cells on
+    the wrong side of the belt's grey set right: a lump is darker or lighter than the belt as
+    a whole (the side of most of its ``strong`` cells, coarse ``labels`` 1…n). Near a coal
+    lump's outline, glints and belt-grey veins can lift the local interior mean above the
+    belt's grey; the half-height cut there then takes the lump's dark pixels for belt. Such
+    cells get the local mean of the interior cells on the lump's side only (:func:`part_levels`
+    of those), or its typical grey where none is near. Unchanged (the same array) if none."""
+    import cv2
+    diff = lump - belt
+    side = np.zeros(n + 1, np.float32)
+    wrong = np.zeros(lump.shape, bool)
+    for p in range(1, n + 1):
+        own = (labels == p) & (region > 0)
+        d = (small - belt)[own & (strong > 0)]
+        side[p] = 1.0 if d.size and np.count_nonzero(d > 0) * 2 > d.size else -1.0
+        if n > 1:       # next to another lump the coarse labels may be the other's
+            others = cv2.compare(labels, p, cv2.CMP_NE) & (labels > 0)
+            own &= cv2.dilate(others.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+        wrong |= own & (side[p] * diff <= 0)
+    if not wrong.any():
+        return lump
+    same = cv2.compare(side[labels] * (small - belt), 0, cv2.CMP_GT)
+    fixed = part_levels(small, cv2.bitwise_and(strong, same), region, labels, n, belt)
+    out = lump.copy()
+    out[wrong] = fixed[wrong]
+    still = wrong & (side[labels] * (out - belt) <= 0)
+    if still.any():
+        for p in range(1, n + 1):
+            sel = still & (labels == p)
+            good = (labels == p) & (region > 0) & (side[p] * diff > 0)
+            if sel.any():
+                out[sel] = belt[sel] + (np.median(diff[good]) if good.any() else side[p])
+    return out
+
+
 def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
     """Pixels (uint8 mask) past ``level`` (uint8) towards the lump: darker than it where the
     lump is darker than the belt (``darker``: uint8 mask, or True / False for all), lighter
@@ -453,6 +490,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
     labels_c, n = split_region(region, s.split_saddle)
     lump_c = part_levels(small_c, strong, region, labels_c, n, belt_c)
+    lump_c = one_polarity(lump_c, small_c, strong, region, labels_c, n, belt_c)
     darker_c = cv2.compare(lump_c, belt_c, cv2.CMP_LT)         # per cell: both polarities
     n_dark = cv2.countNonZero(darker_c)
     darker = (True if n_dark == darker_c.size else False if n_dark == 0
