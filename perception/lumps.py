@@ -414,15 +414,17 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
     return out.astype(np.float32)
 
 
-def one_polarity(lump: np.ndarray, small: np.ndarray, strong: np.ndarray, region: np.ndarray,
-                 labels: np.ndarray, n: int, belt: np.ndarray) -> np.ndarray:
-    """The lump greys ``lump`` (float32 cells, :func:`part_levels`) with each lump's cells on
-    the wrong side of the belt's grey set right: a lump is darker or lighter than the belt as
-    a whole (the side of most of its ``strong`` cells, coarse ``labels`` 1…n). Near a coal
-    lump's outline, glints and belt-grey veins can lift the local interior mean above the
-    belt's grey; the half-height cut there then takes the lump's dark pixels for belt. Such
-    cells get the local mean of the interior cells on the lump's side only (:func:`part_levels`
-    of those), or its typical grey where none is near. Unchanged (the same array) if none."""
+def wrong_side_cells(lump: np.ndarray, small: np.ndarray, strong: np.ndarray,
+                     region: np.ndarray, labels: np.ndarray, n: int, belt: np.ndarray):
+    """Cells where a lump's grey ``lump`` (float32 cells, :func:`part_levels`) lies on the
+    wrong side of the belt's grey, and the greys it has there on its own side; None if there
+    are none. A lump is darker or lighter than the belt as a whole (the side of most of its
+    ``strong`` cells, coarse ``labels`` 1…n); near a coal lump's outline, glints and
+    belt-grey veins can lift the local interior mean above the belt's grey, and the
+    half-height cut there takes the lump's dark pixels for belt. Its own side's grey: the
+    local mean of its interior cells on that side (:func:`part_levels` of those), else their
+    median. Next to another lump (3 cells) the coarse labels may be the other's: left out.
+    Returns (greys (float32 cells), wrong cells (uint8))."""
     import cv2
     diff = lump - belt
     side = np.zeros(n + 1, np.float32)
@@ -431,24 +433,43 @@ def one_polarity(lump: np.ndarray, small: np.ndarray, strong: np.ndarray, region
         own = (labels == p) & (region > 0)
         d = (small - belt)[own & (strong > 0)]
         side[p] = 1.0 if d.size and np.count_nonzero(d > 0) * 2 > d.size else -1.0
-        if n > 1:       # next to another lump the coarse labels may be the other's
-            others = cv2.compare(labels, p, cv2.CMP_NE) & (labels > 0)
-            own &= cv2.dilate(others.astype(np.uint8), np.ones((7, 7), np.uint8)) == 0
+        if n > 1:
+            others = ((labels != p) & (labels > 0)).astype(np.uint8)
+            own &= cv2.dilate(others, np.ones((7, 7), np.uint8)) == 0
         wrong |= own & (side[p] * diff <= 0)
     if not wrong.any():
-        return lump
+        return None
     same = cv2.compare(side[labels] * (small - belt), 0, cv2.CMP_GT)
-    fixed = part_levels(small, cv2.bitwise_and(strong, same), region, labels, n, belt)
-    out = lump.copy()
-    out[wrong] = fixed[wrong]
-    still = wrong & (side[labels] * (out - belt) <= 0)
-    if still.any():
-        for p in range(1, n + 1):
-            sel = still & (labels == p)
-            good = (labels == p) & (region > 0) & (side[p] * diff > 0)
-            if sel.any():
-                out[sel] = belt[sel] + (np.median(diff[good]) if good.any() else side[p])
-    return out
+    out = part_levels(small, cv2.bitwise_and(strong, same), region, labels, n, belt)
+    for p in range(1, n + 1):
+        sel = wrong & (labels == p) & (side[p] * (out - belt) <= 0)
+        good = (labels == p) & (region > 0) & (side[p] * diff > 0)
+        if sel.any():
+            out[sel] = belt[sel] + (np.median(diff[good]) if good.any() else side[p])
+    return out, wrong.astype(np.uint8) * 255
+
+
+def past_either_cut(roi: np.ndarray, edge: np.ndarray, wrong, belt: np.ndarray, scale: int,
+                    grown: np.ndarray) -> np.ndarray:
+    """``edge`` (uint8, pixels past the half-height cut) re-cut on the cells of
+    :func:`wrong_side_cells` (``wrong``: its result or None): there a pixel is past the cut
+    if it lies further than half the lump's own contrast (from ``belt`` to its own side's
+    grey, per cell) from the belt's grey, on either side. There the lump shows both its
+    surface and the glints and veins that lifted the mean past the belt's grey; a cut
+    between the belt and that mean would take belt noise for lump. In place; within
+    ``grown``."""
+    import cv2
+    if wrong is None:
+        return edge
+    levels, cells = wrong
+    shape = edge.shape
+    half = 0.5 * np.abs(levels - belt)
+    lo = _up(np.clip(np.rint(belt - half), 0, 255).astype(np.uint8), scale, shape)
+    hi = _up(np.clip(np.rint(belt + half), 0, 255).astype(np.uint8), scale, shape)
+    here = cv2.bitwise_and(_up(cells, scale, shape), grown)
+    past = cv2.bitwise_or(cv2.compare(roi, lo, cv2.CMP_LT), cv2.compare(roi, hi, cv2.CMP_GT))
+    cv2.bitwise_and(edge, cv2.bitwise_not(here), dst=edge)
+    return cv2.bitwise_or(edge, cv2.bitwise_and(past, here), dst=edge)
 
 
 def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
@@ -490,7 +511,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
     labels_c, n = split_region(region, s.split_saddle)
     lump_c = part_levels(small_c, strong, region, labels_c, n, belt_c)
-    lump_c = one_polarity(lump_c, small_c, strong, region, labels_c, n, belt_c)
+    wrong = wrong_side_cells(lump_c, small_c, strong, region, labels_c, n, belt_c)
     darker_c = cv2.compare(lump_c, belt_c, cv2.CMP_LT)         # per cell: both polarities
     n_dark = cv2.countNonZero(darker_c)
     darker = (True if n_dark == darker_c.size else False if n_dark == 0
@@ -500,6 +521,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
     edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
+    edge = past_either_cut(roi, edge, wrong, belt_c, sc, grown)
     if s.edge_neighbours and s.speck_sigma:
         edge = drop_noise_past_cut(edge, region, belt_c, lump_c, sc,
                                    s.speck_sigma * coarse.pixel_noise, s.edge_neighbours)
