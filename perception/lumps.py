@@ -415,55 +415,49 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
 
 
 def wrong_side_cells(lump: np.ndarray, small: np.ndarray, strong: np.ndarray,
-                     region: np.ndarray, labels: np.ndarray, n: int, belt: np.ndarray):
-    """Cells where a lump's grey ``lump`` (float32 cells, :func:`part_levels`) lies on the
-    wrong side of the belt's grey, and the greys it has there on its own side; None if there
-    are none. A lump is darker or lighter than the belt as a whole (the side of most of its
-    ``strong`` cells, coarse ``labels`` 1…n); near a coal lump's outline, glints and
+                     region: np.ndarray, belt: np.ndarray):
+    """The cells of a single lump (coarse ``region``) where its grey ``lump`` (float32
+    cells, :func:`part_levels`) lies on the wrong side of the belt's grey, and half its own
+    contrast there; None if there are none. A lump is darker or lighter than the belt as a
+    whole (the side of most of its ``strong`` cells); near a coal lump's outline, glints and
     belt-grey veins can lift the local interior mean above the belt's grey, and the
-    half-height cut there takes the lump's dark pixels for belt. Its own side's grey: the
-    local mean of its interior cells on that side (:func:`part_levels` of those), else their
-    median. Next to another lump (3 cells) the coarse labels may be the other's: left out.
-    Returns (greys (float32 cells), wrong cells (uint8))."""
+    half-height cut there takes the lump's dark pixels for belt. Its own contrast: the local
+    mean of its interior cells on its side (:func:`part_levels` of those), else their median.
+    (Not for touching lumps: next to the contact the coarse split may give a cell the other
+    lump's grey, which is right.) Returns (half the contrast (float32 cells: the largest of
+    the 3 × 3 neighbours'), the wrong cells and their neighbours (uint8)) or None."""
     import cv2
     diff = lump - belt
-    side = np.zeros(n + 1, np.float32)
-    wrong = np.zeros(lump.shape, bool)
-    for p in range(1, n + 1):
-        own = (labels == p) & (region > 0)
-        d = (small - belt)[own & (strong > 0)]
-        side[p] = 1.0 if d.size and np.count_nonzero(d > 0) * 2 > d.size else -1.0
-        if n > 1:
-            others = ((labels != p) & (labels > 0)).astype(np.uint8)
-            own &= cv2.dilate(others, np.ones((7, 7), np.uint8)) == 0
-        wrong |= own & (side[p] * diff <= 0)
+    own = region > 0
+    d = (small - belt)[own & (strong > 0)]
+    side = 1.0 if d.size and np.count_nonzero(d > 0) * 2 > d.size else -1.0
+    wrong = own & (side * diff <= 0)
     if not wrong.any():
         return None
-    same = cv2.compare(side[labels] * (small - belt), 0, cv2.CMP_GT)
-    out = part_levels(small, cv2.bitwise_and(strong, same), region, labels, n, belt)
-    for p in range(1, n + 1):
-        sel = wrong & (labels == p) & (side[p] * (out - belt) <= 0)
-        good = (labels == p) & (region > 0) & (side[p] * diff > 0)
-        if sel.any():
-            out[sel] = belt[sel] + (np.median(diff[good]) if good.any() else side[p])
-    return out, wrong.astype(np.uint8) * 255
+    same = cv2.compare(side * (small - belt), 0, cv2.CMP_GT)
+    labels = own.astype(np.uint8)
+    out = part_levels(small, cv2.bitwise_and(strong, same), region, labels, 1, belt)
+    good = own & (side * diff > 0)
+    flat = wrong & (side * (out - belt) <= 0)
+    out[flat] = belt[flat] + (np.median(diff[good]) if good.any() else side)
+    k3 = np.ones((3, 3), np.uint8)    # and the cells next to them (the cut's bilinear spread
+    half = np.where(wrong, 0.5 * np.abs(out - belt), 0).astype(np.float32)   # reaches a cell)
+    return cv2.dilate(half, k3), cv2.dilate(wrong.astype(np.uint8) * 255, k3)
 
 
 def past_either_cut(roi: np.ndarray, edge: np.ndarray, wrong, belt: np.ndarray, scale: int,
                     grown: np.ndarray) -> np.ndarray:
     """``edge`` (uint8, pixels past the half-height cut) re-cut on the cells of
-    :func:`wrong_side_cells` (``wrong``: its result or None): there a pixel is past the cut
-    if it lies further than half the lump's own contrast (from ``belt`` to its own side's
-    grey, per cell) from the belt's grey, on either side. There the lump shows both its
-    surface and the glints and veins that lifted the mean past the belt's grey; a cut
-    between the belt and that mean would take belt noise for lump. In place; within
-    ``grown``."""
+    :func:`wrong_side_cells` (``wrong``: its result or None) and the cells next to them:
+    there a pixel is past the cut if it lies further than half the lump's own contrast from
+    the belt's grey, on either side. There the lump shows both its surface and the glints
+    and veins that lifted the mean past the belt's grey; a cut between the belt and that
+    mean would take belt noise for lump. In place; within ``grown``."""
     import cv2
     if wrong is None:
         return edge
-    levels, cells = wrong
+    half, cells = wrong
     shape = edge.shape
-    half = 0.5 * np.abs(levels - belt)
     lo = _up(np.clip(np.rint(belt - half), 0, 255).astype(np.uint8), scale, shape)
     hi = _up(np.clip(np.rint(belt + half), 0, 255).astype(np.uint8), scale, shape)
     here = cv2.bitwise_and(_up(cells, scale, shape), grown)
@@ -511,7 +505,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
     labels_c, n = split_region(region, s.split_saddle)
     lump_c = part_levels(small_c, strong, region, labels_c, n, belt_c)
-    wrong = wrong_side_cells(lump_c, small_c, strong, region, labels_c, n, belt_c)
+    wrong = wrong_side_cells(lump_c, small_c, strong, region, belt_c) if n == 1 else None
     darker_c = cv2.compare(lump_c, belt_c, cv2.CMP_LT)         # per cell: both polarities
     n_dark = cv2.countNonZero(darker_c)
     darker = (True if n_dark == darker_c.size else False if n_dark == 0
