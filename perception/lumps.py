@@ -680,6 +680,13 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     :func:`lump_level_inside`) blurred along that axis gives, on the ``ring`` pixels (uint8
     mask: just outside its outline across that axis, on clean outline segments), the median of
     their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
+    return _spread_of(*_spread_samples(frac, level, ring, along_u))
+
+
+def _spread_samples(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Per ``ring`` pixel (:func:`edge_spread`): ``level`` blurred along the axis with each of
+    ``EDGE_SIGMAS_PX`` (N, K) and the measured ``frac`` (N,)."""
     import cv2
     xy = cv2.findNonZero(ring).reshape(-1, 2)
     kernels = _spread_kernels()
@@ -688,9 +695,13 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     t = np.arange(-r, r + 1)
     y, x = xy[:, 1:] + r, xy[:, :1] + r
     rows = pad[y, x + t] if along_u else pad[y + t, x]
-    pred = np.median(rows @ kernels, axis=0)
-    seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
-    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
+    return rows @ kernels, frac[xy[:, 1], xy[:, 0]]
+
+
+def _spread_of(pred: np.ndarray, seen: np.ndarray) -> float:
+    """The σ of ``EDGE_SIGMAS_PX`` whose median prediction is nearest the median seen."""
+    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(np.median(pred, axis=0)
+                                               - float(np.median(seen)))))]
 
 
 @functools.lru_cache(maxsize=None)
@@ -733,12 +744,15 @@ def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, i
     a, b = depth_px
     inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
                          cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
-    w = (inner > 0).astype(np.float32)
+    w = cv2.threshold(inner, 0, 1, cv2.THRESH_BINARY)[1].astype(np.float32)
     k = (2 * reach_px + 1,) * 2
     den = cv2.boxFilter(w, -1, k, normalize=False)
-    num = cv2.boxFilter(frac * w, -1, k, normalize=False)
-    level = np.where(den > 0.5, num / np.maximum(den, 1e-6), 1.0).astype(np.float32)
-    return np.where(mine > 0, level, 0.0).astype(np.float32)
+    num = cv2.boxFilter(cv2.multiply(frac, w), -1, k, normalize=False)
+    level = cv2.divide(num, cv2.max(den, 1e-6))
+    level[den <= 0.5] = 1.0
+    out = np.zeros_like(level)
+    cv2.copyTo(level, mine, out)          # (cv2, not np.where: half the time)
+    return out
 
 
 def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
@@ -769,17 +783,27 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
         return added
     box, pred, dist = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
                                     edge_spread(frac, mine01, ring_v, False))
+    own = (core > 0) & (frac > 0.02) & (frac < 0.5)
+    v = float(np.quantile(frac[own], 0.15)) if own.sum() >= 80 else 0.0
+    return _bands_in_excess(added, box, frac[box] - pred, dist, noise / contrast,
+                            (z, away_px, half * v))
+
+
+def _bands_in_excess(added: np.ndarray, box, excess: np.ndarray, dist: np.ndarray,
+                     noise: float, limits: tuple[float, float, float]) -> np.ndarray:
+    """The test of :func:`bands_past_blur` on the bands ``added`` in ``box`` (``excess``:
+    measured − predicted fraction there, ``dist`` px outside the outline, ``noise`` the
+    pixel noise as a fraction; ``limits`` (z, away_px, least mean excess)): the kept bands."""
+    import cv2
+    z, away_px, least = limits
     n, lab = cv2.connectedComponents(added[box], connectivity=8)
     at = added[box] > 0
     label = lab[at]
     away = dist[at] >= away_px
     count = np.bincount(label[away], minlength=n).astype(float)
-    excess = np.bincount(label[away], (frac[box] - pred)[at][away], minlength=n) / np.maximum(
-        count, 1.0)
-    stderr = noise / contrast / np.sqrt(np.maximum(count / 4.0, 1.0))
-    own = (core > 0) & (frac > 0.02) & (frac < 0.5)
-    v = float(np.quantile(frac[own], 0.15)) if own.sum() >= 80 else 0.0
-    keep = (excess > z * stderr) & (excess > half * v) & (count >= 2)
+    mean = np.bincount(label[away], excess[at][away], minlength=n) / np.maximum(count, 1.0)
+    stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
+    keep = (mean > z * stderr) & (mean > least) & (count >= 2)
     keep[0] = False
     out = np.zeros_like(added)
     out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
@@ -1012,9 +1036,72 @@ def with_single_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.nda
     added = cv2.subtract(band, mine)
     if not cv2.countNonZero(added):
         return band
-    added = bands_past_blur(added, mine, cv2.bitwise_and(core, mine), grown, roi, belt, lump,
-                            s.scale, coarse.pixel_noise)
-    return cv2.bitwise_or(mine, added)
+    kept = bands_past_blur_near(added, mine, cv2.bitwise_and(core, mine), grown, roi, belt,
+                                lump, s.scale, coarse.pixel_noise)
+    return cv2.bitwise_or(mine, kept)
+
+
+def bands_past_blur_near(added: np.ndarray, mine: np.ndarray, core: np.ndarray,
+                         free: np.ndarray, roi: np.ndarray, belt: np.ndarray, lump: np.ndarray,
+                         scale: int, noise: float, margin_px: int = 32, z: float = 3.0,
+                         away_px: float = 2.0, half: float = 0.5) -> np.ndarray:
+    """:func:`bands_past_blur` evaluated near the bands only: in the box (on whole cells of
+    ``belt``'s grid) of each group of bands (those within 2 × ``margin_px`` of each other)
+    grown by ``margin_px``. The edge's spread and the vein level v are measured on the outline and
+    interior in those boxes together (the bands of a large lump cover a fifth of its ROI,
+    whose whole costs several ms); each band is kept as there. On the whole ROI where the
+    boxes hold fewer than 20 clean outline pixels along u or v."""
+    import cv2
+    hc, wc = belt.shape                 # grouped on the grid (a sixteenth of the pixels)
+    on_grid = cv2.resize(added, (wc, hc), interpolation=cv2.INTER_AREA)
+    r = max(1, margin_px // scale)
+    groups = cv2.dilate(cv2.compare(on_grid, 0, cv2.CMP_GT), np.ones((2 * r + 1,) * 2, np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(groups, connectivity=8)
+    boxes, samples = [], ([], [], [], [], [])
+    for i in range(1, n):
+        win, cells = _cell_aligned(stats[i, :4], scale, added.shape)
+        group = _up(cv2.compare(lab[cells], i, cv2.CMP_EQ), scale, added[win].shape)
+        band = cv2.bitwise_and(added[win], group)
+        frac, contrast = _fraction_half(roi[win], belt[cells], lump[cells], 2 * scale)
+        level = lump_level_inside(frac, mine[win])
+        clean = cv2.bitwise_and(free[win], cv2.bitwise_not(cv2.dilate(band, np.ones((5, 5),
+                                                                                    np.uint8))))
+        du = cv2.dilate(mine[win], np.ones((1, 3), np.uint8))
+        dv = cv2.dilate(mine[win], np.ones((3, 1), np.uint8))
+        for k, ring, along_u in ((0, cv2.subtract(du, dv), True), (2, cv2.subtract(dv, du), False)):
+            ring = cv2.bitwise_and(ring, clean)
+            if cv2.countNonZero(ring):
+                pred, seen = _spread_samples(frac, level, ring, along_u)
+                samples[k].append(pred)
+                samples[k + 1].append(seen)
+        samples[4].append(frac[(core[win] > 0) & (frac > 0.02) & (frac < 0.5)])
+        boxes.append((win, band, frac, level, contrast))
+    seen_u, seen_v = (np.concatenate(x) if x else np.zeros(0) for x in samples[1:4:2])
+    if seen_u.size < 20 or seen_v.size < 20:
+        return bands_past_blur(added, mine, core, free, roi, belt, lump, scale, noise, z,
+                               away_px, half)
+    su = _spread_of(np.concatenate(samples[0]), seen_u)
+    sv = _spread_of(np.concatenate(samples[2]), seen_v)
+    own = np.concatenate(samples[4])
+    v = float(np.quantile(own, 0.15)) if own.size >= 80 else 0.0
+    out = np.zeros_like(added)
+    for win, band, frac, level, contrast in boxes:
+        box, pred, dist = _blurred_near(level, band, su, sv)
+        kept = _bands_in_excess(band, box, frac[box] - pred, dist, noise / contrast,
+                                (z, away_px, half * v))
+        out[win] = cv2.bitwise_or(out[win], kept)
+    return out
+
+
+def _cell_aligned(box, scale: int, shape: tuple[int, int]):
+    """A box (x, y, w, h) of grid cells of ``scale`` px, started on an even cell (so that
+    half-resolution pixels tile its cells), as (pixel slices cut to ``shape``, cell
+    slices)."""
+    x, y, w, h = (int(v) for v in box)
+    c0, r0 = x - x % 2, y - y % 2
+    y1, x1 = min(shape[0], (y + h) * scale), min(shape[1], (x + w) * scale)
+    return (np.s_[r0 * scale:y1, c0 * scale:x1],
+            np.s_[r0:-(-y1 // scale), c0:-(-x1 // scale)])
 
 
 def _half(mask: np.ndarray, least: int) -> np.ndarray:
