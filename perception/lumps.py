@@ -422,6 +422,58 @@ def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
     return out
 
 
+def wrong_side_cells(lump: np.ndarray, small: np.ndarray, strong: np.ndarray,
+                     region: np.ndarray, belt: np.ndarray):
+    """The cells of a single lump (coarse ``region``) where its grey ``lump`` (float32
+    cells, :func:`part_levels`) lies on the wrong side of the belt's grey, and half its own
+    contrast there; None if there are none. A lump is darker or lighter than the belt as a
+    whole (the side of most of its ``strong`` cells); near a coal lump's outline, glints and
+    belt-grey veins can lift the local interior mean above the belt's grey, and the
+    half-height cut there takes the lump's dark pixels for belt. Its own contrast: the local
+    mean of its interior cells on its side (:func:`part_levels` of those), else their median.
+    (Not for touching lumps: next to the contact the coarse split may give a cell the other
+    lump's grey, which is right.) Returns (half the contrast (float32 cells: the largest of
+    the 3 × 3 neighbours'), the wrong cells and their neighbours (uint8)) or None."""
+    import cv2
+    diff = lump - belt
+    own = region > 0
+    d = (small - belt)[own & (strong > 0)]
+    side = 1.0 if d.size and np.count_nonzero(d > 0) * 2 > d.size else -1.0
+    wrong = own & (side * diff <= 0)
+    if not wrong.any():
+        return None
+    same = cv2.compare(side * (small - belt), 0, cv2.CMP_GT)
+    labels = own.astype(np.uint8)
+    out = part_levels(small, cv2.bitwise_and(strong, same), region, labels, 1, belt)
+    good = own & (side * diff > 0)
+    flat = wrong & (side * (out - belt) <= 0)
+    out[flat] = belt[flat] + (np.median(diff[good]) if good.any() else side)
+    k3 = np.ones((3, 3), np.uint8)    # and the cells next to them (the cut's bilinear spread
+    half = np.where(wrong, 0.5 * np.abs(out - belt), 0).astype(np.float32)   # reaches a cell)
+    return cv2.dilate(half, k3), cv2.dilate(wrong.astype(np.uint8) * 255, k3)
+
+
+def past_either_cut(roi: np.ndarray, edge: np.ndarray, wrong, belt: np.ndarray, scale: int,
+                    grown: np.ndarray) -> np.ndarray:
+    """``edge`` (uint8, pixels past the half-height cut) re-cut on the cells of
+    :func:`wrong_side_cells` (``wrong``: its result or None) and the cells next to them:
+    there a pixel is past the cut if it lies further than half the lump's own contrast from
+    the belt's grey, on either side. There the lump shows both its surface and the glints
+    and veins that lifted the mean past the belt's grey; a cut between the belt and that
+    mean would take belt noise for lump. In place; within ``grown``."""
+    import cv2
+    if wrong is None:
+        return edge
+    half, cells = wrong
+    shape = edge.shape
+    lo = _up(np.clip(np.rint(belt - half), 0, 255).astype(np.uint8), scale, shape)
+    hi = _up(np.clip(np.rint(belt + half), 0, 255).astype(np.uint8), scale, shape)
+    here = cv2.bitwise_and(_up(cells, scale, shape), grown)
+    past = cv2.bitwise_or(cv2.compare(roi, lo, cv2.CMP_LT), cv2.compare(roi, hi, cv2.CMP_GT))
+    cv2.bitwise_and(edge, cv2.bitwise_not(here), dst=edge)
+    return cv2.bitwise_or(edge, cv2.bitwise_and(past, here), dst=edge)
+
+
 def beyond(roi: np.ndarray, level: np.ndarray, darker: np.ndarray) -> np.ndarray:
     """Pixels (uint8 mask) past ``level`` (uint8) towards the lump: darker than it where the
     lump is darker than the belt (``darker``: uint8 mask, or True / False for all), lighter
@@ -461,6 +513,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     strong = cv2.bitwise_and(coarse.strong[y0:y1, x0:x1], region)
     labels_c, n = split_region(region, s.split_saddle)
     lump_c = part_levels(small_c, strong, region, labels_c, n, belt_c)
+    wrong = wrong_side_cells(lump_c, small_c, strong, region, belt_c) if n == 1 else None
     darker_c = cv2.compare(lump_c, belt_c, cv2.CMP_LT)         # per cell: both polarities
     n_dark = cv2.countNonZero(darker_c)
     darker = (True if n_dark == darker_c.size else False if n_dark == 0
@@ -471,6 +524,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     k = 2 * int(np.ceil(s.feature_inset_px / sc)) + 1
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
     edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
+    edge = past_either_cut(roi, edge, wrong, belt_c, sc, grown)
     if s.edge_neighbours and s.speck_sigma:
         edge = drop_noise_past_cut(edge, region, belt_c, lump_c, sc,
                                    s.speck_sigma * coarse.pixel_noise, s.edge_neighbours)
@@ -492,7 +546,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = cv2.bitwise_or(refined, veins(refined))
     refined = fill_holes(refined)
     if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
-        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
+        refined = with_single_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c,
+                                            coarse, s)
     parts = None
     if n > 1:
         parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
@@ -635,6 +690,13 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     :func:`lump_level_inside`) blurred along that axis gives, on the ``ring`` pixels (uint8
     mask: just outside its outline across that axis, on clean outline segments), the median of
     their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
+    return _spread_of(*_spread_samples(frac, level, ring, along_u))
+
+
+def _spread_samples(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Per ``ring`` pixel (:func:`edge_spread`): ``level`` blurred along the axis with each of
+    ``EDGE_SIGMAS_PX`` (N, K) and the measured ``frac`` (N,)."""
     import cv2
     xy = cv2.findNonZero(ring).reshape(-1, 2)
     kernels = _spread_kernels()
@@ -645,9 +707,13 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     inside = np.clip(across, 0, level.shape[1 if along_u else 0] - 1)
     rows = level[y, inside] if along_u else level[inside, x]
     rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
-    pred = np.median(rows @ kernels, axis=0)
-    seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
-    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
+    return rows @ kernels, frac[xy[:, 1], xy[:, 0]]
+
+
+def _spread_of(pred: np.ndarray, seen: np.ndarray) -> float:
+    """The σ of ``EDGE_SIGMAS_PX`` whose median prediction is nearest the median seen."""
+    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(np.median(pred, axis=0)
+                                               - float(np.median(seen)))))]
 
 
 @functools.lru_cache(maxsize=None)
@@ -762,21 +828,33 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
         return full
     box, pred, far = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
                                    edge_spread(frac, mine01, ring_v, False), away_px)
+    own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
+                                                 cv2.compare(frac, 0.5, cv2.CMP_LT)))
+    v = float(np.quantile(frac[own > 0], 0.15)) if cv2.countNonZero(own) >= 80 else 0.0
+    out = np.zeros_like(full)
+    out[crop] = _bands_in_excess(added, box, frac[box] - pred, far, noise / contrast,
+                                 (z, half * v))
+    return out
+
+
+def _bands_in_excess(added: np.ndarray, box, excess: np.ndarray, far: np.ndarray,
+                     noise: float, limits: tuple[float, float]) -> np.ndarray:
+    """The test of :func:`bands_past_blur` on the bands ``added`` in ``box`` (``excess``:
+    measured − predicted fraction there, ``far``: where the pixels lie ``away_px`` or more
+    outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z, least mean
+    excess)): the kept bands (the shape of ``added``)."""
+    z, least = limits
     n, lab = components(added[box])
     at = added[box] > 0
     label = lab[at]
     away = far[at]
     count = np.bincount(label[away], minlength=n).astype(float)
-    excess = np.bincount(label[away], (frac[box][at] - pred[at])[away], minlength=n) / np.maximum(
-        count, 1.0)
-    stderr = noise / contrast / np.sqrt(np.maximum(count / 4.0, 1.0))
-    own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
-                                                 cv2.compare(frac, 0.5, cv2.CMP_LT)))
-    v = float(np.quantile(frac[own > 0], 0.15)) if cv2.countNonZero(own) >= 80 else 0.0
-    keep = (excess > z * stderr) & (excess > half * v) & (count >= 2)
+    mean = np.bincount(label[away], excess[at][away], minlength=n) / np.maximum(count, 1.0)
+    stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
+    keep = (mean > z * stderr) & (mean > least) & (count >= 2)
     keep[0] = False
-    out = np.zeros_like(full)
-    out[crop][box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
+    out = np.zeros_like(added)
+    out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
     return out
 
 
@@ -1045,6 +1123,87 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     add = cv2.bitwise_and(_up(keep[y:y + bh, x:x + bw], 2, (2 * bh, 2 * bw)), grown[box])
     refined[box] = cv2.bitwise_or(refined[box], add)      # in place: the caller's own array
     return refined
+
+
+def with_single_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
+                              edge: np.ndarray, grown: np.ndarray, belt: np.ndarray,
+                              lump: np.ndarray, coarse: Coarse, s: DetectorSettings
+                              ) -> np.ndarray:
+    """:func:`with_outline_veins` of a single lump, its bands kept only past its own edge
+    blur (:func:`bands_past_blur`, as for the lumps of a pair): at half resolution 1–2 px of
+    blurred edge, or the belt's own shading next to it, look like a thin band."""
+    import cv2
+    mine = refined.copy()
+    band = with_outline_veins(refined, roi, core, edge, grown, belt, lump, coarse, s)
+    added = cv2.subtract(band, mine)
+    if not cv2.countNonZero(added):
+        return band
+    kept = bands_past_blur_near(added, mine, cv2.bitwise_and(core, mine), grown, roi, belt,
+                                lump, s.scale, coarse.pixel_noise)
+    return cv2.bitwise_or(mine, kept)
+
+
+def bands_past_blur_near(added: np.ndarray, mine: np.ndarray, core: np.ndarray,
+                         free: np.ndarray, roi: np.ndarray, belt: np.ndarray, lump: np.ndarray,
+                         scale: int, noise: float, margin_px: int = 32, z: float = 3.0,
+                         away_px: float = 2.0, half: float = 0.5) -> np.ndarray:
+    """:func:`bands_past_blur` evaluated near the bands only: in the box (on whole cells of
+    ``belt``'s grid) of each group of bands (those within 2 × ``margin_px`` of each other)
+    grown by ``margin_px``. The edge's spread and the vein level v are measured on the outline and
+    interior in those boxes together (the bands of a large lump cover a fifth of its ROI,
+    whose whole costs several ms); each band is kept as there. On the whole ROI where the
+    boxes hold fewer than 20 clean outline pixels along u or v."""
+    import cv2
+    hc, wc = belt.shape                 # grouped on the grid (a sixteenth of the pixels)
+    on_grid = cv2.resize(added, (wc, hc), interpolation=cv2.INTER_AREA)
+    r = max(1, margin_px // scale)
+    groups = cv2.dilate(cv2.compare(on_grid, 0, cv2.CMP_GT), np.ones((2 * r + 1,) * 2, np.uint8))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(groups, connectivity=8)
+    boxes, samples = [], ([], [], [], [], [])
+    for i in range(1, n):
+        win, cells = _cell_aligned(stats[i, :4], scale, added.shape)
+        group = _up(cv2.compare(lab[cells], i, cv2.CMP_EQ), scale, added[win].shape)
+        band = cv2.bitwise_and(added[win], group)
+        frac, contrast = _fraction_half(roi[win], belt[cells], lump[cells], 2 * scale)
+        level = lump_level_inside(frac, mine[win])
+        clean = cv2.bitwise_and(free[win], cv2.bitwise_not(cv2.dilate(band, np.ones((5, 5),
+                                                                                    np.uint8))))
+        du = cv2.dilate(mine[win], np.ones((1, 3), np.uint8))
+        dv = cv2.dilate(mine[win], np.ones((3, 1), np.uint8))
+        for k, ring, along_u in ((0, cv2.subtract(du, dv), True), (2, cv2.subtract(dv, du), False)):
+            ring = cv2.bitwise_and(ring, clean)
+            if cv2.countNonZero(ring):
+                pred, seen = _spread_samples(frac, level, ring, along_u)
+                samples[k].append(pred)
+                samples[k + 1].append(seen)
+        samples[4].append(frac[(core[win] > 0) & (frac > 0.02) & (frac < 0.5)])
+        boxes.append((win, band, frac, level, contrast))
+    seen_u, seen_v = (np.concatenate(x) if x else np.zeros(0) for x in samples[1:4:2])
+    if seen_u.size < 20 or seen_v.size < 20:
+        return bands_past_blur(added, mine, core, free, roi, belt, lump, scale, noise, z,
+                               away_px, half)
+    su = _spread_of(np.concatenate(samples[0]), seen_u)
+    sv = _spread_of(np.concatenate(samples[2]), seen_v)
+    own = np.concatenate(samples[4])
+    v = float(np.quantile(own, 0.15)) if own.size >= 80 else 0.0
+    out = np.zeros_like(added)
+    for win, band, frac, level, contrast in boxes:
+        box, pred, far = _blurred_near(level, band, su, sv, away_px)
+        kept = _bands_in_excess(band, box, frac[box] - pred, far, noise / contrast,
+                                (z, half * v))
+        out[win] = cv2.bitwise_or(out[win], kept)
+    return out
+
+
+def _cell_aligned(box, scale: int, shape: tuple[int, int]):
+    """A box (x, y, w, h) of grid cells of ``scale`` px, started on an even cell (so that
+    half-resolution pixels tile its cells), as (pixel slices cut to ``shape``, cell
+    slices)."""
+    x, y, w, h = (int(v) for v in box)
+    c0, r0 = x - x % 2, y - y % 2
+    y1, x1 = min(shape[0], (y + h) * scale), min(shape[1], (x + w) * scale)
+    return (np.s_[r0 * scale:y1, c0 * scale:x1],
+            np.s_[r0:-(-y1 // scale), c0:-(-x1 // scale)])
 
 
 def _half(mask: np.ndarray, least: int) -> np.ndarray:
