@@ -51,27 +51,37 @@ def check_belt_csv(path: str, bits: int | None = None, signed: bool = False) -> 
     rows, ``t_s`` finite and increasing, ``encoder`` an integer reading (inside the ``bits``-bit
     counter when given). Returns the (t_s, encoder) columns: what the controller then uses, so
     that a file this check passes is the file it reads (BOM, quotes, extra columns)."""
-    from calib.session import decode_csv, encoder_range, read_bytes
+    table = belt_columns(path, bits, signed)
+    return table["t_s"], table["encoder"]
+
+
+def belt_columns(path: str, bits: int | None = None, signed: bool = False,
+                 need_travel: bool = False) -> dict:
+    """The checked columns of a belt table (:func:`check_belt_csv`): ``t_s``, ``encoder`` and,
+    when the file has it (``need_travel``: it must), ``travel_mm`` (finite numbers)."""
+    from calib.session import check_header, decode_csv, encoder_range, read_bytes
     rows = decode_csv(read_bytes(Path(path)), path)
     header = [h.strip() for h in rows[0]] if rows else []
-    for name in ("t_s", "encoder"):
+    check_header(header, path, ("t_s", "encoder", "travel_mm"))
+    for name in ("t_s", "encoder") + (("travel_mm",) if need_travel else ()):
         if name not in header:
             raise InputError(f"no {name!r} column (a belt table: t_s, travel_mm, encoder)",
                              source=path, field=name)
     col = {n: header.index(n) for n in ("t_s", "encoder", "travel_mm") if n in header}
     lo, hi = encoder_range(bits, signed) if bits else (-(1 << 63), 1 << 63)
-    times, readings = [], []
+    out = {n: [] for n in col}
     for row, fields in enumerate(rows[1:], start=1):
         if not any(f.strip() for f in fields):
             continue
         cells = {n: fields[i].strip() if i < len(fields) else "" for n, i in col.items()}
-        times.append(_belt_time(cells["t_s"], times[-1] if times else -math.inf, path, row))
+        out["t_s"].append(_belt_time(cells["t_s"], out["t_s"][-1] if out["t_s"] else -math.inf,
+                                     path, row))
         if "travel_mm" in cells:
-            _belt_travel(cells["travel_mm"], path, row)
-        readings.append(_belt_reading(cells["encoder"], lo, hi, path, row))
-    if len(times) < 2:
+            out["travel_mm"].append(_belt_travel(cells["travel_mm"], path, row))
+        out["encoder"].append(_belt_reading(cells["encoder"], lo, hi, path, row))
+    if len(out["t_s"]) < 2:
         raise InputError("the belt needs two or more rows", source=path)
-    return times, readings
+    return out
 
 
 def _belt_time(text: str, last: float, path: str, row: int) -> float:
@@ -87,15 +97,16 @@ def _belt_time(text: str, last: float, path: str, row: int) -> float:
     return t
 
 
-def _belt_travel(text: str, path: str, row: int) -> None:
+def _belt_travel(text: str, path: str, row: int) -> float:
     from calib.number_text import parse_float
     try:
-        ok = math.isfinite(parse_float(text))
+        value = parse_float(text)
     except ValueError:
-        ok = False
-    if not ok:
+        value = math.nan
+    if not math.isfinite(value):
         raise InputError(f"expected a finite number, got {text!r}", source=path, row=row,
                          field="travel_mm")
+    return value
 
 
 def _belt_reading(text: str, lo: int, hi: int, path: str, row: int) -> int:

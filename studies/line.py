@@ -87,39 +87,19 @@ def truth_of(sim) -> Truth:
 
 
 def read_truth(truth_csv, belt_csv, cal) -> Truth:
-    """:class:`Truth` from ``truth.csv`` and ``belt.csv`` of ``sortcal simulate-stream``;
-    :class:`calib.errors.InputError` naming the file when one cannot be used."""
-    from calib.errors import InputError
-    cols = {truth_csv: ("lump", "encoder", "x_belt", "y_belt", "height_mm", "class"),
-            belt_csv: ("t_s", "travel_mm", "encoder")}
-    tables = {}
-    for path, need in cols.items():
-        try:
-            tab = np.genfromtxt(path, delimiter=",", names=True, dtype=None, encoding="utf-8")
-        except (OSError, ValueError) as exc:
-            raise InputError(f"not a readable CSV table ({exc})", source=str(path)) from None
-        names = tab.dtype.names or ()
-        missing = [c for c in need if c not in names]
-        if missing or tab.size == 0:
-            raise InputError(f"missing column(s) {', '.join(missing) or 'rows'}", source=str(path),
-                             field=(missing or ["rows"])[0])
-        tables[path] = np.atleast_1d(tab)
-    T, B = tables[truth_csv], tables[belt_csv]
-    try:
-        x, y, h = (T[c].astype(float) for c in ("x_belt", "y_belt", "height_mm"))
-        enc_ref = T["encoder"].astype(np.int64)
-        t_s, travel = B["t_s"].astype(float), B["travel_mm"].astype(float)
-        belt_enc0 = int(B["encoder"][0])
-    except (ValueError, TypeError, OverflowError):
-        raise InputError("non-numeric values", source=f"{truth_csv} / {belt_csv}") from None
-    if not (np.isfinite(x).all() and np.isfinite(t_s).all() and np.isfinite(travel).all()):
-        raise InputError("non-finite values", source=f"{truth_csv} / {belt_csv}")
-    if len(t_s) > 1 and np.any(np.diff(t_s) < 0):
-        raise InputError("t_s must not decrease", source=str(belt_csv), field="t_s")
-    cls = np.array([1 if c == "gangue" else 0 for c in T["class"]])
+    """:class:`Truth` from ``truth.csv`` and ``belt.csv`` of ``sortcal simulate-stream``, each
+    cell checked (:class:`calib.errors.InputError` naming the file, row and column)."""
+    from runtime.options import belt_columns
+    from studies.line_truth import read_lumps
+    bits, signed = int(cal.encoder_bits), bool(cal.encoder_signed)
+    lumps = read_lumps(str(truth_csv), bits, signed)
+    belt = belt_columns(str(belt_csv), bits, signed, need_travel=True)
+    x, y, h = (np.array(lumps[c], float) for c in ("x_belt", "y_belt", "height_mm"))
+    cls = np.array([1 if c == "gangue" else 0 for c in lumps["class"]])
+    t_s, travel = np.array(belt["t_s"], float), np.array(belt["travel_mm"], float)
     f = float(cal.encoder_scale_mm_per_count)
-    enc0 = (belt_enc0 - int(round(travel[0] / f))) % (1 << cal.encoder_bits)
-    return Truth(x, y, h, cls, enc_ref, t_s, travel, enc0, f, int(cal.encoder_bits))
+    enc0 = (belt["encoder"][0] - int(round(travel[0] / f))) % (1 << bits)
+    return Truth(x, y, h, cls, np.array(lumps["encoder"], np.int64), t_s, travel, enc0, f, bits)
 
 
 def robot_calibration(cal0, k: int, spacing_mm: float, seed: int = 0):

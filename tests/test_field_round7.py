@@ -1,0 +1,83 @@
+"""A demanding new user, round 7: the leftovers of round 6 and what a sweep of every README
+command found, each checked to fail on the code before its fix."""
+
+import pytest
+
+from calib.cli import main
+
+
+@pytest.fixture(scope="module")
+def line(tmp_path_factory):
+    d = tmp_path_factory.mktemp("line7") / "line"
+    assert main(["simulate-stream", "-o", str(d), "--lumps", "8"]) == 0
+    return d
+
+
+def _copy_line(line, tmp_path):
+    d = tmp_path / "line"
+    d.mkdir()
+    for name in ("stream.csv", "truth.csv", "belt.csv", "calibration.json"):
+        (d / name).write_bytes((line / name).read_bytes())
+    return d
+
+
+def _edit_cell(path, row, column, text):
+    lines = path.read_text().splitlines()
+    head = lines[0].split(",")
+    cells = lines[row].split(",")
+    cells[head.index(column)] = text
+    lines[row] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+
+
+# --- replay --picks: truth.csv and belt.csv read like every other CSV ----------------------------
+
+@pytest.mark.parametrize("name, row, column, text, words", [
+    ("truth.csv", 3, "encoder", "12x", "expected an integer"),
+    ("truth.csv", 2, "class", "coal,extra", "expected 7 fields"),
+    ("truth.csv", 4, "x_belt", "1_0", "expected a finite number"),
+    ("truth.csv", 4, "y_belt", "nan", "expected a finite number"),
+    ("truth.csv", 5, "lump", "7", "expected lump 4"),
+    ("truth.csv", 2, "height_mm", "-3", "not below the belt"),
+    ("truth.csv", 1, "encoder", "99999999999", "outside the counter's range"),
+    ("belt.csv", 2, "travel_mm", "abc", "expected a finite number"),
+    ("belt.csv", 3, "t_s", "0.0", "increasing"),
+    ("belt.csv", 3, "encoder", "-1", "outside the counter's range")])
+def test_replay_picks_names_the_row_and_field_of_a_bad_truth(line, tmp_path, capsys, name, row,
+                                                             column, text, words):
+    """Before: numpy genfromtxt read the truth: a traceback (TypeError on a letter in a
+    reading, IndexError on an empty file), 'non-numeric values' naming both files and no row,
+    or silently wrong (a lump numbered out of order judged another lump's picks)."""
+    d = _copy_line(line, tmp_path)
+    _edit_cell(d / name, row, column, text)
+    picks = tmp_path / "picks.csv"
+    status = main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                   str(tmp_path / "t.csv"), "--picks", str(picks)])
+    err = capsys.readouterr().err
+    field = "" if "fields" in words else f", field '{column}'"
+    assert status == 2 and f"{name}, row {row}{field}" in err and words in err, err
+    assert not picks.exists() and not (tmp_path / "t.csv").exists()
+
+
+@pytest.mark.parametrize("content", ["", "lump,encoder\n", "\ufefflump,lump,encoder\n"])
+def test_replay_picks_refuses_an_empty_or_headless_truth(line, tmp_path, capsys, content):
+    d = _copy_line(line, tmp_path)
+    (d / "truth.csv").write_text(content)
+    assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                 str(tmp_path / "t.csv"), "--picks", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "truth.csv" in err and "field '" in err, err
+
+
+def test_replay_picks_reads_a_truth_saved_by_a_spreadsheet(line, tmp_path, capsys):
+    """BOM, quoted cells and CRLF (what the other readers take) give the same picks."""
+    d = _copy_line(line, tmp_path)
+    assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                 str(tmp_path / "t.csv"), "--picks", str(tmp_path / "plain.csv")]) == 0
+    for name in ("truth.csv", "belt.csv"):
+        rows = (d / name).read_text().splitlines()
+        quoted = [",".join(f'"{c}"' for c in r.split(",")) for r in rows]
+        (d / name).write_bytes(("\ufeff" + "\r\n".join(quoted) + "\r\n").encode())
+    assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                 str(tmp_path / "t.csv"), "--picks", str(tmp_path / "excel.csv")]) == 0
+    assert (tmp_path / "excel.csv").read_text() == (tmp_path / "plain.csv").read_text()
