@@ -81,3 +81,34 @@ def test_replay_picks_reads_a_truth_saved_by_a_spreadsheet(line, tmp_path, capsy
     assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
                  str(tmp_path / "t.csv"), "--picks", str(tmp_path / "excel.csv")]) == 0
     assert (tmp_path / "excel.csv").read_text() == (tmp_path / "plain.csv").read_text()
+
+
+# --- commission: gauge heights the arms cannot reach ----------------------------------------------
+
+@pytest.fixture(scope="module")
+def empty_session(tmp_path_factory):
+    import json
+
+    from tests.helpers import session_doc
+    doc = session_doc()
+    doc["observations"] = []
+    path = tmp_path_factory.mktemp("empty") / "s.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize("command", [["next"], ["next", "--json"], ["serve", "--port", "0"]])
+def test_commission_refuses_a_gauge_block_beyond_the_arms_reach(empty_session, capsys, command,
+                                                               monkeypatch):
+    """Before: `--heights 0,2000` (2 m above the belt, the arms are 1.35 m) was advised on,
+    exit 0 (and served); `check` refuses a touch at that height."""
+    import calib.commission.server as server
+
+    def no_serving(*_, **__):
+        raise AssertionError("started serving")
+    monkeypatch.setattr(server, "make_server", no_serving)
+    status = main(["commission", command[0], str(empty_session), "--heights", "0,2000",
+                   *command[1:]])
+    out, err = capsys.readouterr()
+    assert status == 2 and "field '--heights'" in err and "arms reach" in err, err
+    assert out == ""

@@ -27,6 +27,16 @@ def parse_heights(text: str) -> tuple:
     return tuple(sorted(set(out)))
 
 
+def check_heights_reachable(heights: tuple, session) -> None:
+    """Each gauge height within the session's robot's reach, as ``check`` refuses an
+    observation's height (a block taller than the arms was advised on, exit 0)."""
+    from calib.session import height_reason
+    for h in heights:
+        reason = height_reason(h, session.nominal)
+        if reason:
+            raise InputError(reason, field="--heights")
+
+
 MAX_TOLERANCE_MM = 1000.0      # no gripper tolerates a metre: beyond it is a mistyped option
 
 
@@ -121,6 +131,7 @@ def run_next(args) -> int:
 
     heights = check_options(args)
     session = load_session(args.session)
+    check_heights_reachable(heights, session)
     try:
         advice = advise(session, args.tolerance, heights, sightings=args.sightings)
     except GeometryError as exc:

@@ -70,7 +70,8 @@ class CommissionState:
         self.sightings = int(sightings)
         self.lock = threading.Lock()
         doc, _ = _read_json(self.path)
-        self._check(doc)
+        from calib.commission.cli import check_heights_reachable
+        check_heights_reachable(self.heights_mm, self._check(doc))
         check_notes(doc.get("commission"), str(self.path))
         self.doc = doc
         self.refresh()
