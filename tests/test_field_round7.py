@@ -112,3 +112,36 @@ def test_commission_refuses_a_gauge_block_beyond_the_arms_reach(empty_session, c
     out, err = capsys.readouterr()
     assert status == 2 and "field '--heights'" in err and "arms reach" in err, err
     assert out == ""
+
+
+def test_commission_serve_logs_plain_access_lines_to_a_file(empty_session, tmp_path):
+    """Before: werkzeug's access lines carried its colour codes ('\\x1b[33mGET /nothing …
+    \\x1b[0m' for a 404) in a log file; SIGTERM still ends the server with exit 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    import urllib.error
+    import urllib.request
+    log = tmp_path / "serve.log"
+    with log.open("w") as sink:
+        p = subprocess.Popen([sys.executable, "-m", "calib.cli", "commission", "serve",
+                              str(empty_session), "--port", "0"], stdout=sink, stderr=sink,
+                             env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+    try:
+        deadline = time.monotonic() + 90
+        while "serving" not in log.read_text() and time.monotonic() < deadline:
+            assert p.poll() is None, log.read_text()
+            time.sleep(0.1)
+        url = log.read_text().split(" on ")[1].split()[0]
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(url + "nothing", timeout=20)
+        while "/nothing" not in log.read_text() and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        p.send_signal(signal.SIGTERM)
+        status = p.wait(timeout=30)
+    text = log.read_text()
+    assert '"GET /nothing HTTP/1.1" 404' in text and "\x1b" not in text, text
+    assert status == 0

@@ -33,6 +33,7 @@ import ipaddress
 import json
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -329,7 +330,23 @@ def make_server(state: CommissionState, host: str, port: int, token: str | None,
     if not is_loopback(host) and not token:
         raise InputError(f"listening on {host} (not loopback) needs a token: --token or "
                          f"{TOKEN_ENV}", field="--host")
-    return _make(host, port, create_app(state, token, controller), threaded=True)
+    return _make(host, port, create_app(state, token, controller), threaded=True,
+                 request_handler=_request_handler(sys.stderr.isatty()))
+
+_ANSI_STYLE = re.compile(r"\x1b\[[0-9;]*m")
+_ANSI_STYLE = re.compile("\x1b\\[[0-9;]*m")
+
+
+def _request_handler(terminal: bool):
+    """werkzeug's request handler; off a terminal (a log file, a pipe) its access lines
+    without the colour codes werkzeug adds by status (they were escape sequences in the log)."""
+    from werkzeug.serving import WSGIRequestHandler
+
+    class PlainLog(WSGIRequestHandler):
+        def log(self, type, message, *args):
+            plain = tuple(_ANSI_STYLE.sub("", a) if isinstance(a, str) else a for a in args)
+            super().log(type, message, *(args if terminal else plain))
+    return PlainLog
 
 
 def _interrupt(*_):
