@@ -16,8 +16,20 @@ from pathlib import Path
 from calib.errors import InputError
 
 
+def is_device(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an existing output that is not a file or folder (``/dev/null``,
+    ``/dev/stdout``, a FIFO): written in place, never replaced by a renamed file."""
+    p = Path(path)
+    return p.exists() and not p.is_file() and not p.is_dir()
+
+
 def check_writable_parent(path: str | os.PathLike, option: str = "-o") -> None:
-    """Refuse an output whose folder does not exist or cannot be written."""
+    """Refuse an output whose folder does not exist or cannot be written (a device such as
+    ``/dev/null``: the device itself must be writable)."""
+    if is_device(path):
+        if not os.access(path, os.W_OK):
+            raise InputError("cannot write to this device", source=str(path), field=option)
+        return
     parent = Path(path).parent
     if parent.exists() and not parent.is_dir():
         raise InputError(f"{str(parent)!r} is not a directory", source=str(path), field=option)
@@ -32,6 +44,8 @@ def check_writable_parent(path: str | os.PathLike, option: str = "-o") -> None:
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
     path = Path(path)
+    if is_device(path):
+        return _write_device(path, text)
     if not path.parent.exists() and path.parent.parent.is_dir():
         path.parent.mkdir(exist_ok=True)     # a command's own -o DIR, never its parents
     check_writable_parent(path)
@@ -52,10 +66,23 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):            # the disk full: nothing written, exit 2
+            raise InputError(f"cannot write: {exc.strerror or exc} (nothing written)",
+                             source=str(path)) from None
         raise
+
+
+def _write_device(path: Path, text: str) -> None:
+    """``text`` into a device or FIFO as it is (renaming a file onto ``/dev/null`` as root
+    replaced the device with a regular file)."""
+    try:
+        with open(path, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror or exc}", source=str(path)) from None
 
 
 def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2, compact_keys=()) -> None:

@@ -1,6 +1,8 @@
 """A demanding new user, round 7: the leftovers of round 6 and what a sweep of every README
 command found, each checked to fail on the code before its fix."""
 
+import os
+
 import pytest
 
 from calib.cli import main
@@ -145,3 +147,70 @@ def test_commission_serve_logs_plain_access_lines_to_a_file(empty_session, tmp_p
     text = log.read_text()
     assert '"GET /nothing HTTP/1.1" 404' in text and "\x1b" not in text, text
     assert status == 0
+
+
+# --- outputs that are devices ---------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    import json
+
+    from tests.helpers import small_cell
+    d = tmp_path_factory.mktemp("cell7")
+    c = small_cell()
+    (d / "session.json").write_text(json.dumps(c.session))
+    rows = c.sightings_rows("pixel")
+    (d / "sightings.csv").write_text("\n".join([",".join(rows[0])] + [
+        ",".join(str(r[k]) for k in rows[0]) for r in rows]) + "\n")
+    assert main(["calibrate", str(d / "session.json"), "-o", str(d / "cal.json"), "--method",
+                 "paper-lsq", "--quiet"]) == 0
+    return d
+
+
+def test_an_output_that_is_a_fifo_is_written_into_not_replaced(cell, tmp_path):
+    """Before: the atomic write renamed its temporary file onto the FIFO (as root onto
+    /dev/null or /dev/full too: the device node became a regular file, exit 0)."""
+    import stat
+    import threading
+    fifo = tmp_path / "out.csv"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()), daemon=True)
+    reader.start()
+    try:
+        status = main(["predict", str(cell / "cal.json"), str(cell / "sightings.csv"), "-o",
+                       str(fifo)])
+    finally:
+        if reader.is_alive():                 # unblock the reader if nothing opened the FIFO
+            with open(fifo, "w"):
+                pass
+        reader.join(10)
+    assert status == 0 and stat.S_ISFIFO(fifo.stat().st_mode)
+    assert got and got[0].startswith("id,x,y,z,cmd_x"), got
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="a device node of our own needs root")
+def test_an_output_device_that_is_full_is_exit_2_and_stays_a_device(cell, tmp_path, capsys):
+    """Before: `-o /dev/full` (as root): exit 0, and /dev/full replaced by a regular file."""
+    import stat
+    full = tmp_path / "full"
+    os.mknod(full, 0o666 | stat.S_IFCHR, os.makedev(1, 7))
+    assert main(["calibrate", str(cell / "session.json"), "-o", str(full), "--method",
+                 "paper-lsq", "--quiet"]) == 2
+    assert "full: cannot write: No space left on device" in capsys.readouterr().err
+    assert stat.S_ISCHR(full.stat().st_mode)
+
+
+def test_a_disk_that_fills_up_while_writing_is_exit_2_and_leaves_nothing(cell, tmp_path, capsys,
+                                                                         monkeypatch):
+    """Before: OSError (ENOSPC) from the atomic write was a traceback."""
+    import errno
+
+    def full(_fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(os, "fsync", full)
+    out = tmp_path / "p.csv"
+    assert main(["predict", str(cell / "cal.json"), str(cell / "sightings.csv"), "-o",
+                 str(out)]) == 2
+    assert "p.csv: cannot write: No space left on device" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
