@@ -214,3 +214,32 @@ def test_a_disk_that_fills_up_while_writing_is_exit_2_and_leaves_nothing(cell, t
                  str(out)]) == 2
     assert "p.csv: cannot write: No space left on device" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+# --- an output path that is an input, or another output --------------------------------------------
+
+@pytest.mark.parametrize("argv, field, other", [
+    (["predict", "{d}/cal.json", "{d}/sightings.csv", "-o", "{d}/sightings.csv"], "-o",
+     "SIGHTINGS"),
+    (["calibrate", "{d}/session.json", "-o", "{d}/session.json", "--method", "paper"], "-o",
+     "SESSION"),
+    (["predict", "{d}/cal.json", "{d}/sightings.csv", "-o", "{d}/./cal.json"], "-o",
+     "CALIBRATION")])
+def test_an_output_that_is_an_input_or_another_output_is_refused(cell, capsys, argv, field,
+                                                                 other):
+    """Before: `predict CAL IN.csv -o IN.csv` replaced the sightings by the predictions and
+    `calibrate S.json -o S.json` the session by its calibration (exit 0)."""
+    before = {p.name: p.read_bytes() for p in cell.iterdir()}
+    assert main([a.format(d=cell) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert f"field '{field}': is also {other} of this command" in err, err
+    assert {p.name: p.read_bytes() for p in cell.iterdir()} == before
+
+
+def test_two_outputs_on_one_new_file_are_refused(line, tmp_path, capsys):
+    out = tmp_path / "t.csv"
+    assert main(["replay", str(line / "calibration.json"), str(line / "stream.csv"), "-o",
+                 str(out), "--picks", str(tmp_path / "." / "t.csv")]) == 2
+    assert "field '--picks': is also -o" in capsys.readouterr().err and not out.exists()
+    assert main(["replay", str(line / "calibration.json"), str(line / "stream.csv"), "-o",
+                 os.devnull, "--picks", os.devnull]) == 0        # discarding both is fine

@@ -69,6 +69,45 @@ def check_outputs(parser: argparse.ArgumentParser, args) -> None:
         if action.metavar == "DIR" and Path(value).exists() and not Path(value).is_dir():
             raise InputError("exists and is not a directory (a folder of output files goes "
                              "here)", source=value, field=option)
+    _check_outputs_apart(parser, args)
+
+
+def _file_values(args, dests) -> list:
+    """(dest, path) of the string (or list of strings) values of ``dests`` that name files."""
+    out = []
+    for dest in dests:
+        value = getattr(args, dest, None)
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, str) and v not in ("", "-") and os.path.isfile(v):
+                out.append((dest, v))
+    return out
+
+
+def _check_outputs_apart(parser: argparse.ArgumentParser, args) -> None:
+    """An output file is neither an input of the command nor another of its outputs (`predict
+    CAL IN.csv -o IN.csv` replaced the sightings by the predictions, exit 0)."""
+    from calib.atomic import is_device
+    actions = {a.dest: a for a in _chosen_actions(parser, args) if a.dest != "help"}
+    inputs = _file_values(args, [d for d in actions if d not in OUTPUT_OPTIONS])
+    written = {}
+    for dest in (d for d in actions if d in OUTPUT_OPTIONS):
+        value = getattr(args, dest, None)
+        if not isinstance(value, str) or value in ("", "-") or is_device(value):
+            continue                              # /dev/null twice is fine
+        same = [o for o, path in inputs if os.path.isfile(value) and os.path.samefile(value, path)]
+        same += [o for o, path in written.items() if os.path.realpath(value) == path]
+        if same:
+            raise InputError(f"is also {_shown(actions[same[0]])} of this command: writing it "
+                             "would replace it (choose another file name)", source=value,
+                             field=_shown(actions[dest]))
+        written[dest] = os.path.realpath(value)
+
+
+def _shown(action) -> str:
+    """How the user names an argument: its option (``-o``) or its metavar (``SESSION``)."""
+    if action.option_strings:
+        return action.option_strings[0]
+    return action.metavar if isinstance(action.metavar, str) else action.dest.upper()
 
 
 def _quiet_broken_pipe() -> int:
