@@ -243,3 +243,29 @@ def test_two_outputs_on_one_new_file_are_refused(line, tmp_path, capsys):
     assert "field '--picks': is also -o" in capsys.readouterr().err and not out.exists()
     assert main(["replay", str(line / "calibration.json"), str(line / "stream.csv"), "-o",
                  os.devnull, "--picks", os.devnull]) == 0        # discarding both is fine
+
+
+# --- --json: a JSON document on every exit path ---------------------------------------------------
+
+@pytest.mark.parametrize("argv, status, field", [
+    (["commission", "next", "{missing}", "--json"], 2, None),
+    (["commission", "next", "{empty}", "--json", "--heights", "0,2000"], 2, "--heights"),
+    (["commission", "next", "{empty}", "--json", "--heights", "1000"], 3, None),
+    (["commission", "next", "{empty}", "--json", "--tolerance", "abc"], 2, None),
+    (["study", "score", "{missing}", "{missing}", "--json"], 2, None),
+    (["detect", "{missing}", "--json"], 2, None),
+    (["study", "table1", "--json", "--bogus"], 2, None)])
+def test_json_output_is_json_on_exit_2_and_3(empty_session, tmp_path, capsys, argv, status,
+                                             field):
+    """Before: with --json, a bad input, a usage error or an untrusted session printed nothing
+    on stdout (a program reading it got an empty document)."""
+    import json
+    args = [a.format(missing=tmp_path / "none.json", empty=empty_session) for a in argv]
+    try:
+        got = main(args)
+    except SystemExit as exc:                # argparse's usage errors
+        got = exc.code
+    out = capsys.readouterr().out
+    doc = json.loads(out)
+    assert got == status and doc["format"] == "sortcal-error/1" and doc["exit"] == status, out
+    assert doc["error"] and doc.get("field") == field

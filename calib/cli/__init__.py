@@ -121,7 +121,7 @@ def _quiet_broken_pipe() -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="sortcal",
         description="Calibrate and run vision-guided conveyor-tracking Delta robots.")
     from calib import __version__
@@ -165,9 +165,37 @@ EXTRA_OF_MODULE = {"casadi": "calib", "pinocchio": "calib", "emcee": "calib", "m
 EXIT_INTERRUPTED = 130     # the shell's status for a command ended by SIGINT (128 + 2)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, remembering its usage error for the ``--json`` error object."""
+
+    last_error = ""
+
+    def error(self, message):
+        _Parser.last_error = f"{self.prog}: error: {message}"
+        super().error(message)
+
+
+def json_error(status: int, message: str, exc: InputError | None = None, **more) -> None:
+    """With ``--json``, the way a command ends without its result is JSON too (stdout), so that
+    a program reading it never gets an empty or cut document: ``sortcal-error/1`` with the exit
+    status, the message and, for bad input, the file, observation, row and field."""
+    import json
+    doc = {"format": "sortcal-error/1", "exit": status, "error": message}
+    if exc is not None:
+        doc.update({k: v for k, v in (("source", exc.source), ("observation", exc.index),
+                                      ("row", exc.row), ("field", exc.field)) if v is not None})
+    print(json.dumps({**doc, **more}), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:              # a usage error: argparse has said why on stderr
+        if exc.code == 2 and "--json" in (sys.argv[1:] if argv is None else argv):
+            json_error(2, _Parser.last_error)
+        raise
+    wants_json = getattr(args, "json", None) is True
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="sortcal: %(levelname)s: %(message)s")
     try:
@@ -180,14 +208,21 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:              # Ctrl-C: outputs are atomic, none is half-written
         print(f"\nsortcal {args.command}: interrupted: no output file was changed by the "
               "unfinished step (exit 130)", file=sys.stderr)
+        if wants_json:
+            json_error(EXIT_INTERRUPTED, "interrupted")
         return EXIT_INTERRUPTED
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
+        if wants_json:
+            json_error(2, exc.reason, exc)
         return 2
     except ModuleNotFoundError as exc:     # a light install without the command's extra
         extra = EXTRA_OF_MODULE.get((exc.name or "").split(".")[0])
         if extra is None:
             raise
-        print(f"sortcal {args.command}: error: needs the '{extra}' extra (module {exc.name} is "
-              f"missing): pip install 'sortcal[{extra}]'", file=sys.stderr)
+        message = (f"needs the '{extra}' extra (module {exc.name} is missing): pip install "
+                   f"'sortcal[{extra}]'")
+        print(f"sortcal {args.command}: error: {message}", file=sys.stderr)
+        if wants_json:
+            json_error(2, message)
         return 2

@@ -135,15 +135,21 @@ def run_next(args) -> int:
     try:
         advice = advise(session, args.tolerance, heights, sightings=args.sightings)
     except GeometryError as exc:
-        return say_untrusted("next", args.session, exc)
+        return say_untrusted("next", args.session, exc, as_json=args.json)
     doc = advice.document()
     print(json.dumps(doc) if args.json else format_advice(doc))
     return 0
 
 
-def say_untrusted(command: str, session: str, exc) -> int:
-    """Exit 3 for a session no advice can rest on: each reason on its line (stderr)."""
+def say_untrusted(command: str, session: str, exc, as_json: bool = False) -> int:
+    """Exit 3 for a session no advice can rest on: each reason on its line (stderr; with
+    ``as_json`` also a ``sortcal-error/1`` object on stdout)."""
     from calib.commission.advice import InconsistentSession
+    if as_json:
+        from calib.cli import json_error
+        reasons = list(exc.args) if isinstance(exc, InconsistentSession) else [str(exc)]
+        json_error(3, "no advice: the session cannot be trusted", source=session,
+                   reasons=[str(r) for r in reasons])
     if isinstance(exc, InconsistentSession):
         print(f"sortcal commission {command}: {session}: the session has enough observations "
               "to be fitted, but they do not describe one cell:", file=sys.stderr)

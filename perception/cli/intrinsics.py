@@ -170,15 +170,21 @@ def run(args) -> int:
     except CalibrationFailed as exc:
         log.error("intrinsics: %s", exc)
         print(f"sortcal intrinsics: not converged: {exc}", file=sys.stderr)
+        if args.json:
+            from calib.cli import json_error
+            json_error(3, f"not converged: {exc}")
         return 3
     block = report.camera_block()
     block["trusted"] = not block["warnings"]     # what exit 3 says, in the file (spec §13)
     out = Path(args.output)
     plot = out.with_suffix(".coverage.png")
     block["coverage_plot"] = plot.name
-    tmp = plot.with_name(plot.name + ".tmp.png")
-    coverage_plot(report, tmp)      # before the camera file: a failure here leaves no CAMERA.json
-    os.replace(tmp, plot)
+    tmp = plot.with_name(f".{plot.name}.{os.getpid()}.tmp.png")
+    try:
+        coverage_plot(report, tmp)  # before the camera file: a failure here leaves no CAMERA.json
+        os.replace(tmp, plot)
+    finally:
+        tmp.unlink(missing_ok=True)     # Ctrl-C or a full disk: no half-written plot left
     write_json_atomic(out, {"camera": block})
     print(json.dumps(block) if args.json else summary(block), flush=True)
     if block["warnings"]:
