@@ -324,6 +324,19 @@ def calibration_from_dict(doc: dict, source: str = "<calibration>") -> Calibrati
         extra={k: v for k, v in doc.items() if k not in known})
 
 
+def warn_flagged_calibration(cal: Calibration, path) -> None:
+    """A calibration made with a camera ``sortcal intrinsics`` flagged (exit 3) says so on
+    stderr wherever it is used (``provenance.camera_flagged``): the flag is not lost on the
+    way from the camera file to the line."""
+    import sys
+    reasons = cal.provenance.get("camera_flagged")
+    if reasons:
+        shown = "; ".join(map(str, reasons)) if isinstance(reasons, list) else str(reasons)
+        print(f"warning: {path}: calibrated with a camera flagged by sortcal intrinsics (exit 3): "
+              f"{shown} — check the intrinsics before trusting what the camera sees",
+              file=sys.stderr)
+
+
 def load_calibration(path) -> Calibration:
     path = Path(path)
     return calibration_from_dict(parse_json_bytes(read_bytes(path), str(path)), str(path))

@@ -269,3 +269,29 @@ def test_json_output_is_json_on_exit_2_and_3(empty_session, tmp_path, capsys, ar
     doc = json.loads(out)
     assert got == status and doc["format"] == "sortcal-error/1" and doc["exit"] == status, out
     assert doc["error"] and doc.get("field") == field
+
+
+# --- a file from another command's exit 3 ---------------------------------------------------------
+
+def test_a_flagged_camera_stays_flagged_in_the_calibration_and_its_predictions(cell, tmp_path,
+                                                                              capsys):
+    """Before: `calibrate` warned once, then the calibration file forgot the flag and
+    `predict` (and replay, run) used it without a word."""
+    import json
+    doc = json.loads((cell / "session.json").read_text())
+    doc["camera"].update(trusted=False, warnings=["too few views: 4 < 8"])
+    session = tmp_path / "s.json"
+    session.write_text(json.dumps(doc))
+    cal = tmp_path / "cal.json"
+    assert main(["calibrate", str(session), "-o", str(cal), "--method", "paper-lsq",
+                 "--quiet"]) == 0
+    assert json.loads(cal.read_text())["provenance"]["camera_flagged"] == ["too few views: 4 < 8"]
+    capsys.readouterr()
+    assert main(["predict", str(cal), str(cell / "sightings.csv"), "-o",
+                 str(tmp_path / "p.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "cal.json: calibrated with a camera flagged by sortcal intrinsics" in err, err
+    assert "too few views: 4 < 8" in err
+    assert main(["predict", str(cell / "cal.json"), str(cell / "sightings.csv"), "-o",
+                 str(tmp_path / "q.csv")]) == 0
+    assert "flagged" not in capsys.readouterr().err

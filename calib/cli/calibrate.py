@@ -52,17 +52,26 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run_predict)
 
 
-def warn_flagged_camera(session) -> None:
-    """A camera pasted from a ``sortcal intrinsics`` file that exited 3 (``trusted: false``,
-    ``warnings``) is used, but never silently: its reasons go to stderr (docs/spec.md §13)."""
+def camera_flags(session) -> list | None:
+    """The reasons a camera pasted from a ``sortcal intrinsics`` file that exited 3 carries
+    (``trusted: false``, ``warnings``); None for a camera not flagged."""
     camera = session.raw.get("camera") if isinstance(session.raw, dict) else None
     if not isinstance(camera, dict):
-        return
+        return None
     reasons = camera.get("warnings")
     reasons = [str(r) for r in reasons] if isinstance(reasons, list) else []
     if camera.get("trusted") is False or reasons:
+        return reasons or ["trusted: false"]
+    return None
+
+
+def warn_flagged_camera(session) -> None:
+    """A flagged camera (:func:`camera_flags`) is used, but never silently: its reasons go to
+    stderr (docs/spec.md §13)."""
+    reasons = camera_flags(session)
+    if reasons:
         print("warning: the session's camera was flagged by sortcal intrinsics (exit 3): "
-              + ("; ".join(reasons) or "trusted: false")
+              + "; ".join(reasons)
               + " — check the intrinsics before trusting what the camera sees", file=sys.stderr)
 
 
@@ -134,6 +143,8 @@ def _calibrate(args) -> int:
     if cal.camera_to_belt is None:
         print("warning: the session has no sightings: the calibration has no camera_to_belt, "
               "so predict, replay and run refuse it (touch-only use)", file=sys.stderr)
+    if reasons := camera_flags(session):
+        cal.provenance["camera_flagged"] = reasons    # predict, replay and run repeat them
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)
@@ -221,11 +232,12 @@ def _print_summary(cal, path) -> None:
 
 
 def run_predict(args) -> int:
-    from calib.calfile import load_calibration
+    from calib.calfile import load_calibration, warn_flagged_calibration
     from calib.predict import (check_covariance_names, check_rows, format_predictions, predict,
                                read_sightings_csv, write_predictions)
 
     cal = load_calibration(args.calibration)
+    warn_flagged_calibration(cal, args.calibration)
     if cal.covariance is not None:
         check_covariance_names(cal, args.calibration)
     rows = read_sightings_csv(args.sightings)
