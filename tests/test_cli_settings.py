@@ -26,7 +26,8 @@ def test_replay_settings(stream_dir, tmp_path, capsys, option, value):
                                            ("--belt-speed-mm-s", "nan"), ("--p-miss", "2"),
                                            ("--lumps", "-1"), ("--seed", "-1")])
 def test_simulate_stream_settings(tmp_path, capsys, option, value):
-    code = main(["simulate-stream", "-o", str(tmp_path / "s"), "--lumps", "20", option, value])
+    lumps = [] if option == "--lumps" else ["--lumps", "20"]     # an option is given once
+    code = main(["simulate-stream", "-o", str(tmp_path / "s"), *lumps, option, value])
     assert code == 2 and f"field '{option}'" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
 

@@ -60,8 +60,11 @@ def test_touches_read_from_another_counter_is_untrusted_not_a_traceback(two_coun
 def test_commission_next_on_two_counters_says_why_and_exits_3(two_counters, capsys):
     """Before: exit 0, "cannot be fitted yet" and the empty cell's first step (the fit's
     LinAlgError swallowed); calibrate refused the same session. Now exit 3 with the reasons
-    and no advice on stdout (also with --json)."""
+    and no advice on stdout (with --json: only a sortcal-error/1 object)."""
     assert main(["commission", "next", str(two_counters), "--json"]) == 3
+    out, err = capsys.readouterr()
+    assert json.loads(out)["exit"] == 3 and json.loads(out)["reasons"]     # round 7: JSON too
+    assert main(["commission", "next", str(two_counters)]) == 3
     out, err = capsys.readouterr()
     assert out == "" and "Traceback" not in err
     assert "do not describe one cell" in err and "untrusted: the solver broke down" in err
@@ -474,7 +477,8 @@ def test_commission_serve_checks_port_and_controller_first(tmp_path, capsys, opt
     """Before: each of these started serving (the page, after the session's advice)."""
     (tmp_path / "PKI").mkdir()
     option = [str(tmp_path / o) if o in ("PKI", "MISSING") else o for o in option]
-    _refused(["commission", "serve", str(tmp_path / "missing.json"), "--port", "0", *option],
+    port = [] if "--port" in option else ["--port", "0"]      # an option is given once
+    _refused(["commission", "serve", str(tmp_path / "missing.json"), *port, *option],
              capsys, f"field '{field}'", words)
 
 

@@ -295,3 +295,25 @@ def test_a_flagged_camera_stays_flagged_in_the_calibration_and_its_predictions(c
     assert main(["predict", str(cell / "cal.json"), str(cell / "sightings.csv"), "-o",
                  str(tmp_path / "q.csv")]) == 0
     assert "flagged" not in capsys.readouterr().err
+
+
+# --- options given twice --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("argv, option", [
+    (["calibrate", "{d}/session.json", "-o", "{t}/a.json", "-o", "{t}/b.json"], "-o/--output"),
+    (["calibrate", "{d}/session.json", "-o", "{t}/a.json", "--method", "paper", "--meth",
+      "joint"], "--method"),
+    (["predict", "{d}/cal.json", "{d}/sightings.csv", "--output={t}/a.csv", "-o",
+      "{t}/b.csv"], "-o/--output")])
+def test_a_single_valued_option_given_twice_is_a_usage_error(cell, tmp_path, capsys, argv,
+                                                             option):
+    """Before: the last one won silently (`-o a.json -o b.json` wrote b.json only)."""
+    with pytest.raises(SystemExit) as stop:
+        main([a.format(d=cell, t=tmp_path) for a in argv])
+    assert stop.value.code == 2 and list(tmp_path.iterdir()) == []
+    assert f"argument {option}: given twice" in capsys.readouterr().err
+
+
+def test_options_meant_to_repeat_still_do(tmp_path, capsys):
+    assert main(["simulate", "-o", str(tmp_path / "c"), "--set", "belt_yaw_deg=1", "--set",
+                 "target_margin_mm=100", "--targets", "6"]) == 0

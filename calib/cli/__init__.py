@@ -140,12 +140,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StoreOnce(argparse._StoreAction):
+    """A single-valued option given twice is a usage error: `-o a.json -o b.json` or
+    `--method paper … --method joint` took the last one silently."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        given = namespace.__dict__.setdefault("_options_given", set())
+        if self.dest in given:
+            parser.error(f"argument {'/'.join(self.option_strings)}: given twice (which one "
+                         "did you mean?)")
+        given.add(self.dest)
+        super().__call__(parser, namespace, values, option_string)
+
+
 def _strict_number_options(parser: argparse.ArgumentParser) -> None:
     """Every ``type=float`` / ``type=int`` option of every subcommand reads its value by the
     number grammar of text fields (docs/spec.md §3): ``--port 80_80`` or ``--seed ١٢`` are
-    typos, not 8080 and 12."""
+    typos, not 8080 and 12; a single-valued option may be given once (:class:`_StoreOnce`)."""
     from calib.number_text import option_float, option_int
     for action in parser._actions:
+        if type(action) is argparse._StoreAction and action.option_strings:
+            action.__class__ = _StoreOnce
         if action.type is float:
             action.type = option_float
         elif action.type is int:
