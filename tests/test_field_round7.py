@@ -317,3 +317,46 @@ def test_a_single_valued_option_given_twice_is_a_usage_error(cell, tmp_path, cap
 def test_options_meant_to_repeat_still_do(tmp_path, capsys):
     assert main(["simulate", "-o", str(tmp_path / "c"), "--set", "belt_yaw_deg=1", "--set",
                  "target_margin_mm=100", "--targets", "6"]) == 0
+
+
+# --- SIGTERM ---------------------------------------------------------------------------------------
+
+def test_sigterm_cleans_up_like_ctrl_c(tmp_path):
+    """Before: SIGTERM killed `demo -o DIR` at once: its half-built temporary folder
+    (.DIR.PID….tmp) stayed behind next to DIR; now exit 143, nothing left, no traceback."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    p = subprocess.Popen([sys.executable, "-m", "calib.cli", "demo", "-o", "d"], cwd=tmp_path,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob(".d.*.tmp")) and time.monotonic() < deadline:
+        assert p.poll() is None, p.stderr.read()
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143 and "terminated" in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_during_mcmc_waits_for_the_chunk():
+    """Before: only Ctrl-C waited; SIGTERM (as the command's Terminated) was raised inside
+    emcee's log-probability (its traceback and the walkers on stdout)."""
+    import signal
+
+    from calib.cli import Terminated
+    from calib.uncertainty.mcmc import _interrupt_between_chunks
+
+    def terminate(*_):
+        raise Terminated
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        with pytest.raises(Terminated):
+            with _interrupt_between_chunks():
+                os.kill(os.getpid(), signal.SIGTERM)
+                inside = True
+        assert inside and signal.getsignal(signal.SIGTERM) is terminate
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -178,6 +178,23 @@ EXTRA_OF_MODULE = {"casadi": "calib", "pinocchio": "calib", "emcee": "calib", "m
 
 
 EXIT_INTERRUPTED = 130     # the shell's status for a command ended by SIGINT (128 + 2)
+EXIT_TERMINATED = 143      # … and by SIGTERM (128 + 15)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the same clean-up runs (no temporary files left)."""
+
+
+def _terminate_like_ctrl_c() -> None:
+    """SIGTERM ends a command as Ctrl-C does (its default killed the process at once, leaving
+    the temporary files and folders of the atomic writes); commands that serve set their own."""
+    import signal
+    import threading
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        def handler(*_):
+            raise Terminated
+        signal.signal(signal.SIGTERM, handler)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -211,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
             json_error(2, _Parser.last_error)
         raise
     wants_json = getattr(args, "json", None) is True
+    _terminate_like_ctrl_c()
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="sortcal: %(levelname)s: %(message)s")
     try:
@@ -220,12 +238,14 @@ def main(argv: list[str] | None = None) -> int:
         return status
     except BrokenPipeError:
         return _quiet_broken_pipe()
-    except KeyboardInterrupt:              # Ctrl-C: outputs are atomic, none is half-written
-        print(f"\nsortcal {args.command}: interrupted: no output file was changed by the "
-              "unfinished step (exit 130)", file=sys.stderr)
+    except KeyboardInterrupt as exc:       # Ctrl-C: outputs are atomic, none is half-written
+        status, what = ((EXIT_TERMINATED, "terminated") if isinstance(exc, Terminated)
+                        else (EXIT_INTERRUPTED, "interrupted"))
+        print(f"\nsortcal {args.command}: {what}: no output file was changed by the "
+              f"unfinished step (exit {status})", file=sys.stderr)
         if wants_json:
-            json_error(EXIT_INTERRUPTED, "interrupted")
-        return EXIT_INTERRUPTED
+            json_error(status, what)
+        return status
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
         if wants_json:

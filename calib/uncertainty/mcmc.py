@@ -324,19 +324,24 @@ class MCMCRun:
 
 @contextlib.contextmanager
 def _interrupt_between_chunks():
-    """Ctrl-C during ``run_mcmc`` is raised after the chunk: raised inside the log-probability,
-    emcee prints its own traceback and the walkers' parameters before passing it on."""
+    """Ctrl-C (or SIGTERM) during ``run_mcmc`` is raised after the chunk: raised inside the
+    log-probability, emcee prints its own traceback and the walkers' parameters first."""
     import signal
     import threading
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     hit = []
-    previous = signal.signal(signal.SIGINT, lambda *_: hit.append(True))
+    previous = {s: signal.signal(s, lambda n, _f: hit.append(n))
+                for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else
+                          signal.default_int_handler if s == signal.SIGINT else signal.SIG_DFL)
+    if hit and callable(previous[hit[0]]):
+        previous[hit[0]](hit[0], None)       # the command's own handler (SIGTERM: Terminated)
     if hit:
         raise KeyboardInterrupt
 
