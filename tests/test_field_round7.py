@@ -360,3 +360,22 @@ def test_sigterm_during_mcmc_waits_for_the_chunk():
         assert inside and signal.getsignal(signal.SIGTERM) is terminate
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+# --- the commissioning page's entries ------------------------------------------------------------
+
+@pytest.mark.parametrize("body, status, words", [
+    ("[" * 100000 + "]" * 100000, 400, "nested too deeply"),
+    ('{"target": "' + "a" * (2 << 20) + '"}', 413, "Too Large")])
+def test_the_page_refuses_an_entry_too_deep_or_too_large(empty_session, tmp_path, body, status,
+                                                         words):
+    """Before: a deeply nested entry was a RecursionError (500, a traceback in the log) and
+    any size was read into memory."""
+    pytest.importorskip("flask")
+    from calib.commission.server import CommissionState, create_app
+    path = tmp_path / "s.json"
+    path.write_bytes(empty_session.read_bytes())
+    client = create_app(CommissionState(path)).test_client()
+    r = client.post("/api/touch", data=body, content_type="application/json")
+    assert r.status_code == status and words in r.get_data(as_text=True)
+    assert path.read_bytes() == empty_session.read_bytes()

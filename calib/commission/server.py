@@ -218,6 +218,9 @@ def _count(v) -> bool:
     return type(v) is int and v >= 0
 
 
+MAX_ENTRY_BYTES = 1 << 20     # an observation is a few hundred bytes
+
+
 def create_app(state: CommissionState, token: str | None = None, controller=None):
     """The Flask application over ``state``; ``token`` (if any) is required on every request;
     ``controller``: a :class:`calib.commission.controller.ControllerReadings` (or None)."""
@@ -226,6 +229,7 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
     from calib.commission.page import PAGE_HTML
 
     app = Flask("sortcal-commission")
+    app.config["MAX_CONTENT_LENGTH"] = MAX_ENTRY_BYTES    # larger: 413, never read
 
     @app.before_request
     def _auth():
@@ -256,9 +260,10 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
 
     def _entry(kind):
         from calib.commission.design import GeometryError
-        obs = request.get_json(silent=True)
-        try:
-            state.add(kind, obs)
+        from calib.session import parse_json_bytes
+        try:                         # JSON only (a cross-site form cannot send it); nesting
+            obs = parse_json_bytes(request.get_data(), "the entry") if request.is_json else None
+            state.add(kind, obs)     # too deep was a RecursionError: a 500
         except InputError as exc:
             return jsonify({"error": str(exc)}), 400
         except GeometryError as exc:     # the entry would leave a fit without a workspace,
