@@ -379,3 +379,18 @@ def test_the_page_refuses_an_entry_too_deep_or_too_large(empty_session, tmp_path
     r = client.post("/api/touch", data=body, content_type="application/json")
     assert r.status_code == status and words in r.get_data(as_text=True)
     assert path.read_bytes() == empty_session.read_bytes()
+
+
+def test_the_loopback_page_refuses_another_sites_name(empty_session, tmp_path):
+    """Before: without a token the page answered (and stored entries) for any Host: a site
+    whose name re-resolves to 127.0.0.1 (DNS rebinding) could write touches into the session
+    from the operator's browser."""
+    pytest.importorskip("flask")
+    from calib.commission.server import CommissionState, create_app
+    path = tmp_path / "s.json"
+    path.write_bytes(empty_session.read_bytes())
+    client = create_app(CommissionState(path)).test_client()
+    for host in ("127.0.0.1:8080", "localhost:8080", "[::1]:8080"):
+        assert client.get("/api/state", headers={"Host": host}).status_code == 200
+    r = client.post("/api/touch", json={"target": "T1"}, headers={"Host": "evil.example:8080"})
+    assert r.status_code == 403 and path.read_bytes() == empty_session.read_bytes()

@@ -48,6 +48,13 @@ TOKEN_ENV = "SORTCAL_TOKEN"
 LOOPBACK_NAMES = ("localhost",)
 
 
+def _host_name(host_header: str) -> str:
+    """The name of an HTTP Host header without its port (``[::1]:8080`` → ``::1``)."""
+    if host_header.startswith("["):
+        return host_header[1:].split("]", 1)[0]
+    return host_header.rsplit(":", 1)[0] if host_header.count(":") == 1 else host_header
+
+
 def is_loopback(host: str) -> bool:
     if host in LOOPBACK_NAMES:
         return True
@@ -233,7 +240,10 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
 
     @app.before_request
     def _auth():
-        if token is None:
+        if token is None:             # on loopback: a page another site's name points here
+            if not is_loopback(_host_name(request.host)):   # (DNS rebinding) writes nothing
+                return jsonify({"error": "open the page as http://127.0.0.1:PORT/ (or give "
+                                         "the server a --token)"}), 403
             return None
         given = request.headers.get("X-Sortcal-Token") or request.args.get("token") or ""
         if not hmac.compare_digest(given.encode(), token.encode()):
