@@ -228,7 +228,17 @@ def run_line(args) -> int:
         if http is not None:
             http.close()
     print(json.dumps(summary), flush=True)
-    return never_reached(summary, args.controller) or no_readings(summary, args.encoder)
+    return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
+            or log_lost(proc.log))
+
+
+def log_lost(log) -> int:
+    """Exit 3 when the ``--log`` the run was asked to keep stopped part way (a full disk)."""
+    if log.failed is None:
+        return 0
+    print(f"sortcal run: {log.path}: the log is incomplete ({log.failed}) (exit 3)",
+          file=sys.stderr)
+    return 3
 
 
 def check_run_options(args, scheme: str) -> None:

@@ -19,9 +19,11 @@ sent has an outcome or has expired, writes its log and returns the summary.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
+import sys
 import threading
 import time
 
@@ -53,19 +55,36 @@ def first_target_id(now_s: float | None = None) -> int:
 
 
 class JsonLog:
-    """JSON-lines event log (one object per line, flushed); a no-op without a path."""
+    """JSON-lines event log (one object per line, flushed); a no-op without a path. A write
+    that fails (the disk full) stops the log, not the sorter: ``failed`` says why."""
 
     def __init__(self, path=None):
+        self.path, self.failed = path, None
         self.fh = open(path, "a", encoding="utf-8") if path else None
 
     def write(self, event: str, **fields):
         if self.fh is not None:
-            self.fh.write(json.dumps({"event": event, "wall": round(time.time(), 4), **fields}) + "\n")
-            self.fh.flush()
+            try:
+                self.fh.write(json.dumps({"event": event, "wall": round(time.time(), 4),
+                                          **fields}) + "\n")
+                self.fh.flush()
+            except OSError as exc:
+                self._stop(exc)
+
+    def _stop(self, exc: OSError):
+        self.failed = exc.strerror or str(exc)
+        print(f"sortcal run: {self.path}: cannot write the log ({self.failed}): it stops here, "
+              "the sorter goes on", file=sys.stderr, flush=True)
+        with contextlib.suppress(OSError):
+            self.fh.close()
+        self.fh = None
 
     def close(self):
         if self.fh is not None:
-            self.fh.close()
+            try:
+                self.fh.close()
+            except OSError as exc:
+                self._stop(exc)
             self.fh = None
 
 

@@ -394,3 +394,30 @@ def test_the_loopback_page_refuses_another_sites_name(empty_session, tmp_path):
         assert client.get("/api/state", headers={"Host": host}).status_code == 200
     r = client.post("/api/touch", json={"target": "T1"}, headers={"Host": "evil.example:8080"})
     assert r.status_code == 403 and path.read_bytes() == empty_session.read_bytes()
+
+
+# --- run --log on a disk that fills up ------------------------------------------------------------
+
+def test_a_run_log_that_cannot_be_written_stops_the_log_not_the_sorter(tmp_path, capsys):
+    """Before: OSError (ENOSPC) from the log's flush ended `sortcal run` with a traceback in
+    the middle of the line; now the log stops, the run goes on, and its exit status is 3."""
+    import errno
+
+    from runtime.cli import log_lost
+    from runtime.run import JsonLog
+
+    class FullDisk:
+        def write(self, *_):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        flush = close = write
+    log = JsonLog(tmp_path / "run.jsonl")
+    log.write("start")
+    log.fh.close()
+    log.fh = FullDisk()
+    log.write("target", id=1)             # no exception
+    log.write("target", id=2)
+    log.close()
+    assert log.failed == "No space left on device" and log_lost(log) == 3
+    err = capsys.readouterr().err
+    assert err.count("cannot write the log") == 1 and "log is incomplete" in err
+    assert (tmp_path / "run.jsonl").read_text().count("\n") == 1
