@@ -215,7 +215,13 @@ def run_line(args) -> int:
     http = None
     if args.status_http:
         from runtime.status_http import StatusServer
-        http = StatusServer(args.status_http, proc.status, token=args.status_token)
+        try:
+            http = StatusServer(args.status_http, proc.status, token=args.status_token)
+        except OSError as exc:
+            link.close()
+            raise InputError(f"cannot listen on {args.status_http}: {exc.strerror or exc} "
+                             "(another program on the port? port 0 lets the system choose)",
+                             field="--status-http") from None
         print(f"status on {http.url}", file=sys.stderr, flush=True)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: proc.stop.set())

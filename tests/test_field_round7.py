@@ -421,3 +421,30 @@ def test_a_run_log_that_cannot_be_written_stops_the_log_not_the_sorter(tmp_path,
     err = capsys.readouterr().err
     assert err.count("cannot write the log") == 1 and "log is incomplete" in err
     assert (tmp_path / "run.jsonl").read_text().count("\n") == 1
+
+
+# --- a port another program holds ------------------------------------------------------------------
+
+@pytest.fixture
+def busy_port():
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield s.getsockname()[1]
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["commission", "serve", "{empty}", "--port", "{port}"], "--port"),
+    (["controller-sim", "--listen", "tcp://127.0.0.1:{port}", "--cell", "{cal}"], "--listen"),
+    (["run", "--calibration", "{cal}", "--source", "{stream}", "--controller",
+      "tcp://127.0.0.1:9", "--status-http", "127.0.0.1:{port}"], "--status-http")])
+def test_a_port_in_use_is_exit_2_naming_the_option(empty_session, line, busy_port, capsys, argv,
+                                                   field):
+    """Before: controller-sim and run --status-http ended with an OSError traceback, serve
+    with werkzeug's own words and exit 1."""
+    args = [a.format(empty=empty_session, port=busy_port, cal=line / "calibration.json",
+                     stream=line / "stream.csv") for a in argv]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert f"field '{field}': cannot listen" in err and "Traceback" not in err, err

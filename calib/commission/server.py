@@ -345,8 +345,17 @@ def make_server(state: CommissionState, host: str, port: int, token: str | None,
     if not is_loopback(host) and not token:
         raise InputError(f"listening on {host} (not loopback) needs a token: --token or "
                          f"{TOKEN_ENV}", field="--host")
-    return _make(host, port, create_app(state, token, controller), threaded=True,
-                 request_handler=_request_handler(sys.stderr.isatty()))
+    import contextlib
+    import io
+    app = create_app(state, token, controller)
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):    # werkzeug's own words, then exit 1
+            return _make(host, port, app, threaded=True,
+                         request_handler=_request_handler(sys.stderr.isatty()))
+    except (OSError, SystemExit) as exc:
+        why = getattr(exc, "strerror", None) or "address in use or not available"
+        raise InputError(f"cannot listen on {host}:{port}: {why} (another program on the port? "
+                         "--port 0 lets the system choose)", field="--port") from None
 
 _ANSI_STYLE = re.compile(r"\x1b\[[0-9;]*m")
 _ANSI_STYLE = re.compile("\x1b\\[[0-9;]*m")

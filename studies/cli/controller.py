@@ -87,8 +87,18 @@ def run(args) -> int:
         t_s, raw = check_belt_csv(args.belt, int(cell.encoder_bits), bool(cell.encoder_signed))
         belt = np.array(t_s, float), np.array(raw, np.int64)
     controller = Controller(cell, faults, tolerance_mm=args.tolerance_mm, belt=belt)
-    summary = serve(controller, args.listen, pki_dir=args.pki,
-                    on_listening=lambda url: print(f"listening on {url}", flush=True))
+    listening = []
+
+    def on_listening(url):
+        listening.append(url)
+        print(f"listening on {url}", flush=True)
+    try:
+        summary = serve(controller, args.listen, pki_dir=args.pki, on_listening=on_listening)
+    except OSError as exc:
+        if listening:
+            raise
+        raise InputError(f"cannot listen there: {exc.strerror or exc} (another program on the "
+                         "port? port 0 lets the system choose)", field="--listen") from None
     if args.picks:
         from studies.controller_sim import write_picks
         write_picks(args.picks, controller.picks)
