@@ -259,6 +259,9 @@ def check_run_options(args, scheme: str) -> None:
     _check_push_period(args)
     if args.status_http:
         check_port(args.status_http, "--status-http")
+    elif args.status_token:
+        raise InputError("only with --status-http HOST:PORT (there is no endpoint to protect)",
+                         field="--status-token")
     if args.pki and scheme != "opc.tcp":
         raise InputError("certificates are for an opc.tcp:// controller; a tcp:// link has none",
                          field="--pki")

@@ -448,3 +448,27 @@ def test_a_port_in_use_is_exit_2_naming_the_option(empty_session, line, busy_por
     assert main(args) == 2
     err = capsys.readouterr().err
     assert f"field '{field}': cannot listen" in err and "Traceback" not in err, err
+
+
+# --- options another option makes meaningless ------------------------------------------------------
+
+@pytest.mark.parametrize("argv, field", [
+    (["detect", "{img}", "--no-classify", "--classifier", "{img}"], "--classifier"),
+    (["intrinsics", "{img}", "--board", "chessboard", "--squares", "10", "7", "--square-mm", "25",
+      "--marker-mm", "20", "-o", "{t}/c.json"], "--marker-mm"),
+    (["intrinsics", "{img}", "--board", "chessboard", "--squares", "10", "7", "--square-mm", "25",
+      "--dictionary", "DICT_4X4_50", "-o", "{t}/c.json"], "--dictionary"),
+    (["intrinsics", "{img}", "--board", "charuco", "--squares", "5", "7", "--square-mm", "40",
+      "--marker-mm", "20", "--dot-mm", "5", "-o", "{t}/c.json"], "--dot-mm"),
+    (["run", "--calibration", "{cal}", "--source", "{stream}", "--controller",
+      "tcp://127.0.0.1:9", "--status-token", "abc"], "--status-token")])
+def test_an_option_the_others_make_meaningless_is_refused(line, tmp_path, capsys, argv, field):
+    """Before: ignored, exit 0 (or the run went on): `--no-classify --classifier M.json`
+    classified nothing, `--dictionary` on a chessboard, `--status-token` without an endpoint."""
+    from pathlib import Path
+    img = Path(__file__).parent / "data" / "chessboard" / "left01.jpg"
+    args = [a.format(img=img, t=tmp_path, cal=line / "calibration.json",
+                     stream=line / "stream.csv") for a in argv]
+    assert main(args) == 2
+    assert f"field '{field}'" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

@@ -77,6 +77,9 @@ def _settings(args):
 def _classifier(args):
     from perception.classify import default_classifier, load_classifier
     if args.no_classify:
+        if args.classifier:
+            raise InputError("with --no-classify nothing is classified: give one or the other",
+                             field="--classifier")
         return None
     if args.classifier:
         try:

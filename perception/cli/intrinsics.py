@@ -32,7 +32,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--square-mm", type=float, required=True, metavar="S",
                    help="square side or circle spacing, mm")
     p.add_argument("--marker-mm", type=float, metavar="M", help="ChArUco marker side, mm")
-    p.add_argument("--dictionary", default="DICT_6X6_250", help="ChArUco dictionary name")
+    p.add_argument("--dictionary", help=f"ChArUco dictionary name (default {DEFAULT_DICTIONARY})")
     p.add_argument("--legacy-pattern", action="store_true",
                    help="ChArUco board from OpenCV < 4.6 or calib.io with an even number of rows")
     p.add_argument("--dot-mm", type=float, metavar="D",
@@ -45,14 +45,24 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+DEFAULT_DICTIONARY = "DICT_6X6_250"
+BOARD_OPTIONS = {"marker_mm": ("charuco",), "dictionary": ("charuco",),
+                 "legacy_pattern": ("charuco",), "dot_mm": ("circles", "acircles")}
+
+
 def _board(args):
     import cv2
     from perception.boards import Board
-    if args.board == "charuco" and not hasattr(cv2.aruco, str(args.dictionary)):
-        raise InputError(f"unknown ArUco dictionary {args.dictionary!r}", field="--dictionary")
+    for name, kinds in BOARD_OPTIONS.items():
+        if getattr(args, name) not in (None, False) and args.board not in kinds:
+            raise InputError(f"only for a {' or '.join(kinds)} board (this one is a "
+                             f"{args.board}: it would be ignored)", field="--" + name.replace("_", "-"))
+    dictionary = args.dictionary or DEFAULT_DICTIONARY
+    if args.board == "charuco" and not hasattr(cv2.aruco, str(dictionary)):
+        raise InputError(f"unknown ArUco dictionary {dictionary!r}", field="--dictionary")
     try:
         return Board(args.board, tuple(args.squares), args.square_mm, args.marker_mm,
-                     args.dictionary, args.legacy_pattern)
+                     dictionary, args.legacy_pattern)
     except ValueError as exc:
         raise InputError(str(exc), field="--board") from None
 
