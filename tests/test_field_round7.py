@@ -472,3 +472,43 @@ def test_an_option_the_others_make_meaningless_is_refused(line, tmp_path, capsys
     assert main(args) == 2
     assert f"field '{field}'" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+# --- study montecarlo / crb: the scheduler, the workers, failed cells ---------------------------
+
+@pytest.mark.parametrize("argv, field", [
+    (["study", "montecarlo", "-o", "{t}/r.csv", "--scheduler", "nonsense"], "--scheduler"),
+    (["study", "montecarlo", "-o", "{t}/r.csv", "--scheduler", "tcp://127.0.0.1:9",
+      "--workers", "3"], "--workers"),
+    (["study", "crb", "-o", "{t}/c.json", "--scheduler", "tcp://127.0.0.1:9", "--workers", "0"],
+     "--workers")])
+def test_study_scheduler_and_workers_are_checked(tmp_path, capsys, argv, field):
+    """Before: a scheduler address that is none was a ValueError traceback (an unreachable one
+    an OSError after 30 s), and --workers beside --scheduler was ignored."""
+    assert main([a.format(t=tmp_path) for a in argv]) == 2
+    assert f"field '{field}'" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_study_unreachable_scheduler_is_exit_2(tmp_path, capsys, monkeypatch):
+    distributed = pytest.importorskip("distributed")
+
+    def unreachable(address, *_, **__):
+        raise OSError(f"Timed out trying to connect to {address} after 30 s")
+    monkeypatch.setattr(distributed, "Client", unreachable)
+    assert main(["study", "montecarlo", "-o", str(tmp_path / "r.csv"), "--scheduler",
+                 "tcp://127.0.0.1:9", "--no-progress"]) == 2
+    assert "field '--scheduler': no dask scheduler there: Timed out" in capsys.readouterr().err
+
+
+def test_study_with_failed_cells_is_exit_3(tmp_path, capsys, monkeypatch):
+    """Before: exit 1 (the status of a closed pipe) for a results file missing cells."""
+    import studies.montecarlo.runner as runner
+    import studies.montecarlo.store as store
+    summary = {"cells_run": 1, "cells_skipped": 0, "rows_written": 0, "seconds": 1.0,
+               "workers": 1, "task_errors": ["yaw3 seed 0: LinAlgError"]}
+    monkeypatch.setattr(runner, "run_study", lambda *a, **k: summary)
+    monkeypatch.setattr(store, "read_results", lambda path: None)
+    assert main(["study", "montecarlo", "-o", str(tmp_path / "r.csv"), "--conditions", "yaw3",
+                 "--no-progress"]) == 3
+    assert "results are incomplete" in capsys.readouterr().err

@@ -126,8 +126,8 @@ def _add_montecarlo_parsers(sub) -> None:
     p.add_argument("--seed-start", type=int, default=0, metavar="S", help="first seed (0)")
     p.add_argument("--methods", default="all", metavar="M,...",
                    help=f"comma-separated, or 'all' ({','.join(ALL_METHODS)})")
-    p.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="LocalCluster worker processes (2); ignored with --scheduler")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster worker processes (2); not with --scheduler")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="an existing dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers "
                         "need sortcal installed and OPENBLAS_NUM_THREADS=1)")
@@ -156,8 +156,8 @@ def _add_montecarlo_parsers(sub) -> None:
     p.add_argument("--draws", type=int, default=60, metavar="N", help="noise draws (60)")
     p.add_argument("--cell-seed", type=int, default=0, metavar="S", help="seed of the truth (0)")
     p.add_argument("--condition", default="default", help="condition of the cell (default)")
-    p.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="LocalCluster workers; 0 runs in this process")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster workers (2); 0 runs in this process; not with --scheduler")
     p.add_argument("--scheduler", metavar="ADDRESS")
     p.add_argument("--no-progress", action="store_true")
 
@@ -172,9 +172,7 @@ def run_montecarlo(args) -> int:
     quiet_dask_logs()
     conditions = parse_conditions(args.conditions)
     methods = parse_methods(args.methods)
-    if not args.scheduler and args.workers < 1:
-        from calib.errors import InputError
-        raise InputError("--workers must be >= 1", field="--workers")
+    _check_workers(args, lowest=1)
     summary = run_study(args.output, conditions, _seed_range(args), methods,
                         workers=args.workers, scheduler=args.scheduler,
                         progress=not args.no_progress, with_crb=not args.no_crb)
@@ -188,7 +186,23 @@ def run_montecarlo(args) -> int:
     df = read_results(args.output)
     if "default" in conditions:
         print(format_headline(headline_table(df, "default", methods)))
-    return 1 if summary["task_errors"] else 0
+    if summary["task_errors"]:
+        print(f"sortcal study montecarlo: {len(summary['task_errors'])} cell(s) failed: the results "
+              "are incomplete (rerun the same command to retry them; exit 3)", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _check_workers(args, lowest: int) -> None:
+    """``--workers`` (default 2) only without ``--scheduler`` (the cluster has its own)."""
+    from calib.errors import InputError
+    if args.scheduler and args.workers is not None:
+        raise InputError("the scheduler's cluster has its own workers: give one or the other",
+                         field="--workers")
+    if args.workers is None:
+        args.workers = 2
+    if not args.scheduler and args.workers < lowest:
+        raise InputError(f"--workers must be >= {lowest}", field="--workers")
 
 
 def run_figures(args) -> int:
@@ -253,6 +267,7 @@ def run_crb(args) -> int:
     if len(cond) != 1:
         from calib.errors import InputError
         raise InputError("give one condition", field="--condition")
+    _check_workers(args, lowest=0)
     cfg = cell_config(cond[0], args.cell_seed)
     client = cluster = None
     if args.scheduler or args.workers > 0:

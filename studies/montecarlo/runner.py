@@ -38,8 +38,11 @@ def start_client(workers: int = 2, scheduler: str | None = None):
     one thread each and single-threaded BLAS. Returns (client, cluster or None)."""
     from distributed import Client, LocalCluster
     if scheduler:
-        client = Client(scheduler)
-        return client, None
+        try:
+            return Client(scheduler), None
+        except (OSError, ValueError) as exc:     # unreachable (after 30 s), or not an address
+            from calib.errors import InputError
+            raise InputError(f"no dask scheduler there: {exc}", field="--scheduler") from None
     with _workers_ignore_ctrl_c():
         cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
                                env=dict(WORKER_ENV), dashboard_address=None,
