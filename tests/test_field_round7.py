@@ -512,3 +512,16 @@ def test_study_with_failed_cells_is_exit_3(tmp_path, capsys, monkeypatch):
     assert main(["study", "montecarlo", "-o", str(tmp_path / "r.csv"), "--conditions", "yaw3",
                  "--no-progress"]) == 3
     assert "results are incomplete" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [
+    ["predict", "{d}/cal.json", "{d}/sightings.csv", "-o", "-"],
+    ["calibrate", "{d}/session.json", "-o", "-", "--method", "paper", "--quiet"],
+    ["simulate", "-o", "-", "--targets", "6"]])
+def test_dash_as_an_output_is_refused_not_a_file_named_dash(cell, tmp_path, capsys, monkeypatch,
+                                                            argv):
+    """Before: `-o -` (standard output, by Unix habit) wrote a file named '-' (exit 0)."""
+    monkeypatch.chdir(tmp_path)
+    assert main([a.format(d=cell) for a in argv]) == 2
+    assert "field '-o': '-' (standard output) is not an output here" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

@@ -60,9 +60,13 @@ def check_outputs(parser: argparse.ArgumentParser, args) -> None:
 
     for action in _chosen_actions(parser, args):
         value = getattr(args, action.dest, None)
-        if action.dest not in OUTPUT_OPTIONS or not isinstance(value, str) or value in ("", "-"):
+        if action.dest not in OUTPUT_OPTIONS or not isinstance(value, str) or value == "":
             continue
         option = action.option_strings[0] if action.option_strings else action.dest
+        if value == "-":                     # was a file named '-' in the current folder
+            raise InputError("'-' (standard output) is not an output here: give a file name"
+                             + (" (or leave the option out to print)" if not action.required
+                                and action.dest == "output" else ""), source=value, field=option)
         check_writable_parent(value, option)
         if action.metavar != "DIR" and Path(value).is_dir():
             raise InputError("is a directory, expected a file name", source=value, field=option)
