@@ -1,6 +1,7 @@
 """A demanding new user, round 7: the leftovers of round 6 and what a sweep of every README
 command found, each checked to fail on the code before its fix."""
 
+import json
 import os
 
 import pytest
@@ -113,7 +114,7 @@ def test_commission_refuses_a_gauge_block_beyond_the_arms_reach(empty_session, c
                    *command[1:]])
     out, err = capsys.readouterr()
     assert status == 2 and "field '--heights'" in err and "arms reach" in err, err
-    assert out == ""
+    assert out == "" or json.loads(out)["field"] == "--heights"      # --json: the error object
 
 
 def test_commission_serve_logs_plain_access_lines_to_a_file(empty_session, tmp_path):
