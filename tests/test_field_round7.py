@@ -526,3 +526,22 @@ def test_dash_as_an_output_is_refused_not_a_file_named_dash(cell, tmp_path, caps
     assert main([a.format(d=cell) for a in argv]) == 2
     assert "field '-o': '-' (standard output) is not an output here" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("draws", ["0", "1", "-5"])
+def test_study_crb_refuses_too_few_draws(tmp_path, capsys, draws):
+    """Before: `--draws 0` was a RuntimeError traceback ('no noise draw could be calibrated')."""
+    assert main(["study", "crb", "-o", str(tmp_path / "c.json"), "--draws", draws,
+                 "--workers", "0", "--no-progress"]) == 2
+    assert "field '--draws'" in capsys.readouterr().err and list(tmp_path.iterdir()) == []
+
+
+def test_study_crb_without_a_fitted_draw_is_exit_3(tmp_path, capsys, monkeypatch):
+    import studies.crb as crb
+
+    def none_fitted(*_, **__):
+        raise RuntimeError("no noise draw could be calibrated")
+    monkeypatch.setattr(crb, "run_crb_study", none_fitted)
+    assert main(["study", "crb", "-o", str(tmp_path / "c.json"), "--draws", "2", "--workers", "0",
+                 "--no-progress"]) == 3
+    assert "nothing written (exit 3)" in capsys.readouterr().err and list(tmp_path.iterdir()) == []

@@ -254,6 +254,9 @@ def check_crb_file(path: str) -> None:
     where.integer(config.get("seed"), "config.seed")
 
 
+MAX_CRB_DRAWS = 100_000
+
+
 def run_crb(args) -> int:
     single_threaded_blas()
     import json
@@ -268,6 +271,9 @@ def run_crb(args) -> int:
         from calib.errors import InputError
         raise InputError("give one condition", field="--condition")
     _check_workers(args, lowest=0)
+    if not 2 <= args.draws <= MAX_CRB_DRAWS:    # 0 was a RuntimeError traceback; the
+        from calib.errors import InputError     # ratio's interval needs two
+        raise InputError(f"must be 2–{MAX_CRB_DRAWS}, got {args.draws}", field="--draws")
     cfg = cell_config(cond[0], args.cell_seed)
     client = cluster = None
     if args.scheduler or args.workers > 0:
@@ -275,6 +281,9 @@ def run_crb(args) -> int:
         client, cluster = start_client(args.workers, args.scheduler)
     try:
         result = run_crb_study(cfg, args.draws, client=client, progress=not args.no_progress)
+    except RuntimeError as exc:                 # no draw could be fitted: no bound to compare
+        print(f"sortcal study crb: {exc}: nothing written (exit 3)", file=sys.stderr)
+        return 3
     finally:
         if client is not None:
             client.close()
