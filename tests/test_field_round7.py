@@ -545,3 +545,31 @@ def test_study_crb_without_a_fitted_draw_is_exit_3(tmp_path, capsys, monkeypatch
     assert main(["study", "crb", "-o", str(tmp_path / "c.json"), "--draws", "2", "--workers", "0",
                  "--no-progress"]) == 3
     assert "nothing written (exit 3)" in capsys.readouterr().err and list(tmp_path.iterdir()) == []
+
+
+def test_the_page_keeps_what_is_on_disk_when_the_write_fails(tmp_path, monkeypatch):
+    """Before: the entry stayed in the page's session when the file could not be written (a
+    full disk): the page counted a touch the session on disk did not have."""
+    pytest.importorskip("flask")
+    import errno
+
+    from calib.commission.server import CommissionState, create_app
+    from studies.cell import make_cell
+    doc = make_cell(seed=3, n_targets=8, n_touches=14).session
+    touch = {k: v for k, v in doc["observations"].pop().items() if k != "type"}
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    state = CommissionState(path)
+    client = create_app(state).test_client()
+    touches = len(state.session.touches)
+
+    def full(_fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(os, "fsync", full)
+    r = client.post("/api/touch", json=touch)
+    assert r.status_code == 400 and "No space left on device" in r.json["error"], r.json
+    assert len(state.session.touches) == touches and len(state.doc["observations"]) == \
+        len(doc["observations"])
+    monkeypatch.undo()
+    assert client.post("/api/touch", json=touch).status_code == 200
+    assert len(json.loads(path.read_text())["observations"]) == len(doc["observations"]) + 1

@@ -118,14 +118,14 @@ class CommissionState:
             if kind == "sight" and target not in steps and self.advice.place is not None \
                     and target not in self.session.target_ids:
                 steps[target] = self.advice.document()
-            old = self.doc
+            old = (self.doc, self.session, self.advice)
             self.doc = new
             try:
                 self.refresh()
-            except Exception:
-                self.doc = old            # the advice failed: keep what was on disk
+                write_json_atomic(self.path, self.doc)
+            except BaseException:         # the advice or the write failed (a full disk: the
+                self.doc, self.session, self.advice = old   # page showed it as stored)
                 raise
-            write_json_atomic(self.path, self.doc)
             log.info("stored a %s of target %s (%d observations)", kind, target,
                      len(self.doc["observations"]))
 
