@@ -267,6 +267,9 @@ def check_run_options(args, scheme: str) -> None:
                          field="--pki")
     if args.pki:
         check_pki(args.pki, CLIENT_PKI)
+    if not args.source.startswith("camera:") and not os.path.exists(args.source):
+        raise InputError("no such file or directory (a STREAM.csv, an image directory, a "
+                         "video, or camera:N)", source=args.source, field="--source")
     video = args.source.startswith("camera:") or (os.path.isfile(args.source)
                                                   and not args.source.lower().endswith(".csv"))
     if video or os.path.isdir(args.source):

@@ -573,3 +573,12 @@ def test_the_page_keeps_what_is_on_disk_when_the_write_fails(tmp_path, monkeypat
     monkeypatch.undo()
     assert client.post("/api/touch", json=touch).status_code == 200
     assert len(json.loads(path.read_text())["observations"]) == len(doc["observations"]) + 1
+
+
+def test_run_names_a_missing_source_not_another_option(line, capsys):
+    """Before: `--source nothere.mp4 --encoder-csv belt.csv` said --encoder-csv was only for a
+    video (the missing file was taken for a STREAM.csv)."""
+    assert main(["run", "--calibration", str(line / "calibration.json"), "--source",
+                 "nothere.mp4", "--controller", "tcp://127.0.0.1:9", "--encoder-csv",
+                 str(line / "belt.csv")]) == 2
+    assert "nothere.mp4, field '--source': no such file" in capsys.readouterr().err
