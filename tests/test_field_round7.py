@@ -582,3 +582,15 @@ def test_run_names_a_missing_source_not_another_option(line, capsys):
                  "nothere.mp4", "--controller", "tcp://127.0.0.1:9", "--encoder-csv",
                  str(line / "belt.csv")]) == 2
     assert "nothere.mp4, field '--source': no such file" in capsys.readouterr().err
+
+
+def test_commission_repeats_a_flagged_cameras_warnings(empty_session, tmp_path, capsys):
+    """Before: `check` and `calibrate` repeated them, `commission next` advised in silence."""
+    doc = json.loads(empty_session.read_text())
+    doc["camera"].update(trusted=False, warnings=["too few views: 4 < 8"])
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    assert main(["commission", "next", str(path), "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["format"] == "sortcal-advice/1"
+    assert "flagged by sortcal intrinsics" in err and "too few views: 4 < 8" in err

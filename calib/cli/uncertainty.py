@@ -60,6 +60,8 @@ def run_uncertainty(args) -> int:
         raise InputError(f"MIN must be below MAX, got {args.belt_y[0]:g} {args.belt_y[1]:g}",
                          field="--belt-y")
     session = load_session(args.session)
+    from calib.cli.calibrate import warn_flagged_camera
+    warn_flagged_camera(session)       # the bound rests on the lens too (never silent)
     cal = load_calibration(args.calibration)
     if cal.camera_to_belt is None:
         raise InputError("the calibration has no camera_to_belt: grasp errors need sightings",

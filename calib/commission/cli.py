@@ -132,6 +132,8 @@ def run_next(args) -> int:
     heights = check_options(args)
     session = load_session(args.session)
     check_heights_reachable(heights, session)
+    from calib.cli.calibrate import warn_flagged_camera
+    warn_flagged_camera(session)
     try:
         advice = advise(session, args.tolerance, heights, sightings=args.sightings)
     except GeometryError as exc:

@@ -79,7 +79,10 @@ class CommissionState:
         self.lock = threading.Lock()
         doc, _ = _read_json(self.path)
         from calib.commission.cli import check_heights_reachable
-        check_heights_reachable(self.heights_mm, self._check(doc))
+        session = self._check(doc)
+        check_heights_reachable(self.heights_mm, session)
+        from calib.cli.calibrate import warn_flagged_camera
+        warn_flagged_camera(session)
         check_notes(doc.get("commission"), str(self.path))
         self.doc = doc
         self.refresh()
