@@ -97,10 +97,16 @@ def _sweep(ax, df, series, xlabel, title, methods, log=True, ticklabels=None):
 def _save(fig, out: Path, name: str, **layout) -> Path:
     """tight layout, PNG at :data:`DPI`, figure closed; the path written."""
     import matplotlib.pyplot as plt
+    import os
     fig.tight_layout(**layout)
     path = out / name
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
+    tmp = out / f".{name}.{os.getpid()}.tmp.png"      # a reader never sees half a PNG
+    try:
+        fig.savefig(tmp, dpi=DPI)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+        plt.close(fig)
     return path
 
 

@@ -594,3 +594,24 @@ def test_commission_repeats_a_flagged_cameras_warnings(empty_session, tmp_path, 
     out, err = capsys.readouterr()
     assert json.loads(out)["format"] == "sortcal-advice/1"
     assert "flagged by sortcal intrinsics" in err and "too few views: 4 < 8" in err
+
+
+def test_study_figures_writes_each_png_whole(tmp_path, monkeypatch):
+    """Before: savefig wrote the PNG in place: Ctrl-C (or a full disk) left half a figure
+    under its final name, replacing the previous one."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    from studies.figures import _save
+    (tmp_path / "a.png").write_bytes(b"previous figure")
+    fig = plt.figure()
+
+    def cut(self, path, **_):
+        Path(path).write_bytes(b"\x89PNG half")
+        raise KeyboardInterrupt
+    from pathlib import Path
+    monkeypatch.setattr(type(fig), "savefig", cut)
+    with pytest.raises(KeyboardInterrupt):
+        _save(fig, tmp_path, "a.png")
+    assert (tmp_path / "a.png").read_bytes() == b"previous figure"
+    assert [p.name for p in tmp_path.iterdir()] == ["a.png"]
