@@ -225,7 +225,8 @@ def test_a_disk_that_fills_up_while_writing_is_exit_2_and_leaves_nothing(cell, t
     (["calibrate", "{d}/session.json", "-o", "{d}/session.json", "--method", "paper"], "-o",
      "SESSION"),
     (["predict", "{d}/cal.json", "{d}/sightings.csv", "-o", "{d}/./cal.json"], "-o",
-     "CALIBRATION")])
+     "CALIBRATION"),
+    (["calibrate", "{d}", "-o", "{d}/session.json", "--method", "paper"], "-o", "SESSION")])
 def test_an_output_that_is_an_input_or_another_output_is_refused(cell, capsys, argv, field,
                                                                  other):
     """Before: `predict CAL IN.csv -o IN.csv` replaced the sightings by the predictions and

@@ -84,7 +84,13 @@ def _file_values(args, dests) -> list:
         for v in value if isinstance(value, list) else [value]:
             if isinstance(v, str) and v not in ("", "-") and os.path.isfile(v):
                 out.append((dest, v))
+            elif isinstance(v, str) and os.path.isdir(v):      # a CSV session, an image folder
+                out += [(dest, os.path.join(v, n)) for n in FOLDER_INPUTS
+                        if os.path.isfile(os.path.join(v, n))]
     return out
+
+
+FOLDER_INPUTS = ("session.json", "touches.csv", "sightings.csv", "frames.csv")
 
 
 def _check_outputs_apart(parser: argparse.ArgumentParser, args) -> None:
