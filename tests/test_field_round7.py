@@ -616,3 +616,13 @@ def test_study_figures_writes_each_png_whole(tmp_path, monkeypatch):
         _save(fig, tmp_path, "a.png")
     assert (tmp_path / "a.png").read_bytes() == b"previous figure"
     assert [p.name for p in tmp_path.iterdir()] == ["a.png"]
+
+
+@pytest.mark.parametrize("option, field", [(["--seeds", "1000000000"], "--seeds"),
+                                           (["--seed-start", "-5"], "--seed-start")])
+def test_study_montecarlo_seeds_no_study_can_run(tmp_path, capsys, option, field):
+    """Before: 10**9 seeds built a task list until memory ran out; a negative first seed
+    failed in every worker (numpy seeds are ≥ 0)."""
+    assert main(["study", "montecarlo", "-o", str(tmp_path / "r.csv"), "--workers", "1",
+                 "--no-progress", *option]) == 2
+    assert f"field '{field}'" in capsys.readouterr().err and list(tmp_path.iterdir()) == []

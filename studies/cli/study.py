@@ -96,10 +96,19 @@ def run_score(args) -> int:
     return 0
 
 
+MAX_SEEDS = 100_000       # per condition: 10**9 built a task list until memory ran out
+
+
 def _seed_range(args):
+    from calib.errors import InputError
     if args.seeds < 1:
-        from calib.errors import InputError
         raise InputError("--seeds must be >= 1", field="--seeds")
+    if args.seeds > MAX_SEEDS:
+        raise InputError(f"at most {MAX_SEEDS} seeds per condition, got {args.seeds}",
+                         field="--seeds")
+    if not 0 <= args.seed_start <= 2**32 - 1 - args.seeds:    # numpy's seeds: 0 … 2**32 − 1
+        raise InputError(f"seeds must lie in 0 … 2**32 − 1, got {args.seed_start}…",
+                         field="--seed-start")
     return range(args.seed_start, args.seed_start + args.seeds)
 
 
