@@ -626,3 +626,14 @@ def test_study_montecarlo_seeds_no_study_can_run(tmp_path, capsys, option, field
     assert main(["study", "montecarlo", "-o", str(tmp_path / "r.csv"), "--workers", "1",
                  "--no-progress", *option]) == 2
     assert f"field '{field}'" in capsys.readouterr().err and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("option", [["--folds", "0"], ["--folds", "1"], ["--augment-jpeg", "0"],
+                                    ["--min-region-px", "0"], ["--ood-quantile", "2"]])
+def test_train_classifier_options_are_named_before_the_images_are_read(tmp_path, capsys, option):
+    """Before: --folds 0 failed after every image was read (the error blamed the images
+    folder); the other settings' messages named no field."""
+    assert main(["train-classifier", "--images", str(tmp_path / "none"), "--masks",
+                 str(tmp_path / "none"), "--classes", str(tmp_path / "c.json"), "-o",
+                 str(tmp_path / "m.json"), *option]) == 2
+    assert f"field '{option[0]}'" in capsys.readouterr().err

@@ -69,12 +69,14 @@ def run(args) -> int:
     from perception.classify import GaussianClassifier
     from perception.training import cross_validate, load_labelled, read_classes
     if not 0.5 < args.ood_quantile < 1:
-        raise InputError(f"--ood-quantile must be in (0.5, 1), got {args.ood_quantile}")
+        raise InputError(f"must be in (0.5, 1), got {args.ood_quantile}", field="--ood-quantile")
     if args.min_region_px < 1:
-        raise InputError(f"--min-region-px must be ≥ 1, got {args.min_region_px}")
+        raise InputError(f"must be ≥ 1, got {args.min_region_px}", field="--min-region-px")
     bad_q = [q for q in args.augment_jpeg if not 1 <= q <= 100]
     if bad_q:
-        raise InputError(f"--augment-jpeg must be in 1–100, got {bad_q[0]}")
+        raise InputError(f"must be in 1–100, got {bad_q[0]}", field="--augment-jpeg")
+    if args.folds < 2:                  # before the images are read (it failed after them)
+        raise InputError(f"a k-fold report needs k ≥ 2, got {args.folds}", field="--folds")
     classes = read_classes(args.classes)
     data = load_labelled(args.images, args.masks, classes, min_region_px=args.min_region_px,
                          progress=not args.json, features=args.features,
