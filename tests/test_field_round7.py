@@ -637,3 +637,15 @@ def test_train_classifier_options_are_named_before_the_images_are_read(tmp_path,
                  str(tmp_path / "none"), "--classes", str(tmp_path / "c.json"), "-o",
                  str(tmp_path / "m.json"), *option]) == 2
     assert f"field '{option[0]}'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option", [["--contrast", "0"], ["--min-area", "0"],
+                                    ["--belt-level", "300"]])
+def test_detect_settings_errors_name_the_option(tmp_path, capsys, option):
+    """Before: the message carried the option's name in its text only (no field)."""
+    import cv2
+    import numpy as np
+    image = tmp_path / "g.png"
+    cv2.imwrite(str(image), np.full((64, 64), 100, np.uint8))
+    assert main(["detect", str(image), *option]) == 2
+    assert f"field '{option[0]}'" in capsys.readouterr().err

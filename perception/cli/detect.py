@@ -61,15 +61,15 @@ def _settings(args):
     s = DetectorSettings()
     if args.contrast is not None:
         if not 0 < args.contrast < 1:
-            raise InputError(f"--contrast must be in (0, 1), got {args.contrast}")
+            raise InputError(f"must be in (0, 1), got {args.contrast}", field="--contrast")
         s.contrast = args.contrast
     if args.min_area is not None:
         if not 1 <= args.min_area < float("inf"):
-            raise InputError(f"--min-area must be ≥ 1 px², got {args.min_area}")
+            raise InputError(f"must be ≥ 1 px², got {args.min_area}", field="--min-area")
         s.min_area_px = args.min_area
     if args.belt_level is not None:
         if not 0 <= args.belt_level <= 255:
-            raise InputError(f"--belt-level must be in [0, 255], got {args.belt_level}")
+            raise InputError(f"must be in [0, 255], got {args.belt_level}", field="--belt-level")
         s.belt_level = args.belt_level
     return s
 

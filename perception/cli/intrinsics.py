@@ -163,7 +163,7 @@ def run(args) -> int:
     board = _board(args)
     images = [(path, read_board_image(path)) for path in args.images]
     if args.dot_mm is not None and not 0 < args.dot_mm < args.square_mm * 2:
-        raise InputError(f"--dot-mm must be > 0 and smaller than the spacing, got {args.dot_mm}",
+        raise InputError(f"must be > 0 and smaller than the spacing, got {args.dot_mm}",
                          field="--dot-mm")
     found = detect_views(board, images, args.dot_mm)
     views = drop_repeated_views(found)
