@@ -46,6 +46,8 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     path = Path(path)
     if is_device(path):
         return _write_device(path, text)
+    if path.is_symlink():                    # the file it points to, not the link replaced
+        path = Path(os.path.realpath(path))
     if not path.parent.exists() and path.parent.parent.is_dir():
         path.parent.mkdir(exist_ok=True)     # a command's own -o DIR, never its parents
     check_writable_parent(path)

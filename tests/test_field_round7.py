@@ -649,3 +649,15 @@ def test_detect_settings_errors_name_the_option(tmp_path, capsys, option):
     cv2.imwrite(str(image), np.full((64, 64), 100, np.uint8))
     assert main(["detect", str(image), *option]) == 2
     assert f"field '{option[0]}'" in capsys.readouterr().err
+
+
+def test_an_output_that_is_a_symlink_writes_the_file_it_points_to(cell, tmp_path):
+    """Before: the atomic rename replaced the link itself by a regular file (`latest.csv` →
+    `run-12.csv`: the link was gone, run-12.csv kept the old predictions)."""
+    real = tmp_path / "run-12.csv"
+    real.write_text("old\n")
+    link = tmp_path / "latest.csv"
+    link.symlink_to(real.name)
+    assert main(["predict", str(cell / "cal.json"), str(cell / "sightings.csv"), "-o",
+                 str(link)]) == 0
+    assert link.is_symlink() and real.read_text().startswith("id,x,y,z")
