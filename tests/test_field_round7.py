@@ -661,3 +661,22 @@ def test_an_output_that_is_a_symlink_writes_the_file_it_points_to(cell, tmp_path
     assert main(["predict", str(cell / "cal.json"), str(cell / "sightings.csv"), "-o",
                  str(link)]) == 0
     assert link.is_symlink() and real.read_text().startswith("id,x,y,z")
+
+
+def test_study_score_without_a_command_is_exit_3_and_json_stays_json(tmp_path, capsys):
+    """Before: predictions without any command printed `{"mean_mm": NaN, …}` (not JSON) and
+    'mean nan mm', exit 0."""
+    import csv
+    assert main(["simulate", "-o", str(tmp_path / "c"), "--targets", "6", "--validation",
+                 "5"]) == 0
+    truth = tmp_path / "c" / "truth.json"
+    ids = [v["id"] for v in json.loads(truth.read_text())["validation"]]
+    path = tmp_path / "p.csv"
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["id", "cmd_x", "cmd_y", "cmd_z", "u95_mm"])
+        w.writerows([[i, "", "", "", ""] for i in ids])
+    capsys.readouterr()
+    assert main(["study", "score", str(truth), str(path), "--json"]) == 3
+    out, err = capsys.readouterr()
+    assert json.loads(out)["mean_mm"] is None and "nothing to score (exit 3)" in err

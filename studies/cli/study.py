@@ -84,15 +84,22 @@ def _add_score_parser(study_sub) -> None:
 def run_score(args) -> int:
     import json
 
+    import math
+
     from studies.score import score
     s = score(args.truth, args.predictions)
+    s = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in s.items()}
     if args.json:
-        print(json.dumps(s))
-        return 0
-    cov = "" if s["u95_coverage"] is None else f", u95 covers {100 * s['u95_coverage']:.1f} %"
-    print(f"held-out physical command error over {s['n']} targets ({s['n_missing']} without a "
-          f"command): mean {s['mean_mm']:.3f} mm, p95 {s['p95_mm']:.3f} mm, "
-          f"max {s['max_mm']:.3f} mm{cov}")
+        print(json.dumps(s))                # no NaN: not JSON (null when nothing was scored)
+    elif s["n"]:
+        cov = "" if s["u95_coverage"] is None else f", u95 covers {100 * s['u95_coverage']:.1f} %"
+        print(f"held-out physical command error over {s['n']} targets ({s['n_missing']} without "
+              f"a command): mean {s['mean_mm']:.3f} mm, p95 {s['p95_mm']:.3f} mm, "
+              f"max {s['max_mm']:.3f} mm{cov}")
+    if not s["n"]:
+        print(f"sortcal study score: {args.predictions}: no target with a command "
+              f"({s['n_missing']} without): nothing to score (exit 3)", file=sys.stderr)
+        return 3
     return 0
 
 
