@@ -368,7 +368,7 @@ def test_sigterm_during_mcmc_waits_for_the_chunk():
 
 @pytest.mark.parametrize("body, status, words", [
     ("[" * 100000 + "]" * 100000, 400, "nested too deeply"),
-    ('{"target": "' + "a" * (2 << 20) + '"}', 413, "Too Large")])
+    ('{"target": "' + "a" * (2 << 20) + '"}', 413, "Too Large")], ids=["deep", "large"])
 def test_the_page_refuses_an_entry_too_deep_or_too_large(empty_session, tmp_path, body, status,
                                                          words):
     """Before: a deeply nested entry was a RecursionError (500, a traceback in the log) and
