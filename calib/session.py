@@ -680,9 +680,19 @@ def _header(doc, source) -> _Builder:
     return _Builder(source, nominal, bits, signed, camera)
 
 
+MAX_INPUT_BYTES = 1 << 30      # 1 GiB: an hour's stream is ~100 MB; /dev/zero never ends
+
+
 def read_bytes(path: Path) -> bytes:
+    """The bytes of an input file (a FIFO such as ``<(…)`` too), at most
+    :data:`MAX_INPUT_BYTES` (``/dev/zero`` was read until memory ran out)."""
     try:
-        return path.read_bytes()
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_INPUT_BYTES + 1)
+        if len(data) > MAX_INPUT_BYTES:
+            raise InputError(f"larger than {MAX_INPUT_BYTES >> 30} GiB: not a file sortcal "
+                             "reads (a device such as /dev/zero?)", source=str(path))
+        return data
     except IsADirectoryError:
         raise InputError("is a directory, expected a file", source=str(path)) from None
     except OSError as exc:

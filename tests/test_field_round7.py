@@ -680,3 +680,12 @@ def test_study_score_without_a_command_is_exit_3_and_json_stays_json(tmp_path, c
     assert main(["study", "score", str(truth), str(path), "--json"]) == 3
     out, err = capsys.readouterr()
     assert json.loads(out)["mean_mm"] is None and "nothing to score (exit 3)" in err
+
+
+def test_an_endless_input_is_refused_not_read_until_memory_runs_out(monkeypatch, capsys):
+    """Before: `sortcal check /dev/zero` read until memory ran out (a FIFO such as <(…) is
+    still read)."""
+    import calib.session
+    monkeypatch.setattr(calib.session, "MAX_INPUT_BYTES", 1 << 16)
+    assert main(["check", "/dev/zero"]) == 2
+    assert "/dev/zero: larger than" in capsys.readouterr().err
