@@ -99,12 +99,13 @@ SETTING_RANGES = {"delta_mm": (1e-3, 1000.0), "r_max_mm": (1.0, 5000.0),
 
 
 def run_replay(args) -> int:
-    from calib.calfile import load_calibration
+    from calib.calfile import load_calibration, warn_flagged_calibration
     from calib.errors import InputError, check_option_ranges
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
     from runtime.tracker_config import GATE_MAX_MM
 
     cal = load_calibration(args.calibration)
+    warn_flagged_calibration(cal, args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
         raise InputError("the calibration has no camera_to_belt/camera: it cannot use pixel "
                          "detections", source=args.calibration, field="camera_to_belt")
@@ -169,7 +170,7 @@ def add_run_parser(subparsers) -> None:
 def run_line(args) -> int:
     import signal
 
-    from calib.calfile import load_calibration
+    from calib.calfile import load_calibration, warn_flagged_calibration
     from calib.errors import InputError
     from runtime import link as linkmod
     from runtime.run import LineProcess
@@ -186,6 +187,7 @@ def run_line(args) -> int:
         raise InputError("must be > 0", field="--fps")
     check_run_options(args, scheme)
     cal = load_calibration(args.calibration)
+    warn_flagged_calibration(cal, args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
         raise InputError("the calibration has no camera_to_belt/camera", source=args.calibration,
                          field="camera_to_belt")
@@ -213,7 +215,13 @@ def run_line(args) -> int:
     http = None
     if args.status_http:
         from runtime.status_http import StatusServer
-        http = StatusServer(args.status_http, proc.status, token=args.status_token)
+        try:
+            http = StatusServer(args.status_http, proc.status, token=args.status_token)
+        except OSError as exc:
+            link.close()
+            raise InputError(f"cannot listen on {args.status_http}: {exc.strerror or exc} "
+                             "(another program on the port? port 0 lets the system choose)",
+                             field="--status-http") from None
         print(f"status on {http.url}", file=sys.stderr, flush=True)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: proc.stop.set())
@@ -226,7 +234,17 @@ def run_line(args) -> int:
         if http is not None:
             http.close()
     print(json.dumps(summary), flush=True)
-    return never_reached(summary, args.controller) or no_readings(summary, args.encoder)
+    return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
+            or log_lost(proc.log))
+
+
+def log_lost(log) -> int:
+    """Exit 3 when the ``--log`` the run was asked to keep stopped part way (a full disk)."""
+    if log.failed is None:
+        return 0
+    print(f"sortcal run: {log.path}: the log is incomplete ({log.failed}) (exit 3)",
+          file=sys.stderr)
+    return 3
 
 
 def check_run_options(args, scheme: str) -> None:
@@ -241,11 +259,17 @@ def check_run_options(args, scheme: str) -> None:
     _check_push_period(args)
     if args.status_http:
         check_port(args.status_http, "--status-http")
+    elif args.status_token:
+        raise InputError("only with --status-http HOST:PORT (there is no endpoint to protect)",
+                         field="--status-token")
     if args.pki and scheme != "opc.tcp":
         raise InputError("certificates are for an opc.tcp:// controller; a tcp:// link has none",
                          field="--pki")
     if args.pki:
         check_pki(args.pki, CLIENT_PKI)
+    if not args.source.startswith("camera:") and not os.path.exists(args.source):
+        raise InputError("no such file or directory (a STREAM.csv, an image directory, a "
+                         "video, or camera:N)", source=args.source, field="--source")
     video = args.source.startswith("camera:") or (os.path.isfile(args.source)
                                                   and not args.source.lower().endswith(".csv"))
     if video or os.path.isdir(args.source):

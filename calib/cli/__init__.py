@@ -60,15 +60,64 @@ def check_outputs(parser: argparse.ArgumentParser, args) -> None:
 
     for action in _chosen_actions(parser, args):
         value = getattr(args, action.dest, None)
-        if action.dest not in OUTPUT_OPTIONS or not isinstance(value, str) or value in ("", "-"):
+        if action.dest not in OUTPUT_OPTIONS or not isinstance(value, str) or value == "":
             continue
         option = action.option_strings[0] if action.option_strings else action.dest
+        if value == "-":                     # was a file named '-' in the current folder
+            raise InputError("'-' (standard output) is not an output here: give a file name"
+                             + (" (or leave the option out to print)" if not action.required
+                                and action.dest == "output" else ""), source=value, field=option)
         check_writable_parent(value, option)
         if action.metavar != "DIR" and Path(value).is_dir():
             raise InputError("is a directory, expected a file name", source=value, field=option)
         if action.metavar == "DIR" and Path(value).exists() and not Path(value).is_dir():
             raise InputError("exists and is not a directory (a folder of output files goes "
                              "here)", source=value, field=option)
+    _check_outputs_apart(parser, args)
+
+
+def _file_values(args, dests) -> list:
+    """(dest, path) of the string (or list of strings) values of ``dests`` that name files."""
+    out = []
+    for dest in dests:
+        value = getattr(args, dest, None)
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, str) and v not in ("", "-") and os.path.isfile(v):
+                out.append((dest, v))
+            elif isinstance(v, str) and os.path.isdir(v):      # a CSV session, an image folder
+                out += [(dest, os.path.join(v, n)) for n in FOLDER_INPUTS
+                        if os.path.isfile(os.path.join(v, n))]
+    return out
+
+
+FOLDER_INPUTS = ("session.json", "touches.csv", "sightings.csv", "frames.csv")
+
+
+def _check_outputs_apart(parser: argparse.ArgumentParser, args) -> None:
+    """An output file is neither an input of the command nor another of its outputs (`predict
+    CAL IN.csv -o IN.csv` replaced the sightings by the predictions, exit 0)."""
+    from calib.atomic import is_device
+    actions = {a.dest: a for a in _chosen_actions(parser, args) if a.dest != "help"}
+    inputs = _file_values(args, [d for d in actions if d not in OUTPUT_OPTIONS])
+    written = {}
+    for dest in (d for d in actions if d in OUTPUT_OPTIONS):
+        value = getattr(args, dest, None)
+        if not isinstance(value, str) or value in ("", "-") or is_device(value):
+            continue                              # /dev/null twice is fine
+        same = [o for o, path in inputs if os.path.isfile(value) and os.path.samefile(value, path)]
+        same += [o for o, path in written.items() if os.path.realpath(value) == path]
+        if same:
+            raise InputError(f"is also {_shown(actions[same[0]])} of this command: writing it "
+                             "would replace it (choose another file name)", source=value,
+                             field=_shown(actions[dest]))
+        written[dest] = os.path.realpath(value)
+
+
+def _shown(action) -> str:
+    """How the user names an argument: its option (``-o``) or its metavar (``SESSION``)."""
+    if action.option_strings:
+        return action.option_strings[0]
+    return action.metavar if isinstance(action.metavar, str) else action.dest.upper()
 
 
 def _quiet_broken_pipe() -> int:
@@ -82,7 +131,7 @@ def _quiet_broken_pipe() -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="sortcal",
         description="Calibrate and run vision-guided conveyor-tracking Delta robots.")
     from calib import __version__
@@ -101,12 +150,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _StoreOnce(argparse._StoreAction):
+    """A single-valued option given twice is a usage error: `-o a.json -o b.json` or
+    `--method paper … --method joint` took the last one silently."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        given = namespace.__dict__.setdefault("_options_given", set())
+        if self.dest in given:
+            parser.error(f"argument {'/'.join(self.option_strings)}: given twice (which one "
+                         "did you mean?)")
+        given.add(self.dest)
+        super().__call__(parser, namespace, values, option_string)
+
+
 def _strict_number_options(parser: argparse.ArgumentParser) -> None:
     """Every ``type=float`` / ``type=int`` option of every subcommand reads its value by the
     number grammar of text fields (docs/spec.md §3): ``--port 80_80`` or ``--seed ١٢`` are
-    typos, not 8080 and 12."""
+    typos, not 8080 and 12; a single-valued option may be given once (:class:`_StoreOnce`)."""
     from calib.number_text import option_float, option_int
     for action in parser._actions:
+        if type(action) is argparse._StoreAction and action.option_strings:
+            action.__class__ = _StoreOnce
         if action.type is float:
             action.type = option_float
         elif action.type is int:
@@ -124,11 +188,57 @@ EXTRA_OF_MODULE = {"casadi": "calib", "pinocchio": "calib", "emcee": "calib", "m
 
 
 EXIT_INTERRUPTED = 130     # the shell's status for a command ended by SIGINT (128 + 2)
+EXIT_TERMINATED = 143      # … and by SIGTERM (128 + 15)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that the same clean-up runs (no temporary files left)."""
+
+
+def _terminate_like_ctrl_c() -> None:
+    """SIGTERM ends a command as Ctrl-C does (its default killed the process at once, leaving
+    the temporary files and folders of the atomic writes); commands that serve set their own."""
+    import signal
+    import threading
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        def handler(*_):
+            raise Terminated
+        signal.signal(signal.SIGTERM, handler)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, remembering its usage error for the ``--json`` error object."""
+
+    last_error = ""
+
+    def error(self, message):
+        _Parser.last_error = f"{self.prog}: error: {message}"
+        super().error(message)
+
+
+def json_error(status: int, message: str, exc: InputError | None = None, **more) -> None:
+    """With ``--json``, the way a command ends without its result is JSON too (stdout), so that
+    a program reading it never gets an empty or cut document: ``sortcal-error/1`` with the exit
+    status, the message and, for bad input, the file, observation, row and field."""
+    import json
+    doc = {"format": "sortcal-error/1", "exit": status, "error": message}
+    if exc is not None:
+        doc.update({k: v for k, v in (("source", exc.source), ("observation", exc.index),
+                                      ("row", exc.row), ("field", exc.field)) if v is not None})
+    print(json.dumps({**doc, **more}), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:              # a usage error: argparse has said why on stderr
+        if exc.code == 2 and "--json" in (sys.argv[1:] if argv is None else argv):
+            json_error(2, _Parser.last_error)
+        raise
+    wants_json = getattr(args, "json", None) is True
+    _terminate_like_ctrl_c()
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="sortcal: %(levelname)s: %(message)s")
     try:
@@ -138,17 +248,26 @@ def main(argv: list[str] | None = None) -> int:
         return status
     except BrokenPipeError:
         return _quiet_broken_pipe()
-    except KeyboardInterrupt:              # Ctrl-C: outputs are atomic, none is half-written
-        print(f"\nsortcal {args.command}: interrupted: no output file was changed by the "
-              "unfinished step (exit 130)", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:       # Ctrl-C: outputs are atomic, none is half-written
+        status, what = ((EXIT_TERMINATED, "terminated") if isinstance(exc, Terminated)
+                        else (EXIT_INTERRUPTED, "interrupted"))
+        print(f"\nsortcal {args.command}: {what}: no output file was changed by the "
+              f"unfinished step (exit {status})", file=sys.stderr)
+        if wants_json:
+            json_error(status, what)
+        return status
     except InputError as exc:
         print(f"sortcal {args.command}: error: {exc}", file=sys.stderr)
+        if wants_json:
+            json_error(2, exc.reason, exc)
         return 2
     except ModuleNotFoundError as exc:     # a light install without the command's extra
         extra = EXTRA_OF_MODULE.get((exc.name or "").split(".")[0])
         if extra is None:
             raise
-        print(f"sortcal {args.command}: error: needs the '{extra}' extra (module {exc.name} is "
-              f"missing): pip install 'sortcal[{extra}]'", file=sys.stderr)
+        message = (f"needs the '{extra}' extra (module {exc.name} is missing): pip install "
+                   f"'sortcal[{extra}]'")
+        print(f"sortcal {args.command}: error: {message}", file=sys.stderr)
+        if wants_json:
+            json_error(2, message)
         return 2

@@ -33,6 +33,7 @@ import ipaddress
 import json
 import logging
 import os
+import re
 import signal
 import sys
 import threading
@@ -45,6 +46,13 @@ log = logging.getLogger(__name__)
 
 TOKEN_ENV = "SORTCAL_TOKEN"
 LOOPBACK_NAMES = ("localhost",)
+
+
+def _host_name(host_header: str) -> str:
+    """The name of an HTTP Host header without its port (``[::1]:8080`` → ``::1``)."""
+    if host_header.startswith("["):
+        return host_header[1:].split("]", 1)[0]
+    return host_header.rsplit(":", 1)[0] if host_header.count(":") == 1 else host_header
 
 
 def is_loopback(host: str) -> bool:
@@ -70,7 +78,11 @@ class CommissionState:
         self.sightings = int(sightings)
         self.lock = threading.Lock()
         doc, _ = _read_json(self.path)
-        self._check(doc)
+        from calib.commission.cli import check_heights_reachable
+        session = self._check(doc)
+        check_heights_reachable(self.heights_mm, session)
+        from calib.cli.calibrate import warn_flagged_camera
+        warn_flagged_camera(session)
         check_notes(doc.get("commission"), str(self.path))
         self.doc = doc
         self.refresh()
@@ -109,14 +121,14 @@ class CommissionState:
             if kind == "sight" and target not in steps and self.advice.place is not None \
                     and target not in self.session.target_ids:
                 steps[target] = self.advice.document()
-            old = self.doc
+            old = (self.doc, self.session, self.advice)
             self.doc = new
             try:
                 self.refresh()
-            except Exception:
-                self.doc = old            # the advice failed: keep what was on disk
+                write_json_atomic(self.path, self.doc)
+            except BaseException:         # the advice or the write failed (a full disk: the
+                self.doc, self.session, self.advice = old   # page showed it as stored)
                 raise
-            write_json_atomic(self.path, self.doc)
             log.info("stored a %s of target %s (%d observations)", kind, target,
                      len(self.doc["observations"]))
 
@@ -216,6 +228,9 @@ def _count(v) -> bool:
     return type(v) is int and v >= 0
 
 
+MAX_ENTRY_BYTES = 1 << 20     # an observation is a few hundred bytes
+
+
 def create_app(state: CommissionState, token: str | None = None, controller=None):
     """The Flask application over ``state``; ``token`` (if any) is required on every request;
     ``controller``: a :class:`calib.commission.controller.ControllerReadings` (or None)."""
@@ -224,10 +239,14 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
     from calib.commission.page import PAGE_HTML
 
     app = Flask("sortcal-commission")
+    app.config["MAX_CONTENT_LENGTH"] = MAX_ENTRY_BYTES    # larger: 413, never read
 
     @app.before_request
     def _auth():
-        if token is None:
+        if token is None:             # on loopback: a page another site's name points here
+            if not is_loopback(_host_name(request.host)):   # (DNS rebinding) writes nothing
+                return jsonify({"error": "open the page as http://127.0.0.1:PORT/ (or give "
+                                         "the server a --token)"}), 403
             return None
         given = request.headers.get("X-Sortcal-Token") or request.args.get("token") or ""
         if not hmac.compare_digest(given.encode(), token.encode()):
@@ -254,9 +273,10 @@ def create_app(state: CommissionState, token: str | None = None, controller=None
 
     def _entry(kind):
         from calib.commission.design import GeometryError
-        obs = request.get_json(silent=True)
-        try:
-            state.add(kind, obs)
+        from calib.session import parse_json_bytes
+        try:                         # JSON only (a cross-site form cannot send it); nesting
+            obs = parse_json_bytes(request.get_data(), "the entry") if request.is_json else None
+            state.add(kind, obs)     # too deep was a RecursionError: a 500
         except InputError as exc:
             return jsonify({"error": str(exc)}), 400
         except GeometryError as exc:     # the entry would leave a fit without a workspace,
@@ -328,7 +348,32 @@ def make_server(state: CommissionState, host: str, port: int, token: str | None,
     if not is_loopback(host) and not token:
         raise InputError(f"listening on {host} (not loopback) needs a token: --token or "
                          f"{TOKEN_ENV}", field="--host")
-    return _make(host, port, create_app(state, token, controller), threaded=True)
+    import contextlib
+    import io
+    app = create_app(state, token, controller)
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):    # werkzeug's own words, then exit 1
+            return _make(host, port, app, threaded=True,
+                         request_handler=_request_handler(sys.stderr.isatty()))
+    except (OSError, SystemExit) as exc:
+        why = getattr(exc, "strerror", None) or "address in use or not available"
+        raise InputError(f"cannot listen on {host}:{port}: {why} (another program on the port? "
+                         "--port 0 lets the system choose)", field="--port") from None
+
+_ANSI_STYLE = re.compile(r"\x1b\[[0-9;]*m")
+_ANSI_STYLE = re.compile("\x1b\\[[0-9;]*m")
+
+
+def _request_handler(terminal: bool):
+    """werkzeug's request handler; off a terminal (a log file, a pipe) its access lines
+    without the colour codes werkzeug adds by status (they were escape sequences in the log)."""
+    from werkzeug.serving import WSGIRequestHandler
+
+    class PlainLog(WSGIRequestHandler):
+        def log(self, type, message, *args):
+            plain = tuple(_ANSI_STYLE.sub("", a) if isinstance(a, str) else a for a in args)
+            super().log(type, message, *(args if terminal else plain))
+    return PlainLog
 
 
 def _interrupt(*_):

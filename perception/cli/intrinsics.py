@@ -32,7 +32,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--square-mm", type=float, required=True, metavar="S",
                    help="square side or circle spacing, mm")
     p.add_argument("--marker-mm", type=float, metavar="M", help="ChArUco marker side, mm")
-    p.add_argument("--dictionary", default="DICT_6X6_250", help="ChArUco dictionary name")
+    p.add_argument("--dictionary", help=f"ChArUco dictionary name (default {DEFAULT_DICTIONARY})")
     p.add_argument("--legacy-pattern", action="store_true",
                    help="ChArUco board from OpenCV < 4.6 or calib.io with an even number of rows")
     p.add_argument("--dot-mm", type=float, metavar="D",
@@ -45,14 +45,24 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+DEFAULT_DICTIONARY = "DICT_6X6_250"
+BOARD_OPTIONS = {"marker_mm": ("charuco",), "dictionary": ("charuco",),
+                 "legacy_pattern": ("charuco",), "dot_mm": ("circles", "acircles")}
+
+
 def _board(args):
     import cv2
     from perception.boards import Board
-    if args.board == "charuco" and not hasattr(cv2.aruco, str(args.dictionary)):
-        raise InputError(f"unknown ArUco dictionary {args.dictionary!r}", field="--dictionary")
+    for name, kinds in BOARD_OPTIONS.items():
+        if getattr(args, name) not in (None, False) and args.board not in kinds:
+            raise InputError(f"only for a {' or '.join(kinds)} board (this one is a "
+                             f"{args.board}: it would be ignored)", field="--" + name.replace("_", "-"))
+    dictionary = args.dictionary or DEFAULT_DICTIONARY
+    if args.board == "charuco" and not hasattr(cv2.aruco, str(dictionary)):
+        raise InputError(f"unknown ArUco dictionary {dictionary!r}", field="--dictionary")
     try:
         return Board(args.board, tuple(args.squares), args.square_mm, args.marker_mm,
-                     args.dictionary, args.legacy_pattern)
+                     dictionary, args.legacy_pattern)
     except ValueError as exc:
         raise InputError(str(exc), field="--board") from None
 
@@ -153,7 +163,7 @@ def run(args) -> int:
     board = _board(args)
     images = [(path, read_board_image(path)) for path in args.images]
     if args.dot_mm is not None and not 0 < args.dot_mm < args.square_mm * 2:
-        raise InputError(f"--dot-mm must be > 0 and smaller than the spacing, got {args.dot_mm}",
+        raise InputError(f"must be > 0 and smaller than the spacing, got {args.dot_mm}",
                          field="--dot-mm")
     found = detect_views(board, images, args.dot_mm)
     views = drop_repeated_views(found)
@@ -170,15 +180,21 @@ def run(args) -> int:
     except CalibrationFailed as exc:
         log.error("intrinsics: %s", exc)
         print(f"sortcal intrinsics: not converged: {exc}", file=sys.stderr)
+        if args.json:
+            from calib.cli import json_error
+            json_error(3, f"not converged: {exc}")
         return 3
     block = report.camera_block()
     block["trusted"] = not block["warnings"]     # what exit 3 says, in the file (spec §13)
     out = Path(args.output)
     plot = out.with_suffix(".coverage.png")
     block["coverage_plot"] = plot.name
-    tmp = plot.with_name(plot.name + ".tmp.png")
-    coverage_plot(report, tmp)      # before the camera file: a failure here leaves no CAMERA.json
-    os.replace(tmp, plot)
+    tmp = plot.with_name(f".{plot.name}.{os.getpid()}.tmp.png")
+    try:
+        coverage_plot(report, tmp)  # before the camera file: a failure here leaves no CAMERA.json
+        os.replace(tmp, plot)
+    finally:
+        tmp.unlink(missing_ok=True)     # Ctrl-C or a full disk: no half-written plot left
     write_json_atomic(out, {"camera": block})
     print(json.dumps(block) if args.json else summary(block), flush=True)
     if block["warnings"]:

@@ -84,22 +84,38 @@ def _add_score_parser(study_sub) -> None:
 def run_score(args) -> int:
     import json
 
+    import math
+
     from studies.score import score
     s = score(args.truth, args.predictions)
+    s = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in s.items()}
     if args.json:
-        print(json.dumps(s))
-        return 0
-    cov = "" if s["u95_coverage"] is None else f", u95 covers {100 * s['u95_coverage']:.1f} %"
-    print(f"held-out physical command error over {s['n']} targets ({s['n_missing']} without a "
-          f"command): mean {s['mean_mm']:.3f} mm, p95 {s['p95_mm']:.3f} mm, "
-          f"max {s['max_mm']:.3f} mm{cov}")
+        print(json.dumps(s))                # no NaN: not JSON (null when nothing was scored)
+    elif s["n"]:
+        cov = "" if s["u95_coverage"] is None else f", u95 covers {100 * s['u95_coverage']:.1f} %"
+        print(f"held-out physical command error over {s['n']} targets ({s['n_missing']} without "
+              f"a command): mean {s['mean_mm']:.3f} mm, p95 {s['p95_mm']:.3f} mm, "
+              f"max {s['max_mm']:.3f} mm{cov}")
+    if not s["n"]:
+        print(f"sortcal study score: {args.predictions}: no target with a command "
+              f"({s['n_missing']} without): nothing to score (exit 3)", file=sys.stderr)
+        return 3
     return 0
 
 
+MAX_SEEDS = 100_000       # per condition: 10**9 built a task list until memory ran out
+
+
 def _seed_range(args):
+    from calib.errors import InputError
     if args.seeds < 1:
-        from calib.errors import InputError
         raise InputError("--seeds must be >= 1", field="--seeds")
+    if args.seeds > MAX_SEEDS:
+        raise InputError(f"at most {MAX_SEEDS} seeds per condition, got {args.seeds}",
+                         field="--seeds")
+    if not 0 <= args.seed_start <= 2**32 - 1 - args.seeds:    # numpy's seeds: 0 … 2**32 − 1
+        raise InputError(f"seeds must lie in 0 … 2**32 − 1, got {args.seed_start}…",
+                         field="--seed-start")
     return range(args.seed_start, args.seed_start + args.seeds)
 
 
@@ -126,8 +142,8 @@ def _add_montecarlo_parsers(sub) -> None:
     p.add_argument("--seed-start", type=int, default=0, metavar="S", help="first seed (0)")
     p.add_argument("--methods", default="all", metavar="M,...",
                    help=f"comma-separated, or 'all' ({','.join(ALL_METHODS)})")
-    p.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="LocalCluster worker processes (2); ignored with --scheduler")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster worker processes (2); not with --scheduler")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="an existing dask scheduler, e.g. tcp://10.0.0.5:8786 (its workers "
                         "need sortcal installed and OPENBLAS_NUM_THREADS=1)")
@@ -156,8 +172,8 @@ def _add_montecarlo_parsers(sub) -> None:
     p.add_argument("--draws", type=int, default=60, metavar="N", help="noise draws (60)")
     p.add_argument("--cell-seed", type=int, default=0, metavar="S", help="seed of the truth (0)")
     p.add_argument("--condition", default="default", help="condition of the cell (default)")
-    p.add_argument("--workers", type=int, default=2, metavar="N",
-                   help="LocalCluster workers; 0 runs in this process")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster workers (2); 0 runs in this process; not with --scheduler")
     p.add_argument("--scheduler", metavar="ADDRESS")
     p.add_argument("--no-progress", action="store_true")
 
@@ -172,9 +188,7 @@ def run_montecarlo(args) -> int:
     quiet_dask_logs()
     conditions = parse_conditions(args.conditions)
     methods = parse_methods(args.methods)
-    if not args.scheduler and args.workers < 1:
-        from calib.errors import InputError
-        raise InputError("--workers must be >= 1", field="--workers")
+    _check_workers(args, lowest=1)
     summary = run_study(args.output, conditions, _seed_range(args), methods,
                         workers=args.workers, scheduler=args.scheduler,
                         progress=not args.no_progress, with_crb=not args.no_crb)
@@ -188,7 +202,23 @@ def run_montecarlo(args) -> int:
     df = read_results(args.output)
     if "default" in conditions:
         print(format_headline(headline_table(df, "default", methods)))
-    return 1 if summary["task_errors"] else 0
+    if summary["task_errors"]:
+        print(f"sortcal study montecarlo: {len(summary['task_errors'])} cell(s) failed: the results "
+              "are incomplete (rerun the same command to retry them; exit 3)", file=sys.stderr)
+        return 3
+    return 0
+
+
+def _check_workers(args, lowest: int) -> None:
+    """``--workers`` (default 2) only without ``--scheduler`` (the cluster has its own)."""
+    from calib.errors import InputError
+    if args.scheduler and args.workers is not None:
+        raise InputError("the scheduler's cluster has its own workers: give one or the other",
+                         field="--workers")
+    if args.workers is None:
+        args.workers = 2
+    if not args.scheduler and args.workers < lowest:
+        raise InputError(f"--workers must be >= {lowest}", field="--workers")
 
 
 def run_figures(args) -> int:
@@ -240,6 +270,9 @@ def check_crb_file(path: str) -> None:
     where.integer(config.get("seed"), "config.seed")
 
 
+MAX_CRB_DRAWS = 100_000
+
+
 def run_crb(args) -> int:
     single_threaded_blas()
     import json
@@ -253,6 +286,10 @@ def run_crb(args) -> int:
     if len(cond) != 1:
         from calib.errors import InputError
         raise InputError("give one condition", field="--condition")
+    _check_workers(args, lowest=0)
+    if not 2 <= args.draws <= MAX_CRB_DRAWS:    # 0 was a RuntimeError traceback; the
+        from calib.errors import InputError     # ratio's interval needs two
+        raise InputError(f"must be 2–{MAX_CRB_DRAWS}, got {args.draws}", field="--draws")
     cfg = cell_config(cond[0], args.cell_seed)
     client = cluster = None
     if args.scheduler or args.workers > 0:
@@ -260,6 +297,9 @@ def run_crb(args) -> int:
         client, cluster = start_client(args.workers, args.scheduler)
     try:
         result = run_crb_study(cfg, args.draws, client=client, progress=not args.no_progress)
+    except RuntimeError as exc:                 # no draw could be fitted: no bound to compare
+        print(f"sortcal study crb: {exc}: nothing written (exit 3)", file=sys.stderr)
+        return 3
     finally:
         if client is not None:
             client.close()
