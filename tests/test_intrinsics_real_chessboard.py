@@ -27,8 +27,14 @@ BOARD = Board("chessboard", (10, 7), 25.0)
 
 
 def _run(tmp_path, images, *extra):
+    """``sortcal intrinsics`` on ``images`` with :data:`ARGS`; ``extra`` may give other
+    ``--squares`` (an option given twice is a usage error)."""
     out = tmp_path / "camera.json"
-    code = sortcal_main(["intrinsics", *map(str, images), *ARGS, "-o", str(out), *extra])
+    args = list(ARGS)
+    if "--squares" in extra:
+        i = args.index("--squares")
+        del args[i:i + 3]
+    code = sortcal_main(["intrinsics", *map(str, images), *args, "-o", str(out), *extra])
     return code, (json.loads(out.read_text())["camera"] if out.exists() else None)
 
 
