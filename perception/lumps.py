@@ -546,8 +546,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = cv2.bitwise_or(refined, veins(refined))
     refined = fill_holes(refined)
     if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
-        refined = with_single_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c,
-                                            coarse, s)
+        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
     parts = None
     if n > 1:
         parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
@@ -1123,87 +1122,6 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     add = cv2.bitwise_and(_up(keep[y:y + bh, x:x + bw], 2, (2 * bh, 2 * bw)), grown[box])
     refined[box] = cv2.bitwise_or(refined[box], add)      # in place: the caller's own array
     return refined
-
-
-def with_single_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
-                              edge: np.ndarray, grown: np.ndarray, belt: np.ndarray,
-                              lump: np.ndarray, coarse: Coarse, s: DetectorSettings
-                              ) -> np.ndarray:
-    """:func:`with_outline_veins` of a single lump, its bands kept only past its own edge
-    blur (:func:`bands_past_blur`, as for the lumps of a pair): at half resolution 1–2 px of
-    blurred edge, or the belt's own shading next to it, look like a thin band."""
-    import cv2
-    mine = refined.copy()
-    band = with_outline_veins(refined, roi, core, edge, grown, belt, lump, coarse, s)
-    added = cv2.subtract(band, mine)
-    if not cv2.countNonZero(added):
-        return band
-    kept = bands_past_blur_near(added, mine, cv2.bitwise_and(core, mine), grown, roi, belt,
-                                lump, s.scale, coarse.pixel_noise)
-    return cv2.bitwise_or(mine, kept)
-
-
-def bands_past_blur_near(added: np.ndarray, mine: np.ndarray, core: np.ndarray,
-                         free: np.ndarray, roi: np.ndarray, belt: np.ndarray, lump: np.ndarray,
-                         scale: int, noise: float, margin_px: int = 32, z: float = 3.0,
-                         away_px: float = 2.0, half: float = 0.5) -> np.ndarray:
-    """:func:`bands_past_blur` evaluated near the bands only: in the box (on whole cells of
-    ``belt``'s grid) of each group of bands (those within 2 × ``margin_px`` of each other)
-    grown by ``margin_px``. The edge's spread and the vein level v are measured on the outline and
-    interior in those boxes together (the bands of a large lump cover a fifth of its ROI,
-    whose whole costs several ms); each band is kept as there. On the whole ROI where the
-    boxes hold fewer than 20 clean outline pixels along u or v."""
-    import cv2
-    hc, wc = belt.shape                 # grouped on the grid (a sixteenth of the pixels)
-    on_grid = cv2.resize(added, (wc, hc), interpolation=cv2.INTER_AREA)
-    r = max(1, margin_px // scale)
-    groups = cv2.dilate(cv2.compare(on_grid, 0, cv2.CMP_GT), np.ones((2 * r + 1,) * 2, np.uint8))
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(groups, connectivity=8)
-    boxes, samples = [], ([], [], [], [], [])
-    for i in range(1, n):
-        win, cells = _cell_aligned(stats[i, :4], scale, added.shape)
-        group = _up(cv2.compare(lab[cells], i, cv2.CMP_EQ), scale, added[win].shape)
-        band = cv2.bitwise_and(added[win], group)
-        frac, contrast = _fraction_half(roi[win], belt[cells], lump[cells], 2 * scale)
-        level = lump_level_inside(frac, mine[win])
-        clean = cv2.bitwise_and(free[win], cv2.bitwise_not(cv2.dilate(band, np.ones((5, 5),
-                                                                                    np.uint8))))
-        du = cv2.dilate(mine[win], np.ones((1, 3), np.uint8))
-        dv = cv2.dilate(mine[win], np.ones((3, 1), np.uint8))
-        for k, ring, along_u in ((0, cv2.subtract(du, dv), True), (2, cv2.subtract(dv, du), False)):
-            ring = cv2.bitwise_and(ring, clean)
-            if cv2.countNonZero(ring):
-                pred, seen = _spread_samples(frac, level, ring, along_u)
-                samples[k].append(pred)
-                samples[k + 1].append(seen)
-        samples[4].append(frac[(core[win] > 0) & (frac > 0.02) & (frac < 0.5)])
-        boxes.append((win, band, frac, level, contrast))
-    seen_u, seen_v = (np.concatenate(x) if x else np.zeros(0) for x in samples[1:4:2])
-    if seen_u.size < 20 or seen_v.size < 20:
-        return bands_past_blur(added, mine, core, free, roi, belt, lump, scale, noise, z,
-                               away_px, half)
-    su = _spread_of(np.concatenate(samples[0]), seen_u)
-    sv = _spread_of(np.concatenate(samples[2]), seen_v)
-    own = np.concatenate(samples[4])
-    v = float(np.quantile(own, 0.15)) if own.size >= 80 else 0.0
-    out = np.zeros_like(added)
-    for win, band, frac, level, contrast in boxes:
-        box, pred, far = _blurred_near(level, band, su, sv, away_px)
-        kept = _bands_in_excess(band, box, frac[box] - pred, far, noise / contrast,
-                                (z, half * v))
-        out[win] = cv2.bitwise_or(out[win], kept)
-    return out
-
-
-def _cell_aligned(box, scale: int, shape: tuple[int, int]):
-    """A box (x, y, w, h) of grid cells of ``scale`` px, started on an even cell (so that
-    half-resolution pixels tile its cells), as (pixel slices cut to ``shape``, cell
-    slices)."""
-    x, y, w, h = (int(v) for v in box)
-    c0, r0 = x - x % 2, y - y % 2
-    y1, x1 = min(shape[0], (y + h) * scale), min(shape[1], (x + w) * scale)
-    return (np.s_[r0 * scale:y1, c0 * scale:x1],
-            np.s_[r0:-(-y1 // scale), c0:-(-x1 // scale)])
 
 
 def _half(mask: np.ndarray, least: int) -> np.ndarray:
