@@ -26,6 +26,16 @@ def parse_float(text: str) -> float:
     raise ValueError(f"not a number: {text!r}")
 
 
+def finite_float(text: str) -> float | None:
+    """The finite float a text field holds, or None when it is not in the grammar or is
+    nan / inf (for readers that take finite numbers only and say so in their own words)."""
+    try:
+        value = parse_float(text)
+    except ValueError:
+        return None
+    return value if math.isfinite(value) else None
+
+
 def parse_int(text: str) -> int:
     """The integer a text field holds: digits (exactly; OverflowError past
     :data:`MAX_INTEGER_DIGITS`), or a decimal of the grammar

@@ -98,12 +98,9 @@ def _belt_time(text: str, last: float, path: str, row: int) -> float:
 
 
 def _belt_travel(text: str, path: str, row: int) -> float:
-    from calib.number_text import parse_float
-    try:
-        value = parse_float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value):
+    from calib.number_text import finite_float
+    value = finite_float(text)
+    if value is None:
         raise InputError(f"expected a finite number, got {text!r}", source=path, row=row,
                          field="travel_mm")
     return value

@@ -3,7 +3,6 @@ centres), as every other CSV reader: UTF-8 (BOM, quotes, CRLF), each cell parsed
 grammar, a bad cell an :class:`calib.errors.InputError` naming the file, row and column."""
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from calib.errors import InputError
@@ -69,13 +68,10 @@ def _lump_row(cells: dict, expected: int, counter: tuple, out: dict, where: _Cel
 
 
 def _number(text: str, name: str, where: _Cell) -> float:
-    from calib.number_text import parse_float
+    from calib.number_text import finite_float
     from calib.session import short_repr
-    try:
-        value = parse_float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value):
+    value = finite_float(text)
+    if value is None:
         raise where.error(name, f"expected a finite number, got {short_repr(text)}")
     return value
 
