@@ -239,7 +239,8 @@ RATIONAL = Camera([[600.0, 0, 401.0], [0, 600.0, 298.0], [0, 0, 1]],
 
 
 def _central_views(lens: Camera) -> Views:
-    """Nine rendered views of a 9 × 6 board (15 mm) kept near the image centre."""
+    """Nine rendered views of a 9 × 6 board (15 mm) kept near the image centre (one sample per
+    pixel: the rational lens's per-pixel inversion makes 2 × 2 supersampling take ≈ 50 s)."""
     board = Board("chessboard", (10, 7), 15.0)
     rng = np.random.default_rng(1)
     centre = board.points_mm().mean(axis=0)
@@ -248,7 +249,7 @@ def _central_views(lens: Camera) -> Views:
         rvec = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3)])
         R, z = cv2.Rodrigues(rvec)[0], rng.uniform(300, 340)
         tvec = -R @ centre + np.array([(u - 401) / 600 * z, (v - 298) / 600 * z, z])
-        img = render_view(board, lens, rvec, tvec, supersample=2)
+        img = render_view(board, lens, rvec, tvec, supersample=1)
         det = board.detect(np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8))
         pix.append(det.pixels)
         mm.append(det.board_mm)
@@ -275,8 +276,8 @@ def extrapolation_error_px(truth: Camera, fit: Camera, inside_px: float, radius_
 def test_rendered_corners_extrapolated_wrongly_are_refused():
     """A rational lens (k4 0.5) seen only near the image centre (board points within 195 px,
     corners at 500 px): the chosen model is right within the disc (≤ 0.05 px against the truth,
-    measured 0.01) and wrong beyond it (> 0.3 px at 1.5 × the radius, measured 0.53; hundreds of
-    px at 2 ×). The file limits the lens to the disc, the readers refuse the corners, exit 3."""
+    measured 0.011) and wrong beyond it (> 0.3 px at 1.5 × the radius, measured 3.1). Rendered
+    without supersampling (a third of the time; measured 0.010 and 0.53 px with 2 × 2). The file limits the lens to the disc, the readers refuse the corners, exit 3."""
     views = _central_views(RATIONAL)
     rep = calibrate_views(views)
     block = rep.camera_block()
