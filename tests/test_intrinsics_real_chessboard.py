@@ -277,7 +277,8 @@ def test_rendered_corners_extrapolated_wrongly_are_refused():
     """A rational lens (k4 0.5) seen only near the image centre (board points within 195 px,
     corners at 500 px): the chosen model is right within the disc (≤ 0.05 px against the truth,
     measured 0.011) and wrong beyond it (> 0.3 px at 1.5 × the radius, measured 3.1). Rendered
-    without supersampling (a third of the time; measured 0.010 and 0.53 px with 2 × 2). The file limits the lens to the disc, the readers refuse the corners, exit 3."""
+    without supersampling (a third of the time; measured 0.010 and 0.53 px with 2 × 2). The
+    file limits the lens to the disc, the readers refuse the corners, exit 3."""
     views = _central_views(RATIONAL)
     rep = calibrate_views(views)
     block = rep.camera_block()
