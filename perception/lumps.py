@@ -121,14 +121,6 @@ class Lump:
                 "score": None if np.isnan(self.score) else round(float(self.score), 4)}
 
 
-def median_grey(image: np.ndarray) -> float:
-    """Median grey level (float) of a uint8 image, from its histogram."""
-    import cv2
-    hist = cv2.calcHist([image], [0], None, [256], [0, 256]).ravel()
-    cdf = np.cumsum(hist)
-    return float(np.searchsorted(cdf, cdf[-1] / 2.0))
-
-
 @dataclass
 class Coarse:
     """One frame on the segmentation grid: ``small`` reduced grey and ``belt`` its belt grey
@@ -689,13 +681,6 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     :func:`lump_level_inside`) blurred along that axis gives, on the ``ring`` pixels (uint8
     mask: just outside its outline across that axis, on clean outline segments), the median of
     their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
-    return _spread_of(*_spread_samples(frac, level, ring, along_u))
-
-
-def _spread_samples(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Per ``ring`` pixel (:func:`edge_spread`): ``level`` blurred along the axis with each of
-    ``EDGE_SIGMAS_PX`` (N, K) and the measured ``frac`` (N,)."""
     import cv2
     xy = cv2.findNonZero(ring).reshape(-1, 2)
     kernels = _spread_kernels()
@@ -706,13 +691,9 @@ def _spread_samples(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along
     inside = np.clip(across, 0, level.shape[1 if along_u else 0] - 1)
     rows = level[y, inside] if along_u else level[inside, x]
     rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
-    return rows @ kernels, frac[xy[:, 1], xy[:, 0]]
-
-
-def _spread_of(pred: np.ndarray, seen: np.ndarray) -> float:
-    """The σ of ``EDGE_SIGMAS_PX`` whose median prediction is nearest the median seen."""
-    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(np.median(pred, axis=0)
-                                               - float(np.median(seen)))))]
+    pred = np.median(rows @ kernels, axis=0)
+    seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
+    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
 
 
 @functools.lru_cache(maxsize=None)
