@@ -10,8 +10,15 @@ import cv2
 import numpy as np
 import pytest
 
-import perception.lumps as lumps
 from perception.background import BeltBackground, reduce
+from perception.lumps import Lump, detect_lumps
+from perception.lumps import detector as lump_detector
+from perception.lumps import pairs as lump_pairs
+from perception.lumps import veins as lump_veins
+from perception.lumps.coarse import _peaks
+from perception.lumps.masks import _up, _upsample, _upsample_window, close_within
+from perception.lumps.measure import region_features
+from perception.lumps.medians import _mad_of_whole_numbers, _median_of_whole_numbers
 from perception.render import conditions, render_belt_frame, render_empty_belt
 
 
@@ -36,8 +43,8 @@ def _reference_parts(group, coarse, s, image_shape, belt_median):
         inside = cv2.bitwise_and(group.core, part)
         belt = float(coarse.belt[min(coarse.belt.shape[0] - 1, int(v // s.scale)),
                                  min(coarse.belt.shape[1] - 1, int(u // s.scale))])
-        feats = lumps.region_features(group.roi, inside if cv2.countNonZero(inside) >= 16
-                                      else part, belt, belt_median / max(belt, 1.0))
+        feats = region_features(group.roi, inside if cv2.countNonZero(inside) >= 16
+                                else part, belt, belt_median / max(belt, 1.0))
         out.append((u, v, float(rows.size), bbox, border, feats, outline))
     return out
 
@@ -123,8 +130,8 @@ def traced():
     look = conditions("uneven")
     model = BeltBackground.learn(render_empty_belt(950 + i, appearance=look) for i in range(3))
     calls = {"parts": [], "notches": [], "paths": [], "frames": []}
-    real_parts, real_notches = lumps.measure_parts, lumps.neck_notches
-    real_path = lumps.contact_path
+    real_parts, real_notches = lump_detector.measure_parts, lump_pairs.neck_notches
+    real_path = lump_pairs.contact_path
 
     def parts(group, coarse, s, shape, belt_median):
         got = real_parts(group, coarse, s, shape, belt_median)
@@ -141,16 +148,17 @@ def traced():
         calls["paths"].append((got, _reference_path(roi, a, b, belt_grey)))
         return got
 
-    lumps.measure_parts, lumps.neck_notches, lumps.contact_path = parts, notches, path
+    lump_detector.measure_parts, lump_pairs.neck_notches = parts, notches
+    lump_pairs.contact_path = path
     try:
         for seed in (310, 311):
             frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.4)
             model_before = copy.deepcopy(model)
             calls["frames"].append((frame.image, model_before,
-                                    lumps.detect_lumps(frame.image, background=model)))
+                                    detect_lumps(frame.image, background=model)))
     finally:
-        lumps.measure_parts, lumps.neck_notches = real_parts, real_notches
-        lumps.contact_path = real_path
+        lump_detector.measure_parts, lump_pairs.neck_notches = real_parts, real_notches
+        lump_pairs.contact_path = real_path
     return calls
 
 
@@ -181,7 +189,7 @@ def test_upsampling_equals_nearest_resize(scale):
         cells = rng.integers(0, 256, (h, w), dtype=np.uint8)
         for shape in [(h * scale, w * scale), (h * scale - 2, w * scale - 3)]:
             ref = cv2.resize(cells, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
-            np.testing.assert_array_equal(lumps._up(cells, scale, shape),
+            np.testing.assert_array_equal(_up(cells, scale, shape),
                                           ref[:shape[0], :shape[1]])
 
 
@@ -197,7 +205,7 @@ def test_distance_peaks_equal_a_per_plateau_scan():
         rows, cols = np.nonzero(lab == k)
         ref.append((float(dist[rows[0], cols[0]]), int(rows[0]), int(cols[0])))
     assert len(ref) >= 3
-    assert lumps._peaks(dist, 3.0) == sorted(ref, reverse=True)
+    assert _peaks(dist, 3.0) == sorted(ref, reverse=True)
 
 
 def _reference_update(model, small, foreground, guard_cells=2):
@@ -237,8 +245,8 @@ def test_window_of_the_belt_upsampling_equals_a_crop_of_the_whole():
         shape = (h * 4 - int(rng.integers(0, 4)), w * 4 - int(rng.integers(0, 4)))
         y0, x0 = int(rng.integers(0, shape[0])), int(rng.integers(0, shape[1]))
         y1, x1 = int(rng.integers(y0 + 1, shape[0] + 1)), int(rng.integers(x0 + 1, shape[1] + 1))
-        np.testing.assert_array_equal(lumps._upsample_window(cells, 4, shape, (y0, y1, x0, x1)),
-                                      lumps._upsample(cells, 4, shape)[y0:y1, x0:x1])
+        np.testing.assert_array_equal(_upsample_window(cells, 4, shape, (y0, y1, x0, x1)),
+                                      _upsample(cells, 4, shape)[y0:y1, x0:x1])
 
 
 def test_contact_path_equals_the_plain_dynamic_programme(traced):
@@ -253,7 +261,7 @@ def test_contact_path_equals_the_plain_programme_on_noise():
     roi = cv2.GaussianBlur(rng.integers(0, 256, (90, 120), dtype=np.uint8), (0, 0), 2.0)
     for a, b, belt in [((10, 20), (100, 70), 128.0), ((60, 5), (58, 85), None),
                        ((30, 40), (31, 41), None)]:
-        path, levels = lumps.contact_path(roi, a, b, belt)
+        path, levels = lump_pairs.contact_path(roi, a, b, belt)
         ref_path, ref_levels = _reference_path(roi, a, b, belt)
         np.testing.assert_array_equal(path, ref_path)
         assert levels == ref_levels
@@ -262,10 +270,10 @@ def test_contact_path_equals_the_plain_programme_on_noise():
 def test_pair_veins_in_each_lumps_box_equal_the_whole_roi(traced, monkeypatch):
     """Detections with every touching pair's per-lump veins searched over the whole ROI (no
     box) equal those of the detector."""
-    monkeypatch.setattr(lumps, "_vein_box", lambda mask, scale, radius_px: None)
+    monkeypatch.setattr(lump_veins, "_vein_box", lambda mask, scale, radius_px: None)
     assert len(traced["notches"]) >= 2          # the frames do hold touching pairs
     for image, model, got in traced["frames"]:
-        ref = lumps.detect_lumps(image, background=copy.deepcopy(model))
+        ref = detect_lumps(image, background=copy.deepcopy(model))
         assert len(ref) == len(got)
         for a, b in zip(got, ref, strict=True):
             assert (a.u, a.v, a.area_px, a.bbox, a.border) == (b.u, b.v, b.area_px, b.bbox,
@@ -277,12 +285,12 @@ def test_pair_veins_in_each_lumps_box_equal_the_whole_roi(traced, monkeypatch):
 def test_vein_box_holds_the_lump_with_the_closing_margin():
     mask = np.zeros((200, 160), np.uint8)
     mask[60:101, 50:91] = 255
-    (y0, y1, x0, x1), cells = lumps._vein_box(mask, 4, 16.0)
+    (y0, y1, x0, x1), cells = lump_veins._vein_box(mask, 4, 16.0)
     reach = (2 * 4 + 2) * 4                   # twice the 4-cell radius and two cells, px
     assert (y0, x0) == (60 - reach, 48 - reach) and (y1, x1) == (104 + reach, 92 + reach)
     assert cells == np.s_[y0 // 4:y1 // 4, x0 // 4:x1 // 4]
-    assert lumps._vein_box(mask[:, :-1], 4, 16.0) is None      # not whole cells
-    assert lumps._vein_box(np.zeros((40, 40), np.uint8), 4, 16.0) is None
+    assert lump_veins._vein_box(mask[:, :-1], 4, 16.0) is None      # not whole cells
+    assert lump_veins._vein_box(np.zeros((40, 40), np.uint8), 4, 16.0) is None
 
 
 def test_freed_memory_is_kept_on_glibc():
@@ -299,7 +307,7 @@ def test_median_of_whole_numbers_equals_numpy():
     for size in [1, 2, 3, 10, 11, 500, 1301]:
         for dtype in (np.float32, np.float64):
             values = rng.integers(0, 256, size).astype(dtype).reshape(-1, 1)
-            assert lumps._median_of_whole_numbers(values) == float(np.median(values))
+            assert _median_of_whole_numbers(values) == float(np.median(values))
 
 
 def test_belt_noise_mad_equals_numpy_medians():
@@ -310,7 +318,7 @@ def test_belt_noise_mad_equals_numpy_medians():
             d = d.astype(np.int16)
             x = d.astype(np.float32)
             ref = np.median(np.abs(x - np.median(x)))
-            got = lumps._mad_of_whole_numbers(d)
+            got = _mad_of_whole_numbers(d)
             assert got == ref and got.dtype == ref.dtype
 
 
@@ -342,15 +350,15 @@ def test_closing_at_a_cut_edge_in_strips_equals_the_whole_array():
         at_edge += bool(mask[0].any() or mask[-1].any() or mask[:, 0].any()
                         or mask[:, -1].any())
         for kernel in kernels:
-            np.testing.assert_array_equal(lumps.close_within(mask, kernel),
+            np.testing.assert_array_equal(close_within(mask, kernel),
                                           _reference_close_within(mask, kernel))
     assert at_edge > 200          # most masks reach an edge: the strips are exercised
 
 
 def test_the_ab_comparison_names_every_difference():
     from studies.bench.lumps_ab import differences
-    one = lumps.Lump(10.0, 20.0, 9000.0, 53.5, False, (1, 2, 3, 4), np.arange(6.0),
-                     np.zeros((5, 2), np.int32))
+    one = Lump(10.0, 20.0, 9000.0, 53.5, False, (1, 2, 3, 4), np.arange(6.0),
+               np.zeros((5, 2), np.int32))
     assert differences([one], [copy.deepcopy(one)]) == ([], 0.0)
     moved = copy.deepcopy(one)
     moved.u += 1e-6

@@ -2,7 +2,9 @@
 bands kept only where the lump's own edge blur does not explain them."""
 import numpy as np
 
-from perception import lumps
+from perception.lumps.bands import _band_box, bands_past_blur, edge_spread
+from perception.lumps.pairs import join_pieces
+from perception.lumps.veins import _fraction_half
 
 
 def _ring_cut_piece():
@@ -18,7 +20,7 @@ def test_a_piece_a_thin_vein_cuts_off_is_joined_again():
     parts = _ring_cut_piece()
     grown = np.full(parts.shape, 255, np.uint8)
     before = parts.copy()
-    lumps.join_pieces(parts, 2, grown)
+    join_pieces(parts, 2, grown)
     import cv2
     n, _ = cv2.connectedComponents((parts == 1).astype(np.uint8), connectivity=8)
     assert n == 2                                 # one piece (and the background)
@@ -32,7 +34,7 @@ def test_one_piece_is_left_alone():
     parts = _ring_cut_piece()
     parts[20:37, 43:67] = 0                       # no piece apart: a notch stays a notch
     before = parts.copy()
-    lumps.join_pieces(parts, 2, np.full(parts.shape, 255, np.uint8))
+    join_pieces(parts, 2, np.full(parts.shape, 255, np.uint8))
     np.testing.assert_array_equal(parts, before)
 
 
@@ -66,7 +68,7 @@ def test_a_band_is_kept_and_a_blurred_edge_is_not():
     for band in (True, False):
         img, mine, core, added, belt, lump = _edge_frame(band)
         assert np.count_nonzero(added) > 100
-        kept = lumps.bands_past_blur(added, mine, core, free, img, belt, lump, 4, 2.0)
+        kept = bands_past_blur(added, mine, core, free, img, belt, lump, 4, 2.0)
         if band:
             assert np.count_nonzero(kept) == np.count_nonzero(added)
         else:
@@ -76,19 +78,19 @@ def test_a_band_is_kept_and_a_blurred_edge_is_not():
 def test_the_edge_spread_is_measured_along_each_axis():
     import cv2
     img, mine, *_, belt, lump = _edge_frame(False)
-    frac, _ = lumps._fraction_half(img, belt, lump, 8)
+    frac, _ = _fraction_half(img, belt, lump, 8)
     du, dv = (cv2.dilate(mine, np.ones(k, np.uint8)) for k in ((1, 3), (3, 1)))
     ring_u, ring_v = cv2.subtract(du, dv), cv2.subtract(dv, du)
     m01 = (mine > 0).astype(np.float32)
-    su = lumps.edge_spread(frac, m01, ring_u, True)
-    sv = lumps.edge_spread(frac, m01, ring_v, False)
+    su = edge_spread(frac, m01, ring_u, True)
+    sv = edge_spread(frac, m01, ring_v, False)
     assert su > sv and 1.0 <= su <= 1.5 and 0.6 <= sv <= 1.0
 
 
 def test_the_band_box_holds_the_lump_with_the_band_margin():
     mask = np.zeros((200, 160), np.uint8)
     mask[60:101, 50:91] = 255
-    (y0, y1, x0, x1), cells = lumps._band_box(mask, 4, 6)
+    (y0, y1, x0, x1), cells = _band_box(mask, 4, 6)
     reach = (2 * 2 + 2) * 4                       # twice the band's 2 cells and two cells, px
     assert (y0, x0) == (60 - reach, 48 - reach) and (y1, x1) == (104 + reach, 92 + reach)
     assert cells == np.s_[y0 // 4:y1 // 4, x0 // 4:x1 // 4]

@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from perception import lumps
+from perception.lumps import DetectorSettings, detect_lumps
+from perception.lumps.refine import wrong_side_cells
 
 
 def _glinted_coal(seed: int, density: float, at: tuple[int, int]):
@@ -30,7 +31,7 @@ def test_glints_near_the_outline_do_not_turn_the_cut_round(seed, density, at):
     # the cells under the glints average lighter than the belt: a cut half way to that
     # mean took the dark surface between the glints for belt (0.5–0.8 px off before)
     img, (u, v) = _glinted_coal(seed, density, at)
-    found = lumps.detect_lumps(img, lumps.DetectorSettings(belt_level=80.0))
+    found = detect_lumps(img, DetectorSettings(belt_level=80.0))
     assert len(found) == 1
     assert np.hypot(found[0].u - u, found[0].v - v) < 0.2
 
@@ -41,8 +42,8 @@ def test_wrong_side_cells_are_found_only_where_the_grey_crossed_the_belt():
     belt = np.full((20, 20), 80.0, np.float32)
     small = np.where(region > 0, 40.0, 80.0).astype(np.float32)
     lump = small.copy()
-    assert lumps.wrong_side_cells(lump, small, region, region, belt) is None
+    assert wrong_side_cells(lump, small, region, region, belt) is None
     lump[8:10, 14:16] = 90.0                      # lifted past the belt by glints
-    half, cells = lumps.wrong_side_cells(lump, small, region, region, belt)
+    half, cells = wrong_side_cells(lump, small, region, region, belt)
     assert (cells[8:10, 14:16] > 0).all() and cells[4:7].max() == 0
     assert half[8, 15] == pytest.approx(20.0)     # half the lump's own contrast, 80 − 40

@@ -3,7 +3,8 @@ before the outline's closing, so it does not grow a rim of belt along a low-cont
 import numpy as np
 import pytest
 
-from perception.lumps import DetectorSettings, detect_lumps, drop_specks
+from perception.lumps import DetectorSettings, detect_lumps
+from perception.lumps.masks import drop_specks
 
 BELT = 56.0
 

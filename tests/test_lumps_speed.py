@@ -3,7 +3,15 @@ replaced), on random and synthetic inputs: the same figures, bit for bit."""
 import numpy as np
 import pytest
 
-from perception import lumps
+from perception.lumps.bands import (EDGE_SIGMAS_PX, _far_from, _gauss_1d, _spread_kernels,
+                                    bands_past_blur, edge_spread, lump_level_inside)
+from perception.lumps.coarse import _peaks, local_belt, split_region
+from perception.lumps.masks import _resize_u8, _resize_u8_pair, _upsample_window, components, mostly_set
+from perception.lumps.measure import first_moments
+from perception.lumps.medians import _percentile_linear, median_5x5
+from perception.lumps.pairs import pieces_by_cut
+from perception.lumps.refine import beyond, part_levels
+from perception.lumps.veins import _fraction_half
 
 cv2 = pytest.importorskip("cv2")
 
@@ -36,7 +44,7 @@ def ref_lump_level_inside(frac, mine, depth_px=(2, 4), reach_px=7):
 
 def ref_edge_spread(frac, level, ring, along_u):
     xy = cv2.findNonZero(ring).reshape(-1, 2)
-    kernels = lumps._spread_kernels()
+    kernels = _spread_kernels()
     r = kernels.shape[0] // 2
     pad = cv2.copyMakeBorder(level, r, r, r, r, cv2.BORDER_CONSTANT, value=0)
     t = np.arange(-r, r + 1)
@@ -44,7 +52,7 @@ def ref_edge_spread(frac, level, ring, along_u):
     rows = pad[y, x + t] if along_u else pad[y + t, x]
     pred = np.median(rows @ kernels, axis=0)
     seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
-    return lumps.EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
+    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
 
 
 def ref_local_belt(small, belt, material, sigma_cells=4.0):
@@ -72,10 +80,10 @@ def test_lump_level_inside_is_the_reference():
             mine[: int(rng.integers(1, 6))] = 255
         frac = (rng.normal(0.8, 0.4, (h, w))).astype(np.float32)
         frac[rng.random((h, w)) < 0.05] = 0.0
-        np.testing.assert_array_equal(lumps.lump_level_inside(frac, mine),
+        np.testing.assert_array_equal(lump_level_inside(frac, mine),
                                       ref_lump_level_inside(frac, mine))
     empty = np.zeros((20, 20), np.uint8)
-    assert not lumps.lump_level_inside(np.ones((20, 20), np.float32), empty).any()
+    assert not lump_level_inside(np.ones((20, 20), np.float32), empty).any()
 
 
 def test_far_from_is_the_distance_transform():
@@ -85,7 +93,7 @@ def test_far_from_is_the_distance_transform():
         empty = _masks(rng, h, w, rng.random())
         for away in (1.0, 1.5, 2.0, 2.5, 3.0):
             np.testing.assert_array_equal(
-                lumps._far_from(empty, away),
+                _far_from(empty, away),
                 cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away)
 
 
@@ -94,7 +102,7 @@ def test_median_5x5_is_opencvs_on_any_shape():
     for _ in range(300):
         h, w = (int(v) for v in rng.integers(1, 150, 2))
         img = rng.integers(0, 256, (h, w)).astype(np.uint8)
-        np.testing.assert_array_equal(lumps.median_5x5(img), cv2.medianBlur(img, 5))
+        np.testing.assert_array_equal(median_5x5(img), cv2.medianBlur(img, 5))
 
 
 def test_edge_spread_is_the_reference_near_the_array_edge_too():
@@ -108,7 +116,7 @@ def test_edge_spread_is_the_reference_near_the_array_edge_too():
         du, dv = (cv2.dilate(mine, np.ones(k, np.uint8)) for k in ((1, 3), (3, 1)))
         for ring, along_u in ((cv2.subtract(du, dv), True), (cv2.subtract(dv, du), False)):
             if cv2.countNonZero(ring):
-                assert (lumps.edge_spread(frac, level, ring, along_u)
+                assert (edge_spread(frac, level, ring, along_u)
                         == ref_edge_spread(frac, level, ring, along_u))
 
 
@@ -119,19 +127,19 @@ def test_local_belt_and_beyond_are_the_reference():
         small = (rng.random((h + 2, w + 2)) * 200).astype(np.float32)[1:-1, 1:-1]
         belt = (rng.random((h, w)) * 200).astype(np.float32)
         material = _masks(rng, h, w, rng.random())
-        np.testing.assert_array_equal(lumps.local_belt(small, belt, material),
+        np.testing.assert_array_equal(local_belt(small, belt, material),
                                       ref_local_belt(small, belt, material))
         roi = rng.integers(0, 256, (4 * h, 4 * w)).astype(np.uint8)
         level = rng.integers(0, 256, (4 * h, 4 * w)).astype(np.uint8)
         darker = _masks(rng, 4 * h, 4 * w, 0.5)
-        np.testing.assert_array_equal(lumps.beyond(roi, level, darker),
+        np.testing.assert_array_equal(beyond(roi, level, darker),
                                       ref_beyond(roi, level, darker))
 
 
 def ref_fraction_half(grey, belt, lump, scale):
     h, w = grey.shape
-    b = lumps._upsample_window(belt, scale // 2, (h, w), (0, h, 0, w))
-    contrast = cv2.subtract(lumps._upsample_window(lump, scale // 2, (h, w), (0, h, 0, w)), b)
+    b = _upsample_window(belt, scale // 2, (h, w), (0, h, 0, w))
+    contrast = cv2.subtract(_upsample_window(lump, scale // 2, (h, w), (0, h, 0, w)), b)
     square = cv2.max(cv2.multiply(contrast, contrast), 1.0)
     frac = cv2.divide(cv2.multiply(cv2.subtract(grey.astype(np.float32), b), contrast), square)
     typical = cv2.absdiff(lump, belt)
@@ -149,7 +157,7 @@ def test_fraction_half_of_a_part_is_that_part_of_the_whole():
         whole, contrast = ref_fraction_half(grey, belt, lump, 8)
         y0, x0 = int(rng.integers(0, 4 * hc - 1)), int(rng.integers(0, 4 * wc - 1))
         y1, x1 = int(rng.integers(y0 + 1, 4 * hc + 1)), int(rng.integers(x0 + 1, 4 * wc + 1))
-        part, c = lumps._fraction_half(grey[y0:y1, x0:x1], belt, lump, 8, (y0, x0))
+        part, c = _fraction_half(grey[y0:y1, x0:x1], belt, lump, 8, (y0, x0))
         assert c == contrast
         np.testing.assert_array_equal(part, whole[y0:y1, x0:x1])
 
@@ -166,8 +174,8 @@ def _reference_bands_past_blur(added, mine, core, free, roi, belt, lump, scale, 
     ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
     if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
         return added
-    gu = lumps._gauss_1d(ref_edge_spread(frac, mine01, ring_u, True))
-    gv = lumps._gauss_1d(ref_edge_spread(frac, mine01, ring_v, False))
+    gu = _gauss_1d(ref_edge_spread(frac, mine01, ring_u, True))
+    gv = _gauss_1d(ref_edge_spread(frac, mine01, ring_v, False))
     r = max(gu.size, gv.size) // 2 + 2
     H, W = added.shape
     x, y, w, h = cv2.boundingRect(added)
@@ -225,7 +233,7 @@ def test_bands_past_blur_in_its_box_is_the_whole_windows():
     for seed in range(10):
         args = _band_scene(seed)
         want = _reference_bands_past_blur(*args)
-        np.testing.assert_array_equal(lumps.bands_past_blur(*args), want)
+        np.testing.assert_array_equal(bands_past_blur(*args), want)
         reached += want is not args[0] and 0 < np.count_nonzero(want) < np.count_nonzero(args[0])
     assert reached >= 5         # most scenes reach the band figures and keep only some bands
 
@@ -238,7 +246,7 @@ def test_mostly_set_is_one_area_reduction():
         mask = _masks(rng, 4 * hc + extra[0], 4 * wc + extra[1], rng.random())
         want = cv2.compare(cv2.resize(mask, (wc, hc), interpolation=cv2.INTER_AREA), 127,
                            cv2.CMP_GT)
-        np.testing.assert_array_equal(lumps.mostly_set(mask, (hc, wc)), want)
+        np.testing.assert_array_equal(mostly_set(mask, (hc, wc)), want)
 
 
 def test_two_levels_resized_together_are_each_resized_alone():
@@ -247,10 +255,10 @@ def test_two_levels_resized_together_are_each_resized_alone():
         h, w = (int(v) for v in rng.integers(1, 50, 2))
         a, b = ((rng.random((h, w)) * 300 - 20).astype(np.float32) for _ in range(2))
         shape = (4 * h - int(rng.integers(0, 4)), 4 * w - int(rng.integers(0, 4)))
-        one, two = lumps._resize_u8_pair(a, 4, shape, b)
-        np.testing.assert_array_equal(one, lumps._resize_u8(a, 4, shape))
-        np.testing.assert_array_equal(two, lumps._resize_u8(b, 4, shape))
-    assert lumps._resize_u8_pair(a, 4, shape, None)[1] is None
+        one, two = _resize_u8_pair(a, 4, shape, b)
+        np.testing.assert_array_equal(one, _resize_u8(a, 4, shape))
+        np.testing.assert_array_equal(two, _resize_u8(b, 4, shape))
+    assert _resize_u8_pair(a, 4, shape, None)[1] is None
 
 
 def ref_part_levels(small, strong, region, labels, n, belt, sigma_cells=3.0, erode_cells=2):
@@ -284,7 +292,7 @@ def test_part_levels_is_the_reference():
             (h, w), np.int32)
         small = (rng.random((h + 2, w + 2)) * 200).astype(np.float32)[1:-1, 1:-1]
         belt = (rng.random((h, w)) * 200).astype(np.float32)
-        np.testing.assert_array_equal(lumps.part_levels(small, strong, region, labels, n, belt),
+        np.testing.assert_array_equal(part_levels(small, strong, region, labels, n, belt),
                                       ref_part_levels(small, strong, region, labels, n, belt))
 
 
@@ -318,7 +326,7 @@ def test_pieces_by_cut_is_the_reference():
         parts[noisy & (parts > 0)] = rng.integers(1, 3, int((noisy & (parts > 0)).sum()))
         x = split + rng.normal(0, 3, 2)
         line = np.stack([np.linspace(x[0], x[1], h), np.arange(h, dtype=float)], axis=1)
-        np.testing.assert_array_equal(lumps.pieces_by_cut(parts, line),
+        np.testing.assert_array_equal(pieces_by_cut(parts, line),
                                       ref_pieces_by_cut(parts, line))
 
 
@@ -329,7 +337,7 @@ def test_first_moments_are_opencvs():
         image = (_masks(rng, h, w, rng.random()) if i % 4 else
                  rng.integers(0, 256, (h, w)).astype(np.uint8))
         m = cv2.moments(image)
-        assert lumps.first_moments(image) == (m["m00"], m["m10"], m["m01"])
+        assert first_moments(image) == (m["m00"], m["m10"], m["m01"])
 
 
 def ref_peaks(dist, min_cells):
@@ -352,8 +360,8 @@ def test_peaks_and_splits_are_the_reference():
             c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
             cv2.circle(region, c, int(rng.integers(3, max(4, min(h, w) // 2))), 255, -1)
         dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
-        assert lumps._peaks(dist, 3.0) == ref_peaks(dist, 3.0)
-        labels, n = lumps.split_region(region, 0.75)
+        assert _peaks(dist, 3.0) == ref_peaks(dist, 3.0)
+        labels, n = split_region(region, 0.75)
         want, n_want = ref_split_region(region, 0.75)
         assert n == n_want
         np.testing.assert_array_equal(labels, want)
@@ -404,7 +412,7 @@ def test_percentile_linear_is_numpys():
         if i % 3 == 0:
             x = np.round(x).astype(np.float32)              # ties
         for q in (0, 15, 50, 95, 99.5, 100):
-            assert lumps._percentile_linear(x.reshape(1, -1), q) == float(np.percentile(x, q))
+            assert _percentile_linear(x.reshape(1, -1), q) == float(np.percentile(x, q))
 
 
 def test_components_are_opencvs():
@@ -412,9 +420,9 @@ def test_components_are_opencvs():
     for _ in range(200):
         h, w = (int(v) for v in rng.integers(1, 120, 2))
         mask = _masks(rng, h, w, rng.random() * 0.6)
-        n, lab = lumps.components(mask)
+        n, lab = components(mask)
         n_ref, ref = cv2.connectedComponents(mask, connectivity=8)
         assert n == n_ref
         np.testing.assert_array_equal(lab.astype(np.int32), ref)
     big = np.full((300, 300), 255, np.uint8)            # 90,000 pixels: 32-bit labels
-    assert lumps.components(big)[1].dtype == np.int32
+    assert components(big)[1].dtype == np.int32

@@ -173,7 +173,7 @@ def test_complete_lump_near_the_image_edge_is_not_flagged_border():
 
 
 def test_closing_does_not_grow_towards_the_image_edge():
-    from perception.lumps import close_within
+    from perception.lumps.masks import close_within
     mask = np.zeros((20, 20), np.uint8)
     mask[5:15, 5:17] = 255                   # 3 px from the right edge
     mask[5:15, 0:3] = 255                    # reaches the left edge
@@ -185,7 +185,7 @@ def test_closing_does_not_grow_towards_the_image_edge():
 
 
 def test_split_region_two_discs_versus_one_irregular_lump():
-    from perception.lumps import split_region
+    from perception.lumps.coarse import split_region
     v, u = np.mgrid[0:120, 0:200]
     pair = (((u - 60) ** 2 + (v - 60) ** 2 < 45 ** 2)
             | ((u - 128) ** 2 + (v - 60) ** 2 < 24 ** 2)).astype(np.uint8) * 255
@@ -236,13 +236,14 @@ def test_belt_grey_veins_along_the_outline_stay_lump(dark_belt, seed, index, bou
     # notches (the 16 px closing on the grid does not see them; their mean grey is within
     # the belt's noise of it). Kept now by the lump's own veins (outline_veins) and by
     # their grain (the texture test): 0.62 / 0.55 px before, 0.15 / 0.28 px now.
-    import perception.lumps as lumps
+    import perception.lumps.veins as lump_veins
+    from perception.lumps import DetectorSettings
     look, model = dark_belt
     frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.1)
     assert frame.lumps[index].textured and not frame.lumps[index].cut
-    now = _centroid_error(frame, model, index, lumps.DetectorSettings())
-    monkeypatch.setattr(lumps, "VEIN_TEXTURE", 0.0)
-    before = _centroid_error(frame, model, index, lumps.DetectorSettings(vein_band_px=0))
+    now = _centroid_error(frame, model, index, DetectorSettings())
+    monkeypatch.setattr(lump_veins, "VEIN_TEXTURE", 0.0)
+    before = _centroid_error(frame, model, index, DetectorSettings(vein_band_px=0))
     assert before > 0.45            # what the bands cost without either test
     assert now < bound_px
 

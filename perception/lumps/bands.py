@@ -1,0 +1,237 @@
+"""Outline bands of touching lumps kept only past the edge's own blur: the blur measured on the
+lump's outline (:func:`edge_spread`), the lump unblurred (:func:`lump_level_inside`), the
+bands the blurred lump does not explain (:func:`bands_past_blur`), per lump of a group
+(:func:`with_part_outline_veins`).
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from perception.lumps.masks import _cells_box, _grown_box, components
+from perception.lumps.records import Coarse, DetectorSettings
+from perception.lumps.veins import _fraction_half, with_outline_veins
+
+
+def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np.ndarray,
+                            edge: np.ndarray, grown: np.ndarray, belt: np.ndarray,
+                            lump: np.ndarray, coarse: Coarse, s: DetectorSettings,
+                            clear_px: int = 2) -> None:
+    """:func:`with_outline_veins` of each lump of a touching group (``parts`` uint8 labels
+    1…n, in place), in the lump's own box (:func:`_band_box`; the whole ROI where that is not
+    whole cells), then kept past the edge's blur (:func:`bands_past_blur`): searched only
+    where no other lump lies within ``clear_px`` (the other's pixels and its blurred edge
+    never become this lump's band), and added only where no lump is."""
+    import cv2
+    kk = np.ones((2 * clear_px + 1,) * 2, np.uint8)
+    for p in range(1, n + 1):
+        own = cv2.compare(parts, p, cv2.CMP_EQ)
+        box = _band_box(own, s.scale, s.vein_band_px)
+        if box is None and not cv2.countNonZero(own):
+            continue
+        if box is None:
+            win = cells = np.s_[:, :]
+        else:
+            (y0, y1, x0, x1), cells = box
+            win = np.s_[y0:y1, x0:x1]
+        mine, window = own[win], parts[win]
+        occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
+        others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
+        free = cv2.subtract(grown[win], cv2.dilate(others, kk))
+        core_mine = cv2.bitwise_and(core[win], mine)
+        band = with_outline_veins(mine.copy(), roi[win], core_mine,
+                                  cv2.bitwise_and(edge[win], mine), free, belt[cells],
+                                  lump[cells], coarse, s)
+        added = cv2.subtract(band, occupied)                # on no lump
+        if cv2.countNonZero(added):
+            added = bands_past_blur(added, mine, core_mine, free, roi[win], belt[cells],
+                                    lump[cells], s.scale, coarse.pixel_noise)
+            window[added > 0] = p
+
+
+EDGE_SIGMAS_PX = (0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8, 2.2, 2.7, 3.3)
+
+
+@functools.lru_cache(maxsize=None)
+def _gauss_1d(sigma: float) -> np.ndarray:
+    r = max(1, int(np.ceil(3 * sigma)))
+    t = np.arange(-r, r + 1, dtype=np.float32)
+    g = np.exp(-0.5 * (t / sigma) ** 2)
+    return (g / g.sum()).astype(np.float32)
+
+
+def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool
+                ) -> float:
+    """The Gaussian σ (px, one of ``EDGE_SIGMAS_PX``) along u (``along_u``) or v of a lump's
+    edge blur: the one for which the lump unblurred ``level`` (float32, 0 outside it: see
+    :func:`lump_level_inside`) blurred along that axis gives, on the ``ring`` pixels (uint8
+    mask: just outside its outline across that axis, on clean outline segments), the median of
+    their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
+    import cv2
+    xy = cv2.findNonZero(ring).reshape(-1, 2)
+    kernels = _spread_kernels()
+    r = kernels.shape[0] // 2
+    t = np.arange(-r, r + 1)
+    y, x = xy[:, 1:], xy[:, :1]
+    across = (x if along_u else y) + t
+    inside = np.clip(across, 0, level.shape[1 if along_u else 0] - 1)
+    rows = level[y, inside] if along_u else level[inside, x]
+    rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
+    pred = np.median(rows @ kernels, axis=0)
+    seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
+    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
+
+
+@functools.lru_cache(maxsize=None)
+def _spread_kernels() -> np.ndarray:
+    """The Gaussians of ``EDGE_SIGMAS_PX`` as the columns of one matrix (centred, zero-padded
+    to the widest)."""
+    r = _gauss_1d(EDGE_SIGMAS_PX[-1]).size // 2
+    kernels = np.zeros((2 * r + 1, len(EDGE_SIGMAS_PX)), np.float32)
+    for i, sigma in enumerate(EDGE_SIGMAS_PX):
+        g = _gauss_1d(sigma)
+        kernels[r - g.size // 2:r + g.size // 2 + 1, i] = g
+    return kernels
+
+
+def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float,
+                  away_px: float = 2.0):
+    """``level`` blurred (Gaussian σ ``su`` along u, ``sv`` along v) and where its nonzero
+    pixels are ``away_px`` or more away (:func:`_far_from`), in the box of ``mask`` (uint8)
+    only: (box slices, blurred, far (bool)). The box is grown by the kernel's radius, so both
+    are exact in ``mask``'s box."""
+    import cv2
+    gu, gv = _gauss_1d(su), _gauss_1d(sv)
+    r = max(gu.size, gv.size) // 2 + 2
+    H, W = mask.shape
+    x, y, w, h = cv2.boundingRect(mask)
+    y0, x0 = max(0, y - r), max(0, x - r)
+    y1, x1 = min(H, y + h + r), min(W, x + w + r)
+    big = np.s_[y0:y1, x0:x1]
+    blurred = cv2.sepFilter2D(level[big], -1, gu, gv, borderType=cv2.BORDER_CONSTANT)
+    far = _far_from(cv2.compare(level[big], 0, cv2.CMP_EQ), away_px)
+    inner = np.s_[y - y0:y - y0 + h, x - x0:x - x0 + w]
+    return np.s_[y:y + h, x:x + w], blurred[inner], far[inner]
+
+
+def _far_from(empty: np.ndarray, away_px: float) -> np.ndarray:
+    """Where the distance to the nearest zero pixel of ``empty`` (uint8), OpenCV's L2
+    distance transform with the 5 × 5 mask, is at least ``away_px`` (bool). Its steps are 1,
+    1.4 and 2.1969 px, so for 1.4 < ``away_px`` ≤ 2 that is: no zero pixel in the 3 × 3
+    around (an erosion, several times cheaper than the transform)."""
+    import cv2
+    if 1.4 < away_px <= 2.0:
+        return cv2.erode(empty, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                         borderValue=255) > 0
+    return cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away_px
+
+
+def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int] = (2, 4),
+                      reach_px: int = 7) -> np.ndarray:
+    """The lump ``mine`` (uint8 mask) as it would be unblurred (float32: 0 outside, inside
+    the local level of its measured ``frac``): the mean over its pixels ``depth_px`` inside
+    the outline within ± ``reach_px`` (1 where none is near). The grid's lump grey is an
+    average over veins and surface; the edge's own blur starts from the grey next to it."""
+    import cv2
+    a, b = depth_px
+    out = np.zeros(frac.shape, np.float32)
+    box = _grown_box(mine, max(b, reach_px))    # the rest is 0 (outside) or 1 (deep inside)
+    if box is None:
+        return out
+    frac, mine = frac[box], mine[box]
+    inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
+                         cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
+    w = cv2.min(inner, 1)
+    k = (2 * reach_px + 1,) * 2
+    den = cv2.boxFilter(w, cv2.CV_16U, k, normalize=False).astype(np.float32)  # counts
+    num = cv2.boxFilter(cv2.multiply(frac, w, dtype=cv2.CV_32F), -1, k, normalize=False)
+    level = cv2.min(mine, 1).astype(np.float32)                 # 1 where no inner pixel is near
+    cv2.copyTo(cv2.divide(num, den), cv2.bitwise_and(mine, cv2.compare(den, 0.5, cv2.CMP_GT)),
+               level)
+    out[box] = level
+    return out
+
+
+def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
+                    roi: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
+                    noise: float, z: float = 3.0, away_px: float = 2.0, half: float = 0.5
+                    ) -> np.ndarray:
+    """Of a lump's outline bands ``added`` (uint8, full resolution, outside its mask ``mine``,
+    within ``free``), the connected ones that its own edge blur does not explain. At half
+    resolution 1–2 px of blurred edge look like a thin band; here the lump unblurred
+    (:func:`lump_level_inside`) blurred with the lump's own edge spread (:func:`edge_spread`
+    along u and v, measured on its outline pixels next to no band) predicts each pixel's
+    fraction from belt to lump grey, and a band is kept if, over its pixels ``away_px`` or
+    more outside the outline (where a half-pixel error in the outline's place no longer
+    counts), its measured fraction exceeds the prediction by more than ``z`` standard errors
+    of the pixel ``noise`` (a 2 × 2 block ≈ one independent sample of the blur) and by more
+    than ``half`` × v, the lump's vein level (a low quantile, 15 %, of its interior pixels
+    between belt and half height, as in :func:`outline_veins`). ``core``: the interior;
+    ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell."""
+    import cv2
+    full, crop = added, _bands_box(mine, added)     # all the figures below hold in it
+    added, mine, core, free = added[crop], mine[crop], core[crop], free[crop]
+    frac, contrast = _fraction_half(roi[crop], belt, lump, 2 * scale,
+                                    (crop[0].start, crop[1].start))
+    mine01 = lump_level_inside(frac, mine)
+    clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
+    du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
+    dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
+    ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
+    ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
+    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
+        return full
+    box, pred, far = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
+                                   edge_spread(frac, mine01, ring_v, False), away_px)
+    own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
+                                                 cv2.compare(frac, 0.5, cv2.CMP_LT)))
+    v = float(np.quantile(frac[own > 0], 0.15)) if cv2.countNonZero(own) >= 80 else 0.0
+    out = np.zeros_like(full)
+    out[crop] = _bands_in_excess(added, box, frac[box] - pred, far, noise / contrast,
+                                 (z, half * v))
+    return out
+
+
+def _bands_in_excess(added: np.ndarray, box, excess: np.ndarray, far: np.ndarray,
+                     noise: float, limits: tuple[float, float]) -> np.ndarray:
+    """The test of :func:`bands_past_blur` on the bands ``added`` in ``box`` (``excess``:
+    measured − predicted fraction there, ``far``: where the pixels lie ``away_px`` or more
+    outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z, least mean
+    excess)): the kept bands (the shape of ``added``)."""
+    z, least = limits
+    n, lab = components(added[box])
+    at = added[box] > 0
+    label = lab[at]
+    away = far[at]
+    count = np.bincount(label[away], minlength=n).astype(float)
+    mean = np.bincount(label[away], excess[at][away], minlength=n) / np.maximum(count, 1.0)
+    stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
+    keep = (mean > z * stderr) & (mean > least) & (count >= 2)
+    keep[0] = False
+    out = np.zeros_like(added)
+    out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
+    return out
+
+
+def _bands_box(mine: np.ndarray, added: np.ndarray):
+    """Slices of the box of :func:`bands_past_blur`'s figures: that of ``mine`` and ``added``
+    (uint8) grown by the reach of :func:`_blurred_near` (its box then lies as it would in
+    the whole array) and of :func:`lump_level_inside`'s average (7 px)."""
+    import cv2
+    xm, ym, wm, hm = cv2.boundingRect(mine)
+    xa, ya, wa, ha = cv2.boundingRect(added)
+    if wm == 0 or wa == 0:
+        return np.s_[:, :]
+    reach = max(_gauss_1d(EDGE_SIGMAS_PX[-1]).size // 2 + 2, 7)
+    H, W = mine.shape
+    return np.s_[max(0, min(ym, ya) - reach):min(H, max(ym + hm, ya + ha) + reach),
+                 max(0, min(xm, xa) - reach):min(W, max(xm + wm, xa + wa) + reach)]
+
+
+def _band_box(mask: np.ndarray, scale: int, band_px: float):
+    """The box in which a lump of a pair (``mask``) gets its outline bands: that of
+    :func:`_vein_box` with ``band_px`` (the bands reach that far; the box adds the margin of
+    the closing's radius twice and two cells). Its own function: the bands are defined on
+    this box (the contrast they are measured against is its cells'), the veins are not."""
+    return _cells_box(mask, scale, band_px)

@@ -1,0 +1,152 @@
+"""The coarse cut on the segmentation grid: the frame reduced, material against the belt model
+(:func:`segment_coarse`, :func:`hysteresis`), the belt's pixel noise, the local belt around a
+region, and touching lumps split at the ridge of the distance map (:func:`split_region`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from perception.background import BeltBackground, reduce
+from perception.lumps.masks import close_within
+from perception.lumps.medians import _mad_of_whole_numbers
+from perception.lumps.records import Coarse, DetectorSettings
+
+
+def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
+    """Plateaus of local maxima of ``dist`` higher than ``min_cells``: (height, row, col)."""
+    import cv2
+    is_max = cv2.bitwise_and(cv2.compare(dist, cv2.dilate(dist, np.ones((5, 5), np.uint8)),
+                                         cv2.CMP_GE), cv2.compare(dist, min_cells, cv2.CMP_GE))
+    n, lab = cv2.connectedComponents(is_max, connectivity=8)
+    flat = lab.ravel()
+    on = np.flatnonzero(is_max)
+    _, first = np.unique(flat[on], return_index=True)      # each plateau's first cell
+    rows, cols = np.divmod(on[first], lab.shape[1])
+    out = [(float(dist[r, c]), int(r), int(c)) for r, c in zip(rows, cols, strict=True)]
+    return sorted(out, reverse=True)
+
+
+def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0
+                 ) -> tuple[np.ndarray, int]:
+    """Split one region (h, w) uint8 ∈ {0, 255} of the coarse mask into its lumps.
+
+    Peaks of the distance transform, highest first: a peak that a higher one reaches over a
+    ridge that stays above ``saddle`` × its own height (one component of dist above that
+    level) belongs to that lump; otherwise it starts a lump of its own. Touching lumps meet
+    at a neck narrower than either lump, so the ridge between them dips; an irregular single
+    lump's does not. Every cell of the ROI then goes to the nearest lump marker
+    (:func:`nearest_marker`).
+    Returns (labels (h, w) int32 ∈ 1…n over the whole ROI, n); n = 1: labels all 1.
+    """
+    import cv2
+    dist = cv2.distanceTransform(region, cv2.DIST_L2, 3)
+    peaks = _peaks(dist, min_cells)
+    single = (np.ones(region.shape, np.int32), 1)
+    if len(peaks) < 2:
+        return single
+    tops = [peaks[0]]          # one per lump: a peak that no higher peak reaches over a ridge
+    for q in peaks[1:]:        # ≥ saddle × its own height (highest first)
+        _, comp = cv2.connectedComponents(cv2.compare(dist, saddle * q[0], cv2.CMP_GT),
+                                          connectivity=8)
+        if not any(comp[q[1], q[2]] == comp[t[1], t[2]] for t in tops):
+            tops.append(q)
+    if len(tops) < 2:
+        return single
+    return nearest_marker(dist, tops, saddle), len(tops)
+
+
+def nearest_marker(dist: np.ndarray, tops: list[tuple[float, int, int]], saddle: float
+                   ) -> np.ndarray:
+    """Labels 1…n (h, w) int32: each cell goes to the nearest of the lumps' markers. The
+    markers are the components of dist above one common level (``saddle`` × the lowest top)
+    holding each top, so every marker's edge lies equally far inside its lump's outline and
+    the fronts meet at the neck between them. If that level joins two tops, each top's own
+    level (``saddle`` × its height) is used instead."""
+    import cv2
+    level = saddle * min(t[0] for t in tops)
+    _, comp = cv2.connectedComponents((dist > level).astype(np.uint8), connectivity=8)
+    ids = [comp[t[1], t[2]] for t in tops]
+    markers = np.zeros(dist.shape, np.int32)
+    if len(set(ids)) == len(ids):
+        for label, cid in enumerate(ids, start=1):
+            markers[comp == cid] = label
+    else:
+        for label, t in enumerate(tops, start=1):
+            _, own = cv2.connectedComponents((dist > saddle * t[0]).astype(np.uint8))
+            markers[own == own[t[1], t[2]]] = label
+    src = cv2.compare(markers, 0, cv2.CMP_LE)
+    _, nearest = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.zeros(int(nearest.max()) + 1, np.int32)
+    on = src == 0
+    lut[nearest[on]] = markers[on]
+    return lut[nearest]
+
+
+def segment_coarse(image: np.ndarray, s: DetectorSettings,
+                   background: BeltBackground | None) -> tuple[Coarse, BeltBackground]:
+    """Reduce the frame, get the belt model, cut material, close. Returns the coarse frame and
+    the model used (estimated from this frame when ``background`` is None)."""
+    small = reduce(image, s.scale)
+    if s.belt_level is not None:
+        h, w = small.shape
+        background = BeltBackground(s.scale, np.full((h, w), s.belt_level, np.float32),
+                                    np.ones((h, w), np.float32), np.ones((h, w), np.float32))
+    elif background is None:
+        background = BeltBackground.estimate(small, s.scale, s.contrast)
+    elif background.mean.shape != small.shape or background.scale != s.scale:
+        raise ValueError(f"belt background {background.mean.shape} at 1/{background.scale} "
+                         f"does not fit a {image.shape} frame at 1/{s.scale}")
+    strong, weak = background.foreground(small, s.contrast, s.k_sigma, also=s.weak)
+    mask = hysteresis(weak, strong, s.weak_reach_cells)
+    if s.close_cells:
+        k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
+        strong, mask = close_within(strong, k), close_within(mask, k)
+    noise = pixel_noise(image, mask, s.scale)
+    return Coarse(small, background.mean, mask, strong, s.scale, noise), background
+
+
+def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 64) -> float:
+    """The belt's grey noise per pixel (std, grey levels): from the differences of pixels two
+    apart along every ``every``-th row (every third pair), on belt cells away from material (``mask`` on the
+    ``scale`` grid): sensor noise and the belt's fine grain, without its slow shading."""
+    import cv2
+    rows = image[::every].astype(np.int16)
+    d = rows[:, 2::3] - rows[:, :-2:3]
+    free = cv2.dilate(mask, np.ones((5, 5), np.uint8)) == 0
+    cell_rows = np.minimum(np.arange(0, image.shape[0], every) // scale, mask.shape[0] - 1)
+    cols = np.minimum(np.arange(d.shape[1]) * 3 // scale, mask.shape[1] - 1)
+    use = free[cell_rows][:, cols]
+    if use.sum() < 100:
+        return 2.0
+    return float(1.4826 * _mad_of_whole_numbers(d[use]) / np.sqrt(2.0))
+
+
+def hysteresis(weak: np.ndarray, strong: np.ndarray, reach_cells: int) -> np.ndarray:
+    """``strong`` plus the cells of ``weak`` within ``reach_cells`` of it (uint8 masks): a
+    lump's faint edge joins it, faint belt patches further away (mottle) do not, and cannot
+    bridge two lumps."""
+    import cv2
+    k = np.ones((2 * reach_cells + 1,) * 2, np.uint8)
+    return cv2.bitwise_or(strong, cv2.bitwise_and(weak, cv2.dilate(strong, k)))
+
+
+def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
+               sigma_cells: float = 4.0) -> np.ndarray:
+    """The belt model ``belt`` (cells) corrected by this frame's belt around a region: the
+    difference frame − model on the belt cells (``material`` (uint8) dilated by a cell left
+    out: blurred edges are not belt), averaged over a box ± ``sigma_cells`` and spread under the
+    region. A learned model holds the mean over many frames of a moving belt; the belt under
+    the camera now has its own shading (mottle, wear, wet patches) of a few grey levels, which
+    a fractional edge measurement would otherwise read as lump."""
+    import cv2
+    free = cv2.compare(cv2.dilate(material, np.ones((3, 3), np.uint8)), 0, cv2.CMP_EQ)
+    if cv2.countNonZero(free) < 8:
+        return belt
+    free = cv2.min(free, 1).astype(np.float32)
+    k = (2 * int(round(sigma_cells)) + 1,) * 2      # a box ≈ the Gaussian's width, cheaper
+    num = cv2.blur(cv2.multiply(cv2.subtract(small, belt), free), k)
+    den = cv2.blur(free, k)
+    shift = np.zeros(den.shape, np.float32)         # 0 where no belt cell is near
+    cv2.copyTo(cv2.divide(num, den), cv2.compare(den, 1e-3, cv2.CMP_GT), shift)
+    return cv2.add(belt, shift)

@@ -1,0 +1,87 @@
+"""Lump detection on belt images: segmentation, splitting, sub-pixel centroid, size, features.
+
+Pipeline for one greyscale frame (H, W) uint8, built for real belts (uneven light, dark
+material near the belt's grey, glints, touching and veined lumps):
+
+1. The frame is area-averaged onto a grid ``scale`` (4) times coarser, where all segmentation
+   happens. The belt's grey there comes from a :class:`perception.background.BeltBackground`:
+   learned from belt frames and updated slowly (the flat field of light and lens, with the
+   belt's own spread per cell), or estimated from the frame alone.
+2. Material = cells whose grey differs from the belt's by more than the larger of
+   ``contrast`` × the belt's grey (a ratio, so it holds under any light) and ``k_sigma`` ×
+   the belt's spread; dark and bright material both count. A closing (``close_cells``,
+   :func:`close_within`: the outside of the image is belt, except next to a region that
+   already reaches the edge) joins fragments of one lump torn apart by its veins; outer
+   contours fill the holes glints and veins leave.
+3. Touching lumps (:func:`split_region`): peaks of the region's distance transform, merged
+   when the ridge between them stays above ``split_saddle`` × the lower peak (one lump with
+   an irregular outline), else split to the nearest marker.
+4. Each region is refined at full resolution (:func:`refine_group`): its edge re-cut at half
+   height between the local belt grey (the model corrected by this frame's belt around it,
+   :func:`local_belt`) and each lump's own grey (:func:`part_levels`, per pixel polarity);
+   veins that reach the outline are kept (:func:`vein_patches`: notches a 16 px closing
+   takes in whose grey is off the belt's by more than its noise allows, whose grain is the
+   lump's, or which the lump surrounds), and so are a veined lump's belt-grey bands along
+   its outline (:func:`outline_veins`: measured against the lump's own veins). A touching
+   pair is re-split (:func:`cut_at_neck`) along the grey boundary
+   between the two neck notches (:func:`contact_path`), the belt wedges either side of the
+   contact left out (:func:`wedges`), each lump the piece the boundary cuts off
+   (:func:`pieces_by_cut`). Area and centroid are the pixel moments of the result;
+   equivalent radius sqrt(area/π); ``border`` if it comes within ``border_margin_px`` of the
+   image edge (its centroid is then that of the visible part only).
+5. Features for classification from the part's interior (away from the blurred edge) with the
+   light taken out (grey divided by the belt model and times its median), see
+   :data:`FEATURE_NAMES`.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from perception.background import BeltBackground
+from perception.heap import retain_freed_memory
+from perception.lumps.coarse import segment_coarse
+from perception.lumps.measure import measure_parts
+from perception.lumps.records import DetectorSettings, Lump
+from perception.lumps.refine import refine_group
+
+
+log = logging.getLogger(__name__)
+
+
+def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
+                 classifier=None, background: BeltBackground | None = None,
+                 learn: bool = True) -> list[Lump]:
+    """Detect lumps in a greyscale frame (H, W) uint8; classify them if ``classifier`` is given.
+
+    ``background``: the belt model (:class:`perception.background.BeltBackground`, e.g.
+    ``BeltBackground.learn(belt_frames)``); with ``learn`` it is updated from this frame's belt
+    cells afterwards. Without one, the belt is estimated from the frame itself.
+    ``classifier`` is anything with ``classify(features (N, F)) -> (labels list[str],
+    scores (N,))`` (see :mod:`perception.classify`). Lumps come sorted by ``v`` then ``u``.
+    """
+    import cv2
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
+    retain_freed_memory()       # else a third of the frame's time refaults freed pages
+    s = settings or DetectorSettings()
+    coarse, model = segment_coarse(image, s, background)
+    contours, _ = cv2.findContours(coarse.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    min_cells = s.min_area_px / s.scale ** 2
+    belt_median = float(np.median(coarse.belt[::4, ::4]))
+    lumps: list[Lump] = []
+    for c in contours:
+        if cv2.contourArea(c) < 0.5 * min_cells:
+            continue
+        group = refine_group(image, coarse, c, s)
+        if group is not None:
+            lumps.extend(measure_parts(group, coarse, s, image.shape, belt_median))
+    if background is not None and learn and s.belt_level is None:
+        model.update(coarse.small, coarse.mask)
+    lumps.sort(key=lambda d: (d.v, d.u))
+    if classifier is not None and lumps:
+        labels, scores = classifier.classify(np.stack([d.features for d in lumps]))
+        for lump, label, score in zip(lumps, labels, scores, strict=False):
+            lump.cls, lump.score = str(label), float(score)
+    return lumps

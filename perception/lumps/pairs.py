@@ -1,0 +1,279 @@
+"""Two touching lumps re-split at their neck: the neck notches (:func:`neck_notches`), the grey
+boundary between them (:func:`contact_path`), the cut along it (:func:`cut_at_neck`), the belt
+wedges either side (:func:`wedges`), the pieces the cut leaves (:func:`pieces_by_cut`), and a
+lump that fell apart in pieces joined again (:func:`join_pieces`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from perception.lumps.masks import _upsample_window
+from perception.lumps.medians import _median_of_whole_numbers, _percentile_linear, median_5x5
+
+
+def join_pieces(parts: np.ndarray, n: int, grown: np.ndarray, gap_px: int = 4,
+                least_px: int = 40) -> None:
+    """Each lump of a group (``parts`` uint8 labels 1…n, in place) whose mask falls apart in
+    pieces (one whose outline holds at least ``least_px`` cut off by a belt-grey vein that
+    runs round it to the outline: neither a hole nor a notch) joined again across the gap:
+    the pixels on no lump (within ``grown``) that a closing of the lump with a disc of radius
+    ``gap_px`` takes in, where they touch both its largest piece and another. Only the largest
+    piece is traced, so a piece left apart is lost from the outline."""
+    import cv2
+    for p in range(1, n + 1):
+        own = cv2.compare(parts, p, cv2.CMP_EQ)
+        outlines = cv2.findContours(own, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]
+        if len(outlines) < 2:       # (cheap: a labelling of the ROI costs ≈ 10 × more)
+            continue
+        areas = [cv2.contourArea(c) for c in outlines]
+        main = int(np.argmax(areas))
+        others = [outlines[i] for i in range(len(outlines))
+                  if i != main and areas[i] >= least_px]
+        if others:
+            _join_in_box(parts, p, outlines[main], others, grown, gap_px)
+
+
+def _join_in_box(parts, p, main, others, grown, gap_px):
+    """:func:`join_pieces` for lump ``p`` (outlines ``main`` and ``others`` of its pieces) in
+    the box of ``others`` grown by three closing radii (the closing is exact two radii in)."""
+    import cv2
+    H, W = parts.shape
+    x, y, w, h = cv2.boundingRect(np.concatenate(others))
+    x0, y0 = max(0, x - 3 * gap_px), max(0, y - 3 * gap_px)
+    x1, y1 = min(W, x + w + 3 * gap_px), min(H, y + h + 3 * gap_px)
+    box = np.s_[y0:y1, x0:x1]
+    own = cv2.compare(parts[box], p, cv2.CMP_EQ)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * gap_px + 1,) * 2)
+    free = cv2.bitwise_and(cv2.compare(parts[box], 0, cv2.CMP_EQ), grown[box])
+    gain = cv2.bitwise_and(cv2.morphologyEx(own, cv2.MORPH_CLOSE, disc), free)
+    g, glab = cv2.connectedComponents(gain, connectivity=8)
+    if g <= 1:
+        return
+    k3 = np.ones((3, 3), np.uint8)
+    near = []
+    for outlines in ([main], others):
+        drawn = np.zeros_like(own)
+        cv2.drawContours(drawn, outlines, -1, 255, -1, offset=(-x0, -y0))
+        near.append(cv2.dilate(drawn, k3) > 0)
+    both = np.intersect1d(np.unique(glab[near[0]]), np.unique(glab[near[1]]))
+    both = both[both > 0]
+    if both.size:
+        parts[box][np.isin(glab, both)] = p
+
+
+def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
+                 ) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """The two deepest notches (x, y) of the joint outline of two touching lumps (``parts``
+    uint8 ∈ {0, 1, 2}, split to a cell) that lie within ``near_px`` of their dividing line
+    (within 4 × ``near_px`` if fewer than two are that near): where two outlines meet, the
+    joint outline turns inwards on both sides of the contact.
+    None if two such notches are not found."""
+    import cv2
+    contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    outline = max(contours, key=len)
+    hull = cv2.convexHull(outline, returnPoints=False)
+    try:
+        defects = cv2.convexityDefects(outline, hull)
+    except cv2.error:
+        return None
+    if defects is None or len(defects) < 2:
+        return None
+    on_divide = _divide(parts)
+    if on_divide is None:
+        return None
+    du, dv = on_divide
+    defects = defects.reshape(-1, 4)
+    far = outline.reshape(-1, 2)[defects[:, 2]].astype(np.int64)
+    d2 = ((far[:, :1] - du) ** 2 + (far[:, 1:] - dv) ** 2).min(axis=1)   # to the divide
+    take = d2 <= near_px ** 2
+    if take.sum() < 2:          # a long curved contact: the coarse split may lie far off it
+        take |= d2 <= (4 * near_px) ** 2
+    if take.sum() < 2:
+        return None
+    depth, x, y = defects[take, 3], far[take, 0], far[take, 1]
+    first, second = np.lexsort((-y, -x, -depth))[:2]      # deepest first (then x, y: largest)
+    return (int(x[first]), int(y[first])), (int(x[second]), int(y[second]))
+
+
+def _divide(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Pixels (u, v) int64 of lump 1 next to lump 2 (8-neighbours) in ``parts`` (uint8 ∈
+    {0, 1, 2}), taken only where both can be: in lump 1's box and lump 2's grown by a pixel.
+    None if there are none."""
+    import cv2
+    one, two = cv2.compare(parts, 1, cv2.CMP_EQ), cv2.compare(parts, 2, cv2.CMP_EQ)
+    x1, y1, w1, h1 = cv2.boundingRect(one)
+    x2, y2, w2, h2 = cv2.boundingRect(two)
+    x0, x3 = max(x1, x2 - 1), min(x1 + w1, x2 + w2 + 1)
+    y0, y3 = max(y1, y2 - 1), min(y1 + h1, y2 + h2 + 1)
+    if w1 == 0 or w2 == 0 or x0 >= x3 or y0 >= y3:
+        return None
+    h, w = parts.shape     # lump 2 one pixel beyond the window, so that its dilation is whole
+    a0, a1, b0, b1 = max(0, y0 - 1), min(h, y3 + 1), max(0, x0 - 1), min(w, x3 + 1)
+    grown = cv2.dilate(two[a0:a1, b0:b1], np.ones((3, 3), np.uint8))
+    divide = cv2.bitwise_and(one[y0:y3, x0:x3], grown[y0 - a0:y3 - a0, x0 - b0:x3 - b0])
+    on = cv2.findNonZero(divide)
+    if on is None:
+        return None
+    du, dv = on.reshape(-1, 2).T.astype(np.int64)
+    return du + x0, dv + y0
+
+
+def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
+                 step: float = 0.5, level_px: float = 6.0, bend: float = 0.3):
+    """Where the boundary between two touching lumps runs, as offsets (px) from the segment
+    a → b (the two neck notches), one per px along it: the smooth path between the notches
+    along which the grey is furthest from both lumps' greys — the belt showing through a gap
+    (a valley between two lumps on the same side of the belt) or the middle of the step from
+    one lump's grey to the other's — by dynamic programming (slope ≤ 1, each ``step`` of
+    sideways shift costs ``bend`` (in units of a strong boundary sample), so texture next to
+    the boundary does not pull the path off it; a weak pull towards the straight line where
+    the image says nothing: two lumps of one grey in full contact).
+    The lumps' greys are the medians of the samples ≥ ``level_px`` either side of the line;
+    samples (median-filtered) beyond both them and ``belt_grey`` are no boundary (glints).
+    Returns (offsets, (grey on the right, grey on the left))."""
+    import cv2
+    (xa, ya), (xb, yb) = a, b
+    d = np.array([xb - xa, yb - ya], float)
+    length = float(np.hypot(*d))
+    if length < 2:
+        return np.zeros(max(1, int(length) + 1)), None
+    d /= length
+    nrm = np.array([-d[1], d[0]])
+    t = np.arange(0.0, length + 1e-9, 1.0)
+    n = np.arange(-half_px, half_px + 1e-9, step)
+    map_x = (xa + t[:, None] * d[0] + n[None, :] * nrm[0]).astype(np.float32)
+    map_y = (ya + t[:, None] * d[1] + n[None, :] * nrm[1]).astype(np.float32)
+    strip = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    grey = median_5x5(strip).astype(np.float32)   # glints and grain out, a gap stays
+    lo, hi = grey[:, n <= -level_px], grey[:, n >= level_px]
+    level_lo, level_hi = _median_of_whole_numbers(lo), _median_of_whole_numbers(hi)
+    score = np.minimum(np.abs(grey - level_lo), np.abs(grey - level_hi))
+    ends = sorted((level_lo, level_hi, belt_grey)) if belt_grey is not None else None
+    if ends is not None:        # a boundary pixel mixes belt and lumps: not beyond them
+        score[(grey < ends[0]) | (grey > ends[2])] = 0.0
+    scale = max(_percentile_linear(score, 95), 1.0)
+    cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
+    k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
+    m = n.size
+    start = np.abs(n) <= 2.0                    # the path starts and ends at the notches
+    shifts = np.arange(-k, k + 1)
+    pen = (bend * np.abs(shifts))[:, None]
+    acc = np.full((t.size, m + 2 * k), np.inf)     # best cost up to each sample, padded
+    acc[0, k:k + m] = np.where(start, cost[0], np.inf)
+    # moved[i, s] = row i of acc shifted by shifts[s]: a view, so the loop is 3 ufunc calls
+    moved = np.lib.stride_tricks.sliding_window_view(acc, m, axis=1)
+    cand = np.empty((2 * k + 1, m))
+    for i in range(1, t.size):
+        np.add(moved[i - 1], pen, out=cand)
+        row = acc[i, k:k + m]
+        np.minimum.reduce(cand, axis=0, out=row)
+        row += cost[i]
+    last = acc[-1, k:k + m]
+    last[~start] = np.inf
+    j = int(np.argmin(last))
+    # the best predecessor of every sample, from the same sums the loop took the minimum of
+    back = np.arange(m) + shifts[(moved[:-1] + pen).argmin(axis=1)]
+    path = np.empty(t.size)
+    for i in range(t.size - 1, 0, -1):
+        path[i] = n[j]
+        j = back[i - 1, j]
+    path[0] = n[j]
+    return path, (level_lo, level_hi)
+
+
+def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
+                belt=None, scale: int = 4, band: float = 2.0) -> np.ndarray:
+    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
+    the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
+    finds in ``roi`` (the image), or along the straight line between the notches without
+    one. Pixels within ``band`` × ``near_px`` of the segment between the notches go to the
+    lump on their side of it; each side is the lump most of its pixels already belong to.
+    There, the wedges of belt either side of the contact (:func:`wedges`; pixels nearer the
+    belt's grey than half way to either lump's; ``belt`` (float32) on the grid of ``scale``
+    px cells), which the closing and the coarse interior take in, are left out. Unchanged if
+    two notches are not found."""
+    notches = neck_notches(refined, parts, near_px)
+    if notches is None:
+        return parts
+    (xa, ya), (xb, yb) = notches
+    h, w = parts.shape
+    reach = band * near_px
+    x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
+    y0, y1 = max(0, min(ya, yb) - int(reach)), min(h, max(ya, yb) + int(reach) + 1)
+    b = None if belt is None else _upsample_window(belt, scale, (h, w), (y0, y1, x0, x1))
+    path, levels = np.zeros(2), None
+    if roi is not None:
+        mid = b[(ya + yb) // 2 - y0, (xa + xb) // 2 - x0] if b is not None else None
+        path, levels = contact_path(roi, (xa, ya), (xb, yb), mid)
+    du = np.arange(x0 - xa, x1 - xa)[None, :]      # u − xa along a row, v − ya down a column
+    dv = np.arange(y0 - ya, y1 - ya)[:, None]
+    dx, dy = float(xb - xa), float(yb - ya)
+    length = max(float(np.hypot(dx, dy)), 1.0)
+    along = (du * dx + dv * dy) / length
+    t = np.clip(along / length, 0.0, 1.0)
+    near = (du - t * dx) ** 2 + (dv - t * dy) ** 2 <= reach ** 2
+    window = parts[y0:y1, x0:x1]
+    near &= window > 0
+    offset = (dx * dv - dy * du) / length          # + to the left of a → b
+    boundary = np.interp(along, np.arange(path.size, dtype=float), path)
+    side = offset > boundary
+    out = parts.copy()
+    for s_ in (True, False):
+        sel = near & (side == s_)
+        if sel.any():
+            votes = np.bincount(window[sel], minlength=3)[1:]
+            out[y0:y1, x0:x1][sel] = 1 + int(np.argmax(votes))
+    if b is not None and levels is not None:        # the belt wedges next to the boundary
+        half = 0.5 * np.minimum(np.abs(levels[0] - b), np.abs(levels[1] - b))
+        belt_like = near & (np.abs(roi[y0:y1, x0:x1].astype(np.float32) - b) < half)
+        out[y0:y1, x0:x1][wedges(belt_like, out[y0:y1, x0:x1], refined[y0:y1, x0:x1])] = 0
+        ts = np.arange(path.size, dtype=float)
+        line = np.stack([xa + ts * dx / length - path * dy / length,
+                         ya + ts * dy / length + path * dx / length], axis=1)
+        out[y0:y1, x0:x1] = pieces_by_cut(out[y0:y1, x0:x1], line - [x0, y0])
+    return out
+
+
+def pieces_by_cut(parts: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}) relabelled as the two pieces their
+    boundary ``line`` ((M, 2) px, between the neck notches) cuts their joint outline into,
+    once the belt wedges are out: beyond the notches a straight split goes astray (along the
+    wedge a lump's edge may lie on the other's side of the line), connectivity does not. Each
+    piece becomes the lump most of its pixels belong to; the line's own pixels keep their
+    labels. Unchanged unless the cut leaves exactly two large pieces."""
+    import cv2
+    cut = np.zeros(parts.shape, np.uint8)
+    cv2.polylines(cut, [np.rint(line).astype(np.int32).reshape(-1, 1, 2)], False, 1, 1)
+    body = ((parts > 0) & (cut == 0)).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(body, connectivity=4)
+    if n < 3:
+        return parts
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
+    if stats[order[1], cv2.CC_STAT_AREA] < 0.1 * stats[order[0], cv2.CC_STAT_AREA]:
+        return parts
+    votes = np.bincount((lab * 3 + parts).ravel(), minlength=3 * n).reshape(n, 3)  # per piece
+    new = [1 + int(np.argmax(votes[comp, 1:])) for comp in order[:2]]
+    if new[0] == new[1]:
+        return parts
+    out = parts.copy()
+    for comp, label in zip(order[:2], new, strict=True):
+        out[lab == comp] = label
+    return out
+
+
+def wedges(belt_like: np.ndarray, parts: np.ndarray, refined: np.ndarray) -> np.ndarray:
+    """Of the belt-grey pixels ``belt_like`` (bool) inside two touching lumps' joint outline
+    (``refined`` uint8, ``parts`` ∈ {0, 1, 2}), the patches that border both lumps and the
+    belt outside (bool): a notch between two lumps is belt; a notch in one lump, which borders
+    that lump only, is a vein."""
+    import cv2
+    n, lab = cv2.connectedComponents(belt_like.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(belt_like.shape, bool)
+    k = np.ones((3, 3), np.uint8)
+    ok = np.ones(n, bool)
+    ok[0] = False
+    for region in ((parts == 1) & ~belt_like, (parts == 2) & ~belt_like, refined == 0):
+        grown = cv2.dilate(region.astype(np.uint8), k) > 0
+        ok &= np.bincount(lab[grown], minlength=n) > 0
+    return ok[lab]
