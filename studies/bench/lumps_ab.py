@@ -3,12 +3,13 @@ frames in one process: identical results, and CPU time per frame under the same 
 
     python -m studies.bench.lumps_ab [--base main --frames 20 --seed0 0 --runs 2 --conditions ...]
 
-A is ``perception/lumps.py`` and ``perception/background.py`` of ``--base`` (read with
-``git show``, imported under other names), B is the tree's own. Frames and learned backgrounds
-are those of ``python -m studies.bench.perception belt`` (the same seeds, ``--seed0`` on;
-10 % touching); A and B each keep their own copy of the background, updated by every frame
-as in the benchmark. Per frame, A and B run ``--runs`` times each in alternating order (CPU
-time, one thread), so a change in the machine's load affects both alike.
+A is the detector of ``--base``: that revision's whole ``perception`` package (``git archive``
+into a temporary folder, imported as ``_base_perception``; the single ``perception/lumps.py``
+of older revisions and the ``perception/lumps/`` package alike), B is the tree's own. Frames
+and learned backgrounds are those of ``python -m studies.bench.perception belt`` (the same
+seeds, ``--seed0`` on; 10 % touching); A and B each keep their own copy of the background,
+updated by every frame as in the benchmark. Per frame, A and B run ``--runs`` times each in
+alternating order (CPU time, one thread), so a change in the machine's load affects both alike.
 
 Results must be identical: the same lumps with the same area, radius, border flag, box,
 outline and features, centroids within 1e-9 px, and the same background after every frame.
@@ -21,10 +22,15 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import atexit  # noqa: E402
 import copy  # noqa: E402
-import importlib.util  # noqa: E402
+import importlib  # noqa: E402
+import io  # noqa: E402
+import re  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tarfile  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -32,27 +38,30 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 CENTROID_TOLERANCE_PX = 1e-9
+BASE_PACKAGE = "_base_perception"
+# an import of the perception package (or a module of it) at the start of a line
+_OWN_IMPORT = re.compile(r"^(\s*(?:from|import)\s+)perception\b", re.MULTILINE)
 
 
 def base_detector(rev: str):
-    """(lumps module, background module) of revision ``rev``, imported as ``_base_lumps`` and
-    ``_base_background`` (from a temporary directory, removed once they are loaded)."""
+    """(lumps module, background module) of revision ``rev``: its ``perception`` package
+    extracted with ``git archive`` into a temporary folder (removed when the process ends) as
+    ``_base_perception``, its own imports of ``perception`` rewritten to that name."""
     root = Path(__file__).resolve().parents[2]
-    modules = []
-    with tempfile.TemporaryDirectory(prefix="lumps_ab_") as folder:
-        for name in ("background", "lumps"):
-            text = subprocess.run(["git", "-C", str(root), "show", f"{rev}:perception/{name}.py"],
-                                  check=True, capture_output=True, text=True).stdout
-            text = text.replace("from perception.background import",
-                                "from _base_background import")
-            path = Path(folder) / f"_base_{name}.py"
-            path.write_text(text, encoding="utf-8")
-            spec = importlib.util.spec_from_file_location(f"_base_{name}", path)
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[spec.name] = module
-            spec.loader.exec_module(module)
-            modules.append(module)
-    return modules[1], modules[0]
+    folder = Path(tempfile.mkdtemp(prefix="lumps_ab_"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    archive = subprocess.run(["git", "-C", str(root), "archive", rev, "perception"],
+                             check=True, capture_output=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(folder, filter="data")
+    package = folder / BASE_PACKAGE
+    (folder / "perception").rename(package)
+    for path in package.rglob("*.py"):
+        text = path.read_text(encoding="utf-8")
+        path.write_text(_OWN_IMPORT.sub(rf"\1{BASE_PACKAGE}", text), encoding="utf-8")
+    sys.path.insert(0, str(folder))
+    return (importlib.import_module(f"{BASE_PACKAGE}.lumps"),
+            importlib.import_module(f"{BASE_PACKAGE}.background"))
 
 
 def as_base_model(model, base_background):
