@@ -8,7 +8,9 @@ Modules (one job each):
   ChArUco views, each with ground truth.
 * :mod:`perception.charuco` — ChArUco detection and intrinsic calibration.
 * :mod:`perception.sightings` — board poses and round targets → docs/spec.md §3 ``sight`` observations.
-* :mod:`perception.lumps` — lump segmentation, sub-pixel centroid, size, border flag, features.
+* :mod:`perception.lumps` — lump segmentation, sub-pixel centroid, size, border flag, features
+  (a package: the detector, measurement, refinement, pairs, bands, veins, coarse cut and helpers,
+  one module each; its ``__init__`` lists them).
 * :mod:`perception.classify` — coal/gangue classifier (QDA) and the plug-in interface.
 * :mod:`perception.evaluate` — scoring detections against rendered ground truth.
 * :mod:`perception.cli` — ``sortcal detect``, ``train-classifier`` (and ``intrinsics``).
