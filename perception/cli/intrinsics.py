@@ -2,7 +2,8 @@
 
 Camera intrinsics from board images: detection, candidate distortion models chosen by
 leave-one-view-out error, jackknife-scaled covariance, trust checks, coverage plot
-(CAMERA.coverage.png next to the output). The output file is a session fragment
+(CAMERA.coverage.png next to the output; none when the output is a device or FIFO such as
+/dev/null). The output file is a session fragment
 ``{"camera": {...}}`` (docs/spec.md §13). Images may be grey, colour, 16-bit or float; ChArUco
 and chessboard corners are refined by point symmetry. Exit status: 0 usable; 2 unusable input
 (unreadable image, board not found in 3 distinct views); 3 written but not to be trusted (the
@@ -158,7 +159,7 @@ def run(args) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from calib.atomic import write_json_atomic
     from perception.intrinsics import (MIN_VIEWS_USABLE, CalibrationFailed, calibrate_views,
-                                       coverage_plot, detect_views, drop_repeated_views)
+                                       detect_views, drop_repeated_views)
     import matplotlib  # noqa: F401  (the coverage plot: a missing extra is named before any work)
     board = _board(args)
     images = [(path, read_board_image(path)) for path in args.images]
@@ -187,14 +188,7 @@ def run(args) -> int:
     block = report.camera_block()
     block["trusted"] = not block["warnings"]     # what exit 3 says, in the file (spec §13)
     out = Path(args.output)
-    plot = out.with_suffix(".coverage.png")
-    block["coverage_plot"] = plot.name
-    tmp = plot.with_name(f".{plot.name}.{os.getpid()}.tmp.png")
-    try:
-        coverage_plot(report, tmp)  # before the camera file: a failure here leaves no CAMERA.json
-        os.replace(tmp, plot)
-    finally:
-        tmp.unlink(missing_ok=True)     # Ctrl-C or a full disk: no half-written plot left
+    block["coverage_plot"] = write_coverage_plot(report, out)
     write_json_atomic(out, {"camera": block})
     print(json.dumps(block) if args.json else summary(block), flush=True)
     if block["warnings"]:
@@ -203,3 +197,27 @@ def run(args) -> int:
               "(exit 3)", file=sys.stderr)
         return 3
     return 0
+
+
+def write_coverage_plot(report, out) -> str | None:
+    """The coverage PNG beside a regular output file (``CAMERA.coverage.png``); its file name,
+    or None when the output is a device or FIFO (``-o /dev/null``, ``/dev/stdout``): there is no
+    folder of the user's to put it in (``/dev/null.coverage.png`` was written before)."""
+    import os
+    import sys
+
+    from calib.atomic import is_device
+    from perception.intrinsics import coverage_plot
+    if is_device(out):
+        print(f"sortcal intrinsics: {out} is not a regular file: no coverage plot written",
+              file=sys.stderr)
+        return None
+    plot = out.with_suffix(".coverage.png")
+    tmp = plot.with_name(f".{plot.name}.{os.getpid()}.tmp.png")
+    try:
+        coverage_plot(report, tmp)  # before the camera file: a failure here leaves no CAMERA.json
+        os.replace(tmp, plot)
+    finally:
+        tmp.unlink(missing_ok=True)     # Ctrl-C or a full disk: no half-written plot left
+    return plot.name
+
