@@ -1,11 +1,13 @@
 """`sortcal intrinsics` options: the coverage plot goes beside a regular output file only
-(`-o /dev/null` wrote `/dev/null.coverage.png`)."""
+(`-o /dev/null` wrote `/dev/null.coverage.png`), and `--dot-mm` must leave the dots apart."""
 from __future__ import annotations
 
 import json
 import os
 import stat
 from pathlib import Path
+
+import pytest
 
 from calib.cli import main as sortcal_main
 
@@ -38,3 +40,23 @@ def test_regular_output_gets_its_plot(tmp_path):
     assert cam["coverage_plot"] == "cam.coverage.png"
     assert (tmp_path / "cam.coverage.png").stat().st_size > 1000
 
+
+@pytest.mark.parametrize("board, dot, limit", [("circles", "25", "25"), ("circles", "30", "25"),
+                                               ("acircles", "36", "35.3553"),
+                                               ("circles", "0", "25")])
+def test_dot_diameter_that_would_touch_is_refused(tmp_path, capsys, board, dot, limit):
+    out = tmp_path / "cam.json"
+    code = sortcal_main(["intrinsics", "missing.png", "--board", board, "--squares", "6", "6",
+                         "--square-mm", "25", "--dot-mm", dot, "-o", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists()
+    assert "--dot-mm" in err and f"diameter {dot} mm" in err and f"= {limit} mm" in err
+    assert "--square-mm 25" in err
+
+
+def test_acircles_dot_between_spacing_and_diagonal_is_accepted(tmp_path, capsys):
+    """An asymmetric grid's nearest dots are √2 × --square-mm apart: 30 mm dots on 25 mm fit."""
+    code = sortcal_main(["intrinsics", "missing.png", "--board", "acircles", "--squares", "4", "11",
+                         "--square-mm", "25", "--dot-mm", "30", "-o", str(tmp_path / "c.json")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--dot-mm" not in err and "missing.png" in err   # refused for the file

@@ -162,10 +162,8 @@ def run(args) -> int:
                                        detect_views, drop_repeated_views)
     import matplotlib  # noqa: F401  (the coverage plot: a missing extra is named before any work)
     board = _board(args)
+    check_dot_mm(args)
     images = [(path, read_board_image(path)) for path in args.images]
-    if args.dot_mm is not None and not 0 < args.dot_mm < args.square_mm * 2:
-        raise InputError(f"must be > 0 and smaller than the spacing, got {args.dot_mm}",
-                         field="--dot-mm")
     found = detect_views(board, images, args.dot_mm)
     views = drop_repeated_views(found)
     if len(views) < MIN_VIEWS_USABLE:
@@ -221,3 +219,19 @@ def write_coverage_plot(report, out) -> str | None:
         tmp.unlink(missing_ok=True)     # Ctrl-C or a full disk: no half-written plot left
     return plot.name
 
+
+def check_dot_mm(args) -> None:
+    """``--dot-mm`` must be positive and leave the dots apart: below the centre spacing of a
+    symmetric grid (``--square-mm``) and below the nearest-neighbour distance √2 × ``--square-mm``
+    of an asymmetric one (OpenCV's convention, :mod:`perception.boards`)."""
+    import math
+    if args.dot_mm is None:
+        return
+    if args.board == "acircles":
+        nearest, what = args.square_mm * math.sqrt(2), "the nearest dots' distance √2 × --square-mm"
+    else:
+        nearest, what = args.square_mm, "the centre spacing --square-mm"
+    if not 0 < args.dot_mm < nearest:
+        raise InputError(f"the dot diameter {args.dot_mm:g} mm must be > 0 and smaller than "
+                         f"{what} = {nearest:g} mm (--square-mm {args.square_mm:g}): dots that "
+                         "large would touch", field="--dot-mm")
