@@ -21,7 +21,8 @@ Steps (``sortcal intrinsics``):
    at most :data:`MAX_BEYOND_FRACTION` of the image beyond the calibrated radius), the spread
    of board orientations, σ(f)/f, the chosen model's LOVO error vs its fit RMS, a lens the
    session reader refuses or whose valid region (where it inverts monotonically) leaves out
-   board points the fit used, a forced model against the selection.
+   board points the fit used, views that look like two cameras'
+   (:mod:`perception.intrinsics_mixed`), a forced model against the selection.
 
 Repeated views (the same board points at the same pixels, within 0.05 px RMS) are dropped
 before the fit: they add no information but shrink every σ and the LOVO error; so are views
@@ -424,18 +425,19 @@ def drop_repeated_views(views: Views) -> Views:
     return views if len(keep) == len(views) else views.subset(keep)
 
 
-def refuse_outlier_views(views: Views) -> tuple[Views, list[dict]]:
+def refuse_outlier_views(views: Views) -> tuple[Views, list[dict], Fit | None]:
     """Views without those whose points disagree with the others' lens (with at least
     :data:`MIN_VIEWS` views): each view's held-out RMS (its pose fitted with the reference model
     fitted on the other views) above both :data:`OUTLIER_FACTOR` × the median and the median +
-    :data:`OUTLIER_MADS` MADs. Returns the kept views and ``{"image", "reason"}`` per refusal."""
+    :data:`OUTLIER_MADS` MADs. Returns the kept views, ``{"image", "reason"}`` per refusal and
+    the reference fit of all the views with its leave-one-view-out fits (None when not made)."""
     import cv2
     if len(views) < MIN_VIEWS:
-        return views, []
+        return views, [], None
     try:
         ref = fit_model(views, REFERENCE_MODEL)
     except cv2.error:
-        return views, []
+        return views, [], None
     leave_one_view_out(views, ref)
     e = ref.lovo_px
     med = float(np.median(e[np.isfinite(e)]))
@@ -448,9 +450,9 @@ def refuse_outlier_views(views: Views) -> tuple[Views, list[dict]]:
     for r in refused:
         log.warning("intrinsics: %s: %s: view not used", r["image"], r["reason"])
     if not refused:
-        return views, []
+        return views, [], ref
     gone = {r["image"] for r in refused}
-    return views.subset([i for i, n in enumerate(views.names) if n not in gone]), refused
+    return views.subset([i for i, n in enumerate(views.names) if n not in gone]), refused, ref
 
 
 @dataclass
@@ -534,7 +536,8 @@ def calibrate_views(views: Views, model: str | None = None,
         raise CalibrationFailed(f"{len(views)} distinct views; at least {MIN_VIEWS_USABLE} are needed")
     if views.dot_mm:
         views = perspective_corrected(views)
-    views, refused = refuse_outlier_views(views)
+    all_views = views
+    views, refused, reference = refuse_outlier_views(views)
     import cv2
     fits = {}
     for m in candidates:
@@ -555,6 +558,10 @@ def calibrate_views(views: Views, model: str | None = None,
     chosen = fits[model] if model else fits[selected]
     cover = coverage(views)
     warns = trust_warnings(chosen, views, cover, fits, selected)
+    from perception.intrinsics_mixed import two_cameras_problem
+    # on every view: the refused ones may be the second camera's
+    mixed = two_cameras_problem(*((all_views, reference) if reference else (views, chosen)))
+    warns += [mixed] if mixed else []
     for w in warns:                 # the caller shows them (the CLI's summary, once)
         log.debug("intrinsics: %s", w)
     _say_valid_region(chosen, views)
