@@ -46,8 +46,8 @@ def _near_published(K, f_tol=0.01, c_tol=3.0, scale=1.0):
 
 
 @pytest.fixture(scope="module")
-def grey_views():
-    return detect_views(BOARD, [(p.name, cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)) for p in FILES])
+def grey_views(real_chessboard_views):
+    return real_chessboard_views["left"]        # FILES, detected once (tests/conftest.py)
 
 
 def test_real_chessboard_within_the_published_calibration_and_its_disc(tmp_path):

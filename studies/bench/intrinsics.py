@@ -92,6 +92,26 @@ def synthetic_views(board: Board, camera: Camera, n_views: int = 10, seed: int =
     return Views(pix, bm, names, camera.image_size, dot), errors
 
 
+def projected_views(board: Board, camera: Camera, n_views: int = 10, seed: int = 0,
+                    noise_px: float = 0.05, **pose_kw) -> Views:
+    """Views of the poses of :func:`board_poses` without rendering: the board points projected
+    (``cv2.projectPoints``) plus Gaussian noise of ``noise_px`` per axis; views with a point
+    outside the image are left out. For tests of what is done with the points (ms, not s)."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    w, h = camera.image_size
+    pts = board.points_mm()
+    pix, bm, names = [], [], []
+    for i, (rvec, tvec) in enumerate(board_poses(board, camera, n_views, rng, **pose_kw)):
+        uv = cv2.projectPoints(pts, rvec, tvec, camera.K, camera.dist)[0].reshape(-1, 2)
+        uv = uv + rng.normal(0.0, noise_px, uv.shape)
+        if np.all((uv >= 0) & (uv <= (w - 1, h - 1))):
+            pix.append(uv)
+            bm.append(pts)
+            names.append(f"view{i}")
+    return Views(pix, bm, names, camera.image_size)
+
+
 def k_errors(report, camera: Camera) -> dict:
     K, Kt = report.fit.K, camera.K
     sig = np.sqrt(np.diag(report.fit.cov)[:4])
