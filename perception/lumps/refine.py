@@ -180,8 +180,24 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         join_pieces(parts, n, grown)
         if s.vein_band_px:         # per lump, never across the contact
             with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s)
+        fill_part_holes(parts, n)
         refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def fill_part_holes(parts: np.ndarray, n: int) -> None:
+    """Each lump of a touching group (``parts`` uint8 labels 1…n, in place) with its holes
+    filled: the pixels on no lump inside its outer outlines become its own. The group's mask
+    had its holes filled before the split, but the split's cut, its wedges and the per-lump
+    veins leave a lump's belt-grey veins inside it on no lump (as a hole, the lump's centroid
+    moves away from them), and a lump's outline is what is measured."""
+    import cv2
+    free = cv2.compare(parts, 0, cv2.CMP_EQ)
+    for p in range(1, n + 1):
+        holes = cv2.bitwise_and(fill_holes(cv2.compare(parts, p, cv2.CMP_EQ)), free)
+        if cv2.countNonZero(holes):
+            parts[holes > 0] = p
+            cv2.subtract(free, holes, dst=free)
 
 
 def drop_noise_past_cut(edge: np.ndarray, region: np.ndarray, belt: np.ndarray,
