@@ -20,7 +20,7 @@ def _pair_with_a_hole():
 def test_a_hole_inside_a_lump_of_a_pair_becomes_its_own():
     parts = _pair_with_a_hole()
     before = parts.copy()
-    fill_part_holes(parts, 2)
+    fill_part_holes(parts)
     assert (parts[40:55, 35:50] == 1).all()
     assert (parts[before == 2] == 2).all() and (parts == 2).sum() == (before == 2).sum()
     assert (parts[20:30, 70:80] == before[20:30, 70:80]).all()    # the wedges stay belt
@@ -33,7 +33,7 @@ def test_a_lump_without_holes_is_left_alone():
     parts = _pair_with_a_hole()
     parts[40:55, 35:50] = 1
     before = parts.copy()
-    fill_part_holes(parts, 2)
+    fill_part_holes(parts)
     np.testing.assert_array_equal(parts, before)
 
 
@@ -61,7 +61,7 @@ def test_veined_lumps_of_pairs_keep_their_inner_veins(monkeypatch):
         return out
 
     with_holes_filled = errors()
-    monkeypatch.setattr(refine, "fill_part_holes", lambda parts, n: None)
+    monkeypatch.setattr(refine, "fill_part_holes", lambda parts: None)
     without = errors()
     assert len(with_holes_filled) == len(without) == 2
     assert min(without) > 0.4

@@ -180,24 +180,36 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         join_pieces(parts, n, grown)
         if s.vein_band_px:         # per lump, never across the contact
             with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s)
-        fill_part_holes(parts, n)
+        fill_part_holes(parts)
         refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
 
 
-def fill_part_holes(parts: np.ndarray, n: int) -> None:
+def fill_part_holes(parts: np.ndarray) -> None:
     """Each lump of a touching group (``parts`` uint8 labels 1…n, in place) with its holes
-    filled: the pixels on no lump inside its outer outlines become its own. The group's mask
-    had its holes filled before the split, but the split's cut, its wedges and the per-lump
-    veins leave a lump's belt-grey veins inside it on no lump (as a hole, the lump's centroid
-    moves away from them), and a lump's outline is what is measured."""
+    filled: the pixels on no lump inside its own outline become its own. The group's mask had
+    its holes filled before the split, but the split's cut, its wedges and the per-lump veins
+    leave a lump's belt-grey veins inside it on no lump (as holes, the lump's centroid moves
+    away from them), and a lump's outline is what is measured. The holes of the group's mask
+    whose rim is all one lump's are that lump's; one the two lumps enclose together (a gap
+    along the contact) is nobody's. One contour trace of the ROI; the rest in each hole's
+    box."""
     import cv2
-    free = cv2.compare(parts, 0, cv2.CMP_EQ)
-    for p in range(1, n + 1):
-        holes = cv2.bitwise_and(fill_holes(cv2.compare(parts, p, cv2.CMP_EQ)), free)
-        if cv2.countNonZero(holes):
-            parts[holes > 0] = p
-            cv2.subtract(free, holes, dst=free)
+    occupied = cv2.compare(parts, 0, cv2.CMP_GT)
+    contours, hierarchy = cv2.findContours(occupied, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return
+    for c, (_, _, _, parent) in zip(contours, hierarchy[0], strict=True):
+        if parent < 0:                              # an outer outline
+            continue
+        rim = np.unique(parts[c[:, 0, 1], c[:, 0, 0]])
+        if rim.size != 1:                           # enclosed by both lumps together
+            continue
+        x, y, w, h = cv2.boundingRect(c)
+        inside = np.zeros((h, w), np.uint8)
+        cv2.drawContours(inside, [c], 0, 255, thickness=-1, offset=(-x, -y))
+        window = parts[y:y + h, x:x + w]
+        window[(inside > 0) & (window == 0)] = rim[0]
 
 
 def drop_noise_past_cut(edge: np.ndarray, region: np.ndarray, belt: np.ndarray,
