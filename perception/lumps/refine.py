@@ -1,7 +1,8 @@
 """One coarse region re-cut at full resolution (:func:`refine_group`): the half-height cut between
 the local belt grey and each lump's own grey (:func:`part_levels`), re-cut where a single lump's
 grey lies on the wrong side of the belt's, belt noise past the cut dropped; then veins, outline
-bands and the split of touching lumps (the modules :mod:`.veins`, :mod:`.bands`, :mod:`.pairs`).
+bands and the split of touching lumps (the modules :mod:`.veins`, :mod:`.bands`, :mod:`.pairs`),
+each lump of a pair with its holes filled (:func:`fill_part_holes`).
 """
 from __future__ import annotations
 
