@@ -144,16 +144,10 @@ def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndar
 
 def _resize_u8_pair(cells: np.ndarray, scale: int, shape: tuple[int, int],
                     more: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
-    """:func:`_resize_u8` of ``cells`` and of ``more`` (or None), in one resize of the two
-    as channels of one image where there are two (the same figures, ≈ 30 % quicker)."""
-    import cv2
-    if more is None:
-        return _resize_u8(cells, scale, shape), None
-    both = cv2.merge([np.clip(np.rint(c), 0, 255).astype(np.uint8) for c in (cells, more)])
-    h, w = cells.shape
-    big = cv2.resize(both, (w * scale, h * scale), interpolation=cv2.INTER_LINEAR)
-    one, two = cv2.split(big[:shape[0], :shape[1]])
-    return one, two
+    """:func:`_resize_u8` of ``cells`` and of ``more`` (or None). (Two resizes: one of the
+    two as channels of one image takes ≈ 20 % longer, its split included.)"""
+    return _resize_u8(cells, scale, shape), None if more is None else _resize_u8(more, scale,
+                                                                                 shape)
 
 
 def mostly_set(mask: np.ndarray, cells: tuple[int, int]) -> np.ndarray:

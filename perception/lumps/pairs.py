@@ -245,11 +245,14 @@ def pieces_by_cut(parts: np.ndarray, line: np.ndarray) -> np.ndarray:
     cut = np.zeros(parts.shape, np.uint8)
     cv2.polylines(cut, [np.rint(line).astype(np.int32).reshape(-1, 1, 2)], False, 1, 1)
     body = ((parts > 0) & (cut == 0)).astype(np.uint8)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(body, connectivity=4)
+    # the labels alone and their areas by counting: ≈ 3× quicker than OpenCV's statistics
+    # with 4-connectivity, the same labels; areas int32 as OpenCV's (the same sort order)
+    n, lab = cv2.connectedComponents(body, connectivity=4)
     if n < 3:
         return parts
-    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA]) + 1
-    if stats[order[1], cv2.CC_STAT_AREA] < 0.1 * stats[order[0], cv2.CC_STAT_AREA]:
+    area = np.bincount(lab.ravel(), minlength=n).astype(np.int32)
+    order = np.argsort(-area[1:]) + 1
+    if area[order[1]] < 0.1 * area[order[0]]:
         return parts
     votes = np.bincount((lab * 3 + parts).ravel(), minlength=3 * n).reshape(n, 3)  # per piece
     new = [1 + int(np.argmax(votes[comp, 1:])) for comp in order[:2]]
@@ -265,15 +268,28 @@ def wedges(belt_like: np.ndarray, parts: np.ndarray, refined: np.ndarray) -> np.
     """Of the belt-grey pixels ``belt_like`` (bool) inside two touching lumps' joint outline
     (``refined`` uint8, ``parts`` ∈ {0, 1, 2}), the patches that border both lumps and the
     belt outside (bool): a notch between two lumps is belt; a notch in one lump, which borders
-    that lump only, is a vein."""
+    that lump only, is a vein. Worked out in the patches' box grown by a pixel."""
     import cv2
-    n, lab = cv2.connectedComponents(belt_like.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return np.zeros(belt_like.shape, bool)
-    k = np.ones((3, 3), np.uint8)
+    belt = belt_like.astype(np.uint8)
+    out = np.zeros(belt_like.shape, bool)
+    x, y, w, h = cv2.boundingRect(belt)
+    if w == 0:
+        return out
+    H, W = belt.shape
+    box = np.s_[max(0, y - 1):min(H, y + h + 1), max(0, x - 1):min(W, x + w + 1)]
+    belt, parts, refined = belt[box], parts[box], refined[box]
+    n, lab = cv2.connectedComponents(belt, connectivity=8)
+    at = cv2.findNonZero(belt).reshape(-1, 2)       # the patches' pixels only (sparse)
+    rows, cols = at[:, 1], at[:, 0]
+    label = lab[rows, cols]
     ok = np.ones(n, bool)
     ok[0] = False
-    for region in ((parts == 1) & ~belt_like, (parts == 2) & ~belt_like, refined == 0):
-        grown = cv2.dilate(region.astype(np.uint8), k) > 0
-        ok &= np.bincount(lab[grown], minlength=n) > 0
-    return ok[lab]
+    not_belt = cv2.compare(belt, 0, cv2.CMP_EQ)
+    k = np.ones((3, 3), np.uint8)
+    for region in (cv2.bitwise_and(cv2.compare(parts, 1, cv2.CMP_EQ), not_belt),
+                   cv2.bitwise_and(cv2.compare(parts, 2, cv2.CMP_EQ), not_belt),
+                   cv2.compare(refined, 0, cv2.CMP_EQ)):
+        grown = cv2.dilate(region, k)
+        ok &= np.bincount(label[grown[rows, cols] > 0], minlength=n) > 0
+    out[box] = ok[lab]
+    return out
