@@ -37,17 +37,13 @@ def reduce(image: np.ndarray, scale: int) -> np.ndarray:
 
 def _reduce_by_4(image: np.ndarray) -> np.ndarray:
     """``cv2.resize(image, (W / 4, H / 4), interpolation=INTER_AREA)`` as float32, exactly,
-    for (H, W) uint8 with H and W divisible by 4, in about two thirds of the time (OpenCV's
-    area average has no vectorised path for 4 × 4): each block's sum from vectorised additions
-    of its four rows (uint16) and of four neighbouring sums at once (the four 16-bit lanes of
-    one uint64 add up in its top lane, ≤ 4080: no carry), then rounded half to even as
-    OpenCV rounds the mean."""
-    import cv2
+    for (H, W) uint8 with H and W divisible by 4, in about half the time (OpenCV's area
+    average has no vectorised path for 4 × 4): each block's sum from NumPy's sum of its four
+    rows (uint16; ≈ 20 % quicker than OpenCV's adds of uint8 into uint16) and of four
+    neighbouring sums at once (the four 16-bit lanes of one uint64 add up in its top lane,
+    ≤ 4080: no carry), then rounded half to even as OpenCV rounds the mean."""
     h, w = image.shape
-    rows = image.reshape(h // 4, 4, w)
-    pairs = (cv2.add(rows[:, 0], rows[:, 1], dtype=cv2.CV_16U),
-             cv2.add(rows[:, 2], rows[:, 3], dtype=cv2.CV_16U))
-    columns = cv2.add(*pairs)                                  # (H / 4, W) uint16
+    columns = image.reshape(h // 4, 4, w).sum(axis=1, dtype=np.uint16)     # (H / 4, W)
     sums = (columns.view(np.uint64) * np.uint64(0x0001_0001_0001_0001)) >> np.uint64(48)
     return np.rint(sums.astype(np.float32) * np.float32(1 / 16))
 

@@ -18,10 +18,13 @@ def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
     is_max = cv2.bitwise_and(cv2.compare(dist, cv2.dilate(dist, np.ones((5, 5), np.uint8)),
                                          cv2.CMP_GE), cv2.compare(dist, min_cells, cv2.CMP_GE))
     n, lab = cv2.connectedComponents(is_max, connectivity=8)
-    flat = lab.ravel()
-    on = np.flatnonzero(is_max)
-    _, first = np.unique(flat[on], return_index=True)      # each plateau's first cell
-    rows, cols = np.divmod(on[first], lab.shape[1])
+    if n <= 1:
+        return []
+    on = cv2.findNonZero(is_max).reshape(-1, 2)          # the few plateau cells (x, y)
+    at = on[:, 1].astype(np.int64) * lab.shape[1] + on[:, 0]
+    first = np.full(n, at.max())
+    np.minimum.at(first, lab[on[:, 1], on[:, 0]], at)    # each plateau's first cell
+    rows, cols = np.divmod(first[1:], lab.shape[1])
     out = [(float(dist[r, c]), int(r), int(c)) for r, c in zip(rows, cols, strict=True)]
     return sorted(out, reverse=True)
 
@@ -64,13 +67,14 @@ def nearest_marker(dist: np.ndarray, tops: list[tuple[float, int, int]], saddle:
     level (``saddle`` × its height) is used instead."""
     import cv2
     level = saddle * min(t[0] for t in tops)
-    _, comp = cv2.connectedComponents((dist > level).astype(np.uint8), connectivity=8)
+    n, comp = cv2.connectedComponents(cv2.compare(dist, level, cv2.CMP_GT), connectivity=8)
     ids = [comp[t[1], t[2]] for t in tops]
-    markers = np.zeros(dist.shape, np.int32)
     if len(set(ids)) == len(ids):
-        for label, cid in enumerate(ids, start=1):
-            markers[comp == cid] = label
+        to_lump = np.zeros(n, np.int32)               # component → its lump (0: none)
+        to_lump[ids] = np.arange(1, len(ids) + 1)
+        markers = to_lump[comp]
     else:
+        markers = np.zeros(dist.shape, np.int32)
         for label, t in enumerate(tops, start=1):
             _, own = cv2.connectedComponents((dist > saddle * t[0]).astype(np.uint8))
             markers[own == own[t[1], t[2]]] = label

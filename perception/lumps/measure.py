@@ -13,23 +13,36 @@ from perception.lumps.records import Coarse, DetectorSettings, Group, Lump
 def region_features(roi: np.ndarray, interior: np.ndarray, belt: float, light: float
                     ) -> np.ndarray:
     """:data:`FEATURE_NAMES` of the pixels of ``roi`` (h, w) uint8 where ``interior`` (h, w)
-    uint8 is non-zero; ``belt`` = the belt's grey there, ``light`` = factor that takes the
-    light out (median belt grey / ``belt``). float64 (6,)."""
+    uint8 ∈ {0, 255} is set; ``belt`` = the belt's grey there, ``light`` = factor that takes
+    the light out (median belt grey / ``belt``). float64 (6,)."""
     import cv2
     h = roi.shape[0]
-    n = max(cv2.countNonZero(interior), 1)
-    mean, std = cv2.meanStdDev(roi, mask=interior)
-    mean, std = float(mean[0, 0]), float(std[0, 0])
+    count = cv2.countNonZero(interior)
+    n = max(count, 1)
+    inside = cv2.bitwise_and(roi, interior)          # the interior's greys, 0 elsewhere
+    mean, std = _mean_std(inside, count)
     # vertical neighbour differences on every other row pair (half the pairs, half the cost)
     diff = cv2.absdiff(roi[1::2][: h // 2], roi[0::2][: h // 2])
     fine = float(cv2.mean(diff, mask=interior[0::2][: h // 2])[0])
     spread = 3.0 * max(std, 1.0)
-    bright = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean + spread, cv2.CMP_GT),
-                                              interior)) / n
-    dark = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean - spread, cv2.CMP_LT),
-                                            interior)) / n
+    bright = cv2.countNonZero(cv2.compare(inside, mean + spread, cv2.CMP_GT)) / n   # (> 0)
+    low = mean - spread         # below it: the interior's darker pixels and, if > 0, the rest
+    dark = (cv2.countNonZero(cv2.compare(inside, low, cv2.CMP_LT)) - (inside.size - count)
+            if low > 0 else 0) / n
     contrast = max(abs(belt - mean) / max(belt, 1.0), 1e-3)
     return np.array([mean * light, np.log(contrast), std * light, fine * light, bright, dark])
+
+
+def _mean_std(inside: np.ndarray, count: int) -> tuple[float, float]:
+    """``cv2.meanStdDev(roi, mask=interior)`` from ``inside`` (uint8: the greys under the
+    mask, 0 elsewhere) and ``count`` (its pixels): the same whole-number sums (OpenCV's sums
+    come as floats within 1e-4 of them, so rounded), times 1 / count as OpenCV
+    takes them, from two vectorised passes (OpenCV's masked statistics are ≈ 3× slower)."""
+    import cv2
+    scale = 1.0 / count if count else 0.0
+    mean = float(round(cv2.sumElems(inside)[0])) * scale
+    squares = float(round(cv2.norm(inside, cv2.NORM_L2SQR)))
+    return mean, float(np.sqrt(max(squares * scale - mean * mean, 0.0)))
 
 
 def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape,
