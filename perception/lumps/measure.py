@@ -55,7 +55,8 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
     out = []
     for p in range(1, group.n_parts + 1):
         part = group.refined if group.parts is None else cv2.compare(group.parts, p, cv2.CMP_EQ)
-        contours = _outer_contours(part, group.parts is not None)
+        # (traced over the whole ROI: quicker than finding a pair's lump's box first)
+        contours = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
         if not contours:
             continue
         x, y, w, h = cv2.boundingRect(np.concatenate(contours))   # = the part's pixels' box
@@ -92,21 +93,6 @@ def first_moments(image: np.ndarray) -> tuple[float, float, float]:
     rows = cv2.reduce(image, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel().astype(np.int64)
     return (float(cols.sum()), float(cols @ np.arange(cols.size)),
             float(rows @ np.arange(rows.size)))
-
-
-def _outer_contours(mask: np.ndarray, in_box: bool) -> tuple:
-    """``cv2.findContours(mask, RETR_EXTERNAL, CHAIN_APPROX_NONE)``'s contours; with
-    ``in_box``, traced in the mask's box grown by a pixel (one lump of a pair fills only part
-    of the pair's ROI; the trace does not depend on where the box lies)."""
-    import cv2
-    if not in_box:
-        return cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
-    x, y, w, h = cv2.boundingRect(mask)
-    if w == 0:
-        return ()
-    x0, y0 = max(0, x - 1), max(0, y - 1)
-    box = mask[y0:min(mask.shape[0], y + h + 1), x0:min(mask.shape[1], x + w + 1)]
-    return cv2.findContours(box, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(x0, y0))[0]
 
 
 def region_measure(image: np.ndarray, region: np.ndarray, origin: tuple[int, int],

@@ -97,25 +97,15 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
 
 def _divide(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     """Pixels (u, v) int64 of lump 1 next to lump 2 (8-neighbours) in ``parts`` (uint8 ∈
-    {0, 1, 2}), taken only where both can be: in lump 1's box and lump 2's grown by a pixel.
-    None if there are none."""
+    {0, 1, 2}), or None if there are none. (Over the whole ROI: cropping to where both lumps
+    can be first costs more than it saves.)"""
     import cv2
     one, two = cv2.compare(parts, 1, cv2.CMP_EQ), cv2.compare(parts, 2, cv2.CMP_EQ)
-    x1, y1, w1, h1 = cv2.boundingRect(one)
-    x2, y2, w2, h2 = cv2.boundingRect(two)
-    x0, x3 = max(x1, x2 - 1), min(x1 + w1, x2 + w2 + 1)
-    y0, y3 = max(y1, y2 - 1), min(y1 + h1, y2 + h2 + 1)
-    if w1 == 0 or w2 == 0 or x0 >= x3 or y0 >= y3:
-        return None
-    h, w = parts.shape     # lump 2 one pixel beyond the window, so that its dilation is whole
-    a0, a1, b0, b1 = max(0, y0 - 1), min(h, y3 + 1), max(0, x0 - 1), min(w, x3 + 1)
-    grown = cv2.dilate(two[a0:a1, b0:b1], np.ones((3, 3), np.uint8))
-    divide = cv2.bitwise_and(one[y0:y3, x0:x3], grown[y0 - a0:y3 - a0, x0 - b0:x3 - b0])
-    on = cv2.findNonZero(divide)
+    on = cv2.findNonZero(cv2.bitwise_and(one, cv2.dilate(two, np.ones((3, 3), np.uint8))))
     if on is None:
         return None
     du, dv = on.reshape(-1, 2).T.astype(np.int64)
-    return du + x0, dv + y0
+    return du, dv
 
 
 def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
