@@ -6,10 +6,11 @@ import pytest
 from perception.lumps.bands import (EDGE_SIGMAS_PX, _far_from, _gauss_1d, _spread_kernels,
                                     bands_past_blur, edge_spread, lump_level_inside)
 from perception.lumps.coarse import _peaks, local_belt, split_region
-from perception.lumps.masks import _resize_u8, _resize_u8_pair, _upsample_window, components, mostly_set
-from perception.lumps.measure import first_moments
+from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _upsample_window,
+                                    components, mostly_set)
+from perception.lumps.measure import first_moments, region_features
 from perception.lumps.medians import _percentile_linear, median_5x5
-from perception.lumps.pairs import pieces_by_cut
+from perception.lumps.pairs import _divide, pieces_by_cut, wedges
 from perception.lumps.refine import beyond, part_levels
 from perception.lumps.veins import _fraction_half
 
@@ -426,3 +427,100 @@ def test_components_are_opencvs():
         np.testing.assert_array_equal(lab.astype(np.int32), ref)
     big = np.full((300, 300), 255, np.uint8)            # 90,000 pixels: 32-bit labels
     assert components(big)[1].dtype == np.int32
+
+
+def ref_region_features(roi, interior, belt, light):
+    h = roi.shape[0]
+    n = max(cv2.countNonZero(interior), 1)
+    mean, std = cv2.meanStdDev(roi, mask=interior)
+    mean, std = float(mean[0, 0]), float(std[0, 0])
+    diff = cv2.absdiff(roi[1::2][: h // 2], roi[0::2][: h // 2])
+    fine = float(cv2.mean(diff, mask=interior[0::2][: h // 2])[0])
+    spread = 3.0 * max(std, 1.0)
+    bright = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean + spread, cv2.CMP_GT),
+                                              interior)) / n
+    dark = cv2.countNonZero(cv2.bitwise_and(cv2.compare(roi, mean - spread, cv2.CMP_LT),
+                                            interior)) / n
+    contrast = max(abs(belt - mean) / max(belt, 1.0), 1e-3)
+    return np.array([mean * light, np.log(contrast), std * light, fine * light, bright, dark])
+
+
+def test_region_features_are_the_reference():
+    rng = np.random.default_rng(15)
+    for i in range(400):
+        h, w = (int(v) for v in rng.integers(2, 80, 2))
+        roi = rng.integers(0, 256, (h, w)).astype(np.uint8)
+        if i % 3 == 0:                      # few greys: limits on whole numbers, no spread
+            roi = (roi // 85 * 85).astype(np.uint8) if i % 2 else np.full((h, w), 7, np.uint8)
+        interior = _masks(rng, h, w, rng.random())
+        if not cv2.countNonZero(interior):
+            continue
+        np.testing.assert_array_equal(region_features(roi, interior, 100.0, 1.2),
+                                      ref_region_features(roi, interior, 100.0, 1.2))
+    big = np.full((1024, 1024), 255, np.uint8)          # sums well past float32's precision
+    np.testing.assert_array_equal(region_features(big, big, 90.0, 1.0),
+                                  ref_region_features(big, big, 90.0, 1.0))
+
+
+def ref_cells_box(mask, scale, radius_px):
+    h, w = mask.shape
+    if h % scale or w % scale:
+        return None
+    x, y, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return None
+    reach = 2 * max(1, int(round(radius_px / scale))) + 2
+    r0, r1 = max(0, y // scale - reach), min(h // scale, (y + bh - 1) // scale + reach + 1)
+    c0, c1 = max(0, x // scale - reach), min(w // scale, (x + bw - 1) // scale + reach + 1)
+    return (r0 * scale, r1 * scale, c0 * scale, c1 * scale), np.s_[r0:r1, c0:c1]
+
+
+def test_cells_box_is_the_pixels_box_on_whole_cells():
+    rng = np.random.default_rng(16)
+    for i in range(600):
+        scale = (2, 4, 4, 8)[i % 4]
+        h, w = (scale * int(v) for v in rng.integers(1, 40, 2))
+        mask = np.zeros((h, w), np.uint8)
+        for _ in range(int(rng.integers(0, 4))):         # single pixels: the hardest case
+            mask[int(rng.integers(0, h)), int(rng.integers(0, w))] = 255
+        if i % 5 == 0:
+            mask = _masks(rng, h, w, rng.random() * 0.05)
+        radius = float(rng.random() * 20)
+        assert _cells_box(mask, scale, radius) == ref_cells_box(mask, scale, radius)
+    assert _cells_box(np.zeros((9, 8), np.uint8), 4, 5.0) is None      # not whole cells
+
+
+def ref_wedges(belt_like, parts, refined):
+    n, lab = cv2.connectedComponents(belt_like.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(belt_like.shape, bool)
+    ok = np.ones(n, bool)
+    ok[0] = False
+    for region in ((parts == 1) & ~belt_like, (parts == 2) & ~belt_like, refined == 0):
+        grown = cv2.dilate(region.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        ok &= np.bincount(lab[grown], minlength=n) > 0
+    return ok[lab]
+
+
+def ref_divide(parts):
+    one = (parts == 1).astype(np.uint8)
+    two = cv2.dilate((parts == 2).astype(np.uint8), np.ones((3, 3), np.uint8))
+    v, u = np.nonzero(one & two)
+    return (u.astype(np.int64), v.astype(np.int64)) if u.size else None
+
+
+def test_wedges_and_divide_are_the_reference():
+    rng = np.random.default_rng(17)
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(10, 90, 2))
+        refined = _blob(rng, h, w)
+        parts = (refined > 0).astype(np.uint8)
+        parts[:, int(rng.integers(1, w)):] *= 2
+        belt_like = (rng.random((h, w)) < rng.random() * 0.3) & (parts > 0)
+        np.testing.assert_array_equal(wedges(belt_like, parts, refined),
+                                      ref_wedges(belt_like, parts, refined))
+        got, want = _divide(parts), ref_divide(parts)
+        assert (got is None) == (want is None)
+        if got is not None:
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])

@@ -118,19 +118,37 @@ def drop_specks(mask: np.ndarray, neighbours: int) -> np.ndarray:
 
 
 def _cells_box(mask: np.ndarray, scale: int, radius_px: float):
-    """``mask``'s box grown by twice ``radius_px`` (in cells, at least 1) and two cells, on
-    whole cells: ((y0, y1, x0, x1) px, cells slices), or None (see :func:`_vein_box`)."""
+    """``mask``'s box (uint8 ∈ {0, 255}) grown by twice ``radius_px`` (in cells, at least 1)
+    and two cells, on whole cells: ((y0, y1, x0, x1) px, cells slices), or None (see
+    :func:`_vein_box`)."""
     import cv2
     h, w = mask.shape
     if h % scale or w % scale:
         return None
-    x, y, bw, bh = cv2.boundingRect(mask)
+    x, y, bw, bh = cv2.boundingRect(any_set(mask, scale))     # the cells with any pixel set
     if bw == 0 or bh == 0:
         return None
     reach = 2 * max(1, int(round(radius_px / scale))) + 2
-    r0, r1 = max(0, y // scale - reach), min(h // scale, (y + bh - 1) // scale + reach + 1)
-    c0, c1 = max(0, x // scale - reach), min(w // scale, (x + bw - 1) // scale + reach + 1)
+    r0, r1 = max(0, y - reach), min(h // scale, y + bh + reach)
+    c0, c1 = max(0, x - reach), min(w // scale, x + bw + reach)
     return (r0 * scale, r1 * scale, c0 * scale, c1 * scale), np.s_[r0:r1, c0:c1]
+
+
+def any_set(mask: np.ndarray, scale: int) -> np.ndarray:
+    """The cells of ``scale`` × ``scale`` pixels (``mask`` uint8 ∈ {0, 255}, its sides whole
+    cells) with any pixel set, non-zero (uint8): for 4 × 4 cells two area halvings (OpenCV's fast path;
+    one set pixel of a 2 × 2 block averages to at least 64, of the next to at least 16), else
+    one area reduction (one pixel in s² averages to 255 / s², more than a half for s ≤ 22).
+    A box on the cells from a sixteenth of the pixels: several times quicker than the pixels'
+    box (``cv2.boundingRect`` of a mask is not vectorised)."""
+    import cv2
+    h, w = mask.shape
+    if scale == 4:
+        half = cv2.resize(mask, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        return cv2.resize(half, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
+    if scale > 22:
+        raise ValueError(f"cells of {scale} px: a single set pixel would average to 0")
+    return cv2.resize(mask, (w // scale, h // scale), interpolation=cv2.INTER_AREA)
 
 
 def _resize_u8(cells: np.ndarray, scale: int, shape: tuple[int, int]) -> np.ndarray:
