@@ -7,7 +7,7 @@ from perception.lumps.bands import (EDGE_SIGMAS_PX, _far_from, _gauss_1d, _sprea
                                     bands_past_blur, edge_spread, lump_level_inside)
 from perception.lumps.coarse import _peaks, local_belt, split_region
 from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _upsample_window,
-                                    components, mostly_set)
+                                    components, components_with_stats, mostly_set)
 from perception.lumps.measure import first_moments, region_features
 from perception.lumps.medians import _percentile_linear, median_5x5
 from perception.lumps.pairs import _divide, pieces_by_cut, wedges
@@ -524,3 +524,16 @@ def test_wedges_and_divide_are_the_reference():
         if got is not None:
             np.testing.assert_array_equal(got[0], want[0])
             np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_components_with_stats_are_opencvs():
+    rng = np.random.default_rng(18)
+    masks = [_masks(rng, int(h), int(w), rng.random() * 0.5) for h, w in rng.integers(1, 70, (300, 2))]
+    masks += [np.zeros((5, 7), np.uint8), np.full((6, 4), 255, np.uint8)]
+    for i, mask in enumerate(masks):
+        connectivity = 8 if i % 2 else 4
+        got = components_with_stats(mask, connectivity)
+        want = cv2.connectedComponentsWithStats(mask, connectivity=connectivity)
+        assert got[0] == want[0]
+        for a, b in zip(got[1:], want[1:], strict=True):
+            np.testing.assert_array_equal(a, b)
