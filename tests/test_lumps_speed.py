@@ -453,6 +453,8 @@ def test_region_features_are_the_reference():
         if i % 3 == 0:                      # few greys: limits on whole numbers, no spread
             roi = (roi // 85 * 85).astype(np.uint8) if i % 2 else np.full((h, w), 7, np.uint8)
         interior = _masks(rng, h, w, rng.random())
+        if i % 4 == 0:                      # any non-zero value marks the interior
+            interior = (interior > 0).astype(np.uint8) * np.uint8(1 + i % 200)
         if not cv2.countNonZero(interior):
             continue
         np.testing.assert_array_equal(region_features(roi, interior, 100.0, 1.2),

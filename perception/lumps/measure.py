@@ -13,13 +13,13 @@ from perception.lumps.records import Coarse, DetectorSettings, Group, Lump
 def region_features(roi: np.ndarray, interior: np.ndarray, belt: float, light: float
                     ) -> np.ndarray:
     """:data:`FEATURE_NAMES` of the pixels of ``roi`` (h, w) uint8 where ``interior`` (h, w)
-    uint8 ∈ {0, 255} is set; ``belt`` = the belt's grey there, ``light`` = factor that takes
-    the light out (median belt grey / ``belt``). float64 (6,)."""
+    uint8 is non-zero; ``belt`` = the belt's grey there, ``light`` = factor that takes the
+    light out (median belt grey / ``belt``). float64 (6,)."""
     import cv2
     h = roi.shape[0]
     count = cv2.countNonZero(interior)
     n = max(count, 1)
-    inside = cv2.bitwise_and(roi, interior)          # the interior's greys, 0 elsewhere
+    inside = cv2.copyTo(roi, interior)               # the interior's greys, 0 elsewhere
     mean, std = _mean_std(inside, count)
     # vertical neighbour differences on every other row pair (half the pairs, half the cost)
     diff = cv2.absdiff(roi[1::2][: h // 2], roi[0::2][: h // 2])
