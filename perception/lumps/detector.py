@@ -26,7 +26,8 @@ material near the belt's grey, glints, touching and veined lumps):
    pair is re-split (:func:`cut_at_neck`) along the grey boundary
    between the two neck notches (:func:`contact_path`), the belt wedges either side of the
    contact left out (:func:`wedges`), each lump the piece the boundary cuts off
-   (:func:`pieces_by_cut`). Area and centroid are the pixel moments of the result;
+   (:func:`pieces_by_cut`), its holes (its own belt-grey veins) filled
+   (:func:`fill_part_holes`). Area and centroid are the pixel moments of the result;
    equivalent radius sqrt(area/π); ``border`` if it comes within ``border_margin_px`` of the
    image edge (its centroid is then that of the visible part only).
 5. Features for classification from the part's interior (away from the blurred edge) with the

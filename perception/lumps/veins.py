@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception.lumps.masks import (_cells_box, _half, _up, _upsample_window, components,
-                                    mostly_set)
+                                    components_with_stats, mostly_set)
 from perception.lumps.records import Coarse, DetectorSettings
 
 
@@ -75,8 +75,7 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     closed = cv2.morphologyEx(cells, cv2.MORPH_CLOSE, disc, borderType=cv2.BORDER_CONSTANT,
                               borderValue=0)
     out = np.zeros_like(refined)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(cv2.subtract(closed, cells),
-                                                        connectivity=8)
+    n, lab, stats, _ = components_with_stats(cv2.subtract(closed, cells))
     patches = [c for c in range(1, n) if stats[c, cv2.CC_STAT_AREA] >= 2]
     if not patches:             # single cells the closing adds: the outline's pixel steps
         return out
@@ -104,7 +103,7 @@ def _vein_test(roi, refined, cand, origin, belt, lump, scale, noise, z, min_shar
     of the ROI at ``origin``; the accepted patches as uint8."""
     import cv2
     hc, wc = belt.shape
-    n, lab, stats, centres = cv2.connectedComponentsWithStats(cand, connectivity=8)
+    n, lab, stats, centres = components_with_stats(cand)
     if n <= 1:
         return np.zeros_like(refined)
     centres = centres + origin
