@@ -1,8 +1,14 @@
-"""Shared builders for tests: a tiny valid session to break in one place at a time."""
+"""Shared builders for tests: a tiny valid session to break in one place at a time, rendered
+board views and the real ChArUco photos' command line (built once, handed out as copies)."""
 import copy
 import functools
+from pathlib import Path
 
 from studies.cell import make_cell
+
+REAL_CHARUCO = Path(__file__).parent / "data" / "charuco"
+CHARUCO_ARGS = ["--board", "charuco", "--squares", "5", "7", "--square-mm", "40",
+                "--marker-mm", "20", "--dictionary", "DICT_6X6_250"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -18,3 +24,32 @@ def small_cell(**kw):
 def session_doc(**kw) -> dict:
     """A fresh deep copy of a small simulated session (safe to mutate)."""
     return copy.deepcopy(_cell(**kw).session)
+
+
+@functools.lru_cache(maxsize=None)
+def _rendered(kind, lens, n_views, seed, corner_views):
+    from studies.bench.intrinsics import BOARDS, MILD, STRONG, synthetic_views
+    images = []
+    views, errors = synthetic_views(BOARDS[kind], {"mild": MILD, "strong": STRONG}[lens],
+                                    n_views=n_views, seed=seed, images=images,
+                                    corner_views=corner_views)
+    return views, errors, images
+
+
+def rendered_views(kind, lens="mild", *, n_views, seed, corner_views=0):
+    """:func:`studies.bench.intrinsics.synthetic_views` of ``BOARDS[kind]`` through the MILD or
+    STRONG lens: (views, per-view detection errors, rendered images), a fresh deep copy of one
+    rendering per argument set (rendering and detecting 13 views takes ≈ 10 s)."""
+    return copy.deepcopy(_rendered(kind, lens, n_views, seed, corner_views))
+
+
+@functools.lru_cache(maxsize=None)
+def _calibrated(kind, lens, n_views, seed, corner_views, candidates):
+    from perception.intrinsics import calibrate_views
+    views = copy.deepcopy(_rendered(kind, lens, n_views, seed, corner_views)[0])
+    return calibrate_views(views, candidates=candidates)
+
+
+def rendered_calibration(kind, lens="mild", *, n_views, seed, corner_views=0, candidates):
+    """``calibrate_views`` of :func:`rendered_views` (a fresh deep copy of one fit)."""
+    return copy.deepcopy(_calibrated(kind, lens, n_views, seed, corner_views, tuple(candidates)))

@@ -17,11 +17,8 @@ from calib.cli import main as sortcal_main
 from calib.errors import InputError
 from calib.session import _Where, check_camera, parse_camera, session_from_dict
 from kinematics.camera import Camera, distort
-from tests.helpers import session_doc
+from tests.helpers import CHARUCO_ARGS, REAL_CHARUCO as REAL, session_doc
 
-REAL = Path(__file__).parent / "data" / "charuco"
-CHARUCO_ARGS = ["--board", "charuco", "--squares", "5", "7", "--square-mm", "40",
-                "--marker-mm", "20", "--dictionary", "DICT_6X6_250"]
 TIGHT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 5000, 1e-15)   # converged
 
 
@@ -253,13 +250,11 @@ def test_newton_never_returns_the_folded_branch():
 
 # --- sortcal intrinsics on the real photos → calibrate and predict ---------------------------
 
-def test_real_default_intrinsics_are_accepted_by_calibrate_and_predict(tmp_path):
+def test_real_default_intrinsics_are_accepted_by_calibrate_and_predict(real_charuco_default, tmp_path):
     """Default `sortcal intrinsics` on the four photos: flagged (exit 3, 4 views …) but usable
     downstream; the session reader (calibrate's) and predict take its camera file as written."""
-    out = tmp_path / "camera.json"
-    assert sortcal_main(["intrinsics", *map(str, sorted(REAL.glob("img_*.jpg"))), *CHARUCO_ARGS,
-                         "-o", str(out)]) == 3
-    block = json.loads(out.read_text())["camera"]
+    assert real_charuco_default.code == 3
+    block = real_charuco_default.camera()
     assert block["usable_downstream"] is True
     assert block["valid_radius_px"] == pytest.approx(block["coverage"]["radius_px"])   # 195 px
     path = tmp_path / "session.json"

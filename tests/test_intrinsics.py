@@ -3,7 +3,6 @@ known intrinsics (chessboard, symmetric and asymmetric circle grids)."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,10 +11,7 @@ from calib.cli import main as sortcal_main
 from perception.boards import Board
 from perception.intrinsics import calibrate_views
 from studies.bench.intrinsics import BOARDS, MILD, PUBLISHED, STRONG, k_errors, synthetic_views
-
-REAL = Path(__file__).parent / "data" / "charuco"
-CHARUCO_ARGS = ["--board", "charuco", "--squares", "5", "7", "--square-mm", "40",
-                "--marker-mm", "20", "--dictionary", "DICT_6X6_250"]
+from tests.helpers import CHARUCO_ARGS, REAL_CHARUCO as REAL, rendered_calibration, rendered_views
 
 
 def run_intrinsics(tmp_path, *extra):
@@ -28,16 +24,16 @@ def run_intrinsics(tmp_path, *extra):
 @pytest.mark.xfail(strict=True, reason="issue-13 goal missed: with the point-symmetry corners "
                    "(better on rendered truth) the four photos give fx +4.1 %, cy −12 px; the "
                    "views' board planes lie within 4° of each other and σ(fx)/fx is 22 %")
-def test_real_charuco_default_within_the_goal_of_the_published_calibration(tmp_path):
+def test_real_charuco_default_within_the_goal_of_the_published_calibration(real_charuco_default):
     """Issue 13's goal: 1 % of the published fx, fy and 3 px of cx, cy."""
-    _, cam, _ = run_intrinsics(tmp_path)
+    cam = real_charuco_default.camera()
     K = np.array(cam["K"])
     assert abs(K[0, 0] / PUBLISHED["fx"] - 1) < 0.01 and abs(K[1, 1] / PUBLISHED["fy"] - 1) < 0.01
     assert abs(K[0, 2] - PUBLISHED["cx"]) < 3 and abs(K[1, 2] - PUBLISHED["cy"]) < 3
 
 
-def test_real_charuco_default_consistent_and_honest_about_it(tmp_path, capsys):
-    code, cam, out = run_intrinsics(tmp_path)
+def test_real_charuco_default_consistent_and_honest_about_it(real_charuco_default):
+    code, cam = real_charuco_default.code, real_charuco_default.camera()
     K = np.array(cam["K"])
     assert cam["model"] == "k3"
     # the published calibration lies inside our honest (jackknife-scaled) 2 σ
@@ -50,12 +46,12 @@ def test_real_charuco_default_consistent_and_honest_about_it(tmp_path, capsys):
     text = " ".join(cam["warnings"])
     assert "too few views" in text and "poor coverage" in text and "focal length uncertain" in text
     assert "orientation hardly varies" in text
-    assert (tmp_path / "camera.coverage.png").stat().st_size > 1000
+    assert real_charuco_default.path.with_suffix(".coverage.png").stat().st_size > 1000
     assert cam["covariance"]["names"][:4] == ["fx", "fy", "cx", "cy"]
     C = np.array(cam["covariance"]["matrix"])
     assert C.shape == (9, 9) and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
     assert cam["covariance"]["sigma_scale"] > 1        # the jackknife says OpenCV's σ is optimistic
-    assert "k3" in capsys.readouterr().out
+    assert "k3" in real_charuco_default.out
 
 
 def test_real_charuco_k3_fixed_is_flagged(tmp_path):
@@ -81,10 +77,11 @@ def test_rendered_boards_recover_known_intrinsics(kind, corner_views):
     """A 3 × 3 grid of views and views near the image corners (so the board points reach within
     5 % of the image of its corners, docs/spec.md §13): usable, truth within σ. (acircles: the
     command test below)"""
-    views, errors = synthetic_views(BOARDS[kind], MILD, n_views=9, seed=3, corner_views=corner_views)
+    views, errors, _ = rendered_views(kind, n_views=9, seed=3, corner_views=corner_views)
     assert len(views) == 9 + corner_views
     assert np.concatenate(errors).mean() < 0.15          # detector accuracy vs truth, px
-    rep = calibrate_views(views, candidates=("k1k2", "k3"))
+    rep = rendered_calibration(kind, n_views=9, seed=3, corner_views=corner_views,
+                               candidates=("k1k2", "k3"))
     e = k_errors(rep, MILD)
     assert not rep.warnings, rep.warnings
     assert np.all(np.abs(e["err"]) < 4 * e["sigma"]), e      # within the reported uncertainty

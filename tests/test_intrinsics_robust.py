@@ -5,7 +5,6 @@ downstream."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -17,10 +16,8 @@ from perception.corners import charuco_radius_px, refine_symmetric
 from perception.intrinsics import Views, calibrate_views, select_model, tie_quantile
 from studies.bench.intrinsics import BOARDS, MILD, STRONG, board_poses, synthetic_views
 from studies.bench.intrinsics_corners import BOARD, CONDITIONS, degrade, views_for
+from tests.helpers import CHARUCO_ARGS, REAL_CHARUCO as REAL, rendered_calibration, rendered_views
 
-REAL = Path(__file__).parent / "data" / "charuco"
-CHARUCO_ARGS = ["--board", "charuco", "--squares", "5", "7", "--square-mm", "40",
-                "--marker-mm", "20", "--dictionary", "DICT_6X6_250"]
 CHESS_ARGS = ["--board", "chessboard", "--squares", "10", "7", "--square-mm", "15"]
 
 
@@ -173,8 +170,7 @@ def test_swapped_squares_are_pointed_out(tmp_path, capsys):
 
 
 def test_wrong_chessboard_size_is_refused_with_a_hint(tmp_path, capsys):
-    images = []
-    synthetic_views(BOARDS["chessboard"], MILD, n_views=3, seed=1, images=images)
+    images = rendered_views("chessboard", n_views=9, seed=3, corner_views=4)[2][:3]
     args = [a if a != "10" else "9" for a in CHESS_ARGS]
     code, cam, _ = _run(tmp_path, _write(tmp_path, images), args)
     assert code == 2 and cam is None
@@ -184,10 +180,10 @@ def test_wrong_chessboard_size_is_refused_with_a_hint(tmp_path, capsys):
 # --- image files -------------------------------------------------------------------------------
 
 def test_colour_and_16_bit_images_give_the_grey_result(tmp_path):
-    """Colour and 16-bit files read as the same 8-bit grey; the command on 16-bit files is usable."""
+    """Colour and 16-bit files read as the same 8-bit grey; the command on 16-bit files is usable
+    (the rendered set of the test below, with views near the image corners)."""
     from perception.cli.intrinsics import read_board_image
-    images = []
-    synthetic_views(BOARDS["chessboard"], MILD, n_views=9, seed=7, images=images, corner_views=4)
+    _, _, images = rendered_views("chessboard", n_views=9, seed=3, corner_views=4)
     grey = _write(tmp_path, images, "g")
     colour = _write(tmp_path, [cv2.cvtColor(i, cv2.COLOR_GRAY2BGR) for i in images], "c")
     deep = _write(tmp_path, [i.astype(np.uint16) * 257 for i in images], "d")
@@ -224,19 +220,19 @@ def test_occluded_real_photo_joins_the_others(tmp_path):
     assert isinstance(cam["usable_downstream"], bool)
 
 
-def test_real_default_is_usable_downstream(tmp_path, capsys):
+def test_real_default_is_usable_downstream(real_charuco_default):
     """The k3 lens of the four photos inverts monotonically over the whole image (as the
     published lens does), but their board points reach only 195 px from the principal point:
     written, exit 3, `usable_downstream` true, the valid radius the calibrated disc, and the
     session reader takes it (tests/test_camera_valid_region.py goes on)."""
-    code, cam, _ = _run(tmp_path, sorted(REAL.glob("img_*.jpg")), CHARUCO_ARGS)
+    code, cam = real_charuco_default.code, real_charuco_default.camera()
     assert code == 3 and cam["usable_downstream"] is True
     assert cam["valid_radius_px"] == pytest.approx(cam["coverage"]["radius_px"])
     assert 190 < cam["valid_radius_px"] < 200 and cam["coverage"]["beyond_radius"] > 0.5
     text = " ".join(cam["warnings"])
     assert "usable downstream" not in text
     assert "orientation hardly varies" in text                      # 4° between the board normals
-    assert "usable downstream: yes" in capsys.readouterr().out
+    assert "usable downstream: yes" in real_charuco_default.out
     from calib.session import _Where, check_camera, parse_camera
     assert "the board points reach only 195 px" in text
     assert check_camera(parse_camera({"camera": cam}, _Where("camera.json")),
@@ -246,8 +242,7 @@ def test_real_default_is_usable_downstream(tmp_path, capsys):
 def test_usable_downstream_on_a_good_rendered_set(tmp_path):
     """Views near the image corners too: no warning; the disc the points reach (within 3 % of
     the image of its corners) is written, and the readers keep it."""
-    views, _ = synthetic_views(BOARDS["chessboard"], MILD, n_views=9, seed=3, corner_views=4)
-    rep = calibrate_views(views, candidates=("k1k2", "k3"))
+    rep = rendered_calibration("chessboard", n_views=9, seed=3, corner_views=4, candidates=("k1k2", "k3"))
     block = rep.camera_block()
     assert block["usable_downstream"] is True and not block["warnings"]
     assert block["valid_radius_px"] == pytest.approx(block["coverage"]["radius_px"])
