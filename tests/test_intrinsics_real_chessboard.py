@@ -46,16 +46,25 @@ def _near_published(K, f_tol=0.01, c_tol=3.0, scale=1.0):
 
 
 @pytest.fixture(scope="module")
+def left_default(tmp_path_factory):
+    """:func:`_run` on the 13 left photos, once for the tests that compare with it: (exit code,
+    the camera block as written: a function returning a fresh copy)."""
+    code, cam = _run(tmp_path_factory.mktemp("left"), FILES)
+    text = json.dumps(cam)
+    return code, lambda: json.loads(text)
+
+
+@pytest.fixture(scope="module")
 def grey_views(real_chessboard_views):
     return real_chessboard_views["left"]        # FILES, detected once (tests/conftest.py)
 
 
-def test_real_chessboard_within_the_published_calibration_and_its_disc(tmp_path):
+def test_real_chessboard_within_the_published_calibration_and_its_disc(left_default):
     """fx, fy within 1 % of the published 535.92, cx, cy within 3 px (measured −0.40 %, −0.38 %,
     −0.1, −1.3 px). The board points reach 280 px from the principal point, the image corners
     378–421 px: 25 % of the image is extrapolated — the only warning (exit 3); the camera file
     limits the lens to that disc and the readers refuse the corners."""
-    code, cam = _run(tmp_path, FILES)
+    code, cam = left_default[0], left_default[1]()
     assert cam["views"] == 13 and cam["corners"] == 13 * 54
     assert _near_published(cam["K"]), cam["K"]
     assert code == 3 and len(cam["warnings"]) == 1, cam["warnings"]
@@ -172,7 +181,7 @@ def test_colour_and_half_size_photos(tmp_path):
     assert _near_published(cam["K"], scale=0.5), cam["K"]
 
 
-def test_wrong_squares_on_real_photos(tmp_path, capsys, caplog):
+def test_wrong_squares_on_real_photos(left_default, tmp_path, capsys, caplog):
     """--squares 9 6 (the inner corners given as squares): OpenCV finds an 8 × 5 part of the
     board in one photo only — exit 2 naming --board, each photo named as not used; the counts
     swapped (7 10) give the same camera (a turned board is still the board)."""
@@ -183,7 +192,7 @@ def test_wrong_squares_on_real_photos(tmp_path, capsys, caplog):
     assert all(f"{p.name}: board not found" in said for p in FILES[:4])
     assert "--squares as printed (9 6)" in said
     _, turned = _run(tmp_path, FILES, "--squares", "7", "10")
-    _, right = _run(tmp_path, FILES, "--squares", "10", "7")
+    right = left_default[1]()                           # --squares 10 7
     assert np.allclose(turned["K"], right["K"], atol=1e-6)
 
 
@@ -221,13 +230,13 @@ def test_spoiled_views_are_refused_by_name_and_reason_the_rest_used(tmp_path, ca
     assert text.count("view not used") == 4
 
 
-def test_the_same_photos_twice_count_once(tmp_path):
+def test_the_same_photos_twice_count_once(left_default, tmp_path):
     copies = []
     for p in FILES[:5]:
         copies.append(tmp_path / f"copy_{p.name}")
         shutil.copy(p, copies[-1])
     _, twice = _run(tmp_path, [*FILES, *copies])
-    _, once = _run(tmp_path, FILES)
+    once = left_default[1]()
     assert twice["views"] == 13 and np.allclose(twice["K"], once["K"], atol=1e-9)
     assert twice["std"] == once["std"]
 
