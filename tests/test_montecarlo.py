@@ -210,21 +210,23 @@ def test_cli_help_and_bad_input(capsys, tmp_path):
     assert not (tmp_path / "x.csv").exists()
 
 
-def test_cli_runs_a_study_in_a_subprocess(tmp_path):
-    """The installed command end to end on its own LocalCluster (as a user runs it)."""
+def test_cli_runs_a_study_in_a_subprocess(tmp_path, capsys):
+    """The installed command end to end on its own LocalCluster (as a user runs it); run again,
+    the same command line (in this process: nothing to do, no cluster) says it is done."""
     import subprocess
     import sys
+
+    from calib.cli import main
     out = tmp_path / "r.csv"
-    cmd = [sys.executable, "-m", "calib.cli", "study", "montecarlo", "-o", str(out),
-           "--conditions", "default", "--seeds", "2", "--methods", "traditional,joint",
-           "--workers", "2", "--no-progress", "--no-crb"]
-    env = dict(os.environ)
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    args = ["study", "montecarlo", "-o", str(out), "--conditions", "default", "--seeds", "2",
+            "--methods", "traditional,joint", "--workers", "2", "--no-progress", "--no-crb"]
+    p = subprocess.run([sys.executable, "-m", "calib.cli", *args], capture_output=True, text=True,
+                       timeout=240, env=dict(os.environ))
     assert p.returncode == 0, p.stderr[-2000:]
     assert "| joint |" in p.stdout and "| traditional |" in p.stdout
     assert len(_read_csv(out)) == 4
-    p2 = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
-    assert p2.returncode == 0 and "0 cells run, 2 already done" in p2.stdout
+    assert main(args) == 0 and "0 cells run, 2 already done" in capsys.readouterr().out
+    assert len(_read_csv(out)) == 4
 
 
 def test_study_on_an_existing_scheduler_address(client, tmp_path):
