@@ -1,5 +1,6 @@
 """`sortcal train-classifier` on a small generated data set, and `detect --classifier`."""
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -66,5 +67,13 @@ def test_bad_data_sets_exit_2(dataset, tmp_path, capsys):
                  str(empty_masks), "--classes", str(dataset / "classes.json"),
                  "-o", str(tmp_path / "m.json")]) == 2
     assert "no mask" in capsys.readouterr().err
-    assert main(base + ["--classes", str(dataset / "classes.json"), "--folds", "50"]) == 2
+    two = tmp_path / "two"                   # more folds than images: two images say it
+    for d in ("images", "masks"):
+        (two / d).mkdir(parents=True)
+        for name in ("f00.png", "f01.png"):
+            shutil.copy(dataset / d / name, two / d / name)
+    assert main(["train-classifier", "--images", str(two / "images"), "--masks", str(two / "masks"),
+                 "--classes", str(dataset / "classes.json"), "-o", str(tmp_path / "m.json"),
+                 "--folds", "50"]) == 2
+    assert "--folds 50: need 2 ≤ folds ≤ the number of images" in capsys.readouterr().err
     assert not (tmp_path / "m.json").exists()
