@@ -22,12 +22,34 @@ def cell_dir(tmp_path_factory):
     return d
 
 
+HELP_OF_EACH = """
+import contextlib, io, json, sys
+from calib.cli import main
+said = {}
+for name in sys.argv[1:]:
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            code = main([name, "--help"])
+    except SystemExit as exc:
+        code = exc.code
+    said[name] = [code, out.getvalue()]
+print(json.dumps(said))
+"""
+
+
 def test_every_subcommand_has_help():
+    """``sortcal NAME --help`` for every subcommand, in one fresh interpreter (not 15): exit 0
+    and a usage text."""
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    for name in sub.choices:
-        r = run(name, "--help")
-        assert r.returncode == 0 and "usage" in r.stdout, name
+    r = subprocess.run([sys.executable, "-c", HELP_OF_EACH, *sub.choices], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    said = json.loads(r.stdout)
+    assert list(said) == list(sub.choices)
+    for name, (code, text) in said.items():
+        assert code in (0, None) and text.startswith("usage: ") and f" {name} " in text, name
 
 
 def test_simulate_writes_three_files(cell_dir):
