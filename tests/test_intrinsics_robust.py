@@ -170,7 +170,8 @@ def test_swapped_squares_are_pointed_out(tmp_path, capsys):
 
 
 def test_wrong_chessboard_size_is_refused_with_a_hint(tmp_path, capsys):
-    images = rendered_views("chessboard", n_views=9, seed=3, corner_views=4)[2][:3]
+    images = []
+    synthetic_views(BOARDS["chessboard"], MILD, n_views=3, seed=1, images=images)
     args = [a if a != "10" else "9" for a in CHESS_ARGS]
     code, cam, _ = _run(tmp_path, _write(tmp_path, images), args)
     assert code == 2 and cam is None
