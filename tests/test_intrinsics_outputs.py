@@ -11,10 +11,9 @@ import pytest
 
 from calib.cli import main as sortcal_main
 
-CHARUCO = Path(__file__).parent / "data" / "charuco"
-CHARUCO_ARGS = ["--board", "charuco", "--squares", "5", "7", "--square-mm", "40",
-                "--marker-mm", "20"]
-IMAGES = [str(p) for p in sorted(CHARUCO.glob("img_*.jpg"))]
+from tests.helpers import CHARUCO_ARGS, REAL_CHARUCO
+
+IMAGES = [str(p) for p in sorted(REAL_CHARUCO.glob("img_*.jpg"))]
 
 
 def test_device_output_gets_no_coverage_plot(capsys):
@@ -33,12 +32,12 @@ def test_device_output_gets_no_coverage_plot(capsys):
             stray.unlink()
 
 
-def test_regular_output_gets_its_plot(tmp_path):
-    out = tmp_path / "cam.json"
-    assert sortcal_main(["intrinsics", *IMAGES, *CHARUCO_ARGS, "-o", str(out)]) == 3
+def test_regular_output_gets_its_plot(real_charuco_default):
+    out = real_charuco_default.path
+    assert real_charuco_default.code == 3
     cam = json.loads(out.read_text())["camera"]
-    assert cam["coverage_plot"] == "cam.coverage.png"
-    assert (tmp_path / "cam.coverage.png").stat().st_size > 1000
+    assert cam["coverage_plot"] == "camera.coverage.png"
+    assert (out.parent / "camera.coverage.png").stat().st_size > 1000
 
 
 @pytest.mark.parametrize("board, dot, limit", [("circles", "25", "25"), ("circles", "30", "25"),
