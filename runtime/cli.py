@@ -147,9 +147,10 @@ def add_run_parser(subparsers) -> None:
     p.add_argument("--log", metavar="LOG.jsonl", help="JSON-lines event log")
     p.add_argument("--status-every-s", type=float, default=5.0, help="status line period (5 s)")
     p.add_argument("--status-http", metavar="HOST:PORT",
-                   help="serve counters and health as JSON on http://HOST:PORT/status")
+                   help="serve counters and health as JSON on http://HOST:PORT/status "
+                        "(IPv6: [::1]:PORT)")
     p.add_argument("--status-token", metavar="TOKEN",
-                   help="bearer token the status endpoint requires (needed beyond 127.0.0.1)")
+                   help="bearer token the status endpoint requires (needed beyond loopback)")
     p.add_argument("--pki", metavar="DIR", help="OPC UA: client certificate client.pem/.key, "
                    "server certificate server.pem")
     p.add_argument("--drift", action="store_true", help="run the drift watch")

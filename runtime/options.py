@@ -31,12 +31,15 @@ def check_pki(directory: str, needed: tuple[str, ...], option: str = "--pki") ->
 
 
 def check_port(hostport: str, option: str) -> None:
-    """``HOST:PORT`` with PORT an integer 0–65535 (other forms are left to the server)."""
+    """``HOST:PORT`` or ``[IPV6]:PORT`` with PORT an integer 0–65535, ASCII digits."""
+    from runtime.hostport import split_hostport
     _, sep, port = hostport.rpartition(":")
     if sep and port.isdigit() and not is_ascii_integer(port):   # Unicode digits: int() reads them
         raise InputError(f"port {port!r} is not ASCII digits", field=option)
-    if sep and port.isdigit() and int(port) > 65535:
-        raise InputError(f"port {port} outside 0–65535", field=option)
+    try:
+        split_hostport(hostport)
+    except ValueError as exc:
+        raise InputError(str(exc), field=option) from None
 
 
 def check_positive(value, option: str, highest: float = math.inf) -> None:

@@ -1,9 +1,9 @@
 """The sorter's status for the plant: counters and health as JSON on ``GET /status``
 (standard library only, so a line computer needs nothing more; works with either transport).
 
-Listens on 127.0.0.1 unless told otherwise; anywhere else it requires a bearer token
-(``Authorization: Bearer TOKEN``) and answers 401 to requests without it. ``GET /health``
-gives ``{"ok": bool}`` (link up, no drift alarm) under the same rule.
+Listens on 127.0.0.1 unless told otherwise (``[::1]:PORT`` is loopback too); anywhere else it
+requires a bearer token (``Authorization: Bearer TOKEN``) and answers 401 to requests without
+it. ``GET /health`` gives ``{"ok": bool}`` (link up, no drift alarm) under the same rule.
 """
 from __future__ import annotations
 
@@ -14,14 +14,6 @@ import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 log = logging.getLogger(__name__)
-LOOPBACK = ("127.0.0.1", "localhost", "::1")
-
-
-def parse_hostport(text: str):
-    host, _, port = text.rpartition(":")
-    if not host or not port.isdigit():
-        raise ValueError(f"expected HOST:PORT, got {text!r}")
-    return host, int(port)
 
 
 class StatusServer:
@@ -29,17 +21,19 @@ class StatusServer:
 
     def __init__(self, hostport: str, status, token: str | None = None):
         from calib.errors import InputError
+        from runtime.hostport import address_family, is_loopback, join_hostport, split_hostport
         try:
-            host, port = parse_hostport(hostport)
+            host, port = split_hostport(hostport)
         except ValueError as exc:
             raise InputError(str(exc), field="--status-http") from None
-        if host not in LOOPBACK and not token:
-            raise InputError("a status endpoint beyond 127.0.0.1 needs --status-token",
-                             field="--status-http")
+        if not is_loopback(host) and not token:
+            raise InputError("a status endpoint beyond loopback (127.0.0.1, [::1]) needs "
+                             "--status-token", field="--status-http")
         self.token, self.status = token, status
-        handler = self._handler()
-        self.httpd = ThreadingHTTPServer((host, port), handler)
-        self.url = f"http://{host}:{self.httpd.server_address[1]}/status"
+        server_class = type("StatusHTTPServer", (ThreadingHTTPServer,),
+                            {"address_family": address_family(host)})
+        self.httpd = server_class((host, port), self._handler())
+        self.url = f"http://{join_hostport(host, self.httpd.server_address[1])}/status"
         self.port = self.httpd.server_address[1]
         self._thread = threading.Thread(target=self.httpd.serve_forever, name="sortcal-status", daemon=True)
         self._thread.start()

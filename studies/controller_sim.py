@@ -680,6 +680,7 @@ def serve(controller: Controller, url: str, pki_dir=None, on_listening=None,
     returns the summary."""
     import signal
 
+    from runtime.hostport import join_hostport
     from runtime.link import parse_url
     scheme, host, port = parse_url(url)
     stop = stop or threading.Event()
@@ -689,11 +690,11 @@ def serve(controller: Controller, url: str, pki_dir=None, on_listening=None,
     if scheme == "tcp":
         from runtime.link.tcp import TcpServer
         server = TcpServer(host, port, controller)
-        bound = f"tcp://{host}:{server.port}"
+        bound = f"tcp://{join_hostport(host, server.port)}"
     else:
         from runtime.link.opcua import OpcuaServer
         server = OpcuaServer(host, port, controller, pki_dir=pki_dir)
-        bound = f"opc.tcp://{host}:{server.port}"
+        bound = f"opc.tcp://{join_hostport(host, server.port)}"
     server.heartbeat_msg = controller.heartbeat_msg
     controller.server = server
     if on_listening:

@@ -29,7 +29,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import hmac
-import ipaddress
 import json
 import logging
 import os
@@ -41,11 +40,11 @@ from pathlib import Path
 
 from calib.errors import InputError
 from calib.layout import DEFAULT_SIGHTINGS, DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
+from runtime.hostport import is_loopback, join_hostport
 
 log = logging.getLogger(__name__)
 
 TOKEN_ENV = "SORTCAL_TOKEN"
-LOOPBACK_NAMES = ("localhost",)
 
 
 def _host_name(host_header: str) -> str:
@@ -53,15 +52,6 @@ def _host_name(host_header: str) -> str:
     if host_header.startswith("["):
         return host_header[1:].split("]", 1)[0]
     return host_header.rsplit(":", 1)[0] if host_header.count(":") == 1 else host_header
-
-
-def is_loopback(host: str) -> bool:
-    if host in LOOPBACK_NAMES:
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 class CommissionState:
@@ -357,7 +347,7 @@ def make_server(state: CommissionState, host: str, port: int, token: str | None,
                          request_handler=_request_handler(sys.stderr.isatty()))
     except (OSError, SystemExit) as exc:
         why = getattr(exc, "strerror", None) or "address in use or not available"
-        raise InputError(f"cannot listen on {host}:{port}: {why} (another program on the port? "
+        raise InputError(f"cannot listen on {join_hostport(host, port)}: {why} (another program on the port? "
                          "--port 0 lets the system choose)", field="--port") from None
 
 _ANSI_STYLE = re.compile(r"\x1b\[[0-9;]*m")
@@ -397,8 +387,9 @@ def serve(args) -> int:
     if getattr(args, "controller", None):
         from calib.commission.controller import ControllerReadings
         controller = ControllerReadings(args.controller, getattr(args, "pki", None))
-    server = make_server(state, args.host, args.port, token, controller)
-    url = f"http://{args.host}:{server.server_port}/"
+    host = args.host[1:-1] if args.host.startswith("[") and args.host.endswith("]") else args.host
+    server = make_server(state, host, args.port, token, controller)
+    url = f"http://{join_hostport(host, server.server_port)}/"
     print(f"sortcal commission: serving {args.session} on {url}"
           + (" (token required)" if token else ""), file=sys.stderr, flush=True)
     if threading.current_thread() is threading.main_thread():

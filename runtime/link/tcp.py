@@ -213,7 +213,8 @@ class TcpServer:
         self.dead_after_s, self.heartbeat_every_s = float(dead_after_s), float(heartbeat_every_s)
         self.refusing = False
         self.conns: list[TcpConnection] = []
-        self._lsock = socket.create_server((host, int(port)))
+        from runtime.hostport import address_family
+        self._lsock = socket.create_server((host, int(port)), family=address_family(host))
         self._lsock.settimeout(0.1)
         self.port = self._lsock.getsockname()[1]
         self._closed = threading.Event()

@@ -68,9 +68,10 @@ def run(args) -> int:
         scheme, host, _port = parse_url(args.listen)
     except ValueError as exc:
         raise InputError(str(exc), field="--listen") from None
-    if host not in ("127.0.0.1", "localhost", "::1") and not (args.allow_remote and scheme == "opc.tcp"):
-        raise InputError("listens on 127.0.0.1 only (an OPC UA server may listen further with "
-                         "--allow-remote: it authenticates)", field="--listen")
+    from runtime.hostport import is_loopback
+    if not is_loopback(host) and not (args.allow_remote and scheme == "opc.tcp"):
+        raise InputError("listens on loopback (127.0.0.1, [::1]) only (an OPC UA server may "
+                         "listen further with --allow-remote: it authenticates)", field="--listen")
     if scheme == "opc.tcp" and not args.pki:
         raise InputError("an OPC UA controller needs --pki DIR (server.pem, server-key.pem, "
                          "trusted/)", field="--pki")

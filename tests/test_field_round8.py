@@ -1,0 +1,118 @@
+"""A demanding new user, round 8: the leftovers of round 7 and what a sweep of the line, the
+streams, the controller link and the studies found, each checked to fail on the code before
+its fix."""
+
+import json
+import socket
+import urllib.request
+
+import pytest
+
+
+def _has_ipv6_loopback() -> bool:
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+needs_ipv6 = pytest.mark.skipif(not _has_ipv6_loopback(), reason="no IPv6 loopback here")
+
+
+# --- IPv6 loopback is loopback everywhere ---------------------------------------------------------
+
+@pytest.mark.parametrize("host, loopback", [
+    ("127.0.0.1", True), ("127.3.0.9", True), ("localhost", True), ("LOCALHOST", True),
+    ("::1", True), ("[::1]", True), ("0:0:0:0:0:0:0:1", True), ("::ffff:127.0.0.1", True),
+    ("0.0.0.0", False), ("::", False), ("10.0.0.1", False), ("fe80::1", False),
+    ("example.com", False), ("localhost.example.com", False), ("", False)])
+def test_the_one_loopback_rule(host, loopback):
+    """Before: the status endpoint and controller-sim listed ('127.0.0.1', 'localhost', '::1')
+    and the status endpoint compared the bracketed '[::1]' with it: not loopback."""
+    from runtime.hostport import is_loopback
+    assert is_loopback(host) is loopback
+
+
+@pytest.mark.parametrize("text, parsed", [
+    ("127.0.0.1:8088", ("127.0.0.1", 8088)), ("[::1]:0", ("::1", 0)),
+    ("localhost:65535", ("localhost", 65535)), ("::1:80", None), ("[::1]", None),
+    ("[::1]80", None), ("127.0.0.1:", None), (":80", None), ("host:65536", None),
+    ("host:٨٠", None), ("host:-1", None)])
+def test_host_port_parser(text, parsed):
+    from runtime.hostport import split_hostport
+    if parsed is None:
+        with pytest.raises(ValueError):
+            split_hostport(text)
+    else:
+        assert split_hostport(text) == parsed
+
+
+@needs_ipv6
+def test_status_endpoint_on_ipv6_loopback_needs_no_token():
+    """Before: '[::1]:0' was 'beyond 127.0.0.1' (needs --status-token) and '::1:0' failed with
+    'Address family for hostname not supported' (an IPv4 server)."""
+    from runtime.status_http import StatusServer
+    srv = StatusServer("[::1]:0", lambda: {"frames": 3})
+    try:
+        assert srv.url.startswith("http://[::1]:")
+        with urllib.request.urlopen(srv.url, timeout=5) as reply:
+            assert json.loads(reply.read()) == {"frames": 3}
+    finally:
+        srv.close()
+
+
+def test_status_endpoint_off_loopback_still_needs_a_token():
+    from calib.errors import InputError
+    from runtime.status_http import StatusServer
+    for where in ("0.0.0.0:0", "[::]:0"):
+        with pytest.raises(InputError, match="needs --status-token"):
+            StatusServer(where, dict)
+
+
+@needs_ipv6
+def test_controller_link_listens_and_connects_on_ipv6_loopback():
+    """Before: ``controller-sim --listen tcp://[::1]:0`` exited 2 ('Address family for hostname
+    not supported'): the server socket was always IPv4."""
+    from runtime.link.tcp import TcpServer
+
+    class Quiet:
+        def on_message(self, conn, msg):
+            pass
+
+        def on_disconnect(self, conn):
+            pass
+
+    server = TcpServer("::1", 0, Quiet())
+    try:
+        with socket.create_connection(("::1", server.port), timeout=5):
+            pass
+    finally:
+        server.close()
+
+
+def test_controller_sim_refuses_the_ipv6_plant_network():
+    from calib.errors import InputError
+    from studies.cli.controller import run
+
+    class Args:
+        listen, allow_remote, pki = "tcp://[::]:0", False, None
+    with pytest.raises(InputError, match="loopback"):
+        run(Args())
+
+
+@needs_ipv6
+def test_commission_page_on_ipv6_loopback_needs_no_token(tmp_path):
+    pytest.importorskip("flask")
+    from calib.commission.server import CommissionState, create_app, make_server
+    from tests.helpers import session_doc
+    doc = session_doc()
+    doc["observations"] = []
+    path = tmp_path / "session.json"
+    path.write_text(json.dumps(doc))
+    state = CommissionState(path)
+    server = make_server(state, "::1", 0, None)
+    server.server_close()
+    client = create_app(state, None).test_client()
+    assert client.get("/", headers={"Host": "[::1]:8080"}).status_code == 200
