@@ -43,9 +43,38 @@ def check_writable_parent(path: str | os.PathLike, option: str = "-o") -> None:
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    write_texts_atomic({path: text})
+
+
+def write_texts_atomic(texts: dict) -> None:
+    """Write several files as one unit (``{path: text}``): every text goes to a temporary file
+    in its target's folder first, and only when all are written are they renamed into place,
+    one after the other with SIGINT/SIGTERM held back. A failure before the renames (a full
+    disk, an exception, Ctrl-C) removes the temporaries and leaves every target as it was."""
+    targets = {_target(path): text for path, text in texts.items()}
+    temps: dict[Path, str] = {}
+    try:
+        for path, text in targets.items():
+            if not is_device(path):
+                temps[path] = _write_temporary(path, text)
+    except BaseException:
+        for tmp in temps.values():
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
+    with _signals_held():
+        for path, text in targets.items():
+            if path in temps:
+                os.replace(temps[path], path)
+            else:
+                _write_device(path, text)
+
+
+def _target(path: str | os.PathLike) -> Path:
+    """The file to write for ``path`` (a symlink's target; a command's own -o DIR created)."""
     path = Path(path)
     if is_device(path):
-        return _write_device(path, text)
+        return path
     if path.is_symlink():                    # the file it points to, not the link replaced
         path = Path(os.path.realpath(path))
     if not path.parent.exists() and path.parent.parent.is_dir():
@@ -53,6 +82,11 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     check_writable_parent(path)
     if path.is_dir():
         raise InputError("is a directory, expected a file name", source=str(path), field="-o")
+    return path
+
+
+def _write_temporary(path: Path, text: str) -> str:
+    """``text`` in a new temporary file next to ``path``, flushed to disk; its name."""
     _remove_orphans(path.parent, f".{path.name}.", ".tmp")
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
@@ -60,14 +94,11 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     except OSError as exc:
         raise InputError(f"cannot write: {exc.strerror or exc}", source=str(path)) from None
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)     # mkstemp makes 0600; give the usual permissions
+        os.chmod(tmp, 0o666 & ~_umask())     # mkstemp makes 0600; give the usual permissions
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
     except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -75,6 +106,23 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
             raise InputError(f"cannot write: {exc.strerror or exc} (nothing written)",
                              source=str(path)) from None
         raise
+    return tmp
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM delivered after the block (main thread; elsewhere a no-op)."""
+    import signal
+    import threading
+    held = {signal.SIGINT, signal.SIGTERM}
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
 
 
 def _write_device(path: Path, text: str) -> None:

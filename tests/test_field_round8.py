@@ -116,3 +116,70 @@ def test_commission_page_on_ipv6_loopback_needs_no_token(tmp_path):
     server.server_close()
     client = create_app(state, None).test_client()
     assert client.get("/", headers={"Host": "[::1]:8080"}).status_code == 200
+
+
+# --- the uncertainty report's two files: both or neither ------------------------------------------
+
+def _stub_report(monkeypatch):
+    """``write_report`` with its plots and page stubbed (the pair of writes is under test)."""
+    import types
+
+    import calib.uncertainty.analysis as analysis
+    import calib.uncertainty.report as report
+    for name in ("plot_intervals", "plot_residuals", "plot_corner", "plot_maps",
+                 "plot_next_touches", "plot_paper", "plot_trace"):
+        monkeypatch.setattr(report, name, lambda *a: None)
+    monkeypatch.setattr(report, "_png", lambda fig: "")
+    monkeypatch.setattr(analysis, "key_parameters", lambda *a: [])
+    monkeypatch.setattr(report, "render_html", lambda res, images: "<p>new</p>")
+    return report, types.SimpleNamespace(summary={"run": "new"}, ctx=None, laplace_map=None)
+
+
+def _fail_second_fsync(monkeypatch, atomic, failure):
+    """The second file's flush to disk fails (a full disk, or Ctrl-C arriving there)."""
+    calls = []
+
+    def fsync(fd):
+        calls.append(fd)
+        if len(calls) == 2:
+            raise failure
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+
+
+@pytest.mark.parametrize("failure", [OSError(28, "No space left on device"), KeyboardInterrupt()])
+def test_uncertainty_report_pair_is_written_whole_or_not_at_all(tmp_path, monkeypatch, failure):
+    """Before: index.html was renamed into place, then summary.json written: a full disk or
+    Ctrl-C between the two left a new page beside the previous run's summary."""
+    import os as _os
+
+    import calib.atomic as atomic
+    from calib.errors import InputError
+    report, res = _stub_report(monkeypatch)
+    d = tmp_path / "report"
+    d.mkdir()
+    (d / "index.html").write_text("<p>old</p>")
+    (d / "summary.json").write_text('{"run": "old"}')
+    _fail_second_fsync(monkeypatch, atomic, failure)
+    with pytest.raises((InputError, KeyboardInterrupt)):
+        report.write_report(res, d)
+    assert (d / "index.html").read_text() == "<p>old</p>"
+    assert json.loads((d / "summary.json").read_text()) == {"run": "old"}
+    assert sorted(p.name for p in d.iterdir()) == ["index.html", "summary.json"]   # no temporaries
+    monkeypatch.setattr(atomic.os, "fsync", _os.fsync)
+    report.write_report(res, d)
+    assert (d / "index.html").read_text() == "<p>new</p>"
+    assert json.loads((d / "summary.json").read_text()) == {"run": "new"}
+
+
+def test_a_full_disk_under_the_report_pair_is_bad_input_with_nothing_written(tmp_path, monkeypatch):
+    import os as _os
+
+    import calib.atomic as atomic
+    from calib.errors import InputError
+    report, res = _stub_report(monkeypatch)
+    d = tmp_path / "report"
+    _fail_second_fsync(monkeypatch, atomic, OSError(28, "No space left on device"))
+    with pytest.raises(InputError, match="nothing written"):
+        report.write_report(res, d)
+    monkeypatch.setattr(atomic.os, "fsync", _os.fsync)
+    assert list(d.iterdir()) == []

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.atomic import write_json_atomic, write_text_atomic
+from calib.atomic import dumps_json, write_texts_atomic
 
 log = logging.getLogger(__name__)
 
@@ -498,6 +498,6 @@ def write_report(res, directory) -> dict:
               "maps": _png(plot_maps(res)), "next_touches": _png(plot_next_touches(res)),
               "paper": _png(plot_paper(res)), "mcmc_trace": _png(plot_trace(res))}
     page = render_html(res, images)
-    write_text_atomic(d / "index.html", page)
-    write_json_atomic(d / "summary.json", _jsonable(res.summary))
+    summary = dumps_json(_jsonable(res.summary)) + "\n"
+    write_texts_atomic({d / "index.html": page, d / "summary.json": summary})   # both or neither
     return {"html": str(d / "index.html"), "summary": str(d / "summary.json")}
