@@ -324,10 +324,11 @@ def calibration_from_dict(doc: dict, source: str = "<calibration>") -> Calibrati
         extra={k: v for k, v in doc.items() if k not in known})
 
 
-def warn_flagged_calibration(cal: Calibration, path) -> None:
+def warn_flagged_calibration(cal: Calibration, path) -> int:
     """A calibration made with a camera ``sortcal intrinsics`` flagged (exit 3) says so on
     stderr wherever it is used (``provenance.camera_flagged``): the flag is not lost on the
-    way from the camera file to the line."""
+    way from the camera file to the line. Returns the command's exit status for what it then
+    computes through that camera: 3 when flagged (see :func:`flagged_exit`), else 0."""
     import sys
     reasons = cal.provenance.get("camera_flagged")
     if reasons:
@@ -335,6 +336,20 @@ def warn_flagged_calibration(cal: Calibration, path) -> None:
         print(f"warning: {path}: calibrated with a camera flagged by sortcal intrinsics (exit 3): "
               f"{shown} — check the intrinsics before trusting what the camera sees",
               file=sys.stderr)
+        from calib.verdict import EXIT_UNTRUSTED
+        return EXIT_UNTRUSTED
+    return 0
+
+
+def flagged_exit(status: int, command: str, done: str = "written") -> int:
+    """The last word of a command whose output rests on a flagged camera: written, exit 3
+    (docs/spec.md §5: a result that cannot be trusted is never an exit 0)."""
+    import sys
+    if status:
+        print(f"sortcal {command}: {done}, but through a camera flagged by sortcal intrinsics: "
+              f"not to be trusted until its intrinsics are redone (exit {status})",
+              file=sys.stderr)
+    return status
 
 
 def load_calibration(path) -> Calibration:

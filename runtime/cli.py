@@ -99,13 +99,13 @@ SETTING_RANGES = {"delta_mm": (1e-3, 1000.0), "r_max_mm": (1.0, 5000.0),
 
 
 def run_replay(args) -> int:
-    from calib.calfile import load_calibration, warn_flagged_calibration
+    from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
     from calib.errors import InputError, check_option_ranges
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
     from runtime.tracker_config import GATE_MAX_MM
 
     cal = load_calibration(args.calibration)
-    warn_flagged_calibration(cal, args.calibration)
+    flagged = warn_flagged_calibration(cal, args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
         raise InputError("the calibration has no camera_to_belt/camera: it cannot use pixel "
                          "detections", source=args.calibration, field="camera_to_belt")
@@ -125,7 +125,7 @@ def run_replay(args) -> int:
     print(f"sortcal replay: {stream['n_frames']} frames, {stream['n_detections']} detections, "
           f"{len(result['targets'])} targets; dropped {dropped or 'none'}; "
           f"{result['seconds']:.2f} s (tracker: {result['sorter'].tracker.backend})", file=sys.stderr)
-    return 0
+    return flagged_exit(flagged, "replay")
 
 
 PUSH_PERIOD_MS_DEFAULT = 20.0
@@ -171,7 +171,7 @@ def add_run_parser(subparsers) -> None:
 def run_line(args) -> int:
     import signal
 
-    from calib.calfile import load_calibration, warn_flagged_calibration
+    from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
     from calib.errors import InputError
     from runtime import link as linkmod
     from runtime.run import LineProcess
@@ -188,7 +188,7 @@ def run_line(args) -> int:
         raise InputError("must be > 0", field="--fps")
     check_run_options(args, scheme)
     cal = load_calibration(args.calibration)
-    warn_flagged_calibration(cal, args.calibration)
+    flagged = warn_flagged_calibration(cal, args.calibration)
     if cal.camera_to_belt is None or cal.camera is None:
         raise InputError("the calibration has no camera_to_belt/camera", source=args.calibration,
                          field="camera_to_belt")
@@ -236,7 +236,7 @@ def run_line(args) -> int:
             http.close()
     print(json.dumps(summary), flush=True)
     return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
-            or log_lost(proc.log))
+            or log_lost(proc.log) or flagged_exit(flagged, "run", "targets sent"))
 
 
 def log_lost(log) -> int:

@@ -222,7 +222,7 @@ def test_check_and_calibrate_repeat_a_flagged_cameras_warnings(tmp_path, capsys)
     assert main(["check", str(path)]) == 0
     assert "flagged by sortcal intrinsics" in capsys.readouterr().err
     assert main(["calibrate", str(path), "-o", str(tmp_path / "c.json"), "--quiet",
-                 "--method", "paper-lsq"]) == 0
+                 "--method", "paper-lsq"]) == 3           # written, flagged (round 8: was 0)
     assert "too few views: 4 < 8" in capsys.readouterr().err
 
 

@@ -286,11 +286,11 @@ def test_a_flagged_camera_stays_flagged_in_the_calibration_and_its_predictions(c
     session.write_text(json.dumps(doc))
     cal = tmp_path / "cal.json"
     assert main(["calibrate", str(session), "-o", str(cal), "--method", "paper-lsq",
-                 "--quiet"]) == 0
+                 "--quiet"]) == 3                          # written, flagged (round 8: was 0)
     assert json.loads(cal.read_text())["provenance"]["camera_flagged"] == ["too few views: 4 < 8"]
     capsys.readouterr()
     assert main(["predict", str(cal), str(cell / "sightings.csv"), "-o",
-                 str(tmp_path / "p.csv")]) == 0
+                 str(tmp_path / "p.csv")]) == 3            # written, flagged (round 8: was 0)
     err = capsys.readouterr().err
     assert "cal.json: calibrated with a camera flagged by sortcal intrinsics" in err, err
     assert "too few views: 4 < 8" in err

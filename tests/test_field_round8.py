@@ -8,6 +8,8 @@ import urllib.request
 
 import pytest
 
+from calib.cli import main
+
 
 def _has_ipv6_loopback() -> bool:
     try:
@@ -183,3 +185,70 @@ def test_a_full_disk_under_the_report_pair_is_bad_input_with_nothing_written(tmp
         report.write_report(res, d)
     monkeypatch.setattr(atomic.os, "fsync", _os.fsync)
     assert list(d.iterdir()) == []
+
+
+# --- a flagged camera: written, flagged, exit 3 ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def flagged(tmp_path_factory):
+    """A session whose camera ``sortcal intrinsics`` flagged, its sightings, and a stream."""
+    from tests.helpers import small_cell
+    d = tmp_path_factory.mktemp("flagged8")
+    c = small_cell()
+    doc = json.loads(json.dumps(c.session))
+    doc["camera"].update(trusted=False, warnings=["too few views: 4 < 8"])
+    (d / "session.json").write_text(json.dumps(doc))
+    rows = c.sightings_rows("pixel")
+    (d / "sightings.csv").write_text("\n".join([",".join(rows[0])] + [
+        ",".join(str(r[k]) for k in rows[0]) for r in rows]) + "\n")
+    return d
+
+
+def test_calibrate_with_a_flagged_camera_writes_a_flagged_file_and_exits_3(flagged, tmp_path,
+                                                                          capsys):
+    """Before: exit 0 with a warning (SPEC-level rule: exit 0 means usable)."""
+    cal = tmp_path / "cal.json"
+    assert main(["calibrate", str(flagged / "session.json"), "-o", str(cal), "--method",
+                 "paper-lsq", "--quiet"]) == 3
+    assert json.loads(cal.read_text())["provenance"]["camera_flagged"] == ["too few views: 4 < 8"]
+    assert "written, but through a camera flagged" in capsys.readouterr().err
+    out = tmp_path / "p.csv"
+    assert main(["predict", str(cal), str(flagged / "sightings.csv"), "-o", str(out)]) == 3
+    assert len(out.read_text().splitlines()) > 10                      # written all the same
+    err = capsys.readouterr().err
+    assert "too few views: 4 < 8" in err and "(exit 3)" in err
+    assert main(["check", str(flagged / "session.json")]) == 0   # a valid session: warned only
+
+
+def test_replay_through_a_flagged_calibration_writes_and_exits_3(flagged, tmp_path, capsys):
+    assert main(["simulate-stream", "-o", str(tmp_path / "line"), "--lumps", "4"]) == 0
+    cal = json.loads((tmp_path / "line" / "calibration.json").read_text())
+    cal.setdefault("provenance", {})["camera_flagged"] = ["too few views: 4 < 8"]
+    (tmp_path / "cal.json").write_text(json.dumps(cal))
+    targets = tmp_path / "t.csv"
+    assert main(["replay", str(tmp_path / "cal.json"), str(tmp_path / "line" / "stream.csv"),
+                 "-o", str(targets)]) == 3
+    assert targets.exists() and "(exit 3)" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "cal.json"), str(tmp_path / "line" / "stream.csv"),
+                 "-o", str(targets), "--picks", str(tmp_path / "picks.csv")]) == 3
+    assert (tmp_path / "picks.csv").exists()
+
+
+def test_uncertainty_of_a_flagged_camera_is_not_valid(flagged, monkeypatch):
+    """The bound rests on the lens: its verdict is NOT VALID, so `uncertainty` exits 3 (before:
+    a warning, and GO with exit 0 possible)."""
+    import types
+
+    import calib.verdict as verdict
+    from calib.session import load_session
+    from calib.uncertainty.analysis import not_valid_because
+    monkeypatch.setattr(verdict, "assess", lambda cal: types.SimpleNamespace(problems=[]))
+    session = load_session(flagged / "session.json")
+    cal = types.SimpleNamespace(method="joint", provenance={})
+    ctx = types.SimpleNamespace(session=session, calibration=cal)
+    reasons = not_valid_because(ctx, {"ok": True})
+    assert len(reasons) == 1 and "flagged by sortcal intrinsics" in reasons[0], reasons
+    unflagged = types.SimpleNamespace(session=types.SimpleNamespace(raw={}), calibration=cal)
+    assert not_valid_because(unflagged, {"ok": True}) == []
+    cal.provenance["camera_flagged"] = ["too few views: 4 < 8"]
+    assert "4 < 8" in not_valid_because(unflagged, {"ok": True})[0]

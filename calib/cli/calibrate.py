@@ -148,7 +148,9 @@ def _calibrate(args) -> int:
     cal.save(args.output)
     if not args.quiet:
         _print_summary(cal, args.output)
-    return 0
+    from calib.calfile import flagged_exit
+    from calib.verdict import EXIT_UNTRUSTED
+    return flagged_exit(EXIT_UNTRUSTED if reasons else 0, "calibrate")
 
 
 class SolverFailure(Exception):
@@ -232,12 +234,12 @@ def _print_summary(cal, path) -> None:
 
 
 def run_predict(args) -> int:
-    from calib.calfile import load_calibration, warn_flagged_calibration
+    from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
     from calib.predict import (check_covariance_names, check_rows, format_predictions, predict,
                                read_sightings_csv, write_predictions)
 
     cal = load_calibration(args.calibration)
-    warn_flagged_calibration(cal, args.calibration)
+    flagged = warn_flagged_calibration(cal, args.calibration)
     if cal.covariance is not None:
         check_covariance_names(cal, args.calibration)
     rows = read_sightings_csv(args.sightings)
@@ -253,4 +255,4 @@ def run_predict(args) -> int:
         write_predictions(args.output, result)
     else:
         sys.stdout.write(format_predictions(result))
-    return 0
+    return flagged_exit(flagged, "predict")

@@ -294,11 +294,23 @@ def not_valid_because(ctx, model_check) -> list:
     from calib.verdict import assess
     out = [] if ctx.calibration.method == "joint" else [RIGID_NOT_VALID]
     out += assess(ctx.calibration).problems
+    out += _flagged_camera(ctx)
     if not model_check["ok"]:
         out.append("the residuals are larger than the noise model allows (see the warning): "
                    "the model misses something; recalibrate with --method joint or fix the "
                    "noise model")
     return out
+
+
+def _flagged_camera(ctx) -> list:
+    """The bound rests on the lens: a camera ``sortcal intrinsics`` flagged (in the session or
+    recorded in the calibration) makes it not valid."""
+    from calib.cli.calibrate import camera_flags
+    reasons = camera_flags(ctx.session) or ctx.calibration.provenance.get("camera_flagged")
+    if not reasons:
+        return []
+    shown = "; ".join(map(str, reasons)) if isinstance(reasons, list) else str(reasons)
+    return [f"the camera was flagged by sortcal intrinsics (exit 3): {shown}"]
 
 
 def _verdict(ctx, u, tolerance_mm, model_check, nbt, source) -> dict:

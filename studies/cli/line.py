@@ -72,7 +72,7 @@ def run(args, plain) -> int:
             raise InputError("a line-simulator option: it needs --picks PICKS.csv",
                              field="--" + given[0].replace("_", "-"))
         return plain(args)
-    from calib.calfile import load_calibration, warn_flagged_calibration
+    from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
     from calib.errors import InputError, check_option_ranges
     from runtime.picks import write_picks
     from runtime.replay import check_encoder_range, read_stream, write_targets
@@ -80,7 +80,7 @@ def run(args, plain) -> int:
 
     check_option_ranges(args, LINE_SETTING_RANGES)
     cal = load_calibration(args.calibration)
-    warn_flagged_calibration(cal, args.calibration)
+    flagged = warn_flagged_calibration(cal, args.calibration)
     stream = read_stream(args.stream)
     check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
     if "t_s" not in stream:
@@ -106,4 +106,4 @@ def run(args, plain) -> int:
           f"{s['dispatched']} picks: {s['success']} success, {s['miss']} miss, "
           f"{s['cancelled']} cancelled; {s['already_picked']} of an already-picked lump, "
           f"{s['outside_workspace']} outside the workspace", file=sys.stderr)
-    return 0
+    return flagged_exit(flagged, "replay")
