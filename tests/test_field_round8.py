@@ -252,3 +252,100 @@ def test_uncertainty_of_a_flagged_camera_is_not_valid(flagged, monkeypatch):
     assert not_valid_because(unflagged, {"ok": True}) == []
     cal.provenance["camera_flagged"] = ["too few views: 4 < 8"]
     assert "4 < 8" in not_valid_because(unflagged, {"ok": True})[0]
+
+
+# --- the controller link: garbage from the peer is counted, never fatal ---------------------------
+
+def _wait(predicate, timeout_s=5.0):
+    import time
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end and not predicate():
+        time.sleep(0.02)
+    return predicate()
+
+
+def _fake_controller(payload: bytes):
+    """A controller that answers the hello, sends ``payload`` once, then heartbeats."""
+    import threading
+    import time
+    listener = socket.create_server(("127.0.0.1", 0))
+    accepted = []
+
+    def beat(conn):
+        while True:
+            try:
+                conn.sendall(b'{"type":"heartbeat","seq":1}\n')
+            except OSError:
+                return
+            time.sleep(0.05)
+
+    def serve():
+        while True:
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                return
+            accepted.append(conn)
+            conn.recv(65536)
+            conn.sendall(b'{"type":"hello","proto":"sortcal-link/1","boot":"b1"}\n' + payload)
+            threading.Thread(target=beat, args=(conn,), daemon=True).start()
+    threading.Thread(target=serve, daemon=True).start()
+    return listener, accepted
+
+
+@pytest.mark.parametrize("payload", [
+    b"x" * 70000,                                            # a line past 64 KiB, no newline yet
+    b"[" * 60000 + b"\n",                                    # nested past the parser's stack
+    b'{"type":"ack","id":' + b"9" * 5000 + b"}\n",           # an integer of 5000 digits
+    b"\xff\xfe\x00garbage\n"],                               # not JSON, right after the hello
+    ids=["long-line", "deep", "huge-int", "after-hello"])
+def test_the_sorters_link_survives_a_garbage_line(payload):
+    """Before: the first three killed the link's thread (a traceback; the sorter then showed
+    the link up, or down for good, and never reconnected); the fourth dropped the connection
+    and leaked its socket, one per attempt."""
+    from runtime.link.tcp import TcpLink
+    listener, accepted = _fake_controller(payload)
+    link = TcpLink("127.0.0.1", listener.getsockname()[1])
+    try:
+        assert _wait(lambda: link.health["bad_messages"] >= 1), link.health
+        assert link._thread.is_alive() and link.connected
+        assert link.health["connects"] == 1 and len(accepted) == 1
+    finally:
+        link.close()
+        listener.close()
+
+
+def test_line_reader_drops_an_over_long_line_and_goes_on():
+    from runtime.link import messages
+    from runtime.link.tcp import LineReader
+    reader, out = LineReader(), []
+    for chunk in (b'{"a":1}\n' + b"y" * 40000, b"y" * 40000, b"y" * 100000, b'tail\n{"b":2}\n',
+                  b'{"c"', b":3}\n"):
+        out += reader.feed(chunk)
+    assert [len(x) > messages.MAX_LINE_BYTES or x for x in out] == [b'{"a":1}', True, b'{"b":2}',
+                                                                    b'{"c":3}']
+    with pytest.raises(messages.MessageError, match="line too long"):
+        messages.decode(out[1])
+
+
+def test_the_controllers_end_survives_a_garbage_line_from_a_sorter():
+    """Before: an over-long line killed the connection's thread on the controller (its
+    connection never closed nor removed); a deep one did the same through RecursionError."""
+    from runtime.link.tcp import TcpServer
+    got = []
+
+    class Record:
+        def on_message(self, conn, msg):
+            got.append(msg["type"])
+
+        def on_disconnect(self, conn):
+            got.append("gone")
+
+    server = TcpServer("127.0.0.1", 0, Record())
+    try:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as s:
+            s.sendall(b"[" * 60000 + b"\n" + b"z" * 70000 + b'\n{"type":"heartbeat","seq":3}\n')
+            assert _wait(lambda: "heartbeat" in got), got
+            assert "gone" not in got and len(server.conns) == 1
+    finally:
+        server.close()

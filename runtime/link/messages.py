@@ -127,6 +127,10 @@ def decode(line: bytes | str) -> dict:
         return check(json.loads(line))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise MessageError(f"not JSON: {exc}") from None
+    except RecursionError:                   # [[[[… nested past the parser's stack
+        raise MessageError("not JSON: nested too deeply") from None
+    except ValueError as exc:                # an integer of more than 4300 digits
+        raise MessageError(f"not a message: {exc}") from None
 
 
 def hello(role: str, **extra) -> dict:

@@ -17,17 +17,30 @@ from runtime.link.client import SorterEnd
 log = logging.getLogger(__name__)
 
 
+_TOO_LONG = b"x" * (messages.MAX_LINE_BYTES + 1)   # stands for a line dropped unread
+
+
 class LineReader:
-    """Split a byte stream into message lines (bounded)."""
+    """Split a byte stream into message lines (bounded): a line longer than
+    ``MAX_LINE_BYTES`` is dropped as it arrives, up to its newline, and stands in the result
+    as one line that :func:`messages.decode` refuses ("line too long"), so the connection
+    goes on (before, the reader raised and the link's thread died)."""
 
     def __init__(self):
         self.buf = b""
+        self.skipping = False           # inside an over-long line, dropping to its newline
 
     def feed(self, data: bytes) -> list[bytes]:
         self.buf += data
         *lines, self.buf = self.buf.split(b"\n")
+        if self.skipping:
+            if not lines:               # still inside it
+                self.buf = b""
+                return []
+            lines, self.skipping = lines[1:], False     # its newline came
         if len(self.buf) > messages.MAX_LINE_BYTES:
-            raise messages.MessageError("line too long")
+            lines.append(_TOO_LONG)
+            self.buf, self.skipping = b"", True
         return [ln for ln in lines if ln.strip()]
 
 
@@ -96,15 +109,19 @@ class TcpLink(SorterEnd):
             for k, ln in enumerate(lines):
                 msg = messages.decode(ln)
                 if msg["type"] == "hello":     # what followed it in the same read comes next
-                    return self._on_controller_hello(msg), reader, [messages.decode(x) for x in lines[k + 1:]]
+                    return self._on_controller_hello(msg), reader, lines[k + 1:]
         return None, None, None
 
     def _connect_once(self):
         try:
             sock = socket.create_connection(self.addr, timeout=0.5)
+        except OSError:
+            return None
+        try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             resend, reader, early = self._handshake(sock)
         except (OSError, messages.MessageError):
+            sock.close()                         # (it was left open, one per attempt)
             return None
         if resend is None:
             self.health["refused_connects"] += 1
@@ -119,8 +136,7 @@ class TcpLink(SorterEnd):
             if self._clock[0] is not None:
                 self._write(self._heartbeat_msg())
             self._connected.set()
-        for msg in early:
-            self._on_message(msg)
+        self._handle(early)
         return reader
 
     def _run(self):
@@ -142,12 +158,7 @@ class TcpLink(SorterEnd):
                     if self._sock is sock:
                         self._drop("controller closed the connection")
                 return
-            for ln in lines:
-                try:
-                    self._on_message(messages.decode(ln))
-                except messages.MessageError as exc:
-                    self.health["bad_messages"] += 1
-                    log.warning("bad message from the controller: %s", exc)
+            self._handle(lines)
             if now - self.last_rx_wall > self.dead_after_s:
                 self.health["dead_peer"] += 1
                 with self._wlock:
@@ -155,6 +166,15 @@ class TcpLink(SorterEnd):
                 return
             if now - self._last_tx > self.heartbeat_every_s:
                 self._transmit(self._heartbeat_msg())
+
+    def _handle(self, lines):
+        """The controller's lines: a bad one is counted and logged, never fatal."""
+        for ln in lines:
+            try:
+                self._on_message(messages.decode(ln))
+            except messages.MessageError as exc:
+                self.health["bad_messages"] += 1
+                log.warning("bad message from the controller: %s", exc)
 
     def close(self):
         self._closed.set()
