@@ -43,7 +43,7 @@ MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at 
 STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of this many frames
 
 DROP_REASONS = ("type", "encoder", "glitch", "nonfinite", "out_of_image", "radius", "height",
-                "edge", "projection", "lens", "internal")
+                "edge", "projection", "lens", "duplicate", "internal")
 
 
 @dataclass
@@ -55,6 +55,18 @@ class FrameResult:
     confirmed: list = field(default_factory=list)
     retired: object = ()        # iterable of Retired (a RetiredBatch in track mode)
     expired: list = field(default_factory=list)
+
+
+def _copies(u, v):
+    """Mask of the detections of one frame at exactly the pixel of an earlier one (a message
+    or row sent twice: two lumps cannot share a centroid); None when there are none."""
+    order = np.lexsort((v, u))
+    same = (np.diff(u[order]) == 0) & (np.diff(v[order]) == 0)
+    if not same.any():
+        return None
+    mask = np.zeros(len(u), dtype=bool)
+    mask[order[1:][same]] = True
+    return mask
 
 
 def _empty():
@@ -216,6 +228,11 @@ class Sorter:
         idx = self._kept(u, v, r, h) if n_in else None
         if idx is not None:
             u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
+        copies = _copies(u, v) if len(u) > 1 else None
+        if copies is not None:                   # a detection sent twice: one lump, not two
+            self.dropped["duplicate"] += int(copies.sum())
+            idx = (np.arange(n_in) if idx is None else idx)[~copies]
+            u, v, r, h, c = u[~copies], v[~copies], r[~copies], h[~copies], c[~copies]
         pts, depth = self.tf.pixels_to_belt(u, v, h)
         okp = depth == depth                 # not NaN
         if not okp.all():

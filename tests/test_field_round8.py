@@ -349,3 +349,49 @@ def test_the_controllers_end_survives_a_garbage_line_from_a_sorter():
             assert "gone" not in got and len(server.conns) == 1
     finally:
         server.close()
+
+
+# --- streams ----------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def line(tmp_path_factory):
+    d = tmp_path_factory.mktemp("line8") / "line"
+    assert main(["simulate-stream", "-o", str(d), "--lumps", "40", "--seed", "3"]) == 0
+    return d
+
+
+def _copy_line(line, tmp_path, stream_text=None):
+    d = tmp_path / "line"
+    d.mkdir()
+    for name in ("stream.csv", "truth.csv", "belt.csv", "calibration.json"):
+        (d / name).write_bytes((line / name).read_bytes())
+    if stream_text is not None:
+        (d / "stream.csv").write_text(stream_text)
+    return d
+
+
+def _replay_picks(d, tmp_path, capsys, *extra):
+    status = main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                   str(tmp_path / "t.csv"), "--picks", str(tmp_path / "p.csv"), *extra])
+    err = capsys.readouterr().err
+    return status, (tmp_path / "t.csv").read_text() if status in (0, 3) else None, err
+
+
+def test_a_detection_sent_twice_is_one_lump_not_two(line, tmp_path, capsys):
+    """Before: every detection row written twice in its frame (a message resent) doubled the
+    targets (40 lumps → 80) and the robot picked lumps already picked, exit 0."""
+    lines = (line / "stream.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    doubled = [lines[0]]
+    for row in lines[1:]:
+        doubled.append(row)
+        if row.split(",")[head.index("u")]:
+            doubled.append(row)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    base = _replay_picks(_copy_line(line, tmp_path / "a"), tmp_path / "a", capsys)
+    twice = _replay_picks(_copy_line(line, tmp_path / "b", "\n".join(doubled) + "\n"),
+                          tmp_path / "b", capsys)
+    assert base[0] == twice[0] == 0
+    assert twice[1] == base[1]                                # the same targets, row for row
+    assert (tmp_path / "b" / "p.csv").read_text() == (tmp_path / "a" / "p.csv").read_text()
