@@ -125,7 +125,7 @@ def run_replay(args) -> int:
     print(f"sortcal replay: {stream['n_frames']} frames, {stream['n_detections']} detections, "
           f"{len(result['targets'])} targets; dropped {dropped or 'none'}; "
           f"{result['seconds']:.2f} s (tracker: {result['sorter'].tracker.backend})", file=sys.stderr)
-    return flagged_exit(flagged, "replay")
+    return internal_errors(result["dropped"], "replay") or flagged_exit(flagged, "replay")
 
 
 PUSH_PERIOD_MS_DEFAULT = 20.0
@@ -236,7 +236,8 @@ def run_line(args) -> int:
             http.close()
     print(json.dumps(summary), flush=True)
     return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
-            or log_lost(proc.log) or flagged_exit(flagged, "run", "targets sent"))
+            or log_lost(proc.log) or internal_errors(summary.get("dropped"), "run")
+            or flagged_exit(flagged, "run", "targets sent"))
 
 
 def log_lost(log) -> int:
@@ -308,6 +309,17 @@ def no_readings(summary: dict, encoder: str) -> int:
           f"({counts['missing']} picks not planned; --encoder {encoder}): nothing was "
           "picked (exit 3)", file=sys.stderr)
     return 3
+
+
+def internal_errors(dropped: dict, command: str) -> int:
+    """3 when the sorter counted internal errors (frames it dropped on a bug of its own: the
+    line goes on, but the output misses them and is not to be trusted); else 0."""
+    n = int((dropped or {}).get("internal", 0))
+    if n:
+        print(f"sortcal {command}: {n} frame(s) dropped on an internal error of the sorter (its "
+              "log has the first traceback): the output misses them (exit 3)", file=sys.stderr)
+        return 3
+    return 0
 
 
 def never_reached(summary: dict, url: str) -> int:

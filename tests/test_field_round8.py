@@ -395,3 +395,26 @@ def test_a_detection_sent_twice_is_one_lump_not_two(line, tmp_path, capsys):
     assert base[0] == twice[0] == 0
     assert twice[1] == base[1]                                # the same targets, row for row
     assert (tmp_path / "b" / "p.csv").read_text() == (tmp_path / "a" / "p.csv").read_text()
+
+
+@pytest.mark.parametrize("picks", [False, True])
+def test_frames_lost_to_an_internal_error_make_replay_exit_3(line, tmp_path, capsys, monkeypatch,
+                                                             picks):
+    """Before: the sorter's own bug on every frame (counted in dropped['internal'], the line
+    goes on) gave `replay` 0 targets and exit 0."""
+    from runtime.pipeline import Sorter
+    real = Sorter._frame
+
+    def broken(self, encoder, *args):
+        if self.frames % 7 == 3:
+            self.frames += 1
+            raise IndexError("a bug")
+        return real(self, encoder, *args)
+    monkeypatch.setattr(Sorter, "_frame", broken)
+    out = tmp_path / "t.csv"
+    extra = ["--picks", str(tmp_path / "p.csv")] if picks else []
+    assert main(["replay", str(line / "calibration.json"), str(line / "stream.csv"), "-o",
+                 str(out), *extra]) == 3
+    err = capsys.readouterr().err
+    assert "dropped on an internal error of the sorter" in err and "(exit 3)" in err
+    assert out.exists()

@@ -106,4 +106,5 @@ def run(args, plain) -> int:
           f"{s['dispatched']} picks: {s['success']} success, {s['miss']} miss, "
           f"{s['cancelled']} cancelled; {s['already_picked']} of an already-picked lump, "
           f"{s['outside_workspace']} outside the workspace", file=sys.stderr)
-    return flagged_exit(flagged, "replay")
+    from runtime.cli import internal_errors
+    return internal_errors(res.replay["dropped"], "replay") or flagged_exit(flagged, "replay")
