@@ -21,9 +21,18 @@ def split_hostport(text: str) -> tuple[str, int]:
         host, _, port = text.rpartition(":")
         if ":" in host:
             raise ValueError(f"an IPv6 address goes in brackets, e.g. [::1]:PORT, got {text!r}")
-    if not host or not (port.isascii() and port.isdigit()) or int(port) > 65535:
+    if not host or not port.isdigit():
         raise ValueError(f"expected HOST:PORT with PORT 0–65535, got {text!r}")
+    if not port.isascii():                  # Unicode digits: int() reads them
+        raise ValueError(f"port {port!r} is not ASCII digits")
+    if int(port) > 65535:
+        raise ValueError(f"port {port} outside 0–65535")
     return host, int(port)
+
+
+def unbracket(host: str) -> str:
+    """``[::1]`` → ``::1`` (a host as typed in a URL); other hosts unchanged."""
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
 
 
 def join_hostport(host: str, port: int) -> str:
@@ -34,8 +43,7 @@ def join_hostport(host: str, port: int) -> str:
 def is_loopback(host: str) -> bool:
     """``localhost``, 127.0.0.0/8, ``::1`` (with or without brackets) and IPv4-mapped
     loopback (``::ffff:127.0.0.1``): a listener only this machine can reach."""
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
+    host = unbracket(host)
     if host.lower() in LOOPBACK_NAMES:
         return True
     try:

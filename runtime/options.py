@@ -33,9 +33,6 @@ def check_pki(directory: str, needed: tuple[str, ...], option: str = "--pki") ->
 def check_port(hostport: str, option: str) -> None:
     """``HOST:PORT`` or ``[IPV6]:PORT`` with PORT an integer 0–65535, ASCII digits."""
     from runtime.hostport import split_hostport
-    _, sep, port = hostport.rpartition(":")
-    if sep and port.isdigit() and not is_ascii_integer(port):   # Unicode digits: int() reads them
-        raise InputError(f"port {port!r} is not ASCII digits", field=option)
     try:
         split_hostport(hostport)
     except ValueError as exc:

@@ -113,7 +113,7 @@ def test_commission_page_on_ipv6_loopback_needs_no_token(tmp_path):
     doc["observations"] = []
     path = tmp_path / "session.json"
     path.write_text(json.dumps(doc))
-    state = CommissionState(path)
+    state = CommissionState(path, heights_mm=(0.0,))     # (one height: the advice in 0.5 s)
     server = make_server(state, "::1", 0, None)
     server.server_close()
     client = create_app(state, None).test_client()

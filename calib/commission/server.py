@@ -40,7 +40,7 @@ from pathlib import Path
 
 from calib.errors import InputError
 from calib.layout import DEFAULT_SIGHTINGS, DEFAULT_TOLERANCE_MM, GAUGE_BLOCKS_MM
-from runtime.hostport import is_loopback, join_hostport
+from runtime.hostport import is_loopback, join_hostport, unbracket
 
 log = logging.getLogger(__name__)
 
@@ -332,12 +332,17 @@ def _add_downloads(app, state: CommissionState) -> None:
         return Response(report_html(state, plots), mimetype="text/html")
 
 
-def make_server(state: CommissionState, host: str, port: int, token: str | None, controller=None):
-    """A werkzeug server (not started); refuses a non-loopback host without a token."""
-    from werkzeug.serving import make_server as _make
+def check_token(host: str, token: str | None) -> None:
+    """A page listening beyond loopback needs a token."""
     if not is_loopback(host) and not token:
         raise InputError(f"listening on {host} (not loopback) needs a token: --token or "
                          f"{TOKEN_ENV}", field="--host")
+
+
+def make_server(state: CommissionState, host: str, port: int, token: str | None, controller=None):
+    """A werkzeug server (not started); refuses a non-loopback host without a token."""
+    from werkzeug.serving import make_server as _make
+    check_token(host, token)
     import contextlib
     import io
     app = create_app(state, token, controller)
@@ -347,10 +352,9 @@ def make_server(state: CommissionState, host: str, port: int, token: str | None,
                          request_handler=_request_handler(sys.stderr.isatty()))
     except (OSError, SystemExit) as exc:
         why = getattr(exc, "strerror", None) or "address in use or not available"
-        raise InputError(f"cannot listen on {join_hostport(host, port)}: {why} (another program on the port? "
-                         "--port 0 lets the system choose)", field="--port") from None
+        raise InputError(f"cannot listen on {join_hostport(host, port)}: {why} (another program "
+                         "on the port? --port 0 lets the system choose)", field="--port") from None
 
-_ANSI_STYLE = re.compile(r"\x1b\[[0-9;]*m")
 _ANSI_STYLE = re.compile("\x1b\\[[0-9;]*m")
 
 
@@ -373,9 +377,8 @@ def _interrupt(*_):
 def serve(args) -> int:
     token = args.token or os.environ.get(TOKEN_ENV) or None
     from calib.commission.cli import parse_heights
-    if not is_loopback(args.host) and not token:
-        raise InputError(f"listening on {args.host} (not loopback) needs a token: --token or "
-                         f"{TOKEN_ENV}", field="--host")
+    host = unbracket(args.host)
+    check_token(host, token)                 # before the session's advice (seconds)
     from calib.commission.design import GeometryError
     try:
         state = CommissionState(args.session, args.tolerance, parse_heights(args.heights),
@@ -387,7 +390,6 @@ def serve(args) -> int:
     if getattr(args, "controller", None):
         from calib.commission.controller import ControllerReadings
         controller = ControllerReadings(args.controller, getattr(args, "pki", None))
-    host = args.host[1:-1] if args.host.startswith("[") and args.host.endswith("]") else args.host
     server = make_server(state, host, args.port, token, controller)
     url = f"http://{join_hostport(host, server.server_port)}/"
     print(f"sortcal commission: serving {args.session} on {url}"
