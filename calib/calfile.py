@@ -332,13 +332,17 @@ def warn_flagged_calibration(cal: Calibration, path) -> int:
     import sys
     reasons = cal.provenance.get("camera_flagged")
     if reasons:
-        shown = "; ".join(map(str, reasons)) if isinstance(reasons, list) else str(reasons)
         print(f"warning: {path}: calibrated with a camera flagged by sortcal intrinsics (exit 3): "
-              f"{shown} — check the intrinsics before trusting what the camera sees",
+              f"{flag_text(reasons)} — check the intrinsics before trusting what the camera sees",
               file=sys.stderr)
         from calib.verdict import EXIT_UNTRUSTED
         return EXIT_UNTRUSTED
     return 0
+
+
+def flag_text(reasons) -> str:
+    """A camera's flag reasons (a list, or one string in a file by another tool) as one line."""
+    return "; ".join(map(str, reasons)) if isinstance(reasons, list) else str(reasons)
 
 
 def flagged_exit(status: int, command: str, done: str = "written") -> int:

@@ -68,10 +68,11 @@ def camera_flags(session) -> list | None:
 def warn_flagged_camera(session) -> None:
     """A flagged camera (:func:`camera_flags`) is used, but never silently: its reasons go to
     stderr (docs/spec.md §13)."""
+    from calib.calfile import flag_text
     reasons = camera_flags(session)
     if reasons:
         print("warning: the session's camera was flagged by sortcal intrinsics (exit 3): "
-              + "; ".join(reasons)
+              + flag_text(reasons)
               + " — check the intrinsics before trusting what the camera sees", file=sys.stderr)
 
 

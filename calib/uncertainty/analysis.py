@@ -305,12 +305,12 @@ def not_valid_because(ctx, model_check) -> list:
 def _flagged_camera(ctx) -> list:
     """The bound rests on the lens: a camera ``sortcal intrinsics`` flagged (in the session or
     recorded in the calibration) makes it not valid."""
+    from calib.calfile import flag_text
     from calib.cli.calibrate import camera_flags
     reasons = camera_flags(ctx.session) or ctx.calibration.provenance.get("camera_flagged")
     if not reasons:
         return []
-    shown = "; ".join(map(str, reasons)) if isinstance(reasons, list) else str(reasons)
-    return [f"the camera was flagged by sortcal intrinsics (exit 3): {shown}"]
+    return [f"the camera was flagged by sortcal intrinsics (exit 3): {flag_text(reasons)}"]
 
 
 def _verdict(ctx, u, tolerance_mm, model_check, nbt, source) -> dict:
