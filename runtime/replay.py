@@ -107,6 +107,9 @@ def read_stream(path) -> dict:
         if len(parts) != ncol:
             raise InputError(f"expected {ncol} fields, got {len(parts)}", source=source, row=i)
         rows.append((i, parts))
+    if not rows:         # (a frame with no lump is a row with empty u, v: 'no frames' is no run)
+        raise InputError("no frames: a header only (a frame without detections is one row "
+                         "with empty u, v)", source=source)
     row_no = [r for r, _ in rows]
     get = lambda name: [p[col[name]].strip() for _, p in rows]   # noqa: E731
     frame = _ints(get("frame"), row_no, "frame", source)

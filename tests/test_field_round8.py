@@ -418,3 +418,21 @@ def test_frames_lost_to_an_internal_error_make_replay_exit_3(line, tmp_path, cap
     err = capsys.readouterr().err
     assert "dropped on an internal error of the sorter" in err and "(exit 3)" in err
     assert out.exists()
+
+
+def test_a_stream_with_a_header_only_is_refused(line, tmp_path, capsys):
+    """Before: `replay` of a header-only stream (a truncated export) wrote an empty TARGETS.csv
+    and exited 0, as if the belt had been empty; `run` ran nothing and exited 0."""
+    header = (line / "stream.csv").read_text().splitlines()[0]
+    (tmp_path / "s.csv").write_text(header + "\n")
+    out = tmp_path / "t.csv"
+    assert main(["replay", str(line / "calibration.json"), str(tmp_path / "s.csv"), "-o",
+                 str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "s.csv: no frames" in err and "Traceback" not in err
+    assert not out.exists()
+    (tmp_path / "s.csv").write_text(header + "\n0,0.0,10,,,,,,\n")      # one empty frame: fine
+    assert main(["replay", str(line / "calibration.json"), str(tmp_path / "s.csv"), "-o",
+                 str(out)]) == 0
+    assert out.read_text().splitlines() == ["target,frame,encoder,x_belt,y_belt,height,"
+                                            "sightings,class"]
