@@ -41,6 +41,17 @@ def check_writable_parent(path: str | os.PathLike, option: str = "-o") -> None:
                          field=option)
 
 
+@contextlib.contextmanager
+def refused_by_the_disk(path: str | os.PathLike, option: str | None = None):
+    """An OSError creating an output (a full disk, a quota, a folder that refuses new entries
+    though it looks writable) as bad input naming the output, not a traceback."""
+    try:
+        yield
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror or exc} (nothing written)",
+                         source=str(path), field=option) from None
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
     write_texts_atomic({path: text})
@@ -78,7 +89,8 @@ def _target(path: str | os.PathLike) -> Path:
     if path.is_symlink():                    # the file it points to, not the link replaced
         path = Path(os.path.realpath(path))
     if not path.parent.exists() and path.parent.parent.is_dir():
-        path.parent.mkdir(exist_ok=True)     # a command's own -o DIR, never its parents
+        with refused_by_the_disk(path.parent):
+            path.parent.mkdir(exist_ok=True)     # a command's own -o DIR, never its parents
     check_writable_parent(path)
     if path.is_dir():
         raise InputError("is a directory, expected a file name", source=str(path), field="-o")
@@ -198,8 +210,9 @@ def directory_atomic(path: str | os.PathLike, own_files=()):
             raise InputError(f"exists and holds other files ({', '.join(foreign[:3])}): choose a "
                              "new or empty directory", source=str(path), field="-o")
     _remove_orphans(path.parent, f".{path.name}.", ".tmp")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
-                                dir=path.parent))
+    with refused_by_the_disk(shown, "-o"):
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
+                                    dir=path.parent))
     try:
         yield tmp
         os.chmod(tmp, 0o777 & ~_umask())

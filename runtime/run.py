@@ -59,8 +59,10 @@ class JsonLog:
     that fails (the disk full) stops the log, not the sorter: ``failed`` says why."""
 
     def __init__(self, path=None):
+        from calib.atomic import refused_by_the_disk
         self.path, self.failed = path, None
-        self.fh = open(path, "a", encoding="utf-8") if path else None
+        with refused_by_the_disk(path, "--log"):
+            self.fh = open(path, "a", encoding="utf-8") if path else None
 
     def write(self, event: str, **fields):
         if self.fh is not None:

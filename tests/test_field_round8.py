@@ -436,3 +436,42 @@ def test_a_stream_with_a_header_only_is_refused(line, tmp_path, capsys):
                  str(out)]) == 0
     assert out.read_text().splitlines() == ["target,frame,encoder,x_belt,y_belt,height,"
                                             "sightings,class"]
+
+
+# --- an output folder the disk refuses (full, a quota, a folder that only looks writable) --------
+
+def _disk_full(*_a, **_k):
+    raise OSError(28, "No space left on device")
+
+
+@pytest.mark.parametrize("command, patch", [
+    (["simulate", "--targets", "4", "--validation", "2"], "calib.atomic.tempfile.mkdtemp"),
+    (["simulate-stream", "--lumps", "2"], "pathlib.Path.mkdir")])
+def test_an_output_folder_the_disk_refuses_is_bad_input(tmp_path, monkeypatch, capsys, command,
+                                                        patch):
+    """Before: a traceback (exit 1) from mkdtemp / mkdir — os.access had said the folder
+    was writable (root on /sys, a full disk, a quota)."""
+    monkeypatch.setattr(patch, _disk_full)
+    assert main([*command, "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write: No space left on device (nothing written)" in err
+    assert "Traceback" not in err and list(tmp_path.iterdir()) == []
+
+
+def test_a_log_the_disk_refuses_is_bad_input(tmp_path):
+    """Before: `run --log` on such a folder ended in a PermissionError traceback."""
+    from calib.errors import InputError
+    from runtime.run import JsonLog
+    (tmp_path / "file").write_text("")
+    with pytest.raises(InputError, match="cannot write") as exc:
+        JsonLog(tmp_path / "file" / "log.jsonl")
+    assert exc.value.field == "--log"
+
+
+def test_a_report_folder_the_disk_refuses_is_bad_input(tmp_path, monkeypatch):
+    from calib.errors import InputError
+    report, res = _stub_report(monkeypatch)
+    monkeypatch.setattr("pathlib.Path.mkdir", _disk_full)
+    with pytest.raises(InputError, match="No space left") as exc:
+        report.write_report(res, tmp_path / "report")
+    assert exc.value.field == "--report"

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.atomic import dumps_json, write_texts_atomic
+from calib.atomic import dumps_json, refused_by_the_disk, write_texts_atomic
 
 log = logging.getLogger(__name__)
 
@@ -492,7 +492,8 @@ def write_report(res, directory) -> dict:
     from calib.calfile import _jsonable
     from calib.uncertainty.analysis import key_parameters
     d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
+    with refused_by_the_disk(d, "--report"):
+        d.mkdir(parents=True, exist_ok=True)
     images = {"intervals": _png(plot_intervals(res)), "residuals": _png(plot_residuals(res)),
               "corner": _png(plot_corner(res, key_parameters(res.ctx, res.laplace_map))),
               "maps": _png(plot_maps(res)), "next_touches": _png(plot_next_touches(res)),
