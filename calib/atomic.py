@@ -23,9 +23,22 @@ def is_device(path: str | os.PathLike) -> bool:
     return p.exists() and not p.is_file() and not p.is_dir()
 
 
+@contextlib.contextmanager
+def refused_by_the_disk(path: str | os.PathLike, option: str | None = None):
+    """An OSError creating an output (a full disk, a quota, a folder that refuses new entries
+    though it looks writable) as bad input naming the output, not a traceback."""
+    try:
+        yield
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror or exc} (nothing written)",
+                         source=str(path), field=option) from None
+
+
 def check_writable_parent(path: str | os.PathLike, option: str = "-o") -> None:
     """Refuse an output whose folder does not exist or cannot be written (a device such as
-    ``/dev/null``: the device itself must be writable)."""
+    ``/dev/null``: the device itself must be writable). The folder is tried with an empty
+    temporary file, so a folder that only looks writable (root on /sys, a read-only share)
+    is refused before any work, not after it."""
     if is_device(path):
         if not os.access(path, os.W_OK):
             raise InputError("cannot write to this device", source=str(path), field=option)
@@ -39,17 +52,11 @@ def check_writable_parent(path: str | os.PathLike, option: str = "-o") -> None:
     if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"directory {str(parent)!r} is not writable", source=str(path),
                          field=option)
-
-
-@contextlib.contextmanager
-def refused_by_the_disk(path: str | os.PathLike, option: str | None = None):
-    """An OSError creating an output (a full disk, a quota, a folder that refuses new entries
-    though it looks writable) as bad input naming the output, not a traceback."""
-    try:
-        yield
-    except OSError as exc:
-        raise InputError(f"cannot write: {exc.strerror or exc} (nothing written)",
-                         source=str(path), field=option) from None
+    with refused_by_the_disk(path, option):     # a file made and removed: os.access reads
+        fd, probe = tempfile.mkstemp(prefix=f".{Path(path).name}.{os.getpid()}.",
+                                     suffix=".tmp", dir=parent)   # only the mode bits (root)
+        os.close(fd)
+        os.unlink(probe)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:

@@ -475,3 +475,18 @@ def test_a_report_folder_the_disk_refuses_is_bad_input(tmp_path, monkeypatch):
     with pytest.raises(InputError, match="No space left") as exc:
         report.write_report(res, tmp_path / "report")
     assert exc.value.field == "--report"
+
+
+def test_an_output_folder_that_only_looks_writable_is_refused_before_any_work(tmp_path,
+                                                                             monkeypatch):
+    """Before: os.access passed (root on /sys): `controller-sim --picks` served a whole run and
+    lost its picks at the end, `uncertainty --report` ran its MCMC first."""
+    import calib.atomic as atomic
+    from calib.errors import InputError
+    atomic.check_writable_parent(tmp_path / "picks.csv", "--picks")
+    assert list(tmp_path.iterdir()) == []                    # the probe is removed
+    monkeypatch.setattr(atomic.tempfile, "mkstemp", _disk_full)
+    with pytest.raises(InputError, match="cannot write") as exc:
+        atomic.check_writable_parent(tmp_path / "picks.csv", "--picks")
+    assert exc.value.field == "--picks"
+
