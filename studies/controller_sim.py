@@ -674,19 +674,8 @@ def write_picks(path, picks) -> None:
     write_text_atomic(path, "\n".join(lines) + "\n")
 
 
-def serve(controller: Controller, url: str, pki_dir=None, on_listening=None,
-          stop: threading.Event | None = None) -> dict:
-    """Serve ``controller`` at ``url`` until ``stop`` is set or SIGTERM/SIGINT arrives;
-    returns the summary."""
-    import signal
-
+def _serve_until_stopped(controller, scheme, host, port, pki_dir, on_listening, stop) -> None:
     from runtime.hostport import join_hostport
-    from runtime.link import parse_url
-    scheme, host, port = parse_url(url)
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
     if scheme == "tcp":
         from runtime.link.tcp import TcpServer
         server = TcpServer(host, port, controller)
@@ -703,4 +692,24 @@ def serve(controller: Controller, url: str, pki_dir=None, on_listening=None,
         controller.run(stop)
     finally:
         server.close()
+
+
+def serve(controller: Controller, url: str, pki_dir=None, on_listening=None,
+          stop: threading.Event | None = None) -> dict:
+    """Serve ``controller`` at ``url`` until ``stop`` is set or SIGTERM/SIGINT arrives;
+    returns the summary."""
+    import signal
+
+    from runtime.link import parse_url
+    scheme, host, port = parse_url(url)
+    stop = stop or threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                    for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        _serve_until_stopped(controller, scheme, host, port, pki_dir, on_listening, stop)
+    finally:            # (they were left set: after a refused port, a Ctrl-C only set `stop`)
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
     return controller.summary()

@@ -490,3 +490,23 @@ def test_an_output_folder_that_only_looks_writable_is_refused_before_any_work(tm
         atomic.check_writable_parent(tmp_path / "picks.csv", "--picks")
     assert exc.value.field == "--picks"
 
+
+def test_controller_sim_gives_back_the_signal_handlers(line):
+    """Before: `serve` left its SIGINT/SIGTERM handlers (they only set its stop event) after it
+    returned or failed (a port in use): a later Ctrl-C was swallowed — in the test suite, a
+    later test's Ctrl-C check failed depending on the order."""
+    import signal
+    import threading
+
+    from studies.controller_sim import Controller, load_cell, serve
+    cell = load_cell(str(line / "calibration.json"))
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    stop = threading.Event()
+    stop.set()
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        with pytest.raises(OSError):
+            serve(Controller(cell), f"tcp://127.0.0.1:{taken.getsockname()[1]}",
+                  stop=stop)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    serve(Controller(cell), "tcp://127.0.0.1:0", stop=stop)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
