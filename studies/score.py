@@ -69,8 +69,14 @@ def score(truth_path, predictions_path) -> dict:
     true_robot, nominal, targets = read_truth(truth_path)
     from calib.session import check_header, decode_csv, read_bytes   # UTF-8 (BOM allowed)
     table = decode_csv(read_bytes(predictions_path), str(predictions_path))
-    header = [h.strip() for h in table[0]] if table else []
+    if not table:
+        raise InputError("empty file (a header is required)", source=str(predictions_path))
+    header = [h.strip() for h in table[0]]
     check_header(header, str(predictions_path), ("id", *COMMAND, "u95_mm"))
+    missing = [c for c in ("id", *COMMAND) if c not in header]
+    if missing:
+        raise InputError(f"missing column(s) {', '.join(missing)} (the output of sortcal "
+                         "predict)", source=str(predictions_path), field=missing[0])
     rows = [dict(zip(header, r, strict=False)) for r in table[1:] if any(f.strip() for f in r)]
     ids, cmds, u95 = [], [], []
     for number, row in enumerate(rows, start=1):
@@ -85,7 +91,8 @@ def score(truth_path, predictions_path) -> dict:
     cmds = np.array(cmds, dtype=float).reshape(-1, 3)
     with np.errstate(over="ignore", invalid="ignore"):     # out of reach: NaN, a miss
         reached = true_robot.fk(nominal.ik(cmds))
-    err = np.linalg.norm(reached - np.array([targets[i] for i in ids]), axis=1)
+    truth = np.array([targets[i] for i in ids], dtype=float).reshape(-1, 3)
+    err = np.linalg.norm(reached - truth, axis=1)
     u95 = np.array(u95)
     out = summarize(err)
     known = np.isfinite(u95) & np.isfinite(err)

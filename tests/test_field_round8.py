@@ -510,3 +510,19 @@ def test_controller_sim_gives_back_the_signal_handlers(line):
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
     serve(Controller(cell), "tcp://127.0.0.1:0", stop=stop)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+@pytest.mark.parametrize("text, status, said", [
+    ("", 2, "empty file (a header is required)"),
+    ("id,x,y,z\nV0000,1,2,3\n", 2, "missing column(s) cmd_x, cmd_y, cmd_z"),
+    ("id,x,y,z,cmd_x,cmd_y,cmd_z,reachable,u95_mm\n", 3, "nothing to score")])
+def test_study_score_of_an_empty_or_foreign_predictions_file(tmp_path, capsys, text, status,
+                                                             said):
+    """Before: an empty file or a header only ended in a numpy broadcast traceback (exit 1)."""
+    assert main(["simulate", "-o", str(tmp_path / "c"), "--targets", "4",
+                 "--validation", "2"]) == 0
+    (tmp_path / "p.csv").write_text(text)
+    assert main(["study", "score", str(tmp_path / "c" / "truth.json"),
+                 str(tmp_path / "p.csv")]) == status
+    err = capsys.readouterr().err
+    assert said in err and "Traceback" not in err
