@@ -526,3 +526,22 @@ def test_study_score_of_an_empty_or_foreign_predictions_file(tmp_path, capsys, t
                  str(tmp_path / "p.csv")]) == status
     err = capsys.readouterr().err
     assert said in err and "Traceback" not in err
+
+
+def test_study_figures_of_a_results_file_short_of_columns(tmp_path, capsys):
+    """Before: a results file with `ok` and `reason` but not the rest (an older or foreign
+    CSV) ended in a KeyError traceback (exit 1) and left the figures folder begun."""
+    from studies.montecarlo.conditions import COLUMNS
+    from studies.montecarlo.store import read_results
+    row = {c: "0" for c in COLUMNS} | {"condition": "default", "method": "joint", "ok": "True",
+                                       "reason": "", "group": "g", "touch_heights_mm": "0"}
+    full = tmp_path / "full.csv"
+    full.write_text(",".join(COLUMNS) + "\n" + ",".join(row[c] for c in COLUMNS) + "\n")
+    assert len(read_results(full)) == 1
+    short = [c for c in COLUMNS if c != "bin_n_x0"]
+    (tmp_path / "r.csv").write_text(",".join(short) + "\n" + ",".join(row[c] for c in short)
+                                    + "\n")
+    assert main(["study", "figures", str(tmp_path / "r.csv"), "-o", str(tmp_path / "f")]) == 2
+    err = capsys.readouterr().err
+    assert "no column(s) bin_n_x0" in err and "Traceback" not in err
+    assert not (tmp_path / "f").exists()

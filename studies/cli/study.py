@@ -234,7 +234,7 @@ def run_figures(args) -> int:
     from studies.montecarlo.store import read_results
     try:
         read_results(args.results)
-    except (ValueError, KeyError, OSError) as exc:   # not UTF-8, not CSV/Parquet, no 'ok' column
+    except (ValueError, OSError) as exc:     # not UTF-8, not CSV/Parquet, a column missing
         raise InputError(f"not a Monte Carlo results file: {exc}", source=args.results) from None
     written = make_figures(args.results, args.output, crb_json=args.crb)
     for path in written:

@@ -166,6 +166,10 @@ def read_results(path):
         df = pd.read_parquet(p)
     else:
         df = pd.read_csv(p, dtype={"touch_heights_mm": str, "reason": str})
+    missing = [c for c in COLUMNS if c not in df.columns]    # as a resumed store requires
+    if missing:
+        raise ValueError(f"no column(s) {', '.join(missing[:4])}{' …' if len(missing) > 4 else ''}"
+                         " (the output of sortcal study montecarlo)")
     if df["ok"].dtype != bool:
         df["ok"] = df["ok"].astype(str).str.lower().isin(("true", "1"))
     df["reason"] = df["reason"].fillna("")
