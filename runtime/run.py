@@ -365,8 +365,9 @@ class LineProcess:
         self.log.write("status", **st)
         if self.status_out is not None:
             lk = st["link"]
+            t = "-" if st["t_s"] is None else f"{st['t_s']:.1f}"    # (before the first frame)
             self.status_out.write(
-                f"t={st['t_s']:.1f}s frames={st['frames']} targets={st['targets']} "
+                f"t={t}s frames={st['frames']} targets={st['targets']} "
                 f"success={st['success']} miss={st['miss']} expired={st['expired']} "
                 f"queue={st['queue']} outbox={lk['outbox']} link={'up' if lk['connected'] else 'DOWN'}\n")
             self.status_out.flush()

@@ -42,7 +42,9 @@ def _read_frames_csv(path, cal=None):
     if cal is not None:
         lo, hi = encoder_range(int(cal.encoder_bits), bool(cal.encoder_signed))
     table = decode_csv(read_bytes(Path(path)), str(path))    # UTF-8 (BOM), quotes, named errors
-    header = [h.strip() for h in table[0]] if table else []
+    if not table:
+        raise InputError("empty file (a header is required)", source=str(path))
+    header = [h.strip() for h in table[0]]
     out = []
     for i, fields in enumerate(table[1:], start=1):
         if not any(f.strip() for f in fields):
@@ -65,6 +67,8 @@ def _read_frames_csv(path, cal=None):
         if t is not None and not math.isfinite(t):
             raise InputError(f"t_s must be a finite number, got {t}", source=str(path), row=i,
                              field="t_s")
+    if not out:
+        raise InputError("no frames: a header only", source=str(path))
     return out
 
 

@@ -545,3 +545,32 @@ def test_study_figures_of_a_results_file_short_of_columns(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no column(s) bin_n_x0" in err and "Traceback" not in err
     assert not (tmp_path / "f").exists()
+
+
+@pytest.mark.parametrize("frames_csv, said", [("", "empty file (a header is required)"),
+                                              ("image,encoder\n", "no frames: a header only")])
+def test_an_image_folder_without_frames_is_refused(line, tmp_path, capsys, frames_csv, said):
+    """Before: `run --source DIR` with an empty or header-only frames.csv ran no frame and
+    ended in a TypeError traceback (its status line formatted t_s None)."""
+    d = tmp_path / "images"
+    d.mkdir()
+    (d / "frames.csv").write_text(frames_csv)
+    assert main(["run", "--calibration", str(line / "calibration.json"), "--source", str(d),
+                 "--controller", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err
+    assert f"frames.csv: {said}" in err and "Traceback" not in err
+
+
+def test_the_status_line_before_the_first_frame(line):
+    """The status line of a run stopped before its first frame (no line time yet)."""
+    import io
+    import types
+
+    from calib.calfile import load_calibration
+    from runtime.run import LineProcess
+    link = types.SimpleNamespace(status=lambda: {"outbox": 0, "connected": False})
+    out = io.StringIO()
+    proc = LineProcess(load_calibration(line / "calibration.json"), link, ["coal", "gangue"],
+                       status_out=out)
+    proc._status(force=True)
+    assert out.getvalue().startswith("t=-s frames=0 targets=0 "), out.getvalue()
