@@ -574,3 +574,14 @@ def test_the_status_line_before_the_first_frame(line):
                        status_out=out)
     proc._status(force=True)
     assert out.getvalue().startswith("t=-s frames=0 targets=0 "), out.getvalue()
+
+
+def test_replay_truth_given_a_file(line, tmp_path, capsys):
+    """Before: `--truth truth.csv` (the file, not its folder) said 'truth.csv/truth.csv: truth.csv
+    not found'."""
+    status = main(["replay", str(line / "calibration.json"), str(line / "stream.csv"), "-o",
+                   str(tmp_path / "t.csv"), "--picks", str(tmp_path / "p.csv"), "--truth",
+                   str(line / "truth.csv")])
+    err = capsys.readouterr().err
+    assert status == 2 and "field '--truth': is not a directory" in err, err
+    assert not (tmp_path / "t.csv").exists()

@@ -90,6 +90,9 @@ def run(args, plain) -> int:
         raise InputError("the line simulator judges picks against truth: no truth_id column",
                          source=args.stream, field="truth_id")
     d = Path(args.truth) if args.truth else Path(args.stream).parent
+    if args.truth and not d.is_dir():
+        raise InputError("is not a directory: --truth names the folder that holds truth.csv "
+                         "and belt.csv", source=args.truth, field="--truth")
     for name in ("truth.csv", "belt.csv"):
         if not (d / name).is_file():
             raise InputError(f"{name} not found (the simulator's truth; see --truth)",
