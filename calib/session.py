@@ -39,6 +39,7 @@ PLAUSIBLE_ARM_MM = (10.0, 10000.0)   # a Delta's arms and radii, in millimetres
 MIN_SIGHTING_RANGE_MM = 10.0    # a camera_xyz point nearer the lens than this is not a sighting
 SAME_TARGET_TOLERANCE_MM = 60.0   # touches of one id off its belt line by more: not one mark
 MAX_REFERENCE_TOUCHES = 50       # candidate reference touches per target id (cost n × 50)
+MAX_ENCODER_BITS = 62            # a counter's readings and their differences fit in int64
 
 
 def max_height_mm(nominal: DeltaGeometry) -> float:
@@ -274,8 +275,8 @@ def parse_encoder(doc, where) -> tuple[int, bool]:
     if not isinstance(enc, dict):
         raise where.error("encoder", "expected an object {\"bits\": 32, \"signed\": false}")
     bits = where.integer(enc.get("bits", 32), "encoder.bits")
-    if not 1 <= bits <= 62:
-        raise where.error("encoder.bits", f"expected 1..62, got {bits}")
+    if not 1 <= bits <= MAX_ENCODER_BITS:
+        raise where.error("encoder.bits", f"expected 1..{MAX_ENCODER_BITS}, got {bits}")
     signed = enc.get("signed", False)
     if not isinstance(signed, bool):
         raise where.error("encoder.signed", f"expected true or false, got {short_repr(signed)}")

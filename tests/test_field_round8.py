@@ -585,3 +585,24 @@ def test_replay_truth_given_a_file(line, tmp_path, capsys):
     err = capsys.readouterr().err
     assert status == 2 and "field '--truth': is not a directory" in err, err
     assert not (tmp_path / "t.csv").exists()
+
+
+@pytest.mark.parametrize("setting, said", [
+    ("encoder_bits=64", "encoder_bits must be 1–62"),
+    ("encoder_bits=0", "encoder_bits must be 1–62"),
+    ("encoder_scale_mm_per_count=-0.05", "must be > 0")])
+def test_simulate_refuses_a_cell_its_files_could_not_carry(tmp_path, capsys, setting, said):
+    """Before: `--set encoder_bits=64` wrote (exit 0) a session every reader refuses
+    ('expected 1..62'); a negative scale a truth against SPEC §1 (f > 0); encoder_bits=0
+    said numpy's 'high <= 0'."""
+    assert main(["simulate", "-o", str(tmp_path / "c"), "--targets", "4", "--validation", "2",
+                 "--set", setting]) == 2
+    err = capsys.readouterr().err
+    assert said in err and "field '--set'" in err
+    assert not (tmp_path / "c").exists()
+
+
+def test_simulate_with_the_widest_counter_the_readers_take(tmp_path):
+    assert main(["simulate", "-o", str(tmp_path / "c"), "--targets", "4", "--validation", "2",
+                 "--set", "encoder_bits=62"]) == 0
+    assert main(["check", str(tmp_path / "c" / "session.json")]) == 0
