@@ -593,7 +593,7 @@ def test_replay_truth_given_a_file(line, tmp_path, capsys):
     ("encoder_scale_mm_per_count=-0.05", "must be > 0")])
 def test_simulate_refuses_a_cell_its_files_could_not_carry(tmp_path, capsys, setting, said):
     """Before: `--set encoder_bits=64` wrote (exit 0) a session every reader refuses
-    ('expected 1..62'); a negative scale a truth against SPEC §1 (f > 0); encoder_bits=0
+    ('expected 1..62'); a negative scale a truth against docs/spec.md §1 (f > 0); encoder_bits=0
     said numpy's 'high <= 0'."""
     assert main(["simulate", "-o", str(tmp_path / "c"), "--targets", "4", "--validation", "2",
                  "--set", setting]) == 2

@@ -83,14 +83,14 @@ def _check_kind(name: str, value) -> None:
 
 def _check_readable(name: str, value) -> None:
     """A ``--set`` figure the files of the cell could not carry: the session and calibration
-    readers would refuse them (a counter wider than they read, a scale ≤ 0 against SPEC §1)."""
+    readers would refuse them (a counter wider than they read, a scale ≤ 0 against docs/spec.md §1)."""
     from calib.session import MAX_ENCODER_BITS
     if name == "encoder_bits" and not 1 <= value <= MAX_ENCODER_BITS:
         raise InputError(f"encoder_bits must be 1–{MAX_ENCODER_BITS} (what the session reader "
                          f"reads), got {value!r}", field="--set")
     if name == "encoder_scale_mm_per_count" and not 0 < value <= 1000:
         raise InputError("encoder_scale_mm_per_count must be > 0 (X_C points where the belt "
-                         f"moves, SPEC §1) and at most 1000 mm per count, got {value!r}",
+                         f"moves, docs/spec.md §1) and at most 1000 mm per count, got {value!r}",
                          field="--set")
 
 
