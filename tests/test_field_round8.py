@@ -606,3 +606,36 @@ def test_simulate_with_the_widest_counter_the_readers_take(tmp_path):
     assert main(["simulate", "-o", str(tmp_path / "c"), "--targets", "4", "--validation", "2",
                  "--set", "encoder_bits=62"]) == 0
     assert main(["check", str(tmp_path / "c" / "session.json")]) == 0
+
+
+# --- helper field9: the leftovers of the new-user sweep ------------------------------------------
+
+@pytest.mark.parametrize("url, said", [
+    ("tcp://127.0.0.1:PORT/x?y", "a path and a query would be ignored"),
+    ("tcp://127.0.0.1:PORT/sortcal/", "a path would be ignored"),
+    ("opc.tcp://127.0.0.1:PORT/other", "a path would be ignored"),
+    ("tcp://127.0.0.1:PORT?", "a query would be ignored"),
+    ("tcp://127.0.0.1:PORT#top", "a fragment would be ignored"),
+    ("tcp://me:secret@127.0.0.1:PORT", "a user name would be ignored")])
+@pytest.mark.parametrize("command", ["controller-sim", "run"])
+def test_a_link_url_with_parts_the_link_ignores_is_refused(line, capsys, command, url, said):
+    """Before: `controller-sim --listen tcp://127.0.0.1:PORT/x?y` listened on PORT, the path
+    and query silently dropped (the same parser reads `run --controller`). A port in use and
+    `--fps 0` make the code before the fix end at once, with another message."""
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        url = url.replace("PORT", str(taken.getsockname()[1]))
+        args = (["controller-sim", "--listen", url, "--cell", str(line / "calibration.json")]
+                if command == "controller-sim" else
+                ["run", "--calibration", str(line / "calibration.json"), "--source",
+                 str(line / "stream.csv"), "--controller", url, "--fps", "0"])
+        assert main(args) == 2
+    err = capsys.readouterr().err
+    field = "--listen" if command == "controller-sim" else "--controller"
+    assert f"field '{field}'" in err and said in err and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("url", ["tcp://127.0.0.1:7700", "tcp://127.0.0.1:7700/",
+                                 "opc.tcp://127.0.0.1:4840/sortcal/", "tcp://[::1]:7700"])
+def test_a_plain_link_url_is_still_taken(url):
+    from runtime.link import parse_url
+    assert parse_url(url)[2] in (7700, 4840)

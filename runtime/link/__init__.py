@@ -57,12 +57,28 @@ class Link:
         raise NotImplementedError
 
 
+# the path each transport's URL may carry: none (or "/"); OPC UA also its endpoint's, /sortcal/
+URL_PATHS = {"tcp": ("", "/"), "opc.tcp": ("", "/", "/sortcal", "/sortcal/")}
+
+
 def parse_url(url: str):
-    """(scheme, host, port) of ``tcp://HOST:PORT`` or ``opc.tcp://HOST:PORT``; ValueError else."""
+    """(scheme, host, port) of ``tcp://HOST:PORT`` or ``opc.tcp://HOST:PORT``; ValueError else,
+    also for a path, query, fragment or user name that the link would silently ignore."""
     u = urlparse(url)
-    if u.scheme not in ("tcp", "opc.tcp") or not u.hostname or u.port is None:
-        raise ValueError(f"controller URL must be tcp://HOST:PORT or opc.tcp://HOST:PORT, got {url!r}")
-    return u.scheme, u.hostname, u.port
+    form = f"controller URL must be tcp://HOST:PORT or opc.tcp://HOST:PORT, got {url!r}"
+    try:
+        port = u.port
+    except ValueError as exc:               # urllib: 'Port out of range 0-65535' and the like
+        raise ValueError(f"{form} ({exc})") from None
+    if u.scheme not in URL_PATHS or not u.hostname or port is None:
+        raise ValueError(form)
+    ignored = [name for name, there in (("a path", u.path not in URL_PATHS[u.scheme]),
+                                        ("a query", u.query or "?" in url),
+                                        ("a fragment", u.fragment or "#" in url),
+                                        ("a user name", "@" in u.netloc)) if there]
+    if ignored:
+        raise ValueError(f"{form}: {' and '.join(ignored)} would be ignored")
+    return u.scheme, u.hostname, port
 
 
 def connect(url: str, **options) -> Link:
