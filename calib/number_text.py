@@ -12,7 +12,11 @@ from __future__ import annotations
 import math
 import re
 
-_DECIMAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_UNSIGNED_DECIMAL = r"(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+_DECIMAL = re.compile(r"[+-]?" + _UNSIGNED_DECIMAL)
+# a command-line word that is a negative number of the grammar, not an option: argparse's own
+# test ('^-\d+$|^-\d*\.\d+$') takes `--belt-y -1e9 1e9` for an option '-1e9'
+NEGATIVE_DECIMAL = re.compile(r"^-" + _UNSIGNED_DECIMAL + "$")
 _WORD = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _INTEGER = re.compile(r"[+-]?[0-9]+")
 MAX_INTEGER_DIGITS = 30       # far past 64 bits, far below Python's 4,300-digit limit

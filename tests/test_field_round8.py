@@ -639,3 +639,24 @@ def test_a_link_url_with_parts_the_link_ignores_is_refused(line, capsys, command
 def test_a_plain_link_url_is_still_taken(url):
     from runtime.link import parse_url
     assert parse_url(url)[2] in (7700, 4840)
+
+
+@pytest.mark.parametrize("words, belt_y", [(["-1e9", "1e9"], [-1e9, 1e9]),
+                                           (["-2.5E+2", "-1e-3"], [-250.0, -0.001]),
+                                           (["-12", "-.5"], [-12.0, -0.5])])
+def test_negative_numbers_with_an_exponent_are_values_of_two_value_options(words, belt_y):
+    """Before: `--belt-y -1e9 1e9` said 'expected 2 arguments' (argparse's own test of a
+    negative number, '^-\\d+$|^-\\d*\\.\\d+$', has no exponent: '-1e9' was an option)."""
+    from calib.cli import build_parser
+    args = build_parser().parse_args(["uncertainty", "s.json", "c.json", "--report", "r",
+                                      "--belt-y", *words, "--heights", words[0]])
+    assert args.belt_y == belt_y and args.heights == [belt_y[0]]
+
+
+@pytest.mark.parametrize("words", [["-1e9"], ["-1e9", "-x"], ["-e9", "1"]])
+def test_what_is_not_a_negative_number_is_still_not_a_value(words, capsys):
+    from calib.cli import build_parser
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(["uncertainty", "s.json", "c.json", "--report", "r",
+                                   "--belt-y", *words])
+    assert exc.value.code == 2 and "--belt-y" in capsys.readouterr().err

@@ -208,9 +208,16 @@ def _terminate_like_ctrl_c() -> None:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse's parser, remembering its usage error for the ``--json`` error object."""
+    """argparse's parser, remembering its usage error for the ``--json`` error object, and
+    reading every negative number of the grammar (``-1e9``, not only ``-1`` and ``-1.5``) as a
+    value, not an option (its subcommands' parsers are of this class too)."""
 
     last_error = ""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        from calib.number_text import NEGATIVE_DECIMAL
+        self._negative_number_matcher = NEGATIVE_DECIMAL      # argparse's own attribute
 
     def error(self, message):
         _Parser.last_error = f"{self.prog}: error: {message}"
