@@ -623,7 +623,9 @@ def _not_found_reason(board, img, n_points: int) -> str:
         if share > SATURATED_SHARE:
             out.append(f"; {what}: {share:.0%} of its pixels are saturated")
     width = edge_width_px(g)
-    if width > BLURRED_EDGE_PX:
+    if width is None:
+        out.append(f"; flat: no edges at all (grey {np.median(img):.0f} almost everywhere)")
+    elif width > BLURRED_EDGE_PX:
         out.append(f"; blurred: its sharpest edges are {width:.1f} px wide")
     if board.kind == "charuco":
         out.append(_marker_reason(board, img))
@@ -648,15 +650,16 @@ def _marker_reason(board, img) -> str:
             f"under about {READABLE_MARKER_PX:g} px are not read: photograph the board larger")
 
 
-def edge_width_px(img) -> float:
+def edge_width_px(img) -> float | None:
     """Width (px) of the image's sharpest edges: the contrast (2nd–98th percentile of grey)
-    over the 99.5th percentile of the gradient (a step blurred by a Gaussian of σ gives ≈ 2.5 σ)."""
+    over the 99.5th percentile of the gradient (a step blurred by a Gaussian of σ gives ≈ 2.5 σ);
+    None for a flat image (no gradient at that percentile: no edges to measure)."""
     import cv2
     gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
     gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
     lo, hi = np.percentile(img, [2, 98])
     steep = float(np.percentile(np.hypot(gx, gy), 99.5))
-    return float(hi - lo) / steep if steep > 0 else float("inf")
+    return float(hi - lo) / steep if steep > 0 else None
 
 
 def coverage_plot(report: IntrinsicsReport, path) -> None:

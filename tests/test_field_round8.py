@@ -660,3 +660,21 @@ def test_what_is_not_a_negative_number_is_still_not_a_value(words, capsys):
         build_parser().parse_args(["uncertainty", "s.json", "c.json", "--report", "r",
                                    "--belt-y", *words])
     assert exc.value.code == 2 and "--belt-y" in capsys.readouterr().err
+
+
+def test_intrinsics_of_a_flat_image_says_it_is_flat(tmp_path, caplog):
+    """Before: a uniform image (a capped lens) was 'blurred: its sharpest edges are inf px
+    wide'."""
+    import logging
+
+    import cv2
+    import numpy as np
+    flat = tmp_path / "flat.png"
+    cv2.imwrite(str(flat), np.full((120, 160), 128, np.uint8))
+    with caplog.at_level(logging.WARNING, logger="perception.intrinsics"):
+        assert main(["intrinsics", str(flat), "--board", "chessboard", "--squares", "9", "6",
+                     "--square-mm", "25", "-o", str(tmp_path / "cam.json")]) == 2
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert "flat.png: board not found; flat: no edges at all (grey 128 almost everywhere)" in said
+    assert "inf" not in said and "blurred" not in said
+    assert not (tmp_path / "cam.json").exists()
