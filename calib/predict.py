@@ -138,12 +138,16 @@ def read_sightings_csv(path) -> SightingRows:
     has_xyz = all(c in header for c in ("cam_x", "cam_y", "cam_z"))
     if not (has_px or has_xyz):
         raise InputError("needs columns u, v or cam_x, cam_y, cam_z", source=str(path), field="u")
-    rows = []
+    rows, row_of_id = [], {}
     for number, fields in enumerate(table[1:], start=1):
         if not any(f.strip() for f in fields):
             continue
         row = dict(zip(header, (f.strip() for f in fields), strict=False))
         rows.append(_Row(str(path), number, row).parse(header, has_px, has_xyz))
+        first = row_of_id.setdefault(rows[-1]["id"], number)
+        if first != number:     # the output would carry two rows a reader joining on id mixes up
+            raise InputError(f"{short_repr(rows[-1]['id'])} is the id of row {first} too: ids "
+                             "must be unique", source=str(path), row=number, field="id")
     return SightingRows.from_dicts(rows, str(path))
 
 

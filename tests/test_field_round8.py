@@ -678,3 +678,22 @@ def test_intrinsics_of_a_flat_image_says_it_is_flat(tmp_path, caplog):
     assert "flat.png: board not found; flat: no edges at all (grey 128 almost everywhere)" in said
     assert "inf" not in said and "blurred" not in said
     assert not (tmp_path / "cam.json").exists()
+
+
+@pytest.mark.parametrize("second_id, status", [("V1", 2), (" V1 ", 2), ("V2", 0)])
+def test_predict_refuses_an_id_given_twice(line, tmp_path, capsys, second_id, status):
+    """Before: two sightings with one id gave two output rows with that id, exit 0: a reader
+    joining the output on id (`study score`, a controller's table) mixes them up."""
+    sightings = tmp_path / "s.csv"
+    sightings.write_text("id,encoder_seen,encoder_now,cam_x,cam_y,cam_z\n"
+                         "V1,1000,2000,10,20,900\n"
+                         f"{second_id},1500,2500,-30,5,900\n")
+    out = tmp_path / "p.csv"
+    assert main(["predict", str(line / "calibration.json"), str(sightings), "-o",
+                 str(out)]) == status
+    err = capsys.readouterr().err
+    if status == 2:
+        assert "s.csv, row 2, field 'id': 'V1' is the id of row 1 too" in err, err
+        assert not out.exists()
+    else:
+        assert [r.split(",")[0] for r in out.read_text().splitlines()] == ["id", "V1", "V2"]
