@@ -697,3 +697,29 @@ def test_predict_refuses_an_id_given_twice(line, tmp_path, capsys, second_id, st
         assert not out.exists()
     else:
         assert [r.split(",")[0] for r in out.read_text().splitlines()] == ["id", "V1", "V2"]
+
+
+def test_a_ctrl_c_while_the_study_workers_start_is_not_lost():
+    """Before: SIGINT was ignored while the dask cluster started (~1–3 s, so that the workers
+    inherit the ignore): a Ctrl-C then was lost and the study ran to its end, exit 0. Now it
+    is held pending and raised when the start is over (a process spawned meanwhile, as dask's
+    nanny does, starts multiprocessing's resource tracker, which unblocked SIGINT)."""
+    import multiprocessing
+    import os
+    import signal
+    import time
+
+    from studies.montecarlo.runner import _workers_ignore_ctrl_c
+    reached = False
+    with pytest.raises(KeyboardInterrupt):
+        with _workers_ignore_ctrl_c():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            child = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0,))
+            child.start()
+            child.join()
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            reached = True
+    assert reached and child.exitcode == 0
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])

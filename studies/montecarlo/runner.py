@@ -43,28 +43,41 @@ def start_client(workers: int = 2, scheduler: str | None = None):
         except (OSError, ValueError) as exc:     # unreachable (after 30 s), or not an address
             from calib.errors import InputError
             raise InputError(f"no dask scheduler there: {exc}", field="--scheduler") from None
-    with _workers_ignore_ctrl_c():
-        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                               env=dict(WORKER_ENV), dashboard_address=None,
-                               silence_logs=logging.ERROR,   # the scheduler's HTTP server: any
-                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})  # free port
-    return Client(cluster), cluster
+    cluster = None
+    try:
+        with _workers_ignore_ctrl_c():
+            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                                   env=dict(WORKER_ENV), dashboard_address=None,
+                                   silence_logs=logging.ERROR,   # the scheduler's HTTP server:
+                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})  # any port
+        return Client(cluster), cluster
+    except BaseException:                   # a Ctrl-C during the start: close what started
+        if cluster is not None:
+            cluster.close()
+        raise
 
 
 @contextlib.contextmanager
 def _workers_ignore_ctrl_c():
     """Worker processes started in here ignore SIGINT (inherited): Ctrl-C reaches the whole
-    process group, and each worker printed a traceback; the study closes them itself."""
+    process group, and each worker printed a traceback; the study closes them itself. A Ctrl-C
+    meanwhile is not lost: SIGINT is also blocked in this thread (and the threads it starts),
+    so Linux keeps it pending instead of discarding it, and it is raised on the way out. The
+    resource tracker is started first: its start unblocks SIGINT in the thread that starts it."""
     import signal
     import threading
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    from multiprocessing import resource_tracker
+    resource_tracker.ensure_running()
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)    # a pending Ctrl-C arrives now
 
 
 def warmup() -> float:
