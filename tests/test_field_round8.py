@@ -703,10 +703,13 @@ def test_a_ctrl_c_while_the_study_workers_start_is_not_lost():
     """Before: SIGINT was ignored while the dask cluster started (~1–3 s, so that the workers
     inherit the ignore): a Ctrl-C then was lost and the study ran to its end, exit 0. Now it
     is held pending and raised when the start is over (a process spawned meanwhile, as dask's
-    nanny does, starts multiprocessing's resource tracker, which unblocked SIGINT)."""
+    nanny does, starts multiprocessing's resource tracker, which unblocked SIGINT). Sent to
+    the main thread: a terminal's Ctrl-C goes to the process, which the kernel may hand to any
+    thread not blocking it, e.g. one an earlier test left running (the study's process has none;
+    measured: Ctrl-C at 0.6 and 0.8 s, in the start, exit 130 at 1.4 s)."""
     import multiprocessing
-    import os
     import signal
+    import threading
     import time
 
     from studies.montecarlo.runner import _workers_ignore_ctrl_c
@@ -717,7 +720,7 @@ def test_a_ctrl_c_while_the_study_workers_start_is_not_lost():
             child = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0,))
             child.start()
             child.join()
-            os.kill(os.getpid(), signal.SIGINT)
+            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
             time.sleep(0.05)
             reached = True
     assert reached and child.exitcode == 0
