@@ -10,7 +10,7 @@ from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _up
                                     components, components_with_stats, mostly_set)
 from perception.lumps.measure import first_moments, region_features
 from perception.lumps.medians import _percentile_linear, median_5x5
-from perception.lumps.pairs import _divide, pieces_by_cut, wedges
+from perception.lumps.pairs import _divide, contact_box, pieces_by_cut, wedges
 from perception.lumps.refine import beyond, part_levels
 from perception.lumps.veins import _fraction_half
 
@@ -509,6 +509,34 @@ def ref_divide(parts):
     two = cv2.dilate((parts == 2).astype(np.uint8), np.ones((3, 3), np.uint8))
     v, u = np.nonzero(one & two)
     return (u.astype(np.int64), v.astype(np.int64)) if u.size else None
+
+
+def test_divide_in_the_contact_box_is_the_whole_rois():
+    """Two lumps' cells (random labels on a grid) masked by a ragged outline, the ROI's last
+    cells cut by the image edge at times: the divide searched in :func:`contact_box` is the
+    whole ROI's."""
+    rng = np.random.default_rng(23)
+    found = 0
+    for _ in range(200):
+        hc, wc = (int(v) for v in rng.integers(4, 40, 2))
+        cells = np.ones((hc, wc), np.uint8)
+        cut = rng.integers(0, wc + 1)           # lump 2 to the right of a ragged line
+        for r in range(hc):
+            cells[r, max(0, min(wc, cut + int(rng.integers(-2, 3)))):] = 2
+        if rng.random() < 0.2:
+            cells[:] = 1                        # no lump 2
+        shape = (4 * hc - int(rng.integers(0, 4)), 4 * wc - int(rng.integers(0, 4)))
+        refined = _blob(rng, *shape)
+        parts = cv2.min(cv2.resize(cells, (4 * wc, 4 * hc), interpolation=cv2.INTER_NEAREST)
+                        [:shape[0], :shape[1]], refined)
+        within = contact_box(cells, 4, shape)
+        got, want = _divide(parts, within), ref_divide(parts)
+        assert (got is None) == (want is None)
+        if got is not None:
+            found += 1
+            np.testing.assert_array_equal(got[0], want[0])    # (raster order, as the ROI's)
+            np.testing.assert_array_equal(got[1], want[1])
+    assert found > 100
 
 
 def test_wedges_and_divide_are_the_reference():

@@ -61,12 +61,13 @@ def _join_in_box(parts, p, main, others, grown, gap_px):
         parts[box][np.isin(glab, both)] = p
 
 
-def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
+def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float, within=None
                  ) -> tuple[tuple[int, int], tuple[int, int]] | None:
     """The two deepest notches (x, y) of the joint outline of two touching lumps (``parts``
     uint8 ∈ {0, 1, 2}, split to a cell) that lie within ``near_px`` of their dividing line
     (within 4 × ``near_px`` if fewer than two are that near): where two outlines meet, the
-    joint outline turns inwards on both sides of the contact.
+    joint outline turns inwards on both sides of the contact. ``within``: slices of
+    ``parts`` that hold the whole dividing line (:func:`contact_box`), or None (all of it).
     None if two such notches are not found."""
     import cv2
     contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -78,7 +79,7 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
         return None
     if defects is None or len(defects) < 2:
         return None
-    on_divide = _divide(parts)
+    on_divide = _divide(parts, within)
     if on_divide is None:
         return None
     du, dv = on_divide
@@ -95,17 +96,38 @@ def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float
     return (int(x[first]), int(y[first])), (int(x[second]), int(y[second]))
 
 
-def _divide(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _divide(parts: np.ndarray, within=None) -> tuple[np.ndarray, np.ndarray] | None:
     """Pixels (u, v) int64 of lump 1 next to lump 2 (8-neighbours) in ``parts`` (uint8 ∈
-    {0, 1, 2}), or None if there are none. (Over the whole ROI: cropping to where both lumps
-    can be first costs more than it saves.)"""
+    {0, 1, 2}), or None if there are none; searched in the slices ``within`` of ``parts``
+    only if given (they must hold every such pixel and its neighbours: :func:`contact_box`)."""
     import cv2
+    rows, cols = within if within is not None else np.s_[:, :]
+    y0, x0 = rows.start or 0, cols.start or 0
+    parts = parts[rows, cols]
     one, two = cv2.compare(parts, 1, cv2.CMP_EQ), cv2.compare(parts, 2, cv2.CMP_EQ)
     on = cv2.findNonZero(cv2.bitwise_and(one, cv2.dilate(two, np.ones((3, 3), np.uint8))))
     if on is None:
         return None
     du, dv = on.reshape(-1, 2).T.astype(np.int64)
-    return du, dv
+    return du + x0, dv + y0
+
+
+def contact_box(cells: np.ndarray, scale: int, shape: tuple[int, int]):
+    """Slices of a pair's ROI (``shape`` px) that hold every pixel of lump 1 next to lump 2
+    and those neighbours, when the lumps' pixels are their cells' (``cells``: labels 1, 2 on
+    the grid of ``scale`` px, cropped to ``shape`` where the image edge cuts the last cell)
+    masked by the outline, as before :func:`cut_at_neck`: the cells of lump 1 next to one of
+    lump 2 (8-neighbours), grown by a pixel. None if there are none. On the grid, so a
+    fraction of the pixels of the ROI is searched (the divide is a line)."""
+    import cv2
+    one = cv2.compare(cells, 1, cv2.CMP_EQ)
+    two = cv2.compare(cells, 2, cv2.CMP_EQ)
+    x, y, w, h = cv2.boundingRect(cv2.bitwise_and(one, cv2.dilate(two, np.ones((3, 3), np.uint8))))
+    if w == 0:
+        return None
+    H, W = shape
+    return np.s_[max(0, y * scale - 1):min(H, (y + h) * scale + 1),
+                 max(0, x * scale - 1):min(W, (x + w) * scale + 1)]
 
 
 def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
@@ -172,7 +194,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
-                belt=None, scale: int = 4, band: float = 2.0) -> np.ndarray:
+                belt=None, scale: int = 4, band: float = 2.0, cells=None) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
     the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
     finds in ``roi`` (the image), or along the straight line between the notches without
@@ -181,8 +203,10 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
     There, the wedges of belt either side of the contact (:func:`wedges`; pixels nearer the
     belt's grey than half way to either lump's; ``belt`` (float32) on the grid of ``scale``
     px cells), which the closing and the coarse interior take in, are left out. Unchanged if
-    two notches are not found."""
-    notches = neck_notches(refined, parts, near_px)
+    two notches are not found. ``cells``: the lumps' labels on that grid, if ``parts`` are
+    their cells masked by the outline (the divide is then searched in :func:`contact_box`)."""
+    within = None if cells is None else contact_box(cells, scale, parts.shape)
+    notches = neck_notches(refined, parts, near_px, within)
     if notches is None:
         return parts
     (xa, ya), (xb, yb) = notches

@@ -173,9 +173,10 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
     parts = None
     if n > 1:
-        parts = cv2.min(_up(labels_c.astype(np.uint8), sc, shape), refined)   # refined: 0/255
+        cells = labels_c.astype(np.uint8)
+        parts = cv2.min(_up(cells, sc, shape), refined)   # refined: 0/255
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc)
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc, cells=cells)
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
             part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise, s)
         join_pieces(parts, n, grown)
@@ -203,14 +204,15 @@ def fill_part_holes(parts: np.ndarray) -> None:
     for c, (_, _, _, parent) in zip(contours, hierarchy[0], strict=True):
         if parent < 0:                              # an outer outline
             continue
-        rim = np.unique(parts[c[:, 0, 1], c[:, 0, 0]])
-        if rim.size != 1:                           # enclosed by both lumps together
+        rim = parts[c[:, 0, 1], c[:, 0, 0]]
+        label = rim.min()
+        if label != rim.max():                      # enclosed by both lumps together
             continue
         x, y, w, h = cv2.boundingRect(c)
         inside = np.zeros((h, w), np.uint8)
         cv2.drawContours(inside, [c], 0, 255, thickness=-1, offset=(-x, -y))
         window = parts[y:y + h, x:x + w]
-        window[(inside > 0) & (window == 0)] = rim[0]
+        window[(inside > 0) & (window == 0)] = label
 
 
 def drop_noise_past_cut(edge: np.ndarray, region: np.ndarray, belt: np.ndarray,
