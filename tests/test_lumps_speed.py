@@ -9,7 +9,7 @@ from perception.lumps.coarse import _peaks, local_belt, split_region
 from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _upsample_window,
                                     components, components_with_stats, mostly_set)
 from perception.lumps.measure import first_moments, region_features
-from perception.lumps.medians import _percentile_linear, median_5x5
+from perception.lumps.medians import _percentile_linear, median_5x5, median_of_columns
 from perception.lumps.pairs import _divide, contact_box, pieces_by_cut, wedges
 from perception.lumps.refine import beyond, part_levels
 from perception.lumps.veins import _fraction_half
@@ -403,6 +403,18 @@ def ref_split_region(region, saddle, min_cells=3.0):
     if len(tops) < 2:
         return single
     return ref_nearest_marker(dist, tops, saddle), len(tops)
+
+
+def test_median_of_columns_is_numpys():
+    rng = np.random.default_rng(29)
+    for _ in range(300):
+        n, m = int(rng.integers(1, 400)), int(rng.integers(1, 12))
+        x = rng.normal(0, 10 ** rng.uniform(-3, 2), (n, m)).astype(np.float32)
+        if rng.random() < 0.3:
+            x = np.round(x)                         # ties
+        got = median_of_columns(x)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, np.median(x, axis=0))
 
 
 def test_percentile_linear_is_numpys():

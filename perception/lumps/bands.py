@@ -10,6 +10,7 @@ import functools
 import numpy as np
 
 from perception.lumps.masks import _cells_box, _grown_box, components
+from perception.lumps.medians import _percentile_linear, median_of_columns
 from perception.lumps.records import Coarse, DetectorSettings
 from perception.lumps.veins import _fraction_half, with_outline_veins
 
@@ -78,8 +79,8 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     inside = np.clip(across, 0, level.shape[1 if along_u else 0] - 1)
     rows = level[y, inside] if along_u else level[inside, x]
     rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
-    pred = np.median(rows @ kernels, axis=0)
-    seen = float(np.median(frac[xy[:, 1], xy[:, 0]]))
+    pred = median_of_columns(rows @ kernels)
+    seen = float(median_of_columns(frac[xy[:, 1], xy[:, 0]][:, None])[0])
     return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
 
 
@@ -144,7 +145,7 @@ def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, i
                          cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
     w = cv2.min(inner, 1)
     k = (2 * reach_px + 1,) * 2
-    den = cv2.boxFilter(w, cv2.CV_16U, k, normalize=False).astype(np.float32)  # counts
+    den = cv2.boxFilter(w, cv2.CV_32F, k, normalize=False)     # counts (summed as int32)
     num = cv2.boxFilter(cv2.multiply(frac, w, dtype=cv2.CV_32F), -1, k, normalize=False)
     level = cv2.min(mine, 1).astype(np.float32)                 # 1 where no inner pixel is near
     cv2.copyTo(cv2.divide(num, den), cv2.bitwise_and(mine, cv2.compare(den, 0.5, cv2.CMP_GT)),
@@ -186,31 +187,39 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
                                    edge_spread(frac, mine01, ring_v, False), away_px)
     own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
                                                  cv2.compare(frac, 0.5, cv2.CMP_LT)))
-    v = float(np.quantile(frac[own > 0], 0.15)) if cv2.countNonZero(own) >= 80 else 0.0
+    v = 0.0
+    if cv2.countNonZero(own) >= 80:     # np.quantile's figure, from the pixels' list
+        xy = cv2.findNonZero(own).reshape(-1, 2)
+        v = _percentile_linear(frac[xy[:, 1], xy[:, 0]], 15)
     out = np.zeros_like(full)
-    out[crop] = _bands_in_excess(added, box, frac[box] - pred, far, noise / contrast,
+    out[crop] = _bands_in_excess(added, box, frac[box], pred, far, noise / contrast,
                                  (z, half * v))
     return out
 
 
-def _bands_in_excess(added: np.ndarray, box, excess: np.ndarray, far: np.ndarray,
-                     noise: float, limits: tuple[float, float]) -> np.ndarray:
-    """The test of :func:`bands_past_blur` on the bands ``added`` in ``box`` (``excess``:
-    measured − predicted fraction there, ``far``: where the pixels lie ``away_px`` or more
-    outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z, least mean
-    excess)): the kept bands (the shape of ``added``)."""
+def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
+                     far: np.ndarray, noise: float, limits: tuple[float, float]) -> np.ndarray:
+    """The test of :func:`bands_past_blur` on the bands ``added`` in ``box`` (``frac``,
+    ``pred``: measured and predicted fraction there, ``far``: where the pixels lie ``away_px``
+    or more outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z,
+    least mean excess)): the kept bands (the shape of ``added``). At the bands' pixels only
+    (a list: they are a few hundred of the box's)."""
+    import cv2
     z, least = limits
-    n, lab = components(added[box])
-    at = added[box] > 0
-    label = lab[at]
-    away = far[at]
+    bands = added[box]
+    n, lab = components(bands)
+    xy = cv2.findNonZero(bands).reshape(-1, 2)
+    rows, cols = xy[:, 1], xy[:, 0]
+    label = lab[rows, cols]
+    away = far[rows, cols]
+    excess = frac[rows, cols] - pred[rows, cols]
     count = np.bincount(label[away], minlength=n).astype(float)
-    mean = np.bincount(label[away], excess[at][away], minlength=n) / np.maximum(count, 1.0)
+    mean = np.bincount(label[away], excess[away], minlength=n) / np.maximum(count, 1.0)
     stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
     keep = (mean > z * stderr) & (mean > least) & (count >= 2)
     keep[0] = False
     out = np.zeros_like(added)
-    out[box][at] = np.where(keep[label], 255, 0).astype(np.uint8)
+    out[box][rows, cols] = np.where(keep[label], 255, 0).astype(np.uint8)
     return out
 
 

@@ -64,3 +64,16 @@ def _median_of_whole_numbers(values: np.ndarray) -> float:
         return float(np.partition(flat, k)[k])
     part = np.partition(flat, (k - 1, k))
     return (float(part[k - 1]) + float(part[k])) / 2.0
+
+
+def median_of_columns(values: np.ndarray) -> np.ndarray:
+    """``np.median(values, axis=0)`` of a 2-D float array without NaNs (one per column), the
+    same figures: the middle value, or the two middle ones' mean in the array's own type (as
+    NumPy's mean of them), from one partial sort along the contiguous rows of the transpose
+    (NumPy's median along axis 0 of a tall, narrow array takes several times longer)."""
+    rows = np.ascontiguousarray(values.T)
+    k = rows.shape[1] // 2
+    if rows.shape[1] % 2:
+        return np.partition(rows, k, axis=1)[:, k]
+    part = np.partition(rows, (k - 1, k), axis=1)
+    return (part[:, k - 1] + part[:, k]) / values.dtype.type(2)
