@@ -18,25 +18,34 @@ from perception.lumps.veins import _fraction_half, with_outline_veins
 def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np.ndarray,
                             edge: np.ndarray, grown: np.ndarray, belt: np.ndarray,
                             lump: np.ndarray, coarse: Coarse, s: DetectorSettings,
-                            clear_px: int = 2) -> None:
+                            clear_px: int = 2, boxes=None) -> None:
     """:func:`with_outline_veins` of each lump of a touching group (``parts`` uint8 labels
     1…n, in place), in the lump's own box (:func:`_band_box`; the whole ROI where that is not
     whole cells), then kept past the edge's blur (:func:`bands_past_blur`): searched only
     where no other lump lies within ``clear_px`` (the other's pixels and its blurred edge
-    never become this lump's band), and added only where no lump is."""
+    never become this lump's band), and added only where no lump is. ``boxes``: per lump a
+    window (y0, y1, x0, x1) px on whole cells that holds all its pixels, or None
+    (:func:`.veins.part_veins`' boxes): its box is found from that window only."""
     import cv2
     kk = np.ones((2 * clear_px + 1,) * 2, np.uint8)
     for p in range(1, n + 1):
-        own = cv2.compare(parts, p, cv2.CMP_EQ)
-        box = _band_box(own, s.scale, s.vein_band_px)
-        if box is None and not cv2.countNonZero(own):
-            continue
+        known = boxes[p - 1] if boxes is not None else None
+        if known is None:
+            own = cv2.compare(parts, p, cv2.CMP_EQ)
+            box = _band_box(own, s.scale, s.vein_band_px)
+            if box is None and not cv2.countNonZero(own):
+                continue
+        else:
+            Y0, Y1, X0, X1 = known
+            box = _band_box(parts, s.scale, s.vein_band_px,
+                            (cv2.compare(parts[Y0:Y1, X0:X1], p, cv2.CMP_EQ), (Y0, X0)))
         if box is None:
             win = cells = np.s_[:, :]
         else:
             (y0, y1, x0, x1), cells = box
             win = np.s_[y0:y1, x0:x1]
-        mine, window = own[win], parts[win]
+        window = parts[win]
+        mine = cv2.compare(window, p, cv2.CMP_EQ)
         occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
         others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
         free = cv2.subtract(grown[win], cv2.dilate(others, kk))
@@ -238,9 +247,10 @@ def _bands_box(mine: np.ndarray, added: np.ndarray):
                  max(0, min(xm, xa) - reach):min(W, max(xm + wm, xa + wa) + reach)]
 
 
-def _band_box(mask: np.ndarray, scale: int, band_px: float):
+def _band_box(mask: np.ndarray, scale: int, band_px: float, within=None):
     """The box in which a lump of a pair (``mask``) gets its outline bands: that of
     :func:`_vein_box` with ``band_px`` (the bands reach that far; the box adds the margin of
     the closing's radius twice and two cells). Its own function: the bands are defined on
-    this box (the contrast they are measured against is its cells'), the veins are not."""
-    return _cells_box(mask, scale, band_px)
+    this box (the contrast they are measured against is its cells'), the veins are not.
+    ``within``: as for :func:`.masks._cells_box`."""
+    return _cells_box(mask, scale, band_px, within)

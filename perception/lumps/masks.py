@@ -156,17 +156,21 @@ def drop_specks(mask: np.ndarray, neighbours: int) -> np.ndarray:
     return cv2.bitwise_and(mask, cv2.compare(mean, level, cv2.CMP_GT))
 
 
-def _cells_box(mask: np.ndarray, scale: int, radius_px: float):
+def _cells_box(mask: np.ndarray, scale: int, radius_px: float, within=None):
     """``mask``'s box (uint8 ∈ {0, 255}) grown by twice ``radius_px`` (in cells, at least 1)
     and two cells, on whole cells: ((y0, y1, x0, x1) px, cells slices), or None (see
-    :func:`_vein_box`)."""
+    :func:`_vein_box`). ``within``: (mask, (y0, x0) px) — ``mask`` is then only the shape of
+    the array, and all its set pixels lie in that window of it (on whole cells), which
+    alone is looked at; the same box."""
     import cv2
     h, w = mask.shape
     if h % scale or w % scale:
         return None
-    x, y, bw, bh = cv2.boundingRect(any_set(mask, scale))     # the cells with any pixel set
+    part, (oy, ox) = within if within is not None else (mask, (0, 0))
+    x, y, bw, bh = cv2.boundingRect(any_set(part, scale))     # the cells with any pixel set
     if bw == 0 or bh == 0:
         return None
+    x, y = x + ox // scale, y + oy // scale
     reach = 2 * max(1, int(round(radius_px / scale))) + 2
     r0, r1 = max(0, y - reach), min(h // scale, y + bh + reach)
     c0, c1 = max(0, x - reach), min(w // scale, x + bw + reach)

@@ -12,17 +12,22 @@ from perception.lumps.medians import _median_of_whole_numbers, _percentile_linea
 
 
 def join_pieces(parts: np.ndarray, n: int, grown: np.ndarray, gap_px: int = 4,
-                least_px: int = 40) -> None:
+                least_px: int = 40, boxes=None) -> None:
     """Each lump of a group (``parts`` uint8 labels 1…n, in place) whose mask falls apart in
     pieces (one whose outline holds at least ``least_px`` cut off by a belt-grey vein that
     runs round it to the outline: neither a hole nor a notch) joined again across the gap:
     the pixels on no lump (within ``grown``) that a closing of the lump with a disc of radius
     ``gap_px`` takes in, where they touch both its largest piece and another. Only the largest
-    piece is traced, so a piece left apart is lost from the outline."""
+    piece is traced, so a piece left apart is lost from the outline. ``boxes``: per lump
+    (y0, y1, x0, x1) px holding all its pixels with ``3 × gap_px`` to spare where it does not
+    reach the array's edge, or None (:func:`.veins.part_veins`' boxes): traced there only."""
     import cv2
     for p in range(1, n + 1):
-        own = cv2.compare(parts, p, cv2.CMP_EQ)
-        outlines = cv2.findContours(own, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)[0]
+        box = boxes[p - 1] if boxes is not None else None
+        y0, y1, x0, x1 = box if box is not None else (0, parts.shape[0], 0, parts.shape[1])
+        own = cv2.compare(parts[y0:y1, x0:x1], p, cv2.CMP_EQ)
+        outlines = cv2.findContours(own, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE,
+                                    offset=(x0, y0))[0]
         if len(outlines) < 2:       # (cheap: a labelling of the ROI costs ≈ 10 × more)
             continue
         areas = [cv2.contourArea(c) for c in outlines]

@@ -177,11 +177,14 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         parts = cv2.min(_up(cells, sc, shape), refined)   # refined: 0/255
         if n == 2:
             parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc, cells=cells)
+        boxes = None               # each lump's window, once its veins are in
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
-            part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise, s)
-        join_pieces(parts, n, grown)
+            boxes = part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise,
+                               s)
+        join_pieces(parts, n, grown, boxes=boxes)
         if s.vein_band_px:         # per lump, never across the contact
-            with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s)
+            with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s,
+                                    boxes=boxes)
         fill_part_holes(parts)
         refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)

@@ -17,16 +17,20 @@ VEIN_TEXTURE = 3.0   # a vein patch's grey variance over the belt's noise varian
 
 
 def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndarray,
-               belt: np.ndarray, lump: np.ndarray, noise: float, s: DetectorSettings) -> None:
+               belt: np.ndarray, lump: np.ndarray, noise: float, s: DetectorSettings) -> list:
     """:func:`vein_patches` of each lump of a group (``parts`` uint8 labels 1…n, in place):
     a vein of lump p that lies on no lump becomes p's (the wedge between two lumps is no vein
     of either). ``veins``: vein_patches of a mask over the whole ROI, used where the lump's
-    box (:func:`_vein_box`) is not whole cells."""
+    box (:func:`_vein_box`) is not whole cells. Returns each lump's box (y0, y1, x0, x1) px,
+    or None where there is none: the lump, its veins and, as long as nothing but
+    :func:`.pairs.join_pieces` adds to it, its pixels lie in it."""
     import cv2
     sc = s.scale
+    boxes = []
     for p in range(1, n + 1):
         own = cv2.compare(parts, p, cv2.CMP_EQ)
         box = _vein_box(own, sc, s.vein_close_px)
+        boxes.append(None if box is None else box[0])
         if box is None:
             gain = cv2.bitwise_and(veins(own), cv2.compare(parts, 0, cv2.CMP_EQ))
             cv2.bitwise_or(parts, p, dst=parts, mask=gain)
@@ -38,6 +42,7 @@ def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndar
         if cv2.countNonZero(found):
             window = parts[Y0b:Y1b, X0b:X1b]
             window[(found > 0) & (window == 0)] = p
+    return boxes
 
 
 def _vein_box(mask: np.ndarray, scale: int, radius_px: float):
