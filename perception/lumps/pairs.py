@@ -178,13 +178,16 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     acc = np.full((t.size, m + 2 * k), np.inf)     # best cost up to each sample, padded
     acc[0, k:k + m] = np.where(start, cost[0], np.inf)
     # moved[i, s] = row i of acc shifted by shifts[s]: a view, so the loop is 3 ufunc calls
-    moved = np.lib.stride_tricks.sliding_window_view(acc, m, axis=1)
+    # (sliding_window_view's view, built by strides: its checks cost a tenth of the loop)
+    step_row, step_col = acc.strides
+    moved = np.lib.stride_tricks.as_strided(acc, (t.size, 2 * k + 1, m),
+                                            (step_row, step_col, step_col), writeable=False)
     cand = np.empty((2 * k + 1, m))
-    for i in range(1, t.size):
-        np.add(moved[i - 1], pen, out=cand)
-        row = acc[i, k:k + m]
+    rows = acc[:, k:k + m]
+    for before, row, here in zip(moved[:-1], rows[1:], cost[1:], strict=True):
+        np.add(before, pen, out=cand)
         np.minimum.reduce(cand, axis=0, out=row)
-        row += cost[i]
+        row += here
     last = acc[-1, k:k + m]
     last[~start] = np.inf
     j = int(np.argmin(last))
