@@ -138,8 +138,8 @@ def traced():
         calls["parts"].append((got, _reference_parts(group, coarse, s, shape, belt_median)))
         return got
 
-    def notches(refined, parts_, near_px, within=None):   # the divide in its box, or not
-        got = real_notches(refined, parts_, near_px, within)
+    def notches(refined, parts_, near_px, within=None, outlines=None):  # boxed, pre-traced
+        got = real_notches(refined, parts_, near_px, within, outlines)
         calls["notches"].append((got, _reference_notches(refined, parts_, near_px)))
         return got
 

@@ -7,7 +7,7 @@ from perception.lumps.bands import (EDGE_SIGMAS_PX, _far_from, _gauss_1d, _sprea
                                     bands_past_blur, edge_spread, lump_level_inside)
 from perception.lumps.coarse import _peaks, local_belt, split_region
 from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _upsample_window,
-                                    components, components_with_stats, mostly_set)
+                                    components, components_with_stats, fill_holes, mostly_set)
 from perception.lumps.measure import first_moments, region_features
 from perception.lumps.medians import _percentile_linear, median_5x5, median_of_columns
 from perception.lumps.pairs import _divide, contact_box, pieces_by_cut, wedges
@@ -521,6 +521,24 @@ def ref_divide(parts):
     two = cv2.dilate((parts == 2).astype(np.uint8), np.ones((3, 3), np.uint8))
     v, u = np.nonzero(one & two)
     return (u.astype(np.int64), v.astype(np.int64)) if u.size else None
+
+
+def test_outlines_before_the_holes_are_filled_are_the_filled_masks():
+    """fill_holes' outlines (traced before the fill, every pixel) are those a trace of the
+    filled mask gives, and the fill from them is the one from their corners, on ragged
+    masks with many holes and islands in them."""
+    rng = np.random.default_rng(31)
+    for _ in range(1500):
+        h, w = (int(v) for v in rng.integers(5, 100, 2))
+        mask = _masks(rng, h, w, rng.uniform(0.3, 0.9))
+        if rng.random() < 0.5:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        filled, outlines = fill_holes(mask, outlines=True)
+        np.testing.assert_array_equal(filled, fill_holes(mask))
+        again = cv2.findContours(filled, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
+        assert len(again) == len(outlines)
+        for a, b in zip(again, outlines, strict=True):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_divide_in_the_contact_box_is_the_whole_rois():

@@ -236,10 +236,14 @@ def _half(mask: np.ndarray, least: int) -> np.ndarray:
     return cv2.compare(small, least, cv2.CMP_GE)
 
 
-def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """``mask`` (uint8) with every hole inside its outer outlines filled."""
+def fill_holes(mask: np.ndarray, outlines: bool = False):
+    """``mask`` (uint8) with every hole inside its outer outlines filled; with ``outlines``
+    also those outlines, every pixel of them (``CHAIN_APPROX_NONE``): they are the filled
+    mask's own (holes are not 4-connected to the outside, which the trace alone visits), and
+    the fill is the same as from their corners."""
     import cv2
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    chain = cv2.CHAIN_APPROX_NONE if outlines else cv2.CHAIN_APPROX_SIMPLE
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, chain)
     out = np.zeros_like(mask)
     cv2.drawContours(out, contours, -1, 255, thickness=-1)
-    return out
+    return (out, contours) if outlines else out

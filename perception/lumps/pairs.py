@@ -66,16 +66,18 @@ def _join_in_box(parts, p, main, others, grown, gap_px):
         parts[box][np.isin(glab, both)] = p
 
 
-def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float, within=None
-                 ) -> tuple[tuple[int, int], tuple[int, int]] | None:
+def neck_notches(refined: np.ndarray, parts: np.ndarray, near_px: float, within=None,
+                 outlines=None) -> tuple[tuple[int, int], tuple[int, int]] | None:
     """The two deepest notches (x, y) of the joint outline of two touching lumps (``parts``
     uint8 ∈ {0, 1, 2}, split to a cell) that lie within ``near_px`` of their dividing line
     (within 4 × ``near_px`` if fewer than two are that near): where two outlines meet, the
     joint outline turns inwards on both sides of the contact. ``within``: slices of
     ``parts`` that hold the whole dividing line (:func:`contact_box`), or None (all of it).
+    ``outlines``: ``refined``'s outer outlines (every pixel), if traced already.
     None if two such notches are not found."""
     import cv2
-    contours, _ = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contours = outlines if outlines is not None else cv2.findContours(
+        refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
     outline = max(contours, key=len)
     hull = cv2.convexHull(outline, returnPoints=False)
     try:
@@ -202,7 +204,8 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
 
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
-                belt=None, scale: int = 4, band: float = 2.0, cells=None) -> np.ndarray:
+                belt=None, scale: int = 4, band: float = 2.0, cells=None,
+                outlines=None) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
     the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
     finds in ``roi`` (the image), or along the straight line between the notches without
@@ -212,9 +215,10 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
     belt's grey than half way to either lump's; ``belt`` (float32) on the grid of ``scale``
     px cells), which the closing and the coarse interior take in, are left out. Unchanged if
     two notches are not found. ``cells``: the lumps' labels on that grid, if ``parts`` are
-    their cells masked by the outline (the divide is then searched in :func:`contact_box`)."""
+    their cells masked by the outline (the divide is then searched in :func:`contact_box`);
+    ``outlines``: ``refined``'s outer outlines, every pixel (as :func:`neck_notches`)."""
     within = None if cells is None else contact_box(cells, scale, parts.shape)
-    notches = neck_notches(refined, parts, near_px, within)
+    notches = neck_notches(refined, parts, near_px, within, outlines)
     if notches is None:
         return parts
     (xa, ya), (xb, yb) = notches

@@ -168,7 +168,11 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
                                 s.vein_close_px, s.vein_z)
     if veins is not None and n == 1:
         refined = cv2.bitwise_or(refined, veins(refined))
-    refined = fill_holes(refined)
+    outlines = None             # a pair's outer outlines, for its neck notches
+    if n == 2:
+        refined, outlines = fill_holes(refined, outlines=True)
+    else:
+        refined = fill_holes(refined)
     if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
         refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
     parts = None
@@ -176,7 +180,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         cells = labels_c.astype(np.uint8)
         parts = cv2.min(_up(cells, sc, shape), refined)   # refined: 0/255
         if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc, cells=cells)
+            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc, cells=cells,
+                                outlines=outlines)
         boxes = None               # each lump's window, once its veins are in
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
             boxes = part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise,
