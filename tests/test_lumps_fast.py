@@ -270,7 +270,7 @@ def test_contact_path_equals_the_plain_programme_on_noise():
 def test_pair_veins_in_each_lumps_box_equal_the_whole_roi(traced, monkeypatch):
     """Detections with every touching pair's per-lump veins searched over the whole ROI (no
     box) equal those of the detector."""
-    monkeypatch.setattr(lump_veins, "_vein_box", lambda mask, scale, radius_px: None)
+    monkeypatch.setattr(lump_veins, "_vein_box", lambda *args: None)
     assert len(traced["notches"]) >= 2          # the frames do hold touching pairs
     for image, model, got in traced["frames"]:
         ref = detect_lumps(image, background=copy.deepcopy(model))

@@ -205,7 +205,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
 
 def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None,
                 belt=None, scale: int = 4, band: float = 2.0, cells=None,
-                outlines=None) -> np.ndarray:
+                outlines=None, touched: list | None = None) -> np.ndarray:
     """Two touching lumps (``parts`` uint8 ∈ {0, 1, 2}, split to a cell) re-split between
     the two neck notches (:func:`neck_notches`): along the boundary :func:`contact_path`
     finds in ``roi`` (the image), or along the straight line between the notches without
@@ -216,7 +216,8 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
     px cells), which the closing and the coarse interior take in, are left out. Unchanged if
     two notches are not found. ``cells``: the lumps' labels on that grid, if ``parts`` are
     their cells masked by the outline (the divide is then searched in :func:`contact_box`);
-    ``outlines``: ``refined``'s outer outlines, every pixel (as :func:`neck_notches`)."""
+    ``outlines``: ``refined``'s outer outlines, every pixel (as :func:`neck_notches`).
+    ``touched``: a list, given the window (y0, y1, x0, x1) px outside which nothing changed."""
     within = None if cells is None else contact_box(cells, scale, parts.shape)
     notches = neck_notches(refined, parts, near_px, within, outlines)
     if notches is None:
@@ -226,6 +227,8 @@ def cut_at_neck(refined: np.ndarray, parts: np.ndarray, near_px: float, roi=None
     reach = band * near_px
     x0, x1 = max(0, min(xa, xb) - int(reach)), min(w, max(xa, xb) + int(reach) + 1)
     y0, y1 = max(0, min(ya, yb) - int(reach)), min(h, max(ya, yb) + int(reach) + 1)
+    if touched is not None:
+        touched.append((y0, y1, x0, x1))
     b = None if belt is None else _upsample_window(belt, scale, (h, w), (y0, y1, x0, x1))
     path, levels = np.zeros(2), None
     if roi is not None:

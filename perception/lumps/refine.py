@@ -13,7 +13,7 @@ from perception.lumps.coarse import local_belt, split_region
 from perception.lumps.masks import _resize_u8_pair, _up, close_within, drop_specks, fill_holes
 from perception.lumps.pairs import cut_at_neck, join_pieces
 from perception.lumps.records import Coarse, DetectorSettings, Group
-from perception.lumps.veins import part_veins, vein_patches, with_outline_veins
+from perception.lumps.veins import lump_windows, part_veins, vein_patches, with_outline_veins
 
 
 def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
@@ -179,13 +179,14 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     if n > 1:
         cells = labels_c.astype(np.uint8)
         parts = cv2.min(_up(cells, sc, shape), refined)   # refined: 0/255
+        touched = []               # where the neck's cut changed the lumps' cells
         if n == 2:
             parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc, cells=cells,
-                                outlines=outlines)
+                                outlines=outlines, touched=touched)
         boxes = None               # each lump's window, once its veins are in
         if veins is not None:      # per lump: the wedge between two lumps is no vein of one
             boxes = part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise,
-                               s)
+                               s, lump_windows(cells, n, sc, shape, touched))
         join_pieces(parts, n, grown, boxes=boxes)
         if s.vein_band_px:         # per lump, never across the contact
             with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s,

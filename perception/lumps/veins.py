@@ -17,26 +17,36 @@ VEIN_TEXTURE = 3.0   # a vein patch's grey variance over the belt's noise varian
 
 
 def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndarray,
-               belt: np.ndarray, lump: np.ndarray, noise: float, s: DetectorSettings) -> list:
+               belt: np.ndarray, lump: np.ndarray, noise: float, s: DetectorSettings,
+               within=None) -> list:
     """:func:`vein_patches` of each lump of a group (``parts`` uint8 labels 1…n, in place):
     a vein of lump p that lies on no lump becomes p's (the wedge between two lumps is no vein
     of either). ``veins``: vein_patches of a mask over the whole ROI, used where the lump's
     box (:func:`_vein_box`) is not whole cells. Returns each lump's box (y0, y1, x0, x1) px,
     or None where there is none: the lump, its veins and, as long as nothing but
-    :func:`.pairs.join_pieces` adds to it, its pixels lie in it."""
+    :func:`.pairs.join_pieces` adds to it, its pixels lie in it. ``within``: per lump a
+    window (y0, y1, x0, x1) px on whole cells that holds all its pixels (:func:`lump_windows`),
+    or None: the lump's box is found there, not over the whole ROI."""
     import cv2
     sc = s.scale
     boxes = []
     for p in range(1, n + 1):
-        own = cv2.compare(parts, p, cv2.CMP_EQ)
-        box = _vein_box(own, sc, s.vein_close_px)
+        if within is None or within[p - 1] is None:
+            own = cv2.compare(parts, p, cv2.CMP_EQ)
+            box = _vein_box(own, sc, s.vein_close_px)
+        else:
+            y0, y1, x0, x1 = within[p - 1]
+            box = _vein_box(parts, sc, s.vein_close_px,
+                            (cv2.compare(parts[y0:y1, x0:x1], p, cv2.CMP_EQ), (y0, x0)))
         boxes.append(None if box is None else box[0])
         if box is None:
+            own = cv2.compare(parts, p, cv2.CMP_EQ)
             gain = cv2.bitwise_and(veins(own), cv2.compare(parts, 0, cv2.CMP_EQ))
             cv2.bitwise_or(parts, p, dst=parts, mask=gain)
             continue
         (Y0b, Y1b, X0b, X1b), cells = box
-        found = vein_patches(roi[Y0b:Y1b, X0b:X1b], own[Y0b:Y1b, X0b:X1b],
+        found = vein_patches(roi[Y0b:Y1b, X0b:X1b],
+                             cv2.compare(parts[Y0b:Y1b, X0b:X1b], p, cv2.CMP_EQ),
                              grown[Y0b:Y1b, X0b:X1b], belt[cells], lump[cells], sc,
                              noise, s.vein_close_px, s.vein_z)
         if cv2.countNonZero(found):
@@ -45,13 +55,38 @@ def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndar
     return boxes
 
 
-def _vein_box(mask: np.ndarray, scale: int, radius_px: float):
+def _vein_box(mask: np.ndarray, scale: int, radius_px: float, within=None):
     """The window of the ROI in which :func:`vein_patches` of ``mask`` (uint8, one lump of
     a group) gives all it gives over the whole ROI: the lump's box grown by twice the closing
     radius and two cells (the closing reaches one radius beyond the lump, its erosion one more;
     each patch's box one cell), on whole cells. Returns ((y0, y1, x0, x1) px, cells slices)
-    or None (no pixels, or an ROI not made of whole cells: then the whole ROI is used)."""
-    return _cells_box(mask, scale, radius_px)
+    or None (no pixels, or an ROI not made of whole cells: then the whole ROI is used).
+    ``within``: as for :func:`.masks._cells_box`."""
+    return _cells_box(mask, scale, radius_px, within)
+
+
+def lump_windows(cells: np.ndarray, n: int, scale: int, shape: tuple[int, int],
+                 touched: list) -> list:
+    """Per lump of a group split on the grid (``cells``: labels 1…n of ``scale`` px cells, the
+    ROI ``shape`` px), a window (y0, y1, x0, x1) px on whole cells that holds all its pixels
+    when they are its cells' masked by the outline except in the ``touched`` windows (px)
+    where :func:`.pairs.cut_at_neck` changed them: its cells' box and those windows (None
+    for a lump with neither)."""
+    import cv2
+    H, W = shape
+    out = []
+    for p in range(1, n + 1):
+        x, y, w, h = cv2.boundingRect(cv2.compare(cells, p, cv2.CMP_EQ))
+        boxes = [(y * scale, (y + h) * scale, x * scale, (x + w) * scale)] if w else []
+        boxes += [(y0 // scale * scale, -(-y1 // scale) * scale, x0 // scale * scale,
+                   -(-x1 // scale) * scale) for y0, y1, x0, x1 in touched]
+        if not boxes:              # no cells of its own, no cut: none (the whole ROI)
+            out.append(None)
+            continue
+        y0, y1, x0, x1 = (min(b[0] for b in boxes), max(b[1] for b in boxes),
+                          min(b[2] for b in boxes), max(b[3] for b in boxes))
+        out.append((y0, min(H, y1), x0, min(W, x1)))
+    return out
 
 
 def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
