@@ -10,9 +10,9 @@ from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _up
                                     components, components_with_stats, fill_holes, mostly_set)
 from perception.lumps.measure import first_moments, region_features
 from perception.lumps.medians import _percentile_linear, median_5x5, median_of_columns
-from perception.lumps.pairs import _divide, contact_box, pieces_by_cut, wedges
+from perception.lumps.pairs import _divide, contact_box, cut_at_neck, pieces_by_cut, wedges
 from perception.lumps.refine import beyond, part_levels
-from perception.lumps.veins import _fraction_half
+from perception.lumps.veins import _fraction_half, lump_windows
 
 cv2 = pytest.importorskip("cv2")
 
@@ -567,6 +567,40 @@ def test_divide_in_the_contact_box_is_the_whole_rois():
             np.testing.assert_array_equal(got[0], want[0])    # (raster order, as the ROI's)
             np.testing.assert_array_equal(got[1], want[1])
     assert found > 100
+
+
+def test_lump_windows_hold_each_lump_after_the_neck_cut():
+    """Two touching discs split on the grid at a ragged column, re-split at their neck:
+    every pixel of each lump lies in its window from :func:`lump_windows` (its cells' box
+    and the window the cut changed), which is on whole cells."""
+    rng = np.random.default_rng(37)
+    cut_seen = 0
+    for _ in range(30):
+        hc, wc = int(rng.integers(40, 60)), int(rng.integers(60, 90))
+        H, W = 4 * hc, 4 * wc
+        r1, r2 = int(rng.integers(40, 60)), int(rng.integers(25, 45))
+        c1 = (int(rng.integers(r1 + 4, W // 2)), H // 2 + int(rng.integers(-10, 10)))
+        c2 = (c1[0] + r1 + r2 - int(rng.integers(8, 20)), H // 2 + int(rng.integers(-15, 15)))
+        image = np.full((H, W), 140, np.uint8)
+        cv2.circle(image, c1, r1, 60, -1)
+        cv2.circle(image, c2, r2, 95, -1)
+        refined = cv2.compare(image, 130, cv2.CMP_LT)
+        image = cv2.GaussianBlur(image, (0, 0), 1.2)
+        split = (c1[0] + r1 + c2[0] - r2) // 2 // 4
+        cells = np.ones((hc, wc), np.uint8)
+        for r in range(hc):
+            cells[r, max(0, split + int(rng.integers(-1, 2))):] = 2
+        parts = cv2.min(cv2.resize(cells, (W, H), interpolation=cv2.INTER_NEAREST), refined)
+        belt = np.full((hc, wc), 140.0, np.float32)
+        touched = []
+        out = cut_at_neck(refined, parts, 24, image, belt, 4, cells=cells, touched=touched)
+        cut_seen += bool(touched) and not np.array_equal(out, parts)
+        for p, (y0, y1, x0, x1) in enumerate(lump_windows(cells, 2, 4, (H, W), touched), 1):
+            assert y0 % 4 == x0 % 4 == y1 % 4 == x1 % 4 == 0
+            inside = np.zeros((H, W), bool)
+            inside[y0:y1, x0:x1] = True
+            assert not ((out == p) & ~inside).any()
+    assert cut_seen >= 20                       # the cut did change the split
 
 
 def test_wedges_and_divide_are_the_reference():
