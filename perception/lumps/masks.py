@@ -130,9 +130,12 @@ def components_with_stats(mask: np.ndarray, connectivity: int = 8):
         np.minimum.at(top, label, y)
         np.maximum.at(right, label, x)
         np.maximum.at(bottom, label, y)
-        stats[1:] = np.stack([left, top, right - left + 1, bottom - top + 1, area], axis=1)[1:]
-        sums[1:] = np.stack([np.bincount(label, x, minlength=n),
-                             np.bincount(label, y, minlength=n)], axis=1)[1:]
+        # column by column (np.stack of the columns took a fifth of the function's time)
+        stats[1:, 0], stats[1:, 1] = left[1:], top[1:]
+        stats[1:, 2], stats[1:, 3] = (right - left + 1)[1:], (bottom - top + 1)[1:]
+        stats[1:, 4] = area[1:]
+        sums[:, 0] = np.bincount(label, x, minlength=n)     # (label 0 holds no set pixel)
+        sums[:, 1] = np.bincount(label, y, minlength=n)
         centroids[1:] = sums[1:] / area[1:, None]
     # the background's sums: those of the whole image less the set pixels' (whole numbers)
     whole = np.array([h * w * (w - 1) // 2, w * h * (h - 1) // 2], np.int64)
