@@ -177,23 +177,36 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
     parts = None
     if n > 1:
-        cells = labels_c.astype(np.uint8)
-        parts = cv2.min(_up(cells, sc, shape), refined)   # refined: 0/255
-        touched = []               # where the neck's cut changed the lumps' cells
-        if n == 2:
-            parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc, cells=cells,
-                                outlines=outlines, touched=touched)
-        boxes = None               # each lump's window, once its veins are in
-        if veins is not None:      # per lump: the wedge between two lumps is no vein of one
-            boxes = part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise,
-                               s, lump_windows(cells, n, sc, shape, touched))
-        join_pieces(parts, n, grown, boxes=boxes)
-        if s.vein_band_px:         # per lump, never across the contact
-            with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s,
-                                    boxes=boxes)
-        fill_part_holes(parts)
+        parts = split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, grown,
+                                 belt_c, lump_c, coarse, s)
         refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, grown, belt_c, lump_c,
+                     coarse: Coarse, s: DetectorSettings) -> np.ndarray:
+    """The lumps of a touching group (``refined`` its 0/255 mask, ``labels_c`` the coarse split's
+    cells 1…n) as uint8 labels 1…n: the cells brought to full resolution, a pair cut at its
+    neck, each lump's veins, stray pieces joined, each lump's outline bands (never across the
+    contact) and its holes filled."""
+    import cv2
+    sc, shape = s.scale, roi.shape
+    cells = labels_c.astype(np.uint8)
+    parts = cv2.min(_up(cells, sc, shape), refined)   # refined: 0/255
+    touched = []               # where the neck's cut changed the lumps' cells
+    if n == 2:
+        parts = cut_at_neck(refined, parts, 6 * sc, roi, belt_c, sc, cells=cells,
+                            outlines=outlines, touched=touched)
+    boxes = None               # each lump's window, once its veins are in
+    if veins is not None:      # per lump: the wedge between two lumps is no vein of one
+        boxes = part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise,
+                           s, lump_windows(cells, n, sc, shape, touched))
+    join_pieces(parts, n, grown, boxes=boxes)
+    if s.vein_band_px:         # per lump, never across the contact
+        with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s,
+                                boxes=boxes)
+    fill_part_holes(parts)
+    return parts
 
 
 def fill_part_holes(parts: np.ndarray) -> None:
