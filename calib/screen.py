@@ -123,20 +123,25 @@ def _pair_table(session: Session):
     """Every tested pair as arrays (observation a, observation b, disagreement mm), and the
     belt velocity per count (robot frame), or None when no target was touched twice."""
     t, sg = session.touches, session.sightings
-    c_all = _relative_readings(session, np.r_[t.encoder, sg.encoder])
-    c_t, c_s = c_all[:len(t)], c_all[len(t):]
+
+    def counts(e2, e1):
+        # each pair's own shortest difference: readings of one target lie within half the
+        # counter, the session's may not (a 16-bit counter wraps many times in a session)
+        return encoder_delta(e2, e1, session.encoder_bits, session.encoder_signed).astype(float)
+
     i, j = _pairs_within(t.target, t.target, same=True)
-    moved = c_t[j] != c_t[i]
-    i, j = i[moved], j[moved]
+    dc = counts(t.encoder[j], t.encoder[i])
+    moved = dc != 0
+    i, j, dc = i[moved], j[moved], dc[moved]
     if len(i) == 0:
         return None, None
-    v = np.median((t.tcp_mm[j] - t.tcp_mm[i]) / (c_t[j] - c_t[i])[:, None], axis=0)
-    gap = np.linalg.norm(t.tcp_mm[j] - t.tcp_mm[i] - np.outer(c_t[j] - c_t[i], v), axis=1)
+    v = np.median((t.tcp_mm[j] - t.tcp_mm[i]) / dc[:, None], axis=0)
+    gap = np.linalg.norm(t.tcp_mm[j] - t.tcp_mm[i] - np.outer(dc, v), axis=1)
     a, b = [t.obs_index[i]], [t.obs_index[j]]
     gaps = [gap]
     s_idx, t_idx = _pairs_within(sg.target, t.target, same=False)
     if len(s_idx):
-        robot_pts = t.tcp_mm[t_idx] + np.outer(c_s[s_idx] - c_t[t_idx], v)
+        robot_pts = t.tcp_mm[t_idx] + np.outer(counts(sg.encoder[s_idx], t.encoder[t_idx]), v)
         err = _camera_errors_mm(session, s_idx, robot_pts, np.random.default_rng(RANSAC_SEED))
         ok = np.isfinite(err)
         a.append(sg.obs_index[s_idx[ok]])
