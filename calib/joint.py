@@ -11,7 +11,8 @@ The start does not trust every encoder reading: :mod:`calib.screen` finds gross 
 and they start excluded. ``optimize``: robust (Huber) solve from the data-only start → flag
 outliers → plain least-squares refit without them → re-estimate each observation kind's noise
 from its residuals and redundancy (variance components; copies counted once, never
-below half the assumed σ) and refit → test every observation again against the refined noise
+below half the assumed σ; a kind with little redundancy never below it, and above it only
+when its residuals show it) and refit → test every observation again against the refined noise
 (repeat while the flags change) → Laplace covariance, identifiability, per-observation report.
 
 Unknowns: ``belt_to_robot`` (3 rotations + plane offset: the in-plane origin is fixed by the
@@ -44,9 +45,16 @@ log = logging.getLogger(__name__)
 OUTLIER_QUANTILE = 0.999
 OUTLIER_ROUNDS = 3
 # variance components: re-estimate each kind's noise from its residuals (a few rounds)
-VCE_ROUNDS = 4
+VCE_ROUNDS = 12
 VCE_TOLERANCE = 0.02
+# a kind with less redundancy than this ("scarce") never falls below its assumed σ, and rises
+# above it only when its residuals exceed the VCE_RISE_QUANTILE point of χ² on its
+# redundancy: one pixel sighting per target leaves the pixels 2–5 rows of redundancy at the
+# assumed 0.3 px, too few to lower a σ on, yet 1–2 px sightings show (their redundancy grows
+# as their σ does); held at 0.3 px they had left u95 covering 34–57 % of the held-out errors.
+# The quantile keeps chance rises off the default cell (coverage 0.959 → 0.961, 50 seeds)
 VCE_MIN_REDUNDANCY = 10.0
+VCE_RISE_QUANTILE = 0.8
 # ... never below half the assumed σ: a kind whose residuals vanish (near-duplicated
 # observations, as many unknowns as data) must not collapse the covariance and u95 with it;
 # a σ assumed more than twice too large gives a cautious u95, never an optimistic one
@@ -337,10 +345,11 @@ class JointProblem:
 
     def _estimate_noise(self, fit: Fit, lm: dict) -> None:
         for _ in range(VCE_ROUNDS):
-            factors = self._variance_factors(fit)
-            if all(abs(f - 1) < VCE_TOLERANCE for f in factors.values()):
+            noise = self._rescaled(fit.noise, *self._variance_factors(fit))
+            old, new = fit.noise.to_dict(), noise.to_dict()
+            if all(abs(new[k] / old[k] - 1) < VCE_TOLERANCE / 2 for k in old):
                 break
-            fit.noise = self._rescaled(fit.noise, factors)
+            fit.noise = noise
             fit.blocks = self.blocks_for(fit.noise)
             self._solve(fit, LINEAR, lm)
 
@@ -385,29 +394,38 @@ class JointProblem:
         return JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,
                            solve_info, fit.state, fit)
 
-    def _variance_factors(self, fit: Fit) -> dict:
+    def _variance_factors(self, fit: Fit) -> tuple[dict, set]:
         """σ̂²/σ² per observation kind: residual sum of squares over the kind's redundancy
-        (variance-component estimation). Kinds with little redundancy keep their noise;
-        duplicated observations add no redundancy."""
+        (variance-component estimation), and the kinds with less redundancy than
+        :data:`VCE_MIN_REDUNDANCY`. Duplicated observations add no redundancy."""
+        from calib import chi2
         lin = fit.lin
         h = lsq.leverages(lin, self.n_targets)
         kinds = np.concatenate([[b.kind] * len(b.obs_index) for b in fit.blocks])[lin.block]
         copies = np.concatenate([1 - 1 / b.multiplicity for b in fit.blocks])[lin.block]
-        out = {}
+        out, scarce = {}, set()
         for kind in np.unique(kinds):
             rows = kinds == kind
             redundancy = float(np.sum(1 - h[rows])) - float(np.sum(copies[rows]))
-            if redundancy >= VCE_MIN_REDUNDANCY:
-                out[str(kind)] = float(np.sum(lin.r[rows] ** 2) / redundancy)
-        return out
+            if redundancy <= 0:
+                continue
+            factor = float(np.sum(lin.r[rows] ** 2) / redundancy)
+            if redundancy < VCE_MIN_REDUNDANCY:
+                scarce.add(str(kind))
+                at_assumed = _sigma(fit.noise, kind) <= _sigma(self.noise, kind) * (1 + 1e-9)
+                if at_assumed and factor < chi2.ppf(VCE_RISE_QUANTILE, redundancy) / redundancy:
+                    continue     # not shown to be larger than assumed
+            out[str(kind)] = factor
+        return out, scarce
 
-    def _rescaled(self, nz: NoiseModel, factors: dict) -> NoiseModel:
-        """Each kind's σ scaled by √factor, never below :data:`VCE_FLOOR` of the assumed σ."""
+    def _rescaled(self, nz: NoiseModel, factors: dict, scarce: set) -> NoiseModel:
+        """Each kind's σ scaled by √factor, never below :data:`VCE_FLOOR` of the assumed σ
+        (a kind in ``scarce``: never below the assumed σ)."""
         k = {kind: np.sqrt(f) for kind, f in factors.items()}
         a = self.noise
 
         def scaled(value, assumed, kind):
-            return max(value * k.get(kind, 1.0), VCE_FLOOR * assumed)
+            return max(value * k.get(kind, 1.0), (1.0 if kind in scarce else VCE_FLOOR) * assumed)
 
         return replace(nz, touch_mm=scaled(nz.touch_mm, a.touch_mm, "touch"),
                        pixel_px=scaled(nz.pixel_px, a.pixel_px, "pixel"),
@@ -484,6 +502,12 @@ class JointProblem:
 
 
 _ROWS = {"touch": 3, "pixel": 2, "camera_xyz": 3}
+
+
+def _sigma(noise: NoiseModel, kind: str) -> float:
+    """The σ of an observation kind (camera_xyz: across the ray; its depth σ scales with it)."""
+    return {"touch": noise.touch_mm, "pixel": noise.pixel_px,
+            "camera_xyz": noise.xyz_lateral_mm}[kind]
 
 
 def _multiplicity(target, data) -> np.ndarray:

@@ -1,6 +1,7 @@
-"""Round 9 field sweep over cells unlike the default (cells10): a short counter, ...
+"""Round 9 field sweep over cells unlike the default (cells10): a short counter, a noisy camera, ...
 
 Each test failed before its fix; the figures are in docs/benchmarks.md ("round 9, cells10")."""
+import numpy as np
 import pytest
 
 from calib.session import session_from_dict
@@ -17,3 +18,26 @@ def test_the_screen_takes_each_pair_of_readings_modulo_a_short_counter(bits, mm_
         cell = make_cell(seed=seed, encoder_bits=bits, encoder_scale_mm_per_count=mm_per_count,
                          n_validation=1)
         assert not screen_encoder(session_from_dict(cell.session)).flagged
+
+
+def _coverage(cal, cell):
+    from studies.evaluate import physical_errors_mm
+    e = physical_errors_mm(cal, cell)
+    return float(np.mean(e["error_mm"] <= e["u95_mm"]))
+
+
+def test_pixels_noisier_than_assumed_are_found_with_one_sighting_per_target():
+    """A camera of 1.5 px noise (the fit assumes 0.3): one sighting per target leaves the pixels
+    too little redundancy at 0.3 px for the variance components, so their σ was held there and
+    u95 covered 19–37 % of the held-out errors (exit 0). Now a scarce kind may rise above its
+    assumed σ when its residuals show it (never fall below it)."""
+    from calib.joint import solve_joint
+    for seed in (0, 1):
+        cell = make_cell(seed=seed, pixel_noise_px=1.5, n_validation=100)
+        cal = solve_joint(session_from_dict(cell.session)).calibration
+        assert 1.0 < cal.residuals["noise_estimated"]["pixel_px"] < 2.0
+        assert _coverage(cal, cell) > 0.8
+    # the default camera's pixels stay at the assumed σ: nothing shows them larger
+    cell = make_cell(seed=2, n_validation=1)
+    cal = solve_joint(session_from_dict(cell.session)).calibration
+    assert cal.residuals["noise_estimated"]["pixel_px"] == 0.3
