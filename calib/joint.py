@@ -10,10 +10,11 @@ The pipeline is visible in :func:`solve_joint`::
 The start does not trust every encoder reading: :mod:`calib.screen` finds gross ones first,
 and they start excluded. ``optimize``: robust (Huber) solve from the data-only start → flag
 outliers → plain least-squares refit without them → re-estimate each observation kind's noise
-from its residuals and redundancy (variance components; copies counted once, never
-below half the assumed σ; a kind with little redundancy never below it, and above it only
-when its residuals show it) and refit → test every observation again against the refined noise
-(repeat while the flags change) → Laplace covariance, identifiability, per-observation report.
+from its residuals and redundancy (variance components; copies counted once, one
+that falls below a quarter of the assumed σ not believed; a kind with little redundancy never
+below the assumed σ, and above it only when its residuals show it) and refit → test every
+observation again against the refined noise (repeat while the flags change) → Laplace
+covariance, identifiability, per-observation report.
 
 Unknowns: ``belt_to_robot`` (3 rotations + plane offset: the in-plane origin is fixed by the
 docs/spec.md §1 convention), ``camera_to_belt`` (6), the encoder scale, the Delta's per-leg effective
@@ -55,10 +56,12 @@ VCE_TOLERANCE = 0.02
 # The quantile keeps chance rises off the default cell (coverage 0.959 → 0.961, 50 seeds)
 VCE_MIN_REDUNDANCY = 10.0
 VCE_RISE_QUANTILE = 0.8
-# ... never below half the assumed σ: a kind whose residuals vanish (near-duplicated
-# observations, as many unknowns as data) must not collapse the covariance and u95 with it;
-# a σ assumed more than twice too large gives a cautious u95, never an optimistic one
-VCE_FLOOR = 0.5
+# a kind whose re-estimate falls below this share of its assumed σ is not believed and keeps
+# the assumed σ: residuals that vanish (near-duplicated observations, as many unknowns as
+# data) must not collapse the covariance and u95 with them. Not higher: a 0.1 mm pendant
+# (the fit assumes 0.25) was held at 0.125 mm by a floor at half, the camera's σ then fell
+# with it and u95 covered 84 % (30 cells); now 0.947
+VCE_FLOOR = 0.25
 DUPLICATE_RTOL = 1e-6     # observations equal to this (relative, +1) are copies of one
 LINEAR = lsq.Loss("linear")
 
@@ -86,6 +89,7 @@ class Fit:
     state: State
     lin: lsq.Linearization | None = None
     info: lsq.SolveInfo | None = None
+    unbelieved: set = field(default_factory=set)   # kinds held at the assumed σ (VCE_FLOOR)
 
 
 @dataclass
@@ -345,7 +349,7 @@ class JointProblem:
 
     def _estimate_noise(self, fit: Fit, lm: dict) -> None:
         for _ in range(VCE_ROUNDS):
-            noise = self._rescaled(fit.noise, *self._variance_factors(fit))
+            noise, fit.unbelieved = self._rescaled(fit.noise, *self._variance_factors(fit))
             old, new = fit.noise.to_dict(), noise.to_dict()
             if all(abs(new[k] / old[k] - 1) < VCE_TOLERANCE / 2 for k in old):
                 break
@@ -370,13 +374,12 @@ class JointProblem:
         residuals = self._residual_report(fit.state, outliers, fit.blocks)
         residuals["noise_assumed"] = self.noise.to_dict()
         residuals["noise_estimated"] = fit.noise.to_dict()
-        floored = [k for k, v in fit.noise.to_dict().items()
-                   if v <= VCE_FLOOR * self.noise.to_dict()[k] * (1 + 1e-12)]
+        floored = [name for kind in sorted(fit.unbelieved) for name in _SIGMA_NAMES[kind]]
         if floored:
             residuals["noise_floor"] = floored
-            log.info("noise re-estimate held at %g of the assumed value for %s: the residuals "
-                        "are too small to be believed (duplicated observations?)", VCE_FLOOR,
-                        ", ".join(floored))
+            log.info("noise re-estimate of %s below %g of the assumed value: the residuals are "
+                     "too small to be believed (duplicated observations?); the assumed noise "
+                     "is kept", ", ".join(floored), VCE_FLOOR)
         flagged = {o["observation"] for o in residuals["outliers"]}
         if self.screen is not None and self.screen.flagged:
             residuals["encoder_screen"] = [{"observation": o, "reason": self.screen.reasons[o],
@@ -418,19 +421,27 @@ class JointProblem:
             out[str(kind)] = factor
         return out, scarce
 
-    def _rescaled(self, nz: NoiseModel, factors: dict, scarce: set) -> NoiseModel:
-        """Each kind's σ scaled by √factor, never below :data:`VCE_FLOOR` of the assumed σ
-        (a kind in ``scarce``: never below the assumed σ)."""
+    def _rescaled(self, nz: NoiseModel, factors: dict, scarce: set) -> tuple[NoiseModel, set]:
+        """Each kind's σ scaled by √factor; a kind in ``scarce`` never below its assumed σ; a
+        kind whose σ would fall below :data:`VCE_FLOOR` of the assumed one keeps the assumed
+        σ (returned in the set: not believed)."""
         k = {kind: np.sqrt(f) for kind, f in factors.items()}
-        a = self.noise
+        a, unbelieved = self.noise, set()
 
         def scaled(value, assumed, kind):
-            return max(value * k.get(kind, 1.0), (1.0 if kind in scarce else VCE_FLOOR) * assumed)
+            new = value * k.get(kind, 1.0)
+            if kind in scarce:
+                return max(new, assumed)
+            if new <= VCE_FLOOR * assumed:
+                unbelieved.add(kind)
+                return assumed
+            return new
 
-        return replace(nz, touch_mm=scaled(nz.touch_mm, a.touch_mm, "touch"),
-                       pixel_px=scaled(nz.pixel_px, a.pixel_px, "pixel"),
-                       xyz_lateral_mm=scaled(nz.xyz_lateral_mm, a.xyz_lateral_mm, "camera_xyz"),
-                       xyz_depth_mm=scaled(nz.xyz_depth_mm, a.xyz_depth_mm, "camera_xyz"))
+        noise = replace(nz, touch_mm=scaled(nz.touch_mm, a.touch_mm, "touch"),
+                        pixel_px=scaled(nz.pixel_px, a.pixel_px, "pixel"),
+                        xyz_lateral_mm=scaled(nz.xyz_lateral_mm, a.xyz_lateral_mm, "camera_xyz"),
+                        xyz_depth_mm=scaled(nz.xyz_depth_mm, a.xyz_depth_mm, "camera_xyz"))
+        return noise, unbelieved
 
     def _block_sq_norms_all(self, state: State, blocks):
         """Squared whitened norm and dof of every observation, flagged ones included."""
@@ -502,6 +513,10 @@ class JointProblem:
 
 
 _ROWS = {"touch": 3, "pixel": 2, "camera_xyz": 3}
+
+
+_SIGMA_NAMES = {"touch": ("touch_mm",), "pixel": ("pixel_px",),
+                "camera_xyz": ("xyz_lateral_mm", "xyz_depth_mm")}
 
 
 def _sigma(noise: NoiseModel, kind: str) -> float:

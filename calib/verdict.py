@@ -97,8 +97,7 @@ def assess(cal) -> Verdict:
     floored = (cal.residuals or {}).get("noise_floor")
     if floored:
         v.warnings.append(f"the residuals of {', '.join(floored)} are too small to be believed "
-                          "(duplicated observations?): their noise is held at half the assumed "
-                          "value")
+                          "(duplicated observations?): the assumed noise is kept for them")
     for s in (cal.residuals or {}).get("encoder_screen") or []:
         v.warnings.append(f"observation {s['observation']} excluded: {s['reason']}")
     short = _short_counter_problem(cal)

@@ -41,3 +41,20 @@ def test_pixels_noisier_than_assumed_are_found_with_one_sighting_per_target():
     cell = make_cell(seed=2, n_validation=1)
     cal = solve_joint(session_from_dict(cell.session)).calibration
     assert cal.residuals["noise_estimated"]["pixel_px"] == 0.3
+
+
+def test_a_pendant_finer_than_assumed_is_estimated_not_floored():
+    """A 0.1 mm touch probe (the fit assumes 0.25 mm): the floor at half the assumed σ held the
+    touches at 0.125 mm, the pixels' σ fell to 0.18–0.19 px against the true 0.3 to make up for
+    it (σ̂² 0.6–0.77), and u95 covered 65–74 % on these cells (84 % over 30 cells). The floor
+    now sits at a quarter, for residuals that vanish, and a re-estimate below it is not believed."""
+    from calib.joint import solve_joint
+    coverage = []
+    for seed in (1, 2, 5):
+        cell = make_cell(seed=seed, touch_noise_mm=0.1, n_validation=100)
+        cal = solve_joint(session_from_dict(cell.session)).calibration
+        assert 0.07 < cal.residuals["noise_estimated"]["touch_mm"] < 0.12
+        assert cal.residuals["noise_estimated"]["pixel_px"] > 0.22
+        assert "noise_floor" not in cal.residuals
+        coverage.append(_coverage(cal, cell))
+    assert np.mean(coverage) > 0.85

@@ -144,10 +144,11 @@ def test_copies_that_were_rounded_differently_are_counted_once():
 
 def test_vanishing_residuals_cannot_collapse_the_noise():
     """Sightings repeated 0.01 px apart are not copies, yet explain each other: the pixel
-    noise re-estimate fell to 1e-10 px; it is now held at half the assumed σ, and said."""
+    noise re-estimate fell to 1e-10 px; it keeps the assumed σ (round 9: was held at half of it,
+    which the covariance's σ̂² then undid), and said."""
     cell = make_cell(seed=1, n_validation=10)
     r = solve_joint(session_from_dict(_with_shifted_copies(cell.session, 0.01)))
-    assert r.residuals["noise_estimated"]["pixel_px"] == pytest.approx(0.5 * 0.3)
+    assert r.residuals["noise_estimated"]["pixel_px"] == pytest.approx(0.3)
     assert r.residuals["noise_floor"] == ["pixel_px"]
     from calib.verdict import assess
     assert any("too small to be believed" in w for w in assess(r.calibration).warnings)
