@@ -1,6 +1,13 @@
 """Can an exit 0 be trusted? The silently-wrong cases of issue 11, measured against the truth.
 
     python -m studies.bench.trust [--seeds 3] [--json FILE]
+    python -m studies.bench.trust --field [--cells yaw180,pixel2] [--seeds 3]   # other cells
+
+``--field``: cells unlike the default (:data:`FIELD_CELLS`: a small and a large Delta, a belt
+square to robot y or running backwards along x, a tilted belt, a far, high or tilted camera,
+other encoders, few touches or touches in one corner, a noisy pendant or camera, a strongly
+distorted lens), each clean, judged the same way; *dishonest* when it exits 0 and u95 covers
+less than 90 % of its held-out errors.
 
 Each case is a session from the virtual cell (studies/cell.py) with one defect: a corrupted
 encoder reading, collinear targets at one height, few touched targets, duplicated sightings.
@@ -64,6 +71,65 @@ def cases(seeds: int):
         yield "collinear targets, one height", seed, flat, flat.session
 
 
+SMALL_DELTA = {"base_radius": 100.0, "platform_radius": 30.0, "upper_arm": 200.0,
+               "forearm": 480.0, "azimuth_deg": [0.0, 120.0, 240.0], "tool": [0.0, 0.0, -30.0]}
+LARGE_DELTA = {"base_radius": 330.0, "platform_radius": 80.0, "upper_arm": 650.0,
+               "forearm": 1500.0, "azimuth_deg": [0.0, 120.0, 240.0], "tool": [0.0, 0.0, -80.0]}
+# name → studies.cell.CellConfig overrides (and "touches_in", a corner of the touches kept)
+FIELD_CELLS = {
+    "default": {},
+    "small Delta": dict(nominal=SMALL_DELTA, belt_z_mm=-500.0, belt_center_y_mm=60.0,
+                        belt_width_mm=250.0, target_margin_mm=25.0, camera_upstream_mm=700.0,
+                        camera_height_mm=500.0),
+    "large Delta": dict(nominal=LARGE_DELTA, belt_z_mm=-1400.0, belt_center_y_mm=300.0,
+                        belt_width_mm=900.0, camera_upstream_mm=2500.0, camera_height_mm=1400.0),
+    "belt yaw 30": dict(belt_yaw_deg=30.0),
+    "belt along robot y": dict(belt_yaw_deg=90.0, belt_center_y_mm=0.0),
+    "belt backwards along x": dict(belt_yaw_deg=180.0),
+    "belt pitch 5, roll 4": dict(belt_pitch_deg=5.0, belt_roll_deg=4.0),
+    "camera 4 m upstream": dict(camera_upstream_mm=4000.0),
+    "camera 2 m high": dict(camera_height_mm=2000.0),
+    "camera tilted 8 deg": dict(camera_rotation_sigma_deg=8.0),
+    "encoder 0.001 mm/count": dict(encoder_scale_mm_per_count=0.001),
+    "encoder 1 mm/count": dict(encoder_scale_mm_per_count=1.0),
+    "16-bit encoder 0.5 mm/count": dict(encoder_bits=16, encoder_scale_mm_per_count=0.5),
+    "encoder off by 10 %": dict(encoder_scale_spread=0.10),
+    "6 targets, 8 touches": dict(n_targets=6, n_touches=8),
+    "touches in one half": dict(touches_in=(0.5, 0.0)),
+    "touches in one quadrant": dict(touches_in=(0.5, 0.5)),
+    "pendant 0.1 mm": dict(touch_noise_mm=0.1),
+    "pendant 2 mm": dict(touch_noise_mm=2.0),
+    "camera 0.6 px": dict(pixel_noise_px=0.6),
+    "camera 2 px": dict(pixel_noise_px=2.0),
+    "lens k1 -0.35": dict(dist=(-0.35, 0.15, 0.0, 0.0, -0.03)),
+    "Delta errors x3": dict(delta_error_scale=3.0),
+}
+DISHONEST_COVERAGE = 0.90
+
+
+def _touches_in(doc, qx, qy):
+    """Only the touches at or beyond the qx quantile of robot x and the qy quantile of y."""
+    doc = copy.deepcopy(doc)
+    tcp = np.array([o["tcp"] for o in doc["observations"] if o["type"] == "touch"])
+    lo = np.quantile(tcp[:, 0], qx), np.quantile(tcp[:, 1], qy)
+    doc["observations"] = [o for o in doc["observations"] if o["type"] != "touch"
+                           or (o["tcp"][0] >= lo[0] and o["tcp"][1] >= lo[1])]
+    return doc
+
+
+def field_cases(seeds: int, names=None):
+    """(name, seed, cell, session dict) for every field cell."""
+    from studies.cell import make_cell
+
+    for name in names or FIELD_CELLS:
+        figures = dict(FIELD_CELLS[name])
+        corner = figures.pop("touches_in", None)
+        for seed in range(seeds):
+            cell = make_cell(seed=seed, **figures)
+            yield name, seed, cell, (_touches_in(cell.session, *corner) if corner
+                                     else cell.session)
+
+
 def _status(cal) -> tuple[int, str]:
     try:
         from calib.verdict import report
@@ -97,6 +163,7 @@ def run_case(cell, doc) -> dict:
     err = out["error_mm"]
     u95 = np.asarray([np.nan] * len(err) if out["u95_mm"] is None else out["u95_mm"], dtype=float)
     row.update(mean_mm=float(np.nanmean(err)), max_mm=float(np.nanmax(err)),
+               p95_mm=float(np.nanpercentile(err, 95)),
                coverage=float(np.mean(err <= u95)) if np.any(np.isfinite(u95)) else None)
     return row
 
@@ -106,25 +173,51 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m studies.bench.trust")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--json", metavar="FILE")
+    p.add_argument("--field", action="store_true", help="the field cells (FIELD_CELLS)")
+    p.add_argument("--cells", help="with --field: comma-separated names (default all)")
     a = p.parse_args(argv)
     logging.disable(logging.WARNING)
+    names = [n.strip() for n in a.cells.split(",")] if a.cells else None
+    if names and (not a.field or set(names) - set(FIELD_CELLS)):
+        p.error(f"--cells takes --field and names of {', '.join(FIELD_CELLS)}")
     rows = []
-    for name, seed, cell, doc in cases(a.seeds):
+    for name, seed, cell, doc in (field_cases(a.seeds, names) if a.field else cases(a.seeds)):
         r = dict(run_case(cell, doc), case=name, seed=seed)
         r["silent"] = bool(r["exit"] == 0 and not r["said"] and r.get("max_mm", 0) > SILENT_MM)
+        r["dishonest"] = bool(r["exit"] == 0 and (r.get("coverage") or 1) < DISHONEST_COVERAGE)
         rows.append(r)
         print(f"{name:<38} seed {seed}  exit {r['exit']}  "
-              + (f"mean {r['mean_mm']:8.3f}  max {r['max_mm']:9.3f}  u95 cover "
+              + (f"p95 {r['p95_mm']:7.3f}  max {r['max_mm']:8.3f}  u95 cover "
                  + ("  – " if r["coverage"] is None else f"{r['coverage']:.2f}")
                  if "mean_mm" in r else f"{r.get('error', 'no held-out score'):<40}")
-              + ("  SILENT" if r["silent"] else "")
+              + ("  SILENT" if r["silent"] else "") + ("  DISHONEST" if r["dishonest"] else "")
               + (f"  | {r['said'].splitlines()[0][:90]}" if r["said"] else ""))
     print(f"silent cases (exit 0, nothing said, max error > {SILENT_MM} mm): "
-          f"{sum(r['silent'] for r in rows)} of {len(rows)}")
+          f"{sum(r['silent'] for r in rows)} of {len(rows)}; dishonest (exit 0, u95 covers < "
+          f"{DISHONEST_COVERAGE:.0%}): {sum(r['dishonest'] for r in rows)}")
+    if a.field:
+        _field_summary(rows)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(rows, fh, indent=1)
     return 0
+
+
+def _field_summary(rows) -> None:
+    """One line per field cell: exits, median p95 and worst max of the exit-0 seeds, coverage
+    pooled over them."""
+    print(f"\n{'cell':<30}{'exit 0/2/3':>11}{'p95 med':>9}{'max':>8}{'u95 cover':>10}")
+    for name in dict.fromkeys(r["case"] for r in rows):
+        mine = [r for r in rows if r["case"] == name]
+        ok = [r for r in mine if r["exit"] == 0 and "p95_mm" in r]
+        exits = "/".join(str(sum(r["exit"] == k for r in mine)) for k in (0, 2, 3))
+        if not ok:
+            print(f"{name:<30}{exits:>11}")
+            continue
+        cover = [r["coverage"] for r in ok if r["coverage"] is not None]
+        print(f"{name:<30}{exits:>11}{np.median([r['p95_mm'] for r in ok]):9.3f}"
+              f"{max(r['max_mm'] for r in ok):8.3f}"
+              + (f"{np.mean(cover):10.3f}" if cover else f"{'–':>10}"))
 
 
 if __name__ == "__main__":
