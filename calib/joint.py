@@ -53,8 +53,10 @@ VCE_TOLERANCE = 0.02
 # redundancy: one pixel sighting per target leaves the pixels 2–5 rows of redundancy at the
 # assumed 0.3 px, too few to lower a σ on, yet 1–2 px sightings show (their redundancy grows
 # as their σ does); held at 0.3 px they had left u95 covering 34–57 % of the held-out errors.
-# The quantile keeps chance rises off the default cell (coverage 0.959 → 0.961, 50 seeds)
-VCE_MIN_REDUNDANCY = 10.0
+# The quantile keeps chance rises off the default cell (coverage 0.959 → 0.961, 50 seeds).
+# Not 10: a camera 2 m above the belt gives its pixels 10–20 rows of redundancy, and the σ
+# re-estimated on them fell as low as 0.19 px against the true 0.3 (u95 covering 62 %)
+VCE_MIN_REDUNDANCY = 30.0
 VCE_RISE_QUANTILE = 0.8
 # a kind whose re-estimate falls below this share of its assumed σ is not believed and keeps
 # the assumed σ: residuals that vanish (near-duplicated observations, as many unknowns as

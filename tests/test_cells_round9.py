@@ -58,3 +58,15 @@ def test_a_pendant_finer_than_assumed_is_estimated_not_floored():
         assert "noise_floor" not in cal.residuals
         coverage.append(_coverage(cal, cell))
     assert np.mean(coverage) > 0.85
+
+
+def test_a_high_camera_keeps_its_assumed_pixel_noise():
+    """A camera 2 m above the belt (0.6 mm per pixel): its pixels have 10–20 rows of
+    redundancy, enough for the old threshold (10) to re-estimate their σ, too few to do it
+    well: 0.20 / 0.19 px against the true 0.3 on these seeds, u95 covering 62 / 83 %."""
+    from calib.joint import solve_joint
+    for seed in (5, 9):
+        cell = make_cell(seed=seed, camera_height_mm=2000.0, n_validation=100)
+        cal = solve_joint(session_from_dict(cell.session)).calibration
+        assert cal.residuals["noise_estimated"]["pixel_px"] == pytest.approx(0.3)
+        assert _coverage(cal, cell) > 0.78
