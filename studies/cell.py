@@ -33,7 +33,12 @@ VIEW_PULL_TO_CENTRE = 0.9        # else its y is pulled this way towards the bel
 REACH_SEARCH_HALF_MM = 1000.0    # reachable belt x searched within ± this of the belt centre
 REACH_SEARCH_SAMPLES = 401
 P_EXTRA_TOUCH = 0.6              # chance per pass that a target gets one more touch (≤ 3)
-JOG_COUNTS = (200, 2000)         # encoder counts the belt moves between two sightings
+# the belt moves 10–100 mm between two sightings: drawn as counts of the default encoder
+# (0.05 mm/count; the same draws as before) and converted to the cell's counts. In counts
+# alone, a 1 mm/count cell jogged 200–2000 mm past its camera and its touches bunched
+# downstream (median robot x +236 mm against +12)
+JOG_COUNTS = (200, 2000)
+JOG_COUNTS_MM_PER_COUNT = _LAYOUT.encoder_mm_per_count
 WRAP_START_COUNTS = (100_000, 400_000)   # with encoder_wrap: start this far below 2^bits
 VALIDATION_SPREAD_COUNTS = 10_000_000    # held-out sightings spread over this many counts
 MAX_TRIES = 100                  # draws before a placement is given up as impossible
@@ -414,7 +419,8 @@ class _Simulator:
                 for kind in self._sight_kinds():
                     observations.append({"type": "sight", "target": tid, "height": h,
                                          "encoder": self.reading(self.encoder), **self._sight(p, kind)})
-                self.encoder += int(self.rng.integers(*JOG_COUNTS))
+                jog_mm = int(self.rng.integers(*JOG_COUNTS)) * JOG_COUNTS_MM_PER_COUNT
+                self.encoder += max(1, int(round(jog_mm / cfg.encoder_scale_mm_per_count)))
             mine = strata[used:used + int(n_touch)]
             first_touch = used
             used += int(n_touch)

@@ -70,3 +70,17 @@ def test_a_high_camera_keeps_its_assumed_pixel_noise():
         cal = solve_joint(session_from_dict(cell.session)).calibration
         assert cal.residuals["noise_estimated"]["pixel_px"] == pytest.approx(0.3)
         assert _coverage(cal, cell) > 0.78
+
+
+def test_a_coarse_encoder_cell_touches_where_the_default_one_does():
+    """The virtual cell jogged the belt 200–2000 *counts* between sightings: 10–100 mm at
+    0.05 mm/count, 200–2000 mm at 1 mm/count, past the camera and into the workspace, so the
+    touches of a coarse-encoder cell bunched downstream (median robot x +236 mm, against +12 mm)
+    and its held-out p95 was 0.42 mm for 0.34. Now the jog is in mm; the default cell's draws are
+    unchanged."""
+    def touch_x(**figures):
+        cell = make_cell(seed=2, n_validation=1, **figures)
+        return np.array([o["tcp"][0] for o in cell.session["observations"] if o["type"] == "touch"])
+    fine, coarse = touch_x(), touch_x(encoder_scale_mm_per_count=1.0)
+    assert abs(np.median(coarse) - np.median(fine)) < 20.0
+    assert np.median(fine) == pytest.approx(12.0, abs=1.0)     # the default cell as it was
