@@ -45,7 +45,8 @@ log = logging.getLogger(__name__)
 
 OUTLIER_QUANTILE = 0.999
 OUTLIER_ROUNDS = 3
-# variance components: re-estimate each kind's noise from its residuals (a few rounds)
+# variance components: re-estimate each kind's noise from its residuals (rounds: a camera's σ
+# rising from the assumed 0.3 px to its 1–2 px takes 6–12; the default cell 1–2)
 VCE_ROUNDS = 12
 VCE_TOLERANCE = 0.02
 # a kind with less redundancy than this ("scarce") never falls below its assumed σ, and rises
@@ -62,7 +63,7 @@ VCE_RISE_QUANTILE = 0.8
 # the assumed σ: residuals that vanish (near-duplicated observations, as many unknowns as
 # data) must not collapse the covariance and u95 with them. Not higher: a 0.1 mm pendant
 # (the fit assumes 0.25) was held at 0.125 mm by a floor at half, the camera's σ then fell
-# with it and u95 covered 84 % (30 cells); now 0.947
+# with it and u95 covered 84 % (30 cells); now 0.964
 VCE_FLOOR = 0.25
 DUPLICATE_RTOL = 1e-6     # observations equal to this (relative, +1) are copies of one
 LINEAR = lsq.Loss("linear")
@@ -523,8 +524,7 @@ _SIGMA_NAMES = {"touch": ("touch_mm",), "pixel": ("pixel_px",),
 
 def _sigma(noise: NoiseModel, kind: str) -> float:
     """The σ of an observation kind (camera_xyz: across the ray; its depth σ scales with it)."""
-    return {"touch": noise.touch_mm, "pixel": noise.pixel_px,
-            "camera_xyz": noise.xyz_lateral_mm}[kind]
+    return getattr(noise, _SIGMA_NAMES[kind][0])
 
 
 def _multiplicity(target, data) -> np.ndarray:
