@@ -123,3 +123,15 @@ def test_next_best_beats_random():
     from studies.bench.uncertainty import run_nextbest
     n = run_nextbest(10, workers=2)
     assert n["worst_u95_mm"]["nextbest"] < n["worst_u95_mm"]["random"]
+
+
+def test_a_valid_bound_above_the_tolerance_is_no_go_exit_3(report, capsys, tmp_path):
+    """NO-GO is not usable on the line: before, the verdict said NO-GO and the status was 0."""
+    d = report
+    rc = main(["uncertainty", str(d / "session.json"), str(d / "cal.json"), "--report",
+               str(tmp_path / "rep"), "--quiet", "--no-mcmc", "--map-step-mm", "40",
+               "--tolerance-mm", "0.01"])
+    err = capsys.readouterr().err
+    s = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    assert rc == 3 and s["verdict"]["valid"] and not s["verdict"]["go"]
+    assert "NO-GO (exit 3)" in err and "0.01 mm tolerance" in err

@@ -92,4 +92,11 @@ def run_uncertainty(args) -> int:
         print("the uncertainty of this calibration is not valid (exit 3): "
               + "; ".join(s["verdict"]["not_valid_because"]), file=sys.stderr)
         return 3
+    if not s["verdict"]["go"]:      # a valid bound above the tolerance: not usable on the line
+        import sys
+        print(f"sortcal uncertainty: NO-GO (exit 3): the worst 95 % grasp error "
+              f"{s['verdict']['worst_u95_mm']:.2f} mm is above the {args.tolerance_mm:g} mm "
+              "tolerance; touch where the report says next, calibrate and run it again",
+              file=sys.stderr)
+        return 3
     return 0
