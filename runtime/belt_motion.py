@@ -280,6 +280,49 @@ class BeltMotion:
         self._t_cut = self._t[-1]
 
 
+OFFSET_READINGS = 5       # refused robot readings in a row that agree: an offset, not glitches
+
+
+class ReadingOffset:
+    """Robot readings (plan and dispatch calls) that the frames' belt motion refuses, all by
+    about the same amount: the robot's encoder and the camera's latch disagree by a constant (a
+    latch delay, or a clock offset between the camera and the controller), not glitches.
+
+    :meth:`refused` takes the residual (mm: the robot's reading's travel minus the frames'
+    prediction at its time) of each refused reading; once ``n`` in a row lie within
+    ``spread_mm`` of their median, that median is the offset (``offset_mm``; the largest seen
+    in ``worst_mm``) and every later refused reading near it is one of it (True). A reading the
+    belt motion accepts ends the run (:meth:`accepted`). Before, each such reading was a
+    "glitch": a camera latching 20 ms late (10 mm at 0.5 m/s) had every plan call refused, no
+    pick made, and exit 0."""
+
+    def __init__(self, spread_mm: float, n: int = OFFSET_READINGS):
+        self.spread_mm, self.n = float(spread_mm), int(n)
+        self._run: list = []
+        self.offset_mm = None
+        self.worst_mm = None
+
+    def refused(self, residual_mm: float) -> bool:
+        r = float(residual_mm)
+        if not math.isfinite(r):
+            return False
+        if self.offset_mm is not None and abs(r - self.offset_mm) <= self.spread_mm:
+            return True
+        self._run = (self._run + [r])[-self.n:]
+        if len(self._run) < self.n:
+            return False
+        mid = sorted(self._run)[self.n // 2]
+        if max(abs(x - mid) for x in self._run) > self.spread_mm:
+            return False
+        self.offset_mm = mid
+        if self.worst_mm is None or abs(mid) > abs(self.worst_mm):
+            self.worst_mm = mid
+        return True
+
+    def accepted(self) -> None:
+        self._run.clear()
+
+
 @functools.lru_cache(maxsize=256)
 def _chi2_quantile(dof: int, k: float) -> float:
     """The χ² quantile of ``dof`` degrees of freedom at k σ of a normal (Wilson–Hilferty)."""

@@ -237,6 +237,7 @@ def run_line(args) -> int:
     print(json.dumps(summary), flush=True)
     return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
             or log_lost(proc.log) or internal_errors(summary.get("dropped"), "run")
+            or reading_offset(proc.sorter, "run")
             or flagged_exit(flagged, "run", "targets sent"))
 
 
@@ -308,6 +309,21 @@ def no_readings(summary: dict, encoder: str) -> int:
     print(f"sortcal run: the controller {how} no encoder reading the sorter could use "
           f"({counts['missing']} picks not planned; --encoder {encoder}): nothing was "
           "picked (exit 3)", file=sys.stderr)
+    return 3
+
+
+def reading_offset(sorter, command: str) -> int:
+    """3 when the robot's encoder readings stood off the camera's latches by a constant
+    (:class:`runtime.belt_motion.ReadingOffset`): the picks were planned, but every lump
+    position is off by up to that much (before: a camera latching 20 ms late made no pick and
+    exit 0, or picks all missing by 20 mm); else 0."""
+    off = sorter.reading_offset.worst_mm
+    if off is None:
+        return 0
+    print(f"sortcal {command}: the robot's encoder readings stood {off:+.1f} mm off the camera's "
+          "encoder latches (a latch delay or a clock offset between camera and controller): "
+          "lump positions are off by as much, the picks are not to be trusted (exit 3)",
+          file=sys.stderr)
     return 3
 
 

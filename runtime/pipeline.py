@@ -26,7 +26,7 @@ import numpy as np
 
 from calib.calfile import Calibration
 from runtime import framerate
-from runtime.belt_motion import BeltMotion, BeltMotionLimits
+from runtime.belt_motion import BeltMotion, BeltMotionLimits, ReadingOffset
 from runtime.paper_rule import PaperDedup
 from runtime.picks import Pick
 from runtime.tracker import BeltTracker
@@ -141,6 +141,7 @@ class Sorter:
         signed = cal.encoder_signed
         self._enc_lo, self._enc_hi = (-(1 << bits - 1), 1 << bits - 1) if signed else (0, 1 << bits)
         self.motion = BeltMotion(belt_motion)
+        self.reading_offset = ReadingOffset(self.motion.limits.jitter_mm)
         self._motion_x = 0.0               # travel (mm) at the last accepted reading
         self._motion_enc = None            # that reading
         self._steps: list = []             # belt travel of the last frames (mm)
@@ -436,9 +437,38 @@ class Sorter:
         if encoder_now is None or tr.last_encoder is None:
             return tr.T, True
         enc = self._reading(encoder_now)
-        if enc is None or (t_s is not None and not self._reading_ok(enc, t_s)):
+        if enc is None or (t_s is not None and not self._robot_reading_ok(enc, float(t_s))):
             return tr.T, False
         return tr.T + float(self.tf.travel_mm(enc, tr.last_encoder)), True
+
+    def _robot_reading_ok(self, encoder: int, t_s: float) -> bool:
+        """A robot's reading against the frames' belt motion: fed to it when it agrees; one of
+        a constant offset from the frames' latches (:class:`runtime.belt_motion.ReadingOffset`:
+        logged once, ``reading_offset.worst_mm``) is planned from but not fed, and once an
+        offset was found no robot reading is fed (it pulled the fit off the frames, which were
+        then dropped as glitches); else refused (never a resync of the frames' estimate: the
+        frames are the belt's reference)."""
+        mo, offset = self.motion, self.reading_offset
+        x = self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
+        if offset.offset_mm is None and (self._motion_enc is None or mo.check(t_s, x)):
+            offset.accepted()
+            return self._reading_ok(encoder, t_s)
+        if mo.t_last is None or t_s < mo.t_last:
+            return False                      # older than the last frame: stale
+        off = x - mo.predict_travel(t_s)
+        if offset.refused(off) or (offset.offset_mm is not None and mo.check(t_s, x)):
+            v = abs(mo.speed_mm_s() or 0.0)
+            self._once("offset", "the robot's encoder readings are %+.1f mm off the frames' "
+                       "latches at the same instants (%s): the camera's encoder latch and the "
+                       "robot's encoder disagree (a latch delay, or a clock offset between "
+                       "camera and controller); planning from the robot's readings, lump "
+                       "positions may be off by as much", off,
+                       f"{1e3 * abs(off) / v:.0f} ms of belt at {v:.0f} mm/s" if v > 1 else
+                       "the belt is not moving")
+            return True
+        self._once("robot_glitch", "a robot's encoder reading %.1f mm off the belt's motion at "
+                   "t=%.3f s: not used (counted in plan_stats['glitch'])", off, t_s)
+        return False
 
     def _prediction(self, t_s):
         """travel(τ) from the reading at ``t_s`` (belt motion with acceleration)."""

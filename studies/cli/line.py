@@ -109,5 +109,6 @@ def run(args, plain) -> int:
           f"{s['dispatched']} picks: {s['success']} success, {s['miss']} miss, "
           f"{s['cancelled']} cancelled; {s['already_picked']} of an already-picked lump, "
           f"{s['outside_workspace']} outside the workspace", file=sys.stderr)
-    from runtime.cli import internal_errors
-    return internal_errors(res.replay["dropped"], "replay") or flagged_exit(flagged, "replay")
+    from runtime.cli import internal_errors, reading_offset
+    return (internal_errors(res.replay["dropped"], "replay") or reading_offset(res.sorter, "replay")
+            or flagged_exit(flagged, "replay"))

@@ -1,0 +1,57 @@
+"""Round 9 (streams10): streams unlike ours through ``sortcal replay --picks``, judged against
+the simulator's truth (docs/benchmarks.md, row "round 9, streams10")."""
+from __future__ import annotations
+
+import csv
+
+
+from calib.cli import main as sortcal_main
+from studies.stream import StreamConfig, simulate_stream, write_stream
+
+
+def _stream(tmp_path, name="s", **kw):
+    d = tmp_path / name
+    write_stream(simulate_stream(StreamConfig(**{"lumps": 60, "seed": 2, **kw})), d)
+    return d
+
+
+def _rewrite(d, change):
+    """Apply ``change(row)`` (a dict of one STREAM row, changed in place) to every row."""
+    path = d / "stream.csv"
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        change(r)
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _replay(d, *extra):
+    return sortcal_main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                         str(d / "targets.csv"), "--picks", str(d / "picks.csv"), *extra])
+
+
+def _outcomes(d):
+    with open(d / "picks.csv", newline="") as fh:
+        return [r["outcome"] for r in csv.DictReader(fh)]
+
+
+def test_a_camera_latching_late_is_flagged_not_silent(tmp_path, capsys):
+    """The camera latches the encoder 20 ms before its exposure (10 mm at 0.5 m/s): the robot's
+    readings stand 10 mm off the frames'. Before: every plan call's reading was a 'glitch', no
+    pick was made, exit 0. Now the offset is found, the picks are planned from the robot's
+    readings (they land within the 15 mm gripper) and the run is flagged (exit 3) naming it."""
+    d = _stream(tmp_path)
+
+    def late(r):
+        r["encoder"] = str((int(r["encoder"]) - 200) % (1 << 32))   # 200 counts = 10 mm
+    _rewrite(d, late)
+    assert _replay(d) == 3
+    err = capsys.readouterr().err
+    assert "mm off the camera's encoder latches" in err
+    off = float(err.split("readings stood ")[1].split(" mm")[0])
+    assert 7.0 < off < 13.0
+    out = _outcomes(d)
+    assert len(out) >= 15 and out.count("success") >= 0.9 * len(out)
