@@ -67,15 +67,28 @@ class Truth:
     enc0: int                       # raw reading at travel 0
     f: float
     bits: int = 32
+    seen_travel: np.ndarray | None = None   # per lump: the belt's travel when it was seen (NaN)
 
     def encoder_at(self, t: float) -> int:
         """True raw reading at time ``t`` (linear in the belt's fine travel grid)."""
         s = float(np.interp(t, self.t_s, self.travel_mm))
         return (self.enc0 + int(round(s / self.f))) % (1 << self.bits)
 
-    def lump_belt(self, lump: int, encoder: int):
-        """True top centre (x, y, h) of ``lump`` in robot 0's belt frame at reading ``encoder``."""
+    def travel_at(self, t: float) -> float:
+        return float(np.interp(t, self.t_s, self.travel_mm))
+
+    def lump_belt(self, lump: int, encoder: int, travel_mm: float | None = None):
+        """True top centre (x, y, h) of ``lump`` in robot 0's belt frame at reading ``encoder``
+        (the belt's ``travel_mm`` then). The counter's difference to the lump's reference
+        reading is taken whole, not modulo its range, when the travel since the lump was seen
+        (``seen_travel``) tells how many turns lie between: a 16-bit counter at 0.05 mm/count
+        wraps every 3.3 m, its half range (1.6 m) is shorter than camera to robot (before, the
+        judge put such lumps 3.3 m off and called good picks misses: 11 of 96)."""
         d = encoder_delta(int(encoder), int(self.enc_ref[lump]), self.bits)
+        seen = np.nan if self.seen_travel is None else float(self.seen_travel[lump])
+        if travel_mm is not None and np.isfinite(seen):
+            turn = (1 << self.bits)
+            d += turn * round(((travel_mm - seen) / self.f - d) / turn)
         return (float(self.x_ref[lump]) + self.f * float(d), float(self.y[lump]), float(self.h[lump]))
 
 
@@ -218,7 +231,7 @@ class Line:
         if lump >= 0:
             if lump in self.picked_lumps:
                 self.result.already_picked += 1
-            xb, yb, hb = self.truth.lump_belt(lump, enc_g)
+            xb, yb, hb = self.truth.lump_belt(lump, enc_g, self.truth.travel_at(t_g))
             true_r = robot.cal.belt_to_robot @ np.array([xb - robot.shift_mm, yb, hb, 1.0])
             if not bool(robot.cal.robot.reachable(true_r[None, :3])[0]):
                 self.result.lump_left_workspace += 1
@@ -276,6 +289,9 @@ def run_line(cal, stream: dict, truth: Truth, cfg: LineConfig | None = None) -> 
         lump = int(vals[np.argmax(cnt)])
         return lump if 0 <= lump < len(truth.x_ref) else -1   # a label the truth does not know
 
+    if tid is not None:
+        truth = copy.copy(truth)
+        truth.seen_travel = seen_travel(stream, truth)
     line = Line(cal, truth, cfg, lump_of_target)
     line_ref["line"] = line
     times = stream["t_s"]
@@ -289,6 +305,19 @@ def run_line(cal, stream: dict, truth: Truth, cfg: LineConfig | None = None) -> 
     line.result.replay = rep
     line.result.duration_s = float(times[-1] - times[0]) if len(times) > 1 else 0.0
     return line.result
+
+
+def seen_travel(stream: dict, truth: Truth) -> np.ndarray:
+    """Per lump of ``truth``, the belt's true travel at the first frame that saw it (NaN when
+    none did): where the lump was is then known to within the camera's view."""
+    out = np.full(len(truth.x_ref), np.nan)
+    tid = np.asarray(stream["truth_id"])
+    frame_of = np.searchsorted(stream["starts"], np.arange(len(tid)), side="right") - 1
+    ok = (tid >= 0) & (tid < len(out))
+    lumps, first = np.unique(tid[ok], return_index=True)
+    t = np.asarray(stream["t_s"], float)[frame_of[ok][first]]
+    out[lumps] = np.interp(t, truth.t_s, truth.travel_mm)
+    return out
 
 
 def summary(result: LineResult, truth: Truth, stream: dict, pick_classes=(1,)) -> dict:

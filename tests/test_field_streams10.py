@@ -55,3 +55,19 @@ def test_a_camera_latching_late_is_flagged_not_silent(tmp_path, capsys):
     assert 7.0 < off < 13.0
     out = _outcomes(d)
     assert len(out) >= 15 and out.count("success") >= 0.9 * len(out)
+
+
+def test_a_16_bit_counter_is_judged_across_its_wrap(tmp_path, capsys):
+    """A 16-bit counter at 0.05 mm/count wraps every 3.3 m; its half range (1.6 m) is shorter
+    than camera to robot. The runtime carries lumps frame to frame, so its picks are right;
+    the line simulator's judge took the counter difference to each lump's reference reading
+    modulo the range and called good picks misses (11 of 96 on a 300-lump stream)."""
+    from studies.stream import truth_calibration
+    cal = truth_calibration(0)
+    cal.encoder_bits = 16
+    d = tmp_path / "bits16"
+    write_stream(simulate_stream(StreamConfig(lumps=100, seed=2, encoder_start=(1 << 16) - 20000),
+                                 cal=cal), d)
+    assert _replay(d) == 0
+    out = _outcomes(d)
+    assert len(out) >= 25 and out.count("success") == len(out)
