@@ -54,7 +54,7 @@ END_SAMPLES = 3           # the newest residuals tested together for a change of
 class BeltMotionLimits:
     """What a belt can physically do, and the encoder latch's noise."""
 
-    max_speed_mm_s: float = 6000.0     # a reading implying more is not a belt moving
+    max_speed_mm_s: float = 15000.0    # a reading implying more is not a belt moving (mine belts: ≤ 10 m/s)
     max_accel_mm_s2: float = 20000.0   # nor a speed change faster than this (≈ 2 g)
     jitter_mm: float = 4.0             # latch jitter allowance (8σ of 10 counts at 0.05 mm/count)
     jitter_sigma_mm: float = 0.5       # latch jitter, 1σ (10 counts at 0.05 mm/count): the tests

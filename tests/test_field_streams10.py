@@ -71,3 +71,17 @@ def test_a_16_bit_counter_is_judged_across_its_wrap(tmp_path, capsys):
     assert _replay(d) == 0
     out = _outcomes(d)
     assert len(out) >= 25 and out.count("success") == len(out)
+
+
+def test_a_belt_at_8_m_s_is_tracked_and_no_pick_is_not_exit_0(tmp_path, capsys):
+    """8 m/s at 60 fps (a mine belt): every reading implied more than the belt-motion limit of
+    6 m/s, every frame was dropped as a glitch: 0 targets, exit 0. Now (limit 15 m/s) the lumps
+    are tracked; none can be intercepted at that speed, and a run that sends no pick of the
+    gangue it saw is exit 3 saying so."""
+    d = _stream(tmp_path, lumps=40, belt_speed_mm_s=8000.0, fps=60.0)
+    assert _replay(d) == 3
+    err = capsys.readouterr().err
+    assert "no pick sent of the" in err and "8000 mm/s" in err
+    with open(d / "targets.csv", newline="") as fh:
+        assert len(list(csv.DictReader(fh))) >= 38
+    assert _outcomes(d) == []
