@@ -41,6 +41,8 @@ log = logging.getLogger(__name__)
 
 MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at most this late
 STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of this many frames
+GAP_INTERVALS = 4.0         # a frame this many usual frame intervals after the last is a pause
+GAP_MIN_S = 0.5             # … when at least this long
 
 DROP_REASONS = ("type", "encoder", "glitch", "nonfinite", "out_of_image", "radius", "height",
                 "edge", "projection", "lens", "duplicate", "internal")
@@ -128,7 +130,7 @@ class Sorter:
                 scheduler.prepare(q)          # its tables now, not in the first decision
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
-        self.flagged = {"side_cut": 0}     # kept, but worth knowing
+        self.flagged = {"side_cut": 0, "frame_gaps": 0}     # kept, but worth knowing
         # validation box of (u, v, radius_px, height): NaN fails every comparison
         self._lo = np.array([[0.0], [0.0], [1e-9], [0.0]])
         self._hi = np.array([[self.w - 1.0], [self.h - 1.0], [float(max(self.w, self.h)) - 1e-9],
@@ -152,6 +154,8 @@ class Sorter:
         lo_h, hi_h, _, _ = self.tf.image_belt_extent(self.r_max_mm)
         self._window_mm = (hi_h - lo_h) - 2.0 * self.r_max_mm - 2.0 * cfg.edge_margin_mm
         self.fast = {"frames": 0, "fps_needed": None}   # frames on a belt too fast for it
+        self._t_frame = None               # t_s of the last frame taken
+        self._frame_dts: list = []         # the last frame intervals (s)
         self._logged: set = set()          # places whose warning/error was logged already
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
 
@@ -224,6 +228,7 @@ class Sorter:
         if not self._reading_ok(encoder, t_s):
             self.dropped["glitch"] += 1
             return _empty()
+        pause = self._pause(t_s, frame)
         (u, v, r, h), c = self._parse_or_count(u, v, radius_px, height_mm, cls)
         n_in = len(u)
         idx = self._kept(u, v, r, h) if n_in else None
@@ -258,10 +263,10 @@ class Sorter:
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
         frames = self.frames - self._tracked_frames   # > 1 after dropped frames
         self._tracked_frames = self.frames
-        if self.motion.stats["resyncs"] == self._resyncs:
+        if self.motion.stats["resyncs"] != self._resyncs:   # the estimate restarted: that
+            self._resyncs = self.motion.stats["resyncs"]     # jump is not a step
+        elif not pause:                     # nor is the belt's travel over a pause
             self._frame_rate_check((self.tracker.T - T_before) / frames)
-        else:                               # the estimate restarted: that jump is not a step
-            self._resyncs = self.motion.stats["resyncs"]
         if isinstance(idx, slice):
             det_track = det
         else:
@@ -363,6 +368,28 @@ class Sorter:
             return False
         self._motion_x, self._motion_enc = x, encoder
         return True
+
+    def _pause(self, t_s, frame) -> bool:
+        """True when this frame comes after a pause of the frames (a camera outage, frames
+        lost: ≥ ``GAP_INTERVALS`` usual intervals and ``GAP_MIN_S``): logged once, counted in
+        ``flagged['frame_gaps']``. Before, the belt's travel over a 3 s pause was taken for a
+        step per frame: 'belt too fast for the frame rate: 1571 mm per frame … frame rate
+        needed: 4.0 fps' on a 7 fps stream, and lumps were confirmed on one sighting."""
+        prev, self._t_frame = self._t_frame, t_s
+        if t_s is None or prev is None:
+            return False
+        dt, dts = float(t_s) - float(prev), self._frame_dts
+        usual = sorted(dts)[len(dts) // 2] if len(dts) >= 3 else None
+        if usual is not None and dt >= max(GAP_INTERVALS * usual, GAP_MIN_S):
+            self.flagged["frame_gaps"] += 1
+            self._once("pause", "no frame for %.2f s before frame %s (t_s %.3f → %.3f; frames "
+                       "come every %.3f s): lumps that passed meanwhile were not seen (further "
+                       "pauses counted in flagged['frame_gaps'])", dt, frame, prev, t_s, usual)
+            return True
+        dts.append(dt)
+        if len(dts) > 9:
+            del dts[0]
+        return False
 
     def _frame_rate_check(self, step_mm: float) -> None:
         """Live Eq. 17 check: when the belt moves so far per frame that the largest lump is

@@ -3,6 +3,7 @@ the simulator's truth (docs/benchmarks.md, row "round 9, streams10")."""
 from __future__ import annotations
 
 import csv
+import logging
 
 
 from calib.cli import main as sortcal_main
@@ -85,3 +86,18 @@ def test_a_belt_at_8_m_s_is_tracked_and_no_pick_is_not_exit_0(tmp_path, capsys):
     with open(d / "targets.csv", newline="") as fh:
         assert len(list(csv.DictReader(fh))) >= 38
     assert _outcomes(d) == []
+
+
+def test_a_pause_of_the_frames_is_named_not_taken_for_a_fast_belt(tmp_path, caplog):
+    """A 3 s camera outage in a 7 fps stream: the belt's 1.5 m of travel over the pause was
+    taken for one frame's step ('belt too fast for the frame rate: 1571 mm per frame … frame
+    rate needed: 4.0 fps') and lumps were confirmed on one sighting. Now the pause is named."""
+    d = _stream(tmp_path)
+    path = d / "stream.csv"
+    lines = path.read_text().splitlines()
+    keep = [ln for ln in lines[1:] if not 40 <= int(ln.split(",")[0]) < 61]
+    path.write_text("\n".join(lines[:1] + keep) + "\n")
+    with caplog.at_level(logging.WARNING):
+        assert _replay(d) == 0
+    assert "no frame for 3.14 s before frame 61" in caplog.text
+    assert "too fast" not in caplog.text
