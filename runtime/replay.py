@@ -2,9 +2,9 @@
 TARGETS files (formats: :mod:`runtime.cli`, docs/spec.md §10)."""
 from __future__ import annotations
 
+import io
 import logging
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -83,82 +83,185 @@ def check_encoder_range(stream: dict, bits: int, signed: bool) -> None:
                          source=stream["source"], row=int(stream["frame_row"][k]), field="encoder")
 
 
-def read_stream(path) -> dict:
-    """Parse a STREAM CSV. Returns dict with per-frame ``frame``, ``encoder`` (F,), ``starts``
-    (F+1,) row offsets into the detection columns ``u, v, radius_px, height`` (float),
-    ``cls`` (int codes, −1 empty), ``class_names``, and any ``truth_id`` column."""
-    from calib.session import check_header, decode_csv, read_bytes
-    source = str(path)
-    table = decode_csv(read_bytes(Path(path)), source)     # BOM, quotes, CRLF as any CSV
-    if not table:
+CHUNK_ROWS = 1 << 13     # rows parsed to numbers at a time: the text is never held as rows
+
+
+class _Capped(io.RawIOBase):
+    """A file read through, refused past :data:`calib.session.MAX_INPUT_BYTES` (``/dev/zero``
+    would never end)."""
+
+    def __init__(self, fh, source):
+        from calib.session import MAX_INPUT_BYTES
+        self.fh, self.source, self.left = fh, source, MAX_INPUT_BYTES
+
+    def readable(self):
+        return True
+
+    def readinto(self, b):
+        try:
+            n = self.fh.readinto(b)
+        except OSError as exc:
+            raise InputError(f"cannot read: {exc.strerror or exc}", source=self.source) from None
+        self.left -= n or 0
+        if self.left < 0:
+            from calib.session import MAX_INPUT_BYTES
+            raise InputError(f"larger than {MAX_INPUT_BYTES >> 30} GiB: not a file sortcal "
+                             "reads (a device such as /dev/zero?)", source=self.source)
+        return n
+
+
+def _data_rows(path, source):
+    """(row number from 1, fields) of each data row, after the header (row 0, yielded first):
+    UTF-8 with or without a BOM, quotes, CRLF as any CSV, read and decoded as it goes (the
+    file is never held whole: a FIFO such as ``<(…)`` works too)."""
+    import csv
+
+    try:
+        fh = open(path, "rb", buffering=0)
+    except IsADirectoryError:
+        raise InputError("is a directory, expected a file", source=source) from None
+    except OSError as exc:
+        raise InputError(f"cannot read: {exc.strerror or exc}", source=source) from None
+    with fh:
+        text = io.TextIOWrapper(io.BufferedReader(_Capped(fh, source), 1 << 20),
+                                encoding="utf-8-sig", newline="")
+        reader = csv.reader(text)
+        try:
+            yield from enumerate(reader)
+        except UnicodeDecodeError:
+            raise InputError("not a UTF-8 text file", source=source,
+                             row=reader.line_num or None) from None
+        except csv.Error as exc:
+            raise InputError(f"malformed CSV: {exc}", source=source,
+                             row=max(reader.line_num - 1, 0) or None) from None
+
+
+def _stream_header(first, source) -> list:
+    """The header's column names, checked: present, the used ones named once."""
+    from calib.session import check_header
+    if first is None:
         raise InputError("empty file (a header is required)", source=source)
-    header = [h.strip() for h in table[0]]
+    header = [h.strip() for h in first[1]]
     check_header(header, source, STREAM_COLUMNS + ("t_s", "truth_id"))
     missing = [c for c in STREAM_COLUMNS if c not in header]
     if missing:
         raise InputError(f"missing column(s) {', '.join(missing)}", source=source,
                          field=missing[0])
-    col = {name: header.index(name) for name in header}
+    return header
+
+
+class _Columns:
+    """The used columns' text, a block of rows at a time, parsed to numpy arrays."""
+
+    def __init__(self, header, source):
+        self.source = source
+        names = [c for c in STREAM_COLUMNS + ("t_s", "truth_id") if c in header]
+        self.col = [(name, header.index(name)) for name in names]
+        self.class_names = list(KNOWN_CLASSES)
+        self.codes = {n: i for i, n in enumerate(self.class_names)}
+        self.parts = {name: [] for name in names + ["row", "u_empty"]}
+        self.buf = {name: [] for name in names}
+        self.rows: list = []
+
+    def add(self, i, fields):
+        self.rows.append(i)
+        for name, j in self.col:
+            self.buf[name].append(fields[j].strip())
+        if len(self.rows) >= CHUNK_ROWS:
+            self.parse()
+
+    def parse(self):
+        r, buf, parts, source = self.rows, self.buf, self.parts, self.source
+        parts["row"].append(np.asarray(r, dtype=np.int64))
+        parts["frame"].append(_ints(buf["frame"], r, "frame", source))
+        parts["encoder"].append(_ints(buf["encoder"], r, "encoder", source))
+        for name in ("u", "v", "radius_px", "height") + (("t_s",) if "t_s" in buf else ()):
+            parts[name].append(_floats(buf[name], r, name, source))
+        parts["u_empty"].append(np.array([x == "" for x in buf["u"]], dtype=bool))
+        parts["class"].append(self._class_codes(buf["class"]))
+        if "truth_id" in buf:
+            parts["truth_id"].append(_ignorable_ints(buf["truth_id"]))
+        for lst in buf.values():
+            lst.clear()
+        r.clear()
+
+    def _class_codes(self, labels):
+        cls = np.empty(len(labels), dtype=np.int64)
+        for i, c in enumerate(labels):
+            if c == "":
+                cls[i] = -1
+                continue
+            if c not in self.codes:
+                self.codes[c] = len(self.class_names)
+                self.class_names.append(c)
+            cls[i] = self.codes[c]
+        return cls
+
+    def table(self) -> dict:
+        if self.rows:
+            self.parse()
+        table = {name: np.concatenate(chunks) for name, chunks in self.parts.items() if chunks}
+        table["cls"] = table.pop("class")
+        return table
+
+
+def _stream_table(path, source):
+    """The STREAM columns as numpy arrays (``frame``, ``encoder``, ``u``, ``v``, ``radius_px``,
+    ``height``, ``cls``, ``row``, ``u_empty`` and ``t_s``, ``truth_id`` when present) and the
+    class names. Rows are parsed :data:`CHUNK_ROWS` at a time: before, the whole file was a
+    list of rows of strings, 14 bytes of memory per byte of file (a 13 MB stream took 267 MB,
+    a 1 GiB one would have taken 14 GiB); now about 2.5."""
+    rows = _data_rows(path, source)
+    header = _stream_header(next(rows, None), source)
     ncol = len(header)
-    rows = []
-    for i, parts in enumerate(table[1:], start=1):
-        if not any(p.strip() for p in parts):
+    cols = _Columns(header, source)
+    n = 0
+    for i, fields in rows:
+        if not any(f.strip() for f in fields):
             continue
-        if len(parts) != ncol:
-            raise InputError(f"expected {ncol} fields, got {len(parts)}", source=source, row=i)
-        rows.append((i, parts))
-    if not rows:         # (a frame with no lump is a row with empty u, v: 'no frames' is no run)
+        if len(fields) != ncol:
+            raise InputError(f"expected {ncol} fields, got {len(fields)}", source=source, row=i)
+        cols.add(i, fields)
+        n += 1
+    if not n:      # (a frame with no lump is a row with empty u, v: 'no frames' is no run)
         raise InputError("no frames: a header only (a frame without detections is one row "
                          "with empty u, v)", source=source)
-    row_no = [r for r, _ in rows]
-    get = lambda name: [p[col[name]].strip() for _, p in rows]   # noqa: E731
-    frame = _ints(get("frame"), row_no, "frame", source)
-    encoder = _ints(get("encoder"), row_no, "encoder", source)
-    u = _floats(get("u"), row_no, "u", source)
-    v = _floats(get("v"), row_no, "v", source)
-    r = _floats(get("radius_px"), row_no, "radius_px", source)
-    h = _floats(get("height"), row_no, "height", source)
-    names = list(KNOWN_CLASSES)
-    codes = {n: i for i, n in enumerate(names)}
-    cls = np.empty(len(rows), dtype=np.int64)
-    for i, c in enumerate(get("class")):
-        if c == "":
-            cls[i] = -1
-            continue
-        if c not in codes:
-            codes[c] = len(names)
-            names.append(c)
-        cls[i] = codes[c]
+    return cols.table(), cols.class_names
+
+
+def read_stream(path) -> dict:
+    """Parse a STREAM CSV. Returns dict with per-frame ``frame``, ``encoder`` (F,), ``starts``
+    (F+1,) row offsets into the detection columns ``u, v, radius_px, height`` (float),
+    ``cls`` (int codes, −1 empty), ``class_names``, and any ``truth_id`` column."""
+    source = str(path)
+    tb, names = _stream_table(path, source)
+    row_no, frame, encoder, u, v = tb["row"], tb["frame"], tb["encoder"], tb["u"], tb["v"]
     if len(frame) > 1 and np.any(np.diff(frame) < 0):
         bad = int(np.nonzero(np.diff(frame) < 0)[0][0]) + 1
         raise InputError("frames must ascend (rows of a frame contiguous)", source=source,
-                         row=row_no[bad], field="frame")
+                         row=int(row_no[bad]), field="frame")
     # a frame's rows: one placeholder row with empty u, v when nothing was detected
-    change = np.nonzero(np.diff(frame))[0] + 1 if len(frame) else np.empty(0, dtype=np.int64)
-    first = np.concatenate([[0], change]).astype(np.int64) if len(frame) else np.empty(0, dtype=np.int64)
+    change = np.nonzero(np.diff(frame))[0] + 1
+    first = np.concatenate([[0], change]).astype(np.int64)
     same_enc = encoder == np.repeat(encoder[first], np.diff(np.concatenate([first, [len(frame)]])))
     if not same_enc.all():
         bad = int(np.nonzero(~same_enc)[0][0])
         raise InputError("encoder differs between rows of the same frame", source=source,
-                         row=row_no[bad], field="encoder")
-    placeholder = np.isnan(u) & np.isnan(v) & (np.array([p[col["u"]].strip() == "" for _, p in rows])
-                                               if rows else np.zeros(0, dtype=bool))
-    keep = ~placeholder
-    frame_of_row = frame
+                         row=int(row_no[bad]), field="encoder")
+    keep = ~(np.isnan(u) & np.isnan(v) & tb["u_empty"])
     det_frame_index = np.cumsum(np.isin(np.arange(len(frame)), first)) - 1
     F = len(first)
-    starts = np.searchsorted(det_frame_index[keep], np.arange(F + 1)) if F else np.zeros(1, dtype=np.int64)
+    starts = np.searchsorted(det_frame_index[keep], np.arange(F + 1))
     out = {"frame": frame[first], "encoder": encoder[first], "starts": starts,
-           "frame_row": np.asarray(row_no, dtype=np.int64)[first],
-           "u": u[keep], "v": v[keep], "radius_px": r[keep], "height": h[keep], "cls": cls[keep],
+           "frame_row": row_no[first],
+           "u": u[keep], "v": v[keep], "radius_px": tb["radius_px"][keep],
+           "height": tb["height"][keep], "cls": tb["cls"][keep],
            "class_names": names, "n_frames": F, "n_detections": int(keep.sum()),
-           "row": np.asarray(row_no, dtype=np.int64)[keep], "source": source}
-    if "truth_id" in col:
-        t = get("truth_id")
-        out["truth_id"] = _ignorable_ints(t)[keep]
-    del frame_of_row
-    if "t_s" in col:              # docs/spec.md §10: the frame's time on a monotonic clock
-        out["t_s"] = _frame_times(_floats(get("t_s"), row_no, "t_s", source), first, row_no, source)
+           "row": row_no[keep], "source": source}
+    if "truth_id" in tb:
+        out["truth_id"] = tb["truth_id"][keep]
+    if "t_s" in tb:              # docs/spec.md §10: the frame's time on a monotonic clock
+        out["t_s"] = _frame_times(tb["t_s"], first, row_no, source)
     return out
 
 
@@ -167,17 +270,17 @@ def _frame_times(t, first, row_no, source):
     bad = np.nonzero(~np.isfinite(t))[0]
     if len(bad):
         raise InputError("t_s must be a finite number (seconds)", source=source,
-                         row=row_no[int(bad[0])], field="t_s")
+                         row=int(row_no[int(bad[0])]), field="t_s")
     per_frame = t[first]
     counts = np.diff(np.concatenate([first, [len(t)]]))
     same = t == np.repeat(per_frame, counts)
     if not same.all():
         raise InputError("t_s differs between rows of the same frame", source=source,
-                         row=row_no[int(np.nonzero(~same)[0][0])], field="t_s")
+                         row=int(row_no[int(np.nonzero(~same)[0][0])]), field="t_s")
     back = np.nonzero(np.diff(per_frame) < 0)[0]
     if len(back):
         raise InputError("t_s must not decrease (a monotonic clock)", source=source,
-                         row=row_no[int(first[back[0] + 1])], field="t_s")
+                         row=int(row_no[int(first[back[0] + 1])]), field="t_s")
     return per_frame
 
 

@@ -101,3 +101,27 @@ def test_a_pause_of_the_frames_is_named_not_taken_for_a_fast_belt(tmp_path, capl
         assert _replay(d) == 0
     assert "no frame for 3.14 s before frame 61" in caplog.text
     assert "too fast" not in caplog.text
+
+
+def test_reading_a_stream_holds_a_few_bytes_per_byte_of_file(tmp_path):
+    """Huge streams: the reader held the whole file as rows of strings, 14 bytes of memory per
+    byte of file (13 MB: 267 MB resident; the 1 GiB it accepts: ~14 GiB). It now parses the
+    rows to numbers a block at a time (traced peak ≈ 4 bytes per byte)."""
+    import tracemalloc
+
+    from runtime.replay import read_stream
+    row = "{f},{t:.6f},{e},1203.512,884.250,150.125,62.50,gangue,{f}\n"
+    lines = ["frame,t_s,encoder,u,v,radius_px,height,class,truth_id\n"]
+    lines += [row.format(f=k // 3, t=(k // 3) / 7, e=4_000_000_000 + 1429 * (k // 3))
+              for k in range(30_000)]
+    path = tmp_path / "stream.csv"
+    path.write_text("".join(lines))
+    size = path.stat().st_size
+    tracemalloc.start()
+    try:
+        s = read_stream(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert s["n_frames"] == 10_000 and s["n_detections"] == 30_000
+    assert peak < 6 * size, f"{peak / size:.1f} bytes per byte of file"
