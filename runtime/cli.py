@@ -100,15 +100,13 @@ SETTING_RANGES = {"delta_mm": (1e-3, 1000.0), "r_max_mm": (1.0, 5000.0),
 
 def run_replay(args) -> int:
     from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
-    from calib.errors import InputError, check_option_ranges
+    from calib.errors import check_option_ranges
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
     from runtime.tracker_config import GATE_MAX_MM
 
     cal = load_calibration(args.calibration)
     flagged = warn_flagged_calibration(cal, args.calibration)
-    if cal.camera_to_belt is None or cal.camera is None:
-        raise InputError("the calibration has no camera_to_belt/camera: it cannot use pixel "
-                         "detections", source=args.calibration, field="camera_to_belt")
+    check_runtime_calibration(cal, args.calibration, picks=False)    # belt positions only
     stream = read_stream(args.stream)
     check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
     check_option_ranges(args, SETTING_RANGES)
@@ -126,6 +124,27 @@ def run_replay(args) -> int:
           f"{len(result['targets'])} targets; dropped {dropped or 'none'}; "
           f"{result['seconds']:.2f} s (tracker: {result['sorter'].tracker.backend})", file=sys.stderr)
     return internal_errors(result["dropped"], "replay") or flagged_exit(flagged, "replay")
+
+
+def check_runtime_calibration(cal, path, picks: bool = True) -> None:
+    """The runtime needs a camera and, to plan ``picks``, one looking upstream of the robot
+    along X_C: exit 2 otherwise (belt positions, TARGETS.csv, are right either way).
+    A cell whose encoder counts down as the belt runs has X_C pointing upstream (docs/spec.md
+    §1 defines it by the count); the runtime carries lumps along +X_C and, before, tracked
+    every lump and picked none, exit 0."""
+    from calib.errors import InputError
+    from runtime.transform import FrameTransform
+    if cal.camera_to_belt is None or cal.camera is None:
+        raise InputError("the calibration has no camera_to_belt/camera: it cannot use pixel "
+                         "detections", source=str(path), field="camera_to_belt")
+    past = FrameTransform(cal).view_downstream_of_robot() if picks else None
+    if past is not None:
+        raise InputError(f"the camera sees belt x {past[0]:.0f} to {past[1]:.0f} mm, past the robot "
+                         "(belt x 0) along X_C: lumps reach the robot only while the encoder "
+                         "counts down, and the runtime carries them the way the count grows "
+                         "(docs/spec.md §1, §10.2): reverse the encoder's count direction (swap "
+                         "its A and B channels) and calibrate again", source=str(path),
+                         field="camera_to_belt")
 
 
 PUSH_PERIOD_MS_DEFAULT = 20.0
@@ -189,9 +208,7 @@ def run_line(args) -> int:
     check_run_options(args, scheme)
     cal = load_calibration(args.calibration)
     flagged = warn_flagged_calibration(cal, args.calibration)
-    if cal.camera_to_belt is None or cal.camera is None:
-        raise InputError("the calibration has no camera_to_belt/camera", source=args.calibration,
-                         field="camera_to_belt")
+    check_runtime_calibration(cal, args.calibration)
     source = open_source(args.source, cal, fps=args.fps, encoder_csv=args.encoder_csv)
     names = tuple(getattr(source, "class_names", ()) or ())
     if names and args.pick_class not in names:

@@ -127,6 +127,14 @@ class FrameTransform:
         p = np.atleast_2d(np.asarray(p_robot, dtype=float))
         return (p - self.t_cr) @ self.R_cr
 
+    def view_downstream_of_robot(self) -> tuple | None:
+        """(x_min, x_max) of the camera's footprint on the belt when its centre lies at belt
+        x > 0, past the robot (the belt frame's origin is the plane point under the robot's):
+        lumps then reach the robot only as the count falls, but the runtime carries them along
+        +X_C, the count growing (docs/spec.md §1, §10.2); None for the usual layout."""
+        x_lo, x_hi, _, _ = self.image_belt_extent(0.0)
+        return (x_lo, x_hi) if 0.5 * (x_lo + x_hi) > 0.0 else None
+
     def image_belt_extent(self, height_mm: float = 0.0):
         """(x_min, x_max, y_min, y_max) mm of the image's footprint on the plane at a height
         (of the part of the image inside the lens's valid region)."""

@@ -16,9 +16,9 @@ def _stream(tmp_path, name="s", **kw):
     return d
 
 
-def _rewrite(d, change):
-    """Apply ``change(row)`` (a dict of one STREAM row, changed in place) to every row."""
-    path = d / "stream.csv"
+def _rewrite(d, change, name="stream.csv"):
+    """Apply ``change(row)`` (a dict of one row, changed in place) to every row of a file."""
+    path = d / name
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
@@ -125,3 +125,31 @@ def test_reading_a_stream_holds_a_few_bytes_per_byte_of_file(tmp_path):
         tracemalloc.stop()
     assert s["n_frames"] == 10_000 and s["n_detections"] == 30_000
     assert peak < 6 * size, f"{peak / size:.1f} bytes per byte of file"
+
+
+def test_an_encoder_counting_down_is_refused_for_picks_naming_the_camera(tmp_path, capsys):
+    """An encoder wired the other way counts down as the belt runs: by docs/spec.md §1 the
+    calibration's X_C then points upstream and the camera lies at belt x > 0, past the robot.
+    The runtime carries lumps along +X_C: before, it tracked all 60 and picked none, exit 0.
+    Picks are now refused up front (exit 2 naming camera_to_belt and what to do); belt
+    positions (plain replay) are still written."""
+    import json
+
+    import numpy as np
+    d = _stream(tmp_path)
+    cal = json.loads((d / "calibration.json").read_text())
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    cal["belt_to_robot"] = (np.array(cal["belt_to_robot"]) @ flip).tolist()
+    cal["camera_to_belt"] = (flip @ np.array(cal["camera_to_belt"])).tolist()
+    (d / "calibration.json").write_text(json.dumps(cal))
+    down = lambda r: r.update(encoder=str(-int(r["encoder"]) % (1 << 32)))   # noqa: E731
+    _rewrite(d, down)
+    _rewrite(d, lambda r: (down(r), r.update(travel_mm=str(-float(r["travel_mm"])))), "belt.csv")
+    _rewrite(d, lambda r: (down(r), r.update(x_belt=str(-float(r["x_belt"])),
+                                             y_belt=str(-float(r["y_belt"])))), "truth.csv")
+    assert _replay(d) == 2
+    err = capsys.readouterr().err
+    assert "field 'camera_to_belt'" in err and "counts down" in err
+    assert not (d / "picks.csv").exists()
+    assert sortcal_main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                         str(d / "targets.csv")]) == 0

@@ -74,6 +74,7 @@ def run(args, plain) -> int:
         return plain(args)
     from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
     from calib.errors import InputError, check_option_ranges
+    from runtime.cli import check_runtime_calibration
     from runtime.picks import write_picks
     from runtime.replay import check_encoder_range, read_stream, write_targets
     from studies.line import LineConfig, read_truth, run_line, summary
@@ -81,6 +82,7 @@ def run(args, plain) -> int:
     check_option_ranges(args, LINE_SETTING_RANGES)
     cal = load_calibration(args.calibration)
     flagged = warn_flagged_calibration(cal, args.calibration)
+    check_runtime_calibration(cal, args.calibration)
     stream = read_stream(args.stream)
     check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
     if "t_s" not in stream:
