@@ -255,6 +255,8 @@ def run_line(args) -> int:
     return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
             or log_lost(proc.log) or internal_errors(summary.get("dropped"), "run")
             or reading_offset(proc.sorter, "run")
+            or no_pick(summary.get("expired_in_queue", 0), summary.get("targets", 0), proc.sorter,
+                       "run")
             or flagged_exit(flagged, "run", "targets sent"))
 
 
@@ -341,6 +343,21 @@ def reading_offset(sorter, command: str) -> int:
           "encoder latches (a latch delay or a clock offset between camera and controller): "
           "lump positions are off by as much, the picks are not to be trusted (exit 3)",
           file=sys.stderr)
+    return 3
+
+
+def no_pick(wanted: int, sent: int, sorter, command: str) -> int:
+    """3 when ``wanted`` lumps of the picked class were seen (queued) but not one pick was
+    sent: an empty picks file is no usable run (before: a 5 m/s belt, whose lumps cross the
+    workspace faster than the robot moves, gave 0 picks of 127 gangue lumps, exit 0); else 0."""
+    if sent or not wanted:
+        return 0
+    v = sorter.belt_speed_mm_s
+    speed = "unknown" if v is None else f"{abs(v):.0f} mm/s"
+    refused = {k: n for k, n in sorter.plan_stats.items() if n}
+    print(f"sortcal {command}: no pick sent of the {wanted} lumps of the picked class seen: none "
+          f"could be intercepted in the workspace (belt {speed}; plan calls refused: "
+          f"{refused or 'none'}) (exit 3)", file=sys.stderr)
     return 3
 
 

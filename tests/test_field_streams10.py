@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import logging
 
+import pytest
+
 
 from calib.cli import main as sortcal_main
 from studies.stream import StreamConfig, simulate_stream, write_stream
@@ -153,3 +155,39 @@ def test_an_encoder_counting_down_is_refused_for_picks_naming_the_camera(tmp_pat
     assert not (d / "picks.csv").exists()
     assert sortcal_main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
                          str(d / "targets.csv")]) == 0
+
+
+def _run_against_controller_sim(d, encoder="pushed"):
+    import json
+    import signal
+    import subprocess
+    import sys
+    ctl = subprocess.Popen([sys.executable, "-m", "calib.cli", "controller-sim", "--listen",
+                            "tcp://127.0.0.1:0", "--cell", str(d / "calibration.json"), "--belt",
+                            str(d / "belt.csv")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    try:
+        url = ctl.stdout.readline().split()[-1]
+        run = subprocess.run([sys.executable, "-m", "calib.cli", "run", "--calibration",
+                              str(d / "calibration.json"), "--source", str(d / "stream.csv"),
+                              "--controller", url, "--encoder", encoder],
+                             capture_output=True, text=True, timeout=120)
+    finally:
+        ctl.send_signal(signal.SIGTERM)
+        out, _ = ctl.communicate(timeout=30)
+    return run, json.loads(out.strip().splitlines()[-1])
+
+
+@pytest.mark.slow                   # two controller-sim + run pairs: ~19 s on the shared machine
+def test_run_flags_a_latch_offset_and_a_belt_no_robot_can_follow(tmp_path):
+    """`sortcal run` against controller-sim: a camera latching 20 ms late picked 2 lumps of
+    ~25, exit 0 (pushed readings); now all are picked and the run is exit 3 naming the offset.
+    A 5 m/s belt: nothing sent, exit 0; now exit 3 'no pick sent'."""
+    d = _stream(tmp_path)
+    _rewrite(d, lambda r: r.update(encoder=str((int(r["encoder"]) - 200) % (1 << 32))))
+    run, ctl = _run_against_controller_sim(d)
+    assert run.returncode == 3 and "off the camera's encoder latches" in run.stderr
+    assert ctl["picked"] >= 15 and ctl["duplicate_picks"] == 0
+    fast = _stream(tmp_path, "fast", lumps=40, belt_speed_mm_s=5000.0, fps=30.0)
+    run, ctl = _run_against_controller_sim(fast)
+    assert run.returncode == 3 and "no pick sent of the" in run.stderr and ctl["picks"] == 0

@@ -111,21 +111,8 @@ def run(args, plain) -> int:
           f"{s['dispatched']} picks: {s['success']} success, {s['miss']} miss, "
           f"{s['cancelled']} cancelled; {s['already_picked']} of an already-picked lump, "
           f"{s['outside_workspace']} outside the workspace", file=sys.stderr)
-    from runtime.cli import internal_errors, reading_offset
+    from runtime.cli import internal_errors, no_pick, reading_offset
     return (internal_errors(res.replay["dropped"], "replay") or reading_offset(res.sorter, "replay")
-            or no_pick(s, res.sorter) or flagged_exit(flagged, "replay"))
+            or no_pick(s["pick_class_lumps_seen"], s["dispatched"], res.sorter, "replay")
+            or flagged_exit(flagged, "replay"))
 
-
-def no_pick(s: dict, sorter) -> int:
-    """3 when lumps of the picked class were seen but not one pick was sent: an empty picks file
-    is no usable run (before: a 5 m/s belt, whose lumps cross the workspace faster than the
-    robot moves, gave 0 picks of 120 gangue lumps, exit 0); else 0."""
-    if s["dispatched"] or not s["pick_class_lumps_seen"]:
-        return 0
-    v = sorter.belt_speed_mm_s
-    speed = "unknown" if v is None else f"{abs(v):.0f} mm/s"
-    refused = {k: n for k, n in sorter.plan_stats.items() if n}
-    print(f"sortcal replay: no pick sent of the {s['pick_class_lumps_seen']} lumps of the picked "
-          f"class seen: none could be intercepted in the workspace (belt {speed}; plan calls "
-          f"refused: {refused or 'none'}) (exit 3)", file=sys.stderr)
-    return 3
