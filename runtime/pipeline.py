@@ -43,6 +43,8 @@ MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at 
 STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of this many frames
 GAP_INTERVALS = 4.0         # a frame this many usual frame intervals after the last is a pause
 GAP_MIN_S = 0.5             # … when at least this long
+LOST_WINDOW_FRAMES = 20     # confirmed lumps not seen where the encoder puts them, within …
+LOST_ALARM = 3              # … this many frames: the encoder and the belt disagree
 
 DROP_REASONS = ("type", "encoder", "glitch", "nonfinite", "out_of_image", "radius", "height",
                 "edge", "projection", "lens", "duplicate", "internal")
@@ -130,7 +132,7 @@ class Sorter:
                 scheduler.prepare(q)          # its tables now, not in the first decision
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
-        self.flagged = {"side_cut": 0, "frame_gaps": 0}     # kept, but worth knowing
+        self.flagged = {"side_cut": 0, "frame_gaps": 0, "lost_lumps": 0}   # worth knowing
         # validation box of (u, v, radius_px, height): NaN fails every comparison
         self._lo = np.array([[0.0], [0.0], [1e-9], [0.0]])
         self._hi = np.array([[self.w - 1.0], [self.h - 1.0], [float(max(self.w, self.h)) - 1e-9],
@@ -155,6 +157,7 @@ class Sorter:
         self._window_mm = (hi_h - lo_h) - 2.0 * self.r_max_mm - 2.0 * cfg.edge_margin_mm
         self.fast = {"frames": 0, "fps_needed": None}   # frames on a belt too fast for it
         self._t_frame = None               # t_s of the last frame taken
+        self._lost_frames: list = []       # frames where confirmed lumps were not found
         self._frame_dts: list = []         # the last frame intervals (s)
         self._logged: set = set()          # places whose warning/error was logged already
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
@@ -273,6 +276,8 @@ class Sorter:
             det_track = np.empty(n_in, dtype=np.int64)
             det_track.fill(-1)
             det_track[idx] = det
+        if self.tracker.last_retracted:
+            self._lumps_not_where_expected(frame, len(self.tracker.last_retracted))
         res = FrameResult(det_track, confirmed, retired)
         if self.queue is not None:
             self._queue(res)
@@ -390,6 +395,23 @@ class Sorter:
         if len(dts) > 9:
             del dts[0]
         return False
+
+    def _lumps_not_where_expected(self, frame, n: int) -> None:
+        """Confirmed lumps the tracker took back (not seen where the encoder's travel puts
+        them): one now and then is a pair of spurious blobs; ``LOST_ALARM`` frames with them
+        within ``LOST_WINDOW_FRAMES`` mean the belt and the encoder disagree (a slipping
+        encoder wheel, a wrong scale): logged once, counted in ``flagged['lost_lumps']``.
+        Before, an encoder under-counting by 30 % for 60 frames lost 13 of 300 lumps with no
+        word."""
+        self.flagged["lost_lumps"] += n
+        now = self.frames
+        self._lost_frames = [k for k in self._lost_frames if now - k < LOST_WINDOW_FRAMES] + [now]
+        if len(self._lost_frames) >= LOST_ALARM:
+            self._once("lost", "confirmed lumps not seen where the encoder's travel puts them in "
+                       "%d of the last %d frames (frame %s): the belt and its encoder disagree (a "
+                       "slipping encoder wheel? a wrong encoder scale?); lumps are being lost "
+                       "(further ones counted in flagged['lost_lumps'])", len(self._lost_frames),
+                       LOST_WINDOW_FRAMES, frame)
 
     def _frame_rate_check(self, step_mm: float) -> None:
         """Live Eq. 17 check: when the belt moves so far per frame that the largest lump is

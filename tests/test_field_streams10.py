@@ -191,3 +191,29 @@ def test_run_flags_a_latch_offset_and_a_belt_no_robot_can_follow(tmp_path):
     fast = _stream(tmp_path, "fast", lumps=40, belt_speed_mm_s=5000.0, fps=30.0)
     run, ctl = _run_against_controller_sim(fast)
     assert run.returncode == 3 and "no pick sent of the" in run.stderr and ctl["picks"] == 0
+
+
+def test_a_slipping_encoder_is_said(tmp_path, caplog):
+    """The encoder wheel slips: it under-counts the belt by 30 % for 40 frames. Lumps are not
+    where its travel puts them and are lost (13 of 300 on the sweep's stream) — before without a
+    word. Now it is logged; the clean stream says nothing of it."""
+    d = _stream(tmp_path, lumps=100)
+    state = {"prev": None, "lost": 0}
+
+    def slip(r):
+        e = int(r["encoder"])
+        if state["prev"] is not None and state["prev"][0] != r["frame"]:
+            if 40 <= int(r["frame"]) < 80:
+                state["lost"] += int(0.3 * ((e - state["prev"][1]) % (1 << 32)))
+        if state["prev"] is None or state["prev"][0] != r["frame"]:
+            state["prev"] = (r["frame"], e)
+        r["encoder"] = str((e - state["lost"]) % (1 << 32))
+    with caplog.at_level(logging.WARNING):
+        clean = sortcal_main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                              str(d / "targets.csv")])
+    assert clean == 0 and "encoder's travel" not in caplog.text
+    _rewrite(d, slip)
+    with caplog.at_level(logging.WARNING):
+        assert sortcal_main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                             str(d / "targets.csv")]) == 0
+    assert "not seen where the encoder's travel puts them" in caplog.text
