@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from perception.background import BeltBackground
+from perception.lumps.membership import membership_moments
 from perception.lumps.records import Coarse, DetectorSettings, Group, Lump
 
 
@@ -60,6 +61,7 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         if not contours:
             continue
         x, y, w, h = cv2.boundingRect(np.concatenate(contours))   # = the part's pixels' box
+        whole = part
         # the rest in that box, from an even row of the ROI on (and one row below it), so
         # that the row pairs of the features' fine texture stay those of the whole ROI
         top = y - y % 2
@@ -69,7 +71,17 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         area = m00 / 255.0
         if area < s.min_area_px:
             continue
-        u, v = m10 / m00 + X0 + x, m01 / m00 + Y0 + top
+        if s.membership_band_px:      # in the ROI's pixels, then the edge's memberships
+            m00, m10, m01 = area, (m10 / 255.0 + x * area), (m01 / 255.0 + top * area)
+            for c in contours:
+                da, dx, dy = membership_moments(
+                    group.roi, whole, group.parts, p, c, s.membership_band_px,
+                    s.membership_ring_px, s.membership_along_px, s.membership_min_contrast,
+                    s.membership_step_px)
+                m00, m10, m01 = m00 + da, m10 + dx, m01 + dy
+            u, v = m10 / m00 + X0, m01 / m00 + Y0
+        else:
+            u, v = m10 / m00 + X0 + x, m01 / m00 + Y0 + top
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
         x, y = x + X0, y + Y0
         border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
