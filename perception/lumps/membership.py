@@ -37,72 +37,78 @@ def membership_moments(roi: np.ndarray, part: np.ndarray, labels: np.ndarray | N
     outline leaves the cut (the contact is no edge against the belt), and other lumps' pixels
     are no lump grey. Profiles that leave the ROI leave the cut too."""
     import cv2
-    pts = outline.reshape(-1, 2).astype(np.float64)
-    n = len(pts)
+    n = len(outline)
     if n < 4 * step:
         return 0.0, 0.0, 0.0
-    half = step                           # positions: the mean of ± step outline pixels
-    c = np.cumsum(np.concatenate([pts[-half - 1:], pts, pts[:half]]), axis=0)
-    centre = ((c[2 * half + 1:] - c[:-2 * half - 1]) / (2 * half + 1))[::step]
-    chord = np.roll(centre, -1, axis=0) - np.roll(centre, 1, axis=0)
-    length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-9)
+    # every step-th outline pixel, the mean of ± step of them (one more either side: closed)
+    c = np.cumsum(outline.reshape(-1, 2).take(np.arange(-2 * step - 1, n + 2 * step),
+                                              axis=0, mode="wrap"), axis=0)
+    k = 2 * step + 1
+    ring = ((c[k:] - c[:-k])[::step] / float(k)).astype(np.float32)
+    centre, chord = ring[1:-1], ring[2:] - ring[:-2]
+    length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-6)
     # outward normal: OpenCV's outer outlines have a negative oriented area (y down)
     sign = 1.0 if cv2.contourArea(outline, oriented=True) <= 0 else -1.0
-    normal = (sign / length)[:, None] * np.stack([-chord[:, 1], chord[:, 0]], axis=1)
-    ds = 0.5 * length                     # outline length per profile
-    edge = centre + 0.5 * normal          # the cut's edge: half a pixel out of the centres
-    lo, hi = ring_px
+    nx, ny = -sign * chord[:, 1] / length, sign * chord[:, 0] / length
+    ex, ey = centre[:, 0] + 0.5 * nx, centre[:, 1] + 0.5 * ny   # the cut's edge: half a
+    lo, hi = ring_px                                          # pixel out of the centres
+    # samples at pixel steps across the outline: rows inner ring, then band and outer ring
     offsets = np.concatenate([np.arange(-hi, -lo, 1.0), np.arange(0.0, hi, 1.0)]) + 0.5
-    ring_in, ring_out = offsets < 0, offsets > lo
-    band = (offsets > 0) & (offsets < band_px)
-    map_x = (edge[:, 0:1] + offsets * normal[:, 0:1]).astype(np.float32)
-    map_y = (edge[:, 1:2] + offsets * normal[:, 1:2]).astype(np.float32)
+    inner, outer = offsets < 0, offsets > lo
+    band = np.flatnonzero((offsets > 0) & (offsets < band_px))
+    off = offsets.astype(np.float32)[:, None]
+    map_x, map_y = ex + off * nx, ey + off * ny      # (samples, profiles): quicker remaps
     h, w = roi.shape
-    usable = ((map_x.min(1) >= 0) & (map_x.max(1) <= w - 1) & (map_y.min(1) >= 0)
-              & (map_y.max(1) <= h - 1))
+    usable = None                     # all profiles (none leaves the ROI)
+    if map_x.min() < 0 or map_y.min() < 0 or map_x.max() > w - 1 or map_y.max() > h - 1:
+        usable = ((map_x.min(0) >= 0) & (map_x.max(0) <= w - 1) & (map_y.min(0) >= 0)
+                  & (map_y.max(0) <= h - 1))
     grey = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR).astype(np.float32)
-    valid = np.broadcast_to(usable[:, None], grey.shape)
-    lump_ok, belt_ok = valid & ring_in, valid & ring_out
+    valid = None
     if labels is not None:
         near = cv2.remap(labels, map_x, map_y, cv2.INTER_NEAREST)
         other = (near > 0) & (near != label)
-        usable &= ~(other & (offsets > 0)).any(axis=1)
-        lump_ok, belt_ok = lump_ok & ~other, belt_ok & ~other
-    lump = _mean_along(grey, lump_ok, along_px / step)
-    belt = _mean_along(grey, belt_ok, along_px / step)
-    if lump is None or belt is None or not usable.any():
+        meets = other[offsets > 0].any(axis=0)
+        usable = ~meets if usable is None else usable & ~meets
+        valid = ~other
+    if usable is not None:
+        valid = usable if valid is None else valid & usable
+    if valid is None:
+        sums = np.stack([grey[inner].sum(0), np.full(grey.shape[1], inner.sum(), np.float32),
+                         grey[outer].sum(0), np.full(grey.shape[1], outer.sum(), np.float32)])
+    else:
+        valid = np.broadcast_to(valid, grey.shape).astype(np.float32)
+        masked = grey * valid
+        sums = np.stack([masked[inner].sum(0), valid[inner].sum(0), masked[outer].sum(0),
+                         valid[outer].sum(0)])
+    levels = _mean_along(sums, along_px / step)
+    if levels is None:
         return 0.0, 0.0, 0.0
+    lump, belt = levels
     contrast = lump - belt
-    strong = usable & (np.abs(contrast) >= min_contrast)
-    if not strong.any():
-        return 0.0, 0.0, 0.0
-    sel = np.flatnonzero(strong)
-    cols = np.flatnonzero(band)
-    g = grey[sel][:, cols]
-    cut = cv2.remap(part, map_x[sel][:, cols], map_y[sel][:, cols],
-                    cv2.INTER_LINEAR).astype(np.float32) / 255.0
-    f = np.clip((g - belt[sel, None]) / contrast[sel, None], 0.0, 1.0)
-    shift = (f - cut).sum(axis=1)          # px outward, per profile
-    da = shift * ds[sel]
-    where = edge[sel] + (0.5 * shift)[:, None] * normal[sel]      # the strip's middle
-    return float(da.sum()), float(da @ where[:, 0]), float(da @ where[:, 1])
+    strong = np.abs(contrast) >= min_contrast
+    if usable is not None:
+        strong &= usable
+    cut = cv2.remap(part, map_x[band], map_y[band], cv2.INTER_LINEAR).astype(np.float32)
+    f = np.clip((grey[band] - belt) / np.where(strong, contrast, 1.0), 0.0, 1.0)
+    shift = np.where(strong, (f - cut / 255.0).sum(axis=0), 0.0)   # px outward, per profile
+    da = shift * (0.5 * length)                    # times the outline length per profile
+    half = 0.5 * shift                             # the strip's middle
+    return (float(da.sum()), float(da @ (ex + half * nx)), float(da @ (ey + half * ny)))
 
 
-def _mean_along(grey: np.ndarray, valid: np.ndarray, half: float) -> np.ndarray | None:
-    """Per profile (row of ``grey``), the mean of its ``valid`` samples and those of the
-    profiles within ± ``half`` along the closed outline; the mean of all where none is that
-    near. None if no sample is valid."""
-    count = valid.sum(axis=1).astype(np.float64)
-    total = np.where(valid, grey, 0.0).sum(axis=1)
-    if not count.any():
+def _mean_along(sums: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The lump's and the belt's grey per profile from ``sums`` (4, m) float32: per profile
+    the sum and the count of its inner ring's samples, then of its outer ring's; each the
+    mean over the profiles within ± ``half`` along the closed outline, the mean of all where
+    none is that near. None if either ring has no sample."""
+    total = sums.sum(axis=1)
+    if total[1] <= 0 or total[3] <= 0:
         return None
-    n = len(count)
-    r = min(max(0, int(round(half))), (n - 1) // 2)
-    k = 2 * r + 1
-    both = np.stack([total, count], axis=1)
-    c = np.cumsum(np.concatenate([np.zeros((1, 2)), both[n - r:], both, both[:r]]), axis=0)
-    num, den = (c[k:] - c[:-k]).T
-    out = np.full(n, total.sum() / count.sum())
-    near = den > 0.5
-    out[near] = num[near] / den[near]
-    return out
+    m = sums.shape[1]
+    r = min(max(0, int(round(half))), (m - 1) // 2)
+    c = np.cumsum(sums.take(np.arange(-r - 1, m + r), axis=1, mode="wrap"), axis=1)
+    window = c[:, 2 * r + 1:] - c[:, :-2 * r - 1]         # the 2r + 1 profiles about each
+    num, den = window[0::2], window[1::2]
+    means = np.where(den > 0.5, num / np.maximum(den, 0.5), (total[0::2] / total[1::2])[:, None])
+    return means[0], means[1]
