@@ -31,9 +31,10 @@ def test_rows_name_the_lump_and_its_error(rows):
 
 
 def test_shifts_of_missed_and_extra_pixels_add_up_to_the_error(rows):
-    # the mask's error is the sum of what it missed and what it added: the two shifts add up
-    # to the error vector, up to the masks' own pixel steps against the polygon (up to ≈ 0.04 px
-    # on these frames) and the area in the denominator (the truth's, not the detection's)
+    # the mask's error is the sum of what it missed and what it added: the two shifts and the
+    # weights' add up to the error vector, up to the masks' own pixel steps against the
+    # polygon (up to ≈ 0.04 px on these frames) and the area in the denominator (the truth's,
+    # not the detection's)
     for _, _, r in rows:
-        total = np.add(r["shift_missed"], r["shift_extra"])
+        total = np.add(np.add(r["shift_missed"], r["shift_extra"]), r["shift_weights"])
         assert np.abs(total - r["error_uv"]).max() <= 0.05 + 0.1 * r["error_px"], r

@@ -185,7 +185,8 @@ def lump_row(frame, match, seed: int) -> dict:
     of the detection) got wrong against the truth mask (the renderer's labels): pixels
     ``missed`` (``missed_deep``: more than 2.5 px inside the true outline), ``extra``
     (``extra_far``: more than 2.5 px outside it; ``extra_other``: on another lump), and the
-    centroid shift (px) each alone causes."""
+    centroid shift (px) each alone causes; ``shift_weights``: the reported centroid less that
+    of the detected mask (the edge pixels' membership weights, :mod:`perception.lumps.membership`)."""
     import cv2
     t, lump = match.truth, match.lump
     x, y, w, h = lump.bbox
@@ -212,7 +213,9 @@ def lump_row(frame, match, seed: int) -> dict:
             "missed": int(missed.sum()), "missed_deep": int((inside[missed] > 2.5).sum()),
             "extra": int(extra.sum()), "extra_far": int((outside[extra] > 2.5).sum()),
             "extra_other": int((extra & (labels > 0)).sum()),
-            "shift_missed": shift(missed, -1.0), "shift_extra": shift(extra, 1.0)}
+            "shift_missed": shift(missed, -1.0), "shift_extra": shift(extra, 1.0),
+            "shift_weights": [round(lump.u - float(uu[det == 1].mean()), 3),
+                              round(lump.v - float(vv[det == 1].mean()), 3)]}
 
 
 def bench_belt(frames: int = 40, conditions=("default", "uneven", "dark"),
