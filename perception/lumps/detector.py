@@ -27,9 +27,12 @@ material near the belt's grey, glints, touching and veined lumps):
    between the two neck notches (:func:`contact_path`), the belt wedges either side of the
    contact left out (:func:`wedges`), each lump the piece the boundary cuts off
    (:func:`pieces_by_cut`), its holes (its own belt-grey veins) filled
-   (:func:`fill_part_holes`). Area and centroid are the pixel moments of the result;
-   equivalent radius sqrt(area/π); ``border`` if it comes within ``border_margin_px`` of the
-   image edge (its centroid is then that of the visible part only).
+   (:func:`fill_part_holes`). Area is the result's pixel count, equivalent radius
+   sqrt(area/π); the centroid its pixel moments with the blurred edge's pixels up to
+   ``membership_band_px`` outside it added at their membership, the fraction of the way from
+   the local belt grey to the lump's (:func:`membership_moments`); ``border`` if it comes
+   within ``border_margin_px`` of the image edge (its centroid is then that of the visible
+   part only).
 5. Features for classification from the part's interior (away from the blurred edge) with the
    light taken out (grey divided by the belt model and times its median), see
    :data:`FEATURE_NAMES`.
