@@ -18,14 +18,12 @@ from perception.lumps import veins as lump_veins
 from perception.lumps.coarse import _peaks
 from perception.lumps.masks import _up, _upsample, _upsample_window, close_within
 from perception.lumps.measure import region_features
-from perception.lumps.membership import membership_moments
 from perception.lumps.medians import _mad_of_whole_numbers, _median_of_whole_numbers
 from perception.render import conditions, render_belt_frame, render_empty_belt
 
 
 def _reference_parts(group, coarse, s, image_shape, belt_median):
-    """measure_parts' figures from the whole ROI's pixel lists (numpy, no boxes; the
-    membership's moments of the whole ROI added)."""
+    """measure_parts' figures from the whole ROI's pixel lists (numpy, no boxes)."""
     H, W = image_shape
     out = []
     labels = (group.refined > 0).astype(np.uint8) if group.parts is None else group.parts
@@ -41,15 +39,6 @@ def _reference_parts(group, coarse, s, image_shape, belt_median):
                   or top + bbox[3] >= H - edge)
         part = (labels == label).astype(np.uint8) * 255
         contours, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        if s.membership_band_px:      # the edge's memberships: moments in the whole ROI
-            a, mx, my = float(rows.size), float(cols.sum()), float(rows.sum())
-            for c in contours:
-                da, dx, dy = membership_moments(
-                    group.roi, part, group.parts, label, c, s.membership_band_px,
-                    s.membership_ring_px, s.membership_along_px, s.membership_min_contrast,
-                    s.membership_step_px)
-                a, mx, my = a + da, mx + dx, my + dy
-            u, v = mx / a + group.origin[0], my / a + group.origin[1]
         outline = max(contours, key=len).reshape(-1, 2) + group.origin
         inside = cv2.bitwise_and(group.core, part)
         belt = float(coarse.belt[min(coarse.belt.shape[0] - 1, int(v // s.scale)),

@@ -7,8 +7,8 @@ The modules, each with one job (a module imports only those below it in this lis
 * :mod:`.detector` — :func:`detect_lumps`: one frame through the pipeline, lumps classified.
 * :mod:`.measure` — centroid, area, border flag, outline and features of each refined lump;
   :func:`region_measure` of a region given as a mask.
-* :mod:`.membership` — what a lump's moments gain from its blurred edge outside the cut,
-  each pixel at its membership (the centroid's sub-pixel part).
+* :mod:`.membership` — the frame's lumps' centroids with their blurred edges outside the
+  cut added, each pixel at its membership.
 * :mod:`.refine` — one coarse region re-cut at full resolution at half height between the
   local belt grey and each lump's own grey.
 * :mod:`.pairs` — two touching lumps re-split at their neck (notches, contact path, cut,

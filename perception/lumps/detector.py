@@ -30,9 +30,9 @@ material near the belt's grey, glints, touching and veined lumps):
    (:func:`fill_part_holes`). Area is the result's pixel count, equivalent radius
    sqrt(area/π); the centroid its pixel moments with the blurred edge's pixels up to
    ``membership_band_px`` outside it added at their membership, the fraction of the way from
-   the local belt grey to the lump's (:func:`membership_moments`); ``border`` if it comes
-   within ``border_margin_px`` of the image edge (its centroid is then that of the visible
-   part only).
+   the local belt grey to the lump's (:func:`weigh_edges`, once for the frame's lumps);
+   ``border`` if it comes within ``border_margin_px`` of the image edge (its centroid is then
+   that of the visible part only).
 5. Features for classification from the part's interior (away from the blurred edge) with the
    light taken out (grey divided by the belt model and times its median), see
    :data:`FEATURE_NAMES`.
@@ -47,7 +47,8 @@ from perception.background import BeltBackground
 from perception.heap import retain_freed_memory
 from perception.lumps.coarse import segment_coarse
 from perception.lumps.measure import measure_parts
-from perception.lumps.records import DetectorSettings, Lump
+from perception.lumps.membership import weigh_edges
+from perception.lumps.records import DetectorSettings, Group, Lump
 from perception.lumps.refine import refine_group
 
 
@@ -75,12 +76,17 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     min_cells = s.min_area_px / s.scale ** 2
     belt_median = float(np.median(coarse.belt[::4, ::4]))
     lumps: list[Lump] = []
+    edges: list[tuple[Lump, Group]] = []       # each lump and the region it was cut from
     for c in contours:
         if cv2.contourArea(c) < 0.5 * min_cells:
             continue
         group = refine_group(image, coarse, c, s)
         if group is not None:
-            lumps.extend(measure_parts(group, coarse, s, image.shape, belt_median))
+            found = measure_parts(group, coarse, s, image.shape, belt_median)
+            lumps.extend(found)
+            edges.extend((lump, group) for lump in found)
+    if s.membership_band_px and edges:
+        weigh_edges(image, edges, s)
     if background is not None and learn and s.belt_level is None:
         model.update(coarse.small, coarse.mask)
     lumps.sort(key=lambda d: (d.v, d.u))

@@ -1,5 +1,5 @@
-"""Measurement: centroid (the cut's pixel moments and its blurred edge's,
-:mod:`.membership`), area, border flag, outline and features of each refined lump
+"""Measurement: centroid (the cut's pixel moments; its blurred edge's added for the whole
+frame by :mod:`.membership`), area, border flag, outline and features of each refined lump
 (:func:`measure_parts`), the features of a region (:func:`region_features`), and of a region
 given as a mask (:func:`region_measure`, for training data).
 """
@@ -8,7 +8,6 @@ from __future__ import annotations
 import numpy as np
 
 from perception.background import BeltBackground
-from perception.lumps.membership import membership_moments
 from perception.lumps.records import Coarse, DetectorSettings, Group, Lump
 
 
@@ -62,7 +61,6 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         if not contours:
             continue
         x, y, w, h = cv2.boundingRect(np.concatenate(contours))   # = the part's pixels' box
-        whole = part
         # the rest in that box, from an even row of the ROI on (and one row below it), so
         # that the row pairs of the features' fine texture stay those of the whole ROI
         top = y - y % 2
@@ -72,10 +70,7 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         area = m00 / 255.0
         if area < s.min_area_px:
             continue
-        u, v = m10 / m00 + x, m01 / m00 + top          # in the ROI's pixels
-        if s.membership_band_px:
-            u, v = with_edge_membership(group, p, whole, contours, area, (u, v), s)
-        u, v = u + X0, v + Y0
+        u, v = m10 / m00 + X0 + x, m01 / m00 + Y0 + top
         outline = max(contours, key=len).reshape(-1, 2) + [X0, Y0]
         x, y = x + X0, y + Y0
         border = x <= m or y <= m or x + w - 1 >= W - 1 - m or y + h - 1 >= H - 1 - m
@@ -89,23 +84,6 @@ def measure_parts(group: Group, coarse: Coarse, s: DetectorSettings, image_shape
         out.append(Lump(u, v, float(area), float(np.sqrt(area / np.pi)), bool(border),
                         (int(x), int(y), int(w), int(h)), feats, outline.astype(np.int32)))
     return out
-
-
-def with_edge_membership(group: Group, label: int, part: np.ndarray, outlines, area: float,
-                         centroid: tuple[float, float], s: DetectorSettings
-                         ) -> tuple[float, float]:
-    """The ``centroid`` (u, v; the ROI's pixels) of lump ``label`` of ``group`` (``part``:
-    its mask over the ROI, ``outlines`` its outer outlines, ``area`` its pixel count) with
-    its blurred edge's pixels up to ``s.membership_band_px`` outside it added at their
-    membership (:func:`membership_moments`)."""
-    a, mx, my = area, centroid[0] * area, centroid[1] * area
-    for outline in outlines:
-        da, dx, dy = membership_moments(group.roi, part, group.parts, label, outline,
-                                        s.membership_band_px, s.membership_ring_px,
-                                        s.membership_along_px, s.membership_min_contrast,
-                                        s.membership_step_px)
-        a, mx, my = a + da, mx + dx, my + dy
-    return mx / a, my / a
 
 
 def first_moments(image: np.ndarray) -> tuple[float, float, float]:

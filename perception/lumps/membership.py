@@ -1,5 +1,5 @@
-"""What a lump's area and first moments gain from the blurred edge just outside its cut
-(:func:`membership_moments`): the centroid weighted by each edge pixel's membership.
+"""The lumps' centroids with their blurred edges weighted by membership
+(:func:`weigh_edges`, all the lumps of a frame at once).
 
 A blurred edge's pixels are partly lump and partly belt. The half-height cut counts each
 pixel wholly in or out; where the blur, the curvature or the local greys change along the
@@ -7,108 +7,132 @@ outline, the cut lies off the true outline by a varying fraction of a pixel, and
 centroid moves with it. Here the cut's pixels weigh 1 and the pixels up to ``band_px``
 outside it weigh their membership f = (I − belt) / (lump − belt), clipped to 0…1, the belt's
 and the lump's grey taken locally: the means of rings just outside and just inside the
-outline, over a stretch of it. (Weighing the cut's own edge pixels by their membership as
+outline, on each profile across it. (Weighing the cut's own edge pixels by their membership as
 well was worse: the lump's grain and glints there, clipped at 1, pull it in unevenly.)
 
-Computed along the outline, not over the lump's box (a large lump's box is half a million
+Computed along the outlines, not over the lumps' boxes (a large lump's box is half a million
 pixels): one grey profile across the outline every ``step`` outline pixels, at pixel steps
 along its outward normal, sampled bilinearly (``cv2.remap``), the cut's mask sampled the
 same way. A profile's membership minus its cut, summed over the band, is how far the weighted
-edge lies outside the cut there (px); that strip along the outline is the gain.
+edge lies outside the cut there (px); that strip along the outline changes the lump's area
+and first moments. All the frame's outlines go through each step together (a step's cost is
+mostly its call, not its size).
 """
 from __future__ import annotations
 
 import numpy as np
 
+from perception.lumps.records import DetectorSettings, Group, Lump
 
-def membership_moments(roi: np.ndarray, part: np.ndarray, labels: np.ndarray | None,
-                       label: int, outline: np.ndarray, band_px: float,
-                       ring_px: tuple[float, float], along_px: float, min_contrast: float,
-                       step: int) -> tuple[float, float, float]:
-    """(ΔA, ΔMx, ΔMy): what a lump's area and first moments (px², px³; in the ROI's pixels)
-    gain when the pixels up to ``band_px`` outside its cut weigh by their membership.
 
-    ``roi`` (uint8) the image, ``part`` (uint8 0/255) the lump's cut, ``outline`` (M, 2) int
-    one of its outer outlines (``cv2.findContours``, every pixel). Each profile's belt grey:
-    the mean of its samples ``ring_px`` (from, to) outside the outline, the lump's the same
-    inside, both averaged along the outline over ± ``along_px``; where they differ by less
-    than ``min_contrast`` grey levels the cut stands. ``labels`` (uint8 or None): the lumps
-    of a touching group (this one ``label``): a profile that meets another lump outside the
-    outline leaves the cut (the contact is no edge against the belt), and other lumps' pixels
-    are no lump grey. Profiles that leave the ROI leave the cut too."""
+def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorSettings
+                ) -> None:
+    """Each lump's centroid (``u``, ``v``, in place) with the pixels up to
+    ``s.membership_band_px`` outside its cut added at their membership. ``lumps``: (lump, the
+    refined group it was measured from) for the frame ``image``; a lump's outline is its
+    ``contour`` (its longest outer one), its area ``area_px``.
+
+    Each profile's belt grey: the mean of its samples ``s.membership_ring_px`` (from, to)
+    outside the outline, the lump's the same inside (averaged along the outline as well
+    was no better); where they differ by less than ``s.membership_min_contrast`` grey levels
+    the cut stands. In a touching group a profile that meets another lump outside
+    the outline leaves the cut (the contact is no edge against the belt), and the other
+    lumps' pixels are no lump grey. Profiles that leave the image leave the cut too."""
     import cv2
-    n = len(outline)
-    if n < 4 * step:
-        return 0.0, 0.0, 0.0
-    # every step-th outline pixel, the mean of ± step of them (one more either side: closed)
-    c = np.cumsum(outline.reshape(-1, 2).take(np.arange(-2 * step - 1, n + 2 * step),
-                                              axis=0, mode="wrap"), axis=0)
-    k = 2 * step + 1
-    ring = ((c[k:] - c[:-k])[::step] / float(k)).astype(np.float32)
-    centre, chord = ring[1:-1], ring[2:] - ring[:-2]
-    length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-6)
+    step = s.membership_step_px
+    outlines = [(lump, group) for lump, group in lumps if len(lump.contour) >= 4 * step]
+    if not outlines:
+        return
+    raw = [lump.contour for lump, _ in outlines]
+    sizes = np.array([len(c) for c in raw])
+    counts = (sizes + step - 1) // step                 # profiles per outline
+    runs = _Runs(counts)
+    # every step-th outline pixel, the mean of ± step of them (closed outlines)
+    pixels = runs.wrapped(np.cumsum(sizes) - sizes, sizes, step, np.arange(-step, step + 1))
+    centre = (np.concatenate(raw)[pixels].sum(axis=0).T / np.float32(2 * step + 1)
+              ).astype(np.float32)                      # (2, m) x, y
+    before, after = runs.wrapped(runs.starts, counts, 1, np.array([-1, 1]))
+    chord = centre[:, after] - centre[:, before]
+    length = np.maximum(np.hypot(chord[0], chord[1]), 1e-6)
     # outward normal: OpenCV's outer outlines have a negative oriented area (y down)
-    sign = 1.0 if cv2.contourArea(outline, oriented=True) <= 0 else -1.0
-    nx, ny = -sign * chord[:, 1] / length, sign * chord[:, 0] / length
-    ex, ey = centre[:, 0] + 0.5 * nx, centre[:, 1] + 0.5 * ny   # the cut's edge: half a
-    lo, hi = ring_px                                          # pixel out of the centres
-    # samples at pixel steps across the outline: rows inner ring, then band and outer ring
+    sign = np.repeat([1.0 if cv2.contourArea(c, oriented=True) <= 0 else -1.0 for c in raw],
+                     counts).astype(np.float32)
+    nx, ny = -sign * chord[1] / length, sign * chord[0] / length
+    ex, ey = centre[0] + 0.5 * nx, centre[1] + 0.5 * ny   # the cut's edge: half a pixel out
+    lo, hi = s.membership_ring_px
     offsets = np.concatenate([np.arange(-hi, -lo, 1.0), np.arange(0.0, hi, 1.0)]) + 0.5
     inner, outer = offsets < 0, offsets > lo
-    band = np.flatnonzero((offsets > 0) & (offsets < band_px))
+    band = (offsets > 0) & (offsets < s.membership_band_px)
     off = offsets.astype(np.float32)[:, None]
-    map_x, map_y = ex + off * nx, ey + off * ny      # (samples, profiles): quicker remaps
-    h, w = roi.shape
-    usable = None                     # all profiles (none leaves the ROI)
-    if map_x.min() < 0 or map_y.min() < 0 or map_x.max() > w - 1 or map_y.max() > h - 1:
-        usable = ((map_x.min(0) >= 0) & (map_x.max(0) <= w - 1) & (map_y.min(0) >= 0)
-                  & (map_y.max(0) <= h - 1))
-    grey = cv2.remap(roi, map_x, map_y, cv2.INTER_LINEAR).astype(np.float32)
-    valid = None
-    if labels is not None:
-        near = cv2.remap(labels, map_x, map_y, cv2.INTER_NEAREST)
-        other = (near > 0) & (near != label)
-        meets = other[offsets > 0].any(axis=0)
-        usable = ~meets if usable is None else usable & ~meets
-        valid = ~other
-    if usable is not None:
-        valid = usable if valid is None else valid & usable
-    if valid is None:
-        sums = np.stack([grey[inner].sum(0), np.full(grey.shape[1], inner.sum(), np.float32),
-                         grey[outer].sum(0), np.full(grey.shape[1], outer.sum(), np.float32)])
-    else:
-        valid = np.broadcast_to(valid, grey.shape).astype(np.float32)
-        masked = grey * valid
-        sums = np.stack([masked[inner].sum(0), valid[inner].sum(0), masked[outer].sum(0),
-                         valid[outer].sum(0)])
-    levels = _mean_along(sums, along_px / step)
-    if levels is None:
-        return 0.0, 0.0, 0.0
-    lump, belt = levels
-    contrast = lump - belt
-    strong = np.abs(contrast) >= min_contrast
-    if usable is not None:
-        strong &= usable
-    cut = cv2.remap(part, map_x[band], map_y[band], cv2.INTER_LINEAR).astype(np.float32)
-    f = np.clip((grey[band] - belt) / np.where(strong, contrast, 1.0), 0.0, 1.0)
+    map_x, map_y = ex + off * nx, ey + off * ny    # (samples, profiles): quicker remaps
+    h, w = image.shape
+    usable = ((map_x.min(0) >= 0) & (map_x.max(0) <= w - 1) & (map_y.min(0) >= 0)
+              & (map_y.max(0) <= h - 1))
+    grey = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR).astype(np.float32)
+    cut = np.empty((int(band.sum()), grey.shape[1]), np.float32)
+    valid = np.broadcast_to(usable, grey.shape)
+    for (lump, group), a, b in zip(outlines, runs.starts, runs.ends, strict=True):
+        x0, y0 = group.origin
+        mx, my = map_x[:, a:b] - np.float32(x0), map_y[:, a:b] - np.float32(y0)
+        cut[:, a:b] = cv2.remap(group.refined, mx[band], my[band], cv2.INTER_LINEAR)
+        if group.parts is not None:      # the other lumps of the group: no edge, no grey
+            px, py = lump.contour[0]
+            label = group.parts[py - y0, px - x0]
+            near = cv2.remap(group.parts, mx, my, cv2.INTER_NEAREST)
+            other = (near > 0) & (near != label)
+            if other.any():
+                valid = valid.copy() if not valid.flags.writeable else valid
+                usable[a:b] &= ~other[offsets > 0].any(axis=0)
+                valid[:, a:b] &= ~other
+                valid[:, a:b] &= usable[a:b]
+    weights = valid.astype(np.float32)
+    masked = grey * weights
+    rings = np.stack([masked[inner].sum(0), weights[inner].sum(0), masked[outer].sum(0),
+                      weights[outer].sum(0)])
+    lump_grey, belt_grey = _means(rings, runs)
+    contrast = lump_grey - belt_grey
+    strong = usable & (np.abs(contrast) >= s.membership_min_contrast)
+    f = np.clip((grey[band] - belt_grey) / np.where(strong, contrast, 1.0), 0.0, 1.0)
     shift = np.where(strong, (f - cut / 255.0).sum(axis=0), 0.0)   # px outward, per profile
     da = shift * (0.5 * length)                    # times the outline length per profile
     half = 0.5 * shift                             # the strip's middle
-    return (float(da.sum()), float(da @ (ex + half * nx)), float(da @ (ey + half * ny)))
+    gains = np.add.reduceat(np.stack([da, da * (ex + half * nx), da * (ey + half * ny)],
+                                     axis=1).astype(np.float64), runs.starts, axis=0)
+    for (lump, _), (a, mx, my) in zip(outlines, gains, strict=True):
+        area = lump.area_px + a
+        lump.u = (lump.u * lump.area_px + mx) / area
+        lump.v = (lump.v * lump.area_px + my) / area
 
 
-def _mean_along(sums: np.ndarray, half: float) -> tuple[np.ndarray, np.ndarray] | None:
-    """The lump's and the belt's grey per profile from ``sums`` (4, m) float32: per profile
-    the sum and the count of its inner ring's samples, then of its outer ring's; each the
-    mean over the profiles within ± ``half`` along the closed outline, the mean of all where
-    none is that near. None if either ring has no sample."""
-    total = sums.sum(axis=1)
-    if total[1] <= 0 or total[3] <= 0:
-        return None
-    m = sums.shape[1]
-    r = min(max(0, int(round(half))), (m - 1) // 2)
-    c = np.cumsum(sums.take(np.arange(-r - 1, m + r), axis=1, mode="wrap"), axis=1)
-    window = c[:, 2 * r + 1:] - c[:, :-2 * r - 1]         # the 2r + 1 profiles about each
-    num, den = window[0::2], window[1::2]
-    means = np.where(den > 0.5, num / np.maximum(den, 0.5), (total[0::2] / total[1::2])[:, None])
-    return means[0], means[1]
+class _Runs:
+    """The profiles of several closed outlines, concatenated: ``counts`` per outline."""
+
+    def __init__(self, counts: np.ndarray):
+        self.ends = np.cumsum(counts)
+        self.starts = self.ends - counts
+        self.position = np.arange(int(self.ends[-1])) - np.repeat(self.starts, counts)
+        self.counts = counts
+
+    def wrapped(self, first: np.ndarray, size: np.ndarray, spacing: int, taps: np.ndarray
+                ) -> np.ndarray:
+        """(taps, m) indices: for each profile j of outline k, first[k] + (spacing · j +
+        tap) modulo size[k] (an outline's elements from first[k] on, size[k] of them, a
+        profile every ``spacing``)."""
+        local = spacing * self.position + taps[:, None]
+        return np.repeat(first, self.counts) + local % np.repeat(size, self.counts)
+
+
+def _means(rings: np.ndarray, runs: _Runs) -> tuple[np.ndarray, np.ndarray]:
+    """The lump's and the belt's grey per profile from its rings' sums and counts
+    (``rings`` (4, m): sum and count inside, sum and count outside); where a ring holds no
+    sample, the mean of its outline's ring (of the frame's rings if the outline has none)."""
+    per = np.add.reduceat(rings, runs.starts, axis=1)          # (4, outlines)
+    total = rings.sum(axis=1)
+    out = []
+    for j in (0, 2):
+        fallback = np.where(per[j + 1] > 0, per[j] / np.maximum(per[j + 1], 1.0),
+                            total[j] / max(total[j + 1], 1.0))
+        count = rings[j + 1]
+        out.append(np.where(count > 0, rings[j] / np.maximum(count, 1.0),
+                            np.repeat(fallback, runs.counts)))
+    return out[0], out[1]

@@ -48,8 +48,8 @@ class DetectorSettings:
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     membership_band_px: float = 2.0  # centroid: pixels up to this far outside the cut add
                                      # their membership (:mod:`.membership`; 0: off)
-    membership_ring_px: tuple[float, float] = (2.0, 4.0)   # its levels: rings this far out /
-    membership_along_px: float = 6.0  # in, averaged over ± this along the outline
+    membership_ring_px: tuple[float, float] = (2.0, 4.0)   # its levels: rings this far out
+                                     # and in
     membership_step_px: int = 3      # one profile across the outline every this many pixels
     membership_min_contrast: float = 4.0   # grey levels; below it a pixel weighs as cut
     belt_level: float | None = None  # a fixed belt grey instead of the background model
