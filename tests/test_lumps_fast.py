@@ -135,7 +135,9 @@ def traced():
 
     def parts(group, coarse, s, shape, belt_median):
         got = real_parts(group, coarse, s, shape, belt_median)
-        calls["parts"].append((got, _reference_parts(group, coarse, s, shape, belt_median)))
+        # (copies: the detector then weighs the lumps' edges, in place)
+        calls["parts"].append(([copy.copy(lump) for lump in got],
+                               _reference_parts(group, coarse, s, shape, belt_median)))
         return got
 
     def notches(refined, parts_, near_px, within=None, outlines=None):  # boxed, pre-traced

@@ -71,14 +71,17 @@ def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorS
     grey = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR).astype(np.float32)
     cut = np.empty((int(band.sum()), grey.shape[1]), np.float32)
     valid = np.broadcast_to(usable, grey.shape)
+    origin = np.repeat(np.array([g.origin for _, g in outlines], np.float32), counts, axis=0)
+    roi_x, roi_y = map_x - origin[:, 0], map_y - origin[:, 1]        # in each group's ROI
+    band_x, band_y = roi_x[band], roi_y[band]
     for (lump, group), a, b in zip(outlines, runs.starts, runs.ends, strict=True):
-        x0, y0 = group.origin
-        mx, my = map_x[:, a:b] - np.float32(x0), map_y[:, a:b] - np.float32(y0)
-        cut[:, a:b] = cv2.remap(group.refined, mx[band], my[band], cv2.INTER_LINEAR)
+        cut[:, a:b] = cv2.remap(group.refined, band_x[:, a:b], band_y[:, a:b],
+                                cv2.INTER_LINEAR)
         if group.parts is not None:      # the other lumps of the group: no edge, no grey
+            x0, y0 = group.origin
             px, py = lump.contour[0]
             label = group.parts[py - y0, px - x0]
-            near = cv2.remap(group.parts, mx, my, cv2.INTER_NEAREST)
+            near = cv2.remap(group.parts, roi_x[:, a:b], roi_y[:, a:b], cv2.INTER_NEAREST)
             other = (near > 0) & (near != label)
             if other.any():
                 valid = valid.copy() if not valid.flags.writeable else valid
