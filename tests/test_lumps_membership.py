@@ -124,15 +124,3 @@ def test_the_frame_at_once_is_each_lump_alone():
     for (lump, _), one, (plain, _) in zip(together, alone, measured, strict=True):
         assert np.hypot(*(np.array([lump.u, lump.v]) - one)) < 1e-9
         assert np.hypot(lump.u - plain.u, lump.v - plain.v) > 1e-4     # it did weigh
-
-
-def test_a_lump_cut_by_the_image_edge_keeps_its_cuts_centroid():
-    # along the image edge there is no blurred edge to weigh; the other sides' tails alone
-    # would pull its (visible part's) centroid off the edge by a tenth of a pixel
-    shape = (200, 160)
-    image, cover = _disc_image(shape, (30.2, 100.4), 70.0, 40.0, 80.0, sigma=1.3, noise=0.0)
-    lump, group = _measured((cover > 0.5).astype(np.uint8) * 255)
-    lump.border = True
-    assert np.hypot(*(_weighted(image, lump, group) - [lump.u, lump.v])) == 0.0
-    lump.border = False
-    assert _weighted(image, lump, group)[0] - lump.u > 0.05

@@ -37,14 +37,10 @@ def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorS
     was no better); where they differ by less than ``s.membership_min_contrast`` grey levels
     the cut stands. In a touching group a profile that meets another lump outside
     the outline leaves the cut (the contact is no edge against the belt), and the other
-    lumps' pixels are no lump grey. Profiles that leave the image leave the cut too, and a
-    lump flagged ``border`` keeps its cut's centroid."""
+    lumps' pixels are no lump grey. Profiles that leave the image leave the cut too."""
     import cv2
     step = s.membership_step_px
-    # (a lump cut by the image edge keeps its cut's centroid: the profiles along the edge
-    # would add nothing, the rest their blur tails, which would pull it off the edge)
-    outlines = [(lump, group) for lump, group in lumps
-                if not lump.border and len(lump.contour) >= 4 * step]
+    outlines = [(lump, group) for lump, group in lumps if len(lump.contour) >= 4 * step]
     if not outlines:
         return
     raw = [lump.contour for lump, _ in outlines]
