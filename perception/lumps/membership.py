@@ -88,10 +88,15 @@ def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorS
                 usable[a:b] &= ~other[offsets > 0].any(axis=0)
                 valid[:, a:b] &= ~other
                 valid[:, a:b] &= usable[a:b]
-    weights = valid.astype(np.float32)
-    masked = grey * weights
-    rings = np.stack([masked[inner].sum(0), weights[inner].sum(0), masked[outer].sum(0),
-                      weights[outer].sum(0)])
+    if not valid.flags.writeable and usable.all():       # every sample counts
+        m = grey.shape[1]
+        rings = np.stack([grey[inner].sum(0), np.full(m, inner.sum(), np.float32),
+                          grey[outer].sum(0), np.full(m, outer.sum(), np.float32)])
+    else:
+        weights = valid.astype(np.float32)
+        masked = grey * weights
+        rings = np.stack([masked[inner].sum(0), weights[inner].sum(0), masked[outer].sum(0),
+                          weights[outer].sum(0)])
     lump_grey, belt_grey = _means(rings, runs)
     contrast = lump_grey - belt_grey
     strong = usable & (np.abs(contrast) >= s.membership_min_contrast)
@@ -99,8 +104,8 @@ def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorS
     shift = np.where(strong, (f - cut / 255.0).sum(axis=0), 0.0)   # px outward, per profile
     da = shift * (0.5 * length)                    # times the outline length per profile
     half = 0.5 * shift                             # the strip's middle
-    gains = np.add.reduceat(np.stack([da, da * (ex + half * nx), da * (ey + half * ny)],
-                                     axis=1).astype(np.float64), runs.starts, axis=0)
+    gains = np.add.reduceat(np.stack([da, da * (ex + half * nx), da * (ey + half * ny)]
+                                     ).astype(np.float64), runs.starts, axis=1).T
     for (lump, _), (a, mx, my) in zip(outlines, gains, strict=True):
         area = lump.area_px + a
         lump.u = (lump.u * lump.area_px + mx) / area
