@@ -43,25 +43,9 @@ def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorS
     outlines = [(lump, group) for lump, group in lumps if len(lump.contour) >= 4 * step]
     if not outlines:
         return
-    raw = [lump.contour for lump, _ in outlines]
-    sizes = np.array([len(c) for c in raw])
-    counts = (sizes + step - 1) // step                 # profiles per outline
-    runs = _Runs(counts)
-    # every step-th outline pixel, the mean of ± step of them (closed outlines)
-    pixels = runs.wrapped(np.cumsum(sizes) - sizes, sizes, step, np.arange(-step, step + 1))
-    centre = (np.concatenate(raw)[pixels].sum(axis=0).T / np.float32(2 * step + 1)
-              ).astype(np.float32)                      # (2, m) x, y
-    before, after = runs.wrapped(runs.starts, counts, 1, np.array([-1, 1]))
-    chord = centre[:, after] - centre[:, before]
-    length = np.maximum(np.hypot(chord[0], chord[1]), 1e-6)
-    # outward normal: OpenCV's outer outlines have a negative oriented area (y down)
-    sign = np.repeat([1.0 if cv2.contourArea(c, oriented=True) <= 0 else -1.0 for c in raw],
-                     counts).astype(np.float32)
-    nx, ny = -sign * chord[1] / length, sign * chord[0] / length
-    ex, ey = centre[0] + 0.5 * nx, centre[1] + 0.5 * ny   # the cut's edge: half a pixel out
+    runs, (ex, ey), (nx, ny), length = _profiles([lump.contour for lump, _ in outlines], step)
     lo, hi = s.membership_ring_px
     offsets = np.concatenate([np.arange(-hi, -lo, 1.0), np.arange(0.0, hi, 1.0)]) + 0.5
-    inner, outer = offsets < 0, offsets > lo
     band = (offsets > 0) & (offsets < s.membership_band_px)
     off = offsets.astype(np.float32)[:, None]
     map_x, map_y = ex + off * nx, ey + off * ny    # (samples, profiles): quicker remaps
@@ -69,35 +53,9 @@ def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorS
     usable = ((map_x.min(0) >= 0) & (map_x.max(0) <= w - 1) & (map_y.min(0) >= 0)
               & (map_y.max(0) <= h - 1))
     grey = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR).astype(np.float32)
-    cut = np.empty((int(band.sum()), grey.shape[1]), np.float32)
-    valid = np.broadcast_to(usable, grey.shape)
-    origin = np.repeat(np.array([g.origin for _, g in outlines], np.float32), counts, axis=0)
-    roi_x, roi_y = map_x - origin[:, 0], map_y - origin[:, 1]        # in each group's ROI
-    band_x, band_y = roi_x[band], roi_y[band]
-    for (lump, group), a, b in zip(outlines, runs.starts, runs.ends, strict=True):
-        cut[:, a:b] = cv2.remap(group.refined, band_x[:, a:b], band_y[:, a:b],
-                                cv2.INTER_LINEAR)
-        if group.parts is not None:      # the other lumps of the group: no edge, no grey
-            x0, y0 = group.origin
-            px, py = lump.contour[0]
-            label = group.parts[py - y0, px - x0]
-            near = cv2.remap(group.parts, roi_x[:, a:b], roi_y[:, a:b], cv2.INTER_NEAREST)
-            other = (near > 0) & (near != label)
-            if other.any():
-                valid = valid.copy() if not valid.flags.writeable else valid
-                usable[a:b] &= ~other[offsets > 0].any(axis=0)
-                valid[:, a:b] &= ~other
-                valid[:, a:b] &= usable[a:b]
-    if not valid.flags.writeable and usable.all():       # every sample counts
-        m = grey.shape[1]
-        rings = np.stack([grey[inner].sum(0), np.full(m, inner.sum(), np.float32),
-                          grey[outer].sum(0), np.full(m, outer.sum(), np.float32)])
-    else:
-        weights = valid.astype(np.float32)
-        masked = grey * weights
-        rings = np.stack([masked[inner].sum(0), weights[inner].sum(0), masked[outer].sum(0),
-                          weights[outer].sum(0)])
-    lump_grey, belt_grey = _means(rings, runs)
+    cut, valid = _cut_and_contacts(outlines, runs, map_x, map_y, offsets, band, usable)
+    lump_grey, belt_grey = _means(_ring_sums(grey, valid, usable, offsets < 0, offsets > lo),
+                                  runs)
     contrast = lump_grey - belt_grey
     strong = usable & (np.abs(contrast) >= s.membership_min_contrast)
     f = np.clip((grey[band] - belt_grey) / np.where(strong, contrast, 1.0), 0.0, 1.0)
@@ -110,6 +68,74 @@ def weigh_edges(image: np.ndarray, lumps: list[tuple[Lump, Group]], s: DetectorS
         area = lump.area_px + a
         lump.u = (lump.u * lump.area_px + mx) / area
         lump.v = (lump.v * lump.area_px + my) / area
+
+
+def _profiles(outlines: list[np.ndarray], step: int):
+    """Where the profiles across closed ``outlines`` ((n, 2) int, every pixel) start: every
+    ``step``-th outline pixel, the mean of ± ``step`` of them. Returns (:class:`_Runs`, the
+    cut's edge (x, y) there (half a pixel out of the pixels' centres), the outward normal
+    (nx, ny), the chord between its neighbouring profiles: twice the outline length per
+    profile), each (m,) float32."""
+    import cv2
+    sizes = np.array([len(c) for c in outlines])
+    counts = (sizes + step - 1) // step                 # profiles per outline
+    runs = _Runs(counts)
+    pixels = runs.wrapped(np.cumsum(sizes) - sizes, sizes, step, np.arange(-step, step + 1))
+    centre = (np.concatenate(outlines)[pixels].sum(axis=0).T / np.float32(2 * step + 1)
+              ).astype(np.float32)                      # (2, m) x, y
+    before, after = runs.wrapped(runs.starts, counts, 1, np.array([-1, 1]))
+    chord = centre[:, after] - centre[:, before]
+    length = np.maximum(np.hypot(chord[0], chord[1]), 1e-6)
+    # outward normal: OpenCV's outer outlines have a negative oriented area (y down)
+    sign = np.repeat([1.0 if cv2.contourArea(c, oriented=True) <= 0 else -1.0
+                      for c in outlines], counts).astype(np.float32)
+    nx, ny = -sign * chord[1] / length, sign * chord[0] / length
+    return runs, (centre[0] + 0.5 * nx, centre[1] + 0.5 * ny), (nx, ny), length
+
+
+def _cut_and_contacts(outlines, runs, map_x, map_y, offsets, band, usable):
+    """The cut sampled on the ``band`` rows of the sample positions ``map_x``, ``map_y``
+    ((samples, profiles), image px; bilinear, 0…255, float32), from each lump's group's mask;
+    and which samples count for the levels (bool, (samples, profiles); a read-only view
+    while none is left out). In a touching group the other lumps' samples do not count, and
+    a profile that meets another lump outside the outline (``offsets`` > 0) is no longer
+    ``usable`` (in place)."""
+    import cv2
+    cut = np.empty((int(band.sum()), map_x.shape[1]), np.float32)
+    valid = np.broadcast_to(usable, map_x.shape)
+    origin = np.repeat(np.array([g.origin for _, g in outlines], np.float32), runs.counts,
+                       axis=0)
+    roi_x, roi_y = map_x - origin[:, 0], map_y - origin[:, 1]        # in each group's ROI
+    band_x, band_y = roi_x[band], roi_y[band]
+    for (lump, group), a, b in zip(outlines, runs.starts, runs.ends, strict=True):
+        cut[:, a:b] = cv2.remap(group.refined, band_x[:, a:b], band_y[:, a:b],
+                                cv2.INTER_LINEAR)
+        if group.parts is None:
+            continue
+        x0, y0 = group.origin
+        px, py = lump.contour[0]
+        label = group.parts[py - y0, px - x0]
+        near = cv2.remap(group.parts, roi_x[:, a:b], roi_y[:, a:b], cv2.INTER_NEAREST)
+        other = (near > 0) & (near != label)
+        if other.any():
+            valid = valid if valid.flags.writeable else valid.copy()
+            usable[a:b] &= ~other[offsets > 0].any(axis=0)
+            valid[:, a:b] &= ~other
+            valid[:, a:b] &= usable[a:b]
+    return cut, valid
+
+
+def _ring_sums(grey, valid, usable, inner, outer) -> np.ndarray:
+    """(4, m): per profile the sum and the count of its ``valid`` samples on the ``inner``
+    rows, then on the ``outer`` rows."""
+    if not valid.flags.writeable and usable.all():       # every sample counts
+        m = grey.shape[1]
+        return np.stack([grey[inner].sum(0), np.full(m, inner.sum(), np.float32),
+                         grey[outer].sum(0), np.full(m, outer.sum(), np.float32)])
+    weights = valid.astype(np.float32)
+    masked = grey * weights
+    return np.stack([masked[inner].sum(0), weights[inner].sum(0), masked[outer].sum(0),
+                     weights[outer].sum(0)])
 
 
 class _Runs:
