@@ -17,7 +17,7 @@ import os
 import numpy as np
 
 from calib.native import build_shared, jit_disabled
-from runtime.tracks import LAST_R
+from runtime.tracks import LAST_R, NO_ROWS
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +25,8 @@ log = logging.getLogger(__name__)
 P_T, P_GMIN, P_GMAX, P_K, P_SIG2, P_SREL, P_TOL_ABS_H, P_TOL_ABS_R, P_TOL_REL_H, P_TOL_REL_R, \
     P_MID, P_HALF, P_SUPPRESS, NP = range(14)
 Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, Q_PAIR_CAP, \
-    Q_PREPARED, Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ = range(16)
+    Q_PREPARED, Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, Q_MISSED, NQ = range(17)
+MISSED = 2                      # the kernel's mark in SEEN of a track that counted a miss
 # the pointer table both entry points take, in slot order
 SLOTS = ("F", "I", "V", "P", "Q", "D", "CLS", "CCOL", "TI", "DI", "DP", "G", "DCOUNT", "DET",
          "CONF", "B", "ZT", "SEEN", "ASSIGNED")
@@ -135,7 +136,8 @@ class TrackerKernel:
 
     def update(self, xy_belt, height_mm, radius_mm, cls, T, encoder, frame):
         """One frame in C (the same stages as the tracker's numpy path); returns (det_track,
-        confirmed ids) and updates the tracker's table, counters and ``last_confirmed``."""
+        confirmed ids, rows that counted a miss) and updates the tracker's table, counters and
+        ``last_confirmed``."""
         tr = self.tracker
         tb = tr.tracks
         m, n = len(xy_belt), tb.size
@@ -162,7 +164,7 @@ class TrackerKernel:
         if Q[Q_AMBIGUOUS]:
             self._resolve(m)
         self.kernel.apply(self._ptr)
-        new, nconf, suppressed = Q[Q_NEW:].tolist()
+        new, nconf, suppressed, missed = Q[Q_NEW:].tolist()
         tb.size += new
         tr.next_id += new
         if suppressed:
@@ -171,7 +173,8 @@ class TrackerKernel:
         if nconf:
             confirmed = self._conf_ids[:nconf].tolist()
             tr.last_confirmed = self.B[:nconf].copy()
-        return self._det[:m].copy(), confirmed
+        rows = np.flatnonzero(self._seen[:n] == MISSED) if missed else NO_ROWS
+        return self._det[:m].copy(), confirmed, rows
 
     def _resolve(self, m):
         """An ambiguous frame: the tracker's own assignment over the kernel's gated pairs."""

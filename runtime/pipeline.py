@@ -114,7 +114,8 @@ class Sorter:
         x_lo, x_hi, _, _ = self.tf.image_belt_extent(0.0)
         cfg = tracker_config or tracker_config_from_calibration(cal)
         self.tracker = BeltTracker(self.tf.f_mm_per_count, (x_lo, x_hi), cfg, cal.encoder_bits,
-                                   cal.encoder_signed, record=record, backend=backend)
+                                   cal.encoder_signed, record=record, backend=backend,
+                                   in_view=self.wholly_in_view)
         self.paper = PaperDedup(self.tf.f_mm_per_count, paper_delta_mm, cal.encoder_bits,
                                 cal.encoder_signed) if dedup == "paper" else None
         self.paper_targets: list = []      # (label, frame, encoder, x, y, h, r, cls)
@@ -302,29 +303,37 @@ class Sorter:
             self.dropped["type"] += 1
         return [np.empty(0)] * 4, np.empty(0, dtype=np.int64)
 
-    def _kept(self, u, v, r, h):
-        """Indices of the detections that pass validation and the sieve (None: all pass);
-        the others are counted by reason."""
-        n_in = len(u)
+    def _tests(self, u, v, r, h):
+        """(X, C, keep) of detections (N,): the columns u, v, radius_px, height (and, for the
+        bbox sieve, u − r, u + r: the belt runs along u), their comparisons with the validation
+        box (and the bbox sieve's) and the keep-mask of validation and sieve; NaN fails every
+        comparison."""
+        n = len(u)
         if self.sieve == "paper":
-            X = np.empty((4, n_in))
+            X = np.empty((4, n))
             X[0], X[1], X[2], X[3] = u, v, r, h
-            ok = ((X >= self._lo) & (X <= self._hi)).all(0)
-            if not ok.all():
-                self._count_bad(X, ok)
-            oks = ok & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
-            self.dropped["edge"] += int(ok.sum() - oks.sum())
-            return None if oks.all() else oks.nonzero()[0]
-        # validation box and the bounding-box sieve in one comparison: rows u, v, r, h,
-        # u − r, u + r (the belt runs along u); NaN fails every comparison
-        X = np.empty((6, n_in))
+            C = (X >= self._lo) & (X <= self._hi)
+            return X, C, C.all(0) & sieve_paper(u, v, self.r_max_px, (self.w, self.h))
+        X = np.empty((6, n))
         X[0], X[1], X[2], X[3] = u, v, r, h
         np.subtract(u, r, out=X[4])
         np.add(u, r, out=X[5])
         C = (X >= self._lo6) & (X <= self._hi6)
-        oks = C.all(0)
+        return X, C, C.all(0)
+
+    def _kept(self, u, v, r, h):
+        """Indices of the detections that pass validation and the sieve (None: all pass);
+        the others are counted by reason."""
+        n_in = len(u)
+        X, C, oks = self._tests(u, v, r, h)
         n_oks = int(np.count_nonzero(oks))
         all_ok = n_oks == n_in
+        if self.sieve == "paper":
+            ok = C.all(0)
+            if not ok.all():
+                self._count_bad(X, ok)
+            self.dropped["edge"] += int(ok.sum()) - n_oks
+            return None if all_ok else oks.nonzero()[0]
         if not all_ok:
             ok = C[:4].all(0)              # validation rows only (same comparisons)
             n_ok = int(np.count_nonzero(ok))
@@ -336,6 +345,19 @@ class Sorter:
         if cut.any():
             self.flagged["side_cut"] += int((cut & oks).sum())
         return None if all_ok else oks.nonzero()[0]
+
+    def wholly_in_view(self, x, y, h, r):
+        """Mask (N,): a lump at belt (x, y) mm (the tracker's current belt position), top at
+        height ``h`` mm, radius ``r`` mm would pass this sorter's own tests — its centre's
+        pixel inside the image and the lens's valid region, its radius in px in range, and the
+        sieve (for the bbox sieve: the box ``u ± r_px`` inside the image with the sieve's margin
+        along the belt). The tracker asks it before counting a miss (:class:`BeltTracker`'s
+        ``in_view``)."""
+        u, v, depth = self.tf.belt_to_pixels(np.column_stack([x, y, h]))
+        with np.errstate(all="ignore"):
+            r_px = self.tf.f_mean_px * np.asarray(r, dtype=float) / depth
+            keep = self._tests(u, v, r_px, h)[2] & (depth > 0)
+        return keep & ~self.tf.outside_lens(u, v)
 
     def _count_bad(self, X, ok):
         """Per-reason counts of the rows that failed validation (rare path)."""

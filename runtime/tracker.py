@@ -33,7 +33,7 @@ from runtime import native as nv
 from runtime.tracker_config import TrackerConfig
 from runtime.tracks import (CONFIRMED, EMPTY_BATCH, FIRST_FRAME, HITS, ID, LAST_ENCODER,
                             LAST_FRAME, LAST_H, LAST_R,
-                            LAST_TRAVEL, LAST_XI, LAST_Y, MISSES, SUM_H, SUM_R, SUM_XI, SUM_Y,
+                            LAST_TRAVEL, LAST_XI, LAST_Y, MISSES, NO_ROWS, SUM_H, SUM_R, SUM_XI, SUM_Y,
                             RetiredBatch, TrackTable)
 
 log = logging.getLogger(__name__)
@@ -44,8 +44,15 @@ PARK_BATCH_MM = 500.0      # parked tracks are forgotten in batches of this much
 class BeltTracker:
     """One track per physical lump; ``update(...)`` once per frame (in encoder order or not).
 
-    ``field_x_mm``: (x_lo, x_hi) of the image's footprint on the belt (mm, belt frame); a lump is
-    expected to be seen while ``x_lo + r ≤ x ≤ x_hi − r``. ``backend``: "c" (the compiled
+    ``field_x_mm``: (x_lo, x_hi) of the image's footprint on the belt (mm, belt frame, its outer
+    extent). A track not seen in a frame counts a miss when it should have been seen: when
+    ``x_lo + r + m ≤ x ≤ x_hi − r − m`` (``m`` = ``edge_margin_mm``, for the prediction's error)
+    and, with ``in_view``, when ``in_view(x, y, h, r + m)`` (arrays of the tracks concerned, belt
+    mm at this frame, last height and radius) says it would have been wholly in view — e.g.
+    :meth:`runtime.pipeline.Sorter.wholly_in_view`, the sorter's own sieve on the predicted
+    pixel: a tall lump, or one where a tilted camera's trapezoid footprint is shorter, is cut by
+    the image's edge inside the outer extent. Without ``in_view`` (no camera) the extent alone
+    decides. ``backend``: "c" (the compiled
     kernel of :mod:`runtime.native`; RuntimeError when it cannot be built), "numpy", or "auto"
     (C when available); both give the same results bit for bit, C ≈ 2× faster per frame.
     The kernel copies the settings of ``config`` at construction (:meth:`set_min_hits` changes
@@ -54,7 +61,7 @@ class BeltTracker:
 
     def __init__(self, f_mm_per_count: float, field_x_mm, config: TrackerConfig | None = None,
                  bits: int = 32, signed: bool = False, record: bool = False,
-                 backend: str = "auto"):
+                 backend: str = "auto", in_view=None):
         if backend not in ("auto", "c", "numpy"):
             raise ValueError("backend must be 'auto', 'c' or 'numpy'")
         self.cfg = config or TrackerConfig()
@@ -67,6 +74,7 @@ class BeltTracker:
         self._enc_half = self._modulus >> 1
         self.last_encoder = None
         self.record = record
+        self.in_view = in_view
         self.last_retired = (np.empty(0),) * 4
         self.last_confirmed = np.empty((0, 6))   # block of the last frame's confirmations
         self.members: dict[int, list] = {}   # track id → detection keys (only with record)
@@ -169,11 +177,13 @@ class BeltTracker:
         if self._parked is not None:
             self._unpark(T)
         if self.kernel is not None:
-            det_track, confirmed = self.kernel.update(xy_belt, height_mm, radius_mm, cls, T,
-                                                      int(encoder), int(frame))
+            det_track, confirmed, missed = self.kernel.update(xy_belt, height_mm, radius_mm, cls,
+                                                              T, int(encoder), int(frame))
         else:
-            det_track, confirmed = self._update_numpy(xy_belt, height_mm, radius_mm, cls, T,
-                                                      encoder, frame)
+            det_track, confirmed, missed = self._update_numpy(xy_belt, height_mm, radius_mm, cls,
+                                                              T, encoder, frame)
+        if len(missed) and self.in_view is not None:     # rare: a track unseen in the field
+            self._undo_misses_out_of_view(missed, T)
         if self.record and keys is not None:
             for j in np.nonzero(det_track >= 0)[0]:
                 self.members.setdefault(int(det_track[j]), []).append(keys[j])
@@ -182,7 +192,7 @@ class BeltTracker:
     def _update_numpy(self, xy_belt, height_mm, radius_mm, cls, T, encoder, frame):
         """The frame in numpy (the reference; :class:`runtime.native.TrackerKernel` does the
         same in C): detections → gated pairs → one-to-one → fused; misses, confirmations,
-        suppression, new tracks."""
+        suppression, new tracks. Returns (det_track, confirmed ids, rows that counted a miss)."""
         m, n = len(xy_belt), self.tracks.size
         det_track = np.empty(m, dtype=np.int64)
         det_track.fill(-1)
@@ -203,13 +213,13 @@ class BeltTracker:
                 assigned[di] = True
             else:
                 ti = None
-        confirmed = self._misses_and_confirmations(ti, T) if n else []
+        confirmed, missed = self._misses_and_confirmations(ti, T) if n else ([], NO_ROWS)
         idx = np.arange(m) if assigned is None else (~assigned).nonzero()[0]
         if len(idx) and n:
             idx = self._suppress(idx, D, zt)
         if len(idx):
             self._new_tracks(idx, D, c_col, T, encoder, frame, det_track, confirmed)
-        return det_track, confirmed
+        return det_track, confirmed, missed
 
     def _detection_block(self, xy_belt, height_mm, radius_mm, cls, T):
         """(m, 4) detections in track-column order ξ, y, height, radius (material coordinates)
@@ -280,8 +290,9 @@ class BeltTracker:
         tb.votes[ti, c_col[di]] += 1
 
     def _misses_and_confirmations(self, ti, T):
-        """Count a miss for every track not seen though wholly inside the field; confirm the
-        tentative tracks seen ``min_hits`` times. Returns the confirmed ids."""
+        """Count a miss for every track not seen though wholly inside the field's outer
+        extent; confirm the tentative tracks seen ``min_hits`` times. Returns (the confirmed
+        ids, the rows that counted a miss)."""
         tb = self.tracks
         n = tb.size
         In = tb.ints[:n]
@@ -289,19 +300,33 @@ class BeltTracker:
         unseen = np.ones(n, dtype=bool)
         if ti is not None:
             unseen[ti] = False
+        missed = NO_ROWS
         if unseen.any():
             # expected = wholly inside the field: |x − mid| + r ≤ half-length
             unseen &= np.abs(tb.floats[:n, LAST_XI] + (T - self._mid)) + tb.floats[:n, LAST_R] <= self._half
             In[:, MISSES] += unseen
+            if unseen.any():
+                missed = unseen.nonzero()[0]
         if ti is None:
-            return []
+            return [], missed
         newly = tent[ti] & (In[ti, HITS] >= self.cfg.min_hits)
         if not newly.any():
-            return []
+            return [], missed
         rows = ti[newly]
         In[rows, CONFIRMED] = 1
         self._confirm_block(rows)
-        return In[rows, ID].tolist()
+        return In[rows, ID].tolist(), missed
+
+    def _undo_misses_out_of_view(self, rows, T):
+        """The miss test of both backends is the field's outer extent at height 0; undo this
+        frame's miss of the rows ``rows`` whose lump would not have been wholly in view
+        (``in_view`` at the predicted position, last height and radius + ``edge_margin_mm``)."""
+        F = self.tracks.floats[rows]
+        seen = self.in_view(F[:, LAST_XI] + T, F[:, LAST_Y], F[:, LAST_H],
+                            F[:, LAST_R] + self.cfg.edge_margin_mm)
+        out = rows[~seen]
+        if len(out):
+            self.tracks.ints[out, MISSES] -= 1
 
     def _suppress(self, idx, D, zt):
         """Drop the unassigned detections ``idx`` lying inside a confirmed lump (distances to

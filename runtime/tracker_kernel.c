@@ -26,7 +26,8 @@ enum { P_T, P_GMIN, P_GMAX, P_K, P_SIG2, P_SREL, P_TOL_ABS_H, P_TOL_ABS_R, P_TOL
        P_TOL_REL_R, P_MID, P_HALF, P_SUPPRESS, NP };
 /* integer parameters (in), counts (out) */
 enum { Q_N, Q_M, Q_FRAME, Q_ENCODER, Q_MIN_HITS, Q_NC, Q_GATE_CONST, Q_NEXT_ID, Q_PAIR_CAP,
-       Q_PREPARED, Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, NQ };
+       Q_PREPARED, Q_NPAIRS, Q_AMBIGUOUS, Q_NEW, Q_NCONF, Q_SUPPRESSED, Q_MISSED, NQ };
+enum { MISSED = 2 };   /* seen[t] of a track that counted a miss this frame */
 /* slots of the pointer table both entry points take (one argument: a cheap call) */
 enum { A_F, A_I, A_V, A_P, A_Q, A_D, A_CLS, A_CCOL, A_TI, A_DI, A_DP, A_G, A_DCOUNT, A_DET,
        A_CONF, A_B, A_ZT, A_SEEN, A_ASSIGNED, NA };
@@ -104,7 +105,8 @@ static void confirm_row(const double *F, const int64_t *I, const int32_t *V, int
 
 /* Apply. Pairs (ti, di) one-to-one, ti ascending; F, I, V have room for n + m rows.
  * Out: det (m,) track id or -1, conf_ids and B (k, 6) of the tracks confirmed this frame,
- * Q_NEW, Q_NCONF, Q_SUPPRESSED. Scratch: zt (2n) doubles, seen (n), assigned (m). */
+ * Q_NEW, Q_NCONF, Q_SUPPRESSED, Q_MISSED (tracks that counted a miss, marked MISSED in seen:
+ * the caller re-tests them exactly). Scratch: zt (2n) doubles, seen (n), assigned (m). */
 void trk_apply(void **a)
 {
     double *F = a[A_F], *B = a[A_B], *zt = a[A_ZT];
@@ -138,9 +140,13 @@ void trk_apply(void **a)
         seen[ti[p]] = 1;
     }
     const double tm = T - P[P_MID];
+    int64_t nmissed = 0;
     for (int64_t t = 0; t < n; t++)              /* expected (wholly inside the field), unseen */
-        if (!seen[t] && fabs(F[NF * t + LX] + tm) + F[NF * t + LR] <= P[P_HALF])
+        if (!seen[t] && fabs(F[NF * t + LX] + tm) + F[NF * t + LR] <= P[P_HALF]) {
             I[NI * t + MISS] += 1;
+            seen[t] = MISSED;
+            nmissed++;
+        }
     for (int64_t p = 0; p < np_; p++) {          /* tentative tracks with enough sightings */
         int64_t *it = I + NI * ti[p];
         if (it[CONF] == 0 && it[NHIT] >= min_hits) {
@@ -189,4 +195,5 @@ void trk_apply(void **a)
     Q[Q_NEW] = k;
     Q[Q_NCONF] = nconf;
     Q[Q_SUPPRESSED] = suppressed;
+    Q[Q_MISSED] = nmissed;
 }

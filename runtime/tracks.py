@@ -136,3 +136,5 @@ class Retired:
 
 
 EMPTY_BATCH = RetiredBatch(*(np.empty(0),) * 8, np.empty((0, 1)), np.empty(0))
+NO_ROWS = np.empty(0, dtype=np.int64)       # no table rows (read only)
+NO_ROWS.flags.writeable = False

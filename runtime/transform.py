@@ -42,6 +42,8 @@ class FrameTransform:
             H_vc = np.asarray(cal.camera_to_belt, dtype=float)
             self.A_vc = H_vc[:3, :3].copy()                  # ray directions V → C
             self.c_vc = H_vc[:3, 3].copy()                   # camera centre in C
+            H_cv = np.linalg.inv(H_vc)
+            self.A_cv, self.t_cv = H_cv[:3, :3].copy(), H_cv[:3, 3].copy()   # C → V
         self.camera = cal.camera
         if cal.camera is not None:
             self.K = cal.camera.K.copy()
@@ -110,6 +112,13 @@ class FrameTransform:
             return p @ self.A_vc.T + self.c_vc, p[:, 2].copy()
         pts, s = self.rays_to_belt(p[:, 0], p[:, 1], p[:, 2], height_mm)
         return pts, s * p[:, 2]
+
+    def belt_to_pixels(self, p_belt):
+        """Pixels (u, v), each (N,), and camera depth (N,) mm of belt points (N,3): the
+        inverse of :meth:`pixels_to_belt` (the camera's own projection, distortion included)."""
+        p = np.atleast_2d(np.asarray(p_belt, dtype=float)) @ self.A_cv.T + self.t_cv
+        uv = self.camera.project(p)
+        return uv[:, 0], uv[:, 1], p[:, 2]
 
     def radius_px_to_mm(self, radius_px, depth_mm):
         """Lump radius (mm) from its image radius (px) at camera depth ``depth_mm``."""
