@@ -80,7 +80,7 @@ class BeltTracker:
         self.members: dict[int, list] = {}   # track id → detection keys (only with record)
         self._derived_constants()
         self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0,
-                      "retracted": 0, "parked": 0, "returned": 0}
+                      "retracted": 0, "parked": 0, "returned": 0, "out_of_view": 0}
         self.last_retracted: list = []
         self.last_returned: list = []            # ids brought back by a reversal this frame
         self._parked = None                      # (floats, ints, votes) of parked tracks
@@ -327,6 +327,7 @@ class BeltTracker:
         out = rows[~seen]
         if len(out):
             self.tracks.ints[out, MISSES] -= 1
+            self.stats["out_of_view"] += len(out)
 
     def _suppress(self, idx, D, zt):
         """Drop the unassigned detections ``idx`` lying inside a confirmed lump (distances to

@@ -84,6 +84,45 @@ def test_parallax_projection_round_trip(cal):
     assert np.linalg.norm(wrong[1, :2] - p[1, :2]) > 5.0
 
 
+def _tilted(cal, deg):
+    """The calibration with its camera turned ``deg`` about the belt's y axis (through the
+    camera centre): a trapezoid footprint, its upstream edge at a y-dependent x."""
+    import dataclasses
+    a = math.radians(deg)
+    R = np.eye(4)
+    R[[0, 0, 2, 2], [0, 2, 0, 2]] = math.cos(a), math.sin(a), -math.sin(a), math.cos(a)
+    H = np.array(cal.camera_to_belt, dtype=float)
+    H[:3, :3] = R[:3, :3] @ H[:3, :3]
+    return dataclasses.replace(cal, camera_to_belt=H)
+
+
+@pytest.mark.parametrize("sieve,tilt", [("bbox", 0.0), ("bbox", 12.0), ("paper", 12.0)])
+def test_wholly_in_view_is_the_sorters_own_sieve(cal, sieve, tilt):
+    """``Sorter.wholly_in_view`` of a lump's belt position and size is exactly whether its
+    detection passes the sorter (validation, lens, sieve); lumps inside the footprint's outer
+    extent at height 0 are among those it refuses (tall ones, or a tilted camera's)."""
+    c = _tilted(cal, tilt)
+    rng = np.random.default_rng(7)
+    s = Sorter(c, sieve=sieve, with_queue=False)
+    tf, tr = s.tf, s.tracker
+    n = 300
+    lo, hi, ylo, yhi = tf.image_belt_extent(0.0)
+    x, y = rng.uniform(lo - 100, hi + 100, n), rng.uniform(ylo - 50, yhi + 50, n)
+    h, r = rng.uniform(0, 250, n), rng.uniform(25, 100, n)
+    u, v, depth = tf.belt_to_pixels(np.c_[x, y, h])
+    back, d = tf.pixels_to_belt(u, v, h)
+    inside = np.isfinite(d)
+    assert np.allclose(back[inside], np.c_[x, y, h][inside], atol=1e-6)
+    assert np.allclose(d[inside], depth[inside])
+    r_px = r * tf.f_mean_px / depth
+    kept = np.array([(s.frame(777, u[i:i + 1], v[i:i + 1], r_px[i:i + 1], h[i:i + 1], [1])
+                      .det_track >= 0)[0] for i in range(n)])
+    assert s.dropped["internal"] == 0
+    assert (s.wholly_in_view(x, y, h, r) == kept).all()
+    coarse = np.abs(x - 0.5 * (tr.x_lo + tr.x_hi)) + r <= 0.5 * (tr.x_hi - tr.x_lo)
+    assert 10 < kept.sum() and (coarse & ~kept).sum() > 10
+
+
 def test_scalar_kinematics_match_numpy(cal):
     g = cal.robot
     rng = np.random.default_rng(1)

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from calib.calfile import Calibration
@@ -150,14 +150,45 @@ def detections_for(cal, belt_xyz, rng, sigma_px=0.3):
     return uv, 40.0 * cal.camera.K[0, 0] / P[:, 2]
 
 
+# four lumps (belt x at counts 0, y, height mm) for the belt-profile streams
+PROFILE_X0 = np.array([-2000.0, -2150.0, -2300.0, -2500.0])
+PROFILE_Y0 = np.array([150.0, 300.0, 80.0, 220.0])
+PROFILE_H0 = np.array([40.0, 60.0, 30.0, 80.0])
+# found by hypothesis: a short reversal brings lump 3 (80 mm tall, y 220) back under the image's
+# upstream edge for three frames after one whole sighting, inside the footprint's outer extent
+# at height 0; those frames were counted as misses and the track died before its second sighting
+TALL_LUMP_CUT_BY_A_REVERSAL = [1428] * 9 + [-1] * 6 + [500] * 4 + [-418, 0, 0, 1428]
+
+
+def profile_frames(start, seed, steps, cal=CAL):
+    """Frames of the four PROFILE lumps on a belt moved by ``steps`` (counts per frame, after a
+    first frame at ``start``; the 32-bit counter wraps): (frame, reading, u, v, radius_px,
+    height, lump index, wholly in the image) per frame."""
+    rng = np.random.default_rng(seed)
+    f = cal.encoder_scale_mm_per_count
+    counts, raw = 0, start
+    for k, step in enumerate([0] + list(steps)):
+        counts += step
+        raw = (raw + step) % 2**32
+        x = PROFILE_X0 + counts * f
+        idx = np.nonzero((x > -2000) & (x < -1000))[0]
+        pts = np.c_[x[idx], PROFILE_Y0[idx], PROFILE_H0[idx]]
+        uv, rp = detections_for(cal, pts, rng) if len(idx) else (np.empty((0, 2)), np.empty(0))
+        # "seen" = wholly inside the image (what the sieve keeps)
+        whole = sieve_bbox(uv[:, 0], uv[:, 1], rp, cal.camera.image_size, 1.0, sides=True)
+        yield k, raw, uv[:, 0], uv[:, 1], rp, PROFILE_H0[idx], idx, whole
+
+
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(start=st.integers(2**32 - 60_000, 2**32 - 1), seed=st.integers(0, 2**31),
        steps=st.lists(st.one_of(st.just(1428), st.just(0), st.integers(-1500, -1), st.integers(500, 2500)),
                       min_size=20, max_size=90))
+@example(start=4294907296, seed=0, steps=TALL_LUMP_CUT_BY_A_REVERSAL)
+@example(start=4294907296, seed=1, steps=TALL_LUMP_CUT_BY_A_REVERSAL)
+@example(start=4294907296, seed=4, steps=TALL_LUMP_CUT_BY_A_REVERSAL)
 def test_wrap_stop_and_reversal_keep_one_target_per_lump(start, seed, steps):
     """Lumps on a belt driven by a random profile (forward, stops, short reversals) with the
     counter wrapping: every lump seen twice becomes exactly one target at its true position."""
-    rng = np.random.default_rng(seed)
     cal = CAL
     f = cal.encoder_scale_mm_per_count
     # no reversal longer than the tracker's downstream margin (300 mm = 6000 counts)
@@ -166,26 +197,14 @@ def test_wrap_stop_and_reversal_keep_one_target_per_lump(start, seed, steps):
         run = run + s_ if s_ < 0 else 0
         worst = min(worst, run)
     assume(worst > -5000)
-    x0 = np.array([-2000.0, -2150.0, -2300.0, -2500.0])
-    y0 = np.array([150.0, 300.0, 80.0, 220.0])
-    h0 = np.array([40.0, 60.0, 30.0, 80.0])
+    x0, y0 = PROFILE_X0, PROFILE_Y0
     sorter = Sorter(cal, with_queue=False, record=True)
-    counts, raw = 0, start
     seen_frames = np.zeros(len(x0), dtype=int)
     retired = []
     owner = {}
-    for k, step in enumerate([0] + steps):
-        counts += step
-        raw = (raw + step) % 2**32
-        x = x0 + counts * f
-        idx = np.nonzero((x > -2000) & (x < -1000))[0]
-        pts = np.c_[x[idx], y0[idx], h0[idx]]
-        uv, rp = detections_for(cal, pts, rng) if len(idx) else (np.empty((0, 2)), np.empty(0))
-        # "seen" = wholly inside the image (what the sieve keeps)
-        whole = sieve_bbox(uv[:, 0], uv[:, 1], rp, cal.camera.image_size, 1.0, sides=True)
+    for k, raw, u, v, rp, h, idx, whole in profile_frames(start, seed, steps, cal):
         seen_frames[idx[whole]] += 1
-        res = sorter.frame(raw, uv[:, 0], uv[:, 1], rp, h0[idx], np.ones(len(idx), dtype=int), frame=k,
-                           keys=list(idx))
+        res = sorter.frame(raw, u, v, rp, h, np.ones(len(idx), dtype=int), frame=k, keys=list(idx))
         assert (res.det_track[whole] >= 0).all()     # every whole lump is tracked
         retired += list(res.retired)
     retired += sorter.finish()

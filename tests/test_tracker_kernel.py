@@ -158,3 +158,14 @@ def test_without_a_compiler_the_numpy_path_runs():
                          check=True, cwd=os.path.dirname(os.path.dirname(__file__))).stdout
     assert out.splitlines()[0] == "numpy"
     assert out.splitlines()[1].startswith("refused: the tracker kernel could not be built")
+
+
+def test_miss_retest_out_of_view_identical():
+    """A short reversal holds a tall lump under the image's upstream edge, inside the footprint's
+    outer extent: both backends undo those misses alike (the hypothesis example of
+    test_runtime_props)."""
+    from tests.test_runtime_props import CAL, TALL_LUMP_CUT_BY_A_REVERSAL, profile_frames
+    frames = [(raw, u, v, rp, h, np.ones(len(idx), dtype=int))
+              for _, raw, u, v, rp, h, idx, _ in profile_frames(4294907296, 0, TALL_LUMP_CUT_BY_A_REVERSAL)]
+    s = assert_same_run(CAL, frames, with_queue=False)
+    assert s.tracker.stats["out_of_view"] >= 3
