@@ -354,10 +354,9 @@ class Sorter:
         along the belt). The tracker asks it before counting a miss (:class:`BeltTracker`'s
         ``in_view``)."""
         u, v, depth = self.tf.belt_to_pixels(np.column_stack([x, y, h]))
-        with np.errstate(all="ignore"):
-            r_px = self.tf.f_mean_px * np.asarray(r, dtype=float) / depth
-            keep = self._tests(u, v, r_px, h)[2] & (depth > 0)
-        return keep & ~self.tf.outside_lens(u, v)
+        depth[~(depth > 0)] = np.nan            # behind the camera: fails every test
+        r_px = self.tf.f_mean_px * np.asarray(r, dtype=float) / depth
+        return self._tests(u, v, r_px, h)[2] & ~self.tf.outside_lens(u, v)
 
     def _count_bad(self, X, ok):
         """Per-reason counts of the rows that failed validation (rare path)."""
