@@ -84,24 +84,29 @@ def test_parallax_projection_round_trip(cal):
     assert np.linalg.norm(wrong[1, :2] - p[1, :2]) > 5.0
 
 
-def _tilted(cal, deg):
+def _tilted(cal, deg, dist=None):
     """The calibration with its camera turned ``deg`` about the belt's y axis (through the
-    camera centre): a trapezoid footprint, its upstream edge at a y-dependent x."""
+    camera centre): a trapezoid footprint, its upstream edge at a y-dependent x; with ``dist``
+    that lens distortion."""
     import dataclasses
     a = math.radians(deg)
     R = np.eye(4)
     R[[0, 0, 2, 2], [0, 2, 0, 2]] = math.cos(a), math.sin(a), -math.sin(a), math.cos(a)
     H = np.array(cal.camera_to_belt, dtype=float)
     H[:3, :3] = R[:3, :3] @ H[:3, :3]
-    return dataclasses.replace(cal, camera_to_belt=H)
+    camera = cal.camera if dist is None else dataclasses.replace(cal.camera, dist=np.array(dist))
+    return dataclasses.replace(cal, camera_to_belt=H, camera=camera)
 
 
-@pytest.mark.parametrize("sieve,tilt", [("bbox", 0.0), ("bbox", 12.0), ("paper", 12.0)])
-def test_wholly_in_view_is_the_sorters_own_sieve(cal, sieve, tilt):
+@pytest.mark.parametrize("sieve,tilt,dist", [("bbox", 0.0, None), ("bbox", 12.0, None),
+                                             ("paper", 12.0, None),
+                                             ("bbox", 12.0, [-0.1, 0.02, 0.001, 0.001, 0.0])])
+def test_wholly_in_view_is_the_sorters_own_sieve(cal, sieve, tilt, dist):
     """``Sorter.wholly_in_view`` of a lump's belt position and size is exactly whether its
     detection passes the sorter (validation, lens, sieve); lumps inside the footprint's outer
     extent at height 0 are among those it refuses (tall ones, or a tilted camera's)."""
-    c = _tilted(cal, tilt)
+    c = _tilted(cal, tilt, dist)
+    assert FrameTransform(c).distorted == (dist is not None)
     rng = np.random.default_rng(7)
     s = Sorter(c, sieve=sieve, with_queue=False)
     tf, tr = s.tf, s.tracker
