@@ -5,8 +5,10 @@ A with the re-test off (``tracker.in_view = None``: the footprint's outer extent
 miss, as before), B as shipped. Streams of :func:`studies.bench.runtime.frame_bench` (the dense
 lattice, the default simulated stream); per backend, the least over passes of each pass's
 median, mean and p90 frame (the first 50 frames dropped), and the misses B undid.
+``--lens`` puts a distorted lens (:data:`LENSES`) on the virtual cell's camera, the streams
+drawn through it.
 
-    python -m studies.bench.miss_retest [--passes 5]
+    python -m studies.bench.miss_retest [--passes 5] [--lens pinhole|k1k2|rational]
 """
 from __future__ import annotations
 
@@ -16,6 +18,23 @@ import os
 import time
 
 import numpy as np
+
+# (dist, valid_radius_px) of lenses on the virtual cell's 2592×2048 camera (f = 3333 px, corner
+# radius 1652 px): both ≈ 7 % barrel at the corner, as a real 16 mm industrial lens
+LENSES = {"pinhole": ([0.0, 0.0, 0.0, 0.0, 0.0], None),
+          "k1k2": ([-0.3, 0.1, 4e-4, -3e-4, 0.0], None),
+          "rational": ([0.8, -0.2, 4e-4, -3e-4, 0.01, 1.1, 0.05, 0.0], 1600.0)}
+
+
+def with_lens(cal, lens: str):
+    """The calibration with its camera's lens replaced by ``LENSES[lens]``."""
+    import dataclasses
+
+    from kinematics.camera import Camera
+    dist, radius = LENSES[lens]
+    cam = cal.camera
+    return dataclasses.replace(cal, camera=Camera(cam.K, np.array(dist), cam.image_size,
+                                                  valid_radius_px=radius))
 
 
 def _pass(cal, frames, backend):
@@ -35,17 +54,19 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m studies.bench.miss_retest",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--passes", type=int, default=5)
+    ap.add_argument("--lens", choices=sorted(LENSES), default="pinhole")
     args = ap.parse_args(argv)
     logging.disable(logging.WARNING)
     from runtime import native
     from studies.bench.runtime import lattice_stream
     from studies.stream import StreamConfig, frame_inputs, simulate_stream, truth_calibration
-    cal = truth_calibration(0)
-    sim = simulate_stream(StreamConfig(lumps=400, seed=3))
+    cal = with_lens(truth_calibration(0), args.lens)
+    sim = simulate_stream(StreamConfig(lumps=400, seed=3), with_lens(truth_calibration(3), args.lens))
     streams = {"dense": (cal, lattice_stream(cal, 600)),
                "stream": (sim["cal"], [f for f, _ in frame_inputs(sim)])}
     backends = ("c", "numpy") if native.load() is not None else ("numpy",)
-    print(f"load {os.getloadavg()[0]:.2f}")
+    print(f"lens {args.lens}: dist {LENSES[args.lens][0]}, valid radius {LENSES[args.lens][1]}; "
+          f"load {os.getloadavg()[0]:.2f}")
     for name, (c, frames) in streams.items():
         for backend in backends:
             runs = [_pass(c, frames, backend) for _ in range(args.passes)]
