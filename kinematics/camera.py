@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -86,13 +87,18 @@ class _Coefficients:
     tau_x: object = 0.0
     tau_y: object = 0.0
 
-    @property
+    @cached_property
     def rational(self) -> bool:
         return not _all_zero(self.k4, self.k5, self.k6)
 
-    @property
+    @cached_property
     def tilted(self) -> bool:
         return not _all_zero(self.tau_x, self.tau_y)
+
+    @cached_property
+    def tilt_rotation(self):
+        """R of the tilted sensor (:func:`_tilt_rotation`), computed once per lens."""
+        return _tilt_rotation(self)
 
 
 def _all_zero(*values) -> bool:
@@ -114,14 +120,14 @@ def _tilt_rotation(c: _Coefficients):
 def _tilt(x, y, c: _Coefficients):
     """The distorted point seen on the tilted sensor: P_z · R · (x, y, 1), then divided by its
     third component (P_z = [[R22, 0, −R02], [0, R22, −R12], [0, 0, 1]])."""
-    R = _tilt_rotation(c)
+    R = c.tilt_rotation
     w = [R[i][0] * x + R[i][1] * y + R[i][2] for i in range(3)]
     return (R[2][2] * w[0] - R[0][2] * w[2]) / w[2], (R[2][2] * w[1] - R[1][2] * w[2]) / w[2]
 
 
 def _untilt(x, y, c: _Coefficients):
     """The inverse of :func:`_tilt`: Rᵀ · P_z⁻¹ · (x, y, 1), divided by its third component."""
-    R = _tilt_rotation(c)
+    R = c.tilt_rotation
     q = [(x + R[0][2]) / R[2][2], (y + R[1][2]) / R[2][2], 1.0]
     w = [R[0][i] * q[0] + R[1][i] * q[1] + R[2][i] * q[2] for i in range(3)]
     return w[0] / w[2], w[1] / w[2]
@@ -140,7 +146,11 @@ def _radial_and_shift(x, y, c: _Coefficients):
 
 def distort(x, y, dist):
     """Distorted normalised coordinates (x'', y'') of undistorted (x', y') (tilt included)."""
-    c = _coefficients(dist)
+    return _distorted(x, y, _coefficients(dist))
+
+
+def _distorted(x, y, c: _Coefficients):
+    """:func:`distort` with the coefficients already gathered."""
     radial, dx, dy = _radial_and_shift(x, y, c)
     xd, yd = x * radial + dx, y * radial + dy
     return _tilt(xd, yd, c) if c.tilted else (xd, yd)
@@ -267,8 +277,16 @@ def project_generic(p, K, dist, ops=None):
     ``K[0][1]`` is the skew. ``ops`` is accepted for symmetry with :mod:`kinematics.delta` and
     not needed (projection is plain arithmetic).
     """
-    xd, yd = distort(p[0] / p[2], p[1] / p[2], dist)
+    return _project(p, K, _coefficients(dist))
+
+
+def _project(p, K, c: _Coefficients):
+    """:func:`project_generic` with the coefficients already gathered."""
+    xd, yd = _distorted(p[0] / p[2], p[1] / p[2], c)
     return K[0][0] * xd + K[0][1] * yd + K[0][2], K[1][1] * yd + K[1][2]
+
+
+SCALAR_PROJECT_MAX = 12     # up to this many points, Camera.project runs on Python floats
 
 
 def pixels_to_normalized(u, v, K, dist, tol: float = UNDISTORT_TOL,
@@ -395,6 +413,9 @@ class Camera:
             if not radius > 0 or not np.isfinite(radius):
                 raise ValueError("valid_radius_px must be a positive number of pixels")
             object.__setattr__(self, "valid_radius_px", radius)
+        # the lens as Python floats for :meth:`project` (the same formula, gathered once)
+        object.__setattr__(self, "_lens", _coefficients(dist.tolist()))
+        object.__setattr__(self, "_K_rows", K[:2].tolist())
 
     # --- files --------------------------------------------------------------------------
     @classmethod
@@ -433,9 +454,22 @@ class Camera:
 
     # --- the model ----------------------------------------------------------------------
     def project(self, points_cam) -> np.ndarray:
-        """Pixels (N,2) of camera-frame points (N,3) mm."""
+        """Pixels (N,2) of camera-frame points (N,3) mm.
+
+        Up to :data:`SCALAR_PROJECT_MAX` real points (the sorter's re-test of a few lumps) go
+        point by point through the same formula (:func:`_project`) on Python floats, which
+        costs a few µs where numpy's per-call overhead costs tens; the figures are the same
+        (IEEE arithmetic, operation for operation). A point on the camera's plane (z = 0) or a
+        pole of the rational model sends the call to the array path (inf/NaN, as always).
+        """
         p = np.atleast_2d(np.asarray(points_cam))
-        u, v = project_generic(p.T, self.K, self.dist)
+        if len(p) <= SCALAR_PROJECT_MAX and p.dtype == np.float64 and p.ndim == 2:
+            try:
+                return np.array([_project(q, self._K_rows, self._lens) for q in p.tolist()],
+                                dtype=float).reshape(len(p), 2)
+            except ZeroDivisionError:
+                pass
+        u, v = _project(p.T, self.K, self._lens)
         return np.stack([u, v], axis=-1)
 
     def normalized_rays(self, pixels, tol: float = UNDISTORT_TOL,

@@ -171,3 +171,30 @@ def test_session_reader_keeps_every_coefficient(model):
     doc = session_doc()
     doc["camera"]["dist"] = MODELS[model]
     assert np.array_equal(session_from_dict(doc).camera.dist, MODELS[model])
+
+
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_projection_of_a_few_points_equals_the_array_path(model, monkeypatch):
+    """``Camera.project`` of up to ``SCALAR_PROJECT_MAX`` points (the formula on Python floats,
+    point by point: the sorter's re-test of a few lumps) gives the array path's pixels to
+    1e-9 px — random points over and far beyond the image, behind the camera, on its plane
+    (z = 0: the call falls back to the array path) — and the lens's valid radius the same
+    verdict on them."""
+    import kinematics.camera as camera
+    cam = Camera(K_PLAIN, MODELS[model], SIZE, valid_radius_px=700.0)
+    rng = np.random.default_rng(11)
+    P = np.vstack([points(200, seed=3), rng.normal(0, 800, (60, 3)), [[10.0, -5.0, 0.0]]])
+    P = P[rng.permutation(len(P))]
+    with np.errstate(all="ignore"):
+        ref = np.stack(project_generic(P.T, cam.K, cam.dist), -1)
+        seen = []
+        real = camera._project
+        monkeypatch.setattr(camera, "_project", lambda p, K, c: seen.append(type(p)) or real(p, K, c))
+        sizes = np.resize(np.arange(1, camera.SCALAR_PROJECT_MAX + 1), len(P))
+        cuts = np.cumsum(sizes)[np.cumsum(sizes) < len(P)]
+        few = np.vstack([cam.project(chunk) for chunk in np.split(P, cuts)])
+    assert list in seen and np.ndarray in seen          # both paths ran (z = 0: the array one)
+    assert np.isfinite(ref).sum() > 400 and (~np.isfinite(ref)).any()
+    np.testing.assert_allclose(few, ref, rtol=0, atol=1e-9, equal_nan=True)
+    assert (cam.in_lens_region(few) == cam.in_lens_region(ref)).all()
+    assert 0 < cam.in_lens_region(ref).sum() < len(P)

@@ -124,6 +124,8 @@ def test_wholly_in_view_is_the_sorters_own_sieve(cal, sieve, tilt, dist):
                       .det_track >= 0)[0] for i in range(n)])
     assert s.dropped["internal"] == 0
     assert (s.wholly_in_view(x, y, h, r) == kept).all()
+    few = [s.wholly_in_view(x[i:i + 3], y[i:i + 3], h[i:i + 3], r[i:i + 3]) for i in range(0, n, 3)]
+    assert (np.concatenate(few) == kept).all()     # the camera's few-point projection path
     coarse = np.abs(x - 0.5 * (tr.x_lo + tr.x_hi)) + r <= 0.5 * (tr.x_hi - tr.x_lo)
     assert 10 < kept.sum() and (coarse & ~kept).sum() > 10
 
