@@ -50,7 +50,6 @@ class FrameTransform:
             self.dist = cal.camera.dist.copy()
             self.image_size = cal.camera.image_size
             self.f_mean_px = 0.5 * (self.K[0, 0] + self.K[1, 1])
-            self.distorted = bool(np.any(self.dist))
         self.undistort_tol = undistort_tol
         self.undistort_max_iter = undistort_max_iter
 
@@ -118,13 +117,8 @@ class FrameTransform:
         """Pixels (u, v), each (N,), and camera depth (N,) mm of belt points (N,3): the
         inverse of :meth:`pixels_to_belt` (the camera's own projection, distortion included)."""
         p = np.atleast_2d(np.asarray(p_belt, dtype=float)) @ self.A_cv.T + self.t_cv
-        z = p[:, 2]
-        if self.distorted:
-            uv = self.camera.project(p)
-            return uv[:, 0], uv[:, 1], z
-        x, y = p[:, 0] / z, p[:, 1] / z         # a lens without distortion: K alone (as
-        K = self.K                               # :func:`kinematics.camera.project_generic`)
-        return K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2], z
+        uv = self.camera.project(p)      # a few points (the tracker's re-test): a few µs
+        return uv[:, 0], uv[:, 1], p[:, 2]
 
     def radius_px_to_mm(self, radius_px, depth_mm):
         """Lump radius (mm) from its image radius (px) at camera depth ``depth_mm``."""

@@ -106,7 +106,7 @@ def test_wholly_in_view_is_the_sorters_own_sieve(cal, sieve, tilt, dist):
     detection passes the sorter (validation, lens, sieve); lumps inside the footprint's outer
     extent at height 0 are among those it refuses (tall ones, or a tilted camera's)."""
     c = _tilted(cal, tilt, dist)
-    assert FrameTransform(c).distorted == (dist is not None)
+    assert bool(np.any(c.camera.dist)) == (dist is not None)
     rng = np.random.default_rng(7)
     s = Sorter(c, sieve=sieve, with_queue=False)
     tf, tr = s.tf, s.tracker
