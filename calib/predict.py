@@ -148,6 +148,9 @@ def read_sightings_csv(path) -> SightingRows:
         if first != number:     # the output would carry two rows a reader joining on id mixes up
             raise InputError(f"{short_repr(rows[-1]['id'])} is the id of row {first} too: ids "
                              "must be unique", source=str(path), row=number, field="id")
+    if not rows:        # a header only (or blank rows): the wrong file, not a run with no target
+        raise InputError("no sightings: a header only (predict needs at least one row)",
+                         source=str(path), row=1, field="id")
     return SightingRows.from_dicts(rows, str(path))
 
 

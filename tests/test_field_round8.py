@@ -726,3 +726,15 @@ def test_a_ctrl_c_while_the_study_workers_start_is_not_lost():
     assert reached and child.exitcode == 0
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+
+
+@pytest.mark.parametrize("body", ["", "\n\n"])
+def test_predict_refuses_a_header_only_file(line, tmp_path, capsys, body):
+    """Before (round 9): a sightings file with a header only gave an empty output, exit 0 —
+    the wrong file passed for a run with no target (replay refuses a header-only stream)."""
+    sightings = tmp_path / "s.csv"
+    sightings.write_text("id,encoder_seen,encoder_now,cam_x,cam_y,cam_z\n" + body)
+    out = tmp_path / "p.csv"
+    assert main(["predict", str(line / "calibration.json"), str(sightings), "-o", str(out)]) == 2
+    assert "s.csv, row 1, field 'id': no sightings: a header only" in capsys.readouterr().err
+    assert not out.exists()
