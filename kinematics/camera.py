@@ -30,6 +30,8 @@ from functools import cached_property
 
 import numpy as np
 
+from kinematics import undistort_native
+
 log = logging.getLogger(__name__)
 
 # the docs/spec.md §7 reference camera: 16 mm lens, 4.8 µm pixels, 2592×2048 sensor
@@ -39,7 +41,7 @@ DIST_SIZES = (4, 5, 8, 12, 14)
 N_DIST_MAX = 14             # the longest vector: rational + thin prism + tilted sensor
 K_ENTRIES = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2), "skew": (0, 1)}
 PARAM_NAMES = tuple(K_ENTRIES) + DIST_NAMES
-UNDISTORT_TOL = 1e-12       # Newton step (normalised units) at which the inversion stops
+UNDISTORT_TOL = 1e-13       # Newton step (normalised units) at which the inversion stops (≈ 3e-10 px)
 UNDISTORT_MAX_ITER = 50     # Newton needs 3–6; casadi's fixed point runs all of them
 
 
@@ -94,6 +96,12 @@ class _Coefficients:
     @cached_property
     def tilted(self) -> bool:
         return not _all_zero(self.tau_x, self.tau_y)
+
+    @cached_property
+    def compiled(self) -> bool:
+        """True when :mod:`kinematics.undistort_native` can invert this lens of plain numbers:
+        no thin prism, no tilt."""
+        return not self.tilted and _all_zero(self.s1, self.s2, self.s3, self.s4)
 
     @cached_property
     def tilt_rotation(self):
@@ -208,12 +216,19 @@ NEWTON_RESIDUAL = 1e-9        # normalised residual above which a point counts a
 
 
 def _undistort_newton(xd, yd, c: _Coefficients, tol: float, max_iter: int):
-    """Damped Newton on F(x, y) = (x'', y''), started at (x'', y''); points it leaves
+    """Damped Newton on F(x, y) = (x'', y''), started at (x'', y''), compiled where it can be
+    (:mod:`kinematics.undistort_native`: the same steps point by point); points it leaves
     uninverted start again from the radial part's inverse (:func:`_radial_start`: a start beyond
     a rational pole never comes back). Points still uninverted are NaN."""
     shape = np.broadcast_shapes(np.shape(xd), np.shape(yd))
     xd, yd = (np.broadcast_to(a, shape).reshape(-1) for a in (xd, yd))
-    x, y, bad = _newton(xd, yd, xd.copy(), yd.copy(), c, tol, max_iter)
+    kernel = undistort_native.load() if c.compiled else None
+    if kernel is not None:
+        x, y, bad = undistort_native.newton(
+            kernel, xd, yd, [c.k1, c.k2, c.p1, c.p2, c.k3, c.k4, c.k5, c.k6], c.rational, tol,
+            max_iter, NEWTON_HALVINGS, NEWTON_RESIDUAL)
+    else:
+        x, y, bad = _newton(xd, yd, xd.copy(), yd.copy(), c, tol, max_iter)
     if np.any(bad):
         x0, y0 = _radial_start(xd[bad], yd[bad], c)
         xb, yb, still = _newton(xd[bad], yd[bad], x0, y0, c, tol, max_iter)
