@@ -220,21 +220,20 @@ def _undistort_newton(xd, yd, c: _Coefficients, tol: float, max_iter: int):
     (:mod:`kinematics.undistort_native`: the same steps point by point); points it leaves
     uninverted start again from the radial part's inverse (:func:`_radial_start`: a start beyond
     a rational pole never comes back). Points still uninverted are NaN."""
-    shape = np.broadcast_shapes(np.shape(xd), np.shape(yd))
-    xd, yd = (np.broadcast_to(a, shape).reshape(-1) for a in (xd, yd))
+    shape = xd.shape if xd.shape == yd.shape else np.broadcast_shapes(xd.shape, yd.shape)
+    xd, yd = np.broadcast_to(xd, shape).reshape(-1), np.broadcast_to(yd, shape).reshape(-1)
     kernel = undistort_native.load() if c.compiled else None
     if kernel is not None:
-        x, y, bad = undistort_native.newton(
-            kernel, xd, yd, [c.k1, c.k2, c.p1, c.p2, c.k3, c.k4, c.k5, c.k6], c.rational, tol,
-            max_iter, NEWTON_HALVINGS, NEWTON_RESIDUAL)
+        x, y, bad = kernel(xd, yd, [c.k1, c.k2, c.p1, c.p2, c.k3, c.k4, c.k5, c.k6], c.rational,
+                           tol, max_iter, NEWTON_HALVINGS, NEWTON_RESIDUAL)
     else:
         x, y, bad = _newton(xd, yd, xd.copy(), yd.copy(), c, tol, max_iter)
-    if np.any(bad):
+    if bad.any():
         x0, y0 = _radial_start(xd[bad], yd[bad], c)
         xb, yb, still = _newton(xd[bad], yd[bad], x0, y0, c, tol, max_iter)
         x, y = np.array(x), np.array(y)
         x[bad], y[bad] = np.where(still, np.nan, xb), np.where(still, np.nan, yb)
-    return np.reshape(x, shape)[()], np.reshape(y, shape)[()]
+    return x.reshape(shape)[()], y.reshape(shape)[()]
 
 
 def _newton(xd, yd, x, y, c: _Coefficients, tol: float, max_iter: int):

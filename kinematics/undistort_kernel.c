@@ -32,10 +32,12 @@ static void residual(const double *c, int rational, double x, double y, double x
     j[3] = radial + y * gy + 3 * p1y + p2x;
 }
 
-void und_newton(int64_t n, const double *xd, const double *yd, const double *c, int64_t rational,
-                double tol, int64_t max_iter, int64_t halvings, double max_residual,
-                double *xo, double *yo, uint8_t *bad)
+/* d = [xd (n) | yd (n)], out = [x (n) | y (n)] */
+void und_newton(int64_t n, const double *d, const double *c, int64_t rational, double tol,
+                int64_t max_iter, int64_t halvings, double max_residual, double *out, uint8_t *bad)
 {
+    const double *xd = d, *yd = d + n;
+    double *xo = out, *yo = out + n;
     for (int64_t i = 0; i < n; i++) {
         double x = xd[i], y = yd[i], e[2], j[4], en[2], jn[4];
         residual(c, (int)rational, x, y, xd[i], yd[i], e, j);

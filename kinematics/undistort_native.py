@@ -18,32 +18,37 @@ import numpy as np
 _SOURCE = os.path.join(os.path.dirname(__file__), "undistort_kernel.c")
 
 
+class Newton:
+    """``newton(xd, yd, coefficients, rational, tol, max_iter, halvings, max_residual)`` →
+    (x, y, not inverted) of flat float arrays, over [k1, k2, p1, p2, k3, k4, k5, k6]."""
+
+    def __init__(self, lib_path: str):
+        self.fn = ctypes.CDLL(lib_path).und_newton
+        i64, ptr = ctypes.c_int64, ctypes.c_void_p
+        self.fn.argtypes = [i64, ptr, ptr, i64, ctypes.c_double, i64, i64, ctypes.c_double,
+                            ptr, ptr]
+        self.fn.restype = None
+
+    def __call__(self, xd, yd, coefficients, rational: bool, tol: float, max_iter: int,
+                 halvings: int, max_residual: float):
+        n = xd.size
+        # one input block [xd | yd | coefficients], one output block [x | y]
+        block = np.empty(2 * n + 8)
+        block[:n], block[n:2 * n], block[2 * n:] = xd, yd, coefficients
+        out, bad = np.empty(2 * n), np.empty(n, dtype=np.uint8)
+        self.fn(n, block.ctypes.data, block.ctypes.data + 16 * n, rational, tol, max_iter,
+                halvings, max_residual, out.ctypes.data, bad.ctypes.data)
+        return out[:n], out[n:], bad.view(bool)
+
+
 @functools.lru_cache(maxsize=1)
-def load():
-    """The kernel's ``und_newton`` function, or None when compiled code is unavailable
-    (:func:`calib.native.build_shared` logs why once)."""
+def load() -> Newton | None:
+    """The kernel, or None when compiled code is unavailable (:func:`calib.native.build_shared`
+    logs why once)."""
     from calib.native import build_shared
     try:
         with open(_SOURCE) as fh:
             lib = build_shared(fh.read(), "undistort_kernel")
-        fn = None if lib is None else ctypes.CDLL(lib).und_newton
+        return None if lib is None else Newton(lib)
     except OSError:
         return None
-    if fn is not None:
-        i64, ptr = ctypes.c_int64, ctypes.c_void_p
-        fn.argtypes = [i64, ptr, ptr, ptr, i64, ctypes.c_double, i64, i64, ctypes.c_double,
-                       ptr, ptr, ptr]
-        fn.restype = None
-    return fn
-
-
-def newton(fn, xd, yd, coefficients, rational: bool, tol: float, max_iter: int, halvings: int,
-           max_residual: float):
-    """(x, y, not inverted) of flat float arrays xd, yd: the kernel ``fn`` (:func:`load`) over
-    ``coefficients`` [k1, k2, p1, p2, k3, k4, k5, k6]."""
-    xd, yd = np.ascontiguousarray(xd, dtype=float), np.ascontiguousarray(yd, dtype=float)
-    c = np.array(coefficients, dtype=float)
-    x, y, bad = np.empty_like(xd), np.empty_like(xd), np.empty(xd.shape, dtype=np.uint8)
-    fn(xd.size, xd.ctypes.data, yd.ctypes.data, c.ctypes.data, int(rational), tol, max_iter,
-       halvings, max_residual, x.ctypes.data, y.ctypes.data, bad.ctypes.data)
-    return x, y, bad.view(bool)
