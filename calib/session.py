@@ -11,7 +11,6 @@ observation (index in file order, 0-based) and the field.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 import hashlib
@@ -731,17 +730,10 @@ SIGHT_COLUMNS = ("target", "encoder", "height", "u", "v", "cam_x", "cam_y", "cam
 
 
 def decode_csv(data: bytes, source: str) -> list[list[str]]:
-    """Rows of a UTF-8 CSV file (header first); bad bytes, NUL and over-long fields refused."""
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise InputError(f"not a UTF-8 text file (byte {exc.start})", source=source) from None
-    reader = csv.reader(io.StringIO(text, newline=""))
-    try:
-        return list(reader)
-    except csv.Error as exc:
-        raise InputError(f"malformed CSV: {exc}", source=source, row=max(reader.line_num - 1, 0)
-                         or None) from None
+    """Rows of a UTF-8 CSV file (header first); bad bytes, NUL and over-long fields refused
+    (:class:`calib.csv_rows.CsvRows`, the decoder of the streaming STREAM reader too)."""
+    from calib.csv_rows import CsvRows
+    return [fields for _, fields in CsvRows(io.BytesIO(data), source)]
 
 
 def check_header(header: list, source: str, known) -> None:

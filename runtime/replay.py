@@ -2,7 +2,6 @@
 TARGETS files (formats: :mod:`runtime.cli`, docs/spec.md §10)."""
 from __future__ import annotations
 
-import io
 import logging
 import time
 
@@ -84,37 +83,15 @@ def check_encoder_range(stream: dict, bits: int, signed: bool) -> None:
 
 
 CHUNK_ROWS = 1 << 13     # rows parsed to numbers at a time: the text is never held as rows
-
-
-class _Capped(io.RawIOBase):
-    """A file read through, refused past :data:`calib.session.MAX_INPUT_BYTES` (``/dev/zero``
-    would never end)."""
-
-    def __init__(self, fh, source):
-        from calib.session import MAX_INPUT_BYTES
-        self.fh, self.source, self.left = fh, source, MAX_INPUT_BYTES
-
-    def readable(self):
-        return True
-
-    def readinto(self, b):
-        try:
-            n = self.fh.readinto(b)
-        except OSError as exc:
-            raise InputError(f"cannot read: {exc.strerror or exc}", source=self.source) from None
-        self.left -= n or 0
-        if self.left < 0:
-            from calib.session import MAX_INPUT_BYTES
-            raise InputError(f"larger than {MAX_INPUT_BYTES >> 30} GiB: not a file sortcal "
-                             "reads (a device such as /dev/zero?)", source=self.source)
-        return n
+CUT_FILE = ("the file ends without a line end: cut while it was written (a recording stopped?), "
+            "its last row may be cut inside its last field (a class label, a truth id, a number "
+            "short of digits); nothing used — if the row is whole, end the file with a line break")
 
 
 def _data_rows(path, source):
-    """(row number from 1, fields) of each data row, after the header (row 0, yielded first):
-    UTF-8 with or without a BOM, quotes, CRLF as any CSV, read and decoded as it goes (the
-    file is never held whole: a FIFO such as ``<(…)`` works too)."""
-    import csv
+    """The file's rows (:class:`calib.csv_rows.CsvRows`: row 0 the header), read as they go."""
+    from calib.csv_rows import CsvRows
+    from calib.session import MAX_INPUT_BYTES
 
     try:
         fh = open(path, "rb", buffering=0)
@@ -122,18 +99,7 @@ def _data_rows(path, source):
         raise InputError("is a directory, expected a file", source=source) from None
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror or exc}", source=source) from None
-    with fh:
-        text = io.TextIOWrapper(io.BufferedReader(_Capped(fh, source), 1 << 20),
-                                encoding="utf-8-sig", newline="")
-        reader = csv.reader(text)
-        try:
-            yield from enumerate(reader)
-        except UnicodeDecodeError:
-            raise InputError("not a UTF-8 text file", source=source,
-                             row=reader.line_num or None) from None
-        except csv.Error as exc:
-            raise InputError(f"malformed CSV: {exc}", source=source,
-                             row=max(reader.line_num - 1, 0) or None) from None
+    return fh, CsvRows(fh, source, MAX_INPUT_BYTES)
 
 
 def _stream_header(first, source) -> list:
@@ -211,18 +177,25 @@ def _stream_table(path, source):
     class names. Rows are parsed :data:`CHUNK_ROWS` at a time: before, the whole file was a
     list of rows of strings, 14 bytes of memory per byte of file (a 13 MB stream took 267 MB,
     a 1 GiB one would have taken 14 GiB); now about 2.5."""
-    rows = _data_rows(path, source)
-    header = _stream_header(next(rows, None), source)
-    ncol = len(header)
-    cols = _Columns(header, source)
-    n = 0
-    for i, fields in rows:
-        if not any(f.strip() for f in fields):
-            continue
-        if len(fields) != ncol:
-            raise InputError(f"expected {ncol} fields, got {len(fields)}", source=source, row=i)
-        cols.add(i, fields)
-        n += 1
+    fh, csv_rows = _data_rows(path, source)
+    with fh:
+        rows = iter(csv_rows)
+        header = _stream_header(next(rows, None), source)
+        ncol = len(header)
+        cols = _Columns(header, source)
+        n = i = 0
+        for i, fields in rows:
+            if not any(f.strip() for f in fields):
+                continue
+            if len(fields) != ncol:
+                cut = (": the file ends inside this row, without a line end (cut while it was "
+                       "written: a recording stopped?)" if csv_rows.last_line_unterminated else "")
+                raise InputError(f"expected {ncol} fields, got {len(fields)}{cut}", source=source,
+                                 row=i)
+            cols.add(i, fields)
+            n += 1
+    if n and not csv_rows.ends_with_line_end:
+        raise InputError(CUT_FILE, source=source, row=i)
     if not n:      # (a frame with no lump is a row with empty u, v: 'no frames' is no run)
         raise InputError("no frames: a header only (a frame without detections is one row "
                          "with empty u, v)", source=source)
