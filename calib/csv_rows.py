@@ -18,7 +18,7 @@ import io
 
 from calib.errors import InputError
 
-CHUNK_BYTES = 1 << 20          # bytes decoded at a time
+CHUNK_BYTES = 1 << 16          # bytes decoded at a time
 BOM = b"\xef\xbb\xbf"
 _NOT_UTF8 = ((b"\x1f\x8b", "gzip-compressed: decompress it first (e.g. zcat)"),
              (b"\xff\xfe", "UTF-16 (a byte-order mark FF FE): save it as UTF-8"),
@@ -77,13 +77,15 @@ class CsvRows:
             pending = block[cut:]
             if at_end:
                 self.ends_with_line_end = not block or block[-1:] in (b"\n", b"\r")
+            if not at_end:
+                yield from io.StringIO(text, newline="")
+                continue
             lines = io.StringIO(text, newline="").readlines()
             for k, line in enumerate(lines):
-                if at_end and k == len(lines) - 1 and not self.ends_with_line_end:
+                if k == len(lines) - 1 and not self.ends_with_line_end:
                     self.last_line_unterminated = True
                 yield line
-            if at_end:
-                return
+            return
 
     def _refuse_known_encodings(self, head: bytes) -> None:
         for magic, what in _NOT_UTF8:

@@ -25,7 +25,11 @@ It also
   the latch jitter allowance ``jitter_mm`` plus ``½·max_accel·dt²`` implies an impossible
   acceleration; it is flagged (``stats["glitches"]``, logged once) and not used.
   ``resync_after`` rejected readings in a row that agree with each other mean the belt really
-  went there (e.g. a stall the encoder saw): the estimator starts again from them;
+  went there (e.g. a stall the encoder saw): the estimator starts again from them — unless they
+  all stand off the prediction by one amount (within ``jitter_mm``): then the *counter* jumped
+  (a reset to 0, a jump of its count), not the belt, whose motion goes on as before: the
+  offset is ``jump_mm`` (the caller subtracts it from its travel; ``stats["counter_jumps"]``),
+  the history continues across it;
 * **detects stops and starts**: the belt is *stopped* while the fitted speed is below
   ``stop_speed_mm_s`` and the readings of the last ``window_s`` move less than the jitter; it
   *starts* when the travel since the stop exceeds three jitters. At each change the history
@@ -80,7 +84,8 @@ class BeltMotion:
         self.v = None               # speed (mm/s) at the last accepted time, None = unknown
         self.a = 0.0                # acceleration (mm/s²)
         self.stats = {"accepted": 0, "glitches": 0, "stale_time": 0, "resyncs": 0, "stops": 0,
-                      "starts": 0, "changes": 0}
+                      "starts": 0, "changes": 0, "counter_jumps": 0}
+        self.jump_mm = 0.0          # the counter's last jump (mm), until the caller takes it
         self._warned = False
 
     @property
@@ -151,6 +156,15 @@ class BeltMotion:
                         x - self.predict_travel(t_s), t_s)
         self._rejected.append((t_s, x))
         if len(self._rejected) >= self.limits.resync_after and self._agree(self._rejected):
+            pts = self._rejected[-self.limits.resync_after:]
+            jump = self._counter_jump(pts)
+            if jump is not None:
+                self._rejected.clear()
+                self.stats["counter_jumps"] += 1
+                self.jump_mm += jump
+                for t, xx in pts:
+                    self._accept(t, xx - jump)
+                return True
             self.stats["resyncs"] += 1
             log.warning("encoder readings consistently off the estimate: restarting the belt "
                         "motion estimate from them")
@@ -162,6 +176,17 @@ class BeltMotion:
                 self._accept(t, xx)
             return True
         return False
+
+    def _counter_jump(self, pts):
+        """The offset (mm) by which the readings ``pts`` all stand off the belt's predicted
+        motion, when they do by one amount (within ``jitter_mm``: the counter jumped, the belt
+        moves on as before); None otherwise (or while the speed is unknown)."""
+        if self.v is None or not self._t:
+            return None
+        off = sorted(x - self.predict_travel(t) for t, x in pts)
+        if off[-1] - off[0] > self.limits.jitter_mm:
+            return None
+        return off[len(off) // 2]
 
     def _agree(self, pts) -> bool:
         lim = self.limits

@@ -6,7 +6,8 @@
 ``type`` (a column is not numeric / shapes differ), ``encoder`` (the frame's reading is not an
 integer, or outside the counter's range: the whole frame is dropped), ``glitch`` (the reading
 implies an impossible belt acceleration, :mod:`runtime.belt_motion`: the whole frame is
-dropped), ``nonfinite`` (NaN/inf
+dropped), ``flood`` (a frame with implausibly many detections, :meth:`Sorter._flood`: the whole
+frame is dropped), ``nonfinite`` (NaN/inf
 in u, v, radius or height),
 ``out_of_image`` (centroid outside the image), ``radius`` (≤ 0 or larger than the image),
 ``height`` (below 0 or above ``max_height_mm``), ``edge`` (cut by the image edge: the sieve),
@@ -45,9 +46,12 @@ GAP_INTERVALS = 4.0         # a frame this many usual frame intervals after the 
 GAP_MIN_S = 0.5             # … when at least this long
 LOST_WINDOW_FRAMES = 20     # confirmed lumps not seen where the encoder puts them, within …
 LOST_ALARM = 3              # … this many frames: the encoder and the belt disagree
+FLOOD_FACTOR = 4.0          # a frame with more detections than this × the most of …
+FLOOD_FRAMES = 10           # … the last frames (at least ``FLOOD_MIN``) is a flood of blobs
+FLOOD_MIN = 60
 
-DROP_REASONS = ("type", "encoder", "glitch", "nonfinite", "out_of_image", "radius", "height",
-                "edge", "projection", "lens", "duplicate", "internal")
+DROP_REASONS = ("type", "encoder", "glitch", "flood", "nonfinite", "out_of_image", "radius",
+                "height", "edge", "projection", "lens", "duplicate", "internal")
 
 
 @dataclass
@@ -133,7 +137,9 @@ class Sorter:
                 scheduler.prepare(q)          # its tables now, not in the first decision
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
-        self.flagged = {"side_cut": 0, "frame_gaps": 0, "lost_lumps": 0}   # worth knowing
+        self.flagged = {"side_cut": 0, "frame_gaps": 0, "lost_lumps": 0, "counter_jumps": 0,
+                        "floods": 0}
+        self._counts: list = []            # detections of the last frames (not floods)   # worth knowing
         # validation box of (u, v, radius_px, height): NaN fails every comparison
         self._lo = np.array([[0.0], [0.0], [1e-9], [0.0]])
         self._hi = np.array([[self.w - 1.0], [self.h - 1.0], [float(max(self.w, self.h)) - 1e-9],
@@ -225,16 +231,14 @@ class Sorter:
         """The stages: reading → columns → validation and sieve → belt → tracker → queue."""
         self.frames += 1
         frame = self.frames - 1 if frame is None else frame
-        encoder = self._reading(encoder)
+        encoder = self._frame_reading(encoder, t_s)
         if encoder is None:
-            self.dropped["encoder"] += 1
-            return _empty()
-        if not self._reading_ok(encoder, t_s):
-            self.dropped["glitch"] += 1
             return _empty()
         pause = self._pause(t_s, frame)
         (u, v, r, h), c = self._parse_or_count(u, v, radius_px, height_mm, cls)
         n_in = len(u)
+        if self._flood(n_in, frame, pause):
+            return _empty()
         idx = self._kept(u, v, r, h) if n_in else None
         if idx is not None:
             u, v, r, h, c = u[idx], v[idx], r[idx], h[idx], c[idx]
@@ -283,6 +287,17 @@ class Sorter:
         if self.queue is not None:
             self._queue(res)
         return res
+
+    def _frame_reading(self, encoder, t_s):
+        """The frame's reading, fed to the belt motion; None when the frame is dropped for it
+        (counted: ``encoder`` not a reading of this counter, ``glitch`` an impossible one)."""
+        encoder = self._reading(encoder)
+        if encoder is None:
+            self.dropped["encoder"] += 1
+        elif not self._reading_ok(encoder, t_s):
+            self.dropped["glitch"] += 1
+            encoder = None
+        return encoder
 
     def _reading(self, encoder):
         """The frame's reading as an int of this counter's range, or None."""
@@ -392,8 +407,25 @@ class Sorter:
                        "intercepts are planned (belt positions stay valid)")
         elif not self.motion.observe(float(t_s), x):
             return False
+        elif self.motion.jump_mm:
+            x = self._counter_jumped(x, encoder)
         self._motion_x, self._motion_enc = x, encoder
         return True
+
+    def _counter_jumped(self, x: float, encoder: int) -> float:
+        """The belt motion found the counter jumped (a reset to 0, a jump of its count: its
+        readings stand off the belt's motion by one amount, and move on with it): the belt did
+        not, so its travel (the tracker's and the belt motion's) is carried across the jump as
+        the belt moved — lumps keep their tracks (before: every lump in view re-created as a new
+        target, one picked twice). Returns the travel at this reading, without the jump."""
+        jump, self.motion.jump_mm = self.motion.jump_mm, 0.0
+        self.tracker.T -= jump
+        self.flagged["counter_jumps"] += 1
+        self._once("counter_jump", "the encoder's count jumped by %+.0f counts (%+.1f mm) before "
+                   "reading %d, while the belt moved on as before: a counter reset or jump, not a "
+                   "belt movement; lumps keep their tracks across it (further jumps counted in "
+                   "flagged['counter_jumps'])", jump / self.tf.f_mm_per_count, jump, encoder)
+        return x - jump
 
     def _pause(self, t_s, frame) -> bool:
         """True when this frame comes after a pause of the frames (a camera outage, frames
@@ -415,6 +447,31 @@ class Sorter:
         dts.append(dt)
         if len(dts) > 9:
             del dts[0]
+        return False
+
+    def _flood(self, n: int, frame, pause: bool) -> bool:
+        """True for a frame with implausibly many detections: more than ``FLOOD_FACTOR`` × the
+        most of the last ``FLOOD_FRAMES`` frames, and more than ``FLOOD_MIN`` — a flash, a
+        sensor fault, a mask gone wrong. Lumps enter the view a belt step at a time, so a real
+        frame's count grows by at most the strip that came in; random blobs that dense line up
+        by chance from frame to frame (before: 5 frames of 1,000 blobs made 1,030 spurious
+        targets and 2 wasted picks). The whole frame is dropped (``dropped['flood']``, counted
+        in ``flagged['floods']``, logged once); the lumps in it are seen in the other frames.
+        No test until ``FLOOD_FRAMES`` frames are known, nor after a pause of the frames."""
+        counts = self._counts
+        if pause:
+            counts.clear()
+        if len(counts) >= FLOOD_FRAMES and n > FLOOD_MIN and n > FLOOD_FACTOR * max(counts):
+            self.flagged["floods"] += 1
+            self.dropped["flood"] += n
+            self._once("flood", "frame %s has %d detections, more than %.0f× the most of the last "
+                       "%d frames (%d): a frame flooded with spurious blobs (a flash, a sensor or "
+                       "mask fault?), not used (further ones counted in flagged['floods'])",
+                       frame, n, FLOOD_FACTOR, FLOOD_FRAMES, max(counts))
+            return True
+        counts.append(n)
+        if len(counts) > FLOOD_FRAMES:
+            del counts[0]
         return False
 
     def _lumps_not_where_expected(self, frame, n: int) -> None:

@@ -287,11 +287,11 @@ def scenarios(out: Path) -> dict:
         "slipping encoder (30 % under, 60 frames)": lambda n: _encoders(b7(), out / n, _slip),
         "t_s in milliseconds": lambda n: _per_row(b7(), out / n, lambda k, r: r.__setitem__(
             1, f"{1000 * float(r[1]):.3f}")),
-        "clock steps forward 30 s (NTP) at frame 600": lambda n: _per_row(
-            b7(), out / n, lambda k, r: r.__setitem__(1, f"{float(r[1]) + 30:.6f}") if k >= 600
+        "clock steps forward 30 s (NTP) at frame 400": lambda n: _per_row(
+            b7(), out / n, lambda k, r: r.__setitem__(1, f"{float(r[1]) + 30:.6f}") if k >= 400
             else None),
-        "clock steps back 2 s (NTP) at frame 600": lambda n: _per_row(
-            b7(), out / n, lambda k, r: r.__setitem__(1, f"{float(r[1]) - 2:.6f}") if k >= 600
+        "clock steps back 2 s (NTP) at frame 400": lambda n: _per_row(
+            b7(), out / n, lambda k, r: r.__setitem__(1, f"{float(r[1]) - 2:.6f}") if k >= 400
             else None),
         "camera latches 5 ms late (2.5 mm)": latch(50),
         "camera latches 7 ms late (3.5 mm)": latch(70),
@@ -303,8 +303,8 @@ def scenarios(out: Path) -> dict:
             out, n, stop_every_s=240.0, stop_s=180.0),
         "dense belt (gaps 5 mm, lumps r 30-40 mm)": lambda n: _base(
             out, n, gap_mean_mm=5.0, r_max_mm=40.0),
-        "dense belt after 300 empty frames": lambda n: _empty_first(
-            _base(out, "dense", gap_mean_mm=5.0, r_max_mm=40.0), out / n, 300),
+        "dense belt after 40 empty frames": lambda n: _empty_first(
+            _base(out, "dense", gap_mean_mm=5.0, r_max_mm=40.0), out / n, 40),
         "-inf in v, 10 frames": lambda n: _per_row(b7(), out / n, _set(4, "-inf", range(150, 160))),
         "NaN encoder, one frame": lambda n: _per_row(b7(), out / n, _set(2, "nan", {150})),
         "inf t_s, one frame": lambda n: _per_row(b7(), out / n, _set(1, "inf", {150})),
@@ -339,10 +339,10 @@ print(json.dumps(kept))
 
 
 def _env(tree):
-    env = dict(os.environ)
-    if tree is not None:
-        env["PYTHONPATH"] = str(tree)
-    return env
+    """(environment, folder) to run sortcal from ``tree`` (None: this tree): ``python -m`` puts
+    its working folder first on the path, so the command runs in the tree it is to test."""
+    tree = Path(tree if tree is not None else Path(__file__).resolve().parents[2])
+    return {**os.environ, "PYTHONPATH": str(tree)}, str(tree)
 
 
 def run_one(d: Path, tree=None, targets_only: bool = False) -> dict:
@@ -354,7 +354,8 @@ def run_one(d: Path, tree=None, targets_only: bool = False) -> dict:
            str(d / "stream.csv"), "-o", str(d / "targets.csv")]
     if not targets_only:
         cmd += ["--picks", str(d / "picks.csv"), "--truth", str(d)]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=_env(tree))
+    env, cwd = _env(tree)
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env, cwd=cwd)
     picks = []
     if (d / "picks.csv").exists():
         with open(d / "picks.csv", newline="") as fh:
@@ -375,7 +376,7 @@ def _lumps_of_targets(d: Path, tree) -> dict:
     """Lumps of the truth with a target, lost, and seen in two targets or more (``twice``)."""
     p = subprocess.run([sys.executable, "-c", _MEMBERS, str(d / "calibration.json"),
                         str(d / "stream.csv")], capture_output=True, text=True, timeout=900,
-                       env=_env(tree))
+                       env=_env(tree)[0], cwd=_env(tree)[1])
     if p.returncode:
         return {"members_error": p.stderr[-300:]}
     per_target = [[k for k in m if k >= 0] for m in json.loads(p.stdout)]
