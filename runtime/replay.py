@@ -254,7 +254,30 @@ def _frame_times(t, first, row_no, source):
     if len(back):
         raise InputError("t_s must not decrease (a monotonic clock)", source=source,
                          row=int(row_no[int(first[back[0] + 1])]), field="t_s")
+    _check_frame_interval(per_frame, source)
     return per_frame
+
+
+MAX_FRAME_INTERVAL_S = 2.0     # a camera tracking lumps on a belt frames more often than this
+
+
+def _check_frame_interval(per_frame, source) -> None:
+    """Frames a median ``MAX_FRAME_INTERVAL_S`` or more apart are not a tracking camera's in
+    seconds: ``t_s`` in milliseconds (7 fps reads as a frame every 143 s). The belt's speed
+    cannot tell (a 0.5 m/s belt in ms reads as a 0.5 mm/s one, and belts that slow are run),
+    the frame rate can: a lump crosses the ~0.7 m view in seconds, not in the minutes between
+    such frames (before: read as a slow belt, exit 0)."""
+    dt = np.diff(per_frame)
+    dt = dt[dt > 0]
+    if len(dt) < 2:
+        return
+    median = float(np.median(dt))
+    if median >= MAX_FRAME_INTERVAL_S:
+        raise InputError(f"frames come every {median:.6g} s (median of {len(dt)} intervals), "
+                         f"{1 / median:.3g} frames per second: not a camera tracking a belt — is "
+                         f"t_s in milliseconds? (then {1000 / median:.3g} fps); t_s is in seconds "
+                         f"(frames at least every {MAX_FRAME_INTERVAL_S:g} s)", source=source,
+                         field="t_s")
 
 
 def replay(cal, stream: dict, dedup: str = "track", sieve: str = "bbox", delta_mm: float = 10.0,
