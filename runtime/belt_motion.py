@@ -27,7 +27,8 @@ It also
   ``resync_after`` rejected readings in a row that agree with each other mean the belt really
   went there (e.g. a stall the encoder saw): the estimator starts again from them — unless they
   all stand off the prediction by one amount (within ``jitter_mm``): then the *counter* jumped
-  (a reset to 0, a jump of its count), not the belt, whose motion goes on as before: the
+  (a reset to 0, a jump of its count) at the readings' usual spacing in time (after a gap,
+  a clock stepping forward would look the same), not the belt, whose motion goes on as before: the
   offset is ``jump_mm`` (the caller subtracts it from its travel; ``stats["counter_jumps"]``),
   the history continues across it;
 * **detects stops and starts**: the belt is *stopped* while the fitted speed is below
@@ -52,6 +53,7 @@ log = logging.getLogger(__name__)
 
 MAX_SAMPLES = 64          # at most this many readings in the history (frames plus plan calls)
 END_SAMPLES = 3           # the newest residuals tested together for a change of course
+JUMP_GAP_FACTOR = 4.0     # a counter jump comes at the readings' usual spacing, not after a gap
 
 
 @dataclass(frozen=True)
@@ -183,6 +185,9 @@ class BeltMotion:
         moves on as before); None otherwise (or while the speed is unknown)."""
         if self.v is None or not self._t:
             return None
+        gaps = [b[0] - a[0] for a, b in zip(pts, pts[1:], strict=False)]
+        if pts[0][0] - self._t[-1] > JUMP_GAP_FACTOR * max(gaps):
+            return None             # after a gap in time: a clock step forward looks the same
         off = sorted(x - self.predict_travel(t) for t, x in pts)
         if off[-1] - off[0] > self.limits.jitter_mm:
             return None

@@ -123,7 +123,8 @@ def run_replay(args) -> int:
     print(f"sortcal replay: {stream['n_frames']} frames, {stream['n_detections']} detections, "
           f"{len(result['targets'])} targets; dropped {dropped or 'none'}; "
           f"{result['seconds']:.2f} s (tracker: {result['sorter'].tracker.backend})", file=sys.stderr)
-    return internal_errors(result["dropped"], "replay") or flagged_exit(flagged, "replay")
+    return (internal_errors(result["dropped"], "replay") or not_one_scene(result["sorter"], "replay")
+            or flagged_exit(flagged, "replay"))
 
 
 def check_runtime_calibration(cal, path, picks: bool = True) -> None:
@@ -254,7 +255,7 @@ def run_line(args) -> int:
     print(json.dumps(summary), flush=True)
     return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
             or log_lost(proc.log) or internal_errors(summary.get("dropped"), "run")
-            or reading_offset(proc.sorter, "run")
+            or reading_offset(proc.sorter, "run") or not_one_scene(proc.sorter, "run")
             or no_pick(summary.get("expired_in_queue", 0), summary.get("targets", 0), proc.sorter,
                        "run")
             or flagged_exit(flagged, "run", "targets sent"))
@@ -343,6 +344,21 @@ def reading_offset(sorter, command: str) -> int:
           "encoder latches (a latch delay or a clock offset between camera and controller): "
           "lump positions are off by as much, the picks are not to be trusted (exit 3)",
           file=sys.stderr)
+    return 3
+
+
+def not_one_scene(sorter, command: str) -> int:
+    """3 when known lumps in view went unseen in most of their chances for a while
+    (:meth:`runtime.pipeline.Sorter._unseen_share`: two cameras interleaved, an encoder not on
+    this belt or slipping): targets and picks cannot be trusted (before: two cameras on one
+    frame counter, 557 targets of 300 lumps, 51 of 101 picks missed, exit 0); else 0."""
+    n = sorter.flagged.get("unseen_lumps", 0)
+    if not n:
+        return 0
+    print(f"sortcal {command}: known lumps in view went unseen in most of their chances over "
+          f"{n} frames: the frames are not one camera's view of this belt (two cameras or streams "
+          "interleaved? an encoder not on this belt, or slipping?): targets and picks are not to "
+          "be trusted (exit 3)", file=sys.stderr)
     return 3
 
 

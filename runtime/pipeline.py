@@ -46,6 +46,9 @@ GAP_INTERVALS = 4.0         # a frame this many usual frame intervals after the 
 GAP_MIN_S = 0.5             # … when at least this long
 LOST_WINDOW_FRAMES = 20     # confirmed lumps not seen where the encoder puts them, within …
 LOST_ALARM = 3              # … this many frames: the encoder and the belt disagree
+UNSEEN_SHARE = 0.45         # known lumps in view unseen more often than this (of their chances) …
+UNSEEN_MIN = 20             # … and at least this often in LOST_WINDOW_FRAMES frames, …
+UNSEEN_FRAMES = 40          # … this many frames in a row: not one camera's view of one belt
 FLOOD_FACTOR = 4.0          # a frame with more detections than this × the most of …
 FLOOD_FRAMES = 10           # … the last frames (at least ``FLOOD_MIN``) is a flood of blobs
 FLOOD_MIN = 60
@@ -138,7 +141,10 @@ class Sorter:
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0, "frame_gaps": 0, "lost_lumps": 0, "counter_jumps": 0,
-                        "floods": 0}
+                        "floods": 0, "unseen_lumps": 0}
+        self._seen_window: list = []       # (known lumps missed, seen) of the last frames
+        self._seen_sums = [0, 0]
+        self._unseen_run = 0               # frames in a row with known lumps unseen too often
         self._counts: list = []            # detections of the last frames (not floods)   # worth knowing
         # validation box of (u, v, radius_px, height): NaN fails every comparison
         self._lo = np.array([[0.0], [0.0], [1e-9], [0.0]])
@@ -267,7 +273,7 @@ class Sorter:
             sub_keys = None if keys is None else [keys[i] for i in idx]
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
-        T_before = self.tracker.T
+        T_before, id_before = self.tracker.T, self.tracker.next_id
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
         frames = self.frames - self._tracked_frames   # > 1 after dropped frames
         self._tracked_frames = self.frames
@@ -281,8 +287,7 @@ class Sorter:
             det_track = np.empty(n_in, dtype=np.int64)
             det_track.fill(-1)
             det_track[idx] = det
-        if self.tracker.last_retracted:
-            self._lumps_not_where_expected(frame, len(self.tracker.last_retracted))
+        self._track_alarms(det, id_before, frame)
         res = FrameResult(det_track, confirmed, retired)
         if self.queue is not None:
             self._queue(res)
@@ -448,6 +453,50 @@ class Sorter:
         if len(dts) > 9:
             del dts[0]
         return False
+
+    def _track_alarms(self, det, id_before: int, frame) -> None:
+        """Lumps not where the encoder puts them; known lumps unseen too often."""
+        tr = self.tracker
+        if tr.last_retracted:
+            self._lumps_not_where_expected(frame, len(tr.last_retracted))
+        missed = tr.last_missed
+        seen = int(np.count_nonzero(det >= 0)) - (tr.next_id - id_before) if len(det) else 0
+        w = self._seen_window
+        w.append((missed, seen))
+        self._seen_sums[0] += missed
+        self._seen_sums[1] += seen
+        if len(w) > LOST_WINDOW_FRAMES:
+            m0, s0 = w.pop(0)
+            self._seen_sums[0] -= m0
+            self._seen_sums[1] -= s0
+        if missed or self._unseen_run:
+            self._unseen_share(frame)
+
+    def _unseen_share(self, frame) -> None:
+        """Known lumps in view unseen in more than ``UNSEEN_SHARE`` of their chances over the last
+        ``LOST_WINDOW_FRAMES`` frames (at least ``UNSEEN_MIN`` misses; a detector misses a few
+        per cent), ``UNSEEN_FRAMES`` frames in a row (a lump sitting at the image's edge on a
+        slow belt is missed frame after frame for a while; stale latches for a few frames): the
+        frames are not one camera's view of this belt — two cameras or streams
+        interleaved (each frame sees the other's lumps missing), or an encoder that does not
+        follow it. Logged once, counted in ``flagged['unseen_lumps']`` (frames at which it
+        held); ``replay --picks`` and ``run`` exit 3. Before: two cameras on one frame counter
+        made 557 targets of 300 lumps, 51 of 101 picks missed, exit 0."""
+        missed, seen = self._seen_sums
+        if missed < UNSEEN_MIN or missed <= UNSEEN_SHARE * (missed + seen):
+            self._unseen_run = 0
+            return
+        self._unseen_run += 1
+        if self._unseen_run < UNSEEN_FRAMES:
+            return
+        self.flagged["unseen_lumps"] += 1
+        self._once("unseen", "known lumps in view went unseen %d times against %d sightings in "
+                   "the last %d frames, %d frames in a row (frame %s; a detector misses a few per cent): "
+                   "the frames "
+                   "are not one camera's view of this belt (two cameras or streams interleaved? "
+                   "an encoder not on this belt, or slipping?); targets and picks are not to be "
+                   "trusted (further frames counted in flagged['unseen_lumps'])", missed, seen,
+                   LOST_WINDOW_FRAMES, UNSEEN_FRAMES, frame)
 
     def _flood(self, n: int, frame, pause: bool) -> bool:
         """True for a frame with implausibly many detections: more than ``FLOOD_FACTOR`` × the

@@ -82,6 +82,7 @@ class BeltTracker:
         self.stats = {"suppressed": 0, "ambiguous_frames": 0, "capped": 0, "tentative_dropped": 0,
                       "retracted": 0, "parked": 0, "returned": 0, "out_of_view": 0}
         self.last_retracted: list = []
+        self.last_missed = 0                     # tracks that counted a miss in the last frame
         self.last_returned: list = []            # ids brought back by a reversal this frame
         self._parked = None                      # (floats, ints, votes) of parked tracks
         self._assign = _assignment_solver()
@@ -182,8 +183,9 @@ class BeltTracker:
         else:
             det_track, confirmed, missed = self._update_numpy(xy_belt, height_mm, radius_mm, cls,
                                                               T, encoder, frame)
+        self.last_missed = len(missed)
         if len(missed) and self.in_view is not None:     # rare: a track unseen in the field
-            self._undo_misses_out_of_view(missed, T)
+            self.last_missed -= self._undo_misses_out_of_view(missed, T)
         if self.record and keys is not None:
             for j in np.nonzero(det_track >= 0)[0]:
                 self.members.setdefault(int(det_track[j]), []).append(keys[j])
@@ -328,6 +330,7 @@ class BeltTracker:
         if len(out):
             self.tracks.ints[out, MISSES] -= 1
             self.stats["out_of_view"] += len(out)
+        return len(out)
 
     def _suppress(self, idx, D, zt):
         """Drop the unassigned detections ``idx`` lying inside a confirmed lump (distances to
