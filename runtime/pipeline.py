@@ -460,15 +460,16 @@ class Sorter:
         if tr.last_retracted:
             self._lumps_not_where_expected(frame, len(tr.last_retracted))
         missed = tr.last_missed
-        seen = int(np.count_nonzero(det >= 0)) - (tr.next_id - id_before) if len(det) else 0
-        w = self._seen_window
+        # detections on known lumps (−1: suppressed inside a confirmed lump, seen too)
+        seen = len(det) - (tr.next_id - id_before)
+        w, sums = self._seen_window, self._seen_sums
         w.append((missed, seen))
-        self._seen_sums[0] += missed
-        self._seen_sums[1] += seen
+        sums[0] += missed
+        sums[1] += seen
         if len(w) > LOST_WINDOW_FRAMES:
             m0, s0 = w.pop(0)
-            self._seen_sums[0] -= m0
-            self._seen_sums[1] -= s0
+            sums[0] -= m0
+            sums[1] -= s0
         if missed or self._unseen_run:
             self._unseen_share(frame)
 
