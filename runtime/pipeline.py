@@ -141,7 +141,7 @@ class Sorter:
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0, "frame_gaps": 0, "lost_lumps": 0, "counter_jumps": 0,
-                        "floods": 0, "unseen_lumps": 0}
+                        "floods": 0, "unseen_lumps": 0, "clock_steps": 0}
         self._seen_window: list = []       # (known lumps missed, seen) of the last frames
         self._seen_sums = [0, 0]
         self._unseen_run = 0               # frames in a row with known lumps unseen too often
@@ -240,7 +240,7 @@ class Sorter:
         encoder = self._frame_reading(encoder, t_s)
         if encoder is None:
             return _empty()
-        pause = self._pause(t_s, frame)
+        pause = self._pause(t_s, frame, encoder)
         (u, v, r, h), c = self._parse_or_count(u, v, radius_px, height_mm, cls)
         n_in = len(u)
         if self._flood(n_in, frame, pause):
@@ -432,7 +432,7 @@ class Sorter:
                    "flagged['counter_jumps'])", jump / self.tf.f_mm_per_count, jump, encoder)
         return x - jump
 
-    def _pause(self, t_s, frame) -> bool:
+    def _pause(self, t_s, frame, encoder) -> bool:
         """True when this frame comes after a pause of the frames (a camera outage, frames
         lost: ≥ ``GAP_INTERVALS`` usual intervals and ``GAP_MIN_S``): logged once, counted in
         ``flagged['frame_gaps']``. Before, the belt's travel over a 3 s pause was taken for a
@@ -444,6 +444,8 @@ class Sorter:
         dt, dts = float(t_s) - float(prev), self._frame_dts
         usual = sorted(dts)[len(dts) // 2] if len(dts) >= 3 else None
         if usual is not None and dt >= max(GAP_INTERVALS * usual, GAP_MIN_S):
+            if self._clock_step(encoder, dt, frame, prev, t_s):
+                return True
             self.flagged["frame_gaps"] += 1
             self._once("pause", "no frame for %.2f s before frame %s (t_s %.3f → %.3f; frames "
                        "come every %.3f s): lumps that passed meanwhile were not seen (further "
@@ -453,6 +455,24 @@ class Sorter:
         if len(dts) > 9:
             del dts[0]
         return False
+
+    def _clock_step(self, encoder, dt, frame, prev, t_s) -> bool:
+        """A pause of the frames over which the running belt moved no more than two of its
+        usual frame steps: the frames' clock stepped forward (NTP setting a wall clock), no
+        frame was lost. Logged once, counted in ``flagged['clock_steps']`` (before: 'no frame
+        for 30.14 s … lumps that passed meanwhile were not seen', which none had)."""
+        steps, last = self._steps, self.tracker.last_encoder
+        if not steps or last is None or max(steps) <= 3.0 * self.motion.limits.jitter_mm:
+            return False
+        moved = abs(float(self.tf.travel_mm(encoder, last)))
+        if moved > 2.0 * max(steps):
+            return False
+        self.flagged["clock_steps"] += 1
+        self._once("clock_step", "the frames' clock stepped forward %.2f s before frame %s (t_s "
+                   "%.3f → %.3f) while the belt moved %.0f mm, about one frame's travel: t_s is "
+                   "not a monotonic clock (a wall clock set by NTP?); no frame was lost (further "
+                   "steps counted in flagged['clock_steps'])", dt, frame, prev, t_s, moved)
+        return True
 
     def _track_alarms(self, det, id_before: int, frame) -> None:
         """Lumps not where the encoder puts them; known lumps unseen too often."""

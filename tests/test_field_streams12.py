@@ -223,3 +223,52 @@ def test_both_readers_refuse_alike(tmp_path, data, words):
         read_stream(p)
     assert words in str(a.value) and words in str(b.value)
     assert str(a.value).split("f.csv")[1] == str(b.value).split("f.csv")[1]
+
+
+def test_a_clock_step_forward_is_named_not_taken_for_lost_frames(sim, caplog):
+    """The frames' clock steps 30 s forward (NTP setting a wall clock) while the belt moves one
+    frame's travel: before, 'no frame for 30.14 s … lumps that passed meanwhile were not seen'
+    (none had). Now it is named a clock step; the targets are those of the stream without it."""
+    cal, st = sim
+    t = st["t_s"].copy()
+    t[len(t) // 2:] += 30.0
+    with caplog.at_level(logging.WARNING):
+        res = replay(cal, _stream_copy(st, t_s=t))
+    assert res["sorter"].flagged["clock_steps"] == 1 and res["sorter"].flagged["frame_gaps"] == 0
+    assert "clock stepped forward 30." in caplog.text
+    assert len(res["targets"]) == len(replay(cal, st)["targets"])
+    keep = np.ones(st["n_frames"], bool)             # a real pause: 3 s, the belt moving on
+    keep[40:61] = False
+    with caplog.at_level(logging.WARNING):
+        res = replay(cal, _frames_kept(st, keep))
+    assert res["sorter"].flagged["clock_steps"] == 0 and res["sorter"].flagged["frame_gaps"] == 1
+
+
+def _frames_kept(stream, keep):
+    """The stream with only the frames ``keep`` (mask)."""
+    st = stream["starts"]
+    rows = np.concatenate([np.arange(st[k], st[k + 1]) for k in np.nonzero(keep)[0]])
+    counts = np.diff(st)[keep]
+    per_det = ("u", "v", "radius_px", "height", "cls", "truth_id", "row")
+    return _stream_copy(stream, starts=np.concatenate([[0], np.cumsum(counts)]),
+                        n_frames=int(keep.sum()),
+                        **{c: stream[c][keep] for c in ("frame", "encoder", "t_s", "frame_row")},
+                        **{c: stream[c][rows] for c in per_det})
+
+
+def test_two_cameras_interleaved_are_flagged(tmp_path, capsys):
+    """Two cameras' frames on one frame counter: every frame sees the other camera's lumps
+    missing. Before: 557 targets of 300 lumps, 51 of 101 picks missed, exit 0. Now known lumps
+    unseen in most of their chances for 40 frames in a row: exit 3 naming why."""
+    from calib.cli import main
+    from studies.bench.stream_sweep import _interleaved
+    a, b = tmp_path / "a", tmp_path / "b"
+    write_stream(simulate_stream(StreamConfig(lumps=60, seed=2)), a)
+    write_stream(simulate_stream(StreamConfig(lumps=60, seed=3)), b)
+    d = _interleaved(a, b, tmp_path / "ab")
+    args = ["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+            str(tmp_path / "t.csv")]
+    assert main(args) == 3
+    assert "not one camera's view of this belt" in capsys.readouterr().err
+    args[2] = str(a / "stream.csv")
+    assert main(args) == 0
