@@ -368,6 +368,12 @@ def no_pick(wanted: int, sent: int, sorter, command: str) -> int:
     workspace faster than the robot moves, gave 0 picks of 127 gangue lumps, exit 0); else 0."""
     if sent or not wanted:
         return 0
+    if sorter.tracker.next_id == 0:       # not a lump tracked: the detections, not the robot
+        dropped = {k: n for k, n in sorter.dropped.items() if n}
+        print(f"sortcal {command}: no pick sent of the {wanted} lumps of the picked class seen: "
+              f"no lump was tracked, every detection was dropped ({dropped or 'none'}) (exit 3)",
+              file=sys.stderr)
+        return 3
     v = sorter.belt_speed_mm_s
     speed = "unknown" if v is None else f"{abs(v):.0f} mm/s"
     refused = {k: n for k, n in sorter.plan_stats.items() if n}
