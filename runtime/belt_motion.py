@@ -311,6 +311,8 @@ class BeltMotion:
 
 
 OFFSET_READINGS = 5       # refused robot readings in a row that agree: an offset, not glitches
+SMALL_OFFSET_READINGS = 50   # accepted robot readings before their mean residual is judged
+SMALL_OFFSET_MM = 0.5        # … and the smallest mean worth a word (1 ms at 0.5 m/s)
 
 
 class ReadingOffset:
@@ -324,13 +326,20 @@ class ReadingOffset:
     in ``worst_mm``) and every later refused reading near it is one of it (True). A reading the
     belt motion accepts ends the run (:meth:`accepted`). Before, each such reading was a
     "glitch": a camera latching 20 ms late (10 mm at 0.5 m/s) had every plan call refused, no
-    pick made, and exit 0."""
+    pick made, and exit 0.
+
+    An offset under the ``spread_mm`` a single reading is allowed is not refused; the accepted
+    readings' residuals (before each is fed to the fit) are summed, and :meth:`small_offset`
+    gives their mean when it stands off zero (a camera latching 5 ms late, 2.5 mm at 0.5 m/s:
+    +1.6 ± 0.1 mm over 200 readings; the fit takes the readings in, so the mean is about 0.6 of
+    the offset — a lower bound)."""
 
     def __init__(self, spread_mm: float, n: int = OFFSET_READINGS):
         self.spread_mm, self.n = float(spread_mm), int(n)
         self._run: list = []
         self.offset_mm = None
         self.worst_mm = None
+        self._sums = [0, 0.0, 0.0]      # accepted readings' residuals: n, Σr, Σr²
 
     def refused(self, residual_mm: float) -> bool:
         r = float(residual_mm)
@@ -349,8 +358,25 @@ class ReadingOffset:
             self.worst_mm = mid
         return True
 
-    def accepted(self) -> None:
+    def accepted(self, residual_mm: float | None = None) -> None:
         self._run.clear()
+        if residual_mm is not None and math.isfinite(residual_mm):
+            sm = self._sums
+            sm[0] += 1
+            sm[1] += residual_mm
+            sm[2] += residual_mm * residual_mm
+
+    def small_offset(self, min_readings: int = SMALL_OFFSET_READINGS,
+                     min_mm: float = SMALL_OFFSET_MM, k: float = 4.0):
+        """(mean, its standard error) of the accepted robot readings' residuals (mm) when at
+        least ``min_readings`` stand off zero by ``k`` standard errors and ``min_mm``; else
+        None."""
+        n, s1, s2 = self._sums
+        if n < min_readings:
+            return None
+        mean = s1 / n
+        sem = math.sqrt(max(s2 / n - mean * mean, 0.0) / (n - 1))
+        return (mean, sem) if abs(mean) >= max(min_mm, k * sem) else None
 
 
 @functools.lru_cache(maxsize=256)

@@ -255,7 +255,8 @@ def run_line(args) -> int:
     print(json.dumps(summary), flush=True)
     return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
             or log_lost(proc.log) or internal_errors(summary.get("dropped"), "run")
-            or reading_offset(proc.sorter, "run") or not_one_scene(proc.sorter, "run")
+            or reading_offset(proc.sorter, "run") or small_reading_offset(proc.sorter, "run")
+            or not_one_scene(proc.sorter, "run")
             or no_pick(summary.get("expired_in_queue", 0), summary.get("targets", 0), proc.sorter,
                        "run")
             or flagged_exit(flagged, "run", "targets sent"))
@@ -345,6 +346,22 @@ def reading_offset(sorter, command: str) -> int:
           "lump positions are off by as much, the picks are not to be trusted (exit 3)",
           file=sys.stderr)
     return 3
+
+
+def small_reading_offset(sorter, command: str) -> int:
+    """Warn when the robot's readings the belt motion accepted stand off the frames' latches
+    on average (an offset under the 4 mm a single reading may show:
+    :meth:`runtime.belt_motion.ReadingOffset.small_offset`); the picks are usable (a 3.5 mm
+    offset: 100 % success, pick error p50 3.6 → 5.0 mm): 0."""
+    found = sorter.reading_offset.small_offset()
+    if found is not None and sorter.reading_offset.worst_mm is None:
+        v = abs(sorter.belt_speed_mm_s or 0.0)
+        ms = f", ≥ {1e3 * abs(found[0]) / v:.0f} ms of belt at {v:.0f} mm/s" if v > 1 else ""
+        print(f"sortcal {command}: WARNING: the robot's encoder readings stand {found[0]:+.2f} ± "
+              f"{found[1]:.2f} mm on average off the camera's encoder latches{ms} (a latch delay "
+              "or a clock offset, under the 4 mm one reading may show; the offset itself is "
+              "larger, about 1.6× this): lump positions are off by about as much", file=sys.stderr)
+    return 0
 
 
 def not_one_scene(sorter, command: str) -> int:

@@ -648,7 +648,7 @@ class Sorter:
         mo, offset = self.motion, self.reading_offset
         x = self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
         if offset.offset_mm is None and (self._motion_enc is None or mo.check(t_s, x)):
-            offset.accepted()
+            offset.accepted(x - mo.predict_travel(t_s) if mo.t_last is not None else None)
             return self._reading_ok(encoder, t_s)
         if mo.t_last is None or t_s < mo.t_last:
             return False                      # older than the last frame: stale

@@ -272,3 +272,26 @@ def test_two_cameras_interleaved_are_flagged(tmp_path, capsys):
     assert "not one camera's view of this belt" in capsys.readouterr().err
     args[2] = str(a / "stream.csv")
     assert main(args) == 0
+
+
+@pytest.mark.parametrize("counts, said", [(0, False), (50, True), (-50, True)])
+def test_a_latch_offset_under_the_jitter_allowance_is_measured(tmp_path, capsys, counts, said):
+    """A camera latching 5 ms late or early (2.5 mm at 0.5 m/s): under the 4 mm one robot
+    reading may stand off the frames' belt motion, so no reading was refused and nothing was
+    said (before). The accepted readings' mean residual is now measured (±1.5 mm, 4 standard
+    errors off zero) and said; the picks are usable (exit 0). None on the true latch."""
+    from calib.cli import main
+    d = tmp_path / "s"
+    write_stream(simulate_stream(StreamConfig(lumps=150, seed=2)), d)
+    if counts:
+        text = (d / "stream.csv").read_text().splitlines()
+        rows = [text[0]] + [",".join(r[:2] + [str((int(r[2]) - counts) % M32)] + r[3:])
+                            for r in (ln.split(",") for ln in text[1:])]
+        (d / "stream.csv").write_text("\n".join(rows) + "\n")
+    assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
+                 str(d / "t.csv"), "--picks", str(d / "p.csv")]) == 0
+    err = capsys.readouterr().err
+    assert ("on average off the camera's encoder latches" in err) == said, err
+    if said:
+        mean = float(err.split("readings stand ")[1].split(" ±")[0])
+        assert 0.8 < mean * np.sign(counts) < 2.5

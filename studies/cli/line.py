@@ -111,9 +111,10 @@ def run(args, plain) -> int:
           f"{s['dispatched']} picks: {s['success']} success, {s['miss']} miss, "
           f"{s['cancelled']} cancelled; {s['already_picked']} of an already-picked lump, "
           f"{s['outside_workspace']} outside the workspace", file=sys.stderr)
-    from runtime.cli import internal_errors, no_pick, not_one_scene, reading_offset
+    from runtime.cli import (internal_errors, no_pick, not_one_scene, reading_offset,
+                             small_reading_offset)
     return (internal_errors(res.replay["dropped"], "replay") or reading_offset(res.sorter, "replay")
-            or not_one_scene(res.sorter, "replay")
+            or small_reading_offset(res.sorter, "replay") or not_one_scene(res.sorter, "replay")
             or no_pick(s["pick_class_lumps_seen"], s["dispatched"], res.sorter, "replay")
             or flagged_exit(flagged, "replay"))
 
