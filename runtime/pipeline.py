@@ -424,7 +424,7 @@ class Sorter:
         the belt moved — lumps keep their tracks (before: every lump in view re-created as a new
         target, one picked twice). Returns the travel at this reading, without the jump."""
         jump, self.motion.jump_mm = self.motion.jump_mm, 0.0
-        self.tracker.T -= jump
+        self.tracker.counter_jumped(jump)
         self.flagged["counter_jumps"] += 1
         self._once("counter_jump", "the encoder's count jumped by %+.0f counts (%+.1f mm) before "
                    "reading %d, while the belt moved on as before: a counter reset or jump, not a "

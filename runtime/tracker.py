@@ -73,6 +73,7 @@ class BeltTracker:
         self._modulus = 1 << self.bits
         self._enc_half = self._modulus >> 1
         self.last_encoder = None
+        self._jump_mm = 0.0          # a counter jump the next frame's travel leaves out
         self.record = record
         self.in_view = in_view
         self.last_retired = (np.empty(0),) * 4
@@ -126,9 +127,15 @@ class BeltTracker:
         encoder = int(encoder)
         if self.last_encoder is not None:
             d = (encoder - self.last_encoder + self._enc_half) % self._modulus - self._enc_half
-            self.T += self.f * d
+            self.T += self.f * d - self._jump_mm
+            self._jump_mm = 0.0
         self.last_encoder = encoder
         return self.T
+
+    def counter_jumped(self, jump_mm: float) -> None:
+        """The counter jumped by ``jump_mm`` (a reset, a jump of its count: the belt did not):
+        the next frame's travel leaves it out, so the tracks stay where the lumps are."""
+        self._jump_mm += float(jump_mm)
 
     def _grow(self):
         self.tracks.grow()

@@ -71,7 +71,7 @@ def test_a_counter_reset_keeps_the_lumps_tracks(sim, caplog, new_reading):
     assert _twice(per_target) == 0
     assert len(per_target) == len(ref)
     assert res["sorter"].flagged["counter_jumps"] == 1
-    assert "count jumped" in caplog.text
+    assert "count jumped" in caplog.text and "too fast" not in caplog.text
 
 
 def test_stale_readings_are_not_a_counter_jump():
