@@ -279,7 +279,14 @@ def scenarios(out: Path) -> dict:
         "belt 3 m/s, 30 fps": lambda n: _base(out, n, belt_speed_mm_s=3000.0, fps=30.0),
         "belt 5 m/s, 30 fps": lambda n: _base(out, n, belt_speed_mm_s=5000.0, fps=30.0),
         "belt 8 m/s, 60 fps": lambda n: _base(out, n, belt_speed_mm_s=8000.0, fps=60.0),
-        # round 10 (streams12)
+    }
+    table.update(_round10(out, b7, text, latch))
+    return table
+
+
+def _round10(out: Path, b7, text, latch) -> dict:
+    """The second sweep's streams (round 10, streams12)."""
+    return {
         "counter reset to 0 at frame 300": lambda n: _encoders(b7(), out / n, lambda k, e, z={}: (
             e - z.setdefault("e", e)) if k >= 300 else e),
         "counter jumps +10^6 counts at frame 300": lambda n: _encoders(
@@ -316,7 +323,6 @@ def scenarios(out: Path) -> dict:
         "UTF-16 file": lambda n: _bytes(b7(), out / n, text().encode("utf-16")),
         "gzip-compressed file": lambda n: _bytes(b7(), out / n, gzip.compress(text().encode())),
     }
-    return table
 
 
 TARGETS_ONLY = ("counter reset", "counter jumps", "slipping encoder")
