@@ -146,6 +146,7 @@ class Sorter:
         self._seen_sums = [0, 0]
         self._unseen_run = 0               # frames in a row with known lumps unseen too often
         self._counts: list = []            # detections of the last frames (not floods)   # worth knowing
+        self._flood_run = 0                # floods in a row (a level held this long is the belt's)
         # validation box of (u, v, radius_px, height): NaN fails every comparison
         self._lo = np.array([[0.0], [0.0], [1e-9], [0.0]])
         self._hi = np.array([[self.w - 1.0], [self.h - 1.0], [float(max(self.w, self.h)) - 1e-9],
@@ -527,18 +528,28 @@ class Sorter:
         by chance from frame to frame (before: 5 frames of 1,000 blobs made 1,030 spurious
         targets and 2 wasted picks). The whole frame is dropped (``dropped['flood']``, counted
         in ``flagged['floods']``, logged once); the lumps in it are seen in the other frames.
-        No test until ``FLOOD_FRAMES`` frames are known, nor after a pause of the frames."""
+        No test until ``FLOOD_FRAMES`` frames are known, nor after a pause of the frames. A
+        level held for ``FLOOD_FRAMES`` frames in a row is not a flash but the belt's new load
+        (a wave of fine lumps after an empty belt): it is taken from then on, logged once."""
         counts = self._counts
         if pause:
             counts.clear()
         if len(counts) >= FLOOD_FRAMES and n > FLOOD_MIN and n > FLOOD_FACTOR * max(counts):
             self.flagged["floods"] += 1
-            self.dropped["flood"] += n
-            self._once("flood", "frame %s has %d detections, more than %.0f× the most of the last "
-                       "%d frames (%d): a frame flooded with spurious blobs (a flash, a sensor or "
-                       "mask fault?), not used (further ones counted in flagged['floods'])",
-                       frame, n, FLOOD_FACTOR, FLOOD_FRAMES, max(counts))
-            return True
+            if self._flood_run < FLOOD_FRAMES:
+                self._flood_run += 1
+                self.dropped["flood"] += n
+                self._once("flood", "frame %s has %d detections, more than %.0f× the most of "
+                           "the last %d frames (%d): a frame flooded with spurious blobs (a flash, "
+                           "a sensor or mask fault?), not used (further ones counted in "
+                           "flagged['floods'])", frame, n, FLOOD_FACTOR, FLOOD_FRAMES, max(counts))
+                return True
+            self._once("flood_level", "frame %s: %d frames in a row had more than %.0f× the "
+                       "detections before them: taken as the belt's new load from here (the %d "
+                       "frames before were not used)", frame, FLOOD_FRAMES, FLOOD_FACTOR,
+                       FLOOD_FRAMES)
+            counts.clear()
+        self._flood_run = 0
         counts.append(n)
         if len(counts) > FLOOD_FRAMES:
             del counts[0]

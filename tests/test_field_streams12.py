@@ -144,6 +144,26 @@ def test_a_dense_belt_is_not_a_flood(tmp_path):
     assert len(res["targets"]) > 0
 
 
+def test_a_wave_of_fine_lumps_after_an_empty_belt_is_taken(tmp_path, caplog):
+    """A belt of fine lumps (12-18 mm, 76-105 detections a frame) arriving after 20 empty
+    frames: every frame of it is more than 4x the last ten's most. Dropped as floods for ever
+    before (47 targets of the 641 lumps seen after the wave's first 10 frames); now a level held
+    10 frames in a row is the belt's new load: those 10 frames are lost, the rest is tracked."""
+    cal, s = _simulated(tmp_path, lumps=800, seed=3, gap_mean_mm=2.0, r_min_mm=12.0,
+                        r_max_mm=18.0)
+    k, st = 20, s["starts"]
+    cut = st[k]
+    wave = _stream_copy(s, starts=np.concatenate([np.zeros(k, dtype=st.dtype), st[k:] - cut]),
+                        **{c: s[c][cut:] for c in ("u", "v", "radius_px", "height", "cls",
+                                                   "truth_id")})
+    later = set(np.unique(wave["truth_id"][wave["starts"][k + 10]:]).tolist()) - {-1}
+    with caplog.at_level(logging.WARNING):
+        res = replay(cal, wave)
+    assert res["sorter"].flagged["floods"] == 11      # 10 dropped, the 11th taken
+    assert len(res["targets"]) >= 0.95 * len(later)
+    assert "the belt's new load" in caplog.text
+
+
 ROW = "{f},{t:.6f},{e},1203.512,884.250,150.125,62.50,gangue,{f}\n"
 HEADER = "frame,t_s,encoder,u,v,radius_px,height,class,truth_id\n"
 
