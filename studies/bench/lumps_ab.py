@@ -9,7 +9,8 @@ of older revisions and the ``perception/lumps/`` package alike), B is the tree's
 and learned backgrounds are those of ``python -m studies.bench.perception belt`` (the same
 seeds, ``--seed0`` on; 10 % touching); A and B each keep their own copy of the background,
 updated by every frame as in the benchmark. Per frame, A and B run ``--runs`` times each in
-alternating order (CPU time, one thread), so a change in the machine's load affects both alike.
+alternating order (CPU time, one thread), so a change in the machine's load affects both alike;
+B's least time over A's per frame (:func:`paired_ratios`) is the finer figure for small changes.
 
 Results must be identical: the same lumps with the same area, radius, border flag, box,
 outline and features, centroids within 1e-9 px, and the same background after every frame.
@@ -141,6 +142,18 @@ def _figures(values: list[float]) -> str:
     return f"median {np.median(values):.1f}, p90 {np.percentile(values, 90):.1f}"
 
 
+def paired_ratios(least_a: list[float], least_b: list[float], slowest: int = 10
+                  ) -> tuple[float, float]:
+    """B's least time over A's, frame by frame: (the median ratio over all frames, over the
+    ``slowest`` frames by A's time). Paired per frame, the frames' own spread cancels: a
+    change a few per cent in size shows here while the medians and p90s of the two sides
+    still move by more than that between runs."""
+    a, b = np.asarray(least_a, float), np.asarray(least_b, float)
+    ratio = b / a
+    slow = np.argsort(-a)[:slowest]
+    return float(np.median(ratio)), float(np.median(ratio[slow]))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m studies.bench.lumps_ab", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -162,6 +175,9 @@ def main(argv=None) -> int:
         for side in ("A", "B"):
             print(f"{name} {side}: CPU ms, all runs {_figures(r['times'][side])}; "
                   f"least per frame {_figures(r['least'][side])}")
+        every, slow = paired_ratios(r["least"]["A"], r["least"]["B"])
+        print(f"{name}: least per frame B / A, median over the frames {every:.3f}, over the "
+              f"10 slowest by A {slow:.3f}")
         print(f"{name}: worst centroid difference {r['worst_px']:.3g} px, "
               f"{len(r['problems'])} differences")
         sys.stdout.flush()
