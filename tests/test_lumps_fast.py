@@ -284,6 +284,29 @@ def test_pair_veins_in_each_lumps_box_equal_the_whole_roi(traced, monkeypatch):
             np.testing.assert_array_equal(a.features, b.features)
 
 
+def test_pair_lumps_without_veins_skipped_before_their_band_masks(traced, monkeypatch):
+    """A touching pair's lump whose interior holds no veins skips its outline bands' masks
+    (:func:`.veins.veined_interior` is None: with_outline_veins would add nothing): the
+    detections equal those that build every lump's masks first; the frames hold both kinds."""
+    from perception.lumps import bands as lump_bands
+    real = lump_bands.veined_interior
+    seen = []
+
+    def every_lump(core, edge, scale):          # never skips: the masks built for all
+        seen.append(real(core, edge, scale) is not None)
+        return np.zeros((1, 1), np.uint8)
+
+    monkeypatch.setattr(lump_bands, "veined_interior", every_lump)
+    for image, model, got in traced["frames"]:
+        ref = detect_lumps(image, background=copy.deepcopy(model))
+        assert len(ref) == len(got)
+        for a, b in zip(got, ref, strict=True):
+            assert (a.u, a.v, a.area_px, a.bbox) == (b.u, b.v, b.area_px, b.bbox)
+            np.testing.assert_array_equal(a.contour, b.contour)
+            np.testing.assert_array_equal(a.features, b.features)
+    assert any(seen) and not all(seen)
+
+
 def test_vein_box_holds_the_lump_with_the_closing_margin():
     mask = np.zeros((200, 160), np.uint8)
     mask[60:101, 50:91] = 255

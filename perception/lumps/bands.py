@@ -12,7 +12,7 @@ import numpy as np
 from perception.lumps.masks import _cells_box, _grown_box, components
 from perception.lumps.medians import _percentile_linear, median_of_columns
 from perception.lumps.records import Coarse, DetectorSettings
-from perception.lumps.veins import _fraction_half, with_outline_veins
+from perception.lumps.veins import _fraction_half, veined_interior, with_outline_veins
 
 
 def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np.ndarray,
@@ -46,13 +46,15 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
             win = np.s_[y0:y1, x0:x1]
         window = parts[win]
         mine = cv2.compare(window, p, cv2.CMP_EQ)
+        core_mine = cv2.bitwise_and(core[win], mine)
+        edge_mine = cv2.bitwise_and(edge[win], mine)
+        if veined_interior(core_mine, edge_mine, s.scale) is None:
+            continue                    # with_outline_veins would add nothing
         occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
         others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
         free = cv2.subtract(grown[win], cv2.dilate(others, kk))
-        core_mine = cv2.bitwise_and(core[win], mine)
-        band = with_outline_veins(mine.copy(), roi[win], core_mine,
-                                  cv2.bitwise_and(edge[win], mine), free, belt[cells],
-                                  lump[cells], coarse, s)
+        band = with_outline_veins(mine.copy(), roi[win], core_mine, edge_mine, free,
+                                  belt[cells], lump[cells], coarse, s)
         added = cv2.subtract(band, occupied)                # on no lump
         if cv2.countNonZero(added):
             added = bands_past_blur(added, mine, core_mine, free, roi[win], belt[cells],

@@ -49,13 +49,23 @@ def split_region(region: np.ndarray, saddle: float, min_cells: float = 3.0
         return single
     tops = [peaks[0]]          # one per lump: a peak that no higher peak reaches over a ridge
     for q in peaks[1:]:        # ≥ saddle × its own height (highest first)
-        _, comp = cv2.connectedComponents(cv2.compare(dist, saddle * q[0], cv2.CMP_GT),
-                                          connectivity=8)
-        if not any(comp[q[1], q[2]] == comp[t[1], t[2]] for t in tops):
+        reached = _reached(cv2.compare(dist, saddle * q[0], cv2.CMP_GT), q[1], q[2])
+        if not any(reached[t[1] + 1, t[2] + 1] for t in tops):
             tops.append(q)
     if len(tops) < 2:
         return single
     return nearest_marker(dist, tops, saddle), len(tops)
+
+
+def _reached(above: np.ndarray, row: int, col: int) -> np.ndarray:
+    """The 8-connected component of ``above`` (uint8 mask) holding (row, col), as a mask one
+    pixel wider on every side (uint8, 1 on it): a flood fill visits that component only, where
+    labelling visits the whole region twice (the same component)."""
+    import cv2
+    h, w = above.shape
+    reached = np.zeros((h + 2, w + 2), np.uint8)
+    cv2.floodFill(above, reached, (col, row), 0, 0, 0, 8 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
+    return reached
 
 
 def nearest_marker(dist: np.ndarray, tops: list[tuple[float, int, int]], saddle: float

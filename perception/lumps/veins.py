@@ -196,14 +196,11 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     starts on a cell, so half-resolution pixels tile the cells)."""
     import cv2
     scale, noise, reach_px = coarse.scale, coarse.pixel_noise, s.vein_band_px
-    H, W = refined.shape
-    h, w = H // 2, W // 2
-    if scale % 2 or h < 8 or w < 8:
+    core2 = veined_interior(core, edge, scale)
+    if core2 is None:
         return refined
+    h, w = core2.shape
     crop = np.s_[:2 * h, :2 * w]
-    core2 = _half(core[crop], 255)
-    if not has_veins(cv2.subtract(core2, _half(edge[crop], 1))):
-        return refined
     halves = HalfRes(_half(refined[crop], 128), core2, _half(grown[crop], 128),
                      _half(refined[crop], 1),
                      cv2.resize(roi[crop], (w, h), interpolation=cv2.INTER_AREA))
@@ -215,6 +212,22 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     add = cv2.bitwise_and(_up(keep[y:y + bh, x:x + bw], 2, (2 * bh, 2 * bw)), grown[box])
     refined[box] = cv2.bitwise_or(refined[box], add)      # in place: the caller's own array
     return refined
+
+
+def veined_interior(core: np.ndarray, edge: np.ndarray, scale: int) -> np.ndarray | None:
+    """A lump's interior ``core`` at half resolution (uint8 ∈ {0, 255}: 255 where all 4 pixels
+    are interior; the ROI cropped to whole pixel pairs) if :func:`with_outline_veins` looks for
+    bands along its outline: the grid's cells are an even number of pixels, the ROI at least
+    16 × 16 px and the interior holds veins (:func:`has_veins`: its pixels on the belt's side of the cut,
+    ``edge`` the pixels past it). None otherwise: the lump gets no bands."""
+    import cv2
+    H, W = core.shape
+    h, w = H // 2, W // 2
+    if scale % 2 or h < 8 or w < 8:
+        return None
+    crop = np.s_[:2 * h, :2 * w]
+    core2 = _half(core[crop], 255)
+    return core2 if has_veins(cv2.subtract(core2, _half(edge[crop], 1))) else None
 
 
 def has_veins(belt_side: np.ndarray, share: float = 1e-4) -> bool:
