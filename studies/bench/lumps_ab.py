@@ -154,14 +154,23 @@ def paired_ratios(least_a: list[float], least_b: list[float], slowest: int = 10
     return float(np.median(ratio)), float(np.median(ratio[slow]))
 
 
+def add_frame_options(p: argparse.ArgumentParser, frames: int, seed0: int, runs: int,
+                      conditions: str, runs_help: str) -> None:
+    """The frame options of the detector's timing benchmarks (this one and
+    :mod:`studies.bench.lumps_stages`): ``--frames``, ``--seed0``, ``--runs``, ``--conditions``
+    with the given defaults."""
+    p.add_argument("--frames", type=int, default=frames, help=f"frames per condition ({frames})")
+    p.add_argument("--seed0", type=int, default=seed0, help=f"first frame's seed ({seed0})")
+    p.add_argument("--runs", type=int, default=runs, help=f"{runs_help} ({runs})")
+    p.add_argument("--conditions", default=conditions,
+                   help=f"comma-separated renderer conditions ({conditions})")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m studies.bench.lumps_ab", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--base", default="main", help="git revision of A (main)")
-    p.add_argument("--frames", type=int, default=20, help="frames per set of conditions")
-    p.add_argument("--seed0", type=int, default=0, help="first frame's seed (0)")
-    p.add_argument("--runs", type=int, default=2, help="runs of A and of B per frame")
-    p.add_argument("--conditions", default="default,uneven,dark")
+    add_frame_options(p, 20, 0, 2, "default,uneven,dark", "runs of A and of B per frame")
     a = p.parse_args(argv)
     import cv2
     cv2.setNumThreads(1)

@@ -145,13 +145,11 @@ def slowest_frames(name: str, frames: int, seed0: int, slowest: int) -> tuple[li
 
 
 def main(argv=None) -> int:
+    from studies.bench.lumps_ab import add_frame_options
     p = argparse.ArgumentParser(prog="python -m studies.bench.lumps_stages", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--frames", type=int, default=40, help="frames per condition (40)")
-    p.add_argument("--seed0", type=int, default=300, help="first frame's seed (300)")
-    p.add_argument("--slowest", type=int, default=10, help="frames profiled per condition")
-    p.add_argument("--runs", type=int, default=3, help="timed runs of each profiled frame")
-    p.add_argument("--conditions", default="uneven,dark")
+    add_frame_options(p, 40, 300, 3, "uneven,dark", "timed runs of each profiled frame")
+    p.add_argument("--slowest", type=int, default=10, help="frames profiled per condition (10)")
     a = p.parse_args(argv)
     import cv2
     cv2.setNumThreads(1)
