@@ -218,8 +218,8 @@ def veined_interior(core: np.ndarray, edge: np.ndarray, scale: int) -> np.ndarra
     """A lump's interior ``core`` at half resolution (uint8 ∈ {0, 255}: 255 where all 4 pixels
     are interior; the ROI cropped to whole pixel pairs) if :func:`with_outline_veins` looks for
     bands along its outline: the grid's cells are an even number of pixels, the ROI at least
-    16 × 16 px and the interior holds veins (:func:`has_veins`: its pixels on the belt's side of the cut,
-    ``edge`` the pixels past it). None otherwise: the lump gets no bands."""
+    16 × 16 px and the interior holds veins (:func:`has_veins`: its pixels on the belt's side
+    of the cut, ``edge`` the pixels past it). None otherwise: the lump gets no bands."""
     import cv2
     H, W = core.shape
     h, w = H // 2, W // 2
