@@ -16,7 +16,7 @@ Units: mm and rad inside, the local perturbation coordinates of :mod:`calib.para
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -69,7 +69,6 @@ class Context:
 
     def calibration_with(self, cov: np.ndarray) -> Calibration:
         """The calibration carrying ``cov`` (n,n) over ``names`` (for :mod:`calib.propagate`)."""
-        from dataclasses import replace
         return replace(self.calibration, covariance={"names": list(self.names), "matrix": cov})
 
 
@@ -122,7 +121,11 @@ def build_context(session: Session, cal: Calibration, priors: Priors | None = No
     flagged = sorted({int(o["observation"]) for o in (cal.residuals or {}).get("outliers") or []})
     problem = JointProblem(session, initial, with_delta=(cal.method == "joint"), noise=noise,
                            priors=priors, loss="linear", exclude=flagged)
-    state = state_from_calibration(cal, len(session.target_ids))
+    # the profile starts from the targets the touches and sightings put through the stored
+    # chain (the problem's start), not from zero: from (0, 0) a strongly distorted lens
+    # (k1 −0.35) folds the far targets' pixels and Gauss–Newton ran off by 2 m
+    state = replace(state_from_calibration(cal, len(session.target_ids)),
+                    targets=problem.initial_state.targets)
     state = profile_targets(problem, state)
     lin = problem.linearize(state)
     cov, sigma2, dof, S_data = lsq.laplace_covariance(lin, len(session.target_ids),
