@@ -419,10 +419,31 @@ class JointProblem:
             if redundancy < VCE_MIN_REDUNDANCY:
                 scarce.add(str(kind))
                 at_assumed = _sigma(fit.noise, kind) <= _sigma(self.noise, kind) * (1 + 1e-9)
-                if at_assumed and factor < chi2.ppf(VCE_RISE_QUANTILE, redundancy) / redundancy:
+                if np.any(copies[rows] > 0):     # (copies: the plain χ² on the redundancy)
+                    rss, threshold = factor * redundancy, chi2.ppf(VCE_RISE_QUANTILE, redundancy)
+                else:
+                    factor, rss, threshold = self._scarce_factor(lin, np.flatnonzero(rows))
+                if at_assumed and rss < threshold:
                     continue     # not shown to be larger than assumed
             out[str(kind)] = factor
         return out, scarce
+
+    def _scarce_factor(self, lin: lsq.Linearization, rows: np.ndarray) -> tuple:
+        """(σ̂²/σ², residual sum of squares, its VCE_RISE_QUANTILE point if σ is right) of a
+        scarce kind's rows. The sum is Σ μ_k χ²₁ with μ the eigenvalues of I − H on those rows
+        (:func:`calib.lsq.hat_block`), not χ² on Σ μ: a kind whose rows the fit leans on (one
+        pixel sighting per target fixes its target) has μ well below 1, and only Σ μ² of its
+        sum grows with its own σ — at twice the assumed σ the sum/redundancy ratio rose by
+        1.2–1.5, not 4, under the plain χ² gate, and half of the 0.6 px cameras kept 0.3 px
+        (u95 covering 70–87 %). The factor solves E[sum] = c²·Σμ² + (Σμ − Σμ²) for c²; the
+        quantile is Satterthwaite's (scaled χ², the same mean and variance)."""
+        from calib import chi2
+        mu = np.clip(np.linalg.eigvalsh(np.eye(len(rows))
+                                        - lsq.hat_block(lin, self.n_targets, rows)), 0.0, 1.0)
+        s1, s2 = float(mu.sum()), float(np.sum(mu ** 2))
+        rss = float(np.sum(lin.r[rows] ** 2))
+        factor = max((rss - (s1 - s2)) / s2, 1e-6)
+        return factor, rss, (s2 / s1) * chi2.ppf(VCE_RISE_QUANTILE, s1 ** 2 / s2)
 
     def _rescaled(self, nz: NoiseModel, factors: dict, scarce: set) -> tuple[NoiseModel, set]:
         """Each kind's σ scaled by √factor; a kind in ``scarce`` never below its assumed σ; a

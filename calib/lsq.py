@@ -279,12 +279,32 @@ def leverages(lin: Linearization, n_targets: int) -> np.ndarray:
     Σ(1 − h_i) over a group of rows is that group's redundancy (its share of the degrees of
     freedom), which variance-component estimation needs.
     """
+    u, S_inv, Dinv = _hat_factors(lin, n_targets)
+    h = np.einsum("rn,nm,rm->r", u, S_inv, u)
+    h += np.einsum("rk,rkl,rl->r", lin.Jt, Dinv[lin.target], lin.Jt)
+    return h
+
+
+def _hat_factors(lin: Linearization, n_targets: int):
+    """u (M,n) the rows' global Jacobians with their targets eliminated, S⁻¹ (n,n) and the
+    D⁻¹ blocks (T,2,2), of which the hat matrix is made (:func:`leverages`)."""
     A, _, B, D, _ = normal_equations(lin, np.ones(len(lin.r)), n_targets)
     A = A + lin.prior_J.T @ lin.prior_J
     S, Dinv = schur(A, B, D)
     S_inv = np.linalg.pinv(S, hermitian=True)
     BD = np.matmul(B, Dinv)                                   # (T, n, 2)
     u = lin.Jg - np.einsum("rnk,rk->rn", BD[lin.target], lin.Jt)
-    h = np.einsum("rn,nm,rm->r", u, S_inv, u)
-    h += np.einsum("rk,rkl,rl->r", lin.Jt, Dinv[lin.target], lin.Jt)
-    return h
+    return u, S_inv, Dinv
+
+
+def hat_block(lin: Linearization, n_targets: int, rows: np.ndarray) -> np.ndarray:
+    """The hat matrix's block (k,k) over the whitened data rows ``rows`` (k,): its diagonal
+    is :func:`leverages`'; off the diagonal, h_ij = u_iᵀ S⁻¹ u_j (+ Jt_iᵀ D_j⁻¹ Jt_j for two
+    rows of one target). ``I − H`` there gives the weights of a kind's residual sum of squares
+    as a sum of χ²₁ terms (variance components)."""
+    u, S_inv, Dinv = _hat_factors(lin, n_targets)
+    u, Jt, tgt = u[rows], lin.Jt[rows], lin.target[rows]
+    H = u @ S_inv @ u.T
+    same = tgt[:, None] == tgt[None, :]
+    H += np.where(same, np.einsum("ik,ikl,jl->ij", Jt, Dinv[tgt], Jt), 0.0)
+    return H
