@@ -25,6 +25,15 @@ class InputError(ValueError):
         super().__init__(": ".join([", ".join(where), message]) if where else message)
 
 
+def check_increasing_pair(args, name: str) -> None:
+    """A (MIN, MAX) option (argparse ``dest`` ``name``, ``nargs=2``) given with MIN below MAX
+    (exit status 2); left at ``None`` it is skipped."""
+    pair = getattr(args, name, None)
+    if pair is not None and not pair[0] < pair[1]:
+        raise InputError(f"MIN must be below MAX, got {pair[0]:g} {pair[1]:g}",
+                         field="--" + name.replace("_", "-"))
+
+
 def check_option_ranges(args, ranges: dict) -> None:
     """Refuse command-line settings outside their plausible range (exit status 2).
 

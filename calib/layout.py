@@ -19,6 +19,7 @@ log = logging.getLogger(__name__)
 
 GAUGE_BLOCKS_MM = (0.0, 50.0, 100.0, 150.0)     # heights of the gauge blocks a target sits on
 DEFAULT_TOLERANCE_MM = 0.6     # commissioning is done when the worst 95 % bound is within this (§11)
+LINE_TOLERANCE_MM = 2.0        # a calibration fit for the line: uncertainty's GO, calibrate's check (§5)
 MAX_LAYOUT_MM = 1e5            # no cell is 100 m across
 MAX_MM_PER_COUNT = 100.0       # an encoder count of more than 10 cm measures nothing
 DEFAULT_SIGHTINGS = 3          # sightings per target the advice asks for, spread over the view (§11)

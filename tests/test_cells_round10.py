@@ -55,3 +55,51 @@ def test_hat_block_diagonal_is_the_leverages():
     H = lsq.hat_block(lin, p.n_targets, rows)
     assert np.allclose(np.diag(H), lsq.leverages(lin, p.n_targets)[rows], atol=1e-10)
     assert np.allclose(H, H.T, atol=1e-10)
+
+
+def _calibrate(tmp_path, capsys, doc, *options):
+    import json
+
+    from calib.cli import main
+    path = tmp_path / "session.json"
+    path.write_text(json.dumps(doc))
+    out = tmp_path / "cal.json"
+    code = main(["calibrate", str(path), "-o", str(out), "--quiet", *options])
+    return code, capsys.readouterr().err, out.exists()
+
+
+def test_touches_bunched_in_one_quadrant_are_refused_with_where_and_why(tmp_path, capsys):
+    """Touches only in one quadrant of the workspace: exit 0 and silent, with a held-out p95 of
+    1.9 mm (10 seeds) against the default cell's 0.34. Now exit 3, nothing written, the
+    workspace bound and the touches' share of it named; a coarser --tolerance-mm accepts it."""
+    from studies.bench.trust import _touches_in
+    doc = _touches_in(make_cell(seed=0, n_validation=1).session, 0.5, 0.5)
+    code, err, written = _calibrate(tmp_path, capsys, doc)
+    assert code == 3 and not written
+    assert "grasp-error bound exceeds the 2 mm tolerance" in err
+    assert "the touches span" in err and "commission next" in err
+    code, err, written = _calibrate(tmp_path, capsys, doc, "--tolerance-mm", "10")
+    assert code == 0 and written
+
+
+def test_a_coarse_pendant_is_refused_naming_the_touches_scatter(tmp_path, capsys):
+    """A 2 mm pendant: exit 0 with a held-out p95 of 2.0 mm. Now exit 3 naming the touches'
+    re-estimated σ."""
+    doc = make_cell(seed=1, touch_noise_mm=2.0, n_validation=1).session
+    code, err, written = _calibrate(tmp_path, capsys, doc)
+    assert code == 3 and not written
+    assert "the touches scatter by" in err and "(assumed 0.25)" in err
+
+
+def test_the_default_cell_passes_the_workspace_check(tmp_path, capsys):
+    """No false alarm on the default cell (60 seeds in docs/bench-trust.md: 60 of 60 exit 0);
+    here its map's 95th percentile is well inside the tolerance, and a declared belt y range
+    is used as given."""
+    from calib.joint import solve_joint
+    from calib.precision import workspace_bound
+    s = session_from_dict(make_cell(seed=2, n_validation=1).session)
+    cal = solve_joint(s).calibration
+    b = workspace_bound(s, cal)
+    assert b.quantile_mm < 1.0 and b.touched_share > 0.3
+    narrow = workspace_bound(s, cal, (100.0, 300.0))
+    assert narrow.y_range_mm == (100.0, 300.0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import sys
 
 from calib.errors import InputError
+from calib.layout import LINE_TOLERANCE_MM
 
 METHOD_CHOICES = ("joint", "joint-rigid", "paper", "paper-lsq", "traditional")
 
@@ -38,6 +39,13 @@ def add_parser(sub) -> None:
                    help="manufacturing tolerance (1σ) of radii and arm lengths (default 2 mm)")
     p.add_argument("--prior-angle", type=float, default=0.5, metavar="DEG",
                    help="tolerance (1σ) of motor azimuths and joint zeros (default 0.5 deg)")
+    p.add_argument("--tolerance-mm", type=float, default=LINE_TOLERANCE_MM, metavar="MM",
+                   help="exit 3 (nothing written) when the 95 %% grasp-error bound exceeds this "
+                        "over more than 5 %% of the workspace (default %(default)g mm, as "
+                        "'sortcal uncertainty')")
+    p.add_argument("--belt-y", type=float, nargs=2, metavar=("MIN", "MAX"),
+                   help="belt y range of the workspace the check covers (default: the span of "
+                        "the session's targets)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run_calibrate)
 
@@ -141,6 +149,11 @@ def _calibrate(args) -> int:
         from calib.intrinsic_uncertainty import add_intrinsic_refits
         # u95 with the camera's covariance, if any
         _numerically(lambda s: add_intrinsic_refits(cal, s, fit), session)
+    if why := _imprecise(args, session, cal):
+        from calib.verdict import EXIT_UNTRUSTED
+        print(f"untrusted: {why}", file=sys.stderr)
+        print("the calibration cannot be trusted: nothing written (exit 3)", file=sys.stderr)
+        return EXIT_UNTRUSTED
     if cal.camera_to_belt is None:
         print("warning: the session has no sightings: the calibration has no camera_to_belt, "
               "so predict, replay and run refuse it (touch-only use)", file=sys.stderr)
@@ -152,6 +165,14 @@ def _calibrate(args) -> int:
     from calib.calfile import flagged_exit
     from calib.verdict import EXIT_UNTRUSTED
     return flagged_exit(EXIT_UNTRUSTED if reasons else 0, "calibrate")
+
+
+def _imprecise(args, session, cal) -> str | None:
+    """Why a trusted joint calibration is too coarse for the workspace (calib.precision)."""
+    if args.method not in ("joint", "joint-rigid") or cal.camera_to_belt is None:
+        return None
+    from calib.precision import problem
+    return problem(session, cal, args.tolerance_mm, args.belt_y)
 
 
 class SolverFailure(Exception):
@@ -173,11 +194,13 @@ def _numerically(step, session):
 # plausible ranges of the joint fit's settings (σ of a measurement, 1σ tolerances)
 FIT_SETTING_RANGES = {"touch_noise": (1e-4, 100.0), "pixel_noise": (1e-4, 100.0),
                       "xyz_noise": (1e-4, 100.0), "prior_length": (1e-4, 1000.0),
-                      "prior_angle": (1e-4, 90.0)}
+                      "prior_angle": (1e-4, 90.0), "tolerance_mm": (1e-3, 1000.0),
+                      "belt_y": (-1e4, 1e4)}
 
 
 JOINT_ONLY = {"loss": "huber", "touch_noise": 0.25, "pixel_noise": 0.3, "xyz_noise": (0.1, 0.4),
-              "prior_length": 2.0, "prior_angle": 0.5}     # the joint fit's settings, defaults
+              "prior_length": 2.0, "prior_angle": 0.5, "tolerance_mm": LINE_TOLERANCE_MM,
+              "belt_y": None}     # the joint fit's settings, defaults
 
 
 def _check_paper_settings(args) -> None:
@@ -191,8 +214,9 @@ def _check_paper_settings(args) -> None:
 
 def _check_fit_settings(args) -> None:
     """Every noise and prior setting a finite number inside its plausible range."""
-    from calib.errors import check_option_ranges
+    from calib.errors import check_increasing_pair, check_option_ranges
     check_option_ranges(args, FIT_SETTING_RANGES)
+    check_increasing_pair(args, "belt_y")
 
 
 def _print_summary(cal, path) -> None:

@@ -11,6 +11,7 @@ log = logging.getLogger(__name__)
 
 
 def add_parser(sub) -> None:
+    from calib.layout import LINE_TOLERANCE_MM
     p = sub.add_parser(
         "uncertainty", help="how accurate is this calibration, and where to touch next",
         description="Laplace and MCMC uncertainty of a joint calibration, grasp-error maps over "
@@ -21,7 +22,7 @@ def add_parser(sub) -> None:
     p.add_argument("calibration", help="sortcal-calibration/1 file (method joint or joint-rigid)")
     p.add_argument("--report", required=True, metavar="DIR", help="folder for index.html and "
                    "summary.json")
-    p.add_argument("--tolerance-mm", type=float, default=2.0,
+    p.add_argument("--tolerance-mm", type=float, default=LINE_TOLERANCE_MM,
                    help="go/no-go tolerance on the worst 95 %% grasp error (default 2 mm)")
     p.add_argument("--touches", type=int, default=5, help="next touches to recommend (default 5)")
     p.add_argument("--criterion", choices=("worst", "dopt"), default="worst",
@@ -54,11 +55,9 @@ def run_uncertainty(args) -> int:
     from calib.uncertainty.analysis import analyse
     from calib.uncertainty.report import write_report
 
-    from calib.errors import check_option_ranges
+    from calib.errors import check_increasing_pair, check_option_ranges
     check_option_ranges(args, SETTING_RANGES)
-    if args.belt_y is not None and not args.belt_y[0] < args.belt_y[1]:
-        raise InputError(f"MIN must be below MAX, got {args.belt_y[0]:g} {args.belt_y[1]:g}",
-                         field="--belt-y")
+    check_increasing_pair(args, "belt_y")
     session = load_session(args.session)
     from calib.cli.calibrate import warn_flagged_camera
     warn_flagged_camera(session)       # the bound rests on the lens too (never silent)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calib.layout import LINE_TOLERANCE_MM
 from calib.params import LABELS, Priors
 from calib.uncertainty.context import Context, build_context
 from calib.uncertainty.gridmap import (HEIGHTS_MM, MapGrid, MapResult, laplace_map, map_grid,
@@ -211,8 +212,9 @@ def key_parameters(ctx: Context, lap: MapResult, k: int = 6) -> list:
     return [int(i) for i in np.argsort(-contrib)[:k]]
 
 
-def analyse(session, cal, *, mcmc: bool = True, n_touches: int = 5, tolerance_mm: float = 2.0,
-            heights_mm=HEIGHTS_MM, map_step_mm: float = 25.0, y_range_mm=None,
+def analyse(session, cal, *, mcmc: bool = True, n_touches: int = 5,
+            tolerance_mm: float = LINE_TOLERANCE_MM, heights_mm=HEIGHTS_MM,
+            map_step_mm: float = 25.0, y_range_mm=None,
             max_mcmc_seconds: float = 35.0, n_map_samples: int = 400, seed: int = 0,
             progress: bool = True, truth_cal=None, priors: Priors | None = None,
             criterion: str = "worst", n_random_draws: int = 10) -> UncertaintyResult:

@@ -130,13 +130,23 @@ def field_cases(seeds: int, names=None):
                                      else cell.session)
 
 
-def _status(cal) -> tuple[int, str]:
+def _status(cal, session) -> tuple[int, str]:
+    """What ``sortcal calibrate`` (default options) would say and exit with."""
     try:
         from calib.verdict import report
     except ImportError:           # before issue 11: calibrate always wrote and exited 0
         return 0, ""
     out = io.StringIO()
-    return report(cal, stream=out), out.getvalue().strip()
+    code = report(cal, stream=out)
+    try:
+        from calib.layout import LINE_TOLERANCE_MM
+        from calib.precision import problem
+    except ImportError:           # before round 10: no workspace check
+        return code, out.getvalue().strip()
+    if code == 0 and (why := problem(session, cal, LINE_TOLERANCE_MM)):
+        print(f"untrusted: {why}", file=out)
+        code = 3
+    return code, out.getvalue().strip()
 
 
 def run_case(cell, doc) -> dict:
@@ -146,10 +156,11 @@ def run_case(cell, doc) -> dict:
     from studies.evaluate import physical_errors_mm
 
     try:
-        result = solve_joint(session_from_dict(doc))
+        session = session_from_dict(doc)
+        result = solve_joint(session)
     except InputError as exc:
         return {"exit": 2, "said": str(exc)}
-    code, said = _status(result.calibration)
+    code, said = _status(result.calibration, session)
     row = {"exit": code, "said": said}
     cal = result.calibration
     if cal.camera_to_belt is None:   # a touch-only fit: score it through the true camera

@@ -1,0 +1,126 @@
+"""Is a trusted joint calibration precise enough over the workspace? ``sortcal calibrate``'s
+last check (docs/spec.md §5, exit 3).
+
+A fit the data pin down can still be too coarse for the line: touches bunched in one half or
+one quadrant of the workspace leave the other part to extrapolation (held-out p95 1.3 / 1.9 mm
+against the default cell's 0.34), a 2 mm pendant leaves everything at 2 mm. The fit's ``u95``
+says so (it covered 97–100 % of those errors), but only where one looks. :func:`assess` looks
+where ``sortcal uncertainty`` does: the Laplace grasp-error map
+(:mod:`calib.uncertainty.gridmap`) over the belt x the calibrated robot reaches with every joint
+5° inside its range, the belt y the user declares (``--belt-y``; default the span of the
+session's targets, as ``uncertainty``), heights 0/75/150 mm. The calibration is refused when the
+bound at :data:`WORKSPACE_QUANTILE` of the map's points exceeds the tolerance (default the
+line's, :data:`calib.layout.LINE_TOLERANCE_MM`, as ``uncertainty``'s go/no-go). The quantile,
+not the worst point: the worst point sits at the reach's edge, an extrapolation a trusted large
+Delta shows too (2.3–3.2 mm worst, 0.7–0.8 mm at the 95th percentile; the default cell 0.9–1.4
+and 0.47–0.52, bunched touches 3.4–5.9 and a 2 mm pendant 2.8–3.1 at the 95th percentile).
+
+What it says names the likely cause: a kind of observation that scatters more than assumed
+(its σ re-estimated), or the share of the map's belt area the touches span.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+WORKSPACE_QUANTILE = 95.0      # % of the map's points whose bound must be within the tolerance
+MAP_STEP_MM = 25.0             # the map's grid (as sortcal uncertainty's default)
+NOISY_RATIO = 2.0              # a kind re-estimated this much above its assumed σ is named
+JOINT_METHODS = ("joint", "joint-rigid")
+
+
+@dataclass
+class WorkspaceBound:
+    """The map's bound: at the quantile, worst, median (mm), the worst point (belt x, y,
+    height mm), the belt area mapped and the share of it the touches' bounding box covers."""
+
+    quantile_mm: float
+    worst_mm: float
+    median_mm: float
+    worst_at: tuple
+    x_range_mm: tuple
+    y_range_mm: tuple
+    touched_share: float
+
+    def to_dict(self) -> dict:
+        r = lambda v: round(float(v), 4)        # noqa: E731
+        return {"quantile_pct": WORKSPACE_QUANTILE, "u95_at_quantile_mm": r(self.quantile_mm),
+                "worst_u95_mm": r(self.worst_mm), "median_u95_mm": r(self.median_mm),
+                "worst_at_belt_mm": [r(v) for v in self.worst_at],
+                "belt_x_mm": [r(v) for v in self.x_range_mm],
+                "belt_y_mm": [r(v) for v in self.y_range_mm],
+                "touched_share": r(self.touched_share)}
+
+
+def workspace_bound(session, cal, y_range_mm=None) -> WorkspaceBound | None:
+    """The map's bound (see the module docstring); None when no point of it is both seen and
+    reached (the verdict's geometry checks speak for such a cell)."""
+    from calib.uncertainty.context import build_context
+    from calib.uncertainty.gridmap import laplace_map, map_grid
+    ctx = build_context(session, cal)
+    grid = map_grid(ctx, step_mm=MAP_STEP_MM, y_range_mm=y_range_mm)
+    if not grid.mask.any():
+        return None
+    u = laplace_map(ctx, grid).u95_mm
+    ok = np.isfinite(u)
+    if not ok.any():
+        return None
+    k = int(np.nanargmax(u))
+    xs, ys = grid.belt_now[:, 0], grid.belt_now[:, 1]
+    x_range, y_range = (float(xs.min()), float(xs.max())), (float(ys.min()), float(ys.max()))
+    return WorkspaceBound(float(np.percentile(u[ok], WORKSPACE_QUANTILE)), float(u[k]),
+                          float(np.median(u[ok])), tuple(float(v) for v in grid.belt_now[k]),
+                          x_range, y_range, _touched_share(session, cal, x_range, y_range))
+
+
+def _touched_share(session, cal, x_range, y_range) -> float:
+    """Share of the mapped belt rectangle that the touches' bounding box covers (belt frame,
+    where each touch was made)."""
+    t = session.touches
+    if not len(t):
+        return 0.0
+    H = np.asarray(cal.belt_to_robot, dtype=float)
+    p = (t.tcp_mm - H[:3, 3]) @ H[:3, :3]
+    lo = np.maximum([x_range[0], y_range[0]], p[:, :2].min(axis=0))
+    hi = np.minimum([x_range[1], y_range[1]], p[:, :2].max(axis=0))
+    area = (x_range[1] - x_range[0]) * (y_range[1] - y_range[0])
+    return float(np.prod(np.clip(hi - lo, 0, None)) / area) if area > 0 else 0.0
+
+
+def problem(session, cal, tolerance_mm: float, y_range_mm=None) -> str | None:
+    """The words for a calibration too coarse over the workspace, or None (also for methods
+    without a covariance: the paper's)."""
+    if cal.method not in JOINT_METHODS or cal.covariance is None:
+        return None
+    b = workspace_bound(session, cal, y_range_mm)
+    if b is None or b.quantile_mm <= tolerance_mm:
+        return None
+    x, y, h = b.worst_at
+    return (f"the 95 % grasp-error bound exceeds the {tolerance_mm:g} mm tolerance over more "
+            f"than {100 - WORKSPACE_QUANTILE:g} % of the workspace (belt x "
+            f"{b.x_range_mm[0]:.0f}…{b.x_range_mm[1]:.0f} mm the robot reaches, y "
+            f"{b.y_range_mm[0]:.0f}…{b.y_range_mm[1]:.0f} mm, heights 0–150 mm): "
+            f"{b.quantile_mm:.2f} mm at its {WORKSPACE_QUANTILE:g}th percentile, median "
+            f"{b.median_mm:.2f} mm, worst {b.worst_mm:.2f} mm at belt x {x:.0f}, y {y:.0f}, "
+            f"height {h:.0f} mm — {_cause(cal, b)}")
+
+
+def _cause(cal, b: WorkspaceBound) -> str:
+    res = cal.residuals or {}
+    assumed, estimated = res.get("noise_assumed") or {}, res.get("noise_estimated") or {}
+    noisy = [(label, estimated[k], assumed[k], unit) for label, k, unit in
+             (("touches", "touch_mm", "mm"), ("pixel sightings", "pixel_px", "px"),
+              ("camera_xyz sightings", "xyz_lateral_mm", "mm"))
+             if k in assumed and k in estimated and estimated[k] > NOISY_RATIO * assumed[k]]
+    if noisy:
+        label, est, ass, unit = noisy[0]
+        return (f"the {label} scatter by {est:.3g} {unit} (assumed {ass:.3g}): a coarser "
+                "instrument than the tolerance allows; measure finer, add observations, or "
+                "accept a coarser cell with --tolerance-mm")
+    return (f"the touches span {b.touched_share:.0%} of that belt area: touch across the "
+            "workspace where `sortcal commission next SESSION` says, or declare the area in "
+            "use with --belt-y (or a coarser --tolerance-mm)")
