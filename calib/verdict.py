@@ -38,6 +38,11 @@ log = logging.getLogger(__name__)
 EXIT_UNTRUSTED = 3
 MAX_EXCLUDED_SHARE = 0.10   # more than a tenth of a session excluded is not a few bad entries
 MAX_EXCLUDED_ANY = 2        # ... and one or two mis-typed entries in a small session are not either
+# pixel sightings re-estimated at more than this many times their assumed σ do not fit the
+# camera block as declared: a focal length 5 % off gave 4.7–5.6× (held-out p95 1.3–1.7 mm, u95
+# covering 82–94 %), 10 % off 6–11× (p95 2.5–3.8 mm, u95 covering 62–90 %, exit 0 on some
+# seeds); 3 % off 3.2–3.5× (p95 0.8–1.1 mm); a camera of 1 px against the assumed 0.3 ≈ 3.3×
+PIXEL_MISFIT_RATIO = 4.0
 
 
 @dataclass
@@ -103,6 +108,9 @@ def assess(cal) -> Verdict:
     short = _short_counter_problem(cal)
     if short:
         v.problems.append(short)
+    misfit = _pixel_misfit_problem(cal.residuals or {})
+    if misfit:
+        v.problems.append(misfit)
     excluded = _excluded_problem(cal.residuals or {})
     if excluded:
         v.problems.append(excluded)
@@ -142,6 +150,24 @@ def _short_counter_problem(cal) -> str | None:
             f"{cal.encoder_bits}-bit counter at {f:.5g} mm/count spans only ±{half:.0f} mm: "
             "readings taken that far apart cannot be told apart modulo the counter — use a "
             "wider counter or unwrap the readings before the session")
+
+
+def _pixel_misfit_problem(residuals: dict) -> str | None:
+    """The words for pixel sightings that scatter far more than assumed, or None: with one
+    camera block per session (docs/spec.md §3), sightings taken by another camera (or another
+    zoom) look like a noisy camera to the fit, and the two cannot be told apart from the
+    residuals; either way the assumed noise is wrong, and the user says which."""
+    if residuals.get("pixel_rms_px") is None:
+        return None
+    assumed = (residuals.get("noise_assumed") or {}).get("pixel_px")
+    estimated = (residuals.get("noise_estimated") or {}).get("pixel_px")
+    if not (assumed and estimated and estimated > PIXEL_MISFIT_RATIO * assumed):
+        return None
+    return (f"the pixel sightings scatter by {estimated:.2f} px, {estimated / assumed:.1f} times "
+            f"the assumed {assumed:g} px: the session's camera block (K, dist) may not be the "
+            "camera that took them (another camera's or another zoom's intrinsics: a focal "
+            "length 5 % off looks so) — check the intrinsics against the camera; if this camera "
+            f"really is that noisy, give --pixel-noise {estimated:.2g}")
 
 
 def _excluded_problem(residuals: dict) -> str | None:

@@ -103,3 +103,20 @@ def test_the_default_cell_passes_the_workspace_check(tmp_path, capsys):
     assert b.quantile_mm < 1.0 and b.touched_share > 0.3
     narrow = workspace_bound(s, cal, (100.0, 300.0))
     assert narrow.y_range_mm == (100.0, 300.0)
+
+
+def test_a_camera_block_that_is_not_the_sightings_camera_is_named():
+    """One camera block per session (docs/spec.md §3): sightings taken by a camera whose focal
+    length is 10 % off the block's looked like a 2.2–2.8 px camera to the fit, and exited 0 on
+    some seeds with a held-out p95 of 3.2 mm and u95 covering 70 %. Now a pixel σ re-estimated
+    above 4× the assumed one is a problem naming the camera block; a camera really that noisy,
+    declared with --pixel-noise, is not."""
+    from calib.joint import NoiseModel, solve_joint
+    from calib.verdict import assess
+    doc = make_cell(seed=1, n_validation=1).session
+    doc["camera"]["K"][0][0] *= 1.1
+    doc["camera"]["K"][1][1] *= 1.1
+    problems = assess(solve_joint(session_from_dict(doc)).calibration).problems
+    assert any("camera block (K, dist) may not be the camera" in p for p in problems)
+    noisy = session_from_dict(make_cell(seed=0, pixel_noise_px=2.0, n_validation=1).session)
+    assert not assess(solve_joint(noisy, noise=NoiseModel(pixel_px=2.0)).calibration).problems
