@@ -15,8 +15,9 @@ import re
 _UNSIGNED_DECIMAL = r"(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
 _DECIMAL = re.compile(r"[+-]?" + _UNSIGNED_DECIMAL)
 # a command-line word that is a negative number of the grammar, not an option: argparse's own
-# test ('^-\d+$|^-\d*\.\d+$') takes `--belt-y -1e9 1e9` for an option '-1e9'
-NEGATIVE_DECIMAL = re.compile(r"^-" + _UNSIGNED_DECIMAL + "$")
+# test ('^-\d+$|^-\d*\.\d+$') takes `--belt-y -1e9 1e9` for an option '-1e9', and `-inf`
+# too (then "expected 2 arguments"; the option's type refuses it by name instead)
+NEGATIVE_DECIMAL = re.compile(r"^-(?:" + _UNSIGNED_DECIMAL + "|(?i:nan|inf|infinity))$")
 _WORD = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _INTEGER = re.compile(r"[+-]?[0-9]+")
 MAX_INTEGER_DIGITS = 30       # far past 64 bits, far below Python's 4,300-digit limit
@@ -71,7 +72,8 @@ def is_finite_json_number(value) -> bool:
 
 
 def option_float(text: str) -> float:
-    """argparse ``type`` for a float option: the grammar above (argparse names the option)."""
+    """argparse ``type`` for a float option: the grammar above (argparse names the option);
+    ``nan`` and the infinities are read, then refused by name (``calib.cli``)."""
     return parse_float(text)
 
 

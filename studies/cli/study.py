@@ -290,6 +290,9 @@ def run_crb(args) -> int:
     if not 2 <= args.draws <= MAX_CRB_DRAWS:    # 0 was a RuntimeError traceback; the
         from calib.errors import InputError     # ratio's interval needs two
         raise InputError(f"must be 2–{MAX_CRB_DRAWS}, got {args.draws}", field="--draws")
+    if not 0 <= args.cell_seed <= 2**32 - 1:    # numpy's seeds (-1 was a ValueError traceback)
+        from calib.errors import InputError
+        raise InputError(f"must lie in 0 … 2**32 − 1, got {args.cell_seed}", field="--cell-seed")
     cfg = cell_config(cond[0], args.cell_seed)
     client = cluster = None
     if args.scheduler or args.workers > 0:
