@@ -48,6 +48,22 @@ def max_height_mm(nominal: DeltaGeometry) -> float:
     return float(np.max(np.asarray(nominal.upper_arm) + np.asarray(nominal.forearm)))
 
 
+METRES_HEIGHT_MM = 1.0     # gauge blocks are centimetres tall: all heights under 1 mm is metres
+
+
+def _check_heights_not_metres(heights, wheres) -> None:
+    """Heights written in metres (a 50 mm gauge block as 0.05) read as sub-millimetre shims:
+    every target then sits on the belt, and the fit ended untrusted with 54–135 mm held-out
+    errors and words about unidentified directions. Refused when some height is above 0 and
+    none reaches :data:`METRES_HEIGHT_MM`, naming the tallest."""
+    if not heights or not 0 < max(heights) < METRES_HEIGHT_MM:
+        return
+    k = int(np.argmax(heights))
+    raise wheres[k].error("height", f"every height is below {METRES_HEIGHT_MM:g} mm (the "
+                                    f"tallest {heights[k]:g}): is the file in metres? sortcal "
+                                    "files use millimetres")
+
+
 def height_reason(height: float, nominal: DeltaGeometry) -> str | None:
     """Why ``height`` (mm) is not a height above a belt this robot works on; None if it is."""
     if height < 0:
@@ -524,6 +540,7 @@ class _Builder:
             return np.array(values, dtype=dtype).reshape(shape)
 
         t, s = self.t, self.s
+        _check_heights_not_metres(t["height"] + s["height"], t["where"] + s["where"])
         joints, tcp = arr(t["joints"], (-1, 3)), arr(t["tcp"], (-1, 3))
         given = np.column_stack([np.isfinite(joints[:, 0]), np.isfinite(tcp[:, 0])])
         joints, tcp = _TouchCheck(self.nominal, t["where"], joints, tcp, given).run()
