@@ -157,12 +157,18 @@ def _pixel_misfit_problem(residuals: dict) -> str | None:
     camera block per session (docs/spec.md §3), sightings taken by another camera (or another
     zoom) look like a noisy camera to the fit, and the two cannot be told apart from the
     residuals; either way the assumed noise is wrong, and the user says which."""
+    from calib.precision import NOISY_RATIO
     if residuals.get("pixel_rms_px") is None:
         return None
-    assumed = (residuals.get("noise_assumed") or {}).get("pixel_px")
-    estimated = (residuals.get("noise_estimated") or {}).get("pixel_px")
+    assumed_all = residuals.get("noise_assumed") or {}
+    estimated_all = residuals.get("noise_estimated") or {}
+    assumed, estimated = assumed_all.get("pixel_px"), estimated_all.get("pixel_px")
     if not (assumed and estimated and estimated > PIXEL_MISFIT_RATIO * assumed):
         return None
+    touch = (assumed_all.get("touch_mm"), estimated_all.get("touch_mm"))
+    if touch[0] and touch[1] and touch[1] > NOISY_RATIO * touch[0]:
+        return None   # a coarse pendant lifts the pixels' σ too (2 mm: 2.5 px on one seed);
+        #               the workspace check (calib.precision) names the touches
     return (f"the pixel sightings scatter by {estimated:.2f} px, {estimated / assumed:.1f} times "
             f"the assumed {assumed:g} px: the session's camera block (K, dist) may not be the "
             "camera that took them (another camera's or another zoom's intrinsics: a focal "
