@@ -68,6 +68,7 @@ class CellConfig:
     camera_height_mm: float = _LAYOUT.camera_height_mm
     camera_position_sigma_mm: float = 5.0
     camera_rotation_sigma_deg: float = 1.0
+    camera_roll_deg: float = 0.0         # the camera turned about its view axis (90: v along the belt)
     focal_mm: float = 16.0
     pixel_um: float = 4.8
     image_size: tuple = (2592, 2048)
@@ -241,6 +242,8 @@ class _Simulator:
         self.camera = Camera([[f_px, 0, w / 2], [0, f_px, h / 2], [0, 0, 1]], list(cfg.dist), (w, h))
         look_down = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]]).astype(float)
         H_vc = np.eye(4)
+        if cfg.camera_roll_deg:
+            look_down = look_down @ _rot(2, cfg.camera_roll_deg)
         H_vc[:3, :3] = look_down @ _small_rotation(rng, cfg.camera_rotation_sigma_deg)
         H_vc[:3, 3] = (self.center_belt + [-cfg.camera_upstream_mm, 0, cfg.camera_height_mm]
                        + rng.normal(0, cfg.camera_position_sigma_mm, 3))
@@ -416,6 +419,8 @@ class _Simulator:
             targets_belt.append([x_ref, y, h])
             for _ in range(cfg.sightings_per_target):
                 p = [x_ref + self.scale * (self.encoder - self.encoder_ref), y, h]
+                if not self.camera.in_image(self._project(p), margin_px=VIEW_MARGIN_PX)[0]:
+                    break     # the belt has carried it out of the view: no more sightings
                 for kind in self._sight_kinds():
                     observations.append({"type": "sight", "target": tid, "height": h,
                                          "encoder": self.reading(self.encoder), **self._sight(p, kind)})

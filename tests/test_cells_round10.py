@@ -3,6 +3,7 @@ pendant, a noisy camera, a strongly distorted lens, ...
 
 Each test failed before its fix; the figures are in docs/bench-trust.md ("round 10, cells12")."""
 import numpy as np
+import pytest
 
 from calib.session import session_from_dict
 from studies.cell import make_cell
@@ -120,3 +121,102 @@ def test_a_camera_block_that_is_not_the_sightings_camera_is_named():
     assert any("camera block (K, dist) may not be the camera" in p for p in problems)
     noisy = session_from_dict(make_cell(seed=0, pixel_noise_px=2.0, n_validation=1).session)
     assert not assess(solve_joint(noisy, noise=NoiseModel(pixel_px=2.0)).calibration).problems
+
+
+def _number_options():
+    """(subcommand words, option, nargs) of every float option of every subcommand."""
+    import argparse
+
+    from calib.cli import build_parser
+
+    def walk(parser, words):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, child in a.choices.items():
+                    yield from walk(child, words + [name])
+            elif a.option_strings and getattr(a.type, "__name__", "") == "float":
+                yield words, a.option_strings[-1], a.nargs
+    return list(walk(build_parser(), []))
+
+
+def test_no_number_option_takes_nan_or_an_infinity():
+    """`--belt-y -inf 5` was 'expected 2 arguments' (argparse took -inf for an option) and
+    `--touch-noise nan` reached the command's own range check (others ran with it): every
+    float option of every subcommand is refused by name when not finite, before any work."""
+    import argparse
+    import math
+
+    from calib.cli import build_parser, check_finite_options
+    from calib.errors import InputError
+    from calib.number_text import NEGATIVE_DECIMAL, option_float
+    parser = build_parser()
+    options = _number_options()
+    assert len(options) > 50
+    for words, option, nargs in options:
+        for value in (math.nan, math.inf, -math.inf):
+            chosen, sub = argparse.Namespace(), parser
+            for w in words:                    # the subcommand's own parser and dests
+                sub = next(a for a in sub._actions
+                           if isinstance(a, argparse._SubParsersAction)).choices[w]
+            for a in sub._actions:
+                setattr(chosen, a.dest, a.default)
+            dest = next(a.dest for a in sub._actions if option in a.option_strings)
+            setattr(chosen, dest, [1.0, value] if isinstance(nargs, int) else value)
+            with pytest.raises(InputError, match=f"field '{option}'"):
+                check_finite_options(sub, chosen)
+    assert NEGATIVE_DECIMAL.match("-inf") and NEGATIVE_DECIMAL.match("-Infinity")
+    assert option_float("-inf") == -math.inf
+
+
+@pytest.mark.parametrize("argv", [["uncertainty", "s.json", "c.json", "--report", "r",
+                                   "--belt-y", "-inf", "5"],
+                                  ["simulate", "-o", "d", "--touch-noise", "inf"],
+                                  ["calibrate", "s.json", "-o", "c.json", "--pixel-noise", "nan"],
+                                  ["replay", "c.json", "s.csv", "-o", "t.csv", "--delta-mm", "-inf"]])
+def test_a_non_finite_option_is_exit_2_naming_it(tmp_path, capsys, monkeypatch, argv):
+    from calib.cli import main
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    option = next(a for a in argv if a.startswith("--") and a != "--report")
+    assert f"field '{option}': expected a finite number" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("command", ["calibrate", "uncertainty"])
+def test_a_reversed_belt_y_range_is_refused_naming_it(tmp_path, capsys, command):
+    import json
+
+    from calib.cli import main
+    session = tmp_path / "s.json"
+    session.write_text(json.dumps(make_cell(seed=0, n_targets=6, n_touches=12,
+                                            n_validation=1).session))
+    argv = {"calibrate": ["calibrate", str(session), "-o", str(tmp_path / "c.json")],
+            "uncertainty": ["uncertainty", str(session), str(tmp_path / "none.json"),
+                            "--report", str(tmp_path / "r")]}[command]
+    assert main([*argv, "--belt-y", "300", "-1e2"]) == 2
+    assert "field '--belt-y': MIN must be below MAX" in capsys.readouterr().err
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_heights_in_metres_are_refused_not_fitted():
+    """Heights in metres (gauge blocks 0.05–0.15): the fit ended untrusted with 54–135 mm
+    held-out errors and words about unidentified directions; the reader names the file."""
+    from calib.errors import InputError
+    from studies.bench.trust import _heights_in_metres
+    doc = _heights_in_metres(make_cell(seed=0, n_validation=1).session)
+    with pytest.raises(InputError, match=r"field 'height': every height is below 1 mm .*metres"):
+        session_from_dict(doc)
+    session_from_dict(make_cell(seed=0, n_validation=1, touch_heights_mm=(0.0,)).session)
+
+
+def test_a_cell_with_several_sightings_per_target_sights_only_in_the_view():
+    """sightings_per_target 3: the belt's jog between sightings carried targets out of the
+    image and the virtual cell wrote pixels its own reader refuses (exit 2 on every seed)."""
+    s = session_from_dict(make_cell(seed=0, sightings_per_target=3, n_validation=1).session)
+    assert len(s.sightings) > 2 * len(s.target_ids)
+
+
+def test_a_negative_crb_cell_seed_is_a_usage_error(tmp_path, capsys):
+    from calib.cli import main
+    assert main(["study", "crb", "-o", str(tmp_path / "c.json"), "--cell-seed", "-1"]) == 2
+    assert "field '--cell-seed'" in capsys.readouterr().err

@@ -103,6 +103,16 @@ FIELD_CELLS = {
     "camera 2 px": dict(pixel_noise_px=2.0),
     "lens k1 -0.35": dict(dist=(-0.35, 0.15, 0.0, 0.0, -0.03)),
     "Delta errors x3": dict(delta_error_scale=3.0),
+    # round 10 (cells12): more of what a plant has
+    "camera rolled 90 deg": dict(camera_roll_deg=90.0),
+    "camera rolled 180 deg": dict(camera_roll_deg=180.0),
+    "touches at one height": dict(touch_heights_mm=(0.0,)),
+    "one touch per target": dict(n_touches=25),
+    "3 sightings per target": dict(sightings_per_target=3),
+    "every touch twice": dict(edit="touches twice"),
+    "heights in metres": dict(edit="heights in metres"),
+    "camera block f 10 % off": dict(edit="focal 10 % off"),
+    "camera block f 5 % off": dict(edit="focal 5 % off"),
 }
 DISHONEST_COVERAGE = 0.90
 
@@ -117,6 +127,34 @@ def _touches_in(doc, qx, qy):
     return doc
 
 
+def _touches_twice(doc):
+    doc = copy.deepcopy(doc)
+    doc["observations"] += [o for o in doc["observations"] if o["type"] == "touch"]
+    return doc
+
+
+def _heights_in_metres(doc):
+    """Every height written in metres (a gauge block of 50 mm as 0.05)."""
+    doc = copy.deepcopy(doc)
+    for o in doc["observations"]:
+        o["height"] = o.get("height", 0.0) / 1000.0
+    return doc
+
+
+def _focal_off(doc, factor):
+    """The session's camera block is another camera's: fx, fy × factor."""
+    doc = copy.deepcopy(doc)
+    doc["camera"]["K"][0][0] *= factor
+    doc["camera"]["K"][1][1] *= factor
+    return doc
+
+
+# a session edited after the cell drew it (the truth and held-out set are the cell's)
+EDITS = {"touches twice": _touches_twice, "heights in metres": _heights_in_metres,
+         "focal 10 % off": lambda doc: _focal_off(doc, 1.10),
+         "focal 5 % off": lambda doc: _focal_off(doc, 1.05)}
+
+
 def field_cases(seeds: int, names=None):
     """(name, seed, cell, session dict) for every field cell."""
     from studies.cell import make_cell
@@ -124,10 +162,11 @@ def field_cases(seeds: int, names=None):
     for name in names or FIELD_CELLS:
         figures = dict(FIELD_CELLS[name])
         corner = figures.pop("touches_in", None)
+        edit = EDITS[figures.pop("edit")] if "edit" in figures else None
         for seed in range(seeds):
             cell = make_cell(seed=seed, **figures)
-            yield name, seed, cell, (_touches_in(cell.session, *corner) if corner
-                                     else cell.session)
+            doc = _touches_in(cell.session, *corner) if corner else cell.session
+            yield name, seed, cell, (edit(doc) if edit else doc)
 
 
 def _status(cal, session) -> tuple[int, str]:
