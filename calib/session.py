@@ -48,6 +48,17 @@ def max_height_mm(nominal: DeltaGeometry) -> float:
     return float(np.max(np.asarray(nominal.upper_arm) + np.asarray(nominal.forearm)))
 
 
+def _unreachable_hint(tcp, size: float) -> str:
+    """What an unreachable pendant TCP most likely is: a file in metres, or a robot frame with
+    z down (a Delta hangs above the belt: its TCP lies below the base, z < 0, docs/spec.md §1)."""
+    if np.linalg.norm(tcp) < 0.05 * size:
+        return " (is the file in metres? sortcal files use millimetres)"
+    if tcp[2] > 0:
+        return (" (it lies above the robot's base: is the controller's frame upside down? "
+                "sortcal's robot z points up, from the belt to the base)")
+    return ""
+
+
 METRES_HEIGHT_MM = 1.0     # gauge blocks are centimetres tall: all heights under 1 mm is metres
 
 
@@ -597,8 +608,7 @@ class _TouchCheck:
         reach = nom.within_limits(ik)
         size = float(np.max(nom.upper_arm + nom.forearm))
         self.fail(has_p & ~reach, "tcp", lambda i: f"{tcp[i].tolist()} mm is not reachable by the "
-                  "nominal robot" + (" (is the file in metres? sortcal files use millimetres)"
-                                     if np.linalg.norm(tcp[i]) < 0.05 * size else ""))
+                  "nominal robot" + _unreachable_hint(tcp[i], size))
         joints = np.where(has_j[:, None], joints, ik)
         fk = nom.fk(joints) if len(joints) else np.zeros((0, 3))
         self.fail(~np.all(np.isfinite(fk), axis=1), "joints_deg",

@@ -220,3 +220,17 @@ def test_a_negative_crb_cell_seed_is_a_usage_error(tmp_path, capsys):
     from calib.cli import main
     assert main(["study", "crb", "-o", str(tmp_path / "c.json"), "--cell-seed", "-1"]) == 2
     assert "field '--cell-seed'" in capsys.readouterr().err
+
+
+def test_a_robot_frame_upside_down_is_named():
+    """A controller whose frame has z down (TCP above the base): the reader said only 'not
+    reachable'; it now says which frame sortcal expects."""
+    from calib.errors import InputError
+    doc = make_cell(seed=0, n_validation=1).session
+    for o in doc["observations"]:
+        if o["type"] == "touch":
+            x, y, z = o.pop("tcp")
+            o.pop("joints_deg")
+            o["tcp"] = [x, -y, -z]
+    with pytest.raises(InputError, match=r"field 'tcp'.*above the robot's base.*upside down"):
+        session_from_dict(doc)
