@@ -152,11 +152,17 @@ class CommissionState:
     def refusal(self) -> str | None:
         """Why the calibration cannot be downloaded yet, or None: not fitted yet, or a fit
         that ``sortcal calibrate`` would refuse (:func:`calib.verdict.assess`, e.g. directions
-        the data do not pin down yet)."""
+        the data do not pin down yet; :func:`calib.precision.problem`, too coarse for the
+        workspace at calibrate's default tolerance)."""
         if not self.advice.basis.fitted:
             return "the session cannot be fitted yet"
+        from calib.layout import LINE_TOLERANCE_MM
+        from calib.precision import problem
         from calib.verdict import assess
-        problems = assess(self.advice.basis.calibration).problems
+        cal = self.advice.basis.calibration
+        problems = assess(cal).problems
+        if not problems and (coarse := problem(self.session, cal, LINE_TOLERANCE_MM)):
+            problems = [coarse]
         return f"the calibration cannot be trusted yet: {'; '.join(problems)}" if problems else None
 
     def calibration_doc(self) -> dict | None:
