@@ -332,7 +332,7 @@ def test_detect_refuses_belt_frames_the_background_cannot_learn(tmp_path, capsys
 
 
 @pytest.mark.parametrize("argv, words", [
-    (["--encoder", "pushed", "--push-period-ms", "inf"], "[1, 1000]"),
+    (["--encoder", "pushed", "--push-period-ms", "inf"], "expected a finite number"),   # round 10
     (["--encoder", "pushed", "--push-period-ms", "1e-6"], "[1, 1000]"),
     (["--encoder", "pushed", "--push-period-ms", "1e9"], "[1, 1000]"),
     (["--push-period-ms", "20"], "only with --encoder pushed"),
@@ -366,8 +366,11 @@ def test_the_link_refuses_a_push_period_that_is_not_a_finite_positive_number():
 
 
 @pytest.mark.parametrize("command, option, words", [
-    ("next", ["--tolerance", "inf"], "(0, 1000]"), ("next", ["--tolerance", "1e300"], "(0, 1000]"),
-    ("next", ["--tolerance", "nan"], "(0, 1000]"), ("serve", ["--tolerance", "inf"], "(0, 1000]"),
+    # nan and inf: no float option takes them (round 10), refused before the range is checked
+    ("next", ["--tolerance", "inf"], "expected a finite number"),
+    ("next", ["--tolerance", "1e300"], "(0, 1000]"),
+    ("next", ["--tolerance", "nan"], "expected a finite number"),
+    ("serve", ["--tolerance", "inf"], "expected a finite number"),
     ("next", ["--sightings", "0"], "1–9"), ("next", ["--sightings", "-1"], "1–9"),
     ("next", ["--sightings", "99999999999999999999"], "1–9")])
 def test_commission_options_are_checked_before_the_session(tmp_path, capsys, option, words,
