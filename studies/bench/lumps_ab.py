@@ -23,46 +23,23 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import atexit  # noqa: E402
 import copy  # noqa: E402
-import importlib  # noqa: E402
-import io  # noqa: E402
-import re  # noqa: E402
-import shutil  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
-import tarfile  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from studies.bench.base_tree import PREFIX, import_base  # noqa: E402
+
 CENTROID_TOLERANCE_PX = 1e-9
-BASE_PACKAGE = "_base_perception"
-# an import of the perception package (or a module of it) at the start of a line
-_OWN_IMPORT = re.compile(r"^(\s*(?:from|import)\s+)perception\b", re.MULTILINE)
+BASE_PACKAGE = PREFIX + "perception"
 
 
 def base_detector(rev: str):
     """(lumps module, background module) of revision ``rev``: its ``perception`` package
-    extracted with ``git archive`` into a temporary folder (removed when the process ends) as
-    ``_base_perception``, its own imports of ``perception`` rewritten to that name."""
-    root = Path(__file__).resolve().parents[2]
-    folder = Path(tempfile.mkdtemp(prefix="lumps_ab_"))
-    atexit.register(shutil.rmtree, folder, ignore_errors=True)
-    archive = subprocess.run(["git", "-C", str(root), "archive", rev, "perception"],
-                             check=True, capture_output=True).stdout
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(folder, filter="data")
-    package = folder / BASE_PACKAGE
-    (folder / "perception").rename(package)
-    for path in package.rglob("*.py"):
-        text = path.read_text(encoding="utf-8")
-        path.write_text(_OWN_IMPORT.sub(rf"\1{BASE_PACKAGE}", text), encoding="utf-8")
-    sys.path.insert(0, str(folder))
-    return (importlib.import_module(f"{BASE_PACKAGE}.lumps"),
-            importlib.import_module(f"{BASE_PACKAGE}.background"))
+    (the single ``perception/lumps.py`` of older revisions and the package alike) imported as
+    ``_base_perception`` (:func:`studies.bench.base_tree.import_base`)."""
+    return tuple(import_base(rev, ["perception"], ["perception.lumps", "perception.background"]))
 
 
 def as_base_model(model, base_background):
