@@ -108,6 +108,29 @@ class _Coefficients:
         """R of the tilted sensor (:func:`_tilt_rotation`), computed once per lens."""
         return _tilt_rotation(self)
 
+    @cached_property
+    def distorted(self) -> bool:
+        """False for a pinhole (every coefficient a plain zero); a symbol is never known to be
+        zero."""
+        return not _all_zero(*(getattr(self, f) for f in self.__dataclass_fields__))
+
+    @cached_property
+    def symbolic(self) -> bool:
+        return is_symbolic([getattr(self, f) for f in self.__dataclass_fields__])
+
+    def kernel_block(self, K_rows=None, valid_radius_px=None):
+        """This lens's parameter block for :mod:`kinematics.undistort_native` (``K_rows``, the
+        first two rows of K, and the valid radius for pixels)."""
+        return undistort_native.LensBlock(
+            [self.k1, self.k2, self.p1, self.p2, self.k3, self.k4, self.k5, self.k6],
+            self.rational, self.distorted, NEWTON_HALVINGS, NEWTON_RESIDUAL, K_rows,
+            valid_radius_px)
+
+    @cached_property
+    def normalized_block(self):
+        """:meth:`kernel_block` for distorted normalised points (built once per lens)."""
+        return self.kernel_block()
+
 
 def _all_zero(*values) -> bool:
     """True when every value is a plain zero number (a symbol is never known to be zero)."""
@@ -172,10 +195,14 @@ def undistort(xd, yd, dist, tol: float = UNDISTORT_TOL, max_iter: int = UNDISTOR
     not converged, NaN in) comes back NaN, never as a wrong ray. casadi: OpenCV's fixed-point
     iteration, ``max_iter`` iterations unrolled.
     """
-    c = _coefficients(dist)
+    return _undistorted(xd, yd, _coefficients(dist), tol, max_iter)
+
+
+def _undistorted(xd, yd, c: _Coefficients, tol: float, max_iter: int):
+    """:func:`undistort` with the coefficients already gathered."""
     if c.tilted:                     # the sensor's tilt is undone exactly first, as in OpenCV
         xd, yd = _untilt(xd, yd, c)
-    if not (is_symbolic(xd) or is_symbolic(yd) or is_symbolic(dist)):
+    if not (is_symbolic(xd) or is_symbolic(yd) or c.symbolic):
         return _undistort_newton(np.asarray(xd, dtype=float), np.asarray(yd, dtype=float), c,
                                  tol, max_iter)
     x, y = xd, yd
@@ -220,20 +247,30 @@ def _undistort_newton(xd, yd, c: _Coefficients, tol: float, max_iter: int):
     (:mod:`kinematics.undistort_native`: the same steps point by point); points it leaves
     uninverted start again from the radial part's inverse (:func:`_radial_start`: a start beyond
     a rational pole never comes back). Points still uninverted are NaN."""
-    shape = xd.shape if xd.shape == yd.shape else np.broadcast_shapes(xd.shape, yd.shape)
-    xd, yd = np.broadcast_to(xd, shape).reshape(-1), np.broadcast_to(yd, shape).reshape(-1)
-    kernel = undistort_native.load() if c.compiled else None
+    shape = xd.shape
+    if yd.shape != shape:
+        shape = np.broadcast_shapes(xd.shape, yd.shape)
+        xd, yd = np.broadcast_to(xd, shape), np.broadcast_to(yd, shape)
+    xd, yd = xd.reshape(-1), yd.reshape(-1)
+    kernel = undistort_native.load() if c.compiled and xd.size else None
     if kernel is not None:
-        x, y, bad = kernel(xd, yd, [c.k1, c.k2, c.p1, c.p2, c.k3, c.k4, c.k5, c.k6], c.rational,
-                           tol, max_iter, NEWTON_HALVINGS, NEWTON_RESIDUAL)
+        x, y, bad, _, _ = kernel(xd, yd, c.normalized_block, tol, max_iter)
     else:
         x, y, bad = _newton(xd, yd, xd.copy(), yd.copy(), c, tol, max_iter)
-    if bad.any():
-        x0, y0 = _radial_start(xd[bad], yd[bad], c)
-        xb, yb, still = _newton(xd[bad], yd[bad], x0, y0, c, tol, max_iter)
-        x, y = np.array(x), np.array(y)
-        x[bad], y[bad] = np.where(still, np.nan, xb), np.where(still, np.nan, yb)
+        bad = bad if bad.any() else None
+    if bad is not None:
+        x, y = _restart(xd, yd, x, y, bad, c, tol, max_iter)
     return x.reshape(shape)[()], y.reshape(shape)[()]
+
+
+def _restart(xd, yd, x, y, bad, c: _Coefficients, tol: float, max_iter: int):
+    """(x, y) with the points marked ``bad`` inverted again by Newton from the radial part's
+    inverse (:func:`_radial_start`); NaN where that fails too."""
+    x0, y0 = _radial_start(xd[bad], yd[bad], c)
+    xb, yb, still = _newton(xd[bad], yd[bad], x0, y0, c, tol, max_iter)
+    x, y = np.array(x), np.array(y)
+    x[bad], y[bad] = np.where(still, np.nan, xb), np.where(still, np.nan, yb)
+    return x, y
 
 
 def _newton(xd, yd, x, y, c: _Coefficients, tol: float, max_iter: int):
@@ -307,11 +344,17 @@ def pixels_to_normalized(u, v, K, dist, tol: float = UNDISTORT_TOL,
                          max_iter: int = UNDISTORT_MAX_ITER):
     """Undistorted normalised coordinates (x', y') of pixels (u, v): the inverse of the
     projection up to depth (K with skew inverted exactly, then :func:`undistort`)."""
+    return _pixels_to_normalized(u, v, K, _coefficients(dist), tol, max_iter)
+
+
+def _pixels_to_normalized(u, v, K, c: _Coefficients, tol: float, max_iter: int):
+    """:func:`pixels_to_normalized` with the coefficients already gathered (the operations of
+    ``undistort_kernel.c``'s pixel input, in the same order)."""
     yd = (v - K[1][2]) / K[1][1]
     xd = (u - K[0][2] - K[0][1] * yd) / K[0][0]
-    if not is_symbolic(dist) and not np.any(np.asarray(dist, dtype=float)):
+    if not c.distorted:
         return xd, yd
-    return undistort(xd, yd, dist, tol, max_iter)
+    return _undistorted(xd, yd, c, tol, max_iter)
 
 
 LENS_SCALE_RANGE = (0.1, 10.0)   # local scale of the distortion (its Jacobian's singular values)
@@ -427,9 +470,11 @@ class Camera:
             if not radius > 0 or not np.isfinite(radius):
                 raise ValueError("valid_radius_px must be a positive number of pixels")
             object.__setattr__(self, "valid_radius_px", radius)
-        # the lens as Python floats for :meth:`project` (the same formula, gathered once)
+        # the lens as Python floats for :meth:`project` and :meth:`normalized` (gathered once)
         object.__setattr__(self, "_lens", _coefficients(dist.tolist()))
         object.__setattr__(self, "_K_rows", K[:2].tolist())
+        object.__setattr__(self, "_pixel_block", self._lens.kernel_block(
+            self._K_rows, self.valid_radius_px) if self._lens.compiled else None)
 
     # --- files --------------------------------------------------------------------------
     @classmethod
@@ -491,20 +536,43 @@ class Camera:
         """Undistorted normalised coordinates (N,2) (x/z, y/z) of pixels (N,2); NaN rows for
         pixels outside the lens's valid region (:meth:`in_lens_region`) or not invertible."""
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
-        x, y = pixels_to_normalized(uv[:, 0], uv[:, 1], self.K, self.dist, tol, max_iter)
-        xy = np.stack([x, y], axis=-1)
+        return np.stack(self.normalized(uv[:, 0], uv[:, 1], tol, max_iter), axis=-1)
+
+    def normalized(self, u, v, tol: float = UNDISTORT_TOL, max_iter: int = UNDISTORT_MAX_ITER):
+        """Undistorted normalised coordinates (x, y) of pixels u, v: :func:`pixels_to_normalized`
+        of this camera, NaN beyond the lens's valid region (:meth:`within_valid_radius`).
+
+        Columns (N,) of a lens without thin prism or tilt go through the compiled kernel in one
+        call (:mod:`kinematics.undistort_native`: K's inverse, the valid radius and Newton, the
+        same operations as the numpy path, so the same numbers; the lens's parameters gathered
+        once per camera); other shapes and lenses, and no compiler, the numpy path.
+        """
+        u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
+        kernel = (undistort_native.load() if self._pixel_block is not None and u.ndim == 1
+                  and u.shape == v.shape and u.size else None)
+        if kernel is not None:
+            x, y, bad, xd, yd = kernel(u, v, self._pixel_block, tol, max_iter)
+            return (x, y) if bad is None else _restart(xd, yd, x, y, bad, self._lens, tol, max_iter)
+        x, y = _pixels_to_normalized(u, v, self.K, self._lens, tol, max_iter)
         if self.valid_radius_px is not None:
-            xy[~self.in_lens_region(uv)] = np.nan
-        return xy
+            out = ~self.within_valid_radius(u, v)
+            if np.any(out):
+                x, y = np.where(out, np.nan, x), np.where(out, np.nan, y)
+        return x, y
+
+    def within_valid_radius(self, u, v) -> np.ndarray:
+        """True for pixels u, v (arrays of one shape) within ``valid_radius_px`` of the
+        principal point, all True without one; NaN is not within."""
+        if self.valid_radius_px is None:
+            return np.ones(np.shape(u), dtype=bool)
+        with np.errstate(invalid="ignore"):
+            return np.hypot(u - self.K[0, 2], v - self.K[1, 2]) <= self.valid_radius_px
 
     def in_lens_region(self, pixels) -> np.ndarray:
-        """True for pixels within ``valid_radius_px`` of the principal point (all without one)."""
+        """True for pixels (N,2) within ``valid_radius_px`` of the principal point (all without
+        one): :meth:`within_valid_radius`."""
         uv = np.atleast_2d(np.asarray(pixels, dtype=float))
-        if self.valid_radius_px is None:
-            return np.ones(len(uv), dtype=bool)
-        with np.errstate(invalid="ignore"):
-            return (np.hypot(uv[:, 0] - self.K[0, 2], uv[:, 1] - self.K[1, 2])
-                    <= self.valid_radius_px)
+        return self.within_valid_radius(uv[:, 0], uv[:, 1])
 
     def in_valid_region(self, pixels, margin_px: float = 0.0) -> np.ndarray:
         """True for pixels inside the image and the lens's valid region."""

@@ -18,7 +18,7 @@ import numpy as np
 
 from calib.calfile import Calibration
 from kinematics.belt import encoder_delta
-from kinematics.camera import UNDISTORT_MAX_ITER, UNDISTORT_TOL, pixels_to_normalized, rays_to_plane
+from kinematics.camera import UNDISTORT_MAX_ITER, UNDISTORT_TOL, rays_to_plane
 
 
 class FrameTransform:
@@ -62,16 +62,10 @@ class FrameTransform:
     # --- camera → belt ----------------------------------------------------------------
     def normalized(self, u, v):
         """Undistorted normalised coordinates (x_n, y_n), each (N,), of pixels u, v (N,):
-        :func:`kinematics.camera.pixels_to_normalized` (skew and distortion inverted); NaN for
-        pixels outside the lens's valid region (:meth:`outside_lens`) or not invertible."""
-        u, v = np.asarray(u, dtype=float), np.asarray(v, dtype=float)
-        x, y = pixels_to_normalized(u, v, self.K, self.dist, self.undistort_tol,
-                                    self.undistort_max_iter)
-        if self.valid_radius_px is not None:
-            out = self.outside_lens(u, v)
-            if out.any():
-                x, y = np.where(out, np.nan, x), np.where(out, np.nan, y)
-        return x, y
+        the camera's :meth:`kinematics.camera.Camera.normalized` (skew and distortion inverted,
+        compiled where it can be); NaN for pixels outside the lens's valid region
+        (:meth:`outside_lens`) or not invertible."""
+        return self.camera.normalized(u, v, self.undistort_tol, self.undistort_max_iter)
 
     @property
     def valid_radius_px(self):
@@ -80,10 +74,9 @@ class FrameTransform:
 
     def outside_lens(self, u, v) -> np.ndarray:
         """True for pixels beyond the lens's valid radius around the principal point (all False
-        without one): the camera's own rule (:meth:`kinematics.camera.Camera.in_lens_region`)."""
-        if self.valid_radius_px is None:
-            return np.zeros(np.shape(u), dtype=bool)
-        return ~self.camera.in_lens_region(np.column_stack([np.ravel(u), np.ravel(v)]))
+        without one): the camera's own rule (:meth:`kinematics.camera.Camera.within_valid_radius`)."""
+        return ~self.camera.within_valid_radius(np.asarray(u, dtype=float),
+                                                np.asarray(v, dtype=float))
 
     def rays_to_belt(self, rx, ry, rz, height_mm):
         """Belt points (N,3) where camera rays (rx, ry, rz) meet the plane z_C = height, and the

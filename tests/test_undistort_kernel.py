@@ -58,9 +58,8 @@ def test_kernel_marks_the_points_the_numpy_newton_cannot_invert():
     u, v = _pixels(seed=1)
     xd, yd = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
     c = camera._coefficients(dist)
-    x, y, bad = undistort_native.load()(xd, yd, camera.padded_dist(dist, 8), False,
-                                        camera.UNDISTORT_TOL, camera.UNDISTORT_MAX_ITER,
-                                        camera.NEWTON_HALVINGS, camera.NEWTON_RESIDUAL)
+    x, y, bad, _, _ = undistort_native.load()(xd, yd, c.normalized_block, camera.UNDISTORT_TOL,
+                                              camera.UNDISTORT_MAX_ITER)
     xn, yn, bad_numpy = camera._newton(xd, yd, xd.copy(), yd.copy(), c, camera.UNDISTORT_TOL,
                                      camera.UNDISTORT_MAX_ITER)
     assert bad.sum() > 100 and np.array_equal(bad, bad_numpy)
