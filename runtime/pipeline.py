@@ -71,6 +71,9 @@ class FrameResult:
 def _copies(u, v):
     """Mask of the detections of one frame at exactly the pixel of an earlier one (a message
     or row sent twice: two lumps cannot share a centroid); None when there are none."""
+    us = np.sort(u)
+    if not (us[1:] == us[:-1]).any():    # no two u alike (the usual frame): no pixel twice
+        return None
     order = np.lexsort((v, u))
     same = (np.diff(u[order]) == 0) & (np.diff(v[order]) == 0)
     if not same.any():

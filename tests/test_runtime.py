@@ -423,3 +423,30 @@ def test_simulate_stream_from_the_calibration_cell(tmp_path):
     assert sortcal_main(["replay", str(out / "calibration.json"), str(out / "stream.csv"),
                          "-o", str(tmp_path / "t.csv")]) == 0
     assert len((tmp_path / "t.csv").read_text().splitlines()) - 1 == 80
+
+
+def test_copies_marks_every_later_pixel_sent_again():
+    """pipeline._copies against the pairwise rule: a detection at exactly the pixel of an
+    earlier one (in the frame's order after sorting) is a copy; equal u alone is not."""
+    from runtime.pipeline import _copies
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        n = int(rng.integers(2, 40))
+        u, v = rng.uniform(0, 2591, n), rng.uniform(0, 2047, n)
+        if trial % 3 == 0:                      # integer centroids: many equal u, a few pairs
+            u, v = np.round(u / 400.0), np.round(v / 900.0)
+        if trial % 5 == 0:
+            j = rng.integers(0, n, 2)
+            u[j[1]], v[j[1]] = u[j[0]], v[j[0]]  # a row sent twice (or the same row)
+        if trial % 7 == 0:
+            u[0], u[-1] = 0.0, -0.0              # equal as numbers
+            v[-1] = v[0]
+        pairs = {}
+        for i in range(n):
+            pairs.setdefault((u[i] + 0.0, v[i] + 0.0), []).append(i)
+        expected = sum(len(g) - 1 for g in pairs.values())
+        mask = _copies(u, v)
+        assert (0 if mask is None else int(mask.sum())) == expected
+        if mask is not None:                    # exactly one of each group of copies kept
+            kept = {(u[i] + 0.0, v[i] + 0.0) for i in np.nonzero(~mask)[0]}
+            assert kept == set(pairs) and int((~mask).sum()) == len(pairs)
