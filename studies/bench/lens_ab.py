@@ -2,7 +2,7 @@
 interleaved frame by frame in one process: per-frame time and identical results.
 
     python -m studies.bench.lens_ab [--base main] [--passes 3] [--lenses pinhole k1k2 rational]
-                                    [--streams dense stream] [--backend c|numpy]
+                                    [--streams dense stream] [--backend c|numpy] [--clock wall|cpu]
 
 A is ``--base``'s ``calib``, ``kinematics`` and ``runtime`` packages (imported as ``_base_…``,
 :mod:`studies.bench.base_tree`; its calibration read through its own ``calib.calfile`` from
@@ -10,8 +10,9 @@ this tree's ``to_dict``), B is this tree's. The frames are those of
 :mod:`studies.bench.miss_retest` (the dense lattice of 60 detections, the default simulated
 stream; lenses :data:`studies.bench.miss_retest.LENSES`, the streams drawn through them).
 Within a pass, each frame goes through A and B in alternating order (wall clock,
-``time.perf_counter``), so a change in the machine's load affects both alike; the first 50
-frames are dropped; per pass the median and p90, the least over passes reported.
+``time.perf_counter``; ``--clock cpu``: the process's CPU time, steadier on a loaded machine),
+so a change in the machine's load affects both alike; the first 50 frames are dropped; per pass
+the median and p90, the least over passes reported.
 
 Results must agree: the same track per detection and the same confirmations every frame, the
 same lumps retired, their belt positions within :data:`POSITION_TOLERANCE_MM`. Exit 0 when
@@ -54,7 +55,7 @@ def _retired(res):
     return np.asarray(r.ids), np.column_stack([r.x, r.y])
 
 
-def ab_pass(sorters, frames):
+def ab_pass(sorters, frames, clock=time.perf_counter):
     """Per-frame seconds (A, B) and what differs (list of text; empty when none), the largest
     position difference (mm)."""
     times = ([], [])
@@ -62,9 +63,9 @@ def ab_pass(sorters, frames):
     for k, (e, u, v, r, h, c) in enumerate(frames):
         out = [None, None]
         for i in ((0, 1) if k % 2 else (1, 0)):
-            t0 = time.perf_counter()
+            t0 = clock()
             out[i] = sorters[i].frame(e, u, v, r, h, c, t_s=k / 7.0)
-            times[i].append(time.perf_counter() - t0)
+            times[i].append(clock() - t0)
         a, b = out
         (ia, xa), (ib, xb) = _retired(a), _retired(b)
         if (not np.array_equal(a.det_track, b.det_track) or list(a.confirmed) != list(b.confirmed)
@@ -86,11 +87,14 @@ def main(argv=None) -> int:
     ap.add_argument("--lenses", nargs="+", choices=sorted(LENSES), default=["pinhole", "k1k2", "rational"])
     ap.add_argument("--streams", nargs="+", choices=["dense", "stream"], default=["dense", "stream"])
     ap.add_argument("--backend", choices=["c", "numpy"], default="c", help="the tracker's")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall")
     args = ap.parse_args(argv)
     logging.disable(logging.WARNING)
     base_calfile, base_pipeline = import_base(args.base, PACKAGES, ["calib.calfile", "runtime.pipeline"])
     from runtime.pipeline import Sorter
-    print(f"A = {args.base}, B = this tree; tracker {args.backend}; load {os.getloadavg()[0]:.2f}")
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
+    print(f"A = {args.base}, B = this tree; tracker {args.backend}, {args.clock} clock; "
+          f"load {os.getloadavg()[0]:.2f}")
     status = 0
     for lens in args.lenses:
         for stream in args.streams:
@@ -100,7 +104,7 @@ def main(argv=None) -> int:
             for _ in range(args.passes):
                 sorters = (base_pipeline.Sorter(base_cal, pick_classes=[1], backend=args.backend),
                            Sorter(cal, pick_classes=[1], backend=args.backend))
-                ta, tb, problems, w = ab_pass(sorters, frames)
+                ta, tb, problems, w = ab_pass(sorters, frames, clock)
                 worst = max(worst, w)
                 stats.append([1e3 * f(t) for t in (ta, tb)
                               for f in (np.median, lambda x: np.percentile(x, 90))])
