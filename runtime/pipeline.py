@@ -380,7 +380,10 @@ class Sorter:
         u, v, depth = self.tf.belt_to_pixels(np.column_stack([x, y, h]))
         depth[~(depth > 0)] = np.nan            # behind the camera: fails every test
         r_px = self.tf.f_mean_px * np.asarray(r, dtype=float) / depth
-        return self._tests(u, v, r_px, h)[2] & ~self.tf.outside_lens(u, v)
+        keep = self._tests(u, v, r_px, h)[2]
+        if self.tf.valid_radius_px is not None:
+            keep &= ~self.tf.outside_lens(u, v)
+        return keep
 
     def _count_bad(self, X, ok):
         """Per-reason counts of the rows that failed validation (rare path)."""
