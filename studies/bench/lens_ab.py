@@ -7,7 +7,7 @@ interleaved frame by frame in one process: per-frame time and identical results.
 A is ``--base``'s ``calib``, ``kinematics`` and ``runtime`` packages (imported as ``_base_…``,
 :mod:`studies.bench.base_tree`; its calibration read through its own ``calib.calfile`` from
 this tree's ``to_dict``), B is this tree's. The frames are those of
-:mod:`studies.bench.miss_retest` (the dense lattice of 60 detections, the default simulated
+:func:`studies.bench.miss_retest.lens_stream` (the dense lattice of 60 detections, the default simulated
 stream; lenses :data:`studies.bench.miss_retest.LENSES`, the streams drawn through them).
 Within a pass, each frame goes through A and B in alternating order (wall clock,
 ``time.perf_counter``; ``--clock cpu``: the process's CPU time, steadier on a loaded machine),
@@ -34,18 +34,6 @@ from studies.bench.base_tree import import_base  # noqa: E402
 
 POSITION_TOLERANCE_MM = 1e-10      # ≈ 1e-13 relative at the belt's ≈ 1,000 mm
 PACKAGES = ("calib", "kinematics", "runtime")
-
-
-def _frames(lens: str, stream: str):
-    """(calibration, frames) of this tree for one lens and stream."""
-    from studies.bench.miss_retest import with_lens
-    from studies.bench.runtime import lattice_stream
-    from studies.stream import StreamConfig, frame_inputs, simulate_stream, truth_calibration
-    if stream == "dense":
-        cal = with_lens(truth_calibration(0), lens)
-        return cal, lattice_stream(cal, 600)
-    sim = simulate_stream(StreamConfig(lumps=400, seed=3), with_lens(truth_calibration(3), lens))
-    return sim["cal"], [f for f, _ in frame_inputs(sim)]
 
 
 def _retired(res):
@@ -79,13 +67,13 @@ def ab_pass(sorters, frames, clock=time.perf_counter):
 
 
 def main(argv=None) -> int:
-    from studies.bench.miss_retest import LENSES
+    from studies.bench.miss_retest import LENSES, STREAMS, lens_stream
     ap = argparse.ArgumentParser(prog="python -m studies.bench.lens_ab",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", default="main", help="revision A (default main)")
     ap.add_argument("--passes", type=int, default=3)
     ap.add_argument("--lenses", nargs="+", choices=sorted(LENSES), default=["pinhole", "k1k2", "rational"])
-    ap.add_argument("--streams", nargs="+", choices=["dense", "stream"], default=["dense", "stream"])
+    ap.add_argument("--streams", nargs="+", choices=STREAMS, default=list(STREAMS))
     ap.add_argument("--backend", choices=["c", "numpy"], default="c", help="the tracker's")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall")
     args = ap.parse_args(argv)
@@ -98,7 +86,7 @@ def main(argv=None) -> int:
     status = 0
     for lens in args.lenses:
         for stream in args.streams:
-            cal, frames = _frames(lens, stream)
+            cal, frames = lens_stream(lens, stream)
             base_cal = base_calfile.calibration_from_dict(cal.to_dict())
             stats, worst = [], 0.0
             for _ in range(args.passes):

@@ -37,6 +37,22 @@ def with_lens(cal, lens: str):
                                                   valid_radius_px=radius))
 
 
+STREAMS = ("dense", "stream")
+
+
+def lens_stream(lens: str, stream: str):
+    """(calibration, frames) drawn through ``LENSES[lens]``: ``dense``, the lattice of
+    :func:`studies.bench.runtime.lattice_stream` (60 detections a frame), or ``stream``, the
+    default simulated stream (400 lumps, seed 3)."""
+    from studies.bench.runtime import lattice_stream
+    from studies.stream import StreamConfig, frame_inputs, simulate_stream, truth_calibration
+    if stream == "dense":
+        cal = with_lens(truth_calibration(0), lens)
+        return cal, lattice_stream(cal, 600)
+    sim = simulate_stream(StreamConfig(lumps=400, seed=3), with_lens(truth_calibration(3), lens))
+    return sim["cal"], [f for f, _ in frame_inputs(sim)]
+
+
 def _pass(cal, frames, backend):
     from runtime.pipeline import Sorter
     a, b = (Sorter(cal, pick_classes=[1], backend=backend) for _ in range(2))
@@ -58,12 +74,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.disable(logging.WARNING)
     from runtime import native
-    from studies.bench.runtime import lattice_stream
-    from studies.stream import StreamConfig, frame_inputs, simulate_stream, truth_calibration
-    cal = with_lens(truth_calibration(0), args.lens)
-    sim = simulate_stream(StreamConfig(lumps=400, seed=3), with_lens(truth_calibration(3), args.lens))
-    streams = {"dense": (cal, lattice_stream(cal, 600)),
-               "stream": (sim["cal"], [f for f, _ in frame_inputs(sim)])}
+    streams = {name: lens_stream(args.lens, name) for name in STREAMS}
     backends = ("c", "numpy") if native.load() is not None else ("numpy",)
     print(f"lens {args.lens}: dist {LENSES[args.lens][0]}, valid radius {LENSES[args.lens][1]}; "
           f"load {os.getloadavg()[0]:.2f}")
