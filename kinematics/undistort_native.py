@@ -52,9 +52,24 @@ class LensBlock:
             (p[P_FX], p[P_SKEW], p[P_CX]), (_, p[P_FY], p[P_CY]) = K_rows[0], K_rows[1]
             if valid_radius_px is not None:
                 p[P_HAS_RADIUS], p[P_RADIUS] = 1.0, valid_radius_px
+        self._hold(p)
+
+    def _hold(self, p):
+        p = np.array(p, dtype=float)            # its own read-only copy, whose address it keeps
         p.flags.writeable = False
         self.values = p
         self.address = p.ctypes.data
+
+    @classmethod
+    def _of_values(cls, values):
+        block = cls.__new__(cls)
+        block._hold(values)
+        return block
+
+    def __reduce__(self):
+        """A copy or an unpickled block (a camera sent to another process) holds its own array
+        and takes its own address: an address is never copied."""
+        return LensBlock._of_values, (self.values.tolist(),)
 
 
 class Newton:

@@ -192,3 +192,26 @@ def test_lens_flags_are_gathered_once():
     assert camera._coefficients(LENSES["k1k2"]).rational is False
     cam = camera.Camera(K, LENSES["k1k2"])
     assert cam._lens.distorted and cam._lens.compiled and not cam._lens.symbolic
+
+
+def test_a_copied_or_pickled_camera_holds_its_own_lens_block():
+    """The block's address is taken again by every copy (pickling sends cameras to dask
+    workers); a copy outliving its original still reads its own numbers."""
+    import copy
+    import gc
+    import pickle
+    u, v = _pixels(60, seed=9)
+    cam = camera.Camera(K_SKEW, CAMERA_LENSES["rational"], valid_radius_px=RADIUS)
+    expected = cam.normalized(u, v)
+    copies = [pickle.loads(pickle.dumps(cam)), copy.deepcopy(cam), copy.copy(cam)]
+    for c in copies[:2]:
+        assert c._pixel_block.address != cam._pixel_block.address
+        assert c._pixel_block.address == c._pixel_block.values.ctypes.data
+        assert not c._pixel_block.values.flags.writeable
+    del cam
+    gc.collect()
+    junk = [np.full(camera.undistort_native.NP, 7.0) for _ in range(1000)]   # reuse freed memory
+    for c in copies:
+        x, y = c.normalized(u, v)
+        assert _same_bits(x, expected[0]) and _same_bits(y, expected[1])
+    assert len(junk) == 1000
