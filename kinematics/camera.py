@@ -473,8 +473,12 @@ class Camera:
         # the lens as Python floats for :meth:`project` and :meth:`normalized` (gathered once)
         object.__setattr__(self, "_lens", _coefficients(dist.tolist()))
         object.__setattr__(self, "_K_rows", K[:2].tolist())
-        object.__setattr__(self, "_pixel_block", self._lens.kernel_block(
-            self._K_rows, self.valid_radius_px) if self._lens.compiled else None)
+
+    @cached_property
+    def _pixel_block(self):
+        """The lens kernel's parameter block for pixels of this camera (None for a lens with
+        thin prism or tilt: the numpy path), built on first use and kept."""
+        return self._lens.kernel_block(self._K_rows, self.valid_radius_px) if self._lens.compiled else None
 
     # --- files --------------------------------------------------------------------------
     @classmethod
