@@ -18,7 +18,8 @@ import subprocess
 
 log = logging.getLogger(__name__)
 
-CFLAGS = ("-O2", "-fPIC", "-shared")   # no -ffast-math: results must equal numpy's bit for bit
+CFLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")   # no -ffast-math, no fused
+# multiply-adds (the default on ARM): results must equal numpy's bit for bit
 BUILD_TIMEOUT_S = 120                  # casadi's generated residuals take gcc ≈ 0.2–5 s
 COMPILER_OUTPUT_CHARS = 500            # the end of gcc's message kept in the log
 _reported: set[str] = set()            # names whose fallback was already logged (once each)
