@@ -43,6 +43,7 @@ class DetectorSettings:
     vein_margin_px: int = 3          # ... and this far from the belt are lump (0: off)
     vein_close_px: float = 16.0      # veins reaching the outline: notches narrower than this
     vein_z: float = 5.0              # ... whose grey is this many standard errors off the belt
+    veined_notches: bool = True      # ... or any grey, in a single lump whose interior has veins
     vein_band_px: int = 7            # veined lumps: belt-grey bands up to this far outside the
                                      # outline that are off the belt's grey (0: off)
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)

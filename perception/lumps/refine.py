@@ -13,7 +13,8 @@ from perception.lumps.coarse import local_belt, split_region
 from perception.lumps.masks import _resize_u8_pair, _up, close_within, drop_specks, fill_holes
 from perception.lumps.pairs import cut_at_neck, join_pieces
 from perception.lumps.records import Coarse, DetectorSettings, Group
-from perception.lumps.veins import lump_windows, part_veins, vein_patches, with_outline_veins
+from perception.lumps.veins import (lump_windows, part_veins, vein_patches, veined_interior,
+                                    with_outline_veins)
 
 
 def part_levels(small: np.ndarray, strong: np.ndarray, region: np.ndarray,
@@ -163,11 +164,12 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = cv2.bitwise_and(close_within(refined, kc), grown)
     veins = None
     if s.vein_close_px:
-        def veins(mask):
+        def veins(mask, veined=False):
             return vein_patches(roi, mask, grown, belt_c, lump_c, sc, coarse.pixel_noise,
-                                s.vein_close_px, s.vein_z)
+                                s.vein_close_px, s.vein_z, veined=veined)
     if veins is not None and n == 1:
-        refined = cv2.bitwise_or(refined, veins(refined))
+        veined = s.veined_notches and veined_interior(core, edge, sc) is not None
+        refined = cv2.bitwise_or(refined, veins(refined, veined))
     outlines = None             # a pair's outer outlines, for its neck notches
     if n == 2:
         refined, outlines = fill_holes(refined, outlines=True)

@@ -92,7 +92,7 @@ def lump_windows(cells: np.ndarray, n: int, scale: int, shape: tuple[int, int],
 def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: np.ndarray,
                  lump: np.ndarray, scale: int, noise: float, radius_px: float, z: float,
                  min_share: float = 0.04, enclosed: float = 0.75,
-                 texture: float | None = None) -> np.ndarray:
+                 texture: float | None = None, veined: bool = False) -> np.ndarray:
     """Veins that reach a lump's outline (uint8 mask): patches a closing of the outline with
     a disc of ``radius_px`` takes in (a notch whose mouth is narrower than the disc: a lump's
     outline is smooth at that scale; the closing is done on the ``scale`` grid), the cut left
@@ -105,7 +105,9 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
     the lump for more than ``enclosed`` of its length (a deep notch with a narrow mouth) is
     lump whatever its grey; so is one whose grey varies more than ``texture`` × the belt's
     noise variance away from the blurred edge (:func:`_textured`; None: :data:`VEIN_TEXTURE`,
-    0: off)."""
+    0: off). ``veined``: the lump's interior holds veins (:func:`veined_interior` not None); then
+    every such patch is taken for one of them, whatever its grey: a vein that reaches the
+    outline comes within a few grey levels of the belt's, which its mean cannot tell."""
     import cv2
     texture = VEIN_TEXTURE if texture is None else texture
     hc, wc = belt.shape
@@ -131,8 +133,9 @@ def vein_patches(roi: np.ndarray, refined: np.ndarray, grown: np.ndarray, belt: 
         # not the pixel steps of the outline, nor the blurred edge's thin rim: only patches
         cand = cv2.morphologyEx(cand, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
         if cv2.countNonZero(cand):
-            found = _vein_test(roi[box], refined[box], cand, (X0, Y0), belt, lump, scale,
-                               noise, z, min_share, enclosed, texture)
+            found = cand if veined else _vein_test(roi[box], refined[box], cand, (X0, Y0),
+                                                   belt, lump, scale, noise, z, min_share,
+                                                   enclosed, texture)
             out[box] = cv2.bitwise_or(out[box], found)
     return out
 
