@@ -21,7 +21,8 @@ material near the belt's grey, glints, touching and veined lumps):
    :func:`local_belt`) and each lump's own grey (:func:`part_levels`, per pixel polarity);
    veins that reach the outline are kept (:func:`vein_patches`: notches a 16 px closing
    takes in whose grey is off the belt's by more than its noise allows, whose grain is the
-   lump's, or which the lump surrounds), and so are a veined lump's belt-grey bands along
+   lump's, or which the lump surrounds; in a single lump whose interior holds veins, every
+   such notch), and so are a veined lump's belt-grey bands along
    its outline (:func:`outline_veins`: measured against the lump's own veins). A touching
    pair is re-split (:func:`cut_at_neck`) along the grey boundary
    between the two neck notches (:func:`contact_path`), the belt wedges either side of the
