@@ -4,19 +4,10 @@ import copy
 import dataclasses
 
 import numpy as np
-import pytest
 
 from perception.lumps import DetectorSettings, detect_lumps
-from perception.render import conditions, render_belt_frame
-
-
-@pytest.fixture(scope="module")
-def dark_belt():
-    from perception.background import BeltBackground
-    from perception.render import render_empty_belt
-    look = conditions("dark")
-    return look, BeltBackground.learn(render_empty_belt(900 + i, appearance=look)
-                                      for i in range(6))
+from perception.render import render_belt_frame
+from tests.test_perception_lumps import dark_belt  # noqa: F401  (the fixture: learned model)
 
 
 def _lump_error(frame, model, index, settings, margin=60):
@@ -39,7 +30,7 @@ def _lump_error(frame, model, index, settings, margin=60):
     return float(np.hypot(lump.u + x0 - tu, lump.v + y0 - tv)), (lump.u, lump.v, lump.area_px)
 
 
-def test_a_veined_coal_lump_keeps_its_belt_grey_vein_pockets(dark_belt):
+def test_a_veined_coal_lump_keeps_its_belt_grey_vein_pockets(dark_belt):  # noqa: F811
     # dark belt, frame 113: lump 1 (veined coal) has vein pockets at its outline whose grey is
     # within 1–3 levels of the belt's (the grey test rejected them: 0.77 px); lumps 3 and 7
     # are plain coal (no veins inside: their notches keep the grey test, results identical)
@@ -56,7 +47,7 @@ def test_a_veined_coal_lump_keeps_its_belt_grey_vein_pockets(dark_belt):
         assert off[0] < 0.15
 
 
-def test_a_veined_coal_lump_keeps_two_vein_pockets(dark_belt):
+def test_a_veined_coal_lump_keeps_two_vein_pockets(dark_belt):  # noqa: F811
     # dark belt, frame 100 lump 3: two round vein pockets (107 and 148 px, 0.8–1.3 levels
     # under the belt's grey: 2.4 and 3.2 standard errors, under the test's 5) at its outline
     look, model = dark_belt
