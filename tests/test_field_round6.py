@@ -245,7 +245,11 @@ def test_replay_picks_refuses_a_stream_whose_clock_is_not_its_truths(tmp_path, c
     assert main(["replay", str(d / "calibration.json"), str(bad), "-o", str(tmp_path / "t.csv"),
                  "--picks", str(picks), "--truth", str(d)]) == 2
     err = capsys.readouterr().err
-    assert "belt.csv, field 't_s'" in err and "not one run" in err and not picks.exists()
+    if scale == 1000.0:     # since round 10 the stream itself is refused first: in ms
+        assert "stream.csv, field 't_s'" in err and "milliseconds" in err
+    else:
+        assert "belt.csv, field 't_s'" in err and "not one run" in err
+    assert not picks.exists()
     assert main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
                  str(tmp_path / "t.csv"), "--picks", str(picks)]) == 0
 
