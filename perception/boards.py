@@ -235,33 +235,38 @@ def _blob_detector(shape):
 _RAYS: dict = {}
 
 
-def _ray_grid(camera, k: int) -> np.ndarray:
-    """Camera-frame rays (N,3) of k×k sample points per pixel, row-major (cached per camera)."""
+def _ray_grid(camera, k: int, lens=None) -> np.ndarray:
+    """Camera-frame rays (N,3) of k×k sample points per pixel, row-major (cached per camera
+    and ``lens``: (u, v) → normalised (x, y), default the camera's own inverse)."""
     from kinematics.camera import pixels_to_normalized
-    key = (camera.K.tobytes(), camera.dist.tobytes(), camera.image_size, k)
+    key = (camera.K.tobytes(), camera.dist.tobytes(), camera.image_size, k, lens)
     if key not in _RAYS:
         w, h = camera.image_size
         offsets = (np.arange(k) + 0.5) / k - 0.5
         uu, vv = np.meshgrid(np.arange(w * k) // k + np.tile(offsets, w),
                              np.arange(h * k) // k + np.tile(offsets, h))
-        x, y = pixels_to_normalized(uu.ravel(), vv.ravel(), camera.K, camera.dist)
+        x, y = (lens or (lambda u, v: pixels_to_normalized(u, v, camera.K, camera.dist)))(
+            uu.ravel(), vv.ravel())
         _RAYS.clear()
         _RAYS[key] = np.column_stack([x, y, np.ones_like(x)])
     return _RAYS[key]
 
 
 def render_view(board: Board, camera, rvec, tvec, px_per_mm: float = 8.0,
-                background: int = 128, supersample: int = 3) -> np.ndarray:
+                background: int = 128, supersample: int = 3, lens=None) -> np.ndarray:
     """What ``camera`` (kinematics.camera.Camera, any distortion) sees of ``board`` at pose
     (rvec, tvec) (board → camera, OpenCV convention): the rays of ``supersample``² points per
     image pixel are intersected with the board plane, the printed board is sampled there
-    (bilinear) and the samples averaged, so the truth is exact up to the print's resolution."""
+    (bilinear) and the samples averaged, so the truth is exact up to the print's resolution.
+    ``lens``: a projection outside OpenCV's model (e.g. a fisheye), given as its inverse
+    (u, v) px → normalised (x, y); the camera's K and dist are then only its image size's
+    companions."""
     import cv2
     w, h = camera.image_size
     k = int(supersample)
     R, _ = cv2.Rodrigues(np.asarray(rvec, float))
     t = np.asarray(tvec, float).ravel()
-    rays = _ray_grid(camera, k) @ R                               # ray directions in the board frame
+    rays = _ray_grid(camera, k, lens) @ R                               # ray directions in the board frame
     origin = -R.T @ t                                             # camera centre in the board frame
     with np.errstate(divide="ignore", invalid="ignore"):
         s = -origin[2] / rays[:, 2]
