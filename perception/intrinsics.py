@@ -119,7 +119,9 @@ class Fit:
 
     @property
     def f_sigma(self) -> np.ndarray:
-        return np.sqrt(np.diag(self.cov)[:2])
+        """σ(fx), σ(fy); NaN where the covariance's variance is negative (undetermined)."""
+        d = np.diag(self.cov)[:2]
+        return np.sqrt(np.where(d >= 0, d, np.nan))
 
     @property
     def lovo_rms_px(self) -> float:
@@ -173,8 +175,17 @@ def covariance(fit: Fit, views: Views) -> np.ndarray:
     r = np.concatenate(res)
     dof = max(m - A.shape[1], 1)
     sigma2 = float(r @ r) / dof
-    full = np.linalg.pinv(A.T @ A) * sigma2
-    C = full[:n_int, :n_int]
+    # (AᵀA)⁻¹ from the SVD of A with its columns scaled to unit norm, every singular value
+    # kept: the pseudo-inverse of the unscaled normal matrix (condition number up to 1e19 for
+    # a weakly determined prism fit) dropped directions and gave variances 50–400 000 × too
+    # small, or negative (σ NaN, a traceback writing the file); the result no longer depends
+    # on the units of the board or of the parameters
+    scale = np.linalg.norm(A, axis=0)
+    scale[scale == 0] = 1.0
+    _, s, Vt = np.linalg.svd(A / scale, full_matrices=False)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        W = Vt[:, :n_int] / scale[:n_int] / s[:, None]      # rows of the intrinsics' part
+    C = (W.T @ W) * sigma2
     return 0.5 * (C + C.T)
 
 
@@ -279,7 +290,10 @@ def trust_warnings(fit: Fit, views: Views, cover: dict, fits: dict, selected: st
                    "is not flat, a lens the model does not fit) moves it — tilt the board "
                    "differently between views")
     rel = fit.f_sigma / np.array([fit.K[0, 0], fit.K[1, 1]])
-    if np.max(rel) > MAX_REL_SIGMA_F:
+    if not np.all(np.isfinite(rel)):
+        out.append("focal length undetermined: its variance from the views is not a number "
+                   "(the views do not constrain the model's parameters)")
+    elif np.max(rel) > MAX_REL_SIGMA_F:
         out.append(f"focal length uncertain: σ(fx)/fx = {rel[0]:.2%}, σ(fy)/fy = {rel[1]:.2%} "
                    f"(> {MAX_REL_SIGMA_F:.1%}; σ includes the jackknife scale {fit.sigma_scale:.2f})")
     if fit.lovo_rms_px > MAX_LOVO_OVER_FIT * fit.rms_px:
@@ -504,7 +518,7 @@ def _finite(x: float) -> float | None:
 def _candidate(f: Fit) -> dict:
     return {"model": f.model, "rms_px": f.rms_px, "lovo_rms_px": _finite(f.lovo_rms_px),
             "fx": float(f.K[0, 0]), "fy": float(f.K[1, 1]), "cx": float(f.K[0, 2]),
-            "cy": float(f.K[1, 2]), "sigma_fx": float(f.f_sigma[0])}
+            "cy": float(f.K[1, 2]), "sigma_fx": _finite(f.f_sigma[0])}
 
 
 def perspective_corrected(views: Views) -> Views:

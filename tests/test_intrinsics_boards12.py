@@ -1,0 +1,52 @@
+"""Faults the board sweep found (round 10, ``python -m studies.bench.board_sweep``): each case as
+a fast check on stored detections or projected points."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from perception.intrinsics import Fit, Views, covariance, fit_model, trust_warnings
+
+DATA = Path(__file__).parent / "data" / "rendered"
+
+
+def _partial_charuco_views() -> Views:
+    d = json.loads((DATA / "charuco_partly_out_of_view.json").read_text())
+    pixels, board = [], []
+    for v in d["views"]:
+        ids = np.asarray(v["ids"])
+        pixels.append(np.asarray(v["pixels"], float))
+        board.append(np.column_stack([30.0 * (ids % 7 + 1), 30.0 * (ids // 7 + 1), np.zeros(len(ids))]))
+    return Views(pixels, board, [f"view{i:02d}" for i in range(len(pixels))], tuple(d["image_size"]))
+
+
+def test_covariance_does_not_depend_on_the_board_units():
+    """A ChArUco board partly out of view (the sweep's case): the pseudo-inverse of the unscaled
+    normal matrix gave the prism fit σ(cx) 0.0062 px with the board in mm and 0.00018 px in
+    metres (the truth is ≈ 4 px: directions were dropped; in the command's own run a variance
+    came out negative, σ NaN, and writing the file ended in a traceback). The same views in
+    other units are the same information: σ of fx, fy, cx, cy within 1 %, every model."""
+    views = _partial_charuco_views()
+    metres = Views(views.pixels, [b / 1000 for b in views.board_mm], views.names, views.image_size)
+    for model in ("k3", "rational", "prism"):
+        sig = [np.sqrt(np.diag(covariance(fit_model(v, model), v))[:4]) for v in (views, metres)]
+        assert np.all(np.isfinite(sig[0])), model
+        np.testing.assert_allclose(sig[1], sig[0], rtol=0.01, err_msg=model)
+        if model == "prism":       # its principal point is weakly determined (k3: 0.2 px)
+            assert np.min(sig[0][2:]) > 1.0, sig[0]
+
+
+def test_an_undetermined_focal_length_is_a_warning_not_a_pass():
+    """σ(f) NaN (a negative variance) must not slip through the σ(f)/f check as NaN > limit is
+    false."""
+    views = _partial_charuco_views()
+    fit = fit_model(views, "k3")
+    cov = covariance(fit, views)
+    cov[0, 0] = -1.0
+    fit = Fit(fit.model, fit.K, fit.dist, fit.rms_px, fit.rvecs, fit.tvecs, cov,
+              lovo_px=np.full(len(views), fit.rms_px))
+    from perception.intrinsics import coverage
+    warns = trust_warnings(fit, views, coverage(views), {"k3": fit}, "k3")
+    assert any("focal length undetermined" in w for w in warns), warns
