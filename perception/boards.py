@@ -111,7 +111,18 @@ class Board:
     def detect(self, image: np.ndarray, refine: bool = True) -> Detection:
         """Board points in a greyscale uint8 image; an empty Detection when the board is not found.
         ``refine=False``: ChArUco and chessboard corners as OpenCV's detectors give them (for
-        comparisons)."""
+        comparisons). A ChArUco board or circle grid printed white on black (their detectors
+        read dark markers and dots only) is found on the inverted image when the image itself
+        shows none: the points are the same (a chessboard's detector takes either polarity)."""
+        det = self._detect(image, refine)
+        if len(det) or self.kind == "chessboard":
+            return det
+        inverted = self._detect(255 - np.asarray(image, np.uint8), refine)
+        if len(inverted):
+            log.info("%s board found printed white on black (on the inverted image)", self.kind)
+        return inverted
+
+    def _detect(self, image: np.ndarray, refine: bool) -> Detection:
         import cv2
         empty = Detection(np.zeros((0, 2)), np.zeros((0, 3)))
         if self.kind == "charuco":

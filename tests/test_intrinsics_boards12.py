@@ -50,3 +50,18 @@ def test_an_undetermined_focal_length_is_a_warning_not_a_pass():
     from perception.intrinsics import coverage
     warns = trust_warnings(fit, views, coverage(views), {"k3": fit}, "k3")
     assert any("focal length undetermined" in w for w in warns), warns
+
+
+def test_boards_printed_white_on_black_are_found():
+    """ChArUco markers and circle-grid dots are read dark-on-light only: a board printed white
+    on black was 'no ArUco markers of any predefined dictionary' (exit 2). Now found on the
+    inverted image: the same points as the board printed black on white."""
+    from perception.boards import Board, render_view
+    from studies.bench.intrinsics import MILD, board_poses
+    for board in (Board("charuco", (8, 6), 30.0, 22.0, "DICT_5X5_100"), Board("circles", (9, 7), 15.0)):
+        rvec, tvec = board_poses(board, MILD, 1, np.random.default_rng(3), depth_mm=(500, 500))[0]
+        img = render_view(board, MILD, rvec, tvec, supersample=1)
+        plain, inverted = board.detect(img), board.detect(255 - img)
+        assert len(plain) >= 30 and len(inverted) == len(plain), board.kind
+        np.testing.assert_allclose(inverted.board_mm, plain.board_mm)
+        assert np.max(np.abs(inverted.pixels - plain.pixels)) < 0.05, board.kind

@@ -347,6 +347,7 @@ def cases() -> dict:
                                            expect="flag"),
         "white-on-black chessboard": R(board=CHESS, camera=MILD, change=inverted),
         "white-on-black charuco": R(board=CHARUCO, camera=MILD, change=inverted),
+        "white-on-black circles": R(board=CIRCLES, camera=MILD, change=inverted),
         "circles 9×7 steep (no --dot-mm)": R(board=CIRCLES, camera=MILD, tilt=0.8),
         "circles 9×7 steep (--dot-mm)": lambda d: rendered(
             d, CIRCLES, MILD, args=board_args(CIRCLES) + ["--dot-mm", f"{2 * CIRCLES.circle_radius_mm():g}"],
