@@ -96,6 +96,11 @@ FISHEYE = Fisheye(470.0, 643.1, 509.4, (1280, 1024))     # 80° half-angle at th
 
 # ---------------------------------------------------------------------------- rendering
 
+# corner views: (the board's centre at this fraction of the image from a corner, this many
+# times farther than the other views); views 5–8 reach closer with a smaller board
+CORNER_VIEWS = ((0.12, 1.8),) * 4 + ((0.05, 2.5),) * 4
+
+
 def _poses(board: Board, camera: Camera, n: int, rng, fill: float, tilt: float, corner_views: int,
            lens=None, spots=None, whole=True):
     """Board poses: centres on a 3 × 3 grid of the image (``spots``: other image fractions),
@@ -107,15 +112,16 @@ def _poses(board: Board, camera: Camera, n: int, rng, fill: float, tilt: float, 
     centre = pts.mean(axis=0)
     bw = np.ptp(pts[:, 0]) + 2 * board.square_mm
     grid = spots or [(u, v) for v in (0.25, 0.5, 0.75) for u in (0.25, 0.5, 0.75)]
-    corners = [(0.17, 0.17), (0.83, 0.83), (0.83, 0.17), (0.17, 0.83)]
+    corners = [(a if k % 4 in (0, 3) else 1 - a, a if k % 4 in (0, 2) else 1 - a, depth)
+               for k, (a, depth) in enumerate(CORNER_VIEWS)]
     out = []
     for i in range(n + corner_views):
-        fu, fv = grid[i % len(grid)] if i < n else corners[(i - n) % 4]
+        fu, fv, depth = (*grid[i % len(grid)], 1.0) if i < n else corners[(i - n) % len(corners)]
         rvec = np.array([rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), rng.uniform(-0.3, 0.3)])
         if tilt < 0.05:
             rvec[2] = rng.uniform(-0.05, 0.05)
         R = cv2.Rodrigues(rvec)[0]
-        z = camera.fx * bw / (fill * w) * (1.0 if i < n else 1.5)
+        z = camera.fx * bw / (fill * w) * depth
         for _ in range(12):
             xn, yn = _ray(camera, lens, fu * (w - 1), fv * (h - 1))
             tvec = -R @ centre + np.array([xn * z, yn * z, z])
@@ -296,15 +302,18 @@ def cases() -> dict:
         "1280×1024": R(board=CHESS, camera=big((1280, 1024), 1450.0, -0.12)),
         "2592×2048": R(board=CHESS, camera=big((2592, 2048), 2900.0, -0.10)),
         "4096×3000": R(board=CHARUCO, camera=big((4096, 3000), 4300.0, -0.08), n=8),
-        "wide-angle rational barrel (corner ×0.6)": R(board=CHARUCO, camera=WIDE, fill=0.4),
+        "wide-angle rational barrel (corner ×0.6)": R(board=CHARUCO, camera=WIDE, fill=0.4,
+                                                      corner_views=8),
         "fisheye equidistant (80° at the corner)": lambda d: rendered(
             d, CHARUCO, FISHEYE.camera(), "flag", lens=FISHEYE, fill=0.4, tilt=0.4),
-        "chessboard 4×4": R(board=Board("chessboard", (4, 4), 40.0), camera=MILD, fill=0.3),
-        "chessboard 5×4 (odd×even)": R(board=Board("chessboard", (5, 4), 40.0), camera=MILD, fill=0.3),
+        "chessboard 4×4": R(board=Board("chessboard", (4, 4), 40.0), camera=MILD, fill=0.3,
+                            corner_views=8),
+        "chessboard 5×4 (odd×even)": R(board=Board("chessboard", (5, 4), 40.0), camera=MILD, fill=0.3,
+                                       corner_views=8),
         "chessboard 15×11": R(board=Board("chessboard", (15, 11), 12.0), camera=MILD, fill=0.55),
         "chessboard 9×9 (odd, symmetric)": R(board=Board("chessboard", (9, 9), 20.0), camera=MILD),
         "charuco 4×4": R(board=Board("charuco", (4, 4), 40.0, 30.0, "DICT_4X4_50"), camera=MILD,
-                         fill=0.35),
+                         fill=0.35, corner_views=8),
         "charuco 15×11, 5X5_100": R(board=Board("charuco", (15, 11), 12.0, 9.0, "DICT_5X5_100"),
                                     camera=MILD, fill=0.6),
         "charuco 8×6, 4X4_50": R(board=Board("charuco", (8, 6), 30.0, 22.0, "DICT_4X4_50"), camera=MILD),
