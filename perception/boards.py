@@ -41,6 +41,7 @@ class Detection:
 
     pixels: np.ndarray
     board_mm: np.ndarray
+    refused: str = ""        # why points a detector returned were not used (empty otherwise)
 
     def __len__(self) -> int:
         return len(self.pixels)
@@ -136,6 +137,10 @@ class Board:
         if not ok or pts is None:
             return empty
         pixels, board_mm = np.asarray(pts, float).reshape(-1, 2), self.points_mm()
+        uneven = uneven_grid(pixels, self.pattern_size, staggered=self.kind == "acircles")
+        if uneven:
+            return Detection(empty.pixels, empty.board_mm, f"the points the detector returned are "
+                             f"no grid ({uneven}): a misread")
         if refine and self.kind == "chessboard":
             from perception.corners import local_scale_px_per_mm, refine_symmetric
             radius = 0.5 * self.square_mm * local_scale_px_per_mm(pixels, board_mm)
@@ -205,6 +210,34 @@ class Board:
             r = int(round(self.circle_radius_mm() * px_per_mm * 16))
             cv2.circle(img, c, r, 0, -1, lineType=cv2.LINE_AA, shift=shift)
         return img
+
+
+MAX_SPACING_RATIO = 1.6   # neighbouring spacings of a grid's points along a row or column
+
+
+def uneven_grid(pixels: np.ndarray, pattern_size, staggered: bool = False) -> str | None:
+    """Why the points a grid detector returned are not the image of a grid (None when they are
+    one): two neighbouring spacings along a row or column differ by more than
+    :data:`MAX_SPACING_RATIO` ×. Perspective and lens change the spacing gradually (≤ 1.2 ×
+    between neighbours at 0.8 rad of tilt); ``findChessboardCornersSB`` on a 4 × 4 board was
+    seen returning a 3 × 3 "grid" spaced 123 px then 58 px (round 10). ``staggered``: an
+    asymmetric grid, whose rows alternate in x: its columns are compared every other row."""
+    n, m = pattern_size
+    grid = pixels.reshape(m, n, 2)
+    lines = [(grid, 1, "a row")] + ([(grid[0::2], 0, "a column"), (grid[1::2], 0, "a column")]
+                                    if staggered else [(grid, 0, "a column")])
+    for g, axis, what in lines:
+        gaps = np.linalg.norm(np.diff(g, axis=axis), axis=2)
+        a, b = (gaps[:, :-1], gaps[:, 1:]) if axis == 1 else (gaps[:-1], gaps[1:])
+        if a.size == 0:
+            continue
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.maximum(a / b, b / a)
+        if not np.all(ratio <= MAX_SPACING_RATIO):
+            k = np.unravel_index(np.nanargmax(np.where(np.isfinite(ratio), ratio, np.inf)), ratio.shape)
+            return (f"neighbouring points of {what} {a[k]:.1f} and {b[k]:.1f} px apart, more than "
+                    f"{MAX_SPACING_RATIO:g} × different")
+    return None
 
 
 def _find_chessboard(image: np.ndarray, pattern_size):

@@ -604,6 +604,9 @@ def detect_views(board, images: list, dot_mm: float | None = None) -> Views:
     for name, img in images:
         h, w = img.shape[:2]
         det = board.detect(img)
+        if det.refused:
+            log.warning("intrinsics: %s: %s: view not used", name, det.refused)
+            continue
         if len(det) < MIN_POINTS_PER_VIEW:
             log.warning("intrinsics: %s: board not found%s: view not used", name,
                         _not_found_reason(board, img, len(det)))

@@ -65,3 +65,45 @@ def test_boards_printed_white_on_black_are_found():
         assert len(plain) >= 30 and len(inverted) == len(plain), board.kind
         np.testing.assert_allclose(inverted.board_mm, plain.board_mm)
         assert np.max(np.abs(inverted.pixels - plain.pixels)) < 0.05, board.kind
+
+
+def test_a_misread_grid_is_refused_by_name():
+    """findChessboardCornersSB returned 9 points of no grid on a 4 × 4 board (neighbouring
+    spacings 52 and 29 px); the view was used, dragged the fit (held-out RMS of two good views
+    12–46 px, refused with it) and made the two-camera test call the views two cameras."""
+    import logging
+
+    import cv2
+
+    from perception.boards import Board
+    from perception.intrinsics import detect_views
+    img = cv2.imread(str(DATA / "chessboard4x4_misread.png"), cv2.IMREAD_GRAYSCALE)
+    board = Board("chessboard", (4, 4), 40.0)
+    det = board.detect(img)
+    assert len(det) == 0 and "no grid" in det.refused
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logging.getLogger("perception.intrinsics").addHandler(handler)
+    try:
+        detect_views(board, [("misread.png", img)])
+    finally:
+        logging.getLogger("perception.intrinsics").removeHandler(handler)
+    assert any("misread.png" in r.getMessage() and "no grid" in r.getMessage() for r in records)
+
+
+def test_true_grids_pass_the_spacing_check_at_steep_tilt_and_strong_lens():
+    """Perspective and lens change a grid's spacing gradually: every grid board projected at
+    tilts up to 0.8 rad through the strong webcam lens and the mild one passes."""
+    import cv2
+
+    from perception.boards import Board, uneven_grid
+    from studies.bench.intrinsics import MILD, STRONG, board_poses
+    for board in (Board("chessboard", (10, 7), 15.0), Board("chessboard", (4, 4), 40.0),
+                  Board("circles", (9, 7), 15.0), Board("acircles", (5, 9), 10.0)):
+        for cam in (MILD, STRONG):
+            for rvec, tvec in board_poses(board, cam, 12, np.random.default_rng(1), tilt_rad=0.8,
+                                          corner_views=4):
+                uv = cv2.projectPoints(board.points_mm(), rvec, tvec, cam.K, cam.dist)[0].reshape(-1, 2)
+                staggered = board.kind == "acircles"
+                assert uneven_grid(uv, board.pattern_size, staggered) is None, (board.kind, board.squares)
