@@ -153,38 +153,34 @@ def view_rms(K, dist, board_mm, pixels) -> float:
 
 
 def covariance(fit: Fit, views: Views) -> np.ndarray:
-    """Covariance of param_names(fit.model) from the Jacobian of all views (poses included)."""
+    """Covariance of param_names(fit.model) from the Jacobian of all views (poses included):
+    σ² times the intrinsics' block of (AᵀA)⁻¹, A the Jacobian over intrinsics and every view's
+    pose. Computed without forming AᵀA: each view's intrinsics rows with its own pose's
+    directions projected out (QR of its 6 pose columns) give the reduced Jacobian M, whose
+    MᵀM is that block's inverse (the Schur complement); M, columns scaled to unit norm, is
+    inverted by its SVD with every singular value kept. The pseudo-inverse of the unscaled
+    normal matrix, used before round 10, squared a condition number up to 1e9 for weakly
+    determined models, dropped directions and gave variances 10–400 000 × too small (rational
+    σ(fx) on 50 good views 0.038 px for 0.44), or negative ones (σ NaN: a traceback writing
+    the file); the result no longer depends on the units of the board or of the parameters."""
     import cv2
     cols = [6, 7, 8, 9] + [10 + i for i in free_dist(fit.model)]   # f (2), c (2), dist
-    n_int = len(cols)
-    n_v = len(views)
-    blocks, res = [], []
-    for i in range(n_v):
+    reduced, res = [], []
+    for i in range(len(views)):
         proj, J = cv2.projectPoints(views.board_mm[i].astype(np.float64), fit.rvecs[i], fit.tvecs[i],
                                     fit.K, _dist14(fit.dist))
         res.append((proj.reshape(-1, 2) - views.pixels[i]).ravel())
-        blocks.append(J)
-    m = sum(len(r) for r in res)
-    A = np.zeros((m, n_int + 6 * n_v))
-    row = 0
-    for i, J in enumerate(blocks):
-        k = J.shape[0]
-        A[row:row + k, :n_int] = J[:, cols]
-        A[row:row + k, n_int + 6 * i:n_int + 6 * i + 6] = J[:, :6]   # rvec, tvec
-        row += k
-    r = np.concatenate(res)
-    dof = max(m - A.shape[1], 1)
+        Q = np.linalg.qr(J[:, :6])[0]                  # the view's pose (rvec, tvec) directions
+        Ji = J[:, cols]
+        reduced.append(Ji - Q @ (Q.T @ Ji))
+    M, r = np.vstack(reduced), np.concatenate(res)
+    dof = max(len(r) - len(cols) - 6 * len(views), 1)
     sigma2 = float(r @ r) / dof
-    # (AᵀA)⁻¹ from the SVD of A with its columns scaled to unit norm, every singular value
-    # kept: the pseudo-inverse of the unscaled normal matrix (condition number up to 1e19 for
-    # a weakly determined prism fit) dropped directions and gave variances 50–400 000 × too
-    # small, or negative (σ NaN, a traceback writing the file); the result no longer depends
-    # on the units of the board or of the parameters
-    scale = np.linalg.norm(A, axis=0)
+    scale = np.linalg.norm(M, axis=0)
     scale[scale == 0] = 1.0
-    _, s, Vt = np.linalg.svd(A / scale, full_matrices=False)
+    _, s, Vt = np.linalg.svd(M / scale, full_matrices=False)
     with np.errstate(divide="ignore", invalid="ignore"):
-        W = Vt[:, :n_int] / scale[:n_int] / s[:, None]      # rows of the intrinsics' part
+        W = Vt / scale / s[:, None]
     C = (W.T @ W) * sigma2
     return 0.5 * (C + C.T)
 

@@ -107,3 +107,39 @@ def test_true_grids_pass_the_spacing_check_at_steep_tilt_and_strong_lens():
                 uv = cv2.projectPoints(board.points_mm(), rvec, tvec, cam.K, cam.dist)[0].reshape(-1, 2)
                 staggered = board.kind == "acircles"
                 assert uneven_grid(uv, board.pattern_size, staggered) is None, (board.kind, board.squares)
+
+
+def _dense_covariance(fit, views):
+    """The definition: σ² (AᵀA)⁻¹ over intrinsics and every pose, by the SVD of the dense,
+    column-scaled Jacobian A (slow; the reference for :func:`covariance`)."""
+    import cv2
+
+    from perception.intrinsics import free_dist
+    cols = [6, 7, 8, 9] + [10 + i for i in free_dist(fit.model)]
+    n_int, n_v = len(cols), len(views)
+    rows, res = [], []
+    for i in range(n_v):
+        d = np.zeros(14)
+        d[:len(fit.dist)] = fit.dist
+        proj, J = cv2.projectPoints(views.board_mm[i], fit.rvecs[i], fit.tvecs[i], fit.K, d)
+        block = np.zeros((len(J), n_int + 6 * n_v))
+        block[:, :n_int], block[:, n_int + 6 * i:n_int + 6 * i + 6] = J[:, cols], J[:, :6]
+        rows.append(block)
+        res.append((proj.reshape(-1, 2) - views.pixels[i]).ravel())
+    A, r = np.vstack(rows), np.concatenate(res)
+    scale = np.linalg.norm(A, axis=0)
+    _, s, Vt = np.linalg.svd(A / scale, full_matrices=False)
+    W = Vt[:, :n_int] / scale[:n_int] / s[:, None]
+    return W.T @ W * float(r @ r) / (len(r) - A.shape[1])
+
+
+def test_covariance_equals_its_definition_on_many_good_views():
+    """20 projected views of a chessboard (noise 0.05 px): the pseudo-inverse of the normal
+    matrix gave the rational model σ(fx) 0.80 px for the definition's 1.18 here (on 50 such
+    views 0.038 for 0.44); the reduced Jacobian's SVD equals the definition for every model."""
+    from studies.bench.intrinsics import BOARDS, MILD, projected_views
+    views = projected_views(BOARDS["chessboard"], MILD, 16, seed=1, corner_views=4)
+    for model in ("k1k2", "k3", "rational", "prism"):
+        fit = fit_model(views, model)
+        ours, ref = covariance(fit, views), _dense_covariance(fit, views)
+        np.testing.assert_allclose(np.diag(ours), np.diag(ref), rtol=1e-4, err_msg=model)
