@@ -293,11 +293,23 @@ CIRCLES = Board("circles", (9, 7), 20.0)
 ACIRCLES = Board("acircles", (5, 9), 15.0)
 
 
+def R(**kw):
+    """A rendered case (:func:`rendered` with these arguments)."""
+    return lambda d: rendered(d, **kw)
+
+
+def _big(size, f, k1) -> Camera:
+    return pinhole(size, f, (k1, k1 * -0.2, 0, 0, 0))
+
+
 def cases() -> dict:
     """name → function(dir) → Case."""
-    R = lambda **kw: lambda d: rendered(d, **kw)        # noqa: E731
-    big = lambda size, f, k1: pinhole(size, f, (k1, k1 * -0.2, 0, 0, 0))  # noqa: E731
-    out = {
+    return {**lens_and_board_cases(), **option_cases(), **image_cases(), **real_cases()}
+
+
+def lens_and_board_cases() -> dict:
+    big = _big
+    return {
         "reference: chessboard 10×7, 800×600, 14 views": R(board=CHESS, camera=MILD),
         "1280×1024": R(board=CHESS, camera=big((1280, 1024), 1450.0, -0.12)),
         "2592×2048": R(board=CHESS, camera=big((2592, 2048), 2900.0, -0.10)),
@@ -319,6 +331,12 @@ def cases() -> dict:
         "charuco 8×6, 4X4_50": R(board=Board("charuco", (8, 6), 30.0, 22.0, "DICT_4X4_50"), camera=MILD),
         "charuco 8×6, APRILTAG_36h11": R(board=Board("charuco", (8, 6), 30.0, 22.0,
                                                      "DICT_APRILTAG_36h11"), camera=MILD),
+    }
+
+
+def option_cases() -> dict:
+    """Board options a user gets wrong."""
+    return {
         "charuco 15×11 with 4X4_50 (too few markers)": R(
             board=CHARUCO, camera=MILD, n=3, corner_views=0, expect="refuse",
             args=board_args(Board("charuco", (15, 11), 12.0, 9.0, "DICT_4X4_50"))),
@@ -339,6 +357,12 @@ def cases() -> dict:
         "chessboard: wrong --squares (9 7 for 10 7)": lambda d: real(d, "use", REAL_ARGS[:2] + [
             "--squares", "9", "7", "--square-mm", "25"]),
         "chessboard: wrong --square-mm (30 for 25)": lambda d: real(d, args=REAL_ARGS[:-1] + ["30"]),
+    }
+
+
+def image_cases() -> dict:
+    """Rendered views as a user shoots them: out of view, occluded, blurred, too few, …"""
+    return {
         "charuco partly out of view": R(board=CHARUCO, camera=MILD, fill=0.8, whole=False),
         "charuco occluded (every other view)": R(board=CHARUCO, camera=MILD, change=occluded),
         "chessboard partly out of view": R(board=CHESS, camera=MILD, fill=0.8, whole=False,
@@ -362,6 +386,12 @@ def cases() -> dict:
             d, CIRCLES, MILD, args=board_args(CIRCLES) + ["--dot-mm", f"{2 * CIRCLES.circle_radius_mm():g}"],
             tilt=0.8),
         "acircles 5×9 steep (no --dot-mm)": R(board=ACIRCLES, camera=MILD, tilt=0.8),
+    }
+
+
+def real_cases() -> dict:
+    """The real chessboard photos, changed."""
+    return {
         "real: chessboard photos (published)": lambda d: real(d),
         "real: mirrored left-right": lambda d: real(d, flip=1),
         "real: turned half round": lambda d: real(d, flip=-1),
@@ -375,7 +405,6 @@ def cases() -> dict:
         "real: 3 views": lambda d: real(d, "flag", names=["left01", "left02", "left03"]),
         "real: mixed sizes (one ×0.5)": lambda d: _mixed(d),
     }
-    return out
 
 
 def _mixed(d: Path) -> Case:
