@@ -69,6 +69,16 @@ class Appearance:
     belt_glints: float = 0.0          # mean number of specular glints on the belt per frame
     textured_fraction: float = 0.0    # fraction of lumps with bright veins
     vein_depth: tuple[float, float] = (0.6, 0.9)   # veins go this fraction of the way to the belt
+    # a plant's belt and light beyond the named sets (off by default; studies.bench.frame_sweep)
+    light_gain: float = 1.0           # this frame's light, relative (lamp flicker, a lamp change)
+    flicker_rows: float = 0.0         # rolling-shutter bands of a 50 Hz lamp: relative amplitude
+    flicker_period_px: float = 600.0  # ... and their period in image rows (phase random per frame)
+    belt_seams: int = 0               # dark splice seams / marks across the belt, per frame
+    belt_streaks: int = 0             # water or dust streaks along the belt (the same every frame)
+    streak_seed: int = 7              # where the streaks lie
+    belt_edge_mm: float = 0.0         # > 0: the belt ends at |Y| = this; the conveyor frame beyond
+    frame_level: float = 60.0         # grey of the conveyor's frame beyond the belt's edge
+    belt_sway_mm: float = 0.0         # the belt runs off-centre by up to this, frame by frame
 
 
 @dataclass
@@ -242,6 +252,71 @@ def _illumination(shape: tuple[int, int], gradient: float, direction_deg: float,
     field_ = 1.0 + gradient * (np.cos(a) * x + np.sin(a) * y)
     field_ *= 1.0 - vignetting * (x ** 2 + y ** 2) / 0.5
     return field_.astype(np.float32)
+
+
+def frame_light(shape: tuple[int, int], look: Appearance, rng: np.random.Generator
+                ) -> np.ndarray | None:
+    """This frame's relative light (float32, ``shape``) or None: :func:`illumination_field`
+    times ``light_gain`` times the rolling-shutter bands of a flickering lamp (1 +
+    ``flicker_rows`` · sin, period ``flicker_period_px`` rows, random phase)."""
+    light = illumination_field(shape, look)
+    if look.light_gain == 1.0 and not look.flicker_rows:
+        return light
+    light = np.ones(shape, np.float32) if light is None else light.copy()
+    light *= np.float32(look.light_gain)
+    if look.flicker_rows:
+        rows = np.arange(shape[0], dtype=np.float32)
+        phase = rng.uniform(0, 2 * np.pi)
+        band = 1.0 + look.flicker_rows * np.sin(2 * np.pi * rows / look.flicker_period_px + phase)
+        light *= band.astype(np.float32)[:, None]
+    return light
+
+
+def _belt_edge_rows(scene: "_Scene", y_mm: float) -> np.ndarray:
+    """Image row (float, per column) of the belt line Y = ``y_mm`` (through the lens)."""
+    w, _ = scene.camera.image_size
+    half = (w / 2) / scene.camera.fx * abs(scene.camera_to_belt[2, 3]) * 1.6
+    x = np.linspace(-half, half, 400)
+    uv = scene.camera.project(belt_to_camera_points(
+        np.column_stack([x, np.full(x.size, y_mm), np.zeros(x.size)]), scene.camera_to_belt))
+    order = np.argsort(uv[:, 0])
+    return np.interp(np.arange(w), uv[order, 0], uv[order, 1])
+
+
+def add_belt_marks(img: np.ndarray, look: Appearance, scene: "_Scene",
+                   rng: np.random.Generator) -> None:
+    """In place, on the belt's grey before the lumps: seams across the belt (dark lines
+    2–6 px wide at random u, 15–30 % darker; they move with the belt), streaks along it
+    (bands 4–40 px wide at rows fixed by ``streak_seed``, ± 6–12 %, soft edges) and, with
+    ``belt_edge_mm``, the conveyor's frame beyond the belt's edges (grey ``frame_level``;
+    the belt off-centre by up to ``belt_sway_mm``)."""
+    import cv2
+    h, w = img.shape
+    for _ in range(look.belt_seams):
+        u, width = rng.uniform(0, w), rng.uniform(2, 6)
+        cols = np.arange(w, dtype=np.float32)
+        profile = np.clip(width / 2 + 0.5 - np.abs(cols - u), 0, 1)
+        img *= (1.0 - rng.uniform(0.15, 0.3) * profile)[None, :].astype(np.float32)
+    if look.belt_streaks:
+        srng = np.random.default_rng(look.streak_seed)
+        rows = np.arange(h, dtype=np.float32)
+        field_ = np.ones(h, np.float32)
+        for _ in range(look.belt_streaks):
+            v, width = srng.uniform(0, h), srng.uniform(4, 40)
+            amp = srng.choice([-1.0, 1.0]) * srng.uniform(0.06, 0.12)
+            field_ += (amp * np.exp(-0.5 * ((rows - v) / (width / 2.5)) ** 2)).astype(np.float32)
+        img *= field_[:, None]
+    if look.belt_edge_mm:
+        sway = rng.uniform(-look.belt_sway_mm, look.belt_sway_mm) if look.belt_sway_mm else 0.0
+        top = _belt_edge_rows(scene, look.belt_edge_mm + sway)      # +Y is up in the image
+        bottom = _belt_edge_rows(scene, -look.belt_edge_mm + sway)
+        v = np.arange(h, dtype=np.float32)[:, None]
+        # the belt's share of each pixel (a straight edge, 1 px wide)
+        on_belt = np.clip(v - top[None, :] + 0.5, 0, 1) * np.clip(bottom[None, :] - v + 0.5, 0, 1)
+        frame = np.float32(look.frame_level) + np.float32(look.belt_grain) * white_noise(
+            (h, w), 1.0, rng)
+        img += (1.0 - on_belt.astype(np.float32)) * (frame - img)
+        cv2.max(img, 0.0, dst=img)
 
 
 def add_belt_glints(img: np.ndarray, labels: np.ndarray, look: Appearance,
@@ -485,6 +560,8 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
                         touching_fraction=touching_fraction,
                         textured_fraction=look.textured_fraction)
     img = belt_background((h, w), look, rng)
+    if look.belt_seams or look.belt_streaks or look.belt_edge_mm:
+        add_belt_marks(img, look, _Scene(camera, camera_to_belt), rng)
     labels = np.zeros((h, w), np.int16)
     covers: list[tuple[LumpTruth, int, int, np.ndarray]] = []
     for t in lumps:
@@ -503,7 +580,7 @@ def render_belt_frame(seed: int | np.random.Generator = 0, n_lumps: int = 8, *,
         labels[y0:y1, x0:x1][cover > 0.5] = t.index + 1
         if colour is not None:
             covers.append((t, x0, y0, cover))
-    light = illumination_field((h, w), look)
+    light = frame_light((h, w), look, rng)
     if light is not None:
         img *= light
     if look.belt_glints:
