@@ -24,9 +24,20 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
+def whole_cells(image: np.ndarray, scale: int) -> np.ndarray:
+    """``image`` (a view) without its last H mod ``scale`` rows and W mod ``scale`` columns:
+    the pixels of whole cells of the model's grid. A sensor whose sides are not multiples of
+    the cell (1921 × 1081) keeps every cell exactly ``scale`` × ``scale`` px, as the detector's
+    cells ↔ pixels resizes take them (the remainder is less than a cell at the far edges)."""
+    h, w = image.shape[:2]
+    return image[:h - h % scale, :w - w % scale] if h % scale or w % scale else image
+
+
 def reduce(image: np.ndarray, scale: int) -> np.ndarray:
-    """Area-average (H, W) uint8 to (H // scale, W // scale) float32 (the model's grid)."""
+    """Area-average (H, W) uint8 to (H // scale, W // scale) float32 (the model's grid), over
+    whole cells (:func:`whole_cells`)."""
     import cv2
+    image = whole_cells(image, scale)
     h, w = image.shape
     if scale == 4 and image.dtype == np.uint8 and h % 4 == 0 and w % 4 == 0:
         return _reduce_by_4(image)

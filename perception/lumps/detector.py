@@ -44,7 +44,7 @@ import logging
 
 import numpy as np
 
-from perception.background import BeltBackground
+from perception.background import BeltBackground, whole_cells
 from perception.heap import retain_freed_memory
 from perception.lumps.coarse import segment_coarse
 from perception.lumps.measure import measure_parts
@@ -72,6 +72,7 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
         raise ValueError(f"expected a greyscale uint8 image, got {image.dtype} {image.shape}")
     retain_freed_memory()       # else a third of the frame's time refaults freed pages
     s = settings or DetectorSettings()
+    image = whole_cells(image, s.scale)    # sides not multiples of the cell: the rest left out
     coarse, model = segment_coarse(image, s, background)
     contours, _ = cv2.findContours(coarse.mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     min_cells = s.min_area_px / s.scale ** 2
