@@ -1,13 +1,12 @@
 """Faults the frame sweep (``python -m studies.bench.frame_sweep``) found in lump detection on
 frames unlike ours, each on a small rendered frame."""
 import numpy as np
-import pytest
 
 from perception.background import BeltBackground
 from perception.camera import Camera
 from perception.evaluate import match_lumps
 from perception.lumps import detect_lumps
-from perception.render import Appearance, render_belt_frame, render_empty_belt
+from perception.render import render_belt_frame, render_empty_belt
 
 
 def camera(w: int, h: int) -> Camera:
