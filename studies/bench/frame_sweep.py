@@ -63,6 +63,8 @@ class Case:
     bits: int = 8
     learn: bool = True
     options: tuple = ()
+    frames: int | None = None     # at most this many lump frames (slow to render)
+    focal: float = 1.0            # focal length relative to the reference lens's
 
 
 PLACE = {"n_lumps": 12, "touching_fraction": 0.1}
@@ -82,9 +84,12 @@ CASES = {
                           options=("--min-area", "400")),
     "big": Case("lumps 300–500 mm", render={"n_lumps": 4, "size_range_mm": (300.0, 500.0),
                                            "touching_fraction": 0.0}),
-    "crowded": Case("60 lumps, half touching, 60–150 mm",
-                    render={"n_lumps": 60, "touching_fraction": 0.5, "gap_px": 2.0,
-                            "size_range_mm": (60.0, 150.0)}),
+    "big-wide": Case("lumps 300–500 mm under a lens of half the focal length (0.54 mm/px)",
+                     focal=0.5, render={"n_lumps": 5, "size_range_mm": (300.0, 500.0),
+                                        "touching_fraction": 0.0, "belt_half_width_mm": 550.0}),
+    "crowded": Case("40 lumps, 40 % touching, 60–150 mm, 2 px apart",
+                    render={"n_lumps": 40, "touching_fraction": 0.4, "gap_px": 2.0,
+                            "size_range_mm": (60.0, 150.0)}, frames=3),
     "empty": Case("empty belt", render={"n_lumps": 0}),
     "dark-belt-light-lumps": Case("dark belt (60), light lumps only (150–230)",
                                   look={"belt_level": 60.0, "belt_mottle": 1.5,
@@ -121,7 +126,7 @@ def camera_of(case: Case):
     """The reference camera's view on another sensor: fx scaled with the width."""
     from perception.camera import DEFAULT_FOCAL_PX, Camera
     w, h = case.size
-    f = DEFAULT_FOCAL_PX * w / 2592
+    f = DEFAULT_FOCAL_PX * w / 2592 * case.focal
     return Camera(np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]]), case.dist, (w, h))
 
 
@@ -203,8 +208,10 @@ def _truth_of(frame, d: dict) -> int:
 
 
 def score(truths, records, min_area: float) -> dict:
-    """found / reportable, false, split and the centroid errors of complete lumps hit once."""
-    found = reportable = false = split = 0
+    """found / reportable (and ``in_view``: every visible lump), false, split, merged (a
+    detection more than 1.5 × its lump's visible area: it took in a neighbour) and the
+    centroid errors of complete lumps hit once."""
+    found = reportable = false = split = merged = in_view = 0
     errors = []
     for frame, rec in zip(truths, records, strict=False):
         hits: dict[int, list[dict]] = {}
@@ -216,17 +223,20 @@ def score(truths, records, min_area: float) -> dict:
                 hits.setdefault(k, []).append(d)
         area = np.bincount(frame.labels.ravel(), minlength=len(frame.lumps) + 1)[1:]
         for t in frame.lumps:
+            in_view += t.visible
             if t.visible and area[t.index] >= min_area:
                 reportable += 1
                 found += t.index in hits
         for k, ds in hits.items():
             split += len(ds) - 1
+            merged += sum(d["area_px"] > 1.5 * area[k] for d in ds)
             t = frame.lumps[k]
             if len(ds) == 1 and not t.cut:
                 errors.append(float(np.hypot(ds[0]["u"] - t.centroid_px[0],
                                              ds[0]["v"] - t.centroid_px[1])))
     e = np.asarray(errors)
-    return {"found": found, "reportable": reportable, "false": false, "split": split,
+    return {"found": found, "reportable": reportable, "in_view": in_view, "false": false,
+            "split": split, "merged": merged,
             "p95_px": float(np.percentile(e, 95)) if e.size else None,
             "max_px": float(e.max()) if e.size else None, "n_centroid": int(e.size)}
 
@@ -243,7 +253,7 @@ def verdict(r: dict, frames: int) -> str:
         return "flagged"
     wrong = (r["reportable"] and r["found"] < SILENT["found"] * r["reportable"]
              or r["false"] > frames
-             or r["split"] > SILENT["split"] * max(r["reportable"], 1)
+             or r["split"] + r["merged"] > SILENT["split"] * max(r["reportable"], 1)
              or (r["p95_px"] or 0.0) > SILENT["p95_px"])
     return "silent" if wrong else "ok"
 
@@ -255,15 +265,14 @@ def sweep_case(case: Case, folder: Path, frames: int) -> dict:
     opts = list(case.options)
     min_area = float(opts[opts.index("--min-area") + 1]) if "--min-area" in opts else \
         DEFAULT_MIN_AREA
-    r = score(truths, run["records"], min_area) if run["exit"] == 0 else {
-        "found": 0, "reportable": 0, "false": 0, "split": 0, "p95_px": None, "max_px": None,
-        "n_centroid": 0}
+    r = score(truths if run["exit"] == 0 else [], run["records"], min_area)
+    r["in_view"] = sum(t.visible for f in truths for t in f.lumps)
     said = [ln for ln in run["stderr"].splitlines() if ln.strip()]
     ms = [rec["ms"] for rec in run["records"]]
     r.update(exit=run["exit"], traceback="Traceback" in run["stderr"],
              ms=float(np.median(ms)) if ms else None, s=round(run["s"], 1),
              said=said[-1][:200] if said else "", warnings=[s for s in said if "warn" in s.lower()])
-    r["verdict"] = verdict(r, frames)
+    r["verdict"] = verdict(r, len(truths))
     return r
 
 
@@ -272,13 +281,14 @@ def _fmt(x, spec=".3f"):
 
 
 def table_row(name: str, r: dict) -> str:
-    return (f"| {name} | {r['found']}/{r['reportable']} | {r['false']} | {r['split']} | "
+    return (f"| {name} | {r['found']}/{r['reportable']} ({r['in_view']}) | {r['false']} | "
+            f"{r['split']} | {r['merged']} | "
             f"{_fmt(r['p95_px'])} / {_fmt(r['max_px'])} | {r['exit']} | {int(r['traceback'])} "
             f"| {_fmt(r['ms'], '.0f')} | {r['s']} | {r['verdict']} | {r['said'][:90]} |")
 
 
-HEADER = ("| case | found | false | split | centroid p95 / max px | exit | tb | ms/frame | s | "
-          "verdict | last words |\n|---|---|---|---|---|---|---|---|---|---|---|")
+HEADER = ("| case | found (in view) | false | split | merged | centroid p95 / max px | exit | tb "
+          "| ms/frame | s | verdict | last words |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def main(argv=None) -> int:
@@ -301,7 +311,8 @@ def main(argv=None) -> int:
             case_dir = out / name
             if case_dir.exists():
                 shutil.rmtree(case_dir)
-            results[name] = sweep_case(CASES[name], case_dir, args.frames)
+            case = CASES[name]
+            results[name] = sweep_case(case, case_dir, min(args.frames, case.frames or args.frames))
             print(table_row(name, results[name]), flush=True)
     finally:
         if args.out is None:
