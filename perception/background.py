@@ -84,6 +84,50 @@ def _poly_surface(coef: np.ndarray, shape: tuple[int, int], degree: int) -> np.n
     return (V @ C @ U.T).astype(np.float32)
 
 
+LIGHT_TOLERANCE = 0.25     # of the contrast: a frame's light further than this from 1 is taken out
+LIGHT_BANDS = 64           # row bands of the light profile (rolling-shutter bands of a lamp)
+
+
+def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
+               tolerance: float = LIGHT_TOLERANCE) -> np.ndarray | None:
+    """This frame's light relative to the learned belt's, per cell row ((h, 1) float32), or
+    None when it is within ``tolerance`` × ``contrast`` of 1 in every band of rows (the
+    default: the frame is cut against the model as it is).
+
+    A lamp that flickers (50 Hz mains, frame to frame), one dimmed or changed since the belt
+    was learned, or a rolling shutter's bands under such a lamp multiply belt and lumps alike;
+    against the unchanged model a 12 % darker frame is all material. The gain is the ratio
+    frame / model on the belt: over a sample of cells, the median ratio, then twice the median
+    of the ratios within ``contrast`` of it (lumps left out); per band of rows
+    (:data:`LIGHT_BANDS`) the median of its sample within ``contrast`` of the frame's gain,
+    interpolated between the bands' centres (a band without belt takes its neighbours')."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = small[::4, ::4] / mean[::4, ::4]          # NaN compares false: left out below
+    flat = ratio[np.isfinite(ratio)]
+    if flat.size == 0:
+        return None
+    g = float(np.median(flat))
+    for _ in range(2):
+        near = flat[np.abs(flat - g) < contrast * g]
+        if near.size == 0:
+            return None
+        g = float(np.median(near))
+    bands = min(LIGHT_BANDS, max(1, ratio.shape[0] // 2))   # ≥ 2 sample rows a band
+    per = ratio.shape[0] // bands                      # sample rows per band (the rest left out)
+    part = ratio[:bands * per].reshape(bands, -1).copy()
+    part[~(np.abs(part - g) < contrast * g)] = np.nan
+    part.sort(axis=1)                                  # NaN last
+    n = np.count_nonzero(np.isfinite(part), axis=1)
+    rows_ = np.arange(bands)
+    levels = 0.5 * (part[rows_, np.maximum(n - 1, 0) // 2] + part[rows_, n // 2])
+    known = n >= 8
+    if not known.any() or np.all(np.abs(levels[known] - 1.0) <= tolerance * contrast):
+        return None
+    centres = (np.arange(bands) + 0.5) * per * 4 - 0.5      # the bands' middle, in cell rows
+    profile = np.interp(np.arange(small.shape[0], dtype=float), centres[known], levels[known])
+    return profile.astype(np.float32)[:, None]
+
+
 def least_frame_side(scale: int) -> int:
     """The smallest image side the belt model takes: 2 × 2 cells of ``scale`` px."""
     return 2 * scale
@@ -149,6 +193,16 @@ class BeltBackground:
         mad = float(np.median(np.abs(resid[on_belt]))) if on_belt.any() else 1.0
         var = np.full_like(mean, (1.4826 * max(mad, 0.25)) ** 2)
         return cls(scale, mean, var, np.ones_like(mean))
+
+    def lit(self, gain: np.ndarray) -> "BeltBackground":
+        """The model under this frame's light (:func:`light_gain`): a copy with its grey times
+        ``gain`` and its spread with it (weights shared; update the model itself, in its own
+        light, with the frame divided by ``gain``)."""
+        import cv2
+        g = np.broadcast_to(gain, self.mean.shape).astype(np.float32)
+        return BeltBackground(self.scale, cv2.multiply(self.mean, g),
+                              cv2.multiply(self.var, cv2.multiply(g, g)), self.weight,
+                              self.rate, self.frames)
 
     @classmethod
     def learn(cls, frames, scale: int = 4, contrast: float = 0.08, k_sigma: float = 4.0,

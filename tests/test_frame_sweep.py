@@ -1,12 +1,15 @@
 """Faults the frame sweep (``python -m studies.bench.frame_sweep``) found in lump detection on
 frames unlike ours, each on a small rendered frame."""
-import numpy as np
+import copy
 
-from perception.background import BeltBackground
+import numpy as np
+import pytest
+
+from perception.background import BeltBackground, light_gain, reduce
 from perception.camera import Camera
 from perception.evaluate import match_lumps
 from perception.lumps import detect_lumps
-from perception.render import render_belt_frame, render_empty_belt
+from perception.render import Appearance, render_belt_frame, render_empty_belt
 
 
 def camera(w: int, h: int) -> Camera:
@@ -31,3 +34,44 @@ def test_sides_not_multiples_of_the_cell_are_detected():
         lo, hi = m.truth.polygon_px.min(axis=0), m.truth.polygon_px.max(axis=0)
         inside = lo.min() > 3 and hi[0] < w - 5 and hi[1] < h - 5     # clear of the margin
         assert not (inside and m.lump.border) and not (m.truth.cut and not m.lump.border)
+
+
+@pytest.fixture(scope="module")
+def small_cell():
+    """A 1280 × 1024 view of the reference belt and its background learned at full light."""
+    cam = camera(1280, 1024)
+    return cam, BeltBackground.learn([render_empty_belt(60 + i, camera=cam) for i in range(2)])
+
+
+@pytest.mark.parametrize("gain", [0.8, 1.2])
+def test_light_changed_since_the_belt_was_learned(small_cell, gain, caplog):
+    """The light 20 % lower or higher than the learned belt's: before, the whole belt was
+    material (one region, 10 of 48 lumps found, centroid p95 600 px, exit 0); now the gain
+    is taken out, said in a warning, and the model stays in its own light."""
+    cam, belt = small_cell
+    belt = copy.deepcopy(belt)
+    before = belt.mean.copy()
+    frame = render_belt_frame(4, 10, camera=cam, appearance=Appearance(light_gain=gain))
+    lumps = detect_lumps(frame.image, background=belt)
+    matches, missed = match_lumps(frame, lumps)
+    assert all(m.truth is not None for m in matches) and not [t for t in missed if not t.cut]
+    assert max(m.centroid_error_px for m in matches if not m.truth.cut) < 0.3
+    assert "light is" in caplog.text and f"{100 * (gain - 1):+.0f}" in caplog.text
+    assert abs(float(np.median(belt.mean / before)) - 1.0) < 0.01
+
+
+def test_light_gain_follows_rolling_shutter_bands_and_is_off_on_our_frames(small_cell):
+    cam, belt = small_cell
+    ours = render_belt_frame(5, 10, camera=cam)
+    assert light_gain(reduce(ours.image, 4), belt.mean, 0.12) is None
+    look = Appearance(flicker_rows=0.08, flicker_period_px=400.0)
+    banded = render_belt_frame(5, 10, camera=cam, appearance=look)
+    gain = light_gain(reduce(banded.image, 4), belt.mean, 0.12)
+    rows = np.arange(0, 1024, 4) + 1.5
+    # the bands' phase is the renderer's draw: fit amplitude and phase
+    s, c = np.sin(2 * np.pi * rows / 400), np.cos(2 * np.pi * rows / 400)
+    A = np.column_stack([np.ones_like(rows), s, c])
+    coef, *_ = np.linalg.lstsq(A, gain[:, 0], rcond=None)
+    assert np.hypot(coef[1], coef[2]) == pytest.approx(0.08, abs=0.01)
+    off = A @ coef - gain[:, 0]      # within 2 % of the bands anywhere (the cut is at 12 %)
+    assert np.sqrt(np.mean(off ** 2)) < 0.006 and np.abs(off).max() < 0.02

@@ -4,12 +4,16 @@ region, and touching lumps split at the ridge of the distance map (:func:`split_
 """
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
-from perception.background import BeltBackground, reduce
+from perception.background import BeltBackground, light_gain, reduce
 from perception.lumps.masks import close_within
 from perception.lumps.medians import _mad_of_whole_numbers
 from perception.lumps.records import Coarse, DetectorSettings
+
+log = logging.getLogger(__name__)
 
 
 def _peaks(dist: np.ndarray, min_cells: float) -> list[tuple[float, int, int]]:
@@ -102,6 +106,7 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     """Reduce the frame, get the belt model, cut material, close. Returns the coarse frame and
     the model used (estimated from this frame when ``background`` is None)."""
     small = reduce(image, s.scale)
+    light = None
     if s.belt_level is not None:
         h, w = small.shape
         background = BeltBackground(s.scale, np.full((h, w), s.belt_level, np.float32),
@@ -111,13 +116,28 @@ def segment_coarse(image: np.ndarray, s: DetectorSettings,
     elif background.mean.shape != small.shape or background.scale != s.scale:
         raise ValueError(f"belt background {background.mean.shape} at 1/{background.scale} "
                          f"does not fit a {image.shape} frame at 1/{s.scale}")
-    strong, weak = background.foreground(small, s.contrast, s.k_sigma, also=s.weak)
+    else:
+        light = light_gain(small, background.mean, s.contrast)
+    lit = background if light is None else lit_model(background, light, s.contrast)
+    strong, weak = lit.foreground(small, s.contrast, s.k_sigma, also=s.weak)
     mask = hysteresis(weak, strong, s.weak_reach_cells)
     if s.close_cells:
         k = np.ones((2 * s.close_cells + 1,) * 2, np.uint8)
         strong, mask = close_within(strong, k), close_within(mask, k)
     noise = pixel_noise(image, mask, s.scale)
-    return Coarse(small, background.mean, mask, strong, s.scale, noise), background
+    return Coarse(small, lit.mean, mask, strong, s.scale, noise, light), background
+
+
+def lit_model(background: BeltBackground, light: np.ndarray, contrast: float) -> BeltBackground:
+    """The learned model under the frame's ``light`` (:func:`light_gain`); a warning when the
+    light differs from the model's by more than ``contrast`` (without it the frame's belt
+    would have been material)."""
+    lo, mid, hi = (float(q) for q in np.percentile(light, [0, 50, 100]))
+    if max(abs(lo - 1.0), abs(hi - 1.0)) > contrast:
+        log.warning("the frame's light is %+.0f %% off the learned belt's (rows %+.0f … %+.0f "
+                    "%%; a lamp changed or flickers?): taken out", 100 * (mid - 1.0),
+                    100 * (lo - 1.0), 100 * (hi - 1.0))
+    return background.lit(light)
 
 
 def pixel_noise(image: np.ndarray, mask: np.ndarray, scale: int, every: int = 64) -> float:

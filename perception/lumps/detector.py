@@ -90,7 +90,8 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     if s.membership_band_px and edges:
         weigh_edges(image, edges, s)
     if background is not None and learn and s.belt_level is None:
-        model.update(coarse.small, coarse.mask)
+        model.update(coarse.small if coarse.light is None else coarse.small / coarse.light,
+                     coarse.mask)         # the model stays in its own light
     lumps.sort(key=lambda d: (d.v, d.u))
     if classifier is not None and lumps:
         labels, scores = classifier.classify(np.stack([d.features for d in lumps]))

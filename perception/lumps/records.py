@@ -93,7 +93,9 @@ class Coarse:
     """One frame on the segmentation grid: ``small`` reduced grey and ``belt`` its belt grey
     (model), both (h, w) float32; ``mask`` (h, w) uint8 material (strong cut plus the weak
     cells next to it) and ``strong`` the strong cut, both after the closing;
-    ``pixel_noise`` the belt's grey noise per full-resolution pixel."""
+    ``pixel_noise`` the belt's grey noise per full-resolution pixel; ``light`` the frame's
+    light relative to the learned model per cell row ((h, 1), :func:`perception.background
+    .light_gain`), None when it is the model's (``belt`` is then the model's grey)."""
 
     small: np.ndarray
     belt: np.ndarray
@@ -101,6 +103,7 @@ class Coarse:
     strong: np.ndarray
     scale: int
     pixel_noise: float = 2.0
+    light: np.ndarray | None = None
 
 
 @dataclass

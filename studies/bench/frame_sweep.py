@@ -223,13 +223,13 @@ def score(truths, records, min_area: float) -> dict:
                 hits.setdefault(k, []).append(d)
         area = np.bincount(frame.labels.ravel(), minlength=len(frame.lumps) + 1)[1:]
         for t in frame.lumps:
-            in_view += t.visible
+            in_view += int(t.visible)
             if t.visible and area[t.index] >= min_area:
                 reportable += 1
-                found += t.index in hits
+                found += int(t.index in hits)
         for k, ds in hits.items():
             split += len(ds) - 1
-            merged += sum(d["area_px"] > 1.5 * area[k] for d in ds)
+            merged += sum(int(d["area_px"] > 1.5 * area[k]) for d in ds)
             t = frame.lumps[k]
             if len(ds) == 1 and not t.cut:
                 errors.append(float(np.hypot(ds[0]["u"] - t.centroid_px[0],
@@ -266,7 +266,7 @@ def sweep_case(case: Case, folder: Path, frames: int) -> dict:
     min_area = float(opts[opts.index("--min-area") + 1]) if "--min-area" in opts else \
         DEFAULT_MIN_AREA
     r = score(truths if run["exit"] == 0 else [], run["records"], min_area)
-    r["in_view"] = sum(t.visible for f in truths for t in f.lumps)
+    r["in_view"] = sum(int(t.visible) for f in truths for t in f.lumps)
     said = [ln for ln in run["stderr"].splitlines() if ln.strip()]
     ms = [rec["ms"] for rec in run["records"]]
     r.update(exit=run["exit"], traceback="Traceback" in run["stderr"],
