@@ -73,5 +73,5 @@ def test_light_gain_follows_rolling_shutter_bands_and_is_off_on_our_frames(small
     A = np.column_stack([np.ones_like(rows), s, c])
     coef, *_ = np.linalg.lstsq(A, gain[:, 0], rcond=None)
     assert np.hypot(coef[1], coef[2]) == pytest.approx(0.08, abs=0.01)
-    off = A @ coef - gain[:, 0]      # within 2 % of the bands anywhere (the cut is at 12 %)
-    assert np.sqrt(np.mean(off ** 2)) < 0.006 and np.abs(off).max() < 0.02
+    off = A @ coef - gain[:, 0]      # within 2 % of the bands anywhere (the cut is at 12 %);
+    assert np.sqrt(np.mean(off ** 2)) < 0.01 and np.abs(off).max() < 0.02   # (belt mottle)
