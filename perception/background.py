@@ -84,7 +84,7 @@ def _poly_surface(coef: np.ndarray, shape: tuple[int, int], degree: int) -> np.n
     return (V @ C @ U.T).astype(np.float32)
 
 
-LIGHT_TOLERANCE = 0.25     # of the contrast: a frame's light further than this from 1 is taken out
+LIGHT_TOLERANCE = 0.25     # of the contrast (3 %): a frame's light further from 1 is taken out
 LIGHT_BANDS = 64           # row bands of the light profile (rolling-shutter bands of a lamp)
 
 
@@ -101,8 +101,23 @@ def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
     of the ratios within ``contrast`` of it (lumps left out); per band of rows
     (:data:`LIGHT_BANDS`) the median of its sample within ``contrast`` of the frame's gain,
     interpolated between the bands' centres (a band without belt takes its neighbours')."""
+    off = tolerance * contrast
+    sparse = _band_levels(small, mean, contrast, 8)       # a quick look first: our frames
+    if sparse is None or np.all(np.abs(sparse[0][sparse[1]] - 1.0) <= off):
+        return None
+    levels, known, centres = _band_levels(small, mean, contrast, 4)
+    if not known.any() or np.all(np.abs(levels[known] - 1.0) <= off):
+        return None
+    profile = np.interp(np.arange(small.shape[0], dtype=float), centres[known], levels[known])
+    return profile.astype(np.float32)[:, None]
+
+
+def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int):
+    """(levels, known, centres) of :func:`light_gain` from every ``step``-th cell each way:
+    each band's gain, whether it had ≥ 8 belt cells, its middle (cell rows); None without
+    belt."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = small[::4, ::4] / mean[::4, ::4]          # NaN compares false: left out below
+        ratio = small[::step, ::step] / mean[::step, ::step]   # NaN compares false: left out
     flat = ratio[np.isfinite(ratio)]
     if flat.size == 0:
         return None
@@ -118,14 +133,10 @@ def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
     part[~(np.abs(part - g) < contrast * g)] = np.nan
     part.sort(axis=1)                                  # NaN last
     n = np.count_nonzero(np.isfinite(part), axis=1)
-    rows_ = np.arange(bands)
-    levels = 0.5 * (part[rows_, np.maximum(n - 1, 0) // 2] + part[rows_, n // 2])
-    known = n >= 8
-    if not known.any() or np.all(np.abs(levels[known] - 1.0) <= tolerance * contrast):
-        return None
-    centres = (np.arange(bands) + 0.5) * per * 4 - 0.5      # the bands' middle, in cell rows
-    profile = np.interp(np.arange(small.shape[0], dtype=float), centres[known], levels[known])
-    return profile.astype(np.float32)[:, None]
+    rows = np.arange(bands)
+    levels = 0.5 * (part[rows, np.maximum(n - 1, 0) // 2] + part[rows, n // 2])
+    centres = (rows + 0.5) * per * step - 0.5          # the bands' middle, in cell rows
+    return levels, n >= 8, centres
 
 
 def least_frame_side(scale: int) -> int:
@@ -210,7 +221,7 @@ class BeltBackground:
         """Learn from frames (H, W) uint8 of the empty or moving belt: start from the first
         frame's :meth:`estimate`, then average every frame's belt cells in (per cell, equal
         weight until 1/``rate`` frames, then exponential forgetting)."""
-        model = None
+        model, smalls, always = None, [], None
         for image in frames:
             check_frame_size(image.shape, scale)
             small = reduce(image, scale)
@@ -218,11 +229,32 @@ class BeltBackground:
                 model = cls.estimate(small, scale, contrast)
                 model.rate = rate
                 model.weight[:] = 0.0
-            model.update(small, model.foreground(small, contrast, k_sigma))
+            foreground = model.foreground(small, contrast, k_sigma)
+            model.update(small, foreground)
+            always = foreground if always is None else np.minimum(always, foreground)
+            smalls.append(small)
         if model is None:
             raise ValueError("no belt frames to learn the background from")
+        model.learn_fixed(smalls, always)
         log.info("belt background learned from %d frames", model.frames)
         return model
+
+    def learn_fixed(self, smalls: list, always: np.ndarray, least_frames: int = 3) -> None:
+        """Cells that were not belt in every one of ``smalls`` (≥ ``least_frames`` reduced
+        belt frames; ``always`` uint8) hold something that does not move with the belt — the
+        conveyor's frame beyond the belt's edges, a bracket, a fixed stain: lumps move on.
+        There the model takes the frames' median grey and their spread (before, it kept the
+        first frame's smooth estimate of the belt, and every frame had that structure as
+        material)."""
+        if len(smalls) < least_frames or not always.any():
+            return
+        fixed = always > 0
+        stack = np.stack([s[fixed] for s in smalls])
+        self.mean[fixed] = np.median(stack, axis=0)
+        self.var[fixed] = np.maximum(stack.var(axis=0), float(np.median(self.var)))
+        self.weight[fixed] = min(len(smalls), 1.0 / self.rate)
+        log.info("belt background: %d cells hold a fixed structure (not belt in any of the %d "
+                 "frames)", int(fixed.sum()), len(smalls))
 
     def threshold(self, contrast: float, k_sigma: float) -> np.ndarray:
         """Grey difference from the belt that counts as material, per cell: the larger of

@@ -75,3 +75,42 @@ def test_light_gain_follows_rolling_shutter_bands_and_is_off_on_our_frames(small
     assert np.hypot(coef[1], coef[2]) == pytest.approx(0.08, abs=0.01)
     off = A @ coef - gain[:, 0]      # within 2 % of the bands anywhere (the cut is at 12 %);
     assert np.sqrt(np.mean(off ** 2)) < 0.01 and np.abs(off).max() < 0.02   # (belt mottle)
+
+
+def test_belt_edge_and_conveyor_frame_in_view(caplog):
+    """The belt's edges and the conveyor's frame in view, the belt swaying ± 8 mm: before,
+    the frame beyond the edges was never learned (not belt in the first frame's estimate, so
+    never updated) and every frame reported it as two lumps 2592 px long (11 false in 6
+    frames, exit 0). Now the fixed structure is learned, and what the sway uncovers, a band
+    across the whole view, is left out with a warning."""
+    cam = camera(1280, 1024)
+    look = Appearance(belt_edge_mm=230.0, belt_sway_mm=8.0)
+    belts = [render_empty_belt(70 + i, camera=cam, appearance=look) for i in range(4)]
+    belt = BeltBackground.learn(belts)
+    frame_grey = belt.mean[:8].mean()          # the top rows: the conveyor's frame (grey 60)
+    assert abs(frame_grey - 60) < 10
+    false = 0
+    for seed in (1, 2):
+        frame = render_belt_frame(seed, 10, camera=cam, appearance=look, belt_half_width_mm=215)
+        matches, missed = match_lumps(frame, detect_lumps(frame.image, background=belt))
+        false += sum(m.truth is None for m in matches)
+        assert not [t for t in missed if not t.cut]
+    assert false == 0
+    assert "band across the whole view" in caplog.text
+
+
+def test_a_band_across_the_view_keeps_the_lump_on_it():
+    """A dark seam across the view through a lump: the seam is left out, the lump kept with
+    its centroid (before: one region, the lump's centroid pulled along the seam)."""
+    cam = camera(1280, 1024)
+    frame = render_belt_frame(8, 1, camera=cam, appearance=Appearance())
+    t = frame.lumps[0]
+    assert t.visible and not t.cut
+    img = frame.image.astype(np.float32)
+    u = int(t.centroid_px[0])
+    img[:, u - 2:u + 3] *= 0.7                 # a seam 5 px wide, 30 % darker, through the lump
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    belt = BeltBackground.learn([render_empty_belt(80 + i, camera=cam) for i in range(2)])
+    lumps = detect_lumps(img, background=belt)
+    assert len(lumps) == 1
+    assert np.hypot(lumps[0].u - t.centroid_px[0], lumps[0].v - t.centroid_px[1]) < 1.0

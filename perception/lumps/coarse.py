@@ -184,3 +184,31 @@ def local_belt(small: np.ndarray, belt: np.ndarray, material: np.ndarray,
     shift = np.zeros(den.shape, np.float32)         # 0 where no belt cell is near
     cv2.copyTo(cv2.divide(num, den), cv2.compare(den, 1e-3, cv2.CMP_GT), shift)
     return cv2.add(belt, shift)
+
+
+
+def off_band_across_view(contour: np.ndarray, shape: tuple[int, int], thin_cells: float
+                         ) -> list[np.ndarray] | None:
+    """None when a coarse region (``contour`` on the grid of ``shape``) does not reach two
+    opposite edges of the image. Else it holds a band across the whole view — the belt's
+    edge moved (the belt sways), a streak along the belt, a seam across it: a lump that long
+    would be larger than the view — and the outlines (grid contours) of what lies on it are
+    returned: its parts thicker than 2 × ``thin_cells`` (an opening), grown back within the
+    region by ``thin_cells`` (their own outline, and stubs of the band that short); none for
+    a band alone."""
+    import cv2
+    x, y, w, h = cv2.boundingRect(contour)
+    hs, ws = shape
+    if not ((x == 0 and w == ws) or (y == 0 and h == hs)):
+        return None
+    pad = int(np.ceil(thin_cells)) + 1
+    region = np.zeros((h + 2 * pad, w + 2 * pad), np.uint8)
+    cv2.drawContours(region, [contour - [x - pad, y - pad]], 0, 255, thickness=-1)
+    r = int(np.ceil(thin_cells))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+    thick = cv2.morphologyEx(region, cv2.MORPH_OPEN, disc)
+    if not thick.any():
+        return []
+    lumps = cv2.bitwise_and(region, cv2.dilate(thick, disc))
+    parts, _ = cv2.findContours(lumps, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return [p + [x - pad, y - pad] for p in parts]

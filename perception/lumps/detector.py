@@ -46,7 +46,7 @@ import numpy as np
 
 from perception.background import BeltBackground, whole_cells
 from perception.heap import retain_freed_memory
-from perception.lumps.coarse import segment_coarse
+from perception.lumps.coarse import off_band_across_view, segment_coarse
 from perception.lumps.measure import measure_parts
 from perception.lumps.membership import weigh_edges
 from perception.lumps.records import DetectorSettings, Group, Lump
@@ -79,14 +79,20 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     belt_median = float(np.median(coarse.belt[::4, ::4]))
     lumps: list[Lump] = []
     edges: list[tuple[Lump, Group]] = []       # each lump and the region it was cut from
+    thin_cells = 0.5 * np.sqrt(s.min_area_px / np.pi) / s.scale   # half the least lump's radius
     for c in contours:
         if cv2.contourArea(c) < 0.5 * min_cells:
             continue
-        group = refine_group(image, coarse, c, s)
-        if group is not None:
-            found = measure_parts(group, coarse, s, image.shape, belt_median)
-            lumps.extend(found)
-            edges.extend((lump, group) for lump in found)
+        on_band = off_band_across_view(c, coarse.mask.shape, thin_cells)
+        if on_band is not None:
+            x, y, w, h = (s.scale * b for b in cv2.boundingRect(c))
+            log.warning("a band across the whole view (x %d–%d, y %d–%d px) is not the learned "
+                        "belt's: the belt's edge moved, a streak or a seam? Left out (%d lumps "
+                        "on it kept)", x, x + w, y, y + h, len(on_band))
+        for part in [c] if on_band is None else on_band:
+            found = refine_and_measure(image, coarse, part, s, belt_median)
+            lumps.extend(lump for lump, _ in found)
+            edges.extend(found)
     if s.membership_band_px and edges:
         weigh_edges(image, edges, s)
     if background is not None and learn and s.belt_level is None:
@@ -98,3 +104,12 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
         for lump, label, score in zip(lumps, labels, scores, strict=False):
             lump.cls, lump.score = str(label), float(score)
     return lumps
+
+
+def refine_and_measure(image, coarse, contour, s: DetectorSettings, belt_median: float
+                       ) -> list[tuple[Lump, Group]]:
+    """The lumps of one coarse region, each with the region it was cut from."""
+    group = refine_group(image, coarse, contour, s)
+    if group is None:
+        return []
+    return [(lump, group) for lump in measure_parts(group, coarse, s, image.shape, belt_median)]
