@@ -114,3 +114,17 @@ def test_a_band_across_the_view_keeps_the_lump_on_it():
     lumps = detect_lumps(img, background=belt)
     assert len(lumps) == 1
     assert np.hypot(lumps[0].u - t.centroid_px[0], lumps[0].v - t.centroid_px[1]) < 1.0
+
+
+def test_lumps_below_the_least_area_are_said(caplog):
+    """A 640 × 480 sensor over the same belt (1.08 mm/px): the default least area of 8000 px²
+    is a 100 mm lump there, so most lumps went unreported with nothing said; now a warning
+    names the regions left out. Our frames say nothing."""
+    cam = camera(640, 480)
+    frame = render_belt_frame(2, 14, camera=cam)
+    lumps = detect_lumps(frame.image)
+    in_view = sum(t.visible for t in frame.lumps)
+    assert len(lumps) < in_view / 2 and "smaller than the least area" in caplog.text
+    caplog.clear()
+    detect_lumps(render_belt_frame(2, 12).image)
+    assert "smaller than the least area" not in caplog.text

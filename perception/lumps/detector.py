@@ -54,6 +54,7 @@ from perception.lumps.refine import refine_group
 
 
 log = logging.getLogger(__name__)
+SMALL_REGION = 1 / 16    # of the least area: coarse regions this big but under it are counted
 
 
 def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
@@ -80,8 +81,11 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
     lumps: list[Lump] = []
     edges: list[tuple[Lump, Group]] = []       # each lump and the region it was cut from
     thin_cells = 0.5 * np.sqrt(s.min_area_px / np.pi) / s.scale   # half the least lump's radius
+    below = 0                                  # regions of material under the least area
     for c in contours:
-        if cv2.contourArea(c) < 0.5 * min_cells:
+        area = cv2.contourArea(c)
+        below += SMALL_REGION * min_cells <= area < min_cells
+        if area < 0.5 * min_cells:
             continue
         on_band = off_band_across_view(c, coarse.mask.shape, thin_cells)
         if on_band is not None:
@@ -93,6 +97,11 @@ def detect_lumps(image: np.ndarray, settings: DetectorSettings | None = None,
             found = refine_and_measure(image, coarse, part, s, belt_median)
             lumps.extend(lump for lump, _ in found)
             edges.extend(found)
+    if below >= 2 and 2 * below > len(lumps):
+        log.warning("%d regions of material smaller than the least area (%.0f px²) were not "
+                    "reported, more than half the %d lumps that were: lumps smaller in this image "
+                    "than the least area expects (another sensor or lens)? See --min-area",
+                    below, s.min_area_px, len(lumps))
     if s.membership_band_px and edges:
         weigh_edges(image, edges, s)
     if background is not None and learn and s.belt_level is None:
