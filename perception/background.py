@@ -97,9 +97,10 @@ def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
     A lamp that flickers (50 Hz mains, frame to frame), one dimmed or changed since the belt
     was learned, or a rolling shutter's bands under such a lamp multiply belt and lumps alike;
     against the unchanged model a 12 % darker frame is all material. The gain is the ratio
-    frame / model on the belt: over a sample of cells, the median ratio, then twice the median
-    of the ratios within ``contrast`` of it (lumps left out); per band of rows
-    (:data:`LIGHT_BANDS`) the median of its sample within ``contrast`` of the frame's gain,
+    frame / model on the belt: over a sample of cells, the peak of the ratios' histogram
+    (:func:`_belt_ratio`: lumps left out, however much of the view they cover); per band of rows
+    (:data:`LIGHT_BANDS`) the median of its sample within 2 × ``contrast`` of the frame's gain
+    (a lamp's bands span more than the frame's peak), then within ``contrast`` of that,
     interpolated between the bands' centres (a band without belt takes its neighbours')."""
     off = tolerance * contrast
     sparse = _band_levels(small, mean, contrast, 8)       # a quick look first: our frames
@@ -112,6 +113,22 @@ def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
     return profile.astype(np.float32)[:, None]
 
 
+def _belt_ratio(flat: np.ndarray, contrast: float, least: float = 0.1) -> float | None:
+    """The belt's ratio frame / model among a sample of cells' ``flat``: the peak of their
+    histogram (bins of 0.5 %, smoothed over three; the belt is the tightest cluster even where
+    lumps cover most of the view, which moves a median), then twice the median within
+    ``contrast`` of it; None when fewer than ``least`` of the cells lie there."""
+    counts, edges = np.histogram(flat, bins=800, range=(0.0, 4.0))
+    peak = int(np.argmax(np.convolve(counts, np.ones(3), mode="same")))
+    g = 0.5 * (edges[peak] + edges[peak + 1])
+    for _ in range(2):
+        near = flat[np.abs(flat - g) < contrast * g]
+        if near.size < least * flat.size:
+            return None
+        g = float(np.median(near))
+    return g
+
+
 def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int):
     """(levels, known, centres) of :func:`light_gain` from every ``step``-th cell each way:
     each band's gain, whether it had ≥ 8 belt cells, its middle (cell rows); None without
@@ -121,20 +138,21 @@ def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int
     flat = ratio[np.isfinite(ratio)]
     if flat.size == 0:
         return None
-    g = float(np.median(flat))
-    for _ in range(2):
-        near = flat[np.abs(flat - g) < contrast * g]
-        if near.size == 0:
-            return None
-        g = float(np.median(near))
+    g = _belt_ratio(flat, contrast)
+    if g is None:
+        return None
     bands = min(LIGHT_BANDS, max(1, ratio.shape[0] // 2))   # ≥ 2 sample rows a band
     per = ratio.shape[0] // bands                      # sample rows per band (the rest left out)
-    part = ratio[:bands * per].reshape(bands, -1).copy()
-    part[~(np.abs(part - g) < contrast * g)] = np.nan
-    part.sort(axis=1)                                  # NaN last
-    n = np.count_nonzero(np.isfinite(part), axis=1)
     rows = np.arange(bands)
-    levels = 0.5 * (part[rows, np.maximum(n - 1, 0) // 2] + part[rows, n // 2])
+    levels = np.full((bands, 1), g)
+    for width in (2 * contrast, contrast):             # about the frame's gain, then the band's
+        part = ratio[:bands * per].reshape(bands, -1).copy()
+        part[~(np.abs(part - levels) < width * levels)] = np.nan
+        part.sort(axis=1)                              # NaN last
+        n = np.count_nonzero(np.isfinite(part), axis=1)
+        mid = 0.5 * (part[rows, np.maximum(n - 1, 0) // 2] + part[rows, n // 2])
+        levels = np.where(n > 0, mid, g)[:, None]
+    levels = levels[:, 0]
     centres = (rows + 0.5) * per * step - 0.5          # the bands' middle, in cell rows
     return levels, n >= 8, centres
 

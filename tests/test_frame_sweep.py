@@ -128,3 +128,16 @@ def test_lumps_below_the_least_area_are_said(caplog):
     caplog.clear()
     detect_lumps(render_belt_frame(2, 12).image)
     assert "smaller than the least area" not in caplog.text
+
+
+def test_lumps_covering_most_of_the_view_are_not_taken_for_a_light_change(small_cell):
+    """Lumps of 300–500 mm cover most of the view: the light is the learned belt's, so no
+    gain is taken out (a median of the frame / model ratios read −36 … −67 % there and cut
+    the lumps into 63 pieces), and a lump cut by two edges of the image is no band."""
+    cam, belt = small_cell
+    frame = render_belt_frame(0, 4, camera=cam, size_range_mm=(300.0, 500.0))
+    assert np.mean(frame.labels > 0) > 0.5
+    assert light_gain(reduce(frame.image, 4), belt.mean, 0.12) is None
+    matches, missed = match_lumps(frame, detect_lumps(frame.image, background=copy.deepcopy(belt)))
+    assert all(m.truth is not None for m in matches) and not missed
+    assert len({m.truth.index for m in matches}) == len(matches)

@@ -195,7 +195,8 @@ def off_band_across_view(contour: np.ndarray, shape: tuple[int, int], thin_cells
     would be larger than the view — and the outlines (grid contours) of what lies on it are
     returned: its parts thicker than 2 × ``thin_cells`` (an opening), grown back within the
     region by ``thin_cells`` (their own outline, and stubs of the band that short); none for
-    a band alone."""
+    a band alone. None too when what would be left out is less than a band one cell thick
+    half the way across (a lump larger than the view, cut by two edges)."""
     import cv2
     x, y, w, h = cv2.boundingRect(contour)
     hs, ws = shape
@@ -210,5 +211,7 @@ def off_band_across_view(contour: np.ndarray, shape: tuple[int, int], thin_cells
     if not thick.any():
         return []
     lumps = cv2.bitwise_and(region, cv2.dilate(thick, disc))
+    if cv2.countNonZero(region) - cv2.countNonZero(lumps) < max(w, h) / 2:
+        return None            # nothing like a band left out: a lump larger than the view
     parts, _ = cv2.findContours(lumps, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     return [p + [x - pad, y - pad] for p in parts]
