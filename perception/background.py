@@ -30,7 +30,9 @@ def whole_cells(image: np.ndarray, scale: int) -> np.ndarray:
     the cell (1921 × 1081) keeps every cell exactly ``scale`` × ``scale`` px, as the detector's
     cells ↔ pixels resizes take them (the remainder is less than a cell at the far edges)."""
     h, w = image.shape[:2]
-    return image[:h - h % scale, :w - w % scale] if h % scale or w % scale else image
+    if not (h % scale or w % scale) or min(h, w) < scale:   # (a frame under a cell: as it is)
+        return image
+    return image[:h - h % scale, :w - w % scale]
 
 
 def reduce(image: np.ndarray, scale: int) -> np.ndarray:

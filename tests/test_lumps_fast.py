@@ -402,7 +402,8 @@ def test_reduce_by_4_equals_opencvs_area_average():
     frames += [np.full((64, 96), 255, np.uint8), np.zeros((8, 4), np.uint8)]
     for image in frames:             # H, W divisible by 4 take the fast path, others not
         h, w = image.shape
-        ref = cv2.resize(image, (max(1, w // 4), max(1, h // 4)),
+        cells = image[:h - h % 4, :w - w % 4] if min(h, w) >= 4 else image   # whole cells
+        ref = cv2.resize(cells, (max(1, w // 4), max(1, h // 4)),
                          interpolation=cv2.INTER_AREA).astype(np.float32)
         got = reduce(image, 4)
         assert got.dtype == np.float32
