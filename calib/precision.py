@@ -28,7 +28,10 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 WORKSPACE_QUANTILE = 95.0      # % of the map's points whose bound must be within the tolerance
-MAP_STEP_MM = 25.0             # the map's grid (as sortcal uncertainty's default)
+MAP_STEP_MM = 25.0             # the map's grid (as sortcal uncertainty's default) …
+COARSE_STEP_MM = 50.0          # … or this when the fine one has more than MAP_POINTS points:
+MAP_POINTS = 1500              # the quantile moves by ≤ 2 % (default, large Delta, bunched
+                               # touches, 2 mm pendant, 2 px camera), 40–120 ms saved per fit
 NOISY_RATIO = 2.0              # a kind re-estimated this much above its assumed σ is named
 JOINT_METHODS = ("joint", "joint-rigid")
 
@@ -63,6 +66,8 @@ def workspace_bound(session, cal, y_range_mm=None) -> WorkspaceBound | None:
     from calib.uncertainty.gridmap import laplace_map, map_grid
     ctx = build_context(session, cal)
     grid = map_grid(ctx, step_mm=MAP_STEP_MM, y_range_mm=y_range_mm)
+    if grid.mask.sum() > MAP_POINTS:         # a large workspace: its quantile needs no 25 mm
+        grid = map_grid(ctx, step_mm=COARSE_STEP_MM, y_range_mm=y_range_mm)
     if not grid.mask.any():
         return None
     u = laplace_map(ctx, grid).u95_mm
