@@ -15,6 +15,11 @@ nothing the classifier was trained on, ``score`` the posterior probability of th
 "unknown": the share of the nearest class's training lumps that were even less typical).
 ``ms`` is the time to detect and classify, without reading the file.
 
+With ``--motion-blur-px PX`` (the belt's travel during the exposure, px) each object also has
+``"motion_blur_px"`` and ``"centroid_trusted"``: false above 12 px, where the half-height cut of
+an outline smeared that far is no longer the outline (centroid p95 0.3 px at 13.5 px of blur,
+1.3 px at 37 px, against 0.04 px unblurred); the results are written and the command exits 3.
+
 Colour images: lumps are detected on their grey (BT.601 luma); a classifier trained on colour
 images (``sortcal train-classifier`` with colour images) adds colour features from the colour
 image, and refuses grey images (exit 2, naming the image and the model). A grey classifier
@@ -29,6 +34,11 @@ from __future__ import annotations
 import argparse
 
 from calib.errors import InputError
+
+# Motion blur (px along the belt) up to which the centroid goal (p95 ≤ 0.3 px) holds: the
+# half-height cut of an outline smeared this far is no longer the outline (round 10, blur13:
+# centroid p95 0.09 px at 10 px, 0.31 at 13.5, 0.51 at 20, 1.3 at 37; docs/bench-perception.md).
+MAX_MOTION_BLUR_PX = 12.0
 
 
 def add_parser(subparsers) -> None:
@@ -53,6 +63,10 @@ def add_parser(subparsers) -> None:
                    help="smallest region reported, px² (default 8000)")
     p.add_argument("--belt-level", type=float, default=None, metavar="GREY",
                    help="belt grey level (default: estimated per image)")
+    p.add_argument("--motion-blur-px", type=float, default=None, metavar="PX",
+                   help="belt travel during the exposure in the image, px (belt speed × "
+                        f"exposure × px per mm); above {MAX_MOTION_BLUR_PX:g} px the centroids "
+                        "are written but flagged (exit 3)")
     p.set_defaults(func=run)
 
 
@@ -71,6 +85,8 @@ def _settings(args):
         if not 0 <= args.belt_level <= 255:
             raise InputError(f"must be in [0, 255], got {args.belt_level}", field="--belt-level")
         s.belt_level = args.belt_level
+    if args.motion_blur_px is not None and not 0 <= args.motion_blur_px < float("inf"):
+        raise InputError(f"must be ≥ 0 px, got {args.motion_blur_px}", field="--motion-blur-px")
     return s
 
 
@@ -180,6 +196,7 @@ def format_table(record: dict) -> str:
 def run(args) -> int:
     import json
     import os
+    import sys
     import time
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     from perception.classify import classify_lumps
@@ -191,6 +208,7 @@ def run(args) -> int:
         _check_size(grey, path, settings)
     _check_kind(classifier, images, args.classifier)
     background = _background(args, settings, images[0][1][1].shape)
+    blurred = args.motion_blur_px is not None and args.motion_blur_px > MAX_MOTION_BLUR_PX
     lines = []
     for path, (colour, img) in images:
         if background is not None and background.mean.shape != _grid(img.shape, settings):
@@ -202,9 +220,16 @@ def run(args) -> int:
             classify_lumps(img if colour is None else colour, lumps, classifier)
         ms = (time.perf_counter() - t0) * 1e3
         record = {"image": path, "ms": round(ms, 2), "detections": [d.as_dict() for d in lumps]}
+        if args.motion_blur_px is not None:
+            record.update(motion_blur_px=args.motion_blur_px, centroid_trusted=not blurred)
         lines.append(json.dumps(record))
         print(lines[-1] if args.json else format_table(record), flush=True)
     if args.output:
         from calib.atomic import write_text_atomic
         write_text_atomic(args.output, "\n".join(lines) + "\n")
+    if blurred:
+        print(f"sortcal detect: written, but the motion blur ({args.motion_blur_px:g} px) is above "
+              f"{MAX_MOTION_BLUR_PX:g} px: the centroids may be off by more than 0.3 px (1.3 px "
+              "p95 at 37 px; centroid_trusted false, exit 3)", file=sys.stderr)
+        return 3
     return 0
