@@ -17,8 +17,8 @@ nothing the classifier was trained on, ``score`` the posterior probability of th
 
 With ``--motion-blur-px PX`` (the belt's travel during the exposure, px) each object also has
 ``"motion_blur_px"`` and ``"centroid_trusted"``: false above 12 px, where the half-height cut of
-an outline smeared that far is no longer the outline (centroid p95 0.295 px at 12 px of blur,
-0.39 at 13.5 px, 2.1 px at 37 px); the results are written and the command exits 3.
+an outline smeared that far is no longer the outline (centroid p95 0.294 px at 12 px of blur,
+0.42 at 13.5 px, 2.05 px at 37 px); the results are written and the command exits 3.
 
 Colour images: lumps are detected on their grey (BT.601 luma); a classifier trained on colour
 images (``sortcal train-classifier`` with colour images) adds colour features from the colour
@@ -37,8 +37,8 @@ from calib.errors import InputError
 
 # Motion blur (px along the belt) up to which the centroid goal (p95 ≤ 0.3 px) holds: the
 # half-height cut of an outline smeared this far is no longer the outline (round 10, blur13,
-# complete lumps of 18 frames, touching pairs included: p95 0.24 px at 10 px, 0.295 at 12,
-# 0.39 at 13.5, 0.53 at 16.2, 2.13 at 37; docs/bench-perception.md).
+# complete lumps of 18 frames, touching pairs included: p95 0.23 px at 10 px, 0.294 at 12,
+# 0.42 at 13.5, 0.53 at 16.2, 2.05 at 37; docs/bench-perception.md).
 MAX_MOTION_BLUR_PX = 12.0
 
 
@@ -230,7 +230,7 @@ def run(args) -> int:
         write_text_atomic(args.output, "\n".join(lines) + "\n")
     if blurred:
         print(f"sortcal detect: written, but the motion blur ({args.motion_blur_px:g} px) is above "
-              f"{MAX_MOTION_BLUR_PX:g} px: the centroids may be off by more than 0.3 px (2.1 px "
+              f"{MAX_MOTION_BLUR_PX:g} px: the centroids may be off by more than 0.3 px (2.05 px "
               "p95 at 37 px; centroid_trusted false, exit 3)", file=sys.stderr)
         return 3
     return 0
