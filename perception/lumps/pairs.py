@@ -138,7 +138,8 @@ def contact_box(cells: np.ndarray, scale: int, shape: tuple[int, int]):
 
 
 def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px: float = 12.0,
-                 step: float = 0.5, level_px: float = 6.0, bend: float = 0.3):
+                 step: float = 0.5, level_px: float = 6.0, bend: float = 0.3,
+                 bow: float = 1 / 6, half_max_px: float = 20.0):
     """Where the boundary between two touching lumps runs, as offsets (px) from the segment
     a → b (the two neck notches), one per px along it: the smooth path between the notches
     along which the grey is furthest from both lumps' greys — the belt showing through a gap
@@ -149,6 +150,11 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     the image says nothing: two lumps of one grey in full contact).
     The lumps' greys are the medians of the samples ≥ ``level_px`` either side of the line;
     samples (median-filtered) beyond both them and ``belt_grey`` are no boundary (glints).
+    The path is searched up to ``half_px`` either side of the segment, or ``bow`` × its length
+    up to ``half_max_px`` if more (0: ``half_px`` always): a long contact bows off the chord
+    between its notches (an arc's sagitta grows with its chord), and a strip that does not
+    hold it sends the path along whatever lies inside (frame 102 of the dark belt: a belt-grey
+    vein of the lighter lump, the contact more than 12 px off a 117 px chord; 1.11 → 0.55 px).
     Returns (offsets, (grey on the right, grey on the left))."""
     import cv2
     (xa, ya), (xb, yb) = a, b
@@ -157,6 +163,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     if length < 2:
         return np.zeros(max(1, int(length) + 1)), None
     d /= length
+    half_px = max(half_px, min(bow * length, half_max_px))
     nrm = np.array([-d[1], d[0]])
     t = np.arange(0.0, length + 1e-9, 1.0)
     n = np.arange(-half_px, half_px + 1e-9, step)
