@@ -13,8 +13,8 @@ from tests.test_perception_lumps import dark_belt  # noqa: F401  (the fixture: l
 def test_a_bowed_contact_is_cut_along_it_not_along_a_vein(dark_belt, monkeypatch):  # noqa: F811
     # dark belt, frame 102: lump 11 (plain coal) touches lump 7 (veined, lighter) along a
     # 117 px chord; the contact lies more than 12 px off the chord, so a 12 px strip held a
-    # belt-grey vein of lump 7 instead, and lump 11 took the strip of lump 7 inside it (here 0.99 → 0.55 px;
-    the benchmark's background, updated by every frame: 1.11 → 0.55)
+    # belt-grey vein of lump 7 instead, and lump 11 took the strip of lump 7 inside it
+    # (here 0.99 → 0.55 px; the benchmark's background, updated by every frame: 1.11 → 0.55)
     look, model = dark_belt
     frame = render_belt_frame(102, 12, appearance=look, touching_fraction=0.1)
     assert frame.lumps[11].touching == 7 and frame.lumps[7].textured
