@@ -77,7 +77,8 @@ def _reference_notches(refined, parts, near_px):
     return (notches[0][1], notches[0][2]), (notches[1][1], notches[1][2])
 
 
-def _reference_path(roi, a, b, belt_grey=None, half_px=12.0, step=0.5, level_px=6.0, bend=0.3):
+def _reference_path(roi, a, b, belt_grey=None, half_px=12.0, step=0.5, level_px=6.0, bend=0.3,
+                    bow=1 / 6, half_max_px=20.0):
     """contact_path's dynamic programme written plainly: each sample's best predecessor
     found by indexing every candidate shift (as the detector did before)."""
     (xa, ya), (xb, yb) = a, b
@@ -86,6 +87,8 @@ def _reference_path(roi, a, b, belt_grey=None, half_px=12.0, step=0.5, level_px=
     if length < 2:
         return np.zeros(max(1, int(length) + 1)), None
     d /= length
+    if bow * length > half_px:                  # a long contact's strip: bow × its chord
+        half_px = step * round(min(bow * length, half_max_px) / step)
     nrm = np.array([-d[1], d[0]])
     t = np.arange(0.0, length + 1e-9, 1.0)
     n = np.arange(-half_px, half_px + 1e-9, step)

@@ -163,7 +163,7 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     if length < 2:
         return np.zeros(max(1, int(length) + 1)), None
     d /= length
-    half_px = max(half_px, min(bow * length, half_max_px))
+    half_px = max(half_px, step * round(min(bow * length, half_max_px) / step))   # on the grid
     nrm = np.array([-d[1], d[0]])
     t = np.arange(0.0, length + 1e-9, 1.0)
     n = np.arange(-half_px, half_px + 1e-9, step)
