@@ -153,7 +153,8 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     The path is searched up to ``half_px`` either side of the segment, or ``bow`` × its length
     up to ``half_max_px`` if more (0: ``half_px`` always): a long contact bows off the chord
     between its notches (an arc's sagitta grows with its chord), and a strip that does not
-    hold it sends the path along whatever lies inside (frame 102 of the dark belt: a belt-grey
+    hold it sends the path along whatever lies inside, its sides' levels missing the farther
+    lump's grey (frame 102 of the dark belt: a belt-grey
     vein of the lighter lump, the contact more than 12 px off a 117 px chord; 1.11 → 0.55 px).
     Returns (offsets, (grey on the right, grey on the left))."""
     import cv2
