@@ -115,26 +115,41 @@ def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
     return profile.astype(np.float32)[:, None]
 
 
+# the ratios' histogram: 0.5 % bins over 0 … 4, float32 as np.histogram makes them for float32
+RATIO_BINS = np.linspace(0.0, 4.0, 801, dtype=np.float32)
+
+
 def _belt_ratio(flat: np.ndarray, contrast: float, least: float = 0.1) -> float | None:
-    """The belt's ratio frame / model among a sample of cells' ``flat``: the peak of their
-    histogram (bins of 0.5 %, smoothed over three; the belt is the tightest cluster even where
-    lumps cover most of the view, which moves a median), then twice the median within
-    ``contrast`` of it; None when fewer than ``least`` of the cells lie there."""
-    counts, edges = np.histogram(flat, bins=800, range=(0.0, 4.0))
-    peak = int(np.argmax(np.convolve(counts, np.ones(3), mode="same")))
-    g = 0.5 * (edges[peak] + edges[peak + 1])
+    """The belt's ratio frame / model among a sample of cells' ``flat`` (finite, float32): the peak of
+    their histogram (:data:`RATIO_BINS`, smoothed over three; the belt is the tightest cluster
+    even where lumps cover most of the view, which moves a median), then twice the median
+    within ``contrast`` of it; None when fewer than ``least`` of the cells lie there.
+    From one sort: the bins' counts by bisection (``np.histogram``'s, the last bin closed) and
+    the medians by index (``np.median``'s, the two middle values' float32 mean), the same
+    figures in a third of the time (a frame calls it cold: every NumPy call counts)."""
+    ordered = np.sort(flat)
+    at = np.searchsorted(ordered, RATIO_BINS)          # ratios below each edge
+    at[-1] = np.searchsorted(ordered, RATIO_BINS[-1], side="right")
+    counts = np.diff(at)
+    smooth = counts.copy()                             # counts[i − 1] + counts[i] + counts[i + 1]
+    smooth[1:] += counts[:-1]
+    smooth[:-1] += counts[1:]
+    peak = int(np.argmax(smooth))
+    g = 0.5 * (RATIO_BINS[peak] + RATIO_BINS[peak + 1])
     for _ in range(2):
-        near = flat[np.abs(flat - g) < contrast * g]
-        if near.size < least * flat.size:
+        near = ordered[np.abs(ordered - g) < contrast * g]      # still in order
+        n = near.size
+        if n < least * flat.size:
             return None
-        g = float(np.median(near))
+        g = float(near[n // 2] if n % 2 else (near[n // 2 - 1] + near[n // 2]) / 2)
     return g
 
 
 def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int):
     """(levels, known, centres) of :func:`light_gain` from every ``step``-th cell each way:
     each band's gain, whether it had ≥ 8 belt cells, its middle (cell rows); None without
-    belt."""
+    belt. Each band's ratios are sorted once: the values within a width of a level are then
+    one run of the row (|x − level| falls, then rises), its median found by index."""
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = small[::step, ::step] / mean[::step, ::step]   # NaN compares false: left out
     flat = ratio[np.isfinite(ratio)]
@@ -146,13 +161,13 @@ def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int
     bands = min(LIGHT_BANDS, max(1, ratio.shape[0] // 2))   # ≥ 2 sample rows a band
     per = ratio.shape[0] // bands                      # sample rows per band (the rest left out)
     rows = np.arange(bands)
+    part = np.sort(ratio[:bands * per].reshape(bands, -1), axis=1)     # NaN last
     levels = np.full((bands, 1), g)
     for width in (2 * contrast, contrast):             # about the frame's gain, then the band's
-        part = ratio[:bands * per].reshape(bands, -1).copy()
-        part[~(np.abs(part - levels) < width * levels)] = np.nan
-        part.sort(axis=1)                              # NaN last
-        n = np.count_nonzero(np.isfinite(part), axis=1)
-        mid = 0.5 * (part[rows, np.maximum(n - 1, 0) // 2] + part[rows, n // 2])
+        inside = np.abs(part - levels) < width * levels
+        n = np.count_nonzero(inside, axis=1)
+        first = np.argmax(inside, axis=1)              # the run's start (0 for none: unused)
+        mid = 0.5 * (part[rows, first + np.maximum(n - 1, 0) // 2] + part[rows, first + n // 2])
         levels = np.where(n > 0, mid, g)[:, None]
     levels = levels[:, 0]
     centres = (rows + 0.5) * per * step - 0.5          # the bands' middle, in cell rows

@@ -411,3 +411,67 @@ def test_reduce_by_4_equals_opencvs_area_average():
         got = reduce(image, 4)
         assert got.dtype == np.float32
         np.testing.assert_array_equal(got, ref)
+
+
+def _reference_belt_ratio(flat, contrast, least=0.1):
+    """light_gain's belt ratio from np.histogram, np.convolve and np.median."""
+    counts, edges = np.histogram(flat, bins=800, range=(0.0, 4.0))
+    peak = int(np.argmax(np.convolve(counts, np.ones(3), mode="same")))
+    g = 0.5 * (edges[peak] + edges[peak + 1])
+    for _ in range(2):
+        near = flat[np.abs(flat - g) < contrast * g]
+        if near.size < least * flat.size:
+            return None
+        g = float(np.median(near))
+    return g
+
+
+def _reference_band_medians(part, g, contrast):
+    """Each band's median within 2 × then 1 × contrast of its level: the values outside set
+    to NaN, the band sorted again each time."""
+    rows = np.arange(part.shape[0])
+    levels = np.full((part.shape[0], 1), g)
+    for width in (2 * contrast, contrast):
+        p = part.copy()
+        p[~(np.abs(p - levels) < width * levels)] = np.nan
+        p.sort(axis=1)
+        n = np.count_nonzero(np.isfinite(p), axis=1)
+        mid = 0.5 * (p[rows, np.maximum(n - 1, 0) // 2] + p[rows, n // 2])
+        levels = np.where(n > 0, mid, g)[:, None]
+    return levels[:, 0], n
+
+
+def test_light_gain_sorted_once_equals_histogram_and_medians():
+    """_belt_ratio and _band_levels (one sort each, counts by bisection, medians by index)
+    give np.histogram's peak and np.median's figures exactly, on ratios with lumps, bands,
+    model cells of 0 (inf, NaN) and values on the bins' edges (rounded greys)."""
+    from perception.background import LIGHT_BANDS, _band_levels, _belt_ratio
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        h, w = rng.integers(4, 130), rng.integers(4, 200)
+        mean = rng.uniform(50, 200, (h, w)).astype(np.float32)
+        rows = 1 + rng.uniform(-0.1, 0.1) * np.sin(np.arange(h) / rng.uniform(2, 30))[:, None]
+        small = (mean * rng.uniform(0.6, 1.4) * rows
+                 * (1 + rng.normal(0, rng.uniform(0.001, 0.05), (h, w)))).astype(np.float32)
+        small[rng.random((h, w)) < rng.uniform(0, 0.9)] = rng.uniform(0, 255)   # lumps
+        if trial % 2:
+            small, mean = np.round(small / 4) * 4, np.round(mean)
+            mean[rng.random((h, w)) < 0.05] = 0
+        contrast = float(rng.choice([0.05, 0.08, 0.2]))
+        for step in (1, 4, 8):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = small[::step, ::step] / mean[::step, ::step]
+            flat = ratio[np.isfinite(ratio)]
+            g = _reference_belt_ratio(flat, contrast) if flat.size else None
+            got = _band_levels(small, mean, contrast, step)
+            assert (got is None) == (g is None)
+            if g is None:
+                continue
+            assert _belt_ratio(flat, contrast) == g
+            bands = min(LIGHT_BANDS, max(1, ratio.shape[0] // 2))
+            per = ratio.shape[0] // bands
+            levels, n = _reference_band_medians(ratio[:bands * per].reshape(bands, -1), g,
+                                                contrast)
+            assert got[0].dtype == levels.dtype
+            np.testing.assert_array_equal(got[0], levels)
+            np.testing.assert_array_equal(got[1], n >= 8)
