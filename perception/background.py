@@ -117,24 +117,23 @@ def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
 
 # the ratios' histogram: 0.5 % bins over 0 … 4, float32 as np.histogram makes them for float32
 RATIO_BINS = np.linspace(0.0, 4.0, 801, dtype=np.float32)
+# bisected, the number of ratios below each: [k + 3] − [k] is bin k's count and its two
+# neighbours' (bins −1 and 800 empty; the last bin closed: below the float32 after 4)
+_SMOOTHED_EDGES = np.concatenate((RATIO_BINS[:1], RATIO_BINS[:-1],
+                                  np.full(2, np.nextafter(RATIO_BINS[-1], np.float32(np.inf)))))
 
 
 def _belt_ratio(flat: np.ndarray, contrast: float, least: float = 0.1) -> float | None:
-    """The belt's ratio frame / model among a sample of cells' ``flat`` (finite, float32): the peak of
-    their histogram (:data:`RATIO_BINS`, smoothed over three; the belt is the tightest cluster
-    even where lumps cover most of the view, which moves a median), then twice the median
-    within ``contrast`` of it; None when fewer than ``least`` of the cells lie there.
-    From one sort: the bins' counts by bisection (``np.histogram``'s, the last bin closed) and
-    the medians by index (``np.median``'s, the two middle values' float32 mean), the same
-    figures in a third of the time (a frame calls it cold: every NumPy call counts)."""
+    """The belt's ratio frame / model among a sample of cells' ``flat`` (finite, float32):
+    the peak of their histogram (:data:`RATIO_BINS`, smoothed over three; the belt is the
+    tightest cluster even where lumps cover most of the view, which moves a median), then
+    twice the median within ``contrast`` of it; None when fewer than ``least`` of the cells
+    lie there. From one sort: the smoothed counts by bisection (``np.histogram``'s) and the
+    medians by index (``np.median``'s: the two middle values' float32 mean), the same figures
+    in half the time (a frame calls it with cold caches: every NumPy call counts)."""
     ordered = np.sort(flat)
-    at = np.searchsorted(ordered, RATIO_BINS)          # ratios below each edge
-    at[-1] = np.searchsorted(ordered, RATIO_BINS[-1], side="right")
-    counts = np.diff(at)
-    smooth = counts.copy()                             # counts[i − 1] + counts[i] + counts[i + 1]
-    smooth[1:] += counts[:-1]
-    smooth[:-1] += counts[1:]
-    peak = int(np.argmax(smooth))
+    below = np.searchsorted(ordered, _SMOOTHED_EDGES)
+    peak = int(np.argmax(below[3:] - below[:-3]))
     g = 0.5 * (RATIO_BINS[peak] + RATIO_BINS[peak + 1])
     for _ in range(2):
         near = ordered[np.abs(ordered - g) < contrast * g]      # still in order
@@ -162,12 +161,12 @@ def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int
     per = ratio.shape[0] // bands                      # sample rows per band (the rest left out)
     rows = np.arange(bands)
     part = np.sort(ratio[:bands * per].reshape(bands, -1), axis=1)     # NaN last
-    levels = np.full((bands, 1), g)
+    levels = np.float64(g)                            # (float64, as each band's levels)
     for width in (2 * contrast, contrast):             # about the frame's gain, then the band's
         inside = np.abs(part - levels) < width * levels
         n = np.count_nonzero(inside, axis=1)
-        first = np.argmax(inside, axis=1)              # the run's start (0 for none: unused)
-        mid = 0.5 * (part[rows, first + np.maximum(n - 1, 0) // 2] + part[rows, first + n // 2])
+        first = np.argmax(inside, axis=1)              # the run's start (none: n = 0, unused)
+        mid = 0.5 * (part[rows, first + (n - 1) // 2] + part[rows, first + n // 2])
         levels = np.where(n > 0, mid, g)[:, None]
     levels = levels[:, 0]
     centres = (rows + 0.5) * per * step - 0.5          # the bands' middle, in cell rows
