@@ -88,6 +88,7 @@ def _poly_surface(coef: np.ndarray, shape: tuple[int, int], degree: int) -> np.n
 
 LIGHT_TOLERANCE = 0.25     # of the contrast (3 %): a frame's light further from 1 is taken out
 LIGHT_BANDS = 64           # row bands of the light profile (rolling-shutter bands of a lamp)
+LIGHT_SIGNIFICANCE = 3.0   # a band's level counts as off only this many standard errors out
 
 
 def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
@@ -103,14 +104,18 @@ def light_gain(small: np.ndarray, mean: np.ndarray, contrast: float,
     (:func:`_belt_ratio`: lumps left out, however much of the view they cover); per band of rows
     (:data:`LIGHT_BANDS`) the median of its sample within 2 × ``contrast`` of the frame's gain
     (a lamp's bands span more than the frame's peak), then within ``contrast`` of that,
-    interpolated between the bands' centres (a band without belt takes its neighbours')."""
+    interpolated between the bands' centres (a band without belt takes its neighbours'). A band
+    counts as off only beyond :data:`LIGHT_SIGNIFICANCE` standard errors of its level: in a
+    view that one lump fills (a crop, a small sensor) a band's few belt cells scatter by 3–4 %
+    and were taken for a change of light (a veined lump's centroid 0.20 → 0.27 px)."""
     off = tolerance * contrast
     sparse = _band_levels(small, mean, contrast, 8)       # a quick look first: our frames
-    if sparse is None or np.all(np.abs(sparse[0][sparse[1]] - 1.0) <= off):
+    if sparse is None or not _light_off(sparse, off):
         return None
-    levels, known, centres = _band_levels(small, mean, contrast, 4)
-    if not known.any() or np.all(np.abs(levels[known] - 1.0) <= off):
+    bands = _band_levels(small, mean, contrast, 4)
+    if bands is None or not _light_off(bands, off):
         return None
+    levels, known, centres, _ = bands
     profile = np.interp(np.arange(small.shape[0], dtype=float), centres[known], levels[known])
     return profile.astype(np.float32)[:, None]
 
@@ -170,7 +175,20 @@ def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int
         levels = np.where(n > 0, mid, g)[:, None]
     levels = levels[:, 0]
     centres = (rows + 0.5) * per * step - 0.5          # the bands' middle, in cell rows
-    return levels, n >= 8, centres
+    # each level's standard error: σ from the run's interquartile range, × 1.2533 / √n for a
+    # median (a band of a few belt cells, e.g. a view a lump fills, scatters by several %)
+    m = np.maximum(n, 1)
+    iqr = part[rows, first + (3 * (m - 1)) // 4] - part[rows, first + (m - 1) // 4]
+    error = np.where(n > 0, 1.2533 * iqr / 1.349 / np.sqrt(m), np.inf)
+    return levels, n >= 8, centres, error
+
+
+def _light_off(bands, off: float) -> bool:
+    """Whether some band with belt is further than ``off`` from 1, beyond
+    :data:`LIGHT_SIGNIFICANCE` standard errors of its level (noise is no change of light)."""
+    levels, known, _, error = bands
+    excess = np.abs(levels[known] - 1.0) - LIGHT_SIGNIFICANCE * error[known]
+    return bool(np.any(excess > off))
 
 
 def least_frame_side(scale: int) -> int:

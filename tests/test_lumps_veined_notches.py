@@ -89,3 +89,24 @@ def test_vein_patches_takes_a_belt_grey_notch_of_a_veined_lump():
     assert not belt_grey.any()
     veined, _ = found(79.0, True)               # a veined lump's: the same notch, any grey
     assert np.array_equal(veined, grey_test)
+
+
+def test_a_view_one_lump_fills_is_not_a_change_of_light(dark_belt):  # noqa: F811
+    """In a crop around one lump its few belt cells scatter by 3–4 % per band of rows: that was
+    taken for a change of light (the veined lumps above: 0.20 → 0.27 px). A band is off only
+    beyond 3 standard errors of its level; the same crop 12 % darker or brighter is found."""
+    from perception.background import light_gain, reduce
+    look, model = dark_belt
+    sc = model.scale
+    for seed, index in ((100, 3), (113, 1)):
+        frame = render_belt_frame(seed, 12, appearance=look, touching_fraction=0.1)
+        ys, xs = np.nonzero(frame.labels == index + 1)
+        y0, x0 = max(0, (ys.min() - 60) // sc * sc), max(0, (xs.min() - 60) // sc * sc)
+        y1, x1 = -(-(ys.max() + 60) // sc) * sc, -(-(xs.max() + 60) // sc) * sc
+        mean = model.mean[y0 // sc:y1 // sc, x0 // sc:x1 // sc]
+        image = frame.image[y0:y1, x0:x1].astype(float)
+        assert light_gain(reduce(image.astype(np.uint8), sc), mean, 0.12) is None
+        for gain in (0.88, 1.12):
+            lit = reduce(np.clip(np.rint(image * gain), 0, 255).astype(np.uint8), sc)
+            g = light_gain(lit, mean, 0.12)
+            assert g is not None and abs(float(np.median(g)) - gain) < 0.03
