@@ -124,7 +124,7 @@ def run_replay(args) -> int:
           f"{len(result['targets'])} targets; dropped {dropped or 'none'}; "
           f"{result['seconds']:.2f} s (tracker: {result['sorter'].tracker.backend})", file=sys.stderr)
     return (internal_errors(result["dropped"], "replay") or not_one_scene(result["sorter"], "replay")
-            or flagged_exit(flagged, "replay"))
+            or no_target(stream["n_detections"], result, "replay") or flagged_exit(flagged, "replay"))
 
 
 def check_runtime_calibration(cal, path, picks: bool = True) -> None:
@@ -376,6 +376,19 @@ def not_one_scene(sorter, command: str) -> int:
           f"{n} frames: the frames are not one camera's view of this belt (two cameras or streams "
           "interleaved? an encoder not on this belt, or slipping?): targets and picks are not to "
           "be trusted (exit 3)", file=sys.stderr)
+    return 3
+
+
+def no_target(detections: int, result: dict, command: str) -> int:
+    """3 when the stream had detections but not one target came of them: an empty targets file
+    is no usable replay (before: detections at the image's border only, every one dropped by the
+    sieve, gave an empty file with exit 0); else 0."""
+    if result["targets"] or not detections:
+        return 0
+    dropped = {k: n for k, n in result["dropped"].items() if n}
+    print(f"sortcal {command}: no target from {detections} detections (dropped: "
+          f"{dropped or 'none'}; a lump becomes a target once tracked over enough frames): "
+          "the targets file is empty (exit 3)", file=sys.stderr)
     return 3
 
 

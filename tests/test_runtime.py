@@ -328,13 +328,20 @@ def test_cli_bad_input_names_row_and_field(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "row 2" in err and "encoder" in err and str(reading) in err
         assert not (tmp_path / "o.csv").exists()
-    # unusable numbers are dropped and counted, not fatal
+    # unusable numbers are dropped and counted, not fatal (not exit 2); since round 10 a replay
+    # whose every detection was dropped says its empty targets file is no result (exit 3)
     bad.write_text("frame,encoder,u,v,radius_px,height,class\n0,100,nan,10,5,20,coal\n"
                    "1,200,99999,10,5,20,\n")
     assert sortcal_main(["replay", str(sim_dir / "calibration.json"), str(bad), "-o",
-                         str(tmp_path / "o.csv")]) == 0
+                         str(tmp_path / "o.csv")]) == 3
     err = capsys.readouterr().err
     assert "nonfinite" in err and "out_of_image" in err
+    assert "no target from 2 detections" in err
+    # an empty belt (frames without detections) is a usable replay: exit 0, an empty file
+    bad.write_text("frame,encoder,u,v,radius_px,height,class\n0,100,,,,,\n1,200,,,,,\n")
+    assert sortcal_main(["replay", str(sim_dir / "calibration.json"), str(bad), "-o",
+                         str(tmp_path / "o.csv")]) == 0
+    assert "no target" not in capsys.readouterr().err
     assert not (tmp_path / "o.csv").read_text().splitlines()[1:]
 
 
