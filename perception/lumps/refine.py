@@ -167,8 +167,11 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         def veins(mask, veined=False):
             return vein_patches(roi, mask, grown, belt_c, lump_c, sc, coarse.pixel_noise,
                                 s.vein_close_px, s.vein_z, veined=veined)
+    interior = None       # (veined_interior,) of a single lump: its notches' and bands' test
+    if n == 1 and (veins is not None or s.vein_band_px):
+        interior = (veined_interior(core, edge, sc),)
     if veins is not None and n == 1:
-        veined = s.veined_notches and veined_interior(core, edge, sc) is not None
+        veined = s.veined_notches and interior[0] is not None
         refined = cv2.bitwise_or(refined, veins(refined, veined))
     outlines = None             # a pair's outer outlines, for its neck notches
     if n == 2:
@@ -176,7 +179,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     else:
         refined = fill_holes(refined)
     if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
-        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s)
+        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s,
+                                     interior)
     parts = None
     if n > 1:
         parts = split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, grown,

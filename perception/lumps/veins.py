@@ -190,16 +190,17 @@ def _textured(roi: np.ndarray, refined: np.ndarray, lab: np.ndarray, n: int, noi
 
 def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
                        edge: np.ndarray, grown: np.ndarray, belt: np.ndarray, lump: np.ndarray,
-                       coarse: Coarse, s: DetectorSettings) -> np.ndarray:
+                       coarse: Coarse, s: DetectorSettings, interior=None) -> np.ndarray:
     """``refined`` (uint8 ∈ {0, 255}, one lump in its ROI ``roi``) with its
     :func:`outline_veins` (up to ``s.vein_band_px`` outside it) added, if its interior
     ``core`` holds veins (:func:`has_veins`; ``edge``: the pixels past the half-height cut);
     the same array otherwise. ``belt``, ``lump``: greys on the grid of ``coarse``. Works at
     half resolution (a quarter of the pixels) on the ROI cropped to whole pixel pairs (it
-    starts on a cell, so half-resolution pixels tile the cells)."""
+    starts on a cell, so half-resolution pixels tile the cells). ``interior``: the caller's
+    ``(veined_interior(core, edge, scale),)`` when it has it already (not computed twice)."""
     import cv2
     scale, noise, reach_px = coarse.scale, coarse.pixel_noise, s.vein_band_px
-    core2 = veined_interior(core, edge, scale)
+    core2 = veined_interior(core, edge, scale) if interior is None else interior[0]
     if core2 is None:
         return refined
     h, w = core2.shape
