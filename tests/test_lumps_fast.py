@@ -295,9 +295,11 @@ def test_pair_lumps_without_veins_skipped_before_their_band_masks(traced, monkey
     real = lump_bands.veined_interior
     seen = []
 
-    def every_lump(core, edge, scale):          # never skips: the masks built for all
-        seen.append(real(core, edge, scale) is not None)
-        return np.zeros((1, 1), np.uint8)
+    def every_lump(core, edge, scale):          # never skips: the masks built for all (an
+        found = real(core, edge, scale)         # interior without veins: no bands to add)
+        seen.append(found is not None)
+        return found if found is not None else np.zeros((core.shape[0] // 2,
+                                                         core.shape[1] // 2), np.uint8)
 
     monkeypatch.setattr(lump_bands, "veined_interior", every_lump)
     for image, model, got in traced["frames"]:

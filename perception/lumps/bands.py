@@ -48,13 +48,14 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
         mine = cv2.compare(window, p, cv2.CMP_EQ)
         core_mine = cv2.bitwise_and(core[win], mine)
         edge_mine = cv2.bitwise_and(edge[win], mine)
-        if veined_interior(core_mine, edge_mine, s.scale) is None:
+        interior = veined_interior(core_mine, edge_mine, s.scale)
+        if interior is None:
             continue                    # with_outline_veins would add nothing
         occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
         others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
         free = cv2.subtract(grown[win], cv2.dilate(others, kk))
         band = with_outline_veins(mine.copy(), roi[win], core_mine, edge_mine, free,
-                                  belt[cells], lump[cells], coarse, s)
+                                  belt[cells], lump[cells], coarse, s, (interior,))
         added = cv2.subtract(band, occupied)                # on no lump
         if cv2.countNonZero(added):
             added = bands_past_blur(added, mine, core_mine, free, roi[win], belt[cells],

@@ -230,12 +230,15 @@ def mostly_set(mask: np.ndarray, cells: tuple[int, int]) -> np.ndarray:
                        cv2.CMP_GT)
 
 
-def _half(mask: np.ndarray, least: int) -> np.ndarray:
+def _half(mask: np.ndarray, least: int, *more: int):
     """A uint8 mask ∈ {0, 255} (even shape) at half resolution: 255 where the mean of its 4
-    pixels is at least ``least`` (255: all set, 128: most, 1: any)."""
+    pixels is at least ``least`` (255: all set, 128: most, 1: any). With ``more`` levels, a
+    tuple of the masks for ``least`` and each of them, from one reduction."""
     import cv2
     h, w = mask.shape
     small = cv2.resize(mask, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    if more:
+        return tuple(cv2.compare(small, q, cv2.CMP_GE) for q in (least, *more))
     return cv2.compare(small, least, cv2.CMP_GE)
 
 

@@ -205,8 +205,8 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
         return refined
     h, w = core2.shape
     crop = np.s_[:2 * h, :2 * w]
-    halves = HalfRes(_half(refined[crop], 128), core2, _half(grown[crop], 128),
-                     _half(refined[crop], 1),
+    most, near = _half(refined[crop], 128, 1)
+    halves = HalfRes(most, core2, _half(grown[crop], 128), near,
                      cv2.resize(roi[crop], (w, h), interpolation=cv2.INTER_AREA))
     keep = outline_veins(halves, belt, lump, scale, noise, max(1, reach_px // 2))
     if keep is None:
