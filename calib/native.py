@@ -74,3 +74,15 @@ def build_shared(source: str, name: str) -> str | None:
     except OSError as exc:
         _fall_back(name, f"cannot build under {cache_dir()}: {exc}")
     return None
+
+
+def load_built(source_path: str, name: str, wrap):
+    """``wrap(path)`` of the library built from the C file ``source_path`` (:func:`build_shared`
+    under ``name``), or None when compiled code is unavailable (logged once there) or the file
+    cannot be read or the library loaded (``wrap`` raising OSError): the caller falls back."""
+    try:
+        with open(source_path) as fh:
+            lib = build_shared(fh.read(), name)
+        return None if lib is None else wrap(lib)
+    except OSError:
+        return None

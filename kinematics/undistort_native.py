@@ -94,12 +94,7 @@ class Newton:
 
 @functools.lru_cache(maxsize=1)
 def load() -> Newton | None:
-    """The kernel, or None when compiled code is unavailable (:func:`calib.native.build_shared`
-    logs why once)."""
-    from calib.native import build_shared
-    try:
-        with open(_SOURCE) as fh:
-            lib = build_shared(fh.read(), "undistort_kernel")
-        return None if lib is None else Newton(lib)
-    except OSError:
-        return None
+    """The kernel, or None when compiled code is unavailable (:func:`calib.native.load_built`;
+    :func:`calib.native.build_shared` logs why once)."""
+    from calib.native import load_built
+    return load_built(_SOURCE, "undistort_kernel", Newton)

@@ -9,6 +9,7 @@ import numpy as np
 
 from perception.lumps.masks import _upsample_window
 from perception.lumps.medians import _median_of_whole_numbers, _percentile_linear, median_5x5
+from perception.lumps.path_search import best_path
 
 
 def join_pieces(parts: np.ndarray, n: int, grown: np.ndarray, gap_px: int = 4,
@@ -181,33 +182,8 @@ def contact_path(roi: np.ndarray, a, b, belt_grey: float | None = None, half_px:
     scale = max(_percentile_linear(score, 95), 1.0)
     cost = -score / scale + 0.05 * (n[None, :] / half_px) ** 2
     k = max(1, int(round(1.0 / step)))          # slope ≤ 1 px per px
-    m = n.size
     start = np.abs(n) <= 2.0                    # the path starts and ends at the notches
-    shifts = np.arange(-k, k + 1)
-    pen = (bend * np.abs(shifts))[:, None]
-    acc = np.full((t.size, m + 2 * k), np.inf)     # best cost up to each sample, padded
-    acc[0, k:k + m] = np.where(start, cost[0], np.inf)
-    # moved[i, s] = row i of acc shifted by shifts[s]: a view, so the loop is 3 ufunc calls
-    # (sliding_window_view's view, built by strides: its checks cost a tenth of the loop)
-    step_row, step_col = acc.strides
-    moved = np.lib.stride_tricks.as_strided(acc, (t.size, 2 * k + 1, m),
-                                            (step_row, step_col, step_col), writeable=False)
-    cand = np.empty((2 * k + 1, m))
-    rows = acc[:, k:k + m]
-    for before, row, here in zip(moved[:-1], rows[1:], cost[1:], strict=True):
-        np.add(before, pen, out=cand)
-        np.minimum.reduce(cand, axis=0, out=row)
-        row += here
-    last = acc[-1, k:k + m]
-    last[~start] = np.inf
-    j = int(np.argmin(last))
-    # the best predecessor of every sample, from the same sums the loop took the minimum of
-    back = np.arange(m) + shifts[(moved[:-1] + pen).argmin(axis=1)]
-    path = np.empty(t.size)
-    for i in range(t.size - 1, 0, -1):
-        path[i] = n[j]
-        j = back[i - 1, j]
-    path[0] = n[j]
+    path = n[best_path(cost, start, k, bend)]
     return path, (level_lo, level_hi)
 
 
