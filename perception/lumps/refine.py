@@ -229,12 +229,17 @@ def fill_part_holes(parts: np.ndarray) -> None:
     contours, hierarchy = cv2.findContours(occupied, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return
-    for c, (_, _, _, parent) in zip(contours, hierarchy[0], strict=True):
-        if parent < 0:                              # an outer outline
-            continue
-        rim = parts[c[:, 0, 1], c[:, 0, 0]]
-        label = rim.min()
-        if label != rim.max():                      # enclosed by both lumps together
+    holes = [c for c, (_, _, _, parent) in zip(contours, hierarchy[0], strict=True)
+             if parent >= 0]                        # (the rest: outer outlines)
+    if not holes:
+        return
+    # every hole's rim at once (its pixels are on a lump: the fills below never change them)
+    rim_xy = np.concatenate(holes)[:, 0]
+    rim = parts[rim_xy[:, 1], rim_xy[:, 0]]
+    starts = np.cumsum([0] + [len(c) for c in holes[:-1]])
+    lowest, highest = np.minimum.reduceat(rim, starts), np.maximum.reduceat(rim, starts)
+    for c, label, top in zip(holes, lowest, highest, strict=True):
+        if label != top:                            # enclosed by both lumps together
             continue
         x, y, w, h = cv2.boundingRect(c)
         inside = np.zeros((h, w), np.uint8)
