@@ -25,7 +25,9 @@ def test_detect_json(frame_file, capsys, tmp_path):
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 2
     rec = json.loads(lines[0])
-    assert set(rec) == {"image", "ms", "detections"} and rec["image"] == path
+    assert set(rec) == {"image", "ms", "detections", "motion_blur_px_estimated",
+                        "centroid_trusted"} and rec["image"] == path
+    assert rec["centroid_trusted"] is True and rec["motion_blur_px_estimated"] < 12
     assert rec["ms"] > 0
     lumps = detect_lumps(frame.image)
     assert len(rec["detections"]) == len(lumps) > 0

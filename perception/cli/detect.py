@@ -13,12 +13,18 @@ image edge cuts the lump (its centroid is then that of the visible part), ``clas
 of the classifier ("coal", "gangue" for the built-in one) or "unknown" when the lump looks like
 nothing the classifier was trained on, ``score`` the posterior probability of that class (for
 "unknown": the share of the nearest class's training lumps that were even less typical).
-``ms`` is the time to detect and classify, without reading the file.
+``ms`` is the time to detect, classify and estimate the blur, without reading the file.
 
-With ``--motion-blur-px PX`` (the belt's travel during the exposure, px) each object also has
-``"motion_blur_px"`` and ``"centroid_trusted"``: false above 12 px, where the half-height cut of
-an outline smeared that far is no longer the outline (centroid p95 0.294 px at 12 px of blur,
-0.42 at 13.5 px, 2.05 px at 37 px); the results are written and the command exits 3.
+Every object also has ``"motion_blur_px_estimated"``: the belt's travel during the exposure
+(px along u) as the image shows it — the lumps' edges across u widened beyond those across v
+(:mod:`perception.blur`), null when too few clean edges were seen (fewer than 12 each way) —
+and ``"centroid_trusted"``: false above 12 px of blur, where the half-height cut of an outline
+smeared that far is no longer the outline (centroid p95 0.294 px at 12 px of blur, 0.42 at
+13.5 px, 2.05 px at 37 px); the results are then written and the command exits 3, naming the
+images. With ``--motion-blur-px PX`` (belt speed × exposure × px per mm) the told blur stands
+(the object also has ``"motion_blur_px"``), with a warning when the estimate differs from it by
+more than 5 px and a third. A blur common to every edge (defocus) is not motion blur; above a
+Gaussian σ of 2.5 px it is warned about.
 
 Colour images: lumps are detected on their grey (BT.601 luma); a classifier trained on colour
 images (``sortcal train-classifier`` with colour images) adds colour features from the colour
@@ -40,6 +46,10 @@ from calib.errors import InputError
 # complete lumps of 18 frames, touching pairs included: p95 0.23 px at 10 px, 0.294 at 12,
 # 0.42 at 13.5, 0.53 at 16.2, 2.05 at 37; docs/bench-perception.md).
 MAX_MOTION_BLUR_PX = 12.0
+# A told blur and the images' estimate this far apart (and a third of the told figure) are
+# warned about; so are edges blurred in every direction beyond this σ (defocus).
+TOLD_DIFFERS_PX = 5.0
+DEFOCUS_SIGMA_PX = 2.5
 
 
 def add_parser(subparsers) -> None:
@@ -200,6 +210,7 @@ def run(args) -> int:
     import sys
     import time
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    from perception.blur import estimate_motion_blur
     from perception.classify import classify_lumps
     from perception.lumps import detect_lumps
     settings = _settings(args)
@@ -209,28 +220,74 @@ def run(args) -> int:
         _check_size(grey, path, settings)
     _check_kind(classifier, images, args.classifier)
     background = _background(args, settings, images[0][1][1].shape)
-    blurred = args.motion_blur_px is not None and args.motion_blur_px > MAX_MOTION_BLUR_PX
-    lines = []
+    told = args.motion_blur_px
+    blurred = told is not None and told > MAX_MOTION_BLUR_PX
+    lines, blurs = [], []
     for path, (colour, img) in images:
         if background is not None and background.mean.shape != _grid(img.shape, settings):
             raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px, the belt images "
                              "another size", source=path)
         t0 = time.perf_counter()
         lumps = detect_lumps(img, settings, None, background=background)
+        blur = estimate_motion_blur(img, [d.contour for d in lumps if not d.border])
         if classifier is not None:
             classify_lumps(img if colour is None else colour, lumps, classifier)
         ms = (time.perf_counter() - t0) * 1e3
-        record = {"image": path, "ms": round(ms, 2), "detections": [d.as_dict() for d in lumps]}
-        if args.motion_blur_px is not None:
-            record.update(motion_blur_px=args.motion_blur_px, centroid_trusted=not blurred)
+        blurs.append((path, blur))
+        estimated = None if blur.motion_px is None else round(blur.motion_px, 1)
+        record = {"image": path, "ms": round(ms, 2), "detections": [d.as_dict() for d in lumps],
+                  "motion_blur_px_estimated": estimated}
+        if told is not None:
+            record["motion_blur_px"] = told
+        record["centroid_trusted"] = not (blurred or told is None and _too_blurred(estimated))
         lines.append(json.dumps(record))
         print(lines[-1] if args.json else format_table(record), flush=True)
     if args.output:
         from calib.atomic import write_text_atomic
         write_text_atomic(args.output, "\n".join(lines) + "\n")
+    _warn_about_blur(blurs, told)
     if blurred:
-        print(f"sortcal detect: written, but the motion blur ({args.motion_blur_px:g} px) is above "
+        print(f"sortcal detect: written, but the motion blur ({told:g} px) is above "
               f"{MAX_MOTION_BLUR_PX:g} px: the centroids may be off by more than 0.3 px (2.05 px "
               "p95 at 37 px; centroid_trusted false, exit 3)", file=sys.stderr)
         return 3
+    smeared = [(path, b.motion_px) for path, b in blurs if _too_blurred(b.motion_px)]
+    if told is None and smeared:
+        path, px = smeared[0]
+        print(f"sortcal detect: written, but the lumps' edges show motion blur above "
+              f"{MAX_MOTION_BLUR_PX:g} px along the belt in {len(smeared)} of {len(blurs)} "
+              f"image(s) ({path}: {px:.1f} px, estimated from the image): the centroids may be off "
+              "by more than 0.3 px (2.05 px p95 at 37 px; centroid_trusted false, exit 3). "
+              "Shorten the exposure, or give the blur if it is known: --motion-blur-px PX "
+              "(belt speed × exposure × px per mm)", file=sys.stderr)
+        return 3
     return 0
+
+
+def _too_blurred(estimated_px: float | None) -> bool:
+    return estimated_px is not None and estimated_px > MAX_MOTION_BLUR_PX
+
+
+def _warn_about_blur(blurs, told: float | None) -> None:
+    """Warnings: a told blur the images' edges contradict (:data:`TOLD_DIFFERS_PX` and a
+    third of it apart, in the median over the images), and edges blurred in every direction
+    beyond :data:`DEFOCUS_SIGMA_PX` (out of focus: not motion blur)."""
+    import logging
+
+    import numpy as np
+    log = logging.getLogger(__name__)
+    seen = [b.motion_px for _, b in blurs if b.motion_px is not None]
+    if told is not None and seen:
+        median = float(np.median(seen))
+        if abs(median - told) > max(TOLD_DIFFERS_PX, abs(told) / 3):
+            log.warning("--motion-blur-px %g, but the lumps' edges show %.1f px of motion blur "
+                        "(median of %d image(s)): the told figure is used; is it the belt's "
+                        "travel during the exposure in this camera's pixels?", told, median,
+                        len(seen))
+    soft = [(path, b.sigma_px) for path, b in blurs
+            if b.sigma_px is not None and b.sigma_px > DEFOCUS_SIGMA_PX]
+    if soft:
+        path, sigma = soft[0]
+        log.warning("the lumps' edges are blurred in every direction in %d of %d image(s) "
+                    "(%s: Gaussian σ %.1f px, above %g px): out of focus? (not motion blur)",
+                    len(soft), len(blurs), path, sigma, DEFOCUS_SIGMA_PX)
