@@ -3,7 +3,8 @@
 One JSON object per image (one per line with ``--json``)::
 
     {"image": PATH, "ms": 12.3,
-     "detections": [{"u", "v", "area_px", "radius_px", "extent_px", "border", "class", "score"}, ...]}
+     "detections": [{"u", "v", "area_px", "radius_px", "extent_px", "border", "class", "score"}, ...],
+     "motion_blur_px_estimated": 1.9, "centroid_trusted": true}
 
 ``u, v`` are the sub-pixel centroid in pixels (centre of the top-left pixel at (0, 0)),
 ``area_px`` px², ``radius_px`` the equivalent radius sqrt(area/π), ``extent_px`` the largest
