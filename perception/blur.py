@@ -58,13 +58,15 @@ def estimate_motion_blur(image: np.ndarray, outlines) -> BlurEstimate:
     chosen = [_thinned(np.flatnonzero(cos >= ALONG_U)), _thinned(np.flatnonzero(cos <= ALONG_V))]
     both = np.concatenate(chosen)
     profiles, kept = _scaled_profiles(image, points[both], normals[both])
-    group = np.repeat([0, 1], [len(c) for c in chosen])[kept]
-    across_u, across_v = profiles[group == 0], profiles[group == 1]
-    counts = (len(across_u), len(across_v))
+    split = int(np.searchsorted(kept, len(chosen[0])))       # kept is sorted: u's first
+    counts = (split, len(kept) - split)
     if min(counts) < MIN_PROFILES:
         return BlurEstimate(None, None, counts)
-    cos_u, cos_v = (float(cos[both[kept][group == g]].mean()) for g in (0, 1))
-    motion, sigma = _fit(_middle(across_u, 0), cos_u, _middle(across_v, 0), cos_v)
+    facing = cos[both[kept]]
+    median_u, median_v = (_middle(np.ascontiguousarray(p.T), 1)
+                          for p in (profiles[:split], profiles[split:]))
+    motion, sigma = _fit(median_u, float(facing[:split].mean()), median_v,
+                         float(facing[split:].mean()))
     return BlurEstimate(motion, sigma, counts)
 
 
