@@ -16,11 +16,10 @@ from studies.bench.frame_sweep import _truth_of
 def error_vectors(blur_px: float, frames: int) -> dict[str, np.ndarray]:
     """(du, dv) rows of complete lumps hit once: ``single`` and ``touching``."""
     from perception.background import BeltBackground
-    from perception.camera import demo_camera
     from perception.lumps import detect_lumps
-    from perception.render import Appearance, looking_down, motion_blur_px, render_belt_frame
-    px_per_ms = motion_blur_px(demo_camera(), looking_down(), Appearance(exposure_ms=1.0))
-    look = Appearance(exposure_ms=max(blur_px, 1e-3) / px_per_ms)
+    from perception.render import render_belt_frame
+    from studies.bench.blur_estimate import look_of
+    look = look_of("default", blur_px)
     belts = [render_belt_frame(1000 + i, 0, appearance=look).image for i in range(6)]
     background = BeltBackground.learn(belts)
     rows: dict[str, list] = {"single": [], "touching": []}
