@@ -48,7 +48,9 @@ from calib.errors import InputError
 # 0.42 at 13.5, 0.53 at 16.2, 2.05 at 37; docs/bench-perception.md).
 MAX_MOTION_BLUR_PX = 12.0
 # A told blur and the images' estimate this far apart (and a third of the told figure) are
-# warned about; so are edges blurred in every direction beyond this σ (defocus).
+# warned about; so are edges blurred in every direction beyond this σ (defocus; the demo
+# optics measure ≈ 1.0 px; rendered σ 3.2 px: centroid p95 0.39 / 0.56 / 0.60 px default /
+# uneven / dark, round 11, blur14, studies.bench.blur_estimate).
 TOLD_DIFFERS_PX = 5.0
 DEFOCUS_SIGMA_PX = 2.5
 
@@ -290,5 +292,6 @@ def _warn_about_blur(blurs, told: float | None) -> None:
     if soft:
         path, sigma = soft[0]
         log.warning("the lumps' edges are blurred in every direction in %d of %d image(s) "
-                    "(%s: Gaussian σ %.1f px, above %g px): out of focus? (not motion blur)",
-                    len(soft), len(blurs), path, sigma, DEFOCUS_SIGMA_PX)
+                    "(%s: Gaussian σ %.1f px, above %g px): out of focus? Not motion blur, "
+                    "but the centroids may miss 0.3 px (p95 0.39–0.60 px at σ 3.2 px on "
+                    "rendered belts)", len(soft), len(blurs), path, sigma, DEFOCUS_SIGMA_PX)
