@@ -97,7 +97,8 @@ CASES = {
                                         "gangue_level": (170.0, 230.0)}),
     "saturated": Case("belt over-exposed (saturated at 255)", look={"belt_level": 290.0}),
     "noise": Case("sensor noise σ 12", look={"noise_sigma": 12.0}),
-    "blur": Case("motion blur 37 px (500 mm/s, 20 ms)", look={"exposure_ms": 20.0}),
+    "blur": Case("motion blur 37 px (500 mm/s, 20 ms), not told: measured from the frames "
+                 "(round 11: flagged, exit 3)", look={"exposure_ms": 20.0}),
     "blur-told": Case("motion blur 37 px, the command told it (--motion-blur-px)",
                       look={"exposure_ms": 20.0}, options=("--motion-blur-px", "37")),
     "vignetting": Case("vignetting 70 %, light gradient 50 %",
