@@ -140,6 +140,8 @@ def _centred(scaled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     dist = np.where(window[:, 1:] != window[:, :-1], gap, np.inf)
     i = np.argmin(dist, axis=1)
     rows = np.flatnonzero(dist[np.arange(len(scaled)), i] <= MAX_OFFSET_PX)
+    if not len(rows):
+        return scaled[:0], rows
     i = i[rows] + n // 2 - reach
     a, b = scaled[rows, i], scaled[rows, i + 1]
     shift = i + (0.5 - a) / (b - a) - n // 2

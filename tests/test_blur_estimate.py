@@ -68,6 +68,10 @@ def test_no_lumps_no_estimate():
     est = estimate_motion_blur(frame.image, [])
     assert est.motion_px is None and est.sigma_px is None and est.profiles == (0, 0)
     assert estimate(frame).motion_px is None
+    flat = np.full((400, 400), 128, np.uint8)         # an outline with no edge under it
+    t = np.linspace(0, 2 * np.pi, 600, endpoint=False)
+    ring = np.round(np.column_stack([200 + 120 * np.cos(t), 200 + 120 * np.sin(t)]))
+    assert estimate_motion_blur(flat, [ring.astype(np.int32)]).profiles == (0, 0)
 
 
 def _detect(tmp_path, capsys, frame, *options):
