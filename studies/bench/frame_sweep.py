@@ -14,7 +14,8 @@ Columns: ``found`` reportable lumps hit (a lump is reportable when its visible a
 least the run's ``--min-area``), ``false`` detections on no lump, ``split`` extra detections
 on a lump already hit, ``p95`` the centroid error's 95th percentile (px) over complete lumps
 hit once (``max`` the largest), the exit status, ``tb`` whether a traceback was printed,
-``ms`` the median per-frame time the command reports, ``s`` the command's wall time, and the
+``blur est.`` the range of the command's ``motion_blur_px_estimated`` over the frames (and how
+many had none), ``ms`` the median per-frame time the command reports, ``s`` the command's wall time, and the
 command's last words. A case is *silent* when it exits 0 with a wrong answer: fewer than 90 %
 found, more false lumps than frames, more splits than a tenth of the lumps, or p95 above
 1 px.
@@ -272,6 +273,10 @@ def sweep_case(case: Case, folder: Path, frames: int) -> dict:
     r["in_view"] = sum(int(t.visible) for f in truths for t in f.lumps)
     said = [ln for ln in run["stderr"].splitlines() if ln.strip()]
     ms = [rec["ms"] for rec in run["records"]]
+    blur = [rec["motion_blur_px_estimated"] for rec in run["records"]
+            if rec.get("motion_blur_px_estimated") is not None]
+    r["blur_px"] = [min(blur), max(blur)] if blur else None
+    r["blur_unmeasured"] = len(run["records"]) - len(blur)
     r.update(exit=run["exit"], traceback="Traceback" in run["stderr"],
              ms=float(np.median(ms)) if ms else None, s=round(run["s"], 1),
              said=said[-1][:200] if said else "", warnings=[s for s in said if "warn" in s.lower()])
@@ -287,11 +292,19 @@ def table_row(name: str, r: dict) -> str:
     return (f"| {name} | {r['found']}/{r['reportable']} ({r['in_view']}) | {r['false']} | "
             f"{r['split']} | {r['merged']} | "
             f"{_fmt(r['p95_px'])} / {_fmt(r['max_px'])} | {r['exit']} | {int(r['traceback'])} "
-            f"| {_fmt(r['ms'], '.0f')} | {r['s']} | {r['verdict']} | {r['said'][:90]} |")
+            f"| {_blur(r)} | {_fmt(r['ms'], '.0f')} | {r['s']} | {r['verdict']} "
+            f"| {r['said'][:90]} |")
+
+
+def _blur(r: dict) -> str:
+    """The range of the command's estimated motion blur, and how many images had none."""
+    span = "–" if r["blur_px"] is None else f"{r['blur_px'][0]:.1f}–{r['blur_px'][1]:.1f}"
+    return span + (f" ({r['blur_unmeasured']} none)" if r["blur_unmeasured"] else "")
 
 
 HEADER = ("| case | found (in view) | false | split | merged | centroid p95 / max px | exit | tb "
-          "| ms/frame | s | verdict | last words |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| blur est. px | ms/frame | s | verdict | last words |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def main(argv=None) -> int:
