@@ -11,9 +11,11 @@ smear and edges whose normal lies along v are not: the latter give the blur ever
 Profiles are sampled across the outlines the detector cut at half height (a few thousand
 samples, not the whole frame: :data:`MAX_PROFILES` per direction), each scaled from one
 end's grey (0) to the other's (1) by the medians of the ends and shifted to cross ½ at its
-middle; the median profile of each
-direction (robust to lump texture, veins, glints, noise, a touching neighbour) is fitted by
-least squares with the model step ⊗ box ⊗ Gaussian, tabulated once (:func:`_table`).
+middle; the median profile of each direction (robust to lump texture, veins, glints, noise,
+a touching neighbour) is fitted by least squares with the model step ⊗ box ⊗ Gaussian
+(:func:`step_response`, tabulated per σ and per box step as needed and cached). A smear
+beyond :data:`MAX_BOX_PX` reads as about that much. A belt running along v is not measured:
+its smear would read as a larger σ (defocus).
 """
 from __future__ import annotations
 
