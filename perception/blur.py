@@ -13,9 +13,10 @@ samples, not the whole frame: :data:`MAX_PROFILES` per direction), each scaled f
 end's grey (0) to the other's (1) by the medians of the ends and shifted to cross ½ at its
 middle; the median profile of each direction (robust to lump texture, veins, glints, noise,
 a touching neighbour) is fitted by least squares with the model step ⊗ box ⊗ Gaussian
-(:func:`step_response`, tabulated per σ and per box step as needed and cached). A smear
-beyond :data:`MAX_BOX_PX` reads as about that much. A belt running along v is not measured:
-its smear would read as a larger σ (defocus).
+(:func:`step_response`, tabulated per σ and per box step as needed and cached). A smear too
+long for the profiles is looked at again with profiles ``LONGER`` times longer; one beyond
+that (≈ 150 px) reads as about that much. A belt running along v is not measured: its smear
+would read as a larger σ (defocus).
 """
 from __future__ import annotations
 
@@ -37,6 +38,9 @@ MAX_PROFILES = 96        # per direction (evenly thinned beyond)
 BOX_STEP_PX, SIGMA_STEP_PX = 0.25, 0.1
 MAX_BOX_PX = 2.0 * (HALF_PX - ENDS_PX)         # the longest smear the profiles can hold
 SIGMA_RANGE_PX = (0.3, 8.0)
+LONGER = 2               # a second look with profiles (ends, offsets) this many times longer
+LONG_SMEAR = 0.6         # ... when the first reads a smear past this share of MAX_BOX_PX, or
+                         # keeps too few edges across u while those across v are there
 
 
 @dataclass
@@ -54,12 +58,27 @@ class BlurEstimate:
 def estimate_motion_blur(image: np.ndarray, outlines) -> BlurEstimate:
     """The motion blur of a grey frame (H, W) uint8 from the outlines of lumps in it (each
     (M, 2) int, a closed chain of pixels, as :attr:`perception.lumps.Lump.contour`; leave out
-    lumps the image edge cuts)."""
+    lumps the image edge cuts). A smear too long for the profiles (edges across u lost, or
+    read past ``LONG_SMEAR`` of what they hold) is looked at again with ``LONGER`` ones."""
     normals, points = _outline_normals(outlines)
+    first = _estimate(image, normals, points, 1)
+    u, v = first.profiles
+    lost = u < MIN_PROFILES <= v
+    if lost or first.motion_px is not None and first.motion_px > LONG_SMEAR * MAX_BOX_PX:
+        second = _estimate(image, normals, points, LONGER)
+        if second.motion_px is not None or lost:
+            return second
+    return first
+
+
+def _estimate(image: np.ndarray, normals: np.ndarray, points: np.ndarray, longer: int
+              ) -> BlurEstimate:
+    """:func:`estimate_motion_blur` with profiles, their ends and offsets ``longer`` times
+    the usual."""
     cos = np.abs(normals[:, 0])
     chosen = [_thinned(np.flatnonzero(cos >= ALONG_U)), _thinned(np.flatnonzero(cos <= ALONG_V))]
     both = np.concatenate(chosen)
-    profiles, kept = _scaled_profiles(image, points[both], normals[both])
+    profiles, kept = _scaled_profiles(image, points[both], normals[both], longer)
     split = int(np.searchsorted(kept, len(chosen[0])))       # kept is sorted: u's first
     counts = (split, len(kept) - split)
     if min(counts) < MIN_PROFILES:
@@ -68,7 +87,7 @@ def estimate_motion_blur(image: np.ndarray, outlines) -> BlurEstimate:
     median_u, median_v = (_middle(np.ascontiguousarray(p.T), 1)
                           for p in (profiles[:split], profiles[split:]))
     motion, sigma = _fit(median_u, float(facing[:split].mean()), median_v,
-                         float(facing[split:].mean()))
+                         float(facing[split:].mean()), longer)
     return BlurEstimate(motion, sigma, counts)
 
 
@@ -99,16 +118,17 @@ def _outline_normals(outlines) -> tuple[np.ndarray, np.ndarray]:
     return np.column_stack([t[ok, 1], -t[ok, 0]]) / norm[ok, None], every[first + along][ok]
 
 
-def _scaled_profiles(image: np.ndarray, points: np.ndarray, normals: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Profiles (K, 2·HALF_PX + 1) across the edge at ``points`` along ``normals``, scaled
-    0 … 1 between their ends' medians and shifted to cross ½ at the middle, and the indices
-    (K,) of the points they are of: those that leave the image, have too little contrast or
-    cross ½ too far off are left out."""
+def _scaled_profiles(image: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                     longer: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Profiles (K, 2·HALF_PX·longer + 1) across the edge at ``points`` along ``normals``,
+    scaled 0 … 1 between their ends' medians and shifted to cross ½ at the middle, and the
+    indices (K,) of the points they are of: those that leave the image, have too little
+    contrast or cross ½ too far off are left out."""
     import cv2
-    s = np.arange(-HALF_PX, HALF_PX + 1, dtype=np.float32)
+    half, ends_px = HALF_PX * longer, ENDS_PX * longer
+    s = np.arange(-half, half + 1, dtype=np.float32)
     h, w = image.shape
-    reach = np.abs(normals) * HALF_PX + 1
+    reach = np.abs(normals) * half + 1
     inside = ((points >= reach) & (points <= np.array([w - 1, h - 1]) - reach)).all(axis=1)
     kept = np.flatnonzero(inside)
     points, normals = points[kept], normals[kept]
@@ -117,10 +137,11 @@ def _scaled_profiles(image: np.ndarray, points: np.ndarray, normals: np.ndarray
     map_u = points[:, :1] + normals[:, :1] * s
     map_v = points[:, 1:] + normals[:, 1:] * s
     profile = cv2.remap(image, map_u, map_v, cv2.INTER_LINEAR).astype(np.float32)
-    ends = profile[:, np.r_[:ENDS_PX, s.size - ENDS_PX:s.size]].reshape(-1, 2, ENDS_PX)
+    ends = profile[:, np.r_[:ends_px, s.size - ends_px:s.size]].reshape(-1, 2, ends_px)
     lo, hi = _middle(ends, axis=2).T
     ok = np.flatnonzero(np.abs(hi - lo) >= MIN_CONTRAST)
-    centred, rows = _centred((profile[ok] - lo[ok, None]) / (hi - lo)[ok, None])
+    centred, rows = _centred((profile[ok] - lo[ok, None]) / (hi - lo)[ok, None],
+                             MAX_OFFSET_PX * longer)
     return centred, kept[ok[rows]]
 
 
@@ -130,18 +151,18 @@ def _middle(a: np.ndarray, axis: int) -> np.ndarray:
     return np.take(np.partition(a, k, axis=axis), k, axis=axis)
 
 
-def _centred(scaled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _centred(scaled: np.ndarray, max_offset_px: float) -> tuple[np.ndarray, np.ndarray]:
     """Each profile (float32 rows) shifted (linear interpolation) so that its ½ crossing
     nearest the middle lies at the middle, and the rows kept: not those with none within
-    ``MAX_OFFSET_PX``."""
+    ``max_offset_px``."""
     import cv2
     n = scaled.shape[1]
-    reach = int(MAX_OFFSET_PX) + 1
+    reach = int(max_offset_px) + 1
     window = scaled[:, n // 2 - reach:n // 2 + reach + 1] >= 0.5
     gap = np.abs(np.arange(2 * reach) + 0.5 - reach)        # crossing between i and i + 1
     dist = np.where(window[:, 1:] != window[:, :-1], gap, np.inf)
     i = np.argmin(dist, axis=1)
-    rows = np.flatnonzero(dist[np.arange(len(scaled)), i] <= MAX_OFFSET_PX)
+    rows = np.flatnonzero(dist[np.arange(len(scaled)), i] <= max_offset_px)
     if not len(rows):
         return scaled[:0], rows
     i = i[rows] + n // 2 - reach
@@ -181,35 +202,45 @@ def _ndtr_integral(x):
 
 
 SIGMAS_PX = np.arange(SIGMA_RANGE_PX[0], SIGMA_RANGE_PX[1] + SIGMA_STEP_PX / 2, SIGMA_STEP_PX)
-BOXES_PX = np.arange(0.0, MAX_BOX_PX + BOX_STEP_PX / 2, BOX_STEP_PX)
 
 
 @functools.lru_cache(maxsize=None)
-def _models_by_sigma(box: int) -> np.ndarray:
-    """:func:`step_response` (σ, s) float32 for ``BOXES_PX[box]`` and every ``SIGMAS_PX``."""
-    s = np.arange(-HALF_PX, HALF_PX + 1, dtype=float)
-    return step_response(s[None, :], BOXES_PX[box], SIGMAS_PX[:, None]).astype(np.float32)
+def _boxes_px(longer: int) -> np.ndarray:
+    """The box lengths fitted to profiles ``longer`` times the usual."""
+    return np.arange(0.0, MAX_BOX_PX * longer + BOX_STEP_PX / 2, BOX_STEP_PX)
 
 
 @functools.lru_cache(maxsize=None)
-def _models_by_box(sigma: int) -> np.ndarray:
-    """:func:`step_response` (box, s) float32 for ``SIGMAS_PX[sigma]`` and every ``BOXES_PX``."""
-    s = np.arange(-HALF_PX, HALF_PX + 1, dtype=float)
-    return step_response(s[None, :], BOXES_PX[:, None], SIGMAS_PX[sigma]).astype(np.float32)
+def _models_by_sigma(longer: int, box: int) -> np.ndarray:
+    """:func:`step_response` (σ, s) float32 for box ``_boxes_px(longer)[box]`` and every
+    ``SIGMAS_PX``."""
+    s = np.arange(-HALF_PX * longer, HALF_PX * longer + 1, dtype=float)
+    return step_response(s[None, :], _boxes_px(longer)[box], SIGMAS_PX[:, None]
+                         ).astype(np.float32)
 
 
-def _fit(across_u: np.ndarray, cos_u: float, across_v: np.ndarray, cos_v: float
-         ) -> tuple[float, float]:
+@functools.lru_cache(maxsize=None)
+def _models_by_box(longer: int, sigma: int) -> np.ndarray:
+    """:func:`step_response` (box, s) float32 for ``SIGMAS_PX[sigma]`` and every box of
+    ``_boxes_px(longer)``."""
+    s = np.arange(-HALF_PX * longer, HALF_PX * longer + 1, dtype=float)
+    return step_response(s[None, :], _boxes_px(longer)[:, None], SIGMAS_PX[sigma]
+                         ).astype(np.float32)
+
+
+def _fit(across_u: np.ndarray, cos_u: float, across_v: np.ndarray, cos_v: float,
+         longer: int = 1) -> tuple[float, float]:
     """(L, σ) px of the model step ⊗ box(L·|cos θ|) ⊗ Gaussian(σ) fitted by least squares to
     the median profiles across u and across v: σ from those across v, L from those across u,
     twice (σ's edges are not quite across v). The models are cached: a camera's frames
     need the same few."""
+    boxes = _boxes_px(longer)
     motion = 0.0
     for _ in range(2):
-        k = min(int(round(motion * cos_v / BOX_STEP_PX)), len(BOXES_PX) - 1)
-        sigma = _least(_models_by_sigma(k), across_v, SIGMAS_PX)
+        k = min(int(round(motion * cos_v / BOX_STEP_PX)), len(boxes) - 1)
+        sigma = _least(_models_by_sigma(longer, k), across_v, SIGMAS_PX)
         j = min(max(int(round((sigma - SIGMAS_PX[0]) / SIGMA_STEP_PX)), 0), len(SIGMAS_PX) - 1)
-        motion = _least(_models_by_box(j), across_u, BOXES_PX) / cos_u
+        motion = _least(_models_by_box(longer, j), across_u, boxes) / cos_u
     return float(motion), float(sigma)
 
 

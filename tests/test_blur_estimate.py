@@ -57,6 +57,13 @@ def test_the_estimate_follows_the_true_smear(blur_px, condition):
     assert 0.6 < est.sigma_px < 1.6
 
 
+def test_a_smear_longer_than_the_profiles_is_read_with_longer_ones():
+    """70 px: the usual 97 px profiles lose the edges across u (no estimate, no flag before
+    the second look); profiles twice as long read it."""
+    est = estimate(frame_with(70.0))
+    assert est.motion_px is not None and 55.0 < est.motion_px < 80.0
+
+
 def test_defocus_widens_every_edge_and_is_not_motion_blur():
     est = estimate(frame_with(0.0, optical_sigma_px=3.2))
     assert est.motion_px < 5.0                     # not motion blur (the flag is at 12 px)

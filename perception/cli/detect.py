@@ -274,7 +274,8 @@ def _too_blurred(estimated_px: float | None) -> bool:
 def _warn_about_blur(blurs, told: float | None) -> None:
     """Warnings: a told blur the images' edges contradict (:data:`TOLD_DIFFERS_PX` and a
     third of it apart, in the median over the images), and edges blurred in every direction
-    beyond :data:`DEFOCUS_SIGMA_PX` (out of focus: not motion blur)."""
+    beyond :data:`DEFOCUS_SIGMA_PX` (out of focus: not motion blur) in images not flagged for
+    motion blur (a long smear reaches the edges across v too)."""
     import logging
 
     import numpy as np
@@ -287,8 +288,8 @@ def _warn_about_blur(blurs, told: float | None) -> None:
                         "(median of %d image(s)): the told figure is used; is it the belt's "
                         "travel during the exposure in this camera's pixels?", told, median,
                         len(seen))
-    soft = [(path, b.sigma_px) for path, b in blurs
-            if b.sigma_px is not None and b.sigma_px > DEFOCUS_SIGMA_PX]
+    soft = [(path, b.sigma_px) for path, b in blurs if b.sigma_px is not None
+            and b.sigma_px > DEFOCUS_SIGMA_PX and not _too_blurred(b.motion_px)]
     if soft:
         path, sigma = soft[0]
         log.warning("the lumps' edges are blurred in every direction in %d of %d image(s) "
