@@ -175,12 +175,24 @@ def _band_levels(small: np.ndarray, mean: np.ndarray, contrast: float, step: int
         levels = np.where(n > 0, mid, g)[:, None]
     levels = levels[:, 0]
     centres = (rows + 0.5) * per * step - 0.5          # the bands' middle, in cell rows
-    # each level's standard error: σ from the run's interquartile range, × 1.2533 / √n for a
-    # median (a band of a few belt cells, e.g. a view a lump fills, scatters by several %)
+    # each level's standard error, × 1.2533 / √n for a median, from one cell's noise: the
+    # spread of neighbours' differences along the rows (a band of a few belt cells, e.g. a
+    # view a lump fills, scatters by several %; a streak or a lamp's band along the rows does
+    # not widen it, as a band's own spread would: round 10 left a streak uncorrected)
     m = np.maximum(n, 1)
-    iqr = part[rows, first + (3 * (m - 1)) // 4] - part[rows, first + (m - 1) // 4]
-    error = np.where(n > 0, 1.2533 * iqr / 1.349 / np.sqrt(m), np.inf)
+    error = np.where(n > 0, 1.2533 * _cell_noise(ratio, g, contrast) / np.sqrt(m), np.inf)
     return levels, n >= 8, centres, error
+
+
+def _cell_noise(ratio: np.ndarray, g: float, contrast: float) -> float:
+    """One belt cell's σ in ``ratio`` (frame / model, sampled cells): 1.4826 × the median
+    |difference| of neighbours along a row, both within ``contrast`` of the belt's ``g``, / √2
+    (0 without such neighbours: every band's level then counts as exact)."""
+    a, b = ratio[:, :-1], ratio[:, 1:]
+    with np.errstate(invalid="ignore"):
+        both = (np.abs(a - g) < contrast * g) & (np.abs(b - g) < contrast * g)
+    d = np.abs(a[both] - b[both])
+    return float(1.4826 * np.median(d) / np.sqrt(2.0)) if d.size else 0.0
 
 
 def _light_off(bands, off: float) -> bool:

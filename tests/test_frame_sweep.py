@@ -141,3 +141,21 @@ def test_lumps_covering_most_of_the_view_are_not_taken_for_a_light_change(small_
     matches, missed = match_lumps(frame, detect_lumps(frame.image, background=copy.deepcopy(belt)))
     assert all(m.truth is not None for m in matches) and not missed
     assert len({m.truth.index for m in matches}) == len(matches)
+
+
+def test_water_streaks_since_the_belt_was_learned_are_light_not_lumps():
+    """The frame sweep's `streaks` case (6 streaks along the belt, rows ± 6–12 %, not on the
+    learned belt): round 10's significance test took each band's error from its own spread,
+    which a streak across part of the band widens, so the light was left as it was and
+    streaks became lumps (3 false in 6 frames, centroid p95 4.1 px, exit 0). A band's error
+    is now one cell's noise (neighbours along a row) / √n."""
+    from studies.bench.frame_sweep import CASES, PLACE, camera_of
+    cam = camera_of(CASES["streaks"])
+    belt = BeltBackground.learn([render_belt_frame(5000 + i, 0, camera=cam).image
+                                 for i in range(2)])
+    for seed in (0, 1):
+        frame = render_belt_frame(seed, camera=cam, appearance=Appearance(belt_streaks=6), **PLACE)
+        assert light_gain(reduce(frame.image, 4), belt.mean, 0.12) is not None
+        matches, missed = match_lumps(frame, detect_lumps(frame.image, background=belt))
+        assert not [m for m in matches if m.truth is None], seed          # no false lump
+        assert not [t for t in missed if not t.cut], seed
