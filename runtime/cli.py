@@ -253,7 +253,8 @@ def run_line(args) -> int:
         if http is not None:
             http.close()
     print(json.dumps(summary), flush=True)
-    return (never_reached(summary, args.controller) or no_readings(summary, args.encoder)
+    return (never_reached(summary, args.controller) or controller_faults(summary, args.controller)
+            or no_readings(summary, args.encoder)
             or log_lost(proc.log) or internal_errors(summary.get("dropped"), "run")
             or reading_offset(proc.sorter, "run") or small_reading_offset(proc.sorter, "run")
             or not_one_scene(proc.sorter, "run")
@@ -429,7 +430,41 @@ def never_reached(summary: dict, url: str) -> int:
     connected: nothing reached the robot, which is not a usable run; else 0."""
     link = summary.get("link") or {}
     if summary.get("targets", 0) and not link.get("connects", 1):
-        print(f"sortcal run: the controller at {url} was never reached: "
+        why = (f" ({link['refused_connects']} connections refused as a link, the last: "
+               f"{link['refusal']})" if link.get("refusal") else "")
+        print(f"sortcal run: the controller at {url} was never reached{why}: "
               f"{summary['targets']} targets not delivered (exit 3)", file=sys.stderr)
         return 3
     return 0
+
+
+def controller_faults(summary: dict, url: str) -> int:
+    """3 naming the controller's faults when its word on the picks is not the run's (spec
+    §12.4): it refused picks, reported outcomes of targets this run never sent, kept targets
+    it was sent without an outcome, or its encoder readings had stopped when the run ended
+    (before: each of these was exit 0; phantom outcomes were even counted as successes)."""
+    link = summary.get("link") or {}
+    faults = []
+    if summary.get("refused"):
+        reasons = "; ".join(f"{n} × {why}" for why, n in (summary.get("refusals") or {}).items())
+        faults.append(f"refused {summary['refused']} of {summary.get('targets', 0)} picks "
+                      f"({reasons})")
+    if link.get("unknown_outcomes"):
+        faults.append(f"reported {link['unknown_outcomes']} outcomes of targets this run never "
+                      "sent (not counted; another sorter on this controller?)")
+    if link.get("outbox"):
+        faults.append(f"gave no outcome for {link['outbox']} targets sent to it (lost, or still "
+                      "queued: a restart that kept its boot id loses them unseen)")
+    failing = (summary.get("encoder_readings") or {}).get("failing")
+    if failing:
+        faults.append(f"had stopped giving usable encoder readings when the run ended ({failing}; "
+                      f"{summary.get('expired_in_queue', 0)} lumps passed unpicked in the queue)")
+    drops = f" (the link dropped {link['disconnects']} times)" if link.get("disconnects") else ""
+    if not faults:
+        if link.get("expired_unsent"):
+            print(f"sortcal run: WARNING: {link['expired_unsent']} targets never reached the "
+                  f"controller at {url} before their deadline{drops}", file=sys.stderr)
+        return 0
+    print(f"sortcal run: the controller at {url} {'; '.join(faults)}{drops}: the run's picks are "
+          "not the plan's (exit 3)", file=sys.stderr)
+    return 3

@@ -158,6 +158,7 @@ class LineProcess:
                        "expired": 0, "cancelled": 0, "refused": 0, "robot_busy": 0,
                        "robot_free_early": 0}
         self.sent: dict[int, dict] = {}
+        self.refusals: dict[str, int] = {}        # the controller's reason → picks it refused
         self.send_cpu_ms: list[float] = []
         self._cpu0 = 0.0
         self._wall_start = None
@@ -332,6 +333,9 @@ class LineProcess:
         for out in self.link.outcomes():
             res = out["result"]
             self.counts[res] = self.counts.get(res, 0) + 1
+            if res == "refused":
+                why = str(out.get("reason") or "no reason given")
+                self.refusals[why] = self.refusals.get(why, 0) + 1
             self.log.write("outcome", **{k: out[k] for k in out if k != "type"})
             if self.drift is not None:
                 self.drift.outcome(out, self.sent.get(out["id"]))
@@ -350,8 +354,11 @@ class LineProcess:
               "send_cpu_ms_p50": float(np.percentile(self.send_cpu_ms, 50)) if self.send_cpu_ms else None,
               "send_cpu_ms_p99": float(np.percentile(self.send_cpu_ms, 99)) if self.send_cpu_ms else None,
               "wall_s": time.perf_counter() - self._wall_start if self._wall_start else None}
+        if self.refusals:
+            st["refusals"] = dict(self.refusals)
         if self.reader is not None:
-            st["encoder_readings"] = dict(self.reader.counts, offset_s=self.reader.offset_s())
+            st["encoder_readings"] = dict(self.reader.counts, offset_s=self.reader.offset_s(),
+                                          failing=self.reader.failing())
         if self.drift is not None:
             st["drift"] = self.drift.summary()
         return st

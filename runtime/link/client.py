@@ -164,6 +164,24 @@ class SorterEnd(Link):
             extra["readings"] = {"period_s": self.push_period_s}
         return messages.hello("sorter", conveyor=self.conveyor, **extra)
 
+    def _refusal(self, why: str) -> None:
+        """A connection that did not become a link (no hello, another protocol): counted in
+        ``refused_connects``; the last reason is ``health['refusal']`` (the run's exit names
+        it), logged when it changes."""
+        self.health["refused_connects"] += 1
+        if self.health.get("refusal") != why:
+            log.warning("controller refused as a link: %s", why)
+            self.health["refusal"] = why
+
+    def _hello_understood(self, msg) -> bool:
+        """The controller's hello speaks our protocol (spec §12.1: ``proto``); another version's
+        messages may mean other things (a field renamed, another unit), so the link is not
+        opened (before, any ``proto`` was taken)."""
+        if msg.get("proto") == messages.PROTOCOL:
+            return True
+        self._refusal(f"it speaks {msg.get('proto')!r}, the sorter {messages.PROTOCOL!r}")
+        return False
+
     def _on_controller_hello(self, msg) -> list[dict]:
         """The controller's hello: returns what to (re)send, oldest first."""
         boot = msg.get("boot")

@@ -30,10 +30,14 @@ class Outbox:
         self.counts = {"sent": 0, "resent": 0, "acked": 0, "duplicate_acks": 0, "outcomes": 0,
                        "duplicate_outcomes": 0, "expired_unsent": 0, "dropped_expired": 0,
                        "dropped_overflow": 0, "cancelled": 0,
-                       "late_outcomes": 0}
+                       "late_outcomes": 0, "unknown_acks": 0, "unknown_outcomes": 0,
+                       "stale_outcomes": 0}
         self.results: dict[int, dict] = {}     # id → outcome message (the last ones, bounded)
         self._result_order: deque = deque()
         self.lost_ids: list[int] = []          # dropped by overflow while still reachable
+        self._gone = SeenIds()                 # ids dropped here without an outcome
+        self.first_id = None                   # this run's first target id
+        self.unknown_ids: list[int] = []       # outcomes of ids never sent (the first 100)
 
     def __len__(self):
         return len(self._entries)
@@ -47,6 +51,7 @@ class Outbox:
             if len(self._entries) >= self.limit:
                 self._make_room(now_t)
             self._entries[tid] = {"msg": msg, "acked": False, "epoch": None}
+            self.first_id = tid if self.first_id is None else self.first_id
             self.counts["sent"] += 1
         return True
 
@@ -55,10 +60,12 @@ class Outbox:
         if gone:
             for i in gone:
                 del self._entries[i]
+                self._gone.add(i)
             self.counts["dropped_expired"] += len(gone)
             return
         victim = min(self._entries, key=lambda i: self._entries[i]["msg"]["t_deadline_s"])
         del self._entries[victim]
+        self._gone.add(victim)
         self.counts["dropped_overflow"] += 1
         self.lost_ids.append(victim)
         log.warning("outbox full (%d): dropped target %d, the most urgent", self.limit, victim)
@@ -67,6 +74,7 @@ class Outbox:
         with self._lock:
             if self._entries.pop(tid, None) is None:
                 return False
+            self._gone.add(tid)
             self.counts["cancelled"] += 1
             return True
 
@@ -89,10 +97,16 @@ class Outbox:
             if e is not None:
                 e["epoch"] = epoch
 
+    def _never_sent(self, tid: int) -> bool:       # caller holds _lock
+        return tid not in self._entries and tid not in self.results and tid not in self._gone
+
     def on_ack(self, tid: int) -> bool:
         with self._lock:
             e = self._entries.get(tid)
             if e is None and tid in self.results:     # the outcome came first: fine
+                return False
+            if self._never_sent(tid):
+                self.counts["unknown_acks"] += 1
                 return False
             if e is None or e["acked"]:
                 self.counts["duplicate_acks"] += 1
@@ -102,11 +116,21 @@ class Outbox:
             return True
 
     def on_outcome(self, msg: dict) -> bool:
-        """Record an outcome; False for one already seen (duplicated on the wire)."""
+        """Record an outcome; False for one already seen (duplicated on the wire) and for one
+        of an id this outbox never held: ``stale_outcomes`` when the id is older than this
+        run's first (a previous run's, resent by a controller that stayed up), else
+        ``unknown_outcomes`` (a pick this run never sent: before, it was counted as the
+        run's, so a controller that reported phantom picks doubled ``success``)."""
         tid = msg["id"]
         with self._lock:
             if tid in self.results:
                 self.counts["duplicate_outcomes"] += 1
+                return False
+            if self._never_sent(tid):
+                old = self.first_id is None or tid < self.first_id
+                self.counts["stale_outcomes" if old else "unknown_outcomes"] += 1
+                if not old and len(self.unknown_ids) < 100:
+                    self.unknown_ids.append(tid)
                 return False
             if self._entries.pop(tid, None) is None:
                 self.counts["late_outcomes"] += 1     # of a target dropped here (overflow)
@@ -126,6 +150,7 @@ class Outbox:
                     if e["epoch"] is None and e["msg"]["t_deadline_s"] < now_t]
             for i in gone:
                 del self._entries[i]
+                self._gone.add(i)
             self.counts["expired_unsent"] += len(gone)
             return gone
 

@@ -348,7 +348,7 @@ class OpcuaLink(SorterEnd):
                     log.warning("controller link lost: %s", self.last_error)
                     self.health["disconnects"] += 1
                 else:
-                    self.health["refused_connects"] += 1
+                    self._refusal(self.last_error)
             self._connected.clear()
             await asyncio.sleep(self.retry_s)
 
@@ -383,6 +383,8 @@ class OpcuaLink(SorterEnd):
             self._methods = {n: (await obj.get_child(f"{self._idx}:{n}")).nodeid for n in METHODS}
             self._session = None
             reply = await self._call(obj, "Hello", self._hello_msg())
+            if not self._hello_understood(reply):
+                return
             self._session = reply["session"]
             resend = self._on_controller_hello(reply)
             while not self._q.empty():          # what was queued before: in the resend list

@@ -50,6 +50,11 @@ class _Readings:
         self._pairs.clear()
         return True
 
+    def failing(self):
+        """The episode under way (``missing`` or ``stale``: the last reading asked for was not
+        usable, and none has come since), or None."""
+        return self._bad
+
     def _fail(self, kind, why):
         self.counts[kind] += 1
         if self._bad != kind:

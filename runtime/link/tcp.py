@@ -77,6 +77,8 @@ class TcpLink(SorterEnd):
             return self._write(msg)
 
     def _write(self, msg):          # caller holds _wlock
+        if self._sock is None:      # dropped by an earlier write of the same batch
+            return False
         try:
             self._sock.sendall(messages.encode(msg))
             self._last_tx = time.monotonic()
@@ -105,11 +107,15 @@ class TcpLink(SorterEnd):
         while time.monotonic() < t_end:
             lines = _recv_lines(sock, reader)
             if lines is None:
+                self._refusal("closed the connection before its hello")
                 return None, None, None
             for k, ln in enumerate(lines):
                 msg = messages.decode(ln)
                 if msg["type"] == "hello":     # what followed it in the same read comes next
+                    if not self._hello_understood(msg):
+                        return None, None, None
                     return self._on_controller_hello(msg), reader, lines[k + 1:]
+        self._refusal(f"accepted the connection but sent no hello within {self.dead_after_s:.1f} s")
         return None, None, None
 
     def _connect_once(self):
@@ -120,36 +126,41 @@ class TcpLink(SorterEnd):
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             resend, reader, early = self._handshake(sock)
-        except (OSError, messages.MessageError):
+        except (OSError, messages.MessageError) as exc:
+            self._refusal(f"handshake failed ({exc})")
             sock.close()                         # (it was left open, one per attempt)
             return None
         if resend is None:
-            self.health["refused_connects"] += 1
             sock.close()
             return None
         with self._wlock:
             self._sock = sock
             self.health["connects"] += 1
             for msg in resend:
-                if self._write(msg):
-                    self.outbox.mark_sent(msg["id"], self.health["connects"])
+                if not self._write(msg):
+                    break
+                self.outbox.mark_sent(msg["id"], self.health["connects"])
             if self._clock[0] is not None:
                 self._write(self._heartbeat_msg())
+            if self._sock is None:      # the controller closed it while we resent
+                return None
             self._connected.set()
         self._handle(early)
-        return reader
+        return sock, reader
 
     def _run(self):
         while not self._closed.is_set():
-            reader = self._connect_once()
-            if reader is None:
+            opened = self._connect_once()
+            if opened is None:
                 self._closed.wait(self.retry_s)
                 continue
             self.last_rx_wall = time.monotonic()
-            self._serve(reader)
+            self._serve(*opened)
 
-    def _serve(self, reader):
-        sock = self._sock
+    def _serve(self, sock, reader):
+        """Read the connection ``sock`` until it drops (it may have dropped already: a send
+        from the runtime's thread failed in between; before, the reader then took the dropped
+        ``None`` for its socket and the link's thread died with a traceback)."""
         while not self._closed.is_set() and self._sock is sock:
             lines = _recv_lines(sock, reader)
             now = time.monotonic()
