@@ -102,6 +102,9 @@ class OpcuaServer:
     """The controller's OPC UA server in its own thread. ``handler``: ``on_message(conn, msg)``,
     ``on_disconnect(conn)``, as for :class:`runtime.link.tcp.TcpServer`."""
 
+    # where its nodes are (other servers', in studies.bench.controller_sweep, differ)
+    namespace, object_name = NAMESPACE, "Controller"
+
     def __init__(self, host, port, handler, pki_dir, dead_after_s: float = 1.0):
         if pki_dir is None:
             raise ValueError("an OPC UA controller needs --pki DIR (server.pem, server-key.pem, trusted/)")
@@ -144,8 +147,8 @@ class OpcuaServer:
         trust = TrustStore([Path(self.pki) / "trusted"], [])
         await trust.load()
         server.set_certificate_validator(CertificateValidator(O.TRUSTED_VALIDATION | O.PEER_CLIENT, trust))
-        idx = await server.register_namespace(NAMESPACE)
-        obj = await server.nodes.objects.add_object(idx, "Controller")
+        idx = await server.register_namespace(self.namespace)
+        obj = await server.nodes.objects.add_object(idx, self.object_name)
         S = ua.VariantType.String
         for name in METHODS:
             await obj.add_method(idx, name, self._method(name), [S], [S])
@@ -361,8 +364,24 @@ class OpcuaLink(SorterEnd):
         await client.set_security(SecurityPolicyBasic256Sha256, self.cert, self.key,
                                   server_certificate=self.server_cert,
                                   mode=ua.MessageSecurityMode.SignAndEncrypt)
-        await asyncio.wait_for(client.connect(), 5.0)
+        try:
+            await asyncio.wait_for(client.connect(), 5.0)
+        except Exception as exc:
+            raise ConnectionError(f"no secure session (SignAndEncrypt, Basic256Sha256, the server's "
+                                  f"certificate pinned to server.pem): {type(exc).__name__}: {exc}") from None
         return client
+
+    async def _controller_node(self, client):
+        """``Objects/Controller`` in our namespace, its methods looked up; ConnectionError naming
+        what a server without them (another program's, another namespace) lacks."""
+        from asyncua import ua
+        try:
+            obj = await client.nodes.objects.get_child(f"{await self._ns(client)}:Controller")
+            self._methods = {n: (await obj.get_child(f"{self._idx}:{n}")).nodeid for n in METHODS}
+        except (ValueError, ua.UaError) as exc:
+            raise ConnectionError(f"the server has no Objects/Controller with our methods in namespace "
+                                  f"{NAMESPACE!r} ({type(exc).__name__}: {exc})") from None
+        return obj
 
     async def _call(self, node, name, msg):
         arg = json.dumps({**msg, "session": self._session})
@@ -379,8 +398,7 @@ class OpcuaLink(SorterEnd):
     async def _session_once(self):
         client = await self._open()
         try:
-            obj = await client.nodes.objects.get_child(f"{await self._ns(client)}:Controller")
-            self._methods = {n: (await obj.get_child(f"{self._idx}:{n}")).nodeid for n in METHODS}
+            obj = await self._controller_node(client)
             self._session = None
             reply = await self._call(obj, "Hello", self._hello_msg())
             if not self._hello_understood(reply):

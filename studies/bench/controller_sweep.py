@@ -31,7 +31,7 @@ from pathlib import Path
 from runtime.link import messages
 from studies.controller_sim import POWER_ON_S, Controller, Faults, load_cell, serve
 
-CASE_TIMEOUT_S = 40.0          # a sortcal run past this is killed and counted as a hang
+CASE_TIMEOUT_S = 60.0          # a sortcal run past this is killed and counted as a hang
 LUMPS = 60                     # ≈ 25 s of belt at 0.5 m/s, ≈ 25 targets
 M32 = 1 << 32
 
@@ -333,6 +333,77 @@ class SilentServer:
 
 
 # ------------------------------------------------------------------------------------------
+# OPC UA servers unlike ours (asyncua, the ``link`` extra)
+# ------------------------------------------------------------------------------------------
+def make_pkis(out: Path) -> dict:
+    """The sorter's --pki folders: ``ours`` (trusted by the controller, pinning its
+    certificate), ``stranger`` (a client certificate the controller does not trust),
+    ``other_server`` (pins another controller's certificate), ``no_server_pem``."""
+    import shutil
+
+    from runtime.link.certs import make_test_pki
+    pki, other = out / "pki", out / "pki_other"
+    if not (pki / "server.pem").exists():
+        make_test_pki(str(pki))
+        make_test_pki(str(other), stranger=False)
+    folders = {"ours": pki}
+    for name, files in (("stranger", {"client.pem": pki / "stranger.pem",
+                                      "client-key.pem": pki / "stranger-key.pem",
+                                      "server.pem": pki / "server.pem"}),
+                        ("other_server", {"client.pem": pki / "client.pem",
+                                          "client-key.pem": pki / "client-key.pem",
+                                          "server.pem": other / "server.pem"}),
+                        ("no_server_pem", {"client.pem": pki / "client.pem",
+                                           "client-key.pem": pki / "client-key.pem"})):
+        d = folders[name] = out / f"pki_{name}"
+        d.mkdir(exist_ok=True)
+        for f, src in files.items():
+            shutil.copy(src, d / f)
+    return folders
+
+
+def _opcua_servers():
+    from runtime.link.opcua import OpcuaServer
+
+    class NoNodes(OpcuaServer):
+        """Secured as ours, but no ``Controller`` object (another program's server)."""
+        object_name = "Cell"
+
+    class WrongNamespace(OpcuaServer):
+        """Our nodes under another namespace URI (a controller configured by another make)."""
+        namespace = "urn:acme:robotics:controller"
+
+    class Unsecured(OpcuaServer):
+        """Our nodes on an endpoint without security (policy None): must be refused."""
+
+        async def _setup(self):
+            from asyncua import ua
+            server = await super()._setup()
+            server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
+            return server
+
+    return {"no_nodes": NoNodes, "wrong_ns": WrongNamespace, "unsecured": Unsecured}
+
+
+def _start_opcua(spec, ctl, pki: Path):
+    """(url, stop) of the controller ``ctl`` served by the case's OPC UA server."""
+    cls = _opcua_servers().get(spec["opcua"])
+    if cls is None:                          # ours
+        from runtime.link.opcua import OpcuaServer as cls
+    server = cls("127.0.0.1", 0, ctl, pki_dir=str(pki))
+    server.heartbeat_msg, ctl.server = ctl.heartbeat_msg, server
+    stop = threading.Event()
+    th = threading.Thread(target=ctl.run, args=(stop,), daemon=True)
+    th.start()
+
+    def close():
+        stop.set()
+        th.join(10)
+        server.close()
+    return f"opc.tcp://127.0.0.1:{server.port}", close
+
+
+# ------------------------------------------------------------------------------------------
 # the cases
 # ------------------------------------------------------------------------------------------
 # name → (what it is, spec): spec keys: ``variant`` (Controller subclass name), ``faults``
@@ -372,6 +443,19 @@ CASES = {
                                                    "encoder": "controller", "want_exit": 0},
     "controller clock Unix epoch s (pushed)": {"variant": "ClockUnixEpoch", "encoder": "pushed",
                                                "want_exit": 0},
+    "OPC UA: reference (our controller-sim)": {"opcua": "ours", "want_exit": 0},
+    "OPC UA: a server without our nodes": {"opcua": "no_nodes", "want_exit": 3,
+                                           "say": "no Objects/Controller"},
+    "OPC UA: our nodes in another namespace": {"opcua": "wrong_ns", "want_exit": 3,
+                                               "say": "in namespace 'urn:sortcal:controller'"},
+    "OPC UA: an unsecured endpoint only": {"opcua": "unsecured", "want_exit": 3,
+                                           "say": "no secure session"},
+    "OPC UA: our client certificate untrusted": {"opcua": "ours", "pki": "stranger",
+                                                 "want_exit": 3, "say": "never reached"},
+    "OPC UA: server certificate not the pinned one": {"opcua": "ours", "pki": "other_server",
+                                                      "want_exit": 3, "say": "no secure session"},
+    "OPC UA: no server certificate to pin": {"opcua": "ours", "pki": "no_server_pem",
+                                             "want_exit": 2, "say": "server.pem"},
 }
 
 
@@ -381,13 +465,15 @@ def _env(tree):
 
 
 def _start_controller(spec, d: Path):
-    """(url, controller or None, stop) of the case's controller."""
+    """(url, close, controller or None) of the case's controller."""
     if spec.get("fake") == "silent":
         srv = SilentServer()
-        return f"tcp://127.0.0.1:{srv.port}", None, srv.close
+        return f"tcp://127.0.0.1:{srv.port}", srv.close, None
     cls = VARIANTS[spec.get("variant", "Recorded")]
     ctl = cls(load_cell(str(d / "calibration.json")), Faults(**spec.get("faults", {})),
               belt=_belt(d))
+    if "opcua" in spec:
+        return (*_start_opcua(spec, ctl, d.parent / "pki"), ctl)
     stop, ready = threading.Event(), {}
     th = threading.Thread(target=serve, args=(ctl, "tcp://127.0.0.1:0"), daemon=True,
                           kwargs={"stop": stop, "on_listening": lambda u: ready.setdefault("u", u)})
@@ -409,7 +495,7 @@ def _start_controller(spec, d: Path):
         for c in closers:
             c()
         th.join(10)
-    return url, ctl, close
+    return url, close, ctl
 
 
 def _outside_workspace(d: Path, targets) -> int:
@@ -421,10 +507,13 @@ def _outside_workspace(d: Path, targets) -> int:
 
 def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
     d = make_stream(out, "wrap" if "stream" in spec else "base", **spec.get("stream", {}))
-    url, ctl, close = _start_controller(spec, d)
+    pkis = make_pkis(out) if "opcua" in spec else {}
+    url, close, ctl = _start_controller(spec, d)
     cmd = [sys.executable, "-m", "calib.cli", "run", "--calibration", str(d / "calibration.json"),
            "--source", str(d / "stream.csv"), "--controller", url,
            "--encoder", spec.get("encoder", "stream"), "--status-every-s", "1000"]
+    if pkis:
+        cmd += ["--pki", str(pkis[spec.get("pki", "ours")])]
     env, cwd = _env(tree)
     t0 = time.monotonic()
     hang = False
@@ -480,6 +569,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--tree", type=Path, help="run sortcal from this checkout (PYTHONPATH)")
     args = ap.parse_args(argv)
+    import logging
+    for name in ("asyncua", "asyncuagds"):          # the servers' complaints of refused clients
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
     for name, spec in CASES.items():
