@@ -44,7 +44,7 @@ def make_stream(out: Path, name: str = "base", **kw) -> Path:
     d = out / name
     if not (d / "stream.csv").exists():
         d.mkdir(parents=True, exist_ok=True)
-        write_stream(simulate_stream(StreamConfig(lumps=LUMPS, seed=3, **kw)), d)
+        write_stream(simulate_stream(StreamConfig(**{"lumps": LUMPS, "seed": 3, **kw})), d)
     return d
 
 
@@ -459,6 +459,12 @@ CASES = {
 }
 
 
+# what the cases that never get a link say (those run a shorter stream: while no controller is
+# reached the sorter paces the stream in real time, and waits 10 s for the link first)
+NEVER_LINKED = ("never", "sortcal-link/2", "no Objects/Controller", "no secure session",
+                "in namespace 'urn:sortcal:controller'")
+
+
 def _env(tree):
     tree = Path(tree if tree is not None else Path(__file__).resolve().parents[2])
     return {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1"}, str(tree)
@@ -506,7 +512,11 @@ def _outside_workspace(d: Path, targets) -> int:
 
 
 def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
-    d = make_stream(out, "wrap" if "stream" in spec else "base", **spec.get("stream", {}))
+    kw = dict(spec.get("stream", {}))
+    if spec.get("want_exit") == 3 and spec.get("say") in NEVER_LINKED:
+        kw["lumps"] = LUMPS // 3     # never a link: the stream runs in real time (≈ 8 s)
+    name = "_".join(f"{k}{v}" for k, v in sorted(kw.items())) or "base"
+    d = make_stream(out, name, **kw)
     pkis = make_pkis(out) if "opcua" in spec else {}
     url, close, ctl = _start_controller(spec, d)
     cmd = [sys.executable, "-m", "calib.cli", "run", "--calibration", str(d / "calibration.json"),
