@@ -460,6 +460,9 @@ def controller_faults(summary: dict, url: str) -> int:
         faults.append(f"had stopped giving usable encoder readings when the run ended ({failing}; "
                       f"{summary.get('expired_in_queue', 0)} lumps passed unpicked in the queue)")
     drops = f" (the link dropped {link['disconnects']} times)" if link.get("disconnects") else ""
+    if faults and link.get("bad_messages"):
+        drops += (f" ({link['bad_messages']} of its lines were no message of ours, the last: "
+                  f"{link.get('bad_message')})")
     if not faults:
         if link.get("expired_unsent"):
             print(f"sortcal run: WARNING: {link['expired_unsent']} targets never reached the "

@@ -185,6 +185,7 @@ class TcpLink(SorterEnd):
                 self._on_message(messages.decode(ln))
             except messages.MessageError as exc:
                 self.health["bad_messages"] += 1
+                self.health["bad_message"] = str(exc)         # the last one (the run's exit names it)
                 log.warning("bad message from the controller: %s", exc)
 
     def close(self):

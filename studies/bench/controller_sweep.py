@@ -295,6 +295,25 @@ def garbage(line, n=[0]):                                        # noqa: B006 (a
     return [(junk + line, 0.0)]
 
 
+def _rewrite(change):
+    """A mangle that changes each message the controller sends by ``change(msg)``."""
+    def mangle(line):
+        msg = json.loads(line)
+        change(msg)
+        return [(json.dumps(msg).encode() + b"\n", 0.0)]
+    return mangle
+
+
+def _result_done(msg):
+    if msg.get("type") == "outcome" and msg.get("result") == "success":
+        msg["result"] = "done"
+
+
+def _ids_as_strings(msg):
+    if msg.get("type") in ("ack", "outcome"):
+        msg["id"] = str(msg["id"])
+
+
 def proto_v2(line):
     msg = json.loads(line)
     if msg.get("type") == "hello":
@@ -424,6 +443,10 @@ CASES = {
     "CRLF line ends": {"proxy": "crlf", "want_exit": 0},
     "garbage, unknown type, binary lines": {"proxy": "garbage", "want_exit": 0},
     "protocol sortcal-link/2": {"proxy": "proto_v2", "want_exit": 3, "say": "sortcal-link/2"},
+    "outcome result 'done' for success": {"proxy": "result_done", "want_exit": 3,
+                                          "say": "no message of ours"},
+    "ack/outcome ids echoed as strings": {"proxy": "ids_as_strings", "want_exit": 3,
+                                          "say": "no message of ours"},
     "accepts, never speaks": {"fake": "silent", "want_exit": 3, "say": "never"},
     "closes after each ack/outcome": {"variant": "ClosesAfterEachMessage", "want_exit": 3,
                                       "say": "no outcome"},
@@ -443,6 +466,10 @@ CASES = {
                                                    "encoder": "controller", "want_exit": 0},
     "controller clock Unix epoch s (pushed)": {"variant": "ClockUnixEpoch", "encoder": "pushed",
                                                "want_exit": 0},
+    "real time: reference": {"realtime": True, "want_exit": 0},
+    "real time: acks 1 s late": {"realtime": True, "faults": {"ack_delay_s": 1.0}, "want_exit": 0},
+    "real time: pushed, controller clock +5 h": {"realtime": True, "variant": "ClockPlus5h",
+                                                 "encoder": "pushed", "want_exit": 0},
     "OPC UA: reference (our controller-sim)": {"opcua": "ours", "want_exit": 0},
     "OPC UA: a server without our nodes": {"opcua": "no_nodes", "want_exit": 3,
                                            "say": "no Objects/Controller"},
@@ -491,7 +518,8 @@ def _start_controller(spec, d: Path):
     if "proxy" in spec:
         port = int(url.rsplit(":", 1)[1])
         mangle = {"none": None, "split_bytes": split_bytes, "crlf": crlf, "garbage": garbage,
-                  "proto_v2": proto_v2}[spec["proxy"]]
+                  "proto_v2": proto_v2, "result_done": _rewrite(_result_done),
+                  "ids_as_strings": _rewrite(_ids_as_strings)}[spec["proxy"]]
         px = Proxy(("127.0.0.1", port), mangle or (lambda ln: [(ln, 0.0)]),
                    spec.get("coalesce_s", 0.0))
         url = f"tcp://127.0.0.1:{px.port}"
@@ -513,8 +541,8 @@ def _outside_workspace(d: Path, targets) -> int:
 
 def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
     kw = dict(spec.get("stream", {}))
-    if spec.get("want_exit") == 3 and spec.get("say") in NEVER_LINKED:
-        kw["lumps"] = LUMPS // 3     # never a link: the stream runs in real time (≈ 8 s)
+    if spec.get("realtime") or (spec.get("want_exit") == 3 and spec.get("say") in NEVER_LINKED):
+        kw["lumps"] = LUMPS // 3     # in real time (never a link: so too), a shorter stream (≈ 8 s)
     name = "_".join(f"{k}{v}" for k, v in sorted(kw.items())) or "base"
     d = make_stream(out, name, **kw)
     pkis = make_pkis(out) if "opcua" in spec else {}
@@ -524,6 +552,8 @@ def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
            "--encoder", spec.get("encoder", "stream"), "--status-every-s", "1000"]
     if pkis:
         cmd += ["--pki", str(pkis[spec.get("pki", "ours")])]
+    if spec.get("realtime"):
+        cmd.append("--realtime")
     env, cwd = _env(tree)
     t0 = time.monotonic()
     hang = False
