@@ -427,8 +427,10 @@ def _start_opcua(spec, ctl, pki: Path):
 # ------------------------------------------------------------------------------------------
 # name → (what it is, spec): spec keys: ``variant`` (Controller subclass name), ``faults``
 # (studies.controller_sim.Faults), ``proxy`` (mangle function) and ``coalesce_s``, ``fake``
-# ("silent"), ``stream`` (StreamConfig changes), ``encoder``, ``want_exit``, ``say`` (a word
-# the last stderr line must hold when the exit is not 0)
+# ("silent"), ``opcua`` (the server: "ours", "no_nodes", "wrong_ns", "unsecured") and ``pki``
+# (the sorter's folder), ``stream`` (StreamConfig changes), ``encoder``, ``realtime``,
+# ``no_link`` (no link is ever made), ``want_exit``, ``say`` (words stderr must hold when the
+# exit is not 0)
 CASES = {
     "reference (our controller-sim)": {"want_exit": 0},
     "acks 1 s late": {"faults": {"ack_delay_s": 1.0}, "want_exit": 0},
@@ -442,12 +444,13 @@ CASES = {
     "several lines per segment (30 ms)": {"proxy": "none", "coalesce_s": 0.03, "want_exit": 0},
     "CRLF line ends": {"proxy": "crlf", "want_exit": 0},
     "garbage, unknown type, binary lines": {"proxy": "garbage", "want_exit": 0},
-    "protocol sortcal-link/2": {"proxy": "proto_v2", "want_exit": 3, "say": "sortcal-link/2"},
+    "protocol sortcal-link/2": {"no_link": True, "proxy": "proto_v2", "want_exit": 3,
+                                "say": "sortcal-link/2"},
     "outcome result 'done' for success": {"proxy": "result_done", "want_exit": 3,
                                           "say": "no message of ours"},
     "ack/outcome ids echoed as strings": {"proxy": "ids_as_strings", "want_exit": 3,
                                           "say": "no message of ours"},
-    "accepts, never speaks": {"fake": "silent", "want_exit": 3, "say": "never"},
+    "accepts, never speaks": {"no_link": True, "fake": "silent", "want_exit": 3, "say": "never"},
     "closes after each ack/outcome": {"variant": "ClosesAfterEachMessage", "want_exit": 3,
                                       "say": "no outcome"},
     "refuses connections for 5 s": {"variant": "RefusesConnectionsFirst5s", "want_exit": 0},
@@ -471,25 +474,19 @@ CASES = {
     "real time: pushed, controller clock +5 h": {"realtime": True, "variant": "ClockPlus5h",
                                                  "encoder": "pushed", "want_exit": 0},
     "OPC UA: reference (our controller-sim)": {"opcua": "ours", "want_exit": 0},
-    "OPC UA: a server without our nodes": {"opcua": "no_nodes", "want_exit": 3,
+    "OPC UA: a server without our nodes": {"no_link": True, "opcua": "no_nodes", "want_exit": 3,
                                            "say": "no Objects/Controller"},
-    "OPC UA: our nodes in another namespace": {"opcua": "wrong_ns", "want_exit": 3,
+    "OPC UA: our nodes in another namespace": {"no_link": True, "opcua": "wrong_ns", "want_exit": 3,
                                                "say": "in namespace 'urn:sortcal:controller'"},
-    "OPC UA: an unsecured endpoint only": {"opcua": "unsecured", "want_exit": 3,
+    "OPC UA: an unsecured endpoint only": {"no_link": True, "opcua": "unsecured", "want_exit": 3,
                                            "say": "no secure session"},
-    "OPC UA: our client certificate untrusted": {"opcua": "ours", "pki": "stranger",
+    "OPC UA: our client certificate untrusted": {"no_link": True, "opcua": "ours", "pki": "stranger",
                                                  "want_exit": 3, "say": "never reached"},
-    "OPC UA: server certificate not the pinned one": {"opcua": "ours", "pki": "other_server",
+    "OPC UA: server certificate not the pinned one": {"no_link": True, "opcua": "ours", "pki": "other_server",
                                                       "want_exit": 3, "say": "no secure session"},
     "OPC UA: no server certificate to pin": {"opcua": "ours", "pki": "no_server_pem",
                                              "want_exit": 2, "say": "server.pem"},
 }
-
-
-# what the cases that never get a link say (those run a shorter stream: while no controller is
-# reached the sorter paces the stream in real time, and waits 10 s for the link first)
-NEVER_LINKED = ("never", "sortcal-link/2", "no Objects/Controller", "no secure session",
-                "in namespace 'urn:sortcal:controller'")
 
 
 def _env(tree):
@@ -541,8 +538,10 @@ def _outside_workspace(d: Path, targets) -> int:
 
 def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
     kw = dict(spec.get("stream", {}))
-    if spec.get("realtime") or (spec.get("want_exit") == 3 and spec.get("say") in NEVER_LINKED):
-        kw["lumps"] = LUMPS // 3     # in real time (never a link: so too), a shorter stream (≈ 8 s)
+    if spec.get("realtime") or spec.get("no_link"):
+        # in real time a shorter stream (≈ 8 s); so too where no link is ever made: the sorter
+        # then paces the stream in real time, after waiting 10 s for the link
+        kw["lumps"] = LUMPS // 3
     name = "_".join(f"{k}{v}" for k, v in sorted(kw.items())) or "base"
     d = make_stream(out, name, **kw)
     pkis = make_pkis(out) if "opcua" in spec else {}
