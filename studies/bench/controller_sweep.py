@@ -481,7 +481,7 @@ CASES = {
     "OPC UA: an unsecured endpoint only": {"no_link": True, "opcua": "unsecured", "want_exit": 3,
                                            "say": "no secure session"},
     "OPC UA: our client certificate untrusted": {"no_link": True, "opcua": "ours", "pki": "stranger",
-                                                 "want_exit": 3, "say": "never reached"},
+                                                 "want_exit": 3, "say": "BadCertificateUntrusted"},
     "OPC UA: server certificate not the pinned one": {"no_link": True, "opcua": "ours", "pki": "other_server",
                                                       "want_exit": 3, "say": "no secure session"},
     "OPC UA: no server certificate to pin": {"opcua": "ours", "pki": "no_server_pem",
