@@ -8,9 +8,9 @@ ports), and ``sortcal run`` is run against it as a subprocess on one short simul
 Each case is judged on what is right whatever the controller does: no traceback; no lump picked
 twice; no target whose command lies outside the robot's workspace; no pick reported picked
 (the sorter's ``success``) beyond the successful grasps the controller really made for targets
-the sorter sent; bounded time (a run past :data:`CASE_TIMEOUT_S` is killed: a hang); and an
-honest exit status — the case's expected one (0 where the picks are usable, else 3 naming the
-controller's fault, 2 for a refused option). A case passes when every judge does.
+the sorter sent, nor, with exit 0, fewer; bounded time (a run past :data:`CASE_TIMEOUT_S` is
+killed: a hang); and an honest exit status — the case's expected one (0 where the picks are
+usable, else 3 naming the controller's fault, 2 for a refused option). A case passes when every judge does.
 
 ``--tree DIR`` runs the sorter from another checkout (``PYTHONPATH=DIR``: main, for a before
 column); the controllers are this tree's.
@@ -536,6 +536,28 @@ def _outside_workspace(d: Path, targets) -> int:
     return sum(1 for t in targets if ik(*t["cmd"]) is None)
 
 
+def judge(r: dict, spec: dict, stderr: str) -> list[str]:
+    """The case's faults (empty: right) from its figures ``r`` and the sorter's stderr."""
+    faults = []
+    if r["hang"]:
+        faults.append("hang")
+    if r["traceback"]:
+        faults.append("traceback")
+    if r.get("duplicate_picks"):
+        faults.append("duplicate pick")
+    if r.get("outside_workspace"):
+        faults.append("pick outside the workspace")
+    if r.get("reported_not_picked"):
+        faults.append("reported picked, not picked")
+    if r.get("picked_not_reported") and r["exit"] == 0:
+        faults.append("picked, not reported, exit 0")
+    if not r["hang"] and r["exit"] != spec["want_exit"]:
+        faults.append(f"exit {r['exit']}, want {spec['want_exit']}")
+    elif r["exit"] and spec.get("say") and spec["say"] not in stderr:
+        faults.append(f"exit {r['exit']} without naming {spec['say']!r}")
+    return faults
+
+
 def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
     kw = dict(spec.get("stream", {}))
     if spec.get("realtime") or spec.get("no_link"):
@@ -582,22 +604,8 @@ def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
                  outside_workspace=_outside_workspace(d, ctl.received))
         real = len(ctl.sent_success & {t["id"] for t in ctl.received})
         r["reported_not_picked"] = max(0, (summary.get("success") or 0) - real)
-    faults = []
-    if hang:
-        faults.append("hang")
-    if r["traceback"]:
-        faults.append("traceback")
-    if r.get("duplicate_picks"):
-        faults.append("duplicate pick")
-    if r.get("outside_workspace"):
-        faults.append("pick outside the workspace")
-    if r.get("reported_not_picked"):
-        faults.append("reported picked, not picked")
-    if not hang and code != spec["want_exit"]:
-        faults.append(f"exit {code}, want {spec['want_exit']}")
-    elif code and spec.get("say") and spec["say"] not in stderr:
-        faults.append(f"exit {code} without naming {spec['say']!r}")
-    r["faults"] = faults
+        r["picked_not_reported"] = max(0, real - (summary.get("success") or 0))
+    r["faults"] = judge(r, spec, stderr)
     return r
 
 
