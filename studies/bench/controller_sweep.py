@@ -17,9 +17,7 @@ column); the controllers are this tree's.
 """
 from __future__ import annotations
 
-import argparse
 import json
-import os
 import random
 import socket
 import subprocess
@@ -489,11 +487,6 @@ CASES = {
 }
 
 
-def _env(tree):
-    tree = Path(tree if tree is not None else Path(__file__).resolve().parents[2])
-    return {**os.environ, "PYTHONPATH": str(tree), "OPENBLAS_NUM_THREADS": "1"}, str(tree)
-
-
 def _start_controller(spec, d: Path):
     """(url, close, controller or None) of the case's controller."""
     if spec.get("fake") == "silent":
@@ -575,6 +568,7 @@ def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
         cmd += ["--pki", str(pkis[spec.get("pki", "ours")])]
     if spec.get("realtime"):
         cmd.append("--realtime")
+    from studies.bench.stream_sweep import _env
     env, cwd = _env(tree)
     t0 = time.monotonic()
     hang = False
@@ -610,12 +604,8 @@ def run_case(name: str, spec: dict, out: Path, tree=None) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("-o", "--out", required=True, type=Path, help="folder for the streams")
-    ap.add_argument("--only", nargs="*", help="case names (substrings)")
-    ap.add_argument("--json", type=Path, help="write the results here")
-    ap.add_argument("--tree", type=Path, help="run sortcal from this checkout (PYTHONPATH)")
-    args = ap.parse_args(argv)
+    from studies.bench.options import sweep_parser
+    args = sweep_parser(__doc__, "case").parse_args(argv)
     import logging
     for name in ("asyncua", "asyncuagds"):          # the servers' complaints of refused clients
         logging.getLogger(name).setLevel(logging.CRITICAL)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def comma_list(kind, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
@@ -51,3 +52,14 @@ def names(allowed) -> object:
 def scale(text: str) -> float:
     """A noise scale: one finite number in (0, 100]."""
     return one_of(float, 0.0, 100.0, lo_open=True)(text)
+
+
+def sweep_parser(doc: str, what: str) -> argparse.ArgumentParser:
+    """The options the sweeps share (``stream_sweep``, ``controller_sweep``): ``-o`` folder,
+    ``--only`` names (substrings) of ``what``, ``--json`` results, ``--tree`` checkout."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("-o", "--out", required=True, type=Path, help="folder for the streams")
+    ap.add_argument("--only", nargs="*", help=f"{what} names (substrings)")
+    ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("--tree", type=Path, help="run sortcal from this checkout (PYTHONPATH)")
+    return ap

@@ -18,7 +18,6 @@ Round 10 (streams12) added the second half of the table (from "counter reset").
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import gzip
 import json
@@ -398,12 +397,8 @@ def _lumps_of_targets(d: Path, tree) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("-o", "--out", required=True, type=Path, help="folder for the streams")
-    ap.add_argument("--only", nargs="*", help="scenario names (substrings)")
-    ap.add_argument("--json", type=Path, help="write the results here")
-    ap.add_argument("--tree", type=Path, help="run sortcal from this checkout (PYTHONPATH)")
-    args = ap.parse_args(argv)
+    from studies.bench.options import sweep_parser
+    args = sweep_parser(__doc__, "scenario").parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     _base(args.out, "b7")
     _base(args.out, "b30", fps=30.0)
