@@ -469,6 +469,7 @@ CASES = {
                                                "want_exit": 0},
     "real time: reference": {"realtime": True, "want_exit": 0},
     "real time: acks 1 s late": {"realtime": True, "faults": {"ack_delay_s": 1.0}, "want_exit": 0},
+    "real time: pushed readings": {"realtime": True, "encoder": "pushed", "want_exit": 0},
     "real time: pushed, controller clock +5 h": {"realtime": True, "variant": "ClockPlus5h",
                                                  "encoder": "pushed", "want_exit": 0},
     "OPC UA: reference (our controller-sim)": {"opcua": "ours", "want_exit": 0},
