@@ -454,7 +454,7 @@ def controller_faults(summary: dict, url: str) -> int:
                       "sent (not counted; another sorter on this controller?)")
     if link.get("outbox"):
         faults.append(f"gave no outcome for {link['outbox']} targets sent to it (lost, or still "
-                      "queued: a restart that kept its boot id loses them unseen)")
+                      "queued: e.g. to a restart it did not announce, with no outcome after it)")
     failing = (summary.get("encoder_readings") or {}).get("failing")
     if failing:
         faults.append(f"had stopped giving usable encoder readings when the run ended ({failing}; "

@@ -34,6 +34,31 @@ def test_outcomes_of_targets_never_sent_are_not_the_runs():
     assert ob.on_outcome({"id": 1001, "seq": 4, "result": "success"}) and len(ob) == 1
 
 
+def test_a_restart_under_the_same_boot_id_is_seen_from_the_outcome_numbers():
+    """A controller that restarts with a configured boot id lost the targets it had queued;
+    the sorter waited for their outcomes to the end (exit 0 before, one pick lost)."""
+    from runtime.link.client import SorterEnd
+
+    class Wire(SorterEnd):
+        def _transmit(self, msg):
+            self.wire.append(msg)
+            return True
+
+    link = Wire()
+    link.wire = []
+    for k in (1, 2, 3):
+        link.send_target(target(k), 0.0)
+        link.outbox.on_ack(k)
+    link._on_message({"type": "outcome", "id": 1, "seq": 7, "result": "success"})
+    link._on_message({"type": "outcome", "id": 1, "seq": 7, "result": "success"})   # again: no sign
+    assert link.health["controller_restarts"] == 0 and len(link.wire) == 3
+    link._on_message({"type": "outcome", "id": 2, "seq": 1, "result": "success"})   # numbers anew
+    assert link.health["controller_restarts"] == 1 == link.health["unannounced_restarts"]
+    assert [m["id"] for m in link.wire[3:]] == [3]             # the one still without outcome
+    link._on_message({"type": "outcome", "id": 3, "seq": 2, "result": "success"})   # after it: fine
+    assert link.health["controller_restarts"] == 1 and len(link.outbox) == 0
+
+
 class ScriptedController:
     """A TCP server on 127.0.0.1 that answers each connection with ``lines`` (bytes), then
     reads until the peer closes (``close_after``: closes at once instead)."""

@@ -52,7 +52,8 @@ class SorterEnd(Link):
         self._connected = threading.Event()
         self._closed = threading.Event()
         self.health = {"connects": 0, "disconnects": 0, "dead_peer": 0, "controller_restarts": 0,
-                       "bad_messages": 0, "refused_connects": 0, "reading_replies": 0}
+                       "bad_messages": 0, "refused_connects": 0, "reading_replies": 0,
+                       "unannounced_restarts": 0}
         self.last_rx_wall = 0.0
         self._t_frame: dict[int, float] = {}
         self._read_seq = 0
@@ -212,10 +213,30 @@ class SorterEnd(Link):
                 slot[1] = msg
                 slot[0].set()
         elif kind == "outcome":
-            if msg["seq"] > self._outcome_seq:
+            before = self._outcome_seq
+            went_back = msg["seq"] <= before and self.outbox.is_open(msg["id"])
+            if went_back or msg["seq"] > before:
                 self._outcome_seq = msg["seq"]
             if self.outbox.on_outcome(msg):
                 self._in.append(msg)
+            if went_back:
+                self._restart_unannounced(msg["seq"], before)
+
+    def _restart_unannounced(self, seq, before):
+        """A first outcome of one of our targets numbered at or below one already received:
+        the controller's numbers started again, a restart under the same ``boot`` id (one
+        configured, not drawn at boot). It lost its queue then, so, as after an announced
+        restart (spec §12.1), every target without an outcome goes again; a controller that
+        did keep them acknowledges them as duplicates (before, they waited for outcomes that
+        never came)."""
+        self.health["controller_restarts"] += 1
+        self.health["unannounced_restarts"] += 1
+        log.warning("controller's outcome numbers started again (seq %d after %d) under the same "
+                    "boot id %s: a restart; resending targets without outcome", seq, before,
+                    self._boot)
+        for target in self.outbox.resend_list(True):
+            if self._transmit(target):
+                self.outbox.mark_sent(target["id"], self.health["connects"])
 
     def _pushed(self, reading):
         if self.on_push is not None:

@@ -154,6 +154,11 @@ class Outbox:
             self.counts["expired_unsent"] += len(gone)
             return gone
 
+    def is_open(self, tid: int) -> bool:
+        """The target is here and has no outcome yet."""
+        with self._lock:
+            return tid in self._entries
+
     def open_ids(self) -> list[int]:
         with self._lock:
             return list(self._entries)
