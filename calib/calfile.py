@@ -23,10 +23,12 @@ from calib.session import (_check_units, _Where, check_camera, parse_camera, par
 from kinematics.belt import belt_travel_mm
 from kinematics.camera import Camera, camera_xyz_to_belt, pixels_to_belt
 from kinematics.delta import DeltaGeometry
+from kinematics.frozen import readonly
 
 CALIBRATION_FORMAT = "sortcal-calibration/1"
 METHODS = ("joint", "joint-rigid", "paper", "paper-lsq", "traditional")
 ROTATION_TOLERANCE = 1e-6
+FROZEN_TRANSFORMS = ("belt_to_robot", "camera_to_belt")    # Calibration's 4×4 arrays
 COMPACT_KEYS = ("per_observation", "outliers")   # long per-observation lists: one line per item
 AFFINE_CAMERA_METHODS = ("paper",)     # Eq. 15 gives camera_to_belt as a general affine map
 # runtime.dedup.TrackerConfig fields that count frames, hits or tracks (integers >= 1)
@@ -57,6 +59,14 @@ class Calibration:
     residuals: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+
+    def __setattr__(self, name, value):
+        """The transforms are kept as read-only copies (:mod:`kinematics.frozen`): the runtime
+        derives scalars from them once (``runtime.safety``, ``runtime.targeting``), so an edit
+        in place would leave those stale. A field may be replaced as a whole."""
+        if name in FROZEN_TRANSFORMS and value is not None:
+            value = readonly(value)
+        super().__setattr__(name, value)
 
     @property
     def robot(self) -> DeltaGeometry:

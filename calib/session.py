@@ -28,6 +28,7 @@ from calib.number_text import parse_float, parse_int
 from kinematics.belt import encoder_delta
 from kinematics.camera import Camera, monotone_radius_px
 from kinematics.delta import DeltaGeometry
+from kinematics.frozen import readonly
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +91,16 @@ def height_reason(height: float, nominal: DeltaGeometry) -> str | None:
 NOMINAL_FIELDS = ("base_radius", "platform_radius", "upper_arm", "forearm", "azimuth_deg", "tool")
 
 
-@dataclass
+def _freeze_arrays(block) -> None:
+    """Every array field of a session or observation block replaced by a read-only copy (its dtype
+    kept): :class:`Session` keeps data derived from them (:meth:`Session.touches_of`)."""
+    for name in block.__dataclass_fields__:
+        value = getattr(block, name)
+        if isinstance(value, np.ndarray):
+            object.__setattr__(block, name, readonly(value, value.dtype))
+
+
+@dataclass(frozen=True)
 class Touches:
     """Touch observations, N rows. Lengths mm, angles deg."""
 
@@ -101,6 +111,9 @@ class Touches:
     joints_deg: np.ndarray     # (N,3) controller readings
     tcp_mm: np.ndarray         # (N,3) pendant TCP (nominal model)
     given: np.ndarray | None = None   # (N,2) bool: joints_deg given, tcp given
+
+    def __post_init__(self):
+        _freeze_arrays(self)
 
     def __len__(self):
         return len(self.obs_index)
@@ -113,7 +126,7 @@ class Touches:
         return self.given[:, 0] & self.given[:, 1]
 
 
-@dataclass
+@dataclass(frozen=True)
 class Sightings:
     """Camera sightings, N rows; ``pixel`` or ``camera_xyz`` is NaN where the other is used."""
 
@@ -124,6 +137,9 @@ class Sightings:
     pixel: np.ndarray          # (N,2) px
     camera_xyz: np.ndarray     # (N,3) mm, camera frame
 
+    def __post_init__(self):
+        _freeze_arrays(self)
+
     def __len__(self):
         return len(self.obs_index)
 
@@ -132,8 +148,12 @@ class Sightings:
         return np.isfinite(self.pixel[:, 0])
 
 
-@dataclass
+@dataclass(frozen=True)
 class Session:
+    """One calibration session, immutable: its arrays are read-only (:func:`_freeze_arrays`),
+    so the touch groups it derives once cannot go stale; a changed session is a new one
+    (``dataclasses.replace``)."""
+
     source: str
     nominal: DeltaGeometry
     encoder_bits: int
@@ -146,6 +166,9 @@ class Session:
     sha256: str = ""
     raw: dict = field(default_factory=dict, repr=False)
     duplicates: list[str] = field(default_factory=list)   # "observation 7 repeats observation 2"
+
+    def __post_init__(self):
+        _freeze_arrays(self)
 
     @property
     def n_observations(self) -> int:

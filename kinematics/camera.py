@@ -31,6 +31,7 @@ from functools import cached_property
 import numpy as np
 
 from kinematics import undistort_native
+from kinematics.frozen import readonly
 
 log = logging.getLogger(__name__)
 
@@ -437,6 +438,10 @@ class Camera:
     entries, the intrinsics' uncertainty (``sortcal intrinsics`` writes it).
     ``valid_radius_px`` (optional): the lens is used only within this distance of the principal
     point (docs/spec.md §13): :meth:`normalized_rays` gives NaN beyond it. None: the whole image.
+
+    Immutable: K, dist and the covariance matrix are read-only copies (:mod:`kinematics.frozen`),
+    so the lens data gathered once per camera cannot go stale; a changed lens is a new camera
+    (:meth:`moved`, :meth:`scaled`).
     """
 
     K: np.ndarray
@@ -460,8 +465,9 @@ class Camera:
         w, h = (int(v) for v in self.image_size)
         if w <= 0 or h <= 0:
             raise ValueError("image_size must be two positive integers [width, height]")
-        object.__setattr__(self, "K", K)
-        object.__setattr__(self, "dist", dist)
+        # read-only copies: the lens data gathered below must never go stale (kinematics.frozen)
+        object.__setattr__(self, "K", readonly(K))
+        object.__setattr__(self, "dist", readonly(dist))
         object.__setattr__(self, "image_size", (w, h))
         if self.covariance is not None:
             object.__setattr__(self, "covariance", check_covariance(self.covariance))
@@ -633,7 +639,7 @@ def check_covariance(cov) -> dict:
         raise ValueError("covariance matrix must be symmetric")
     if n and np.linalg.eigvalsh(0.5 * (M + M.T)).min() < -1e-9 * max(1e-300, np.abs(M).max()):
         raise ValueError("covariance matrix must be positive semi-definite")
-    return {"names": names, "matrix": 0.5 * (M + M.T)}
+    return {"names": names, "matrix": readonly(0.5 * (M + M.T))}
 
 
 def pixels_to_belt(camera: Camera, camera_to_belt, pixels, height_mm) -> np.ndarray:

@@ -22,6 +22,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from kinematics.frozen import readonly
+
 DEFAULT_JOINT_LIMITS_DEG = (-60.0, 100.0)
 
 NUMPY_OPS = SimpleNamespace(cos=np.cos, sin=np.sin, sqrt=np.sqrt, atan2=np.arctan2,
@@ -37,12 +39,17 @@ def _leg_array(value, name: str) -> np.ndarray:
         arr = np.full(3, float(arr))
     if arr.shape != (3,):
         raise ValueError(f"'{name}' must be a number or a list of 3 numbers, got shape {arr.shape}")
-    return arr
+    return readonly(arr)
 
 
 @dataclass(frozen=True)
 class DeltaGeometry:
-    """Geometry of a Delta robot; every per-leg field is an array of shape (3,), mm or deg."""
+    """Geometry of a Delta robot; every per-leg field is an array of shape (3,), mm or deg.
+
+    Immutable: the arrays are read-only copies (:mod:`kinematics.frozen`), so what the runtime
+    derives from a geometry once (``runtime.motion.ScalarIK``, ``runtime.safety.ScalarFK``)
+    cannot go stale; a changed geometry is a new one (:meth:`replace`).
+    """
 
     base_radius: np.ndarray
     platform_radius: np.ndarray
@@ -59,7 +66,7 @@ class DeltaGeometry:
         tool = np.asarray(self.tool, dtype=float)
         if tool.shape != (3,):
             raise ValueError(f"'tool' must be a list of 3 numbers, got shape {tool.shape}")
-        object.__setattr__(self, "tool", tool)
+        object.__setattr__(self, "tool", readonly(tool))
         lo, hi = (float(v) for v in self.joint_limits_deg)
         if not lo < hi:
             raise ValueError(f"joint limits must satisfy min < max, got {self.joint_limits_deg}")
