@@ -24,6 +24,7 @@ observation (nuisance, eliminated in the solver). Each target's z is its known h
 """
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -110,6 +111,8 @@ class JointResult:
     solve_info: dict
     state: State = field(repr=False, default=None)
     fit: Fit | None = field(repr=False, default=None)
+    problem: "JointProblem | None" = field(repr=False, default=None)
+    S_data: np.ndarray | None = field(repr=False, default=None)   # lsq.laplace_covariance's
 
     @property
     def status(self) -> int:
@@ -344,6 +347,16 @@ class JointProblem:
             outliers = retested
         return self._result(fit, robust, time.perf_counter() - t0)
 
+    def as_fitted(self, fit: Fit) -> "JointProblem":
+        """This problem as the final fit of :meth:`optimize` solved it: the fit's noise
+        re-estimate and the blocks whitened with it, its kept observations, no robust loss —
+        what :func:`calib.uncertainty.context.build_context` rebuilds from the stored
+        calibration, without building it again (a shallow copy; this problem is unchanged)."""
+        fitted = copy.copy(self)
+        fitted.noise, fitted.blocks, fitted.keep = fit.noise, fit.blocks, fit.keep.copy()
+        fitted.loss = LINEAR
+        return fitted
+
     def _solve(self, fit: Fit, loss: lsq.Loss, lm: dict) -> lsq.SolveInfo:
         fit.state, fit.lin, _, fit.info = lsq.solve(
             lambda st: self.linearize(st, blocks=fit.blocks, keep=fit.keep), self.retract,
@@ -371,8 +384,8 @@ class JointProblem:
 
         final = fit.info
         outliers = ~fit.keep     # the observations the final fit excluded
-        cov, sigma2, dof, _ = lsq.laplace_covariance(fit.lin, self.n_targets,
-                                                     redundant_rows=self.redundant_rows(fit.keep))
+        cov, sigma2, dof, S_data = lsq.laplace_covariance(
+            fit.lin, self.n_targets, redundant_rows=self.redundant_rows(fit.keep))
         ident = analyse(self, fit.state, blocks=fit.blocks, keep=fit.keep)
         residuals = self._residual_report(fit.state, outliers, fit.blocks)
         residuals["noise_assumed"] = self.noise.to_dict()
@@ -398,7 +411,7 @@ class JointProblem:
             log.info("joint fit did not converge: %s", final.message)
         cal = self._calibration(fit, cov, sigma2, dof, residuals, ident, solve_info)
         return JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,
-                           solve_info, fit.state, fit)
+                           solve_info, fit.state, fit, self, S_data)
 
     def _variance_factors(self, fit: Fit) -> tuple[dict, set]:
         """σ̂²/σ² per observation kind: residual sum of squares over the kind's redundancy

@@ -59,12 +59,14 @@ class WorkspaceBound:
                 "touched_share": r(self.touched_share)}
 
 
-def workspace_bound(session, cal, y_range_mm=None) -> WorkspaceBound | None:
+def workspace_bound(session, cal, y_range_mm=None, ctx=None) -> WorkspaceBound | None:
     """The map's bound (see the module docstring); None when no point of it is both seen and
-    reached (the verdict's geometry checks speak for such a cell)."""
+    reached (the verdict's geometry checks speak for such a cell). ``ctx``: the calibration's
+    uncertainty context when the caller has it (``calibrate``: the fit's own,
+    :func:`calib.uncertainty.context.context_from_fit`), else rebuilt from the session."""
     from calib.uncertainty.context import build_context
     from calib.uncertainty.gridmap import laplace_map, map_grid
-    ctx = build_context(session, cal)
+    ctx = ctx or build_context(session, cal)
     grid = map_grid(ctx, step_mm=MAP_STEP_MM, y_range_mm=y_range_mm)
     if grid.mask.sum() > MAP_POINTS:         # a large workspace: its quantile needs no 25 mm
         grid = map_grid(ctx, step_mm=COARSE_STEP_MM, y_range_mm=y_range_mm)
@@ -96,12 +98,12 @@ def _touched_share(session, cal, x_range, y_range) -> float:
     return float(np.prod(np.clip(hi - lo, 0, None)) / area) if area > 0 else 0.0
 
 
-def problem(session, cal, tolerance_mm: float, y_range_mm=None) -> str | None:
+def problem(session, cal, tolerance_mm: float, y_range_mm=None, ctx=None) -> str | None:
     """The words for a calibration too coarse over the workspace, or None (also for methods
-    without a covariance: the paper's)."""
+    without a covariance: the paper's). ``ctx``: as :func:`workspace_bound`'s."""
     if cal.method not in JOINT_METHODS or cal.covariance is None:
         return None
-    b = workspace_bound(session, cal, y_range_mm)
+    b = workspace_bound(session, cal, y_range_mm, ctx)
     if b is None or b.quantile_mm <= tolerance_mm:
         return None
     x, y, h = b.worst_at

@@ -129,19 +129,23 @@ def _calibrate(args) -> int:
         _check_paper_settings(args)          # options first, before the session is read
     session = load_session(args.session)
     warn_flagged_camera(session)
+    result = None
     if paper_family:
         from calib.paper import calibrate_paper
         cal = calibrate_paper(session, args.method)
     else:
-        from calib.joint import NoiseModel, calibrate_joint
+        from calib.joint import NoiseModel, solve_joint
         from calib.params import Priors
         _check_fit_settings(args)
         noise = NoiseModel(args.touch_noise, args.pixel_noise, *args.xyz_noise)
         L, A = args.prior_length, args.prior_angle
+        def solve(s):
+            return solve_joint(s, with_delta=(args.method == "joint"), loss=args.loss,
+                               noise=noise, priors=Priors(L, L, L, A, A))
         def fit(s):
-            return calibrate_joint(s, with_delta=(args.method == "joint"), loss=args.loss,
-                                   noise=noise, priors=Priors(L, L, L, A, A))
-        cal = _numerically(fit, session)
+            return solve(s).calibration
+        result = _numerically(solve, session)
+        cal = result.calibration
     from calib.verdict import report     # exit 3, nothing written, when it cannot be trusted
     if status := report(cal, quiet=args.quiet):
         return status
@@ -149,7 +153,7 @@ def _calibrate(args) -> int:
         from calib.intrinsic_uncertainty import add_intrinsic_refits
         # u95 with the camera's covariance, if any
         _numerically(lambda s: add_intrinsic_refits(cal, s, fit), session)
-    if why := _imprecise(args, session, cal):
+    if why := _imprecise(args, session, cal, result):
         from calib.verdict import EXIT_UNTRUSTED
         print(f"untrusted: {why}", file=sys.stderr)
         print("the calibration cannot be trusted: nothing written (exit 3)", file=sys.stderr)
@@ -167,12 +171,14 @@ def _calibrate(args) -> int:
     return flagged_exit(EXIT_UNTRUSTED if reasons else 0, "calibrate")
 
 
-def _imprecise(args, session, cal) -> str | None:
-    """Why a trusted joint calibration is too coarse for the workspace (calib.precision)."""
+def _imprecise(args, session, cal, result) -> str | None:
+    """Why a trusted joint calibration is too coarse for the workspace (calib.precision), from
+    the fit's own uncertainty context (``result``: its :class:`calib.joint.JointResult`)."""
     if args.method not in ("joint", "joint-rigid") or cal.camera_to_belt is None:
         return None
     from calib.precision import problem
-    return problem(session, cal, args.tolerance_mm, args.belt_y)
+    from calib.uncertainty.context import context_from_fit
+    return problem(session, cal, args.tolerance_mm, args.belt_y, context_from_fit(result))
 
 
 class SolverFailure(Exception):

@@ -11,6 +11,8 @@
 - the Laplace covariance of the solved globals (σ̂²-scaled, targets marginalised), exactly as
   :func:`calib.lsq.laplace_covariance` computes it for the fit.
 
+Right after a fit, :func:`context_from_fit` gives the same context from the fit itself.
+
 Units: mm and rad inside, the local perturbation coordinates of :mod:`calib.params`.
 """
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from calib import lsq
 from calib.calfile import Calibration
 from calib.errors import InputError
-from calib.joint import JointProblem, NoiseModel, State
+from calib.joint import JointProblem, JointResult, NoiseModel, State
 from calib.params import Priors
 from calib.session import Session
 
@@ -89,6 +91,16 @@ def profile_targets(problem: JointProblem, state: State, iterations: int = 6) ->
         if np.max(np.abs(dt)) < 1e-9:
             break
     return state
+
+
+def context_from_fit(result: JointResult) -> Context:
+    """The context of a fit just made (:func:`calib.joint.solve_joint`): the fit's own problem
+    as its final fit solved it (:meth:`calib.joint.JointProblem.as_fitted`), its estimate,
+    linearisation and Laplace covariance — what :func:`build_context` rebuilds from the
+    stored calibration (re-linearised, targets profiled), without rebuilding it."""
+    problem = result.problem.as_fitted(result.fit)
+    return Context(problem.session, result.calibration, problem, result.state, list(result.names),
+                   result.covariance, result.sigma2_hat, result.dof, result.fit.lin, result.S_data)
 
 
 def build_context(session: Session, cal: Calibration, priors: Priors | None = None) -> Context:
