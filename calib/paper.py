@@ -105,8 +105,9 @@ def lsq_belt(session: Session):
     """Belt frame and encoder scale by least squares over all touches.
 
     Direction and scale: each target's touches satisfy p = a_target + v·Δcounts, so v (the
-    belt velocity per count) is the slope of a pooled regression. Plane: n·p − height = d for
-    every touch, with n ⟂ v.
+    belt velocity per count) is the slope of a pooled regression; with no target touched
+    twice, from the targets both sighted and touched (:func:`sighted_belt_velocity`). Plane:
+    n·p − height = d for every touch, with n ⟂ v.
     """
     t = session.touches
     dp, de = [], []
@@ -118,14 +119,14 @@ def lsq_belt(session: Session):
         p = t.tcp_mm[idx]
         dp.append(p - p.mean(axis=0))
         de.append(e - e.mean())
-    if not dp:
-        raise InputError("least-squares belt calibration needs a target touched at two belt "
-                         "positions; none found", source=session.source, field="observations")
-    dp, de = np.concatenate(dp), np.concatenate(de)
-    if np.sum(de ** 2) == 0:
-        raise InputError("no belt travel between touches of the same target",
-                         source=session.source, field="encoder")
-    v = dp.T @ de / np.sum(de ** 2)
+    if dp:
+        dp, de = np.concatenate(dp), np.concatenate(de)
+        if np.sum(de ** 2) == 0:
+            raise InputError("no belt travel between touches of the same target",
+                             source=session.source, field="encoder")
+        v = dp.T @ de / np.sum(de ** 2)
+    else:
+        v = sighted_belt_velocity(session)
     scale = float(np.linalg.norm(v))
     X_C = v / scale
     Z0 = np.array([0, 0, 1.0]) - X_C[2] * X_C
@@ -142,6 +143,48 @@ def lsq_belt(session: Session):
     n /= np.linalg.norm(n)
     d = float(np.mean(t.tcp_mm @ n - t.height_mm))
     return belt_frame(X_C, n, d * n), scale
+
+
+MIN_SIGHTED_TOUCHED = 8     # targets sighted and touched the linear camera model needs (≥ 7)
+
+
+def sighted_belt_velocity(session: Session) -> np.ndarray:
+    """The belt velocity per count v (robot frame, mm/count) from targets touched once each:
+    target k, sighted at reading E_s and touched at E_t, was at p_t − v·Δ(E_t, E_s) when the
+    camera saw it, a point that is, for a camera looking down at the belt, linear in the
+    sighting's features: camera_xyz (x, y, z, 1) exactly; a pixel's undistorted ray (x', y')
+    and the target's height h as (x', y', 1, h, h·x', h·y') to within the camera's tilt
+    (p = c + (Z − h)·R·(x', y', 1)). One least-squares fit of that map and v together; v is
+    its own unknown because the travel to the touch varies from target to target. A start
+    for the joint fit (a few mm), which refines it."""
+    s, t = session.sightings, session.touches
+    rows, lhs, travel = [], [], []
+    pixel_kind = session.camera is not None and bool(np.any(s.is_pixel))
+    for k in range(len(session.target_ids)):
+        ti = _touches_of(session, k)
+        si = np.flatnonzero((s.target == k) & (s.is_pixel == pixel_kind))
+        if len(ti) == 0 or len(si) == 0:
+            continue
+        j, i = si[0], ti[0]
+        if pixel_kind:
+            x, y = session.camera.normalized_rays(s.pixel[j])[0]
+            h = session.target_height_mm[k]
+            rows.append([x, y, 1.0, h, h * x, h * y])
+        else:
+            rows.append([*s.camera_xyz[j], 1.0])
+        lhs.append(t.tcp_mm[i])
+        travel.append(float(_delta(session, t.encoder[i], s.encoder[j])))
+    if len(rows) < MIN_SIGHTED_TOUCHED or not np.all(np.isfinite(rows)):
+        raise InputError(f"the starting estimate needs a target touched at two belt positions, "
+                         f"or at least {MIN_SIGHTED_TOUCHED} targets both sighted and touched "
+                         f"(found {len(rows)})", source=session.source, field="observations")
+    features = np.column_stack([np.array(rows), travel])
+    solution = np.linalg.lstsq(features, np.array(lhs), rcond=None)[0]
+    v = solution[-1]
+    if not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
+        raise InputError("no belt travel between the sightings and the touches of the same "
+                         "targets", source=session.source, field="encoder")
+    return v
 
 
 # --- camera ---------------------------------------------------------------------------------

@@ -5,7 +5,8 @@ workspace (null while the session cannot be fitted), the step that lowers it mos
 the bound expected after it, and ``done`` once the bound is within the tolerance.
 
 - **Not fittable yet** (fewer than :data:`MIN_TARGETS_TO_FIT` targets both sighted and
-  touched, no target touched twice, or the fit does not converge; ``why`` says which): the
+  touched, no target touched twice while fewer than :data:`calib.paper.MIN_SIGHTED_TOUCHED`
+  are, or the fit does not converge; ``why`` says which): the
   step is the next one of a greedy design on the nominal model
   (:func:`calib.commission.design.nominal_basis`), one step per target already sighted and
   touched. The design's first step touches its target twice (the belt direction and the
@@ -33,6 +34,7 @@ from calib.commission.design import (GAUGE_BLOCKS_MM, SIGHTING, STEP_SCORE, Basi
                                      nominal_basis, plan, workspace_map)
 from calib.errors import InputError
 from calib.layout import DEFAULT_SIGHTINGS, DEFAULT_TOLERANCE_MM
+from calib.paper import MIN_SIGHTED_TOUCHED
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +106,9 @@ def not_fittable_reason(session) -> str | None:
     if len(done) < MIN_TARGETS_TO_FIT:
         return (f"{len(done)} target(s) both sighted and touched, the fit needs "
                 f"{MIN_TARGETS_TO_FIT}")
-    if not twice:
-        return "no target touched twice yet (the belt direction and the encoder scale need one)"
+    if not twice and len(done) < MIN_SIGHTED_TOUCHED:
+        return ("no target touched twice yet (the belt direction and the encoder scale need "
+                f"one, or {MIN_SIGHTED_TOUCHED} targets both sighted and touched)")
     return None
 
 
