@@ -40,18 +40,25 @@ def unidentified(information, names, scale) -> list:
     alone, or data and priors) does not pin down: std beyond :data:`UNIDENTIFIABLE_STD`
     typical units. Each is {"words", "std_typical_units" (None: no information at all),
     "components"}."""
+    return [{"words": describe(vec, names),
+             "std_typical_units": None if not np.isfinite(std) else float(std),
+             "components": {names[i]: round(float(vec[i]), 3)
+                            for i in np.argsort(-np.abs(vec))[:4]}}
+            for std, vec in free_directions(information, scale)]
+
+
+def free_directions(information, scale) -> list:
+    """(std, unit vector in typical units) of each direction :func:`unidentified` reports, in
+    its order: the eigenvectors of ``information`` in typical units (``scale`` per parameter)
+    with std beyond :data:`UNIDENTIFIABLE_STD` (inf: no information at all)."""
     S_typ = information * scale[:, None] * scale[None, :]
     evals, evecs = np.linalg.eigh(S_typ)
     top = max(evals[-1], 1e-300) if len(evals) else 1.0
     out = []
     for lam, vec in zip(evals, evecs.T, strict=True):
         std = 1 / np.sqrt(lam) if lam > 1e-12 * top else np.inf
-        if std <= UNIDENTIFIABLE_STD:
-            continue
-        out.append({"words": describe(vec, names),
-                    "std_typical_units": None if not np.isfinite(std) else float(std),
-                    "components": {names[i]: round(float(vec[i]), 3)
-                                   for i in np.argsort(-np.abs(vec))[:4]}})
+        if std > UNIDENTIFIABLE_STD:
+            out.append((std, vec))
     return out
 
 

@@ -410,8 +410,11 @@ class JointProblem:
         if not final.converged:
             log.info("joint fit did not converge: %s", final.message)
         cal = self._calibration(fit, cov, sigma2, dof, residuals, ident, solve_info)
-        return JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,
-                           solve_info, fit.state, fit, self, S_data)
+        result = JointResult(cal, list(self.solved), cov, sigma2, dof, residuals, ident,
+                             solve_info, fit.state, fit, self, S_data)
+        if ident["unidentified_by_data"] and cal.camera_to_belt is not None:
+            _add_grasp_shifts(result)
+        return result
 
     def _variance_factors(self, fit: Fit) -> tuple[dict, set]:
         """σ̂²/σ² per observation kind: residual sum of squares over the kind's redundancy
@@ -547,6 +550,22 @@ class JointProblem:
                    "and translation in the belt frame; encoder f·(1+s); Delta additive"})
         return fit.state.to_calibration(template, with_camera=len(s.sightings) > 0,
                                         with_delta=self.with_delta)
+
+
+def _add_grasp_shifts(result: JointResult) -> None:
+    """Each direction the data leave free gets ``grasp_shift_mm``: what it does to the grasps
+    over the workspace when moved by 3 prior σ (:func:`calib.precision.free_direction_effects`;
+    the verdict calls it harmless or not)."""
+    from calib.precision import free_direction_effects
+    from calib.uncertainty.context import context_from_fit
+    free = result.identifiability["unidentified_by_data"]
+    effects = free_direction_effects(context_from_fit(result))
+    if effects is None or len(effects) != len(free):
+        return
+    for direction, effect in zip(free, effects, strict=True):
+        if effect is not None:
+            direction["grasp_shift_mm"] = {k: (None if v is None else round(v, 4))
+                                           for k, v in effect.items()}
 
 
 _ROWS = {"touch": 3, "pixel": 2, "camera_xyz": 3}

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.layout import LINE_TOLERANCE_MM
+
 log = logging.getLogger(__name__)
 
 WORKSPACE_QUANTILE = 95.0      # % of the map's points whose bound must be within the tolerance
@@ -34,6 +36,14 @@ MAP_POINTS = 1500              # the quantile moves by ≤ 2 % (default, large D
                                # touches, 2 mm pendant, 2 px camera), 40–120 ms saved per fit
 NOISY_RATIO = 2.0              # a kind re-estimated this much above its assumed σ is named
 JOINT_METHODS = ("joint", "joint-rigid")
+# directions the data leave free (held by the priors alone) are harmless when moving along each
+# by 3 prior σ shifts no grasp of the map by more than half the line's tolerance, summed over
+# them: touches at one height leave one (forearms + camera x + encoder scale), 0.000 mm on the
+# belt plane and 0.45–0.52 mm at 150 mm (held-out p95 0.36–0.54 mm; with forearms drawn at
+# 5 mm σ, 2.5 prior σ, 0.43–0.56 mm); collinear targets at one height leave four, 0.45–4.6 mm
+# each, 7–10 mm summed (held-out p95 5–107 mm): refused
+FREE_DIRECTION_SIGMAS = 3.0
+HARMLESS_FREE_MM = 0.5 * LINE_TOLERANCE_MM
 
 
 @dataclass
@@ -82,6 +92,42 @@ def workspace_bound(session, cal, y_range_mm=None, ctx=None) -> WorkspaceBound |
     return WorkspaceBound(float(np.percentile(u[ok], WORKSPACE_QUANTILE)), float(u[k]),
                           float(np.median(u[ok])), tuple(float(v) for v in grid.belt_now[k]),
                           x_range, y_range, _touched_share(session, cal, x_range, y_range))
+
+
+def free_direction_effects(ctx) -> list | None:
+    """What each direction the data leave free (:func:`calib.identifiability.free_directions`
+    of the fit's data information, in the order of ``unidentified_by_data``) does to the
+    grasps: the largest shift of a target over the map's points (:func:`map_grid` on its
+    coarse grid) when the estimate moves along it by :data:`FREE_DIRECTION_SIGMAS` of its prior
+    σ (the manufacturing tolerances), and the same on the belt plane (height 0). None per
+    direction that no prior holds (a camera or belt direction: unbounded), None for all when
+    no map point is both seen and reached."""
+    from calib.identifiability import free_directions
+    from calib.params import INDEX, TYPICAL
+    from calib.uncertainty.gridmap import error_jacobian, map_grid
+    grid = map_grid(ctx, step_mm=COARSE_STEP_MM)
+    if not grid.mask.any():
+        return None
+    scale = TYPICAL[[INDEX[n] for n in ctx.names]]
+    J = error_jacobian(ctx.calibration_with(ctx.cov_laplace), grid.rows)   # (N,3,n) mm/unit
+    prior_information = ctx.lin.prior_J.T @ ctx.lin.prior_J
+    on_belt = grid.belt_now[:, 2] == 0
+    out = []
+    for _, vec in free_directions(ctx.S_data, scale):
+        w = vec * scale                                    # one typical unit along it
+        held = float(w @ prior_information @ w)
+        if not held > 0:
+            out.append(None)
+            continue
+        shift = np.linalg.norm(J @ w, axis=1) * FREE_DIRECTION_SIGMAS / np.sqrt(held)
+        ok = np.isfinite(shift)
+        if not ok.any():
+            out.append(None)
+            continue
+        out.append({"workspace_mm": float(shift[ok].max()),
+                    "belt_plane_mm": float(shift[ok & on_belt].max()) if (ok & on_belt).any()
+                    else None})
+    return out
 
 
 def _touched_share(session, cal, x_range, y_range) -> float:

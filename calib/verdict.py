@@ -10,7 +10,11 @@ returns a :class:`Verdict`:
   length or effective radius, a number that is not finite; directions of the solved
   parameters that the data do not pin down, in words (``unidentified_by_data`` of
   :func:`calib.identifiability.analyse`: a fit that only its priors hold is not a calibration —
-  two touched targets gave 5–11 mm held-out errors that way);
+  two touched targets gave 5–11 mm held-out errors that way) — unless they do not matter for
+  the grasps: moved by 3 prior σ they shift no grasp of the workspace map by more than half
+  the line's tolerance, summed (``grasp_shift_mm``, :func:`calib.precision.free_direction_effects`),
+  as touches at one height leave the forearms, the camera's x and the encoder scale (0.00 mm
+  on the belt plane, ≈ 0.5 mm at 150 mm): then each is a warning;
 - **too many observations excluded** (exit 3): when the encoder screen and the outlier test
   together exclude more than :data:`MAX_EXCLUDED_SHARE` of the observations (and more than
   :data:`MAX_EXCLUDED_ANY`), the session itself is inconsistent — a counter declared with the
@@ -97,8 +101,13 @@ def assess(cal) -> Verdict:
         v.problems.append(f"the solver did not converge: {solver.get('message', 'no message')}")
     ident = extra.get("identifiability") or {}
     by_data = ident.get("unidentified_by_data")
-    for d in (ident.get("unidentified") or []) if by_data is None else by_data:
-        v.problems.append(f"not identified by the data: {d['words']}")
+    free = (ident.get("unidentified") or []) if by_data is None else by_data
+    harmless = _harmless_words(free)
+    for d in free:
+        if harmless:
+            v.warnings.append(f"not identified by the data: {d['words']} — {harmless}")
+        else:
+            v.problems.append(f"not identified by the data: {d['words']}")
     floored = (cal.residuals or {}).get("noise_floor")
     if floored:
         v.warnings.append(f"the residuals of {', '.join(floored)} are too small to be believed "
@@ -119,6 +128,22 @@ def assess(cal) -> Verdict:
         if why := start_reason(cal):
             v.problems.insert(0, why)
     return v
+
+
+def _harmless_words(free: list) -> str | None:
+    """Why the directions the data leave free do not matter for the grasps, or None: each
+    carries its ``grasp_shift_mm`` (:func:`calib.joint._add_grasp_shifts`) and their sum is
+    within :data:`calib.precision.HARMLESS_FREE_MM`."""
+    from calib.precision import FREE_DIRECTION_SIGMAS, HARMLESS_FREE_MM
+    shifts = [d.get("grasp_shift_mm") or {} for d in free]
+    worst = [s.get("workspace_mm") for s in shifts]
+    if not free or None in worst or not sum(worst) <= HARMLESS_FREE_MM:
+        return None
+    planes = [s.get("belt_plane_mm") for s in shifts]
+    where = "" if None in planes else f" ({sum(planes):.2f} mm on the belt plane)"
+    return (f"held by the priors alone, but moved by {FREE_DIRECTION_SIGMAS:g}× their "
+            f"tolerances it shifts no grasp of the workspace by more than {sum(worst):.2f} "
+            f"mm{where}: usable; touches at other heights or places would pin it down")
 
 
 def inconsistency_problems(cal, excluded: bool = True) -> list:

@@ -145,7 +145,7 @@ def test_solver_breakdown_is_exit_3(tmp_path, capsys, monkeypatch):
 
     def broken(*a, **k):
         raise np.linalg.LinAlgError("SVD did not converge")
-    monkeypatch.setattr(calib.joint, "calibrate_joint", broken)
+    monkeypatch.setattr(calib.joint, "solve_joint", broken)      # the fit calibrate runs
     session = tmp_path / "s.json"
     session.write_text(json.dumps(session_doc()))
     assert main(["calibrate", str(session), "-o", str(tmp_path / "c.json")]) == 3
