@@ -1,4 +1,4 @@
-"""A session whose targets are each touched once is valid (SPEC §3: a target is a mark "seen or
+"""A session whose targets are each touched once is valid (docs/spec.md §3: a target is a mark "seen or
 touched several times", not twice); the joint fit's start takes the belt velocity from the
 targets both sighted and touched (calib.paper.sighted_belt_velocity). Was exit 2 ("needs a
 target touched at two belt positions")."""
