@@ -21,6 +21,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from kinematics.frozen import frozen
+
 log = logging.getLogger(__name__)
 
 
@@ -67,8 +69,8 @@ def _poly_basis(h: int, w: int, degree: int) -> np.ndarray:
     v, u = np.mgrid[0:h, 0:w]
     u = (u.ravel() + 0.5) / w * 2 - 1
     v = (v.ravel() + 0.5) / h * 2 - 1
-    return np.stack([u ** i * v ** j for i in range(degree + 1) for j in range(degree + 1 - i)],
-                    axis=1)
+    return frozen(np.stack([u ** i * v ** j for i in range(degree + 1)
+                            for j in range(degree + 1 - i)], axis=1))
 
 
 def _poly_surface(coef: np.ndarray, shape: tuple[int, int], degree: int) -> np.ndarray:

@@ -39,6 +39,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from kinematics.frozen import frozen
 from perception.camera import Camera, belt_to_camera_points, demo_camera, looking_down
 
 COAL, GANGUE = "coal", "gangue"
@@ -251,7 +252,7 @@ def _illumination(shape: tuple[int, int], gradient: float, direction_deg: float,
     a = np.deg2rad(direction_deg)
     field_ = 1.0 + gradient * (np.cos(a) * x + np.sin(a) * y)
     field_ *= 1.0 - vignetting * (x ** 2 + y ** 2) / 0.5
-    return field_.astype(np.float32)
+    return frozen(field_.astype(np.float32))
 
 
 def frame_light(shape: tuple[int, int], look: Appearance, rng: np.random.Generator
@@ -735,7 +736,7 @@ def _normalised_rays(K_bytes: bytes, dist_bytes: bytes, size: tuple[int, int]):
     pts = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
     n = cv2.undistortPoints(pts, K, dist, criteria=crit).reshape(h, w, 2)
-    return np.ascontiguousarray(n[..., 0]), np.ascontiguousarray(n[..., 1])
+    return frozen(np.ascontiguousarray(n[..., 0]), np.ascontiguousarray(n[..., 1]))
 
 
 def normalised_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:

@@ -85,3 +85,16 @@ def test_calibration_transforms_are_read_only_even_when_replaced():
             getattr(cal, name)[0, 3] += 1.0
     cal.camera_to_belt = np.eye(4) * 2       # a whole new transform: allowed, and read-only too
     assert not cal.camera_to_belt.flags.writeable
+
+
+def test_cached_arrays_are_handed_out_read_only():
+    """An lru_cache hands the same array to every caller: one caller's edit in place would be
+    the next one's input (render.illumination_field said "do not modify"; now it cannot be)."""
+    from perception.background import _poly_basis
+    from perception.lumps.bands import _gauss_1d, _spread_kernels
+    from perception.render import _illumination, normalised_rays
+    small = Camera(np.array(K) / 20 + np.diag([0, 0, 0.95]), np.array(DIST), (64, 48))
+    for array in (_poly_basis(4, 5, 2), _gauss_1d(1.5), _spread_kernels(),
+                  _illumination((6, 8), 0.2, 30.0, 0.1), *normalised_rays(small)):
+        with pytest.raises(ValueError, match="read-only"):
+            array[0] = 0.0

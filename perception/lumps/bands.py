@@ -9,6 +9,7 @@ import functools
 
 import numpy as np
 
+from kinematics.frozen import frozen
 from perception.lumps.masks import _cells_box, _grown_box, components
 from perception.lumps.medians import _percentile_linear, median_of_columns
 from perception.lumps.records import Coarse, DetectorSettings
@@ -71,7 +72,7 @@ def _gauss_1d(sigma: float) -> np.ndarray:
     r = max(1, int(np.ceil(3 * sigma)))
     t = np.arange(-r, r + 1, dtype=np.float32)
     g = np.exp(-0.5 * (t / sigma) ** 2)
-    return (g / g.sum()).astype(np.float32)
+    return frozen((g / g.sum()).astype(np.float32))
 
 
 def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool
@@ -105,7 +106,7 @@ def _spread_kernels() -> np.ndarray:
     for i, sigma in enumerate(EDGE_SIGMAS_PX):
         g = _gauss_1d(sigma)
         kernels[r - g.size // 2:r + g.size // 2 + 1, i] = g
-    return kernels
+    return frozen(kernels)
 
 
 def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float,
