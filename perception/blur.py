@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinematics.frozen import frozen
+
 HALF_PX = 48             # profile half-length across the edge, px
 ENDS_PX = 10             # samples at each end whose median is that side's grey
 TANGENT_PX = 10          # outline points either side that give its direction
@@ -207,7 +209,7 @@ SIGMAS_PX = np.arange(SIGMA_RANGE_PX[0], SIGMA_RANGE_PX[1] + SIGMA_STEP_PX / 2, 
 @functools.lru_cache(maxsize=None)
 def _boxes_px(longer: int) -> np.ndarray:
     """The box lengths fitted to profiles ``longer`` times the usual."""
-    return np.arange(0.0, MAX_BOX_PX * longer + BOX_STEP_PX / 2, BOX_STEP_PX)
+    return frozen(np.arange(0.0, MAX_BOX_PX * longer + BOX_STEP_PX / 2, BOX_STEP_PX))
 
 
 @functools.lru_cache(maxsize=None)
@@ -215,8 +217,8 @@ def _models_by_sigma(longer: int, box: int) -> np.ndarray:
     """:func:`step_response` (σ, s) float32 for box ``_boxes_px(longer)[box]`` and every
     ``SIGMAS_PX``."""
     s = np.arange(-HALF_PX * longer, HALF_PX * longer + 1, dtype=float)
-    return step_response(s[None, :], _boxes_px(longer)[box], SIGMAS_PX[:, None]
-                         ).astype(np.float32)
+    return frozen(step_response(s[None, :], _boxes_px(longer)[box], SIGMAS_PX[:, None]
+                                ).astype(np.float32))
 
 
 @functools.lru_cache(maxsize=None)
@@ -224,8 +226,8 @@ def _models_by_box(longer: int, sigma: int) -> np.ndarray:
     """:func:`step_response` (box, s) float32 for ``SIGMAS_PX[sigma]`` and every box of
     ``_boxes_px(longer)``."""
     s = np.arange(-HALF_PX * longer, HALF_PX * longer + 1, dtype=float)
-    return step_response(s[None, :], _boxes_px(longer)[:, None], SIGMAS_PX[sigma]
-                         ).astype(np.float32)
+    return frozen(step_response(s[None, :], _boxes_px(longer)[:, None], SIGMAS_PX[sigma]
+                                ).astype(np.float32))
 
 
 def _fit(across_u: np.ndarray, cos_u: float, across_v: np.ndarray, cos_v: float,

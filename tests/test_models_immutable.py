@@ -91,10 +91,12 @@ def test_cached_arrays_are_handed_out_read_only():
     """An lru_cache hands the same array to every caller: one caller's edit in place would be
     the next one's input (render.illumination_field said "do not modify"; now it cannot be)."""
     from perception.background import _poly_basis
+    from perception.blur import _boxes_px, _models_by_box, _models_by_sigma
     from perception.lumps.bands import _gauss_1d, _spread_kernels
     from perception.render import _illumination, normalised_rays
     small = Camera(np.array(K) / 20 + np.diag([0, 0, 0.95]), np.array(DIST), (64, 48))
     for array in (_poly_basis(4, 5, 2), _gauss_1d(1.5), _spread_kernels(),
-                  _illumination((6, 8), 0.2, 30.0, 0.1), *normalised_rays(small)):
+                  _illumination((6, 8), 0.2, 30.0, 0.1), *normalised_rays(small),
+                  _boxes_px(1), _models_by_sigma(1, 2), _models_by_box(1, 0)):
         with pytest.raises(ValueError, match="read-only"):
             array[0] = 0.0
