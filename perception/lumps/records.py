@@ -44,6 +44,12 @@ class DetectorSettings:
     vein_close_px: float = 16.0      # veins reaching the outline: notches narrower than this
     vein_z: float = 5.0              # ... whose grey is this many standard errors off the belt
     veined_notches: bool = True      # ... or any grey, in a single lump whose interior has veins
+    notch_fit_order: int = 16        # veined single lumps: pockets inside a Fourier fit of this
+                                     # order to the outline's radius (:mod:`.smooth_outline`; 0: off)
+    notch_fit_px: tuple[float, float] = (1.5, 3.0)   # ... bins this far inside / outside the fit
+                                     # left out of it; inside by the first: a pocket's bins
+    notch_depth_px: float = 3.0      # ... a pocket reaching this far inside the fit somewhere
+    notch_least_px: int = 20         # ... and of at least this many pixels is the lump's
     vein_band_px: int = 7            # veined lumps: belt-grey bands up to this far outside the
                                      # outline that are off the belt's grey (0: off)
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)

@@ -13,6 +13,7 @@ from perception.lumps.coarse import local_belt, split_region
 from perception.lumps.masks import _resize_u8_pair, _up, close_within, drop_specks, fill_holes
 from perception.lumps.pairs import cut_at_neck, join_pieces
 from perception.lumps.records import Coarse, DetectorSettings, Group
+from perception.lumps.smooth_outline import fill_outline_notches
 from perception.lumps.veins import (lump_windows, part_veins, vein_patches, veined_interior,
                                     with_outline_veins)
 
@@ -178,6 +179,9 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined, outlines = fill_holes(refined, outlines=True)
     else:
         refined = fill_holes(refined)
+    if s.notch_fit_order and n == 1 and interior is not None and interior[0] is not None:
+        refined = fill_outline_notches(refined, grown, s.notch_fit_order, *s.notch_fit_px,
+                                       s.notch_depth_px, s.notch_least_px)   # wide pockets
     if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
         refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s,
                                      interior)
