@@ -37,7 +37,9 @@ def test_a_veined_coal_lump_keeps_its_belt_grey_vein_pockets(dark_belt):  # noqa
     look, model = dark_belt
     frame = render_belt_frame(113, 12, appearance=look, touching_fraction=0.1)
     assert frame.lumps[1].textured and not frame.lumps[1].cut
-    before, _ = _lump_error(frame, model, 1, DetectorSettings(veined_notches=False))
+    # (before: the wide pockets' smooth-outline fill off too, or it takes these pockets)
+    before, _ = _lump_error(frame, model, 1, DetectorSettings(veined_notches=False,
+                                                              notch_fit_order=0))
     now, _ = _lump_error(frame, model, 1, DetectorSettings())
     assert before > 0.7 and now < 0.65
     for plain in (3, 7):
@@ -53,7 +55,8 @@ def test_a_veined_coal_lump_keeps_two_vein_pockets(dark_belt):  # noqa: F811
     look, model = dark_belt
     frame = render_belt_frame(100, 12, appearance=look, touching_fraction=0.1)
     assert frame.lumps[3].textured and frame.lumps[3].touching is None
-    before, _ = _lump_error(frame, model, 3, DetectorSettings(veined_notches=False))
+    before, _ = _lump_error(frame, model, 3, DetectorSettings(veined_notches=False,
+                                                              notch_fit_order=0))
     now, _ = _lump_error(frame, model, 3, DetectorSettings())
     assert before > 0.27 and now < 0.22
 

@@ -244,8 +244,10 @@ def test_belt_grey_veins_along_the_outline_stay_lump(dark_belt, seed, index, bou
     now = _centroid_error(frame, model, index, DetectorSettings())
     monkeypatch.setattr(lump_veins, "VEIN_TEXTURE", 0.0)
     before = _centroid_error(frame, model, index, DetectorSettings(vein_band_px=0,
-                                                                   veined_notches=False))
-    assert before > 0.45            # what the bands cost without either test (or the notches)
+                                                                   veined_notches=False,
+                                                                   notch_fit_order=0))
+    assert before > 0.45            # what the bands cost without either test (or the notches
+                                    # and the wide pockets' fill)
     assert now < bound_px
 
 

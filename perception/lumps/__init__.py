@@ -16,6 +16,8 @@ The modules, each with one job (a module imports only those below it in this lis
 * :mod:`.bands` — outline bands of touching lumps kept only past the edge's own blur.
 * :mod:`.veins` — veins that reach a lump's outline, and a veined lump's belt-grey bands
   along it.
+* :mod:`.smooth_outline` — a veined lump's wide vein pockets filled up to a robust smooth
+  fit of its outline.
 * :mod:`.coarse` — the coarse cut on the segmentation grid, the belt's pixel noise, the local
   belt, touching lumps split at the ridge of the distance map.
 * :mod:`.masks` — mask and grid helpers: closing within the image, specks, holes, components,

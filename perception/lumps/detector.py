@@ -22,7 +22,8 @@ material near the belt's grey, glints, touching and veined lumps):
    veins that reach the outline are kept (:func:`vein_patches`: notches a 16 px closing
    takes in whose grey is off the belt's by more than its noise allows, whose grain is the
    lump's, or which the lump surrounds; in a single lump whose interior holds veins, every
-   such notch), and so are a veined lump's belt-grey bands along
+   such notch, and the wider pockets inside a robust smooth fit of its outline
+   (:func:`fill_outline_notches`)), and so are a veined lump's belt-grey bands along
    its outline (:func:`outline_veins`: measured against the lump's own veins). A touching
    pair is re-split (:func:`cut_at_neck`) along the grey boundary
    between the two neck notches (:func:`contact_path`), the belt wedges either side of the

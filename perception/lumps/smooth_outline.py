@@ -52,7 +52,8 @@ def fitted_radius(outline: np.ndarray, centre: tuple[float, float], order: int,
     angle, design = _harmonics(bins, order)
     use = have
     for _ in range(FIT_ROUNDS):
-        coef = np.linalg.lstsq(design[use], envelope[use], rcond=None)[0]
+        rows = design[use]          # least squares by its normal equations (33 × 33)
+        coef = np.linalg.solve(rows.T @ rows, rows.T @ envelope[use])
         fit = design @ coef
         off = envelope - fit
         again = have & (off > -inside_px) & (off < outside_px)
@@ -67,53 +68,95 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
                          least_px: int) -> np.ndarray:
     """``refined`` (uint8 ∈ {0, 255}, one lump) with its outline's pockets filled: the
     pixels (within ``grown``) between it and its fitted outline (:func:`fitted_radius` of
-    its longest outer outline around its centroid) in the angle bins where the mask lies
-    more than ``inside_px`` inside the fit, taken in pieces (8-connected) of at least
-    ``least_px`` pixels that reach at least ``depth_px`` inside the fit somewhere. The same
-    array if nothing is added, else a new one."""
+    its longest outer outline around that outline's centroid) in the angle bins where the
+    mask lies more than ``inside_px`` inside the fit, taken in pieces (8-connected) of at
+    least ``least_px`` pixels that reach at least ``depth_px`` inside the fit somewhere.
+    Worked out per run of such bins, in the box of its sector of the ring between the
+    mask's least radius there and the fit. The same array if nothing is added, else a new
+    one."""
     import cv2
     contours = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
     if not contours:
         return refined
-    outline = max(contours, key=len).reshape(-1, 2).astype(np.float64)
-    m = cv2.moments(refined, binaryImage=True)
+    longest = max(contours, key=len)
+    m = cv2.moments(longest)
     if m["m00"] <= 0:
         return refined
     centre = (m["m10"] / m["m00"], m["m01"] / m["m00"])
-    fitted = fitted_radius(outline, centre, order, inside_px, outside_px)
+    fitted = fitted_radius(longest.reshape(-1, 2).astype(np.float64), centre, order,
+                           inside_px, outside_px)
     if fitted is None:
         return refined
     angle, fit, envelope = fitted
     deficit = np.nan_to_num(fit - envelope, nan=0.0)     # px the mask lies inside the fit
     notch = deficit > inside_px
-    if not notch.any():
-        return refined
-    polygon = np.stack([centre[0] + fit * np.cos(angle), centre[1] + fit * np.sin(angle)], 1)
-    inside_fit = np.zeros_like(refined)
-    cv2.fillPoly(inside_fit, [np.rint(polygon - 0.5).astype(np.int32).reshape(-1, 1, 2)], 255)
-    gain = cv2.bitwise_and(cv2.subtract(inside_fit, refined), grown)
-    x, y, w, h = cv2.boundingRect(gain)
-    if w == 0:
-        return refined
-    ys, xs = np.nonzero(gain[y:y + h, x:x + w])
-    ys, xs = ys + y, xs + x
-    where = _bins(xs - centre[0], ys - centre[1], angle.size)
-    keep = notch[where]
-    if not keep.any():
-        return refined
+    out = refined
+    for first, last in _runs(notch):
+        out = _fill_sector(out, refined, grown, centre, angle, fit, envelope, deficit,
+                           (first, last), depth_px, least_px)
+    return out
+
+
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """The runs (first, last bin, inclusive; last < first where a run wraps round) of set
+    ``flags`` on a circle of bins."""
+    if not flags.any():
+        return []
+    if flags.all():
+        return [(0, flags.size - 1)]
+    start = int(np.argmin(flags))                 # a clear bin: no run wraps past it
+    rolled = np.concatenate([[0], np.roll(flags, -start).astype(np.int8), [0]])
+    step = np.diff(rolled)
+    firsts, ends = np.nonzero(step == 1)[0], np.nonzero(step == -1)[0]
+    return [((a + start) % flags.size, (b - 1 + start) % flags.size)
+            for a, b in zip(firsts, ends, strict=True)]
+
+
+def _fill_sector(out, refined, grown, centre, angle, fit, envelope, deficit, run, depth_px,
+                 least_px):
+    """:func:`fill_outline_notches` in one run of pocket bins (``run``: first, last)."""
+    import cv2
+    first, last = run
+    bins = np.arange(first, last + 1 if last >= first else last + 1 + angle.size) % angle.size
+    inner = max(float(np.nanmin(envelope[bins])) - 2.0, 0.0)
+    drawn = np.concatenate([[bins[0] - 1], bins, [bins[-1] + 1]]) % angle.size   # a bin more
+    cos, sin = np.cos(angle[drawn]), np.sin(angle[drawn])                      # each side
+    ring = np.concatenate([np.stack([centre[0] + fit[drawn] * cos, centre[1] + fit[drawn] * sin],
+                                    1),
+                           np.stack([centre[0] + inner * cos, centre[1] + inner * sin], 1)[::-1]])
+    H, W = refined.shape
+    x0, y0 = (max(0, int(np.floor(v)) - 1) for v in ring.min(0))
+    x1, y1 = min(W, int(np.ceil(ring[:, 0].max())) + 2), min(H, int(np.ceil(ring[:, 1].max())) + 2)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    box = np.s_[y0:y1, x0:x1]
+    sector = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.fillPoly(sector, [np.rint(ring - 0.5 - [x0, y0]).astype(np.int32).reshape(-1, 1, 2)], 255)
+    gain = cv2.bitwise_and(cv2.subtract(sector, refined[box]), grown[box])
+    ys, xs = np.nonzero(gain)
+    if ys.size < least_px:
+        return out
+    where = _bins(xs + x0 - centre[0], ys + y0 - centre[1], angle.size)
+    keep = deficit[where] > 0
+    inside = np.zeros(angle.size, bool)
+    inside[bins] = True
+    keep &= inside[where]
     ys, xs, where = ys[keep], xs[keep], where[keep]
-    pocket = np.zeros((h, w), np.uint8)
-    pocket[ys - y, xs - x] = 255
+    if ys.size < least_px:
+        return out
+    pocket = np.zeros_like(gain)
+    pocket[ys, xs] = 255
     n, lab = cv2.connectedComponents(pocket, connectivity=8)
-    label = lab[ys - y, xs - x]
+    label = lab[ys, xs]
     size = np.bincount(label, minlength=n)
     deepest = np.zeros(n)
     np.maximum.at(deepest, label, deficit[where])
     take = (size >= least_px) & (deepest >= depth_px)
     take[0] = False
     if not take.any():
-        return refined
-    out = refined.copy()
+        return out
+    if out is refined:
+        out = refined.copy()
     sel = take[label]
-    out[ys[sel], xs[sel]] = 255
+    out[ys[sel] + y0, xs[sel] + x0] = 255
     return out
