@@ -91,9 +91,12 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     deficit = np.nan_to_num(fit - envelope, nan=0.0)     # px the mask lies inside the fit
     notch = deficit > inside_px
     out = refined
+    deep = deficit >= depth_px     # a run without such a bin has no piece that deep: skipped
     for first, last in _runs(notch):
-        out = _fill_sector(out, refined, grown, centre, angle, fit, envelope, deficit,
-                           (first, last), depth_px, least_px)
+        if (deep[first:last + 1].any() if last >= first
+                else deep[first:].any() or deep[:last + 1].any()):
+            out = _fill_sector(out, refined, grown, centre, angle, fit, envelope, deficit,
+                               (first, last), depth_px, least_px)
     return out
 
 
