@@ -6,7 +6,16 @@ blocks targets are put on. The commissioning design (:mod:`calib.commission.desi
 from it; the virtual cell (``studies.cell.CellConfig``) takes its defaults from it, so the two
 cannot drift apart. A session may override any figure with an optional ``layout`` object.
 
-Units: mm; robot frame for ``belt_z_mm`` and ``belt_center_y_mm``, belt frame otherwise.
+The belt's centre line passes through the robot-frame point (0, ``belt_center_y_mm``,
+``belt_z_mm``) along the travel, which is robot x turned by ``belt_yaw_deg`` about robot z
+(90: along robot y; 180: backwards along x); ``belt_pitch_deg`` and ``belt_roll_deg`` tilt it
+(:func:`kinematics.belt.belt_rotation`). The camera hangs ``camera_upstream_mm`` upstream of that
+point along the travel and ``camera_height_mm`` above the belt, looking down with image u along
+the travel, turned by ``camera_roll_deg`` about its view axis
+(:func:`kinematics.belt.camera_looking_down`). Across the belt, the area is given in any belt
+frame (the layout's own or a fit's) by :meth:`Layout.y_range`.
+
+Units: mm and deg; robot frame for ``belt_z_mm`` and ``belt_center_y_mm``, belt frame otherwise.
 """
 from __future__ import annotations
 
@@ -22,6 +31,7 @@ DEFAULT_TOLERANCE_MM = 0.6     # commissioning is done when the worst 95 % bound
 LINE_TOLERANCE_MM = 2.0        # a calibration fit for the line: uncertainty's GO, calibrate's check (§5)
 MAX_LAYOUT_MM = 1e5            # no cell is 100 m across
 MAX_MM_PER_COUNT = 100.0       # an encoder count of more than 10 cm measures nothing
+MAX_TILT_DEG = 30.0            # a belt pitched or rolled more than this is no conveyor
 DEFAULT_SIGHTINGS = 3          # sightings per target the advice asks for, spread over the view (§11)
 
 
@@ -36,6 +46,10 @@ class Layout:
     camera_upstream_mm: float = 1500.0
     camera_height_mm: float = 900.0
     encoder_mm_per_count: float = 0.05
+    belt_yaw_deg: float = 0.0
+    belt_pitch_deg: float = 0.0
+    belt_roll_deg: float = 0.0
+    camera_roll_deg: float = 0.0
 
     @classmethod
     def from_session(cls, session) -> "Layout":
@@ -74,12 +88,39 @@ class Layout:
                                     "must exceed twice edge_margin_mm"),
                   "encoder_mm_per_count": (0 < self.encoder_mm_per_count <= MAX_MM_PER_COUNT,
                                            f"must be in (0, {MAX_MM_PER_COUNT:g}] mm/count")}
+        checks.update({k: (abs(getattr(self, k)) <= MAX_TILT_DEG,
+                           f"must be within ±{MAX_TILT_DEG:g} deg (a belt, not a slide)")
+                       for k in ("belt_pitch_deg", "belt_roll_deg")})
+        checks.update({k: (abs(getattr(self, k)) <= 360.0, "must be within ±360 deg")
+                       for k in ("belt_yaw_deg", "camera_roll_deg")})
         out.update({k: why for k, (ok, why) in checks.items() if not ok and k not in out})
         return out
 
-    def y_range(self) -> tuple:
-        half = self.belt_width_mm / 2 - self.edge_margin_mm
-        return (self.belt_center_y_mm - half, self.belt_center_y_mm + half)
+    def belt_to_robot(self):
+        """4×4: the belt frame the layout says (docs/spec.md §1 convention)."""
+        from kinematics.belt import belt_frame, belt_rotation
+        R = belt_rotation(self.belt_yaw_deg, self.belt_pitch_deg, self.belt_roll_deg)
+        return belt_frame(R[:, 0], R[:, 2], [0.0, self.belt_center_y_mm, self.belt_z_mm])
+
+    def centre_in(self, belt_to_robot=None):
+        """(x, y) belt coordinates of the belt's centre point (0, ``belt_center_y_mm``,
+        ``belt_z_mm``) in the belt frame ``belt_to_robot`` (default: the layout's own)."""
+        import numpy as np
+        H = np.asarray(self.belt_to_robot() if belt_to_robot is None else belt_to_robot, float)
+        p = (np.array([0.0, self.belt_center_y_mm, self.belt_z_mm]) - H[:3, 3]) @ H[:3, :3]
+        return float(p[0]), float(p[1])
+
+    def belt_edges(self, belt_to_robot=None) -> tuple:
+        """(lo, hi) belt y of the belt's edges in the frame ``belt_to_robot``."""
+        y = self.centre_in(belt_to_robot)[1]
+        return (y - self.belt_width_mm / 2, y + self.belt_width_mm / 2)
+
+    def y_range(self, belt_to_robot=None) -> tuple:
+        """(lo, hi) belt y where targets go (the edges less ``edge_margin_mm``) in the frame
+        ``belt_to_robot`` (default: the layout's own; a fit's belt frame may put y = 0 elsewhere
+        and, for a belt running backwards, turn y over)."""
+        lo, hi = self.belt_edges(belt_to_robot)
+        return (lo + self.edge_margin_mm, hi - self.edge_margin_mm)
 
 
 DEFAULT_LAYOUT = Layout()

@@ -5,6 +5,8 @@ A point with belt coordinates ``p`` at encoder reading ``E1`` has belt coordinat
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -44,6 +46,30 @@ def carry(points_belt, travel_mm) -> np.ndarray:
     p = np.array(points_belt, dtype=float, copy=True)
     p[..., 0] = p[..., 0] + travel_mm
     return p
+
+
+def axis_rotation(axis: int, angle_deg: float) -> np.ndarray:
+    """3×3 rotation by ``angle_deg`` about axis 0 (x), 1 (y) or 2 (z)."""
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def belt_rotation(yaw_deg: float = 0.0, pitch_deg: float = 0.0, roll_deg: float = 0.0):
+    """3×3: the belt's axes in the robot frame (columns x along the travel, y across, z up)
+    for a belt turned by ``yaw_deg`` about robot z, running ``pitch_deg`` downhill and tilted
+    ``roll_deg`` across its width (the layout's and the virtual cell's convention)."""
+    return axis_rotation(2, yaw_deg) @ axis_rotation(1, -pitch_deg) @ axis_rotation(0, roll_deg)
+
+
+def camera_looking_down(roll_deg: float = 0.0) -> np.ndarray:
+    """3×3: a camera's axes in the belt frame when it looks straight down at the belt with
+    image u along the travel, turned by ``roll_deg`` about its view axis."""
+    R = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]]).astype(float)
+    return R @ axis_rotation(2, roll_deg) if roll_deg else R
 
 
 def belt_frame(x_dir, z_dir, point_on_plane) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 from calib.calfile import Calibration
 from calib.layout import DEFAULT_LAYOUT as _LAYOUT
 from calib.layout import GAUGE_BLOCKS_MM
-from kinematics.belt import belt_frame, encoder_delta
+from kinematics.belt import belt_frame, belt_rotation, camera_looking_down, encoder_delta
 from kinematics.camera import Camera
 from kinematics.delta import DeltaGeometry
 
@@ -102,15 +102,6 @@ class CellConfig:
     # held-out validation
     n_validation: int = 200
     validation_height_mm: tuple = (0.0, 150.0)
-
-
-def _rot(axis: int, angle_deg: float) -> np.ndarray:
-    a = math.radians(angle_deg)
-    c, s = math.cos(a), math.sin(a)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
 
 
 def _small_rotation(rng, sigma_deg) -> np.ndarray:
@@ -231,7 +222,7 @@ class _Simulator:
         self.nominal = DeltaGeometry.from_dict(cfg.nominal)
         self.true_robot = self._true_robot()
         # belt: rotate robot axes by yaw (z), pitch (y) and roll (x)
-        R = _rot(2, cfg.belt_yaw_deg) @ _rot(1, -cfg.belt_pitch_deg) @ _rot(0, cfg.belt_roll_deg)
+        R = belt_rotation(cfg.belt_yaw_deg, cfg.belt_pitch_deg, cfg.belt_roll_deg)
         self.belt_to_robot = belt_frame(R[:, 0], R[:, 2], [0.0, cfg.belt_center_y_mm, cfg.belt_z_mm])
         centre_robot = np.array([0.0, cfg.belt_center_y_mm, cfg.belt_z_mm])
         self.center_belt = self._robot_to_belt(centre_robot)
@@ -240,11 +231,9 @@ class _Simulator:
         f_px = cfg.focal_mm / (cfg.pixel_um * 1e-3)
         w, h = cfg.image_size
         self.camera = Camera([[f_px, 0, w / 2], [0, f_px, h / 2], [0, 0, 1]], list(cfg.dist), (w, h))
-        look_down = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]]).astype(float)
         H_vc = np.eye(4)
-        if cfg.camera_roll_deg:
-            look_down = look_down @ _rot(2, cfg.camera_roll_deg)
-        H_vc[:3, :3] = look_down @ _small_rotation(rng, cfg.camera_rotation_sigma_deg)
+        H_vc[:3, :3] = (camera_looking_down(cfg.camera_roll_deg)
+                        @ _small_rotation(rng, cfg.camera_rotation_sigma_deg))
         H_vc[:3, 3] = (self.center_belt + [-cfg.camera_upstream_mm, 0, cfg.camera_height_mm]
                        + rng.normal(0, cfg.camera_position_sigma_mm, 3))
         self.camera_to_belt = H_vc

@@ -159,8 +159,10 @@ def test_layout_and_virtual_cell_agree():
     lay, cfg = Layout(), CellConfig()
     same = {"edge_margin_mm": "target_margin_mm",
             "encoder_mm_per_count": "encoder_scale_mm_per_count"}
-    for f in fields(Layout):
-        assert getattr(cfg, same.get(f.name, f.name)) == getattr(lay, f.name), f.name
+    cell_errors = {"belt_yaw_deg", "belt_pitch_deg", "belt_roll_deg"}   # the default cell's small
+    for f in fields(Layout):                                            # turns of its belt
+        if f.name not in cell_errors:
+            assert getattr(cfg, same.get(f.name, f.name)) == getattr(lay, f.name), f.name
     assert set(cfg.touch_heights_mm) == set(GAUGE_BLOCKS_MM)
     exact = make_cell(seed=1, belt_yaw_deg=0, belt_pitch_deg=0, belt_roll_deg=0,
                       camera_position_sigma_mm=0, camera_rotation_sigma_deg=0,
@@ -170,6 +172,34 @@ def test_layout_and_virtual_cell_agree():
     np.testing.assert_allclose(cal.belt_to_robot, exact.belt_to_robot, atol=1e-9)
     np.testing.assert_allclose(cal.camera_to_belt, exact.camera_to_belt, atol=1e-9)
     assert cal.encoder_scale_mm_per_count == exact.encoder_scale_mm_per_count
+
+
+@pytest.mark.parametrize("turns", [dict(belt_yaw_deg=180.0), dict(belt_yaw_deg=90.0),
+                                   dict(belt_yaw_deg=30.0, belt_pitch_deg=5.0, belt_roll_deg=4.0),
+                                   dict(camera_roll_deg=90.0, belt_center_y_mm=-150.0)])
+def test_a_layout_with_the_cells_turns_is_that_cell(turns):
+    """A layout that says how the belt runs (yaw, pitch, roll) and how the camera is turned
+    gives the design the cell as it is: before, the nominal cell always ran along robot x,
+    so on a belt running backwards every advised place lay off the belt (y 200 mm on a belt
+    spanning −453…47 mm) and its sightings outside the camera's view."""
+    from calib.commission.design import nominal_calibration
+    from calib.layout import Layout
+    from studies.cell import make_cell
+    exact = make_cell(seed=1, camera_position_sigma_mm=0, camera_rotation_sigma_deg=0,
+                      delta_error_scale=0, encoder_scale_spread=0, n_targets=4, n_touches=6,
+                      n_validation=5, **{"belt_yaw_deg": 0.0, "belt_pitch_deg": 0.0,
+                                         "belt_roll_deg": 0.0, **turns})
+    lay = Layout(**turns)
+    cal = nominal_calibration(session_from_dict(exact.session), lay)
+    np.testing.assert_allclose(cal.belt_to_robot, exact.belt_to_robot, atol=1e-9)
+    np.testing.assert_allclose(cal.camera_to_belt, exact.camera_to_belt, atol=1e-9)
+    # the belt's y range is the same strip of the robot's world in any belt frame
+    lo, hi = lay.y_range(exact.belt_to_robot)
+    centre = (np.array([0.0, lay.belt_center_y_mm, lay.belt_z_mm]) - exact.belt_to_robot[:3, 3]
+              ) @ exact.belt_to_robot[:3, :3]
+    assert (lo, hi) == pytest.approx((centre[1] - 200.0, centre[1] + 200.0))
+    flipped = exact.belt_to_robot @ np.diag([1.0, -1.0, -1.0, 1.0])   # y and z turned over
+    assert lay.y_range(flipped) == pytest.approx((-hi, -lo))
 
 
 def test_expected_information_over_the_view_is_exact_when_its_rank_allows():

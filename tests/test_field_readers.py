@@ -109,7 +109,8 @@ def test_commission_heights_are_read_or_refused_naming_the_option(text):
 
 
 LAYOUT_KEYS = ["belt_z_mm", "belt_center_y_mm", "belt_width_mm", "edge_margin_mm",
-               "camera_upstream_mm", "camera_height_mm", "encoder_mm_per_count"]
+               "camera_upstream_mm", "camera_height_mm", "encoder_mm_per_count", "belt_yaw_deg",
+               "belt_pitch_deg", "belt_roll_deg", "camera_roll_deg"]
 
 
 @settings(max_examples=200, deadline=None)

@@ -46,7 +46,7 @@ from calib.uncertainty.gridmap import (HEIGHTS_MM, MapGrid, error_jacobian, in_v
                                        sighting_covariance, sighting_rows_for, uses_pixels)
 from calib.uncertainty.nextbest import (eliminate_target, observation_jacobians, radius95_fast,
                                         rank_update)
-from kinematics.belt import belt_frame
+from kinematics.belt import camera_looking_down
 
 log = logging.getLogger(__name__)
 
@@ -82,12 +82,13 @@ class Basis:
 
 
 def nominal_calibration(session, layout: Layout, covariance=None) -> Calibration:
-    """The cell as the layout says: nominal robot, belt under the robot, camera upstream."""
-    H = belt_frame([1.0, 0.0, 0.0], [0.0, 0.0, 1.0],
-                   [0.0, layout.belt_center_y_mm, layout.belt_z_mm])
+    """The cell as the layout says: nominal robot, the belt where and as it runs, the camera
+    upstream of the belt's centre point looking down (:mod:`calib.layout`)."""
+    H = layout.belt_to_robot()
+    x_c, y_c = layout.centre_in(H)
     C = np.eye(4)
-    C[:3, :3] = np.column_stack([[1, 0, 0], [0, -1, 0], [0, 0, -1]])   # looking down
-    C[:3, 3] = [-layout.camera_upstream_mm, layout.belt_center_y_mm, layout.camera_height_mm]
+    C[:3, :3] = camera_looking_down(layout.camera_roll_deg)
+    C[:3, 3] = [x_c - layout.camera_upstream_mm, y_c, layout.camera_height_mm]
     return Calibration(method="nominal", belt_to_robot=H,
                        encoder_scale_mm_per_count=layout.encoder_mm_per_count,
                        nominal=session.nominal, encoder_bits=session.encoder_bits,
@@ -151,7 +152,8 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
                   sight_offsets_mm=SIGHT_OFFSETS_MM) -> WorkspaceMap:
     """The bound over the belt area the camera sees and the robot reaches, across the belt
     between the layout's edge margins, at ``heights_mm``; lumps seen anywhere in the view."""
-    grid = map_grid(basis, heights_mm, step_mm, y_range_mm=layout.y_range(),
+    grid = map_grid(basis, heights_mm, step_mm,
+                    y_range_mm=layout.y_range(basis.calibration.belt_to_robot),
                     margin_deg=MARGIN_DEG)
     if not grid.mask.any():
         raise GeometryError("no part of the belt is both seen by the camera and reached by the "
@@ -208,7 +210,7 @@ def _touch_positions(basis, wmap, layout, heights_mm, n_y, x_step_mm):
     """Belt points (P,3) where a new target could be touched, with its place (y, h) index."""
     cal = basis.calibration
     x_seen = float(np.asarray(cal.camera_to_belt)[0, 3])
-    ys = np.linspace(*layout.y_range(), n_y)
+    ys = np.linspace(*layout.y_range(cal.belt_to_robot), n_y)
     yh = np.array([(y, h) for h in heights_mm for y in ys])
     seen = np.column_stack([np.full(len(yh), x_seen), yh])
     yh = yh[in_view(cal, seen, VIEW_MARGIN_PX)]

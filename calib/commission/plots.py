@@ -52,7 +52,7 @@ def belt_diagram(advice, layout) -> bytes:
     fig, ax = _figure(9, 3.2)
     x_cam = grid.x_seen_mm
     lo, hi = x_cam - 700, float(grid.x_mm.max()) + 100
-    y0 = layout.belt_center_y_mm - layout.belt_width_mm / 2
+    y0 = layout.belt_edges(advice.basis.calibration.belt_to_robot)[0]
     ax.add_patch(Rectangle((lo, y0), hi - lo, layout.belt_width_mm, color="#dddddd", zorder=0))
     ax.add_patch(Rectangle((x_cam - 350, y0), 700, layout.belt_width_mm, fill=False,
                            ec="tab:blue", ls="--", label="camera view"))

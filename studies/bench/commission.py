@@ -311,6 +311,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m studies.bench.commission",
                                  description=__doc__.split("\n\n")[0])
     from calib.commission.design import SIGHTING, STEP_SCORE, STEP_SCORES
+    from studies.bench.commission_field import field_names
     from studies.bench.options import comma_list, names, one_of
     ap.add_argument("--seeds", type=one_of(int, 1, 10000), default=25)
     ap.add_argument("--first-seed", type=one_of(int, 0, 2 ** 32 - 1), default=0)
@@ -333,7 +334,14 @@ def main(argv=None) -> int:
                     help="which of advice, random, paper to run (comma list)")
     ap.add_argument("--timing", action="store_true", help="also time `commission next` at 40 touches")
     ap.add_argument("--json", help="write the figures and histories to this file")
+    ap.add_argument("--field", action="store_true",
+                    help="the guided loop on the field cells (studies.bench.commission_field), "
+                    "done at the smallest --tolerances")
+    ap.add_argument("--cells", type=names(field_names()), default=None,
+                    help="with --field: comma list of field cells (default all)")
     a = ap.parse_args(argv)
+    if a.cells and not a.field:
+        ap.error("--cells takes --field")
     if a.json:
         from calib.atomic import check_writable_parent
         from calib.errors import InputError
@@ -341,6 +349,8 @@ def main(argv=None) -> int:
             check_writable_parent(a.json, "--json")
         except InputError as exc:
             ap.error(str(exc))
+    if a.field:
+        return _main_field(a)
     from studies.bench.uncertainty import _map
     opts = {"max_touches": a.max_touches, "random_touches": a.random_touches,
             "tolerances": a.tolerances, "heights": a.heights,
@@ -371,6 +381,22 @@ def main(argv=None) -> int:
         from calib.atomic import write_json_atomic
         from calib.calfile import _jsonable
         write_json_atomic(a.json, _jsonable({"summary": summary, "cells": rows}))
+    return 0
+
+
+def _main_field(a) -> int:
+    """``--field``: the guided loop on the field cells, figures per cell."""
+    from studies.bench.commission_field import field_names, print_field, run
+    T = min(a.tolerances)
+    opts = {"tolerance": T, "heights": a.heights, "max_touches": a.max_touches}
+    t0 = time.perf_counter()
+    summary, runs = run(a.cells or field_names(), a.seeds, a.first_seed, opts, a.workers)
+    print_field(summary, T)
+    print(f"{time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f}")
+    if a.json:
+        from calib.atomic import write_json_atomic
+        from calib.calfile import _jsonable
+        write_json_atomic(a.json, _jsonable({"summary": summary, "runs": runs, "options": opts}))
     return 0
 
 

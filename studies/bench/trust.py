@@ -155,18 +155,23 @@ EDITS = {"touches twice": _touches_twice, "heights in metres": _heights_in_metre
          "focal 5 % off": lambda doc: _focal_off(doc, 1.05)}
 
 
-def field_cases(seeds: int, names=None):
-    """(name, seed, cell, session dict) for every field cell."""
+def field_case(name: str, seed: int):
+    """(cell, session dict) of field cell ``name`` (:data:`FIELD_CELLS`) drawn with ``seed``."""
     from studies.cell import make_cell
 
+    figures = dict(FIELD_CELLS[name])
+    corner = figures.pop("touches_in", None)
+    edit = EDITS[figures.pop("edit")] if "edit" in figures else None
+    cell = make_cell(seed=seed, **figures)
+    doc = _touches_in(cell.session, *corner) if corner else cell.session
+    return cell, (edit(doc) if edit else doc)
+
+
+def field_cases(seeds: int, names=None):
+    """(name, seed, cell, session dict) for every field cell."""
     for name in names or FIELD_CELLS:
-        figures = dict(FIELD_CELLS[name])
-        corner = figures.pop("touches_in", None)
-        edit = EDITS[figures.pop("edit")] if "edit" in figures else None
         for seed in range(seeds):
-            cell = make_cell(seed=seed, **figures)
-            doc = _touches_in(cell.session, *corner) if corner else cell.session
-            yield name, seed, cell, (edit(doc) if edit else doc)
+            yield name, seed, *field_case(name, seed)
 
 
 def _status(cal, session) -> tuple[int, str]:
