@@ -34,6 +34,7 @@ from calib.commission.design import (GAUGE_BLOCKS_MM, SIGHTING, STEP_SCORE, Basi
                                      nominal_basis, plan, workspace_map)
 from calib.errors import InputError
 from calib.layout import DEFAULT_SIGHTINGS, DEFAULT_TOLERANCE_MM
+from calib.noise import NoiseModel
 from calib.paper import MIN_SIGHTED_TOUCHED
 
 log = logging.getLogger(__name__)
@@ -94,9 +95,9 @@ class InconsistentSession(GeometryError):
         return "; ".join(self.args)
 
 
-def fit_basis(session) -> Basis | None:
+def fit_basis(session, noise: NoiseModel | None = None) -> Basis | None:
     """The joint fit's basis, or None while the session cannot be fitted (logged why)."""
-    return fit_or_reason(session)[0]
+    return fit_or_reason(session, noise)[0]
 
 
 def not_fittable_reason(session) -> str | None:
@@ -112,17 +113,18 @@ def not_fittable_reason(session) -> str | None:
     return None
 
 
-def fit_or_reason(session) -> tuple[Basis | None, str | None]:
-    """(the joint fit's basis, None), or (None, why the session cannot be fitted yet).
-    Raises :class:`InconsistentSession` when it has enough to be fitted and the fit says
-    its observations do not describe one cell."""
+def fit_or_reason(session, noise: NoiseModel | None = None) -> tuple[Basis | None, str | None]:
+    """(the joint fit's basis, None), or (None, why the session cannot be fitted yet); the fit
+    assumes ``noise`` (default: docs/spec.md §7's, as ``sortcal calibrate``). Raises
+    :class:`InconsistentSession` when it has enough to be fitted and the fit says its
+    observations do not describe one cell."""
     from calib.joint import solve_joint
     from calib.uncertainty.context import build_context
 
     if why := not_fittable_reason(session):
         return None, why
     try:
-        res = solve_joint(session)
+        res = solve_joint(session, noise=noise)
     except (np.linalg.LinAlgError, FloatingPointError) as exc:
         from calib.joint import breakdown_words, start_words
         raise InconsistentSession(*filter(None, [
@@ -197,9 +199,11 @@ def _describe(wmap: WorkspaceMap, basis: Basis, place: dict, xs: list,
 
 def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM,
            layout: Layout | None = None, touches=(1, 2), score: str = STEP_SCORE,
-           sighting: str = SIGHTING, sightings: int = DEFAULT_SIGHTINGS) -> Advice:
+           sighting: str = SIGHTING, sightings: int = DEFAULT_SIGHTINGS,
+           noise: NoiseModel | None = None) -> Advice:
     """The next step for ``session`` (see the module docstring); ``sightings`` per new target
-    (> 1: spread over the view, ``sight_x_belt_mm`` of the advice)."""
+    (> 1: spread over the view, ``sight_x_belt_mm`` of the advice); ``noise`` the measurement
+    noise assumed (``--touch-noise``, ``--pixel-noise``; default docs/spec.md §7's)."""
     if not tolerance_mm > 0:
         raise InputError(f"the tolerance must be > 0 mm, got {tolerance_mm}", field="tolerance")
     if isinstance(sightings, bool) or not isinstance(sightings, int) or not 1 <= sightings <= 9:
@@ -207,7 +211,7 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
                          field="sightings")
     layout = layout or Layout.from_session(session)
     n_touch = len(session.touches)
-    (basis, unfitted), wmap = fit_or_reason(session), None
+    (basis, unfitted), wmap = fit_or_reason(session, noise), None
     if basis is not None:
         try:
             wmap = workspace_map(basis, layout)
@@ -215,7 +219,7 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
             basis, unfitted = _unfitted(f"the fit is not usable: {exc}")
     fitted = basis is not None
     if not fitted:
-        basis = nominal_basis(session, layout)
+        basis = nominal_basis(session, layout, noise=noise)
         wmap = workspace_map(basis, layout)
     worst = float(wmap.u95_mm.max()) if fitted else None
     not_yet = _not_trusted_yet(basis, worst, tolerance_mm) if fitted else None

@@ -51,7 +51,18 @@ def check_options(args) -> tuple:
     if not 1 <= args.sightings <= 9:
         raise InputError(f"sightings per target must be 1–9, got {args.sightings}",
                          field="--sightings")
+    from calib.cli.calibrate import FIT_SETTING_RANGES
+    from calib.errors import check_option_ranges
+    check_option_ranges(args, {k: FIT_SETTING_RANGES[k] for k in ("touch_noise", "pixel_noise")})
     return heights
+
+
+def noise_of(args):
+    """The noise model of ``--touch-noise`` and ``--pixel-noise`` (as ``sortcal calibrate``'s)."""
+    from calib.noise import NoiseModel
+    d = NoiseModel()
+    return NoiseModel(touch_mm=getattr(args, "touch_noise", d.touch_mm),
+                      pixel_px=getattr(args, "pixel_noise", d.pixel_px))
 
 
 NEXT_DESCRIPTION = ("Where to place the next target and touch it; done when the worst 95 % "
@@ -97,6 +108,12 @@ def _common(p) -> None:
                    help="sightings per new target, spread over the camera's view (1–9; default "
                         "%(default)s; 1: one anywhere in the view, no sight_x_belt_mm; "
                         "docs/spec.md §11)")
+    p.add_argument("--touch-noise", type=float, default=0.25, metavar="MM",
+                   help="σ of a touch per axis, as for 'sortcal calibrate' (default 0.25 mm)")
+    p.add_argument("--pixel-noise", type=float, default=0.3, metavar="PX",
+                   help="σ of a pixel sighting, as for 'sortcal calibrate' (default 0.3 px): "
+                        "a camera that scatters more than 4× the assumed σ is never done "
+                        "until it is told")
 
 
 def format_advice(doc: dict) -> str:
@@ -135,7 +152,8 @@ def run_next(args) -> int:
     from calib.cli.calibrate import warn_flagged_camera
     warn_flagged_camera(session)
     try:
-        advice = advise(session, args.tolerance, heights, sightings=args.sightings)
+        advice = advise(session, args.tolerance, heights, sightings=args.sightings,
+                        noise=noise_of(args))
     except GeometryError as exc:
         return say_untrusted("next", args.session, exc, as_json=args.json)
     doc = advice.document()

@@ -81,7 +81,8 @@ class Basis:
     fit: object = field(default=None, repr=False)    # the calib.joint.JointResult, if fitted
 
 
-def nominal_calibration(session, layout: Layout, covariance=None) -> Calibration:
+def nominal_calibration(session, layout: Layout, covariance=None,
+                        noise: NoiseModel | None = None) -> Calibration:
     """The cell as the layout says: nominal robot, the belt where and as it runs, the camera
     upstream of the belt's centre point looking down (:mod:`calib.layout`)."""
     H = layout.belt_to_robot()
@@ -94,18 +95,21 @@ def nominal_calibration(session, layout: Layout, covariance=None) -> Calibration
                        nominal=session.nominal, encoder_bits=session.encoder_bits,
                        encoder_signed=session.encoder_signed, calibrated=session.nominal,
                        camera_to_belt=C, camera=session.camera, covariance=covariance,
-                       extra={"noise": NoiseModel().to_dict()})
+                       extra={"noise": (noise or NoiseModel()).to_dict()})
 
 
-def nominal_basis(session, layout: Layout, priors: Priors | None = None) -> Basis:
-    """The basis before any fit: the layout's cell and the prior covariance."""
+def nominal_basis(session, layout: Layout, priors: Priors | None = None,
+                  noise: NoiseModel | None = None) -> Basis:
+    """The basis before any fit: the layout's cell and the prior covariance; observations of
+    ``noise`` (default docs/spec.md §7's)."""
     from calib.uncertainty.context import state_from_calibration
     names = [n for n in NAMES if n not in GAUGE_FIXED]
     sigma = {**LAYOUT_SIGMA, **(priors or Priors()).sigma()}
     Sigma = np.diag([sigma[n] ** 2 for n in names])
-    cal = nominal_calibration(session, layout, {"names": names, "matrix": Sigma})
+    noise = noise or NoiseModel()
+    cal = nominal_calibration(session, layout, {"names": names, "matrix": Sigma}, noise)
     return Basis(session, cal, state_from_calibration(cal, 0), names,
-                 np.array([INDEX[n] for n in names]), Sigma, NoiseModel(), 1.0, fitted=False)
+                 np.array([INDEX[n] for n in names]), Sigma, noise, 1.0, fitted=False)
 
 
 def context_basis(ctx, fit=None) -> Basis:

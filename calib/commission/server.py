@@ -58,14 +58,14 @@ class CommissionState:
     """The session on disk, its advice, and the entries made through the page."""
 
     def __init__(self, path, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE_BLOCKS_MM,
-                 sightings: int = DEFAULT_SIGHTINGS):
+                 sightings: int = DEFAULT_SIGHTINGS, noise=None):
         from calib.session import _read_json
         self.path = Path(path)
         if self.path.is_dir():
             raise InputError("the page edits a session JSON file, not a CSV directory",
                              source=str(self.path))
         self.tolerance_mm, self.heights_mm = float(tolerance_mm), tuple(heights_mm)
-        self.sightings = int(sightings)
+        self.sightings, self.noise = int(sightings), noise
         self.lock = threading.Lock()
         doc, _ = _read_json(self.path)
         from calib.commission.cli import check_heights_reachable
@@ -90,7 +90,7 @@ class CommissionState:
         from calib.commission.advice import advise
         self.session = self._check(self.doc)
         self.advice = advise(self.session, self.tolerance_mm, self.heights_mm,
-                             sightings=self.sightings)
+                             sightings=self.sightings, noise=self.noise)
         n = len(self.session.touches)
         hist = [h for h in self.meta.get("history", []) if h.get("touches") != n]
         hist.append({"touches": n, "worst_u95_mm": self.advice.worst_u95_mm})
@@ -382,13 +382,13 @@ def _interrupt(*_):
 
 def serve(args) -> int:
     token = args.token or os.environ.get(TOKEN_ENV) or None
-    from calib.commission.cli import parse_heights
+    from calib.commission.cli import noise_of, parse_heights
     host = unbracket(args.host)
     check_token(host, token)                 # before the session's advice (seconds)
     from calib.commission.design import GeometryError
     try:
         state = CommissionState(args.session, args.tolerance, parse_heights(args.heights),
-                                getattr(args, "sightings", DEFAULT_SIGHTINGS))
+                                getattr(args, "sightings", DEFAULT_SIGHTINGS), noise_of(args))
     except GeometryError as exc:
         from calib.commission.cli import say_untrusted
         return say_untrusted("serve", args.session, exc)

@@ -311,7 +311,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m studies.bench.commission",
                                  description=__doc__.split("\n\n")[0])
     from calib.commission.design import SIGHTING, STEP_SCORE, STEP_SCORES
-    from studies.bench.commission_field import field_names
+    from studies.bench.commission_field import cell_names
     from studies.bench.options import comma_list, names, one_of
     ap.add_argument("--seeds", type=one_of(int, 1, 10000), default=25)
     ap.add_argument("--first-seed", type=one_of(int, 0, 2 ** 32 - 1), default=0)
@@ -337,11 +337,13 @@ def main(argv=None) -> int:
     ap.add_argument("--field", action="store_true",
                     help="the guided loop on the field cells (studies.bench.commission_field), "
                     "done at the smallest --tolerances")
-    ap.add_argument("--cells", type=names(field_names()), default=None,
+    ap.add_argument("--cells", type=cell_names, default=None,
                     help="with --field: comma list of field cells (default all)")
+    ap.add_argument("--tell-noise", action="store_true",
+                    help="with --field: give the advice each cell's pendant and pixel σ")
     a = ap.parse_args(argv)
-    if a.cells and not a.field:
-        ap.error("--cells takes --field")
+    if (a.cells or a.tell_noise) and not a.field:
+        ap.error("--cells and --tell-noise take --field")
     if a.json:
         from calib.atomic import check_writable_parent
         from calib.errors import InputError
@@ -388,10 +390,11 @@ def _main_field(a) -> int:
     """``--field``: the guided loop on the field cells, figures per cell."""
     from studies.bench.commission_field import field_names, print_field, run
     T = min(a.tolerances)
-    opts = {"tolerance": T, "heights": a.heights, "max_touches": a.max_touches}
+    opts = {"tolerance": T, "heights": a.heights, "max_touches": a.max_touches,
+            "progress": a.json and a.json + ".runs.jsonl", "tell_noise": a.tell_noise}
     t0 = time.perf_counter()
     summary, runs = run(a.cells or field_names(), a.seeds, a.first_seed, opts, a.workers)
-    print_field(summary, T)
+    print_field(summary, T, a.tell_noise)
     print(f"{time.perf_counter() - t0:.0f} s, load {os.getloadavg()[0]:.1f}")
     if a.json:
         from calib.atomic import write_json_atomic

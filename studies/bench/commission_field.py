@@ -10,7 +10,9 @@ For each cell and seed, from an empty session that carries the cell's ``layout``
 the engineer measures with a tape: the belt's height, centre, width and direction, where the
 camera hangs, the encoder's nominal scale; docs/spec.md §11), the simulated operator
 (:mod:`studies.operator`) follows ``sortcal commission next`` (:func:`calib.commission.advice.advise`)
-until it says ``done`` at the tolerance T or the touch budget is spent. Every advised step is
+until it says ``done`` at the tolerance T or the touch budget is spent (``tell_noise``: the
+advice is given the cell's pendant and pixel σ, ``--touch-noise``/``--pixel-noise``; else it
+assumes docs/spec.md §7's 0.25 mm and 0.3 px). Every advised step is
 checked against the cell's truth before the operator carries it out:
 
 - the place off the belt (its belt y beyond the true belt's edges);
@@ -50,6 +52,22 @@ def field_names() -> list[str]:
     from studies.bench.trust import FIELD_CELLS
     return [n for n, fig in FIELD_CELLS.items()
             if not (set(fig) & SESSION_ONLY) and fig.get("edit") not in SESSION_EDITS]
+
+
+def cell_names(text: str) -> list[str]:
+    """An argparse type: a comma list of :func:`field_names` (a name may hold a comma itself:
+    "belt pitch 5, roll 4")."""
+    import argparse
+    known, out, held = set(field_names()), [], ""
+    for part in (p.strip() for p in text.split(",")):
+        held = f"{held}, {part}" if held else part
+        if held in known:
+            out.append(held)
+            held = ""
+    if held or not out:
+        raise argparse.ArgumentTypeError(f"unknown {held or text!r} (one of "
+                                         f"{'; '.join(field_names())})")
+    return out
 
 
 def layout_of(config) -> dict:
@@ -127,6 +145,12 @@ def run_field(job) -> dict:
         out["traceback"] = traceback.format_exc()
         log.error("%s seed %d: %s", name, seed, out["error"])
     out["seconds"] = time.perf_counter() - t0
+    if opts.get("progress"):           # one line per run as it ends: a long study survives a stop
+        import json
+
+        from calib.calfile import _jsonable
+        with open(opts["progress"], "a") as fh:
+            fh.write(json.dumps(_jsonable(out)) + "\n")
     return out
 
 
@@ -140,9 +164,14 @@ def _loop(name, seed, opts, out) -> None:
     op = Operator(cell, seed)
     op.doc = start
     T, heights = opts["tolerance"], opts["heights"]
+    noise = None
+    if opts.get("tell_noise"):        # the engineer gives the pendant's and the camera's σ
+        from calib.noise import NoiseModel
+        noise = NoiseModel(touch_mm=cell.config.touch_noise_mm,
+                           pixel_px=cell.config.pixel_noise_px)
     stalled = 0
     while True:
-        a = advise(session_from_dict(op.doc), tolerance_mm=T, heights_mm=heights)
+        a = advise(session_from_dict(op.doc), tolerance_mm=T, heights_mm=heights, noise=noise)
         rec = {"touches": op.n_touches, "targets": op.n_targets, "status": a.status,
                "worst_u95_mm": a.worst_u95_mm, "why": a.why}
         if a.basis is not None and a.basis.fitted:
@@ -189,8 +218,9 @@ def cell_summary(runs: list, tolerance: float) -> dict:
             "errors": [{"seed": r["seed"], "error": r["error"]} for r in runs if r["error"]]}
 
 
-def print_field(summary: dict, tolerance: float) -> None:
-    print(f"guided commissioning on field cells, done at T = {tolerance} mm")
+def print_field(summary: dict, tolerance: float, told: bool = False) -> None:
+    print(f"guided commissioning on field cells, done at T = {tolerance} mm; noise "
+          + ("told (each cell's pendant and pixel σ)" if told else "assumed 0.25 mm, 0.3 px"))
     print(f"{'cell':<30}{'done':>6}{'touches (median)':>18}{'p95 @done':>10}{'max @done':>10}"
           f"{'honest':>8}{'impossible':>11}{'errors':>7}")
     for name, s in summary.items():
