@@ -102,3 +102,17 @@ def test_the_nominal_design_uses_the_noise_told():
                observations=[])
     b = nominal_basis(session_from_dict(doc), Layout(), noise=NoiseModel(touch_mm=2.0))
     assert b.noise.touch_mm == 2.0 and b.calibration.extra["noise"]["touch_mm"] == 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["belt backwards along x", "belt pitch 5, roll 4"])
+def test_the_first_steps_on_a_turned_belt_can_all_be_done(name):
+    """The field study's finding (docs/bench-commissioning.md, round 15): on a belt running
+    backwards every advised place lay off the belt and the loop made no touch; on a pitched and
+    rolled belt the places went off its edge after two touches. With the layout's turns every
+    step of the design before the first fit can be carried out."""
+    from studies.bench.commission_field import run_field
+    out = run_field((name, 0, {"tolerance": 0.6, "heights": (0.0, 50.0, 100.0, 150.0),
+                               "max_touches": 6}))
+    assert out["error"] is None, out.get("traceback")
+    assert out["impossible"] == [] and out["history"][-1]["touches"] >= 6
