@@ -176,6 +176,8 @@ def _loop(name, seed, opts, out) -> None:
                "worst_u95_mm": a.worst_u95_mm, "why": a.why}
         if a.basis is not None and a.basis.fitted:
             rec.update(heldout(a.basis.calibration, cell))
+        if a.status == "done":
+            rec["u95_coverage"] = u95_coverage(a.basis.calibration, cell)
         out["history"].append(rec)
         if a.status == "done" or op.n_touches >= opts["max_touches"] or stalled >= STALL_STEPS:
             out["stalled"] = stalled >= STALL_STEPS
@@ -188,6 +190,22 @@ def _loop(name, seed, opts, out) -> None:
         made = op.step(step["y_belt_mm"], step["height_mm"], step["touch_x_belt_mm"],
                        step["sight_x_belt_mm"])
         stalled = 0 if made else stalled + 1
+
+
+def u95_coverage(cal, cell) -> float | None:
+    """Share of the cell's held-out targets whose command error is within their own 95 % bound
+    (``sortcal predict``'s u95; 0.95 when the bound is honest), or None when it cannot be had."""
+    from studies.evaluate import physical_errors_mm
+    try:
+        pe = physical_errors_mm(cal, cell)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        log.info("no u95 on the held-out targets: %s", exc)
+        return None
+    if pe["u95_mm"] is None:
+        return None
+    u, e = np.asarray(pe["u95_mm"], float), pe["error_mm"]
+    ok = np.isfinite(u) & np.isfinite(e)
+    return float(np.mean(e[ok] <= u[ok])) if ok.any() else None
 
 
 # --- figures -----------------------------------------------------------------------------
@@ -209,6 +227,7 @@ def cell_summary(runs: list, tolerance: float) -> dict:
                                            if any(d.get("heldout_max_mm") is not None
                                                   for d in done) else None),
             "honest_done": int(sum(honest)),
+            "u95_coverage_at_done": [d.get("u95_coverage") for d in done],
             "not_done": [{"seed": r["seed"], "touches": r["history"][-1]["touches"],
                           "stalled": r.get("stalled", False),
                           "heldout_max_mm": r["history"][-1].get("heldout_max_mm"),
@@ -219,23 +238,26 @@ def cell_summary(runs: list, tolerance: float) -> dict:
 
 
 def print_field(summary: dict, tolerance: float, told: bool = False) -> None:
+    from studies.bench.commission import _median as med
     print(f"guided commissioning on field cells, done at T = {tolerance} mm; noise "
           + ("told (each cell's pendant and pixel σ)" if told else "assumed 0.25 mm, 0.3 px"))
     print(f"{'cell':<30}{'done':>6}{'touches (median)':>18}{'p95 @done':>10}{'max @done':>10}"
-          f"{'honest':>8}{'impossible':>11}{'errors':>7}")
+          f"{'honest':>8}{'u95 cover':>10}{'impossible':>11}{'errors':>7}")
     for name, s in summary.items():
         def f(v, w=10):
             return f"{v:{w}.3f}" if v is not None else f"{'–':>{w}}"
         print(f"{name:<30}{s['done']:>3}/{s['seeds']:<2}"
               f"{('–' if s['touches_to_done_median'] is None else s['touches_to_done_median']):>18}"
               f"{f(s['heldout_p95_at_done_median_mm'])}{f(s['heldout_max_at_done_max_mm'])}"
-              f"{s['honest_done']:>5}/{s['done']:<2}{s['impossible_steps']:>11}"
+              f"{s['honest_done']:>5}/{s['done']:<2}"
+              f"{f(med([c for c in s['u95_coverage_at_done'] if c is not None]))}"
+              f"{s['impossible_steps']:>11}"
               f"{len(s['errors']):>7}")
     for name, s in summary.items():
         for nd in s["not_done"]:
             print(f"  {name}, seed {nd['seed']}: not done at {nd['touches']} touches"
                   f"{' (stalled: steps give no touch)' if nd['stalled'] else ''}, held-out max "
-                  f"{nd['heldout_max_mm']}; why: {nd['why'][:160]}")
+                  f"{nd['heldout_max_mm'] or float('nan'):.3f} mm; why: {nd['why'][:160]}")
         if s["impossible_first"]:
             i = s["impossible_first"]
             print(f"  {name}: impossible advice at {i['touches']} touches: {'; '.join(i['why'])}")
