@@ -162,15 +162,25 @@ def problem(session, cal, tolerance_mm: float, y_range_mm=None, ctx=None) -> str
             f"height {h:.0f} mm — {_cause(cal, b)}")
 
 
-def _cause(cal, b: WorkspaceBound) -> str:
+NOISE_KINDS = (("touches", "touch_mm", "mm", "--touch-noise"),
+               ("pixel sightings", "pixel_px", "px", "--pixel-noise"),
+               ("camera_xyz sightings", "xyz_lateral_mm", "mm", "--xyz-noise"))
+
+
+def noisy_kinds(cal) -> list:
+    """[(label, σ re-estimated, σ assumed, unit, option)] of the observation kinds the fit
+    re-estimated more than :data:`NOISY_RATIO` times their assumed σ, touches first."""
     res = cal.residuals or {}
     assumed, estimated = res.get("noise_assumed") or {}, res.get("noise_estimated") or {}
-    noisy = [(label, estimated[k], assumed[k], unit) for label, k, unit in
-             (("touches", "touch_mm", "mm"), ("pixel sightings", "pixel_px", "px"),
-              ("camera_xyz sightings", "xyz_lateral_mm", "mm"))
-             if k in assumed and k in estimated and estimated[k] > NOISY_RATIO * assumed[k]]
+    return [(label, float(estimated[k]), float(assumed[k]), unit, option)
+            for label, k, unit, option in NOISE_KINDS
+            if k in assumed and k in estimated and estimated[k] > NOISY_RATIO * assumed[k]]
+
+
+def _cause(cal, b: WorkspaceBound) -> str:
+    noisy = noisy_kinds(cal)
     if noisy:
-        label, est, ass, unit = noisy[0]
+        label, est, ass, unit, _ = noisy[0]
         return (f"the {label} scatter by {est:.3g} {unit} (assumed {ass:.3g}): a coarser "
                 "instrument than the tolerance allows; measure finer, add observations, or "
                 "accept a coarser cell with --tolerance-mm")

@@ -116,3 +116,24 @@ def test_the_first_steps_on_a_turned_belt_can_all_be_done(name):
                                "max_touches": 6}))
     assert out["error"] is None, out.get("traceback")
     assert out["impossible"] == [] and out["history"][-1]["touches"] >= 6
+
+
+def test_why_names_an_instrument_coarser_than_assumed_first():
+    """A kind re-estimated over 2× its assumed σ leads the advice's ``why`` (a 2 mm pendant's
+    advice spoke only of the map's worst point and of directions not identified), with the
+    option to give; not twice when calibrate's own reason (pixels over 4×) says it."""
+    from types import SimpleNamespace
+
+    from calib.commission.advice import _noisy_words
+    assumed = {"touch_mm": 0.25, "pixel_px": 0.3}
+
+    def basis(**est):
+        res = {"noise_assumed": assumed, "noise_estimated": {**assumed, **est}}
+        return SimpleNamespace(calibration=SimpleNamespace(residuals=res))
+    words = _noisy_words(basis(touch_mm=2.0), None)
+    assert words.startswith("the touches scatter by 2 mm, 8.0 times the assumed 0.25 mm")
+    assert "--touch-noise 2" in words
+    assert _noisy_words(basis(touch_mm=0.45), None) is None          # under 2×: nothing
+    said = "'sortcal calibrate' would not trust the fit yet: the pixel sightings scatter by 1.66 px"
+    assert _noisy_words(basis(pixel_px=1.66), said) is None
+    assert "--pixel-noise 1.7" in _noisy_words(basis(pixel_px=1.66), None)

@@ -239,9 +239,26 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
         k, after = plan(wmap, steps, basis.Sigma, n_done + 1,
                         several_touches_at={0} if twice else {0, n_done}, score=score)[-1]
     place, xs, sights = _step_fields(steps, k)
-    why = "; ".join(filter(None, [not_yet, _describe(wmap, basis, place, xs, unfitted)]))
+    noisy = _noisy_words(basis, not_yet) if fitted else None
+    why = "; ".join(filter(None, [noisy, not_yet, _describe(wmap, basis, place, xs, unfitted)]))
     return Advice("continue", worst, after, tolerance_mm, place, xs, why, basis, wmap, n_touch,
                   sights)
+
+
+def _noisy_words(basis: Basis, said: str | None) -> str | None:
+    """The words for an instrument coarser than assumed (its σ re-estimated more than
+    ``calib.precision.NOISY_RATIO`` times), first in ``why``: it, not the next step, is what
+    keeps the bound up (a 2 mm pendant: still 2–8 mm at 40 touches); or None, also when
+    ``said`` (calibrate's reason: pixels over 4×) says it already."""
+    from calib.precision import noisy_kinds
+    noisy = [n for n in noisy_kinds(basis.calibration) if f"the {n[0]} scatter" not in (said or "")]
+    if not noisy:
+        return None
+    label, est, ass, unit, option = noisy[0]
+    return (f"the {label} scatter by {est:.3g} {unit}, {est / ass:.1f} times the assumed "
+            f"{ass:g} {unit}: each step informs less than planned and the bound may stay above "
+            f"the tolerance however many are added — measure finer, or give {option} "
+            f"{est:.2g} if this is the instrument")
 
 
 def _not_trusted_yet(basis: Basis, worst: float, tolerance_mm: float) -> str | None:
