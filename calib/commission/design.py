@@ -164,15 +164,18 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
                             "robot: check the layout and the robot's joint limits")
     cal = basis.calibration
     f = cal.encoder_scale_mm_per_count
+    edges, owner = reach_edges(basis, grid, step_mm)
+    now = np.vstack([grid.belt_now, edges])
+    owner = np.r_[np.arange(len(grid.belt_now)), owner]
     points, rows = [], []
     for off in sight_offsets_mm:
-        seen = grid.belt_now.copy()
+        seen = now.copy()
         seen[:, 0] = grid.x_seen_mm + off
         ok = np.flatnonzero(in_view(cal, seen, VIEW_MARGIN_PX))
-        counts = np.round((grid.belt_now[ok, 0] - seen[ok, 0]) / f)
+        counts = np.round((now[ok, 0] - seen[ok, 0]) / f)
         seen = seen[ok]
-        seen[:, 0] = grid.belt_now[ok, 0] - counts * f
-        points.append(ok)
+        seen[:, 0] = now[ok, 0] - counts * f
+        points.append(owner[ok])
         rows.append(sighting_rows_for(cal, seen, counts.astype(np.int64),
                                       use_pixels=uses_pixels(basis)))
     point = np.concatenate(points)
@@ -187,6 +190,34 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
     wmap = WorkspaceMap(grid, point, J, Cs, np.zeros(len(grid.belt_now)))
     wmap.u95_mm = wmap.bound(basis.Sigma)
     return wmap
+
+
+EDGE_STEP_MM = 2.5     # the reach's edge beyond the map's grid is found to this
+
+
+def reach_edges(basis: Basis, grid: MapGrid, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The farthest belt x the robot reaches (every joint :data:`MARGIN_DEG` inside its range)
+    beyond the first and the last grid point of each row of the map (a belt y and height),
+    within one grid step, to :data:`EDGE_STEP_MM`: the bound grows fastest there, and a grid
+    of 75 mm missed it (a small Delta: worst bound 0.57 mm on the grid, 1.2 mm at the edge;
+    done at 22 touches with a held-out target at 0.86 mm). (E,3) belt points and the grid
+    point (index) each belongs to, the row's end it lies beyond."""
+    cal, now = basis.calibration, grid.belt_now
+    if len(now) == 0:
+        return np.zeros((0, 3)), np.zeros(0, dtype=int)
+    row = np.unique(now[:, 1:], axis=0, return_inverse=True)[1].ravel()
+    ends = [(k, sign) for r in np.unique(row) for k, sign in
+            ((np.flatnonzero(row == r)[np.argmax(now[row == r, 0])], 1.0),
+             (np.flatnonzero(row == r)[np.argmin(now[row == r, 0])], -1.0))]
+    steps = np.arange(EDGE_STEP_MM, step_mm, EDGE_STEP_MM)
+    k, sign = np.array([e[0] for e in ends]), np.array([e[1] for e in ends])
+    P = np.repeat(now[k], len(steps), axis=0)
+    P[:, 0] += np.tile(steps, len(k)) * np.repeat(sign, len(steps))
+    ok = cal.robot.reachable(cal.belt_to_robot_points(P), MARGIN_DEG).reshape(len(k), len(steps))
+    n = np.where(ok.all(axis=1), len(steps), np.argmin(ok, axis=1))    # reached before the first miss
+    far = n > 0
+    last = np.flatnonzero(far) * len(steps) + n[far] - 1
+    return P[last], k[far]
 
 
 # --- candidate steps ---------------------------------------------------------------------
