@@ -137,3 +137,26 @@ def test_why_names_an_instrument_coarser_than_assumed_first():
     said = "'sortcal calibrate' would not trust the fit yet: the pixel sightings scatter by 1.66 px"
     assert _noisy_words(basis(pixel_px=1.66), said) is None
     assert "--pixel-noise 1.7" in _noisy_words(basis(pixel_px=1.66), None)
+
+
+def test_the_map_reaches_the_edge_of_the_workspace():
+    """Each row of the 75 mm map grid is extended to the farthest x the robot reaches (to
+    2.5 mm): the edge points are reachable, one more step is not (or the next grid point is
+    within a step), and the map's bound over them is at least the grid's."""
+    from calib.commission.design import (EDGE_STEP_MM, MARGIN_DEG, Layout, map_grid,
+                                         nominal_basis, reach_edges)
+    from studies.cell import make_cell
+    doc = dict(make_cell(seed=0, n_targets=2, n_touches=2, n_validation=1).session,
+               observations=[])
+    b = nominal_basis(session_from_dict(doc), Layout())
+    grid = map_grid(b, (0.0, 150.0), 75.0, y_range_mm=Layout().y_range(), margin_deg=MARGIN_DEG)
+    edges, owner = reach_edges(b, grid, 75.0)
+    cal = b.calibration
+    assert len(edges) == 2 * len(np.unique(grid.belt_now[:, 1:], axis=0))
+    gap = edges[:, 0] - grid.belt_now[owner, 0]
+    assert np.all((np.abs(gap) > 0) & (np.abs(gap) < 75.0))
+    assert cal.robot.reachable(cal.belt_to_robot_points(edges), MARGIN_DEG).all()
+    beyond = edges.copy()
+    beyond[:, 0] += np.sign(gap) * EDGE_STEP_MM
+    out = ~cal.robot.reachable(cal.belt_to_robot_points(beyond), MARGIN_DEG)
+    assert np.all(out | (np.abs(gap) + EDGE_STEP_MM >= 75.0))
