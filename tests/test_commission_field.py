@@ -160,3 +160,10 @@ def test_the_map_reaches_the_edge_of_the_workspace():
     beyond[:, 0] += np.sign(gap) * EDGE_STEP_MM
     out = ~cal.robot.reachable(cal.belt_to_robot_points(beyond), MARGIN_DEG)
     assert np.all(out | (np.abs(gap) + EDGE_STEP_MM >= 75.0))
+
+
+def test_layout_turns_out_of_range_are_refused_naming_the_key():
+    from calib.layout import Layout
+    assert set(Layout(belt_pitch_deg=45.0, camera_roll_deg=400.0).problems()) == {
+        "belt_pitch_deg", "camera_roll_deg"}
+    assert not Layout(belt_yaw_deg=-180.0, belt_roll_deg=-30.0, camera_roll_deg=90.0).problems()
