@@ -33,16 +33,3 @@ def check_increasing_pair(args, name: str) -> None:
         raise InputError(f"MIN must be below MAX, got {pair[0]:g} {pair[1]:g}",
                          field="--" + name.replace("_", "-"))
 
-
-def check_option_ranges(args, ranges: dict) -> None:
-    """Refuse command-line settings outside their plausible range (exit status 2).
-
-    ``ranges`` maps an argparse ``dest`` to ``(lowest, highest)``, both included. A setting left
-    at ``None`` is skipped; a list-valued one is checked element by element; NaN is refused.
-    """
-    for name, (lo, hi) in ranges.items():
-        values = getattr(args, name, None)
-        for v in values if isinstance(values, (list, tuple)) else [values]:
-            if v is not None and not lo <= v <= hi:
-                raise InputError(f"{v!r} outside the plausible range [{lo:g}, {hi:g}]",
-                                 field="--" + name.replace("_", "-"))

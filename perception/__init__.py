@@ -19,3 +19,4 @@ Benchmarks of the perception goals live outside the package: ``python -m studies
 
 # the calibration boards sortcal intrinsics reads (here, so that the command line needs no numpy)
 BOARD_KINDS = ("charuco", "chessboard", "circles", "acircles")
+MAX_SQUARES = 100     # per side: larger boards are no real board (and take minutes to build)

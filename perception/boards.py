@@ -28,10 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception import BOARD_KINDS as KINDS
+from perception import MAX_SQUARES
 
 log = logging.getLogger(__name__)
 
-MAX_SQUARES = 100     # per side: larger boards are no real board (and take minutes to build)
 SMALL_MARKER_PX = 20.0   # ChArUco markers seen smaller: detected again on an image enlarged ×2
 
 

@@ -89,6 +89,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--r-max-mm", type=float, default=100.0, help="largest lump radius (paper sieve)")
     p.add_argument("--gate-mm", type=float, default=None, help="smallest association gate (track)")
     p.add_argument("--min-hits", type=int, default=None, help="sightings to confirm a lump (track)")
+    from calib.option_range import declare_ranges
+    declare_ranges(p, SETTING_RANGES)
     p.set_defaults(func=run_replay)
     add_run_parser(subparsers)        # sortcal run (spec §12)
 
@@ -100,7 +102,6 @@ SETTING_RANGES = {"delta_mm": (1e-3, 1000.0), "r_max_mm": (1.0, 5000.0),
 
 def run_replay(args) -> int:
     from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
-    from calib.errors import check_option_ranges
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
     from runtime.tracker_config import GATE_MAX_MM
 
@@ -109,7 +110,6 @@ def run_replay(args) -> int:
     check_runtime_calibration(cal, args.calibration, picks=False)    # belt positions only
     stream = read_stream(args.stream)
     check_encoder_range(stream, int(cal.encoder_bits), bool(cal.encoder_signed))
-    check_option_ranges(args, SETTING_RANGES)
     overrides = {}
     if args.gate_mm is not None:
         overrides["gate_min_mm"] = args.gate_mm
@@ -185,7 +185,14 @@ def add_run_parser(subparsers) -> None:
                         f"({PUSH_PERIOD_MS[0]:g}–{PUSH_PERIOD_MS[1]:g} ms, default "
                         f"{PUSH_PERIOD_MS_DEFAULT:g}; a reading older than 3 periods, at least 50 "
                         "ms, is stale)")
+    from calib.option_range import declare_ranges
+    declare_ranges(p, RUN_SETTING_RANGES)
     p.set_defaults(func=run_line)
+
+
+# both ends included: a frame every 10 s at the slowest, a status line at most 10 times a second
+RUN_SETTING_RANGES = {"fps": (0.1, 1000.0), "status_every_s": (0.1, 1e6),
+                      "push_period_ms": PUSH_PERIOD_MS}
 
 
 def run_line(args) -> int:
@@ -204,8 +211,6 @@ def run_line(args) -> int:
     if scheme == "opc.tcp" and not args.pki:
         raise InputError("an OPC UA controller needs --pki DIR (client.pem, client-key.pem, "
                          "server.pem)", field="--pki")
-    if not args.fps > 0:
-        raise InputError("must be > 0", field="--fps")
     check_run_options(args, scheme)
     cal = load_calibration(args.calibration)
     flagged = warn_flagged_calibration(cal, args.calibration)
@@ -278,9 +283,7 @@ def check_run_options(args, scheme: str) -> None:
     import os
 
     from calib.errors import InputError
-    from runtime.options import CLIENT_PKI, check_pki, check_port, check_positive
-    check_positive(args.fps, "--fps", 1000.0)
-    check_positive(args.status_every_s, "--status-every-s", 1e6)
+    from runtime.options import CLIENT_PKI, check_pki, check_port
     _check_push_period(args)
     if args.status_http:
         check_port(args.status_http, "--status-http")
@@ -306,18 +309,11 @@ def check_run_options(args, scheme: str) -> None:
 
 
 def _check_push_period(args) -> None:
-    """``--push-period-ms``: only with ``--encoder pushed``, a number in :data:`PUSH_PERIOD_MS`
-    (inf broke the link's hello in its thread, and the run then planned nothing, exit 0)."""
+    """``--push-period-ms`` (in :data:`PUSH_PERIOD_MS`: inf broke the link's hello in its
+    thread, and the run then planned nothing, exit 0) only with ``--encoder pushed``."""
     from calib.errors import InputError
-    value = args.push_period_ms
-    if value is None:
-        return
-    if args.encoder != "pushed":
+    if args.push_period_ms is not None and args.encoder != "pushed":
         raise InputError(f"only with --encoder pushed (this run's encoder is {args.encoder})",
-                         field="--push-period-ms")
-    lo, hi = PUSH_PERIOD_MS
-    if not lo <= value <= hi:
-        raise InputError(f"must be a number of ms in [{lo:g}, {hi:g}], got {value!r}",
                          field="--push-period-ms")
 
 

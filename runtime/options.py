@@ -39,13 +39,6 @@ def check_port(hostport: str, option: str) -> None:
         raise InputError(str(exc), field=option) from None
 
 
-def check_positive(value, option: str, highest: float = math.inf) -> None:
-    """A finite number in (0, ``highest``]."""
-    if value is not None and not (0 < value <= highest and math.isfinite(value)):
-        raise InputError(f"must be a finite number in (0, {highest:g}], got {value!r}",
-                         field=option)
-
-
 def check_belt_csv(path: str, bits: int | None = None, signed: bool = False) -> tuple[list, list]:
     """``belt.csv`` of ``simulate-stream``: header with ``t_s`` and ``encoder``, two or more
     rows, ``t_s`` finite and increasing, ``encoder`` an integer reading (inside the ``bits``-bit

@@ -146,7 +146,7 @@ def test_no_number_option_takes_nan_or_an_infinity():
     import argparse
     import math
 
-    from calib.cli import build_parser, check_finite_options
+    from calib.cli import build_parser, check_number_options
     from calib.errors import InputError
     from calib.number_text import NEGATIVE_DECIMAL, option_float
     parser = build_parser()
@@ -163,7 +163,7 @@ def test_no_number_option_takes_nan_or_an_infinity():
             dest = next(a.dest for a in sub._actions if option in a.option_strings)
             setattr(chosen, dest, [1.0, value] if isinstance(nargs, int) else value)
             with pytest.raises(InputError, match=f"field '{option}'"):
-                check_finite_options(sub, chosen)
+                check_number_options(sub, chosen)
     assert NEGATIVE_DECIMAL.match("-inf") and NEGATIVE_DECIMAL.match("-Infinity")
     assert option_float("-inf") == -math.inf
 

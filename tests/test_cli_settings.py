@@ -39,5 +39,6 @@ def test_intrinsics_refuses_a_board_no_one_owns(tmp_path, capsys):
     code = main(["intrinsics", *images, "--board", "charuco", "--squares", "99999", "2",
                  "--square-mm", "40", "--marker-mm", "20", "--dictionary", "DICT_6X6_250",
                  "-o", str(tmp_path / "cam.json")])
-    assert code == 2 and "2 to 100 squares" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert code == 2 and "field '--squares': 99999 outside the plausible range [2, 100]" in err
     assert not (tmp_path / "cam.json").exists()

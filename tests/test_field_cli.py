@@ -368,11 +368,12 @@ def test_the_link_refuses_a_push_period_that_is_not_a_finite_positive_number():
 @pytest.mark.parametrize("command, option, words", [
     # nan and inf: no float option takes them (round 10), refused before the range is checked
     ("next", ["--tolerance", "inf"], "expected a finite number"),
-    ("next", ["--tolerance", "1e300"], "(0, 1000]"),
+    ("next", ["--tolerance", "1e300"], "[0.01, 1000]"),
+    ("next", ["--tolerance", "1e-300"], "[0.01, 1000]"),
     ("next", ["--tolerance", "nan"], "expected a finite number"),
     ("serve", ["--tolerance", "inf"], "expected a finite number"),
-    ("next", ["--sightings", "0"], "1–9"), ("next", ["--sightings", "-1"], "1–9"),
-    ("next", ["--sightings", "99999999999999999999"], "1–9")])
+    ("next", ["--sightings", "0"], "[1, 9]"), ("next", ["--sightings", "-1"], "[1, 9]"),
+    ("next", ["--sightings", "99999999999999999999"], "[1, 9]")])
 def test_commission_options_are_checked_before_the_session(tmp_path, capsys, option, words,
                                                            command):
     """Before: --tolerance inf was 'done' at once, and --json printed "tolerance_mm": Infinity
@@ -471,7 +472,7 @@ def test_commission_bench_options_are_usage_errors(capsys, argv):
 
 
 @pytest.mark.parametrize("option, field, words", [
-    (["--port", "99999"], "--port", "0–65535"),          # served on 99999 mod 65536 = 34463
+    (["--port", "99999"], "--port", "[0, 65535]"),          # served on 99999 mod 65536 = 34463
     (["--pki", "PKI"], "--pki", "only with --controller"),              # silently ignored
     (["--controller", "tcp://127.0.0.1:1", "--pki", "PKI"], "--pki", "tcp:// link"),
     (["--controller", "opc.tcp://127.0.0.1:1", "--pki", "MISSING"], "--pki", "not a directory")])

@@ -54,18 +54,12 @@ def _chosen_actions(parser: argparse.ArgumentParser, args) -> list:
         actions = sub.choices[chosen]._actions
 
 
-def check_finite_options(parser: argparse.ArgumentParser, args) -> None:
-    """No float option of any subcommand takes NaN or an infinity (``--belt-y -inf 5``,
-    ``simulate --touch-noise inf``): refused naming the option, exit 2, before any work."""
-    import math
-    for action in _chosen_actions(parser, args):
-        if getattr(action.type, "__name__", "") != "float" or not action.option_strings:
-            continue
-        value = getattr(args, action.dest, None)
-        for v in value if isinstance(value, (list, tuple)) else [value]:
-            if isinstance(v, float) and not math.isfinite(v):
-                raise InputError(f"expected a finite number, got {v}",
-                                 field=action.option_strings[-1])
+def check_number_options(parser: argparse.ArgumentParser, args) -> None:
+    """No numeric option of any subcommand takes NaN or an infinity (``--belt-y -inf 5``,
+    ``simulate --touch-noise inf``), nor a value outside its declared range
+    (:mod:`calib.option_range`): refused naming the option, exit 2, before any work."""
+    from calib.option_range import check_number_options as check
+    check(_chosen_actions(parser, args), args)
 
 
 def check_outputs(parser: argparse.ArgumentParser, args) -> None:
@@ -263,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.WARNING, format="sortcal: %(levelname)s: %(message)s")
     try:
-        check_finite_options(parser, args)
+        check_number_options(parser, args)
         check_outputs(parser, args)
         status = int(args.func(args) or 0)
         sys.stdout.flush()

@@ -5,6 +5,7 @@ import sys
 
 from calib.errors import InputError
 from calib.layout import LINE_TOLERANCE_MM
+from calib.option_range import declare_ranges
 
 METHOD_CHOICES = ("joint", "joint-rigid", "paper", "paper-lsq", "traditional")
 
@@ -47,6 +48,7 @@ def add_parser(sub) -> None:
                    help="belt y range of the workspace the check covers (default: the span of "
                         "the session's targets)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    declare_ranges(p, FIT_SETTING_RANGES)
     p.set_defaults(func=run_calibrate)
 
     p = sub.add_parser("predict", help="sightings → robot targets and commands",
@@ -220,8 +222,7 @@ def _check_paper_settings(args) -> None:
 
 def _check_fit_settings(args) -> None:
     """Every noise and prior setting a finite number inside its plausible range."""
-    from calib.errors import check_increasing_pair, check_option_ranges
-    check_option_ranges(args, FIT_SETTING_RANGES)
+    from calib.errors import check_increasing_pair
     check_increasing_pair(args, "belt_y")
 
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import logging
 
+from calib.option_range import SEED_RANGE, declare_ranges
+
 log = logging.getLogger(__name__)
 
 
@@ -37,13 +39,14 @@ def add_parser(sub) -> None:
                    help="belt y range of the map (default: the session's targets)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bars, print only the verdict")
+    declare_ranges(p, SETTING_RANGES)
     p.set_defaults(func=run_uncertainty)
 
 
 # plausible ranges of the settings, both ends included (NaN is refused)
 SETTING_RANGES = {"tolerance_mm": (1e-3, 1000.0), "touches": (0, 100), "heights": (0.0, 1000.0),
                   "map_step_mm": (1.0, 1000.0), "belt_y": (-1e4, 1e4),
-                  "max_mcmc_seconds": (0.1, 1e5), "seed": (0, 2**32 - 1)}
+                  "max_mcmc_seconds": (0.1, 1e5), "seed": SEED_RANGE}
 
 
 def run_uncertainty(args) -> int:
@@ -55,8 +58,7 @@ def run_uncertainty(args) -> int:
     from calib.uncertainty.analysis import analyse
     from calib.uncertainty.report import write_report
 
-    from calib.errors import check_increasing_pair, check_option_ranges
-    check_option_ranges(args, SETTING_RANGES)
+    from calib.errors import check_increasing_pair
     check_increasing_pair(args, "belt_y")
     session = load_session(args.session)
     from calib.cli.calibrate import warn_flagged_camera

@@ -7,6 +7,7 @@ import math
 import sys
 
 from calib.errors import InputError
+from calib.option_range import declare_ranges
 
 log = logging.getLogger(__name__)
 
@@ -38,23 +39,17 @@ def check_heights_reachable(heights: tuple, session) -> None:
 
 
 MAX_TOLERANCE_MM = 1000.0      # no gripper tolerates a metre: beyond it is a mistyped option
+# both ends included: the tolerance (inf was ``done`` at once and ``--json`` printed
+# ``Infinity``, which is not JSON; 1e-300 could never be met), sightings per target, the port
+SETTING_RANGES = {"tolerance": (0.01, MAX_TOLERANCE_MM), "sightings": (1, 9)}
+PORT_RANGE = (0, 65535)
 
 
 def check_options(args) -> tuple:
     """The options of ``next`` and ``serve``, before the session is read: the gauge heights
-    (returned), the tolerance finite in (0, :data:`MAX_TOLERANCE_MM`] (inf was ``done`` at
-    once and ``--json`` printed ``Infinity``, which is not JSON), sightings 1–9."""
-    heights = parse_heights(args.heights)
-    if not 0 < args.tolerance <= MAX_TOLERANCE_MM:
-        raise InputError(f"must be a number of mm in (0, {MAX_TOLERANCE_MM:g}], got "
-                         f"{args.tolerance!r}", field="--tolerance")
-    if not 1 <= args.sightings <= 9:
-        raise InputError(f"sightings per target must be 1–9, got {args.sightings}",
-                         field="--sightings")
-    from calib.cli.calibrate import FIT_SETTING_RANGES
-    from calib.errors import check_option_ranges
-    check_option_ranges(args, {k: FIT_SETTING_RANGES[k] for k in ("touch_noise", "pixel_noise")})
-    return heights
+    (returned; the numeric options' ranges, :data:`SETTING_RANGES` and :data:`PORT_RANGE`, are checked by
+    ``calib.cli``)."""
+    return parse_heights(args.heights)
 
 
 def noise_of(args):
@@ -94,6 +89,7 @@ def add_parser(subparsers) -> None:
     s.add_argument("--controller", metavar="URL", help="read the robot's joints/TCP and the encoder "
                    "from the controller over the link (tcp://HOST:PORT or opc.tcp://HOST:PORT)")
     s.add_argument("--pki", metavar="DIR", help="OPC UA controller: client.pem, client-key.pem, server.pem")
+    declare_ranges(s, {"port": PORT_RANGE})
     s.set_defaults(func=run_serve)
 
 
@@ -114,6 +110,9 @@ def _common(p) -> None:
                    help="σ of a pixel sighting, as for 'sortcal calibrate' (default 0.3 px): "
                         "a camera that scatters more than 4× the assumed σ is never done "
                         "until it is told")
+    from calib.cli.calibrate import FIT_SETTING_RANGES
+    declare_ranges(p, {**SETTING_RANGES,
+                       **{k: FIT_SETTING_RANGES[k] for k in ("touch_noise", "pixel_noise")}})
 
 
 def format_advice(doc: dict) -> str:
@@ -185,8 +184,6 @@ def check_serve_options(args) -> None:
     """``serve``'s port and controller options, before the session is read and advised on:
     ``--pki`` only with an ``opc.tcp://`` controller (it was silently ignored), a folder with
     the client's certificates."""
-    if not 0 <= args.port <= 65535:
-        raise InputError(f"must be 0–65535, got {args.port}", field="--port")
     if not args.controller:
         if args.pki:
             raise InputError("only with --controller opc.tcp://HOST:PORT", field="--pki")

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 
 from calib.errors import InputError
+from calib.option_range import declare_ranges
 
 # Motion blur (px along the belt) up to which the centroid goal (p95 ≤ 0.3 px) holds: the
 # half-height cut of an outline smeared this far is no longer the outline (round 10, blur13,
@@ -81,26 +82,25 @@ def add_parser(subparsers) -> None:
                    help="belt travel during the exposure in the image, px (belt speed × "
                         f"exposure × px per mm); above {MAX_MOTION_BLUR_PX:g} px the centroids "
                         "are written but flagged (exit 3)")
+    declare_ranges(p, SETTING_RANGES)
     p.set_defaults(func=run)
+
+
+# the detector's settings, both ends included: a contrast of 1e-300 calls the belt's own
+# texture material, a 1e300 px² region or blur no image has
+SETTING_RANGES = {"contrast": (0.001, 0.999), "min_area": (1.0, 1e8), "belt_level": (0.0, 255.0),
+                  "motion_blur_px": (0.0, 10_000.0)}
 
 
 def _settings(args):
     from perception.lumps import DetectorSettings
     s = DetectorSettings()
     if args.contrast is not None:
-        if not 0 < args.contrast < 1:
-            raise InputError(f"must be in (0, 1), got {args.contrast}", field="--contrast")
         s.contrast = args.contrast
     if args.min_area is not None:
-        if not 1 <= args.min_area < float("inf"):
-            raise InputError(f"must be ≥ 1 px², got {args.min_area}", field="--min-area")
         s.min_area_px = args.min_area
     if args.belt_level is not None:
-        if not 0 <= args.belt_level <= 255:
-            raise InputError(f"must be in [0, 255], got {args.belt_level}", field="--belt-level")
         s.belt_level = args.belt_level
-    if args.motion_blur_px is not None and not 0 <= args.motion_blur_px < float("inf"):
-        raise InputError(f"must be ≥ 0 px, got {args.motion_blur_px}", field="--motion-blur-px")
     return s
 
 

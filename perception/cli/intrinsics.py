@@ -17,12 +17,13 @@ import argparse
 import logging
 
 from calib.errors import InputError
+from calib.option_range import declare_ranges
 
 log = logging.getLogger(__name__)
 
 
 def add_parser(subparsers) -> None:
-    from perception import BOARD_KINDS
+    from perception import BOARD_KINDS, MAX_SQUARES
     p = subparsers.add_parser(
         "intrinsics", help="camera intrinsics from calibration-board images",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -43,7 +44,13 @@ def add_parser(subparsers) -> None:
                    help="force a distortion model (default: chosen by leave-one-view-out error)")
     p.add_argument("-o", "--output", required=True, metavar="CAMERA.json")
     p.add_argument("--json", action="store_true", help="print the camera block as JSON")
+    declare_ranges(p, {"squares": (2, MAX_SQUARES), **BOARD_SIZES_MM})
     p.set_defaults(func=run)
+
+
+# a board's lengths, mm, both ends included (a 1e-300 mm square is no board one can print)
+BOARD_SIZES_MM = {"square_mm": (0.01, 10_000.0), "marker_mm": (0.01, 10_000.0),
+                  "dot_mm": (0.01, 10_000.0)}
 
 
 DEFAULT_DICTIONARY = "DICT_6X6_250"

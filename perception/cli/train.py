@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 
 from calib.errors import InputError
+from calib.option_range import declare_ranges
 
 
 def add_parser(subparsers) -> None:
@@ -42,7 +43,13 @@ def add_parser(subparsers) -> None:
                    help="also train on each image JPEG-compressed at quality Q (1–100; "
                         "repeat for more qualities)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    declare_ranges(p, SETTING_RANGES)
     p.set_defaults(func=run)
+
+
+# both ends included; the k-fold report's k is checked against the images too
+SETTING_RANGES = {"folds": (2, 1000), "min_region_px": (1, 100_000_000),
+                  "ood_quantile": (0.6, 0.9999), "augment_jpeg": (1, 100)}
 
 
 def format_report(report: dict) -> str:
@@ -68,15 +75,6 @@ def run(args) -> int:
 
     from perception.classify import GaussianClassifier
     from perception.training import cross_validate, load_labelled, read_classes
-    if not 0.5 < args.ood_quantile < 1:
-        raise InputError(f"must be in (0.5, 1), got {args.ood_quantile}", field="--ood-quantile")
-    if args.min_region_px < 1:
-        raise InputError(f"must be ≥ 1, got {args.min_region_px}", field="--min-region-px")
-    bad_q = [q for q in args.augment_jpeg if not 1 <= q <= 100]
-    if bad_q:
-        raise InputError(f"must be in 1–100, got {bad_q[0]}", field="--augment-jpeg")
-    if args.folds < 2:                  # before the images are read (it failed after them)
-        raise InputError(f"a k-fold report needs k ≥ 2, got {args.folds}", field="--folds")
     classes = read_classes(args.classes)
     data = load_labelled(args.images, args.masks, classes, min_region_px=args.min_region_px,
                          progress=not args.json, features=args.features,

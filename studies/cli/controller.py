@@ -11,6 +11,8 @@ import json
 import logging
 import sys
 
+from calib.option_range import SEED_RANGE, declare_ranges
+
 log = logging.getLogger(__name__)
 
 
@@ -38,23 +40,18 @@ def add_parser(subparsers) -> None:
     p.add_argument("--allow-remote", action="store_true",
                    help="allow a listen address other than 127.0.0.1 (OPC UA only: it authenticates)")
     p.add_argument("--pki", metavar="DIR", help="OPC UA: certificates (server.pem/.key, trusted/)")
+    declare_ranges(p, SETTING_RANGES)
     p.set_defaults(func=run)
 
 
+# both ends included: fault times in seconds of the controller's clock, an hour of ack delay
+SETTING_RANGES = {"drop_at": (0.0, 1e9), "drop_for": (0.0, 1e9), "restart_at": (0.0, 1e9),
+                  "ack_delay_ms": (0.0, 3.6e6), "duplicate": (0.0, 1.0),
+                  "tolerance_mm": (0.01, 1000.0), "seed": SEED_RANGE}
+
+
 def _faults(args):
-    from calib.errors import InputError
     from studies.controller_sim import Faults
-    for name in ("drop_at", "drop_for", "restart_at", "ack_delay_ms"):
-        v = getattr(args, name)
-        if v is not None and not v >= 0:
-            raise InputError("must be a number >= 0", field="--" + name.replace("_", "-"))
-    if not 0.0 <= args.duplicate <= 1.0:
-        raise InputError("must be a probability in [0, 1]", field="--duplicate")
-    from runtime.options import check_positive
-    check_positive(args.ack_delay_ms or None, "--ack-delay-ms", 3.6e6)
-    check_positive(args.tolerance_mm, "--tolerance-mm", 1000.0)
-    for name in ("drop_at", "drop_for", "restart_at"):
-        check_positive(getattr(args, name) or None, "--" + name.replace("_", "-"), 1e9)
     return Faults(drop_at_s=args.drop_at, drop_for_s=args.drop_for, restart_at_s=args.restart_at,
                   ack_delay_s=args.ack_delay_ms / 1000.0, duplicate_p=args.duplicate, seed=args.seed)
 

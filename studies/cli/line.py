@@ -31,6 +31,8 @@ def extend_replay(subparsers) -> None:
     g.add_argument("--tolerance-mm", type=float, default=15.0, help="gripper tolerance")
     g.add_argument("--truth", metavar="DIR", help="directory with truth.csv and belt.csv "
                    "(default: STREAM.csv's directory)")
+    from calib.option_range import declare_ranges
+    declare_ranges(p, LINE_SETTING_RANGES)
     plain = p.get_default("func")
     p.set_defaults(func=lambda args: run(args, plain))
 
@@ -73,13 +75,12 @@ def run(args, plain) -> int:
                              field="--" + given[0].replace("_", "-"))
         return plain(args)
     from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
-    from calib.errors import InputError, check_option_ranges
+    from calib.errors import InputError
     from runtime.cli import check_runtime_calibration
     from runtime.picks import write_picks
     from runtime.replay import check_encoder_range, read_stream, write_targets
     from studies.line import LineConfig, read_truth, run_line, summary
 
-    check_option_ranges(args, LINE_SETTING_RANGES)
     cal = load_calibration(args.calibration)
     flagged = warn_flagged_calibration(cal, args.calibration)
     check_runtime_calibration(cal, args.calibration)

@@ -5,6 +5,7 @@ import json
 from dataclasses import fields
 
 from calib.errors import InputError
+from calib.option_range import SEED_RANGE, declare_ranges
 
 
 def _config_arguments(p) -> None:
@@ -22,13 +23,14 @@ def _config_arguments(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="any other CellConfig field, value in JSON (repeatable), "
                         "e.g. --set belt_yaw_deg=2.5")
+    declare_ranges(p, SIMULATE_RANGES)          # the options; --set's values: cell_config_from_args
 
 
 # what a simulated cell can be asked for (larger cells take minutes; 2,500 targets and 7,500
 # touches make the 10,000-observation benchmark session)
 SIMULATE_RANGES = {"n_targets": (2, 20_000), "n_touches": (2, 60_000), "n_validation": (1, 100_000),
                    "touch_noise_mm": (0, 100), "pixel_noise_px": (0, 100), "delta_error_scale": (0, 100),
-                   "seed": (0, 2 ** 32 - 1)}
+                   "seed": SEED_RANGE}
 OPTION_NAMES = {"n_targets": "targets", "n_touches": "touches", "n_validation": "validation",
                 "touch_noise_mm": "touch-noise", "pixel_noise_px": "pixel-noise",
                 "delta_error_scale": "delta-error-scale", "seed": "seed"}

@@ -46,6 +46,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--from-cell", action="store_true",
                    help="take the true calibration from studies.cell (the virtual calibration "
                         "cell, seeded with --seed) instead of this module's fixed layout")
+    from calib.option_range import declare_ranges
+    declare_ranges(p, SETTING_RANGES)
     p.set_defaults(func=run)
     from studies.cli.line import extend_replay     # `sortcal replay --picks` (the line simulator)
     extend_replay(subparsers)
@@ -109,10 +111,8 @@ def check_belt_moves(cfg) -> None:
 
 
 def run(args) -> int:
-    from calib.errors import check_option_ranges
     from studies.stream import StreamConfig, simulate_stream, write_stream
 
-    check_option_ranges(args, SETTING_RANGES)
     check_dependent_options(args)
     cfg = StreamConfig(lumps=args.lumps, seed=args.seed, belt_speed_mm_s=args.belt_speed_mm_s,
                        fps=args.fps, p_miss=args.p_miss, spurious_per_frame=args.spurious_per_frame,

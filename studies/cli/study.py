@@ -10,6 +10,8 @@ import logging
 import os
 import sys
 
+from calib.option_range import SEED_RANGE, declare_ranges
+
 log = logging.getLogger(__name__)
 
 # before numpy is loaded (NOTES-api: two BLAS threads on a busy 2-core machine make small fits up
@@ -104,16 +106,13 @@ def run_score(args) -> int:
 
 
 MAX_SEEDS = 100_000       # per condition: 10**9 built a task list until memory ran out
+MAX_WORKERS = 256         # LocalCluster processes: 2**63 started processes until memory ran out
+MAX_CRB_DRAWS = 100_000
 
 
 def _seed_range(args):
     from calib.errors import InputError
-    if args.seeds < 1:
-        raise InputError("--seeds must be >= 1", field="--seeds")
-    if args.seeds > MAX_SEEDS:
-        raise InputError(f"at most {MAX_SEEDS} seeds per condition, got {args.seeds}",
-                         field="--seeds")
-    if not 0 <= args.seed_start <= 2**32 - 1 - args.seeds:    # numpy's seeds: 0 … 2**32 − 1
+    if args.seed_start + args.seeds - 1 > SEED_RANGE[1]:
         raise InputError(f"seeds must lie in 0 … 2**32 − 1, got {args.seed_start}…",
                          field="--seed-start")
     return range(args.seed_start, args.seed_start + args.seeds)
@@ -150,6 +149,8 @@ def _add_montecarlo_parsers(sub) -> None:
     p.add_argument("--no-crb", action="store_true",
                    help="skip the per-cell Cramér–Rao prediction on joint rows")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    declare_ranges(p, {"seeds": (1, MAX_SEEDS), "seed_start": SEED_RANGE,
+                       "workers": (1, MAX_WORKERS)})
 
     p = _command(sub, "figures", run_figures,
         help="figures and tables from Monte Carlo results",
@@ -176,6 +177,8 @@ def _add_montecarlo_parsers(sub) -> None:
                    help="LocalCluster workers (2); 0 runs in this process; not with --scheduler")
     p.add_argument("--scheduler", metavar="ADDRESS")
     p.add_argument("--no-progress", action="store_true")
+    declare_ranges(p, {"draws": (2, MAX_CRB_DRAWS), "cell_seed": SEED_RANGE,
+                       "workers": (0, MAX_WORKERS)})      # draws: the ratio's interval needs two
 
 
 def run_montecarlo(args) -> int:
@@ -188,7 +191,7 @@ def run_montecarlo(args) -> int:
     quiet_dask_logs()
     conditions = parse_conditions(args.conditions)
     methods = parse_methods(args.methods)
-    _check_workers(args, lowest=1)
+    _check_workers(args)
     summary = run_study(args.output, conditions, _seed_range(args), methods,
                         workers=args.workers, scheduler=args.scheduler,
                         progress=not args.no_progress, with_crb=not args.no_crb)
@@ -209,7 +212,7 @@ def run_montecarlo(args) -> int:
     return 0
 
 
-def _check_workers(args, lowest: int) -> None:
+def _check_workers(args) -> None:
     """``--workers`` (default 2) only without ``--scheduler`` (the cluster has its own)."""
     from calib.errors import InputError
     if args.scheduler and args.workers is not None:
@@ -217,8 +220,6 @@ def _check_workers(args, lowest: int) -> None:
                          field="--workers")
     if args.workers is None:
         args.workers = 2
-    if not args.scheduler and args.workers < lowest:
-        raise InputError(f"--workers must be >= {lowest}", field="--workers")
 
 
 def run_figures(args) -> int:
@@ -270,8 +271,6 @@ def check_crb_file(path: str) -> None:
     where.integer(config.get("seed"), "config.seed")
 
 
-MAX_CRB_DRAWS = 100_000
-
 
 def run_crb(args) -> int:
     single_threaded_blas()
@@ -286,13 +285,7 @@ def run_crb(args) -> int:
     if len(cond) != 1:
         from calib.errors import InputError
         raise InputError("give one condition", field="--condition")
-    _check_workers(args, lowest=0)
-    if not 2 <= args.draws <= MAX_CRB_DRAWS:    # 0 was a RuntimeError traceback; the
-        from calib.errors import InputError     # ratio's interval needs two
-        raise InputError(f"must be 2–{MAX_CRB_DRAWS}, got {args.draws}", field="--draws")
-    if not 0 <= args.cell_seed <= 2**32 - 1:    # numpy's seeds (-1 was a ValueError traceback)
-        from calib.errors import InputError
-        raise InputError(f"must lie in 0 … 2**32 − 1, got {args.cell_seed}", field="--cell-seed")
+    _check_workers(args)
     cfg = cell_config(cond[0], args.cell_seed)
     client = cluster = None
     if args.scheduler or args.workers > 0:
