@@ -148,8 +148,9 @@ class VideoSource(_Detecting):
 
     def __init__(self, spec, cal, fps, encoder_csv, height_mm: float = 50.0):
         if encoder_csv is None:
-            raise InputError("a camera or video needs --encoder-csv (frame, encoder[, t_s])",
-                             field="--encoder-csv")
+            what = "a camera" if spec.startswith("camera:") else "taken for a video (not a .csv)"
+            raise InputError(f"{what}: a camera or video needs --encoder-csv (frame, "
+                             "encoder[, t_s])", source=spec, field="--encoder-csv")
         self.spec, self.fps, self.height_mm = spec, float(fps), float(height_mm)
         self.encoders = _read_frames_csv(encoder_csv, cal)
         self.live = spec.startswith("camera:")

@@ -98,3 +98,17 @@ def test_the_range_scan_finds_no_traceback_hang_or_unnamed_refusal(tmp_path):
         if c.kind == "number" and c.outcome == "accepted":
             action = next(a for a in leaves[c.words]._actions if c.what in a.option_strings)
             assert _verdict(leaves[c.words], action, c.value) == "accepted", c
+
+
+def test_detect_with_a_belt_level_that_takes_the_belt_for_material_is_exit_3(tmp_path, capsys):
+    """`detect --belt-level 0` (or 20, 250: any level far from the belt's) found one "lump" of
+    the whole 2592×2048 frame, exit 0; the range cannot say which level is wrong for an image,
+    so such a result is flagged: written, exit 3."""
+    import cv2
+
+    from perception.render import conditions, render_belt_frame
+    image = tmp_path / "f.png"
+    cv2.imwrite(str(image), render_belt_frame(400, 6, appearance=conditions("dark")).image)
+    assert main(["detect", str(image), "--json", "--belt-level", "0"]) == 3
+    assert "one region covers more than 50% of the frame" in capsys.readouterr().err
+    assert main(["detect", str(image), "--json"]) == 0

@@ -87,8 +87,8 @@ def add_parser(subparsers) -> None:
 
 
 # the detector's settings, both ends included: a contrast of 1e-300 calls the belt's own
-# texture material, a 1e300 px² region or blur no image has
-SETTING_RANGES = {"contrast": (0.001, 0.999), "min_area": (1.0, 1e8), "belt_level": (0.0, 255.0),
+# texture material, a 1e300 px² region or blur no image has (1e7 px²: a 10-megapixel frame)
+SETTING_RANGES = {"contrast": (0.01, 0.99), "min_area": (1.0, 1e7), "belt_level": (0.0, 255.0),
                   "motion_blur_px": (0.0, 10_000.0)}
 
 
@@ -225,7 +225,7 @@ def run(args) -> int:
     background = _background(args, settings, images[0][1][1].shape)
     told = args.motion_blur_px
     blurred = told is not None and told > MAX_MOTION_BLUR_PX
-    lines, blurs = [], []
+    lines, blurs, no_belt = [], [], []
     for path, (colour, img) in images:
         if background is not None and background.mean.shape != _grid(img.shape, settings):
             raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px, the belt images "
@@ -245,6 +245,8 @@ def run(args) -> int:
         record["centroid_trusted"] = not (blurred or told is None and _too_blurred(estimated))
         lines.append(json.dumps(record))
         print(lines[-1] if args.json else format_table(record), flush=True)
+        if any(d.area_px > MAX_LUMP_SHARE * img.size for d in lumps):
+            no_belt.append(path)
     if args.output:
         from calib.atomic import write_text_atomic
         write_text_atomic(args.output, "\n".join(lines) + "\n")
@@ -263,6 +265,12 @@ def run(args) -> int:
               "by more than 0.3 px (2.05 px p95 at 37 px; centroid_trusted false, exit 3). "
               "Shorten the exposure, or give the blur if it is known: --motion-blur-px PX "
               "(belt speed × exposure × px per mm)", file=sys.stderr)
+        return 3
+    if no_belt:
+        print(f"sortcal detect: written, but in {len(no_belt)} image(s) ({no_belt[0]}, ...) one "
+              f"region covers more than {MAX_LUMP_SHARE:.0%} of the frame: the belt itself was "
+              "taken for material (--belt-level or --contrast wrong for these images? a lump "
+              "is a few % of the view) (exit 3)", file=sys.stderr)
         return 3
     return 0
 
@@ -296,3 +304,7 @@ def _warn_about_blur(blurs, told: float | None) -> None:
                     "(%s: Gaussian σ %.1f px, above %g px): out of focus? Not motion blur, "
                     "but the centroids may miss 0.3 px (p95 0.39–0.60 px at σ 3.2 px on "
                     "rendered belts)", len(soft), len(blurs), path, sigma, DEFOCUS_SIGMA_PX)
+
+
+MAX_LUMP_SHARE = 0.5    # of the frame: more is the belt taken for material (--belt-level 0: the
+                        # whole 2592×2048 frame was one "lump", exit 0)

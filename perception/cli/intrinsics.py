@@ -62,7 +62,8 @@ def _board(args):
     import cv2
     from perception.boards import Board
     for name, kinds in BOARD_OPTIONS.items():
-        if getattr(args, name) not in (None, False) and args.board not in kinds:
+        given = getattr(args, name) is not None and getattr(args, name) is not False
+        if given and args.board not in kinds:       # (`0 in (None, False)`: --marker-mm 0 passed)
             raise InputError(f"only for a {' or '.join(kinds)} board (this one is a "
                              f"{args.board}: it would be ignored)", field="--" + name.replace("_", "-"))
     dictionary = args.dictionary or DEFAULT_DICTIONARY

@@ -335,6 +335,8 @@ def run_case(case: Case, fx: dict, timeout: float = TIMEOUT_S) -> Case:
         case.tail = (stderr or "").strip()[-300:]
         changed = [str(k) for k, v in _digest(fx).items() if before.get(k) != v]
         case.outcome = _classify(case, status, stderr or "", hung, changed, out)
+        if changed:
+            case.tail = f"changed {', '.join(changed)}; {case.tail}"
     finally:
         if controller is not None:
             _stop(controller, 10.0)

@@ -95,11 +95,12 @@ def check_belt_moves(cfg) -> None:
     from calib.errors import InputError
     from studies.stream import belt_motion_truth
     if cfg.stop_every_s > 0 and cfg.stop_s >= cfg.stop_every_s:
-        raise InputError(f"stops of {cfg.stop_s:g} s every {cfg.stop_every_s:g} s: the belt never "
-                         "moves", field="--stop-s")
+        raise InputError(f"stops of {cfg.stop_s:g} s every {cfg.stop_every_s:g} s "
+                         "(--stop-every-s): the belt never moves", field="--stop-s")
     if cfg.reverse_every_s > 0 and 2 * cfg.reverse_mm >= cfg.belt_speed_mm_s * cfg.reverse_every_s:
-        raise InputError(f"reversals of {cfg.reverse_mm:g} mm every {cfg.reverse_every_s:g} s at "
-                         f"{cfg.belt_speed_mm_s:g} mm/s undo the travel between them",
+        raise InputError(f"reversals of {cfg.reverse_mm:g} mm every {cfg.reverse_every_s:g} s "
+                         f"(--reverse-every-s) at {cfg.belt_speed_mm_s:g} mm/s undo the travel "
+                         "between them",
                          field="--reverse-mm")
     t, travel = belt_motion_truth(cfg, PROFILE_CHECK_S)
     mean = travel[-1] / t[-1]
