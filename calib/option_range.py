@@ -41,6 +41,14 @@ def declare_ranges(parser: argparse.ArgumentParser, ranges: dict) -> None:
         action = actions[dest]
         kind = {"float": float, "int": int}[getattr(action.type, "__name__", "")]
         action.type = ranged(kind, lo, hi)
+        if action.help != argparse.SUPPRESS:
+            action.help = f"{action.help or ''} [{range_text(action)}]".lstrip()
+
+
+def range_text(action) -> str:
+    """``0.1 … 1000``: the declared range as ``--help`` and docs/spec.md show it."""
+    lo, hi = bounds_of(action)
+    return f"{_shown(lo)} … {_shown(hi)}"
 
 
 def bounds_of(action) -> tuple | None:
@@ -69,3 +77,21 @@ def check_number_options(actions, args) -> None:
 
 def _shown(x) -> str:
     return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+def range_table(parser: argparse.ArgumentParser) -> str:
+    """The markdown table of docs/spec.md §5.1: every numeric option's declared range."""
+    rows = {}
+
+    def walk(p, words):
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, child in a.choices.items():
+                    walk(child, words + [name])
+            elif a.option_strings and bounds_of(a) is not None:
+                rows.setdefault(" ".join(words), []).append(
+                    f"`{a.option_strings[-1]}` {range_text(a)}")
+    walk(parser, [])
+    lines = ["| command | options and their ranges (both ends included) |", "|---|---|"]
+    lines += [f"| `{cmd}` | {', '.join(opts)} |" for cmd, opts in rows.items()]
+    return "\n".join(lines)

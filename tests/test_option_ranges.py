@@ -63,6 +63,15 @@ def test_the_scan_values_meet_every_range_at_the_parser():
     assert ("run", "--fps", "0") not in accepted and ("run", "--fps", "1e-300") not in accepted
 
 
+def test_the_spec_lists_every_range_as_the_parser_declares_it():
+    from pathlib import Path
+
+    from calib.option_range import range_table
+    spec = (Path(__file__).parents[1] / "docs" / "spec.md").read_text()
+    block = spec.split("<!-- range-table:")[1].split("<!-- /range-table -->")[0]
+    assert block.split("-->", 1)[1].strip() == range_table(build_parser())
+
+
 def test_every_subcommand_has_a_working_command_in_the_scan():
     assert set(_leaves()) == set(option_scan.BASE)
 
