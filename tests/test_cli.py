@@ -131,3 +131,15 @@ def test_score_predictions_against_truth(cell_dir, capsys):
         w.writerows(rows)
     assert main(["study", "score", str(cell_dir / "truth.json"), str(bad), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["max_mm"] > 4.0
+
+
+def test_a_sigterm_swallowed_by_a_finaliser_still_ends_the_command():
+    """SIGTERM during a ``__del__`` or weakref callback was 'Exception ignored in …' with a
+    traceback, and `sortcal uncertainty` ran on (found by the option scan's stop at its time
+    limit): it is sent again and ends the command (Terminated in its own code)."""
+    code = ("import time\nfrom calib import cli\ncli._terminate_like_ctrl_c()\n"
+            "class D:\n    def __del__(self):\n        raise cli.Terminated\n"
+            "try:\n    D()\n    time.sleep(2)\n    print('ran on')\n"
+            "except cli.Terminated:\n    print('terminated')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.strip() == "terminated" and "Traceback" not in r.stderr

@@ -213,6 +213,21 @@ def _terminate_like_ctrl_c() -> None:
         def handler(*_):
             raise Terminated
         signal.signal(signal.SIGTERM, handler)
+        sys.unraisablehook = _stop_not_swallowed
+
+
+def _stop_not_swallowed(unraisable) -> None:
+    """A SIGTERM or Ctrl-C that arrives while Python runs a ``__del__`` or a weakref callback
+    is swallowed there ("Exception ignored in …", a traceback on stderr) and the command ran on
+    (`sortcal uncertainty` under SIGTERM printed that traceback and was still running 5 s
+    later): the signal is sent again, to end the command in its own code."""
+    import signal
+    import threading
+    if isinstance(unraisable.exc_value, KeyboardInterrupt):     # again once the hook is left
+        sig = signal.SIGTERM if isinstance(unraisable.exc_value, Terminated) else signal.SIGINT
+        threading.Timer(0.05, os.kill, (os.getpid(), sig)).start()
+        return
+    sys.__unraisablehook__(unraisable)
 
 
 class _Parser(argparse.ArgumentParser):

@@ -246,7 +246,7 @@ def path_cases(parser, fx: dict, commands=None) -> list:
             name = a.option_strings[0]
             first_input = base[inputs[0]] if inputs else None
             for label, path in (("missing parent", "{out}/no/such/folder/x"),
-                                ("unwritable", "/proc/sortcal-scan/x"),
+                                ("unwritable", "/proc/sortcal-scan-x"),
                                 ("a folder", str(fx["dir"])),
                                 ("an input", first_input)):
                 if path is None or (label == "a folder" and a.metavar == "DIR"):
