@@ -2,32 +2,11 @@
 hostile values of the range scan (studies/bench/option_scan.py) meet it at the parser: no option
 takes 1e300 or 2**63, none takes 1e-300 while refusing 0, no integer option takes 0.5. The
 commands themselves run in the slow scan (last test); figures in docs/benchmarks.md."""
-import argparse
-
 import pytest
 
 from calib.cli import build_parser, main
-from calib.errors import InputError
-from calib.option_range import bounds_of, check_number_options
+from calib.option_range import bounds_of
 from studies.bench import option_scan
-
-
-def _verdict(sub, action, text):
-    """'refused' (by the grammar or the range, naming the option) or 'accepted'."""
-    try:
-        value = sub._get_value(action, text)
-    except argparse.ArgumentError as exc:
-        assert action.option_strings[-1] in str(exc) or action.option_strings[0] in str(exc)
-        return "refused"
-    chosen = argparse.Namespace(**{a.dest: a.default for a in sub._actions})
-    n = action.nargs if isinstance(action.nargs, int) else 1
-    setattr(chosen, action.dest, [value] * n if action.nargs not in (None, "?") else value)
-    try:
-        check_number_options(sub._actions, chosen)
-    except InputError as exc:
-        assert exc.field == action.option_strings[-1], (exc.field, action.option_strings)
-        return "refused"
-    return "accepted"
 
 
 def _leaves():
@@ -53,7 +32,7 @@ def test_the_scan_values_meet_every_range_at_the_parser():
     for words, action, kind in option_scan.numeric_options(build_parser()):
         values = option_scan.HOSTILE + (option_scan.HOSTILE_INT_EXTRA if kind == "int" else ())
         for text in values:
-            if _verdict(leaves[words], action, text) == "accepted":
+            if option_scan.parser_verdict(leaves[words], action, text) == "accepted":
                 accepted.add((" ".join(words), action.option_strings[-1], text))
     huge = sorted(a for a in accepted if a[2] in ("1e300", str(2**63), "0.5"))
     assert not huge
@@ -106,7 +85,7 @@ def test_the_range_scan_finds_no_traceback_hang_or_unnamed_refusal(tmp_path):
     for c in cases:          # a value a command took is one its declared range takes
         if c.kind == "number" and c.outcome == "accepted":
             action = next(a for a in leaves[c.words]._actions if c.what in a.option_strings)
-            assert _verdict(leaves[c.words], action, c.value) == "accepted", c
+            assert option_scan.parser_verdict(leaves[c.words], action, c.value) == "accepted", c
 
 
 def test_detect_with_a_belt_level_that_takes_the_belt_for_material_is_exit_3(tmp_path, capsys):

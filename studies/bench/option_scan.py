@@ -381,6 +381,46 @@ def _classify(case: Case, status, stderr: str, hung: bool, changed: list, out: P
     return "accepted"
 
 
+# ---- judging a value by the declared ranges --------------------------------------------------
+
+def parser_verdict(sub, action, text: str) -> str:
+    """'refused' (by the number grammar or the declared range, naming the option) or
+    'accepted': what ``calib.cli`` does with ``text`` for ``action`` before any work."""
+    from calib.errors import InputError
+    from calib.option_range import check_number_options
+    try:
+        value = sub._get_value(action, text)
+    except argparse.ArgumentError as exc:
+        assert any(o in str(exc) for o in action.option_strings), exc
+        return "refused"
+    chosen = argparse.Namespace(**{a.dest: a.default for a in sub._actions})
+    n = action.nargs if isinstance(action.nargs, int) else 1
+    setattr(chosen, action.dest, value if action.nargs in (None, "?") else [value] * n)
+    try:
+        check_number_options(sub._actions, chosen)
+    except InputError as exc:
+        assert exc.field == action.option_strings[-1], (exc.field, action.option_strings)
+        return "refused"
+    return "accepted"
+
+
+def rejudge(rows: list, parser) -> list:
+    """Saved cases (``--json`` of a scan, e.g. of an older tree) with ``accepted`` numeric
+    cases that this tree's ranges refuse marked ``silent``: the command ran (exit 0 or 3) on
+    a value now called meaningless."""
+    leaves = dict(walk(parser))
+    out = []
+    for r in rows:
+        r = dict(r)
+        words = tuple(r["command"].split())
+        if r["outcome"] == "accepted" and r["kind"] == "number" and words in leaves:
+            action = next(a for a in leaves[words]._actions if r["what"] in a.option_strings)
+            if parser_verdict(leaves[words], action, r["value"]) == "refused":
+                r["outcome"] = "silent"
+        out.append(r)
+    return out
+
+
 # ---- the study -------------------------------------------------------------------------------
 
 def scan(commands=None, jobs: int = 2, fixtures: Path | None = None, kinds=("number", "path"),
@@ -401,14 +441,6 @@ def scan(commands=None, jobs: int = 2, fixtures: Path | None = None, kinds=("num
     return cases
 
 
-def counts(cases: list) -> dict:
-    out: dict = {}
-    for c in cases:
-        row = out.setdefault(" ".join(c.words), {})
-        row[c.outcome] = row.get(c.outcome, 0) + 1
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m studies.bench.option_scan",
                                  description=__doc__.split("\n\n")[0])
@@ -418,7 +450,12 @@ def main(argv=None) -> int:
     ap.add_argument("--fixtures", help="folder of the inputs (made once, reused)")
     ap.add_argument("--json", help="write every case here")
     ap.add_argument("--timeout", type=float, default=TIMEOUT_S, help="seconds before a hang")
+    ap.add_argument("--rejudge", nargs="+", metavar="SCAN.json",
+                    help="count saved scans (later files replace earlier cases) by this tree's "
+                         "ranges instead of running one")
     args = ap.parse_args(argv)
+    if args.rejudge:
+        return _print_rejudged(args.rejudge)
     commands = {c.strip() for c in args.commands.split(",")} if args.commands else None
     t0 = time.monotonic()
 
@@ -428,21 +465,45 @@ def main(argv=None) -> int:
                   f"(exit {c.status}, {c.seconds:.1f} s) {c.tail[-160:]!r}", flush=True)
     cases = scan(commands, args.jobs, Path(args.fixtures) if args.fixtures else None,
                  tuple(args.kinds.split(",")), progress, args.timeout)
-    table = counts(cases)
+    rows = [{"command": " ".join(c.words), "what": c.what, "value": c.value, "kind": c.kind,
+             "outcome": c.outcome, "status": c.status, "seconds": round(c.seconds, 2),
+             "stderr": c.tail} for c in cases]
+    _print_counts(rows, f" ({time.monotonic() - t0:.0f} s)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+def _print_rejudged(paths: list) -> int:
+    from calib.cli import build_parser
+    merged: dict = {}
+    for path in paths:               # the n-th case of a (command, option, value) replaces
+        seen: dict = {}
+        for r in json.loads(Path(path).read_text()):
+            key = (r["command"], r["what"], r["value"], r["kind"])
+            seen[key] = seen.get(key, 0) + 1
+            merged[key + (seen[key],)] = r
+    rows = rejudge(list(merged.values()), build_parser())
+    _print_counts(rows, "")
+    for r in rows:
+        if r["outcome"] not in ("refused", "accepted"):
+            print(f"  {r['command']} {r['what']} {r['value']}: {r['outcome']} (exit {r['status']}) "
+                  f"{r['stderr'][-140:]!r}")
+    return 0
+
+
+def _print_counts(rows: list, suffix: str) -> None:
+    table: dict = {}
+    for r in rows:
+        row = table.setdefault(r["command"], {})
+        row[r["outcome"]] = row.get(r["outcome"], 0) + 1
     total: dict = {}
     for cmd, row in sorted(table.items()):
         print(f"{cmd:22s} " + ", ".join(f"{k} {v}" for k, v in sorted(row.items())))
         for k, v in row.items():
             total[k] = total.get(k, 0) + v
-    print(f"{'total':22s} {len(cases)} cases: " + ", ".join(f"{k} {v}" for k, v in
-                                                            sorted(total.items()))
-          + f" ({time.monotonic() - t0:.0f} s)")
-    if args.json:
-        Path(args.json).write_text(json.dumps(
-            [{"command": " ".join(c.words), "what": c.what, "value": c.value, "kind": c.kind,
-              "outcome": c.outcome, "status": c.status, "seconds": round(c.seconds, 2),
-              "stderr": c.tail} for c in cases], indent=1))
-    return 0
+    print(f"{'total':22s} {len(rows)} cases: "
+          + ", ".join(f"{k} {v}" for k, v in sorted(total.items())) + suffix)
 
 
 if __name__ == "__main__":
