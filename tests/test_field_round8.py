@@ -621,13 +621,13 @@ def test_simulate_with_the_widest_counter_the_readers_take(tmp_path):
 def test_a_link_url_with_parts_the_link_ignores_is_refused(line, capsys, command, url, said):
     """Before: `controller-sim --listen tcp://127.0.0.1:PORT/x?y` listened on PORT, the path
     and query silently dropped (the same parser reads `run --controller`). A port in use and
-    `--fps 0` make the code before the fix end at once, with another message."""
+    a missing --source make the code before the fix end at once, with another message."""
     with socket.create_server(("127.0.0.1", 0)) as taken:
         url = url.replace("PORT", str(taken.getsockname()[1]))
         args = (["controller-sim", "--listen", url, "--cell", str(line / "calibration.json")]
                 if command == "controller-sim" else
                 ["run", "--calibration", str(line / "calibration.json"), "--source",
-                 str(line / "stream.csv"), "--controller", url, "--fps", "0"])
+                 str(line / "no-such-stream.csv"), "--controller", url])
         assert main(args) == 2
     err = capsys.readouterr().err
     field = "--listen" if command == "controller-sim" else "--controller"
