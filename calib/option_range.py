@@ -1,14 +1,15 @@
 """The range of every numeric command-line option, declared with the option.
 
-An option's argparse ``type`` is :func:`ranged` (``type=ranged(float, 0.1, 1000.0)``), or a
-command declares a table of ``dest -> (lowest, highest)`` at once with :func:`declare_ranges`.
-The type reads the value by the number grammar (:mod:`calib.number_text`) and carries its
-range; :func:`check_number_options` (run by ``calib.cli.main`` before any work) refuses a
-value outside it naming the option, exit 2 — so the range lives in one place, and the same
-message and ``--json`` error object come out of every subcommand. Ranges are closed: an open
-end at 0 would take 1e-300 (a frame rate of 1e-300 fps is no frame rate), so each option says
-the smallest value it can use. No option takes 1e300 or 2**63 (``tests/test_option_ranges.py``
-walks the parser: a new numeric option without a range fails it).
+A command declares a table of ``dest -> (lowest, highest)`` for its parser with
+:func:`declare_ranges`: each option's argparse ``type`` becomes :func:`ranged`, and its
+``--help`` shows the range. The type reads the value by the number grammar
+(:mod:`calib.number_text`) and carries its range; :func:`check_number_options` (run by
+``calib.cli.main`` before any work) refuses a value outside it naming the option, exit 2 — so
+the range lives in one place, and the same message and ``--json`` error object come out of
+every subcommand. Ranges are closed: an open end at 0 would take 1e-300 (a frame rate of
+1e-300 fps is no frame rate), so each option says the smallest value it can use. No option
+takes 1e300 or 2**63 (``tests/test_option_ranges.py`` walks the parser: a new numeric option
+without a range fails it).
 """
 from __future__ import annotations
 

@@ -106,7 +106,7 @@ def run_score(args) -> int:
 
 
 MAX_SEEDS = 100_000       # per condition: 10**9 built a task list until memory ran out
-MAX_WORKERS = 256         # LocalCluster processes: 2**63 started processes until memory ran out
+MAX_WORKERS = 256         # LocalCluster processes (--workers 2**63 hung: still starting at 150 s)
 MAX_CRB_DRAWS = 100_000
 
 
