@@ -318,12 +318,13 @@ def run_case(case: Case, fx: dict, timeout: float = TIMEOUT_S) -> Case:
             argv = [url if a == "{controller}" else a for a in argv]
         before = _digest(fx)
         t0 = time.monotonic()
-        p = subprocess.Popen([sys.executable, "-m", "calib.cli", *argv], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, env=_env(), cwd=out)
         hung = False
         if case.words in SERVING:
-            status, stdout, stderr, hung = _serve(p, timeout)
+            status, stdout, stderr, hung = _serve(argv, out, timeout)
         else:
+            p = subprocess.Popen([sys.executable, "-m", "calib.cli", *argv],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 env=_env(), cwd=out)
             try:
                 stdout, stderr = p.communicate(timeout=timeout)
                 status = p.returncode
@@ -344,26 +345,30 @@ def run_case(case: Case, fx: dict, timeout: float = TIMEOUT_S) -> Case:
     return case
 
 
-def _serve(p: subprocess.Popen, timeout: float):
-    """Wait for a server to listen (or end); then SIGTERM it."""
-    import selectors
-    sel = selectors.DefaultSelector()
-    sel.register(p.stdout, selectors.EVENT_READ)
-    sel.register(p.stderr, selectors.EVENT_READ)
-    seen, end = "", time.monotonic() + timeout
-    while time.monotonic() < end and p.poll() is None:
-        for key, _ in sel.select(timeout=0.2):
-            line = key.fileobj.readline()
-            seen += line
-            if any(w in line for w in LISTENING):
-                time.sleep(SERVE_GRACE_S)
-                status, out, err, hung = _stop(p)
-                return status, out, seen + err, hung
-    if p.poll() is None:
-        status, out, err, _ = _stop(p, 5.0)
-        return status, out, seen + err, True
-    out, err = p.communicate()
-    return p.returncode, out, seen + err, False
+def _serve(argv: list, out: Path, timeout: float):
+    """Start a server, wait for it to say it listens (or to end), then SIGTERM it; its output
+    goes to files beside ``out`` (a pipe read line by line loses what its buffer held)."""
+    logs = Path(tempfile.mkdtemp(prefix="scan-serve-"))
+    try:
+        with open(logs / "out", "w") as o, open(logs / "err", "w") as e:
+            p = subprocess.Popen([sys.executable, "-m", "calib.cli", *argv], stdout=o, stderr=e,
+                                 text=True, env=_env(), cwd=out)
+            end, hung = time.monotonic() + timeout, False
+            while p.poll() is None and time.monotonic() < end:
+                if any(w in (logs / "out").read_text() + (logs / "err").read_text()
+                       for w in LISTENING):
+                    time.sleep(SERVE_GRACE_S)
+                    hung = _stop(p)[3]
+                    break
+                time.sleep(0.2)
+            else:
+                if p.poll() is None:          # neither listening nor ended: a hang
+                    _stop(p, 5.0)
+                    hung = True
+            p.wait()
+        return p.returncode, (logs / "out").read_text(), (logs / "err").read_text(), hung
+    finally:
+        shutil.rmtree(logs, ignore_errors=True)
 
 
 def _classify(case: Case, status, stderr: str, hung: bool, changed: list, out: Path) -> str:
