@@ -41,8 +41,7 @@ def test_regular_output_gets_its_plot(real_charuco_default):
 
 
 @pytest.mark.parametrize("board, dot, limit", [("circles", "25", "25"), ("circles", "30", "25"),
-                                               ("acircles", "36", "35.3553"),
-                                               ("circles", "0", "25")])
+                                               ("acircles", "36", "35.3553")])
 def test_dot_diameter_that_would_touch_is_refused(tmp_path, capsys, board, dot, limit):
     out = tmp_path / "cam.json"
     code = sortcal_main(["intrinsics", "missing.png", "--board", board, "--squares", "6", "6",
@@ -51,6 +50,16 @@ def test_dot_diameter_that_would_touch_is_refused(tmp_path, capsys, board, dot, 
     assert code == 2 and not out.exists()
     assert "--dot-mm" in err and f"diameter {dot} mm" in err and f"= {limit} mm" in err
     assert "--square-mm 25" in err
+
+
+def test_dot_diameter_of_zero_is_outside_its_range(tmp_path, capsys):
+    """--dot-mm 0 is no dot: refused by the option's declared range (docs/spec.md §5)."""
+    out = tmp_path / "cam.json"
+    code = sortcal_main(["intrinsics", "missing.png", "--board", "circles", "--squares", "6", "6",
+                         "--square-mm", "25", "--dot-mm", "0", "-o", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists()
+    assert "field '--dot-mm': 0 outside the plausible range" in err
 
 
 def test_acircles_dot_between_spacing_and_diagonal_is_accepted(tmp_path, capsys):
