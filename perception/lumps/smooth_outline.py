@@ -23,11 +23,23 @@ FIT_ROUNDS = 6
 
 
 @functools.lru_cache(maxsize=8)
+def _directions(bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(bin centres (bins,) rad in −π…π, their cosines, their sines), read-only."""
+    angle = (np.arange(bins) + 0.5) * (2 * np.pi / bins) - np.pi
+    out = angle, np.cos(angle), np.sin(angle)
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
 def _harmonics(bins: int, order: int) -> tuple[np.ndarray, np.ndarray]:
     """(bin centres (bins,) rad in −π…π, the Fourier design matrix (bins, 2 · order + 1))."""
-    angle = (np.arange(bins) + 0.5) * (2 * np.pi / bins) - np.pi
+    angle = _directions(bins)[0]
     k = np.arange(1, order + 1)[None, :] * angle[:, None]
-    return angle, np.hstack([np.ones((bins, 1)), np.cos(k), np.sin(k)])
+    design = np.hstack([np.ones((bins, 1)), np.cos(k), np.sin(k)])
+    design.setflags(write=False)
+    return angle, design
 
 
 def _bins(dx: np.ndarray, dy: np.ndarray, bins: int) -> np.ndarray:
@@ -72,9 +84,10 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     its longest outer outline around that outline's centroid) in the angle bins where the
     mask lies more than ``inside_px`` inside the fit, taken in pieces (8-connected) of at
     least ``least_px`` pixels that reach at least ``depth_px`` inside the fit somewhere.
-    Worked out per run of such bins, in the box of its sector of the ring between the
-    mask's least radius there and the fit. The same array if nothing is added, else a new
-    one."""
+    Worked out per run of such bins (a run none of whose bins is that deep has no such
+    piece: skipped), in its sector of the ring between the mask's least radius there and
+    the fit (:func:`_sectors`), the pieces of each run apart. The same array if nothing is
+    added, else a new one."""
     import cv2
     contours = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
     if not contours:
@@ -88,79 +101,137 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
                            inside_px, outside_px)
     if fitted is None:
         return refined
-    angle, fit, envelope = fitted
+    _, fit, envelope = fitted
     deficit = np.nan_to_num(fit - envelope, nan=0.0)     # px the mask lies inside the fit
-    notch = deficit > inside_px
-    out = refined
-    deep = deficit >= depth_px     # a run without such a bin has no piece that deep: skipped
-    for first, last in _runs(notch):
-        if (deep[first:last + 1].any() if last >= first
-                else deep[first:].any() or deep[:last + 1].any()):
-            out = _fill_sector(out, refined, grown, centre, angle, fit, envelope, deficit,
-                               (first, last), depth_px, least_px)
-    return out
-
-
-def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
-    """The runs (first, last bin, inclusive; last < first where a run wraps round) of set
-    ``flags`` on a circle of bins."""
-    if not flags.any():
-        return []
-    if flags.all():
-        return [(0, flags.size - 1)]
-    start = int(np.argmin(flags))                 # a clear bin: no run wraps past it
-    rolled = np.concatenate([[0], np.roll(flags, -start).astype(np.int8), [0]])
-    step = np.diff(rolled)
-    firsts, ends = np.nonzero(step == 1)[0], np.nonzero(step == -1)[0]
-    return [((a + start) % flags.size, (b - 1 + start) % flags.size)
-            for a, b in zip(firsts, ends, strict=True)]
-
-
-def _fill_sector(out, refined, grown, centre, angle, fit, envelope, deficit, run, depth_px,
-                 least_px):
-    """:func:`fill_outline_notches` in one run of pocket bins (``run``: first, last)."""
-    import cv2
-    first, last = run
-    bins = np.arange(first, last + 1 if last >= first else last + 1 + angle.size) % angle.size
-    inner = max(float(np.nanmin(envelope[bins])) - 2.0, 0.0)
-    drawn = np.concatenate([[bins[0] - 1], bins, [bins[-1] + 1]]) % angle.size   # a bin more
-    cos, sin = np.cos(angle[drawn]), np.sin(angle[drawn])                      # each side
-    ring = np.concatenate([np.stack([centre[0] + fit[drawn] * cos, centre[1] + fit[drawn] * sin],
-                                    1),
-                           np.stack([centre[0] + inner * cos, centre[1] + inner * sin], 1)[::-1]])
-    H, W = refined.shape
-    x0, y0 = (max(0, int(np.floor(v)) - 1) for v in ring.min(0))
-    x1, y1 = min(W, int(np.ceil(ring[:, 0].max())) + 2), min(H, int(np.ceil(ring[:, 1].max())) + 2)
-    if x1 <= x0 or y1 <= y0:
-        return out
-    box = np.s_[y0:y1, x0:x1]
-    sector = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    cv2.fillPoly(sector, [np.rint(ring - 0.5 - [x0, y0]).astype(np.int32).reshape(-1, 1, 2)], 255)
-    gain = cv2.bitwise_and(cv2.subtract(sector, refined[box]), grown[box])
-    ys, xs = np.nonzero(gain)
-    if ys.size < least_px:
-        return out
-    where = _bins(xs + x0 - centre[0], ys + y0 - centre[1], angle.size)
-    keep = deficit[where] > 0
-    inside = np.zeros(angle.size, bool)
-    inside[bins] = True
-    keep &= inside[where]
-    ys, xs, where = ys[keep], xs[keep], where[keep]
-    if ys.size < least_px:
-        return out
-    pocket = np.zeros_like(gain)
-    pocket[ys, xs] = 255
-    n, lab = cv2.connectedComponents(pocket, connectivity=8)
-    label = lab[ys, xs]
-    size = np.bincount(label, minlength=n)
-    deepest = np.zeros(n)
-    np.maximum.at(deepest, label, deficit[where])
+    start, firsts, ends = _runs(deficit > inside_px)
+    deep = np.concatenate([[0], np.cumsum(np.roll(deficit >= depth_px, -start))])
+    reaches = deep[ends] > deep[firsts]
+    if not reaches.any():
+        return refined
+    runs = _Runs(start, firsts[reaches], ends[reaches], fit.size)
+    ys, xs, run = _sector_pixels(refined, grown, runs, _sectors(centre, fit, envelope, runs))
+    where = _bins(xs - centre[0], ys - centre[1], fit.size)
+    keep = (runs.of_bin()[where] == run) & (deficit[where] > 0)   # each pixel in its own run
+    ys, xs, run, where = ys[keep], xs[keep], run[keep], where[keep]
+    piece = _pieces(ys, xs, run, runs.count, least_px)
+    if piece is None:
+        return refined
+    size = np.bincount(piece)
+    deepest = np.zeros(size.size)
+    np.maximum.at(deepest, piece, deficit[where])
     take = (size >= least_px) & (deepest >= depth_px)
     take[0] = False
-    if not take.any():
-        return out
-    if out is refined:
-        out = refined.copy()
-    sel = take[label]
-    out[ys[sel] + y0, xs[sel] + x0] = 255
+    sel = take[piece]
+    if not sel.any():
+        return refined
+    out = refined.copy()
+    out[ys[sel], xs[sel]] = 255
     return out
+
+
+def _runs(flags: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """The runs of set ``flags`` on a circle of bins, on the circle turned to start at a clear
+    bin ``start`` (bin 0 if none is): (``start``, each run's first and its end (one past its
+    last) there). Run j's bins are ``(start + arange(firsts[j], ends[j])) % flags.size``."""
+    if flags.all():
+        return 0, np.array([0]), np.array([flags.size])
+    start = int(np.argmin(flags))                 # a clear bin: no run wraps past it
+    step = np.diff(np.roll(flags, -start).astype(np.int8), prepend=0, append=0)
+    return start, np.flatnonzero(step == 1), np.flatnonzero(step == -1)
+
+
+class _Runs:
+    """Runs of bins on a circle of ``bins`` (:func:`_runs`): their bins, each with one more
+    each side, and each bin's run."""
+
+    def __init__(self, start: int, firsts: np.ndarray, ends: np.ndarray, bins: int):
+        self.start, self.firsts, self.ends, self.bins = start, firsts, ends, bins
+        self.count = firsts.size
+
+    def spans(self, more: int) -> tuple[np.ndarray, np.ndarray]:
+        """(every run's bins with ``more`` more each side, run after run; each one's count)."""
+        sizes = self.ends - self.firsts + 2 * more
+        run = np.repeat(np.arange(self.count), sizes)
+        offset = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        rolled = np.arange(sizes.sum()) - offset[run] + self.firsts[run] - more
+        return (rolled + self.start) % self.bins, sizes
+
+    def of_bin(self) -> np.ndarray:
+        """Each bin's run (−1: none)."""
+        bins, sizes = self.spans(0)
+        out = np.full(self.bins, -1, np.intp)
+        out[bins] = np.repeat(np.arange(self.count), sizes)
+        return out
+
+
+def _sectors(centre, fit, envelope, runs: _Runs) -> list[tuple[tuple[int, int, int, int],
+                                                                np.ndarray]]:
+    """Each run's sector of the ring between the mask's least radius in it (less 2 px) and
+    the fit, over its bins and one more each side: (its box x0, y0, x1, y1 (the image's
+    rows and columns before clipping), its polygon (M, 1, 2) int32 in the box)."""
+    drawn, sizes = runs.spans(1)
+    run = np.repeat(np.arange(runs.count), sizes)
+    bins, inner_sizes = runs.spans(0)
+    least = np.fmin.reduceat(envelope[bins], np.concatenate([[0], np.cumsum(inner_sizes)[:-1]]))
+    inner = np.maximum(least - 2.0, 0.0)[run]
+    _, cos, sin = _directions(fit.size)
+    cos, sin = cos[drawn], sin[drawn]
+    outer = np.stack([centre[0] + fit[drawn] * cos, centre[1] + fit[drawn] * sin], 1)
+    inward = np.stack([centre[0] + inner * cos, centre[1] + inner * sin], 1)
+    at = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    low = np.minimum(np.minimum.reduceat(outer, at), np.minimum.reduceat(inward, at))
+    high = np.maximum(np.maximum.reduceat(outer, at), np.maximum.reduceat(inward, at))
+    x0y0 = np.maximum(np.floor(low).astype(np.intp) - 1, 0)
+    x1y1 = np.ceil(high).astype(np.intp) + 2
+    corner = x0y0[run]
+    outer = np.rint(outer - 0.5 - corner).astype(np.int32)
+    inward = np.rint(inward - 0.5 - corner).astype(np.int32)
+    out = []
+    for j, (a, n) in enumerate(zip(at.tolist(), sizes.tolist(), strict=True)):
+        ring = np.concatenate([outer[a:a + n], inward[a:a + n][::-1]])
+        out.append(((*x0y0[j].tolist(), *x1y1[j].tolist()), ring.reshape(-1, 1, 2)))
+    return out
+
+
+def _sector_pixels(refined, grown, runs: _Runs, sectors) -> tuple[np.ndarray, ...]:
+    """The pixels (within ``grown``, not ``refined``'s) of each run's sector polygon: (rows,
+    columns, the run's index), run after run."""
+    import cv2
+    H, W = refined.shape
+    found, run = [np.empty((0, 2), np.int32)], [np.empty(0, np.intp)]
+    for j, ((x0, y0, x1, y1), ring) in enumerate(sectors):
+        x1, y1 = min(W, x1), min(H, y1)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        sector = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillPoly(sector, [ring], 255)
+        gain = cv2.findNonZero(cv2.bitwise_and(cv2.subtract(sector, refined[y0:y1, x0:x1]),
+                                               grown[y0:y1, x0:x1]))
+        if gain is not None:
+            found.append(gain.reshape(-1, 2) + np.array([x0, y0], np.int32))
+            run.append(np.full(len(gain), j, np.intp))
+    found = np.concatenate(found).astype(np.intp)
+    return found[:, 1], found[:, 0], np.concatenate(run)
+
+
+def _pieces(ys, xs, run, runs: int, least_px: int) -> np.ndarray | None:
+    """Each pixel's piece (8-connected among its own run's pixels; pixels ordered by run):
+    labels 1… over all runs, 0 for the pixels of runs with fewer than ``least_px`` (none of
+    their pieces could be that large); None if no run has as many."""
+    import cv2
+    counts = np.bincount(run, minlength=runs)
+    if not (counts >= least_px).any():
+        return None
+    piece = np.zeros(ys.size, np.intp)
+    base, a = 0, 0
+    for n in counts.tolist():
+        if n >= least_px:
+            y, x = ys[a:a + n], xs[a:a + n]
+            y0, x0 = int(y.min()), int(x.min())
+            pocket = np.zeros((int(y.max()) - y0 + 1, int(x.max()) - x0 + 1), np.uint8)
+            pocket[y - y0, x - x0] = 255
+            labels, lab = cv2.connectedComponents(pocket, connectivity=8)
+            piece[a:a + n] = lab[y - y0, x - x0] + base
+            base += labels - 1
+        a += n
+    return piece
