@@ -104,16 +104,18 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     _, fit, envelope = fitted
     deficit = np.nan_to_num(fit - envelope, nan=0.0)     # px the mask lies inside the fit
     start, firsts, ends = _runs(deficit > inside_px)
-    deep = np.concatenate([[0], np.cumsum(np.roll(deficit >= depth_px, -start))])
+    deep = np.cumsum(np.concatenate([[False], deficit[start:] >= depth_px,
+                                     deficit[:start] >= depth_px]))   # deep bins before each
     reaches = deep[ends] > deep[firsts]
     if not reaches.any():
         return refined
     runs = _Runs(start, firsts[reaches], ends[reaches], fit.size)
-    ys, xs, run = _sector_pixels(refined, grown, runs, _sectors(centre, fit, envelope, runs))
+    boxes, polygons = _sectors(centre, fit, envelope, runs, refined.shape)
+    ys, xs, run = _sector_pixels(refined, grown, boxes, polygons)
     where = _bins(xs - centre[0], ys - centre[1], fit.size)
     keep = (runs.of_bin()[where] == run) & (deficit[where] > 0)   # each pixel in its own run
     ys, xs, run, where = ys[keep], xs[keep], run[keep], where[keep]
-    piece = _pieces(ys, xs, run, runs.count, least_px)
+    piece = _pieces(ys, xs, run, boxes, least_px)
     if piece is None:
         return refined
     size = np.bincount(piece)
@@ -136,102 +138,99 @@ def _runs(flags: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
     if flags.all():
         return 0, np.array([0]), np.array([flags.size])
     start = int(np.argmin(flags))                 # a clear bin: no run wraps past it
-    step = np.diff(np.roll(flags, -start).astype(np.int8), prepend=0, append=0)
-    return start, np.flatnonzero(step == 1), np.flatnonzero(step == -1)
+    turned = np.concatenate([[False], flags[start:], flags[:start], [False]])
+    return (start, np.flatnonzero(turned[1:] > turned[:-1]),
+            np.flatnonzero(turned[1:] < turned[:-1]))
 
 
 class _Runs:
-    """Runs of bins on a circle of ``bins`` (:func:`_runs`): their bins, each with one more
-    each side, and each bin's run."""
+    """Runs of bins on a circle of ``circle`` bins (:func:`_runs`: ``start``, ``firsts``,
+    ``ends``): ``bins`` every run's bins, run after run, ``sizes`` their counts, ``at`` where
+    each run begins in ``bins``."""
 
-    def __init__(self, start: int, firsts: np.ndarray, ends: np.ndarray, bins: int):
-        self.start, self.firsts, self.ends, self.bins = start, firsts, ends, bins
+    def __init__(self, start: int, firsts: np.ndarray, ends: np.ndarray, circle: int):
+        self.start, self.firsts, self.ends, self.circle = start, firsts, ends, circle
         self.count = firsts.size
+        self.bins, self.sizes, self.at = self.spans(0)
 
-    def spans(self, more: int) -> tuple[np.ndarray, np.ndarray]:
-        """(every run's bins with ``more`` more each side, run after run; each one's count)."""
+    def spans(self, more: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(every run's bins with ``more`` more each side, run after run; each one's count;
+        where each begins)."""
         sizes = self.ends - self.firsts + 2 * more
+        at = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         run = np.repeat(np.arange(self.count), sizes)
-        offset = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        rolled = np.arange(sizes.sum()) - offset[run] + self.firsts[run] - more
-        return (rolled + self.start) % self.bins, sizes
+        rolled = np.arange(at[-1] + sizes[-1]) + (self.firsts - more - at)[run]
+        return (rolled + self.start) % self.circle, sizes, at
 
     def of_bin(self) -> np.ndarray:
         """Each bin's run (−1: none)."""
-        bins, sizes = self.spans(0)
-        out = np.full(self.bins, -1, np.intp)
-        out[bins] = np.repeat(np.arange(self.count), sizes)
+        out = np.full(self.circle, -1, np.intp)
+        out[self.bins] = np.repeat(np.arange(self.count), self.sizes)
         return out
 
 
-def _sectors(centre, fit, envelope, runs: _Runs) -> list[tuple[tuple[int, int, int, int],
-                                                                np.ndarray]]:
+def _sectors(centre, fit, envelope, runs: _Runs, shape: tuple[int, int]
+             ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Each run's sector of the ring between the mask's least radius in it (less 2 px) and
-    the fit, over its bins and one more each side: (its box x0, y0, x1, y1 (the image's
-    rows and columns before clipping), its polygon (M, 1, 2) int32 in the box)."""
-    drawn, sizes = runs.spans(1)
+    the fit, over its bins and one more each side: (the boxes (runs, 4) x0, y0, x1, y1 (the
+    columns and rows of an image of ``shape`` they span; x1 ≤ x0 or y1 ≤ y0: outside it), the
+    polygons (M, 1, 2) int32 in their boxes)."""
+    drawn, sizes, at = runs.spans(1)
     run = np.repeat(np.arange(runs.count), sizes)
-    bins, inner_sizes = runs.spans(0)
-    least = np.fmin.reduceat(envelope[bins], np.concatenate([[0], np.cumsum(inner_sizes)[:-1]]))
-    inner = np.maximum(least - 2.0, 0.0)[run]
+    inner = np.maximum(np.fmin.reduceat(envelope[runs.bins], runs.at) - 2.0, 0.0)[run]
     _, cos, sin = _directions(fit.size)
     cos, sin = cos[drawn], sin[drawn]
     outer = np.stack([centre[0] + fit[drawn] * cos, centre[1] + fit[drawn] * sin], 1)
     inward = np.stack([centre[0] + inner * cos, centre[1] + inner * sin], 1)
-    at = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     low = np.minimum(np.minimum.reduceat(outer, at), np.minimum.reduceat(inward, at))
     high = np.maximum(np.maximum.reduceat(outer, at), np.maximum.reduceat(inward, at))
-    x0y0 = np.maximum(np.floor(low).astype(np.intp) - 1, 0)
-    x1y1 = np.ceil(high).astype(np.intp) + 2
-    corner = x0y0[run]
+    corner = np.maximum(np.floor(low).astype(np.intp) - 1, 0)
+    boxes = np.hstack([corner, np.minimum(np.ceil(high).astype(np.intp) + 2, shape[::-1])])
+    corner = corner[run]
     outer = np.rint(outer - 0.5 - corner).astype(np.int32)
     inward = np.rint(inward - 0.5 - corner).astype(np.int32)
-    out = []
-    for j, (a, n) in enumerate(zip(at.tolist(), sizes.tolist(), strict=True)):
-        ring = np.concatenate([outer[a:a + n], inward[a:a + n][::-1]])
-        out.append(((*x0y0[j].tolist(), *x1y1[j].tolist()), ring.reshape(-1, 1, 2)))
-    return out
+    return boxes, [np.concatenate([outer[a:b], inward[a:b][::-1]]).reshape(-1, 1, 2)
+                   for a, b in zip(at.tolist(), (at + sizes).tolist(), strict=True)]
 
 
-def _sector_pixels(refined, grown, runs: _Runs, sectors) -> tuple[np.ndarray, ...]:
-    """The pixels (within ``grown``, not ``refined``'s) of each run's sector polygon: (rows,
-    columns, the run's index), run after run."""
+def _sector_pixels(refined, grown, boxes, polygons) -> tuple[np.ndarray, ...]:
+    """The pixels (within ``grown``, not ``refined``'s) of each run's sector polygon
+    (:func:`_sectors`): (rows, columns, the run's index), run after run."""
     import cv2
-    H, W = refined.shape
-    found, run = [np.empty((0, 2), np.int32)], [np.empty(0, np.intp)]
-    for j, ((x0, y0, x1, y1), ring) in enumerate(sectors):
-        x1, y1 = min(W, x1), min(H, y1)
-        if x1 <= x0 or y1 <= y0:
-            continue
-        sector = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        cv2.fillPoly(sector, [ring], 255)
-        gain = cv2.findNonZero(cv2.bitwise_and(cv2.subtract(sector, refined[y0:y1, x0:x1]),
-                                               grown[y0:y1, x0:x1]))
+    found, counts = [np.empty((0, 2), np.int32)], []
+    for (x0, y0, x1, y1), ring in zip(boxes.tolist(), polygons, strict=True):
+        gain = None
+        if x1 > x0 and y1 > y0:
+            sector = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            cv2.fillPoly(sector, [ring], 255)
+            gain = cv2.findNonZero(cv2.bitwise_and(cv2.subtract(sector, refined[y0:y1, x0:x1]),
+                                                   grown[y0:y1, x0:x1]))
         if gain is not None:
-            found.append(gain.reshape(-1, 2) + np.array([x0, y0], np.int32))
-            run.append(np.full(len(gain), j, np.intp))
-    found = np.concatenate(found).astype(np.intp)
-    return found[:, 1], found[:, 0], np.concatenate(run)
+            found.append(gain.reshape(-1, 2))
+        counts.append(0 if gain is None else len(gain))
+    run = np.repeat(np.arange(len(counts)), counts)
+    found = np.concatenate(found).astype(np.intp) + boxes[run, :2]
+    return found[:, 1], found[:, 0], run
 
 
-def _pieces(ys, xs, run, runs: int, least_px: int) -> np.ndarray | None:
-    """Each pixel's piece (8-connected among its own run's pixels; pixels ordered by run):
-    labels 1… over all runs, 0 for the pixels of runs with fewer than ``least_px`` (none of
-    their pieces could be that large); None if no run has as many."""
+def _pieces(ys, xs, run, boxes, least_px: int) -> np.ndarray | None:
+    """Each pixel's piece (8-connected among its own run's pixels, in the run's box of
+    ``boxes``; pixels ordered by run): labels 1… over all runs, 0 for the pixels of runs
+    with fewer than ``least_px`` (none of their pieces could be that large); None if no run
+    has as many."""
     import cv2
-    counts = np.bincount(run, minlength=runs)
+    counts = np.bincount(run, minlength=len(boxes))
     if not (counts >= least_px).any():
         return None
     piece = np.zeros(ys.size, np.intp)
     base, a = 0, 0
-    for n in counts.tolist():
+    for n, (x0, y0, x1, y1) in zip(counts.tolist(), boxes.tolist(), strict=True):
         if n >= least_px:
-            y, x = ys[a:a + n], xs[a:a + n]
-            y0, x0 = int(y.min()), int(x.min())
-            pocket = np.zeros((int(y.max()) - y0 + 1, int(x.max()) - x0 + 1), np.uint8)
-            pocket[y - y0, x - x0] = 255
+            y, x = ys[a:a + n] - y0, xs[a:a + n] - x0
+            pocket = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            pocket[y, x] = 255
             labels, lab = cv2.connectedComponents(pocket, connectivity=8)
-            piece[a:a + n] = lab[y - y0, x - x0] + base
+            piece[a:a + n] = lab[y, x] + base
             base += labels - 1
         a += n
     return piece
