@@ -72,3 +72,90 @@ def test_a_veined_lump_gets_its_wide_vein_pockets(dark_belt):  # noqa: F811
     before, _ = _lump_error(frame, model, 11, DetectorSettings(notch_fit_order=0))
     now, _ = _lump_error(frame, model, 11, DetectorSettings())
     assert before > 0.4 and now < 0.15
+
+
+def _reference_fill(refined, grown, order, inside_px, outside_px, depth_px, least_px):
+    """:func:`fill_outline_notches` worked out the straightforward way: the fit with boolean
+    row selection, then each run of pocket bins on its own (its sector's polygon in its own
+    box, its pixels, its pieces), one after the other."""
+    from perception.lumps.smooth_outline import _bins, _harmonics
+    longest = max(cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0],
+                  key=len)
+    m = cv2.moments(longest)
+    centre = (m["m10"] / m["m00"], m["m01"] / m["m00"])
+    outline = longest.reshape(-1, 2).astype(np.float64)
+    dx, dy = outline[:, 0] - centre[0], outline[:, 1] - centre[1]
+    envelope = np.full(720, -np.inf)
+    np.maximum.at(envelope, _bins(dx, dy, 720), np.hypot(dx, dy))
+    have = np.isfinite(envelope)
+    angle, design = _harmonics(720, order)
+    use = have
+    for _ in range(6):
+        rows = design[use]
+        fit = design @ np.linalg.solve(rows.T @ rows, rows.T @ envelope[use])
+        again = have & (envelope - fit > -inside_px) & (envelope - fit < outside_px)
+        if np.array_equal(again, use):
+            break
+        use = again
+    envelope[~have] = np.nan
+    deficit = np.nan_to_num(fit - envelope, nan=0.0)
+    notch = deficit > inside_px
+    out = refined.copy()
+    H, W = refined.shape
+    for first in np.flatnonzero(notch & ~np.roll(notch, 1)):     # each run's first bin
+        bins = [first]
+        while notch[(bins[-1] + 1) % 720] and len(bins) < 720:
+            bins.append((bins[-1] + 1) % 720)
+        bins = np.array(bins)
+        if not (deficit[bins] >= depth_px).any():
+            continue
+        inner = max(float(np.nanmin(envelope[bins])) - 2.0, 0.0)
+        drawn = np.concatenate([[bins[0] - 1], bins, [bins[-1] + 1]]) % 720
+        cos, sin = np.cos(angle[drawn]), np.sin(angle[drawn])
+        ring = np.concatenate([np.stack([centre[0] + fit[drawn] * cos,
+                                         centre[1] + fit[drawn] * sin], 1),
+                               np.stack([centre[0] + inner * cos,
+                                         centre[1] + inner * sin], 1)[::-1]])
+        x0, y0 = (max(0, int(np.floor(v)) - 1) for v in ring.min(0))
+        x1 = min(W, int(np.ceil(ring[:, 0].max())) + 2)
+        y1 = min(H, int(np.ceil(ring[:, 1].max())) + 2)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        sector = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.fillPoly(sector, [np.rint(ring - 0.5 - [x0, y0]).astype(np.int32).reshape(-1, 1, 2)],
+                     255)
+        ys, xs = np.nonzero(sector & ~refined[y0:y1, x0:x1] & grown[y0:y1, x0:x1])
+        where = _bins(xs + x0 - centre[0], ys + y0 - centre[1], 720)
+        keep = (deficit[where] > 0) & np.isin(where, bins)
+        pocket = np.zeros_like(sector)
+        pocket[ys[keep], xs[keep]] = 255
+        n, lab = cv2.connectedComponents(pocket, connectivity=8)
+        for label in range(1, n):
+            piece = keep & (lab[ys, xs] == label)
+            if piece.sum() >= least_px and deficit[where[piece]].max() >= depth_px:
+                out[ys[piece] + y0, xs[piece] + x0] = 255
+    return out
+
+
+def test_the_fill_equals_its_straightforward_reference():
+    # random outlines (radius 25–220 px: runs' sectors overlapping and their pixels touching
+    # on the small ones), 2–6 pockets each, some cut by the image's edge, grown masks that
+    # leave some of a pocket out: every pixel as the reference's, and pockets do get filled
+    filled = 0
+    for seed in range(24):
+        rng = np.random.default_rng(100 + seed)
+        radius = float(rng.uniform(25, 220))
+        harmonics = [(k, rng.uniform(0, 0.12 / k ** 0.8), rng.uniform(0, 2 * np.pi))
+                     for k in range(2, 9)]
+        lump, theta = _star(radius, harmonics, margin=int(rng.integers(-10, 30)))
+        refined = lump.copy()
+        for _ in range(int(rng.integers(2, 7))):
+            width, depth = rng.uniform(0.1, 0.5) * radius, rng.uniform(2, 0.15 * radius + 4)
+            refined[_pocket(lump, theta, rng.uniform(-np.pi, np.pi), width, depth)] = 0
+        grown = np.full_like(lump, 255)
+        if seed % 3 == 0:
+            grown[:, : lump.shape[1] // 2 - int(radius / 2)] = 0
+        got = fill_outline_notches(refined, grown, **FIT)
+        assert np.array_equal(got, _reference_fill(refined, grown, **FIT)), seed
+        filled += got is not refined
+    assert filled >= 12
