@@ -23,10 +23,10 @@ FIT_ROUNDS = 6
 
 
 @functools.lru_cache(maxsize=8)
-def _directions(bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(bin centres (bins,) rad in −π…π, their cosines, their sines), read-only."""
+def _directions(bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """(bin centres (bins,) rad in −π…π, their unit vectors (bins, 2): cos, sin), read-only."""
     angle = (np.arange(bins) + 0.5) * (2 * np.pi / bins) - np.pi
-    out = angle, np.cos(angle), np.sin(angle)
+    out = angle, np.stack([np.cos(angle), np.sin(angle)], 1)
     for a in out:
         a.setflags(write=False)
     return out
@@ -63,10 +63,11 @@ def fitted_radius(outline: np.ndarray, centre: tuple[float, float], order: int,
         return None
     angle, design = _harmonics(bins, order)
     use = have
-    for _ in range(FIT_ROUNDS):
-        kept = np.flatnonzero(use)      # (take: 9× faster than a boolean index, same rows)
-        rows = design.take(kept, axis=0)    # least squares by its normal equations (33 × 33)
-        coef = np.linalg.solve(rows.T @ rows, rows.T @ envelope[kept])
+    taken = np.empty_like(design)       # the rows in use, each round (take: 9× faster than
+    for _ in range(FIT_ROUNDS):         # a boolean index, the same rows)
+        kept = np.flatnonzero(use)
+        rows = design.take(kept, axis=0, out=taken[:kept.size])   # least squares by its
+        coef = np.linalg.solve(rows.T @ rows, rows.T @ envelope[kept])   # normal equations
         fit = design @ coef
         off = envelope - fit
         again = have & (off > -inside_px) & (off < outside_px)
@@ -178,12 +179,11 @@ def _sectors(centre, fit, envelope, runs: _Runs, shape: tuple[int, int]
     drawn, sizes, at = runs.spans(1)
     run = np.repeat(np.arange(runs.count), sizes)
     inner = np.maximum(np.fmin.reduceat(envelope[runs.bins], runs.at) - 2.0, 0.0)[run]
-    _, cos, sin = _directions(fit.size)
-    cos, sin = cos[drawn], sin[drawn]
-    outer = np.stack([centre[0] + fit[drawn] * cos, centre[1] + fit[drawn] * sin], 1)
-    inward = np.stack([centre[0] + inner * cos, centre[1] + inner * sin], 1)
-    low = np.minimum(np.minimum.reduceat(outer, at), np.minimum.reduceat(inward, at))
-    high = np.maximum(np.maximum.reduceat(outer, at), np.maximum.reduceat(inward, at))
+    unit = _directions(fit.size)[1][drawn]
+    outer = np.asarray(centre) + fit[drawn, None] * unit          # (x, y) of each bin drawn
+    inward = np.asarray(centre) + inner[:, None] * unit
+    low = np.minimum.reduceat(np.minimum(outer, inward), at)
+    high = np.maximum.reduceat(np.maximum(outer, inward), at)
     corner = np.maximum(np.floor(low).astype(np.intp) - 1, 0)
     boxes = np.hstack([corner, np.minimum(np.ceil(high).astype(np.intp) + 2, shape[::-1])])
     corner = corner[run]
