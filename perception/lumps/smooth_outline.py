@@ -42,6 +42,32 @@ def _harmonics(bins: int, order: int) -> tuple[np.ndarray, np.ndarray]:
     return angle, design
 
 
+@functools.lru_cache(maxsize=8)
+def _products(bins: int, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The normal matrix of :func:`_harmonics`' series over any set of bins from that set's
+    sums of cos m θ and sin m θ (m = 0…2 · order): a product of two of the series' terms is
+    half a sum or difference of two such (cos a cos b = (cos(a − b) + cos(a + b)) / 2, sin a
+    sin b = (cos(a − b) − cos(a + b)) / 2, cos a sin b = (sin(a + b) − sin(a − b)) / 2).
+    Returns (the table (bins, 2 (2 · order + 1)): cos m θ, then sin m θ; per entry of the
+    matrix, the two sums' columns and the second's sign), read-only."""
+    angle = _directions(bins)[0]
+    m = np.arange(2 * order + 1)
+    table = np.hstack([np.cos(m * angle[:, None]), np.sin(m * angle[:, None])])
+    k = np.concatenate([np.arange(order + 1), np.arange(1, order + 1)])   # each term's m
+    sine = np.arange(2 * order + 1) > order                                # ... a sine?
+    a, b = k[:, None], k[None, :]
+    sa, sb = sine[:, None], sine[None, :]
+    same = sa == sb
+    sines = m.size                                       # where the sines begin in the table
+    first = np.where(same, np.abs(a - b), a + b + sines)
+    second = np.where(same, a + b, np.abs(a - b) + sines)
+    sign = np.where(same, np.where(sa, -1.0, 1.0), np.sign(a - b) * np.where(sa, 1.0, -1.0))
+    out = table, first, second, sign
+    for x in out:
+        x.setflags(write=False)
+    return out
+
+
 def _bins(dx: np.ndarray, dy: np.ndarray, bins: int) -> np.ndarray:
     return ((np.arctan2(dy, dx) + np.pi) * (bins / (2 * np.pi))).astype(np.intp) % bins
 
@@ -62,12 +88,12 @@ def fitted_radius(outline: np.ndarray, centre: tuple[float, float], order: int,
     if np.count_nonzero(have) < 4 * order + 8:
         return None
     angle, design = _harmonics(bins, order)
+    table, first, second, sign = _products(bins, order)
     use = have
-    taken = np.empty_like(design)       # the rows in use, each round (take: 9× faster than
-    for _ in range(FIT_ROUNDS):         # a boolean index, the same rows)
-        kept = np.flatnonzero(use)
-        rows = design.take(kept, axis=0, out=taken[:kept.size])   # least squares by its
-        coef = np.linalg.solve(rows.T @ rows, rows.T @ envelope[kept])   # normal equations
+    for _ in range(FIT_ROUNDS):     # least squares by its normal equations (33 × 33)
+        sums = use.astype(np.float64) @ table
+        normal = (sums[first] + sign * sums[second]) * 0.5
+        coef = np.linalg.solve(normal, design.T @ np.where(use, envelope, 0.0))
         fit = design @ coef
         off = envelope - fit
         again = have & (off > -inside_px) & (off < outside_px)
