@@ -75,9 +75,9 @@ def test_a_veined_lump_gets_its_wide_vein_pockets(dark_belt):  # noqa: F811
 
 
 def _reference_fill(refined, grown, order, inside_px, outside_px, depth_px, least_px):
-    """:func:`fill_outline_notches` worked out the straightforward way: the fit with boolean
-    row selection, then each run of pocket bins on its own (its sector's polygon in its own
-    box, its pixels, its pieces), one after the other."""
+    """:func:`fill_outline_notches` worked out the straightforward way: the fit by the normal
+    matrix of the rows in use, then each run of pocket bins on its own (its sector's polygon
+    in its own box, its pixels, its pieces), one after the other."""
     from perception.lumps.smooth_outline import _bins, _harmonics
     longest = max(cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0],
                   key=len)
@@ -159,3 +159,18 @@ def test_the_fill_equals_its_straightforward_reference():
         assert np.array_equal(got, _reference_fill(refined, grown, **FIT)), seed
         filled += got is not refined
     assert filled >= 12
+
+
+def test_the_normal_matrix_from_sums_is_the_rows_own():
+    # the fit's normal matrix from the bins' sums of cos / sin m θ equals that of the rows in
+    # use, to rounding, for any set of bins (a few, most, all)
+    from perception.lumps.smooth_outline import _harmonics, _products
+    _, design = _harmonics(720, FIT["order"])
+    table, first, second, sign = _products(720, FIT["order"])
+    rng = np.random.default_rng(7)
+    for share in (0.1, 0.5, 0.9, 1.0):
+        use = rng.random(720) < share
+        rows = design[use]
+        sums = use.astype(np.float64) @ table
+        normal = (sums[first] + sign * sums[second]) * 0.5
+        assert np.abs(normal - rows.T @ rows).max() <= 1e-12 * use.sum()
