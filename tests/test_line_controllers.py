@@ -126,12 +126,13 @@ def test_a_controller_that_closes_at_once_does_not_kill_the_link_thread():
     previous = threading.excepthook
     threading.excepthook = lambda args: died.append(args.exc_type)
     link = connect(f"tcp://127.0.0.1:{srv.port}", retry_s=0.005)
-    try:
-        t_end, k = time.monotonic() + 1.5, 0
-        while time.monotonic() < t_end and not died:
+    try:        # a target and a heartbeat every ms (a sorter sends at its frame rate: a loop
+        t_end, k = time.monotonic() + 4.0, 0       # without a pause starved the server's
+        while time.monotonic() < t_end and not died and srv.accepted < 5:  # thread of the GIL)
             k += 1
             link.send_target(target(k), 0.0)
             link.heartbeat(0.001 * k, k)
+            time.sleep(0.001)
         assert died == [] and link._thread.is_alive()
         assert srv.accepted >= 3 and link.status()["connects"] >= 1
     finally:
