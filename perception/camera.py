@@ -38,8 +38,9 @@ def looking_down(height_mm: float = DEFAULT_CAMERA_HEIGHT_MM) -> np.ndarray:
     Camera x = belt X (direction of travel, so material moves towards +u), camera z = −belt Z,
     hence camera y = −belt Y.
     """
+    from kinematics.belt import camera_looking_down
     H = np.eye(4)
-    H[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    H[:3, :3] = camera_looking_down()
     H[:3, 3] = [0.0, 0.0, height_mm]
     return H
 

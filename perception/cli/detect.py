@@ -54,6 +54,11 @@ MAX_MOTION_BLUR_PX = 12.0
 # uneven / dark, round 11, blur14, studies.bench.blur_estimate).
 TOLD_DIFFERS_PX = 5.0
 DEFOCUS_SIGMA_PX = 2.5
+MAX_LUMP_SHARE = 0.5    # of the frame: more is the belt taken for material (--belt-level 0: the
+                        # whole 2592×2048 frame was one "lump", exit 0)
+# what a blur above MAX_MOTION_BLUR_PX does, told or measured (blur13's figure)
+BLURRED_CENTROIDS = ("the centroids may be off by more than 0.3 px (2.05 px p95 at 37 px; "
+                     "centroid_trusted false, exit 3)")
 
 
 def add_parser(subparsers) -> None:
@@ -253,16 +258,14 @@ def run(args) -> int:
     _warn_about_blur(blurs, told)
     if blurred:
         print(f"sortcal detect: written, but the motion blur ({told:g} px) is above "
-              f"{MAX_MOTION_BLUR_PX:g} px: the centroids may be off by more than 0.3 px (2.05 px "
-              "p95 at 37 px; centroid_trusted false, exit 3)", file=sys.stderr)
+              f"{MAX_MOTION_BLUR_PX:g} px: {BLURRED_CENTROIDS}", file=sys.stderr)
         return 3
     smeared = [(path, b.motion_px) for path, b in blurs if _too_blurred(b.motion_px)]
     if told is None and smeared:
         path, px = smeared[0]
         print(f"sortcal detect: written, but the lumps' edges show motion blur above "
               f"{MAX_MOTION_BLUR_PX:g} px along the belt in {len(smeared)} of {len(blurs)} "
-              f"image(s) ({path}: {px:.1f} px, estimated from the image): the centroids may be off "
-              "by more than 0.3 px (2.05 px p95 at 37 px; centroid_trusted false, exit 3). "
+              f"image(s) ({path}: {px:.1f} px, estimated from the image): {BLURRED_CENTROIDS}. "
               "Shorten the exposure, or give the blur if it is known: --motion-blur-px PX "
               "(belt speed × exposure × px per mm)", file=sys.stderr)
         return 3
@@ -305,6 +308,3 @@ def _warn_about_blur(blurs, told: float | None) -> None:
                     "but the centroids may miss 0.3 px (p95 0.39–0.60 px at σ 3.2 px on "
                     "rendered belts)", len(soft), len(blurs), path, sigma, DEFOCUS_SIGMA_PX)
 
-
-MAX_LUMP_SHARE = 0.5    # of the frame: more is the belt taken for material (--belt-level 0: the
-                        # whole 2592×2048 frame was one "lump", exit 0)
