@@ -76,7 +76,7 @@ def workspace_bound(session, cal, y_range_mm=None, ctx=None) -> WorkspaceBound |
     :func:`calib.uncertainty.context.context_from_fit`), else rebuilt from the session."""
     from calib.uncertainty.context import build_context
     from calib.uncertainty.gridmap import laplace_map, map_grid
-    ctx = ctx or build_context(session, cal)
+    ctx = build_context(session, cal) if ctx is None else ctx
     grid = map_grid(ctx, step_mm=MAP_STEP_MM, y_range_mm=y_range_mm)
     if grid.mask.sum() > MAP_POINTS:         # a large workspace: its quantile needs no 25 mm
         grid = map_grid(ctx, step_mm=COARSE_STEP_MM, y_range_mm=y_range_mm)
