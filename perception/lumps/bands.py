@@ -1,6 +1,7 @@
 """Outline bands of touching lumps kept only past the edge's own blur: the blur measured on the
 lump's outline (:func:`edge_spread`), the lump unblurred (:func:`lump_level_inside`), the
-bands the blurred lump does not explain (:func:`bands_past_blur`), per lump of a group
+bands the blurred lump does not explain (:func:`kept_band_pixels`; as a mask
+:func:`bands_past_blur`), per lump of a group
 (:func:`with_part_outline_veins`).
 """
 from __future__ import annotations
@@ -22,7 +23,7 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
                             clear_px: int = 2, boxes=None) -> None:
     """:func:`with_outline_veins` of each lump of a touching group (``parts`` uint8 labels
     1…n, in place), in the lump's own box (:func:`_band_box`; the whole ROI where that is not
-    whole cells), then kept past the edge's blur (:func:`bands_past_blur`): searched only
+    whole cells), then kept past the edge's blur (:func:`kept_band_pixels`): searched only
     where no other lump lies within ``clear_px`` (the other's pixels and its blurred edge
     never become this lump's band), and added only where no lump is. ``boxes``: per lump a
     window (y0, y1, x0, x1) px on whole cells that holds all its pixels, or None
@@ -59,9 +60,9 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
                                   belt[cells], lump[cells], coarse, s, (interior,))
         added = cv2.subtract(band, occupied)                # on no lump
         if cv2.countNonZero(added):
-            added = bands_past_blur(added, mine, core_mine, free, roi[win], belt[cells],
-                                    lump[cells], s.scale, coarse.pixel_noise)
-            window[added > 0] = p
+            rows, cols = kept_band_pixels(added, mine, core_mine, free, roi[win], belt[cells],
+                                          lump[cells], s.scale, coarse.pixel_noise)
+            window[rows, cols] = p          # (a few hundred pixels: no pass over the window)
 
 
 EDGE_SIGMAS_PX = (0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8, 2.2, 2.7, 3.3)
@@ -171,6 +172,17 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
                     roi: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
                     noise: float, z: float = 3.0, away_px: float = 2.0, half: float = 0.5
                     ) -> np.ndarray:
+    """:func:`kept_band_pixels` as a mask (uint8 0/255, the shape of ``added``)."""
+    out = np.zeros_like(added)
+    out[kept_band_pixels(added, mine, core, free, roi, belt, lump, scale, noise, z, away_px,
+                         half)] = 255
+    return out
+
+
+def kept_band_pixels(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
+                     roi: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
+                     noise: float, z: float = 3.0, away_px: float = 2.0, half: float = 0.5
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Of a lump's outline bands ``added`` (uint8, full resolution, outside its mask ``mine``,
     within ``free``), the connected ones that its own edge blur does not explain. At half
     resolution 1–2 px of blurred edge look like a thin band; here the lump unblurred
@@ -182,9 +194,12 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     of the pixel ``noise`` (a 2 × 2 block ≈ one independent sample of the blur) and by more
     than ``half`` × v, the lump's vein level (a low quantile, 15 %, of its interior pixels
     between belt and half height, as in :func:`outline_veins`). ``core``: the interior;
-    ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell."""
+    ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell.
+    Returns the kept pixels (rows, columns) of ``added`` (int arrays): a few hundred, so the
+    caller sets them without a pass over its window."""
     import cv2
-    full, crop = added, _bands_box(mine, added)     # all the figures below hold in it
+    crop = _bands_box(mine, added)                  # all the figures below hold in it
+    top, left = crop[0].start or 0, crop[1].start or 0
     added, mine, core, free = added[crop], mine[crop], core[crop], free[crop]
     frac, contrast = _fraction_half(roi[crop], belt, lump, 2 * scale,
                                     (crop[0].start, crop[1].start))
@@ -194,8 +209,9 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
     ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
     ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
-    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
-        return full
+    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:   # all of them
+        xy = cv2.findNonZero(added).reshape(-1, 2)
+        return xy[:, 1] + top, xy[:, 0] + left
     box, pred, far = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
                                    edge_spread(frac, mine01, ring_v, False), away_px)
     own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
@@ -204,19 +220,19 @@ def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free:
     if cv2.countNonZero(own) >= 80:     # np.quantile's figure, from the pixels' list
         xy = cv2.findNonZero(own).reshape(-1, 2)
         v = _percentile_linear(frac[xy[:, 1], xy[:, 0]], 15)
-    out = np.zeros_like(full)
-    out[crop] = _bands_in_excess(added, box, frac[box], pred, far, noise / contrast,
-                                 (z, half * v))
-    return out
+    rows, cols = _bands_in_excess(added, box, frac[box], pred, far, noise / contrast,
+                                  (z, half * v))
+    return rows + top + (box[0].start or 0), cols + left + (box[1].start or 0)
 
 
 def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
-                     far: np.ndarray, noise: float, limits: tuple[float, float]) -> np.ndarray:
-    """The test of :func:`bands_past_blur` on the bands ``added`` in ``box`` (``frac``,
+                     far: np.ndarray, noise: float, limits: tuple[float, float]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The test of :func:`kept_band_pixels` on the bands ``added`` in ``box`` (``frac``,
     ``pred``: measured and predicted fraction there, ``far``: where the pixels lie ``away_px``
     or more outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z,
-    least mean excess)): the kept bands (the shape of ``added``). At the bands' pixels only
-    (a list: they are a few hundred of the box's)."""
+    least mean excess)): the kept bands' pixels (rows, columns in ``box``). At the bands'
+    pixels only (a list: they are a few hundred of the box's)."""
     import cv2
     z, least = limits
     bands = added[box]
@@ -231,9 +247,8 @@ def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
     stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
     keep = (mean > z * stderr) & (mean > least) & (count >= 2)
     keep[0] = False
-    out = np.zeros_like(added)
-    out[box][rows, cols] = np.where(keep[label], 255, 0).astype(np.uint8)
-    return out
+    kept = keep[label]
+    return rows[kept], cols[kept]
 
 
 def _bands_box(mine: np.ndarray, added: np.ndarray):

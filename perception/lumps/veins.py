@@ -49,9 +49,10 @@ def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndar
                              cv2.compare(parts[Y0b:Y1b, X0b:X1b], p, cv2.CMP_EQ),
                              grown[Y0b:Y1b, X0b:X1b], belt[cells], lump[cells], sc,
                              noise, s.vein_close_px, s.vein_z)
-        if cv2.countNonZero(found):
+        if cv2.countNonZero(found):         # (found: 0/255) on no lump: p's
             window = parts[Y0b:Y1b, X0b:X1b]
-            window[(found > 0) & (window == 0)] = p
+            gain = cv2.bitwise_and(found, cv2.compare(window, 0, cv2.CMP_EQ))
+            cv2.bitwise_or(window, p, dst=window, mask=gain)
     return boxes
 
 

@@ -46,7 +46,7 @@ STAGES = (
     (2, "veins", "part_veins"),
     (2, "pairs", "join_pieces"),
     (2, "bands", "with_part_outline_veins"),
-    (3, "bands", "bands_past_blur"),
+    (3, "bands", "kept_band_pixels"),
     (2, "refine", "fill_part_holes"),
     (0, "measure", "measure_parts"),
     (0, "membership", "weigh_edges"),
