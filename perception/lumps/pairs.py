@@ -255,9 +255,8 @@ def pieces_by_cut(parts: np.ndarray, line: np.ndarray) -> np.ndarray:
     piece becomes the lump most of its pixels belong to; the line's own pixels keep their
     labels. Unchanged unless the cut leaves exactly two large pieces."""
     import cv2
-    cut = np.zeros(parts.shape, np.uint8)
-    cv2.polylines(cut, [np.rint(line).astype(np.int32).reshape(-1, 1, 2)], False, 1, 1)
-    body = ((parts > 0) & (cut == 0)).astype(np.uint8)
+    body = cv2.compare(parts, 0, cv2.CMP_GT)         # the lumps less the line's pixels
+    cv2.polylines(body, [np.rint(line).astype(np.int32).reshape(-1, 1, 2)], False, 0, 1)
     # the labels alone and their areas by counting: ≈ 3× quicker than OpenCV's statistics
     # with 4-connectivity, the same labels; areas int32 as OpenCV's (the same sort order)
     n, lab = cv2.connectedComponents(body, connectivity=4)
