@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from perception.lumps.bands import (EDGE_SIGMAS_PX, _far_from, _gauss_1d, _spread_kernels,
-                                    bands_past_blur, edge_spread, lump_level_inside)
+                                    bands_past_blur, edge_spread, kept_band_pixels,
+                                    lump_level_inside)
 from perception.lumps.coarse import _peaks, local_belt, split_region
 from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _upsample_window,
                                     components, components_with_stats, fill_holes, mostly_set)
@@ -631,3 +632,15 @@ def test_components_with_stats_are_opencvs():
         assert got[0] == want[0]
         for a, b in zip(got[1:], want[1:], strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_kept_band_pixels_are_bands_past_blurs_mask():
+    for seed in range(3):
+        args = _band_scene(seed)
+        rows, cols = kept_band_pixels(*args)
+        mask = bands_past_blur(*args)
+        assert np.count_nonzero(mask) == rows.size
+        assert np.all(mask[rows, cols] == 255)
+    empty = (np.zeros_like(args[0]),) + args[1:]
+    assert kept_band_pixels(*empty)[0].size == 0        # no bands: none kept, no error
+    assert not bands_past_blur(*empty).any()

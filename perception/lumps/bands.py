@@ -198,6 +198,8 @@ def kept_band_pixels(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free
     Returns the kept pixels (rows, columns) of ``added`` (int arrays): a few hundred, so the
     caller sets them without a pass over its window."""
     import cv2
+    if not cv2.countNonZero(added):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     crop = _bands_box(mine, added)                  # all the figures below hold in it
     top, left = crop[0].start or 0, crop[1].start or 0
     added, mine, core, free = added[crop], mine[crop], core[crop], free[crop]
