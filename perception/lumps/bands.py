@@ -7,6 +7,7 @@ bands the blurred lump does not explain (:func:`kept_band_pixels`; as a mask
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -76,16 +77,16 @@ def _gauss_1d(sigma: float) -> np.ndarray:
     return frozen((g / g.sum()).astype(np.float32))
 
 
-def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool
-                ) -> float:
-    """The Gaussian σ (px, one of ``EDGE_SIGMAS_PX``) along u (``along_u``) or v of a lump's
+def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool,
+                sigmas: tuple[float, ...] = EDGE_SIGMAS_PX) -> float:
+    """The Gaussian σ (px, one of ``sigmas``) along u (``along_u``) or v of a lump's
     edge blur: the one for which the lump unblurred ``level`` (float32, 0 outside it: see
     :func:`lump_level_inside`) blurred along that axis gives, on the ``ring`` pixels (uint8
     mask: just outside its outline across that axis, on clean outline segments), the median of
     their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
     import cv2
     xy = cv2.findNonZero(ring).reshape(-1, 2)
-    kernels = _spread_kernels()
+    kernels = _spread_kernels(sigmas)
     r = kernels.shape[0] // 2
     t = np.arange(-r, r + 1)
     y, x = xy[:, 1:], xy[:, :1]
@@ -95,16 +96,16 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
     rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
     pred = median_of_columns(rows @ kernels)
     seen = float(median_of_columns(frac[xy[:, 1], xy[:, 0]][:, None])[0])
-    return EDGE_SIGMAS_PX[int(np.argmin(np.abs(pred - seen)))]
+    return sigmas[int(np.argmin(np.abs(pred - seen)))]
 
 
 @functools.lru_cache(maxsize=None)
-def _spread_kernels() -> np.ndarray:
-    """The Gaussians of ``EDGE_SIGMAS_PX`` as the columns of one matrix (centred, zero-padded
-    to the widest)."""
-    r = _gauss_1d(EDGE_SIGMAS_PX[-1]).size // 2
-    kernels = np.zeros((2 * r + 1, len(EDGE_SIGMAS_PX)), np.float32)
-    for i, sigma in enumerate(EDGE_SIGMAS_PX):
+def _spread_kernels(sigmas: tuple[float, ...] = EDGE_SIGMAS_PX) -> np.ndarray:
+    """The Gaussians of ``sigmas`` (ascending) as the columns of one matrix (centred,
+    zero-padded to the widest)."""
+    r = _gauss_1d(sigmas[-1]).size // 2
+    kernels = np.zeros((2 * r + 1, len(sigmas)), np.float32)
+    for i, sigma in enumerate(sigmas):
         g = _gauss_1d(sigma)
         kernels[r - g.size // 2:r + g.size // 2 + 1, i] = g
     return frozen(kernels)
@@ -168,6 +169,46 @@ def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, i
     return out
 
 
+@dataclass(frozen=True)
+class BlurGrid:
+    """The pixel sizes of :func:`kept_band_pixels`' test on one grid: the candidate
+    ``sigmas`` of the edge spread, the lump's unblurred level from its pixels ``depth_px``
+    inside within ± ``reach_px`` (:func:`lump_level_inside`), the outline pixels within
+    ``clear_px`` of a band left out of the spread's fit, a band's pixels counted from
+    ``away_px`` outside the outline, and the independent samples of the blur per pixel.
+    ``reach_px`` 0: one level for the whole lump (:func:`lump_level_flat`)."""
+
+    sigmas: tuple[float, ...]
+    depth_px: tuple[int, int]
+    reach_px: int
+    clear_px: int
+    away_px: float
+    samples_per_pixel: float
+
+
+FULL_GRID = BlurGrid(EDGE_SIGMAS_PX, (2, 4), 7, 2, 2.0, 0.25)   # a 2 × 2 block: one sample
+HALF_GRID = BlurGrid(tuple(x / 2 for x in EDGE_SIGMAS_PX), (1, 2), 0, 1, 2.0, 1.0)
+
+
+def lump_level_flat(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int]
+                    ) -> np.ndarray:
+    """:func:`lump_level_inside` with one level for the whole lump: the median of its
+    measured ``frac`` over its pixels ``depth_px`` inside the outline (1 if it has none).
+    On the half-resolution grid it decides the same bands at half the cost (23 of 23
+    captured calls of dark seeds 300–315)."""
+    import cv2
+    a, b = depth_px
+    inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
+                         cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
+    xy = cv2.findNonZero(inner)
+    if xy is None:
+        level = 1.0
+    else:
+        xy = xy.reshape(-1, 2)
+        level = float(np.median(frac[xy[:, 1], xy[:, 0]]))
+    return cv2.multiply(cv2.min(mine, 1), level, dtype=cv2.CV_32F)
+
+
 def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
                     roi: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
                     noise: float, z: float = 3.0, away_px: float = 2.0, half: float = 0.5
@@ -205,31 +246,70 @@ def kept_band_pixels(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free
     added, mine, core, free = added[crop], mine[crop], core[crop], free[crop]
     frac, contrast = _fraction_half(roi[crop], belt, lump, 2 * scale,
                                     (crop[0].start, crop[1].start))
-    mine01 = lump_level_inside(frac, mine)
-    clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
-    du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
-    dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
-    ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
-    ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
-    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:   # all of them
-        xy = cv2.findNonZero(added).reshape(-1, 2)
-        return xy[:, 1] + top, xy[:, 0] + left
-    box, pred, far = _blurred_near(mine01, added, edge_spread(frac, mine01, ring_u, True),
-                                   edge_spread(frac, mine01, ring_v, False), away_px)
     own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
                                                  cv2.compare(frac, 0.5, cv2.CMP_LT)))
     v = 0.0
     if cv2.countNonZero(own) >= 80:     # np.quantile's figure, from the pixels' list
         xy = cv2.findNonZero(own).reshape(-1, 2)
         v = _percentile_linear(frac[xy[:, 1], xy[:, 0]], 15)
-    rows, cols = _bands_in_excess(added, box, frac[box], pred, far, noise / contrast,
-                                  (z, half * v))
-    return rows + top + (box[0].start or 0), cols + left + (box[1].start or 0)
+    grid = FULL_GRID if away_px == FULL_GRID.away_px else replace(FULL_GRID, away_px=away_px)
+    kept = _past_blur(added, mine, free, frac, noise / contrast, (z, half * v), grid)
+    if kept is None:                                # all of them
+        xy = cv2.findNonZero(added).reshape(-1, 2)
+        return xy[:, 1] + top, xy[:, 0] + left
+    return kept[0] + top, kept[1] + left
+
+
+def half_bands_past_blur(bands: np.ndarray, lump: np.ndarray, free: np.ndarray,
+                         frac: np.ndarray, noise: float, least: float, z: float = 3.0
+                         ) -> np.ndarray | None:
+    """:func:`kept_band_pixels`' test on the half-resolution grid where a single lump's
+    bands are found (:func:`.veins.outline_veins`, whose figures it takes: ``bands`` its
+    bands, ``lump`` the lump's mask, ``free`` where bands may lie, ``frac`` the fraction from
+    belt to lump grey, ``noise`` the pixel noise as a fraction, ``least`` the least mean
+    excess: the share of its vein level its own test asks of a band's mean, 0.3 v; a pair's
+    full-resolution test asks half v). The bands the lump's own edge blur explains are dropped
+    (along u, the motion blur: 1–2 px of blurred edge pass the half-resolution test). Returns
+    the kept bands (uint8 0/255), or None (none kept)."""
+    crop = _bands_box(lump, bands, HALF_GRID)
+    kept = _past_blur(bands[crop], lump[crop], free[crop], frac[crop], noise, (z, least),
+                      HALF_GRID)
+    if kept is None:
+        return bands
+    if not kept[0].size:
+        return None
+    out = np.zeros_like(bands)
+    out[kept[0] + (crop[0].start or 0), kept[1] + (crop[1].start or 0)] = 255
+    return out
+
+
+def _past_blur(added, mine, free, frac, noise, limits, grid: BlurGrid):
+    """The core of :func:`kept_band_pixels` on one grid (all arrays in the bands' box): the
+    kept bands' pixels (rows, columns), or None where the outline holds too little clean
+    edge to measure its blur (then all are kept)."""
+    import cv2
+    mine01 = (lump_level_inside(frac, mine, grid.depth_px, grid.reach_px) if grid.reach_px
+              else lump_level_flat(frac, mine, grid.depth_px))
+    k = 2 * grid.clear_px + 1
+    clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((k, k), np.uint8))))
+    du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
+    dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
+    ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
+    ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
+    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
+        return None
+    box, pred, far = _blurred_near(mine01, added,
+                                   edge_spread(frac, mine01, ring_u, True, grid.sigmas),
+                                   edge_spread(frac, mine01, ring_v, False, grid.sigmas),
+                                   grid.away_px)
+    rows, cols = _bands_in_excess(added, box, frac[box], pred, far, noise, limits,
+                                  grid.samples_per_pixel)
+    return rows + (box[0].start or 0), cols + (box[1].start or 0)
 
 
 def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
-                     far: np.ndarray, noise: float, limits: tuple[float, float]
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     far: np.ndarray, noise: float, limits: tuple[float, float],
+                     samples_per_pixel: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
     """The test of :func:`kept_band_pixels` on the bands ``added`` in ``box`` (``frac``,
     ``pred``: measured and predicted fraction there, ``far``: where the pixels lie ``away_px``
     or more outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z,
@@ -246,23 +326,23 @@ def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
     excess = frac[rows, cols] - pred[rows, cols]
     count = np.bincount(label[away], minlength=n).astype(float)
     mean = np.bincount(label[away], excess[away], minlength=n) / np.maximum(count, 1.0)
-    stderr = noise / np.sqrt(np.maximum(count / 4.0, 1.0))
+    stderr = noise / np.sqrt(np.maximum(count * samples_per_pixel, 1.0))
     keep = (mean > z * stderr) & (mean > least) & (count >= 2)
     keep[0] = False
     kept = keep[label]
     return rows[kept], cols[kept]
 
 
-def _bands_box(mine: np.ndarray, added: np.ndarray):
-    """Slices of the box of :func:`bands_past_blur`'s figures: that of ``mine`` and ``added``
-    (uint8) grown by the reach of :func:`_blurred_near` (its box then lies as it would in
-    the whole array) and of :func:`lump_level_inside`'s average (7 px)."""
+def _bands_box(mine: np.ndarray, added: np.ndarray, grid: BlurGrid = FULL_GRID):
+    """Slices of the box of :func:`bands_past_blur`'s figures on ``grid``: that of ``mine``
+    and ``added`` (uint8) grown by the reach of :func:`_blurred_near` (its box then lies as
+    it would in the whole array) and of :func:`lump_level_inside`'s average."""
     import cv2
     xm, ym, wm, hm = cv2.boundingRect(mine)
     xa, ya, wa, ha = cv2.boundingRect(added)
     if wm == 0 or wa == 0:
         return np.s_[:, :]
-    reach = max(_gauss_1d(EDGE_SIGMAS_PX[-1]).size // 2 + 2, 7)
+    reach = max(_gauss_1d(grid.sigmas[-1]).size // 2 + 2, grid.reach_px)
     H, W = mine.shape
     return np.s_[max(0, min(ym, ya) - reach):min(H, max(ym + hm, ya + ha) + reach),
                  max(0, min(xm, xa) - reach):min(W, max(xm + wm, xa + wa) + reach)]

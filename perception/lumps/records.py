@@ -50,8 +50,12 @@ class DetectorSettings:
                                      # left out of it; inside by the first: a pocket's bins
     notch_depth_px: float = 3.0      # ... a pocket reaching this far inside the fit somewhere
     notch_least_px: int = 20         # ... and of at least this many pixels is the lump's
+    notch_fit_wave_px: float = 30.0  # ... lower on small lumps: it bridges pockets this wide
+                                     # (half its wavelength, π r / order; ≥ 8; 0: fixed order)
     vein_band_px: int = 7            # veined lumps: belt-grey bands up to this far outside the
                                      # outline that are off the belt's grey (0: off)
+    bands_past_blur: bool = True     # ... a single lump's kept only past its own edge blur
+                                     # (:func:`.bands.half_bands_past_blur`; a pair's always)
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     membership_band_px: float = 2.0  # centroid: pixels up to this far outside the cut add
                                      # their membership (:mod:`.membership`; 0: off)

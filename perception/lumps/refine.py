@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception.lumps.bands import with_part_outline_veins
+from perception.lumps.bands import half_bands_past_blur, with_part_outline_veins
 from perception.lumps.coarse import local_belt, split_region
 from perception.lumps.masks import _resize_u8_pair, _up, close_within, drop_specks, fill_holes
 from perception.lumps.pairs import cut_at_neck, join_pieces
@@ -181,10 +181,12 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined = fill_holes(refined)
     if s.notch_fit_order and n == 1 and interior is not None and interior[0] is not None:
         refined = fill_outline_notches(refined, grown, s.notch_fit_order, *s.notch_fit_px,
-                                       s.notch_depth_px, s.notch_least_px)   # wide pockets
+                                       s.notch_depth_px, s.notch_least_px,
+                                       s.notch_fit_wave_px)                  # wide pockets
     if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
         refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s,
-                                     interior)
+                                     interior, half_bands_past_blur if s.bands_past_blur
+                                     else None)
     parts = None
     if n > 1:
         parts = split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, grown,

@@ -32,7 +32,7 @@ def _directions(bins: int) -> tuple[np.ndarray, np.ndarray]:
     return out
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=32)
 def _harmonics(bins: int, order: int) -> tuple[np.ndarray, np.ndarray]:
     """(bin centres (bins,) rad in −π…π, the Fourier design matrix (bins, 2 · order + 1))."""
     angle = _directions(bins)[0]
@@ -42,7 +42,7 @@ def _harmonics(bins: int, order: int) -> tuple[np.ndarray, np.ndarray]:
     return angle, design
 
 
-@functools.lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=32)
 def _products(bins: int, order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The normal matrix of :func:`_harmonics`' series over any set of bins from that set's
     sums of cos m θ and sin m θ (m = 0…2 · order): a product of two of the series' terms is
@@ -105,7 +105,8 @@ def fitted_radius(outline: np.ndarray, centre: tuple[float, float], order: int,
 
 def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
                          inside_px: float, outside_px: float, depth_px: float,
-                         least_px: int) -> np.ndarray:
+                         least_px: int, wave_px: float = 0.0, least_order: int = 8
+                         ) -> np.ndarray:
     """``refined`` (uint8 ∈ {0, 255}, one lump) with its outline's pockets filled: the
     pixels (within ``grown``) between it and its fitted outline (:func:`fitted_radius` of
     its longest outer outline around that outline's centroid) in the angle bins where the
@@ -113,8 +114,12 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     least ``least_px`` pixels that reach at least ``depth_px`` inside the fit somewhere.
     Worked out per run of such bins (a run none of whose bins is that deep has no such
     piece: skipped), in its sector of the ring between the mask's least radius there and
-    the fit (:func:`_sectors`), the pieces of each run apart. The same array if nothing is
-    added, else a new one."""
+    the fit (:func:`_sectors`), the pieces of each run apart. ``wave_px`` > 0: the
+    series' order is at most π r / ``wave_px`` (r the outline's equivalent radius; at least
+    ``least_order``, the renderer's outlines reach harmonic 8), so that it bridges pockets
+    about ``wave_px`` wide on any lump (half its shortest wavelength; a fixed order bridges
+    π r / order, 20 px on a lump of radius 100 px, where the fit bent into wider pockets).
+    The same array if nothing is added, else a new one."""
     import cv2
     contours = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
     if not contours:
@@ -124,6 +129,9 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     if m["m00"] <= 0:
         return refined
     centre = (m["m10"] / m["m00"], m["m01"] / m["m00"])
+    if wave_px:
+        radius = np.sqrt(m["m00"] / np.pi)
+        order = int(min(order, max(least_order, round(np.pi * radius / wave_px))))
     fitted = fitted_radius(longest.reshape(-1, 2).astype(np.float64), centre, order,
                            inside_px, outside_px)
     if fitted is None:

@@ -14,6 +14,7 @@ from perception.lumps.records import Coarse, DetectorSettings
 
 
 VEIN_TEXTURE = 3.0   # a vein patch's grey variance over the belt's noise variance (0: off)
+BAND_SHARE = 0.3     # an outline band's least mean fraction, of the lump's vein level v
 
 
 def part_veins(parts: np.ndarray, n: int, veins, roi: np.ndarray, grown: np.ndarray,
@@ -191,14 +192,17 @@ def _textured(roi: np.ndarray, refined: np.ndarray, lab: np.ndarray, n: int, noi
 
 def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
                        edge: np.ndarray, grown: np.ndarray, belt: np.ndarray, lump: np.ndarray,
-                       coarse: Coarse, s: DetectorSettings, interior=None) -> np.ndarray:
+                       coarse: Coarse, s: DetectorSettings, interior=None,
+                       past_blur=None) -> np.ndarray:
     """``refined`` (uint8 ∈ {0, 255}, one lump in its ROI ``roi``) with its
     :func:`outline_veins` (up to ``s.vein_band_px`` outside it) added, if its interior
     ``core`` holds veins (:func:`has_veins`; ``edge``: the pixels past the half-height cut);
     the same array otherwise. ``belt``, ``lump``: greys on the grid of ``coarse``. Works at
     half resolution (a quarter of the pixels) on the ROI cropped to whole pixel pairs (it
     starts on a cell, so half-resolution pixels tile the cells). ``interior``: the caller's
-    ``(veined_interior(core, edge, scale),)`` when it has it already (not computed twice)."""
+    ``(veined_interior(core, edge, scale),)`` when it has it already (not computed twice).
+    ``past_blur``: :func:`outline_veins`' test of the bands against the edge's own blur, or
+    None."""
     import cv2
     scale, noise, reach_px = coarse.scale, coarse.pixel_noise, s.vein_band_px
     core2 = veined_interior(core, edge, scale) if interior is None else interior[0]
@@ -209,7 +213,8 @@ def with_outline_veins(refined: np.ndarray, roi: np.ndarray, core: np.ndarray,
     most, near = _half(refined[crop], 128, 1)
     halves = HalfRes(most, core2, _half(grown[crop], 128), near,
                      cv2.resize(roi[crop], (w, h), interpolation=cv2.INTER_AREA))
-    keep = outline_veins(halves, belt, lump, scale, noise, max(1, reach_px // 2))
+    keep = outline_veins(halves, belt, lump, scale, noise, max(1, reach_px // 2),
+                         past_blur=past_blur)
     if keep is None:
         return refined
     x, y, bw, bh = cv2.boundingRect(keep)           # only where bands were kept
@@ -262,8 +267,8 @@ class HalfRes:
 
 
 def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: int,
-                  noise: float, reach: int = 3, half: float = 0.5, z: float = 3.0
-                  ) -> np.ndarray | None:
+                  noise: float, reach: int = 3, half: float = 0.5, z: float = 3.0,
+                  past_blur=None) -> np.ndarray | None:
     """Belt-grey veins of a veined lump that run along its outline as bands a few pixels
     wide (too thin for :func:`vein_patches`' closing on the grid: a 1 px band along 100 px
     of a 30,000 px² lump's outline moves its centroid by ≈ 0.3 px), on half-resolution
@@ -273,8 +278,13 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
     pixels outside the lump (within ``grown``), a pixel is vein where the mean fraction of
     the ring's pixels around it (3 × 3) that lie 2 px or more from the outline (the blurred
     edge left out) exceeds ``half`` × v; a connected band is kept if its mean is more than
-    ``z`` standard errors of the belt's pixel ``noise`` off the belt and above 0.3 v.
-    Returns the kept bands (uint8, half resolution) or None."""
+    ``z`` standard errors of the belt's pixel ``noise`` off the belt and above 0.3 v
+    (``BAND_SHARE``).
+    ``past_blur``: None, or a test of the kept bands against the lump's own edge blur
+    (:func:`.bands.half_bands_past_blur`: called with the bands, the lump, where bands may
+    lie, the fraction, the pixel noise as a fraction and the least excess, the same 0.3 v
+    (``BAND_SHARE``); returns the bands it keeps or None). Returns the kept bands (uint8,
+    half resolution) or None."""
     import cv2
     frac, contrast = _fraction_half(halves.grey, belt, lump, scale)
     own = cv2.bitwise_and(halves.core, cv2.inRange(frac, 0.02, 0.5))
@@ -304,12 +314,15 @@ def outline_veins(halves: HalfRes, belt: np.ndarray, lump: np.ndarray, scale: in
                                                                                          1.0)
     # a half-resolution pixel averages 4 pixels: ≈ one independent sample of the blur
     stderr = noise / contrast / np.sqrt(np.maximum(count, 1.0))
-    keep = (mean > z * stderr) & (mean > 0.3 * v) & (count >= 2)
+    keep = (mean > z * stderr) & (mean > BAND_SHARE * v) & (count >= 2)
     keep[0] = False
     if not keep.any():
         return None
     out = np.zeros_like(found)
     out.ravel()[at[keep[label]]] = 255
+    if past_blur is not None:
+        return past_blur(out, halves.refined, halves.grown, frac, noise / contrast,
+                         BAND_SHARE * v)
     return out
 
 
