@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 
 OUTLIER_QUANTILE = 0.999
 OUTLIER_ROUNDS = 3
+OWN_SCALE_MIN = 8      # kept observations of a kind before its own robust scale is used
 # variance components: re-estimate each kind's noise from its residuals (rounds: a camera's σ
 # rising from the assumed 0.3 px to its 1–2 px takes 6–12; the default cell 1–2)
 VCE_ROUNDS = 12
@@ -334,7 +335,7 @@ class JointProblem:
         t0 = time.perf_counter()
         fit = Fit(self.noise, self.blocks, self.keep.copy(), self.initial_state)
         robust = self._solve(fit, self.loss, lm)
-        outliers = self._flag_outliers(fit.lin) | ~self.keep
+        outliers = self._flag_outliers(fit.lin, fit.keep) | ~self.keep
         for _ in range(OUTLIER_ROUNDS):
             # refit without the flagged observations, re-estimate each kind's noise, then
             # test every observation again against the refined noise
@@ -495,15 +496,24 @@ class JointProblem:
             dof.append(np.full(len(r), r.shape[1]))
         return np.concatenate(s2), np.concatenate(dof)
 
-    def _flag_outliers(self, lin: lsq.Linearization) -> np.ndarray:
-        """Observations whose whitened norm is beyond the 99.9 % χ² point, with the noise scale
-        estimated robustly (median) and never taken below the assumed noise."""
+    def _flag_outliers(self, lin: lsq.Linearization, keep: np.ndarray) -> np.ndarray:
+        """Observations whose whitened norm is beyond the 99.9 % χ² point, with each kind's
+        noise scale estimated robustly (the median of its kept observations) and never taken
+        below the assumed noise. Per kind, not pooled: a 2 mm pendant against the assumed
+        0.25 mm beside sightings as assumed left the pooled median at the sightings' scale and
+        flagged 15 of 20 honest touches (34 of 55) before their σ could be re-estimated. A kind
+        with fewer than :data:`OWN_SCALE_MIN` kept observations takes the pooled scale."""
         from calib import chi2
 
         s2 = lin.block_sq_norms()
-        dof = lin.block_dof
-        scale2 = float(np.median(s2 / chi2.ppf(0.5, dof)))
-        return s2 > chi2.ppf(OUTLIER_QUANTILE, dof) * max(scale2, 1.0)
+        ratio = s2 / chi2.ppf(0.5, lin.block_dof)
+        kind = np.concatenate([np.full(len(b.target), i) for i, b in enumerate(self.blocks)])
+        scale2 = np.full(len(s2), max(float(np.median(ratio[keep])) if keep.any() else 1.0, 1.0))
+        for i in range(len(self.blocks)):
+            mine = (kind == i) & keep
+            if mine.sum() >= OWN_SCALE_MIN:
+                scale2[kind == i] = max(float(np.median(ratio[mine])), 1.0)
+        return s2 > chi2.ppf(OUTLIER_QUANTILE, lin.block_dof) * scale2
 
     def _residual_report(self, state: State, outliers: np.ndarray, blocks) -> dict:
         from calib import model

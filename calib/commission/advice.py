@@ -59,12 +59,15 @@ class Advice:
     wmap: WorkspaceMap = field(repr=False, default=None)
     n_touches: int = 0
     sight_x_belt_mm: list | None = None
+    reachable_u95_mm: float | None = None     # with status cannot_reach: the figure it can reach
 
     def document(self) -> dict:
         doc = {"format": ADVICE_FORMAT, "status": self.status,
                "worst_u95_mm": _round(self.worst_u95_mm),
                "expected_worst_u95_mm": _round(self.expected_worst_u95_mm),
                "tolerance_mm": float(self.tolerance_mm)}
+        if self.reachable_u95_mm is not None:
+            doc["reachable_u95_mm"] = _round(self.reachable_u95_mm)
         if self.place is not None:
             doc["place"] = self.place
             if self.sight_x_belt_mm is not None:
@@ -223,7 +226,8 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
         wmap = workspace_map(basis, layout)
     worst = float(wmap.u95_mm.max()) if fitted else None
     not_yet = _not_trusted_yet(basis, worst, tolerance_mm) if fitted else None
-    if fitted and worst <= tolerance_mm:
+    if fitted and worst <= tolerance_mm and not not_yet:
+        not_yet = _lucky_noise(basis, wmap, worst, tolerance_mm)
         if not not_yet:
             return Advice("done", worst, worst, tolerance_mm, None, None,
                           f"the worst 95 % grasp-error bound over the workspace, {worst:.3f} mm, "
@@ -240,9 +244,47 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
                         several_touches_at={0} if twice else {0, n_done}, score=score)[-1]
     place, xs, sights = _step_fields(steps, k)
     noisy = _noisy_words(basis, not_yet) if fitted else None
-    why = "; ".join(filter(None, [noisy, not_yet, _describe(wmap, basis, place, xs, unfitted)]))
-    return Advice("continue", worst, after, tolerance_mm, place, xs, why, basis, wmap, n_touch,
-                  sights)
+    limit = (reach_limit(basis, wmap, n_touch, tolerance_mm)
+             if fitted and worst > tolerance_mm else None)
+    why = "; ".join(filter(None, [noisy, not_yet, limit and limit[1],
+                                  _describe(wmap, basis, place, xs, unfitted)]))
+    return Advice("cannot_reach" if limit else "continue", worst, after, tolerance_mm, place, xs,
+                  why, basis, wmap, n_touch, sights, reachable_u95_mm=limit and limit[0])
+
+
+REACH_CHECK_TOUCHES = 24      # touches before the bound's pace is judged (the default cell is
+#                               done at 28 median, its bound then ≈ 0.6–0.7 mm at 24)
+REACH_BUDGET_TOUCHES = 200    # touches a commissioning is worth
+
+
+def reach_limit(basis: Basis, wmap: WorkspaceMap, n_touch: int,
+                tolerance_mm: float) -> tuple[float, str] | None:
+    """(the worst bound the cell can reach, the words) when the information available cannot
+    bring the map under the tolerance, or None:
+
+    - the lumps' own sightings (the map's sighting covariance with the calibration exact,
+      Σ = 0) already exceed it: no number of touches helps (a 2 px camera: 1.4 mm);
+    - from :data:`REACH_CHECK_TOUCHES` touches on, with :data:`REACH_BUDGET_TOUCHES` touches of
+      information like the session's (Σ × n / budget: optimistic in the directions only the
+      priors hold) the bound still exceeds it: the instruments' noise or the reach's edge sets
+      the pace (a 2 mm pendant)."""
+    floor = float(wmap.bound(np.zeros_like(basis.Sigma)).max())
+    if floor > tolerance_mm:
+        return floor, (f"the tolerance {tolerance_mm:g} mm cannot be reached: the lumps' own "
+                       f"sightings (the pixel noise at the camera's distance) leave "
+                       f"{floor:.3f} mm at the worst point of the map even with the calibration "
+                       "exact — a finer camera (closer, more pixels) or a tolerance at least "
+                       "that")
+    if n_touch < REACH_CHECK_TOUCHES:
+        return None
+    budget = float(wmap.bound(basis.Sigma * (n_touch / REACH_BUDGET_TOUCHES)).max())
+    if budget <= tolerance_mm:
+        return None
+    return budget, (f"the tolerance {tolerance_mm:g} mm is out of reach at this pace: "
+                    f"{REACH_BUDGET_TOUCHES} touches informing as these {n_touch} do would "
+                    f"still leave {budget:.3f} mm (the lumps' own sightings alone "
+                    f"{floor:.3f} mm) — finer instruments (the touch and pixel noise the fit "
+                    "estimates), or a tolerance at least that")
 
 
 def _noisy_words(basis: Basis, said: str | None) -> str | None:
@@ -255,10 +297,66 @@ def _noisy_words(basis: Basis, said: str | None) -> str | None:
     if not noisy:
         return None
     label, est, ass, unit, option = noisy[0]
+    alone = _touches_alone_sigma(basis) if option == "--touch-noise" else None
+    if alone is not None and alone[0] <= NOISY_RATIO_ALONE * alone[1]:
+        return (f"the camera's sightings disagree with the touches: the touches alone fit with "
+                f"a scatter of {alone[0]:.3g} mm (assumed {alone[1]:g} mm), but with the "
+                f"sightings the {label} must scatter by {est:.3g} {unit}, {est / ass:.1f} times "
+                f"the assumed {ass:g} {unit} — the session's camera block (K, dist) may not be "
+                "the camera that took them (a focal length 5 % off looks so), or the camera "
+                "moved: check the intrinsics against the camera before adding steps")
     return (f"the {label} scatter by {est:.3g} {unit}, {est / ass:.1f} times the assumed "
             f"{ass:g} {unit}: each step informs less than planned and the bound may stay above "
             f"the tolerance however many are added — measure finer, or give {option} "
             f"{est:.2g} if this is the instrument")
+
+
+def _lucky_noise(basis: Basis, wmap: WorkspaceMap, worst: float, tolerance_mm: float) -> str | None:
+    """Why a bound within the tolerance is not ``done`` yet: it holds only with a σ the fit
+    re-estimated below the assumed one (a lucky draw of a few dozen residuals, not a finer
+    instrument: the large Delta said done at 20 touches with the touches at 0.215 mm and the
+    pixels at 0.269 px against the true 0.25 / 0.3, held-out max 0.731 mm, u95 covering 68.5 %);
+    or None. Under the assumed noise the covariance is at most ``c`` times the fit's, ``c`` the
+    largest (assumed / re-estimated)² of any kind, and so is the lumps' sighting part."""
+    res = basis.calibration.residuals or {}
+    assumed, estimated = res.get("noise_assumed") or {}, res.get("noise_estimated") or {}
+    low = {k: (assumed[k] / estimated[k]) ** 2 for k in assumed
+           if k in estimated and 0 < estimated[k] < assumed[k]}
+    if not low:
+        return None
+    c = max(low.values())
+    floored = float(wmap.bound(c * basis.Sigma, c).max())
+    if floored <= tolerance_mm:
+        return None
+    said = ", ".join(f"{k.split('_')[0]} {estimated[k]:.3g} against {assumed[k]:g}"
+                     for k in low)
+    return (f"the bound, {worst:.3f} mm, is within the tolerance only with the noise "
+            f"re-estimated below the assumed ({said}); at the assumed noise it is "
+            f"{floored:.3f} mm — give --touch-noise / --pixel-noise if the instruments are finer")
+
+
+NOISY_RATIO_ALONE = 2.0   # touches fitted alone this close to their assumed σ are not the noisy kind
+
+
+def _touches_alone_sigma(basis: Basis) -> tuple[float, float] | None:
+    """(touch σ re-estimated by a fit of the touches alone, its assumed σ) mm, or None when the
+    session has no sightings or its touches alone cannot be fitted. A camera block 5 % off in
+    f made the joint fit of a guided session re-estimate the touches at 6.5 mm (26× the
+    assumed 0.25), while the same touches alone fit at 0.26: the sightings, not the pendant,
+    disagree; a 2 mm pendant's touches alone fit at 1.75 mm."""
+    from calib.joint import solve_joint
+    from calib.screen import without
+    session = basis.session
+    if len(session.sightings) == 0 or basis.fit is None or basis.fit.problem is None:
+        return None
+    assumed = basis.fit.problem.noise
+    try:
+        alone = solve_joint(without(session, session.sightings.obs_index), noise=assumed)
+    except (InputError, ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+        log.info("the touches alone cannot be fitted (%s)", exc)
+        return None
+    sigma = (alone.calibration.residuals or {}).get("noise_estimated", {}).get("touch_mm")
+    return None if sigma is None else (float(sigma), float(assumed.touch_mm))
 
 
 def _not_trusted_yet(basis: Basis, worst: float, tolerance_mm: float) -> str | None:

@@ -136,6 +136,9 @@ def format_advice(doc: dict) -> str:
                   f"(±20 mm) and touch it" + (" each time" if len(doc["touch_x_belt_mm"]) > 1
                                              else ""),
                   f"expected worst bound after this step: {doc['expected_worst_u95_mm']:.3f} mm"]
+    if doc["status"] == "cannot_reach":
+        lines.insert(1, f"cannot reach the tolerance: about {doc['reachable_u95_mm']:.3f} mm is what "
+                        "this cell can reach (why below); the step still lowers the bound")
     lines.append(f"why: {doc['why']}")
     return "\n".join(lines)
 

@@ -133,13 +133,15 @@ class WorkspaceMap:
     Cs: np.ndarray
     u95_mm: np.ndarray
 
-    def row_bound(self, Sigma: np.ndarray) -> np.ndarray:
-        return radius95(np.einsum("nik,kl,njl->nij", self.J, Sigma, self.J) + self.Cs)
+    def row_bound(self, Sigma: np.ndarray, sighting_scale: float = 1.0) -> np.ndarray:
+        return radius95(np.einsum("nik,kl,njl->nij", self.J, Sigma, self.J)
+                        + sighting_scale * self.Cs)
 
-    def bound(self, Sigma: np.ndarray) -> np.ndarray:
-        """u95 (N,) per grid point under ``Sigma``."""
+    def bound(self, Sigma: np.ndarray, sighting_scale: float = 1.0) -> np.ndarray:
+        """u95 (N,) per grid point under ``Sigma``, the lumps' own sighting covariance times
+        ``sighting_scale`` (0: the part no calibration lowers left out)."""
         out = np.zeros(len(self.grid.belt_now))
-        np.maximum.at(out, self.point, self.row_bound(Sigma))
+        np.maximum.at(out, self.point, self.row_bound(Sigma, sighting_scale))
         return out
 
     def worst_point(self) -> dict:

@@ -67,6 +67,10 @@ function show(s) {
   if (a.status === "done") {
     t += "<b id='status'>done</b>: the cell is within the tolerance.";
   } else {
+    if (a.status === "cannot_reach") {
+      t += "<b id='limit'>cannot reach the tolerance</b>: about " + a.reachable_u95_mm.toFixed(3)
+        + " mm is what this cell can reach (see below). ";
+    }
     t += "<b id='status'>next</b>: place target <b>" + s.next_target + "</b> at belt y <b>"
       + a.place.y_belt_mm.toFixed(0) + " mm</b> on the <b>" + a.place.height_mm.toFixed(0)
       + " mm</b> block, upstream of the camera; "

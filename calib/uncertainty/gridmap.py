@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 from calib.params import perturb
@@ -94,13 +96,33 @@ def in_view(cal, belt_pts: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
     return (pc[:, 2] > 0) & cal.camera.in_valid_region(cal.camera.project(pc), margin_px)
 
 
+MIN_HALF_SPAN_MM = 1200.0
+HALF_SPAN_QUANTUM_MM = 150.0    # a multiple of every map step in use (25, 50, 75 mm): the grid
+#                                 points stay where a fixed ±1200 mm span put them
+
+
+def reach_half_span_mm(robot) -> float:
+    """Belt x searched either side of the robot's axis: no TCP is farther from it than a leg's
+    base joint radius less the platform's, plus both arms and the tool's offset — rounded up
+    to :data:`HALF_SPAN_QUANTUM_MM`, at least :data:`MIN_HALF_SPAN_MM` (a fixed ±1200 mm cut
+    a large Delta's map at its reach, ±1290 mm at 150 mm above a belt 1.4 m below)."""
+    g = robot
+    reach = float(np.max(np.asarray(g.base_radius) - np.asarray(g.platform_radius)
+                         + np.asarray(g.upper_arm) + np.asarray(g.forearm))
+                  + np.hypot(*np.asarray(g.tool, dtype=float)[:2]))
+    return max(MIN_HALF_SPAN_MM, HALF_SPAN_QUANTUM_MM * math.ceil(reach / HALF_SPAN_QUANTUM_MM))
+
+
 def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
-             margin_deg: float = 5.0, x_half_span_mm: float = 1200.0) -> MapGrid:
+             margin_deg: float = 5.0, x_half_span_mm: float | None = None) -> MapGrid:
     """The reachable belt area as a grid of sightings (see the module docstring).
 
     ``y_range_mm`` (lo, hi) across the belt; default: the span of the session's targets
-    (where the data can vouch for the calibration), widened by 5 %.
+    (where the data can vouch for the calibration), widened by 5 %. ``x_half_span_mm``: belt
+    x searched either side of the robot's axis; default :func:`reach_half_span_mm`.
     """
+    if x_half_span_mm is None:
+        x_half_span_mm = reach_half_span_mm(ctx.calibration.robot)
     cal, st = ctx.calibration, ctx.state
     if y_range_mm is None:
         ty = st.targets[:, 1]

@@ -94,6 +94,7 @@ def run_advice(seed, max_touches, tolerances, heights, design=None,
                    **(design or {}))
         rec = _state_record(op, cell, a)
         rec["advise_s"] = time.perf_counter() - t0
+        rec["status"] = a.status
         history.append(rec)
         if op.n_touches >= max_touches or (a.status == "done" and any(map(goal_met, history))):
             break
@@ -216,6 +217,9 @@ def summarize(all_rows, tolerances) -> dict:
                           "touches_median": _median([r["touches"] for r in at]),
                           "heldout_max_median_mm": _median([r["heldout_max_mm"] for r in at])}
     out["advice"]["done"] = honest
+    # a default cell reaches the goal: `cannot_reach` said on one is a false alarm
+    out["advice"]["cells_said_cannot_reach"] = int(sum(any(r.get("status") == "cannot_reach"
+                                                           for r in h) for h in adv))
     out["advice"]["advise_s_max"] = float(max(r["advise_s"] for h in adv for r in h))
     if "paper" not in rows[0]:
         return out
@@ -303,6 +307,8 @@ def print_summary(s: dict) -> None:
               f"{d['share_heldout_max_within']} of them (goal ≥ 0.9), median touches "
               f"{d['touches_median']}")
     print(f"slowest advice step in the loop: {a['advise_s_max']:.2f} s")
+    print(f"cells where the tool said cannot_reach (false alarms on the default cell): "
+          f"{a['cells_said_cannot_reach']}")
     for seed, err in s["cells_failed"].items():
         print(f"seed {seed} left out: {err}")
 

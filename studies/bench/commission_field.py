@@ -22,8 +22,8 @@ checked against the cell's truth before the operator carries it out:
 
 Figures per cell: touches to ``done``; the held-out p95 / max against the truth
 (:func:`studies.bench.commission.heldout`) when it says done; whether ``done`` was honest
-(held-out max ≤ T); cells not done within the budget and the tool's last ``why``; impossible
-advice; tracebacks.
+(held-out max ≤ T); cells not done within the budget, or said ``cannot_reach`` (and the figure
+it says it can reach), and the tool's last ``why``; impossible advice; tracebacks.
 """
 from __future__ import annotations
 
@@ -178,8 +178,11 @@ def _loop(name, seed, opts, out) -> None:
             rec.update(heldout(a.basis.calibration, cell))
         if a.status == "done":
             rec["u95_coverage"] = u95_coverage(a.basis.calibration, cell)
+        if a.status == "cannot_reach":
+            rec["reachable_u95_mm"] = a.reachable_u95_mm
         out["history"].append(rec)
-        if a.status == "done" or op.n_touches >= opts["max_touches"] or stalled >= STALL_STEPS:
+        if a.status in ("done", "cannot_reach") or op.n_touches >= opts["max_touches"] \
+                or stalled >= STALL_STEPS:
             out["stalled"] = stalled >= STALL_STEPS
             return
         step = {**a.place, "sight_x_belt_mm": a.sight_x_belt_mm,
@@ -230,6 +233,7 @@ def cell_summary(runs: list, tolerance: float) -> dict:
             "u95_coverage_at_done": [d.get("u95_coverage") for d in done],
             "not_done": [{"seed": r["seed"], "touches": r["history"][-1]["touches"],
                           "stalled": r.get("stalled", False),
+                          "cannot_reach": r["history"][-1].get("reachable_u95_mm"),
                           "heldout_max_mm": r["history"][-1].get("heldout_max_mm"),
                           "why": r["history"][-1]["why"]} for r in not_done],
             "impossible_steps": sum(len(r["impossible"]) for r in runs),
@@ -255,7 +259,9 @@ def print_field(summary: dict, tolerance: float, told: bool = False) -> None:
               f"{len(s['errors']):>7}")
     for name, s in summary.items():
         for nd in s["not_done"]:
-            print(f"  {name}, seed {nd['seed']}: not done at {nd['touches']} touches"
+            said = ("" if nd.get("cannot_reach") is None else
+                    f" (says cannot reach T: {nd['cannot_reach']:.3f} mm)")
+            print(f"  {name}, seed {nd['seed']}: not done at {nd['touches']} touches{said}"
                   f"{' (stalled: steps give no touch)' if nd['stalled'] else ''}, held-out max "
                   f"{nd['heldout_max_mm'] or float('nan'):.3f} mm; why: {nd['why'][:160]}")
         if s["impossible_first"]:
