@@ -3,8 +3,6 @@ as outliers, a `done` that holds only with a lucky noise re-estimate, cells that
 the tolerance, a camera block whose sightings disagree with the touches."""
 from __future__ import annotations
 
-import numpy as np
-
 from calib.noise import NoiseModel
 from calib.session import session_from_dict
 

@@ -297,18 +297,24 @@ def _noisy_words(basis: Basis, said: str | None) -> str | None:
     if not noisy:
         return None
     label, est, ass, unit, option = noisy[0]
+    scatter = f"{est:.3g} {unit}, {est / ass:.1f} times the assumed {ass:g} {unit}"
+    if option == "--pixel-noise":       # the touches are as assumed, the sightings are not
+        return (f"the camera's sightings disagree with the touches: the {label} scatter by "
+                f"{scatter} — {CAMERA_BLOCK_WORDS}; if the camera really is that noisy, give "
+                f"{option} {est:.2g} (each step then informs less than planned)")
     alone = _touches_alone_sigma(basis) if option == "--touch-noise" else None
     if alone is not None and alone[0] <= NOISY_RATIO_ALONE * alone[1]:
         return (f"the camera's sightings disagree with the touches: the touches alone fit with "
                 f"a scatter of {alone[0]:.3g} mm (assumed {alone[1]:g} mm), but with the "
-                f"sightings the {label} must scatter by {est:.3g} {unit}, {est / ass:.1f} times "
-                f"the assumed {ass:g} {unit} — the session's camera block (K, dist) may not be "
-                "the camera that took them (a focal length 5 % off looks so), or the camera "
-                "moved: check the intrinsics against the camera before adding steps")
-    return (f"the {label} scatter by {est:.3g} {unit}, {est / ass:.1f} times the assumed "
-            f"{ass:g} {unit}: each step informs less than planned and the bound may stay above "
-            f"the tolerance however many are added — measure finer, or give {option} "
-            f"{est:.2g} if this is the instrument")
+                f"sightings the {label} must scatter by {scatter} — {CAMERA_BLOCK_WORDS}")
+    return (f"the {label} scatter by {scatter}: each step informs less than planned and the "
+            f"bound may stay above the tolerance however many are added — measure finer, or "
+            f"give {option} {est:.2g} if this is the instrument")
+
+
+CAMERA_BLOCK_WORDS = ("the session's camera block (K, dist) may not be the camera that took "
+                      "them (a focal length 5 % off looks so), or the camera moved: check the "
+                      "intrinsics against the camera before adding steps")
 
 
 def _lucky_noise(basis: Basis, wmap: WorkspaceMap, worst: float, tolerance_mm: float) -> str | None:
@@ -346,10 +352,11 @@ def _touches_alone_sigma(basis: Basis) -> tuple[float, float] | None:
     disagree; a 2 mm pendant's touches alone fit at 1.75 mm."""
     from calib.joint import solve_joint
     from calib.screen import without
-    session = basis.session
-    if len(session.sightings) == 0 or basis.fit is None or basis.fit.problem is None:
+    fit = getattr(basis, "fit", None)
+    if fit is None or fit.problem is None or len(basis.session.sightings) == 0:
         return None
-    assumed = basis.fit.problem.noise
+    session = basis.session
+    assumed = fit.problem.noise
     try:
         alone = solve_joint(without(session, session.sightings.obs_index), noise=assumed)
     except (InputError, ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
