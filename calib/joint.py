@@ -9,10 +9,11 @@ The pipeline is visible in :func:`solve_joint`::
 
 The start does not trust every encoder reading: :mod:`calib.screen` finds gross ones first,
 and they start excluded. ``optimize``: robust (Huber) solve from the data-only start → flag
-outliers (each kind against its own robust scale) → plain least-squares refit without them → re-estimate each observation kind's noise
-from its residuals and redundancy (variance components; copies counted once, one
-that falls below a quarter of the assumed σ not believed; a kind with little redundancy never
-below the assumed σ, and above it only when its residuals show it) and refit → test every
+outliers (each kind against its own robust scale) → plain least-squares refit without them →
+re-estimate each observation kind's noise from its residuals and redundancy (variance
+components; copies counted once, one that falls below a quarter of the assumed σ not
+believed; a kind with little redundancy never below the assumed σ, and above it only when its
+residuals show it) and refit → test every
 observation again against the refined noise (repeat while the flags change) → Laplace
 covariance, identifiability, per-observation report.
 

@@ -29,10 +29,10 @@ def test_done_is_not_said_on_noise_re_estimated_below_the_assumed():
     from calib.commission.advice import advise
     session = _session(seed=0, n_targets=12, n_touches=24, sightings_per_target=3)
     told = NoiseModel(touch_mm=0.5, pixel_px=0.6)
-    first = advise(session, tolerance_mm=100.0, noise=told)
-    est = first.basis.calibration.residuals["noise_estimated"]
+    a = advise(session, tolerance_mm=3.0, noise=told)
+    est = a.basis.calibration.residuals["noise_estimated"]
     assert est["touch_mm"] < 0.4 and est["pixel_px"] < 0.45      # the premise: re-estimated finer
-    a = advise(session, tolerance_mm=1.1 * first.worst_u95_mm, noise=told)
+    assert a.worst_u95_mm <= 3.0                                  # … and within the tolerance
     assert a.status == "continue"
     assert "below the assumed" in a.why and "--touch-noise" in a.why
 
@@ -58,3 +58,33 @@ def test_a_2mm_pendant_at_its_pace_says_it_cannot_reach_the_tolerance():
     a = advise(session, tolerance_mm=0.6, noise=NoiseModel(touch_mm=2.0))
     assert a.status == "cannot_reach" and a.reachable_u95_mm > 0.6
     assert "out of reach at this pace" in a.why
+
+
+def _f5_off_guided():
+    """A guided session (35 touches) on the field cell whose camera block is 5 % off in f, as
+    the old advice collected it; its joint fit then blamed the touches (6.83 mm, 27× their σ)."""
+    import json
+    from pathlib import Path
+    path = Path(__file__).parent / "data" / "commission" / "f5_off_guided_35_touches.json"
+    return session_from_dict(json.loads(path.read_text()), str(path))
+
+
+def test_why_says_the_cameras_sightings_disagree_with_the_touches():
+    """A camera block 5 % off in f: `why` named the touches (or a noisy camera, "measure
+    finer") and never the camera block."""
+    from calib.commission.advice import _noisy_words, fit_basis
+    words = _noisy_words(fit_basis(_f5_off_guided()), None)
+    assert words.startswith("the camera's sightings disagree with the touches")
+    assert "camera block (K, dist)" in words
+
+
+def test_the_touches_alone_tell_a_wrong_camera_block_from_a_coarse_pendant():
+    """Fitted without the sightings, the touches of the 5 %-off camera scatter as assumed
+    (0.23 mm), a 2 mm pendant's do not."""
+    from calib.commission.advice import NOISY_RATIO_ALONE, _touches_alone_sigma, fit_basis
+    sigma, assumed = _touches_alone_sigma(fit_basis(_f5_off_guided()))
+    assert sigma <= NOISY_RATIO_ALONE * assumed
+    pendant = _session(seed=1, touch_noise_mm=2.0, n_targets=10, n_touches=20,
+                       sightings_per_target=3)
+    sigma, assumed = _touches_alone_sigma(fit_basis(pendant))
+    assert sigma > NOISY_RATIO_ALONE * assumed
