@@ -74,7 +74,10 @@ def test_fitted_session_done_at_a_loose_tolerance_and_continues_at_a_tight_one(c
     from calib.commission.advice import advise
     s = session_from_dict(cell.session)
     tight = advise(s, tolerance_mm=0.05)
-    assert tight.status == "continue" and tight.basis.fitted
+    # 0.05 mm is under what the lumps' own sightings allow (round 12): still a step, and the
+    # figure the cell can reach
+    assert tight.status == "cannot_reach" and tight.basis.fitted and tight.place is not None
+    assert 0.05 < tight.reachable_u95_mm < tight.worst_u95_mm
     assert tight.expected_worst_u95_mm < tight.worst_u95_mm
     loose = advise(s, tolerance_mm=tight.worst_u95_mm + 0.01)
     doc = loose.document()
