@@ -79,7 +79,8 @@ def test_fitted_session_done_at_a_loose_tolerance_and_continues_at_a_tight_one(c
     assert tight.status == "cannot_reach" and tight.basis.fitted and tight.place is not None
     assert 0.05 < tight.reachable_u95_mm < tight.worst_u95_mm
     assert tight.expected_worst_u95_mm < tight.worst_u95_mm
-    loose = advise(s, tolerance_mm=tight.worst_u95_mm + 0.01)
+    # loose enough for the bound at the assumed noise too (this fit re-estimates it finer)
+    loose = advise(s, tolerance_mm=1.5 * tight.worst_u95_mm)
     doc = loose.document()
     assert doc["status"] == "done" and "place" not in doc and "touch_x_belt_mm" not in doc
     assert doc["worst_u95_mm"] == pytest.approx(tight.worst_u95_mm, abs=1e-3)

@@ -97,20 +97,27 @@ def in_view(cal, belt_pts: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
 
 
 MIN_HALF_SPAN_MM = 1200.0
-HALF_SPAN_QUANTUM_MM = 150.0    # a multiple of every map step in use (25, 50, 75 mm): the grid
-#                                 points stay where a fixed ±1200 mm span put them
 
 
 def reach_half_span_mm(robot) -> float:
-    """Belt x searched either side of the robot's axis: no TCP is farther from it than a leg's
-    base joint radius less the platform's, plus both arms and the tool's offset — rounded up
-    to :data:`HALF_SPAN_QUANTUM_MM`, at least :data:`MIN_HALF_SPAN_MM` (a fixed ±1200 mm cut
-    a large Delta's map at its reach, ±1290 mm at 150 mm above a belt 1.4 m below)."""
+    """No TCP of ``robot`` is farther from its axis than a leg's base joint radius less the
+    platform's, plus both arms and the tool's offset (mm)."""
     g = robot
-    reach = float(np.max(np.asarray(g.base_radius) - np.asarray(g.platform_radius)
-                         + np.asarray(g.upper_arm) + np.asarray(g.forearm))
-                  + np.hypot(*np.asarray(g.tool, dtype=float)[:2]))
-    return max(MIN_HALF_SPAN_MM, HALF_SPAN_QUANTUM_MM * math.ceil(reach / HALF_SPAN_QUANTUM_MM))
+    return float(np.max(np.asarray(g.base_radius) - np.asarray(g.platform_radius)
+                        + np.asarray(g.upper_arm) + np.asarray(g.forearm))
+                 + np.hypot(*np.asarray(g.tool, dtype=float)[:2]))
+
+
+def _x_axis(x0: float, step_mm: float, half_span_mm: float | None, robot) -> np.ndarray:
+    """Belt x searched: ±:data:`MIN_HALF_SPAN_MM` about ``x0``, widened by whole steps to the
+    robot's reach (:func:`reach_half_span_mm`) unless ``half_span_mm`` is given — the grid
+    points of the fixed ±1200 mm span stay where they were (a fixed span cut a large Delta's
+    map at its reach, ±1290 mm at 150 mm above a belt 1.4 m below)."""
+    half = MIN_HALF_SPAN_MM if half_span_mm is None else half_span_mm
+    extra = 0 if half_span_mm is not None else max(
+        0, math.ceil((reach_half_span_mm(robot) - MIN_HALF_SPAN_MM) / step_mm))
+    lo = x0 - half - extra * step_mm
+    return np.arange(lo, x0 + half + extra * step_mm + 1e-9, step_mm)
 
 
 def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
@@ -119,10 +126,8 @@ def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
 
     ``y_range_mm`` (lo, hi) across the belt; default: the span of the session's targets
     (where the data can vouch for the calibration), widened by 5 %. ``x_half_span_mm``: belt
-    x searched either side of the robot's axis; default :func:`reach_half_span_mm`.
+    x searched either side of the robot's axis; default :func:`_x_axis`'s.
     """
-    if x_half_span_mm is None:
-        x_half_span_mm = reach_half_span_mm(ctx.calibration.robot)
     cal, st = ctx.calibration, ctx.state
     if y_range_mm is None:
         ty = st.targets[:, 1]
@@ -131,7 +136,7 @@ def map_grid(ctx, heights_mm=HEIGHTS_MM, step_mm: float = 25.0, y_range_mm=None,
         y_range_mm = (lo - pad, hi + pad)
     H = np.asarray(cal.belt_to_robot, dtype=float)
     x0 = float(-(H[:3, 3] @ H[:3, 0]))             # belt x nearest the robot's z axis
-    xs = np.arange(x0 - x_half_span_mm, x0 + x_half_span_mm + 1e-9, step_mm)
+    xs = _x_axis(x0, step_mm, x_half_span_mm, cal.robot)
     n_y = max(2, int(round((y_range_mm[1] - y_range_mm[0]) / step_mm)) + 1)
     ys = np.linspace(y_range_mm[0], y_range_mm[1], n_y)
     hs = np.asarray(heights_mm, dtype=float)
