@@ -160,6 +160,8 @@ def run_cell(job) -> dict:
         except Exception as exc:                      # noqa: BLE001 — counted in the summary
             log.error("seed %d, %s: %s", seed, name, exc)
             out["errors"][name] = f"{type(exc).__name__}: {exc}"
+    from studies.bench.commission_field import write_progress
+    write_progress(opts.get("progress"), out)
     return out
 
 
@@ -364,7 +366,8 @@ def main(argv=None) -> int:
             "tolerances": a.tolerances, "heights": a.heights,
             "design": {k: v for k, v in (("score", a.score), ("sighting", a.sighting),
                                          ("sightings", a.sightings)) if v is not None},
-            "pixel_correlation": a.pixel_correlation, "strategies": a.strategies}
+            "pixel_correlation": a.pixel_correlation, "strategies": a.strategies,
+            "progress": a.json and a.json + ".runs.jsonl"}
     if "advice" not in opts["strategies"]:
         ap.error("--strategies must include advice")
     t0 = time.perf_counter()

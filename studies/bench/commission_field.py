@@ -145,13 +145,20 @@ def run_field(job) -> dict:
         out["traceback"] = traceback.format_exc()
         log.error("%s seed %d: %s", name, seed, out["error"])
     out["seconds"] = time.perf_counter() - t0
-    if opts.get("progress"):           # one line per run as it ends: a long study survives a stop
-        import json
-
-        from calib.calfile import _jsonable
-        with open(opts["progress"], "a") as fh:
-            fh.write(json.dumps(_jsonable(out)) + "\n")
+    write_progress(opts.get("progress"), out)
     return out
+
+
+def write_progress(path: str | None, out: dict) -> None:
+    """One line per run as it ends (JSON), appended to ``path`` when given: a long study
+    survives a stop."""
+    if not path:
+        return
+    import json
+
+    from calib.calfile import _jsonable
+    with open(path, "a") as fh:
+        fh.write(json.dumps(_jsonable(out)) + "\n")
 
 
 def _loop(name, seed, opts, out) -> None:
