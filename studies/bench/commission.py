@@ -209,8 +209,11 @@ def summarize(all_rows, tolerances) -> dict:
                     "cells": len(recs)}
     honest = {}
     for T in tolerances:
-        at = [first(h, lambda r, T=T: r["worst_u95_mm"] is not None and r["worst_u95_mm"] <= T)
-              for h in adv]
+        # at the loop's own tolerance, the tool's `done` (it also asks the bound at the assumed
+        # noise and calibrate's trust); at the others, the worst bound within T
+        said = ((lambda r: r["status"] == "done") if T == min(tolerances) and "status" in adv[0][0]
+                else (lambda r, T=T: r["worst_u95_mm"] is not None and r["worst_u95_mm"] <= T))
+        at = [first(h, said) for h in adv]
         at = [r for r in at if r is not None]
         honest[str(T)] = {"cells_done": len(at),
                           "share_heldout_max_within": (float(np.mean([r["heldout_max_mm"] <= T
