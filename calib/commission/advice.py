@@ -244,7 +244,7 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
                         several_touches_at={0} if twice else {0, n_done}, score=score)[-1]
     place, xs, sights = _step_fields(steps, k)
     noisy = _noisy_words(basis, not_yet) if fitted else None
-    limit = (reach_limit(basis, wmap, n_touch, tolerance_mm)
+    limit = (reach_limit(basis, wmap, steps, n_touch, tolerance_mm)
              if fitted and worst > tolerance_mm else None)
     why = "; ".join(filter(None, [noisy, not_yet, limit and limit[1],
                                   _describe(wmap, basis, place, xs, unfitted)]))
@@ -255,19 +255,26 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
 REACH_CHECK_TOUCHES = 24      # touches before the bound's pace is judged (the default cell is
 #                               done at 28 median, its bound then ≈ 0.6–0.7 mm at 24)
 REACH_BUDGET_TOUCHES = 200    # touches a commissioning is worth
+REACH_MARGIN = 1.25           # the budget's designs are pessimistic against the advised steps
 
 
-def reach_limit(basis: Basis, wmap: WorkspaceMap, n_touch: int,
+def reach_limit(basis: Basis, wmap: WorkspaceMap, steps: Steps, n_touch: int,
                 tolerance_mm: float) -> tuple[float, str] | None:
     """(the worst bound the cell can reach, the words) when the information available cannot
     bring the map under the tolerance, or None:
 
     - the lumps' own sightings (the map's sighting covariance with the calibration exact,
       Σ = 0) already exceed it: no number of touches helps (a 2 px camera: 1.4 mm);
-    - from :data:`REACH_CHECK_TOUCHES` touches on, with :data:`REACH_BUDGET_TOUCHES` touches of
-      information like the session's (Σ × n / budget: optimistic in the directions only the
-      priors hold) the bound still exceeds it: the instruments' noise or the reach's edge sets
-      the pace (a 2 mm pendant)."""
+    - from :data:`REACH_CHECK_TOUCHES` touches on, the best of three designs of
+      :data:`REACH_BUDGET_TOUCHES` touches in all (:func:`budget_bounds`: the session's own
+      information scaled, the touches to come spread evenly over every candidate step, or
+      for each map row all spent on the candidate that lowers it most) still leaves the map
+      above :data:`REACH_MARGIN` × the tolerance: the instruments' noise or the reach's edge
+      sets the pace (a 2 mm pendant, told: 1.3 mm). Not a proof (the advised steps mix
+      candidates and can beat all three, hence the margin): each alone raised false alarms —
+      24 touches placed by hand on the default cell (worst 2.7 mm) scaled 0.94, a 0.6 px
+      camera spread 0.68 mm, a camera 2 m high (guided: 0.648 mm at 40 touches) all three
+      0.67 mm."""
     floor = float(wmap.bound(np.zeros_like(basis.Sigma)).max())
     if floor > tolerance_mm:
         return floor, (f"the tolerance {tolerance_mm:g} mm cannot be reached: the lumps' own "
@@ -275,16 +282,34 @@ def reach_limit(basis: Basis, wmap: WorkspaceMap, n_touch: int,
                        f"{floor:.3f} mm at the worst point of the map even with the calibration "
                        "exact — a finer camera (closer, more pixels) or a tolerance at least "
                        "that")
-    if n_touch < REACH_CHECK_TOUCHES:
+    if n_touch < REACH_CHECK_TOUCHES or n_touch >= REACH_BUDGET_TOUCHES:
         return None
-    budget = float(wmap.bound(basis.Sigma * (n_touch / REACH_BUDGET_TOUCHES)).max())
-    if budget <= tolerance_mm:
+    budget = min(budget_bounds(basis, wmap, steps, n_touch, REACH_BUDGET_TOUCHES))
+    if budget <= REACH_MARGIN * tolerance_mm:
         return None
     return budget, (f"the tolerance {tolerance_mm:g} mm is out of reach at this pace: "
-                    f"{REACH_BUDGET_TOUCHES} touches informing as these {n_touch} do would "
-                    f"still leave {budget:.3f} mm (the lumps' own sightings alone "
-                    f"{floor:.3f} mm) — finer instruments (the touch and pixel noise the fit "
-                    "estimates), or a tolerance at least that")
+                    f"{REACH_BUDGET_TOUCHES - n_touch} more touches would still leave about "
+                    f"{budget:.3f} mm "
+                    f"(the lumps' own sightings alone {floor:.3f} mm) — finer instruments "
+                    "(the touch and pixel noise the fit estimates), or a tolerance at least that")
+
+
+def budget_bounds(basis: Basis, wmap: WorkspaceMap, steps: Steps, n_touch: int,
+                  budget: int) -> tuple[float, float, float]:
+    """The map's worst bound (mm) with ``budget`` touches in all: (a) the session's covariance
+    × n / budget (its information scaled; the priors' too), (b) the touches to come spread
+    evenly over every candidate step (each informing as the candidates do on average), (c)
+    for each row, all of them spent on the candidate that lowers that row most."""
+    from calib.commission.design import bounds_after_each
+    from calib.uncertainty.nextbest import rank_update
+    more = budget - n_touch
+    scaled = float(wmap.bound(basis.Sigma * (n_touch / budget)).max())
+    per_touch = np.einsum("knr,kmr->nm", steps.U, steps.U) / float(np.sum(steps.n_touches))
+    lam, V = np.linalg.eigh(0.5 * (per_touch + per_touch.T))
+    spread = rank_update(basis.Sigma, V * np.sqrt(np.clip(lam, 0.0, None) * more)[None])
+    copies = np.sqrt(more / steps.n_touches.astype(float))[:, None, None]
+    focused = bounds_after_each(wmap, basis.Sigma, steps.U * copies).min(axis=0)
+    return scaled, float(wmap.bound(spread).max()), float(focused.max())
 
 
 def _noisy_words(basis: Basis, said: str | None) -> str | None:

@@ -439,6 +439,13 @@ def _bounds_after(JS, U, Minv, C, chunk: int = 64):
     return out
 
 
+def bounds_after_each(wmap: WorkspaceMap, Sigma: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """u95 (K, M) over the map's rows after each of K steps of information factors ``U``."""
+    C = np.einsum("nik,kl,njl->nij", wmap.J, Sigma, wmap.J) + wmap.Cs
+    M = np.eye(U.shape[2])[None] + np.einsum("knr,nm,kms->krs", U, Sigma, U)
+    return _bounds_after(wmap.J @ Sigma, U, np.linalg.inv(M), C)
+
+
 STEP_SCORES = {
     "worst": lambda u: u.max(axis=-1),                         # minimax over the map
     "worst+mean": lambda u: u.max(axis=-1) + u.mean(axis=-1),  # the worst and the bulk
@@ -452,11 +459,8 @@ def choose_step(wmap: WorkspaceMap, steps: Steps, Sigma: np.ndarray,
     """The step (index) with the largest log-reduction per touch of ``score`` (one of
     :data:`STEP_SCORES`, over the map's rows), and the worst bound after it (mm)."""
     rate = STEP_SCORES[score]
-    C = np.einsum("nik,kl,njl->nij", wmap.J, Sigma, wmap.J) + wmap.Cs
-    now = float(rate(radius95(C)))
-    U = steps.U
-    M = np.eye(U.shape[2])[None] + np.einsum("knr,nm,kms->krs", U, Sigma, U)
-    u = _bounds_after(wmap.J @ Sigma, U, np.linalg.inv(M), C)
+    now = float(rate(wmap.row_bound(Sigma)))
+    u = bounds_after_each(wmap, Sigma, steps.U)
     gain = np.log(now / rate(u)) / steps.n_touches
     k = int(np.argmax(gain))
     return k, float(u[k].max())
