@@ -26,11 +26,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.calfile import Calibration
-from runtime import framerate
+from runtime import framerate, slip
 from runtime.belt_motion import BeltMotion, BeltMotionLimits, ReadingOffset
 from runtime.paper_rule import PaperDedup
 from runtime.picks import Pick
 from runtime.tracker import BeltTracker
+from runtime.tracks import LAST_FRAME, LAST_TRAVEL
 from runtime.tracker_config import TrackerConfig, tracker_config_from_calibration
 from runtime.motion import MotionLimits
 from runtime.safety import SafetyGate, SafetyLimits
@@ -178,6 +179,8 @@ class Sorter:
         self._frame_dts: list = []         # the last frame intervals (s)
         self._logged: set = set()          # places whose warning/error was logged already
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
+        self.slip = slip.SlipWatch()      # the encoder's travel against the camera's
+        self._last_step_mm = 0.0          # the belt's travel over the last frame (mm)
 
     # --- input ------------------------------------------------------------------------
     def _columns(self, u, v, radius_px, height_mm, cls):
@@ -241,13 +244,15 @@ class Sorter:
         """The stages: reading → columns → validation and sieve → belt → tracker → queue."""
         self.frames += 1
         frame = self.frames - 1 if frame is None else frame
-        encoder = self._frame_reading(encoder, t_s)
+        encoder = self._reading(encoder)
         if encoder is None:
+            self.dropped["encoder"] += 1
             return _empty()
         pause = self._pause(t_s, frame, encoder)
         (u, v, r, h), c = self._parse_or_count(u, v, radius_px, height_mm, cls)
         n_in = len(u)
         if self._flood(n_in, frame, pause):
+            self._frame_reading(encoder, t_s, 0.0)
             return _empty()
         idx = self._kept(u, v, r, h) if n_in else None
         if idx is not None:
@@ -275,8 +280,17 @@ class Sorter:
             sub_keys = keys
         else:
             sub_keys = None if keys is None else [keys[i] for i in idx]
+        slip_mm = 0.0 if self.dedup == "paper" else self._slip_of_frame(pts, h, r_mm, encoder, frame)
+        if self._frame_reading(encoder, t_s, slip_mm) is None:
+            return _empty()
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
+        return self._track(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys, slip_mm, pause)
+
+    def _track(self, pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys, slip_mm, pause):
+        """The tracker's stage (its travel corrected by ``slip_mm``), its alarms, the queue."""
+        if slip_mm:
+            self.tracker.correct_travel(slip_mm)
         T_before, id_before = self.tracker.T, self.tracker.next_id
         det, confirmed, retired = self.tracker.update(pts[:, :2], h, r_mm, c, encoder, frame, sub_keys)
         frames = self.frames - self._tracked_frames   # > 1 after dropped frames
@@ -297,16 +311,45 @@ class Sorter:
             self._queue(res)
         return res
 
-    def _frame_reading(self, encoder, t_s):
-        """The frame's reading, fed to the belt motion; None when the frame is dropped for it
-        (counted: ``encoder`` not a reading of this counter, ``glitch`` an impossible one)."""
-        encoder = self._reading(encoder)
-        if encoder is None:
-            self.dropped["encoder"] += 1
-        elif not self._reading_ok(encoder, t_s):
+    def _frame_reading(self, encoder: int, t_s, slip_mm: float):
+        """The frame's reading with the travel the counter lost over the frame (``slip_mm``,
+        measured by the camera), fed to the belt motion; None when the frame is dropped for it
+        (counted: ``glitch``, an impossible one)."""
+        if not self._reading_ok(encoder, t_s, slip_mm):
             self.dropped["glitch"] += 1
-            encoder = None
+            return None
         return encoder
+
+    def _slip_of_frame(self, pts, h, r_mm, encoder: int, frame) -> float:
+        """The travel (mm) the encoder's count lost over this frame as the camera sees it (the
+        confirmed lumps in view all found ahead of where the count puts them,
+        :func:`runtime.slip.travel_error`), when it is a slip; 0 else (:class:`SlipWatch`
+        keeps the account)."""
+        tr = self.tracker
+        if tr.last_encoder is None or not len(pts):
+            return 0.0
+        last = tr.last_sightings()
+        T_counter = tr.predicted_travel(encoder)
+        step = T_counter - tr.T
+        error, oldest, samples = None, None, ()
+        if len(last):
+            pred_xy = np.column_stack([last[:, 0] + T_counter, last[:, 1]])
+            moved = T_counter - tr.tracks.floats[:tr.tracks.size, LAST_TRAVEL]
+            search = max(slip.SEARCH_MIN_MM, slip.SEARCH_STEP * abs(self._last_step_mm))
+            error, rows, samples = slip.travel_error(
+                pred_xy, moved, last[:, 2:4], pts[:, :2], np.column_stack([h, r_mm]), search,
+                tr._tol_abs, tr._tol_rel, self.slip.parallax_per_mm, self.slip.min_pairs)
+            if error is not None:
+                oldest = int(tr.tracks.ints[rows, LAST_FRAME].min())
+        correction = self.slip.frame(error, oldest, step, frame, samples)
+        self._last_step_mm = step + correction
+        if correction:
+            self._once("slip", "frame %s: the lumps in view are %+.1f mm ahead of where the "
+                       "encoder's count puts them (the belt moved %.1f mm, the count %.1f mm): "
+                       "the encoder's wheel slips; the belt's travel is taken from the camera "
+                       "while they disagree (further frames counted in slip.frames)", frame,
+                       correction, step + correction, step)
+        return correction
 
     def _reading(self, encoder):
         """The frame's reading as an int of this counter's range, or None."""
@@ -408,12 +451,13 @@ class Sorter:
             self._logged.add(key)
             log.warning(message, *args)
 
-    def _reading_ok(self, encoder: int, t_s) -> bool:
-        """Feed a reading to the belt motion; False when it is a glitch (not to be used)."""
+    def _reading_ok(self, encoder: int, t_s, slip_mm: float = 0.0) -> bool:
+        """Feed a reading (with the travel its count lost, ``slip_mm``) to the belt motion;
+        False when it is a glitch (not to be used)."""
         if self._motion_enc is None:
             x = 0.0
         else:
-            x = self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
+            x = self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc)) + slip_mm
         if t_s is None:
             self._once("no_clock", "readings without time stamps (t_s): belt speed unknown, no "
                        "intercepts are planned (belt positions stay valid)")

@@ -135,7 +135,24 @@ class BeltTracker:
     def counter_jumped(self, jump_mm: float) -> None:
         """The counter jumped by ``jump_mm`` (a reset, a jump of its count: the belt did not):
         the next frame's travel leaves it out, so the tracks stay where the lumps are."""
-        self._jump_mm += float(jump_mm)
+        self.correct_travel(-float(jump_mm))
+
+    def correct_travel(self, mm: float) -> None:
+        """The belt moved ``mm`` more than the counter says by the next frame (a slipping
+        wheel, measured by the camera: :mod:`runtime.slip`): the next frame's travel adds it."""
+        self._jump_mm -= float(mm)
+
+    def predicted_travel(self, encoder) -> float:
+        """T the next frame at reading ``encoder`` would have from the counter alone (with a
+        correction already told)."""
+        if self.last_encoder is None:
+            return self.T
+        d = (int(encoder) - self.last_encoder + self._enc_half) % self._modulus - self._enc_half
+        return self.T + self.f * d - self._jump_mm
+
+    def last_sightings(self):
+        """(ξ, y, height, radius) of the live tracks' last sightings, (n, 4)."""
+        return self.tracks.floats[:self.tracks.size, LAST_XI:LAST_R + 1]
 
     def _grow(self):
         self.tracks.grow()

@@ -1,0 +1,178 @@
+"""The belt's travel as the camera sees it, against the encoder's (a slipping encoder wheel).
+
+Every frame the tracker predicts each known lump at its last sighting carried by the encoder's
+travel since. When the wheel slips the counter falls behind the belt and every lump in view is
+found ahead of its prediction by one and the same amount: the travel the counter lost over the
+frame. :func:`travel_error` measures it from the confirmed lumps in view — the displacement
+along the belt of each detection against each lump's prediction, taken from pairs that agree
+across the belt (y), in height and in radius, the amount most of them agree on (a cluster of
+``CLUSTER_MM``), its median — and :class:`SlipWatch` keeps the account: the correction the
+sorter adds to the encoder's travel (one correction, shared by the tracker, the belt motion and
+the targets), the counter's rate against the belt's while it slips, and whether any slip went
+unmeasured (the encoder disagreed with a belt no lump in view could show).
+
+A correction is applied only when it stands out of the latch jitter and the lumps' own scatter
+(``APPLY_MM``); on a belt whose encoder is right the per-frame error is the latch jitter (σ 0.7
+mm between two latches) and perception's parallax (≈ 2 % of a step), far below it.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+APPLY_MM = 8.0        # a frame's travel error at least this (mm) is a slip, corrected
+CLUSTER_MM = 3.0      # pairs within this of each other agree on one travel error
+Y_TOL_MM = 6.0        # a lump and a detection agree across the belt within this
+MIN_PAIRS = 2         # at least this many lumps must agree …
+MIN_SHARE = 0.5       # … and this share of the lumps that had a pair at all
+SEARCH_MIN_MM = 60.0  # the travel error searched: ± the larger of this and …
+SEARCH_STEP = 1.2     # … this × the belt's last frame step
+PARALLAX_STEP_MM = 10.0   # pairs of lumps moved at least this …
+PARALLAX_HEIGHT_MM = 10.0  # … and at least this tall teach the lumps' parallax, …
+PARALLAX_SAMPLES = 512     # … the last this many of them …
+PARALLAX_MIN = 30          # … once there are this many
+
+
+def travel_error(pred_xy, moved, pred_hr, det_xy, det_hr, search_mm: float, tol_abs, tol_rel,
+                 parallax_per_mm: float = 0.0, min_pairs: int = MIN_PAIRS):
+    """(travel error mm or None, rows of the lumps that agree on it, their parallax samples)
+    of one frame.
+
+    ``pred_xy`` (n, 2): the lumps' positions predicted by the encoder's travel, ``moved`` (n,)
+    that travel since each one's last sighting; ``pred_hr`` (n, 2) their last height and
+    radius; ``det_xy`` (m, 2), ``det_hr`` (m, 2) the frame's detections. A pair is a lump and
+    a detection within ``Y_TOL_MM`` across the belt, ``search_mm`` along it, height and radius
+    within the tracker's tolerances (``tol_abs``, ``tol_rel``: arrays of two). A lump's
+    measured displacement is its belt's travel × (1 − ``parallax_per_mm`` × its height) (a
+    blob's centroid is pulled towards the camera's nadir by the lump's visible sides: the
+    taller, the more); each pair's error is the belt's travel so implied less the encoder's.
+    The frame's error is the median of the largest cluster of pair errors of width
+    ``CLUSTER_MM``, each lump counted once; None when fewer than ``min_pairs`` lumps, or fewer
+    than ``MIN_SHARE`` of those with a pair, agree (while a slip is known one lump is enough:
+    :attr:`SlipWatch.min_pairs`). The samples: (1 − measured / encoder displacement) / height
+    of the agreeing pairs, what the parallax is learnt from on frames the encoder is right."""
+    none = None, np.empty(0, dtype=np.int64), np.empty(0)
+    if not len(pred_xy) or not len(det_xy):
+        return none
+    dx = det_xy[None, :, 0] - pred_xy[:, None, 0]
+    ok = (np.abs(dx) <= search_mm) & (np.abs(det_xy[None, :, 1] - pred_xy[:, None, 1]) <= Y_TOL_MM)
+    for k in range(2):              # height, radius
+        ok &= (np.abs(det_hr[None, :, k] - pred_hr[:, None, k])
+               <= np.maximum(tol_abs[k], tol_rel[k] * pred_hr[:, None, k]))
+    ti, di = ok.nonzero()
+    lumps = len(np.unique(ti))
+    if lumps < min_pairs:
+        return none
+    measured = dx[ti, di] + moved[ti]
+    height = pred_hr[ti, 0]
+    d = measured / (1.0 - parallax_per_mm * height) - moved[ti]
+    order = np.argsort(d)
+    d, ti, measured, height = d[order], ti[order], measured[order], height[order]
+    hi = np.searchsorted(d, d + CLUSTER_MM, side="right")
+    best = int(np.argmax(hi - np.arange(len(d))))
+    sel = slice(best, hi[best])
+    agree = np.unique(ti[sel])
+    if len(agree) < min_pairs or len(agree) < MIN_SHARE * lumps:
+        return none
+    m, h = moved[ti[sel]], height[sel]
+    use = (np.abs(m) >= PARALLAX_STEP_MM) & (h >= PARALLAX_HEIGHT_MM)
+    samples = (1.0 - measured[sel][use] / m[use]) / h[use]
+    return float(np.median(d[sel])), agree, samples
+
+
+@dataclass
+class SlipWatch:
+    """The account of the encoder's travel against the camera's.
+
+    ``correction_mm``: the travel the counter lost in all (added to the encoder's travel);
+    ``frames``: frames corrected by a measurement; ``largest_mm``: the largest correction of
+    one frame; ``rate``: the counter's travel per mm of belt while it slips (1 when it does
+    not: what a controller's own count will read). A frame of a slip in which no error can be
+    measured (too few lumps in view agree) is carried at that rate (``extrapolated``); the
+    next measurement on a lump seen before that gap corrects what the guess missed (the lumps
+    tell the whole travel since their last sighting). The measured error is taken net of the
+    lumps' parallax (``parallax_per_mm``, learnt on the frames the encoder is right; left in,
+    the 30 % slip of ``studies.bench.stream_sweep`` was corrected 100 mm short of 1,264). A
+    gap that no lump seen before it bridges leaves the travel over it unknown: ``unbridged``
+    (frames) and ``unbridged_mm`` (what was guessed over them, the size of the doubt) — the
+    lumps' positions are not known, and the run is not to be trusted."""
+
+    correction_mm: float = 0.0
+    frames: int = 0
+    extrapolated: int = 0
+    largest_mm: float = 0.0
+    rate: float = 1.0
+    slipping: bool = False
+    unbridged: int = 0
+    unbridged_mm: float = 0.0
+    parallax_per_mm: float = 0.0   # a lump's measured step is short of the belt's by this × h
+    episodes: list = field(default_factory=list)    # [first frame, last frame, mm] per slip
+    _samples: list = field(default_factory=list)    # parallax samples of the last frames
+    _gap: list | None = None                        # [first frame, frames, mm] of a gap
+
+    def frame(self, error_mm, oldest_seen, counter_step_mm: float, frame, samples=()) -> float:
+        """The correction (mm) to add to this frame's encoder travel: the measured error
+        ``error_mm`` (None: not measurable; ``oldest_seen``: the earliest last-sighting frame
+        of the lumps that agreed on it; ``samples``: their parallax samples) when it is a slip,
+        the slip's rate carried over an unmeasured frame of a slip, else 0."""
+        if error_mm is None:
+            if not self.slipping:
+                return 0.0
+            guess = counter_step_mm * (1.0 / max(self.rate, 0.05) - 1.0)
+            self._gap = self._gap or [frame, 0, 0.0]
+            self._gap[1] += 1
+            self._gap[2] += guess
+            self.extrapolated += 1
+            return self._account(guess, frame)
+        if self._gap is not None:
+            if oldest_seen >= self._gap[0]:      # no lump seen before the gap: not bridged
+                self.unbridged += self._gap[1]
+                self.unbridged_mm += abs(self._gap[2])
+            self._gap = None
+        if abs(error_mm) < APPLY_MM:
+            self.slipping, self.rate = False, 1.0
+            self._learn_parallax(samples)
+            return 0.0
+        self.frames += 1
+        self.largest_mm = max(self.largest_mm, abs(error_mm))
+        true_step = counter_step_mm + error_mm
+        if abs(true_step) > APPLY_MM:
+            self.rate = min(2.0, max(0.0, counter_step_mm / true_step))
+        if not self.slipping:
+            self.episodes.append([frame, frame, 0.0])
+        self.slipping = True
+        return self._account(error_mm, frame)
+
+    def _learn_parallax(self, samples) -> None:
+        """Learn the lumps' parallax (per mm of height) from the pairs of a frame the encoder
+        is right: the median of the last ``PARALLAX_SAMPLES`` samples, once there are
+        ``PARALLAX_MIN`` (before, 0). In the simulator κ/H = 0.4 / 900 mm: a 60 mm lump's
+        measured step is 2.7 % short of the belt's."""
+        r = self._samples
+        r.extend(np.asarray(samples, float).tolist())
+        if len(r) > PARALLAX_SAMPLES:
+            del r[:len(r) - PARALLAX_SAMPLES]
+        if len(r) >= PARALLAX_MIN:
+            self.parallax_per_mm = float(np.median(r))
+
+    @property
+    def min_pairs(self) -> int:
+        """Lumps that must agree on a frame's error: ``MIN_PAIRS``, one while a slip is known
+        (its rate says what to expect; a lump seen is better than a guess)."""
+        return 1 if self.slipping else MIN_PAIRS
+
+    def _account(self, mm: float, frame) -> float:
+        self.correction_mm += mm
+        ep = self.episodes[-1]
+        ep[1], ep[2] = frame, ep[2] + mm
+        return mm
+
+    def summary(self) -> dict:
+        return {"correction_mm": round(self.correction_mm, 1), "frames": self.frames,
+                "extrapolated_frames": self.extrapolated, "largest_mm": round(self.largest_mm, 1),
+                "unbridged_frames": self.unbridged, "unbridged_mm": round(self.unbridged_mm, 1),
+                "episodes": [[a, b, round(mm, 1)] for a, b, mm in self.episodes]}
