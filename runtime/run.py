@@ -137,8 +137,10 @@ class LineProcess:
             period = getattr(link, "push_period_s", None) or 0.02
             self.reader = PushedEncoder(link, self._clock_now, self.tf.f_mm_per_count, self._wrap,
                                         max_age_s=max(0.05, 3.0 * period),
-                                        sync=None if self.realtime else self._sync)
+                                        sync=None if self.realtime else self._sync,
+                                        settle=lambda: self._hb_seq)
         self._synced = (None, None)               # (line time, heartbeat seq) of the last sync
+        self._hb_seq = 0                          # real time, pushed: the frame's heartbeat
         self._t_plan = None                       # simulated clock: the instant being planned
         self._rt = None                           # real time: (monotonic, line time) at start
         from runtime.motion import BIN_ROBOT_MM, ScalarIK   # the bin: a nominal command
@@ -169,13 +171,15 @@ class LineProcess:
         self.t, self.enc = float(t), int(enc)
         if self._asks_early():
             self._sync()            # the controller's reading comes back while the frame is worked on
+        elif self.encoder == "pushed":              # (a controller on our encoder pushes at once)
+            self._hb_seq = self.link.heartbeat(self.t, self.enc)
         res = self.sorter.frame(enc, u, v, r, h, c, frame=frame_no, t_s=t)
         self.counts["frames"] += 1
         if res.expired:
             self.counts["expired_in_queue"] += len(res.expired)
             self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in res.expired])
         self._dispatch(wall0)
-        if not self._asks_early():
+        if self.encoder != "pushed":
             self.link.heartbeat(self.t, self.enc)
         self._collect()
         if self.drift is not None:
@@ -197,7 +201,9 @@ class LineProcess:
 
     def _asks_early(self) -> bool:
         """Pushed readings on the simulated clock: the frame's heartbeat goes out before the
-        frame is worked on (not after its targets) and asks for a reading in the reply."""
+        frame is worked on (not after its targets) and asks for a reading in the reply. (In
+        real time it goes out first too, without asking: a controller-sim whose encoder is the
+        heartbeats' then pushes the frame's count before the sorter plans from it.)"""
         return self.encoder == "pushed" and not self.realtime
 
     def _sync(self):

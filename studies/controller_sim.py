@@ -128,6 +128,13 @@ class LineClock:
             return max(t, self.t_ahead, wall + self.wall_offset)
         return max(t, self.t_ahead) if connected else t + max(0.0, wall - w)
 
+    def knows(self, t_s: float) -> bool:
+        """Whether the counts at line time ``t_s`` are known: at or before the last heartbeat,
+        or after it once two heartbeats give the belt's rate (with one, the belt would read
+        as standing: a push so latched was the first frame's count at a later instant, which
+        the sorter refused as a −5 … −70 mm glitch)."""
+        return len(self.samples) >= 2 or (bool(self.samples) and t_s <= self.samples[-1][0])
+
     def counts_at(self, t_s: float) -> float:
         """Unwrapped counts at line time ``t_s`` (linear between samples, extrapolated after)."""
         s = self.samples
@@ -179,6 +186,10 @@ class BeltEncoder:
     @property
     def samples(self):
         return self.clock.samples
+
+    def knows(self, t_s: float) -> bool:
+        """Its own encoder: the counts are known at any instant."""
+        return True
 
     def counts_at(self, t_s: float) -> float:
         t, U = self.t, self.U
@@ -428,6 +439,8 @@ class Controller:
         if self.push_period_s is None or self.conn is None or self.conn not in self.live:
             return
         if now_t - last_t < self.push_period_s and self.hb_rx == last_hb and self.robot.t_free == last_free:
+            return
+        if not self.encoder.knows(now_t):
             return
         enc = self.encoder.raw_of(self.encoder.counts_at(now_t))
         self._pushed = (now_t, self.hb_rx, self.robot.t_free)

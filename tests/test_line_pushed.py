@@ -305,3 +305,33 @@ def test_heartbeat_answers_are_checked_and_the_spec_example_holds():
                 {**answer, "reading": {**r, "encoder": None}}, {**answer, "reading": [1, 2]}):
         with pytest.raises(messages.MessageError):
             messages.decode(messages.encode(bad))
+
+
+def test_a_real_time_pushed_run_uses_its_first_reading():
+    """Real time, readings pushed by a controller-sim whose encoder is the sorter's heartbeats:
+    the first plan took a push latched after one heartbeat (no rate yet: the first frame's
+    count at a later instant), refused as a glitch of −5 … −70 mm (main too, round 11). Now
+    the controller pushes once it knows the count, the frame's heartbeat goes out before the
+    frame is worked on, and the first plan of a boot waits for a push that followed it."""
+    from itertools import islice
+
+    from runtime.link import connect
+    from runtime.run import LineProcess, StreamSource
+    from studies.bench.line import hour_stream, start_controller
+    cal, s = hour_stream(0.08, seed=5)
+    ctl, url, stop, th = start_controller(cal, "tcp")
+    conveyor = {"mm_per_count": 0.05, "bits": int(cal.encoder_bits), "signed": False,
+                "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}
+    link = connect(url, conveyor=conveyor, wall_clock=True, push_period_s=0.02)
+    try:
+        link.wait_connected(10.0)
+        proc = LineProcess(cal, link, s["class_names"], pick_class="none", realtime=True,
+                           status_every_s=1e9, encoder="pushed")
+        proc.run(islice(StreamSource(s), 4), drain_timeout_s=0.5)
+    finally:
+        link.close()
+        stop.set()
+        th.join(10)
+    r = proc.reader.counts
+    assert proc.sorter.plan_stats["glitch"] == 0, r
+    assert r["used"] >= 2 and r["stale"] == r["missing"] == 0

@@ -43,6 +43,7 @@ class _Readings:
         estimated afresh (counted and logged, except for the first boot seen)."""
         if r["boot"] == self._boot:
             return False
+        self._settled = False
         if self._boot is not None:
             self.counts["clock_resets"] += 1
             log.info("controller clock restarted (boot %s): offset estimated afresh", r["boot"])
@@ -133,13 +134,16 @@ class PushedEncoder(_Readings):
     → the ``seq`` of a heartbeat carrying the sorter's current clock (and asking for a reading
     in the controller's answer); :meth:`at` then waits (≤ ``timeout_s``) for a reading latched
     after the controller had it (``hb`` ≥ that seq): the answer's, or a push. In real time
-    (``sync`` None) it never waits. Importing it needs the standard library only."""
+    (``sync`` None) it waits only at the first plan of a boot (``settle``: a callable → the seq
+    of the last heartbeat sent; see :meth:`_wait_synced`). Importing it needs the standard
+    library only."""
 
     def __init__(self, link, now, mm_per_count: float, wrap, max_age_s: float = 0.05,
-                 sync=None, timeout_s: float = 0.25, window: int = 64):
+                 sync=None, timeout_s: float = 0.25, window: int = 64, settle=None):
         import threading
         self.link, self.now, self.f, self.wrap = link, now, float(mm_per_count), wrap
         self.max_age_s, self.timeout_s, self.sync = float(max_age_s), float(timeout_s), sync
+        self.settle, self._settled = settle, False
         self._pairs: deque = deque(maxlen=int(window))   # t_ctl − t_rx of the last pushes
         self._boot = None
         self._latest = None
@@ -183,7 +187,20 @@ class PushedEncoder(_Readings):
         return self.line_time(r["free_at"])
 
     def _wait_synced(self):
-        if self.sync is None or not self.link.connected:
+        """Simulated clock: wait for a push latched after the controller had the clock now
+        asked for. Real time: only at the first plan of a boot, for a push latched after the
+        controller had the last heartbeat (``settle`` → its seq; a controller given a new line
+        clock pushes at once): before, the first plan took a push latched before the controller
+        knew the belt's motion (the first frame's count a frame later: refused as a −5 … −70 mm
+        glitch), or found it stale."""
+        if not self.link.connected:
+            return
+        if self.sync is None:
+            if self.settle is not None and not self._settled:
+                self._settled, seq = True, self.settle()
+                with self._cond:
+                    self._cond.wait_for(lambda: self._latest is not None and self._latest["hb"] >= seq,
+                                        self.timeout_s)
             return
         seq = self.sync()
         with self._cond:
