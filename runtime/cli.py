@@ -459,6 +459,11 @@ def controller_faults(summary: dict, url: str) -> int:
     if faults and link.get("bad_messages"):
         drops += (f" ({link['bad_messages']} of its lines were no message of ours, the last: "
                   f"{link.get('bad_message')})")
+    if summary.get("refused_retry"):
+        reasons = "; ".join(f"{n} × {why}" for why, n in summary["refusals_retried"].items())
+        print(f"sortcal run: WARNING: the controller at {url} refused {summary['refused_retry']} "
+              f"picks for now ({reasons}): their lumps were planned again after the wait it "
+              "asked for", file=sys.stderr)
     if not faults:
         if link.get("expired_unsent"):
             print(f"sortcal run: WARNING: {link['expired_unsent']} targets never reached the "

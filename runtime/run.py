@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from runtime.link import messages
 from runtime.motion import move_time_s
 
 log = logging.getLogger(__name__)
@@ -41,6 +42,7 @@ ENCODERS = tuple(SLACK_S)
 # first four picks 3.5-4.6 ms: the target reaches it after the instant planned for), which the
 # stream encoder, without readings, cannot see (docs/bench-line.md, round 6: measured)
 REALTIME_SLACK_S = {"stream": 0.003}
+MAX_REFUSAL_RETRIES = 3        # a lump refused "retry later" this often: the refusal is final
 
 
 def first_target_id(now_s: float | None = None) -> int:
@@ -157,10 +159,14 @@ class LineProcess:
         self.status_every_s, self.status_out = float(status_every_s), status_out
         self._last_status = time.monotonic()
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
-                       "expired": 0, "cancelled": 0, "refused": 0, "robot_busy": 0,
+                       "expired": 0, "cancelled": 0, "refused": 0, "refused_retry": 0, "robot_busy": 0,
                        "robot_free_early": 0}
         self.sent: dict[int, dict] = {}
         self.refusals: dict[str, int] = {}        # the controller's reason → picks it refused
+        self.refusals_retried: dict[str, int] = {}   # … → refusals it said to retry later
+        self.retries: dict[int, int] = {}         # lump → its refusals retried
+        self._retry_due: list = []                # (line time, pick) back in the queue then
+        self._before_last = None                  # (id, t_free, q_free, t_grasp) before the last pick
         self.send_cpu_ms: list[float] = []
         self._cpu0 = 0.0
         self._wall_start = None
@@ -178,6 +184,7 @@ class LineProcess:
         if res.expired:
             self.counts["expired_in_queue"] += len(res.expired)
             self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in res.expired])
+        self._restore_refused()
         self._dispatch(wall0)
         if self.encoder != "pushed":
             self.link.heartbeat(self.t, self.enc)
@@ -328,6 +335,7 @@ class LineProcess:
     def _robot_after(self, pick, msg):
         """The modelled robot after the pick, as the line simulator's (:mod:`studies.line`):
         the dwell at the grasp, the move from the grasp joints to the bin, the release."""
+        self._before_last = (msg["id"], self.t_free, list(self.q_free), self._t_grasp_sent)
         q = self.sorter.queues[pick.robot]
         self.q_free = list(self.q_bin)
         self._t_grasp_sent = msg["t_grasp_s"]
@@ -338,6 +346,11 @@ class LineProcess:
     def _collect(self):
         for out in self.link.outcomes():
             res = out["result"]
+            pick = self.picks.pop(out["id"], None)
+            if res == "refused":
+                self._robot_not_busy_with(out["id"])
+                if self._refusal_retried(out, pick):
+                    res = "refused_retry"
             self.counts[res] = self.counts.get(res, 0) + 1
             if res == "refused":
                 why = str(out.get("reason") or "no reason given")
@@ -345,9 +358,44 @@ class LineProcess:
             self.log.write("outcome", **{k: out[k] for k in out if k != "type"})
             if self.drift is not None:
                 self.drift.outcome(out, self.sent.get(out["id"]))
-            pick = self.picks.pop(out["id"], None)
             if pick is not None and res in ("success", "miss"):
                 self.sorter.report(pick, res == "success")
+
+    def _refusal_retried(self, out, pick) -> bool:
+        """A refusal the sorter can act on (``retry_after_s``, spec §12.1: not reachable yet,
+        robot busy): the lump goes back to its robot's queue that much later, if it is still
+        reachable then, and is planned again under a new id — at most
+        ``MAX_REFUSAL_RETRIES`` times per lump (then the refusal is final). A final refusal
+        is the controller's word: the lump is not planned again (exit 3)."""
+        wait = messages.retry_after_s(out)
+        if wait is None or pick is None:
+            return False
+        lump = int(pick.target)
+        n = self.retries.get(lump, 0)
+        if n >= MAX_REFUSAL_RETRIES:
+            return False
+        self.retries[lump] = n + 1
+        why = str(out.get("reason") or "no reason given")
+        self.refusals_retried[why] = self.refusals_retried.get(why, 0) + 1
+        self._retry_due.append((self.t + wait, pick))
+        return True
+
+    def _robot_not_busy_with(self, target_id):
+        """A refused pick is not made: when it was the last one sent, the modelled robot is
+        free from when it was free before it (else it stayed busy with a pick never made:
+        the next lumps waited for it, and a lump refused "not reachable yet" passed)."""
+        if self._before_last is not None and self._before_last[0] == target_id:
+            _, self.t_free, self.q_free, self._t_grasp_sent = self._before_last
+            self._before_last = None
+
+    def _restore_refused(self):
+        """Put the lumps whose refusal's wait is over back in their robots' queues (when still
+        reachable: else they are lost as any that pass unpicked)."""
+        due = [p for t, p in self._retry_due if t <= self.t]
+        if due:
+            self._retry_due = [(t, p) for t, p in self._retry_due if t > self.t]
+            for pick in due:
+                self.sorter.report(pick, False, encoder_now=self.enc)
 
     def status(self) -> dict:
         lat = np.asarray(getattr(self.link, "wire_latency_s", [])) * 1e3
@@ -362,6 +410,8 @@ class LineProcess:
               "wall_s": time.perf_counter() - self._wall_start if self._wall_start else None}
         if self.refusals:
             st["refusals"] = dict(self.refusals)
+        if self.refusals_retried:
+            st["refusals_retried"] = dict(self.refusals_retried)
         if self.reader is not None:
             st["encoder_readings"] = dict(self.reader.counts, offset_s=self.reader.offset_s(),
                                           failing=self.reader.failing())
@@ -442,11 +492,12 @@ class LineProcess:
                 self.counts["expired_in_queue"] += len(gone)
                 if gone:
                     self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in gone])
+            self._restore_refused()
             self._dispatch()
             self.link.heartbeat(self.t, self.enc)
             self._collect()
             last = self.link.outbox.latest_deadline()
-            if last is None and self.sorter.queue.size == 0:
+            if last is None and self.sorter.queue.size == 0 and not self._retry_due:
                 return
             if last is None or self.t > last + 1.0:
                 wall_end = wall_end or time.monotonic() + timeout_s

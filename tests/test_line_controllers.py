@@ -192,7 +192,7 @@ def test_refusals_are_counted_with_their_reasons():
     link = SorterEnd()
     proc = LineProcess.__new__(LineProcess)            # (the sorter itself is not needed here)
     proc.link, proc.log, proc.drift, proc.sent, proc.picks = link, JsonLog(None), None, {}, {}
-    proc.counts, proc.refusals = {"refused": 0}, {}
+    proc.counts, proc.refusals, proc._before_last = {"refused": 0}, {}, None
     link._in.extend([{"type": "outcome", "id": 1, "seq": 1, "result": "refused",
                       "reason": "robot in manual mode"},
                      {"type": "outcome", "id": 2, "seq": 2, "result": "refused"}])
@@ -265,3 +265,74 @@ def test_the_controller_sweep_finds_no_fault(tmp_path):
     out = tmp_path / "sweep.json"
     assert main(["-o", str(tmp_path), "--json", str(out)]) == 0
     assert not [n for n, r in json.loads(out.read_text()).items() if r["faults"]]
+
+
+def test_a_refusal_to_retry_later_is_retried_on_the_line():
+    """A controller that cannot take a pick yet says so (``retry_after_s``, spec §12.1): the
+    lump goes back to the sorter's queue after the wait and is planned again under a new id.
+    Before, every refusal was final: a controller refusing each lump's first target "not
+    reachable yet" had none picked (9 of 9 gangue lumps without refusals; one refused for
+    0.3 s may pass meanwhile)."""
+    from studies.bench.line import hour_stream, run_line
+    from studies.controller_sim import Controller
+
+    class RefusesFirstTry(Controller):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.tried: set = set()
+
+        def _on_target(self, conn, msg, wall):
+            if msg["lump"] in self.tried or not self.seen.add(msg["id"]):
+                return super()._on_target(conn, msg, wall)
+            self.tried.add(msg["lump"])
+            self.counts["targets"] += 1
+            self._ack(conn, msg["id"], wall)
+            self._outcome(msg["id"], "refused", reason="not reachable yet", retry_after_s=0.3)
+
+    cal, s = hour_stream(0.1, seed=5)
+    picks = []
+    out = run_line(cal, s, controller_class=RefusesFirstTry, picks_out=picks)
+    assert out["controller"]["picked"] == out["success"] >= 2 and out["duplicate_picks"] == 0
+    assert out["lost_reachable"] == 0 and out["expired"] == 0
+    assert len({p["target"] for p in picks}) == out["success"]      # lumps, each picked once
+
+
+def test_which_refusals_are_retried():
+    """``retry_after_s`` (a finite number 0 … 60) makes a refusal one to act on: the lump back
+    in the queue after the wait, at most three times; without it, or with anything else, the
+    refusal is final (counted by reason: exit 3) and the modelled robot is free again."""
+    from types import SimpleNamespace
+
+    from runtime.link.client import SorterEnd
+    from runtime.run import MAX_REFUSAL_RETRIES, JsonLog, LineProcess
+
+    reported = []
+    link = SorterEnd()
+    proc = LineProcess.__new__(LineProcess)
+    proc.link, proc.log, proc.drift, proc.sent = link, JsonLog(None), None, {}
+    proc.counts, proc.refusals, proc.refusals_retried, proc.retries = {"refused": 0}, {}, {}, {}
+    proc._retry_due, proc.t, proc.enc = [], 10.0, 123
+    proc.sorter = SimpleNamespace(report=lambda pick, ok, encoder_now=None: reported.append(
+        (pick.target, ok)))
+    proc.t_free, proc.q_free, proc._t_grasp_sent = 11.5, [1.0, 2.0, 3.0], 11.0
+    proc._before_last = (6, 10.2, [0.0, 0.0, 0.0], 9.9)
+    ids = range(1, 2 + MAX_REFUSAL_RETRIES + 1)
+    proc.picks = {i: SimpleNamespace(target=7) for i in ids}
+    proc.picks[1].target = 8
+    link._in.append({"type": "outcome", "id": 1, "seq": 1, "result": "refused",
+                     "reason": "robot in manual mode"})
+    link._in.extend({"type": "outcome", "id": i, "seq": i, "result": "refused",
+                     "reason": "not reachable yet", "retry_after_s": 0.3} for i in ids[1:])
+    link._in.append({"type": "outcome", "id": 6, "seq": 9, "result": "refused", "retry_after_s": "soon"})
+    proc._collect()
+    assert proc.counts["refused_retry"] == MAX_REFUSAL_RETRIES
+    assert proc.refusals == {"robot in manual mode": 1, "not reachable yet": 1, "no reason given": 1}
+    assert proc.t_free == 10.2 and proc._t_grasp_sent == 9.9       # the last pick was not made
+    proc._restore_refused()
+    assert reported == []                                          # not before the wait
+    proc.t = 10.31
+    proc._restore_refused()
+    assert reported == [(7, False)] * MAX_REFUSAL_RETRIES and proc._retry_due == []
+    assert messages.retry_after_s({"result": "refused", "retry_after_s": 0.3}) == 0.3
+    for bad in ("0.3", -1.0, 1e9, None, True):
+        assert messages.retry_after_s({"result": "refused", "retry_after_s": bad}) is None

@@ -31,6 +31,7 @@ PROTOCOL = "sortcal-link/1"
 OUTCOMES = ("success", "miss", "expired", "cancelled", "refused")
 MAX_LINE_BYTES = 64 * 1024
 PUSHED = 0          # the ``req`` of a pushed reading (no request answered)
+MAX_RETRY_AFTER_S = 60.0   # a refusal's ``retry_after_s`` beyond this is a final refusal
 
 # required fields and their types per message type
 _FIELDS = {
@@ -98,6 +99,18 @@ def check(msg) -> dict:
     if msg["type"] == "outcome" and msg["result"] not in OUTCOMES:
         raise MessageError(f"outcome: result {msg['result']!r} not one of {', '.join(OUTCOMES)}")
     return msg
+
+
+def retry_after_s(outcome: dict):
+    """A refusal the sorter may act on: the ``retry_after_s`` of a ``refused`` outcome (the
+    controller cannot take the pick now but may later: not reachable yet, robot busy, queue
+    full), a finite number 0 … ``MAX_RETRY_AFTER_S``; None for a final refusal (none given, or
+    not such a number: a refusal is never taken for more than it says)."""
+    v = outcome.get("retry_after_s")
+    if (outcome.get("result") != "refused" or isinstance(v, bool) or not _typed(v, float)
+            or not 0 <= v <= MAX_RETRY_AFTER_S):
+        return None
+    return float(v)
 
 
 def _check_heartbeat(msg):
