@@ -124,6 +124,7 @@ def run_replay(args) -> int:
           f"{len(result['targets'])} targets; dropped {dropped or 'none'}; "
           f"{result['seconds']:.2f} s (tracker: {result['sorter'].tracker.backend})", file=sys.stderr)
     return (internal_errors(result["dropped"], "replay") or not_one_scene(result["sorter"], "replay")
+            or encoder_slip(result["sorter"], "replay")
             or no_target(stream["n_detections"], result, "replay") or flagged_exit(flagged, "replay"))
 
 
@@ -262,7 +263,7 @@ def run_line(args) -> int:
             or no_readings(summary, args.encoder)
             or log_lost(proc.log) or internal_errors(summary.get("dropped"), "run")
             or reading_offset(proc.sorter, "run") or small_reading_offset(proc.sorter, "run")
-            or not_one_scene(proc.sorter, "run")
+            or not_one_scene(proc.sorter, "run") or encoder_slip(proc.sorter, "run")
             or no_pick(summary.get("expired_in_queue", 0), summary.get("targets", 0), proc.sorter,
                        "run")
             or flagged_exit(flagged, "run", "targets sent"))
@@ -359,6 +360,29 @@ def small_reading_offset(sorter, command: str) -> int:
               "or a clock offset, under the 4 mm one reading may show; the offset itself is "
               "larger, about 1.6× this): lump positions are off by about as much", file=sys.stderr)
     return 0
+
+
+def encoder_slip(sorter, command: str) -> int:
+    """The encoder's wheel slipped (:mod:`runtime.slip`): measured by the camera and carried
+    through (the lumps' travel taken from it while they disagreed) — a warning with what was
+    measured, 0; a slip that went on while no lump seen before it could show how far (the
+    view emptied): the lumps' positions after it are not known, 3. (Before: a 30 % slip over
+    60 frames lost 13 of 300 lumps, one in two targets, exit 3.)"""
+    sl = sorter.slip
+    if not sl.frames:
+        return 0
+    eps = ", ".join(f"frames {a}–{b}: {mm:+.0f} mm" for a, b, mm in sl.episodes[:5])
+    said = (f"the encoder's count fell behind the belt by {sl.correction_mm:+.0f} mm in all "
+            f"({eps}; up to {sl.largest_mm:.1f} mm in one frame), measured on the lumps in view "
+            "and taken into their positions")
+    if not sl.unbridged:
+        print(f"sortcal {command}: WARNING: {said}: the encoder's wheel slips", file=sys.stderr)
+        return 0
+    print(f"sortcal {command}: {said}; but for {sl.unbridged} frames it slipped with no lump in "
+          f"view to show how far (about {sl.unbridged_mm:.0f} mm guessed from its rate): the "
+          "lumps' positions after it are not known, targets and picks are not to be trusted "
+          "(exit 3)", file=sys.stderr)
+    return 3
 
 
 def not_one_scene(sorter, command: str) -> int:

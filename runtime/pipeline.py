@@ -181,6 +181,7 @@ class Sorter:
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
         self.slip = slip.SlipWatch()      # the encoder's travel against the camera's
         self._last_step_mm = 0.0          # the belt's travel over the last frame (mm)
+        self._slip_since_frame = 0.0      # of it, fed with robots' readings since that frame
 
     # --- input ------------------------------------------------------------------------
     def _columns(self, u, v, radius_px, height_mm, cls):
@@ -280,9 +281,12 @@ class Sorter:
             sub_keys = keys
         else:
             sub_keys = None if keys is None else [keys[i] for i in idx]
-        slip_mm = 0.0 if self.dedup == "paper" else self._slip_of_frame(pts, h, r_mm, encoder, frame)
+        slip_mm, commit = (0.0, None) if self.dedup == "paper" else self._slip_of_frame(
+            pts, h, r_mm, encoder, frame)
         if self._frame_reading(encoder, t_s, slip_mm) is None:
             return _empty()
+        if commit is not None:
+            commit()
         if self.dedup == "paper":
             return self._paper(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys)
         return self._track(pts, h, r_mm, c, encoder, frame, idx, n_in, sub_keys, slip_mm, pause)
@@ -315,24 +319,25 @@ class Sorter:
         """The frame's reading with the travel the counter lost over the frame (``slip_mm``,
         measured by the camera), fed to the belt motion; None when the frame is dropped for it
         (counted: ``glitch``, an impossible one)."""
-        if not self._reading_ok(encoder, t_s, slip_mm):
+        if not self._reading_ok(encoder, t_s, slip_mm - self._slip_since_frame):
             self.dropped["glitch"] += 1
             return None
+        self._slip_since_frame = 0.0
         return encoder
 
-    def _slip_of_frame(self, pts, h, r_mm, encoder: int, frame) -> float:
-        """The travel (mm) the encoder's count lost over this frame as the camera sees it (the
-        confirmed lumps in view all found ahead of where the count puts them,
-        :func:`runtime.slip.travel_error`), when it is a slip; 0 else (:class:`SlipWatch`
-        keeps the account)."""
+    def _slip_of_frame(self, pts, h, r_mm, encoder: int, frame):
+        """(The travel in mm the encoder's count lost over this frame as the camera sees it,
+        when it is a slip, else 0; the call that books it, once the frame is taken, or None).
+        The lumps in view all found ahead of where the count puts them
+        (:func:`runtime.slip.travel_error`); :class:`runtime.slip.SlipWatch` keeps the account."""
         tr = self.tracker
-        if tr.last_encoder is None or not len(pts):
-            return 0.0
+        if tr.last_encoder is None:
+            return 0.0, None
         last = tr.last_sightings()
         T_counter = tr.predicted_travel(encoder)
         step = T_counter - tr.T
         error, oldest, samples = None, None, ()
-        if len(last):
+        if len(last) and len(pts):
             pred_xy = np.column_stack([last[:, 0] + T_counter, last[:, 1]])
             moved = T_counter - tr.tracks.floats[:tr.tracks.size, LAST_TRAVEL]
             search = max(slip.SEARCH_MIN_MM, slip.SEARCH_STEP * abs(self._last_step_mm))
@@ -341,15 +346,17 @@ class Sorter:
                 tr._tol_abs, tr._tol_rel, self.slip.parallax_per_mm, self.slip.min_pairs)
             if error is not None:
                 oldest = int(tr.tracks.ints[rows, LAST_FRAME].min())
-        correction = self.slip.frame(error, oldest, step, frame, samples)
-        self._last_step_mm = step + correction
-        if correction:
-            self._once("slip", "frame %s: the lumps in view are %+.1f mm ahead of where the "
-                       "encoder's count puts them (the belt moved %.1f mm, the count %.1f mm): "
-                       "the encoder's wheel slips; the belt's travel is taken from the camera "
-                       "while they disagree (further frames counted in slip.frames)", frame,
-                       correction, step + correction, step)
-        return correction
+
+        def commit():
+            correction = self.slip.frame(error, oldest, step, frame, samples)
+            self._last_step_mm = step + correction
+            if correction and error is not None:
+                self._once("slip", "frame %s: the lumps in view are %+.1f mm ahead of where the "
+                           "encoder's count puts them (the belt moved %.1f mm, the count %.1f "
+                           "mm): the encoder's wheel slips; the belt's travel is taken from the "
+                           "camera while they disagree (further frames counted in slip.frames)",
+                           frame, correction, step + correction, step)
+        return self.slip.propose(error, step), commit
 
     def _reading(self, encoder):
         """The frame's reading as an int of this counter's range, or None."""
@@ -697,7 +704,20 @@ class Sorter:
         enc = self._reading(encoder_now)
         if enc is None or (t_s is not None and not self._robot_reading_ok(enc, float(t_s))):
             return tr.T, False
-        return tr.T + float(self.tf.travel_mm(enc, tr.last_encoder)), True
+        return tr.T + self._belt_mm(float(self.tf.travel_mm(enc, tr.last_encoder))), True
+
+    def _belt_mm(self, counted_mm: float) -> float:
+        """The belt's travel over ``counted_mm`` of the encoder's count since the last frame:
+        the same, but while the wheel slips (its count then runs at ``slip.rate`` of the
+        belt's, :mod:`runtime.slip`)."""
+        return counted_mm / self.slip.rate if self.slip.rate != 1.0 else counted_mm
+
+    @property
+    def counter_speed_mm_s(self):
+        """How fast the encoder's count runs (mm/s of its scale): the belt's speed, but while
+        the wheel slips; what a robot's or controller's reading ahead is predicted with."""
+        v = self.belt_speed_mm_s
+        return None if v is None else v * self.slip.rate
 
     def _robot_reading_ok(self, encoder: int, t_s: float) -> bool:
         """A robot's reading against the frames' belt motion: fed to it when it agrees; one of
@@ -707,10 +727,15 @@ class Sorter:
         then dropped as glitches); else refused (never a resync of the frames' estimate: the
         frames are the belt's reference)."""
         mo, offset = self.motion, self.reading_offset
-        x = self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
+        counted = float(self.tf.travel_mm(encoder, self._motion_enc))
+        x = self._motion_x + self._belt_mm(counted)
         if offset.offset_mm is None and (self._motion_enc is None or mo.check(t_s, x)):
             offset.accepted(x - mo.predict_travel(t_s) if mo.t_last is not None else None)
-            return self._reading_ok(encoder, t_s)
+            slip_mm = x - self._motion_x - counted        # (0 but while the wheel slips)
+            if not self._reading_ok(encoder, t_s, slip_mm):
+                return False
+            self._slip_since_frame += slip_mm
+            return True
         if mo.t_last is None or t_s < mo.t_last:
             return False                      # older than the last frame: stale
         off = x - mo.predict_travel(t_s)
@@ -773,10 +798,12 @@ class Sorter:
     def _pick(self, planned, robot, t_now, encoder_now) -> Pick:
         tr = self.tracker
         enc0 = tr.last_encoder if encoder_now is None else int(encoder_now)
-        counts = int(round(planned.travel_mm / self.tf.f_mm_per_count))
+        rate = self.slip.rate                   # the count's travel per mm of belt (1: no slip)
+        counts = int(round(planned.travel_mm * rate / self.tf.f_mm_per_count))
         enc = self._wrap(enc0 + counts)
-        # the belt position refers to the predicted reading exactly (form A's latch)
-        x = planned.belt_mm[0] - planned.travel_mm + counts * self.tf.f_mm_per_count
+        # the belt position refers to the predicted reading exactly (form A's latch); while the
+        # wheel slips, that reading is where the count will be when the belt got there
+        x = planned.belt_mm[0] - planned.travel_mm + counts * self.tf.f_mm_per_count / rate
         return Pick(planned.target, robot, t_now, t_now + planned.t_s, enc,
                     (x, planned.belt_mm[1], planned.belt_mm[2]), planned.command, planned.cls,
                     tuple(planned.intercept.joints_deg))

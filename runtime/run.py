@@ -195,7 +195,7 @@ class LineProcess:
 
     def _encoder_at(self, t):
         """Raw reading predicted at line time ``t`` from the last frame and the belt speed."""
-        counts = (t - self.t) * (self.sorter.belt_speed_mm_s or 0.0) / self.tf.f_mm_per_count
+        counts = (t - self.t) * (self.sorter.counter_speed_mm_s or 0.0) / self.tf.f_mm_per_count
         return self._wrap(self.enc + int(round(counts)))
 
     def _clock_now(self):
@@ -235,7 +235,7 @@ class LineProcess:
         if asks and self.sorter.plan(self.q_free, encoder_now=self._encoder_at(t_start)) is None:
             return None                       # nothing reachable by the prediction: no need to ask
         self._t_plan = t_start
-        return self.reader.at(t_start, self.sorter.belt_speed_mm_s or 0.0)
+        return self.reader.at(t_start, self.sorter.counter_speed_mm_s or 0.0)
 
     def _wrap(self, raw):
         bits = self.tf.bits
@@ -292,7 +292,7 @@ class LineProcess:
         if not math.isfinite(t_p) or t_p >= min(self.t_free, self.t + self.lookahead_s):
             return
         self._t_plan = t_p
-        self.reader.at(t_p, self.sorter.belt_speed_mm_s or 0.0)
+        self.reader.at(t_p, self.sorter.counter_speed_mm_s or 0.0)
 
     def _adopt_free_at(self, t_floor) -> bool:
         """Plan from when the controller says its robot is free, once it has said so for the

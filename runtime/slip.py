@@ -122,7 +122,7 @@ class SlipWatch:
         if error_mm is None:
             if not self.slipping:
                 return 0.0
-            guess = counter_step_mm * (1.0 / max(self.rate, 0.05) - 1.0)
+            guess = counter_step_mm * (1.0 / self.rate - 1.0)
             self._gap = self._gap or [frame, 0, 0.0]
             self._gap[1] += 1
             self._gap[2] += guess
@@ -141,7 +141,7 @@ class SlipWatch:
         self.largest_mm = max(self.largest_mm, abs(error_mm))
         true_step = counter_step_mm + error_mm
         if abs(true_step) > APPLY_MM:
-            self.rate = min(2.0, max(0.0, counter_step_mm / true_step))
+            self.rate = min(2.0, max(0.05, counter_step_mm / true_step))
         if not self.slipping:
             self.episodes.append([frame, frame, 0.0])
         self.slipping = True
@@ -158,6 +158,13 @@ class SlipWatch:
             del r[:len(r) - PARALLAX_SAMPLES]
         if len(r) >= PARALLAX_MIN:
             self.parallax_per_mm = float(np.median(r))
+
+    def propose(self, error_mm, counter_step_mm: float) -> float:
+        """What :meth:`frame` would return for this frame, changing nothing (the sorter tests
+        the reading with it before the frame is taken)."""
+        if error_mm is None:
+            return counter_step_mm * (1.0 / self.rate - 1.0) if self.slipping else 0.0
+        return error_mm if abs(error_mm) >= APPLY_MM else 0.0
 
     @property
     def min_pairs(self) -> int:

@@ -68,11 +68,25 @@ class Truth:
     f: float
     bits: int = 32
     seen_travel: np.ndarray | None = None   # per lump: the belt's travel when it was seen (NaN)
+    lost_counts: np.ndarray | None = None   # per belt row: counts a slipping wheel lost (None: 0)
 
-    def encoder_at(self, t: float) -> int:
-        """True raw reading at time ``t`` (linear in the belt's fine travel grid)."""
+    def belt_count_at(self, t: float) -> int:
+        """The belt's position at time ``t`` as the raw reading of an encoder that does not
+        slip (linear in the belt's fine travel grid): what ``truth.csv``'s readings are."""
         s = float(np.interp(t, self.t_s, self.travel_mm))
         return (self.enc0 + int(round(s / self.f))) % (1 << self.bits)
+
+    def encoder_at(self, t: float) -> int:
+        """The encoder's true raw reading at time ``t``: the belt's count, less what a slipping
+        wheel lost (what the robots and the controller's conveyor tracking read)."""
+        return (self.belt_count_at(t) - self.lost_at(t)) % (1 << self.bits)
+
+    def lost_at(self, t):
+        """Counts the encoder's wheel lost by time(s) ``t`` (0 without a slip)."""
+        if self.lost_counts is None:
+            return 0 if np.ndim(t) == 0 else np.zeros(np.shape(t), np.int64)
+        lost = np.round(np.interp(t, self.t_s, self.lost_counts))
+        return int(lost) if np.ndim(t) == 0 else lost.astype(np.int64)
 
     def travel_at(self, t: float) -> float:
         return float(np.interp(t, self.t_s, self.travel_mm))
@@ -94,9 +108,12 @@ class Truth:
 
 def truth_of(sim) -> Truth:
     t, b, cal = sim["truth"], sim["belt"], sim["cal"]
+    f = float(cal.encoder_scale_mm_per_count)
+    lost = b.get("lost_mm")
+    lost = None if lost is None or not np.any(lost) else np.round(lost / f)
     return Truth(t["x_belt"], t["y_belt"], t["height_mm"], t["class"], t["encoder"], b["t_s"],
-                 b["travel_mm"], int(b["encoder_start"]), float(cal.encoder_scale_mm_per_count),
-                 int(cal.encoder_bits))
+                 b["travel_mm"], int(b["encoder_start"]), f, int(cal.encoder_bits),
+                 lost_counts=lost)
 
 
 def read_truth(truth_csv, belt_csv, cal) -> Truth:
@@ -112,7 +129,11 @@ def read_truth(truth_csv, belt_csv, cal) -> Truth:
     t_s, travel = np.array(belt["t_s"], float), np.array(belt["travel_mm"], float)
     f = float(cal.encoder_scale_mm_per_count)
     enc0 = (belt["encoder"][0] - int(round(travel[0] / f))) % (1 << bits)
-    return Truth(x, y, h, cls, np.array(lumps["encoder"], np.int64), t_s, travel, enc0, f, bits)
+    # a slipping wheel: the rows' readings fall behind the belt's travel (belt.csv, spec §10.6)
+    ideal = (enc0 + np.round(travel / f).astype(np.int64)) % (1 << bits)
+    lost = encoder_delta(ideal, np.array(belt["encoder"], np.int64), bits)
+    return Truth(x, y, h, cls, np.array(lumps["encoder"], np.int64), t_s, travel, enc0, f, bits,
+                 lost_counts=lost.astype(float) if np.any(lost) else None)
 
 
 def robot_calibration(cal0, k: int, spacing_mm: float, seed: int = 0):
@@ -225,13 +246,14 @@ class Line:
     def _execute(self, robot: RobotState, pick) -> None:
         lump = self.lump_of_target(pick.target)
         t_g = pick.t_grasp_s
-        enc_g = self.truth.encoder_at(t_g)
+        enc_g = self.truth.encoder_at(t_g)            # what the controller's tracking reads
         tcp, joints = self._tcp_at_grasp(robot, pick, enc_g)
         ok = False
         if lump >= 0:
             if lump in self.picked_lumps:
                 self.result.already_picked += 1
-            xb, yb, hb = self.truth.lump_belt(lump, enc_g, self.truth.travel_at(t_g))
+            xb, yb, hb = self.truth.lump_belt(lump, self.truth.belt_count_at(t_g),
+                                              self.truth.travel_at(t_g))
             true_r = robot.cal.belt_to_robot @ np.array([xb - robot.shift_mm, yb, hb, 1.0])
             if not bool(robot.cal.robot.reachable(true_r[None, :3])[0]):
                 self.result.lump_left_workspace += 1

@@ -75,6 +75,9 @@ class StreamConfig:
     ramp_to_mm_s: float = 0.0          # > 0: the speed ramps between belt_speed and this …
     ramp_period_s: float = 20.0        # … and back, over this period (a triangle wave)
     p_glitch: float = 0.0              # probability a frame's encoder latch is garbage
+    slip_at_s: float = 0.0             # > 0: the encoder's wheel slips from this instant …
+    slip_for_s: float = 8.0            # … for this long, …
+    slip_under: float = 0.3            # … its count running this share short of the belt
 
 
 def truth_calibration(seed: int = 0, k1: float = 0.0) -> Calibration:
@@ -212,11 +215,24 @@ def _frame_travel(cfg: StreamConfig, length_mm: float):
     return s[:n_frames], t_fine, s_fine
 
 
-def _latches(cfg: StreamConfig, s, f, modulus, rng):
-    """Raw encoder latches at the frames (jitter; garbage where a glitch is drawn)."""
+def slip_lost_mm(cfg: StreamConfig, t, t_fine, s_fine):
+    """The travel (mm) a slipping encoder wheel's count has lost by times ``t``: it runs
+    ``slip_under`` short of the belt from ``slip_at_s`` for ``slip_for_s`` and keeps the loss
+    (0 without a slip)."""
+    t = np.asarray(t, float)
+    if cfg.slip_at_s <= 0:
+        return np.zeros(t.shape)
+    a, b = cfg.slip_at_s, cfg.slip_at_s + cfg.slip_for_s
+    s_a = np.interp(a, t_fine, s_fine)
+    return cfg.slip_under * (np.interp(np.clip(t, a, b), t_fine, s_fine) - s_a)
+
+
+def _latches(cfg: StreamConfig, s, f, modulus, rng, lost_mm=0.0):
+    """Raw encoder latches at the frames (jitter; garbage where a glitch is drawn; the counts
+    a slipping wheel lost, ``lost_mm``, left out)."""
     n_frames = len(s)
     jitter = rng.normal(0, cfg.jitter_counts, n_frames)
-    enc = np.mod(np.round(s / f + jitter).astype(np.int64) + cfg.encoder_start, modulus)
+    enc = np.mod(np.round((s - lost_mm) / f + jitter).astype(np.int64) + cfg.encoder_start, modulus)
     glitch = np.zeros(n_frames, dtype=bool)
     if cfg.p_glitch > 0:                  # (drawn only then: other streams stay as they were)
         glitch = rng.random(n_frames) < cfg.p_glitch
@@ -306,7 +322,8 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
     s, t_fine, s_fine = _frame_travel(cfg, (x_hi + cfg.r_max_mm) - (x.min() - cfg.r_max_mm))
     n_frames = len(s)
     modulus = 1 << cal.encoder_bits
-    enc, glitch = _latches(cfg, s, f, modulus, rng)
+    t_frames = np.arange(n_frames) / cfg.fps
+    enc, glitch = _latches(cfg, s, f, modulus, rng, slip_lost_mm(cfg, t_frames, t_fine, s_fine))
     pf, pl = _pairs_in_view(x, s, x_lo, x_hi, cfg.r_max_mm * 1.6)
     det = _blobs(cfg, cal, (x, y, r, h_true, cls, bias), pf, pl, s, rng)
     seen = np.unique(det["truth_id"])
@@ -314,16 +331,17 @@ def simulate_stream(cfg: StreamConfig, cal: Calibration | None = None):
     det = {k: np.concatenate([det[k], sp[k]]) for k in det}
     o = np.lexsort((det["u"], det["frame"]))
     det = {k: val[o] for k, val in det.items()}
-    # truth: top centre at the reading when the lump passes the nadir
+    # truth: top centre at the reading when the lump passes the nadir (of an encoder that
+    # does not slip: belt travel / f from the same start)
     ref_counts = np.round((nadir[0] - x) / f)
     ref_enc = np.mod(ref_counts.astype(np.int64) + cfg.encoder_start, modulus)
     truth = {"lump": np.arange(len(x)), "encoder": ref_enc, "x_belt": x + ref_counts * f,
              "y_belt": y, "radius_mm": r, "height_mm": h_true, "class": cls}
-    t_frames = np.arange(n_frames) / cfg.fps
     return {"cal": cal, "frames": {"frame": np.arange(n_frames), "encoder": enc, "t_s": t_frames,
                                    "glitch": glitch},
             "det": det, "truth": truth, "config": cfg, "seen": seen,
-            "belt": {"t_s": t_fine, "travel_mm": s_fine, "encoder_start": cfg.encoder_start}}
+            "belt": {"t_s": t_fine, "travel_mm": s_fine, "encoder_start": cfg.encoder_start,
+                     "lost_mm": slip_lost_mm(cfg, t_fine, t_fine, s_fine)}}
 
 
 def frame_inputs(sim):
@@ -371,10 +389,12 @@ def truth_rows(sim):
 
 def belt_rows(sim):
     """belt.csv: the true belt — ``t_s, travel_mm, encoder`` (the raw reading without latch
-    jitter or glitches) at every frame time, or on a finer grid when the belt accelerates."""
+    jitter or glitches: the count of the encoder, short of the belt's travel by what a
+    slipping wheel lost) at every frame time, or on a finer grid when the belt accelerates."""
     b, cal = sim["belt"], sim["cal"]
     modulus = 1 << cal.encoder_bits
-    counts = np.round(b["travel_mm"] / cal.encoder_scale_mm_per_count).astype(np.int64)
+    travel = b["travel_mm"] - b.get("lost_mm", 0.0)      # the count (a slipping wheel's short)
+    counts = np.round(travel / cal.encoder_scale_mm_per_count).astype(np.int64)
     enc = np.mod(counts + b["encoder_start"], modulus)
     lines = ["t_s,travel_mm,encoder"]
     lines += [f"{t:.6f},{x:.4f},{e}" for t, x, e in zip(b["t_s"].tolist(), b["travel_mm"].tolist(),

@@ -56,7 +56,8 @@ def check_one_run(stream: dict, truth, belt_csv) -> None:
     from calib.errors import InputError
     from kinematics.belt import encoder_delta
     travel = np.interp(np.asarray(stream["t_s"], float), truth.t_s, truth.travel_mm)
-    expected = (truth.enc0 + np.round(travel / truth.f).astype(np.int64)) % (1 << truth.bits)
+    expected = (truth.enc0 + np.round(travel / truth.f).astype(np.int64)
+                - truth.lost_at(np.asarray(stream["t_s"], float))) % (1 << truth.bits)
     off = np.abs(encoder_delta(stream["encoder"], expected, truth.bits))
     median_mm = float(np.median(off)) * truth.f if len(off) else 0.0
     if median_mm > MAX_CLOCK_DISAGREEMENT_MM:
@@ -112,10 +113,11 @@ def run(args, plain) -> int:
           f"{s['dispatched']} picks: {s['success']} success, {s['miss']} miss, "
           f"{s['cancelled']} cancelled; {s['already_picked']} of an already-picked lump, "
           f"{s['outside_workspace']} outside the workspace", file=sys.stderr)
-    from runtime.cli import (internal_errors, no_pick, not_one_scene, reading_offset,
-                             small_reading_offset)
+    from runtime.cli import (encoder_slip, internal_errors, no_pick, not_one_scene,
+                             reading_offset, small_reading_offset)
     return (internal_errors(res.replay["dropped"], "replay") or reading_offset(res.sorter, "replay")
             or small_reading_offset(res.sorter, "replay") or not_one_scene(res.sorter, "replay")
+            or encoder_slip(res.sorter, "replay")
             or no_pick(s["pick_class_lumps_seen"], s["dispatched"], res.sorter, "replay")
             or flagged_exit(flagged, "replay"))
 
