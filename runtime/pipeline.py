@@ -21,7 +21,7 @@ the frame's encoder reading.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -36,7 +36,7 @@ from runtime.tracker_config import TrackerConfig, tracker_config_from_calibratio
 from runtime.motion import MotionLimits
 from runtime.safety import SafetyGate, SafetyLimits
 from runtime.sieve import r_max_px_for, sieve_paper
-from runtime.targeting import TargetQueue
+from runtime.targeting import Q_XI, TargetQueue
 from runtime.transform import FrameTransform
 
 log = logging.getLogger(__name__)
@@ -45,6 +45,7 @@ MAX_PENDING_FRAMES = 32     # retired lumps' final estimates reach the queue at 
 STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of this many frames
 GAP_INTERVALS = 4.0         # a frame this many usual frame intervals after the last is a pause
 GAP_MIN_S = 0.5             # … when at least this long
+AMEND_MM = 5.0              # a pick in flight whose count at the grasp is this far off: amended
 LOST_WINDOW_FRAMES = 20     # confirmed lumps not seen where the encoder puts them, within …
 LOST_ALARM = 3              # … this many frames: the encoder and the belt disagree
 UNSEEN_SHARE = 0.45         # known lumps in view unseen more often than this (of their chances) …
@@ -145,7 +146,8 @@ class Sorter:
         self._pending: list = []          # retired lumps' final estimates not yet in the queue
         self.dropped = {r: 0 for r in DROP_REASONS}
         self.flagged = {"side_cut": 0, "frame_gaps": 0, "lost_lumps": 0, "counter_jumps": 0,
-                        "floods": 0, "unseen_lumps": 0, "clock_steps": 0}
+                        "floods": 0, "unseen_lumps": 0, "clock_steps": 0,
+                        "amended_picks": 0, "withdrawn_picks": 0}
         self._seen_window: list = []       # (known lumps missed, seen) of the last frames
         self._seen_sums = [0, 0]
         self._unseen_run = 0               # frames in a row with known lumps unseen too often
@@ -181,7 +183,8 @@ class Sorter:
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
         self.slip = slip.SlipWatch()      # the encoder's travel against the camera's
         self._last_step_mm = 0.0          # the belt's travel over the last frame (mm)
-        self._slip_since_frame = 0.0      # of it, fed with robots' readings since that frame
+        self.in_flight: dict = {}         # target → the pick sent, until its grasp or outcome
+        self._unbridged_seen = 0          # slip.unbridged when picks in flight were last checked
 
     # --- input ------------------------------------------------------------------------
     def _columns(self, u, v, radius_px, height_mm, cls):
@@ -319,10 +322,9 @@ class Sorter:
         """The frame's reading with the travel the counter lost over the frame (``slip_mm``,
         measured by the camera), fed to the belt motion; None when the frame is dropped for it
         (counted: ``glitch``, an impossible one)."""
-        if not self._reading_ok(encoder, t_s, slip_mm - self._slip_since_frame):
+        if not self._reading_ok(encoder, t_s, slip_mm):
             self.dropped["glitch"] += 1
             return None
-        self._slip_since_frame = 0.0
         return encoder
 
     def _slip_of_frame(self, pts, h, r_mm, encoder: int, frame):
@@ -729,13 +731,14 @@ class Sorter:
         mo, offset = self.motion, self.reading_offset
         counted = float(self.tf.travel_mm(encoder, self._motion_enc))
         x = self._motion_x + self._belt_mm(counted)
+        if self.slip.slipping:
+            # while the wheel slips a count between frames is no measure of the belt (the slip
+            # may have ended: fed at the slip's rate, one such reading took the belt's speed to
+            # 611 mm/s): planned from if it agrees, never fed
+            return self._motion_enc is not None and mo.check(t_s, x)
         if offset.offset_mm is None and (self._motion_enc is None or mo.check(t_s, x)):
             offset.accepted(x - mo.predict_travel(t_s) if mo.t_last is not None else None)
-            slip_mm = x - self._motion_x - counted        # (0 but while the wheel slips)
-            if not self._reading_ok(encoder, t_s, slip_mm):
-                return False
-            self._slip_since_frame += slip_mm
-            return True
+            return self._reading_ok(encoder, t_s)
         if mo.t_last is None or t_s < mo.t_last:
             return False                      # older than the last frame: stale
         off = x - mo.predict_travel(t_s)
@@ -832,6 +835,7 @@ class Sorter:
                 self.plan_stats["cancelled"] += 1
                 return None
             final = self._pick(planned, pick.robot, t_now, encoder_now)
+            self.in_flight[final.target] = final
             q.take(pick.target)
             for other in self.queues:
                 if other is not q:
@@ -850,6 +854,7 @@ class Sorter:
         """The outcome of a dispatched pick: a success ends its target; a miss puts it back in
         its robot's queue when the lump is still reachable (True when restored)."""
         try:
+            self.in_flight.pop(pick.target, None)
             T, _ = self._now(encoder_now, None) if encoder_now is not None else (self.tracker.T, True)
             restored = self.queues[pick.robot].report(pick.target, success, T,
                                                       abs(self.belt_speed_mm_s or 0.0))
@@ -857,6 +862,66 @@ class Sorter:
         except Exception as exc:
             self._internal_error("report", exc)
             return False
+
+    def amendments(self):
+        """Picks sent whose grasp is still ahead and whose form-A count is now known wrong:
+        [(sent, amended or None)], each to be re-sent in place of the one sent (or withdrawn,
+        None). While the encoder's wheel slips (:mod:`runtime.slip`), a controller tracking
+        the lump with that encoder reads another count at the grasp than a pick planned at the
+        rate before said: the lump is where the pick says at the grasp instant, but the
+        controller would look for it at the wrong count (a pick in flight across a slip's end
+        missed by 85 mm). The amended pick is the same lump at the same instant and place
+        (form B unchanged) with the count the encoder will read then, at the slip's rate now
+        (``AMEND_MM`` or more off). When the belt's travel went unmeasured (a slip with no lump
+        in view to show it, ``slip.unbridged``), where the lumps are is not known: every pick
+        in flight is withdrawn. Call after each frame; never raises."""
+        try:
+            return self._amendments()
+        except Exception as exc:
+            self._internal_error("amendments", exc)
+            return []
+
+    def _amendments(self):
+        mo, tr = self.motion, self.tracker
+        t_now = mo.t_last
+        if not self.in_flight or t_now is None or tr.last_encoder is None:
+            return []
+        out = []
+        withdraw = self.slip.unbridged > self._unbridged_seen
+        self._unbridged_seen = self.slip.unbridged
+        for target, pick in list(self.in_flight.items()):
+            if pick.t_grasp_s <= t_now:
+                del self.in_flight[target]        # grasped by now (its outcome may follow)
+                continue
+            if withdraw:
+                del self.in_flight[target]
+                out.append((pick, None))
+                continue
+            q = self.queues[pick.robot]
+            row = q.in_flight.get(target)
+            if row is None:
+                continue
+            # the lump at the grasp instant and the count then, as known now; the controller
+            # with the pick sent would look for it at x + f·(count − encoder_grasp)
+            travel = mo.predict_travel(pick.t_grasp_s) - mo.predict_travel(t_now)
+            x = float(row[Q_XI]) + tr.T + travel
+            enc = self._wrap(tr.last_encoder + int(round(travel * self.slip.rate / self.tf.f_mm_per_count)))
+            off = pick.belt_mm[0] + float(self.tf.travel_mm(enc, pick.encoder_grasp)) - x
+            if abs(off) < AMEND_MM:
+                continue
+            belt = (x, *pick.belt_mm[1:])
+            cmd = q.command_at(belt)
+            if cmd is None:                        # the gate refuses the point now: withdrawn
+                del self.in_flight[target]
+                out.append((pick, None))
+                continue
+            amended = replace(pick, encoder_grasp=enc, belt_mm=belt, command=cmd)
+            self.in_flight[target] = amended
+            out.append((pick, amended))
+        if out:
+            self.flagged["amended_picks"] += sum(1 for _, a in out if a is not None)
+            self.flagged["withdrawn_picks"] += sum(1 for _, a in out if a is None)
+        return out
 
     def finish(self):
         """End of stream: every remaining confirmed lump as :class:`Retired` (track mode)."""

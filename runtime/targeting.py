@@ -328,6 +328,15 @@ class TargetQueue:
                 return planned
         return None
 
+    def command_at(self, belt_mm):
+        """The safe command (:class:`runtime.safety.SafeCommand`) at a lump's grasp point
+        ``belt_mm`` (x, y, height with the grasp offset, as :class:`PlannedPick`), or None
+        when the gate refuses it."""
+        xb, yb, hb = belt_mm
+        R, t = self._R_rows, self._t
+        return self.gate.command(tuple(r[0] * xb + r[1] * yb + r[2] * hb + t[i]
+                                       for i, r in enumerate(R)))[0]
+
     def plan_row(self, j: int, q_now_deg, T_mm: float, belt_speed_mm_s: float, travel=None):
         """Intercept and safe command for queue row ``j`` (None when there is none)."""
         _, xi, yb, hb, cls, _ = self.Q[j].tolist()

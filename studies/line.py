@@ -174,6 +174,9 @@ class LineResult:
     sorter: object = None
     replay: dict = field(default_factory=dict)
     plan_ms: list = field(default_factory=list)
+    error_of_pick: dict = field(default_factory=dict)   # index in ``picks`` → error (mm)
+    amended: int = 0                # picks in flight the sorter amended (a slipping encoder)
+    withdrawn: int = 0              # … and withdrew
 
     def outcomes(self) -> dict:
         out = {"success": 0, "miss": 0, "cancelled": 0}
@@ -209,6 +212,7 @@ class Line:
                                           k * cfg.spacing_mm, list(bin_q)))
         self.lump_of_target = lump_of_target
         self.picked_lumps: set = set()
+        self.pending: list = []         # [index in result.picks, robot, pick] until the grasp
         self.result = LineResult(sorter=self.sorter)
 
     def reading(self, t: float) -> int:
@@ -218,6 +222,8 @@ class Line:
     def on_frame(self, k, t_s, encoder, t_next):
         if t_s is None:
             return
+        self._amend()
+        self.settle(t_next)
         for robot in self.robots:
             t = max(robot.t_free, t_s)
             while t < t_next:
@@ -244,10 +250,53 @@ class Line:
         return True
 
     def _execute(self, robot: RobotState, pick) -> None:
+        """The robot takes the pick: busy until it has grasped, carried the lump to its bin and
+        released it; the grasp is judged when its instant has come (:meth:`settle`), with the
+        pick as the sorter last amended it (:meth:`runtime.pipeline.Sorter.amendments`)."""
         lump = self.lump_of_target(pick.target)
+        _, joints = self._tcp_at_grasp(robot, pick, self.truth.encoder_at(pick.t_grasp_s))
+        # grasp (follow the lump), carry to the bin, release
+        q_grasp = joints if joints is not None else list(pick.joints_deg)
+        q_bin = self.nominal_ik[robot.index](*BIN_ROBOT_MM)
+        limits = self.sorter.queues[robot.index].motion
+        t_end = pick.t_grasp_s + self.sorter.queues[robot.index].dwell_s \
+            + move_time_s(q_grasp, q_bin, limits) + self.cfg.release_s
+        robot.q_deg, robot.t_free = list(q_bin), t_end
+        robot.picks += 1
+        # the reading the outcome is reported with (drawn now: the readings' noise in order)
+        self.pending.append([len(self.result.picks), robot, pick, self.reading(t_end)])
+        self.result.picks.append((pick, None))
+        self.result.lump_of_pick.append(lump)
+
+    def _amend(self) -> None:
+        """The sorter's amendments of picks in flight reach the controller before their grasp
+        (they are sent with the frame): the grasp uses the amended pick; a withdrawn one is not
+        made (``cancelled``; its lump back in the queue while reachable)."""
+        for old, new in self.sorter.amendments():
+            for entry in self.pending:
+                if entry[2].target == old.target:
+                    if new is None:
+                        self.pending.remove(entry)
+                        self.result.picks[entry[0]] = (old, "cancelled")
+                        self.result.withdrawn += 1
+                        self.sorter.report(old, False, entry[3])
+                    else:
+                        entry[2] = new
+                        self.result.amended += 1
+                    break
+
+    def settle(self, t_until: float = math.inf) -> None:
+        """Judge the grasps due before ``t_until`` (no amendment can reach them any more)."""
+        due = [e for e in self.pending if e[2].t_grasp_s <= t_until]
+        for entry in due:
+            self.pending.remove(entry)
+            self._judge(*entry)
+
+    def _judge(self, index: int, robot: RobotState, pick, report_reading: int) -> None:
+        lump = self.result.lump_of_pick[index]
         t_g = pick.t_grasp_s
         enc_g = self.truth.encoder_at(t_g)            # what the controller's tracking reads
-        tcp, joints = self._tcp_at_grasp(robot, pick, enc_g)
+        tcp, _ = self._tcp_at_grasp(robot, pick, enc_g)
         ok = False
         if lump >= 0:
             if lump in self.picked_lumps:
@@ -260,22 +309,14 @@ class Line:
             if tcp is not None:
                 err = float(np.linalg.norm(np.asarray(tcp) - true_r[:3]))
                 self.result.errors_mm.append(err)
+                self.result.error_of_pick[index] = err
                 ok = err <= self.cfg.tolerance_mm and lump not in self.picked_lumps
         if not bool(robot.cal.robot.reachable(np.asarray(pick.command.target_mm)[None, :])[0]):
             self.result.outside_workspace += 1
         if ok:
             self.picked_lumps.add(lump)
-        self.result.picks.append((pick, "success" if ok else "miss"))
-        self.result.lump_of_pick.append(lump)
-        # grasp (follow the lump), carry to the bin, release
-        q_grasp = joints if joints is not None else list(pick.joints_deg)
-        q_bin = self.nominal_ik[robot.index](*BIN_ROBOT_MM)
-        limits = self.sorter.queues[robot.index].motion
-        t_end = t_g + self.sorter.queues[robot.index].dwell_s + move_time_s(q_grasp, q_bin, limits) \
-            + self.cfg.release_s
-        robot.q_deg, robot.t_free = list(q_bin), t_end
-        robot.picks += 1
-        self.sorter.report(pick, ok, self.reading(t_end))
+        self.result.picks[index] = (pick, "success" if ok else "miss")
+        self.sorter.report(pick, ok, report_reading)
 
     def _tcp_at_grasp(self, robot: RobotState, pick, enc_g):
         """(TCP of the real robot at the grasp instant, its calibrated joints) or (None, None)
@@ -324,6 +365,7 @@ def run_line(cal, stream: dict, truth: Truth, cfg: LineConfig | None = None) -> 
         line.on_frame(k, t_s, encoder, t_next)
 
     rep = replay(cal, stream, sorter=line.sorter, record=True, on_frame=on_frame)
+    line.settle()
     line.result.replay = rep
     line.result.duration_s = float(times[-1] - times[0]) if len(times) > 1 else 0.0
     return line.result
