@@ -43,6 +43,7 @@ ENCODERS = tuple(SLACK_S)
 # stream encoder, without readings, cannot see (docs/bench-line.md, round 6: measured)
 REALTIME_SLACK_S = {"stream": 0.003}
 MAX_REFUSAL_RETRIES = 3        # a lump refused "retry later" this often: the refusal is final
+AMEND_LEAD_S = 0.05            # a target is amended only this long or more before its grasp
 
 
 def first_target_id(now_s: float | None = None) -> int:
@@ -159,7 +160,8 @@ class LineProcess:
         self.status_every_s, self.status_out = float(status_every_s), status_out
         self._last_status = time.monotonic()
         self.counts = {"frames": 0, "targets": 0, "expired_in_queue": 0, "success": 0, "miss": 0,
-                       "expired": 0, "cancelled": 0, "refused": 0, "refused_retry": 0, "robot_busy": 0,
+                       "expired": 0, "cancelled": 0, "refused": 0, "refused_retry": 0,
+                       "amended": 0, "withdrawn": 0, "robot_busy": 0,
                        "robot_free_early": 0}
         self.sent: dict[int, dict] = {}
         self.refusals: dict[str, int] = {}        # the controller's reason → picks it refused
@@ -167,6 +169,7 @@ class LineProcess:
         self.retries: dict[int, int] = {}         # lump → its refusals retried
         self._retry_due: list = []                # (line time, pick) back in the queue then
         self._before_last = None                  # (id, t_free, q_free, t_grasp) before the last pick
+        self._msg_of_lump: dict[int, int] = {}    # lump → the id of its latest target sent
         self.send_cpu_ms: list[float] = []
         self._cpu0 = 0.0
         self._wall_start = None
@@ -185,6 +188,7 @@ class LineProcess:
             self.counts["expired_in_queue"] += len(res.expired)
             self.log.write("expired_in_queue", t_s=self.t, lumps=[int(i) for i in res.expired])
         self._restore_refused()
+        self._amend()
         self._dispatch(wall0)
         if self.encoder != "pushed":
             self.link.heartbeat(self.t, self.enc)
@@ -275,6 +279,7 @@ class LineProcess:
                 self.send_cpu_ms.append((time.thread_time() - self._cpu0) * 1e3)
             self.sent[msg["id"]] = msg
             self.picks[msg["id"]] = pick
+            self._msg_of_lump[int(pick.target)] = msg["id"]
             self.counts["targets"] += 1
             self.log.write("target", **{k: msg[k] for k in ("id", "lump", "t_grasp_s", "encoder_grasp",
                                                             "class")})
@@ -379,6 +384,35 @@ class LineProcess:
         self.refusals_retried[why] = self.refusals_retried.get(why, 0) + 1
         self._retry_due.append((self.t + wait, pick))
         return True
+
+    def _amend(self):
+        """Targets in flight the sorter amended (a slipping encoder: their count at the grasp
+        is wrong, :meth:`runtime.pipeline.Sorter.amendments`) are cancelled and sent again
+        under a new id, the same lump at the same grasp instant with the count and place known
+        now; withdrawn ones (None) only cancelled, their lumps back in the queue while
+        reachable. A target whose grasp is within ``AMEND_LEAD_S`` is left as it is (the
+        controller may be grasping it: a cancel then comes too late, and the new target would
+        send the robot to a lump already taken)."""
+        for old, new in self.sorter.amendments():
+            msg_id = self._msg_of_lump.get(int(old.target))
+            if msg_id is None or msg_id not in self.picks or old.t_grasp_s - self.t < AMEND_LEAD_S:
+                continue
+            self.link.cancel(msg_id)
+            self.picks.pop(msg_id)
+            if new is None:
+                self.counts["withdrawn"] += 1
+                self.sorter.report(old, False, encoder_now=self.enc)
+                continue
+            self._next_id += 1
+            msg = {**self.sent[msg_id], "id": self._next_id, "encoder_latch": int(new.encoder_grasp),
+                   "encoder_grasp": int(new.encoder_grasp), "x_belt": round(new.belt_mm[0], 3),
+                   "cmd": [round(c, 4) for c in new.command.cmd_mm]}
+            self.link.send_target(msg, self.t)
+            self.sent[msg["id"]], self.picks[msg["id"]] = msg, new
+            self._msg_of_lump[int(new.target)] = msg["id"]
+            self.counts["amended"] += 1
+            self.log.write("amended", id=msg["id"], was=msg_id, lump=msg["lump"],
+                           encoder_grasp=msg["encoder_grasp"])
 
     def _robot_not_busy_with(self, target_id):
         """A refused pick is not made: when it was the last one sent, the modelled robot is

@@ -272,7 +272,8 @@ class Line:
         """The sorter's amendments of picks in flight reach the controller before their grasp
         (they are sent with the frame): the grasp uses the amended pick; a withdrawn one is not
         made (``cancelled``; its lump back in the queue while reachable)."""
-        for old, new in self.sorter.amendments():
+        amendments = getattr(self.sorter, "amendments", None)   # (None: an earlier round's
+        for old, new in amendments() if amendments else ():     # runtime, benchmarked)
             for entry in self.pending:
                 if entry[2].target == old.target:
                     if new is None:

@@ -13,7 +13,8 @@ target (lost), lumps in two targets, the sorter's slip account.
 
 ``--tree DIR`` runs another checkout's runtime (``calib``, ``kinematics``, ``perception``,
 ``runtime``) under this tree's simulator and judge (an older judge cannot tell a slip: its
-truth reads the belt from the encoder).
+truth reads the belt from the encoder), and its exit status is that checkout's plain
+``sortcal replay``'s.
 """
 from __future__ import annotations
 
@@ -97,12 +98,18 @@ def mixed_tree(tree, scratch: Path) -> Path:
     return root
 
 
-def run_one(d: Path, root: Path) -> dict:
+def run_one(d: Path, root: Path, tree=None) -> dict:
+    """The scenario's figures: the exit status and last words of ``sortcal replay --picks
+    --truth`` (with ``tree``: that checkout's own plain ``sortcal replay``, as its judge cannot
+    take a slipping wheel's stream: 'not one run'), the line's figures from ``root``."""
     env = {**os.environ, "PYTHONPATH": str(root), "OPENBLAS_NUM_THREADS": "1"}
-    cli = subprocess.run([sys.executable, "-m", "calib.cli", "replay", str(d / "calibration.json"),
-                          str(d / "stream.csv"), "-o", str(d / "targets.csv"), "--picks",
-                          str(d / "picks.csv"), "--truth", str(d)], capture_output=True, text=True,
-                         timeout=900, env=env, cwd=str(root))
+    cmd = [sys.executable, "-m", "calib.cli", "replay", str(d / "calibration.json"),
+           str(d / "stream.csv"), "-o", str(d / "targets.csv")]
+    if tree is None:
+        cmd += ["--picks", str(d / "picks.csv"), "--truth", str(d)]
+    cli_tree = str(tree or root)
+    cli = subprocess.run(cmd, capture_output=True, text=True, timeout=900,
+                         env={**env, "PYTHONPATH": cli_tree}, cwd=cli_tree)
     fig = subprocess.run([sys.executable, "-c", _FIGURES, str(d)], capture_output=True, text=True,
                          timeout=900, env=env, cwd=str(root))
     said = [ln for ln in cli.stderr.splitlines() if ln.startswith("sortcal")]
@@ -125,7 +132,8 @@ def main(argv=None) -> int:
         for i, (name, (settings, blind)) in enumerate(SCENARIOS.items()):
             if args.only and not any(s in name for s in args.only):
                 continue
-            r = results[name] = run_one(make_scenario(args.out, f"e{i:02d}", settings, blind), root)
+            d = make_scenario(args.out, f"e{i:02d}", settings, blind)
+            r = results[name] = run_one(d, root, args.tree)
             print(f"{name:48s} exit {r['exit']} targets {r.get('targets')} lost {r.get('lost')} "
                   f"twice {r.get('twice')} picks {r.get('picks')} ok {r.get('success')} miss "
                   f"{r.get('miss')} err p50/p95/max {r.get('err_p50', 0):.1f}/"
