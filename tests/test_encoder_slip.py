@@ -92,3 +92,48 @@ def test_a_slip_no_lump_in_view_could_measure_is_flagged(capsys):
     assert res.sorter.slip.unbridged >= 15
     assert encoder_slip(res.sorter, "replay") == 3
     assert "slipped with no lump in view" in capsys.readouterr().err
+
+
+def test_sortcal_run_cancels_and_resends_amended_targets():
+    """An amended pick goes to the controller as a cancel of the target sent and a new target
+    (a new id: the controller de-duplicates by id) for the same lump and grasp instant; a
+    withdrawn one is only cancelled, its lump back in the queue; none within 50 ms of its grasp
+    (the controller may be grasping it)."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from runtime.picks import Pick
+    from runtime.run import JsonLog, LineProcess
+    from runtime.safety import SafeCommand
+
+    class Link:
+        def __init__(self):
+            self.wire = []
+
+        def cancel(self, i):
+            self.wire.append(("cancel", i))
+
+        def send_target(self, msg, now):
+            self.wire.append(("target", msg["id"], msg["lump"], msg["encoder_grasp"]))
+
+    def pick(target, t_grasp):
+        return Pick(target, 0, 1.0, t_grasp, 1000, (10.0, 20.0, 30.0),
+                    SafeCommand((1.0, 2.0, 3.0), (1.0, 2.0, 3.0), ()))
+
+    a, b, c = pick(5, 2.0), pick(6, 2.0), pick(7, 1.53)
+    proc = LineProcess.__new__(LineProcess)
+    proc.link, proc.log, proc.t, proc.enc, proc._next_id = Link(), JsonLog(None), 1.5, 900, 100
+    proc.counts = {"amended": 0, "withdrawn": 0}
+    proc.sent = {i: {"type": "target", "id": i, "lump": p.target, "encoder_grasp": 1000,
+                     "t_grasp_s": p.t_grasp_s} for i, p in ((51, a), (52, b), (53, c))}
+    proc.picks = {51: a, 52: b, 53: c}
+    proc._msg_of_lump = {5: 51, 6: 52, 7: 53}
+    reported = []
+    proc.sorter = SimpleNamespace(
+        amendments=lambda: [(a, replace(a, encoder_grasp=1234)), (b, None), (c, replace(c, encoder_grasp=9))],
+        report=lambda p, ok, encoder_now=None: reported.append((p.target, ok)))
+    proc._amend()
+    assert proc.link.wire == [("cancel", 51), ("target", 101, 5, 1234), ("cancel", 52)]
+    assert proc._msg_of_lump[5] == 101 and 51 not in proc.picks and proc.picks[101].encoder_grasp == 1234
+    assert reported == [(6, False)] and proc.counts == {"amended": 1, "withdrawn": 1}
+    assert 53 in proc.picks                      # 30 ms before its grasp: left as sent
