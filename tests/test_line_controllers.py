@@ -273,21 +273,8 @@ def test_a_refusal_to_retry_later_is_retried_on_the_line():
     Before, every refusal was final: a controller refusing each lump's first target "not
     reachable yet" had none picked (9 of 9 gangue lumps without refusals; one refused for
     0.3 s may pass meanwhile)."""
+    from studies.bench.controller_sweep import RefusesFirstTry
     from studies.bench.line import hour_stream, run_line
-    from studies.controller_sim import Controller
-
-    class RefusesFirstTry(Controller):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            self.tried: set = set()
-
-        def _on_target(self, conn, msg, wall):
-            if msg["lump"] in self.tried or not self.seen.add(msg["id"]):
-                return super()._on_target(conn, msg, wall)
-            self.tried.add(msg["lump"])
-            self.counts["targets"] += 1
-            self._ack(conn, msg["id"], wall)
-            self._outcome(msg["id"], "refused", reason="not reachable yet", retry_after_s=0.3)
 
     cal, s = hour_stream(0.1, seed=5)
     picks = []

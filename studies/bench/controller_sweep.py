@@ -110,6 +110,23 @@ class RefusesAll(Recorded):
             self._outcome(msg["id"], "refused", reason="robot in manual mode")
         self._ack(conn, msg["id"], wall)
 
+class RefusesFirstTry(Recorded):
+    """Refuses each lump's first target "not reachable yet", to be retried after 0.3 s (spec
+    §12.1 ``retry_after_s``); takes the next one."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.tried: set = set()
+
+    def _on_target(self, conn, msg, wall):
+        if msg["lump"] in self.tried or not self.seen.add(msg["id"]):
+            return super()._on_target(conn, msg, wall)
+        self.received.append(msg)
+        self.tried.add(msg["lump"])
+        self.counts["targets"] += 1
+        self._ack(conn, msg["id"], wall)
+        self._outcome(msg["id"], "refused", reason="not reachable yet", retry_after_s=0.3)
+
 class PhantomPicks(Recorded):
     """With each target, an ack and a success for an id the sorter never sent."""
 
@@ -187,7 +204,8 @@ def clock_at(offset_s):
 
 
 VARIANTS = {c.__name__: c for c in (
-    Recorded, OutOfOrderAcks, RefusesEveryOther, RefusesAll, PhantomPicks, ClosesAfterEachMessage,
+    Recorded, OutOfOrderAcks, RefusesEveryOther, RefusesAll, RefusesFirstTry, PhantomPicks,
+    ClosesAfterEachMessage,
     RefusesConnectionsFirst5s, RestartWithQueue, RestartSameBoot, ReadingJitter, ReadingsStop)}
 VARIANTS.update(ClockPlus5h=clock_at(5 * 3600.0), ClockMinus5h=clock_at(-5 * 3600.0 - 2 * POWER_ON_S),
                 ClockUnixEpoch=clock_at(1.798e9))
@@ -436,6 +454,7 @@ CASES = {
     "every message twice": {"faults": {"duplicate_p": 1.0}, "want_exit": 0},
     "refuses every other pick": {"variant": "RefusesEveryOther", "want_exit": 3, "say": "refused"},
     "refuses every pick": {"variant": "RefusesAll", "want_exit": 3, "say": "refused"},
+    "refuses each lump's first try, retry later": {"variant": "RefusesFirstTry", "want_exit": 0},
     "ack + success for a pick never sent": {"variant": "PhantomPicks", "want_exit": 3,
                                             "say": "never sent"},
     "lines split in 1-9 byte segments": {"proxy": "split_bytes", "want_exit": 0},
