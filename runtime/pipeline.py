@@ -285,7 +285,7 @@ class Sorter:
         else:
             sub_keys = None if keys is None else [keys[i] for i in idx]
         slip_mm, commit = (0.0, None) if self.dedup == "paper" else self._slip_of_frame(
-            pts, h, r_mm, encoder, frame)
+            pts, h, r_mm, encoder, frame, t_s)
         if self._frame_reading(encoder, t_s, slip_mm) is None:
             return _empty()
         if commit is not None:
@@ -327,13 +327,24 @@ class Sorter:
             return None
         return encoder
 
-    def _slip_of_frame(self, pts, h, r_mm, encoder: int, frame):
+    def _slip_of_frame(self, pts, h, r_mm, encoder: int, frame, t_s):
         """(The travel in mm the encoder's count lost over this frame as the camera sees it,
         when it is a slip, else 0; the call that books it, once the frame is taken, or None).
         The lumps in view all found ahead of where the count puts them
-        (:func:`runtime.slip.travel_error`); :class:`runtime.slip.SlipWatch` keeps the account."""
+        (:func:`runtime.slip.travel_error`); :class:`runtime.slip.SlipWatch` keeps the account.
+        Measured while a slip is known, when the count's reading stands ``slip.QUIET_MM`` or
+        more off the belt motion's prediction (a slip of ``slip.APPLY_MM`` a frame does; a
+        steady belt's readings stand off by the latch jitter, σ 0.5 mm), and every
+        ``slip.LEARN_EVERY`` frames (the lumps' parallax); else the frame costs nothing (it
+        cost 0.3–0.5 ms a frame measured on every one)."""
         tr = self.tracker
         if tr.last_encoder is None:
+            return 0.0, None
+        mo = self.motion
+        if (not self.slip.slipping and t_s is not None and self._motion_enc is not None
+                and mo.t_last is not None and self.frames % slip.LEARN_EVERY
+                and abs(self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
+                        - mo.predict_travel(float(t_s))) < slip.QUIET_MM):
             return 0.0, None
         last = tr.last_sightings()
         T_counter = tr.predicted_travel(encoder)
