@@ -341,14 +341,15 @@ class Sorter:
         if tr.last_encoder is None:
             return 0.0, None
         mo = self.motion
+        T_counter = tr.predicted_travel(encoder)
+        step = T_counter - tr.T
         if (not self.slip.slipping and t_s is not None and self._motion_enc is not None
                 and mo.t_last is not None and self.frames % slip.LEARN_EVERY
                 and abs(self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
                         - mo.predict_travel(float(t_s))) < slip.QUIET_MM):
+            self._last_step_mm = step
             return 0.0, None
         last = tr.last_sightings()
-        T_counter = tr.predicted_travel(encoder)
-        step = T_counter - tr.T
         error, oldest, samples = None, None, ()
         if len(last) and len(pts):
             pred_xy = np.column_stack([last[:, 0] + T_counter, last[:, 1]])
