@@ -39,6 +39,8 @@ SCENARIOS = {
                                 None),
     "wheel stands for 1 s (100 % under)": ({"slip_at_s": SLIP_AT_S, "slip_for_s": 1.0,
                                             "slip_under": 1.0}, None),
+    "wheel loses 10 mm in one frame": ({"slip_at_s": SLIP_AT_S, "slip_for_s": 1 / 7.0,
+                                        "slip_under": 0.14}, None),
     "slip 30 % for 8.6 s, camera blind 3 s inside it": (
         {"slip_at_s": SLIP_AT_S, "slip_for_s": 8.57, "slip_under": 0.3}, (220, 241)),
 }
