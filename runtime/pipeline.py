@@ -183,6 +183,7 @@ class Sorter:
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
         self.slip = slip.SlipWatch()      # the encoder's travel against the camera's
         self._last_step_mm = 0.0          # the belt's travel over the last frame (mm)
+        self._slip_clock = (None, None)   # t_s of the last two frames the slip watch saw
         self.in_flight: dict = {}         # target → the pick sent, until its grasp or outcome
         self._unbridged_seen = 0          # slip.unbridged when picks in flight were last checked
 
@@ -332,21 +333,18 @@ class Sorter:
         when it is a slip, else 0; the call that books it, once the frame is taken, or None).
         The lumps in view all found ahead of where the count puts them
         (:func:`runtime.slip.travel_error`); :class:`runtime.slip.SlipWatch` keeps the account.
-        Measured while a slip is known, when the count's reading stands ``slip.QUIET_MM`` or
-        more off the belt motion's prediction (a slip of ``slip.APPLY_MM`` a frame does; a
-        steady belt's readings stand off by the latch jitter, σ 0.5 mm), and every
-        ``slip.LEARN_EVERY`` frames (the lumps' parallax); else the frame costs nothing (it
-        cost 0.3–0.5 ms a frame measured on every one)."""
+        Measured while a slip is known, when the count's step is not the belt's last
+        (:meth:`_steady_step`), and every ``slip.LEARN_EVERY`` frames (the lumps' parallax);
+        else the frame costs nothing (it cost 0.3–0.5 ms a frame measured on every one)."""
         tr = self.tracker
         if tr.last_encoder is None:
             return 0.0, None
-        mo = self.motion
         T_counter = tr.predicted_travel(encoder)
         step = T_counter - tr.T
-        if (not self.slip.slipping and t_s is not None and self._motion_enc is not None
-                and mo.t_last is not None and self.frames % slip.LEARN_EVERY
-                and abs(self._motion_x + float(self.tf.travel_mm(encoder, self._motion_enc))
-                        - mo.predict_travel(float(t_s))) < slip.QUIET_MM):
+        t_last, t_before = self._slip_clock
+        self._slip_clock = (None if t_s is None else float(t_s), t_last)
+        if (not self.slip.slipping and self.frames % slip.LEARN_EVERY
+                and self._steady_step(step, t_s, t_last, t_before)):
             self._last_step_mm = step
             return 0.0, None
         last = tr.last_sightings()
@@ -371,6 +369,19 @@ class Sorter:
                            "camera while they disagree (further frames counted in slip.frames)",
                            frame, correction, step + correction, step)
         return self.slip.propose(error, step), commit
+
+    def _steady_step(self, step: float, t_s, t_last, t_before) -> bool:
+        """The count's step over this frame is the belt's last (frame-to-frame, scaled by the
+        frames' intervals) within ``slip.QUIET_MM``: no slip to look for (a slip of
+        ``slip.APPLY_MM`` a frame changes it by as much; a steady belt's latch jitter by σ 1.2
+        mm). Frames, not the belt motion: robots' readings fed to it at a slip's onset (the
+        count standing) bent its prediction to the count's."""
+        if t_s is None or t_last is None or t_before is None or not self._last_step_mm:
+            return False
+        dt, dt_last = float(t_s) - t_last, t_last - t_before
+        if not dt > 0 or not dt_last > 0:
+            return False
+        return abs(step - self._last_step_mm * dt / dt_last) < slip.QUIET_MM
 
     def _reading(self, encoder):
         """The frame's reading as an int of this counter's range, or None."""
