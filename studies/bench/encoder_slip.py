@@ -125,7 +125,7 @@ def run_one(d: Path, root: Path, tree=None) -> dict:
 
 
 def main(argv=None) -> int:
-    from studies.bench.options import sweep_parser
+    from studies.bench.options import sweep_parser, write_results
     args = sweep_parser(__doc__, "scenario").parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -141,9 +141,7 @@ def main(argv=None) -> int:
                   f"{r.get('miss')} err p50/p95/max {r.get('err_p50', 0):.1f}/"
                   f"{r.get('err_p95', 0):.1f}/{r.get('err_max', 0):.1f} mm | {r['said'][:150]}",
                   flush=True)
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
-    return 0
+    return write_results(args, results)
 
 
 if __name__ == "__main__":

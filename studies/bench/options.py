@@ -63,3 +63,11 @@ def sweep_parser(doc: str, what: str) -> argparse.ArgumentParser:
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--tree", type=Path, help="run sortcal from this checkout (PYTHONPATH)")
     return ap
+
+
+def write_results(args, results: dict) -> int:
+    """A sweep's end: its results to ``--json`` when asked; 0 (the sweep ran)."""
+    import json
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0

@@ -397,7 +397,7 @@ def _lumps_of_targets(d: Path, tree) -> dict:
 
 
 def main(argv=None) -> int:
-    from studies.bench.options import sweep_parser
+    from studies.bench.options import sweep_parser, write_results
     args = sweep_parser(__doc__, "scenario").parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     _base(args.out, "b7")
@@ -414,9 +414,7 @@ def main(argv=None) -> int:
         print(f"{name:45s} exit {r['exit']} tb {int(r['traceback'])} targets {r['targets']} picks "
               f"{r['picks']} ok {r['success']} miss {r['miss']}{extra} | {r['said'][:160]}",
               flush=True)
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
-    return 0
+    return write_results(args, results)
 
 
 if __name__ == "__main__":
