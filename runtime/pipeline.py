@@ -181,7 +181,12 @@ class Sorter:
         self._frame_dts: list = []         # the last frame intervals (s)
         self._logged: set = set()          # places whose warning/error was logged already
         self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
-        self.slip = slip.SlipWatch()      # the encoder's travel against the camera's
+        self._start_slip_watch()
+
+    def _start_slip_watch(self):
+        """The encoder's travel against the camera's (:mod:`runtime.slip`) and the picks in
+        flight it may make wrong (:meth:`amendments`)."""
+        self.slip = slip.SlipWatch()
         self._last_step_mm = 0.0          # the belt's travel over the last frame (mm)
         self._slip_clock = (None, None)   # t_s of the last two frames the slip watch saw
         self.in_flight: dict = {}         # target → the pick sent, until its grasp or outcome

@@ -194,9 +194,11 @@ def test_run_flags_a_latch_offset_and_a_belt_no_robot_can_follow(tmp_path):
 
 
 def test_a_slipping_encoder_is_said(tmp_path, caplog):
-    """The encoder wheel slips: it under-counts the belt by 30 % for 40 frames. Lumps are not
-    where its travel puts them and are lost (13 of 300 on the sweep's stream) — before without a
-    word. Now it is logged; the clean stream says nothing of it."""
+    """The encoder wheel slips: it under-counts the belt by 30 % for 40 frames. Lumps were not
+    where its travel put them and were lost (13 of 300 on the sweep's stream) — before round 10
+    without a word, then said ('not seen where the encoder's travel puts them'). Since round 12
+    the camera measures the slip and carries the lumps through it (tests/test_encoder_slip.py):
+    said as a slip, no lump taken for lost; the clean stream says nothing of it."""
     d = _stream(tmp_path, lumps=100)
     state = {"prev": None, "lost": 0}
 
@@ -211,9 +213,10 @@ def test_a_slipping_encoder_is_said(tmp_path, caplog):
     with caplog.at_level(logging.WARNING):
         clean = sortcal_main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
                               str(d / "targets.csv")])
-    assert clean == 0 and "encoder's travel" not in caplog.text
+    assert clean == 0 and "encoder's travel" not in caplog.text and "slips" not in caplog.text
     _rewrite(d, slip)
     with caplog.at_level(logging.WARNING):
         assert sortcal_main(["replay", str(d / "calibration.json"), str(d / "stream.csv"), "-o",
                              str(d / "targets.csv")]) == 0
-    assert "not seen where the encoder's travel puts them" in caplog.text
+    assert "the encoder's wheel slips" in caplog.text
+    assert "not seen where the encoder's travel puts them" not in caplog.text
