@@ -357,7 +357,8 @@ class Sorter:
         if len(last) and len(pts):
             pred_xy = np.column_stack([last[:, 0] + T_counter, last[:, 1]])
             moved = T_counter - tr.tracks.floats[:tr.tracks.size, LAST_TRAVEL]
-            search = max(slip.SEARCH_MIN_MM, slip.SEARCH_STEP * abs(self._last_step_mm))
+            search = min(slip.SEARCH_MAX_MM, max(slip.SEARCH_MIN_MM,
+                                                 slip.SEARCH_STEP * abs(self._last_step_mm)))
             error, rows, samples = slip.travel_error(
                 pred_xy, moved, last[:, 2:4], pts[:, :2], np.column_stack([h, r_mm]), search,
                 tr._tol_abs, tr._tol_rel, self.slip.parallax_per_mm, self.slip.min_pairs)
