@@ -24,7 +24,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-APPLY_MM = 8.0        # a frame's travel error at least this (mm) is a slip, corrected
+APPLY_MM = 8.0        # a frame's travel error at least this (mm) …
+APPLY_SHARE = 0.05    # … and this share of the count's step is a slip, corrected (a 3 m/s
+                      # belt's 430 mm steps: the parallax's scatter read as −13 mm slips)
 CLUSTER_MM = 3.0      # pairs within this of each other agree on one travel error
 Y_TOL_MM = 6.0        # a lump and a detection agree across the belt within this
 MIN_PAIRS = 2         # at least this many lumps must agree …
@@ -137,7 +139,7 @@ class SlipWatch:
                 self.unbridged += self._gap[1]
                 self.unbridged_mm += abs(self._gap[2])
             self._gap = None
-        if abs(error_mm) < APPLY_MM:
+        if abs(error_mm) < self._apply_mm(counter_step_mm):
             self.slipping, self.rate = False, 1.0
             self._learn_parallax(samples)
             return 0.0
@@ -168,7 +170,12 @@ class SlipWatch:
         the reading with it before the frame is taken)."""
         if error_mm is None:
             return counter_step_mm * (1.0 / self.rate - 1.0) if self.slipping else 0.0
-        return error_mm if abs(error_mm) >= APPLY_MM else 0.0
+        return error_mm if abs(error_mm) >= self._apply_mm(counter_step_mm) else 0.0
+
+    @staticmethod
+    def _apply_mm(counter_step_mm: float) -> float:
+        """The least error (mm) of a frame that is a slip."""
+        return max(APPLY_MM, APPLY_SHARE * abs(counter_step_mm))
 
     @property
     def min_pairs(self) -> int:
