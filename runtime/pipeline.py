@@ -31,7 +31,7 @@ from runtime.belt_motion import BeltMotion, BeltMotionLimits, ReadingOffset
 from runtime.paper_rule import PaperDedup
 from runtime.picks import Pick
 from runtime.tracker import BeltTracker
-from runtime.tracks import LAST_FRAME, LAST_TRAVEL
+from runtime.tracks import FIRST_FRAME, LAST_TRAVEL
 from runtime.tracker_config import TrackerConfig, tracker_config_from_calibration
 from runtime.motion import MotionLimits
 from runtime.safety import SafetyGate, SafetyLimits
@@ -339,7 +339,7 @@ class Sorter:
         The lumps in view all found ahead of where the count puts them
         (:func:`runtime.slip.travel_error`); :class:`runtime.slip.SlipWatch` keeps the account.
         Measured while a slip is known, when the count's step is not the belt's last
-        (:meth:`_steady_step`), and every ``slip.LEARN_EVERY`` frames (the lumps' parallax);
+        (:meth:`_expected_step`), and every ``slip.LEARN_EVERY`` frames (the lumps' parallax);
         else the frame costs nothing (it cost 0.3–0.5 ms a frame measured on every one)."""
         tr = self.tracker
         if tr.last_encoder is None:
@@ -348,10 +348,12 @@ class Sorter:
         step = T_counter - tr.T
         t_last, t_before = self._slip_clock
         self._slip_clock = (None if t_s is None else float(t_s), t_last)
-        if (not self.slip.slipping and self.frames % slip.LEARN_EVERY
-                and self._steady_step(step, t_s, t_last, t_before)):
+        belt_step = self._expected_step(t_s, t_last, t_before)
+        if (not self.slip.slipping and self.frames % slip.LEARN_EVERY and belt_step is not None
+                and abs(step - belt_step) < slip.QUIET_MM):
             self._last_step_mm = step
             return 0.0, None
+        belt_step = self._last_step_mm if belt_step is None else belt_step
         last = tr.last_sightings()
         error, oldest, samples = None, None, ()
         if len(last) and len(pts):
@@ -363,10 +365,10 @@ class Sorter:
                 pred_xy, moved, last[:, 2:4], pts[:, :2], np.column_stack([h, r_mm]), search,
                 tr._tol_abs, tr._tol_rel, self.slip.parallax_per_mm, self.slip.min_pairs)
             if error is not None:
-                oldest = int(tr.tracks.ints[rows, LAST_FRAME].min())
+                oldest = int(tr.tracks.ints[rows, FIRST_FRAME].min())
 
         def commit():
-            correction = self.slip.frame(error, oldest, step, frame, samples)
+            correction = self.slip.frame(error, oldest, step, frame, samples, belt_step)
             self._last_step_mm = step + correction
             if correction and error is not None:
                 self._once("slip", "frame %s: the lumps in view are %+.1f mm ahead of where the "
@@ -374,20 +376,20 @@ class Sorter:
                            "mm): the encoder's wheel slips; the belt's travel is taken from the "
                            "camera while they disagree (further frames counted in slip.frames)",
                            frame, correction, step + correction, step)
-        return self.slip.propose(error, step), commit
+        return self.slip.propose(error, step, belt_step), commit
 
-    def _steady_step(self, step: float, t_s, t_last, t_before) -> bool:
-        """The count's step over this frame is the belt's last (frame-to-frame, scaled by the
-        frames' intervals) within ``slip.QUIET_MM``: no slip to look for (a slip of
-        ``slip.APPLY_MM`` a frame changes it by as much; a steady belt's latch jitter by σ 1.2
-        mm). Frames, not the belt motion: robots' readings fed to it at a slip's onset (the
-        count standing) bent its prediction to the count's."""
+    def _expected_step(self, t_s, t_last, t_before):
+        """The belt's travel over this frame as its last frame's, scaled by the frames'
+        intervals (None when not known). A count's step within ``slip.QUIET_MM`` of it leaves
+        no slip to look for (a slip of ``slip.APPLY_MM`` a frame changes it by as much; a
+        steady belt's latch jitter by σ 1.2 mm): frames, not the belt motion — robots' readings
+        fed to it at a slip's onset (the count standing) bent its prediction to the count's."""
         if t_s is None or t_last is None or t_before is None or not self._last_step_mm:
-            return False
+            return None
         dt, dt_last = float(t_s) - t_last, t_last - t_before
         if not dt > 0 or not dt_last > 0:
-            return False
-        return abs(step - self._last_step_mm * dt / dt_last) < slip.QUIET_MM
+            return None
+        return self._last_step_mm * dt / dt_last
 
     def _reading(self, encoder):
         """The frame's reading as an int of this counter's range, or None."""

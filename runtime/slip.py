@@ -98,9 +98,12 @@ class SlipWatch:
     ``frames``: frames corrected by a measurement; ``largest_mm``: the largest correction of
     one frame; ``rate``: the counter's travel per mm of belt while it slips (1 when it does
     not: what a controller's own count will read). A frame of a slip in which no error can be
-    measured (too few lumps in view agree) is carried at that rate (``extrapolated``); the
+    measured (too few lumps in view agree) is given the belt's last step (``extrapolated``: the
+    belt moves on as it did, the count is what misbehaves; carried at the rate instead, a stale
+    latch's rate of ~0 made guesses of metres); the
     next measurement on a lump seen before that gap corrects what the guess missed (the lumps
-    tell the whole travel since their last sighting). The measured error is taken net of the
+    tell the whole travel since their last sighting; one the tracker carried through the gap
+    was within its gate of the guess). The measured error is taken net of the
     lumps' parallax (``parallax_per_mm``, learnt on the frames the encoder is right; left in,
     the 30 % slip of ``studies.bench.stream_sweep`` was corrected 100 mm short of 1,264). A
     gap that no lump seen before it bridges leaves the travel over it unknown: ``unbridged``
@@ -120,15 +123,18 @@ class SlipWatch:
     _samples: list = field(default_factory=list)    # parallax samples of the last frames
     _gap: list | None = None                        # [first frame, frames, mm] of a gap
 
-    def frame(self, error_mm, oldest_seen, counter_step_mm: float, frame, samples=()) -> float:
+    def frame(self, error_mm, oldest_seen, counter_step_mm: float, frame, samples=(),
+              belt_step_mm: float = 0.0) -> float:
         """The correction (mm) to add to this frame's encoder travel: the measured error
-        ``error_mm`` (None: not measurable; ``oldest_seen``: the earliest last-sighting frame
-        of the lumps that agreed on it; ``samples``: their parallax samples) when it is a slip,
-        the slip's rate carried over an unmeasured frame of a slip, else 0."""
+        ``error_mm`` (None: not measurable; ``oldest_seen``: the first frame that saw one of
+        the lumps that agreed on it — one the tracker carried through a gap bridges it;
+        ``samples``: their parallax samples) when it is a slip; over an unmeasured frame of a
+        slip the belt's step expected (``belt_step_mm``, its last scaled by the frames'
+        intervals) less the count's; else 0."""
         if error_mm is None:
             if not self.slipping:
                 return 0.0
-            guess = counter_step_mm * (1.0 / self.rate - 1.0)
+            guess = belt_step_mm - counter_step_mm
             self._gap = self._gap or [frame, 0, 0.0]
             self._gap[1] += 1
             self._gap[2] += guess
@@ -165,11 +171,11 @@ class SlipWatch:
         if len(r) >= PARALLAX_MIN:
             self.parallax_per_mm = float(np.median(r))
 
-    def propose(self, error_mm, counter_step_mm: float) -> float:
+    def propose(self, error_mm, counter_step_mm: float, belt_step_mm: float = 0.0) -> float:
         """What :meth:`frame` would return for this frame, changing nothing (the sorter tests
         the reading with it before the frame is taken)."""
         if error_mm is None:
-            return counter_step_mm * (1.0 / self.rate - 1.0) if self.slipping else 0.0
+            return belt_step_mm - counter_step_mm if self.slipping else 0.0
         return error_mm if abs(error_mm) >= self._apply_mm(counter_step_mm) else 0.0
 
     @staticmethod

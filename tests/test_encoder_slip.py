@@ -50,11 +50,11 @@ def test_a_watch_carries_a_slip_over_a_gap_and_says_when_none_bridged_it():
     w = slip.SlipWatch()
     assert w.frame(1.5, 0, 71.0, 10) == 0.0 and not w.slipping      # jitter: no slip
     assert w.frame(21.0, 10, 50.0, 11) == 21.0 and w.rate == pytest.approx(50 / 71)
-    guess = w.frame(None, None, 50.0, 12)                           # unmeasured: at the rate
+    guess = w.frame(None, None, 50.0, 12, belt_step_mm=71.0)        # unmeasured: the belt's step
     assert guess == pytest.approx(21.0) and w.extrapolated == 1
     w.frame(21.0, 11, 50.0, 13)                                     # a lump seen before the gap
     assert w.unbridged == 0
-    w.frame(None, None, 50.0, 14)
+    w.frame(None, None, 50.0, 14, belt_step_mm=71.0)
     w.frame(21.0, 14, 50.0, 15)                                     # only lumps seen since
     assert w.unbridged == 1 and w.unbridged_mm == pytest.approx(21.0)
     assert w.frame(0.3, 15, 71.0, 16) == 0.0 and not w.slipping and w.rate == 1.0
