@@ -735,7 +735,8 @@ class Sorter:
         if encoder_now is None or tr.last_encoder is None:
             return tr.T, True
         enc = self._reading(encoder_now)
-        if enc is None or (t_s is not None and not self._robot_reading_ok(enc, float(t_s))):
+        if enc is None or self.slip.unconfirmed or (t_s is not None
+                                                    and not self._robot_reading_ok(enc, float(t_s))):
             return tr.T, False
         return tr.T + self._belt_mm(float(self.tf.travel_mm(enc, tr.last_encoder))), True
 
@@ -915,7 +916,7 @@ class Sorter:
     def _amendments(self):
         mo, tr = self.motion, self.tracker
         t_now = mo.t_last
-        if not self.in_flight or t_now is None or tr.last_encoder is None:
+        if not self.in_flight or t_now is None or tr.last_encoder is None or self.slip.unconfirmed:
             return []
         out = []
         withdraw = self.slip.unbridged > self._unbridged_seen

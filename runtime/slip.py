@@ -39,6 +39,7 @@ PARALLAX_STEP_MM = 10.0   # pairs of lumps moved at least this …
 PARALLAX_HEIGHT_MM = 10.0  # … and at least this tall teach the lumps' parallax, …
 PARALLAX_SAMPLES = 512     # … the last this many of them …
 PARALLAX_MIN = 30          # … once there are this many
+RATE_FRAMES = 5            # a slip's rate: the count's travel over the belt's, this many frames
 LEARN_EVERY = 4            # a frame the count agrees with the belt's motion is measured this seldom
 QUIET_MM = 4.0             # … the count agrees: within this of the belt motion's prediction
 
@@ -121,6 +122,7 @@ class SlipWatch:
     parallax_per_mm: float = 0.0   # a lump's measured step is short of the belt's by this × h
     episodes: list = field(default_factory=list)    # [first frame, last frame, mm] per slip
     _samples: list = field(default_factory=list)    # parallax samples of the last frames
+    _steps: list = field(default_factory=list)      # (count's, belt's step) of the slip's frames
     _gap: list | None = None                        # [first frame, frames, mm] of a gap
 
     def frame(self, error_mm, oldest_seen, counter_step_mm: float, frame, samples=(),
@@ -151,11 +153,17 @@ class SlipWatch:
             return 0.0
         self.frames += 1
         self.largest_mm = max(self.largest_mm, abs(error_mm))
-        true_step = counter_step_mm + error_mm
-        if abs(true_step) > APPLY_MM:
-            self.rate = min(2.0, max(0.05, counter_step_mm / true_step))
         if not self.slipping:
             self.episodes.append([frame, frame, 0.0])
+            self._steps.clear()
+        # the rate over the slip's last RATE_FRAMES frames, from its second on: a latch that
+        # repeated the last count once (the encoder itself right) read as a rate of 0, then of
+        # 2 on its catch-up, and a pick planned at either missed
+        self._steps.append((counter_step_mm, counter_step_mm + error_mm))
+        del self._steps[:-RATE_FRAMES]
+        counted, moved = (sum(c) for c in zip(*self._steps, strict=True))
+        if len(self._steps) > 1 and abs(moved) > APPLY_MM:
+            self.rate = min(2.0, max(0.05, counted / moved))
         self.slipping = True
         return self._account(error_mm, frame)
 
@@ -182,6 +190,14 @@ class SlipWatch:
     def _apply_mm(counter_step_mm: float) -> float:
         """The least error (mm) of a frame that is a slip."""
         return max(APPLY_MM, APPLY_SHARE * abs(counter_step_mm))
+
+    @property
+    def unconfirmed(self) -> bool:
+        """A slip seen on one frame only: a wheel that slips, or a latch that repeated the last
+        count once while the encoder went on (its next frame catches up). The sorter neither
+        plans nor amends until the next frame tells (planned from the stale latch with the
+        camera's travel, picks were a frame's travel off: 72–263 mm)."""
+        return self.slipping and len(self._steps) < 2
 
     @property
     def min_pairs(self) -> int:

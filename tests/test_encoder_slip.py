@@ -49,16 +49,20 @@ def test_a_watch_carries_a_slip_over_a_gap_and_says_when_none_bridged_it():
     from runtime import slip
     w = slip.SlipWatch()
     assert w.frame(1.5, 0, 71.0, 10) == 0.0 and not w.slipping      # jitter: no slip
-    assert w.frame(21.0, 10, 50.0, 11) == 21.0 and w.rate == pytest.approx(50 / 71)
-    guess = w.frame(None, None, 50.0, 12, belt_step_mm=71.0)        # unmeasured: the belt's step
+    assert w.frame(21.0, 10, 50.0, 11) == 21.0 and w.rate == 1.0     # one frame: no rate yet
+    assert w.frame(21.0, 10, 50.0, 12) == 21.0 and w.rate == pytest.approx(50 / 71)
+    guess = w.frame(None, None, 50.0, 13, belt_step_mm=71.0)        # unmeasured: the belt's step
     assert guess == pytest.approx(21.0) and w.extrapolated == 1
-    w.frame(21.0, 11, 50.0, 13)                                     # a lump seen before the gap
+    w.frame(21.0, 11, 50.0, 14)                                     # a lump seen before the gap
     assert w.unbridged == 0
-    w.frame(None, None, 50.0, 14, belt_step_mm=71.0)
-    w.frame(21.0, 14, 50.0, 15)                                     # only lumps seen since
+    w.frame(None, None, 50.0, 15, belt_step_mm=71.0)
+    w.frame(21.0, 15, 50.0, 16)                                     # only lumps seen since
     assert w.unbridged == 1 and w.unbridged_mm == pytest.approx(21.0)
-    assert w.frame(0.3, 15, 71.0, 16) == 0.0 and not w.slipping and w.rate == 1.0
-    assert w.episodes == [[11, 15, pytest.approx(105.0)]]
+    assert w.frame(0.3, 16, 71.0, 17) == 0.0 and not w.slipping and w.rate == 1.0
+    assert w.episodes == [[11, 16, pytest.approx(126.0)]]
+    # a latch that repeated the last count once, then caught up: no rate but 1
+    assert w.frame(71.0, 17, 0.0, 30) == 71.0 and w.rate == 1.0
+    assert w.frame(-71.0, 17, 142.0, 31) == -71.0 and w.rate == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("settings", [SLIP, {**SLIP, "slip_for_s": 3.0, "slip_under": 0.6}],
