@@ -179,20 +179,29 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         refined, outlines = fill_holes(refined, outlines=True)
     else:
         refined = fill_holes(refined)
-    if s.notch_fit_order and n == 1 and interior is not None and interior[0] is not None:
-        refined = fill_outline_notches(refined, grown, s.notch_fit_order, *s.notch_fit_px,
-                                       s.notch_depth_px, s.notch_least_px,
-                                       s.notch_fit_wave_px)                  # wide pockets
-    if s.vein_band_px and n == 1:   # veins along the outline as thin bands (veined lumps)
-        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s,
-                                     interior, half_bands_past_blur if s.bands_past_blur
-                                     else None)
+    if n == 1:
+        refined = _single_lump_outline(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s,
+                                       interior)
     parts = None
     if n > 1:
         parts = split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, grown,
                                  belt_c, lump_c, coarse, s)
         refined = cv2.compare(parts, 0, cv2.CMP_GT)
     return Group(roi, (X0, Y0), refined, core, parts, n)
+
+
+def _single_lump_outline(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s, interior):
+    """A single lump's outline mended where veins leave it: wide vein pockets filled up to a
+    smooth fit of the outline, and veins along the outline taken in as thin bands."""
+    if s.notch_fit_order and interior is not None and interior[0] is not None:
+        refined = fill_outline_notches(refined, grown, s.notch_fit_order, *s.notch_fit_px,
+                                       s.notch_depth_px, s.notch_least_px,
+                                       s.notch_fit_wave_px)                  # wide pockets
+    if s.vein_band_px:              # veins along the outline as thin bands (veined lumps)
+        refined = with_outline_veins(refined, roi, core, edge, grown, belt_c, lump_c, coarse, s,
+                                     interior, half_bands_past_blur if s.bands_past_blur
+                                     else None)
+    return refined
 
 
 def split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, grown, belt_c, lump_c,
