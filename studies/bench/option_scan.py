@@ -102,7 +102,9 @@ def make_fixtures(root: Path) -> dict:
 
 
 def _images(data: Path) -> None:
-    """Four rendered belt frames with their label masks (train-classifier, detect)."""
+    """Eight rendered belt frames with their label masks (train-classifier, detect: four
+    frames held 4 gangue examples, fewer than the classifier's 8, and train-classifier's
+    working command was refused by itself)."""
     import cv2
     import numpy as np
 
@@ -110,7 +112,7 @@ def _images(data: Path) -> None:
     colours = {"coal": [128, 0, 0], "gangue": [0, 128, 0]}
     for d in ("images", "masks"):
         (data / d).mkdir(parents=True, exist_ok=True)
-    for i in range(4):
+    for i in range(8):
         frame = render_belt_frame(400 + i, 10, appearance=conditions("uneven" if i % 2 else "dark"))
         mask = np.zeros(frame.image.shape + (3,), np.uint8)
         for t in frame.lumps:
