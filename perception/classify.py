@@ -400,7 +400,11 @@ def load_classifier(spec: str) -> LumpClassifier:
     except (ImportError, AttributeError) as exc:
         raise ValueError(f"cannot import classifier {spec!r}: {exc}") from exc
     if not hasattr(obj, "classify") and callable(obj):
-        obj = obj()
+        try:
+            obj = obj()
+        except Exception as exc:  # noqa: BLE001  (a factory of any module: 'json:loads')
+            raise ValueError(f"classifier {spec!r}: calling it gave {type(exc).__name__}: "
+                             f"{exc}") from exc
     if not hasattr(obj, "classify"):
         raise ValueError(f"classifier {spec!r} has no classify(features) method")
     return obj

@@ -57,6 +57,8 @@ import json
 import logging
 import sys
 
+from calib.option_effect import Needs, check_needs
+
 log = logging.getLogger(__name__)
 
 # ``sortcal run --calibration CAL --source SOURCE --controller URL [--realtime]`` (spec §12)
@@ -100,11 +102,23 @@ SETTING_RANGES = {"delta_mm": (1e-3, 1000.0), "r_max_mm": (1.0, 5000.0),
                   "gate_mm": (1e-3, 5000.0), "min_hits": (1, 1000)}
 
 
+def _is(value):
+    return lambda v: v == value
+
+
+# replay's settings act with one de-duplication or sieve only (the other's were ignored)
+REPLAY_NEEDS = (Needs("delta_mm", 10.0, "dedup", _is("paper"), "--dedup paper"),
+                Needs("r_max_mm", 100.0, "sieve", _is("paper"), "--sieve paper"),
+                Needs("gate_mm", None, "dedup", _is("track"), "--dedup track (the default)"),
+                Needs("min_hits", None, "dedup", _is("track"), "--dedup track (the default)"))
+
+
 def run_replay(args) -> int:
     from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
     from runtime.replay import check_encoder_range, read_stream, replay, write_targets
     from runtime.tracker_config import GATE_MAX_MM
 
+    check_needs(args, REPLAY_NEEDS)
     cal = load_calibration(args.calibration)
     flagged = warn_flagged_calibration(cal, args.calibration)
     check_runtime_calibration(cal, args.calibration, picks=False)    # belt positions only

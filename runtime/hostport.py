@@ -4,6 +4,7 @@ counts as loopback (standard library only: the runtime's light install uses it).
 from __future__ import annotations
 
 import ipaddress
+import re
 import socket
 
 LOOPBACK_NAMES = ("localhost",)
@@ -23,11 +24,34 @@ def split_hostport(text: str) -> tuple[str, int]:
             raise ValueError(f"an IPv6 address goes in brackets, e.g. [::1]:PORT, got {text!r}")
     if not host or not port.isdigit():
         raise ValueError(f"expected HOST:PORT with PORT 0–65535, got {text!r}")
+    check_host(host)
     if not port.isascii():                  # Unicode digits: int() reads them
         raise ValueError(f"port {port!r} is not ASCII digits")
     if int(port) > 65535:
         raise ValueError(f"port {port} outside 0–65535")
     return host, int(port)
+
+
+_NAME_LABEL = re.compile(r"[A-Za-z0-9_](?:[A-Za-z0-9_-]{0,61}[A-Za-z0-9_])?")
+
+
+def check_host(host: str) -> None:
+    """A host as typed (brackets around an IPv6 address allowed): an IPv4 or IPv6 address, or
+    a name of ASCII letters, digits, '-' and '_' between dots; ValueError naming it otherwise
+    (``' 127.0.0.1'`` and ``256.1.1.1`` were taken, and the link then tried them for ever)."""
+    bare = unbracket(host)
+    if not bare:
+        raise ValueError(f"an empty host in {host!r}")
+    if ":" in bare or bare.replace(".", "").isdigit():
+        try:
+            ipaddress.ip_address(bare)
+        except ValueError:
+            raise ValueError(f"{host!r} is not an IP address") from None
+        return
+    labels = bare[:-1].split(".") if bare.endswith(".") else bare.split(".")
+    if len(bare) > 253 or not all(_NAME_LABEL.fullmatch(label) for label in labels):
+        raise ValueError(f"{host!r} is not a host name (ASCII letters, digits, '-' between "
+                         "dots; no blanks)")
 
 
 def unbracket(host: str) -> str:

@@ -62,6 +62,20 @@ def check_number_options(parser: argparse.ArgumentParser, args) -> None:
     check(_chosen_actions(parser, args), args)
 
 
+def check_text_options(parser: argparse.ArgumentParser, args) -> None:
+    """No text option is given an empty or blank value: ``--status-http ''`` served nothing,
+    ``--conditions ''`` ran every condition, ``--classifier ''`` used the built-in model, each
+    exit 0 as if the option were left out. Refused naming the option, exit 2."""
+    for action in _chosen_actions(parser, args):
+        if action.type is not None or not action.option_strings or action.nargs == 0:
+            continue
+        value = getattr(args, action.dest, None)
+        for v in value if isinstance(value, list) else [value]:
+            if isinstance(v, str) and not v.strip() and v is not action.default:
+                raise InputError("an empty value (leave the option out for its default)",
+                                 field=action.option_strings[-1])
+
+
 def check_outputs(parser: argparse.ArgumentParser, args) -> None:
     """Refuse, before any work, output paths whose folder is missing or not writable."""
     from calib.atomic import check_writable_parent
@@ -273,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig(level=logging.WARNING, format="sortcal: %(levelname)s: %(message)s")
     try:
         check_number_options(parser, args)
+        check_text_options(parser, args)
         check_outputs(parser, args)
         status = int(args.func(args) or 0)
         sys.stdout.flush()

@@ -186,7 +186,13 @@ def say_untrusted(command: str, session: str, exc, as_json: bool = False) -> int
 def check_serve_options(args) -> None:
     """``serve``'s port and controller options, before the session is read and advised on:
     ``--pki`` only with an ``opc.tcp://`` controller (it was silently ignored), a folder with
-    the client's certificates."""
+    the client's certificates; ``--host`` an address or a name (``' 127.0.0.1'`` failed
+    inside the server)."""
+    from runtime.hostport import check_host
+    try:
+        check_host(args.host)
+    except ValueError as exc:
+        raise InputError(str(exc), field="--host") from None
     if not args.controller:
         if args.pki:
             raise InputError("only with --controller opc.tcp://HOST:PORT", field="--pki")

@@ -120,7 +120,7 @@ def _classifier(args):
         try:
             return load_classifier(args.classifier)
         except ValueError as exc:
-            raise InputError(str(exc), source=args.classifier) from exc
+            raise InputError(str(exc), source=args.classifier, field="--classifier") from exc
     return default_classifier()
 
 

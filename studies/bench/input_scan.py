@@ -221,6 +221,8 @@ def combo_cases(fx: dict) -> list:
                      ("--scheduler", "urgent"), ("--tolerance-mm", "10"),
                      ("--truth", str(fx["stream"]))):
         add(("replay",), f"{opt} without --picks", {opt: [val]}, (opt, "--picks"))
+    for opt, vals in (("--dedup", ["paper"]), ("--min-hits", ["3"])):
+        add(("replay",), f"--picks + {opt}", {"--picks": ["{out}/picks.csv"], opt: vals}, (opt,))
     add(("replay",), "--min-hits above the stream's frames", {"--min-hits": ["1000"]},
         ("--min-hits",), "flag")
     add(("run",), "--status-token without --status-http", {"--status-token": ["t"]},
@@ -391,14 +393,19 @@ def _csv_variant(src: Path, dst: Path, shuffle=False, metres=()) -> None:
     dst.write_text("\n".join(out) + "\n")
 
 
-# each file argument of a working command: (words, option or position, the kinds it takes,
-# how to put a path in)
-FILE_KINDS = ("session", "csv session", "calibration", "runtime calibration", "truth", "camera",
-              "sightings", "predictions", "stream", "belt", "stream truth", "targets", "picks",
-              "results", "classes", "model", "detections", "advice", "image", "mask",
-              "session v2", "calibration v2", "session in m", "grey png", "tiny png",
-              "text as png", "json list", "binary", "utf16 session", "stream shuffled",
-              "stream in m", "sightings in m", "predictions shuffled", "belt in m", "jsonl log")
+# the file types, by family: an argument of a family is given every type of it and one or
+# two of each other family (a JSON where a CSV is read fails the same way whichever JSON)
+JSON_KINDS = ("session", "calibration", "runtime calibration", "truth", "camera", "classes",
+              "model", "detections", "advice", "session v2", "calibration v2", "session in m",
+              "json list", "utf16 session", "jsonl log")
+CSV_KINDS = ("sightings", "predictions", "stream", "belt", "stream truth", "targets", "picks",
+             "results", "stream shuffled", "stream in m", "sightings in m",
+             "predictions shuffled", "belt in m")
+IMAGE_KINDS = ("image", "mask", "grey png", "tiny png", "text as png")
+FAMILIES = {"json": JSON_KINDS, "csv": CSV_KINDS, "image": IMAGE_KINDS}
+OTHERS = {"json": ("stream", "image", "binary"), "csv": ("session", "image", "binary"),
+          "image": ("session", "stream", "binary")}
+FILE_KINDS = JSON_KINDS + CSV_KINDS + IMAGE_KINDS + ("binary", "csv session")
 
 
 def kind_paths(fx: dict) -> dict:
@@ -412,41 +419,43 @@ def kind_paths(fx: dict) -> dict:
     return {k: str(base.get(k, fx.get(k))) for k in FILE_KINDS}
 
 
-# (words, argument, kinds taken, kinds where exit 0 is a decision); the argument is the option
-# or 'positional N' (its index among the working command's words)
+# (words, argument, family, kinds taken, kinds where exit 0 is a decision); the argument is
+# the option or the position of the path among the working command's words
+SESSION = ("session", "csv session")
 FILE_ARGUMENTS = [
-    (("check",), 1, ("session", "csv session"), ("utf16 session",)),
-    (("calibrate",), 1, ("session", "csv session"), ("utf16 session",)),
-    (("predict",), 1, ("calibration", "runtime calibration"), ()),
-    (("predict",), 2, ("sightings",), ("predictions", "predictions shuffled", "sightings in m")),
-    (("study", "score"), 2, ("truth",), ()),
-    (("study", "score"), 3, ("predictions", "predictions shuffled"), ()),
-    (("study", "figures"), 2, ("results",), ()),
-    (("uncertainty",), 1, ("session", "csv session"), ("utf16 session",)),
-    (("uncertainty",), 2, ("calibration",), ()),
-    (("replay",), 1, ("runtime calibration", "calibration"), ()),
-    (("replay",), 2, ("stream", "stream shuffled"), ("stream in m",)),
-    (("run",), "--calibration", ("runtime calibration", "calibration"), ()),
-    (("run",), "--source", ("stream", "stream shuffled"), ("image", "mask", "stream in m")),
-    (("train-classifier",), "--classes", ("classes",), ()),
-    (("detect",), 1, ("image", "mask", "grey png"), ()),
-    (("detect",), "--classifier", ("model",), ()),
-    (("detect",), "--belt-image", ("image", "mask", "grey png"), ()),
-    (("controller-sim",), "--cell", ("runtime calibration", "truth", "calibration"), ()),
-    (("controller-sim",), "--belt", ("belt",), ("belt in m",)),
-    (("commission", "next"), 2, ("session", "csv session"), ("utf16 session",)),
-    (("commission", "serve"), 2, ("session", "csv session"), ("utf16 session",)),
+    (("check",), 1, "json", SESSION, ("utf16 session",)),
+    (("calibrate",), 1, "json", SESSION, ("utf16 session",)),
+    (("predict",), 1, "json", ("calibration", "runtime calibration"), ()),
+    (("predict",), 2, "csv", ("sightings",),
+     ("predictions", "predictions shuffled", "sightings in m")),
+    (("study", "score"), 2, "json", ("truth",), ()),
+    (("study", "score"), 3, "csv", ("predictions", "predictions shuffled"), ()),
+    (("study", "figures"), 2, "csv", ("results",), ()),
+    (("uncertainty",), 1, "json", SESSION, ("utf16 session",)),
+    (("uncertainty",), 2, "json", ("calibration",), ()),
+    (("replay",), 1, "json", ("runtime calibration", "calibration"), ()),
+    (("replay",), 2, "csv", ("stream", "stream shuffled"), ("stream in m",)),
+    (("run",), "--calibration", "json", ("runtime calibration", "calibration"), ()),
+    (("run",), "--source", "csv", ("stream", "stream shuffled"), ("image", "stream in m")),
+    (("train-classifier",), "--classes", "json", ("classes",), ()),
+    (("detect",), 1, "image", ("image", "mask", "grey png"), ()),
+    (("detect",), "--classifier", "json", ("model",), ()),
+    (("detect",), "--belt-image", "image", ("image", "mask", "grey png"), ()),
+    (("controller-sim",), "--cell", "json", ("runtime calibration", "truth", "calibration"), ()),
+    (("controller-sim",), "--belt", "csv", ("belt",), ("belt in m",)),
+    (("commission", "next"), 2, "json", SESSION, ("utf16 session",)),
+    (("commission", "serve"), 2, "json", SESSION, ("utf16 session",)),
 ]
 
 
 def file_cases(fx: dict, commands=None) -> list:
     paths = kind_paths(fx)
     out = []
-    for words, where, takes, decided in FILE_ARGUMENTS:
+    for words, where, family, takes, decided in FILE_ARGUMENTS:
         if commands and " ".join(words) not in commands:
             continue
         base = _base(words, fx)
-        for kind in FILE_KINDS:
+        for kind in FAMILIES[family] + OTHERS[family]:
             if kind in takes:
                 continue
             path = paths[kind]
@@ -499,10 +508,18 @@ def scan(kinds=("control", "text", "combo", "file"), commands=None, jobs=2, fixt
                                           "sortcal-option-scan"))
     cases = all_cases(fx, kinds, commands)
     with concurrent.futures.ThreadPoolExecutor(jobs) as pool:
-        for i, c in enumerate(pool.map(lambda c: judge(run_case(c, fx, timeout)), cases)):
+        done = concurrent.futures.as_completed(
+            [pool.submit(lambda c: judge(run_case(c, fx, timeout)), c) for c in cases])
+        for i, future in enumerate(done):
             if progress:
-                progress(i + 1, len(cases), c)
+                progress(i + 1, len(cases), future.result())
     return cases
+
+
+def row(c: InputCase) -> dict:
+    return {"kind": c.kind, "command": " ".join(c.words), "what": c.what, "value": c.value,
+            "expect": c.expect, "outcome": c.outcome, "status": c.status,
+            "seconds": round(c.seconds, 2), "stderr": c.tail}
 
 
 def main(argv=None) -> int:
@@ -521,15 +538,20 @@ def main(argv=None) -> int:
     commands = {c.strip() for c in args.commands.split(",")} if args.commands else None
     t0 = time.monotonic()
 
+    partial = Path(args.json + ".partial") if args.json else None
+    if partial:
+        partial.write_text("")
+
     def progress(i, n, c):
+        if partial:                   # every case as it ends (a long scan may be cut short)
+            with partial.open("a") as f:
+                f.write(json.dumps(row(c)) + "\n")
         if not is_right(c):
             print(f"[{i}/{n}] {c.kind} {' '.join(c.words)} {c.what} {c.value!r}: {c.outcome} "
                   f"(exit {c.status}, {c.seconds:.1f} s) {c.tail[-200:]!r}", flush=True)
     cases = scan(tuple(args.kinds.split(",")), commands, args.jobs,
                  Path(args.fixtures) if args.fixtures else None, progress, args.timeout)
-    rows = [{"kind": c.kind, "command": " ".join(c.words), "what": c.what, "value": c.value,
-             "expect": c.expect, "outcome": c.outcome, "status": c.status,
-             "seconds": round(c.seconds, 2), "stderr": c.tail} for c in cases]
+    rows = [row(c) for c in cases]
     print_counts(rows, f" ({time.monotonic() - t0:.0f} s)")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))

@@ -11,6 +11,7 @@ import json
 import logging
 import sys
 
+from calib.option_effect import Needs, check_needs
 from calib.option_range import SEED_RANGE, declare_ranges
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,10 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+# --drop-for shapes a drop only (it was ignored without --drop-at)
+CONTROLLER_NEEDS = (Needs("drop_for", 2.0, "drop_at", lambda v: v is not None, "--drop-at S"),)
+
+
 # both ends included: fault times in seconds of the controller's clock, an hour of ack delay
 SETTING_RANGES = {"drop_at": (0.0, 1e9), "drop_for": (0.0, 1e9), "restart_at": (0.0, 1e9),
                   "ack_delay_ms": (0.0, 3.6e6), "duplicate": (0.0, 1.0),
@@ -72,6 +77,10 @@ def run(args) -> int:
     if scheme == "opc.tcp" and not args.pki:
         raise InputError("an OPC UA controller needs --pki DIR (server.pem, server-key.pem, "
                          "trusted/)", field="--pki")
+    if scheme != "opc.tcp" and args.pki:
+        raise InputError("certificates are for an opc.tcp:// server; a tcp:// link has none",
+                         field="--pki")
+    check_needs(args, CONTROLLER_NEEDS)
     if scheme == "opc.tcp":
         from runtime.options import SERVER_PKI, check_pki
         check_pki(args.pki, SERVER_PKI)

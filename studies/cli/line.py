@@ -77,6 +77,12 @@ def run(args, plain) -> int:
         return plain(args)
     from calib.calfile import flagged_exit, load_calibration, warn_flagged_calibration
     from calib.errors import InputError
+    from runtime.cli import REPLAY_NEEDS
+    settings = [(n.dest, n.default) for n in REPLAY_NEEDS] + [("dedup", "track"), ("sieve", "bbox")]
+    given = [d for d, default in settings if getattr(args, d) != default]
+    if given:                           # the line simulator's own tracker ignored them
+        raise InputError("has no effect with --picks (the line simulator tracks with the "
+                         "default tracker and sieve)", field="--" + given[0].replace("_", "-"))
     from runtime.cli import check_runtime_calibration
     from runtime.picks import write_picks
     from runtime.replay import check_encoder_range, read_stream, write_targets

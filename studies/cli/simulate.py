@@ -35,6 +35,24 @@ OPTION_NAMES = {"n_targets": "targets", "n_touches": "touches", "n_validation": 
                 "touch_noise_mm": "touch-noise", "pixel_noise_px": "pixel-noise",
                 "delta_error_scale": "delta-error-scale", "seed": "seed"}
 TOUCHES_PER_TARGET = 55 / 25        # the default cell's ratio (CellConfig: 25 targets, 55 touches)
+# what ``--set`` may give the other figures of a cell (both ends included; a list's every
+# number): NaN, 1e300, a camera below the belt, a lens of 0 µm pixels or negative gauge blocks
+# built a cell (or a traceback) instead of a refusal. The trust bench's field cells and the
+# Monte Carlo conditions lie well inside.
+CELL_FIGURE_RANGES = {
+    "belt_yaw_deg": (-360, 360), "belt_pitch_deg": (-45, 45), "belt_roll_deg": (-45, 45),
+    "belt_z_mm": (-5000, -1), "belt_center_y_mm": (-5000, 5000), "belt_width_mm": (10, 5000),
+    "target_margin_mm": (0, 1000), "encoder_scale_spread": (0, 0.5),
+    "camera_upstream_mm": (-20_000, 20_000), "camera_height_mm": (1, 20_000),
+    "camera_position_sigma_mm": (0, 1000), "camera_rotation_sigma_deg": (0, 90),
+    "camera_roll_deg": (-360, 360), "focal_mm": (0.1, 1000), "pixel_um": (0.1, 100),
+    "image_size": (16, 100_000), "dist": (-100, 100), "radius_sigma_mm": (0, 100),
+    "upper_arm_sigma_mm": (0, 100), "forearm_sigma_mm": (0, 100), "azimuth_sigma_deg": (0, 90),
+    "joint_offset_sigma_deg": (0, 90), "tool_sigma_mm": (0, 100), "joint_margin_deg": (0, 90),
+    "touch_heights_mm": (0, 1000), "sightings_per_target": (1, 100),
+    "xyz_noise_lateral_mm": (0, 100), "xyz_noise_depth_mm": (0, 100),
+    "joint_resolution_deg": (0, 10), "noise_seed": SEED_RANGE, "misplaced_touches": (0, 60_000),
+    "misplace_mm": (0, 10_000), "validation_height_mm": (0, 1000)}
 
 
 def _touch_counts(values: dict) -> None:
@@ -80,7 +98,31 @@ def _check_kind(name: str, value) -> None:
             if not ok(value):
                 raise InputError(f"value for {name!r} must be {what} (default {default!r}), "
                                  f"got {value!r}", field="--set")
-            return
+            break
+    whole = isinstance(default, int) or (isinstance(default, (tuple, list)) and default
+                                         and all(isinstance(d, int) for d in default))
+    if whole and not all(isinstance(v, int) for v in _numbers(value)):
+        raise InputError(f"value for {name!r} must be whole numbers, got {value!r}", field="--set")
+
+
+def _numbers(value) -> list:
+    """The numbers of a ``--set`` value (itself, or a list's)."""
+    items = value if isinstance(value, list) else [value]
+    return [v for v in items if isinstance(v, (int, float)) and not isinstance(v, bool)]
+
+
+def _check_figure_range(name: str, value) -> None:
+    """Each number of a ``--set`` figure finite and inside :data:`CELL_FIGURE_RANGES`."""
+    import math
+    bounds = CELL_FIGURE_RANGES.get(name)
+    for v in _numbers(value):
+        if not math.isfinite(v) or (bounds and not bounds[0] <= v <= bounds[1]):
+            where = f" [{bounds[0]:g}, {bounds[1]:g}]" if bounds else " (a finite number)"
+            raise InputError(f"value for {name!r}: {v!r} outside the plausible range{where}",
+                             field="--set")
+    if name == "validation_height_mm" and not value[0] <= value[-1]:
+        raise InputError(f"validation_height_mm is [lowest, highest], got {value!r}",
+                         field="--set")
 
 
 def _check_readable(name: str, value) -> None:
@@ -107,21 +149,29 @@ def cell_config_from_args(args):
             values[name] = getattr(args, name)
     if getattr(args, "encoder_wrap", False):
         values["encoder_wrap"] = True
+    given = set(values) - {"seed"}            # the options' figures (the seed's --set wins)
     for item in args.set:
         name, _, text = item.partition("=")
         if name not in known:
             raise InputError(f"unknown cell figure {name!r}", field="--set")
+        if name in given:                      # the last one was taken silently
+            raise InputError(f"{name!r} given twice (by its option and --set, or by two --set): "
+                             "which one did you mean?", field="--set")
+        given.add(name)
         try:
             values[name] = json.loads(text)
         except (ValueError, RecursionError):
             raise InputError(f"value for {name!r} is not JSON: {text[:60]!r}", field="--set") from None
         _check_kind(name, values[name])
         _check_readable(name, values[name])
+        _check_figure_range(name, values[name])
     _touch_counts(values)
+    from_set = {i.partition("=")[0] for i in args.set}
     for name, (lo, hi) in SIMULATE_RANGES.items():
         v = values.get(name)
         if v is not None and not (isinstance(v, (int, float)) and lo <= v <= hi):
-            raise InputError(f"{v!r} outside [{lo:g}, {hi:g}]", field="--" + OPTION_NAMES[name])
+            raise InputError(f"{v!r} outside [{lo:g}, {hi:g}]",
+                             field="--set" if name in from_set else "--" + OPTION_NAMES[name])
     return CellConfig(**values)
 
 

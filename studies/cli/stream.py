@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from calib.option_effect import Needs, check_needs
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("simulate-stream", help="simulate a detection stream with truth",
@@ -64,21 +66,21 @@ SETTING_RANGES = {"lumps": (1, 10_000_000), "seed": (0, 2**63 - 1),
                   "k1": (-1.0, 1.0)}
 
 
-# an option that shapes a profile only when another is > 0: (option, its default, that other);
-# given alone it was silently ignored
-DEPENDENT_OPTIONS = (("stop_s", 2.0, "stop_every_s"), ("reverse_mm", 100.0, "reverse_every_s"),
-                     ("ramp_period_s", 20.0, "ramp_to_mm_s"))
+def _positive(v) -> bool:
+    return v > 0
 
 
-def _flag(dest: str) -> str:
-    return "--" + dest.replace("_", "-")
+# an option that shapes a profile only when another is > 0; given alone it was silently ignored
+DEPENDENT_OPTIONS = (Needs("stop_s", 2.0, "stop_every_s", _positive, "--stop-every-s is > 0"),
+                     Needs("reverse_mm", 100.0, "reverse_every_s", _positive,
+                           "--reverse-every-s is > 0"),
+                     Needs("ramp_period_s", 20.0, "ramp_to_mm_s", _positive,
+                           "--ramp-to-mm-s is > 0"))
 
 
 def check_dependent_options(args) -> None:
     from calib.errors import InputError
-    for name, default, needs in DEPENDENT_OPTIONS:
-        if getattr(args, name) != default and not getattr(args, needs) > 0:
-            raise InputError(f"has no effect unless {_flag(needs)} is > 0", field=_flag(name))
+    check_needs(args, DEPENDENT_OPTIONS)
     if args.from_cell and args.k1 != 0.0:
         raise InputError("has no effect with --from-cell (the cell's own lens is used)",
                          field="--k1")

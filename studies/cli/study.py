@@ -281,7 +281,7 @@ def run_crb(args) -> int:
     from studies.montecarlo.conditions import cell_config, parse_conditions
     from studies.montecarlo.runner import start_client
 
-    cond = parse_conditions(args.condition)
+    cond = parse_conditions(args.condition, "--condition")
     if len(cond) != 1:
         from calib.errors import InputError
         raise InputError("give one condition", field="--condition")

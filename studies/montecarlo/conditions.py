@@ -49,20 +49,23 @@ COLUMNS = (("condition", "group", "seed", "method", "ok", "reason")
 
 def _parse_names(text: str | None, known, what: str, option: str) -> list[str]:
     """``"a,b"`` → names checked against ``known``; ``"all"`` or None → all of them."""
-    if not text or text.strip() == "all":
+    from calib.errors import InputError
+    if text is None or text.strip() == "all":
         return list(known)
-    names = [t.strip() for t in text.split(",") if t.strip()]
+    names = [t.strip() for t in text.split(",")]
+    if not all(names):           # ',' ran no cell and then read a results file never written
+        raise InputError(f"an empty {what} name in {text!r} (names separated by single commas)",
+                         field=option)
     unknown = [n for n in names if n not in known]
     if unknown:
-        from calib.errors import InputError
         raise InputError(f"unknown {what}(s) {', '.join(unknown)}; known: {', '.join(known)}",
                          field=option)
-    return names
+    return list(dict.fromkeys(names))           # a name given twice runs once
 
 
-def parse_conditions(text: str | None) -> list[str]:
+def parse_conditions(text: str | None, option: str = "--conditions") -> list[str]:
     """``"default,yaw3"`` → names; ``"all"`` or None → every condition."""
-    return _parse_names(text, list(CONDITIONS), "condition", "--conditions")
+    return _parse_names(text, list(CONDITIONS), "condition", option)
 
 
 def parse_methods(text: str | None) -> list[str]:
