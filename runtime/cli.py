@@ -232,9 +232,9 @@ def run_line(args) -> int:
     check_runtime_calibration(cal, args.calibration)
     source = open_source(args.source, cal, fps=args.fps, encoder_csv=args.encoder_csv)
     names = tuple(getattr(source, "class_names", ()) or ())
-    if names and args.pick_class not in names:
-        log.warning("--pick-class %r: the source has no such class (%s): nothing will be picked",
-                    args.pick_class, ", ".join(names))
+    if names and args.pick_class not in names:        # was a warning: nothing picked, exit 0
+        raise InputError(f"{args.pick_class!r}: the source has no such class (it has "
+                         f"{', '.join(names)}): nothing would be picked", field="--pick-class")
     conveyor = {"mm_per_count": float(cal.encoder_scale_mm_per_count), "bits": int(cal.encoder_bits),
                 "signed": bool(cal.encoder_signed),
                 "belt_dir": [float(x) for x in cal.belt_to_robot[:3, 0]]}

@@ -67,8 +67,11 @@ def _board(args):
             raise InputError(f"only for a {' or '.join(kinds)} board (this one is a "
                              f"{args.board}: it would be ignored)", field="--" + name.replace("_", "-"))
     dictionary = args.dictionary or DEFAULT_DICTIONARY
-    if args.board == "charuco" and not hasattr(cv2.aruco, str(dictionary)):
-        raise InputError(f"unknown ArUco dictionary {dictionary!r}", field="--dictionary")
+    known = str(dictionary).startswith("DICT_") and isinstance(
+        getattr(cv2.aruco, str(dictionary), None), int)     # 'CharucoBoard' is no dictionary
+    if args.board == "charuco" and not known:
+        raise InputError(f"unknown ArUco dictionary {dictionary!r} (a name such as "
+                         f"{DEFAULT_DICTIONARY})", field="--dictionary")
     try:
         return Board(args.board, tuple(args.squares), args.square_mm, args.marker_mm,
                      dictionary, args.legacy_pattern)

@@ -21,9 +21,12 @@ for overwrites, the output folder for debris) and classified as there; a command
 exit 0 (or 3) on a case it should have refused is ``silent`` (``exit 3`` when it flagged
 instead of refusing).
 
-``python -m studies.bench.input_scan [--kinds text,combo,file] [--commands run,detect]
+``python -m studies.bench.input_scan [--kinds control,text,combo,file] [--commands run,detect]
 [--jobs 2] [--json FILE] [--tree DIR]`` prints the counts per kind and class, and every case
-that is not right.
+that is not right (``--rerun SCAN.json --sample N``: only a saved scan's wrong cases and N of
+its right ones). The control cases run each working command as it is: where it already exits
+3 (``intrinsics`` on the chessboard photos, ``uncertainty``'s NO-GO), a case's exit 3 says
+nothing.
 """
 from __future__ import annotations
 
@@ -502,11 +505,15 @@ def all_cases(fx: dict, kinds=("control", "text", "combo", "file"), commands=Non
     return [c for c in cases if not commands or " ".join(c.words) in commands]
 
 
-def scan(kinds=("control", "text", "combo", "file"), commands=None, jobs=2, fixtures=None, progress=None,
-         timeout=option_scan.TIMEOUT_S) -> list:
+def scan(kinds=("control", "text", "combo", "file"), commands=None, jobs=2, fixtures=None,
+         progress=None, timeout=option_scan.TIMEOUT_S, only=None) -> list:
+    """Every case (of ``kinds``, ``commands``; or only those keyed in ``only``: (kind,
+    command, what, value)), judged."""
     fx = make_more_fixtures(make_fixtures(fixtures or Path(tempfile.gettempdir()) /
                                           "sortcal-option-scan"))
     cases = all_cases(fx, kinds, commands)
+    if only is not None:
+        cases = [c for c in cases if (c.kind, " ".join(c.words), c.what, c.value) in only]
     with concurrent.futures.ThreadPoolExecutor(jobs) as pool:
         done = concurrent.futures.as_completed(
             [pool.submit(lambda c: judge(run_case(c, fx, timeout)), c) for c in cases])
@@ -532,7 +539,12 @@ def main(argv=None) -> int:
     ap.add_argument("--tree", help="run this source tree's sortcal (e.g. a worktree of main)")
     ap.add_argument("--json", help="write every case here")
     ap.add_argument("--timeout", type=float, default=option_scan.TIMEOUT_S)
+    ap.add_argument("--rerun", metavar="SCAN.json",
+                    help="run only the cases of a saved scan that were not right, and --sample "
+                         "N of its right ones (drawn with seed 0): the fixes' check")
+    ap.add_argument("--sample", type=int, default=0)
     args = ap.parse_args(argv)
+    only = _rerun_keys(Path(args.rerun), args.sample) if args.rerun else None
     if args.tree:
         option_scan.REPO = Path(args.tree).resolve()
     commands = {c.strip() for c in args.commands.split(",")} if args.commands else None
@@ -550,12 +562,23 @@ def main(argv=None) -> int:
             print(f"[{i}/{n}] {c.kind} {' '.join(c.words)} {c.what} {c.value!r}: {c.outcome} "
                   f"(exit {c.status}, {c.seconds:.1f} s) {c.tail[-200:]!r}", flush=True)
     cases = scan(tuple(args.kinds.split(",")), commands, args.jobs,
-                 Path(args.fixtures) if args.fixtures else None, progress, args.timeout)
+                 Path(args.fixtures) if args.fixtures else None, progress, args.timeout, only)
     rows = [row(c) for c in cases]
     print_counts(rows, f" ({time.monotonic() - t0:.0f} s)")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
+
+
+def _rerun_keys(path: Path, sample: int) -> set:
+    import random
+    text = path.read_text()
+    rows = json.loads(text) if text.lstrip().startswith("[") else [
+        json.loads(line) for line in text.splitlines() if line.strip()]
+    key = lambda r: (r["kind"], r["command"], r["what"], r["value"])    # noqa: E731
+    right = sorted(key(r) for r in rows if is_right(r))
+    return {key(r) for r in rows if not is_right(r)} | set(
+        random.Random(0).sample(right, min(sample, len(right))))
 
 
 def print_counts(rows: list, suffix: str = "") -> None:

@@ -35,6 +35,7 @@ OPTION_NAMES = {"n_targets": "targets", "n_touches": "touches", "n_validation": 
                 "touch_noise_mm": "touch-noise", "pixel_noise_px": "pixel-noise",
                 "delta_error_scale": "delta-error-scale", "seed": "seed"}
 TOUCHES_PER_TARGET = 55 / 25        # the default cell's ratio (CellConfig: 25 targets, 55 touches)
+TOUCHES_DEFAULT = 55
 # what ``--set`` may give the other figures of a cell (both ends included; a list's every
 # number): NaN, 1e300, a camera below the belt, a lens of 0 µm pixels or negative gauge blocks
 # built a cell (or a traceback) instead of a refusal. The trust bench's field cells and the
@@ -166,6 +167,10 @@ def cell_config_from_args(args):
         _check_readable(name, values[name])
         _check_figure_range(name, values[name])
     _touch_counts(values)
+    misplaced = values.get("misplaced_touches", 0)
+    if misplaced > values.get("n_touches", TOUCHES_DEFAULT):   # 100 of 14 made 14, exit 0
+        raise InputError(f"misplaced_touches {misplaced} of {values.get('n_touches', TOUCHES_DEFAULT)} "
+                         "touches", field="--set")
     from_set = {i.partition("=")[0] for i in args.set}
     for name, (lo, hi) in SIMULATE_RANGES.items():
         v = values.get(name)
