@@ -150,6 +150,11 @@ def problem(session, cal, tolerance_mm: float, y_range_mm=None, ctx=None) -> str
     if cal.method not in JOINT_METHODS or cal.covariance is None:
         return None
     b = workspace_bound(session, cal, y_range_mm, ctx)
+    if b is None and y_range_mm is not None:      # judged on no point at all: was exit 0
+        from calib.errors import InputError
+        raise InputError(f"no belt point between y {y_range_mm[0]:g} and {y_range_mm[1]:g} mm "
+                         "is both in the robot's reach and in the camera's view: no workspace "
+                         "to judge the calibration on", field="--belt-y")
     if b is None or b.quantile_mm <= tolerance_mm:
         return None
     x, y, h = b.worst_at

@@ -150,3 +150,27 @@ def test_intrinsics_refuses_an_aruco_attribute_that_is_no_dictionary(capsys, tmp
 def test_simulate_refuses_more_misplaced_touches_than_touches(capsys, tmp_path):
     _refused(capsys, ["simulate", "-o", str(tmp_path / "sim"), "--targets", "6", "--touches",
                       "14", "--set", "misplaced_touches=100"], "--set")
+
+
+@pytest.fixture(scope="module")
+def cell_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cell") / "c"
+    assert main(["simulate", "-o", str(d), "--targets", "6", "--touches", "14",
+                 "--validation", "5"]) == 0
+    return d
+
+
+def test_calibrate_refuses_a_belt_y_range_with_no_workspace(capsys, cell_dir, tmp_path):
+    """--belt-y 5000 6000: the workspace check judged no point at all and passed, exit 0."""
+    out = tmp_path / "cal.json"
+    _refused(capsys, ["calibrate", str(cell_dir / "session.json"), "-o", str(out), "--quiet",
+                      "--belt-y", "5000", "6000"], "--belt-y")
+    assert not out.exists()
+
+
+def test_uncertainty_of_a_calibration_that_is_no_fit_names_its_file(capsys, cell_dir,
+                                                                      stream_dir, tmp_path):
+    cal = str(stream_dir / "calibration.json")                # method 'truth'
+    err = _refused(capsys, ["uncertainty", str(cell_dir / "session.json"), cal, "--report",
+                            str(tmp_path / "rep"), "--no-mcmc", "--quiet"], "method")
+    assert cal in err

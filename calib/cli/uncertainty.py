@@ -67,11 +67,16 @@ def run_uncertainty(args) -> int:
     if cal.camera_to_belt is None:
         raise InputError("the calibration has no camera_to_belt: grasp errors need sightings",
                          source=args.calibration, field="camera_to_belt")
-    res = analyse(session, cal, mcmc=not args.no_mcmc, n_touches=args.touches,
-                  tolerance_mm=args.tolerance_mm, heights_mm=tuple(args.heights),
-                  map_step_mm=args.map_step_mm, y_range_mm=args.belt_y,
-                  max_mcmc_seconds=args.max_mcmc_seconds, seed=args.seed,
-                  progress=not args.quiet, criterion=args.criterion)
+    try:
+        res = analyse(session, cal, mcmc=not args.no_mcmc, n_touches=args.touches,
+                      tolerance_mm=args.tolerance_mm, heights_mm=tuple(args.heights),
+                      map_step_mm=args.map_step_mm, y_range_mm=args.belt_y,
+                      max_mcmc_seconds=args.max_mcmc_seconds, seed=args.seed,
+                      progress=not args.quiet, criterion=args.criterion)
+    except InputError as exc:      # the calibration's method or session: name its file
+        if exc.source is not None:
+            raise
+        raise InputError(exc.reason, source=args.calibration, field=exc.field) from None
     paths = write_report(res, args.report)
     s = res.summary
     print(s["verdict"]["headline"])

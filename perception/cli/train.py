@@ -81,7 +81,8 @@ def run(args) -> int:
                          augment_jpeg=tuple(args.augment_jpeg))
     missing = [c for c in classes if c not in data.labels]
     if missing:
-        raise InputError(f"no labelled region of class {', '.join(missing)} in the masks",
+        raise InputError(f"no labelled region of class {', '.join(missing)} in the masks "
+                         f"(--min-region-px {args.min_region_px}: smaller ones are left out)",
                          source=args.masks)
     fit_kw = {"ood_quantile": args.ood_quantile}
     try:

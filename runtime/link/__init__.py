@@ -72,17 +72,17 @@ def parse_url(url: str):
         raise ValueError(f"{form} ({exc})") from None
     if u.scheme not in URL_PATHS or not u.hostname or port is None:
         raise ValueError(form)
-    from runtime.hostport import split_hostport
-    try:                          # the HOST:PORT rule of every address (' 127.0.0.1', '+80')
-        split_hostport(u.netloc)
-    except ValueError as exc:
-        raise ValueError(f"{form} ({exc})") from None
     ignored = [name for name, there in (("a path", u.path not in URL_PATHS[u.scheme]),
                                         ("a query", u.query or "?" in url),
                                         ("a fragment", u.fragment or "#" in url),
                                         ("a user name", "@" in u.netloc)) if there]
     if ignored:
         raise ValueError(f"{form}: {' and '.join(ignored)} would be ignored")
+    from runtime.hostport import split_hostport
+    try:                          # the HOST:PORT rule of every address (' 127.0.0.1', '+80')
+        split_hostport(u.netloc)
+    except ValueError as exc:
+        raise ValueError(f"{form} ({exc})") from None
     return u.scheme, u.hostname, port
 
 
