@@ -174,3 +174,8 @@ def test_uncertainty_of_a_calibration_that_is_no_fit_names_its_file(capsys, cell
     err = _refused(capsys, ["uncertainty", str(cell_dir / "session.json"), cal, "--report",
                             str(tmp_path / "rep"), "--no-mcmc", "--quiet"], "method")
     assert cal in err
+
+
+def test_uncertainty_refuses_an_mcmc_time_limit_without_mcmc(capsys, tmp_path):
+    _refused(capsys, ["uncertainty", "s.json", "c.json", "--report", str(tmp_path / "r"),
+                      "--no-mcmc", "--max-mcmc-seconds", "10"], "--max-mcmc-seconds")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 
+from calib.option_effect import Needs
 from calib.option_range import SEED_RANGE, declare_ranges
 
 log = logging.getLogger(__name__)
@@ -49,6 +50,15 @@ SETTING_RANGES = {"tolerance_mm": (1e-3, 1000.0), "touches": (0, 100), "heights"
                   "max_mcmc_seconds": (0.1, 1e5), "seed": SEED_RANGE}
 
 
+def _mcmc_runs(no_mcmc) -> bool:
+    return not no_mcmc
+
+
+# the MCMC's time limit with --no-mcmc was ignored
+UNCERTAINTY_NEEDS = (Needs("max_mcmc_seconds", 35.0, "no_mcmc", _mcmc_runs,
+                           "the MCMC runs (leave out --no-mcmc)"),)
+
+
 def run_uncertainty(args) -> int:
     import os
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -59,6 +69,8 @@ def run_uncertainty(args) -> int:
     from calib.uncertainty.report import write_report
 
     from calib.errors import check_increasing_pair
+    from calib.option_effect import check_needs
+    check_needs(args, UNCERTAINTY_NEEDS)
     check_increasing_pair(args, "belt_y")
     session = load_session(args.session)
     from calib.cli.calibrate import warn_flagged_camera
@@ -76,7 +88,9 @@ def run_uncertainty(args) -> int:
     except InputError as exc:      # the calibration's method or session: name its file
         if exc.source is not None:
             raise
-        raise InputError(exc.reason, source=args.calibration, field=exc.field) from None
+        session_named = f": {args.session}" if exc.field == "provenance.session_sha256" else ""
+        raise InputError(exc.reason + session_named, source=args.calibration,
+                         field=exc.field) from None
     paths = write_report(res, args.report)
     s = res.summary
     print(s["verdict"]["headline"])

@@ -133,7 +133,8 @@ def text_cases(fx: dict) -> list:
                            [["nan", "0.4"], ["0.4", "inf"], ["٠.1", "0.4"]])
     c += option_text_cases(fx, ("intrinsics",), "--squares",
                            [["10", "٧"], ["1", "7"], ["10", "1"], ["-10", "7"], ["10", "7.5"],
-                            ["7", "10"], ["10", "10"], ["1e1", "7"], ([" 10", "7"], "any")])
+                            (["7", "10"], "any"),     # OpenCV finds the board either way round
+                            ["10", "10"], ["1e1", "7"], ([" 10", "7"], "any")])
     c += option_text_cases(fx, ("run",), "--status-http", HOSTPORT_TEXTS)
     c += option_text_cases(fx, ("run",), "--status-token", [""], extra=["--status-http",
                                                                         "127.0.0.1:0"])
