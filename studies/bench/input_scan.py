@@ -202,6 +202,12 @@ def combo_cases(fx: dict) -> list:
         pairs = options.items() if isinstance(options, dict) else options
         c.append(case("combo", words, what, " ".join(
             f"{o} {' '.join(v)}".strip() for o, v in pairs), argv, named, expect))
+    _perception_and_runtime_combos(add, fx)
+    _calibration_and_study_combos(add, fx)
+    return c
+
+
+def _perception_and_runtime_combos(add, fx: dict) -> None:
     add(("intrinsics",), "chessboard + --marker-mm", {"--marker-mm": ["18"]}, ("--marker-mm",))
     add(("intrinsics",), "chessboard + --dot-mm", {"--dot-mm": ["5"]}, ("--dot-mm",))
     add(("intrinsics",), "chessboard + --dictionary", {"--dictionary": ["DICT_4X4_50"]},
@@ -238,6 +244,10 @@ def combo_cases(fx: dict) -> list:
         ("--encoder-csv",))
     add(("run",), "--pki with tcp://", {"--pki": [str(fx["dir"])]}, ("--pki",))
     add(("run",), "--fps with a stream that has t_s", {"--fps": ["30"]}, ("--fps",), "any")
+
+
+
+def _calibration_and_study_combos(add, fx: dict) -> None:
     add(("commission", "serve"), "--pki without --controller", {"--pki": [str(fx["dir"])]},
         ("--pki",))
     add(("commission", "serve"), "--host 0.0.0.0 without a token", {"--host": ["0.0.0.0"]},
@@ -282,7 +292,6 @@ def combo_cases(fx: dict) -> list:
     add(("controller-sim",), "--drop-for without --drop-at", {"--drop-for": ["5"]},
         ("--drop-for",))
     add(("controller-sim",), "--pki with tcp://", {"--pki": [str(fx["dir"])]}, ("--pki",))
-    return c
 
 
 # ---- files of the wrong kind -----------------------------------------------------------------
