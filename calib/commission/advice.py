@@ -284,9 +284,11 @@ def reach_limit(basis: Basis, wmap: WorkspaceMap, steps: Steps, n_touch: int,
                        "that")
     if n_touch < REACH_CHECK_TOUCHES or n_touch >= REACH_BUDGET_TOUCHES:
         return None
-    budget = min(budget_bounds(basis, wmap, steps, n_touch, REACH_BUDGET_TOUCHES))
-    if budget <= REACH_MARGIN * tolerance_mm:
-        return None
+    budget = float("inf")
+    for b in budget_bounds(basis, wmap, steps, n_touch, REACH_BUDGET_TOUCHES):
+        if b <= REACH_MARGIN * tolerance_mm:    # the cheap designs come first: one is enough
+            return None
+        budget = min(budget, b)
     return budget, (f"the tolerance {tolerance_mm:g} mm is out of reach at this pace: "
                     f"{REACH_BUDGET_TOUCHES - n_touch} more touches would still leave about "
                     f"{budget:.3f} mm "
@@ -295,21 +297,22 @@ def reach_limit(basis: Basis, wmap: WorkspaceMap, steps: Steps, n_touch: int,
 
 
 def budget_bounds(basis: Basis, wmap: WorkspaceMap, steps: Steps, n_touch: int,
-                  budget: int) -> tuple[float, float, float]:
-    """The map's worst bound (mm) with ``budget`` touches in all: (a) the session's covariance
-    × n / budget (its information scaled; the priors' too), (b) the touches to come spread
-    evenly over every candidate step (each informing as the candidates do on average), (c)
-    for each row, all of them spent on the candidate that lowers that row most."""
+                  budget: int):
+    """The map's worst bound (mm) with ``budget`` touches in all, one design after the other,
+    cheapest first: (a) the session's covariance × n / budget (its information scaled; the
+    priors' too), (b) the touches to come spread evenly over every candidate step (each
+    informing as the candidates do on average), (c) for each row, all of them spent on the
+    candidate that lowers that row most (a bound per candidate: the dear one)."""
     from calib.commission.design import bounds_after_each
     from calib.uncertainty.nextbest import rank_update
     more = budget - n_touch
-    scaled = float(wmap.bound(basis.Sigma * (n_touch / budget)).max())
+    yield float(wmap.bound(basis.Sigma * (n_touch / budget)).max())
     per_touch = np.einsum("knr,kmr->nm", steps.U, steps.U) / float(np.sum(steps.n_touches))
     lam, V = np.linalg.eigh(0.5 * (per_touch + per_touch.T))
     spread = rank_update(basis.Sigma, V * np.sqrt(np.clip(lam, 0.0, None) * more)[None])
+    yield float(wmap.bound(spread).max())
     copies = np.sqrt(more / steps.n_touches.astype(float))[:, None, None]
-    focused = bounds_after_each(wmap, basis.Sigma, steps.U * copies).min(axis=0)
-    return scaled, float(wmap.bound(spread).max()), float(focused.max())
+    yield float(bounds_after_each(wmap, basis.Sigma, steps.U * copies).min(axis=0).max())
 
 
 def _noisy_words(basis: Basis, said: str | None) -> str | None:
