@@ -17,6 +17,7 @@ import time
 log = logging.getLogger(__name__)
 
 PUSH_PERIOD_S = 0.02            # sortcal run's --push-period-ms default
+CONNECT_WAIT_S = 60.0           # generous: an OPC UA session's handshake is seconds of CPU under load
 
 FAULTS = {"none": {}, "drop": {"drop_at_s": 20.0, "drop_for_s": 2.0}, "restart": {"restart_at_s": 20.0},
           "ack-delay": {"ack_delay_s": 0.2}, "duplicate": {"duplicate_p": 0.2}}
@@ -35,9 +36,13 @@ def start_controller(cell, transport: str, faults: dict | None = None, pki_dir=N
                           kwargs={"pki_dir": pki_dir, "stop": stop,
                                   "on_listening": lambda url: ready.setdefault("url", url)})
     th.start()
-    t_end = time.monotonic() + 20
-    while "url" not in ready and time.monotonic() < t_end:
+    from runtime.link.opcua import START_WAIT_S     # (standard library only; so is the TCP server)
+    t_end = time.monotonic() + START_WAIT_S + 5.0   # the server itself gives up after START_WAIT_S
+    while "url" not in ready and time.monotonic() < t_end and th.is_alive():
         time.sleep(0.01)
+    if "url" not in ready:
+        stop.set()
+        raise RuntimeError(f"the controller-sim ({transport}) was not listening within {START_WAIT_S:.0f} s")
     return ctl, ready["url"], stop, th
 
 
@@ -62,7 +67,10 @@ def run_line(cal, stream, transport="tcp", faults=None, pki_dir=None, realtime=F
     if pki_dir is not None:
         opts["pki_dir"] = pki_dir
     link = connect(url, **opts)
-    link.wait_connected(10.0)
+    if not link.wait_connected(CONNECT_WAIT_S):
+        link.close()
+        stop.set()
+        raise RuntimeError(f"no link to the controller-sim at {url} within {CONNECT_WAIT_S:.0f} s")
     source = StreamSource(stream, fps)
     proc = LineProcess(cal, link, source.class_names, realtime=realtime, status_every_s=1e9,
                        encoder=encoder, log_path=log_path)
