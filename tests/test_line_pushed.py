@@ -57,6 +57,54 @@ def test_a_reading_delivered_twice_is_one_push():
     link.on_push(push(110, 110.5, hb=2))
     assert enc.counts["pushes"] == 2
 
+def test_the_reading_variable_delivered_again_is_a_repeat_after_an_answer(pki):
+    """On OPC UA a subscription starts with the ``Reading`` variable's value: asyncua re-creates
+    one that published nothing for 1 s (on the simulated clock the readings come in the
+    heartbeats' answers, so the variable stands) and a reconnect subscribes afresh. That value
+    is then older than the answers since: not the sorter's latest, it was counted as one more
+    push than the controller sent (``test_line_run``'s restart-opcua-pushed case, under load)."""
+    import asyncio
+    import json
+    from types import SimpleNamespace
+
+    from runtime.link.opcua import OpcuaLink
+
+    handlers = []
+
+    class Subscription:
+        parameters = SimpleNamespace(RequestedPublishingInterval=0.0)
+
+        async def subscribe_data_change(self, node, **kw):
+            pass
+
+    class Client:
+        async def create_subscription(self, period, handler):
+            handlers.append(handler)
+            return Subscription()
+
+    class Controller:
+        async def get_child(self, name):
+            return name
+
+    link = OpcuaLink("opc.tcp://127.0.0.1:9", pki_dir=pki)        # nothing listens there
+    try:
+        link._idx = 2
+        asyncio.run(link._subscribe(Client(), Controller()))
+        clock = [10.0]
+        enc = PushedEncoder(link, lambda: clock[0], 0.05, lambda r: r)
+        pushed = json.dumps(push(100, 110.0, hb=1))
+        handlers[0].datachange_notification(None, pushed, None)
+        clock[0] = 10.5
+        link._on_message({**messages.heartbeat(3), "ack": 2, "reading": push(110, 110.5, hb=2)})
+        asyncio.run(link._subscribe(Client(), Controller()))     # re-created: the value again
+        handlers[1].datachange_notification(None, pushed, None)
+    finally:
+        link.close()
+    assert link.health["reading_replies"] == 1 and link.health["repeated_readings"] == 1
+    assert enc.counts["pushes"] == 2 and enc.last is None
+    assert enc.at(10.5, 0.0) == 110
+
+
 def test_offset_extrapolation_dead_peer_and_restart(caplog):
     clock = [10.0]
     offset, speed = 100.0, 500.0            # controller clock − line clock; mm/s
@@ -276,19 +324,41 @@ def test_a_controller_without_the_reading_in_its_reply_still_works(short_line, p
     assert out["encoder_readings"]["pushes"] > out["targets_sent"]
 
 
+def timed_waits(monkeypatch):
+    """The wall time of each of the sorter's waits for a reading latched after its heartbeat
+    (:meth:`PushedEncoder._wait_synced`), appended to the list returned."""
+    waits, wait = [], PushedEncoder._wait_synced
+
+    def timed(self):
+        t0 = time.monotonic()
+        wait(self)
+        waits.append(time.monotonic() - t0)
+    monkeypatch.setattr(PushedEncoder, "_wait_synced", timed)
+    return waits
+
+
 @pytest.mark.parametrize("transport", ["tcp", "opcua"])
-def test_the_reply_spares_the_wait_for_a_slow_push(short_line, pki, transport):
+def test_the_reply_spares_the_wait_for_a_slow_push(short_line, pki, transport, monkeypatch):
     """Pushes 0.1 s late: a controller that answers the heartbeat with the reading runs the
     line unpaced by them (each planned pick waited for a push before: ≥ 0.1 s each); one that
-    does not still makes every pick, paced by its pushes."""
+    does not still makes every pick, paced by its pushes. The waits are compared, not the runs'
+    wall time: a loaded machine stretches the runs' CPU (at load 15–20 the answered run took
+    2 s where 1.3 s was asked), and both runs' waits alike."""
+    waits = timed_waits(monkeypatch)
     new = pushed_run(short_line, transport, pki, SlowPushes)
+    new_waits = waits[:]
+    waits.clear()
     old = pushed_run(short_line, transport, pki, OldSlowPushes)
     # every planned pick's wait ended with a reply (a wait that ran out would leave a stale one)
     assert new["link"]["reading_replies"] >= new["targets_sent"]
     assert old["link"]["reading_replies"] == 0
+    assert min(len(new_waits), len(waits)) >= new["targets_sent"]
     assert old["wall_s"] >= old["targets_sent"] * PUSH_DELAY_S          # paced by the pushes
-    # 25 targets: at most 1.25 s (measured 0.2–0.3 s at load 5; the old way ≥ 2.5 s)
-    assert new["wall_s"] < 0.5 * new["targets_sent"] * PUSH_DELAY_S, (new["wall_s"], old["wall_s"])
+    # the answer spares each wait most of the push's delay; a loaded machine lengthens both
+    # runs' waits alike (mean wait answered / pushed, at load 13–17: TCP 3 / 108 ms, OPC UA
+    # 13–15 / 121 ms; on one core shared with six busy loops 22 / 121 and 88 / 180 ms)
+    old_mean, new_mean = sum(waits) / len(waits), sum(new_waits) / len(new_waits)
+    assert new_mean < old_mean - 0.5 * PUSH_DELAY_S, (new_mean, old_mean)
 
 
 def test_heartbeat_answers_are_checked_and_the_spec_example_holds():

@@ -56,6 +56,7 @@ log = logging.getLogger(__name__)
 NAMESPACE = SERVER_URI
 METHODS = ("Hello", "AddTarget", "Cancel", "Heartbeat", "TakeReplies", "Read", "Jog")
 CALL_OF = {"target": "AddTarget", "cancel": "Cancel", "jog": "Jog"}   # queued message → method
+START_WAIT_S = 60.0     # the most the server's constructor waits for it to listen
 REPLY_WAIT_S = 0.25     # the most a Heartbeat call waits for the reading it asked for
 
 
@@ -118,9 +119,12 @@ class OpcuaServer:
         self._error = None
         self._thread = threading.Thread(target=self._thread_main, name="controller-opcua", daemon=True)
         self._thread.start()
-        self._ready.wait(30)
+        # ≈ 2 s of CPU (asyncua's standard address space): > 20 s on a machine at load 15–20
+        started = self._ready.wait(START_WAIT_S)
         if self._error is not None:
             raise self._error
+        if not started:
+            raise TimeoutError(f"the OPC UA server did not start within {START_WAIT_S:.0f} s")
 
     def _thread_main(self):
         try:
@@ -325,6 +329,8 @@ class OpcuaLink(SorterEnd):
         self._hb_call_wall = 0.0
         self._session = None
         self.publishing_interval_ms = None
+        self._reading_value = None      # the Reading variable's value last passed on
+        self.health["repeated_readings"] = 0
         self.last_error = None
         self._loop_ready = threading.Event()
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), name="sortcal-link-opcua",
@@ -426,7 +432,13 @@ class OpcuaLink(SorterEnd):
     async def _subscribe(self, client, obj):
         """Pushed readings: a subscription to the ``Reading`` variable's data changes. Publishing
         interval 0 asks for each change as it comes (asyncua's server grants it; a controller's
-        server revises it up to its minimum, logged here, and readings are then up to that old)."""
+        server revises it up to its minimum, logged here, and readings are then up to that old).
+        A subscription starts with the variable's value, so a value equal to the last one passed
+        on is that reading delivered again (asyncua re-creates a subscription that published
+        nothing for 1 s; a reconnect subscribes afresh), counted in ``repeated_readings``: every
+        push changes the value (its ``t_ctl``), and in between readings may come in heartbeat
+        answers, so the value again is not the sorter's latest reading and would count as a
+        push the controller never sent."""
         link = self
 
         class Handler:
@@ -435,8 +447,13 @@ class OpcuaLink(SorterEnd):
                     msg = messages.check(json.loads(val))
                 except (ValueError, TypeError, messages.MessageError):
                     return                          # the initial "{}" or a bad value
-                if msg["type"] == "reading":
-                    link._on_message(msg)
+                if msg["type"] != "reading":
+                    return
+                if val == link._reading_value:
+                    link.health["repeated_readings"] += 1
+                    return
+                link._reading_value = val
+                link._on_message(msg)
 
         sub = await client.create_subscription(0, Handler())
         self.publishing_interval_ms = float(sub.parameters.RequestedPublishingInterval)   # as revised
