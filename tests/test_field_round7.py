@@ -183,7 +183,9 @@ def test_an_output_that_is_a_fifo_is_written_into_not_replaced(cell, tmp_path):
                        str(fifo)])
     finally:
         if reader.is_alive():                 # unblock the reader if nothing opened the FIFO
-            with open(fifo, "w"):
+            try:                              # (not blocking: a reader just done would leave
+                os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))   # this open waiting)
+            except OSError:                   # ENXIO: no reader any more
                 pass
         reader.join(10)
     assert status == 0 and stat.S_ISFIFO(fifo.stat().st_mode)
