@@ -228,7 +228,7 @@ H = HEADER.encode()
     (H + b"1,2\n3,\xff\n", f"not a UTF-8 text file (byte {len(H) + 6})"),
     (b"\xef\xbb\xbf" + H + b"\xc3\n", f"not a UTF-8 text file (byte {len(H)})"),
     (H + b"1," + b"x" * 200_000 + b"\n", "row 1: malformed CSV: field larger than field limit"),
-    (gzip.compress(H + b"1,2\n"), "not a UTF-8 text file: gzip-compressed"),
+    (gzip.compress(H + b"1,2\n", mtime=0), "not a UTF-8 text file: gzip-compressed"),
     ((HEADER + "1,2\n").encode("utf-16"), "not a UTF-8 text file: UTF-16")])
 def test_both_readers_refuse_alike(tmp_path, data, words):
     """The same bytes, the same message from decode_csv and read_stream (before: the stream
