@@ -67,10 +67,11 @@ def travel_error(pred_xy, moved, pred_hr, det_xy, det_hr, search_mm: float, tol_
         return none
     dx = det_xy[None, :, 0] - pred_xy[:, None, 0]
     ok = (np.abs(dx) <= search_mm) & (np.abs(det_xy[None, :, 1] - pred_xy[:, None, 1]) <= Y_TOL_MM)
-    for k in range(2):              # height, radius
-        ok &= (np.abs(det_hr[None, :, k] - pred_hr[:, None, k])
-               <= np.maximum(tol_abs[k], tol_rel[k] * pred_hr[:, None, k]))
-    ti, di = ok.nonzero()
+    ti, di = ok.nonzero()           # the pairs near enough; then alike in height and radius
+    for k in range(2):
+        alike = (np.abs(det_hr[di, k] - pred_hr[ti, k])
+                 <= np.maximum(tol_abs[k], tol_rel[k] * pred_hr[ti, k]))
+        ti, di = ti[alike], di[alike]
     lumps = len(np.unique(ti))
     if lumps < min_pairs:
         return none
