@@ -10,6 +10,7 @@ import numpy as np
 
 from perception.lumps.bands import half_bands_past_blur, with_part_outline_veins
 from perception.lumps.coarse import local_belt, split_region
+from perception.lumps.glints import belt_glints, left_out
 from perception.lumps.masks import _resize_u8_pair, _up, close_within, drop_specks, fill_holes
 from perception.lumps.pairs import cut_at_neck, join_pieces
 from perception.lumps.records import Coarse, DetectorSettings, Group
@@ -151,6 +152,8 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     core = _up(cv2.erode(strong, np.ones((k, k), np.uint8)), sc, shape)
     edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
     edge = past_either_cut(roi, edge, wrong, belt_c, sc, grown)
+    glints = belt_glints(roi, belt_c, lump_c, core, sc, s.glint_rim_px)   # the belt's
+    edge = left_out(edge, glints)
     if s.edge_neighbours and s.speck_sigma:
         edge = drop_noise_past_cut(edge, region, belt_c, lump_c, sc,
                                    s.speck_sigma * coarse.pixel_noise, s.edge_neighbours)
@@ -159,7 +162,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
         veins = cv2.erode(cv2.bitwise_and(beyond(roi, faint, darker), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
-        refined = cv2.bitwise_or(refined, veins)
+        refined = left_out(cv2.bitwise_or(refined, veins), glints)     # nor its veins
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
         refined = cv2.bitwise_and(close_within(refined, kc), grown)
