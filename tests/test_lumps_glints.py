@@ -59,11 +59,12 @@ def test_no_glints_where_the_lump_is_darker_than_the_belt_or_nothing_is_that_bri
 def test_gangue_lumps_with_a_belt_glint_beside_them(dark_belt):  # noqa: F811
     # dark belt, frame 902 lumps 3 and 9 (veined gangue), 924 lump 9 (plain gangue): a belt
     # glint a few px off the outline taken in, and the belt between bridged (by the closing,
-    # the vein notches, the pocket fill): 1.68 / 0.90 / 0.49 px in the crop → 0.44 / 0.04 / 0.02
+    # the vein notches, the pocket fill, the outline bands): 1.68 / 0.90 / 0.49 px in the crop
+    # → 0.26 / 0.04 / 0.02
     look, model = dark_belt
     frames = {seed: render_belt_frame(seed, 12, appearance=look, touching_fraction=0.1)
               for seed in (902, 924)}
-    for seed, index, before_px, now_px in ((902, 3, 1.2, 0.6), (902, 9, 0.6, 0.15),
+    for seed, index, before_px, now_px in ((902, 3, 1.2, 0.4), (902, 9, 0.6, 0.15),
                                           (924, 9, 0.35, 0.1)):
         frame = frames[seed]
         assert frame.lumps[index].cls == "gangue" and frame.lumps[index].touching is None

@@ -8,8 +8,10 @@ glint and the lump. A lump's own surface is diffuse: it lies near the lump's gre
 shading a fraction of its contrast. A glint lies far beyond it — further from the lump's grey
 than the lump is from the belt's, and more than half the way from the lump's grey to white.
 Such pixels (and their blurred rim) outside the lump's interior are no evidence of the lump:
-they are left out of its cut. Where a glint lies across the outline the notch it leaves is
-mended as a vein's is (the closing, :func:`.veins.vein_patches`, :mod:`.smooth_outline`).
+they are left out of its cut and of the region the outline's mending may take in (the vein
+notches, the pocket fill and the outline bands took the glint's rim, or the belt next to it,
+otherwise). A glint's centre lies on the belt, so at most a part of it covers the lump; that
+part is lost, a smaller error than the glint and the belt it bridged.
 """
 from __future__ import annotations
 

@@ -56,8 +56,8 @@ class DetectorSettings:
                                      # outline that are off the belt's grey (0: off)
     bands_past_blur: bool = True     # ... a single lump's kept only past its own edge blur
                                      # (:func:`.bands.half_bands_past_blur`; a pair's always)
-    glint_rim_px: int = 3            # belt glints beside a light lump left out of its cut, with
-                                     # this rim (:mod:`.glints`; -1: off)
+    glint_rim_px: int = 3            # belt glints beside a light lump (and this rim) left out of
+                                     # its cut and its outline's mending (:mod:`.glints`; -1: off)
     feature_inset_px: int = 8        # band inside the outline without features (≥ scale)
     membership_band_px: float = 2.0  # centroid: pixels up to this far outside the cut add
                                      # their membership (:mod:`.membership`; 0: off)

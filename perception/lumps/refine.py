@@ -153,7 +153,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
     edge = cv2.bitwise_and(beyond(roi, cut, darker), grown)
     edge = past_either_cut(roi, edge, wrong, belt_c, sc, grown)
     glints = belt_glints(roi, belt_c, lump_c, core, sc, s.glint_rim_px)   # the belt's
-    edge = left_out(edge, glints)
+    edge, grown = left_out(edge, glints), left_out(grown, glints)   # and what mends it
     if s.edge_neighbours and s.speck_sigma:
         edge = drop_noise_past_cut(edge, region, belt_c, lump_c, sc,
                                    s.speck_sigma * coarse.pixel_noise, s.edge_neighbours)
@@ -162,7 +162,7 @@ def refine_group(image: np.ndarray, coarse: Coarse, contour: np.ndarray,
         kv = np.ones((2 * s.vein_margin_px + 1,) * 2, np.uint8)
         veins = cv2.erode(cv2.bitwise_and(beyond(roi, faint, darker), grown), kv)
         veins = cv2.bitwise_and(veins, _up(strong, sc, shape))   # not a faint belt patch
-        refined = left_out(cv2.bitwise_or(refined, veins), glints)     # nor its veins
+        refined = cv2.bitwise_or(refined, veins)
     if s.close_px:      # narrow notches veins leave in the outline (the outline is smooth)
         kc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * s.close_px + 1,) * 2)
         refined = cv2.bitwise_and(close_within(refined, kc), grown)
