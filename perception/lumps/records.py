@@ -52,6 +52,8 @@ class DetectorSettings:
     notch_least_px: int = 20         # ... and of at least this many pixels is the lump's
     notch_fit_wave_px: float = 30.0  # ... lower on small lumps: it bridges pockets this wide
                                      # (half its wavelength, π r / order; ≥ 8; 0: fixed order)
+    pair_pockets: bool = True        # ... and in the veined lumps of a touching pair, but not
+                                     # the pieces that border the other lump (the wedges)
     vein_band_px: int = 7            # veined lumps: belt-grey bands up to this far outside the
                                      # outline that are off the belt's grey (0: off)
     bands_past_blur: bool = True     # ... a single lump's kept only past its own edge blur

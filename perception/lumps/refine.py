@@ -14,7 +14,7 @@ from perception.lumps.glints import belt_glints, left_out
 from perception.lumps.masks import _resize_u8_pair, _up, close_within, drop_specks, fill_holes
 from perception.lumps.pairs import cut_at_neck, join_pieces
 from perception.lumps.records import Coarse, DetectorSettings, Group
-from perception.lumps.smooth_outline import fill_outline_notches
+from perception.lumps.smooth_outline import fill_outline_notches, fill_pair_pockets
 from perception.lumps.veins import (lump_windows, part_veins, vein_patches, veined_interior,
                                     with_outline_veins)
 
@@ -226,6 +226,8 @@ def split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, gro
         boxes = part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise,
                            s, lump_windows(cells, n, sc, shape, touched))
     join_pieces(parts, n, grown, boxes=boxes)
+    if s.notch_fit_order and s.pair_pockets:   # wide vein pockets, not the wedges
+        fill_pair_pockets(parts, n, core, edge, grown, s, boxes)
     if s.vein_band_px:         # per lump, never across the contact
         with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s,
                                 boxes=boxes)

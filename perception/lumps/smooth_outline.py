@@ -268,3 +268,42 @@ def _pieces(ys, xs, run, boxes, least_px: int) -> np.ndarray | None:
             base += labels - 1
         a += n
     return piece
+
+
+def fill_pair_pockets(parts: np.ndarray, n: int, core: np.ndarray, edge: np.ndarray,
+                      grown: np.ndarray, s, boxes=None) -> None:
+    """The vein pockets of each veined lump of a touching group (``parts`` uint8 labels
+    1…n, in place) filled as a single lump's are (:func:`fill_outline_notches`, the same
+    settings ``s``), with the pixels on no lump (within ``grown``) only, and only the pieces
+    that border no other lump: beside the contact the fit of one lump's outline bridges the
+    belt wedges between the two lumps, which border both (the test :func:`.pairs.wedges`
+    makes); a vein pocket borders its own lump only. A lump is veined if its interior
+    (``core``, less the pixels past the cut, ``edge``) holds veins, as a single lump's
+    (:func:`.veins.veined_interior`). ``boxes``: per lump a window (y0, y1, x0, x1) px that
+    holds all its pixels with room to spare, or None (the whole ROI)."""
+    import cv2
+
+    from perception.lumps.veins import veined_interior
+    k3 = np.ones((3, 3), np.uint8)
+    for p in range(1, n + 1):
+        box = boxes[p - 1] if boxes is not None else None
+        y0, y1, x0, x1 = box if box is not None else (0, parts.shape[0], 0, parts.shape[1])
+        window = parts[y0:y1, x0:x1]
+        own = cv2.compare(window, p, cv2.CMP_EQ)
+        if veined_interior(cv2.bitwise_and(core[y0:y1, x0:x1], own),
+                           cv2.bitwise_and(edge[y0:y1, x0:x1], own), s.scale) is None:
+            continue
+        free = cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_EQ), grown[y0:y1, x0:x1])
+        filled = fill_outline_notches(own, free, s.notch_fit_order, *s.notch_fit_px,
+                                      s.notch_depth_px, s.notch_least_px, s.notch_fit_wave_px)
+        if filled is own:
+            continue
+        new = cv2.bitwise_and(filled, cv2.bitwise_not(own))
+        count, labels = cv2.connectedComponents(new, connectivity=8)
+        others = cv2.dilate(cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_GT),
+                                            cv2.bitwise_not(own)), k3, iterations=2)
+        touching = np.unique(labels[(others > 0) & (labels > 0)])
+        keep = np.ones(count, bool)
+        keep[0] = False
+        keep[touching] = False
+        window[keep[labels]] = p
