@@ -105,8 +105,8 @@ def fitted_radius(outline: np.ndarray, centre: tuple[float, float], order: int,
 
 def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
                          inside_px: float, outside_px: float, depth_px: float,
-                         least_px: int, wave_px: float = 0.0, least_order: int = 8
-                         ) -> np.ndarray:
+                         least_px: int, wave_px: float = 0.0, least_order: int = 8,
+                         leave_out: np.ndarray | None = None) -> np.ndarray:
     """``refined`` (uint8 ∈ {0, 255}, one lump) with its outline's pockets filled: the
     pixels (within ``grown``) between it and its fitted outline (:func:`fitted_radius` of
     its longest outer outline around that outline's centroid) in the angle bins where the
@@ -119,6 +119,8 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     ``least_order``, the renderer's outlines reach harmonic 8), so that it bridges pockets
     about ``wave_px`` wide on any lump (half its shortest wavelength; a fixed order bridges
     π r / order, 20 px on a lump of radius 100 px, where the fit bent into wider pockets).
+    ``leave_out``: a mask (uint8) of where the outline is not the lump's own (a touching
+    lump's contact): its pixels there are left out of the fit, and its bins get nothing.
     The same array if nothing is added, else a new one."""
     import cv2
     contours = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
@@ -132,8 +134,10 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     if wave_px:
         radius = np.sqrt(m["m00"] / np.pi)
         order = int(min(order, max(least_order, round(np.pi * radius / wave_px))))
-    fitted = fitted_radius(longest.reshape(-1, 2).astype(np.float64), centre, order,
-                           inside_px, outside_px)
+    points = longest.reshape(-1, 2)
+    if leave_out is not None:
+        points = points[leave_out[points[:, 1], points[:, 0]] == 0]
+    fitted = fitted_radius(points.astype(np.float64), centre, order, inside_px, outside_px)
     if fitted is None:
         return refined
     _, fit, envelope = fitted
@@ -270,21 +274,27 @@ def _pieces(ys, xs, run, boxes, least_px: int) -> np.ndarray | None:
     return piece
 
 
+WEDGE_PX = 8      # a pair lump's pocket piece this near the other lump: a belt wedge
+
+
 def fill_pair_pockets(parts: np.ndarray, n: int, core: np.ndarray, edge: np.ndarray,
                       grown: np.ndarray, s, boxes=None) -> None:
-    """The vein pockets of each veined lump of a touching group (``parts`` uint8 labels
-    1…n, in place) filled as a single lump's are (:func:`fill_outline_notches`, the same
-    settings ``s``), with the pixels on no lump (within ``grown``) only, and only the pieces
-    that border no other lump: beside the contact the fit of one lump's outline bridges the
-    belt wedges between the two lumps, which border both (the test :func:`.pairs.wedges`
-    makes); a vein pocket borders its own lump only. A lump is veined if its interior
-    (``core``, less the pixels past the cut, ``edge``) holds veins, as a single lump's
-    (:func:`.veins.veined_interior`). ``boxes``: per lump a window (y0, y1, x0, x1) px that
-    holds all its pixels with room to spare, or None (the whole ROI)."""
+    """The vein pockets of each veined lump of a touching group (``parts`` uint8 labels 1…n, in
+    place) filled as a single lump's are (:func:`fill_outline_notches`, the same settings
+    ``s``), with the pixels on no lump (within ``grown``) only, and only the pieces that
+    come no nearer another lump than ``WEDGE_PX``: beside the contact the fit of one lump's
+    outline bridges the belt wedges between the two lumps, which lie between both (the test
+    :func:`.pairs.wedges` makes; the fit stops short of the other lump, so the piece it
+    takes of a wedge need not touch it); a vein pocket lies in its own lump. The outline
+    that near another lump is the contact, not the lump's smooth outline: left out of the
+    fit. A lump is veined if its interior (``core``, less the pixels past the cut, ``edge``)
+    holds veins, as a single lump's (:func:`.veins.veined_interior`). ``boxes``: per lump a
+    window (y0, y1, x0, x1) px that holds all its pixels with room to spare, or None (the
+    whole ROI)."""
     import cv2
 
     from perception.lumps.veins import veined_interior
-    k3 = np.ones((3, 3), np.uint8)
+    near = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * WEDGE_PX + 1,) * 2)
     for p in range(1, n + 1):
         box = boxes[p - 1] if boxes is not None else None
         y0, y1, x0, x1 = box if box is not None else (0, parts.shape[0], 0, parts.shape[1])
@@ -294,14 +304,15 @@ def fill_pair_pockets(parts: np.ndarray, n: int, core: np.ndarray, edge: np.ndar
                            cv2.bitwise_and(edge[y0:y1, x0:x1], own), s.scale) is None:
             continue
         free = cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_EQ), grown[y0:y1, x0:x1])
+        others = cv2.dilate(cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_GT),
+                                            cv2.bitwise_not(own)), near)
         filled = fill_outline_notches(own, free, s.notch_fit_order, *s.notch_fit_px,
-                                      s.notch_depth_px, s.notch_least_px, s.notch_fit_wave_px)
+                                      s.notch_depth_px, s.notch_least_px, s.notch_fit_wave_px,
+                                      leave_out=others)
         if filled is own:
             continue
-        new = cv2.bitwise_and(filled, cv2.bitwise_not(own))
-        count, labels = cv2.connectedComponents(new, connectivity=8)
-        others = cv2.dilate(cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_GT),
-                                            cv2.bitwise_not(own)), k3, iterations=2)
+        count, labels = cv2.connectedComponents(cv2.bitwise_and(filled, cv2.bitwise_not(own)),
+                                                connectivity=8)
         touching = np.unique(labels[(others > 0) & (labels > 0)])
         keep = np.ones(count, bool)
         keep[0] = False
