@@ -73,18 +73,26 @@ def _bins(dx: np.ndarray, dy: np.ndarray, bins: int) -> np.ndarray:
 
 
 def fitted_radius(outline: np.ndarray, centre: tuple[float, float], order: int,
-                  inside_px: float, outside_px: float, bins: int = ANGLE_BINS
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                  inside_px: float, outside_px: float, bins: int = ANGLE_BINS,
+                  bridged: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The outline ((N, 2) px) as its radius around ``centre`` per angle bin, the largest of
     its pixels' in each (the outer envelope), and a Fourier series of ``order`` fitted to it
     by least squares, repeated with the bins more than ``inside_px`` inside the fit or more
     than ``outside_px`` outside it left out, until they no longer change. Returns (the bins'
     centre angles, the fit's radius per bin, the envelope's radius (NaN where no pixel
-    falls)) or None (too few bins for the series)."""
+    falls)) or None (too few bins for the series). ``bridged``: the bins where no pixel falls
+    are fitted to the envelope interpolated across them (a gap left open lets the series swing
+    freely there), and get no envelope (NaN) in the result."""
     dx, dy = outline[:, 0] - centre[0], outline[:, 1] - centre[1]
     envelope = np.full(bins, -np.inf)
     np.maximum.at(envelope, _bins(dx, dy, bins), np.hypot(dx, dy))
     have = np.isfinite(envelope)
+    gaps = None
+    if bridged and 0 < np.count_nonzero(have) < bins:
+        gaps = ~have
+        at = np.flatnonzero(have)
+        envelope[gaps] = np.interp(np.flatnonzero(gaps), at, envelope[at], period=bins)
+        have = np.ones(bins, bool)
     if np.count_nonzero(have) < 4 * order + 8:
         return None
     angle, design = _harmonics(bins, order)
@@ -100,6 +108,8 @@ def fitted_radius(outline: np.ndarray, centre: tuple[float, float], order: int,
         if np.array_equal(again, use):
             break
         use = again
+    if gaps is not None:
+        have = ~gaps
     return angle, fit, np.where(have, envelope, np.nan)
 
 
@@ -120,7 +130,8 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     about ``wave_px`` wide on any lump (half its shortest wavelength; a fixed order bridges
     π r / order, 20 px on a lump of radius 100 px, where the fit bent into wider pockets).
     ``leave_out``: a mask (uint8) of where the outline is not the lump's own (a touching
-    lump's contact): its pixels there are left out of the fit, and its bins get nothing.
+    lump's contact): its pixels there are left out, the fit bridges their bins (their
+    neighbours' radii interpolated), and those bins get nothing.
     The same array if nothing is added, else a new one."""
     import cv2
     contours = cv2.findContours(refined, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)[0]
@@ -137,7 +148,8 @@ def fill_outline_notches(refined: np.ndarray, grown: np.ndarray, order: int,
     points = longest.reshape(-1, 2)
     if leave_out is not None:
         points = points[leave_out[points[:, 1], points[:, 0]] == 0]
-    fitted = fitted_radius(points.astype(np.float64), centre, order, inside_px, outside_px)
+    fitted = fitted_radius(points.astype(np.float64), centre, order, inside_px, outside_px,
+                           bridged=leave_out is not None)
     if fitted is None:
         return refined
     _, fit, envelope = fitted
@@ -294,7 +306,7 @@ def fill_pair_pockets(parts: np.ndarray, n: int, core: np.ndarray, edge: np.ndar
     import cv2
 
     from perception.lumps.veins import veined_interior
-    near = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * WEDGE_PX + 1,) * 2)
+    near = np.ones((2 * WEDGE_PX + 1,) * 2, np.uint8)     # (a square: quick to dilate)
     for p in range(1, n + 1):
         box = boxes[p - 1] if boxes is not None else None
         y0, y1, x0, x1 = box if box is not None else (0, parts.shape[0], 0, parts.shape[1])
@@ -311,10 +323,20 @@ def fill_pair_pockets(parts: np.ndarray, n: int, core: np.ndarray, edge: np.ndar
                                       leave_out=others)
         if filled is own:
             continue
-        count, labels = cv2.connectedComponents(cv2.bitwise_and(filled, cv2.bitwise_not(own)),
-                                                connectivity=8)
-        touching = np.unique(labels[(others > 0) & (labels > 0)])
-        keep = np.ones(count, bool)
-        keep[0] = False
-        keep[touching] = False
-        window[keep[labels]] = p
+        _take_pieces_apart_from(window, p, cv2.bitwise_and(filled, cv2.bitwise_not(own)), others)
+
+
+def _take_pieces_apart_from(window: np.ndarray, p: int, new: np.ndarray, others: np.ndarray
+                            ) -> None:
+    """``window``'s pixels (uint8 labels, in place) in the 8-connected pieces of ``new``
+    (uint8) that meet none of ``others`` (uint8) become lump ``p``'s; in ``new``'s box."""
+    import cv2
+    x, y, w, h = cv2.boundingRect(new)
+    if w == 0:
+        return
+    box = np.s_[y:y + h, x:x + w]
+    count, labels = cv2.connectedComponents(new[box], connectivity=8)
+    keep = np.ones(count, bool)
+    keep[0] = False
+    keep[labels[others[box] > 0]] = False
+    window[box][keep[labels]] = p
