@@ -132,6 +132,7 @@ def run_replay(args) -> int:
         overrides["min_hits"] = args.min_hits
     result = replay(cal, stream, dedup=args.dedup, sieve=args.sieve, delta_mm=args.delta_mm,
                     r_max_mm=args.r_max_mm, tracker_overrides=overrides)
+    check_min_hits_honoured(args.min_hits, result["sorter"])
     write_targets(args.output, result["targets"], stream["class_names"])
     dropped = {k: v for k, v in result["dropped"].items() if v}
     print(f"sortcal replay: {stream['n_frames']} frames, {stream['n_detections']} detections, "
@@ -140,6 +141,23 @@ def run_replay(args) -> int:
     return (internal_errors(result["dropped"], "replay") or not_one_scene(result["sorter"], "replay")
             or encoder_slip(result["sorter"], "replay")
             or no_target(stream["n_detections"], result, "replay") or flagged_exit(flagged, "replay"))
+
+
+def check_min_hits_honoured(min_hits, sorter) -> None:
+    """``--min-hits N`` asked for N sightings before a lump is a target; where the belt moves
+    so far per frame that the largest lump is seen fewer times in full view, the runtime
+    confirms on what it gets (right for its default, a belt too fast for the frame rate: lumps
+    would be lost otherwise). An N asked for and not honoured is refused, exit 2, before
+    TARGETS.csv is written (before: ``--min-hits 1000`` on 79 frames wrote targets confirmed on
+    5 sightings, exit 0 with a warning that blamed the belt)."""
+    from calib.errors import InputError
+    got = sorter.fast["confirmed_on"]
+    if min_hits is None or got is None:
+        return
+    raise InputError(f"{min_hits} sightings asked for, but the belt moves up to "
+                     f"{sorter.fast['step_mm']:.0f} mm per frame and the largest lump is seen only "
+                     f"{got} time(s) in full view: at most {got} can be honoured on this stream",
+                     field="--min-hits")
 
 
 def check_runtime_calibration(cal, path, picks: bool = True) -> None:

@@ -175,7 +175,9 @@ class Sorter:
         # where the largest lump (as tall as it is wide) is wholly in view, along the belt
         lo_h, hi_h, _, _ = self.tf.image_belt_extent(self.r_max_mm)
         self._window_mm = (hi_h - lo_h) - 2.0 * self.r_max_mm - 2.0 * cfg.edge_margin_mm
-        self.fast = {"frames": 0, "fps_needed": None}   # frames on a belt too fast for it
+        # frames on a belt too fast for it; the fewest sightings confirmed on (None: the
+        # configured min_hits throughout)
+        self.fast = {"frames": 0, "fps_needed": None, "confirmed_on": None, "step_mm": None}
         self._t_frame = None               # t_s of the last frame taken
         self._lost_frames: list = []       # frames where confirmed lumps were not found
         self._frame_dts: list = []         # the last frame intervals (s)
@@ -685,6 +687,9 @@ class Sorter:
                        "lump is seen %d time(s) in full view; confirmation wants %d and one "
                        "spare; confirming on %d (frame rate needed: %s fps)", step, seen,
                        self._min_hits, want, self.fast["fps_needed"] or "unknown (no time stamps)")
+        lowest = self.fast["confirmed_on"]
+        if want < min(self._min_hits, lowest or self._min_hits + 1):
+            self.fast.update(confirmed_on=want, step_mm=step)
         if want != tr.cfg.min_hits:
             tr.set_min_hits(want)
 

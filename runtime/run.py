@@ -449,6 +449,8 @@ class LineProcess:
         if self.reader is not None:
             st["encoder_readings"] = dict(self.reader.counts, offset_s=self.reader.offset_s(),
                                           failing=self.reader.failing())
+            if hasattr(self.reader, "offset_bound_s"):
+                st["encoder_readings"]["offset_bound_s"] = self.reader.offset_bound_s()
         if self.drift is not None:
             st["drift"] = self.drift.summary()
         return st

@@ -13,6 +13,7 @@ from runtime.link import Link, messages
 from runtime.link.delivery import Outbox
 
 log = logging.getLogger(__name__)
+HB_CLOCKS_KEPT = 256            # heartbeats whose clock is remembered (≈ 36 s of frames at 7 fps)
 
 
 def _period_s(value) -> float:
@@ -45,6 +46,7 @@ class SorterEnd(Link):
         self._boot = None
         self._hb_seq = 0
         self._clock = (None, None)      # last (t_s, encoder) of the line
+        self._hb_clocks: dict[int, float] = {}   # seq → the line time its heartbeat carried
         # a heartbeat's seq and the clock it carries are taken together (the runtime's thread
         # and the link's keep-alive both make heartbeats): a seq names a clock, and a later
         # seq never carries an earlier clock
@@ -152,12 +154,28 @@ class SorterEnd(Link):
                 self._hb_seq += 1
                 seq, clock = self._hb_seq, self._clock
         t, e = clock
+        if t is not None:
+            self._remember_clock(seq, t)
         extra = {"outcome_seq": self._outcome_seq, "boot": self._boot}
         if ask_reading:
             extra["ask_reading"] = True
         if t is not None:
             extra.update(t_s=t, encoder=e)
         return messages.heartbeat(seq, **extra)
+
+    def _remember_clock(self, seq: int, t_s: float) -> None:
+        with self._hb_lock:
+            self._hb_clocks[int(seq)] = float(t_s)
+            while len(self._hb_clocks) > HB_CLOCKS_KEPT:
+                del self._hb_clocks[next(iter(self._hb_clocks))]
+
+    def heartbeat_clock(self, seq) -> float | None:
+        """The line time the heartbeat numbered ``seq`` carried (None: not one of the last
+        ``HB_CLOCKS_KEPT`` with a clock). A reading with ``hb`` = seq was latched after the
+        controller had it, so no earlier than that line time: the round trip's bound on the
+        clock offset (:class:`runtime.link.readings.PushedEncoder`)."""
+        with self._hb_lock:
+            return self._hb_clocks.get(int(seq))
 
     def _hello_msg(self):
         extra = {"clock": "wall" if self.wall_clock else "stream"}

@@ -118,10 +118,18 @@ class PushedEncoder(_Readings):
     """Readings the controller pushes (``sortcal run --encoder pushed``, spec §12.6), kept as
     they arrive, and turned into the reading at a planning instant without asking:
 
-    * **clock offset** — one-way: each push gives ``t_ctl − t_rx`` (its time stamp minus the
-      sorter's line clock when it arrived), which is the offset minus the push's transit time;
-      the estimate is the largest of the last ``window`` (the push that travelled fastest), and
-      it starts afresh when ``boot`` changes (a restarted controller's clock starts again);
+    * **clock offset** — each push gives ``t_ctl − t_rx`` (its time stamp minus the sorter's
+      line clock when it arrived), the offset minus the push's transit: a lower bound, the
+      largest of the last ``window`` (the push that travelled fastest). In real time a push
+      also gives an upper bound, ``t_ctl − t_hb``: it was latched after the controller had
+      heartbeat ``hb``, which carried the line time ``t_hb`` (``link.heartbeat_clock``); the
+      smallest of the last ``window``. The estimate is the middle of the two (error at most
+      half the interval, as a ``read``'s round trip; before, the lower bound alone: at load
+      ≈ 22 a run's first pushes all took ≈ 20 ms, and its first reading was refused as a
+      −9.6 mm glitch), the lower bound while no upper one is known (or it is below it: a
+      controller that does not keep ``hb``'s promise). On the simulated clock the line clock
+      stands while a message travels: the lower bound is exact there. It starts afresh when
+      ``boot`` changes (a restarted controller's clock starts again);
     * **extrapolation** — from the latest push's line time to the planning instant at the belt
       speed (a few ms in real time; up to one frame on a simulated clock);
     * **stale or missing** — no push since the link came up or the controller booted
@@ -145,6 +153,7 @@ class PushedEncoder(_Readings):
         self.max_age_s, self.timeout_s, self.sync = float(max_age_s), float(timeout_s), sync
         self.settle, self._settled = settle, False
         self._pairs: deque = deque(maxlen=int(window))   # t_ctl − t_rx of the last pushes
+        self._upper: deque = deque(maxlen=int(window))   # real time: t_ctl − t_hb of the last pushes
         self._boot = None
         self._latest = None
         self.last = None                                  # the last push used
@@ -158,7 +167,10 @@ class PushedEncoder(_Readings):
         """A pushed reading arrived (called from the link's thread)."""
         t_rx = self.now()
         with self._cond:
-            same_boot = not self._boot_changed(r) and self._latest is not None
+            changed = self._boot_changed(r)
+            if changed:
+                self._upper.clear()
+            same_boot = not changed and self._latest is not None
             if same_boot and r == self._latest:
                 self.counts["repeats"] += 1               # delivered again (OPC UA re-subscribing)
                 return
@@ -167,13 +179,38 @@ class PushedEncoder(_Readings):
                 return                                    # overtaken by a newer one
             if t_rx is not None:
                 self._pairs.append(float(r["t_ctl"]) - t_rx)
+            t_hb = self._heartbeat_clock(r["hb"])
+            if t_hb is not None:
+                self._upper.append(float(r["t_ctl"]) - t_hb)
             self._latest = r
             self._cond.notify_all()
+
+    def _heartbeat_clock(self, seq):
+        """Real time: the line time heartbeat ``seq`` carried (None on the simulated clock, or
+        unknown to the link)."""
+        clock_of = getattr(self.link, "heartbeat_clock", None)
+        return clock_of(seq) if self.sync is None and clock_of is not None else None
+
+    def _offset(self):
+        """The estimate (the caller holds ``_cond``): see the class's doc."""
+        if not self._pairs:
+            return None
+        low = max(self._pairs)
+        high = min(self._upper) if self._upper else None
+        return low if high is None or high < low else 0.5 * (low + high)
 
     def offset_s(self):
         """Controller clock − sorter line clock (s), or None before the first push."""
         with self._cond:
-            return max(self._pairs) if self._pairs else None
+            return self._offset()
+
+    def offset_bound_s(self):
+        """At most how far :meth:`offset_s` is off (half the interval between the bounds), or
+        None while there is no upper bound."""
+        with self._cond:
+            if not (self._pairs and self._upper) or min(self._upper) < max(self._pairs):
+                return None
+            return 0.5 * (min(self._upper) - max(self._pairs))
 
     def line_time(self, t_ctl: float) -> float:
         return float(t_ctl) - self.offset_s()
@@ -213,7 +250,7 @@ class PushedEncoder(_Readings):
         self._wait_synced()
         with self._cond:
             r = self._latest
-            offset = max(self._pairs) if self._pairs else None
+            offset = self._offset()
         if r is None or offset is None:
             return self._fail("missing", "no encoder reading pushed by the controller yet")
         t_reading = float(r["t_ctl"]) - offset
