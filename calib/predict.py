@@ -22,8 +22,8 @@ from calib.calfile import Calibration
 from calib.errors import InputError
 from calib.number_text import parse_float, parse_int
 from calib.session import (MIN_SIGHTING_RANGE_MM, check_header, decode_csv, encoder_range,
-                           height_reason, lens_region_text, max_height_mm, read_bytes,
-                           short_repr)
+                           height_reason, heights_in_metres, lens_region_text, max_height_mm,
+                           metres_height_reason, read_bytes, short_repr)
 
 OUTPUT_COLUMNS = ("id", "x", "y", "z", "cmd_x", "cmd_y", "cmd_z", "reachable", "u95_mm")
 
@@ -167,6 +167,10 @@ def check_rows(cal: Calibration, rows: SightingRows) -> None:
             raise InputError(f"reading {int(e[i])} outside the calibration's {cal.encoder_bits}-bit "
                              f"{where} counter range [{lo}, {hi})", source=rows.source,
                              row=int(rows.row[i]), field=col)
+    flat = heights_in_metres(rows.height_mm, distinct=2)
+    if flat is not None:
+        raise InputError(metres_height_reason(float(rows.height_mm[flat])), source=rows.source,
+                         row=int(rows.row[flat]), field="height")
     tall = rows.height_mm > max_height_mm(cal.nominal)
     if np.any(tall):
         i = int(np.argmax(tall))

@@ -63,17 +63,32 @@ def _unreachable_hint(tcp, size: float) -> str:
 METRES_HEIGHT_MM = 1.0     # gauge blocks are centimetres tall: all heights under 1 mm is metres
 
 
+def heights_in_metres(heights, distinct: int = 1) -> int | None:
+    """The index of the tallest of ``heights`` (mm, NaN: none given) when they read as a
+    column written in metres: at least ``distinct`` different heights above 0 and none reaching
+    :data:`METRES_HEIGHT_MM`; else None. (A session's gauge blocks are centimetres tall: one is
+    enough. Lumps vary in height, but a flat printed target has one thickness: a CSV of lumps
+    or targets is judged on two different heights.)"""
+    h = np.asarray(heights, float)
+    given = h[np.isfinite(h) & (h > 0)]
+    if not len(given) or given.max() >= METRES_HEIGHT_MM or len(np.unique(given)) < distinct:
+        return None
+    return int(np.nanargmax(np.where(np.isfinite(h), h, -np.inf)))
+
+
+def metres_height_reason(tallest: float) -> str:
+    return (f"every height is below {METRES_HEIGHT_MM:g} mm (the tallest {tallest:g}): is the "
+            "file in metres? sortcal files use millimetres")
+
+
 def _check_heights_not_metres(heights, wheres) -> None:
     """Heights written in metres (a 50 mm gauge block as 0.05) read as sub-millimetre shims:
     every target then sits on the belt, and the fit ended untrusted with 54–135 mm held-out
     errors and words about unidentified directions. Refused when some height is above 0 and
     none reaches :data:`METRES_HEIGHT_MM`, naming the tallest."""
-    if not heights or not 0 < max(heights) < METRES_HEIGHT_MM:
-        return
-    k = int(np.argmax(heights))
-    raise wheres[k].error("height", f"every height is below {METRES_HEIGHT_MM:g} mm (the "
-                                    f"tallest {heights[k]:g}): is the file in metres? sortcal "
-                                    "files use millimetres")
+    k = heights_in_metres(heights) if heights else None
+    if k is not None:
+        raise wheres[k].error("height", metres_height_reason(heights[k]))
 
 
 def height_reason(height: float, nominal: DeltaGeometry) -> str | None:

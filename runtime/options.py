@@ -51,7 +51,8 @@ def check_belt_csv(path: str, bits: int | None = None, signed: bool = False) -> 
 def belt_columns(path: str, bits: int | None = None, signed: bool = False,
                  need_travel: bool = False) -> dict:
     """The checked columns of a belt table (:func:`check_belt_csv`): ``t_s``, ``encoder`` and,
-    when the file has it (``need_travel``: it must), ``travel_mm`` (finite numbers)."""
+    when the file has it (``need_travel``: it must), ``travel_mm`` (finite numbers); ``row``:
+    each one's data row (from 1)."""
     from calib.session import check_header, decode_csv, encoder_range, read_bytes
     rows = decode_csv(read_bytes(Path(path)), path)
     header = [h.strip() for h in rows[0]] if rows else []
@@ -62,10 +63,11 @@ def belt_columns(path: str, bits: int | None = None, signed: bool = False,
                              source=path, field=name)
     col = {n: header.index(n) for n in ("t_s", "encoder", "travel_mm") if n in header}
     lo, hi = encoder_range(bits, signed) if bits else (-(1 << 63), 1 << 63)
-    out = {n: [] for n in col}
+    out = {n: [] for n in col} | {"row": []}
     for row, fields in enumerate(rows[1:], start=1):
         if not any(f.strip() for f in fields):
             continue
+        out["row"].append(row)
         cells = {n: fields[i].strip() if i < len(fields) else "" for n, i in col.items()}
         out["t_s"].append(_belt_time(cells["t_s"], out["t_s"][-1] if out["t_s"] else -math.inf,
                                      path, row))

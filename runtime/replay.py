@@ -231,11 +231,23 @@ def read_stream(path) -> dict:
            "height": tb["height"][keep], "cls": tb["cls"][keep],
            "class_names": names, "n_frames": F, "n_detections": int(keep.sum()),
            "row": row_no[keep], "source": source}
+    _check_heights_not_metres(out)
     if "truth_id" in tb:
         out["truth_id"] = tb["truth_id"][keep]
     if "t_s" in tb:              # docs/spec.md §10: the frame's time on a monotonic clock
         out["t_s"] = _frame_times(tb["t_s"], first, row_no, source)
     return out
+
+
+def _check_heights_not_metres(stream: dict) -> None:
+    """Lumps' heights written in metres (0.05 for 50 mm) read as lumps flat on the belt: every
+    position then off by the parallax of the true height (tens of mm), exit 0. Refused when
+    they vary and none reaches 1 mm (:func:`calib.session.heights_in_metres`)."""
+    from calib.session import heights_in_metres, metres_height_reason
+    k = heights_in_metres(stream["height"], distinct=2)
+    if k is not None:
+        raise InputError(metres_height_reason(float(stream["height"][k])),
+                         source=stream["source"], row=int(stream["row"][k]), field="height")
 
 
 def _frame_times(t, first, row_no, source):

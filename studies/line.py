@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calib.errors import InputError
 from kinematics.belt import encoder_delta
 from runtime.motion import BIN_ROBOT_MM, move_time_s
 
@@ -128,12 +129,33 @@ def read_truth(truth_csv, belt_csv, cal) -> Truth:
     cls = np.array([1 if c == "gangue" else 0 for c in lumps["class"]])
     t_s, travel = np.array(belt["t_s"], float), np.array(belt["travel_mm"], float)
     f = float(cal.encoder_scale_mm_per_count)
+    _travel_not_metres(belt, travel, f, bits, str(belt_csv))
     enc0 = (belt["encoder"][0] - int(round(travel[0] / f))) % (1 << bits)
     # a slipping wheel: the rows' readings fall behind the belt's travel (belt.csv, spec §10.6)
     ideal = (enc0 + np.round(travel / f).astype(np.int64)) % (1 << bits)
     lost = encoder_delta(ideal, np.array(belt["encoder"], np.int64), bits)
     return Truth(x, y, h, cls, np.array(lumps["encoder"], np.int64), t_s, travel, enc0, f, bits,
                  lost_counts=lost.astype(float) if np.any(lost) else None)
+
+
+TRAVEL_METRES_RATIO = 100.0     # a count this many times the travel: the travel is in metres
+TRAVEL_METRES_MIN_MM = 100.0    # … judged once the count has moved this far
+
+
+def _travel_not_metres(belt: dict, travel, f: float, bits: int, path: str) -> None:
+    """``travel_mm`` written in metres: the count's travel (readings × the calibration's
+    scale) about 1000× the column's. A slipping wheel counts less than the belt moves, never
+    more, so a count far ahead of the travel is no slip: refused naming the row where the two
+    are furthest apart (before: read as a wheel that lost almost all of its count)."""
+    enc = np.array(belt["encoder"], np.int64)
+    counted = np.abs(np.cumsum(np.concatenate([[0], encoder_delta(enc[1:], enc[:-1], bits)])) * f)
+    moved = np.abs(travel - travel[0])
+    k = int(np.argmax(counted - TRAVEL_METRES_RATIO * moved))
+    if counted[k] >= TRAVEL_METRES_MIN_MM and counted[k] > TRAVEL_METRES_RATIO * moved[k]:
+        raise InputError(f"the belt moved {counted[k]:.0f} mm by its encoder (the readings × "
+                         f"{f:g} mm/count) but {moved[k]:.4g} by travel_mm: is the column in "
+                         "metres? sortcal files use millimetres", source=path,
+                         row=int(belt["row"][k]), field="travel_mm")
 
 
 def robot_calibration(cal0, k: int, spacing_mm: float, seed: int = 0):

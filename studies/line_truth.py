@@ -24,6 +24,7 @@ def read_lumps(path: str, bits: int, signed: bool) -> dict:
     col = {n: header.index(n) for n in LUMP_COLUMNS}
     lo, hi = encoder_range(bits, signed)
     out = {n: [] for n in LUMP_COLUMNS}
+    rows = []
     for row, fields in enumerate(table[1:], start=1):
         if not any(f.strip() for f in fields):
             continue
@@ -32,9 +33,20 @@ def read_lumps(path: str, bits: int, signed: bool) -> dict:
                              source=path, row=row)
         cells = {n: fields[i].strip() for n, i in col.items()}
         _lump_row(cells, len(out["lump"]), (lo, hi), out, _Cell(path, row))
+        rows.append(row)
     if not out["lump"]:
         raise InputError("no lumps (a header and one row per lump)", source=path)
+    _heights_not_metres(out["height_mm"], rows, path)
     return out
+
+
+def _heights_not_metres(heights: list, rows: list, path: str) -> None:
+    """True heights in metres: every sorted lump judged against a lump flat on the belt."""
+    from calib.session import heights_in_metres, metres_height_reason
+    k = heights_in_metres(heights, distinct=2)
+    if k is not None:
+        raise InputError(metres_height_reason(heights[k]), source=path, row=rows[k],
+                         field="height_mm")
 
 
 class _Cell:
