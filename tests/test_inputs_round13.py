@@ -72,13 +72,14 @@ def test_sightings_with_heights_in_metres_are_refused(capsys, stream_dir, tmp_pa
     head = "id,encoder_seen,encoder_now,height,u,v\n"
     rows = ["A,4289967283,4289968720,{},600,500", "B,4289967283,4289968720,{},700,500"]
     metres = tmp_path / "m.csv"
-    metres.write_text(head + "\n".join(r.format(h) for r, h in zip(rows, ("0.05", "0.07"))) + "\n")
+    metres.write_text(head + "\n".join(r.format(h) for r, h in zip(rows, ("0.05", "0.07"), strict=True))
+                      + "\n")
     err = _refused(capsys, ["predict", cal, str(metres), "-o", str(tmp_path / "p.csv")], "height")
     assert "row 2" in err and "metres?" in err and not (tmp_path / "p.csv").exists()
     # one thickness (a printed sheet 0.3 mm thick) and the same rows in mm are taken
     for hs in (("0.3", "0.3"), ("50", "70")):
         ok = tmp_path / "ok.csv"
-        ok.write_text(head + "\n".join(r.format(h) for r, h in zip(rows, hs)) + "\n")
+        ok.write_text(head + "\n".join(r.format(h) for r, h in zip(rows, hs, strict=True)) + "\n")
         assert main(["predict", cal, str(ok), "-o", str(tmp_path / "p.csv")]) == 0
     capsys.readouterr()
 
