@@ -460,6 +460,8 @@ class OpcuaLink(SorterEnd):
         if self.publishing_interval_ms:
             log.info("controller revised the readings' publishing interval to %.1f ms",
                      self.publishing_interval_ms)
+        else:
+            _publishes_only_on_change(sub)
         node = await obj.get_child(f"{self._idx}:Reading")
         await sub.subscribe_data_change(node, queuesize=1, sampling_interval=0)
 
@@ -535,3 +537,16 @@ class OpcuaLink(SorterEnd):
     def close(self):
         self._closed.set()
         self._thread.join(5)
+
+
+def _publishes_only_on_change(sub) -> None:
+    """A subscription granted publishing interval 0 (asyncua's server: the controller-sim's)
+    publishes when the value changes and never sends a keep-alive: its server runs no publishing
+    cycle, so there is no keep-alive count to send one by. asyncua's client takes a subscription
+    that published nothing for max(interval × keep-alive count × 1.5, 1 s) = 1 s as stale and
+    re-creates it (a WARNING every ~1.5 s on the simulated clock, where the readings come in the
+    heartbeats' answers and the variable stands; each new one delivered the standing value
+    again). Silence is no staleness here: the link watches its peer itself (every heartbeat is
+    answered; dead after ``dead_after_s``), so this subscription is left out of that watch. A
+    server that revises the interval up (a PLC's: 1–10 ms) sends keep-alives and keeps it."""
+    sub.is_stale = lambda margin: False
