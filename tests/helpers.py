@@ -53,3 +53,22 @@ def _calibrated(kind, lens, n_views, seed, corner_views, candidates):
 def rendered_calibration(kind, lens="mild", *, n_views, seed, corner_views=0, candidates):
     """``calibrate_views`` of :func:`rendered_views` (a fresh deep copy of one fit)."""
     return copy.deepcopy(_calibrated(kind, lens, n_views, seed, corner_views, tuple(candidates)))
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used so far (Linux: /proc/PID/stat)."""
+    import os
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def wait_for_cpu(proc, cpu_s: float, timeout_s: float = 120.0) -> None:
+    """Wait until the child ``proc`` (a Popen) has used ``cpu_s`` of CPU: a point in its work
+    that does not move with the machine's load (at load 20, 2 s of wall time can still be
+    its imports). AssertionError if it ended first or the time ran out."""
+    import time
+    t_end = time.monotonic() + timeout_s
+    while process_cpu_s(proc.pid) < cpu_s:
+        assert proc.poll() is None, "the process ended before it had used the CPU waited for"
+        assert time.monotonic() < t_end, f"the process used < {cpu_s} s of CPU in {timeout_s} s"
+        time.sleep(0.02)

@@ -172,10 +172,13 @@ def _help_times(runs: int = 5) -> tuple[list[float], list[float]]:
 
 
 def test_help_is_fast():
-    """CPU time of ``sortcal --help`` (median of 5): on an idle machine that is its wall time,
-    and unlike wall time it does not grow when other jobs share the cores (CI machines)."""
+    """CPU time of ``sortcal --help`` (the least of 5): on an idle machine that is its wall
+    time, and unlike wall time it does not grow by the time other jobs hold the cores. It still
+    grows with them (caches and TLB refilled after each switch: median 0.15 s idle, 0.20 s at
+    load 25), and the disturbance only ever adds: the least of the runs is the command's own
+    cost, as ``timeit`` takes it (the median was sensitive at load ≈ 20)."""
     _, cpu = _help_times()
-    assert statistics.median(cpu) <= HELP_SECONDS, f"sortcal --help CPU: {sorted(cpu)} s"
+    assert min(cpu) <= HELP_SECONDS, f"sortcal --help CPU: {sorted(cpu)} s"
 
 
 @pytest.mark.slow

@@ -25,14 +25,17 @@ def test_study_crb_shows_progress_not_dask_logs(tmp_path):
 
 
 def test_ctrl_c_is_exit_130_without_a_traceback(tmp_path):
-    """Before: Ctrl-C printed Python's KeyboardInterrupt traceback (every command)."""
+    """Before: Ctrl-C printed Python's KeyboardInterrupt traceback (every command). Sent once
+    the command has used 2 s of CPU (2 s of wall time on an idle machine; at load 20 that was
+    still its imports, and the test judged a Ctrl-C in them)."""
     import signal
-    import time
+
+    from tests.helpers import wait_for_cpu
     p = subprocess.Popen([sys.executable, "-m", "calib.cli", "simulate-stream", "-o", "d",
                           "--lumps", "100000"], cwd=tmp_path,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
-    time.sleep(2.0)
+    wait_for_cpu(p, 2.0)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130 and "interrupted" in err, err     # 14 s of work, stopped at 2 s

@@ -227,10 +227,56 @@ def belt_of(speed_counts_s=10000.0, start=4_294_960_000):
     return t, (np.round(t * speed_counts_s).astype(np.int64) + start) % (1 << 32)
 
 
+class _Wire:
+    """A controller-sim's connection: what it sends, kept."""
+
+    def __init__(self):
+        self.sent = []
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+
 def test_controller_sim_pushes_at_its_period_on_its_own_clock():
     """A sorter on the wall clock asks for pushes every 10 ms: the controller-sim's clock runs
     between heartbeats, and it pushes its own encoder on the true belt, stamped with its
-    clock, acknowledging the sorter's heartbeats in ``hb``."""
+    clock, acknowledging the sorter's heartbeats in ``hb``. Driven step by step on a wall
+    clock of its own (0.2 ms steps), so that what is judged is the controller's timing, not how
+    often a loaded machine lets its thread run (at load 20 the threaded run had 20–24 pushes
+    in 0.6 s and a median gap of 16 ms: the loop's lateness)."""
+    from studies.bench.line import hour_stream
+    cal, _ = hour_stream(0.05)
+    ctl = Controller(cal, belt=belt_of())
+    wire, w0, t_line0 = _Wire(), 1000.0, 2.0
+    ctl._handle(wire, messages.hello("sorter", conveyor={"mm_per_count": 0.05,
+                                                         "belt_dir": [1.0, 0.0, 0.0]},
+                                     clock="wall", readings={"period_s": 0.01}), w0)
+    ctl._handle(wire, messages.heartbeat(1, t_s=t_line0, encoder=0, outcome_seq=0), w0)
+    for k in range(1, 3001):                       # 0.6 s of 0.2 ms steps
+        wall = w0 + 0.0002 * k
+        if k == 2500:                              # a second heartbeat, 0.5 s on
+            ctl._handle(wire, messages.heartbeat(2, t_s=t_line0 + 0.5, encoder=0,
+                                                 outcome_seq=0), wall)
+        ctl._advance(wall)
+    got = [m for m in wire.sent if m["type"] == "reading"]
+    assert 58 <= len(got) <= 61, len(got)              # every 10 ms of 0.6 s, and at the heartbeat
+    t = [r["t_ctl"] for r in got]
+    assert all(b > a for a, b in zip(t, t[1:], strict=False))
+    gaps = sorted(b - a for a, b in zip(t, t[1:], strict=False))
+    assert gaps[len(gaps) // 2] == pytest.approx(0.01, abs=0.0003)      # the period, on its clock
+    assert t[-1] - t[0] > 0.58           # its clock ran between the two heartbeats (0.5 s apart)
+    # its own encoder at its clock's line time (first boot 3,600 s before line time 0)
+    r = got[-1]
+    line_t = r["t_ctl"] - 3600.0
+    assert r["encoder"] == pytest.approx((10000.0 * line_t + 4_294_960_000) % (1 << 32), abs=200)
+    assert got[0]["hb"] == 1 and got[-1]["hb"] == 2
+
+
+def test_controller_sim_pushes_over_tcp_on_a_running_clock():
+    """The same over TCP with the controller-sim in its thread, judged on what does not depend
+    on how often a loaded machine runs it: pushes stamped on a clock that runs with the wall
+    clock between heartbeats (not standing at the first one), never sooner than the period
+    but after a new heartbeat, each one its encoder at its clock's line time."""
     from runtime.link import connect
     from studies.bench.line import hour_stream, start_controller
     cal, _ = hour_stream(0.05)
@@ -238,9 +284,9 @@ def test_controller_sim_pushes_at_its_period_on_its_own_clock():
     got = []
     link = connect(url, conveyor={"mm_per_count": 0.05, "belt_dir": [1.0, 0.0, 0.0]},
                    push_period_s=0.01, wall_clock=True)
-    link.on_push = got.append
+    link.on_push = lambda r: got.append((time.monotonic(), r))
     try:
-        assert link.wait_connected(5)
+        assert link.wait_connected(30)
         t_line0, w0 = 2.0, time.monotonic()
         seq = link.heartbeat(t_line0, 0)
         time.sleep(0.5)
@@ -250,18 +296,17 @@ def test_controller_sim_pushes_at_its_period_on_its_own_clock():
         link.close()
         stop.set()
         th.join(5)
-    assert 25 <= len(got) <= 75, len(got)               # ≈ 60 in 0.6 s (a loaded machine: fewer)
-    t = [r["t_ctl"] for r in got]
+    assert len(got) >= 3, len(got)
+    rx, t = [w for w, _ in got], [r["t_ctl"] for _, r in got]
     assert all(b > a for a, b in zip(t, t[1:], strict=False))
-    gaps = sorted(b - a for a, b in zip(t, t[1:], strict=False))
-    assert gaps[len(gaps) // 2] == pytest.approx(0.01, abs=0.004)      # the period, on its clock
-    # its clock ran between the two heartbeats (0.5 s apart) instead of standing at the first
-    assert t[-1] - t[0] > 0.45
-    # its own encoder at its clock's line time (first boot 3,600 s before line time 0)
-    r = got[-1]
-    line_t = r["t_ctl"] - 3600.0
-    assert r["encoder"] == pytest.approx((10000.0 * line_t + 4_294_960_000) % (1 << 32), abs=200)
-    assert got[0]["hb"] >= seq and got[-1]["hb"] >= last_hb
+    assert all(b - a >= 0.01 - 1e-6 for (_, ra), (_, rb), a, b in
+               zip(got, got[1:], t, t[1:], strict=False) if ra["hb"] == rb["hb"])
+    assert t[-1] - t[0] > 0.5 * (rx[-1] - rx[0]) > 0     # the clock ran as the wall did
+    for _, r in got:
+        line_t = r["t_ctl"] - 3600.0
+        assert r["encoder"] == pytest.approx((10000.0 * line_t + 4_294_960_000) % (1 << 32),
+                                             abs=200)
+    assert got[0][1]["hb"] >= seq and max(r["hb"] for _, r in got) <= last_hb
 
 
 # --- the reading in the heartbeat's reply (spec §12.6) -------------------------------------
@@ -275,10 +320,18 @@ class OldController(Controller):
 
 class SlowPushes(Controller):
     """Its pushes reach the sorter 0.1 s late (a server that publishes its subscription slowly,
-    or a busy network); it answers heartbeats at once."""
+    or a busy network); it answers heartbeats at once, and publishes each answer's reading too,
+    as a push (late, as they all are): the push the sorter would have waited for."""
 
     def _send_push(self, conn, msg):
         heapq.heappush(self.delayed, (time.monotonic() + PUSH_DELAY_S, id(msg), conn, msg))
+
+    def _answer_heartbeat(self, now_t):
+        asked = self._asked
+        super()._answer_heartbeat(now_t)
+        if asked is not None and asked[0] is self.conn and asked[0] in self.live:
+            enc = self.encoder.raw_of(self.encoder.counts_at(now_t))
+            self._send_push(asked[0], self._reading(messages.PUSHED, enc, now_t, hb=self.hb_rx))
 
 
 class OldSlowPushes(SlowPushes):
@@ -325,28 +378,57 @@ def test_a_controller_without_the_reading_in_its_reply_still_works(short_line, p
 
 
 def timed_waits(monkeypatch):
-    """The wall time of each of the sorter's waits for a reading latched after its heartbeat
-    (:meth:`PushedEncoder._wait_synced`), appended to the list returned."""
+    """The wall time each of the sorter's waits for a reading latched after its heartbeat
+    (:meth:`PushedEncoder._wait_synced`) took, appended to the list returned as (seconds, when
+    it ended, the ``hb`` of the reading it ended with)."""
     waits, wait = [], PushedEncoder._wait_synced
 
     def timed(self):
         t0 = time.monotonic()
         wait(self)
-        waits.append(time.monotonic() - t0)
+        t1 = time.monotonic()
+        waits.append((t1 - t0, t1, (self._latest or {}).get("hb", -1)))
     monkeypatch.setattr(PushedEncoder, "_wait_synced", timed)
     return waits
+
+
+def pushes_arriving(monkeypatch):
+    """(when it arrived, its ``hb``) of every pushed reading (not an answer) the link takes."""
+    from runtime.link.client import SorterEnd
+    arrived, on_message = [], SorterEnd._on_message
+
+    def recorded(self, msg):
+        if msg.get("type") == "reading" and msg.get("req") == messages.PUSHED:
+            arrived.append((time.monotonic(), msg["hb"]))
+        return on_message(self, msg)
+    monkeypatch.setattr(SorterEnd, "_on_message", recorded)
+    return arrived
+
+
+def spared_s(waits, arrived):
+    """Each answered wait's saving: from its end to the arrival of the first push latched as
+    late (``hb`` at least the answer's), what the wait would have lasted without the answer."""
+    out = []
+    for _, t_end, hb in waits:
+        later = [t for t, h in arrived if h >= hb and t >= t_end]
+        if hb >= 0 and later:
+            out.append(min(later) - t_end)
+    return out
 
 
 @pytest.mark.parametrize("transport", ["tcp", "opcua"])
 def test_the_reply_spares_the_wait_for_a_slow_push(short_line, pki, transport, monkeypatch):
     """Pushes 0.1 s late: a controller that answers the heartbeat with the reading runs the
     line unpaced by them (each planned pick waited for a push before: ≥ 0.1 s each); one that
-    does not still makes every pick, paced by its pushes. The waits are compared, not the runs'
-    wall time: a loaded machine stretches the runs' CPU (at load 15–20 the answered run took
-    2 s where 1.3 s was asked), and both runs' waits alike."""
+    does not still makes every pick, paced by its pushes. The saving is measured within the
+    answered run — from each wait's end to the push latched as late, which the wait would
+    have waited for — not against the other run: a loaded machine lengthens every round trip
+    (at load 25 on OPC UA the answered waits averaged 79 ms against the pushed run's 121 ms, a
+    saving of 42 ms on that comparison, though each push still came 0.1 s after its answer)."""
     waits = timed_waits(monkeypatch)
+    arrived = pushes_arriving(monkeypatch)
     new = pushed_run(short_line, transport, pki, SlowPushes)
-    new_waits = waits[:]
+    new_waits, new_arrived = waits[:], arrived[:]
     waits.clear()
     old = pushed_run(short_line, transport, pki, OldSlowPushes)
     # every planned pick's wait ended with a reply (a wait that ran out would leave a stale one)
@@ -354,11 +436,10 @@ def test_the_reply_spares_the_wait_for_a_slow_push(short_line, pki, transport, m
     assert old["link"]["reading_replies"] == 0
     assert min(len(new_waits), len(waits)) >= new["targets_sent"]
     assert old["wall_s"] >= old["targets_sent"] * PUSH_DELAY_S          # paced by the pushes
-    # the answer spares each wait most of the push's delay; a loaded machine lengthens both
-    # runs' waits alike (mean wait answered / pushed, at load 13–17: TCP 3 / 108 ms, OPC UA
-    # 13–15 / 121 ms; on one core shared with six busy loops 22 / 121 and 88 / 180 ms)
-    old_mean, new_mean = sum(waits) / len(waits), sum(new_waits) / len(new_waits)
-    assert new_mean < old_mean - 0.5 * PUSH_DELAY_S, (new_mean, old_mean)
+    # the answer spares each wait most of the push's delay
+    saved = spared_s(new_waits, new_arrived)
+    assert len(saved) >= new["targets_sent"] - 2, (len(saved), new["targets_sent"])
+    assert sum(saved) / len(saved) > 0.5 * PUSH_DELAY_S, sorted(saved)
 
 
 def test_heartbeat_answers_are_checked_and_the_spec_example_holds():
