@@ -252,8 +252,10 @@ def _calibration_and_study_combos(add, fx: dict) -> None:
         ("--pki",))
     add(("commission", "serve"), "--host 0.0.0.0 without a token", {"--host": ["0.0.0.0"]},
         ("--token", "--host", "SORTCAL_TOKEN"))
+    # answered with status cannot_reach and the reachable_u95_mm the cell can reach, exit 0
+    # (spec §11, round 12: the advice is true and usable), so exit 0 is a decision here
     add(("commission", "next"), "--tolerance below the noise floor", {"--tolerance": ["0.01"]},
-        ("--tolerance",), "flag")
+        ("--tolerance",), "any")
     add(("calibrate",), "--tolerance-mm below the noise floor", {"--tolerance-mm": ["0.001"]},
         ("--tolerance-mm",), "flag")
     add(("calibrate",), "--method paper + --loss cauchy", {"--method": ["paper"],
@@ -440,16 +442,16 @@ FILE_ARGUMENTS = [
     (("calibrate",), 1, "json", SESSION, ("utf16 session",)),
     (("predict",), 1, "json", ("calibration", "runtime calibration"), ()),
     (("predict",), 2, "csv", ("sightings",),
-     ("predictions", "predictions shuffled", "sightings in m")),
+     ("predictions", "predictions shuffled")),
     (("study", "score"), 2, "json", ("truth",), ()),
     (("study", "score"), 3, "csv", ("predictions", "predictions shuffled"), ()),
     (("study", "figures"), 2, "csv", ("results",), ()),
     (("uncertainty",), 1, "json", SESSION, ("utf16 session",)),
     (("uncertainty",), 2, "json", ("calibration",), ()),
     (("replay",), 1, "json", ("runtime calibration", "calibration"), ()),
-    (("replay",), 2, "csv", ("stream", "stream shuffled"), ("stream in m",)),
+    (("replay",), 2, "csv", ("stream", "stream shuffled"), ()),
     (("run",), "--calibration", "json", ("runtime calibration", "calibration"), ()),
-    (("run",), "--source", "csv", ("stream", "stream shuffled"), ("image", "stream in m")),
+    (("run",), "--source", "csv", ("stream", "stream shuffled"), ("image",)),
     (("train-classifier",), "--classes", "json", ("classes",), ()),
     (("detect",), 1, "image", ("image", "mask", "grey png"), ()),
     (("detect",), "--classifier", "json", ("model",), ()),
@@ -459,6 +461,49 @@ FILE_ARGUMENTS = [
     (("commission", "next"), 2, "json", SESSION, ("utf16 session",)),
     (("commission", "serve"), 2, "json", SESSION, ("utf16 session",)),
 ]
+
+
+def make_round13_fixtures(fx: dict) -> dict:
+    """Round 13's: ``replay --truth DIR`` folders (the judge's truth.csv and belt.csv) in metres
+    or without a belt, made from the scan's stream folder (a marker of their own: an older
+    fixture folder is completed, not rebuilt)."""
+    import shutil
+    root = Path(fx["root"]) / "round13"
+    dirs = {"truth dir, belt travel in m": root / "belt-m", "truth dir, heights in m":
+            root / "truth-m", "truth dir without belt.csv": root / "no-belt"}
+    fx = dict(fx, **dirs)
+    if (root / "done").exists():
+        return fx
+    for d in dirs.values():
+        shutil.rmtree(d, ignore_errors=True)
+        shutil.copytree(fx["stream"], d)
+    _csv_variant(fx["stream"] / "belt.csv", dirs["truth dir, belt travel in m"] / "belt.csv",
+                 metres=("travel_mm",))
+    _csv_variant(fx["stream"] / "truth.csv", dirs["truth dir, heights in m"] / "truth.csv",
+                 metres=("height_mm",))
+    (dirs["truth dir without belt.csv"] / "belt.csv").unlink()
+    (root / "done").write_text("")
+    return fx
+
+
+def round13_file_cases(fx: dict) -> list:
+    """File arguments the round-12 scan lacked: ``replay --picks P --truth DIR`` given a folder
+    of the wrong kind, and ``intrinsics``'s images (a text file named .png, a binary, a session;
+    a grey or 1×1 PNG among the photos: a view without a board, a decision)."""
+    out = []
+    base = with_options(_base(("replay",), fx), {"--picks": [str(Path("{out}") / "p.csv")]})
+    for kind in ("truth dir, belt travel in m", "truth dir, heights in m",
+                 "truth dir without belt.csv", "dir"):
+        path = str(fx[kind])
+        out.append(case("file", ("replay",), "--truth", kind,
+                        with_options(base, {"--truth": [path]}), (path,)))
+    paths = kind_paths(fx)
+    for kind in ("text as png", "binary", "session", "grey png", "tiny png"):
+        argv = _base(("intrinsics",), fx)
+        argv[1] = paths[kind]
+        out.append(case("file", ("intrinsics",), "positional 1", kind, argv, (paths[kind],),
+                        "any" if kind in ("grey png", "tiny png") else "refuse"))
+    return out
 
 
 def file_cases(fx: dict, commands=None) -> list:
@@ -510,7 +555,7 @@ def control_cases(fx: dict) -> list:
 
 def all_cases(fx: dict, kinds=("control", "text", "combo", "file"), commands=None) -> list:
     made = {"control": control_cases, "text": text_cases, "combo": combo_cases,
-            "file": lambda fx: file_cases(fx, commands)}
+            "file": lambda fx: file_cases(fx, commands) + round13_file_cases(fx)}
     cases = [c for k in kinds for c in made[k](fx)]
     return [c for c in cases if not commands or " ".join(c.words) in commands]
 
@@ -519,8 +564,8 @@ def scan(kinds=("control", "text", "combo", "file"), commands=None, jobs=2, fixt
          progress=None, timeout=option_scan.TIMEOUT_S, only=None) -> list:
     """Every case (of ``kinds``, ``commands``; or only those keyed in ``only``: (kind,
     command, what, value)), judged."""
-    fx = make_more_fixtures(make_fixtures(fixtures or Path(tempfile.gettempdir()) /
-                                          "sortcal-option-scan"))
+    fx = make_round13_fixtures(make_more_fixtures(make_fixtures(
+        fixtures or Path(tempfile.gettempdir()) / "sortcal-option-scan")))
     cases = all_cases(fx, kinds, commands)
     if only is not None:
         cases = [c for c in cases if (c.kind, " ".join(c.words), c.what, c.value) in only]
