@@ -72,3 +72,15 @@ def wait_for_cpu(proc, cpu_s: float, timeout_s: float = 120.0) -> None:
         assert proc.poll() is None, "the process ended before it had used the CPU waited for"
         assert time.monotonic() < t_end, f"the process used < {cpu_s} s of CPU in {timeout_s} s"
         time.sleep(0.02)
+
+
+def refused(capsys, argv, field):
+    """``sortcal argv`` run in this process: exit 2 naming ``field``, no traceback; its
+    stderr."""
+    from calib.cli import main
+    status = main(argv)
+    err = capsys.readouterr().err
+    assert status == 2, err
+    assert f"field '{field}'" in err, err
+    assert "Traceback" not in err
+    return err

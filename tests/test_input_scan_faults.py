@@ -5,15 +5,10 @@ wrong thing. The commands are run in this process and stop before any work, so e
 import pytest
 
 from calib.cli import main
+from tests.helpers import refused
 
 
-def _refused(capsys, argv, field):
-    status = main(argv)
-    err = capsys.readouterr().err
-    assert status == 2, err
-    assert f"field '{field}'" in err, err
-    assert "Traceback" not in err
-    return err
+_refused = refused
 
 
 @pytest.mark.parametrize("argv, field", [
