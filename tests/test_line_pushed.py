@@ -352,7 +352,8 @@ def pushed_run(short_line, transport, pki, controller_class):
     assert out["targets_sent"] > 15 and out["success"] == out["targets_sent"]
     assert out["duplicate_picks"] == 0 and out["lost_reachable"] == 0
     r = out["encoder_readings"]
-    assert r["stale"] == r["missing"] == 0 and r["used"] >= out["targets_sent"]
+    assert r["stale"] == r["missing"] == 0 and r["used"] >= out["targets_sent"], (
+        controller_class.__name__, transport, r)
     return out
 
 
