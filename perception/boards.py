@@ -33,6 +33,8 @@ from perception import MAX_SQUARES
 log = logging.getLogger(__name__)
 
 SMALL_MARKER_PX = 20.0   # ChArUco markers seen smaller: detected again on an image enlarged ×2
+MIN_IMAGE_SIDE_PX = 32   # no board of ≥ 3 × 3 squares reads in fewer (≈ 10 px a square); OpenCV's
+                         # chessboard and blob detectors raise below 15 px a side
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,9 @@ class Board:
     def _detect(self, image: np.ndarray, refine: bool) -> Detection:
         import cv2
         empty = Detection(np.zeros((0, 2)), np.zeros((0, 3)))
+        if min(image.shape[:2]) < MIN_IMAGE_SIDE_PX:
+            return Detection(empty.pixels, empty.board_mm, f"an image of {image.shape[1]} × "
+                             f"{image.shape[0]} px is too small to show a board")
         if self.kind == "charuco":
             return self._detect_charuco(image, refine) or empty
         if self.kind == "chessboard":

@@ -210,6 +210,24 @@ def test_broken_image_files_exit_2_naming_the_file(tmp_path, capsys):
     assert "nan.tiff" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("board", ["chessboard", "circles", "acircles", "charuco"])
+def test_an_image_too_small_for_a_board_is_refused_not_a_traceback(tmp_path, capsys, board):
+    """A 1 × 1 PNG among the photos (OpenCV's chessboard and blob detectors raise on images
+    under 15 px a side): exit 2 naming the file and its size, nothing written; the library's
+    detector returns no points with the reason."""
+    from perception.boards import Board
+    tiny = tmp_path / "tiny.png"
+    assert cv2.imwrite(str(tiny), np.zeros((1, 1), np.uint8))
+    args = CHARUCO_ARGS if board == "charuco" else ["--board", board, *CHESS_ARGS[2:]]
+    code, cam, out = _run(tmp_path, [REAL / "img_00.jpg", tiny, REAL / "img_01.jpg"], args)
+    assert code == 2 and not out.exists()
+    assert "tiny.png: 1 × 1 px: too small" in capsys.readouterr().err
+    squares, dictionary = ((5, 7), "DICT_6X6_250") if board == "charuco" else ((10, 7), None)
+    found = Board(board, squares, 15.0, 7.5 if dictionary else None, dictionary).detect(
+        np.zeros((14, 300), np.uint8))
+    assert len(found) == 0 and "too small" in found.refused
+
+
 # --- the real photos: occlusion, usable downstream --------------------------------------------
 
 def test_occluded_real_photo_joins_the_others(tmp_path):

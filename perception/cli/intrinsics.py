@@ -107,6 +107,10 @@ def read_board_image(path: str):
                              source=path)
         log.info("%s: %s pixels scaled by 255 / %g to 8 bits", path, img.dtype, top)
         img = np.clip(np.round(f * (255.0 / top)), 0, 255).astype(np.uint8)
+    from perception.boards import MIN_IMAGE_SIDE_PX
+    if min(img.shape[:2]) < MIN_IMAGE_SIDE_PX:
+        raise InputError(f"{img.shape[1]} × {img.shape[0]} px: too small to show a calibration "
+                         f"board (at least {MIN_IMAGE_SIDE_PX} px a side)", source=path)
     return img
 
 
