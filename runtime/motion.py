@@ -92,11 +92,13 @@ class Intercept:
 
 def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s: float,
                     limits: MotionLimits, t_max_s: float = 5.0, tol_s: float = 1e-4,
-                    max_iter: int = 30, margin_deg: float = 0.0, travel=None):
+                    max_iter: int = 30, margin_deg: float = 0.0, travel=None,
+                    not_before_s: float = 0.0):
     """Intercept of a lump now at robot point ``p_now_mm`` moving at ``belt_speed_mm_s`` along
     the unit vector ``belt_dir`` (robot frame); ``travel(t)`` (mm after t s), when given,
     replaces the constant speed (e.g. a ramping belt). Returns :class:`Intercept` or None when
-    there is none within ``t_max_s`` inside the joint limits."""
+    there is none within ``t_max_s`` inside the joint limits. ``not_before_s``: the grasp no
+    earlier than this (the robot waits for the lump there; None when it cannot reach it then)."""
     px, py, pz = p_now_mm
     bx, by, bz = belt_dir
     vb = belt_speed_mm_s
@@ -123,11 +125,25 @@ def solve_intercept(ik: ScalarIK, q_now_deg, p_now_mm, belt_dir, belt_speed_mm_s
         if abs(t_new - t) < tol_s:
             if t_new > t_max_s:
                 return None
-            return Intercept(t_new, at(t_new), q, it)
+            return _not_before(Intercept(t_new, at(t_new), q, it), g, at, not_before_s, t_max_s)
         t = t_new
     if g0[0] is None:                  # not reachable now: no intercept from here
         return None
-    return _bisect_intercept(g, at, t_max_s, tol_s, max_iter)
+    return _not_before(_bisect_intercept(g, at, t_max_s, tol_s, max_iter), g, at, not_before_s,
+                       t_max_s)
+
+
+def _not_before(sol, g, at, not_before_s: float, t_max_s: float):
+    """``sol``, or when it is earlier than ``not_before_s`` the intercept then (None when the
+    lump is out of reach then or later than ``t_max_s``)."""
+    if sol is None or sol.t_s >= not_before_s:
+        return sol
+    if not_before_s > t_max_s:
+        return None
+    t_move, q = g(not_before_s)
+    if t_move is None or t_move > not_before_s:
+        return None
+    return Intercept(not_before_s, at(not_before_s), q, sol.iterations)
 
 
 def _bisect_intercept(g, at, t_max_s, tol_s, max_iter):

@@ -20,6 +20,7 @@ the frame's encoder reading.
 """
 from __future__ import annotations
 
+import copy
 import logging
 from dataclasses import dataclass, field, replace
 
@@ -46,6 +47,10 @@ STEP_FRAMES = 3             # the frame-rate check uses the largest belt step of
 GAP_INTERVALS = 4.0         # a frame this many usual frame intervals after the last is a pause
 GAP_MIN_S = 0.5             # … when at least this long
 AMEND_MM = 5.0              # a pick in flight whose count at the grasp is this far off: amended
+POSTPONE_MM = 10.0          # while the wheel slips, a grasp that may end this far off unamended
+                            # is postponed (Sorter._postponed; at AMEND_MM most grasps of a 60 %
+                            # slip were, and a robot that picks all it can picked a lump fewer) …
+AFTER_FRAME_S = 0.01        # … to this long after a frame (its amendment then reaches it)
 LOST_WINDOW_FRAMES = 20     # confirmed lumps not seen where the encoder puts them, within …
 LOST_ALARM = 3              # … this many frames: the encoder and the belt disagree
 UNSEEN_SHARE = 0.45         # known lumps in view unseen more often than this (of their chances) …
@@ -182,7 +187,7 @@ class Sorter:
         self._lost_frames: list = []       # frames where confirmed lumps were not found
         self._frame_dts: list = []         # the last frame intervals (s)
         self._logged: set = set()          # places whose warning/error was logged already
-        self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0}
+        self.plan_stats = {"no_speed": 0, "glitch": 0, "cancelled": 0, "postponed": 0}
         self._start_slip_watch()
 
     def _start_slip_watch(self):
@@ -193,6 +198,8 @@ class Sorter:
         self._slip_clock = (None, None)   # t_s of the last two frames the slip watch saw
         self.in_flight: dict = {}         # target → the pick sent, until its grasp or outcome
         self._unbridged_seen = 0          # slip.unbridged when picks in flight were last checked
+        self.amend_lead_s = 0.0           # an amendment reaches a grasp this long after its frame
+        self._frame_motion = None         # the belt motion before robots' readings since the frame
 
     # --- input ------------------------------------------------------------------------
     def _columns(self, u, v, radius_px, height_mm, cls):
@@ -330,6 +337,13 @@ class Sorter:
         """The frame's reading with the travel the counter lost over the frame (``slip_mm``,
         measured by the camera), fed to the belt motion; None when the frame is dropped for it
         (counted: ``glitch``, an impossible one)."""
+        if slip_mm and self._frame_motion is not None:
+            # robots' readings fed since the last frame counted a slipping wheel's count: the
+            # belt motion before them (a wheel standing from mid-frame: readings a few mm short
+            # bent it, the frame that measured 63 mm lost was refused, the slip went unseen and
+            # every later pick was 500 mm off)
+            self.motion, self.reading_offset, self._motion_x, self._motion_enc = self._frame_motion
+        self._frame_motion = None
         if not self._reading_ok(encoder, t_s, slip_mm):
             self.dropped["glitch"] += 1
             return None
@@ -774,6 +788,9 @@ class Sorter:
             # 611 mm/s): planned from if it agrees, never fed
             return self._motion_enc is not None and mo.check(t_s, x)
         if offset.offset_mm is None and (self._motion_enc is None or mo.check(t_s, x)):
+            if self._frame_motion is None:          # withdrawn if the next frame shows a slip
+                self._frame_motion = (copy.deepcopy(mo), copy.deepcopy(offset), self._motion_x,
+                                      self._motion_enc)
             offset.accepted(x - mo.predict_travel(t_s) if mo.t_last is not None else None)
             return self._reading_ok(encoder, t_s)
         if mo.t_last is None or t_s < mo.t_last:
@@ -830,10 +847,38 @@ class Sorter:
             if order is None and self.scheduler is not None:
                 order = self.scheduler.order(q, T, v)
             planned = q.plan(q_now_deg, T, v, order, self._prediction(t_now))
+            planned = self._postponed(planned, q, q_now_deg, T, v, t_now)
             return None if planned is None else self._pick(planned, robot, t_now, encoder_now)
         except Exception as exc:
             self._internal_error("plan", exc)
             return None
+
+    def _postponed(self, planned, q, q_now_deg, T, v, t_now):
+        """``planned``, or while the wheel slips the same lump grasped later, just after a
+        frame. A pick's count at the grasp is predicted at the slip's rate; should the slip end
+        (or change) after the last frame whose amendment still reaches the grasp (its frame
+        time + ``amend_lead_s`` + ``AFTER_FRAME_S`` before it), the controller's count runs |1 − rate| × the
+        belt's speed off for the rest of the way (the wheel standing for 1 s: a grasp 56 ms
+        after the frame that still saw it stand missed by 28.7 mm). When that doubt is
+        ``POSTPONE_MM`` or more, the grasp is moved to that reach of the next frame
+        (``plan_stats['postponed']``), where the frame's amendment reaches it; kept as planned
+        when the robot cannot meet the lump then."""
+        rate, dts = self.slip.rate, self._frame_dts
+        if planned is None or rate == 1.0 or self._t_frame is None or len(dts) < 3:
+            return planned
+        dt = sorted(dts)[len(dts) // 2]
+        t_grasp = t_now + planned.t_s
+        frame = float(self._t_frame) + self.amend_lead_s + AFTER_FRAME_S   # a frame's reach …
+        tail = (t_grasp - frame) % dt                        # … and the grasp's time past it
+        if abs(1.0 - rate) * abs(v) * tail < POSTPONE_MM:
+            return planned
+        rows = q.rows_of([planned.target])
+        later = q.plan_row(int(rows[0]), q_now_deg, T, v, self._prediction(t_now),
+                           not_before_s=t_grasp - tail + dt - t_now)
+        if later is None:
+            return planned
+        self.plan_stats["postponed"] += 1
+        return later
 
     def _pick(self, planned, robot, t_now, encoder_now) -> Pick:
         tr = self.tracker
@@ -868,6 +913,7 @@ class Sorter:
             if ok and v is not None and len(row):
                 t_now = self.motion.t_last if t_s is None else float(t_s)
                 planned = q.plan_row(int(row[0]), q_now_deg, T, v, self._prediction(t_now))
+                planned = self._postponed(planned, q, q_now_deg, T, v, t_now)
             if planned is None:
                 self.plan_stats["cancelled"] += 1
                 return None

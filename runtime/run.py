@@ -120,6 +120,7 @@ class LineProcess:
         from runtime.pipeline import Sorter
         codes = [i for i, n in enumerate(class_names) if n == pick_class]
         self.sorter = Sorter(cal, pick_classes=codes or [-99])
+        self.sorter.amend_lead_s = AMEND_LEAD_S     # grasps postponed while slipping: past it
         self.tf, self.link, self.class_names = self.sorter.tf, link, list(class_names)
         self.realtime, self.lookahead_s, self.dwell_s = bool(realtime), float(lookahead_s), float(dwell_s)
         self.release_s = float(release_s)

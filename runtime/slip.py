@@ -92,6 +92,13 @@ def travel_error(pred_xy, moved, pred_hr, det_xy, det_hr, search_mm: float, tol_
     return float(np.median(d[sel])), agree, samples
 
 
+def _fell_short(counted_mm: float, moved_mm: float) -> bool:
+    """A frame's count fell short of the belt's travel, and is not the last count repeated: a
+    slipping wheel (standing, the count moves by its latch jitter), not a repeated latch
+    (exactly 0) nor a catch-up (more than the belt)."""
+    return counted_mm != 0.0 and moved_mm != 0.0 and abs(counted_mm / moved_mm) < 1.0
+
+
 @dataclass
 class SlipWatch:
     """The account of the encoder's travel against the camera's.
@@ -157,13 +164,14 @@ class SlipWatch:
         if not self.slipping:
             self.episodes.append([frame, frame, 0.0])
             self._steps.clear()
-        # the rate over the slip's last RATE_FRAMES frames, from its second on: a latch that
+        # the rate over the slip's last RATE_FRAMES frames, from its second on (or its first,
+        # when the count moved there but fell short: :attr:`unconfirmed`): a latch that
         # repeated the last count once (the encoder itself right) read as a rate of 0, then of
         # 2 on its catch-up, and a pick planned at either missed
         self._steps.append((counter_step_mm, counter_step_mm + error_mm))
         del self._steps[:-RATE_FRAMES]
         counted, moved = (sum(c) for c in zip(*self._steps, strict=True))
-        if len(self._steps) > 1 and abs(moved) > APPLY_MM:
+        if (len(self._steps) > 1 or _fell_short(*self._steps[0])) and abs(moved) > APPLY_MM:
             self.rate = min(2.0, max(0.05, counted / moved))
         self.slipping = True
         return self._account(error_mm, frame)
@@ -194,11 +202,15 @@ class SlipWatch:
 
     @property
     def unconfirmed(self) -> bool:
-        """A slip seen on one frame only: a wheel that slips, or a latch that repeated the last
-        count once while the encoder went on (its next frame catches up). The sorter neither
-        plans nor amends until the next frame tells (planned from the stale latch with the
-        camera's travel, picks were a frame's travel off: 72–263 mm)."""
-        return self.slipping and len(self._steps) < 2
+        """A slip seen on one frame only whose count is the last one repeated, or ran ahead: a
+        wheel that stopped at the last latch, or a latch that repeated the last count once while
+        the encoder went on (its next frame catches up), or that catch-up. The sorter neither plans nor
+        amends until the next frame tells (planned from the stale latch with the camera's
+        travel, picks were a frame's travel off: 72–263 mm). Any other count short of the
+        belt is a wheel slipping (or standing: its latch jitter) from that frame on, taken at
+        once at that frame's rate (waiting a frame, a pick in flight whose grasp came before
+        the next frame missed by 74–134 mm when the wheel stopped)."""
+        return self.slipping and len(self._steps) < 2 and not _fell_short(*self._steps[0])
 
     @property
     def min_pairs(self) -> int:

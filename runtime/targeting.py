@@ -337,8 +337,10 @@ class TargetQueue:
         return self.gate.command(tuple(r[0] * xb + r[1] * yb + r[2] * hb + t[i]
                                        for i, r in enumerate(R)))[0]
 
-    def plan_row(self, j: int, q_now_deg, T_mm: float, belt_speed_mm_s: float, travel=None):
-        """Intercept and safe command for queue row ``j`` (None when there is none)."""
+    def plan_row(self, j: int, q_now_deg, T_mm: float, belt_speed_mm_s: float, travel=None,
+                 not_before_s: float = 0.0):
+        """Intercept and safe command for queue row ``j`` (None when there is none), its grasp
+        no earlier than ``not_before_s`` from now."""
         _, xi, yb, hb, cls, _ = self.Q[j].tolist()
         xb = xi + T_mm
         hb += self.grasp_offset_mm
@@ -346,7 +348,8 @@ class TargetQueue:
         R, t = self._R_rows, self._t
         p = tuple(r[0] * xb + r[1] * yb + r[2] * hb + t[i] for i, r in enumerate(R))
         sol = solve_intercept(self.ik, q_now_deg, p, self.belt_dir, belt_speed_mm_s, self.motion,
-                              margin_deg=self.gate.limits.joint_margin_deg, travel=travel)
+                              margin_deg=self.gate.limits.joint_margin_deg, travel=travel,
+                              not_before_s=not_before_s)
         if sol is None:
             self.stats["no_intercept"] += 1
             return None

@@ -49,7 +49,9 @@ def test_a_watch_carries_a_slip_over_a_gap_and_says_when_none_bridged_it():
     from runtime import slip
     w = slip.SlipWatch()
     assert w.frame(1.5, 0, 71.0, 10) == 0.0 and not w.slipping      # jitter: no slip
-    assert w.frame(21.0, 10, 50.0, 11) == 21.0 and w.rate == 1.0     # one frame: no rate yet
+    # one frame whose count moved but fell short: a slip at once, at that frame's rate
+    assert w.frame(21.0, 10, 50.0, 11) == 21.0 and w.rate == pytest.approx(50 / 71)
+    assert not w.unconfirmed
     assert w.frame(21.0, 10, 50.0, 12) == 21.0 and w.rate == pytest.approx(50 / 71)
     guess = w.frame(None, None, 50.0, 13, belt_step_mm=71.0)        # unmeasured: the belt's step
     assert guess == pytest.approx(21.0) and w.extrapolated == 1
@@ -61,7 +63,7 @@ def test_a_watch_carries_a_slip_over_a_gap_and_says_when_none_bridged_it():
     assert w.frame(0.3, 16, 71.0, 17) == 0.0 and not w.slipping and w.rate == 1.0
     assert w.episodes == [[11, 16, pytest.approx(126.0)]]
     # a latch that repeated the last count once, then caught up: no rate but 1
-    assert w.frame(71.0, 17, 0.0, 30) == 71.0 and w.rate == 1.0
+    assert w.frame(71.0, 17, 0.0, 30) == 71.0 and w.rate == 1.0 and w.unconfirmed
     assert w.frame(-71.0, 17, 142.0, 31) == -71.0 and w.rate == pytest.approx(1.0)
 
 
@@ -141,3 +143,31 @@ def test_sortcal_run_cancels_and_resends_amended_targets():
     assert proc._msg_of_lump[5] == 101 and 51 not in proc.picks and proc.picks[101].encoder_grasp == 1234
     assert reported == [(6, False)] and proc.counts == {"amended": 1, "withdrawn": 1}
     assert 53 in proc.picks                      # 30 ms before its grasp: left as sent
+
+
+STAND = {"slip_for_s": 1.0, "slip_under": 1.0}          # the wheel stands for 1 s
+
+
+@pytest.mark.parametrize("slip_at_s", [72 / 7, 88 / 7], ids=["at-frame-72", "at-frame-88"])
+def test_a_wheel_that_stops_is_seen_on_its_first_frame(slip_at_s):
+    """Before: stopping at frame 72, the robots' readings a few mm short (fed to the belt
+    motion as agreeing) bent it, the frame that measured 64 mm lost was refused as a glitch,
+    the slip went unseen and every later pick was 500 mm off (6 misses of 31); stopping at
+    frame 88, its first frame's count (the latch jitter) waited a frame to be believed and the
+    pick in flight grasped before the next missed by 134 mm."""
+    res, s = line_run(slip_at_s=slip_at_s, **STAND)
+    assert res.sorter.slip.correction_mm == pytest.approx(500.0, abs=5.0)
+    err = np.asarray(res.errors_mm)
+    assert s["miss"] == 0 and err.max() < 12.0 and s["dispatched"] >= 28
+
+
+def test_a_grasp_the_slips_end_could_make_wrong_unamended_is_postponed():
+    """The wheel stands for 0.7 s: a pick planned while it stood, grasped 0.05–0.1 s after
+    the last frame before the slip ended, missed by 49 mm (the controller's count ran on at
+    the belt's speed, the sorter's amendment came a frame late). Now, while the wheel slips,
+    a grasp whose count may be more than POSTPONE_MM off before any amendment reaches it is
+    moved to just after a frame."""
+    res, s = line_run(slip_at_s=12.0, slip_for_s=0.7, slip_under=1.0)
+    err = np.asarray(res.errors_mm)
+    assert s["miss"] == 0 and err.max() < 12.0 and s["dispatched"] >= 28
+    assert res.sorter.plan_stats["postponed"] >= 1
