@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from runtime import slip_native
+
 log = logging.getLogger(__name__)
 
 APPLY_MM = 8.0        # a frame's travel error at least this (mm) …
@@ -61,7 +63,28 @@ def travel_error(pred_xy, moved, pred_hr, det_xy, det_hr, search_mm: float, tol_
     ``CLUSTER_MM``, each lump counted once; None when fewer than ``min_pairs`` lumps, or fewer
     than ``MIN_SHARE`` of those with a pair, agree (while a slip is known one lump is enough:
     :attr:`SlipWatch.min_pairs`). The samples: (1 − measured / encoder displacement) / height
-    of the agreeing pairs, what the parallax is learnt from on frames the encoder is right."""
+    of the agreeing pairs in the order of their errors, what the parallax is learnt from on
+    frames the encoder is right. Compiled (:mod:`runtime.slip_native`) when it can be, else
+    :func:`travel_error_numpy` (the same results)."""
+    none = None, np.empty(0, dtype=np.int64), np.empty(0)
+    if not len(pred_xy) or not len(det_xy):
+        return none
+    kernel = slip_native.load()
+    if kernel is not None:
+        got = kernel(pred_xy, moved, pred_hr, det_xy, det_hr,
+                     [search_mm, Y_TOL_MM, tol_abs[0], tol_abs[1], tol_rel[0], tol_rel[1],
+                      parallax_per_mm, CLUSTER_MM, min_pairs, MIN_SHARE, PARALLAX_STEP_MM,
+                      PARALLAX_HEIGHT_MM])
+        if got is not NotImplemented:
+            return none if got is None else got
+    return travel_error_numpy(pred_xy, moved, pred_hr, det_xy, det_hr, search_mm, tol_abs,
+                              tol_rel, parallax_per_mm, min_pairs)
+
+
+def travel_error_numpy(pred_xy, moved, pred_hr, det_xy, det_hr, search_mm: float, tol_abs,
+                       tol_rel, parallax_per_mm: float = 0.0, min_pairs: int = MIN_PAIRS):
+    """:func:`travel_error` in numpy (the compiled kernel's reference and fallback; the errors
+    sorted stably, as the kernel does)."""
     none = None, np.empty(0, dtype=np.int64), np.empty(0)
     if not len(pred_xy) or not len(det_xy):
         return none
@@ -78,7 +101,7 @@ def travel_error(pred_xy, moved, pred_hr, det_xy, det_hr, search_mm: float, tol_
     measured = dx[ti, di] + moved[ti]
     height = pred_hr[ti, 0]
     d = measured / (1.0 - parallax_per_mm * height) - moved[ti]
-    order = np.argsort(d)
+    order = np.argsort(d, kind="stable")
     d, ti, measured, height = d[order], ti[order], measured[order], height[order]
     hi = np.searchsorted(d, d + CLUSTER_MM, side="right")
     best = int(np.argmax(hi - np.arange(len(d))))
