@@ -122,6 +122,17 @@ def _fell_short(counted_mm: float, moved_mm: float) -> bool:
     return counted_mm != 0.0 and moved_mm != 0.0 and abs(counted_mm / moved_mm) < 1.0
 
 
+def median(values: np.ndarray) -> float:
+    """``np.median`` of a 1-d float array, bit for bit, without its checks (the two middle
+    values of a partition, their mean as numpy takes it: (a + b) / 2)."""
+    n = len(values)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(values, k)[k])
+    part = np.partition(values, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2.0)
+
+
 @dataclass
 class SlipWatch:
     """The account of the encoder's travel against the camera's.
@@ -152,7 +163,8 @@ class SlipWatch:
     unbridged_mm: float = 0.0
     parallax_per_mm: float = 0.0   # a lump's measured step is short of the belt's by this × h
     episodes: list = field(default_factory=list)    # [first frame, last frame, mm] per slip
-    _samples: list = field(default_factory=list)    # parallax samples of the last frames
+    _samples: np.ndarray = field(default_factory=lambda: np.empty(0))   # the last frames'
+                                                                        # parallax samples
     _steps: list = field(default_factory=list)      # (count's, belt's step) of the slip's frames
     _gap: list | None = None                        # [first frame, frames, mm] of a gap
 
@@ -204,12 +216,12 @@ class SlipWatch:
         is right: the median of the last ``PARALLAX_SAMPLES`` samples, once there are
         ``PARALLAX_MIN`` (before, 0). In the simulator κ/H = 0.4 / 900 mm: a 60 mm lump's
         measured step is 2.7 % short of the belt's."""
-        r = self._samples
-        r.extend(np.asarray(samples, float).tolist())
-        if len(r) > PARALLAX_SAMPLES:
-            del r[:len(r) - PARALLAX_SAMPLES]
+        if not len(samples):
+            return
+        r = np.concatenate([self._samples, np.asarray(samples, float)])[-PARALLAX_SAMPLES:]
+        self._samples = r
         if len(r) >= PARALLAX_MIN:
-            self.parallax_per_mm = float(np.median(r))
+            self.parallax_per_mm = median(r)
 
     def propose(self, error_mm, counter_step_mm: float, belt_step_mm: float = 0.0) -> float:
         """What :meth:`frame` would return for this frame, changing nothing (the sorter tests

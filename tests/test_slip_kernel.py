@@ -1,13 +1,14 @@
 """The slip watch's compiled travel error (runtime/slip_kernel.c) against its numpy path:
 the same error, rows and parallax samples bit for bit, on random frames of lumps and their
-detections shifted by a slip (with spurious blobs, ties, frames with no pairs)."""
+detections shifted by a slip (with spurious blobs, ties, frames with no pairs); the running
+parallax median against np.median."""
 import numpy as np
 import pytest
 
 from runtime import slip, slip_native
 
 kernel = slip_native.load()
-pytestmark = pytest.mark.skipif(kernel is None, reason="no compiled code (gcc, SORTCAL_NO_JIT)")
+needs_kernel = pytest.mark.skipif(kernel is None, reason="no compiled code (gcc, SORTCAL_NO_JIT)")
 
 
 def frame(rng, n, m, shift):
@@ -25,6 +26,7 @@ def frame(rng, n, m, shift):
     return pred, moved, hr, det, det_hr
 
 
+@needs_kernel
 def test_the_kernel_is_the_numpy_path_bit_for_bit():
     rng = np.random.default_rng(7)
     tol = (np.array([15.0, 12.0]), np.array([0.3, 0.25]))
@@ -42,3 +44,14 @@ def test_the_kernel_is_the_numpy_path_bit_for_bit():
             assert np.array_equal(a[2], b[2])
             found += a[0] is not None
     assert found > 200                                   # most frames measured something
+
+
+def test_the_parallax_median_is_numpys():
+    """The slip watch's running parallax median (``slip.median``, without np.median's checks)
+    is np.median's bit for bit: odd and even counts, ties."""
+    rng = np.random.default_rng(11)
+    for n in range(1, 520):
+        a = rng.normal(4.4e-4, 1e-4, n)
+        if n % 3 == 0:
+            a[: n // 2] = a[-1]
+        assert slip.median(a) == float(np.median(a))
