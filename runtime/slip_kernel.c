@@ -44,9 +44,9 @@ static long pairs(const double *p, long n, long m, const double *pxy, const doub
         double lim_h = np_max(p[P_TAH], p[P_TRH] * ph);
         double lim_r = np_max(p[P_TAR], p[P_TRR] * pr);
         for (long j = 0; j < m; j++) {
+            if (!(fabs(dxy[2 * j + 1] - pxy[2 * i + 1]) <= p[P_YTOL])) continue;  /* most */
             double x = dxy[2 * j] - pxy[2 * i];
-            if (!(fabs(x) <= p[P_SEARCH]) || !(fabs(dxy[2 * j + 1] - pxy[2 * i + 1]) <= p[P_YTOL]))
-                continue;
+            if (!(fabs(x) <= p[P_SEARCH])) continue;
             if (!(fabs(dhr[2 * j] - ph) <= lim_h) || !(fabs(dhr[2 * j + 1] - pr) <= lim_r))
                 continue;
             ti[c] = i;
