@@ -127,6 +127,8 @@ def median(values: np.ndarray) -> float:
     values of a partition, their mean as numpy takes it: (a + b) / 2)."""
     n = len(values)
     k = n // 2
+    if np.isnan(values).any():
+        return float(np.median(values))      # NaN, as numpy's
     if n % 2:
         return float(np.partition(values, k)[k])
     part = np.partition(values, (k - 1, k))

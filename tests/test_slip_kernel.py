@@ -55,3 +55,4 @@ def test_the_parallax_median_is_numpys():
         if n % 3 == 0:
             a[: n // 2] = a[-1]
         assert slip.median(a) == float(np.median(a))
+    assert np.isnan(slip.median(np.array([1.0, np.nan, 2.0])))
