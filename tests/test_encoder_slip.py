@@ -75,8 +75,8 @@ def test_a_slipping_wheel_loses_no_lump_and_aims_every_pick_at_its_lump(settings
     lumps (studies.bench.encoder_slip: pick error max 67 mm, 4 of 85 missed)."""
     res, s = line_run(**settings)
     assert s["lost_lumps"] == 0 and s["duplicate_targets"] == 0 and s["already_picked"] == 0
-    # a grasp in the frame after the slip ends (or starts) was planned at the rate before and
-    # cannot be amended in time: off by up to the share lost of a frame's travel (16 mm here)
+    # a grasp between the slip's onset and the first frame after it cannot be amended (no frame
+    # has seen the slip yet): off by up to the share lost of a frame's travel (21 mm here)
     err = np.asarray(res.errors_mm)
     assert s["dispatched"] >= 25 and (err > 15.0).sum() <= 1 and err.max() < 30.0
     sl = res.sorter.slip
