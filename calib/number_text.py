@@ -21,11 +21,14 @@ NEGATIVE_DECIMAL = re.compile(r"^-(?:" + _UNSIGNED_DECIMAL + "|(?i:nan|inf|infin
 _WORD = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
 _INTEGER = re.compile(r"[+-]?[0-9]+")
 MAX_INTEGER_DIGITS = 30       # far past 64 bits, far below Python's 4,300-digit limit
+# the blanks around a number: Python's whitespace but the information separators U+001C–U+001F,
+# which ``str.strip`` removes and ``float`` refuses (in a file they are garbage, not blanks)
+BLANKS = "".join(chr(c) for c in range(0x3001) if chr(c).isspace() and not 0x1C <= c <= 0x1F)
 
 
 def parse_float(text: str) -> float:
     """The float a text field holds; ValueError when it is not in the grammar."""
-    body = text.strip()
+    body = text.strip(BLANKS)
     if _DECIMAL.fullmatch(body) or _WORD.fullmatch(body):
         return float(body)
     raise ValueError(f"not a number: {text!r}")
@@ -45,7 +48,7 @@ def parse_int(text: str) -> int:
     """The integer a text field holds: digits (exactly; OverflowError past
     :data:`MAX_INTEGER_DIGITS`), or a decimal of the grammar
     whose value is a whole number (``1e3``, ``12.0``: other programs write counts so)."""
-    body = text.strip()
+    body = text.strip(BLANKS)
     if _INTEGER.fullmatch(body):
         if len(body.lstrip("+-")) > MAX_INTEGER_DIGITS:
             raise OverflowError(f"{len(body)} digits: beyond any counter")
@@ -79,7 +82,7 @@ def option_float(text: str) -> float:
 
 def option_int(text: str) -> int:
     """argparse ``type`` for an integer option: ASCII digits with an optional sign."""
-    body = text.strip()
+    body = text.strip(BLANKS)
     if not is_ascii_integer(body):
         raise ValueError(f"not an integer: {text!r}")
     return int(body)

@@ -381,3 +381,14 @@ def test_what_the_grammar_reads_is_plain_ascii_and_what_python_reads(text):
         return
     assert text.strip().isascii() and "_" not in text        # blanks around: any whitespace
     assert value == float(text) or (value != value and float(text) != float(text))
+
+
+@pytest.mark.parametrize("separator", ["\x1c", "\x1d", "\x1e", "\x1f"])
+def test_information_separators_are_not_blanks(separator):
+    """``str.strip`` removes U+001C–U+001F, ``float`` refuses them: a cell '0\\x1f' is garbage."""
+    for text in ("0" + separator, separator + "5", separator + "7" + separator):
+        with pytest.raises(ValueError):
+            parse_float(text)
+        with pytest.raises(ValueError):
+            parse_int(text)
+    assert parse_float(" \t5\u2003") == 5.0 and parse_int("\xa07 ") == 7
