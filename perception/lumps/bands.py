@@ -1,5 +1,5 @@
 """Outline bands of touching lumps kept only past the edge's own blur: the blur measured on the
-lump's outline (:func:`edge_spread`), the lump unblurred (:func:`lump_level_inside`), the
+lump's outline (:func:`edge_spread`), the lump unblurred (:func:`lump_level_flat`), the
 bands the blurred lump does not explain (:func:`kept_band_pixels`; as a mask
 :func:`bands_past_blur`), per lump of a group
 (:func:`with_part_outline_veins`).
@@ -7,15 +7,16 @@ bands the blurred lump does not explain (:func:`kept_band_pixels`; as a mask
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from kinematics.frozen import frozen
-from perception.lumps.masks import _cells_box, _grown_box, components
+from perception.lumps.at_pixels import FractionAt, blur_at
+from perception.lumps.masks import _cells_box, components
 from perception.lumps.medians import _percentile_linear, median_of_columns
 from perception.lumps.records import Coarse, DetectorSettings
-from perception.lumps.veins import _fraction_half, veined_interior, with_outline_veins
+from perception.lumps.veins import BAND_SHARE, veined_interior, with_outline_veins
 
 
 def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np.ndarray,
@@ -28,7 +29,8 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
     where no other lump lies within ``clear_px`` (the other's pixels and its blurred edge
     never become this lump's band), and added only where no lump is. ``boxes``: per lump a
     window (y0, y1, x0, x1) px on whole cells that holds all its pixels, or None
-    (:func:`.veins.part_veins`' boxes): its box is found from that window only."""
+    (:func:`.veins.part_veins`' boxes): its box is found from that window only. The test
+    takes the lump's vein level from the half-resolution search (:class:`VeinLevel`)."""
     import cv2
     kk = np.ones((2 * clear_px + 1,) * 2, np.uint8)
     for p in range(1, n + 1):
@@ -57,12 +59,14 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
         occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
         others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
         free = cv2.subtract(grown[win], cv2.dilate(others, kk))
+        level = VeinLevel()
         band = with_outline_veins(mine.copy(), roi[win], core_mine, edge_mine, free,
-                                  belt[cells], lump[cells], coarse, s, (interior,))
+                                  belt[cells], lump[cells], coarse, s, (interior,), level)
         added = cv2.subtract(band, occupied)                # on no lump
         if cv2.countNonZero(added):
             rows, cols = kept_band_pixels(added, mine, core_mine, free, roi[win], belt[cells],
-                                          lump[cells], s.scale, coarse.pixel_noise)
+                                          lump[cells], s.scale, coarse.pixel_noise,
+                                          vein_level=level.v)
             window[rows, cols] = p          # (a few hundred pixels: no pass over the window)
 
 
@@ -81,22 +85,34 @@ def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: 
                 sigmas: tuple[float, ...] = EDGE_SIGMAS_PX) -> float:
     """The Gaussian σ (px, one of ``sigmas``) along u (``along_u``) or v of a lump's
     edge blur: the one for which the lump unblurred ``level`` (float32, 0 outside it: see
-    :func:`lump_level_inside`) blurred along that axis gives, on the ``ring`` pixels (uint8
+    :func:`lump_level_flat`) blurred along that axis gives, on the ``ring`` pixels (uint8
     mask: just outside its outline across that axis, on clean outline segments), the median of
     their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
     import cv2
     xy = cv2.findNonZero(ring).reshape(-1, 2)
-    kernels = _spread_kernels(sigmas)
-    r = kernels.shape[0] // 2
+    across = _across(level, xy, along_u, _spread_kernels(sigmas).shape[0] // 2)
+    return _spread_from(across, frac[xy[:, 1], xy[:, 0]], sigmas)
+
+
+def _across(values: np.ndarray, xy: np.ndarray, along_u: bool, r: int) -> np.ndarray:
+    """``values`` at the 2 ``r`` + 1 pixels across the axis (along u if ``along_u``, else
+    along v) centred on each pixel of ``xy`` ((N, 2) x, y): (N, 2 r + 1), 0 beyond the
+    array (as outside the lump)."""
     t = np.arange(-r, r + 1)
     y, x = xy[:, 1:], xy[:, :1]
     across = (x if along_u else y) + t
-    inside = np.clip(across, 0, level.shape[1 if along_u else 0] - 1)
-    rows = level[y, inside] if along_u else level[inside, x]
-    rows[inside != across] = 0.0                # beyond the array: 0, as outside the lump
-    pred = median_of_columns(rows @ kernels)
-    seen = float(median_of_columns(frac[xy[:, 1], xy[:, 0]][:, None])[0])
-    return sigmas[int(np.argmin(np.abs(pred - seen)))]
+    inside = np.clip(across, 0, values.shape[1 if along_u else 0] - 1)
+    rows = values[y, inside] if along_u else values[inside, x]
+    rows[inside != across] = 0
+    return rows
+
+
+def _spread_from(across: np.ndarray, seen: np.ndarray, sigmas: tuple[float, ...]) -> float:
+    """:func:`edge_spread`'s σ from the unblurred level ``across`` its ring's pixels (float32,
+    (N, columns of :func:`_spread_kernels`)) and their measured fractions ``seen`` (N)."""
+    pred = median_of_columns(across @ _spread_kernels(sigmas))
+    observed = float(median_of_columns(seen[:, None])[0])
+    return sigmas[int(np.argmin(np.abs(pred - observed)))]
 
 
 @functools.lru_cache(maxsize=None)
@@ -143,121 +159,122 @@ def _far_from(empty: np.ndarray, away_px: float) -> np.ndarray:
     return cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away_px
 
 
-def lump_level_inside(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int] = (2, 4),
-                      reach_px: int = 7) -> np.ndarray:
-    """The lump ``mine`` (uint8 mask) as it would be unblurred (float32: 0 outside, inside
-    the local level of its measured ``frac``): the mean over its pixels ``depth_px`` inside
-    the outline within ± ``reach_px`` (1 where none is near). The grid's lump grey is an
-    average over veins and surface; the edge's own blur starts from the grey next to it."""
-    import cv2
-    a, b = depth_px
-    out = np.zeros(frac.shape, np.float32)
-    box = _grown_box(mine, max(b, reach_px))    # the rest is 0 (outside) or 1 (deep inside)
-    if box is None:
-        return out
-    frac, mine = frac[box], mine[box]
-    inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
-                         cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
-    w = cv2.min(inner, 1)
-    k = (2 * reach_px + 1,) * 2
-    den = cv2.boxFilter(w, cv2.CV_32F, k, normalize=False)     # counts (summed as int32)
-    num = cv2.boxFilter(cv2.multiply(frac, w, dtype=cv2.CV_32F), -1, k, normalize=False)
-    level = cv2.min(mine, 1).astype(np.float32)                 # 1 where no inner pixel is near
-    cv2.copyTo(cv2.divide(num, den), cv2.bitwise_and(mine, cv2.compare(den, 0.5, cv2.CMP_GT)),
-               level)
-    out[box] = level
-    return out
-
-
 @dataclass(frozen=True)
 class BlurGrid:
     """The pixel sizes of :func:`kept_band_pixels`' test on one grid: the candidate
     ``sigmas`` of the edge spread, the lump's unblurred level from its pixels ``depth_px``
-    inside within ± ``reach_px`` (:func:`lump_level_inside`), the outline pixels within
-    ``clear_px`` of a band left out of the spread's fit, a band's pixels counted from
-    ``away_px`` outside the outline, and the independent samples of the blur per pixel.
-    ``reach_px`` 0: one level for the whole lump (:func:`lump_level_flat`)."""
+    inside (:func:`lump_level_flat`), the outline pixels within ``clear_px`` of a band left
+    out of the spread's fit, a band's pixels counted from ``away_px`` outside the outline, and
+    the independent samples of the blur per pixel."""
 
     sigmas: tuple[float, ...]
     depth_px: tuple[int, int]
-    reach_px: int
     clear_px: int
     away_px: float
     samples_per_pixel: float
 
 
-FULL_GRID = BlurGrid(EDGE_SIGMAS_PX, (2, 4), 7, 2, 2.0, 0.25)   # a 2 × 2 block: one sample
-HALF_GRID = BlurGrid(tuple(x / 2 for x in EDGE_SIGMAS_PX), (1, 2), 0, 1, 2.0, 1.0)
+FULL_GRID = BlurGrid(EDGE_SIGMAS_PX, (2, 4), 2, 2.0, 0.25)   # a 2 × 2 block: one sample
+HALF_GRID = BlurGrid(tuple(x / 2 for x in EDGE_SIGMAS_PX), (1, 2), 1, 2.0, 1.0)
 
 
-def lump_level_flat(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int]
-                    ) -> np.ndarray:
-    """:func:`lump_level_inside` with one level for the whole lump: the median of its
-    measured ``frac`` over its pixels ``depth_px`` inside the outline (1 if it has none).
-    On the half-resolution grid it decides the same bands at half the cost (23 of 23
-    captured calls of dark seeds 300–315)."""
+def _inner_pixels(mine: np.ndarray, depth_px: tuple[int, int]) -> np.ndarray | None:
+    """The pixels (x, y) of the lump ``mine`` (uint8) ``depth_px`` (a, b) inside its
+    outline (in an erosion by a, not by b), or None."""
     import cv2
     a, b = depth_px
     inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
                          cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
     xy = cv2.findNonZero(inner)
-    if xy is None:
-        level = 1.0
-    else:
-        xy = xy.reshape(-1, 2)
-        level = float(np.median(frac[xy[:, 1], xy[:, 0]]))
+    return None if xy is None else xy.reshape(-1, 2)
+
+
+def lump_level_flat(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int]
+                    ) -> np.ndarray:
+    """The lump ``mine`` (uint8 mask) as it would be unblurred (float32: 0 outside it), with
+    one level for the whole lump: the median of its measured ``frac`` over its pixels
+    ``depth_px`` inside the outline (1 if it has none). The grid's lump grey is an average
+    over veins and surface; the edge's own blur starts from the grey next to it. It decides
+    the same bands as a local level (the mean within ± 7 px) on 23 of 23 captured calls at
+    half resolution and on 52 of 58 touching pairs at full resolution (speed17)."""
+    import cv2
+    xy = _inner_pixels(mine, depth_px)
+    level = 1.0 if xy is None else float(np.median(frac[xy[:, 1], xy[:, 0]]))
     return cv2.multiply(cv2.min(mine, 1), level, dtype=cv2.CV_32F)
+
+
+class VeinLevel:
+    """A ``past_blur`` for :func:`.veins.with_outline_veins` that keeps every band and
+    records the lump's vein level ``v`` (:func:`.veins.outline_veins`' 15 % quantile of the
+    fraction of its interior pixels between belt and half height, from the least mean excess
+    it is called with, ``BAND_SHARE`` × v); 0 until called."""
+
+    def __init__(self):
+        self.v = 0.0
+
+    def __call__(self, bands, lump, free, frac, noise, least):
+        self.v = least / BAND_SHARE
+        return bands
 
 
 def bands_past_blur(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
                     roi: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
-                    noise: float, z: float = 3.0, away_px: float = 2.0, half: float = 0.5
-                    ) -> np.ndarray:
+                    noise: float, z: float = 3.0, half: float = 0.5,
+                    vein_level: float | None = None) -> np.ndarray:
     """:func:`kept_band_pixels` as a mask (uint8 0/255, the shape of ``added``)."""
     out = np.zeros_like(added)
-    out[kept_band_pixels(added, mine, core, free, roi, belt, lump, scale, noise, z, away_px,
-                         half)] = 255
+    out[kept_band_pixels(added, mine, core, free, roi, belt, lump, scale, noise, z, half,
+                         vein_level)] = 255
     return out
 
 
 def kept_band_pixels(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free: np.ndarray,
                      roi: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
-                     noise: float, z: float = 3.0, away_px: float = 2.0, half: float = 0.5
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     noise: float, z: float = 3.0, half: float = 0.5,
+                     vein_level: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Of a lump's outline bands ``added`` (uint8, full resolution, outside its mask ``mine``,
     within ``free``), the connected ones that its own edge blur does not explain. At half
-    resolution 1–2 px of blurred edge look like a thin band; here the lump unblurred
-    (:func:`lump_level_inside`) blurred with the lump's own edge spread (:func:`edge_spread`
-    along u and v, measured on its outline pixels next to no band) predicts each pixel's
-    fraction from belt to lump grey, and a band is kept if, over its pixels ``away_px`` or
-    more outside the outline (where a half-pixel error in the outline's place no longer
-    counts), its measured fraction exceeds the prediction by more than ``z`` standard errors
-    of the pixel ``noise`` (a 2 × 2 block ≈ one independent sample of the blur) and by more
-    than ``half`` × v, the lump's vein level (a low quantile, 15 %, of its interior pixels
-    between belt and half height, as in :func:`outline_veins`). ``core``: the interior;
-    ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell.
-    Returns the kept pixels (rows, columns) of ``added`` (int arrays): a few hundred, so the
-    caller sets them without a pass over its window."""
+    resolution 1–2 px of blurred edge look like a thin band; here the lump unblurred (one
+    level, :func:`lump_level_flat`) blurred with the lump's own edge spread
+    (:func:`edge_spread` along u and v, measured on its outline pixels next to no band)
+    predicts each pixel's fraction from belt to lump grey, and a band is kept if, over its
+    pixels 2 px or more outside the outline (no lump pixel among their 8 neighbours: a
+    half-pixel error in the outline's place no longer counts), its measured fraction exceeds
+    the prediction by more than ``z`` standard errors of the pixel ``noise`` (a 2 × 2 block
+    ≈ one independent sample of the blur) and by more than ``half`` × v, the lump's vein
+    level: ``vein_level`` (the half-resolution search's, :class:`VeinLevel`), or if None a
+    low quantile (15 %) of the fraction of its interior ``core`` pixels between belt and half
+    height. ``belt``, ``lump``: greys on the ``scale`` grid, the ROI starting on a cell.
+    Every figure at the pixels it needs only (:mod:`.at_pixels`: the lump's box holds
+    0.1–0.7 Mpx, the bands a few thousand). Returns the kept pixels (rows, columns) of
+    ``added`` (int arrays), so the caller sets them without a pass over its window."""
     import cv2
     if not cv2.countNonZero(added):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     crop = _bands_box(mine, added)                  # all the figures below hold in it
     top, left = crop[0].start or 0, crop[1].start or 0
-    added, mine, core, free = added[crop], mine[crop], core[crop], free[crop]
-    frac, contrast = _fraction_half(roi[crop], belt, lump, 2 * scale,
-                                    (crop[0].start, crop[1].start))
-    own = cv2.bitwise_and(core, cv2.bitwise_and(cv2.compare(frac, 0.02, cv2.CMP_GT),
-                                                 cv2.compare(frac, 0.5, cv2.CMP_LT)))
-    v = 0.0
-    if cv2.countNonZero(own) >= 80:     # np.quantile's figure, from the pixels' list
-        xy = cv2.findNonZero(own).reshape(-1, 2)
-        v = _percentile_linear(frac[xy[:, 1], xy[:, 0]], 15)
-    grid = FULL_GRID if away_px == FULL_GRID.away_px else replace(FULL_GRID, away_px=away_px)
-    kept = _past_blur(added, mine, free, frac, noise / contrast, (z, half * v), grid)
+    added, mine, free = added[crop], mine[crop], free[crop]
+    frac = FractionAt(roi[crop], belt, lump, scale, (top, left))
+    v = _vein_level(frac, core[crop]) if vein_level is None else vein_level
+    kept = _past_blur_at_pixels(added, mine, free, frac, noise / frac.contrast,
+                                (z, half * v), FULL_GRID)
     if kept is None:                                # all of them
         xy = cv2.findNonZero(added).reshape(-1, 2)
         return xy[:, 1] + top, xy[:, 0] + left
     return kept[0] + top, kept[1] + left
+
+
+def _vein_level(frac: FractionAt, core: np.ndarray) -> float:
+    """The 15 % quantile of the fraction over the ``core`` pixels between belt and half
+    height (0.02 … 0.5), or 0 if fewer than 80 are."""
+    import cv2
+    xy = cv2.findNonZero(core)
+    if xy is None:
+        return 0.0
+    xy = xy.reshape(-1, 2)
+    f = frac.at(xy[:, 1], xy[:, 0])
+    f = f[(f > 0.02) & (f < 0.5)]
+    return _percentile_linear(f, 15) if f.size >= 80 else 0.0
 
 
 def half_bands_past_blur(bands: np.ndarray, lump: np.ndarray, free: np.ndarray,
@@ -283,14 +300,12 @@ def half_bands_past_blur(bands: np.ndarray, lump: np.ndarray, free: np.ndarray,
     return out
 
 
-def _past_blur(added, mine, free, frac, noise, limits, grid: BlurGrid):
-    """The core of :func:`kept_band_pixels` on one grid (all arrays in the bands' box): the
-    kept bands' pixels (rows, columns), or None where the outline holds too little clean
-    edge to measure its blur (then all are kept)."""
+def _clean_rings(added, mine, free, clear_px: int):
+    """The outline pixels :func:`edge_spread` measures on (uint8 masks, along u and along v):
+    just outside ``mine`` across that axis, within ``free`` and more than ``clear_px`` from a
+    band of ``added``; None where either holds fewer than 20 (too little clean edge)."""
     import cv2
-    mine01 = (lump_level_inside(frac, mine, grid.depth_px, grid.reach_px) if grid.reach_px
-              else lump_level_flat(frac, mine, grid.depth_px))
-    k = 2 * grid.clear_px + 1
+    k = 2 * clear_px + 1
     clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((k, k), np.uint8))))
     du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
     dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
@@ -298,37 +313,88 @@ def _past_blur(added, mine, free, frac, noise, limits, grid: BlurGrid):
     ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
     if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
         return None
+    return ring_u, ring_v
+
+
+def _past_blur(added, mine, free, frac, noise, limits, grid: BlurGrid):
+    """The core of :func:`half_bands_past_blur` (all arrays in the bands' box, ``frac``
+    dense): the kept bands' pixels (rows, columns), or None where the outline holds too little
+    clean edge to measure its blur (then all are kept)."""
+    rings = _clean_rings(added, mine, free, grid.clear_px)
+    if rings is None:
+        return None
+    mine01 = lump_level_flat(frac, mine, grid.depth_px)
     box, pred, far = _blurred_near(mine01, added,
-                                   edge_spread(frac, mine01, ring_u, True, grid.sigmas),
-                                   edge_spread(frac, mine01, ring_v, False, grid.sigmas),
+                                   edge_spread(frac, mine01, rings[0], True, grid.sigmas),
+                                   edge_spread(frac, mine01, rings[1], False, grid.sigmas),
                                    grid.away_px)
     rows, cols = _bands_in_excess(added, box, frac[box], pred, far, noise, limits,
                                   grid.samples_per_pixel)
     return rows + (box[0].start or 0), cols + (box[1].start or 0)
 
 
-def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
-                     far: np.ndarray, noise: float, limits: tuple[float, float],
-                     samples_per_pixel: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
-    """The test of :func:`kept_band_pixels` on the bands ``added`` in ``box`` (``frac``,
-    ``pred``: measured and predicted fraction there, ``far``: where the pixels lie ``away_px``
-    or more outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z,
-    least mean excess)): the kept bands' pixels (rows, columns in ``box``). At the bands'
-    pixels only (a list: they are a few hundred of the box's)."""
+def _past_blur_at_pixels(added, mine, free, frac: FractionAt, noise, limits, grid: BlurGrid):
+    """:func:`_past_blur` with every figure at the pixels it needs only (``frac`` a
+    :class:`.at_pixels.FractionAt`): the lump's level at its pixels ``depth_px`` inside, the
+    edge spreads at the clean rings, the prediction and the 8-neighbours at the bands'
+    pixels. The same kept bands as the dense form to float32 rounding (``away_px`` 2: no
+    lump pixel in the 3 × 3 around)."""
     import cv2
-    z, least = limits
-    bands = added[box]
-    n, lab = components(bands)
-    xy = cv2.findNonZero(bands).reshape(-1, 2)
+    rings = _clean_rings(added, mine, free, grid.clear_px)
+    if rings is None:
+        return None
+    xy = _inner_pixels(mine, grid.depth_px)
+    level = 1.0 if xy is None else float(np.median(frac.at(xy[:, 1], xy[:, 0])))
+    mine01 = cv2.min(mine, 1)
+    r = _spread_kernels(grid.sigmas).shape[0] // 2
+    spreads = []
+    for ring, along_u in zip(rings, (True, False), strict=True):
+        xy = cv2.findNonZero(ring).reshape(-1, 2)
+        across = _across(mine01, xy, along_u, r).astype(np.float32) * np.float32(level)
+        spreads.append(_spread_from(across, frac.at(xy[:, 1], xy[:, 0]), grid.sigmas))
+    n, lab = components(added)
+    xy = cv2.findNonZero(added).reshape(-1, 2)
     rows, cols = xy[:, 1], xy[:, 0]
+    near = np.ones(3, np.float32)
+    away = blur_at(mine01, rows, cols, near, near) == 0
+    pred = np.float32(level) * blur_at(mine01, rows, cols, _gauss_1d(spreads[0]),
+                                       _gauss_1d(spreads[1]))
     label = lab[rows, cols]
-    away = far[rows, cols]
-    excess = frac[rows, cols] - pred[rows, cols]
+    keep = _kept_components(label, n, away, frac.at(rows, cols) - pred, noise, limits,
+                            grid.samples_per_pixel)
+    return rows[keep[label]], cols[keep[label]]
+
+
+def _kept_components(label, n, away, excess, noise, limits, samples_per_pixel):
+    """Per component 0…n−1 of the bands (``label`` of each band pixel): kept (bool) if the
+    mean ``excess`` over its pixels ``away`` from the outline (at least 2) is more than z
+    standard errors of the pixel ``noise`` and more than the least mean excess (``limits``
+    (z, least)); the background (0) never."""
+    z, least = limits
     count = np.bincount(label[away], minlength=n).astype(float)
     mean = np.bincount(label[away], excess[away], minlength=n) / np.maximum(count, 1.0)
     stderr = noise / np.sqrt(np.maximum(count * samples_per_pixel, 1.0))
     keep = (mean > z * stderr) & (mean > least) & (count >= 2)
     keep[0] = False
+    return keep
+
+
+def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
+                     far: np.ndarray, noise: float, limits: tuple[float, float],
+                     samples_per_pixel: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """The test of :func:`half_bands_past_blur` on the bands ``added`` in ``box`` (``frac``,
+    ``pred``: measured and predicted fraction there, ``far``: where the pixels lie ``away_px``
+    or more outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z,
+    least mean excess)): the kept bands' pixels (rows, columns in ``box``). At the bands'
+    pixels only (a list: they are a few hundred of the box's)."""
+    import cv2
+    bands = added[box]
+    n, lab = components(bands)
+    xy = cv2.findNonZero(bands).reshape(-1, 2)
+    rows, cols = xy[:, 1], xy[:, 0]
+    label = lab[rows, cols]
+    keep = _kept_components(label, n, far[rows, cols], frac[rows, cols] - pred[rows, cols],
+                            noise, limits, samples_per_pixel)
     kept = keep[label]
     return rows[kept], cols[kept]
 
@@ -336,13 +402,13 @@ def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
 def _bands_box(mine: np.ndarray, added: np.ndarray, grid: BlurGrid = FULL_GRID):
     """Slices of the box of :func:`bands_past_blur`'s figures on ``grid``: that of ``mine``
     and ``added`` (uint8) grown by the reach of :func:`_blurred_near` (its box then lies as
-    it would in the whole array) and of :func:`lump_level_inside`'s average."""
+    it would in the whole array)."""
     import cv2
     xm, ym, wm, hm = cv2.boundingRect(mine)
     xa, ya, wa, ha = cv2.boundingRect(added)
     if wm == 0 or wa == 0:
         return np.s_[:, :]
-    reach = max(_gauss_1d(grid.sigmas[-1]).size // 2 + 2, grid.reach_px)
+    reach = _gauss_1d(grid.sigmas[-1]).size // 2 + 2
     H, W = mine.shape
     return np.s_[max(0, min(ym, ya) - reach):min(H, max(ym + hm, ya + ha) + reach),
                  max(0, min(xm, xa) - reach):min(W, max(xm + wm, xa + wa) + reach)]
