@@ -4,8 +4,7 @@ import numpy as np
 import pytest
 
 from perception.lumps.bands import (EDGE_SIGMAS_PX, _far_from, _gauss_1d, _spread_kernels,
-                                    bands_past_blur, edge_spread, kept_band_pixels,
-                                    lump_level_inside)
+                                    bands_past_blur, edge_spread, kept_band_pixels)
 from perception.lumps.coarse import _peaks, local_belt, split_region
 from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _upsample_window,
                                     components, components_with_stats, fill_holes, mostly_set)
@@ -32,15 +31,11 @@ def _blob(rng, h, w):
     return cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
 
 
-def ref_lump_level_inside(frac, mine, depth_px=(2, 4), reach_px=7):
+def ref_lump_level_flat(frac, mine, depth_px=(2, 4)):
     a, b = depth_px
     inner = cv2.subtract(cv2.erode(mine, np.ones((2 * a + 1,) * 2, np.uint8)),
                          cv2.erode(mine, np.ones((2 * b + 1,) * 2, np.uint8)))
-    w = (inner > 0).astype(np.float32)
-    k = (2 * reach_px + 1,) * 2
-    den = cv2.boxFilter(w, -1, k, normalize=False)
-    num = cv2.boxFilter(frac * w, -1, k, normalize=False)
-    level = np.where(den > 0.5, num / np.maximum(den, 1e-6), 1.0).astype(np.float32)
+    level = float(np.median(frac[inner > 0])) if inner.any() else 1.0
     return np.where(mine > 0, level, 0.0).astype(np.float32)
 
 
@@ -71,21 +66,6 @@ def ref_beyond(roi, level, darker):
     lt = cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_LT), darker)
     return cv2.bitwise_or(lt, cv2.bitwise_and(cv2.compare(roi, level, cv2.CMP_GT),
                                               cv2.bitwise_not(darker)))
-
-
-def test_lump_level_inside_is_the_reference():
-    rng = np.random.default_rng(1)
-    for _ in range(60):
-        h, w = (int(v) for v in rng.integers(12, 140, 2))
-        mine = _blob(rng, h, w)
-        if rng.random() < 0.3:                    # touching the array's edge
-            mine[: int(rng.integers(1, 6))] = 255
-        frac = (rng.normal(0.8, 0.4, (h, w))).astype(np.float32)
-        frac[rng.random((h, w)) < 0.05] = 0.0
-        np.testing.assert_array_equal(lump_level_inside(frac, mine),
-                                      ref_lump_level_inside(frac, mine))
-    empty = np.zeros((20, 20), np.uint8)
-    assert not lump_level_inside(np.ones((20, 20), np.float32), empty).any()
 
 
 def test_far_from_is_the_distance_transform():
@@ -166,9 +146,9 @@ def test_fraction_half_of_a_part_is_that_part_of_the_whole():
 
 def _reference_bands_past_blur(added, mine, core, free, roi, belt, lump, scale, noise,
                                z=3.0, away_px=2.0, half=0.5):
-    """bands_past_blur as it was: every figure over the whole window."""
+    """bands_past_blur in its simple form: every figure over the whole window."""
     frac, contrast = ref_fraction_half(roi, belt, lump, 2 * scale)
-    mine01 = ref_lump_level_inside(frac, mine)
+    mine01 = ref_lump_level_flat(frac, mine)
     clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((5, 5), np.uint8))))
     du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
     dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
