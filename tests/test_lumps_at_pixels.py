@@ -1,27 +1,15 @@
 """Figures at listed pixels (:mod:`perception.lumps.at_pixels`) against the dense ones they
-stand for: OpenCV's bilinear upsampling, the fraction from belt to lump grey and a separable
-blur with a zero border, to float32 rounding; and the vein level the pairs' band test takes
+stand for: the fraction from belt to lump grey (OpenCV's bilinear upsampling of the greys) and
+a separable blur with a zero border, to float32 rounding; and the vein level the pairs' band test takes
 from the half-resolution search (:class:`perception.lumps.bands.VeinLevel`)."""
 import numpy as np
 import pytest
 
-from perception.lumps.at_pixels import FractionAt, bilinear_at, blur_at
+from perception.lumps.at_pixels import FractionAt, blur_at
 from perception.lumps.bands import VeinLevel
-from perception.lumps.masks import _upsample
 from perception.lumps.veins import BAND_SHARE, _fraction_half
 
 cv2 = pytest.importorskip("cv2")
-
-
-def test_bilinear_at_is_opencvs_upsampling():
-    rng = np.random.default_rng(1)
-    for _ in range(100):
-        h, w = (int(v) for v in rng.integers(1, 30, 2))
-        grid = (rng.random((h, w)) * 200).astype(np.float32)
-        dense = _upsample(grid, 4, (4 * h, 4 * w))
-        rows, cols = np.mgrid[0:4 * h, 0:4 * w]
-        (at,) = bilinear_at((grid,), 4, rows.ravel(), cols.ravel())
-        np.testing.assert_allclose(at, dense.ravel(), rtol=2e-7, atol=2e-5)
 
 
 def test_the_fraction_at_pixels_is_the_dense_one():

@@ -20,19 +20,6 @@ def _cell_weights(x: np.ndarray, n: int, scale: int):
     return i, np.minimum(i + 1, n - 1), f
 
 
-def bilinear_at(grids: tuple[np.ndarray, ...], scale: int, rows: np.ndarray,
-                cols: np.ndarray) -> list[np.ndarray]:
-    """Each of ``grids`` (float32 cells of ``scale`` px, one shape) upsampled bilinearly
-    between cell centres (as :func:`.masks._upsample`, to float32 rounding: ≤ 2 units in the
-    last place) at the pixels (``rows``, ``cols``) only."""
-    h, w = grids[0].shape
-    r0, r1, fy = _cell_weights(rows, h, scale)
-    c0, c1, fx = _cell_weights(cols, w, scale)
-    gx, gy = np.float32(1) - fx, np.float32(1) - fy
-    return [(g[r0, c0] * gx + g[r0, c1] * fx) * gy + (g[r1, c0] * gx + g[r1, c1] * fx) * fy
-            for g in grids]
-
-
 class FractionAt:
     """The fraction (grey − belt) / (lump − belt) of the way from the belt's grey to the
     lump's of a full-resolution window ``grey`` (uint8) of an ROI that starts on a cell, the
@@ -44,15 +31,21 @@ class FractionAt:
     def __init__(self, grey: np.ndarray, belt: np.ndarray, lump: np.ndarray, scale: int,
                  origin: tuple[int, int] = (0, 0)):
         import cv2
-        self.grey, self.belt, self.lump, self.scale, self.origin = grey, belt, lump, scale, origin
+        self.grey, self.belt, self.lump = grey, belt, lump
         typical = cv2.absdiff(lump, belt)
         lump_cells = cv2.compare(typical, 1.0, cv2.CMP_GE)
         self.contrast = max(cv2.mean(typical, mask=lump_cells)[0], 1.0)
+        h, w = grey.shape               # the cells and weights of each row and column, once
+        self._rows = _cell_weights(np.arange(h) + origin[0], belt.shape[0], scale)
+        self._cols = _cell_weights(np.arange(w) + origin[1], belt.shape[1], scale)
 
     def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """The fraction (float32) at the window's pixels (``rows``, ``cols``)."""
-        b, lump = bilinear_at((self.belt, self.lump), self.scale, rows + self.origin[0],
-                              cols + self.origin[1])
+        r0, r1, fy = (a[rows] for a in self._rows)
+        c0, c1, fx = (a[cols] for a in self._cols)
+        gx, gy = np.float32(1) - fx, np.float32(1) - fy
+        b, lump = ((g[r0, c0] * gx + g[r0, c1] * fx) * gy + (g[r1, c0] * gx + g[r1, c1] * fx) * fy
+                   for g in (self.belt, self.lump))
         contrast = lump - b
         return ((self.grey[rows, cols] - b) * contrast
                 / np.maximum(contrast * contrast, np.float32(1.0)))

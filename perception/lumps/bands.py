@@ -305,8 +305,8 @@ def _clean_rings(added, mine, free, clear_px: int):
     just outside ``mine`` across that axis, within ``free`` and more than ``clear_px`` from a
     band of ``added``; None where either holds fewer than 20 (too little clean edge)."""
     import cv2
-    k = 2 * clear_px + 1
-    clean = cv2.bitwise_and(free, cv2.bitwise_not(cv2.dilate(added, np.ones((k, k), np.uint8))))
+    k = 2 * clear_px + 1                    # (0/255 masks: a − b = a ∧ ¬b)
+    clean = cv2.subtract(free, cv2.dilate(added, np.ones((k, k), np.uint8)))
     du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
     dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
     ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
@@ -352,14 +352,15 @@ def _past_blur_at_pixels(added, mine, free, frac: FractionAt, noise, limits, gri
         xy = cv2.findNonZero(ring).reshape(-1, 2)
         across = _across(mine01, xy, along_u, r).astype(np.float32) * np.float32(level)
         spreads.append(_spread_from(across, frac.at(xy[:, 1], xy[:, 0]), grid.sigmas))
-    n, lab = components(added)
-    xy = cv2.findNonZero(added).reshape(-1, 2)
-    rows, cols = xy[:, 1], xy[:, 0]
+    x, y, w, h = cv2.boundingRect(added)           # (labelled in the bands' own box)
+    n, lab = components(added[y:y + h, x:x + w])
+    xy = cv2.findNonZero(added[y:y + h, x:x + w]).reshape(-1, 2)
+    label = lab[xy[:, 1], xy[:, 0]]
+    rows, cols = xy[:, 1] + y, xy[:, 0] + x
     near = np.ones(3, np.float32)
     away = blur_at(mine01, rows, cols, near, near) == 0
     pred = np.float32(level) * blur_at(mine01, rows, cols, _gauss_1d(spreads[0]),
                                        _gauss_1d(spreads[1]))
-    label = lab[rows, cols]
     keep = _kept_components(label, n, away, frac.at(rows, cols) - pred, noise, limits,
                             grid.samples_per_pixel)
     return rows[keep[label]], cols[keep[label]]
