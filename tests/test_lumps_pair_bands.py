@@ -2,6 +2,7 @@
 bands kept only where the lump's own edge blur does not explain them."""
 import numpy as np
 
+from perception.lumps.at_pixels import FractionGiven
 from perception.lumps.bands import _band_box, bands_past_blur, edge_spread
 from perception.lumps.pairs import join_pieces
 from perception.lumps.veins import _fraction_half
@@ -81,9 +82,9 @@ def test_the_edge_spread_is_measured_along_each_axis():
     frac, _ = _fraction_half(img, belt, lump, 8)
     du, dv = (cv2.dilate(mine, np.ones(k, np.uint8)) for k in ((1, 3), (3, 1)))
     ring_u, ring_v = cv2.subtract(du, dv), cv2.subtract(dv, du)
-    m01 = (mine > 0).astype(np.float32)
-    su = edge_spread(frac, m01, ring_u, True)
-    sv = edge_spread(frac, m01, ring_v, False)
+    m01 = cv2.min(mine, 1)
+    su = edge_spread(FractionGiven(frac), m01, 1.0, ring_u, True)
+    sv = edge_spread(FractionGiven(frac), m01, 1.0, ring_v, False)
     assert su > sv and 1.0 <= su <= 1.5 and 0.6 <= sv <= 1.0
 
 

@@ -3,8 +3,9 @@ replaced), on random and synthetic inputs: the same figures, bit for bit."""
 import numpy as np
 import pytest
 
-from perception.lumps.bands import (EDGE_SIGMAS_PX, _far_from, _gauss_1d, _spread_kernels,
-                                    bands_past_blur, edge_spread, kept_band_pixels)
+from perception.lumps.at_pixels import FractionGiven
+from perception.lumps.bands import (EDGE_SIGMAS_PX, _gauss_1d, _spread_kernels, bands_past_blur,
+                                    edge_spread, kept_band_pixels)
 from perception.lumps.coarse import _peaks, local_belt, split_region
 from perception.lumps.masks import (_cells_box, _resize_u8, _resize_u8_pair, _upsample_window,
                                     components, components_with_stats, fill_holes, mostly_set)
@@ -68,17 +69,6 @@ def ref_beyond(roi, level, darker):
                                               cv2.bitwise_not(darker)))
 
 
-def test_far_from_is_the_distance_transform():
-    rng = np.random.default_rng(2)
-    for _ in range(400):
-        h, w = (int(v) for v in rng.integers(1, 40, 2))
-        empty = _masks(rng, h, w, rng.random())
-        for away in (1.0, 1.5, 2.0, 2.5, 3.0):
-            np.testing.assert_array_equal(
-                _far_from(empty, away),
-                cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away)
-
-
 def test_median_5x5_is_opencvs_on_any_shape():
     rng = np.random.default_rng(3)
     for _ in range(300):
@@ -93,12 +83,13 @@ def test_edge_spread_is_the_reference_near_the_array_edge_too():
         h, w = (int(v) for v in rng.integers(30, 120, 2))
         mine = _blob(rng, h, w)
         mine[:, : int(rng.integers(0, 4))] = 255 if rng.random() < 0.5 else 0
-        level = np.where(mine > 0, rng.random((h, w)), 0).astype(np.float32)
+        flat = float(rng.random() + 0.5)
+        level = np.where(mine > 0, flat, 0).astype(np.float32)
         frac = rng.random((h, w)).astype(np.float32)
         du, dv = (cv2.dilate(mine, np.ones(k, np.uint8)) for k in ((1, 3), (3, 1)))
         for ring, along_u in ((cv2.subtract(du, dv), True), (cv2.subtract(dv, du), False)):
             if cv2.countNonZero(ring):
-                assert (edge_spread(frac, level, ring, along_u)
+                assert (edge_spread(FractionGiven(frac), cv2.min(mine, 1), flat, ring, along_u)
                         == ref_edge_spread(frac, level, ring, along_u))
 
 

@@ -1,5 +1,6 @@
 """Figures of a lump's ROI evaluated at listed pixels only, not over its box: the fraction from
-the belt's grey to the lump's (:class:`FractionAt`) and a separable blur of a mask
+the belt's grey to the lump's (:class:`FractionAt`; one computed already:
+:class:`FractionGiven`) and a separable blur of a mask
 (:func:`blur_at`). For tests that need them at a few thousand pixels of a 0.1–0.7 Mpx box.
 """
 from __future__ import annotations
@@ -49,6 +50,17 @@ class FractionAt:
         contrast = lump - b
         return ((self.grey[rows, cols] - b) * contrast
                 / np.maximum(contrast * contrast, np.float32(1.0)))
+
+
+class FractionGiven:
+    """A fraction already computed over a window (float32), with :class:`FractionAt`'s
+    :meth:`at`."""
+
+    def __init__(self, frac: np.ndarray):
+        self.frac = frac
+
+    def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return self.frac[rows, cols]
 
 
 def blur_at(mask01: np.ndarray, rows: np.ndarray, cols: np.ndarray, gu: np.ndarray,

@@ -1,5 +1,5 @@
 """Outline bands of touching lumps kept only past the edge's own blur: the blur measured on the
-lump's outline (:func:`edge_spread`), the lump unblurred (:func:`lump_level_flat`), the
+lump's outline (:func:`edge_spread`), the lump unblurred (:func:`lump_level`), the
 bands the blurred lump does not explain (:func:`kept_band_pixels`; as a mask
 :func:`bands_past_blur`), per lump of a group
 (:func:`with_part_outline_veins`).
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kinematics.frozen import frozen
-from perception.lumps.at_pixels import FractionAt, blur_at
+from perception.lumps.at_pixels import FractionAt, FractionGiven, blur_at
 from perception.lumps.masks import _cells_box, components
 from perception.lumps.medians import _percentile_linear, median_of_columns
 from perception.lumps.records import Coarse, DetectorSettings
@@ -81,17 +81,19 @@ def _gauss_1d(sigma: float) -> np.ndarray:
     return frozen((g / g.sum()).astype(np.float32))
 
 
-def edge_spread(frac: np.ndarray, level: np.ndarray, ring: np.ndarray, along_u: bool,
+def edge_spread(frac, mine01: np.ndarray, level: float, ring: np.ndarray, along_u: bool,
                 sigmas: tuple[float, ...] = EDGE_SIGMAS_PX) -> float:
     """The Gaussian σ (px, one of ``sigmas``) along u (``along_u``) or v of a lump's
-    edge blur: the one for which the lump unblurred ``level`` (float32, 0 outside it: see
-    :func:`lump_level_flat`) blurred along that axis gives, on the ``ring`` pixels (uint8
-    mask: just outside its outline across that axis, on clean outline segments), the median of
-    their measured ``frac`` (belt 0 … lump 1). Evaluated at those pixels only."""
+    edge blur: the one for which the lump unblurred (``level`` on its pixels ``mine01``,
+    uint8 0/1, 0 outside it: see :func:`lump_level`) blurred along that axis gives, on the
+    ``ring`` pixels (uint8 mask: just outside its outline across that axis, on clean outline
+    segments), the median of their measured fraction (belt 0 … lump 1; ``frac.at(rows,
+    cols)``, :mod:`.at_pixels`). Evaluated at those pixels only."""
     import cv2
     xy = cv2.findNonZero(ring).reshape(-1, 2)
-    across = _across(level, xy, along_u, _spread_kernels(sigmas).shape[0] // 2)
-    return _spread_from(across, frac[xy[:, 1], xy[:, 0]], sigmas)
+    r = _spread_kernels(sigmas).shape[0] // 2
+    across = _across(mine01, xy, along_u, r).astype(np.float32) * np.float32(level)
+    return _spread_from(across, frac.at(xy[:, 1], xy[:, 0]), sigmas)
 
 
 def _across(values: np.ndarray, xy: np.ndarray, along_u: bool, r: int) -> np.ndarray:
@@ -127,43 +129,11 @@ def _spread_kernels(sigmas: tuple[float, ...] = EDGE_SIGMAS_PX) -> np.ndarray:
     return frozen(kernels)
 
 
-def _blurred_near(level: np.ndarray, mask: np.ndarray, su: float, sv: float,
-                  away_px: float = 2.0):
-    """``level`` blurred (Gaussian σ ``su`` along u, ``sv`` along v) and where its nonzero
-    pixels are ``away_px`` or more away (:func:`_far_from`), in the box of ``mask`` (uint8)
-    only: (box slices, blurred, far (bool)). The box is grown by the kernel's radius, so both
-    are exact in ``mask``'s box."""
-    import cv2
-    gu, gv = _gauss_1d(su), _gauss_1d(sv)
-    r = max(gu.size, gv.size) // 2 + 2
-    H, W = mask.shape
-    x, y, w, h = cv2.boundingRect(mask)
-    y0, x0 = max(0, y - r), max(0, x - r)
-    y1, x1 = min(H, y + h + r), min(W, x + w + r)
-    big = np.s_[y0:y1, x0:x1]
-    blurred = cv2.sepFilter2D(level[big], -1, gu, gv, borderType=cv2.BORDER_CONSTANT)
-    far = _far_from(cv2.compare(level[big], 0, cv2.CMP_EQ), away_px)
-    inner = np.s_[y - y0:y - y0 + h, x - x0:x - x0 + w]
-    return np.s_[y:y + h, x:x + w], blurred[inner], far[inner]
-
-
-def _far_from(empty: np.ndarray, away_px: float) -> np.ndarray:
-    """Where the distance to the nearest zero pixel of ``empty`` (uint8), OpenCV's L2
-    distance transform with the 5 × 5 mask, is at least ``away_px`` (bool). Its steps are 1,
-    1.4 and 2.1969 px, so for 1.4 < ``away_px`` ≤ 2 that is: no zero pixel in the 3 × 3
-    around (an erosion, several times cheaper than the transform)."""
-    import cv2
-    if 1.4 < away_px <= 2.0:
-        return cv2.erode(empty, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                         borderValue=255) > 0
-    return cv2.distanceTransform(empty, cv2.DIST_L2, 5) >= away_px
-
-
 @dataclass(frozen=True)
 class BlurGrid:
     """The pixel sizes of :func:`kept_band_pixels`' test on one grid: the candidate
     ``sigmas`` of the edge spread, the lump's unblurred level from its pixels ``depth_px``
-    inside (:func:`lump_level_flat`), the outline pixels within ``clear_px`` of a band left
+    inside (:func:`lump_level`), the outline pixels within ``clear_px`` of a band left
     out of the spread's fit, a band's pixels counted from ``away_px`` outside the outline, and
     the independent samples of the blur per pixel."""
 
@@ -189,18 +159,15 @@ def _inner_pixels(mine: np.ndarray, depth_px: tuple[int, int]) -> np.ndarray | N
     return None if xy is None else xy.reshape(-1, 2)
 
 
-def lump_level_flat(frac: np.ndarray, mine: np.ndarray, depth_px: tuple[int, int]
-                    ) -> np.ndarray:
-    """The lump ``mine`` (uint8 mask) as it would be unblurred (float32: 0 outside it), with
-    one level for the whole lump: the median of its measured ``frac`` over its pixels
+def lump_level(frac, mine: np.ndarray, depth_px: tuple[int, int]) -> float:
+    """The level of the lump ``mine`` (uint8 mask) as it would be unblurred, one for the
+    whole lump: the median of its measured fraction (``frac.at``) over its pixels
     ``depth_px`` inside the outline (1 if it has none). The grid's lump grey is an average
     over veins and surface; the edge's own blur starts from the grey next to it. It decides
     the same bands as a local level (the mean within ± 7 px) on 23 of 23 captured calls at
-    half resolution and on 52 of 58 touching pairs at full resolution (speed17)."""
-    import cv2
+    half resolution and on 52 of 58 touching pairs' at full resolution (speed17)."""
     xy = _inner_pixels(mine, depth_px)
-    level = 1.0 if xy is None else float(np.median(frac[xy[:, 1], xy[:, 0]]))
-    return cv2.multiply(cv2.min(mine, 1), level, dtype=cv2.CV_32F)
+    return 1.0 if xy is None else float(np.median(frac.at(xy[:, 1], xy[:, 0])))
 
 
 class VeinLevel:
@@ -235,7 +202,7 @@ def kept_band_pixels(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free
     """Of a lump's outline bands ``added`` (uint8, full resolution, outside its mask ``mine``,
     within ``free``), the connected ones that its own edge blur does not explain. At half
     resolution 1–2 px of blurred edge look like a thin band; here the lump unblurred (one
-    level, :func:`lump_level_flat`) blurred with the lump's own edge spread
+    level, :func:`lump_level`) blurred with the lump's own edge spread
     (:func:`edge_spread` along u and v, measured on its outline pixels next to no band)
     predicts each pixel's fraction from belt to lump grey, and a band is kept if, over its
     pixels 2 px or more outside the outline (no lump pixel among their 8 neighbours: a
@@ -256,8 +223,8 @@ def kept_band_pixels(added: np.ndarray, mine: np.ndarray, core: np.ndarray, free
     added, mine, free = added[crop], mine[crop], free[crop]
     frac = FractionAt(roi[crop], belt, lump, scale, (top, left))
     v = _vein_level(frac, core[crop]) if vein_level is None else vein_level
-    kept = _past_blur_at_pixels(added, mine, free, frac, noise / frac.contrast,
-                                (z, half * v), FULL_GRID)
+    kept = _past_blur(added, mine, free, frac, noise / frac.contrast, (z, half * v),
+                      FULL_GRID)
     if kept is None:                                # all of them
         xy = cv2.findNonZero(added).reshape(-1, 2)
         return xy[:, 1] + top, xy[:, 0] + left
@@ -289,8 +256,8 @@ def half_bands_past_blur(bands: np.ndarray, lump: np.ndarray, free: np.ndarray,
     (along u, the motion blur: 1–2 px of blurred edge pass the half-resolution test). Returns
     the kept bands (uint8 0/255), or None (none kept)."""
     crop = _bands_box(lump, bands, HALF_GRID)
-    kept = _past_blur(bands[crop], lump[crop], free[crop], frac[crop], noise, (z, least),
-                      HALF_GRID)
+    kept = _past_blur(bands[crop], lump[crop], free[crop], FractionGiven(frac[crop]), noise,
+                      (z, least), HALF_GRID)
     if kept is None:
         return bands
     if not kept[0].size:
@@ -317,41 +284,21 @@ def _clean_rings(added, mine, free, clear_px: int):
 
 
 def _past_blur(added, mine, free, frac, noise, limits, grid: BlurGrid):
-    """The core of :func:`half_bands_past_blur` (all arrays in the bands' box, ``frac``
-    dense): the kept bands' pixels (rows, columns), or None where the outline holds too little
-    clean edge to measure its blur (then all are kept)."""
-    rings = _clean_rings(added, mine, free, grid.clear_px)
-    if rings is None:
-        return None
-    mine01 = lump_level_flat(frac, mine, grid.depth_px)
-    box, pred, far = _blurred_near(mine01, added,
-                                   edge_spread(frac, mine01, rings[0], True, grid.sigmas),
-                                   edge_spread(frac, mine01, rings[1], False, grid.sigmas),
-                                   grid.away_px)
-    rows, cols = _bands_in_excess(added, box, frac[box], pred, far, noise, limits,
-                                  grid.samples_per_pixel)
-    return rows + (box[0].start or 0), cols + (box[1].start or 0)
-
-
-def _past_blur_at_pixels(added, mine, free, frac: FractionAt, noise, limits, grid: BlurGrid):
-    """:func:`_past_blur` with every figure at the pixels it needs only (``frac`` a
-    :class:`.at_pixels.FractionAt`): the lump's level at its pixels ``depth_px`` inside, the
-    edge spreads at the clean rings, the prediction and the 8-neighbours at the bands'
-    pixels. The same kept bands as the dense form to float32 rounding (``away_px`` 2: no
-    lump pixel in the 3 × 3 around)."""
+    """The core of :func:`kept_band_pixels` on one grid (all arrays in the bands' box;
+    ``frac`` the fraction at pixels, ``frac.at(rows, cols)``: :mod:`.at_pixels`): the kept
+    bands' pixels (rows, columns), or None where the outline holds too little clean edge to
+    measure its blur (then all are kept). Every figure at the pixels it needs only: the
+    lump's level at its pixels ``depth_px`` inside, the edge spreads at the clean rings, the
+    prediction and the 8-neighbours (``away_px`` 2: no lump pixel in the 3 × 3 around) at
+    the bands' pixels."""
     import cv2
     rings = _clean_rings(added, mine, free, grid.clear_px)
     if rings is None:
         return None
-    xy = _inner_pixels(mine, grid.depth_px)
-    level = 1.0 if xy is None else float(np.median(frac.at(xy[:, 1], xy[:, 0])))
+    level = lump_level(frac, mine, grid.depth_px)
     mine01 = cv2.min(mine, 1)
-    r = _spread_kernels(grid.sigmas).shape[0] // 2
-    spreads = []
-    for ring, along_u in zip(rings, (True, False), strict=True):
-        xy = cv2.findNonZero(ring).reshape(-1, 2)
-        across = _across(mine01, xy, along_u, r).astype(np.float32) * np.float32(level)
-        spreads.append(_spread_from(across, frac.at(xy[:, 1], xy[:, 0]), grid.sigmas))
+    spreads = [edge_spread(frac, mine01, level, ring, along_u, grid.sigmas)
+               for ring, along_u in zip(rings, (True, False), strict=True)]
     x, y, w, h = cv2.boundingRect(added)           # (labelled in the bands' own box)
     n, lab = components(added[y:y + h, x:x + w])
     xy = cv2.findNonZero(added[y:y + h, x:x + w]).reshape(-1, 2)
@@ -380,30 +327,10 @@ def _kept_components(label, n, away, excess, noise, limits, samples_per_pixel):
     return keep
 
 
-def _bands_in_excess(added: np.ndarray, box, frac: np.ndarray, pred: np.ndarray,
-                     far: np.ndarray, noise: float, limits: tuple[float, float],
-                     samples_per_pixel: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
-    """The test of :func:`half_bands_past_blur` on the bands ``added`` in ``box`` (``frac``,
-    ``pred``: measured and predicted fraction there, ``far``: where the pixels lie ``away_px``
-    or more outside the outline, ``noise`` the pixel noise as a fraction; ``limits`` (z,
-    least mean excess)): the kept bands' pixels (rows, columns in ``box``). At the bands'
-    pixels only (a list: they are a few hundred of the box's)."""
-    import cv2
-    bands = added[box]
-    n, lab = components(bands)
-    xy = cv2.findNonZero(bands).reshape(-1, 2)
-    rows, cols = xy[:, 1], xy[:, 0]
-    label = lab[rows, cols]
-    keep = _kept_components(label, n, far[rows, cols], frac[rows, cols] - pred[rows, cols],
-                            noise, limits, samples_per_pixel)
-    kept = keep[label]
-    return rows[kept], cols[kept]
-
-
 def _bands_box(mine: np.ndarray, added: np.ndarray, grid: BlurGrid = FULL_GRID):
     """Slices of the box of :func:`bands_past_blur`'s figures on ``grid``: that of ``mine``
-    and ``added`` (uint8) grown by the reach of :func:`_blurred_near` (its box then lies as
-    it would in the whole array)."""
+    and ``added`` (uint8) grown by the widest Gaussian's radius and 2 px (its blur and
+    8-neighbours at the bands' pixels then lie as they would in the whole array)."""
     import cv2
     xm, ym, wm, hm = cv2.boundingRect(mine)
     xa, ya, wa, ha = cv2.boundingRect(added)
