@@ -13,10 +13,10 @@ import numpy as np
 
 from kinematics.frozen import frozen
 from perception.lumps.at_pixels import FractionAt, FractionGiven, blur_at
-from perception.lumps.masks import _cells_box, components
+from perception.lumps.masks import _cells_box, _half, components
 from perception.lumps.medians import _percentile_linear, median_of_columns
 from perception.lumps.records import Coarse, DetectorSettings
-from perception.lumps.veins import BAND_SHARE, veined_interior, with_outline_veins
+from perception.lumps.veins import BAND_SHARE, has_veins, with_outline_veins
 
 
 def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np.ndarray,
@@ -33,6 +33,7 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
     takes the lump's vein level from the half-resolution search (:class:`VeinLevel`)."""
     import cv2
     kk = np.ones((2 * clear_px + 1,) * 2, np.uint8)
+    halves = _group_halves(core, edge)
     for p in range(1, n + 1):
         known = boxes[p - 1] if boxes is not None else None
         if known is None:
@@ -45,29 +46,54 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
             box = _band_box(parts, s.scale, s.vein_band_px,
                             (cv2.compare(parts[Y0:Y1, X0:X1], p, cv2.CMP_EQ), (Y0, X0)))
         if box is None:
-            win = cells = np.s_[:, :]
+            win, cells, origin = np.s_[:, :], np.s_[:, :], (0, 0)
         else:
             (y0, y1, x0, x1), cells = box
-            win = np.s_[y0:y1, x0:x1]
+            win, origin = np.s_[y0:y1, x0:x1], (y0, x0)
         window = parts[win]
         mine = cv2.compare(window, p, cv2.CMP_EQ)
-        core_mine = cv2.bitwise_and(core[win], mine)
-        edge_mine = cv2.bitwise_and(edge[win], mine)
-        interior = veined_interior(core_mine, edge_mine, s.scale)
+        interior = _part_interior(mine, origin, halves, s.scale)
         if interior is None:
             continue                    # with_outline_veins would add nothing
         occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
         others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
         free = cv2.subtract(grown[win], cv2.dilate(others, kk))
         level = VeinLevel()
-        band = with_outline_veins(mine.copy(), roi[win], core_mine, edge_mine, free,
-                                  belt[cells], lump[cells], coarse, s, (interior,), level)
-        added = cv2.subtract(band, occupied)                # on no lump
-        if cv2.countNonZero(added):
-            rows, cols = kept_band_pixels(added, mine, core_mine, free, roi[win], belt[cells],
+        band = with_outline_veins(mine.copy(), roi[win], None, None, free, belt[cells],
+                                  lump[cells], coarse, s, (interior,), level)  # (core, edge:
+        added = cv2.subtract(band, occupied)                # unused given the interior)
+        if cv2.countNonZero(added):                         # (core: given the vein level)
+            rows, cols = kept_band_pixels(added, mine, None, free, roi[win], belt[cells],
                                           lump[cells], s.scale, coarse.pixel_noise,
                                           vein_level=level.v)
             window[rows, cols] = p          # (a few hundred pixels: no pass over the window)
+
+
+def _group_halves(core: np.ndarray, edge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A touching group's interior ``core`` (255 where all 4 pixels are) and its pixels past
+    the half-height cut ``edge`` (255 where any of 4 is) at half resolution, the ROI cropped
+    to whole pixel pairs: each lump's :func:`.veins.veined_interior` from them
+    (:func:`_part_interior`)."""
+    H, W = core.shape
+    crop = np.s_[:H // 2 * 2, :W // 2 * 2]
+    return _half(core[crop], 255), _half(edge[crop], 1)
+
+
+def _part_interior(mine: np.ndarray, origin: tuple[int, int], halves, scale: int):
+    """:func:`.veins.veined_interior` of one lump of a group (its mask ``mine``, uint8, in a
+    window of the ROI from pixel ``origin`` (row, column, even) on) from the group's
+    ``halves`` (:func:`_group_halves`) and one reduction of its mask, not two of its interior
+    and edge: the same mask — a half-resolution pixel whose 4 pixels are all the lump's
+    interior is one of the group's all-interior pixels whose 4 are all the lump's, and past
+    those the lump's edge pixels are the group's."""
+    import cv2
+    H, W = mine.shape
+    h, w = H // 2, W // 2
+    if scale % 2 or h < 8 or w < 8:
+        return None
+    y, x = origin[0] // 2, origin[1] // 2
+    core2 = cv2.bitwise_and(halves[0][y:y + h, x:x + w], _half(mine[:2 * h, :2 * w], 255))
+    return core2 if has_veins(cv2.subtract(core2, halves[1][y:y + h, x:x + w])) else None
 
 
 EDGE_SIGMAS_PX = (0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.8, 2.2, 2.7, 3.3)
