@@ -83,8 +83,9 @@ def test_the_edge_spread_is_measured_along_each_axis():
     du, dv = (cv2.dilate(mine, np.ones(k, np.uint8)) for k in ((1, 3), (3, 1)))
     ring_u, ring_v = cv2.subtract(du, dv), cv2.subtract(dv, du)
     m01 = cv2.min(mine, 1)
-    su = edge_spread(FractionGiven(frac), m01, 1.0, ring_u, True)
-    sv = edge_spread(FractionGiven(frac), m01, 1.0, ring_v, False)
+    su = edge_spread(FractionGiven(frac), m01, 1.0, cv2.findNonZero(ring_u).reshape(-1, 2), True)
+    sv = edge_spread(FractionGiven(frac), m01, 1.0, cv2.findNonZero(ring_v).reshape(-1, 2),
+                     False)
     assert su > sv and 1.0 <= su <= 1.5 and 0.6 <= sv <= 1.0
 
 

@@ -89,7 +89,8 @@ def test_edge_spread_is_the_reference_near_the_array_edge_too():
         du, dv = (cv2.dilate(mine, np.ones(k, np.uint8)) for k in ((1, 3), (3, 1)))
         for ring, along_u in ((cv2.subtract(du, dv), True), (cv2.subtract(dv, du), False)):
             if cv2.countNonZero(ring):
-                assert (edge_spread(FractionGiven(frac), cv2.min(mine, 1), flat, ring, along_u)
+                xy = cv2.findNonZero(ring).reshape(-1, 2)
+                assert (edge_spread(FractionGiven(frac), cv2.min(mine, 1), flat, xy, along_u)
                         == ref_edge_spread(frac, level, ring, along_u))
 
 

@@ -112,14 +112,12 @@ def edge_spread(frac, mine01: np.ndarray, level: float, ring: np.ndarray, along_
     """The Gaussian σ (px, one of ``sigmas``) along u (``along_u``) or v of a lump's
     edge blur: the one for which the lump unblurred (``level`` on its pixels ``mine01``,
     uint8 0/1, 0 outside it: see :func:`lump_level`) blurred along that axis gives, on the
-    ``ring`` pixels (uint8 mask: just outside its outline across that axis, on clean outline
-    segments), the median of their measured fraction (belt 0 … lump 1; ``frac.at(rows,
-    cols)``, :mod:`.at_pixels`). Evaluated at those pixels only."""
-    import cv2
-    xy = cv2.findNonZero(ring).reshape(-1, 2)
+    ``ring`` pixels ((N, 2) x, y: just outside its outline across that axis, on clean outline
+    segments, :func:`_clean_rings`), the median of their measured fraction (belt 0 … lump 1;
+    ``frac.at(rows, cols)``, :mod:`.at_pixels`). Evaluated at those pixels only."""
     r = _spread_kernels(sigmas).shape[0] // 2
-    across = _across(mine01, xy, along_u, r).astype(np.float32) * np.float32(level)
-    return _spread_from(across, frac.at(xy[:, 1], xy[:, 0]), sigmas)
+    across = _across(mine01, ring, along_u, r).astype(np.float32) * np.float32(level)
+    return _spread_from(across, frac.at(ring[:, 1], ring[:, 0]), sigmas)
 
 
 def _across(values: np.ndarray, xy: np.ndarray, along_u: bool, r: int) -> np.ndarray:
@@ -294,17 +292,23 @@ def half_bands_past_blur(bands: np.ndarray, lump: np.ndarray, free: np.ndarray,
 
 
 def _clean_rings(added, mine, free, clear_px: int):
-    """The outline pixels :func:`edge_spread` measures on (uint8 masks, along u and along v):
-    just outside ``mine`` across that axis, within ``free`` and more than ``clear_px`` from a
-    band of ``added``; None where either holds fewer than 20 (too little clean edge)."""
+    """The outline pixels :func:`edge_spread` measures on, along u and along v ((N, 2) x, y
+    each, in raster order): just outside ``mine`` across that axis (a pixel of it beside them
+    along the axis, none across it), within ``free`` and with no band pixel of ``added``
+    within ``clear_px`` (in the (2 ``clear_px`` + 1)² square around); None where either has
+    fewer than 20 (too little clean edge). The band test at the ring's pixels only."""
     import cv2
-    k = 2 * clear_px + 1                    # (0/255 masks: a − b = a ∧ ¬b)
-    clean = cv2.subtract(free, cv2.dilate(added, np.ones((k, k), np.uint8)))
     du = cv2.dilate(mine, np.ones((1, 3), np.uint8))
     dv = cv2.dilate(mine, np.ones((3, 1), np.uint8))
-    ring_u = cv2.bitwise_and(cv2.subtract(du, dv), clean)
-    ring_v = cv2.bitwise_and(cv2.subtract(dv, du), clean)
-    if cv2.countNonZero(ring_u) < 20 or cv2.countNonZero(ring_v) < 20:
+    xy = cv2.findNonZero(cv2.bitwise_and(cv2.bitwise_xor(du, dv), free))
+    if xy is None:
+        return None
+    xy = xy.reshape(-1, 2)
+    square = np.ones(2 * clear_px + 1, np.float32)
+    xy = xy[blur_at(added, xy[:, 1], xy[:, 0], square, square) == 0]
+    along_u = du[xy[:, 1], xy[:, 0]] > 0
+    ring_u, ring_v = xy[along_u], xy[~along_u]
+    if len(ring_u) < 20 or len(ring_v) < 20:
         return None
     return ring_u, ring_v
 
