@@ -58,11 +58,11 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
         occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
         others = cv2.subtract(occupied, mine)               # where b is in a, or a ∧ b = 0)
         free = cv2.subtract(grown[win], cv2.dilate(others, kk))
-        level = VeinLevel()
+        level = VeinLevel()     # (core and edge None: the interior is given)
         band = with_outline_veins(mine.copy(), roi[win], None, None, free, belt[cells],
-                                  lump[cells], coarse, s, (interior,), level)  # (core, edge:
-        added = cv2.subtract(band, occupied)                # unused given the interior)
-        if cv2.countNonZero(added):                         # (core: given the vein level)
+                                  lump[cells], coarse, s, (interior,), level)
+        added = cv2.subtract(band, occupied)                # on no lump
+        if cv2.countNonZero(added):     # (nor its interior here: the vein level is given)
             rows, cols = kept_band_pixels(added, mine, None, free, roi[win], belt[cells],
                                           lump[cells], s.scale, coarse.pixel_noise,
                                           vein_level=level.v)
@@ -135,7 +135,7 @@ def _across(values: np.ndarray, xy: np.ndarray, along_u: bool, r: int) -> np.nda
 
 def _spread_from(across: np.ndarray, seen: np.ndarray, sigmas: tuple[float, ...]) -> float:
     """:func:`edge_spread`'s σ from the unblurred level ``across`` its ring's pixels (float32,
-    (N, columns of :func:`_spread_kernels`)) and their measured fractions ``seen`` (N)."""
+    (N, rows of :func:`_spread_kernels`)) and their measured fractions ``seen`` (N)."""
     pred = median_of_columns(across @ _spread_kernels(sigmas))
     observed = float(median_of_columns(seen[:, None])[0])
     return sigmas[int(np.argmin(np.abs(pred - observed)))]
@@ -189,7 +189,7 @@ def lump_level(frac, mine: np.ndarray, depth_px: tuple[int, int]) -> float:
     ``depth_px`` inside the outline (1 if it has none). The grid's lump grey is an average
     over veins and surface; the edge's own blur starts from the grey next to it. It decides
     the same bands as a local level (the mean within ± 7 px) on 23 of 23 captured calls at
-    half resolution and on 52 of 58 touching pairs' at full resolution (speed17)."""
+    half resolution and on 52 of 58 touching groups at full resolution (speed17)."""
     xy = _inner_pixels(mine, depth_px)
     return 1.0 if xy is None else float(np.median(frac.at(xy[:, 1], xy[:, 0])))
 
