@@ -289,19 +289,20 @@ def test_pair_veins_in_each_lumps_box_equal_the_whole_roi(traced, monkeypatch):
 
 def test_pair_lumps_without_veins_skipped_before_their_band_masks(traced, monkeypatch):
     """A touching pair's lump whose interior holds no veins skips its outline bands' masks
-    (:func:`.veins.veined_interior` is None: with_outline_veins would add nothing): the
-    detections equal those that build every lump's masks first; the frames hold both kinds."""
+    (its :func:`.veins.veined_interior`, :func:`.bands._part_interior`, is None:
+    with_outline_veins would add nothing): the detections equal those that build every
+    lump's masks first; the frames hold both kinds."""
     from perception.lumps import bands as lump_bands
-    real = lump_bands.veined_interior
+    real = lump_bands._part_interior
     seen = []
 
-    def every_lump(core, edge, scale):          # never skips: the masks built for all (an
-        found = real(core, edge, scale)         # interior without veins: no bands to add)
+    def every_lump(mine, origin, halves, scale):    # never skips: the masks built for all (an
+        found = real(mine, origin, halves, scale)   # interior without veins: no bands to add)
         seen.append(found is not None)
-        return found if found is not None else np.zeros((core.shape[0] // 2,
-                                                         core.shape[1] // 2), np.uint8)
+        return found if found is not None else np.zeros((mine.shape[0] // 2,
+                                                         mine.shape[1] // 2), np.uint8)
 
-    monkeypatch.setattr(lump_bands, "veined_interior", every_lump)
+    monkeypatch.setattr(lump_bands, "_part_interior", every_lump)
     for image, model, got in traced["frames"]:
         ref = detect_lumps(image, background=copy.deepcopy(model))
         assert len(ref) == len(got)
