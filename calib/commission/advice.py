@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calib.commission.design import (GAUGE_BLOCKS_MM, SIGHTING, STEP_SCORE, Basis, GeometryError, Layout,
+from calib.commission.design import (BATCH_CONFIDENCE, BATCH_LUMPS, GAUGE_BLOCKS_MM, SIGHTING,
+                                     STEP_SCORE, Basis, GeometryError, Layout,
                                      Steps, WorkspaceMap, candidate_steps, choose_step, context_basis,
                                      nominal_basis, plan, workspace_map)
 from calib.errors import InputError
@@ -227,7 +228,8 @@ def advise(session, tolerance_mm: float = DEFAULT_TOLERANCE_MM, heights_mm=GAUGE
     worst = float(wmap.u95_mm.max()) if fitted else None
     not_yet = _not_trusted_yet(basis, worst, tolerance_mm) if fitted else None
     if fitted and worst <= tolerance_mm and not not_yet:
-        not_yet = _lucky_noise(basis, wmap, worst, tolerance_mm)
+        not_yet = (_lucky_noise(basis, wmap, worst, tolerance_mm)
+                   or _batch_over(basis, wmap, tolerance_mm))
         if not not_yet:
             return Advice("done", worst, worst, tolerance_mm, None, None,
                           f"the worst 95 % grasp-error bound over the workspace, {worst:.3f} mm, "
@@ -352,21 +354,45 @@ def _lucky_noise(basis: Basis, wmap: WorkspaceMap, worst: float, tolerance_mm: f
     pixels at 0.269 px against the true 0.25 / 0.3, held-out max 0.731 mm, u95 covering 68.5 %);
     or None. Under the assumed noise the covariance is at most ``c`` times the fit's, ``c`` the
     largest (assumed / re-estimated)² of any kind, and so is the lumps' sighting part."""
-    res = basis.calibration.residuals or {}
-    assumed, estimated = res.get("noise_assumed") or {}, res.get("noise_estimated") or {}
-    low = {k: (assumed[k] / estimated[k]) ** 2 for k in assumed
-           if k in estimated and 0 < estimated[k] < assumed[k]}
+    low = _noise_below_assumed(basis)
     if not low:
         return None
     c = max(low.values())
     floored = float(wmap.bound(c * basis.Sigma, c).max())
     if floored <= tolerance_mm:
         return None
-    said = ", ".join(f"{k.split('_')[0]} {estimated[k]:.3g} against {assumed[k]:g}"
-                     for k in low)
+    res = basis.calibration.residuals
+    said = ", ".join(f"{k.split('_')[0]} {res['noise_estimated'][k]:.3g} against "
+                     f"{res['noise_assumed'][k]:g}" for k in low)
     return (f"the bound, {worst:.3f} mm, is within the tolerance only with the noise "
             f"re-estimated below the assumed ({said}); at the assumed noise it is "
             f"{floored:.3f} mm — give --touch-noise / --pixel-noise if the instruments are finer")
+
+
+def _noise_below_assumed(basis: Basis) -> dict:
+    """{kind: (assumed / re-estimated σ)²} of the kinds the fit re-estimated below the assumed σ."""
+    res = basis.calibration.residuals or {}
+    assumed, estimated = res.get("noise_assumed") or {}, res.get("noise_estimated") or {}
+    return {k: (assumed[k] / estimated[k]) ** 2 for k in assumed
+            if k in estimated and 0 < estimated[k] < assumed[k]}
+
+
+def _batch_over(basis: Basis, wmap: WorkspaceMap, tolerance_mm: float) -> str | None:
+    """Why a worst bound within the tolerance is not ``done`` yet: the largest error among
+    :data:`calib.commission.design.BATCH_LUMPS` lumps spread over the workspace would exceed
+    it at :data:`calib.commission.design.BATCH_CONFIDENCE` (:meth:`WorkspaceMap.batch_bound`,
+    at the assumed noise when the fit's is below it); or None. The pointwise bound held on the
+    large Delta (0.547 mm at 34 touches) while its 200 held-out lumps reached 0.768 mm: a
+    Monte Carlo of that design with fresh noise gave its errors as the covariance says (bias
+    0.04 mm, Mahalanobis² 2.92 for 3) and the largest of 200 within 0.6 mm on only 0.80."""
+    c = max([1.0, *_noise_below_assumed(basis).values()])
+    batch = wmap.batch_bound(c * basis.Sigma, c)
+    if batch <= tolerance_mm:
+        return None
+    return (f"the worst point's bound is within the tolerance, but the largest grasp error "
+            f"among {BATCH_LUMPS} lumps spread over the workspace would be within {batch:.3f} "
+            f"mm only (at {BATCH_CONFIDENCE:.0%}): the calibration's error is shared by "
+            "every grasp")
 
 
 NOISY_RATIO_ALONE = 2.0   # touches fitted alone this close to their assumed σ are not the noisy kind

@@ -120,6 +120,16 @@ def context_basis(ctx, fit=None) -> Basis:
 
 
 # --- the workspace map -------------------------------------------------------------------
+# `done` holds for a batch (docs/spec.md §11): the largest error among BATCH_LUMPS lumps spread
+# over the map within the tolerance at BATCH_CONFIDENCE (the benchmarks judge `done` by the
+# largest error of 200 held-out lumps); BATCH_DRAWS Monte Carlo draws, BATCH_CHUNK at a time
+BATCH_LUMPS = 200
+BATCH_CONFIDENCE = 0.95
+BATCH_DRAWS = 1000
+BATCH_CHUNK = 50
+BATCH_SEED = 20261225
+
+
 @dataclass
 class WorkspaceMap:
     """The map's grid and its lumps: each grid point (x, y, height where grasped) is sighted at
@@ -143,6 +153,34 @@ class WorkspaceMap:
         out = np.zeros(len(self.grid.belt_now))
         np.maximum.at(out, self.point, self.row_bound(Sigma, sighting_scale))
         return out
+
+    def batch_bound(self, Sigma: np.ndarray, sighting_scale: float = 1.0,
+                    lumps: int = BATCH_LUMPS, confidence: float = BATCH_CONFIDENCE,
+                    draws: int = BATCH_DRAWS) -> float:
+        """The ``confidence`` point (mm) of the largest grasp error among ``lumps`` lumps
+        spread over the map (each a row drawn at random: a place, a height, where it is seen),
+        by Monte Carlo under the model: one calibration error δθ ~ N(0, ``Sigma``) shared by
+        all of them, each lump's own sighting error drawn apart (covariance × ``sighting_scale``).
+        Not the worst row's bound: that holds one grasp at a time, while the calibration's error
+        is common to every grasp and the lumps' own sightings are independent draws, so the
+        worst of a batch goes past the pointwise 95 % (the large Delta: worst bound 0.547 mm,
+        yet 200 held-out lumps held a 0.768 mm error; this bound there 0.64 mm).
+        Deterministic (its own seeded draws)."""
+        rng = np.random.default_rng(BATCH_SEED)
+        lam, V = np.linalg.eigh(0.5 * (Sigma + Sigma.T))
+        root = V * np.sqrt(np.clip(lam, 0.0, None))[None]           # Σ = root rootᵀ
+        M = len(self.point)
+        JR = (self.J.reshape(3 * M, -1) @ root)                      # (3M, n)
+        Ls = np.linalg.cholesky(sighting_scale * self.Cs + 1e-12 * np.eye(3)[None])
+        worst = np.empty(draws)
+        for lo in range(0, draws, BATCH_CHUNK):
+            d = min(BATCH_CHUNK, draws - lo)
+            calib = (JR @ rng.standard_normal((JR.shape[1], d))).reshape(M, 3, d)
+            rows = rng.integers(0, M, (d, lumps))
+            err = np.take_along_axis(calib.transpose(2, 0, 1), rows[:, :, None], axis=1)
+            err += np.einsum("dlij,dlj->dli", Ls[rows], rng.standard_normal((d, lumps, 3)))
+            worst[lo:lo + d] = np.sqrt(np.einsum("dli,dli->dl", err, err)).max(axis=1)
+        return float(np.quantile(worst, confidence))
 
     def worst_point(self) -> dict:
         k = int(np.argmax(self.u95_mm))
