@@ -142,6 +142,7 @@ class WorkspaceMap:
     J: np.ndarray
     Cs: np.ndarray
     u95_mm: np.ndarray
+    share: np.ndarray | None = None    # (M,) the share of lumps each row stands for (sums to 1)
 
     def row_bound(self, Sigma: np.ndarray, sighting_scale: float = 1.0) -> np.ndarray:
         return radius95(np.einsum("nik,kl,njl->nij", self.J, Sigma, self.J)
@@ -176,7 +177,7 @@ class WorkspaceMap:
         for lo in range(0, draws, BATCH_CHUNK):
             d = min(BATCH_CHUNK, draws - lo)
             calib = (JR @ rng.standard_normal((JR.shape[1], d))).reshape(M, 3, d)
-            rows = rng.integers(0, M, (d, lumps))
+            rows = rng.choice(M, (d, lumps), p=self.share)
             err = np.take_along_axis(calib.transpose(2, 0, 1), rows[:, :, None], axis=1)
             err += np.einsum("dlij,dlj->dli", Ls[rows], rng.standard_normal((d, lumps, 3)))
             worst[lo:lo + d] = np.sqrt(np.einsum("dli,dli->dl", err, err)).max(axis=1)
@@ -207,8 +208,8 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
     edges, owner = reach_edges(basis, grid, step_mm)
     now = np.vstack([grid.belt_now, edges])
     owner = np.r_[np.arange(len(grid.belt_now)), owner]
-    points, rows = [], []
-    for off in sight_offsets_mm:
+    points, rows, shares = [], [], []
+    for off, off_share in zip(sight_offsets_mm, trapezoid_shares(sight_offsets_mm), strict=True):
         seen = now.copy()
         seen[:, 0] = grid.x_seen_mm + off
         ok = np.flatnonzero(in_view(cal, seen, VIEW_MARGIN_PX))
@@ -216,20 +217,37 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
         seen = seen[ok]
         seen[:, 0] = now[ok, 0] - counts * f
         points.append(owner[ok])
+        shares.append(off_share * np.ones(len(ok)))
         rows.append(sighting_rows_for(cal, seen, counts.astype(np.int64),
                                       use_pixels=uses_pixels(basis)))
     point = np.concatenate(points)
+    share = np.concatenate(shares)
+    height_share = dict(zip(grid.heights_mm, trapezoid_shares(grid.heights_mm), strict=True))
+    share *= np.array([height_share[h] for h in grid.belt_now[point, 2]])
     J = np.concatenate([error_jacobian(cal, r) for r in rows])
     Cs = np.concatenate([sighting_covariance(cal, r) for r in rows])
     finite = np.isfinite(J).all(axis=(1, 2)) & np.isfinite(Cs).all(axis=(1, 2))
     if not finite.all():          # the estimate's chain fails there (IK off the workspace)
         log.info("%d map rows left out: not finite under the estimate", int((~finite).sum()))
-        point, J, Cs = point[finite], J[finite], Cs[finite]
+        point, J, Cs, share = point[finite], J[finite], Cs[finite], share[finite]
     if len(point) == 0:
         raise GeometryError("the estimate gives no finite grasp error anywhere on the map")
-    wmap = WorkspaceMap(grid, point, J, Cs, np.zeros(len(grid.belt_now)))
+    wmap = WorkspaceMap(grid, point, J, Cs, np.zeros(len(grid.belt_now)), share / share.sum())
     wmap.u95_mm = wmap.bound(basis.Sigma)
     return wmap
+
+
+def trapezoid_shares(nodes) -> np.ndarray:
+    """The share of a uniform spread over [min, max] of ``nodes`` that each node stands for
+    (the trapezoid rule: the ends half an interval, the others one); one node: all of it."""
+    x = np.asarray(nodes, dtype=float)
+    if len(x) == 1:
+        return np.ones(1)
+    order = np.argsort(x)
+    edges = np.r_[x[order[0]], 0.5 * (x[order][1:] + x[order][:-1]), x[order[-1]]]
+    out = np.empty(len(x))
+    out[order] = np.diff(edges)
+    return out / out.sum()
 
 
 EDGE_STEP_MM = 2.5     # the reach's edge beyond the map's grid is found to this
