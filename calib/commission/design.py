@@ -208,6 +208,7 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
     edges, owner = reach_edges(basis, grid, step_mm)
     now = np.vstack([grid.belt_now, edges])
     owner = np.r_[np.arange(len(grid.belt_now)), owner]
+    area = area_shares(grid, now, step_mm)
     points, rows, shares = [], [], []
     for off, off_share in zip(sight_offsets_mm, trapezoid_shares(sight_offsets_mm), strict=True):
         seen = now.copy()
@@ -217,13 +218,11 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
         seen = seen[ok]
         seen[:, 0] = now[ok, 0] - counts * f
         points.append(owner[ok])
-        shares.append(off_share * np.ones(len(ok)))
+        shares.append(off_share * area[ok])
         rows.append(sighting_rows_for(cal, seen, counts.astype(np.int64),
                                       use_pixels=uses_pixels(basis)))
     point = np.concatenate(points)
     share = np.concatenate(shares)
-    height_share = dict(zip(grid.heights_mm, trapezoid_shares(grid.heights_mm), strict=True))
-    share *= np.array([height_share[h] for h in grid.belt_now[point, 2]])
     J = np.concatenate([error_jacobian(cal, r) for r in rows])
     Cs = np.concatenate([sighting_covariance(cal, r) for r in rows])
     finite = np.isfinite(J).all(axis=(1, 2)) & np.isfinite(Cs).all(axis=(1, 2))
@@ -237,17 +236,40 @@ def workspace_map(basis: Basis, layout: Layout, heights_mm=HEIGHTS_MM, step_mm: 
     return wmap
 
 
-def trapezoid_shares(nodes) -> np.ndarray:
-    """The share of a uniform spread over [min, max] of ``nodes`` that each node stands for
-    (the trapezoid rule: the ends half an interval, the others one); one node: all of it."""
+def trapezoid_weights(nodes, single: float = 1.0) -> np.ndarray:
+    """The length of [min, max] of ``nodes`` each node stands for (the trapezoid rule: half
+    the interval on either side); a single node stands for ``single``."""
     x = np.asarray(nodes, dtype=float)
     if len(x) == 1:
-        return np.ones(1)
+        return np.full(1, float(single))
     order = np.argsort(x)
     edges = np.r_[x[order[0]], 0.5 * (x[order][1:] + x[order][:-1]), x[order[-1]]]
     out = np.empty(len(x))
     out[order] = np.diff(edges)
-    return out / out.sum()
+    return out
+
+
+def trapezoid_shares(nodes) -> np.ndarray:
+    """:func:`trapezoid_weights` as shares (summing to 1)."""
+    w = trapezoid_weights(nodes)
+    return w / w.sum()
+
+
+def area_shares(grid: MapGrid, now: np.ndarray, step_mm: float) -> np.ndarray:
+    """The share of lumps spread evenly over the map's area and heights that each of its points
+    ``now`` (grid points and reach edges, belt (x, y, h)) stands for: trapezoid weights along
+    x within each row (a reach edge 10 mm past the last grid point stands for 5 mm, not a
+    cell: counted as a cell, the edges doubled the batch bound's share of the steepest
+    points), across y and over the heights."""
+    w = np.zeros(len(now))
+    wy = dict(zip(grid.y_mm, trapezoid_weights(grid.y_mm), strict=True))
+    wh = dict(zip(grid.heights_mm, trapezoid_weights(grid.heights_mm), strict=True))
+    keys = np.unique(now[:, 1:], axis=0, return_inverse=True)[1].ravel()
+    for k in np.unique(keys):
+        row = np.flatnonzero(keys == k)
+        y, h = now[row[0], 1], now[row[0], 2]
+        w[row] = trapezoid_weights(now[row, 0], step_mm) * wy[y] * wh[h]
+    return w / w.sum()
 
 
 EDGE_STEP_MM = 2.5     # the reach's edge beyond the map's grid is found to this
