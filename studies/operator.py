@@ -42,11 +42,18 @@ class Operator:
     """Carries out steps on ``cell``; the session grows in :attr:`doc` (a session dict)."""
 
     def __init__(self, cell: Cell, seed: int = 0, place_tolerance_mm: float = 20.0,
-                 pixel_correlation: float = 0.0):
+                 pixel_correlation: float = 0.0, noise_seed: int | None = None,
+                 noise_scale: float = 1.0):
+        """``noise_seed``: the pendant's and the camera's noise from a stream of its own (the
+        places, the belt's runs and the tolerances stay those of ``seed``; a Monte Carlo of one
+        design: :mod:`studies.bench.commission_mc`); ``noise_scale`` multiplies both σ (0:
+        noise-free observations)."""
         if not 0.0 <= pixel_correlation < 1.0:
             raise ValueError(f"pixel_correlation must lie in [0, 1), got {pixel_correlation}")
         self.cell = cell
         self.rng = np.random.default_rng([seed, 0x0BE])
+        self.noise_rng = self.rng if noise_seed is None else np.random.default_rng([noise_seed, 0x401])
+        self.noise_scale = float(noise_scale)
         self.tol = place_tolerance_mm
         self.rho = float(pixel_correlation)
         self.doc = copy.deepcopy(cell.session)
@@ -71,9 +78,9 @@ class Operator:
 
     def _pixel_noise(self, n: int):
         """(n, 2) pixel errors of one target's ``n`` sightings (see the module docstring)."""
-        sigma = self.cell.config.pixel_noise_px
-        common = self.rng.normal(0, sigma * np.sqrt(self.rho), 2) if self.rho else 0.0
-        return [common + self.rng.normal(0, sigma * np.sqrt(1.0 - self.rho), 2) for _ in range(n)]
+        sigma, rng = self.cell.config.pixel_noise_px * self.noise_scale, self.noise_rng
+        common = rng.normal(0, sigma * np.sqrt(self.rho), 2) if self.rho else 0.0
+        return [common + rng.normal(0, sigma * np.sqrt(1.0 - self.rho), 2) for _ in range(n)]
 
     def _sight(self, y, h):
         """Belt x where the target is sighted (somewhere in the view), its noisy pixel."""
@@ -106,7 +113,8 @@ class Operator:
     def _touch(self, p_belt):
         """A touch observation's joints and TCP, or None where the true robot cannot go."""
         cfg, cell = self.cell.config, self.cell
-        landed = self._to_robot(p_belt) + self.rng.normal(0, cfg.touch_noise_mm, 3)
+        landed = self._to_robot(p_belt) + self.noise_rng.normal(
+            0, cfg.touch_noise_mm * self.noise_scale, 3)
         joints = cell.true_robot.ik(landed)
         if cfg.joint_resolution_deg > 0:
             joints = np.round(joints / cfg.joint_resolution_deg) * cfg.joint_resolution_deg
