@@ -62,3 +62,23 @@ def test_the_large_delta_is_not_done_where_its_200_lumps_would_pass_the_toleranc
     assert worst <= 0.6 and _lucky_noise(basis, wmap, worst, 0.6) is None   # the old `done`
     words = _batch_over(basis, wmap, 0.6)
     assert words is not None and "200 lumps" in words
+
+
+def test_an_operator_with_its_own_noise_stream_keeps_the_places():
+    """The Monte Carlo of one design (studies.bench.commission_mc): same seed, another noise
+    seed — the same targets, heights and belt runs, other pixels and touches; with noise_scale
+    0 the noise seed no longer matters."""
+    from studies.cell import make_cell
+    from studies.operator import Operator
+    cell = make_cell(seed=0)
+
+    def observed(noise_seed, scale=1.0):
+        op = Operator(cell, 0, noise_seed=noise_seed, noise_scale=scale)
+        op.step(150.0, 50.0, [300.0, 600.0], [-1700.0, -1500.0, -1300.0])
+        return op.doc["observations"]
+
+    a, b = observed(1), observed(2)
+    assert len(a) == 5 and [(o["target"], o["height"], o["encoder"]) for o in a] == \
+        [(o["target"], o["height"], o["encoder"]) for o in b]
+    assert a[0]["pixel"] != b[0]["pixel"] and a[-1]["tcp"] != b[-1]["tcp"]
+    assert observed(3, 0.0) == observed(4, 0.0)
