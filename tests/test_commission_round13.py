@@ -82,3 +82,13 @@ def test_an_operator_with_its_own_noise_stream_keeps_the_places():
         [(o["target"], o["height"], o["encoder"]) for o in b]
     assert a[0]["pixel"] != b[0]["pixel"] and a[-1]["tcp"] != b[-1]["tcp"]
     assert observed(3, 0.0) == observed(4, 0.0)
+
+
+def test_a_sighting_covariance_left_indefinite_by_rounding_still_has_a_root():
+    """A pixel's covariance is rank 2 in 3-D; rounded a hair below zero, Cholesky fails and the
+    batch bound must not."""
+    from calib.commission.design import _roots
+    v = np.array([1.0, 2.0, 2.0]) / 3.0
+    C = (np.eye(3) - np.outer(v, v) - 1e-9 * np.outer(v, v))[None]     # eigenvalues 1, 1, −1e-9
+    L = _roots(C)
+    assert np.all(np.isfinite(L)) and np.allclose(L @ L.transpose(0, 2, 1), C, atol=1e-8)

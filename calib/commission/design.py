@@ -172,7 +172,7 @@ class WorkspaceMap:
         root = V * np.sqrt(np.clip(lam, 0.0, None))[None]           # Σ = root rootᵀ
         M = len(self.point)
         JR = (self.J.reshape(3 * M, -1) @ root)                      # (3M, n)
-        Ls = np.linalg.cholesky(sighting_scale * self.Cs + 1e-12 * np.eye(3)[None])
+        Ls = _roots(sighting_scale * self.Cs)
         worst = np.empty(draws)
         for lo in range(0, draws, BATCH_CHUNK):
             d = min(BATCH_CHUNK, draws - lo)
@@ -188,6 +188,17 @@ class WorkspaceMap:
         x, y, h = self.grid.belt_now[k]
         return {"x_belt_mm": float(x), "y_belt_mm": float(y), "height_mm": float(h),
                 "u95_mm": float(self.u95_mm[k])}
+
+
+def _roots(C: np.ndarray) -> np.ndarray:
+    """L (M,3,3) with L Lᵀ = C for covariances (M,3,3): Cholesky with a 1e-12 mm² jitter, or,
+    where that fails (a rank-deficient C whose rounding leaves it indefinite), from the
+    eigen-decomposition with negative eigenvalues clipped."""
+    try:
+        return np.linalg.cholesky(C + 1e-12 * np.eye(3)[None])
+    except np.linalg.LinAlgError:
+        lam, V = np.linalg.eigh(C)
+        return V * np.sqrt(np.clip(lam, 0.0, None))[:, None, :]
 
 
 SIGHT_OFFSETS_MM = (-280.0, 0.0, 280.0)   # where in the view a lump is seen (along the belt)
