@@ -289,11 +289,11 @@ def test_pair_veins_in_each_lumps_box_equal_the_whole_roi(traced, monkeypatch):
 
 def test_pair_lumps_without_veins_skipped_before_their_band_masks(traced, monkeypatch):
     """A touching pair's lump whose interior holds no veins skips its outline bands' masks
-    (its :func:`.veins.veined_interior`, :func:`.bands._part_interior`, is None:
+    (its :func:`.veins.veined_interior`, :func:`.bands.part_interior`, is None:
     with_outline_veins would add nothing): the detections equal those that build every
     lump's masks first; the frames hold both kinds."""
     from perception.lumps import bands as lump_bands
-    real = lump_bands._part_interior
+    real = lump_bands.part_interior
     seen = []
 
     def every_lump(mine, origin, halves, scale):    # never skips: the masks built for all (an
@@ -302,7 +302,7 @@ def test_pair_lumps_without_veins_skipped_before_their_band_masks(traced, monkey
         return found if found is not None else np.zeros((mine.shape[0] // 2,
                                                          mine.shape[1] // 2), np.uint8)
 
-    monkeypatch.setattr(lump_bands, "_part_interior", every_lump)
+    monkeypatch.setattr(lump_bands, "part_interior", every_lump)
     for image, model, got in traced["frames"]:
         ref = detect_lumps(image, background=copy.deepcopy(model))
         assert len(ref) == len(got)

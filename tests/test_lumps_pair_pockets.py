@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 
 from perception.lumps import DetectorSettings
+from perception.lumps.bands import group_halves
 from perception.lumps.smooth_outline import WEDGE_PX, fill_pair_pockets
 from perception.render import render_belt_frame
 from tests.test_perception_lumps import _centroid_error, dark_belt  # noqa: F401  (fixture)
@@ -34,7 +35,7 @@ def _pair(veins: bool = True):
 def test_a_pair_lumps_pocket_is_filled_and_the_wedges_beside_the_contact_are_not():
     parts, core, edge, grown, pocket = _pair()
     before = parts.copy()
-    fill_pair_pockets(parts, 2, core, edge, grown, DetectorSettings())
+    fill_pair_pockets(parts, 2, group_halves(core, edge), grown, DetectorSettings())
     assert np.count_nonzero(parts[pocket] == 1) >= 0.8 * np.count_nonzero(pocket)
     gained = (parts > 0) & (before == 0)
     assert gained.sum() == np.count_nonzero(gained & pocket)     # nothing but the pocket
@@ -46,7 +47,7 @@ def test_a_pair_lumps_pocket_is_filled_and_the_wedges_beside_the_contact_are_not
 def test_plain_lumps_of_a_pair_keep_their_pockets():
     parts, core, edge, grown, pocket = _pair(veins=False)
     before = parts.copy()
-    fill_pair_pockets(parts, 2, core, edge, grown, DetectorSettings())
+    fill_pair_pockets(parts, 2, group_halves(core, edge), grown, DetectorSettings())
     assert np.array_equal(parts, before)
 
 

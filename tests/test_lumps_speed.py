@@ -619,7 +619,7 @@ def test_kept_band_pixels_are_bands_past_blurs_mask():
 
 
 def test_a_pair_lumps_interior_from_the_groups_halves_is_veined_interiors():
-    from perception.lumps.bands import _group_halves, _part_interior
+    from perception.lumps.bands import group_halves, part_interior
     from perception.lumps.veins import veined_interior
     rng = np.random.default_rng(21)
     reached = 0
@@ -634,13 +634,13 @@ def test_a_pair_lumps_interior_from_the_groups_halves_is_veined_interiors():
         parts = np.ones((H, W), np.uint8)
         parts[:, int(rng.integers(W // 3, W)):] = 2                 # two lumps side by side
         parts[_masks(rng, H, W, 0.01) > 0] = 0
-        halves = _group_halves(core, edge)
+        halves = group_halves(core, edge)
         y0, x0 = 2 * int(rng.integers(0, H // 6)), 2 * int(rng.integers(0, W // 6))
         y1, x1 = int(rng.integers(y0 + 1, H + 1)), int(rng.integers(x0 + 1, W + 1))
         mine = cv2.compare(parts[y0:y1, x0:x1], int(rng.integers(1, 3)), cv2.CMP_EQ)
         want = veined_interior(cv2.bitwise_and(core[y0:y1, x0:x1], mine),
                                cv2.bitwise_and(edge[y0:y1, x0:x1], mine), 4)
-        got = _part_interior(mine, (y0, x0), halves, 4)
+        got = part_interior(mine, (y0, x0), halves, 4)
         assert (got is None) == (want is None)
         if want is not None:
             np.testing.assert_array_equal(got, want)

@@ -22,7 +22,7 @@ from perception.lumps.veins import BAND_SHARE, has_veins, with_outline_veins
 def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np.ndarray,
                             edge: np.ndarray, grown: np.ndarray, belt: np.ndarray,
                             lump: np.ndarray, coarse: Coarse, s: DetectorSettings,
-                            clear_px: int = 2, boxes=None) -> None:
+                            clear_px: int = 2, boxes=None, halves=None) -> None:
     """:func:`with_outline_veins` of each lump of a touching group (``parts`` uint8 labels
     1…n, in place), in the lump's own box (:func:`_band_box`; the whole ROI where that is not
     whole cells), then kept past the edge's blur (:func:`kept_band_pixels`): searched only
@@ -30,10 +30,11 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
     never become this lump's band), and added only where no lump is. ``boxes``: per lump a
     window (y0, y1, x0, x1) px on whole cells that holds all its pixels, or None
     (:func:`.veins.part_veins`' boxes): its box is found from that window only. The test
-    takes the lump's vein level from the half-resolution search (:class:`VeinLevel`)."""
+    takes the lump's vein level from the half-resolution search (:class:`VeinLevel`).
+    ``halves``: :func:`group_halves` of ``core`` and ``edge`` when the caller has them."""
     import cv2
     kk = np.ones((2 * clear_px + 1,) * 2, np.uint8)
-    halves = _group_halves(core, edge)
+    halves = group_halves(core, edge) if halves is None else halves
     for p in range(1, n + 1):
         known = boxes[p - 1] if boxes is not None else None
         if known is None:
@@ -52,7 +53,7 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
             win, origin = np.s_[y0:y1, x0:x1], (y0, x0)
         window = parts[win]
         mine = cv2.compare(window, p, cv2.CMP_EQ)
-        interior = _part_interior(mine, origin, halves, s.scale)
+        interior = part_interior(mine, origin, halves, s.scale)
         if interior is None:
             continue                    # with_outline_veins would add nothing
         occupied = cv2.compare(window, 0, cv2.CMP_GT)       # (0/255 masks: a − b = a ∧ ¬b
@@ -69,20 +70,20 @@ def with_part_outline_veins(parts: np.ndarray, n: int, roi: np.ndarray, core: np
             window[rows, cols] = p          # (a few hundred pixels: no pass over the window)
 
 
-def _group_halves(core: np.ndarray, edge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def group_halves(core: np.ndarray, edge: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A touching group's interior ``core`` (255 where all 4 pixels are) and its pixels past
     the half-height cut ``edge`` (255 where any of 4 is) at half resolution, the ROI cropped
     to whole pixel pairs: each lump's :func:`.veins.veined_interior` from them
-    (:func:`_part_interior`)."""
+    (:func:`part_interior`)."""
     H, W = core.shape
     crop = np.s_[:H // 2 * 2, :W // 2 * 2]
     return _half(core[crop], 255), _half(edge[crop], 1)
 
 
-def _part_interior(mine: np.ndarray, origin: tuple[int, int], halves, scale: int):
+def part_interior(mine: np.ndarray, origin: tuple[int, int], halves, scale: int):
     """:func:`.veins.veined_interior` of one lump of a group (its mask ``mine``, uint8, in a
     window of the ROI from pixel ``origin`` (row, column, even) on) from the group's
-    ``halves`` (:func:`_group_halves`) and one reduction of its mask, not two of its interior
+    ``halves`` (:func:`group_halves`) and one reduction of its mask, not two of its interior
     and edge: the same mask — a half-resolution pixel whose 4 pixels are all the lump's
     interior is one of the group's all-interior pixels whose 4 are all the lump's, and past
     those the lump's edge pixels are the group's."""

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception.lumps.bands import half_bands_past_blur, with_part_outline_veins
+from perception.lumps.bands import group_halves, half_bands_past_blur, with_part_outline_veins
 from perception.lumps.coarse import local_belt, split_region
 from perception.lumps.glints import belt_glints, left_out
 from perception.lumps.masks import _resize_u8_pair, _up, close_within, drop_specks, fill_holes
@@ -226,11 +226,13 @@ def split_into_lumps(refined, labels_c, n, outlines, veins, roi, core, edge, gro
         boxes = part_veins(parts, n, veins, roi, grown, belt_c, lump_c, coarse.pixel_noise,
                            s, lump_windows(cells, n, sc, shape, touched))
     join_pieces(parts, n, grown, boxes=boxes)
-    if s.notch_fit_order and s.pair_pockets:   # wide vein pockets, not the wedges
-        fill_pair_pockets(parts, n, core, edge, grown, s, boxes)
+    pockets = bool(s.notch_fit_order and s.pair_pockets)
+    halves = group_halves(core, edge) if pockets or s.vein_band_px else None
+    if pockets:                # wide vein pockets, not the wedges
+        fill_pair_pockets(parts, n, halves, grown, s, boxes)
     if s.vein_band_px:         # per lump, never across the contact
         with_part_outline_veins(parts, n, roi, core, edge, grown, belt_c, lump_c, coarse, s,
-                                boxes=boxes)
+                                boxes=boxes, halves=halves)
     fill_part_holes(parts)
     return parts
 

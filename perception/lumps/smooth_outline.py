@@ -289,8 +289,8 @@ def _pieces(ys, xs, run, boxes, least_px: int) -> np.ndarray | None:
 WEDGE_PX = 8      # a pair lump's pocket piece this near the other lump: a belt wedge
 
 
-def fill_pair_pockets(parts: np.ndarray, n: int, core: np.ndarray, edge: np.ndarray,
-                      grown: np.ndarray, s, boxes=None) -> None:
+def fill_pair_pockets(parts: np.ndarray, n: int, halves, grown: np.ndarray, s,
+                      boxes=None) -> None:
     """The vein pockets of each veined lump of a touching group (``parts`` uint8 labels 1…n, in
     place) filled as a single lump's are (:func:`fill_outline_notches`, the same settings
     ``s``), with the pixels on no lump (within ``grown``) only, and only the pieces that
@@ -299,21 +299,20 @@ def fill_pair_pockets(parts: np.ndarray, n: int, core: np.ndarray, edge: np.ndar
     :func:`.pairs.wedges` makes; the fit stops short of the other lump, so the piece it
     takes of a wedge need not touch it); a vein pocket lies in its own lump. The outline
     that near another lump is the contact, not the lump's smooth outline: left out of the
-    fit. A lump is veined if its interior (``core``, less the pixels past the cut, ``edge``)
-    holds veins, as a single lump's (:func:`.veins.veined_interior`). ``boxes``: per lump a
-    window (y0, y1, x0, x1) px that holds all its pixels with room to spare, or None (the
-    whole ROI)."""
+    fit. A lump is veined if its interior holds veins, as a single lump's
+    (:func:`.veins.veined_interior`, from the group's ``halves``, :func:`.bands.group_halves`).
+    ``boxes``: per lump a window (y0, y1, x0, x1) px on whole cells that holds all its pixels
+    with room to spare, or None (the whole ROI)."""
     import cv2
 
-    from perception.lumps.veins import veined_interior
+    from perception.lumps.bands import part_interior
     near = np.ones((2 * WEDGE_PX + 1,) * 2, np.uint8)     # (a square: quick to dilate)
     for p in range(1, n + 1):
         box = boxes[p - 1] if boxes is not None else None
         y0, y1, x0, x1 = box if box is not None else (0, parts.shape[0], 0, parts.shape[1])
         window = parts[y0:y1, x0:x1]
         own = cv2.compare(window, p, cv2.CMP_EQ)
-        if veined_interior(cv2.bitwise_and(core[y0:y1, x0:x1], own),
-                           cv2.bitwise_and(edge[y0:y1, x0:x1], own), s.scale) is None:
+        if part_interior(own, (y0, x0), halves, s.scale) is None:
             continue
         free = cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_EQ), grown[y0:y1, x0:x1])
         others = cv2.dilate(cv2.bitwise_and(cv2.compare(window, 0, cv2.CMP_GT),
